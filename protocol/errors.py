@@ -1,0 +1,165 @@
+"""The one exception tree of fnc-service, shared by the model, the daemon and the clients.
+
+::
+
+    FncError                         base of everything raised on purpose
+    ├── InvalidError (ValueError)    code "invalid": bad input, nothing was changed
+    │   ├── DimensionError           wrong length (field, expected, got)
+    │   ├── ValueRangeError          a value outside its domain (field, index, expected, got)
+    │   ├── FieldTypeError           wrong type (field, expected, got)
+    │   ├── SnapshotError            a snapshot blob that is corrupt, truncated or from the future
+    │   └── TooLargeError            code "too_large": over a configured limit
+    ├── NotFoundError                code "not_found": no such instance
+    ├── ExistsError                  code "exists": the instance already exists
+    ├── NotReadyError                code "not_ready": min_seq not reached before the timeout
+    ├── StorageError                 code "storage": the data directory cannot be written
+    └── RemoteError                  code "internal" or unknown: the service failed
+
+Every error has a wire ``code`` and a ``message``; remote failures travel as
+``{"error": code, "message": text}`` (see :func:`error_to_wire` / :func:`error_from_wire`),
+so a client raises the same class the service raised.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "FncError",
+    "InvalidError",
+    "DimensionError",
+    "ValueRangeError",
+    "FieldTypeError",
+    "SnapshotError",
+    "TooLargeError",
+    "NotFoundError",
+    "ExistsError",
+    "NotReadyError",
+    "StorageError",
+    "RemoteError",
+    "error_to_wire",
+    "error_from_wire",
+]
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class FncError(Exception):
+    """Base of every error fnc-service raises on purpose."""
+
+    code = "internal"
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class InvalidError(FncError, ValueError):
+    """Input that was rejected; nothing was changed."""
+
+    code = "invalid"
+
+
+class DimensionError(InvalidError):
+    """A list or array of the wrong length."""
+
+    def __init__(self, field: str, expected: int, got: int) -> None:
+        self.field, self.expected, self.got = field, expected, got
+        super().__init__(f"{field}: expected {expected} values, got {got}")
+
+
+class ValueRangeError(InvalidError):
+    """A value outside its domain (NaN, inf, outside [0, 1], not 0/1, ...)."""
+
+    def __init__(self, field: str, expected: str, got: Any, index: int | None = None) -> None:
+        self.field, self.expected, self.got, self.index = field, expected, got, index
+        where = f"{field}[{index}]" if index is not None else field
+        super().__init__(f"{where}: expected {expected}, got {_short(got)}")
+
+
+class FieldTypeError(InvalidError):
+    """A value of the wrong type."""
+
+    def __init__(self, field: str, expected: str, got: Any, index: int | None = None) -> None:
+        self.field, self.expected, self.got, self.index = field, expected, got, index
+        where = f"{field}[{index}]" if index is not None else field
+        super().__init__(
+            f"{where}: expected {expected}, got {type(got).__name__} {_short(got)}"
+        )
+
+
+class SnapshotError(InvalidError):
+    """A snapshot that cannot be loaded: corrupt, truncated, foreign or too new."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(f"snapshot rejected: {reason}")
+
+
+class TooLargeError(InvalidError):
+    """Something over a configured limit (payload bytes, dimensions, instances, memory)."""
+
+    code = "too_large"
+
+    def __init__(self, what: str, limit: int | float, got: int | float) -> None:
+        self.what, self.limit, self.got = what, limit, got
+        super().__init__(f"{what}: limit is {limit}, got {got}")
+
+
+class NotFoundError(FncError):
+    code = "not_found"
+
+
+class ExistsError(FncError):
+    code = "exists"
+
+
+class NotReadyError(FncError):
+    code = "not_ready"
+
+
+class StorageError(FncError):
+    code = "storage"
+
+
+class RemoteError(FncError):
+    """A failure reported by the service with no more specific class."""
+
+    def __init__(self, message: str, code: str = "internal") -> None:
+        super().__init__(message)
+        self.code = code
+
+
+_BY_CODE: dict[str, type[FncError]] = {
+    "invalid": InvalidError,
+    "too_large": TooLargeError,
+    "not_found": NotFoundError,
+    "exists": ExistsError,
+    "not_ready": NotReadyError,
+    "storage": StorageError,
+}
+
+
+def error_to_wire(exc: BaseException) -> dict[str, str]:
+    """The ``{error, message}`` map a queryable sends with ``reply_err``."""
+    if isinstance(exc, FncError):
+        return {"error": exc.code, "message": exc.message}
+    return {"error": "internal", "message": f"{type(exc).__name__}: {exc}"}
+
+
+def error_from_wire(data: Any) -> FncError:
+    """Rebuild the matching :class:`FncError` from a ``reply_err`` payload (already decoded)."""
+    if not isinstance(data, dict):
+        return RemoteError(f"malformed error reply: {_short(data)}")
+    code = str(data.get("error", "internal"))
+    message = str(data.get("message", ""))
+    cls = _BY_CODE.get(code)
+    if cls is None:
+        return RemoteError(message, code=code)
+    # Bypass the structured constructors: the remote side already built the text.
+    err = cls.__new__(cls)
+    FncError.__init__(err, message)
+    return err

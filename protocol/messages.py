@@ -1,0 +1,238 @@
+"""Schemas of protocol v1 messages: parse (wire map -> typed object) and build (-> wire map).
+
+Parsing checks structure and types; checks that need an instance's dimensions
+(lengths, ranges) are done by :func:`check_step` / :func:`check_predict` with
+the numeric validators of :mod:`protocol.validate`. Every failure raises an
+:class:`~protocol.errors.InvalidError` subclass naming the offending field.
+The language-neutral description is ``protocol/SPEC.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import validate
+from .errors import FieldTypeError, InvalidError
+from .keys import validate_name
+
+__all__ = [
+    "Step",
+    "Reward",
+    "PredictRequest",
+    "Event",
+    "parse_step",
+    "parse_reward",
+    "parse_predict",
+    "parse_event",
+    "check_step",
+    "check_predict",
+    "step_to_wire",
+    "reward_to_wire",
+    "predict_to_wire",
+    "prediction_to_wire",
+    "event_to_wire",
+]
+
+_STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions"})
+_REWARD_KEYS = frozenset({"channel", "value", "source"})
+_PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes"})
+_MAX_SEQ = 2**63 - 1
+
+
+def _reject_unknown(obj: dict, allowed: frozenset, what: str) -> None:
+    extra = set(obj) - allowed
+    if extra:
+        raise InvalidError(
+            f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}"
+        )
+
+
+def _list_or_none(obj: dict, field: str) -> list | None:
+    value = obj.get(field)
+    if value is None:
+        return None
+    if not isinstance(value, list):
+        raise FieldTypeError(field, "a list", value)
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """One agent step. ``sensors`` set: observe ``seq``; ``actions`` set: complete it."""
+
+    seq: int
+    sensors: Any = None
+    rewards: Any = None
+    actions: Any = None
+
+    @property
+    def observes(self) -> bool:
+        return self.sensors is not None
+
+
+def parse_step(obj: dict) -> Step:
+    _reject_unknown(obj, _STEP_KEYS, "step")
+    if "seq" not in obj:
+        raise InvalidError("step: missing field 'seq'")
+    seq = validate.whole_number(obj["seq"], "seq", 0, _MAX_SEQ)
+    sensors = _list_or_none(obj, "sensors")
+    rewards = _list_or_none(obj, "rewards")
+    actions = _list_or_none(obj, "actions")
+    if sensors is None:
+        if rewards is not None:
+            raise InvalidError("step: 'rewards' given without 'sensors'; send both in one step")
+        if actions is None:
+            raise InvalidError("step: needs 'sensors' (observe) or 'actions' (complete), got neither")
+    return Step(seq, sensors, rewards, actions)
+
+
+def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> Step:
+    """Validate lengths and values against an instance; returns a Step holding numpy arrays.
+
+    ``rewards`` becomes a list of float-or-None of length ``n_rewards`` (all None if omitted).
+    """
+    sensors = rewards = actions = None
+    if step.sensors is not None:
+        sensors = validate.unit_vector(step.sensors, n_features, "sensors")
+        if step.rewards is None:
+            rewards = [None] * n_rewards
+        else:
+            vals, present = validate.reward_vector(step.rewards, n_rewards, "rewards")
+            rewards = [float(v) if p else None for v, p in zip(vals, present, strict=True)]
+    if step.actions is not None:
+        actions = validate.binary_vector(step.actions, n_actions, "actions")
+    return Step(step.seq, sensors, rewards, actions)
+
+
+def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None) -> dict:
+    out: dict[str, Any] = {"seq": int(seq)}
+    if sensors is not None:
+        out["sensors"] = np.asarray(sensors, dtype=np.float64).tolist()
+        if rewards is not None:
+            out["rewards"] = [None if r is None else float(r) for r in rewards]
+    if actions is not None:
+        out["actions"] = [int(a) for a in np.asarray(actions).tolist()]
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class Reward:
+    """Human or external feedback on one channel, applied on arrival."""
+
+    channel: int | str
+    value: float
+    source: str | None = None
+
+
+def parse_reward(obj: dict) -> Reward:
+    _reject_unknown(obj, _REWARD_KEYS, "reward")
+    if "channel" not in obj or "value" not in obj:
+        raise InvalidError("reward: needs fields 'channel' and 'value'")
+    channel = obj["channel"]
+    if isinstance(channel, str):
+        if not channel:
+            raise FieldTypeError("channel", "a channel index or a non-empty name", channel)
+    else:
+        channel = validate.whole_number(channel, "channel", 0)
+    value = validate.finite_number(obj["value"], "value")
+    source = obj.get("source")
+    if source is not None and not isinstance(source, str):
+        raise FieldTypeError("source", "a string", source)
+    if source is not None and len(source) > 256:
+        raise InvalidError("source: at most 256 characters")
+    return Reward(channel, value, source)
+
+
+def reward_to_wire(channel: int | str, value: float, source: str | None = None) -> dict:
+    out: dict[str, Any] = {"channel": channel, "value": float(value)}
+    if source is not None:
+        out["source"] = source
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class PredictRequest:
+    sensors: Any = None
+    min_seq: int | None = None
+    outcomes: bool = True
+
+
+def parse_predict(obj: dict) -> PredictRequest:
+    _reject_unknown(obj, _PREDICT_KEYS, "predict")
+    sensors = _list_or_none(obj, "sensors")
+    min_seq = obj.get("min_seq")
+    if min_seq is not None:
+        min_seq = validate.whole_number(min_seq, "min_seq", 0, _MAX_SEQ)
+    outcomes = obj.get("outcomes", True)
+    if outcomes is None:
+        outcomes = True
+    if not isinstance(outcomes, bool):
+        raise FieldTypeError("outcomes", "a bool", outcomes)
+    return PredictRequest(sensors, min_seq, outcomes)
+
+
+def check_predict(req: PredictRequest, n_features: int) -> PredictRequest:
+    if req.sensors is None:
+        return req
+    return PredictRequest(
+        validate.unit_vector(req.sensors, n_features, "sensors"), req.min_seq, req.outcomes
+    )
+
+
+def predict_to_wire(sensors: Any = None, min_seq: int | None = None, outcomes: bool = True) -> dict:
+    out: dict[str, Any] = {}
+    if sensors is not None:
+        out["sensors"] = np.asarray(sensors, dtype=np.float64).tolist()
+    if min_seq is not None:
+        out["min_seq"] = int(min_seq)
+    if not outcomes:
+        out["outcomes"] = False
+    return out
+
+
+def prediction_to_wire(
+    seq: int | None, rewards: np.ndarray, uncertainties: np.ndarray, outcomes: np.ndarray | None
+) -> dict:
+    """The predict reply: lists of N+2 (and N+2 lists of M); last two columns are internal."""
+    return {
+        "seq": seq,
+        "rewards": np.asarray(rewards, dtype=np.float64).tolist(),
+        "uncertainties": np.asarray(uncertainties, dtype=np.float64).tolist(),
+        "outcomes": None if outcomes is None else np.asarray(outcomes, dtype=np.float64).tolist(),
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something the service rejected or wants its publishers to know."""
+
+    kind: str
+    reason: str
+    seq: int | None = None
+    extra: dict | None = None
+
+
+def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) -> dict:
+    out: dict[str, Any] = {"kind": kind, "reason": reason}
+    if seq is not None:
+        out["seq"] = int(seq)
+    out.update(extra)
+    return out
+
+
+def parse_event(obj: dict) -> Event:
+    if not isinstance(obj.get("kind"), str) or not isinstance(obj.get("reason"), str):
+        raise InvalidError("event: needs string fields 'kind' and 'reason'")
+    seq = obj.get("seq")
+    extra = {k: v for k, v in obj.items() if k not in ("kind", "reason", "seq")}
+    return Event(obj["kind"], obj["reason"], seq, extra or None)
+
+
+def instance_name(obj: dict, field: str = "name") -> str:
+    """The validated instance name in an admin request."""
+    if field not in obj:
+        raise InvalidError(f"missing field {field!r}")
+    return validate_name(obj[field], field)

@@ -1,0 +1,113 @@
+"""Numeric validation shared by the model, the service and the clients.
+
+Each function returns a fresh float64 array (never a view of the caller's data)
+or raises an :class:`~protocol.errors.InvalidError` subclass naming the field,
+what was expected and what was received.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .errors import DimensionError, FieldTypeError, ValueRangeError
+
+__all__ = ["unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number"]
+
+_NUMERIC_KINDS = frozenset("biuf")
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, str)
+
+
+def _as_array(values: Any, n: int, field: str) -> np.ndarray:
+    if isinstance(values, (str, bytes, dict)) or values is None:
+        raise FieldTypeError(field, f"a list of {n} numbers", values)
+    try:
+        arr = np.array(values, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise FieldTypeError(field, f"a flat list of {n} numbers", values) from exc
+    if arr.ndim != 1:
+        if arr.ndim == 0:
+            raise FieldTypeError(field, f"a list of {n} numbers", values)
+        raise FieldTypeError(field, f"a flat list of {n} numbers", f"an array of shape {arr.shape}")
+    if arr.shape[0] != n:
+        raise DimensionError(field, n, int(arr.shape[0]))
+    if arr.dtype.kind not in _NUMERIC_KINDS:
+        for i, v in enumerate(values):
+            if not _is_number(v):
+                raise FieldTypeError(field, "a number", v, index=i)
+        raise FieldTypeError(field, f"a list of {n} numbers", values)
+    if arr.dtype != np.float64:
+        arr = arr.astype(np.float64)
+    return arr
+
+
+def unit_vector(values: Any, n: int, field: str = "sensors") -> np.ndarray:
+    """``n`` numbers, each in [0, 1] (NaN and inf rejected)."""
+    arr = _as_array(values, n, field)
+    if n and not (arr.min() >= 0.0 and arr.max() <= 1.0):
+        bad = np.flatnonzero(~((arr >= 0.0) & (arr <= 1.0)))[0]
+        raise ValueRangeError(field, "a number in [0, 1]", float(arr[bad]), index=int(bad))
+    return arr
+
+
+def binary_vector(values: Any, n: int, field: str = "actions") -> np.ndarray:
+    """``n`` values, each 0 or 1."""
+    arr = _as_array(values, n, field)
+    ok = (arr == 0.0) | (arr == 1.0)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)[0]
+        raise ValueRangeError(field, "0 or 1", float(arr[bad]), index=int(bad))
+    return arr
+
+
+def reward_vector(values: Any, k: int, field: str = "rewards") -> tuple[np.ndarray, np.ndarray]:
+    """``k`` entries, each a finite number or None (absent).
+
+    Returns ``(values, present)``: float64 values (0 where absent) and a bool mask.
+    """
+    if values is None and k == 0:
+        return np.zeros(0), np.zeros(0, dtype=bool)
+    if isinstance(values, np.ndarray):
+        values = values.tolist()
+    if not isinstance(values, Sequence) or isinstance(values, (str, bytes)):
+        raise FieldTypeError(field, f"a list of {k} numbers or nil", values)
+    if len(values) != k:
+        raise DimensionError(field, k, len(values))
+    out = np.zeros(k)
+    present = np.zeros(k, dtype=bool)
+    for i, v in enumerate(values):
+        if v is None:
+            continue
+        if not _is_number(v):
+            raise FieldTypeError(field, "a number or nil", v, index=i)
+        fv = float(v)
+        if not math.isfinite(fv):
+            raise ValueRangeError(field, "a finite number or nil", fv, index=i)
+        out[i] = fv
+        present[i] = True
+    return out, present
+
+
+def finite_number(value: Any, field: str) -> float:
+    if not _is_number(value) or isinstance(value, bool):
+        raise FieldTypeError(field, "a number", value)
+    fv = float(value)
+    if not math.isfinite(fv):
+        raise ValueRangeError(field, "a finite number", fv)
+    return fv
+
+
+def whole_number(value: Any, field: str, minimum: int = 0, maximum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise FieldTypeError(field, "an integer", value)
+    iv = int(value)
+    if iv < minimum or (maximum is not None and iv > maximum):
+        hi = "" if maximum is None else f" and <= {maximum}"
+        raise ValueRangeError(field, f"an integer >= {minimum}{hi}", iv)
+    return iv
