@@ -1,0 +1,583 @@
+"""Durable per-instance state: atomic snapshots, a segmented journal, and recovery.
+
+Usage (one :class:`InstanceStore` per instance, owned by the daemon)::
+
+    store = InstanceStore(data_dir / name, keep=3, fsync="interval", fsync_interval_ms=50)
+    rec = store.recover()            # at start: newest valid snapshot + journal after it
+    model = Cartographer.from_bytes(rec.blob) if rec.blob else fresh_model(...)
+    for r in rec.records: apply(r)  # in order; log every line of rec.warnings
+    ...
+    store.append({"seq": 17, "sensors": [...], ...})   # BEFORE applying the step
+    with instance_lock:                                # snapshot = exactly what was appended
+        blob, seq, cut = model.to_bytes(), last_seq, store.cut()
+    store.save_snapshot(blob, seq=seq, meta={...}, cut=cut)   # outside the lock
+    store.durable_seq                                 # report in ``info`` / events
+
+File layout under ``<data_dir>/<name>/`` (generation ``g`` is a 10-digit number)::
+
+    snapshot-<g>.fncs    state after every record of segments < g   (the newest `keep` kept)
+    journal-<g>.fncj     records appended after snapshot g was cut  (kept back to the
+                         oldest kept snapshot; journal-0000000000 holds records made
+                         before any snapshot)
+    *.tmp                a snapshot being written; a leftover one is deleted at recovery
+    *.corrupt            a damaged file set aside by recovery (kept for inspection,
+                         pruned with the generations it belongs to)
+
+Snapshot file (little-endian): ``magic b"FNCS" | format version u16 (=1) | flags u16 (=0)
+| generation u64 | meta length u32 | blob length u64 | meta (msgpack map) | blob |
+crc32 u32`` over everything before it. ``meta`` is the caller's map plus ``seq`` (last
+step in the blob, or None), ``time`` (unix seconds) and ``generation``. Written to a
+temp file in the same directory, fsynced, renamed into place, then the directory is
+fsynced: a snapshot file is either complete or absent. The journal format is in
+:mod:`fnc_service.journal` (length u32, crc32 u32, msgpack map per record).
+
+Guarantees
+----------
+- Recovery never raises for damage (only :class:`StorageError` when the directory itself
+  cannot be read or written). A corrupt, truncated or foreign newest snapshot is set
+  aside and the previous one is used with the journal segments since it; a torn journal
+  tail is truncated away so new appends are clean; a damaged segment in the middle of
+  the chain ends replay there. ``Recovered.warnings`` names each file, offset and reason.
+- ``append`` writes the record to the OS before returning, so a daemon crash (SIGKILL,
+  OOM) loses nothing that ``append`` accepted, under every policy. Power loss / kernel
+  crash can lose, by policy: ``always`` nothing appended (one fsync per append, ms
+  each); ``interval`` (the default, T = 50 ms) at most the records of the last T ms
+  plus one fsync's duration (one shared background thread fsyncs dirty journals);
+  ``never`` whatever the OS had not written back (Linux: up to ~30 s).
+- ``durable_seq`` is the highest step ``seq`` that survives power loss: the newest
+  written snapshot's seq or the last fsynced journal record with a ``seq`` (with
+  ``never``: the last record handed to the OS, which survives a daemon crash only).
+- Disk full / unwritable: ``append``, ``cut``, ``save_snapshot`` raise
+  :class:`StorageError` saying which file and why. A failed append is rolled back, so
+  the journal stays clean and the next append may simply be retried. A failed *fsync*
+  is sticky (the kernel may have dropped the pages): appends keep raising until a
+  ``save_snapshot`` of the full state succeeds. Journal before applying, so a rejected
+  step is neither applied nor durable and the agent's resend fills it in.
+- No pickle: snapshots and records are msgpack, and every field is checked on load.
+- Thread-safe: appends from one thread, snapshots/flush from others.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+import re
+import shutil
+import struct
+import threading
+import time
+import uuid
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+import msgpack
+
+from protocol.errors import StorageError
+from protocol.keys import NAME_PATTERN
+
+from .journal import (
+    FLUSHER,
+    MAX_RECORD_BYTES,
+    SEGMENT_HEADER_SIZE,
+    encode_frame,
+    fsync_dir,
+    scan_segment,
+    segment_header,
+    write_all,
+)
+
+__all__ = [
+    "FSYNC_POLICIES",
+    "SNAPSHOT_VERSION",
+    "InstanceStore",
+    "Recovered",
+    "list_instances",
+    "read_snapshot",
+]
+
+SNAPSHOT_VERSION = 1
+FSYNC_POLICIES = ("always", "interval", "never")
+_SNAP_MAGIC = b"FNCS"
+_SNAP_HEADER = struct.Struct("<4sHHQIQ")
+_CRC = struct.Struct("<I")
+_SNAP_RE = re.compile(r"^snapshot-(\d{10})\.fncs$")
+_SEG_RE = re.compile(r"^journal-(\d{10})\.fncj$")
+_ANY_GEN_RE = re.compile(r"^(?:snapshot|journal)-(\d{10})\.")
+_RESERVED_META = ("seq", "time", "generation")
+
+
+def _snap_name(gen: int) -> str:
+    return f"snapshot-{gen:010d}.fncs"
+
+
+def _seg_name(gen: int) -> str:
+    return f"journal-{gen:010d}.fncj"
+
+
+def _max_seq(a: int | None, b: int | None) -> int | None:
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return a if a >= b else b
+
+
+def _os_reason(exc: OSError) -> str:
+    """``"No space left on device (ENOSPC)"``: the text an operator can act on."""
+    if not exc.errno:
+        return str(exc)
+    return f"{os.strerror(exc.errno)} ({errno.errorcode.get(exc.errno, exc.errno)})"
+
+
+class _Damaged(Exception):
+    """A file that fails validation (internal: recovery turns it into a warning)."""
+
+
+@dataclass
+class Recovered:
+    """What :meth:`InstanceStore.recover` rebuilt from disk.
+
+    ``blob`` is the newest valid snapshot's model bytes (None: start from a fresh model),
+    ``meta`` its meta map (``seq``, ``time``, ``generation`` and the caller's keys),
+    ``records`` every journal record after it in append order, ``warnings`` one line per
+    thing skipped or repaired. ``lost`` is True when data existed but nothing usable was
+    left (every snapshot damaged and the journal from the start gone).
+    """
+
+    blob: bytes | None
+    meta: dict
+    records: list[dict]
+    warnings: list[str] = field(default_factory=list)
+    generation: int | None = None
+    lost: bool = False
+
+
+def read_snapshot(path: Path, generation: int) -> tuple[bytes, dict]:
+    """Load and validate one snapshot file; raises ``_Damaged`` with the reason."""
+    data = path.read_bytes()
+    head = _SNAP_HEADER.size
+    if len(data) < head + _CRC.size:
+        raise _Damaged(f"truncated: {len(data)} bytes, shorter than the header")
+    magic, version, flags, gen, meta_len, blob_len = _SNAP_HEADER.unpack_from(data, 0)
+    if magic != _SNAP_MAGIC:
+        raise _Damaged(f"bad magic {magic!r}, not an fnc snapshot")
+    if version != SNAPSHOT_VERSION:
+        raise _Damaged(f"format version {version}, this build reads only {SNAPSHOT_VERSION}")
+    if flags != 0:
+        raise _Damaged(f"unknown flags {flags:#x}")
+    if gen != generation:
+        raise _Damaged(f"header says generation {gen}, file name says {generation}")
+    expected = head + meta_len + blob_len + _CRC.size
+    if len(data) != expected:
+        what = "truncated" if len(data) < expected else "trailing bytes"
+        raise _Damaged(f"{what}: header promises {expected} bytes, file has {len(data)}")
+    (crc,) = _CRC.unpack_from(data, expected - _CRC.size)
+    if zlib.crc32(memoryview(data)[: expected - _CRC.size]) != crc:
+        raise _Damaged("checksum mismatch")
+    try:
+        meta = msgpack.unpackb(data[head : head + meta_len], raw=False, strict_map_key=True)
+    except Exception as exc:  # noqa: BLE001 - any decode failure is damage
+        raise _Damaged(f"meta is not valid msgpack ({exc})") from exc
+    if not isinstance(meta, dict) or not all(isinstance(k, str) for k in meta):
+        raise _Damaged("meta is not a map with string keys")
+    seq = meta.get("seq")
+    if seq is not None and (type(seq) is not int or seq < 0):
+        raise _Damaged(f"meta seq {seq!r} is not an int >= 0 or nil")
+    stamp = meta.get("time")
+    if type(stamp) not in (int, float) or not math.isfinite(stamp):
+        raise _Damaged(f"meta time {stamp!r} is not a finite number")
+    if meta.get("generation") != generation:
+        raise _Damaged(f"meta generation {meta.get('generation')!r} is not {generation}")
+    return data[head + meta_len : head + meta_len + blob_len], meta
+
+
+class InstanceStore:
+    """Snapshots and journal of one instance in ``directory`` (see the module docstring)."""
+
+    def __init__(
+        self,
+        directory: Path,
+        *,
+        keep: int = 3,
+        fsync: str = "interval",
+        fsync_interval_ms: int = 50,
+    ) -> None:
+        if type(keep) is not int or keep < 1:
+            raise ValueError(f"keep: expected an int >= 1 (snapshots kept), got {keep!r}")
+        if fsync not in FSYNC_POLICIES:
+            raise ValueError(f"fsync: expected one of {FSYNC_POLICIES}, got {fsync!r}")
+        if (
+            type(fsync_interval_ms) not in (int, float)
+            or not math.isfinite(fsync_interval_ms)
+            or fsync_interval_ms <= 0
+        ):
+            raise ValueError(
+                f"fsync_interval_ms: expected a number > 0, got {fsync_interval_ms!r}"
+            )
+        self.directory = Path(directory)
+        self.keep = keep
+        self.fsync = fsync
+        self.fsync_interval_ms = fsync_interval_ms
+        self._interval = fsync_interval_ms / 1000.0
+        # Lock order: _snap_lock -> _io_lock -> _lock. _lock guards the append path and
+        # the counters; _io_lock serialises fsync / segment switch / close of the fd so
+        # an fsync never holds up appends; _snap_lock allows one snapshot write at a time.
+        self._lock = threading.Lock()
+        self._io_lock = threading.Lock()
+        self._snap_lock = threading.Lock()
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self._fd: int | None = None
+        self._gen = 0  # generation of the segment being appended to
+        self._offset = 0  # end of the last good record in that segment
+        self._next_gen = 1
+        self._written_seq: int | None = None
+        self._synced_seq: int | None = None
+        self._snapshot_seq: int | None = None
+        self._dirty = False
+        self._error: str | None = None  # sticky failure (fsync, or unrepairable tail)
+        self._error_gen = 0
+        self._opened = False
+        self._closed = False
+
+    # ----------------------------------------------------------------- properties
+    @property
+    def durable_seq(self) -> int | None:
+        """Highest step seq that is durable on disk (see the module docstring)."""
+        with self._lock:
+            journal = self._written_seq if self.fsync == "never" else self._synced_seq
+            return _max_seq(journal, self._snapshot_seq)
+
+    @property
+    def error(self) -> str | None:
+        """The sticky storage failure blocking appends, or None when healthy."""
+        return self._error
+
+    # ------------------------------------------------------------------- journal
+    def append(self, record: dict) -> None:
+        """Journal one accepted step/feedback; raises :class:`StorageError` on disk failure."""
+        if type(record) is not dict:
+            raise TypeError(f"record: expected a dict, got {type(record).__name__}")
+        seq = record.get("seq")
+        if seq is not None and (type(seq) is not int or seq < 0):
+            raise ValueError(f"record seq: expected an int >= 0, got {seq!r}")
+        if not self._opened:
+            self._ensure_open()
+        schedule = False
+        with self._lock:
+            if self._closed:
+                raise RuntimeError(f"{self.directory}: store is closed")
+            try:
+                payload = self._packer.pack(record)
+            except Exception as exc:
+                self._packer.reset()
+                raise TypeError(f"record is not msgpack-encodable: {exc}") from exc
+            if len(payload) > MAX_RECORD_BYTES:
+                raise ValueError(f"record: {len(payload)} bytes, limit {MAX_RECORD_BYTES}")
+            if self._error is not None:
+                raise StorageError(self._error)
+            frame = encode_frame(payload)
+            fd = self._fd
+            assert fd is not None  # _ensure_open guarantees a segment
+            try:
+                write_all(fd, frame)
+                if self.fsync == "always":
+                    os.fsync(fd)
+            except OSError as exc:
+                self._rollback_locked()
+                raise StorageError(
+                    f"{self._seg_path(self._gen)}: cannot journal record: {_os_reason(exc)};"
+                    " record not stored"
+                ) from exc
+            self._offset += len(frame)
+            if seq is not None:
+                self._written_seq = _max_seq(self._written_seq, seq)
+            if self.fsync == "always":
+                self._synced_seq = self._written_seq
+            elif self.fsync == "interval" and not self._dirty:
+                self._dirty = schedule = True
+        if schedule:
+            FLUSHER.schedule(self, time.monotonic() + self._interval)
+
+    def flush(self) -> None:
+        """fsync the journal now; raises :class:`StorageError` if the disk fails."""
+        if not self._opened or self._closed:
+            return
+        with self._io_lock:
+            self._sync_io_locked()
+
+    def _background_flush(self) -> None:
+        try:
+            self.flush()
+        except StorageError:
+            pass  # already sticky in self._error; the next append reports it
+
+    def _sync_io_locked(self) -> None:
+        with self._lock:
+            fd, seq = self._fd, self._written_seq
+            self._dirty = False
+        if fd is None:
+            return
+        try:
+            os.fsync(fd)
+        except OSError as exc:
+            with self._lock:
+                self._set_error_locked(f"fsync failed: {_os_reason(exc)}")
+            raise StorageError(self._error or "fsync failed") from exc
+        with self._lock:
+            self._synced_seq = _max_seq(self._synced_seq, seq)
+
+    def _set_error_locked(self, what: str) -> None:
+        if self._error is None:
+            self._error = (
+                f"{self._seg_path(self._gen)}: {what}; journal writes paused until a"
+                " snapshot succeeds"
+            )
+            self._error_gen = self._gen
+
+    def _rollback_locked(self) -> None:
+        # Cut the partial frame off so later appends do not follow garbage.
+        try:
+            if self._fd is not None:
+                os.ftruncate(self._fd, self._offset)
+        except OSError as exc:
+            self._set_error_locked(f"cannot remove a partial record: {_os_reason(exc)}")
+
+    def cut(self) -> int:
+        """Start a new journal segment now; returns its generation for :meth:`save_snapshot`.
+
+        Call it in the same critical section as ``model.to_bytes()`` so the snapshot
+        holds exactly the records appended before the cut.
+        """
+        self._ensure_open()
+        with self._io_lock:
+            if self._closed:
+                raise RuntimeError(f"{self.directory}: store is closed")
+            return self._cut_io_locked()
+
+    def _cut_io_locked(self) -> int:
+        gen = self._next_gen
+        path = self._seg_path(gen)
+        fd = self._create_segment(path, gen, previous=self._gen)
+        self._next_gen = gen + 1
+        with self._lock:
+            old_fd, old_seq, old_gen = self._fd, self._written_seq, self._gen
+            self._fd, self._gen, self._offset = fd, gen, SEGMENT_HEADER_SIZE
+            self._dirty = False
+        if old_fd is not None:
+            try:
+                os.fsync(old_fd)
+                with self._lock:
+                    self._synced_seq = _max_seq(self._synced_seq, old_seq)
+            except OSError as exc:
+                with self._lock:
+                    if self._error is None:
+                        self._error = (
+                            f"{self._seg_path(old_gen)}: fsync failed: {_os_reason(exc)};"
+                            " journal writes paused until a snapshot succeeds"
+                        )
+                        self._error_gen = old_gen
+            finally:
+                os.close(old_fd)
+        return gen
+
+    def _create_segment(self, path: Path, gen: int, *, previous: int) -> int:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        except OSError as exc:
+            raise StorageError(f"{path}: cannot create journal segment: {_os_reason(exc)}") from exc
+        try:
+            write_all(fd, segment_header(gen, previous))
+            os.fsync(fd)
+            fsync_dir(self.directory)
+        except OSError as exc:
+            os.close(fd)
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            raise StorageError(f"{path}: cannot create journal segment: {_os_reason(exc)}") from exc
+        return fd
+
+    # ----------------------------------------------------------------- snapshots
+    def save_snapshot(
+        self, blob: bytes, *, seq: int | None, meta: dict, cut: int | None = None
+    ) -> dict:
+        """Write a snapshot atomically and start a new journal segment.
+
+        ``blob`` must hold exactly the records appended before the segment switch: pass
+        ``cut=store.cut()`` taken with the blob, or hold your instance lock (no appends)
+        across ``to_bytes()`` and this call. Returns ``{path, seq, time, bytes,
+        generation}``; raises :class:`StorageError` if the disk fails (the journal is
+        still intact, so nothing is lost).
+        """
+        if not isinstance(blob, (bytes, bytearray, memoryview)):
+            raise TypeError(f"blob: expected bytes, got {type(blob).__name__}")
+        if seq is not None and (type(seq) is not int or seq < 0):
+            raise ValueError(f"seq: expected an int >= 0 or None, got {seq!r}")
+        if type(meta) is not dict or not all(isinstance(k, str) for k in meta):
+            raise TypeError("meta: expected a dict with string keys")
+        if cut is not None and (type(cut) is not int or not 0 < cut < self._next_gen):
+            raise ValueError(f"cut: expected a generation returned by cut(), got {cut!r}")
+        self._ensure_open()
+        with self._snap_lock:
+            if self._closed:
+                raise RuntimeError(f"{self.directory}: store is closed")
+            if cut is None:
+                with self._io_lock:
+                    cut = self._cut_io_locked()
+            stamp = time.time()
+            full_meta = {**meta, "seq": seq, "time": stamp, "generation": cut}
+            try:
+                meta_bytes = msgpack.packb(full_meta, use_bin_type=True)
+            except Exception as exc:
+                raise TypeError(f"meta is not msgpack-encodable: {exc}") from exc
+            path = self.directory / _snap_name(cut)
+            tmp = path.with_name(path.name + ".tmp")
+            try:
+                size = self._write_snapshot_file(tmp, cut, meta_bytes, bytes(blob))
+                os.replace(tmp, path)
+                fsync_dir(self.directory)
+            except OSError as exc:
+                try:
+                    tmp.unlink()
+                except OSError:
+                    pass
+                raise StorageError(f"{path}: cannot write snapshot: {_os_reason(exc)}") from exc
+            with self._lock:
+                self._snapshot_seq = _max_seq(self._snapshot_seq, seq)
+                if self._error is not None and self._error_gen < cut:
+                    self._error = None  # the snapshot holds everything the failure risked
+            self._prune()
+        return {"path": str(path), "seq": seq, "time": stamp, "bytes": size, "generation": cut}
+
+    @staticmethod
+    def _write_snapshot_file(tmp: Path, gen: int, meta_bytes: bytes, blob: bytes) -> int:
+        header = _SNAP_HEADER.pack(
+            _SNAP_MAGIC, SNAPSHOT_VERSION, 0, gen, len(meta_bytes), len(blob)
+        )
+        crc = zlib.crc32(blob, zlib.crc32(meta_bytes, zlib.crc32(header)))
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            write_all(fd, header)
+            write_all(fd, meta_bytes)
+            write_all(fd, blob)
+            write_all(fd, _CRC.pack(crc))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        return len(header) + len(meta_bytes) + len(blob) + _CRC.size
+
+    def _prune(self) -> None:
+        """Keep the newest ``keep`` snapshots and the journal needed to replay from them."""
+        try:
+            names = os.listdir(self.directory)
+            snaps = sorted(int(m.group(1)) for n in names if (m := _SNAP_RE.match(n)))
+            if len(snaps) <= self.keep:
+                oldest = snaps[0] if snaps else 0
+            else:
+                oldest = snaps[-self.keep]
+            for name in names:
+                m = _ANY_GEN_RE.match(name)
+                if m and int(m.group(1)) < oldest and not name.endswith(".tmp"):
+                    os.unlink(self.directory / name)
+            fsync_dir(self.directory)
+        except OSError:
+            pass  # pruning is housekeeping: a failure costs disk space, never state
+
+    # ------------------------------------------------------------------ recovery
+    def recover(self) -> Recovered:
+        """Load the newest valid snapshot and the journal after it; repairs the tail."""
+        with self._io_lock, self._lock:
+            if self._closed:
+                raise RuntimeError(f"{self.directory}: store is closed")
+            self._close_fd_locked()
+            result = self._recover_locked()
+            self._opened = True
+            return result
+
+    def _ensure_open(self) -> None:
+        if self._opened:
+            return
+        with self._io_lock, self._lock:
+            if not self._opened and not self._closed:
+                self._recover_locked()
+                self._opened = True
+
+    def _seg_path(self, gen: int) -> Path:
+        return self.directory / _seg_name(gen)
+
+    def _set_aside(self, path: Path) -> str:
+        target = path.with_name(path.name + ".corrupt")
+        n = 1
+        while target.exists():
+            target = path.with_name(f"{path.name}.{n}.corrupt")
+            n += 1
+        try:
+            os.replace(path, target)
+        except OSError as exc:
+            raise StorageError(f"{path}: cannot set damaged file aside: {_os_reason(exc)}") from exc
+        return target.name
+
+    def _recover_locked(self) -> Recovered:
+        from .store_recovery import recover_directory
+
+        return recover_directory(self)
+
+    def _close_fd_locked(self) -> None:
+        if self._fd is not None:
+            try:
+                os.fsync(self._fd)
+                self._synced_seq = _max_seq(self._synced_seq, self._written_seq)
+            except OSError:
+                pass
+            os.close(self._fd)
+            self._fd = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """fsync and close the journal; the store cannot be used afterwards."""
+        with self._snap_lock, self._io_lock, self._lock:
+            if self._closed:
+                return
+            self._close_fd_locked()
+            self._closed = True
+
+    def delete(self) -> None:
+        """Remove the instance's directory and everything in it."""
+        with self._snap_lock, self._io_lock, self._lock:
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
+            self._closed = True
+            if not self.directory.exists():
+                return
+            grave = self.directory.with_name(f".deleted-{self.directory.name}-{uuid.uuid4().hex}")
+            try:
+                # Rename first so a crash mid-delete never leaves a half instance listed.
+                os.replace(self.directory, grave)
+                fsync_dir(grave.parent)
+                shutil.rmtree(grave)
+            except OSError as exc:
+                raise StorageError(f"{self.directory}: cannot delete: {_os_reason(exc)}") from exc
+
+
+def list_instances(data_dir: Path) -> list[str]:
+    """Names of the instances with stored state under ``data_dir`` (sorted)."""
+    data_dir = Path(data_dir)
+    try:
+        entries = list(os.scandir(data_dir))
+    except FileNotFoundError:
+        return []
+    except OSError as exc:
+        raise StorageError(f"{data_dir}: cannot list instances: {_os_reason(exc)}") from exc
+    names = []
+    for entry in entries:
+        if not entry.is_dir(follow_symlinks=False) or not NAME_PATTERN.match(entry.name):
+            continue
+        try:
+            if any(_ANY_GEN_RE.match(n) for n in os.listdir(entry.path)):
+                names.append(entry.name)
+        except OSError:
+            continue
+    return sorted(names)
