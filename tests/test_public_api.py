@@ -1,0 +1,104 @@
+"""Pins the public names of the model and of the wire-protocol package.
+
+A change here is an API change: update this test *and* the CHANGELOG together.
+(Only ``fnc_service.model`` and ``protocol`` are pinned here; the service and the
+clients pin their own names.)
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+
+import pytest
+
+PROTOCOL_NAMES = {
+    "protocol": {
+        "PROTOCOL_VERSION", "codec", "errors", "keys", "messages",
+        "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
+        "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
+        "StorageError", "RemoteError", "error_to_wire", "error_from_wire",
+    },
+    "protocol.errors": {
+        "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
+        "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
+        "StorageError", "RemoteError", "error_to_wire", "error_from_wire",
+    },
+    "protocol.codec": {"DEFAULT_MAX_PAYLOAD", "encode", "decode", "decode_map"},
+    "protocol.keys": {
+        "DEFAULT_PREFIX", "NAME_PATTERN", "INSTANCE_TOPICS", "ADMIN_OPS", "validate_name",
+        "validate_prefix", "step", "reward", "predict", "info", "events", "admin", "admin_any",
+        "live_service", "live_instance", "live_all", "service_events", "instance_wildcard",
+        "parse_instance_key",
+    },
+    "protocol.messages": {
+        "Step", "Reward", "PredictRequest", "Event", "parse_step", "parse_reward",
+        "parse_predict", "parse_event", "check_step", "check_predict", "step_to_wire",
+        "reward_to_wire", "predict_to_wire", "prediction_to_wire", "event_to_wire",
+    },
+    "protocol.validate": {
+        "unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number",
+    },
+}
+
+MODEL_NAMES = {"Cartographer", "Prediction"}
+CARTOGRAPHER_MEMBERS = {
+    "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
+    "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
+    "nbytes",
+}
+
+
+@pytest.mark.parametrize("module", sorted(PROTOCOL_NAMES))
+def test_protocol_public_names_are_pinned(module):
+    mod = importlib.import_module(module)
+    assert set(mod.__all__) == PROTOCOL_NAMES[module]
+    assert len(mod.__all__) == len(set(mod.__all__)), "duplicate names in __all__"
+    for name in mod.__all__:
+        assert hasattr(mod, name), f"{module}.__all__ names {name!r}, which does not exist"
+
+
+def test_model_public_names_are_pinned():
+    mod = importlib.import_module("fnc_service.model")
+    assert set(mod.__all__) == MODEL_NAMES
+    for name in mod.__all__:
+        assert hasattr(mod, name)
+
+
+def test_cartographer_has_the_documented_members():
+    from fnc_service.model import Cartographer
+
+    missing = {n for n in CARTOGRAPHER_MEMBERS if not hasattr(Cartographer, n)}
+    assert not missing, f"Cartographer lacks {sorted(missing)}"
+
+
+def test_cartographer_options_are_keyword_only_with_the_documented_defaults():
+    from fnc_service.model import Cartographer
+
+    params = inspect.signature(Cartographer).parameters
+    for name in ("n_features", "n_actions", "n_rewards"):
+        assert name in params
+    documented = {"feature_memory": 0.0, "trace_memory": 0.7, "learning_rate": 0.01}
+    for name, default in documented.items():
+        assert params[name].kind is inspect.Parameter.KEYWORD_ONLY, name
+        assert params[name].default == default, name
+    assert params["trace_floor"].kind is inspect.Parameter.KEYWORD_ONLY
+
+
+def test_naive_preset_has_the_libraries_signature():
+    from fnc_service.model import Cartographer
+
+    params = inspect.signature(Cartographer.like_naive_cartographer).parameters
+    assert list(params)[:2] == ["n_sensors", "n_actions"]
+    assert {k: params[k].default for k in
+            ("n_rewards", "feature_decay_rate", "trace_decay_rate", "reward_update_rate")} == {
+        "n_rewards": 1, "feature_decay_rate": 1.0, "trace_decay_rate": 0.3,
+        "reward_update_rate": 0.01}
+
+
+def test_prediction_carries_the_three_arrays():
+    from fnc_service.model import Cartographer, Prediction
+
+    p = Cartographer(n_features=2, n_actions=1, n_rewards=1).predict()
+    assert isinstance(p, Prediction)
+    assert {"outcomes", "rewards", "uncertainties"} <= set(dir(p))
