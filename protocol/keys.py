@@ -10,6 +10,7 @@ All keys live under a configurable prefix (default ``fnc``)::
     <prefix>/@admin/<id>/<op>     query     create | delete | list | snapshot
     <prefix>/@live/service/<id>   liveliness token of a service
     <prefix>/@live/instance/<name> liveliness token of an instance
+    <prefix>/@events/<id>         pub/sub   service -> anyone: rejections with no instance
 
 Chunks starting with ``@`` are never matched by wildcards, so the admin and
 liveliness spaces cannot collide with instance names.
@@ -38,6 +39,7 @@ __all__ = [
     "live_service",
     "live_instance",
     "live_all",
+    "service_events",
     "instance_wildcard",
     "parse_instance_key",
 ]
@@ -118,6 +120,11 @@ def live_service(service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
 
 def live_instance(name: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/@live/instance/{validate_name(name)}"
+
+
+def service_events(service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """Events of a service that belong to no instance (wildcard or malformed keys, ...)."""
+    return f"{prefix}/@events/{validate_name(service_id, 'service id')}"
 
 
 def live_all(prefix: str = DEFAULT_PREFIX) -> str:

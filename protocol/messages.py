@@ -38,7 +38,7 @@ __all__ = [
 
 _STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions"})
 _REWARD_KEYS = frozenset({"channel", "value", "source"})
-_PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes"})
+_PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes", "timeout_ms"})
 _MAX_SEQ = 2**63 - 1
 
 
@@ -158,6 +158,9 @@ class PredictRequest:
     sensors: Any = None
     min_seq: int | None = None
     outcomes: bool = True
+    #: How long the service may wait for ``min_seq`` (ms); should not exceed the
+    #: caller's query timeout, so that the caller gets ``not_ready`` rather than a timeout.
+    timeout_ms: int | None = None
 
 
 def parse_predict(obj: dict) -> PredictRequest:
@@ -171,19 +174,31 @@ def parse_predict(obj: dict) -> PredictRequest:
         outcomes = True
     if not isinstance(outcomes, bool):
         raise FieldTypeError("outcomes", "a bool", outcomes)
-    return PredictRequest(sensors, min_seq, outcomes)
+    timeout_ms = obj.get("timeout_ms")
+    if timeout_ms is not None:
+        timeout_ms = validate.whole_number(timeout_ms, "timeout_ms", 0, _MAX_SEQ)
+    return PredictRequest(sensors, min_seq, outcomes, timeout_ms)
 
 
 def check_predict(req: PredictRequest, n_features: int) -> PredictRequest:
     if req.sensors is None:
         return req
     return PredictRequest(
-        validate.unit_vector(req.sensors, n_features, "sensors"), req.min_seq, req.outcomes
+        validate.unit_vector(req.sensors, n_features, "sensors"), req.min_seq, req.outcomes,
+        req.timeout_ms,
     )
 
 
-def predict_to_wire(sensors: Any = None, min_seq: int | None = None, outcomes: bool = True) -> dict:
+def predict_to_wire(
+    sensors: Any = None,
+    min_seq: int | None = None,
+    outcomes: bool = True,
+    *,
+    timeout_ms: int | None = None,
+) -> dict:
     out: dict[str, Any] = {}
+    if timeout_ms is not None:
+        out["timeout_ms"] = int(timeout_ms)
     if sensors is not None:
         out["sensors"] = np.asarray(sensors, dtype=np.float64).tolist()
     if min_seq is not None:

@@ -1,0 +1,101 @@
+"""``fnc-service serve``: run the daemon until SIGTERM/SIGINT.
+
+::
+
+    fnc-service serve                                  # router on tcp/127.0.0.1:7447, ./var
+    fnc-service serve --config deploy/fnc-service.toml
+    fnc-service serve --listen tcp/127.0.0.1:7500 --data-dir /tmp/fnc --id lab
+    fnc-service serve --zenoh-config deploy/zenoh-router.json5 --connect tcp/10.0.0.2:7447
+
+Exit codes: 0 after a clean stop (SIGTERM/SIGINT: intake stopped, every instance
+snapshotted), 2 for a bad configuration, 1 for any other failure to start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from protocol.errors import FncError
+
+from .config import ConfigError, load_config
+from .logs import setup_logging
+
+__all__ = ["main", "build_parser"]
+
+log = logging.getLogger("fnc_service.cli")
+
+
+def _endpoints(value: str) -> list[str]:
+    return [e.strip() for e in value.split(",") if e.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fnc-service", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    serve = sub.add_parser("serve", help="run the daemon")
+    serve.add_argument("--config", type=Path, help="TOML service config")
+    serve.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config (transport)")
+    serve.add_argument("--listen", type=_endpoints, action="extend",
+                       help="Zenoh endpoint(s) to listen on, e.g. tcp/127.0.0.1:7447 "
+                            "(repeat or comma-separate)")
+    serve.add_argument("--connect", type=_endpoints, action="extend",
+                       help="Zenoh endpoint(s) to connect to")
+    serve.add_argument("--mode", choices=("router", "peer", "client"), help="Zenoh mode")
+    serve.add_argument("--data-dir", type=Path, help="where snapshots and journals live")
+    serve.add_argument("--id", dest="service_id", help="service id (admin key space)")
+    serve.add_argument("--log-level", default="info",
+                       choices=("debug", "info", "warning", "error"))
+    return parser
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from .service import Service  # late: imports zenoh and the model
+
+    cfg = load_config(args.config).with_overrides(
+        service_id=args.service_id, data_dir=args.data_dir, listen=args.listen,
+        connect=args.connect, zenoh_config=args.zenoh_config, mode=args.mode)
+    stop = threading.Event()
+    received: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        received.append(signum)
+        stop.set()
+
+    # Installed before start so a signal during start-up still stops cleanly.
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    svc = Service(cfg)
+    try:
+        svc.start()
+    except BaseException:
+        svc.stop()
+        raise
+    try:
+        while not stop.wait(0.5):
+            pass
+        log.info("signal %s received", signal.Signals(received[0]).name)
+    finally:
+        svc.stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        return _serve(args)
+    except ConfigError as exc:
+        log.error("configuration error: %s", exc)
+        return 2
+    except FncError as exc:
+        log.error("cannot start: %s", exc)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,248 @@
+"""The daemon's configuration: a small TOML file validated with pydantic, plus flags.
+
+Layering (later wins)::
+
+    embedded defaults  ->  Zenoh JSON5 file (--zenoh-config / [zenoh] config_file)
+                       ->  [zenoh] mode/listen/connect of the TOML  ->  command-line flags
+
+With no file and no flag the daemon is a Zenoh router on ``tcp/127.0.0.1:7447`` with
+multicast scouting off and its data under ``./var``. Example (every key optional)::
+
+    [service]
+    id = "lab"                 # names the admin space fnc/@admin/<id>/...
+    prefix = "fnc"
+    data_dir = "./var"
+
+    [zenoh]
+    listen = ["tcp/127.0.0.1:7447"]
+
+    [snapshot]
+    every_steps = 10000
+    every_seconds = 60
+
+    [limits]
+    max_payload_bytes = 1048576
+
+    [[instances]]
+    name = "bandit"
+    n_features = 16
+    n_actions = 4
+    reward_names = ["reward"]
+    params = { learning_rate = 0.05 }
+
+Every error names the offending key and is raised as :class:`ConfigError`.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from protocol import keys
+from protocol.errors import InvalidError
+
+__all__ = [
+    "ConfigError",
+    "ServiceSection",
+    "ZenohSection",
+    "SnapshotSection",
+    "JournalSection",
+    "LimitsSection",
+    "InstanceSpec",
+    "Config",
+    "DEFAULT_LISTEN",
+    "PRESETS",
+    "load_config",
+]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: ``preset`` values accepted by ``create`` and ``[[instances]]``.
+PRESETS = ("naive-cartographer",)
+
+
+class ConfigError(InvalidError):
+    """A configuration file or flag that cannot be used; the message says which key."""
+
+
+class _Section(BaseModel):
+    # Unknown keys are mistakes (a typo would silently keep a default otherwise).
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ServiceSection(_Section):
+    id: str = "default"
+    prefix: str = keys.DEFAULT_PREFIX
+    data_dir: Path = Path("./var")
+    #: Reply ``not_found`` / publish events for instance names this service does not
+    #: host. Turn off when several services share one prefix on one Zenoh fabric.
+    serve_unknown: bool = True
+    #: Queries and pub/sub intake on separate Zenoh sessions (see ZENOH-NOTES:
+    #: a flood of puts delays queries on the same session).
+    split_sessions: bool = True
+
+    @field_validator("id")
+    @classmethod
+    def _id(cls, v: str) -> str:
+        keys.validate_name(v, "service id")
+        return v
+
+    @field_validator("prefix")
+    @classmethod
+    def _prefix(cls, v: str) -> str:
+        keys.validate_prefix(v)
+        return v
+
+
+class ZenohSection(_Section):
+    """Transport. ``None`` means: keep what the Zenoh file (or the default) says."""
+
+    config_file: Path | None = None
+    mode: Literal["router", "peer", "client"] | None = None
+    listen: list[str] | None = None
+    connect: list[str] | None = None
+
+
+class SnapshotSection(_Section):
+    #: Snapshot an instance after this many accepted steps (0 = never by count).
+    every_steps: int = Field(10_000, ge=0)
+    #: ... or when this many seconds passed since its last snapshot and it changed (0 = never).
+    every_seconds: float = Field(60.0, ge=0)
+    #: Snapshots kept per instance.
+    keep: int = Field(3, ge=1)
+
+
+class JournalSection(_Section):
+    #: "always": fsync every record before applying it; "interval": at most every
+    #: ``fsync_interval_ms`` (worst case that much is lost on power failure); "never".
+    fsync: Literal["always", "interval", "never"] = "interval"
+    fsync_interval_ms: int = Field(50, ge=1)
+
+
+class LimitsSection(_Section):
+    max_payload_bytes: int = Field(1 << 20, ge=64)
+    max_features: int = Field(4096, ge=1)
+    max_actions: int = Field(256, ge=1)
+    max_rewards: int = Field(64, ge=1)
+    max_instances: int = Field(1000, ge=1)
+    #: Total approximate model memory (Cartographer.nbytes summed) over all instances.
+    max_model_bytes: int = Field(2 << 30, ge=1024)
+    #: Longest a predict with ``min_seq`` may wait (ms), whatever the request asks.
+    max_wait_ms: int = Field(10_000, ge=0)
+
+
+class InstanceSpec(_Section):
+    """One instance, as in ``[[instances]]`` or the payload of an admin ``create``."""
+
+    name: str
+    n_features: int = Field(ge=1)
+    n_actions: int = Field(ge=1)
+    n_rewards: int = Field(1, ge=1)
+    reward_names: list[str] | None = None
+    params: dict[str, Any] = Field(default_factory=dict)
+    preset: Literal["naive-cartographer"] | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        keys.validate_name(v)
+        return v
+
+    @model_validator(mode="after")
+    def _names(self) -> InstanceSpec:
+        names = self.reward_names
+        if names is not None:
+            if len(names) != self.n_rewards:
+                raise ValueError(
+                    f"reward_names: expected {self.n_rewards} names (n_rewards), got {len(names)}"
+                )
+            if len(set(names)) != len(names) or any(not n for n in names):
+                raise ValueError("reward_names: names must be distinct and non-empty")
+        return self
+
+    def channel_names(self) -> list[str]:
+        if self.reward_names:
+            return list(self.reward_names)
+        return [str(i) for i in range(self.n_rewards)]
+
+
+class Config(_Section):
+    service: ServiceSection = ServiceSection()
+    zenoh: ZenohSection = ZenohSection()
+    snapshot: SnapshotSection = SnapshotSection()
+    journal: JournalSection = JournalSection()
+    limits: LimitsSection = LimitsSection()
+    instances: list[InstanceSpec] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _unique(self) -> Config:
+        seen: set[str] = set()
+        for spec in self.instances:
+            if spec.name in seen:
+                raise ValueError(f"instances: name {spec.name!r} declared twice")
+            seen.add(spec.name)
+        return self
+
+    def with_overrides(
+        self,
+        *,
+        service_id: str | None = None,
+        data_dir: Path | None = None,
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+        zenoh_config: Path | None = None,
+        mode: str | None = None,
+    ) -> Config:
+        """A copy with command-line flags applied (``None``: flag not given)."""
+        raw = self.model_dump()
+        if service_id is not None:
+            raw["service"]["id"] = service_id
+        if data_dir is not None:
+            raw["service"]["data_dir"] = data_dir
+        for key, value in (("listen", listen), ("connect", connect), ("mode", mode),
+                           ("config_file", zenoh_config)):
+            if value is not None:
+                raw["zenoh"][key] = value
+        return _validate(raw, "command-line flags")
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        parts.append(f"{where}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def _validate(raw: dict[str, Any], origin: str) -> Config:
+    try:
+        return Config.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(f"{origin}: {_describe(exc)}") from exc
+
+
+def load_config(path: Path | str | None) -> Config:
+    """Read and validate a TOML file (``None``: the embedded defaults)."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config file ({exc.strerror or exc})") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    cfg = _validate(raw, str(path))
+    # Relative paths in a file are relative to the file, not to wherever the daemon starts.
+    base = path.parent
+    fixed = cfg.model_dump()
+    changed = False
+    if "data_dir" in (raw.get("service") or {}) and not cfg.service.data_dir.is_absolute():
+        fixed["service"]["data_dir"] = base / cfg.service.data_dir
+        changed = True
+    if cfg.zenoh.config_file is not None and not cfg.zenoh.config_file.is_absolute():
+        fixed["zenoh"]["config_file"] = base / cfg.zenoh.config_file
+        changed = True
+    return _validate(fixed, str(path)) if changed else cfg

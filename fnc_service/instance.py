@@ -1,0 +1,362 @@
+"""One hosted FNC instance: the model, its step state machine, counters and persistence.
+
+The step protocol (``protocol/SPEC.md``) in one place::
+
+    {seq, sensors[, rewards][, actions]}  seq > last: observe step seq (completing a
+                                          pending step with no action first), then act
+                                          if actions are given.
+    {seq, actions}                        seq == last and pending: complete it.
+    seq <= last (or an already completed  duplicate: counted, ignored.
+    seq == last)
+    {seq, actions} with seq > last        rejected: that step was never observed.
+
+A message is validated in full (``protocol.messages.check_step``) and journalled
+before the model is touched, and the whole update runs under the instance lock,
+so nothing is ever half-applied and nobody reads a half-updated model.
+
+Usage::
+
+    inst = Instance.create(spec, store=InstanceStore(dir))
+    inst.apply_step(messages.parse_step(wire_map))     # -> "applied" | "duplicate"
+    inst.feedback(messages.parse_reward(wire_map))
+    inst.predict(messages.parse_predict(wire_map))     # -> wire map
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from protocol import messages
+from protocol.errors import InvalidError, SnapshotError, StorageError, ValueRangeError
+
+from .config import InstanceSpec
+
+if TYPE_CHECKING:  # the store is optional for in-memory use (tests, benchmarks)
+    from .store import InstanceStore
+
+__all__ = ["Instance", "build_model", "META_VERSION"]
+
+#: Version of the ``meta`` map saved with every snapshot.
+META_VERSION = 1
+_COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "feedback")
+
+
+def build_model(spec: InstanceSpec) -> Any:
+    """A fresh Cartographer for ``spec``; bad params raise InvalidError naming them."""
+    from .model import Cartographer  # late: the model module is heavy and owned elsewhere
+
+    try:
+        if spec.preset == "naive-cartographer":
+            return Cartographer.like_naive_cartographer(
+                spec.n_features, spec.n_actions, spec.n_rewards, **spec.params
+            )
+        return Cartographer(
+            n_features=spec.n_features, n_actions=spec.n_actions, n_rewards=spec.n_rewards,
+            **spec.params,
+        )
+    except TypeError as exc:
+        # An unknown keyword: say which ones are accepted.
+        raise InvalidError(f"params: {exc}") from exc
+
+
+class Instance:
+    """A named model plus everything the service keeps about it. Thread-safe."""
+
+    def __init__(self, spec: InstanceSpec, model: Any, *, store: InstanceStore | None = None,
+                 on_advance: Callable[[str], None] | None = None) -> None:
+        self.spec = spec
+        self.name = spec.name
+        self.model = model
+        self.store = store
+        self.lock = threading.Lock()
+        self.channel_names = spec.channel_names()
+        self.last_seq: int | None = None
+        self.pending = False  # step last_seq observed but not yet completed
+        self.counters = dict.fromkeys(_COUNTERS, 0)
+        self.last_snapshot: dict | None = None
+        self.storage_error: str | None = None
+        self.changes_since_snapshot = 0
+        self.last_snapshot_mono = time.monotonic()
+        self.created = time.time()
+        self.deleted = False
+        # Called (outside the lock) when last_seq advances, to wake min_seq waiters.
+        self._on_advance = on_advance
+
+    # ------------------------------------------------------------------ creation
+    @classmethod
+    def create(cls, spec: InstanceSpec, *, store: InstanceStore | None = None,
+               on_advance: Callable[[str], None] | None = None) -> Instance:
+        """A new instance; with a store, its first snapshot is written at once (so it
+        survives a crash before any step)."""
+        inst = cls(spec, build_model(spec), store=store, on_advance=on_advance)
+        if store is not None:
+            inst.snapshot()
+        return inst
+
+    @classmethod
+    def restore(cls, store: InstanceStore, *,
+                on_advance: Callable[[str], None] | None = None) -> tuple[Instance, list[str]]:
+        """Load the newest good snapshot and replay the journal after it.
+
+        Returns the instance and the warnings of the recovery (what was skipped).
+        """
+        from .model import Cartographer
+
+        rec = store.recover()
+        warnings = list(rec.warnings)
+        if rec.blob is None:
+            raise SnapshotError(f"{store.directory}: no usable snapshot")
+        meta = rec.meta or {}
+        if meta.get("version") != META_VERSION:
+            raise SnapshotError(f"meta version {meta.get('version')!r}, expected {META_VERSION}")
+        try:
+            spec = InstanceSpec.model_validate(meta["spec"])
+        except Exception as exc:  # pydantic ValidationError, KeyError
+            raise SnapshotError(f"meta.spec invalid: {exc}") from exc
+        model = Cartographer.from_bytes(rec.blob)
+        if (model.n_features, model.n_actions, model.n_rewards) != (
+                spec.n_features, spec.n_actions, spec.n_rewards):
+            raise SnapshotError("model dimensions differ from meta.spec")
+        inst = cls(spec, model, store=store, on_advance=on_advance)
+        inst.last_seq = meta.get("last_seq")
+        inst.pending = bool(meta.get("pending", False))
+        for k in _COUNTERS:
+            inst.counters[k] = int(meta.get("counters", {}).get(k, 0))
+        inst.last_snapshot = meta.get("snapshot")
+        for i, record in enumerate(rec.records):
+            try:
+                inst._replay(record)
+            except InvalidError as exc:
+                # A record that does not apply is skipped, never half-applied (it was
+                # validated before it was written, so this means a corrupt journal).
+                warnings.append(f"journal record {i} skipped: {exc}")
+        return inst, warnings
+
+    # ------------------------------------------------------------------ state
+    def meta(self) -> dict:
+        """Everything needed besides the model blob to recreate this instance."""
+        return {
+            "version": META_VERSION,
+            "spec": self.spec.model_dump(mode="json"),
+            "params": _plain(self.model.params),
+            "last_seq": self.last_seq,
+            "pending": self.pending,
+            "counters": dict(self.counters),
+            "snapshot": self.last_snapshot,
+        }
+
+    def count(self, counter: str) -> None:
+        with self.lock:
+            self.counters[counter] += 1
+
+    @property
+    def durable_seq(self) -> int | None:
+        return None if self.store is None else self.store.durable_seq
+
+    # ------------------------------------------------------------------ intake
+    def apply_step(self, step: messages.Step) -> str:
+        """Apply one parsed step; returns ``"applied"`` or ``"duplicate"``.
+
+        Raises InvalidError (nothing changed, ``rejected`` counted) or StorageError
+        (the journal cannot be written: nothing applied, intake paused until it can).
+        """
+        try:
+            checked = messages.check_step(
+                step, self.model.n_features, self.model.n_actions, self.model.n_rewards)
+        except InvalidError:
+            with self.lock:
+                self.counters["rejected"] += 1
+            raise
+        with self.lock:
+            if self.deleted:
+                raise InvalidError(f"instance {self.name!r} was deleted")
+            verdict = self._classify(checked)
+            if verdict == "duplicate":
+                self.counters["duplicates"] += 1
+                return verdict
+            self._journal({"t": "step", **messages.step_to_wire(
+                checked.seq, checked.sensors, checked.rewards, checked.actions)})
+            advanced = self._apply(checked)
+        if advanced and self._on_advance is not None:
+            self._on_advance(self.name)
+        return "applied"
+
+    def _classify(self, step: messages.Step) -> str:
+        """``"apply"`` or ``"duplicate"``; raises for a completion of an unobserved step."""
+        last = self.last_seq
+        if step.sensors is not None:
+            return "apply" if last is None or step.seq > last else "duplicate"
+        if last is None or step.seq > last:
+            with_last = "no step observed yet" if last is None else f"last observed is {last}"
+            self.counters["rejected"] += 1
+            raise ValueRangeError(
+                "seq", f"the seq of the last observed step to complete ({with_last})", step.seq)
+        if step.seq < last or not self.pending:
+            return "duplicate"
+        return "apply"
+
+    def _apply(self, step: messages.Step) -> bool:
+        """Run a classified, checked step on the model (lock held). True if seq advanced."""
+        model = self.model
+        advanced = False
+        if step.sensors is not None:
+            if self.pending:
+                model.act(np.zeros(model.n_actions))
+                self.counters["auto_completed"] += 1
+            model.observe(step.sensors, step.rewards)
+            self.last_seq = step.seq
+            self.pending = True
+            self.counters["steps"] += 1
+            advanced = True
+        if step.actions is not None:
+            model.act(step.actions)
+            self.pending = False
+            self.counters["actions"] += 1
+        self.changes_since_snapshot += 1
+        return advanced
+
+    def resolve_channel(self, channel: int | str) -> int:
+        if isinstance(channel, str):
+            if channel in self.channel_names:
+                return self.channel_names.index(channel)
+            raise ValueRangeError("channel", f"one of {self.channel_names}", channel)
+        if not 0 <= channel < self.model.n_rewards:
+            raise ValueRangeError(
+                "channel", f"a channel index in [0, {self.model.n_rewards - 1}]", channel)
+        return channel
+
+    def feedback(self, reward: messages.Reward) -> int:
+        """Apply one feedback message (eq 11 on one channel); returns the channel index."""
+        try:
+            k = self.resolve_channel(reward.channel)
+        except InvalidError:
+            with self.lock:
+                self.counters["rejected"] += 1
+            raise
+        with self.lock:
+            if self.deleted:
+                raise InvalidError(f"instance {self.name!r} was deleted")
+            self._journal({"t": "feedback", "channel": k, "value": reward.value})
+            self.model.feedback(k, reward.value)
+            self.counters["feedback"] += 1
+            self.changes_since_snapshot += 1
+        return k
+
+    def _journal(self, record: dict) -> None:
+        if self.store is None:
+            return
+        try:
+            self.store.append(record)
+        except StorageError as exc:
+            self.storage_error = exc.message
+            raise
+        except OSError as exc:
+            self.storage_error = f"journal write failed: {exc}"
+            raise StorageError(self.storage_error) from exc
+        self.storage_error = None
+
+    def _replay(self, record: dict) -> None:
+        kind = record.get("t") if isinstance(record, dict) else None
+        if kind == "step":
+            wire = {k: record.get(k) for k in ("seq", "sensors", "rewards", "actions")
+                    if record.get(k) is not None}
+            checked = messages.check_step(messages.parse_step(wire), self.model.n_features,
+                                          self.model.n_actions, self.model.n_rewards)
+            if self._classify(checked) == "apply":
+                self._apply(checked)
+        elif kind == "feedback":
+            k = self.resolve_channel(record.get("channel"))  # type: ignore[arg-type]
+            value = messages.parse_reward({"channel": k, "value": record.get("value")}).value
+            self.model.feedback(k, value)
+            self.counters["feedback"] += 1
+            self.changes_since_snapshot += 1
+        else:
+            raise InvalidError(f"unknown journal record type {kind!r}")
+
+    # ------------------------------------------------------------------ queries
+    def predict(self, req: messages.PredictRequest) -> dict:
+        """The predict reply map; read-only."""
+        req = messages.check_predict(req, self.model.n_features)
+        with self.lock:
+            p = self.model.predict(req.sensors)
+            seq = self.last_seq
+            # Copy under the lock: the arrays may be views of live model state.
+            rewards = np.array(p.rewards, dtype=np.float64)
+            unc = np.array(p.uncertainties, dtype=np.float64)
+            outcomes = np.array(p.outcomes, dtype=np.float64) if req.outcomes else None
+        return messages.prediction_to_wire(seq, rewards, unc, outcomes)
+
+    def seq_reached(self, min_seq: int) -> bool:
+        last = self.last_seq
+        return last is not None and last >= min_seq
+
+    def info(self) -> dict:
+        with self.lock:
+            m = self.model
+            return {
+                "name": self.name,
+                "n_features": m.n_features,
+                "n_actions": m.n_actions,
+                "n_rewards": m.n_rewards,
+                "reward_names": list(self.channel_names),
+                "preset": self.spec.preset,
+                "params": _plain(m.params),
+                "seq": self.last_seq,
+                "pending": self.pending,
+                "durable_seq": self.durable_seq,
+                "counters": dict(self.counters),
+                "model_steps": int(m.steps),
+                "model_bytes": int(m.nbytes),
+                "last_snapshot": self.last_snapshot,
+                "storage_error": self.storage_error or (
+                    self.store.error if self.store is not None else None),
+            }
+
+    # ------------------------------------------------------------------ persistence
+    def snapshot(self) -> dict | None:
+        """Write a snapshot now. Blob, meta and the journal cut are taken together under
+        the lock; the file is written outside it, so intake only waits for ``to_bytes``."""
+        if self.store is None:
+            return None
+        with self.lock:
+            blob = self.model.to_bytes()
+            seq, meta = self.last_seq, self.meta()
+            cut = self.store.cut()
+            self.changes_since_snapshot = 0
+            self.last_snapshot_mono = time.monotonic()
+        try:
+            record = self.store.save_snapshot(blob, seq=seq, meta=meta, cut=cut)
+        except BaseException:
+            with self.lock:  # try again at the next tick
+                self.changes_since_snapshot += 1
+            raise
+        record = _plain(dict(record))
+        with self.lock:
+            self.last_snapshot = record
+        return record
+
+    def snapshot_due(self, *, every_steps: int, every_seconds: float, now: float) -> bool:
+        changes = self.changes_since_snapshot
+        if changes == 0:
+            return False
+        if every_steps and changes >= every_steps:
+            return True
+        return bool(every_seconds) and now - self.last_snapshot_mono >= every_seconds
+
+
+def _plain(obj: Any) -> Any:
+    """msgpack/JSON-safe copy (numpy scalars and paths become plain values)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)

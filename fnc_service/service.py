@@ -1,0 +1,464 @@
+"""The Zenoh adapter: serves protocol v1 for the instances of a :class:`Registry`.
+
+Two sessions (``[service] split_sessions``, on by default): the *front* session
+(router by default, the one clients connect to) holds the queryables and the
+liveliness tokens; the *intake* session, a client of the front on a private
+unix socket, holds the step/reward subscribers and publishes events. A flood
+of steps then queues on the intake link, not in front of the queries.
+
+Every callback turns a failure into an event or a ``reply_err`` and never
+raises into Zenoh; nothing here changes a model except through
+:class:`~fnc_service.instance.Instance`. Usage::
+
+    svc = Service(load_config(path)); svc.start()   # logs "fnc-service ready ..."
+    ...; svc.stop()                                  # stop intake, snapshot all, close
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import threading
+import time
+from typing import Any
+
+import zenoh
+from pydantic import ValidationError
+
+from protocol import codec, keys, messages
+from protocol.errors import (
+    FncError,
+    InvalidError,
+    NotFoundError,
+    NotReadyError,
+    error_to_wire,
+)
+
+from .config import Config, ConfigError, InstanceSpec
+from .registry import Registry
+from .waiters import Parked, Waiters
+from .zconfig import front_config, internal_config, listen_endpoints
+
+__all__ = ["Service", "ENCODING"]
+
+log = logging.getLogger("fnc_service.service")
+ENCODING = "application/msgpack"
+
+
+class Service:
+    """One running fnc-service: sessions, declarations, callbacks, shutdown."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.id = config.service.id
+        self.prefix = config.service.prefix
+        self.limits = config.limits
+        self.registry = Registry(config, on_advance=self._on_advance, on_change=self._on_change)
+        self.waiters = Waiters(answer=self._answer_parked, expire=self._expire_parked)
+        self.counters = {"bad_key": 0, "unknown_instance": 0, "events": 0}
+        self._front: zenoh.Session | None = None
+        self._intake: zenoh.Session | None = None
+        self._sock_dir: str | None = None
+        self._decl: list[Any] = []       # queryables + service token
+        self._subs: list[Any] = []       # intake subscribers
+        self._tokens: dict[str, Any] = {}
+        self._token_lock = threading.Lock()
+        self._intake_open = False
+        self._inflight = 0
+        self._inflight_cond = threading.Condition()
+        self._stop = threading.Event()
+        self._durable_thread: threading.Thread | None = None
+        self.endpoints: list[str] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        cfg = self.config
+        split = cfg.service.split_sessions
+        internal = None
+        front_conf = front_config(cfg.zenoh)
+        from .zconfig import mode_of
+
+        if split and mode_of(front_conf) != "client":
+            # A short path: unix socket paths are limited to ~107 bytes.
+            self._sock_dir = tempfile.mkdtemp(prefix="fnc-")
+            internal = f"unixsock-stream/{self._sock_dir}/intake.sock"
+        front_conf = front_config(cfg.zenoh, internal_endpoint=internal)
+        self.endpoints = [e for e in listen_endpoints(front_conf) if e != internal]
+        try:
+            self._front = zenoh.open(front_conf)
+            if split:
+                self._intake = zenoh.open(internal_config(front_conf, internal))
+            else:
+                self._intake = self._front
+        except zenoh.ZError as exc:
+            self._close_sessions()
+            raise ConfigError(f"cannot open Zenoh session on {self.endpoints}: {exc}") from exc
+        log.info("zenoh session open mode=%s endpoints=%s split_sessions=%s",
+                 front_conf.get_json("mode"), ",".join(self.endpoints), split)
+        self.registry.restore_all()
+        self.registry.ensure_declared()
+        self.waiters.start()
+        self._declare()
+        self.registry.start_snapshotter()
+        self._durable_thread = threading.Thread(target=self._durable_loop, name="fnc-durable",
+                                                daemon=True)
+        self._durable_thread.start()
+        log.info("fnc-service ready id=%s endpoints=%s instances=%d", self.id,
+                 ",".join(self.endpoints), len(self.registry))
+
+    def _declare(self) -> None:
+        front, intake, p = self._front, self._intake, self.prefix
+        assert front is not None and intake is not None  # start() opened them
+        self._intake_open = True
+        self._subs.append(intake.declare_subscriber(keys.instance_wildcard("step", p),
+                                                    self._on_step))
+        self._subs.append(intake.declare_subscriber(keys.instance_wildcard("reward", p),
+                                                    self._on_reward))
+        self._decl.append(front.declare_queryable(keys.instance_wildcard("predict", p),
+                                                  self._on_predict))
+        self._decl.append(front.declare_queryable(keys.instance_wildcard("info", p),
+                                                  self._on_info))
+        for op, handler in (("create", self._admin_create), ("delete", self._admin_delete),
+                            ("list", self._admin_list), ("snapshot", self._admin_snapshot)):
+            self._decl.append(front.declare_queryable(
+                keys.admin(self.id, op, p), self._admin_callback(op, handler), complete=True))
+        self._decl.append(front.liveliness().declare_token(keys.live_service(self.id, p)))
+
+    def stop(self) -> None:
+        """Stop intake, answer parked queries, snapshot every instance, close."""
+        log.info("fnc-service stopping id=%s", self.id)
+        self._intake_open = False
+        for sub in self._subs:
+            _undeclare(sub)
+        self._subs.clear()
+        # Steps already inside a callback finish before the final snapshot.
+        with self._inflight_cond:
+            self._inflight_cond.wait_for(lambda: self._inflight == 0, timeout=10)
+        self._stop.set()
+        self.waiters.close()
+        self.registry.stop_snapshotter()
+        done = self.registry.snapshot_all()
+        log.info("final snapshots written count=%d", len(done))
+        for d in self._decl:
+            _undeclare(d)
+        self._decl.clear()
+        with self._token_lock:
+            for tok in self._tokens.values():
+                _undeclare(tok)
+            self._tokens.clear()
+        if self._durable_thread is not None:
+            self._durable_thread.join(timeout=5)
+        self.registry.close()
+        self._close_sessions()
+        log.info("fnc-service stopped id=%s", self.id)
+
+    def _close_sessions(self) -> None:
+        for s in {id(x): x for x in (self._intake, self._front) if x is not None}.values():
+            try:
+                s.close()
+            except zenoh.ZError as exc:
+                log.warning("closing a zenoh session failed: %s", exc)
+        self._front = self._intake = None
+        if self._sock_dir is not None:
+            shutil.rmtree(self._sock_dir, ignore_errors=True)
+            self._sock_dir = None
+
+    # ------------------------------------------------------------------ registry hooks
+    def _on_advance(self, name: str) -> None:
+        self.waiters.notify(name)
+
+    def _on_change(self, name: str, present: bool) -> None:
+        front = self._front
+        if front is None:
+            return
+        with self._token_lock:
+            old = self._tokens.pop(name, None)
+            if old is not None:
+                _undeclare(old)
+            if present:
+                self._tokens[name] = front.liveliness().declare_token(
+                    keys.live_instance(name, self.prefix))
+
+    # ------------------------------------------------------------------ events
+    def _event(self, name: str | None, kind: str, reason: str, seq: int | None = None,
+               **extra: Any) -> None:
+        session = self._intake
+        if session is None:
+            return
+        payload = codec.encode(messages.event_to_wire(kind, reason, seq, **extra))
+        key = keys.events(name, self.prefix) if name is not None else \
+            keys.service_events(self.id, self.prefix)
+        try:
+            session.put(key, payload, encoding=ENCODING)
+            self.counters["events"] += 1
+        except zenoh.ZError as exc:
+            log.warning("event not published on %s: %s", key, exc)
+
+    def _reject(self, name: str | None, topic: str, exc: FncError, seq: int | None = None,
+                **extra: Any) -> None:
+        kind = {"storage": "storage", "not_found": "unknown_instance"}.get(exc.code, "rejected")
+        log.debug("rejected %s for %s: %s", topic, name, exc.message)
+        self._event(name, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
+        if name is not None and kind == "unknown_instance":
+            # Also on the service's own events key: whoever watches the service sees it.
+            self._event(None, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
+
+    # ------------------------------------------------------------------ intake
+    def _enter(self) -> bool:
+        with self._inflight_cond:
+            if not self._intake_open:
+                return False
+            self._inflight += 1
+            return True
+
+    def _leave(self) -> None:
+        with self._inflight_cond:
+            self._inflight -= 1
+            if self._inflight == 0:
+                self._inflight_cond.notify_all()
+
+    def _intake_instance(self, sample: zenoh.Sample, topic: str):
+        """(name, instance, decoded map) or None when rejected (event already sent)."""
+        key = str(sample.key_expr)
+        try:
+            name = keys.parse_instance_key(key, topic, self.prefix)
+        except InvalidError as exc:
+            self.counters["bad_key"] += 1
+            self._event(None, "bad_key", exc.message, topic=topic, key=key[:200])
+            return None
+        try:
+            inst = self.registry.get(name)
+        except NotFoundError as exc:
+            if self.config.service.serve_unknown:
+                self.counters["unknown_instance"] += 1
+                self._reject(name, topic, exc)
+            return None
+        try:
+            obj = codec.decode_map(sample.payload.to_bytes(),
+                                   max_bytes=self.limits.max_payload_bytes)
+        except InvalidError as exc:
+            inst.count("rejected")
+            self._reject(name, topic, exc)
+            return None
+        return name, inst, obj
+
+    def _on_step(self, sample: zenoh.Sample) -> None:
+        if not self._enter():
+            return
+        try:
+            got = self._intake_instance(sample, "step")
+            if got is None:
+                return
+            name, inst, obj = got
+            seq = obj.get("seq") if isinstance(obj.get("seq"), int) else None
+            try:
+                step = messages.parse_step(obj)
+            except InvalidError as exc:
+                inst.count("rejected")
+                self._reject(name, "step", exc, seq)
+                return
+            try:
+                inst.apply_step(step)
+            except FncError as exc:  # InvalidError, StorageError
+                self._reject(name, "step", exc, step.seq)
+        except Exception as exc:  # a bug must not kill the subscriber thread
+            log.exception("step callback failed")
+            self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
+        finally:
+            self._leave()
+
+    def _on_reward(self, sample: zenoh.Sample) -> None:
+        if not self._enter():
+            return
+        try:
+            got = self._intake_instance(sample, "reward")
+            if got is None:
+                return
+            name, inst, obj = got
+            try:
+                reward = messages.parse_reward(obj)
+            except InvalidError as exc:
+                inst.count("rejected")
+                self._reject(name, "reward", exc)
+                return
+            try:
+                k = inst.feedback(reward)  # counts its own rejections
+            except FncError as exc:  # InvalidError (bad channel), StorageError
+                self._reject(name, "reward", exc)
+                return
+            log.debug("feedback name=%s channel=%d value=%s source=%s", name, k, reward.value,
+                      reward.source)
+        except Exception as exc:
+            log.exception("reward callback failed")
+            self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="reward")
+        finally:
+            self._leave()
+
+    def _durable_loop(self) -> None:
+        """Publish a ``durable`` event when an instance's durable_seq advances."""
+        seen: dict[str, int | None] = {}
+        while not self._stop.wait(0.1):
+            for inst in self.registry.instances():
+                try:
+                    d = inst.durable_seq
+                except Exception:  # a store in trouble reports through info
+                    continue
+                if d is not None and seen.get(inst.name) != d:
+                    seen[inst.name] = d
+                    self._event(inst.name, "durable", f"steps up to {d} are on disk",
+                                durable_seq=d)
+
+    # ------------------------------------------------------------------ queries
+    def _reply(self, query: zenoh.Query, key: str, body: Any) -> None:
+        query.reply(key, codec.encode(body), encoding=ENCODING)
+
+    def _reply_err(self, query: zenoh.Query, exc: BaseException) -> None:
+        query.reply_err(codec.encode(error_to_wire(exc)), encoding=ENCODING)
+
+    def _query_instance(self, query: zenoh.Query, topic: str):
+        name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)
+        inst = self.registry.get(name)
+        obj = codec.decode_map(query.payload.to_bytes() if query.payload is not None else b"",
+                               max_bytes=self.limits.max_payload_bytes, empty_ok=True)
+        return name, inst, obj
+
+    def _on_predict(self, query: zenoh.Query) -> None:
+        try:
+            try:
+                name, inst, obj = self._query_instance(query, "predict")
+            except NotFoundError:
+                if not self.config.service.serve_unknown:
+                    return
+                raise
+            req = messages.parse_predict(obj)
+            req = messages.check_predict(req, inst.model.n_features)
+            if req.min_seq is not None and not inst.seq_reached(req.min_seq):
+                wait_ms = self.limits.max_wait_ms
+                if req.timeout_ms is not None:
+                    wait_ms = min(wait_ms, req.timeout_ms)
+                parked = Parked(name, req.min_seq, time.monotonic() + wait_ms / 1000.0,
+                                query, req)
+                if wait_ms > 0 and self.waiters.park(parked):
+                    return  # answered by the waiter thread
+                raise _not_ready(inst, req.min_seq)
+            self._reply(query, keys.predict(name, self.prefix), inst.predict(req))
+        except FncError as exc:
+            self._reply_err(query, exc)
+        except Exception as exc:
+            log.exception("predict failed")
+            self._reply_err(query, exc)
+
+    def _answer_parked(self, p: Parked) -> bool:
+        try:
+            inst = self.registry.get(p.name)
+        except NotFoundError as exc:
+            self._reply_err(p.query, exc)
+            p.query.drop()
+            return True
+        if not inst.seq_reached(p.min_seq):
+            return False
+        try:
+            self._reply(p.query, keys.predict(p.name, self.prefix), inst.predict(p.request))
+        except FncError as exc:
+            self._reply_err(p.query, exc)
+        p.query.drop()
+        return True
+
+    def _expire_parked(self, p: Parked) -> None:
+        try:
+            inst = self.registry.get(p.name)
+            exc: FncError = _not_ready(inst, p.min_seq)
+        except NotFoundError as nf:
+            exc = nf
+        self._reply_err(p.query, exc)
+        p.query.drop()
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        try:
+            try:
+                name, inst, _ = self._query_instance(query, "info")
+            except NotFoundError:
+                if not self.config.service.serve_unknown:
+                    return
+                raise
+            self._reply(query, keys.info(name, self.prefix), {"service": self.id, **inst.info()})
+        except FncError as exc:
+            self._reply_err(query, exc)
+        except Exception as exc:
+            log.exception("info failed")
+            self._reply_err(query, exc)
+
+    # ------------------------------------------------------------------ admin
+    def _admin_callback(self, op: str, handler):
+        key = keys.admin(self.id, op, self.prefix)
+
+        def callback(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                obj = codec.decode_map(payload, max_bytes=self.limits.max_payload_bytes,
+                                       empty_ok=True)
+                self._reply(query, key, handler(obj))
+            except FncError as exc:
+                self._reply_err(query, exc)
+            except Exception as exc:
+                log.exception("admin %s failed", op)
+                self._reply_err(query, exc)
+
+        return callback
+
+    def _admin_create(self, obj: dict) -> dict:
+        try:
+            spec = InstanceSpec.model_validate(obj)
+        except ValidationError as exc:
+            raise InvalidError(f"create: {_describe(exc)}") from exc
+        inst = self.registry.create(spec)
+        return {"service": self.id, **inst.info()}
+
+    def _admin_delete(self, obj: dict) -> dict:
+        _only(obj, {"name"}, "delete")
+        name = messages.instance_name(obj)
+        self.registry.delete(name)
+        return {"service": self.id, "name": name, "deleted": True}
+
+    def _admin_list(self, obj: dict) -> dict:
+        _only(obj, set(), "list")
+        out = []
+        for inst in self.registry.instances():
+            m = inst.model
+            out.append({"name": inst.name, "n_features": m.n_features, "n_actions": m.n_actions,
+                        "n_rewards": m.n_rewards, "seq": inst.last_seq})
+        return {"service": self.id, "prefix": self.prefix, "instances": out,
+                "counters": dict(self.counters)}
+
+    def _admin_snapshot(self, obj: dict) -> dict:
+        _only(obj, {"name"}, "snapshot")
+        name = messages.instance_name(obj) if obj.get("name") is not None else None
+        return {"service": self.id, "snapshots": self.registry.snapshot(name)}
+
+
+def _not_ready(inst: Any, min_seq: int) -> NotReadyError:
+    return NotReadyError(
+        f"instance {inst.name!r}: step {min_seq} not observed yet (last observed: "
+        f"{inst.last_seq})")
+
+
+def _only(obj: dict, allowed: set[str], what: str) -> None:
+    extra = set(obj) - allowed
+    if extra:
+        raise InvalidError(f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}")
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "payload"
+        parts.append(f"{where}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def _undeclare(entity: Any) -> None:
+    try:
+        entity.undeclare()
+    except zenoh.ZError as exc:
+        log.debug("undeclare failed: %s", exc)

@@ -1,0 +1,97 @@
+"""Building the daemon's Zenoh configurations from the validated ``[zenoh]`` section.
+
+The only place that turns service settings into ``zenoh.Config`` (and
+``zenoh.ZError`` into :class:`~fnc_service.config.ConfigError`)::
+
+    front = front_config(cfg.zenoh, internal_endpoint="unixsock-stream//tmp/x/z.sock")
+    ingest = internal_config(front, "unixsock-stream//tmp/x/z.sock")
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import zenoh
+
+from .config import DEFAULT_LISTEN, ConfigError, ZenohSection
+
+__all__ = ["front_config", "internal_config", "listen_endpoints", "mode_of"]
+
+
+def _insert(conf: zenoh.Config, path: str, value: Any) -> None:
+    try:
+        conf.insert_json5(path, json.dumps(value))
+    except (zenoh.ZError, ValueError) as exc:
+        raise ConfigError(f"zenoh config {path} = {value!r}: {exc}") from exc
+
+
+def _get(conf: zenoh.Config, path: str) -> Any:
+    try:
+        return json.loads(conf.get_json(path))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def mode_of(conf: zenoh.Config) -> str:
+    return _get(conf, "mode") or "peer"  # Zenoh's own default when unset
+
+
+def listen_endpoints(conf: zenoh.Config) -> list[str]:
+    """The endpoints this config listens on, for its mode."""
+    raw = _get(conf, "listen/endpoints")
+    if isinstance(raw, dict):
+        raw = raw.get(mode_of(conf), [])
+    return [str(e) for e in raw or []]
+
+
+def front_config(section: ZenohSection, *, internal_endpoint: str | None = None) -> zenoh.Config:
+    """The main session: the Zenoh file (or the embedded default), then the section's keys."""
+    if section.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(section.config_file))
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            raise ConfigError(f"zenoh config file {section.config_file}: {exc}") from exc
+    else:
+        conf = zenoh.Config()
+        _insert(conf, "mode", "router")
+        _insert(conf, "listen/endpoints", [DEFAULT_LISTEN])
+        _insert(conf, "scouting/multicast/enabled", False)
+    if section.mode is not None:
+        _insert(conf, "mode", section.mode)
+    if section.listen is not None:
+        _insert(conf, "listen/endpoints", list(section.listen))
+    if section.connect is not None:
+        _insert(conf, "connect/endpoints", list(section.connect))
+    if internal_endpoint is not None:
+        _insert(conf, "listen/endpoints", [*listen_endpoints(conf), internal_endpoint])
+    return conf
+
+
+def internal_config(front: zenoh.Config, endpoint: str | None) -> zenoh.Config:
+    """The second (intake) session: a client of the front session on a private endpoint.
+
+    With ``endpoint=None`` (the front is itself a client) it connects where the front does.
+    Credentials of the front config, if any, are reused so the front's auth admits it.
+    """
+    conf = zenoh.Config()
+    _insert(conf, "mode", "client")
+    if endpoint is not None:
+        _insert(conf, "connect/endpoints", [endpoint])
+    else:
+        raw = _get(front, "connect/endpoints")
+        if isinstance(raw, dict):
+            raw = raw.get("client", [])
+        _insert(conf, "connect/endpoints", list(raw or []))
+        for path in ("transport/link/tls",):
+            value = _get(front, path)
+            if value:
+                _insert(conf, path, value)
+    _insert(conf, "scouting/multicast/enabled", False)
+    for path in ("transport/auth/usrpwd/user", "transport/auth/usrpwd/password"):
+        value = _get(front, path)
+        if value:
+            _insert(conf, path, value)
+    # Steps must not be dropped between the two sessions: see ZENOH-NOTES on BLOCK stalls.
+    _insert(conf, "transport/link/tx/queue/congestion_control/block/wait_before_close", 30_000_000)
+    return conf

@@ -1,0 +1,40 @@
+"""Shared fixtures: a real daemon on a free loopback port, and client sessions to it.
+
+``daemon``   a started ``fnc-service serve`` subprocess (function scope), always stopped
+``zsession`` a client-mode Zenoh session connected to ``daemon``, always closed
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from support.daemon import Daemon, start_daemon  # noqa: E402
+
+
+@pytest.fixture
+def daemon(tmp_path: Path):
+    d: Daemon = start_daemon(tmp_path / "data", service_id="test")
+    try:
+        yield d
+    finally:
+        if d.running:
+            try:
+                d.stop()
+            except TimeoutError:
+                pass  # already SIGKILLed by stop(); the test reports its own failure
+
+
+@pytest.fixture
+def zsession(daemon: Daemon):
+    import zenoh
+
+    session = zenoh.open(daemon.client_config())
+    try:
+        yield session
+    finally:
+        session.close()
