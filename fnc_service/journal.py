@@ -45,6 +45,9 @@ __all__ = [
     "scan_segment",
     "check_record",
     "fsync_dir",
+    "write_all",
+    "Flusher",
+    "FLUSHER",
 ]
 
 JOURNAL_VERSION = 1

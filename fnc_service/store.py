@@ -473,10 +473,9 @@ class InstanceStore:
         try:
             names = os.listdir(self.directory)
             snaps = sorted(int(m.group(1)) for n in names if (m := _SNAP_RE.match(n)))
-            if len(snaps) <= self.keep:
-                oldest = snaps[0] if snaps else 0
-            else:
-                oldest = snaps[-self.keep]
+            # Until K snapshots exist, the journal from the very start (journal-0) is the
+            # fallback state of last resort, so nothing is pruned.
+            oldest = snaps[-self.keep] if len(snaps) >= self.keep else 0
             for name in names:
                 m = _ANY_GEN_RE.match(name)
                 if m and int(m.group(1)) < oldest and not name.endswith(".tmp"):
