@@ -127,7 +127,10 @@ class Instance:
         inst.pending = bool(meta.get("pending", False))
         for k in _COUNTERS:
             inst.counters[k] = int(meta.get("counters", {}).get(k, 0))
-        inst.last_snapshot = meta.get("snapshot")
+        # The snapshot just loaded is the last one (its record is what the store added).
+        inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
+                              "generation": meta.get("generation", rec.generation),
+                              "restored": True}
         for i, record in enumerate(rec.records):
             try:
                 inst._replay(record)
@@ -147,7 +150,6 @@ class Instance:
             "last_seq": self.last_seq,
             "pending": self.pending,
             "counters": dict(self.counters),
-            "snapshot": self.last_snapshot,
         }
 
     def count(self, counter: str) -> None:

@@ -1,0 +1,208 @@
+"""Start, stop, restart, crash, config, liveliness: the daemon's lifecycle with real signals."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from support.daemon import REPO_ROOT, start_daemon
+from support.wire import admin, info, query, step_publisher, wait_for_seq, wait_until
+
+from fnc_service.model import Cartographer
+from protocol import codec, keys
+from protocol.messages import step_to_wire
+
+M, N, K = 5, 3, 1
+
+
+def _stream(session, name: str, start: int, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    pub = step_publisher(session, name)
+    sent = []
+    for seq in range(start, start + n):
+        s = rng.random(M).round(4)
+        r = [float(rng.normal())]
+        a = (rng.random(N) < 0.5).astype(float)
+        pub.put(codec.encode(step_to_wire(seq, s, r, a)))
+        sent.append((s, r, a))
+    pub.undeclare()
+    return sent
+
+
+def _reference(trace) -> Cartographer:
+    m = Cartographer(n_features=M, n_actions=N, n_rewards=K)
+    for s, r, a in trace:
+        m.observe(s, r)
+        m.act(a)
+    return m
+
+
+def _same_prediction(reply: dict, model: Cartographer) -> None:
+    p = model.predict()
+    np.testing.assert_array_equal(np.array(reply["rewards"]), p.rewards)
+    np.testing.assert_array_equal(np.array(reply["uncertainties"]), p.uncertainties)
+    np.testing.assert_array_equal(np.array(reply["outcomes"]), p.outcomes)
+
+
+def test_sigterm_snapshots_exits_zero_and_restart_predicts_the_same(daemon):
+    with zenoh.open(daemon.client_config()) as s:
+        admin(s, "test", "create", name="a", n_features=M, n_actions=N)
+        trace = _stream(s, "a", 0, 150, seed=1)
+        wait_for_seq(s, "a", 149)
+        before = query(s, keys.predict("a"))
+        info_before = info(s, "a")
+    assert daemon.stop(signal.SIGTERM) == 0
+    log = daemon.log()
+    assert "final snapshots written count=1" in log
+    assert "fnc-service stopped" in log
+    daemon.restart()
+    with zenoh.open(daemon.client_config()) as s:
+        after = query(s, keys.predict("a"))
+        info_after = info(s, "a")
+        assert after == before
+        _same_prediction(after, _reference(trace))
+        assert info_after["seq"] == 149
+        assert info_after["counters"] == info_before["counters"]
+        assert info_after["last_snapshot"]["seq"] == 149
+        # Learning continues where it stopped; old seqs stay duplicates.
+        trace += _stream(s, "a", 150, 20, seed=2)
+        _stream(s, "a", 100, 5, seed=3)
+        got = wait_for_seq(s, "a", 169)
+        wait_until(lambda: info(s, "a")["counters"]["duplicates"] == 5, what="5 duplicates")
+        _same_prediction(query(s, keys.predict("a")), _reference(trace))
+        assert got["counters"]["steps"] == 170
+
+
+def test_sigint_also_stops_cleanly(daemon):
+    with zenoh.open(daemon.client_config()) as s:
+        admin(s, "test", "create", name="a", n_features=M, n_actions=N)
+    assert daemon.stop(signal.SIGINT) == 0
+    assert "final snapshots written count=1" in daemon.log()
+
+
+def test_sigkill_then_restart_replays_the_journal(daemon):
+    with zenoh.open(daemon.client_config()) as s:
+        admin(s, "test", "create", name="a", n_features=M, n_actions=N)
+        trace = _stream(s, "a", 0, 300, seed=4)
+        wait_for_seq(s, "a", 299)
+        wait_until(lambda: info(s, "a")["durable_seq"] == 299, what="durable_seq 299")
+        before = query(s, keys.predict("a"))
+    daemon.kill()
+    daemon.restart()
+    with zenoh.open(daemon.client_config()) as s:
+        after = query(s, keys.predict("a"))
+        assert after == before
+        _same_prediction(after, _reference(trace))
+        assert info(s, "a")["seq"] == 299
+
+
+def test_periodic_snapshots_and_on_demand_snapshot(tmp_path):
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text("[snapshot]\nevery_steps = 40\nevery_seconds = 0\n")
+    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
+            zenoh.open(d.client_config()) as s:
+        admin(s, "test", "create", name="a", n_features=M, n_actions=N)
+        _stream(s, "a", 0, 100, seed=5)
+        wait_for_seq(s, "a", 99)
+        wait_until(lambda: (info(s, "a")["last_snapshot"] or {}).get("seq") is not None,
+                   what="a periodic snapshot")
+        snap_seq = info(s, "a")["last_snapshot"]["seq"]
+        assert 39 <= snap_seq <= 99
+        out = admin(s, "test", "snapshot", name="a")
+        assert [x["name"] for x in out["snapshots"]] == ["a"]
+        assert out["snapshots"][0]["seq"] == 99
+        assert info(s, "a")["last_snapshot"]["seq"] == 99
+        admin(s, "test", "create", name="b", n_features=2, n_actions=2)
+        every = admin(s, "test", "snapshot")
+        assert sorted(x["name"] for x in every["snapshots"]) == ["a", "b"]
+
+
+def test_instances_declared_in_the_config_exist_at_start_and_survive_restart(tmp_path):
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text("""
+[service]
+id = "cfgd"
+
+[[instances]]
+name = "bandit"
+n_features = 16
+n_actions = 4
+reward_names = ["reward"]
+params = { learning_rate = 0.05, trace_memory = 0.5 }
+
+[[instances]]
+name = "compat"
+n_features = 3
+n_actions = 2
+preset = "naive-cartographer"
+params = { trace_decay_rate = 0.4 }
+""")
+    # --id on the command line wins over the file.
+    d = start_daemon(tmp_path / "data", service_id="flagid", config_file=cfg)
+    try:
+        with zenoh.open(d.client_config()) as s:
+            listed = admin(s, "flagid", "list")
+            assert [i["name"] for i in listed["instances"]] == ["bandit", "compat"]
+            got = info(s, "bandit")
+            assert got["params"]["learning_rate"] == 0.05
+            assert got["reward_names"] == ["reward"]
+            assert info(s, "compat")["preset"] == "naive-cartographer"
+        d.restart()
+        with zenoh.open(d.client_config()) as s:
+            assert [i["name"] for i in admin(s, "flagid", "list")["instances"]] == [
+                "bandit", "compat"]
+    finally:
+        d.stop()
+
+
+def test_liveliness_tokens_for_the_service_and_each_instance(daemon):
+    with zenoh.open(daemon.client_config()) as s:
+        seen: dict[str, str] = {}
+        lock = threading.Lock()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            with lock:
+                seen[str(sample.key_expr)] = str(sample.kind)
+
+        sub = s.liveliness().declare_subscriber(keys.live_all(), on_token, history=True)
+        wait_until(lambda: keys.live_service("test") in seen, what="service token")
+        admin(s, "test", "create", name="a", n_features=2, n_actions=2)
+        wait_until(lambda: keys.live_instance("a") in seen, what="instance token")
+        admin(s, "test", "delete", name="a")
+        wait_until(lambda: "DELETE" in seen.get(keys.live_instance("a"), ""),
+                   what="instance token gone")
+        daemon.kill()
+        wait_until(lambda: "DELETE" in seen.get(keys.live_service("test"), ""),
+                   what="service token gone after SIGKILL")
+        sub.undeclare()
+
+
+def _serve(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fnc_service", "serve", *args],
+                          capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[service]\nid = 'bad id!'\n", "service.id"),
+    ("[limits]\nmax_instances = 0\n", "limits.max_instances"),
+    ("[snapshots]\nevery_steps = 5\n", "snapshots"),
+    ("[[instances]]\nname = 'a'\nn_features = 2\n", "instances.0.n_actions"),
+    ("not toml at all [", "TOML"),
+])
+def test_a_bad_config_exits_2_naming_the_key(tmp_path, text, words):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    res = _serve("--config", str(cfg), "--data-dir", str(tmp_path / "d"))
+    assert res.returncode == 2, res.stderr
+    assert "configuration error" in res.stderr and words in res.stderr
+
+
+def test_a_port_in_use_fails_clearly(daemon, tmp_path):
+    res = _serve("--listen", daemon.endpoint, "--data-dir", str(tmp_path / "d2"))
+    assert res.returncode == 2
+    assert "cannot open Zenoh session" in res.stderr
