@@ -1,0 +1,539 @@
+"""The Fuzzy Naive Cartographer: the paper's model, exact, fast and compact.
+
+Usage::
+
+    m = Cartographer(n_features=16, n_actions=4, n_rewards=2)
+    m.observe(sensors, [1.0, None])   # step t: features s_t in [0, 1], rewards (None = absent)
+    p = m.predict()                   # read-only: p.outcomes, p.rewards, p.uncertainties
+    m.act([0, 1, 0, 0])               # the actions taken at step t
+    m2 = Cartographer.from_bytes(m.to_bytes())
+
+Parameter names and the white paper's symbols (``../shared/seeds``, equations 1-12):
+
+===========================  =====================================================
+``n_features`` (M)           length of the feature vector s, eq (1)
+``n_actions`` (N)            number of agent actions a, eq (2); the model adds two
+                             internal ones: column N is "do-nothing" max(1 - sum a, 0)
+                             (Quirk 7) and column N+1 the "average" action, always 1
+                             (Quirk 8)
+``n_rewards`` (K)            number of reward channels r_k, eq (3); each may be absent
+``feature_memory``           gamma_f, feature trace  s_bar = max(s, gamma_f s_bar), eq (4)
+``trace_memory``             gamma_r, feature-action trace X = max(s_bar a, gamma_r X), eq (5)
+``learning_rate``            alpha, reward update Q += alpha X (r - Q), eq (11)
+``trace_floor``              decayed trace values below it count as zero (see below)
+===========================  =====================================================
+
+Predictions (eq 7-12), with s the feature trace (or a what-if vector) and
+``occ[i, j]`` the all-time sum of X[i, j]:
+
+* ``outcomes[j, k]  = max_i s_i * sum_t(X_ij s'_k) / (occ_ij + 1)``   eq (7)-(8)
+* ``uncertainties[j] = max_i s_i / (occ_ij + 1)``                   eq (9)-(10)
+* ``rewards[j] = sum_k sum_i Q_ijk s_i / sum_i s_i`` (0 if sum s = 0)  eq (12)
+
+Trace floor (sparsity)
+    Every trace value that comes from decay (``gamma * x``) and falls below
+    ``trace_floor`` is dropped (counts as zero); fresh inputs are never dropped.
+    This keeps the traces, and hence the work per step and the transition
+    entries created, proportional to recent activity. Error bound: each time a
+    trace value is dropped, the exact model would have added less than
+    ``trace_floor / (1 - gamma)`` more to that trace's all-time sum (for a pair
+    or feature activated at strength 1, at most a fraction ``trace_floor`` of
+    its total mass ``1 / (1 - gamma)``); the transition sums ``sum_t(X s')``
+    lose less than the same amount per dropped value, and each reward estimate
+    moves less than ``alpha * trace_floor / (1 - gamma_r) * max|r - Q|`` less.
+    With ``feature_memory > 0`` a dropped feature-trace value (< floor) changes a
+    predicted outcome or uncertainty by less than ``trace_floor``. The default,
+    0.01, loses at most 1% per activation; ``trace_floor=0.0`` is exact.
+
+Compatibility with naive-cartographer 3.0.1 is :meth:`Cartographer.like_naive_cartographer`,
+which only sets the documented options below; nothing is special-cased.
+
+The model is not thread-safe: the service serialises access per instance.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from protocol import validate
+from protocol.errors import (
+    FieldTypeError,
+    SnapshotError,
+    ValueRangeError,
+)
+
+from .transitions import make_transitions
+
+__all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
+
+DEFAULT_TRACE_FLOOR = 0.01
+SNAPSHOT_VERSION = 1
+_MAGIC = b"FNCMODEL"
+_HEADER = struct.Struct("<8sHI")  # magic, version, header length
+
+_AGGREGATIONS = ("mean", "max")
+_UNCERTAINTY_START = ("paper", "zero")
+_STORAGE = ("auto", "dense", "sparse")
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """What the model expects for each of the N+2 actions (last two: do-nothing, average).
+
+    ``outcomes`` is ``(N+2, M)``: p(s'_k | a_j); ``rewards`` and ``uncertainties``
+    are ``(N+2,)``. The arrays are read-only.
+    """
+
+    outcomes: np.ndarray
+    rewards: np.ndarray
+    uncertainties: np.ndarray
+
+
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    return validate.whole_number(value, name, minimum)
+
+
+def _check_unit(name: str, value: Any) -> float:
+    v = validate.finite_number(value, name)
+    if not 0.0 <= v <= 1.0:
+        raise ValueRangeError(name, "a number in [0, 1]", v)
+    return v
+
+
+def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueRangeError(name, f"one of {choices}", value)
+    return value
+
+
+class Cartographer:
+    """An online FNC learner: transition probabilities, rewards and uncertainties.
+
+    Keyword options (defaults follow the paper): ``feature_memory`` (gamma_f),
+    ``trace_memory`` (gamma_r), ``learning_rate`` (alpha), ``trace_floor``
+    (0.0 = exact), and the options that reproduce naive-cartographer's
+    documented differences from the paper:
+
+    ``reward_boost``
+        False: rate alpha (eq 11). True: rate ``alpha + 1/(1 + occ_ij)`` per pair.
+    ``transition_threshold``
+        Transition sums are updated only where ``X_ij > t`` and ``s'_k > t`` (0: all).
+    ``outcome_threshold``
+        Predicted outcomes use only features with ``s_i > t``; 0 where none passes.
+    ``reward_aggregation``
+        ``"mean"``: eq (12). ``"max"``: ``sum_k max_i s_i Q_ijk``.
+    ``uncertainty_before_first_act``
+        ``"paper"``: ``s_i / (0 + 1)`` before any action. ``"zero"``: 0 until the first act.
+    ``storage``
+        ``"auto"`` (dense when small, else sparse), ``"dense"`` or ``"sparse"``
+        for the transition sums. Results do not depend on it.
+    """
+
+    def __init__(
+        self,
+        n_features: int,
+        n_actions: int,
+        n_rewards: int = 1,
+        *,
+        feature_memory: float = 0.0,
+        trace_memory: float = 0.7,
+        learning_rate: float = 0.01,
+        trace_floor: float = DEFAULT_TRACE_FLOOR,
+        reward_boost: bool = False,
+        transition_threshold: float = 0.0,
+        outcome_threshold: float = 0.0,
+        reward_aggregation: str = "mean",
+        uncertainty_before_first_act: str = "paper",
+        storage: str = "auto",
+    ) -> None:
+        M = _check_int("n_features", n_features, 1)
+        N = _check_int("n_actions", n_actions, 0)
+        K = _check_int("n_rewards", n_rewards, 0)
+        if not isinstance(reward_boost, bool):
+            raise FieldTypeError("reward_boost", "a bool", reward_boost)
+        self._params: dict[str, Any] = {
+            "feature_memory": _check_unit("feature_memory", feature_memory),
+            "trace_memory": _check_unit("trace_memory", trace_memory),
+            "learning_rate": _check_unit("learning_rate", learning_rate),
+            "trace_floor": _check_unit("trace_floor", trace_floor),
+            "reward_boost": reward_boost,
+            "transition_threshold": _check_unit("transition_threshold", transition_threshold),
+            "outcome_threshold": _check_unit("outcome_threshold", outcome_threshold),
+            "reward_aggregation": _check_choice(
+                "reward_aggregation", reward_aggregation, _AGGREGATIONS
+            ),
+            "uncertainty_before_first_act": _check_choice(
+                "uncertainty_before_first_act", uncertainty_before_first_act, _UNCERTAINTY_START
+            ),
+            "storage": _check_choice("storage", storage, _STORAGE),
+        }
+        self.n_features, self.n_actions, self.n_rewards = M, N, K
+        self._n2 = N + 2
+        p = self._params
+        self._gf, self._gr = p["feature_memory"], p["trace_memory"]
+        self._alpha, self._floor = p["learning_rate"], p["trace_floor"]
+        self._tthr, self._othr = p["transition_threshold"], p["outcome_threshold"]
+        self._max_rewards = p["reward_aggregation"] == "max"
+        self._zero_u0 = p["uncertainty_before_first_act"] == "zero"
+        rows = M * self._n2
+        self._f = np.zeros(M)  # feature trace s_bar, eq (4)
+        self._x = np.zeros(rows)  # feature-action trace X, eq (5), row r = i*(N+2) + j
+        self._xa = np.zeros(0, dtype=np.int64)  # rows where X > 0, sorted
+        self._occ = np.zeros(rows)  # sum_t X, eq (7) denominator
+        self._q = np.zeros((rows, K))  # Q_ijk, eq (11)
+        self._t = make_transitions(rows, M, storage=p["storage"])  # sum_t X s', eq (7)
+        self.steps = 0  # observations so far
+        self.acts = 0  # actions so far
+
+    # ----------------------------------------------------------------- factories
+
+    @classmethod
+    def like_naive_cartographer(
+        cls,
+        n_sensors: int,
+        n_actions: int,
+        n_rewards: int = 1,
+        feature_decay_rate: float = 1.0,
+        trace_decay_rate: float = 0.3,
+        reward_update_rate: float = 0.01,
+    ) -> Cartographer:
+        """A model that gives the same numbers as naive-cartographer 3.0.1's ``NaiveCartographer``.
+
+        Library name -> option: ``feature_decay_rate`` -> ``feature_memory = 1 - rate``,
+        ``trace_decay_rate`` -> ``trace_memory = 1 - rate``, ``reward_update_rate`` ->
+        ``learning_rate``; plus ``reward_boost=True``, thresholds 0.1,
+        ``reward_aggregation="max"``, ``uncertainty_before_first_act="zero"`` and no floor.
+        """
+        fdr = _check_unit("feature_decay_rate", feature_decay_rate)
+        tdr = _check_unit("trace_decay_rate", trace_decay_rate)
+        return cls(
+            n_sensors,
+            n_actions,
+            n_rewards,
+            feature_memory=1 - fdr,
+            trace_memory=1 - tdr,
+            learning_rate=reward_update_rate,
+            trace_floor=0.0,
+            reward_boost=True,
+            transition_threshold=0.1,
+            outcome_threshold=0.1,
+            reward_aggregation="max",
+            uncertainty_before_first_act="zero",
+        )
+
+    # ----------------------------------------------------------------- learning
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The keyword options this model was built with (a copy)."""
+        return dict(self._params)
+
+    def observe(self, sensors: Any, rewards: Any = None) -> None:
+        """Step t: learn from features ``s_t`` (M values in [0, 1]) and rewards ``r_t``.
+
+        ``rewards`` has K entries, each a number or None (absent this step: that
+        channel is not updated, Quirk 10); ``rewards=None`` means all absent.
+        Raises an :class:`~protocol.errors.InvalidError` subclass and changes
+        nothing if any input is invalid.
+        """
+        s = validate.unit_vector(sensors, self.n_features, "sensors")
+        if rewards is None:
+            r, present = np.zeros(self.n_rewards), np.zeros(self.n_rewards, dtype=bool)
+        else:
+            r, present = validate.reward_vector(rewards, self.n_rewards, "rewards")
+        # Everything below works on validated data and cannot fail.
+        xa = self._xa
+        if xa.size:
+            x = self._x[xa]
+            # Transition sums, eq (7): X from the previous act times the outcome s_t.
+            if self._tthr > 0.0:
+                rows = xa[x > self._tthr]
+                cols = np.flatnonzero(s > self._tthr)
+            else:
+                rows = xa
+                cols = np.flatnonzero(s)
+            if rows.size and cols.size:
+                self._t.add_outer(rows, self._x[rows], cols, s[cols])
+            ks = np.flatnonzero(present)
+            if ks.size:
+                self._update_rewards(xa, x, ks, r[ks])
+        # Feature trace, eq (4); a decayed value under the floor counts as zero.
+        if self._gf > 0.0:
+            decayed = self._f * self._gf
+            if self._floor > 0.0:
+                decayed[decayed < self._floor] = 0.0
+            self._f = np.maximum(s, decayed)
+        else:
+            self._f = s
+        self.steps += 1
+
+    def _update_rewards(self, xa: np.ndarray, x: np.ndarray, ks: np.ndarray, rk: np.ndarray) -> None:
+        """Eq (11) for channels ``ks`` over the active trace rows ``xa`` (values ``x``)."""
+        if self._params["reward_boost"]:
+            rate = (self._alpha + 1.0 / (1.0 + self._occ[xa]))[:, None]
+        else:
+            rate = self._alpha
+        if ks.size == self.n_rewards:
+            q = self._q[xa]
+            q += (rk[None, :] - q) * x[:, None] * rate
+            self._q[xa] = q
+        else:
+            idx = np.ix_(xa, ks)
+            q = self._q[idx]
+            q += (rk[None, :] - q) * x[:, None] * rate
+            self._q[idx] = q
+
+    def feedback(self, channel: int, value: float) -> None:
+        """One reward update of one channel with the current trace (eq 11, section 1.8).
+
+        This is how intermittent, human-given reward reaches the model between steps.
+        """
+        k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
+        v = validate.finite_number(value, "value")
+        if self._xa.size:
+            self._update_rewards(
+                self._xa, self._x[self._xa], np.array([k]), np.array([v])
+            )
+
+    def act(self, actions: Any) -> None:
+        """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
+        a = validate.binary_vector(actions, self.n_actions, "actions")
+        n2 = self._n2
+        x, xa = self._x, self._xa
+        if xa.size:
+            decayed = x[xa] * self._gr
+            keep = decayed >= self._floor if self._floor > 0.0 else decayed > 0.0
+            x[xa] = np.where(keep, decayed, 0.0)
+            xa = xa[keep]
+        feats = np.flatnonzero(self._f)
+        if feats.size:
+            # A = [a, do-nothing, average]; every A_j is 0 or 1, so s_bar_i * A_j is
+            # s_bar_i on the columns where A_j = 1.
+            cols = np.flatnonzero(a)
+            if cols.size == 0:
+                cols = np.array([self.n_actions, self.n_actions + 1])
+            else:
+                cols = np.append(cols, self.n_actions + 1)
+            new = (feats[:, None] * n2 + cols[None, :]).ravel()
+            fv = np.repeat(self._f[feats], cols.size)
+            x[new] = np.maximum(x[new], fv)
+            xa = np.union1d(xa, new) if xa.size else new
+        self._xa = xa
+        if xa.size:
+            self._occ[xa] += x[xa]
+        self.acts += 1
+
+    # ----------------------------------------------------------------- prediction
+
+    def predict(self, sensors: Any = None) -> Prediction:
+        """Predictions for the current feature trace, or for a what-if vector ``sensors``.
+
+        Never changes the model.
+        """
+        M, n2 = self.n_features, self._n2
+        if sensors is None:
+            s = self._f
+        else:
+            s = validate.unit_vector(sensors, M, "sensors")
+        active = np.flatnonzero(s)
+        sa = s[active]
+        occ2 = self._occ.reshape(M, n2)
+        outcomes = np.zeros((n2, M))
+        feats = active[sa > self._othr] if self._othr > 0.0 else active
+        if feats.size:
+            self._t.max_into(outcomes, feats, s[feats], occ2)
+        if self.acts == 0 and self._zero_u0:
+            unc = np.zeros(n2)
+        elif active.size:
+            unc = (sa[:, None] * (1.0 / (1.0 + occ2[active]))).max(axis=0)
+        else:
+            unc = np.zeros(n2)
+        rewards = self._predict_rewards(active, sa)
+        for arr in (outcomes, rewards, unc):
+            arr.flags.writeable = False
+        return Prediction(outcomes, rewards, unc)
+
+    def _predict_rewards(self, active: np.ndarray, sa: np.ndarray) -> np.ndarray:
+        n2, K = self._n2, self.n_rewards
+        if K == 0 or active.size == 0:
+            return np.zeros(n2)
+        q = self._q.reshape(self.n_features, n2, K)[active]  # (A, N+2, K)
+        if self._max_rewards:
+            per = (sa[:, None, None] * q).max(axis=0)
+            if active.size < self.n_features:
+                per = np.maximum(per, 0.0)  # the inactive features' s_i * Q = 0
+        else:
+            per = np.tensordot(sa, q, axes=(0, 0)) / sa.sum()
+        return per.sum(axis=1)
+
+    # ----------------------------------------------------------------- inspection
+
+    @property
+    def feature_trace(self) -> np.ndarray:
+        """A copy of s_bar (eq 4)."""
+        return self._f.copy()
+
+    @property
+    def nbytes(self) -> int:
+        """Approximate bytes held by the model's state."""
+        arrays = (self._f, self._x, self._xa, self._occ, self._q)
+        return int(sum(a.nbytes for a in arrays) + self._t.nbytes)
+
+    @property
+    def n_transitions(self) -> int:
+        """Stored (feature, action, outcome) co-activations."""
+        return int(self._t.nnz)
+
+    def __repr__(self) -> str:
+        return (
+            f"Cartographer(n_features={self.n_features}, n_actions={self.n_actions}, "
+            f"n_rewards={self.n_rewards}, steps={self.steps}, transitions={self.n_transitions})"
+        )
+
+    # ----------------------------------------------------------------- snapshots
+
+    def to_bytes(self) -> bytes:
+        """A versioned, self-describing, checksummed binary snapshot (no pickle).
+
+        Layout: ``b"FNCMODEL"``, u16 version, u32 header length, msgpack header
+        (dims, params, counters, and for each array its dtype, shape and byte
+        length), the raw little-endian arrays in header order, then a u32 CRC-32
+        of everything before it.
+        """
+        rows, cols, vals = self._t.to_coo()
+        n_rows = self.n_features * self._n2
+        counts = np.bincount(rows, minlength=n_rows) if rows.size else np.zeros(n_rows, np.int64)
+        row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
+        np.cumsum(counts, out=row_ptr[1:])
+        col_dtype = np.int32 if self.n_features < 2**31 else np.int64
+        arrays = {
+            "f": self._f,
+            "xa": self._xa.astype(np.int64),
+            "xv": self._x[self._xa],
+            "occ": self._occ,
+            "q": self._q.ravel(),
+            "t_ptr": row_ptr,
+            "t_cols": cols.astype(col_dtype),
+            "t_vals": vals,
+        }
+        header = {
+            "format": "fnc-model",
+            "dims": [self.n_features, self.n_actions, self.n_rewards],
+            "params": self._params,
+            "steps": self.steps,
+            "acts": self.acts,
+            "arrays": [
+                [name, a.dtype.newbyteorder("<").str, list(a.shape), int(a.nbytes)]
+                for name, a in arrays.items()
+            ],
+        }
+        hbytes = msgpack.packb(header, use_bin_type=True)
+        parts = [_HEADER.pack(_MAGIC, SNAPSHOT_VERSION, len(hbytes)), hbytes]
+        parts += [np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes() for a in arrays.values()]
+        body = b"".join(parts)
+        return body + struct.pack("<I", zlib.crc32(body))
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> Cartographer:
+        """Restore a model from :meth:`to_bytes`; raises SnapshotError on any defect."""
+        if not isinstance(blob, (bytes, bytearray, memoryview)):
+            raise SnapshotError(f"expected bytes, got {type(blob).__name__}")
+        blob = bytes(blob)
+        if len(blob) < _HEADER.size + 4:
+            raise SnapshotError(f"truncated: {len(blob)} bytes")
+        magic, version, hlen = _HEADER.unpack_from(blob, 0)
+        if magic != _MAGIC:
+            raise SnapshotError("not an FNC model snapshot (bad magic)")
+        if version > SNAPSHOT_VERSION:
+            raise SnapshotError(
+                f"format version {version} is newer than this software supports "
+                f"({SNAPSHOT_VERSION}); upgrade fnc-service"
+            )
+        if version < 1:
+            raise SnapshotError(f"unknown format version {version}")
+        (crc,) = struct.unpack_from("<I", blob, len(blob) - 4)
+        if zlib.crc32(blob[:-4]) != crc:
+            raise SnapshotError("checksum mismatch: the snapshot is corrupt or truncated")
+        try:
+            header = msgpack.unpackb(blob[_HEADER.size : _HEADER.size + hlen], raw=False)
+        except (ValueError, TypeError, msgpack.exceptions.UnpackException) as exc:
+            raise SnapshotError(f"unreadable header ({exc})") from exc
+        return cls._from_parts(header, blob, _HEADER.size + hlen, len(blob) - 4)
+
+    @classmethod
+    def _from_parts(cls, header: Any, blob: bytes, offset: int, end: int) -> Cartographer:
+        if not isinstance(header, dict) or header.get("format") != "fnc-model":
+            raise SnapshotError("header is not an fnc-model header")
+        try:
+            M, N, K = header["dims"]
+            model = cls(M, N, K, **header["params"])
+            steps = validate.whole_number(header["steps"], "steps")
+            acts = validate.whole_number(header["acts"], "acts")
+            specs = header["arrays"]
+        except SnapshotError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SnapshotError(f"invalid header ({exc})") from exc
+        arrays: dict[str, np.ndarray] = {}
+        for spec in specs:
+            try:
+                name, dtype, shape, nbytes = spec
+                dt = np.dtype(dtype)
+                count = math.prod(shape)
+            except (TypeError, ValueError) as exc:
+                raise SnapshotError(f"invalid array description {spec!r}") from exc
+            if dt.kind not in "if" or count * dt.itemsize != nbytes or offset + nbytes > end:
+                raise SnapshotError(f"array {name!r}: inconsistent size or type")
+            arrays[name] = np.frombuffer(blob, dtype=dt, count=count, offset=offset).reshape(shape)
+            offset += nbytes
+        if offset != end:
+            raise SnapshotError(f"{end - offset} unexplained bytes after the arrays")
+        model._load_arrays(arrays)
+        model.steps, model.acts = steps, acts
+        return model
+
+    def _load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        M, n2, K = self.n_features, self._n2, self.n_rewards
+        rows = M * n2
+
+        def need(name: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
+            a = arrays.get(name)
+            if a is None or a.shape != shape or a.dtype.kind != kind:
+                raise SnapshotError(f"array {name!r}: missing or not of shape {shape}")
+            return a
+
+        f = need("f", (M,), "f")
+        xa = arrays.get("xa")
+        if xa is None or xa.ndim != 1 or xa.dtype.kind != "i":
+            raise SnapshotError("array 'xa': missing or malformed")
+        xv = need("xv", (xa.size,), "f")
+        occ = need("occ", (rows,), "f")
+        q = need("q", (rows * K,), "f")
+        ptr = need("t_ptr", (rows + 1,), "i")
+        cols = arrays.get("t_cols")
+        vals = arrays.get("t_vals")
+        if cols is None or vals is None or cols.shape != vals.shape or cols.ndim != 1:
+            raise SnapshotError("transition arrays missing or of different lengths")
+        if not (np.all((f >= 0) & (f <= 1)) and np.all((xv > 0) & (xv <= 1))):
+            raise SnapshotError("trace values outside [0, 1]")
+        if xa.size and (xa[0] < 0 or xa[-1] >= rows or np.any(np.diff(xa) <= 0)):
+            raise SnapshotError("trace indices out of range or not sorted")
+        if not (np.all(np.isfinite(occ)) and np.all(occ >= 0) and np.all(np.isfinite(q))):
+            raise SnapshotError("occurrences or rewards not finite")
+        if ptr[0] != 0 or ptr[-1] != cols.size or np.any(np.diff(ptr) < 0):
+            raise SnapshotError("transition row pointers inconsistent")
+        t_rows = np.repeat(np.arange(rows, dtype=np.int64), np.diff(ptr))
+        self._t = type(self._t).from_coo(rows, M, t_rows, cols.astype(np.int64), vals.copy())
+        self._f = f.astype(np.float64, copy=True)
+        self._xa = xa.astype(np.int64, copy=True)
+        self._x = np.zeros(rows)
+        self._x[self._xa] = xv
+        self._occ = occ.astype(np.float64, copy=True)
+        self._q = q.astype(np.float64, copy=True).reshape(rows, K)
