@@ -42,17 +42,26 @@ def bench_policy(root: Path, policy: str, n: int) -> None:
     elapsed = time.perf_counter() - t0
     store.flush()
     durable = store.durable_seq
-    t1 = time.perf_counter()
-    info = store.save_snapshot(b"\0" * 200_000, seq=n - 1, meta={})
-    snap = time.perf_counter() - t1
     store.close()
     t2 = time.perf_counter()
-    rec = InstanceStore(root / policy).recover()
+    replay = InstanceStore(root / policy)
+    rec = replay.recover()
     recover = time.perf_counter() - t2
+    # A snapshot the way the daemon takes one: cut() under its lock, the write outside.
+    t1 = time.perf_counter()
+    cut = replay.cut()
+    t_cut = time.perf_counter() - t1
+    info = replay.save_snapshot(b"\0" * 200_000, seq=n - 1, meta={}, cut=cut)
+    snap = time.perf_counter() - t1
+    t3 = time.perf_counter()
+    replay.cut()  # the second cut finds its segment made in advance
+    t_cut2 = time.perf_counter() - t3
+    replay.close()
     print(
         f"{policy:>8}: {n / elapsed:>10,.0f} appends/s  {elapsed / n * 1e6:6.2f} us/append"
-        f"  durable_seq={durable}  snapshot(200 kB)={snap * 1e3:.1f} ms"
-        f"  recover({len(rec.records)} records)={recover * 1e3:.1f} ms  [{info['bytes']} B]"
+        f"  durable_seq={durable}  recover({len(rec.records)} records)={recover * 1e3:.0f} ms"
+        f"  snapshot(200 kB)={snap * 1e3:.1f} ms  cut={t_cut * 1e6:.0f}/{t_cut2 * 1e6:.0f} us"
+        f" [{info['bytes']} B]"
     )
 
 

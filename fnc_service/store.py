@@ -220,12 +220,19 @@ class InstanceStore:
         self.fsync = fsync
         self.fsync_interval_ms = fsync_interval_ms
         self._interval = fsync_interval_ms / 1000.0
-        # Lock order: _snap_lock -> _io_lock -> _lock. _lock guards the append path and
-        # the counters; _io_lock serialises fsync / segment switch / close of the fd so
-        # an fsync never holds up appends; _snap_lock allows one snapshot write at a time.
+        # Lock order: _snap_lock -> _cut_lock -> _io_lock -> _lock. _lock guards the
+        # append path and the counters and is never held across an fsync; _io_lock
+        # serialises fsync and close of segment fds (a closed fd number could be reused
+        # under a concurrent fsync); _cut_lock serialises segment switches and the
+        # pre-creation of the next segment; _snap_lock: one snapshot write at a time.
         self._lock = threading.Lock()
         self._io_lock = threading.Lock()
+        self._cut_lock = threading.Lock()
         self._snap_lock = threading.Lock()
+        # Segments switched away from by cut(), still to fsync+close: (fd, seq, gen).
+        self._retired: list[tuple[int, int | None, int]] = []
+        # The next segment, created ahead of time so cut() is a pointer swap: (fd, gen).
+        self._spare: tuple[int, int] | None = None
         self._packer = msgpack.Packer(use_bin_type=True)
         self._fd: int | None = None
         self._gen = 0  # generation of the segment being appended to
@@ -313,27 +320,43 @@ class InstanceStore:
             pass  # already sticky in self._error; the next append reports it
 
     def _sync_io_locked(self) -> None:
+        """fsync retired segments, then the current one (in that order, so the synced
+        seq never runs ahead of an older segment still in the page cache)."""
         with self._lock:
-            fd, seq = self._fd, self._written_seq
+            retired, self._retired = self._retired, []
+            fd, seq, gen = self._fd, self._written_seq, self._gen
             self._dirty = False
-        if fd is None:
-            return
-        try:
-            os.fsync(fd)
-        except OSError as exc:
+        failure: tuple[int, OSError] | None = None
+        for old_fd, old_seq, old_gen in retired:
+            try:
+                if failure is None:
+                    os.fsync(old_fd)
+                    with self._lock:
+                        self._synced_seq = _max_seq(self._synced_seq, old_seq)
+            except OSError as exc:
+                failure = (old_gen, exc)
+            finally:
+                os.close(old_fd)
+        if failure is None and fd is not None:
+            try:
+                os.fsync(fd)
+            except OSError as exc:
+                failure = (gen, exc)
+        if failure is not None:
             with self._lock:
-                self._set_error_locked(f"fsync failed: {_os_reason(exc)}")
-            raise StorageError(self._error or "fsync failed") from exc
+                self._set_error_locked(f"fsync failed: {_os_reason(failure[1])}", failure[0])
+            raise StorageError(self._error or "fsync failed") from failure[1]
         with self._lock:
             self._synced_seq = _max_seq(self._synced_seq, seq)
 
-    def _set_error_locked(self, what: str) -> None:
+    def _set_error_locked(self, what: str, gen: int | None = None) -> None:
+        gen = self._gen if gen is None else gen
         if self._error is None:
             self._error = (
-                f"{self._seg_path(self._gen)}: {what}; journal writes paused until a"
+                f"{self._seg_path(gen)}: {what}; journal writes paused until a"
                 " snapshot succeeds"
             )
-            self._error_gen = self._gen
+            self._error_gen = gen
 
     def _rollback_locked(self) -> None:
         # Cut the partial frame off so later appends do not follow garbage.
@@ -347,39 +370,47 @@ class InstanceStore:
         """Start a new journal segment now; returns its generation for :meth:`save_snapshot`.
 
         Call it in the same critical section as ``model.to_bytes()`` so the snapshot
-        holds exactly the records appended before the cut.
+        holds exactly the records appended before the cut. Usually just a swap to a
+        segment created in advance (no disk I/O); the old segment is fsynced later, by
+        ``save_snapshot`` or the flusher.
         """
         self._ensure_open()
-        with self._io_lock:
+        with self._cut_lock:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
-            return self._cut_io_locked()
+            return self._cut_cut_locked()
 
-    def _cut_io_locked(self) -> int:
-        gen = self._next_gen
-        path = self._seg_path(gen)
-        fd = self._create_segment(path, gen, previous=self._gen)
-        self._next_gen = gen + 1
+    def _cut_cut_locked(self) -> int:
         with self._lock:
-            old_fd, old_seq, old_gen = self._fd, self._written_seq, self._gen
+            spare, current = self._spare, self._gen
+            self._spare = None
+        if spare is None:
+            gen = self._next_gen
+            spare = (self._create_segment(self._seg_path(gen), gen, previous=current), gen)
+            self._next_gen = gen + 1
+        fd, gen = spare
+        with self._lock:
+            if self._fd is not None:
+                self._retired.append((self._fd, self._written_seq, self._gen))
             self._fd, self._gen, self._offset = fd, gen, SEGMENT_HEADER_SIZE
             self._dirty = False
-        if old_fd is not None:
-            try:
-                os.fsync(old_fd)
-                with self._lock:
-                    self._synced_seq = _max_seq(self._synced_seq, old_seq)
-            except OSError as exc:
-                with self._lock:
-                    if self._error is None:
-                        self._error = (
-                            f"{self._seg_path(old_gen)}: fsync failed: {_os_reason(exc)};"
-                            " journal writes paused until a snapshot succeeds"
-                        )
-                        self._error_gen = old_gen
-            finally:
-                os.close(old_fd)
+        if self.fsync == "interval":
+            FLUSHER.schedule(self, time.monotonic() + self._interval)
         return gen
+
+    def _prepare_spare(self) -> None:
+        """Create the next segment ahead of the next cut (best effort: cut retries)."""
+        with self._cut_lock:
+            if self._spare is not None or self._closed:
+                return
+            gen = self._next_gen
+            try:
+                fd = self._create_segment(self._seg_path(gen), gen, previous=self._gen)
+            except StorageError:
+                return
+            self._next_gen = gen + 1
+            with self._lock:
+                self._spare = (fd, gen)
 
     def _create_segment(self, path: Path, gen: int, *, previous: int) -> int:
         try:
@@ -424,8 +455,14 @@ class InstanceStore:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
             if cut is None:
-                with self._io_lock:
-                    cut = self._cut_io_locked()
+                with self._cut_lock:
+                    cut = self._cut_cut_locked()
+            # Older segments first: they are the fallback if this snapshot is ever lost.
+            with self._io_lock:
+                try:
+                    self._sync_io_locked()
+                except StorageError:
+                    pass  # sticky; this snapshot is what clears it
             stamp = time.time()
             full_meta = {**meta, "seq": seq, "time": stamp, "generation": cut}
             try:
@@ -449,6 +486,7 @@ class InstanceStore:
                 if self._error is not None and self._error_gen < cut:
                     self._error = None  # the snapshot holds everything the failure risked
             self._prune()
+        self._prepare_spare()
         return {"path": str(path), "seq": seq, "time": stamp, "bytes": size, "generation": cut}
 
     @staticmethod
@@ -487,10 +525,10 @@ class InstanceStore:
     # ------------------------------------------------------------------ recovery
     def recover(self) -> Recovered:
         """Load the newest valid snapshot and the journal after it; repairs the tail."""
-        with self._io_lock, self._lock:
+        with self._cut_lock, self._io_lock, self._lock:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
-            self._close_fd_locked()
+            self._close_fds_locked()
             result = self._recover_locked()
             self._opened = True
             return result
@@ -498,7 +536,7 @@ class InstanceStore:
     def _ensure_open(self) -> None:
         if self._opened:
             return
-        with self._io_lock, self._lock:
+        with self._cut_lock, self._io_lock, self._lock:
             if not self._opened and not self._closed:
                 self._recover_locked()
                 self._opened = True
@@ -523,31 +561,37 @@ class InstanceStore:
 
         return recover_directory(self)
 
-    def _close_fd_locked(self) -> None:
-        if self._fd is not None:
+    def _close_fds_locked(self, *, sync: bool = True) -> None:
+        """fsync (best effort) and close every segment fd; all locks held."""
+        ok = True
+        fds = [fd for fd, _seq, _gen in self._retired]
+        fds += [self._fd] if self._fd is not None else []
+        for fd in fds:
             try:
-                os.fsync(self._fd)
-                self._synced_seq = _max_seq(self._synced_seq, self._written_seq)
+                if sync and ok:
+                    os.fsync(fd)
             except OSError:
-                pass
-            os.close(self._fd)
-            self._fd = None
+                ok = False
+            os.close(fd)
+        if sync and ok:
+            self._synced_seq = _max_seq(self._synced_seq, self._written_seq)
+        if self._spare is not None:
+            os.close(self._spare[0])  # its file stays: an empty segment is a valid tail
+        self._fd, self._retired, self._spare = None, [], None
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         """fsync and close the journal; the store cannot be used afterwards."""
-        with self._snap_lock, self._io_lock, self._lock:
+        with self._snap_lock, self._cut_lock, self._io_lock, self._lock:
             if self._closed:
                 return
-            self._close_fd_locked()
+            self._close_fds_locked()
             self._closed = True
 
     def delete(self) -> None:
         """Remove the instance's directory and everything in it."""
-        with self._snap_lock, self._io_lock, self._lock:
-            if self._fd is not None:
-                os.close(self._fd)
-                self._fd = None
+        with self._snap_lock, self._cut_lock, self._io_lock, self._lock:
+            self._close_fds_locked(sync=False)
             self._closed = True
             if not self.directory.exists():
                 return

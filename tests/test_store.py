@@ -3,6 +3,7 @@ threads, listing, the on-disk format and the public names."""
 
 from __future__ import annotations
 
+import os
 import struct
 import threading
 import time
@@ -122,8 +123,10 @@ def test_only_the_last_k_snapshots_and_the_journal_they_need_are_kept(tmp_path, 
     s.append(step(seq))
     s.close()
     kept = list(range(7 - keep, 7))
+    # journal-7 is the next segment, created ahead so the next cut() does no disk I/O.
     assert names(tmp_path / "a") == sorted(
-        [f"snapshot-{g:010d}.fncs" for g in kept] + [f"journal-{g:010d}.fncj" for g in kept]
+        [f"snapshot-{g:010d}.fncs" for g in kept]
+        + [f"journal-{g:010d}.fncj" for g in kept + [7]]
     )
     rec = reopen(tmp_path / "a")
     assert rec.blob == b"state-17" and rec.records == [step(18)]
@@ -365,3 +368,54 @@ def test_store_public_names_are_pinned():
     members = {"append", "flush", "durable_seq", "recover", "save_snapshot", "cut",
                "delete", "close", "error"}
     assert members <= set(dir(InstanceStore))
+
+
+# ------------------------------------------------------------------ cut and retiring
+def test_cut_after_a_snapshot_switches_to_the_segment_made_in_advance(tmp_path):
+    s = InstanceStore(tmp_path / "a")
+    s.append(step(0))
+    s.save_snapshot(b"one", seq=0, meta={})
+    s.append(step(1))
+    before = names(tmp_path / "a")
+    gen = s.cut()  # taken with the blob below: it holds step 1, not step 2
+    assert names(tmp_path / "a") == before and f"journal-{gen:010d}.fncj" in before
+    s.append(step(2))
+    s.save_snapshot(b"two", seq=1, meta={}, cut=gen)
+    s.close()
+    rec = reopen(tmp_path / "a")
+    assert rec.blob == b"two" and rec.records == [step(2)] and rec.generation == gen
+
+
+def test_records_in_a_segment_switched_away_from_become_durable(tmp_path):
+    s = InstanceStore(tmp_path / "a", fsync="interval", fsync_interval_ms=20)
+    s.append(step(1))
+    s.cut()  # step 1 now sits in a retired segment, not yet fsynced
+    assert wait_for(lambda: s.durable_seq == 1), s.durable_seq
+    s.close()
+
+
+def test_an_fsync_failure_pauses_appends_until_a_snapshot_succeeds(tmp_path):
+    """A real kernel fsync error: EINVAL from a pipe standing in for a failing disk."""
+    s = InstanceStore(tmp_path / "a", fsync="interval", fsync_interval_ms=60_000)
+    s.append(step(0))
+    s.flush()
+    read_end, write_end = os.pipe()
+    real_fd, s._fd = s._fd, write_end  # the segment's fd now fails every fsync
+    try:
+        s.append(step(1))
+        with pytest.raises(StorageError, match="fsync failed"):
+            s.flush()
+        assert s.error is not None and "paused until a snapshot" in s.error
+        with pytest.raises(StorageError, match="fsync failed"):
+            s.append(step(2))  # sticky: the kernel may have dropped the pages
+        assert s.durable_seq == 0
+        info = s.save_snapshot(b"full state", seq=1, meta={})
+        assert s.error is None and s.durable_seq == 1
+        s.append(step(2))
+        s.close()
+    finally:
+        os.close(read_end)
+        os.close(real_fd)
+    rec = reopen(tmp_path / "a")
+    assert rec.blob == b"full state" and rec.records == [step(2)]
+    assert rec.generation == info["generation"]
