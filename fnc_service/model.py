@@ -69,7 +69,7 @@ from protocol.errors import (
     ValueRangeError,
 )
 
-from .transitions import make_transitions
+from .transitions import SparseTransitions
 
 __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
 
@@ -81,6 +81,8 @@ _HEADER = struct.Struct("<8sHI")  # magic, version, header length
 _AGGREGATIONS = ("mean", "max")
 _UNCERTAINTY_START = ("paper", "zero")
 _STORAGE = ("auto", "dense", "sparse")
+#: "auto" storage keeps transition sums in a dense array up to this size.
+DENSE_LIMIT_BYTES = 32 * 2**20
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,7 +190,15 @@ class Cartographer:
         self._xa = np.zeros(0, dtype=np.int64)  # rows where X > 0, sorted
         self._occ = np.zeros(rows)  # sum_t X, eq (7) denominator
         self._q = np.zeros((rows, K))  # Q_ijk, eq (11)
-        self._t = make_transitions(rows, M, storage=p["storage"])  # sum_t X s', eq (7)
+        # Transition sums sum_t X s', eq (7): a dense (rows, M) array for small models
+        # (every operation then runs on whole arrays, the fastest way at M ~ 16), else a
+        # sparse store that grows with the co-activations actually observed.
+        dense_bytes = rows * M * 8
+        self._dense = p["storage"] == "dense" or (
+            p["storage"] == "auto" and dense_bytes <= DENSE_LIMIT_BYTES
+        )
+        self._td = np.zeros((rows, M)) if self._dense else None
+        self._t = None if self._dense else SparseTransitions(rows, M)
         self.steps = 0  # observations so far
         self.acts = 0  # actions so far
 
@@ -249,6 +259,9 @@ class Cartographer:
         else:
             r, present = validate.reward_vector(rewards, self.n_rewards, "rewards")
         # Everything below works on validated data and cannot fail.
+        if self._dense:
+            self._observe_dense(s, r, present)
+            return
         xa = self._xa
         if xa.size:
             x = self._x[xa]
@@ -274,12 +287,45 @@ class Cartographer:
             self._f = s
         self.steps += 1
 
+    def _observe_dense(self, s: np.ndarray, r: np.ndarray, present: np.ndarray) -> None:
+        # The same equations as the sparse path on whole arrays: rows with X = 0 and
+        # outcomes with s = 0 add exact zeros, so the results are the same.
+        x = self._x
+        if self.acts:
+            if self._tthr > 0.0:
+                xt = np.where(x > self._tthr, x, 0.0)
+                st = np.where(s > self._tthr, s, 0.0)
+            else:
+                xt, st = x, s
+            self._td += xt[:, None] * st[None, :]
+            if present.all():
+                if self.n_rewards:
+                    q = self._q
+                    q += (r[None, :] - q) * x[:, None] * self._rate_column()
+            elif present.any():
+                ks = np.flatnonzero(present)
+                q = self._q[:, ks]
+                q += (r[ks][None, :] - q) * x[:, None] * self._rate_column()
+                self._q[:, ks] = q
+        if self._gf > 0.0:
+            decayed = self._f * self._gf
+            if self._floor > 0.0:
+                decayed[decayed < self._floor] = 0.0
+            self._f = np.maximum(s, decayed)
+        else:
+            self._f = s
+        self.steps += 1
+
+    def _rate_column(self, rows: np.ndarray | None = None) -> Any:
+        """The eq-11 learning rate: alpha, or per row alpha + 1/(1 + occ) with the boost."""
+        if self._params["reward_boost"]:
+            occ = self._occ if rows is None else self._occ[rows]
+            return (self._alpha + 1.0 / (1.0 + occ))[:, None]
+        return self._alpha
+
     def _update_rewards(self, xa: np.ndarray, x: np.ndarray, ks: np.ndarray, rk: np.ndarray) -> None:
         """Eq (11) for channels ``ks`` over the active trace rows ``xa`` (values ``x``)."""
-        if self._params["reward_boost"]:
-            rate = (self._alpha + 1.0 / (1.0 + self._occ[xa]))[:, None]
-        else:
-            rate = self._alpha
+        rate = self._rate_column(xa)
         if ks.size == self.n_rewards:
             q = self._q[xa]
             q += (rk[None, :] - q) * x[:, None] * rate
@@ -297,6 +343,11 @@ class Cartographer:
         """
         k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
         v = validate.finite_number(value, "value")
+        if self._dense:
+            if self.acts:
+                q = self._q[:, k : k + 1]
+                q += (v - q) * self._x[:, None] * self._rate_column()
+            return
         if self._xa.size:
             self._update_rewards(
                 self._xa, self._x[self._xa], np.array([k]), np.array([v])
@@ -305,6 +356,9 @@ class Cartographer:
     def act(self, actions: Any) -> None:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
         a = validate.binary_vector(actions, self.n_actions, "actions")
+        if self._dense:
+            self._act_dense(a)
+            return
         n2 = self._n2
         x, xa = self._x, self._xa
         if xa.size:
@@ -330,6 +384,21 @@ class Cartographer:
             self._occ[xa] += x[xa]
         self.acts += 1
 
+    def _act_dense(self, a: np.ndarray) -> None:
+        n = self.n_actions
+        big_a = np.empty(self._n2)
+        big_a[:n] = a
+        big_a[n] = 1.0 if not a.any() else 0.0  # max(1 - sum a, 0) for 0/1 actions
+        big_a[n + 1] = 1.0
+        x = self._x.reshape(self.n_features, self._n2)
+        x *= self._gr
+        if self._floor > 0.0:
+            x[x < self._floor] = 0.0
+        np.maximum(x, self._f[:, None] * big_a[None, :], out=x)
+        self._occ += self._x
+        self._xa = np.zeros(0, dtype=np.int64)  # unused on the dense path
+        self.acts += 1
+
     # ----------------------------------------------------------------- prediction
 
     def predict(self, sensors: Any = None) -> Prediction:
@@ -342,6 +411,41 @@ class Cartographer:
             s = self._f
         else:
             s = validate.unit_vector(sensors, M, "sensors")
+        if self._dense:
+            outcomes, rewards, unc = self._predict_dense(s)
+        else:
+            outcomes, rewards, unc = self._predict_sparse(s)
+        for arr in (outcomes, rewards, unc):
+            arr.flags.writeable = False
+        return Prediction(outcomes, rewards, unc)
+
+    def _predict_dense(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # Whole-array form of _predict_sparse: features with s_i = 0 (or under the
+        # outcome threshold) contribute exact zeros to each max.
+        M, n2, K = self.n_features, self._n2, self.n_rewards
+        occ2 = self._occ.reshape(M, n2)
+        inv = 1.0 / (1.0 + occ2)
+        so = np.where(s > self._othr, s, 0.0) if self._othr > 0.0 else s
+        ratio = self._td.reshape(M, n2, M) / (occ2[:, :, None] + 1.0)
+        outcomes = (so[:, None, None] * ratio).max(axis=0)
+        if self.acts == 0 and self._zero_u0:
+            unc = np.zeros(n2)
+        else:
+            unc = (s[:, None] * inv).max(axis=0)
+        if K == 0:
+            rewards = np.zeros(n2)
+        elif self._max_rewards:
+            rewards = (s[:, None, None] * self._q.reshape(M, n2, K)).max(axis=0).sum(axis=1)
+        else:
+            total = s.sum()
+            if total > 0.0:
+                rewards = ((s @ self._q.reshape(M, n2 * K)) / total).reshape(n2, K).sum(axis=1)
+            else:
+                rewards = np.zeros(n2)
+        return outcomes, rewards, unc
+
+    def _predict_sparse(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        M, n2 = self.n_features, self._n2
         active = np.flatnonzero(s)
         sa = s[active]
         occ2 = self._occ.reshape(M, n2)
@@ -355,10 +459,7 @@ class Cartographer:
             unc = (sa[:, None] * (1.0 / (1.0 + occ2[active]))).max(axis=0)
         else:
             unc = np.zeros(n2)
-        rewards = self._predict_rewards(active, sa)
-        for arr in (outcomes, rewards, unc):
-            arr.flags.writeable = False
-        return Prediction(outcomes, rewards, unc)
+        return outcomes, self._predict_rewards(active, sa), unc
 
     def _predict_rewards(self, active: np.ndarray, sa: np.ndarray) -> np.ndarray:
         n2, K = self._n2, self.n_rewards
@@ -370,7 +471,7 @@ class Cartographer:
             if active.size < self.n_features:
                 per = np.maximum(per, 0.0)  # the inactive features' s_i * Q = 0
         else:
-            per = np.tensordot(sa, q, axes=(0, 0)) / sa.sum()
+            per = (sa @ q.reshape(active.size, n2 * K)).reshape(n2, K) / sa.sum()
         return per.sum(axis=1)
 
     # ----------------------------------------------------------------- inspection
@@ -384,12 +485,13 @@ class Cartographer:
     def nbytes(self) -> int:
         """Approximate bytes held by the model's state."""
         arrays = (self._f, self._x, self._xa, self._occ, self._q)
-        return int(sum(a.nbytes for a in arrays) + self._t.nbytes)
+        held = self._td.nbytes if self._dense else self._t.nbytes
+        return int(sum(a.nbytes for a in arrays) + held)
 
     @property
     def n_transitions(self) -> int:
         """Stored (feature, action, outcome) co-activations."""
-        return int(self._t.nnz)
+        return int(np.count_nonzero(self._td)) if self._dense else int(self._t.nnz)
 
     def __repr__(self) -> str:
         return (
@@ -407,7 +509,12 @@ class Cartographer:
         length), the raw little-endian arrays in header order, then a u32 CRC-32
         of everything before it.
         """
-        rows, cols, vals = self._t.to_coo()
+        if self._dense:
+            rows, cols = np.nonzero(self._td)
+            vals = self._td[rows, cols]
+        else:
+            rows, cols, vals = self._t.to_coo()
+        xa = np.flatnonzero(self._x)
         n_rows = self.n_features * self._n2
         counts = np.bincount(rows, minlength=n_rows) if rows.size else np.zeros(n_rows, np.int64)
         row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
@@ -415,8 +522,8 @@ class Cartographer:
         col_dtype = np.int32 if self.n_features < 2**31 else np.int64
         arrays = {
             "f": self._f,
-            "xa": self._xa.astype(np.int64),
-            "xv": self._x[self._xa],
+            "xa": xa.astype(np.int64),
+            "xv": self._x[xa],
             "occ": self._occ,
             "q": self._q.ravel(),
             "t_ptr": row_ptr,
@@ -530,10 +637,19 @@ class Cartographer:
         if ptr[0] != 0 or ptr[-1] != cols.size or np.any(np.diff(ptr) < 0):
             raise SnapshotError("transition row pointers inconsistent")
         t_rows = np.repeat(np.arange(rows, dtype=np.int64), np.diff(ptr))
-        self._t = type(self._t).from_coo(rows, M, t_rows, cols.astype(np.int64), vals.copy())
+        t_cols = cols.astype(np.int64)
+        if t_cols.size and (t_cols.min() < 0 or t_cols.max() >= M):
+            raise SnapshotError("transition columns out of range")
+        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
+            raise SnapshotError("transition sums not finite and non-negative")
+        if self._dense:
+            self._td[t_rows, t_cols] = vals
+        else:
+            self._t = SparseTransitions.from_coo(rows, M, t_rows, t_cols, vals.copy())
         self._f = f.astype(np.float64, copy=True)
-        self._xa = xa.astype(np.int64, copy=True)
         self._x = np.zeros(rows)
-        self._x[self._xa] = xv
+        self._x[xa] = xv
+        # The dense path works on whole arrays and keeps no list of active rows.
+        self._xa = np.zeros(0, np.int64) if self._dense else xa.astype(np.int64, copy=True)
         self._occ = occ.astype(np.float64, copy=True)
         self._q = q.astype(np.float64, copy=True).reshape(rows, K)
