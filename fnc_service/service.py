@@ -377,11 +377,12 @@ class Service:
     def _on_info(self, query: zenoh.Query) -> None:
         try:
             try:
-                name, inst, _ = self._query_instance(query, "info")
+                name, inst, obj = self._query_instance(query, "info")
             except NotFoundError:
                 if not self.config.service.serve_unknown:
                     return
                 raise
+            _only(obj, set(), "info")
             self._reply(query, keys.info(name, self.prefix), {"service": self.id, **inst.info()})
         except FncError as exc:
             self._reply_err(query, exc)

@@ -92,7 +92,7 @@ def test_every_kind_of_bad_step_is_rejected_with_an_event_and_changes_nothing(sm
         wait_for_seq(s, "a", 9)
         info_before, pred_before = _state(s)
         with Events(s, keys.events("a")) as ev:
-            for label, raw, _ in BAD_STEPS:
+            for _label, raw, _ in BAD_STEPS:
                 pub.put(raw)
             wait_until(lambda: len(ev.of_kind("rejected")) >= len(BAD_STEPS), timeout=10,
                        what="one event per bad step")

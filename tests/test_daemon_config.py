@@ -1,0 +1,123 @@
+"""The service configuration: TOML validation, flag layering, Zenoh config building.
+
+Pure tests (no daemon): the subprocess tests of the same rules are in
+``test_daemon_lifecycle.py``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+
+import pytest
+
+from fnc_service.config import Config, ConfigError, InstanceSpec, load_config
+from fnc_service.zconfig import front_config, internal_config, listen_endpoints, mode_of
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_no_file_gives_the_embedded_default():
+    cfg = load_config(None)
+    assert cfg.service.id == "default" and cfg.service.prefix == "fnc"
+    assert cfg.service.data_dir == Path("./var")
+    conf = front_config(cfg.zenoh)
+    assert mode_of(conf) == "router"
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+def test_flags_override_the_file_and_the_file_overrides_the_zenoh_file(tmp_path):
+    zfile = tmp_path / "z.json5"
+    zfile.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:9001"] },'
+                     ' scouting: { multicast: { enabled: false } } }')
+    toml = tmp_path / "s.toml"
+    toml.write_text('[service]\nid = "fromfile"\ndata_dir = "d"\n'
+                    '[zenoh]\nconfig_file = "z.json5"\nconnect = ["tcp/127.0.0.1:9100"]\n')
+    cfg = load_config(toml)
+    assert cfg.service.data_dir == tmp_path / "d"  # relative to the file
+    assert cfg.zenoh.config_file == zfile
+    conf = front_config(cfg.zenoh)
+    assert mode_of(conf) == "peer"
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:9001"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9100"]
+    over = cfg.with_overrides(service_id="flag", listen=["tcp/127.0.0.1:9002"], mode="router")
+    assert over.service.id == "flag"
+    conf = front_config(over.zenoh, internal_endpoint="unixsock-stream//tmp/x.sock")
+    assert mode_of(conf) == "router"
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:9002", "unixsock-stream//tmp/x.sock"]
+    inner = internal_config(conf, "unixsock-stream//tmp/x.sock")
+    assert mode_of(inner) == "client"
+    assert json.loads(inner.get_json("connect/endpoints")) == ["unixsock-stream//tmp/x.sock"]
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[service]\nid = ''\n", "service.id"),
+    ("[service]\nprefix = 'a/*'\n", "service.prefix"),
+    ("[service]\nunknown = 1\n", "service.unknown"),
+    ("[journal]\nfsync = 'sometimes'\n", "journal.fsync"),
+    ("[snapshot]\nevery_steps = -1\n", "snapshot.every_steps"),
+    ("[[instances]]\nname='a'\nn_features=2\nn_actions=1\n"
+     "[[instances]]\nname='a'\nn_features=2\nn_actions=1\n", "declared twice"),
+    ("[[instances]]\nname='a'\nn_features=2\nn_actions=1\nn_rewards=2\nreward_names=['x']\n",
+     "reward_names"),
+])
+def test_bad_files_are_refused_naming_the_key(tmp_path, text, words):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=words.replace("*", r"\*")):
+        load_config(p)
+
+
+def test_missing_file_and_bad_zenoh_file_are_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "nope.toml")
+    z = tmp_path / "z.json5"
+    z.write_text("{ mode: ")
+    cfg = Config().with_overrides(zenoh_config=z)
+    with pytest.raises(ConfigError, match="zenoh config file"):
+        front_config(cfg.zenoh)
+
+
+def test_the_deploy_examples_are_valid():
+    cfg = load_config(ROOT / "deploy" / "fnc-service.toml")
+    assert cfg.zenoh.config_file == ROOT / "deploy" / "zenoh-router.json5"
+    conf = front_config(cfg.zenoh)
+    assert mode_of(conf) == "router"
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:7447"]
+    assert [i.name for i in cfg.instances] == ["bandit"]
+
+
+def test_instance_spec_channel_names():
+    assert InstanceSpec(name="a", n_features=1, n_actions=1, n_rewards=2).channel_names() == [
+        "0", "1"]
+    spec = InstanceSpec(name="a", n_features=1, n_actions=1, n_rewards=2, reward_names=["x", "y"])
+    assert spec.channel_names() == ["x", "y"]
+
+
+SERVICE_NAMES = {
+    "fnc_service.config": {"ConfigError", "ServiceSection", "ZenohSection", "SnapshotSection",
+                           "JournalSection", "LimitsSection", "InstanceSpec", "Config",
+                           "DEFAULT_LISTEN", "PRESETS", "load_config"},
+    "fnc_service.service": {"Service", "ENCODING"},
+    "fnc_service.registry": {"Registry"},
+    "fnc_service.instance": {"Instance", "build_model", "META_VERSION"},
+    "fnc_service.cli": {"main", "build_parser"},
+}
+
+
+@pytest.mark.parametrize("module", sorted(SERVICE_NAMES))
+def test_service_public_names_are_pinned(module):
+    mod = importlib.import_module(module)
+    assert set(mod.__all__) == SERVICE_NAMES[module]
+    for name in mod.__all__:
+        assert hasattr(mod, name)
+
+
+def test_errors_module_is_the_protocol_tree():
+    import fnc_service.errors as fe
+    import protocol.errors as pe
+
+    assert fe.NotFoundError is pe.NotFoundError
+    assert set(fe.__all__) == set(pe.__all__)
