@@ -18,7 +18,8 @@ File layout under ``<data_dir>/<name>/`` (generation ``g`` is a 10-digit number)
     snapshot-<g>.fncs    state after every record of segments < g   (the newest `keep` kept)
     journal-<g>.fncj     records appended after snapshot g was cut  (kept back to the
                          oldest kept snapshot; journal-0000000000 holds records made
-                         before any snapshot)
+                         before any snapshot; the newest may be empty, created ahead
+                         so that cut() is a swap with no disk I/O)
     *.tmp                a snapshot being written; a leftover one is deleted at recovery
     *.corrupt            a damaged file set aside by recovery (kept for inspection,
                          pruned with the generations it belongs to)
@@ -42,7 +43,8 @@ Guarantees
   OOM) loses nothing that ``append`` accepted, under every policy. Power loss / kernel
   crash can lose, by policy: ``always`` nothing appended (one fsync per append, ms
   each); ``interval`` (the default, T = 50 ms) at most the records of the last T ms
-  plus one fsync's duration (one shared background thread fsyncs dirty journals);
+  plus one fsync's duration (one shared background thread fsyncs dirty journals, so
+  with many busy instances T stretches by the sum of their fsync times);
   ``never`` whatever the OS had not written back (Linux: up to ~30 s).
 - ``durable_seq`` is the highest step ``seq`` that survives power loss: the newest
   written snapshot's seq or the last fsynced journal record with a ``seq`` (with
@@ -59,18 +61,15 @@ Guarantees
 
 from __future__ import annotations
 
-import errno
 import math
 import os
-import re
 import shutil
-import struct
 import threading
 import time
 import uuid
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+
 import msgpack
 
 from protocol.errors import StorageError
@@ -82,9 +81,18 @@ from .journal import (
     SEGMENT_HEADER_SIZE,
     encode_frame,
     fsync_dir,
-    scan_segment,
     segment_header,
     write_all,
+)
+from .snapfile import (
+    GENERATION_RE,
+    SNAPSHOT_RE,
+    SNAPSHOT_VERSION,
+    os_reason,
+    read_snapshot,
+    segment_name,
+    snapshot_name,
+    write_snapshot_file,
 )
 
 __all__ = [
@@ -96,23 +104,7 @@ __all__ = [
     "read_snapshot",
 ]
 
-SNAPSHOT_VERSION = 1
 FSYNC_POLICIES = ("always", "interval", "never")
-_SNAP_MAGIC = b"FNCS"
-_SNAP_HEADER = struct.Struct("<4sHHQIQ")
-_CRC = struct.Struct("<I")
-_SNAP_RE = re.compile(r"^snapshot-(\d{10})\.fncs$")
-_SEG_RE = re.compile(r"^journal-(\d{10})\.fncj$")
-_ANY_GEN_RE = re.compile(r"^(?:snapshot|journal)-(\d{10})\.")
-_RESERVED_META = ("seq", "time", "generation")
-
-
-def _snap_name(gen: int) -> str:
-    return f"snapshot-{gen:010d}.fncs"
-
-
-def _seg_name(gen: int) -> str:
-    return f"journal-{gen:010d}.fncj"
 
 
 def _max_seq(a: int | None, b: int | None) -> int | None:
@@ -121,17 +113,6 @@ def _max_seq(a: int | None, b: int | None) -> int | None:
     if b is None:
         return a
     return a if a >= b else b
-
-
-def _os_reason(exc: OSError) -> str:
-    """``"No space left on device (ENOSPC)"``: the text an operator can act on."""
-    if not exc.errno:
-        return str(exc)
-    return f"{os.strerror(exc.errno)} ({errno.errorcode.get(exc.errno, exc.errno)})"
-
-
-class _Damaged(Exception):
-    """A file that fails validation (internal: recovery turns it into a warning)."""
 
 
 @dataclass
@@ -151,45 +132,6 @@ class Recovered:
     warnings: list[str] = field(default_factory=list)
     generation: int | None = None
     lost: bool = False
-
-
-def read_snapshot(path: Path, generation: int) -> tuple[bytes, dict]:
-    """Load and validate one snapshot file; raises ``_Damaged`` with the reason."""
-    data = path.read_bytes()
-    head = _SNAP_HEADER.size
-    if len(data) < head + _CRC.size:
-        raise _Damaged(f"truncated: {len(data)} bytes, shorter than the header")
-    magic, version, flags, gen, meta_len, blob_len = _SNAP_HEADER.unpack_from(data, 0)
-    if magic != _SNAP_MAGIC:
-        raise _Damaged(f"bad magic {magic!r}, not an fnc snapshot")
-    if version != SNAPSHOT_VERSION:
-        raise _Damaged(f"format version {version}, this build reads only {SNAPSHOT_VERSION}")
-    if flags != 0:
-        raise _Damaged(f"unknown flags {flags:#x}")
-    if gen != generation:
-        raise _Damaged(f"header says generation {gen}, file name says {generation}")
-    expected = head + meta_len + blob_len + _CRC.size
-    if len(data) != expected:
-        what = "truncated" if len(data) < expected else "trailing bytes"
-        raise _Damaged(f"{what}: header promises {expected} bytes, file has {len(data)}")
-    (crc,) = _CRC.unpack_from(data, expected - _CRC.size)
-    if zlib.crc32(memoryview(data)[: expected - _CRC.size]) != crc:
-        raise _Damaged("checksum mismatch")
-    try:
-        meta = msgpack.unpackb(data[head : head + meta_len], raw=False, strict_map_key=True)
-    except Exception as exc:  # noqa: BLE001 - any decode failure is damage
-        raise _Damaged(f"meta is not valid msgpack ({exc})") from exc
-    if not isinstance(meta, dict) or not all(isinstance(k, str) for k in meta):
-        raise _Damaged("meta is not a map with string keys")
-    seq = meta.get("seq")
-    if seq is not None and (type(seq) is not int or seq < 0):
-        raise _Damaged(f"meta seq {seq!r} is not an int >= 0 or nil")
-    stamp = meta.get("time")
-    if type(stamp) not in (int, float) or not math.isfinite(stamp):
-        raise _Damaged(f"meta time {stamp!r} is not a finite number")
-    if meta.get("generation") != generation:
-        raise _Damaged(f"meta generation {meta.get('generation')!r} is not {generation}")
-    return data[head + meta_len : head + meta_len + blob_len], meta
 
 
 class InstanceStore:
@@ -293,7 +235,7 @@ class InstanceStore:
             except OSError as exc:
                 self._rollback_locked()
                 raise StorageError(
-                    f"{self._seg_path(self._gen)}: cannot journal record: {_os_reason(exc)};"
+                    f"{self._seg_path(self._gen)}: cannot journal record: {os_reason(exc)};"
                     " record not stored"
                 ) from exc
             self._offset += len(frame)
@@ -344,7 +286,7 @@ class InstanceStore:
                 failure = (gen, exc)
         if failure is not None:
             with self._lock:
-                self._set_error_locked(f"fsync failed: {_os_reason(failure[1])}", failure[0])
+                self._set_error_locked(f"fsync failed: {os_reason(failure[1])}", failure[0])
             raise StorageError(self._error or "fsync failed") from failure[1]
         with self._lock:
             self._synced_seq = _max_seq(self._synced_seq, seq)
@@ -364,7 +306,7 @@ class InstanceStore:
             if self._fd is not None:
                 os.ftruncate(self._fd, self._offset)
         except OSError as exc:
-            self._set_error_locked(f"cannot remove a partial record: {_os_reason(exc)}")
+            self._set_error_locked(f"cannot remove a partial record: {os_reason(exc)}")
 
     def cut(self) -> int:
         """Start a new journal segment now; returns its generation for :meth:`save_snapshot`.
@@ -416,7 +358,7 @@ class InstanceStore:
         try:
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
         except OSError as exc:
-            raise StorageError(f"{path}: cannot create journal segment: {_os_reason(exc)}") from exc
+            raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
         try:
             write_all(fd, segment_header(gen, previous))
             os.fsync(fd)
@@ -427,7 +369,7 @@ class InstanceStore:
                 path.unlink()
             except OSError:
                 pass
-            raise StorageError(f"{path}: cannot create journal segment: {_os_reason(exc)}") from exc
+            raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
         return fd
 
     # ----------------------------------------------------------------- snapshots
@@ -444,13 +386,16 @@ class InstanceStore:
         """
         if not isinstance(blob, (bytes, bytearray, memoryview)):
             raise TypeError(f"blob: expected bytes, got {type(blob).__name__}")
+        blob = bytes(blob) if not isinstance(blob, bytes) else blob
         if seq is not None and (type(seq) is not int or seq < 0):
             raise ValueError(f"seq: expected an int >= 0 or None, got {seq!r}")
         if type(meta) is not dict or not all(isinstance(k, str) for k in meta):
             raise TypeError("meta: expected a dict with string keys")
-        if cut is not None and (type(cut) is not int or not 0 < cut < self._next_gen):
+        if cut is not None and type(cut) is not int:
             raise ValueError(f"cut: expected a generation returned by cut(), got {cut!r}")
         self._ensure_open()
+        if cut is not None and not 0 < cut <= self._gen:
+            raise ValueError(f"cut: expected a generation returned by cut(), got {cut!r}")
         with self._snap_lock:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
@@ -469,10 +414,10 @@ class InstanceStore:
                 meta_bytes = msgpack.packb(full_meta, use_bin_type=True)
             except Exception as exc:
                 raise TypeError(f"meta is not msgpack-encodable: {exc}") from exc
-            path = self.directory / _snap_name(cut)
+            path = self.directory / snapshot_name(cut)
             tmp = path.with_name(path.name + ".tmp")
             try:
-                size = self._write_snapshot_file(tmp, cut, meta_bytes, bytes(blob))
+                size = write_snapshot_file(tmp, cut, meta_bytes, blob)
                 os.replace(tmp, path)
                 fsync_dir(self.directory)
             except OSError as exc:
@@ -480,7 +425,7 @@ class InstanceStore:
                     tmp.unlink()
                 except OSError:
                     pass
-                raise StorageError(f"{path}: cannot write snapshot: {_os_reason(exc)}") from exc
+                raise StorageError(f"{path}: cannot write snapshot: {os_reason(exc)}") from exc
             with self._lock:
                 self._snapshot_seq = _max_seq(self._snapshot_seq, seq)
                 if self._error is not None and self._error_gen < cut:
@@ -489,33 +434,16 @@ class InstanceStore:
         self._prepare_spare()
         return {"path": str(path), "seq": seq, "time": stamp, "bytes": size, "generation": cut}
 
-    @staticmethod
-    def _write_snapshot_file(tmp: Path, gen: int, meta_bytes: bytes, blob: bytes) -> int:
-        header = _SNAP_HEADER.pack(
-            _SNAP_MAGIC, SNAPSHOT_VERSION, 0, gen, len(meta_bytes), len(blob)
-        )
-        crc = zlib.crc32(blob, zlib.crc32(meta_bytes, zlib.crc32(header)))
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            write_all(fd, header)
-            write_all(fd, meta_bytes)
-            write_all(fd, blob)
-            write_all(fd, _CRC.pack(crc))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        return len(header) + len(meta_bytes) + len(blob) + _CRC.size
-
     def _prune(self) -> None:
         """Keep the newest ``keep`` snapshots and the journal needed to replay from them."""
         try:
             names = os.listdir(self.directory)
-            snaps = sorted(int(m.group(1)) for n in names if (m := _SNAP_RE.match(n)))
+            snaps = sorted(int(m.group(1)) for n in names if (m := SNAPSHOT_RE.match(n)))
             # Until K snapshots exist, the journal from the very start (journal-0) is the
             # fallback state of last resort, so nothing is pruned.
             oldest = snaps[-self.keep] if len(snaps) >= self.keep else 0
             for name in names:
-                m = _ANY_GEN_RE.match(name)
+                m = GENERATION_RE.match(name)
                 if m and int(m.group(1)) < oldest and not name.endswith(".tmp"):
                     os.unlink(self.directory / name)
             fsync_dir(self.directory)
@@ -529,6 +457,7 @@ class InstanceStore:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
             self._close_fds_locked()
+            self._opened = False  # stays so if recovery fails: the next call retries
             result = self._recover_locked()
             self._opened = True
             return result
@@ -542,7 +471,7 @@ class InstanceStore:
                 self._opened = True
 
     def _seg_path(self, gen: int) -> Path:
-        return self.directory / _seg_name(gen)
+        return self.directory / segment_name(gen)
 
     def _set_aside(self, path: Path) -> str:
         target = path.with_name(path.name + ".corrupt")
@@ -553,7 +482,7 @@ class InstanceStore:
         try:
             os.replace(path, target)
         except OSError as exc:
-            raise StorageError(f"{path}: cannot set damaged file aside: {_os_reason(exc)}") from exc
+            raise StorageError(f"{path}: cannot set damaged file aside: {os_reason(exc)}") from exc
         return target.name
 
     def _recover_locked(self) -> Recovered:
@@ -602,7 +531,7 @@ class InstanceStore:
                 fsync_dir(grave.parent)
                 shutil.rmtree(grave)
             except OSError as exc:
-                raise StorageError(f"{self.directory}: cannot delete: {_os_reason(exc)}") from exc
+                raise StorageError(f"{self.directory}: cannot delete: {os_reason(exc)}") from exc
 
 
 def list_instances(data_dir: Path) -> list[str]:
@@ -613,13 +542,13 @@ def list_instances(data_dir: Path) -> list[str]:
     except FileNotFoundError:
         return []
     except OSError as exc:
-        raise StorageError(f"{data_dir}: cannot list instances: {_os_reason(exc)}") from exc
+        raise StorageError(f"{data_dir}: cannot list instances: {os_reason(exc)}") from exc
     names = []
     for entry in entries:
         if not entry.is_dir(follow_symlinks=False) or not NAME_PATTERN.match(entry.name):
             continue
         try:
-            if any(_ANY_GEN_RE.match(n) for n in os.listdir(entry.path)):
+            if any(GENERATION_RE.match(n) for n in os.listdir(entry.path)):
                 names.append(entry.name)
         except OSError:
             continue

@@ -27,6 +27,15 @@ from typing import TYPE_CHECKING
 from protocol.errors import StorageError
 
 from .journal import SEGMENT_HEADER_SIZE, fsync_dir, scan_segment, segment_header, write_all
+from .snapfile import (
+    GENERATION_RE,
+    SEGMENT_RE,
+    SNAPSHOT_RE,
+    SnapshotDamaged,
+    os_reason,
+    read_snapshot,
+    segment_name,
+)
 
 if TYPE_CHECKING:
     from .store import InstanceStore, Recovered
@@ -40,26 +49,14 @@ def _prepare_dir(directory: Path) -> None:
     except FileExistsError as exc:
         raise StorageError(f"{directory}: data path exists and is not a directory") from exc
     except OSError as exc:
-        from .store import _os_reason
-
-        raise StorageError(f"{directory}: cannot create data directory: {_os_reason(exc)}") from exc
+        raise StorageError(f"{directory}: cannot create data directory: {os_reason(exc)}") from exc
     if not directory.is_dir():
         raise StorageError(f"{directory}: data path is not a directory")
 
 
 def recover_directory(store: InstanceStore) -> Recovered:
     """Rebuild ``store``'s state from its directory and set its append position."""
-    from .store import (
-        _ANY_GEN_RE,
-        _SEG_RE,
-        _SNAP_RE,
-        Recovered,
-        _Damaged,
-        _max_seq,
-        _os_reason,
-        _seg_name,
-        read_snapshot,
-    )
+    from .store import Recovered  # a cycle at import time otherwise
 
     directory = store.directory
     _prepare_dir(directory)
@@ -70,7 +67,7 @@ def recover_directory(store: InstanceStore) -> Recovered:
     try:
         names = sorted(os.listdir(directory))
     except OSError as exc:
-        raise StorageError(f"{directory}: cannot list: {_os_reason(exc)}") from exc
+        raise StorageError(f"{directory}: cannot list: {os_reason(exc)}") from exc
     for name in names:
         path = directory / name
         if name.endswith(".tmp"):
@@ -82,13 +79,13 @@ def recover_directory(store: InstanceStore) -> Recovered:
                     " interrupted snapshot write"
                 )
             except OSError as exc:
-                warnings.append(f"{name}: leftover temporary file not removed: {_os_reason(exc)}")
+                warnings.append(f"{name}: leftover temporary file not removed: {os_reason(exc)}")
             continue
-        if m := _ANY_GEN_RE.match(name):
+        if m := GENERATION_RE.match(name):
             max_gen = max(max_gen, int(m.group(1)))
-        if m := _SNAP_RE.match(name):
+        if m := SNAPSHOT_RE.match(name):
             snaps[int(m.group(1))] = path
-        elif m := _SEG_RE.match(name):
+        elif m := SEGMENT_RE.match(name):
             segs[int(m.group(1))] = path
     had_data = bool(snaps or segs)
 
@@ -100,7 +97,7 @@ def recover_directory(store: InstanceStore) -> Recovered:
         path = snaps[gen]
         try:
             blob, meta = read_snapshot(path, gen)
-        except _Damaged as exc:
+        except SnapshotDamaged as exc:
             aside = store._set_aside(path)
             warnings.append(
                 f"{path.name}: {exc}; skipped (renamed {aside}), falling back to the"
@@ -108,7 +105,7 @@ def recover_directory(store: InstanceStore) -> Recovered:
             )
             continue
         except OSError as exc:
-            warnings.append(f"{path.name}: unreadable ({_os_reason(exc)}); skipped")
+            warnings.append(f"{path.name}: unreadable ({os_reason(exc)}); skipped")
             continue
         base = gen
         break
@@ -132,10 +129,10 @@ def recover_directory(store: InstanceStore) -> Recovered:
         broken_at = 0
         if base is not None:
             warnings.append(
-                f"{_seg_name(start)}: missing; the journal after snapshot {start} is lost"
+                f"{segment_name(start)}: missing; the journal after snapshot {start} is lost"
             )
     elif not chain and base is not None and had_data and start > 0:
-        warnings.append(f"{_seg_name(start)}: missing; no journal records after the snapshot")
+        warnings.append(f"{segment_name(start)}: missing; no journal records after the snapshot")
     previous: int | None = None
     for index, gen in enumerate(chain):
         if index >= broken_at:
@@ -145,7 +142,7 @@ def recover_directory(store: InstanceStore) -> Recovered:
         try:
             scan = scan_segment(path, gen)
         except OSError as exc:
-            warnings.append(f"{path.name}: unreadable ({_os_reason(exc)}); replay stops here")
+            warnings.append(f"{path.name}: unreadable ({os_reason(exc)}); replay stops here")
             broken_at = index
             break
         if scan.previous is None:
@@ -193,29 +190,26 @@ def recover_directory(store: InstanceStore) -> Recovered:
 
     # 4. Open the tail for appending (creating the base's segment if there is none).
     if tail is None:
-        path = directory / _seg_name(start)
+        path = directory / segment_name(start)
         if path.exists():  # pragma: no cover - every such file was set aside above
             store._set_aside(path)
         fd = store._create_segment(path, start, previous=-1)
         tail = (start, SEGMENT_HEADER_SIZE)
     else:
-        path = directory / _seg_name(tail[0])
+        path = directory / segment_name(tail[0])
         try:
             fd = os.open(path, os.O_WRONLY | os.O_APPEND)
             os.fsync(fd)
         except OSError as exc:
-            raise StorageError(f"{path}: cannot open journal: {_os_reason(exc)}") from exc
+            raise StorageError(f"{path}: cannot open journal: {os_reason(exc)}") from exc
     try:
         fsync_dir(directory)
     except OSError as exc:
         os.close(fd)
-        raise StorageError(f"{directory}: cannot fsync: {_os_reason(exc)}") from exc
+        raise StorageError(f"{directory}: cannot fsync: {os_reason(exc)}") from exc
 
-    last_seq = None
-    for record in records:
-        seq = record.get("seq")
-        if seq is not None:
-            last_seq = _max_seq(last_seq, seq)
+    seqs = [r["seq"] for r in records if r.get("seq") is not None]
+    last_seq = max(seqs) if seqs else None
     store._fd, store._gen, store._offset = fd, tail[0], tail[1]
     store._next_gen = max(max_gen, tail[0]) + 1
     store._snapshot_seq = meta.get("seq") if blob is not None else None
