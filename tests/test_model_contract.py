@@ -35,7 +35,18 @@ def _compat():
     return Cartographer.like_naive_cartographer(M, N, n_rewards=K, feature_decay_rate=0.5)
 
 
-MAKERS = {"paper": _paper, "paper_exact": lambda: _paper(trace_floor=0.0), "compat": _compat}
+def _compat_sparse():
+    params = {**_compat().params, "storage": "sparse"}
+    return Cartographer(M, N, K, **params)
+
+
+MAKERS = {
+    "paper": _paper,
+    "paper_exact": lambda: _paper(trace_floor=0.0),
+    "paper_sparse": lambda: _paper(storage="sparse"),
+    "compat": _compat,
+    "compat_sparse": _compat_sparse,
+}
 
 
 def _trained(kind="paper", seed=0, steps=12, end="acted"):
@@ -140,7 +151,7 @@ def _words(spec_words, n, got_words):
     return (spec_words or ()), got_words
 
 
-@pytest.mark.parametrize("kind", ["paper", "compat"])
+@pytest.mark.parametrize("kind", ["paper", "compat_sparse"])
 @pytest.mark.parametrize("case", BAD_SENSORS, ids=[c[0] for c in BAD_SENSORS])
 def test_observe_with_bad_sensors_is_rejected_and_changes_nothing(kind, case):
     _, make, exp, got = case
@@ -150,7 +161,11 @@ def test_observe_with_bad_sensors_is_rejected_and_changes_nothing(kind, case):
                      _trained(kind), "sensors", exp, got)
 
 
-@pytest.mark.parametrize("case", BAD_SENSORS, ids=[c[0] for c in BAD_SENSORS])
+# predict(None) is the default (the feature trace), so it is no bad input there.
+BAD_WHATIF = [c for c in BAD_SENSORS if c[0] != "whole_none"]
+
+
+@pytest.mark.parametrize("case", BAD_WHATIF, ids=[c[0] for c in BAD_WHATIF])
 def test_what_if_predict_with_bad_sensors_is_rejected(case):
     _, make, exp, got = case
     exp, got = _words(exp, M, got)
@@ -159,7 +174,7 @@ def test_what_if_predict_with_bad_sensors_is_rejected(case):
                      _trained(end="observed"), "sensors", exp, got, pending=True)
 
 
-@pytest.mark.parametrize("kind", ["paper", "compat"])
+@pytest.mark.parametrize("kind", ["paper_sparse", "compat"])
 @pytest.mark.parametrize("case", BAD_ACTIONS, ids=[c[0] for c in BAD_ACTIONS])
 def test_act_with_bad_actions_is_rejected_and_changes_nothing(kind, case):
     _, make, exp, got = case
@@ -183,7 +198,7 @@ BAD_REWARDS = [
 ]
 
 
-@pytest.mark.parametrize("kind", ["paper", "compat"])
+@pytest.mark.parametrize("kind", ["paper", "paper_sparse", "compat"])
 @pytest.mark.parametrize("case", BAD_REWARDS, ids=[c[0] for c in BAD_REWARDS])
 def test_observe_with_bad_rewards_is_rejected_even_when_the_sensors_are_fine(kind, case):
     _, bad, exp, got = case
@@ -411,6 +426,32 @@ def test_wrong_magic_is_rejected():
     with pytest.raises(SnapshotError) as info:
         Cartographer.from_bytes(bytes(blob))
     assert "magic" in str(info.value).lower() or "not a" in str(info.value).lower()
+
+
+def _with_version(blob: bytes, version: int) -> bytes:
+    """Rewrite the version field and re-seal the checksum, per the documented layout
+    (``Cartographer.to_bytes``: 8-byte magic, u16 version, u32 header length, ..., u32
+    CRC-32 of everything before it), so only the version is wrong."""
+    import struct
+    import zlib
+
+    body = bytearray(blob[:-4])
+    struct.pack_into("<H", body, 8, version)
+    return bytes(body) + struct.pack("<I", zlib.crc32(bytes(body)))
+
+
+def test_the_documented_snapshot_layout_is_the_real_one():
+    from fnc_service.model import SNAPSHOT_VERSION
+
+    blob = _blob()
+    assert _with_version(blob, SNAPSHOT_VERSION) == blob
+
+
+@pytest.mark.parametrize("version", [2, 999, 0xFFFF])
+def test_future_version_is_rejected_with_a_clear_error(version):
+    with pytest.raises(SnapshotError) as info:
+        Cartographer.from_bytes(_with_version(_blob(), version))
+    assert str(version) in str(info.value) and "version" in str(info.value)
 
 
 @pytest.mark.parametrize("value", ["a string", None, 42, [1, 2]])

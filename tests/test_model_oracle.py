@@ -68,26 +68,33 @@ PAPER_CONFIGS = [
 ]
 
 
-def _paper_pair(m, n, k, fm, tm, lr):
+# The model keeps transition sums dense for small models and sparse for big ones
+# ("storage" option); both layouts must give the oracle's numbers.
+STORAGES = ["dense", "sparse"]
+
+
+def _paper_pair(m, n, k, fm, tm, lr, storage="auto"):
     model = Cartographer(n_features=m, n_actions=n, n_rewards=k, feature_memory=fm,
-                         trace_memory=tm, learning_rate=lr, trace_floor=0.0)
+                         trace_memory=tm, learning_rate=lr, trace_floor=0.0, storage=storage)
     oracle = Oracle(m, n, k, feature_memory=fm, trace_memory=tm, learning_rate=lr)
     return model, oracle
 
 
+@pytest.mark.parametrize("storage", STORAGES)
 @pytest.mark.parametrize("m,n,k,fm,tm,lr", PAPER_CONFIGS)
 @pytest.mark.parametrize("seed", [1, 2])
-def test_paper_mode_matches_the_oracle_after_every_step(m, n, k, fm, tm, lr, seed):
+def test_paper_mode_matches_the_oracle_after_every_step(m, n, k, fm, tm, lr, seed, storage):
     rng = np.random.default_rng(seed)
-    model, oracle = _paper_pair(m, n, k, fm, tm, lr)
+    model, oracle = _paper_pair(m, n, k, fm, tm, lr, storage)
     _run(model, oracle, random_trace(rng, m, n, k, 50), rng, p_feedback=0.15)
 
 
+@pytest.mark.parametrize("storage", STORAGES)
 @pytest.mark.parametrize("kind", ["never", "always_all", "one_hot_sensors"])
-def test_paper_mode_matches_the_oracle_on_degenerate_traces(kind):
+def test_paper_mode_matches_the_oracle_on_degenerate_traces(kind, storage):
     rng = np.random.default_rng(7)
     m, n, k = 5, 3, 2
-    model, oracle = _paper_pair(m, n, k, 0.4, 0.6, 0.3)
+    model, oracle = _paper_pair(m, n, k, 0.4, 0.6, 0.3, storage)
     trace = random_trace(rng, m, n, k, 40)
     for step in trace:
         if kind == "never":  # do-nothing column always 1
@@ -146,12 +153,20 @@ COMPAT_CONFIGS = [
 ]
 
 
+def _with_storage(model, storage):
+    """The same configuration with another transition layout (``storage`` option)."""
+    params = {**model.params, "storage": storage}
+    return Cartographer(model.n_features, model.n_actions, model.n_rewards, **params)
+
+
+@pytest.mark.parametrize("storage", STORAGES)
 @pytest.mark.parametrize("m,n,k,fdr,tdr,rur", COMPAT_CONFIGS)
 @pytest.mark.parametrize("seed", [4, 5])
-def test_like_naive_cartographer_matches_the_compat_oracle(m, n, k, fdr, tdr, rur, seed):
+def test_like_naive_cartographer_matches_the_compat_oracle(m, n, k, fdr, tdr, rur, seed,
+                                                           storage):
     rng = np.random.default_rng(seed)
     kw = dict(feature_decay_rate=fdr, trace_decay_rate=tdr, reward_update_rate=rur)
-    model = Cartographer.like_naive_cartographer(m, n, n_rewards=k, **kw)
+    model = _with_storage(Cartographer.like_naive_cartographer(m, n, n_rewards=k, **kw), storage)
     oracle = Oracle.like_naive_cartographer(m, n, n_rewards=k, **kw)
     _run(model, oracle, random_trace(rng, m, n, k, 50), rng, p_feedback=0.15)
 
@@ -183,64 +198,132 @@ def test_paper_mode_and_compat_mode_really_differ():
 
 
 # -- the trace floor -----------------------------------------------------------------------
+#
+# The model documents (module docstring, "Trace floor (sparsity)"): a trace value that comes
+# from decay and falls below ``trace_floor`` is dropped, fresh inputs never are; each drop
+# loses less than ``trace_floor / (1 - gamma)`` of that trace's all-time sum, i.e. for an
+# activation at strength 1 at most a fraction ``trace_floor`` of its mass ``1 / (1 - gamma)``;
+# transition sums lose no more than the occurrences do.  The tests below check exactly those
+# statements against the exact oracle, reading the model's occurrence and transition sums
+# back through one-hot what-if queries (uncertainty = 1 / (occ + 1) and
+# outcome = trans / (occ + 1) when s = e_i), and check the prediction errors that follow
+# from them.
 
 
-def _documented_floor_bound():
-    """The default floor and the error bound the model documents (see its docstrings)."""
+def _default_floor():
     import inspect
 
-    default = inspect.signature(Cartographer).parameters["trace_floor"].default
-    return float(default)
+    return float(inspect.signature(Cartographer).parameters["trace_floor"].default)
 
 
-def test_default_trace_floor_is_positive_and_documented():
-    floor = _documented_floor_bound()
+def test_default_trace_floor_is_positive_and_its_bound_is_documented():
+    import fnc_service.model as model_module
+
+    floor = _default_floor()
     assert 0.0 < floor < 1.0
-    doc = (Cartographer.__doc__ or "") + (Cartographer.__init__.__doc__ or "")
-    assert "trace_floor" in doc
+    doc = " ".join(filter(None, (model_module.__doc__, Cartographer.__doc__)))
+    assert "trace_floor" in doc and "bound" in doc.lower(), "the floor's error bound is undocumented"
 
 
-def _floor_world(rng, m, n, k, steps):
-    trace = random_trace(rng, m, n, k, steps)
-    for step in trace:  # mostly one-hot, like binned sensors, with a fuzzy tail sometimes
-        if rng.random() < 0.7:
-            step["sensors"] = [0.0] * m
-            step["sensors"][int(rng.integers(m))] = 1.0
+def _read_back_sums(model, m, n2):
+    """(occ[i][j], trans[i][j][k]) of ``model`` via one-hot what-if predictions."""
+    occ = np.zeros((m, n2))
+    trans = np.zeros((m, n2, m))
+    for i in range(m):
+        e = [0.0] * m
+        e[i] = 1.0
+        p = model.predict(e)
+        occ[i] = 1.0 / np.asarray(p.uncertainties) - 1.0
+        trans[i] = np.asarray(p.outcomes) * (occ[i][:, None] + 1.0)
+    return occ, trans
+
+
+def _floor_run(trace, m, n, k, fm, tm, lr, storage="auto"):
+    model = Cartographer(n_features=m, n_actions=n, n_rewards=k, feature_memory=fm,
+                         trace_memory=tm, learning_rate=lr, storage=storage)  # default floor
+    oracle = Oracle(m, n, k, feature_memory=fm, trace_memory=tm, learning_rate=lr)
+    activations = np.zeros((m, n + 2))  # acts with a fresh f_i * A_j > 0, per pair
+    errs = {"outcomes": 0.0, "rewards": 0.0, "uncertainties": 0.0}
+    for step in trace:
+        for x in (model, oracle):
+            x.observe(step["sensors"], step["rewards"])
+        p = model.predict()
+        for name, got, want in zip(("outcomes", "rewards", "uncertainties"),
+                                   (p.outcomes, p.rewards, p.uncertainties), oracle.predict(),
+                                   strict=True):
+            errs[name] = max(errs[name], float(np.max(np.abs(np.asarray(got) - np.asarray(want)))))
+        a = list(step["actions"]) + [max(1 - sum(step["actions"]), 0), 1]
+        activations += (np.asarray(oracle.f)[:, None] * np.asarray(a)[None, :]) > 0
+        for x in (model, oracle):
+            x.act(step["actions"])
+    return model, oracle, activations, errs
+
+
+def _binary_trace(rng, m, n, k, steps):
+    trace = random_trace(rng, m, n, k, steps, p_whatif=0.0)
+    for step in trace:  # one-hot or two-hot, like binned sensors: every activation at 1
+        step["sensors"] = [0.0] * m
+        for i in rng.choice(m, size=int(rng.integers(1, 3)), replace=False):
+            step["sensors"][int(i)] = 1.0
     return trace
 
 
-def test_default_floor_prunes_something_and_stays_close_to_exact():
-    """Measured max error with the default floor, vs the exact oracle, on random traces.
-
-    The bound asserted here is :func:`floor_error_bound` (see below), derived from the model's
-    documentation; if the model documents no bound, this test fails and says so.
-    """
-    floor = _documented_floor_bound()
-    bound = floor_error_bound(floor)
-    rng = np.random.default_rng(21)
-    m, n, k = 6, 2, 2
-    worst = {"outcomes": 0.0, "rewards": 0.0, "uncertainties": 0.0}
-    for fm, tm, lr in [(0.0, 0.7, 0.1), (0.5, 0.9, 0.3), (0.2, 0.95, 0.05)]:
-        model = Cartographer(n_features=m, n_actions=n, n_rewards=k, feature_memory=fm,
-                             trace_memory=tm, learning_rate=lr)
-        oracle = Oracle(m, n, k, feature_memory=fm, trace_memory=tm, learning_rate=lr)
-        for step in _floor_world(rng, m, n, k, 80):
-            for x in (model, oracle):
-                x.observe(step["sensors"], step["rewards"])
-            p = model.predict()
-            o, r, u = oracle.predict()
-            for name, got, want in (("outcomes", p.outcomes, o), ("rewards", p.rewards, r),
-                                    ("uncertainties", p.uncertainties, u)):
-                err = float(np.max(np.abs(np.asarray(got) - np.asarray(want))))
-                worst[name] = max(worst[name], err)
-            for x in (model, oracle):
-                x.act(step["actions"])
-    for name, err in worst.items():
-        assert err <= bound[name], (f"default trace_floor={floor}: {name} error {err:.3e} "
-                                    f"exceeds the documented bound {bound[name]:.3e}")
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("tm", [0.7, 0.9, 0.97])
+def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(tm, storage):
+    floor = _default_floor()
+    rng = np.random.default_rng(int(tm * 100))
+    m, n, k, lr = 6, 2, 2, 0.2
+    model, oracle, _, errs = _floor_run(_binary_trace(rng, m, n, k, 120), m, n, k, 0.0, tm, lr,
+                                        storage)
+    occ_f, trans_f = _read_back_sums(model, m, n + 2)
+    occ_e, trans_e = np.asarray(oracle.occ), np.asarray(oracle.trans)
+    lost = occ_e - occ_f
+    slack = 1e-9 * (1.0 + occ_e)
+    assert np.all(lost >= -slack), "the floor must only ever remove trace mass"
+    assert np.all(lost <= floor * occ_e + slack), (
+        f"occurrences lost {np.max(lost / np.maximum(occ_e, 1e-300)):.4f} of their mass, "
+        f"more than the documented fraction trace_floor={floor}")
+    tlost = trans_e - trans_f
+    assert np.all(tlost >= -1e-9 * (1.0 + trans_e))
+    assert np.all(tlost <= lost[:, :, None] + slack[:, :, None]), \
+        "transition sums lost more than the occurrences did"
+    # What those sums imply for predictions (see the derivation in the report):
+    # |d outcome| and |d uncertainty| <= floor / (1 - floor).
+    pred_bound = floor / (1.0 - floor)
+    assert errs["outcomes"] <= pred_bound + 1e-9, errs
+    assert errs["uncertainties"] <= pred_bound + 1e-9, errs
+    assert max(errs.values()) > 0.0, "the default floor changed nothing: is it applied?"
 
 
-def floor_error_bound(floor: float) -> dict[str, float]:
-    """Placeholder, replaced once the model documents its bound (see the report)."""
-    raise AssertionError("the model documents no error bound for trace_floor yet")
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("tm", [0.5, 0.9])
+def test_default_floor_on_fuzzy_features_loses_less_than_documented_per_drop(tm, storage):
+    floor = _default_floor()
+    rng = np.random.default_rng(31)
+    m, n, k = 5, 3, 1
+    trace = random_trace(rng, m, n, k, 100, p_whatif=0.0)
+    model, oracle, activations, _ = _floor_run(trace, m, n, k, 0.0, tm, 0.1, storage)
+    occ_f, _ = _read_back_sums(model, m, n + 2)
+    lost = np.asarray(oracle.occ) - occ_f
+    # At most one drop per activation, each losing less than floor / (1 - gamma_r).
+    assert np.all(lost >= -1e-9)
+    assert np.all(lost <= activations * floor / (1.0 - tm) + 1e-9)
 
+
+def test_default_floor_on_the_feature_trace_drops_only_values_below_it():
+    floor = _default_floor()
+    rng = np.random.default_rng(41)
+    m, n, k = 6, 2, 1
+    model = Cartographer(n_features=m, n_actions=n, n_rewards=k, feature_memory=0.8)
+    oracle = Oracle(m, n, k, feature_memory=0.8)
+    for step in random_trace(rng, m, n, k, 80):
+        for x in (model, oracle):
+            x.observe(step["sensors"], step["rewards"])
+        f_model = np.asarray(model.feature_trace)
+        f_exact = np.asarray(oracle.f)
+        assert np.all(f_model <= f_exact + 1e-12)
+        assert np.all((f_exact - f_model <= 1e-12) | (f_exact < floor)), \
+            "a feature-trace value at or above the floor was dropped"
+        for x in (model, oracle):
+            x.act(step["actions"])

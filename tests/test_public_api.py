@@ -41,7 +41,7 @@ PROTOCOL_NAMES = {
     },
 }
 
-MODEL_NAMES = {"Cartographer", "Prediction"}
+MODEL_NAMES = {"Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"}
 CARTOGRAPHER_MEMBERS = {
     "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
     "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
@@ -68,7 +68,8 @@ def test_model_public_names_are_pinned():
 def test_cartographer_has_the_documented_members():
     from fnc_service.model import Cartographer
 
-    missing = {n for n in CARTOGRAPHER_MEMBERS if not hasattr(Cartographer, n)}
+    model = Cartographer(n_features=2, n_actions=1, n_rewards=1)
+    missing = {n for n in CARTOGRAPHER_MEMBERS if not hasattr(model, n)}
     assert not missing, f"Cartographer lacks {sorted(missing)}"
 
 
