@@ -327,3 +327,67 @@ def test_default_floor_on_the_feature_trace_drops_only_values_below_it():
             "a feature-trace value at or above the floor was dropped"
         for x in (model, oracle):
             x.act(step["actions"])
+
+
+# -- sparse storage at scale ------------------------------------------------------------------
+#
+# The oracle is too slow for M in the hundreds, where the sparse store grows, merges its
+# delta and rehashes; there the dense layout (itself checked against the oracle above)
+# is the reference.
+
+
+def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None):
+    """Drive one trace through storage="sparse" and storage="dense"; compare every step."""
+    rng = np.random.default_rng(seed)
+    kw = dict(n_features=m, n_actions=n, n_rewards=k, feature_memory=0.6, trace_memory=0.9,
+              learning_rate=0.2)
+    if floor is not None:
+        kw["trace_floor"] = floor
+    sparse = Cartographer(**kw, storage="sparse")
+    dense = Cartographer(**kw, storage="dense")
+    for t in range(steps):
+        s = np.zeros(m)
+        hot = rng.choice(m, size=m // 10, replace=False)
+        s[hot] = rng.choice([1.0, 0.1, 0.05, 0.5, 0.9], size=hot.size)
+        rewards = [None if rng.random() < 0.3 else float(rng.uniform(-1, 1)) for _ in range(k)]
+        actions = [int(v) for v in rng.random(n) < 0.3]
+        whatif = np.where(rng.random(m) < 0.05, rng.random(m), 0.0)
+        for x in (sparse, dense):
+            x.observe(s, rewards)
+        for query in (None, whatif):
+            a, b = sparse.predict(query), dense.predict(query)
+            for name in ("outcomes", "rewards", "uncertainties"):
+                err = float(np.max(np.abs(np.asarray(getattr(a, name)) -
+                                          np.asarray(getattr(b, name)))))
+                assert err <= TOL, f"step {t}: sparse {name} off dense by {err:.3e}"
+        if t % 7 == 3:
+            for x in (sparse, dense):
+                x.feedback(t % k, 0.5)
+        for x in (sparse, dense):
+            x.act(actions)
+        if t % 30 == 29:  # snapshots in the middle of growth restore to the same numbers
+            again = Cartographer.from_bytes(sparse.to_bytes())
+            assert again.to_bytes() == sparse.to_bytes()
+    assert sparse.n_transitions == dense.n_transitions
+    return sparse.n_transitions
+
+
+@pytest.mark.parametrize("floor", [0.0, None], ids=["exact", "default_floor"])
+def test_sparse_storage_matches_dense_at_scale(floor):
+    assert sparse_matches_dense(floor=floor) > 1 << 16  # enough entries to force merges
+
+
+def test_sparse_storage_matches_dense_without_numba():
+    # FNC_NO_NUMBA=1 selects the pure-numpy path (read at import, hence a fresh process).
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    code = ("import sys; sys.path.insert(0, %r); import test_model_oracle as t; "
+            "import fnc_service.transitions as tr; assert not tr.HAVE_NUMBA; "
+            "print(t.sparse_matches_dense(steps=60))" % str(here))
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "FNC_NO_NUMBA": "1"}, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
