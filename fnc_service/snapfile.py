@@ -120,7 +120,7 @@ def read_snapshot(path: Path, generation: int) -> tuple[bytes, dict]:
     if seq is not None and (type(seq) is not int or seq < 0):
         raise SnapshotDamaged(f"meta seq {seq!r} is not an int >= 0 or nil")
     stamp = meta.get("time")
-    if type(stamp) not in (int, float) or not math.isfinite(stamp):
+    if not isinstance(stamp, (int, float)) or isinstance(stamp, bool) or not math.isfinite(stamp):
         raise SnapshotDamaged(f"meta time {stamp!r} is not a finite number")
     if meta.get("generation") != generation:
         raise SnapshotDamaged(

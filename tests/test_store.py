@@ -115,7 +115,7 @@ def test_only_the_last_k_snapshots_and_the_journal_they_need_are_kept(tmp_path, 
     s = InstanceStore(tmp_path / "a", keep=keep)
     s.recover()
     seq = 0
-    for gen in range(1, 7):
+    for _ in range(6):
         for _ in range(3):
             s.append(step(seq))
             seq += 1

@@ -46,7 +46,7 @@ def build_history(directory: Path, *, keep: int = 3) -> list[list[dict]]:
     s = InstanceStore(directory, keep=keep)
     s.recover()
     seq, segments = 0, []
-    for gen in range(1, 4):
+    for _ in range(3):
         s.save_snapshot(f"state-{seq}".encode(), seq=seq - 1 if seq else None, meta={})
         records = []
         for _ in range(4):
@@ -383,3 +383,47 @@ def test_sigkill_mid_stream_loses_no_acknowledged_record(tmp_path, policy, kill_
     assert seqs == list(range(in_blob, in_blob + len(seqs))), "no gap, no duplicate"
     assert in_blob + len(seqs) - 1 >= acked, f"acknowledged {acked}, recovered {seqs[-1:]}"
     assert all("torn" in w or "temporary" in w for w in rec.warnings), rec.warnings
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    damages=st.lists(
+        st.tuples(
+            st.sampled_from(["snapshot", "journal"]),
+            st.integers(1, 4),  # generation
+            st.sampled_from(["flip", "truncate", "delete"]),
+            st.floats(0, 1, exclude_max=True),
+        ),
+        min_size=1,
+        max_size=3,
+    )
+)
+def test_any_damage_recovers_a_gapless_history_and_heals(damages):
+    """Blob `state-N` holds steps 0..N-1; whatever is damaged, what is recovered is a
+    gapless run of steps starting at N, and the repaired directory recovers cleanly."""
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp) / "a"
+        build_history(d)
+        for kind, gen, how, where in damages:
+            path = snap(d, gen) if kind == "snapshot" else seg(d, gen)
+            if not path.exists():
+                continue
+            size = path.stat().st_size
+            if how == "delete":
+                path.unlink()
+            elif size and how == "flip":
+                flip(path, int(where * size))
+            elif how == "truncate":
+                os.truncate(path, int(where * size))
+        rec = reopen(d)
+        start = int(rec.blob.decode().split("-")[1]) if rec.blob is not None else 0
+        if rec.blob is None and rec.generation is None and not rec.lost:
+            assert rec.records == [] or rec.records[0]["seq"] == 0
+        seqs = [r["seq"] for r in rec.records]
+        assert seqs == list(range(start, start + len(seqs)))
+        s = InstanceStore(d, keep=3)
+        s.append(step(500))
+        s.close()
+        again = reopen(d)
+        assert again.warnings == [] and again.blob == rec.blob
+        assert again.records == rec.records + [step(500)]
