@@ -23,8 +23,9 @@ Cases (each step is observe + predict + act, timed around those three calls only
 Memory, per case, each in a fresh subprocess so the peaks do not mix:
 
 * ``peak RSS``: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of the timing process (the
-  whole process: interpreter, numpy, the compact trace and the model); ``base RSS`` is the
-  same reading taken just before the model is built.
+  whole process: interpreter, numpy, numba if loaded, the compact trace and the model);
+  ``base RSS`` is the current RSS (``VmRSS``) just before the measured model is built, after
+  a same-size warm-up model has been dropped.
 * ``tracemalloc``: peak of Python + numpy allocations (numpy reports its buffers to
   tracemalloc) in a second run of the same trace; tracemalloc slows the run, so it is not
   the timing run.  ``--no-tracemalloc`` skips it.
@@ -106,8 +107,20 @@ def _inputs(trace: dict, t: int):
 
 
 def _rss_mb() -> float:
-    # ru_maxrss is in KiB on Linux.
+    """Peak RSS so far (ru_maxrss, KiB on Linux)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _current_rss_mb() -> float:
+    """RSS right now (VmRSS), for the baseline before the measured model exists."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
 
 
 def _ours(case: str, m: int, n: int, k: int):
@@ -143,17 +156,18 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
             model.predict()
             model.act(actions)
 
-    # Warm up (numba compiles the library's predict on first call; ours gets the same).
-    warm = build(8, 2, k)
-    for _ in range(3):
-        step(warm, np.full(8, 0.5), [0.5] * k, np.array([1.0, 0.0]))
+    # Warm up on a model of the same size (so the same code paths run: numba compiles or
+    # loads its kernels on first call, in the library and in ours), then throw it away.
+    warm = build(m, n, k)
+    for t in range(3):
+        step(warm, *_inputs(trace, t))
     del warm
 
     if measure == "mem":
         import tracemalloc
 
         tracemalloc.start()
-    base_rss = _rss_mb()
+    base_rss = _current_rss_mb()
     model = build(m, n, k)
     elapsed = 0.0
     for t in range(steps):
