@@ -1,0 +1,184 @@
+"""AdminClient: create, list, inspect, snapshot and delete instances.
+
+::
+
+    with AdminClient() as admin:
+        admin.create("robot1", n_features=16, n_actions=4, n_rewards=1,
+                     params={"learning_rate": 0.1})
+        admin.list()                   # every instance of every service
+        admin.snapshot("robot1")
+        admin.delete("robot1")
+
+Services are found by their liveliness tokens (``<prefix>/@live/service/<id>``).
+``create`` goes to the one service there is, or to ``service=`` when there are
+several; ``list`` asks every service; ``delete`` and ``snapshot`` go to ``service=`` or
+to every service, succeeding if one of them does.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import zenoh
+
+from protocol import keys
+from protocol.errors import FncError, InvalidError, NotFoundError
+
+from .base import ClientBase
+from .planner_client import Prediction, predict_query
+from .transport import DEFAULT_TIMEOUT, query_all, query_one
+
+__all__ = ["AdminClient"]
+
+
+class AdminClient(ClientBase):
+    """Admin operations over one Zenoh session (``service=`` picks one service by id)."""
+
+    def __init__(
+        self,
+        *,
+        service: str | None = None,
+        connect: str | Sequence[str] | None = None,
+        zenoh_config: str | os.PathLike[str] | None = None,
+        prefix: str = keys.DEFAULT_PREFIX,
+        config: zenoh.Config | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
+    ) -> None:
+        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        self.service = None if service is None else keys.validate_name(service, "service id")
+        self.timeout = float(timeout)
+        self._session = self._open()
+
+    # ----------------------------------------------------------------- discovery
+    def services(self, *, timeout: float | None = None) -> list[str]:
+        """Ids of the services alive now, sorted."""
+        self._check_open()
+        wait = self.timeout if timeout is None else float(timeout)
+        found = set()
+        for reply in self._session.liveliness().get(keys.live_all(self.prefix), timeout=wait):
+            if reply.ok is None:
+                continue
+            key = str(reply.ok.key_expr)
+            sid = key.rsplit("/", 1)[-1]
+            # Recognise a service token by rebuilding its key with the one key function.
+            if keys.NAME_PATTERN.match(sid) and key == keys.live_service(sid, self.prefix):
+                found.add(sid)
+        return sorted(found)
+
+    def _target(self, op: str) -> str:
+        if self.service is not None:
+            return self.service
+        found = self.services()
+        if not found:
+            raise ConnectionError(
+                f"no fnc service found under prefix {self.prefix!r}: is `fnc-service serve` "
+                "running and reachable?"
+            )
+        if len(found) > 1:
+            raise InvalidError(
+                f"{op}: {len(found)} services are up ({', '.join(found)}); choose one with "
+                "service= (--service on the command line)"
+            )
+        return found[0]
+
+    def _one(self, op: str, request: dict) -> dict:
+        return query_one(
+            self._session,
+            keys.admin(self._target(op), op, self.prefix),
+            request,
+            timeout=self.timeout,
+        )
+
+    def _any(self, op: str, request: dict) -> list[dict]:
+        """Send to ``service=`` or to every service; the successful replies, else the error."""
+        if self.service is not None:
+            return [self._one(op, request)]
+        replies = query_all(
+            self._session, keys.admin_any(op, self.prefix), request, timeout=self.timeout
+        )
+        if not replies:
+            raise TimeoutError(
+                f"{op}: no fnc service replied within {self.timeout:g} s under prefix "
+                f"{self.prefix!r}: is `fnc-service serve` running and reachable?"
+            )
+        ok = [r for _, r in replies if isinstance(r, dict)]
+        if ok:
+            return ok
+        errors = [r for _, r in replies if isinstance(r, FncError)]
+        # Prefer the most informative error: "not found" from every service says least.
+        errors.sort(key=lambda e: isinstance(e, NotFoundError))
+        raise errors[0]
+
+    # ----------------------------------------------------------------- operations
+    def create(
+        self,
+        name: str,
+        *,
+        n_features: int,
+        n_actions: int,
+        n_rewards: int = 1,
+        reward_names: Sequence[str] | None = None,
+        params: dict[str, Any] | None = None,
+        preset: str | None = None,
+    ) -> dict:
+        """Create an instance; returns its ``info``. Raises ``ExistsError``, ``InvalidError``."""
+        self._check_open()
+        request: dict[str, Any] = {
+            "name": keys.validate_name(name),
+            "n_features": n_features,
+            "n_actions": n_actions,
+            "n_rewards": n_rewards,
+        }
+        if reward_names is not None:
+            request["reward_names"] = list(reward_names)
+        if params:
+            request["params"] = dict(params)
+        if preset is not None:
+            request["preset"] = preset
+        return self._one("create", request)
+
+    def delete(self, name: str) -> dict:
+        self._check_open()
+        return self._any("delete", {"name": keys.validate_name(name)})[0]
+
+    def list(self) -> list[dict]:
+        """Every instance of every service, each map with its ``service`` id added."""
+        self._check_open()
+        out: list[dict] = []
+        for reply in self._any("list", {}):
+            for inst in reply.get("instances") or []:
+                if isinstance(inst, dict):
+                    out.append({"service": reply.get("service"), **inst})
+        return sorted(out, key=lambda d: (str(d.get("name")), str(d.get("service"))))
+
+    def snapshot(self, name: str | None = None) -> list[dict]:
+        """Snapshot one instance (or every instance of every service); the records written."""
+        self._check_open()
+        request = {} if name is None else {"name": keys.validate_name(name)}
+        out: list[dict] = []
+        for reply in self._any("snapshot", request):
+            snaps = reply.get("snapshots")
+            items = snaps if isinstance(snaps, list) else [snaps] if snaps else []
+            out.extend({"service": reply.get("service"), **s} for s in items if isinstance(s, dict))
+        return out
+
+    def info(self, name: str) -> dict:
+        self._check_open()
+        return query_one(
+            self._session, keys.info(keys.validate_name(name), self.prefix), timeout=self.timeout
+        )
+
+    def predict(
+        self, name: str, sensors: Any = None, *, min_seq: int | None = None, outcomes: bool = True
+    ) -> Prediction:
+        self._check_open()
+        return predict_query(
+            self._session,
+            keys.predict(keys.validate_name(name), self.prefix),
+            sensors,
+            min_seq=min_seq,
+            outcomes=outcomes,
+            timeout=self.timeout,
+        )

@@ -1,0 +1,394 @@
+"""AgentClient: stream an agent's steps to one instance of the service.
+
+::
+
+    with AgentClient("robot1") as agent:          # the instance must exist (`fnc create`)
+        seq = agent.observe(sensors, rewards)     # step seq observed ...
+        p = agent.predict(min_seq=seq)            # ... ask what each action brings ...
+        agent.act(actions)                        # ... and complete it
+        agent.step(sensors, rewards, actions)     # or all in one message
+
+Steps go out on their own Zenoh session through a publisher declared with
+``CongestionControl.BLOCK`` and ``Reliability.RELIABLE`` (no loss under load, order
+kept); queries (``predict``, ``info``) and the ``events`` subscription use a second
+session so a step flood does not delay them (ZENOH-NOTES, head-of-line blocking).
+
+Seq numbers: a new client continues after the instance's last observed seq (read from
+``info``), so a restarted agent is not taken for a duplicate.
+
+Exactly-once (issue 4): with ``outbox=N`` (default) and a service that reports
+``durable_seq``, every sent message stays in a bounded :class:`~clients.outbox.Outbox`
+until the service says it is durable; after a reconnect (the step publisher's matching
+status goes back to true) the client asks ``info`` for ``durable_seq`` and resends the
+rest, in order, before any new step. When the outbox is full, ``observe``/``act``/``step``
+wait (up to ``outbox_timeout``) for acknowledgements, then raise ``TimeoutError``.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from protocol import codec, keys, messages, validate
+from protocol.errors import FncError, InvalidError, NotReadyError
+from protocol.messages import Event
+
+from . import wire
+from .base import ClientBase, length_of
+from .events import EventStream
+from .outbox import Outbox
+from .planner_client import PlannerClient, Prediction
+from .transport import DEFAULT_TIMEOUT
+
+__all__ = ["AgentClient"]
+
+log = logging.getLogger(__name__)
+
+
+class AgentClient(ClientBase):
+    """Publishes numbered steps for instance ``name``; see the module docstring."""
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        connect: str | Sequence[str] | None = None,
+        zenoh_config: str | os.PathLike[str] | None = None,
+        prefix: str = keys.DEFAULT_PREFIX,
+        config: zenoh.Config | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
+        start_seq: int | None = None,
+        validate_steps: bool = True,
+        outbox: int = 10_000,
+        outbox_timeout: float = 30.0,
+        on_event: Callable[[Event], None] | None = None,
+    ) -> None:
+        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        self.name = keys.validate_name(name)
+        self.timeout = float(timeout)
+        self.outbox_timeout = float(outbox_timeout)
+        self._lock = threading.RLock()  # one publisher, one order: steps and resends
+        self._acked = threading.Condition(self._lock)
+        self._matching = threading.Event()
+        self._reconnected = threading.Event()
+        self._sent = 0
+        self.resends = 0
+        # Seqs whose observation the service refused as invalid: they will never arrive.
+        self._refused: collections.deque[int] = collections.deque(maxlen=1024)
+        try:
+            # Queries first: they tell us whether the instance exists at all.
+            self._planner = PlannerClient(
+                self.name, prefix=self.prefix, config=self._new_config(), timeout=timeout
+            )
+            info = self._planner.info()
+            self.dims = wire.dims_from_info(info) if validate_steps else None
+            durable = wire.durability_from_info(info)
+            self._outbox = Outbox(outbox) if outbox and durable is not None else None
+            if durable is not None:
+                self._ack(durable)
+            last = wire.last_seq_from_info(info)
+            if start_seq is None:
+                self._next_seq = 0 if last is None else last + 1
+            else:
+                self._next_seq = validate.whole_number(start_seq, "start_seq", 0)
+            self._pending: int | None = None
+            self.events = EventStream(
+                self._planner.session, self.name, prefix=self.prefix, callback=on_event
+            )
+            self.events.add_callback(self._on_event)
+            self._step_session = self._open()
+            self._publisher = self._step_session.declare_publisher(
+                keys.step(self.name, self.prefix),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
+            if self._publisher.matching_status.matching:
+                self._matching.set()
+            # Puts made before the service's subscription reaches us would be dropped.
+            if not self._matching.wait(self.timeout):
+                raise TimeoutError(
+                    f"no subscriber for {keys.step(self.name, self.prefix)} within "
+                    f"{self.timeout:g} s: is the service up?"
+                )
+            self._reconnected.clear()
+            self._resender: threading.Thread | None = None
+            if self._outbox is not None:
+                self._resender = threading.Thread(
+                    target=self._resend_loop, name=f"fnc-agent-{self.name}-resend", daemon=True
+                )
+                self._resender.start()
+        except BaseException:
+            self.close()
+            raise
+
+    # ----------------------------------------------------------------- properties
+    @property
+    def next_seq(self) -> int:
+        """The seq the next ``observe``/``step`` will carry."""
+        return self._next_seq
+
+    @property
+    def last_seq(self) -> int | None:
+        """The seq of the last observed step (None before the first)."""
+        return self._next_seq - 1 if self._next_seq > 0 else None
+
+    @property
+    def pending_seq(self) -> int | None:
+        """The observed step waiting for ``act``, if any."""
+        return self._pending
+
+    @property
+    def unacknowledged(self) -> int:
+        """Messages sent but not yet durable at the service (0 without an outbox)."""
+        return 0 if self._outbox is None else len(self._outbox)
+
+    @property
+    def exactly_once(self) -> bool:
+        """True if this client keeps an outbox (the service reports ``durable_seq``)."""
+        return self._outbox is not None
+
+    # ----------------------------------------------------------------- steps
+    def observe(self, sensors: Any, rewards: Any = None) -> int:
+        """Observe a new step; returns its seq. Complete it with :meth:`act`."""
+        with self._lock:
+            self._check_open()
+            seq = self._next_seq
+            wire_msg = self._build(seq, sensors, rewards, None)
+            self._send(seq, True, wire_msg)
+            self._next_seq = seq + 1
+            self._pending = seq
+            return seq
+
+    def act(self, actions: Any) -> int:
+        """Complete the step observed last with the N binary ``actions``; returns its seq."""
+        with self._lock:
+            self._check_open()
+            if self._pending is None:
+                raise InvalidError("act() without a pending observe(): call observe() first")
+            seq = self._pending
+            wire_msg = self._build(seq, None, None, actions)
+            self._send(seq, False, wire_msg)
+            self._pending = None
+            return seq
+
+    def step(self, sensors: Any, rewards: Any = None, actions: Any = None) -> int:
+        """Observe and complete a step in one message; returns its seq."""
+        with self._lock:
+            self._check_open()
+            seq = self._next_seq
+            wire_msg = self._build(seq, sensors, rewards, actions)
+            self._send(seq, True, wire_msg)
+            self._next_seq = seq + 1
+            self._pending = seq if actions is None else None
+            return seq
+
+    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any) -> dict:
+        if self.dims is not None:
+            m, n, k = self.dims
+            if sensors is not None:
+                sensors = validate.unit_vector(sensors, m, "sensors")
+                if rewards is not None:
+                    vals, present = validate.reward_vector(rewards, k, "rewards")
+                    rewards = [float(v) if p else None for v, p in zip(vals, present, strict=True)]
+            if actions is not None:
+                actions = validate.binary_vector(actions, n, "actions")
+        else:
+            if sensors is not None:
+                sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
+            if actions is not None:
+                actions = validate.binary_vector(actions, length_of(actions, "actions"), "actions")
+        if sensors is None and rewards is not None:
+            raise InvalidError("rewards given without sensors: rewards belong to an observation")
+        return messages.step_to_wire(seq, sensors, rewards, actions)
+
+    def _send(self, seq: int, observes: bool, wire_msg: dict) -> None:
+        payload = codec.encode(wire_msg)
+        self._sent += 1
+        if self._outbox is not None:
+            self._wait_for_room()
+            self._outbox.add(seq, observes, payload)
+        self._publisher.put(payload)
+
+    def _wait_for_room(self) -> None:
+        assert self._outbox is not None
+        if not self._outbox.full:
+            return
+        deadline = time.monotonic() + self.outbox_timeout
+        self._refresh_durable()
+        while self._outbox.full:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(
+                    f"outbox full: {len(self._outbox)} messages sent to {self.name!r} are not "
+                    f"durable at the service after {self.outbox_timeout:g} s"
+                )
+            self._acked.wait(min(left, 0.2))
+            if self._outbox.full:
+                self._refresh_durable()
+
+    def _refresh_durable(self) -> None:
+        try:
+            info = self._planner.info(timeout=min(self.timeout, 1.0))
+        except (TimeoutError, ConnectionError) as exc:
+            log.debug("info for durable_seq failed: %s", exc)
+            return
+        durable = wire.durability_from_info(info)
+        if durable is not None:
+            self._ack(durable)
+
+    def _ack(self, durable: wire.Durability) -> None:
+        with self._acked:
+            if self._outbox is not None and self._outbox.ack(durable.seq, durable.completed):
+                self._acked.notify_all()
+
+    # ----------------------------------------------------------------- reconnects
+    def _on_event(self, event: Event) -> None:
+        durable = wire.durability_from_event(event)
+        if durable is not None:
+            self._ack(durable)
+        elif wire.refused_step_seq(event) is not None:
+            seq = wire.refused_step_seq(event)
+            with self._acked:
+                self._refused.append(seq)  # type: ignore[arg-type]
+                if self._outbox is not None:
+                    self._outbox.discard(seq)  # type: ignore[arg-type]
+                self._acked.notify_all()
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            if not self._matching.is_set():
+                self._reconnected.set()
+            self._matching.set()
+        else:
+            self._matching.clear()
+
+    def _resend_loop(self) -> None:
+        while not self._closed:
+            if not self._reconnected.wait(0.5):
+                continue
+            self._reconnected.clear()
+            try:
+                self.resend()
+            except Exception:  # noqa: BLE001 - keep the thread alive; retried next reconnect
+                log.exception("resend after reconnect failed")
+
+    def resend(self) -> int:
+        """Ask the service for ``durable_seq`` and resend every later message, in order.
+
+        Called by the client itself after a reconnect; returns how many were resent.
+        """
+        if self._outbox is None:
+            return 0
+        with self._lock:
+            deadline = time.monotonic() + self.outbox_timeout
+            while True:
+                try:
+                    info = self._planner.info(timeout=min(self.timeout, 1.0))
+                    break
+                except (TimeoutError, ConnectionError, NotReadyError):
+                    if self._closed or time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+            durable = wire.durability_from_info(info)
+            if durable is not None:
+                self._ack(durable)
+            entries = self._outbox.pending()
+            for entry in entries:
+                self._publisher.put(entry.payload)
+            self.resends += len(entries)
+            if entries:
+                log.info("resent %d step messages to %s after reconnect", len(entries), self.name)
+            return len(entries)
+
+    # ----------------------------------------------------------------- queries
+    def predict(
+        self,
+        sensors: Any = None,
+        *,
+        min_seq: int | None = None,
+        outcomes: bool = True,
+        timeout: float | None = None,
+    ) -> Prediction:
+        """Predictions of this instance (see :meth:`PlannerClient.predict`)."""
+        return self._planner.predict(sensors, min_seq=min_seq, outcomes=outcomes, timeout=timeout)
+
+    def info(self, *, timeout: float | None = None) -> dict:
+        return self._planner.info(timeout=timeout)
+
+    def flush(self, *, timeout: float | None = None) -> dict:
+        """Wait until the service has applied every message sent (and, with an outbox,
+        made it durable); returns the last ``info``. Raises ``TimeoutError`` otherwise.
+
+        A completion (``act``) of the last step counts as durable once the service
+        reports ``durable_completed``; a service that does not is trusted once it shows
+        the step completed (``pending`` false) and ``durable_seq`` at that step.
+        """
+        wait = self.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + wait
+        with self._lock:
+            target, acted = self.last_seq, self._pending is None
+        while True:
+            info = self._planner.info(timeout=max(0.1, min(1.0, deadline - time.monotonic())))
+            last = wire.last_seq_from_info(info)
+            done = (
+                target is None
+                or target in self._refused
+                or (
+                    last is not None
+                    and last >= target
+                    and not (last == target and acted and info.get("pending") is True)
+                )
+            )
+            durable = wire.durability_from_info(info)
+            if done and self._outbox is not None and durable is not None:
+                self._ack(durable)
+                with self._lock:
+                    done = len(self._outbox) == 0 or (
+                        durable.completed is None
+                        and durable.seq == target
+                        and info.get("pending") is False
+                        and self._outbox.only_completion_of(target)
+                    )
+            if done:
+                return info
+            if time.monotonic() >= deadline:
+                raise TimeoutError(
+                    f"flush: the service is at seq {last} (durable {durable}), the client sent "
+                    f"up to {target}; {self.unacknowledged} message(s) not acknowledged"
+                )
+            time.sleep(0.01)
+
+    # ----------------------------------------------------------------- lifecycle
+    def _before_close(self) -> None:
+        if getattr(self, "_sent", 0) and self._matching.is_set():
+            # Closing the session drops whatever is still queued: let the service catch up.
+            try:
+                self.flush()
+            except (FncError, TimeoutError, ConnectionError) as exc:
+                log.warning("closing %s with steps possibly undelivered: %s", self.name, exc)
+        events = getattr(self, "events", None)
+        if events is not None:
+            events.close()
+        listener = getattr(self, "_matching_listener", None)
+        if listener is not None:
+            try:
+                listener.undeclare()
+            except zenoh.ZError:
+                pass
+        publisher = getattr(self, "_publisher", None)
+        if publisher is not None:
+            try:
+                publisher.undeclare()
+            except zenoh.ZError:
+                pass
+        planner = getattr(self, "_planner", None)
+        if planner is not None:
+            planner.close()

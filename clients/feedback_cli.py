@@ -1,0 +1,154 @@
+"""``fnc-feedback``: send reward to an instance by hand.
+
+::
+
+    fnc-feedback robot1 1                 # +1 on channel 0
+    fnc-feedback robot1 --channel comfort -0.5 --source alice
+    fnc-feedback robot1 --interactive     # keys: + (+1)  - (-1)  0 (0)  q (quit)
+
+Interactive mode reads single key presses from the terminal (no Enter), sends +1,
+-1 or 0 on the chosen channel and prints each value sent, so a person watching an
+agent can reward it as it acts. Exit codes as for ``fnc``: 0 success, 1 refused by the
+service, 2 bad command line, 3 service unreachable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import sys
+import termios
+import tty
+from collections.abc import Iterator, Sequence
+from typing import IO
+
+from protocol.errors import FncError
+
+from .admin_cli import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE
+from .config import add_connection_args, options_from_args
+from .feedback import FeedbackClient
+from .transport import DEFAULT_TIMEOUT
+
+__all__ = ["main", "build_parser", "KEYS"]
+
+#: Interactive key -> value sent.
+KEYS = {"+": 1.0, "=": 1.0, "-": -1.0, "0": 0.0}
+_QUIT = {"q", "Q", "\x04", "\x1b"}  # q, Ctrl-D, Esc
+
+
+def _channel(text: str) -> int | str:
+    return int(text) if text.isdigit() else text
+
+
+def _value(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fnc-feedback", description="Send reward (feedback) to an fnc-service instance."
+    )
+    add_connection_args(parser)
+    parser.add_argument("name", help="instance name")
+    parser.add_argument("value", nargs="?", type=_value, help="the reward value to send")
+    parser.add_argument(
+        "--channel", "-c", type=_channel, default=0, help="reward channel index or name (default 0)"
+    )
+    parser.add_argument("--source", help="who sends it (logged by the service)")
+    parser.add_argument(
+        "--interactive", "-i", action="store_true", help="send +1/-1/0 with the keys + - 0; q quits"
+    )
+    parser.add_argument(
+        "--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds to wait for the service"
+    )
+    return parser
+
+
+@contextlib.contextmanager
+def _cbreak(stream: IO[str]) -> Iterator[None]:
+    """Single key presses without Enter or echo; Ctrl-C still interrupts."""
+    fd = stream.fileno()
+    saved = termios.tcgetattr(fd)
+    try:
+        tty.setcbreak(fd)
+        yield
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def _fmt(value: float) -> str:
+    return f"{value:+g}" if value else "0"
+
+
+def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], out: IO[str]) -> int:
+    """The key loop; returns how many values were sent."""
+    out.write(
+        f"feedback for {client.name!r} channel {channel!r}: press + (+1), - (-1), 0 (0); q quits\n"
+    )
+    out.flush()
+    sent = 0
+    fd = stdin.fileno()
+    with _cbreak(stdin):
+        while True:
+            raw = os.read(fd, 1)
+            if not raw:
+                break  # end of input
+            key = raw.decode("utf-8", "replace")
+            if key in _QUIT:
+                break
+            if key not in KEYS:
+                continue  # ignore other keys (arrows, letters) without noise
+            value = KEYS[key]
+            client.send(value, channel=channel)
+            sent += 1
+            out.write(f"sent {_fmt(value)} (#{sent})\n")
+            for err in client.rejections():
+                out.write(f"  refused by the service: {err.message}\n")
+            out.flush()
+    return sent
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    # Intermixed: `NAME --channel C VALUE` must work like `NAME VALUE --channel C`.
+    args = parser.parse_intermixed_args(argv)
+    if args.interactive == (args.value is not None):
+        parser.error("give either a VALUE or --interactive")
+    if args.interactive and not os.isatty(sys.stdin.fileno()):
+        print("fnc-feedback: --interactive needs a terminal on stdin", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        opts = options_from_args(args)
+        with FeedbackClient(
+            args.name, timeout=args.timeout, source=args.source, **opts.kwargs()
+        ) as client:
+            if args.interactive:
+                try:
+                    interactive(client, args.channel, stdin=sys.stdin, out=sys.stdout)
+                except KeyboardInterrupt:
+                    pass
+                applied = client.confirm()
+                print(f"done: the service applied {applied} value(s)")
+            else:
+                client.send(args.value, channel=args.channel)
+                client.confirm()
+                print(f"sent {_fmt(args.value)} to {args.name} channel {args.channel}")
+    except FncError as exc:
+        print(f"fnc-feedback: error ({exc.code}): {exc.message}", file=sys.stderr)
+        return EXIT_REFUSED
+    except (ConnectionError, TimeoutError) as exc:
+        print(f"fnc-feedback: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""PlannerClient: ask the service what each action is expected to bring.
+
+::
+
+    with PlannerClient("robot1") as planner:
+        p = planner.predict()                 # from the instance's current trace
+        p.rewards[:p.n_actions]               # Q_j of the N real actions
+        p.rewards[p.do_nothing]               # ... of doing nothing
+        planner.predict(sensors=s, outcomes=False)   # what-if, without the (N+2, M) table
+
+Errors the service sends back (``reply_err``) are raised as the matching
+:class:`~protocol.errors.FncError` subclass (``NotFoundError``, ``NotReadyError``,
+``DimensionError``'s parent ``InvalidError``, ...); no reply at all raises ``TimeoutError``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import keys, messages, validate
+from protocol.errors import FieldTypeError, RemoteError
+
+from .base import ClientBase, length_of
+from .transport import DEFAULT_TIMEOUT, query_one
+
+__all__ = ["Prediction", "PlannerClient", "prediction_from_wire", "predict_query"]
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """A predict reply as numpy arrays; columns ``N`` and ``N+1`` are do-nothing and average."""
+
+    seq: int | None
+    rewards: np.ndarray  # (N+2,) Q_j, eq (12)
+    uncertainties: np.ndarray  # (N+2,) delta_j, eq (9)-(10)
+    outcomes: np.ndarray | None  # (N+2, M) p(s'_k | a_j), or None when not asked for
+
+    @property
+    def n_actions(self) -> int:
+        """N, the number of real actions."""
+        return int(self.rewards.shape[0]) - 2
+
+    @property
+    def do_nothing(self) -> int:
+        """Column index of the internal do-nothing action."""
+        return self.n_actions
+
+    @property
+    def average(self) -> int:
+        """Column index of the internal average action."""
+        return self.n_actions + 1
+
+
+def _float_array(obj: dict, field: str, ndim: int) -> np.ndarray:
+    try:
+        arr = np.asarray(obj[field], dtype=np.float64)
+    except KeyError:
+        raise RemoteError(f"predict reply: missing field {field!r}") from None
+    except (TypeError, ValueError) as exc:
+        raise RemoteError(f"predict reply: field {field!r} is not numeric ({exc})") from exc
+    if arr.ndim != ndim:
+        raise RemoteError(f"predict reply: field {field!r} has {arr.ndim} dimensions, not {ndim}")
+    return arr
+
+
+def prediction_from_wire(obj: dict) -> Prediction:
+    """Decode a predict reply map, checking its shapes agree."""
+    rewards = _float_array(obj, "rewards", 1)
+    uncertainties = _float_array(obj, "uncertainties", 1)
+    outcomes = None if obj.get("outcomes") is None else _float_array(obj, "outcomes", 2)
+    if rewards.shape != uncertainties.shape or rewards.shape[0] < 2:
+        raise RemoteError(
+            f"predict reply: rewards {rewards.shape} and uncertainties {uncertainties.shape} "
+            "must both have N+2 entries"
+        )
+    if outcomes is not None and outcomes.shape[0] != rewards.shape[0]:
+        raise RemoteError(f"predict reply: outcomes has {outcomes.shape[0]} rows, expected N+2")
+    seq = obj.get("seq")
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
+        raise RemoteError(f"predict reply: seq must be an integer or nil, got {seq!r}")
+    return Prediction(seq, rewards, uncertainties, outcomes)
+
+
+def predict_query(
+    session: zenoh.Session,
+    key: str,
+    sensors: Any = None,
+    *,
+    min_seq: int | None = None,
+    outcomes: bool = True,
+    timeout: float = DEFAULT_TIMEOUT,
+) -> Prediction:
+    """One predict query on ``key`` (shared by the planner and admin clients)."""
+    if not isinstance(outcomes, bool):
+        raise FieldTypeError("outcomes", "a bool", outcomes)
+    if min_seq is not None:
+        min_seq = validate.whole_number(min_seq, "min_seq", 0)
+    if sensors is not None:
+        # What can be checked without the instance's size is checked here: a clear local
+        # error beats an error reply.
+        sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
+    # The service may wait for min_seq a little less than we wait for its reply, so an
+    # unreached min_seq comes back as NotReadyError rather than as a bare timeout.
+    wait_ms = None if min_seq is None else int(timeout * 900)
+    request = messages.predict_to_wire(
+        sensors=sensors, min_seq=min_seq, outcomes=outcomes, timeout_ms=wait_ms
+    )
+    return prediction_from_wire(query_one(session, key, request, timeout=timeout))
+
+
+class PlannerClient(ClientBase):
+    """Queries ``predict`` and ``info`` of one instance over its own Zenoh session."""
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        connect: str | Sequence[str] | None = None,
+        zenoh_config: str | os.PathLike[str] | None = None,
+        prefix: str = keys.DEFAULT_PREFIX,
+        config: zenoh.Config | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
+    ) -> None:
+        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        self.name = keys.validate_name(name)
+        self.timeout = float(timeout)
+        self._predict_key = keys.predict(self.name, self.prefix)
+        self._info_key = keys.info(self.name, self.prefix)
+        self._session = self._open()
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    def predict(
+        self,
+        sensors: Any = None,
+        *,
+        min_seq: int | None = None,
+        outcomes: bool = True,
+        timeout: float | None = None,
+    ) -> Prediction:
+        """Predicted rewards, uncertainties and (optionally) outcomes of every action.
+
+        ``sensors``: a what-if feature vector (M values in [0, 1]) instead of the trace.
+        ``min_seq``: wait (up to ``timeout``) until the service has observed that step;
+        raises ``NotReadyError`` if it has not by then.
+        """
+        self._check_open()
+        wait = self.timeout if timeout is None else float(timeout)
+        return predict_query(
+            self._session,
+            self._predict_key,
+            sensors,
+            min_seq=min_seq,
+            outcomes=outcomes,
+            timeout=wait,
+        )
+
+    def info(self, *, timeout: float | None = None) -> dict:
+        """The instance's ``info`` map: dimensions, params, last seq, counters, snapshot."""
+        self._check_open()
+        wait = self.timeout if timeout is None else float(timeout)
+        return query_one(self._session, self._info_key, None, timeout=wait)

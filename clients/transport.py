@@ -1,0 +1,96 @@
+"""The clients' boundary with Zenoh: opening sessions and running queries.
+
+Every ``zenoh.ZError`` raised while opening a session becomes a ``ConnectionError``
+here, and every query reply becomes either a decoded map or the matching
+:class:`~protocol.errors.FncError` (rebuilt with :func:`protocol.errors.error_from_wire`),
+so the client classes never handle raw Zenoh failures themselves.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import zenoh
+
+from protocol import codec
+from protocol.errors import FncError, RemoteError, error_from_wire
+
+__all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply"]
+
+#: Seconds a query waits for its reply unless told otherwise.
+DEFAULT_TIMEOUT = 5.0
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """Open a Zenoh session, turning a refused or unreachable endpoint into ``ConnectionError``."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        try:
+            where = ", ".join(json.loads(conf.get_json("connect/endpoints"))) or "(no endpoints)"
+        except (zenoh.ZError, ValueError):
+            where = "(unknown endpoints)"
+        raise ConnectionError(
+            f"cannot open a Zenoh session to {where}: {exc}; is the fnc service running "
+            "there (`fnc-service serve`) and are the endpoint and credentials right?"
+        ) from exc
+
+
+def _payload(obj: Any) -> bytes | None:
+    return None if obj is None else codec.encode(obj)
+
+
+def decode_reply(reply: zenoh.Reply) -> dict | FncError:
+    """A reply's decoded map, or the error it carries (never raised here)."""
+    if reply.ok is not None:
+        try:
+            return codec.decode_map(reply.ok.payload.to_bytes(), empty_ok=True)
+        except FncError as exc:
+            return RemoteError(f"malformed reply from the service: {exc.message}")
+    raw = reply.err.payload.to_bytes()
+    if raw == b"Timeout":
+        # Zenoh's own timeout marker, not the service's: treat it like no reply at all.
+        return TimeoutError("Zenoh reported a timeout")  # type: ignore[return-value]
+    try:
+        return error_from_wire(codec.decode(raw))
+    except FncError:
+        return RemoteError(f"malformed error reply: {raw[:80]!r}")
+
+
+def query_one(
+    session: zenoh.Session, key: str, request: Any = None, *, timeout: float = DEFAULT_TIMEOUT
+) -> dict:
+    """Send one query, return the first reply's map; raise its error or ``TimeoutError``."""
+    replies = session.get(key, payload=_payload(request), timeout=timeout)
+    for reply in replies:
+        result = decode_reply(reply)
+        if isinstance(result, BaseException):
+            if isinstance(result, TimeoutError):
+                continue
+            raise result
+        return result
+    raise TimeoutError(
+        f"no reply on {key} within {timeout:g} s: is the service up and does it serve this "
+        "instance? (`fnc list` shows what is served)"
+    )
+
+
+def query_all(
+    session: zenoh.Session, key: str, request: Any = None, *, timeout: float = DEFAULT_TIMEOUT
+) -> list[tuple[str, dict | FncError]]:
+    """Every reply to a query on a wildcard key (consolidation off), as ``(replier, result)``."""
+    replies = session.get(
+        key,
+        payload=_payload(request),
+        timeout=timeout,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        target=zenoh.QueryTarget.ALL,
+    )
+    out: list[tuple[str, dict | FncError]] = []
+    for reply in replies:
+        result = decode_reply(reply)
+        if isinstance(result, TimeoutError):
+            continue
+        out.append((str(reply.replier_id) if reply.replier_id is not None else "?", result))
+    return out
