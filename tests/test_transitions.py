@@ -1,0 +1,253 @@
+"""Transition stores: sparse (numba and numpy paths) and dense agree bit for bit."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fnc_service import transitions as tr
+from fnc_service.transitions import (
+    DenseTransitions,
+    SparseTransitions,
+    make_transitions,
+)
+from protocol.errors import SnapshotError
+
+PATHS = [False] + ([True] if tr.HAVE_NUMBA else [])
+
+
+def _stores(n_rows, n_cols, merge_min=4):
+    stores = {"dense": DenseTransitions(n_rows, n_cols)}
+    for use_numba in PATHS:
+        name = "numba" if use_numba else "numpy"
+        stores[name] = SparseTransitions(n_rows, n_cols, use_numba=use_numba,
+                                         merge_min=merge_min)
+    return stores
+
+
+class DictReference:
+    """The plainest possible store: a dict of (row, col) -> float, loop by loop."""
+
+    def __init__(self):
+        self.d = {}
+
+    def add_outer(self, rows, xs, cols, svals):
+        for r, x in zip(rows.tolist(), xs.tolist(), strict=True):
+            for c, s in zip(cols.tolist(), svals.tolist(), strict=True):
+                inc = x * s
+                if (r, c) in self.d:
+                    self.d[(r, c)] += inc
+                elif inc != 0.0:
+                    self.d[(r, c)] = 0.0 + inc
+
+    def max_into(self, out, feats, weights, occ):
+        n_a2 = out.shape[0]
+        for i, w in zip(feats.tolist(), weights.tolist(), strict=True):
+            for (r, k), v in self.d.items():
+                if r // n_a2 == i:
+                    j = r % n_a2
+                    out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0)))
+
+    def to_coo(self):
+        keys = sorted(self.d)
+        rows = np.array([k[0] for k in keys], dtype=np.int64)
+        cols = np.array([k[1] for k in keys], dtype=np.int64)
+        return rows, cols, np.array([self.d[k] for k in keys], dtype=np.float64)
+
+
+def _random_op(rng, n_feat, n_a2, n_cols, hot):
+    """Rows/cols drawn mostly from a small hot set, so entries are hit again and again."""
+    n_rows = n_feat * n_a2
+    pool_r = hot if rng.random() < 0.8 else np.arange(n_rows)
+    rows = np.sort(rng.choice(pool_r, rng.integers(0, min(25, len(pool_r)) + 1), replace=False))
+    cols = np.sort(rng.choice(n_cols, rng.integers(0, min(9, n_cols) + 1), replace=False))
+    # fuzzy values, some tiny (and products that underflow to 0.0 must create nothing)
+    xs = rng.random(rows.shape[0]) ** 3 + 1e-9
+    xs[rng.random(rows.shape[0]) < 0.1] = 5e-324  # times svals < 0.5 this rounds to 0.0
+    svals = rng.random(cols.shape[0]) + 1e-12
+    return rows, xs, cols, svals
+
+
+def _assert_same_coo(a, b):
+    for x, y, name in zip(a, b, ("rows", "cols", "vals"), strict=True):
+        assert x.dtype == y.dtype, name
+        assert np.array_equal(x, y), name
+        if name == "vals":
+            assert x.tobytes() == y.tobytes()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_sequences_agree_bitwise_across_stores_and_reference(seed):
+    rng = np.random.default_rng(seed)
+    n_feat, n_a2 = int(rng.integers(3, 30)), int(rng.integers(1, 6))
+    n_cols = int(rng.integers(1, 40))
+    n_rows = n_feat * n_a2
+    hot = rng.choice(n_rows, max(1, n_rows // 4), replace=False)
+    stores = _stores(n_rows, n_cols, merge_min=int(rng.integers(1, 50)))
+    ref = DictReference()
+    occ = rng.random((n_feat, n_a2)) * 5
+    for step in range(150):
+        op = _random_op(rng, n_feat, n_a2, n_cols, hot)
+        ref.add_outer(*op)
+        for t in stores.values():
+            t.add_outer(*op)
+        occ += rng.random((n_feat, n_a2))
+        feats = np.sort(rng.choice(n_feat, rng.integers(0, n_feat + 1), replace=False))
+        weights = rng.random(feats.shape[0]) + 1e-3
+        start = rng.random((n_a2, n_cols)) * 0.01 * (rng.random() < 0.5)
+        want = start.copy()
+        ref.max_into(want, feats, weights, occ)
+        for name, t in stores.items():
+            got = start.copy()
+            t.max_into(got, feats, weights, occ)
+            assert got.tobytes() == want.tobytes(), (name, step)
+        if step % 37 == 0:
+            coo = ref.to_coo()
+            for name, t in stores.items():
+                assert t.nnz == coo[0].shape[0], name
+                _assert_same_coo(t.to_coo(), coo)
+        r, k = int(rng.integers(n_rows)), int(rng.integers(n_cols))
+        for t in stores.values():
+            assert t.get(r, k) == ref.d.get((r, k), 0.0)
+    coo = ref.to_coo()
+    for t in stores.values():
+        _assert_same_coo(t.to_coo(), coo)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_restored_store_continues_bit_identically(seed):
+    rng = np.random.default_rng(100 + seed)
+    n_feat, n_a2, n_cols = 12, 3, 17
+    n_rows = n_feat * n_a2
+    hot = np.arange(0, n_rows, 2)
+    stores = _stores(n_rows, n_cols, merge_min=8)
+    ops = [_random_op(rng, n_feat, n_a2, n_cols, hot) for _ in range(120)]
+    for op in ops[:60]:
+        for t in stores.values():
+            t.add_outer(*op)
+    restored = {}
+    for name, t in stores.items():
+        # restore every store from every other store's snapshot: formats are shared
+        restored[name] = type(t).from_coo(n_rows, n_cols, *stores["dense"].to_coo())
+        _assert_same_coo(restored[name].to_coo(), t.to_coo())
+    occ = rng.random((n_feat, n_a2))
+    for op in ops[60:]:
+        for d in (stores, restored):
+            for t in d.values():
+                t.add_outer(*op)
+    want = np.zeros((n_a2, n_cols))
+    stores["dense"].max_into(want, np.arange(n_feat), np.ones(n_feat), occ)
+    for d in (stores, restored):
+        for name, t in d.items():
+            got = np.zeros((n_a2, n_cols))
+            t.max_into(got, np.arange(n_feat), np.ones(n_feat), occ)
+            assert got.tobytes() == want.tobytes(), name
+            _assert_same_coo(t.to_coo(), stores["dense"].to_coo())
+
+
+def test_sparse_memory_grows_with_entries_not_with_table_size():
+    t = SparseTransitions(120_000, 10_000)
+    before = t.nbytes
+    t.add_outer(np.arange(0, 1200, 4), np.ones(300), np.arange(0, 10_000, 500), np.ones(20))
+    assert t.nnz == 6000
+    # row pointers dominate when empty; a dense table would need 9.6 GB
+    assert before < 8 * 1024**2
+    assert t.nbytes - before < 6000 * 64
+    assert t.get(4, 500) == 1.0 and t.get(5, 500) == 0.0
+
+
+def test_make_transitions_picks_dense_for_small_and_sparse_for_large_tables():
+    assert isinstance(make_transitions(16 * 6, 16), DenseTransitions)
+    assert isinstance(make_transitions(1000 * 12, 1000), SparseTransitions)
+    assert isinstance(make_transitions(96, 16, storage="sparse"), SparseTransitions)
+    assert isinstance(make_transitions(12_000, 1000, storage="dense"), DenseTransitions)
+    with pytest.raises(ValueError, match="storage"):
+        make_transitions(4, 4, storage="compressed")
+    with pytest.raises(ValueError, match="n_cols"):
+        make_transitions(4, 0)
+
+
+def _good_coo():
+    return (np.array([0, 0, 2, 5]), np.array([1, 3, 0, 3]), np.array([0.5, 1.0, 2.0, 3.0]))
+
+
+BAD_COO = {
+    "row out of range": lambda r, c, v: (np.array([0, 0, 2, 6]), c, v),
+    "negative col": lambda r, c, v: (r, np.array([1, 3, -1, 3]), v),
+    "col out of range": lambda r, c, v: (r, np.array([1, 4, 0, 3]), v),
+    "unsorted rows": lambda r, c, v: (np.array([0, 2, 0, 5]), c, v),
+    "unsorted cols": lambda r, c, v: (r, np.array([3, 1, 0, 3]), v),
+    "duplicate entry": lambda r, c, v: (r, np.array([1, 1, 0, 3]), v),
+    "nan value": lambda r, c, v: (r, c, np.array([0.5, np.nan, 2.0, 3.0])),
+    "inf value": lambda r, c, v: (r, c, np.array([0.5, np.inf, 2.0, 3.0])),
+    "zero value": lambda r, c, v: (r, c, np.array([0.5, 0.0, 2.0, 3.0])),
+    "negative value": lambda r, c, v: (r, c, np.array([0.5, -1.0, 2.0, 3.0])),
+    "length mismatch": lambda r, c, v: (r, c[:3], v),
+    "float rows": lambda r, c, v: (r.astype(float), c, v),
+    "string vals": lambda r, c, v: (r, c, np.array(["a", "b", "c", "d"])),
+    "2-d rows": lambda r, c, v: (r.reshape(2, 2), c.reshape(2, 2), v.reshape(2, 2)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_COO))
+@pytest.mark.parametrize("cls", [DenseTransitions, SparseTransitions])
+def test_from_coo_rejects_bad_data_with_a_snapshot_error(cls, kind):
+    r, c, v = BAD_COO[kind](*_good_coo())
+    with pytest.raises(SnapshotError, match="transitions"):
+        cls.from_coo(6, 4, r, c, v)
+    # the good data is accepted, so the rejection above is about the defect alone
+    cls.from_coo(6, 4, *_good_coo())
+
+
+@pytest.mark.parametrize("shape", [(0, 4), (6, -1), (True, 4), (6.0, 4)])
+def test_from_coo_rejects_bad_shapes(shape):
+    with pytest.raises(SnapshotError, match="n_"):
+        SparseTransitions.from_coo(*shape, *_good_coo())
+
+
+def test_out_of_range_indices_are_refused_before_reaching_a_kernel():
+    for t in _stores(12, 5).values():
+        with pytest.raises(ValueError, match="rows"):
+            t.add_outer(np.array([3, 12]), np.ones(2), np.array([1]), np.ones(1))
+        with pytest.raises(ValueError, match="cols"):
+            t.add_outer(np.array([3]), np.ones(1), np.array([-1, 2]), np.ones(2))
+        with pytest.raises(ValueError, match="feats"):
+            t.max_into(np.zeros((3, 5)), np.array([4]), np.ones(1), np.zeros((4, 3)))
+        assert t.nnz == 0
+
+
+def test_numpy_path_is_used_when_numba_is_disabled_by_environment():
+    code = (
+        "import numpy as np, sys\n"
+        "from fnc_service import transitions as tr\n"
+        "assert not tr.HAVE_NUMBA and 'numba' not in sys.modules\n"
+        "t = tr.make_transitions(400, 100, storage='sparse')\n"
+        "rng = np.random.default_rng(5)\n"
+        "for _ in range(50):\n"
+        "    t.add_outer(np.sort(rng.choice(400, 30, replace=False)), rng.random(30) + .1,\n"
+        "                np.sort(rng.choice(100, 5, replace=False)), rng.random(5) + .1)\n"
+        "r, c, v = t.to_coo()\n"
+        "sys.stdout.write(repr((len(v), float(v.sum()))))\n"
+    )
+    env = dict(os.environ, FNC_NO_NUMBA="1")
+    got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True).stdout
+    rng = np.random.default_rng(5)
+    t = DenseTransitions(400, 100)
+    for _ in range(50):
+        t.add_outer(np.sort(rng.choice(400, 30, replace=False)), rng.random(30) + .1,
+                    np.sort(rng.choice(100, 5, replace=False)), rng.random(5) + .1)
+    v = t.to_coo()[2]
+    assert got == repr((len(v), float(v.sum())))
+
+
+def test_an_increment_that_underflows_to_zero_creates_no_entry():
+    for name, t in _stores(4, 3).items():
+        t.add_outer(np.array([1]), np.array([5e-324]), np.array([0, 2]), np.array([0.25, 1.0]))
+        assert t.nnz == 1, name
+        assert t.get(1, 0) == 0.0 and t.get(1, 2) == 5e-324
+        _assert_same_coo(t.to_coo(), (np.array([1]), np.array([2]), np.array([5e-324])))
