@@ -43,6 +43,7 @@ __all__ = [
     "random_rewards",
     "random_actions",
     "random_trace",
+    "irregular_calls",
 ]
 
 #: The activity threshold the naive-cartographer library applies (strictly greater than).
@@ -273,7 +274,7 @@ def random_rewards(rng, k: int, p_absent: float = 0.3) -> list[float | None]:
 def random_actions(rng, n: int) -> list[int]:
     """No action, one action, or several at once, in roughly equal measure."""
     u = rng.random()
-    if u < 0.3:
+    if u < 0.3 or n == 0:
         return [0] * n
     if u < 0.65:
         a = [0] * n
@@ -294,3 +295,24 @@ def random_trace(rng, m: int, n: int, k: int, steps: int, *, p_absent: float = 0
             "whatif": fuzzy_vector(rng, m) if rng.random() < p_whatif else None,
         })
     return trace
+
+
+def irregular_calls(rng, trace: list[dict], *, p_skip_act: float = 0.15,
+                    p_extra_act: float = 0.1) -> list[tuple]:
+    """The trace as a call list with some acts missing and some doubled.
+
+    The equations say what observe and act each do, whatever the order: a second observe
+    with no act in between adds the same trace again, an act with no observe decays and
+    refreshes the trace from the same features.  Items: ("observe", sensors, rewards),
+    ("act", actions).
+    """
+    calls: list[tuple] = []
+    if rng.random() < 0.5:
+        calls.append(("act", random_actions(rng, len(trace[0]["actions"]))))  # act first
+    for step in trace:
+        calls.append(("observe", step["sensors"], step["rewards"]))
+        if rng.random() >= p_skip_act:
+            calls.append(("act", step["actions"]))
+        if rng.random() < p_extra_act:
+            calls.append(("act", random_actions(rng, len(step["actions"]))))
+    return calls

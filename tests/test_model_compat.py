@@ -22,7 +22,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from model_oracle import NAIVE_THRESHOLD, Oracle, random_trace
+from model_oracle import NAIVE_THRESHOLD, Oracle, irregular_calls, random_trace
 
 from fnc_service.model import Cartographer
 
@@ -176,6 +176,12 @@ def _cartographer(m, n, k, kwargs):
     return Cartographer.like_naive_cartographer(m, n, n_rewards=k, **kwargs)
 
 
+def _cartographer_sparse(m, n, k, kwargs):
+    # The same preset with the sparse transition store the model uses for big M.
+    params = {**_cartographer(m, n, k, kwargs).params, "storage": "sparse"}
+    return Cartographer(m, n, k, **params)
+
+
 def _oracle(m, n, k, kwargs):
     return Oracle.like_naive_cartographer(m, n, n_rewards=k, **kwargs)
 
@@ -185,6 +191,38 @@ def _oracle(m, n, k, kwargs):
 def test_like_naive_cartographer_matches_the_library_after_every_step(bridge, m, n, k, kwargs,
                                                                      seed):
     _drive(bridge, _cartographer, m, n, k, kwargs, seed)
+
+
+@pytest.mark.parametrize("m,n,k,kwargs", [(40, 5, 2, {}), (30, 3, 1, {"feature_decay_rate": 0.3})])
+def test_sparse_storage_matches_the_library(bridge, m, n, k, kwargs):
+    _drive(bridge, _cartographer_sparse, m, n, k, kwargs, seed=21, steps=80)
+
+
+@pytest.mark.parametrize("factory", [_cartographer, _cartographer_sparse],
+                         ids=["dense", "sparse"])
+def test_irregular_call_order_matches_the_library(bridge, factory):
+    # Repeated observes and acts, and an act before the first observe: the library simply
+    # applies its updates in whatever order they come, and so must we.
+    m, n, k, kwargs = 5, 3, 2, {"feature_decay_rate": 0.5}
+    rng = np.random.default_rng(31)
+    bridge.call(op="new", n_sensors=m, n_actions=n, n_rewards=k, **kwargs)
+    ours = factory(m, n, k, kwargs)
+    for c, call in enumerate(irregular_calls(rng, random_trace(rng, m, n, k, 60))):
+        if call[0] == "observe":
+            bridge.call(op="observe", sensors=call[1],
+                        rewards=_library_rewards_arg(call[2], k))
+            ours.observe(call[1], call[2])
+        else:
+            bridge.call(op="act", actions=call[1])
+            ours.act(call[1])
+        ref = bridge.call(op="predict")
+        mine = ours.predict()
+        basis = ours.feature_trace  # only decides whether the -1e10 rule applies
+        _assert_close("outcomes", mine.outcomes,
+                      library_outcomes_with_issue_zero_rule(np.asarray(ref["outcomes"]), basis),
+                      c)
+        _assert_close("rewards", mine.rewards, ref["rewards"], c)
+        _assert_close("uncertainties", mine.uncertainties, ref["uncertainties"], c)
 
 
 @pytest.mark.parametrize("m,n,k,kwargs", CONFIGS[:3])

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from model_oracle import Oracle, random_trace
+from model_oracle import Oracle, irregular_calls, random_trace
 
 from fnc_service.model import Cartographer
 
@@ -140,6 +140,52 @@ def test_feedback_before_any_act_changes_nothing():
     oracle.feedback(1, 2.0)
     _check(model, oracle, "after feedback with a zero trace")
     assert np.all(np.asarray(model.predict().rewards) == 0.0)
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("preset", ["paper", "naive"])
+def test_irregular_call_order_still_follows_the_equations(preset, storage):
+    # Two observes in a row, acts without an observe, an act before the first observe.
+    rng = np.random.default_rng(61)
+    m, n, k = 5, 2, 2
+    if preset == "paper":
+        model, oracle = _paper_pair(m, n, k, 0.5, 0.8, 0.3, storage)
+    else:
+        model = _with_storage(Cartographer.like_naive_cartographer(
+            m, n, n_rewards=k, feature_decay_rate=0.5), storage)
+        oracle = Oracle.like_naive_cartographer(m, n, n_rewards=k, feature_decay_rate=0.5)
+    for c, call in enumerate(irregular_calls(rng, random_trace(rng, m, n, k, 60))):
+        for x in (model, oracle):
+            getattr(x, call[0])(*call[1:])
+        _check(model, oracle, f"call {c} ({call[0]})")
+
+
+@pytest.mark.parametrize("m,n,k", [(4, 0, 1), (4, 2, 0), (1, 0, 0), (3, 5, 1)])
+def test_edge_dimensions_match_the_oracle(m, n, k):
+    # N = 0 leaves only do-nothing and average; K = 0 predicts zero reward.
+    rng = np.random.default_rng(71)
+    model, oracle = _paper_pair(m, n, k, 0.3, 0.7, 0.2)
+    _run(model, oracle, random_trace(rng, m, n, k, 30), rng, p_feedback=0.0)
+    if k == 0:
+        assert np.all(np.asarray(model.predict().rewards) == 0.0)
+
+
+def test_any_numeric_sequence_type_is_accepted_alike():
+    rng = np.random.default_rng(81)
+    m, n, k = 4, 3, 2
+    ref, _ = _paper_pair(m, n, k, 0.2, 0.7, 0.3)
+    alt, oracle = _paper_pair(m, n, k, 0.2, 0.7, 0.3)
+    for step in random_trace(rng, m, n, k, 25):
+        s32 = np.asarray(step["sensors"], dtype=np.float32)
+        sensors = [float(v) for v in s32]  # what float32 inputs mean exactly
+        ref.observe(sensors, step["rewards"])
+        alt.observe(s32, tuple(step["rewards"]))
+        oracle.observe(sensors, step["rewards"])
+        _check(alt, oracle, "float32 / tuple inputs")
+        ref.act(step["actions"])
+        alt.act(np.asarray(step["actions"], dtype=np.int8))
+        oracle.act(step["actions"])
+    assert alt.to_bytes() == ref.to_bytes()
 
 
 # -- compat semantics (like_naive_cartographer) vs the oracle's compat flags ---------------
