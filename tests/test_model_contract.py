@@ -531,3 +531,88 @@ def test_any_single_bad_sensor_value_is_rejected_without_a_trace(index, bad):
         model.observe(sensors, [1.0, 1.0])
     assert "sensors" in str(info.value)
     assert model.to_bytes() == blob
+
+
+# -- blobs that pass the checksum but lie ------------------------------------------------
+#
+# A CRC catches accidents, not a crafted or buggy writer: every field must still be
+# validated on load (issue 4: "loading validates every field").  These re-seal tampered
+# blobs following the layout documented in ``Cartographer.to_bytes`` (magic, u16 version,
+# u32 header length, msgpack header listing [name, dtype, shape, nbytes] per array, the
+# raw arrays in that order, u32 CRC-32).
+
+
+def _unpack(blob):
+    import struct
+
+    import msgpack
+
+    magic, version, hlen = struct.unpack_from("<8sHI", blob, 0)
+    header = msgpack.unpackb(blob[14:14 + hlen], raw=False)
+    arrays, off = {}, 14 + hlen
+    for name, dtype, shape, nbytes in header["arrays"]:
+        arrays[name] = np.frombuffer(blob, dtype=dtype, count=nbytes // np.dtype(dtype).itemsize,
+                                     offset=off).reshape(shape).copy()
+        off += nbytes
+    return magic, version, header, arrays
+
+
+def _pack(magic, version, header, arrays):
+    import struct
+    import zlib
+
+    import msgpack
+
+    header = dict(header)
+    header["arrays"] = [[n, a.dtype.str, list(a.shape), int(a.nbytes)] for n, a in arrays.items()]
+    hb = msgpack.packb(header, use_bin_type=True)
+    body = struct.pack("<8sHI", magic, version, len(hb)) + hb + b"".join(
+        np.ascontiguousarray(a).tobytes() for a in arrays.values())
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def _tampered(edit):
+    magic, version, header, arrays = _unpack(_trained("paper", seed=3, steps=8).to_bytes())
+    edit(header, arrays)
+    return _pack(magic, version, header, arrays)
+
+
+def test_the_tamper_helpers_round_trip():
+    blob = _trained("paper", seed=3, steps=8).to_bytes()
+    assert _pack(*_unpack(blob)) == blob
+
+
+def _set(d, key, value):
+    d[key] = value
+
+
+def _poke(name, index, value):
+    def edit(header, arrays):
+        arrays[name].flat[index] = value
+    return edit
+
+
+TAMPERS = {
+    "dims_larger_than_the_arrays": lambda h, a: _set(h, "dims", [M + 1, N, K]),
+    "dims_absurdly_large": lambda h, a: _set(h, "dims", [10**9, 1000, 1]),
+    "dims_negative": lambda h, a: _set(h, "dims", [-M, N, K]),
+    "params_out_of_range": lambda h, a: _set(h, "params", {**h["params"], "trace_memory": 2.0}),
+    "params_unknown_key": lambda h, a: _set(h, "params", {**h["params"], "bogus": 1}),
+    "steps_negative": lambda h, a: _set(h, "steps", -1),
+    "steps_not_a_number": lambda h, a: _set(h, "steps", "many"),
+    "array_missing": lambda h, a: a.pop("occ"),
+    "occ_nan": _poke("occ", 0, np.nan),
+    "occ_negative": _poke("occ", 1, -1.0),
+    "q_inf": _poke("q", 0, np.inf),
+    "feature_trace_above_one": _poke("f", 0, 1.5),
+    "trace_index_out_of_range": _poke("xa", -1, 10**6),
+    "transition_value_nan": _poke("t_vals", 0, np.nan),
+    "transition_column_out_of_range": _poke("t_cols", 0, M + 5),
+}
+
+
+@pytest.mark.parametrize("name", list(TAMPERS))
+def test_a_resealed_blob_with_a_bad_field_is_rejected(name):
+    blob = _tampered(TAMPERS[name])
+    with pytest.raises(SnapshotError):
+        Cartographer.from_bytes(blob)
