@@ -146,9 +146,14 @@ class SecureSetup:
 
 
 def start_secure_daemon(
-    setup: SecureSetup, data_dir: Path, *, service_id: str = "secure", ready_timeout: float = 20.0
+    setup: SecureSetup,
+    data_dir: Path,
+    *,
+    service_id: str = "secure",
+    config_file: Path | None = None,
+    ready_timeout: float = 20.0,
 ) -> Daemon:
-    """The real daemon with ``setup.router_config`` and nothing else on its command line.
+    """The real daemon with ``setup.router_config`` (and ``config_file``, a TOML) only.
 
     Not ``start_daemon``: that one always adds ``--listen tcp/127.0.0.1:<port>``, which
     replaces the config's TLS endpoint with a plain-TCP one.
@@ -156,6 +161,8 @@ def start_secure_daemon(
     data_dir.mkdir(parents=True, exist_ok=True)
     args = ["--zenoh-config", str(setup.router_config), "--data-dir", str(data_dir),
             "--id", service_id]
+    if config_file is not None:
+        args += ["--config", str(config_file)]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
     env.setdefault("RUST_LOG", "warn")
