@@ -339,6 +339,10 @@ def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(
     pred_bound = floor / (1.0 - floor)
     assert errs["outcomes"] <= pred_bound + 1e-9, errs
     assert errs["uncertainties"] <= pred_bound + 1e-9, errs
+    # Rewards: each eq-11 weight alpha * X shrinks by alpha * (X_exact - X_floored), so a
+    # Q moves by at most alpha * |r - Q| * (occ lost) in all (rewards and Q stay in
+    # [-1, 2], so |r - Q| <= 3), and eq (12) sums K channel means of such Qs.
+    assert errs["rewards"] <= k * lr * 3.0 * float(np.max(lost)) + 1e-9, errs
     assert max(errs.values()) > 0.0, "the default floor changed nothing: is it applied?"
 
 
@@ -382,15 +386,23 @@ def test_default_floor_on_the_feature_trace_drops_only_values_below_it():
 # is the reference.
 
 
-def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None):
-    """Drive one trace through storage="sparse" and storage="dense"; compare every step."""
+def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None, preset="paper"):
+    """Drive one trace through storage="sparse" and storage="dense"; compare every step.
+
+    Every 30 steps the sparse model is replaced by its own restored snapshot, so restoring
+    in the middle of growth is covered too.
+    """
     rng = np.random.default_rng(seed)
-    kw = dict(n_features=m, n_actions=n, n_rewards=k, feature_memory=0.6, trace_memory=0.9,
-              learning_rate=0.2)
-    if floor is not None:
-        kw["trace_floor"] = floor
-    sparse = Cartographer(**kw, storage="sparse")
-    dense = Cartographer(**kw, storage="dense")
+    if preset == "paper":
+        kw = dict(feature_memory=0.6, trace_memory=0.9, learning_rate=0.2)
+        if floor is not None:
+            kw["trace_floor"] = floor
+    else:
+        kw = Cartographer.like_naive_cartographer(m, n, n_rewards=k,
+                                                  feature_decay_rate=0.4).params
+    kw.pop("storage", None)
+    sparse = Cartographer(m, n, k, **kw, storage="sparse")
+    dense = Cartographer(m, n, k, **kw, storage="dense")
     for t in range(steps):
         s = np.zeros(m)
         hot = rng.choice(m, size=m // 10, replace=False)
@@ -411,16 +423,19 @@ def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None):
                 x.feedback(t % k, 0.5)
         for x in (sparse, dense):
             x.act(actions)
-        if t % 30 == 29:  # snapshots in the middle of growth restore to the same numbers
-            again = Cartographer.from_bytes(sparse.to_bytes())
-            assert again.to_bytes() == sparse.to_bytes()
+        if t % 30 == 29:  # restore in the middle of growth, then carry on with the copy
+            blob = sparse.to_bytes()
+            sparse = Cartographer.from_bytes(blob)
+            assert sparse.to_bytes() == blob
     assert sparse.n_transitions == dense.n_transitions
     return sparse.n_transitions
 
 
-@pytest.mark.parametrize("floor", [0.0, None], ids=["exact", "default_floor"])
-def test_sparse_storage_matches_dense_at_scale(floor):
-    assert sparse_matches_dense(floor=floor) > 1 << 16  # enough entries to force merges
+@pytest.mark.parametrize("preset,floor", [("paper", 0.0), ("paper", None), ("naive", None)],
+                         ids=["exact", "default_floor", "naive"])
+def test_sparse_storage_matches_dense_at_scale(preset, floor):
+    n_entries = sparse_matches_dense(floor=floor, preset=preset)
+    assert n_entries > (1 << 16 if preset == "paper" else 1 << 12)  # enough to force merges
 
 
 def test_sparse_storage_matches_dense_without_numba():
@@ -437,3 +452,49 @@ def test_sparse_storage_matches_dense_without_numba():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**os.environ, "FNC_NO_NUMBA": "1"}, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
+
+
+# -- the same comparison, driven by hypothesis ----------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_unit = st.one_of(st.sampled_from([0.0, 0.1, 1.0, 0.5]), st.floats(0.0, 1.0))
+
+
+@st.composite
+def _worlds(draw):
+    m, n, k = draw(st.integers(1, 4)), draw(st.integers(0, 3)), draw(st.integers(0, 2))
+    rates = st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0))
+    a, b, c = draw(rates), draw(rates), draw(rates)
+    storage = draw(st.sampled_from(STORAGES))
+    if draw(st.booleans()):
+        model = _with_storage(Cartographer.like_naive_cartographer(
+            m, n, n_rewards=k, feature_decay_rate=a, trace_decay_rate=b,
+            reward_update_rate=c), storage)
+        oracle = Oracle.like_naive_cartographer(m, n, n_rewards=k, feature_decay_rate=a,
+                                                trace_decay_rate=b, reward_update_rate=c)
+    else:
+        model, oracle = _paper_pair(m, n, k, a, b, c, storage)
+    calls = draw(st.lists(st.one_of(
+        st.tuples(st.just("observe"), st.lists(_unit, min_size=m, max_size=m),
+                  st.lists(st.one_of(st.none(), st.floats(-5, 5)), min_size=k, max_size=k)),
+        st.tuples(st.just("act"), st.lists(st.sampled_from([0, 1]), min_size=n, max_size=n)),
+        st.tuples(st.just("predict"), st.lists(_unit, min_size=m, max_size=m)),
+        *([st.tuples(st.just("feedback"), st.integers(0, k - 1), st.floats(-5, 5))]
+          if k else []),
+    ), min_size=1, max_size=25))
+    return model, oracle, calls
+
+
+@settings(max_examples=80, deadline=None)
+@given(_worlds())
+def test_any_call_sequence_matches_the_oracle(world):
+    model, oracle, calls = world
+    for c, call in enumerate(calls):
+        if call[0] == "predict":
+            _check(model, oracle, f"call {c} what-if", call[1])
+            continue
+        for x in (model, oracle):
+            getattr(x, call[0])(*call[1:])
+        _check(model, oracle, f"call {c} ({call[0]})")
