@@ -305,12 +305,19 @@ def _floor_run(trace, m, n, k, fm, tm, lr, storage="auto"):
     return model, oracle, activations, errs
 
 
-def _binary_trace(rng, m, n, k, steps):
+def _binary_trace(rng, m, n, k, steps, phase=60):
+    """One- or two-hot sensors (every activation at strength 1), like binned sensors.
+
+    The active features come from one half of the features for ``phase`` steps, then from
+    the other half, so traces of the quiet half decay through the floor and get dropped.
+    """
     trace = random_trace(rng, m, n, k, steps, p_whatif=0.0)
-    for step in trace:  # one-hot or two-hot, like binned sensors: every activation at 1
+    half = m // 2
+    for t, step in enumerate(trace):
+        base = 0 if (t // phase) % 2 == 0 else half
         step["sensors"] = [0.0] * m
-        for i in rng.choice(m, size=int(rng.integers(1, 3)), replace=False):
-            step["sensors"][int(i)] = 1.0
+        for i in rng.choice(half, size=int(rng.integers(1, 3)), replace=False):
+            step["sensors"][base + int(i)] = 1.0
     return trace
 
 
@@ -320,8 +327,10 @@ def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(
     floor = _default_floor()
     rng = np.random.default_rng(int(tm * 100))
     m, n, k, lr = 6, 2, 2, 0.2
-    model, oracle, _, errs = _floor_run(_binary_trace(rng, m, n, k, 120), m, n, k, 0.0, tm, lr,
-                                        storage)
+    # Quiet phases long enough for gamma^t to fall through the floor (t > log(floor)/log(tm)).
+    phase = int(np.log(floor) / np.log(tm)) + 20
+    model, oracle, _, errs = _floor_run(_binary_trace(rng, m, n, k, 3 * phase, phase),
+                                        m, n, k, 0.0, tm, lr, storage)
     occ_f, trans_f = _read_back_sums(model, m, n + 2)
     occ_e, trans_e = np.asarray(oracle.occ), np.asarray(oracle.trans)
     lost = occ_e - occ_f
@@ -343,7 +352,7 @@ def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(
     # Q moves by at most alpha * |r - Q| * (occ lost) in all (rewards and Q stay in
     # [-1, 2], so |r - Q| <= 3), and eq (12) sums K channel means of such Qs.
     assert errs["rewards"] <= k * lr * 3.0 * float(np.max(lost)) + 1e-9, errs
-    assert max(errs.values()) > 0.0, "the default floor changed nothing: is it applied?"
+    assert np.max(lost) > 1e-6, "the default floor dropped nothing: is it applied?"
 
 
 @pytest.mark.parametrize("storage", STORAGES)
