@@ -49,7 +49,8 @@ OTHER_INSTANCE = "spare"  # one they may not teach
 M, N = 4, 2
 # How long a refused message gets to show an effect after its control has shown its own.
 GRACE = 0.5
-NO_REPLY_TIMEOUT = 1.0
+NO_REPLY_TIMEOUT = 1.0  # a denied query ends at once; this only bounds a wrongly allowed one
+WAIT = 10.0  # for an allowed effect to show (the machine is shared and may be busy)
 
 
 @dataclass
@@ -128,12 +129,12 @@ def _learn_one(env: Env) -> int:
     seq = env.next_seq()
     pub = step_publisher(env["agent"], AGENT_INSTANCE)
     try:
-        wait_until(lambda: pub.matching_status.matching, timeout=5,
+        wait_until(lambda: pub.matching_status.matching, timeout=WAIT,
                    what="agent publisher matched by the service's step subscriber")
         pub.put(_step(seq))
     finally:
         pub.undeclare()
-    wait_until(lambda: env.info()["seq"] == seq, timeout=5, what=f"agent step {seq}")
+    wait_until(lambda: env.info()["seq"] == seq, timeout=WAIT, what=f"agent step {seq}")
     return seq
 
 
@@ -231,7 +232,7 @@ def test_feedback_reward_arrives_but_its_step_and_predict_are_refused(env: Env) 
     fb.put(keys.step(AGENT_INSTANCE), _step(10**7))  # refused
     fb.put(keys.reward(AGENT_INSTANCE), _reward())  # control, same session, sent after
     wait_until(lambda: env.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
-               timeout=5, what="feedback reward applied")
+               timeout=WAIT, what="feedback reward applied")
     after = _settled(env)
     assert after["seq"] == before["seq"]
     for counter in ("steps", "duplicates", "rejected"):
@@ -262,7 +263,7 @@ def test_planner_predicts_but_cannot_teach_or_administer(env: Env) -> None:
     seq = _learn_one(env)
     env["feedback"].put(keys.reward(AGENT_INSTANCE), _reward())
     wait_until(lambda: env.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
-               timeout=5, what="feedback reward applied")
+               timeout=WAIT, what="feedback reward applied")
     after = _settled(env)
     assert after["seq"] == seq
     assert after["counters"]["steps"] == before["counters"]["steps"] + 1
@@ -291,7 +292,7 @@ def test_the_real_clients_work_with_their_role_configs(env: Env) -> None:
         fb.send(-1.0)
     with PlannerClient(AGENT_INSTANCE, config=setup.client("planner")) as planner:
         wait_until(lambda: planner.info()["counters"]["feedback"]
-                   == before["counters"]["feedback"] + 1, timeout=5, what="feedback applied")
+                   == before["counters"]["feedback"] + 1, timeout=WAIT, what="feedback applied")
         pred = planner.predict()
         assert pred.rewards.shape == (N + 2,)
     after = env.info()
@@ -323,12 +324,12 @@ def test_the_daemons_second_session_is_admitted(tmp_path: Path, mode: str) -> No
             _create(adm, AGENT_INSTANCE)
             pl.put(keys.step(AGENT_INSTANCE), _step(10**6))  # refused
             pub = step_publisher(sessions["agent"], AGENT_INSTANCE)
-            wait_until(lambda: pub.matching_status.matching, timeout=5, what="agent matched")
+            wait_until(lambda: pub.matching_status.matching, timeout=WAIT, what="agent matched")
             pub.put(_step(0))
             sessions["feedback"].put(keys.reward(AGENT_INSTANCE), _reward())
             wait_until(lambda: info(adm, AGENT_INSTANCE)["counters"]["feedback"] == 1,
-                       timeout=5, what="feedback applied")
-            wait_until(lambda: info(adm, AGENT_INSTANCE)["seq"] == 0, timeout=5,
+                       timeout=WAIT, what="feedback applied")
+            wait_until(lambda: info(adm, AGENT_INSTANCE)["seq"] == 0, timeout=WAIT,
                        what="agent step 0")
             time.sleep(GRACE)
             got = info(pl, AGENT_INSTANCE)
@@ -404,9 +405,9 @@ def test_mtls_needs_the_roles_own_certificate_and_password(tmp_path: Path) -> No
             assert _no_replies(mixed, keys.info(AGENT_INSTANCE)) == []
             # Control: the agent's own certificate and password teach.
             pub = step_publisher(agent, AGENT_INSTANCE)
-            wait_until(lambda: pub.matching_status.matching, timeout=5, what="agent matched")
+            wait_until(lambda: pub.matching_status.matching, timeout=WAIT, what="agent matched")
             pub.put(_step(1))
-            wait_until(lambda: info(adm, AGENT_INSTANCE)["seq"] == 1, timeout=5,
+            wait_until(lambda: info(adm, AGENT_INSTANCE)["seq"] == 1, timeout=WAIT,
                        what="agent step 1")
             time.sleep(GRACE)
             got = info(adm, AGENT_INSTANCE)
