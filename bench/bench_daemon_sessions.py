@@ -1,8 +1,9 @@
 """Does a step flood delay predict queries? The daemon with one Zenoh session vs two.
 
-Runs the real daemon twice (``[service] split_sessions = false`` / ``true``), and in
-each: predict round trips while idle, then while one client floods steps (M=16, N=4,
-BLOCK + RELIABLE publisher on its own session); prints p50/p99 and the ingestion rate::
+Runs the real daemon three times (``[service] sessions = "single"``, ``"split-queries"``,
+``"split-intake"``), and in each: predict round trips while idle, then while one client
+floods steps (M=16, N=4, BLOCK + RELIABLE publisher on its own session); prints p50/p99
+and the ingestion rate::
 
     .venv/bin/python bench/bench_daemon_sessions.py [--steps 20000] [--queries 300]
 """
@@ -50,10 +51,10 @@ def _ask(session: zenoh.Session, n: int, stop: threading.Event | None = None) ->
     return out
 
 
-def run(split: bool, steps: int, queries: int) -> None:
+def run(split: str, steps: int, queries: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "svc.toml"
-        cfg.write_text(f"[service]\nsplit_sessions = {'true' if split else 'false'}\n"
+        cfg.write_text(f"[service]\nsessions = '{split}'\n"
                        "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
         with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
                 zenoh.open(d.client_config()) as qs, zenoh.open(d.client_config()) as ps:
@@ -78,9 +79,9 @@ def run(split: bool, steps: int, queries: int) -> None:
             applied = time.perf_counter() - t0
             stop.set()
             t_ask.join()
-            print(f"split_sessions={split!s:5}  idle : {_pcts(idle)}")
-            print(f"split_sessions={split!s:5}  flood: {_pcts(busy)}")
-            print(f"split_sessions={split!s:5}  ingest {steps} steps: sent in {sent:.2f} s, "
+            print(f"sessions={split:13}  idle : {_pcts(idle)}")
+            print(f"sessions={split:13}  flood: {_pcts(busy)}")
+            print(f"sessions={split:13}  ingest {steps} steps: sent in {sent:.2f} s, "
                   f"applied in {applied:.2f} s = {steps / applied:,.0f} steps/s")
 
 
@@ -89,7 +90,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--queries", type=int, default=300)
     args = ap.parse_args()
-    for split in (False, True):
+    for split in ("single", "split-queries", "split-intake"):
         run(split, args.steps, args.queries)
 
 

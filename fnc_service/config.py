@@ -79,9 +79,11 @@ class ServiceSection(_Section):
     #: Reply ``not_found`` / publish events for instance names this service does not
     #: host. Turn off when several services share one prefix on one Zenoh fabric.
     serve_unknown: bool = True
-    #: Queries and pub/sub intake on separate Zenoh sessions (see ZENOH-NOTES:
-    #: a flood of puts delays queries on the same session).
-    split_sessions: bool = True
+    #: "single": one Zenoh session for everything; "split-queries": the queryables on a
+    #: second session (a client of the first on a private unix socket);
+    #: "split-intake": the step/reward subscribers on that second session instead.
+    #: Measured in bench/bench_daemon_sessions.py (see the README).
+    sessions: Literal["single", "split-queries", "split-intake"] = "single"
 
     @field_validator("id")
     @classmethod

@@ -181,8 +181,14 @@ class Instance:
             if verdict == "duplicate":
                 self.counters["duplicates"] += 1
                 return verdict
-            self._journal({"t": "step", **messages.step_to_wire(
-                checked.seq, checked.sensors, checked.rewards, checked.actions)})
+            # The message as received (already validated): cheaper than re-encoding the
+            # arrays, and replay validates it again into exactly the same arrays.
+            record: dict[str, Any] = {"t": "step", "seq": step.seq}
+            for field in ("sensors", "rewards", "actions"):
+                value = getattr(step, field)
+                if value is not None:
+                    record[field] = value
+            self._journal(record)
             advanced = self._apply(checked)
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)

@@ -1,10 +1,14 @@
 """The Zenoh adapter: serves protocol v1 for the instances of a :class:`Registry`.
 
-Two sessions (``[service] split_sessions``, on by default): the *front* session
-(router by default, the one clients connect to) holds the queryables and the
-liveliness tokens; the *intake* session, a client of the front on a private
-unix socket, holds the step/reward subscribers and publishes events. A flood
-of steps then queues on the intake link, not in front of the queries.
+Sessions (``[service] sessions``): by default one Zenoh session (router mode,
+the one clients connect to) holds everything. ``"split-queries"`` moves the
+queryables, ``"split-intake"`` the step/reward subscribers, to a second session,
+a client of the first on a private unix socket. ZENOH-NOTES warns that a flood
+of puts delays queries *on the same session*; that holds for a client that
+publishes and queries on one session, but measured here on the daemon side
+(``bench/bench_daemon_sessions.py``) one session was as fast or faster, and
+"split-intake" made query p99 far worse during a flood (the flood then crosses
+a second link whose BLOCK back-pressure stalls the router), so one is the default.
 
 Every callback turns a failure into an event or a ``reply_err`` and never
 raises into Zenoh; nothing here changes a model except through
@@ -58,7 +62,9 @@ class Service:
         self.waiters = Waiters(answer=self._answer_parked, expire=self._expire_parked)
         self.counters = {"bad_key": 0, "unknown_instance": 0, "events": 0}
         self._front: zenoh.Session | None = None
-        self._intake: zenoh.Session | None = None
+        self._intake: zenoh.Session | None = None   # step/reward subscribers, events
+        self._queries: zenoh.Session | None = None  # predict/info/admin queryables
+        self._second: zenoh.Session | None = None
         self._sock_dir: str | None = None
         self._decl: list[Any] = []       # queryables + service token
         self._subs: list[Any] = []       # intake subscribers
@@ -70,11 +76,13 @@ class Service:
         self._stop = threading.Event()
         self._durable_thread: threading.Thread | None = None
         self.endpoints: list[str] = []
+        # key -> instance name of valid concrete keys already seen, per topic.
+        self._names: dict[str, dict[str, str]] = {"step": {}, "reward": {}}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         cfg = self.config
-        split = cfg.service.split_sessions
+        split = cfg.service.sessions != "single"
         internal = None
         front_conf = front_config(cfg.zenoh)
         from .zconfig import mode_of
@@ -87,15 +95,21 @@ class Service:
         self.endpoints = [e for e in listen_endpoints(front_conf) if e != internal]
         try:
             self._front = zenoh.open(front_conf)
+            self._intake = self._queries = self._front
             if split:
-                self._intake = zenoh.open(internal_config(front_conf, internal))
-            else:
-                self._intake = self._front
+                self._second = zenoh.open(internal_config(front_conf, internal))
+                if cfg.service.sessions == "split-intake":
+                    self._intake = self._second
+                else:
+                    self._queries = self._second
         except zenoh.ZError as exc:
             self._close_sessions()
             raise ConfigError(f"cannot open Zenoh session on {self.endpoints}: {exc}") from exc
-        log.info("zenoh session open mode=%s endpoints=%s split_sessions=%s",
-                 front_conf.get_json("mode"), ",".join(self.endpoints), split)
+        log.info("zenoh session open mode=%s endpoints=%s sessions=%s",
+                 front_conf.get_json("mode"), ",".join(self.endpoints), cfg.service.sessions)
+        # Import the model (and compile its kernels) now, not on the first create.
+        from . import model  # noqa: F401
+
         self.registry.restore_all()
         self.registry.ensure_declared()
         self.waiters.start()
@@ -109,19 +123,20 @@ class Service:
 
     def _declare(self) -> None:
         front, intake, p = self._front, self._intake, self.prefix
-        assert front is not None and intake is not None  # start() opened them
+        queries = self._queries
+        assert front is not None and intake is not None and queries is not None
         self._intake_open = True
         self._subs.append(intake.declare_subscriber(keys.instance_wildcard("step", p),
                                                     self._on_step))
         self._subs.append(intake.declare_subscriber(keys.instance_wildcard("reward", p),
                                                     self._on_reward))
-        self._decl.append(front.declare_queryable(keys.instance_wildcard("predict", p),
-                                                  self._on_predict))
-        self._decl.append(front.declare_queryable(keys.instance_wildcard("info", p),
-                                                  self._on_info))
+        self._decl.append(queries.declare_queryable(keys.instance_wildcard("predict", p),
+                                                    self._on_predict))
+        self._decl.append(queries.declare_queryable(keys.instance_wildcard("info", p),
+                                                    self._on_info))
         for op, handler in (("create", self._admin_create), ("delete", self._admin_delete),
                             ("list", self._admin_list), ("snapshot", self._admin_snapshot)):
-            self._decl.append(front.declare_queryable(
+            self._decl.append(queries.declare_queryable(
                 keys.admin(self.id, op, p), self._admin_callback(op, handler), complete=True))
         self._decl.append(front.liveliness().declare_token(keys.live_service(self.id, p)))
 
@@ -154,12 +169,12 @@ class Service:
         log.info("fnc-service stopped id=%s", self.id)
 
     def _close_sessions(self) -> None:
-        for s in {id(x): x for x in (self._intake, self._front) if x is not None}.values():
+        for s in (x for x in (self._second, self._front) if x is not None):
             try:
                 s.close()
             except zenoh.ZError as exc:
                 log.warning("closing a zenoh session failed: %s", exc)
-        self._front = self._intake = None
+        self._front = self._intake = self._queries = self._second = None
         if self._sock_dir is not None:
             shutil.rmtree(self._sock_dir, ignore_errors=True)
             self._sock_dir = None
@@ -221,8 +236,13 @@ class Service:
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
         """(name, instance, decoded map) or None when rejected (event already sent)."""
         key = str(sample.key_expr)
+        cache = self._names[topic]
+        name = cache.get(key)
         try:
-            name = keys.parse_instance_key(key, topic, self.prefix)
+            if name is None:
+                name = keys.parse_instance_key(key, topic, self.prefix)
+                if len(cache) < 4096:  # bounded: hostile keys cannot grow it forever
+                    cache[key] = name
         except InvalidError as exc:
             self.counters["bad_key"] += 1
             self._event(None, "bad_key", exc.message, topic=topic, key=key[:200])

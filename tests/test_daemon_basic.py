@@ -209,3 +209,25 @@ def test_admin_answers_the_any_service_key(daemon, zsession):
     assert gone["deleted"] is True
     with pytest.raises(NotFoundError):
         query(zsession, keys.info("a"))
+
+
+@pytest.mark.parametrize("sessions", ["split-queries", "split-intake"])
+def test_split_session_modes_serve_the_same_protocol(tmp_path, sessions):
+    from support.daemon import start_daemon
+
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
+    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
+            zenoh.open(d.client_config()) as s:
+        assert f"sessions={sessions}" in d.log()
+        _create(s)
+        trace = _trace(50, seed=7)
+        pub = step_publisher(s, "a")
+        with Events(s, keys.events("a")) as ev:
+            for seq, (sv, r, a) in enumerate(trace):
+                pub.put(codec.encode(step_to_wire(seq, sv, r, a)))
+            pub.put(b"junk")
+            ev.wait_for(lambda e: e["kind"] == "rejected")
+        wait_for_seq(s, "a", 49)
+        _assert_prediction_equals(query(s, keys.predict("a")), _reference(trace))
+        assert d.stop() == 0

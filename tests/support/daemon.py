@@ -186,7 +186,6 @@ def start_daemon(
     # The checkout first, so the subprocess runs this tree's code whatever is installed.
     full_env["PYTHONPATH"] = os.pathsep.join(
         [str(REPO_ROOT), *filter(None, [full_env.get("PYTHONPATH")])])
-    full_env.setdefault("RUST_LOG", "warn")
     if env:
         full_env.update(env)
     log_path = data_dir.parent / f"daemon-{service_id}-{port}.log"
