@@ -37,7 +37,7 @@ from typing import Any
 import zenoh
 
 from protocol import codec, keys, messages, validate
-from protocol.errors import FncError, InvalidError, NotReadyError
+from protocol.errors import FncError, InvalidError
 from protocol.messages import Event
 
 from . import wire
@@ -78,6 +78,10 @@ class AgentClient(ClientBase):
         self._acked = threading.Condition(self._lock)
         self._matching = threading.Event()
         self._reconnected = threading.Event()
+        # Set when the link to the service drops: from then on new messages only go to the
+        # outbox until resend() has replayed it, so the service never sees a newer seq
+        # before the older ones it missed (it would take those for duplicates).
+        self._need_resend = False
         self._sent = 0
         self.resends = 0
         # Seqs whose observation the service refused as invalid: they will never arrive.
@@ -215,6 +219,8 @@ class AgentClient(ClientBase):
         if self._outbox is not None:
             self._wait_for_room()
             self._outbox.add(seq, observes, payload)
+            if self._need_resend:
+                return  # resend() will send it, in order
         self._publisher.put(payload)
 
     def _wait_for_room(self) -> None:
@@ -269,44 +275,46 @@ class AgentClient(ClientBase):
             self._matching.set()
         else:
             self._matching.clear()
+            if self._outbox is not None:
+                # No lock on Zenoh's thread: a send racing this flag only loses a put that
+                # is in the outbox anyway.
+                self._need_resend = True
 
     def _resend_loop(self) -> None:
         while not self._closed:
-            if not self._reconnected.wait(0.5):
-                continue
+            self._reconnected.wait(0.25)
             self._reconnected.clear()
+            if self._closed or not self._need_resend or not self._matching.is_set():
+                continue
             try:
                 self.resend()
-            except Exception:  # noqa: BLE001 - keep the thread alive; retried next reconnect
-                log.exception("resend after reconnect failed")
+            except (FncError, TimeoutError, ConnectionError, zenoh.ZError) as exc:
+                log.debug("resend to %s not possible yet: %s", self.name, exc)  # retried
+            except Exception:  # noqa: BLE001 - keep the thread alive; retried
+                log.exception("resend to %s failed", self.name)
 
     def resend(self) -> int:
         """Ask the service for ``durable_seq`` and resend every later message, in order.
 
         Called by the client itself after a reconnect; returns how many were resent.
+        Raises ``TimeoutError`` if the service does not answer ``info``.
         """
         if self._outbox is None:
             return 0
+        # Not under the lock: new messages meanwhile only queue up in the outbox.
+        info = self._planner.info(timeout=min(self.timeout, 1.0))
         with self._lock:
-            deadline = time.monotonic() + self.outbox_timeout
-            while True:
-                try:
-                    info = self._planner.info(timeout=min(self.timeout, 1.0))
-                    break
-                except (TimeoutError, ConnectionError, NotReadyError):
-                    if self._closed or time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.1)
             durable = wire.durability_from_info(info)
             if durable is not None:
                 self._ack(durable)
             entries = self._outbox.pending()
             for entry in entries:
                 self._publisher.put(entry.payload)
+            self._need_resend = False
             self.resends += len(entries)
-            if entries:
-                log.info("resent %d step messages to %s after reconnect", len(entries), self.name)
-            return len(entries)
+        if entries:
+            log.info("resent %d step messages to %s after reconnect", len(entries), self.name)
+        return len(entries)
 
     # ----------------------------------------------------------------- queries
     def predict(

@@ -95,8 +95,13 @@ class ClientBase:
         self.close()
 
     def __del__(self) -> None:
-        # Callback threads are not daemon threads: an unclosed session hangs the exit.
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - never raise from a finalizer
-            pass
+        # Callback threads are not daemon threads: an unclosed session hangs the exit. No
+        # flushing here (no queries from a finalizer): just release the sessions.
+        if getattr(self, "_closed", True):
+            return
+        self._closed = True
+        for session in getattr(self, "_sessions", []):
+            try:
+                session.close()
+            except Exception:  # noqa: BLE001 - never raise from a finalizer
+                pass
