@@ -407,8 +407,8 @@ def run(args: argparse.Namespace) -> int:
         ("flood: steps/s taken", f"{fc_d / ft_d:,.0f}", f"{fc_b / ft_b:,.0f}", "", ""),
     ]
     print(f"\nfnc-service vs bare Zenoh  (M={M} N={N} K={K}; {steps:,} steps, "
-          f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under flood; predict reply {reply_bytes:,} B; "
-          f"{os.cpu_count()} cores)")
+          f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under flood; "
+          f"predict reply {reply_bytes:,} B; {os.cpu_count()} cores)")
     print(f"ingest: daemon put {ing_d['sent']:,} in {ing_d['sent_s']:.2f} s, counted "
           f"{ing_d['counted']:,} steps, {ing_d['dups']} duplicates, {ing_d['rejected']} rejected; "
           f"bare counted {ing_b['counted']:,}")
