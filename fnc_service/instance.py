@@ -77,6 +77,12 @@ class Instance:
         self.channel_names = spec.channel_names()
         self.last_seq: int | None = None
         self.pending = False  # step last_seq observed but not yet completed
+        # The latest completion journalled: (seq, in the same record as its observation?,
+        # act-only generation). An act-only record is durable only after an fsync that
+        # follows it; ``_act_flushed`` is the generation the last such flush covered.
+        self._completion: tuple[int | None, bool, int] = (None, True, 0)
+        self._act_gen = 0
+        self._act_flushed = 0
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self.last_snapshot: dict | None = None
         self.storage_error: str | None = None
@@ -138,6 +144,7 @@ class Instance:
                 # A record that does not apply is skipped, never half-applied (it was
                 # validated before it was written, so this means a corrupt journal).
                 warnings.append(f"journal record {i} skipped: {exc}")
+        inst._completion = (inst.last_seq, True, 0)  # everything recovered is on disk
         return inst, warnings
 
     # ------------------------------------------------------------------ state
@@ -159,6 +166,31 @@ class Instance:
     @property
     def durable_seq(self) -> int | None:
         return None if self.store is None else self.store.durable_seq
+
+    def durability(self) -> tuple[int | None, bool]:
+        """``(durable_seq, durable_completed)``: is the completion (actions) of step
+        ``durable_seq`` durable too? False when unknown (a resend is a harmless duplicate)."""
+        d = self.durable_seq
+        if d is None or self.store is None:
+            return d, False
+        seq, same_record, gen = self._completion
+        if seq != d or (self.pending and self.last_seq == d):
+            # Step d was completed later (by a record not yet known durable) or not at all.
+            return d, False
+        if same_record or self.store.fsync != "interval":
+            # "always" fsyncs each record; "never" counts what the OS has (store docs).
+            return d, True
+        return d, gen <= self._act_flushed
+
+    def sync_completion(self) -> bool:
+        """fsync if the tail of the journal is an act-only completion not yet covered by an
+        fsync. Called from the service's housekeeping thread; True if it flushed."""
+        gen = self._act_gen
+        if self.store is None or gen <= self._act_flushed or self.store.fsync != "interval":
+            return False
+        self.store.flush()
+        self._act_flushed = gen
+        return True
 
     # ------------------------------------------------------------------ intake
     def apply_step(self, step: messages.Step) -> str:
@@ -190,6 +222,12 @@ class Instance:
                     record[field] = value
             self._journal(record)
             advanced = self._apply(checked)
+            if checked.actions is not None:
+                if checked.sensors is not None:
+                    self._completion = (checked.seq, True, 0)
+                else:
+                    self._act_gen += 1
+                    self._completion = (checked.seq, False, self._act_gen)
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)
         return "applied"
@@ -304,6 +342,7 @@ class Instance:
         return last is not None and last >= min_seq
 
     def info(self) -> dict:
+        durable_seq, durable_completed = self.durability()
         with self.lock:
             m = self.model
             return {
@@ -316,7 +355,8 @@ class Instance:
                 "params": _plain(m.params),
                 "seq": self.last_seq,
                 "pending": self.pending,
-                "durable_seq": self.durable_seq,
+                "durable_seq": durable_seq,
+                "durable_completed": durable_completed,
                 "counters": dict(self.counters),
                 "model_steps": int(m.steps),
                 "model_bytes": int(m.nbytes),
@@ -334,7 +374,7 @@ class Instance:
         with self.lock:
             blob = self.model.to_bytes()
             seq, meta = self.last_seq, self.meta()
-            cut = self.store.cut()
+            cut = self.store.cut()  # raises StorageError: nothing reset, retried next tick
             self.changes_since_snapshot = 0
             self.last_snapshot_mono = time.monotonic()
         try:

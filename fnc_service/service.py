@@ -316,18 +316,26 @@ class Service:
             self._leave()
 
     def _durable_loop(self) -> None:
-        """Publish a ``durable`` event when an instance's durable_seq advances."""
-        seen: dict[str, int | None] = {}
+        """Publish a ``durable`` event when an instance's durability advances, and fsync a
+        journal whose tail is an act-only completion once the instance goes quiet (the
+        store's own interval flush covers the stream; this covers the last message)."""
+        seen: dict[str, tuple[int | None, bool]] = {}
+        quiet: dict[str, int | None] = {}
         while not self._stop.wait(0.1):
             for inst in self.registry.instances():
                 try:
-                    d = inst.durable_seq
-                except Exception:  # a store in trouble reports through info
+                    if quiet.get(inst.name, -1) == inst.last_seq:
+                        inst.sync_completion()
+                    quiet[inst.name] = inst.last_seq
+                    state = inst.durability()
+                except FncError as exc:  # a store in trouble reports through info
+                    log.debug("durability of %s unknown: %s", inst.name, exc)
                     continue
-                if d is not None and seen.get(inst.name) != d:
-                    seen[inst.name] = d
+                d, completed = state
+                if d is not None and seen.get(inst.name) != state:
+                    seen[inst.name] = state
                     self._event(inst.name, "durable", f"steps up to {d} are on disk",
-                                durable_seq=d)
+                                durable_seq=d, durable_completed=completed)
 
     # ------------------------------------------------------------------ queries
     def _reply(self, query: zenoh.Query, key: str, body: Any) -> None:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zenoh
-from fnc_service.model import Cartographer
 from support.wire import Events, admin, info, query, step_publisher, wait_for_seq
 
+from fnc_service.model import Cartographer
 from protocol import codec, keys
 from protocol.errors import ExistsError, InvalidError, NotFoundError, NotReadyError
 from protocol.messages import predict_to_wire, reward_to_wire, step_to_wire

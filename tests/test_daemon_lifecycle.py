@@ -206,3 +206,32 @@ def test_a_port_in_use_fails_clearly(daemon, tmp_path):
     res = _serve("--listen", daemon.endpoint, "--data-dir", str(tmp_path / "d2"))
     assert res.returncode == 2
     assert "cannot open Zenoh session" in res.stderr
+
+
+def test_durable_seq_and_completion_are_reported_in_info_and_events(daemon):
+    with zenoh.open(daemon.client_config()) as s:
+        admin(s, "test", "create", name="a", n_features=M, n_actions=N)
+        assert info(s, "a")["durable_seq"] is None
+        from support.wire import Events
+
+        with Events(s, keys.events("a")) as ev:
+            pub = step_publisher(s, "a")
+            pub.put(codec.encode(step_to_wire(0, [0.5] * M, [1.0], [1, 0, 0])))
+            ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 0
+                        and e["durable_completed"] is True)
+            pub.put(codec.encode(step_to_wire(1, [0.5] * M, [1.0])))  # observe only
+            ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 1
+                        and e["durable_completed"] is False)
+            got = info(s, "a")
+            assert got["pending"] is True and got["durable_completed"] is False
+            pub.put(codec.encode(step_to_wire(1, actions=[0, 0, 1])))  # complete it
+            ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 1
+                        and e["durable_completed"] is True)
+        got = info(s, "a")
+        assert (got["durable_seq"], got["durable_completed"], got["pending"]) == (1, True, False)
+    daemon.kill()
+    daemon.restart()
+    with zenoh.open(daemon.client_config()) as s:
+        got = info(s, "a")
+        assert (got["seq"], got["pending"], got["counters"]["actions"]) == (1, False, 2)
+        assert (got["durable_seq"], got["durable_completed"]) == (1, True)
