@@ -20,8 +20,13 @@ Exactly-once (issue 4): with ``outbox=N`` (default) and a service that reports
 ``durable_seq``, every sent message stays in a bounded :class:`~clients.outbox.Outbox`
 until the service says it is durable; after a reconnect (the step publisher's matching
 status goes back to true) the client asks ``info`` for ``durable_seq`` and resends the
-rest, in order, before any new step. When the outbox is full, ``observe``/``act``/``step``
-wait (up to ``outbox_timeout``) for acknowledgements, then raise ``TimeoutError``.
+rest, in order, before any new step (new steps wait in the outbox meanwhile, so the
+service never sees a newer seq before the older ones it missed). A ``storage`` event
+(the service could not journal a step) triggers the same replay once ``info`` shows the
+disk healthy again. Steps the service refused as invalid leave the outbox. When the
+outbox is full, ``observe``/``act``/``step`` wait (up to ``outbox_timeout``) for
+acknowledgements, then raise ``TimeoutError``. Acknowledgements come from the ``durable``
+events and from ``info``; see :mod:`clients.outbox` for the exact rule.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from typing import Any
 import zenoh
 
 from protocol import codec, keys, messages, validate
-from protocol.errors import FncError, InvalidError
+from protocol.errors import FncError, InvalidError, StorageError
 from protocol.messages import Event
 
 from . import wire
@@ -260,6 +265,11 @@ class AgentClient(ClientBase):
         durable = wire.durability_from_event(event)
         if durable is not None:
             self._ack(durable)
+        elif wire.storage_refusal(event) and self._outbox is not None:
+            # The service could not journal a step and applied nothing: hold new steps in
+            # the outbox and replay from durable_seq once its disk works again.
+            self._need_resend = True
+            self._reconnected.set()
         elif wire.refused_step_seq(event) is not None:
             seq = wire.refused_step_seq(event)
             with self._acked:
@@ -303,6 +313,8 @@ class AgentClient(ClientBase):
             return 0
         # Not under the lock: new messages meanwhile only queue up in the outbox.
         info = self._planner.info(timeout=min(self.timeout, 1.0))
+        if info.get("storage_error"):
+            raise StorageError(f"{self.name}: {info['storage_error']} (resend postponed)")
         with self._lock:
             durable = wire.durability_from_info(info)
             if durable is not None:

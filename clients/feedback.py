@@ -11,7 +11,8 @@ Each message is applied on arrival as one reward update of that channel with the
 instance's current trace (eq 11). Messages go through a BLOCK/RELIABLE publisher, and
 :meth:`confirm` (also tried, best effort, by :meth:`close`) waits until the service's ``feedback``
 counter shows them, or raises the error of a rejection the service announced as an
-event (an unknown channel name, say).
+event (an unknown channel name, say). Events do not say who sent the message they
+refuse: with several feedback clients on one instance, a client may see another's.
 """
 
 from __future__ import annotations
@@ -117,11 +118,13 @@ class FeedbackClient(ClientBase):
         wait = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + wait
         while True:
-            errors = self.rejections()
+            applied = wire.feedback_count_from_info(self.info()) - self._baseline
+            with self._lock:  # refusals and their errors are updated together
+                refused = self.refused
+                errors, self._rejections = self._rejections, []
             if errors:
                 raise errors[0]
-            applied = wire.feedback_count_from_info(self.info()) - self._baseline
-            if applied + self.refused >= self.sent:
+            if applied + refused >= self.sent:
                 return applied
             if time.monotonic() > deadline:
                 raise TimeoutError(

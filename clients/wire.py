@@ -21,6 +21,7 @@ __all__ = [
     "durability_from_event",
     "feedback_count_from_info",
     "refused_step_seq",
+    "storage_refusal",
 ]
 
 
@@ -104,3 +105,8 @@ def refused_step_seq(event: Event) -> int | None:
         return None
     seq = event.seq
     return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
+
+
+def storage_refusal(event: Event) -> bool:
+    """True for a step the service could not journal (kind ``storage``): resend it later."""
+    return event.kind == "storage" and (event.extra or {}).get("topic") == "step"
