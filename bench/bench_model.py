@@ -5,6 +5,7 @@ Usage::
     .venv/bin/python bench/bench_model.py                 # all cases, full lengths
     .venv/bin/python bench/bench_model.py --quick         # short runs, for a smoke check
     .venv/bin/python bench/bench_model.py --case drift --steps 2000
+    .venv/bin/python bench/bench_model.py --repeat 3      # keep the fastest of 3 timing runs
 
 Cases (each step is observe + predict + act, timed around those three calls only):
 
@@ -19,6 +20,10 @@ Cases (each step is observe + predict + act, timed around those three calls only
   one random action per step, K=2 with 30% absent, 10,000 steps.
   Target: >= 1,000 steps/s and < 300 MB peak.
 * ``small``: M=16, N=4, K=4, paper mode, fuzzy sensors.  Target: >= 20,000 steps/s.
+
+Our model runs twice per case by default: ``ours`` (numba kernels for the sparse store, when
+numba is importable) and ``ours-np`` (``FNC_NO_NUMBA=1``, the pure-numpy path), so the table
+shows whether the compiled helper earns its place (``--numba on|off|both``).
 
 Memory, per case, each in a fresh subprocess so the peaks do not mix:
 
@@ -55,7 +60,7 @@ CASES = {
     "small": (16, 4, 4, 20_000, 3000),
 }
 TARGETS = {
-    "compat": ">= 10x reference",
+    "compat": ">= 10x reference (wall)",
     "drift": ">= 1,000 steps/s, < 300 MB",
     "small": ">= 20,000 steps/s",
 }
@@ -169,21 +174,26 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
         tracemalloc.start()
     base_rss = _current_rss_mb()
     model = build(m, n, k)
-    elapsed = 0.0
+    elapsed = cpu = 0.0
     for t in range(steps):
         sensors, rewards, actions = _inputs(trace, t)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         step(model, sensors, rewards, actions)
         elapsed += time.perf_counter() - t0
+        cpu += time.process_time() - c0
     row = {"case": case, "impl": impl, "steps": steps, "trace": trace["sha256"],
            "python": f"{sys.version_info[0]}.{sys.version_info[1]}"}
+    if impl != "ref":
+        import fnc_service.transitions as transitions
+
+        row["numba"] = bool(getattr(transitions, "HAVE_NUMBA", False))
     if measure == "mem":
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         row["tracemalloc_mb"] = peak / 2**20
     else:
         row.update(seconds=elapsed, steps_per_s=steps / elapsed, peak_rss_mb=_rss_mb(),
-                   base_rss_mb=base_rss)
+                   cpu_steps_per_s=steps / max(cpu, 1e-9), base_rss_mb=base_rss)
         nbytes = getattr(model, "nbytes", None)
         if nbytes is None and impl == "ref":
             nbytes = sum(v.nbytes for v in vars(model).values() if hasattr(v, "nbytes"))
@@ -204,10 +214,17 @@ def _spawn(python: str, case: str, impl: str, steps: int, measure: str) -> dict:
     cmd = [python, str(Path(__file__).resolve()), "--worker", case, "--impl", impl,
            "--steps", str(steps), "--measure", measure]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    if impl == "ours-np":
+        env["FNC_NO_NUMBA"] = "1"  # fnc_service.transitions then takes its pure-numpy path
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise RuntimeError(f"{case}/{impl}/{measure} failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _best(python: str, case: str, impl: str, steps: int, repeat: int) -> dict:
+    runs = [_spawn(python, case, impl, steps, "time") for _ in range(max(1, repeat))]
+    return max(runs, key=lambda r: r["steps_per_s"])
 
 
 def _fmt(v, spec):
@@ -222,8 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short runs (smoke check)")
     parser.add_argument("--no-ref", action="store_true", help="skip the reference library")
     parser.add_argument("--no-tracemalloc", action="store_true", help="skip the tracemalloc run")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="timing runs per case; the fastest is kept (shared machines)")
     parser.add_argument("--worker", choices=list(CASES), help=argparse.SUPPRESS)
-    parser.add_argument("--impl", choices=["ours", "ref"], default="ours", help=argparse.SUPPRESS)
+    parser.add_argument("--numba", choices=["both", "on", "off"], default="both",
+                        help="our model with numba kernels (on), the pure-numpy path (off, "
+                        "FNC_NO_NUMBA=1) or both (default), so numba must earn its place")
+    parser.add_argument("--impl", choices=["ours", "ours-np", "ref"], default="ours",
+                        help=argparse.SUPPRESS)
     parser.add_argument("--measure", choices=["time", "mem"], default="time",
                         help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -235,46 +258,58 @@ def main(argv: list[str] | None = None) -> int:
     cases = list(CASES) if args.case == "all" else [args.case]
     ref_py = None if args.no_ref else _ref_python()
     rows = []
+    impls = {"both": ["ours", "ours-np"], "on": ["ours"], "off": ["ours-np"]}[args.numba]
     for case in cases:
         steps = args.steps or CASES[case][4 if args.quick else 3]
-        row = _spawn(sys.executable, case, "ours", steps, "time")
-        if not args.no_tracemalloc:
-            row["tracemalloc_mb"] = _spawn(sys.executable, case, "ours", steps,
-                                           "mem")["tracemalloc_mb"]
-        rows.append(row)
-        print(f"{case:7s} ours: {row['steps_per_s']:,.0f} steps/s over {steps} steps, "
-              f"peak RSS {row['peak_rss_mb']:.1f} MB", flush=True)
+        mine = []
+        for impl in impls:
+            row = _best(sys.executable, case, impl, steps, args.repeat)
+            if not args.no_tracemalloc:
+                row["tracemalloc_mb"] = _spawn(sys.executable, case, impl, steps,
+                                               "mem")["tracemalloc_mb"]
+            rows.append(row)
+            mine.append(row)
+            print(f"{case:7s} {impl}{' (numba)' if row.get('numba') else ' (numpy)'}: "
+                  f"{row['steps_per_s']:,.0f} steps/s over {steps} steps, "
+                  f"peak RSS {row['peak_rss_mb']:.1f} MB", flush=True)
         if case == "compat":
             if ref_py is None:
                 print("compat  reference: skipped ("
                       + ("--no-ref" if args.no_ref else ".venv-ref absent: run "
                          "`python tools/ref_env.py --ensure`") + ")")
             else:
-                ref = _spawn(str(ref_py), case, "ref", steps, "time")
+                ref = _best(str(ref_py), case, "ref", steps, args.repeat)
                 if not args.no_tracemalloc:
                     ref["tracemalloc_mb"] = _spawn(str(ref_py), case, "ref", steps,
                                                    "mem")["tracemalloc_mb"]
                 rows.append(ref)
-                same = "same trace" if ref["trace"] == row["trace"] else "TRACE DIFFERS"
-                row["ratio"] = row["steps_per_s"] / ref["steps_per_s"]
-                print(f"compat  naive-cartographer 3.0.1 (Python {ref['python']}, own "
-                      f"process): {ref['steps_per_s']:,.0f} steps/s, {same}; "
-                      f"ratio ours/ref = {row['ratio']:.1f}x", flush=True)
+                for row in mine:
+                    same = "same trace" if ref["trace"] == row["trace"] else "TRACE DIFFERS"
+                    row["ratio"] = row["steps_per_s"] / ref["steps_per_s"]
+                    row["cpu_ratio"] = row["cpu_steps_per_s"] / ref["cpu_steps_per_s"]
+                    print(f"compat  naive-cartographer 3.0.1 (Python {ref['python']}, own "
+                          f"process): {ref['steps_per_s']:,.0f} steps/s, {same}; "
+                          f"{row['impl']}/ref = {row['ratio']:.1f}x wall, "
+                          f"{row['cpu_ratio']:.1f}x CPU", flush=True)
 
     print()
-    print("peak RSS = ru_maxrss of the timing process; tracemalloc = peak Python+numpy "
-          "allocations (separate run); model = nbytes of the model state")
-    head = (f"{'case':7s} {'impl':5s} {'steps':>6s} {'steps/s':>10s} {'ratio':>6s} "
+    print("steps/s = wall clock around observe+predict+act; CPU st/s = the same by process "
+          "CPU time (less sensitive to other load); ratio = ours/reference, wall clock\n"
+          "peak RSS = ru_maxrss of the timing process; base RSS = VmRSS before the model; "
+          "tracemalloc = peak Python+numpy allocations (separate run); model = nbytes")
+    head = (f"{'case':7s} {'impl':7s} {'steps':>6s} {'steps/s':>10s} {'CPU st/s':>10s} "
+            f"{'ratio':>6s} "
             f"{'peak RSS MB':>11s} {'base RSS':>8s} {'tracemalloc MB':>14s} "
             f"{'model MB':>8s}  target")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['case']:7s} {r['impl']:5s} {r['steps']:>6d} {r['steps_per_s']:>10,.0f} "
+        print(f"{r['case']:7s} {r['impl']:7s} {r['steps']:>6d} {r['steps_per_s']:>10,.0f} "
+              f"{r['cpu_steps_per_s']:>10,.0f} "
               f"{_fmt(r.get('ratio'), '>5.1f') + ('x' if r.get('ratio') else ''):>6s} "
               f"{r['peak_rss_mb']:>11.1f} {r['base_rss_mb']:>8.1f} "
               f"{_fmt(r.get('tracemalloc_mb'), '>14.1f'):>14s} {r['model_mb']:>8.1f}  "
-              f"{TARGETS[r['case']] if r['impl'] == 'ours' else '(reference)'}")
+              f"{'(reference)' if r['impl'] == 'ref' else TARGETS[r['case']]}")
     return 0
 
 
