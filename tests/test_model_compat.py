@@ -239,3 +239,35 @@ def test_zero_rule_helper_only_rewrites_the_all_inactive_case():
     assert library_outcomes_with_issue_zero_rule(active, [0.2, 0.0]) is active
     with pytest.raises(AssertionError):
         library_outcomes_with_issue_zero_rule(np.zeros((1, 2)), [0.0, 0.0])
+
+
+# -- the tooling behind these comparisons ---------------------------------------------------
+
+
+def test_ref_env_ensure_is_idempotent_once_set_up(bridge):
+    # ``bridge`` is only here to skip (with its reason) where .venv-ref cannot exist.
+    import sys
+
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "ref_env.py"), "--ensure"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0
+    assert "nothing to do" in res.stdout, res.stdout
+
+
+def test_ref_bridge_reports_failures_as_data_and_keeps_serving(bridge):
+    bridge.call(op="new", n_sensors=2, n_actions=1)
+    with pytest.raises(AssertionError, match="unknown op"):
+        bridge.call(op="bogus")
+    assert len(bridge.call(op="predict")["rewards"]) == 3
+
+
+def test_benchmark_script_runs_and_prints_its_table():
+    # A smoke run only (tiny, pure numpy, no reference): the figures come from the script.
+    import sys
+
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "bench_model.py"), "--case", "small",
+         "--steps", "50", "--numba", "off", "--no-ref", "--no-tracemalloc"],
+        capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "steps/s" in res.stdout and "small   ours-np" in res.stdout, res.stdout
