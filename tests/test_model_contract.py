@@ -239,6 +239,12 @@ BAD_CTOR = [
     ("learning_rate", -0.1), ("learning_rate", 1.5), ("learning_rate", NAN),
     ("learning_rate", INF), ("learning_rate", "x"), ("learning_rate", None),
     ("trace_floor", -0.1), ("trace_floor", 1.5), ("trace_floor", NAN), ("trace_floor", "0"),
+    # the named compat options
+    ("reward_boost", "yes"), ("reward_boost", 1.5),
+    ("transition_threshold", -0.1), ("transition_threshold", NAN),
+    ("outcome_threshold", 1.5), ("outcome_threshold", "0.1"),
+    ("reward_aggregation", "median"), ("reward_aggregation", None),
+    ("uncertainty_before_first_act", "never"), ("storage", "gpu"),
 ]
 
 

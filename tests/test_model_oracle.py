@@ -217,6 +217,30 @@ def test_like_naive_cartographer_matches_the_compat_oracle(m, n, k, fdr, tdr, ru
     _run(model, oracle, random_trace(rng, m, n, k, 50), rng, p_feedback=0.15)
 
 
+# Each compat difference is its own named option of Cartographer (issue 2); the oracle has
+# a flag for each.  One at a time, on top of paper mode:
+SINGLE_OPTIONS = {
+    "reward_boost": ({"reward_boost": True}, {"reward_boost": True}),
+    "transition_threshold": ({"transition_threshold": 0.1}, {"transition_threshold": 0.1}),
+    "outcome_threshold": ({"outcome_threshold": 0.1}, {"outcome_threshold": 0.1}),
+    "reward_aggregation": ({"reward_aggregation": "max"}, {"reward_aggregation": "max"}),
+    "uncertainty_before_first_act": ({"uncertainty_before_first_act": "zero"},
+                                     {"uncertainty_zero_before_act": True}),
+}
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("option", list(SINGLE_OPTIONS))
+def test_each_compat_option_alone_matches_the_oracle(option, storage):
+    ours, theirs = SINGLE_OPTIONS[option]
+    rng = np.random.default_rng(91)
+    m, n, k = 5, 2, 2
+    kw = dict(feature_memory=0.3, trace_memory=0.6, learning_rate=0.2)
+    model = Cartographer(m, n, k, **kw, trace_floor=0.0, storage=storage, **ours)
+    oracle = Oracle(m, n, k, **kw, **theirs)
+    _run(model, oracle, random_trace(rng, m, n, k, 40), rng, p_feedback=0.2)
+
+
 def test_like_naive_cartographer_defaults_are_the_libraries():
     model = Cartographer.like_naive_cartographer(3, 2)
     assert (model.n_features, model.n_actions, model.n_rewards) == (3, 2, 1)
