@@ -20,13 +20,13 @@ Acknowledgement rule for ``ack(d)`` (``d`` = the service's durable seq):
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass
+from typing import NamedTuple
 
 __all__ = ["OutboxEntry", "Outbox"]
 
 
-@dataclass(frozen=True, slots=True)
-class OutboxEntry:
+class OutboxEntry(NamedTuple):
+    # A NamedTuple, not a frozen dataclass: one is built per step sent (~10x cheaper).
     seq: int
     observes: bool  # True: carries sensors (observe or full step); False: act-only
     payload: bytes
@@ -51,11 +51,12 @@ class Outbox:
 
     def add(self, seq: int, observes: bool, payload: bytes) -> None:
         """Append a sent message; the caller checks :attr:`full` first (raises if full)."""
-        if self.full:
+        entries = self._entries
+        if len(entries) >= self.capacity:
             raise OverflowError(f"outbox full ({self.capacity} unacknowledged messages)")
-        if self._entries and seq < self._entries[-1].seq:
-            raise ValueError(f"outbox: seq {seq} after {self._entries[-1].seq}")
-        self._entries.append(OutboxEntry(seq, observes, payload))
+        if entries and seq < entries[-1][0]:
+            raise ValueError(f"outbox: seq {seq} after {entries[-1][0]}")
+        entries.append(OutboxEntry(seq, observes, payload))
 
     @staticmethod
     def _covered(entry: OutboxEntry, durable_seq: int, completed: bool) -> bool:

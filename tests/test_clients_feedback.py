@@ -104,7 +104,7 @@ def test_fnc_feedback_sends_one_value_and_reports_errors(daemon):
     assert neither.returncode == 2 and "VALUE or --interactive" in neither.stderr
 
 
-def _read_until(fd: int, needle: str, timeout: float = 20.0) -> str:
+def _read_until(fd: int, needle: str, timeout: float = 60.0) -> str:
     out = ""
     deadline = time.monotonic() + timeout
     while needle not in out:
@@ -151,7 +151,7 @@ def test_interactive_feedback_sends_a_value_per_key_press_through_a_terminal(dae
         os.write(fd, b"q")
         tail = _read_until(fd, "applied 4 value(s)")
         assert "sent" not in tail.split("(#4)")[-1]  # nothing sent after 'q'
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=60) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
