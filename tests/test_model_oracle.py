@@ -380,6 +380,31 @@ def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(
 
 
 @pytest.mark.parametrize("storage", STORAGES)
+def test_a_decayed_value_exactly_at_the_floor_is_kept_and_below_it_dropped(storage):
+    # "falls below trace_floor" is strict: 0.02 * 0.5 == 0.01 exactly in binary floating
+    # point, so with trace_floor=0.01 that value stays and the next one (0.005) goes.
+    m, n, k = 2, 1, 1
+    model = Cartographer(m, n, k, feature_memory=0.5, trace_memory=0.5, learning_rate=0.5,
+                         trace_floor=0.01, storage=storage)
+    oracle = Oracle(m, n, k, feature_memory=0.5, trace_memory=0.5, learning_rate=0.5)
+    assert 0.02 * 0.5 == 0.01
+    steps = [([0.02, 1.0], [1.0], [1]), ([0.0, 1.0], [1.0], [0]), ([0.0, 1.0], [1.0], [0])]
+    for t, (s, r, a) in enumerate(steps):
+        for x in (model, oracle):
+            x.observe(s, r)
+        if t == 1:  # f_0 = 0.01 (kept), X_0j = 0.01 (kept): still the exact numbers
+            _check(model, oracle, "one decay, landing exactly on the floor")
+            assert model.feature_trace[0] == 0.01
+        for x in (model, oracle):
+            x.act(a)
+        if t == 1:
+            _check(model, oracle, "after the act that decays X to 0.01")
+    assert model.feature_trace[0] == 0.0  # 0.005 < floor: dropped
+    occ_f, _ = _read_back_sums(model, m, n + 2)
+    assert occ_f[0, 0] < oracle.occ[0][0]  # the 0.005 of X_00 was dropped too
+
+
+@pytest.mark.parametrize("storage", STORAGES)
 @pytest.mark.parametrize("tm", [0.5, 0.9])
 def test_default_floor_on_fuzzy_features_loses_less_than_documented_per_drop(tm, storage):
     floor = _default_floor()
