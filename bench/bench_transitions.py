@@ -86,17 +86,20 @@ def run_case(case: str, steps: int, use_numba: bool, traced: bool) -> dict:
     t = SparseTransitions(m * na2, m, use_numba=use_numba)
     out = np.zeros((na2, m))
     times = np.empty(steps)
+    cpu = np.empty(steps)  # CPU time: the 2 shared cores make wall time noisy
     pairs = 0
     for n, (rows, xs, cols, sv, feats, w, occ) in enumerate(trace(steps, seed=1)):
         pairs += rows.shape[0] * cols.shape[0]
-        t0 = time.perf_counter()
+        out.fill(0.0)  # the model's job, as is building the trace: not timed here
+        c0, t0 = time.thread_time(), time.perf_counter()
         t.add_outer(rows, xs, cols, sv)
-        out.fill(0.0)
         t.max_into(out, feats, w, occ)
         times[n] = time.perf_counter() - t0
+        cpu[n] = time.thread_time() - c0
     res = {
         "case": case, "path": "numba" if use_numba else "numpy", "steps": steps,
         "pairs_per_step": pairs / steps, "nnz": t.nnz, "nbytes": t.nbytes,
+        "cpu_mean_us": cpu.mean() * 1e6, "cpu_last1000_us": cpu[-1000:].mean() * 1e6,
         "mean_us": times.mean() * 1e6, "p50_us": np.median(times) * 1e6,
         "p99_us": np.percentile(times, 99) * 1e6, "max_us": times.max() * 1e6,
         "last1000_us": times[-1000:].mean() * 1e6,
@@ -125,7 +128,8 @@ def main() -> None:
         return
     cases = [args.case] if args.case else sorted(CASES)
     paths = [args.path] if args.path else ["numba", "numpy"]
-    print(f"{'case':7} {'path':6} {'steps':>6} {'pairs':>6} {'mean us':>8} {'p50':>7} "
+    print(f"{'case':7} {'path':6} {'steps':>6} {'pairs':>6} {'cpu us':>7} {'cpu1k':>7} "
+          f"{'mean us':>8} {'p50':>7} "
           f"{'p99':>7} {'max':>9} {'last1k':>7} {'nnz':>10} {'MB held':>8} {'trace MB':>8} "
           f"{'rss MB':>7} {'to_coo ms':>9} check")
     for case in cases:
@@ -142,6 +146,7 @@ def main() -> None:
                 runs.append(json.loads(out.stdout))
             r, rt = runs
             print(f"{case:7} {path:6} {r['steps']:6d} {r['pairs_per_step']:6.0f} "
+                  f"{r['cpu_mean_us']:7.1f} {r['cpu_last1000_us']:7.1f} "
                   f"{r['mean_us']:8.1f} {r['p50_us']:7.1f} {r['p99_us']:7.1f} "
                   f"{r['max_us']:9.0f} {r['last1000_us']:7.1f} {r['nnz']:10d} "
                   f"{r['nbytes'] / 2**20:8.1f} {rt['tracemalloc_peak_mb']:8.1f} "

@@ -3,17 +3,11 @@
 Importing this module imports numba; :mod:`fnc_service.transitions` falls back to its
 pure-numpy path when that fails or when ``FNC_NO_NUMBA=1`` is set.
 
-Layout shared with the Python side (see ``transitions.py`` for the full picture):
-
-- main store, CSR: ``indptr`` int64 (n_rows + 1), ``mcols`` int32, ``mvals`` float64,
-  columns sorted inside each row;
-- delta store for entries created since the last merge: ``d_key`` int64
-  (``row * n_cols + col``), ``d_val`` float64, ``d_next`` int32 (per-row chain, newest
-  first, headed by ``row_head[row]``), found by key through the open-addressing table
-  ``slots`` (int32 indices into the delta arrays, -1 = empty, linear probing).
-
-Every kernel only reads and writes these arrays; allocation and growth stay in Python
-so that big arrays are grown with ``ndarray.resize`` (realloc) and never copied twice.
+Layout (a "gapped CSR", see ``transitions.py``): row r holds ``length[r]`` entries sorted
+by column at ``acols/avals[start[r] : start[r] + length[r]]`` inside a block of ``cap[r]``
+slots of one arena. ``st`` = [used, sum of caps, sum of lengths]: arena slots handed out,
+slots owned by rows (the rest of ``used`` is holes left by relocated rows), stored entries.
+Kernels never allocate arena space: Python grows the arena (realloc) beforehand.
 """
 
 from __future__ import annotations
@@ -21,24 +15,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = [
-    "add_outer_kernel",
-    "max_into_kernel",
-    "merge_kernel",
-    "rehash_kernel",
-    "get_kernel",
-]
-
-# Fibonacci hashing: multiply by 2**64 / phi (as a wrapping int64) and keep the top bits.
-_GOLDEN = np.int64(-7046029254386353131)
+__all__ = ["room_kernel", "add_outer_kernel", "max_into_kernel", "compact_kernel",
+           "get_kernel", "new_cap"]
 
 
 @njit(cache=True, inline="always")
-def _slot(key, shift, mask):
-    return ((key * _GOLDEN) >> shift) & mask
+def new_cap(need, n_cols):
+    # 1.5x growth: fewer relocations (each leaves a hole) for a little slack in hot rows
+    c = need + (need >> 1) + 4
+    return c if c < n_cols else n_cols
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lower_bound(a, lo, hi, x):
     while lo < hi:
         mid = (lo + hi) >> 1
@@ -49,90 +37,146 @@ def _lower_bound(a, lo, hi, x):
     return lo
 
 
-@njit(cache=True)
-def add_outer_kernel(indptr, mcols, mvals, rows, xs, cols, svals, n_cols,
-                     d_key, d_val, d_next, row_head, slots, shift, d_n):
-    """sum[rows[a], cols[b]] += xs[a] * svals[b]; returns the new delta count.
+@njit(cache=True, inline="always")
+def _find(a, lo, hi, x, remaining):
+    """Lower bound of x in a[lo:hi] when ``remaining`` sorted keys are still to be found.
 
-    The caller guarantees room for len(rows) * len(cols) new delta entries.
+    Rows are read from memory anyway, so for short gaps between keys a linear scan
+    (predictable branches, sequential loads) beats binary search (measured: ~25% faster
+    on the drifting-bins trace, equal on the compat one).
     """
-    mask = slots.shape[0] - 1
+    if hi - lo <= 16 * remaining:
+        while lo < hi and a[lo] < x:
+            lo += 1
+        return lo
+    return _lower_bound(a, lo, hi, x)
+
+
+@njit(cache=True)
+def room_kernel(length, rows, n_c, n_cols):
+    """Arena slots add_outer may need in the worst case (every row relocated)."""
+    total = 0
+    for a in range(rows.shape[0]):
+        total += new_cap(length[rows[a]] + n_c, n_cols)
+    return total
+
+
+@njit(cache=True)
+def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_cols,
+                     touch, clock):
+    """sum[rows[a], cols[b]] += xs[a] * svals[b]; the arena has room_kernel() free slots."""
     n_c = cols.shape[0]
+    pos = np.empty(n_c, dtype=np.int64)
+    new = np.empty(n_c, dtype=np.bool_)
+    incs = np.empty(n_c, dtype=np.float64)
     for a in range(rows.shape[0]):
         r = rows[a]
         xa = xs[a]
-        lo = indptr[r]
-        e = indptr[r + 1]
-        base = r * n_cols
+        s = start[r]
+        e = s + length[r]
+        lo = s
+        n_new = 0
         for b in range(n_c):
             c = cols[b]
             inc = xa * svals[b]
-            # cols are sorted, so each search can start where the previous one stopped
-            p = _lower_bound(mcols, lo, e, c)
-            lo = p
-            if p < e and mcols[p] == c:
-                mvals[p] += inc
+            # cols are sorted, so each search starts where the previous one stopped
+            p = _find(acols, lo, e, c, n_c - b)
+            if p < e and acols[p] == c:
+                avals[p] += inc
                 lo = p + 1
-                continue
-            key = base + c
-            h = _slot(key, shift, mask)
-            if row_head[r] != -1:
-                while True:
-                    s = slots[h]
-                    if s == -1 or d_key[s] == key:
-                        break
-                    h = (h + 1) & mask
-                if slots[h] != -1:
-                    d_val[slots[h]] += inc
-                    continue
+                new[b] = False
             else:
-                while slots[h] != -1:
-                    h = (h + 1) & mask
-            if inc == 0.0:
-                # an underflowed product: a dense store would still read 0.0 here
-                continue
-            d_key[d_n] = key
-            d_val[d_n] = 0.0 + inc
-            d_next[d_n] = row_head[r]
-            row_head[r] = d_n
-            slots[h] = d_n
-            d_n += 1
-    return d_n
+                lo = p
+                # an underflowed product creates nothing: a dense store still reads 0.0
+                new[b] = inc != 0.0
+                n_new += new[b]
+            pos[b] = p
+            incs[b] = inc
+        if n_new == 0:
+            continue
+        need = e - s + n_new
+        if need <= cap[r]:
+            # room in the row's block: shift the tail up, inserting from the back
+            k = n_new
+            hi = e
+            for b in range(n_c - 1, -1, -1):
+                if not new[b]:
+                    continue
+                ip = pos[b]
+                for q in range(hi - 1, ip - 1, -1):
+                    acols[q + k] = acols[q]
+                    avals[q + k] = avals[q]
+                acols[ip + k - 1] = cols[b]
+                avals[ip + k - 1] = 0.0 + incs[b]
+                k -= 1
+                hi = ip
+        else:
+            nc = new_cap(need, n_cols)
+            w = st[0]
+            start[r] = w
+            st[0] += nc
+            st[1] += nc - cap[r]
+            cap[r] = nc
+            q = s
+            for b in range(n_c):
+                if not new[b]:
+                    continue
+                ip = pos[b]
+                while q < ip:
+                    acols[w] = acols[q]
+                    avals[w] = avals[q]
+                    w += 1
+                    q += 1
+                acols[w] = cols[b]
+                avals[w] = 0.0 + incs[b]
+                w += 1
+            while q < e:
+                acols[w] = acols[q]
+                avals[w] = avals[q]
+                w += 1
+                q += 1
+        length[r] = need
+        touch[r] = clock
+        st[2] += n_new
 
 
 @njit(cache=True)
-def rehash_kernel(d_key, d_n, slots, shift):
-    """Rebuild the (all -1) table ``slots`` from the first d_n delta keys."""
-    mask = slots.shape[0] - 1
-    for q in range(d_n):
-        h = _slot(d_key[q], shift, mask)
-        while slots[h] != -1:
-            h = (h + 1) & mask
-        slots[h] = q
+def compact_kernel(start, length, cap, acols, avals, order, st, touch, recent):
+    """Close holes: rows in ``order`` (by start) slide down to be contiguous.
+
+    Rows not grown since call ``recent`` also lose their slack (cap = length); hot rows
+    keep it, or they would move again, leaving new holes, at their next insertion.
+    Every row moves to a lower (or equal) position, so copying front to back is safe.
+    """
+    w = 0
+    for n in range(order.shape[0]):
+        r = order[n]
+        s = start[r]
+        ln = length[r]
+        if s != w:
+            for q in range(ln):
+                acols[w + q] = acols[s + q]
+                avals[w + q] = avals[s + q]
+            start[r] = w
+        if touch[r] < recent:
+            cap[r] = ln
+        w += cap[r]
+    st[0] = w
+    st[1] = w
 
 
 @njit(cache=True)
-def get_kernel(indptr, mcols, mvals, r, k, n_cols, d_key, d_val, row_head, slots, shift):
-    s = indptr[r]
-    e = indptr[r + 1]
-    p = _lower_bound(mcols, s, e, k)
-    if p < e and mcols[p] == k:
-        return mvals[p]
-    if row_head[r] == -1:
-        return 0.0
-    mask = slots.shape[0] - 1
-    key = r * n_cols + k
-    h = _slot(key, shift, mask)
-    while slots[h] != -1:
-        if d_key[slots[h]] == key:
-            return d_val[slots[h]]
-        h = (h + 1) & mask
+def get_kernel(start, length, acols, avals, r, k):
+    s = start[r]
+    e = s + length[r]
+    p = _lower_bound(acols, s, e, k)
+    if p < e and acols[p] == k:
+        return avals[p]
     return 0.0
 
 
 @njit(cache=True)
-def max_into_kernel(indptr, mcols, mvals, n_cols, d_key, d_val, d_next, row_head,
-                    out, feats, weights, occ):
+def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
     """out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0))) over stored entries."""
     n_a2 = out.shape[0]
     for n in range(feats.shape[0]):
@@ -141,109 +185,9 @@ def max_into_kernel(indptr, mcols, mvals, n_cols, d_key, d_val, d_next, row_head
         for j in range(n_a2):
             r = i * n_a2 + j
             d = occ[i, j] + 1.0
-            for p in range(indptr[r], indptr[r + 1]):
-                k = mcols[p]
-                t = w * (mvals[p] / d)
+            s = start[r]
+            for p in range(s, s + length[r]):
+                k = acols[p]
+                t = w * (avals[p] / d)
                 if t > out[j, k]:
                     out[j, k] = t
-            q = row_head[r]
-            base = r * n_cols
-            while q != -1:
-                k = d_key[q] - base
-                t = w * (d_val[q] / d)
-                if t > out[j, k]:
-                    out[j, k] = t
-                q = d_next[q]
-
-
-@njit(cache=True)
-def merge_kernel(indptr, mcols, mvals, old_nnz, n_cols, d_key, d_val, d_next, row_head, d_n):
-    """Fold the delta into the CSR arrays in place, walking from the back.
-
-    ``mcols``/``mvals`` must already hold old_nnz + d_n slots (grown by realloc). Every
-    entry moves to a position >= its old one, so writing from the end never overwrites
-    data still to be read. Returns the length of the longest row afterwards.
-    """
-    n_rows = indptr.shape[0] - 1
-    shift = d_n
-    longest = 0
-    buf_c = np.empty(64, dtype=np.int32)
-    buf_v = np.empty(64, dtype=np.float64)
-    for r in range(n_rows - 1, -1, -1):
-        s = indptr[r]
-        e = indptr[r + 1]
-        if shift == 0:
-            # nothing left to move: rows below are already where they belong
-            for rr in range(r, -1, -1):
-                ln = indptr[rr + 1] - indptr[rr]
-                if ln > longest:
-                    longest = ln
-            break
-        q = row_head[r]
-        c = 0
-        while q != -1:
-            c += 1
-            q = d_next[q]
-        if c == 0:
-            if shift > 0:
-                for p in range(e - 1, s - 1, -1):
-                    mcols[p + shift] = mcols[p]
-                    mvals[p + shift] = mvals[p]
-        else:
-            if c > buf_c.shape[0]:
-                size = buf_c.shape[0]
-                while size < c:
-                    size *= 2
-                buf_c = np.empty(size, dtype=np.int32)
-                buf_v = np.empty(size, dtype=np.float64)
-            base = r * n_cols
-            q = row_head[r]
-            m = 0
-            while q != -1:
-                buf_c[m] = np.int32(d_key[q] - base)
-                buf_v[m] = d_val[q]
-                m += 1
-                q = d_next[q]
-            if c <= 32:
-                # insertion sort: chains are short and arrive newest-first
-                for u in range(1, c):
-                    kc = buf_c[u]
-                    vv = buf_v[u]
-                    t = u
-                    while t > 0 and buf_c[t - 1] > kc:
-                        buf_c[t] = buf_c[t - 1]
-                        buf_v[t] = buf_v[t - 1]
-                        t -= 1
-                    buf_c[t] = kc
-                    buf_v[t] = vv
-            else:
-                order = np.argsort(buf_c[:c])
-                sc = buf_c[:c][order]
-                sv = buf_v[:c][order]
-                buf_c[:c] = sc
-                buf_v[:c] = sv
-            w = e + shift - 1
-            p = e - 1
-            t = c - 1
-            while t >= 0:
-                if p >= s and mcols[p] > buf_c[t]:
-                    mcols[w] = mcols[p]
-                    mvals[w] = mvals[p]
-                    p -= 1
-                else:
-                    mcols[w] = buf_c[t]
-                    mvals[w] = buf_v[t]
-                    t -= 1
-                w -= 1
-            rest = shift - c
-            if rest > 0:
-                while p >= s:
-                    mcols[p + rest] = mcols[p]
-                    mvals[p + rest] = mvals[p]
-                    p -= 1
-        indptr[r + 1] = e + shift
-        ln = e + shift - (s + shift - c)
-        if ln > longest:
-            longest = ln
-        shift -= c
-    return longest

@@ -56,6 +56,8 @@ HAVE_NUMBA = _K is not None
 DENSE_LIMIT_BYTES = 32 * 2**20
 _I64 = np.int64
 _F64 = np.float64
+# rows grown in the last this many add_outer calls keep their slack through a compaction
+_HOT_CALLS = 64
 
 
 def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
@@ -174,10 +176,13 @@ class DenseTransitions:
 
 
 class SparseTransitions:
-    """Only touched sums are stored: CSR main part + delta of recent new entries.
+    """Only touched sums are stored, each row sorted by column in a block of one arena.
 
-    ``merge_min`` is the smallest delta worth merging (tests set it tiny to exercise
-    merges); ``use_numba=None`` uses numba when available.
+    A row that outgrows its block moves to the end of the arena with 50% slack, leaving
+    a hole; when holes and slack exceed 1/16 of the arena (and at least ``merge_min``
+    slots), rows slide down in place to close them, so memory stays within ~15% of
+    12 bytes an entry and no step ever copies the whole table. ``use_numba=None``
+    uses the numba kernels when available; ``False`` forces the numpy path.
     """
 
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
@@ -189,18 +194,15 @@ class SparseTransitions:
             raise RuntimeError("use_numba=True but numba is not importable (or FNC_NO_NUMBA=1)")
         self._numba = bool(use_numba)
         self._merge_min = max(1, int(merge_min))
-        self._indptr = np.zeros(self.n_rows + 1, dtype=_I64)
+        self._start = np.zeros(self.n_rows, dtype=_I64)
+        self._length = np.zeros(self.n_rows, dtype=np.int32)
+        self._cap = np.zeros(self.n_rows, dtype=np.int32)
         self._cols = np.empty(0, dtype=np.int32)
         self._vals = np.empty(0, dtype=_F64)
-        self._longest = 0  # longest main row: bounds the numpy binary search
-        if self._numba:
-            self._row_head = np.full(self.n_rows, -1, dtype=np.int32)
-            self._d_n = 0
-            self._alloc_delta(256)
-        else:
-            # numpy path: delta kept as sorted keys (row * n_cols + col) and values
-            self._d_key = np.empty(0, dtype=_I64)
-            self._d_val = np.empty(0, dtype=_F64)
+        self._st = np.zeros(3, dtype=_I64)  # used slots, sum of caps, stored entries
+        self._longest = 0  # bound on row length for the numpy binary search
+        self._touch = np.zeros(self.n_rows, dtype=_I64)  # add_outer call that last grew a row
+        self._clock = 0
 
     # ------------------------------------------------------------------ public interface
     def add_outer(self, rows, xs, cols, svals) -> None:
@@ -211,20 +213,18 @@ class SparseTransitions:
         _check_bounds("cols", cols, self.n_cols)
         if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
             raise ValueError("add_outer: rows/xs or cols/svals differ in length")
-        need = rows.shape[0] * cols.shape[0]
-        if need == 0:
+        n_c = cols.shape[0]
+        if rows.shape[0] == 0 or n_c == 0:
             return
-        if not self._numba:
+        self._clock += 1
+        if self._numba:
+            self._ensure_room(_K.room_kernel(self._length, rows, n_c, self.n_cols))
+            _K.add_outer_kernel(self._start, self._length, self._cap, self._cols, self._vals,
+                                self._st, rows, xs, cols, svals, self.n_cols, self._touch,
+                                self._clock)
+        else:
             self._np_add_outer(rows, xs, cols, svals)
-            return
-        if self._d_n + need > self._merge_limit():
-            self._merge()
-        if self._d_n + need > self._d_key.shape[0]:
-            self._grow_delta(self._d_n + need)
-        self._d_n = _K.add_outer_kernel(
-            self._indptr, self._cols, self._vals, rows, xs, cols, svals, self.n_cols,
-            self._d_key, self._d_val, self._d_next, self._row_head, self._slots,
-            self._shift, self._d_n)
+        self._longest = min(self.n_cols, self._longest + n_c)
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0)))`` per stored entry."""
@@ -242,112 +242,97 @@ class SparseTransitions:
         if occ.ndim != 2 or occ.shape[1] != n_a2 or occ.shape[0] <= feats[-1]:
             raise ValueError(f"max_into: occ must be (M, {n_a2}), got {occ.shape}")
         if self._numba:
-            _K.max_into_kernel(self._indptr, self._cols, self._vals, self.n_cols, self._d_key,
-                               self._d_val, self._d_next, self._row_head, out, feats,
+            _K.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
                                weights, occ)
         else:
             self._np_max_into(out, feats, weights, occ)
 
     def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Stored entries sorted by (row, col): rows int64, cols int64, vals float64."""
-        self._merge()
-        rows = np.repeat(np.arange(self.n_rows, dtype=_I64), np.diff(self._indptr))
-        return rows, self._cols.astype(_I64), self._vals.copy()
+        pos = _ranges(self._start, self._length.astype(_I64))
+        rows = np.repeat(np.arange(self.n_rows, dtype=_I64), self._length)
+        return rows, self._cols[pos].astype(_I64), self._vals[pos]
 
     def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Compact export (12 bytes an entry): indptr int64, cols int32, vals float64."""
-        self._merge()
-        return self._indptr.copy(), self._cols.copy(), self._vals.copy()
+        indptr = np.zeros(self.n_rows + 1, dtype=_I64)
+        np.cumsum(self._length, out=indptr[1:])
+        pos = _ranges(self._start, self._length.astype(_I64))
+        return indptr, self._cols[pos], self._vals[pos]
 
     @classmethod
     def from_coo(cls, n_rows, n_cols, rows, cols, vals, **options) -> SparseTransitions:
         n_rows, n_cols, rows, cols, vals = _check_coo(n_rows, n_cols, rows, cols, vals)
         t = cls(n_rows, n_cols, **options)
-        np.cumsum(np.bincount(rows, minlength=n_rows), out=t._indptr[1:])
+        t._length[:] = np.bincount(rows, minlength=n_rows)
+        t._cap[:] = t._length
+        np.cumsum(t._length[:-1], out=t._start[1:])
+        # fresh arrays from _check_coo own their data, so later growth can realloc them
         t._cols = cols.astype(np.int32)
-        t._vals = vals  # a fresh array from _check_coo: owned, so resizable
-        t._longest = int(np.diff(t._indptr).max())
+        t._vals = vals
+        t._st[:] = rows.shape[0]
+        t._longest = int(t._length.max())
         return t
 
     @property
     def nnz(self) -> int:
-        d = self._d_n if self._numba else self._d_key.shape[0]
-        return int(self._indptr[-1]) + int(d)
+        return int(self._st[2])
 
     @property
     def nbytes(self) -> int:
-        arrs = [self._indptr, self._cols, self._vals, self._d_key, self._d_val]
-        if self._numba:
-            arrs += [self._d_next, self._row_head, self._slots]
+        arrs = (self._start, self._length, self._cap, self._touch, self._cols, self._vals)
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:
         r, k = int(r), int(k)
         if not (0 <= r < self.n_rows and 0 <= k < self.n_cols):
             raise IndexError(f"({r}, {k}) is outside {self.n_rows} x {self.n_cols}")
-        if self._numba:
-            return float(_K.get_kernel(self._indptr, self._cols, self._vals, r, k, self.n_cols,
-                                       self._d_key, self._d_val, self._row_head, self._slots,
-                                       self._shift))
-        s, e = self._indptr[r], self._indptr[r + 1]
-        p = s + np.searchsorted(self._cols[s:e], k)
-        if p < e and self._cols[p] == k:
-            return float(self._vals[p])
-        key = r * self.n_cols + k
-        q = np.searchsorted(self._d_key, key)
-        if q < self._d_key.shape[0] and self._d_key[q] == key:
-            return float(self._d_val[q])
-        return 0.0
+        s = int(self._start[r])
+        e = s + int(self._length[r])
+        p = s + int(np.searchsorted(self._cols[s:e], k))
+        return float(self._vals[p]) if p < e and self._cols[p] == k else 0.0
 
-    # ------------------------------------------------------------------ delta and merges
-    def _merge_limit(self) -> int:
-        nnz = int(self._indptr[-1])
-        if self._numba:
-            # a merge costs O(nnz): letting the delta grow with main keeps it O(1) amortised
-            return max(self._merge_min, nnz >> 4)
-        # numpy inserts into a sorted delta (O(delta) a step): balance that against merges
-        return max(self._merge_min, math.isqrt(nnz) * 32)
-
-    def _alloc_delta(self, cap: int) -> None:
-        self._d_key = np.empty(cap, dtype=_I64)
-        self._d_val = np.empty(cap, dtype=_F64)
-        self._d_next = np.empty(cap, dtype=np.int32)
-        self._new_slots(cap)
-
-    def _new_slots(self, cap: int) -> None:
-        bits = max(4, (2 * cap - 1).bit_length())  # table at most half full
-        self._slots = np.full(1 << bits, -1, dtype=np.int32)
-        self._shift = 64 - bits
-
-    def _grow_delta(self, need: int) -> None:
-        cap = max(need, 2 * self._d_key.shape[0])
-        for a in (self._d_key, self._d_val, self._d_next):
-            a.resize(cap, refcheck=False)
-        self._new_slots(cap)
-        _K.rehash_kernel(self._d_key, self._d_n, self._slots, self._shift)
-
-    def _merge(self) -> None:
-        if not self._numba:
-            self._np_merge()
+    # ------------------------------------------------------------------ arena management
+    def _ensure_room(self, slots: int) -> None:
+        size = self._cols.shape[0]
+        used = int(self._st[0])
+        if used + slots <= size:
             return
-        d_n = self._d_n
-        if d_n == 0:
+        holes = used - int(self._st[1])
+        if holes > max(self._merge_min, used >> 4):
+            self._compact()
+            used = int(self._st[0])
+        if used + slots > size:
+            size = max(used + slots, size + (size >> 4), 1024)
+            # realloc: large blocks are remapped by the allocator, not copied
+            self._cols.resize(size, refcheck=False)
+            self._vals.resize(size, refcheck=False)
+
+    def _compact(self) -> None:
+        live = np.flatnonzero(self._cap)
+        order = live[np.argsort(self._start[live], kind="stable")]
+        recent = self._clock - _HOT_CALLS
+        if self._numba:
+            _K.compact_kernel(self._start, self._length, self._cap, self._cols, self._vals,
+                              order, self._st, self._touch, recent)
             return
-        old = int(self._indptr[-1])
-        self._cols.resize(old + d_n, refcheck=False)
-        self._vals.resize(old + d_n, refcheck=False)
-        longest = _K.merge_kernel(self._indptr, self._cols, self._vals, old, self.n_cols,
-                                  self._d_key, self._d_val, self._d_next, self._row_head, d_n)
-        self._longest = max(self._longest, int(longest))
-        self._row_head[self._d_key[:d_n] // self.n_cols] = -1
-        self._slots.fill(-1)
-        self._d_n = 0
+        cold = order[self._touch[order] < recent]
+        self._cap[cold] = self._length[cold]
+        w = 0
+        for r in order.tolist():
+            s, ln = int(self._start[r]), int(self._length[r])
+            if s != w:  # overlapping slices: numpy copies through a buffer when needed
+                self._cols[w:w + ln] = self._cols[s:s + ln]
+                self._vals[w:w + ln] = self._vals[s:s + ln]
+                self._start[r] = w
+            w += int(self._cap[r])
+        self._st[0] = self._st[1] = w
 
     # ------------------------------------------------------------------ numpy path
     def _np_find(self, rr: np.ndarray, cc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised lower bound of cc within main row rr: (position, found)."""
-        lo = self._indptr[rr]
-        end = self._indptr[rr + 1]
+        """Vectorised lower bound of cc within row rr: (arena position, found)."""
+        lo = self._start[rr]
+        end = lo + self._length[rr]
         hi = end.copy()
         mc = self._cols
         if mc.shape[0] == 0:
@@ -362,83 +347,77 @@ class SparseTransitions:
         return lo, found
 
     def _np_add_outer(self, rows, xs, cols, svals) -> None:
-        n_c = cols.shape[0]
+        n_r, n_c = rows.shape[0], cols.shape[0]
         rr = np.repeat(rows, n_c)
-        cc = np.tile(cols, rows.shape[0])
+        cc = np.tile(cols, n_r)
         inc = (xs[:, None] * svals[None, :]).ravel()
         pos, found = self._np_find(rr, cc)
         self._vals[pos[found]] += inc[found]
-        miss = ~found
-        if not miss.any():
+        new = ~found & (inc != 0.0)
+        if not new.any():
             return
-        keys = rr[miss] * self.n_cols + cc[miss]
-        im = inc[miss]
-        dk = self._d_key
-        dp = np.searchsorted(dk, keys)
-        hit = dp < dk.shape[0]
-        hit[hit] = dk[dp[hit]] == keys[hit]
-        self._d_val[dp[hit]] += im[hit]
-        new = ~hit & (im != 0.0)
-        if new.any():
-            self._d_key = np.insert(dk, dp[new], keys[new])
-            self._d_val = np.insert(self._d_val, dp[new], 0.0 + im[new])
-            if self._d_key.shape[0] > self._merge_limit():
-                self._np_merge()
-
-    def _np_merge(self) -> None:
-        n_d = self._d_key.shape[0]
-        if n_d == 0:
-            return
-        drows = self._d_key // self.n_cols
-        dcols = self._d_key - drows * self.n_cols
-        # p[q]: main entries before delta entry q; sorted because the delta keys are
-        p, _ = self._np_find(drows, dcols)
-        old = int(self._indptr[-1])
-        self._cols.resize(old + n_d, refcheck=False)
-        self._vals.resize(old + n_d, refcheck=False)
-        # move main entries to the back chunk by chunk (from the end, so nothing unread
-        # is overwritten): entry at pos moves past the delta entries with p[q] <= pos
-        b = old
-        chunk = 1 << 18
-        while b > 0:
-            a = max(0, b - chunk)
-            pos = np.arange(a, b, dtype=_I64)
-            dest = pos + np.searchsorted(p, pos, side="right")
-            self._cols[dest] = self._cols[a:b].copy()
-            self._vals[dest] = self._vals[a:b].copy()
-            b = a
-        dd = p + np.arange(n_d, dtype=_I64)
-        self._cols[dd] = dcols
-        self._vals[dd] = self._d_val
-        self._indptr += np.searchsorted(drows, np.arange(self.n_rows + 1, dtype=_I64))
-        self._longest = int(np.diff(self._indptr).max())
-        self._d_key = np.empty(0, dtype=_I64)
-        self._d_val = np.empty(0, dtype=_F64)
+        ins = pos[new] - self._start[rr[new]]  # in-row offsets survive a compaction
+        k_row = new.reshape(n_r, n_c).sum(axis=1)
+        touched = k_row > 0
+        tr, k = rows[touched], k_row[touched].astype(_I64)
+        ln = self._length[tr].astype(_I64)
+        need = ln + k
+        nc = np.minimum(need + (need >> 1) + 4, self.n_cols)
+        self._ensure_room(int(nc.sum()))  # worst case: a compaction trims every cap
+        reloc = need > self._cap[tr]
+        old_start = self._start[tr]  # read after a possible compaction
+        base = old_start.copy()
+        if reloc.any():
+            used = int(self._st[0])
+            rc = nc[reloc]
+            base[reloc] = used + np.cumsum(rc) - rc
+            self._st[0] = used + int(rc.sum())
+            self._st[1] += int((rc - self._cap[tr[reloc]]).sum())
+            self._cap[tr[reloc]] = rc
+        # old entries of the touched rows move up past the new entries placed before them
+        src = _ranges(old_start, ln)
+        row_of = np.repeat(np.arange(tr.shape[0]), ln)
+        new_keys = rr[new] * self.n_cols + cc[new]  # sorted: rows then cols ascending
+        first_new = np.cumsum(k) - k
+        old_keys = tr[row_of] * self.n_cols + self._cols[src]
+        before = np.searchsorted(new_keys, old_keys) - first_new[row_of]
+        dest_old = base[row_of] + (src - old_start[row_of]) + before
+        nrow = np.repeat(np.arange(tr.shape[0]), k)
+        rank = np.arange(new_keys.shape[0]) - first_new[nrow]
+        dest_new = base[nrow] + ins + rank
+        moved_c, moved_v = self._cols[src], self._vals[src]  # gathered copies: safe in place
+        self._cols[dest_old] = moved_c
+        self._vals[dest_old] = moved_v
+        self._cols[dest_new] = cc[new]
+        self._vals[dest_new] = 0.0 + inc[new]
+        self._start[tr] = base
+        self._length[tr] = need
+        self._touch[tr] = self._clock
+        self._st[2] += int(k.sum())
 
     def _np_max_into(self, out, feats, weights, occ) -> None:
         n_a2 = out.shape[0]
         r = (feats[:, None] * n_a2 + np.arange(n_a2)).ravel()
-        jj = np.tile(np.arange(n_a2, dtype=_I64), feats.shape[0])
-        d = (occ[feats] + 1.0).ravel()
-        wr = np.repeat(weights, n_a2)
+        ln = self._length[r].astype(_I64)
+        tot = int(ln.sum())
+        if tot == 0:
+            return
+        rep = np.repeat(np.arange(r.shape[0]), ln)
+        pos = _ranges(self._start[r], ln)
+        d = (occ[feats] + 1.0).ravel()[rep]
+        t = np.repeat(weights, n_a2)[rep] * (self._vals[pos] / d)
         flat = out.reshape(-1)
-        s, e = self._indptr[r], self._indptr[r + 1]
-        segs = [(s, e, self._cols, self._vals, None)]
-        if self._d_key.shape[0]:
-            base = r * self.n_cols
-            ds = np.searchsorted(self._d_key, base)
-            de = np.searchsorted(self._d_key, base + self.n_cols)
-            segs.append((ds, de, self._d_key, self._d_val, base))
-        for s, e, ks, vs, base in segs:
-            ln = e - s
-            tot = int(ln.sum())
-            if tot == 0:
-                continue
-            rep = np.repeat(np.arange(r.shape[0]), ln)
-            pos = np.arange(tot, dtype=_I64) - (np.cumsum(ln) - ln)[rep] + s[rep]
-            k = ks[pos] if base is None else ks[pos] - base[rep]
-            t = wr[rep] * (vs[pos] / d[rep])
-            np.maximum.at(flat, jj[rep] * self.n_cols + k, t)
+        np.maximum.at(flat, np.tile(np.arange(n_a2), feats.shape[0])[rep] * self.n_cols
+                      + self._cols[pos], t)
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Concatenated ``arange(s, s + n)`` for each (s, n), as int64 positions."""
+    tot = int(lengths.sum())
+    if tot == 0:
+        return np.empty(0, dtype=_I64)
+    offs = np.cumsum(lengths) - lengths
+    return np.arange(tot, dtype=_I64) + np.repeat(starts - offs, lengths)
 
 
 def make_transitions(n_rows: int, n_cols: int, storage: str = "auto", **options):
