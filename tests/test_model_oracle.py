@@ -54,7 +54,17 @@ def _run(model, oracle, trace, rng=None, p_feedback=0.0):
         model.act(step["actions"])
         oracle.act(step["actions"])
         _check(model, oracle, f"step {t} after act")
+        _check_one_hot(model, oracle, f"step {t} after act")
     assert model.steps == len(trace)
+
+
+def _check_one_hot(model, oracle, where):
+    # predict() weighs each feature by its activity, so a wrong sum behind a weak feature
+    # can hide behind the max; one-hot what-ifs expose every feature's sums on its own.
+    for i in range(oracle.M):
+        e = [0.0] * oracle.M
+        e[i] = 1.0
+        _check(model, oracle, f"{where}, one-hot what-if e_{i}", e)
 
 
 PAPER_CONFIGS = [
@@ -158,6 +168,7 @@ def test_irregular_call_order_still_follows_the_equations(preset, storage):
         for x in (model, oracle):
             getattr(x, call[0])(*call[1:])
         _check(model, oracle, f"call {c} ({call[0]})")
+        _check_one_hot(model, oracle, f"call {c}")
 
 
 @pytest.mark.parametrize("m,n,k", [(4, 0, 1), (4, 2, 0), (1, 0, 0), (3, 5, 1)])
@@ -399,6 +410,10 @@ def test_a_decayed_value_exactly_at_the_floor_is_kept_and_below_it_dropped(stora
             x.act(a)
         if t == 1:
             _check(model, oracle, "after the act that decays X to 0.01")
+            # predict() weighs feature 0 by 0.01 only; read the sums back one-hot instead.
+            occ_f, trans_f = _read_back_sums(model, m, n + 2)
+            assert np.max(np.abs(occ_f - np.asarray(oracle.occ))) <= 1e-12
+            assert np.max(np.abs(trans_f - np.asarray(oracle.trans))) <= 1e-12
     assert model.feature_trace[0] == 0.0  # 0.005 < floor: dropped
     occ_f, _ = _read_back_sums(model, m, n + 2)
     assert occ_f[0, 0] < oracle.occ[0][0]  # the 0.005 of X_00 was dropped too
@@ -556,3 +571,4 @@ def test_any_call_sequence_matches_the_oracle(world):
         for x in (model, oracle):
             getattr(x, call[0])(*call[1:])
         _check(model, oracle, f"call {c} ({call[0]})")
+    _check_one_hot(model, oracle, "at the end")
