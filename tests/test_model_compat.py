@@ -150,6 +150,9 @@ def _drive(bridge, model_factory, m, n, k, kwargs, seed, steps=60):
         ours.observe(step["sensors"], step["rewards"])
         features = np.maximum(np.asarray(step["sensors"]), keep * features)
         queries = [None] if step["whatif"] is None else [None, step["whatif"]]
+        # One-hot what-ifs expose each feature's own sums, which predict()'s max over
+        # features can hide behind a stronger feature.
+        queries += [[1.0 if i == h else 0.0 for i in range(m)] for h in range(m)]
         for sensors in queries:
             ref = bridge.call(op="predict") if sensors is None else bridge.call(
                 op="predict", sensors=sensors)
