@@ -109,7 +109,7 @@ class AdminClient(ClientBase):
         errors = [r for _, r in replies if isinstance(r, FncError)]
         # Prefer the most informative error: "not found" from every service says least.
         errors.sort(key=lambda e: isinstance(e, NotFoundError))
-        raise errors[0]
+        raise errors[0] if errors else TimeoutError(f"{op}: only timeouts came back")
 
     # ----------------------------------------------------------------- operations
     def create(

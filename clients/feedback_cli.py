@@ -78,7 +78,8 @@ def _cbreak(stream: IO[str]) -> Iterator[None]:
     fd = stream.fileno()
     saved = termios.tcgetattr(fd)
     try:
-        tty.setcbreak(fd)
+        # TCSANOW, not the default TCSAFLUSH: keys typed before this point are kept.
+        tty.setcbreak(fd, termios.TCSANOW)
         yield
     finally:
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
@@ -90,13 +91,15 @@ def _fmt(value: float) -> str:
 
 def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], out: IO[str]) -> int:
     """The key loop; returns how many values were sent."""
-    out.write(
-        f"feedback for {client.name!r} channel {channel!r}: press + (+1), - (-1), 0 (0); q quits\n"
-    )
-    out.flush()
     sent = 0
     fd = stdin.fileno()
     with _cbreak(stdin):
+        # The prompt only once keys are read one by one: whoever reacts to it is safe.
+        out.write(
+            f"feedback for {client.name!r} channel {channel!r}: "
+            "press + (+1), - (-1), 0 (0); q quits\n"
+        )
+        out.flush()
         while True:
             raw = os.read(fd, 1)
             if not raw:

@@ -14,7 +14,7 @@ from typing import Any
 import zenoh
 
 from protocol import codec
-from protocol.errors import FncError, RemoteError, error_from_wire
+from protocol.errors import FncError, NotFoundError, RemoteError, error_from_wire
 
 __all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply"]
 
@@ -41,7 +41,7 @@ def _payload(obj: Any) -> bytes | None:
     return None if obj is None else codec.encode(obj)
 
 
-def decode_reply(reply: zenoh.Reply) -> dict | FncError:
+def decode_reply(reply: zenoh.Reply) -> dict | FncError | TimeoutError:
     """A reply's decoded map, or the error it carries (never raised here)."""
     if reply.ok is not None:
         try:
@@ -51,7 +51,7 @@ def decode_reply(reply: zenoh.Reply) -> dict | FncError:
     raw = reply.err.payload.to_bytes()
     if raw == b"Timeout":
         # Zenoh's own timeout marker, not the service's: treat it like no reply at all.
-        return TimeoutError("Zenoh reported a timeout")  # type: ignore[return-value]
+        return TimeoutError("Zenoh reported a timeout")
     try:
         return error_from_wire(codec.decode(raw))
     except FncError:
@@ -61,15 +61,29 @@ def decode_reply(reply: zenoh.Reply) -> dict | FncError:
 def query_one(
     session: zenoh.Session, key: str, request: Any = None, *, timeout: float = DEFAULT_TIMEOUT
 ) -> dict:
-    """Send one query, return the first reply's map; raise its error or ``TimeoutError``."""
-    replies = session.get(key, payload=_payload(request), timeout=timeout)
+    """Send one query, return the first successful reply's map.
+
+    Several services may answer one instance key (each serves ``<prefix>/*/...``; those
+    that do not host the instance say ``not_found``), so replies are not consolidated:
+    the first success wins; with none, the most telling error is raised (``not_found``
+    only if every service said so); with no reply at all, ``TimeoutError``.
+    """
+    replies = session.get(
+        key,
+        payload=_payload(request),
+        timeout=timeout,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    errors: list[FncError] = []
     for reply in replies:
         result = decode_reply(reply)
-        if isinstance(result, BaseException):
-            if isinstance(result, TimeoutError):
-                continue
-            raise result
-        return result
+        if isinstance(result, dict):
+            return result
+        if isinstance(result, FncError):
+            errors.append(result)
+    if errors:
+        errors.sort(key=lambda e: isinstance(e, NotFoundError))
+        raise errors[0]
     raise TimeoutError(
         f"no reply on {key} within {timeout:g} s: is the service up and does it serve this "
         "instance? (`fnc list` shows what is served)"

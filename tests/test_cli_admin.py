@@ -6,10 +6,12 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 from support.daemon import REPO_ROOT, free_port
 
+from clients.admin import AdminClient
 from clients.admin_cli import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE, main
 
 
@@ -121,3 +123,37 @@ def test_the_installed_entry_point_runs_as_a_program(daemon, tmp_path, how):
     done = subprocess.run(args, capture_output=True, text=True, env=env, timeout=30)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout) == []
+
+
+def test_several_services_are_listed_together_and_create_needs_a_choice(daemon, tmp_path, capsys):
+    from support.daemon import start_daemon
+
+    # A second daemon joins the first one's fabric; clients still connect to the first.
+    other = start_daemon(tmp_path / "other", service_id="other",
+                         extra_args=["--connect", daemon.endpoint])
+    try:
+        c = ["--connect", daemon.endpoint]
+        deadline = time.monotonic() + 10
+        while True:  # the second service's liveliness token travels through the first
+            with AdminClient(connect=daemon.endpoint) as admin:
+                if admin.services() == ["other", "test"]:
+                    break
+            assert time.monotonic() < deadline, "second service never showed up"
+            time.sleep(0.05)
+        code, _, err = fnc(capsys, *c, "create", "x", "-m", "2", "-n", "1")
+        assert code == EXIT_REFUSED and "2 services are up (other, test)" in err
+        assert "--service" in err
+        assert fnc(capsys, *c, "--service", "other", "create", "x", "-m", "2", "-n", "1")[0] == 0
+        assert fnc(capsys, *c, "--service", "test", "create", "y", "-m", "3", "-n", "1")[0] == 0
+        code, out, _ = fnc(capsys, *c, "--json", "list")
+        assert code == 0
+        assert [(i["name"], i["service"]) for i in json.loads(out)] == [("x", "other"),
+                                                                       ("y", "test")]
+        code, out, _ = fnc(capsys, *c, "info", "x")  # info is routed by the instance key
+        assert code == 0 and 'service: "other"' in out
+        code, out, _ = fnc(capsys, *c, "delete", "x")  # delete finds the service hosting x
+        assert code == 0 and 'service: "other"' in out
+        code, _, err = fnc(capsys, *c, "delete", "x")
+        assert code == EXIT_REFUSED and "not_found" in err
+    finally:
+        other.stop()

@@ -101,7 +101,9 @@ def test_every_cli_gets_the_same_connection_flags():
     assert opts.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     assert opts.prefix == "lab/fnc"
     assert opts.kwargs() == {
-        "connect": ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"], "zenoh_config": None, "prefix": "lab/fnc",
+        "connect": ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"],
+        "zenoh_config": None,
+        "prefix": "lab/fnc",
     }
     assert _get(opts.config(), "connect/endpoints") == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     defaults = options_from_args(parser.parse_args([]))

@@ -56,7 +56,8 @@ def test_ties_are_broken_at_random_over_all_tied_actions():
 def test_the_same_seed_gives_the_same_choices():
     rng = np.random.default_rng(7)
     preds = [pred(rng.random(6).round(1), rng.random(6).round(1)) for _ in range(100)]
-    planner_a, planner_b = CuriousPlanner(epsilon=0.3, seed=11), CuriousPlanner(epsilon=0.3, seed=11)
+    planner_a = CuriousPlanner(epsilon=0.3, seed=11)
+    planner_b = CuriousPlanner(epsilon=0.3, seed=11)
     a = [planner_a.choose_index(p) for p in preds]
     assert a == [planner_b.choose_index(p) for p in preds]
     assert a != [CuriousPlanner(epsilon=0.3, seed=12).choose_index(p) for p in preds]
