@@ -138,8 +138,6 @@ def _ours(case: str, m: int, n: int, k: int):
 
 def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
     """Runs inside a fresh subprocess; returns one result row."""
-    import numpy as np
-
     trace = make_trace(case, steps)
     m, n, k = trace["m"], trace["n"], trace["k"]
     if impl == "ref":

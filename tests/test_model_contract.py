@@ -195,6 +195,7 @@ BAD_REWARDS = [
     ("whole_string", "1.0", (), ("'1.0'", "str")),
     ("whole_number", 1.0, (), ("1.0", "float")),
     ("dict", {"0": 1.0}, (), ("dict", "{'0': 1.0}")),
+    ("int_beyond_float", [10**400, None], (), ("1000", "int")),  # float() overflows
 ]
 
 
@@ -217,6 +218,7 @@ BAD_FEEDBACK = [
     ("value_string", (0, "1"), "value", ("'1'", "str")),
     ("value_none", (0, None), "value", ("None",)),
     ("value_list", (0, [1.0]), "value", ("[1.0]", "list")),
+    ("value_int_beyond_float", (0, 10**400), "value", ("1000", "int")),
 ]
 
 

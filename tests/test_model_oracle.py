@@ -303,7 +303,7 @@ def test_default_trace_floor_is_positive_and_its_bound_is_documented():
     floor = _default_floor()
     assert 0.0 < floor < 1.0
     doc = " ".join(filter(None, (model_module.__doc__, Cartographer.__doc__)))
-    assert "trace_floor" in doc and "bound" in doc.lower(), "the floor's error bound is undocumented"
+    assert "trace_floor" in doc and "bound" in doc.lower(), "the floor's bound is undocumented"
 
 
 def _read_back_sums(model, m, n2):
@@ -519,9 +519,9 @@ def test_sparse_storage_matches_dense_without_numba():
     from pathlib import Path
 
     here = Path(__file__).resolve().parent
-    code = ("import sys; sys.path.insert(0, %r); import test_model_oracle as t; "
+    code = (f"import sys; sys.path.insert(0, {str(here)!r}); import test_model_oracle as t; "
             "import fnc_service.transitions as tr; assert not tr.HAVE_NUMBA; "
-            "print(t.sparse_matches_dense(steps=60))" % str(here))
+            "print(t.sparse_matches_dense(steps=60))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**os.environ, "FNC_NO_NUMBA": "1"}, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
