@@ -24,6 +24,15 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, str)
 
 
+def _to_float(v: Any) -> float:
+    # A Python int beyond float range makes float() raise OverflowError; treat it as
+    # "not finite" so callers raise their ValueRangeError instead.
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
+
+
 def _as_array(values: Any, n: int, field: str) -> np.ndarray:
     if isinstance(values, (str, bytes, dict)) or values is None:
         raise FieldTypeError(field, f"a list of {n} numbers", values)
@@ -86,9 +95,10 @@ def reward_vector(values: Any, k: int, field: str = "rewards") -> tuple[np.ndarr
             continue
         if not _is_number(v):
             raise FieldTypeError(field, "a number or nil", v, index=i)
-        fv = float(v)
+        fv = _to_float(v)
         if not math.isfinite(fv):
-            raise ValueRangeError(field, "a finite number or nil", fv, index=i)
+            got = v if isinstance(v, int) else fv  # an int only gets here by overflowing
+            raise ValueRangeError(field, "a finite number or nil", got, index=i)
         out[i] = fv
         present[i] = True
     return out, present
@@ -97,9 +107,9 @@ def reward_vector(values: Any, k: int, field: str = "rewards") -> tuple[np.ndarr
 def finite_number(value: Any, field: str) -> float:
     if not _is_number(value) or isinstance(value, bool):
         raise FieldTypeError(field, "a number", value)
-    fv = float(value)
+    fv = _to_float(value)
     if not math.isfinite(fv):
-        raise ValueRangeError(field, "a finite number", fv)
+        raise ValueRangeError(field, "a finite number", value if isinstance(value, int) else fv)
     return fv
 
 
