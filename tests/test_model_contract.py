@@ -624,3 +624,32 @@ def test_a_resealed_blob_with_a_bad_field_is_rejected(name):
     blob = _tampered(TAMPERS[name])
     with pytest.raises(SnapshotError):
         Cartographer.from_bytes(blob)
+
+
+# -- memory ---------------------------------------------------------------------------------
+
+
+def test_memory_grows_with_co_activations_not_with_m_squared():
+    # M = 20,000, N = 4: a dense M x (N+2) x M array would be 19 GB.  A few one-hot steps
+    # must cost O(M (N+2)) for the per-pair arrays plus what was actually co-activated.
+    import tracemalloc
+
+    m, n = 20_000, 4
+    tracemalloc.start()
+    try:
+        model = Cartographer(m, n, 2)
+        rng = np.random.default_rng(1)
+        for _ in range(30):
+            s = np.zeros(m)
+            s[rng.choice(m, size=5, replace=False)] = 1.0
+            model.observe(s, [1.0, None])
+            model.predict()
+            model.act([1, 0, 0, 0])
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    per_pair = m * (n + 2) * 8  # one float64 per feature-action pair
+    assert model.nbytes < 16 * per_pair, model.nbytes  # ~7 today; dense would be ~20,000
+    assert peak < 40 * per_pair, f"peak {peak / 2**20:.0f} MB while learning"
+    blob = model.to_bytes()
+    assert len(blob) < 16 * per_pair
