@@ -84,7 +84,8 @@ def bridge():
     python = ref_env.ref_python()
     if python is None:
         base, tried = ref_env.find_python312()
-        why = ("no Python 3.12 on this machine (tried: " + ", ".join(tried) + ")"
+        why = ("no Python 3.12 on this machine (tried: "
+               + (", ".join(tried) or "python3.12 on PATH, $(pyenv root)/versions/3.12.*") + ")"
                if base is None else f"Python 3.12 found at {base} but .venv-ref is not set up")
         pytest.skip(f"naive-cartographer==3.0.1 reference unavailable: {why}; "
                     f"run `python tools/ref_env.py --ensure` (make test does)")
