@@ -24,6 +24,7 @@ Usage::
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -199,9 +200,10 @@ class Instance:
         Raises InvalidError (nothing changed, ``rejected`` counted) or StorageError
         (the journal cannot be written: nothing applied, intake paused until it can).
         """
+        m = self.model
         try:
-            checked = messages.check_step(
-                step, self.model.n_features, self.model.n_actions, self.model.n_rewards)
+            checked = _fast_check(step, m.n_features, m.n_actions, m.n_rewards) or \
+                messages.check_step(step, m.n_features, m.n_actions, m.n_rewards)
         except InvalidError:
             with self.lock:
                 self.counters["rejected"] += 1
@@ -395,6 +397,48 @@ class Instance:
         if every_steps and changes >= every_steps:
             return True
         return bool(every_seconds) and now - self.last_snapshot_mono >= every_seconds
+
+
+_FLOAT, _INT = float, int
+
+
+def _fast_check(step: messages.Step, m: int, n: int, k: int) -> messages.Step | None:
+    """``check_step`` for the common well-formed message of plain lists, in one Python
+    pass (several times faster than numpy on small vectors). None: anything unusual, so
+    that ``check_step`` decides and names the error. Accepts exactly what it accepts."""
+    sensors, rewards, actions = step.sensors, step.rewards, step.actions
+    s_arr = a_arr = r_out = None
+    if sensors is not None:
+        if type(sensors) is not list or len(sensors) != m:
+            return None
+        for v in sensors:
+            t = type(v)
+            if (t is not _FLOAT and t is not _INT) or not 0.0 <= v <= 1.0:
+                return None  # also NaN: every comparison with it is False
+        if rewards is None:
+            r_out = [None] * k
+        else:
+            if type(rewards) is not list or len(rewards) != k:
+                return None
+            r_out = []
+            for v in rewards:
+                if v is None:
+                    r_out.append(None)
+                    continue
+                t = type(v)
+                if (t is not _FLOAT and t is not _INT) or not math.isfinite(v):
+                    return None
+                r_out.append(float(v))
+        s_arr = np.array(sensors, dtype=np.float64)
+    if actions is not None:
+        if type(actions) is not list or len(actions) != n:
+            return None
+        for v in actions:
+            t = type(v)
+            if (t is not _FLOAT and t is not _INT) or (v != 0 and v != 1):
+                return None
+        a_arr = np.array(actions, dtype=np.float64)
+    return messages.Step(step.seq, s_arr, r_out, a_arr)
 
 
 def _plain(obj: Any) -> Any:

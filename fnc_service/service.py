@@ -71,8 +71,9 @@ class Service:
         self._tokens: dict[str, Any] = {}
         self._token_lock = threading.Lock()
         self._intake_open = False
-        self._inflight = 0
-        self._inflight_cond = threading.Condition()
+        # Held by an intake callback while it works (one thread per subscriber, so never
+        # contended in steady state); stop() takes them to wait for callbacks in flight.
+        self._intake_locks = {"step": threading.Lock(), "reward": threading.Lock()}
         self._stop = threading.Event()
         self._durable_thread: threading.Thread | None = None
         self.endpoints: list[str] = []
@@ -148,8 +149,9 @@ class Service:
             _undeclare(sub)
         self._subs.clear()
         # Steps already inside a callback finish before the final snapshot.
-        with self._inflight_cond:
-            self._inflight_cond.wait_for(lambda: self._inflight == 0, timeout=10)
+        for lock in self._intake_locks.values():
+            if lock.acquire(timeout=10):
+                lock.release()
         self._stop.set()
         self.waiters.close()
         self.registry.stop_snapshotter()
@@ -220,19 +222,6 @@ class Service:
             self._event(None, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
 
     # ------------------------------------------------------------------ intake
-    def _enter(self) -> bool:
-        with self._inflight_cond:
-            if not self._intake_open:
-                return False
-            self._inflight += 1
-            return True
-
-    def _leave(self) -> None:
-        with self._inflight_cond:
-            self._inflight -= 1
-            if self._inflight == 0:
-                self._inflight_cond.notify_all()
-
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
         """(name, instance, decoded map) or None when rejected (event already sent)."""
         key = str(sample.key_expr)
@@ -264,8 +253,11 @@ class Service:
         return name, inst, obj
 
     def _on_step(self, sample: zenoh.Sample) -> None:
-        if not self._enter():
-            return
+        with self._intake_locks["step"]:
+            if self._intake_open:
+                self._step(sample)
+
+    def _step(self, sample: zenoh.Sample) -> None:
         try:
             got = self._intake_instance(sample, "step")
             if got is None:
@@ -285,12 +277,13 @@ class Service:
         except Exception as exc:  # a bug must not kill the subscriber thread
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
-        finally:
-            self._leave()
 
     def _on_reward(self, sample: zenoh.Sample) -> None:
-        if not self._enter():
-            return
+        with self._intake_locks["reward"]:
+            if self._intake_open:
+                self._reward(sample)
+
+    def _reward(self, sample: zenoh.Sample) -> None:
         try:
             got = self._intake_instance(sample, "reward")
             if got is None:
@@ -312,8 +305,6 @@ class Service:
         except Exception as exc:
             log.exception("reward callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="reward")
-        finally:
-            self._leave()
 
     def _durable_loop(self) -> None:
         """Publish a ``durable`` event when an instance's durability advances, and fsync a

@@ -1,0 +1,130 @@
+"""The instance layer without Zenoh: step state machine, fast validation, replay identity."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fnc_service.config import InstanceSpec
+from fnc_service.instance import Instance, _fast_check
+from fnc_service.model import Cartographer
+from fnc_service.store import InstanceStore
+from protocol import messages
+from protocol.errors import InvalidError
+
+M, N, K = 4, 2, 2
+
+_odd = st.sampled_from([0, 1, 0.5, -0.0, 1.5, -1, math.nan, math.inf, -math.inf, True, False,
+                        "1", None, [0.1], 2**70, 1e-300])
+_unit = st.floats(0, 1) | st.integers(0, 1)
+
+
+def _vec(elem, n):
+    return st.lists(elem, min_size=max(0, n - 1), max_size=n + 1)
+
+
+@settings(max_examples=400, deadline=None)
+@given(sensors=st.none() | _vec(_unit | _odd, M),
+       rewards=st.none() | _vec(st.floats(allow_nan=True) | st.none() | _odd, K),
+       actions=st.none() | _vec(st.integers(0, 1) | _odd, N))
+def test_fast_validation_accepts_exactly_what_check_step_accepts(sensors, rewards, actions):
+    step = messages.Step(3, sensors, rewards if sensors is not None else None, actions)
+    try:
+        ref = messages.check_step(step, M, N, K)
+    except InvalidError:
+        ref = None
+    fast = _fast_check(step, M, N, K)
+    if fast is None:
+        return  # check_step decides (and names the error)
+    assert ref is not None, "the fast path accepted what check_step refuses"
+    for field in ("sensors", "actions"):
+        a, b = getattr(fast, field), getattr(ref, field)
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert fast.rewards == ref.rewards
+
+
+def _inst(**kw) -> Instance:
+    return Instance(InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K),
+                    Cartographer(n_features=M, n_actions=N, n_rewards=K), **kw)
+
+
+def _step(seq, sensors=None, rewards=None, actions=None) -> messages.Step:
+    return messages.parse_step(messages.step_to_wire(seq, sensors, rewards, actions))
+
+
+def test_state_machine_of_observe_act_duplicates_and_completion():
+    inst = _inst()
+    with pytest.raises(InvalidError, match="no step observed"):
+        inst.apply_step(_step(0, actions=[1, 0]))
+    assert inst.apply_step(_step(5, [0.1] * M, [1.0, None])) == "applied"
+    assert inst.pending and inst.last_seq == 5
+    with pytest.raises(InvalidError, match="last observed is 5"):
+        inst.apply_step(_step(6, actions=[1, 0]))
+    assert inst.apply_step(_step(5, actions=[1, 0])) == "applied"
+    assert not inst.pending
+    assert inst.apply_step(_step(5, actions=[0, 1])) == "duplicate"  # already completed
+    assert inst.apply_step(_step(4, [0.2] * M)) == "duplicate"
+    assert inst.apply_step(_step(5, [0.2] * M)) == "duplicate"
+    assert inst.apply_step(_step(9, [0.3] * M)) == "applied"   # seqs may skip
+    assert inst.apply_step(_step(10, [0.4] * M, actions=[1, 1])) == "applied"  # auto-completes 9
+    c = inst.counters
+    assert (c["steps"], c["actions"], c["auto_completed"], c["duplicates"], c["rejected"]) == (
+        3, 2, 1, 3, 2)
+    ref = Cartographer(n_features=M, n_actions=N, n_rewards=K)
+    ref.observe([0.1] * M, [1.0, None])
+    ref.act([1, 0])
+    ref.observe([0.3] * M, None)
+    ref.act([0, 0])
+    ref.observe([0.4] * M, None)
+    ref.act([1, 1])
+    assert inst.model.to_bytes() == ref.to_bytes()
+
+
+def test_a_rejected_message_changes_nothing():
+    inst = _inst()
+    inst.apply_step(_step(0, [0.5] * M, [1.0, 2.0], [1, 0]))
+    before = inst.model.to_bytes()
+    for bad in ({"seq": 1, "sensors": [0.5] * M, "actions": [1, 2]},      # bad actions
+                {"seq": 1, "sensors": [0.5] * (M + 1)},
+                {"seq": 1, "sensors": [0.5] * M, "rewards": [math.nan, 0]}):
+        with pytest.raises(InvalidError):
+            inst.apply_step(messages.parse_step(bad))
+    assert inst.model.to_bytes() == before
+    assert inst.last_seq == 0 and inst.counters["rejected"] == 3
+
+
+def test_restore_replays_the_journal_bit_identically(tmp_path):
+    rng = np.random.default_rng(0)
+    spec = InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K,
+                        reward_names=["task", "human"])
+    inst = Instance.create(spec, store=InstanceStore(tmp_path / "a"))
+    for seq in range(300):
+        s = rng.random(M).round(3)
+        r = [float(rng.normal()), None]
+        a = (rng.random(N) < 0.5).astype(int)
+        if seq % 3 == 0:
+            inst.apply_step(_step(seq, s, r))                 # observe ...
+            inst.apply_step(_step(seq, actions=a))            # ... then act
+        elif seq % 3 == 1:
+            inst.apply_step(_step(seq, s, r, a))
+        else:
+            inst.apply_step(_step(seq, s, r))                 # completed by the next one
+        if seq % 50 == 7:
+            inst.feedback(messages.parse_reward({"channel": "human", "value": 2.0}))
+        if seq == 150:
+            inst.snapshot()                                   # replay starts after it
+    blob, counters, meta = inst.model.to_bytes(), dict(inst.counters), inst.meta()
+    inst.store.close()
+    back, warnings = Instance.restore(InstanceStore(tmp_path / "a"))
+    assert warnings == []
+    assert back.model.to_bytes() == blob
+    assert back.counters == counters
+    assert (back.last_seq, back.pending) == (meta["last_seq"], meta["pending"])
+    assert back.channel_names == ["task", "human"]
+    back.store.close()
