@@ -579,13 +579,11 @@ class Cartographer:
         if not isinstance(header, dict) or header.get("format") != "fnc-model":
             raise SnapshotError("header is not an fnc-model header")
         try:
-            M, N, K = header["dims"]
-            model = cls(M, N, K, **header["params"])
+            M, N, K = (validate.whole_number(d, "dims") for d in header["dims"])
             steps = validate.whole_number(header["steps"], "steps")
             acts = validate.whole_number(header["acts"], "acts")
-            specs = header["arrays"]
-        except SnapshotError:
-            raise
+            specs = list(header["arrays"])
+            params = dict(header["params"])
         except (KeyError, TypeError, ValueError) as exc:
             raise SnapshotError(f"invalid header ({exc})") from exc
         arrays: dict[str, np.ndarray] = {}
@@ -593,7 +591,7 @@ class Cartographer:
             try:
                 name, dtype, shape, nbytes = spec
                 dt = np.dtype(dtype)
-                count = math.prod(shape)
+                count = math.prod(validate.whole_number(d, "shape") for d in shape)
             except (TypeError, ValueError) as exc:
                 raise SnapshotError(f"invalid array description {spec!r}") from exc
             if dt.kind not in "if" or count * dt.itemsize != nbytes or offset + nbytes > end:
@@ -602,6 +600,17 @@ class Cartographer:
             offset += nbytes
         if offset != end:
             raise SnapshotError(f"{end - offset} unexplained bytes after the arrays")
+        # Check the dimensions against the arrays actually present before allocating
+        # anything of that size: a lying header must not make us allocate gigabytes.
+        f = arrays.get("f")
+        if f is None or f.shape != (M,) or arrays.get("occ") is None or (
+            arrays["occ"].shape != (M * (N + 2),)
+        ):
+            raise SnapshotError(f"dims {[M, N, K]} do not match the stored arrays")
+        try:
+            model = cls(M, N, K, **params)
+        except (TypeError, ValueError) as exc:
+            raise SnapshotError(f"invalid header ({exc})") from exc
         model._load_arrays(arrays)
         model.steps, model.acts = steps, acts
         return model
