@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["room_kernel", "add_outer_kernel", "max_into_kernel", "compact_kernel",
-           "get_kernel", "new_cap"]
+           "get_kernel", "new_cap", "dense_add_outer_kernel", "dense_max_into_kernel"]
 
 
 @njit(cache=True, inline="always")
@@ -189,5 +189,32 @@ def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
             for p in range(s, s + length[r]):
                 k = acols[p]
                 t = w * (avals[p] / d)
+                if t > out[j, k]:
+                    out[j, k] = t
+
+
+@njit(cache=True)
+def dense_add_outer_kernel(a, rows, xs, cols, svals):
+    """DenseTransitions.add_outer: same products, same += as the numpy fancy-index path."""
+    for ia in range(rows.shape[0]):
+        r = rows[ia]
+        x = xs[ia]
+        for b in range(cols.shape[0]):
+            a[r, cols[b]] += x * svals[b]
+
+
+@njit(cache=True)
+def dense_max_into_kernel(a, out, feats, weights, occ):
+    """DenseTransitions.max_into: absent entries read 0.0, as in the numpy path."""
+    n_a2 = out.shape[0]
+    n_cols = out.shape[1]
+    for n in range(feats.shape[0]):
+        i = feats[n]
+        w = weights[n]
+        for j in range(n_a2):
+            r = i * n_a2 + j
+            d = occ[i, j] + 1.0
+            for k in range(n_cols):
+                t = w * (a[r, k] / d)
                 if t > out[j, k]:
                     out[j, k] = t

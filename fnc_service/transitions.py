@@ -58,6 +58,8 @@ _I64 = np.int64
 _F64 = np.float64
 # rows grown in the last this many add_outer calls keep their slack through a compaction
 _HOT_CALLS = 64
+# compact when holes exceed 1/2**_HOLE_SHIFT of the used arena
+_HOLE_SHIFT = 4
 
 
 def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
@@ -70,6 +72,10 @@ def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
     return n_rows, n_cols
 
 
+def _col_dtype(n_cols: int) -> type:
+    return np.uint16 if n_cols <= 1 << 16 else np.int32
+
+
 def _as(a, dtype) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=dtype)
 
@@ -80,6 +86,32 @@ def _check_bounds(name: str, idx: np.ndarray, limit: int) -> None:
         raise ValueError(f"{name} must be one-dimensional")
     if idx.shape[0] and (idx[0] < 0 or idx[-1] >= limit):
         raise ValueError(f"{name} must lie in [0, {limit}), got {idx[0]}..{idx[-1]}")
+
+
+def _resolve_numba(use_numba: bool | None) -> bool:
+    if use_numba is None:
+        return HAVE_NUMBA
+    if use_numba and not HAVE_NUMBA:
+        raise RuntimeError("use_numba=True but numba is not importable (or FNC_NO_NUMBA=1)")
+    return bool(use_numba)
+
+
+def _check_max_into(store, out, feats, weights) -> int:
+    n_a2 = out.shape[0] if getattr(out, "ndim", 0) == 2 else 0
+    if (n_a2 == 0 or out.shape[1] != store.n_cols or out.dtype != _F64
+            or not out.flags.c_contiguous or store.n_rows % n_a2):
+        raise ValueError("max_into: out must be C-contiguous float64 (n_actions2, n_cols)")
+    _check_bounds("feats", feats, store.n_rows // n_a2)
+    if feats.shape[0] != weights.shape[0]:
+        raise ValueError("max_into: feats and weights differ in length")
+    return n_a2
+
+
+def _check_occ(occ, n_a2: int, feats: np.ndarray) -> np.ndarray:
+    occ = _as(occ, _F64)
+    if occ.ndim != 2 or occ.shape[1] != n_a2 or occ.shape[0] <= feats[-1]:
+        raise ValueError(f"max_into: occ must be (M, {n_a2}), got {occ.shape}")
+    return occ
 
 
 def _check_coo(n_rows: int, n_cols: int, rows, cols, vals):
@@ -123,33 +155,47 @@ def _check_coo(n_rows: int, n_cols: int, rows, cols, vals):
 
 
 class DenseTransitions:
-    """All ``n_rows * n_cols`` sums in one float64 array (absent entries read 0.0)."""
+    """All ``n_rows * n_cols`` sums in one float64 array (absent entries read 0.0).
 
-    def __init__(self, n_rows: int, n_cols: int) -> None:
+    ``use_numba=None`` uses the numba loops when available (a few times faster than numpy
+    fancy indexing at the small sizes this store is chosen for), same bits either way.
+    """
+
+    def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
+        self._numba = _resolve_numba(use_numba)
         self._a = np.zeros((self.n_rows, self.n_cols), dtype=_F64)
 
     def add_outer(self, rows, xs, cols, svals) -> None:
         """``sum[rows[a], cols[b]] += xs[a] * svals[b]``; rows and cols sorted, unique."""
         rows, cols = _as(rows, _I64), _as(cols, _I64)
+        xs, svals = _as(xs, _F64), _as(svals, _F64)
         _check_bounds("rows", rows, self.n_rows)
         _check_bounds("cols", cols, self.n_cols)
-        # indices are unique, so fancy-index += adds each product exactly once
-        self._a[rows[:, None], cols[None, :]] += _as(xs, _F64)[:, None] * _as(svals, _F64)
+        if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
+            raise ValueError("add_outer: rows/xs or cols/svals differ in length")
+        if self._numba:
+            _K.dense_add_outer_kernel(self._a, rows, xs, cols, svals)
+        else:
+            # indices are unique, so fancy-index += adds each product exactly once
+            self._a[rows[:, None], cols[None, :]] += xs[:, None] * svals
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w_i * (sum[i, j, k] / (occ[i, j] + 1)))``.
 
         ``out`` must start >= 0: absent entries count as 0.0 here.
         """
-        feats = _as(feats, _I64)
-        n_a2 = out.shape[0]
+        feats, weights = _as(feats, _I64), _as(weights, _F64)
+        n_a2 = _check_max_into(self, out, feats, weights)
         if feats.shape[0] == 0:
             return
-        _check_bounds("feats", feats, self.n_rows // n_a2)
+        occ = _check_occ(occ, n_a2, feats)
+        if self._numba:
+            _K.dense_max_into_kernel(self._a, out, feats, weights, occ)
+            return
         blk = self._a.reshape(-1, n_a2, self.n_cols)[feats]
         blk /= occ[feats][:, :, None] + 1.0
-        blk *= _as(weights, _F64)[:, None, None]
+        blk *= weights[:, None, None]
         np.maximum(out, blk.max(axis=0), out=out)
 
     def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -188,16 +234,14 @@ class SparseTransitions:
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
                  merge_min: int = 1 << 16) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
-        if use_numba is None:
-            use_numba = HAVE_NUMBA
-        if use_numba and not HAVE_NUMBA:
-            raise RuntimeError("use_numba=True but numba is not importable (or FNC_NO_NUMBA=1)")
-        self._numba = bool(use_numba)
+        self._numba = _resolve_numba(use_numba)
         self._merge_min = max(1, int(merge_min))
         self._start = np.zeros(self.n_rows, dtype=_I64)
         self._length = np.zeros(self.n_rows, dtype=np.int32)
         self._cap = np.zeros(self.n_rows, dtype=np.int32)
-        self._cols = np.empty(0, dtype=np.int32)
+        # 2-byte columns when they fit (M <= 65536): 10 instead of 12 bytes an entry, and
+        # the row scans of add_outer read half the memory
+        self._cols = np.empty(0, dtype=_col_dtype(self.n_cols))
         self._vals = np.empty(0, dtype=_F64)
         self._st = np.zeros(3, dtype=_I64)  # used slots, sum of caps, stored entries
         self._longest = 0  # bound on row length for the numpy binary search
@@ -229,18 +273,10 @@ class SparseTransitions:
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0)))`` per stored entry."""
         feats, weights = _as(feats, _I64), _as(weights, _F64)
-        n_a2 = out.shape[0]
-        if (out.ndim != 2 or out.shape[1] != self.n_cols or out.dtype != _F64
-                or not out.flags.c_contiguous or self.n_rows % n_a2):
-            raise ValueError("max_into: out must be C-contiguous float64 (n_actions2, n_cols)")
-        _check_bounds("feats", feats, self.n_rows // n_a2)
-        if feats.shape[0] != weights.shape[0]:
-            raise ValueError("max_into: feats and weights differ in length")
+        n_a2 = _check_max_into(self, out, feats, weights)
         if feats.shape[0] == 0:
             return
-        occ = _as(occ, _F64)
-        if occ.ndim != 2 or occ.shape[1] != n_a2 or occ.shape[0] <= feats[-1]:
-            raise ValueError(f"max_into: occ must be (M, {n_a2}), got {occ.shape}")
+        occ = _check_occ(occ, n_a2, feats)
         if self._numba:
             _K.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
                                weights, occ)
@@ -254,7 +290,7 @@ class SparseTransitions:
         return rows, self._cols[pos].astype(_I64), self._vals[pos]
 
     def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Compact export (12 bytes an entry): indptr int64, cols int32, vals float64."""
+        """Compact export: indptr int64, cols uint16 (n_cols <= 65536) or int32, vals float64."""
         indptr = np.zeros(self.n_rows + 1, dtype=_I64)
         np.cumsum(self._length, out=indptr[1:])
         pos = _ranges(self._start, self._length.astype(_I64))
@@ -268,7 +304,7 @@ class SparseTransitions:
         t._cap[:] = t._length
         np.cumsum(t._length[:-1], out=t._start[1:])
         # fresh arrays from _check_coo own their data, so later growth can realloc them
-        t._cols = cols.astype(np.int32)
+        t._cols = cols.astype(_col_dtype(n_cols))
         t._vals = vals
         t._st[:] = rows.shape[0]
         t._longest = int(t._length.max())
@@ -299,7 +335,7 @@ class SparseTransitions:
         if used + slots <= size:
             return
         holes = used - int(self._st[1])
-        if holes > max(self._merge_min, used >> 4):
+        if holes > max(self._merge_min, used >> _HOLE_SHIFT):
             self._compact()
             used = int(self._st[0])
         if used + slots > size:
@@ -429,7 +465,7 @@ def make_transitions(n_rows: int, n_cols: int, storage: str = "auto", **options)
     if storage == "auto":
         storage = "dense" if n_rows * n_cols * 8 <= DENSE_LIMIT_BYTES else "sparse"
     if storage == "dense":
-        return DenseTransitions(n_rows, n_cols)
+        return DenseTransitions(n_rows, n_cols, use_numba=options.get("use_numba"))
     if storage == "sparse":
         return SparseTransitions(n_rows, n_cols, **options)
     raise ValueError(f"storage must be 'auto', 'dense' or 'sparse', got {storage!r}")
@@ -446,3 +482,6 @@ def warm_up() -> None:
     t.max_into(np.zeros((2, 3)), np.array([0, 1]), np.ones(2), np.zeros((2, 2)))
     t.get(0, 1)
     t.to_coo()
+    d = DenseTransitions(4, 3)
+    d.add_outer(np.array([0, 3]), np.ones(2), np.array([1]), one)
+    d.max_into(np.zeros((2, 3)), np.array([0, 1]), np.ones(2), np.zeros((2, 2)))

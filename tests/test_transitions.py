@@ -20,12 +20,16 @@ from protocol.errors import SnapshotError
 PATHS = [False] + ([True] if tr.HAVE_NUMBA else [])
 
 
-def _stores(n_rows, n_cols, merge_min=4):
-    stores = {"dense": DenseTransitions(n_rows, n_cols)}
+def _stores(n_rows, n_cols, merge_min=4, dense=True):
+    """Every store and path; "dense" (the numpy path) is the one the others are held to."""
+    stores = {}
     for use_numba in PATHS:
-        name = "numba" if use_numba else "numpy"
-        stores[name] = SparseTransitions(n_rows, n_cols, use_numba=use_numba,
-                                         merge_min=merge_min)
+        path = "numba" if use_numba else "numpy"
+        if dense:
+            name = "dense" if path == "numpy" else "dense-numba"
+            stores[name] = DenseTransitions(n_rows, n_cols, use_numba=use_numba)
+        stores["sparse-" + path] = SparseTransitions(n_rows, n_cols, use_numba=use_numba,
+                                                     merge_min=merge_min)
     return stores
 
 
@@ -88,6 +92,11 @@ def test_random_sequences_agree_bitwise_across_stores_and_reference(seed):
     n_rows = n_feat * n_a2
     hot = rng.choice(n_rows, max(1, n_rows // 4), replace=False)
     stores = _stores(n_rows, n_cols, merge_min=int(rng.integers(1, 50)))
+    if seed == 5:
+        # more than 65536 columns: int32 instead of uint16 column indices
+        n_cols = 70_000
+        stores = _stores(n_rows, n_cols, merge_min=3, dense=n_rows <= 40)
+        assert stores["sparse-numpy"]._cols.dtype == np.int32
     ref = DictReference()
     occ = rng.random((n_feat, n_a2)) * 5
     for step in range(150):
@@ -113,6 +122,10 @@ def test_random_sequences_agree_bitwise_across_stores_and_reference(seed):
         r, k = int(rng.integers(n_rows)), int(rng.integers(n_cols))
         for t in stores.values():
             assert t.get(r, k) == ref.d.get((r, k), 0.0)
+        if ref.d and step % 5 == 0:
+            (r, k), v = next(iter(ref.d.items()))
+            for t in stores.values():
+                assert t.get(r, k) == v
     coo = ref.to_coo()
     for t in stores.values():
         _assert_same_coo(t.to_coo(), coo)
@@ -125,6 +138,7 @@ def test_restored_store_continues_bit_identically(seed):
     n_rows = n_feat * n_a2
     hot = np.arange(0, n_rows, 2)
     stores = _stores(n_rows, n_cols, merge_min=8)
+    assert len(stores) == 2 * len(PATHS)
     ops = [_random_op(rng, n_feat, n_a2, n_cols, hot) for _ in range(120)]
     for op in ops[:60]:
         for t in stores.values():
