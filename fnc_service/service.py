@@ -71,6 +71,7 @@ class Service:
         self._tokens: dict[str, Any] = {}
         self._token_lock = threading.Lock()
         self._intake_open = False
+        self._serving = False  # instance tokens wait until the queryables exist
         # Held by an intake callback while it works (one thread per subscriber, so never
         # contended in steady state); stop() takes them to wait for callbacks in flight.
         self._intake_locks = {"step": threading.Lock(), "reward": threading.Lock()}
@@ -139,6 +140,10 @@ class Service:
                             ("list", self._admin_list), ("snapshot", self._admin_snapshot)):
             self._decl.append(queries.declare_queryable(
                 keys.admin(self.id, op, p), self._admin_callback(op, handler), complete=True))
+        # Liveliness last: whoever sees a token can use what it announces.
+        self._serving = True
+        for name in self.registry.names():
+            self._on_change(name, True)
         self._decl.append(front.liveliness().declare_token(keys.live_service(self.id, p)))
 
     def stop(self) -> None:
@@ -187,7 +192,7 @@ class Service:
 
     def _on_change(self, name: str, present: bool) -> None:
         front = self._front
-        if front is None:
+        if front is None or not self._serving:
             return
         with self._token_lock:
             old = self._tokens.pop(name, None)
