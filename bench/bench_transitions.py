@@ -1,9 +1,10 @@
 """Benchmark of the transition stores (``fnc_service.transitions``) on model-like traces.
 
 Times only ``add_outer`` + ``max_into`` (what the model calls per step) and prints per-step
-times, stored entries, held bytes and peak memory (tracemalloc peak of a second, traced
-run, and the process's ru_maxrss). Each case runs in its own subprocess so that numba
-and numpy paths do not share a peak.
+CPU and wall times, stored entries, bytes held by the store, and peak memory (tracemalloc
+peak, which also counts the benchmark's own trace arrays, ~3 MB, and the process's
+ru_maxrss, which includes numba/LLVM, ~150 MB). Each case runs in its own subprocess so
+that the numba and numpy paths do not share a peak.
 
     .venv/bin/python bench/bench_transitions.py                 # all cases
     .venv/bin/python bench/bench_transitions.py --case drift --path numba --steps 10000
@@ -78,6 +79,7 @@ def run_case(case: str, steps: int, use_numba: bool, traced: bool) -> dict:
 
     if use_numba:
         warm_up()
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     m = 10_000 if case == "drift" else 1000
     na2 = 12
     trace = _drift_trace if case == "drift" else _compat_trace
@@ -104,6 +106,7 @@ def run_case(case: str, steps: int, use_numba: bool, traced: bool) -> dict:
         "p99_us": np.percentile(times, 99) * 1e6, "max_us": times.max() * 1e6,
         "last1000_us": times[-1000:].mean() * 1e6,
         "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "base_rss_mb": base_rss,
     }
     if traced:
         res["tracemalloc_peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
@@ -120,7 +123,7 @@ def main() -> None:
     ap.add_argument("--case", choices=sorted(CASES))
     ap.add_argument("--path", choices=["numba", "numpy"])
     ap.add_argument("--steps", type=int)
-    ap.add_argument("--traced", action="store_true", help="(internal) run under tracemalloc")
+    ap.add_argument("--traced", action="store_true", help="run under tracemalloc")
     args = ap.parse_args()
     if args.case and args.path:
         steps = args.steps or CASES[args.case]
@@ -131,26 +134,23 @@ def main() -> None:
     print(f"{'case':7} {'path':6} {'steps':>6} {'pairs':>6} {'cpu us':>7} {'cpu1k':>7} "
           f"{'mean us':>8} {'p50':>7} "
           f"{'p99':>7} {'max':>9} {'last1k':>7} {'nnz':>10} {'MB held':>8} {'trace MB':>8} "
-          f"{'rss MB':>7} {'to_coo ms':>9} check")
+          f"{'rss MB':>7} {'base':>5} {'to_coo ms':>9} check")
     for case in cases:
         for path in paths:
             env = dict(os.environ)
             if path == "numpy":
                 env["FNC_NO_NUMBA"] = "1"
-            runs = []
-            for traced in (False, True):
-                cmd = [sys.executable, __file__, "--case", case, "--path", path]
-                cmd += ["--steps", str(args.steps or CASES[case])]
-                cmd += ["--traced"] if traced else []
-                out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
-                runs.append(json.loads(out.stdout))
-            r, rt = runs
+            cmd = [sys.executable, __file__, "--case", case, "--path", path, "--traced"]
+            cmd += ["--steps", str(args.steps or CASES[case])]
+            out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
+            r = rt = json.loads(out.stdout)
             print(f"{case:7} {path:6} {r['steps']:6d} {r['pairs_per_step']:6.0f} "
                   f"{r['cpu_mean_us']:7.1f} {r['cpu_last1000_us']:7.1f} "
                   f"{r['mean_us']:8.1f} {r['p50_us']:7.1f} {r['p99_us']:7.1f} "
                   f"{r['max_us']:9.0f} {r['last1000_us']:7.1f} {r['nnz']:10d} "
                   f"{r['nbytes'] / 2**20:8.1f} {rt['tracemalloc_peak_mb']:8.1f} "
-                  f"{r['maxrss_mb']:7.1f} {r['to_coo_ms']:9.1f} {r['check']:.6e}", flush=True)
+                  f"{r['maxrss_mb']:7.1f} {r['base_rss_mb']:5.0f} {r['to_coo_ms']:9.1f} "
+                  f"{r['check']:.6e}", flush=True)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,8 @@ _I64 = np.int64
 _F64 = np.float64
 # rows grown in the last this many add_outer calls keep their slack through a compaction
 _HOT_CALLS = 64
+# entries gathered at once by to_csr / to_coo (bounds their transient index arrays)
+_GATHER_BLOCK = 1 << 20
 # compact when holes exceed 1/2**_HOLE_SHIFT of the used arena
 _HOLE_SHIFT = 4
 
@@ -202,10 +204,21 @@ class DenseTransitions:
         rows, cols = np.nonzero(self._a)
         return rows.astype(_I64), cols.astype(_I64), self._a[rows, cols]
 
+    def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows, cols, vals = self.to_coo()
+        indptr = np.zeros(self.n_rows + 1, dtype=_I64)
+        np.cumsum(np.bincount(rows, minlength=self.n_rows), out=indptr[1:])
+        return indptr, cols.astype(_col_dtype(self.n_cols)), vals
+
     @classmethod
-    def from_coo(cls, n_rows, n_cols, rows, cols, vals) -> DenseTransitions:
+    def from_csr(cls, n_rows, n_cols, indptr, cols, vals, **options) -> DenseTransitions:
+        sp = SparseTransitions.from_csr(n_rows, n_cols, indptr, cols, vals, use_numba=False)
+        return cls.from_coo(n_rows, n_cols, *sp.to_coo(), **options)
+
+    @classmethod
+    def from_coo(cls, n_rows, n_cols, rows, cols, vals, **options) -> DenseTransitions:
         n_rows, n_cols, rows, cols, vals = _check_coo(n_rows, n_cols, rows, cols, vals)
-        t = cls(n_rows, n_cols)
+        t = cls(n_rows, n_cols, **options)
         t._a[rows, cols] = vals
         return t
 
@@ -284,17 +297,82 @@ class SparseTransitions:
             self._np_max_into(out, feats, weights, occ)
 
     def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Stored entries sorted by (row, col): rows int64, cols int64, vals float64."""
-        pos = _ranges(self._start, self._length.astype(_I64))
+        """Stored entries sorted by (row, col): rows int64, cols int64, vals float64.
+
+        24 bytes an entry: for snapshots of big stores prefer :meth:`to_csr` (10-12).
+        """
+        _, cols, vals = self.to_csr()
         rows = np.repeat(np.arange(self.n_rows, dtype=_I64), self._length)
-        return rows, self._cols[pos].astype(_I64), self._vals[pos]
+        return rows, cols.astype(_I64), vals
 
     def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Compact export: indptr int64, cols uint16 (n_cols <= 65536) or int32, vals float64."""
+        """Entries in row order: indptr int64 (n_rows + 1), cols uint16 (n_cols <= 65536)
+        or int32, vals float64. Gathered a block of rows at a time, so the only transient
+        beyond the result is one block's positions."""
         indptr = np.zeros(self.n_rows + 1, dtype=_I64)
         np.cumsum(self._length, out=indptr[1:])
-        pos = _ranges(self._start, self._length.astype(_I64))
-        return indptr, self._cols[pos], self._vals[pos]
+        nnz = int(indptr[-1])
+        cols = np.empty(nnz, dtype=self._cols.dtype)
+        vals = np.empty(nnz, dtype=_F64)
+        r0 = 0
+        while r0 < self.n_rows:
+            # rows [r0, r1) hold about _GATHER_BLOCK entries
+            r1 = int(np.searchsorted(indptr, indptr[r0] + _GATHER_BLOCK, side="right"))
+            r1 = min(self.n_rows, max(r1 - 1, r0 + 1))
+            pos = _ranges(self._start[r0:r1], self._length[r0:r1].astype(_I64))
+            cols[indptr[r0]:indptr[r1]] = self._cols[pos]
+            vals[indptr[r0]:indptr[r1]] = self._vals[pos]
+            r0 = r1
+        return indptr, cols, vals
+
+    @classmethod
+    def from_csr(cls, n_rows, n_cols, indptr, cols, vals, **options) -> SparseTransitions:
+        """Inverse of :meth:`to_csr`; bad data raises :class:`SnapshotError`."""
+        try:
+            n_rows, n_cols = _check_shape(n_rows, n_cols)
+        except ValueError as exc:
+            raise SnapshotError(f"transitions: {exc}") from None
+        indptr = np.asarray(indptr)
+        if indptr.ndim != 1 or indptr.dtype.kind not in "iu" or indptr.shape[0] != n_rows + 1:
+            raise SnapshotError(f"transitions: indptr must be {n_rows + 1} integers, got "
+                                f"{indptr.dtype} {indptr.shape}")
+        lengths = np.diff(indptr)
+        if indptr[0] != 0 or np.any(lengths < 0):
+            raise SnapshotError("transitions: indptr must start at 0 and never decrease")
+        if np.any(lengths > n_cols):
+            raise SnapshotError(f"transitions: a row holds more than n_cols={n_cols} entries")
+        cols, vals = np.asarray(cols), np.asarray(vals)
+        nnz = int(indptr[-1])
+        for name, a, kinds in (("cols", cols, "iu"), ("vals", vals, "f")):
+            if a.ndim != 1 or a.shape[0] != nnz or a.dtype.kind not in kinds:
+                raise SnapshotError(f"transitions: {name} must be {nnz} "
+                                    f"{'integers' if kinds == 'iu' else 'floats'}, got "
+                                    f"{a.dtype} {a.shape}")
+        if nnz and (int(cols.min()) < 0 or int(cols.max()) >= n_cols):
+            raise SnapshotError(f"transitions: a column is outside [0, {n_cols})")
+        if nnz > 1:
+            # strictly increasing inside each row; a row's first entry may drop
+            ok = cols[1:] > cols[:-1]
+            firsts = indptr[1:-1][(lengths[1:] > 0) & (indptr[1:-1] > 0)]
+            ok[firsts - 1] = True
+            bad = np.flatnonzero(~ok)
+            if bad.size:
+                raise SnapshotError(f"transitions: cols[{bad[0] + 1}] = {cols[bad[0] + 1]} "
+                                    "is not after the previous column of its row")
+        bad = np.flatnonzero(~(np.isfinite(vals) & (vals > 0)))
+        if bad.size:
+            raise SnapshotError(f"transitions: vals[{bad[0]}] = {vals[bad[0]]!r}, expected a "
+                                "finite value > 0")
+        t = cls(n_rows, n_cols, **options)
+        t._start[:] = indptr[:-1]
+        t._length[:] = lengths
+        t._cap[:] = lengths
+        # fresh copies own their data, so later growth can realloc them in place
+        t._cols = cols.astype(_col_dtype(n_cols))
+        t._vals = vals.astype(_F64)
+        t._st[:] = nnz
+        t._longest = int(lengths.max())
+        return t
 
     @classmethod
     def from_coo(cls, n_rows, n_cols, rows, cols, vals, **options) -> SparseTransitions:

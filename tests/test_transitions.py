@@ -145,9 +145,14 @@ def test_restored_store_continues_bit_identically(seed):
             t.add_outer(*op)
     restored = {}
     for name, t in stores.items():
-        # restore every store from every other store's snapshot: formats are shared
-        restored[name] = type(t).from_coo(n_rows, n_cols, *stores["dense"].to_coo())
+        # restore every store from the dense store's snapshot: formats are shared
+        if name.startswith("sparse") and seed % 2:
+            restored[name] = type(t).from_csr(n_rows, n_cols, *stores["dense"].to_csr())
+        else:
+            restored[name] = type(t).from_coo(n_rows, n_cols, *stores["dense"].to_coo())
         _assert_same_coo(restored[name].to_coo(), t.to_coo())
+        for a, b in zip(restored[name].to_csr(), t.to_csr(), strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
     occ = rng.random((n_feat, n_a2))
     for op in ops[60:]:
         for d in (stores, restored):
@@ -215,6 +220,34 @@ def test_from_coo_rejects_bad_data_with_a_snapshot_error(cls, kind):
         cls.from_coo(6, 4, r, c, v)
     # the good data is accepted, so the rejection above is about the defect alone
     cls.from_coo(6, 4, *_good_coo())
+
+
+def _good_csr():
+    return SparseTransitions.from_coo(6, 4, *_good_coo()).to_csr()
+
+
+BAD_CSR = {
+    "short indptr": lambda p, c, v: (p[:-1], c, v),
+    "indptr not from 0": lambda p, c, v: (p + 1, c, v),
+    "decreasing indptr": lambda p, c, v: (np.array([0, 2, 1, 3, 3, 3, 4]), c, v),
+    "too few cols": lambda p, c, v: (p, c[:3], v),
+    "col out of range": lambda p, c, v: (p, np.array([1, 4, 0, 3]), v),
+    "unsorted cols in a row": lambda p, c, v: (p, np.array([3, 1, 0, 3]), v),
+    "duplicate col in a row": lambda p, c, v: (p, np.array([1, 1, 0, 3]), v),
+    "nan value": lambda p, c, v: (p, c, np.array([0.5, np.nan, 2.0, 3.0])),
+    "zero value": lambda p, c, v: (p, c, np.array([0.5, 0.0, 2.0, 3.0])),
+    "float cols": lambda p, c, v: (p, c.astype(float), v),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_CSR))
+@pytest.mark.parametrize("cls", [DenseTransitions, SparseTransitions])
+def test_from_csr_rejects_bad_data_with_a_snapshot_error(cls, kind):
+    p, c, v = BAD_CSR[kind](*_good_csr())
+    with pytest.raises(SnapshotError, match="transitions"):
+        cls.from_csr(6, 4, p, c, v)
+    t = cls.from_csr(6, 4, *_good_csr())
+    _assert_same_coo(t.to_coo(), tuple(np.asarray(a, dtype=a.dtype) for a in _good_coo()))
 
 
 @pytest.mark.parametrize("shape", [(0, 4), (6, -1), (True, 4), (6.0, 4)])
