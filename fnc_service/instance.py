@@ -130,10 +130,20 @@ class Instance:
                 spec.n_features, spec.n_actions, spec.n_rewards):
             raise SnapshotError("model dimensions differ from meta.spec")
         inst = cls(spec, model, store=store, on_advance=on_advance)
-        inst.last_seq = meta.get("last_seq")
-        inst.pending = bool(meta.get("pending", False))
+        last_seq, pending = meta.get("last_seq"), meta.get("pending", False)
+        counters = meta.get("counters", {})
+        if last_seq is not None and (type(last_seq) is not int or last_seq < 0):
+            raise SnapshotError(f"meta.last_seq: expected an int >= 0 or nil, got {last_seq!r}")
+        if type(pending) is not bool or (pending and last_seq is None):
+            raise SnapshotError(f"meta.pending: expected a bool (false before any step), "
+                                f"got {pending!r}")
+        if not isinstance(counters, dict) or any(
+                type(counters.get(k, 0)) is not int or counters.get(k, 0) < 0
+                for k in _COUNTERS):
+            raise SnapshotError(f"meta.counters: expected whole numbers, got {counters!r}")
+        inst.last_seq, inst.pending = last_seq, pending
         for k in _COUNTERS:
-            inst.counters[k] = int(meta.get("counters", {}).get(k, 0))
+            inst.counters[k] = counters.get(k, 0)
         # The snapshot just loaded is the last one (its record is what the store added).
         inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
                               "generation": meta.get("generation", rec.generation),

@@ -128,3 +128,20 @@ def test_restore_replays_the_journal_bit_identically(tmp_path):
     assert (back.last_seq, back.pending) == (meta["last_seq"], meta["pending"])
     assert back.channel_names == ["task", "human"]
     back.store.close()
+
+
+@pytest.mark.parametrize("field, value", [
+    ("last_seq", -1), ("last_seq", "7"), ("pending", 1), ("counters", {"steps": -2}),
+    ("counters", [1]), ("version", 99), ("spec", {"name": "../x"}),
+])
+def test_restore_validates_every_meta_field(tmp_path, field, value):
+    from protocol.errors import SnapshotError
+
+    inst = Instance.create(InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K),
+                           store=InstanceStore(tmp_path / "a"))
+    inst.apply_step(_step(0, [0.5] * M, [1.0, None]))
+    meta = {**inst.meta(), field: value}
+    inst.store.save_snapshot(inst.model.to_bytes(), seq=0, meta=meta)
+    inst.store.close()
+    with pytest.raises(SnapshotError, match=field):
+        Instance.restore(InstanceStore(tmp_path / "a"))
