@@ -420,6 +420,26 @@ def test_a_decayed_value_exactly_at_the_floor_is_kept_and_below_it_dropped(stora
 
 
 @pytest.mark.parametrize("storage", STORAGES)
+def test_fresh_values_below_the_floor_are_never_dropped(storage):
+    # A steady activity of 0.004 < floor: each act sets X = 0.004 afresh (the decayed
+    # gamma * 0.004 is smaller), so nothing decays through the floor and the floored model
+    # must keep the exact sums.
+    floor = _default_floor()
+    tiny = floor * 0.4
+    m, n, k = 2, 1, 1
+    model = Cartographer(m, n, k, trace_memory=0.7, learning_rate=0.3, storage=storage)
+    oracle = Oracle(m, n, k, trace_memory=0.7, learning_rate=0.3)
+    for t in range(20):
+        for x in (model, oracle):
+            x.observe([tiny, 1.0], [float(t % 3)])
+            x.act([1])
+    occ_f, trans_f = _read_back_sums(model, m, n + 2)
+    assert np.max(np.abs(occ_f - np.asarray(oracle.occ))) <= 1e-12
+    assert np.max(np.abs(trans_f - np.asarray(oracle.trans))) <= 1e-12
+    _check_one_hot(model, oracle, "steady sub-floor activity")
+
+
+@pytest.mark.parametrize("storage", STORAGES)
 @pytest.mark.parametrize("tm", [0.5, 0.9])
 def test_default_floor_on_fuzzy_features_loses_less_than_documented_per_drop(tm, storage):
     floor = _default_floor()
