@@ -160,6 +160,11 @@ class AgentClient(ClientBase):
         return 0 if self._outbox is None else len(self._outbox)
 
     @property
+    def connected(self) -> bool:
+        """True when steps reach the service and no replay after an outage is pending."""
+        return self._matching.is_set() and not self._need_resend
+
+    @property
     def exactly_once(self) -> bool:
         """True if this client keeps an outbox (the service reports ``durable_seq``)."""
         return self._outbox is not None

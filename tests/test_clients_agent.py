@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 import pytest
-from fnc_service.model import Cartographer
 from support.daemon import Daemon, free_port, start_daemon
 
 from clients import AdminClient, AgentClient, PlannerClient, Prediction
+from fnc_service.model import Cartographer
 from protocol.errors import (
     DimensionError,
     FieldTypeError,

@@ -9,14 +9,15 @@ model must be byte-identical to a model fed the same steps without interruption.
 from __future__ import annotations
 
 import threading
-from pathlib import Path
 import time
+from pathlib import Path
 
 import numpy as np
-from fnc_service.model import Cartographer
-from fnc_service.store import read_snapshot
+import pytest
 
 from clients import AdminClient, AgentClient
+from fnc_service.model import Cartographer
+from fnc_service.store import read_snapshot
 
 M, N, K = 16, 4, 1
 STEPS = 10_000
@@ -34,6 +35,7 @@ def _trace(seed: int):
         yield sensors, reward, actions
 
 
+@pytest.mark.slow
 def test_steps_are_applied_exactly_once_across_daemon_kills(daemon):
     with AdminClient(connect=daemon.endpoint) as admin:
         admin.create("robot", n_features=M, n_actions=N, n_rewards=K)
@@ -43,18 +45,20 @@ def test_steps_are_applied_exactly_once_across_daemon_kills(daemon):
     ref = Cartographer(n_features=M, n_actions=N, n_rewards=K)
     restarts: list[float] = []
     failure: list[BaseException] = []
+    stop = threading.Event()
 
-    with AgentClient("robot", connect=daemon.endpoint, timeout=10) as agent:
+    # A generous outbox timeout: on a loaded 2-core machine a restart took up to 14 s.
+    with AgentClient("robot", connect=daemon.endpoint, timeout=10, outbox_timeout=120) as agent:
         assert agent.exactly_once
-        progress = threading.Condition()
 
         def killer() -> None:
             try:
                 for point in kill_at:
-                    with progress:
-                        progress.wait_for(lambda p=point: agent.next_seq >= p or failure)
-                    if failure:
-                        return
+                    # Kill at the chosen step, once the agent is back from the last outage
+                    # (back-to-back kills would only test a daemon that is down).
+                    while not (agent.next_seq >= point and agent.connected):
+                        if stop.wait(0.005):
+                            return
                     t0 = time.monotonic()
                     daemon.kill()  # SIGKILL: no snapshot, no goodbye
                     daemon.restart()  # same port and data directory; waits until ready
@@ -62,7 +66,7 @@ def test_steps_are_applied_exactly_once_across_daemon_kills(daemon):
             except BaseException as exc:  # reported by the main thread
                 failure.append(exc)
 
-        thread = threading.Thread(target=killer, name="killer")
+        thread = threading.Thread(target=killer, name="killer", daemon=True)
         thread.start()
         try:
             for t, (s, r, a) in enumerate(trace):
@@ -73,14 +77,12 @@ def test_steps_are_applied_exactly_once_across_daemon_kills(daemon):
                     agent.step(s, r, a)
                 ref.observe(s, r)
                 ref.act(a)
-                with progress:
-                    progress.notify_all()
                 if t % 50 == 0:
                     time.sleep(0.002)  # ~10 s of streaming, so the kills land mid-stream
+            thread.join(timeout=180)
         finally:
-            with progress:
-                progress.notify_all()
-            thread.join(timeout=120)
+            stop.set()
+            thread.join(timeout=60)
         assert not failure, failure
         assert len(restarts) == KILLS
         info = agent.flush(timeout=30)
@@ -88,8 +90,10 @@ def test_steps_are_applied_exactly_once_across_daemon_kills(daemon):
 
     lost = STEPS - info["model_steps"] if info["model_steps"] < STEPS else 0
     duplicated = info["model_steps"] - STEPS if info["model_steps"] > STEPS else 0
-    print(f"\nexactly-once: {STEPS} steps, {KILLS} SIGKILL+restart (each {min(restarts):.2f}-"
-          f"{max(restarts):.2f} s), {resent} messages resent, lost {lost}, duplicated {duplicated}")
+    print(
+        f"\nexactly-once: {STEPS} steps, {KILLS} SIGKILL+restart (each {min(restarts):.2f}-"
+        f"{max(restarts):.2f} s), {resent} messages resent, lost {lost}, duplicated {duplicated}"
+    )
     assert (lost, duplicated) == (0, 0)
     assert info["seq"] == STEPS - 1 and info["pending"] is False
     assert resent > 0  # the outages did cost puts, and the outbox made up for them

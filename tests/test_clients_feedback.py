@@ -11,10 +11,10 @@ import time
 
 import numpy as np
 import pytest
-from fnc_service.model import Cartographer
 from support.daemon import REPO_ROOT, Daemon
 
 from clients import AdminClient, AgentClient, FeedbackClient
+from fnc_service.model import Cartographer
 from protocol.errors import FieldTypeError, InvalidError, NotFoundError, ValueRangeError
 
 M, N = 3, 2
