@@ -144,12 +144,22 @@ class _Child:
 
 
 # ---------------------------------------------------------------------- child modes
-def bare_server(endpoint: str, reply_bytes: int) -> None:
-    """The baseline: a plain router, a counting subscriber, a fixed-size reply queryable."""
+def bare_server(endpoint: str, reply_bytes: int, work_us: float = 0.0) -> None:
+    """The baseline: a plain router, a counting subscriber, a fixed-size reply queryable.
+
+    With ``work_us`` the subscriber busy-waits that long per message (holding the GIL, as
+    the daemon's step handling does): Zenoh with a consumer as slow as the daemon, which
+    shows what BLOCK back-pressure alone does to queries during a flood.
+    """
     reply = b"\x00" * reply_bytes
     count = [0]
+    work = work_us / 1e6
 
     def on_sample(_sample: zenoh.Sample) -> None:
+        if work:
+            end = time.perf_counter() + work
+            while time.perf_counter() < end:
+                pass
         count[0] += 1  # one callback thread per subscriber: no lock needed
 
     def on_predict(query: zenoh.Query) -> None:
@@ -343,7 +353,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="fnc-bench-") as tmp:
         d = start_daemon(Path(tmp) / "data", service_id=SERVICE_ID,
                          config_file=args.daemon_config)
-        bare = None
+        bare = slow = None
         try:
             with zenoh.open(d.client_config()) as dq, zenoh.open(d.client_config()) as dp:
                 for name in ("ingest", "query", "flood"):
@@ -376,9 +386,25 @@ def run(args: argparse.Namespace) -> int:
                     fl_b, fc_b, ft_b = queries_under_flood(
                         bq, BARE_PREDICT, nf, bare_ep, BARE_STEP, bare_count,
                         max_seconds=args.flood_seconds)
+                # The same, with a bare subscriber that takes as long per message as the
+                # daemon did per step.
+                work_us = 1e6 / ing_d["rate"]
+                slow_ep = f"tcp/127.0.0.1:{free_port()}"
+                slow = _Child("--bare-server", slow_ep, str(reply_bytes), f"{work_us:.1f}")
+                with zenoh.open(client_config(slow_ep)) as sq:
+                    _time_queries(sq, BARE_PREDICT, None, 50)
+
+                    def slow_count() -> int:
+                        return codec.decode(_ok_payload(list(sq.get(BARE_COUNT, timeout=5))))
+
+                    fl_s, fc_s, ft_s = queries_under_flood(
+                        sq, BARE_PREDICT, nf, slow_ep, BARE_STEP, slow_count,
+                        max_seconds=args.flood_seconds)
         finally:
             if bare is not None:
                 bare.finish()
+            if slow is not None:
+                slow.finish()
             code = d.stop()
     if code != 0:
         print(f"warning: daemon exited with {code}", file=sys.stderr)
@@ -387,6 +413,7 @@ def run(args: argparse.Namespace) -> int:
     p50b, p99b = percentiles(lat_b)
     f50d, f99d = percentiles(fl_d)
     f50b, f99b = percentiles(fl_b)
+    f50s, f99s = percentiles(fl_s)
     rows = [
         ("ingest steps/s (1 client)", f"{ing_d['rate']:,.0f}", f"{ing_b['rate']:,.0f}",
          f"{ing_d['rate'] / ing_b['rate']:.2f}",
@@ -405,6 +432,9 @@ def run(args: argparse.Namespace) -> int:
         ("flood: predict p99 (us)", f"{f99d:,.0f}", f"{f99b:,.0f}", f"{f99d / f99b:.2f}",
          f"unloaded x{f99d / p99d:.2f} (bare x{f99b / p99b:.2f})"),
         ("flood: steps/s taken", f"{fc_d / ft_d:,.0f}", f"{fc_b / ft_b:,.0f}", "", ""),
+        (f"flood, bare sub {work_us:.0f} us/msg", "", f"p50 {f50s:,.0f}", "",
+         f"p99 {f99s:,.0f} us, {fc_s / ft_s:,.0f} msgs/s: Zenoh with a consumer as slow as "
+         "the daemon"),
     ]
     print(f"\nfnc-service vs bare Zenoh  (M={M} N={N} K={K}; {steps:,} steps, "
           f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under flood; "
@@ -412,7 +442,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"ingest: daemon put {ing_d['sent']:,} in {ing_d['sent_s']:.2f} s, counted "
           f"{ing_d['counted']:,} steps, {ing_d['dups']} duplicates, {ing_d['rejected']} rejected; "
           f"bare counted {ing_b['counted']:,}")
-    widths = (26, 16, 16, 7, 0)
+    widths = (28, 16, 16, 7, 0)
     head = ("", "daemon", "bare zenoh", "ratio", "target")
     print("  ".join(h.ljust(w) if w else h for h, w in zip(head, widths, strict=True)))
     for row in rows:
@@ -432,13 +462,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="service config for the daemon (e.g. [service] split_sessions = false)")
     ap.add_argument("--profile", metavar="OUT",
                     help="record the daemon with py-spy during ingestion (.svg, .json or raw)")
-    ap.add_argument("--bare-server", nargs=2, metavar=("ENDPOINT", "REPLY_BYTES"),
+    ap.add_argument("--bare-server", nargs="+", metavar="ENDPOINT REPLY_BYTES [WORK_US]",
                     help=argparse.SUPPRESS)
     ap.add_argument("--flood-client", nargs=3, metavar=("ENDPOINT", "KEY", "START"),
                     help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.bare_server:
-        bare_server(args.bare_server[0], int(args.bare_server[1]))
+        bare_server(args.bare_server[0], int(args.bare_server[1]),
+                    float(args.bare_server[2]) if len(args.bare_server) > 2 else 0.0)
         return 0
     if args.flood_client:
         flood_client(args.flood_client[0], args.flood_client[1], int(args.flood_client[2]))
