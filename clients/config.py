@@ -15,7 +15,7 @@ Usage::
 
     conf = client_config(connect="tcp/127.0.0.1:7447")
     parser = argparse.ArgumentParser(); add_connection_args(parser)
-    args = parser.parse_args(); conf = config_from_args(args)
+    opts = options_from_args(parser.parse_args())   # .kwargs() for any client, .config()
 """
 
 from __future__ import annotations
