@@ -83,6 +83,8 @@ _UNCERTAINTY_START = ("paper", "zero")
 _STORAGE = ("auto", "dense", "sparse")
 #: "auto" storage keeps transition sums in a dense array up to this size.
 DENSE_LIMIT_BYTES = 32 * 2**20
+#: Up to this many feature-action rows, traces are updated as whole arrays.
+WHOLE_TRACE_ROWS = 65536
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,6 +201,9 @@ class Cartographer:
         )
         self._td = np.zeros((rows, M)) if self._dense else None
         self._t = None if self._dense else SparseTransitions(rows, M)
+        # Traces as whole arrays, or as a list of active rows: the list only pays off
+        # when the floor keeps it short relative to a large number of rows.
+        self._whole = self._dense or self._floor == 0.0 or rows <= WHOLE_TRACE_ROWS
         self.steps = 0  # observations so far
         self.acts = 0  # actions so far
 
@@ -259,24 +264,10 @@ class Cartographer:
         else:
             r, present = validate.reward_vector(rewards, self.n_rewards, "rewards")
         # Everything below works on validated data and cannot fail.
-        if self._dense:
-            self._observe_dense(s, r, present)
-            return
-        xa = self._xa
-        if xa.size:
-            x = self._x[xa]
-            # Transition sums, eq (7): X from the previous act times the outcome s_t.
-            if self._tthr > 0.0:
-                rows = xa[x > self._tthr]
-                cols = np.flatnonzero(s > self._tthr)
-            else:
-                rows = xa
-                cols = np.flatnonzero(s)
-            if rows.size and cols.size:
-                self._t.add_outer(rows, self._x[rows], cols, s[cols])
-            ks = np.flatnonzero(present)
-            if ks.size:
-                self._update_rewards(xa, x, ks, r[ks])
+        if self._whole:
+            self._observe_whole(s, r, present)
+        else:
+            self._observe_active(s, r, present)
         # Feature trace, eq (4); a decayed value under the floor counts as zero.
         if self._gf > 0.0:
             decayed = self._f * self._gf
@@ -287,34 +278,51 @@ class Cartographer:
             self._f = s
         self.steps += 1
 
-    def _observe_dense(self, s: np.ndarray, r: np.ndarray, present: np.ndarray) -> None:
-        # The same equations as the sparse path on whole arrays: rows with X = 0 and
-        # outcomes with s = 0 add exact zeros, so the results are the same.
+    def _observe_active(self, s: np.ndarray, r: np.ndarray, present: np.ndarray) -> None:
+        xa = self._xa
+        if not xa.size:
+            return
+        x = self._x[xa]
+        # Transition sums, eq (7): X from the previous act times the outcome s_t.
+        if self._tthr > 0.0:
+            rows = xa[x > self._tthr]
+            cols = np.flatnonzero(s > self._tthr)
+        else:
+            rows = xa
+            cols = np.flatnonzero(s)
+        if rows.size and cols.size:
+            self._t.add_outer(rows, self._x[rows], cols, s[cols])
+        ks = np.flatnonzero(present)
+        if ks.size:
+            self._update_rewards(xa, x, ks, r[ks])
+
+    def _observe_whole(self, s: np.ndarray, r: np.ndarray, present: np.ndarray) -> None:
+        # The same equations on whole arrays: rows with X = 0 and outcomes with s = 0
+        # add exact zeros, so the results do not depend on the path.
+        if not self.acts:
+            return  # X is all zeros before the first act
         x = self._x
-        if self.acts:
+        if self._dense:
             if self._tthr > 0.0:
                 xt = np.where(x > self._tthr, x, 0.0)
                 st = np.where(s > self._tthr, s, 0.0)
             else:
                 xt, st = x, s
             self._td += xt[:, None] * st[None, :]
-            if present.all():
-                if self.n_rewards:
-                    q = self._q
-                    q += (r[None, :] - q) * x[:, None] * self._rate_column()
-            elif present.any():
-                ks = np.flatnonzero(present)
-                q = self._q[:, ks]
-                q += (r[ks][None, :] - q) * x[:, None] * self._rate_column()
-                self._q[:, ks] = q
-        if self._gf > 0.0:
-            decayed = self._f * self._gf
-            if self._floor > 0.0:
-                decayed[decayed < self._floor] = 0.0
-            self._f = np.maximum(s, decayed)
         else:
-            self._f = s
-        self.steps += 1
+            rows = np.flatnonzero(x > self._tthr)
+            cols = np.flatnonzero(s > self._tthr)
+            if rows.size and cols.size:
+                self._t.add_outer(rows, x[rows], cols, s[cols])
+        if present.all():
+            if self.n_rewards:
+                q = self._q
+                q += (r[None, :] - q) * x[:, None] * self._rate_column()
+        elif present.any():
+            ks = np.flatnonzero(present)
+            q = self._q[:, ks]
+            q += (r[ks][None, :] - q) * x[:, None] * self._rate_column()
+            self._q[:, ks] = q
 
     def _rate_column(self, rows: np.ndarray | None = None) -> Any:
         """The eq-11 learning rate: alpha, or per row alpha + 1/(1 + occ) with the boost."""
@@ -343,7 +351,7 @@ class Cartographer:
         """
         k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
         v = validate.finite_number(value, "value")
-        if self._dense:
+        if self._whole:
             if self.acts:
                 q = self._q[:, k : k + 1]
                 q += (v - q) * self._x[:, None] * self._rate_column()
@@ -356,8 +364,8 @@ class Cartographer:
     def act(self, actions: Any) -> None:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
         a = validate.binary_vector(actions, self.n_actions, "actions")
-        if self._dense:
-            self._act_dense(a)
+        if self._whole:
+            self._act_whole(a)
             return
         n2 = self._n2
         x, xa = self._x, self._xa
@@ -384,7 +392,7 @@ class Cartographer:
             self._occ[xa] += x[xa]
         self.acts += 1
 
-    def _act_dense(self, a: np.ndarray) -> None:
+    def _act_whole(self, a: np.ndarray) -> None:
         n = self.n_actions
         big_a = np.empty(self._n2)
         big_a[:n] = a
@@ -396,7 +404,6 @@ class Cartographer:
             x[x < self._floor] = 0.0
         np.maximum(x, self._f[:, None] * big_a[None, :], out=x)
         self._occ += self._x
-        self._xa = np.zeros(0, dtype=np.int64)  # unused on the dense path
         self.acts += 1
 
     # ----------------------------------------------------------------- prediction
@@ -658,7 +665,7 @@ class Cartographer:
         self._f = f.astype(np.float64, copy=True)
         self._x = np.zeros(rows)
         self._x[xa] = xv
-        # The dense path works on whole arrays and keeps no list of active rows.
-        self._xa = np.zeros(0, np.int64) if self._dense else xa.astype(np.int64, copy=True)
+        # Whole-array traces keep no list of active rows.
+        self._xa = np.zeros(0, np.int64) if self._whole else xa.astype(np.int64, copy=True)
         self._occ = occ.astype(np.float64, copy=True)
         self._q = q.astype(np.float64, copy=True).reshape(rows, K)

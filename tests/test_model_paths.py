@@ -1,0 +1,71 @@
+"""The model's internal paths give the same bytes: whole-array vs active-row traces.
+
+Large models with a trace floor keep a list of active feature-action rows instead of
+updating whole arrays; small ones (and every oracle test) take the whole-array path.
+Forcing the active-row path on small models here shows both compute the same model,
+bit for bit, on random fuzzy traces with absent rewards, feedback and what-if queries.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from model_oracle import random_trace
+
+import fnc_service.model as model_module
+from fnc_service.model import Cartographer
+
+
+def _pair(monkeypatch, **kw):
+    whole = Cartographer(**kw)
+    monkeypatch.setattr(model_module, "WHOLE_TRACE_ROWS", 0)
+    active = Cartographer(**kw)
+    monkeypatch.undo()
+    assert whole._whole and not active._whole  # the paths really differ
+    return whole, active
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(n_features=7, n_actions=3, n_rewards=2, trace_floor=0.05, storage="sparse"),
+        dict(n_features=6, n_actions=2, n_rewards=3, trace_floor=0.2, feature_memory=0.6,
+             trace_memory=0.9, storage="sparse"),
+        dict(n_features=5, n_actions=4, n_rewards=1, trace_floor=0.01, reward_boost=True,
+             transition_threshold=0.1, outcome_threshold=0.1, reward_aggregation="max",
+             storage="sparse"),
+    ],
+)
+def test_active_row_traces_equal_whole_array_traces_bit_for_bit(monkeypatch, kw, seed):
+    rng = np.random.default_rng(seed)
+    whole, active = _pair(monkeypatch, **kw)
+    trace = random_trace(rng, kw["n_features"], kw["n_actions"], kw["n_rewards"], 80)
+    for t, step in enumerate(trace):
+        for m in (whole, active):
+            m.observe(step["sensors"], step["rewards"])
+        for sensors in (None, step["whatif"]):
+            pw, pa = whole.predict(sensors), active.predict(sensors)
+            for name in ("outcomes", "rewards", "uncertainties"):
+                assert np.array_equal(getattr(pw, name), getattr(pa, name)), (t, name)
+        if t % 7 == 3:
+            for m in (whole, active):
+                m.feedback(t % kw["n_rewards"], 0.5 - t / 80)
+        for m in (whole, active):
+            m.act(step["actions"])
+        assert whole.to_bytes() == active.to_bytes(), f"models diverged at step {t}"
+
+
+def test_the_floor_really_prunes_the_active_rows(monkeypatch):
+    whole, active = _pair(monkeypatch, n_features=4, n_actions=1, n_rewards=1,
+                          trace_floor=0.1, trace_memory=0.5, storage="sparse")
+    active.observe([1, 0, 0, 0], [None])
+    active.act([1])
+    assert active._xa.size == 2  # feature 0 with the action and with "average"
+    for _ in range(3):  # 0.5, 0.25, 0.125: still at or above the floor
+        active.observe([0, 0, 0, 0], [None])
+        active.act([0])
+    assert active._xa.size == 2
+    active.observe([0, 0, 0, 0], [None])
+    active.act([0])  # 0.0625 < 0.1: dropped
+    assert active._xa.size == 0
