@@ -84,24 +84,29 @@ def reward_vector(values: Any, k: int, field: str = "rewards") -> tuple[np.ndarr
         return np.zeros(0), np.zeros(0, dtype=bool)
     if isinstance(values, np.ndarray):
         values = values.tolist()
-    if not isinstance(values, Sequence) or isinstance(values, (str, bytes)):
+    if type(values) not in (list, tuple) and (
+        not isinstance(values, Sequence) or isinstance(values, (str, bytes))
+    ):
         raise FieldTypeError(field, f"a list of {k} numbers or nil", values)
     if len(values) != k:
         raise DimensionError(field, k, len(values))
-    out = np.zeros(k)
-    present = np.zeros(k, dtype=bool)
+    out = [0.0] * k
+    present = [False] * k
     for i, v in enumerate(values):
         if v is None:
             continue
-        if not _is_number(v):
+        if type(v) is float:  # the common case, checked first: this runs every step
+            fv = v
+        elif _is_number(v):
+            fv = _to_float(v)
+        else:
             raise FieldTypeError(field, "a number or nil", v, index=i)
-        fv = _to_float(v)
         if not math.isfinite(fv):
             got = v if isinstance(v, int) else fv  # an int only gets here by overflowing
             raise ValueRangeError(field, "a finite number or nil", got, index=i)
         out[i] = fv
         present[i] = True
-    return out, present
+    return np.array(out, dtype=np.float64), np.array(present, dtype=bool)
 
 
 def finite_number(value: Any, field: str) -> float:
