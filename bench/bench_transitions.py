@@ -150,7 +150,7 @@ def main() -> None:
                   f"{r['max_us']:9.0f} {r['last1000_us']:7.1f} {r['nnz']:10d} "
                   f"{r['nbytes'] / 2**20:8.1f} {rt['tracemalloc_peak_mb']:8.1f} "
                   f"{r['maxrss_mb']:7.1f} {r['base_rss_mb']:5.0f} {r['to_coo_ms']:9.1f} "
-                  f"{r['check']:.6e}", flush=True)
+                  f"{r['check']!r}", flush=True)
 
 
 if __name__ == "__main__":

@@ -4,23 +4,27 @@ Row ``r = i * (N + 2) + j`` (feature i, action column j), column k (outcome feat
 Two stores with one interface, bit-identical for the same sequence of operations:
 
 - :class:`DenseTransitions`: a numpy ``(n_rows, n_cols)`` array, for small models;
-- :class:`SparseTransitions`: memory grows with the entries actually touched
-  (~12 bytes each once merged), for M in the thousands.
+- :class:`SparseTransitions`: memory grows with the entries actually stored (10 bytes
+  each for M <= 65536, 12 above, plus ~15% slack and holes), for M in the thousands.
 
 ::
 
     t = make_transitions(n_rows, n_cols)            # dense if <= 32 MiB, else sparse
     t.add_outer(rows, xs, cols, svals)              # sum[rows, cols] += outer(xs, svals)
     t.max_into(out, feats, weights, occ)            # outcome prediction, eq (8)
-    rows, cols, vals = t.to_coo()                   # canonical, for snapshots
-    t2 = type(t).from_coo(n_rows, n_cols, rows, cols, vals)
+    indptr, cols, vals = t.to_csr()                 # compact, for snapshots
+    t2 = type(t).from_csr(n_rows, n_cols, indptr, cols, vals)   # or to_coo / from_coo
 
-The sparse store keeps a CSR *main* part (int64 row pointers, int32 columns, float64
-values) plus a small *delta* of entries created since the last merge. The delta is
-folded into main in place, walking from the back after growing the main arrays with
-``ndarray.resize`` (a realloc: large blocks are remapped, not copied), so a merge never
-holds two copies of the big arrays. Hot paths are numba kernels (:mod:`._kernels`); a
-pure-numpy path gives the same bits when numba is missing or ``FNC_NO_NUMBA=1``.
+The sparse store is a "gapped CSR": each row's entries, sorted by column, sit in a block
+of one arena (``cols`` uint16/int32, ``vals`` float64) with room to grow. New entries are
+inserted in place; a full row moves to the end of the arena with 50% slack, leaving a
+hole. When holes pass 1/16 of the arena, rows slide down in place to close them (rows
+untouched lately also drop their slack). The arena grows with ``ndarray.resize`` (a
+realloc: the allocator remaps large blocks rather than copying), so no operation ever
+holds two copies of the table. Keeping a row contiguous is what makes the hot paths
+fast: a step reads each touched row once, sequentially. The hot paths are numba
+kernels (:mod:`._kernels`); a pure-numpy path gives the same bits when numba is missing
+or ``FNC_NO_NUMBA=1``.
 
 Entries are only ever created by adding a positive product, so a stored value is never
 0.0; an increment that underflows to 0.0 creates nothing (the dense store would still
@@ -29,19 +33,14 @@ read 0.0 there), which keeps ``to_coo`` of both stores identical.
 
 from __future__ import annotations
 
-import math
+import importlib.util
 import os
 
 import numpy as np
 
 from protocol.errors import SnapshotError
 
-try:
-    if os.environ.get("FNC_NO_NUMBA", "") not in ("", "0"):
-        raise ImportError("disabled by FNC_NO_NUMBA")
-    from fnc_service import _kernels as _K
-except ImportError:  # numba missing or disabled: the numpy path takes over
-    _K = None
+_K = None  # fnc_service._kernels once loaded: numba costs ~125 MB of RSS, so load it late
 
 __all__ = [
     "HAVE_NUMBA",
@@ -52,7 +51,9 @@ __all__ = [
     "warm_up",
 ]
 
-HAVE_NUMBA = _K is not None
+# numba is importable and not disabled; it is imported by the first store that uses it
+HAVE_NUMBA = (os.environ.get("FNC_NO_NUMBA", "") in ("", "0")
+              and importlib.util.find_spec("numba") is not None)
 DENSE_LIMIT_BYTES = 32 * 2**20
 _I64 = np.int64
 _F64 = np.float64
@@ -91,11 +92,21 @@ def _check_bounds(name: str, idx: np.ndarray, limit: int) -> None:
 
 
 def _resolve_numba(use_numba: bool | None) -> bool:
-    if use_numba is None:
-        return HAVE_NUMBA
-    if use_numba and not HAVE_NUMBA:
-        raise RuntimeError("use_numba=True but numba is not importable (or FNC_NO_NUMBA=1)")
-    return bool(use_numba)
+    global _K, HAVE_NUMBA
+    if use_numba is False or (use_numba is None and not HAVE_NUMBA):
+        return False
+    if _K is None and HAVE_NUMBA:
+        try:
+            from fnc_service import _kernels
+        except ImportError:  # a broken numba install: the numpy path takes over
+            HAVE_NUMBA = False
+        else:
+            _K = _kernels
+    if _K is None:
+        if use_numba:
+            raise RuntimeError("use_numba=True but numba is not importable (or FNC_NO_NUMBA=1)")
+        return False
+    return True
 
 
 def _check_max_into(store, out, feats, weights) -> int:
@@ -238,10 +249,13 @@ class SparseTransitions:
     """Only touched sums are stored, each row sorted by column in a block of one arena.
 
     A row that outgrows its block moves to the end of the arena with 50% slack, leaving
-    a hole; when holes and slack exceed 1/16 of the arena (and at least ``merge_min``
-    slots), rows slide down in place to close them, so memory stays within ~15% of
-    12 bytes an entry and no step ever copies the whole table. ``use_numba=None``
-    uses the numba kernels when available; ``False`` forces the numpy path.
+    a hole; when holes exceed 1/16 of the arena (and at least ``merge_min`` slots; tests
+    set it tiny), rows slide down in place to close them. Measured on the drifting-bins
+    trace: 11.7M entries in 134 MB (1.15x of 10 bytes an entry). ``use_numba=None`` uses
+    the numba kernels when available; ``False`` forces the numpy path.
+
+    Preconditions (the model guarantees them; only the cheap ones are checked): rows and
+    cols sorted and unique, xs and svals > 0 and finite, out >= 0.
     """
 
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
@@ -551,7 +565,7 @@ def make_transitions(n_rows: int, n_cols: int, storage: str = "auto", **options)
 
 def warm_up() -> None:
     """Compile (or load from cache) the numba kernels now rather than on the first step."""
-    if not HAVE_NUMBA:
+    if not _resolve_numba(None):
         return
     t = SparseTransitions(4, 3, merge_min=1)
     one = np.ones(1)

@@ -267,6 +267,18 @@ def test_out_of_range_indices_are_refused_before_reaching_a_kernel():
         assert t.nnz == 0
 
 
+def test_numba_is_imported_only_by_a_store_that_uses_it():
+    code = (
+        "import sys\n"
+        "from fnc_service import transitions as tr\n"
+        "tr.SparseTransitions(10, 10, use_numba=False)\n"
+        "assert 'numba' not in sys.modules\n"
+        "tr.SparseTransitions(10, 10)\n"
+        "assert ('numba' in sys.modules) == tr.HAVE_NUMBA\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 def test_numpy_path_is_used_when_numba_is_disabled_by_environment():
     code = (
         "import numpy as np, sys\n"
