@@ -89,6 +89,7 @@ class Instance:
         self.storage_error: str | None = None
         self.changes_since_snapshot = 0
         self.last_snapshot_mono = time.monotonic()
+        self._last_attempt = 0.0
         self.created = time.time()
         self.deleted = False
         # Called (outside the lock) when last_seq advances, to wake min_seq waiters.
@@ -400,7 +401,18 @@ class Instance:
             self.last_snapshot = record
         return record
 
+    #: Seconds between snapshot attempts while the store reports a sticky failure.
+    STORAGE_RETRY_S = 2.0
+
     def snapshot_due(self, *, every_steps: int, every_seconds: float, now: float) -> bool:
+        store = self.store
+        if store is not None and store.error is not None:
+            # A failed fsync blocks the journal until a full snapshot succeeds (store
+            # docs), and no change accumulates meanwhile: keep trying, unhurriedly.
+            if now - self._last_attempt >= self.STORAGE_RETRY_S:
+                self._last_attempt = now
+                return True
+            return False
         changes = self.changes_since_snapshot
         if changes == 0:
             return False

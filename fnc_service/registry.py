@@ -183,7 +183,8 @@ class Registry:
 
     def _snapshot_loop(self) -> None:
         snap = self.config.snapshot
-        tick = 0.2 if snap.every_steps else min(1.0, max(0.05, snap.every_seconds / 4))
+        tick = min(0.2, snap.every_seconds / 4) if snap.every_seconds else 0.2
+        tick = max(0.05, tick)
         while not self._stop.wait(tick):
             now = time.monotonic()
             for inst in self.instances():
@@ -200,9 +201,8 @@ class Registry:
                              record.get("bytes"))
 
     def start_snapshotter(self) -> None:
-        snap = self.config.snapshot
-        if not (snap.every_steps or snap.every_seconds):
-            return
+        # Always running, even with periodic snapshots off: it also retries snapshots of
+        # instances whose journal is blocked by a storage failure.
         self._thread = threading.Thread(target=self._snapshot_loop, name="fnc-snapshotter",
                                         daemon=True)
         self._thread.start()

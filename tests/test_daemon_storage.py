@@ -1,0 +1,84 @@
+"""A full disk pauses an instance's intake visibly (events, ``info``) and it resumes after.
+
+The data directory is a real small tmpfs mounted by the test (root with CAP_SYS_ADMIN);
+where mounting is refused the test is skipped with the mount error as the reason.
+"""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+import zenoh
+from support.daemon import start_daemon
+from support.wire import Events, admin, info, step_publisher, wait_for_seq
+
+from protocol import codec, keys
+from protocol.messages import step_to_wire
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(args, capture_output=True, text=True, timeout=30)
+
+
+@pytest.fixture
+def small_fs(tmp_path):
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    result = _run("mount", "-t", "tmpfs", "-o", "size=512k,mode=0755", "tmpfs", str(mnt))
+    if result.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip() or result.returncode}")
+    try:
+        yield mnt
+    finally:
+        if _run("umount", str(mnt)).returncode != 0:
+            _run("umount", "-l", str(mnt))
+
+
+def _fill(path) -> None:
+    with open(path, "wb", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"x" * 4096)
+        except OSError:
+            pass
+
+
+def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
+        tmp_path, small_fs):
+    # The log stays on the normal disk (a later --data-dir wins over the helper's).
+    d = start_daemon(tmp_path / "data", extra_args=["--data-dir", str(small_fs / "data")])
+    try:
+        with zenoh.open(d.client_config()) as s:
+            admin(s, "test", "create", name="a", n_features=4, n_actions=2)
+            pub = step_publisher(s, "a")
+            n = 400  # ~60 B each: several pages of journal, the first ones may fit
+            msgs = [codec.encode(step_to_wire(i, [0.25] * 4, [1.0], [1, 0])) for i in range(n)]
+            filler = small_fs / "filler"
+            _fill(filler)
+            with Events(s, keys.events("a")) as ev:
+                for m in msgs:
+                    pub.put(m)
+                ev.wait_for(lambda e: e["kind"] == "storage" and e["seq"] == n - 1, timeout=10)
+                refused = ev.of_kind("storage")
+            got = info(s, "a")
+            taken = got["counters"]["steps"]
+            assert taken < n and len(refused) == n - taken
+            # Intake paused in order: every step after the last one taken was refused.
+            assert [e["seq"] for e in refused] == list(range(taken, n))
+            assert got["seq"] == (taken - 1 if taken else None)
+            assert refused[0]["code"] == "storage" and "No space left" in refused[0]["reason"]
+            assert "No space left" in got["storage_error"]
+            filler.unlink()
+            for m in msgs:  # the agent resends what was refused; the rest are duplicates
+                pub.put(m)
+            got = wait_for_seq(s, "a", n - 1)
+            assert got["counters"]["steps"] == n and got["storage_error"] is None
+            assert got["counters"]["duplicates"] == taken
+        assert d.stop() == 0
+        d.restart()
+        with zenoh.open(d.client_config()) as s:
+            assert info(s, "a")["seq"] == n - 1
+    finally:
+        if d.running:
+            d.stop()
