@@ -121,8 +121,9 @@ def _router_config(endpoint: str) -> zenoh.Config:
 class _Child:
     """A subprocess of this script that prints one ready line and runs until stdin closes."""
 
-    def __init__(self, *args: str) -> None:
-        env = dict(os.environ)
+    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+        extra = env or {}
+        env = {**os.environ, **extra}
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
         env.setdefault("RUST_LOG", "warn")
         self.proc = subprocess.Popen([sys.executable, __file__, *args], stdin=subprocess.PIPE,
@@ -325,24 +326,33 @@ def queries_interleaved(ds: zenoh.Session, bs: zenoh.Session, name: str, n: int,
     return d, b
 
 
-def queries_under_flood(session: zenoh.Session, key: str, n: int, endpoint: str, flood_key: str,
-                        read_count, *, max_seconds: float) -> tuple[list[float], int, float]:
-    """Up to ``n`` round trips on ``key`` (at most ``max_seconds``) while a flood client
-    publishes to ``flood_key``; returns (latencies, messages the receiver counted during
-    the queries, their duration)."""
+def queries_under_flood(session: zenoh.Session, key: str, n: int, endpoint: str,
+                        flood_keys: list[str], read_count, *,
+                        max_seconds: float) -> tuple[list[float], int, float]:
+    """Up to ``n`` round trips on ``key`` (at most ``max_seconds``) while one flood client
+    process per entry of ``flood_keys`` publishes to it; returns (latencies, messages the
+    receiver counted during the queries, their duration)."""
     req = codec.encode(predict_to_wire())
-    flooder = _Child("--flood-client", endpoint, flood_key, "0")
+    flooders: list[_Child] = []
     try:
+        for fk in flood_keys:
+            flooders.append(_Child("--flood-client", endpoint, fk, "0"))
         time.sleep(0.3)  # let the flood fill the queues first
         c0, t0 = read_count(), time.perf_counter()
         lat = _time_queries(session, key, req, n, max_seconds=max_seconds)
         c1, t1 = read_count(), time.perf_counter()
     finally:
-        flooder.finish()
+        for f in flooders:
+            f.finish()
     return lat, c1 - c0, t1 - t0
 
 
 # ---------------------------------------------------------------------- main
+def _server_env(args: argparse.Namespace) -> dict[str, str] | None:
+    """Environment additions for the servers (daemon and bare), not for the clients."""
+    return {"ZENOH_RUNTIME": args.zenoh_runtime} if args.zenoh_runtime else None
+
+
 def _verdict(ok: bool) -> str:
     return "PASS" if ok else "MISS"
 
@@ -352,11 +362,12 @@ def run(args: argparse.Namespace) -> int:
     msgs = make_steps(steps, seed=1)
     with tempfile.TemporaryDirectory(prefix="fnc-bench-") as tmp:
         d = start_daemon(Path(tmp) / "data", service_id=SERVICE_ID,
-                         config_file=args.daemon_config)
+                         config_file=args.daemon_config, env=_server_env(args))
         bare = slow = None
         try:
             with zenoh.open(d.client_config()) as dq, zenoh.open(d.client_config()) as dp:
-                for name in ("ingest", "query", "flood"):
+                floods = [f"flood-{i}" for i in range(args.flooders)]
+                for name in ("ingest", "query", *floods):
                     admin(dq, SERVICE_ID, "create", name=name, n_features=M, n_actions=N,
                           n_rewards=K)
                 # A history, so that predict does real work and the reply has its real size.
@@ -369,7 +380,7 @@ def run(args: argparse.Namespace) -> int:
                     keys.predict("query"), payload=codec.encode(predict_to_wire()), timeout=5))))
 
                 bare_ep = f"tcp/127.0.0.1:{free_port()}"
-                bare = _Child("--bare-server", bare_ep, str(reply_bytes))
+                bare = _Child("--bare-server", bare_ep, str(reply_bytes), env=_server_env(args))
                 with zenoh.open(client_config(bare_ep)) as bq, \
                         zenoh.open(client_config(bare_ep)) as bp:
                     ing_b = ingest_bare(bq, bp, msgs, bare.proc.pid)
@@ -381,16 +392,19 @@ def run(args: argparse.Namespace) -> int:
                         return codec.decode(_ok_payload(list(bq.get(BARE_COUNT, timeout=5))))
 
                     fl_d, fc_d, ft_d = queries_under_flood(
-                        dq, keys.predict("query"), nf, d.endpoint, keys.step("flood"),
-                        lambda: _counted(dq, "flood")[0], max_seconds=args.flood_seconds)
+                        dq, keys.predict("query"), nf, d.endpoint,
+                        [keys.step(f) for f in floods],
+                        lambda: sum(_counted(dq, f)[0] for f in floods),
+                        max_seconds=args.flood_seconds)
                     fl_b, fc_b, ft_b = queries_under_flood(
-                        bq, BARE_PREDICT, nf, bare_ep, BARE_STEP, bare_count,
+                        bq, BARE_PREDICT, nf, bare_ep, [BARE_STEP] * args.flooders, bare_count,
                         max_seconds=args.flood_seconds)
                 # The same, with a bare subscriber that takes as long per message as the
                 # daemon did per step.
                 work_us = 1e6 / ing_d["rate"]
                 slow_ep = f"tcp/127.0.0.1:{free_port()}"
-                slow = _Child("--bare-server", slow_ep, str(reply_bytes), f"{work_us:.1f}")
+                slow = _Child("--bare-server", slow_ep, str(reply_bytes), f"{work_us:.1f}",
+                              env=_server_env(args))
                 with zenoh.open(client_config(slow_ep)) as sq:
                     _time_queries(sq, BARE_PREDICT, None, 50)
 
@@ -398,7 +412,7 @@ def run(args: argparse.Namespace) -> int:
                         return codec.decode(_ok_payload(list(sq.get(BARE_COUNT, timeout=5))))
 
                     fl_s, fc_s, ft_s = queries_under_flood(
-                        sq, BARE_PREDICT, nf, slow_ep, BARE_STEP, slow_count,
+                        sq, BARE_PREDICT, nf, slow_ep, [BARE_STEP] * args.flooders, slow_count,
                         max_seconds=args.flood_seconds)
         finally:
             if bare is not None:
@@ -437,7 +451,8 @@ def run(args: argparse.Namespace) -> int:
          "the daemon"),
     ]
     print(f"\nfnc-service vs bare Zenoh  (M={M} N={N} K={K}; {steps:,} steps, "
-          f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under flood; "
+          f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under a flood by "
+          f"{args.flooders} client(s); "
           f"predict reply {reply_bytes:,} B; {os.cpu_count()} cores)")
     print(f"ingest: daemon put {ing_d['sent']:,} in {ing_d['sent_s']:.2f} s, counted "
           f"{ing_d['counted']:,} steps, {ing_d['dups']} duplicates, {ing_d['rejected']} rejected; "
@@ -458,6 +473,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="5,000 steps and 600 queries")
     ap.add_argument("--flood-seconds", type=float, default=10.0,
                     help="longest time spent querying under each flood (default 10)")
+    ap.add_argument("--flooders", type=int, default=1,
+                    help="flood client processes in (c) (default 1; the daemon gets one "
+                         "instance each)")
+    ap.add_argument("--zenoh-runtime", metavar="RON",
+                    help="ZENOH_RUNTIME for the servers only, e.g. '(rx: (worker_threads: 8))'")
     ap.add_argument("--daemon-config", metavar="TOML",
                     help="service config for the daemon (e.g. [service] split_sessions = false)")
     ap.add_argument("--profile", metavar="OUT",

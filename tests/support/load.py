@@ -275,7 +275,7 @@ def _readline(proc: subprocess.Popen, timeout: float) -> str:
 
 
 def _planner(endpoint: str, names: list[str], stop: threading.Event, run: Run,
-             sink: list[float], seed: int, record: bool) -> None:
+             sink: list[float], seed: int, record: bool, interval: float) -> None:
     rnd = random.Random(seed)
     with_outcomes = codec.encode(predict_to_wire())
     without = codec.encode(predict_to_wire(outcomes=False))
@@ -288,6 +288,8 @@ def _planner(endpoint: str, names: list[str], stop: threading.Event, run: Run,
             t = time.perf_counter()
             replies = list(s.get(keys.predict(name), payload=payload, timeout=10.0))
             lat.append(time.perf_counter() - t)
+            if interval:
+                stop.wait(interval)
             if not replies or replies[0].ok is None:
                 why = replies[0].err.payload.to_bytes() if replies else b"no reply"
                 run.errors.append(f"predict {name}: {why!r}")
@@ -300,11 +302,13 @@ def _planner(endpoint: str, names: list[str], stop: threading.Event, run: Run,
     run.replies.extend(got)
 
 
-def _planners(endpoint: str, run: Run, n: int, sink: list[float], *, record: bool):
+def _planners(endpoint: str, run: Run, n: int, sink: list[float], *, record: bool,
+              interval: float = 0.0):
     stop = threading.Event()
     names = [p.name for p in run.plans]
     threads = [threading.Thread(target=_planner, name=f"planner-{i}",
-                                args=(endpoint, names, stop, run, sink, 1000 + i, record))
+                                args=(endpoint, names, stop, run, sink, 1000 + i, record,
+                                      interval))
                for i in range(n)]
     for t in threads:
         t.start()
@@ -313,7 +317,8 @@ def _planners(endpoint: str, run: Run, n: int, sink: list[float], *, record: boo
 
 def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int = 4,
                  planners: int = 3, idle_seconds: float = 0.0,
-                 record_replies: bool = True, timeout: float = 120.0) -> Run:
+                 record_replies: bool = True, timeout: float = 120.0,
+                 planner_interval: float = 0.0) -> Run:
     """Create every instance, stream while planners query, then collect the final state."""
     run = Run(plans, steps)
     with zenoh.open(daemon.client_config()) as s:
@@ -328,13 +333,13 @@ def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int =
                 a.expect("ready")
             if idle_seconds > 0:
                 stop, threads = _planners(daemon.endpoint, run, planners, run.idle_latencies,
-                                          record=False)
+                                          record=False, interval=planner_interval)
                 time.sleep(idle_seconds)
                 stop.set()
                 for t in threads:
                     t.join()
             stop, threads = _planners(daemon.endpoint, run, planners, run.latencies,
-                                      record=record_replies)
+                                      record=record_replies, interval=planner_interval)
             try:
                 time.sleep(0.2)  # the planners are connected and querying
                 t0 = time.perf_counter()
