@@ -59,10 +59,11 @@ def test_each_instance_predicts_what_its_own_reference_model_predicts(load_run):
 
 
 def test_planners_got_answers_from_many_instances_during_the_stream(load_run):
-    # Replies with a seq were answered after steps arrived, i.e. while agents streamed.
-    streaming = [r for r in load_run.replies if r.seq is not None]
-    assert len(streaming) >= 100
-    assert len({r.name for r in streaming}) >= 50
+    # A reply whose seq is below the instance's final seq was answered mid-stream.
+    final = {name: i["seq"] for name, i in load_run.infos.items()}
+    streaming = [r for r in load_run.replies if r.seq is not None and r.seq < final[r.name]]
+    assert len(streaming) >= 20, f"only {len(streaming)} of {len(load_run.replies)} replies"
+    assert len({r.name for r in streaming}) >= 10
     assert len(load_run.latencies) == len(load_run.replies)
 
 
