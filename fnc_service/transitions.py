@@ -5,7 +5,7 @@ Two stores with one interface, bit-identical for the same sequence of operations
 
 - :class:`DenseTransitions`: a numpy ``(n_rows, n_cols)`` array, for small models;
 - :class:`SparseTransitions`: memory grows with the entries actually stored (10 bytes
-  each for M <= 65536, 12 above, plus ~15% slack and holes), for M in the thousands.
+  each for M <= 65536, 12 above, plus ~20% slack and holes), for M in the thousands.
 
 ::
 
@@ -18,7 +18,7 @@ Two stores with one interface, bit-identical for the same sequence of operations
 The sparse store is a "gapped CSR": each row's entries, sorted by column, sit in a block
 of one arena (``cols`` uint16/int32, ``vals`` float64) with room to grow. New entries are
 inserted in place; a full row moves to the end of the arena with 50% slack, leaving a
-hole. When holes pass 1/16 of the arena, rows slide down in place to close them (rows
+hole. When holes pass 1/8 of the arena, rows slide down in place to close them (rows
 untouched lately also drop their slack). The arena grows with ``ndarray.resize`` (a
 realloc: the allocator remaps large blocks rather than copying), so no operation ever
 holds two copies of the table. Keeping a row contiguous is what makes the hot paths
@@ -58,11 +58,11 @@ DENSE_LIMIT_BYTES = 32 * 2**20
 _I64 = np.int64
 _F64 = np.float64
 # rows grown in the last this many add_outer calls keep their slack through a compaction
-_HOT_CALLS = 64
+_HOT_CALLS = 256
 # entries gathered at once by to_csr / to_coo (bounds their transient index arrays)
 _GATHER_BLOCK = 1 << 20
 # compact when holes exceed 1/2**_HOLE_SHIFT of the used arena
-_HOLE_SHIFT = 4
+_HOLE_SHIFT = 3
 
 
 def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
@@ -249,9 +249,9 @@ class SparseTransitions:
     """Only touched sums are stored, each row sorted by column in a block of one arena.
 
     A row that outgrows its block moves to the end of the arena with 50% slack, leaving
-    a hole; when holes exceed 1/16 of the arena (and at least ``merge_min`` slots; tests
+    a hole; when holes exceed 1/8 of the arena (and at least ``merge_min`` slots; tests
     set it tiny), rows slide down in place to close them. Measured on the drifting-bins
-    trace: 11.7M entries in 134 MB (1.15x of 10 bytes an entry). ``use_numba=None`` uses
+    trace: 11.7M entries in 142 MB (1.2x of 10 bytes an entry). ``use_numba=None`` uses
     the numba kernels when available; ``False`` forces the numpy path.
 
     Preconditions (the model guarantees them; only the cheap ones are checked): rows and
