@@ -69,6 +69,7 @@ from protocol.errors import (
     ValueRangeError,
 )
 
+from . import transitions
 from .transitions import SparseTransitions
 
 __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
@@ -85,6 +86,24 @@ _STORAGE = ("auto", "dense", "sparse")
 DENSE_LIMIT_BYTES = 32 * 2**20
 #: Up to this many feature-action rows, traces are updated as whole arrays.
 WHOLE_TRACE_ROWS = 65536
+
+
+_KERNELS: Any = None
+
+
+def _kernels() -> Any:
+    """fnc_service._model_kernels if numba is available and enabled, else None."""
+    global _KERNELS
+    if _KERNELS is None:
+        _KERNELS = False
+        if transitions.HAVE_NUMBA:
+            try:
+                from . import _model_kernels
+            except ImportError:  # a broken numba install: numpy takes over
+                pass
+            else:
+                _KERNELS = _model_kernels
+    return _KERNELS or None
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,6 +223,8 @@ class Cartographer:
         # Traces as whole arrays, or as a list of active rows: the list only pays off
         # when the floor keeps it short relative to a large number of rows.
         self._whole = self._dense or self._floor == 0.0 or rows <= WHOLE_TRACE_ROWS
+        # Compiled loops for the whole-array path when numba is there (same state bits).
+        self._k = _kernels() if self._whole else None
         self.steps = 0  # observations so far
         self.acts = 0  # actions so far
 
@@ -263,6 +284,19 @@ class Cartographer:
             r, present = np.zeros(self.n_rewards), np.zeros(self.n_rewards, dtype=bool)
         else:
             r, present = validate.reward_vector(rewards, self.n_rewards, "rewards")
+        self._observe(s, r, present)
+
+    def observe_valid(self, sensors: np.ndarray, rewards: np.ndarray, present: np.ndarray) -> None:
+        """:meth:`observe` for inputs that already passed :mod:`protocol.validate`.
+
+        ``sensors`` is what ``validate.unit_vector`` returned (a fresh float64 array the
+        model may keep), ``rewards, present`` what ``validate.reward_vector`` returned.
+        Skips the checks (the service validates each message once); anything else
+        corrupts the model.
+        """
+        self._observe(sensors, rewards, present)
+
+    def _observe(self, s: np.ndarray, r: np.ndarray, present: np.ndarray) -> None:
         # Everything below works on validated data and cannot fail.
         if self._whole:
             self._observe_whole(s, r, present)
@@ -302,7 +336,10 @@ class Cartographer:
         if not self.acts:
             return  # X is all zeros before the first act
         x = self._x
-        if self._dense:
+        k = self._k
+        if k is not None and self._dense:
+            k.transitions_dense(self._td, x, s, self._tthr)
+        elif self._dense:
             if self._tthr > 0.0:
                 xt = np.where(x > self._tthr, x, 0.0)
                 st = np.where(s > self._tthr, s, 0.0)
@@ -314,7 +351,11 @@ class Cartographer:
             cols = np.flatnonzero(s > self._tthr)
             if rows.size and cols.size:
                 self._t.add_outer(rows, x[rows], cols, s[cols])
-        if present.all():
+        if k is not None:
+            if self.n_rewards:
+                k.rewards_whole(x, self._q, r, present, self._occ, self._alpha,
+                                self._params["reward_boost"])
+        elif present.all():
             if self.n_rewards:
                 q = self._q
                 q += (r[None, :] - q) * x[:, None] * self._rate_column()
@@ -363,7 +404,10 @@ class Cartographer:
 
     def act(self, actions: Any) -> None:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
-        a = validate.binary_vector(actions, self.n_actions, "actions")
+        self.act_valid(validate.binary_vector(actions, self.n_actions, "actions"))
+
+    def act_valid(self, a: np.ndarray) -> None:
+        """:meth:`act` for actions that already passed ``validate.binary_vector``."""
         if self._whole:
             self._act_whole(a)
             return
@@ -393,6 +437,10 @@ class Cartographer:
         self.acts += 1
 
     def _act_whole(self, a: np.ndarray) -> None:
+        if self._k is not None:
+            self._k.act_whole(self._x, self._f, a, self._n2, self._gr, self._floor, self._occ)
+            self.acts += 1
+            return
         n = self.n_actions
         big_a = np.empty(self._n2)
         big_a[:n] = a
@@ -430,6 +478,12 @@ class Cartographer:
         # Whole-array form of _predict_sparse: features with s_i = 0 (or under the
         # outcome threshold) contribute exact zeros to each max.
         M, n2, K = self.n_features, self._n2, self.n_rewards
+        if self._k is not None:
+            outcomes, unc, rewards = self._k.predict_dense(
+                self._td, self._occ, s, self._othr, self._q, self._max_rewards,
+                self.acts == 0 and self._zero_u0, n2,
+            )
+            return outcomes, rewards, unc
         occ2 = self._occ.reshape(M, n2)
         inv = 1.0 / (1.0 + occ2)
         so = np.where(s > self._othr, s, 0.0) if self._othr > 0.0 else s

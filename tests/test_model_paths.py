@@ -69,3 +69,38 @@ def test_the_floor_really_prunes_the_active_rows(monkeypatch):
     active.observe([0, 0, 0, 0], [None])
     active.act([0])  # 0.0625 < 0.1: dropped
     assert active._xa.size == 0
+
+
+@pytest.mark.skipif(model_module._kernels() is None, reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)")
+@pytest.mark.parametrize("seed", [4, 5])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(n_features=9, n_actions=3, n_rewards=2, trace_floor=0.05),
+        dict(n_features=6, n_actions=2, n_rewards=3, trace_floor=0.0, feature_memory=0.5),
+        dict(n_features=5, n_actions=4, n_rewards=2, trace_floor=0.0, reward_boost=True,
+             transition_threshold=0.1, outcome_threshold=0.1, reward_aggregation="max",
+             uncertainty_before_first_act="zero"),
+        dict(n_features=7, n_actions=3, n_rewards=1, storage="sparse", trace_floor=0.0),
+    ],
+)
+def test_compiled_and_numpy_whole_array_paths_agree(monkeypatch, kw, seed):
+    compiled = Cartographer(**kw)
+    monkeypatch.setattr(model_module, "_KERNELS", False)  # as if numba were missing
+    plain = Cartographer(**kw)
+    monkeypatch.undo()
+    assert compiled._k is not None and plain._k is None
+    rng = np.random.default_rng(seed)
+    trace = random_trace(rng, kw["n_features"], kw["n_actions"], kw["n_rewards"], 80)
+    for t, step in enumerate(trace):
+        for m in (compiled, plain):
+            m.observe(step["sensors"], step["rewards"])
+        for sensors in (None, step["whatif"]):
+            pc, pp = compiled.predict(sensors), plain.predict(sensors)
+            assert np.array_equal(pc.outcomes, pp.outcomes), t
+            assert np.array_equal(pc.uncertainties, pp.uncertainties), t
+            # reward means are sums: numpy's BLAS may add in another order
+            np.testing.assert_allclose(pc.rewards, pp.rewards, rtol=1e-12, atol=1e-15)
+        for m in (compiled, plain):
+            m.act(step["actions"])
+        assert compiled.to_bytes() == plain.to_bytes(), f"state diverged at step {t}"
