@@ -116,6 +116,8 @@ class Service:
         self.registry.ensure_declared()
         self.waiters.start()
         self._declare()
+        if self._second is not None:
+            self._await_routes()
         self.registry.start_snapshotter()
         self._durable_thread = threading.Thread(target=self._durable_loop, name="fnc-durable",
                                                 daemon=True)
@@ -145,6 +147,25 @@ class Service:
         for name in self.registry.names():
             self._on_change(name, True)
         self._decl.append(front.liveliness().declare_token(keys.live_service(self.id, p)))
+
+    def _await_routes(self, timeout: float = 10.0) -> None:
+        """With two sessions, what the second one declared reaches the router a moment
+        later: wait until the front session itself sees it, so "ready" means ready."""
+        front = self._front
+        assert front is not None
+        deadline = time.monotonic() + timeout
+        probe = front.declare_publisher(keys.step("fnc-ready-probe", self.prefix))
+        try:
+            while time.monotonic() < deadline:
+                replies = list(front.get(keys.admin(self.id, "list", self.prefix),
+                                         timeout=1.0))
+                if any(r.ok is not None for r in replies) and probe.matching_status.matching:
+                    return
+                time.sleep(0.01)
+        finally:
+            probe.undeclare()
+        raise ConfigError(f"the second Zenoh session's declarations did not reach the "
+                          f"router within {timeout} s")
 
     def stop(self) -> None:
         """Stop intake, answer parked queries, snapshot every instance, close."""

@@ -70,14 +70,18 @@ def test_queries_during_a_step_flood_always_see_a_whole_step(daemon, zsession):
     trace = _trace(m, n, length, seed=3)
     expected = _predictions_after_each_step(m, n, trace)
     replies: list[dict] = []
+    failures: list[BaseException] = []
     done = threading.Event()
 
     def ask() -> None:
-        with zenoh.open(daemon.client_config()) as s:
-            while not done.is_set():
-                r = query(s, keys.predict("a"))
-                if r["seq"] is not None:
-                    replies.append(r)
+        try:
+            with zenoh.open(daemon.client_config()) as s:
+                while not done.is_set():
+                    r = query(s, keys.predict("a"))
+                    if r["seq"] is not None:
+                        replies.append(r)
+        except BaseException as exc:  # reported below, with the daemon's log
+            failures.append(exc)
 
     asker = threading.Thread(target=ask)
     asker.start()
@@ -90,6 +94,7 @@ def test_queries_during_a_step_flood_always_see_a_whole_step(daemon, zsession):
     finally:
         done.set()
         asker.join(30)
+    assert not failures, f"querying failed: {failures!r}; daemon log:\n{daemon.log()[-3000:]}"
     assert len(replies) >= 5, "the flood starved every query"
     for r in replies:
         exp = expected[r["seq"]]
