@@ -33,7 +33,8 @@ Memory, per case, each in a fresh subprocess so the peaks do not mix:
   a same-size warm-up model has been dropped.
 * ``tracemalloc``: peak of Python + numpy allocations (numpy reports its buffers to
   tracemalloc) in a second run of the same trace; tracemalloc slows the run, so it is not
-  the timing run.  ``--no-tracemalloc`` skips it.
+  the timing run.  ``--no-tracemalloc`` skips it; with ``--numba both`` only the numba run
+  gets one (the pure-numpy path is slow under tracemalloc).
 """
 
 from __future__ import annotations
@@ -262,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         mine = []
         for impl in impls:
             row = _best(sys.executable, case, impl, steps, args.repeat)
-            if not args.no_tracemalloc:
+            # The pure-numpy path is slow under tracemalloc; its peak RSS is still printed.
+            if not args.no_tracemalloc and (impl == "ours" or args.numba == "off"):
                 row["tracemalloc_mb"] = _spawn(sys.executable, case, impl, steps,
                                                "mem")["tracemalloc_mb"]
             rows.append(row)
