@@ -205,6 +205,21 @@ class Instance:
         return True
 
     # ------------------------------------------------------------------ intake
+    def apply_message(self, obj: dict) -> str:
+        """Parse, check and apply one decoded step map (as :meth:`apply_step`)."""
+        m = self.model
+        step = _fast_parse(obj)
+        checked = None if step is None else _fast_check(
+            step, m.n_features, m.n_actions, m.n_rewards)
+        if checked is None:
+            try:
+                step = messages.parse_step(obj)
+            except InvalidError:
+                self.count("rejected")
+                raise
+            return self.apply_step(step)
+        return self._commit(step, checked)  # type: ignore[arg-type]
+
     def apply_step(self, step: messages.Step) -> str:
         """Apply one parsed step; returns ``"applied"`` or ``"duplicate"``.
 
@@ -216,9 +231,12 @@ class Instance:
             checked = _fast_check(step, m.n_features, m.n_actions, m.n_rewards) or \
                 messages.check_step(step, m.n_features, m.n_actions, m.n_rewards)
         except InvalidError:
-            with self.lock:
-                self.counters["rejected"] += 1
+            self.count("rejected")
             raise
+        return self._commit(step, checked)
+
+    def _commit(self, step: messages.Step, checked: messages.Step) -> str:
+        """Journal and apply a checked step, under the lock (``step``: as received)."""
         with self.lock:
             if self.deleted:
                 raise InvalidError(f"instance {self.name!r} was deleted")
@@ -422,6 +440,19 @@ class Instance:
 
 
 _FLOAT, _INT = float, int
+_STEP_FIELDS = frozenset(("seq", "sensors", "rewards", "actions"))
+_MAX_SEQ = 2**63 - 1
+
+
+def _fast_parse(obj: dict) -> messages.Step | None:
+    """``parse_step`` for the common well-formed map; None: let ``parse_step`` decide."""
+    seq = obj.get("seq")
+    if type(seq) is not _INT or not 0 <= seq <= _MAX_SEQ or not _STEP_FIELDS.issuperset(obj):
+        return None
+    sensors, rewards, actions = obj.get("sensors"), obj.get("rewards"), obj.get("actions")
+    if sensors is None and (rewards is not None or actions is None):
+        return None
+    return messages.Step(seq, sensors, rewards, actions)
 
 
 def _fast_check(step: messages.Step, m: int, n: int, k: int) -> messages.Step | None:

@@ -289,17 +289,12 @@ class Service:
             if got is None:
                 return
             name, inst, obj = got
-            seq = obj.get("seq") if isinstance(obj.get("seq"), int) else None
             try:
-                step = messages.parse_step(obj)
-            except InvalidError as exc:
-                inst.count("rejected")
-                self._reject(name, "step", exc, seq)
-                return
-            try:
-                inst.apply_step(step)
+                inst.apply_message(obj)  # counts its own rejections
             except FncError as exc:  # InvalidError, StorageError
-                self._reject(name, "step", exc, step.seq)
+                seq = obj.get("seq")
+                ok = type(seq) is int and seq >= 0
+                self._reject(name, "step", exc, seq if ok else None)
         except Exception as exc:  # a bug must not kill the subscriber thread
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")

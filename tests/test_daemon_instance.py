@@ -145,3 +145,34 @@ def test_restore_validates_every_meta_field(tmp_path, field, value):
     inst.store.close()
     with pytest.raises(SnapshotError, match=field):
         Instance.restore(InstanceStore(tmp_path / "a"))
+
+
+@settings(max_examples=300, deadline=None)
+@given(obj=st.dictionaries(
+    st.sampled_from(["seq", "sensors", "rewards", "actions", "extra"]),
+    st.none() | st.integers(-2, 2**64) | st.booleans() | st.floats() | st.text(max_size=2)
+    | st.lists(st.floats(0, 1) | st.integers(0, 1) | st.none(), min_size=1, max_size=4)))
+def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
+    from fnc_service.instance import _fast_parse
+
+    raw = _fast_parse(obj)
+    fast = None if raw is None else _fast_check(raw, 3, 2, 1)
+    if fast is None:
+        return  # parse_step / check_step decide
+    ref = messages.check_step(messages.parse_step(obj), 3, 2, 1)  # must not raise
+    assert raw.seq == ref.seq == fast.seq
+    assert fast.rewards == ref.rewards
+    for field in ("sensors", "actions"):
+        a, b = getattr(fast, field), getattr(ref, field)
+        assert (a is None) == (b is None)
+        assert a is None or np.array_equal(a, b)
+
+
+def test_the_fast_path_takes_the_usual_messages():
+    from fnc_service.instance import _fast_parse
+
+    for obj in ({"seq": 3, "sensors": [0.5, 1, 0], "rewards": [None], "actions": [1, 0]},
+                {"seq": 4, "sensors": [0.0, 0.25, 1.0]},
+                {"seq": 4, "actions": [0, 1.0]}):
+        raw = _fast_parse(obj)
+        assert raw is not None and _fast_check(raw, 3, 2, 1) is not None, obj
