@@ -27,8 +27,10 @@ def load_run(tmp_path_factory: pytest.TempPathFactory):
     tmp: Path = tmp_path_factory.mktemp("load")
     d = start_daemon(tmp / "data", service_id="load")
     try:
+        # Paced over >= 3 s: with a fast daemon an unpaced stream can end before the
+        # planners' first replies, and the mid-stream checks below would see nothing.
         run = run_scenario(d, make_plans(N_INSTANCES, seed=7), steps=STEPS, agents=4,
-                           planners=3)
+                           planners=3, min_stream_seconds=3.0)
     finally:
         code = d.stop()
     assert code == 0, d.log()[-3000:]

@@ -318,8 +318,12 @@ def _planners(endpoint: str, run: Run, n: int, sink: list[float], *, record: boo
 def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int = 4,
                  planners: int = 3, idle_seconds: float = 0.0,
                  record_replies: bool = True, timeout: float = 120.0,
-                 planner_interval: float = 0.0) -> Run:
-    """Create every instance, stream while planners query, then collect the final state."""
+                 planner_interval: float = 0.0, min_stream_seconds: float = 0.0) -> Run:
+    """Create every instance, stream while planners query, then collect the final state.
+
+    ``min_stream_seconds`` paces the agents so the stream lasts at least that long,
+    however fast the daemon ingests (so planners get answers mid-stream).
+    """
     run = Run(plans, steps)
     with zenoh.open(daemon.client_config()) as s:
         create_all(s, plans, service_id=daemon.service_id)
@@ -344,7 +348,7 @@ def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int =
                 time.sleep(0.2)  # the planners are connected and querying
                 t0 = time.perf_counter()
                 for a in procs:
-                    a.send("go\n")
+                    a.send(f"go {min_stream_seconds}\n")
                 for a in procs:
                     run.sent += int(a.expect("sent").split()[1])
                 _wait_all_seen(s, daemon.service_id, plans, steps,
@@ -485,15 +489,22 @@ def _agent_main(endpoint: str, first: int, last: int, n_plans: int, steps: int,
                 return
             time.sleep(0.01)
         print("ready", flush=True)
-        if sys.stdin.readline().strip() != "go":
+        words = sys.stdin.readline().split()
+        if not words or words[0] != "go":
             return
+        min_seconds = float(words[1]) if len(words) > 1 else 0.0
         sent = 0
+        rounds = max(len(e) for e in encoded)
+        start = time.monotonic()
         # Interleaved across instances, each instance's own order kept.
-        for i in range(max(len(e) for e in encoded)):
+        for i in range(rounds):
             for pub, msgs in zip(pubs, encoded, strict=True):
                 if i < len(msgs):
                     pub.put(msgs[i])
                     sent += 1
+            lag = start + min_seconds * (i + 1) / rounds - time.monotonic()
+            if lag > 0:
+                time.sleep(lag)
         print(f"sent {sent}", flush=True)
         sys.stdin.read()  # keep the session (and what it still queues) until told to stop
 
