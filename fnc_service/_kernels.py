@@ -3,9 +3,10 @@
 Importing this module imports numba; :mod:`fnc_service.transitions` falls back to its
 pure-numpy path when that fails or when ``FNC_NO_NUMBA=1`` is set.
 
-Layout (a "gapped CSR", see ``transitions.py``): row r holds ``length[r]`` entries sorted
-by column at ``acols/avals[start[r] : start[r] + length[r]]`` inside a block of ``cap[r]``
-slots of one arena. ``st`` = [used, sum of caps, sum of lengths]: arena slots handed out,
+Layout (a "gapped CSR", see ``transitions.py``): row r holds ``length[r]`` entries at
+``acols/avals[start[r] : start[r] + length[r]]`` inside a block of ``cap[r]`` slots of one
+arena; the first ``nsorted[r]`` are sorted by column, the rest (a short tail of recent
+insertions) are not. ``st`` = [used, sum of caps, sum of lengths]: arena slots handed out,
 slots owned by rows (the rest of ``used`` is holes left by relocated rows), stored entries.
 Kernels never allocate arena space: Python grows the arena (realloc) beforehand.
 """
@@ -19,7 +20,8 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 __all__ = ["room_kernel", "add_outer_kernel", "max_into_kernel", "compact_kernel",
-           "get_kernel", "new_cap", "dense_add_outer_kernel", "dense_max_into_kernel"]
+           "get_kernel", "flush_kernel", "new_cap", "dense_add_outer_kernel",
+           "dense_max_into_kernel"]
 
 
 @intrinsic
@@ -94,85 +96,124 @@ def room_kernel(length, rows, n_c, n_cols):
     return total
 
 
+@njit(cache=True, inline="always")
+def tail_limit(ns):
+    # New entries are appended unsorted after a row's sorted head and merged in once
+    # the tail passes this size: most steps then only append (shifting half of every
+    # touched row each step cost more than scanning a short tail for misses; 15% less
+    # add_outer time on the drifting-bins trace).
+    return 16 + (ns >> 4)
+
+
 @njit(cache=True)
-def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_cols,
-                     touch, clock):
-    """sum[rows[a], cols[b]] += xs[a] * svals[b]; the arena has room_kernel() free slots."""
+def merge_tail(acols, avals, s, ns, ln, buf_c, buf_v):
+    """Sort the unsorted tail a[s+ns : s+ln] and merge it into the sorted head in place."""
+    t = ln - ns
+    for u in range(t):
+        buf_c[u] = acols[s + ns + u]
+        buf_v[u] = avals[s + ns + u]
+    for u in range(1, t):
+        kc = buf_c[u]
+        vv = buf_v[u]
+        q = u
+        while q > 0 and buf_c[q - 1] > kc:
+            buf_c[q] = buf_c[q - 1]
+            buf_v[q] = buf_v[q - 1]
+            q -= 1
+        buf_c[q] = kc
+        buf_v[q] = vv
+    w = s + ln - 1
+    p = s + ns - 1
+    u = t - 1
+    while u >= 0:
+        if p >= s and acols[p] > buf_c[u]:
+            acols[w] = acols[p]
+            avals[w] = avals[p]
+            p -= 1
+        else:
+            acols[w] = buf_c[u]
+            avals[w] = buf_v[u]
+            u -= 1
+        w -= 1
+
+
+@njit(cache=True)
+def add_outer_kernel(start, length, nsorted, cap, acols, avals, st, rows, xs, cols, svals,
+                     n_cols, touch, clock):
+    """sum[rows[a], cols[b]] += xs[a] * svals[b]; the arena has room_kernel() free slots.
+
+    Row r is ``[sorted head of nsorted[r] entries | unsorted tail]``; a full row moves
+    to the end of the arena (st[0]) with slack, leaving a hole.
+    """
     n_c = cols.shape[0]
-    pos = np.empty(n_c, dtype=np.int64)
     new = np.empty(n_c, dtype=np.bool_)
     incs = np.empty(n_c, dtype=np.float64)
+    buf_c = np.empty(64, dtype=acols.dtype)
+    buf_v = np.empty(64, dtype=np.float64)
     n_r = rows.shape[0]
     for a in range(n_r):
         r = rows[a]
         xa = xs[a]
         s = start[r]
-        e = s + length[r]
+        ln = length[r]
+        e = s + ln
+        ns = nsorted[r]
+        ms = s + ns
         if a + 2 < n_r:
-            # two rows ahead: a row's work is shorter than a miss to memory under load
             _prefetch_row(acols, avals, start[rows[a + 2]], length[rows[a + 2]])
         lo = s
         n_new = 0
         for b in range(n_c):
             c = cols[b]
             inc = xa * svals[b]
-            # cols are sorted, so each search starts where the previous one stopped
-            p = _find(acols, lo, e, c, n_c - b)
-            if p < e and acols[p] == c:
+            # cols are sorted, so each search of the head starts where the last one ended
+            p = _find(acols, lo, ms, c, n_c - b)
+            if p < ms and acols[p] == c:
                 avals[p] += inc
                 lo = p + 1
                 new[b] = False
+                continue
+            lo = p
+            q = ms
+            while q < e and acols[q] != c:
+                q += 1
+            if q < e:
+                avals[q] += inc
+                new[b] = False
             else:
-                lo = p
                 # an underflowed product creates nothing: a dense store still reads 0.0
                 new[b] = inc != 0.0
                 n_new += new[b]
-            pos[b] = p
-            incs[b] = inc
+                incs[b] = inc
         if n_new == 0:
             continue
-        need = e - s + n_new
-        if need <= cap[r]:
-            # room in the row's block: shift the tail up, inserting from the back
-            k = n_new
-            hi = e
-            for b in range(n_c - 1, -1, -1):
-                if not new[b]:
-                    continue
-                ip = pos[b]
-                for q in range(hi - 1, ip - 1, -1):
-                    acols[q + k] = acols[q]
-                    avals[q + k] = avals[q]
-                acols[ip + k - 1] = cols[b]
-                avals[ip + k - 1] = 0.0 + incs[b]
-                k -= 1
-                hi = ip
-        else:
+        need = ln + n_new
+        if need > cap[r]:
             nc = new_cap(need, n_cols)
             w = st[0]
+            for q in range(ln):
+                acols[w + q] = acols[s + q]
+                avals[w + q] = avals[s + q]
             start[r] = w
+            s = w
+            e = s + ln
             st[0] += nc
             st[1] += nc - cap[r]
             cap[r] = nc
-            q = s
-            for b in range(n_c):
-                if not new[b]:
-                    continue
-                ip = pos[b]
-                while q < ip:
-                    acols[w] = acols[q]
-                    avals[w] = avals[q]
-                    w += 1
-                    q += 1
+        w = e
+        for b in range(n_c):
+            if new[b]:
                 acols[w] = cols[b]
                 avals[w] = 0.0 + incs[b]
                 w += 1
-            while q < e:
-                acols[w] = acols[q]
-                avals[w] = avals[q]
-                w += 1
-                q += 1
         length[r] = need
+        if need - ns > tail_limit(ns):
+            t = need - ns
+            if t > buf_c.shape[0]:
+                buf_c = np.empty(2 * t, dtype=acols.dtype)
+                buf_v = np.empty(2 * t, dtype=np.float64)
+            merge_tail(acols, avals, s, ns, need, buf_c, buf_v)
+            nsorted[r] = need
         touch[r] = clock
         st[2] += n_new
 
@@ -203,13 +244,32 @@ def compact_kernel(start, length, cap, acols, avals, order, st, touch, recent):
 
 
 @njit(cache=True)
-def get_kernel(start, length, acols, avals, r, k):
+def get_kernel(start, length, nsorted, acols, avals, r, k):
     s = start[r]
-    e = s + length[r]
-    p = _lower_bound(acols, s, e, k)
-    if p < e and acols[p] == k:
+    ms = s + nsorted[r]
+    p = _lower_bound(acols, s, ms, k)
+    if p < ms and acols[p] == k:
         return avals[p]
+    for q in range(ms, s + length[r]):
+        if acols[q] == k:
+            return avals[q]
     return 0.0
+
+
+@njit(cache=True)
+def flush_kernel(start, length, nsorted, acols, avals):
+    """Merge every row's tail into its head (rows sorted again, contents unchanged)."""
+    buf_c = np.empty(64, dtype=acols.dtype)
+    buf_v = np.empty(64, dtype=np.float64)
+    for r in range(start.shape[0]):
+        t = length[r] - nsorted[r]
+        if t == 0:
+            continue
+        if t > buf_c.shape[0]:
+            buf_c = np.empty(2 * t, dtype=acols.dtype)
+            buf_v = np.empty(2 * t, dtype=np.float64)
+        merge_tail(acols, avals, start[r], nsorted[r], length[r], buf_c, buf_v)
+        nsorted[r] = length[r]
 
 
 @njit(cache=True)

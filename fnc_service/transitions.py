@@ -265,6 +265,8 @@ class SparseTransitions:
         self._merge_min = max(1, int(merge_min))
         self._start = np.zeros(self.n_rows, dtype=_I64)
         self._length = np.zeros(self.n_rows, dtype=np.int32)
+        # the numba path appends new entries to an unsorted tail after nsorted sorted ones
+        self._nsorted = np.zeros(self.n_rows, dtype=np.int32)
         self._cap = np.zeros(self.n_rows, dtype=np.int32)
         # 2-byte columns when they fit (M <= 65536): 10 instead of 12 bytes an entry, and
         # the row scans of add_outer read half the memory
@@ -290,9 +292,9 @@ class SparseTransitions:
         self._clock += 1
         if self._numba:
             self._ensure_room(_K.room_kernel(self._length, rows, n_c, self.n_cols))
-            _K.add_outer_kernel(self._start, self._length, self._cap, self._cols, self._vals,
-                                self._st, rows, xs, cols, svals, self.n_cols, self._touch,
-                                self._clock)
+            _K.add_outer_kernel(self._start, self._length, self._nsorted, self._cap,
+                                self._cols, self._vals, self._st, rows, xs, cols, svals,
+                                self.n_cols, self._touch, self._clock)
         else:
             self._np_add_outer(rows, xs, cols, svals)
         self._longest = min(self.n_cols, self._longest + n_c)
@@ -323,6 +325,9 @@ class SparseTransitions:
         """Entries in row order: indptr int64 (n_rows + 1), cols uint16 (n_cols <= 65536)
         or int32, vals float64. Gathered a block of rows at a time, so the only transient
         beyond the result is one block's positions."""
+        if self._numba:
+            # sort the rows' tails in place: the contents stay the same
+            _K.flush_kernel(self._start, self._length, self._nsorted, self._cols, self._vals)
         indptr = np.zeros(self.n_rows + 1, dtype=_I64)
         np.cumsum(self._length, out=indptr[1:])
         nnz = int(indptr[-1])
@@ -380,6 +385,7 @@ class SparseTransitions:
         t = cls(n_rows, n_cols, **options)
         t._start[:] = indptr[:-1]
         t._length[:] = lengths
+        t._nsorted[:] = lengths
         t._cap[:] = lengths
         # fresh copies own their data, so later growth can realloc them in place
         t._cols = cols.astype(_col_dtype(n_cols))
@@ -393,6 +399,7 @@ class SparseTransitions:
         n_rows, n_cols, rows, cols, vals = _check_coo(n_rows, n_cols, rows, cols, vals)
         t = cls(n_rows, n_cols, **options)
         t._length[:] = np.bincount(rows, minlength=n_rows)
+        t._nsorted[:] = t._length
         t._cap[:] = t._length
         np.cumsum(t._length[:-1], out=t._start[1:])
         # fresh arrays from _check_coo own their data, so later growth can realloc them
@@ -408,13 +415,17 @@ class SparseTransitions:
 
     @property
     def nbytes(self) -> int:
-        arrs = (self._start, self._length, self._cap, self._touch, self._cols, self._vals)
+        arrs = (self._start, self._length, self._nsorted, self._cap, self._touch, self._cols,
+                self._vals)
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:
         r, k = int(r), int(k)
         if not (0 <= r < self.n_rows and 0 <= k < self.n_cols):
             raise IndexError(f"({r}, {k}) is outside {self.n_rows} x {self.n_cols}")
+        if self._numba:
+            return float(_K.get_kernel(self._start, self._length, self._nsorted, self._cols,
+                                       self._vals, r, k))
         s = int(self._start[r])
         e = s + int(self._length[r])
         p = s + int(np.searchsorted(self._cols[s:e], k))
@@ -520,6 +531,7 @@ class SparseTransitions:
         self._vals[dest_new] = 0.0 + inc[new]
         self._start[tr] = base
         self._length[tr] = need
+        self._nsorted[tr] = need  # the numpy path keeps every row fully sorted
         self._touch[tr] = self._clock
         self._st[2] += int(k.sum())
 

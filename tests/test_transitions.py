@@ -310,3 +310,30 @@ def test_an_increment_that_underflows_to_zero_creates_no_entry():
         assert t.nnz == 1, name
         assert t.get(1, 0) == 0.0 and t.get(1, 2) == 5e-324
         _assert_same_coo(t.to_coo(), (np.array([1]), np.array([2]), np.array([5e-324])))
+
+
+def test_long_rows_that_grow_by_a_few_entries_a_step_stay_exact():
+    # long rows fed a few new columns per call: unsorted tails, tail merges, relocations
+    rng = np.random.default_rng(7)
+    n_feat, n_a2, n_cols = 3, 2, 300
+    stores = _stores(n_feat * n_a2, n_cols, merge_min=16)
+    ref = DictReference()
+    for step in range(400):
+        rows = np.sort(rng.choice(n_feat * n_a2, int(rng.integers(1, 4)), replace=False))
+        cols = np.sort(rng.choice(n_cols, int(rng.integers(1, 12)), replace=False))
+        xs, svals = rng.random(rows.shape[0]) + 0.1, rng.random(cols.shape[0]) + 0.1
+        ref.add_outer(rows, xs, cols, svals)
+        for t in stores.values():
+            t.add_outer(rows, xs, cols, svals)
+        if step % 50 == 49:
+            occ = rng.random((n_feat, n_a2))
+            want = np.zeros((n_a2, n_cols))
+            ref.max_into(want, np.arange(n_feat), np.ones(n_feat), occ)
+            for name, t in stores.items():
+                for (r, k), v in ref.d.items():
+                    assert t.get(r, k) == v, name
+                got = np.zeros((n_a2, n_cols))
+                t.max_into(got, np.arange(n_feat), np.ones(n_feat), occ)
+                assert got.tobytes() == want.tobytes(), name
+    for t in stores.values():
+        _assert_same_coo(t.to_coo(), ref.to_coo())
