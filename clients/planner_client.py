@@ -107,7 +107,9 @@ def predict_query(
         sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
     # The service may wait for min_seq a little less than we wait for its reply, so an
     # unreached min_seq comes back as NotReadyError rather than as a bare timeout.
-    wait_ms = None if min_seq is None else int(timeout * 900)
+    # The service answers not_ready after wait_ms; leave room for the reply to arrive
+    # before our own query timeout (200 ms, or half the timeout when it is short).
+    wait_ms = None if min_seq is None else int(max(timeout * 1000 - 200, timeout * 500))
     request = messages.predict_to_wire(
         sensors=sensors, min_seq=min_seq, outcomes=outcomes, timeout_ms=wait_ms
     )

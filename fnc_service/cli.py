@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -84,8 +85,16 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Zenoh's receive threads. Under a step flood from several BLOCK publishers the few
+#: default ones are all held by back-pressure and queries wait behind them (p99 of
+#: hundreds of ms, bench/bench_load.py); more than the flooding publishers keeps the query
+#: tail in milliseconds. An explicit ZENOH_RUNTIME in the environment wins.
+DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 8))"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)
     setup_logging(args.log_level)
     try:
         return _serve(args)

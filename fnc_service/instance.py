@@ -283,15 +283,21 @@ class Instance:
         advanced = False
         if step.sensors is not None:
             if self.pending:
-                model.act(np.zeros(model.n_actions))
+                model.act_valid(np.zeros(model.n_actions))
                 self.counters["auto_completed"] += 1
-            model.observe(step.sensors, step.rewards)
+            # check_step validated everything: skip the model's own checks (per-step cost).
+            rewards = step.rewards
+            model.observe_valid(
+                step.sensors,
+                np.array([0.0 if v is None else v for v in rewards], dtype=np.float64),
+                np.array([v is not None for v in rewards], dtype=bool),
+            )
             self.last_seq = step.seq
             self.pending = True
             self.counters["steps"] += 1
             advanced = True
         if step.actions is not None:
-            model.act(step.actions)
+            model.act_valid(step.actions)
             self.pending = False
             self.counters["actions"] += 1
         self.changes_since_snapshot += 1

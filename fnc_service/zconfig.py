@@ -37,6 +37,9 @@ def mode_of(conf: zenoh.Config) -> str:
     return _get(conf, "mode") or "peer"  # Zenoh's own default when unset
 
 
+_BLOCK_WAIT = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+
+
 def listen_endpoints(conf: zenoh.Config) -> list[str]:
     """The endpoints this config listens on, for its mode."""
     raw = _get(conf, "listen/endpoints")
@@ -57,6 +60,9 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None)
         _insert(conf, "mode", "router")
         _insert(conf, "listen/endpoints", [DEFAULT_LISTEN])
         _insert(conf, "scouting/multicast/enabled", False)
+        # A consumer stalled > 5 s (Zenoh's default) makes a BLOCK link close and lose
+        # what it carried (ZENOH-NOTES); give slow links 30 s instead.
+        _insert(conf, _BLOCK_WAIT, 30_000_000)
     if section.mode is not None:
         _insert(conf, "mode", section.mode)
     if section.listen is not None:
@@ -65,6 +71,8 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None)
         _insert(conf, "connect/endpoints", list(section.connect))
     if internal_endpoint is not None:
         _insert(conf, "listen/endpoints", [*listen_endpoints(conf), internal_endpoint])
+        # The router's queue towards the internal intake session must not close either.
+        _insert(conf, _BLOCK_WAIT, 30_000_000)
     return conf
 
 
@@ -93,5 +101,5 @@ def internal_config(front: zenoh.Config, endpoint: str | None) -> zenoh.Config:
         if value:
             _insert(conf, path, value)
     # Steps must not be dropped between the two sessions: see ZENOH-NOTES on BLOCK stalls.
-    _insert(conf, "transport/link/tx/queue/congestion_control/block/wait_before_close", 30_000_000)
+    _insert(conf, _BLOCK_WAIT, 30_000_000)
     return conf
