@@ -21,7 +21,7 @@ multicast scouting off and its data under ``./var``. Example (every key optional
     every_seconds = 60
 
     [limits]
-    max_payload_bytes = 1048576
+    max_payload_bytes = 4194304
 
     [[instances]]
     name = "bandit"
@@ -124,8 +124,8 @@ class JournalSection(_Section):
 
 
 class LimitsSection(_Section):
-    max_payload_bytes: int = Field(1 << 20, ge=64)
-    max_features: int = Field(4096, ge=1)
+    max_payload_bytes: int = Field(4 << 20, ge=64)
+    max_features: int = Field(100_000, ge=1)
     max_actions: int = Field(256, ge=1)
     max_rewards: int = Field(64, ge=1)
     max_instances: int = Field(1000, ge=1)
