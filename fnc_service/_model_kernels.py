@@ -33,17 +33,27 @@ def transitions_dense(td, x, s, tthr):
 
 @njit(cache=True)
 def rewards_whole(x, q, r, present, occ, alpha, boost):
-    """Reward estimates, eq (11), for the channels present; rows with x = 0 are unchanged."""
+    """Reward estimates, eq (11), for the channels present.
+
+    Branch-free over rows: where x = 0 the update adds an exact zero, as on the numpy path.
+    """
     n_rows, k_n = q.shape
+    everything = True
+    for k in range(k_n):
+        if not present[k]:
+            everything = False
     for row in range(n_rows):
         xr = x[row]
-        if xr == 0.0:
-            continue  # adds exact zeros on the numpy path
         rate = alpha + 1.0 / (1.0 + occ[row]) if boost else alpha
-        for k in range(k_n):
-            if present[k]:
+        if everything:
+            for k in range(k_n):
                 qv = q[row, k]
                 q[row, k] = qv + (r[k] - qv) * xr * rate
+        else:
+            for k in range(k_n):
+                if present[k]:
+                    qv = q[row, k]
+                    q[row, k] = qv + (r[k] - qv) * xr * rate
 
 
 @njit(cache=True)
