@@ -399,21 +399,4 @@ class AgentClient(ClientBase):
                 self.flush()
             except (FncError, TimeoutError, ConnectionError) as exc:
                 log.warning("closing %s with steps possibly undelivered: %s", self.name, exc)
-        events = getattr(self, "events", None)
-        if events is not None:
-            events.close()
-        listener = getattr(self, "_matching_listener", None)
-        if listener is not None:
-            try:
-                listener.undeclare()
-            except zenoh.ZError:
-                pass
-        publisher = getattr(self, "_publisher", None)
-        if publisher is not None:
-            try:
-                publisher.undeclare()
-            except zenoh.ZError:
-                pass
-        planner = getattr(self, "_planner", None)
-        if planner is not None:
-            planner.close()
+        self._release("events", "_matching_listener", "_publisher", "_planner")

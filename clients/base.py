@@ -73,6 +73,20 @@ class ClientBase:
     def _before_close(self) -> None:
         """Hook: flush or undeclare before the sessions go."""
 
+    def _release(self, *attrs: str) -> None:
+        """Close (event streams, clients) or undeclare (Zenoh entities) these attributes."""
+        for attr in attrs:
+            entity = getattr(self, attr, None)
+            if entity is None:
+                continue
+            if hasattr(entity, "undeclare"):
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass  # its session or link is already gone
+            else:
+                entity.close()
+
     def close(self) -> None:
         with self._close_lock:
             if self._closed:

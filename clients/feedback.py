@@ -140,12 +140,4 @@ class FeedbackClient(ClientBase):
                 self.confirm()
             except (FncError, TimeoutError, ConnectionError):
                 pass  # best effort; call confirm() yourself to see the outcome
-        events = getattr(self, "events", None)
-        if events is not None:
-            events.close()
-        publisher = getattr(self, "_publisher", None)
-        if publisher is not None:
-            try:
-                publisher.undeclare()
-            except zenoh.ZError:
-                pass
+        self._release("events", "_publisher")

@@ -372,7 +372,9 @@ class Cartographer:
             return (self._alpha + 1.0 / (1.0 + occ))[:, None]
         return self._alpha
 
-    def _update_rewards(self, xa: np.ndarray, x: np.ndarray, ks: np.ndarray, rk: np.ndarray) -> None:
+    def _update_rewards(
+        self, xa: np.ndarray, x: np.ndarray, ks: np.ndarray, rk: np.ndarray
+    ) -> None:
         """Eq (11) for channels ``ks`` over the active trace rows ``xa`` (values ``x``)."""
         rate = self._rate_column(xa)
         if ks.size == self.n_rewards:
@@ -461,7 +463,7 @@ class Cartographer:
 
         Never changes the model.
         """
-        M, n2 = self.n_features, self._n2
+        M = self.n_features
         if sensors is None:
             s = self._f
         else:
@@ -604,7 +606,10 @@ class Cartographer:
         }
         hbytes = msgpack.packb(header, use_bin_type=True)
         parts = [_HEADER.pack(_MAGIC, SNAPSHOT_VERSION, len(hbytes)), hbytes]
-        parts += [np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes() for a in arrays.values()]
+        parts += [
+            np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
+            for a in arrays.values()
+        ]
         body = b"".join(parts)
         return body + struct.pack("<I", zlib.crc32(body))
 

@@ -31,7 +31,9 @@ def decode(data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> Any:
         raise InvalidError(f"payload: not valid msgpack ({exc})") from exc
 
 
-def decode_map(data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD, empty_ok: bool = False) -> dict:
+def decode_map(
+    data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD, empty_ok: bool = False
+) -> dict:
     """Decode a payload that must be a map with string keys (``b""`` gives ``{}`` if allowed)."""
     if empty_ok and len(data) == 0:
         return {}

@@ -85,7 +85,9 @@ def parse_step(obj: dict) -> Step:
         if rewards is not None:
             raise InvalidError("step: 'rewards' given without 'sensors'; send both in one step")
         if actions is None:
-            raise InvalidError("step: needs 'sensors' (observe) or 'actions' (complete), got neither")
+            raise InvalidError(
+                "step: needs 'sensors' (observe) or 'actions' (complete), got neither"
+            )
     return Step(seq, sensors, rewards, actions)
 
 

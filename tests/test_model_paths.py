@@ -71,7 +71,8 @@ def test_the_floor_really_prunes_the_active_rows(monkeypatch):
     assert active._xa.size == 0
 
 
-@pytest.mark.skipif(model_module._kernels() is None, reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)")
+@pytest.mark.skipif(model_module._kernels() is None,
+                    reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)")
 @pytest.mark.parametrize("seed", [4, 5])
 @pytest.mark.parametrize(
     "kw",
