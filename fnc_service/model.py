@@ -572,17 +572,17 @@ class Cartographer:
         length), the raw little-endian arrays in header order, then a u32 CRC-32
         of everything before it.
         """
+        n_rows = self.n_features * self._n2
+        col_dtype = np.uint16 if self.n_features <= 1 << 16 else np.int32
         if self._dense:
             rows, cols = np.nonzero(self._td)
             vals = self._td[rows, cols]
+            row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
+            np.cumsum(np.bincount(rows, minlength=n_rows), out=row_ptr[1:])
         else:
-            rows, cols, vals = self._t.to_coo()
+            # CSR straight from the store: 10-12 bytes an entry, no COO transient.
+            row_ptr, cols, vals = self._t.to_csr()
         xa = np.flatnonzero(self._x)
-        n_rows = self.n_features * self._n2
-        counts = np.bincount(rows, minlength=n_rows) if rows.size else np.zeros(n_rows, np.int64)
-        row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
-        np.cumsum(counts, out=row_ptr[1:])
-        col_dtype = np.int32 if self.n_features < 2**31 else np.int64
         arrays = {
             "f": self._f,
             "xa": xa.astype(np.int64),
@@ -590,7 +590,7 @@ class Cartographer:
             "occ": self._occ,
             "q": self._q.ravel(),
             "t_ptr": row_ptr,
-            "t_cols": cols.astype(col_dtype),
+            "t_cols": cols.astype(col_dtype, copy=False),
             "t_vals": vals,
         }
         header = {
@@ -660,7 +660,7 @@ class Cartographer:
                 count = math.prod(validate.whole_number(d, "shape") for d in shape)
             except (TypeError, ValueError) as exc:
                 raise SnapshotError(f"invalid array description {spec!r}") from exc
-            if dt.kind not in "if" or count * dt.itemsize != nbytes or offset + nbytes > end:
+            if dt.kind not in "iuf" or count * dt.itemsize != nbytes or offset + nbytes > end:
                 raise SnapshotError(f"array {name!r}: inconsistent size or type")
             arrays[name] = np.frombuffer(blob, dtype=dt, count=count, offset=offset).reshape(shape)
             offset += nbytes
@@ -711,16 +711,17 @@ class Cartographer:
             raise SnapshotError("occurrences or rewards not finite")
         if ptr[0] != 0 or ptr[-1] != cols.size or np.any(np.diff(ptr) < 0):
             raise SnapshotError("transition row pointers inconsistent")
-        t_rows = np.repeat(np.arange(rows, dtype=np.int64), np.diff(ptr))
-        t_cols = cols.astype(np.int64)
-        if t_cols.size and (t_cols.min() < 0 or t_cols.max() >= M):
+        if cols.dtype.kind not in "iu" or vals.dtype.kind != "f":
+            raise SnapshotError("transition arrays of the wrong type")
+        if cols.size and (cols.min() < 0 or cols.max() >= M):
             raise SnapshotError("transition columns out of range")
         if not np.all(np.isfinite(vals)) or np.any(vals < 0):
             raise SnapshotError("transition sums not finite and non-negative")
         if self._dense:
-            self._td[t_rows, t_cols] = vals
+            t_rows = np.repeat(np.arange(rows, dtype=np.int64), np.diff(ptr))
+            self._td[t_rows, cols.astype(np.int64)] = vals
         else:
-            self._t = SparseTransitions.from_coo(rows, M, t_rows, t_cols, vals.copy())
+            self._t = SparseTransitions.from_csr(rows, M, ptr, cols, vals)
         self._f = f.astype(np.float64, copy=True)
         self._x = np.zeros(rows)
         self._x[xa] = xv
