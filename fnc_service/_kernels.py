@@ -274,7 +274,7 @@ def flush_kernel(start, length, nsorted, acols, avals):
 
 @njit(cache=True)
 def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
-    """out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0))) over stored entries."""
+    """out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0)))) over stored entries."""
     n_a2 = out.shape[0]
     n_f = feats.shape[0]
     for n in range(n_f):
@@ -282,7 +282,7 @@ def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
         w = weights[n]
         for j in range(n_a2):
             r = i * n_a2 + j
-            d = occ[i, j] + 1.0
+            d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
             s = start[r]
             if j + 1 < n_a2:
                 _prefetch_row(acols, avals, start[r + 1], length[r + 1])
@@ -291,7 +291,7 @@ def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
                 _prefetch_row(acols, avals, start[nr], length[nr])
             for p in range(s, s + length[r]):
                 k = acols[p]
-                t = w * (avals[p] / d)
+                t = w * (avals[p] * d)
                 # a select, not a branch: which of the two wins is a coin toss (2x faster)
                 o = out[j, k]
                 out[j, k] = t if t > o else o
@@ -317,8 +317,8 @@ def dense_max_into_kernel(a, out, feats, weights, occ):
         w = weights[n]
         for j in range(n_a2):
             r = i * n_a2 + j
-            d = occ[i, j] + 1.0
+            d = 1.0 / (occ[i, j] + 1.0)
             for k in range(n_cols):
-                t = w * (a[r, k] / d)
+                t = w * (a[r, k] * d)
                 o = out[j, k]
                 out[j, k] = t if t > o else o

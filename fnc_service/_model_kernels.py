@@ -102,36 +102,47 @@ def predict_dense(td, occ, s, othr, q, max_rewards, zero_u, n2):
         so = si if si > othr else 0.0
         for j in range(n2):
             row = i * n2 + j
-            denom = occ[row] + 1.0
+            inv = 1.0 / (occ[row] + 1.0)  # one division a row, not one an entry
             if so > 0.0:
                 for k in range(m):
-                    v = so * (td[row, k] / denom)
+                    v = so * (td[row, k] * inv)
                     if v > outcomes[j, k]:
                         outcomes[j, k] = v
             if not zero_u:
-                u = si * (1.0 / (1.0 + occ[row]))
+                u = si * inv
                 if u > unc[j]:
                     unc[j] = u
     if k_n == 0:
         return outcomes, unc, rewards
+    # Row-major over q (i outer) for cache locality; per (j, k) the same order over i.
     if max_rewards:
+        best = np.full((n2, k_n), -np.inf)
+        for i in range(m):
+            si = s[i]
+            for j in range(n2):
+                row = i * n2 + j
+                for k in range(k_n):
+                    v = si * q[row, k]
+                    if v > best[j, k]:
+                        best[j, k] = v
         for j in range(n2):
             acc = 0.0
             for k in range(k_n):
-                best = -np.inf
-                for i in range(m):
-                    v = s[i] * q[i * n2 + j, k]
-                    if v > best:
-                        best = v
-                acc += best
+                acc += best[j, k]
             rewards[j] = acc
     elif total > 0.0:
+        num = np.zeros((n2, k_n))
+        for i in range(m):
+            si = s[i]
+            if si == 0.0:
+                continue  # adds exact zeros
+            for j in range(n2):
+                row = i * n2 + j
+                for k in range(k_n):
+                    num[j, k] += si * q[row, k]
         for j in range(n2):
             acc = 0.0
             for k in range(k_n):
-                num = 0.0
-                for i in range(m):
-                    num += s[i] * q[i * n2 + j, k]
-                acc += num / total
+                acc += num[j, k] / total
             rewards[j] = acc
     return outcomes, unc, rewards

@@ -92,11 +92,16 @@ _KERNELS: Any = None
 
 
 def _kernels() -> Any:
-    """fnc_service._model_kernels if numba is available and enabled, else None."""
+    """The whole-array loops, from the stores' kernel source (see ``transitions``): the
+    AOT-compiled module (no numba import), else fnc_service._model_kernels (numba JIT),
+    else None (numpy)."""
     global _KERNELS
     if _KERNELS is None:
         _KERNELS = False
-        if transitions.HAVE_NUMBA:
+        path, aot = transitions._source()
+        if path == "aot":
+            _KERNELS = aot  # one exported variant each: the arguments' dtypes never vary
+        elif path == "jit":
             try:
                 from . import _model_kernels
             except ImportError:  # a broken numba install: numpy takes over
@@ -489,7 +494,7 @@ class Cartographer:
         occ2 = self._occ.reshape(M, n2)
         inv = 1.0 / (1.0 + occ2)
         so = np.where(s > self._othr, s, 0.0) if self._othr > 0.0 else s
-        ratio = self._td.reshape(M, n2, M) / (occ2[:, :, None] + 1.0)
+        ratio = self._td.reshape(M, n2, M) * inv[:, :, None]
         outcomes = (so[:, None, None] * ratio).max(axis=0)
         if self.acts == 0 and self._zero_u0:
             unc = np.zeros(n2)

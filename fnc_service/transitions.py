@@ -33,8 +33,11 @@ read 0.0 there), which keeps ``to_coo`` of both stores identical.
 
 from __future__ import annotations
 
+import hashlib
+import importlib
 import importlib.util
 import os
+import types
 
 import numpy as np
 
@@ -44,6 +47,7 @@ _K = None  # fnc_service._kernels once loaded: numba costs ~125 MB of RSS, so lo
 
 __all__ = [
     "HAVE_NUMBA",
+    "kernel_path",
     "DENSE_LIMIT_BYTES",
     "DenseTransitions",
     "SparseTransitions",
@@ -51,9 +55,20 @@ __all__ = [
     "warm_up",
 ]
 
-# numba is importable and not disabled; it is imported by the first store that uses it
-HAVE_NUMBA = (os.environ.get("FNC_NO_NUMBA", "") in ("", "0")
-              and importlib.util.find_spec("numba") is not None)
+# Compiled kernels, in order of preference: the AOT extension module built by
+# tools/build_kernels.py (no numba import: ~130 MB less RSS), the numba JIT kernels,
+# else numpy (same bits on every path). FNC_NO_NUMBA=1 selects numpy, FNC_NO_AOT=1 JIT.
+_DISABLED = os.environ.get("FNC_NO_NUMBA", "") not in ("", "0")
+_KERNEL_SOURCES = ("_kernels.py", "_model_kernels.py")
+# kernels taking the arena's columns: exported once per column dtype, "<name>__u2" / "__i4"
+_TYPED_KERNELS = ("add_outer_kernel", "max_into_kernel", "compact_kernel", "get_kernel",
+                  "flush_kernel")
+_PLAIN_KERNELS = ("room_kernel", "dense_add_outer_kernel", "dense_max_into_kernel")
+_MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "predict_dense")
+_COL_TAGS = ("u2", "i4")  # np.dtype(...).str[1:] of the two column dtypes
+_TABLES: dict = {}  # AOT kernel tables by column tag
+_SOURCE = None  # set by _source()
+
 DENSE_LIMIT_BYTES = 32 * 2**20
 _I64 = np.int64
 _F64 = np.float64
@@ -91,22 +106,87 @@ def _check_bounds(name: str, idx: np.ndarray, limit: int) -> None:
         raise ValueError(f"{name} must lie in [0, {limit}), got {idx[0]}..{idx[-1]}")
 
 
-def _resolve_numba(use_numba: bool | None) -> bool:
-    global _K, HAVE_NUMBA
-    if use_numba is False or (use_numba is None and not HAVE_NUMBA):
-        return False
-    if _K is None and HAVE_NUMBA:
-        try:
-            from fnc_service import _kernels
-        except ImportError:  # a broken numba install: the numpy path takes over
-            HAVE_NUMBA = False
+def _kernel_source_hash() -> int:
+    """63-bit digest of the kernel sources: an AOT module built from other sources is stale."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for name in _KERNEL_SOURCES:
+        with open(os.path.join(here, name), "rb") as f:
+            h.update(f.read())
+    return int.from_bytes(h.digest()[:8], "little") >> 1
+
+
+def _load_aot():
+    """fnc_service._aot_kernels if built from the current sources and complete, else None."""
+    if _DISABLED or os.environ.get("FNC_NO_AOT", "") not in ("", "0"):
+        return None
+    try:
+        mod = importlib.import_module("fnc_service._aot_kernels")
+        if mod.source_hash() != _kernel_source_hash():
+            return None  # kernels edited since the build: the JIT path takes over
+    except (ImportError, OSError, AttributeError):
+        return None
+    names = list(_PLAIN_KERNELS) + list(_MODEL_KERNELS)
+    names += [f"{n}__{t}" for n in _TYPED_KERNELS for t in _COL_TAGS]
+    return mod if all(hasattr(mod, n) for n in names) else None
+
+
+def _source():
+    """("aot" | "jit" | "numpy", module or None): which compiled kernels stores use."""
+    global _SOURCE, _K, HAVE_NUMBA
+    if _SOURCE is None:
+        if _AOT is not None:
+            _SOURCE = ("aot", _AOT)
+        elif HAVE_NUMBA:
+            try:
+                from fnc_service import _kernels
+            except ImportError:  # a broken numba install: the numpy path takes over
+                HAVE_NUMBA = False
+                _SOURCE = ("numpy", None)
+            else:
+                _K = _kernels
+                _SOURCE = ("jit", _kernels)
         else:
-            _K = _kernels
-    if _K is None:
+            _SOURCE = ("numpy", None)
+    return _SOURCE
+
+
+def kernel_path() -> str:
+    """Which kernels stores and models run: "aot", "jit" (numba imported) or "numpy"."""
+    return _source()[0]
+
+
+def _resolve_numba(use_numba: bool | None, col_dtype=None):
+    """The kernel table for a store with ``col_dtype`` arena columns, or None (numpy path).
+
+    AOT functions are typed: each exported variant is picked here, once per store, by the
+    store's column dtype (the other arguments have fixed dtypes), never per call.
+    """
+    if use_numba is False:
+        return None
+    path, mod = _source()
+    if mod is None:
         if use_numba:
-            raise RuntimeError("use_numba=True but numba is not importable (or FNC_NO_NUMBA=1)")
-        return False
-    return True
+            raise RuntimeError("use_numba=True but no compiled kernels are available "
+                               "(numba not importable, or FNC_NO_NUMBA=1)")
+        return None
+    if path == "jit":
+        return mod  # dispatchers type each call themselves
+    tag = np.dtype(col_dtype if col_dtype is not None else np.uint16).str[1:]
+    table = _TABLES.get(tag)
+    if table is None:
+        table = types.SimpleNamespace(
+            **{n: getattr(mod, n) for n in _PLAIN_KERNELS},
+            **{n: getattr(mod, f"{n}__{tag}") for n in _TYPED_KERNELS})
+        _TABLES[tag] = table
+    return table
+
+
+_AOT = _load_aot()
+# the numba JIT kernels will be imported by the first store that needs kernels: numba is
+# importable, not disabled, and there is no usable AOT module
+HAVE_NUMBA = (_AOT is None and not _DISABLED
+              and importlib.util.find_spec("numba") is not None)
 
 
 def _check_max_into(store, out, feats, weights) -> int:
@@ -176,7 +256,8 @@ class DenseTransitions:
 
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
-        self._numba = _resolve_numba(use_numba)
+        self._kn = _resolve_numba(use_numba)  # kernel table, None for the numpy path
+        self._numba = self._kn is not None
         self._a = np.zeros((self.n_rows, self.n_cols), dtype=_F64)
 
     def add_outer(self, rows, xs, cols, svals) -> None:
@@ -188,13 +269,13 @@ class DenseTransitions:
         if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
             raise ValueError("add_outer: rows/xs or cols/svals differ in length")
         if self._numba:
-            _K.dense_add_outer_kernel(self._a, rows, xs, cols, svals)
+            self._kn.dense_add_outer_kernel(self._a, rows, xs, cols, svals)
         else:
             # indices are unique, so fancy-index += adds each product exactly once
             self._a[rows[:, None], cols[None, :]] += xs[:, None] * svals
 
     def max_into(self, out, feats, weights, occ) -> None:
-        """``out[j, k] = max(out[j, k], w_i * (sum[i, j, k] / (occ[i, j] + 1)))``.
+        """``out[j, k] = max(out[j, k], w_i * (sum[i, j, k] * (1 / (occ[i, j] + 1))))``.
 
         ``out`` must start >= 0: absent entries count as 0.0 here.
         """
@@ -204,10 +285,10 @@ class DenseTransitions:
             return
         occ = _check_occ(occ, n_a2, feats)
         if self._numba:
-            _K.dense_max_into_kernel(self._a, out, feats, weights, occ)
+            self._kn.dense_max_into_kernel(self._a, out, feats, weights, occ)
             return
         blk = self._a.reshape(-1, n_a2, self.n_cols)[feats]
-        blk /= occ[feats][:, :, None] + 1.0
+        blk *= (1.0 / (occ[feats] + 1.0))[:, :, None]
         blk *= weights[:, None, None]
         np.maximum(out, blk.max(axis=0), out=out)
 
@@ -261,7 +342,9 @@ class SparseTransitions:
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
                  merge_min: int = 1 << 16) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
-        self._numba = _resolve_numba(use_numba)
+        # the kernels for this store's column dtype (None: numpy path), chosen once here
+        self._kn = _resolve_numba(use_numba, _col_dtype(self.n_cols))
+        self._numba = self._kn is not None
         self._merge_min = max(1, int(merge_min))
         self._start = np.zeros(self.n_rows, dtype=_I64)
         self._length = np.zeros(self.n_rows, dtype=np.int32)
@@ -291,24 +374,24 @@ class SparseTransitions:
             return
         self._clock += 1
         if self._numba:
-            self._ensure_room(_K.room_kernel(self._length, rows, n_c, self.n_cols))
-            _K.add_outer_kernel(self._start, self._length, self._nsorted, self._cap,
-                                self._cols, self._vals, self._st, rows, xs, cols, svals,
-                                self.n_cols, self._touch, self._clock)
+            self._ensure_room(self._kn.room_kernel(self._length, rows, n_c, self.n_cols))
+            self._kn.add_outer_kernel(self._start, self._length, self._nsorted, self._cap,
+                                      self._cols, self._vals, self._st, rows, xs, cols, svals,
+                                      self.n_cols, self._touch, self._clock)
         else:
             self._np_add_outer(rows, xs, cols, svals)
         self._longest = min(self.n_cols, self._longest + n_c)
 
     def max_into(self, out, feats, weights, occ) -> None:
-        """``out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0)))`` per stored entry."""
+        """``out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))`` per stored entry."""
         feats, weights = _as(feats, _I64), _as(weights, _F64)
         n_a2 = _check_max_into(self, out, feats, weights)
         if feats.shape[0] == 0:
             return
         occ = _check_occ(occ, n_a2, feats)
         if self._numba:
-            _K.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
-                               weights, occ)
+            self._kn.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
+                                     weights, occ)
         else:
             self._np_max_into(out, feats, weights, occ)
 
@@ -327,7 +410,7 @@ class SparseTransitions:
         beyond the result is one block's positions."""
         if self._numba:
             # sort the rows' tails in place: the contents stay the same
-            _K.flush_kernel(self._start, self._length, self._nsorted, self._cols, self._vals)
+            self._kn.flush_kernel(self._start, self._length, self._nsorted, self._cols, self._vals)
         indptr = np.zeros(self.n_rows + 1, dtype=_I64)
         np.cumsum(self._length, out=indptr[1:])
         nnz = int(indptr[-1])
@@ -424,8 +507,8 @@ class SparseTransitions:
         if not (0 <= r < self.n_rows and 0 <= k < self.n_cols):
             raise IndexError(f"({r}, {k}) is outside {self.n_rows} x {self.n_cols}")
         if self._numba:
-            return float(_K.get_kernel(self._start, self._length, self._nsorted, self._cols,
-                                       self._vals, r, k))
+            return float(self._kn.get_kernel(self._start, self._length, self._nsorted, self._cols,
+                                             self._vals, r, k))
         s = int(self._start[r])
         e = s + int(self._length[r])
         p = s + int(np.searchsorted(self._cols[s:e], k))
@@ -452,8 +535,8 @@ class SparseTransitions:
         order = live[np.argsort(self._start[live], kind="stable")]
         recent = self._clock - _HOT_CALLS
         if self._numba:
-            _K.compact_kernel(self._start, self._length, self._cap, self._cols, self._vals,
-                              order, self._st, self._touch, recent)
+            self._kn.compact_kernel(self._start, self._length, self._cap, self._cols, self._vals,
+                                    order, self._st, self._touch, recent)
             return
         cold = order[self._touch[order] < recent]
         self._cap[cold] = self._length[cold]
@@ -544,8 +627,8 @@ class SparseTransitions:
             return
         rep = np.repeat(np.arange(r.shape[0]), ln)
         pos = _ranges(self._start[r], ln)
-        d = (occ[feats] + 1.0).ravel()[rep]
-        t = np.repeat(weights, n_a2)[rep] * (self._vals[pos] / d)
+        d = (1.0 / (occ[feats] + 1.0)).ravel()[rep]
+        t = np.repeat(weights, n_a2)[rep] * (self._vals[pos] * d)
         flat = out.reshape(-1)
         np.maximum.at(flat, np.tile(np.arange(n_a2), feats.shape[0])[rep] * self.n_cols
                       + self._cols[pos], t)

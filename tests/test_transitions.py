@@ -54,7 +54,7 @@ class DictReference:
             for (r, k), v in self.d.items():
                 if r // n_a2 == i:
                     j = r % n_a2
-                    out[j, k] = max(out[j, k], w * (v / (occ[i, j] + 1.0)))
+                    out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))
 
     def to_coo(self):
         keys = sorted(self.d)
