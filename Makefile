@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	# AOT kernels (no numba import at run time); if the build fails the JIT takes over
+	$(BIN)/python tools/build_kernels.py || true
 	touch $(STAMP)
 
 # Run the daemon on its embedded default (router on tcp/127.0.0.1:7447, data in ./var).

@@ -186,6 +186,9 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
         import fnc_service.transitions as transitions
 
         row["numba"] = bool(getattr(transitions, "HAVE_NUMBA", False))
+        # which compiled kernels ran: "aot" (no numba import), "jit" or "numpy"
+        path = getattr(transitions, "kernel_path", None)
+        row["kernels"] = path() if path else ("jit" if row["numba"] else "numpy")
     if measure == "mem":
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
@@ -269,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
                                                "mem")["tracemalloc_mb"]
             rows.append(row)
             mine.append(row)
-            print(f"{case:7s} {impl}{' (numba)' if row.get('numba') else ' (numpy)'}: "
+            print(f"{case:7s} {impl} ({row.get('kernels', 'numpy')}): "
                   f"{row['steps_per_s']:,.0f} steps/s over {steps} steps, "
                   f"peak RSS {row['peak_rss_mb']:.1f} MB", flush=True)
         if case == "compat":
