@@ -25,6 +25,9 @@ Mechanisms:
 "lost" is counted against everything all daemon processes of a run recorded::
 
     .venv/bin/python bench/bench_recovery.py [--quick] [--messages 10000] [--rate 1000] [--cache 0]
+    .venv/bin/python bench/bench_recovery.py --quick --scenarios restart --mechs advanced --repeat 5
+
+Outcomes vary from run to run (reconnect timing races), hence ``--repeat``.
 """
 
 from __future__ import annotations
@@ -335,10 +338,10 @@ def _records(path: Path) -> list[tuple[int, float]]:
     return list(REC.iter_unpack(raw[: len(raw) // REC.size * REC.size]))
 
 
-def run_one(scenario: str, mech: str, a: argparse.Namespace, tmp: Path) -> dict:
+def run_one(scenario: str, mech: str, a: argparse.Namespace, tmp: Path, run: int) -> dict:
     d_port, r_port = _free_port(), _free_port()
-    out = tmp / f"{scenario}-{mech}.rec"
-    log = tmp / f"{scenario}-{mech}.log"
+    out = tmp / f"{run:02d}-{scenario}-{mech}.rec"
+    log = tmp / f"{run:02d}-{scenario}-{mech}.log"
     procs: list[Proc] = []
 
     def start(*args: str | int) -> Proc:
@@ -366,8 +369,8 @@ def run_one(scenario: str, mech: str, a: argparse.Namespace, tmp: Path) -> dict:
         if scenario != "none":
             victim = rly if scenario == "link" else dmn
             time.sleep(max(0.0, t0 + a.cut_at * a.messages / rate - time.time()))
+            victim.kill()  # SIGKILL and reap: nothing it records comes after "killed"
             outage["killed"] = time.time()
-            victim.kill()
             time.sleep(a.outage)
             victim = relay() if scenario == "link" else daemon()
             outage["back"] = time.time()
@@ -451,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for sc in a.scenarios.split(","):
             for mech in [m for m in a.mechs.split(",") for _ in range(a.repeat)]:
-                r = run_one(sc, mech, a, tmp)
+                r = run_one(sc, mech, a, tmp, len(rows))
                 rows.append(r)
                 print(f"  {sc:8s} {mech:8s} lost {r['lost']:6d}  dups {r['dups']:6d}", flush=True)
     finally:
