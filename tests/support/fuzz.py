@@ -454,14 +454,15 @@ class EventLog:
             return Counter({k: v for k, v in self.counts.items() if k[1] != "durable"})
 
     def wait_for(self, expected: Counter, *, timeout: float = 15.0) -> Counter:
-        """Wait until every expected count is reached, an unexpected event arrives (the
-        daemon answered some message wrongly: no point waiting on), or the deadline;
-        returns the counts seen."""
+        """Wait until every expected count is reached, or as many events as expected
+        arrived but some of the wrong kind (the daemon answered a message wrongly: no
+        point waiting on), or the deadline; returns the counts seen."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while True:
                 got = Counter({k: v for k, v in self.counts.items() if k[1] != "durable"})
-                if all(got[k] >= v for k, v in expected.items()) or got - expected:
+                if all(got[k] >= v for k, v in expected.items()) or (
+                        got - expected and got.total() >= expected.total()):
                     return got
                 left = deadline - time.monotonic()
                 if left <= 0:
