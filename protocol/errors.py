@@ -22,6 +22,7 @@ so a client raises the same class the service raised.
 
 from __future__ import annotations
 
+import reprlib
 from typing import Any
 
 __all__ = [
@@ -42,8 +43,15 @@ __all__ = [
 ]
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict = 3, 8, 4
+_REPR.maxstring = _REPR.maxother = 40
+
+
 def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
+    # reprlib stops at a few levels: a hostile value nested 1,000 deep (msgpack allows
+    # that) must not make the error message itself fail with RecursionError.
+    text = _REPR.repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 

@@ -396,10 +396,10 @@ def test_nesting_msgpack_accepts_is_invalid_not_internal(storm: Storm, depth: in
         storm.settle()
 
 
-def test_bools_are_not_numbers_in_vectors(storm: Storm) -> None:
-    """SPEC: sensors, rewards and actions are lists of numbers; msgpack true/false are not
-    numbers (``value: true`` and ``seq: true`` are refused). Probed on ``gamma`` only, so
-    that a failure here leaves the fuzzed instances' checks intact."""
+def test_bools_in_number_lists_are_read_as_one_and_zero(storm: Storm) -> None:
+    """SPEC section 1: inside ``sensors``, ``rewards`` and ``actions``, msgpack true/false
+    are read as 1/0 (scalars such as ``value: true`` and ``seq: true`` are refused, see the
+    property tests). Probed on ``gamma`` only, so the fuzzed instances' checks stay intact."""
     s = storm
     before = s.state("gamma")[0]["counters"]
     probes = [
@@ -420,7 +420,7 @@ def test_bools_are_not_numbers_in_vectors(storm: Storm) -> None:
     s.rejected["gamma"] += rejected
     s.expected[("gamma", "rejected", "step", "invalid")] += rejected
     s.settle()
-    assert accepted == 0, f"{accepted} of {len(probes)} steps with bools were applied"
+    assert (accepted, rejected) == (len(probes), 0)
 
 
 def test_the_storm_left_the_daemon_intact(storm: Storm) -> None:
