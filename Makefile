@@ -1,32 +1,38 @@
 # One venv for the project; a second, Python 3.12 venv only for the
 # naive-cartographer reference library used by comparison tests/benchmarks.
-PYTHON ?= python3
-VENV   := .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+PYTHON  ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+KSTAMP  := $(VENV)/.kernels
+KERNELS := fnc_service/_kernels.py fnc_service/_model_kernels.py tools/build_kernels.py
 
-.PHONY: serve test bench setup ref clean
+.PHONY: serve test bench setup clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(KSTAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
-	# AOT kernels (no numba import at run time); if the build fails the JIT takes over
-	$(BIN)/python tools/build_kernels.py || true
 	touch $(STAMP)
 
+# AOT-compiled kernels (no numba import at run time), rebuilt when their sources change;
+# if the build fails the numba JIT takes over, so setup never fails on it.
+$(KSTAMP): $(STAMP) $(KERNELS)
+	$(BIN)/python tools/build_kernels.py || true
+	touch $(KSTAMP)
+
 # Run the daemon on its embedded default (router on tcp/127.0.0.1:7447, data in ./var).
-serve: $(STAMP)
+serve: setup
 	$(BIN)/fnc-service serve
 
 # The whole test suite, exactly what CI runs.
-test: $(STAMP)
+test: setup
 	$(BIN)/python tools/ref_env.py --ensure || true
 	$(BIN)/python -m pytest
 
-bench: $(STAMP)
+bench: setup
 	$(BIN)/python tools/ref_env.py --ensure || true
 	$(BIN)/python bench/bench_model.py
 
