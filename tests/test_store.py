@@ -204,9 +204,18 @@ def test_concurrent_appends_and_snapshots_lose_and_repeat_nothing(tmp_path):
     stop = threading.Event()
     errors: list[BaseException] = []
 
+    saved = [0]  # snapshots written so far
+    saved_cond = threading.Condition()
+
     def ingest():
         try:
             for i in range(total):
+                if i and i % 600 == 0:
+                    # Let a snapshot land mid-stream however the threads are scheduled
+                    # (on a busy machine ingest could otherwise finish first).
+                    with saved_cond:
+                        target = saved[0] + 1
+                        saved_cond.wait_for(lambda t=target: saved[0] >= t, timeout=10)
                 with lock:
                     s.append(step(i))
                     applied[0] += 1
@@ -221,6 +230,9 @@ def test_concurrent_appends_and_snapshots_lose_and_repeat_nothing(tmp_path):
                 with lock:
                     blob, seq, cut = str(applied[0]).encode(), applied[0] - 1, s.cut()
                 s.save_snapshot(blob, seq=seq if seq >= 0 else None, meta={}, cut=cut)
+                with saved_cond:
+                    saved[0] += 1
+                    saved_cond.notify_all()
         except BaseException as exc:  # noqa: BLE001
             errors.append(exc)
 
