@@ -17,7 +17,8 @@ from fnc_service.transitions import (
 )
 from protocol.errors import SnapshotError
 
-PATHS = [False] + ([True] if tr.HAVE_NUMBA else [])
+# compiled kernels (AOT module or numba JIT, whichever this process uses) and numpy
+PATHS = [False] + ([True] if tr.kernel_path() != "numpy" else [])
 
 
 def _stores(n_rows, n_cols, merge_min=4, dense=True):
