@@ -7,9 +7,9 @@ import subprocess
 import sys
 import threading
 
-import numpy as np
 import pytest
 import zenoh
+from support import steps
 from support.daemon import REPO_ROOT, start_daemon
 from support.wire import admin, info, query, step_publisher, wait_for_seq, wait_until
 
@@ -20,33 +20,15 @@ from protocol.messages import step_to_wire
 M, N, K = 5, 3, 1
 
 
-def _stream(session, name: str, start: int, n: int, seed: int):
-    rng = np.random.default_rng(seed)
-    pub = step_publisher(session, name)
-    sent = []
-    for seq in range(start, start + n):
-        s = rng.random(M).round(4)
-        r = [float(rng.normal())]
-        a = (rng.random(N) < 0.5).astype(float)
-        pub.put(codec.encode(step_to_wire(seq, s, r, a)))
-        sent.append((s, r, a))
-    pub.undeclare()
-    return sent
+def _stream(session, name: str, start: int, n: int, seed: int) -> list:
+    return steps.stream(session, name, start, n, seed, m=M, n_actions=N)
 
 
 def _reference(trace) -> Cartographer:
-    m = Cartographer(n_features=M, n_actions=N, n_rewards=K)
-    for s, r, a in trace:
-        m.observe(s, r)
-        m.act(a)
-    return m
+    return steps.reference(trace, m=M, n_actions=N, n_rewards=K)
 
 
-def _same_prediction(reply: dict, model: Cartographer) -> None:
-    p = model.predict()
-    np.testing.assert_array_equal(np.array(reply["rewards"]), p.rewards)
-    np.testing.assert_array_equal(np.array(reply["uncertainties"]), p.uncertainties)
-    np.testing.assert_array_equal(np.array(reply["outcomes"]), p.outcomes)
+_same_prediction = steps.assert_predicts_like
 
 
 def test_sigterm_snapshots_exits_zero_and_restart_predicts_the_same(daemon):

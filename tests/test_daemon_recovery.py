@@ -9,44 +9,25 @@ predicts with an in-process model fed the steps that should have survived.
 
 from __future__ import annotations
 
-import numpy as np
 import zenoh
-from support.wire import admin, info, query, step_publisher, wait_for_seq, wait_until
+from support import steps
+from support.wire import admin, info, query, wait_for_seq, wait_until
 
 from fnc_service.model import Cartographer
-from protocol import codec, keys
-from protocol.messages import step_to_wire
+from protocol import keys
 
 M, N, K = 6, 3, 1
 
 
 def _stream(session, name: str, start: int, n: int, seed: int) -> list:
-    rng = np.random.default_rng(seed)
-    pub = step_publisher(session, name)
-    sent = []
-    for seq in range(start, start + n):
-        s = rng.random(M).round(3)
-        r = [float(rng.normal())]
-        a = (rng.random(N) < 0.5).astype(float)
-        pub.put(codec.encode(step_to_wire(seq, s, r, a)))
-        sent.append((s, r, a))
-    pub.undeclare()
-    return sent
+    return steps.stream(session, name, start, n, seed, m=M, n_actions=N)
 
 
 def _reference(trace) -> Cartographer:
-    m = Cartographer(n_features=M, n_actions=N, n_rewards=K)
-    for s, r, a in trace:
-        m.observe(s, r)
-        m.act(a)
-    return m
+    return steps.reference(trace, m=M, n_actions=N, n_rewards=K)
 
 
-def _assert_predicts_like(reply: dict, model: Cartographer) -> None:
-    p = model.predict()
-    np.testing.assert_array_equal(np.array(reply["outcomes"]), p.outcomes)
-    np.testing.assert_array_equal(np.array(reply["rewards"]), p.rewards)
-    np.testing.assert_array_equal(np.array(reply["uncertainties"]), p.uncertainties)
+_assert_predicts_like = steps.assert_predicts_like
 
 
 def _durable(s, name: str, seq: int) -> None:

@@ -6,33 +6,20 @@ where mounting is refused the test is skipped with the mount error as the reason
 
 from __future__ import annotations
 
-import subprocess
-
 import pytest
 import zenoh
 from support.daemon import start_daemon
+from support.tmpfs import small_tmpfs
 from support.wire import Events, admin, info, step_publisher, wait_for_seq
 
 from protocol import codec, keys
 from protocol.messages import step_to_wire
 
 
-def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(args, capture_output=True, text=True, timeout=30)
-
-
 @pytest.fixture
 def small_fs(tmp_path):
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    result = _run("mount", "-t", "tmpfs", "-o", "size=512k,mode=0755", "tmpfs", str(mnt))
-    if result.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip() or result.returncode}")
-    try:
+    with small_tmpfs(tmp_path / "mnt", "512k") as mnt:
         yield mnt
-    finally:
-        if _run("umount", str(mnt)).returncode != 0:
-            _run("umount", "-l", str(mnt))
 
 
 def _fill(path) -> None:

@@ -11,6 +11,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from support.tmpfs import small_tmpfs
 
 from fnc_service.store import InstanceStore, list_instances
 from protocol.errors import StorageError
@@ -23,16 +24,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 @pytest.fixture
 def small_fs(tmp_path):
     """A 256 KiB tmpfs; yields its mount point, always unmounted afterwards."""
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    result = _run("mount", "-t", "tmpfs", "-o", "size=256k,mode=0755", "tmpfs", str(mnt))
-    if result.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip() or result.returncode}")
-    try:
+    with small_tmpfs(tmp_path / "mnt", "256k") as mnt:
         yield mnt
-    finally:
-        if _run("umount", str(mnt)).returncode != 0:
-            _run("umount", "-l", str(mnt))
 
 
 def big_step(seq: int) -> dict:
