@@ -156,6 +156,17 @@ def kernel_path() -> str:
     return _source()[0]
 
 
+def _outer_args(store, rows, xs, cols, svals) -> tuple:
+    """add_outer's arguments as contiguous int64/float64 arrays, checked against ``store``."""
+    rows, cols = _as(rows, _I64), _as(cols, _I64)
+    xs, svals = _as(xs, _F64), _as(svals, _F64)
+    _check_bounds("rows", rows, store.n_rows)
+    _check_bounds("cols", cols, store.n_cols)
+    if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
+        raise ValueError("add_outer: rows/xs or cols/svals differ in length")
+    return rows, xs, cols, svals
+
+
 def _resolve_numba(use_numba: bool | None, col_dtype=None):
     """The kernel table for a store with ``col_dtype`` arena columns, or None (numpy path).
 
@@ -262,12 +273,7 @@ class DenseTransitions:
 
     def add_outer(self, rows, xs, cols, svals) -> None:
         """``sum[rows[a], cols[b]] += xs[a] * svals[b]``; rows and cols sorted, unique."""
-        rows, cols = _as(rows, _I64), _as(cols, _I64)
-        xs, svals = _as(xs, _F64), _as(svals, _F64)
-        _check_bounds("rows", rows, self.n_rows)
-        _check_bounds("cols", cols, self.n_cols)
-        if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
-            raise ValueError("add_outer: rows/xs or cols/svals differ in length")
+        rows, xs, cols, svals = _outer_args(self, rows, xs, cols, svals)
         if self._numba:
             self._kn.dense_add_outer_kernel(self._a, rows, xs, cols, svals)
         else:
@@ -363,12 +369,7 @@ class SparseTransitions:
     # ------------------------------------------------------------------ public interface
     def add_outer(self, rows, xs, cols, svals) -> None:
         """``sum[rows[a], cols[b]] += xs[a] * svals[b]``; rows and cols sorted, unique."""
-        rows, cols = _as(rows, _I64), _as(cols, _I64)
-        xs, svals = _as(xs, _F64), _as(svals, _F64)
-        _check_bounds("rows", rows, self.n_rows)
-        _check_bounds("cols", cols, self.n_cols)
-        if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
-            raise ValueError("add_outer: rows/xs or cols/svals differ in length")
+        rows, xs, cols, svals = _outer_args(self, rows, xs, cols, svals)
         n_c = cols.shape[0]
         if rows.shape[0] == 0 or n_c == 0:
             return
