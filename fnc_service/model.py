@@ -53,13 +53,9 @@ The model is not thread-safe: the service serialises access per instance.
 
 from __future__ import annotations
 
-import math
-import struct
-import zlib
 from dataclasses import dataclass
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from protocol import validate
@@ -69,7 +65,7 @@ from protocol.errors import (
     ValueRangeError,
 )
 
-from . import transitions
+from . import arrayfile, transitions
 from .transitions import SparseTransitions
 
 __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
@@ -77,7 +73,6 @@ __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSIO
 DEFAULT_TRACE_FLOOR = 0.01
 SNAPSHOT_VERSION = 1
 _MAGIC = b"FNCMODEL"
-_HEADER = struct.Struct("<8sHI")  # magic, version, header length
 
 _AGGREGATIONS = ("mean", "max")
 _UNCERTAINTY_START = ("paper", "zero")
@@ -572,10 +567,9 @@ class Cartographer:
     def to_bytes(self) -> bytes:
         """A versioned, self-describing, checksummed binary snapshot (no pickle).
 
-        Layout: ``b"FNCMODEL"``, u16 version, u32 header length, msgpack header
-        (dims, params, counters, and for each array its dtype, shape and byte
-        length), the raw little-endian arrays in header order, then a u32 CRC-32
-        of everything before it.
+        An :mod:`fnc_service.arrayfile` container with magic ``b"FNCMODEL"``: a msgpack
+        header (dims, params, counters, each array's dtype, shape and size), the raw
+        little-endian arrays, and a CRC-32 of everything before it.
         """
         n_rows = self.n_features * self._n2
         col_dtype = np.uint16 if self.n_features <= 1 << 16 else np.int32
@@ -604,73 +598,22 @@ class Cartographer:
             "params": self._params,
             "steps": self.steps,
             "acts": self.acts,
-            "arrays": [
-                [name, a.dtype.newbyteorder("<").str, list(a.shape), int(a.nbytes)]
-                for name, a in arrays.items()
-            ],
         }
-        hbytes = msgpack.packb(header, use_bin_type=True)
-        parts = [_HEADER.pack(_MAGIC, SNAPSHOT_VERSION, len(hbytes)), hbytes]
-        parts += [
-            np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
-            for a in arrays.values()
-        ]
-        body = b"".join(parts)
-        return body + struct.pack("<I", zlib.crc32(body))
+        return arrayfile.pack(_MAGIC, SNAPSHOT_VERSION, header, arrays)
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> Cartographer:
         """Restore a model from :meth:`to_bytes`; raises SnapshotError on any defect."""
-        if not isinstance(blob, (bytes, bytearray, memoryview)):
-            raise SnapshotError(f"expected bytes, got {type(blob).__name__}")
-        blob = bytes(blob)
-        if len(blob) < _HEADER.size + 4:
-            raise SnapshotError(f"truncated: {len(blob)} bytes")
-        magic, version, hlen = _HEADER.unpack_from(blob, 0)
-        if magic != _MAGIC:
-            raise SnapshotError("not an FNC model snapshot (bad magic)")
-        if version > SNAPSHOT_VERSION:
-            raise SnapshotError(
-                f"format version {version} is newer than this software supports "
-                f"({SNAPSHOT_VERSION}); upgrade fnc-service"
-            )
-        if version < 1:
-            raise SnapshotError(f"unknown format version {version}")
-        (crc,) = struct.unpack_from("<I", blob, len(blob) - 4)
-        if zlib.crc32(blob[:-4]) != crc:
-            raise SnapshotError("checksum mismatch: the snapshot is corrupt or truncated")
-        try:
-            header = msgpack.unpackb(blob[_HEADER.size : _HEADER.size + hlen], raw=False)
-        except (ValueError, TypeError, msgpack.exceptions.UnpackException) as exc:
-            raise SnapshotError(f"unreadable header ({exc})") from exc
-        return cls._from_parts(header, blob, _HEADER.size + hlen, len(blob) - 4)
-
-    @classmethod
-    def _from_parts(cls, header: Any, blob: bytes, offset: int, end: int) -> Cartographer:
-        if not isinstance(header, dict) or header.get("format") != "fnc-model":
+        _, header, arrays = arrayfile.unpack(blob, _MAGIC, SNAPSHOT_VERSION)
+        if header.get("format") != "fnc-model":
             raise SnapshotError("header is not an fnc-model header")
         try:
             M, N, K = (validate.whole_number(d, "dims") for d in header["dims"])
             steps = validate.whole_number(header["steps"], "steps")
             acts = validate.whole_number(header["acts"], "acts")
-            specs = list(header["arrays"])
             params = dict(header["params"])
         except (KeyError, TypeError, ValueError) as exc:
             raise SnapshotError(f"invalid header ({exc})") from exc
-        arrays: dict[str, np.ndarray] = {}
-        for spec in specs:
-            try:
-                name, dtype, shape, nbytes = spec
-                dt = np.dtype(dtype)
-                count = math.prod(validate.whole_number(d, "shape") for d in shape)
-            except (TypeError, ValueError) as exc:
-                raise SnapshotError(f"invalid array description {spec!r}") from exc
-            if dt.kind not in "iuf" or count * dt.itemsize != nbytes or offset + nbytes > end:
-                raise SnapshotError(f"array {name!r}: inconsistent size or type")
-            arrays[name] = np.frombuffer(blob, dtype=dt, count=count, offset=offset).reshape(shape)
-            offset += nbytes
-        if offset != end:
-            raise SnapshotError(f"{end - offset} unexplained bytes after the arrays")
         # Check the dimensions against the arrays actually present before allocating
         # anything of that size: a lying header must not make us allocate gigabytes.
         f = arrays.get("f")
