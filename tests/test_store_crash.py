@@ -382,7 +382,12 @@ def test_sigkill_mid_stream_loses_no_acknowledged_record(tmp_path, policy, kill_
     seqs = [r["seq"] for r in rec.records]
     assert seqs == list(range(in_blob, in_blob + len(seqs))), "no gap, no duplicate"
     assert in_blob + len(seqs) - 1 >= acked, f"acknowledged {acked}, recovered {seqs[-1:]}"
-    assert all("torn" in w or "temporary" in w for w in rec.warnings), rec.warnings
+    # A SIGKILL can tear a write at a page boundary (Linux stops copying pages once a
+    # fatal signal is pending), so a torn tail is expected; the segment made in advance
+    # for the next snapshot then lies after the damage and is set aside ("not replayed").
+    # Neither may cost an acknowledged record, which the two assertions above check.
+    assert all("torn" in w or "temporary" in w or "not replayed" in w
+               for w in rec.warnings), rec.warnings
 
 
 @settings(max_examples=80, deadline=None)
