@@ -5,10 +5,15 @@ pure-numpy path when that fails or when ``FNC_NO_NUMBA=1`` is set.
 
 Layout (a "gapped CSR", see ``transitions.py``): row r holds ``length[r]`` entries at
 ``acols/avals[start[r] : start[r] + length[r]]`` inside a block of ``cap[r]`` slots of one
-arena; the first ``nsorted[r]`` are sorted by column, the rest (a short tail of recent
-insertions) are not. ``st`` = [used, sum of caps, sum of lengths]: arena slots handed out,
-slots owned by rows (the rest of ``used`` is holes left by relocated rows), stored entries.
-Kernels never allocate arena space: Python grows the arena (realloc) beforehand.
+arena, sorted by column. A row with ``slot[r] >= 0`` lives instead in row ``slot[r]`` of the
+``dense`` pool (n_cols float64, 0.0 = absent; ``length[r]`` still counts its entries,
+``cap[r]`` is 0). ``st`` = [used, sum of caps, sum of lengths, dense rows handed out,
+slots on free lists]: arena slots handed out, slots owned by rows (the rest of ``used``
+is holes left by relocated rows), stored entries. Blocks come in size classes ``csize``
+(about 1.5x apart); a block a row leaves goes on its class's free list (``fhead``) and
+the next row that grows into that class reuses it, so relocations leave few holes for
+compactions to close. Kernels never allocate: Python grows the arena and the pool
+(realloc) beforehand.
 """
 
 from __future__ import annotations
@@ -19,9 +24,9 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["room_kernel", "add_outer_kernel", "max_into_kernel", "compact_kernel",
-           "get_kernel", "flush_kernel", "new_cap", "dense_add_outer_kernel",
-           "dense_max_into_kernel"]
+__all__ = ["room_kernel", "add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
+           "max_into_where_kernel", "compact_kernel", "get_kernel",
+           "dense_add_outer_kernel", "dense_max_into_kernel"]
 
 
 @intrinsic
@@ -43,7 +48,7 @@ def _prefetch(typingctx, arr, idx):
     return sig, codegen
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _prefetch_row(acols, avals, s, ln):
     # Rows lie scattered over a large arena, so each step's reads are mostly cache misses
     # at row starts; asking for the next row while working on this one overlaps them
@@ -54,14 +59,39 @@ def _prefetch_row(acols, avals, s, ln):
         _prefetch(avals, s + z)
 
 
-@njit(cache=True, inline="always")
-def new_cap(need, n_cols):
-    # 1.5x growth: fewer relocations (each leaves a hole) for a little slack in hot rows
-    c = need + (need >> 1) + 4
-    return c if c < n_cols else n_cols
+@njit(cache=True, error_model="numpy")
+def size_class(csize, want):
+    """Index of the smallest block size >= want (csize ascends to n_cols, want <= n_cols)."""
+    ci = 0
+    while csize[ci] < want:
+        ci += 1
+    return ci
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy")
+def grow_class(csize, need, n_cols):
+    """The size class a row relocates to when it needs ``need`` slots: >= 25% slack."""
+    want = need + (need >> 2) + 1
+    return size_class(csize, want if want < n_cols else n_cols)
+
+
+@njit(cache=True, error_model="numpy")
+def free_block(avals, st, csize, fhead, s, cap):
+    """Put the block [s, s + cap) on the free list of the largest class that fits in it.
+
+    A free block's first value slot holds the next free block's start (exact as a
+    float64: arena positions are far below 2**53); the rest of the block is a hole
+    until it is reused.
+    """
+    ci = size_class(csize, np.int64(cap))
+    if csize[ci] > cap:
+        ci -= 1
+    avals[s] = float(fhead[ci])
+    fhead[ci] = s
+    st[4] += csize[ci]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _lower_bound(a, lo, hi, x):
     while lo < hi:
         mid = (lo + hi) >> 1
@@ -72,7 +102,7 @@ def _lower_bound(a, lo, hi, x):
     return lo
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _find(a, lo, hi, x, remaining):
     """Lower bound of x in a[lo:hi] when ``remaining`` sorted keys are still to be found.
 
@@ -87,138 +117,226 @@ def _find(a, lo, hi, x, remaining):
     return _lower_bound(a, lo, hi, x)
 
 
-@njit(cache=True)
-def room_kernel(length, rows, n_c, n_cols):
-    """Arena slots add_outer may need in the worst case (every row relocated)."""
+@njit(cache=True, error_model="numpy")
+def room_kernel(length, slot, rows, n_c, n_cols, promote, csize):
+    """(arena slots, dense rows) add_outer may need in the worst case: every sparse row
+    relocated to fresh space, every row that reached ``promote`` entries turned dense."""
     total = 0
+    dense = 0
     for a in range(rows.shape[0]):
-        total += new_cap(length[rows[a]] + n_c, n_cols)
-    return total
-
-
-@njit(cache=True, inline="always")
-def tail_limit(ns):
-    # New entries are appended unsorted after a row's sorted head and merged in once
-    # the tail passes this size: most steps then only append (shifting half of every
-    # touched row each step cost more than scanning a short tail for misses; 15% less
-    # add_outer time on the drifting-bins trace).
-    return 16 + (ns >> 4)
-
-
-@njit(cache=True)
-def merge_tail(acols, avals, s, ns, ln, buf_c, buf_v):
-    """Sort the unsorted tail a[s+ns : s+ln] and merge it into the sorted head in place."""
-    t = ln - ns
-    for u in range(t):
-        buf_c[u] = acols[s + ns + u]
-        buf_v[u] = avals[s + ns + u]
-    for u in range(1, t):
-        kc = buf_c[u]
-        vv = buf_v[u]
-        q = u
-        while q > 0 and buf_c[q - 1] > kc:
-            buf_c[q] = buf_c[q - 1]
-            buf_v[q] = buf_v[q - 1]
-            q -= 1
-        buf_c[q] = kc
-        buf_v[q] = vv
-    w = s + ln - 1
-    p = s + ns - 1
-    u = t - 1
-    while u >= 0:
-        if p >= s and acols[p] > buf_c[u]:
-            acols[w] = acols[p]
-            avals[w] = avals[p]
-            p -= 1
+        r = rows[a]
+        if slot[r] >= 0:
+            continue
+        if length[r] >= promote:
+            dense += 1
         else:
-            acols[w] = buf_c[u]
-            avals[w] = buf_v[u]
-            u -= 1
-        w -= 1
+            total += csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]
+    return total, dense
 
 
-@njit(cache=True)
-def add_outer_kernel(start, length, nsorted, cap, acols, avals, st, rows, xs, cols, svals,
-                     n_cols, touch, clock):
-    """sum[rows[a], cols[b]] += xs[a] * svals[b]; the arena has room_kernel() free slots.
+@njit(cache=True, error_model="numpy")
+def _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead):
+    """Move row r's entries into the next free dense row; its arena block is freed."""
+    sl = st[3]
+    st[3] += 1
+    slot[r] = sl
+    s = start[r]
+    for p in range(s, s + length[r]):
+        dense[sl, acols[p]] = avals[p]  # dense rows start as zeros: never handed out before
+    if cap[r] > 0:
+        free_block(avals, st, csize, fhead, s, cap[r])
+    st[1] -= cap[r]
+    cap[r] = 0
+    start[r] = 0
+    return sl
 
-    Row r is ``[sorted head of nsorted[r] entries | unsorted tail]``; a full row moves
-    to the end of the arena (st[0]) with slack, leaving a hole.
+
+@njit(cache=True, error_model="numpy")
+def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_cols,
+              touch, clock, slot, dense, promote, a0, csize, fhead):
+    """Rows a0.. of an outer product; returns the first row without room, or -1 (done).
+
+    One loop with no calls that take arrays: every such call costs numba two atomic
+    reference counts per array argument (measured: 12% of a compat step).
     """
     n_c = cols.shape[0]
     new = np.empty(n_c, dtype=np.bool_)
     incs = np.empty(n_c, dtype=np.float64)
-    buf_c = np.empty(64, dtype=acols.dtype)
-    buf_v = np.empty(64, dtype=np.float64)
     n_r = rows.shape[0]
-    for a in range(n_r):
+    flat = dense.reshape(-1)
+    free = acols.shape[0]
+    n_dense = dense.shape[0]
+    for a in range(a0, n_r):
         r = rows[a]
         xa = xs[a]
+        # room for this row's worst case (room_kernel's rule), else stop here
+        if slot[r] < 0:
+            if length[r] >= promote:
+                if st[3] >= n_dense:
+                    return a
+            elif free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]:
+                return a
+        if a + 2 < n_r:
+            r2 = rows[a + 2]
+            sl2 = slot[r2]
+            if sl2 < 0:
+                _prefetch_row(acols, avals, start[r2], length[r2])
+            else:  # only the cells this call adds to, not the whole dense row
+                for b in range(n_c):
+                    _prefetch(flat, sl2 * n_cols + cols[b])
+        sl = slot[r]
+        if sl < 0 and length[r] >= promote:
+            sl = _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize,
+                           fhead)
+        if sl >= 0:
+            n_new = 0
+            for b in range(n_c):
+                c = cols[b]
+                inc = xa * svals[b]
+                o = dense[sl, c]
+                # the sparse path's "0.0 + inc" for a new entry is this same sum
+                if o == 0.0 and inc != 0.0:
+                    n_new += 1
+                dense[sl, c] = o + inc
+            length[r] += n_new
+            touch[r] = clock
+            st[2] += n_new
+            continue
         s = start[r]
         ln = length[r]
         e = s + ln
-        ns = nsorted[r]
-        ms = s + ns
-        if a + 2 < n_r:
-            _prefetch_row(acols, avals, start[rows[a + 2]], length[rows[a + 2]])
         lo = s
         n_new = 0
         for b in range(n_c):
             c = cols[b]
             inc = xa * svals[b]
-            # cols are sorted, so each search of the head starts where the last one ended
-            p = _find(acols, lo, ms, c, n_c - b)
-            if p < ms and acols[p] == c:
+            # cols are sorted, so each search starts where the last one ended
+            p = _find(acols, lo, e, c, n_c - b)
+            if p < e and acols[p] == c:
                 avals[p] += inc
                 lo = p + 1
                 new[b] = False
-                continue
-            lo = p
-            q = ms
-            while q < e and acols[q] != c:
-                q += 1
-            if q < e:
-                avals[q] += inc
-                new[b] = False
             else:
+                lo = p
                 # an underflowed product creates nothing: a dense store still reads 0.0
                 new[b] = inc != 0.0
                 n_new += new[b]
                 incs[b] = inc
+        touch[r] = clock
         if n_new == 0:
             continue
         need = ln + n_new
         if need > cap[r]:
-            nc = new_cap(need, n_cols)
-            w = st[0]
-            for q in range(ln):
-                acols[w + q] = acols[s + q]
-                avals[w + q] = avals[s + q]
-            start[r] = w
-            s = w
-            e = s + ln
-            st[0] += nc
-            st[1] += nc - cap[r]
-            cap[r] = nc
-        w = e
-        for b in range(n_c):
-            if new[b]:
-                acols[w] = cols[b]
+            # move to a block of the next size class (a freed one if there is one, else
+            # fresh), merging the new entries in on the way
+            ci = grow_class(csize, need, n_cols)
+            nc = csize[ci]
+            w0 = fhead[ci]
+            if w0 >= 0:
+                fhead[ci] = int(avals[w0])
+                st[4] -= nc
+            else:
+                w0 = st[0]
+                st[0] += nc
+            w = w0
+            p = s
+            for b in range(n_c):
+                if not new[b]:
+                    continue
+                c = cols[b]
+                while p < e and acols[p] < c:
+                    acols[w] = acols[p]
+                    avals[w] = avals[p]
+                    p += 1
+                    w += 1
+                acols[w] = c
                 avals[w] = 0.0 + incs[b]
                 w += 1
+            while p < e:
+                acols[w] = acols[p]
+                avals[w] = avals[p]
+                p += 1
+                w += 1
+            if cap[r] > 0:
+                free_block(avals, st, csize, fhead, s, cap[r])
+            start[r] = w0
+            st[1] += nc - cap[r]
+            cap[r] = nc
+        else:
+            # in place, from the end: entries before the first new one stay where they are
+            w = s + need - 1
+            p = e - 1
+            b = n_c - 1
+            while b >= 0:
+                if not new[b]:
+                    b -= 1
+                elif p >= s and acols[p] > cols[b]:
+                    acols[w] = acols[p]
+                    avals[w] = avals[p]
+                    p -= 1
+                    w -= 1
+                else:
+                    acols[w] = cols[b]
+                    avals[w] = 0.0 + incs[b]
+                    b -= 1
+                    w -= 1
         length[r] = need
-        if need - ns > tail_limit(ns):
-            t = need - ns
-            if t > buf_c.shape[0]:
-                buf_c = np.empty(2 * t, dtype=acols.dtype)
-                buf_v = np.empty(2 * t, dtype=np.float64)
-            merge_tail(acols, avals, s, ns, need, buf_c, buf_v)
-            nsorted[r] = need
-        touch[r] = clock
         st[2] += n_new
+    return -1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals,
+                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead):
+    """sum[rows[a], cols[b]] += xs[a] * svals[b] for a >= a0.
+
+    Returns -1 when done, or the first row index a it had no room for (Python makes
+    room_kernel()'s room for rows a.. and calls again from a: rows are done whole).
+    A sparse row stays sorted by column: a step's new entries are merged in by one pass
+    from the row's end (entries before the first new one do not move), or while the row
+    is copied to a bigger block when it is full (the block it leaves is freed). A row
+    that holds ``promote`` entries when touched moves to dense row ``slot[r]`` (0.0 =
+    absent) for good.
+    """
+    return _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals,
+                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead)
+
+
+@njit(cache=True, error_model="numpy")
+def add_outer_where_kernel(start, length, cap, acols, avals, st, x, s, thr, n_cols,
+                           touch, clock, slot, dense, promote, a0, rows, xs, cols, svals, info,
+                           csize, fhead):
+    """add_outer over the rows with x[r] > thr and the columns with s[k] > thr (thr >= 0).
+
+    ``rows, xs, cols, svals`` are scratch of n_rows / n_cols; ``info`` gets the number of
+    rows and columns selected. Returns as add_outer_kernel; the selection is the same on
+    a repeated call (x and s are not changed).
+    """
+    n_c = 0
+    for k in range(s.shape[0]):
+        v = s[k]
+        if v > thr:
+            cols[n_c] = k
+            svals[n_c] = v
+            n_c += 1
+    n_r = 0
+    if n_c:
+        for r in range(x.shape[0]):
+            v = x[r]
+            if v > thr:
+                rows[n_r] = r
+                xs[n_r] = v
+                n_r += 1
+    info[0] = n_r
+    info[1] = n_c
+    if n_r == 0:
+        return -1
+    return _add_rows(start, length, cap, acols, avals, st, rows[:n_r], xs[:n_r],
+                     cols[:n_c], svals[:n_c], n_cols, touch, clock, slot, dense, promote, a0,
+                     csize, fhead)
+
+
+@njit(cache=True, error_model="numpy")
 def compact_kernel(start, length, cap, acols, avals, order, st, touch, recent):
     """Close holes: rows in ``order`` (by start) slide down to be contiguous.
 
@@ -243,52 +361,43 @@ def compact_kernel(start, length, cap, acols, avals, order, st, touch, recent):
     st[1] = w
 
 
-@njit(cache=True)
-def get_kernel(start, length, nsorted, acols, avals, r, k):
+@njit(cache=True, error_model="numpy")
+def get_kernel(start, length, acols, avals, r, k, slot, dense):
+    if slot[r] >= 0:
+        return dense[slot[r], k]
     s = start[r]
-    ms = s + nsorted[r]
-    p = _lower_bound(acols, s, ms, k)
-    if p < ms and acols[p] == k:
-        return avals[p]
-    for q in range(ms, s + length[r]):
-        if acols[q] == k:
-            return avals[q]
-    return 0.0
+    e = s + length[r]
+    p = _lower_bound(acols, s, e, k)
+    return avals[p] if p < e and acols[p] == k else 0.0
 
 
-@njit(cache=True)
-def flush_kernel(start, length, nsorted, acols, avals):
-    """Merge every row's tail into its head (rows sorted again, contents unchanged)."""
-    buf_c = np.empty(64, dtype=acols.dtype)
-    buf_v = np.empty(64, dtype=np.float64)
-    for r in range(start.shape[0]):
-        t = length[r] - nsorted[r]
-        if t == 0:
-            continue
-        if t > buf_c.shape[0]:
-            buf_c = np.empty(2 * t, dtype=acols.dtype)
-            buf_v = np.empty(2 * t, dtype=np.float64)
-        merge_tail(acols, avals, start[r], nsorted[r], length[r], buf_c, buf_v)
-        nsorted[r] = length[r]
-
-
-@njit(cache=True)
-def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
-    """out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0)))) over stored entries."""
+@njit(cache=True, error_model="numpy")
+def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense):
     n_a2 = out.shape[0]
     n_f = feats.shape[0]
+    n_cols = out.shape[1]
+    flat = dense.reshape(-1)
     for n in range(n_f):
         i = feats[n]
         w = weights[n]
         for j in range(n_a2):
             r = i * n_a2 + j
             d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
+            nr = r + 1 if j + 1 < n_a2 else (feats[n + 1] * n_a2 if n + 1 < n_f else -1)
+            if nr >= 0:  # the next row's lines, while this one is worked on
+                if slot[nr] < 0:
+                    _prefetch_row(acols, avals, start[nr], length[nr])
+                else:
+                    for z in range(slot[nr] * n_cols, (slot[nr] + 1) * n_cols, 8):
+                        _prefetch(flat, z)
+            sl = slot[r]
+            if sl >= 0:
+                for k in range(n_cols):
+                    t = w * (dense[sl, k] * d)
+                    o = out[j, k]
+                    out[j, k] = t if t > o else o
+                continue
             s = start[r]
-            if j + 1 < n_a2:
-                _prefetch_row(acols, avals, start[r + 1], length[r + 1])
-            elif n + 1 < n_f:
-                nr = feats[n + 1] * n_a2
-                _prefetch_row(acols, avals, start[nr], length[nr])
             for p in range(s, s + length[r]):
                 k = acols[p]
                 t = w * (avals[p] * d)
@@ -297,7 +406,28 @@ def max_into_kernel(start, length, acols, avals, out, feats, weights, occ):
                 out[j, k] = t if t > o else o
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def max_into_kernel(start, length, acols, avals, out, feats, weights, occ, slot, dense):
+    """out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0)))) over stored entries.
+
+    A dense row's absent entries (0.0) give w * 0.0 = 0.0, which never wins: out >= 0.
+    """
+    _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense)
+
+
+@njit(cache=True, error_model="numpy")
+def max_into_where_kernel(start, length, acols, avals, out, s, thr, occ, slot, dense):
+    """max_into over the features with s[i] > thr (thr >= 0), weighted by s[i]."""
+    feats = np.empty(s.shape[0], dtype=np.int64)
+    n_f = 0
+    for i in range(s.shape[0]):
+        if s[i] > thr:
+            feats[n_f] = i
+            n_f += 1
+    _max_rows(start, length, acols, avals, out, feats[:n_f], s[feats[:n_f]], occ, slot, dense)
+
+
+@njit(cache=True, error_model="numpy")
 def dense_add_outer_kernel(a, rows, xs, cols, svals):
     """DenseTransitions.add_outer: same products, same += as the numpy fancy-index path."""
     for ia in range(rows.shape[0]):
@@ -307,7 +437,7 @@ def dense_add_outer_kernel(a, rows, xs, cols, svals):
             a[r, cols[b]] += x * svals[b]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def dense_max_into_kernel(a, out, feats, weights, occ):
     """DenseTransitions.max_into: absent entries read 0.0, as in the numpy path."""
     n_a2 = out.shape[0]

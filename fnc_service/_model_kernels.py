@@ -7,7 +7,7 @@ state is bit-identical on both paths (predicted reward means may differ in the
 last bits, because numpy sums through BLAS in another order). No fastmath.
 
 Arrays are those of :class:`~fnc_service.model.Cartographer`: ``x``, ``occ`` are
-(M * n2,) with row ``r = i * n2 + j``; ``q`` is (M * n2, K); ``td`` is (M * n2, M).
+(M * n2,) with row ``r = i * n2 + j``; ``q`` is (K, M * n2); ``td`` is (M * n2, M).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["transitions_dense", "rewards_whole", "act_whole", "predict_dense"]
+__all__ = ["transitions_dense", "rewards_whole", "act_whole", "outcomes_dense", "unc_rewards"]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def transitions_dense(td, x, s, tthr):
     """Transition sums, eq (7): td[r, k] += x[r] * s[k] where both pass the threshold."""
     n_rows, m = td.shape
@@ -31,32 +31,31 @@ def transitions_dense(td, x, s, tthr):
                     td[row, k] += xr * sk
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rewards_whole(x, q, r, present, occ, alpha, boost):
     """Reward estimates, eq (11), for the channels present.
 
     Branch-free over rows: where x = 0 the update adds an exact zero, as on the numpy path.
+    The rates first (one vectorised pass of divisions), then one pass per channel.
     """
-    n_rows, k_n = q.shape
-    everything = True
+    k_n, n_rows = q.shape
+    rate = np.empty(n_rows)
+    if boost:
+        for row in range(n_rows):
+            rate[row] = alpha + 1.0 / (1.0 + occ[row])
+    else:
+        for row in range(n_rows):
+            rate[row] = alpha
     for k in range(k_n):
         if not present[k]:
-            everything = False
-    for row in range(n_rows):
-        xr = x[row]
-        rate = alpha + 1.0 / (1.0 + occ[row]) if boost else alpha
-        if everything:
-            for k in range(k_n):
-                qv = q[row, k]
-                q[row, k] = qv + (r[k] - qv) * xr * rate
-        else:
-            for k in range(k_n):
-                if present[k]:
-                    qv = q[row, k]
-                    q[row, k] = qv + (r[k] - qv) * xr * rate
+            continue
+        rk = r[k]
+        for row in range(n_rows):
+            qv = q[k, row]
+            q[k, row] = qv + (rk - qv) * x[row] * rate[row]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def act_whole(x, f, a, n2, gr, floor, occ):
     """Feature-action trace (eq 5-6) with the internal actions, and occurrences."""
     m = f.shape[0]
@@ -84,65 +83,68 @@ def act_whole(x, f, a, n2, gr, floor, occ):
             occ[row] += v
 
 
-@njit(cache=True)
-def predict_dense(td, occ, s, othr, q, max_rewards, zero_u, n2):
-    """Outcomes (eq 7-8), uncertainties (eq 9-10) and rewards (eq 12 or max)."""
+@njit(cache=True, error_model="numpy")
+def outcomes_dense(td, occ, s, othr, n2):
+    """Outcomes, eq (7)-(8), from a dense (M * n2, M) table of transition sums."""
     m = s.shape[0]
-    k_n = q.shape[1]
     outcomes = np.zeros((n2, m))
+    for i in range(m):
+        so = s[i]
+        if not so > othr or so == 0.0:
+            continue
+        for j in range(n2):
+            row = i * n2 + j
+            inv = 1.0 / (occ[row] + 1.0)  # one division a row, not one an entry
+            for k in range(m):
+                v = so * (td[row, k] * inv)
+                if v > outcomes[j, k]:
+                    outcomes[j, k] = v
+    return outcomes
+
+
+@njit(cache=True, error_model="numpy")
+def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
+    """Uncertainties (eq 9-10) and rewards (eq 12, or the max form) over features s_i > 0.
+
+    The same operations in the same order as Cartographer._unc_rewards_np: maxima over
+    the active features in index order (ties keep the earlier), sums over them
+    sequentially from the first, the channel sum sequentially from channel 0.
+    """
+    m = s.shape[0]
+    k_n = q.shape[0]
     unc = np.zeros(n2)
     rewards = np.zeros(n2)
+    acc = np.zeros((n2, k_n))
+    n_act = 0
     total = 0.0
-    for i in range(m):
-        total += s[i]
     for i in range(m):
         si = s[i]
         if si == 0.0:
             continue
-        so = si if si > othr else 0.0
+        first = n_act == 0
+        n_act += 1
+        total = si if first else total + si
         for j in range(n2):
             row = i * n2 + j
-            inv = 1.0 / (occ[row] + 1.0)  # one division a row, not one an entry
-            if so > 0.0:
-                for k in range(m):
-                    v = so * (td[row, k] * inv)
-                    if v > outcomes[j, k]:
-                        outcomes[j, k] = v
             if not zero_u:
-                u = si * inv
+                u = si * (1.0 / (1.0 + occ[row]))
                 if u > unc[j]:
                     unc[j] = u
-    if k_n == 0:
-        return outcomes, unc, rewards
-    # Row-major over q (i outer) for cache locality; per (j, k) the same order over i.
-    if max_rewards:
-        best = np.full((n2, k_n), -np.inf)
-        for i in range(m):
-            si = s[i]
-            for j in range(n2):
-                row = i * n2 + j
-                for k in range(k_n):
-                    v = si * q[row, k]
-                    if v > best[j, k]:
-                        best[j, k] = v
-        for j in range(n2):
-            acc = 0.0
             for k in range(k_n):
-                acc += best[j, k]
-            rewards[j] = acc
-    elif total > 0.0:
-        num = np.zeros((n2, k_n))
-        for i in range(m):
-            si = s[i]
-            if si == 0.0:
-                continue  # adds exact zeros
-            for j in range(n2):
-                row = i * n2 + j
-                for k in range(k_n):
-                    num[j, k] += si * q[row, k]
-        for j in range(n2):
-            acc = 0.0
-            for k in range(k_n):
-                acc += num[j, k] / total
-            rewards[j] = acc
-    return outcomes, unc, rewards
+                v = si * q[k, row]
+                if first or (max_rewards and v > acc[j, k]):
+                    acc[j, k] = v
+                elif not max_rewards:
+                    acc[j, k] += v
+    if n_act == 0 or k_n == 0:
+        return unc, rewards
+    for j in range(n2):
+        for k in range(k_n):
+            if max_rewards:
+                v = acc[j, k]
+                if n_act < m and not v >= 0.0:  # the inactive features' s_i * Q = 0
+                    v = 0.0
+            else:
+                v = acc[j, k] / total
+            rewards[j] = v if k == 0 else rewards[j] + v
+    return unc, rewards

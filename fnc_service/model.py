@@ -210,7 +210,8 @@ class Cartographer:
         self._x = np.zeros(rows)  # feature-action trace X, eq (5), row r = i*(N+2) + j
         self._xa = np.zeros(0, dtype=np.int64)  # rows where X > 0, sorted
         self._occ = np.zeros(rows)  # sum_t X, eq (7) denominator
-        self._q = np.zeros((rows, K))  # Q_ijk, eq (11)
+        # Q_ijk, eq (11): one contiguous row of the M * (N+2) pairs per channel k
+        self._q = np.zeros((K, rows))
         # Transition sums sum_t X s', eq (7): a dense (rows, M) array for small models
         # (every operation then runs on whole arrays, the fastest way at M ~ 16), else a
         # sparse store that grows with the co-activations actually observed.
@@ -223,8 +224,10 @@ class Cartographer:
         # Traces as whole arrays, or as a list of active rows: the list only pays off
         # when the floor keeps it short relative to a large number of rows.
         self._whole = self._dense or self._floor == 0.0 or rows <= WHOLE_TRACE_ROWS
-        # Compiled loops for the whole-array path when numba is there (same state bits).
-        self._k = _kernels() if self._whole else None
+        # Compiled loops when numba is there (same bits): predictions on every path, trace
+        # updates on the whole-array path.
+        self._pk = _kernels()
+        self._k = self._pk if self._whole else None
         self.steps = 0  # observations so far
         self.acts = 0  # actions so far
 
@@ -347,45 +350,33 @@ class Cartographer:
                 xt, st = x, s
             self._td += xt[:, None] * st[None, :]
         else:
-            rows = np.flatnonzero(x > self._tthr)
-            cols = np.flatnonzero(s > self._tthr)
-            if rows.size and cols.size:
-                self._t.add_outer(rows, x[rows], cols, s[cols])
+            self._t.add_outer_where(x, s, self._tthr)
         if k is not None:
             if self.n_rewards:
                 k.rewards_whole(x, self._q, r, present, self._occ, self._alpha,
                                 self._params["reward_boost"])
-        elif present.all():
-            if self.n_rewards:
-                q = self._q
-                q += (r[None, :] - q) * x[:, None] * self._rate_column()
-        elif present.any():
-            ks = np.flatnonzero(present)
-            q = self._q[:, ks]
-            q += (r[ks][None, :] - q) * x[:, None] * self._rate_column()
-            self._q[:, ks] = q
+        else:
+            rate = self._rate()
+            for ch in np.flatnonzero(present):
+                q = self._q[ch]
+                q += (r[ch] - q) * x * rate
 
-    def _rate_column(self, rows: np.ndarray | None = None) -> Any:
+    def _rate(self, rows: np.ndarray | None = None) -> Any:
         """The eq-11 learning rate: alpha, or per row alpha + 1/(1 + occ) with the boost."""
         if self._params["reward_boost"]:
             occ = self._occ if rows is None else self._occ[rows]
-            return (self._alpha + 1.0 / (1.0 + occ))[:, None]
+            return self._alpha + 1.0 / (1.0 + occ)
         return self._alpha
 
     def _update_rewards(
         self, xa: np.ndarray, x: np.ndarray, ks: np.ndarray, rk: np.ndarray
     ) -> None:
         """Eq (11) for channels ``ks`` over the active trace rows ``xa`` (values ``x``)."""
-        rate = self._rate_column(xa)
-        if ks.size == self.n_rewards:
-            q = self._q[xa]
-            q += (rk[None, :] - q) * x[:, None] * rate
-            self._q[xa] = q
-        else:
-            idx = np.ix_(xa, ks)
-            q = self._q[idx]
-            q += (rk[None, :] - q) * x[:, None] * rate
-            self._q[idx] = q
+        rate = self._rate(xa)
+        for ch, v in zip(ks.tolist(), rk.tolist(), strict=True):
+            q = self._q[ch, xa]
+            q += (v - q) * x * rate
+            self._q[ch, xa] = q
 
     def feedback(self, channel: int, value: float) -> None:
         """One reward update of one channel with the current trace (eq 11, section 1.8).
@@ -396,8 +387,8 @@ class Cartographer:
         v = validate.finite_number(value, "value")
         if self._whole:
             if self.acts:
-                q = self._q[:, k : k + 1]
-                q += (v - q) * self._x[:, None] * self._rate_column()
+                q = self._q[k]
+                q += (v - q) * self._x * self._rate()
             return
         if self._xa.size:
             self._update_rewards(
@@ -468,74 +459,52 @@ class Cartographer:
             s = self._f
         else:
             s = validate.unit_vector(sensors, M, "sensors")
-        if self._dense:
-            outcomes, rewards, unc = self._predict_dense(s)
+        n2 = self._n2
+        occ2 = self._occ.reshape(M, n2)
+        if not self._dense:
+            outcomes = np.zeros((n2, M))
+            self._t.max_into_where(outcomes, s, self._othr, occ2)
+        elif self._pk is not None:
+            outcomes = self._pk.outcomes_dense(self._td, self._occ, s, self._othr, n2)
         else:
-            outcomes, rewards, unc = self._predict_sparse(s)
+            # features with s_i = 0 (or under the outcome threshold) add exact zeros
+            so = np.where(s > self._othr, s, 0.0) if self._othr > 0.0 else s
+            ratio = self._td.reshape(M, n2, M) * (1.0 / (1.0 + occ2))[:, :, None]
+            outcomes = (so[:, None, None] * ratio).max(axis=0)
+        zero_u = self.acts == 0 and self._zero_u0
+        if self._pk is not None:
+            unc, rewards = self._pk.unc_rewards(self._occ, s, self._q, self._max_rewards,
+                                                zero_u, n2)
+        else:
+            unc, rewards = self._unc_rewards_np(s, zero_u)
         for arr in (outcomes, rewards, unc):
             arr.flags.writeable = False
         return Prediction(outcomes, rewards, unc)
 
-    def _predict_dense(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        # Whole-array form of _predict_sparse: features with s_i = 0 (or under the
-        # outcome threshold) contribute exact zeros to each max.
+    def _unc_rewards_np(self, s: np.ndarray, zero_u: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Uncertainties (eq 9-10) and rewards (eq 12 or max) over the features s_i > 0.
+
+        Maxima over features in index order, sums sequential (axis-0 reductions and
+        cumsum, never pairwise or BLAS): the same bits as the compiled unc_rewards.
+        """
         M, n2, K = self.n_features, self._n2, self.n_rewards
-        if self._k is not None:
-            outcomes, unc, rewards = self._k.predict_dense(
-                self._td, self._occ, s, self._othr, self._q, self._max_rewards,
-                self.acts == 0 and self._zero_u0, n2,
-            )
-            return outcomes, rewards, unc
-        occ2 = self._occ.reshape(M, n2)
-        inv = 1.0 / (1.0 + occ2)
-        so = np.where(s > self._othr, s, 0.0) if self._othr > 0.0 else s
-        ratio = self._td.reshape(M, n2, M) * inv[:, :, None]
-        outcomes = (so[:, None, None] * ratio).max(axis=0)
-        if self.acts == 0 and self._zero_u0:
-            unc = np.zeros(n2)
-        else:
-            unc = (s[:, None] * inv).max(axis=0)
-        if K == 0:
-            rewards = np.zeros(n2)
-        elif self._max_rewards:
-            rewards = (s[:, None, None] * self._q.reshape(M, n2, K)).max(axis=0).sum(axis=1)
-        else:
-            total = s.sum()
-            if total > 0.0:
-                rewards = ((s @ self._q.reshape(M, n2 * K)) / total).reshape(n2, K).sum(axis=1)
-            else:
-                rewards = np.zeros(n2)
-        return outcomes, rewards, unc
-
-    def _predict_sparse(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        M, n2 = self.n_features, self._n2
         active = np.flatnonzero(s)
-        sa = s[active]
-        occ2 = self._occ.reshape(M, n2)
-        outcomes = np.zeros((n2, M))
-        feats = active[sa > self._othr] if self._othr > 0.0 else active
-        if feats.size:
-            self._t.max_into(outcomes, feats, s[feats], occ2)
-        if self.acts == 0 and self._zero_u0:
+        if zero_u or not active.size:
             unc = np.zeros(n2)
-        elif active.size:
-            unc = (sa[:, None] * (1.0 / (1.0 + occ2[active]))).max(axis=0)
         else:
-            unc = np.zeros(n2)
-        return outcomes, self._predict_rewards(active, sa), unc
-
-    def _predict_rewards(self, active: np.ndarray, sa: np.ndarray) -> np.ndarray:
-        n2, K = self._n2, self.n_rewards
-        if K == 0 or active.size == 0:
-            return np.zeros(n2)
-        q = self._q.reshape(self.n_features, n2, K)[active]  # (A, N+2, K)
+            inv = 1.0 / (1.0 + self._occ.reshape(M, n2)[active])
+            unc = (s[active][:, None] * inv).max(axis=0)
+        if K == 0 or not active.size:
+            return unc, np.zeros(n2)
+        sa = s[active]
+        q = np.moveaxis(self._q.reshape(K, M, n2)[:, active], 0, -1)  # (A, N+2, K)
         if self._max_rewards:
             per = (sa[:, None, None] * q).max(axis=0)
-            if active.size < self.n_features:
+            if active.size < M:
                 per = np.maximum(per, 0.0)  # the inactive features' s_i * Q = 0
         else:
-            per = (sa @ q.reshape(active.size, n2 * K)).reshape(n2, K) / sa.sum()
-        return per.sum(axis=1)
+            per = (sa[:, None, None] * q).sum(axis=0) / np.cumsum(sa)[-1]
+        return unc, np.cumsum(per, axis=1)[:, -1]
 
     # ----------------------------------------------------------------- inspection
 
@@ -587,7 +556,7 @@ class Cartographer:
             "xa": xa.astype(np.int64),
             "xv": self._x[xa],
             "occ": self._occ,
-            "q": self._q.ravel(),
+            "q": self._q.T.ravel(),  # pair-major, channels innermost
             "t_ptr": row_ptr,
             "t_cols": cols.astype(col_dtype, copy=False),
             "t_vals": vals,
@@ -676,4 +645,4 @@ class Cartographer:
         # Whole-array traces keep no list of active rows.
         self._xa = np.zeros(0, np.int64) if self._whole else xa.astype(np.int64, copy=True)
         self._occ = occ.astype(np.float64, copy=True)
-        self._q = q.astype(np.float64, copy=True).reshape(rows, K)
+        self._q = np.ascontiguousarray(q.astype(np.float64).reshape(rows, K).T)

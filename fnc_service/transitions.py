@@ -16,15 +16,21 @@ Two stores with one interface, bit-identical for the same sequence of operations
     t2 = type(t).from_csr(n_rows, n_cols, indptr, cols, vals)   # or to_coo / from_coo
 
 The sparse store is a "gapped CSR": each row's entries, sorted by column, sit in a block
-of one arena (``cols`` uint16/int32, ``vals`` float64) with room to grow. New entries are
-inserted in place; a full row moves to the end of the arena with 50% slack, leaving a
-hole. When holes pass 1/8 of the arena, rows slide down in place to close them (rows
-untouched lately also drop their slack). The arena grows with ``ndarray.resize`` (a
-realloc: the allocator remaps large blocks rather than copying), so no operation ever
-holds two copies of the table. Keeping a row contiguous is what makes the hot paths
-fast: a step reads each touched row once, sequentially. The hot paths are numba
-kernels (:mod:`._kernels`); a pure-numpy path gives the same bits when numba is missing
-or ``FNC_NO_NUMBA=1``.
+of one arena (``cols`` uint16/int32, ``vals`` float64) with room to grow. A step's new
+entries are merged into a row in one pass from its end; a full row moves to a block of
+the next size class (sizes about 1.5x apart, at least 25% slack), and the block it
+leaves goes on a free list from which the next row growing into that size takes it, so
+relocations leave few holes. When holes still pass 1/8 of the arena, rows slide down in
+place to close them (rows untouched lately also drop their slack). A row that reaches
+``dense_fill`` (default 1/4) of ``n_cols`` entries moves to a dense row of a pool
+(``n_cols`` float64, 0.0 = absent): additions become direct, and a dense row costs at
+most 8 / (10 * 0.25) = 3.2x the bytes of its sparse form (less with the sparse slack).
+The arena and the pool grow with ``ndarray.resize`` (a realloc: the allocator remaps
+large blocks rather than copying), so no operation ever holds two copies of the table.
+Keeping a row contiguous is what makes the hot paths fast: a step reads each touched
+row once, sequentially. The hot paths are numba kernels (:mod:`._kernels`); a
+pure-numpy path (rows always sparse, no free lists) gives the same bits when numba is
+missing or ``FNC_NO_NUMBA=1``.
 
 Entries are only ever created by adding a positive product, so a stored value is never
 0.0; an increment that underflows to 0.0 creates nothing (the dense store would still
@@ -61,10 +67,11 @@ __all__ = [
 _DISABLED = os.environ.get("FNC_NO_NUMBA", "") not in ("", "0")
 _KERNEL_SOURCES = ("_kernels.py", "_model_kernels.py")
 # kernels taking the arena's columns: exported once per column dtype, "<name>__u2" / "__i4"
-_TYPED_KERNELS = ("add_outer_kernel", "max_into_kernel", "compact_kernel", "get_kernel",
-                  "flush_kernel")
+_TYPED_KERNELS = ("add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
+                  "max_into_where_kernel", "compact_kernel", "get_kernel")
 _PLAIN_KERNELS = ("room_kernel", "dense_add_outer_kernel", "dense_max_into_kernel")
-_MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "predict_dense")
+_MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "outcomes_dense",
+                  "unc_rewards")
 _COL_TAGS = ("u2", "i4")  # np.dtype(...).str[1:] of the two column dtypes
 _TABLES: dict = {}  # AOT kernel tables by column tag
 _SOURCE = None  # set by _source()
@@ -78,6 +85,8 @@ _HOT_CALLS = 256
 _GATHER_BLOCK = 1 << 20
 # compact when holes exceed 1/2**_HOLE_SHIFT of the used arena
 _HOLE_SHIFT = 3
+#: A sparse row holding this fraction of n_cols entries moves to a dense row (kernel path)
+DENSE_ROW_FILL = 0.25
 
 
 def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
@@ -346,22 +355,36 @@ class SparseTransitions:
     """
 
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
-                 merge_min: int = 1 << 16) -> None:
+                 merge_min: int = 1 << 16, dense_fill: float = DENSE_ROW_FILL) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
+        if not 0.0 < dense_fill <= 1.0:
+            raise ValueError(f"dense_fill must be in (0, 1], got {dense_fill!r}")
         # the kernels for this store's column dtype (None: numpy path), chosen once here
         self._kn = _resolve_numba(use_numba, _col_dtype(self.n_cols))
         self._numba = self._kn is not None
         self._merge_min = max(1, int(merge_min))
         self._start = np.zeros(self.n_rows, dtype=_I64)
         self._length = np.zeros(self.n_rows, dtype=np.int32)
-        # the numba path appends new entries to an unsorted tail after nsorted sorted ones
-        self._nsorted = np.zeros(self.n_rows, dtype=np.int32)
         self._cap = np.zeros(self.n_rows, dtype=np.int32)
         # 2-byte columns when they fit (M <= 65536): 10 instead of 12 bytes an entry, and
         # the row scans of add_outer read half the memory
         self._cols = np.empty(0, dtype=_col_dtype(self.n_cols))
         self._vals = np.empty(0, dtype=_F64)
-        self._st = np.zeros(3, dtype=_I64)  # used slots, sum of caps, stored entries
+        # used slots, sum of caps, entries, dense rows, slots on free lists
+        self._st = np.zeros(5, dtype=_I64)
+        # arena block sizes 1, 2, 3, 4, 6, 9, ... (about 1.5x apart) up to n_cols, and the
+        # head of each size's free list (-1: empty); the kernel path reuses freed blocks
+        sizes = [1, 2, 3, 4]
+        while sizes[-1] < self.n_cols:
+            sizes.append(sizes[-1] + (sizes[-1] >> 1))
+        self._csize = np.array([v for v in sizes if v < self.n_cols] + [self.n_cols], _I64)
+        self._fhead = np.full(self._csize.shape[0], -1, dtype=_I64)
+        # kernel path: a row holding this many entries when touched becomes a dense row
+        # of the pool (n_cols float64); slot[r] is its pool row, -1 while sparse
+        self._promote = max(1, int(np.ceil(dense_fill * self.n_cols)))
+        self._slot = np.full(self.n_rows, -1, dtype=_I64)
+        self._pool = np.zeros((0, self.n_cols), dtype=_F64)
+        self._scratch = None  # add_outer_where's selection buffers, made on first use
         self._longest = 0  # bound on row length for the numpy binary search
         self._touch = np.zeros(self.n_rows, dtype=_I64)  # add_outer call that last grew a row
         self._clock = 0
@@ -375,13 +398,54 @@ class SparseTransitions:
             return
         self._clock += 1
         if self._numba:
-            self._ensure_room(self._kn.room_kernel(self._length, rows, n_c, self.n_cols))
-            self._kn.add_outer_kernel(self._start, self._length, self._nsorted, self._cap,
-                                      self._cols, self._vals, self._st, rows, xs, cols, svals,
-                                      self.n_cols, self._touch, self._clock)
+            a = 0
+            while a >= 0:  # the kernel stops at the first row it has no room for
+                a = self._kn.add_outer_kernel(
+                    self._start, self._length, self._cap, self._cols,
+                    self._vals, self._st, rows, xs, cols, svals, self.n_cols, self._touch,
+                    self._clock, self._slot, self._pool, self._promote, a, self._csize,
+                    self._fhead)
+                if a >= 0:
+                    self._make_room(rows[a:], n_c)
         else:
             self._np_add_outer(rows, xs, cols, svals)
         self._longest = min(self.n_cols, self._longest + n_c)
+
+    def add_outer_where(self, x, s, thr: float) -> None:
+        """``add_outer`` over the rows with ``x[r] > thr`` and the columns with ``s[k] > thr``.
+
+        ``x`` (n_rows) and ``s`` (n_cols) are float64 arrays with values >= 0, ``thr >= 0``.
+        One kernel call on the compiled path (the selection happens inside it).
+        """
+        x, s = _as(x, _F64), _as(s, _F64)
+        if x.shape != (self.n_rows,) or s.shape != (self.n_cols,):
+            raise ValueError(f"add_outer_where: x must be ({self.n_rows},), s ({self.n_cols},)")
+        thr = float(thr)
+        if not thr >= 0.0:
+            raise ValueError(f"add_outer_where: thr must be >= 0, got {thr!r}")
+        if not self._numba:
+            rows, cols = np.flatnonzero(x > thr), np.flatnonzero(s > thr)
+            self.add_outer(rows, x[rows], cols, s[cols])
+            return
+        if self._scratch is None:
+            self._scratch = (np.empty(self.n_rows, _I64), np.empty(self.n_rows, _F64),
+                             np.empty(self.n_cols, _I64), np.empty(self.n_cols, _F64),
+                             np.zeros(2, _I64))
+        rows, xs, cols, svals, info = self._scratch
+        self._clock += 1
+        a = 0
+        while a >= 0:
+            a = self._kn.add_outer_where_kernel(
+                self._start, self._length, self._cap, self._cols, self._vals,
+                self._st, x, s, thr, self.n_cols, self._touch, self._clock, self._slot,
+                self._pool, self._promote, a, rows, xs, cols, svals, info, self._csize,
+                self._fhead)
+            if a >= 0:
+                self._make_room(rows[a:info[0]], int(info[1]))
+        if info[0]:
+            self._longest = min(self.n_cols, self._longest + int(info[1]))
+        else:
+            self._clock -= 1  # nothing was added
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))`` per stored entry."""
@@ -392,9 +456,26 @@ class SparseTransitions:
         occ = _check_occ(occ, n_a2, feats)
         if self._numba:
             self._kn.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
-                                     weights, occ)
+                                     weights, occ, self._slot, self._pool)
         else:
             self._np_max_into(out, feats, weights, occ)
+
+    def max_into_where(self, out, s, thr: float, occ) -> None:
+        """``max_into`` over the features with ``s[i] > thr`` (thr >= 0), weighted by ``s[i]``."""
+        s = _as(s, _F64)
+        n_a2 = _check_max_into(self, out, np.zeros(0, _I64), s[:0])
+        if s.shape != (self.n_rows // n_a2,):
+            raise ValueError(f"max_into_where: s must be ({self.n_rows // n_a2},), got {s.shape}")
+        if not self._numba:
+            feats = np.flatnonzero(s > thr)
+            self.max_into(out, feats, s[feats], occ)
+            return
+        occ = _as(occ, _F64)
+        if occ.shape != (s.shape[0], n_a2):
+            raise ValueError(f"max_into_where: occ must be ({s.shape[0]}, {n_a2}), got "
+                             f"{occ.shape}")
+        self._kn.max_into_where_kernel(self._start, self._length, self._cols, self._vals, out, s,
+                                       float(thr), occ, self._slot, self._pool)
 
     def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Stored entries sorted by (row, col): rows int64, cols int64, vals float64.
@@ -409,23 +490,34 @@ class SparseTransitions:
         """Entries in row order: indptr int64 (n_rows + 1), cols uint16 (n_cols <= 65536)
         or int32, vals float64. Gathered a block of rows at a time, so the only transient
         beyond the result is one block's positions."""
-        if self._numba:
-            # sort the rows' tails in place: the contents stay the same
-            self._kn.flush_kernel(self._start, self._length, self._nsorted, self._cols, self._vals)
         indptr = np.zeros(self.n_rows + 1, dtype=_I64)
         np.cumsum(self._length, out=indptr[1:])
         nnz = int(indptr[-1])
         cols = np.empty(nnz, dtype=self._cols.dtype)
         vals = np.empty(nnz, dtype=_F64)
+        # dense rows count as empty in the arena: their entries are gathered below
+        arena_len = np.where(self._slot < 0, self._length, 0).astype(_I64)
         r0 = 0
         while r0 < self.n_rows:
             # rows [r0, r1) hold about _GATHER_BLOCK entries
             r1 = int(np.searchsorted(indptr, indptr[r0] + _GATHER_BLOCK, side="right"))
             r1 = min(self.n_rows, max(r1 - 1, r0 + 1))
-            pos = _ranges(self._start[r0:r1], self._length[r0:r1].astype(_I64))
-            cols[indptr[r0]:indptr[r1]] = self._cols[pos]
-            vals[indptr[r0]:indptr[r1]] = self._vals[pos]
+            ln = arena_len[r0:r1]
+            pos = _ranges(self._start[r0:r1], ln)
+            dst = _ranges(indptr[r0:r1], ln)
+            cols[dst] = self._cols[pos]
+            vals[dst] = self._vals[pos]
             r0 = r1
+        dense_rows = np.flatnonzero(self._slot >= 0)
+        step = max(1, _GATHER_BLOCK // self.n_cols)
+        for b in range(0, dense_rows.shape[0], step):
+            rr = dense_rows[b:b + step]
+            block = self._pool[self._slot[rr]]
+            which, cc = np.nonzero(block)  # row-major: by row, then column
+            first = np.cumsum(self._length[rr].astype(_I64)) - self._length[rr]
+            dst = indptr[rr][which] + (np.arange(which.shape[0]) - first[which])
+            cols[dst] = cc
+            vals[dst] = block[which, cc]
         return indptr, cols, vals
 
     @classmethod
@@ -469,12 +561,11 @@ class SparseTransitions:
         t = cls(n_rows, n_cols, **options)
         t._start[:] = indptr[:-1]
         t._length[:] = lengths
-        t._nsorted[:] = lengths
         t._cap[:] = lengths
         # fresh copies own their data, so later growth can realloc them in place
         t._cols = cols.astype(_col_dtype(n_cols))
         t._vals = vals.astype(_F64)
-        t._st[:] = nnz
+        t._st[:3] = nnz
         t._longest = int(lengths.max())
         return t
 
@@ -483,13 +574,12 @@ class SparseTransitions:
         n_rows, n_cols, rows, cols, vals = _check_coo(n_rows, n_cols, rows, cols, vals)
         t = cls(n_rows, n_cols, **options)
         t._length[:] = np.bincount(rows, minlength=n_rows)
-        t._nsorted[:] = t._length
         t._cap[:] = t._length
         np.cumsum(t._length[:-1], out=t._start[1:])
         # fresh arrays from _check_coo own their data, so later growth can realloc them
         t._cols = cols.astype(_col_dtype(n_cols))
         t._vals = vals
-        t._st[:] = rows.shape[0]
+        t._st[:3] = rows.shape[0]
         t._longest = int(t._length.max())
         return t
 
@@ -499,8 +589,8 @@ class SparseTransitions:
 
     @property
     def nbytes(self) -> int:
-        arrs = (self._start, self._length, self._nsorted, self._cap, self._touch, self._cols,
-                self._vals)
+        arrs = (self._start, self._length, self._cap, self._touch, self._cols,
+                self._vals, self._slot, self._pool)
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:
@@ -508,8 +598,8 @@ class SparseTransitions:
         if not (0 <= r < self.n_rows and 0 <= k < self.n_cols):
             raise IndexError(f"({r}, {k}) is outside {self.n_rows} x {self.n_cols}")
         if self._numba:
-            return float(self._kn.get_kernel(self._start, self._length, self._nsorted, self._cols,
-                                             self._vals, r, k))
+            return float(self._kn.get_kernel(self._start, self._length, self._cols, self._vals,
+                                             r, k, self._slot, self._pool))
         s = int(self._start[r])
         e = s + int(self._length[r])
         p = s + int(np.searchsorted(self._cols[s:e], k))
@@ -531,7 +621,26 @@ class SparseTransitions:
             self._cols.resize(size, refcheck=False)
             self._vals.resize(size, refcheck=False)
 
+    def _make_room(self, rows: np.ndarray, n_c: int) -> None:
+        """Arena and pool room for add_outer of ``n_c`` columns on ``rows``, worst case."""
+        slots, n_dense = self._kn.room_kernel(self._length, self._slot, rows, n_c, self.n_cols,
+                                              self._promote, self._csize)
+        self._ensure_room(slots)
+        if n_dense:
+            self._ensure_pool(n_dense)
+
+    def _ensure_pool(self, n_dense: int) -> None:
+        have = self._pool.shape[0]
+        used = int(self._st[3])
+        if used + n_dense > have:
+            size = max(used + n_dense, have + (have >> 2), 16)
+            # realloc; the rows added are zeros (ndarray.resize fills with zeros)
+            self._pool.resize((size, self.n_cols), refcheck=False)
+
     def _compact(self) -> None:
+        # every hole closes, free blocks included
+        self._fhead[:] = -1
+        self._st[4] = 0
         live = np.flatnonzero(self._cap)
         order = live[np.argsort(self._start[live], kind="stable")]
         recent = self._clock - _HOT_CALLS
@@ -615,7 +724,6 @@ class SparseTransitions:
         self._vals[dest_new] = 0.0 + inc[new]
         self._start[tr] = base
         self._length[tr] = need
-        self._nsorted[tr] = need  # the numpy path keeps every row fully sorted
         self._touch[tr] = self._clock
         self._st[2] += int(k.sum())
 

@@ -31,6 +31,10 @@ def _stores(n_rows, n_cols, merge_min=4, dense=True):
             stores[name] = DenseTransitions(n_rows, n_cols, use_numba=use_numba)
         stores["sparse-" + path] = SparseTransitions(n_rows, n_cols, use_numba=use_numba,
                                                      merge_min=merge_min)
+        if use_numba:
+            # rows turn dense early: sparse and dense rows side by side in one store
+            stores["sparse-numba-rows"] = SparseTransitions(
+                n_rows, n_cols, use_numba=True, merge_min=merge_min, dense_fill=0.2)
     return stores
 
 
@@ -139,7 +143,7 @@ def test_restored_store_continues_bit_identically(seed):
     n_rows = n_feat * n_a2
     hot = np.arange(0, n_rows, 2)
     stores = _stores(n_rows, n_cols, merge_min=8)
-    assert len(stores) == 2 * len(PATHS)
+    assert len(stores) == 2 * len(PATHS) + (len(PATHS) - 1)
     ops = [_random_op(rng, n_feat, n_a2, n_cols, hot) for _ in range(120)]
     for op in ops[:60]:
         for t in stores.values():
@@ -338,3 +342,102 @@ def test_long_rows_that_grow_by_a_few_entries_a_step_stay_exact():
                 assert got.tobytes() == want.tobytes(), name
     for t in stores.values():
         _assert_same_coo(t.to_coo(), ref.to_coo())
+
+
+@pytest.mark.skipif(len(PATHS) == 1, reason="the compiled kernels are not available here")
+def test_rows_past_the_fill_turn_dense_and_keep_every_value():
+    rng = np.random.default_rng(3)
+    n_rows, n_cols = 40, 120
+    ref = DictReference()
+    t = SparseTransitions(n_rows, n_cols, use_numba=True, merge_min=1, dense_fill=0.25)
+    numpy_store = SparseTransitions(n_rows, n_cols, use_numba=False, merge_min=1)
+    for _ in range(200):
+        rows = np.sort(rng.choice(n_rows, 6, replace=False))
+        cols = np.sort(rng.choice(n_cols, 7, replace=False))
+        xs, sv = rng.random(6) + 0.01, rng.random(7) + 0.01
+        for store in (ref, t, numpy_store):
+            store.add_outer(rows, xs, cols, sv)
+        # a row turns dense when touched holding 30 (= 0.25 * 120) entries, never before
+        assert np.all(t._length[t._slot >= 0] >= 30)
+        assert np.all(t._slot[t._length < 30] == -1)
+    dense_rows = np.flatnonzero(t._slot >= 0)
+    assert dense_rows.size > 10 and np.all(t._length[dense_rows] >= 30)
+    assert t._st[3] == dense_rows.size and np.all(t._cap[dense_rows] == 0)
+    _assert_same_coo(t.to_coo(), ref.to_coo())
+    _assert_same_coo(numpy_store.to_coo(), ref.to_coo())
+    for (r, k), v in ref.d.items():
+        assert t.get(r, k) == v
+    occ = rng.random((n_rows // 4, 4))
+    for feats in (np.arange(10), np.array([1, 7])):
+        want, got = np.zeros((4, n_cols)), np.zeros((4, n_cols))
+        ref.max_into(want, feats, np.ones(feats.size), occ)
+        t.max_into(got, feats, np.ones(feats.size), occ)
+        assert got.tobytes() == want.tobytes()
+    # a snapshot of a store with dense rows restores as plain sparse rows, same entries
+    back = SparseTransitions.from_csr(n_rows, n_cols, *t.to_csr())
+    _assert_same_coo(back.to_coo(), ref.to_coo())
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_where_forms_equal_the_explicit_selection(path):
+    rng = np.random.default_rng(11)
+    n_feat, n_a2, n_cols = 30, 4, 50
+    a = SparseTransitions(n_feat * n_a2, n_cols, use_numba=path, merge_min=1)
+    b = SparseTransitions(n_feat * n_a2, n_cols, use_numba=path, merge_min=1)
+    for step in range(120):
+        x = rng.random(n_feat * n_a2) * (rng.random(n_feat * n_a2) < 0.3)
+        s = rng.random(n_cols) * (rng.random(n_cols) < 0.4)
+        thr = (0.0, 0.1, 0.5)[step % 3]
+        a.add_outer_where(x, s, thr)
+        rows, cols = np.flatnonzero(x > thr), np.flatnonzero(s > thr)
+        b.add_outer(rows, x[rows], cols, s[cols])
+        if step % 10 == 0:
+            _assert_same_coo(a.to_coo(), b.to_coo())
+            w = rng.random(n_feat) * (rng.random(n_feat) < 0.5)
+            occ = rng.random((n_feat, n_a2)) * 3
+            got, want = np.zeros((n_a2, n_cols)), np.zeros((n_a2, n_cols))
+            a.max_into_where(got, w, thr, occ)
+            feats = np.flatnonzero(w > thr)
+            b.max_into(want, feats, w[feats], occ)
+            assert got.tobytes() == want.tobytes()
+    _assert_same_coo(a.to_coo(), b.to_coo())
+    with pytest.raises(ValueError, match="thr"):
+        a.add_outer_where(np.zeros(n_feat * n_a2), np.zeros(n_cols), -0.1)
+    with pytest.raises(ValueError, match="x must be"):
+        a.add_outer_where(np.zeros(3), np.zeros(n_cols), 0.0)
+    with pytest.raises(ValueError, match="s must be"):
+        a.max_into_where(np.zeros((n_a2, n_cols)), np.zeros(3), 0.0, np.zeros((3, n_a2)))
+
+
+@pytest.mark.skipif(len(PATHS) == 1, reason="the compiled kernels are not available here")
+def test_blocks_rows_leave_are_reused_so_growth_needs_few_compactions():
+    # rows growing a few entries a call relocate again and again; the numpy path (no free
+    # lists) is the baseline
+    rng = np.random.default_rng(5)
+    n_rows, n_cols = 600, 400
+    stores = {p: SparseTransitions(n_rows, n_cols, use_numba=p, merge_min=1, dense_fill=1.0)
+              for p in PATHS}
+    counts = dict.fromkeys(PATHS, 0)
+    for p, t in stores.items():
+        orig = t._compact
+
+        def counted(orig=orig, p=p):
+            counts[p] += 1
+            orig()
+
+        t._compact = counted
+    freed = reused = False
+    fast = stores[True]
+    for _ in range(300):
+        rows = np.sort(rng.choice(n_rows, 60, replace=False))
+        cols = np.sort(rng.choice(n_cols, 6, replace=False))
+        xs, sv = rng.random(60) + 0.1, rng.random(6) + 0.1
+        before_free, before_used = int(fast._st[4]), int(fast._st[0])
+        for t in stores.values():
+            t.add_outer(rows, xs, cols, sv)
+        freed |= fast._st[4] > 0
+        # a relocation served from a free list: free slots fell, the arena end stayed
+        reused |= bool(fast._st[4] < before_free and fast._st[0] == before_used)
+    assert freed and reused
+    _assert_same_coo(stores[True].to_coo(), stores[False].to_coo())
+    assert counts[True] < counts[False], counts

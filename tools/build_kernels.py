@@ -70,6 +70,9 @@ def _exercise() -> None:
             cols = np.sort(rng.choice(min(n_cols, 200), 30, replace=False))
             t.add_outer(rows, rng.random(8) + 0.1, cols, rng.random(30) + 0.1)
         t.max_into(np.zeros((4, n_cols)), np.array([0, 3, 9]), np.ones(3), np.zeros((10, 4)))
+        t.add_outer_where(rng.random(40), rng.random(n_cols), 0.1)
+        t._compact()  # freed blocks are reused, so the warm-up may never compact by itself
+        t.max_into_where(np.zeros((4, n_cols)), rng.random(10), 0.1, np.zeros((10, 4)))
         t.get(1, 2)
         t.to_coo()
     d = tr.DenseTransitions(8, 5)
@@ -100,8 +103,6 @@ def _signatures() -> list[tuple[str, object, object]]:
             params = list(inspect.signature(disp.py_func).parameters)
             cres = list(disp.overloads.values())
             if not cres:
-                if name == "new_cap":  # an inline helper of the other kernels
-                    continue
                 raise BuildError(f"{mod.__name__}.{name} was not exercised by the warm-up")
             by_tag: dict[str, list] = {}
             for c in cres:
@@ -116,6 +117,30 @@ def _signatures() -> list[tuple[str, object, object]]:
                                      f"({sigs}): the loader could not pick one")
                 exports.append((name + tag, disp.py_func, sigs[0]))
     return exports
+
+
+def _numpy_error_model() -> None:
+    """Compile the exports with ``error_model="numpy"``, as the kernels' ``@njit`` does.
+
+    numba.pycc compiles each export with default flags (the "python" error model: every
+    float division checks its divisor for zero, which keeps the loops from vectorising;
+    7x slower on the reward update's 12k divisions). The kernels never divide by zero
+    (every divisor is 1 + occurrences), so both models give the same bits.
+    """
+    from numba.pycc import compiler
+
+    base = compiler.Flags
+    if getattr(base, "_fnc_numpy_errors", False):
+        return
+
+    class Flags(base):
+        _fnc_numpy_errors = True
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.error_model = "numpy"
+
+    compiler.Flags = Flags
 
 
 def build(force: bool = False) -> int:
@@ -139,6 +164,7 @@ def build(force: bool = False) -> int:
     t0 = time.perf_counter()
     _exercise()
     exports = _signatures()
+    _numpy_error_model()
     cc = CC(MODULE)
     cc.target_cpu = "host"  # built on the machine that runs it: same code as the JIT
     for name, func, sig in exports:
