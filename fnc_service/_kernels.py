@@ -91,11 +91,36 @@ def free_block(avals, st, csize, fhead, s, cap):
     st[4] += csize[ci]
 
 
+# Indices below are cast to unsigned where numba cannot see they are >= 0: a signed
+# index gets a negative-index fix-up on every access, which keeps LLVM from turning
+# copy loops into memmove and costs ~1.4x on the scatter loops (measured 10x on moves).
+@njit(cache=True, error_model="numpy", inline="always")
+def _copy_up(acols, avals, src, dst, n):
+    """a[dst:dst+n] = a[src:src+n] for dst <= src or disjoint ranges."""
+    us, ud = np.uint64(src), np.uint64(dst)
+    for u in range(n):
+        acols[ud + np.uint64(u)] = acols[us + np.uint64(u)]
+    for u in range(n):
+        avals[ud + np.uint64(u)] = avals[us + np.uint64(u)]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _move_up(acols, avals, lo, hi, shift):
+    """a[lo+shift:hi+shift] = a[lo:hi] for shift >= 0 (overlapping: copied from the top)."""
+    ush = np.uint64(shift)
+    for u in range(hi - lo):
+        q = np.uint64(hi - 1 - u)
+        acols[q + ush] = acols[q]
+    for u in range(hi - lo):
+        q = np.uint64(hi - 1 - u)
+        avals[q + ush] = avals[q]
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _lower_bound(a, lo, hi, x):
     while lo < hi:
         mid = (lo + hi) >> 1
-        if a[mid] < x:
+        if a[np.uint64(mid)] < x:
             lo = mid + 1
         else:
             hi = mid
@@ -111,7 +136,7 @@ def _find(a, lo, hi, x, remaining):
     on the drifting-bins trace, equal on the compat one).
     """
     if hi - lo <= 16 * remaining:
-        while lo < hi and a[lo] < x:
+        while lo < hi and a[np.uint64(lo)] < x:
             lo += 1
         return lo
     return _lower_bound(a, lo, hi, x)
@@ -162,6 +187,7 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
     n_c = cols.shape[0]
     new = np.empty(n_c, dtype=np.bool_)
     incs = np.empty(n_c, dtype=np.float64)
+    pos = np.empty(n_c, dtype=np.int64)  # where each new column goes (old row position)
     n_r = rows.shape[0]
     flat = dense.reshape(-1)
     free = acols.shape[0]
@@ -190,14 +216,15 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
                            fhead)
         if sl >= 0:
             n_new = 0
+            base = np.uint64(sl * n_cols)
             for b in range(n_c):
-                c = cols[b]
+                q = base + np.uint64(cols[b])
                 inc = xa * svals[b]
-                o = dense[sl, c]
+                o = flat[q]
                 # the sparse path's "0.0 + inc" for a new entry is this same sum
                 if o == 0.0 and inc != 0.0:
                     n_new += 1
-                dense[sl, c] = o + inc
+                flat[q] = o + inc
             length[r] += n_new
             touch[r] = clock
             st[2] += n_new
@@ -212,8 +239,8 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
             inc = xa * svals[b]
             # cols are sorted, so each search starts where the last one ended
             p = _find(acols, lo, e, c, n_c - b)
-            if p < e and acols[p] == c:
-                avals[p] += inc
+            if p < e and acols[np.uint64(p)] == c:
+                avals[np.uint64(p)] += inc
                 lo = p + 1
                 new[b] = False
             else:
@@ -222,6 +249,7 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
                 new[b] = inc != 0.0
                 n_new += new[b]
                 incs[b] = inc
+                pos[b] = p
         touch[r] = clock
         if n_new == 0:
             continue
@@ -238,48 +266,38 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
             else:
                 w0 = st[0]
                 st[0] += nc
+            # copied segment by segment (plain copy loops: memcpy), new entries between
             w = w0
             p = s
             for b in range(n_c):
                 if not new[b]:
                     continue
-                c = cols[b]
-                while p < e and acols[p] < c:
-                    acols[w] = acols[p]
-                    avals[w] = avals[p]
-                    p += 1
-                    w += 1
-                acols[w] = c
+                _copy_up(acols, avals, p, w, pos[b] - p)
+                w += pos[b] - p
+                p = pos[b]
+                acols[w] = cols[b]
                 avals[w] = 0.0 + incs[b]
                 w += 1
-            while p < e:
-                acols[w] = acols[p]
-                avals[w] = avals[p]
-                p += 1
-                w += 1
+            _copy_up(acols, avals, p, w, e - p)
             if cap[r] > 0:
                 free_block(avals, st, csize, fhead, s, cap[r])
             start[r] = w0
             st[1] += nc - cap[r]
             cap[r] = nc
         else:
-            # in place, from the end: entries before the first new one stay where they are
-            w = s + need - 1
-            p = e - 1
-            b = n_c - 1
-            while b >= 0:
+            # in place, from the end, segment by segment (overlapping moves up: copied
+            # backwards); entries before the first new one stay where they are
+            shift = n_new
+            hi = e
+            for b in range(n_c - 1, -1, -1):
                 if not new[b]:
-                    b -= 1
-                elif p >= s and acols[p] > cols[b]:
-                    acols[w] = acols[p]
-                    avals[w] = avals[p]
-                    p -= 1
-                    w -= 1
-                else:
-                    acols[w] = cols[b]
-                    avals[w] = 0.0 + incs[b]
-                    b -= 1
-                    w -= 1
+                    continue
+                lo = pos[b]
+                _move_up(acols, avals, lo, hi, shift)
+                shift -= 1
+                acols[lo + shift] = cols[b]
+                avals[lo + shift] = 0.0 + incs[b]
+                hi = lo
         length[r] = need
         st[2] += n_new
     return -1
@@ -377,19 +395,27 @@ def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense
     n_f = feats.shape[0]
     n_cols = out.shape[1]
     flat = dense.reshape(-1)
-    for n in range(n_f):
+    for n in range(-1, n_f):
+        # The rows lie scattered over the arena and the pool and are mostly cold (a
+        # feature's rows were last read when it was last active): ask for all rows of
+        # the next feature while this one is worked on (measured 1.4x over asking for
+        # the next row only on the compat trace).
+        if n + 1 < n_f:
+            base = feats[n + 1] * n_a2
+            for j in range(n_a2):
+                sl = slot[base + j]
+                if sl < 0:
+                    _prefetch_row(acols, avals, start[base + j], length[base + j])
+                else:
+                    for z in range(sl * n_cols, (sl + 1) * n_cols, 8):
+                        _prefetch(flat, z)
+        if n < 0:
+            continue
         i = feats[n]
         w = weights[n]
         for j in range(n_a2):
             r = i * n_a2 + j
             d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
-            nr = r + 1 if j + 1 < n_a2 else (feats[n + 1] * n_a2 if n + 1 < n_f else -1)
-            if nr >= 0:  # the next row's lines, while this one is worked on
-                if slot[nr] < 0:
-                    _prefetch_row(acols, avals, start[nr], length[nr])
-                else:
-                    for z in range(slot[nr] * n_cols, (slot[nr] + 1) * n_cols, 8):
-                        _prefetch(flat, z)
             sl = slot[r]
             if sl >= 0:
                 for k in range(n_cols):
@@ -397,8 +423,9 @@ def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense
                     o = out[j, k]
                     out[j, k] = t if t > o else o
                 continue
-            s = start[r]
-            for p in range(s, s + length[r]):
+            s = np.uint64(start[r])
+            for u in range(length[r]):
+                p = s + np.uint64(u)
                 k = acols[p]
                 t = w * (avals[p] * d)
                 # a select, not a branch: which of the two wins is a coin toss (2x faster)

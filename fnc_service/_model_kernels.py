@@ -60,27 +60,27 @@ def act_whole(x, f, a, n2, gr, floor, occ):
     """Feature-action trace (eq 5-6) with the internal actions, and occurrences."""
     m = f.shape[0]
     n = a.shape[0]
+    big_a = np.empty(n2)  # A = [a, do-nothing, average]
     nothing = 1.0
     for j in range(n):
+        big_a[j] = a[j]
         if a[j] != 0.0:
             nothing = 0.0
+    big_a[n] = nothing
+    big_a[n + 1] = 1.0
     for i in range(m):
         fi = f[i]
+        base = np.uint64(i * n2)  # unsigned: no negative-index fix-ups in the loop
         for j in range(n2):
-            row = i * n2 + j
-            v = x[row] * gr
-            if floor > 0.0 and v < floor:
+            q = base + np.uint64(j)
+            v = x[q] * gr
+            if v < floor:  # floor 0.0: never (v >= 0)
                 v = 0.0
-            if j < n:
-                fresh = fi * a[j]
-            elif j == n:
-                fresh = fi * nothing
-            else:
-                fresh = fi * 1.0
+            fresh = fi * big_a[j]
             if fresh > v:
                 v = fresh
-            x[row] = v
-            occ[row] += v
+            x[q] = v
+            occ[q] += v
 
 
 @njit(cache=True, error_model="numpy")
@@ -95,10 +95,12 @@ def outcomes_dense(td, occ, s, othr, n2):
         for j in range(n2):
             row = i * n2 + j
             inv = 1.0 / (occ[row] + 1.0)  # one division a row, not one an entry
+            tr = td[row]
+            oj = outcomes[j]
             for k in range(m):
-                v = so * (td[row, k] * inv)
-                if v > outcomes[j, k]:
-                    outcomes[j, k] = v
+                v = so * (tr[k] * inv)
+                if v > oj[k]:
+                    oj[k] = v
     return outcomes
 
 

@@ -350,7 +350,7 @@ class Cartographer:
                 xt, st = x, s
             self._td += xt[:, None] * st[None, :]
         else:
-            self._t.add_outer_where(x, s, self._tthr)
+            self._t.add_outer_where_valid(x, s, self._tthr)
         if k is not None:
             if self.n_rewards:
                 k.rewards_whole(x, self._q, r, present, self._occ, self._alpha,
@@ -463,7 +463,7 @@ class Cartographer:
         occ2 = self._occ.reshape(M, n2)
         if not self._dense:
             outcomes = np.zeros((n2, M))
-            self._t.max_into_where(outcomes, s, self._othr, occ2)
+            self._t.max_into_where_valid(outcomes, s, self._othr, occ2)
         elif self._pk is not None:
             outcomes = self._pk.outcomes_dense(self._td, self._occ, s, self._othr, n2)
         else:

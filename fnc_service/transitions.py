@@ -423,6 +423,11 @@ class SparseTransitions:
         thr = float(thr)
         if not thr >= 0.0:
             raise ValueError(f"add_outer_where: thr must be >= 0, got {thr!r}")
+        self.add_outer_where_valid(x, s, thr)
+
+    def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None:
+        """:meth:`add_outer_where` for arguments known to be right (the model's own
+        contiguous float64 arrays, values >= 0, ``thr`` a float >= 0): no checks."""
         if not self._numba:
             rows, cols = np.flatnonzero(x > thr), np.flatnonzero(s > thr)
             self.add_outer(rows, x[rows], cols, s[cols])
@@ -442,10 +447,6 @@ class SparseTransitions:
                 self._fhead)
             if a >= 0:
                 self._make_room(rows[a:info[0]], int(info[1]))
-        if info[0]:
-            self._longest = min(self.n_cols, self._longest + int(info[1]))
-        else:
-            self._clock -= 1  # nothing was added
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))`` per stored entry."""
@@ -466,16 +467,21 @@ class SparseTransitions:
         n_a2 = _check_max_into(self, out, np.zeros(0, _I64), s[:0])
         if s.shape != (self.n_rows // n_a2,):
             raise ValueError(f"max_into_where: s must be ({self.n_rows // n_a2},), got {s.shape}")
-        if not self._numba:
-            feats = np.flatnonzero(s > thr)
-            self.max_into(out, feats, s[feats], occ)
-            return
         occ = _as(occ, _F64)
         if occ.shape != (s.shape[0], n_a2):
             raise ValueError(f"max_into_where: occ must be ({s.shape[0]}, {n_a2}), got "
                              f"{occ.shape}")
+        self.max_into_where_valid(out, s, float(thr), occ)
+
+    def max_into_where_valid(self, out: np.ndarray, s: np.ndarray, thr: float,
+                             occ: np.ndarray) -> None:
+        """:meth:`max_into_where` for arguments known to be right: no checks."""
+        if not self._numba:
+            feats = np.flatnonzero(s > thr)
+            self.max_into(out, feats, s[feats], occ)
+            return
         self._kn.max_into_where_kernel(self._start, self._length, self._cols, self._vals, out, s,
-                                       float(thr), occ, self._slot, self._pool)
+                                       thr, occ, self._slot, self._pool)
 
     def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Stored entries sorted by (row, col): rows int64, cols int64, vals float64.
