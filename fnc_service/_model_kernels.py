@@ -36,23 +36,47 @@ def rewards_whole(x, q, r, present, occ, alpha, boost):
     """Reward estimates, eq (11), for the channels present.
 
     Branch-free over rows: where x = 0 the update adds an exact zero, as on the numpy path.
-    The rates first (one vectorised pass of divisions), then one pass per channel.
+    One or two channels present (the usual case): one pass, rates computed in it; more:
+    the rates first into a buffer, then one pass per channel.
     """
     k_n, n_rows = q.shape
-    rate = np.empty(n_rows)
-    if boost:
+    k0 = -1
+    k1 = -1
+    n_p = 0
+    for k in range(k_n):
+        if present[k]:
+            if n_p == 0:
+                k0 = k
+            elif n_p == 1:
+                k1 = k
+            n_p += 1
+    if n_p == 0:
+        return
+    if n_p <= 2:
+        q0 = q[k0]
+        r0 = r[k0]
+        q1 = q[k1 if n_p == 2 else k0]
+        r1 = r[k1 if n_p == 2 else k0]
         for row in range(n_rows):
-            rate[row] = alpha + 1.0 / (1.0 + occ[row])
-    else:
-        for row in range(n_rows):
-            rate[row] = alpha
+            rate = alpha + 1.0 / (1.0 + occ[row]) if boost else alpha
+            xr = x[row]
+            v = q0[row]
+            q0[row] = v + (r0 - v) * xr * rate
+            if n_p == 2:
+                v = q1[row]
+                q1[row] = v + (r1 - v) * xr * rate
+        return
+    rates = np.empty(n_rows)
+    for row in range(n_rows):
+        rates[row] = alpha + 1.0 / (1.0 + occ[row]) if boost else alpha
     for k in range(k_n):
         if not present[k]:
             continue
         rk = r[k]
+        qk = q[k]
         for row in range(n_rows):
-            qv = q[k, row]
-            q[k, row] = qv + (rk - qv) * x[row] * rate[row]
+            qv = qk[row]
+            qk[row] = qv + (rk - qv) * x[row] * rates[row]
 
 
 @njit(cache=True, error_model="numpy")
