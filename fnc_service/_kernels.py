@@ -200,7 +200,8 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
             if length[r] >= promote:
                 if st[3] >= n_dense:
                     return a
-            elif free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]:
+            elif free - st[0] < n_cols and (  # no block is larger than n_cols
+                    free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]):
                 return a
         if a + 2 < n_r:
             r2 = rows[a + 2]
