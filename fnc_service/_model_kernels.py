@@ -52,19 +52,26 @@ def rewards_whole(x, q, r, present, occ, alpha, boost):
             n_p += 1
     if n_p == 0:
         return
-    if n_p <= 2:
-        q0 = q[k0]
-        r0 = r[k0]
-        q1 = q[k1 if n_p == 2 else k0]
-        r1 = r[k1 if n_p == 2 else k0]
+    # separate loops, no branch inside: each vectorises (a scalar loop is 6x slower on
+    # the denormal traces that long runs without a floor accumulate)
+    q0 = q[k0]
+    r0 = r[k0]
+    if n_p == 1:
+        for row in range(n_rows):
+            rate = alpha + 1.0 / (1.0 + occ[row]) if boost else alpha
+            v = q0[row]
+            q0[row] = v + (r0 - v) * x[row] * rate
+        return
+    if n_p == 2:
+        q1 = q[k1]
+        r1 = r[k1]
         for row in range(n_rows):
             rate = alpha + 1.0 / (1.0 + occ[row]) if boost else alpha
             xr = x[row]
             v = q0[row]
             q0[row] = v + (r0 - v) * xr * rate
-            if n_p == 2:
-                v = q1[row]
-                q1[row] = v + (r1 - v) * xr * rate
+            v = q1[row]
+            q1[row] = v + (r1 - v) * xr * rate
         return
     rates = np.empty(n_rows)
     for row in range(n_rows):
