@@ -344,11 +344,14 @@ class DenseTransitions:
 class SparseTransitions:
     """Only touched sums are stored, each row sorted by column in a block of one arena.
 
-    A row that outgrows its block moves to the end of the arena with 50% slack, leaving
-    a hole; when holes exceed 1/8 of the arena (and at least ``merge_min`` slots; tests
-    set it tiny), rows slide down in place to close them. Measured on the drifting-bins
-    trace: 11.7M entries in 142 MB (1.2x of 10 bytes an entry). ``use_numba=None`` uses
-    the numba kernels when available; ``False`` forces the numpy path.
+    A row that outgrows its block moves to a block of the next size class (a freed one
+    when there is one, else at the end of the arena) with at least 25% slack; when holes
+    still exceed 1/8 of the arena (and at least ``merge_min`` slots; tests set it tiny),
+    rows slide down in place to close them. On the kernel path a row touched while it
+    holds ``dense_fill * n_cols`` entries becomes a dense row of the pool. Measured on the
+    drifting-bins trace: 11.7M entries in 145 MB (1.24x of 10 bytes an entry).
+    ``use_numba=None`` uses the numba kernels when available; ``False`` forces the numpy
+    path (rows always sparse).
 
     Preconditions (the model guarantees them; only the cheap ones are checked): rows and
     cols sorted and unique, xs and svals > 0 and finite, out >= 0.
