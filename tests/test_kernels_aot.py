@@ -2,7 +2,8 @@
 
 When ``fnc_service/_aot_kernels.*.so`` is built from the current kernel sources it is the
 kernel source used by default, a process using it never imports numba, and models and
-transition stores hold the same bits as with the numba JIT kernels or numpy. Each path is
+transition stores hold the same bits, and models give the same predictions, as with the
+numba JIT kernels or numpy. Each path is
 selected in-process by resetting the loaders' cached choice (``transitions._SOURCE``).
 """
 
@@ -165,7 +166,7 @@ def test_models_are_bit_identical_on_every_path(monkeypatch, kw, seed):
     assert models["aot"]._k is AOT and models["numpy"]._k is None
     rng = np.random.default_rng(seed)
     trace = random_trace(rng, kw["n_features"], kw["n_actions"], kw["n_rewards"], 60)
-    _run(models, trace, exact_predictions=["aot", "jit"])
+    _run(models, trace, exact_predictions=["aot", "jit", "numpy"])
     for m in models.values():
         m.feedback(0, 0.5)
     _check_same_bytes(models)
