@@ -2,9 +2,9 @@
 
 When ``fnc_service/_aot_kernels.*.so`` is built from the current kernel sources it is the
 kernel source used by default, a process using it never imports numba, and models and
-transition stores hold the same bits, and models give the same predictions, as with the
-numba JIT kernels or numpy. Each path is
-selected in-process by resetting the loaders' cached choice (``transitions._SOURCE``).
+transition stores hold the same bits (models also predict the same bits) as with the
+numba JIT kernels or numpy. Each path is selected in-process by resetting the loaders'
+cached choice (``transitions._SOURCE``).
 """
 
 from __future__ import annotations
