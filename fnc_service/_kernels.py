@@ -181,8 +181,10 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
               touch, clock, slot, dense, promote, a0, csize, fhead):
     """Rows a0.. of an outer product; returns the first row without room, or -1 (done).
 
-    One loop with no calls that take arrays: every such call costs numba two atomic
-    reference counts per array argument (measured: 12% of a compat step).
+    The per-entry work calls no helper that takes arrays unless numba inlines it
+    (``inline="always"``): every real call costs two atomic reference counts per array
+    argument (measured: 12% of a compat step). Only rare events (a row relocating or
+    turning dense, an arena nearly full) make such calls.
     """
     n_c = cols.shape[0]
     new = np.empty(n_c, dtype=np.bool_)
@@ -305,6 +307,18 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
 
 
 @njit(cache=True, error_model="numpy")
+def _select_above(v, thr, idx, vals):
+    """idx[:n], vals[:n] = the positions and values of v > thr, in order; returns n."""
+    n = 0
+    for i in range(v.shape[0]):
+        if v[i] > thr:
+            idx[n] = i
+            vals[n] = v[i]
+            n += 1
+    return n
+
+
+@njit(cache=True, error_model="numpy")
 def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals,
                      n_cols, touch, clock, slot, dense, promote, a0, csize, fhead):
     """sum[rows[a], cols[b]] += xs[a] * svals[b] for a >= a0.
@@ -331,21 +345,8 @@ def add_outer_where_kernel(start, length, cap, acols, avals, st, x, s, thr, n_co
     rows and columns selected. Returns as add_outer_kernel; the selection is the same on
     a repeated call (x and s are not changed).
     """
-    n_c = 0
-    for k in range(s.shape[0]):
-        v = s[k]
-        if v > thr:
-            cols[n_c] = k
-            svals[n_c] = v
-            n_c += 1
-    n_r = 0
-    if n_c:
-        for r in range(x.shape[0]):
-            v = x[r]
-            if v > thr:
-                rows[n_r] = r
-                xs[n_r] = v
-                n_r += 1
+    n_c = _select_above(s, thr, cols, svals)
+    n_r = _select_above(x, thr, rows, xs) if n_c else 0
     info[0] = n_r
     info[1] = n_c
     if n_r == 0:
@@ -447,12 +448,9 @@ def max_into_kernel(start, length, acols, avals, out, feats, weights, occ, slot,
 def max_into_where_kernel(start, length, acols, avals, out, s, thr, occ, slot, dense):
     """max_into over the features with s[i] > thr (thr >= 0), weighted by s[i]."""
     feats = np.empty(s.shape[0], dtype=np.int64)
-    n_f = 0
-    for i in range(s.shape[0]):
-        if s[i] > thr:
-            feats[n_f] = i
-            n_f += 1
-    _max_rows(start, length, acols, avals, out, feats[:n_f], s[feats[:n_f]], occ, slot, dense)
+    weights = np.empty(s.shape[0], dtype=np.float64)
+    n_f = _select_above(s, thr, feats, weights)
+    _max_rows(start, length, acols, avals, out, feats[:n_f], weights[:n_f], occ, slot, dense)
 
 
 @njit(cache=True, error_model="numpy")

@@ -489,14 +489,14 @@ class Cartographer:
         """
         M, n2, K = self.n_features, self._n2, self.n_rewards
         active = np.flatnonzero(s)
+        sa = s[active]
         if zero_u or not active.size:
             unc = np.zeros(n2)
         else:
             inv = 1.0 / (1.0 + self._occ.reshape(M, n2)[active])
-            unc = (s[active][:, None] * inv).max(axis=0)
+            unc = (sa[:, None] * inv).max(axis=0)
         if K == 0 or not active.size:
             return unc, np.zeros(n2)
-        sa = s[active]
         q = np.moveaxis(self._q.reshape(K, M, n2)[:, active], 0, -1)  # (A, N+2, K)
         if self._max_rewards:
             per = (sa[:, None, None] * q).max(axis=0)

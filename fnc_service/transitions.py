@@ -220,6 +220,16 @@ def _check_max_into(store, out, feats, weights) -> int:
     return n_a2
 
 
+def _max_into_args(store, out, feats, weights, occ):
+    """max_into's arguments, checked against ``store``: (n_a2, feats, weights, occ), or None
+    when there is no feature to fold in."""
+    feats, weights = _as(feats, _I64), _as(weights, _F64)
+    n_a2 = _check_max_into(store, out, feats, weights)
+    if feats.shape[0] == 0:
+        return None
+    return n_a2, feats, weights, _check_occ(occ, n_a2, feats)
+
+
 def _check_occ(occ, n_a2: int, feats: np.ndarray) -> np.ndarray:
     occ = _as(occ, _F64)
     if occ.ndim != 2 or occ.shape[1] != n_a2 or occ.shape[0] <= feats[-1]:
@@ -294,11 +304,10 @@ class DenseTransitions:
 
         ``out`` must start >= 0: absent entries count as 0.0 here.
         """
-        feats, weights = _as(feats, _I64), _as(weights, _F64)
-        n_a2 = _check_max_into(self, out, feats, weights)
-        if feats.shape[0] == 0:
+        args = _max_into_args(self, out, feats, weights, occ)
+        if args is None:
             return
-        occ = _check_occ(occ, n_a2, feats)
+        n_a2, feats, weights, occ = args
         if self._numba:
             self._kn.dense_max_into_kernel(self._a, out, feats, weights, occ)
             return
@@ -453,11 +462,10 @@ class SparseTransitions:
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))`` per stored entry."""
-        feats, weights = _as(feats, _I64), _as(weights, _F64)
-        n_a2 = _check_max_into(self, out, feats, weights)
-        if feats.shape[0] == 0:
+        args = _max_into_args(self, out, feats, weights, occ)
+        if args is None:
             return
-        occ = _check_occ(occ, n_a2, feats)
+        _, feats, weights, occ = args
         if self._numba:
             self._kn.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
                                      weights, occ, self._slot, self._pool)
@@ -598,8 +606,8 @@ class SparseTransitions:
 
     @property
     def nbytes(self) -> int:
-        arrs = (self._start, self._length, self._cap, self._touch, self._cols,
-                self._vals, self._slot, self._pool)
+        arrs = (self._start, self._length, self._cap, self._touch, self._cols, self._vals,
+                self._slot, self._pool, self._csize, self._fhead, *(self._scratch or ()))
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:

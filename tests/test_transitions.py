@@ -410,7 +410,7 @@ def test_where_forms_equal_the_explicit_selection(path):
 
 
 @pytest.mark.skipif(len(PATHS) == 1, reason="the compiled kernels are not available here")
-def test_blocks_rows_leave_are_reused_so_growth_needs_few_compactions():
+def test_blocks_rows_leave_are_reused_so_growth_needs_fewer_compactions():
     # rows growing a few entries a call relocate again and again; the numpy path (no free
     # lists) is the baseline
     rng = np.random.default_rng(5)
