@@ -79,7 +79,9 @@ def _conf(mode: str, *, listen: int | None = None, connect: int | None = None) -
 
 
 def _watchdog(stop: threading.Event) -> None:
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # set from another thread: Event.set takes a lock, which a handler must not (it may
+    # have interrupted that very lock, or a handler holding it for an earlier signal)
+    signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=stop.set).start())
     timer = threading.Timer(CHILD_DEADLINE, lambda: os._exit(3))
     timer.daemon = True  # never what keeps a finished child alive
     timer.start()

@@ -18,7 +18,7 @@ import logging
 import os
 import signal
 import sys
-import threading
+import time
 from pathlib import Path
 
 from protocol.errors import FncError
@@ -60,12 +60,13 @@ def _serve(args: argparse.Namespace) -> int:
     cfg = load_config(args.config).with_overrides(
         service_id=args.service_id, data_dir=args.data_dir, listen=args.listen,
         connect=args.connect, zenoh_config=args.zenoh_config, mode=args.mode)
-    stop = threading.Event()
     received: list[int] = []
 
     def on_signal(signum: int, _frame: object) -> None:
+        # No locks here (so no threading.Event.set): a handler interrupts whatever the
+        # main thread runs, including an Event's own lock or a handler taking it for an
+        # earlier signal, and a second signal in that window would deadlock the daemon.
         received.append(signum)
-        stop.set()
 
     # Installed before start so a signal during start-up still stops cleanly.
     signal.signal(signal.SIGTERM, on_signal)
@@ -77,8 +78,8 @@ def _serve(args: argparse.Namespace) -> int:
         svc.stop()
         raise
     try:
-        while not stop.wait(0.5):
-            pass
+        while not received:
+            time.sleep(0.2)  # a handler runs at once; the loop sees it within 0.2 s
         log.info("signal %s received", signal.Signals(received[0]).name)
     finally:
         svc.stop()

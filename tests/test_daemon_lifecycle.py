@@ -67,6 +67,17 @@ def test_sigint_also_stops_cleanly(daemon):
     assert "final snapshots written count=1" in daemon.log()
 
 
+def test_a_burst_of_signals_still_stops_it(daemon):
+    # systemd's SIGTERM, an operator's Ctrl-C, a process-group kill: several signals can
+    # land while the first one's handler runs. A handler that took a lock (Event.set)
+    # deadlocked against the one it interrupted and the daemon never exited.
+    for _ in range(200):
+        daemon.proc.send_signal(signal.SIGTERM)
+        daemon.proc.send_signal(signal.SIGINT)
+    assert daemon.stop(signal.SIGTERM, timeout=20) == 0
+    assert "fnc-service stopped" in daemon.log()
+
+
 def test_sigkill_then_restart_replays_the_journal(daemon):
     with zenoh.open(daemon.client_config()) as s:
         admin(s, "test", "create", name="a", n_features=M, n_actions=N)
