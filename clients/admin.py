@@ -18,6 +18,7 @@ to every service, succeeding if one of them does.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,7 +29,7 @@ from protocol.errors import FncError, InvalidError, NotFoundError
 
 from .base import ClientBase
 from .planner_client import Prediction, predict_query
-from .transport import DEFAULT_TIMEOUT, query_all, query_one
+from .transport import DEFAULT_TIMEOUT, no_reply, query_all, query_one
 
 __all__ = ["AdminClient"]
 
@@ -95,14 +96,13 @@ class AdminClient(ClientBase):
         """Send to ``service=`` or to every service; the successful replies, else the error."""
         if self.service is not None:
             return [self._one(op, request)]
+        started = time.monotonic()
         replies = query_all(
             self._session, keys.admin_any(op, self.prefix), request, timeout=self.timeout
         )
         if not replies:
-            raise TimeoutError(
-                f"{op}: no fnc service replied within {self.timeout:g} s under prefix "
-                f"{self.prefix!r}: is `fnc-service serve` running and reachable?"
-            )
+            raise no_reply(keys.admin_any(op, self.prefix), self.timeout,
+                           time.monotonic() - started)
         ok = [r for _, r in replies if isinstance(r, dict)]
         if ok:
             return ok

@@ -195,12 +195,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         opts = options_from_args(args)
         with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
             result = _run(admin, args)
+    except (ConnectionError, TimeoutError) as exc:  # UnreachableError included
+        print(f"fnc {args.command}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
     except FncError as exc:
         print(f"fnc {args.command}: error ({exc.code}): {exc.message}", file=sys.stderr)
         return EXIT_REFUSED
-    except (ConnectionError, TimeoutError) as exc:
-        print(f"fnc {args.command}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
     if args.json:
         print(json.dumps(_jsonable(result), indent=2))
     else:

@@ -16,6 +16,14 @@ session so a step flood does not delay them (ZENOH-NOTES, head-of-line blocking)
 Seq numbers: a new client continues after the instance's last observed seq (read from
 ``info``), so a restarted agent is not taken for a duplicate.
 
+Streams (SPEC section 3): every message carries this client's ``writer`` id and its
+number ``n`` (0, 1, 2, ... in send order). The service applies a writer's messages only
+in that order, refusing any that skips one (a ``gap`` event: the client resends from the
+number named), so a lost message can never be overtaken by a newer one. The first
+message takes the instance over from any earlier writer; a client whose instance was
+taken over by another (two agents on one instance) gets ``conflict`` refusals, and its
+``observe``/``act``/``step``/``flush``/``close`` raise :class:`ConflictError`.
+
 Exactly-once (issue 4): with ``outbox=N`` (default) and a service that reports
 ``durable_seq``, every sent message stays in a bounded :class:`~clients.outbox.Outbox`
 until the service says it is durable; after a reconnect (the step publisher's matching
@@ -34,6 +42,7 @@ from __future__ import annotations
 import collections
 import logging
 import os
+import secrets
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -42,7 +51,13 @@ from typing import Any
 import zenoh
 
 from protocol import codec, keys, messages, validate
-from protocol.errors import FncError, InvalidError, StorageError
+from protocol.errors import (
+    ConflictError,
+    DeliveryError,
+    FncError,
+    InvalidError,
+    StorageError,
+)
 from protocol.messages import Event
 
 from . import wire
@@ -74,9 +89,12 @@ class AgentClient(ClientBase):
         outbox: int = 10_000,
         outbox_timeout: float = 30.0,
         on_event: Callable[[Event], None] | None = None,
+        writer: str | None = None,
     ) -> None:
         super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
         self.name = keys.validate_name(name)
+        #: This client's stream id (SPEC 3): random unless given.
+        self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
         self.timeout = float(timeout)
         self.outbox_timeout = float(outbox_timeout)
         self._lock = threading.RLock()  # one publisher, one order: steps and resends
@@ -87,6 +105,14 @@ class AgentClient(ClientBase):
         # outbox until resend() has replayed it, so the service never sees a newer seq
         # before the older ones it missed (it would take those for duplicates).
         self._need_resend = False
+        # Bumped by every reason to replay (link drop, gap, storage refusal): a replay
+        # clears _need_resend only if no new reason arrived while it ran.
+        self._epoch = 0
+        self._flag_lock = threading.Lock()
+        self._conflict: ConflictError | None = None
+        self._n = 0  # the number of the next message in this writer's stream
+        self._last_replay_from: int | None = None
+        self._streams = False  # does the service know streams (info has next_n)?
         self._sent = 0
         self.resends = 0
         # Seqs whose observation the service refused as invalid: they will never arrive.
@@ -97,6 +123,7 @@ class AgentClient(ClientBase):
                 self.name, prefix=self.prefix, config=self._new_config(), timeout=timeout
             )
             info = self._planner.info()
+            self._streams = "next_n" in info
             self.dims = wire.dims_from_info(info) if validate_steps else None
             durable = wire.durability_from_info(info)
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
@@ -169,11 +196,21 @@ class AgentClient(ClientBase):
         """True if this client keeps an outbox (the service reports ``durable_seq``)."""
         return self._outbox is not None
 
+    @property
+    def conflict(self) -> ConflictError | None:
+        """The refusal received when another writer took the instance over, if any."""
+        return self._conflict
+
+    def _check_writable(self) -> None:
+        self._check_open()
+        if self._conflict is not None:
+            raise self._conflict
+
     # ----------------------------------------------------------------- steps
     def observe(self, sensors: Any, rewards: Any = None) -> int:
         """Observe a new step; returns its seq. Complete it with :meth:`act`."""
         with self._lock:
-            self._check_open()
+            self._check_writable()
             seq = self._next_seq
             wire_msg = self._build(seq, sensors, rewards, None)
             self._send(seq, True, wire_msg)
@@ -184,7 +221,7 @@ class AgentClient(ClientBase):
     def act(self, actions: Any) -> int:
         """Complete the step observed last with the N binary ``actions``; returns its seq."""
         with self._lock:
-            self._check_open()
+            self._check_writable()
             if self._pending is None:
                 raise InvalidError("act() without a pending observe(): call observe() first")
             seq = self._pending
@@ -196,7 +233,7 @@ class AgentClient(ClientBase):
     def step(self, sensors: Any, rewards: Any = None, actions: Any = None) -> int:
         """Observe and complete a step in one message; returns its seq."""
         with self._lock:
-            self._check_open()
+            self._check_writable()
             seq = self._next_seq
             wire_msg = self._build(seq, sensors, rewards, actions)
             self._send(seq, True, wire_msg)
@@ -224,13 +261,19 @@ class AgentClient(ClientBase):
         return messages.step_to_wire(seq, sensors, rewards, actions)
 
     def _send(self, seq: int, observes: bool, wire_msg: dict) -> None:
+        n = None
+        if self._streams:
+            n = self._n
+            wire_msg["writer"], wire_msg["n"] = self.writer, n
         payload = codec.encode(wire_msg)
-        self._sent += 1
         if self._outbox is not None:
             self._wait_for_room()
-            self._outbox.add(seq, observes, payload)
-            if self._need_resend:
-                return  # resend() will send it, in order
+            self._outbox.add(seq, observes, payload, n)
+        if n is not None:
+            self._n = n + 1
+        self._sent += 1
+        if self._outbox is not None and self._need_resend:
+            return  # resend() will send it, in order
         self._publisher.put(payload)
 
     def _wait_for_room(self) -> None:
@@ -266,22 +309,47 @@ class AgentClient(ClientBase):
                 self._acked.notify_all()
 
     # ----------------------------------------------------------------- reconnects
+    def _replay_needed(self) -> None:
+        """Something was lost or refused: hold new messages, replay the outbox."""
+        if self._outbox is None:
+            return
+        with self._flag_lock:
+            self._epoch += 1
+            self._need_resend = True
+        self._reconnected.set()
+
     def _on_event(self, event: Event) -> None:
         durable = wire.durability_from_event(event)
+        mine = wire.stream_writer(event) in (None, self.writer)
         if durable is not None:
             self._ack(durable)
-        elif wire.storage_refusal(event) and self._outbox is not None:
-            # The service could not journal a step and applied nothing: hold new steps in
-            # the outbox and replay from durable_seq once its disk works again.
-            self._need_resend = True
+        elif wire.conflict_for(event, self.writer) is not None:
+            self._conflict = wire.conflict_for(event, self.writer)
+            with self._acked:
+                self._acked.notify_all()
+            log.error("%s: %s", self.name, self._conflict.message)
+        elif wire.step_gap(event) and mine and self._replay_covers(event):
+            pass  # refused while a replay from that very point was under way
+        elif (wire.storage_refusal(event) or wire.step_gap(event)) and mine:
+            # A step was not journalled, or one of ours was missed: hold new steps in
+            # the outbox and replay from what the service has, once it can take them.
+            self._replay_needed()
+        elif wire.storage_recovered(event) and self._need_resend:
             self._reconnected.set()
-        elif wire.refused_step_seq(event) is not None:
+        elif wire.refused_step_seq(event) is not None and mine:
             seq = wire.refused_step_seq(event)
             with self._acked:
                 self._refused.append(seq)  # type: ignore[arg-type]
                 if self._outbox is not None:
                     self._outbox.discard(seq)  # type: ignore[arg-type]
                 self._acked.notify_all()
+
+    def _replay_covers(self, event: Event) -> bool:
+        """A gap that names the message the last replay started from: that replay (or
+        its own failure, which bumps the epoch) already answers it. Without this, every
+        message in flight during a replay would start another full replay."""
+        expected = (event.extra or {}).get("expected_n")
+        return isinstance(expected, int) and expected == self._last_replay_from
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         if status.matching:
@@ -290,10 +358,9 @@ class AgentClient(ClientBase):
             self._matching.set()
         else:
             self._matching.clear()
-            if self._outbox is not None:
-                # No lock on Zenoh's thread: a send racing this flag only loses a put that
-                # is in the outbox anyway.
-                self._need_resend = True
+            # A put racing this flag is lost by Zenoh but kept in the outbox; the epoch
+            # makes a replay running right now leave the flag set, so another follows.
+            self._replay_needed()
 
     def _resend_loop(self) -> None:
         while not self._closed:
@@ -316,6 +383,8 @@ class AgentClient(ClientBase):
         """
         if self._outbox is None:
             return 0
+        with self._flag_lock:
+            epoch = self._epoch
         # Not under the lock: new messages meanwhile only queue up in the outbox.
         info = self._planner.info(timeout=min(self.timeout, 1.0))
         if info.get("storage_error"):
@@ -324,10 +393,16 @@ class AgentClient(ClientBase):
             durable = wire.durability_from_info(info)
             if durable is not None:
                 self._ack(durable)
-            entries = self._outbox.pending()
+            # Messages the service already took (stream position) need no resend.
+            from_n = info.get("next_n") if info.get("writer") == self.writer else None
+            from_n = from_n if isinstance(from_n, int) else None
+            entries = self._outbox.pending(from_n)
+            self._last_replay_from = from_n
             for entry in entries:
                 self._publisher.put(entry.payload)
-            self._need_resend = False
+            with self._flag_lock:
+                if self._epoch == epoch:  # no drop, gap or refusal while replaying
+                    self._need_resend = False
             self.resends += len(entries)
         if entries:
             log.info("resent %d step messages to %s after reconnect", len(entries), self.name)
@@ -350,7 +425,9 @@ class AgentClient(ClientBase):
 
     def flush(self, *, timeout: float | None = None) -> dict:
         """Wait until the service has applied every message sent (and, with an outbox,
-        made it durable); returns the last ``info``. Raises ``TimeoutError`` otherwise.
+        made it durable); returns the last ``info``. Raises ``TimeoutError`` otherwise
+        (the service unreachable or behind all along), or :class:`ConflictError` if
+        another writer took the instance over.
 
         A completion (``act``) of the last step counts as durable once the service
         reports ``durable_completed``; a service that does not is trusted once it shows
@@ -359,10 +436,39 @@ class AgentClient(ClientBase):
         wait = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + wait
         with self._lock:
-            target, acted = self.last_seq, self._pending is None
+            target, acted, sent_n = self.last_seq, self._pending is None, self._n
+        info: dict | None = None
+        last = durable = problem = None
         while True:
-            info = self._planner.info(timeout=max(0.1, min(1.0, deadline - time.monotonic())))
-            last = wire.last_seq_from_info(info)
+            if self._conflict is not None:
+                raise self._conflict
+            try:
+                info = self._planner.info(
+                    timeout=max(0.1, min(1.0, deadline - time.monotonic())))
+                problem = None
+            except (TimeoutError, ConnectionError) as exc:
+                info, problem = None, exc  # an outage: keep trying until the deadline
+            if info is not None:
+                last = wire.last_seq_from_info(info)
+                durable = wire.durability_from_info(info)
+                if self._is_done(info, target, acted, sent_n, last, durable):
+                    return info
+            if time.monotonic() >= deadline:
+                holder = "" if info is None or not self._streams or info.get("writer") in (
+                    None, self.writer) else f"; the instance is written by {info['writer']!r}"
+                raise TimeoutError(
+                    f"flush: the service is at seq {last} (durable {durable}), the client sent "
+                    f"up to {target}; {self.unacknowledged} message(s) not acknowledged"
+                    + holder + ("" if problem is None else f"; last query: {problem}")
+                )
+            time.sleep(0.01)
+
+    def _is_done(self, info: dict, target: int | None, acted: bool, sent_n: int,
+                 last: int | None, durable: wire.Durability | None) -> bool:
+        if self._streams and sent_n:
+            # Every message of ours was judged by the service, in our stream.
+            done = info.get("writer") == self.writer and info.get("next_n", 0) >= sent_n
+        else:
             done = (
                 target is None
                 or target in self._refused
@@ -372,31 +478,36 @@ class AgentClient(ClientBase):
                     and not (last == target and acted and info.get("pending") is True)
                 )
             )
-            durable = wire.durability_from_info(info)
-            if done and self._outbox is not None and durable is not None:
-                self._ack(durable)
-                with self._lock:
-                    done = len(self._outbox) == 0 or (
-                        durable.completed is None
-                        and durable.seq == target
-                        and info.get("pending") is False
-                        and self._outbox.only_completion_of(target)
-                    )
-            if done:
-                return info
-            if time.monotonic() >= deadline:
-                raise TimeoutError(
-                    f"flush: the service is at seq {last} (durable {durable}), the client sent "
-                    f"up to {target}; {self.unacknowledged} message(s) not acknowledged"
+        if done and self._outbox is not None and durable is not None:
+            self._ack(durable)
+            with self._lock:
+                done = len(self._outbox) == 0 or (
+                    durable.completed is None
+                    and durable.seq == target
+                    and info.get("pending") is False
+                    and self._outbox.only_completion_of(target)  # type: ignore[arg-type]
                 )
-            time.sleep(0.01)
+        return done
 
     # ----------------------------------------------------------------- lifecycle
     def _before_close(self) -> None:
-        if getattr(self, "_sent", 0) and self._matching.is_set():
-            # Closing the session drops whatever is still queued: let the service catch up.
-            try:
-                self.flush()
-            except (FncError, TimeoutError, ConnectionError) as exc:
-                log.warning("closing %s with steps possibly undelivered: %s", self.name, exc)
-        self._release("events", "_matching_listener", "_publisher", "_planner")
+        """Flush (up to ``timeout``) before the sessions go; raise what was not delivered."""
+        failure: BaseException | None = None
+        try:
+            if getattr(self, "_sent", 0):
+                try:
+                    self.flush()
+                except (FncError, TimeoutError, ConnectionError) as exc:
+                    failure = exc
+        finally:
+            self._release("events", "_matching_listener", "_publisher", "_planner")
+        if failure is not None:
+            box = getattr(self, "_outbox", None)
+            entries = [] if box is None else box.pending()
+            count = len(entries) if box is not None else "an unknown number of"
+            raise DeliveryError(
+                f"{self.name}: closed with {count} step message(s) not acknowledged as "
+                f"durable by the service ({failure}); they were not delivered for sure: "
+                "resend them (error.entries) after the service is back",
+                undelivered=len(entries), entries=entries,
+            ) from failure

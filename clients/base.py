@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 from collections.abc import Sequence
@@ -10,12 +11,14 @@ from typing import Any
 import zenoh
 
 from protocol import keys
-from protocol.errors import FieldTypeError
+from protocol.errors import DeliveryError, FieldTypeError
 
 from .config import client_config
 from .transport import open_session
 
 __all__ = ["ClientBase", "length_of"]
+
+log = logging.getLogger(__name__)
 
 
 def length_of(values: Any, field: str) -> int:
@@ -105,8 +108,14 @@ class ClientBase:
     def __enter__(self) -> Any:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        try:
+            self.close()
+        except DeliveryError as err:  # do not hide the exception already on its way
+            log.error("%s", err)
 
     def __del__(self) -> None:
         # Callback threads are not daemon threads: an unclosed session hangs the exit. No

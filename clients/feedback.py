@@ -5,19 +5,27 @@
     with FeedbackClient("robot1") as fb:
         fb.send(+1)                       # channel 0
         fb.send(-1, channel="comfort", source="alice")
-        fb.confirm()                      # wait until the service applied both
+        fb.confirm()                      # wait until the service made both durable
 
 Each message is applied on arrival as one reward update of that channel with the
-instance's current trace (eq 11). Messages go through a BLOCK/RELIABLE publisher, and
-:meth:`confirm` (also tried, best effort, by :meth:`close`) waits until the service's ``feedback``
-counter shows them, or raises the error of a rejection the service announced as an
-event (an unknown channel name, say). Events do not say who sent the message they
-refuse: with several feedback clients on one instance, a client may see another's.
+instance's current trace (eq 11). Delivery is exactly-once, like steps (SPEC section 4):
+every message carries this client's ``writer`` id and its number ``n`` and stays in an
+outbox until the service reports it durable (``info`` with ``{writer}``). After a link
+drop, or a ``gap`` refusal (the service missed one), the client asks the service how far
+its stream got and resends the rest in order; resends of applied messages are counted as
+duplicates, never applied twice. :meth:`confirm` waits for all of it, or raises the
+first rejection the service announced for this client (an unknown channel name, say);
+:meth:`close` confirms and raises :class:`~protocol.errors.DeliveryError` naming what
+was never acknowledged. When the outbox is full, :meth:`send` waits (up to
+``outbox_timeout``) for acknowledgements, then raises ``TimeoutError``.
 """
 
 from __future__ import annotations
 
+import collections
+import logging
 import os
+import secrets
 import threading
 import time
 from collections.abc import Sequence
@@ -26,7 +34,7 @@ from typing import Any
 import zenoh
 
 from protocol import codec, keys, messages
-from protocol.errors import FncError, error_from_wire
+from protocol.errors import DeliveryError, FncError, error_from_wire
 from protocol.messages import Event
 
 from . import wire
@@ -36,9 +44,11 @@ from .transport import DEFAULT_TIMEOUT, query_one
 
 __all__ = ["FeedbackClient"]
 
+log = logging.getLogger(__name__)
+
 
 class FeedbackClient(ClientBase):
-    """Publishes ``{channel, value, source?}`` on ``<prefix>/<name>/reward``."""
+    """Publishes ``{channel, value, source?, writer, n}`` on ``<prefix>/<name>/reward``."""
 
     def __init__(
         self,
@@ -50,19 +60,37 @@ class FeedbackClient(ClientBase):
         config: zenoh.Config | None = None,
         timeout: float = DEFAULT_TIMEOUT,
         source: str | None = None,
+        outbox: int = 10_000,
+        outbox_timeout: float = 30.0,
+        writer: str | None = None,
     ) -> None:
         super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
         self.name = keys.validate_name(name)
         self.timeout = float(timeout)
+        self.outbox_timeout = float(outbox_timeout)
+        if isinstance(outbox, bool) or not isinstance(outbox, int) or outbox < 1:
+            raise ValueError(f"outbox: expected an integer >= 1, got {outbox!r}")
+        self.capacity = outbox
         self.source = source
+        #: This client's stream id (SPEC 4): random unless given.
+        self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
         self.sent = 0
-        self.refused = 0  # rejections the service announced, reported or not
+        self.refused = 0  # rejections the service announced for this client's messages
+        self.resends = 0
         self._rejections: list[FncError] = []
         self._lock = threading.Lock()
+        self._acked = threading.Condition(self._lock)
+        self._outbox: collections.deque[tuple[int, bytes]] = collections.deque()
+        self._epoch = 0
+        self._need_resend = False
+        self._wake = threading.Event()
+        self._resender: threading.Thread | None = None
         try:
             self._session = self._open()
             # Also tells us at once whether the instance exists (NotFoundError).
-            self._baseline = wire.feedback_count_from_info(self.info())
+            first = self.info()
+            self._streams = "next_n" in first
+            self._baseline = wire.feedback_count_from_info(first)
             self.events = EventStream(self._session, self.name, prefix=self.prefix)
             self.events.add_callback(self._on_event)
             self._publisher = self._session.declare_publisher(
@@ -70,26 +98,39 @@ class FeedbackClient(ClientBase):
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
-            deadline = time.monotonic() + self.timeout
+            self._matching = threading.Event()
+            self._listener = self._publisher.declare_matching_listener(self._on_matching)
+            if self._publisher.matching_status.matching:
+                self._matching.set()
             # A put before the service's subscription reaches this session is dropped.
-            while not self._publisher.matching_status.matching:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"no subscriber for {keys.reward(self.name, self.prefix)}")
-                time.sleep(0.005)
+            if not self._matching.wait(self.timeout):
+                raise TimeoutError(f"no subscriber for {keys.reward(self.name, self.prefix)} "
+                                   f"within {self.timeout:g} s: is the service up?")
+            if self._streams:
+                self._resender = threading.Thread(
+                    target=self._resend_loop, name=f"fnc-feedback-{self.name}", daemon=True)
+                self._resender.start()
         except BaseException:
             self.close()
             raise
 
-    def _on_event(self, event: Event) -> None:
-        if (event.extra or {}).get("topic") == "reward" and event.kind != "durable":
-            code = (event.extra or {}).get("code", "invalid")
-            with self._lock:
-                self.refused += 1
-                self._rejections.append(error_from_wire({"error": code, "message": event.reason}))
+    # ----------------------------------------------------------------- state
+    @property
+    def connected(self) -> bool:
+        """True while the service's reward subscription is reachable."""
+        return self._matching.is_set()
+
+    @property
+    def unacknowledged(self) -> int:
+        """Messages sent that the service has not yet reported durable."""
+        return len(self._outbox)
 
     def info(self) -> dict:
-        return query_one(self._session, keys.info(self.name, self.prefix), timeout=self.timeout)
+        request = {"writer": self.writer} if getattr(self, "_streams", False) else None
+        return query_one(self._session, keys.info(self.name, self.prefix), request,
+                         timeout=self.timeout)
 
+    # ----------------------------------------------------------------- sending
     def send(self, value: float, channel: int | str = 0, source: str | None = None) -> dict:
         """Publish one feedback value; returns the message sent. Bad input raises here."""
         self._check_open()
@@ -98,12 +139,106 @@ class FeedbackClient(ClientBase):
         if src is not None:
             msg["source"] = src
         checked = messages.parse_reward(msg)  # the same checks the service makes
-        wire_msg = messages.reward_to_wire(checked.channel, checked.value, checked.source)
-        self._publisher.put(codec.encode(wire_msg))
         with self._lock:
-            self.sent += 1
+            n = self.sent
+            wire_msg = messages.reward_to_wire(
+                checked.channel, checked.value, checked.source,
+                writer=self.writer if self._streams else None, n=n)
+            payload = codec.encode(wire_msg)
+            if self._streams:
+                self._wait_for_room()
+                self._outbox.append((n, payload))
+            self.sent = n + 1
+            if not self._need_resend:
+                self._publisher.put(payload)
         return wire_msg
 
+    def _wait_for_room(self) -> None:
+        deadline = time.monotonic() + self.outbox_timeout
+        while len(self._outbox) >= self.capacity:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(
+                    f"outbox full: {len(self._outbox)} feedback messages to {self.name!r} "
+                    f"not durable at the service after {self.outbox_timeout:g} s")
+            self._wake.set()  # the resender asks the service how far it got
+            self._acked.wait(min(left, 0.2))
+
+    def _ack(self, durable: int) -> None:
+        """Forget every message numbered below ``durable`` (lock held)."""
+        box = self._outbox
+        while box and box[0][0] < durable:
+            box.popleft()
+        self._acked.notify_all()
+
+    # ----------------------------------------------------------------- resending
+    def _replay_needed(self) -> None:
+        with self._lock:
+            self._epoch += 1
+            self._need_resend = True
+        self._wake.set()
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            self._matching.set()
+            self._wake.set()
+        else:
+            self._matching.clear()
+            self._replay_needed()  # puts made now are lost by Zenoh
+
+    def _on_event(self, event: Event) -> None:
+        extra = event.extra or {}
+        if extra.get("topic") != "reward" or event.kind == "durable":
+            return
+        if self._streams and extra.get("writer") != self.writer:
+            return  # another client's message
+        if event.kind == "gap":
+            self._replay_needed()
+        elif event.kind in ("rejected", "conflict"):
+            code = extra.get("code", "invalid")
+            with self._lock:
+                self.refused += 1
+                self._rejections.append(error_from_wire({"error": code, "message": event.reason}))
+        elif event.kind == "storage":
+            self._replay_needed()  # not journalled: resent once the disk works again
+
+    def _resend_loop(self) -> None:
+        while not self._closed:
+            self._wake.wait(0.5)
+            self._wake.clear()
+            if self._closed or not self._matching.is_set():
+                continue
+            if not self._need_resend and not (self._outbox and len(self._outbox) >= self.capacity):
+                continue
+            try:
+                self.resend()
+            except (FncError, TimeoutError, ConnectionError, zenoh.ZError) as exc:
+                log.debug("feedback resend to %s not possible yet: %s", self.name, exc)
+                time.sleep(0.1)
+            except Exception:  # noqa: BLE001 - keep the thread alive; retried
+                log.exception("feedback resend to %s failed", self.name)
+
+    def resend(self) -> int:
+        """Ask the service how far this client's stream got; resend the rest, in order."""
+        with self._lock:
+            epoch = self._epoch
+        info = self.info()
+        if info.get("storage_error"):
+            raise FncError(f"{self.name}: {info['storage_error']} (resend postponed)")
+        nxt, durable = wire.feedback_stream_from_info(info, self.writer)
+        with self._lock:
+            self._ack(durable)
+            entries = [p for n, p in self._outbox if n >= nxt]
+            for payload in entries:
+                self._publisher.put(payload)
+            if self._epoch == epoch:
+                self._need_resend = False
+            self.resends += len(entries)
+        if entries:
+            log.info("resent %d feedback messages to %s", len(entries), self.name)
+        return len(entries)
+
+    # ----------------------------------------------------------------- confirmation
     def rejections(self) -> list[FncError]:
         """Errors the service announced for this client's feedback so far (and clears them)."""
         with self._lock:
@@ -111,33 +246,58 @@ class FeedbackClient(ClientBase):
         return out
 
     def confirm(self, *, timeout: float | None = None) -> int:
-        """Wait until the service counted every message sent; returns how many it applied.
-
-        Raises the first rejection the service announced, or ``TimeoutError``.
-        """
+        """Wait until the service made every message sent durable (or refused it); returns
+        how many it applied. Raises the first rejection announced, or ``TimeoutError``."""
         wait = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + wait
+        problem: BaseException | None = None
         while True:
-            applied = wire.feedback_count_from_info(self.info()) - self._baseline
             with self._lock:  # refusals and their errors are updated together
-                refused = self.refused
                 errors, self._rejections = self._rejections, []
+                refused, sent = self.refused, self.sent
             if errors:
                 raise errors[0]
-            if applied + refused >= self.sent:
-                return applied
+            try:
+                info = self.info()
+                problem = None
+            except (TimeoutError, ConnectionError) as exc:
+                info, problem = None, exc  # an outage: keep trying until the deadline
+            if info is not None:
+                if self._streams:
+                    nxt, durable = wire.feedback_stream_from_info(info, self.writer)
+                    with self._lock:
+                        self._ack(durable)
+                    if durable >= sent:
+                        return nxt - refused
+                    if nxt < sent:
+                        self._wake.set()  # the service misses some: resend them
+                else:  # a service without streams: count what it applied
+                    applied = wire.feedback_count_from_info(info) - self._baseline
+                    if applied >= sent - refused:
+                        return sent - refused
             if time.monotonic() > deadline:
                 raise TimeoutError(
-                    f"the service applied {applied} of {self.sent} feedback messages "
-                    f"within {wait:g} s"
-                )
+                    f"{self.unacknowledged} of {sent} feedback messages to {self.name!r} not "
+                    f"acknowledged as durable within {wait:g} s"
+                    + ("" if problem is None else f" (last query: {problem})"))
             time.sleep(0.01)
 
     def _before_close(self) -> None:
-        if getattr(self, "_publisher", None) is not None and self.sent:
-            # Closing a session drops what is still queued: wait for the service first.
-            try:
-                self.confirm()
-            except (FncError, TimeoutError, ConnectionError):
-                pass  # best effort; call confirm() yourself to see the outcome
-        self._release("events", "_publisher")
+        failure: BaseException | None = None
+        try:
+            if getattr(self, "_publisher", None) is not None and self.sent:
+                try:
+                    self.confirm()
+                except (FncError, TimeoutError, ConnectionError) as exc:
+                    failure = exc
+        finally:
+            self._wake.set()
+            self._release("events", "_listener", "_publisher")
+        if failure is not None and self._outbox:
+            entries = list(self._outbox)
+            raise DeliveryError(
+                f"{self.name}: closed with {len(entries)} feedback message(s) not acknowledged "
+                f"as durable by the service ({failure})", undelivered=len(entries),
+                entries=entries) from failure
+        if failure is not None and not isinstance(failure, (TimeoutError, ConnectionError)):
+            raise failure  # a rejection the caller has not seen yet

@@ -24,7 +24,7 @@ import tty
 from collections.abc import Iterator, Sequence
 from typing import IO
 
-from protocol.errors import FncError
+from protocol.errors import DeliveryError, FncError
 
 from .admin_cli import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE
 from .config import add_connection_args, options_from_args
@@ -144,12 +144,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 client.send(args.value, channel=args.channel)
                 client.confirm()
                 print(f"sent {_fmt(args.value)} to {args.name} channel {args.channel}")
+    except (ConnectionError, TimeoutError, DeliveryError) as exc:  # UnreachableError too
+        print(f"fnc-feedback: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
     except FncError as exc:
         print(f"fnc-feedback: error ({exc.code}): {exc.message}", file=sys.stderr)
         return EXIT_REFUSED
-    except (ConnectionError, TimeoutError) as exc:
-        print(f"fnc-feedback: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
     return 0
 
 

@@ -30,6 +30,7 @@ class OutboxEntry(NamedTuple):
     seq: int
     observes: bool  # True: carries sensors (observe or full step); False: act-only
     payload: bytes
+    n: int | None = None  # the message's number in its writer's stream (SPEC 3)
 
 
 class Outbox:
@@ -49,14 +50,14 @@ class Outbox:
     def full(self) -> bool:
         return len(self._entries) >= self.capacity
 
-    def add(self, seq: int, observes: bool, payload: bytes) -> None:
+    def add(self, seq: int, observes: bool, payload: bytes, n: int | None = None) -> None:
         """Append a sent message; the caller checks :attr:`full` first (raises if full)."""
         entries = self._entries
         if len(entries) >= self.capacity:
             raise OverflowError(f"outbox full ({self.capacity} unacknowledged messages)")
         if entries and seq < entries[-1][0]:
             raise ValueError(f"outbox: seq {seq} after {entries[-1][0]}")
-        entries.append(OutboxEntry(seq, observes, payload))
+        entries.append(OutboxEntry(seq, observes, payload, n))
 
     @staticmethod
     def _covered(entry: OutboxEntry, durable_seq: int, completed: bool) -> bool:
@@ -77,9 +78,12 @@ class Outbox:
             dropped += 1
         return dropped
 
-    def pending(self) -> list[OutboxEntry]:
-        """Every entry not yet acknowledged, in send order (what to resend)."""
-        return list(self._entries)
+    def pending(self, from_n: int | None = None) -> list[OutboxEntry]:
+        """Every entry not yet acknowledged, in send order (what to resend); with
+        ``from_n``, only stream messages numbered ``from_n`` or later."""
+        if from_n is None:
+            return list(self._entries)
+        return [e for e in self._entries if e.n is None or e.n >= from_n]
 
     def discard(self, seq: int) -> int:
         """Forget every entry of step ``seq`` (the service refused it for good)."""

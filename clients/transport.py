@@ -9,14 +9,22 @@ so the client classes never handle raw Zenoh failures themselves.
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 import zenoh
 
 from protocol import codec
-from protocol.errors import FncError, NotFoundError, RemoteError, error_from_wire
+from protocol.errors import (
+    FncError,
+    NotFoundError,
+    RemoteError,
+    UnreachableError,
+    error_from_wire,
+)
 
-__all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply"]
+__all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply",
+           "no_reply"]
 
 #: Seconds a query waits for its reply unless told otherwise.
 DEFAULT_TIMEOUT = 5.0
@@ -66,8 +74,10 @@ def query_one(
     Several services may answer one instance key (each serves ``<prefix>/*/...``; those
     that do not host the instance say ``not_found``), so replies are not consolidated:
     the first success wins; with none, the most telling error is raised (``not_found``
-    only if every service said so); with no reply at all, ``TimeoutError``.
+    only if every service said so); with no reply at all, ``UnreachableError`` (a
+    ``ConnectionError``) when nothing took the query, else ``TimeoutError``.
     """
+    started = time.monotonic()
     replies = session.get(
         key,
         payload=_payload(request),
@@ -75,18 +85,34 @@ def query_one(
         consolidation=zenoh.ConsolidationMode.NONE,
     )
     errors: list[FncError] = []
+    timed_out = False
     for reply in replies:
         result = decode_reply(reply)
         if isinstance(result, dict):
             return result
         if isinstance(result, FncError):
             errors.append(result)
+        else:
+            timed_out = True
     if errors:
         errors.sort(key=lambda e: isinstance(e, NotFoundError))
         raise errors[0]
-    raise TimeoutError(
-        f"no reply on {key} within {timeout:g} s: is the service up and does it serve this "
-        "instance? (`fnc list` shows what is served)"
+    raise no_reply(key, timeout, time.monotonic() - started, timed_out)
+
+
+def no_reply(key: str, timeout: float, elapsed: float, timed_out: bool = False) -> Exception:
+    """The error for a query that got no answer: unreachable (nothing took the query, so
+    Zenoh ended it at once) or slow (it was taken but not answered in time), with the
+    time it really took (a session whose link dies ends its queries early)."""
+    if not timed_out and elapsed < min(0.5 * timeout, timeout - 0.05):
+        return UnreachableError(
+            f"no fnc service answered on {key} (the query ended after {elapsed * 1000:.0f} ms "
+            f"with no reply: nothing reachable serves this key): is the service up, is this "
+            "client connected to it, and does it host this instance? (`fnc list`)"
+        )
+    return TimeoutError(
+        f"no reply on {key} after {elapsed:.1f} s (timeout {timeout:g} s): the service is "
+        "slow or the link stalled"
     )
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.errors import RemoteError
+from protocol.errors import ConflictError, RemoteError
 from protocol.messages import Event
 
 __all__ = [
@@ -22,6 +22,11 @@ __all__ = [
     "feedback_count_from_info",
     "refused_step_seq",
     "storage_refusal",
+    "storage_recovered",
+    "step_gap",
+    "stream_writer",
+    "conflict_for",
+    "feedback_stream_from_info",
 ]
 
 
@@ -110,3 +115,41 @@ def refused_step_seq(event: Event) -> int | None:
 def storage_refusal(event: Event) -> bool:
     """True for a step the service could not journal (kind ``storage``): resend it later."""
     return event.kind == "storage" and (event.extra or {}).get("topic") == "step"
+
+
+def storage_recovered(event: Event) -> bool:
+    """True for the service's announcement that an instance's journal works again."""
+    return event.kind == "storage" and (event.extra or {}).get("recovered") is True
+
+
+def step_gap(event: Event) -> bool:
+    """True for a step refused because an earlier one is missing (kind ``gap``)."""
+    return event.kind == "gap" and (event.extra or {}).get("topic") == "step"
+
+
+def stream_writer(event: Event) -> str | None:
+    """The writer id an event is about (a refused stream message), if it names one."""
+    writer = (event.extra or {}).get("writer")
+    return writer if isinstance(writer, str) else None
+
+
+def conflict_for(event: Event, writer: str, topic: str = "step") -> ConflictError | None:
+    """The conflict an event reports to ``writer``: one of its messages refused because
+    another writer holds the instance, or a takeover of its stream; else None."""
+    extra = event.extra or {}
+    if extra.get("topic") != topic:
+        return None
+    if event.kind == "conflict" and extra.get("writer") == writer:
+        return ConflictError(event.reason, holder=extra.get("holder"))
+    if event.kind == "writer" and extra.get("previous") == writer:
+        return ConflictError(f"{event.reason}: this client's steps are refused from now on",
+                             holder=extra.get("writer"))
+    return None
+
+
+def feedback_stream_from_info(info: dict, writer: str) -> tuple[int, int]:
+    """``(next, durable)`` of ``writer``'s feedback stream in an ``info`` reply."""
+    stream = info.get("feedback_stream")
+    if not isinstance(stream, dict) or stream.get("writer") != writer:
+        raise RemoteError(f"info reply: no 'feedback_stream' for writer {writer!r}")
+    return _count(stream, "next"), _count(stream, "durable")

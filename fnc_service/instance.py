@@ -10,6 +10,17 @@ The step protocol (``protocol/SPEC.md``) in one place::
     seq == last)
     {seq, actions} with seq > last        rejected: that step was never observed.
 
+Two rules keep a refused message from being overtaken (SPEC section 3):
+
+- *Streams.* A message with ``writer`` and ``n`` belongs to that writer's stream: only
+  ``n == next_n`` of the writer holding the instance is considered (smaller: a resend,
+  duplicate; larger: ``gap``, resend from ``next_n``); ``n == 0`` of another writer takes
+  the instance over; any other message of another writer is a ``conflict``. Every
+  message a stream's number admits is journalled (a ``skip`` record when it is judged
+  without being applied), so ``next_n`` survives a restart exactly.
+- *Holes.* After a message is refused for storage, nothing newer is applied until that
+  message (same seq, same fields) arrives again: ``gap``, resend from its seq.
+
 A message is validated in full (``protocol.messages.check_step``) and journalled
 before the model is touched, and the whole update runs under the instance lock,
 so nothing is ever half-applied and nobody reads a half-updated model.
@@ -30,10 +41,20 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+import msgpack
 import numpy as np
 
+from collections import OrderedDict
+
 from protocol import messages
-from protocol.errors import InvalidError, SnapshotError, StorageError, ValueRangeError
+from protocol.errors import (
+    ConflictError,
+    GapError,
+    InvalidError,
+    SnapshotError,
+    StorageError,
+    ValueRangeError,
+)
 
 from .config import InstanceSpec
 
@@ -44,7 +65,10 @@ __all__ = ["Instance", "build_model", "META_VERSION"]
 
 #: Version of the ``meta`` map saved with every snapshot.
 META_VERSION = 1
-_COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "feedback")
+_COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "feedback",
+             "feedback_duplicates")
+#: Feedback writers whose stream position is remembered (least recently used go first).
+MAX_FEEDBACK_WRITERS = 4096
 
 
 def build_model(spec: InstanceSpec) -> Any:
@@ -92,6 +116,18 @@ class Instance:
         self._last_attempt = 0.0
         self.created = time.time()
         self.deleted = False
+        # The step stream holding the instance (SPEC 3): its writer id and the number
+        # its next message must carry. None: raw steps (no stream) or none yet.
+        self.writer: str | None = None
+        self.next_n = 0
+        self.last_takeover: tuple[str | None, str] | None = None
+        # The first message refused for storage and not yet resent: (seq, sensors?,
+        # actions?). Nothing newer is applied while it is set (in memory only).
+        self.hole: tuple[int, bool, bool] | None = None
+        self._probe_bytes = 0  # size of the largest record refused for storage
+        # Feedback streams: writer -> [next n, the store's number of its last record,
+        # how many of its messages are known durable].
+        self.feedback_streams: OrderedDict[str, list[int]] = OrderedDict()
         # Called (outside the lock) when last_seq advances, to wake min_seq waiters.
         self._on_advance = on_advance
 
@@ -145,6 +181,7 @@ class Instance:
         inst.last_seq, inst.pending = last_seq, pending
         for k in _COUNTERS:
             inst.counters[k] = counters.get(k, 0)
+        inst._restore_streams(meta)
         # The snapshot just loaded is the last one (its record is what the store added).
         inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
                               "generation": meta.get("generation", rec.generation),
@@ -159,6 +196,22 @@ class Instance:
         inst._completion = (inst.last_seq, True, 0)  # everything recovered is on disk
         return inst, warnings
 
+    def _restore_streams(self, meta: dict) -> None:
+        writer, next_n = meta.get("writer"), meta.get("next_n", 0)
+        if writer is not None and (type(writer) is not str
+                                   or not messages.WRITER_PATTERN.fullmatch(writer)):
+            raise SnapshotError(f"meta.writer: expected a writer id or nil, got {writer!r}")
+        if type(next_n) is not int or next_n < 0:
+            raise SnapshotError(f"meta.next_n: expected an int >= 0, got {next_n!r}")
+        streams = meta.get("feedback_streams", {})
+        if not isinstance(streams, dict) or any(
+                type(w) is not str or type(n) is not int or n < 0 for w, n in streams.items()):
+            raise SnapshotError(f"meta.feedback_streams: expected writer -> int, got "
+                                f"{str(streams)[:80]}")
+        self.writer, self.next_n = writer, next_n
+        # Restored state is durable: record number 0 precedes every new record.
+        self.feedback_streams = OrderedDict((w, [n, 0, n]) for w, n in streams.items())
+
     # ------------------------------------------------------------------ state
     def meta(self) -> dict:
         """Everything needed besides the model blob to recreate this instance."""
@@ -169,6 +222,9 @@ class Instance:
             "last_seq": self.last_seq,
             "pending": self.pending,
             "counters": dict(self.counters),
+            "writer": self.writer,
+            "next_n": self.next_n,
+            "feedback_streams": {w: st[0] for w, st in self.feedback_streams.items()},
         }
 
     def count(self, counter: str) -> None:
@@ -215,44 +271,89 @@ class Instance:
             try:
                 step = messages.parse_step(obj)
             except InvalidError:
-                self.count("rejected")
+                self._refused_invalid(obj)
                 raise
             return self.apply_step(step)
         return self._commit(step, checked)  # type: ignore[arg-type]
 
     def apply_step(self, step: messages.Step) -> str:
-        """Apply one parsed step; returns ``"applied"`` or ``"duplicate"``.
+        """Apply one parsed step; returns ``"applied"``, ``"takeover"`` (applied, and its
+        writer took the instance over: see :attr:`last_takeover`) or ``"duplicate"``.
 
-        Raises InvalidError (nothing changed, ``rejected`` counted) or StorageError
-        (the journal cannot be written: nothing applied, intake paused until it can).
+        Raises InvalidError (nothing changed, ``rejected`` counted), GapError /
+        ConflictError (refused, see the module docstring) or StorageError (the journal
+        cannot be written: nothing applied, nothing newer applied until it is resent).
         """
         m = self.model
         try:
             checked = _fast_check(step, m.n_features, m.n_actions, m.n_rewards) or \
                 messages.check_step(step, m.n_features, m.n_actions, m.n_rewards)
         except InvalidError:
-            self.count("rejected")
+            self._refused_invalid(step)
             raise
         return self._commit(step, checked)
+
+    def _refused_invalid(self, msg: messages.Step | dict) -> None:
+        """Count an invalid step; the stream number it carries is used up (and journalled)
+        if it is the one the stream expects, so that the writer's next message fits."""
+        try:
+            writer, n = (msg.writer, msg.n) if isinstance(msg, messages.Step) else \
+                messages.parse_stream(msg, "step")
+        except InvalidError:
+            writer = n = None
+        with self.lock:
+            self.counters["rejected"] += 1
+            if not self.deleted:
+                self._skip(writer, n)
+
+    def _skip(self, writer: str | None, n: int | None) -> None:
+        """Journal that stream message ``n`` was judged without being applied, if it is the
+        one its stream expects (lock held): the next one of the writer (or a writer's
+        message 0, which starts its stream). A storage failure leaves the stream as it
+        was: the message is resent."""
+        if writer is None or not (n == self.next_n if writer == self.writer else n == 0):
+            return
+        self._journal({"t": "skip", "writer": writer, "n": n})
+        if writer != self.writer:
+            self.last_takeover = (self.writer, writer)
+            self.writer, self.hole = writer, None
+        self.next_n = n + 1  # type: ignore[operator]
 
     def _commit(self, step: messages.Step, checked: messages.Step) -> str:
         """Journal and apply a checked step, under the lock (``step``: as received)."""
         with self.lock:
             if self.deleted:
                 raise InvalidError(f"instance {self.name!r} was deleted")
-            verdict = self._classify(checked)
+            try:
+                verdict = self._admit(checked)
+            except InvalidError:
+                self.counters["rejected"] += 1
+                self._skip(checked.writer, checked.n)
+                raise
+            except (GapError, ConflictError):
+                self.counters["rejected"] += 1
+                raise
             if verdict == "duplicate":
                 self.counters["duplicates"] += 1
+                if checked.writer is not None and checked.n == self.next_n \
+                        and checked.writer == self.writer:
+                    self._skip(checked.writer, checked.n)
                 return verdict
             # The message as received (already validated): cheaper than re-encoding the
             # arrays, and replay validates it again into exactly the same arrays.
             record: dict[str, Any] = {"t": "step", "seq": step.seq}
-            for field in ("sensors", "rewards", "actions"):
+            for field in ("sensors", "rewards", "actions", "writer", "n"):
                 value = getattr(step, field)
                 if value is not None:
                     record[field] = value
-            self._journal(record)
+            try:
+                self._journal(record)
+            except StorageError:
+                if self.hole is None:
+                    self.hole = _identity(checked)
+                raise
             advanced = self._apply(checked)
+            verdict = self._advance_stream(checked)
             if checked.actions is not None:
                 if checked.sensors is not None:
                     self._completion = (checked.seq, True, 0)
@@ -261,7 +362,54 @@ class Instance:
                     self._completion = (checked.seq, False, self._act_gen)
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)
-        return "applied"
+        return verdict
+
+    def _admit(self, step: messages.Step) -> str:
+        """``"apply"``, ``"takeover"`` or ``"duplicate"`` for a checked step (lock held);
+        raises for a message that must not be applied (nothing changed)."""
+        writer, n = step.writer, step.n
+        if writer is not None and writer == self.writer:
+            if n < self.next_n:  # type: ignore[operator]
+                return "duplicate"  # a resend of a message already judged
+            if n > self.next_n:  # type: ignore[operator]
+                raise GapError(
+                    f"step seq {step.seq}: message {n} of writer {writer!r} skips one; "
+                    f"resend from message {self.next_n}",
+                    writer=writer, n=n, expected_n=self.next_n)
+        verdict = self._classify(step)
+        if writer is not None and writer != self.writer:
+            if n != 0 or verdict == "duplicate":
+                holder = "no writer" if self.writer is None else f"writer {self.writer!r}"
+                raise ConflictError(
+                    f"step seq {step.seq}: instance {self.name!r} is written by {holder}; "
+                    f"message {n} of writer {writer!r} is refused (a writer takes an "
+                    f"instance over with its message 0 on a new step)",
+                    writer=writer, n=n, holder=self.writer)
+            return "takeover"
+        if self.hole is not None and verdict == "apply" and _identity(step) != self.hole:
+            seq, obs, act = self.hole
+            what = "observation" if obs else "completion"
+            raise GapError(
+                f"step seq {step.seq}: the {what} of step {seq} was refused for storage and "
+                f"must be resent first (nothing newer is applied before it)",
+                resend_from=seq)
+        return verdict
+
+    def _advance_stream(self, step: messages.Step) -> str:
+        """After applying ``step`` (lock held): the stream position, holes, takeovers."""
+        if self.hole is not None and _identity(step) == self.hole:
+            self.hole = None
+        writer = step.writer
+        if writer is None:
+            # A raw step ends any stream's hold: that writer's next message is a conflict.
+            self.writer, self.next_n = None, 0
+            return "applied"
+        self.next_n = step.n + 1  # type: ignore[operator]
+        if writer == self.writer:
+            return "applied"
+        self.last_takeover = (self.writer, writer)
+        self.writer, self.hole = writer, None  # the old stream, and what it owed, end here
+        return "takeover"
 
     def _classify(self, step: messages.Step) -> str:
         """``"apply"`` or ``"duplicate"``; raises for a completion of an unobserved step."""
@@ -270,7 +418,6 @@ class Instance:
             return "apply" if last is None or step.seq > last else "duplicate"
         if last is None or step.seq > last:
             with_last = "no step observed yet" if last is None else f"last observed is {last}"
-            self.counters["rejected"] += 1
             raise ValueRangeError(
                 "seq", f"the seq of the last observed step to complete ({with_last})", step.seq)
         if step.seq < last or not self.pending:
@@ -313,51 +460,137 @@ class Instance:
                 "channel", f"a channel index in [0, {self.model.n_rewards - 1}]", channel)
         return channel
 
-    def feedback(self, reward: messages.Reward) -> int:
-        """Apply one feedback message (eq 11 on one channel); returns the channel index."""
-        try:
-            k = self.resolve_channel(reward.channel)
-        except InvalidError:
-            with self.lock:
-                self.counters["rejected"] += 1
-            raise
+    def feedback(self, reward: messages.Reward) -> int | None:
+        """Apply one feedback message (eq 11 on one channel); returns the channel index,
+        or None for a resend of a stream message already applied (a duplicate)."""
+        writer, n = reward.writer, reward.n
         with self.lock:
             if self.deleted:
                 raise InvalidError(f"instance {self.name!r} was deleted")
-            self._journal({"t": "feedback", "channel": k, "value": reward.value})
+            expected = 0
+            if writer is not None:
+                state = self.feedback_streams.get(writer)
+                expected = 0 if state is None else state[0]
+                if n < expected:  # type: ignore[operator]
+                    self.counters["feedback_duplicates"] += 1
+                    return None
+                if n > expected:  # type: ignore[operator]
+                    self.counters["rejected"] += 1
+                    raise GapError(
+                        f"reward: message {n} of writer {writer!r} skips one; resend from "
+                        f"message {expected}", writer=writer, n=n, expected_n=expected)
+            try:
+                k = self.resolve_channel(reward.channel)
+            except InvalidError:
+                self.counters["rejected"] += 1
+                if writer is not None:  # judged: its number is used up, durably
+                    number = self._journal({"t": "fskip", "writer": writer, "n": n})
+                    self._feedback_done(writer, n, number)  # type: ignore[arg-type]
+                raise
+            record: dict[str, Any] = {"t": "feedback", "channel": k, "value": reward.value}
+            if writer is not None:
+                record["writer"], record["n"] = writer, n
+            number = self._journal(record)
             self.model.feedback(k, reward.value)
             self.counters["feedback"] += 1
             self.changes_since_snapshot += 1
+            if writer is not None:
+                self._feedback_done(writer, n, number)  # type: ignore[arg-type]
         return k
 
-    def _journal(self, record: dict) -> None:
+    def _feedback_done(self, writer: str, n: int, number: int) -> None:
+        """Writer's message ``n`` is journalled as record ``number`` (lock held)."""
+        streams = self.feedback_streams
+        state = streams.get(writer)
+        durable = 0
+        if state is not None:
+            durable = state[2]
+            if self.store is None or state[1] <= self.store.durable_records:
+                durable = state[0]  # everything before this message is durable
+        streams[writer] = [n + 1, number, durable]
+        streams.move_to_end(writer)
+        while len(streams) > MAX_FEEDBACK_WRITERS:
+            streams.popitem(last=False)
+
+    def feedback_stream(self, writer: str) -> dict:
+        """``{writer, next, durable}``: how many of ``writer``'s feedback messages were
+        applied (or judged: ``next``), and how many of those are durable."""
+        with self.lock:
+            state = self.feedback_streams.get(writer)
+            if state is None:
+                return {"writer": writer, "next": 0, "durable": 0}
+            if self.store is None or state[1] <= self.store.durable_records:
+                state[2] = state[0]
+            return {"writer": writer, "next": state[0], "durable": state[2]}
+
+    def _journal(self, record: dict) -> int:
         if self.store is None:
-            return
+            return 0
         try:
-            self.store.append(record)
+            number = self.store.append(record)
         except StorageError as exc:
             self.storage_error = exc.message
+            # The probe must need as much room as what failed (a tiny record may fit
+            # in a page the journal already has while the disk is still full).
+            self._probe_bytes = max(self._probe_bytes, len(msgpack.packb(record)))
             raise
         except OSError as exc:
             self.storage_error = f"journal write failed: {exc}"
             raise StorageError(self.storage_error) from exc
         self.storage_error = None
+        return number
+
+    def probe_storage(self) -> bool:
+        """If journal writes failed, try one now (a record that changes nothing, fsynced);
+        True if the journal is writable again. Called by the service's housekeeping."""
+        if self.store is None or self.storage_error is None or self.store.error is not None:
+            return False  # a sticky fsync failure is cleared by a snapshot, not here
+        with self.lock:
+            if self.storage_error is None or self.deleted:
+                return False
+            try:
+                self._journal({"t": "nop", "pad": bytes(self._probe_bytes)})
+                self.store.flush()
+            except StorageError as exc:
+                self.storage_error = exc.message
+                return False
+        return True
+
+    def storage_problem(self) -> str | None:
+        """Why this instance cannot journal right now (None: healthy)."""
+        return self.storage_error or (self.store.error if self.store is not None else None)
 
     def _replay(self, record: dict) -> None:
         kind = record.get("t") if isinstance(record, dict) else None
         if kind == "step":
-            wire = {k: record.get(k) for k in ("seq", "sensors", "rewards", "actions")
+            wire = {k: record.get(k) for k in ("seq", "sensors", "rewards", "actions",
+                                               "writer", "n")
                     if record.get(k) is not None}
             checked = messages.check_step(messages.parse_step(wire), self.model.n_features,
                                           self.model.n_actions, self.model.n_rewards)
-            if self._classify(checked) == "apply":
+            if self._admit(checked) != "duplicate":
                 self._apply(checked)
-        elif kind == "feedback":
-            k = self.resolve_channel(record.get("channel"))  # type: ignore[arg-type]
-            value = messages.parse_reward({"channel": k, "value": record.get("value")}).value
-            self.model.feedback(k, value)
-            self.counters["feedback"] += 1
-            self.changes_since_snapshot += 1
+                self._advance_stream(checked)
+        elif kind == "skip":
+            writer, n = messages.parse_stream(record, "skip")
+            if writer is None or not (n == self.next_n if writer == self.writer else n == 0):
+                raise InvalidError(f"skip record of message {n} of writer {writer!r} does not "
+                                   f"follow the stream ({self.writer!r} at {self.next_n})")
+            if writer != self.writer:
+                self.writer, self.hole = writer, None
+            self.next_n = n + 1  # type: ignore[operator]
+        elif kind in ("feedback", "fskip"):
+            writer, n = messages.parse_stream(record, kind)
+            if kind == "feedback":
+                k = self.resolve_channel(record.get("channel"))  # type: ignore[arg-type]
+                value = messages.parse_reward({"channel": k, "value": record.get("value")}).value
+                self.model.feedback(k, value)
+                self.counters["feedback"] += 1
+                self.changes_since_snapshot += 1
+            if writer is not None:
+                self._feedback_done(writer, n, 0)  # type: ignore[arg-type]
+        elif kind == "nop":
+            pass  # a storage probe (probe_storage)
         else:
             raise InvalidError(f"unknown journal record type {kind!r}")
 
@@ -378,10 +611,14 @@ class Instance:
         last = self.last_seq
         return last is not None and last >= min_seq
 
-    def info(self) -> dict:
+    def info(self, writer: str | None = None) -> dict:
+        """The ``info`` reply map; with ``writer``, that writer's ``feedback_stream`` too."""
         durable_seq, durable_completed = self.durability()
+        extra = {} if writer is None else {"feedback_stream": self.feedback_stream(writer)}
         with self.lock:
             m = self.model
+            hole = None if self.hole is None else {
+                "seq": self.hole[0], "sensors": self.hole[1], "actions": self.hole[2]}
             return {
                 "name": self.name,
                 "n_features": m.n_features,
@@ -400,6 +637,10 @@ class Instance:
                 "last_snapshot": self.last_snapshot,
                 "storage_error": self.storage_error or (
                     self.store.error if self.store is not None else None),
+                "writer": self.writer,
+                "next_n": self.next_n,
+                "hole": hole,
+                **extra,
             }
 
     # ------------------------------------------------------------------ persistence
@@ -426,7 +667,7 @@ class Instance:
         return record
 
     #: Seconds between snapshot attempts while the store reports a sticky failure.
-    STORAGE_RETRY_S = 2.0
+    STORAGE_RETRY_S = 0.8
 
     def snapshot_due(self, *, every_steps: int, every_seconds: float, now: float) -> bool:
         store = self.store
@@ -446,7 +687,8 @@ class Instance:
 
 
 _FLOAT, _INT = float, int
-_STEP_FIELDS = frozenset(("seq", "sensors", "rewards", "actions"))
+_STEP_FIELDS = frozenset(("seq", "sensors", "rewards", "actions", "writer", "n"))
+_WRITER = messages.WRITER_PATTERN.fullmatch
 _MAX_SEQ = 2**63 - 1
 
 
@@ -458,7 +700,12 @@ def _fast_parse(obj: dict) -> messages.Step | None:
     sensors, rewards, actions = obj.get("sensors"), obj.get("rewards"), obj.get("actions")
     if sensors is None and (rewards is not None or actions is None):
         return None
-    return messages.Step(seq, sensors, rewards, actions)
+    writer, n = obj.get("writer"), obj.get("n")
+    if (writer is not None or n is not None) and (
+            type(writer) is not str or type(n) is not _INT or not 0 <= n <= _MAX_SEQ
+            or not _WRITER(writer)):
+        return None
+    return messages.Step(seq, sensors, rewards, actions, writer, n)
 
 
 def _fast_check(step: messages.Step, m: int, n: int, k: int) -> messages.Step | None:
@@ -497,7 +744,12 @@ def _fast_check(step: messages.Step, m: int, n: int, k: int) -> messages.Step | 
             if (t is not _FLOAT and t is not _INT) or (v != 0 and v != 1):
                 return None
         a_arr = np.array(actions, dtype=np.float64)
-    return messages.Step(step.seq, s_arr, r_out, a_arr)
+    return messages.Step(step.seq, s_arr, r_out, a_arr, step.writer, step.n)
+
+
+def _identity(step: messages.Step) -> tuple[int, bool, bool]:
+    """What a resend must repeat to fill a hole: the seq and which parts it carries."""
+    return step.seq, step.sensors is not None, step.actions is not None
 
 
 def _plain(obj: Any) -> Any:

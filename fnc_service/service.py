@@ -240,8 +240,9 @@ class Service:
 
     def _reject(self, name: str | None, topic: str, exc: FncError, seq: int | None = None,
                 **extra: Any) -> None:
-        kind = {"storage": "storage", "not_found": "unknown_instance"}.get(exc.code, "rejected")
+        kind = _EVENT_KIND.get(exc.code, "rejected")
         log.debug("rejected %s for %s: %s", topic, name, exc.message)
+        extra.update(getattr(exc, "details", None) or {})
         self._event(name, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
         if name is not None and kind == "unknown_instance":
             # Also on the service's own events key: whoever watches the service sees it.
@@ -290,14 +291,25 @@ class Service:
                 return
             name, inst, obj = got
             try:
-                inst.apply_message(obj)  # counts its own rejections
-            except FncError as exc:  # InvalidError, StorageError
+                verdict = inst.apply_message(obj)  # counts its own rejections
+            except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
                 seq = obj.get("seq")
                 ok = type(seq) is int and seq >= 0
                 self._reject(name, "step", exc, seq if ok else None)
+                return
+            if verdict == "takeover":
+                self._takeover(name, inst, obj.get("seq"))
         except Exception as exc:  # a bug must not kill the subscriber thread
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
+
+    def _takeover(self, name: str, inst: Any, seq: int) -> None:
+        previous, writer = inst.last_takeover or (None, None)
+        holder = "raw steps" if previous is None else f"writer {previous!r}"
+        log.info("instance %s: writer %s took over from %s at seq %s", name, writer,
+                 holder, seq)
+        self._event(name, "writer", f"writer {writer!r} took over from {holder}", seq,
+                    topic="step", writer=writer, previous=previous)
 
     def _on_reward(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["reward"]:
@@ -318,9 +330,13 @@ class Service:
                 return
             try:
                 k = inst.feedback(reward)  # counts its own rejections
-            except FncError as exc:  # InvalidError (bad channel), StorageError
-                self._reject(name, "reward", exc)
+            except FncError as exc:  # InvalidError (bad channel), StorageError, GapError
+                extra = {} if reward.writer is None else {"writer": reward.writer,
+                                                          "n": reward.n}
+                self._reject(name, "reward", exc, **extra)
                 return
+            if k is None:
+                return  # a resend already applied
             log.debug("feedback name=%s channel=%d value=%s source=%s", name, k, reward.value,
                       reward.source)
         except Exception as exc:
@@ -333,8 +349,13 @@ class Service:
         store's own interval flush covers the stream; this covers the last message)."""
         seen: dict[str, tuple[int | None, bool]] = {}
         quiet: dict[str, int | None] = {}
+        troubled: dict[str, str] = {}  # instance -> the storage problem last announced
+        last_probe = 0.0
         while not self._stop.wait(0.1):
+            now = time.monotonic()
+            probe, last_probe = (True, now) if now - last_probe >= 0.5 else (False, last_probe)
             for inst in self.registry.instances():
+                self._watch_storage(inst, troubled, probe)
                 try:
                     if quiet.get(inst.name, -1) == inst.last_seq:
                         inst.sync_completion()
@@ -348,6 +369,21 @@ class Service:
                     seen[inst.name] = state
                     self._event(inst.name, "durable", f"steps up to {d} are on disk",
                                 durable_seq=d, durable_completed=completed)
+
+    def _watch_storage(self, inst: Any, troubled: dict[str, str], probe: bool) -> None:
+        """Notice by itself that an instance's journal works again: a failed append is
+        retried with a record that changes nothing (every 0.5 s); a failed fsync clears
+        with the snapshot the snapshotter retries. Recovery is announced as a ``storage``
+        event with ``recovered: true`` (no topic), so writers know when to resend."""
+        problem = inst.storage_problem()
+        if problem is not None:
+            troubled[inst.name] = problem
+            if probe and inst.probe_storage():
+                problem = inst.storage_problem()
+        if problem is None and troubled.pop(inst.name, None) is not None:
+            log.info("instance %s: journal writable again", inst.name)
+            self._event(inst.name, "storage", "the journal is writable again; resend what "
+                        "was refused", recovered=True)
 
     # ------------------------------------------------------------------ queries
     def _reply(self, query: zenoh.Query, key: str, body: Any) -> None:
@@ -422,8 +458,9 @@ class Service:
                 if not self.config.service.serve_unknown:
                     return
                 raise
-            _only(obj, set(), "info")
-            self._reply(query, keys.info(name, self.prefix), {"service": self.id, **inst.info()})
+            writer = messages.parse_info(obj)
+            self._reply(query, keys.info(name, self.prefix),
+                        {"service": self.id, **inst.info(writer)})
         except FncError as exc:
             self._reply_err(query, exc)
         except Exception as exc:
@@ -476,6 +513,11 @@ class Service:
         _only(obj, {"name"}, "snapshot")
         name = messages.instance_name(obj) if obj.get("name") is not None else None
         return {"service": self.id, "snapshots": self.registry.snapshot(name)}
+
+
+#: Event kind for each refusal code (SPEC section 7); anything else is ``rejected``.
+_EVENT_KIND = {"storage": "storage", "not_found": "unknown_instance", "gap": "gap",
+               "conflict": "conflict"}
 
 
 def _not_ready(inst: Any, min_seq: int) -> NotReadyError:

@@ -182,6 +182,10 @@ class InstanceStore:
         self._next_gen = 1
         self._written_seq: int | None = None
         self._synced_seq: int | None = None
+        # Records appended since open, and how many of them an fsync covers (for streams
+        # whose messages carry no seq: a feedback writer's acknowledgement, SPEC 4).
+        self._appended = 0
+        self._synced_records = 0
         self._snapshot_seq: int | None = None
         self._dirty = False
         self._error: str | None = None  # sticky failure (fsync, or unrepairable tail)
@@ -198,13 +202,22 @@ class InstanceStore:
             return _max_seq(journal, self._snapshot_seq)
 
     @property
+    def durable_records(self) -> int:
+        """How many of the records appended since open are durable (as ``durable_seq``)."""
+        with self._lock:
+            return self._appended if self.fsync == "never" else self._synced_records
+
+    @property
     def error(self) -> str | None:
         """The sticky storage failure blocking appends, or None when healthy."""
         return self._error
 
     # ------------------------------------------------------------------- journal
-    def append(self, record: dict) -> None:
-        """Journal one accepted step/feedback; raises :class:`StorageError` on disk failure."""
+    def append(self, record: dict) -> int:
+        """Journal one accepted step/feedback; raises :class:`StorageError` on disk failure.
+
+        Returns the record's number since the store was opened (1, 2, ...): it is durable
+        once :attr:`durable_records` reaches it."""
         if type(record) is not dict:
             raise TypeError(f"record: expected a dict, got {type(record).__name__}")
         seq = record.get("seq")
@@ -239,14 +252,18 @@ class InstanceStore:
                     " record not stored"
                 ) from exc
             self._offset += len(frame)
+            self._appended += 1
+            number = self._appended
             if seq is not None:
                 self._written_seq = _max_seq(self._written_seq, seq)
             if self.fsync == "always":
                 self._synced_seq = self._written_seq
+                self._synced_records = number
             elif self.fsync == "interval" and not self._dirty:
                 self._dirty = schedule = True
         if schedule:
             FLUSHER.schedule(self, time.monotonic() + self._interval)
+        return number
 
     def flush(self) -> None:
         """fsync the journal now; raises :class:`StorageError` if the disk fails."""
@@ -267,6 +284,7 @@ class InstanceStore:
         with self._lock:
             retired, self._retired = self._retired, []
             fd, seq, gen = self._fd, self._written_seq, self._gen
+            records = self._appended
             self._dirty = False
         failure: tuple[int, OSError] | None = None
         for old_fd, old_seq, old_gen in retired:
@@ -290,6 +308,7 @@ class InstanceStore:
             raise StorageError(self._error or "fsync failed") from failure[1]
         with self._lock:
             self._synced_seq = _max_seq(self._synced_seq, seq)
+            self._synced_records = max(self._synced_records, records)
 
     def _set_error_locked(self, what: str, gen: int | None = None) -> None:
         gen = self._gen if gen is None else gen
@@ -504,6 +523,7 @@ class InstanceStore:
             os.close(fd)
         if sync and ok:
             self._synced_seq = _max_seq(self._synced_seq, self._written_seq)
+            self._synced_records = self._appended
         if self._spare is not None:
             os.close(self._spare[0])  # its file stays: an empty segment is a valid tail
         self._fd, self._retired, self._spare = None, [], None

@@ -13,6 +13,10 @@
     ├── ExistsError                  code "exists": the instance already exists
     ├── NotReadyError                code "not_ready": min_seq not reached before the timeout
     ├── StorageError                 code "storage": the data directory cannot be written
+    ├── GapError                     code "gap": an earlier message must be resent first
+    ├── ConflictError                code "conflict": another writer holds the instance
+    ├── UnreachableError (ConnectionError)  no service answered at all (client side)
+    ├── DeliveryError                a client closed with messages never acknowledged
     └── RemoteError                  code "internal" or unknown: the service failed
 
 Every error has a wire ``code`` and a ``message``; remote failures travel as
@@ -37,6 +41,10 @@ __all__ = [
     "ExistsError",
     "NotReadyError",
     "StorageError",
+    "GapError",
+    "ConflictError",
+    "UnreachableError",
+    "DeliveryError",
     "RemoteError",
     "error_to_wire",
     "error_from_wire",
@@ -133,6 +141,52 @@ class StorageError(FncError):
     code = "storage"
 
 
+class GapError(FncError):
+    """A message refused because an earlier one is missing: resend from ``resend_from``.
+
+    Raised by the service for a step that would overtake a step it refused for storage,
+    or a stream message whose number skips one (SPEC section 3).
+    """
+
+    code = "gap"
+
+    def __init__(self, message: str, **details: Any) -> None:
+        super().__init__(message)
+        #: What to resend: ``resend_from`` (a seq) or ``writer``/``n``/``expected_n``.
+        self.details = details
+
+
+class ConflictError(FncError):
+    """A stream message refused because another writer has taken the instance over."""
+
+    code = "conflict"
+
+    def __init__(self, message: str, **details: Any) -> None:
+        super().__init__(message)
+        #: ``writer``/``n`` of the refused message and ``holder``, the writer in charge.
+        self.details = details
+
+
+class UnreachableError(FncError, ConnectionError):
+    """No service answered at all: nothing serves the key (client side, never on the wire)."""
+
+    code = "unreachable"
+
+
+class DeliveryError(FncError):
+    """A client was closed while some of its messages were never acknowledged.
+
+    ``undelivered`` is how many; ``entries`` the messages themselves (client specific).
+    """
+
+    code = "undelivered"
+
+    def __init__(self, message: str, undelivered: int = 0, entries: Any = ()) -> None:
+        super().__init__(message)
+        self.undelivered = undelivered
+        self.entries = list(entries)
+
+
 class RemoteError(FncError):
     """A failure reported by the service with no more specific class."""
 
@@ -148,6 +202,8 @@ _BY_CODE: dict[str, type[FncError]] = {
     "exists": ExistsError,
     "not_ready": NotReadyError,
     "storage": StorageError,
+    "gap": GapError,
+    "conflict": ConflictError,
 }
 
 
@@ -170,4 +226,6 @@ def error_from_wire(data: Any) -> FncError:
     # Bypass the structured constructors: the remote side already built the text.
     err = cls.__new__(cls)
     FncError.__init__(err, message)
+    if cls in (GapError, ConflictError):
+        err.details = {}  # type: ignore[attr-defined]
     return err

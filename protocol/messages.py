@@ -9,6 +9,7 @@ The language-neutral description is ``protocol/SPEC.md``.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,6 +22,9 @@ from .keys import validate_name
 __all__ = [
     "Step",
     "Reward",
+    "WRITER_PATTERN",
+    "parse_stream",
+    "parse_info",
     "PredictRequest",
     "Event",
     "parse_step",
@@ -36,8 +40,11 @@ __all__ = [
     "event_to_wire",
 ]
 
-_STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions"})
-_REWARD_KEYS = frozenset({"channel", "value", "source"})
+_STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions", "writer", "n"})
+_REWARD_KEYS = frozenset({"channel", "value", "source", "writer", "n"})
+_INFO_KEYS = frozenset({"writer"})
+#: A writer id (the stream a step or reward message belongs to): like an instance name.
+WRITER_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes", "timeout_ms"})
 _MAX_SEQ = 2**63 - 1
 
@@ -67,10 +74,26 @@ class Step:
     sensors: Any = None
     rewards: Any = None
     actions: Any = None
+    #: The stream this message belongs to (SPEC section 3): writer id and message number.
+    writer: str | None = None
+    n: int | None = None
 
     @property
     def observes(self) -> bool:
         return self.sensors is not None
+
+
+def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
+    """The optional ``(writer, n)`` pair of a step or reward message: both or neither."""
+    writer, n = obj.get("writer"), obj.get("n")
+    if writer is None and n is None:
+        return None, None
+    if writer is None or n is None:
+        raise InvalidError(f"{what}: 'writer' and 'n' go together; got only "
+                           f"{'writer' if n is None else 'n'}")
+    if not isinstance(writer, str) or not WRITER_PATTERN.fullmatch(writer):
+        raise FieldTypeError("writer", "1-64 characters of [A-Za-z0-9_.-]", writer)
+    return writer, validate.whole_number(n, "n", 0, _MAX_SEQ)
 
 
 def parse_step(obj: dict) -> Step:
@@ -78,6 +101,7 @@ def parse_step(obj: dict) -> Step:
     if "seq" not in obj:
         raise InvalidError("step: missing field 'seq'")
     seq = validate.whole_number(obj["seq"], "seq", 0, _MAX_SEQ)
+    writer, n = parse_stream(obj, "step")
     sensors = _list_or_none(obj, "sensors")
     rewards = _list_or_none(obj, "rewards")
     actions = _list_or_none(obj, "actions")
@@ -88,7 +112,7 @@ def parse_step(obj: dict) -> Step:
             raise InvalidError(
                 "step: needs 'sensors' (observe) or 'actions' (complete), got neither"
             )
-    return Step(seq, sensors, rewards, actions)
+    return Step(seq, sensors, rewards, actions, writer, n)
 
 
 def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> Step:
@@ -106,11 +130,14 @@ def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> S
             rewards = [float(v) if p else None for v, p in zip(vals, present, strict=True)]
     if step.actions is not None:
         actions = validate.binary_vector(step.actions, n_actions, "actions")
-    return Step(step.seq, sensors, rewards, actions)
+    return Step(step.seq, sensors, rewards, actions, step.writer, step.n)
 
 
-def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None) -> dict:
+def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None,
+                 *, writer: str | None = None, n: int | None = None) -> dict:
     out: dict[str, Any] = {"seq": int(seq)}
+    if writer is not None:
+        out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
     if sensors is not None:
         out["sensors"] = np.asarray(sensors, dtype=np.float64).tolist()
         if rewards is not None:
@@ -127,6 +154,8 @@ class Reward:
     channel: int | str
     value: float
     source: str | None = None
+    writer: str | None = None
+    n: int | None = None
 
 
 def parse_reward(obj: dict) -> Reward:
@@ -145,14 +174,28 @@ def parse_reward(obj: dict) -> Reward:
         raise FieldTypeError("source", "a string", source)
     if source is not None and len(source) > 256:
         raise InvalidError("source: at most 256 characters")
-    return Reward(channel, value, source)
+    writer, n = parse_stream(obj, "reward")
+    return Reward(channel, value, source, writer, n)
 
 
-def reward_to_wire(channel: int | str, value: float, source: str | None = None) -> dict:
+def reward_to_wire(channel: int | str, value: float, source: str | None = None, *,
+                   writer: str | None = None, n: int | None = None) -> dict:
     out: dict[str, Any] = {"channel": channel, "value": float(value)}
     if source is not None:
         out["source"] = source
+    if writer is not None:
+        out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
     return out
+
+
+def parse_info(obj: dict) -> str | None:
+    """An ``info`` request: ``{}`` or ``{writer}`` (adds that writer's feedback stream)."""
+    _reject_unknown(obj, _INFO_KEYS, "info")
+    writer = obj.get("writer")
+    if writer is not None and (not isinstance(writer, str)
+                               or not WRITER_PATTERN.fullmatch(writer)):
+        raise FieldTypeError("writer", "1-64 characters of [A-Za-z0-9_.-]", writer)
+    return writer
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from protocol.errors import (
     InvalidError,
     NotFoundError,
     NotReadyError,
+    UnreachableError,
     ValueRangeError,
 )
 
@@ -176,11 +178,15 @@ def test_predict_for_a_step_not_yet_observed_is_not_ready(shared_daemon, instanc
             planner.predict([0.5, 2.0])  # range is checked before anything is sent
 
 
-def test_no_queryable_at_all_is_a_timeout(shared_daemon):
-    # A prefix nobody serves: Zenoh answers at once with zero replies.
+def test_no_queryable_at_all_is_unreachable_not_a_timeout(shared_daemon):
+    # A prefix nobody serves: Zenoh ends the query at once with zero replies. That is
+    # "nothing serves it", said at once, not a "no reply within 5 s" after 4 ms.
     with PlannerClient("x", connect=shared_daemon.endpoint, prefix="nobody") as planner:
-        with pytest.raises(TimeoutError, match="no reply"):
-            planner.predict(timeout=0.5)
+        t0 = time.monotonic()
+        with pytest.raises(UnreachableError, match="no fnc service answered") as err:
+            planner.predict(timeout=5)
+        assert time.monotonic() - t0 < 2.5
+        assert isinstance(err.value, ConnectionError) and "within 5" not in str(err.value)
 
 
 def test_nothing_listening_is_a_connection_error():

@@ -49,7 +49,8 @@ def test_feedback_changes_the_predicted_reward_like_the_model_update(daemon):
     ref = _setup(daemon)
     before = _human_reward(daemon)
     with FeedbackClient("pet", connect=daemon.endpoint, source="test") as fb:
-        assert fb.send(1.0, channel="human") == {"channel": "human", "value": 1.0, "source": "test"}
+        assert fb.send(1.0, channel="human") == {"channel": "human", "value": 1.0, "source": "test",
+                                                 "writer": fb.writer, "n": 0}
         fb.send(0.5, channel=0)
         assert fb.confirm() == 2
     ref.feedback(1, 1.0)

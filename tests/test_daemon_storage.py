@@ -46,17 +46,27 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
             with Events(s, keys.events("a")) as ev:
                 for m in msgs:
                     pub.put(m)
-                ev.wait_for(lambda e: e["kind"] == "storage" and e["seq"] == n - 1, timeout=10)
+                ev.wait_for(lambda e: e["kind"] in ("storage", "gap") and e.get("seq") == n - 1,
+                            timeout=10)
                 refused = ev.of_kind("storage")
-            got = info(s, "a")
-            taken = got["counters"]["steps"]
-            assert taken < n and len(refused) == n - taken
-            # Intake paused in order: every step after the last one taken was refused.
-            assert [e["seq"] for e in refused] == list(range(taken, n))
-            assert got["seq"] == (taken - 1 if taken else None)
-            assert refused[0]["code"] == "storage" and "No space left" in refused[0]["reason"]
-            assert "No space left" in got["storage_error"]
-            filler.unlink()
+                gaps = ev.of_kind("gap")
+                got = info(s, "a")
+                taken = got["counters"]["steps"]
+                assert taken < n
+                # The first step that could not be journalled is refused for storage; every
+                # newer one is refused as a gap naming it, so none can overtake it.
+                assert [e["seq"] for e in refused] == [taken]
+                assert refused[0]["code"] == "storage" and "No space left" in refused[0]["reason"]
+                assert [e["seq"] for e in gaps] == list(range(taken + 1, n))
+                assert {e["resend_from"] for e in gaps} == {taken}
+                assert got["seq"] == (taken - 1 if taken else None)
+                assert got["hole"] == {"seq": taken, "sensors": True, "actions": True}
+                assert "No space left" in got["storage_error"]
+                filler.unlink()
+                # The daemon notices by itself that the disk works again (no step needed).
+                ev.wait_for(lambda e: e["kind"] == "storage" and e.get("recovered") is True,
+                            timeout=5)
+                assert info(s, "a")["storage_error"] is None
             for m in msgs:  # the agent resends what was refused; the rest are duplicates
                 pub.put(m)
             got = wait_for_seq(s, "a", n - 1)

@@ -17,12 +17,14 @@ PROTOCOL_NAMES = {
         "PROTOCOL_VERSION", "codec", "errors", "keys", "messages",
         "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
-        "StorageError", "RemoteError", "error_to_wire", "error_from_wire",
+        "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
+        "RemoteError", "error_to_wire", "error_from_wire",
     },
     "protocol.errors": {
         "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
-        "StorageError", "RemoteError", "error_to_wire", "error_from_wire",
+        "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
+        "RemoteError", "error_to_wire", "error_from_wire",
     },
     "protocol.codec": {"DEFAULT_MAX_PAYLOAD", "encode", "decode", "decode_map"},
     "protocol.keys": {
@@ -32,7 +34,7 @@ PROTOCOL_NAMES = {
         "parse_instance_key",
     },
     "protocol.messages": {
-        "Step", "Reward", "PredictRequest", "Event", "parse_step", "parse_reward",
+        "Step", "Reward", "WRITER_PATTERN", "parse_stream", "parse_info", "PredictRequest", "Event", "parse_step", "parse_reward",
         "parse_predict", "parse_event", "check_step", "check_predict", "step_to_wire",
         "reward_to_wire", "predict_to_wire", "prediction_to_wire", "event_to_wire",
     },
