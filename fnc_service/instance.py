@@ -38,13 +38,12 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
-
-from collections import OrderedDict
 
 from protocol import messages
 from protocol.errors import (

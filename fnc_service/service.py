@@ -305,11 +305,11 @@ class Service:
 
     def _takeover(self, name: str, inst: Any, seq: int) -> None:
         previous, writer = inst.last_takeover or (None, None)
-        holder = "raw steps" if previous is None else f"writer {previous!r}"
-        log.info("instance %s: writer %s took over from %s at seq %s", name, writer,
-                 holder, seq)
-        self._event(name, "writer", f"writer {writer!r} took over from {holder}", seq,
-                    topic="step", writer=writer, previous=previous)
+        reason = f"writer {writer!r} now writes instance {name!r}"
+        if previous is not None:
+            reason += f", taken over from writer {previous!r}"
+        log.info("instance %s: %s at seq %s", name, reason, seq)
+        self._event(name, "writer", reason, seq, topic="step", writer=writer, previous=previous)
 
     def _on_reward(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["reward"]:
