@@ -13,6 +13,7 @@
     ├── ExistsError                  code "exists": the instance already exists
     ├── NotReadyError                code "not_ready": min_seq not reached before the timeout
     ├── StorageError                 code "storage": the data directory cannot be written
+    ├── UnavailableError             code "unavailable": stored, but its start-up recovery failed
     └── RemoteError                  code "internal" or unknown: the service failed
 
 Every error has a wire ``code`` and a ``message``; remote failures travel as
@@ -37,6 +38,7 @@ __all__ = [
     "ExistsError",
     "NotReadyError",
     "StorageError",
+    "UnavailableError",
     "RemoteError",
     "error_to_wire",
     "error_from_wire",
@@ -133,6 +135,13 @@ class StorageError(FncError):
     code = "storage"
 
 
+class UnavailableError(FncError):
+    """An instance that exists on disk but could not be recovered at start (the message
+    says why); its files are left as they were until an operator fixes the cause."""
+
+    code = "unavailable"
+
+
 class RemoteError(FncError):
     """A failure reported by the service with no more specific class."""
 
@@ -148,6 +157,7 @@ _BY_CODE: dict[str, type[FncError]] = {
     "exists": ExistsError,
     "not_ready": NotReadyError,
     "storage": StorageError,
+    "unavailable": UnavailableError,
 }
 
 

@@ -17,12 +17,12 @@ PROTOCOL_NAMES = {
         "PROTOCOL_VERSION", "codec", "errors", "keys", "messages",
         "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
-        "StorageError", "RemoteError", "error_to_wire", "error_from_wire",
+        "StorageError", "UnavailableError", "RemoteError", "error_to_wire", "error_from_wire",
     },
     "protocol.errors": {
         "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
-        "StorageError", "RemoteError", "error_to_wire", "error_from_wire",
+        "StorageError", "UnavailableError", "RemoteError", "error_to_wire", "error_from_wire",
     },
     "protocol.codec": {"DEFAULT_MAX_PAYLOAD", "encode", "decode", "decode_map"},
     "protocol.keys": {
