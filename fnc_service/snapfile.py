@@ -33,6 +33,9 @@ __all__ = [
     "SNAPSHOT_RE",
     "SEGMENT_RE",
     "GENERATION_RE",
+    "MAX_GENERATION",
+    "classify",
+    "generation_of",
     "SnapshotDamaged",
     "snapshot_name",
     "segment_name",
@@ -45,10 +48,43 @@ SNAPSHOT_VERSION = 1
 _MAGIC = b"FNCS"
 _HEADER = struct.Struct("<4sHHQIQ")
 _CRC = struct.Struct("<I")
-SNAPSHOT_RE = re.compile(r"^snapshot-(\d{10})\.fncs$")
-SEGMENT_RE = re.compile(r"^journal-(\d{10})\.fncj$")
+# Generations are written with at least 10 digits ({:010d}) and may grow wider: a name
+# is ours only in exactly that form, so a stray "snapshot-9999999999.fncs.orig" neither
+# counts as a generation nor hides the wider names that come after it.
+SNAPSHOT_RE = re.compile(r"^snapshot-(\d{10,})\.fncs$")
+SEGMENT_RE = re.compile(r"^journal-(\d{10,})\.fncj$")
 #: Any file of a generation: live, ``.tmp`` or ``.corrupt`` (used to allocate and prune).
-GENERATION_RE = re.compile(r"^(?:snapshot|journal)-(\d{10})\.")
+GENERATION_RE = re.compile(
+    r"^(?:snapshot-(\d{10,})\.fncs|journal-(\d{10,})\.fncj)(?:\.tmp|(?:\.\d+)?\.corrupt)?$")
+#: Far beyond any generation a daemon reaches (one per snapshot), and within the u64 /
+#: i64 header fields: a bigger number in a name was not written by us.
+MAX_GENERATION = 2**62
+
+
+def classify(name: str) -> tuple[str, int] | None:
+    """``(kind, generation)`` for a file name fnc-service writes, else None.
+
+    kind is ``"snapshot"``, ``"segment"``, ``"tmp"`` (a snapshot being written) or
+    ``"corrupt"`` (a damaged file set aside by recovery).
+    """
+    m = GENERATION_RE.match(name)
+    if m is None:
+        return None
+    digits = m.group(1) or m.group(2)
+    gen = int(digits)
+    if gen > MAX_GENERATION or digits != f"{gen:010d}":
+        return None  # not a name we would produce (leading zeros beyond 10, too large)
+    if name.endswith(".corrupt"):
+        return "corrupt", gen
+    if name.endswith(".tmp"):
+        return ("tmp", gen) if m.group(1) else None  # only snapshots are written via .tmp
+    return ("snapshot" if m.group(1) else "segment"), gen
+
+
+def generation_of(name: str) -> int | None:
+    """The generation of one of our files (any kind), else None."""
+    got = classify(name)
+    return None if got is None else got[1]
 
 
 class SnapshotDamaged(Exception):

@@ -13,7 +13,7 @@ Usage (one :class:`InstanceStore` per instance, owned by the daemon)::
     store.save_snapshot(blob, seq=seq, meta={...}, cut=cut)   # outside the lock
     store.durable_seq                                 # report in ``info`` / events
 
-File layout under ``<data_dir>/<name>/`` (generation ``g`` is a 10-digit number)::
+File layout under ``<data_dir>/<name>/`` (generation ``g``: 10 digits, more once it grows)::
 
     snapshot-<g>.fncs    state after every record of segments < g   (the newest `keep` kept)
     journal-<g>.fncj     records appended after snapshot g was cut  (kept back to the
@@ -23,6 +23,8 @@ File layout under ``<data_dir>/<name>/`` (generation ``g`` is a 10-digit number)
     *.tmp                a snapshot being written; a leftover one is deleted at recovery
     *.corrupt            a damaged file set aside by recovery (kept for inspection,
                          pruned with the generations it belongs to)
+    anything else        not ours: left in place, never used, numbered or pruned, and named
+                         in a recovery warning (``fnc_service.snapfile.classify``)
 
 Snapshot file (little-endian): ``magic b"FNCS" | format version u16 (=1) | flags u16 (=0)
 | generation u64 | meta length u32 | blob length u64 | meta (msgpack map) | blob |
@@ -85,9 +87,8 @@ from .journal import (
     write_all,
 )
 from .snapfile import (
-    GENERATION_RE,
-    SNAPSHOT_RE,
     SNAPSHOT_VERSION,
+    classify,
     os_reason,
     read_snapshot,
     segment_name,
@@ -188,6 +189,9 @@ class InstanceStore:
         self._error_gen = 0
         self._opened = False
         self._closed = False
+        # (st_dev, st_ino) of the directory when recovery opened it: delete() removes only
+        # that directory, never a newer one made under the same name since.
+        self._dir_id: tuple[int, int] | None = None
 
     # ----------------------------------------------------------------- properties
     @property
@@ -437,14 +441,14 @@ class InstanceStore:
     def _prune(self) -> None:
         """Keep the newest ``keep`` snapshots and the journal needed to replay from them."""
         try:
-            names = os.listdir(self.directory)
-            snaps = sorted(int(m.group(1)) for n in names if (m := SNAPSHOT_RE.match(n)))
+            # Only our own files (classify): whatever else lies here is never deleted.
+            found = [(n, c) for n in os.listdir(self.directory) if (c := classify(n))]
+            snaps = sorted(gen for _n, (kind, gen) in found if kind == "snapshot")
             # Until K snapshots exist, the journal from the very start (journal-0) is the
             # fallback state of last resort, so nothing is pruned.
             oldest = snaps[-self.keep] if len(snaps) >= self.keep else 0
-            for name in names:
-                m = GENERATION_RE.match(name)
-                if m and int(m.group(1)) < oldest and not name.endswith(".tmp"):
+            for name, (kind, gen) in found:
+                if gen < oldest and kind != "tmp":
                     os.unlink(self.directory / name)
             fsync_dir(self.directory)
         except OSError:
@@ -488,7 +492,11 @@ class InstanceStore:
     def _recover_locked(self) -> Recovered:
         from .store_recovery import recover_directory
 
-        return recover_directory(self)
+        try:
+            return recover_directory(self)
+        except OSError as exc:  # every failure of a recovery is a StorageError with a reason
+            where = exc.filename or self.directory
+            raise StorageError(f"{where}: recovery failed: {os_reason(exc)}") from exc
 
     def _close_fds_locked(self, *, sync: bool = True) -> None:
         """fsync (best effort) and close every segment fd; all locks held."""
@@ -522,7 +530,14 @@ class InstanceStore:
         with self._snap_lock, self._cut_lock, self._io_lock, self._lock:
             self._close_fds_locked(sync=False)
             self._closed = True
-            if not self.directory.exists():
+            try:
+                st = os.stat(self.directory)
+            except FileNotFoundError:
+                return
+            except OSError as exc:
+                raise StorageError(f"{self.directory}: cannot delete: {os_reason(exc)}") from exc
+            if self._dir_id is not None and (st.st_dev, st.st_ino) != self._dir_id:
+                # Not the directory this store opened: it belongs to a newer instance.
                 return
             grave = self.directory.with_name(f".deleted-{self.directory.name}-{uuid.uuid4().hex}")
             try:
@@ -548,7 +563,7 @@ def list_instances(data_dir: Path) -> list[str]:
         if not entry.is_dir(follow_symlinks=False) or not NAME_PATTERN.match(entry.name):
             continue
         try:
-            if any(GENERATION_RE.match(n) for n in os.listdir(entry.path)):
+            if any(classify(n) is not None for n in os.listdir(entry.path)):
                 names.append(entry.name)
         except OSError:
             continue

@@ -3,7 +3,11 @@
 Used by :meth:`fnc_service.store.InstanceStore.recover`; see :mod:`fnc_service.store`
 for the file layout and the guarantees. The rules, in order:
 
-1. Leftover ``*.tmp`` files (interrupted snapshot writes) are deleted.
+1. Every entry of the directory is classified (:func:`fnc_service.snapfile.classify`):
+   snapshots, segments, set-aside ``*.corrupt`` files, and leftover snapshot ``*.tmp``
+   files (interrupted writes), which are deleted. Anything else was not written by
+   fnc-service: it is left in place, takes no part in recovery or in numbering new
+   files, and is named in a warning at every start (never silently ignored).
 2. Snapshots are tried newest first; each damaged one is renamed ``*.corrupt`` and the
    next older one is tried. The first valid one is the base (none: an empty model,
    which is only sound if ``journal-0000000000`` still exists; otherwise ``lost``).
@@ -28,10 +32,8 @@ from protocol.errors import StorageError
 
 from .journal import SEGMENT_HEADER_SIZE, fsync_dir, scan_segment, segment_header, write_all
 from .snapfile import (
-    GENERATION_RE,
-    SEGMENT_RE,
-    SNAPSHOT_RE,
     SnapshotDamaged,
+    classify,
     os_reason,
     read_snapshot,
     segment_name,
@@ -60,6 +62,8 @@ def recover_directory(store: InstanceStore) -> Recovered:
 
     directory = store.directory
     _prepare_dir(directory)
+    st = os.stat(directory)
+    store._dir_id = (st.st_dev, st.st_ino)
     warnings: list[str] = []
     snaps: dict[int, Path] = {}
     segs: dict[int, Path] = {}
@@ -68,9 +72,16 @@ def recover_directory(store: InstanceStore) -> Recovered:
         names = sorted(os.listdir(directory))
     except OSError as exc:
         raise StorageError(f"{directory}: cannot list: {os_reason(exc)}") from exc
+    unknown: list[str] = []
     for name in names:
         path = directory / name
-        if name.endswith(".tmp"):
+        kind_gen = classify(name)
+        if kind_gen is None or not path.is_file() or path.is_symlink():
+            unknown.append(name)
+            continue
+        kind, gen = kind_gen
+        max_gen = max(max_gen, gen)
+        if kind == "tmp":
             try:
                 size = path.stat().st_size
                 path.unlink()
@@ -80,13 +91,15 @@ def recover_directory(store: InstanceStore) -> Recovered:
                 )
             except OSError as exc:
                 warnings.append(f"{name}: leftover temporary file not removed: {os_reason(exc)}")
-            continue
-        if m := GENERATION_RE.match(name):
-            max_gen = max(max_gen, int(m.group(1)))
-        if m := SNAPSHOT_RE.match(name):
-            snaps[int(m.group(1))] = path
-        elif m := SEGMENT_RE.match(name):
-            segs[int(m.group(1))] = path
+        elif kind == "snapshot":
+            snaps[gen] = path
+        elif kind == "segment":
+            segs[gen] = path
+    if unknown:
+        warnings.append(
+            f"{', '.join(unknown)}: not written by fnc-service (or not in a form it writes);"
+            " left in place and ignored: recovery uses only snapshot-<generation>.fncs and"
+            " journal-<generation>.fncj files (move the others out to silence this)")
     had_data = bool(snaps or segs)
 
     # 2. The base snapshot: newest that validates.
@@ -174,7 +187,7 @@ def recover_directory(store: InstanceStore) -> Recovered:
                 )
             else:
                 copy = path.with_name(path.name + ".corrupt")
-                shutil.copyfile(path, copy)
+                _copy_aside(path, copy)
                 later = ", ".join(segs[g].name for g in chain[index + 1 :])
                 warnings.append(
                     f"{path.name}: offset {scan.problem_offset}: {scan.problem}; the"
@@ -219,6 +232,26 @@ def recover_directory(store: InstanceStore) -> Recovered:
     return Recovered(
         blob=blob, meta=meta, records=records, warnings=warnings, generation=base, lost=lost
     )
+
+
+def _copy_aside(path: Path, copy: Path) -> None:
+    """Keep a damaged segment's bytes before it is truncated; nothing is truncated (the
+    instance's recovery fails instead) if the copy cannot be made, e.g. on a full disk."""
+    try:
+        shutil.copyfile(path, copy)
+        fd = os.open(copy, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        try:
+            copy.unlink()
+        except OSError:
+            pass
+        raise StorageError(
+            f"{path}: damaged in the middle of the journal, and it cannot be copied aside"
+            f" before the damage is cut off: {os_reason(exc)}") from exc
 
 
 def _truncate(path: Path, size: int) -> None:
