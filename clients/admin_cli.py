@@ -160,7 +160,7 @@ def _pretty(command: str, result: Any) -> str:
     if command == "list":
         if not result:
             return "no instances"
-        rows = [("NAME", "SERVICE", "M", "N", "K", "SEQ")] + [
+        rows = [("NAME", "SERVICE", "M", "N", "K", "SEQ", "STATE")] + [
             (
                 str(i.get("name")),
                 str(i.get("service")),
@@ -168,6 +168,9 @@ def _pretty(command: str, result: Any) -> str:
                 str(i.get("n_actions")),
                 str(i.get("n_rewards")),
                 str(i.get("seq")),
+                # A failed instance (its recovery at start failed) says why.
+                str(i.get("state") or "ready")
+                + (f": {i['error']}" if i.get("error") else ""),
             )
             for i in result
         ]

@@ -7,8 +7,18 @@
     fnc-service serve --listen tcp/127.0.0.1:7500 --data-dir /tmp/fnc --id lab
     fnc-service serve --zenoh-config deploy/zenoh-router.json5 --connect tcp/10.0.0.2:7447
 
-Exit codes: 0 after a clean stop (SIGTERM/SIGINT: intake stopped, every instance
-snapshotted), 2 for a bad configuration, 1 for any other failure to start.
+Exit codes (``deploy/fnc-service.service`` restarts 1 and never 2, 3, 4)::
+
+    0  clean stop (SIGTERM/SIGINT: intake stopped, every instance snapshotted)
+    1  transient: the Zenoh session could not be opened (e.g. the listen address is
+       still held by a daemon that is exiting), or an unexpected failure
+    2  bad configuration (file, flags or the Zenoh config): fix it, then start
+    3  the data directory cannot be used (not a directory, cannot be created,
+       read-only or not writable): fix it, then start
+    4  the data directory is held by another running fnc-service (named in the message)
+
+Each permanent failure is one log line. At start the daemon raises its open-file soft
+limit to the hard one (each instance keeps two journal descriptors open).
 """
 
 from __future__ import annotations
@@ -16,6 +26,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import resource
 import signal
 import sys
 import time
@@ -23,12 +34,20 @@ from pathlib import Path
 
 from protocol.errors import FncError
 
-from .config import ConfigError, load_config
+from .config import ConfigError, SessionOpenError, load_config
+from .datadir import DataDirError, DataDirLocked
 from .logs import setup_logging
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "raise_open_file_limit", "EXIT_OK", "EXIT_TRANSIENT",
+           "EXIT_CONFIG", "EXIT_DATA_DIR", "EXIT_LOCKED"]
 
 log = logging.getLogger("fnc_service.cli")
+
+EXIT_OK = 0
+EXIT_TRANSIENT = 1
+EXIT_CONFIG = 2
+EXIT_DATA_DIR = 3
+EXIT_LOCKED = 4
 
 
 def _endpoints(value: str) -> list[str]:
@@ -71,7 +90,10 @@ def _serve(args: argparse.Namespace) -> int:
     # Installed before start so a signal during start-up still stops cleanly.
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    raise_open_file_limit()
     svc = Service(cfg)
+    # Before Zenoh opens a port: a daemon refused here has announced nothing.
+    svc.registry.claim_data_dir({"endpoints": list(cfg.zenoh.listen or [])})
     try:
         svc.start()
     except BaseException:
@@ -93,18 +115,43 @@ def _serve(args: argparse.Namespace) -> int:
 DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 8))"
 
 
+def raise_open_file_limit() -> None:
+    """Soft RLIMIT_NOFILE up to the hard limit (the registry refuses creates that would
+    leave too few descriptors, so this decides how many instances fit)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+    if soft != resource.RLIM_INFINITY and soft >= target:
+        return
+    try:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+    except (ValueError, OSError) as exc:
+        log.warning("open-file limit stays at %d (raising it to %d failed: %s)", soft,
+                    target, exc)
+        return
+    log.info("open-file limit raised from %d to %d", soft, target)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)
     setup_logging(args.log_level)
     try:
         return _serve(args)
+    except SessionOpenError as exc:
+        log.error("cannot start (transient, retried): %s", exc)
+        return EXIT_TRANSIENT
     except ConfigError as exc:
         log.error("configuration error: %s", exc)
-        return 2
+        return EXIT_CONFIG
+    except DataDirLocked as exc:
+        log.error("cannot start: %s", exc)
+        return EXIT_LOCKED
+    except DataDirError as exc:
+        log.error("cannot start: %s", exc)
+        return EXIT_DATA_DIR
     except FncError as exc:
         log.error("cannot start: %s", exc)
-        return 1
+        return EXIT_TRANSIENT
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ from protocol.errors import InvalidError
 
 __all__ = [
     "ConfigError",
+    "SessionOpenError",
     "ServiceSection",
     "ZenohSection",
     "SnapshotSection",
@@ -65,6 +66,12 @@ PRESETS = ("naive-cartographer",)
 
 class ConfigError(InvalidError):
     """A configuration file or flag that cannot be used; the message says which key."""
+
+
+class SessionOpenError(ConfigError):
+    """Zenoh could not open the service's session (e.g. its listen address is in use).
+    Unlike other configuration errors this may pass by itself: the CLI exits with the
+    code systemd restarts."""
 
 
 class _Section(BaseModel):

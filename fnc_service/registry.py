@@ -2,9 +2,17 @@
 
 Knows nothing about Zenoh. The service calls ``create`` / ``delete`` / ``get`` /
 ``snapshot`` from its callbacks; a background thread takes the periodic
-snapshots (every N steps or T seconds, from ``[snapshot]``)::
+snapshots (every N steps or T seconds, from ``[snapshot]``).
+
+Create and delete of one name are serialized (one lock per name, held for the whole
+operation, files included), so a create of a name whose delete still runs waits for it
+(up to NAME_WAIT_S, then it is refused saying why);
+other names are not held up (the first snapshot of a create is written outside the
+registry-wide lock). An instance whose recovery fails at start stays listed as failed
+(``failed()``) with the reason; ``get`` on it raises :class:`UnavailableError`::
 
     reg = Registry(config, on_advance=waiters.notify)
+    reg.claim_data_dir()              # exclusive lock on the data dir (restore_all takes it too)
     reg.restore_all()                 # load <data_dir>/<name>/ for every stored instance
     reg.start_snapshotter()
     reg.create(InstanceSpec(name="a", n_features=16, n_actions=4))
@@ -13,20 +21,95 @@ snapshots (every N steps or T seconds, from ``[snapshot]``)::
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import resource
+import shutil
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from protocol.errors import ExistsError, FncError, NotFoundError, TooLargeError
+from protocol.errors import (
+    ExistsError,
+    FncError,
+    InvalidError,
+    NotFoundError,
+    NotReadyError,
+    StorageError,
+    TooLargeError,
+    UnavailableError,
+)
 
-from .config import Config, InstanceSpec
+from .config import Config, ConfigError, InstanceSpec
+from .datadir import LOCK_NAME, DataDirError, DataDirLock
 from .instance import Instance
 
-__all__ = ["Registry"]
+__all__ = ["Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"]
 
 log = logging.getLogger("fnc_service.registry")
+
+
+#: Descriptors an instance keeps open for good: the journal segment it appends to and
+#: the next one, made ahead so that a snapshot's cut is a swap (fnc_service.store).
+FDS_PER_INSTANCE = 2
+#: Descriptors a create must leave free under RLIMIT_NOFILE: client sessions (one
+#: socket each), snapshot and recovery files, Zenoh's own. Creates beyond that are
+#: refused (too_large) instead of breaking new sessions and snapshots.
+FD_RESERVE = 128
+#: Longest a create or delete waits for another create/delete of the same name (e.g. a
+#: delete waiting for a snapshot being written), then it is refused saying so. Short:
+#: all creates share one Zenoh callback thread, so a long wait would hold up the rest.
+NAME_WAIT_S = 5.0
+_GRAVE = ".deleted-"  # InstanceStore.delete renames a directory to this, then removes it
+
+
+class DescriptorBudgetError(TooLargeError):
+    """A create that would leave fewer than FD_RESERVE descriptors free."""
+
+    def __init__(self, soft: int, open_now: int) -> None:
+        self.what, self.limit, self.got = "open file descriptors", soft, open_now
+        InvalidError.__init__(self, (
+            f"open file descriptors: a new instance keeps {FDS_PER_INSTANCE} open; "
+            f"{open_now} of the limit {soft} (RLIMIT_NOFILE) are open and {FD_RESERVE} are "
+            "kept free for client sessions and snapshots; raise the daemon's open-file "
+            "limit (systemd LimitNOFILE=) or delete instances"))
+
+
+def _open_fds() -> int | None:
+    """Descriptors open in this process (Linux /proc); None where that cannot be read."""
+    try:
+        return len(os.listdir("/proc/self/fd")) - 1  # minus the one listdir used
+    except OSError:
+        return None
+
+
+class _NameLocks:
+    """One lock per instance name, held across a whole create or delete of that name.
+    Entries exist only while someone holds or waits (names come from clients)."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[str, list] = {}  # name -> [lock, holders and waiters]
+
+    @contextlib.contextmanager
+    def hold(self, name: str, busy: Callable[[], FncError]) -> Iterator[None]:
+        with self._guard:
+            entry = self._locks.setdefault(name, [threading.Lock(), 0])
+            entry[1] += 1
+        try:
+            if not entry[0].acquire(timeout=NAME_WAIT_S):
+                raise busy()
+            try:
+                yield
+            finally:
+                entry[0].release()
+        finally:
+            with self._guard:
+                entry[1] -= 1
+                if entry[1] == 0:
+                    del self._locks[name]
 
 
 class Registry:
@@ -37,9 +120,15 @@ class Registry:
         self.config = config
         self.data_dir = Path(config.service.data_dir)
         self._instances: dict[str, Instance] = {}
-        self._lock = threading.Lock()  # guards the dict, not the instances
+        self._failed: dict[str, str] = {}    # stored instances whose recovery failed: why
+        self._creating: dict[str, int] = {}  # creates under way: model bytes reserved
+        self._lock = threading.Lock()  # guards the dicts, not the instances
+        self._names = _NameLocks()
+        self._dir_lock: DataDirLock | None = None
         self._on_advance = on_advance
         # on_change(name, present): lets the service declare/undeclare liveliness tokens.
+        # Called with the name's lock held, after the change, so calls for one name
+        # arrive in order; ``serves(name)`` is the truth at that moment.
         self._on_change = on_change
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -48,8 +137,18 @@ class Registry:
     def get(self, name: str) -> Instance:
         inst = self._instances.get(name)
         if inst is None:
+            reason = self._failed.get(name)
+            if reason is not None:
+                raise UnavailableError(
+                    f"instance {name!r} is unavailable: {reason}; its files in "
+                    f"{self.data_dir / name} are left as they were: fix the cause and "
+                    "restart the service (or delete the instance)")
             raise NotFoundError(f"no instance named {name!r} on service {self.config.service.id!r}")
         return inst
+
+    def serves(self, name: str) -> bool:
+        """True while ``name`` is a ready instance (what a liveliness token announces)."""
+        return name in self._instances
 
     def names(self) -> list[str]:
         with self._lock:
@@ -59,8 +158,24 @@ class Registry:
         with self._lock:
             return [self._instances[n] for n in sorted(self._instances)]
 
+    def failed(self) -> dict[str, str]:
+        """Stored instances whose start-up recovery failed: name -> reason."""
+        with self._lock:
+            return dict(self._failed)
+
     def __len__(self) -> int:
         return len(self._instances)
+
+    # ------------------------------------------------------------------ data dir
+    def claim_data_dir(self, holder: dict | None = None) -> None:
+        """Check the data dir is usable and lock it for this registry's life.
+
+        Raises :class:`~fnc_service.datadir.DataDirLocked` if another daemon holds it,
+        :class:`~fnc_service.datadir.DataDirError` if it cannot be used.
+        """
+        if self._dir_lock is None:
+            info = {"service": self.config.service.id, **(holder or {})}
+            self._dir_lock = DataDirLock.acquire(self.data_dir, holder=info)
 
     # ------------------------------------------------------------------ lifecycle
     def _store(self, name: str):
@@ -71,71 +186,166 @@ class Registry:
                              fsync=j.fsync, fsync_interval_ms=j.fsync_interval_ms)
 
     def _check_limits(self, spec: InstanceSpec) -> None:
+        """Dimensions and instance count; registry lock held."""
         lim = self.config.limits
         for what, got, limit in (("n_features", spec.n_features, lim.max_features),
                                  ("n_actions", spec.n_actions, lim.max_actions),
                                  ("n_rewards", spec.n_rewards, lim.max_rewards)):
             if got > limit:
                 raise TooLargeError(what, limit, got)
-        if len(self._instances) >= lim.max_instances:
-            raise TooLargeError("instances", lim.max_instances, len(self._instances) + 1)
+        count = len(self._instances) + len(self._failed) + len(self._creating)
+        if count >= lim.max_instances:
+            raise TooLargeError("instances", lim.max_instances, count + 1)
+
+    def _check_name_free(self, name: str) -> None:
+        """Registry lock held."""
+        if name in self._instances:
+            raise ExistsError(f"instance {name!r} already exists")
+        if name in self._failed:
+            raise ExistsError(f"instance {name!r} exists but is unavailable "
+                              f"({self._failed[name]}); delete it first")
+
+    @staticmethod
+    def _check_descriptors() -> None:
+        soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        open_now = _open_fds()
+        if soft == resource.RLIM_INFINITY or open_now is None:
+            return
+        if open_now + FDS_PER_INSTANCE + FD_RESERVE > soft:
+            raise DescriptorBudgetError(soft, open_now)
 
     def total_model_bytes(self) -> int:
         return sum(int(i.model.nbytes) for i in self.instances())
 
     def create(self, spec: InstanceSpec) -> Instance:
-        """Create, persist (first snapshot) and register an instance."""
-        with self._lock:
-            if spec.name in self._instances:
-                raise ExistsError(f"instance {spec.name!r} already exists")
-            self._check_limits(spec)
-            from .instance import build_model
+        """Create, persist (first snapshot) and register an instance.
 
-            # Build once in memory first: bad params and the memory limit fail
-            # before anything is written to disk.
-            probe = build_model(spec)
+        Every refusal is logged (and raised: ExistsError, TooLargeError, InvalidError,
+        StorageError).
+        """
+        try:
+            with self._names.hold(spec.name, lambda: ExistsError(
+                    f"instance {spec.name!r}: another create or delete of that name is still "
+                    f"running after {NAME_WAIT_S:g} s; retry once it has finished")):
+                inst = self._create(spec)
+        except FncError as exc:
+            log.warning("create of %s refused: %s", spec.name, exc.message)
+            raise
+        except Exception:
+            log.exception("create of %s failed", spec.name)
+            raise
+        log.info("instance created name=%s features=%d actions=%d rewards=%d", spec.name,
+                 spec.n_features, spec.n_actions, spec.n_rewards)
+        return inst
+
+    def _create(self, spec: InstanceSpec) -> Instance:
+        """The name's lock held."""
+        from .instance import build_model
+
+        name = spec.name
+        with self._lock:
+            self._check_name_free(name)
+            self._check_limits(spec)
+        self._check_descriptors()
+        # Build once in memory first: bad params and the memory limit fail before
+        # anything is written to disk.
+        probe = build_model(spec)
+        size = int(probe.nbytes)
+        with self._lock:  # again: other names may have been created meanwhile
+            self._check_limits(spec)
             used = sum(int(i.model.nbytes) for i in self._instances.values())
+            used += sum(self._creating.values())
             limit = self.config.limits.max_model_bytes
-            if used + int(probe.nbytes) > limit:
-                raise TooLargeError("total model bytes", limit, used + int(probe.nbytes))
-            store = self._store(spec.name)
+            if used + size > limit:
+                raise TooLargeError("total model bytes", limit, used + size)
+            self._creating[name] = size
+        try:
+            store = self._store(name)
             inst = Instance(spec, probe, store=store, on_advance=self._on_advance)
             try:
                 inst.snapshot()
             except BaseException:
-                store.delete()
+                try:
+                    store.delete()
+                except StorageError as exc:
+                    log.error("instance %s: files of the failed create not removed: %s",
+                              name, exc.message)
                 raise
-            self._instances[spec.name] = inst
-        log.info("instance created name=%s features=%d actions=%d rewards=%d", spec.name,
-                 spec.n_features, spec.n_actions, spec.n_rewards)
-        if self._on_change is not None:
-            self._on_change(spec.name, True)
+            with self._lock:
+                self._instances[name] = inst
+        finally:
+            with self._lock:
+                self._creating.pop(name, None)
+        self._changed(name)
         return inst
 
     def delete(self, name: str) -> None:
-        with self._lock:
-            inst = self.get(name)
-            del self._instances[name]
-        with inst.lock:
-            inst.deleted = True
-            if inst.store is not None:
-                inst.store.delete()
+        """Remove an instance and its files (a failed one too); refusals are logged."""
+        try:
+            with self._names.hold(name, lambda: NotReadyError(
+                    f"instance {name!r}: another create or delete of that name is still "
+                    f"running after {NAME_WAIT_S:g} s; retry once it has finished")):
+                self._delete(name)
+        except FncError as exc:
+            log.warning("delete of %s refused: %s", name, exc.message)
+            raise
         log.info("instance deleted name=%s", name)
+
+    def _delete(self, name: str) -> None:
+        """The name's lock held: no create of this name can start until the files are gone."""
+        with self._lock:
+            inst = self._instances.pop(name, None)
+            failed = name in self._failed
+        if inst is None and not failed:
+            raise NotFoundError(f"no instance named {name!r} on service "
+                                f"{self.config.service.id!r}")
+        if inst is None:
+            self._store(name).delete()  # raises StorageError: it then stays listed failed
+            with self._lock:
+                self._failed.pop(name, None)
+            return
+        with inst.lock:  # waits for a step or to_bytes() in flight; none start after
+            inst.deleted = True
+        self._changed(name)  # no longer served: its token goes at once
+        try:
+            if inst.store is not None:
+                inst.store.delete()  # waits for a snapshot being written
+        except StorageError as exc:
+            with self._lock:
+                self._failed[name] = f"delete failed: {exc.message}"
+            raise
+
+    def _changed(self, name: str) -> None:
         if self._on_change is not None:
-            self._on_change(name, False)
+            self._on_change(name, self.serves(name))
 
     def restore_all(self) -> None:
-        """Load every instance found under the data dir; a broken one is logged and skipped."""
+        """Load every instance found under the data dir. One that cannot be recovered is
+        logged and kept as failed (``failed()``, ``get`` raises UnavailableError) with its
+        files as they are; the others are served."""
         from .store import list_instances
 
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        for name in list_instances(self.data_dir):
+        self.claim_data_dir()
+        try:
+            names = list_instances(self.data_dir)
+        except StorageError as exc:
+            raise DataDirError(f"data directory {self.data_dir}: {exc.message}") from exc
+        self._report_strays(set(names))
+        for name in names:
             store = self._store(name)
             try:
                 inst, warnings = Instance.restore(store, on_advance=self._on_advance)
-            except FncError as exc:
-                store.close()
-                log.error("instance %s not restored: %s", name, exc)
+            except Exception as exc:  # anything: it stays inside this instance
+                reason = exc.message if isinstance(exc, FncError) else \
+                    f"{type(exc).__name__}: {exc}"
+                try:
+                    store.close()
+                except Exception:  # noqa: BLE001 - already failed; the reason is above
+                    pass
+                with self._lock:
+                    self._failed[name] = f"recovery at start failed: {reason}"
+                log.error("instance %s not restored (listed as failed, files left as they "
+                          "are): %s", name, reason)
                 continue
             for w in warnings:
                 log.warning("instance %s restore: %s", name, w)
@@ -143,12 +353,31 @@ class Registry:
                 self._instances[name] = inst
             log.info("instance restored name=%s seq=%s steps=%d", name, inst.last_seq,
                      inst.counters["steps"])
-            if self._on_change is not None:
-                self._on_change(name, True)
+            self._changed(name)
+
+    def _report_strays(self, names: set[str]) -> None:
+        """Finish deletes a crash interrupted; name every other entry that is not ours."""
+        try:
+            entries = list(os.scandir(self.data_dir))
+        except OSError:
+            return  # list_instances just read it; nothing to report
+        for entry in entries:
+            if entry.name in names or entry.name == LOCK_NAME:
+                continue
+            if entry.name.startswith(_GRAVE) and entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+                log.info("removed %s, left by a delete that a crash interrupted", entry.name)
+                continue
+            log.warning("data directory entry %s is not an instance (no snapshot or journal "
+                        "file in it); left as it is and ignored", entry.name)
 
     def ensure_declared(self) -> None:
         """Create the ``[[instances]]`` of the config that do not exist yet."""
         for spec in self.config.instances:
+            if spec.name in self._failed:
+                log.warning("instance %s declared in the config: its stored state could not "
+                            "be recovered; not re-created over it", spec.name)
+                continue
             if spec.name in self._instances:
                 existing = self._instances[spec.name].spec
                 if (existing.n_features, existing.n_actions, existing.n_rewards) != (
@@ -156,14 +385,28 @@ class Registry:
                     log.warning("instance %s: stored dimensions differ from the config; "
                                 "keeping the stored instance", spec.name)
                 continue
-            self.create(spec)
+            try:
+                self.create(spec)
+            except InvalidError as exc:  # bad params, over a limit: the config is wrong
+                raise ConfigError(f"[[instances]] {spec.name}: {exc.message}") from exc
+            except FncError as exc:  # e.g. the disk: only this instance is affected
+                with self._lock:
+                    self._failed[spec.name] = (f"declared in the config, but creating it at "
+                                               f"start failed: {exc.message}")
 
     # ------------------------------------------------------------------ snapshots
     def snapshot(self, name: str | None = None) -> list[dict]:
         targets = [self.get(name)] if name is not None else self.instances()
         out = []
         for inst in targets:
-            record = inst.snapshot()
+            try:
+                record = inst.snapshot()
+            except (RuntimeError, StorageError):
+                if inst.deleted:  # deleted while we got here: its store is closed
+                    if name is not None:
+                        raise NotFoundError(f"instance {name!r} was deleted") from None
+                    continue
+                raise
             if record is not None:
                 out.append({"name": inst.name, **record})
         return out
@@ -175,7 +418,8 @@ class Registry:
             try:
                 record = inst.snapshot()
             except Exception as exc:  # disk full etc.: log it, try the rest
-                log.error("snapshot of %s failed: %s", inst.name, exc)
+                if not inst.deleted:
+                    log.error("snapshot of %s failed: %s", inst.name, exc)
                 continue
             if record is not None:
                 out.append({"name": inst.name, **record})
@@ -194,7 +438,8 @@ class Registry:
                 try:
                     record = inst.snapshot()
                 except Exception as exc:
-                    log.error("periodic snapshot of %s failed: %s", inst.name, exc)
+                    if not inst.deleted:
+                        log.error("periodic snapshot of %s failed: %s", inst.name, exc)
                     continue
                 if record is not None:
                     log.info("snapshot name=%s seq=%s bytes=%s", inst.name, record.get("seq"),
@@ -217,3 +462,6 @@ class Registry:
         for inst in self.instances():
             if inst.store is not None:
                 inst.store.close()
+        if self._dir_lock is not None:
+            self._dir_lock.release()
+            self._dir_lock = None

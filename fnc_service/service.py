@@ -36,10 +36,11 @@ from protocol.errors import (
     InvalidError,
     NotFoundError,
     NotReadyError,
+    UnavailableError,
     error_to_wire,
 )
 
-from .config import Config, ConfigError, InstanceSpec
+from .config import Config, ConfigError, InstanceSpec, SessionOpenError
 from .registry import Registry
 from .waiters import Parked, Waiters
 from .zconfig import front_config, internal_config, listen_endpoints
@@ -106,7 +107,8 @@ class Service:
                     self._queries = self._second
         except zenoh.ZError as exc:
             self._close_sessions()
-            raise ConfigError(f"cannot open Zenoh session on {self.endpoints}: {exc}") from exc
+            raise SessionOpenError(f"cannot open Zenoh session on {self.endpoints}: {exc}") \
+                from exc
         log.info("zenoh session open mode=%s endpoints=%s sessions=%s",
                  front_conf.get_json("mode"), ",".join(self.endpoints), cfg.service.sessions)
         # Import the model (and compile its kernels) now, not on the first create.
@@ -212,16 +214,20 @@ class Service:
         self.waiters.notify(name)
 
     def _on_change(self, name: str, present: bool) -> None:
+        """Make the instance's token match what the registry serves *now* (``present``
+        is the caller's view, which a later change of the same name may have overtaken)."""
         front = self._front
         if front is None or not self._serving:
             return
         with self._token_lock:
-            old = self._tokens.pop(name, None)
-            if old is not None:
-                _undeclare(old)
+            present = self.registry.serves(name)
+            if present == (name in self._tokens):
+                return
             if present:
                 self._tokens[name] = front.liveliness().declare_token(
                     keys.live_instance(name, self.prefix))
+            else:
+                _undeclare(self._tokens.pop(name))
 
     # ------------------------------------------------------------------ events
     def _event(self, name: str | None, kind: str, reason: str, seq: int | None = None,
@@ -240,7 +246,8 @@ class Service:
 
     def _reject(self, name: str | None, topic: str, exc: FncError, seq: int | None = None,
                 **extra: Any) -> None:
-        kind = {"storage": "storage", "not_found": "unknown_instance"}.get(exc.code, "rejected")
+        kind = {"storage": "storage", "unavailable": "storage",
+                "not_found": "unknown_instance"}.get(exc.code, "rejected")
         log.debug("rejected %s for %s: %s", topic, name, exc.message)
         self._event(name, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
         if name is not None and kind == "unknown_instance":
@@ -264,6 +271,9 @@ class Service:
             return None
         try:
             inst = self.registry.get(name)
+        except UnavailableError as exc:  # hosted, but its recovery failed at start
+            self._reject(name, topic, exc)
+            return None
         except NotFoundError as exc:
             if self.config.service.serve_unknown:
                 self.counters["unknown_instance"] += 1
@@ -468,7 +478,12 @@ class Service:
         for inst in self.registry.instances():
             m = inst.model
             out.append({"name": inst.name, "n_features": m.n_features, "n_actions": m.n_actions,
-                        "n_rewards": m.n_rewards, "seq": inst.last_seq})
+                        "n_rewards": m.n_rewards, "seq": inst.last_seq, "state": "ready",
+                        "error": None})
+        for name, reason in self.registry.failed().items():
+            out.append({"name": name, "n_features": None, "n_actions": None,
+                        "n_rewards": None, "seq": None, "state": "failed", "error": reason})
+        out.sort(key=lambda entry: entry["name"])
         return {"service": self.id, "prefix": self.prefix, "instances": out,
                 "counters": dict(self.counters)}
 

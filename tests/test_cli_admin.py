@@ -38,8 +38,8 @@ def test_every_admin_command_works_end_to_end(daemon, capsys):
     code, out, _ = fnc(capsys, *c, "list")
     assert code == 0
     header, row = out.strip().splitlines()
-    assert header.split() == ["NAME", "SERVICE", "M", "N", "K", "SEQ"]
-    assert row.split() == ["robot", "test", "4", "2", "2", "None"]
+    assert header.split() == ["NAME", "SERVICE", "M", "N", "K", "SEQ", "STATE"]
+    assert row.split() == ["robot", "test", "4", "2", "2", "None", "ready"]
     code, out, _ = fnc(capsys, *c, "--json", "list")
     assert [i["name"] for i in json.loads(out)] == ["robot"]
 

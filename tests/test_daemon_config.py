@@ -97,13 +97,15 @@ def test_instance_spec_channel_names():
 
 
 SERVICE_NAMES = {
-    "fnc_service.config": {"ConfigError", "ServiceSection", "ZenohSection", "SnapshotSection",
-                           "JournalSection", "LimitsSection", "InstanceSpec", "Config",
-                           "DEFAULT_LISTEN", "PRESETS", "load_config"},
+    "fnc_service.config": {"ConfigError", "SessionOpenError", "ServiceSection", "ZenohSection",
+                           "SnapshotSection", "JournalSection", "LimitsSection", "InstanceSpec",
+                           "Config", "DEFAULT_LISTEN", "PRESETS", "load_config"},
     "fnc_service.service": {"Service", "ENCODING"},
-    "fnc_service.registry": {"Registry"},
+    "fnc_service.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
+    "fnc_service.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
     "fnc_service.instance": {"Instance", "build_model", "META_VERSION"},
-    "fnc_service.cli": {"main", "build_parser"},
+    "fnc_service.cli": {"main", "build_parser", "raise_open_file_limit", "EXIT_OK",
+                        "EXIT_TRANSIENT", "EXIT_CONFIG", "EXIT_DATA_DIR", "EXIT_LOCKED"},
 }
 
 

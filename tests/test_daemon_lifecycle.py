@@ -196,8 +196,9 @@ def test_a_bad_config_exits_2_naming_the_key(tmp_path, text, words):
 
 
 def test_a_port_in_use_fails_clearly(daemon, tmp_path):
+    # Exit 1 (restarted by systemd): the port may be held by a daemon still exiting.
     res = _serve("--listen", daemon.endpoint, "--data-dir", str(tmp_path / "d2"))
-    assert res.returncode == 2
+    assert res.returncode == 1
     assert "cannot open Zenoh session" in res.stderr
 
 

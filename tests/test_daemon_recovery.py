@@ -9,12 +9,14 @@ predicts with an in-process model fed the steps that should have survived.
 
 from __future__ import annotations
 
+import pytest
 import zenoh
 from support import steps
 from support.wire import admin, info, query, wait_for_seq, wait_until
 
 from fnc_service.model import Cartographer
 from protocol import keys
+from protocol.errors import UnavailableError
 
 M, N, K = 6, 3, 1
 
@@ -95,7 +97,7 @@ def test_a_torn_journal_tail_is_cut_off_and_appends_continue_cleanly(daemon):
         assert info(s, "a")["seq"] == 79
 
 
-def test_an_instance_with_nothing_usable_is_skipped_and_the_others_are_served(daemon):
+def test_an_instance_with_nothing_usable_is_listed_failed_and_the_others_are_served(daemon):
     with zenoh.open(daemon.client_config()) as s:
         admin(s, "test", "create", name="good", n_features=M, n_actions=N)
         admin(s, "test", "create", name="bad", n_features=M, n_actions=N)
@@ -111,7 +113,45 @@ def test_an_instance_with_nothing_usable_is_skipped_and_the_others_are_served(da
     daemon.restart()  # starts (no crash loop) and is ready
     with zenoh.open(daemon.client_config()) as s:
         _assert_predicts_like(query(s, keys.predict("good")), _reference(trace))
-        names = [i["name"] for i in admin(s, "test", "list")["instances"]]
-        assert "good" in names and "bad" not in names
+        listed = {i["name"]: i for i in admin(s, "test", "list")["instances"]}
+        assert listed["good"]["state"] == "ready"
+        # Never silently absent: listed as failed with the reason, info says why.
+        assert listed["bad"]["state"] == "failed"
+        assert "no usable snapshot" in listed["bad"]["error"]
+        with pytest.raises(UnavailableError, match="no usable snapshot"):
+            info(s, "bad")
     assert "bad" in daemon.log()
     assert daemon.running
+
+
+def test_a_stray_file_with_a_wide_generation_loses_nothing_and_is_named_in_the_log(daemon):
+    # Issue 8, item 3: an operator's copy "snapshot-9999999999.fncs.orig" made the daemon
+    # number its next files 10000000000, which the next recovery did not recognise: the
+    # steps in them were gone after a restart, with no warning.
+    with zenoh.open(daemon.client_config()) as s:
+        admin(s, "test", "create", name="a", n_features=M, n_actions=N)
+        trace = _stream(s, "a", 0, 50, seed=11)
+        _durable(s, "a", 49)
+    assert daemon.stop() == 0
+    inst = daemon.data_dir / "a"
+    strays = ["snapshot-9999999999.fncs.orig", "journal-99999999999999999999999.fncj",
+              "notes.txt"]
+    for name in strays:
+        (inst / name).write_bytes(b"not ours")
+    daemon.restart()
+    with zenoh.open(daemon.client_config()) as s:
+        assert info(s, "a")["seq"] == 49
+        trace += _stream(s, "a", 50, 50, seed=12)
+        _durable(s, "a", 99)
+        admin(s, "test", "snapshot", name="a")
+        trace += _stream(s, "a", 100, 10, seed=13)
+        _durable(s, "a", 109)
+    daemon.kill()
+    daemon.restart()
+    with zenoh.open(daemon.client_config()) as s:
+        got = info(s, "a")
+        assert got["seq"] == 109, "every durable step survives the restarts"
+        _assert_predicts_like(query(s, keys.predict("a")), _reference(trace))
+    log = daemon.log()
+    for name in strays:
+        assert name in log, f"the log names the file it does not understand: {name}"

@@ -13,6 +13,7 @@ from support.tmpfs import small_tmpfs
 from support.wire import Events, admin, info, step_publisher, wait_for_seq
 
 from protocol import codec, keys
+from protocol.errors import UnavailableError
 from protocol.messages import step_to_wire
 
 
@@ -68,4 +69,66 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
             assert info(s, "a")["seq"] == n - 1
     finally:
         if d.running:
+            d.stop()
+
+
+def test_a_recovery_that_fails_on_a_full_disk_stays_inside_its_instance(tmp_path):
+    # Issue 8, item 4: a torn journal tail on a full disk made start-up recovery raise a
+    # raw OSError (traceback, exit 1) on every start. The instance must be reported
+    # failed with the reason, the others served, its files left for the operator.
+    with small_tmpfs(tmp_path / "mnt", "4m") as mnt:
+        data = mnt / "data"
+        d = start_daemon(tmp_path / "data", extra_args=["--data-dir", str(data)])
+        try:
+            with zenoh.open(d.client_config()) as s:
+                for name in ("a", "b"):
+                    admin(s, "test", "create", name=name, n_features=4, n_actions=2)
+                pub = step_publisher(s, "a")
+                for i in range(30):
+                    pub.put(codec.encode(step_to_wire(i, [0.25] * 4, [1.0], [1, 0])))
+                pub2 = step_publisher(s, "b")
+                for i in range(20):
+                    pub2.put(codec.encode(step_to_wire(i, [0.5] * 4, [1.0], [0, 1])))
+                wait_for_seq(s, "a", 29)
+                wait_for_seq(s, "b", 19)
+        finally:
+            d.kill()  # a crash: the journal of "a" is torn mid-record
+        segments = sorted((data / "a").glob("journal-*.fncj"))
+        assert len(segments) >= 2  # the current segment and the spare made ahead
+        torn = segments[-2]
+        with torn.open("ab") as fh:
+            fh.write(b"\x40\x00\x00\x00\x12\x34")
+        before = {p.name: p.read_bytes() for p in (data / "a").iterdir()}
+        filler = mnt / "filler"
+        _fill(filler)
+
+        d.restart()  # must come up, not crash-loop
+        try:
+            with zenoh.open(d.client_config()) as s:
+                listed = {i["name"]: i for i in admin(s, "test", "list")["instances"]}
+                assert listed["b"]["state"] == "ready" and listed["b"]["error"] is None
+                assert listed["b"]["seq"] == 19
+                assert listed["a"]["state"] == "failed"
+                assert "No space left on device" in listed["a"]["error"]
+                with pytest.raises(UnavailableError) as err:
+                    info(s, "a")
+                assert "No space left on device" in err.value.message
+                with Events(s, keys.events("a")) as ev:
+                    pub = step_publisher(s, "a")
+                    pub.put(codec.encode(step_to_wire(30, [0.25] * 4, [1.0], [1, 0])))
+                    got = ev.wait_for(lambda e: e.get("code") == "unavailable")
+                assert got["kind"] == "storage" and got["code"] == "unavailable"
+                assert info(s, "b")["seq"] == 19
+            assert "Traceback" not in d.log()
+            after = {p.name: p.read_bytes() for p in (data / "a").iterdir()}
+            assert after == before, "the failed instance's files are left untouched"
+        finally:
+            assert d.stop() == 0
+        filler.unlink()  # the operator frees space and restarts
+        d.restart()
+        try:
+            with zenoh.open(d.client_config()) as s:
+                got = info(s, "a")
+                assert got["seq"] == 29 and got["counters"]["steps"] == 30
+        finally:
             d.stop()

@@ -56,7 +56,8 @@ class Daemon:
     """A running ``fnc-service serve`` subprocess."""
 
     def __init__(self, *, data_dir: Path, service_id: str, port: int, args: list[str],
-                 env: dict[str, str], log_path: Path, ready_timeout: float) -> None:
+                 env: dict[str, str], log_path: Path, ready_timeout: float,
+                 preexec_fn=None) -> None:
         self.data_dir = data_dir
         self.service_id = service_id
         self.port = port
@@ -65,6 +66,7 @@ class Daemon:
         self.ready_timeout = ready_timeout
         self._args = args
         self._env = env
+        self._preexec_fn = preexec_fn  # run in the child before exec (e.g. lower rlimits)
         self.proc: subprocess.Popen = None  # type: ignore[assignment]
         self._log_file = None
         self._launch()
@@ -77,7 +79,7 @@ class Daemon:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "fnc_service", "serve", *self._args],
             stdin=subprocess.DEVNULL, stdout=self._log_file, stderr=subprocess.STDOUT,
-            env=self._env, cwd=str(self.data_dir.parent),
+            env=self._env, cwd=str(self.data_dir.parent), preexec_fn=self._preexec_fn,
         )
         try:
             self._wait_ready()
@@ -171,6 +173,7 @@ def start_daemon(
     zenoh_config: Path | str | None = None,
     env: Mapping[str, str] | None = None,
     ready_timeout: float = 20.0,
+    preexec_fn=None,
 ) -> Daemon:
     """Start a daemon on 127.0.0.1 and return once it logged its ready line."""
     data_dir = Path(data_dir)
@@ -190,4 +193,4 @@ def start_daemon(
         full_env.update(env)
     log_path = data_dir.parent / f"daemon-{service_id}-{port}.log"
     return Daemon(data_dir=data_dir, service_id=service_id, port=port, args=args, env=full_env,
-                  log_path=log_path, ready_timeout=ready_timeout)
+                  log_path=log_path, ready_timeout=ready_timeout, preexec_fn=preexec_fn)

@@ -1,0 +1,125 @@
+"""The daemon's data directory: checked usable, then held with an exclusive lock for life.
+
+::
+
+    lock = DataDirLock.acquire(Path("/var/lib/fnc"), holder={"service": "lab"})
+    ...                                   # snapshots and journals under it
+    lock.release()                        # or just exit: the kernel drops the lock
+
+Two daemons on one directory would each restore every instance and overwrite each
+other's snapshots and journals, so the second one is refused at once: the lock is an
+``flock(LOCK_EX | LOCK_NB)`` on ``<data_dir>/.fnc-service.lock``, whose content (one JSON
+line: pid, service id, host, endpoints, start time) names the holder in the refusal. The
+kernel releases it however the holder ends (SIGKILL included), so a stale file never
+blocks a start. A directory that cannot be used at all (a file, not creatable, read-only)
+raises :class:`DataDirError`; the CLI turns both into distinct exit codes.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import os
+import socket
+import time
+from pathlib import Path
+
+from protocol.errors import StorageError
+
+from .snapfile import os_reason
+
+__all__ = ["LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"]
+
+log = logging.getLogger("fnc_service.datadir")
+
+LOCK_NAME = ".fnc-service.lock"
+
+
+class DataDirError(StorageError):
+    """The data directory cannot be used at all (permanent until an operator acts)."""
+
+
+class DataDirLocked(DataDirError):
+    """Another running daemon holds the data directory."""
+
+
+class DataDirLock:
+    """An acquired lock on a data directory (see the module docstring)."""
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path = path
+        self._fd: int | None = fd
+
+    @classmethod
+    def acquire(cls, path: Path | str, *, holder: dict | None = None) -> DataDirLock:
+        """Create ``path`` if needed, check it is a writable directory and lock it."""
+        path = Path(path)
+        if path.exists() and not path.is_dir():
+            raise DataDirError(f"data directory {path}: exists and is not a directory")
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DataDirError(
+                f"data directory {path}: cannot create it: {os_reason(exc)}") from exc
+        lock_path = path / LOCK_NAME
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise DataDirError(
+                f"data directory {path}: not writable ({lock_path.name}: {os_reason(exc)})"
+            ) from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            who = _describe(_read_holder(fd))
+            os.close(fd)
+            raise DataDirLocked(
+                f"data directory {path}: in use by another fnc-service ({who}); stop it "
+                "or give this one another --data-dir") from None
+        except OSError as exc:
+            os.close(fd)
+            raise DataDirError(
+                f"data directory {path}: cannot lock {lock_path.name}: {os_reason(exc)}"
+            ) from exc
+        if not os.access(path, os.W_OK | os.X_OK):
+            os.close(fd)
+            raise DataDirError(f"data directory {path}: not writable by this user")
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **(holder or {})}
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(info, default=str) + "\n").encode(), 0)
+        except OSError as exc:  # a full disk: the lock holds, only its label is missing
+            log.warning("data directory %s: holder not recorded in %s: %s", path, LOCK_NAME,
+                        os_reason(exc))
+        return cls(path, fd)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the only descriptor drops the flock
+            self._fd = None
+
+
+def _read_holder(fd: int) -> dict:
+    try:
+        data = os.pread(fd, 4096, 0)
+        obj = json.loads(data.decode() or "{}")
+        return obj if isinstance(obj, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _describe(holder: dict) -> str:
+    if not holder:
+        return "holder unknown"
+    parts = [f"pid {holder.get('pid')}"]
+    if holder.get("service") is not None:
+        parts.append(f"service {holder['service']!r}")
+    if holder.get("host"):
+        parts.append(f"host {holder['host']}")
+    if holder.get("endpoints"):
+        parts.append(f"endpoints {','.join(map(str, holder['endpoints']))}")
+    if holder.get("since"):
+        parts.append(f"since {holder['since']}")
+    return ", ".join(parts)
