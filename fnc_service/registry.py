@@ -66,15 +66,15 @@ _GRAVE = ".deleted-"  # InstanceStore.delete renames a directory to this, then r
 
 
 class DescriptorBudgetError(TooLargeError):
-    """A create that would leave fewer than FD_RESERVE descriptors free."""
+    """One more instance would leave fewer than FD_RESERVE descriptors free."""
 
-    def __init__(self, soft: int, open_now: int) -> None:
-        self.what, self.limit, self.got = "open file descriptors", soft, open_now
+    def __init__(self, soft: int, need: int, instances: int) -> None:
+        self.what, self.limit, self.got = "open file descriptors", soft, need
         InvalidError.__init__(self, (
-            f"open file descriptors: a new instance keeps {FDS_PER_INSTANCE} open; "
-            f"{open_now} of the limit {soft} (RLIMIT_NOFILE) are open and {FD_RESERVE} are "
-            "kept free for client sessions and snapshots; raise the daemon's open-file "
-            "limit (systemd LimitNOFILE=) or delete instances"))
+            f"open file descriptors: {instances + 1} instances would need {need} of the "
+            f"limit {soft} (RLIMIT_NOFILE): {FDS_PER_INSTANCE} each, the service's own, and "
+            f"{FD_RESERVE} kept free for client sessions and snapshots; raise the daemon's "
+            "open-file limit (systemd LimitNOFILE=) or delete instances"))
 
 
 def _open_fds() -> int | None:
@@ -205,14 +205,22 @@ class Registry:
             raise ExistsError(f"instance {name!r} exists but is unavailable "
                               f"({self._failed[name]}); delete it first")
 
-    @staticmethod
-    def _check_descriptors() -> None:
+    def _check_descriptors(self) -> None:
+        """Refuse one more instance unless every instance (this one included) can hold
+        its FDS_PER_INSTANCE descriptors with FD_RESERVE still free. Counted from what is
+        open now, with the instances' own descriptors replaced by their full share (a
+        restored instance opens its second one at its first snapshot)."""
         soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
         open_now = _open_fds()
         if soft == resource.RLIM_INFINITY or open_now is None:
             return
-        if open_now + FDS_PER_INSTANCE + FD_RESERVE > soft:
-            raise DescriptorBudgetError(soft, open_now)
+        with self._lock:
+            stores = [i.store for i in self._instances.values() if i.store is not None]
+            count = len(self._instances) + len(self._creating)
+        others = open_now - sum(st.open_descriptors for st in stores)
+        need = others + FDS_PER_INSTANCE * (count + 1) + FD_RESERVE
+        if need > soft:
+            raise DescriptorBudgetError(soft, need, count)
 
     def total_model_bytes(self) -> int:
         return sum(int(i.model.nbytes) for i in self.instances())
@@ -332,6 +340,14 @@ class Registry:
             raise DataDirError(f"data directory {self.data_dir}: {exc.message}") from exc
         self._report_strays(set(names))
         for name in names:
+            try:
+                self._check_descriptors()
+            except TooLargeError as exc:
+                with self._lock:
+                    self._failed[name] = f"not restored: {exc.message}"
+                log.error("instance %s not restored (listed as failed, files left as they "
+                          "are): %s", name, exc.message)
+                continue
             store = self._store(name)
             try:
                 inst, warnings = Instance.restore(store, on_advance=self._on_advance)

@@ -202,6 +202,11 @@ class InstanceStore:
             return _max_seq(journal, self._snapshot_seq)
 
     @property
+    def open_descriptors(self) -> int:
+        """Journal descriptors this store holds now (a racy count, for budgeting)."""
+        return ((self._fd is not None) + (self._spare is not None) + len(self._retired))
+
+    @property
     def error(self) -> str | None:
         """The sticky storage failure blocking appends, or None when healthy."""
         return self._error

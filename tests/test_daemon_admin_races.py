@@ -121,12 +121,13 @@ def test_admin_ops_racing_on_a_few_names_keep_registry_files_and_tokens_in_step(
     def worker(seed: int) -> None:
         rnd = random.Random(seed)
         with zenoh.open(daemon.client_config()) as s:
-            for _ in range(40):
+            for _ in range(120):
                 name = rnd.choice(names)
                 op = rnd.choice(["create", "create", "delete", "snapshot"])
                 body = {"name": name}
                 if op == "create":
-                    body.update(n_features=rnd.choice([2, 64, 400]), n_actions=2)
+                    # 700 features, 4 actions: a 24 MB dense model, snapshots take a while
+                    body.update(n_features=rnd.choice([2, 700]), n_actions=4)
                 try:
                     admin(s, "test", op, timeout=30, **body)
                     with lock:

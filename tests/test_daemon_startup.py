@@ -201,3 +201,47 @@ def test_creates_are_refused_before_descriptors_run_out_and_each_refusal_is_logg
         assert f"final snapshots written count={created}" in d.log()
     finally:
         d.stop()
+
+
+def test_a_restart_under_a_lower_descriptor_limit_restores_what_fits_and_lists_the_rest(
+        tmp_path):
+    d = start_daemon(tmp_path / "data")
+    names = [f"i{i:02d}" for i in range(40)]
+    try:
+        with zenoh.open(d.client_config()) as s:
+            for name in names:
+                admin(s, "test", "create", name=name, n_features=2, n_actions=2)
+    finally:
+        assert d.stop() == 0
+
+    def low_hard() -> None:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (200, 200))
+
+    d = start_daemon(tmp_path / "data", preexec_fn=low_hard)
+    try:
+        with zenoh.open(d.client_config()) as s:
+            listed = {i["name"]: i for i in admin(s, "test", "list")["instances"]}
+            assert set(listed) == set(names)
+            ready = sorted(n for n, i in listed.items() if i["state"] == "ready")
+            failed = sorted(n for n, i in listed.items() if i["state"] == "failed")
+            assert ready and failed, listed
+            assert all("file descriptors" in listed[n]["error"] for n in failed)
+            # What was restored works, and so do new sessions and snapshots.
+            sessions = [zenoh.open(d.client_config()) for _ in range(20)]
+            try:
+                for extra in sessions:
+                    assert info(extra, ready[0])["n_features"] == 2
+            finally:
+                for extra in sessions:
+                    extra.close()
+            assert len(admin(s, "test", "snapshot")["snapshots"]) == len(ready)
+        assert "Traceback" not in d.log()
+    finally:
+        assert d.stop() == 0
+    d = start_daemon(tmp_path / "data")  # the operator raises the limit: all come back
+    try:
+        with zenoh.open(d.client_config()) as s:
+            states = {i["name"]: i["state"] for i in admin(s, "test", "list")["instances"]}
+            assert states == dict.fromkeys(names, "ready")
+    finally:
+        d.stop()
