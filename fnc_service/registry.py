@@ -141,7 +141,7 @@ class Registry:
             if reason is not None:
                 raise UnavailableError(
                     f"instance {name!r} is unavailable: {reason}; its files in "
-                    f"{self.data_dir / name} are left as they were: fix the cause and "
+                    f"{self.data_dir / name} are kept (nothing is deleted): fix the cause and "
                     "restart the service (or delete the instance)")
             raise NotFoundError(f"no instance named {name!r} on service {self.config.service.id!r}")
         return inst

@@ -137,7 +137,7 @@ class StorageError(FncError):
 
 class UnavailableError(FncError):
     """An instance that exists on disk but could not be recovered at start (the message
-    says why); its files are left as they were until an operator fixes the cause."""
+    says why); its files are kept until an operator fixes the cause."""
 
     code = "unavailable"
 
