@@ -334,6 +334,45 @@ def test_delete_removes_the_instance(tmp_path):
     InstanceStore(tmp_path / "never-created").delete()  # nothing to delete: no error
 
 
+def test_a_late_delete_leaves_a_newer_instance_of_the_same_name_alone(tmp_path):
+    old = InstanceStore(tmp_path / "a")
+    old.append(step(0))
+    old.save_snapshot(b"old", seq=0, meta={})
+    os.rename(tmp_path / "a", tmp_path / "gone")  # the old directory, moved away
+    new = InstanceStore(tmp_path / "a")             # a newer instance of that name
+    new.append(step(5))
+    new.save_snapshot(b"new", seq=5, meta={})
+    before = names(tmp_path / "a")
+    old.delete()  # must not remove the directory it did not open
+    assert names(tmp_path / "a") == before
+    new.close()
+    assert reopen(tmp_path / "a").blob == b"new"
+
+
+def test_files_of_any_generation_width_are_ours_and_others_are_left_alone(tmp_path):
+    s = InstanceStore(tmp_path / "a", keep=1)
+    s.recover()
+    s.close()
+    d = tmp_path / "a"
+    strays = ["snapshot-9999999999.fncs.orig", "journal-0000000001.fncj.bak", "notes.tmp",
+              "snapshot-00000000002.fncs", "journal-99999999999999999999999.fncj"]
+    for name in strays:
+        (d / name).write_bytes(b"not ours")
+    s = InstanceStore(d, keep=1)
+    rec = s.recover()
+    assert all(n in rec.warnings[-1] for n in strays), rec.warnings
+    s._next_gen = 10**10  # as after ten billion snapshots: names grow to 11 digits
+    s.append(step(1))
+    s.save_snapshot(b"wide", seq=1, meta={})
+    s.append(step(2))
+    s.save_snapshot(b"wider", seq=2, meta={})  # prunes the older generations, not strays
+    s.close()
+    assert {"snapshot-10000000001.fncs", "journal-10000000001.fncj"} <= set(names(d))
+    assert set(strays) <= set(names(d))
+    rec = reopen(d)
+    assert rec.blob == b"wider" and rec.meta["seq"] == 2
+
+
 # ------------------------------------------------------------ the format, byte by byte
 def test_journal_file_format_is_the_documented_one(tmp_path):
     s = InstanceStore(tmp_path / "a")
