@@ -36,10 +36,11 @@ from protocol.errors import (
     InvalidError,
     NotFoundError,
     NotReadyError,
+    UnavailableError,
     error_to_wire,
 )
 
-from .config import Config, ConfigError, InstanceSpec
+from .config import Config, ConfigError, InstanceSpec, SessionOpenError
 from .registry import Registry
 from .waiters import Parked, Waiters
 from .zconfig import front_config, internal_config, listen_endpoints
@@ -106,7 +107,8 @@ class Service:
                     self._queries = self._second
         except zenoh.ZError as exc:
             self._close_sessions()
-            raise ConfigError(f"cannot open Zenoh session on {self.endpoints}: {exc}") from exc
+            raise SessionOpenError(f"cannot open Zenoh session on {self.endpoints}: {exc}") \
+                from exc
         log.info("zenoh session open mode=%s endpoints=%s sessions=%s",
                  front_conf.get_json("mode"), ",".join(self.endpoints), cfg.service.sessions)
         # Import the model (and compile its kernels) now, not on the first create.
@@ -212,16 +214,20 @@ class Service:
         self.waiters.notify(name)
 
     def _on_change(self, name: str, present: bool) -> None:
+        """Make the instance's token match what the registry serves *now* (``present``
+        is the caller's view, which a later change of the same name may have overtaken)."""
         front = self._front
         if front is None or not self._serving:
             return
         with self._token_lock:
-            old = self._tokens.pop(name, None)
-            if old is not None:
-                _undeclare(old)
+            present = self.registry.serves(name)
+            if present == (name in self._tokens):
+                return
             if present:
                 self._tokens[name] = front.liveliness().declare_token(
                     keys.live_instance(name, self.prefix))
+            else:
+                _undeclare(self._tokens.pop(name))
 
     # ------------------------------------------------------------------ events
     def _event(self, name: str | None, kind: str, reason: str, seq: int | None = None,
@@ -265,6 +271,9 @@ class Service:
             return None
         try:
             inst = self.registry.get(name)
+        except UnavailableError as exc:  # hosted, but its recovery failed at start
+            self._reject(name, topic, exc)
+            return None
         except NotFoundError as exc:
             if self.config.service.serve_unknown:
                 self.counters["unknown_instance"] += 1
@@ -346,41 +355,46 @@ class Service:
     def _durable_loop(self) -> None:
         """Publish a ``durable`` event when an instance's durability advances, and fsync a
         journal whose tail is an act-only completion once the instance goes quiet (the
-        store's own interval flush covers the stream; this covers the last message)."""
-        seen: dict[str, tuple[int | None, bool]] = {}
-        quiet: dict[str, int | None] = {}
-        troubled: dict[str, str] = {}  # instance -> the storage problem last announced
+        store's own interval flush covers the stream; this covers the last message).
+        State is kept per instance object, so a re-created name starts afresh."""
+        seen: dict[Any, tuple[int | None, bool]] = {}
+        quiet: dict[Any, int | None] = {}
+        troubled: dict[Any, str] = {}  # instance -> the storage problem last seen
         last_probe = 0.0
         while not self._stop.wait(0.1):
             now = time.monotonic()
             probe, last_probe = (True, now) if now - last_probe >= 0.5 else (False, last_probe)
-            for inst in self.registry.instances():
+            current = self.registry.instances()
+            for table in (seen, quiet, troubled):
+                for gone in set(table).difference(current):
+                    del table[gone]
+            for inst in current:
                 self._watch_storage(inst, troubled, probe)
                 try:
-                    if quiet.get(inst.name, -1) == inst.last_seq:
+                    if quiet.get(inst, -1) == inst.last_seq:
                         inst.sync_completion()
-                    quiet[inst.name] = inst.last_seq
+                    quiet[inst] = inst.last_seq
                     state = inst.durability()
                 except FncError as exc:  # a store in trouble reports through info
                     log.debug("durability of %s unknown: %s", inst.name, exc)
                     continue
                 d, completed = state
-                if d is not None and seen.get(inst.name) != state:
-                    seen[inst.name] = state
+                if d is not None and seen.get(inst) != state:
+                    seen[inst] = state
                     self._event(inst.name, "durable", f"steps up to {d} are on disk",
                                 durable_seq=d, durable_completed=completed)
 
-    def _watch_storage(self, inst: Any, troubled: dict[str, str], probe: bool) -> None:
+    def _watch_storage(self, inst: Any, troubled: dict[Any, str], probe: bool) -> None:
         """Notice by itself that an instance's journal works again: a failed append is
         retried with a record that changes nothing (every 0.5 s); a failed fsync clears
         with the snapshot the snapshotter retries. Recovery is announced as a ``storage``
         event with ``recovered: true`` (no topic), so writers know when to resend."""
         problem = inst.storage_problem()
         if problem is not None:
-            troubled[inst.name] = problem
+            troubled[inst] = problem
             if probe and inst.probe_storage():
                 problem = inst.storage_problem()
-        if problem is None and troubled.pop(inst.name, None) is not None:
+        if problem is None and troubled.pop(inst, None) is not None:
             log.info("instance %s: journal writable again", inst.name)
             self._event(inst.name, "storage", "the journal is writable again; resend what "
                         "was refused", recovered=True)
@@ -505,7 +519,12 @@ class Service:
         for inst in self.registry.instances():
             m = inst.model
             out.append({"name": inst.name, "n_features": m.n_features, "n_actions": m.n_actions,
-                        "n_rewards": m.n_rewards, "seq": inst.last_seq})
+                        "n_rewards": m.n_rewards, "seq": inst.last_seq, "state": "ready",
+                        "error": None})
+        for name, reason in self.registry.failed().items():
+            out.append({"name": name, "n_features": None, "n_actions": None,
+                        "n_rewards": None, "seq": None, "state": "failed", "error": reason})
+        out.sort(key=lambda entry: entry["name"])
         return {"service": self.id, "prefix": self.prefix, "instances": out,
                 "counters": dict(self.counters)}
 
@@ -516,8 +535,8 @@ class Service:
 
 
 #: Event kind for each refusal code (SPEC section 7); anything else is ``rejected``.
-_EVENT_KIND = {"storage": "storage", "not_found": "unknown_instance", "gap": "gap",
-               "conflict": "conflict"}
+_EVENT_KIND = {"storage": "storage", "unavailable": "storage",
+               "not_found": "unknown_instance", "gap": "gap", "conflict": "conflict"}
 
 
 def _not_ready(inst: Any, min_seq: int) -> NotReadyError:

@@ -17,6 +17,7 @@
     ├── ConflictError                code "conflict": another writer holds the instance
     ├── UnreachableError (ConnectionError)  no service answered at all (client side)
     ├── DeliveryError                a client closed with messages never acknowledged
+    ├── UnavailableError             code "unavailable": stored, but its start-up recovery failed
     └── RemoteError                  code "internal" or unknown: the service failed
 
 Every error has a wire ``code`` and a ``message``; remote failures travel as
@@ -45,6 +46,7 @@ __all__ = [
     "ConflictError",
     "UnreachableError",
     "DeliveryError",
+    "UnavailableError",
     "RemoteError",
     "error_to_wire",
     "error_from_wire",
@@ -185,6 +187,11 @@ class DeliveryError(FncError):
         super().__init__(message)
         self.undelivered = undelivered
         self.entries = list(entries)
+class UnavailableError(FncError):
+    """An instance that exists on disk but could not be recovered at start (the message
+    says why); its files are kept until an operator fixes the cause."""
+
+    code = "unavailable"
 
 
 class RemoteError(FncError):
@@ -204,6 +211,7 @@ _BY_CODE: dict[str, type[FncError]] = {
     "storage": StorageError,
     "gap": GapError,
     "conflict": ConflictError,
+    "unavailable": UnavailableError,
 }
 
 
