@@ -3,9 +3,10 @@
 ::
 
     with FeedbackClient("robot1") as fb:
-        fb.send(+1)                       # channel 0
+        fb.send(+1)                       # channel 0, with the trace current on arrival
         fb.send(-1, channel="comfort", source="alice")
-        fb.confirm()                      # wait until the service made both durable
+        fb.send(+1, at_seq=seq)           # rates step seq (its trace), even if late
+        fb.confirm()                      # wait until the service made all durable
 
 Each message is applied on arrival as one reward update of that channel with the
 instance's current trace (eq 11). Delivery is exactly-once, like steps (SPEC section 4):
@@ -131,19 +132,27 @@ class FeedbackClient(ClientBase):
                          timeout=self.timeout)
 
     # ----------------------------------------------------------------- sending
-    def send(self, value: float, channel: int | str = 0, source: str | None = None) -> dict:
-        """Publish one feedback value; returns the message sent. Bad input raises here."""
+    def send(self, value: float, channel: int | str = 0, source: str | None = None, *,
+             at_seq: int | None = None) -> dict:
+        """Publish one feedback value; returns the message sent. Bad input raises here.
+
+        ``at_seq``: the step this rates (e.g. the seq ``AgentClient.step`` returned): the
+        service applies it with the trace right after that step, waiting for the step if
+        it has not arrived yet. Without it, the trace current when it arrives is used.
+        """
         self._check_open()
         src = self.source if source is None else source
-        msg: dict[str, Any] = {"channel": channel, "value": value}
+        msg: dict[str, Any] = {"channel": _plain_channel(channel), "value": _plain(value)}
         if src is not None:
             msg["source"] = src
+        if at_seq is not None:
+            msg["at_seq"] = _plain(at_seq)
         checked = messages.parse_reward(msg)  # the same checks the service makes
         with self._lock:
             n = self.sent
             wire_msg = messages.reward_to_wire(
                 checked.channel, checked.value, checked.source,
-                writer=self.writer if self._streams else None, n=n)
+                writer=self.writer if self._streams else None, n=n, at_seq=checked.at_seq)
             payload = codec.encode(wire_msg)
             if self._streams:
                 self._wait_for_room()
@@ -301,3 +310,13 @@ class FeedbackClient(ClientBase):
                 entries=entries) from failure
         if failure is not None and not isinstance(failure, (TimeoutError, ConnectionError)):
             raise failure  # a rejection the caller has not seen yet
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars (a reward or a seq computed with numpy) as plain Python numbers."""
+    item = getattr(value, "item", None)
+    return item() if callable(item) and getattr(value, "shape", None) == () else value
+
+
+def _plain_channel(channel: Any) -> Any:
+    return channel if isinstance(channel, str) else _plain(channel)

@@ -4,12 +4,14 @@
 
     fnc-feedback robot1 1                 # +1 on channel 0
     fnc-feedback robot1 --channel comfort -0.5 --source alice
+    fnc-feedback robot1 1 --at-seq 41     # rates step 41 (its trace), even if sent late
     fnc-feedback robot1 --interactive     # keys: + (+1)  - (-1)  0 (0)  q (quit)
 
-Interactive mode reads single key presses from the terminal (no Enter), sends +1,
--1 or 0 on the chosen channel and prints each value sent, so a person watching an
-agent can reward it as it acts. Exit codes as for ``fnc``: 0 success, 1 refused by the
-service, 2 bad command line, 3 service unreachable.
+Interactive mode shows the instance's newest step as the agent advances ("step 41"),
+reads single key presses from the terminal (no Enter), sends +1, -1 or 0 on the chosen
+channel for the last step it showed (``at_seq``) and prints each value sent, so a person
+watching an agent can reward what it just did. Exit codes as for ``fnc``: 0 success,
+1 refused by the service, 2 bad command line, 3 service unreachable.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import math
 import os
 import sys
 import termios
+import threading
 import tty
 from collections.abc import Iterator, Sequence
 from typing import IO
@@ -64,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--source", help="who sends it (logged by the service)")
     parser.add_argument(
+        "--at-seq", type=int, default=None, metavar="SEQ",
+        help="the step this rates: applied with the trace right after step SEQ "
+             "(interactive mode rates the last step it shows)")
+    parser.add_argument(
         "--interactive", "-i", action="store_true", help="send +1/-1/0 with the keys + - 0; q quits"
     )
     parser.add_argument(
@@ -89,17 +96,62 @@ def _fmt(value: float) -> str:
     return f"{value:+g}" if value else "0"
 
 
-def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], out: IO[str]) -> int:
-    """The key loop; returns how many values were sent."""
+class _StepWatch:
+    """Shows the instance's newest step as it advances (polling ``info``), and remembers
+    the last one shown: that is the step a key press rates (``at_seq``)."""
+
+    def __init__(self, client: FeedbackClient, out: IO[str], lock: threading.Lock,
+                 period: float = 0.25) -> None:
+        self.client, self.out, self.lock, self.period = client, out, lock, period
+        self.shown: int | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fnc-feedback-watch",
+                                        daemon=True)
+
+    def __enter__(self) -> _StepWatch:
+        self.poll()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def poll(self) -> None:
+        try:
+            info = self.client.info()
+        except (FncError, TimeoutError, ConnectionError):
+            return
+        seq = info.get("seq")
+        if isinstance(seq, int) and seq != self.shown:
+            with self.lock:
+                self.shown = seq
+                self.out.write(f"step {seq}\n")
+                self.out.flush()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self.poll()
+
+
+def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], out: IO[str],
+                at_steps: bool = True) -> int:
+    """The key loop; returns how many values were sent. With ``at_steps``, the newest
+    step is shown as the agent advances and each key rates the last step shown."""
     sent = 0
     fd = stdin.fileno()
-    with _cbreak(stdin):
+    lock = threading.Lock()
+    watch = _StepWatch(client, out, lock)
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(_cbreak(stdin))
         # The prompt only once keys are read one by one: whoever reacts to it is safe.
         out.write(
             f"feedback for {client.name!r} channel {channel!r}: "
             "press + (+1), - (-1), 0 (0); q quits\n"
         )
         out.flush()
+        if at_steps:
+            stack.enter_context(watch)  # then the newest step, and each one after it
         while True:
             raw = os.read(fd, 1)
             if not raw:
@@ -110,12 +162,15 @@ def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], o
             if key not in KEYS:
                 continue  # ignore other keys (arrows, letters) without noise
             value = KEYS[key]
-            client.send(value, channel=channel)
+            at_seq = watch.shown if at_steps else None
+            client.send(value, channel=channel, at_seq=at_seq)
             sent += 1
-            out.write(f"sent {_fmt(value)} (#{sent})\n")
-            for err in client.rejections():
-                out.write(f"  refused by the service: {err.message}\n")
-            out.flush()
+            with lock:
+                rated = "" if at_seq is None else f" for step {at_seq}"
+                out.write(f"sent {_fmt(value)}{rated} (#{sent})\n")
+                for err in client.rejections():
+                    out.write(f"  refused by the service: {err.message}\n")
+                out.flush()
     return sent
 
 
@@ -141,9 +196,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 applied = client.confirm()
                 print(f"done: the service applied {applied} value(s)")
             else:
-                client.send(args.value, channel=args.channel)
+                client.send(args.value, channel=args.channel, at_seq=args.at_seq)
                 client.confirm()
-                print(f"sent {_fmt(args.value)} to {args.name} channel {args.channel}")
+                rated = "" if args.at_seq is None else f" for step {args.at_seq}"
+                print(f"sent {_fmt(args.value)} to {args.name} channel {args.channel}{rated}")
     except (ConnectionError, TimeoutError, DeliveryError) as exc:  # UnreachableError too
         print(f"fnc-feedback: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE

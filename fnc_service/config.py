@@ -138,8 +138,10 @@ class LimitsSection(_Section):
     max_instances: int = Field(1000, ge=1)
     #: Total approximate model memory (Cartographer.nbytes summed) over all instances.
     max_model_bytes: int = Field(2 << 30, ge=1024)
-    #: Longest a predict with ``min_seq`` may wait (ms), whatever the request asks.
+    #: Longest a predict with ``min_seq``, or a reward with ``at_seq``, may wait (ms).
     max_wait_ms: int = Field(10_000, ge=0)
+    #: Completed steps per instance whose trace is kept for rewards with ``at_seq``.
+    feedback_window: int = Field(10_000, ge=0)
 
 
 class InstanceSpec(_Section):

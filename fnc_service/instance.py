@@ -35,6 +35,7 @@ Usage::
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -48,14 +49,18 @@ import numpy as np
 from protocol import messages
 from protocol.errors import (
     ConflictError,
+    FncError,
     GapError,
     InvalidError,
+    NotReadyError,
     SnapshotError,
     StorageError,
+    TooLargeError,
     ValueRangeError,
 )
 
 from .config import InstanceSpec
+from .trace_history import DEFAULT_WINDOW, HistoryError, TraceHistory
 
 if TYPE_CHECKING:  # the store is optional for in-memory use (tests, benchmarks)
     from .store import InstanceStore
@@ -68,6 +73,10 @@ _COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "fe
              "feedback_duplicates")
 #: Feedback writers whose stream position is remembered (least recently used go first).
 MAX_FEEDBACK_WRITERS = 4096
+#: Rewards that may wait for the step they rate, per instance.
+MAX_WAITING_REWARDS = 1000
+#: What :meth:`Instance.feedback` returns for a reward that waits for its step.
+WAITING = "waiting"
 
 
 def build_model(spec: InstanceSpec) -> Any:
@@ -92,7 +101,8 @@ class Instance:
     """A named model plus everything the service keeps about it. Thread-safe."""
 
     def __init__(self, spec: InstanceSpec, model: Any, *, store: InstanceStore | None = None,
-                 on_advance: Callable[[str], None] | None = None) -> None:
+                 on_advance: Callable[[str], None] | None = None,
+                 feedback_window: int = DEFAULT_WINDOW) -> None:
         self.spec = spec
         self.name = spec.name
         self.model = model
@@ -129,21 +139,33 @@ class Instance:
         self.feedback_streams: OrderedDict[str, list[int]] = OrderedDict()
         # Called (outside the lock) when last_seq advances, to wake min_seq waiters.
         self._on_advance = on_advance
+        # Traces of recent steps, for rewards that name the step they rate (``at_seq``),
+        # and such rewards waiting for their step, in arrival order: (deadline, reward).
+        p = model.params
+        self.history = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
+                                    window=feedback_window, gamma=p["trace_memory"],
+                                    floor=p["trace_floor"])
+        self.history.start(*model.trace())
+        self.waiting_rewards: collections.deque[tuple[float, messages.Reward]] = \
+            collections.deque()
 
     # ------------------------------------------------------------------ creation
     @classmethod
     def create(cls, spec: InstanceSpec, *, store: InstanceStore | None = None,
-               on_advance: Callable[[str], None] | None = None) -> Instance:
+               on_advance: Callable[[str], None] | None = None,
+               feedback_window: int = DEFAULT_WINDOW) -> Instance:
         """A new instance; with a store, its first snapshot is written at once (so it
         survives a crash before any step)."""
-        inst = cls(spec, build_model(spec), store=store, on_advance=on_advance)
+        inst = cls(spec, build_model(spec), store=store, on_advance=on_advance,
+                   feedback_window=feedback_window)
         if store is not None:
             inst.snapshot()
         return inst
 
     @classmethod
     def restore(cls, store: InstanceStore, *,
-                on_advance: Callable[[str], None] | None = None) -> tuple[Instance, list[str]]:
+                on_advance: Callable[[str], None] | None = None,
+                feedback_window: int = DEFAULT_WINDOW) -> tuple[Instance, list[str]]:
         """Load the newest good snapshot and replay the journal after it.
 
         Returns the instance and the warnings of the recovery (what was skipped).
@@ -165,7 +187,8 @@ class Instance:
         if (model.n_features, model.n_actions, model.n_rewards) != (
                 spec.n_features, spec.n_actions, spec.n_rewards):
             raise SnapshotError("model dimensions differ from meta.spec")
-        inst = cls(spec, model, store=store, on_advance=on_advance)
+        inst = cls(spec, model, store=store, on_advance=on_advance,
+                   feedback_window=feedback_window)
         last_seq, pending = meta.get("last_seq"), meta.get("pending", False)
         counters = meta.get("counters", {})
         if last_seq is not None and (type(last_seq) is not int or last_seq < 0):
@@ -181,6 +204,11 @@ class Instance:
         for k in _COUNTERS:
             inst.counters[k] = counters.get(k, 0)
         inst._restore_streams(meta)
+        if "trace_history" in meta:  # else: starts now (snapshots before at_seq existed)
+            try:
+                inst.history.load_state(meta["trace_history"])
+            except ValueError as exc:
+                raise SnapshotError(f"meta.trace_history: {exc}") from exc
         # The snapshot just loaded is the last one (its record is what the store added).
         inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
                               "generation": meta.get("generation", rec.generation),
@@ -224,6 +252,7 @@ class Instance:
             "writer": self.writer,
             "next_n": self.next_n,
             "feedback_streams": {w: st[0] for w, st in self.feedback_streams.items()},
+            "trace_history": self.history.snapshot_state(self.model.trace()),
         }
 
     def count(self, counter: str) -> None:
@@ -429,7 +458,7 @@ class Instance:
         advanced = False
         if step.sensors is not None:
             if self.pending:
-                model.act_valid(np.zeros(model.n_actions))
+                self._act(self.last_seq, np.zeros(model.n_actions))  # type: ignore[arg-type]
                 self.counters["auto_completed"] += 1
             # check_step validated everything: skip the model's own checks (per-step cost).
             rewards = step.rewards
@@ -443,11 +472,17 @@ class Instance:
             self.counters["steps"] += 1
             advanced = True
         if step.actions is not None:
-            model.act_valid(step.actions)
+            self._act(step.seq, step.actions)
             self.pending = False
             self.counters["actions"] += 1
         self.changes_since_snapshot += 1
         return advanced
+
+    def _act(self, seq: int, actions: np.ndarray) -> None:
+        """Complete step ``seq`` on the model, keeping its trace for late rewards."""
+        model = self.model
+        model.act_valid(actions)
+        self.history.record(seq, model.feature_trace_ref(), actions, model.trace)
 
     def resolve_channel(self, channel: int | str) -> int:
         if isinstance(channel, str):
@@ -459,43 +494,113 @@ class Instance:
                 "channel", f"a channel index in [0, {self.model.n_rewards - 1}]", channel)
         return channel
 
-    def feedback(self, reward: messages.Reward) -> int | None:
-        """Apply one feedback message (eq 11 on one channel); returns the channel index,
-        or None for a resend of a stream message already applied (a duplicate)."""
-        writer, n = reward.writer, reward.n
+    def feedback(self, reward: messages.Reward, *, wait_s: float = 10.0) -> int | str | None:
+        """Apply one feedback message (eq 11 on one channel): returns the channel index,
+        None for a resend of a stream message already applied (a duplicate), or
+        ``WAITING`` when it waits for the step it rates (``at_seq``) or behind rewards
+        that do (at most ``wait_s``; :meth:`drain_rewards` applies or expires them)."""
         with self.lock:
             if self.deleted:
                 raise InvalidError(f"instance {self.name!r} was deleted")
-            expected = 0
-            if writer is not None:
-                state = self.feedback_streams.get(writer)
-                expected = 0 if state is None else state[0]
-                if n < expected:  # type: ignore[operator]
-                    self.counters["feedback_duplicates"] += 1
-                    return None
-                if n > expected:  # type: ignore[operator]
+            if self.waiting_rewards or (reward.at_seq is not None
+                                        and not self._completed(reward.at_seq)):
+                if len(self.waiting_rewards) >= MAX_WAITING_REWARDS:
                     self.counters["rejected"] += 1
-                    raise GapError(
-                        f"reward: message {n} of writer {writer!r} skips one; resend from "
-                        f"message {expected}", writer=writer, n=n, expected_n=expected)
-            try:
-                k = self.resolve_channel(reward.channel)
-            except InvalidError:
-                self.counters["rejected"] += 1
-                if writer is not None:  # judged: its number is used up, durably
+                    raise TooLargeError("rewards waiting for their step", MAX_WAITING_REWARDS,
+                                        len(self.waiting_rewards) + 1)
+                self.waiting_rewards.append((time.monotonic() + wait_s, reward))
+                return WAITING
+            return self._feedback_locked(reward)
+
+    def drain_rewards(self, now: float | None = None) -> list[tuple[messages.Reward, Any]]:
+        """Apply the waiting rewards whose step is complete, in order, and refuse those
+        whose wait is over; returns ``(reward, channel | None | FncError)`` for each."""
+        now = time.monotonic() if now is None else now
+        out: list[tuple[messages.Reward, Any]] = []
+        with self.lock:
+            waiting = self.waiting_rewards
+            while waiting:
+                deadline, reward = waiting[0]
+                if reward.at_seq is not None and not self._completed(reward.at_seq):
+                    if now < deadline:
+                        break
+                    waiting.popleft()
+                    self.counters["rejected"] += 1
+                    error = NotReadyError(
+                        f"reward at_seq {reward.at_seq}: that step was not completed within "
+                        f"the wait (last observed {self.last_seq}, "
+                        f"{'pending' if self.pending else 'completed'})")
+                    out.append((reward, self._judged(reward, error)))
+                    continue
+                waiting.popleft()
+                try:
+                    out.append((reward, self._feedback_locked(reward)))
+                except FncError as exc:
+                    out.append((reward, exc))
+        return out
+
+    def _completed(self, seq: int) -> bool:
+        last = self.last_seq
+        return last is not None and (seq < last or (seq == last and not self.pending))
+
+    def _judged(self, reward: messages.Reward, error: FncError) -> FncError:
+        """A stream reward refused for good uses up its number (lock held)."""
+        writer, n = reward.writer, reward.n
+        if writer is not None:
+            state = self.feedback_streams.get(writer)
+            if n == (0 if state is None else state[0]):
+                try:
                     number = self._journal({"t": "fskip", "writer": writer, "n": n})
-                    self._feedback_done(writer, n, number)  # type: ignore[arg-type]
-                raise
-            record: dict[str, Any] = {"t": "feedback", "channel": k, "value": reward.value}
-            if writer is not None:
-                record["writer"], record["n"] = writer, n
-            number = self._journal(record)
-            self.model.feedback(k, reward.value)
-            self.counters["feedback"] += 1
-            self.changes_since_snapshot += 1
-            if writer is not None:
+                except StorageError as exc:
+                    return exc  # not used up: the sender resends it
                 self._feedback_done(writer, n, number)  # type: ignore[arg-type]
+        return error
+
+    def _feedback_locked(self, reward: messages.Reward) -> int | None:
+        writer, n = reward.writer, reward.n
+        if writer is not None:
+            state = self.feedback_streams.get(writer)
+            expected = 0 if state is None else state[0]
+            if n < expected:  # type: ignore[operator]
+                self.counters["feedback_duplicates"] += 1
+                return None
+            if n > expected:  # type: ignore[operator]
+                self.counters["rejected"] += 1
+                raise GapError(
+                    f"reward: message {n} of writer {writer!r} skips one; resend from "
+                    f"message {expected}", writer=writer, n=n, expected_n=expected)
+        try:
+            k = self.resolve_channel(reward.channel)
+            trace = None if reward.at_seq is None else self._trace_at(reward.at_seq)
+        except InvalidError as exc:
+            self.counters["rejected"] += 1
+            raise self._judged(reward, exc) from None
+        record: dict[str, Any] = {"t": "feedback", "channel": k, "value": reward.value}
+        if reward.at_seq is not None:
+            record["at_seq"] = reward.at_seq
+        if writer is not None:
+            record["writer"], record["n"] = writer, n
+        number = self._journal(record)
+        self._apply_feedback(k, reward.value, trace)
+        self.counters["feedback"] += 1
+        self.changes_since_snapshot += 1
+        if writer is not None:
+            self._feedback_done(writer, n, number)  # type: ignore[arg-type]
         return k
+
+    def _trace_at(self, seq: int) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            return self.history.trace_at(seq)
+        except HistoryError as exc:
+            raise ValueRangeError("at_seq", "a completed step within the feedback window "
+                                  f"({exc})", seq) from None
+
+    def _apply_feedback(self, k: int, value: float,
+                        trace: tuple[np.ndarray, np.ndarray] | None) -> None:
+        if trace is None:
+            self.model.feedback(k, value)  # the current trace
+        else:
+            self.model.feedback_trace(k, value, *trace)
 
     def _feedback_done(self, writer: str, n: int, number: int) -> None:
         """Writer's message ``n`` is journalled as record ``number`` (lock held)."""
@@ -582,8 +687,12 @@ class Instance:
             writer, n = messages.parse_stream(record, kind)
             if kind == "feedback":
                 k = self.resolve_channel(record.get("channel"))  # type: ignore[arg-type]
-                value = messages.parse_reward({"channel": k, "value": record.get("value")}).value
-                self.model.feedback(k, value)
+                wire = {"channel": k, "value": record.get("value")}
+                if record.get("at_seq") is not None:
+                    wire["at_seq"] = record["at_seq"]
+                reward = messages.parse_reward(wire)
+                trace = None if reward.at_seq is None else self._trace_at(reward.at_seq)
+                self._apply_feedback(k, reward.value, trace)
                 self.counters["feedback"] += 1
                 self.changes_since_snapshot += 1
             if writer is not None:

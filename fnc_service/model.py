@@ -395,6 +395,30 @@ class Cartographer:
                 self._xa, self._x[self._xa], np.array([k]), np.array([v])
             )
 
+    def feedback_trace(self, channel: int, value: float, rows: np.ndarray,
+                       values: np.ndarray) -> None:
+        """One reward update of one channel (eq 11) with a given feature-action trace:
+        ``rows`` (sorted, unique row indices i*(N+2)+j) and their X values, as returned by
+        :meth:`trace` (or rebuilt by :class:`fnc_service.trace_history.TraceHistory`).
+        With ``reward_boost`` the rate uses the occupancy as it is now."""
+        k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
+        v = validate.finite_number(value, "value")
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.size:
+            self._update_rewards(rows, np.asarray(values, dtype=np.float64),
+                                 np.array([k]), np.array([v]))
+
+    def trace(self) -> tuple[np.ndarray, np.ndarray]:
+        """The feature-action trace X (eq 5) as ``(rows, values)``: the sorted rows
+        i*(N+2)+j where X > 0 and their values (copies)."""
+        rows = np.flatnonzero(self._x) if self._whole else self._xa.copy()
+        return rows.astype(np.int64), self._x[rows]
+
+    def feature_trace_ref(self) -> np.ndarray:
+        """s_bar (eq 4) itself, not a copy: the model never changes it in place (each
+        observation makes a new one), and neither may the caller."""
+        return self._f
+
     def act(self, actions: Any) -> None:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
         self.act_valid(validate.binary_vector(actions, self.n_actions, "actions"))

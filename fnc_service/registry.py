@@ -269,7 +269,8 @@ class Registry:
             self._creating[name] = size
         try:
             store = self._store(name)
-            inst = Instance(spec, probe, store=store, on_advance=self._on_advance)
+            inst = Instance(spec, probe, store=store, on_advance=self._on_advance,
+                            feedback_window=self.config.limits.feedback_window)
             try:
                 inst.snapshot()
             except BaseException:
@@ -350,7 +351,9 @@ class Registry:
                 continue
             store = self._store(name)
             try:
-                inst, warnings = Instance.restore(store, on_advance=self._on_advance)
+                inst, warnings = Instance.restore(
+                    store, on_advance=self._on_advance,
+                    feedback_window=self.config.limits.feedback_window)
             except Exception as exc:  # anything: it stays inside this instance
                 reason = exc.message if isinstance(exc, FncError) else \
                     f"{type(exc).__name__}: {exc}"

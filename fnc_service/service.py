@@ -41,6 +41,7 @@ from protocol.errors import (
 )
 
 from .config import Config, ConfigError, InstanceSpec, SessionOpenError
+from .instance import WAITING
 from .registry import Registry
 from .waiters import Parked, Waiters
 from .zconfig import front_config, internal_config, listen_endpoints
@@ -308,6 +309,8 @@ class Service:
                 return
             if verdict == "takeover":
                 self._takeover(name, inst, obj.get("seq"))
+            if inst.waiting_rewards:
+                self._drain_rewards(name, inst)  # rewards waiting for this very step
         except Exception as exc:  # a bug must not kill the subscriber thread
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
@@ -338,19 +341,30 @@ class Service:
                 self._reject(name, "reward", exc)
                 return
             try:
-                k = inst.feedback(reward)  # counts its own rejections
+                k = inst.feedback(reward, wait_s=self.limits.max_wait_ms / 1000.0)
             except FncError as exc:  # InvalidError (bad channel), StorageError, GapError
-                extra = {} if reward.writer is None else {"writer": reward.writer,
-                                                          "n": reward.n}
-                self._reject(name, "reward", exc, **extra)
+                self._reject_reward(name, reward, exc)
                 return
-            if k is None:
-                return  # a resend already applied
+            if k is None or k == WAITING:
+                return  # a resend already applied, or waiting for the step it rates
             log.debug("feedback name=%s channel=%d value=%s source=%s", name, k, reward.value,
                       reward.source)
         except Exception as exc:
             log.exception("reward callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="reward")
+
+    def _reject_reward(self, name: str, reward: messages.Reward, exc: FncError) -> None:
+        extra: dict[str, Any] = {} if reward.writer is None else {"writer": reward.writer,
+                                                                  "n": reward.n}
+        if reward.at_seq is not None:
+            extra["at_seq"] = reward.at_seq
+        self._reject(name, "reward", exc, **extra)
+
+    def _drain_rewards(self, name: str, inst: Any) -> None:
+        """Apply rewards whose step has come, refuse those that waited too long."""
+        for reward, result in inst.drain_rewards():
+            if isinstance(result, FncError):
+                self._reject_reward(name, reward, result)
 
     def _durable_loop(self) -> None:
         """Publish a ``durable`` event when an instance's durability advances, and fsync a
@@ -370,6 +384,8 @@ class Service:
                     del table[gone]
             for inst in current:
                 self._watch_storage(inst, troubled, probe)
+                if inst.waiting_rewards:
+                    self._drain_rewards(inst.name, inst)  # expire those waiting too long
                 try:
                     if quiet.get(inst, -1) == inst.last_seq:
                         inst.sync_completion()

@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 _STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions", "writer", "n"})
-_REWARD_KEYS = frozenset({"channel", "value", "source", "writer", "n"})
+_REWARD_KEYS = frozenset({"channel", "value", "source", "writer", "n", "at_seq"})
 _INFO_KEYS = frozenset({"writer"})
 #: A writer id (the stream a step or reward message belongs to): like an instance name.
 WRITER_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -156,6 +156,8 @@ class Reward:
     source: str | None = None
     writer: str | None = None
     n: int | None = None
+    #: The step this reward rates: applied with the trace right after that step (SPEC 4).
+    at_seq: int | None = None
 
 
 def parse_reward(obj: dict) -> Reward:
@@ -175,14 +177,20 @@ def parse_reward(obj: dict) -> Reward:
     if source is not None and len(source) > 256:
         raise InvalidError("source: at most 256 characters")
     writer, n = parse_stream(obj, "reward")
-    return Reward(channel, value, source, writer, n)
+    at_seq = obj.get("at_seq")
+    if at_seq is not None:
+        at_seq = validate.whole_number(at_seq, "at_seq", 0, _MAX_SEQ)
+    return Reward(channel, value, source, writer, n, at_seq)
 
 
 def reward_to_wire(channel: int | str, value: float, source: str | None = None, *,
-                   writer: str | None = None, n: int | None = None) -> dict:
+                   writer: str | None = None, n: int | None = None,
+                   at_seq: int | None = None) -> dict:
     out: dict[str, Any] = {"channel": channel, "value": float(value)}
     if source is not None:
         out["source"] = source
+    if at_seq is not None:
+        out["at_seq"] = int(at_seq)
     if writer is not None:
         out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
     return out

@@ -140,15 +140,16 @@ def test_interactive_feedback_sends_a_value_per_key_press_through_a_terminal(dae
     os.close(slave)
     try:
         _read_until(fd, "q quits")
+        _read_until(fd, "step 0")  # the newest step, which the keys rate
         os.write(fd, b"+")  # one key, no Enter
-        _read_until(fd, "sent +1 (#1)")
+        _read_until(fd, "sent +1 for step 0 (#1)")
         os.write(fd, b"x")  # ignored
         os.write(fd, b"-")
-        _read_until(fd, "sent -1 (#2)")
+        _read_until(fd, "sent -1 for step 0 (#2)")
         os.write(fd, b"0")
-        _read_until(fd, "sent 0 (#3)")
+        _read_until(fd, "sent 0 for step 0 (#3)")
         os.write(fd, b"+")
-        _read_until(fd, "sent +1 (#4)")
+        _read_until(fd, "sent +1 for step 0 (#4)")
         os.write(fd, b"q")
         tail = _read_until(fd, "applied 4 value(s)")
         assert "sent" not in tail.split("(#4)")[-1]  # nothing sent after 'q'

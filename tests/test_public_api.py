@@ -48,7 +48,7 @@ MODEL_NAMES = {"Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VE
 CARTOGRAPHER_MEMBERS = {
     "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
     "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
-    "nbytes",
+    "nbytes", "trace", "feedback_trace", "feature_trace_ref",
 }
 
 

@@ -1,0 +1,107 @@
+"""TraceHistory rebuilds the model's feature-action trace of past steps bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fnc_service.model import Cartographer
+from fnc_service.trace_history import HistoryError, TraceHistory
+
+CASES = {
+    # whole-array trace path (small model), default floor
+    "whole": dict(n_features=12, n_actions=3, n_rewards=1),
+    # active-rows path: many rows, a floor
+    "active": dict(n_features=30_000, n_actions=2, n_rewards=1),
+    # no floor (the naive-cartographer preset's setting): traces never drop
+    "no-floor": dict(n_features=20, n_actions=3, n_rewards=1, trace_floor=0.0,
+                     trace_memory=0.9),
+    # a feature trace that lingers (gamma_f > 0)
+    "feature-memory": dict(n_features=15, n_actions=2, n_rewards=1, feature_memory=0.5),
+}
+
+
+def _run(params: dict, steps: int, seed: int, window: int, every: int):
+    rng = np.random.default_rng(seed)
+    model = Cartographer(**params)
+    p = model.params
+    hist = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
+                        window=window, gamma=p["trace_memory"], floor=p["trace_floor"],
+                        checkpoint_every=every)
+    hist.start(*model.trace())
+    m, n = model.n_features, model.n_actions
+    exact = {}
+    for t in range(steps):
+        s = np.zeros(m)
+        s[rng.choice(m, size=min(3, m), replace=False)] = rng.random(min(3, m)).round(3)
+        model.observe(s, [None])
+        a = (rng.random(n) < 0.4).astype(float)
+        model.act(a)
+        hist.record(10 * t + 3, model.feature_trace_ref(), a, model.trace)  # seqs may skip
+        exact[10 * t + 3] = model.trace()
+    return model, hist, exact
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_the_trace_after_each_kept_step_is_rebuilt_exactly(case):
+    _, hist, exact = _run(CASES[case], steps=300, seed=1, window=200, every=16)
+    kept = [seq for seq in exact if seq in hist]
+    assert len(kept) >= 200 and kept == sorted(kept) and kept[-1] == max(exact)
+    for seq in kept:
+        rows, vals = hist.trace_at(seq)
+        want_rows, want_vals = exact[seq]
+        np.testing.assert_array_equal(rows, want_rows)
+        assert vals.tobytes() == want_vals.tobytes(), seq
+    oldest = hist.oldest()
+    with pytest.raises(HistoryError, match="older than the feedback window"):
+        hist.trace_at(oldest - 10)
+    with pytest.raises(HistoryError, match="no completed step"):
+        hist.trace_at(max(exact) + 1)
+
+
+def test_the_window_bounds_what_is_kept_and_the_state_round_trips():
+    model, hist, exact = _run(CASES["whole"], steps=1000, seed=2, window=100, every=16)
+    kept = [seq for seq in exact if seq in hist]
+    assert 100 <= len(kept) < 100 + 2 * 16  # evicted a block at a time
+    clone = TraceHistory(n_features=hist.m, n_actions=hist.n, window=100, gamma=hist.gamma,
+                         floor=hist.floor, checkpoint_every=16)
+    clone.load_state(hist.snapshot_state(model.trace()))
+    kept = [seq for seq in exact if seq in hist]  # packing may have dropped a block
+    assert len(kept) >= 100 and [seq for seq in exact if seq in clone] == kept
+    for seq in kept:
+        for a, b in zip(clone.trace_at(seq), exact[seq], strict=True):
+            assert a.tobytes() == b.tobytes()
+    with pytest.raises(ValueError, match="trace history"):
+        clone.load_state({"next": 5, "base": [b"", b"x"], "blocks": []})
+
+
+def test_feedback_with_a_past_trace_equals_feedback_at_that_step():
+    """Rating step s later with its trace = rating it at once, when no other update of that
+    channel comes between (here: task reward on channel 0, ratings on channel 1)."""
+    params = dict(n_features=10, n_actions=3, n_rewards=2)
+    rng = np.random.default_rng(3)
+    now, late = Cartographer(**params), Cartographer(**params)
+    p = late.params
+    hist = TraceHistory(n_features=10, n_actions=3, gamma=p["trace_memory"],
+                        floor=p["trace_floor"])
+    hist.start(*late.trace())
+    ratings = []
+    for t in range(200):
+        s = (rng.random(10) < 0.3) * rng.random(10).round(2)
+        r = [float(rng.normal()), None]
+        a = (rng.random(3) < 0.5).astype(float)
+        for m in (now, late):
+            m.observe(s, r)
+            m.act(a)
+        hist.record(t, late.feature_trace_ref(), a, late.trace)
+        if t % 7 == 0:
+            v = float(rng.normal())
+            now.feedback(1, v)  # at once, with the current trace
+            ratings.append((t, v))
+        if t % 11 == 0:  # ratings arrive late, in order
+            for seq, v in ratings:
+                late.feedback_trace(1, v, *hist.trace_at(seq))
+            ratings.clear()
+    for seq, v in ratings:
+        late.feedback_trace(1, v, *hist.trace_at(seq))
+    assert late.to_bytes() == now.to_bytes()
