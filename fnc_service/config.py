@@ -84,6 +84,9 @@ class ServiceSection(_Section):
     #: "split-intake": the step/reward subscribers on that second session instead.
     #: Measured in bench/bench_daemon_sessions.py (see the README).
     sessions: Literal["single", "split-queries", "split-intake"] = "single"
+    #: Threads answering predict/info queries (off the Zenoh callback thread); one
+    #: instance uses at most half of them at once, so the others stay served.
+    query_threads: int = Field(4, ge=1, le=64, strict=True)
 
     @field_validator("id")
     @classmethod
@@ -133,6 +136,12 @@ class LimitsSection(_Section):
     max_model_bytes: int = Field(2 << 30, ge=1024)
     #: Longest a predict with ``min_seq`` may wait (ms), whatever the request asks.
     max_wait_ms: int = Field(10_000, ge=0)
+    #: Predict/info queries waiting for a query thread, per instance; more: ``too_large``.
+    max_queued_queries: int = Field(1000, ge=1, strict=True)
+    #: Predicts waiting for ``min_seq`` at once, per instance and for the whole service;
+    #: a predict beyond either is refused ``too_large`` naming the limit.
+    max_parked_per_instance: int = Field(1000, ge=1, strict=True)
+    max_parked: int = Field(10_000, ge=1, strict=True)
 
 
 class InstanceSpec(_Section):

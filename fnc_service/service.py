@@ -25,6 +25,7 @@ import shutil
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -36,10 +37,12 @@ from protocol.errors import (
     InvalidError,
     NotFoundError,
     NotReadyError,
+    TooLargeError,
     error_to_wire,
 )
 
 from .config import Config, ConfigError, InstanceSpec
+from .querypool import QueryPool
 from .registry import Registry
 from .waiters import Parked, Waiters
 from .zconfig import front_config, internal_config, listen_endpoints
@@ -59,7 +62,13 @@ class Service:
         self.prefix = config.service.prefix
         self.limits = config.limits
         self.registry = Registry(config, on_advance=self._on_advance, on_change=self._on_change)
-        self.waiters = Waiters(answer=self._answer_parked, expire=self._expire_parked)
+        self.waiters = Waiters(answer=self._answer_parked, expire=self._expire_parked,
+                               seq_of=self._seq_of, max_parked=config.limits.max_parked,
+                               max_per_instance=config.limits.max_parked_per_instance)
+        # Predict and info are answered here, not on the Zenoh callback thread: a reply
+        # can wait on a querier that stopped reading (SPEC §11, ``max_queued_queries``).
+        self.queries = QueryPool(threads=config.service.query_threads,
+                                 max_queued=config.limits.max_queued_queries)
         self.counters = {"bad_key": 0, "unknown_instance": 0, "events": 0}
         self._front: zenoh.Session | None = None
         self._intake: zenoh.Session | None = None   # step/reward subscribers, events
@@ -115,6 +124,7 @@ class Service:
         self.registry.restore_all()
         self.registry.ensure_declared()
         self.waiters.start()
+        self.queries.start()
         self._declare()
         if self._second is not None:
             self._await_routes()
@@ -180,6 +190,7 @@ class Service:
                 lock.release()
         self._stop.set()
         self.waiters.close()
+        self.queries.close()
         self.registry.stop_snapshotter()
         done = self.registry.snapshot_all()
         log.info("final snapshots written count=%d", len(done))
@@ -209,7 +220,13 @@ class Service:
 
     # ------------------------------------------------------------------ registry hooks
     def _on_advance(self, name: str) -> None:
-        self.waiters.notify(name)
+        self.waiters.notify(name, self._seq_of(name))
+
+    def _seq_of(self, name: str) -> int | None:
+        try:
+            return self.registry.get(name).last_seq
+        except NotFoundError:
+            return None
 
     def _on_change(self, name: str, present: bool) -> None:
         front = self._front
@@ -363,13 +380,39 @@ class Service:
                                max_bytes=self.limits.max_payload_bytes, empty_ok=True)
         return name, inst, obj
 
+    def _dispatch(self, query: zenoh.Query, topic: str,
+                  handler: Callable[[zenoh.Query], bool]) -> None:
+        """Queryable callback: queue ``handler(query)`` on the query pool under the
+        instance's name (True from it: the query was kept, e.g. parked; else dropped)."""
+        try:
+            name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)
+        except InvalidError as exc:
+            self._reply_err(query, exc)
+            return
+
+        def job() -> None:
+            kept = False
+            try:
+                kept = handler(query)
+            finally:
+                if not kept:
+                    query.drop()
+
+        if not self.queries.submit(name, job):
+            self._reply_err(query, TooLargeError(
+                f"queued queries on instance {name!r} (limits.max_queued_queries)",
+                self.queries.max_queued, self.queries.max_queued + 1))
+
     def _on_predict(self, query: zenoh.Query) -> None:
+        self._dispatch(query, "predict", self._predict)
+
+    def _predict(self, query: zenoh.Query) -> bool:
         try:
             try:
                 name, inst, obj = self._query_instance(query, "predict")
             except NotFoundError:
                 if not self.config.service.serve_unknown:
-                    return
+                    return False
                 raise
             req = messages.parse_predict(obj)
             req = messages.check_predict(req, inst.model.n_features)
@@ -380,7 +423,7 @@ class Service:
                 parked = Parked(name, req.min_seq, time.monotonic() + wait_ms / 1000.0,
                                 query, req)
                 if wait_ms > 0 and self.waiters.park(parked):
-                    return  # answered by the waiter thread
+                    return True  # answered by the waiter thread
                 raise _not_ready(inst, req.min_seq)
             self._reply(query, keys.predict(name, self.prefix), inst.predict(req))
         except FncError as exc:
@@ -388,21 +431,28 @@ class Service:
         except Exception as exc:
             log.exception("predict failed")
             self._reply_err(query, exc)
+        return False
 
     def _answer_parked(self, p: Parked) -> bool:
+        """Waiter thread: True once the query's answer is handed to the query pool."""
         try:
             inst = self.registry.get(p.name)
         except NotFoundError as exc:
-            self._reply_err(p.query, exc)
-            p.query.drop()
+            self._finish_parked(p, exc)
             return True
         if not inst.seq_reached(p.min_seq):
             return False
-        try:
-            self._reply(p.query, keys.predict(p.name, self.prefix), inst.predict(p.request))
-        except FncError as exc:
-            self._reply_err(p.query, exc)
-        p.query.drop()
+
+        def job() -> None:
+            try:
+                self._reply(p.query, keys.predict(p.name, self.prefix), inst.predict(p.request))
+            except FncError as exc:
+                self._reply_err(p.query, exc)
+            finally:
+                p.query.drop()
+
+        if not self.queries.submit(p.name, job):
+            job()  # the pool is full or closing: answer here rather than not at all
         return True
 
     def _expire_parked(self, p: Parked) -> None:
@@ -411,16 +461,28 @@ class Service:
             exc: FncError = _not_ready(inst, p.min_seq)
         except NotFoundError as nf:
             exc = nf
-        self._reply_err(p.query, exc)
-        p.query.drop()
+        self._finish_parked(p, exc)
+
+    def _finish_parked(self, p: Parked, exc: FncError) -> None:
+        def job() -> None:
+            try:
+                self._reply_err(p.query, exc)
+            finally:
+                p.query.drop()
+
+        if not self.queries.submit(p.name, job):
+            job()
 
     def _on_info(self, query: zenoh.Query) -> None:
+        self._dispatch(query, "info", self._info)
+
+    def _info(self, query: zenoh.Query) -> bool:
         try:
             try:
                 name, inst, obj = self._query_instance(query, "info")
             except NotFoundError:
                 if not self.config.service.serve_unknown:
-                    return
+                    return False
                 raise
             _only(obj, set(), "info")
             self._reply(query, keys.info(name, self.prefix), {"service": self.id, **inst.info()})
@@ -429,6 +491,7 @@ class Service:
         except Exception as exc:
             log.exception("info failed")
             self._reply_err(query, exc)
+        return False
 
     # ------------------------------------------------------------------ admin
     def _admin_callback(self, op: str, handler):

@@ -39,6 +39,21 @@ def mode_of(conf: zenoh.Config) -> str:
 
 _BLOCK_WAIT = "transport/link/tx/queue/congestion_control/block/wait_before_close"
 
+#: Zenoh 1.10 gives a reply the QoS of its query (``Query.reply``'s own
+#: ``congestion_control`` is ignored), and a BLOCK reply to a client that stopped reading
+#: waits up to ``wait_before_close`` (30 s here) on the daemon's thread. Marking every
+#: incoming query DROP makes its replies DROP: a stuck querier loses its own replies
+#: (after at most ``wait_before_drop`` / ``max_wait_before_drop_fragments``) instead of
+#: stalling the daemon. Steps and other puts keep their BLOCK.
+_REPLIES_DROP = {"id": "fnc-replies-drop", "messages": ["query"], "flows": ["ingress"],
+                 "overwrite": {"congestion_control": "drop"}}
+
+
+def _replies_drop(conf: zenoh.Config) -> None:
+    rules = _get(conf, "qos/network") or []
+    if not any(isinstance(r, dict) and r.get("id") == _REPLIES_DROP["id"] for r in rules):
+        _insert(conf, "qos/network", [*rules, _REPLIES_DROP])
+
 
 def listen_endpoints(conf: zenoh.Config) -> list[str]:
     """The endpoints this config listens on, for its mode."""
@@ -63,6 +78,7 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None)
         # A consumer stalled > 5 s (Zenoh's default) makes a BLOCK link close and lose
         # what it carried (ZENOH-NOTES); give slow links 30 s instead.
         _insert(conf, _BLOCK_WAIT, 30_000_000)
+    _replies_drop(conf)
     if section.mode is not None:
         _insert(conf, "mode", section.mode)
     if section.listen is not None:

@@ -100,3 +100,90 @@ def test_queries_during_a_step_flood_always_see_a_whole_step(daemon, zsession):
         exp = expected[r["seq"]]
         assert {k: r[k] for k in exp} == exp, f"prediction at seq {r['seq']} is not a whole step"
     assert len({r["seq"] for r in replies}) >= 2
+
+
+def test_a_client_that_stops_reading_does_not_stall_other_clients(daemon, zsession):
+    """A separate process sends 400 predicts for a ~1 MB reply and is SIGSTOPped: other
+    clients' predicts still come back promptly (before: one waited ~30 s, the daemon's
+    BLOCK ``wait_before_close``, because replies were sent on the callback thread)."""
+    import time
+
+    from support.hostile import release, start_stuck_querier
+
+    admin(zsession, "test", "create", name="tiny", n_features=4, n_actions=2)
+    admin(zsession, "test", "create", name="big", n_features=4000, n_actions=30)
+    proc = start_stuck_querier(daemon.endpoint, keys.predict("big"), 400,
+                               codec.encode({"outcomes": True}))
+    try:
+        took = []
+        for _ in range(60):
+            t = time.monotonic()
+            reply = query(zsession, keys.predict("tiny"), {"outcomes": False}, timeout=40)
+            took.append(time.monotonic() - t)
+            assert reply["seq"] is None
+            time.sleep(0.02)
+        # Loose on purpose (a shared 2-core machine); the figure is in bench_isolation.
+        assert max(took) < 3.0, f"a predict took {max(took):.1f} s beside a stuck client"
+        assert info(zsession, "big")["name"] == "big"  # the stuck client's instance too
+    finally:
+        release(proc)
+
+
+def _error_of(reply) -> dict | None:
+    if reply.ok is not None:
+        return None
+    return codec.decode(reply.err.payload.to_bytes())
+
+
+def test_one_session_parking_min_seq_predicts_cannot_take_every_slot(daemon, zsession):
+    """One session parks 10,000 min_seq predicts on instance a (the service's old global
+    cap): it gets at most the per-instance limit, the rest are refused ``too_large``
+    naming the limit; other instances' min_seq predicts still wait and are answered,
+    and a's own step intake still wakes exactly the queries whose seq arrived."""
+    import time
+
+    admin(zsession, "test", "create", name="a", n_features=3, n_actions=2)
+    admin(zsession, "test", "create", name="b", n_features=3, n_actions=2)
+    with zenoh.open(daemon.client_config()) as hostile:
+        early = [hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
+            {"min_seq": 2, "outcomes": False})) for _ in range(3)]
+        handlers = [hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
+            {"min_seq": 1_000_000 + i, "outcomes": False, "timeout_ms": 20_000}))
+            for i in range(10_000)]
+        # A different client, instance b: parks, then is answered when step 0 arrives.
+        waiting = zsession.get(keys.predict("b"), timeout=15, payload=codec.encode(
+            {"min_seq": 0, "outcomes": False, "timeout_ms": 8000}))
+        time.sleep(0.5)
+        pub_b = step_publisher(zsession, "b")
+        pub_b.put(codec.encode(step_to_wire(0, [0.5] * 3, [1.0], [1.0, 0.0])))
+        got_b = list(waiting)
+        assert got_b and got_b[0].ok is not None, \
+            f"b's min_seq predict was not answered: {[_error_of(r) for r in got_b]}"
+        assert codec.decode(got_b[0].ok.payload.to_bytes())["seq"] == 0
+
+        # The over-limit ones were refused at once, naming the limit (not "not_ready").
+        refused = []
+        for h in handlers[-200:]:
+            replies = list(h)
+            assert len(replies) == 1
+            refused.append(_error_of(replies[0]))
+        assert all(e is not None and e["error"] == "too_large" for e in refused), refused[:3]
+        assert "max_parked_per_instance" in refused[0]["message"]
+        assert "1000" in refused[0]["message"]
+
+        # Another client on a: refused the same way while a's slots are taken.
+        err = list(zsession.get(keys.predict("a"), timeout=5, payload=codec.encode(
+            {"min_seq": 5, "outcomes": False})))
+        assert _error_of(err[0])["error"] == "too_large"
+
+        # Intake on a still works and wakes the queries waiting for seq 2, only those.
+        pub_a = step_publisher(zsession, "a")
+        for seq in range(50):
+            pub_a.put(codec.encode(step_to_wire(seq, [0.25] * 3, [0.0], [0.0, 1.0])))
+        for h in early:
+            replies = list(h)
+            assert replies and replies[0].ok is not None, _error_of(replies[0])
+            assert codec.decode(replies[0].ok.payload.to_bytes())["seq"] >= 2
+        assert wait_for_seq(zsession, "a", 49)["counters"]["steps"] == 50
+        first = list(handlers[0])
+        assert first == [] or _error_of(first[0])["error"] in ("not_ready", "too_large")

@@ -1,0 +1,100 @@
+"""One client hurting everyone? Other clients' predict latency beside a hostile or heavy one.
+
+Two scenarios, each on the real daemon (``python -m fnc_service serve``), each printing
+the victim's predict p50/p99 without and then with the offender, in the same run:
+
+``stuck``  a separate process sends ``--stuck-queries`` predicts for a large reply
+           (M=4000, N=30, outcomes on) and is then SIGSTOPped (it stops reading its
+           socket); meanwhile a second client predicts on a tiny instance.
+``heavy``  one client streams all-ones steps into a large instance (M=``--heavy-m``, N=1,
+           whose steps each add up to M^2 transitions) while a second client predicts on a
+           tiny instance. Reports the heavy instance's model_bytes and whether growth was
+           refused at the budget.
+
+::
+
+    .venv/bin/python bench/bench_isolation.py [--scenario stuck|heavy|both]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from support.daemon import start_daemon  # noqa: E402
+from support.hostile import release, start_stuck_querier  # noqa: E402
+from support.wire import admin, info, step_publisher  # noqa: E402
+
+from protocol import codec, keys  # noqa: E402
+from protocol.messages import step_to_wire  # noqa: E402
+
+def pcts(xs: list[float]) -> tuple[float, float]:
+    a = np.array(xs) * 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def fmt(xs: list[float]) -> str:
+    p50, p99 = pcts(xs)
+    return f"p50 {p50:8.2f} ms  p99 {p99:8.2f} ms  max {max(xs) * 1e3:8.1f} ms  (n={len(xs)})"
+
+
+def ask(session: zenoh.Session, name: str, n: int, *, pause: float = 0.005,
+        timeout: float = 60.0) -> list[float]:
+    """n predict round trips (outcomes off) on ``name``; seconds each."""
+    out = []
+    payload = codec.encode({"outcomes": False})
+    for _ in range(n):
+        t = time.perf_counter()
+        replies = list(session.get(keys.predict(name), payload=payload, timeout=timeout))
+        out.append(time.perf_counter() - t)
+        if not replies or replies[0].ok is None:
+            raise RuntimeError(f"predict on {name} failed: {replies!r}")
+        time.sleep(pause)
+    return out
+
+
+def stuck(queries: int, stuck_queries: int, config: str) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "svc.toml"
+        cfg.write_text(config)
+        with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
+                zenoh.open(d.client_config()) as s:
+            admin(s, "test", "create", name="tiny", n_features=4, n_actions=2)
+            admin(s, "test", "create", name="big", n_features=4000, n_actions=30)
+            base = ask(s, "tiny", queries)
+            print(f"stuck: victim predict, no hostile client   {fmt(base)}", flush=True)
+            proc = start_stuck_querier(d.endpoint, keys.predict("big"), stuck_queries,
+                                       codec.encode({"outcomes": True}))
+            try:
+                t0 = time.monotonic()
+                hurt = ask(s, "tiny", queries)
+                print(f"stuck: victim predict, hostile SIGSTOPped  {fmt(hurt)}  "
+                      f"({time.monotonic() - t0:.1f} s)", flush=True)
+            finally:
+                release(proc)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", choices=("stuck", "heavy", "both"), default="both")
+    ap.add_argument("--queries", type=int, default=300)
+    ap.add_argument("--stuck-queries", type=int, default=400)
+    args = ap.parse_args()
+    print(f"machine: nproc={os.cpu_count()}", flush=True)
+    if args.scenario in ("stuck", "both"):
+        stuck(args.queries, args.stuck_queries, "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""A client that stops reading: a separate process that sends queries, then is SIGSTOPped.
+
+::
+
+    proc = start_stuck_querier(daemon.endpoint, keys.predict("big"), 400,
+                               codec.encode({"outcomes": True}))
+    try: ...                       # proc is stopped: its socket fills, nobody reads it
+    finally: release(proc)         # SIGCONT + SIGKILL + wait
+
+Run as a script (``python tests/support/hostile.py ENDPOINT KEY COUNT PAYLOAD_HEX``) it
+opens a client session, sends COUNT queries on KEY without reading any reply, prints
+``sent`` and sleeps until killed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["start_stuck_querier", "release"]
+
+_TESTS = Path(__file__).resolve().parents[1]
+_ROOT = _TESTS.parent
+
+
+def start_stuck_querier(endpoint: str, key: str, count: int, payload: bytes, *,
+                        settle: float = 0.3) -> subprocess.Popen:
+    """Start the process, wait for ``sent``, give the queries ``settle`` s to reach the
+    daemon, then SIGSTOP it. The caller must :func:`release` it (in ``finally``)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), str(_TESTS),
+                                         *filter(None, [env.get("PYTHONPATH")])])
+    proc = subprocess.Popen([sys.executable, __file__, endpoint, key, str(count), payload.hex()],
+                            stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env, text=True)
+    try:
+        line = proc.stdout.readline() if proc.stdout is not None else ""
+        if line.strip() != "sent":
+            raise RuntimeError(f"stuck querier did not start (said {line!r})")
+        time.sleep(settle)
+        os.kill(proc.pid, signal.SIGSTOP)
+    except BaseException:
+        release(proc)
+        raise
+    return proc
+
+
+def release(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.kill()
+    proc.wait()
+    if proc.stdout is not None:
+        proc.stdout.close()
+
+
+def _main() -> None:
+    import zenoh
+    from support.daemon import client_config
+
+    endpoint, key, count, payload = sys.argv[1], sys.argv[2], int(sys.argv[3]), \
+        bytes.fromhex(sys.argv[4])
+    session = zenoh.open(client_config(endpoint))
+    # Keep the handlers (never read): the replies pile up in this process's socket.
+    pending = [session.get(key, payload=payload, timeout=120) for _ in range(count)]
+    print("sent", flush=True)
+    time.sleep(3600)
+    del pending
+
+
+if __name__ == "__main__":
+    _main()
