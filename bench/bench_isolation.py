@@ -85,15 +85,66 @@ def stuck(queries: int, stuck_queries: int, config: str) -> None:
                 release(proc)
 
 
+def heavy(queries: int, m: int, steps: int, budget: int) -> None:
+    config = ("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n"
+              f"[limits]\nmax_model_bytes = {budget}\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "svc.toml"
+        cfg.write_text(config)
+        with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
+                zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as hs:
+            admin(s, "test", "create", name="tiny", n_features=4, n_actions=2)
+            admin(s, "test", "create", name="heavy", n_features=m, n_actions=1)
+            base = ask(s, "tiny", queries)
+            print(f"heavy: victim predict, heavy instance idle   {fmt(base)}", flush=True)
+            done = threading.Event()
+            took: dict[str, float] = {}
+
+            def feed() -> None:
+                pub = step_publisher(hs, "heavy")
+                ones = [1.0] * m
+                t = time.perf_counter()
+                for seq in range(steps):
+                    pub.put(codec.encode(step_to_wire(seq, ones, [1.0], [1.0])))
+                deadline = time.monotonic() + 600
+                while time.monotonic() < deadline:
+                    got = info(hs, "heavy")
+                    c = got["counters"]
+                    if c["steps"] + c["rejected"] >= steps:
+                        break
+                    time.sleep(0.05)
+                took["s"] = time.perf_counter() - t
+                done.set()
+
+            feeder = threading.Thread(target=feed)
+            feeder.start()
+            hurt: list[float] = []
+            while not done.is_set():
+                hurt += ask(s, "tiny", 1)
+            feeder.join()
+            got = info(s, "heavy")
+            print(f"heavy: victim predict, heavy instance steps  {fmt(hurt)}", flush=True)
+            print(f"heavy: M={m} N=1, {steps} all-ones steps in {took['s']:.1f} s: "
+                  f"applied {got['counters']['steps']}, refused {got['counters']['rejected']}, "
+                  f"model_bytes {got['model_bytes'] / 1e6:.0f} MB (budget {budget / 1e6:.0f} MB)",
+                  flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", choices=("stuck", "heavy", "both"), default="both")
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--stuck-queries", type=int, default=400)
+    ap.add_argument("--heavy-m", type=int, default=4000)
+    ap.add_argument("--heavy-steps", type=int, default=12)
+    ap.add_argument("--budget", type=int, default=1_000_000_000,
+                    help="limits.max_model_bytes in the heavy scenario")
     args = ap.parse_args()
     print(f"machine: nproc={os.cpu_count()}", flush=True)
     if args.scenario in ("stuck", "both"):
         stuck(args.queries, args.stuck_queries, "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
+    if args.scenario in ("heavy", "both"):
+        heavy(args.queries, args.heavy_m, args.heavy_steps, args.budget)
 
 
 if __name__ == "__main__":

@@ -87,6 +87,9 @@ class ServiceSection(_Section):
     #: Threads answering predict/info queries (off the Zenoh callback thread); one
     #: instance uses at most half of them at once, so the others stay served.
     query_threads: int = Field(4, ge=1, le=64, strict=True)
+    #: Python's GIL switch interval in the daemon (``sys.setswitchinterval``; Python's
+    #: default is 5 ms): how long a busy thread may keep the GIL from a waiting query.
+    gil_switch_interval_ms: float = Field(1.0, gt=0, le=100)
 
     @field_validator("id")
     @classmethod
@@ -132,8 +135,12 @@ class LimitsSection(_Section):
     max_actions: int = Field(256, ge=1)
     max_rewards: int = Field(64, ge=1)
     max_instances: int = Field(1000, ge=1)
-    #: Total approximate model memory (Cartographer.nbytes summed) over all instances.
+    #: Total approximate model memory (Cartographer.nbytes summed) over all instances,
+    #: enforced at create and on growth: a step that could pass it is refused.
     max_model_bytes: int = Field(2 << 30, ge=1024)
+    #: The same for each instance alone (None: only the total); an instance's own
+    #: ``max_model_bytes`` (create option) may set a lower one.
+    max_instance_model_bytes: int | None = Field(None, ge=1024, strict=True)
     #: Longest a predict with ``min_seq`` may wait (ms), whatever the request asks.
     max_wait_ms: int = Field(10_000, ge=0)
     #: Predict/info queries waiting for a query thread, per instance; more: ``too_large``.
@@ -154,6 +161,8 @@ class InstanceSpec(_Section):
     reward_names: list[str] | None = None
     params: dict[str, Any] = Field(default_factory=dict)
     preset: Literal["naive-cartographer"] | None = None
+    #: This instance's memory budget (model bytes; None: the service's limits only).
+    max_model_bytes: int | None = Field(None, ge=1024, strict=True)
 
     @field_validator("name")
     @classmethod

@@ -33,7 +33,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from protocol import messages
-from protocol.errors import InvalidError, SnapshotError, StorageError, ValueRangeError
+from protocol.errors import (
+    InvalidError,
+    SnapshotError,
+    StorageError,
+    TooLargeError,
+    ValueRangeError,
+)
 
 from .config import InstanceSpec
 
@@ -251,6 +257,7 @@ class Instance:
                 value = getattr(step, field)
                 if value is not None:
                     record[field] = value
+            self._check_budget(checked)
             self._journal(record)
             advanced = self._apply(checked)
             if checked.actions is not None:
@@ -262,6 +269,23 @@ class Instance:
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)
         return "applied"
+
+    #: Set by the registry: ``budget(instance, growth_bytes)`` raises TooLargeError when
+    #: the model may grow past its own or the service's memory limit (None: no limit).
+    budget: Callable[[Instance, int], None] | None = None
+
+    def _check_budget(self, step: messages.Step) -> None:
+        """Refuse a classified step (lock held, before it is journalled, so nothing
+        changes) whose model growth could pass the memory budget (SPEC §11)."""
+        if self.budget is None or step.sensors is None:
+            return
+        growth = self.model.growth_bound(step.sensors, act_first=self.pending)
+        if growth:
+            try:
+                self.budget(self, growth)
+            except TooLargeError:
+                self.counters["rejected"] += 1
+                raise
 
     def _classify(self, step: messages.Step) -> str:
         """``"apply"`` or ``"duplicate"``; raises for a completion of an unobserved step."""

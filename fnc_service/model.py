@@ -508,6 +508,35 @@ class Cartographer:
 
     # ----------------------------------------------------------------- inspection
 
+    def growth_bound(self, sensors: np.ndarray, *, act_first: bool = False) -> int:
+        """Most bytes :attr:`nbytes` can grow by in the next :meth:`observe_valid` of
+        ``sensors`` (preceded by ``act_valid`` of no actions when ``act_first``: the
+        service auto-completes a pending step). Read-only, O(active trace pairs).
+
+        Only the sparse transition store grows without bound (a dense model's size is
+        fixed at creation; the active-pair index ``_xa`` never exceeds the trace's size).
+        The bound covers every row that can be active after that act (a superset).
+        """
+        if self._dense:
+            return 0
+        thr = self._tthr
+        n_c = int(np.count_nonzero(sensors > thr))
+        if n_c == 0:
+            return 0
+        if self._whole:
+            if not self.acts and not act_first:
+                return 0  # X is all zeros before the first act
+            rows = np.flatnonzero(self._x > (0.0 if act_first else thr))
+        else:
+            xa = self._xa
+            rows = xa if act_first or thr == 0.0 else xa[self._x[xa] > thr]
+        if act_first:
+            feats = np.flatnonzero(self._f)
+            if feats.size:
+                idle = np.array([self.n_actions, self.n_actions + 1])  # do-nothing, average
+                rows = np.union1d(rows, (feats[:, None] * self._n2 + idle[None, :]).ravel())
+        return int(self._t.growth_bytes(rows, n_c)) if rows.size else 0
+
     @property
     def feature_trace(self) -> np.ndarray:
         """A copy of s_bar (eq 4)."""

@@ -80,6 +80,32 @@ class Registry:
         if len(self._instances) >= lim.max_instances:
             raise TooLargeError("instances", lim.max_instances, len(self._instances) + 1)
 
+    def instance_budget(self, spec: InstanceSpec) -> int | None:
+        """An instance's own memory limit: the lower of its ``max_model_bytes`` and
+        ``limits.max_instance_model_bytes`` (None: neither is set)."""
+        limits = [v for v in (spec.max_model_bytes, self.config.limits.max_instance_model_bytes)
+                  if v is not None]
+        return min(limits) if limits else None
+
+    def _budget(self, inst: Instance, growth: int) -> None:
+        """Instance.budget: raise TooLargeError if ``inst`` growing by ``growth`` bytes
+        (a worst case) could pass its own limit or ``limits.max_model_bytes``. Called
+        with ``inst.lock`` held, only when the step may grow the model: reads the other
+        instances' sizes without their locks (a moment's staleness is harmless)."""
+        own = int(inst.model.nbytes)
+        limit = self.instance_budget(inst.spec)
+        if limit is not None and own + growth > limit:
+            raise TooLargeError(
+                f"model bytes of instance {inst.name!r} if this step were applied (worst "
+                f"case; its max_model_bytes / limits.max_instance_model_bytes)", limit,
+                own + growth)
+        limit_total = self.config.limits.max_model_bytes
+        total = sum(int(i.model.nbytes) for i in list(self._instances.values()) if i is not inst)
+        if total + own + growth > limit_total:
+            raise TooLargeError(
+                f"model bytes of all instances if this step of {inst.name!r} were applied "
+                f"(worst case; limits.max_model_bytes)", limit_total, total + own + growth)
+
     def total_model_bytes(self) -> int:
         return sum(int(i.model.nbytes) for i in self.instances())
 
@@ -98,8 +124,13 @@ class Registry:
             limit = self.config.limits.max_model_bytes
             if used + int(probe.nbytes) > limit:
                 raise TooLargeError("total model bytes", limit, used + int(probe.nbytes))
+            own = self.instance_budget(spec)
+            if own is not None and int(probe.nbytes) > own:
+                raise TooLargeError(f"model bytes of instance {spec.name!r}", own,
+                                    int(probe.nbytes))
             store = self._store(spec.name)
             inst = Instance(spec, probe, store=store, on_advance=self._on_advance)
+            inst.budget = self._budget
             try:
                 inst.snapshot()
             except BaseException:
@@ -139,6 +170,7 @@ class Registry:
                 continue
             for w in warnings:
                 log.warning("instance %s restore: %s", name, w)
+            inst.budget = self._budget
             with self._lock:
                 self._instances[name] = inst
             log.info("instance restored name=%s seq=%s steps=%d", name, inst.last_seq,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -93,6 +94,10 @@ class Service:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         cfg = self.config
+        # A thread holding the GIL in a long call (a heavy step's kernels, a large reply's
+        # encoding) keeps it up to the switch interval after another thread asks for it;
+        # every query needs it a few times. Measured in bench/bench_isolation.py (README).
+        sys.setswitchinterval(cfg.service.gil_switch_interval_ms / 1000.0)
         split = cfg.service.sessions != "single"
         internal = None
         front_conf = front_config(cfg.zenoh)

@@ -87,6 +87,10 @@ _GATHER_BLOCK = 1 << 20
 _HOLE_SHIFT = 3
 #: A sparse row holding this fraction of n_cols entries moves to a dense row (kernel path)
 DENSE_ROW_FILL = 0.25
+#: Entry updates (rows x columns) of one add_outer done per kernel call: the compiled
+#: kernels hold the GIL (numba.pycc exports have no ``nogil``), so a large outer product
+#: runs in slices of about this much work, and other threads get the GIL in between.
+CHUNK_WORK = 1 << 17
 
 
 def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
@@ -409,19 +413,70 @@ class SparseTransitions:
         if rows.shape[0] == 0 or n_c == 0:
             return
         self._clock += 1
-        if self._numba:
+        self._add_rows_sliced(rows, xs, cols, svals)
+
+    def _add_rows_sliced(self, rows, xs, cols, svals) -> None:
+        """add_outer's work (checked arguments, clock already advanced), in slices of
+        about CHUNK_WORK entry updates. Each row is done whole by one call, and rows are
+        independent, so the sums are the same bits as one call. With more than one slice
+        the worst-case room is made once first, so the arena grows at most once."""
+        n_r, n_c = rows.shape[0], cols.shape[0]
+        step = max(1, CHUNK_WORK // n_c)
+        if n_r > step:
+            self._reserve(rows, n_c)
+        for lo in range(0, n_r, step):
+            r, x = rows[lo:lo + step], xs[lo:lo + step]
+            if not self._numba:
+                self._np_add_outer(r, x, cols, svals)
+                continue
             a = 0
             while a >= 0:  # the kernel stops at the first row it has no room for
                 a = self._kn.add_outer_kernel(
                     self._start, self._length, self._cap, self._cols,
-                    self._vals, self._st, rows, xs, cols, svals, self.n_cols, self._touch,
+                    self._vals, self._st, r, x, cols, svals, self.n_cols, self._touch,
                     self._clock, self._slot, self._pool, self._promote, a, self._csize,
                     self._fhead)
                 if a >= 0:
-                    self._make_room(rows[a:], n_c)
-        else:
-            self._np_add_outer(rows, xs, cols, svals)
+                    self._make_room(r[a:], n_c)
         self._longest = min(self.n_cols, self._longest + n_c)
+
+    def _worst_room(self, rows: np.ndarray, n_c: int) -> tuple[int, int]:
+        """(arena slots, dense pool rows) adding ``n_c`` new columns to each of ``rows``
+        may need at most (what the add itself reserves, on its path)."""
+        if self._numba:
+            slots, n_dense = self._kn.room_kernel(self._length, self._slot, rows, n_c,
+                                                  self.n_cols, self._promote, self._csize)
+            return int(slots), int(n_dense)
+        need = self._length[rows].astype(_I64) + n_c
+        return int(np.minimum(need + (need >> 1) + 4, self.n_cols).sum()), 0
+
+    def _reserve(self, rows: np.ndarray, n_c: int) -> None:
+        slots, n_dense = self._worst_room(rows, n_c)
+        self._ensure_room(slots)
+        if n_dense:
+            self._ensure_pool(n_dense)
+
+    def growth_bytes(self, rows, n_c: int) -> int:
+        """Most bytes :attr:`nbytes` can grow by when ``add_outer`` adds ``n_c`` columns to
+        ``rows`` (sorted, unique; a superset is fine). Read-only; O(len(rows))."""
+        rows = _as(rows, _I64)
+        if rows.shape[0] == 0 or n_c <= 0:
+            return 0
+        _check_bounds("rows", rows, self.n_rows)
+        n_c = min(int(n_c), self.n_cols)
+        slots, n_dense = self._worst_room(rows, n_c)
+        grow = 0
+        size, used = self._cols.shape[0], int(self._st[0])
+        if used + slots > size:
+            new = max(used + slots, size + (size >> 4), 1024)
+            grow += (new - size) * (self._cols.itemsize + self._vals.itemsize)
+        have, busy = self._pool.shape[0], int(self._st[3])
+        if busy + n_dense > have:
+            new = max(busy + n_dense, have + (have >> 2), 16)
+            grow += (new - have) * self.n_cols * self._pool.itemsize
+        if self._numba and self._scratch is None:
+            grow += 16 * (self.n_rows + self.n_cols) + 16
+        return grow
 
     def add_outer_where(self, x, s, thr: float) -> None:
         """``add_outer`` over the rows with ``x[r] > thr`` and the columns with ``s[k] > thr``.
@@ -440,9 +495,15 @@ class SparseTransitions:
     def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None:
         """:meth:`add_outer_where` for arguments known to be right (the model's own
         contiguous float64 arrays, values >= 0, ``thr`` a float >= 0): no checks."""
-        if not self._numba:
+        if not self._numba or self.n_rows * self.n_cols > CHUNK_WORK:
+            # numpy, or possibly a large product: select here, add in slices (same bits:
+            # the kernel below selects the same rows and columns, then adds the same way)
             rows, cols = np.flatnonzero(x > thr), np.flatnonzero(s > thr)
-            self.add_outer(rows, x[rows], cols, s[cols])
+            empty = not (rows.shape[0] and cols.shape[0])
+            if self._numba or not empty:  # the clock advances as on each path before
+                self._clock += 1
+            if not empty:
+                self._add_rows_sliced(rows, x[rows], cols, s[cols])
             return
         if self._scratch is None:
             self._scratch = (np.empty(self.n_rows, _I64), np.empty(self.n_rows, _F64),
@@ -635,8 +696,8 @@ class SparseTransitions:
         if used + slots > size:
             size = max(used + slots, size + (size >> 4), 1024)
             # realloc: large blocks are remapped by the allocator, not copied
-            self._cols.resize(size, refcheck=False)
-            self._vals.resize(size, refcheck=False)
+            _grow(self._cols, size)
+            _grow(self._vals, size)
 
     def _make_room(self, rows: np.ndarray, n_c: int) -> None:
         """Arena and pool room for add_outer of ``n_c`` columns on ``rows``, worst case."""
@@ -652,7 +713,7 @@ class SparseTransitions:
         if used + n_dense > have:
             size = max(used + n_dense, have + (have >> 2), 16)
             # realloc; the rows added are zeros (ndarray.resize fills with zeros)
-            self._pool.resize((size, self.n_cols), refcheck=False)
+            _grow(self._pool, size)
 
     def _compact(self) -> None:
         # every hole closes, free blocks included
@@ -758,6 +819,21 @@ class SparseTransitions:
         flat = out.reshape(-1)
         np.maximum.at(flat, np.tile(np.arange(n_a2), feats.shape[0])[rep] * self.n_cols
                       + self._cols[pos], t)
+
+
+#: ndarray.resize zero-fills what it adds while holding the GIL (hundreds of ms for a
+#: few hundred MB): grow in steps of about this many bytes, offering the GIL in between.
+GROW_STEP_BYTES = 16 << 20
+
+
+def _grow(a: np.ndarray, n: int) -> None:
+    """``a.resize`` to ``n`` rows (in place, zeros added), in steps of GROW_STEP_BYTES."""
+    row = max(1, a.itemsize * (a.shape[1] if a.ndim == 2 else 1))
+    step = max(1, GROW_STEP_BYTES // row)
+    have = a.shape[0]
+    while have < n:
+        have = min(n, have + step)
+        a.resize((have, *a.shape[1:]), refcheck=False)
 
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -187,3 +187,56 @@ def test_one_session_parking_min_seq_predicts_cannot_take_every_slot(daemon, zse
         assert wait_for_seq(zsession, "a", 49)["counters"]["steps"] == 50
         first = list(handlers[0])
         assert first == [] or _error_of(first[0])["error"] in ("not_ready", "too_large")
+
+
+def _budget_daemon(tmp_path, **limits):
+    from support.daemon import start_daemon
+
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n[limits]\n" + "".join(
+        f"{k} = {v}\n" for k, v in limits.items()))
+    return start_daemon(tmp_path / "data", config_file=cfg)
+
+
+def test_steps_that_would_grow_a_model_past_the_memory_budget_are_refused(tmp_path):
+    """max_model_bytes was only checked at create: three all-ones steps took an M=4000,
+    N=1 instance from 0.7 MB to 577 MB under a 100 MB limit. Now a step that could pass
+    the service's budget, or the instance's own, is refused too_large before it is
+    journalled: model, seq and predictions unchanged; steps that fit still apply."""
+    m = 4000
+    ones = [1.0] * m
+    with _budget_daemon(tmp_path, max_model_bytes=100_000_000) as d, \
+            zenoh.open(d.client_config()) as s:
+        for name, extra in (("big", {}), ("own", {"max_model_bytes": 2_000_000})):
+            admin(s, "test", "create", name=name, n_features=m, n_actions=1, **extra)
+            pub = step_publisher(s, name)
+            with Events(s, keys.events(name)) as ev:
+                pub.put(codec.encode(step_to_wire(0, ones, [1.0], [1.0])))
+                wait_for_seq(s, name, 0)
+                before = info(s, name)
+                pred = query(s, keys.predict(name), {"outcomes": True})
+                for seq in (1, 2, 3):
+                    pub.put(codec.encode(step_to_wire(seq, ones, [1.0], [1.0])))
+                ev.wait_for(lambda e: e.get("code") == "too_large" and e.get("seq") == 3,
+                            timeout=20)
+                refused = [e for e in ev.items if e.get("code") == "too_large"]
+                assert [e["seq"] for e in refused] == [1, 2, 3], ev.items
+                assert "max_model_bytes" in refused[0]["reason"]
+                # A step that adds nothing still applies: intake goes on.
+                pub.put(codec.encode(step_to_wire(4, [0.0] * m, [0.5], [0.0])))
+                after = wait_for_seq(s, name, 4)
+                got = query(s, keys.predict(name), {"outcomes": True})
+            assert after["counters"]["steps"] == before["counters"]["steps"] + 1
+            assert after["counters"]["rejected"] == before["counters"]["rejected"] + 3
+            assert after["model_bytes"] == before["model_bytes"] < 100_000_000
+            # Nothing of the refused steps reached the model: steps 0 and 4 offline.
+            model = Cartographer(n_features=m, n_actions=1, n_rewards=1)
+            model.observe(np.ones(m), [1.0])
+            model.act([1.0])
+            assert pred["outcomes"] == model.predict().outcomes.tolist()
+            model.observe(np.zeros(m), [0.5])
+            model.act([0.0])
+            p = model.predict()
+            assert got["outcomes"] == p.outcomes.tolist()
+            assert got["rewards"] == p.rewards.tolist()
+        assert d.stop() == 0
