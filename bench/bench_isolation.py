@@ -1,19 +1,25 @@
-"""One client hurting everyone? Other clients' predict latency beside a hostile or heavy one.
+"""One client hurting everyone? Other clients' figures beside a hostile or heavy one.
 
-Two scenarios, each on the real daemon (``python -m fnc_service serve``), each printing
-the victim's predict p50/p99 without and then with the offender, in the same run:
+Three scenarios, each on the real daemon (``python -m fnc_service serve``), each printing
+the figure without and then with the offender, in the same run:
 
-``stuck``  a separate process sends ``--stuck-queries`` predicts for a large reply
-           (M=4000, N=30, outcomes on) and is then SIGSTOPped (it stops reading its
-           socket); meanwhile a second client predicts on a tiny instance.
-``heavy``  one client streams all-ones steps into a large instance (M=``--heavy-m``, N=1,
-           whose steps each add up to M^2 transitions) while a second client predicts on a
-           tiny instance. Reports the heavy instance's model_bytes and whether growth was
-           refused at the budget.
+``stuck``   a separate process sends ``--stuck-queries`` predicts for a large reply
+            (M=4000, N=30, outcomes on) and is then SIGSTOPped (it stops reading its
+            socket); meanwhile a second client predicts on a tiny instance (p50/p99).
+``heavy``   one client streams all-ones steps into a large instance (M=``--heavy-m``,
+            N=1: a step adds up to 2*M^2 transitions) while a second client predicts on a
+            tiny instance (p50/p99); reports the heavy instance's model_bytes and how
+            many of its steps the memory budget (``--budget``) refused.
+``parked``  step intake (M=16, N=4) before and after one session sends ``--parks``
+            predicts waiting for a far ``min_seq``; then what another client's ``min_seq``
+            predict on that instance gets.
 
 ::
 
-    .venv/bin/python bench/bench_isolation.py [--scenario stuck|heavy|both]
+    .venv/bin/python bench/bench_isolation.py [--scenario stuck|heavy|parked|all]
+
+Run it on an older checkout (copy this file and tests/support/hostile.py into it) for
+the figures before a change: the daemon runs the code of the tree the script sits in.
 """
 
 from __future__ import annotations
@@ -130,21 +136,71 @@ def heavy(queries: int, m: int, steps: int, budget: int) -> None:
                   flush=True)
 
 
+def _intake(session: zenoh.Session, name: str, first: int, count: int) -> float:
+    """Steps/s for ``count`` M=16, N=4 steps from seq ``first``, until all are observed."""
+    pub = step_publisher(session, name)
+    rng = np.random.default_rng(first)
+    msgs = [codec.encode(step_to_wire(first + i, rng.random(16).round(3), [1.0],
+                                      [1.0, 0.0, 0.0, 1.0])) for i in range(count)]
+    t = time.perf_counter()
+    for m in msgs:
+        pub.put(m)
+    while info(session, name)["seq"] != first + count - 1:
+        time.sleep(0.01)
+    return count / (time.perf_counter() - t)
+
+
+def parked(steps: int, parks: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "svc.toml"
+        cfg.write_text("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n"
+                       "[limits]\nmax_wait_ms = 60000\n")
+        with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
+                zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as hs:
+            admin(s, "test", "create", name="a", n_features=16, n_actions=4)
+            base = _intake(s, "a", 0, steps)
+            print(f"parked: intake, nothing parked            {base:9,.0f} steps/s", flush=True)
+            t = time.perf_counter()
+            handlers = [hs.get(keys.predict("a"), timeout=120, payload=codec.encode(
+                {"min_seq": 10**9 + i, "outcomes": False, "timeout_ms": 60_000}))
+                for i in range(parks)]
+            sent = time.perf_counter() - t
+            time.sleep(0.5)
+            hurt = _intake(s, "a", steps, steps)
+            print(f"parked: intake, {parks:,} min_seq predicts sent in {sent:.2f} s "
+                  f"{hurt:9,.0f} steps/s", flush=True)
+            other = list(s.get(keys.predict("a"), timeout=5, payload=codec.encode(
+                {"min_seq": 10**9, "outcomes": False, "timeout_ms": 100})))
+            err = codec.decode(other[0].err.payload.to_bytes()) if other and \
+                other[0].err is not None else None
+            print(f"parked: another client's min_seq predict: {err}", flush=True)
+            del handlers
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", choices=("stuck", "heavy", "both"), default="both")
+    ap.add_argument("--scenario", choices=("stuck", "heavy", "parked", "all"), default="all")
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--stuck-queries", type=int, default=400)
+    ap.add_argument("--sessions", default="single",
+                    choices=("single", "split-queries", "split-intake"),
+                    help="[service] sessions of the daemon in the stuck scenario")
     ap.add_argument("--heavy-m", type=int, default=4000)
     ap.add_argument("--heavy-steps", type=int, default=12)
     ap.add_argument("--budget", type=int, default=1_000_000_000,
                     help="limits.max_model_bytes in the heavy scenario")
+    ap.add_argument("--intake-steps", type=int, default=20_000)
+    ap.add_argument("--parks", type=int, default=10_000)
     args = ap.parse_args()
     print(f"machine: nproc={os.cpu_count()}", flush=True)
-    if args.scenario in ("stuck", "both"):
-        stuck(args.queries, args.stuck_queries, "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
-    if args.scenario in ("heavy", "both"):
+    if args.scenario in ("stuck", "all"):
+        stuck(args.queries, args.stuck_queries,
+              f"[service]\nsessions = '{args.sessions}'\n"
+              "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
+    if args.scenario in ("heavy", "all"):
         heavy(args.queries, args.heavy_m, args.heavy_steps, args.budget)
+    if args.scenario in ("parked", "all"):
+        parked(args.intake_steps, args.parks)
 
 
 if __name__ == "__main__":

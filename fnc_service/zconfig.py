@@ -38,6 +38,7 @@ def mode_of(conf: zenoh.Config) -> str:
 
 
 _BLOCK_WAIT = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+_DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
 
 #: Zenoh 1.10 gives a reply the QoS of its query (``Query.reply``'s own
 #: ``congestion_control`` is ignored), and a BLOCK reply to a client that stopped reading
@@ -118,4 +119,10 @@ def internal_config(front: zenoh.Config, endpoint: str | None) -> zenoh.Config:
             _insert(conf, path, value)
     # Steps must not be dropped between the two sessions: see ZENOH-NOTES on BLOCK stalls.
     _insert(conf, _BLOCK_WAIT, 30_000_000)
+    _replies_drop(conf)  # queries may reach this session first (a front in client mode)
+    # Its replies cross the private link to the front, whose reader (the front's router)
+    # never blocks on them (they are DROP onwards): when many large replies fill that
+    # link, wait for room rather than drop a reply after Zenoh's default 1 ms (measured
+    # with bench_isolation --sessions split-queries: replies to other clients were lost).
+    _insert(conf, _DROP_WAIT, 200_000)
     return conf

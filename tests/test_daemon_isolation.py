@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 import zenoh
 from support.wire import Events, admin, info, query, step_publisher, wait_for_seq
 
@@ -102,10 +103,21 @@ def test_queries_during_a_step_flood_always_see_a_whole_step(daemon, zsession):
     assert len({r["seq"] for r in replies}) >= 2
 
 
-def test_a_client_that_stops_reading_does_not_stall_other_clients(daemon, zsession):
+@pytest.mark.parametrize("sessions", ["single", "split-queries"])
+def test_a_client_that_stops_reading_does_not_stall_other_clients(tmp_path, sessions):
     """A separate process sends 400 predicts for a ~1 MB reply and is SIGSTOPped: other
     clients' predicts still come back promptly (before: one waited ~30 s, the daemon's
     BLOCK ``wait_before_close``, because replies were sent on the callback thread)."""
+    from support.daemon import start_daemon
+
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
+    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
+            zenoh.open(d.client_config()) as s:
+        _stuck_client_case(d, s)
+
+
+def _stuck_client_case(daemon, zsession) -> None:
     import time
 
     from support.hostile import release, start_stuck_querier
@@ -147,9 +159,14 @@ def test_one_session_parking_min_seq_predicts_cannot_take_every_slot(daemon, zse
     with zenoh.open(daemon.client_config()) as hostile:
         early = [hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
             {"min_seq": 2, "outcomes": False})) for _ in range(3)]
-        handlers = [hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
-            {"min_seq": 1_000_000 + i, "outcomes": False, "timeout_ms": 20_000}))
-            for i in range(10_000)]
+        handlers = []
+        for i in range(10_000):
+            handlers.append(hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
+                {"min_seq": 1_000_000 + i, "outcomes": False, "timeout_ms": 20_000})))
+            if i % 250 == 249:
+                # Paced (10,000 in ~1 s) so that the queue of predicts waiting for a query
+                # thread (limits.max_queued_queries, also 1,000) is not what refuses them.
+                time.sleep(0.02)
         # A different client, instance b: parks, then is answered when step 0 arrives.
         waiting = zsession.get(keys.predict("b"), timeout=15, payload=codec.encode(
             {"min_seq": 0, "outcomes": False, "timeout_ms": 8000}))
@@ -168,8 +185,10 @@ def test_one_session_parking_min_seq_predicts_cannot_take_every_slot(daemon, zse
             assert len(replies) == 1
             refused.append(_error_of(replies[0]))
         assert all(e is not None and e["error"] == "too_large" for e in refused), refused[:3]
-        assert "max_parked_per_instance" in refused[0]["message"]
-        assert "1000" in refused[0]["message"]
+        assert all("limits.max_parked_per_instance" in e["message"] or
+                   "limits.max_queued_queries" in e["message"] for e in refused), refused[:3]
+        named = [e for e in refused if "max_parked_per_instance" in e["message"]]
+        assert named and "limit is 1000" in named[0]["message"], refused[:3]
 
         # Another client on a: refused the same way while a's slots are taken.
         err = list(zsession.get(keys.predict("a"), timeout=5, payload=codec.encode(
