@@ -45,6 +45,7 @@ from support.wire import admin, info, step_publisher  # noqa: E402
 from protocol import codec, keys  # noqa: E402
 from protocol.messages import step_to_wire  # noqa: E402
 
+
 def pcts(xs: list[float]) -> tuple[float, float]:
     a = np.array(xs) * 1e3
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))

@@ -22,6 +22,8 @@ multicast scouting off and its data under ``./var``. Example (every key optional
 
     [limits]
     max_payload_bytes = 4194304
+    max_model_bytes = 2147483648    # also enforced on growth: a step that could pass it
+    max_parked_per_instance = 1000  # predicts waiting for min_seq, per instance
 
     [[instances]]
     name = "bandit"

@@ -59,6 +59,7 @@ def release(proc: subprocess.Popen) -> None:
 
 def _main() -> None:
     import zenoh
+
     from support.daemon import client_config
 
     endpoint, key, count, payload = sys.argv[1], sys.argv[2], int(sys.argv[3]), \
