@@ -43,10 +43,16 @@ def pack(magic: bytes, version: int, header: dict, arrays: dict[str, np.ndarray]
     full = dict(header)
     full["arrays"] = [[name, a.dtype.str, list(a.shape), int(a.nbytes)] for name, a in le.items()]
     hbytes = msgpack.packb(full, use_bin_type=True)
-    parts = [_HEADER.pack(magic, version, len(hbytes)), hbytes]
-    parts += [a.tobytes() for a in le.values()]
-    body = b"".join(parts)
-    return body + _CRC.pack(zlib.crc32(body))
+    parts: list[Any] = [_HEADER.pack(magic, version, len(hbytes)), hbytes]
+    # Views, not tobytes() copies, and the CRC computed part by part: the one copy left
+    # (join) and crc32 release the GIL on large buffers, where each extra copy of a large
+    # model held it for a few hundred ms (other instances' queries waited).
+    parts += [memoryview(a).cast("B") if a.size else b"" for a in le.values()]
+    crc = 0
+    for part in parts:
+        crc = zlib.crc32(part, crc)
+    parts.append(_CRC.pack(crc))
+    return b"".join(parts)
 
 
 def unpack(blob: Any, magic: bytes, max_version: int) -> tuple[int, dict, dict[str, np.ndarray]]:

@@ -112,3 +112,28 @@ def test_a_heavy_step_lets_other_threads_run():
     # for all of it (a single kernel call gave no tick at all during the step).
     assert len(during) >= 3, f"{len(during)} ticks during a {t1 - t0:.3f} s step"
     assert gaps.max() < max(0.1, 0.5 * (t1 - t0)), gaps.max()
+
+
+def test_snapshot_container_bytes_are_unchanged_by_packing_views():
+    """arrayfile.pack joins array views and computes the CRC part by part (no full copies
+    holding the GIL); the bytes are those of the straightforward layout."""
+    import struct
+    import zlib
+
+    import msgpack
+
+    from fnc_service import arrayfile
+
+    arrays = {"a": np.arange(7, dtype=np.int64), "b": np.zeros((0, 5)), "c": np.ones(3) * 2.5,
+              "d": np.arange(12, dtype=np.uint16).reshape(3, 4), "e": np.zeros(0)}
+    blob = arrayfile.pack(b"FNCTEST0", 3, {"k": 1}, arrays)
+    header = {"k": 1, "arrays": [[n, a.dtype.str, list(a.shape), int(a.nbytes)]
+                                 for n, a in arrays.items()]}
+    hb = msgpack.packb(header, use_bin_type=True)
+    body = struct.pack("<8sHI", b"FNCTEST0", 3, len(hb)) + hb + b"".join(
+        a.tobytes() for a in arrays.values())
+    assert blob == body + struct.pack("<I", zlib.crc32(body))
+    _, got_header, got = arrayfile.unpack(blob, b"FNCTEST0", 3)
+    assert got_header["k"] == 1
+    for name, a in arrays.items():
+        assert got[name].shape == a.shape and np.array_equal(got[name], a)
