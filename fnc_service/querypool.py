@@ -48,6 +48,10 @@ class QueryPool:
         for t in self._workers:
             t.start()
 
+    @property
+    def closing(self) -> bool:
+        return self._closing
+
     def queued(self, key: str) -> int:
         q = self._queues.get(key)
         return 0 if q is None else len(q)

@@ -403,7 +403,9 @@ class Service:
                 if not kept:
                     query.drop()
 
-        if not self.queries.submit(name, job):
+        if self.queries.closing:  # shutting down: answer here, as before the pool
+            job()
+        elif not self.queries.submit(name, job):
             self._reply_err(query, TooLargeError(
                 f"queued queries on instance {name!r} (limits.max_queued_queries)",
                 self.queries.max_queued, self.queries.max_queued + 1))
