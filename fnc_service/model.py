@@ -513,9 +513,11 @@ class Cartographer:
         ``sensors`` (preceded by ``act_valid`` of no actions when ``act_first``: the
         service auto-completes a pending step). Read-only, O(active trace pairs).
 
-        Only the sparse transition store grows without bound (a dense model's size is
-        fixed at creation; the active-pair index ``_xa`` never exceeds the trace's size).
-        The bound covers every row that can be active after that act (a superset).
+        It bounds the growth of the sparse transition store, the only part that grows
+        without bound (a dense model's size is fixed at creation). On the active-rows
+        path the index of active pairs (``_xa``, int64) also changes size, but never
+        exceeds 8 bytes per feature-action pair, the size of the trace itself; it is
+        not counted. The bound covers every row that can be active after that act.
         """
         if self._dense:
             return 0
