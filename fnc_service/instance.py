@@ -33,13 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from protocol import messages
-from protocol.errors import (
-    InvalidError,
-    SnapshotError,
-    StorageError,
-    TooLargeError,
-    ValueRangeError,
-)
+from protocol.errors import InvalidError, SnapshotError, StorageError, ValueRangeError
 
 from .config import InstanceSpec
 
@@ -283,7 +277,7 @@ class Instance:
         if growth:
             try:
                 self.budget(self, growth)
-            except TooLargeError:
+            except InvalidError:  # TooLargeError
                 self.counters["rejected"] += 1
                 raise
 
