@@ -22,6 +22,8 @@ multicast scouting off and its data under ``./var``. Example (every key optional
 
     [limits]
     max_payload_bytes = 4194304
+    max_model_bytes = 2147483648    # also enforced on growth: a step that could pass it
+    max_parked_per_instance = 1000  # predicts waiting for min_seq, per instance
 
     [[instances]]
     name = "bandit"
@@ -91,6 +93,12 @@ class ServiceSection(_Section):
     #: "split-intake": the step/reward subscribers on that second session instead.
     #: Measured in bench/bench_daemon_sessions.py (see the README).
     sessions: Literal["single", "split-queries", "split-intake"] = "single"
+    #: Threads answering predict/info queries (off the Zenoh callback thread); one
+    #: instance uses at most half of them at once, so the others stay served.
+    query_threads: int = Field(4, ge=1, le=64, strict=True)
+    #: Python's GIL switch interval in the daemon (``sys.setswitchinterval``; Python's
+    #: default is 5 ms): how long a busy thread may keep the GIL from a waiting query.
+    gil_switch_interval_ms: float = Field(1.0, gt=0, le=100)
 
     @field_validator("id")
     @classmethod
@@ -136,12 +144,22 @@ class LimitsSection(_Section):
     max_actions: int = Field(256, ge=1)
     max_rewards: int = Field(64, ge=1)
     max_instances: int = Field(1000, ge=1)
-    #: Total approximate model memory (Cartographer.nbytes summed) over all instances.
+    #: Total approximate model memory (Cartographer.nbytes summed) over all instances,
+    #: enforced at create and on growth: a step that could pass it is refused.
     max_model_bytes: int = Field(2 << 30, ge=1024)
+    #: The same for each instance alone (None: only the total); an instance's own
+    #: ``max_model_bytes`` (create option) may set a lower one.
+    max_instance_model_bytes: int | None = Field(None, ge=1024, strict=True)
     #: Longest a predict with ``min_seq``, or a reward with ``at_seq``, may wait (ms).
     max_wait_ms: int = Field(10_000, ge=0)
     #: Completed steps per instance whose trace is kept for rewards with ``at_seq``.
     feedback_window: int = Field(10_000, ge=0)
+    #: Predict/info queries waiting for a query thread, per instance; more: ``too_large``.
+    max_queued_queries: int = Field(1000, ge=1, strict=True)
+    #: Predicts waiting for ``min_seq`` at once, per instance and for the whole service;
+    #: a predict beyond either is refused ``too_large`` naming the limit.
+    max_parked_per_instance: int = Field(1000, ge=1, strict=True)
+    max_parked: int = Field(10_000, ge=1, strict=True)
 
 
 class InstanceSpec(_Section):
@@ -154,6 +172,8 @@ class InstanceSpec(_Section):
     reward_names: list[str] | None = None
     params: dict[str, Any] = Field(default_factory=dict)
     preset: Literal["naive-cartographer"] | None = None
+    #: This instance's memory budget (model bytes; None: the service's limits only).
+    max_model_bytes: int | None = Field(None, ge=1024, strict=True)
 
     @field_validator("name")
     @classmethod

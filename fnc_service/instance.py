@@ -375,6 +375,11 @@ class Instance:
                 if value is not None:
                     record[field] = value
             try:
+                self._check_budget(checked)  # counts its refusal
+            except InvalidError:  # TooLargeError: judged, so its stream number is used up
+                self._skip(checked.writer, checked.n)
+                raise
+            try:
                 self._journal(record)
             except StorageError:
                 if self.hole is None:
@@ -438,6 +443,23 @@ class Instance:
         self.last_takeover = (self.writer, writer)
         self.writer, self.hole = writer, None  # the old stream, and what it owed, end here
         return "takeover"
+
+    #: Set by the registry: ``budget(instance, growth_bytes)`` raises TooLargeError when
+    #: the model may grow past its own or the service's memory limit (None: no limit).
+    budget: Callable[[Instance, int], None] | None = None
+
+    def _check_budget(self, step: messages.Step) -> None:
+        """Refuse a classified step (lock held, before it is journalled, so nothing
+        changes) whose model growth could pass the memory budget (SPEC §11)."""
+        if self.budget is None or step.sensors is None:
+            return
+        growth = self.model.growth_bound(step.sensors, act_first=self.pending)
+        if growth:
+            try:
+                self.budget(self, growth)
+            except InvalidError:  # TooLargeError
+                self.counters["rejected"] += 1
+                raise
 
     def _classify(self, step: messages.Step) -> str:
         """``"apply"`` or ``"duplicate"``; raises for a completion of an unobserved step."""

@@ -532,6 +532,37 @@ class Cartographer:
 
     # ----------------------------------------------------------------- inspection
 
+    def growth_bound(self, sensors: np.ndarray, *, act_first: bool = False) -> int:
+        """Most bytes :attr:`nbytes` can grow by in the next :meth:`observe_valid` of
+        ``sensors`` (preceded by ``act_valid`` of no actions when ``act_first``: the
+        service auto-completes a pending step). Read-only, O(active trace pairs).
+
+        It bounds the growth of the sparse transition store, the only part that grows
+        without bound (a dense model's size is fixed at creation). On the active-rows
+        path the index of active pairs (``_xa``, int64) also changes size, but never
+        exceeds 8 bytes per feature-action pair, the size of the trace itself; it is
+        not counted. The bound covers every row that can be active after that act.
+        """
+        if self._dense:
+            return 0
+        thr = self._tthr
+        n_c = int(np.count_nonzero(sensors > thr))
+        if n_c == 0:
+            return 0
+        if self._whole:
+            if not self.acts and not act_first:
+                return 0  # X is all zeros before the first act
+            rows = np.flatnonzero(self._x > (0.0 if act_first else thr))
+        else:
+            xa = self._xa
+            rows = xa if act_first or thr == 0.0 else xa[self._x[xa] > thr]
+        if act_first:
+            feats = np.flatnonzero(self._f)
+            if feats.size:
+                idle = np.array([self.n_actions, self.n_actions + 1])  # do-nothing, average
+                rows = np.union1d(rows, (feats[:, None] * self._n2 + idle[None, :]).ravel())
+        return int(self._t.growth_bytes(rows, n_c)) if rows.size else 0
+
     @property
     def feature_trace(self) -> np.ndarray:
         """A copy of s_bar (eq 4)."""

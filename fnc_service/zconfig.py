@@ -38,6 +38,22 @@ def mode_of(conf: zenoh.Config) -> str:
 
 
 _BLOCK_WAIT = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+_DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+
+#: Zenoh 1.10 gives a reply the QoS of its query (``Query.reply``'s own
+#: ``congestion_control`` is ignored), and a BLOCK reply to a client that stopped reading
+#: waits up to ``wait_before_close`` (30 s here) on the daemon's thread. Marking every
+#: incoming query DROP makes its replies DROP: a stuck querier loses its own replies
+#: (after at most ``wait_before_drop`` / ``max_wait_before_drop_fragments``) instead of
+#: stalling the daemon. Steps and other puts keep their BLOCK.
+_REPLIES_DROP = {"id": "fnc-replies-drop", "messages": ["query"], "flows": ["ingress"],
+                 "overwrite": {"congestion_control": "drop"}}
+
+
+def _replies_drop(conf: zenoh.Config) -> None:
+    rules = _get(conf, "qos/network") or []
+    if not any(isinstance(r, dict) and r.get("id") == _REPLIES_DROP["id"] for r in rules):
+        _insert(conf, "qos/network", [*rules, _REPLIES_DROP])
 
 
 def listen_endpoints(conf: zenoh.Config) -> list[str]:
@@ -63,6 +79,7 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None)
         # A consumer stalled > 5 s (Zenoh's default) makes a BLOCK link close and lose
         # what it carried (ZENOH-NOTES); give slow links 30 s instead.
         _insert(conf, _BLOCK_WAIT, 30_000_000)
+    _replies_drop(conf)
     if section.mode is not None:
         _insert(conf, "mode", section.mode)
     if section.listen is not None:
@@ -102,4 +119,10 @@ def internal_config(front: zenoh.Config, endpoint: str | None) -> zenoh.Config:
             _insert(conf, path, value)
     # Steps must not be dropped between the two sessions: see ZENOH-NOTES on BLOCK stalls.
     _insert(conf, _BLOCK_WAIT, 30_000_000)
+    _replies_drop(conf)  # queries may reach this session first (a front in client mode)
+    # Its replies cross the private link to the front, whose reader (the front's router)
+    # never blocks on them (they are DROP onwards): when many large replies fill that
+    # link, wait for room rather than drop a reply after Zenoh's default 1 ms (measured
+    # with bench_isolation --sessions split-queries: replies to other clients were lost).
+    _insert(conf, _DROP_WAIT, 200_000)
     return conf
