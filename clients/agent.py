@@ -129,6 +129,11 @@ class AgentClient(ClientBase):
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
             if durable is not None:
                 self._ack(durable)
+            if self._streams and info.get("writer") == self.writer:
+                # The same writer id as the stream holding the instance (a restarted agent
+                # given a fixed id): go on with its numbering, or every message up to the
+                # service's next_n would be taken for a resend.
+                self._n = validate.whole_number(info.get("next_n"), "info.next_n", 0)
             last = wire.last_seq_from_info(info)
             if start_seq is None:
                 self._next_seq = 0 if last is None else last + 1

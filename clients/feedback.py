@@ -75,7 +75,8 @@ class FeedbackClient(ClientBase):
         self.source = source
         #: This client's stream id (SPEC 4): random unless given.
         self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
-        self.sent = 0
+        self.sent = 0  # messages sent by this client
+        self._n = self._n0 = 0  # the number of the next one in its stream, and the first
         self.refused = 0  # rejections the service announced for this client's messages
         self.resends = 0
         self._rejections: list[FncError] = []
@@ -89,9 +90,14 @@ class FeedbackClient(ClientBase):
         try:
             self._session = self._open()
             # Also tells us at once whether the instance exists (NotFoundError).
-            first = self.info()
+            first = query_one(self._session, keys.info(self.name, self.prefix),
+                              {"writer": self.writer}, timeout=self.timeout) \
+                if writer is not None else self.info()
             self._streams = "next_n" in first
             self._baseline = wire.feedback_count_from_info(first)
+            if self._streams and writer is not None:
+                # A fixed writer id used before (a restarted tool): continue its numbering.
+                self._n = self._n0 = wire.feedback_stream_from_info(first, self.writer)[0]
             self.events = EventStream(self._session, self.name, prefix=self.prefix)
             self.events.add_callback(self._on_event)
             self._publisher = self._session.declare_publisher(
@@ -149,7 +155,7 @@ class FeedbackClient(ClientBase):
             msg["at_seq"] = _plain(at_seq)
         checked = messages.parse_reward(msg)  # the same checks the service makes
         with self._lock:
-            n = self.sent
+            n = self._n
             wire_msg = messages.reward_to_wire(
                 checked.channel, checked.value, checked.source,
                 writer=self.writer if self._streams else None, n=n, at_seq=checked.at_seq)
@@ -157,7 +163,8 @@ class FeedbackClient(ClientBase):
             if self._streams:
                 self._wait_for_room()
                 self._outbox.append((n, payload))
-            self.sent = n + 1
+            self._n = n + 1
+            self.sent += 1
             if not self._need_resend:
                 self._publisher.put(payload)
         return wire_msg
@@ -206,12 +213,16 @@ class FeedbackClient(ClientBase):
         elif event.kind in ("rejected", "conflict"):
             code = extra.get("code", "invalid")
             with self._lock:
-                self.refused += 1
+                # Too many waiting is not final: the message is kept and resent once the
+                # sender's waiting rewards are through (confirm() sees to it).
+                if code != "too_large":
+                    self.refused += 1
                 self._rejections.append(error_from_wire({"error": code, "message": event.reason}))
         elif event.kind == "storage":
             self._replay_needed()  # not journalled: resent once the disk works again
 
     def _resend_loop(self) -> None:
+        last = 0.0
         while not self._closed:
             self._wake.wait(0.5)
             self._wake.clear()
@@ -219,6 +230,8 @@ class FeedbackClient(ClientBase):
                 continue
             if not self._need_resend and not (self._outbox and len(self._outbox) >= self.capacity):
                 continue
+            time.sleep(max(0.0, last + 0.2 - time.monotonic()))  # at most 5 replays a second
+            last = time.monotonic()
             try:
                 self.resend()
             except (FncError, TimeoutError, ConnectionError, zenoh.ZError) as exc:
@@ -234,10 +247,11 @@ class FeedbackClient(ClientBase):
         info = self.info()
         if info.get("storage_error"):
             raise FncError(f"{self.name}: {info['storage_error']} (resend postponed)")
-        nxt, durable = wire.feedback_stream_from_info(info, self.writer)
+        nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
         with self._lock:
             self._ack(durable)
-            entries = [p for n, p in self._outbox if n >= nxt]
+            # Rewards still waiting at the service count as received: resend after them.
+            entries = [p for n, p in self._outbox if n >= nxt + waiting]
             for payload in entries:
                 self._publisher.put(payload)
             if self._epoch == epoch:
@@ -263,7 +277,7 @@ class FeedbackClient(ClientBase):
         while True:
             with self._lock:  # refusals and their errors are updated together
                 errors, self._rejections = self._rejections, []
-                refused, sent = self.refused, self.sent
+                refused, sent, last = self.refused, self.sent, self._n
             if errors:
                 raise errors[0]
             try:
@@ -273,13 +287,13 @@ class FeedbackClient(ClientBase):
                 info, problem = None, exc  # an outage: keep trying until the deadline
             if info is not None:
                 if self._streams:
-                    nxt, durable = wire.feedback_stream_from_info(info, self.writer)
+                    nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
                     with self._lock:
                         self._ack(durable)
-                    if durable >= sent:
-                        return nxt - refused
-                    if nxt < sent:
-                        self._wake.set()  # the service misses some: resend them
+                    if durable >= last:
+                        return nxt - self._n0 - refused
+                    if nxt + waiting < last:
+                        self._replay_needed()  # the service misses some: resend them
                 else:  # a service without streams: count what it applied
                     applied = wire.feedback_count_from_info(info) - self._baseline
                     if applied >= sent - refused:

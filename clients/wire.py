@@ -147,9 +147,11 @@ def conflict_for(event: Event, writer: str, topic: str = "step") -> ConflictErro
     return None
 
 
-def feedback_stream_from_info(info: dict, writer: str) -> tuple[int, int]:
-    """``(next, durable)`` of ``writer``'s feedback stream in an ``info`` reply."""
+def feedback_stream_from_info(info: dict, writer: str) -> tuple[int, int, int]:
+    """``(next, durable, waiting)`` of ``writer``'s feedback stream in an ``info`` reply."""
     stream = info.get("feedback_stream")
     if not isinstance(stream, dict) or stream.get("writer") != writer:
         raise RemoteError(f"info reply: no 'feedback_stream' for writer {writer!r}")
-    return _count(stream, "next"), _count(stream, "durable")
+    waiting = stream.get("waiting", 0)
+    return _count(stream, "next"), _count(stream, "durable"), \
+        waiting if isinstance(waiting, int) and not isinstance(waiting, bool) else 0

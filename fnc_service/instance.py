@@ -73,8 +73,9 @@ _COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "fe
              "feedback_duplicates")
 #: Feedback writers whose stream position is remembered (least recently used go first).
 MAX_FEEDBACK_WRITERS = 4096
-#: Rewards that may wait for the step they rate, per instance.
+#: Rewards that may wait for the step they rate, per instance and per feedback writer.
 MAX_WAITING_REWARDS = 1000
+MAX_WAITING_PER_WRITER = 250
 #: What :meth:`Instance.feedback` returns for a reward that waits for its step.
 WAITING = "waiting"
 
@@ -146,8 +147,10 @@ class Instance:
                                     window=feedback_window, gamma=p["trace_memory"],
                                     floor=p["trace_floor"])
         self.history.start(*model.trace())
-        self.waiting_rewards: collections.deque[tuple[float, messages.Reward]] = \
-            collections.deque()
+        # One queue per feedback writer (None: rewards without one), so that one sender's
+        # rewards waiting for a step never hold up another's.
+        self._waiting: dict[str | None, collections.deque[tuple[float, messages.Reward]]] = {}
+        self.waiting_rewards = 0
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -524,13 +527,21 @@ class Instance:
         with self.lock:
             if self.deleted:
                 raise InvalidError(f"instance {self.name!r} was deleted")
-            if self.waiting_rewards or (reward.at_seq is not None
-                                        and not self._completed(reward.at_seq)):
-                if len(self.waiting_rewards) >= MAX_WAITING_REWARDS:
-                    self.counters["rejected"] += 1
-                    raise TooLargeError("rewards waiting for their step", MAX_WAITING_REWARDS,
-                                        len(self.waiting_rewards) + 1)
-                self.waiting_rewards.append((time.monotonic() + wait_s, reward))
+            queue = self._waiting.get(reward.writer)
+            if queue or (reward.at_seq is not None and not self._completed(reward.at_seq)):
+                mine = 0 if queue is None else len(queue)
+                for what, limit, got in (
+                        ("rewards waiting for their step", MAX_WAITING_REWARDS,
+                         self.waiting_rewards + 1),
+                        ("rewards of one writer waiting for their step",
+                         MAX_WAITING_PER_WRITER, mine + 1)):
+                    if got > limit:
+                        self.counters["rejected"] += 1
+                        raise TooLargeError(what, limit, got)
+                if queue is None:
+                    queue = self._waiting[reward.writer] = collections.deque()
+                queue.append((time.monotonic() + wait_s, reward))
+                self.waiting_rewards += 1
                 return WAITING
             return self._feedback_locked(reward)
 
@@ -540,25 +551,29 @@ class Instance:
         now = time.monotonic() if now is None else now
         out: list[tuple[messages.Reward, Any]] = []
         with self.lock:
-            waiting = self.waiting_rewards
-            while waiting:
-                deadline, reward = waiting[0]
-                if reward.at_seq is not None and not self._completed(reward.at_seq):
-                    if now < deadline:
-                        break
+            for writer, waiting in list(self._waiting.items()):
+                while waiting:
+                    deadline, reward = waiting[0]
+                    if reward.at_seq is not None and not self._completed(reward.at_seq):
+                        if now < deadline:
+                            break
+                        waiting.popleft()
+                        self.waiting_rewards -= 1
+                        self.counters["rejected"] += 1
+                        error = NotReadyError(
+                            f"reward at_seq {reward.at_seq}: that step was not completed "
+                            f"within the wait (last observed {self.last_seq}, "
+                            f"{'pending' if self.pending else 'completed'})")
+                        out.append((reward, self._judged(reward, error)))
+                        continue
                     waiting.popleft()
-                    self.counters["rejected"] += 1
-                    error = NotReadyError(
-                        f"reward at_seq {reward.at_seq}: that step was not completed within "
-                        f"the wait (last observed {self.last_seq}, "
-                        f"{'pending' if self.pending else 'completed'})")
-                    out.append((reward, self._judged(reward, error)))
-                    continue
-                waiting.popleft()
-                try:
-                    out.append((reward, self._feedback_locked(reward)))
-                except FncError as exc:
-                    out.append((reward, exc))
+                    self.waiting_rewards -= 1
+                    try:
+                        out.append((reward, self._feedback_locked(reward)))
+                    except FncError as exc:
+                        out.append((reward, exc))
+                if not waiting:
+                    del self._waiting[writer]
         return out
 
     def _completed(self, seq: int) -> bool:
@@ -644,10 +659,13 @@ class Instance:
         with self.lock:
             state = self.feedback_streams.get(writer)
             if state is None:
-                return {"writer": writer, "next": 0, "durable": 0}
+                return {"writer": writer, "next": 0, "durable": 0,
+                        "waiting": len(self._waiting.get(writer, ()))}
             if self.store is None or state[1] <= self.store.durable_records:
                 state[2] = state[0]
-            return {"writer": writer, "next": state[0], "durable": state[2]}
+            waiting = len(self._waiting.get(writer, ()))
+            return {"writer": writer, "next": state[0], "durable": state[2],
+                    "waiting": waiting}
 
     def _journal(self, record: dict) -> int:
         if self.store is None:

@@ -327,7 +327,7 @@ class Service:
             except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
                 seq = obj.get("seq")
                 ok = type(seq) is int and seq >= 0
-                self._reject(name, "step", exc, seq if ok else None)
+                self._reject(name, "step", exc, seq if ok else None, **_stream_of(obj))
                 return
             if verdict == "takeover":
                 self._takeover(name, inst, obj.get("seq"))
@@ -623,6 +623,16 @@ class Service:
 #: Event kind for each refusal code (SPEC section 7); anything else is ``rejected``.
 _EVENT_KIND = {"storage": "storage", "unavailable": "storage",
                "not_found": "unknown_instance", "gap": "gap", "conflict": "conflict"}
+
+
+def _stream_of(obj: dict) -> dict:
+    """``writer``/``n`` of a refused message, when it carried well-formed ones, so that a
+    writer can tell its own refusals from other writers' (SPEC section 7)."""
+    try:
+        writer, n = messages.parse_stream(obj, "step")
+    except InvalidError:
+        return {}
+    return {} if writer is None else {"writer": writer, "n": n}
 
 
 def _not_ready(inst: Any, min_seq: int) -> NotReadyError:

@@ -126,7 +126,7 @@ def test_feedback_streams_are_exactly_once_and_report_what_is_durable(tmp_path):
                 ev.wait_for(lambda e: e["kind"] == "rejected" and e["topic"] == "reward")
                 fb(0, writer="h2")  # another person: a stream of its own
                 wait_until(lambda: stream()["durable"] == 5, what="h1 durable")
-            assert stream() == {"writer": "h1", "next": 5, "durable": 5}
+            assert stream() == {"writer": "h1", "next": 5, "durable": 5, "waiting": 0}
             assert stream("h2")["next"] == 1 and stream("nobody")["next"] == 0
             counters = info(s, "a")["counters"]
             assert (counters["feedback"], counters["feedback_duplicates"]) == (5, 1)
@@ -134,7 +134,7 @@ def test_feedback_streams_are_exactly_once_and_report_what_is_durable(tmp_path):
         d.restart()
         with zenoh.open(d.client_config()) as s:
             got = query(s, keys.info("a"), {"writer": "h1"})["feedback_stream"]
-            assert got == {"writer": "h1", "next": 5, "durable": 5}
+            assert got == {"writer": "h1", "next": 5, "durable": 5, "waiting": 0}
     finally:
         if d.running:
             d.stop()

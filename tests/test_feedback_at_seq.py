@@ -21,7 +21,7 @@ from support.daemon import start_daemon
 from clients import AdminClient, AgentClient, FeedbackClient
 from fnc_service.model import Cartographer
 from fnc_service.store import read_snapshot
-from protocol.errors import InvalidError, NotReadyError
+from protocol.errors import DeliveryError, InvalidError, NotReadyError, TooLargeError
 
 M, N, K = 6, 2, 2  # channel 0: the task's reward in the steps; channel 1: a person
 PARAMS = {"trace_floor": 0.0}  # exact, so that the oracle (no floor) applies
@@ -225,3 +225,31 @@ def test_a_rating_waiting_when_its_step_arrives_from_another_thread(daemon):
         fb.confirm(timeout=10)
         agent.flush()
     _check(daemon, "race", twins)
+
+
+def test_one_senders_waiting_ratings_do_not_hold_up_anothers(daemon):
+    _create(daemon, "two")
+    steps = _steps(10, seed=7)
+    twins = _Twins()
+    with AgentClient("two", connect=daemon.endpoint) as agent:
+        for seq, (s, r, a) in enumerate(steps):
+            agent.step(s, r, a)
+            twins.step(seq, s, r, a)
+        agent.flush()
+    slow = FeedbackClient("two", connect=daemon.endpoint, timeout=2)
+    try:
+        with FeedbackClient("two", connect=daemon.endpoint) as quick:
+            for _ in range(200):  # all wait for a step that has not come
+                slow.send(1.0, channel=1, at_seq=10_000)
+            quick.send(0.5, channel=1, at_seq=4)
+            twins.rate(0.5, 4)
+            assert quick.confirm(timeout=5) == 1  # not queued behind the slow sender
+        with pytest.raises(TooLargeError, match="one writer waiting"):
+            for _ in range(100):
+                slow.send(1.0, channel=1, at_seq=10_000)
+            slow.confirm(timeout=5)
+    finally:
+        # Its ratings still wait (for 10 s) or were refused for now: it says so.
+        with pytest.raises(DeliveryError, match="300 feedback message"):
+            slow.close()
+    _check(daemon, "two", twins)

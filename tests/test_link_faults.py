@@ -231,3 +231,28 @@ def test_a_journal_that_cannot_grow_for_a_while_loses_no_acknowledged_step(daemo
     assert any("File too large" in e.reason for e in storage_events)
     assert info["model_steps"] == len(steps) and info["storage_error"] is None
     assert _snapshot_blob(daemon, "big") == _reference(steps).to_bytes()
+
+
+def test_a_restarted_client_with_the_same_writer_id_goes_on_with_its_stream(daemon):
+    """A fixed writer id (say, a robot's name) must not make a restarted client's first
+    messages look like resends of the old ones (they would be dropped as duplicates)."""
+    _create(daemon, "same")
+    steps = _trace(40, seed=10)
+    values = [0.5, -1.0, 2.0, 0.25]
+    for half in (steps[:20], steps[20:]):
+        with AgentClient("same", connect=daemon.endpoint, writer="robot-7") as agent:
+            for s, r, a in half:
+                agent.step(s, r, a)
+            info = agent.flush()
+        assert info["writer"] == "robot-7"
+    for pair in (values[:2], values[2:]):
+        with FeedbackClient("same", connect=daemon.endpoint, writer="alice") as fb:
+            for v in pair:
+                fb.send(v)
+            assert fb.confirm() == 2
+    with AdminClient(connect=daemon.endpoint) as admin:
+        counters = admin.info("same")["counters"]
+    assert (counters["steps"], counters["duplicates"]) == (40, 0)
+    assert (counters["feedback"], counters["feedback_duplicates"]) == (4, 0)
+    assert _snapshot_blob(daemon, "same") == _reference(
+        steps, [(0, v) for v in values]).to_bytes()
