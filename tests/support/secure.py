@@ -1,8 +1,11 @@
 """Throwaway PKI, password dictionary and per-role Zenoh configs for ``deploy/secure``.
 
 The test configs are the deploy files themselves, loaded with Zenoh's own parser and
-changed only where a test must differ (port, certificate and dictionary paths,
-passwords), so the access-control rules under test are exactly the shipped ones::
+changed only where a test must differ (ports, certificate and dictionary paths,
+passwords), so the access-control rules and transport settings under test are exactly
+the shipped ones. Every listen endpoint of the router file gets its own free port on
+127.0.0.1 (its ``#...`` options kept), and each client file's endpoints are pointed at
+the port standing in for the one they name::
 
     setup = SecureSetup.create(tmp_path, router_file="router.json5")
     daemon = start_secure_daemon(setup, tmp_path / "data")   # listens on TLS only
@@ -64,14 +67,31 @@ def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
     conf.insert_json5(key, json.dumps(value))
 
 
+def _split_endpoint(endpoint: str) -> tuple[str, str, int, str]:
+    """``tls/host:port?meta#conf`` -> (``tls``, ``host``, port, ``?meta#conf``)."""
+    proto, _, rest = endpoint.partition("/")
+    cut = min((i for i in (rest.find("?"), rest.find("#")) if i >= 0), default=len(rest))
+    address, tail = rest[:cut], rest[cut:]
+    host, _, port = address.rpartition(":")
+    if not proto or not host or not port.isdigit():
+        raise ValueError(f"endpoint {endpoint!r} is not <proto>/<host>:<port>")
+    return proto, host, int(port), tail
+
+
 @dataclass(frozen=True)
 class SecureSetup:
     """Certificates, ``user:password`` dictionary and daemon config in one directory."""
 
     root: Path
-    port: int
+    #: shipped listen port -> the free port standing in for it, in the router file's order
+    ports: dict[int, int]
     mtls: bool
     passwords: dict[str, str] = field(repr=False)
+
+    @property
+    def port(self) -> int:
+        """The stand-in for the router's first listen endpoint (the one clients try first)."""
+        return next(iter(self.ports.values()))
 
     @property
     def certs(self) -> Path:
@@ -94,11 +114,16 @@ class SecureSetup:
         users_file = root / "users.txt"
         users_file.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
         os.chmod(users_file, 0o600)
-        port = free_port()
         conf = zenoh.Config.from_file(str(DEPLOY_DIR / router_file))
         mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
-        setup = cls(root=root, port=port, mtls=mtls, passwords=passwords)
-        _insert(conf, "listen/endpoints", [f"tls/127.0.0.1:{port}"])
+        listen = []
+        ports: dict[int, int] = {}
+        for endpoint in json.loads(conf.get_json("listen/endpoints")):
+            proto, _, shipped, tail = _split_endpoint(endpoint)
+            ports[shipped] = free_port()
+            listen.append(f"{proto}/127.0.0.1:{ports[shipped]}{tail}")
+        setup = cls(root=root, ports=ports, mtls=mtls, passwords=passwords)
+        _insert(conf, "listen/endpoints", listen)
         tls = setup.certs
         _insert(conf, "transport/link/tls/listen_certificate", str(tls / "server.pem"))
         _insert(conf, "transport/link/tls/listen_private_key", str(tls / "server.key"))
@@ -125,11 +150,14 @@ class SecureSetup:
         ``password`` overrides the right one, ``credentials=False`` removes user and
         password, ``cert_of`` presents another role's client certificate and
         ``client_cert=False`` none (mTLS only), ``ca`` trusts another CA, and
-        ``endpoint`` connects elsewhere (e.g. plain ``tcp/``).
+        ``endpoint`` connects there only (e.g. plain ``tcp/``) instead of the file's
+        endpoints.
         """
         user, filename = ROLES[role]
-        conf = client_config(connect=endpoint or self.endpoint,
-                             zenoh_config=DEPLOY_DIR / filename, env={})
+        conf = client_config(connect=endpoint, zenoh_config=DEPLOY_DIR / filename, env={})
+        if endpoint is None:
+            _insert(conf, "connect/endpoints",
+                    [self._local(e) for e in json.loads(conf.get_json("connect/endpoints"))])
         _insert(conf, "transport/link/tls/root_ca_certificate", str(ca or self.certs / "ca.pem"))
         if credentials:
             _insert(conf, "transport/auth/usrpwd/password",
@@ -143,6 +171,13 @@ class SecureSetup:
             _insert(conf, "transport/link/tls/connect_certificate", str(cert / f"{holder}.pem"))
             _insert(conf, "transport/link/tls/connect_private_key", str(cert / f"{holder}.key"))
         return conf
+
+    def _local(self, endpoint: str) -> str:
+        proto, host, shipped, tail = _split_endpoint(endpoint)
+        if shipped not in self.ports:
+            raise ValueError(f"client endpoint {endpoint!r} names a port the router file "
+                             f"does not listen on ({sorted(self.ports)})")
+        return f"{proto}/{host}:{self.ports[shipped]}{tail}"
 
 
 def start_secure_daemon(
