@@ -11,12 +11,15 @@ normal, and prints per run:
 - ``kept out s``: the longest span without a session opening (what a reconnecting
   agent waits at worst; stalls that start late, when idle handshakes time out after
   Zenoh's 10 s TLS handshake timeout, count);
-- the open latency (p50, max) of the sessions opened meanwhile, and the failed opens.
+- the open latency (p50, max) of the sessions opened meanwhile, and the failed opens;
+- ``held max ms``: the slowest of the liveliness queries for the daemon's token
+  (answered by its router) that a session opened before the burst sends every
+  100 ms meanwhile, and how many got no reply (``held lost``).
 
 Kinds (``tests/support/burst.py``; every socket stays open until the run ends):
-``idle`` (connect, send nothing), ``junk`` (256 random bytes), ``partial`` (half a real
-TLS ClientHello, then stall), ``tlsidle`` (complete TLS, then never start Zenoh's
-handshake; ``idle`` on plain TCP).
+``idle`` (connect, send nothing), ``junk`` (256 bytes 0xff, refused at once by TLS and,
+on plain TCP, by Zenoh), ``partial`` (half a real TLS ClientHello, then stall),
+``tlsidle`` (complete TLS, then never start Zenoh's handshake; ``idle`` on plain TCP).
 
 Configs: ``tcp`` (the daemon on plain TCP with Zenoh's defaults: the baseline),
 ``defaults`` (the shipped files with the settings they add for this reset to Zenoh's
@@ -37,6 +40,7 @@ import argparse
 import json
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -52,7 +56,10 @@ from support.burst import KINDS, burst, close_all  # noqa: E402
 from support.daemon import client_config, start_daemon  # noqa: E402
 from support.secure import SecureSetup, openssl_available, start_secure_daemon  # noqa: E402
 
+from protocol import keys  # noqa: E402
+
 CONFIGS = ("tcp", "defaults", "shipped", "spread")
+SERVICE_ID = "burst"
 #: what deploy/secure sets for bursts; "defaults" puts Zenoh's own values back
 ROUTER_KEYS = ("transport/unicast/accept_timeout", "transport/unicast/accept_pending")
 CLIENT_KEYS = ("transport/unicast/open_timeout",)
@@ -75,6 +82,8 @@ class Run:
     opens: list[float] = field(default_factory=list)
     failed: int = 0
     capped: bool = False
+    held: list[float] = field(default_factory=list)
+    held_lost: int = 0
 
     def row(self) -> str:
         ok = sorted(self.opens)
@@ -82,12 +91,28 @@ class Run:
         worst = f"{ok[-1] * 1e3:8.0f}" if ok else "       -"
         first = "-" if self.first_ok is None else f"{self.first_ok:.2f}"
         kept = f"{self.kept_out:.2f}" + ("+" if self.capped else " ")
+        held = f"{max(self.held) * 1e3:12.0f}" if self.held else "           -"
         return (f"{self.config:9} {self.kind:8} {self.k:4d} {self.burst_s * 1e3:8.1f} "
-                f"{first:>10} {kept:>11} {len(ok):5d} {p50} {worst} {self.failed:6d}")
+                f"{first:>10} {kept:>11} {len(ok):5d} {p50} {worst} {self.failed:6d} "
+                f"{held} {self.held_lost:9d}")
 
 
 HEADER = (f"{'config':9} {'kind':8} {'K':>4} {'burst ms':>8} {'first ok s':>10} "
-          f"{'kept out s':>11} {'opens':>5} {'p50 ms':>8} {'max ms':>8} {'failed':>6}")
+          f"{'kept out s':>11} {'opens':>5} {'p50 ms':>8} {'max ms':>8} {'failed':>6} "
+          f"{'held max ms':>12} {'held lost':>9}")
+
+
+def hold(session: zenoh.Session, run: Run, stop: threading.Event) -> None:
+    """Ask the daemon for its liveliness tokens every 100 ms on an established session."""
+    key = keys.live_service(SERVICE_ID)
+    while not stop.is_set():
+        start = time.perf_counter()
+        replies = list(session.liveliness().get(key, timeout=10.0))
+        if any(r.ok is not None for r in replies):
+            run.held.append(time.perf_counter() - start)
+        else:
+            run.held_lost += 1
+        stop.wait(0.1)
 
 
 def probe(open_session: Callable[[], zenoh.Session], run: Run, *, t0: float,
@@ -125,7 +150,7 @@ def probe(open_session: Callable[[], zenoh.Session], run: Run, *, t0: float,
 def target(config: str, root: Path) -> Iterator[tuple[list[int], Callable[[], zenoh.Session]]]:
     """A running daemon of ``config``: (the ports to burst, a function opening a session)."""
     if config == "tcp":
-        daemon = start_daemon(root / "data", service_id="burst")
+        daemon = start_daemon(root / "data", service_id=SERVICE_ID)
         try:
             yield [daemon.port], lambda: zenoh.open(client_config(daemon.endpoint))
         finally:
@@ -145,7 +170,7 @@ def target(config: str, root: Path) -> Iterator[tuple[list[int], Callable[[], ze
         _reset(conf, CLIENT_KEYS)
         return zenoh.open(conf)
 
-    daemon = start_secure_daemon(setup, root / "data", service_id="burst")
+    daemon = start_secure_daemon(setup, root / "data", service_id=SERVICE_ID)
     try:
         ports = list(setup.ports.values()) if config == "spread" else [setup.port]
         yield ports, open_session
@@ -156,9 +181,12 @@ def target(config: str, root: Path) -> Iterator[tuple[list[int], Callable[[], ze
 def one(config: str, kind: str, k: int, *, cap: float, quiet_after: float) -> Run:
     run = Run(config, kind, k)
     with tempfile.TemporaryDirectory() as tmp, target(config, Path(tmp)) as (ports, open_s):
-        open_s().close()  # the daemon admits sessions before the burst
+        held = open_s()  # the daemon admits sessions before the burst; this one stays
+        stop = threading.Event()
+        holder = threading.Thread(target=hold, args=(held, run, stop))
         socks: list = []
         try:
+            holder.start()
             t0 = time.perf_counter()
             for i, port in enumerate(ports):  # K split evenly over the ports
                 share = k // len(ports) + (1 if i < k % len(ports) else 0)
@@ -166,6 +194,10 @@ def one(config: str, kind: str, k: int, *, cap: float, quiet_after: float) -> Ru
             run.burst_s = time.perf_counter() - t0
             probe(open_s, run, t0=t0, quiet_after=quiet_after, cap=cap)
         finally:
+            stop.set()
+            if holder.is_alive():
+                holder.join()
+            held.close()
             close_all(socks)
     return run
 

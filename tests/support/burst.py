@@ -9,7 +9,9 @@
 Kinds (every socket stays open until ``close_all``):
 
 - ``idle``: connect, send nothing;
-- ``junk``: send 256 random bytes (not TLS, not Zenoh);
+- ``junk``: send ``JUNK``: not a TLS record (content type 255), and on plain TCP a
+  Zenoh frame length (65535) beyond any batch, so both reject it at once (random
+  bytes would not do on TCP: a length that fits makes Zenoh wait for the rest);
 - ``partial``: send the first half of a real TLS ClientHello, then stall;
 - ``tlsidle``: complete the TLS handshake (no client certificate, server not
   verified), then never start Zenoh's handshake. On a plain-TCP port (``tls=False``)
@@ -18,13 +20,13 @@ Kinds (every socket stays open until ``close_all``):
 
 from __future__ import annotations
 
-import os
 import socket
 import ssl
 
-__all__ = ["KINDS", "burst", "client_hello", "close_all"]
+__all__ = ["JUNK", "KINDS", "burst", "client_hello", "close_all"]
 
 KINDS = ("idle", "junk", "partial", "tlsidle")
+JUNK = b"\xff" * 256
 
 
 def client_hello() -> bytes:
@@ -49,7 +51,7 @@ def burst(port: int, k: int, kind: str, *, tls: bool = True) -> list[socket.sock
         hello = client_hello()
         payload = hello[: len(hello) // 2]
     else:
-        payload = os.urandom(256) if kind == "junk" else b""
+        payload = JUNK if kind == "junk" else b""
     socks: list[socket.socket] = []
     try:
         # All connects first (non-blocking: the kernel completes them), then the bytes.
