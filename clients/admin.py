@@ -27,6 +27,7 @@ import zenoh
 from protocol import keys
 from protocol.errors import FncError, InvalidError, NotFoundError
 
+from . import wire
 from .base import ClientBase
 from .planner_client import Prediction, predict_query
 from .transport import DEFAULT_TIMEOUT, no_reply, query_all, query_one
@@ -148,6 +149,7 @@ class AdminClient(ClientBase):
         self._check_open()
         out: list[dict] = []
         for reply in self._any("list", {}):
+            wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
             for inst in reply.get("instances") or []:
                 if isinstance(inst, dict):
                     out.append({"service": reply.get("service"), **inst})
@@ -166,9 +168,11 @@ class AdminClient(ClientBase):
 
     def info(self, name: str) -> dict:
         self._check_open()
-        return query_one(
+        reply = query_one(
             self._session, keys.info(keys.validate_name(name), self.prefix), timeout=self.timeout
         )
+        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        return reply
 
     def predict(
         self, name: str, sensors: Any = None, *, min_seq: int | None = None, outcomes: bool = True

@@ -26,6 +26,7 @@ import zenoh
 from protocol import keys, messages, validate
 from protocol.errors import FieldTypeError, RemoteError
 
+from . import wire
 from .base import ClientBase, length_of
 from .transport import DEFAULT_TIMEOUT, query_one
 
@@ -169,4 +170,6 @@ class PlannerClient(ClientBase):
         """The instance's ``info`` map: dimensions, params, last seq, counters, snapshot."""
         self._check_open()
         wait = self.timeout if timeout is None else float(timeout)
-        return query_one(self._session, self._info_key, None, timeout=wait)
+        reply = query_one(self._session, self._info_key, None, timeout=wait)
+        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        return reply

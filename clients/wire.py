@@ -12,8 +12,10 @@ from typing import Any
 
 from protocol.errors import ConflictError, RemoteError
 from protocol.messages import Event
+from protocol.version import check_revision
 
 __all__ = [
+    "protocol_from_reply",
     "Durability",
     "dims_from_info",
     "last_seq_from_info",
@@ -45,13 +47,23 @@ def _seq(value: Any, field: str) -> int | None:
     return value
 
 
+def protocol_from_reply(reply: dict) -> tuple[int, int]:
+    """``(major, minor)`` of an ``info`` or ``list`` reply, by the client rule of SPEC
+    section 13: same major, use it (unknown fields are ignored); no ``protocol`` field,
+    revision 1.0; another major or a malformed value: ``ProtocolVersionError``. Every
+    reader below applies it first."""
+    return check_revision(reply.get("protocol"), missing="protocol" not in reply)
+
+
 def dims_from_info(info: dict) -> tuple[int, int, int]:
     """``(n_features, n_actions, n_rewards)`` of the instance."""
+    protocol_from_reply(info)
     return _count(info, "n_features"), _count(info, "n_actions"), _count(info, "n_rewards")
 
 
 def last_seq_from_info(info: dict) -> int | None:
     """The last observed seq (None before the first step)."""
+    protocol_from_reply(info)
     return _seq(info.get("seq"), "seq")
 
 
@@ -74,6 +86,7 @@ def _completed(value: Any) -> bool | None:
 
 def durability_from_info(info: dict) -> Durability | None:
     """The instance's durability, or None if the service does not report ``durable_seq``."""
+    protocol_from_reply(info)
     if "durable_seq" not in info:
         return None
     return Durability(
@@ -94,6 +107,7 @@ def durability_from_event(event: Event) -> Durability | None:
 
 def feedback_count_from_info(info: dict) -> int:
     """How many feedback messages the instance applied (``counters.feedback``)."""
+    protocol_from_reply(info)
     counters = info.get("counters")
     if not isinstance(counters, dict):
         raise RemoteError(f"info reply: 'counters' should be a map, got {counters!r}")
@@ -149,6 +163,7 @@ def conflict_for(event: Event, writer: str, topic: str = "step") -> ConflictErro
 
 def feedback_stream_from_info(info: dict, writer: str) -> tuple[int, int]:
     """``(next, durable)`` of ``writer``'s feedback stream in an ``info`` reply."""
+    protocol_from_reply(info)
     stream = info.get("feedback_stream")
     if not isinstance(stream, dict) or stream.get("writer") != writer:
         raise RemoteError(f"info reply: no 'feedback_stream' for writer {writer!r}")

@@ -756,7 +756,7 @@ class Instance:
                 "n_rewards": m.n_rewards,
                 "reward_names": list(self.channel_names),
                 "preset": self.spec.preset,
-                "params": _plain(m.params),
+                "params": self._create_params(),
                 "seq": self.last_seq,
                 "pending": self.pending,
                 "durable_seq": durable_seq,
@@ -772,6 +772,13 @@ class Instance:
                 "hole": hole,
                 **extra,
             }
+
+    def _create_params(self) -> dict:
+        """``info.params``: what ``create`` accepts back for this instance (SPEC section 8):
+        the model's options, or for a preset the preset's keywords with their defaults."""
+        if self.spec.preset == "naive-cartographer":
+            return _plain(self.model.naive_cartographer_options(**self.spec.params))
+        return _plain(self.model.params)
 
     # ------------------------------------------------------------------ persistence
     def snapshot(self) -> dict | None:

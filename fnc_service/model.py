@@ -242,6 +242,8 @@ class Cartographer:
         feature_decay_rate: float = 1.0,
         trace_decay_rate: float = 0.3,
         reward_update_rate: float = 0.01,
+        *,
+        storage: str = "auto",
     ) -> Cartographer:
         """A model that gives the same numbers as naive-cartographer 3.0.1's ``NaiveCartographer``.
 
@@ -249,23 +251,43 @@ class Cartographer:
         ``trace_decay_rate`` -> ``trace_memory = 1 - rate``, ``reward_update_rate`` ->
         ``learning_rate``; plus ``reward_boost=True``, thresholds 0.1,
         ``reward_aggregation="max"``, ``uncertainty_before_first_act="zero"`` and no floor.
+        ``storage`` is passed on (results do not depend on it).
         """
-        fdr = _check_unit("feature_decay_rate", feature_decay_rate)
-        tdr = _check_unit("trace_decay_rate", trace_decay_rate)
+        o = cls.naive_cartographer_options(feature_decay_rate, trace_decay_rate,
+                                           reward_update_rate, storage=storage)
         return cls(
             n_sensors,
             n_actions,
             n_rewards,
-            feature_memory=1 - fdr,
-            trace_memory=1 - tdr,
-            learning_rate=reward_update_rate,
+            feature_memory=1 - o["feature_decay_rate"],
+            trace_memory=1 - o["trace_decay_rate"],
+            learning_rate=o["reward_update_rate"],
             trace_floor=0.0,
             reward_boost=True,
             transition_threshold=0.1,
             outcome_threshold=0.1,
             reward_aggregation="max",
             uncertainty_before_first_act="zero",
+            storage=o["storage"],
         )
+
+    @staticmethod
+    def naive_cartographer_options(
+        feature_decay_rate: float = 1.0,
+        trace_decay_rate: float = 0.3,
+        reward_update_rate: float = 0.01,
+        *,
+        storage: str = "auto",
+    ) -> dict[str, Any]:
+        """The keywords of :meth:`like_naive_cartographer`, checked (errors name them) and
+        with their defaults filled in: what the service's ``info`` reports as ``params``
+        of a preset instance, so that ``create`` accepts them back (SPEC section 8)."""
+        return {
+            "feature_decay_rate": _check_unit("feature_decay_rate", feature_decay_rate),
+            "trace_decay_rate": _check_unit("trace_decay_rate", trace_decay_rate),
+            "reward_update_rate": _check_unit("reward_update_rate", reward_update_rate),
+            "storage": _check_choice("storage", storage, _STORAGE),
+        }
 
     # ----------------------------------------------------------------- learning
 

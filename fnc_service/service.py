@@ -42,6 +42,7 @@ from protocol.errors import (
     UnavailableError,
     error_to_wire,
 )
+from protocol.version import PROTOCOL_REVISION
 
 from .config import Config, ConfigError, InstanceSpec, SessionOpenError
 from .instance import WAITING
@@ -326,7 +327,7 @@ class Service:
                 verdict = inst.apply_message(obj)  # counts its own rejections
             except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
                 seq = obj.get("seq")
-                ok = type(seq) is int and seq >= 0
+                ok = type(seq) is int and 0 <= seq < 2**63  # echo only an int64 (SPEC 1)
                 self._reject(name, "step", exc, seq if ok else None)
                 return
             if verdict == "takeover":
@@ -559,7 +560,7 @@ class Service:
                 raise
             writer = messages.parse_info(obj)
             self._reply(query, keys.info(name, self.prefix),
-                        {"service": self.id, **inst.info(writer)})
+                        {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info(writer)})
         except FncError as exc:
             self._reply_err(query, exc)
         except Exception as exc:
@@ -591,7 +592,7 @@ class Service:
         except ValidationError as exc:
             raise InvalidError(f"create: {_describe(exc)}") from exc
         inst = self.registry.create(spec)
-        return {"service": self.id, **inst.info()}
+        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
 
     def _admin_delete(self, obj: dict) -> dict:
         _only(obj, {"name"}, "delete")
@@ -611,7 +612,8 @@ class Service:
             out.append({"name": name, "n_features": None, "n_actions": None,
                         "n_rewards": None, "seq": None, "state": "failed", "error": reason})
         out.sort(key=lambda entry: entry["name"])
-        return {"service": self.id, "prefix": self.prefix, "instances": out,
+        return {"service": self.id, "prefix": self.prefix, "protocol": PROTOCOL_REVISION,
+                "instances": out,
                 "counters": dict(self.counters)}
 
     def _admin_snapshot(self, obj: dict) -> dict:

@@ -1,8 +1,13 @@
 """fnc-service wire protocol v1: schemas, msgpack codec and key expressions. No I/O."""
 
-from . import codec, errors, keys, messages
+from . import codec, errors, keys, messages, version
 from .errors import *  # noqa: F403
+from .version import (
+    PROTOCOL_MINOR,
+    PROTOCOL_REVISION,
+    PROTOCOL_VERSION,
+    ProtocolVersionError,
+)
 
-PROTOCOL_VERSION = 1
-
-__all__ = ["PROTOCOL_VERSION", "codec", "errors", "keys", "messages", *errors.__all__]
+__all__ = ["PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
+           "codec", "errors", "keys", "messages", "version", *errors.__all__]

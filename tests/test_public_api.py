@@ -14,7 +14,8 @@ import pytest
 
 PROTOCOL_NAMES = {
     "protocol": {
-        "PROTOCOL_VERSION", "codec", "errors", "keys", "messages",
+        "PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
+        "codec", "errors", "keys", "messages", "version",
         "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
         "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
@@ -25,6 +26,10 @@ PROTOCOL_NAMES = {
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
         "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
         "UnavailableError", "RemoteError", "error_to_wire", "error_from_wire",
+    },
+    "protocol.version": {
+        "PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
+        "parse_revision", "check_revision",
     },
     "protocol.codec": {"DEFAULT_MAX_PAYLOAD", "encode", "decode", "decode_map"},
     "protocol.keys": {
@@ -48,7 +53,7 @@ MODEL_NAMES = {"Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VE
 CARTOGRAPHER_MEMBERS = {
     "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
     "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
-    "nbytes", "trace", "feedback_trace", "feature_trace_ref",
+    "nbytes", "trace", "feedback_trace", "feature_trace_ref", "naive_cartographer_options",
 }
 
 
