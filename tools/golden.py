@@ -1,0 +1,511 @@
+"""Golden vectors of the wire protocol: ``protocol/golden/<name>.json``, one per message,
+reply and event kind (SPEC section 14).
+
+Usage::
+
+    .venv/bin/python tools/golden.py           # (re)write protocol/golden/ from a real daemon
+    .venv/bin/python tools/golden.py --check   # compare; exit 1 and name every difference
+
+Message vectors are built by the builders of :mod:`protocol.messages` (``build`` in the
+file says which, with which arguments) and encoded by :mod:`protocol.codec`. Reply and
+event vectors are what a real daemon (``tests/support/daemon.py``, service id
+``golden``) answered to those exact bytes, sent over raw Zenoh puts and queries in the
+order of :func:`capture`; fields whose value varies from run to run (times, paths,
+durability timing) are named in the file's ``volatile`` list and only their presence is
+compared. A few event kinds need a failing disk or a bug to appear; they are built with
+:func:`protocol.messages.event_to_wire` exactly as the service builds them (``daemon:
+false``).
+
+JSON cannot tell 1.0 from 1, nor hold bytes, so ``decoded`` tags them:
+``{"$f64": "<shortest round-trip decimal>"}`` is a float (every float in these vectors
+is encoded as msgpack float 64, ``0xcb``) and ``{"$bin": "<hex>"}`` is msgpack bin.
+Map keys keep the order of the bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+import zenoh  # noqa: E402
+
+from protocol import codec, messages  # noqa: E402
+from protocol.errors import FncError, error_from_wire, error_to_wire  # noqa: E402
+
+GOLDEN_DIR = REPO_ROOT / "protocol" / "golden"
+SERVICE_ID = "golden"
+NAME = "w"
+PREFIX = "fnc"
+#: The instance of the vectors and of the SPEC's worked example (section 14.2).
+CREATE = {"name": NAME, "n_features": 2, "n_actions": 1, "reward_names": ["task"],
+          "params": {"feature_memory": 0.5, "trace_memory": 0.5, "learning_rate": 0.5}}
+INT64_MAX = 2**63 - 1
+
+_SNAP = ["last_snapshot.path", "last_snapshot.time", "last_snapshot.bytes",
+         "last_snapshot.generation"]
+_DURABLE = ["durable_seq", "durable_completed"]
+
+
+# ---------------------------------------------------------------------- tagged JSON
+def to_tagged(obj: Any) -> Any:
+    """A decoded msgpack object as JSON-safe data (floats and bytes tagged)."""
+    if isinstance(obj, bool) or obj is None or isinstance(obj, (int, str)):
+        return obj
+    if isinstance(obj, float):
+        return {"$f64": repr(obj)}
+    if isinstance(obj, bytes):
+        return {"$bin": obj.hex()}
+    if isinstance(obj, dict):
+        return {k: to_tagged(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_tagged(v) for v in obj]
+    raise TypeError(f"cannot tag {type(obj).__name__}")
+
+
+def from_tagged(obj: Any) -> Any:
+    """The inverse of :func:`to_tagged`."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and "$f64" in obj:
+            return float(obj["$f64"])
+        if len(obj) == 1 and "$bin" in obj:
+            return bytes.fromhex(obj["$bin"])
+        return {k: from_tagged(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [from_tagged(v) for v in obj]
+    return obj
+
+
+# ---------------------------------------------------------------------- messages
+def _msg(name: str, key: str, note: str, outcome: str, fn: str | None, *args: Any,
+         literal: Any = None, **kwargs: Any) -> dict:
+    """A message vector: built by ``protocol.messages.<fn>(*args, **kwargs)`` (or the
+    ``literal`` map where no builder exists), encoded by ``protocol.codec``."""
+    body = literal if fn is None else getattr(messages, fn)(*args, **kwargs)
+    data = codec.encode(body)
+    return {"name": name, "kind": "message", "key": key, "hex": data.hex(),
+            "decoded": to_tagged(codec.decode(data)),
+            "build": None if fn is None else {"fn": f"protocol.messages.{fn}",
+                                               "args": to_tagged(list(args)),
+                                               "kwargs": to_tagged(kwargs)},
+            "note": note, "outcome": outcome, "daemon": True}
+
+
+def _k(topic: str, name: str = NAME) -> str:
+    return f"{PREFIX}/{name}/{topic}"
+
+
+def message_vectors() -> dict[str, dict]:
+    """Every request and message vector, by name (independent of any daemon)."""
+    adm = f"{PREFIX}/@admin/{SERVICE_ID}"
+    out = [
+        _msg("admin-create-request", f"{adm}/create",
+             "create the instance of the worked example (SPEC 14.2): M=2, N=1, K=1",
+             "reply admin-create-reply (the instance's info)", None, literal=CREATE),
+        _msg("step-observe", _k("step"), "observe step 0; no rewards (all nil), no actions",
+             "seq 0, pending true, counters.steps 1", "step_to_wire", 0, [1.0, 0.0]),
+        _msg("step-complete", _k("step"), "complete step 0 (the actions taken)",
+             "pending false, counters.actions 1", "step_to_wire", 0, actions=[1]),
+        _msg("step-full", _k("step"), "observe and complete step 1 in one message, with a "
+             "reward on channel 0", "seq 1, pending false, counters.steps 2, actions 2",
+             "step_to_wire", 1, [0.0, 1.0], [1.0], [0]),
+        _msg("predict-request", _k("predict"), "predict with the feature trace (eq 4)",
+             "reply predict-reply", "predict_to_wire"),
+        _msg("predict-request-nil", _k("predict"), "a msgpack nil payload means {} "
+             "(as does an empty payload)", "reply identical to predict-reply", None,
+             literal=None),
+        _msg("predict-request-what-if", _k("predict"), "a what-if feature vector (used "
+             "as given, instead of the trace), min_seq and timeout_ms",
+             "reply predict-reply-what-if", "predict_to_wire", [1.0, 0.0], 1, True,
+             timeout_ms=1000),
+        _msg("predict-request-no-outcomes", _k("predict"), "outcomes: false",
+             "reply predict-reply-no-outcomes (outcomes nil)", "predict_to_wire",
+             outcomes=False),
+        _msg("info-request", _k("info"), "info; an empty or nil payload is the same",
+             "reply info-reply", None, literal={}),
+        _msg("reward", _k("reward"), "a reward by channel name, with the current trace",
+             "counters.feedback 1", "reward_to_wire", "task", 0.5, "operator"),
+        _msg("reward-at-seq", _k("reward"), "a reward by channel index for step 0: the "
+             "trace right after step 0 was completed", "counters.feedback 2",
+             "reward_to_wire", 0, 1.0, at_seq=0),
+        _msg("reward-stream", _k("reward"), "message 0 of feedback writer fb1",
+             "counters.feedback 3; info {writer: fb1} says next 1", "reward_to_wire", 0,
+             0.0, writer="fb1", n=0),
+        _msg("info-request-writer", _k("info"), "info with a feedback writer's position",
+             "reply info-reply-writer", None, literal={"writer": "fb1"}),
+        _msg("step-stream", _k("step"), "message 0 of step writer agentA on a new step: "
+             "takes the instance over", "event event-writer; info writer agentA, next_n 1",
+             "step_to_wire", 2, [0.5, 0.5], writer="agentA", n=0),
+        _msg("step-stream-gap", _k("step"), "message 2 of agentA while 1 is expected",
+             "event event-gap-stream; nothing applied", "step_to_wire", 3, [0.5, 0.5],
+             writer="agentA", n=2),
+        _msg("step-stream-conflict", _k("step"), "message 5 of agentB while agentA holds "
+             "the instance", "event event-conflict; nothing applied", "step_to_wire", 3,
+             [0.5, 0.5], writer="agentB", n=5),
+        _msg("step-invalid", _k("step"), "a sensor outside [0, 1]",
+             "event event-rejected; nothing applied", "step_to_wire", 3, [1.5, 0.0]),
+        _msg("step-bin-string", _k("step"), "a string sent as msgpack bin (writer): refused, "
+             "strings are msgpack str", "event event-rejected-bin; nothing applied", None,
+             literal={"seq": 3, "sensors": [0.0, 1.0], "writer": b"agentA", "n": 1}),
+        _msg("step-seq-over-int64", _k("step"), "seq 2^63 (msgpack uint 64): outside int64",
+             "event event-rejected-seq (no seq echoed); nothing applied", "step_to_wire",
+             2**63, [0.0, 1.0]),
+        _msg("step-seq-int64-max", _k("step"), "seq 2^63-1, the largest seq; a raw step "
+             "(no writer) also ends agentA's hold", "seq 9223372036854775807, writer nil",
+             "step_to_wire", INT64_MAX, [0.0, 1.0], actions=[1]),
+        _msg("step-unknown-instance", _k("step", "nosuch"), "a step for an instance no "
+             "service hosts", "event event-unknown-instance (on both event keys)",
+             "step_to_wire", 0, [1.0, 0.0]),
+        _msg("step-wildcard-key", f"{PREFIX}/*/step", "a put on a wildcard key",
+             "event event-bad-key on fnc/@events/golden", "step_to_wire", 0, [1.0, 0.0]),
+        _msg("predict-request-invalid", _k("predict"), "a what-if vector outside [0, 1]",
+             "reply_err error-reply", None, literal={"sensors": [2.0, 0.0]}),
+        _msg("admin-list-request", f"{adm}/list", "list (an empty payload is the same)",
+             "reply admin-list-reply", None, literal={}),
+        _msg("admin-snapshot-request", f"{adm}/snapshot", "snapshot one instance ({} for all)",
+             "reply admin-snapshot-reply", None, literal={"name": NAME}),
+        _msg("admin-delete-request", f"{adm}/delete", "delete the instance and its files",
+             "reply admin-delete-reply", None, literal={"name": NAME}),
+    ]
+    return {v["name"]: v for v in out}
+
+
+# ---------------------------------------------------------------------- capture
+class _Events:
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.items: list[tuple[str, bytes]] = []
+        self._cond = threading.Condition()
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
+            self._cond.notify_all()
+
+    def take(self, pred: Callable[[str, dict], bool], what: str, timeout: float = 10.0
+             ) -> bytes:
+        """The first event (raw bytes) matching ``pred(key, decoded)``, removed."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for i, (key, data) in enumerate(self.items):
+                    if pred(key, codec.decode(data)):
+                        del self.items[i]
+                        return data
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    got = [(k, codec.decode(d)) for k, d in self.items]
+                    raise AssertionError(f"no event {what}; got {got}")
+                self._cond.wait(left)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def _get(session: zenoh.Session, key: str, payload: bytes | None) -> tuple[bool, bytes]:
+    replies = list(session.get(key, payload=payload, timeout=10.0,
+                               consolidation=zenoh.ConsolidationMode.NONE))
+    if len(replies) != 1:
+        raise AssertionError(f"{key}: {len(replies)} replies, expected 1")
+    r = replies[0]
+    return (True, r.ok.payload.to_bytes()) if r.ok is not None else \
+        (False, r.err.payload.to_bytes())
+
+
+def _wait_info(session: zenoh.Session, pred: Callable[[dict], bool], what: str) -> dict:
+    deadline = time.monotonic() + 10.0
+    while True:
+        ok, data = _get(session, _k("info"), None)
+        got = codec.decode(data)
+        if ok and pred(got):
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"outcome not reached: {what}; info {got}")
+        time.sleep(0.02)
+
+
+def _reply(name: str, key: str, request: str, data: bytes, note: str,
+           volatile: list[str] = ()) -> dict:
+    return {"name": name, "kind": "reply", "key": key, "request": request, "hex": data.hex(),
+            "decoded": to_tagged(codec.decode(data)), "note": note,
+            "volatile": list(volatile), "daemon": True}
+
+
+def _event(name: str, key: str, data: bytes, note: str, volatile: list[str] = (),
+           daemon: bool = True) -> dict:
+    return {"name": name, "kind": "event", "key": key, "hex": data.hex(),
+            "decoded": to_tagged(codec.decode(data)), "note": note,
+            "volatile": list(volatile), "daemon": daemon}
+
+
+def capture(session: zenoh.Session) -> dict[str, dict]:
+    """Send every message vector to the daemon serving ``session`` (service id
+    ``golden``, no instance yet) as its exact bytes, check each documented outcome, and
+    return every vector (messages, and the replies and events captured) by name."""
+    msgs = message_vectors()
+    raw = {n: bytes.fromhex(v["hex"]) for n, v in msgs.items()}
+    out: dict[str, dict] = dict(msgs)
+    pubs: dict[str, zenoh.Publisher] = {}
+
+    def put(name: str) -> None:
+        key = msgs[name]["key"]
+        if "*" in key:
+            session.put(key, raw[name])
+            return
+        if key not in pubs:
+            pubs[key] = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE)
+        pubs[key].put(raw[name])
+
+    def ask(request: str, reply: str, note: str, volatile: list[str] = (),
+            payload: bytes | None = None) -> bytes:
+        key = msgs[request]["key"]
+        ok, data = _get(session, key, raw[request] if payload is None else payload)
+        if not ok:
+            raise AssertionError(f"{request}: error {codec.decode(data)}")
+        out[reply] = _reply(reply, key, request, data, note, volatile)
+        return data
+
+    ask("admin-create-request", "admin-create-reply", "the new instance's info map "
+        "(service and protocol first)", [*_SNAP, *_DURABLE])
+    inst_events = _Events(session, _k("events"))
+    svc_events = _Events(session, f"{PREFIX}/@events/{SERVICE_ID}")
+    other_events = _Events(session, _k("events", "nosuch"))
+    try:
+        put("step-observe")
+        _wait_info(session, lambda i: i["seq"] == 0 and i["pending"]
+                   and i["counters"]["steps"] == 1, "step 0 observed")
+        put("step-complete")
+        _wait_info(session, lambda i: not i["pending"] and i["counters"]["actions"] == 1,
+                   "step 0 completed")
+        put("step-full")
+        _wait_info(session, lambda i: i["seq"] == 1 and not i["pending"]
+                   and i["counters"]["steps"] == 2 and i["counters"]["actions"] == 2,
+                   "step 1 observed and completed")
+        default = ask("predict-request", "predict-reply", "the worked example's "
+                      "prediction (SPEC 14.2)")
+        for payload in (b"\xc0", b""):
+            ok, data = _get(session, msgs["predict-request-nil"]["key"], payload)
+            if not ok or data != default:
+                raise AssertionError(f"predict with payload {payload!r}: {data!r}")
+        ask("predict-request-what-if", "predict-reply-what-if", "the worked example's "
+            "what-if prediction")
+        ask("predict-request-no-outcomes", "predict-reply-no-outcomes", "outcomes nil")
+        ask("info-request", "info-reply", "after the worked example's two steps",
+            [*_SNAP, *_DURABLE])
+        put("reward")
+        _wait_info(session, lambda i: i["counters"]["feedback"] == 1, "reward applied")
+        put("reward-at-seq")
+        _wait_info(session, lambda i: i["counters"]["feedback"] == 2, "reward applied")
+        put("reward-stream")
+        _wait_info(session, lambda i: i["counters"]["feedback"] == 3, "reward applied")
+        ask("predict-request", "predict-reply-after-rewards", "the worked example's "
+            "prediction after its three rewards (SPEC 14.2)")
+        ask("info-request-writer", "info-reply-writer", "with feedback_stream",
+            [*_SNAP, *_DURABLE, "feedback_stream.durable"])
+        put("step-stream")
+        data = inst_events.take(lambda k, e: e["kind"] == "writer", "writer")
+        out["event-writer"] = _event("event-writer", _k("events"), data,
+                                     "a writer took the instance over (previous: nil)")
+        _wait_info(session, lambda i: i["writer"] == "agentA" and i["next_n"] == 1,
+                   "agentA holds the instance")
+        for name, kind, event, note in (
+                ("step-stream-gap", "gap", "event-gap-stream", "resend from expected_n"),
+                ("step-stream-conflict", "conflict", "event-conflict", "agentA holds it"),
+                ("step-invalid", "rejected", "event-rejected", "reason names the field"),
+                ("step-bin-string", "rejected", "event-rejected-bin", "bin is not str"),
+                ("step-seq-over-int64", "rejected", "event-rejected-seq", "no seq echoed")):
+            put(name)
+            data = inst_events.take(lambda k, e, kind=kind: e["kind"] == kind, kind)
+            out[event] = _event(event, _k("events"), data, note)
+        put("step-seq-int64-max")
+        _wait_info(session, lambda i: i["seq"] == INT64_MAX and i["writer"] is None
+                   and i["counters"]["steps"] == 4 and i["counters"]["rejected"] == 5,
+                   "step 2^63-1 applied, 5 refusals counted")
+        put("step-unknown-instance")
+        data = svc_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")
+        mine = other_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")
+        if mine != data:
+            raise AssertionError("unknown_instance differs on the two event keys")
+        out["event-unknown-instance"] = _event(
+            "event-unknown-instance", f"{PREFIX}/@events/{SERVICE_ID}", data,
+            "the same bytes are published on fnc/nosuch/events")
+        put("step-wildcard-key")
+        data = svc_events.take(lambda k, e: e["kind"] == "bad_key", "bad_key")
+        out["event-bad-key"] = _event("event-bad-key", f"{PREFIX}/@events/{SERVICE_ID}",
+                                      data, "key: the key put to")
+        data = inst_events.take(lambda k, e: e["kind"] == "durable", "durable")
+        out["event-durable"] = _event("event-durable", _k("events"), data,
+                                      "checked every 100 ms; values depend on timing",
+                                      ["reason", "durable_seq", "durable_completed"])
+        ok, data = _get(session, msgs["predict-request-invalid"]["key"],
+                        raw["predict-request-invalid"])
+        if ok:
+            raise AssertionError("an invalid predict was answered")
+        out["error-reply"] = _reply("error-reply", msgs["predict-request-invalid"]["key"],
+                                    "predict-request-invalid", data,
+                                    "the payload of a Zenoh reply_err")
+        out["error-reply"]["kind"] = "error"
+        ask("admin-list-request", "admin-list-reply", "every instance of the service",
+            ["counters.events"])
+        ask("admin-snapshot-request", "admin-snapshot-reply", "the snapshot written",
+            ["snapshots.0.path", "snapshots.0.time", "snapshots.0.bytes",
+             "snapshots.0.generation"])
+        ask("admin-delete-request", "admin-delete-reply", "deleted")
+    finally:
+        for p in pubs.values():
+            p.undeclare()
+        for ev in (inst_events, svc_events, other_events):
+            ev.close()
+    out.update(built_events())
+    return out
+
+
+def built_events() -> dict[str, dict]:
+    """Event kinds a healthy daemon does not produce on demand, built as the service
+    builds them (``Service._reject`` / ``_watch_storage``)."""
+    k = _k("events")
+    hole = "step seq 5: the observation of step 4 was refused for storage and must be " \
+        "resent first (nothing newer is applied before it)"
+    items = [
+        ("event-storage", k, messages.event_to_wire(
+            "storage", "journal write failed: [Errno 28] No space left on device", 4,
+            topic="step", code="storage"), "a valid message not journalled: resend it"),
+        ("event-storage-recovered", k, messages.event_to_wire(
+            "storage", "the journal is writable again; resend what was refused",
+            recovered=True), "no topic: resend from hole.seq"),
+        ("event-gap-hole", k, messages.event_to_wire(
+            "gap", hole, 5, topic="step", code="gap", resend_from=4),
+         "a newer message while the hole of step 4 is open"),
+        ("event-internal", f"{PREFIX}/@events/{SERVICE_ID}", messages.event_to_wire(
+            "internal", "KeyError: 'x'", topic="step"), "a bug; the message was not applied"),
+    ]
+    return {name: _event(name, key, codec.encode(body), note, daemon=False)
+            for name, key, body, note in items}
+
+
+# ---------------------------------------------------------------------- compare
+def _masked(obj: Any, paths: list[str]) -> Any:
+    """``obj`` with every volatile path replaced by a marker (the path must exist)."""
+    obj = json.loads(json.dumps(to_tagged(obj)))
+    for path in paths:
+        parts = path.split(".")
+        node = obj
+        for p in parts[:-1]:
+            node = node[int(p)] if isinstance(node, list) else node[p]
+        last = parts[-1]
+        if isinstance(node, list):
+            node[int(last)] = "<volatile>"
+        else:
+            if last not in node:
+                raise KeyError(f"volatile field {path!r} missing")
+            node[last] = "<volatile>"
+    return obj
+
+
+def differences(want: dict, got: dict) -> list[str]:
+    """What differs between two vector sets (volatile fields: presence only)."""
+    out = []
+    for name in sorted(set(want) | set(got)):
+        if name not in got or name not in want:
+            out.append(f"{name}: only in {'the files' if name in want else 'the capture'}")
+            continue
+        w, g = want[name], got[name]
+        vol = w.get("volatile", [])
+        try:
+            wd = _masked(codec.decode(bytes.fromhex(w["hex"])), vol)
+            gd = _masked(codec.decode(bytes.fromhex(g["hex"])), vol)
+        except (KeyError, IndexError, FncError) as exc:
+            out.append(f"{name}: {exc}")
+            continue
+        # Encoding the masked forms compares values, types and key order together.
+        if codec.encode(from_tagged(wd)) != codec.encode(from_tagged(gd)):
+            out.append(f"{name}: expected {json.dumps(wd)}\n  got {json.dumps(gd)}")
+        elif not vol and w["hex"] != g["hex"]:
+            out.append(f"{name}: bytes differ: {w['hex']} != {g['hex']}")
+        for field in ("key", "kind", "volatile", "daemon"):
+            if w.get(field) != g.get(field):
+                out.append(f"{name}: {field} {w.get(field)!r} != {g.get(field)!r}")
+    return out
+
+
+def load(directory: Path = GOLDEN_DIR) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text(encoding="utf-8"))
+            for p in sorted(directory.glob("*.json"))}
+
+
+def rebuild(vector: dict) -> bytes:
+    """The vector's bytes from the project's builders: ``build`` for messages, the
+    builder of its kind for predict replies, events and errors, else the codec alone."""
+    decoded = from_tagged(vector["decoded"])
+    build = vector.get("build")
+    if build:
+        fn = getattr(messages, build["fn"].rsplit(".", 1)[1])
+        return codec.encode(fn(*from_tagged(build["args"]), **from_tagged(build["kwargs"])))
+    if vector["kind"] == "event":
+        rest = {k: v for k, v in decoded.items() if k not in ("kind", "reason", "seq")}
+        return codec.encode(messages.event_to_wire(decoded["kind"], decoded["reason"],
+                                                   decoded.get("seq"), **rest))
+    if vector["kind"] == "error":
+        return codec.encode(error_to_wire(error_from_wire(decoded)))
+    if vector["name"].startswith("predict-reply"):
+        return codec.encode(messages.prediction_to_wire(
+            decoded["seq"], decoded["rewards"], decoded["uncertainties"],
+            decoded["outcomes"]))
+    return codec.encode(decoded)
+
+
+def run_daemon_capture() -> dict[str, dict]:
+    """Start a real daemon in a temporary directory, :func:`capture`, stop it."""
+    sys.path.insert(0, str(REPO_ROOT / "tests"))
+    from support.daemon import start_daemon
+
+    with tempfile.TemporaryDirectory(prefix="fnc-golden-") as tmp:
+        d = start_daemon(Path(tmp) / "data", service_id=SERVICE_ID)
+        try:
+            with zenoh.open(d.client_config()) as session:
+                return capture(session)
+        finally:
+            if d.running:
+                d.stop()
+
+
+def write(vectors: dict[str, dict], directory: Path = GOLDEN_DIR) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    for old in directory.glob("*.json"):
+        if old.stem not in vectors:
+            old.unlink()
+    for name, v in vectors.items():
+        (directory / f"{name}.json").write_text(
+            json.dumps(v, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="compare, write nothing")
+    args = ap.parse_args(argv)
+    got = run_daemon_capture()
+    if args.check:
+        diffs = differences(load(), got)
+        for d in diffs:
+            print(d)
+        print(f"{len(got)} vectors, {len(diffs)} differences")
+        return 1 if diffs else 0
+    write(got)
+    print(f"wrote {len(got)} vectors to {GOLDEN_DIR.relative_to(REPO_ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
