@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import zenoh
-from support.wire import Events, admin, info, query, step_publisher, wait_for_seq
+from support.wire import Events, admin, info, query, step_publisher, wait_for_seq, wait_until
 
 import protocol
 from clients import wire
@@ -112,3 +112,32 @@ def test_clients_refuse_a_reply_of_another_major_or_malformed_revision(revision)
         with pytest.raises(protocol.ProtocolVersionError, match="protocol") as err:
             read(reply)
         assert repr(revision)[:20] in str(err.value) or str(revision) in str(err.value)
+
+
+def test_nil_fields_mean_absent(daemon, zsession):
+    """SPEC 1: an optional field set to nil is the field left out."""
+    created = admin(zsession, "test", "create", name="a", n_features=2, n_actions=1,
+                    reward_names=None, preset=None, max_model_bytes=None)
+    assert created["reward_names"] == ["0"] and created["preset"] is None
+    pub = step_publisher(zsession, "a")
+    pub.put(codec.encode({"seq": 0, "sensors": [1.0, 0.0], "rewards": None, "actions": None,
+                          "writer": None, "n": None}))
+    pub.put(codec.encode({"seq": 0, "sensors": None, "rewards": None, "actions": [1]}))
+    wait_for_seq(zsession, "a", 0)
+    rewards = zsession.declare_publisher(keys.reward("a"))
+    rewards.put(codec.encode({"channel": 0, "value": 1.0, "source": None, "writer": None,
+                              "n": None, "at_seq": None}))
+    wait_until(lambda: info(zsession, "a")["counters"]["feedback"] == 1, what="reward")
+    got = info(zsession, "a")
+    assert (got["pending"], got["counters"]["actions"], got["counters"]["rejected"]) == \
+        (False, 1, 0)
+    assert got["writer"] is None
+    nil = {"sensors": None, "min_seq": None, "outcomes": None, "timeout_ms": None}
+    assert query(zsession, keys.predict("a"), nil) == query(zsession, keys.predict("a"), {})
+    assert query(zsession, keys.info("a"), {"writer": None})["counters"] == got["counters"]
+    snaps = admin(zsession, "test", "snapshot", name=None)["snapshots"]
+    assert [s["name"] for s in snaps] == ["a"]
+    with Events(zsession, keys.events("a")) as events:
+        pub.put(b"\xc0")  # a step must be a map: nil is not {}
+        ev = events.wait_for(lambda e: e["kind"] == "rejected")
+    assert "map" in ev["reason"]
