@@ -103,3 +103,12 @@ def test_a_real_daemon_gives_the_golden_vectors(tmp_path):
         set(exact)
     for name in exact:
         assert got[name]["hex"] == VECTORS[name]["hex"], name
+
+
+def test_the_byte_listings_of_the_spec_are_the_golden_bytes():
+    listings = re.findall(r"<!-- bytes: ([a-z0-9-]+) -->\s*```\n(.*?)\n```", SPEC, re.S)
+    assert listings
+    for name, text in listings:
+        data = b"".join(bytes(tok[1:-1], "utf-8") if tok.startswith('"') else
+                        bytes.fromhex(tok) for tok in re.findall(r'"[^"]*"|[0-9a-f]+', text))
+        assert data.hex() == VECTORS[name]["hex"], name
