@@ -92,7 +92,7 @@ def test_a_real_daemon_gives_the_golden_vectors(tmp_path):
     d = start_daemon(tmp_path / "data", service_id=golden.SERVICE_ID)
     try:
         with zenoh.open(d.client_config()) as session:
-            got = golden.capture(session)
+            got = golden.capture(session, d.proc.pid, d.data_dir)
     finally:
         if d.running:
             d.stop()

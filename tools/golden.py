@@ -12,9 +12,10 @@ event vectors are what a real daemon (``tests/support/daemon.py``, service id
 ``golden``) answered to those exact bytes, sent over raw Zenoh puts and queries in the
 order of :func:`capture`; fields whose value varies from run to run (times, paths,
 durability timing) are named in the file's ``volatile`` list and only their presence is
-compared. A few event kinds need a failing disk or a bug to appear; they are built with
-:func:`protocol.messages.event_to_wire` exactly as the service builds them (``daemon:
-false``).
+compared. The journal is made to fail for a moment with a real file size limit on the daemon
+(``RLIMIT_FSIZE`` via prlimit) for the storage events. Only ``internal`` (a bug) is
+built with :func:`protocol.messages.event_to_wire` exactly as the service builds it
+(``daemon: false``).
 
 JSON cannot tell 1.0 from 1, nor hold bytes, so ``decoded`` tags them:
 ``{"$f64": "<shortest round-trip decimal>"}`` is a float (every float in these vectors
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import tempfile
 import threading
@@ -160,6 +162,14 @@ def message_vectors() -> dict[str, dict]:
         _msg("step-seq-over-int64", _k("step"), "seq 2^63 (msgpack uint 64): outside int64",
              "event event-rejected-seq (no seq echoed); nothing applied", "step_to_wire",
              2**63, [0.0, 1.0]),
+        _msg("step-storage", _k("step"), "a raw step while the journal cannot grow (the "
+             "daemon's file size limit is at the journal's size): refused, remembered as "
+             "the hole; sent again once the journal works, it is applied",
+             "event event-storage; info.hole {seq 3, sensors true, actions false}; resent: "
+             "seq 3 (step 2 auto-completed), hole nil", "step_to_wire", 3, [0.0, 1.0]),
+        _msg("step-after-hole", _k("step"), "a newer step while the hole of step 3 is open",
+             "event event-gap-hole (resend_from 3); nothing applied", "step_to_wire", 4,
+             [1.0, 0.0]),
         _msg("step-seq-int64-max", _k("step"), "seq 2^63-1, the largest seq; a raw step "
              "(no writer) also ends agentA's hold", "seq 9223372036854775807, writer nil",
              "step_to_wire", INT64_MAX, [0.0, 1.0], actions=[1]),
@@ -248,10 +258,16 @@ def _event(name: str, key: str, data: bytes, note: str, volatile: list[str] = ()
             "volatile": list(volatile), "daemon": daemon}
 
 
-def capture(session: zenoh.Session) -> dict[str, dict]:
-    """Send every message vector to the daemon serving ``session`` (service id
-    ``golden``, no instance yet) as its exact bytes, check each documented outcome, and
-    return every vector (messages, and the replies and events captured) by name."""
+def _journal_bytes(data_dir: Path) -> int:
+    return max(p.stat().st_size for p in (data_dir / NAME).glob("journal-*.fncj"))
+
+
+def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]:
+    """Send every message vector to the daemon serving ``session`` (process ``pid``,
+    data directory ``data_dir``, service id ``golden``, no instance yet) as its exact
+    bytes, check each documented outcome, and return every vector (messages, and the
+    replies and events captured) by name. The journal is made to fail for a moment with
+    a real file size limit on the daemon (``RLIMIT_FSIZE``, set with prlimit)."""
     msgs = message_vectors()
     raw = {n: bytes.fromhex(v["hex"]) for n, v in msgs.items()}
     out: dict[str, dict] = dict(msgs)
@@ -329,10 +345,37 @@ def capture(session: zenoh.Session) -> dict[str, dict]:
             put(name)
             data = inst_events.take(lambda k, e, kind=kind: e["kind"] == kind, kind)
             out[event] = _event(event, _k("events"), data, note)
+        unlimited = (resource.RLIM_INFINITY, resource.RLIM_INFINITY)
+        resource.prlimit(pid, resource.RLIMIT_FSIZE, (_journal_bytes(data_dir),
+                                                      resource.RLIM_INFINITY))
+        try:
+            put("step-storage")
+            data = inst_events.take(lambda k, e: e["kind"] == "storage", "storage")
+            out["event-storage"] = _event("event-storage", _k("events"), data,
+                                          "nothing applied; reason names the journal file",
+                                          ["reason"])
+            _wait_info(session, lambda i: i["hole"] == {"seq": 3, "sensors": True,
+                                                        "actions": False}
+                       and i["storage_error"] is not None and i["counters"]["rejected"] == 5,
+                       "the hole of step 3 (a storage refusal is not counted)")
+            put("step-after-hole")
+            data = inst_events.take(lambda k, e: e["kind"] == "gap", "gap")
+            out["event-gap-hole"] = _event("event-gap-hole", _k("events"), data,
+                                           "resend from resend_from")
+        finally:
+            resource.prlimit(pid, resource.RLIMIT_FSIZE, unlimited)
+        data = inst_events.take(lambda k, e: e["kind"] == "storage"
+                                and e.get("recovered") is True, "recovered")
+        out["event-storage-recovered"] = _event(
+            "event-storage-recovered", _k("events"), data, "no topic: resend from hole.seq")
+        put("step-storage")
+        _wait_info(session, lambda i: i["seq"] == 3 and i["hole"] is None
+                   and i["counters"]["auto_completed"] == 1
+                   and i["counters"]["rejected"] == 6, "step 3 applied after its resend")
         put("step-seq-int64-max")
         _wait_info(session, lambda i: i["seq"] == INT64_MAX and i["writer"] is None
-                   and i["counters"]["steps"] == 4 and i["counters"]["rejected"] == 5,
-                   "step 2^63-1 applied, 5 refusals counted")
+                   and i["counters"]["steps"] == 5 and i["counters"]["rejected"] == 6,
+                   "step 2^63-1 applied, 6 refusals counted")
         put("step-unknown-instance")
         data = svc_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")
         mine = other_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")
@@ -373,21 +416,9 @@ def capture(session: zenoh.Session) -> dict[str, dict]:
 
 
 def built_events() -> dict[str, dict]:
-    """Event kinds a healthy daemon does not produce on demand, built as the service
-    builds them (``Service._reject`` / ``_watch_storage``)."""
-    k = _k("events")
-    hole = "step seq 5: the observation of step 4 was refused for storage and must be " \
-        "resent first (nothing newer is applied before it)"
+    """Event kinds a daemon does not produce on demand (a bug), built as the service
+    builds them (``Service._step``)."""
     items = [
-        ("event-storage", k, messages.event_to_wire(
-            "storage", "journal write failed: [Errno 28] No space left on device", 4,
-            topic="step", code="storage"), "a valid message not journalled: resend it"),
-        ("event-storage-recovered", k, messages.event_to_wire(
-            "storage", "the journal is writable again; resend what was refused",
-            recovered=True), "no topic: resend from hole.seq"),
-        ("event-gap-hole", k, messages.event_to_wire(
-            "gap", hole, 5, topic="step", code="gap", resend_from=4),
-         "a newer message while the hole of step 4 is open"),
         ("event-internal", f"{PREFIX}/@events/{SERVICE_ID}", messages.event_to_wire(
             "internal", "KeyError: 'x'", topic="step"), "a bug; the message was not applied"),
     ]
@@ -475,7 +506,7 @@ def run_daemon_capture() -> dict[str, dict]:
         d = start_daemon(Path(tmp) / "data", service_id=SERVICE_ID)
         try:
             with zenoh.open(d.client_config()) as session:
-                return capture(session)
+                return capture(session, d.proc.pid, d.data_dir)
         finally:
             if d.running:
                 d.stop()
