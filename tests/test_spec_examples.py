@@ -8,6 +8,7 @@ import json
 import re
 
 import numpy as np
+import pytest
 from support.daemon import REPO_ROOT
 from support.wire import admin, query, step_publisher, wait_until
 
@@ -113,3 +114,152 @@ def test_the_presets_boosted_rate_is_not_capped():
         low.observe(step, [1.0])
         low.act([1])
         assert low.predict([1.0]).rewards[0] <= 1.0  # alpha <= 0.5: never past r
+
+
+class SpecModel:
+    """SPEC section 15 written out literally in plain Python floats: the loops, the
+    order of operations and the comparisons exactly as the SPEC states them. A second
+    implementation that follows the text must agree with the service to the bit."""
+
+    def __init__(self, M: int, N: int, K: int, p: dict) -> None:
+        self.M, self.N, self.K, self.n2 = M, N, K, N + 2
+        self.p = p
+        self.f = [0.0] * M
+        self.X = [[0.0] * self.n2 for _ in range(M)]
+        self.occ = [[0.0] * self.n2 for _ in range(M)]
+        self.Q = [[[0.0] * self.n2 for _ in range(M)] for _ in range(K)]
+        self.T = [[[0.0] * M for _ in range(self.n2)] for _ in range(M)]
+        self.acts = 0
+
+    def _rate(self, i: int, j: int) -> float:
+        a = self.p["learning_rate"]
+        return a + 1 / (1 + self.occ[i][j]) if self.p["reward_boost"] else a
+
+    def _reward(self, k: int, r: float, X) -> None:
+        for i in range(self.M):
+            for j in range(self.n2):
+                q = self.Q[k][i][j]
+                self.Q[k][i][j] = q + ((r - q) * X[i][j]) * self._rate(i, j)
+
+    def observe(self, s, rewards) -> None:
+        tt, floor = self.p["transition_threshold"], self.p["trace_floor"]
+        if self.acts > 0:
+            for i in range(self.M):
+                for j in range(self.n2):
+                    x = self.X[i][j]
+                    if x > tt and x != 0:
+                        for k in range(self.M):
+                            if s[k] > tt and s[k] != 0:
+                                self.T[i][j][k] = self.T[i][j][k] + x * s[k]
+            for k, r in enumerate(rewards):
+                if r is not None:
+                    self._reward(k, r, self.X)
+        for i in range(self.M):
+            d = self.f[i] * self.p["feature_memory"]
+            if d < floor:
+                d = 0.0
+            self.f[i] = max(s[i], d)
+
+    def act(self, a):
+        A = [float(v) for v in a] + [1.0 if not any(a) else 0.0, 1.0]
+        floor = self.p["trace_floor"]
+        for i in range(self.M):
+            for j in range(self.n2):
+                v = self.X[i][j] * self.p["trace_memory"]
+                if v < floor:
+                    v = 0.0
+                self.X[i][j] = max(v, self.f[i] * A[j])
+                self.occ[i][j] = self.occ[i][j] + self.X[i][j]
+        self.acts += 1
+        return [row[:] for row in self.X]
+
+    def predict(self, s=None):
+        s = self.f if s is None else s
+        feats = [i for i in range(self.M) if s[i] != 0]
+        othr = self.p["outcome_threshold"]
+        outcomes = [[0.0] * self.M for _ in range(self.n2)]
+        unc = [0.0] * self.n2
+        rewards = [0.0] * self.n2
+        for j in range(self.n2):
+            for k in range(self.M):
+                for i in feats:
+                    if s[i] > othr:
+                        v = s[i] * (self.T[i][j][k] * (1 / (self.occ[i][j] + 1)))
+                        outcomes[j][k] = max(outcomes[j][k], v)
+            if not (self.acts == 0 and self.p["uncertainty_before_first_act"] == "zero"):
+                for i in feats:
+                    unc[j] = max(unc[j], s[i] * (1 / (1 + self.occ[i][j])))
+            if not feats:
+                continue
+            total = None
+            for k in range(self.K):
+                acc = tot = None
+                for i in feats:
+                    v = s[i] * self.Q[k][i][j]
+                    if acc is None:
+                        acc, tot = v, s[i]
+                    elif self.p["reward_aggregation"] == "max":
+                        acc = v if v > acc else acc
+                    else:
+                        acc, tot = acc + v, tot + s[i]
+                if self.p["reward_aggregation"] == "max":
+                    value = 0.0 if len(feats) < self.M and not acc >= 0 else acc
+                else:
+                    value = acc / tot
+                total = value if total is None else total + value
+            rewards[j] = total
+        return {"rewards": rewards, "uncertainties": unc, "outcomes": outcomes}
+
+
+@pytest.mark.parametrize("create", [
+    {},
+    {"params": {"trace_floor": 0.0, "feature_memory": 0.6}},
+    {"params": {"reward_boost": True, "transition_threshold": 0.2, "outcome_threshold": 0.3,
+                "feature_memory": 0.4, "trace_memory": 0.8, "learning_rate": 0.2}},
+    {"params": {"reward_aggregation": "max", "uncertainty_before_first_act": "zero",
+                "storage": "sparse", "trace_floor": 0.05, "feature_memory": 0.5}},
+    {"preset": "naive-cartographer"},
+    {"preset": "naive-cartographer", "params": {"feature_decay_rate": 0.3,
+                                                "reward_update_rate": 0.7,
+                                                "storage": "sparse"}},
+], ids=["paper", "exact", "boost-thresholds", "max-zero-sparse", "preset", "preset-tuned"])
+def test_section_15_as_written_agrees_with_the_service_to_the_bit(create):
+    from fnc_service.config import InstanceSpec
+    from fnc_service.instance import build_model
+
+    M, N, K = 4, 2, 2
+    spec = InstanceSpec.model_validate({"name": "x", "n_features": M, "n_actions": N,
+                                        "n_rewards": K, **create})
+    model = build_model(spec)
+    ref = SpecModel(M, N, K, model.params)
+    rng = np.random.default_rng(15)
+    traces: dict[int, tuple] = {}
+    pending = False
+    for seq in range(80):
+        s = [float(v) if rng.random() < 0.6 else 0.0 for v in rng.random(M).round(2)]
+        r = [round(float(rng.normal()), 3) if rng.random() < 0.6 else None for _ in range(K)]
+        if pending:  # a newer observation auto-completes the pending step
+            model.act(np.zeros(N))
+            traces[seq - 1] = model.trace(), ref.act([0] * N)
+        model.observe(s, r)
+        ref.observe(s, r)
+        pending = rng.random() < 0.2
+        if not pending:
+            a = [int(v) for v in rng.random(N) < 0.4]
+            model.act(a)
+            traces[seq] = model.trace(), ref.act(a)
+        if rng.random() < 0.3 and traces:
+            k, v = int(rng.integers(K)), round(float(rng.normal()), 3)
+            if rng.random() < 0.5:
+                at = int(rng.choice(sorted(traces)[-10:]))
+                model.feedback_trace(k, v, *traces[at][0])
+                ref._reward(k, v, traces[at][1])
+            else:
+                model.feedback(k, v)
+                ref._reward(k, v, ref.X)
+        what_if = None if rng.random() < 0.5 else [float(x) for x in rng.random(M).round(2)]
+        p = model.predict(what_if)
+        want = ref.predict(what_if)
+        assert p.rewards.tolist() == want["rewards"], seq
+        assert p.uncertainties.tolist() == want["uncertainties"], seq
+        assert p.outcomes.tolist() == want["outcomes"], seq
