@@ -138,7 +138,9 @@ class AdminClient(ClientBase):
             request["params"] = dict(params)
         if preset is not None:
             request["preset"] = preset
-        return self._one("create", request)
+        reply = self._one("create", request)
+        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        return reply
 
     def delete(self, name: str) -> dict:
         self._check_open()

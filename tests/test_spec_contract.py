@@ -141,3 +141,49 @@ def test_nil_fields_mean_absent(daemon, zsession):
         pub.put(b"\xc0")  # a step must be a map: nil is not {}
         ev = events.wait_for(lambda e: e["kind"] == "rejected")
     assert "map" in ev["reason"]
+
+
+def test_clients_refuse_a_service_of_another_major(daemon, zsession):
+    """A second, real Zenoh session answers like a service of the next major (instance
+    ``v2``, service ``v2svc``): every client refuses it with ProtocolVersionError, and
+    still works with the real daemon."""
+    from clients.admin import AdminClient
+    from clients.agent import AgentClient
+    from clients.feedback import FeedbackClient
+
+    other = f"{protocol.PROTOCOL_VERSION + 1}.0"
+    body = {**_INFO, "service": "v2svc", "protocol": other, "name": "v2", "pending": False,
+            "next_n": 0}
+
+    def answer(query: zenoh.Query) -> None:
+        query.reply(str(query.key_expr), codec.encode(body))
+
+    def answer_list(query: zenoh.Query) -> None:
+        query.reply(str(query.key_expr), codec.encode(
+            {"service": "v2svc", "prefix": "fnc", "protocol": other, "instances": []}))
+
+    with zenoh.open(daemon.client_config()) as fake:
+        q1 = fake.declare_queryable(keys.info("v2"), answer)
+        q2 = fake.declare_queryable(keys.admin("v2svc", "list"), answer_list)
+        try:
+            wait_until(lambda: any(r.ok is not None for r in zsession.get(
+                keys.info("v2"), timeout=1.0)), what="the fake service's queryable")
+            with PlannerClient("v2", config=daemon.client_config()) as planner, \
+                    pytest.raises(protocol.ProtocolVersionError, match=other):
+                planner.info()
+            with pytest.raises(protocol.ProtocolVersionError, match=other):
+                AgentClient("v2", connect=daemon.endpoint).close()
+            with pytest.raises(protocol.ProtocolVersionError, match=other):
+                FeedbackClient("v2", connect=daemon.endpoint).close()
+            with AdminClient(config=daemon.client_config()) as adm:
+                with pytest.raises(protocol.ProtocolVersionError, match=other):
+                    adm.info("v2")
+                with pytest.raises(protocol.ProtocolVersionError, match=other):
+                    adm.list()
+            with AdminClient(config=daemon.client_config(), service="test") as adm:
+                assert adm.create("a", n_features=2, n_actions=1)["protocol"] == \
+                    protocol.PROTOCOL_REVISION
+                assert [i["name"] for i in adm.list()] == ["a"]
+        finally:
+            q1.undeclare()
+            q2.undeclare()
