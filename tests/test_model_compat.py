@@ -275,3 +275,20 @@ def test_benchmark_script_runs_and_prints_its_table():
         capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "steps/s" in res.stdout and "small   ours-np" in res.stdout, res.stdout
+
+
+def test_the_boosted_rate_is_uncapped_like_the_library(bridge):
+    """SPEC 15 step 1.2: rate alpha + 1/(1 + occ) is not capped; with alpha > 0.5 the
+    estimate passes the reward, in the library as in the preset."""
+    bridge.call(op="new", n_sensors=1, n_actions=1, n_rewards=1, reward_update_rate=0.9)
+    ours = Cartographer.like_naive_cartographer(1, 1, reward_update_rate=0.9)
+    for sensors, reward, actions in (([1.0], None, [1]), ([1.0], 1.0, None)):
+        bridge.call(op="observe", sensors=sensors, rewards=reward)
+        ours.observe(sensors, [reward])
+        if actions is not None:
+            bridge.call(op="act", actions=actions)
+            ours.act(actions)
+    lib = bridge.call(op="predict", sensors=[1.0])["rewards"]
+    got = ours.predict([1.0]).rewards.tolist()
+    assert got == lib
+    assert got[0] > 1.0
