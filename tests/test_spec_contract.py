@@ -99,7 +99,7 @@ def test_clients_use_a_reply_of_their_major_revision(revision):
     assert wire.last_seq_from_info(reply) is None
     assert wire.durability_from_info(reply) is not None
     assert wire.feedback_count_from_info(reply) == 0
-    assert wire.feedback_stream_from_info(reply, "w") == (0, 0)
+    assert wire.feedback_stream_from_info(reply, "w") == (0, 0, 0)
 
 
 @pytest.mark.parametrize("revision", [
