@@ -210,6 +210,8 @@ class InstanceStore:
         """How many of the records appended since open are durable (as ``durable_seq``)."""
         with self._lock:
             return self._appended if self.fsync == "never" else self._synced_records
+
+    @property
     def open_descriptors(self) -> int:
         """Journal descriptors this store holds now (a racy count, for budgeting)."""
         return ((self._fd is not None) + (self._spare is not None) + len(self._retired))
