@@ -75,17 +75,20 @@ class SessionOpenError(ConfigError):
 
 
 class _Section(BaseModel):
-    # Unknown keys are mistakes (a typo would silently keep a default otherwise).
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Unknown keys are mistakes (a typo would silently keep a default otherwise). Strict
+    # types: `max_instances = true` or `every_steps = "5"` is refused, not read as 1 or 5
+    # (an int is still a valid float). Paths are the one exception: TOML gives strings.
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class ServiceSection(_Section):
     id: str = "default"
     prefix: str = keys.DEFAULT_PREFIX
-    data_dir: Path = Path("./var")
-    #: Reply ``not_found`` / publish events for instance names this service does not
-    #: host. Turn off when several services share one prefix on one Zenoh fabric.
-    serve_unknown: bool = True
+    data_dir: Path = Field(Path("./var"), strict=False)
+    #: Answer ``not_found`` (queries) and publish ``unknown_instance`` events (puts) for
+    #: instance names this service does not host. "auto": only while no other service is
+    #: alive on the same prefix (SPEC section 2); true: always; false: never.
+    serve_unknown: bool | Literal["auto"] = "auto"
     #: "single": one Zenoh session for everything; "split-queries": the queryables on a
     #: second session (a client of the first on a private unix socket);
     #: "split-intake": the step/reward subscribers on that second session instead.
@@ -108,7 +111,7 @@ class ServiceSection(_Section):
 class ZenohSection(_Section):
     """Transport. ``None`` means: keep what the Zenoh file (or the default) says."""
 
-    config_file: Path | None = None
+    config_file: Path | None = Field(None, strict=False)
     mode: Literal["router", "peer", "client"] | None = None
     listen: list[str] | None = None
     connect: list[str] | None = None

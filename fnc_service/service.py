@@ -81,6 +81,9 @@ class Service:
         self.endpoints: list[str] = []
         # key -> instance name of valid concrete keys already seen, per topic.
         self._names: dict[str, dict[str, str]] = {"step": {}, "reward": {}}
+        # Ids of the other services alive on this prefix (their liveliness tokens): with
+        # serve_unknown "auto", names this service does not host get no answer meanwhile.
+        self._others: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -140,10 +143,7 @@ class Service:
                                                     self._on_predict))
         self._decl.append(queries.declare_queryable(keys.instance_wildcard("info", p),
                                                     self._on_info))
-        for op, handler in (("create", self._admin_create), ("delete", self._admin_delete),
-                            ("list", self._admin_list), ("snapshot", self._admin_snapshot)):
-            self._decl.append(queries.declare_queryable(
-                keys.admin(self.id, op, p), self._admin_callback(op, handler), complete=True))
+        self._declare_contract(front, queries)
         # Liveliness last: whoever sees a token can use what it announces.
         self._serving = True
         for name in self.registry.names():
@@ -275,7 +275,7 @@ class Service:
             self._reject(name, topic, exc)
             return None
         except NotFoundError as exc:
-            if self.config.service.serve_unknown:
+            if self._answers_unknown():
                 self.counters["unknown_instance"] += 1
                 self._reject(name, topic, exc)
             return None
@@ -403,8 +403,27 @@ class Service:
     def _reply(self, query: zenoh.Query, key: str, body: Any) -> None:
         query.reply(key, codec.encode(body), encoding=ENCODING)
 
-    def _reply_err(self, query: zenoh.Query, exc: BaseException) -> None:
-        query.reply_err(codec.encode(error_to_wire(exc)), encoding=ENCODING)
+    def _reply_err(self, query: zenoh.Query, exc: BaseException, op: str | None = None) -> None:
+        # The service id and op go with every error (SPEC 9): replies to a wildcard query
+        # come from several services and must be told apart. The op defaults to the key's
+        # last chunk (predict, info, the admin op asked for).
+        if op is None:
+            op = str(query.key_expr).rsplit("/", 1)[-1]
+        body = error_to_wire(exc, service=self.id, op=op)
+        if op not in keys.ADMIN_OPS:  # a storage or recovery message names server paths
+            body = self._public(body)
+        query.reply_err(codec.encode(body), encoding=ENCODING)
+
+    def _public(self, body: dict) -> dict:
+        """A reply as any planner may see it: no server paths (SPEC section 6). Only admin
+        replies carry ``last_snapshot.path`` and paths in messages."""
+        snap = body.get("last_snapshot")
+        if isinstance(snap, dict) and "path" in snap:
+            body["last_snapshot"] = {k: v for k, v in snap.items() if k != "path"}
+        data_dir = self.config.service.data_dir
+        roots = sorted({str(data_dir.resolve()), str(data_dir.absolute())}, key=len,
+                       reverse=True)
+        return _redacted(body, tuple(roots))
 
     def _query_instance(self, query: zenoh.Query, topic: str):
         name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)
@@ -418,7 +437,7 @@ class Service:
             try:
                 name, inst, obj = self._query_instance(query, "predict")
             except NotFoundError:
-                if not self.config.service.serve_unknown:
+                if not self._answers_unknown():
                     return
                 raise
             req = messages.parse_predict(obj)
@@ -469,35 +488,96 @@ class Service:
             try:
                 name, inst, obj = self._query_instance(query, "info")
             except NotFoundError:
-                if not self.config.service.serve_unknown:
+                if not self._answers_unknown():
                     return
                 raise
             writer = messages.parse_info(obj)
             self._reply(query, keys.info(name, self.prefix),
-                        {"service": self.id, **inst.info(writer)})
+                        self._public({"service": self.id, **inst.info(writer)}))
         except FncError as exc:
             self._reply_err(query, exc)
         except Exception as exc:
             log.exception("info failed")
             self._reply_err(query, exc)
 
+    # ------------------------------------------------------------------ contract
+    def _declare_contract(self, front: zenoh.Session, queries: zenoh.Session) -> None:
+        """The admin space, answers for keys that take no queries, and the watch on other
+        services (SPEC sections 2, 8, 9)."""
+        p = self.prefix
+        # One queryable for the whole admin space of this service: an op runs only for its
+        # concrete key; a wildcard or an unknown op is answered `invalid` and runs nothing.
+        self._decl.append(queries.declare_queryable(f"{p}/@admin/{self.id}/**",
+                                                    self._on_admin, complete=True))
+        for topic in PUT_ONLY_TOPICS:
+            self._decl.append(queries.declare_queryable(keys.instance_wildcard(topic, p),
+                                                        self._on_put_only))
+        self._decl.append(queries.declare_queryable(keys.service_events(self.id, p),
+                                                    self._on_put_only))
+        self._decl.append(front.liveliness().declare_subscriber(
+            keys.live_services(p),
+            self._on_service_token, history=True))
+
+    def _answers_unknown(self) -> bool:
+        """Whether to answer for a name this service does not host (``serve_unknown``)."""
+        mode = self.config.service.serve_unknown
+        return (not self._others) if mode == "auto" else bool(mode)
+
+    def _on_service_token(self, sample: zenoh.Sample) -> None:
+        sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sid == self.id:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            if sid not in self._others:
+                self._others.add(sid)
+                log.info("other service on prefix %s: %s (serve_unknown=%s)", self.prefix,
+                         sid, self.config.service.serve_unknown)
+        elif sid in self._others:
+            self._others.discard(sid)
+            log.info("service %s on prefix %s is gone", sid, self.prefix)
+
+    def _on_put_only(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        topic = key.rsplit("/", 1)[-1]
+        try:
+            if topic in PUT_ONLY_TOPICS and not _is_wildcard(key):
+                name = keys.parse_instance_key(key, topic, self.prefix)
+                if not self.registry.serves(name) and not self.registry.failed().get(name) \
+                        and not self._answers_unknown():
+                    return  # not ours: the service hosting it answers
+                what = f"{self.prefix}/{name}"
+            else:
+                what = f"{self.prefix}/<name>"
+            kind = "published by the service" if topic == "events" or "@events" in key \
+                else "put only"
+            raise InvalidError(
+                f"{key} takes no queries ({kind}); query {what}/predict or {what}/info, "
+                f"or the admin ops {self.prefix}/@admin/{self.id}/<op> "
+                f"({', '.join(keys.ADMIN_OPS)})")
+        except FncError as exc:
+            self._reply_err(query, exc)
+        except Exception as exc:
+            log.exception("query on %s failed", key)
+            self._reply_err(query, exc)
+
     # ------------------------------------------------------------------ admin
-    def _admin_callback(self, op: str, handler):
-        key = keys.admin(self.id, op, self.prefix)
-
-        def callback(query: zenoh.Query) -> None:
-            try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                obj = codec.decode_map(payload, max_bytes=self.limits.max_payload_bytes,
-                                       empty_ok=True)
-                self._reply(query, key, handler(obj))
-            except FncError as exc:
-                self._reply_err(query, exc)
-            except Exception as exc:
-                log.exception("admin %s failed", op)
-                self._reply_err(query, exc)
-
-        return callback
+    def _on_admin(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        op = key.rsplit("/", 1)[-1]
+        try:
+            handler = {"create": self._admin_create, "delete": self._admin_delete,
+                       "list": self._admin_list, "snapshot": self._admin_snapshot}.get(op)
+            if handler is None or key != keys.admin(self.id, op, self.prefix):
+                raise InvalidError(_admin_refusal(key, op, self.id, self.prefix))
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            obj = codec.decode_map(payload, max_bytes=self.limits.max_payload_bytes,
+                                   empty_ok=True)
+            self._reply(query, key, handler(obj))
+        except FncError as exc:
+            self._reply_err(query, exc, op)
+        except Exception as exc:
+            log.exception("admin %s failed", op)
+            self._reply_err(query, exc, op)
 
     def _admin_create(self, obj: dict) -> dict:
         try:
@@ -537,6 +617,37 @@ class Service:
 #: Event kind for each refusal code (SPEC section 7); anything else is ``rejected``.
 _EVENT_KIND = {"storage": "storage", "unavailable": "storage",
                "not_found": "unknown_instance", "gap": "gap", "conflict": "conflict"}
+
+
+#: Instance topics that take puts (or are published by the service) and no queries.
+PUT_ONLY_TOPICS = ("step", "reward", "events")
+
+
+def _is_wildcard(key: str) -> bool:
+    return any(chunk in ("*", "**", "$*") or "$*" in chunk for chunk in key.split("/"))
+
+
+def _admin_refusal(key: str, op: str, sid: str, prefix: str) -> str:
+    ops = ", ".join(keys.ADMIN_OPS)
+    if _is_wildcard(key):
+        return (f"admin ops answer only their concrete key {prefix}/@admin/{sid}/<op> "
+                f"(<op>: {ops}); {key!r} is a wildcard, so nothing was done. To reach every "
+                f"service, find them by their tokens {prefix}/@live/service/* and query each")
+    return (f"unknown admin op {op!r} on {key!r}; the ops are {ops}, each on its concrete "
+            f"key {prefix}/@admin/{sid}/<op>")
+
+
+def _redacted(value: Any, roots: tuple[str, ...]) -> Any:
+    """``value`` with every string's data-dir path replaced by ``<data-dir>``."""
+    if isinstance(value, str):
+        for root in roots:
+            value = value.replace(root, "<data-dir>")
+        return value
+    if isinstance(value, dict):
+        return {k: _redacted(v, roots) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_redacted(v, roots) for v in value]
+    return value
 
 
 def _not_ready(inst: Any, min_seq: int) -> NotReadyError:

@@ -585,7 +585,7 @@ def list_instances(data_dir: Path) -> list[str]:
         raise StorageError(f"{data_dir}: cannot list instances: {os_reason(exc)}") from exc
     names = []
     for entry in entries:
-        if not entry.is_dir(follow_symlinks=False) or not NAME_PATTERN.match(entry.name):
+        if not entry.is_dir(follow_symlinks=False) or not NAME_PATTERN.fullmatch(entry.name):
             continue
         try:
             if any(classify(n) is not None for n in os.listdir(entry.path)):

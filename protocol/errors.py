@@ -69,6 +69,10 @@ class FncError(Exception):
     """Base of every error fnc-service raises on purpose."""
 
     code = "internal"
+    #: On an error rebuilt from a reply: the service that sent it and the op it answered
+    #: (SPEC section 9), so a reply to a wildcard query can be attributed.
+    service: str | None = None
+    op: str | None = None
 
     def __init__(self, message: str) -> None:
         super().__init__(message)
@@ -215,11 +219,18 @@ _BY_CODE: dict[str, type[FncError]] = {
 }
 
 
-def error_to_wire(exc: BaseException) -> dict[str, str]:
-    """The ``{error, message}`` map a queryable sends with ``reply_err``."""
+def error_to_wire(exc: BaseException, *, service: str | None = None,
+                  op: str | None = None) -> dict[str, str]:
+    """The ``{error, message, service?, op?}`` map a queryable sends with ``reply_err``."""
     if isinstance(exc, FncError):
-        return {"error": exc.code, "message": exc.message}
-    return {"error": "internal", "message": f"{type(exc).__name__}: {exc}"}
+        out = {"error": exc.code, "message": exc.message}
+    else:
+        out = {"error": "internal", "message": f"{type(exc).__name__}: {exc}"}
+    if service is not None:
+        out["service"] = service
+    if op is not None:
+        out["op"] = op
+    return out
 
 
 def error_from_wire(data: Any) -> FncError:
@@ -236,4 +247,7 @@ def error_from_wire(data: Any) -> FncError:
     FncError.__init__(err, message)
     if cls in (GapError, ConflictError):
         err.details = {}  # type: ignore[attr-defined]
+    for attr in ("service", "op"):
+        if isinstance(data.get(attr), str):
+            setattr(err, attr, data[attr])
     return err

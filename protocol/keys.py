@@ -39,22 +39,24 @@ __all__ = [
     "live_service",
     "live_instance",
     "live_all",
+    "live_services",
     "service_events",
     "instance_wildcard",
     "parse_instance_key",
 ]
 
 DEFAULT_PREFIX = "fnc"
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+# Always used with fullmatch: with match and "$", "abc\n" would pass (ZENOH-NOTES).
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 INSTANCE_TOPICS = ("step", "reward", "predict", "info", "events")
 ADMIN_OPS = ("create", "delete", "list", "snapshot")
-_PREFIX_CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
+_PREFIX_CHUNK = re.compile(r"[A-Za-z0-9_.-]+")
 
 
 def validate_name(name: object, field: str = "name") -> str:
     """Return ``name`` if it is a legal instance or service name, else raise InvalidError."""
-    if not isinstance(name, str) or not NAME_PATTERN.match(name):
-        raise ValueRangeError(field, f"a name matching {NAME_PATTERN.pattern}", name)
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise ValueRangeError(field, f"a name wholly matching {NAME_PATTERN.pattern}", name)
     return name
 
 
@@ -63,7 +65,7 @@ def validate_prefix(prefix: object) -> str:
     if not isinstance(prefix, str) or not prefix:
         raise ValueRangeError("prefix", "a non-empty key prefix", prefix)
     for chunk in prefix.split("/"):
-        if not _PREFIX_CHUNK.match(chunk):
+        if not _PREFIX_CHUNK.fullmatch(chunk):
             raise ValueRangeError(
                 "prefix", "chunks of letters, digits, '_', '.', '-' separated by '/'", prefix
             )
@@ -127,6 +129,11 @@ def service_events(service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/@events/{validate_name(service_id, 'service id')}"
 
 
+def live_services(prefix: str = DEFAULT_PREFIX) -> str:
+    """``<prefix>/@live/service/*``: the tokens of every service on the prefix."""
+    return f"{prefix}/@live/service/*"
+
+
 def live_all(prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/@live/**"
 
@@ -142,6 +149,6 @@ def parse_instance_key(key: str, topic: str, prefix: str = DEFAULT_PREFIX) -> st
     if not key.startswith(head) or not key.endswith(tail):
         raise ValueRangeError("key", f"{prefix}/<name>/{topic}", key)
     name = key[len(head) : len(key) - len(tail)]
-    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
         raise ValueRangeError("key", f"a concrete instance key {prefix}/<name>/{topic}", key)
     return name

@@ -7,6 +7,7 @@ import pytest
 import zenoh
 from support.wire import Events, admin, info, query, step_publisher, wait_for_seq
 
+from clients import AdminClient
 from fnc_service.model import Cartographer
 from protocol import codec, keys
 from protocol.errors import ExistsError, InvalidError, NotFoundError, NotReadyError
@@ -200,13 +201,18 @@ def test_admin_errors_are_typed(daemon, zsession):
     assert [i["name"] for i in listed["instances"]] == ["a"]
 
 
-def test_admin_answers_the_any_service_key(daemon, zsession):
+def test_admin_ops_answer_only_their_concrete_key(daemon, zsession):
+    # SPEC 8: a wildcard admin query (here the one that reaches every service) is refused
+    # and runs nothing; the AdminClient reaches every service on its concrete key instead.
     _create(zsession)
-    listed = query(zsession, keys.admin_any("list"))
-    assert listed["service"] == "test"
-    assert [i["name"] for i in listed["instances"]] == ["a"]
-    gone = query(zsession, keys.admin_any("delete"), {"name": "a"})
-    assert gone["deleted"] is True
+    for op, body in (("list", {}), ("delete", {"name": "a"})):
+        with pytest.raises(InvalidError, match="concrete key") as refused:
+            query(zsession, keys.admin_any(op), body)
+        assert (refused.value.service, refused.value.op) == ("test", op)
+    assert [i["name"] for i in admin(zsession, "test", "list")["instances"]] == ["a"]
+    with AdminClient(connect=daemon.endpoint) as adm:
+        assert [i["name"] for i in adm.list()] == ["a"]
+        assert adm.delete("a")["deleted"] is True
     with pytest.raises(NotFoundError):
         query(zsession, keys.info("a"))
 

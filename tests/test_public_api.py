@@ -30,7 +30,8 @@ PROTOCOL_NAMES = {
     "protocol.keys": {
         "DEFAULT_PREFIX", "NAME_PATTERN", "INSTANCE_TOPICS", "ADMIN_OPS", "validate_name",
         "validate_prefix", "step", "reward", "predict", "info", "events", "admin", "admin_any",
-        "live_service", "live_instance", "live_all", "service_events", "instance_wildcard",
+        "live_service", "live_instance", "live_all", "live_services", "service_events",
+        "instance_wildcard",
         "parse_instance_key",
     },
     "protocol.messages": {

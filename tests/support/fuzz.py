@@ -336,11 +336,11 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
     """
     # Not None: a snapshot request with ``name: nil`` means "all instances" (valid).
     bad_name = st.one_of(
-        st.text(max_size=70).filter(lambda s: not keys.NAME_PATTERN.match(s)),
+        st.text(max_size=70).filter(lambda s: not keys.NAME_PATTERN.fullmatch(s)),
         msg_int, st.floats(), st.booleans(),
         # (pydantic's lax mode reads bytes as text)
         st.binary(max_size=5).filter(
-            lambda b: not keys.NAME_PATTERN.match(b.decode("utf-8", "replace"))),
+            lambda b: not keys.NAME_PATTERN.fullmatch(b.decode("utf-8", "replace"))),
         st.lists(st.text(max_size=3), max_size=2))
     unknown = unknown_field.filter(lambda s: s not in {"name", "n_features", "n_actions",
                                                        "n_rewards", "reward_names", "params",
@@ -416,7 +416,7 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
 bad_chunk = st.text(
     alphabet=st.characters(blacklist_characters="/#?$*", blacklist_categories=("Cs",)),
     min_size=1, max_size=80).filter(
-        lambda s: not keys.NAME_PATTERN.match(s) and not s.startswith("@"))
+        lambda s: not keys.NAME_PATTERN.fullmatch(s) and not s.startswith("@"))
 
 
 # ---------------------------------------------------------------------- events
