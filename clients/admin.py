@@ -12,24 +12,25 @@
 Services are found by their liveliness tokens (``<prefix>/@live/service/<id>``).
 ``create`` goes to the one service there is, or to ``service=`` when there are
 several; ``list`` asks every service; ``delete`` and ``snapshot`` go to ``service=`` or
-to every service, succeeding if one of them does.
+to every service, succeeding if one of them does. Each service is asked on its own
+concrete key ``<prefix>/@admin/<id>/<op>`` (services refuse admin queries on wildcard
+keys, SPEC section 8). Dimensions and ``params`` may be numpy scalars.
 """
 
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Sequence
 from typing import Any
 
 import zenoh
 
-from protocol import keys
+from protocol import keys, validate
 from protocol.errors import FncError, InvalidError, NotFoundError
 
-from .base import ClientBase
+from .base import ClientBase, plain
 from .planner_client import Prediction, predict_query
-from .transport import DEFAULT_TIMEOUT, no_reply, query_all, query_one
+from .transport import DEFAULT_TIMEOUT, query_one
 
 __all__ = ["AdminClient"]
 
@@ -64,7 +65,7 @@ class AdminClient(ClientBase):
             key = str(reply.ok.key_expr)
             sid = key.rsplit("/", 1)[-1]
             # Recognise a service token by rebuilding its key with the one key function.
-            if keys.NAME_PATTERN.match(sid) and key == keys.live_service(sid, self.prefix):
+            if keys.NAME_PATTERN.fullmatch(sid) and key == keys.live_service(sid, self.prefix):
                 found.add(sid)
         return sorted(found)
 
@@ -96,20 +97,29 @@ class AdminClient(ClientBase):
         """Send to ``service=`` or to every service; the successful replies, else the error."""
         if self.service is not None:
             return [self._one(op, request)]
-        started = time.monotonic()
-        replies = query_all(
-            self._session, keys.admin_any(op, self.prefix), request, timeout=self.timeout
-        )
-        if not replies:
-            raise no_reply(keys.admin_any(op, self.prefix), self.timeout,
-                           time.monotonic() - started)
-        ok = [r for _, r in replies if isinstance(r, dict)]
+        found = self.services()
+        if not found:
+            raise ConnectionError(
+                f"no fnc service found under prefix {self.prefix!r}: is `fnc-service serve` "
+                "running and reachable?")
+        ok: list[dict] = []
+        errors: list[FncError] = []
+        silent: list[Exception] = []
+        for sid in found:
+            try:
+                ok.append(query_one(self._session, keys.admin(sid, op, self.prefix), request,
+                                    timeout=self.timeout))
+            except FncError as exc:
+                errors.append(exc)
+            except (TimeoutError, ConnectionError) as exc:  # that one went away meanwhile
+                silent.append(exc)
         if ok:
             return ok
-        errors = [r for _, r in replies if isinstance(r, FncError)]
         # Prefer the most informative error: "not found" from every service says least.
         errors.sort(key=lambda e: isinstance(e, NotFoundError))
-        raise errors[0] if errors else TimeoutError(f"{op}: only timeouts came back")
+        if errors:
+            raise errors[0]
+        raise silent[0]
 
     # ----------------------------------------------------------------- operations
     def create(
@@ -127,14 +137,14 @@ class AdminClient(ClientBase):
         self._check_open()
         request: dict[str, Any] = {
             "name": keys.validate_name(name),
-            "n_features": n_features,
-            "n_actions": n_actions,
-            "n_rewards": n_rewards,
+            "n_features": validate.whole_number(n_features, "n_features", 1),
+            "n_actions": validate.whole_number(n_actions, "n_actions", 1),
+            "n_rewards": validate.whole_number(n_rewards, "n_rewards", 1),
         }
         if reward_names is not None:
-            request["reward_names"] = list(reward_names)
+            request["reward_names"] = [plain(n) for n in reward_names]
         if params:
-            request["params"] = dict(params)
+            request["params"] = plain(dict(params))
         if preset is not None:
             request["preset"] = preset
         return self._one("create", request)

@@ -61,7 +61,7 @@ from protocol.errors import (
 from protocol.messages import Event
 
 from . import wire
-from .base import ClientBase, length_of
+from .base import ClientBase, length_of, reward_list
 from .events import EventStream
 from .outbox import Outbox
 from .planner_client import PlannerClient, Prediction
@@ -242,6 +242,7 @@ class AgentClient(ClientBase):
             return seq
 
     def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any) -> dict:
+        rewards = reward_list(rewards, None if self.dims is None else self.dims[2])
         if self.dims is not None:
             m, n, k = self.dims
             if sensors is not None:

@@ -4,21 +4,55 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
+import weakref
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from protocol import keys
-from protocol.errors import DeliveryError, FieldTypeError
+from protocol.errors import DeliveryError, FieldTypeError, InvalidError
 
 from .config import client_config
 from .transport import open_session
 
-__all__ = ["ClientBase", "length_of"]
+__all__ = ["ClientBase", "length_of", "plain", "reward_list"]
 
 log = logging.getLogger(__name__)
+
+#: Clients not closed yet. Zenoh's callback threads are not daemon threads and Python
+#: joins those before ``atexit`` handlers run, so a script that never calls ``close()``
+#: would hang at exit: ``threading._register_atexit`` runs earlier, closing them first.
+_OPEN: weakref.WeakSet[ClientBase] = weakref.WeakSet()
+_AT_EXIT_LOCK = threading.Lock()
+_at_exit_registered = False
+
+
+def _close_all_at_exit() -> None:
+    """Close (flush) every client left open; report, never raise, what was not delivered."""
+    for client in list(_OPEN):
+        try:
+            client.close()
+        except DeliveryError as err:
+            print(f"{type(client).__name__}: {err}", file=sys.stderr, flush=True)
+        except Exception as err:  # noqa: BLE001 - at exit: report, never raise
+            print(f"{type(client).__name__}: close at exit failed: {type(err).__name__}: {err}",
+                  file=sys.stderr, flush=True)
+
+
+def _register_at_exit() -> None:
+    global _at_exit_registered
+    with _AT_EXIT_LOCK:
+        if _at_exit_registered:
+            return
+        try:
+            threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
+        except RuntimeError:  # the interpreter is already shutting down
+            return
+        _at_exit_registered = True
 
 
 def length_of(values: Any, field: str) -> int:
@@ -29,6 +63,29 @@ def length_of(values: Any, field: str) -> int:
         return len(values)
     except TypeError:
         raise FieldTypeError(field, "a list of numbers", values) from None
+
+
+def plain(value: Any) -> Any:
+    """``value`` with numpy scalars made Python numbers, in dicts and lists too (msgpack
+    cannot pack ``numpy.int64``, e.g. a Gymnasium space's ``n``)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    return value
+
+
+def reward_list(rewards: Any, k: int | None) -> Any:
+    """A single number as the rewards of an instance with one channel: ``[r]``."""
+    if rewards is None or isinstance(rewards, (bool, np.bool_)) or not isinstance(
+            rewards, (int, float, np.integer, np.floating)):
+        return rewards  # a list, or something the validators will name
+    if k not in (None, 1):
+        raise InvalidError(f"rewards: a single number is only for an instance with one reward "
+                           f"channel; this one has {k}: give a list of {k} (nil for none)")
+    return [rewards]
 
 
 class ClientBase:
@@ -53,6 +110,8 @@ class ClientBase:
         self._sessions: list[zenoh.Session] = []
         self._close_lock = threading.Lock()
         self._closed = False
+        _register_at_exit()
+        _OPEN.add(self)
 
     def _new_config(self) -> zenoh.Config:
         if self._config is None:
@@ -95,6 +154,7 @@ class ClientBase:
             if self._closed:
                 return
             self._closed = True
+        _OPEN.discard(self)
         try:
             self._before_close()
         finally:

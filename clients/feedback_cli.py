@@ -8,7 +8,8 @@
 
 Interactive mode reads single key presses from the terminal (no Enter), sends +1,
 -1 or 0 on the chosen channel and prints each value sent, so a person watching an
-agent can reward it as it acts. Exit codes as for ``fnc``: 0 success, 1 refused by the
+agent can reward it as it acts; while no service is reachable it says so at each key
+(the value is kept and resent once the service is back). Exit codes as for ``fnc``: 0 success, 1 refused by the
 service, 2 bad command line, 3 service unreachable.
 """
 
@@ -112,7 +113,11 @@ def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], o
             value = KEYS[key]
             client.send(value, channel=channel)
             sent += 1
-            out.write(f"sent {_fmt(value)} (#{sent})\n")
+            if client.connected:
+                out.write(f"sent {_fmt(value)} (#{sent})\n")
+            else:  # say so now, not only at exit: the value waits in the outbox
+                out.write(f"not sent {_fmt(value)} (#{sent}): no fnc service is reachable; "
+                          "kept and resent when it is back (q reports what was lost)\n")
             for err in client.rejections():
                 out.write(f"  refused by the service: {err.message}\n")
             out.flush()
