@@ -23,9 +23,13 @@ $(KSTAMP): $(STAMP) $(KERNELS)
 	$(BIN)/python tools/build_kernels.py || true
 	touch $(KSTAMP)
 
-# Run the daemon on its embedded default (router on tcp/127.0.0.1:7447, data in ./var).
+# Run the daemon on its embedded default (router on tcp/127.0.0.1:7447, data in ./var), or
+# with any of: make serve PORT=7500 DATA=/tmp/fnc ID=lab CONFIG=deploy/fnc-service.toml
+# ARGS='--log-level debug' (a variable left out keeps the config's or the default value).
+SERVE_ARGS = $(if $(CONFIG),--config $(CONFIG)) $(if $(PORT),--listen tcp/127.0.0.1:$(PORT)) \
+	$(if $(DATA),--data-dir $(DATA)) $(if $(ID),--id $(ID)) $(ARGS)
 serve: setup
-	$(BIN)/fnc-service serve
+	$(BIN)/fnc-service serve $(strip $(SERVE_ARGS))
 
 # The whole test suite, exactly what CI runs.
 test: setup

@@ -8,7 +8,8 @@
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
     fnc delete robot1
-    fnc --json list                  # machine-readable output
+    fnc list --json                  # machine-readable output (or `fnc --json list`)
+    fnc --version
     fnc --connect tcp/10.0.0.5:7447 --service lab list
 
 Exit codes: 0 success; 1 the service refused (the error code and message are printed);
@@ -18,6 +19,7 @@ Exit codes: 0 success; 1 the service refused (the error code and message are pri
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
 from collections.abc import Sequence
@@ -67,6 +69,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds to wait for replies"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add = sub.add_parser
+
+    def add_parser(*args: Any, **kwargs: Any) -> argparse.ArgumentParser:
+        p = _add(*args, **kwargs)
+        # Also after the subcommand (`fnc list --json`); SUPPRESS keeps a --json given
+        # before it.
+        p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                       help="print JSON instead of text")
+        return p
+
+    sub.add_parser = add_parser  # type: ignore[method-assign]
 
     p = sub.add_parser("create", help="create an instance")
     p.add_argument("name")
@@ -145,6 +158,22 @@ def _action_labels(n: int) -> list[str]:
     return [f"a{j}" for j in range(n)] + ["nothing", "average"]
 
 
+def _dates(value: Any) -> Any:
+    """Every ``time`` field (seconds since the epoch) as an ISO 8601 UTC date."""
+    if isinstance(value, dict):
+        return {k: _iso(v) if k == "time" else _dates(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_dates(v) for v in value]
+    return value
+
+
+def _iso(t: Any) -> Any:
+    if isinstance(t, bool) or not isinstance(t, (int, float)):
+        return t
+    when = datetime.datetime.fromtimestamp(t, datetime.UTC)
+    return when.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
 def _pretty(command: str, result: Any) -> str:
     if isinstance(result, Prediction):
         lines = [f"seq {result.seq}", f"{'action':>8}  {'reward':>12}  {'uncertainty':>12}"]
@@ -187,7 +216,7 @@ def _pretty(command: str, result: Any) -> str:
             for s in result
         )
     if isinstance(result, dict):
-        return "\n".join(f"{k}: {json.dumps(v)}" for k, v in result.items())
+        return "\n".join(f"{k}: {json.dumps(_dates(v))}" for k, v in result.items())
     return json.dumps(result, indent=2)
 
 

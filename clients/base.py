@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import sys
@@ -26,14 +27,19 @@ log = logging.getLogger(__name__)
 #: Clients not closed yet. Zenoh's callback threads are not daemon threads and Python
 #: joins those before ``atexit`` handlers run, so a script that never calls ``close()``
 #: would hang at exit: ``threading._register_atexit`` runs earlier, closing them first.
-_OPEN: weakref.WeakSet[ClientBase] = weakref.WeakSet()
+#: In creation order (a dict underneath), so an agent closes before the planner client
+#: it made for itself: its flush still needs that one.
+_OPEN: weakref.WeakValueDictionary[int, ClientBase] = weakref.WeakValueDictionary()
+_counter = itertools.count()
 _AT_EXIT_LOCK = threading.Lock()
 _at_exit_registered = False
 
 
 def _close_all_at_exit() -> None:
     """Close (flush) every client left open; report, never raise, what was not delivered."""
-    for client in list(_OPEN):
+    for client in list(_OPEN.values()):
+        if client.closed:
+            continue
         try:
             client.close()
         except DeliveryError as err:
@@ -111,7 +117,8 @@ class ClientBase:
         self._close_lock = threading.Lock()
         self._closed = False
         _register_at_exit()
-        _OPEN.add(self)
+        self._open_key = next(_counter)
+        _OPEN[self._open_key] = self
 
     def _new_config(self) -> zenoh.Config:
         if self._config is None:
@@ -154,7 +161,7 @@ class ClientBase:
             if self._closed:
                 return
             self._closed = True
-        _OPEN.discard(self)
+        _OPEN.pop(self._open_key, None)
         try:
             self._before_close()
         finally:

@@ -120,8 +120,20 @@ class ConnectionOptions:
         return client_config(connect=self.connect, zenoh_config=self.zenoh_config)
 
 
+def _version() -> str:
+    """The installed distribution's version (the checkout's when run from one)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("fnc-service")
+    except metadata.PackageNotFoundError:
+        return "(version unknown: not installed)"
+
+
 def add_connection_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add ``--connect`` (repeatable), ``--zenoh-config`` and ``--prefix`` to a CLI parser."""
+    """Add ``--connect`` (repeatable), ``--zenoh-config`` and ``--prefix`` to a CLI parser,
+    and ``--version``."""
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     group = parser.add_argument_group("connection")
     group.add_argument(
         "--connect",

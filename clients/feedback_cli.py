@@ -9,8 +9,8 @@
 Interactive mode reads single key presses from the terminal (no Enter), sends +1,
 -1 or 0 on the chosen channel and prints each value sent, so a person watching an
 agent can reward it as it acts; while no service is reachable it says so at each key
-(the value is kept and resent once the service is back). Exit codes as for ``fnc``: 0 success, 1 refused by the
-service, 2 bad command line, 3 service unreachable.
+(the value is kept and resent once the service is back). Exit codes as for ``fnc``:
+0 success, 1 refused by the service, 2 bad command line, 3 service unreachable.
 """
 
 from __future__ import annotations

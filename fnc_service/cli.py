@@ -1,4 +1,4 @@
-"""``fnc-service serve``: run the daemon until SIGTERM/SIGINT.
+"""``fnc-service serve``: run the daemon until a stop signal.
 
 ::
 
@@ -6,10 +6,25 @@
     fnc-service serve --config deploy/fnc-service.toml
     fnc-service serve --listen tcp/127.0.0.1:7500 --data-dir /tmp/fnc --id lab
     fnc-service serve --zenoh-config deploy/zenoh-router.json5 --connect tcp/10.0.0.2:7447
+    fnc-service build-kernels                          # compile the fast (AOT) kernels once
+    fnc-service --version
+
+Signals::
+
+    SIGTERM, SIGINT  clean stop: intake stopped, waiting predicts answered, every
+                     instance snapshotted, exit 0
+    SIGHUP           the same clean stop (the terminal or session went away; there is no
+                     config or log file to reopen: logs go to stderr)
+    SIGQUIT          the same clean stop (never a core dump that loses the last steps)
+    SIGUSR1          snapshot every instance now and keep running (logged with the count)
+
+At start the daemon logs which kernels run (``kernels: aot``, ``jit`` or ``numpy``) and,
+unless they are the AOT ones, how to get them (``fnc-service build-kernels``).
 
 Exit codes (``deploy/fnc-service.service`` restarts 1 and never 2, 3, 4)::
 
-    0  clean stop (SIGTERM/SIGINT: intake stopped, every instance snapshotted)
+    0  clean stop (SIGTERM, SIGINT, SIGHUP, SIGQUIT: intake stopped, every instance
+       snapshotted)
     1  transient: the Zenoh session could not be opened (e.g. the listen address is
        still held by a daemon that is exiting), or an unexpected failure
     2  bad configuration (file, flags or the Zenoh config): fix it, then start
@@ -34,14 +49,19 @@ from pathlib import Path
 
 from protocol.errors import FncError
 
+from . import __version__
 from .config import ConfigError, SessionOpenError, load_config
 from .datadir import DataDirError, DataDirLocked
 from .logs import setup_logging
 
-__all__ = ["main", "build_parser", "raise_open_file_limit", "EXIT_OK", "EXIT_TRANSIENT",
+__all__ = ["main", "build_parser", "raise_open_file_limit", "log_kernel_path", "STOP_SIGNALS",
+           "EXIT_OK", "EXIT_TRANSIENT",
            "EXIT_CONFIG", "EXIT_DATA_DIR", "EXIT_LOCKED"]
 
 log = logging.getLogger("fnc_service.cli")
+
+#: Signals that stop the daemon cleanly (final snapshots, exit 0); SIGUSR1 snapshots.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 
 EXIT_OK = 0
 EXIT_TRANSIENT = 1
@@ -56,7 +76,11 @@ def _endpoints(value: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fnc-service", description=__doc__.split("\n")[0])
+    parser.add_argument("--version", action="version", version=f"fnc-service {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
+    kernels = sub.add_parser("build-kernels", help="compile the AOT kernels (needs numba and "
+                             "a C compiler); the daemon then starts without numba's JIT")
+    kernels.add_argument("--force", action="store_true", help="rebuild even if up to date")
     serve = sub.add_parser("serve", help="run the daemon")
     serve.add_argument("--config", type=Path, help="TOML service config")
     serve.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config (transport)")
@@ -80,6 +104,7 @@ def _serve(args: argparse.Namespace) -> int:
         service_id=args.service_id, data_dir=args.data_dir, listen=args.listen,
         connect=args.connect, zenoh_config=args.zenoh_config, mode=args.mode)
     received: list[int] = []
+    snapshot_requests: list[int] = []
 
     def on_signal(signum: int, _frame: object) -> None:
         # No locks here (so no threading.Event.set): a handler interrupts whatever the
@@ -87,10 +112,13 @@ def _serve(args: argparse.Namespace) -> int:
         # earlier signal, and a second signal in that window would deadlock the daemon.
         received.append(signum)
 
-    # Installed before start so a signal during start-up still stops cleanly.
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    # Installed before start so a signal during start-up still stops cleanly (and a
+    # SIGUSR1 then is served once the instances are up).
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, on_signal)
+    signal.signal(signal.SIGUSR1, lambda signum, _frame: snapshot_requests.append(signum))
     raise_open_file_limit()
+    log_kernel_path()
     svc = Service(cfg)
     # Before Zenoh opens a port: a daemon refused here has announced nothing.
     svc.registry.claim_data_dir({"endpoints": list(cfg.zenoh.listen or [])})
@@ -102,6 +130,11 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         while not received:
             time.sleep(0.2)  # a handler runs at once; the loop sees it within 0.2 s
+            if snapshot_requests and not received:
+                del snapshot_requests[:]
+                log.info("signal SIGUSR1 received: snapshotting every instance")
+                done = svc.registry.snapshot_all()
+                log.info("SIGUSR1: snapshots written count=%d", len(done))
         log.info("signal %s received", signal.Signals(received[0]).name)
     finally:
         svc.stop()
@@ -113,6 +146,22 @@ def _serve(args: argparse.Namespace) -> int:
 #: hundreds of ms, bench/bench_load.py); more than the flooding publishers keeps the query
 #: tail in milliseconds. An explicit ZENOH_RUNTIME in the environment wins.
 DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 8))"
+
+
+def log_kernel_path() -> None:
+    """One line saying which kernels run and, unless they are the AOT ones, how to get them."""
+    from .transitions import kernel_path
+
+    path = kernel_path()
+    if path == "aot":
+        log.info("kernels: aot (compiled ahead of time; no numba import)")
+    elif path == "jit":
+        log.info("kernels: jit (numba compiles each kernel on first use: an instance's first "
+                 "steps take seconds and the process ~130 MB more; run `fnc-service "
+                 "build-kernels` once for the AOT module)")
+    else:
+        log.warning("kernels: numpy (numba missing or FNC_NO_NUMBA set: same results, several "
+                    "times slower; install numba, then run `fnc-service build-kernels`)")
 
 
 def raise_open_file_limit() -> None:
@@ -133,6 +182,10 @@ def raise_open_file_limit() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "build-kernels":
+        from .build_kernels import main as build_main
+
+        return build_main(["--force"] if args.force else [], prog="fnc-service build-kernels")
     os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)
     setup_logging(args.log_level)
     try:

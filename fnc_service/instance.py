@@ -35,6 +35,7 @@ Usage::
 
 from __future__ import annotations
 
+import inspect
 import math
 import threading
 import time
@@ -74,6 +75,7 @@ def build_model(spec: InstanceSpec) -> Any:
     """A fresh Cartographer for ``spec``; bad params raise InvalidError naming them."""
     from .model import Cartographer  # late: the model module is heavy and owned elsewhere
 
+    _check_params(spec, Cartographer)
     try:
         if spec.preset == "naive-cartographer":
             return Cartographer.like_naive_cartographer(
@@ -86,6 +88,26 @@ def build_model(spec: InstanceSpec) -> Any:
     except TypeError as exc:
         # An unknown keyword: say which ones are accepted.
         raise InvalidError(f"params: {exc}") from exc
+
+
+def _check_params(spec: InstanceSpec, cls: Any) -> None:
+    """Unknown ``params`` keywords named with the accepted ones (not Python's TypeError)."""
+    if spec.preset == "naive-cartographer":
+        fixed, func = 3, cls.like_naive_cartographer
+    else:
+        fixed, func = 0, cls.__init__
+    sig = inspect.signature(func)
+    if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        return
+    named = [p.name for p in sig.parameters.values()
+             if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self"]
+    accepted = [n for n in named[fixed:]
+                if n not in ("n_features", "n_actions", "n_rewards")]
+    unknown = sorted(set(spec.params) - set(accepted))
+    if unknown:
+        what = "the naive-cartographer preset" if fixed else "the model"
+        raise InvalidError(f"params: unknown option(s) {unknown} for {what}; accepted: "
+                           f"{', '.join(accepted)}")
 
 
 class Instance:

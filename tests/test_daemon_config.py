@@ -104,8 +104,9 @@ SERVICE_NAMES = {
     "fnc_service.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
     "fnc_service.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
     "fnc_service.instance": {"Instance", "build_model", "META_VERSION"},
-    "fnc_service.cli": {"main", "build_parser", "raise_open_file_limit", "EXIT_OK",
-                        "EXIT_TRANSIENT", "EXIT_CONFIG", "EXIT_DATA_DIR", "EXIT_LOCKED"},
+    "fnc_service.cli": {"main", "build_parser", "raise_open_file_limit", "log_kernel_path",
+                        "STOP_SIGNALS", "EXIT_OK", "EXIT_TRANSIENT", "EXIT_CONFIG",
+                        "EXIT_DATA_DIR", "EXIT_LOCKED"},
 }
 
 
