@@ -22,6 +22,7 @@ a valid step still learned, and the daemon's RSS growth bounded. Figures are pri
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from pathlib import Path
@@ -341,8 +342,11 @@ def test_malformed_admin_requests_change_nothing(storm: Storm, data) -> None:
     for op in data.draw(st.lists(st.sampled_from(keys.ADMIN_OPS), min_size=1, max_size=6)):
         q = data.draw(bad_admin(op, real_names=list(INSTANCES), max_payload=MAX_PAYLOAD,
                                 max_features=MAX_FEATURES))
-        # The service's own key, or the one every service answers.
+        # The service's own key, or a wildcard one: refused as such whatever the payload
+        # (SPEC 8: an admin op runs only for its concrete key).
         key = data.draw(st.sampled_from([keys.admin(SERVICE, op), keys.admin_any(op)]))
+        if key != keys.admin(SERVICE, op):
+            q = dataclasses.replace(q, codes=frozenset({"invalid"}))
         storm.ask(key, q)
     assert storm.d.running
 
