@@ -231,7 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"fnc {args.command}: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
     except FncError as exc:
-        print(f"fnc {args.command}: error ({exc.code}): {exc.message}", file=sys.stderr)
+        who = f" from service {exc.service}" if exc.service else ""
+        print(f"fnc {args.command}: error ({exc.code}){who}: {exc.message}", file=sys.stderr)
         return EXIT_REFUSED
     if args.json:
         print(json.dumps(_jsonable(result), indent=2))

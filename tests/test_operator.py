@@ -332,3 +332,10 @@ def test_the_license_is_declared():
     meta = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
     assert meta["license"] == "Apache-2.0"
     assert "Apache License" in (REPO_ROOT / "LICENSE").read_text()
+
+
+def test_fnc_names_the_service_that_refused(daemon):
+    _create(daemon.endpoint)
+    r = _fnc("--connect", daemon.endpoint, "create", "pet", "-m", "3", "-n", "2")
+    assert r.returncode == 1
+    assert "error (exists) from service test:" in r.stderr, r.stderr
