@@ -84,6 +84,10 @@ class Service:
         # Ids of the other services alive on this prefix (their liveliness tokens): with
         # serve_unknown "auto", names this service does not host get no answer meanwhile.
         self._others: set[str] = set()
+        # The data directory as it may appear in messages (resolved once: info is polled).
+        data_dir = config.service.data_dir
+        self._path_roots = tuple(sorted({str(data_dir.resolve()), str(data_dir.absolute())},
+                                        key=len, reverse=True))
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -420,10 +424,7 @@ class Service:
         snap = body.get("last_snapshot")
         if isinstance(snap, dict) and "path" in snap:
             body["last_snapshot"] = {k: v for k, v in snap.items() if k != "path"}
-        data_dir = self.config.service.data_dir
-        roots = sorted({str(data_dir.resolve()), str(data_dir.absolute())}, key=len,
-                       reverse=True)
-        return _redacted(body, tuple(roots))
+        return _redacted(body, self._path_roots)
 
     def _query_instance(self, query: zenoh.Query, topic: str):
         name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)

@@ -63,6 +63,9 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
                 assert got["seq"] == (taken - 1 if taken else None)
                 assert got["hole"] == {"seq": taken, "sensors": True, "actions": True}
                 assert "No space left" in got["storage_error"]
+                # Any planner reads info: the server's paths are not shown (SPEC 6).
+                assert "<data-dir>" in got["storage_error"], got["storage_error"]
+                assert str(small_fs) not in got["storage_error"]
                 filler.unlink()
                 # The daemon notices by itself that the disk works again (no step needed).
                 ev.wait_for(lambda e: e["kind"] == "storage" and e.get("recovered") is True,
