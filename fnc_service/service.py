@@ -239,6 +239,8 @@ class Service:
         session = self._intake
         if session is None:
             return
+        if name is not None:  # whoever may watch an instance sees no server paths
+            reason = _redacted(reason, self._path_roots)
         payload = codec.encode(messages.event_to_wire(kind, reason, seq, **extra))
         key = keys.events(name, self.prefix) if name is not None else \
             keys.service_events(self.id, self.prefix)

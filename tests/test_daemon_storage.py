@@ -58,6 +58,7 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
                 # newer one is refused as a gap naming it, so none can overtake it.
                 assert [e["seq"] for e in refused] == [taken]
                 assert refused[0]["code"] == "storage" and "No space left" in refused[0]["reason"]
+                assert str(small_fs) not in refused[0]["reason"]
                 assert [e["seq"] for e in gaps] == list(range(taken + 1, n))
                 assert {e["resend_from"] for e in gaps} == {taken}
                 assert got["seq"] == (taken - 1 if taken else None)
