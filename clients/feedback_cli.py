@@ -10,8 +10,9 @@
 Interactive mode shows the instance's newest step as the agent advances ("step 41"),
 reads single key presses from the terminal (no Enter), sends +1, -1 or 0 on the chosen
 channel for the last step it showed (``at_seq``) and prints each value sent, so a person
-watching an agent can reward what it just did. Exit codes as for ``fnc``: 0 success,
-1 refused by the service, 2 bad command line, 3 service unreachable.
+watching an agent can reward what it just did; while no service is reachable it says so
+at each key (the value is kept and resent once the service is back). Exit codes as for
+``fnc``: 0 success, 1 refused by the service, 2 bad command line, 3 service unreachable.
 """
 
 from __future__ import annotations
@@ -167,7 +168,12 @@ def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], o
             sent += 1
             with lock:
                 rated = "" if at_seq is None else f" for step {at_seq}"
-                out.write(f"sent {_fmt(value)}{rated} (#{sent})\n")
+                if client.connected:
+                    out.write(f"sent {_fmt(value)}{rated} (#{sent})\n")
+                else:  # say so now, not only at exit: the value waits in the outbox
+                    out.write(f"not sent {_fmt(value)}{rated} (#{sent}): no fnc service is "
+                              "reachable; kept and resent when it is back (q reports what "
+                              "was lost)\n")
                 for err in client.rejections():
                     out.write(f"  refused by the service: {err.message}\n")
                 out.flush()
