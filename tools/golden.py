@@ -56,6 +56,8 @@ INT64_MAX = 2**63 - 1
 
 _SNAP = ["last_snapshot.path", "last_snapshot.time", "last_snapshot.bytes",
          "last_snapshot.generation"]
+#: info replies (not admin ones) carry no server paths (SPEC 6).
+_INFO_SNAP = [f for f in _SNAP if f != "last_snapshot.path"]
 _DURABLE = ["durable_seq", "durable_completed"]
 
 
@@ -319,7 +321,7 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
             "what-if prediction")
         ask("predict-request-no-outcomes", "predict-reply-no-outcomes", "outcomes nil")
         ask("info-request", "info-reply", "after the worked example's two steps",
-            [*_SNAP, *_DURABLE])
+            [*_INFO_SNAP, *_DURABLE])
         put("reward")
         _wait_info(session, lambda i: i["counters"]["feedback"] == 1, "reward applied")
         put("reward-at-seq")
@@ -329,7 +331,7 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         ask("predict-request", "predict-reply-after-rewards", "the worked example's "
             "prediction after its three rewards (SPEC 14.2)")
         ask("info-request-writer", "info-reply-writer", "with feedback_stream",
-            [*_SNAP, *_DURABLE, "feedback_stream.durable"])
+            [*_INFO_SNAP, *_DURABLE, "feedback_stream.durable"])
         put("step-stream")
         data = inst_events.take(lambda k, e: e["kind"] == "writer", "writer")
         out["event-writer"] = _event("event-writer", _k("events"), data,
