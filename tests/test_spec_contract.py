@@ -165,6 +165,7 @@ def test_clients_refuse_a_service_of_another_major(daemon, zsession):
     with zenoh.open(daemon.client_config()) as fake:
         q1 = fake.declare_queryable(keys.info("v2"), answer)
         q2 = fake.declare_queryable(keys.admin("v2svc", "list"), answer_list)
+        token = fake.liveliness().declare_token(keys.live_service("v2svc"))  # found by fnc list
         try:
             wait_until(lambda: any(r.ok is not None for r in zsession.get(
                 keys.info("v2"), timeout=1.0)), what="the fake service's queryable")
@@ -187,3 +188,4 @@ def test_clients_refuse_a_service_of_another_major(daemon, zsession):
         finally:
             q1.undeclare()
             q2.undeclare()
+            token.undeclare()

@@ -491,7 +491,8 @@ def rebuild(vector: dict) -> bytes:
         return codec.encode(messages.event_to_wire(decoded["kind"], decoded["reason"],
                                                    decoded.get("seq"), **rest))
     if vector["kind"] == "error":
-        return codec.encode(error_to_wire(error_from_wire(decoded)))
+        return codec.encode(error_to_wire(error_from_wire(decoded), service=decoded.get("service"),
+                                          op=decoded.get("op")))
     if vector["name"].startswith("predict-reply"):
         return codec.encode(messages.prediction_to_wire(
             decoded["seq"], decoded["rewards"], decoded["uncertainties"],
