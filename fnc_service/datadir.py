@@ -8,8 +8,9 @@
 
 Two daemons on one directory would each restore every instance and overwrite each
 other's snapshots and journals, so the second one is refused at once: the lock is an
-``flock(LOCK_EX | LOCK_NB)`` on ``<data_dir>/.fnc-service.lock``, whose content (one JSON
-line: pid, service id, host, endpoints, start time) names the holder in the refusal. The
+``flock(LOCK_EX | LOCK_NB)`` on the directory itself (so removing the label file below
+does not free it) and on ``<data_dir>/.fnc-service.lock``, whose content (one JSON line:
+pid, service id, host, endpoints, start time) names the holder in the refusal. The
 kernel releases it however the holder ends (SIGKILL included), so a stale file never
 blocks a start. A directory that cannot be used at all (a file, not creatable, read-only)
 raises :class:`DataDirError`; the CLI turns both into distinct exit codes.
@@ -47,9 +48,10 @@ class DataDirLocked(DataDirError):
 class DataDirLock:
     """An acquired lock on a data directory (see the module docstring)."""
 
-    def __init__(self, path: Path, fd: int) -> None:
+    def __init__(self, path: Path, fd: int, dir_fd: int | None = None) -> None:
         self.path = path
         self._fd: int | None = fd
+        self._dir_fd: int | None = dir_fd
 
     @classmethod
     def acquire(cls, path: Path | str, *, holder: dict | None = None) -> DataDirLock:
@@ -62,6 +64,31 @@ class DataDirLock:
         except OSError as exc:
             raise DataDirError(
                 f"data directory {path}: cannot create it: {os_reason(exc)}") from exc
+        # The directory itself is what is locked: a lock on the file alone would be lost
+        # by a careless `rm` of the file while the daemon runs (then a second daemon
+        # could lock a new file). The file only names the holder.
+        try:
+            dir_fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        except OSError as exc:
+            raise DataDirError(f"data directory {path}: cannot open: {os_reason(exc)}") from exc
+        try:
+            fcntl.flock(dir_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(dir_fd)
+            if isinstance(exc, BlockingIOError):
+                who = _describe(_read_holder_at(path / LOCK_NAME))
+                raise DataDirLocked(
+                    f"data directory {path}: in use by another fnc-service ({who}); stop it "
+                    "or give this one another --data-dir") from None
+            raise DataDirError(f"data directory {path}: cannot lock: {os_reason(exc)}") from exc
+        try:
+            return cls._acquire_file(path, dir_fd, holder)
+        except BaseException:
+            os.close(dir_fd)
+            raise
+
+    @classmethod
+    def _acquire_file(cls, path: Path, dir_fd: int, holder: dict | None) -> DataDirLock:
         lock_path = path / LOCK_NAME
         try:
             fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -93,12 +120,24 @@ class DataDirLock:
         except OSError as exc:  # a full disk: the lock holds, only its label is missing
             log.warning("data directory %s: holder not recorded in %s: %s", path, LOCK_NAME,
                         os_reason(exc))
-        return cls(path, fd)
+        return cls(path, fd, dir_fd)
 
     def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing the only descriptor drops the flock
-            self._fd = None
+        for fd in (self._fd, self._dir_fd):
+            if fd is not None:
+                os.close(fd)  # closing the only descriptor drops its flock
+        self._fd = self._dir_fd = None
+
+
+def _read_holder_at(lock_path: Path) -> dict:
+    try:
+        fd = os.open(lock_path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return {"note": "its lock file was removed"}
+    try:
+        return _read_holder(fd)
+    finally:
+        os.close(fd)
 
 
 def _read_holder(fd: int) -> dict:
@@ -111,8 +150,8 @@ def _read_holder(fd: int) -> dict:
 
 
 def _describe(holder: dict) -> str:
-    if not holder:
-        return "holder unknown"
+    if not holder or set(holder) == {"note"}:
+        return "holder unknown" + (f": {holder['note']}" if holder else "")
     parts = [f"pid {holder.get('pid')}"]
     if holder.get("service") is not None:
         parts.append(f"service {holder['service']!r}")

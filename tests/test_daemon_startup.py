@@ -93,6 +93,20 @@ def test_a_second_daemon_on_the_same_data_dir_exits_at_once_naming_the_holder(tm
     assert again.stop() == 0
 
 
+def test_removing_the_lock_file_does_not_let_a_second_daemon_in(tmp_path):
+    """A careless `rm <data_dir>/.fnc-service.lock` while the daemon runs: the directory
+    itself stays locked, so a second daemon is still refused."""
+    first = start_daemon(tmp_path / "data", service_id="one")
+    try:
+        (tmp_path / "data" / ".fnc-service.lock").unlink()
+        res = _serve("--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
+                     str(tmp_path / "data"), "--id", "two")
+        assert res.returncode == EXIT_LOCKED, res.stderr
+        assert "lock file was removed" in _one_clear_line(res.stderr)
+    finally:
+        assert first.stop() == 0
+
+
 def test_a_data_dir_that_is_a_file_exits_with_the_data_dir_code(tmp_path):
     path = tmp_path / "not-a-dir"
     path.write_text("x")
