@@ -79,6 +79,9 @@ class FeedbackClient(ClientBase):
         self._n = self._n0 = 0  # the number of the next one in its stream, and the first
         self.refused = 0  # rejections the service announced for this client's messages
         self.resends = 0
+        self.restreams = 0  # times the service forgot this writer and it started anew
+        self._carried = 0  # messages applied in earlier streams of this client
+        self._last_replay_from: int | None = None
         self._rejections: list[FncError] = []
         self._lock = threading.Lock()
         self._acked = threading.Condition(self._lock)
@@ -209,6 +212,9 @@ class FeedbackClient(ClientBase):
         if self._streams and extra.get("writer") != self.writer:
             return  # another client's message
         if event.kind == "gap":
+            expected = extra.get("expected_n")
+            if isinstance(expected, int) and expected == self._last_replay_from:
+                return  # refused while a replay from that very point was under way
             self._replay_needed()
         elif event.kind in ("rejected", "conflict"):
             code = extra.get("code", "invalid")
@@ -250,8 +256,12 @@ class FeedbackClient(ClientBase):
         nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
         with self._lock:
             self._ack(durable)
+            if self._outbox and nxt + waiting < self._outbox[0][0]:
+                self._restream()
+                nxt = waiting = 0
             # Rewards still waiting at the service count as received: resend after them.
             entries = [p for n, p in self._outbox if n >= nxt + waiting]
+            self._last_replay_from = nxt + waiting
             for payload in entries:
                 self._publisher.put(payload)
             if self._epoch == epoch:
@@ -260,6 +270,27 @@ class FeedbackClient(ClientBase):
         if entries:
             log.info("resent %d feedback messages to %s", len(entries), self.name)
         return len(entries)
+
+    def _restream(self) -> None:
+        """The service no longer knows this writer (it remembers the 4,096 most recently
+        active ones, SPEC 4) and expects message 0, but the oldest message kept has a
+        higher number: go on as a new writer, renumbering what was not acknowledged from
+        0. A message that had been applied but not yet acknowledged as durable is then
+        applied once more: the one case in which feedback is at-least-once (lock held)."""
+        old = self.writer
+        # Acknowledged messages of the old stream still count as applied in confirm().
+        self._carried += self._outbox[0][0] - self._n0
+        self.writer = secrets.token_hex(8)
+        renumbered: collections.deque[tuple[int, bytes]] = collections.deque()
+        for i, (_, payload) in enumerate(self._outbox):
+            msg = codec.decode_map(payload)
+            msg["writer"], msg["n"] = self.writer, i
+            renumbered.append((i, codec.encode(msg)))
+        self._outbox = renumbered
+        self._n, self._n0 = len(renumbered), 0
+        self.restreams += 1
+        log.warning("%s: the service forgot feedback writer %s; resending %d message(s) as "
+                    "writer %s", self.name, old, len(renumbered), self.writer)
 
     # ----------------------------------------------------------------- confirmation
     def rejections(self) -> list[FncError]:
@@ -291,7 +322,7 @@ class FeedbackClient(ClientBase):
                     with self._lock:
                         self._ack(durable)
                     if durable >= last:
-                        return nxt - self._n0 - refused
+                        return self._carried + nxt - self._n0 - refused
                     if nxt + waiting < last:
                         self._replay_needed()  # the service misses some: resend them
                 else:  # a service without streams: count what it applied

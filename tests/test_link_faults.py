@@ -256,3 +256,39 @@ def test_a_restarted_client_with_the_same_writer_id_goes_on_with_its_stream(daem
     assert (counters["feedback"], counters["feedback_duplicates"]) == (4, 0)
     assert _snapshot_blob(daemon, "same") == _reference(
         steps, [(0, v) for v in values]).to_bytes()
+
+
+def test_a_flood_of_other_feedback_writers_cannot_knock_a_client_out(daemon):
+    """4,200 forged writers push an honest client's stream out of the service's memory
+    (4,096 writers): its next message is a gap expecting 0; it must go on as a new
+    writer, not loop resending (found by an outside attack: ~4,000 refusals a second)."""
+    import zenoh
+
+    from protocol import codec, keys
+    from protocol.messages import reward_to_wire
+
+    _create(daemon, "flood")
+    with AgentClient("flood", connect=daemon.endpoint) as agent:
+        agent.step(*_trace(1, seed=11)[0])
+    with FeedbackClient("flood", connect=daemon.endpoint) as fb:
+        for v in (1.0, 2.0, 3.0):
+            fb.send(v)
+        assert fb.confirm() == 3
+        with zenoh.open(daemon.client_config()) as s:
+            pub = s.declare_publisher(keys.reward("flood"),
+                                      congestion_control=zenoh.CongestionControl.BLOCK)
+            for i in range(4200):
+                pub.put(codec.encode(reward_to_wire(0, 0.0, writer=f"forged-{i}", n=0)))
+        with AdminClient(connect=daemon.endpoint) as admin:
+            wait_until_count = time.monotonic() + 30
+            while admin.info("flood")["counters"]["feedback"] < 4203:
+                assert time.monotonic() < wait_until_count
+                time.sleep(0.05)
+            for v in (4.0, 5.0, 6.0):
+                fb.send(v)
+            assert fb.confirm(timeout=20) == 6
+            assert fb.restreams == 1
+            time.sleep(1.0)
+            counters = admin.info("flood")["counters"]
+    assert counters["feedback"] == 4206
+    assert counters["rejected"] < 20  # one gap, not a storm
