@@ -155,8 +155,11 @@ class LimitsSection(_Section):
     max_instance_model_bytes: int | None = Field(None, ge=1024, strict=True)
     #: Longest a predict with ``min_seq``, or a reward with ``at_seq``, may wait (ms).
     max_wait_ms: int = Field(10_000, ge=0)
-    #: Completed steps per instance whose trace is kept for rewards with ``at_seq``.
+    #: Completed steps per instance whose trace is kept for rewards with ``at_seq``, and
+    #: the most bytes that may take per instance (older steps go first); counted in the
+    #: memory budgets.
     feedback_window: int = Field(10_000, ge=0)
+    feedback_window_bytes: int = Field(16 * 2**20, ge=0)
     #: Predict/info queries waiting for a query thread, per instance; more: ``too_large``.
     max_queued_queries: int = Field(1000, ge=1, strict=True)
     #: Predicts waiting for ``min_seq`` at once, per instance and for the whole service;

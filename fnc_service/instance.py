@@ -61,7 +61,7 @@ from protocol.errors import (
 )
 
 from .config import InstanceSpec
-from .trace_history import DEFAULT_WINDOW, HistoryError, TraceHistory
+from .trace_history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW, HistoryError, TraceHistory
 
 if TYPE_CHECKING:  # the store is optional for in-memory use (tests, benchmarks)
     from .store import InstanceStore
@@ -125,7 +125,8 @@ class Instance:
 
     def __init__(self, spec: InstanceSpec, model: Any, *, store: InstanceStore | None = None,
                  on_advance: Callable[[str], None] | None = None,
-                 feedback_window: int = DEFAULT_WINDOW) -> None:
+                 feedback_window: int = DEFAULT_WINDOW,
+                 feedback_window_bytes: int = DEFAULT_MAX_BYTES) -> None:
         self.spec = spec
         self.name = spec.name
         self.model = model
@@ -167,7 +168,7 @@ class Instance:
         p = model.params
         self.history = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
                                     window=feedback_window, gamma=p["trace_memory"],
-                                    floor=p["trace_floor"])
+                                    floor=p["trace_floor"], max_bytes=feedback_window_bytes)
         self.history.start(*model.trace())
         # One queue per feedback writer (None: rewards without one), so that one sender's
         # rewards waiting for a step never hold up another's.
@@ -178,11 +179,12 @@ class Instance:
     @classmethod
     def create(cls, spec: InstanceSpec, *, store: InstanceStore | None = None,
                on_advance: Callable[[str], None] | None = None,
-               feedback_window: int = DEFAULT_WINDOW) -> Instance:
+               feedback_window: int = DEFAULT_WINDOW,
+               feedback_window_bytes: int = DEFAULT_MAX_BYTES) -> Instance:
         """A new instance; with a store, its first snapshot is written at once (so it
         survives a crash before any step)."""
         inst = cls(spec, build_model(spec), store=store, on_advance=on_advance,
-                   feedback_window=feedback_window)
+                   feedback_window=feedback_window, feedback_window_bytes=feedback_window_bytes)
         if store is not None:
             inst.snapshot()
         return inst
@@ -190,7 +192,8 @@ class Instance:
     @classmethod
     def restore(cls, store: InstanceStore, *,
                 on_advance: Callable[[str], None] | None = None,
-                feedback_window: int = DEFAULT_WINDOW) -> tuple[Instance, list[str]]:
+                feedback_window: int = DEFAULT_WINDOW,
+                feedback_window_bytes: int = DEFAULT_MAX_BYTES) -> tuple[Instance, list[str]]:
         """Load the newest good snapshot and replay the journal after it.
 
         Returns the instance and the warnings of the recovery (what was skipped).
@@ -213,7 +216,7 @@ class Instance:
                 spec.n_features, spec.n_actions, spec.n_rewards):
             raise SnapshotError("model dimensions differ from meta.spec")
         inst = cls(spec, model, store=store, on_advance=on_advance,
-                   feedback_window=feedback_window)
+                   feedback_window=feedback_window, feedback_window_bytes=feedback_window_bytes)
         last_seq, pending = meta.get("last_seq"), meta.get("pending", False)
         counters = meta.get("counters", {})
         if last_seq is not None and (type(last_seq) is not int or last_seq < 0):
@@ -804,6 +807,7 @@ class Instance:
                 "counters": dict(self.counters),
                 "model_steps": int(m.steps),
                 "model_bytes": int(m.nbytes),
+                "history_bytes": int(self.history.nbytes),
                 "last_snapshot": self.last_snapshot,
                 "storage_error": self.storage_error or (
                     self.store.error if self.store is not None else None),
@@ -819,6 +823,11 @@ class Instance:
         if self.spec.preset == "naive-cartographer":
             return _plain(self.model.naive_cartographer_options(**self.spec.params))
         return _plain(self.model.params)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory the instance holds for its model and its feedback window (budgets)."""
+        return int(self.model.nbytes) + int(self.history.nbytes)
 
     # ------------------------------------------------------------------ persistence
     def snapshot(self) -> dict | None:

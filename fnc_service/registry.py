@@ -234,7 +234,7 @@ class Registry:
         (a worst case) could pass its own limit or ``limits.max_model_bytes``. Called
         with ``inst.lock`` held, only when the step may grow the model: reads the other
         instances' sizes without their locks (a moment's staleness is harmless)."""
-        own = int(inst.model.nbytes)
+        own = inst.nbytes  # the model and its feedback window
         limit = self.instance_budget(inst.spec)
         if limit is not None and own + growth > limit:
             raise TooLargeError(
@@ -242,7 +242,7 @@ class Registry:
                 f"case; its max_model_bytes / limits.max_instance_model_bytes)", limit,
                 own + growth)
         limit_total = self.config.limits.max_model_bytes
-        total = sum(int(i.model.nbytes) for i in list(self._instances.values()) if i is not inst)
+        total = sum(i.nbytes for i in list(self._instances.values()) if i is not inst)
         if total + own + growth > limit_total:
             raise TooLargeError(
                 f"model bytes of all instances if this step of {inst.name!r} were applied "
@@ -299,7 +299,8 @@ class Registry:
         try:
             store = self._store(name)
             inst = Instance(spec, probe, store=store, on_advance=self._on_advance,
-                            feedback_window=self.config.limits.feedback_window)
+                            feedback_window=self.config.limits.feedback_window,
+                            feedback_window_bytes=self.config.limits.feedback_window_bytes)
             inst.budget = self._budget
             try:
                 inst.snapshot()
@@ -383,7 +384,8 @@ class Registry:
             try:
                 inst, warnings = Instance.restore(
                     store, on_advance=self._on_advance,
-                    feedback_window=self.config.limits.feedback_window)
+                    feedback_window=self.config.limits.feedback_window,
+                    feedback_window_bytes=self.config.limits.feedback_window_bytes)
             except Exception as exc:  # anything: it stays inside this instance
                 reason = exc.message if isinstance(exc, FncError) else \
                     f"{type(exc).__name__}: {exc}"

@@ -34,10 +34,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["TraceHistory", "DEFAULT_WINDOW", "CHECKPOINT_EVERY", "HistoryError"]
+__all__ = ["TraceHistory", "DEFAULT_WINDOW", "DEFAULT_MAX_BYTES", "CHECKPOINT_EVERY",
+           "HistoryError"]
 
 #: Completed steps whose trace stays available for a late reward.
 DEFAULT_WINDOW = 10_000
+#: At most this many bytes of history per instance: older blocks go first (the window
+#: then covers fewer steps; a step with many active features costs 12 bytes a feature).
+DEFAULT_MAX_BYTES = 16 * 2**20
 #: Steps per packed block; a copy of the whole trace X starts each block.
 CHECKPOINT_EVERY = 64
 #: Up to this many trace rows, a rebuild runs on a dense array (as the model does).
@@ -74,9 +78,12 @@ class TraceHistory:
     """See the module docstring."""
 
     def __init__(self, *, n_features: int, n_actions: int, gamma: float, floor: float,
-                 window: int = DEFAULT_WINDOW, checkpoint_every: int = CHECKPOINT_EVERY) -> None:
+                 window: int = DEFAULT_WINDOW, checkpoint_every: int = CHECKPOINT_EVERY,
+                 max_bytes: int = DEFAULT_MAX_BYTES) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or window < 0:
             raise ValueError(f"window: expected an integer >= 0, got {window!r}")
+        self.max_bytes = max_bytes
+        self._held = 0  # bytes of the packed blocks
         self.m, self.n, self.n2 = n_features, n_actions, n_actions + 2
         self.window = window
         self.gamma, self.floor = float(gamma), float(floor)
@@ -94,6 +101,7 @@ class TraceHistory:
         self._blocks.clear()
         self._index.clear()
         self._pending = []
+        self._held = 0
         self._base = (np.asarray(rows, np.int64).copy(), np.asarray(values, np.float64).copy())
 
     def record(self, seq: int, s_bar: np.ndarray, actions: np.ndarray,
@@ -127,13 +135,19 @@ class TraceHistory:
         indptr = np.zeros(count + 1, np.int64)
         np.cumsum(counts, out=indptr[1:])
         acts = np.stack([np.asarray(p[2]) != 0 for p in pending]).reshape(count, self.n)
-        self._blocks.append(_Block(self._next - count, seqs, indptr, feats.astype(np.int32),
-                                   vals.astype(np.float64), acts, self._base))
+        block = _Block(self._next - count, seqs, indptr, feats.astype(np.int32),
+                       vals.astype(np.float64), acts, self._base)
+        self._blocks.append(block)
+        self._held += block.nbytes
         self._base = (after[0].astype(np.int64), after[1].astype(np.float64))
-        # Keep at least `window` steps: drop whole blocks that are older than that.
-        while self._blocks and self._next - self._blocks[0].first - self._blocks[0].count \
-                >= self.window:
-            for seq in self._blocks.popleft().seqs.tolist():
+        # Keep at least `window` steps: drop whole blocks that are older than that, and
+        # the oldest ones while the history is over its bytes.
+        while self._blocks and (
+                self._next - self._blocks[0].first - self._blocks[0].count >= self.window
+                or self._held > self.max_bytes):
+            old = self._blocks.popleft()
+            self._held -= old.nbytes
+            for seq in old.seqs.tolist():
                 self._index.pop(seq, None)
 
     # ----------------------------------------------------------------- lookup
@@ -214,10 +228,9 @@ class TraceHistory:
     # ----------------------------------------------------------------- persistence
     @property
     def nbytes(self) -> int:
-        """Approximate bytes held (pending steps counted at their packed size)."""
-        held = sum(b.nbytes for b in self._blocks) + self._base[0].nbytes * 2
-        pending = sum(16 + 12 * np.count_nonzero(f) + self.n for _, f, _ in self._pending)
-        return held + pending + 90 * len(self._index)
+        """Approximate bytes held (pending steps, held by reference, at a row each)."""
+        pending = len(self._pending) * (40 + 8 * self.m // 8 + self.n)
+        return self._held + self._base[0].nbytes * 2 + pending + 90 * len(self._index)
 
     def snapshot_state(self, trace: tuple[np.ndarray, np.ndarray]) -> dict:
         """Everything, msgpack-able (snapshot meta). ``trace``: the model's X now."""
@@ -257,6 +270,7 @@ class TraceHistory:
         if type(nxt) is not int or base[0].size != base[1].size:
             raise ValueError("trace history malformed: next/base")
         self._blocks, self._base, self._next, self._pending = blocks, base, nxt, []
+        self._held = sum(b.nbytes for b in blocks)
         self._index = {int(s): b.first + i for b in blocks for i, s in enumerate(b.seqs)}
 
 

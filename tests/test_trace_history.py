@@ -105,3 +105,20 @@ def test_feedback_with_a_past_trace_equals_feedback_at_that_step():
     for seq, v in ratings:
         late.feedback_trace(1, v, *hist.trace_at(seq))
     assert late.to_bytes() == now.to_bytes()
+
+
+def test_a_byte_cap_drops_the_oldest_steps_first():
+    model = Cartographer(n_features=600, n_actions=1, n_rewards=1)
+    p = model.params
+    hist = TraceHistory(n_features=600, n_actions=1, gamma=p["trace_memory"],
+                        floor=p["trace_floor"], max_bytes=2_000_000)
+    hist.start(*model.trace())
+    for t in range(2000):  # every feature on: ~7 KB a step
+        model.observe(np.ones(600), [None])
+        model.act([1.0])
+        hist.record(t, model.feature_trace_ref(), np.array([1.0]), model.trace)
+    assert hist.nbytes <= 2_000_000 + 64 * 8 * 600
+    assert 1999 in hist and 0 not in hist and len(hist) < 2000
+    np.testing.assert_array_equal(hist.trace_at(1999)[1], model.trace()[1])
+    with pytest.raises(HistoryError, match="older than the feedback window"):
+        hist.trace_at(0)
