@@ -168,14 +168,17 @@ class AdminClient(ClientBase):
         return sorted(out, key=lambda d: (str(d.get("name")), str(d.get("service"))))
 
     def snapshot(self, name: str | None = None) -> list[dict]:
-        """Snapshot one instance (or every instance of every service); the records written."""
+        """Snapshot one instance (or every instance of every service); the records written,
+        and for each instance whose snapshot failed, ``{service, name, error, message}``."""
         self._check_open()
         request = {} if name is None else {"name": keys.validate_name(name)}
         out: list[dict] = []
         for reply in self._any("snapshot", request):
-            snaps = reply.get("snapshots")
-            items = snaps if isinstance(snaps, list) else [snaps] if snaps else []
-            out.extend({"service": reply.get("service"), **s} for s in items if isinstance(s, dict))
+            for field in ("snapshots", "errors"):
+                items = reply.get(field)
+                items = items if isinstance(items, list) else [items] if items else []
+                out.extend({"service": reply.get("service"), **s}
+                           for s in items if isinstance(s, dict))
         return out
 
     def info(self, name: str) -> dict:

@@ -211,6 +211,8 @@ def _pretty(command: str, result: Any) -> str:
         if not result:
             return "nothing to snapshot (no instances, or no data directory)"
         return "\n".join(
+            f"{s.get('name')}: snapshot FAILED ({s['error']}): {s.get('message')}"
+            if s.get("error") else
             f"{s.get('name')}: snapshot at seq {s.get('seq')}"
             + (f" -> {s['path']}" if s.get("path") else "")
             for s in result

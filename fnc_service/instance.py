@@ -154,6 +154,7 @@ class Instance:
         self.writer: str | None = None
         self.next_n = 0
         self.last_takeover: tuple[str | None, str] | None = None
+        self.takeover_unannounced = False
         # The first message refused for storage and not yet resent: (seq, sensors?,
         # actions?). Nothing newer is applied while it is set (in memory only).
         self.hole: tuple[int, bool, bool] | None = None
@@ -372,6 +373,7 @@ class Instance:
         self._journal({"t": "skip", "writer": writer, "n": n})
         if writer != self.writer:
             self.last_takeover = (self.writer, writer)
+            self.takeover_unannounced = True  # the caller raises; the service announces it
             self.writer, self.hole = writer, None
         self.next_n = n + 1  # type: ignore[operator]
 
@@ -599,6 +601,14 @@ class Instance:
                         out.append((reward, exc))
                 if not waiting:
                     del self._waiting[writer]
+        return out
+
+    def take_waiting_rewards(self) -> list[messages.Reward]:
+        """Every reward still waiting, removed (the instance is being deleted)."""
+        with self.lock:
+            out = [r for queue in self._waiting.values() for _, r in queue]
+            self._waiting.clear()
+            self.waiting_rewards = 0
         return out
 
     def _completed(self, seq: int) -> bool:

@@ -447,18 +447,30 @@ class Registry:
                                                f"start failed: {exc.message}")
 
     # ------------------------------------------------------------------ snapshots
-    def snapshot(self, name: str | None = None) -> list[dict]:
+    def snapshot(self, name: str | None = None,
+                 errors: list[dict] | None = None) -> list[dict]:
+        """Snapshot one instance (its failure raises) or all of them: then one failure
+        does not stop the others; each is appended to ``errors`` as ``{name, error,
+        message}`` (raised if ``errors`` is None)."""
         targets = [self.get(name)] if name is not None else self.instances()
         out = []
         for inst in targets:
             try:
                 record = inst.snapshot()
-            except (RuntimeError, StorageError):
+            except (RuntimeError, StorageError) as exc:
                 if inst.deleted:  # deleted while we got here: its store is closed
                     if name is not None:
                         raise NotFoundError(f"instance {name!r} was deleted") from None
                     continue
-                raise
+                if name is not None or errors is None:
+                    raise
+                # Plain values only: an exception kept past this block would hold this
+                # frame and its callers (the Zenoh query among them) in a reference cycle,
+                # and Zenoh finalizes a query only when it is freed.
+                message = exc.message if isinstance(exc, StorageError) else str(exc)
+                log.error("snapshot of %s failed: %s", inst.name, message)
+                errors.append({"name": inst.name, "error": "storage", "message": message})
+                continue
             if record is not None:
                 out.append({"name": inst.name, **record})
         return out

@@ -335,6 +335,9 @@ class Service:
                 seq = obj.get("seq")
                 ok = type(seq) is int and 0 <= seq < 2**63  # echo only an int64 (SPEC 1)
                 self._reject(name, "step", exc, seq if ok else None, **_stream_of(obj))
+                if inst.takeover_unannounced:  # a writer's invalid message 0 took it over
+                    inst.takeover_unannounced = False
+                    self._takeover(name, inst, seq if ok else None)
                 return
             if verdict == "takeover":
                 self._takeover(name, inst, obj.get("seq"))
@@ -517,7 +520,7 @@ class Service:
                 if req.timeout_ms is not None:
                     wait_ms = min(wait_ms, req.timeout_ms)
                 parked = Parked(name, req.min_seq, time.monotonic() + wait_ms / 1000.0,
-                                query, req)
+                                query, req, extra={"instance": inst})
                 if wait_ms > 0 and self.waiters.park(parked):
                     return True  # answered by the waiter thread
                 raise _not_ready(inst, req.min_seq)
@@ -533,6 +536,11 @@ class Service:
         """Waiter thread: True once the query's answer is handed to the query pool."""
         try:
             inst = self.registry.get(p.name)
+            if inst is not p.extra.get("instance", inst):
+                # Deleted (and perhaps created anew) while the predict waited: the step it
+                # waits for would be another instance's.
+                raise NotFoundError(f"instance {p.name!r} was deleted while the predict "
+                                    f"waited for step {p.min_seq}")
         except NotFoundError as exc:
             self._finish_parked(p, exc)
             return True
@@ -681,7 +689,15 @@ class Service:
     def _admin_delete(self, obj: dict) -> dict:
         _only(obj, {"name"}, "delete")
         name = messages.instance_name(obj)
+        try:
+            inst = self.registry.get(name)
+        except FncError:  # not hosted, or failed at start: the registry says which
+            inst = None
         self.registry.delete(name)
+        if inst is not None:  # rewards that waited for a step of it will never be applied
+            gone = NotFoundError(f"instance {name!r} was deleted while the reward waited")
+            for reward in inst.take_waiting_rewards():
+                self._reject_reward(name, reward, gone)
         return {"service": self.id, "name": name, "deleted": True}
 
     def _admin_list(self, obj: dict) -> dict:
@@ -703,7 +719,11 @@ class Service:
     def _admin_snapshot(self, obj: dict) -> dict:
         _only(obj, {"name"}, "snapshot")
         name = messages.instance_name(obj) if obj.get("name") is not None else None
-        return {"service": self.id, "snapshots": self.registry.snapshot(name)}
+        if name is not None:
+            return {"service": self.id, "snapshots": self.registry.snapshot(name)}
+        errors: list[dict] = []
+        done = self.registry.snapshot(None, errors)
+        return {"service": self.id, "snapshots": done, "errors": errors}
 
 
 #: Event kind for each refusal code (SPEC section 7); anything else is ``rejected``.

@@ -7,6 +7,8 @@ writer's messages are conflicts; and all of it survives a restart (journal repla
 
 from __future__ import annotations
 
+import time
+
 import zenoh
 from support.daemon import start_daemon
 from support.wire import Events, admin, info, query, step_publisher, wait_until
@@ -94,6 +96,12 @@ def test_a_raw_step_ends_a_streams_hold(tmp_path):
                 assert conflict["holder"] is None and conflict["seq"] == 2
             got = info(s, "a")
             assert (got["seq"], got["writer"]) == (1, None)
+            with Events(s, keys.events("a")) as ev:
+                # An invalid message 0 of a new writer takes the instance over too: said so.
+                pub.put(codec.encode({"seq": 2, "sensors": [2.0, 0, 0], "writer": "w9",
+                                      "n": 0}))
+                took = ev.wait_for(lambda e: e["kind"] == "writer")
+                assert (took["writer"], took["previous"]) == ("w9", None)
     finally:
         d.stop()
 
@@ -135,6 +143,65 @@ def test_feedback_streams_are_exactly_once_and_report_what_is_durable(tmp_path):
         with zenoh.open(d.client_config()) as s:
             got = query(s, keys.info("a"), {"writer": "h1"})["feedback_stream"]
             assert got == {"writer": "h1", "next": 5, "durable": 5, "waiting": 0}
+    finally:
+        if d.running:
+            d.stop()
+
+
+def test_a_delete_answers_what_waited_on_the_instance_and_snapshot_all_survives_a_failure(
+        tmp_path):
+    """A predict waiting for a step of a deleted instance is not answered by a new one of
+    the same name; rewards that waited get an event; one instance whose snapshot fails
+    does not stop a snapshot of all (found by an outside attack)."""
+    import os
+    import threading
+
+    from protocol.errors import NotFoundError
+
+    d = start_daemon(tmp_path / "data")
+    try:
+        with zenoh.open(d.client_config()) as s:
+            for name in ("a", "b"):
+                admin(s, "test", "create", name=name, n_features=3, n_actions=2)
+            result: list = []
+
+            def waiting_predict() -> None:
+                try:
+                    result.append(query(s, keys.predict("a"), {"min_seq": 5}, timeout=8))
+                except Exception as exc:  # noqa: BLE001 - the test looks at what it is
+                    result.append(exc)
+
+            thread = threading.Thread(target=waiting_predict)
+            thread.start()
+            time.sleep(0.3)
+            with Events(s, keys.events("a")) as ev:
+                pub = s.declare_publisher(keys.reward("a"),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                pub.put(codec.encode(reward_to_wire(0, 1.0, at_seq=3)))
+                wait_until(lambda: info(s, "a")["counters"]["feedback"] == 0, what="sent")
+                time.sleep(0.2)
+                admin(s, "test", "delete", name="a")
+                gone = ev.wait_for(lambda e: e["kind"] == "unknown_instance"
+                                   or e.get("code") == "not_found")
+                assert "deleted while the reward waited" in gone["reason"]
+            admin(s, "test", "create", name="a", n_features=3, n_actions=2)
+            step_publisher(s, "a").put(_step(6))
+            thread.join(timeout=10)
+            assert isinstance(result[0], NotFoundError), result
+            assert "deleted while the predict waited" in str(result[0])
+            # One instance's snapshot cannot be written (a directory where its next
+            # snapshot file goes: root ignores permissions); the other's still is.
+            b = tmp_path / "data" / "b"
+            names = [p.name for p in b.iterdir() if p.name.startswith("snapshot-")]
+            gen = max(int(n.split("-")[1].split(".")[0]) for n in names) + 1
+            blocker = b / f"snapshot-{gen:010d}.fncs"
+            blocker.mkdir()
+            try:
+                reply = admin(s, "test", "snapshot")
+            finally:
+                os.rmdir(blocker)
+            assert [r["name"] for r in reply["snapshots"]] == ["a"]
+            assert [(e["name"], e["error"]) for e in reply["errors"]] == [("b", "storage")]
     finally:
         if d.running:
             d.stop()
