@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import os
 import pty
-import select
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 from support.daemon import REPO_ROOT, Daemon
+from support.terminal import read_until
 
 from clients import AdminClient, AgentClient, FeedbackClient
 from fnc_service.model import Cartographer
@@ -105,27 +104,6 @@ def test_fnc_feedback_sends_one_value_and_reports_errors(daemon):
     assert neither.returncode == 2 and "VALUE or --interactive" in neither.stderr
 
 
-def _read_until(fd: int, needle: str, timeout: float = 60.0) -> str:
-    out = ""
-    deadline = time.monotonic() + timeout
-    while needle not in out:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError(f"{needle!r} not seen; output so far:\n{out}")
-        ready, _, _ = select.select([fd], [], [], left)
-        if ready:
-            try:
-                chunk = os.read(fd, 4096)
-            except OSError:  # the child closed the pty
-                break
-            if not chunk:
-                break
-            out += chunk.decode(errors="replace")
-    if needle not in out:
-        raise AssertionError(f"{needle!r} not seen; output:\n{out}")
-    return out
-
-
 def test_interactive_feedback_sends_a_value_per_key_press_through_a_terminal(daemon):
     ref = _setup(daemon)
     # The CLI's stdin/stdout is the slave side of a real pseudo-terminal; we type on
@@ -139,19 +117,19 @@ def test_interactive_feedback_sends_a_value_per_key_press_through_a_terminal(dae
     )
     os.close(slave)
     try:
-        _read_until(fd, "q quits")
-        _read_until(fd, "step 0")  # the newest step, which the keys rate
+        read_until(fd, "q quits")
+        read_until(fd, "step 0")  # the newest step, which the keys rate
         os.write(fd, b"+")  # one key, no Enter
-        _read_until(fd, "sent +1 for step 0 (#1)")
+        read_until(fd, "sent +1 for step 0 (#1)")
         os.write(fd, b"x")  # ignored
         os.write(fd, b"-")
-        _read_until(fd, "sent -1 for step 0 (#2)")
+        read_until(fd, "sent -1 for step 0 (#2)")
         os.write(fd, b"0")
-        _read_until(fd, "sent 0 for step 0 (#3)")
+        read_until(fd, "sent 0 for step 0 (#3)")
         os.write(fd, b"+")
-        _read_until(fd, "sent +1 for step 0 (#4)")
+        read_until(fd, "sent +1 for step 0 (#4)")
         os.write(fd, b"q")
-        tail = _read_until(fd, "applied 4 value(s)")
+        tail = read_until(fd, "applied 4 value(s)")
         assert "sent" not in tail.split("(#4)")[-1]  # nothing sent after 'q'
         assert proc.wait(timeout=60) == 0
     finally:

@@ -15,6 +15,7 @@ import time
 import pytest
 import zenoh
 from support.daemon import REPO_ROOT, free_port, start_daemon
+from support.terminal import read_until
 from support.wire import admin, info, wait_until
 
 from clients import AdminClient
@@ -104,29 +105,6 @@ def test_a_script_that_never_closes_its_clients_reports_what_was_not_delivered(t
 
 # ------------------------------------------------------------------ interactive feedback
 
-def _read_until(fd: int, needle: str, timeout: float = 60.0) -> str:
-    import select
-
-    out = ""
-    deadline = time.monotonic() + timeout
-    while needle not in out:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError(f"{needle!r} not seen; output so far:\n{out}")
-        ready, _, _ = select.select([fd], [], [], left)
-        if ready:
-            try:
-                chunk = os.read(fd, 4096)
-            except OSError:
-                break
-            if not chunk:
-                break
-            out += chunk.decode(errors="replace")
-    if needle not in out:
-        raise AssertionError(f"{needle!r} not seen; output:\n{out}")
-    return out
-
-
 def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path):
     d = start_daemon(tmp_path / "data")
     fd, slave = pty.openpty()
@@ -140,19 +118,19 @@ def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path
             start_new_session=True)
         os.close(slave)
         slave = -1
-        _read_until(fd, "q quits")
+        read_until(fd, "q quits")
         os.write(fd, b"+")
-        _read_until(fd, "sent +1 (#1)")
+        read_until(fd, "sent +1 (#1)")
         d.kill()
         time.sleep(1.0)  # a closed connection is noticed within milliseconds
         os.write(fd, b"-")
         started = time.monotonic()
-        seen = _read_until(fd, "(#2)", timeout=10)
+        seen = read_until(fd, "(#2)", timeout=10)
         tail = seen.split("(#1)")[-1]
         assert time.monotonic() - started < 5
         assert "not sent" in tail and "no fnc service is reachable" in tail, tail
         os.write(fd, b"q")
-        end = _read_until(fd, "not acknowledged", timeout=30)
+        end = read_until(fd, "not acknowledged", timeout=30)
         # The -1 for sure (the +1 too if its durability was never reported back).
         assert re.search(r"closed with [12] feedback message\(s\) not acknowledged", end), end
         assert proc.wait(timeout=30) == 3
