@@ -110,14 +110,14 @@ class Service:
         sys.setswitchinterval(cfg.service.gil_switch_interval_ms / 1000.0)
         split = cfg.service.sessions != "single"
         internal = None
-        front_conf = front_config(cfg.zenoh)
+        front_conf = front_config(cfg.zenoh, prefix=self.prefix)
         from .zconfig import mode_of
 
         if split and mode_of(front_conf) != "client":
             # A short path: unix socket paths are limited to ~107 bytes.
             self._sock_dir = tempfile.mkdtemp(prefix="fnc-")
             internal = f"unixsock-stream/{self._sock_dir}/intake.sock"
-        front_conf = front_config(cfg.zenoh, internal_endpoint=internal)
+        front_conf = front_config(cfg.zenoh, internal_endpoint=internal, prefix=self.prefix)
         self.endpoints = [e for e in listen_endpoints(front_conf) if e != internal]
         try:
             self._front = zenoh.open(front_conf)

@@ -14,6 +14,8 @@ from typing import Any
 
 import zenoh
 
+from protocol import keys
+
 from .config import DEFAULT_LISTEN, ConfigError, ZenohSection
 
 __all__ = ["front_config", "internal_config", "listen_endpoints", "mode_of"]
@@ -50,10 +52,39 @@ _REPLIES_DROP = {"id": "fnc-replies-drop", "messages": ["query"], "flows": ["ing
                  "overwrite": {"congestion_control": "drop"}}
 
 
-def _replies_drop(conf: zenoh.Config) -> None:
+#: The link protocols Zenoh 1.10 names in a ``qos/network`` rule, except the one of the
+#: daemon's private intake link (``unixsock-stream``, see ``front_config``).
+_REMOTE_LINKS = ["tcp", "udp", "tls", "quic", "serial", "unixpipe", "vsock", "ws"]
+
+
+def _forward_drop(prefix: str) -> dict[str, Any]:
+    """Every put/delete on ``<prefix>/**`` that the daemon's router sends out over a
+    network link goes DROP (after at most ``wait_before_drop``, 1 ms by default).
+
+    The router forwards a BLOCK put (a step: SPEC section 3) to every matching
+    subscriber and waits for room on each link. With one remote subscriber on
+    ``fnc/**`` that stopped reading (SIGSTOPped), every step waited up to
+    ``wait_before_close`` (30 s here) on its full queue: no other instance's step was
+    applied and info from other sessions got no reply (tests/test_daemon_isolation.py,
+    bench/bench_isolation.py ``--scenario subscriber``). With this rule a stuck
+    subscriber loses its own copies. Delivery inside the daemon (``sessions = "single"``:
+    its subscribers are in the router's own session) and over the private
+    ``unixsock-stream`` link to the intake session (``split-intake``) keeps the
+    publisher's BLOCK, so an agent's steps stay loss-free up to the daemon. What this
+    router forwards to another router over a network link (a fabric) is droppable too."""
+    return {"id": "fnc-forward-drop", "messages": ["put", "delete"], "flows": ["egress"],
+            "key_exprs": [f"{prefix}/**"], "link_protocols": list(_REMOTE_LINKS),
+            "overwrite": {"congestion_control": "drop"}}
+
+
+def _add_rule(conf: zenoh.Config, rule: dict[str, Any]) -> None:
     rules = _get(conf, "qos/network") or []
-    if not any(isinstance(r, dict) and r.get("id") == _REPLIES_DROP["id"] for r in rules):
-        _insert(conf, "qos/network", [*rules, _REPLIES_DROP])
+    if not any(isinstance(r, dict) and r.get("id") == rule["id"] for r in rules):
+        _insert(conf, "qos/network", [*rules, rule])
+
+
+def _replies_drop(conf: zenoh.Config) -> None:
+    _add_rule(conf, _REPLIES_DROP)
 
 
 def listen_endpoints(conf: zenoh.Config) -> list[str]:
@@ -64,8 +95,12 @@ def listen_endpoints(conf: zenoh.Config) -> list[str]:
     return [str(e) for e in raw or []]
 
 
-def front_config(section: ZenohSection, *, internal_endpoint: str | None = None) -> zenoh.Config:
-    """The main session: the Zenoh file (or the embedded default), then the section's keys."""
+def front_config(section: ZenohSection, *, internal_endpoint: str | None = None,
+                 prefix: str = keys.DEFAULT_PREFIX) -> zenoh.Config:
+    """The main session: the Zenoh file (or the embedded default), then the section's keys.
+
+    Rules ``fnc-replies-drop`` and ``fnc-forward-drop`` are appended to the file's
+    ``qos/network`` unless a rule of that id is already there."""
     if section.config_file is not None:
         try:
             conf = zenoh.Config.from_file(str(section.config_file))
@@ -80,6 +115,7 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None)
         # what it carried (ZENOH-NOTES); give slow links 30 s instead.
         _insert(conf, _BLOCK_WAIT, 30_000_000)
     _replies_drop(conf)
+    _add_rule(conf, _forward_drop(prefix))
     if section.mode is not None:
         _insert(conf, "mode", section.mode)
     if section.listen is not None:

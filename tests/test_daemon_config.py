@@ -124,3 +124,34 @@ def test_errors_module_is_the_protocol_tree():
 
     assert fe.NotFoundError is pe.NotFoundError
     assert set(fe.__all__) == set(pe.__all__)
+
+
+def _rule(conf, rule_id: str) -> dict | None:
+    rules = json.loads(conf.get_json("qos/network")) or []
+    return next((r for r in rules if r.get("id") == rule_id), None)
+
+
+def test_forwarded_puts_are_droppable_except_on_the_private_intake_link(tmp_path):
+    """Embedded default and a user's Zenoh file alike: puts on the service prefix that
+    the router sends over a network link go DROP; the unix socket of the intake is not
+    in the rule; a user's rule of the same id is kept as written."""
+    cfg = load_config(None).with_overrides(service_id="t")
+    for section in (cfg.zenoh, load_config(ROOT / "deploy" / "fnc-service.toml").zenoh):
+        conf = front_config(section, internal_endpoint="unixsock-stream//tmp/x.sock",
+                            prefix="lab")
+        rule = _rule(conf, "fnc-forward-drop")
+        assert rule is not None
+        assert rule["key_exprs"] == ["lab/**"] and rule["flows"] == ["egress"]
+        assert set(rule["messages"]) == {"put", "delete"}
+        assert rule["overwrite"]["congestion_control"] == "drop"
+        assert "tcp" in rule["link_protocols"] and "tls" in rule["link_protocols"]
+        assert "unixsock-stream" not in rule["link_protocols"]
+        assert _rule(conf, "fnc-replies-drop") is not None
+    zfile = tmp_path / "z.json5"
+    zfile.write_text('{ mode: "router", qos: { network: [ { id: "fnc-forward-drop",'
+                     ' messages: ["put"], flows: ["egress"], key_exprs: ["other/**"],'
+                     ' overwrite: { congestion_control: "drop" } } ] } }')
+    toml = tmp_path / "s.toml"
+    toml.write_text('[zenoh]\nconfig_file = "z.json5"\n')
+    conf = front_config(load_config(toml).zenoh)
+    assert _rule(conf, "fnc-forward-drop")["key_exprs"] == ["other/**"]

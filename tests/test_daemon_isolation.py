@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from support.wire import Events, admin, info, query, step_publisher, wait_for_seq
+from support.wire import Events, admin, info, query, step_publisher, wait_for_seq, wait_until
 
 from fnc_service.model import Cartographer
 from protocol import codec, keys
@@ -259,3 +259,66 @@ def test_steps_that_would_grow_a_model_past_the_memory_budget_are_refused(tmp_pa
             assert got["outcomes"] == p.outcomes.tolist()
             assert got["rewards"] == p.rewards.tolist()
         assert d.stop() == 0
+
+
+@pytest.mark.parametrize("sessions", ["single", "split-intake"])
+def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_path, sessions):
+    """A separate process subscribes to ``fnc/**`` and is SIGSTOPped; one session floods
+    ``fnc/x/step`` with ~3 KB BLOCK puts. Another instance's steps are still applied and
+    another session's info is still answered, and every flood step reaches the daemon
+    (before: none of y's steps was applied while the flood ran and info got no reply, the
+    daemon's router waiting on the stuck link)."""
+    import time
+
+    from support.daemon import start_daemon
+    from support.hostile import release, start_stuck_subscriber
+
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
+    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
+            zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as flooder, \
+            zenoh.open(d.client_config()) as planner:
+        admin(s, "test", "create", name="x", n_features=2, n_actions=1)
+        admin(s, "test", "create", name="y", n_features=2, n_actions=1)
+        proc = start_stuck_subscriber(d.endpoint, f"{keys.DEFAULT_PREFIX}/**")
+        done = threading.Event()
+        sent = [0]
+
+        def flood() -> None:
+            pub = step_publisher(flooder, "x")
+            junk = "A" * 3000
+            while not done.is_set():
+                pub.put(codec.encode({"seq": sent[0], "sensors": [1.0, 0.0], "actions": [1.0],
+                                      "junk": junk}))
+                sent[0] += 1
+
+        flood_thread = threading.Thread(target=flood, daemon=True)
+        try:
+            flood_thread.start()
+            time.sleep(2.0)  # the stuck subscriber's socket and queue fill meanwhile
+            y = step_publisher(s, "y")
+            took = []
+            for seq in range(4):
+                t = time.monotonic()
+                y.put(codec.encode(step_to_wire(seq, [0.5, 0.5], [1.0], [1.0])))
+                # Loose on purpose (a shared 2-core machine); figures in bench_isolation.
+                wait_for_seq(planner, "y", seq, timeout=5.0)
+                took.append(time.monotonic() - t)
+                time.sleep(0.5)
+            with zenoh.open(d.client_config()) as fresh:
+                assert info(fresh, "y")["seq"] == 3
+            done.set()
+            flood_thread.join(30)
+            assert sent[0] > 1000, f"the flood sent only {sent[0]} steps"
+
+            def taken() -> int:  # every flood put reached the daemon (loss-free intake)
+                c = info(planner, "x")["counters"]
+                return c["steps"] + c["duplicates"] + c["rejected"]
+
+            wait_until(lambda: taken() >= sent[0], timeout=30, what="all flood steps")
+            assert taken() == sent[0]
+        finally:
+            done.set()
+            release(proc)
+            flood_thread.join(30)
+        assert not flood_thread.is_alive()

@@ -9,7 +9,8 @@
 
 Run as a script (``python tests/support/hostile.py ENDPOINT KEY COUNT PAYLOAD_HEX``) it
 opens a client session, sends COUNT queries on KEY without reading any reply, prints
-``sent`` and sleeps until killed.
+``sent`` and sleeps until killed; ``python tests/support/hostile.py ENDPOINT --subscribe
+KEY`` subscribes to KEY instead and prints ``subscribed``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["start_stuck_querier", "release"]
+__all__ = ["start_stuck_querier", "start_stuck_subscriber", "release"]
 
 _TESTS = Path(__file__).resolve().parents[1]
 _ROOT = _TESTS.parent
@@ -31,15 +32,25 @@ def start_stuck_querier(endpoint: str, key: str, count: int, payload: bytes, *,
                         settle: float = 0.3) -> subprocess.Popen:
     """Start the process, wait for ``sent``, give the queries ``settle`` s to reach the
     daemon, then SIGSTOP it. The caller must :func:`release` it (in ``finally``)."""
+    return _start_stopped([endpoint, key, str(count), payload.hex()], "sent", settle)
+
+
+def start_stuck_subscriber(endpoint: str, key: str, *, settle: float = 0.5) -> subprocess.Popen:
+    """A separate process subscribed to ``key`` (a callback that does nothing), SIGSTOPped
+    once its subscription had ``settle`` s to reach the daemon. :func:`release` it."""
+    return _start_stopped([endpoint, "--subscribe", key], "subscribed", settle)
+
+
+def _start_stopped(argv: list[str], ready: str, settle: float) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), str(_TESTS),
                                          *filter(None, [env.get("PYTHONPATH")])])
-    proc = subprocess.Popen([sys.executable, __file__, endpoint, key, str(count), payload.hex()],
-                            stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env, text=True)
+    proc = subprocess.Popen([sys.executable, __file__, *argv], stdout=subprocess.PIPE,
+                            stdin=subprocess.DEVNULL, env=env, text=True)
     try:
         line = proc.stdout.readline() if proc.stdout is not None else ""
-        if line.strip() != "sent":
-            raise RuntimeError(f"stuck querier did not start (said {line!r})")
+        if line.strip() != ready:
+            raise RuntimeError(f"stuck client did not start (said {line!r})")
         time.sleep(settle)
         os.kill(proc.pid, signal.SIGSTOP)
     except BaseException:
@@ -62,6 +73,13 @@ def _main() -> None:
 
     from support.daemon import client_config
 
+    if sys.argv[2] == "--subscribe":
+        session = zenoh.open(client_config(sys.argv[1]))
+        sub = session.declare_subscriber(sys.argv[3], lambda sample: None)
+        print("subscribed", flush=True)
+        time.sleep(3600)
+        del sub
+        return
     endpoint, key, count, payload = sys.argv[1], sys.argv[2], int(sys.argv[3]), \
         bytes.fromhex(sys.argv[4])
     session = zenoh.open(client_config(endpoint))
