@@ -10,13 +10,19 @@ the figure without and then with the offender, in the same run:
             N=1: a step adds up to 2*M^2 transitions) while a second client predicts on a
             tiny instance (p50/p99); reports the heavy instance's model_bytes and how
             many of its steps the memory budget (``--budget``) refused.
+``subscriber`` a separate process subscribes to ``fnc/**`` and is SIGSTOPped while one
+            session floods ``fnc/x/step`` with ~3 KB BLOCK puts; meanwhile another session
+            steps instance y (``--y-steps``, one every 0.5 s) and a third polls y's info:
+            how long until each y step is applied, and the flood's rate. Run once with
+            the daemon's ``fnc-forward-drop`` rule replaced by one that matches nothing
+            (the behaviour before it) and once as shipped, in the same run.
 ``parked``  step intake (M=16, N=4) before and after one session sends ``--parks``
             predicts waiting for a far ``min_seq``; then what another client's ``min_seq``
             predict on that instance gets.
 
 ::
 
-    .venv/bin/python bench/bench_isolation.py [--scenario stuck|heavy|parked|all]
+    .venv/bin/python bench/bench_isolation.py [--scenario stuck|heavy|subscriber|parked|all]
 
 Run it on an older checkout (copy this file and tests/support/hostile.py into it) for
 the figures before a change: the daemon runs the code of the tree the script sits in.
@@ -39,7 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from support.daemon import start_daemon  # noqa: E402
-from support.hostile import release, start_stuck_querier  # noqa: E402
+from support.hostile import release, start_stuck_querier, start_stuck_subscriber  # noqa: E402
 from support.wire import admin, info, step_publisher  # noqa: E402
 
 from protocol import codec, keys  # noqa: E402
@@ -137,6 +143,110 @@ def heavy(queries: int, m: int, steps: int, budget: int) -> None:
                   flush=True)
 
 
+#: The daemon's embedded Zenoh defaults (fnc_service/zconfig.py) as a file, with the
+#: ``fnc-forward-drop`` rule replaced by one on a key nobody uses: the daemon before it.
+_WITHOUT_FORWARD_DROP = """{
+  mode: "router",
+  scouting: { multicast: { enabled: false } },
+  transport: { link: { tx: { queue: { congestion_control: {
+    block: { wait_before_close: 30000000 } } } } } },
+  qos: { network: [ { id: "fnc-forward-drop", messages: ["put"], flows: ["egress"],
+    key_exprs: ["bench/unused/**"], overwrite: { congestion_control: "drop" } } ] },
+}
+"""
+
+
+def _y_steps(s: zenoh.Session, planner: zenoh.Session, first: int, count: int,
+             limit: float) -> list[float]:
+    """Seconds until each of ``count`` y steps is seen by ``planner``'s info (``limit``
+    if never: then the rest are skipped and counted as ``limit`` too)."""
+    pub = step_publisher(s, "y")
+    out: list[float] = []
+    for seq in range(first, first + count):
+        t = time.monotonic()
+        pub.put(codec.encode(step_to_wire(seq, [0.5, 0.5], [1.0], [1.0])))
+        while time.monotonic() - t < limit:
+            replies = list(planner.get(keys.info("y"), timeout=min(5.0, limit)))
+            if replies and replies[0].ok is not None and \
+                    codec.decode(replies[0].ok.payload.to_bytes())["seq"] == seq:
+                break
+            time.sleep(0.01)
+        out.append(min(time.monotonic() - t, limit))
+        if out[-1] >= limit:
+            return out + [limit] * (first + count - seq - 1)
+        time.sleep(0.5)
+    return out
+
+
+def _x_taken(session: zenoh.Session) -> int | None:
+    """Flood puts the daemon took on x (applied, duplicate or refused); None: no info."""
+    replies = list(session.get(keys.info("x"), timeout=5.0))
+    if not replies or replies[0].ok is None:
+        return None
+    c = codec.decode(replies[0].ok.payload.to_bytes())["counters"]
+    return c["steps"] + c["duplicates"] + c["rejected"]
+
+
+def subscriber(y_steps: int, sessions: str, limit: float) -> None:
+    for label, zconf in (("rule replaced (before)", _WITHOUT_FORWARD_DROP),
+                         ("as shipped (after)", None)):
+        _subscriber_run(label, zconf, y_steps, sessions, limit)
+
+
+def _subscriber_run(label: str, zconf: str | None, y_steps: int, sessions: str,
+                    limit: float) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "svc.toml"
+        cfg.write_text(f"[service]\nsessions = '{sessions}'\n"
+                       "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
+        zpath = None
+        if zconf is not None:
+            zpath = Path(tmp) / "zenoh.json5"
+            zpath.write_text(zconf)
+        with start_daemon(Path(tmp) / "data", config_file=cfg, zenoh_config=zpath) as d, \
+                zenoh.open(d.client_config()) as s, \
+                zenoh.open(d.client_config()) as flooder, \
+                zenoh.open(d.client_config()) as planner:
+            admin(s, "test", "create", name="x", n_features=2, n_actions=1)
+            admin(s, "test", "create", name="y", n_features=2, n_actions=1)
+            done = threading.Event()
+            sent = [0]
+
+            def flood() -> None:
+                pub = step_publisher(flooder, "x")
+                junk = "A" * 3000
+                while not done.is_set():
+                    pub.put(codec.encode({"seq": sent[0], "sensors": [1.0, 0.0],
+                                          "actions": [1.0], "junk": junk}))
+                    sent[0] += 1
+
+            th = threading.Thread(target=flood, daemon=True)
+            th.start()
+            time.sleep(1.0)
+            n0, t0 = sent[0], time.monotonic()
+            base = _y_steps(s, planner, 0, y_steps, limit)
+            rate = (sent[0] - n0) / (time.monotonic() - t0)
+            print(f"subscriber [{label}]: flood only       y applied after "
+                  f"p50 {np.median(base) * 1e3:8.1f} ms  max {max(base) * 1e3:8.1f} ms  "
+                  f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all",
+                  flush=True)
+            proc = start_stuck_subscriber(d.endpoint, f"{keys.DEFAULT_PREFIX}/**")
+            try:
+                time.sleep(2.0)
+                n0, t0 = sent[0], time.monotonic()
+                hurt = _y_steps(s, planner, y_steps, y_steps, limit)
+                rate = (sent[0] - n0) / (time.monotonic() - t0)
+                late = sum(x >= limit for x in hurt)
+                print(f"subscriber [{label}]: + fnc/** SIGSTOPped y applied after "
+                      f"p50 {np.median(hurt) * 1e3:8.1f} ms  max {max(hurt) * 1e3:8.1f} ms  "
+                      f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all "
+                      f"({late} of {y_steps} y steps not within {limit:.0f} s)", flush=True)
+            finally:
+                done.set()
+                release(proc)
+                th.join(60)
+
+
 def _intake(session: zenoh.Session, name: str, first: int, count: int) -> float:
     """Steps/s for ``count`` M=16, N=4 steps from seq ``first``, until all are observed."""
     pub = step_publisher(session, name)
@@ -180,18 +290,23 @@ def parked(steps: int, parks: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", choices=("stuck", "heavy", "parked", "all"), default="all")
+    ap.add_argument("--scenario", choices=("stuck", "heavy", "subscriber", "parked", "all"),
+                    default="all")
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--stuck-queries", type=int, default=400)
     ap.add_argument("--sessions", default="single",
                     choices=("single", "split-queries", "split-intake"),
-                    help="[service] sessions of the daemon in the stuck scenario")
+                    help="[service] sessions of the daemon in the stuck and subscriber "
+                         "scenarios")
     ap.add_argument("--heavy-m", type=int, default=4000)
     ap.add_argument("--heavy-steps", type=int, default=12)
     ap.add_argument("--budget", type=int, default=1_000_000_000,
                     help="limits.max_model_bytes in the heavy scenario")
     ap.add_argument("--intake-steps", type=int, default=20_000)
     ap.add_argument("--parks", type=int, default=10_000)
+    ap.add_argument("--y-steps", type=int, default=8)
+    ap.add_argument("--y-limit", type=float, default=20.0,
+                    help="seconds to wait for one y step in the subscriber scenario")
     args = ap.parse_args()
     print(f"machine: nproc={os.cpu_count()}", flush=True)
     if args.scenario in ("stuck", "all"):
@@ -200,6 +315,8 @@ def main() -> None:
               "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
     if args.scenario in ("heavy", "all"):
         heavy(args.queries, args.heavy_m, args.heavy_steps, args.budget)
+    if args.scenario in ("subscriber", "all"):
+        subscriber(args.y_steps, args.sessions, args.y_limit)
     if args.scenario in ("parked", "all"):
         parked(args.intake_steps, args.parks)
 
