@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from support.daemon import REPO_ROOT, Daemon
+from support.daemon import REPO_ROOT, Daemon, client_env
 from support.terminal import read_until
 
 from clients import AdminClient, AgentClient, FeedbackClient
@@ -17,14 +17,6 @@ from fnc_service.model import Cartographer
 from protocol.errors import FieldTypeError, InvalidError, NotFoundError, ValueRangeError
 
 M, N = 3, 2
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO_ROOT)
-    env.pop("ZENOH_CONFIG", None)
-    env.pop("FNC_CONNECT", None)
-    return env
 
 
 def _setup(daemon: Daemon, name: str = "pet") -> Cartographer:
@@ -84,7 +76,7 @@ def test_bad_feedback_values_are_refused_before_sending(daemon):
 def _cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "clients.feedback_cli", *args], capture_output=True, text=True,
-        env=_env(), cwd=str(REPO_ROOT), timeout=timeout,
+        env=client_env(), cwd=str(REPO_ROOT), timeout=timeout,
     )
 
 
@@ -112,7 +104,7 @@ def test_interactive_feedback_sends_a_value_per_key_press_through_a_terminal(dae
     proc = subprocess.Popen(
         [sys.executable, "-m", "clients.feedback_cli", "--connect", daemon.endpoint, "pet",
          "--channel", "human", "--interactive"],
-        stdin=slave, stdout=slave, stderr=slave, env=_env(), cwd=str(REPO_ROOT),
+        stdin=slave, stdout=slave, stderr=slave, env=client_env(), cwd=str(REPO_ROOT),
         start_new_session=True,
     )
     os.close(slave)

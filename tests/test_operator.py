@@ -14,21 +14,13 @@ import time
 
 import pytest
 import zenoh
-from support.daemon import REPO_ROOT, free_port, start_daemon
+from support.daemon import REPO_ROOT, client_env, free_port, start_daemon
 from support.terminal import read_until
 from support.wire import admin, info, wait_until
 
 from clients import AdminClient
 
 M, N = 3, 2
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO_ROOT)
-    env.pop("ZENOH_CONFIG", None)
-    env.pop("FNC_CONNECT", None)
-    return env
 
 
 def _create(endpoint: str, name: str = "pet") -> None:
@@ -55,7 +47,7 @@ print("sent", flush=True)
 def _script(endpoint: str) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-c", UNCLOSED, endpoint], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=_env(), cwd=str(REPO_ROOT))
+                            env=client_env(), cwd=str(REPO_ROOT))
     assert proc.stdout.readline().strip() == "connected", proc.stderr.read()
     return proc
 
@@ -114,7 +106,7 @@ def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path
         proc = subprocess.Popen(
             [sys.executable, "-m", "clients.feedback_cli", "--connect", d.endpoint, "pet",
              "--interactive", "--timeout", "2"],
-            stdin=slave, stdout=slave, stderr=slave, env=_env(), cwd=str(REPO_ROOT),
+            stdin=slave, stdout=slave, stderr=slave, env=client_env(), cwd=str(REPO_ROOT),
             start_new_session=True)
         os.close(slave)
         slave = -1
@@ -161,7 +153,7 @@ def test_config_values_of_the_wrong_type_are_refused_with_the_permanent_exit_cod
     cfg.write_text(body)
     r = subprocess.run([sys.executable, "-m", "fnc_service", "serve", "--config", str(cfg),
                         "--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
-                        str(tmp_path / "data")], capture_output=True, text=True, env=_env(),
+                        str(tmp_path / "data")], capture_output=True, text=True, env=client_env(),
                        timeout=60)
     assert r.returncode == 2, r.stderr
     assert key in r.stderr and "configuration error" in r.stderr
@@ -173,7 +165,7 @@ def test_a_bad_instance_parameter_in_the_config_is_a_permanent_error(tmp_path):
                    "params = { no_such_option = 1 }\n")
     r = subprocess.run([sys.executable, "-m", "fnc_service", "serve", "--config", str(cfg),
                         "--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
-                        str(tmp_path / "data")], capture_output=True, text=True, env=_env(),
+                        str(tmp_path / "data")], capture_output=True, text=True, env=client_env(),
                        timeout=60)
     assert r.returncode == 2, r.stderr
     assert "no_such_option" in r.stderr and "learning_rate" in r.stderr
@@ -244,7 +236,7 @@ def test_sighup_and_sigquit_stop_cleanly_with_final_snapshots(tmp_path, sig):
 
 def _fnc(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "clients.admin_cli", *args],
-                          capture_output=True, text=True, env=_env(), cwd=str(REPO_ROOT),
+                          capture_output=True, text=True, env=client_env(), cwd=str(REPO_ROOT),
                           timeout=60)
 
 
@@ -280,7 +272,7 @@ def test_every_cli_has_a_version_flag(module):
     from fnc_service import __version__
 
     r = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True,
-                       text=True, env=_env(), cwd=str(REPO_ROOT), timeout=60)
+                       text=True, env=client_env(), cwd=str(REPO_ROOT), timeout=60)
     assert r.returncode == 0, r.stderr
     assert __version__ in r.stdout
 

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import zenoh
 
-__all__ = ["free_port", "Daemon", "start_daemon", "client_config", "READY_MARK", "REPO_ROOT"]
+__all__ = ["free_port", "Daemon", "start_daemon", "client_config", "client_env", "READY_MARK",
+           "REPO_ROOT"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 READY_MARK = "fnc-service ready id="
@@ -37,6 +38,16 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def client_env() -> dict[str, str]:
+    """The environment for a client CLI subprocess: this checkout first on the path, and
+    none of the connection variables of whoever runs the tests."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT)
+    env.pop("ZENOH_CONFIG", None)
+    env.pop("FNC_CONNECT", None)
+    return env
 
 
 def client_config(endpoint: str, *, timeout_ms: int = 5000) -> zenoh.Config:
