@@ -435,10 +435,14 @@ class Instance:
             if n < self.next_n:  # type: ignore[operator]
                 return "duplicate"  # a resend of a message already judged
             if n > self.next_n:  # type: ignore[operator]
+                storage = self.storage_problem() is not None
                 raise GapError(
                     f"step seq {step.seq}: message {n} of writer {writer!r} skips one; "
-                    f"resend from message {self.next_n}",
-                    writer=writer, n=n, expected_n=self.next_n)
+                    f"resend from message {self.next_n}"
+                    + (" once the journal works again (see the storage event)"
+                       if storage else ""),
+                    writer=writer, n=n, expected_n=self.next_n,
+                    **({"storage": True} if storage else {}))
         verdict = self._classify(step)
         if writer is not None and writer != self.writer:
             if n != 0 or verdict == "duplicate":

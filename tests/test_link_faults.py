@@ -201,9 +201,13 @@ def test_a_journal_that_cannot_grow_for_a_while_loses_no_acknowledged_step(daemo
     limit_set = threading.Event()
     storage_events: list = []
 
+    storage_gaps: list = []
+
     def on_event(event) -> None:
         if event.kind == "storage":
             storage_events.append(event)
+        elif event.kind == "gap" and (event.extra or {}).get("storage"):
+            storage_gaps.append(event)  # the gap says why: wait for recovery
 
     with AgentClient("big", connect=daemon.endpoint, outbox_timeout=60,
                      on_event=on_event) as agent:
@@ -229,6 +233,8 @@ def test_a_journal_that_cannot_grow_for_a_while_loses_no_acknowledged_step(daemo
         info = agent.flush(timeout=60)
     assert any((e.extra or {}).get("recovered") for e in storage_events)
     assert any("File too large" in e.reason for e in storage_events)
+    assert storage_gaps and all("once the journal works again" in e.reason
+                                for e in storage_gaps)
     assert info["model_steps"] == len(steps) and info["storage_error"] is None
     assert _snapshot_blob(daemon, "big") == _reference(steps).to_bytes()
 
