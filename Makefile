@@ -5,7 +5,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 KSTAMP  := $(VENV)/.kernels
-KERNELS := fnc_service/_kernels.py fnc_service/_model_kernels.py tools/build_kernels.py
+KERNELS := fnc_service/_kernels.py fnc_service/_model_kernels.py fnc_service/build_kernels.py \
+           tools/build_kernels.py
 
 .PHONY: serve test bench setup clean
 
