@@ -78,6 +78,10 @@ def _exercise() -> None:
         t.max_into_where(np.zeros((4, n_cols)), rng.random(10), 0.1, np.zeros((10, 4)))
         t.get(1, 2)
         t.to_coo()
+        # add_outer_where runs in the kernel only for stores of at most CHUNK_WORK cells
+        # (larger ones are sliced in Python), so the int32 variant needs a one-row store.
+        one = tr.SparseTransitions(1, n_cols, merge_min=1)
+        one.add_outer_where(np.array([0.5]), rng.random(n_cols), 0.1)
     d = tr.DenseTransitions(8, 5)
     d.add_outer(np.array([0, 3]), np.ones(2), np.array([1, 4]), np.ones(2))
     d.max_into(np.zeros((2, 5)), np.array([0, 1]), np.ones(2), np.zeros((4, 2)))
