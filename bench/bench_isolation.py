@@ -45,7 +45,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from support.daemon import start_daemon  # noqa: E402
-from support.hostile import release, start_stuck_querier, start_stuck_subscriber  # noqa: E402
+from support.hostile import (  # noqa: E402
+    StepFlood,
+    release,
+    start_stuck_querier,
+    start_stuck_subscriber,
+)
 from support.wire import admin, info, step_publisher  # noqa: E402
 
 from protocol import codec, keys  # noqa: E402
@@ -209,23 +214,11 @@ def _subscriber_run(label: str, zconf: str | None, y_steps: int, sessions: str,
                 zenoh.open(d.client_config()) as planner:
             admin(s, "test", "create", name="x", n_features=2, n_actions=1)
             admin(s, "test", "create", name="y", n_features=2, n_actions=1)
-            done = threading.Event()
-            sent = [0]
-
-            def flood() -> None:
-                pub = step_publisher(flooder, "x")
-                junk = "A" * 3000
-                while not done.is_set():
-                    pub.put(codec.encode({"seq": sent[0], "sensors": [1.0, 0.0],
-                                          "actions": [1.0], "junk": junk}))
-                    sent[0] += 1
-
-            th = threading.Thread(target=flood, daemon=True)
-            th.start()
+            flood = StepFlood(flooder, "x").start()
             time.sleep(1.0)
-            n0, t0 = sent[0], time.monotonic()
+            n0, t0 = flood.sent, time.monotonic()
             base = _y_steps(s, planner, 0, y_steps, limit)
-            rate = (sent[0] - n0) / (time.monotonic() - t0)
+            rate = (flood.sent - n0) / (time.monotonic() - t0)
             print(f"subscriber [{label}]: flood only       y applied after "
                   f"p50 {np.median(base) * 1e3:8.1f} ms  max {max(base) * 1e3:8.1f} ms  "
                   f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all",
@@ -233,18 +226,17 @@ def _subscriber_run(label: str, zconf: str | None, y_steps: int, sessions: str,
             proc = start_stuck_subscriber(d.endpoint, f"{keys.DEFAULT_PREFIX}/**")
             try:
                 time.sleep(2.0)
-                n0, t0 = sent[0], time.monotonic()
+                n0, t0 = flood.sent, time.monotonic()
                 hurt = _y_steps(s, planner, y_steps, y_steps, limit)
-                rate = (sent[0] - n0) / (time.monotonic() - t0)
+                rate = (flood.sent - n0) / (time.monotonic() - t0)
                 late = sum(x >= limit for x in hurt)
                 print(f"subscriber [{label}]: + fnc/** SIGSTOPped y applied after "
                       f"p50 {np.median(hurt) * 1e3:8.1f} ms  max {max(hurt) * 1e3:8.1f} ms  "
                       f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all "
                       f"({late} of {y_steps} y steps not within {limit:.0f} s)", flush=True)
             finally:
-                done.set()
+                flood.stop(60)
                 release(proc)
-                th.join(60)
 
 
 def _intake(session: zenoh.Session, name: str, first: int, count: int) -> float:

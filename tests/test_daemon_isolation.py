@@ -271,7 +271,7 @@ def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_
     import time
 
     from support.daemon import start_daemon
-    from support.hostile import release, start_stuck_subscriber
+    from support.hostile import StepFlood, release, start_stuck_subscriber
 
     cfg = tmp_path / "svc.toml"
     cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
@@ -281,20 +281,8 @@ def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_
         admin(s, "test", "create", name="x", n_features=2, n_actions=1)
         admin(s, "test", "create", name="y", n_features=2, n_actions=1)
         proc = start_stuck_subscriber(d.endpoint, f"{keys.DEFAULT_PREFIX}/**")
-        done = threading.Event()
-        sent = [0]
-
-        def flood() -> None:
-            pub = step_publisher(flooder, "x")
-            junk = "A" * 3000
-            while not done.is_set():
-                pub.put(codec.encode({"seq": sent[0], "sensors": [1.0, 0.0], "actions": [1.0],
-                                      "junk": junk}))
-                sent[0] += 1
-
-        flood_thread = threading.Thread(target=flood, daemon=True)
+        flood = StepFlood(flooder, "x").start()
         try:
-            flood_thread.start()
             time.sleep(2.0)  # the stuck subscriber's socket and queue fill meanwhile
             y = step_publisher(s, "y")
             took = []
@@ -307,18 +295,16 @@ def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_
                 time.sleep(0.5)
             with zenoh.open(d.client_config()) as fresh:
                 assert info(fresh, "y")["seq"] == 3
-            done.set()
-            flood_thread.join(30)
-            assert sent[0] > 1000, f"the flood sent only {sent[0]} steps"
+            flood.stop(30)
+            assert flood.sent > 1000, f"the flood sent only {flood.sent} steps"
 
             def taken() -> int:  # every flood put reached the daemon (loss-free intake)
                 c = info(planner, "x")["counters"]
                 return c["steps"] + c["duplicates"] + c["rejected"]
 
-            wait_until(lambda: taken() >= sent[0], timeout=30, what="all flood steps")
-            assert taken() == sent[0]
+            wait_until(lambda: taken() >= flood.sent, timeout=30, what="all flood steps")
+            assert taken() == flood.sent
         finally:
-            done.set()
+            flood.stop(30)
             release(proc)
-            flood_thread.join(30)
-        assert not flood_thread.is_alive()
+        assert not flood.alive

@@ -19,13 +19,58 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
-__all__ = ["start_stuck_querier", "start_stuck_subscriber", "release"]
+__all__ = ["start_stuck_querier", "start_stuck_subscriber", "release", "StepFlood"]
 
 _TESTS = Path(__file__).resolve().parents[1]
 _ROOT = _TESTS.parent
+
+
+class StepFlood:
+    """A thread publishing ~3 KB BLOCK steps to ``name`` as fast as it can (each is
+    refused for its junk field, so the instance itself never changes); ``sent`` counts::
+
+        with StepFlood(session, "x") as flood: ...; flood.sent   # or .start() / .stop()
+    """
+
+    def __init__(self, session: Any, name: str) -> None:
+        from protocol import codec  # late: the script mode of this file needs neither
+        from support.wire import step_publisher
+
+        self._pub = step_publisher(session, name)
+        self._encode = codec.encode
+        self.sent = 0
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="step-flood", daemon=True)
+
+    def _run(self) -> None:
+        junk = "A" * 3000
+        while not self._done.is_set():
+            self._pub.put(self._encode({"seq": self.sent, "sensors": [1.0, 0.0],
+                                        "actions": [1.0], "junk": junk}))
+            self.sent += 1
+
+    def start(self) -> StepFlood:
+        self._thread.start()
+        return self
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def __enter__(self) -> StepFlood:
+        return self.start()
+
+    def stop(self, timeout: float = 60.0) -> None:
+        self._done.set()
+        self._thread.join(timeout)
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
 def start_stuck_querier(endpoint: str, key: str, count: int, payload: bytes, *,
