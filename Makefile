@@ -8,7 +8,7 @@ KSTAMP  := $(VENV)/.kernels
 KERNELS := fnc_service/_kernels.py fnc_service/_model_kernels.py fnc_service/build_kernels.py \
            tools/build_kernels.py
 
-.PHONY: serve test bench setup clean
+.PHONY: serve test check bench setup clean
 
 setup: $(STAMP) $(KSTAMP)
 
@@ -32,8 +32,13 @@ SERVE_ARGS = $(if $(CONFIG),--config $(CONFIG)) $(if $(PORT),--listen tcp/127.0.
 serve: setup
 	$(BIN)/fnc-service serve $(strip $(SERVE_ARGS))
 
-# The whole test suite, exactly what CI runs.
-test: setup
+# Lint (ruff) and type check (mypy; what it checks is set in pyproject.toml [tool.mypy]).
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+
+# The whole test suite, exactly what CI runs: lint and type check first, then pytest.
+test: setup check
 	$(BIN)/python tools/ref_env.py --ensure || true
 	$(BIN)/python -m pytest
 

@@ -19,6 +19,7 @@ keys, SPEC section 8). Dimensions and ``params`` may be numpy scalars.
 
 from __future__ import annotations
 
+import builtins
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -167,7 +168,8 @@ class AdminClient(ClientBase):
                     out.append({"service": reply.get("service"), **inst})
         return sorted(out, key=lambda d: (str(d.get("name")), str(d.get("service"))))
 
-    def snapshot(self, name: str | None = None) -> list[dict]:
+    # builtins.list: in the class body after ``def list``, plain "list" names that method
+    def snapshot(self, name: str | None = None) -> builtins.list[dict]:
         """Snapshot one instance (or every instance of every service); the records written,
         and for each instance whose snapshot failed, ``{service, name, error, message}``."""
         self._check_open()

@@ -94,7 +94,8 @@ class AgentClient(ClientBase):
         super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
         self.name = keys.validate_name(name)
         #: This client's stream id (SPEC 3): random unless given.
-        self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
+        self.writer: str = writer or secrets.token_hex(8)
+        messages.parse_info({"writer": self.writer})  # FieldTypeError if not a writer id
         self.timeout = float(timeout)
         self.outbox_timeout = float(outbox_timeout)
         self._lock = threading.RLock()  # one publisher, one order: steps and resends
@@ -151,7 +152,9 @@ class AgentClient(ClientBase):
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
-            if self._publisher.matching_status.matching:
+            # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
+            # (docs/zenoh.md, "Type stubs")
+            if self._publisher.matching_status.matching:  # type: ignore[attr-defined]
                 self._matching.set()
             # Puts made before the service's subscription reaches us would be dropped.
             if not self._matching.wait(self.timeout):
@@ -329,11 +332,11 @@ class AgentClient(ClientBase):
         mine = wire.stream_writer(event) in (None, self.writer)
         if durable is not None:
             self._ack(durable)
-        elif wire.conflict_for(event, self.writer) is not None:
-            self._conflict = wire.conflict_for(event, self.writer)
+        elif (conflict := wire.conflict_for(event, self.writer)) is not None:
+            self._conflict = conflict
             with self._acked:
                 self._acked.notify_all()
-            log.error("%s: %s", self.name, self._conflict.message)
+            log.error("%s: %s", self.name, conflict.message)
         elif wire.step_gap(event) and mine and self._replay_covers(event):
             pass  # refused while a replay from that very point was under way
         elif (wire.storage_refusal(event) or wire.step_gap(event)) and mine:

@@ -74,7 +74,8 @@ class FeedbackClient(ClientBase):
         self.capacity = outbox
         self.source = source
         #: This client's stream id (SPEC 4): random unless given.
-        self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
+        self.writer: str = writer or secrets.token_hex(8)
+        messages.parse_info({"writer": self.writer})  # FieldTypeError if not a writer id
         self.sent = 0  # messages sent by this client
         self._n = self._n0 = 0  # the number of the next one in its stream, and the first
         self.refused = 0  # rejections the service announced for this client's messages
@@ -110,7 +111,9 @@ class FeedbackClient(ClientBase):
             )
             self._matching = threading.Event()
             self._listener = self._publisher.declare_matching_listener(self._on_matching)
-            if self._publisher.matching_status.matching:
+            # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
+            # (docs/zenoh.md, "Type stubs")
+            if self._publisher.matching_status.matching:  # type: ignore[attr-defined]
                 self._matching.set()
             # A put before the service's subscription reaches this session is dropped.
             if not self._matching.wait(self.timeout):

@@ -56,6 +56,8 @@ def decode_reply(reply: zenoh.Reply) -> dict | FncError | TimeoutError:
             return codec.decode_map(reply.ok.payload.to_bytes(), empty_ok=True)
         except FncError as exc:
             return RemoteError(f"malformed reply from the service: {exc.message}")
+    if reply.err is None:  # neither a sample nor an error: not a reply Zenoh documents
+        return RemoteError("malformed reply from the service: no result and no error")
     raw = reply.err.payload.to_bytes()
     if raw == b"Timeout":
         # Zenoh's own timeout marker, not the service's: treat it like no reply at all.

@@ -16,7 +16,8 @@ DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
 
 def encode(obj: Any) -> bytes:
     """Pack a payload: maps with string keys, lists, numbers, nil, strings, bools."""
-    return msgpack.packb(obj, use_bin_type=True)
+    packed: bytes = msgpack.packb(obj, use_bin_type=True)  # msgpack is untyped (pyproject)
+    return packed
 
 
 def decode(data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> Any:
@@ -33,7 +34,7 @@ def decode(data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> Any:
 
 def decode_map(
     data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD, empty_ok: bool = False
-) -> dict:
+) -> dict[str, Any]:
     """Decode a payload that must be a map with string keys (``b""`` gives ``{}`` if allowed)."""
     if empty_ok and len(data) == 0:
         return {}

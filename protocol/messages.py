@@ -49,7 +49,7 @@ _PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes", "timeout_ms"})
 _MAX_SEQ = 2**63 - 1
 
 
-def _reject_unknown(obj: dict, allowed: frozenset, what: str) -> None:
+def _reject_unknown(obj: dict[str, Any], allowed: frozenset[str], what: str) -> None:
     extra = set(obj) - allowed
     if extra:
         raise InvalidError(
@@ -57,7 +57,7 @@ def _reject_unknown(obj: dict, allowed: frozenset, what: str) -> None:
         )
 
 
-def _list_or_none(obj: dict, field: str) -> list | None:
+def _list_or_none(obj: dict[str, Any], field: str) -> list[Any] | None:
     value = obj.get(field)
     if value is None:
         return None
@@ -83,7 +83,7 @@ class Step:
         return self.sensors is not None
 
 
-def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
+def parse_stream(obj: dict[str, Any], what: str) -> tuple[str | None, int | None]:
     """The optional ``(writer, n)`` pair of a step or reward message: both or neither."""
     writer, n = obj.get("writer"), obj.get("n")
     if writer is None and n is None:
@@ -96,7 +96,7 @@ def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
     return writer, validate.whole_number(n, "n", 0, _MAX_SEQ)
 
 
-def parse_step(obj: dict) -> Step:
+def parse_step(obj: dict[str, Any]) -> Step:
     _reject_unknown(obj, _STEP_KEYS, "step")
     if "seq" not in obj:
         raise InvalidError("step: missing field 'seq'")
@@ -120,7 +120,9 @@ def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> S
 
     ``rewards`` becomes a list of float-or-None of length ``n_rewards`` (all None if omitted).
     """
-    sensors = rewards = actions = None
+    sensors: np.ndarray | None = None
+    rewards: list[float | None] | None = None
+    actions: np.ndarray | None = None
     if step.sensors is not None:
         sensors = validate.unit_vector(step.sensors, n_features, "sensors")
         if step.rewards is None:
@@ -134,7 +136,7 @@ def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> S
 
 
 def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None,
-                 *, writer: str | None = None, n: int | None = None) -> dict:
+                 *, writer: str | None = None, n: int | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"seq": int(seq)}
     if writer is not None:
         out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
@@ -160,7 +162,7 @@ class Reward:
     at_seq: int | None = None
 
 
-def parse_reward(obj: dict) -> Reward:
+def parse_reward(obj: dict[str, Any]) -> Reward:
     _reject_unknown(obj, _REWARD_KEYS, "reward")
     if "channel" not in obj or "value" not in obj:
         raise InvalidError("reward: needs fields 'channel' and 'value'")
@@ -185,7 +187,7 @@ def parse_reward(obj: dict) -> Reward:
 
 def reward_to_wire(channel: int | str, value: float, source: str | None = None, *,
                    writer: str | None = None, n: int | None = None,
-                   at_seq: int | None = None) -> dict:
+                   at_seq: int | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"channel": channel, "value": float(value)}
     if source is not None:
         out["source"] = source
@@ -196,7 +198,7 @@ def reward_to_wire(channel: int | str, value: float, source: str | None = None, 
     return out
 
 
-def parse_info(obj: dict) -> str | None:
+def parse_info(obj: dict[str, Any]) -> str | None:
     """An ``info`` request: ``{}`` or ``{writer}`` (adds that writer's feedback stream)."""
     _reject_unknown(obj, _INFO_KEYS, "info")
     writer = obj.get("writer")
@@ -216,7 +218,7 @@ class PredictRequest:
     timeout_ms: int | None = None
 
 
-def parse_predict(obj: dict) -> PredictRequest:
+def parse_predict(obj: dict[str, Any]) -> PredictRequest:
     _reject_unknown(obj, _PREDICT_KEYS, "predict")
     sensors = _list_or_none(obj, "sensors")
     min_seq = obj.get("min_seq")
@@ -248,7 +250,7 @@ def predict_to_wire(
     outcomes: bool = True,
     *,
     timeout_ms: int | None = None,
-) -> dict:
+) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if timeout_ms is not None:
         out["timeout_ms"] = int(timeout_ms)
@@ -263,7 +265,7 @@ def predict_to_wire(
 
 def prediction_to_wire(
     seq: int | None, rewards: np.ndarray, uncertainties: np.ndarray, outcomes: np.ndarray | None
-) -> dict:
+) -> dict[str, Any]:
     """The predict reply: lists of N+2 (and N+2 lists of M); last two columns are internal."""
     return {
         "seq": seq,
@@ -280,10 +282,10 @@ class Event:
     kind: str
     reason: str
     seq: int | None = None
-    extra: dict | None = None
+    extra: dict[str, Any] | None = None
 
 
-def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) -> dict:
+def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": kind, "reason": reason}
     if seq is not None:
         out["seq"] = int(seq)
@@ -291,7 +293,7 @@ def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) 
     return out
 
 
-def parse_event(obj: dict) -> Event:
+def parse_event(obj: dict[str, Any]) -> Event:
     if not isinstance(obj.get("kind"), str) or not isinstance(obj.get("reason"), str):
         raise InvalidError("event: needs string fields 'kind' and 'reason'")
     seq = obj.get("seq")
@@ -299,7 +301,7 @@ def parse_event(obj: dict) -> Event:
     return Event(obj["kind"], obj["reason"], seq, extra or None)
 
 
-def instance_name(obj: dict, field: str = "name") -> str:
+def instance_name(obj: dict[str, Any], field: str = "name") -> str:
     """The validated instance name in an admin request."""
     if field not in obj:
         raise InvalidError(f"missing field {field!r}")
