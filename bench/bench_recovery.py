@@ -73,7 +73,8 @@ def _conf(mode: str, *, listen: int | None = None, connect: int | None = None) -
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
         conf.insert_json5("connect/timeout_ms", "10000")
-        # Reconnect quickly (ZENOH-NOTES: ~0.45 s instead of ~3.5 s after a restart).
+        # Reconnect quickly: ~0.45 s instead of ~3.5 s after a restart (docs/zenoh.md,
+        # Reconnecting).
         conf.insert_json5("connect/retry", '{"period_init_ms": 200, "period_max_ms": 500}')
     return conf
 

@@ -11,7 +11,7 @@
 Steps go out on their own Zenoh session through a publisher declared with
 ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE`` (no loss under load, order
 kept); queries (``predict``, ``info``) and the ``events`` subscription use a second
-session so a step flood does not delay them (ZENOH-NOTES, head-of-line blocking).
+session so a step flood does not delay them (docs/zenoh.md, Head-of-line blocking).
 
 Seq numbers: a new client continues after the instance's last observed seq (read from
 ``info``), so a restarted agent is not taken for a duplicate.

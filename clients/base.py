@@ -98,7 +98,7 @@ class ClientBase:
     """Opens one Zenoh session from the shared config; ``close()`` is idempotent.
 
     Subclasses call :meth:`_open` for each extra session they need (the agent keeps
-    its step stream and its queries apart, see ZENOH-NOTES on head-of-line blocking).
+    its step stream and its queries apart: docs/zenoh.md, Head-of-line blocking).
     """
 
     def __init__(

@@ -7,7 +7,7 @@ Layers, lowest first:
 2. client defaults, applied only where that file leaves a setting unset: ``mode:
    "client"``, multicast scouting off, fast reconnect (``connect.retry`` 200-500 ms),
    and a 30 s ``wait_before_close`` so a briefly stalled daemon does not make a
-   BLOCK publisher drop its link (see ZENOH-NOTES);
+   BLOCK publisher drop its link (docs/zenoh.md, BLOCK stalls);
 3. the endpoints to connect to: ``connect=`` (a string or a list), else ``FNC_CONNECT``
    (comma-separated), else the file's ``connect.endpoints``, else ``tcp/127.0.0.1:7447``.
 

@@ -1,9 +1,9 @@
 """Outbox: the step messages an agent sent that the service has not yet made durable.
 
 Pure bookkeeping (no I/O), so it is tested on its own. Zenoh drops puts made while a
-link is down (ZENOH-NOTES), and a daemon may die before it journals what it received;
-the agent keeps every message here until the service's ``durable_seq`` covers it, and
-resends the rest after a reconnect. The service's seq dedup makes resends harmless.
+link is down (docs/zenoh.md, Outages), and a daemon may die before it journals what it
+received; the agent keeps every message here until the service's ``durable_seq`` covers
+it, and resends the rest after a reconnect. The service's seq dedup makes resends harmless.
 
 Acknowledgement rule for ``ack(d)`` (``d`` = the service's durable seq):
 

@@ -8,7 +8,7 @@ Usage::
     m.act([0, 1, 0, 0])               # the actions taken at step t
     m2 = Cartographer.from_bytes(m.to_bytes())
 
-Parameter names and the white paper's symbols (``../shared/seeds``, equations 1-12):
+Parameter names and the white paper's symbols (docs/model.md, equations 1-12):
 
 ===========================  =====================================================
 ``n_features`` (M)           length of the feature vector s, eq (1)

@@ -3,10 +3,11 @@
 Sessions (``[service] sessions``): by default one Zenoh session (router mode,
 the one clients connect to) holds everything. ``"split-queries"`` moves the
 queryables, ``"split-intake"`` the step/reward subscribers, to a second session,
-a client of the first on a private unix socket. ZENOH-NOTES warns that a flood
-of puts delays queries *on the same session*; that holds for a client that
-publishes and queries on one session, but measured here on the daemon side
-(``bench/bench_daemon_sessions.py``) one session was as fast or faster, and
+a client of the first on a private unix socket. docs/zenoh.md (Head-of-line
+blocking) notes that a flood of puts delays queries *on the same session*; that
+holds for a client that publishes and queries on one session, but measured
+here on the daemon side (``bench/bench_daemon_sessions.py``) one session was as
+fast or faster, and
 "split-intake" made query p99 far worse during a flood (the flood then crosses
 a second link whose BLOCK back-pressure stalls the router), so one is the default.
 

@@ -112,7 +112,7 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None,
         _insert(conf, "listen/endpoints", [DEFAULT_LISTEN])
         _insert(conf, "scouting/multicast/enabled", False)
         # A consumer stalled > 5 s (Zenoh's default) makes a BLOCK link close and lose
-        # what it carried (ZENOH-NOTES); give slow links 30 s instead.
+        # what it carried (docs/zenoh.md, BLOCK stalls); give slow links 30 s instead.
         _insert(conf, _BLOCK_WAIT, 30_000_000)
     _replies_drop(conf)
     _add_rule(conf, _forward_drop(prefix))
@@ -153,7 +153,7 @@ def internal_config(front: zenoh.Config, endpoint: str | None) -> zenoh.Config:
         value = _get(front, path)
         if value:
             _insert(conf, path, value)
-    # Steps must not be dropped between the two sessions: see ZENOH-NOTES on BLOCK stalls.
+    # Steps must not be dropped between the two sessions: see docs/zenoh.md, BLOCK stalls.
     _insert(conf, _BLOCK_WAIT, 30_000_000)
     _replies_drop(conf)  # queries may reach this session first (a front in client mode)
     # Its replies cross the private link to the front, whose reader (the front's router)

@@ -46,7 +46,8 @@ __all__ = [
 ]
 
 DEFAULT_PREFIX = "fnc"
-# Always used with fullmatch: with match and "$", "abc\n" would pass (ZENOH-NOTES).
+# Always used with fullmatch: with match and "$", "abc\n" would pass (docs/zenoh.md,
+# Instance names).
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 INSTANCE_TOPICS = ("step", "reward", "predict", "info", "events")
 ADMIN_OPS = ("create", "delete", "list", "snapshot")

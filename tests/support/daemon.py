@@ -56,7 +56,8 @@ def client_config(endpoint: str, *, timeout_ms: int = 5000) -> zenoh.Config:
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("connect/timeout_ms", str(timeout_ms))
-    # Reconnect quickly after a daemon restart (ZENOH-NOTES: ~0.45 s with these).
+    # Reconnect quickly after a daemon restart (~0.45 s with these: docs/zenoh.md,
+    # Reconnecting).
     conf.insert_json5("connect/retry", '{"period_init_ms": 200, "period_max_ms": 500}')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")

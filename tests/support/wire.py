@@ -60,7 +60,7 @@ def info(session: zenoh.Session, name: str) -> dict:
 
 
 def step_publisher(session: zenoh.Session, name: str) -> zenoh.Publisher:
-    """Loss-free publisher (ZENOH-NOTES: BLOCK + RELIABLE)."""
+    """Loss-free publisher: BLOCK + RELIABLE (docs/zenoh.md, Loss-free publishing)."""
     return session.declare_publisher(keys.step(name),
                                      congestion_control=zenoh.CongestionControl.BLOCK,
                                      reliability=zenoh.Reliability.RELIABLE)
