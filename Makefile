@@ -5,8 +5,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 KSTAMP  := $(VENV)/.kernels
-KERNELS := fnc_service/_kernels.py fnc_service/_model_kernels.py fnc_service/build_kernels.py \
-           tools/build_kernels.py
+KERNELS := fnc_service/model/kernels/transition_kernels.py fnc_service/model/kernels/model_kernels.py \
+           fnc_service/model/kernels/build.py tools/build_kernels.py
 
 .PHONY: serve test bench setup clean
 

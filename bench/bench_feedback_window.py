@@ -16,7 +16,7 @@ import msgpack
 import numpy as np
 
 from fnc_service.model import Cartographer
-from fnc_service.trace_history import TraceHistory
+from fnc_service.model.history import TraceHistory
 
 CASES = {
     "M=16 N=4 (3 active), paper mode": dict(m=16, n=4, active=3, params={}),

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CHILD = """
 import json, resource, sys, time
 import numpy as np
-from fnc_service import transitions
+from fnc_service.model import kernels
 from fnc_service.model import Cartographer
 m_feat, n_act, steps = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 t0 = time.perf_counter()
@@ -39,7 +39,7 @@ for i in range(steps):
     m.act(a)
     m.predict()
     times.append(time.perf_counter() - s)
-print(json.dumps({"path": transitions.kernel_path(), "build": build, "steps": times,
+print(json.dumps({"path": kernels.kernel_path(), "build": build, "steps": times,
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 

@@ -183,12 +183,11 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
     row = {"case": case, "impl": impl, "steps": steps, "trace": trace["sha256"],
            "python": f"{sys.version_info[0]}.{sys.version_info[1]}"}
     if impl != "ref":
-        import fnc_service.transitions as transitions
+        from fnc_service.model import kernels
 
-        row["numba"] = bool(getattr(transitions, "HAVE_NUMBA", False))
         # which compiled kernels ran: "aot" (no numba import), "jit" or "numpy"
-        path = getattr(transitions, "kernel_path", None)
-        row["kernels"] = path() if path else ("jit" if row["numba"] else "numpy")
+        row["kernels"] = kernels.kernel_path()
+        row["numba"] = row["kernels"] == "jit"
     if measure == "mem":
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
@@ -217,7 +216,7 @@ def _spawn(python: str, case: str, impl: str, steps: int, measure: str) -> dict:
            "--steps", str(steps), "--measure", measure]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     if impl == "ours-np":
-        env["FNC_NO_NUMBA"] = "1"  # fnc_service.transitions then takes its pure-numpy path
+        env["FNC_NO_NUMBA"] = "1"  # fnc_service.model.transitions then takes its pure-numpy path
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise RuntimeError(f"{case}/{impl}/{measure} failed:\n{res.stderr[-3000:]}")

@@ -1,4 +1,4 @@
-"""Append throughput of :class:`fnc_service.store.InstanceStore` per fsync policy.
+"""Append throughput of :class:`fnc_service.storage.store.InstanceStore` per fsync policy.
 
     .venv/bin/python bench/bench_store.py [--n 50000] [--dir PATH]
 
@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fnc_service.store import InstanceStore
+from fnc_service.storage.store import InstanceStore
 
 
 def step_record(seq: int, rng: random.Random) -> dict:

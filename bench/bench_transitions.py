@@ -1,4 +1,4 @@
-"""Benchmark of the transition stores (``fnc_service.transitions``) on model-like traces.
+"""Benchmark of the transition stores (``fnc_service.model.transitions``) on model-like traces.
 
 Times only ``add_outer`` + ``max_into`` (what the model calls per step) and prints per-step
 CPU and wall times, stored entries, bytes held by the store, and peak memory (tracemalloc
@@ -75,7 +75,7 @@ def _compat_trace(steps: int, seed: int):
 
 
 def run_case(case: str, steps: int, use_numba: bool, traced: bool) -> dict:
-    from fnc_service.transitions import SparseTransitions, warm_up
+    from fnc_service.model.transitions import SparseTransitions, warm_up
 
     if use_numba:
         warm_up()

@@ -1,6 +1,6 @@
 """fnc-service: a networked learner service for the Fuzzy Naive Cartographer over Zenoh.
 
-The daemon is ``fnc-service serve`` (:mod:`fnc_service.cli`); the model is
+The daemon is ``fnc-service serve`` (:mod:`fnc_service.daemon.cli`); the model is
 :class:`fnc_service.model.Cartographer`; the wire protocol is :mod:`protocol`.
 """
 
@@ -17,11 +17,9 @@ def __getattr__(name: str) -> Any:
     # Lazy: ``python -m fnc_service`` and the clients' imports stay light, and a
     # missing optional part does not break the others.
     if name in ("Cartographer", "Prediction"):
-        from . import model
-
+        from fnc_service import model
         return getattr(model, name)
     if name in ("Config", "load_config"):
-        from . import config
-
+        from fnc_service.daemon import config
         return getattr(config, name)
     raise AttributeError(f"module 'fnc_service' has no attribute {name!r}")

@@ -17,7 +17,7 @@ import pytest
 
 from clients import AdminClient, AgentClient
 from fnc_service.model import Cartographer
-from fnc_service.store import read_snapshot
+from fnc_service.storage.store import read_snapshot
 
 M, N, K = 16, 4, 1
 STEPS = 10_000

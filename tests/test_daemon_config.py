@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from fnc_service.config import Config, ConfigError, InstanceSpec, load_config
-from fnc_service.zconfig import front_config, internal_config, listen_endpoints, mode_of
+from fnc_service.daemon.config import Config, ConfigError, InstanceSpec, load_config
+from fnc_service.daemon.zenoh_config import front_config, internal_config, listen_endpoints, mode_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,14 +97,15 @@ def test_instance_spec_channel_names():
 
 
 SERVICE_NAMES = {
-    "fnc_service.config": {"ConfigError", "SessionOpenError", "ServiceSection", "ZenohSection",
+    "fnc_service.daemon.config": {
+                           "ConfigError", "SessionOpenError", "ServiceSection", "ZenohSection",
                            "SnapshotSection", "JournalSection", "LimitsSection", "InstanceSpec",
                            "Config", "DEFAULT_LISTEN", "PRESETS", "load_config"},
-    "fnc_service.service": {"Service", "ENCODING"},
-    "fnc_service.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
-    "fnc_service.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
-    "fnc_service.instance": {"Instance", "build_model", "META_VERSION"},
-    "fnc_service.cli": {"main", "build_parser", "raise_open_file_limit", "log_kernel_path",
+    "fnc_service.daemon.service": {"Service", "ENCODING"},
+    "fnc_service.daemon.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
+    "fnc_service.storage.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
+    "fnc_service.daemon.instance": {"Instance", "build_model", "META_VERSION"},
+    "fnc_service.daemon.cli": {"main", "build_parser", "raise_open_file_limit", "log_kernel_path",
                         "STOP_SIGNALS", "EXIT_OK", "EXIT_TRANSIENT", "EXIT_CONFIG",
                         "EXIT_DATA_DIR", "EXIT_LOCKED"},
 }

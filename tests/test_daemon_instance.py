@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fnc_service.config import InstanceSpec
-from fnc_service.instance import Instance, _fast_check
+from fnc_service.daemon.config import InstanceSpec
+from fnc_service.daemon.instance import Instance, _fast_check
 from fnc_service.model import Cartographer
-from fnc_service.store import InstanceStore
+from fnc_service.storage.store import InstanceStore
 from protocol import messages
 from protocol.errors import InvalidError
 
@@ -153,7 +153,7 @@ def test_restore_validates_every_meta_field(tmp_path, field, value):
     st.none() | st.integers(-2, 2**64) | st.booleans() | st.floats() | st.text(max_size=2)
     | st.lists(st.floats(0, 1) | st.integers(0, 1) | st.none(), min_size=1, max_size=4)))
 def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
-    from fnc_service.instance import _fast_parse
+    from fnc_service.daemon.instance import _fast_parse
 
     raw = _fast_parse(obj)
     fast = None if raw is None else _fast_check(raw, 3, 2, 1)
@@ -169,7 +169,7 @@ def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
 
 
 def test_the_fast_path_takes_the_usual_messages():
-    from fnc_service.instance import _fast_parse
+    from fnc_service.daemon.instance import _fast_parse
 
     for obj in ({"seq": 3, "sensors": [0.5, 1, 0], "rewards": [None], "actions": [1, 0]},
                 {"seq": 4, "sensors": [0.0, 0.25, 1.0]},

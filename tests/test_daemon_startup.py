@@ -22,7 +22,7 @@ from support.daemon import REPO_ROOT, free_port, start_daemon
 from support.tmpfs import small_tmpfs
 from support.wire import admin, info, query, wait_for_seq, wait_until
 
-from fnc_service.cli import EXIT_CONFIG, EXIT_DATA_DIR, EXIT_LOCKED, EXIT_TRANSIENT
+from fnc_service.daemon.cli import EXIT_CONFIG, EXIT_DATA_DIR, EXIT_LOCKED, EXIT_TRANSIENT
 from protocol import keys
 from protocol.errors import TooLargeError
 

@@ -20,7 +20,7 @@ from support.daemon import start_daemon
 
 from clients import AdminClient, AgentClient, FeedbackClient
 from fnc_service.model import Cartographer
-from fnc_service.store import read_snapshot
+from fnc_service.storage.store import read_snapshot
 from protocol.errors import DeliveryError, InvalidError, NotReadyError, TooLargeError
 
 M, N, K = 6, 2, 2  # channel 0: the task's reward in the steps; channel 1: a person

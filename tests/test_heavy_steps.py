@@ -11,11 +11,11 @@ import time
 import numpy as np
 import pytest
 
-from fnc_service import transitions as tr
-from fnc_service.model import Cartographer
-from fnc_service.transitions import SparseTransitions
+from fnc_service.model import Cartographer, kernels
+from fnc_service.model import transitions as tr
+from fnc_service.model.transitions import SparseTransitions
 
-PATHS = [False] + ([True] if tr.kernel_path() != "numpy" else [])
+PATHS = [False] + ([True] if kernels.kernel_path() != "numpy" else [])
 
 
 def _run(store: SparseTransitions, seed: int) -> None:
@@ -60,7 +60,7 @@ def test_growth_bytes_bounds_what_an_add_grows(use_numba):
 def test_model_growth_bound_holds_with_an_auto_completed_step(m_features, density):
     # 300: traces as whole arrays; 20,000 x (2 + 2) rows: the active-rows path
     m = Cartographer(n_features=m_features, n_actions=2, n_rewards=1, storage="sparse")
-    assert not m._dense and m._whole == (m_features == 300)
+    assert m._t.grows and m._whole == (m_features == 300)
     rng = np.random.default_rng(3)
     pending = False
     for i in range(30):
@@ -124,8 +124,7 @@ def test_snapshot_container_bytes_are_unchanged_by_packing_views():
 
     import msgpack
 
-    from fnc_service import arrayfile
-
+    from fnc_service.model import arrayfile
     arrays = {"a": np.arange(7, dtype=np.int64), "b": np.zeros((0, 5)), "c": np.ones(3) * 2.5,
               "d": np.arange(12, dtype=np.uint16).reshape(3, 4), "e": np.zeros(0)}
     blob = arrayfile.pack(b"FNCTEST0", 3, {"k": 1}, arrays)

@@ -1,10 +1,10 @@
 """The AOT-compiled kernels (``tools/build_kernels.py``) against the JIT and numpy paths.
 
-When ``fnc_service/_aot_kernels.*.so`` is built from the current kernel sources it is the
-kernel source used by default, a process using it never imports numba, and models and
+When ``fnc_service/model/kernels/_aot_kernels.*.so`` is built from the current kernel sources
+it is the kernel source used by default, a process using it never imports numba, and models and
 transition stores hold the same bits (models also predict the same bits) as with the
 numba JIT kernels or numpy. Each path is selected in-process by resetting the loaders'
-cached choice (``transitions._SOURCE``).
+cached choice (``fnc_service.model.kernels``).
 """
 
 from __future__ import annotations
@@ -17,20 +17,21 @@ import sys
 
 import numpy as np
 import pytest
+from dense_transitions import DenseTransitions
 from model_oracle import random_trace
 
-import fnc_service.model as model_module
-from fnc_service import transitions as tr
-from fnc_service.model import Cartographer
+import fnc_service.model.cartographer as model_module
+from fnc_service.model import Cartographer, kernels
+from fnc_service.model import transitions as tr
 
 
 def _built_module():
     """The AOT module if built from the current sources, whatever the environment says."""
     try:
-        mod = importlib.import_module("fnc_service._aot_kernels")
+        mod = importlib.import_module("fnc_service.model.kernels._aot_kernels")
     except ImportError:
         return None
-    return mod if mod.source_hash() == tr._kernel_source_hash() else None
+    return mod if mod.source_hash() == kernels.source_hash() else None
 
 
 AOT = _built_module()
@@ -42,19 +43,18 @@ CLEAN_ENV = {k: v for k, v in os.environ.items() if k not in ("FNC_NO_NUMBA", "F
 
 def _use(monkeypatch, path: str) -> None:
     """Make stores and models created from now on use ``path``'s kernels."""
-    monkeypatch.setattr(model_module, "_KERNELS", None)
-    monkeypatch.setattr(tr, "_TABLES", {})
+    monkeypatch.setattr(kernels, "_model", None)
+    monkeypatch.setattr(kernels, "_tables", {})
     if path == "aot":
-        monkeypatch.setattr(tr, "_SOURCE", ("aot", AOT))
+        monkeypatch.setattr(kernels, "_source", ("aot", AOT))
     elif path == "jit":
         if not HAS_NUMBA:
             pytest.skip("numba is not installed: no JIT path to compare with")
-        from fnc_service import _kernels
-
-        monkeypatch.setattr(tr, "_SOURCE", ("jit", _kernels))
+        from fnc_service.model.kernels import transition_kernels as _kernels
+        monkeypatch.setattr(kernels, "_source", ("jit", _kernels))
     else:
-        monkeypatch.setattr(tr, "_SOURCE", ("numpy", None))
-    assert tr.kernel_path() == path
+        monkeypatch.setattr(kernels, "_source", ("numpy", None))
+    assert kernels.kernel_path() == path
 
 
 def _models(monkeypatch, paths, **kw) -> dict[str, Cartographer]:
@@ -88,15 +88,15 @@ def _check_same_bytes(models: dict) -> None:
 def test_aot_is_the_default_and_needs_no_numba():
     code = (
         "import sys, numpy as np\n"
-        "import fnc_service.model as model\n"
-        "from fnc_service import transitions as tr\n"
-        "m = model.Cartographer(n_features=30, n_actions=2, n_rewards=1, storage='sparse')\n"
+        "from fnc_service.model import Cartographer, kernels, transitions as tr\n"
+        "m = Cartographer(n_features=30, n_actions=2, n_rewards=1, storage='sparse')\n"
         "assert isinstance(m._t, tr.SparseTransitions)\n"
         "for _ in range(3):\n"
         "    m.observe(np.linspace(0, 1, 30), [1.0]); m.predict(); m.act([1, 0])\n"
         "assert m._t.nnz > 0\n"
         "k = m._t._kn.add_outer_kernel\n"
-        "print(tr.kernel_path(), tr.HAVE_NUMBA, type(model._kernels()).__name__, k.__name__,\n"
+        "print(kernels.kernel_path(), kernels.HAVE_NUMBA, type(kernels.model_table()).__name__,\n"
+        "      k.__name__,\n"
         "      'numba' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
@@ -107,12 +107,11 @@ def test_aot_is_the_default_and_needs_no_numba():
 def test_no_numba_environment_still_selects_numpy():
     code = (
         "import sys\n"
-        "import fnc_service.model as model\n"
-        "from fnc_service import transitions as tr\n"
-        "m = model.Cartographer(n_features=8, n_actions=2, n_rewards=1)\n"
+        "from fnc_service.model import Cartographer, kernels, transitions as tr\n"
+        "m = Cartographer(n_features=8, n_actions=2, n_rewards=1)\n"
         "t = tr.SparseTransitions(10, 10)\n"
-        "print(tr.kernel_path(), model._kernels(), m._k, t._kn, t._numba,\n"
-        "      'fnc_service._aot_kernels' in sys.modules, 'numba' in sys.modules)\n"
+        "print(kernels.kernel_path(), kernels.model_table(), m._k, t._kn, t._numba,\n"
+        "      kernels.AOT_MODULE in sys.modules, 'numba' in sys.modules)\n"
     )
     env = dict(CLEAN_ENV, FNC_NO_NUMBA="1")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
@@ -123,8 +122,8 @@ def test_no_numba_environment_still_selects_numpy():
 def test_no_aot_environment_selects_jit():
     if not HAS_NUMBA:
         pytest.skip("numba is not installed")
-    code = ("import sys\nfrom fnc_service import transitions as tr\n"
-            "tr.SparseTransitions(10, 10)\nprint(tr.kernel_path(), 'numba' in sys.modules)\n")
+    code = ("import sys\nfrom fnc_service.model import kernels, transitions as tr\n"
+            "tr.SparseTransitions(10, 10)\nprint(kernels.kernel_path(), 'numba' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True, env=dict(CLEAN_ENV, FNC_NO_AOT="1")).stdout.split()
     assert out == ["jit", "True"]
@@ -133,10 +132,10 @@ def test_no_aot_environment_selects_jit():
 def test_stale_module_is_ignored(monkeypatch):
     monkeypatch.delenv("FNC_NO_NUMBA", raising=False)
     monkeypatch.delenv("FNC_NO_AOT", raising=False)
-    monkeypatch.setattr(tr, "_DISABLED", False)
-    assert tr._load_aot() is AOT
-    monkeypatch.setattr(tr, "_kernel_source_hash", lambda: AOT.source_hash() ^ 1)
-    assert tr._load_aot() is None
+    monkeypatch.setattr(kernels, "_disabled", False)
+    assert kernels._load_aot() is AOT
+    monkeypatch.setattr(kernels, "source_hash", lambda: AOT.source_hash() ^ 1)
+    assert kernels._load_aot() is None
 
 
 def test_each_store_gets_the_variant_of_its_column_dtype(monkeypatch):
@@ -146,7 +145,6 @@ def test_each_store_gets_the_variant_of_its_column_dtype(monkeypatch):
     assert small._cols.dtype == np.uint16 and big._cols.dtype == np.int32
     assert small._kn.add_outer_kernel is AOT.add_outer_kernel__u2
     assert big._kn.max_into_kernel is AOT.max_into_kernel__i4
-    assert tr.DenseTransitions(4, 4)._kn.dense_add_outer_kernel is AOT.dense_add_outer_kernel
 
 
 @pytest.mark.parametrize("seed", [11, 12])
@@ -214,8 +212,7 @@ def test_transition_stores_are_identical_on_every_path(monkeypatch, n_cols):
     for path in ("aot", "jit", "numpy"):
         _use(monkeypatch, path)
         stores[path] = tr.SparseTransitions(60, n_cols, merge_min=1)
-    _use(monkeypatch, "aot")
-    stores["dense-aot"] = tr.DenseTransitions(60, n_cols)
+    stores["dense"] = DenseTransitions(60, n_cols)
     assert stores["numpy"]._kn is None and stores["jit"]._kn is not stores["aot"]._kn
     rng = np.random.default_rng(7)
     for step in range(150):  # long rows: tails merged, rows moved, arena compacted

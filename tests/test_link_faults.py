@@ -20,7 +20,7 @@ from support.proxy import TcpProxy
 
 from clients import AdminClient, AgentClient, FeedbackClient
 from fnc_service.model import Cartographer
-from fnc_service.store import read_snapshot
+from fnc_service.storage.store import read_snapshot
 from protocol.errors import ConflictError, DeliveryError
 
 M, N, K = 8, 3, 1

@@ -298,7 +298,7 @@ def _default_floor():
 
 
 def test_default_trace_floor_is_positive_and_its_bound_is_documented():
-    import fnc_service.model as model_module
+    import fnc_service.model.cartographer as model_module
 
     floor = _default_floor()
     assert 0.0 < floor < 1.0
@@ -540,7 +540,7 @@ def test_sparse_storage_matches_dense_without_numba():
 
     here = Path(__file__).resolve().parent
     code = (f"import sys; sys.path.insert(0, {str(here)!r}); import test_model_oracle as t; "
-            "import fnc_service.transitions as tr; assert not tr.HAVE_NUMBA; "
+            "import fnc_service.model.kernels as k; assert not k.HAVE_NUMBA; "
             "print(t.sparse_matches_dense(steps=60))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**os.environ, "FNC_NO_NUMBA": "1"}, timeout=300)

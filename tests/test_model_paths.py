@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from model_oracle import random_trace
 
-import fnc_service.model as model_module
-from fnc_service.model import Cartographer
+import fnc_service.model.cartographer as model_module
+from fnc_service.model import Cartographer, kernels
 
 
 def _pair(monkeypatch, **kw):
@@ -71,7 +71,7 @@ def test_the_floor_really_prunes_the_active_rows(monkeypatch):
     assert active._xa.size == 0
 
 
-@pytest.mark.skipif(model_module._kernels() is None,
+@pytest.mark.skipif(kernels.model_table() is None,
                     reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)")
 @pytest.mark.parametrize("seed", [4, 5])
 @pytest.mark.parametrize(
@@ -87,7 +87,7 @@ def test_the_floor_really_prunes_the_active_rows(monkeypatch):
 )
 def test_compiled_and_numpy_whole_array_paths_agree(monkeypatch, kw, seed):
     compiled = Cartographer(**kw)
-    monkeypatch.setattr(model_module, "_KERNELS", False)  # as if numba were missing
+    monkeypatch.setattr(kernels, "_model", False)  # as if numba were missing
     plain = Cartographer(**kw)
     monkeypatch.undo()
     assert compiled._k is not None and plain._k is None

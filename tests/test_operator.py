@@ -173,8 +173,7 @@ def test_a_bad_instance_parameter_in_the_config_is_a_permanent_error(tmp_path):
 
 
 def test_the_unit_does_not_restart_permanent_exit_codes_and_restarts_transient_ones():
-    from fnc_service import cli
-
+    from fnc_service.daemon import cli
     unit = (REPO_ROOT / "deploy" / "fnc-service.service").read_text()
     prevent = re.search(r"^RestartPreventExitStatus=(.*)$", unit, re.M).group(1).split()
     assert re.search(r"^Restart=on-failure$", unit, re.M)
@@ -270,7 +269,6 @@ def test_fnc_create_with_an_unknown_param_names_the_accepted_ones(daemon):
 @pytest.mark.parametrize("module", ["fnc_service", "clients.admin_cli", "clients.feedback_cli"])
 def test_every_cli_has_a_version_flag(module):
     from fnc_service import __version__
-
     r = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True,
                        text=True, env=client_env(), cwd=str(REPO_ROOT), timeout=60)
     assert r.returncode == 0, r.stderr

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import threading
 
-from fnc_service.querypool import QueryPool
+from fnc_service.daemon.querypool import QueryPool
 
 
 def test_a_stuck_key_leaves_threads_for_the_others_and_its_queue_is_bounded():

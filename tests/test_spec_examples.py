@@ -29,7 +29,7 @@ def _state(m: Cartographer) -> dict:
     M, n2 = m.n_features, m.n_actions + 2
     return {"f": m._f.tolist(), "X": m._x.reshape(M, n2).tolist(),
             "occ": m._occ.reshape(M, n2).tolist(), "Q": m._q.reshape(-1, M, n2)[0].tolist(),
-            "T": m._td.reshape(M, n2, M).tolist()}
+            "T": m._t._a.reshape(M, n2, M).tolist()}
 
 
 def _reply(p, seq) -> dict:
@@ -224,8 +224,8 @@ class SpecModel:
                                                 "storage": "sparse"}},
 ], ids=["paper", "exact", "boost-thresholds", "max-zero-sparse", "preset", "preset-tuned"])
 def test_section_15_as_written_agrees_with_the_service_to_the_bit(create):
-    from fnc_service.config import InstanceSpec
-    from fnc_service.instance import build_model
+    from fnc_service.daemon.config import InstanceSpec
+    from fnc_service.daemon.instance import build_model
 
     M, N, K = 4, 2, 2
     spec = InstanceSpec.model_validate({"name": "x", "n_features": M, "n_actions": N,

@@ -13,8 +13,8 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from fnc_service import journal, store
-from fnc_service.store import InstanceStore, list_instances
+from fnc_service.storage import journal, store
+from fnc_service.storage.store import InstanceStore, list_instances
 from protocol.errors import StorageError
 
 

@@ -15,8 +15,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fnc_service.journal import SEGMENT_HEADER_SIZE
-from fnc_service.store import InstanceStore
+from fnc_service.storage.journal import SEGMENT_HEADER_SIZE
+from fnc_service.storage.store import InstanceStore
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -140,7 +140,7 @@ def test_a_huge_length_field_is_damage_not_an_allocation(tmp_path):
 
 
 def test_a_checksummed_record_that_is_not_a_map_is_rejected(tmp_path):
-    from fnc_service.journal import encode_frame
+    from fnc_service.storage.journal import encode_frame
 
     d = tmp_path / "a"
     s = InstanceStore(d)
@@ -339,7 +339,7 @@ def test_random_tail_damage_never_raises_and_keeps_a_prefix(n, where, mode, garb
 _WRITER = textwrap.dedent(
     """
     import sys
-    from fnc_service.store import InstanceStore
+    from fnc_service.storage.store import InstanceStore
     s = InstanceStore(sys.argv[1], keep=2, fsync=sys.argv[2])
     s.recover()
     seq = 0

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from support.tmpfs import small_tmpfs
 
-from fnc_service.store import InstanceStore, list_instances
+from fnc_service.storage.store import InstanceStore, list_instances
 from protocol.errors import StorageError
 
 

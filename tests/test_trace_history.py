@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fnc_service.model import Cartographer
-from fnc_service.trace_history import HistoryError, TraceHistory
+from fnc_service.model.history import HistoryError, TraceHistory
 
 CASES = {
     # whole-array trace path (small model), default floor

@@ -8,17 +8,14 @@ import sys
 
 import numpy as np
 import pytest
+from dense_transitions import DenseTransitions, make_transitions
 
-from fnc_service import transitions as tr
-from fnc_service.transitions import (
-    DenseTransitions,
-    SparseTransitions,
-    make_transitions,
-)
+from fnc_service.model import kernels
+from fnc_service.model.transitions import SparseTransitions
 from protocol.errors import SnapshotError
 
 # compiled kernels (AOT module or numba JIT, whichever this process uses) and numpy
-PATHS = [False] + ([True] if tr.kernel_path() != "numpy" else [])
+PATHS = [False] + ([True] if kernels.kernel_path() != "numpy" else [])
 
 
 def _stores(n_rows, n_cols, merge_min=4, dense=True):
@@ -26,9 +23,8 @@ def _stores(n_rows, n_cols, merge_min=4, dense=True):
     stores = {}
     for use_numba in PATHS:
         path = "numba" if use_numba else "numpy"
-        if dense:
-            name = "dense" if path == "numpy" else "dense-numba"
-            stores[name] = DenseTransitions(n_rows, n_cols, use_numba=use_numba)
+        if dense and path == "numpy":
+            stores["dense"] = DenseTransitions(n_rows, n_cols)
         stores["sparse-" + path] = SparseTransitions(n_rows, n_cols, use_numba=use_numba,
                                                      merge_min=merge_min)
         if use_numba:
@@ -143,7 +139,7 @@ def test_restored_store_continues_bit_identically(seed):
     n_rows = n_feat * n_a2
     hot = np.arange(0, n_rows, 2)
     stores = _stores(n_rows, n_cols, merge_min=8)
-    assert len(stores) == 2 * len(PATHS) + (len(PATHS) - 1)
+    assert len(stores) == 1 + len(PATHS) + (len(PATHS) - 1)  # dense, sparse per path, rows
     ops = [_random_op(rng, n_feat, n_a2, n_cols, hot) for _ in range(120)]
     for op in ops[:60]:
         for t in stores.values():
@@ -275,11 +271,11 @@ def test_out_of_range_indices_are_refused_before_reaching_a_kernel():
 def test_numba_is_imported_only_by_a_store_that_uses_it():
     code = (
         "import sys\n"
-        "from fnc_service import transitions as tr\n"
+        "from fnc_service.model import kernels, transitions as tr\n"
         "tr.SparseTransitions(10, 10, use_numba=False)\n"
         "assert 'numba' not in sys.modules\n"
         "tr.SparseTransitions(10, 10)\n"
-        "assert ('numba' in sys.modules) == tr.HAVE_NUMBA\n"
+        "assert ('numba' in sys.modules) == kernels.HAVE_NUMBA\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
@@ -287,9 +283,9 @@ def test_numba_is_imported_only_by_a_store_that_uses_it():
 def test_numpy_path_is_used_when_numba_is_disabled_by_environment():
     code = (
         "import numpy as np, sys\n"
-        "from fnc_service import transitions as tr\n"
-        "assert not tr.HAVE_NUMBA and 'numba' not in sys.modules\n"
-        "t = tr.make_transitions(400, 100, storage='sparse')\n"
+        "from fnc_service.model import kernels, transitions as tr\n"
+        "assert not kernels.HAVE_NUMBA and 'numba' not in sys.modules\n"
+        "t = tr.SparseTransitions(400, 100)\n"
         "rng = np.random.default_rng(5)\n"
         "for _ in range(50):\n"
         "    t.add_outer(np.sort(rng.choice(400, 30, replace=False)), rng.random(30) + .1,\n"

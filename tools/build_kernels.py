@@ -1,6 +1,6 @@
 """Build the AOT kernels in a checkout: ``.venv/bin/python tools/build_kernels.py [--force]``.
 
-The builder lives in the package (:mod:`fnc_service.build_kernels`) so that an installed
+The builder lives in the package (:mod:`fnc_service.model.kernels.build`) so that an installed
 daemon can build them too: ``fnc-service build-kernels``.
 """
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fnc_service.build_kernels import main  # noqa: E402
+from fnc_service.model.kernels.build import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 __all__ = ["QueryPool"]
 
-log = logging.getLogger("fnc_service.querypool")
+log = logging.getLogger("fnc_service.daemon.querypool")
 
 
 class QueryPool:

@@ -47,6 +47,8 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 
+from fnc_service.daemon.config import InstanceSpec
+from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW, HistoryError, TraceHistory
 from protocol import messages
 from protocol.errors import (
     ConflictError,
@@ -60,11 +62,8 @@ from protocol.errors import (
     ValueRangeError,
 )
 
-from .config import InstanceSpec
-from .trace_history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW, HistoryError, TraceHistory
-
 if TYPE_CHECKING:  # the store is optional for in-memory use (tests, benchmarks)
-    from .store import InstanceStore
+    from fnc_service.storage.store import InstanceStore
 
 __all__ = ["Instance", "build_model", "META_VERSION"]
 
@@ -83,7 +82,9 @@ WAITING = "waiting"
 
 def build_model(spec: InstanceSpec) -> Any:
     """A fresh Cartographer for ``spec``; bad params raise InvalidError naming them."""
-    from .model import Cartographer  # late: the model module is heavy and owned elsewhere
+    from fnc_service.model.cartographer import (
+        Cartographer,  # late: the model module is heavy and owned elsewhere
+    )
 
     _check_params(spec, Cartographer)
     try:
@@ -199,7 +200,7 @@ class Instance:
 
         Returns the instance and the warnings of the recovery (what was skipped).
         """
-        from .model import Cartographer
+        from fnc_service.model.cartographer import Cartographer
 
         rec = store.recover()
         warnings = list(rec.warnings)

@@ -1,9 +1,9 @@
 """Recovery of one instance directory: pick the base snapshot, replay and repair the journal.
 
-Used by :meth:`fnc_service.store.InstanceStore.recover`; see :mod:`fnc_service.store`
-for the file layout and the guarantees. The rules, in order:
+Used by :meth:`fnc_service.storage.store.InstanceStore.recover`; see
+:mod:`fnc_service.storage.store` for the file layout and the guarantees. The rules, in order:
 
-1. Every entry of the directory is classified (:func:`fnc_service.snapfile.classify`):
+1. Every entry of the directory is classified (:func:`fnc_service.storage.snapshots.classify`):
    snapshots, segments, set-aside ``*.corrupt`` files, and leftover snapshot ``*.tmp``
    files (interrupted writes), which are deleted. Anything else was not written by
    fnc-service: it is left in place, takes no part in recovery or in numbering new
@@ -28,19 +28,24 @@ import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from protocol.errors import StorageError
-
-from .journal import SEGMENT_HEADER_SIZE, fsync_dir, scan_segment, segment_header, write_all
-from .snapfile import (
+from fnc_service.storage.journal import (
+    SEGMENT_HEADER_SIZE,
+    fsync_dir,
+    scan_segment,
+    segment_header,
+    write_all,
+)
+from fnc_service.storage.snapshots import (
     SnapshotDamaged,
     classify,
     os_reason,
     read_snapshot,
     segment_name,
 )
+from protocol.errors import StorageError
 
 if TYPE_CHECKING:
-    from .store import InstanceStore, Recovered
+    from fnc_service.storage.store import InstanceStore, Recovered
 
 __all__ = ["recover_directory"]
 
@@ -58,7 +63,7 @@ def _prepare_dir(directory: Path) -> None:
 
 def recover_directory(store: InstanceStore) -> Recovered:
     """Rebuild ``store``'s state from its directory and set its append position."""
-    from .store import Recovered  # a cycle at import time otherwise
+    from fnc_service.storage.store import Recovered  # a cycle at import time otherwise
 
     directory = store.directory
     _prepare_dir(directory)

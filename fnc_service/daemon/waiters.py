@@ -33,7 +33,7 @@ from protocol.errors import TooLargeError
 
 __all__ = ["Waiters", "Parked"]
 
-log = logging.getLogger("fnc_service.waiters")
+log = logging.getLogger("fnc_service.daemon.waiters")
 
 
 @dataclass(eq=False)

@@ -1,7 +1,7 @@
 """Building the daemon's Zenoh configurations from the validated ``[zenoh]`` section.
 
 The only place that turns service settings into ``zenoh.Config`` (and
-``zenoh.ZError`` into :class:`~fnc_service.config.ConfigError`)::
+``zenoh.ZError`` into :class:`~fnc_service.daemon.config.ConfigError`)::
 
     front = front_config(cfg.zenoh, internal_endpoint="unixsock-stream//tmp/x/z.sock")
     ingest = internal_config(front, "unixsock-stream//tmp/x/z.sock")
@@ -14,9 +14,8 @@ from typing import Any
 
 import zenoh
 
+from fnc_service.daemon.config import DEFAULT_LISTEN, ConfigError, ZenohSection
 from protocol import keys
-
-from .config import DEFAULT_LISTEN, ConfigError, ZenohSection
 
 __all__ = ["front_config", "internal_config", "listen_endpoints", "mode_of"]
 

@@ -31,6 +31,9 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from fnc_service.daemon.config import Config, ConfigError, InstanceSpec
+from fnc_service.daemon.instance import Instance
+from fnc_service.storage.datadir import LOCK_NAME, DataDirError, DataDirLock
 from protocol.errors import (
     ExistsError,
     FncError,
@@ -42,17 +45,13 @@ from protocol.errors import (
     UnavailableError,
 )
 
-from .config import Config, ConfigError, InstanceSpec
-from .datadir import LOCK_NAME, DataDirError, DataDirLock
-from .instance import Instance
-
 __all__ = ["Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"]
 
-log = logging.getLogger("fnc_service.registry")
+log = logging.getLogger("fnc_service.daemon.registry")
 
 
 #: Descriptors an instance keeps open for good: the journal segment it appends to and
-#: the next one, made ahead so that a snapshot's cut is a swap (fnc_service.store).
+#: the next one, made ahead so that a snapshot's cut is a swap (fnc_service.storage.store).
 FDS_PER_INSTANCE = 2
 #: Descriptors a create must leave free under RLIMIT_NOFILE: client sessions (one
 #: socket each), snapshot and recovery files, Zenoh's own. Creates beyond that are
@@ -170,8 +169,8 @@ class Registry:
     def claim_data_dir(self, holder: dict | None = None) -> None:
         """Check the data dir is usable and lock it for this registry's life.
 
-        Raises :class:`~fnc_service.datadir.DataDirLocked` if another daemon holds it,
-        :class:`~fnc_service.datadir.DataDirError` if it cannot be used.
+        Raises :class:`~fnc_service.storage.datadir.DataDirLocked` if another daemon holds it,
+        :class:`~fnc_service.storage.datadir.DataDirError` if it cannot be used.
         """
         if self._dir_lock is None:
             info = {"service": self.config.service.id, **(holder or {})}
@@ -179,7 +178,7 @@ class Registry:
 
     # ------------------------------------------------------------------ lifecycle
     def _store(self, name: str):
-        from .store import InstanceStore
+        from fnc_service.storage.store import InstanceStore
 
         j = self.config.journal
         return InstanceStore(self.data_dir / name, keep=self.config.snapshot.keep,
@@ -274,7 +273,7 @@ class Registry:
 
     def _create(self, spec: InstanceSpec) -> Instance:
         """The name's lock held."""
-        from .instance import build_model
+        from fnc_service.daemon.instance import build_model
 
         name = spec.name
         with self._lock:
@@ -363,7 +362,7 @@ class Registry:
         """Load every instance found under the data dir. One that cannot be recovered is
         logged and kept as failed (``failed()``, ``get`` raises UnavailableError) with its
         files as they are; the others are served."""
-        from .store import list_instances
+        from fnc_service.storage.store import list_instances
 
         self.claim_data_dir()
         try:

@@ -47,18 +47,17 @@ import sys
 import time
 from pathlib import Path
 
+from fnc_service import __version__
+from fnc_service.daemon.config import ConfigError, SessionOpenError, load_config
+from fnc_service.daemon.logs import setup_logging
+from fnc_service.storage.datadir import DataDirError, DataDirLocked
 from protocol.errors import FncError
-
-from . import __version__
-from .config import ConfigError, SessionOpenError, load_config
-from .datadir import DataDirError, DataDirLocked
-from .logs import setup_logging
 
 __all__ = ["main", "build_parser", "raise_open_file_limit", "log_kernel_path", "STOP_SIGNALS",
            "EXIT_OK", "EXIT_TRANSIENT",
            "EXIT_CONFIG", "EXIT_DATA_DIR", "EXIT_LOCKED"]
 
-log = logging.getLogger("fnc_service.cli")
+log = logging.getLogger("fnc_service.daemon.cli")
 
 #: Signals that stop the daemon cleanly (final snapshots, exit 0); SIGUSR1 snapshots.
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
@@ -98,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from .service import Service  # late: imports zenoh and the model
+    from fnc_service.daemon.service import Service  # late: imports zenoh and the model
 
     cfg = load_config(args.config).with_overrides(
         service_id=args.service_id, data_dir=args.data_dir, listen=args.listen,
@@ -150,7 +149,7 @@ DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 8))"
 
 def log_kernel_path() -> None:
     """One line saying which kernels run and, unless they are the AOT ones, how to get them."""
-    from .transitions import kernel_path
+    from fnc_service.model.kernels import kernel_path
 
     path = kernel_path()
     if path == "aot":
@@ -183,7 +182,7 @@ def raise_open_file_limit() -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "build-kernels":
-        from .build_kernels import main as build_main
+        from fnc_service.model.kernels.build import main as build_main
 
         return build_main(["--force"] if args.force else [], prog="fnc-service build-kernels")
     os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)

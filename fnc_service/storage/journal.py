@@ -1,7 +1,7 @@
 """The per-instance journal: segment files of length-prefixed, checksummed msgpack records.
 
-This is the low-level half of :mod:`fnc_service.store` (which owns the directory, the
-snapshots and recovery); the daemon should use :class:`fnc_service.store.InstanceStore`.
+This is the low-level half of :mod:`fnc_service.storage.store` (which owns the directory, the
+snapshots and recovery); the daemon should use :class:`fnc_service.storage.store.InstanceStore`.
 
 Segment file ``journal-<gen:010d>.fncj`` (all integers little-endian)::
 

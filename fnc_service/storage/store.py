@@ -24,7 +24,7 @@ File layout under ``<data_dir>/<name>/`` (generation ``g``: 10 digits, more once
     *.corrupt            a damaged file set aside by recovery (kept for inspection,
                          pruned with the generations it belongs to)
     anything else        not ours: left in place, never used, numbered or pruned, and named
-                         in a recovery warning (``fnc_service.snapfile.classify``)
+                         in a recovery warning (``fnc_service.storage.snapshots.classify``)
 
 Snapshot file (little-endian): ``magic b"FNCS" | format version u16 (=1) | flags u16 (=0)
 | generation u64 | meta length u32 | blob length u64 | meta (msgpack map) | blob |
@@ -32,7 +32,7 @@ crc32 u32`` over everything before it. ``meta`` is the caller's map plus ``seq``
 step in the blob, or None), ``time`` (unix seconds) and ``generation``. Written to a
 temp file in the same directory, fsynced, renamed into place, then the directory is
 fsynced: a snapshot file is either complete or absent. The journal format is in
-:mod:`fnc_service.journal` (length u32, crc32 u32, msgpack map per record).
+:mod:`fnc_service.storage.journal` (length u32, crc32 u32, msgpack map per record).
 
 Guarantees
 ----------
@@ -74,10 +74,7 @@ from pathlib import Path
 
 import msgpack
 
-from protocol.errors import StorageError
-from protocol.keys import NAME_PATTERN
-
-from .journal import (
+from fnc_service.storage.journal import (
     FLUSHER,
     MAX_RECORD_BYTES,
     SEGMENT_HEADER_SIZE,
@@ -86,7 +83,7 @@ from .journal import (
     segment_header,
     write_all,
 )
-from .snapfile import (
+from fnc_service.storage.snapshots import (
     SNAPSHOT_VERSION,
     classify,
     os_reason,
@@ -95,6 +92,8 @@ from .snapfile import (
     snapshot_name,
     write_snapshot_file,
 )
+from protocol.errors import StorageError
+from protocol.keys import NAME_PATTERN
 
 __all__ = [
     "FSYNC_POLICIES",
@@ -514,7 +513,7 @@ class InstanceStore:
         return target.name
 
     def _recover_locked(self) -> Recovered:
-        from .store_recovery import recover_directory
+        from fnc_service.storage.recovery import recover_directory
 
         try:
             return recover_directory(self)

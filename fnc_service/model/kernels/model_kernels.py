@@ -1,6 +1,6 @@
 """Numba loops for the model's whole-array trace updates and its predictions, optional.
 
-:mod:`fnc_service.model` uses them when numba is available (and not disabled with
+:mod:`fnc_service.model.cartographer` uses them when numba is available (and not disabled with
 ``FNC_NO_NUMBA=1``); otherwise its numpy expressions run. Each loop evaluates the
 same expression, in the same order, as the numpy code it replaces (the numpy side sums
 sequentially on purpose: axis-0 reductions and cumsum, never BLAS or pairwise sums), so
@@ -8,7 +8,7 @@ model state and predictions are bit-identical on both paths. No fastmath; compil
 ``error_model="numpy"`` (no divisor is ever 0: every one is 1 + occurrences), which lets
 the division loops vectorise.
 
-Arrays are those of :class:`~fnc_service.model.Cartographer`: ``x``, ``occ`` are
+Arrays are those of :class:`~fnc_service.model.cartographer.Cartographer`: ``x``, ``occ`` are
 (M * n2,) with row ``r = i * n2 + j``; ``q`` is (K, M * n2); ``td`` is (M * n2, M).
 """
 

@@ -54,10 +54,13 @@ The model is not thread-safe: the service serialises access per instance.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from fnc_service.model import codec, kernels
+from fnc_service.model.dense import DenseStore
+from fnc_service.model.transitions import SparseTransitions
 from protocol import validate
 from protocol.errors import (
     FieldTypeError,
@@ -65,14 +68,34 @@ from protocol.errors import (
     ValueRangeError,
 )
 
-from . import arrayfile, transitions
-from .transitions import SparseTransitions
-
 __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
 
 DEFAULT_TRACE_FLOOR = 0.01
-SNAPSHOT_VERSION = 1
-_MAGIC = b"FNCMODEL"
+
+
+class TransitionStore(Protocol):
+    """The transition sums ``sum_t X_ij s'_k`` (eq 7), row ``i*(N+2)+j``, column k: what
+    the model asks of a store. :class:`~fnc_service.model.dense.DenseStore` and
+    :class:`~fnc_service.model.transitions.SparseTransitions` implement it with the
+    same bits; the model picks one at creation."""
+
+    grows: bool  # False: its size is fixed at creation (growth_bytes is then 0)
+
+    def add_outer(self, rows: Any, xs: Any, cols: Any, svals: Any) -> None: ...
+    def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None: ...
+    def outcomes(self, s: np.ndarray, thr: float, occ: np.ndarray, n2: int) -> np.ndarray: ...
+    def growth_bytes(self, rows: np.ndarray, n_c: int) -> int: ...
+    def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+    @classmethod
+    def from_csr(cls, n_rows: int, n_cols: int, ptr: np.ndarray, cols: np.ndarray,
+                 vals: np.ndarray) -> TransitionStore: ...
+    @property
+    def nnz(self) -> int: ...
+    @property
+    def nbytes(self) -> int: ...
+
+
+SNAPSHOT_VERSION = codec.SNAPSHOT_VERSION
 
 _AGGREGATIONS = ("mean", "max")
 _UNCERTAINTY_START = ("paper", "zero")
@@ -81,29 +104,6 @@ _STORAGE = ("auto", "dense", "sparse")
 DENSE_LIMIT_BYTES = 32 * 2**20
 #: Up to this many feature-action rows, traces are updated as whole arrays.
 WHOLE_TRACE_ROWS = 65536
-
-
-_KERNELS: Any = None
-
-
-def _kernels() -> Any:
-    """The whole-array loops, from the stores' kernel source (see ``transitions``): the
-    AOT-compiled module (no numba import), else fnc_service._model_kernels (numba JIT),
-    else None (numpy)."""
-    global _KERNELS
-    if _KERNELS is None:
-        _KERNELS = False
-        path, aot = transitions._source()
-        if path == "aot":
-            _KERNELS = aot  # one exported variant each: the arguments' dtypes never vary
-        elif path == "jit":
-            try:
-                from . import _model_kernels
-            except ImportError:  # a broken numba install: numpy takes over
-                pass
-            else:
-                _KERNELS = _model_kernels
-    return _KERNELS or None
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,18 +215,18 @@ class Cartographer:
         # Transition sums sum_t X s', eq (7): a dense (rows, M) array for small models
         # (every operation then runs on whole arrays, the fastest way at M ~ 16), else a
         # sparse store that grows with the co-activations actually observed.
-        dense_bytes = rows * M * 8
-        self._dense = p["storage"] == "dense" or (
-            p["storage"] == "auto" and dense_bytes <= DENSE_LIMIT_BYTES
+        # The store is chosen here, once; the rest of the model sees one interface.
+        dense = p["storage"] == "dense" or (
+            p["storage"] == "auto" and rows * M * 8 <= DENSE_LIMIT_BYTES
         )
-        self._td = np.zeros((rows, M)) if self._dense else None
-        self._t = None if self._dense else SparseTransitions(rows, M)
+        self._store_type: type[TransitionStore] = DenseStore if dense else SparseTransitions
+        self._t: TransitionStore = self._store_type(rows, M)
         # Traces as whole arrays, or as a list of active rows: the list only pays off
         # when the floor keeps it short relative to a large number of rows.
-        self._whole = self._dense or self._floor == 0.0 or rows <= WHOLE_TRACE_ROWS
+        self._whole = dense or self._floor == 0.0 or rows <= WHOLE_TRACE_ROWS
         # Compiled loops when numba is there (same bits): predictions on every path, trace
         # updates on the whole-array path.
-        self._pk = _kernels()
+        self._pk = kernels.model_table()
         self._k = self._pk if self._whole else None
         self.steps = 0  # observations so far
         self.acts = 0  # actions so far
@@ -362,17 +362,7 @@ class Cartographer:
             return  # X is all zeros before the first act
         x = self._x
         k = self._k
-        if k is not None and self._dense:
-            k.transitions_dense(self._td, x, s, self._tthr)
-        elif self._dense:
-            if self._tthr > 0.0:
-                xt = np.where(x > self._tthr, x, 0.0)
-                st = np.where(s > self._tthr, s, 0.0)
-            else:
-                xt, st = x, s
-            self._td += xt[:, None] * st[None, :]
-        else:
-            self._t.add_outer_where_valid(x, s, self._tthr)
+        self._t.add_outer_where_valid(x, s, self._tthr)
         if k is not None:
             if self.n_rewards:
                 k.rewards_whole(x, self._q, r, present, self._occ, self._alpha,
@@ -421,7 +411,7 @@ class Cartographer:
                        values: np.ndarray) -> None:
         """One reward update of one channel (eq 11) with a given feature-action trace:
         ``rows`` (sorted, unique row indices i*(N+2)+j) and their X values, as returned by
-        :meth:`trace` (or rebuilt by :class:`fnc_service.trace_history.TraceHistory`).
+        :meth:`trace` (or rebuilt by :class:`fnc_service.model.history.TraceHistory`).
         With ``reward_boost`` the rate uses the occupancy as it is now."""
         k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
         v = validate.finite_number(value, "value")
@@ -506,17 +496,7 @@ class Cartographer:
         else:
             s = validate.unit_vector(sensors, M, "sensors")
         n2 = self._n2
-        occ2 = self._occ.reshape(M, n2)
-        if not self._dense:
-            outcomes = np.zeros((n2, M))
-            self._t.max_into_where_valid(outcomes, s, self._othr, occ2)
-        elif self._pk is not None:
-            outcomes = self._pk.outcomes_dense(self._td, self._occ, s, self._othr, n2)
-        else:
-            # features with s_i = 0 (or under the outcome threshold) add exact zeros
-            so = np.where(s > self._othr, s, 0.0) if self._othr > 0.0 else s
-            ratio = self._td.reshape(M, n2, M) * (1.0 / (1.0 + occ2))[:, :, None]
-            outcomes = (so[:, None, None] * ratio).max(axis=0)
+        outcomes = self._t.outcomes(s, self._othr, self._occ, n2)
         zero_u = self.acts == 0 and self._zero_u0
         if self._pk is not None:
             unc, rewards = self._pk.unc_rewards(self._occ, s, self._q, self._max_rewards,
@@ -565,7 +545,7 @@ class Cartographer:
         exceeds 8 bytes per feature-action pair, the size of the trace itself; it is
         not counted. The bound covers every row that can be active after that act.
         """
-        if self._dense:
+        if not self._t.grows:
             return 0
         thr = self._tthr
         n_c = int(np.count_nonzero(sensors > thr))
@@ -594,13 +574,13 @@ class Cartographer:
     def nbytes(self) -> int:
         """Approximate bytes held by the model's state."""
         arrays = (self._f, self._x, self._xa, self._occ, self._q)
-        held = self._td.nbytes if self._dense else self._t.nbytes
+        held = self._t.nbytes
         return int(sum(a.nbytes for a in arrays) + held)
 
     @property
     def n_transitions(self) -> int:
         """Stored (feature, action, outcome) co-activations."""
-        return int(np.count_nonzero(self._td)) if self._dense else int(self._t.nnz)
+        return int(self._t.nnz)
 
     def __repr__(self) -> str:
         return (
@@ -611,115 +591,42 @@ class Cartographer:
     # ----------------------------------------------------------------- snapshots
 
     def to_bytes(self) -> bytes:
-        """A versioned, self-describing, checksummed binary snapshot (no pickle).
-
-        An :mod:`fnc_service.arrayfile` container with magic ``b"FNCMODEL"``: a msgpack
-        header (dims, params, counters, each array's dtype, shape and size), the raw
-        little-endian arrays, and a CRC-32 of everything before it.
-        """
-        n_rows = self.n_features * self._n2
-        col_dtype = np.uint16 if self.n_features <= 1 << 16 else np.int32
-        if self._dense:
-            rows, cols = np.nonzero(self._td)
-            vals = self._td[rows, cols]
-            row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
-            np.cumsum(np.bincount(rows, minlength=n_rows), out=row_ptr[1:])
-        else:
-            # CSR straight from the store: 10-12 bytes an entry, no COO transient.
-            row_ptr, cols, vals = self._t.to_csr()
-        xa = np.flatnonzero(self._x)
-        arrays = {
-            "f": self._f,
-            "xa": xa.astype(np.int64),
-            "xv": self._x[xa],
-            "occ": self._occ,
-            "q": self._q.T.ravel(),  # pair-major, channels innermost
-            "t_ptr": row_ptr,
-            "t_cols": cols.astype(col_dtype, copy=False),
-            "t_vals": vals,
-        }
-        header = {
-            "format": "fnc-model",
-            "dims": [self.n_features, self.n_actions, self.n_rewards],
-            "params": self._params,
-            "steps": self.steps,
-            "acts": self.acts,
-        }
-        return arrayfile.pack(_MAGIC, SNAPSHOT_VERSION, header, arrays)
+        """A versioned, self-describing, checksummed binary snapshot (no pickle); the
+        format is :mod:`fnc_service.model.codec`'s."""
+        return codec.encode(self.state())
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> Cartographer:
         """Restore a model from :meth:`to_bytes`; raises SnapshotError on any defect."""
-        _, header, arrays = arrayfile.unpack(blob, _MAGIC, SNAPSHOT_VERSION)
-        if header.get("format") != "fnc-model":
-            raise SnapshotError("header is not an fnc-model header")
+        return cls.from_state(codec.decode(blob))
+
+    def state(self) -> codec.ModelState:
+        """The model's whole state as a value (arrays are the model's own: read only)."""
+        ptr, cols, vals = self._t.to_csr()
+        rows = np.flatnonzero(self._x)
+        return codec.ModelState(
+            dims=(self.n_features, self.n_actions, self.n_rewards),
+            params=dict(self._params), steps=self.steps, acts=self.acts,
+            f=self._f, x_rows=rows.astype(np.int64), x_vals=self._x[rows], occ=self._occ,
+            q=self._q, t_ptr=ptr, t_cols=cols, t_vals=vals)
+
+    @classmethod
+    def from_state(cls, state: codec.ModelState) -> Cartographer:
+        """A model holding ``state`` (as checked by :func:`codec.decode`; copied)."""
+        M, N, K = state.dims
         try:
-            M, N, K = (validate.whole_number(d, "dims") for d in header["dims"])
-            steps = validate.whole_number(header["steps"], "steps")
-            acts = validate.whole_number(header["acts"], "acts")
-            params = dict(header["params"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise SnapshotError(f"invalid header ({exc})") from exc
-        # Check the dimensions against the arrays actually present before allocating
-        # anything of that size: a lying header must not make us allocate gigabytes.
-        f = arrays.get("f")
-        if f is None or f.shape != (M,) or arrays.get("occ") is None or (
-            arrays["occ"].shape != (M * (N + 2),)
-        ):
-            raise SnapshotError(f"dims {[M, N, K]} do not match the stored arrays")
-        try:
-            model = cls(M, N, K, **params)
+            model = cls(M, N, K, **state.params)
         except (TypeError, ValueError) as exc:
             raise SnapshotError(f"invalid header ({exc})") from exc
-        model._load_arrays(arrays)
-        model.steps, model.acts = steps, acts
-        return model
-
-    def _load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        M, n2, K = self.n_features, self._n2, self.n_rewards
-        rows = M * n2
-
-        def need(name: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
-            a = arrays.get(name)
-            if a is None or a.shape != shape or a.dtype.kind != kind:
-                raise SnapshotError(f"array {name!r}: missing or not of shape {shape}")
-            return a
-
-        f = need("f", (M,), "f")
-        xa = arrays.get("xa")
-        if xa is None or xa.ndim != 1 or xa.dtype.kind != "i":
-            raise SnapshotError("array 'xa': missing or malformed")
-        xv = need("xv", (xa.size,), "f")
-        occ = need("occ", (rows,), "f")
-        q = need("q", (rows * K,), "f")
-        ptr = need("t_ptr", (rows + 1,), "i")
-        cols = arrays.get("t_cols")
-        vals = arrays.get("t_vals")
-        if cols is None or vals is None or cols.shape != vals.shape or cols.ndim != 1:
-            raise SnapshotError("transition arrays missing or of different lengths")
-        if not (np.all((f >= 0) & (f <= 1)) and np.all((xv > 0) & (xv <= 1))):
-            raise SnapshotError("trace values outside [0, 1]")
-        if xa.size and (xa[0] < 0 or xa[-1] >= rows or np.any(np.diff(xa) <= 0)):
-            raise SnapshotError("trace indices out of range or not sorted")
-        if not (np.all(np.isfinite(occ)) and np.all(occ >= 0) and np.all(np.isfinite(q))):
-            raise SnapshotError("occurrences or rewards not finite")
-        if ptr[0] != 0 or ptr[-1] != cols.size or np.any(np.diff(ptr) < 0):
-            raise SnapshotError("transition row pointers inconsistent")
-        if cols.dtype.kind not in "iu" or vals.dtype.kind != "f":
-            raise SnapshotError("transition arrays of the wrong type")
-        if cols.size and (cols.min() < 0 or cols.max() >= M):
-            raise SnapshotError("transition columns out of range")
-        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
-            raise SnapshotError("transition sums not finite and non-negative")
-        if self._dense:
-            t_rows = np.repeat(np.arange(rows, dtype=np.int64), np.diff(ptr))
-            self._td[t_rows, cols.astype(np.int64)] = vals
-        else:
-            self._t = SparseTransitions.from_csr(rows, M, ptr, cols, vals)
-        self._f = f.astype(np.float64, copy=True)
-        self._x = np.zeros(rows)
-        self._x[xa] = xv
+        rows = M * model._n2
+        model._t = model._store_type.from_csr(rows, M, state.t_ptr, state.t_cols, state.t_vals)
+        model._f = state.f.astype(np.float64, copy=True)
+        model._x = np.zeros(rows)
+        model._x[state.x_rows] = state.x_vals
         # Whole-array traces keep no list of active rows.
-        self._xa = np.zeros(0, np.int64) if self._whole else xa.astype(np.int64, copy=True)
-        self._occ = occ.astype(np.float64, copy=True)
-        self._q = np.ascontiguousarray(q.astype(np.float64).reshape(rows, K).T)
+        model._xa = (np.zeros(0, np.int64) if model._whole
+                     else state.x_rows.astype(np.int64, copy=True))
+        model._occ = state.occ.astype(np.float64, copy=True)
+        model._q = np.array(state.q, dtype=np.float64, order="C", copy=True)
+        model.steps, model.acts = state.steps, state.acts
+        return model

@@ -12,7 +12,7 @@ Layout (all integers little-endian)::
 
 :func:`unpack` checks the magic, the version, the checksum, every array description
 and that the arrays fill the file exactly, and raises :class:`SnapshotError` otherwise.
-Used by :meth:`fnc_service.model.Cartographer.to_bytes`.
+Used by :meth:`fnc_service.model.cartographer.Cartographer.to_bytes`.
 """
 
 from __future__ import annotations

@@ -1,21 +1,19 @@
-"""Transition sums of the FNC model: ``sum[i, j, k]`` stored as a 2-D table.
+"""Transition sums of the FNC model: ``sum[i, j, k]`` stored as a sparse 2-D table.
 
 Row ``r = i * (N + 2) + j`` (feature i, action column j), column k (outcome feature).
-Two stores with one interface, bit-identical for the same sequence of operations:
-
-- :class:`DenseTransitions`: a numpy ``(n_rows, n_cols)`` array, for small models;
-- :class:`SparseTransitions`: memory grows with the entries actually stored (10 bytes
-  each for M <= 65536, 12 above, plus ~20% slack and holes), for M in the thousands.
+:class:`SparseTransitions` keeps only the sums actually touched (10 bytes an entry for
+M <= 65536, 12 above, plus ~20% slack and holes), for models with M in the thousands;
+small models keep theirs in one dense array (:class:`fnc_service.model.store.DenseStore`).
 
 ::
 
-    t = make_transitions(n_rows, n_cols)            # dense if <= 32 MiB, else sparse
+    t = SparseTransitions(n_rows, n_cols)
     t.add_outer(rows, xs, cols, svals)              # sum[rows, cols] += outer(xs, svals)
     t.max_into(out, feats, weights, occ)            # outcome prediction, eq (8)
     indptr, cols, vals = t.to_csr()                 # compact, for snapshots
-    t2 = type(t).from_csr(n_rows, n_cols, indptr, cols, vals)   # or to_coo / from_coo
+    t2 = SparseTransitions.from_csr(n_rows, n_cols, indptr, cols, vals)   # or to/from_coo
 
-The sparse store is a "gapped CSR": each row's entries, sorted by column, sit in a block
+The store is a "gapped CSR": each row's entries, sorted by column, sit in a block
 of one arena (``cols`` uint16/int32, ``vals`` float64) with room to grow. A step's new
 entries are merged into a row in one pass from its end; a full row moves to a block of
 the next size class (sizes about 1.5x apart, at least 25% slack), and the block it
@@ -28,55 +26,25 @@ most 8 / (10 * 0.25) = 3.2x the bytes of its sparse form (less with the sparse s
 The arena and the pool grow with ``ndarray.resize`` (a realloc: the allocator remaps
 large blocks rather than copying), so no operation ever holds two copies of the table.
 Keeping a row contiguous is what makes the hot paths fast: a step reads each touched
-row once, sequentially. The hot paths are numba kernels (:mod:`._kernels`); a
-pure-numpy path (rows always sparse, no free lists) gives the same bits when numba is
-missing or ``FNC_NO_NUMBA=1``.
+row once, sequentially. The hot paths are compiled kernels
+(:mod:`fnc_service.model.kernels`); a pure-numpy path (rows always sparse, no free
+lists) gives the same bits when numba is missing or ``FNC_NO_NUMBA=1``.
 
 Entries are only ever created by adding a positive product, so a stored value is never
-0.0; an increment that underflows to 0.0 creates nothing (the dense store would still
-read 0.0 there), which keeps ``to_coo`` of both stores identical.
+0.0; an increment that underflows to 0.0 creates nothing (a dense table would still
+read 0.0 there), which keeps ``to_coo`` equal to that of a dense table fed the same sums
+(``tests/dense_transitions.py`` is such a table, the oracle of the store's tests).
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib
-import importlib.util
-import os
-import types
-
 import numpy as np
 
+from fnc_service.model import kernels
 from protocol.errors import SnapshotError
 
-_K = None  # fnc_service._kernels once loaded: numba costs ~125 MB of RSS, so load it late
+__all__ = ["SparseTransitions", "warm_up"]
 
-__all__ = [
-    "HAVE_NUMBA",
-    "kernel_path",
-    "DENSE_LIMIT_BYTES",
-    "DenseTransitions",
-    "SparseTransitions",
-    "make_transitions",
-    "warm_up",
-]
-
-# Compiled kernels, in order of preference: the AOT extension module built by
-# tools/build_kernels.py (no numba import: ~130 MB less RSS), the numba JIT kernels,
-# else numpy (same bits on every path). FNC_NO_NUMBA=1 selects numpy, FNC_NO_AOT=1 JIT.
-_DISABLED = os.environ.get("FNC_NO_NUMBA", "") not in ("", "0")
-_KERNEL_SOURCES = ("_kernels.py", "_model_kernels.py")
-# kernels taking the arena's columns: exported once per column dtype, "<name>__u2" / "__i4"
-_TYPED_KERNELS = ("add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
-                  "max_into_where_kernel", "compact_kernel", "get_kernel")
-_PLAIN_KERNELS = ("room_kernel", "dense_add_outer_kernel", "dense_max_into_kernel")
-_MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "outcomes_dense",
-                  "unc_rewards")
-_COL_TAGS = ("u2", "i4")  # np.dtype(...).str[1:] of the two column dtypes
-_TABLES: dict = {}  # AOT kernel tables by column tag
-_SOURCE = None  # set by _source()
-
-DENSE_LIMIT_BYTES = 32 * 2**20
 _I64 = np.int64
 _F64 = np.float64
 # rows grown in the last this many add_outer calls keep their slack through a compaction
@@ -119,56 +87,6 @@ def _check_bounds(name: str, idx: np.ndarray, limit: int) -> None:
         raise ValueError(f"{name} must lie in [0, {limit}), got {idx[0]}..{idx[-1]}")
 
 
-def _kernel_source_hash() -> int:
-    """63-bit digest of the kernel sources: an AOT module built from other sources is stale."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    h = hashlib.sha256()
-    for name in _KERNEL_SOURCES:
-        with open(os.path.join(here, name), "rb") as f:
-            h.update(f.read())
-    return int.from_bytes(h.digest()[:8], "little") >> 1
-
-
-def _load_aot():
-    """fnc_service._aot_kernels if built from the current sources and complete, else None."""
-    if _DISABLED or os.environ.get("FNC_NO_AOT", "") not in ("", "0"):
-        return None
-    try:
-        mod = importlib.import_module("fnc_service._aot_kernels")
-        if mod.source_hash() != _kernel_source_hash():
-            return None  # kernels edited since the build: the JIT path takes over
-    except (ImportError, OSError, AttributeError):
-        return None
-    names = list(_PLAIN_KERNELS) + list(_MODEL_KERNELS)
-    names += [f"{n}__{t}" for n in _TYPED_KERNELS for t in _COL_TAGS]
-    return mod if all(hasattr(mod, n) for n in names) else None
-
-
-def _source():
-    """("aot" | "jit" | "numpy", module or None): which compiled kernels stores use."""
-    global _SOURCE, _K, HAVE_NUMBA
-    if _SOURCE is None:
-        if _AOT is not None:
-            _SOURCE = ("aot", _AOT)
-        elif HAVE_NUMBA:
-            try:
-                from fnc_service import _kernels
-            except ImportError:  # a broken numba install: the numpy path takes over
-                HAVE_NUMBA = False
-                _SOURCE = ("numpy", None)
-            else:
-                _K = _kernels
-                _SOURCE = ("jit", _kernels)
-        else:
-            _SOURCE = ("numpy", None)
-    return _SOURCE
-
-
-def kernel_path() -> str:
-    """Which kernels stores and models run: "aot", "jit" (numba imported) or "numpy"."""
-    return _source()[0]
-
-
 def _outer_args(store, rows, xs, cols, svals) -> tuple:
     """add_outer's arguments as contiguous int64/float64 arrays, checked against ``store``."""
     rows, cols = _as(rows, _I64), _as(cols, _I64)
@@ -178,39 +96,6 @@ def _outer_args(store, rows, xs, cols, svals) -> tuple:
     if rows.shape[0] != xs.shape[0] or cols.shape[0] != svals.shape[0]:
         raise ValueError("add_outer: rows/xs or cols/svals differ in length")
     return rows, xs, cols, svals
-
-
-def _resolve_numba(use_numba: bool | None, col_dtype=None):
-    """The kernel table for a store with ``col_dtype`` arena columns, or None (numpy path).
-
-    AOT functions are typed: each exported variant is picked here, once per store, by the
-    store's column dtype (the other arguments have fixed dtypes), never per call.
-    """
-    if use_numba is False:
-        return None
-    path, mod = _source()
-    if mod is None:
-        if use_numba:
-            raise RuntimeError("use_numba=True but no compiled kernels are available "
-                               "(numba not importable, or FNC_NO_NUMBA=1)")
-        return None
-    if path == "jit":
-        return mod  # dispatchers type each call themselves
-    tag = np.dtype(col_dtype if col_dtype is not None else np.uint16).str[1:]
-    table = _TABLES.get(tag)
-    if table is None:
-        table = types.SimpleNamespace(
-            **{n: getattr(mod, n) for n in _PLAIN_KERNELS},
-            **{n: getattr(mod, f"{n}__{tag}") for n in _TYPED_KERNELS})
-        _TABLES[tag] = table
-    return table
-
-
-_AOT = _load_aot()
-# the numba JIT kernels will be imported by the first store that needs kernels: numba is
-# importable, not disabled, and there is no usable AOT module
-HAVE_NUMBA = (_AOT is None and not _DISABLED
-              and importlib.util.find_spec("numba") is not None)
 
 
 def _check_max_into(store, out, feats, weights) -> int:
@@ -281,79 +166,6 @@ def _check_coo(n_rows: int, n_cols: int, rows, cols, vals):
     return n_rows, n_cols, rows, cols, vals
 
 
-class DenseTransitions:
-    """All ``n_rows * n_cols`` sums in one float64 array (absent entries read 0.0).
-
-    ``use_numba=None`` uses the numba loops when available (a few times faster than numpy
-    fancy indexing at the small sizes this store is chosen for), same bits either way.
-    """
-
-    def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None) -> None:
-        self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
-        self._kn = _resolve_numba(use_numba)  # kernel table, None for the numpy path
-        self._numba = self._kn is not None
-        self._a = np.zeros((self.n_rows, self.n_cols), dtype=_F64)
-
-    def add_outer(self, rows, xs, cols, svals) -> None:
-        """``sum[rows[a], cols[b]] += xs[a] * svals[b]``; rows and cols sorted, unique."""
-        rows, xs, cols, svals = _outer_args(self, rows, xs, cols, svals)
-        if self._numba:
-            self._kn.dense_add_outer_kernel(self._a, rows, xs, cols, svals)
-        else:
-            # indices are unique, so fancy-index += adds each product exactly once
-            self._a[rows[:, None], cols[None, :]] += xs[:, None] * svals
-
-    def max_into(self, out, feats, weights, occ) -> None:
-        """``out[j, k] = max(out[j, k], w_i * (sum[i, j, k] * (1 / (occ[i, j] + 1))))``.
-
-        ``out`` must start >= 0: absent entries count as 0.0 here.
-        """
-        args = _max_into_args(self, out, feats, weights, occ)
-        if args is None:
-            return
-        n_a2, feats, weights, occ = args
-        if self._numba:
-            self._kn.dense_max_into_kernel(self._a, out, feats, weights, occ)
-            return
-        blk = self._a.reshape(-1, n_a2, self.n_cols)[feats]
-        blk *= (1.0 / (occ[feats] + 1.0))[:, :, None]
-        blk *= weights[:, None, None]
-        np.maximum(out, blk.max(axis=0), out=out)
-
-    def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rows, cols = np.nonzero(self._a)
-        return rows.astype(_I64), cols.astype(_I64), self._a[rows, cols]
-
-    def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rows, cols, vals = self.to_coo()
-        indptr = np.zeros(self.n_rows + 1, dtype=_I64)
-        np.cumsum(np.bincount(rows, minlength=self.n_rows), out=indptr[1:])
-        return indptr, cols.astype(_col_dtype(self.n_cols)), vals
-
-    @classmethod
-    def from_csr(cls, n_rows, n_cols, indptr, cols, vals, **options) -> DenseTransitions:
-        sp = SparseTransitions.from_csr(n_rows, n_cols, indptr, cols, vals, use_numba=False)
-        return cls.from_coo(n_rows, n_cols, *sp.to_coo(), **options)
-
-    @classmethod
-    def from_coo(cls, n_rows, n_cols, rows, cols, vals, **options) -> DenseTransitions:
-        n_rows, n_cols, rows, cols, vals = _check_coo(n_rows, n_cols, rows, cols, vals)
-        t = cls(n_rows, n_cols, **options)
-        t._a[rows, cols] = vals
-        return t
-
-    @property
-    def nnz(self) -> int:
-        return int(np.count_nonzero(self._a))
-
-    @property
-    def nbytes(self) -> int:
-        return int(self._a.nbytes)
-
-    def get(self, r: int, k: int) -> float:
-        return float(self._a[r, k])
-
-
 class SparseTransitions:
     """Only touched sums are stored, each row sorted by column in a block of one arena.
 
@@ -370,13 +182,16 @@ class SparseTransitions:
     cols sorted and unique, xs and svals > 0 and finite, out >= 0.
     """
 
+    #: Memory grows with the entries stored (the model's budget checks ask growth_bytes).
+    grows = True
+
     def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
                  merge_min: int = 1 << 16, dense_fill: float = DENSE_ROW_FILL) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
         if not 0.0 < dense_fill <= 1.0:
             raise ValueError(f"dense_fill must be in (0, 1], got {dense_fill!r}")
         # the kernels for this store's column dtype (None: numpy path), chosen once here
-        self._kn = _resolve_numba(use_numba, _col_dtype(self.n_cols))
+        self._kn = kernels.transition_table(_col_dtype(self.n_cols), use_numba)
         self._numba = self._kn is not None
         self._merge_min = max(1, int(merge_min))
         self._start = np.zeros(self.n_rows, dtype=_I64)
@@ -554,6 +369,13 @@ class SparseTransitions:
             return
         self._kn.max_into_where_kernel(self._start, self._length, self._cols, self._vals, out, s,
                                        thr, occ, self._slot, self._pool)
+
+    def outcomes(self, s: np.ndarray, thr: float, occ: np.ndarray, n2: int) -> np.ndarray:
+        """The outcome prediction (eq 7-8) for the features with ``s_i > thr``: a new
+        ``(n2, n_cols)`` array (the model's store interface; ``occ`` is ``(M * n2,)``)."""
+        out = np.zeros((n2, self.n_cols))
+        self.max_into_where_valid(out, s, thr, occ.reshape(-1, n2))
+        return out
 
     def to_coo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Stored entries sorted by (row, col): rows int64, cols int64, vals float64.
@@ -845,24 +667,9 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.arange(tot, dtype=_I64) + np.repeat(starts - offs, lengths)
 
 
-def make_transitions(n_rows: int, n_cols: int, storage: str = "auto", **options):
-    """A transition store: ``storage`` is "dense", "sparse" or "auto" (dense up to 32 MiB).
-
-    ``options`` go to :class:`SparseTransitions` (``use_numba``, ``merge_min``).
-    """
-    n_rows, n_cols = _check_shape(n_rows, n_cols)
-    if storage == "auto":
-        storage = "dense" if n_rows * n_cols * 8 <= DENSE_LIMIT_BYTES else "sparse"
-    if storage == "dense":
-        return DenseTransitions(n_rows, n_cols, use_numba=options.get("use_numba"))
-    if storage == "sparse":
-        return SparseTransitions(n_rows, n_cols, **options)
-    raise ValueError(f"storage must be 'auto', 'dense' or 'sparse', got {storage!r}")
-
-
 def warm_up() -> None:
     """Compile (or load from cache) the numba kernels now rather than on the first step."""
-    if not _resolve_numba(None):
+    if not kernels.transition_table():
         return
     t = SparseTransitions(4, 3, merge_min=1)
     one = np.ones(1)
@@ -871,6 +678,3 @@ def warm_up() -> None:
     t.max_into(np.zeros((2, 3)), np.array([0, 1]), np.ones(2), np.zeros((2, 2)))
     t.get(0, 1)
     t.to_coo()
-    d = DenseTransitions(4, 3)
-    d.add_outer(np.array([0, 3]), np.ones(2), np.array([1]), one)
-    d.max_into(np.zeros((2, 3)), np.array([0, 1]), np.ones(2), np.zeros((2, 2)))

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import msgpack
 
-from .journal import write_all
+from fnc_service.storage.journal import write_all
 
 __all__ = [
     "SNAPSHOT_VERSION",

@@ -12,7 +12,7 @@ a second link whose BLOCK back-pressure stalls the router), so one is the defaul
 
 Every callback turns a failure into an event or a ``reply_err`` and never
 raises into Zenoh; nothing here changes a model except through
-:class:`~fnc_service.instance.Instance`. Usage::
+:class:`~fnc_service.daemon.instance.Instance`. Usage::
 
     svc = Service(load_config(path)); svc.start()   # logs "fnc-service ready ..."
     ...; svc.stop()                                  # stop intake, snapshot all, close
@@ -32,6 +32,12 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
+from fnc_service.daemon.config import Config, ConfigError, InstanceSpec, SessionOpenError
+from fnc_service.daemon.instance import WAITING
+from fnc_service.daemon.querypool import QueryPool
+from fnc_service.daemon.registry import Registry
+from fnc_service.daemon.waiters import Parked, Waiters
+from fnc_service.daemon.zenoh_config import front_config, internal_config, listen_endpoints
 from protocol import codec, keys, messages
 from protocol.errors import (
     FncError,
@@ -44,16 +50,9 @@ from protocol.errors import (
 )
 from protocol.version import PROTOCOL_REVISION
 
-from .config import Config, ConfigError, InstanceSpec, SessionOpenError
-from .instance import WAITING
-from .querypool import QueryPool
-from .registry import Registry
-from .waiters import Parked, Waiters
-from .zconfig import front_config, internal_config, listen_endpoints
-
 __all__ = ["Service", "ENCODING"]
 
-log = logging.getLogger("fnc_service.service")
+log = logging.getLogger("fnc_service.daemon.service")
 ENCODING = "application/msgpack"
 
 
@@ -111,7 +110,7 @@ class Service:
         split = cfg.service.sessions != "single"
         internal = None
         front_conf = front_config(cfg.zenoh, prefix=self.prefix)
-        from .zconfig import mode_of
+        from fnc_service.daemon.zenoh_config import mode_of
 
         if split and mode_of(front_conf) != "client":
             # A short path: unix socket paths are limited to ~107 bytes.
@@ -135,7 +134,7 @@ class Service:
         log.info("zenoh session open mode=%s endpoints=%s sessions=%s",
                  front_conf.get_json("mode"), ",".join(self.endpoints), cfg.service.sessions)
         # Import the model (and compile its kernels) now, not on the first create.
-        from . import model  # noqa: F401
+        from fnc_service.model import cartographer as model  # noqa: F401
 
         self.registry.restore_all()
         self.registry.ensure_declared()

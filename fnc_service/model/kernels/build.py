@@ -1,4 +1,4 @@
-"""Build ``fnc_service/_aot_kernels.<ext-suffix>.so``: the numba kernels compiled ahead of time.
+"""Build the AOT kernels, ``fnc_service/model/kernels/_aot_kernels.<ext-suffix>.so``.
 
 Usage: ``fnc-service build-kernels [--force]`` (in the environment the daemon runs in,
 after ``pip install``), or ``.venv/bin/python tools/build_kernels.py [--force]`` in a
@@ -35,7 +35,7 @@ from pathlib import Path
 __all__ = ["main"]
 
 PKG = Path(__file__).resolve().parent
-ROOT = PKG.parent  # the checkout, or site-packages of an installed package
+ROOT = PKG.parents[2]  # the checkout, or site-packages of an installed package
 MODULE = "_aot_kernels"
 
 
@@ -45,7 +45,7 @@ class BuildError(Exception):
 
 def _current_hash_of_built() -> int | None:
     """source_hash() of the module present, read in a fresh process (None if unusable)."""
-    code = ("import fnc_service._aot_kernels as m; print(m.source_hash())")
+    code = ("import fnc_service.model.kernels._aot_kernels as m; print(m.source_hash())")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env=env, cwd=ROOT)
@@ -59,11 +59,12 @@ def _exercise() -> None:
     """Run every kernel variant the package calls, through the package's own code."""
     import numpy as np
 
-    from fnc_service import transitions as tr
-    from fnc_service.model import Cartographer
+    from fnc_service.model import kernels
+    from fnc_service.model import transitions as tr
+    from fnc_service.model.cartographer import Cartographer
 
-    if tr.kernel_path() != "jit":
-        raise BuildError(f"expected the numba JIT kernels, got {tr.kernel_path()!r} "
+    if kernels.kernel_path() != "jit":
+        raise BuildError(f"expected the numba JIT kernels, got {kernels.kernel_path()!r} "
                          "(is numba installed?)")
     rng = np.random.default_rng(0)
     for n_cols in (50, (1 << 16) + 10):  # uint16 and int32 arena columns
@@ -82,9 +83,6 @@ def _exercise() -> None:
         # (larger ones are sliced in Python), so the int32 variant needs a one-row store.
         one = tr.SparseTransitions(1, n_cols, merge_min=1)
         one.add_outer_where(np.array([0.5]), rng.random(n_cols), 0.1)
-    d = tr.DenseTransitions(8, 5)
-    d.add_outer(np.array([0, 3]), np.ones(2), np.array([1, 4]), np.ones(2))
-    d.max_into(np.zeros((2, 5)), np.array([0, 1]), np.ones(2), np.zeros((4, 2)))
     for kw in (dict(), dict(reward_boost=True, reward_aggregation="max",
                             uncertainty_before_first_act="zero", trace_floor=0.0),
                dict(storage="sparse", n_rewards=0)):
@@ -101,8 +99,8 @@ def _exercise() -> None:
 
 def _signatures() -> list[tuple[str, object, object]]:
     """(exported name, python function, signature) for every kernel variant used."""
-    from fnc_service import _kernels, _model_kernels
-
+    from fnc_service.model.kernels import model_kernels as _model_kernels
+    from fnc_service.model.kernels import transition_kernels as _kernels
     exports = []
     for mod in (_kernels, _model_kernels):
         for name in mod.__all__:
@@ -160,9 +158,8 @@ def build(force: bool = False) -> int:
         from numba.pycc import CC
     except ImportError as exc:
         raise BuildError(f"numba is not importable ({exc})") from None
-    from fnc_service import transitions as tr
-
-    want = tr._kernel_source_hash()
+    from fnc_service.model import kernels
+    want = kernels.source_hash()
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     target = PKG / (MODULE + suffix)
     if not force and target.exists() and _current_hash_of_built() == want:

@@ -1,6 +1,6 @@
-"""Numba kernels behind :class:`fnc_service.transitions.SparseTransitions` (optional).
+"""Numba kernels behind :class:`fnc_service.model.transitions.SparseTransitions` (optional).
 
-Importing this module imports numba; :mod:`fnc_service.transitions` falls back to its
+Importing this module imports numba; :mod:`fnc_service.model.transitions` falls back to its
 pure-numpy path when that fails or when ``FNC_NO_NUMBA=1`` is set.
 
 Layout (a "gapped CSR", see ``transitions.py``): row r holds ``length[r]`` entries at
@@ -25,8 +25,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 __all__ = ["room_kernel", "add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
-           "max_into_where_kernel", "compact_kernel", "get_kernel",
-           "dense_add_outer_kernel", "dense_max_into_kernel"]
+           "max_into_where_kernel", "compact_kernel", "get_kernel"]
 
 
 @intrinsic
@@ -451,30 +450,3 @@ def max_into_where_kernel(start, length, acols, avals, out, s, thr, occ, slot, d
     weights = np.empty(s.shape[0], dtype=np.float64)
     n_f = _select_above(s, thr, feats, weights)
     _max_rows(start, length, acols, avals, out, feats[:n_f], weights[:n_f], occ, slot, dense)
-
-
-@njit(cache=True, error_model="numpy")
-def dense_add_outer_kernel(a, rows, xs, cols, svals):
-    """DenseTransitions.add_outer: same products, same += as the numpy fancy-index path."""
-    for ia in range(rows.shape[0]):
-        r = rows[ia]
-        x = xs[ia]
-        for b in range(cols.shape[0]):
-            a[r, cols[b]] += x * svals[b]
-
-
-@njit(cache=True, error_model="numpy")
-def dense_max_into_kernel(a, out, feats, weights, occ):
-    """DenseTransitions.max_into: absent entries read 0.0, as in the numpy path."""
-    n_a2 = out.shape[0]
-    n_cols = out.shape[1]
-    for n in range(feats.shape[0]):
-        i = feats[n]
-        w = weights[n]
-        for j in range(n_a2):
-            r = i * n_a2 + j
-            d = 1.0 / (occ[i, j] + 1.0)
-            for k in range(n_cols):
-                t = w * (a[r, k] * d)
-                o = out[j, k]
-                out[j, k] = t if t > o else o

@@ -26,13 +26,12 @@ import socket
 import time
 from pathlib import Path
 
+from fnc_service.storage.snapshots import os_reason
 from protocol.errors import StorageError
-
-from .snapfile import os_reason
 
 __all__ = ["LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"]
 
-log = logging.getLogger("fnc_service.datadir")
+log = logging.getLogger("fnc_service.storage.datadir")
 
 LOCK_NAME = ".fnc-service.lock"
 

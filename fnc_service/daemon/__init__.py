@@ -1,0 +1,14 @@
+"""The daemon: many named instances served over Zenoh.
+
+=====================  ==========================================================
+``cli``                ``fnc-service``: serve, check-config, build-kernels; exit codes
+``config``             the validated service configuration (TOML)
+``zenoh_config``       the Zenoh session configurations derived from it
+``service``            the Zenoh adapter: parses, dispatches, publishes
+``registry``           the named instances of one data directory
+``instance``           one instance: streams, holes, waiting rewards, model and store
+``waiters``            predicts waiting for a ``min_seq``
+``querypool``          the threads that answer queries
+``logs``               logging set-up
+=====================  ==========================================================
+"""
