@@ -54,6 +54,7 @@ from protocol import codec, keys, messages, validate
 from protocol.errors import (
     ConflictError,
     DeliveryError,
+    FieldTypeError,
     FncError,
     InvalidError,
     StorageError,
@@ -212,15 +213,20 @@ class AgentClient(ClientBase):
             raise self._conflict
 
     # ----------------------------------------------------------------- steps
-    def observe(self, sensors: Any, rewards: Any = None) -> int:
-        """Observe a new step; returns its seq. Complete it with :meth:`act`."""
+    def observe(self, sensors: Any, rewards: Any = None, *, end: bool = False) -> int:
+        """Observe a new step; returns its seq. Complete it with :meth:`act`.
+
+        ``end=True``: this observation is the last of its episode (Gymnasium's
+        ``terminated or truncated``; SPEC 3.3): the service learns the transition into it
+        and its rewards, then restarts the traces, and no action follows it (there is
+        then nothing to :meth:`act` on)."""
         with self._lock:
             self._check_writable()
             seq = self._next_seq
-            wire_msg = self._build(seq, sensors, rewards, None)
+            wire_msg = self._build(seq, sensors, rewards, None, end)
             self._send(seq, True, wire_msg)
             self._next_seq = seq + 1
-            self._pending = seq
+            self._pending = None if end else seq
             return seq
 
     def act(self, actions: Any) -> int:
@@ -235,36 +241,39 @@ class AgentClient(ClientBase):
             self._pending = None
             return seq
 
-    def step(self, sensors: Any, rewards: Any = None, actions: Any = None) -> int:
-        """Observe and complete a step in one message; returns its seq."""
+    def step(self, sensors: Any, rewards: Any = None, actions: Any = None, *,
+             end: bool = False) -> int:
+        """Observe and complete a step in one message; returns its seq. ``end=True``:
+        the last observation of its episode (see :meth:`observe`)."""
         with self._lock:
             self._check_writable()
             seq = self._next_seq
-            wire_msg = self._build(seq, sensors, rewards, actions)
+            wire_msg = self._build(seq, sensors, rewards, actions, end)
             self._send(seq, True, wire_msg)
             self._next_seq = seq + 1
-            self._pending = seq if actions is None else None
+            self._pending = seq if actions is None and not end else None
             return seq
 
-    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any) -> dict:
+    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any,
+               end: bool = False) -> dict:
+        """The wire map of a step, checked here with the service's own rules (the
+        instance's dimensions when known), so a bad step fails in the caller."""
+        if type(end) is not bool:
+            raise FieldTypeError("end", "True or False", end)
         rewards = reward_list(rewards, None if self.dims is None else self.dims[2])
-        if self.dims is not None:
-            m, n, k = self.dims
-            if sensors is not None:
-                sensors = validate.unit_vector(sensors, m, "sensors")
-                if rewards is not None:
-                    vals, present = validate.reward_vector(rewards, k, "rewards")
-                    rewards = [float(v) if p else None for v, p in zip(vals, present, strict=True)]
-            if actions is not None:
-                actions = validate.binary_vector(actions, n, "actions")
-        else:
-            if sensors is not None:
-                sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
-            if actions is not None:
-                actions = validate.binary_vector(actions, length_of(actions, "actions"), "actions")
         if sensors is None and rewards is not None:
             raise InvalidError("rewards given without sensors: rewards belong to an observation")
-        return messages.step_to_wire(seq, sensors, rewards, actions)
+        if self.dims is not None:
+            checked = messages.check_step(
+                messages.Step(seq, sensors, rewards, actions, end=end), *self.dims)
+            return messages.step_to_wire(
+                seq, checked.sensors, None if rewards is None else checked.rewards,
+                checked.actions, end=end)
+        if sensors is not None:
+            sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
+        if actions is not None:
+            actions = validate.binary_vector(actions, length_of(actions, "actions"), "actions")
+        return messages.step_to_wire(seq, sensors, rewards, actions, end=end)
 
     def _send(self, seq: int, observes: bool, wire_msg: dict) -> None:
         n = None

@@ -9,6 +9,7 @@ The language-neutral description is ``protocol/SPEC.md``.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +22,7 @@ from .keys import validate_name
 
 __all__ = [
     "Step",
+    "CheckedStep",
     "Reward",
     "WRITER_PATTERN",
     "parse_stream",
@@ -40,7 +42,7 @@ __all__ = [
     "event_to_wire",
 ]
 
-_STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions", "writer", "n"})
+_STEP_KEYS = frozenset({"seq", "sensors", "rewards", "actions", "writer", "n", "end"})
 _REWARD_KEYS = frozenset({"channel", "value", "source", "writer", "n", "at_seq"})
 _INFO_KEYS = frozenset({"writer"})
 #: A writer id (the stream a step or reward message belongs to): like an instance name.
@@ -68,7 +70,9 @@ def _list_or_none(obj: dict, field: str) -> list | None:
 
 @dataclass(frozen=True, slots=True)
 class Step:
-    """One agent step. ``sensors`` set: observe ``seq``; ``actions`` set: complete it."""
+    """One agent step as parsed from the wire (values not yet checked against an
+    instance). ``sensors`` set: observe ``seq``; ``actions`` set: complete it; ``end``:
+    this observation is the last of its episode (SPEC section 3.3)."""
 
     seq: int
     sensors: Any = None
@@ -77,10 +81,49 @@ class Step:
     #: The stream this message belongs to (SPEC section 3): writer id and message number.
     writer: str | None = None
     n: int | None = None
+    end: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class CheckedStep:
+    """A :class:`Step` checked against an instance's dimensions by :func:`check_step`:
+    what an instance applies, with nothing left to check.
+
+    ``sensors``: float64 (M,) in [0, 1]; ``reward_values``/``reward_present``: float64
+    and bool (K,) (0.0 where absent); ``actions``: float64 (N,) of 0/1. ``source`` is the
+    step as received (what a journal records).
+    """
+
+    source: Step
+    sensors: np.ndarray | None
+    reward_values: np.ndarray | None
+    reward_present: np.ndarray | None
+    actions: np.ndarray | None
 
     @property
-    def observes(self) -> bool:
-        return self.sensors is not None
+    def seq(self) -> int:
+        return self.source.seq
+
+    @property
+    def writer(self) -> str | None:
+        return self.source.writer
+
+    @property
+    def n(self) -> int | None:
+        return self.source.n
+
+    @property
+    def end(self) -> bool:
+        return self.source.end
+
+    @property
+    def rewards(self) -> list[float | None] | None:
+        """The rewards as a list of float-or-None (None: no observation)."""
+        if self.reward_values is None or self.reward_present is None:
+            return None
+        return [float(v) if p else None
+                for v, p in zip(self.reward_values.tolist(), self.reward_present.tolist(),
+                                strict=True)]
 
 
 def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
@@ -97,6 +140,12 @@ def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
 
 
 def parse_step(obj: dict) -> Step:
+    """The step in a decoded wire map; InvalidError naming the field otherwise."""
+    step = _parse_step_fast(obj)
+    return step if step is not None else _parse_step(obj)
+
+
+def _parse_step(obj: dict) -> Step:
     _reject_unknown(obj, _STEP_KEYS, "step")
     if "seq" not in obj:
         raise InvalidError("step: missing field 'seq'")
@@ -105,6 +154,9 @@ def parse_step(obj: dict) -> Step:
     sensors = _list_or_none(obj, "sensors")
     rewards = _list_or_none(obj, "rewards")
     actions = _list_or_none(obj, "actions")
+    end = obj.get("end", False)
+    if type(end) is not bool:
+        raise FieldTypeError("end", "true or false", end)
     if sensors is None:
         if rewards is not None:
             raise InvalidError("step: 'rewards' given without 'sensors'; send both in one step")
@@ -112,30 +164,104 @@ def parse_step(obj: dict) -> Step:
             raise InvalidError(
                 "step: needs 'sensors' (observe) or 'actions' (complete), got neither"
             )
-    return Step(seq, sensors, rewards, actions, writer, n)
+        if end:
+            raise InvalidError("step: 'end' marks the last observation of an episode; "
+                               "it needs 'sensors'")
+    return Step(seq, sensors, rewards, actions, writer, n, end)
 
 
-def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> Step:
-    """Validate lengths and values against an instance; returns a Step holding numpy arrays.
+_FLOAT, _INT = float, int
+_WRITER = WRITER_PATTERN.fullmatch
 
-    ``rewards`` becomes a list of float-or-None of length ``n_rewards`` (all None if omitted).
-    """
-    sensors = rewards = actions = None
+
+def _parse_step_fast(obj: dict) -> Step | None:
+    """:func:`_parse_step` for the common well-formed map in a few comparisons; None:
+    anything unusual, so that the full parser decides and names the error."""
+    seq = obj.get("seq")
+    if type(seq) is not _INT or not 0 <= seq <= _MAX_SEQ or not _STEP_KEYS.issuperset(obj):
+        return None
+    sensors, rewards, actions = obj.get("sensors"), obj.get("rewards"), obj.get("actions")
+    if sensors is None and (rewards is not None or actions is None):
+        return None
+    writer, n = obj.get("writer"), obj.get("n")
+    if (writer is not None or n is not None) and (
+            type(writer) is not str or type(n) is not _INT or not 0 <= n <= _MAX_SEQ
+            or not _WRITER(writer)):
+        return None
+    end = obj.get("end", False)
+    if end is not False and (end is not True or sensors is None):
+        return None
+    return Step(seq, sensors, rewards, actions, writer, n, end)
+
+
+def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> CheckedStep:
+    """Validate lengths and values against an instance's dimensions (M, N, K): the one
+    check a step gets. InvalidError naming the field otherwise."""
+    checked = _check_step_fast(step, n_features, n_actions, n_rewards)
+    return checked if checked is not None else _check_step(
+        step, n_features, n_actions, n_rewards)
+
+
+def _check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> CheckedStep:
+    sensors = values = present = actions = None
     if step.sensors is not None:
         sensors = validate.unit_vector(step.sensors, n_features, "sensors")
         if step.rewards is None:
-            rewards = [None] * n_rewards
+            values, present = np.zeros(n_rewards), np.zeros(n_rewards, dtype=bool)
         else:
-            vals, present = validate.reward_vector(step.rewards, n_rewards, "rewards")
-            rewards = [float(v) if p else None for v, p in zip(vals, present, strict=True)]
+            values, present = validate.reward_vector(step.rewards, n_rewards, "rewards")
     if step.actions is not None:
         actions = validate.binary_vector(step.actions, n_actions, "actions")
-    return Step(step.seq, sensors, rewards, actions, step.writer, step.n)
+    return CheckedStep(step, sensors, values, present, actions)
+
+
+def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
+    """:func:`_check_step` for the common message of plain lists, in one Python pass
+    (several times faster than numpy on small vectors). None: anything unusual, so that
+    the full check decides and names the error. Accepts exactly what it accepts, and
+    gives the same arrays (``tests/test_daemon_instance.py`` holds it to that)."""
+    sensors, rewards, actions = step.sensors, step.rewards, step.actions
+    s_arr = a_arr = values = present = None
+    if sensors is not None:
+        if type(sensors) is not list or len(sensors) != m:
+            return None
+        for v in sensors:
+            t = type(v)
+            if (t is not _FLOAT and t is not _INT) or not 0.0 <= v <= 1.0:
+                return None  # also NaN: every comparison with it is False
+        if rewards is None:
+            values, present = np.zeros(k), np.zeros(k, dtype=bool)
+        else:
+            if type(rewards) is not list or len(rewards) != k:
+                return None
+            for v in rewards:
+                if v is None:
+                    continue
+                t = type(v)
+                if (t is not _FLOAT and t is not _INT) or not math.isfinite(v):
+                    return None
+            values = np.array([0.0 if v is None else v for v in rewards], dtype=np.float64)
+            present = np.array([v is not None for v in rewards], dtype=bool)
+        s_arr = np.array(sensors, dtype=np.float64)
+    if actions is not None:
+        if type(actions) is not list or len(actions) != n:
+            return None
+        for v in actions:
+            t = type(v)
+            if (t is not _FLOAT and t is not _INT) or (v != 0 and v != 1):
+                return None
+        a_arr = np.array(actions, dtype=np.float64)
+    return CheckedStep(step, s_arr, values, present, a_arr)
 
 
 def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None,
-                 *, writer: str | None = None, n: int | None = None) -> dict:
+                 *, writer: str | None = None, n: int | None = None, end: bool = False) -> dict:
     out: dict[str, Any] = {"seq": int(seq)}
+    if end:
+        if sensors is None:
+            raise InvalidError("step: 'end' marks the last observation of an episode; "
+                               "it needs 'sensors'")
+        out["end"] = True
     if writer is not None:
         out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
     if sensors is not None:

@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fnc_service.daemon.config import InstanceSpec
-from fnc_service.daemon.instance import Instance, _fast_check
+from fnc_service.daemon.instance import Instance
+from protocol.messages import _check_step, _check_step_fast, _parse_step, _parse_step_fast
 from fnc_service.model import Cartographer
 from fnc_service.storage.store import InstanceStore
 from protocol import messages
@@ -34,10 +35,10 @@ def _vec(elem, n):
 def test_fast_validation_accepts_exactly_what_check_step_accepts(sensors, rewards, actions):
     step = messages.Step(3, sensors, rewards if sensors is not None else None, actions)
     try:
-        ref = messages.check_step(step, M, N, K)
+        ref = _check_step(step, M, N, K)
     except InvalidError:
         ref = None
-    fast = _fast_check(step, M, N, K)
+    fast = _check_step_fast(step, M, N, K)
     if fast is None:
         return  # check_step decides (and names the error)
     assert ref is not None, "the fast path accepted what check_step refuses"
@@ -47,6 +48,9 @@ def test_fast_validation_accepts_exactly_what_check_step_accepts(sensors, reward
         if a is not None:
             assert a.dtype == b.dtype and np.array_equal(a, b)
     assert fast.rewards == ref.rewards
+    if fast.reward_values is not None:
+        assert fast.reward_values.tobytes() == ref.reward_values.tobytes()
+        assert np.array_equal(fast.reward_present, ref.reward_present)
 
 
 def _inst(**kw) -> Instance:
@@ -149,18 +153,18 @@ def test_restore_validates_every_meta_field(tmp_path, field, value):
 
 @settings(max_examples=300, deadline=None)
 @given(obj=st.dictionaries(
-    st.sampled_from(["seq", "sensors", "rewards", "actions", "extra"]),
+    st.sampled_from(["seq", "sensors", "rewards", "actions", "end", "extra"]),
     st.none() | st.integers(-2, 2**64) | st.booleans() | st.floats() | st.text(max_size=2)
     | st.lists(st.floats(0, 1) | st.integers(0, 1) | st.none(), min_size=1, max_size=4)))
 def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
-    from fnc_service.daemon.instance import _fast_parse
-
-    raw = _fast_parse(obj)
-    fast = None if raw is None else _fast_check(raw, 3, 2, 1)
+    raw = _parse_step_fast(obj)
+    fast = None if raw is None else _check_step_fast(raw, 3, 2, 1)
     if fast is None:
-        return  # parse_step / check_step decide
-    ref = messages.check_step(messages.parse_step(obj), 3, 2, 1)  # must not raise
-    assert raw.seq == ref.seq == fast.seq
+        return  # the full parse / check decide
+    parsed = _parse_step(obj)  # must not raise
+    assert parsed == raw
+    ref = _check_step(parsed, 3, 2, 1)  # must not raise
+    assert raw.seq == ref.seq == fast.seq and raw.end == ref.end
     assert fast.rewards == ref.rewards
     for field in ("sensors", "actions"):
         a, b = getattr(fast, field), getattr(ref, field)
@@ -169,10 +173,9 @@ def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
 
 
 def test_the_fast_path_takes_the_usual_messages():
-    from fnc_service.daemon.instance import _fast_parse
-
     for obj in ({"seq": 3, "sensors": [0.5, 1, 0], "rewards": [None], "actions": [1, 0]},
                 {"seq": 4, "sensors": [0.0, 0.25, 1.0]},
-                {"seq": 4, "actions": [0, 1.0]}):
-        raw = _fast_parse(obj)
-        assert raw is not None and _fast_check(raw, 3, 2, 1) is not None, obj
+                {"seq": 4, "actions": [0, 1.0]},
+                {"seq": 5, "sensors": [0.0, 0.25, 1.0], "end": True}):
+        raw = _parse_step_fast(obj)
+        assert raw is not None and _check_step_fast(raw, 3, 2, 1) is not None, obj

@@ -40,7 +40,7 @@ PROTOCOL_NAMES = {
         "parse_instance_key",
     },
     "protocol.messages": {
-        "Step", "Reward", "WRITER_PATTERN", "parse_stream", "parse_info", "PredictRequest",
+        "Step", "CheckedStep", "Reward", "WRITER_PATTERN", "parse_stream", "parse_info", "PredictRequest",
         "Event", "parse_step", "parse_reward",
         "parse_predict", "parse_event", "check_step", "check_predict", "step_to_wire",
         "reward_to_wire", "predict_to_wire", "prediction_to_wire", "event_to_wire",
@@ -55,6 +55,7 @@ CARTOGRAPHER_MEMBERS = {
     "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
     "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
     "nbytes", "trace", "feedback_trace", "feature_trace_ref", "naive_cartographer_options",
+    "end_episode", "state", "from_state",
 }
 
 

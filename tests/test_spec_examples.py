@@ -173,6 +173,11 @@ class SpecModel:
         self.acts += 1
         return [row[:] for row in self.X]
 
+    def end_episode(self) -> None:
+        """Section 15, step 6."""
+        self.f = [0.0] * self.M
+        self.X = [[0.0] * self.n2 for _ in range(self.M)]
+
     def predict(self, s=None):
         s = self.f if s is None else s
         feats = [i for i in range(self.M) if s[i] != 0]
@@ -248,6 +253,10 @@ def test_section_15_as_written_agrees_with_the_service_to_the_bit(create):
             a = [int(v) for v in rng.random(N) < 0.4]
             model.act(a)
             traces[seq] = model.trace(), ref.act(a)
+        if rng.random() < 0.12:  # the episode ends here (section 3.3)
+            model.end_episode()
+            ref.end_episode()
+            pending = False
         if rng.random() < 0.3 and traces:
             k, v = int(rng.integers(K)), round(float(rng.normal()), 3)
             if rng.random() < 0.5:

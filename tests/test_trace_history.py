@@ -21,7 +21,7 @@ CASES = {
 }
 
 
-def _run(params: dict, steps: int, seed: int, window: int, every: int):
+def _run(params: dict, steps: int, seed: int, window: int, every: int, ends: float = 0.0):
     rng = np.random.default_rng(seed)
     model = Cartographer(**params)
     p = model.params
@@ -39,12 +39,16 @@ def _run(params: dict, steps: int, seed: int, window: int, every: int):
         model.act(a)
         hist.record(10 * t + 3, model.feature_trace_ref(), a, model.trace)  # seqs may skip
         exact[10 * t + 3] = model.trace()
+        if rng.random() < ends:  # an episode ends (SPEC 3.3): the traces restart at zero
+            hist.restart(model.trace())
+            model.end_episode()
     return model, hist, exact
 
 
+@pytest.mark.parametrize("ends", [0.0, 0.15], ids=["one-episode", "episodes"])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_the_trace_after_each_kept_step_is_rebuilt_exactly(case):
-    _, hist, exact = _run(CASES[case], steps=300, seed=1, window=200, every=16)
+def test_the_trace_after_each_kept_step_is_rebuilt_exactly(case, ends):
+    _, hist, exact = _run(CASES[case], steps=300, seed=1, window=200, every=16, ends=ends)
     kept = [seq for seq in exact if seq in hist]
     assert len(kept) >= 200 and kept == sorted(kept) and kept[-1] == max(exact)
     for seq in kept:

@@ -172,6 +172,10 @@ def message_vectors() -> dict[str, dict]:
         _msg("step-after-hole", _k("step"), "a newer step while the hole of step 3 is open",
              "event event-gap-hole (resend_from 3); nothing applied", "step_to_wire", 4,
              [1.0, 0.0]),
+        _msg("step-end", _k("step"), "observe step 4, the last of its episode (SPEC 3.3): "
+             "no action follows; the traces restart from zero",
+             "seq 4, pending false, counters.episodes 1", "step_to_wire", 4, [1.0, 0.0],
+             end=True),
         _msg("step-seq-int64-max", _k("step"), "seq 2^63-1, the largest seq; a raw step "
              "(no writer) also ends agentA's hold", "seq 9223372036854775807, writer nil",
              "step_to_wire", INT64_MAX, [0.0, 1.0], actions=[1]),
@@ -374,9 +378,12 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         _wait_info(session, lambda i: i["seq"] == 3 and i["hole"] is None
                    and i["counters"]["auto_completed"] == 1
                    and i["counters"]["rejected"] == 6, "step 3 applied after its resend")
+        put("step-end")
+        _wait_info(session, lambda i: i["seq"] == 4 and not i["pending"]
+                   and i["counters"]["episodes"] == 1, "step 4 ended its episode")
         put("step-seq-int64-max")
         _wait_info(session, lambda i: i["seq"] == INT64_MAX and i["writer"] is None
-                   and i["counters"]["steps"] == 5 and i["counters"]["rejected"] == 6,
+                   and i["counters"]["steps"] == 6 and i["counters"]["rejected"] == 6,
                    "step 2^63-1 applied, 6 refusals counted")
         put("step-unknown-instance")
         data = svc_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import collections
 import inspect
-import math
 import threading
 import time
 from collections import OrderedDict
@@ -70,7 +69,7 @@ __all__ = ["Instance", "build_model", "META_VERSION"]
 #: Version of the ``meta`` map saved with every snapshot.
 META_VERSION = 1
 _COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "feedback",
-             "feedback_duplicates")
+             "feedback_duplicates", "episodes")
 #: Feedback writers whose stream position is remembered (least recently used go first).
 MAX_FEEDBACK_WRITERS = 4096
 #: Rewards that may wait for the step they rate, per instance and per feedback writer.
@@ -321,22 +320,17 @@ class Instance:
     # ------------------------------------------------------------------ intake
     def apply_message(self, obj: dict) -> str:
         """Parse, check and apply one decoded step map (as :meth:`apply_step`)."""
-        m = self.model
-        step = _fast_parse(obj)
-        checked = None if step is None else _fast_check(
-            step, m.n_features, m.n_actions, m.n_rewards)
-        if checked is None:
-            try:
-                step = messages.parse_step(obj)
-            except InvalidError:
-                self._refused_invalid(obj)
-                raise
-            return self.apply_step(step)
-        return self._commit(step, checked)  # type: ignore[arg-type]
+        try:
+            step = messages.parse_step(obj)
+        except InvalidError:
+            self._refused_invalid(obj)
+            raise
+        return self.apply_step(step)
 
     def apply_step(self, step: messages.Step) -> str:
-        """Apply one parsed step; returns ``"applied"``, ``"takeover"`` (applied, and its
-        writer took the instance over: see :attr:`last_takeover`) or ``"duplicate"``.
+        """Check one parsed step against the model's dimensions and apply it; returns
+        ``"applied"``, ``"takeover"`` (applied, and its writer took the instance over:
+        see :attr:`last_takeover`) or ``"duplicate"``.
 
         Raises InvalidError (nothing changed, ``rejected`` counted), GapError /
         ConflictError (refused, see the module docstring) or StorageError (the journal
@@ -344,12 +338,11 @@ class Instance:
         """
         m = self.model
         try:
-            checked = _fast_check(step, m.n_features, m.n_actions, m.n_rewards) or \
-                messages.check_step(step, m.n_features, m.n_actions, m.n_rewards)
+            checked = messages.check_step(step, m.n_features, m.n_actions, m.n_rewards)
         except InvalidError:
             self._refused_invalid(step)
             raise
-        return self._commit(step, checked)
+        return self._commit(checked)
 
     def _refused_invalid(self, msg: messages.Step | dict) -> None:
         """Count an invalid step; the stream number it carries is used up (and journalled)
@@ -378,8 +371,8 @@ class Instance:
             self.writer, self.hole = writer, None
         self.next_n = n + 1  # type: ignore[operator]
 
-    def _commit(self, step: messages.Step, checked: messages.Step) -> str:
-        """Journal and apply a checked step, under the lock (``step``: as received)."""
+    def _commit(self, checked: messages.CheckedStep) -> str:
+        """Journal and apply a checked step, under the lock."""
         with self.lock:
             if self.deleted:
                 raise InvalidError(f"instance {self.name!r} was deleted")
@@ -400,11 +393,14 @@ class Instance:
                 return verdict
             # The message as received (already validated): cheaper than re-encoding the
             # arrays, and replay validates it again into exactly the same arrays.
+            step = checked.source
             record: dict[str, Any] = {"t": "step", "seq": step.seq}
             for field in ("sensors", "rewards", "actions", "writer", "n"):
                 value = getattr(step, field)
                 if value is not None:
                     record[field] = value
+            if step.end:
+                record["end"] = True
             try:
                 self._check_budget(checked)  # counts its refusal
             except InvalidError:  # TooLargeError: judged, so its stream number is used up
@@ -428,7 +424,7 @@ class Instance:
             self._on_advance(self.name)
         return verdict
 
-    def _admit(self, step: messages.Step) -> str:
+    def _admit(self, step: messages.CheckedStep) -> str:
         """``"apply"``, ``"takeover"`` or ``"duplicate"`` for a checked step (lock held);
         raises for a message that must not be applied (nothing changed)."""
         writer, n = step.writer, step.n
@@ -463,7 +459,7 @@ class Instance:
                 resend_from=seq)
         return verdict
 
-    def _advance_stream(self, step: messages.Step) -> str:
+    def _advance_stream(self, step: messages.CheckedStep) -> str:
         """After applying ``step`` (lock held): the stream position, holes, takeovers."""
         if self.hole is not None and _identity(step) == self.hole:
             self.hole = None
@@ -483,7 +479,7 @@ class Instance:
     #: the model may grow past its own or the service's memory limit (None: no limit).
     budget: Callable[[Instance, int], None] | None = None
 
-    def _check_budget(self, step: messages.Step) -> None:
+    def _check_budget(self, step: messages.CheckedStep) -> None:
         """Refuse a classified step (lock held, before it is journalled, so nothing
         changes) whose model growth could pass the memory budget (SPEC §11)."""
         if self.budget is None or step.sensors is None:
@@ -496,7 +492,7 @@ class Instance:
                 self.counters["rejected"] += 1
                 raise
 
-    def _classify(self, step: messages.Step) -> str:
+    def _classify(self, step: messages.CheckedStep) -> str:
         """``"apply"`` or ``"duplicate"``; raises for a completion of an unobserved step."""
         last = self.last_seq
         if step.sensors is not None:
@@ -509,7 +505,7 @@ class Instance:
             return "duplicate"
         return "apply"
 
-    def _apply(self, step: messages.Step) -> bool:
+    def _apply(self, step: messages.CheckedStep) -> bool:
         """Run a classified, checked step on the model (lock held). True if seq advanced."""
         model = self.model
         advanced = False
@@ -518,12 +514,7 @@ class Instance:
                 self._act(self.last_seq, np.zeros(model.n_actions))  # type: ignore[arg-type]
                 self.counters["auto_completed"] += 1
             # check_step validated everything: skip the model's own checks (per-step cost).
-            rewards = step.rewards
-            model.observe_valid(
-                step.sensors,
-                np.array([0.0 if v is None else v for v in rewards], dtype=np.float64),
-                np.array([v is not None for v in rewards], dtype=bool),
-            )
+            model.observe_valid(step.sensors, step.reward_values, step.reward_present)
             self.last_seq = step.seq
             self.pending = True
             self.counters["steps"] += 1
@@ -532,6 +523,14 @@ class Instance:
             self._act(step.seq, step.actions)
             self.pending = False
             self.counters["actions"] += 1
+        if step.end:
+            # The episode ends with this observation (SPEC 3.3): traces restart from zero,
+            # so nothing is learned from it to the next episode's first observation.
+            self.history.restart(model.trace(),
+                                 uncompleted=None if step.actions is not None else step.seq)
+            model.end_episode()
+            self.pending = False
+            self.counters["episodes"] += 1
         self.changes_since_snapshot += 1
         return advanced
 
@@ -748,7 +747,7 @@ class Instance:
         kind = record.get("t") if isinstance(record, dict) else None
         if kind == "step":
             wire = {k: record.get(k) for k in ("seq", "sensors", "rewards", "actions",
-                                               "writer", "n")
+                                               "writer", "n", "end")
                     if record.get(k) is not None}
             checked = messages.check_step(messages.parse_step(wire), self.model.n_features,
                                           self.model.n_actions, self.model.n_rewards)
@@ -887,68 +886,7 @@ class Instance:
         return bool(every_seconds) and now - self.last_snapshot_mono >= every_seconds
 
 
-_FLOAT, _INT = float, int
-_STEP_FIELDS = frozenset(("seq", "sensors", "rewards", "actions", "writer", "n"))
-_WRITER = messages.WRITER_PATTERN.fullmatch
-_MAX_SEQ = 2**63 - 1
-
-
-def _fast_parse(obj: dict) -> messages.Step | None:
-    """``parse_step`` for the common well-formed map; None: let ``parse_step`` decide."""
-    seq = obj.get("seq")
-    if type(seq) is not _INT or not 0 <= seq <= _MAX_SEQ or not _STEP_FIELDS.issuperset(obj):
-        return None
-    sensors, rewards, actions = obj.get("sensors"), obj.get("rewards"), obj.get("actions")
-    if sensors is None and (rewards is not None or actions is None):
-        return None
-    writer, n = obj.get("writer"), obj.get("n")
-    if (writer is not None or n is not None) and (
-            type(writer) is not str or type(n) is not _INT or not 0 <= n <= _MAX_SEQ
-            or not _WRITER(writer)):
-        return None
-    return messages.Step(seq, sensors, rewards, actions, writer, n)
-
-
-def _fast_check(step: messages.Step, m: int, n: int, k: int) -> messages.Step | None:
-    """``check_step`` for the common well-formed message of plain lists, in one Python
-    pass (several times faster than numpy on small vectors). None: anything unusual, so
-    that ``check_step`` decides and names the error. Accepts exactly what it accepts."""
-    sensors, rewards, actions = step.sensors, step.rewards, step.actions
-    s_arr = a_arr = r_out = None
-    if sensors is not None:
-        if type(sensors) is not list or len(sensors) != m:
-            return None
-        for v in sensors:
-            t = type(v)
-            if (t is not _FLOAT and t is not _INT) or not 0.0 <= v <= 1.0:
-                return None  # also NaN: every comparison with it is False
-        if rewards is None:
-            r_out = [None] * k
-        else:
-            if type(rewards) is not list or len(rewards) != k:
-                return None
-            r_out = []
-            for v in rewards:
-                if v is None:
-                    r_out.append(None)
-                    continue
-                t = type(v)
-                if (t is not _FLOAT and t is not _INT) or not math.isfinite(v):
-                    return None
-                r_out.append(float(v))
-        s_arr = np.array(sensors, dtype=np.float64)
-    if actions is not None:
-        if type(actions) is not list or len(actions) != n:
-            return None
-        for v in actions:
-            t = type(v)
-            if (t is not _FLOAT and t is not _INT) or (v != 0 and v != 1):
-                return None
-        a_arr = np.array(actions, dtype=np.float64)
-    return messages.Step(step.seq, s_arr, r_out, a_arr, step.writer, step.n)
-
-
-def _identity(step: messages.Step) -> tuple[int, bool, bool]:
+def _identity(step: messages.CheckedStep) -> tuple[int, bool, bool]:
     """What a resend must repeat to fill a hole: the seq and which parts it carries."""
     return step.seq, step.sensors is not None, step.actions is not None
 

@@ -431,6 +431,16 @@ class Cartographer:
         observation makes a new one), and neither may the caller."""
         return self._f
 
+    def end_episode(self) -> None:
+        """The episode ends (SPEC 3.3): the feature trace s_bar (eq 4) and the
+        feature-action trace X (eq 5) restart from zero, so the next observation learns
+        no transition and no reward from this episode's last step (eq 7 and 11 add
+        nothing with X = 0) and the next act starts a fresh trace. What was learned (the
+        transition sums, occupancies, reward estimates and counters) stays."""
+        self._f = np.zeros(self.n_features)  # a new array: feature_trace_ref stays valid
+        self._x = np.zeros(self._x.shape[0])
+        self._xa = np.zeros(0, dtype=np.int64)
+
     def act(self, actions: Any) -> None:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
         self.act_valid(validate.binary_vector(actions, self.n_actions, "actions"))

@@ -44,6 +44,8 @@ DEFAULT_WINDOW = 10_000
 DEFAULT_MAX_BYTES = 16 * 2**20
 #: Steps per packed block; a copy of the whole trace X starts each block.
 CHECKPOINT_EVERY = 64
+#: Episode ends without an act remembered, to name them when a reward asks for one.
+_ENDED_KEPT = 1024
 #: Up to this many trace rows, a rebuild runs on a dense array (as the model does).
 _DENSE_ROWS = 65_536
 
@@ -94,6 +96,8 @@ class TraceHistory:
         # Steps not packed yet: (seq, s_bar, actions) by reference, after _base.
         self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._base: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0))
+        # seqs of recent episode ends that no act completed (in memory only)
+        self._ended: collections.OrderedDict[int, None] = collections.OrderedDict()
 
     # ----------------------------------------------------------------- recording
     def start(self, rows: np.ndarray, values: np.ndarray) -> None:
@@ -116,6 +120,23 @@ class TraceHistory:
         self._next += 1
         if len(self._pending) >= self.every:
             self._pack(trace())
+
+    def restart(self, trace: tuple[np.ndarray, np.ndarray], *,
+                uncompleted: int | None = None) -> None:
+        """The model's trace X restarts from zero (an episode ended): ``trace`` is X just
+        before. The steps recorded so far are packed into a block of their own (their
+        traces stay available), and the next step's replay starts from zero.
+        ``uncompleted``: the seq of the episode's last step if no act completed it (a
+        lookup of it then says so)."""
+        if uncompleted is not None:
+            self._ended[uncompleted] = None
+            while len(self._ended) > _ENDED_KEPT:
+                self._ended.popitem(last=False)
+        if self.window == 0:
+            return
+        if self._pending:
+            self._pack(trace)
+        self._base = (np.zeros(0, np.int64), np.zeros(0))
 
     def _pack(self, after: tuple[np.ndarray, np.ndarray]) -> None:
         """Pack the pending steps into a block; ``after`` is X after the last of them."""
@@ -167,6 +188,9 @@ class TraceHistory:
         """X right after step ``seq`` was completed, as ``(rows, values)``."""
         index = self._index.get(seq)
         if index is None:
+            if seq in self._ended:
+                raise HistoryError(f"step {seq} ended its episode with no action taken: "
+                                   "there is no trace right after it to rate")
             oldest = self.oldest()
             if oldest is not None and seq < oldest:
                 raise HistoryError(f"step {seq} is older than the feedback window "
