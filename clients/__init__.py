@@ -11,7 +11,7 @@ Every client takes the same keyword-only connection options (``connect=``,
 
 from .admin import AdminClient
 from .agent import AgentClient
-from .config import add_connection_args, client_config, options_from_args
+from .config import ConnectionOptions, add_connection_args, client_config, options_from_args
 from .events import EventStream
 from .feedback import FeedbackClient
 from .outbox import Outbox
@@ -30,4 +30,5 @@ __all__ = [
     "add_connection_args",
     "client_config",
     "options_from_args",
+    "ConnectionOptions",
 ]

@@ -19,19 +19,17 @@ keys, SPEC section 8). Dimensions and ``params`` may be numpy scalars.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from typing import Any
-
-import zenoh
+from typing import Any, Unpack
 
 from protocol import keys, validate
 from protocol.errors import FncError, InvalidError, NotFoundError
 
 from . import wire
 from .base import ClientBase, plain
+from .config import ConnectionKwargs, ConnectionOptions
 from .planner_client import Prediction, predict_query
-from .transport import DEFAULT_TIMEOUT, query_one
+from .transport import query_one
 
 __all__ = ["AdminClient"]
 
@@ -39,26 +37,18 @@ __all__ = ["AdminClient"]
 class AdminClient(ClientBase):
     """Admin operations over one Zenoh session (``service=`` picks one service by id)."""
 
-    def __init__(
-        self,
-        *,
-        service: str | None = None,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
-    ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+    def __init__(self, *, service: str | None = None,
+                 connection: ConnectionOptions | None = None,
+                 **options: Unpack[ConnectionKwargs]) -> None:
+        super().__init__(connection=connection, **options)
         self.service = None if service is None else keys.validate_name(service, "service id")
-        self.timeout = float(timeout)
         self._session = self._open()
 
     # ----------------------------------------------------------------- discovery
     def services(self, *, timeout: float | None = None) -> list[str]:
         """Ids of the services alive now, sorted."""
         self._check_open()
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self._wait(timeout)
         found = set()
         for reply in self._session.liveliness().get(keys.live_all(self.prefix), timeout=wait):
             if reply.ok is None:

@@ -41,12 +41,11 @@ from __future__ import annotations
 
 import collections
 import logging
-import os
 import secrets
 import threading
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Unpack
 
 import zenoh
 
@@ -63,10 +62,10 @@ from protocol.messages import Event
 
 from . import wire
 from .base import ClientBase, length_of, reward_list
+from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
 from .outbox import Outbox
 from .planner_client import PlannerClient, Prediction
-from .transport import DEFAULT_TIMEOUT
 
 __all__ = ["AgentClient"]
 
@@ -80,24 +79,20 @@ class AgentClient(ClientBase):
         self,
         name: str,
         *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
         start_seq: int | None = None,
         validate_steps: bool = True,
         outbox: int = 10_000,
         outbox_timeout: float = 30.0,
         on_event: Callable[[Event], None] | None = None,
         writer: str | None = None,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
     ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
         #: This client's stream id (SPEC 3): random unless given.
         self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
-        self.timeout = float(timeout)
-        self.outbox_timeout = float(outbox_timeout)
+        self.outbox_timeout = check_timeout(outbox_timeout)
         self._lock = threading.RLock()  # one publisher, one order: steps and resends
         self._acked = threading.Condition(self._lock)
         self._matching = threading.Event()
@@ -120,9 +115,7 @@ class AgentClient(ClientBase):
         self._refused: collections.deque[int] = collections.deque(maxlen=1024)
         try:
             # Queries first: they tell us whether the instance exists at all.
-            self._planner = PlannerClient(
-                self.name, prefix=self.prefix, config=self._new_config(), timeout=timeout
-            )
+            self._planner = PlannerClient(self.name, connection=self.connection)
             info = self._planner.info()
             self._streams = "next_n" in info
             self.dims = wire.dims_from_info(info) if validate_steps else None
@@ -448,7 +441,7 @@ class AgentClient(ClientBase):
         reports ``durable_completed``; a service that does not is trusted once it shows
         the step completed (``pending`` false) and ``durable_seq`` at that step.
         """
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self._wait(timeout)
         deadline = time.monotonic() + wait
         with self._lock:
             target, acted, sent_n = self.last_seq, self._pending is None, self._n

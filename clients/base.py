@@ -4,20 +4,17 @@ from __future__ import annotations
 
 import itertools
 import logging
-import os
 import sys
 import threading
 import weakref
-from collections.abc import Sequence
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 import zenoh
 
-from protocol import keys
 from protocol.errors import DeliveryError, FieldTypeError, InvalidError
 
-from .config import client_config
+from .config import ConnectionKwargs, ConnectionOptions
 from .transport import open_session
 
 __all__ = ["ClientBase", "length_of", "plain", "reward_list"]
@@ -98,21 +95,15 @@ class ClientBase:
     """Opens one Zenoh session from the shared config; ``close()`` is idempotent.
 
     Subclasses call :meth:`_open` for each extra session they need (the agent keeps
-    its step stream and its queries apart, see ZENOH-NOTES on head-of-line blocking).
+    its step stream and its queries apart, see docs/zenoh.md on head-of-line blocking).
     """
 
-    def __init__(
-        self,
-        *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-    ) -> None:
-        self.prefix = keys.validate_prefix(prefix)
-        self._connect = connect
-        self._zenoh_config = zenoh_config
-        self._config = config
+    def __init__(self, *, connection: ConnectionOptions | None = None,
+                 **options: Unpack[ConnectionKwargs]) -> None:
+        #: How this client reaches the service (also passed to the clients it opens).
+        self.connection = ConnectionOptions.of(connection, options)
+        self.prefix = self.connection.prefix
+        self.timeout = self.connection.timeout
         self._sessions: list[zenoh.Session] = []
         self._close_lock = threading.Lock()
         self._closed = False
@@ -120,14 +111,13 @@ class ClientBase:
         self._open_key = next(_counter)
         _OPEN[self._open_key] = self
 
-    def _new_config(self) -> zenoh.Config:
-        if self._config is None:
-            # Built once: zenoh.open() does not consume the config, so sessions share it.
-            self._config = client_config(connect=self._connect, zenoh_config=self._zenoh_config)
-        return self._config
+    def _wait(self, timeout: float | None) -> float:
+        """A call's timeout (checked), or this client's default."""
+        return self.connection.wait(timeout)
 
     def _open(self) -> zenoh.Session:
-        session = open_session(self._new_config())
+        # zenoh.open() does not consume the config, so every session shares one.
+        session = open_session(self.connection.zenoh)
         self._sessions.append(session)
         return session
 

@@ -15,28 +15,44 @@ Usage::
 
     conf = client_config(connect="tcp/127.0.0.1:7447")
     parser = argparse.ArgumentParser(); add_connection_args(parser)
-    opts = options_from_args(parser.parse_args())   # .kwargs() for any client, .config()
+    opts = options_from_args(parser.parse_args())   # a ConnectionOptions
+    AgentClient("robot1", connection=opts)           # every client takes one
+
+:class:`ConnectionOptions` is the one object that says how a client reaches the service
+(endpoints, Zenoh file, prefix, a ready ``zenoh.Config``, the default timeout). Every
+client takes it as ``connection=``, or its fields as keywords (``connect=``,
+``zenoh_config=``, ``prefix=``, ``config=``, ``timeout=``; :class:`ConnectionKwargs`);
+a client that opens another (the agent's planner) passes its own on, so both share one
+Zenoh configuration.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
+from typing import Any, TypedDict
 
 import zenoh
 
 from protocol import keys
 from protocol.errors import InvalidError
 
+from .transport import DEFAULT_TIMEOUT
+
 __all__ = [
     "DEFAULT_CONNECT",
     "CONNECT_ENV",
     "CONFIG_ENV",
     "ConnectionOptions",
+    "ConnectionKwargs",
+    "DEFAULT_TIMEOUT",
     "client_config",
+    "check_timeout",
     "add_connection_args",
     "options_from_args",
 ]
@@ -105,19 +121,75 @@ def client_config(
     return conf
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class ConnectionOptions:
-    """What :func:`add_connection_args` parsed: pass as ``**opts.kwargs()`` to any client."""
+    """How a client reaches the service: every client takes one (``connection=``).
 
-    connect: list[str] | None
-    zenoh_config: str | None
-    prefix: str
+    ``connect``: endpoint(s), else ``FNC_CONNECT``, else the file's, else the default;
+    ``zenoh_config``: a Zenoh JSON5 file (else ``ZENOH_CONFIG``); ``prefix``: the
+    service's key prefix; ``config``: a ready ``zenoh.Config`` (then ``connect`` and
+    ``zenoh_config`` are not used); ``timeout``: seconds to wait for a reply when a call
+    does not say. Checked when built: a bad value raises naming it.
+    """
+
+    connect: str | Sequence[str] | None = None
+    zenoh_config: str | os.PathLike[str] | None = None
+    prefix: str = keys.DEFAULT_PREFIX
+    config: zenoh.Config | None = None
+    timeout: float = DEFAULT_TIMEOUT
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "prefix", keys.validate_prefix(self.prefix))
+        object.__setattr__(self, "timeout", check_timeout(self.timeout))
+
+    @classmethod
+    def of(cls, connection: ConnectionOptions | None, options: Mapping[str, Any]
+           ) -> ConnectionOptions:
+        """``connection``, with ``options`` (keywords of :class:`ConnectionKwargs`) over it."""
+        unknown = set(options) - _OPTION_NAMES
+        if unknown:
+            raise TypeError(f"unexpected keyword argument(s) {sorted(unknown)}; connection "
+                            f"options are {sorted(_OPTION_NAMES)}")
+        base = connection if connection is not None else cls()
+        if not isinstance(base, cls):
+            raise TypeError(f"connection: expected a ConnectionOptions, got {base!r:.60}")
+        return replace(base, **options) if options else base
+
+    def wait(self, timeout: float | None) -> float:
+        """A call's timeout: ``timeout`` checked, or this connection's default."""
+        return self.timeout if timeout is None else check_timeout(timeout)
 
     def kwargs(self) -> dict:
+        """The options as keywords (``connect``, ``zenoh_config``, ``prefix``)."""
         return {"connect": self.connect, "zenoh_config": self.zenoh_config, "prefix": self.prefix}
 
-    def config(self) -> zenoh.Config:
+    @functools.cached_property
+    def zenoh(self) -> zenoh.Config:
+        """The Zenoh configuration, built once (sessions opened from it share it)."""
+        if self.config is not None:
+            return self.config
         return client_config(connect=self.connect, zenoh_config=self.zenoh_config)
+
+
+class ConnectionKwargs(TypedDict, total=False):
+    """The keywords every client accepts for its :class:`ConnectionOptions`."""
+
+    connect: str | Sequence[str] | None
+    zenoh_config: str | os.PathLike[str] | None
+    prefix: str
+    config: zenoh.Config | None
+    timeout: float
+
+
+_OPTION_NAMES = frozenset(f.name for f in fields(ConnectionOptions))
+
+
+def check_timeout(timeout: Any) -> float:
+    """A timeout in seconds: a finite number > 0 (ValueError naming it otherwise)."""
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not (
+            math.isfinite(timeout) and timeout > 0):
+        raise ValueError(f"timeout: expected a number of seconds > 0, got {timeout!r}")
+    return float(timeout)
 
 
 def _version() -> str:
@@ -157,8 +229,5 @@ def add_connection_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 
 def options_from_args(args: argparse.Namespace) -> ConnectionOptions:
     """The connection options of a namespace parsed with :func:`add_connection_args`."""
-    return ConnectionOptions(
-        connect=args.connect,
-        zenoh_config=args.zenoh_config,
-        prefix=keys.validate_prefix(args.prefix),
-    )
+    return ConnectionOptions(connect=args.connect, zenoh_config=args.zenoh_config,
+                             prefix=args.prefix)

@@ -25,12 +25,10 @@ from __future__ import annotations
 
 import collections
 import logging
-import os
 import secrets
 import threading
 import time
-from collections.abc import Sequence
-from typing import Any
+from typing import Any, Unpack
 
 import zenoh
 
@@ -40,8 +38,9 @@ from protocol.messages import Event
 
 from . import wire
 from .base import ClientBase
+from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
-from .transport import DEFAULT_TIMEOUT, query_one
+from .transport import query_one
 
 __all__ = ["FeedbackClient"]
 
@@ -55,20 +54,16 @@ class FeedbackClient(ClientBase):
         self,
         name: str,
         *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
         source: str | None = None,
         outbox: int = 10_000,
         outbox_timeout: float = 30.0,
         writer: str | None = None,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
     ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
-        self.timeout = float(timeout)
-        self.outbox_timeout = float(outbox_timeout)
+        self.outbox_timeout = check_timeout(outbox_timeout)
         if isinstance(outbox, bool) or not isinstance(outbox, int) or outbox < 1:
             raise ValueError(f"outbox: expected an integer >= 1, got {outbox!r}")
         self.capacity = outbox
@@ -302,7 +297,7 @@ class FeedbackClient(ClientBase):
     def confirm(self, *, timeout: float | None = None) -> int:
         """Wait until the service made every message sent durable (or refused it); returns
         how many it applied. Raises the first rejection announced, or ``TimeoutError``."""
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self._wait(timeout)
         deadline = time.monotonic() + wait
         problem: BaseException | None = None
         while True:

@@ -15,10 +15,8 @@ Errors the service sends back (``reply_err``) are raised as the matching
 
 from __future__ import annotations
 
-import os
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 import zenoh
@@ -28,6 +26,7 @@ from protocol.errors import FieldTypeError, RemoteError
 
 from . import wire
 from .base import ClientBase, length_of
+from .config import ConnectionKwargs, ConnectionOptions
 from .transport import DEFAULT_TIMEOUT, query_one
 
 __all__ = ["Prediction", "PlannerClient", "prediction_from_wire", "predict_query"]
@@ -120,19 +119,10 @@ def predict_query(
 class PlannerClient(ClientBase):
     """Queries ``predict`` and ``info`` of one instance over its own Zenoh session."""
 
-    def __init__(
-        self,
-        name: str,
-        *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
-    ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+    def __init__(self, name: str, *, connection: ConnectionOptions | None = None,
+                 **options: Unpack[ConnectionKwargs]) -> None:
+        super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
-        self.timeout = float(timeout)
         self._predict_key = keys.predict(self.name, self.prefix)
         self._info_key = keys.info(self.name, self.prefix)
         self._session = self._open()
@@ -156,20 +146,12 @@ class PlannerClient(ClientBase):
         raises ``NotReadyError`` if it has not by then.
         """
         self._check_open()
-        wait = self.timeout if timeout is None else float(timeout)
-        return predict_query(
-            self._session,
-            self._predict_key,
-            sensors,
-            min_seq=min_seq,
-            outcomes=outcomes,
-            timeout=wait,
-        )
+        return predict_query(self._session, self._predict_key, sensors, min_seq=min_seq,
+                             outcomes=outcomes, timeout=self._wait(timeout))
 
     def info(self, *, timeout: float | None = None) -> dict:
         """The instance's ``info`` map: dimensions, params, last seq, counters, snapshot."""
         self._check_open()
-        wait = self.timeout if timeout is None else float(timeout)
-        reply = query_one(self._session, self._info_key, None, timeout=wait)
+        reply = query_one(self._session, self._info_key, None, timeout=self._wait(timeout))
         wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply

@@ -66,6 +66,7 @@ def test_steps_streamed_by_the_agent_predict_like_an_in_process_model(shared_dae
     ref = Cartographer(n_features=M, n_actions=N, n_rewards=K, trace_memory=0.5)
     with AgentClient(instance, connect=shared_daemon.endpoint) as agent:
         assert agent.next_seq == 0
+        assert agent._planner.connection is agent.connection  # one config, two sessions
         for t, (s, r, a) in enumerate(_trace(300, seed=1)):
             ref.observe(s, r)
             if t % 2:  # both ways to send a step: one message, or observe then act

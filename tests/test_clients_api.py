@@ -14,6 +14,7 @@ import clients
 CLIENT_NAMES = {
     "AdminClient", "AgentClient", "CuriousPlanner", "EventStream", "FeedbackClient", "Outbox",
     "PlannerClient", "Prediction", "add_connection_args", "client_config", "options_from_args",
+    "ConnectionOptions",
 }
 MODULES = ["admin", "admin_cli", "agent", "base", "config", "events", "feedback", "feedback_cli",
            "outbox", "planner", "planner_client", "transport", "wire"]
@@ -55,10 +56,20 @@ def test_the_reference_planner_does_not_need_zenoh():
     )
 
 
-def test_client_options_are_keyword_only():
-    for cls in (clients.AgentClient, clients.PlannerClient, clients.FeedbackClient):
+def test_client_options_are_keyword_only_and_the_connection_is_one_object():
+    from clients.config import ConnectionOptions
+
+    for cls in (clients.AgentClient, clients.PlannerClient, clients.FeedbackClient,
+                clients.AdminClient):
         params = list(inspect.signature(cls).parameters.values())
-        assert params[0].name == "name"
-        assert all(p.kind is p.KEYWORD_ONLY for p in params[1:]), cls
-    params = inspect.signature(clients.AdminClient).parameters.values()
-    assert all(p.kind is p.KEYWORD_ONLY for p in params)
+        if cls is not clients.AdminClient:
+            assert params[0].name == "name"
+            params = params[1:]
+        assert all(p.kind is p.KEYWORD_ONLY for p in params[:-1]), cls
+        # the connection options: one object, or its fields as keywords (one TypedDict)
+        assert "connection" in {p.name for p in params}, cls
+        assert params[-1].kind is inspect.Parameter.VAR_KEYWORD and "ConnectionKwargs" in str(
+            params[-1].annotation), cls
+    with pytest.raises(TypeError, match="conect"):
+        clients.PlannerClient("x", conect="tcp/127.0.0.1:1")
+    assert clients.ConnectionOptions is ConnectionOptions

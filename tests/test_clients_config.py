@@ -105,7 +105,7 @@ def test_every_cli_gets_the_same_connection_flags():
         "zenoh_config": None,
         "prefix": "lab/fnc",
     }
-    assert _get(opts.config(), "connect/endpoints") == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
+    assert _get(opts.zenoh, "connect/endpoints") == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     defaults = options_from_args(parser.parse_args([]))
     assert defaults.connect is None and defaults.prefix == "fnc"
 
@@ -114,3 +114,24 @@ def test_a_wildcard_prefix_is_refused():
     parser = add_connection_args(argparse.ArgumentParser())
     with pytest.raises(InvalidError, match="prefix"):
         options_from_args(parser.parse_args(["--prefix", "fnc/*"]))
+
+
+def test_one_connection_object_is_checked_once_and_shared():
+    from clients.config import ConnectionOptions
+
+    opts = ConnectionOptions(connect="tcp/127.0.0.1:1", timeout=2)
+    assert opts.wait(None) == 2.0 and opts.wait(0.5) == 0.5
+    assert opts.zenoh is opts.zenoh  # built once: every session of a client shares it
+    for bad in (0, -1, float("nan"), float("inf"), "5", True):
+        with pytest.raises(ValueError, match="timeout"):
+            ConnectionOptions(timeout=bad)
+        with pytest.raises(ValueError, match="timeout"):
+            opts.wait(bad)
+    with pytest.raises(InvalidError, match="prefix"):
+        ConnectionOptions(prefix="fnc/*")
+    merged = ConnectionOptions.of(opts, {"prefix": "lab/fnc"})
+    assert (merged.prefix, merged.timeout, merged.connect) == ("lab/fnc", 2.0, opts.connect)
+    with pytest.raises(TypeError, match="connetc"):
+        ConnectionOptions.of(None, {"connetc": "tcp/127.0.0.1:1"})
+    with pytest.raises(TypeError, match="ConnectionOptions"):
+        ConnectionOptions.of({"connect": "x"}, {})  # type: ignore[arg-type]
