@@ -22,10 +22,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Unpack
 
-from protocol import keys, validate
+from protocol import keys, replies, validate
 from protocol.errors import FncError, InvalidError, NotFoundError
 
-from . import wire
 from .base import ClientBase, plain
 from .config import ConnectionKwargs, ConnectionOptions
 from .planner_client import Prediction, predict_query
@@ -139,7 +138,7 @@ class AdminClient(ClientBase):
         if preset is not None:
             request["preset"] = preset
         reply = self._one("create", request)
-        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply
 
     def delete(self, name: str) -> dict:
@@ -151,7 +150,7 @@ class AdminClient(ClientBase):
         self._check_open()
         out: list[dict] = []
         for reply in self._any("list", {}):
-            wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+            replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
             for inst in reply.get("instances") or []:
                 if isinstance(inst, dict):
                     out.append({"service": reply.get("service"), **inst})
@@ -176,7 +175,7 @@ class AdminClient(ClientBase):
         reply = query_one(
             self._session, keys.info(keys.validate_name(name), self.prefix), timeout=self.timeout
         )
-        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply
 
     def predict(

@@ -49,7 +49,7 @@ from typing import Any, Unpack
 
 import zenoh
 
-from protocol import codec, keys, messages, validate
+from protocol import codec, keys, messages, replies, validate
 from protocol.errors import (
     ConflictError,
     DeliveryError,
@@ -60,7 +60,6 @@ from protocol.errors import (
 )
 from protocol.messages import Event
 
-from . import wire
 from .base import ClientBase, length_of, reward_list
 from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
@@ -118,8 +117,8 @@ class AgentClient(ClientBase):
             self._planner = PlannerClient(self.name, connection=self.connection)
             info = self._planner.info()
             self._streams = "next_n" in info
-            self.dims = wire.dims_from_info(info) if validate_steps else None
-            durable = wire.durability_from_info(info)
+            self.dims = replies.dims_from_info(info) if validate_steps else None
+            durable = replies.durability_from_info(info)
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
             if durable is not None:
                 self._ack(durable)
@@ -128,7 +127,7 @@ class AgentClient(ClientBase):
                 # given a fixed id): go on with its numbering, or every message up to the
                 # service's next_n would be taken for a resend.
                 self._n = validate.whole_number(info.get("next_n"), "info.next_n", 0)
-            last = wire.last_seq_from_info(info)
+            last = replies.last_seq_from_info(info)
             if start_seq is None:
                 self._next_seq = 0 if last is None else last + 1
             else:
@@ -307,11 +306,11 @@ class AgentClient(ClientBase):
         except (TimeoutError, ConnectionError) as exc:
             log.debug("info for durable_seq failed: %s", exc)
             return
-        durable = wire.durability_from_info(info)
+        durable = replies.durability_from_info(info)
         if durable is not None:
             self._ack(durable)
 
-    def _ack(self, durable: wire.Durability) -> None:
+    def _ack(self, durable: replies.Durability) -> None:
         with self._acked:
             if self._outbox is not None and self._outbox.ack(durable.seq, durable.completed):
                 self._acked.notify_all()
@@ -327,25 +326,25 @@ class AgentClient(ClientBase):
         self._reconnected.set()
 
     def _on_event(self, event: Event) -> None:
-        durable = wire.durability_from_event(event)
-        mine = wire.stream_writer(event) in (None, self.writer)
+        durable = replies.durability_from_event(event)
+        mine = replies.stream_writer(event) in (None, self.writer)
         if durable is not None:
             self._ack(durable)
-        elif wire.conflict_for(event, self.writer) is not None:
-            self._conflict = wire.conflict_for(event, self.writer)
+        elif replies.conflict_for(event, self.writer) is not None:
+            self._conflict = replies.conflict_for(event, self.writer)
             with self._acked:
                 self._acked.notify_all()
             log.error("%s: %s", self.name, self._conflict.message)
-        elif wire.step_gap(event) and mine and self._replay_covers(event):
+        elif replies.step_gap(event) and mine and self._replay_covers(event):
             pass  # refused while a replay from that very point was under way
-        elif (wire.storage_refusal(event) or wire.step_gap(event)) and mine:
+        elif (replies.storage_refusal(event) or replies.step_gap(event)) and mine:
             # A step was not journalled, or one of ours was missed: hold new steps in
             # the outbox and replay from what the service has, once it can take them.
             self._replay_needed()
-        elif wire.storage_recovered(event) and self._need_resend:
+        elif replies.storage_recovered(event) and self._need_resend:
             self._reconnected.set()
-        elif wire.refused_step_seq(event) is not None and mine:
-            seq = wire.refused_step_seq(event)
+        elif replies.refused_step_seq(event) is not None and mine:
+            seq = replies.refused_step_seq(event)
             with self._acked:
                 self._refused.append(seq)  # type: ignore[arg-type]
                 if self._outbox is not None:
@@ -398,7 +397,7 @@ class AgentClient(ClientBase):
         if info.get("storage_error"):
             raise StorageError(f"{self.name}: {info['storage_error']} (resend postponed)")
         with self._lock:
-            durable = wire.durability_from_info(info)
+            durable = replies.durability_from_info(info)
             if durable is not None:
                 self._ack(durable)
             # Messages the service already took (stream position) need no resend.
@@ -457,8 +456,8 @@ class AgentClient(ClientBase):
             except (TimeoutError, ConnectionError) as exc:
                 info, problem = None, exc  # an outage: keep trying until the deadline
             if info is not None:
-                last = wire.last_seq_from_info(info)
-                durable = wire.durability_from_info(info)
+                last = replies.last_seq_from_info(info)
+                durable = replies.durability_from_info(info)
                 if self._is_done(info, target, acted, sent_n, last, durable):
                     return info
             if time.monotonic() >= deadline:
@@ -472,7 +471,7 @@ class AgentClient(ClientBase):
             time.sleep(0.01)
 
     def _is_done(self, info: dict, target: int | None, acted: bool, sent_n: int,
-                 last: int | None, durable: wire.Durability | None) -> bool:
+                 last: int | None, durable: replies.Durability | None) -> bool:
         if self._streams and sent_n:
             # Every message of ours was judged by the service, in our stream.
             done = info.get("writer") == self.writer and info.get("next_n", 0) >= sent_n

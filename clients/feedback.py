@@ -32,11 +32,10 @@ from typing import Any, Unpack
 
 import zenoh
 
-from protocol import codec, keys, messages
+from protocol import codec, keys, messages, replies
 from protocol.errors import DeliveryError, FncError, error_from_wire
 from protocol.messages import Event
 
-from . import wire
 from .base import ClientBase
 from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
@@ -92,10 +91,10 @@ class FeedbackClient(ClientBase):
                               {"writer": self.writer}, timeout=self.timeout) \
                 if writer is not None else self.info()
             self._streams = "next_n" in first
-            self._baseline = wire.feedback_count_from_info(first)
+            self._baseline = replies.feedback_count_from_info(first)
             if self._streams and writer is not None:
                 # A fixed writer id used before (a restarted tool): continue its numbering.
-                self._n = self._n0 = wire.feedback_stream_from_info(first, self.writer)[0]
+                self._n = self._n0 = replies.feedback_stream_from_info(first, self.writer)[0]
             self.events = EventStream(self._session, self.name, prefix=self.prefix)
             self.events.add_callback(self._on_event)
             self._publisher = self._session.declare_publisher(
@@ -248,7 +247,7 @@ class FeedbackClient(ClientBase):
         info = self.info()
         if info.get("storage_error"):
             raise FncError(f"{self.name}: {info['storage_error']} (resend postponed)")
-        nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
+        nxt, durable, waiting = replies.feedback_stream_from_info(info, self.writer)
         with self._lock:
             self._ack(durable)
             if self._outbox and nxt + waiting < self._outbox[0][0]:
@@ -313,7 +312,7 @@ class FeedbackClient(ClientBase):
                 info, problem = None, exc  # an outage: keep trying until the deadline
             if info is not None:
                 if self._streams:
-                    nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
+                    nxt, durable, waiting = replies.feedback_stream_from_info(info, self.writer)
                     with self._lock:
                         self._ack(durable)
                     if durable >= last:
@@ -321,7 +320,7 @@ class FeedbackClient(ClientBase):
                     if nxt + waiting < last:
                         self._replay_needed()  # the service misses some: resend them
                 else:  # a service without streams: count what it applied
-                    applied = wire.feedback_count_from_info(info) - self._baseline
+                    applied = replies.feedback_count_from_info(info) - self._baseline
                     if applied >= sent - refused:
                         return sent - refused
             if time.monotonic() > deadline:

@@ -15,76 +15,19 @@ Errors the service sends back (``reply_err``) are raised as the matching
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Unpack
 
-import numpy as np
 import zenoh
 
-from protocol import keys, messages, validate
-from protocol.errors import FieldTypeError, RemoteError
+from protocol import keys, messages, replies, validate
+from protocol.errors import FieldTypeError
+from protocol.replies import Prediction
 
-from . import wire
 from .base import ClientBase, length_of
 from .config import ConnectionKwargs, ConnectionOptions
 from .transport import DEFAULT_TIMEOUT, query_one
 
-__all__ = ["Prediction", "PlannerClient", "prediction_from_wire", "predict_query"]
-
-
-@dataclass(frozen=True, slots=True)
-class Prediction:
-    """A predict reply as numpy arrays; columns ``N`` and ``N+1`` are do-nothing and average."""
-
-    seq: int | None
-    rewards: np.ndarray  # (N+2,) Q_j, eq (12)
-    uncertainties: np.ndarray  # (N+2,) delta_j, eq (9)-(10)
-    outcomes: np.ndarray | None  # (N+2, M) p(s'_k | a_j), or None when not asked for
-
-    @property
-    def n_actions(self) -> int:
-        """N, the number of real actions."""
-        return int(self.rewards.shape[0]) - 2
-
-    @property
-    def do_nothing(self) -> int:
-        """Column index of the internal do-nothing action."""
-        return self.n_actions
-
-    @property
-    def average(self) -> int:
-        """Column index of the internal average action."""
-        return self.n_actions + 1
-
-
-def _float_array(obj: dict, field: str, ndim: int) -> np.ndarray:
-    try:
-        arr = np.asarray(obj[field], dtype=np.float64)
-    except KeyError:
-        raise RemoteError(f"predict reply: missing field {field!r}") from None
-    except (TypeError, ValueError) as exc:
-        raise RemoteError(f"predict reply: field {field!r} is not numeric ({exc})") from exc
-    if arr.ndim != ndim:
-        raise RemoteError(f"predict reply: field {field!r} has {arr.ndim} dimensions, not {ndim}")
-    return arr
-
-
-def prediction_from_wire(obj: dict) -> Prediction:
-    """Decode a predict reply map, checking its shapes agree."""
-    rewards = _float_array(obj, "rewards", 1)
-    uncertainties = _float_array(obj, "uncertainties", 1)
-    outcomes = None if obj.get("outcomes") is None else _float_array(obj, "outcomes", 2)
-    if rewards.shape != uncertainties.shape or rewards.shape[0] < 2:
-        raise RemoteError(
-            f"predict reply: rewards {rewards.shape} and uncertainties {uncertainties.shape} "
-            "must both have N+2 entries"
-        )
-    if outcomes is not None and outcomes.shape[0] != rewards.shape[0]:
-        raise RemoteError(f"predict reply: outcomes has {outcomes.shape[0]} rows, expected N+2")
-    seq = obj.get("seq")
-    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
-        raise RemoteError(f"predict reply: seq must be an integer or nil, got {seq!r}")
-    return Prediction(seq, rewards, uncertainties, outcomes)
+__all__ = ["Prediction", "PlannerClient", "predict_query"]
 
 
 def predict_query(
@@ -113,7 +56,7 @@ def predict_query(
     request = messages.predict_to_wire(
         sensors=sensors, min_seq=min_seq, outcomes=outcomes, timeout_ms=wait_ms
     )
-    return prediction_from_wire(query_one(session, key, request, timeout=timeout))
+    return replies.parse_prediction(query_one(session, key, request, timeout=timeout))
 
 
 class PlannerClient(ClientBase):
@@ -153,5 +96,5 @@ class PlannerClient(ClientBase):
         """The instance's ``info`` map: dimensions, params, last seq, counters, snapshot."""
         self._check_open()
         reply = query_one(self._session, self._info_key, None, timeout=self._wait(timeout))
-        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply

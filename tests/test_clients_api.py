@@ -17,7 +17,7 @@ CLIENT_NAMES = {
     "ConnectionOptions",
 }
 MODULES = ["admin", "admin_cli", "agent", "base", "config", "events", "feedback", "feedback_cli",
-           "outbox", "planner", "planner_client", "transport", "wire"]
+           "outbox", "planner", "planner_client", "transport"]
 
 
 def test_the_public_names_are_pinned():

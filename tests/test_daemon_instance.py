@@ -11,11 +11,11 @@ from hypothesis import strategies as st
 
 from fnc_service.daemon.config import InstanceSpec
 from fnc_service.daemon.instance import Instance
-from protocol.messages import _check_step, _check_step_fast, _parse_step, _parse_step_fast
 from fnc_service.model import Cartographer
 from fnc_service.storage.store import InstanceStore
 from protocol import messages
 from protocol.errors import InvalidError
+from protocol.messages import _check_step, _check_step_fast, _parse_step, _parse_step_fast
 
 M, N, K = 4, 2, 2
 

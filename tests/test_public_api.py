@@ -15,7 +15,7 @@ import pytest
 PROTOCOL_NAMES = {
     "protocol": {
         "PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
-        "codec", "errors", "keys", "messages", "version",
+        "codec", "errors", "keys", "messages", "replies", "version",
         "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
         "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
         "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
@@ -40,10 +40,16 @@ PROTOCOL_NAMES = {
         "parse_instance_key",
     },
     "protocol.messages": {
-        "Step", "CheckedStep", "Reward", "WRITER_PATTERN", "parse_stream", "parse_info", "PredictRequest",
-        "Event", "parse_step", "parse_reward",
+        "Step", "CheckedStep", "Reward", "WRITER_PATTERN", "parse_stream", "parse_info",
+        "PredictRequest", "Event", "parse_step", "parse_reward",
         "parse_predict", "parse_event", "check_step", "check_predict", "step_to_wire",
         "reward_to_wire", "predict_to_wire", "prediction_to_wire", "event_to_wire",
+    },
+    "protocol.replies": {
+        "Prediction", "parse_prediction", "protocol_from_reply", "Durability", "dims_from_info",
+        "last_seq_from_info", "durability_from_info", "durability_from_event",
+        "feedback_count_from_info", "refused_step_seq", "storage_refusal", "storage_recovered",
+        "step_gap", "stream_writer", "conflict_for", "feedback_stream_from_info",
     },
     "protocol.validate": {
         "unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number",
@@ -113,3 +119,33 @@ def test_prediction_carries_the_three_arrays():
     p = Cartographer(n_features=2, n_actions=1, n_rewards=1).predict()
     assert isinstance(p, Prediction)
     assert {"outcomes", "rewards", "uncertainties"} <= set(dir(p))
+
+
+def test_one_prediction_class_for_the_model_the_wire_and_the_clients():
+    import clients
+    from fnc_service.model import Cartographer, Prediction
+    from protocol import messages, replies
+
+    assert Prediction is replies.Prediction is clients.Prediction
+    p = Cartographer(n_features=3, n_actions=2, n_rewards=1).predict([1.0, 0.0, 0.5])
+    back = replies.parse_prediction(messages.prediction_to_wire(7, p.rewards, p.uncertainties,
+                                                                p.outcomes))
+    assert back.seq == 7 and (back.n_actions, back.do_nothing, back.average) == (2, 2, 3)
+    for field in ("rewards", "uncertainties", "outcomes"):
+        assert getattr(back, field).tobytes() == getattr(p, field).tobytes()
+
+
+@pytest.mark.parametrize("reply, what", [
+    ([], "expected a map"),
+    ({"rewards": [0.0, 0.0, 0.0]}, "uncertainties"),
+    ({"rewards": [0.0, 0.0], "uncertainties": [0.0, 0.0, 0.0]}, "N\\+2"),
+    ({"rewards": ["x", 0, 0], "uncertainties": [0.0, 0.0, 0.0]}, "not numeric"),
+    ({"rewards": [0.0] * 3, "uncertainties": [0.0] * 3, "outcomes": [[0.0]]}, "rows"),
+    ({"rewards": [0.0] * 3, "uncertainties": [0.0] * 3, "seq": True}, "seq"),
+])
+def test_a_malformed_predict_reply_is_refused_naming_the_field(reply, what):
+    from protocol import replies
+    from protocol.errors import RemoteError
+
+    with pytest.raises(RemoteError, match=what):
+        replies.parse_prediction(reply)

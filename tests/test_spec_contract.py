@@ -9,10 +9,9 @@ import zenoh
 from support.wire import Events, admin, info, query, step_publisher, wait_for_seq, wait_until
 
 import protocol
-from clients import wire
 from clients.planner_client import PlannerClient
 from fnc_service.model import Cartographer
-from protocol import codec, keys
+from protocol import codec, keys, replies
 from protocol.errors import InvalidError
 
 _CREATE_FIELDS = ("n_features", "n_actions", "n_rewards", "reward_names", "params", "preset")
@@ -78,7 +77,7 @@ def test_info_and_list_carry_the_protocol_revision(daemon, zsession):
     major, minor = protocol.PROTOCOL_REVISION.split(".")
     assert (int(major), int(minor)) == (protocol.PROTOCOL_VERSION, protocol.PROTOCOL_MINOR)
     with PlannerClient("a", config=daemon.client_config()) as planner:
-        assert wire.protocol_from_reply(planner.info()) == (protocol.PROTOCOL_VERSION,
+        assert replies.protocol_from_reply(planner.info()) == (protocol.PROTOCOL_VERSION,
                                                             protocol.PROTOCOL_MINOR)
 
 
@@ -95,19 +94,20 @@ _INFO = {"n_features": 2, "n_actions": 1, "n_rewards": 1, "seq": None, "durable_
 ])
 def test_clients_use_a_reply_of_their_major_revision(revision):
     reply = dict(_INFO) if revision is None else {**_INFO, "protocol": revision}
-    assert wire.dims_from_info(reply) == (2, 1, 1)
-    assert wire.last_seq_from_info(reply) is None
-    assert wire.durability_from_info(reply) is not None
-    assert wire.feedback_count_from_info(reply) == 0
-    assert wire.feedback_stream_from_info(reply, "w") == (0, 0, 0)
+    assert replies.dims_from_info(reply) == (2, 1, 1)
+    assert replies.last_seq_from_info(reply) is None
+    assert replies.durability_from_info(reply) is not None
+    assert replies.feedback_count_from_info(reply) == 0
+    assert replies.feedback_stream_from_info(reply, "w") == (0, 0, 0)
 
 
 @pytest.mark.parametrize("revision", [
     f"{protocol.PROTOCOL_VERSION + 1}.0", "0.9", "1", "1.x", "v1.1", 1.1, 2, "", " 1.1"])
 def test_clients_refuse_a_reply_of_another_major_or_malformed_revision(revision):
     reply = {**_INFO, "protocol": revision}
-    readers = (wire.dims_from_info, wire.last_seq_from_info, wire.durability_from_info,
-               wire.feedback_count_from_info, lambda r: wire.feedback_stream_from_info(r, "w"))
+    readers = (replies.dims_from_info, replies.last_seq_from_info,
+               replies.durability_from_info, replies.feedback_count_from_info,
+               lambda r: replies.feedback_stream_from_info(r, "w"))
     for read in readers:
         with pytest.raises(protocol.ProtocolVersionError, match="protocol") as err:
             read(reply)

@@ -53,7 +53,6 @@ The model is not thread-safe: the service serialises access per instance.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -67,6 +66,7 @@ from protocol.errors import (
     SnapshotError,
     ValueRangeError,
 )
+from protocol.replies import Prediction
 
 __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
 
@@ -104,19 +104,6 @@ _STORAGE = ("auto", "dense", "sparse")
 DENSE_LIMIT_BYTES = 32 * 2**20
 #: Up to this many feature-action rows, traces are updated as whole arrays.
 WHOLE_TRACE_ROWS = 65536
-
-
-@dataclass(frozen=True, slots=True)
-class Prediction:
-    """What the model expects for each of the N+2 actions (last two: do-nothing, average).
-
-    ``outcomes`` is ``(N+2, M)``: p(s'_k | a_j); ``rewards`` and ``uncertainties``
-    are ``(N+2,)``. The arrays are read-only.
-    """
-
-    outcomes: np.ndarray
-    rewards: np.ndarray
-    uncertainties: np.ndarray
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:

@@ -1,8 +1,15 @@
-"""Reading the service's ``info`` and ``events`` maps: the one place that knows their fields.
+"""Reading what the service sends back: predict replies, ``info`` maps and events.
 
-Field names follow ``protocol/SPEC.md``. A service that does not report ``durable_seq``
-gets None from :func:`durability_from_info`, so a client can tell "not supported" from
-"nothing durable yet" (``Durability(seq=None)``).
+The other direction of :mod:`protocol.messages` (which builds them: ``prediction_to_wire``,
+``event_to_wire``): the one place that knows these fields, shared by the clients and by
+the model (:class:`Prediction` is also what ``Cartographer.predict`` returns). Field names
+follow ``protocol/SPEC.md``. A malformed reply raises :class:`~protocol.errors.RemoteError`
+naming the field. A service that does not report ``durable_seq`` gets None from
+:func:`durability_from_info`, so a client can tell "not supported" from "nothing durable
+yet" (``Durability(seq=None)``)::
+
+    p = parse_prediction(reply)          # p.rewards[:p.n_actions], p.rewards[p.do_nothing]
+    m, n, k = dims_from_info(info)
 """
 
 from __future__ import annotations
@@ -10,11 +17,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.errors import ConflictError, RemoteError
-from protocol.messages import Event
-from protocol.version import check_revision
+import numpy as np
+
+from .errors import ConflictError, RemoteError
+from .messages import Event
+from .version import check_revision
 
 __all__ = [
+    "Prediction",
+    "parse_prediction",
     "protocol_from_reply",
     "Durability",
     "dims_from_info",
@@ -30,6 +41,69 @@ __all__ = [
     "conflict_for",
     "feedback_stream_from_info",
 ]
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """What is expected of each of the N+2 actions (columns ``N`` and ``N+1``: the
+    internal do-nothing and average actions), as numpy arrays.
+
+    ``rewards`` and ``uncertainties``: (N+2,), eq (12) and eq (9)-(10); ``outcomes``:
+    (N+2, M), p(s'_k | a_j), or None when a query did not ask for it; ``seq``: the last
+    observed step a service's reply reflects (None from the model itself, or before any).
+    """
+
+    outcomes: np.ndarray | None
+    rewards: np.ndarray
+    uncertainties: np.ndarray
+    seq: int | None = None
+
+    @property
+    def n_actions(self) -> int:
+        """N, the number of real actions."""
+        return int(self.rewards.shape[0]) - 2
+
+    @property
+    def do_nothing(self) -> int:
+        """Column index of the internal do-nothing action."""
+        return self.n_actions
+
+    @property
+    def average(self) -> int:
+        """Column index of the internal average action."""
+        return self.n_actions + 1
+
+
+def _float_array(obj: dict, field: str, ndim: int) -> np.ndarray:
+    try:
+        arr = np.asarray(obj[field], dtype=np.float64)
+    except KeyError:
+        raise RemoteError(f"predict reply: missing field {field!r}") from None
+    except (TypeError, ValueError) as exc:
+        raise RemoteError(f"predict reply: field {field!r} is not numeric ({exc})") from exc
+    if arr.ndim != ndim:
+        raise RemoteError(f"predict reply: field {field!r} has {arr.ndim} dimensions, not {ndim}")
+    return arr
+
+
+def parse_prediction(obj: dict) -> Prediction:
+    """Decode a predict reply map (``messages.prediction_to_wire``), checking its shapes."""
+    if not isinstance(obj, dict):
+        raise RemoteError(f"predict reply: expected a map, got {type(obj).__name__}")
+    rewards = _float_array(obj, "rewards", 1)
+    uncertainties = _float_array(obj, "uncertainties", 1)
+    outcomes = None if obj.get("outcomes") is None else _float_array(obj, "outcomes", 2)
+    if rewards.shape != uncertainties.shape or rewards.shape[0] < 2:
+        raise RemoteError(
+            f"predict reply: rewards {rewards.shape} and uncertainties {uncertainties.shape} "
+            "must both have N+2 entries"
+        )
+    if outcomes is not None and outcomes.shape[0] != rewards.shape[0]:
+        raise RemoteError(f"predict reply: outcomes has {outcomes.shape[0]} rows, expected N+2")
+    seq = obj.get("seq")
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
+        raise RemoteError(f"predict reply: seq must be an integer or nil, got {seq!r}")
+    return Prediction(outcomes, rewards, uncertainties, seq)
 
 
 def _count(info: dict, field: str) -> int:
