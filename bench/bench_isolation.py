@@ -192,18 +192,16 @@ def _x_taken(session: zenoh.Session) -> int | None:
     return c["steps"] + c["duplicates"] + c["rejected"]
 
 
-def subscriber(y_steps: int, sessions: str, limit: float) -> None:
+def subscriber(y_steps: int, limit: float) -> None:
     for label, zconf in (("rule replaced (before)", _WITHOUT_FORWARD_DROP),
                          ("as shipped (after)", None)):
-        _subscriber_run(label, zconf, y_steps, sessions, limit)
+        _subscriber_run(label, zconf, y_steps, limit)
 
 
-def _subscriber_run(label: str, zconf: str | None, y_steps: int, sessions: str,
-                    limit: float) -> None:
+def _subscriber_run(label: str, zconf: str | None, y_steps: int, limit: float) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "svc.toml"
-        cfg.write_text(f"[service]\nsessions = '{sessions}'\n"
-                       "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
+        cfg.write_text("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
         zpath = None
         if zconf is not None:
             zpath = Path(tmp) / "zenoh.json5"
@@ -286,10 +284,6 @@ def main() -> None:
                     default="all")
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--stuck-queries", type=int, default=400)
-    ap.add_argument("--sessions", default="single",
-                    choices=("single", "split-queries", "split-intake"),
-                    help="[service] sessions of the daemon in the stuck and subscriber "
-                         "scenarios")
     ap.add_argument("--heavy-m", type=int, default=4000)
     ap.add_argument("--heavy-steps", type=int, default=12)
     ap.add_argument("--budget", type=int, default=1_000_000_000,
@@ -303,12 +297,11 @@ def main() -> None:
     print(f"machine: nproc={os.cpu_count()}", flush=True)
     if args.scenario in ("stuck", "all"):
         stuck(args.queries, args.stuck_queries,
-              f"[service]\nsessions = '{args.sessions}'\n"
               "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
     if args.scenario in ("heavy", "all"):
         heavy(args.queries, args.heavy_m, args.heavy_steps, args.budget)
     if args.scenario in ("subscriber", "all"):
-        subscriber(args.y_steps, args.sessions, args.y_limit)
+        subscriber(args.y_steps, args.y_limit)
     if args.scenario in ("parked", "all"):
         parked(args.intake_steps, args.parks)
 

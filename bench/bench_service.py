@@ -479,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zenoh-runtime", metavar="RON",
                     help="ZENOH_RUNTIME for the servers only, e.g. '(rx: (worker_threads: 8))'")
     ap.add_argument("--daemon-config", metavar="TOML",
-                    help="service config for the daemon (e.g. [service] split_sessions = false)")
+                    help="service config for the daemon (TOML)")
     ap.add_argument("--profile", metavar="OUT",
                     help="record the daemon with py-spy during ingestion (.svg, .json or raw)")
     ap.add_argument("--bare-server", nargs="+", metavar="ENDPOINT REPLY_BYTES [WORK_US]",

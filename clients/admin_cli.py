@@ -31,14 +31,12 @@ from protocol.errors import FncError
 
 from .admin import AdminClient
 from .config import add_connection_args, options_from_args
+from .exits import exit_code
 from .planner_client import Prediction
 from .transport import DEFAULT_TIMEOUT
 
-__all__ = ["main", "build_parser", "EXIT_REFUSED", "EXIT_USAGE", "EXIT_UNREACHABLE"]
+__all__ = ["main", "build_parser"]
 
-EXIT_REFUSED = 1
-EXIT_USAGE = 2
-EXIT_UNREACHABLE = 3
 
 
 def _param(text: str) -> tuple[str, Any]:
@@ -229,13 +227,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         opts = options_from_args(args)
         with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
             result = _run(admin, args)
-    except (ConnectionError, TimeoutError) as exc:  # UnreachableError included
-        print(f"fnc {args.command}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except FncError as exc:
-        who = f" from service {exc.service}" if exc.service else ""
-        print(f"fnc {args.command}: error ({exc.code}){who}: {exc.message}", file=sys.stderr)
-        return EXIT_REFUSED
+    except (ConnectionError, TimeoutError, FncError) as exc:  # UnreachableError included
+        return exit_code(exc, f"fnc {args.command}")
     if args.json:
         print(json.dumps(_jsonable(result), indent=2))
     else:

@@ -28,10 +28,10 @@ import tty
 from collections.abc import Iterator, Sequence
 from typing import IO
 
-from protocol.errors import DeliveryError, FncError
+from protocol.errors import FncError
 
-from .admin_cli import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE
 from .config import add_connection_args, options_from_args
+from .exits import EXIT_USAGE, exit_code
 from .feedback import FeedbackClient
 from .transport import DEFAULT_TIMEOUT
 
@@ -206,12 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 client.confirm()
                 rated = "" if args.at_seq is None else f" for step {args.at_seq}"
                 print(f"sent {_fmt(args.value)} to {args.name} channel {args.channel}{rated}")
-    except (ConnectionError, TimeoutError, DeliveryError) as exc:  # UnreachableError too
-        print(f"fnc-feedback: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except FncError as exc:
-        print(f"fnc-feedback: error ({exc.code}): {exc.message}", file=sys.stderr)
-        return EXIT_REFUSED
+    except (ConnectionError, TimeoutError, FncError) as exc:  # Unreachable/DeliveryError too
+        return exit_code(exc, "fnc-feedback")
     return 0
 
 

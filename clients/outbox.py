@@ -98,6 +98,3 @@ class Outbox:
             and not self._entries[0].observes
             and (self._entries[0].seq == seq)
         )
-
-    def clear(self) -> None:
-        self._entries.clear()

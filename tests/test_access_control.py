@@ -307,42 +307,6 @@ def test_router_configs_listen_on_tls_only() -> None:
         assert endpoints and all(e.startswith("tls/") for e in endpoints), (name, endpoints)
 
 
-@pytest.mark.parametrize("mode", ["split-queries", "split-intake"])
-def test_the_daemons_second_session_is_admitted(tmp_path: Path, mode: str) -> None:
-    """With ``[service] sessions`` split, the daemon's second session is a client of its
-    own router (unix socket, user fnc-service): the policy must let it serve."""
-    setup = SecureSetup.create(tmp_path, router_file="router.json5")
-    toml = tmp_path / "fnc.toml"
-    toml.write_text(f'[service]\nsessions = "{mode}"\n')
-    daemon = start_secure_daemon(setup, tmp_path / "data", service_id=SERVICE_ID,
-                                 config_file=toml)
-    try:
-        assert f"sessions={mode}" in daemon.log()
-        sessions = _open_all(setup)
-        try:
-            adm, pl = sessions["admin"], sessions["planner"]
-            _create(adm, AGENT_INSTANCE)
-            pl.put(keys.step(AGENT_INSTANCE), _step(10**6))  # refused
-            pub = step_publisher(sessions["agent"], AGENT_INSTANCE)
-            wait_until(lambda: pub.matching_status.matching, timeout=WAIT, what="agent matched")
-            pub.put(_step(0))
-            sessions["feedback"].put(keys.reward(AGENT_INSTANCE), _reward())
-            wait_until(lambda: info(adm, AGENT_INSTANCE)["counters"]["feedback"] == 1,
-                       timeout=WAIT, what="feedback applied")
-            wait_until(lambda: info(adm, AGENT_INSTANCE)["seq"] == 0, timeout=WAIT,
-                       what="agent step 0")
-            time.sleep(GRACE)
-            got = info(pl, AGENT_INSTANCE)
-            assert got["counters"]["steps"] == 1 and got["counters"]["duplicates"] == 0
-            assert query(pl, keys.predict(AGENT_INSTANCE), {})["seq"] == 0
-            assert _no_replies(pl, keys.admin(SERVICE_ID, "list")) == []
-        finally:
-            for s in sessions.values():
-                s.close()
-    finally:
-        if daemon.running:
-            daemon.stop()
-
 
 # --------------------------------------------------------------------------- authentication
 

@@ -12,7 +12,8 @@ import pytest
 from support.daemon import REPO_ROOT, free_port
 
 from clients.admin import AdminClient
-from clients.admin_cli import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE, main
+from clients.admin_cli import main
+from clients.exits import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE
 
 
 def fnc(capsys, *args: str) -> tuple[int, str, str]:

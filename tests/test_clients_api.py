@@ -16,7 +16,8 @@ CLIENT_NAMES = {
     "PlannerClient", "Prediction", "add_connection_args", "client_config", "options_from_args",
     "ConnectionOptions",
 }
-MODULES = ["admin", "admin_cli", "agent", "base", "config", "events", "feedback", "feedback_cli",
+MODULES = ["admin", "admin_cli", "agent", "base", "config", "events", "exits", "feedback",
+           "feedback_cli",
            "outbox", "planner", "planner_client", "transport"]
 
 

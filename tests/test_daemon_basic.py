@@ -217,23 +217,15 @@ def test_admin_ops_answer_only_their_concrete_key(daemon, zsession):
         query(zsession, keys.info("a"))
 
 
-@pytest.mark.parametrize("sessions", ["split-queries", "split-intake"])
-def test_split_session_modes_serve_the_same_protocol(tmp_path, sessions):
-    from support.daemon import start_daemon
+def test_the_removed_sessions_option_is_refused_naming_it(tmp_path):
+    """``[service] sessions`` (two-session modes, removed) is an unknown key now: a config
+    that still has it is refused at start, naming it, with the config exit code."""
+    from support.daemon import free_port
+
+    from fnc_service.daemon.cli import EXIT_CONFIG, main
 
     cfg = tmp_path / "svc.toml"
-    cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
-    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
-            zenoh.open(d.client_config()) as s:
-        assert f"sessions={sessions}" in d.log()
-        _create(s)
-        trace = _trace(50, seed=7)
-        pub = step_publisher(s, "a")
-        with Events(s, keys.events("a")) as ev:
-            for seq, (sv, r, a) in enumerate(trace):
-                pub.put(codec.encode(step_to_wire(seq, sv, r, a)))
-            pub.put(b"junk")
-            ev.wait_for(lambda e: e["kind"] == "rejected")
-        wait_for_seq(s, "a", 49)
-        _assert_prediction_equals(query(s, keys.predict("a")), _reference(trace))
-        assert d.stop() == 0
+    cfg.write_text("[service]\nsessions = 'split-intake'\n")
+    code = main(["serve", "--config", str(cfg), "--data-dir", str(tmp_path / "data"),
+                 "--listen", f"tcp/127.0.0.1:{free_port()}"])
+    assert code == EXIT_CONFIG

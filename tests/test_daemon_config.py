@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from fnc_service.daemon.config import Config, ConfigError, InstanceSpec, load_config
-from fnc_service.daemon.zenoh_config import front_config, internal_config, listen_endpoints, mode_of
+from fnc_service.daemon.zenoh_config import front_config, listen_endpoints, mode_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,12 +44,9 @@ def test_flags_override_the_file_and_the_file_overrides_the_zenoh_file(tmp_path)
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9100"]
     over = cfg.with_overrides(service_id="flag", listen=["tcp/127.0.0.1:9002"], mode="router")
     assert over.service.id == "flag"
-    conf = front_config(over.zenoh, internal_endpoint="unixsock-stream//tmp/x.sock")
+    conf = front_config(over.zenoh)
     assert mode_of(conf) == "router"
-    assert listen_endpoints(conf) == ["tcp/127.0.0.1:9002", "unixsock-stream//tmp/x.sock"]
-    inner = internal_config(conf, "unixsock-stream//tmp/x.sock")
-    assert mode_of(inner) == "client"
-    assert json.loads(inner.get_json("connect/endpoints")) == ["unixsock-stream//tmp/x.sock"]
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:9002"]
 
 
 @pytest.mark.parametrize("text, words", [
@@ -132,21 +129,20 @@ def _rule(conf, rule_id: str) -> dict | None:
     return next((r for r in rules if r.get("id") == rule_id), None)
 
 
-def test_forwarded_puts_are_droppable_except_on_the_private_intake_link(tmp_path):
+def test_forwarded_puts_are_droppable_on_every_link_to_another_process(tmp_path):
     """Embedded default and a user's Zenoh file alike: puts on the service prefix that
-    the router sends over a network link go DROP; the unix socket of the intake is not
-    in the rule; a user's rule of the same id is kept as written."""
+    the router sends over a link to another process (unix sockets too) go DROP; a user's
+    rule of the same id is kept as written."""
     cfg = load_config(None).with_overrides(service_id="t")
     for section in (cfg.zenoh, load_config(ROOT / "deploy" / "fnc-service.toml").zenoh):
-        conf = front_config(section, internal_endpoint="unixsock-stream//tmp/x.sock",
-                            prefix="lab")
+        conf = front_config(section, prefix="lab")
         rule = _rule(conf, "fnc-forward-drop")
         assert rule is not None
         assert rule["key_exprs"] == ["lab/**"] and rule["flows"] == ["egress"]
         assert set(rule["messages"]) == {"put", "delete"}
         assert rule["overwrite"]["congestion_control"] == "drop"
         assert "tcp" in rule["link_protocols"] and "tls" in rule["link_protocols"]
-        assert "unixsock-stream" not in rule["link_protocols"]
+        assert "unixsock-stream" in rule["link_protocols"]
         assert _rule(conf, "fnc-replies-drop") is not None
     zfile = tmp_path / "z.json5"
     zfile.write_text('{ mode: "router", qos: { network: [ { id: "fnc-forward-drop",'

@@ -5,7 +5,6 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-import pytest
 import zenoh
 from support.wire import Events, admin, info, query, step_publisher, wait_for_seq, wait_until
 
@@ -103,17 +102,13 @@ def test_queries_during_a_step_flood_always_see_a_whole_step(daemon, zsession):
     assert len({r["seq"] for r in replies}) >= 2
 
 
-@pytest.mark.parametrize("sessions", ["single", "split-queries"])
-def test_a_client_that_stops_reading_does_not_stall_other_clients(tmp_path, sessions):
+def test_a_client_that_stops_reading_does_not_stall_other_clients(tmp_path):
     """A separate process sends 400 predicts for a ~1 MB reply and is SIGSTOPped: other
     clients' predicts still come back promptly (before: one waited ~30 s, the daemon's
     BLOCK ``wait_before_close``, because replies were sent on the callback thread)."""
     from support.daemon import start_daemon
 
-    cfg = tmp_path / "svc.toml"
-    cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
-    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
-            zenoh.open(d.client_config()) as s:
+    with start_daemon(tmp_path / "data") as d, zenoh.open(d.client_config()) as s:
         _stuck_client_case(d, s)
 
 
@@ -261,8 +256,7 @@ def test_steps_that_would_grow_a_model_past_the_memory_budget_are_refused(tmp_pa
         assert d.stop() == 0
 
 
-@pytest.mark.parametrize("sessions", ["single", "split-intake"])
-def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_path, sessions):
+def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_path):
     """A separate process subscribes to ``fnc/**`` and is SIGSTOPped; one session floods
     ``fnc/x/step`` with ~3 KB BLOCK puts. Another instance's steps are still applied and
     another session's info is still answered, and every flood step reaches the daemon
@@ -273,9 +267,7 @@ def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_
     from support.daemon import start_daemon
     from support.hostile import StepFlood, release, start_stuck_subscriber
 
-    cfg = tmp_path / "svc.toml"
-    cfg.write_text(f"[service]\nsessions = '{sessions}'\n")
-    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
+    with start_daemon(tmp_path / "data") as d, \
             zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as flooder, \
             zenoh.open(d.client_config()) as planner:
         admin(s, "test", "create", name="x", n_features=2, n_actions=1)

@@ -91,11 +91,6 @@ class ServiceSection(_Section):
     #: instance names this service does not host. "auto": only while no other service is
     #: alive on the same prefix (SPEC section 2); true: always; false: never.
     serve_unknown: bool | Literal["auto"] = "auto"
-    #: "single": one Zenoh session for everything; "split-queries": the queryables on a
-    #: second session (a client of the first on a private unix socket);
-    #: "split-intake": the step/reward subscribers on that second session instead.
-    #: Measured in bench/bench_daemon_sessions.py (see the README).
-    sessions: Literal["single", "split-queries", "split-intake"] = "single"
     #: Threads answering predict/info queries (off the Zenoh callback thread); one
     #: instance uses at most half of them at once, so the others stay served.
     query_threads: int = Field(4, ge=1, le=64, strict=True)

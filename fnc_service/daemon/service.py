@@ -1,14 +1,9 @@
 """The Zenoh adapter: serves protocol v1 for the instances of a :class:`Registry`.
 
-Sessions (``[service] sessions``): by default one Zenoh session (router mode,
-the one clients connect to) holds everything. ``"split-queries"`` moves the
-queryables, ``"split-intake"`` the step/reward subscribers, to a second session,
-a client of the first on a private unix socket. ZENOH-NOTES warns that a flood
-of puts delays queries *on the same session*; that holds for a client that
-publishes and queries on one session, but measured here on the daemon side
-(``bench/bench_daemon_sessions.py``) one session was as fast or faster, and
-"split-intake" made query p99 far worse during a flood (the flood then crosses
-a second link whose BLOCK back-pressure stalls the router), so one is the default.
+One Zenoh session (router mode, the one clients connect to) holds every subscriber,
+queryable and token. Two sessions (queries or intake on a second one, behind a private
+unix socket) were measured and removed: one session was as fast or faster, and intake on
+a second made query p99 far worse during a flood (docs/zenoh.md).
 
 Every callback turns a failure into an event or a ``reply_err`` and never
 raises into Zenoh; nothing here changes a model except through
@@ -21,9 +16,7 @@ raises into Zenoh; nothing here changes a model except through
 from __future__ import annotations
 
 import logging
-import shutil
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -32,12 +25,12 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from fnc_service.daemon.config import Config, ConfigError, InstanceSpec, SessionOpenError
+from fnc_service.daemon.config import Config, InstanceSpec, SessionOpenError
 from fnc_service.daemon.instance import WAITING
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
 from fnc_service.daemon.waiters import Parked, Waiters
-from fnc_service.daemon.zenoh_config import front_config, internal_config, listen_endpoints
+from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
 from protocol import codec, keys, messages
 from protocol.errors import (
     FncError,
@@ -74,10 +67,6 @@ class Service:
                                  max_queued=config.limits.max_queued_queries)
         self.counters = {"bad_key": 0, "unknown_instance": 0, "events": 0}
         self._front: zenoh.Session | None = None
-        self._intake: zenoh.Session | None = None   # step/reward subscribers, events
-        self._queries: zenoh.Session | None = None  # predict/info/admin queryables
-        self._second: zenoh.Session | None = None
-        self._sock_dir: str | None = None
         self._decl: list[Any] = []       # queryables + service token
         self._subs: list[Any] = []       # intake subscribers
         self._tokens: dict[str, Any] = {}
@@ -107,32 +96,16 @@ class Service:
         # encoding) keeps it up to the switch interval after another thread asks for it;
         # every query needs it a few times. Measured in bench/bench_isolation.py (README).
         sys.setswitchinterval(cfg.service.gil_switch_interval_ms / 1000.0)
-        split = cfg.service.sessions != "single"
-        internal = None
         front_conf = front_config(cfg.zenoh, prefix=self.prefix)
-        from fnc_service.daemon.zenoh_config import mode_of
-
-        if split and mode_of(front_conf) != "client":
-            # A short path: unix socket paths are limited to ~107 bytes.
-            self._sock_dir = tempfile.mkdtemp(prefix="fnc-")
-            internal = f"unixsock-stream/{self._sock_dir}/intake.sock"
-        front_conf = front_config(cfg.zenoh, internal_endpoint=internal, prefix=self.prefix)
-        self.endpoints = [e for e in listen_endpoints(front_conf) if e != internal]
+        self.endpoints = listen_endpoints(front_conf)
         try:
             self._front = zenoh.open(front_conf)
-            self._intake = self._queries = self._front
-            if split:
-                self._second = zenoh.open(internal_config(front_conf, internal))
-                if cfg.service.sessions == "split-intake":
-                    self._intake = self._second
-                else:
-                    self._queries = self._second
         except zenoh.ZError as exc:
             self._close_sessions()
             raise SessionOpenError(f"cannot open Zenoh session on {self.endpoints}: {exc}") \
                 from exc
-        log.info("zenoh session open mode=%s endpoints=%s sessions=%s",
-                 front_conf.get_json("mode"), ",".join(self.endpoints), cfg.service.sessions)
+        log.info("zenoh session open mode=%s endpoints=%s",
+                 front_conf.get_json("mode"), ",".join(self.endpoints))
         # Import the model (and compile its kernels) now, not on the first create.
         from fnc_service.model import cartographer as model  # noqa: F401
 
@@ -141,8 +114,6 @@ class Service:
         self.waiters.start()
         self.queries.start()
         self._declare()
-        if self._second is not None:
-            self._await_routes()
         self.registry.start_snapshotter()
         self._durable_thread = threading.Thread(target=self._durable_loop, name="fnc-durable",
                                                 daemon=True)
@@ -151,8 +122,8 @@ class Service:
                  ",".join(self.endpoints), len(self.registry))
 
     def _declare(self) -> None:
-        front, intake, p = self._front, self._intake, self.prefix
-        queries = self._queries
+        front = intake = queries = self._front
+        p = self.prefix
         assert front is not None and intake is not None and queries is not None
         self._intake_open = True
         self._subs.append(intake.declare_subscriber(keys.instance_wildcard("step", p),
@@ -169,25 +140,6 @@ class Service:
         for name in self.registry.names():
             self._on_change(name, True)
         self._decl.append(front.liveliness().declare_token(keys.live_service(self.id, p)))
-
-    def _await_routes(self, timeout: float = 10.0) -> None:
-        """With two sessions, what the second one declared reaches the router a moment
-        later: wait until the front session itself sees it, so "ready" means ready."""
-        front = self._front
-        assert front is not None
-        deadline = time.monotonic() + timeout
-        probe = front.declare_publisher(keys.step("fnc-ready-probe", self.prefix))
-        try:
-            while time.monotonic() < deadline:
-                replies = list(front.get(keys.admin(self.id, "list", self.prefix),
-                                         timeout=1.0))
-                if any(r.ok is not None for r in replies) and probe.matching_status.matching:
-                    return
-                time.sleep(0.01)
-        finally:
-            probe.undeclare()
-        raise ConfigError(f"the second Zenoh session's declarations did not reach the "
-                          f"router within {timeout} s")
 
     def stop(self) -> None:
         """Stop intake, answer parked queries, snapshot every instance, close."""
@@ -220,15 +172,12 @@ class Service:
         log.info("fnc-service stopped id=%s", self.id)
 
     def _close_sessions(self) -> None:
-        for s in (x for x in (self._second, self._front) if x is not None):
+        if self._front is not None:
             try:
-                s.close()
+                self._front.close()
             except zenoh.ZError as exc:
                 log.warning("closing a zenoh session failed: %s", exc)
-        self._front = self._intake = self._queries = self._second = None
-        if self._sock_dir is not None:
-            shutil.rmtree(self._sock_dir, ignore_errors=True)
-            self._sock_dir = None
+        self._front = None
 
     # ------------------------------------------------------------------ registry hooks
     def _on_advance(self, name: str) -> None:
@@ -259,7 +208,7 @@ class Service:
     # ------------------------------------------------------------------ events
     def _event(self, name: str | None, kind: str, reason: str, seq: int | None = None,
                **extra: Any) -> None:
-        session = self._intake
+        session = self._front
         if session is None:
             return
         if name is not None:  # whoever may watch an instance sees no server paths

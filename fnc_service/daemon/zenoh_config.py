@@ -3,8 +3,8 @@
 The only place that turns service settings into ``zenoh.Config`` (and
 ``zenoh.ZError`` into :class:`~fnc_service.daemon.config.ConfigError`)::
 
-    front = front_config(cfg.zenoh, internal_endpoint="unixsock-stream//tmp/x/z.sock")
-    ingest = internal_config(front, "unixsock-stream//tmp/x/z.sock")
+    conf = front_config(cfg.zenoh, prefix="fnc")
+    listen_endpoints(conf)             # ["tcp/127.0.0.1:7447"]
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import zenoh
 from fnc_service.daemon.config import DEFAULT_LISTEN, ConfigError, ZenohSection
 from protocol import keys
 
-__all__ = ["front_config", "internal_config", "listen_endpoints", "mode_of"]
+__all__ = ["front_config", "listen_endpoints", "mode_of"]
 
 
 def _insert(conf: zenoh.Config, path: str, value: Any) -> None:
@@ -39,7 +39,6 @@ def mode_of(conf: zenoh.Config) -> str:
 
 
 _BLOCK_WAIT = "transport/link/tx/queue/congestion_control/block/wait_before_close"
-_DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
 
 #: Zenoh 1.10 gives a reply the QoS of its query (``Query.reply``'s own
 #: ``congestion_control`` is ignored), and a BLOCK reply to a client that stopped reading
@@ -51,9 +50,10 @@ _REPLIES_DROP = {"id": "fnc-replies-drop", "messages": ["query"], "flows": ["ing
                  "overwrite": {"congestion_control": "drop"}}
 
 
-#: The link protocols Zenoh 1.10 names in a ``qos/network`` rule, except the one of the
-#: daemon's private intake link (``unixsock-stream``, see ``front_config``).
-_REMOTE_LINKS = ["tcp", "udp", "tls", "quic", "serial", "unixpipe", "vsock", "ws"]
+#: The link protocols Zenoh 1.10 names in a ``qos/network`` rule: every link to
+#: another process.
+_REMOTE_LINKS = ["tcp", "udp", "tls", "quic", "serial", "unixpipe", "unixsock-stream",
+                 "vsock", "ws"]
 
 
 def _forward_drop(prefix: str) -> dict[str, Any]:
@@ -66,10 +66,9 @@ def _forward_drop(prefix: str) -> dict[str, Any]:
     ``wait_before_close`` (30 s here) on its full queue: no other instance's step was
     applied and info from other sessions got no reply (tests/test_daemon_isolation.py,
     bench/bench_isolation.py ``--scenario subscriber``). With this rule a stuck
-    subscriber loses its own copies. Delivery inside the daemon (``sessions = "single"``:
-    its subscribers are in the router's own session) and over the private
-    ``unixsock-stream`` link to the intake session (``split-intake``) keeps the
-    publisher's BLOCK, so an agent's steps stay loss-free up to the daemon. What this
+    subscriber loses its own copies. Delivery inside the daemon (its subscribers are in
+    the router's own session) keeps the publisher's BLOCK, so an agent's steps stay
+    loss-free up to the daemon. What this
     router forwards to another router over a network link (a fabric) is droppable too."""
     return {"id": "fnc-forward-drop", "messages": ["put", "delete"], "flows": ["egress"],
             "key_exprs": [f"{prefix}/**"], "link_protocols": list(_REMOTE_LINKS),
@@ -94,7 +93,7 @@ def listen_endpoints(conf: zenoh.Config) -> list[str]:
     return [str(e) for e in raw or []]
 
 
-def front_config(section: ZenohSection, *, internal_endpoint: str | None = None,
+def front_config(section: ZenohSection, *,
                  prefix: str = keys.DEFAULT_PREFIX) -> zenoh.Config:
     """The main session: the Zenoh file (or the embedded default), then the section's keys.
 
@@ -121,43 +120,4 @@ def front_config(section: ZenohSection, *, internal_endpoint: str | None = None,
         _insert(conf, "listen/endpoints", list(section.listen))
     if section.connect is not None:
         _insert(conf, "connect/endpoints", list(section.connect))
-    if internal_endpoint is not None:
-        _insert(conf, "listen/endpoints", [*listen_endpoints(conf), internal_endpoint])
-        # The router's queue towards the internal intake session must not close either.
-        _insert(conf, _BLOCK_WAIT, 30_000_000)
-    return conf
-
-
-def internal_config(front: zenoh.Config, endpoint: str | None) -> zenoh.Config:
-    """The second (intake) session: a client of the front session on a private endpoint.
-
-    With ``endpoint=None`` (the front is itself a client) it connects where the front does.
-    Credentials of the front config, if any, are reused so the front's auth admits it.
-    """
-    conf = zenoh.Config()
-    _insert(conf, "mode", "client")
-    if endpoint is not None:
-        _insert(conf, "connect/endpoints", [endpoint])
-    else:
-        raw = _get(front, "connect/endpoints")
-        if isinstance(raw, dict):
-            raw = raw.get("client", [])
-        _insert(conf, "connect/endpoints", list(raw or []))
-        for path in ("transport/link/tls",):
-            value = _get(front, path)
-            if value:
-                _insert(conf, path, value)
-    _insert(conf, "scouting/multicast/enabled", False)
-    for path in ("transport/auth/usrpwd/user", "transport/auth/usrpwd/password"):
-        value = _get(front, path)
-        if value:
-            _insert(conf, path, value)
-    # Steps must not be dropped between the two sessions: see ZENOH-NOTES on BLOCK stalls.
-    _insert(conf, _BLOCK_WAIT, 30_000_000)
-    _replies_drop(conf)  # queries may reach this session first (a front in client mode)
-    # Its replies cross the private link to the front, whose reader (the front's router)
-    # never blocks on them (they are DROP onwards): when many large replies fill that
-    # link, wait for room rather than drop a reply after Zenoh's default 1 ms (measured
-    # with bench_isolation --sessions split-queries: replies to other clients were lost).
-    _insert(conf, _DROP_WAIT, 200_000)
     return conf

@@ -32,7 +32,6 @@ from .daemon import REPO_ROOT, Daemon, free_port
 __all__ = [
     "DEPLOY_DIR",
     "ROLES",
-    "SERVICE_USER",
     "SecureSetup",
     "make_certs",
     "openssl_available",
@@ -47,7 +46,6 @@ ROLES = {
     "feedback": ("feedback-1", "client-feedback.json5"),
     "planner": ("planner-1", "client-planner.json5"),
 }
-SERVICE_USER = "fnc-service"
 
 
 def openssl_available() -> bool:
@@ -109,7 +107,7 @@ class SecureSetup:
     def create(cls, root: Path, *, router_file: str = "router.json5") -> SecureSetup:
         root.mkdir(parents=True, exist_ok=True)
         make_certs(root / "certs")
-        users = [user for user, _ in ROLES.values()] + [SERVICE_USER]
+        users = [user for user, _ in ROLES.values()]
         passwords = {user: secrets.token_urlsafe(12) for user in users}
         users_file = root / "users.txt"
         users_file.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
@@ -129,7 +127,6 @@ class SecureSetup:
         _insert(conf, "transport/link/tls/listen_private_key", str(tls / "server.key"))
         _insert(conf, "transport/link/tls/root_ca_certificate", str(tls / "ca.pem"))
         _insert(conf, "transport/auth/usrpwd/dictionary_file", str(users_file))
-        _insert(conf, "transport/auth/usrpwd/password", passwords[SERVICE_USER])
         # str(Config) is the whole configuration as JSON, which Zenoh reads back as JSON5.
         setup.router_config.write_text(str(conf))
         return setup
