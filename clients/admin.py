@@ -20,19 +20,16 @@ keys, SPEC section 8). Dimensions and ``params`` may be numpy scalars.
 from __future__ import annotations
 
 import builtins
-import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Unpack
 
-import zenoh
-
-from protocol import keys, validate
+from protocol import keys, replies, validate
 from protocol.errors import FncError, InvalidError, NotFoundError
 
-from . import wire
 from .base import ClientBase, plain
+from .config import ConnectionKwargs, ConnectionOptions
 from .planner_client import Prediction, predict_query
-from .transport import DEFAULT_TIMEOUT, query_one
+from .transport import query_one
 
 __all__ = ["AdminClient"]
 
@@ -40,26 +37,18 @@ __all__ = ["AdminClient"]
 class AdminClient(ClientBase):
     """Admin operations over one Zenoh session (``service=`` picks one service by id)."""
 
-    def __init__(
-        self,
-        *,
-        service: str | None = None,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
-    ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+    def __init__(self, *, service: str | None = None,
+                 connection: ConnectionOptions | None = None,
+                 **options: Unpack[ConnectionKwargs]) -> None:
+        super().__init__(connection=connection, **options)
         self.service = None if service is None else keys.validate_name(service, "service id")
-        self.timeout = float(timeout)
         self._session = self._open()
 
     # ----------------------------------------------------------------- discovery
     def services(self, *, timeout: float | None = None) -> list[str]:
         """Ids of the services alive now, sorted."""
         self._check_open()
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self._wait(timeout)
         found = set()
         for reply in self._session.liveliness().get(keys.live_all(self.prefix), timeout=wait):
             if reply.ok is None:
@@ -150,7 +139,7 @@ class AdminClient(ClientBase):
         if preset is not None:
             request["preset"] = preset
         reply = self._one("create", request)
-        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply
 
     def delete(self, name: str) -> dict:
@@ -162,7 +151,7 @@ class AdminClient(ClientBase):
         self._check_open()
         out: list[dict] = []
         for reply in self._any("list", {}):
-            wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+            replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
             for inst in reply.get("instances") or []:
                 if isinstance(inst, dict):
                     out.append({"service": reply.get("service"), **inst})
@@ -188,7 +177,7 @@ class AdminClient(ClientBase):
         reply = query_one(
             self._session, keys.info(keys.validate_name(name), self.prefix), timeout=self.timeout
         )
-        wire.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply
 
     def predict(

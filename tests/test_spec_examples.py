@@ -29,7 +29,7 @@ def _state(m: Cartographer) -> dict:
     M, n2 = m.n_features, m.n_actions + 2
     return {"f": m._f.tolist(), "X": m._x.reshape(M, n2).tolist(),
             "occ": m._occ.reshape(M, n2).tolist(), "Q": m._q.reshape(-1, M, n2)[0].tolist(),
-            "T": m._td.reshape(M, n2, M).tolist()}
+            "T": m._t._a.reshape(M, n2, M).tolist()}
 
 
 def _reply(p, seq) -> dict:
@@ -173,6 +173,11 @@ class SpecModel:
         self.acts += 1
         return [row[:] for row in self.X]
 
+    def end_episode(self) -> None:
+        """Section 15, step 6."""
+        self.f = [0.0] * self.M
+        self.X = [[0.0] * self.n2 for _ in range(self.M)]
+
     def predict(self, s=None):
         s = self.f if s is None else s
         feats = [i for i in range(self.M) if s[i] != 0]
@@ -224,8 +229,8 @@ class SpecModel:
                                                 "storage": "sparse"}},
 ], ids=["paper", "exact", "boost-thresholds", "max-zero-sparse", "preset", "preset-tuned"])
 def test_section_15_as_written_agrees_with_the_service_to_the_bit(create):
-    from fnc_service.config import InstanceSpec
-    from fnc_service.instance import build_model
+    from fnc_service.daemon.config import InstanceSpec
+    from fnc_service.daemon.instance import build_model
 
     M, N, K = 4, 2, 2
     spec = InstanceSpec.model_validate({"name": "x", "n_features": M, "n_actions": N,
@@ -248,6 +253,10 @@ def test_section_15_as_written_agrees_with_the_service_to_the_bit(create):
             a = [int(v) for v in rng.random(N) < 0.4]
             model.act(a)
             traces[seq] = model.trace(), ref.act(a)
+        if rng.random() < 0.12:  # the episode ends here (section 3.3)
+            model.end_episode()
+            ref.end_episode()
+            pending = False
         if rng.random() < 0.3 and traces:
             k, v = int(rng.integers(K)), round(float(rng.normal()), 3)
             if rng.random() < 0.5:
