@@ -9,12 +9,12 @@ Usage::
 Variants, each in fresh interpreters (nothing shared between runs):
 
 * ``aot``: the numba.pycc module, built here from the current sources into a scratch copy
-  of the package (``fnc_service.build_kernels --force``, numba's cache cold), the baseline;
+  of the package (``fnc_service.model.kernels.build --force``, numba's cache cold), the baseline;
 * ``jit-cold``: numba JIT (``FNC_NO_AOT=1``) with an empty ``NUMBA_CACHE_DIR`` each run:
   what the first start after an install costs;
 * ``jit-warm``: the same with the cache left by a previous run;
 * ``numpy``: ``FNC_NO_NUMBA=1``;
-* ``c``: the five model kernels (``_model_kernels.py``) written in C
+* ``c``: the five model kernels (``fnc_service/model/kernels/model_kernels.py``) in C
   (``bench/c_model_kernels.c``, built with gcc here), for measurement only. At M=16 every
   compiled loop of a step is one of them (numba is not imported: ``FNC_NO_AOT=1
   FNC_NO_NUMBA=1``); at M=1000 the sparse store's kernels are not ported, so that row runs
@@ -54,7 +54,7 @@ import json, os, resource, sys, time
 import numpy as np
 sys.path.insert(0, os.environ["BENCH_DIR"])
 from bench_model import _inputs, _ours
-from fnc_service import model as model_mod, transitions
+from fnc_service.model import kernels
 case, variant, trace_file = sys.argv[1:4]
 warm, steps = int(sys.argv[4]), int(sys.argv[5])
 if variant == "c":
@@ -68,7 +68,7 @@ if variant == "c":
         unc, rewards = np.zeros(n2), np.zeros(n2)
         ck.unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2)
         return unc, rewards
-    model_mod._KERNELS = types.SimpleNamespace(
+    kernels._model = types.SimpleNamespace(  # what kernels.model_table() hands the model
         transitions_dense=ck.transitions_dense, rewards_whole=ck.rewards_whole,
         act_whole=ck.act_whole, outcomes_dense=outcomes_dense, unc_rewards=unc_rewards)
 z = np.load(trace_file)
@@ -96,7 +96,7 @@ for a in (p.outcomes, p.rewards, p.uncertainties):
     h.update(np.ascontiguousarray(a).tobytes())
 print(json.dumps({"first": first, "first_cpu": first_cpu, "per_step": per_step,
                   "per_step_cpu": per_step_cpu, "digest": h.hexdigest()[:16],
-                  "kernels": transitions.kernel_path(),
+                  "kernels": kernels.kernel_path(),
                   "numba_imported": "numba" in sys.modules,
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
@@ -121,7 +121,7 @@ def build_aot(work: Path) -> float:
     cache = work / "numba-cache-build"
     env = dict(os.environ, PYTHONPATH=str(work), NUMBA_CACHE_DIR=str(cache))
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "fnc_service.build_kernels", "--force"],
+    r = subprocess.run([sys.executable, "-m", "fnc_service.model.kernels.build", "--force"],
                        cwd=work, env=env, capture_output=True, text=True)
     took = time.perf_counter() - t0
     if r.returncode != 0:
@@ -257,9 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     print("start-up s = wall time from spawning the interpreter to the first step applied; "
           "CPU s = the process's user+system CPU by then (less sensitive to other load)\n"
           "us/step = process CPU time per steady step; wall us = the same by wall clock")
-    print("store = transitions.kernel_path() (the sparse store's kernels; at M=16 the c row "
+    print("store = kernels.kernel_path() (the sparse store's kernels; at M=16 the c row "
           "runs the model kernels in C and no store kernel)")
-    print("build s: aot = fnc_service.build_kernels --force (cold numba cache), c = gcc -O3 "
+    print("build s: aot = fnc_service.model.kernels.build --force (cold numba cache), c = gcc -O3 "
           "of the five model kernels; jit pays its compilation in the cold start-up instead")
     if not digests_ok:
         print("ERROR: some variant gave other bits than aot")

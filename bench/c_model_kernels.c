@@ -1,4 +1,4 @@
-/* The five whole-array model kernels of fnc_service/_model_kernels.py in C, for
+/* The five whole-array model kernels of fnc_service/model/kernels/model_kernels.py in C, for
  * bench/bench_kernel_build.py only (docs/kernels.md): is a plain C extension a possible
  * replacement of numba.pycc? Same loops, same expression order as the numba versions, built
  * without fast-math and with -ffp-contract=off, so the results are bit-identical (the

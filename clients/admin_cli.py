@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="print JSON instead of text")
         return p
 
+    # argparse has no hook for options shared by every subcommand: wrap its method
     sub.add_parser = add_parser  # type: ignore[method-assign]
 
     p = sub.add_parser("create", help="create an instance")

@@ -346,12 +346,11 @@ class AgentClient(ClientBase):
             self._replay_needed()
         elif replies.storage_recovered(event) and self._need_resend:
             self._reconnected.set()
-        elif replies.refused_step_seq(event) is not None and mine:
-            seq = replies.refused_step_seq(event)
+        elif (seq := replies.refused_step_seq(event)) is not None and mine:
             with self._acked:
-                self._refused.append(seq)  # type: ignore[arg-type]
+                self._refused.append(seq)
                 if self._outbox is not None:
-                    self._outbox.discard(seq)  # type: ignore[arg-type]
+                    self._outbox.discard(seq)
                 self._acked.notify_all()
 
     def _replay_covers(self, event: Event) -> bool:
@@ -493,9 +492,10 @@ class AgentClient(ClientBase):
             with self._lock:
                 done = len(self._outbox) == 0 or (
                     durable.completed is None
+                    and target is not None
                     and durable.seq == target
                     and info.get("pending") is False
-                    and self._outbox.only_completion_of(target)  # type: ignore[arg-type]
+                    and self._outbox.only_completion_of(target)
                 )
         return done
 

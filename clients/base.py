@@ -52,6 +52,8 @@ def _register_at_exit() -> None:
         if _at_exit_registered:
             return
         try:
+            # private CPython hook (not in the stubs): runs before non-daemon threads are
+            # joined at exit, which atexit does not
             threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
         except RuntimeError:  # the interpreter is already shutting down
             return

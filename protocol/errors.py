@@ -245,8 +245,8 @@ def error_from_wire(data: Any) -> FncError:
     # Bypass the structured constructors: the remote side already built the text.
     err = cls.__new__(cls)
     FncError.__init__(err, message)
-    if cls in (GapError, ConflictError):
-        err.details = {}  # type: ignore[attr-defined]
+    if isinstance(err, GapError | ConflictError):
+        err.details = {}
     for attr in ("service", "op"):
         if isinstance(data.get(attr), str):
             setattr(err, attr, data[attr])

@@ -51,7 +51,7 @@ _PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes", "timeout_ms"})
 _MAX_SEQ = 2**63 - 1
 
 
-def _reject_unknown(obj: dict, allowed: frozenset, what: str) -> None:
+def _reject_unknown(obj: dict[str, Any], allowed: frozenset[str], what: str) -> None:
     extra = set(obj) - allowed
     if extra:
         raise InvalidError(
@@ -59,7 +59,7 @@ def _reject_unknown(obj: dict, allowed: frozenset, what: str) -> None:
         )
 
 
-def _list_or_none(obj: dict, field: str) -> list | None:
+def _list_or_none(obj: dict[str, Any], field: str) -> list[Any] | None:
     value = obj.get(field)
     if value is None:
         return None
@@ -126,7 +126,7 @@ class CheckedStep:
                                 strict=True)]
 
 
-def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
+def parse_stream(obj: dict[str, Any], what: str) -> tuple[str | None, int | None]:
     """The optional ``(writer, n)`` pair of a step or reward message: both or neither."""
     writer, n = obj.get("writer"), obj.get("n")
     if writer is None and n is None:
@@ -139,13 +139,13 @@ def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
     return writer, validate.whole_number(n, "n", 0, _MAX_SEQ)
 
 
-def parse_step(obj: dict) -> Step:
+def parse_step(obj: dict[str, Any]) -> Step:
     """The step in a decoded wire map; InvalidError naming the field otherwise."""
     step = _parse_step_fast(obj)
     return step if step is not None else _parse_step(obj)
 
 
-def _parse_step(obj: dict) -> Step:
+def _parse_step(obj: dict[str, Any]) -> Step:
     _reject_unknown(obj, _STEP_KEYS, "step")
     if "seq" not in obj:
         raise InvalidError("step: missing field 'seq'")
@@ -174,7 +174,7 @@ _FLOAT, _INT = float, int
 _WRITER = WRITER_PATTERN.fullmatch
 
 
-def _parse_step_fast(obj: dict) -> Step | None:
+def _parse_step_fast(obj: dict[str, Any]) -> Step | None:
     """:func:`_parse_step` for the common well-formed map in a few comparisons; None:
     anything unusual, so that the full parser decides and names the error."""
     seq = obj.get("seq")
@@ -255,7 +255,8 @@ def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
 
 
 def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None,
-                 *, writer: str | None = None, n: int | None = None, end: bool = False) -> dict:
+                 *, writer: str | None = None, n: int | None = None,
+                 end: bool = False) -> dict[str, Any]:
     out: dict[str, Any] = {"seq": int(seq)}
     if end:
         if sensors is None:
@@ -263,7 +264,9 @@ def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: An
                                "it needs 'sensors'")
         out["end"] = True
     if writer is not None:
-        out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
+        if n is None:
+            raise InvalidError("'writer' and 'n' go together; got only 'writer'")
+        out["writer"], out["n"] = writer, int(n)
     if sensors is not None:
         out["sensors"] = np.asarray(sensors, dtype=np.float64).tolist()
         if rewards is not None:
@@ -286,7 +289,7 @@ class Reward:
     at_seq: int | None = None
 
 
-def parse_reward(obj: dict) -> Reward:
+def parse_reward(obj: dict[str, Any]) -> Reward:
     _reject_unknown(obj, _REWARD_KEYS, "reward")
     if "channel" not in obj or "value" not in obj:
         raise InvalidError("reward: needs fields 'channel' and 'value'")
@@ -311,18 +314,20 @@ def parse_reward(obj: dict) -> Reward:
 
 def reward_to_wire(channel: int | str, value: float, source: str | None = None, *,
                    writer: str | None = None, n: int | None = None,
-                   at_seq: int | None = None) -> dict:
+                   at_seq: int | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"channel": channel, "value": float(value)}
     if source is not None:
         out["source"] = source
     if at_seq is not None:
         out["at_seq"] = int(at_seq)
     if writer is not None:
-        out["writer"], out["n"] = writer, int(n)  # type: ignore[arg-type]
+        if n is None:
+            raise InvalidError("'writer' and 'n' go together; got only 'writer'")
+        out["writer"], out["n"] = writer, int(n)
     return out
 
 
-def parse_info(obj: dict) -> str | None:
+def parse_info(obj: dict[str, Any]) -> str | None:
     """An ``info`` request: ``{}`` or ``{writer}`` (adds that writer's feedback stream)."""
     _reject_unknown(obj, _INFO_KEYS, "info")
     writer = obj.get("writer")
@@ -342,7 +347,7 @@ class PredictRequest:
     timeout_ms: int | None = None
 
 
-def parse_predict(obj: dict) -> PredictRequest:
+def parse_predict(obj: dict[str, Any]) -> PredictRequest:
     _reject_unknown(obj, _PREDICT_KEYS, "predict")
     sensors = _list_or_none(obj, "sensors")
     min_seq = obj.get("min_seq")
@@ -374,7 +379,7 @@ def predict_to_wire(
     outcomes: bool = True,
     *,
     timeout_ms: int | None = None,
-) -> dict:
+) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if timeout_ms is not None:
         out["timeout_ms"] = int(timeout_ms)
@@ -389,7 +394,7 @@ def predict_to_wire(
 
 def prediction_to_wire(
     seq: int | None, rewards: np.ndarray, uncertainties: np.ndarray, outcomes: np.ndarray | None
-) -> dict:
+) -> dict[str, Any]:
     """The predict reply: lists of N+2 (and N+2 lists of M); last two columns are internal."""
     return {
         "seq": seq,
@@ -406,10 +411,10 @@ class Event:
     kind: str
     reason: str
     seq: int | None = None
-    extra: dict | None = None
+    extra: dict[str, Any] | None = None
 
 
-def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) -> dict:
+def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": kind, "reason": reason}
     if seq is not None:
         out["seq"] = int(seq)
@@ -417,7 +422,7 @@ def event_to_wire(kind: str, reason: str, seq: int | None = None, **extra: Any) 
     return out
 
 
-def parse_event(obj: dict) -> Event:
+def parse_event(obj: dict[str, Any]) -> Event:
     if not isinstance(obj.get("kind"), str) or not isinstance(obj.get("reason"), str):
         raise InvalidError("event: needs string fields 'kind' and 'reason'")
     seq = obj.get("seq")
@@ -425,7 +430,7 @@ def parse_event(obj: dict) -> Event:
     return Event(obj["kind"], obj["reason"], seq, extra or None)
 
 
-def instance_name(obj: dict, field: str = "name") -> str:
+def instance_name(obj: dict[str, Any], field: str = "name") -> str:
     """The validated instance name in an admin request."""
     if field not in obj:
         raise InvalidError(f"missing field {field!r}")

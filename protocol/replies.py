@@ -74,7 +74,7 @@ class Prediction:
         return self.n_actions + 1
 
 
-def _float_array(obj: dict, field: str, ndim: int) -> np.ndarray:
+def _float_array(obj: dict[str, Any], field: str, ndim: int) -> np.ndarray:
     try:
         arr = np.asarray(obj[field], dtype=np.float64)
     except KeyError:
@@ -86,7 +86,7 @@ def _float_array(obj: dict, field: str, ndim: int) -> np.ndarray:
     return arr
 
 
-def parse_prediction(obj: dict) -> Prediction:
+def parse_prediction(obj: dict[str, Any]) -> Prediction:
     """Decode a predict reply map (``messages.prediction_to_wire``), checking its shapes."""
     if not isinstance(obj, dict):
         raise RemoteError(f"predict reply: expected a map, got {type(obj).__name__}")
@@ -106,7 +106,7 @@ def parse_prediction(obj: dict) -> Prediction:
     return Prediction(outcomes, rewards, uncertainties, seq)
 
 
-def _count(info: dict, field: str) -> int:
+def _count(info: dict[str, Any], field: str) -> int:
     value = info.get(field)
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise RemoteError(f"info reply: {field!r} should be a whole number, got {value!r}")
@@ -121,7 +121,7 @@ def _seq(value: Any, field: str) -> int | None:
     return value
 
 
-def protocol_from_reply(reply: dict) -> tuple[int, int]:
+def protocol_from_reply(reply: dict[str, Any]) -> tuple[int, int]:
     """``(major, minor)`` of an ``info`` or ``list`` reply, by the client rule of SPEC
     section 13: same major, use it (unknown fields are ignored); no ``protocol`` field,
     revision 1.0; another major or a malformed value: ``ProtocolVersionError``. Every
@@ -129,13 +129,13 @@ def protocol_from_reply(reply: dict) -> tuple[int, int]:
     return check_revision(reply.get("protocol"), missing="protocol" not in reply)
 
 
-def dims_from_info(info: dict) -> tuple[int, int, int]:
+def dims_from_info(info: dict[str, Any]) -> tuple[int, int, int]:
     """``(n_features, n_actions, n_rewards)`` of the instance."""
     protocol_from_reply(info)
     return _count(info, "n_features"), _count(info, "n_actions"), _count(info, "n_rewards")
 
 
-def last_seq_from_info(info: dict) -> int | None:
+def last_seq_from_info(info: dict[str, Any]) -> int | None:
     """The last observed seq (None before the first step)."""
     protocol_from_reply(info)
     return _seq(info.get("seq"), "seq")
@@ -158,7 +158,7 @@ def _completed(value: Any) -> bool | None:
     return value if isinstance(value, bool) else None
 
 
-def durability_from_info(info: dict) -> Durability | None:
+def durability_from_info(info: dict[str, Any]) -> Durability | None:
     """The instance's durability, or None if the service does not report ``durable_seq``."""
     protocol_from_reply(info)
     if "durable_seq" not in info:
@@ -179,7 +179,7 @@ def durability_from_event(event: Event) -> Durability | None:
     return Durability(value, _completed(extra.get("durable_completed")))
 
 
-def feedback_count_from_info(info: dict) -> int:
+def feedback_count_from_info(info: dict[str, Any]) -> int:
     """How many feedback messages the instance applied (``counters.feedback``)."""
     protocol_from_reply(info)
     counters = info.get("counters")
@@ -235,7 +235,7 @@ def conflict_for(event: Event, writer: str, topic: str = "step") -> ConflictErro
     return None
 
 
-def feedback_stream_from_info(info: dict, writer: str) -> tuple[int, int, int]:
+def feedback_stream_from_info(info: dict[str, Any], writer: str) -> tuple[int, int, int]:
     """``(next, durable, waiting)`` of ``writer``'s feedback stream in an ``info`` reply."""
     protocol_from_reply(info)
     stream = info.get("feedback_stream")
