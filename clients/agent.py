@@ -131,7 +131,7 @@ class AgentClient(ClientBase):
             if start_seq is None:
                 self._next_seq = 0 if last is None else last + 1
             else:
-                self._next_seq = validate.whole_number(start_seq, "start_seq", 0)
+                self._next_seq = validate.seq_number(start_seq, "start_seq")
             self._pending: int | None = None
             self.events = EventStream(
                 self._planner.session, self.name, prefix=self.prefix, callback=on_event

@@ -43,7 +43,7 @@ def predict_query(
     if not isinstance(outcomes, bool):
         raise FieldTypeError("outcomes", "a bool", outcomes)
     if min_seq is not None:
-        min_seq = validate.whole_number(min_seq, "min_seq", 0)
+        min_seq = validate.seq_number(min_seq, "min_seq")
     if sensors is not None:
         # What can be checked without the instance's size is checked here: a clear local
         # error beats an error reply.

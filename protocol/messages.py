@@ -48,7 +48,7 @@ _INFO_KEYS = frozenset({"writer"})
 #: A writer id (the stream a step or reward message belongs to): like an instance name.
 WRITER_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes", "timeout_ms"})
-_MAX_SEQ = 2**63 - 1
+_MAX_SEQ = validate.SEQ_MAX
 
 
 def _reject_unknown(obj: dict, allowed: frozenset, what: str) -> None:
@@ -136,7 +136,7 @@ def parse_stream(obj: dict, what: str) -> tuple[str | None, int | None]:
                            f"{'writer' if n is None else 'n'}")
     if not isinstance(writer, str) or not WRITER_PATTERN.fullmatch(writer):
         raise FieldTypeError("writer", "1-64 characters of [A-Za-z0-9_.-]", writer)
-    return writer, validate.whole_number(n, "n", 0, _MAX_SEQ)
+    return writer, validate.seq_number(n, "n")
 
 
 def parse_step(obj: dict) -> Step:
@@ -149,7 +149,7 @@ def _parse_step(obj: dict) -> Step:
     _reject_unknown(obj, _STEP_KEYS, "step")
     if "seq" not in obj:
         raise InvalidError("step: missing field 'seq'")
-    seq = validate.whole_number(obj["seq"], "seq", 0, _MAX_SEQ)
+    seq = validate.seq_number(obj["seq"], "seq")
     writer, n = parse_stream(obj, "step")
     sensors = _list_or_none(obj, "sensors")
     rewards = _list_or_none(obj, "rewards")
@@ -305,7 +305,7 @@ def parse_reward(obj: dict) -> Reward:
     writer, n = parse_stream(obj, "reward")
     at_seq = obj.get("at_seq")
     if at_seq is not None:
-        at_seq = validate.whole_number(at_seq, "at_seq", 0, _MAX_SEQ)
+        at_seq = validate.seq_number(at_seq, "at_seq")
     return Reward(channel, value, source, writer, n, at_seq)
 
 
@@ -347,7 +347,7 @@ def parse_predict(obj: dict) -> PredictRequest:
     sensors = _list_or_none(obj, "sensors")
     min_seq = obj.get("min_seq")
     if min_seq is not None:
-        min_seq = validate.whole_number(min_seq, "min_seq", 0, _MAX_SEQ)
+        min_seq = validate.seq_number(min_seq, "min_seq")
     outcomes = obj.get("outcomes", True)
     if outcomes is None:
         outcomes = True
@@ -355,7 +355,7 @@ def parse_predict(obj: dict) -> PredictRequest:
         raise FieldTypeError("outcomes", "a bool", outcomes)
     timeout_ms = obj.get("timeout_ms")
     if timeout_ms is not None:
-        timeout_ms = validate.whole_number(timeout_ms, "timeout_ms", 0, _MAX_SEQ)
+        timeout_ms = validate.seq_number(timeout_ms, "timeout_ms")
     return PredictRequest(sensors, min_seq, outcomes, timeout_ms)
 
 

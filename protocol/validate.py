@@ -15,7 +15,11 @@ import numpy as np
 
 from .errors import DimensionError, FieldTypeError, ValueRangeError
 
-__all__ = ["unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number"]
+__all__ = ["unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number",
+           "SEQ_MAX", "seq_number"]
+
+#: The largest seq, message number or other counter on the wire: int64 (SPEC 17).
+SEQ_MAX = 2**63 - 1
 
 _NUMERIC_KINDS = frozenset("biuf")
 _BINARY = frozenset((0.0, 1.0))
@@ -131,3 +135,9 @@ def whole_number(value: Any, field: str, minimum: int = 0, maximum: int | None =
         hi = "" if maximum is None else f" and <= {maximum}"
         raise ValueRangeError(field, f"an integer >= {minimum}{hi}", iv)
     return iv
+
+
+def seq_number(value: Any, field: str) -> int:
+    """A seq, stream message number, ``min_seq``, ``at_seq``, ``timeout_ms``...: an integer
+    in [0, 2^63-1] (SPEC 17), else an error naming ``field``."""
+    return whole_number(value, field, 0, SEQ_MAX)

@@ -53,6 +53,7 @@ PROTOCOL_NAMES = {
     },
     "protocol.validate": {
         "unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number",
+        "SEQ_MAX", "seq_number",
     },
 }
 
@@ -61,7 +62,7 @@ CARTOGRAPHER_MEMBERS = {
     "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
     "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
     "nbytes", "trace", "feedback_trace", "feature_trace_ref", "naive_cartographer_options",
-    "end_episode", "state", "from_state",
+    "end_episode", "state", "from_state", "predict_valid",
 }
 
 

@@ -783,10 +783,15 @@ class Instance:
 
     # ------------------------------------------------------------------ queries
     def predict(self, req: messages.PredictRequest) -> dict:
-        """The predict reply map; read-only."""
-        req = messages.check_predict(req, self.model.n_features)
+        """The predict reply map; read-only. ``req`` as ``messages.check_predict`` returns
+        it (what-if sensors a checked float64 array), which the service makes once; a
+        request with sensors not checked yet is checked here."""
+        s = req.sensors
+        if s is not None and not (isinstance(s, np.ndarray) and s.dtype == np.float64
+                                  and s.shape == (self.model.n_features,)):
+            req = messages.check_predict(req, self.model.n_features)
         with self.lock:
-            p = self.model.predict(req.sensors)
+            p = self.model.predict_valid(req.sensors)
             seq = self.last_seq
             # Copy under the lock: the arrays may be views of live model state.
             rewards = np.array(p.rewards, dtype=np.float64)

@@ -31,7 +31,7 @@ from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
 from fnc_service.daemon.waiters import Parked, Waiters
 from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
-from protocol import codec, keys, messages
+from protocol import codec, keys, messages, validate
 from protocol.errors import (
     FncError,
     InvalidError,
@@ -281,7 +281,7 @@ class Service:
                 verdict = inst.apply_message(obj)  # counts its own rejections
             except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
                 seq = obj.get("seq")
-                ok = type(seq) is int and 0 <= seq < 2**63  # echo only an int64 (SPEC 1)
+                ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
                 self._reject(name, "step", exc, seq if ok else None, **_stream_of(obj))
                 if inst.takeover_unannounced:  # a writer's invalid message 0 took it over
                     inst.takeover_unannounced = False

@@ -487,11 +487,16 @@ class Cartographer:
 
         Never changes the model.
         """
-        M = self.n_features
         if sensors is None:
+            return self.predict_valid(None)
+        return self.predict_valid(validate.unit_vector(sensors, self.n_features, "sensors"))
+
+    def predict_valid(self, s: np.ndarray | None) -> Prediction:
+        """:meth:`predict` for a what-if vector already checked by ``validate.unit_vector``
+        (float64, M values in [0, 1]; ``protocol.messages.check_predict`` makes one), or
+        None for the current trace."""
+        if s is None:
             s = self._f
-        else:
-            s = validate.unit_vector(sensors, M, "sensors")
         n2 = self._n2
         outcomes = self._t.outcomes(s, self._othr, self._occ, n2)
         zero_u = self.acts == 0 and self._zero_u0
