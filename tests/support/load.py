@@ -163,7 +163,7 @@ def expected_for(plan: Plan, msgs: list[dict], *, visit=None,
     """
     model = plan.reference() if with_model else _NoModel()
     c = dict.fromkeys(("steps", "actions", "auto_completed", "duplicates", "rejected",
-                       "feedback", "feedback_duplicates"), 0)
+                       "feedback", "feedback_duplicates", "episodes"), 0)
     last: int | None = None
     pending = False
     if visit is not None:
