@@ -47,7 +47,8 @@ def pack(magic: bytes, version: int, header: dict, arrays: dict[str, np.ndarray]
     # Views, not tobytes() copies, and the CRC computed part by part: the one copy left
     # (join) and crc32 release the GIL on large buffers, where each extra copy of a large
     # model held it for a few hundred ms (other instances' queries waited).
-    parts += [memoryview(a).cast("B") if a.size else b"" for a in le.values()]
+    parts += [memoryview(a).cast("B") if a.size else b""  # type: ignore[arg-type]  # numpy arrays are buffers; its stubs do not say so
+              for a in le.values()]
     crc = 0
     for part in parts:
         crc = zlib.crc32(part, crc)

@@ -275,7 +275,7 @@ class TraceHistory:
         try:
             nxt = state["next"]
             base = (_a(state["base"][0], np.int64), _a(state["base"][1], np.float64))
-            blocks = collections.deque()
+            blocks: collections.deque[_Block] = collections.deque()
             for item in state["blocks"]:
                 first, seqs, indptr, feats, vals, acts, b0, b1 = item
                 seqs, indptr = _a(seqs, np.int64), _a(indptr, np.int64)

@@ -199,7 +199,7 @@ class SparseTransitions:
         self._cap = np.zeros(self.n_rows, dtype=np.int32)
         # 2-byte columns when they fit (M <= 65536): 10 instead of 12 bytes an entry, and
         # the row scans of add_outer read half the memory
-        self._cols = np.empty(0, dtype=_col_dtype(self.n_cols))
+        self._cols: np.ndarray = np.empty(0, dtype=_col_dtype(self.n_cols))
         self._vals = np.empty(0, dtype=_F64)
         # used slots, sum of caps, entries, dense rows, slots on free lists
         self._st = np.zeros(5, dtype=_I64)
@@ -215,7 +215,8 @@ class SparseTransitions:
         self._promote = max(1, int(np.ceil(dense_fill * self.n_cols)))
         self._slot = np.full(self.n_rows, -1, dtype=_I64)
         self._pool = np.zeros((0, self.n_cols), dtype=_F64)
-        self._scratch = None  # add_outer_where's selection buffers, made on first use
+        # add_outer_where's selection buffers (rows, xs, cols, svals, info), made on first use
+        self._scratch: tuple[np.ndarray, ...] | None = None
         self._longest = 0  # bound on row length for the numpy binary search
         self._touch = np.zeros(self.n_rows, dtype=_I64)  # add_outer call that last grew a row
         self._clock = 0
@@ -489,8 +490,9 @@ class SparseTransitions:
 
     @property
     def nbytes(self) -> int:
-        arrs = (self._start, self._length, self._cap, self._touch, self._cols, self._vals,
-                self._slot, self._pool, self._csize, self._fhead, *(self._scratch or ()))
+        arrs: tuple[np.ndarray, ...] = (
+            self._start, self._length, self._cap, self._touch, self._cols, self._vals,
+            self._slot, self._pool, self._csize, self._fhead, *(self._scratch or ()))
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:

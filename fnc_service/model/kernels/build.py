@@ -31,6 +31,7 @@ import sysconfig
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 __all__ = ["main"]
 
@@ -86,7 +87,7 @@ def _exercise() -> None:
     for kw in (dict(), dict(reward_boost=True, reward_aggregation="max",
                             uncertainty_before_first_act="zero", trace_floor=0.0),
                dict(storage="sparse", n_rewards=0)):
-        opts = dict(n_features=6, n_actions=2, n_rewards=2)
+        opts: dict[str, Any] = dict(n_features=6, n_actions=2, n_rewards=2)
         opts.update(kw)
         m = Cartographer(**opts)
         for step in range(6):
@@ -134,18 +135,18 @@ def _numpy_error_model() -> None:
     """
     from numba.pycc import compiler
 
-    base = compiler.Flags
+    base: Any = compiler.Flags
     if getattr(base, "_fnc_numpy_errors", False):
         return
 
-    class Flags(base):
+    class Flags(base):  # type: ignore[misc,valid-type]  # numba's class, patched at build time
         _fnc_numpy_errors = True
 
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             self.error_model = "numpy"
 
-    compiler.Flags = Flags
+    compiler.Flags = Flags  # type: ignore[misc]
 
 
 def build(force: bool = False) -> int:
