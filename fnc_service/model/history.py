@@ -218,11 +218,10 @@ class TraceHistory:
         average = np.array([n + 1])
         nothing = np.array([n, n + 1])
         dense = self.m * n2 <= _DENSE_ROWS
+        rows, vals = base
+        x = np.zeros(self.m * n2 if dense else 0)
         if dense:
-            x = np.zeros(self.m * n2)
-            x[base[0]] = base[1]
-        else:
-            rows, vals = base
+            x[rows] = vals
         for feats, fv, acts in steps:
             cols = np.flatnonzero(acts)
             cols = nothing if cols.size == 0 else np.concatenate((cols, average))

@@ -139,7 +139,7 @@ def _numpy_error_model() -> None:
     if getattr(base, "_fnc_numpy_errors", False):
         return
 
-    class Flags(base):  # type: ignore[misc,valid-type]  # numba's class, patched at build time
+    class Flags(base):  # numba's class (Any here), patched at build time
         _fnc_numpy_errors = True
 
         def __init__(self, *args, **kwargs):
