@@ -6,6 +6,7 @@
     fnc-service serve --config deploy/fnc-service.toml
     fnc-service serve --listen tcp/127.0.0.1:7500 --data-dir /tmp/fnc --id lab
     fnc-service serve --zenoh-config deploy/zenoh-router.json5 --connect tcp/10.0.0.2:7447
+    fnc-service serve --metrics 127.0.0.1:9464           # Prometheus: /metrics there
     fnc-service build-kernels                          # compile the fast (AOT) kernels once
     fnc-service --version
 
@@ -25,8 +26,8 @@ Exit codes (``deploy/fnc-service.service`` restarts 1 and never 2, 3, 4)::
 
     0  clean stop (SIGTERM, SIGINT, SIGHUP, SIGQUIT: intake stopped, every instance
        snapshotted)
-    1  transient: the Zenoh session could not be opened (e.g. the listen address is
-       still held by a daemon that is exiting), or an unexpected failure
+    1  transient: the Zenoh session, or the metrics endpoint, could not be opened (e.g.
+       the address is still held by a daemon that is exiting), or an unexpected failure
     2  bad configuration (file, flags or the Zenoh config): fix it, then start
     3  the data directory cannot be used (not a directory, cannot be created,
        read-only or not writable): fix it, then start
@@ -91,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--mode", choices=("router", "peer", "client"), help="Zenoh mode")
     serve.add_argument("--data-dir", type=Path, help="where snapshots and journals live")
     serve.add_argument("--id", dest="service_id", help="service id (admin key space)")
+    serve.add_argument("--metrics", metavar="HOST:PORT",
+                       help="serve Prometheus metrics on http://HOST:PORT/metrics, e.g. "
+                            "127.0.0.1:9464 (overrides [metrics] listen)")
     serve.add_argument("--log-level", default="info",
                        choices=("debug", "info", "warning", "error"))
     return parser
@@ -101,7 +105,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config).with_overrides(
         service_id=args.service_id, data_dir=args.data_dir, listen=args.listen,
-        connect=args.connect, zenoh_config=args.zenoh_config, mode=args.mode)
+        connect=args.connect, zenoh_config=args.zenoh_config, mode=args.mode,
+        metrics=args.metrics)
     received: list[int] = []
     snapshot_requests: list[int] = []
 

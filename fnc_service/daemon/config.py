@@ -25,6 +25,10 @@ multicast scouting off and its data under ``./var``. Example (every key optional
     max_model_bytes = 2147483648    # also enforced on growth: a step that could pass it
     max_parked_per_instance = 1000  # predicts waiting for min_seq, per instance
 
+    [metrics]
+    listen = "127.0.0.1:9464"       # Prometheus endpoint http://127.0.0.1:9464/metrics (off
+                                    # when absent; binds exactly this address)
+
     [[instances]]
     name = "bandit"
     n_features = 16
@@ -37,6 +41,7 @@ Every error names the offending key and is raised as :class:`ConfigError`.
 
 from __future__ import annotations
 
+import ipaddress
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -54,11 +59,13 @@ __all__ = [
     "SnapshotSection",
     "JournalSection",
     "LimitsSection",
+    "MetricsSection",
     "InstanceSpec",
     "Config",
     "DEFAULT_LISTEN",
     "PRESETS",
     "load_config",
+    "metrics_address",
 ]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -71,7 +78,8 @@ class ConfigError(InvalidError):
 
 
 class SessionOpenError(ConfigError):
-    """Zenoh could not open the service's session (e.g. its listen address is in use).
+    """Zenoh could not open the service's session (e.g. its listen address is in use), or
+    the metrics endpoint could not bind its address.
     Unlike other configuration errors this may pass by itself: the CLI exits with the
     code systemd restarts."""
 
@@ -163,6 +171,47 @@ class LimitsSection(_Section):
     max_parked: int = Field(10_000, ge=1, strict=True)
 
 
+def metrics_address(text: str) -> tuple[str, int]:
+    """``(host, port)`` of a metrics ``listen`` address: ``HOST:PORT`` with HOST an IP
+    address (IPv6 in brackets: ``[::1]:9464``) or ``localhost``, PORT in 1..65535. No
+    empty host: binding every interface must be asked for (``0.0.0.0:9464``)."""
+    example = 'e.g. "127.0.0.1:9464" or "[::1]:9464"'
+    if not isinstance(text, str):
+        raise ValueError(f"expected a string HOST:PORT ({example}), got {text!r}")
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"expected HOST:PORT ({example}), got {text!r}")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+        if not _is_ip(host, 6):
+            raise ValueError(f"{text!r}: {host!r} in brackets is not an IPv6 address")
+    elif host != "localhost" and not _is_ip(host, 4):
+        raise ValueError(f"{text!r}: the host must be an IPv4 address, [IPv6] or localhost "
+                         f"({example}), got {host!r}")
+    if not (port_text.isascii() and port_text.isdigit()) or not 1 <= int(port_text) <= 65535:
+        raise ValueError(f"{text!r}: the port must be a number in 1..65535, got {port_text!r}")
+    return host, int(port_text)
+
+
+def _is_ip(text: str, version: int) -> bool:
+    try:
+        return ipaddress.ip_address(text).version == version
+    except ValueError:
+        return False
+
+
+class MetricsSection(_Section):
+    #: ``HOST:PORT`` of the Prometheus endpoint (``/metrics``); None: no endpoint.
+    listen: str | None = None
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str | None) -> str | None:
+        if v is not None:
+            metrics_address(v)
+        return v
+
+
 class InstanceSpec(_Section):
     """One instance, as in ``[[instances]]`` or the payload of an admin ``create``."""
 
@@ -171,6 +220,8 @@ class InstanceSpec(_Section):
     n_actions: int = Field(ge=1)
     n_rewards: int = Field(1, ge=1)
     reward_names: list[str] | None = None
+    #: Names of the M features (labels for people and plots; the model never reads them).
+    feature_names: list[str] | None = None
     params: dict[str, Any] = Field(default_factory=dict)
     preset: Literal["naive-cartographer"] | None = None
     #: This instance's memory budget (model bytes; None: the service's limits only).
@@ -192,6 +243,21 @@ class InstanceSpec(_Section):
                 )
             if len(set(names)) != len(names) or any(not n for n in names):
                 raise ValueError("reward_names: names must be distinct and non-empty")
+        names = self.feature_names
+        if names is not None:
+            if len(names) != self.n_features:
+                raise ValueError(f"feature_names: expected {self.n_features} names "
+                                 f"(n_features), got {len(names)}")
+            empty = [i for i, n in enumerate(names) if not n]
+            if empty:
+                raise ValueError(f"feature_names: names must be non-empty; name {empty[0]} "
+                                 "is empty")
+            seen: dict[str, int] = {}
+            for i, n in enumerate(names):
+                if n in seen:
+                    raise ValueError(f"feature_names: names must be distinct; {n!r} is "
+                                     f"name {seen[n]} and name {i}")
+                seen[n] = i
         return self
 
     def channel_names(self) -> list[str]:
@@ -206,6 +272,7 @@ class Config(_Section):
     snapshot: SnapshotSection = SnapshotSection()
     journal: JournalSection = JournalSection()
     limits: LimitsSection = LimitsSection()
+    metrics: MetricsSection = MetricsSection()
     instances: list[InstanceSpec] = Field(default_factory=list)
 
     @model_validator(mode="after")
@@ -226,6 +293,7 @@ class Config(_Section):
         connect: list[str] | None = None,
         zenoh_config: Path | None = None,
         mode: str | None = None,
+        metrics: str | None = None,
     ) -> Config:
         """A copy with command-line flags applied (``None``: flag not given)."""
         raw = self.model_dump()
@@ -237,6 +305,8 @@ class Config(_Section):
                            ("config_file", zenoh_config)):
             if value is not None:
                 raw["zenoh"][key] = value
+        if metrics is not None:
+            raw["metrics"]["listen"] = metrics
         return _validate(raw, "command-line flags")
 
 

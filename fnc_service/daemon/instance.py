@@ -142,6 +142,10 @@ class Instance:
         self._act_gen = 0
         self._act_flushed = 0
         self.counters = dict.fromkeys(_COUNTERS, 0)
+        # Refusals by error code (the service counts them as it reports them in events;
+        # metrics only, in memory) and failed snapshot attempts.
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self.snapshot_failures = 0
         self.last_snapshot: dict | None = None
         self.storage_error: str | None = None
         self.changes_since_snapshot = 0
@@ -817,6 +821,8 @@ class Instance:
                 "n_actions": m.n_actions,
                 "n_rewards": m.n_rewards,
                 "reward_names": list(self.channel_names),
+                "feature_names": None if self.spec.feature_names is None
+                else list(self.spec.feature_names),
                 "preset": self.spec.preset,
                 "params": self._create_params(),
                 "seq": self.last_seq,
@@ -857,7 +863,11 @@ class Instance:
         with self.lock:
             blob = self.model.to_bytes()
             seq, meta = self.last_seq, self.meta()
-            cut = self.store.cut()  # raises StorageError: nothing reset, retried next tick
+            try:
+                cut = self.store.cut()  # raises StorageError: nothing reset, retried next tick
+            except BaseException:
+                self.snapshot_failures += 1
+                raise
             self.changes_since_snapshot = 0
             self.last_snapshot_mono = time.monotonic()
         try:
@@ -865,6 +875,7 @@ class Instance:
         except BaseException:
             with self.lock:  # try again at the next tick
                 self.changes_since_snapshot += 1
+                self.snapshot_failures += 1
             raise
         record = _plain(dict(record))
         with self.lock:

@@ -27,6 +27,7 @@ from pydantic import ValidationError
 
 from fnc_service.daemon.config import Config, InstanceSpec, SessionOpenError
 from fnc_service.daemon.instance import WAITING
+from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
 from fnc_service.daemon.waiters import Parked, Waiters
@@ -66,6 +67,11 @@ class Service:
         self.queries = QueryPool(threads=config.service.query_threads,
                                  max_queued=config.limits.max_queued_queries)
         self.counters = {"bad_key": 0, "unknown_instance": 0, "events": 0}
+        # Refusals for storage (codes storage, unavailable) over the service's life, and
+        # the per-instance counts by code (Instance.rejections): metrics only.
+        self.storage_errors = 0
+        self._rejections_lock = threading.Lock()
+        self.metrics = Metrics(self)
         self._front: zenoh.Session | None = None
         self._decl: list[Any] = []       # queryables + service token
         self._subs: list[Any] = []       # intake subscribers
@@ -98,6 +104,7 @@ class Service:
         sys.setswitchinterval(cfg.service.gil_switch_interval_ms / 1000.0)
         front_conf = front_config(cfg.zenoh, prefix=self.prefix)
         self.endpoints = listen_endpoints(front_conf)
+        self.metrics.start()  # first: a port it cannot bind stops us before Zenoh opens
         try:
             self._front = zenoh.open(front_conf)
         except zenoh.ZError as exc:
@@ -169,7 +176,23 @@ class Service:
             self._durable_thread.join(timeout=5)
         self.registry.close()
         self._close_sessions()
+        self.metrics.stop()
         log.info("fnc-service stopped id=%s", self.id)
+
+    def zenoh_sessions(self) -> dict[str, int]:
+        """Sessions connected to the daemon's Zenoh session now, by mode (client, peer,
+        router): its transports (``SessionInfo.transports``)."""
+        front = self._front
+        out = {"client": 0, "peer": 0, "router": 0}
+        if front is None:
+            return out
+        try:
+            for transport in front.info.transports():
+                mode = str(transport.whatami).lower()
+                out[mode] = out.get(mode, 0) + 1
+        except zenoh.ZError as exc:  # closing
+            log.debug("zenoh transports not read: %s", exc)
+        return out
 
     def _close_sessions(self) -> None:
         if self._front is not None:
@@ -226,11 +249,26 @@ class Service:
                 **extra: Any) -> None:
         kind = _EVENT_KIND.get(exc.code, "rejected")
         log.debug("rejected %s for %s: %s", topic, name, exc.message)
+        self._count_rejection(name, exc.code)
         extra.update(getattr(exc, "details", None) or {})
         self._event(name, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
         if name is not None and kind == "unknown_instance":
             # Also on the service's own events key: whoever watches the service sees it.
             self._event(None, kind, exc.message, seq, topic=topic, code=exc.code, **extra)
+
+    def _count_rejection(self, name: str | None, code: str) -> None:
+        """Count a refusal for the metrics (off the step's accepted path: refusals only)."""
+        inst = None
+        if name is not None and self.registry.serves(name):
+            try:
+                inst = self.registry.get(name)
+            except FncError:
+                inst = None
+        with self._rejections_lock:
+            if code in ("storage", "unavailable"):
+                self.storage_errors += 1
+            if inst is not None:
+                inst.rejections[code] += 1
 
     # ------------------------------------------------------------------ intake
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
@@ -451,9 +489,13 @@ class Service:
                 self.queries.max_queued, self.queries.max_queued + 1))
 
     def _on_predict(self, query: zenoh.Query) -> None:
-        self._dispatch(query, "predict", self._predict)
+        if self.metrics.enabled:
+            start = time.perf_counter()
+            self._dispatch(query, "predict", lambda q: self._predict(q, start))
+        else:
+            self._dispatch(query, "predict", self._predict)
 
-    def _predict(self, query: zenoh.Query) -> bool:
+    def _predict(self, query: zenoh.Query, start: float | None = None) -> bool:
         try:
             try:
                 name, inst, obj = self._query_instance(query, "predict")
@@ -473,6 +515,8 @@ class Service:
                     return True  # answered by the waiter thread
                 raise _not_ready(inst, req.min_seq)
             self._reply(query, keys.predict(name, self.prefix), inst.predict(req))
+            if start is not None:
+                self.metrics.observe_predict(inst, time.perf_counter() - start)
         except FncError as exc:
             self._reply_err(query, exc)
         except Exception as exc:

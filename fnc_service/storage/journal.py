@@ -45,6 +45,8 @@ __all__ = [
     "scan_segment",
     "check_record",
     "fsync_dir",
+    "fsync_segment",
+    "set_fsync_observer",
     "write_all",
     "Flusher",
     "FLUSHER",
@@ -153,6 +155,34 @@ def scan_segment(path: Path, generation: int) -> SegmentScan:
         scan.problem, scan.problem_offset = problem, pos
         break
     return scan
+
+
+#: Called with the seconds each segment fsync took (the daemon's metrics endpoint sets
+#: it: ``fnc_journal_fsync_seconds``); None: fsyncs are not timed. One per process.
+_fsync_observer: Callable[[float], None] | None = None
+
+
+def set_fsync_observer(observer: Callable[[float], None] | None, *,
+                       only: Callable[[float], None] | None = None) -> None:
+    """Time every journal segment fsync with ``observer`` (None: stop). With ``only``,
+    the observer is replaced only if ``only`` is the one set (a stopping service clears
+    its own observer, never another's)."""
+    global _fsync_observer
+    if only is None or _fsync_observer == only:
+        _fsync_observer = observer
+
+
+def fsync_segment(fd: int) -> None:
+    """``os.fsync`` of a journal segment, timed when an observer is set."""
+    observer = _fsync_observer
+    if observer is None:
+        os.fsync(fd)
+        return
+    start = time.perf_counter()
+    try:
+        os.fsync(fd)
+    finally:
+        observer(time.perf_counter() - start)
 
 
 def fsync_dir(directory: Path) -> None:

@@ -80,6 +80,7 @@ from fnc_service.storage.journal import (
     SEGMENT_HEADER_SIZE,
     encode_frame,
     fsync_dir,
+    fsync_segment,
     segment_header,
     write_all,
 )
@@ -252,7 +253,7 @@ class InstanceStore:
             try:
                 write_all(fd, frame)
                 if self.fsync == "always":
-                    os.fsync(fd)
+                    fsync_segment(fd)
             except OSError as exc:
                 self._rollback_locked()
                 raise StorageError(
@@ -298,7 +299,7 @@ class InstanceStore:
         for old_fd, old_seq, old_gen in retired:
             try:
                 if failure is None:
-                    os.fsync(old_fd)
+                    fsync_segment(old_fd)
                     with self._lock:
                         self._synced_seq = _max_seq(self._synced_seq, old_seq)
             except OSError as exc:
@@ -307,7 +308,7 @@ class InstanceStore:
                 os.close(old_fd)
         if failure is None and fd is not None:
             try:
-                os.fsync(fd)
+                fsync_segment(fd)
             except OSError as exc:
                 failure = (gen, exc)
         if failure is not None:
