@@ -15,7 +15,7 @@ setup: $(STAMP) $(KSTAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -e '.[test,plot]'
 	touch $(STAMP)
 
 # AOT-compiled kernels (no numba import at run time), rebuilt when their sources change;

@@ -5,6 +5,7 @@
     with AdminClient() as admin:
         admin.create("robot1", n_features=16, n_actions=4, n_rewards=1,
                      params={"learning_rate": 0.1})
+        admin.create("door", n_features=2, n_actions=2, feature_names=["open", "closed"])
         admin.list()                   # every instance of every service
         admin.snapshot("robot1")
         admin.delete("robot1")
@@ -120,6 +121,7 @@ class AdminClient(ClientBase):
         n_actions: int,
         n_rewards: int = 1,
         reward_names: Sequence[str] | None = None,
+        feature_names: Sequence[str] | None = None,
         params: dict[str, Any] | None = None,
         preset: str | None = None,
     ) -> dict:
@@ -133,6 +135,11 @@ class AdminClient(ClientBase):
         }
         if reward_names is not None:
             request["reward_names"] = [plain(n) for n in reward_names]
+        if feature_names is not None:  # protocol 1.3
+            if isinstance(feature_names, (str, bytes)):  # would be read letter by letter
+                raise InvalidError("feature_names: expected a list of n_features names, got "
+                                   f"a string {feature_names[:40]!r}")
+            request["feature_names"] = [plain(n) for n in feature_names]
         if params:
             request["params"] = plain(dict(params))
         if preset is not None:

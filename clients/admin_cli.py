@@ -3,6 +3,8 @@
 ::
 
     fnc create robot1 --features 16 --actions 4 --rewards 1 --param learning_rate=0.1
+    fnc create door -m 2 -n 2 --feature-names open,closed
+    fnc plot robot1 -o plots/        # PNGs of what it learned (needs the `plot` extra)
     fnc list
     fnc info robot1
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
@@ -31,7 +33,7 @@ from protocol.errors import FncError
 
 from .admin import AdminClient
 from .config import add_connection_args, options_from_args
-from .exits import exit_code
+from .exits import EXIT_USAGE, exit_code
 from .planner_client import Prediction
 from .transport import DEFAULT_TIMEOUT
 
@@ -85,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actions", "-n", type=int, required=True, help="N, actions")
     p.add_argument("--rewards", "-k", type=int, default=1, help="K, reward channels (default 1)")
     p.add_argument("--reward-names", help="comma-separated names of the K channels")
+    p.add_argument("--feature-names", help="comma-separated names of the M features "
+                   "(labels in info and `fnc plot`)")
     p.add_argument(
         "--param",
         type=_param,
@@ -103,6 +107,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", type=_floats, help="what-if feature vector: comma-separated")
     p.add_argument("--min-seq", type=int, help="wait until this step has been observed")
     p.add_argument("--no-outcomes", action="store_true", help="leave out the outcome table")
+    p = sub.add_parser("plot", help="PNG heatmaps of Q and uncertainty per feature and "
+                       "action, the strongest transitions and the reward curve (needs "
+                       "matplotlib: the `plot` extra)")
+    p.add_argument("name")
+    p.add_argument("-o", "--output", default="plots", metavar="DIR",
+                   help="directory for the PNGs (default: plots)")
+    p.add_argument("--window", type=float, default=3.0, metavar="SECONDS",
+                   help="watch the instance's step messages this long for the reward "
+                        "curve (default 3; 0: no curve)")
+    p.add_argument("--max-features", type=int, default=64, metavar="M",
+                   help="query and draw at most the first M features (default 64)")
     p = sub.add_parser("snapshot", help="write a snapshot of one instance, or of all")
     p.add_argument("name", nargs="?")
     p = sub.add_parser("delete", help="delete an instance")
@@ -123,6 +138,8 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
             n_actions=args.actions,
             n_rewards=args.rewards,
             reward_names=names,
+            feature_names=None if args.feature_names is None
+            else [s.strip() for s in args.feature_names.split(",")],
             params=dict(args.param) or None,
             preset=args.preset,
         )
@@ -220,9 +237,41 @@ def _pretty(command: str, result: Any) -> str:
     return json.dumps(result, indent=2)
 
 
+def _plot(args: argparse.Namespace) -> int:
+    from .plot import FILES, PlotExtraMissing, collect, render, require_matplotlib
+
+    try:
+        require_matplotlib()  # first: no queries if it is missing
+    except PlotExtraMissing as exc:
+        print(f"fnc plot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        opts = options_from_args(args)
+        data = collect(args.name, window=args.window, max_features=args.max_features,
+                       timeout=args.timeout, **opts.kwargs())
+    except (ConnectionError, TimeoutError, FncError) as exc:
+        return exit_code(exc, "fnc plot")
+    try:
+        paths = render(data, args.output)
+    except OSError as exc:
+        print(f"fnc plot: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.json:
+        print(json.dumps({"files": [str(p) for p in paths], "seq": data.seq,
+                          "features": len(data.features), "steps": len(data.steps)}, indent=2))
+    else:
+        for path, fname in zip(paths, FILES, strict=True):
+            print(f"{fname:16} {path}")
+        print(f"{len(data.features)} of {data.n_features} features, seq {data.seq}, "
+              f"{len(data.steps)} steps watched in {data.window:g} s")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "plot":
+        return _plot(args)
     try:
         opts = options_from_args(args)
         with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:

@@ -14,7 +14,8 @@ from fnc_service.model import Cartographer
 from protocol import codec, keys, replies
 from protocol.errors import InvalidError
 
-_CREATE_FIELDS = ("n_features", "n_actions", "n_rewards", "reward_names", "params", "preset")
+_CREATE_FIELDS = ("n_features", "n_actions", "n_rewards", "reward_names", "feature_names",
+                  "params", "preset")
 
 
 def _steps(session: zenoh.Session, name: str) -> None:
