@@ -97,7 +97,10 @@ SERVICE_NAMES = {
     "fnc_service.daemon.config": {
                            "ConfigError", "SessionOpenError", "ServiceSection", "ZenohSection",
                            "SnapshotSection", "JournalSection", "LimitsSection", "InstanceSpec",
-                           "Config", "DEFAULT_LISTEN", "PRESETS", "load_config"},
+                           "Config", "DEFAULT_LISTEN", "PRESETS", "load_config",
+                           "MetricsSection", "metrics_address"},
+    "fnc_service.daemon.metrics": {"Metrics", "LatencyHistogram", "PREDICT_BUCKETS",
+                                   "FSYNC_BUCKETS"},
     "fnc_service.daemon.service": {"Service", "ENCODING"},
     "fnc_service.daemon.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
     "fnc_service.storage.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
