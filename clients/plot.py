@@ -51,6 +51,9 @@ FILES = ("q.png", "uncertainty.png", "transitions.png", "rewards.png")
 MAX_FEATURES = 64
 #: Transitions drawn in ``transitions.png``.
 TOP_TRANSITIONS = 20
+#: Outcome values kept in :attr:`PlotData.outcomes` at most (32 MB of float64); beyond,
+#: only the strongest transitions are kept, found row by row.
+OUTCOME_CELLS = 4_000_000
 
 
 class PlotExtraMissing(ImportError):
@@ -70,10 +73,14 @@ class PlotData:
     features: list[int]            # which features were queried (rows of the arrays)
     q: np.ndarray                  # (len(features), N+2): predict(e_i).rewards
     uncertainty: np.ndarray        # (len(features), N+2): predict(e_i).uncertainties
-    outcomes: np.ndarray           # (len(features), N+2, M): predict(e_i).outcomes
+    #: (len(features), N+2, M): predict(e_i).outcomes; None when that would pass
+    #: OUTCOME_CELLS floats (large M): then only ``strongest`` is kept.
+    outcomes: np.ndarray | None
     seq: int | None                # the instance's seq the predicts reflect (the last one)
     window: float = 0.0            # seconds the step messages were watched
     steps: list[tuple[int, list[float]]] = field(default_factory=list)  # (seq, rewards)
+    #: The TOP_TRANSITIONS strongest (i, j, k, value), as :func:`transitions` ranks them.
+    strongest: list[tuple[int, int, int, float]] = field(default_factory=list)
 
     @property
     def partial(self) -> bool:
@@ -82,17 +89,29 @@ class PlotData:
 
 def transitions(data: PlotData, top: int = TOP_TRANSITIONS) -> list[tuple[int, int, int, float]]:
     """The ``top`` strongest ``(feature i, action j, outcome feature k, value)`` over the
-    real actions, largest first (ties: by i, j, k); values <= 0 are left out."""
-    rows = []
-    n = data.n_actions
+    real actions, largest first (ties: by i, j, k); values <= 0 are left out. Without
+    the full outcome table (large M), the ones :func:`collect` kept."""
+    if data.outcomes is None:
+        return data.strongest[:top]
+    rows: list[tuple[float, int, int, int]] = []
     for r, i in enumerate(data.features):
-        for j in range(n):
-            for k in range(data.n_features):
-                v = float(data.outcomes[r, j, k])
-                if v > 0:
-                    rows.append((-v, i, j, k))
-    rows.sort()
-    return [(i, j, k, -neg) for neg, i, j, k in rows[:top]]
+        rows = _strongest(rows, data.outcomes[r], i, data.n_actions, top)
+    return [(i, j, k, -neg) for neg, i, j, k in rows]
+
+
+def _strongest(best: list[tuple[float, int, int, int]], outcomes: np.ndarray, i: int,
+               n: int, top: int) -> list[tuple[float, int, int, int]]:
+    """``best`` (sorted ``(-value, i, j, k)``) merged with feature ``i``'s outcomes."""
+    real = np.asarray(outcomes[:n], dtype=np.float64)
+    flat = real.ravel()
+    if flat.size > top:  # only the row's own `top` largest can enter the ranking
+        cut = np.partition(flat, flat.size - top)[flat.size - top]
+        idx = np.flatnonzero(flat >= cut)
+    else:
+        idx = np.arange(flat.size)
+    m = real.shape[1]
+    cand = [(-float(flat[x]), i, int(x // m), int(x % m)) for x in idx if flat[x] > 0]
+    return sorted(best + cand)[:top]
 
 
 def collect(name: str, *, window: float = 3.0, max_features: int = MAX_FEATURES,
@@ -129,14 +148,18 @@ def collect(name: str, *, window: float = 3.0, max_features: int = MAX_FEATURES,
             features = list(range(min(m, max_features)))
             q = np.zeros((len(features), n + 2))
             unc = np.zeros((len(features), n + 2))
-            out = np.zeros((len(features), n + 2, m))
+            keep = len(features) * (n + 2) * m <= OUTCOME_CELLS
+            out = np.zeros((len(features), n + 2, m)) if keep else None
+            best: list[tuple[float, int, int, int]] = []
             seq = None
             for r, i in enumerate(features):
                 onehot = np.zeros(m)
                 onehot[i] = 1.0
                 p = planner.predict(onehot, outcomes=True)
                 q[r], unc[r] = p.rewards, p.uncertainties
-                out[r] = p.outcomes
+                if out is not None:
+                    out[r] = p.outcomes
+                best = _strongest(best, p.outcomes, i, n, TOP_TRANSITIONS)
                 seq = p.seq
             rest = window - (time.monotonic() - started)
             if rest > 0:
@@ -155,7 +178,8 @@ def collect(name: str, *, window: float = 3.0, max_features: int = MAX_FEATURES,
     return PlotData(name=name, n_features=m, n_actions=n, feature_labels=feature_labels,
                     action_labels=[f"a{j}" for j in range(n)] + ["nothing", "average"],
                     reward_names=reward_names, features=features, q=q, uncertainty=unc,
-                    outcomes=out, seq=seq, window=float(window), steps=observed)
+                    outcomes=out, seq=seq, window=float(window), steps=observed,
+                    strongest=[(i, j, kk, -neg) for neg, i, j, kk in best])
 
 
 # ---------------------------------------------------------------------- figures

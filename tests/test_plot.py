@@ -66,6 +66,18 @@ def test_the_plotted_numbers_are_the_one_hot_predictions(trained):
                    for k in range(4) if data.outcomes[i, j, k] > 0)[:5]
     assert top == [(i, j, k, -v) for v, i, j, k in flat]
     assert [v for *_, v in top] == sorted((v for *_, v in top), reverse=True)
+    assert data.strongest == fplot.transitions(data)  # kept while querying, the same
+
+
+def test_a_large_outcome_table_keeps_only_the_strongest_transitions(trained, monkeypatch):
+    full = fplot.collect("door", window=0, connect=trained.endpoint)
+    monkeypatch.setattr(fplot, "OUTCOME_CELLS", 10)
+    small = fplot.collect("door", window=0, connect=trained.endpoint)
+    assert small.outcomes is None and full.outcomes is not None
+    np.testing.assert_array_equal(small.q, full.q)
+    assert fplot.transitions(small) == fplot.transitions(full)
+    positive = int(np.sum(full.outcomes[:, :2, :] > 0))
+    assert len(fplot.transitions(small)) == min(fplot.TOP_TRANSITIONS, positive) > 0
 
 
 def test_the_pngs_are_images_with_the_instance_labels(trained, tmp_path):
