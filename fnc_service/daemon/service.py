@@ -175,8 +175,8 @@ class Service:
         if self._durable_thread is not None:
             self._durable_thread.join(timeout=5)
         self.registry.close()
+        self.metrics.stop()  # before the session closes: a scrape reads its transports
         self._close_sessions()
-        self.metrics.stop()
         log.info("fnc-service stopped id=%s", self.id)
 
     def zenoh_sessions(self) -> dict[str, int]:
