@@ -3,7 +3,7 @@
 One Zenoh session (router mode, the one clients connect to) holds every subscriber,
 queryable and token. Two sessions (queries or intake on a second one, behind a private
 unix socket) were measured and removed: one session was as fast or faster, and intake on
-a second made query p99 far worse during a flood (docs/zenoh.md).
+a second made query p99 far worse during a flood (docs/zenoh.md, Head-of-line blocking).
 
 Every callback turns a failure into an event or a ``reply_err`` and never
 raises into Zenoh; nothing here changes a model except through
