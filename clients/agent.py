@@ -47,6 +47,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Unpack
 
+import numpy as np
 import zenoh
 
 from protocol import codec, keys, messages, replies, validate
@@ -253,8 +254,10 @@ class AgentClient(ClientBase):
                end: bool = False) -> dict:
         """The wire map of a step, checked here with the service's own rules (the
         instance's dimensions when known), so a bad step fails in the caller."""
-        if type(end) is not bool:
-            raise FieldTypeError("end", "True or False", end)
+        if end is None or isinstance(end, (bool, np.bool_)):
+            end = bool(end)  # numpy's bool too (a Gymnasium env's terminated)
+        else:
+            raise FieldTypeError("end", "a bool (True or False)", end)
         rewards = reward_list(rewards, None if self.dims is None else self.dims[2])
         if sensors is None and rewards is not None:
             raise InvalidError("rewards given without sensors: rewards belong to an observation")

@@ -70,7 +70,13 @@ _WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
 def _endpoint_list(connect: str | Sequence[str] | None) -> list[str] | None:
     if connect is None:
         return None
-    items = [connect] if isinstance(connect, str) else list(connect)
+    if isinstance(connect, str):
+        items = [connect]
+    elif isinstance(connect, Sequence) and not isinstance(connect, (bytes, bytearray)):
+        items = list(connect)
+    else:
+        raise InvalidError(f"connect: expected an endpoint string or a list of them, "
+                           f"got {connect!r:.60}")
     out: list[str] = []
     for item in items:
         if not isinstance(item, str):
@@ -141,6 +147,9 @@ class ConnectionOptions:
     def __post_init__(self) -> None:
         object.__setattr__(self, "prefix", keys.validate_prefix(self.prefix))
         object.__setattr__(self, "timeout", check_timeout(self.timeout))
+        _endpoint_list(self.connect)  # checked now, not when the first session opens
+        if self.config is not None and not isinstance(self.config, zenoh.Config):
+            raise InvalidError(f"config: expected a zenoh.Config, got {self.config!r:.60}")
 
     @classmethod
     def of(cls, connection: ConnectionOptions | None, options: Mapping[str, Any]

@@ -154,9 +154,11 @@ def _parse_step(obj: dict[str, Any]) -> Step:
     sensors = _list_or_none(obj, "sensors")
     rewards = _list_or_none(obj, "rewards")
     actions = _list_or_none(obj, "actions")
-    end = obj.get("end", False)
-    if type(end) is not bool:
-        raise FieldTypeError("end", "true or false", end)
+    end = obj.get("end")
+    if end is None:
+        end = False  # nil is the field left out (SPEC 1)
+    elif type(end) is not bool:
+        raise FieldTypeError("end", "true, false or nil", end)
     if sensors is None:
         if rewards is not None:
             raise InvalidError("step: 'rewards' given without 'sensors'; send both in one step")

@@ -129,6 +129,11 @@ def test_one_connection_object_is_checked_once_and_shared():
             opts.wait(bad)
     with pytest.raises(InvalidError, match="prefix"):
         ConnectionOptions(prefix="fnc/*")
+    for bad in (123, b"tcp/127.0.0.1:1", [1], ["tcp/127.0.0.1:1", None]):
+        with pytest.raises(InvalidError, match="connect"):
+            ConnectionOptions(connect=bad)
+    with pytest.raises(InvalidError, match="config"):
+        ConnectionOptions(config={"mode": "client"})
     merged = ConnectionOptions.of(opts, {"prefix": "lab/fnc"})
     assert (merged.prefix, merged.timeout, merged.connect) == ("lab/fnc", 2.0, opts.connect)
     with pytest.raises(TypeError, match="connetc"):

@@ -108,14 +108,17 @@ def test_end_is_checked_and_a_bad_one_changes_nothing():
     for bad, err in (({"seq": 1, "actions": [1, 0], "end": True}, InvalidError),
                      ({"seq": 1, "sensors": [0.5] * M, "end": 1}, FieldTypeError),
                      ({"seq": 1, "sensors": [0.5] * M, "end": "yes"}, FieldTypeError),
-                     ({"seq": 1, "sensors": [0.5] * M, "end": None}, FieldTypeError)):
+                     ({"seq": 1, "sensors": [0.5] * M, "end": [True]}, FieldTypeError)):
         with pytest.raises(err, match="end"):
             inst.apply_message(bad)
     assert inst.model.to_bytes() == before and inst.pending
     assert inst.counters["rejected"] == 4 and inst.counters["episodes"] == 0
     with pytest.raises(InvalidError, match="needs 'sensors'"):
         messages.step_to_wire(1, None, None, [1, 0], end=True)
-
+    # nil is the field left out (SPEC 1): no episode ends
+    assert inst.apply_message({"seq": 1, "sensors": [0.5] * M, "end": None}) == "applied"
+    assert inst.apply_message({"seq": 1, "actions": [1, 0], "end": None}) == "applied"
+    assert inst.counters["episodes"] == 0
 
 def test_a_completion_after_an_end_is_a_duplicate_and_an_at_seq_of_it_is_refused():
     inst = _instance()
@@ -172,7 +175,7 @@ def test_a_daemon_learns_episodes_like_the_model_and_a_restart_replays_them(daem
                     assert agent.pending_seq is None
                 elif t % 2:
                     a = (rng.random(N) < 0.5).astype(int)
-                    agent.step(s, r, a, end=last)
+                    agent.step(s, r, a, end=np.bool_(last))  # a Gymnasium env's type
                     ref.act(a)
                 else:
                     a = (rng.random(N) < 0.5).astype(int)

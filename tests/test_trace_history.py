@@ -40,7 +40,7 @@ def _run(params: dict, steps: int, seed: int, window: int, every: int, ends: flo
         hist.record(10 * t + 3, model.feature_trace_ref(), a, model.trace)  # seqs may skip
         exact[10 * t + 3] = model.trace()
         if rng.random() < ends:  # an episode ends (SPEC 3.3): the traces restart at zero
-            hist.restart(model.trace())
+            hist.restart()
             model.end_episode()
     return model, hist, exact
 
@@ -126,3 +126,28 @@ def test_a_byte_cap_drops_the_oldest_steps_first():
     np.testing.assert_array_equal(hist.trace_at(1999)[1], model.trace()[1])
     with pytest.raises(HistoryError, match="older than the feedback window"):
         hist.trace_at(0)
+
+
+def test_episode_ends_cost_no_block_and_survive_a_snapshot_of_the_history():
+    """An episode end only marks the next step (no block is packed for it), and the
+    marks travel with the history's snapshot state, also from a state written before
+    episodes existed (blocks of 8 fields)."""
+    params = CASES["whole"]
+    model, hist, exact = _run(params, steps=640, seed=4, window=10_000, every=64, ends=0.9)
+    assert len(hist._blocks) <= 640 // 64  # not one per episode
+    state = hist.snapshot_state(model.trace())
+    again = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
+                         window=10_000, gamma=model.params["trace_memory"],
+                         floor=model.params["trace_floor"], checkpoint_every=64)
+    again.load_state(state)
+    for seq in list(exact)[::7]:
+        rows, vals = again.trace_at(seq)
+        np.testing.assert_array_equal(rows, exact[seq][0])
+        assert vals.tobytes() == exact[seq][1].tobytes(), seq
+    # a state from before episodes: no resets field, no reset_next
+    _, old_hist, old_exact = _run(params, steps=200, seed=5, window=10_000, every=16)
+    old = old_hist.snapshot_state(old_hist._base)
+    old = {"next": old["next"], "base": old["base"], "blocks": [b[:8] for b in old["blocks"]]}
+    again.load_state(old)
+    for seq in list(old_exact)[::5]:
+        assert again.trace_at(seq)[1].tobytes() == old_exact[seq][1].tobytes(), seq

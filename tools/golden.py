@@ -361,7 +361,7 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
                                           "nothing applied; reason names the journal file",
                                           ["reason"])
             _wait_info(session, lambda i: i["hole"] == {"seq": 3, "sensors": True,
-                                                        "actions": False}
+                                                        "actions": False, "end": False}
                        and i["storage_error"] is not None and i["counters"]["rejected"] == 5,
                        "the hole of step 3 (a storage refusal is not counted)")
             put("step-after-hole")

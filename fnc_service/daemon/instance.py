@@ -161,7 +161,7 @@ class Instance:
         self.takeover_unannounced = False
         # The first message refused for storage and not yet resent: (seq, sensors?,
         # actions?). Nothing newer is applied while it is set (in memory only).
-        self.hole: tuple[int, bool, bool] | None = None
+        self.hole: tuple[int, bool, bool, bool] | None = None
         self._probe_bytes = 0  # size of the largest record refused for storage
         # Feedback streams: writer -> [next n, the store's number of its last record,
         # how many of its messages are known durable].
@@ -455,7 +455,7 @@ class Instance:
                     writer=writer, n=n, holder=self.writer)
             return "takeover"
         if self.hole is not None and verdict == "apply" and _identity(step) != self.hole:
-            seq, obs, act = self.hole
+            seq, obs, act, _ = self.hole
             what = "observation" if obs else "completion"
             raise GapError(
                 f"step seq {step.seq}: the {what} of step {seq} was refused for storage and "
@@ -530,8 +530,7 @@ class Instance:
         if step.end:
             # The episode ends with this observation (SPEC 3.3): traces restart from zero,
             # so nothing is learned from it to the next episode's first observation.
-            self.history.restart(model.trace(),
-                                 uncompleted=None if step.actions is not None else step.seq)
+            self.history.restart(uncompleted=None if step.actions is not None else step.seq)
             model.end_episode()
             self.pending = False
             self.counters["episodes"] += 1
@@ -814,7 +813,8 @@ class Instance:
         with self.lock:
             m = self.model
             hole = None if self.hole is None else {
-                "seq": self.hole[0], "sensors": self.hole[1], "actions": self.hole[2]}
+                "seq": self.hole[0], "sensors": self.hole[1], "actions": self.hole[2],
+                "end": self.hole[3]}
             return {
                 "name": self.name,
                 "n_features": m.n_features,
@@ -902,9 +902,10 @@ class Instance:
         return bool(every_seconds) and now - self.last_snapshot_mono >= every_seconds
 
 
-def _identity(step: messages.CheckedStep) -> tuple[int, bool, bool]:
-    """What a resend must repeat to fill a hole: the seq and which parts it carries."""
-    return step.seq, step.sensors is not None, step.actions is not None
+def _identity(step: messages.CheckedStep) -> tuple[int, bool, bool, bool]:
+    """What a resend must repeat to fill a hole: the seq, which parts it carries, and
+    whether it ends its episode."""
+    return step.seq, step.sensors is not None, step.actions is not None, step.end
 
 
 def _plain(obj: Any) -> Any:

@@ -65,6 +65,7 @@ class _Block:
     vals: np.ndarray          # float64: their s_bar
     acts: np.ndarray          # bool (count, N): the actions
     base: tuple[np.ndarray, np.ndarray]  # X (rows int64, values float64) before `first`
+    resets: np.ndarray        # bool (count,): X restarted from zero before this step's act
 
     @property
     def count(self) -> int:
@@ -72,7 +73,8 @@ class _Block:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self.seqs, self.indptr, self.feats, self.vals, self.acts, *self.base)
+        arrays = (self.seqs, self.indptr, self.feats, self.vals, self.acts, self.resets,
+                  *self.base)
         return sum(a.nbytes for a in arrays) + 600
 
 
@@ -93,8 +95,9 @@ class TraceHistory:
         self._blocks: collections.deque[_Block] = collections.deque()
         self._index: dict[int, int] = {}  # seq -> step index (indices never reused)
         self._next = 0  # index of the next step recorded
-        # Steps not packed yet: (seq, s_bar, actions) by reference, after _base.
-        self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []
+        # Steps not packed yet: (seq, s_bar, actions, reset) by reference, after _base.
+        self._pending: list[tuple[int, np.ndarray, np.ndarray, bool]] = []
+        self._reset_next = False  # the next step recorded starts from X = 0 (restart)
         self._base: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0))
         # seqs of recent episode ends that no act completed (in memory only)
         self._ended: collections.OrderedDict[int, None] = collections.OrderedDict()
@@ -106,6 +109,7 @@ class TraceHistory:
         self._index.clear()
         self._pending = []
         self._held = 0
+        self._reset_next = False
         self._base = (np.asarray(rows, np.int64).copy(), np.asarray(values, np.float64).copy())
 
     def record(self, seq: int, s_bar: np.ndarray, actions: np.ndarray,
@@ -115,28 +119,22 @@ class TraceHistory:
         ``trace()`` gives the whole X now (called once per block)."""
         if self.window == 0:
             return
-        self._pending.append((seq, s_bar, actions))
+        self._pending.append((seq, s_bar, actions, self._reset_next))
+        self._reset_next = False
         self._index[seq] = self._next
         self._next += 1
         if len(self._pending) >= self.every:
             self._pack(trace())
 
-    def restart(self, trace: tuple[np.ndarray, np.ndarray], *,
-                uncompleted: int | None = None) -> None:
-        """The model's trace X restarts from zero (an episode ended): ``trace`` is X just
-        before. The steps recorded so far are packed into a block of their own (their
-        traces stay available), and the next step's replay starts from zero.
-        ``uncompleted``: the seq of the episode's last step if no act completed it (a
-        lookup of it then says so)."""
+    def restart(self, *, uncompleted: int | None = None) -> None:
+        """The model's trace X restarts from zero (an episode ended): the next step
+        recorded is replayed from X = 0. O(1): nothing is packed. ``uncompleted``: the seq
+        of the episode's last step if no act completed it (a lookup of it then says so)."""
         if uncompleted is not None:
             self._ended[uncompleted] = None
             while len(self._ended) > _ENDED_KEPT:
                 self._ended.popitem(last=False)
-        if self.window == 0:
-            return
-        if self._pending:
-            self._pack(trace)
-        self._base = (np.zeros(0, np.int64), np.zeros(0))
+        self._reset_next = True
 
     def _pack(self, after: tuple[np.ndarray, np.ndarray]) -> None:
         """Pack the pending steps into a block; ``after`` is X after the last of them."""
@@ -156,8 +154,9 @@ class TraceHistory:
         indptr = np.zeros(count + 1, np.int64)
         np.cumsum(counts, out=indptr[1:])
         acts = np.stack([np.asarray(p[2]) != 0 for p in pending]).reshape(count, self.n)
+        resets = np.fromiter((p[3] for p in pending), bool, count)
         block = _Block(self._next - count, seqs, indptr, feats.astype(np.int32),
-                       vals.astype(np.float64), acts, self._base)
+                       vals.astype(np.float64), acts, self._base, resets)
         self._blocks.append(block)
         self._held += block.nbytes
         self._base = (after[0].astype(np.int64), after[1].astype(np.float64))
@@ -195,24 +194,27 @@ class TraceHistory:
             if oldest is not None and seq < oldest:
                 raise HistoryError(f"step {seq} is older than the feedback window "
                                    f"({self.window} steps; the oldest kept is {oldest})")
-            raise HistoryError(f"no completed step {seq} in the history")
-        steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (feats, vals, acts)
+            raise HistoryError(f"no completed step {seq} in the history (a step that ended "
+                               "its episode with no action taken has no trace to rate)")
+        # (feats, vals, acts, reset) of each step from the base on
+        steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]] = []
         block = next((b for b in self._blocks if b.first <= index < b.first + b.count), None)
         if block is not None:
             base = block.base
             for i in range(index - block.first + 1):
                 lo, hi = block.indptr[i], block.indptr[i + 1]
-                steps.append((block.feats[lo:hi], block.vals[lo:hi], block.acts[i]))
+                steps.append((block.feats[lo:hi], block.vals[lo:hi], block.acts[i],
+                              bool(block.resets[i])))
         else:  # among the pending steps
             base = self._base
             first = self._next - len(self._pending)
-            for _, f, a in self._pending[: index - first + 1]:
+            for _, f, a, reset in self._pending[: index - first + 1]:
                 feats = np.flatnonzero(f)
-                steps.append((feats, f[feats], np.asarray(a) != 0))
+                steps.append((feats, f[feats], np.asarray(a) != 0, reset))
         return self._replay(base, steps)
 
     def _replay(self, base: tuple[np.ndarray, np.ndarray],
-                steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]],
                 ) -> tuple[np.ndarray, np.ndarray]:
         n, n2, gamma, floor = self.n, self.n2, self.gamma, self.floor
         average = np.array([n + 1])
@@ -222,7 +224,11 @@ class TraceHistory:
         x = np.zeros(self.m * n2 if dense else 0)
         if dense:
             x[rows] = vals
-        for feats, fv, acts in steps:
+        for feats, fv, acts, reset in steps:
+            if reset:  # an episode ended before this step: X restarted from zero
+                if dense:
+                    x[:] = 0.0
+                rows, vals = rows[:0], vals[:0]
             cols = np.flatnonzero(acts)
             cols = nothing if cols.size == 0 else np.concatenate((cols, average))
             fresh = (feats.astype(np.int64)[:, None] * n2 + cols[None, :]).ravel()
@@ -261,11 +267,13 @@ class TraceHistory:
             self._pack(trace)
         return {
             "next": self._next,
+            "reset_next": self._reset_next,
             "base": [_b(self._base[0], np.int64), _b(self._base[1], np.float64)],
             "blocks": [[b.first, _b(b.seqs, np.int64), _b(b.indptr, np.int64),
                         _b(b.feats, np.int32), _b(b.vals, np.float64),
                         np.packbits(b.acts, axis=None).tobytes(),
-                        _b(b.base[0], np.int64), _b(b.base[1], np.float64)]
+                        _b(b.base[0], np.int64), _b(b.base[1], np.float64),
+                        np.packbits(b.resets).tobytes()]
                        for b in self._blocks],
         }
 
@@ -276,13 +284,20 @@ class TraceHistory:
             base = (_a(state["base"][0], np.int64), _a(state["base"][1], np.float64))
             blocks: collections.deque[_Block] = collections.deque()
             for item in state["blocks"]:
-                first, seqs, indptr, feats, vals, acts, b0, b1 = item
+                # 8 fields: written before episodes existed (no step restarted X)
+                first, seqs, indptr, feats, vals, acts, b0, b1 = item[:8]
                 seqs, indptr = _a(seqs, np.int64), _a(indptr, np.int64)
                 count = seqs.size
                 bits = np.unpackbits(np.frombuffer(acts, np.uint8))[: count * self.n]
+                if len(item) > 8:
+                    resets = np.unpackbits(np.frombuffer(item[8], np.uint8))[:count]
+                    if resets.size != count:
+                        raise ValueError("a block's resets are short")
+                else:
+                    resets = np.zeros(count, np.uint8)
                 block = _Block(int(first), seqs, indptr, _a(feats, np.int32),
                                _a(vals, np.float64), bits.astype(bool).reshape(count, self.n),
-                               (_a(b0, np.int64), _a(b1, np.float64)))
+                               (_a(b0, np.int64), _a(b1, np.float64)), resets.astype(bool))
                 if (indptr.size != count + 1 or indptr[-1] != block.feats.size
                         or block.vals.size != block.feats.size
                         or block.base[0].size != block.base[1].size):
@@ -292,7 +307,11 @@ class TraceHistory:
             raise ValueError(f"trace history malformed: {exc}") from None
         if type(nxt) is not int or base[0].size != base[1].size:
             raise ValueError("trace history malformed: next/base")
+        reset_next = state.get("reset_next", False) if isinstance(state, dict) else False
+        if type(reset_next) is not bool:
+            raise ValueError("trace history malformed: reset_next")
         self._blocks, self._base, self._next, self._pending = blocks, base, nxt, []
+        self._reset_next = reset_next
         self._held = sum(b.nbytes for b in blocks)
         self._index = {int(s): b.first + i for b in blocks for i, s in enumerate(b.seqs)}
 
