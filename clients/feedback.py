@@ -45,6 +45,10 @@ __all__ = ["FeedbackClient"]
 
 log = logging.getLogger(__name__)
 
+#: confirm() resends what the service lacks once its stream has not moved for this long
+#: (a query can overtake the puts sent just before it: those are not lost).
+_RESEND_AFTER_S = 0.5
+
 
 class FeedbackClient(ClientBase):
     """Publishes ``{channel, value, source?, writer, n}`` on ``<prefix>/<name>/reward``."""
@@ -132,8 +136,11 @@ class FeedbackClient(ClientBase):
         """Messages sent that the service has not yet reported durable."""
         return len(self._outbox)
 
-    def info(self) -> dict:
-        request = {"writer": self.writer} if getattr(self, "_streams", False) else None
+    def info(self, writer: str | None = None) -> dict:
+        """The instance's ``info``, with the ``feedback_stream`` of ``writer`` (this
+        client's writer id unless given)."""
+        streams = getattr(self, "_streams", False)
+        request = {"writer": writer or self.writer} if streams else None
         return query_one(self._session, keys.info(self.name, self.prefix), request,
                          timeout=self.timeout)
 
@@ -302,26 +309,41 @@ class FeedbackClient(ClientBase):
         wait = self._wait(timeout)
         deadline = time.monotonic() + wait
         problem: BaseException | None = None
+        behind: tuple[int, float] | None = None  # (next seen, since when) while short
         while True:
             with self._lock:  # refusals and their errors are updated together
                 errors, self._rejections = self._rejections, []
                 refused, sent, last = self.refused, self.sent, self._n
+                writer = self.writer
             if errors:
                 raise errors[0]
             try:
-                info = self.info()
+                info = self.info(writer)
                 problem = None
             except (TimeoutError, ConnectionError) as exc:
                 info, problem = None, exc  # an outage: keep trying until the deadline
+            if info is not None and self._streams and self.writer != writer:
+                info = None  # the client went on as a new writer meanwhile: ask again
             if info is not None:
                 if self._streams:
-                    nxt, durable, waiting = replies.feedback_stream_from_info(info, self.writer)
+                    nxt, durable, waiting = replies.feedback_stream_from_info(info, writer)
                     with self._lock:
                         self._ack(durable)
                     if durable >= last:
                         return self._carried + nxt - self._n0 - refused
                     if nxt + waiting < last:
-                        self._replay_needed()  # the service misses some: resend them
+                        # Missing at the service: in flight still (a query may overtake
+                        # the puts sent just before it), or lost. Resend only when it
+                        # stays behind without moving for a while, so a busy service
+                        # does not get every recent message twice.
+                        now = time.monotonic()
+                        if behind is None or behind[0] != nxt:
+                            behind = (nxt, now)
+                        elif now - behind[1] >= _RESEND_AFTER_S:
+                            behind = None
+                            self._replay_needed()  # the service misses some: resend them
+                    else:
+                        behind = None
                 else:  # a service without streams: count what it applied
                     applied = replies.feedback_count_from_info(info) - self._baseline
                     if applied >= sent - refused:
