@@ -13,7 +13,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from fnc_service.storage import journal, store
+from fnc_service.storage import framing, journal, store
 from fnc_service.storage.store import InstanceStore, list_instances
 from protocol.errors import StorageError
 
@@ -392,32 +392,114 @@ def test_journal_file_format_is_the_documented_one(tmp_path):
     assert payloads == [{"seq": 1}, {"kind": "feedback"}] and pos == len(data)
 
 
+def _records(data: bytes, pos: int) -> list[bytes]:
+    """The payloads of the records from ``pos``, each checked against its crc32."""
+    payloads = []
+    while pos < len(data):
+        length, crc = struct.unpack_from("<II", data, pos)
+        payload = data[pos + 8 : pos + 8 + length]
+        assert len(payload) == length
+        assert zlib.crc32(payload, zlib.crc32(data[pos : pos + 4])) == crc
+        payloads.append(payload)
+        pos += 8 + length
+    return payloads
+
+
 def test_snapshot_file_format_is_the_documented_one(tmp_path):
+    """Version 2: the journal's header and records, a meta record, then the model bytes."""
     s = InstanceStore(tmp_path / "a")
     info = s.save_snapshot(b"BLOB", seq=2, meta={"k": "v"})
     s.close()
     data = Path(info["path"]).read_bytes()
-    magic, version, flags, gen, meta_len, blob_len = struct.unpack_from("<4sHHQIQ", data, 0)
-    assert (magic, version, flags, gen, blob_len) == (b"FNCS", 1, 0, 1, 4)
-    meta = msgpack.unpackb(data[28 : 28 + meta_len])
-    assert meta == {"k": "v", "seq": 2, "time": info["time"], "generation": 1}
-    assert data[28 + meta_len : 28 + meta_len + 4] == b"BLOB"
-    (crc,) = struct.unpack_from("<I", data, len(data) - 4)
-    assert zlib.crc32(data[:-4]) == crc and len(data) == 28 + meta_len + 4 + 4
+    magic, version, flags, gen, previous = struct.unpack_from("<4sHHQq", data, 0)
+    assert (magic, version, flags, gen, previous) == (b"FNCS", framing.FILE_VERSION, 0, 1, -1)
+    meta, *pieces = _records(data, 24)
+    assert msgpack.unpackb(meta) == {"k": "v", "seq": 2, "time": info["time"],
+                                     "generation": 1, "blob_bytes": 4}
+    assert pieces == [b"BLOB"] and len(data) == info["bytes"]
+
+
+def test_a_model_bigger_than_one_record_is_split_and_read_back(tmp_path, monkeypatch):
+    from fnc_service.storage import snapshots
+
+    monkeypatch.setattr(snapshots, "MAX_RECORD_BYTES", 1000)
+    blob = os.urandom(2500)
+    s = InstanceStore(tmp_path / "a")
+    info = s.save_snapshot(blob, seq=0, meta={})
+    s.close()
+    _meta, *pieces = _records(Path(info["path"]).read_bytes(), 24)
+    assert [len(p) for p in pieces] == [1000, 1000, 500]
+    assert reopen(tmp_path / "a").blob == blob
+
+
+def _write_v1_snapshot(path: Path, gen: int, meta: dict, blob: bytes) -> None:
+    """A snapshot file as version 1 wrote it (header with both lengths, crc32 at the end),
+    byte for byte as documented in fnc_service.storage.snapshots."""
+    meta_bytes = msgpack.packb(meta, use_bin_type=True)
+    head = struct.pack("<4sHHQIQ", b"FNCS", 1, 0, gen, len(meta_bytes), len(blob))
+    body = head + meta_bytes + blob
+    path.write_bytes(body + struct.pack("<I", zlib.crc32(body)))
+
+
+def test_version_1_snapshots_are_still_read_and_checked(tmp_path):
+    d = tmp_path / "a"
+    d.mkdir()
+    _write_v1_snapshot(d / "snapshot-0000000001.fncs", 1,
+                       {"k": "v", "seq": 4, "time": 1.5, "generation": 1}, b"OLD ONE")
+    _write_v1_snapshot(d / "snapshot-0000000002.fncs", 2,
+                       {"seq": 9, "time": 2.5, "generation": 2}, b"OLD TWO")
+    bad = bytearray((d / "snapshot-0000000002.fncs").read_bytes())
+    bad[30] ^= 0x40
+    (d / "snapshot-0000000002.fncs").write_bytes(bytes(bad))
+    s = InstanceStore(d)
+    rec = s.recover()
+    assert rec.blob == b"OLD ONE" and rec.meta == {"k": "v", "seq": 4, "time": 1.5,
+                                                   "generation": 1}
+    assert any("snapshot-0000000002.fncs: checksum mismatch" in w for w in rec.warnings)
+    assert s.durable_seq == 4
+    info = s.save_snapshot(b"NEW", seq=5, meta={})  # written in the current version
+    s.close()
+    assert Path(info["path"]).read_bytes()[4:6] == framing.FILE_VERSION.to_bytes(2, "little")
+    assert reopen(d).blob == b"NEW"
+
+
+@pytest.mark.parametrize("damage", ["cut_in_piece", "cut_at_record", "extra_record",
+                                    "previous", "flags"])
+def test_a_damaged_version_2_snapshot_is_refused_with_its_reason(tmp_path, damage):
+    from fnc_service.storage.snapshots import SnapshotDamaged, read_snapshot
+
+    s = InstanceStore(tmp_path / "a")
+    info = s.save_snapshot(b"0123456789", seq=1, meta={})
+    s.close()
+    path = Path(info["path"])
+    data = path.read_bytes()
+    if damage == "cut_in_piece":
+        data, reason = data[:-3], "torn record"
+    elif damage == "cut_at_record":
+        data, reason = data[: -(8 + 10)], "truncated: meta promises 10 bytes"
+    elif damage == "extra_record":
+        data, reason = data + framing.encode_frame(b"x"), "trailing bytes"
+    elif damage == "previous":
+        data, reason = data[:16] + struct.pack("<q", 3) + data[24:], "previous generation 3"
+    else:
+        data, reason = data[:6] + b"\x01\x00" + data[8:], "unknown flags"
+    path.write_bytes(data)
+    with pytest.raises(SnapshotDamaged, match=reason):
+        read_snapshot(path, 1)
 
 
 # ------------------------------------------------------------------------ public API
 def test_store_public_names_are_pinned():
     assert set(store.__all__) == {
-        "FSYNC_POLICIES", "SNAPSHOT_VERSION", "InstanceStore", "Recovered",
+        "FSYNC_POLICIES", "FILE_VERSION", "Flusher", "InstanceStore", "Recovered",
         "list_instances", "read_snapshot",
     }
     assert set(journal.__all__) >= {"encode_frame", "scan_segment", "MAX_RECORD_BYTES"}
     for module in (store, journal):
         for name in module.__all__:
             assert hasattr(module, name), name
-    members = {"append", "flush", "durable_seq", "recover", "save_snapshot", "cut",
-               "delete", "close", "error"}
+    members = {"append", "flush", "durable_seq", "durability", "recovered_completion",
+               "recover", "save_snapshot", "cut", "delete", "close", "error"}
     assert members <= set(dir(InstanceStore))
 
 

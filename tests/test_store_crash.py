@@ -178,8 +178,8 @@ def test_a_torn_segment_header_from_a_crash_during_cut_is_rewritten(tmp_path):
         (lambda p: os.truncate(p, 10), "shorter than the header"),
         (lambda p: p.write_bytes(b""), "shorter than the header"),
         (lambda p: p.write_bytes(p.read_bytes() + b"x"), "trailing bytes"),
-        (lambda p: p.write_bytes(p.read_bytes()[:4] + b"\x02\x00" + p.read_bytes()[6:]),
-         "format version 2"),
+        (lambda p: p.write_bytes(p.read_bytes()[:4] + b"\x03\x00" + p.read_bytes()[6:]),
+         "format version 3"),
     ],
     ids=["flip", "magic", "tail", "head", "empty", "trailing", "future"],
 )

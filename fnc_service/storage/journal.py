@@ -1,38 +1,41 @@
-"""The per-instance journal: segment files of length-prefixed, checksummed msgpack records.
+"""The per-instance journal: segment files of checksummed msgpack records.
 
 This is the low-level half of :mod:`fnc_service.storage.store` (which owns the directory, the
 snapshots and recovery); the daemon should use :class:`fnc_service.storage.store.InstanceStore`.
 
-Segment file ``journal-<gen:010d>.fncj`` (all integers little-endian)::
+Segment file ``journal-<gen:010d>.fncj``: the file header and records of
+:mod:`fnc_service.storage.framing` (all integers little-endian)::
 
-    header (24 bytes)  magic b"FNCJ" | version u16 (=1) | reserved u16 (=0)
+    header (24 bytes)  magic b"FNCJ" | version u16 (=1) | flags u16 (=0)
                        | generation u64 | previous generation i64 (-1: none)
     record ...         length u32 | crc32 u32 | payload (msgpack map, `length` bytes)
 
-The crc32 of a record covers its 4 length bytes and its payload, so a torn or flipped
-length is caught as well as a damaged payload. ``previous generation`` links each
-segment to the one it follows, so a segment deleted from the middle of a chain is
-detected instead of silently skipped. A payload must decode (no pickle: plain msgpack,
-string keys) to a map whose optional ``"seq"`` is an int >= 0.
+``previous generation`` links each segment to the one it follows, so a segment deleted
+from the middle of a chain is detected instead of silently skipped. A payload must decode
+(no pickle: plain msgpack, string keys) to a map whose optional ``"seq"`` is an int >= 0.
 """
 
 from __future__ import annotations
 
-import errno
-import heapq
-import itertools
 import os
-import struct
-import threading
-import time
-import weakref
-import zlib
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgpack
+
+from fnc_service.storage.framing import (
+    HEADER_SIZE,
+    MAX_RECORD_BYTES,
+    encode_frame,
+    file_header,
+    fsync_dir,
+    os_reason,
+    parse_file_header,
+    scan_records,
+    write_all,
+)
+from protocol.errors import StorageError
 
 __all__ = [
     "JOURNAL_VERSION",
@@ -44,47 +47,24 @@ __all__ = [
     "parse_segment_header",
     "scan_segment",
     "check_record",
-    "fsync_dir",
-    "write_all",
-    "Flusher",
-    "FLUSHER",
+    "create_segment",
 ]
 
 JOURNAL_VERSION = 1
 _MAGIC = b"FNCJ"
-_HEADER = struct.Struct("<4sHHQq")
-_FRAME = struct.Struct("<II")
-SEGMENT_HEADER_SIZE = _HEADER.size
-#: A frame claiming more than this is treated as corruption (a flipped length byte
-#: must not make recovery allocate gigabytes). Protocol payloads are capped far below.
-MAX_RECORD_BYTES = 64 * 1024 * 1024
+SEGMENT_HEADER_SIZE = HEADER_SIZE
 
 
 def segment_header(generation: int, previous: int) -> bytes:
-    return _HEADER.pack(_MAGIC, JOURNAL_VERSION, 0, generation, previous)
+    return file_header(_MAGIC, JOURNAL_VERSION, generation, previous)
 
 
 def parse_segment_header(data: bytes | memoryview, generation: int) -> tuple[int | None, str]:
     """``(previous_generation, "")`` for a good header, else ``(None, reason)``."""
-    if len(data) < SEGMENT_HEADER_SIZE:
-        return None, f"header truncated ({len(data)} of {SEGMENT_HEADER_SIZE} bytes)"
-    magic, version, _reserved, gen, previous = _HEADER.unpack_from(data, 0)
-    if magic != _MAGIC:
-        return None, f"bad magic {bytes(magic)!r}, not a journal segment"
-    if version != JOURNAL_VERSION:
-        return None, f"format version {version}, this build reads only {JOURNAL_VERSION}"
-    if gen != generation:
-        return None, f"header says generation {gen}, file name says {generation}"
-    if previous < -1:
-        return None, f"bad previous generation {previous}"
-    return previous, ""
-
-
-def encode_frame(payload: bytes) -> bytes:
-    """One record frame around an already msgpack-encoded payload."""
-    length = len(payload).to_bytes(4, "little")
-    crc = zlib.crc32(payload, zlib.crc32(length))
-    return length + crc.to_bytes(4, "little") + payload
+    got = parse_file_header(data, _MAGIC, (JOURNAL_VERSION,), generation, "a journal segment")
+    if isinstance(got, str):
+        return None, got
+    return got[1], ""
 
 
 def check_record(obj: Any) -> str:
@@ -98,6 +78,14 @@ def check_record(obj: Any) -> str:
     if seq is not None and (type(seq) is not int or seq < 0):
         return f"record seq {seq!r} is not an int >= 0"
     return ""
+
+
+def _decode(payload: memoryview) -> tuple[Any, str]:
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # noqa: BLE001 - any decode failure is damage
+        return None, f"record is not valid msgpack ({exc})"
+    return obj, check_record(obj)
 
 
 @dataclass
@@ -118,106 +106,27 @@ def scan_segment(path: Path, generation: int) -> SegmentScan:
     previous, reason = parse_segment_header(data, generation)
     if previous is None:
         return SegmentScan(None, size=len(data), problem=reason, problem_offset=0)
-    scan = SegmentScan(previous, good_end=SEGMENT_HEADER_SIZE, size=len(data))
-    view = memoryview(data)
-    pos = SEGMENT_HEADER_SIZE
-    end = len(data)
-    unpack = _FRAME.unpack_from
-    while pos < end:
-        problem = ""
-        if end - pos < _FRAME.size:
-            problem = f"torn record header ({end - pos} of {_FRAME.size} bytes)"
-        else:
-            length, crc = unpack(view, pos)
-            body = pos + _FRAME.size
-            if length > MAX_RECORD_BYTES:
-                problem = f"record length {length} over the {MAX_RECORD_BYTES}-byte limit"
-            elif end - body < length:
-                problem = f"torn record (length {length}, {end - body} bytes present)"
-            else:
-                payload = view[body : body + length]
-                if zlib.crc32(payload, zlib.crc32(view[pos : pos + 4])) != crc:
-                    problem = "record checksum mismatch"
-                else:
-                    try:
-                        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-                    except Exception as exc:  # noqa: BLE001 - any decode failure is damage
-                        obj, problem = None, f"record is not valid msgpack ({exc})"
-                    if not problem:
-                        problem = check_record(obj)
-                    if not problem:
-                        scan.records.append(obj)
-                        pos = body + length
-                        scan.good_end = pos
-                        continue
-        scan.problem, scan.problem_offset = problem, pos
-        break
-    return scan
+    found = scan_records(memoryview(data), SEGMENT_HEADER_SIZE, _decode)
+    return SegmentScan(previous, found.records, found.good_end, len(data), found.problem,
+                       found.problem_offset)
 
 
-def fsync_dir(directory: Path) -> None:
-    """Make a rename/create/unlink in ``directory`` durable."""
-    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+def create_segment(path: Path, gen: int, *, previous: int) -> int:
+    """Create segment ``gen`` (header written, file and directory fsynced); returns its
+    descriptor, open for appending. Raises :class:`StorageError`, leaving no file."""
     try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+    except OSError as exc:
+        raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
+    try:
+        write_all(fd, segment_header(gen, previous))
         os.fsync(fd)
-    finally:
+        fsync_dir(path.parent)
+    except OSError as exc:
         os.close(fd)
-
-
-def write_all(fd: int, data: bytes | memoryview) -> None:
-    """``os.write`` until everything is written (short writes happen near ENOSPC)."""
-    view = memoryview(data)
-    while view:
-        n = os.write(fd, view)
-        if n <= 0:  # pragma: no cover - the kernel reports ENOSPC with an error instead
-            raise OSError(errno.ENOSPC, "short write")
-        view = view[n:]
-
-
-class Flusher:
-    """One background thread that fsyncs journals whose interval has elapsed.
-
-    Shared by every store of the process, so 200 instances cost one thread. A store
-    schedules itself once per dirty interval (the first append after a sync), which
-    keeps the per-append cost to a flag check.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._heap: list[tuple[float, int, weakref.ref]] = []
-        self._counter = itertools.count()
-        self._thread: threading.Thread | None = None
-
-    def schedule(self, owner: object, deadline: float) -> None:
-        with self._cond:
-            heapq.heappush(self._heap, (deadline, next(self._counter), weakref.ref(owner)))
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(
-                    target=self._run, name="fnc-journal-flusher", daemon=True
-                )
-                self._thread.start()
-            elif self._heap[0][2]() is owner:
-                self._cond.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._heap:
-                    self._cond.wait()
-                deadline, _, ref = self._heap[0]
-                delay = deadline - time.monotonic()
-                if delay > 0:
-                    self._cond.wait(delay)
-                    continue
-                heapq.heappop(self._heap)
-            owner = ref()
-            if owner is not None:
-                callback: Callable[[], None] = owner._background_flush  # type: ignore[attr-defined]
-                try:
-                    callback()
-                except Exception:  # noqa: BLE001 - the store records its own failures
-                    pass
-            del owner
-
-
-FLUSHER = Flusher()
+        try:
+            path.unlink()
+        except OSError:
+            pass
+        raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
+    return fd

@@ -1,6 +1,8 @@
 """Recovery of one instance directory: pick the base snapshot, replay and repair the journal.
 
-Used by :meth:`fnc_service.storage.store.InstanceStore.recover`; see
+:func:`recover_directory` returns what it rebuilt as a :class:`Recovered` value, with the
+journal tail it opened for appending (:class:`JournalTail`), which
+:meth:`fnc_service.storage.store.InstanceStore.recover` takes over; see
 :mod:`fnc_service.storage.store` for the file layout and the guarantees. The rules, in order:
 
 1. Every entry of the directory is classified (:func:`fnc_service.storage.snapshots.classify`):
@@ -25,29 +27,59 @@ from __future__ import annotations
 
 import os
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+from fnc_service.storage.framing import fsync_dir, os_reason, write_all
 from fnc_service.storage.journal import (
     SEGMENT_HEADER_SIZE,
-    fsync_dir,
+    create_segment,
     scan_segment,
     segment_header,
-    write_all,
 )
 from fnc_service.storage.snapshots import (
     SnapshotDamaged,
     classify,
-    os_reason,
     read_snapshot,
     segment_name,
 )
 from protocol.errors import StorageError
 
-if TYPE_CHECKING:
-    from fnc_service.storage.store import InstanceStore, Recovered
+__all__ = ["JournalTail", "Recovered", "recover_directory"]
 
-__all__ = ["recover_directory"]
+
+@dataclass(frozen=True)
+class JournalTail:
+    """Where appends continue after a recovery: the store takes ``fd`` over."""
+
+    fd: int  # the tail segment, open for appending, everything in it fsynced
+    generation: int
+    offset: int  # end of its last good record
+    next_generation: int  # the first generation no file of the directory uses
+    dir_id: tuple[int, int]  # (st_dev, st_ino) of the directory recovered
+    snapshot_seq: int | None  # seq of the base snapshot
+    last_seq: int | None  # highest seq of the records replayed
+
+
+@dataclass
+class Recovered:
+    """What :func:`recover_directory` (and :meth:`InstanceStore.recover`) rebuilt from disk.
+
+    ``blob`` is the newest valid snapshot's model bytes (None: start from a fresh model),
+    ``meta`` its meta map (``seq``, ``time``, ``generation`` and the caller's keys),
+    ``records`` every journal record after it in append order, ``warnings`` one line per
+    thing skipped or repaired. ``lost`` is True when data existed but nothing usable was
+    left (every snapshot damaged and the journal from the start gone). ``tail`` is for the
+    store (see :class:`JournalTail`).
+    """
+
+    blob: bytes | None
+    meta: dict
+    records: list[dict]
+    warnings: list[str] = field(default_factory=list)
+    generation: int | None = None
+    lost: bool = False
+    tail: JournalTail | None = field(default=None, repr=False, compare=False)
 
 
 def _prepare_dir(directory: Path) -> None:
@@ -61,14 +93,14 @@ def _prepare_dir(directory: Path) -> None:
         raise StorageError(f"{directory}: data path is not a directory")
 
 
-def recover_directory(store: InstanceStore) -> Recovered:
-    """Rebuild ``store``'s state from its directory and set its append position."""
-    from fnc_service.storage.store import Recovered  # a cycle at import time otherwise
+def recover_directory(directory: Path) -> Recovered:
+    """Rebuild an instance's state from ``directory`` and open its journal tail.
 
-    directory = store.directory
+    Raises :class:`StorageError` (or OSError) when the directory cannot be read or written;
+    damage in it only adds warnings."""
+    directory = Path(directory)
     _prepare_dir(directory)
     st = os.stat(directory)
-    store._dir_id = (st.st_dev, st.st_ino)
     warnings: list[str] = []
     snaps: dict[int, Path] = {}
     segs: dict[int, Path] = {}
@@ -116,7 +148,7 @@ def recover_directory(store: InstanceStore) -> Recovered:
         try:
             blob, meta = read_snapshot(path, gen)
         except SnapshotDamaged as exc:
-            aside = store._set_aside(path)
+            aside = _set_aside(path)
             warnings.append(
                 f"{path.name}: {exc}; skipped (renamed {aside}), falling back to the"
                 " previous snapshot"
@@ -203,15 +235,15 @@ def recover_directory(store: InstanceStore) -> Recovered:
             _truncate(path, scan.good_end)
             break
     for gen in chain[broken_at:]:
-        aside = store._set_aside(segs[gen])
+        aside = _set_aside(segs[gen])
         warnings.append(f"{segs[gen].name}: not replayed (renamed {aside})")
 
     # 4. Open the tail for appending (creating the base's segment if there is none).
     if tail is None:
         path = directory / segment_name(start)
         if path.exists():  # pragma: no cover - every such file was set aside above
-            store._set_aside(path)
-        fd = store._create_segment(path, start, previous=-1)
+            _set_aside(path)
+        fd = create_segment(path, start, previous=-1)
         tail = (start, SEGMENT_HEADER_SIZE)
     else:
         path = directory / segment_name(tail[0])
@@ -228,15 +260,27 @@ def recover_directory(store: InstanceStore) -> Recovered:
 
     seqs = [r["seq"] for r in records if r.get("seq") is not None]
     last_seq = max(seqs) if seqs else None
-    store._fd, store._gen, store._offset = fd, tail[0], tail[1]
-    store._next_gen = max(max_gen, tail[0]) + 1
-    store._snapshot_seq = meta.get("seq") if blob is not None else None
-    store._written_seq = store._synced_seq = last_seq
-    store._dirty = False
-    store._error = None
     return Recovered(
-        blob=blob, meta=meta, records=records, warnings=warnings, generation=base, lost=lost
-    )
+        blob=blob, meta=meta, records=records, warnings=warnings, generation=base, lost=lost,
+        tail=JournalTail(fd=fd, generation=tail[0], offset=tail[1],
+                         next_generation=max(max_gen, tail[0]) + 1,
+                         dir_id=(st.st_dev, st.st_ino),
+                         snapshot_seq=meta.get("seq") if blob is not None else None,
+                         last_seq=last_seq))
+
+
+def _set_aside(path: Path) -> str:
+    """Rename a damaged file to ``<name>.corrupt`` (``<name>.<n>.corrupt`` if taken)."""
+    target = path.with_name(path.name + ".corrupt")
+    n = 1
+    while target.exists():
+        target = path.with_name(f"{path.name}.{n}.corrupt")
+        n += 1
+    try:
+        os.replace(path, target)
+    except OSError as exc:
+        raise StorageError(f"{path}: cannot set damaged file aside: {os_reason(exc)}") from exc
+    return target.name
 
 
 def _copy_aside(path: Path, copy: Path) -> None:

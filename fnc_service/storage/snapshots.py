@@ -1,13 +1,21 @@
 """The snapshot file format and the names of the files in an instance directory.
 
-Snapshot file ``snapshot-<generation:010d>.fncs`` (all integers little-endian)::
+Snapshot file ``snapshot-<generation:010d>.fncs``: the file header and records of
+:mod:`fnc_service.storage.framing`, as a journal segment (all integers little-endian)::
 
-    header (28 bytes)  magic b"FNCS" | format version u16 (=1) | flags u16 (=0)
+    header (24 bytes)  magic b"FNCS" | format version u16 (=2, FILE_VERSION) | flags u16 (=0)
+                       | generation u64 | previous generation i64 (=-1)
+    record             the meta: msgpack map with string keys, the caller's keys plus
+                       seq (int >= 0 or nil), time (unix seconds), generation, and
+                       blob_bytes (the length of the model bytes)
+    record ...         the model bytes (``Cartographer.to_bytes()``, opaque here), in
+                       pieces of at most MAX_RECORD_BYTES; nothing after the last one
+
+Version 1 files (written before the framing was shared) are still read::
+
+    header (28 bytes)  magic b"FNCS" | version u16 (=1) | flags u16 (=0)
                        | generation u64 | meta length u32 | blob length u64
-    meta               msgpack map with string keys: the caller's keys plus
-                       seq (int >= 0 or nil), time (unix seconds), generation
-    blob               the model bytes (``Cartographer.to_bytes()``), opaque here
-    crc32 u32          over every byte before it
+    meta | blob | crc32 u32 over every byte before it
 
 :func:`read_snapshot` checks every one of these fields (no pickle anywhere) and raises
 :class:`SnapshotDamaged` with the reason; :func:`write_snapshot_file` writes and fsyncs
@@ -16,20 +24,29 @@ one (the caller renames it into place and fsyncs the directory).
 
 from __future__ import annotations
 
-import errno
 import math
 import os
 import re
 import struct
 import zlib
 from pathlib import Path
+from typing import Any
 
 import msgpack
 
-from fnc_service.storage.journal import write_all
+from fnc_service.storage.framing import (
+    FILE_VERSION,
+    HEADER_SIZE,
+    MAX_RECORD_BYTES,
+    file_header,
+    frame_head,
+    parse_file_header,
+    scan_records,
+    write_all,
+)
 
 __all__ = [
-    "SNAPSHOT_VERSION",
+    "FILE_VERSION",
     "SNAPSHOT_RE",
     "SEGMENT_RE",
     "GENERATION_RE",
@@ -39,15 +56,14 @@ __all__ = [
     "SnapshotDamaged",
     "snapshot_name",
     "segment_name",
-    "os_reason",
     "read_snapshot",
     "write_snapshot_file",
 ]
 
-SNAPSHOT_VERSION = 1
 _MAGIC = b"FNCS"
-_HEADER = struct.Struct("<4sHHQIQ")
-_CRC = struct.Struct("<I")
+# Version 1 (read only): its own header and one crc32 over the whole file.
+_V1_HEADER = struct.Struct("<4sHHQIQ")
+_V1_CRC = struct.Struct("<I")
 # Generations are written with at least 10 digits ({:010d}) and may grow wider: a name
 # is ours only in exactly that form, so a stray "snapshot-9999999999.fncs.orig" neither
 # counts as a generation nor hides the wider names that come after it.
@@ -99,57 +115,110 @@ def segment_name(gen: int) -> str:
     return f"journal-{gen:010d}.fncj"
 
 
-def os_reason(exc: OSError) -> str:
-    """``"No space left on device (ENOSPC)"``: the text an operator can act on."""
-    if not exc.errno:
-        return str(exc)
-    return f"{os.strerror(exc.errno)} ({errno.errorcode.get(exc.errno, exc.errno)})"
-
-
-def write_snapshot_file(path: Path, gen: int, meta_bytes: bytes, blob: bytes) -> int:
-    """Write and fsync one snapshot file; returns its size. Raises OSError."""
-    header = _HEADER.pack(_MAGIC, SNAPSHOT_VERSION, 0, gen, len(meta_bytes), len(blob))
-    crc = zlib.crc32(blob, zlib.crc32(meta_bytes, zlib.crc32(header)))
+def write_snapshot_file(path: Path, gen: int, meta: dict, blob: bytes) -> int:
+    """Write and fsync one snapshot file (``meta`` gets ``blob_bytes``); returns its size.
+    Raises OSError, or TypeError if ``meta`` cannot be encoded."""
+    try:
+        meta_bytes = msgpack.packb({**meta, "blob_bytes": len(blob)}, use_bin_type=True)
+    except Exception as exc:
+        raise TypeError(f"meta is not msgpack-encodable: {exc}") from exc
+    view = memoryview(blob)
+    pieces = [view[i : i + MAX_RECORD_BYTES] for i in range(0, len(view), MAX_RECORD_BYTES)]
+    size = HEADER_SIZE
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        write_all(fd, header)
-        write_all(fd, meta_bytes)
-        write_all(fd, blob)
-        write_all(fd, _CRC.pack(crc))
+        write_all(fd, file_header(_MAGIC, FILE_VERSION, gen))
+        for payload in (meta_bytes, *pieces):
+            head = frame_head(payload)
+            write_all(fd, head)
+            write_all(fd, payload)
+            size += len(head) + len(payload)
         os.fsync(fd)
     finally:
         os.close(fd)
-    return len(header) + len(meta_bytes) + len(blob) + _CRC.size
+    return size
 
 
 def read_snapshot(path: Path, generation: int) -> tuple[bytes, dict]:
     """Load and validate one snapshot file: ``(blob, meta)`` or :class:`SnapshotDamaged`."""
     data = path.read_bytes()
-    head = _HEADER.size
-    if len(data) < head + _CRC.size:
+    if len(data) < HEADER_SIZE:
         raise SnapshotDamaged(f"truncated: {len(data)} bytes, shorter than the header")
-    magic, version, flags, gen, meta_len, blob_len = _HEADER.unpack_from(data, 0)
-    if magic != _MAGIC:
-        raise SnapshotDamaged(f"bad magic {magic!r}, not an fnc snapshot")
-    if version != SNAPSHOT_VERSION:
-        raise SnapshotDamaged(
-            f"format version {version}, this build reads only {SNAPSHOT_VERSION}"
-        )
+    if data[:4] == _MAGIC and data[4:6] == b"\x01\x00":
+        blob, meta = _read_v1(data, generation)
+    else:
+        got = parse_file_header(data, _MAGIC, (FILE_VERSION, 1), generation, "an fnc snapshot")
+        if isinstance(got, str):
+            raise SnapshotDamaged(got)
+        blob, meta = _read_records(data, got[1])
+    _check_meta(meta, generation)
+    return blob, meta
+
+
+def _decode_meta(payload: memoryview) -> tuple[Any, str]:
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True), ""
+    except Exception as exc:  # noqa: BLE001 - any decode failure is damage
+        return None, f"meta is not valid msgpack ({exc})"
+
+
+def _read_records(data: bytes, previous: int) -> tuple[bytes, dict]:
+    """The meta record and the model pieces after it (format version 2)."""
+    if previous != -1:
+        raise SnapshotDamaged(f"header names previous generation {previous}, expected -1")
+    first = [True]
+
+    def decode(payload: memoryview) -> tuple[Any, str]:
+        if first[0]:  # the meta; every later record is a piece of the model bytes
+            first[0] = False
+            return _decode_meta(payload)
+        return payload, ""
+
+    scan = scan_records(memoryview(data), HEADER_SIZE, decode)
+    if not scan.records:
+        problem = scan.problem or "no meta record"
+        raise SnapshotDamaged(f"offset {scan.problem_offset}: {problem}")
+    meta, pieces = scan.records[0], scan.records[1:]
+    if not isinstance(meta, dict):
+        raise SnapshotDamaged("meta is not a map with string keys")
+    want = meta.pop("blob_bytes", None)
+    if type(want) is not int or want < 0:
+        raise SnapshotDamaged(f"meta blob_bytes {want!r} is not an int >= 0")
+    got = sum(len(p) for p in pieces)
+    if got > want or (got == want and scan.problem):
+        raise SnapshotDamaged(f"trailing bytes: meta promises {want} bytes of model, the"
+                              f" file holds more from offset {scan.good_end}")
+    if scan.problem:
+        torn = "truncated: " if scan.problem.startswith("torn") else ""
+        raise SnapshotDamaged(f"{torn}offset {scan.problem_offset}: {scan.problem}")
+    if got < want:
+        raise SnapshotDamaged(f"truncated: meta promises {want} bytes of model, file has {got}")
+    return (bytes(pieces[0]) if len(pieces) == 1 else b"".join(pieces)), meta
+
+
+def _read_v1(data: bytes, generation: int) -> tuple[bytes, dict]:
+    head = _V1_HEADER.size
+    if len(data) < head + _V1_CRC.size:
+        raise SnapshotDamaged(f"truncated: {len(data)} bytes, shorter than the header")
+    _magic, _version, flags, gen, meta_len, blob_len = _V1_HEADER.unpack_from(data, 0)
     if flags != 0:
         raise SnapshotDamaged(f"unknown flags {flags:#x}")
     if gen != generation:
         raise SnapshotDamaged(f"header says generation {gen}, file name says {generation}")
-    expected = head + meta_len + blob_len + _CRC.size
+    expected = head + meta_len + blob_len + _V1_CRC.size
     if len(data) != expected:
         what = "truncated" if len(data) < expected else "trailing bytes"
         raise SnapshotDamaged(f"{what}: header promises {expected} bytes, file has {len(data)}")
-    (crc,) = _CRC.unpack_from(data, expected - _CRC.size)
-    if zlib.crc32(memoryview(data)[: expected - _CRC.size]) != crc:
+    (crc,) = _V1_CRC.unpack_from(data, expected - _V1_CRC.size)
+    if zlib.crc32(memoryview(data)[: expected - _V1_CRC.size]) != crc:
         raise SnapshotDamaged("checksum mismatch")
-    try:
-        meta = msgpack.unpackb(data[head : head + meta_len], raw=False, strict_map_key=True)
-    except Exception as exc:  # noqa: BLE001 - any decode failure is damage
-        raise SnapshotDamaged(f"meta is not valid msgpack ({exc})") from exc
+    meta, problem = _decode_meta(memoryview(data)[head : head + meta_len])
+    if problem:
+        raise SnapshotDamaged(problem)
+    return data[head + meta_len : head + meta_len + blob_len], meta
+
+
+def _check_meta(meta: Any, generation: int) -> None:
     if not isinstance(meta, dict) or not all(isinstance(k, str) for k in meta):
         raise SnapshotDamaged("meta is not a map with string keys")
     seq = meta.get("seq")
@@ -162,4 +231,3 @@ def read_snapshot(path: Path, generation: int) -> tuple[bytes, dict]:
         raise SnapshotDamaged(
             f"meta generation {meta.get('generation')!r} is not {generation}"
         )
-    return data[head + meta_len : head + meta_len + blob_len], meta

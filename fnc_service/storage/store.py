@@ -2,16 +2,20 @@
 
 Usage (one :class:`InstanceStore` per instance, owned by the daemon)::
 
-    store = InstanceStore(data_dir / name, keep=3, fsync="interval", fsync_interval_ms=50)
+    flusher = Flusher(); flusher.start()   # the owner's; flusher.stop() after close()
+    store = InstanceStore(data_dir / name, keep=3, fsync="interval", fsync_interval_ms=50,
+                          flusher=flusher)
     rec = store.recover()            # at start: newest valid snapshot + journal after it
     model = Cartographer.from_bytes(rec.blob) if rec.blob else fresh_model(...)
     for r in rec.records: apply(r)  # in order; log every line of rec.warnings
+    store.recovered_completion(seq)  # the last step of that state is completed (or None)
     ...
     store.append({"seq": 17, "sensors": [...], ...})   # BEFORE applying the step
+    store.append({"seq": 17, "actions": [...]}, completes=True)
     with instance_lock:                                # snapshot = exactly what was appended
         blob, seq, cut = model.to_bytes(), last_seq, store.cut()
     store.save_snapshot(blob, seq=seq, meta={...}, cut=cut)   # outside the lock
-    store.durable_seq                                 # report in ``info`` / events
+    store.durability()         # (durable_seq, durable_completed) for ``info`` / events
 
 File layout under ``<data_dir>/<name>/`` (generation ``g``: 10 digits, more once it grows)::
 
@@ -26,13 +30,14 @@ File layout under ``<data_dir>/<name>/`` (generation ``g``: 10 digits, more once
     anything else        not ours: left in place, never used, numbered or pruned, and named
                          in a recovery warning (``fnc_service.storage.snapshots.classify``)
 
-Snapshot file (little-endian): ``magic b"FNCS" | format version u16 (=1) | flags u16 (=0)
-| generation u64 | meta length u32 | blob length u64 | meta (msgpack map) | blob |
-crc32 u32`` over everything before it. ``meta`` is the caller's map plus ``seq`` (last
-step in the blob, or None), ``time`` (unix seconds) and ``generation``. Written to a
+Both kinds of file are a header and CRC'd length-prefixed records, in the one format of
+:mod:`fnc_service.storage.framing`: a journal segment holds one msgpack map per record
+(:mod:`fnc_service.storage.journal`), a snapshot file a meta record and the model bytes
+after it (:mod:`fnc_service.storage.snapshots`, which still reads the version 1 snapshot
+files of earlier releases). ``meta`` is the caller's map plus ``seq`` (last step in the
+blob, or None), ``time`` (unix seconds) and ``generation``. A snapshot is written to a
 temp file in the same directory, fsynced, renamed into place, then the directory is
-fsynced: a snapshot file is either complete or absent. The journal format is in
-:mod:`fnc_service.storage.journal` (length u32, crc32 u32, msgpack map per record).
+fsynced: a snapshot file is either complete or absent.
 
 Guarantees
 ----------
@@ -45,12 +50,17 @@ Guarantees
   OOM) loses nothing that ``append`` accepted, under every policy. Power loss / kernel
   crash can lose, by policy: ``always`` nothing appended (one fsync per append, ms
   each); ``interval`` (the default, T = 50 ms) at most the records of the last T ms
-  plus one fsync's duration (one shared background thread fsyncs dirty journals, so
-  with many busy instances T stretches by the sum of their fsync times);
+  plus one fsync's duration (a background thread, a :class:`Flusher`, fsyncs dirty
+  journals: the daemon shares one among its instances, so with many busy instances T
+  stretches by the sum of their fsync times; a store given none runs its own);
   ``never`` whatever the OS had not written back (Linux: up to ~30 s).
 - ``durable_seq`` is the highest step ``seq`` that survives power loss: the newest
   written snapshot's seq or the last fsynced journal record with a ``seq`` (with
   ``never``: the last record handed to the OS, which survives a daemon crash only).
+  :meth:`~InstanceStore.durability` adds whether that step's completion is durable too
+  (``durable_completed``): the caller says which record completes a step
+  (``append(record, completes=True)``), and the store, which knows what has been
+  fsynced, answers; a completion at the tail is fsynced by the same interval flush.
 - Disk full / unwritable: ``append``, ``cut``, ``save_snapshot`` raise
   :class:`StorageError` saying which file and why. A failed append is rolled back, so
   the journal stays clean and the next append may simply be retried. A failed *fsync*
@@ -69,24 +79,24 @@ import shutil
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+import weakref
 from pathlib import Path
 
 import msgpack
 
-from fnc_service.storage.journal import (
-    FLUSHER,
+from fnc_service.storage.flusher import Flusher
+from fnc_service.storage.framing import (
+    FILE_VERSION,
     MAX_RECORD_BYTES,
-    SEGMENT_HEADER_SIZE,
     encode_frame,
     fsync_dir,
-    segment_header,
+    os_reason,
     write_all,
 )
+from fnc_service.storage.journal import SEGMENT_HEADER_SIZE, create_segment
+from fnc_service.storage.recovery import Recovered, recover_directory
 from fnc_service.storage.snapshots import (
-    SNAPSHOT_VERSION,
     classify,
-    os_reason,
     read_snapshot,
     segment_name,
     snapshot_name,
@@ -97,7 +107,8 @@ from protocol.keys import NAME_PATTERN
 
 __all__ = [
     "FSYNC_POLICIES",
-    "SNAPSHOT_VERSION",
+    "FILE_VERSION",
+    "Flusher",
     "InstanceStore",
     "Recovered",
     "list_instances",
@@ -115,25 +126,6 @@ def _max_seq(a: int | None, b: int | None) -> int | None:
     return a if a >= b else b
 
 
-@dataclass
-class Recovered:
-    """What :meth:`InstanceStore.recover` rebuilt from disk.
-
-    ``blob`` is the newest valid snapshot's model bytes (None: start from a fresh model),
-    ``meta`` its meta map (``seq``, ``time``, ``generation`` and the caller's keys),
-    ``records`` every journal record after it in append order, ``warnings`` one line per
-    thing skipped or repaired. ``lost`` is True when data existed but nothing usable was
-    left (every snapshot damaged and the journal from the start gone).
-    """
-
-    blob: bytes | None
-    meta: dict
-    records: list[dict]
-    warnings: list[str] = field(default_factory=list)
-    generation: int | None = None
-    lost: bool = False
-
-
 class InstanceStore:
     """Snapshots and journal of one instance in ``directory`` (see the module docstring)."""
 
@@ -144,6 +136,7 @@ class InstanceStore:
         keep: int = 3,
         fsync: str = "interval",
         fsync_interval_ms: int = 50,
+        flusher: Flusher | None = None,
     ) -> None:
         if type(keep) is not int or keep < 1:
             raise ValueError(f"keep: expected an int >= 1 (snapshots kept), got {keep!r}")
@@ -162,6 +155,10 @@ class InstanceStore:
         self.fsync = fsync
         self.fsync_interval_ms = fsync_interval_ms
         self._interval = fsync_interval_ms / 1000.0
+        # Runs the interval fsyncs: the owner's (started and stopped by it), or this
+        # store's own, made at its first need and stopped by close().
+        self._flusher = flusher
+        self._own_flusher: Flusher | None = None
         # Lock order: _snap_lock -> _cut_lock -> _io_lock -> _lock. _lock guards the
         # append path and the counters and is never held across an fsync; _io_lock
         # serialises fsync and close of segment fds (a closed fd number could be reused
@@ -186,6 +183,13 @@ class InstanceStore:
         # whose messages carry no seq: a feedback writer's acknowledgement, SPEC 4).
         self._appended = 0
         self._synced_records = 0
+        # Of those records, how many a written snapshot holds, and how many had been
+        # appended when each pending cut was taken (generation -> count).
+        self._snapshot_records = 0
+        self._cut_records: dict[int, int] = {}
+        # The latest completion appended: (the step seq it completes, its record number;
+        # 0: a completion in the recovered state, durable). See durability().
+        self._completion: tuple[int | None, int] = (None, 0)
         self._snapshot_seq: int | None = None
         self._dirty = False
         self._error: str | None = None  # sticky failure (fsync, or unrepairable tail)
@@ -208,7 +212,33 @@ class InstanceStore:
     def durable_records(self) -> int:
         """How many of the records appended since open are durable (as ``durable_seq``)."""
         with self._lock:
-            return self._appended if self.fsync == "never" else self._synced_records
+            return self._durable_records_locked()
+
+    def _durable_records_locked(self) -> int:
+        if self.fsync == "never":
+            return self._appended
+        return max(self._synced_records, self._snapshot_records)
+
+    def durability(self) -> tuple[int | None, bool]:
+        """``(durable_seq, durable_completed)`` (SPEC section 12): is the completion of step
+        ``durable_seq`` durable too? Known from the records appended with ``completes``
+        (and :meth:`recovered_completion`); False when step ``durable_seq`` was not
+        completed, or was completed by a record not yet durable, or is not known to be."""
+        with self._lock:
+            journal = self._written_seq if self.fsync == "never" else self._synced_seq
+            d = _max_seq(journal, self._snapshot_seq)
+            if d is None:
+                return None, False
+            seq, number = self._completion
+            return d, seq == d and number <= self._durable_records_locked()
+
+    def recovered_completion(self, seq: int | None) -> None:
+        """Declare that the state :meth:`recover` returned holds the completion of step
+        ``seq`` (None: its last step is not completed). Call it once after replaying."""
+        if seq is not None and (type(seq) is not int or seq < 0):
+            raise ValueError(f"seq: expected an int >= 0 or None, got {seq!r}")
+        with self._lock:
+            self._completion = (seq, 0)
 
     @property
     def open_descriptors(self) -> int:
@@ -221,16 +251,21 @@ class InstanceStore:
         return self._error
 
     # ------------------------------------------------------------------- journal
-    def append(self, record: dict) -> int:
+    def append(self, record: dict, *, completes: bool = False) -> int:
         """Journal one accepted step/feedback; raises :class:`StorageError` on disk failure.
 
-        Returns the record's number since the store was opened (1, 2, ...): it is durable
-        once :attr:`durable_records` reaches it."""
+        ``record["seq"]``, if any, is the step the record observes or completes (it counts
+        towards :attr:`durable_seq`); ``completes``: the record completes that step (its
+        actions), which :meth:`durability` reports once the record is durable. Returns
+        the record's number since the store was opened (1, 2, ...): it is durable once
+        :attr:`durable_records` reaches it."""
         if type(record) is not dict:
             raise TypeError(f"record: expected a dict, got {type(record).__name__}")
         seq = record.get("seq")
         if seq is not None and (type(seq) is not int or seq < 0):
             raise ValueError(f"record seq: expected an int >= 0, got {seq!r}")
+        if completes and seq is None:
+            raise ValueError("completes: the record has no seq (no step to complete)")
         if not self._opened:
             self._ensure_open()
         schedule = False
@@ -264,14 +299,28 @@ class InstanceStore:
             number = self._appended
             if seq is not None:
                 self._written_seq = _max_seq(self._written_seq, seq)
+                if completes:
+                    self._completion = (seq, number)
             if self.fsync == "always":
                 self._synced_seq = self._written_seq
                 self._synced_records = number
             elif self.fsync == "interval" and not self._dirty:
                 self._dirty = schedule = True
         if schedule:
-            FLUSHER.schedule(self, time.monotonic() + self._interval)
+            self._schedule_flush()
         return number
+
+    def _schedule_flush(self) -> None:
+        flusher = self._flusher
+        if flusher is None:
+            with self._lock:
+                if self._own_flusher is None and not self._closed:
+                    own = self._own_flusher = Flusher(f"fnc-flusher-{self.directory.name}")
+                    own.start()
+                    weakref.finalize(self, own.stop, 1.0)  # a store dropped unclosed
+                flusher = self._own_flusher
+        if flusher is None or not flusher.schedule(self, time.monotonic() + self._interval):
+            self._background_flush()  # no flusher running (closing down): sync now
 
     def flush(self) -> None:
         """fsync the journal now; raises :class:`StorageError` if the disk fails."""
@@ -362,9 +411,10 @@ class InstanceStore:
             if self._fd is not None:
                 self._retired.append((self._fd, self._written_seq, self._gen))
             self._fd, self._gen, self._offset = fd, gen, SEGMENT_HEADER_SIZE
+            self._cut_records[gen] = self._appended
             self._dirty = False
         if self.fsync == "interval":
-            FLUSHER.schedule(self, time.monotonic() + self._interval)
+            self._schedule_flush()
         return gen
 
     def _prepare_spare(self) -> None:
@@ -382,22 +432,7 @@ class InstanceStore:
                 self._spare = (fd, gen)
 
     def _create_segment(self, path: Path, gen: int, *, previous: int) -> int:
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-        except OSError as exc:
-            raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
-        try:
-            write_all(fd, segment_header(gen, previous))
-            os.fsync(fd)
-            fsync_dir(self.directory)
-        except OSError as exc:
-            os.close(fd)
-            try:
-                path.unlink()
-            except OSError:
-                pass
-            raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
-        return fd
+        return create_segment(path, gen, previous=previous)
 
     # ----------------------------------------------------------------- snapshots
     def save_snapshot(
@@ -437,14 +472,10 @@ class InstanceStore:
                     pass  # sticky; this snapshot is what clears it
             stamp = time.time()
             full_meta = {**meta, "seq": seq, "time": stamp, "generation": cut}
-            try:
-                meta_bytes = msgpack.packb(full_meta, use_bin_type=True)
-            except Exception as exc:
-                raise TypeError(f"meta is not msgpack-encodable: {exc}") from exc
             path = self.directory / snapshot_name(cut)
             tmp = path.with_name(path.name + ".tmp")
             try:
-                size = write_snapshot_file(tmp, cut, meta_bytes, blob)
+                size = write_snapshot_file(tmp, cut, full_meta, blob)
                 os.replace(tmp, path)
                 fsync_dir(self.directory)
             except OSError as exc:
@@ -455,6 +486,10 @@ class InstanceStore:
                 raise StorageError(f"{path}: cannot write snapshot: {os_reason(exc)}") from exc
             with self._lock:
                 self._snapshot_seq = _max_seq(self._snapshot_seq, seq)
+                held = self._cut_records.get(cut, 0)
+                self._snapshot_records = max(self._snapshot_records, held)
+                for gen in [g for g in self._cut_records if g <= cut]:
+                    del self._cut_records[gen]
                 if self._error is not None and self._error_gen < cut:
                     self._error = None  # the snapshot holds everything the failure risked
             self._prune()
@@ -500,26 +535,27 @@ class InstanceStore:
     def _seg_path(self, gen: int) -> Path:
         return self.directory / segment_name(gen)
 
-    def _set_aside(self, path: Path) -> str:
-        target = path.with_name(path.name + ".corrupt")
-        n = 1
-        while target.exists():
-            target = path.with_name(f"{path.name}.{n}.corrupt")
-            n += 1
-        try:
-            os.replace(path, target)
-        except OSError as exc:
-            raise StorageError(f"{path}: cannot set damaged file aside: {os_reason(exc)}") from exc
-        return target.name
-
     def _recover_locked(self) -> Recovered:
-        from fnc_service.storage.recovery import recover_directory
-
         try:
-            return recover_directory(self)
+            rec = recover_directory(self.directory)
         except OSError as exc:  # every failure of a recovery is a StorageError with a reason
             where = exc.filename or self.directory
             raise StorageError(f"{where}: recovery failed: {os_reason(exc)}") from exc
+        tail = rec.tail
+        assert tail is not None  # recover_directory always opens one
+        self._fd, self._gen, self._offset = tail.fd, tail.generation, tail.offset
+        self._next_gen = tail.next_generation
+        self._dir_id = tail.dir_id
+        self._snapshot_seq = tail.snapshot_seq
+        self._written_seq = self._synced_seq = tail.last_seq
+        # Everything recovered is fsynced; whether its last step is completed only the
+        # caller knows (recovered_completion).
+        self._synced_records = self._snapshot_records = self._appended
+        self._cut_records.clear()
+        self._completion = (None, 0)
+        self._dirty = False
+        self._error = None
+        return rec
 
     def _close_fds_locked(self, *, sync: bool = True) -> None:
         """fsync (best effort) and close every segment fd; all locks held."""
@@ -548,12 +584,19 @@ class InstanceStore:
                 return
             self._close_fds_locked()
             self._closed = True
+            flusher, self._own_flusher = self._own_flusher, None
+        if flusher is not None:
+            flusher.stop()  # outside the locks: its thread may be waiting for them
 
     def delete(self) -> None:
         """Remove the instance's directory and everything in it."""
         with self._snap_lock, self._cut_lock, self._io_lock, self._lock:
             self._close_fds_locked(sync=False)
             self._closed = True
+            flusher, self._own_flusher = self._own_flusher, None
+        if flusher is not None:
+            flusher.stop()
+        with self._snap_lock, self._cut_lock, self._io_lock, self._lock:
             try:
                 st = os.stat(self.directory)
             except FileNotFoundError:
