@@ -48,6 +48,7 @@ from protocol.errors import InvalidError
 
 __all__ = [
     "ConfigError",
+    "describe_errors",
     "SessionOpenError",
     "ServiceSection",
     "ZenohSection",
@@ -245,10 +246,11 @@ class Config(_Section):
         return _validate(raw, "command-line flags")
 
 
-def _describe(exc: ValidationError) -> str:
+def describe_errors(exc: ValidationError, whole: str = "(top level)") -> str:
+    """One line naming each field a validation refused (``whole``: the object itself)."""
     parts = []
     for err in exc.errors():
-        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        where = ".".join(str(p) for p in err["loc"]) or whole
         parts.append(f"{where}: {err['msg']}")
     return "; ".join(parts)
 
@@ -257,7 +259,7 @@ def _validate(raw: dict[str, Any], origin: str) -> Config:
     try:
         return Config.model_validate(raw)
     except ValidationError as exc:
-        raise ConfigError(f"{origin}: {_describe(exc)}") from exc
+        raise ConfigError(f"{origin}: {describe_errors(exc)}") from exc
 
 
 def load_config(path: Path | str | None) -> Config:

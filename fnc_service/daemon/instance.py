@@ -135,12 +135,6 @@ class Instance:
         self.channel_names = spec.channel_names()
         self.last_seq: int | None = None
         self.pending = False  # step last_seq observed but not yet completed
-        # The latest completion journalled: (seq, in the same record as its observation?,
-        # act-only generation). An act-only record is durable only after an fsync that
-        # follows it; ``_act_flushed`` is the generation the last such flush covered.
-        self._completion: tuple[int | None, bool, int] = (None, True, 0)
-        self._act_gen = 0
-        self._act_flushed = 0
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self.last_snapshot: dict | None = None
         self.storage_error: str | None = None
@@ -249,7 +243,9 @@ class Instance:
                 # A record that does not apply is skipped, never half-applied (it was
                 # validated before it was written, so this means a corrupt journal).
                 warnings.append(f"journal record {i} skipped: {exc}")
-        inst._completion = (inst.last_seq, True, 0)  # everything recovered is on disk
+        # Everything recovered is on disk: the completion of its last step too, unless
+        # that step is still pending.
+        store.recovered_completion(None if inst.pending else inst.last_seq)
         return inst, warnings
 
     def _restore_streams(self, meta: dict) -> None:
@@ -293,29 +289,9 @@ class Instance:
         return None if self.store is None else self.store.durable_seq
 
     def durability(self) -> tuple[int | None, bool]:
-        """``(durable_seq, durable_completed)``: is the completion (actions) of step
-        ``durable_seq`` durable too? False when unknown (a resend is a harmless duplicate)."""
-        d = self.durable_seq
-        if d is None or self.store is None:
-            return d, False
-        seq, same_record, gen = self._completion
-        if seq != d or (self.pending and self.last_seq == d):
-            # Step d was completed later (by a record not yet known durable) or not at all.
-            return d, False
-        if same_record or self.store.fsync != "interval":
-            # "always" fsyncs each record; "never" counts what the OS has (store docs).
-            return d, True
-        return d, gen <= self._act_flushed
-
-    def sync_completion(self) -> bool:
-        """fsync if the tail of the journal is an act-only completion not yet covered by an
-        fsync. Called from the service's housekeeping thread; True if it flushed."""
-        gen = self._act_gen
-        if self.store is None or gen <= self._act_flushed or self.store.fsync != "interval":
-            return False
-        self.store.flush()
-        self._act_flushed = gen
-        return True
+        """``(durable_seq, durable_completed)``, as the store answers it
+        (:meth:`fnc_service.storage.store.InstanceStore.durability`)."""
+        return (None, False) if self.store is None else self.store.durability()
 
     # ------------------------------------------------------------------ intake
     def apply_message(self, obj: dict) -> str:
@@ -407,19 +383,13 @@ class Instance:
                 self._skip(checked.writer, checked.n)
                 raise
             try:
-                self._journal(record)
+                self._journal(record, completes=checked.actions is not None)
             except StorageError:
                 if self.hole is None:
                     self.hole = _identity(checked)
                 raise
             advanced = self._apply(checked)
             verdict = self._advance_stream(checked)
-            if checked.actions is not None:
-                if checked.sensors is not None:
-                    self._completion = (checked.seq, True, 0)
-                else:
-                    self._act_gen += 1
-                    self._completion = (checked.seq, False, self._act_gen)
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)
         return verdict
@@ -706,11 +676,11 @@ class Instance:
             return {"writer": writer, "next": state[0], "durable": state[2],
                     "waiting": waiting}
 
-    def _journal(self, record: dict) -> int:
+    def _journal(self, record: dict, *, completes: bool = False) -> int:
         if self.store is None:
             return 0
         try:
-            number = self.store.append(record)
+            number = self.store.append(record, completes=completes)
         except StorageError as exc:
             self.storage_error = exc.message
             # The probe must need as much room as what failed (a tiny record may fit

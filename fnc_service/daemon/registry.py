@@ -34,6 +34,7 @@ from pathlib import Path
 from fnc_service.daemon.config import Config, ConfigError, InstanceSpec
 from fnc_service.daemon.instance import Instance
 from fnc_service.storage.datadir import LOCK_NAME, DataDirError, DataDirLock
+from fnc_service.storage.flusher import Flusher
 from protocol.errors import (
     ExistsError,
     FncError,
@@ -131,6 +132,9 @@ class Registry:
         self._on_change = on_change
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # One thread fsyncs every store's journal on its interval (started by
+        # restore_all, before any store is opened; stopped by close() after the stores).
+        self.flusher = Flusher()
 
     # ------------------------------------------------------------------ lookup
     def get(self, name: str) -> Instance:
@@ -182,7 +186,8 @@ class Registry:
 
         j = self.config.journal
         return InstanceStore(self.data_dir / name, keep=self.config.snapshot.keep,
-                             fsync=j.fsync, fsync_interval_ms=j.fsync_interval_ms)
+                             fsync=j.fsync, fsync_interval_ms=j.fsync_interval_ms,
+                             flusher=self.flusher)
 
     def _check_limits(self, spec: InstanceSpec) -> None:
         """Dimensions and instance count; registry lock held."""
@@ -246,9 +251,6 @@ class Registry:
             raise TooLargeError(
                 f"model bytes of all instances if this step of {inst.name!r} were applied "
                 f"(worst case; limits.max_model_bytes)", limit_total, total + own + growth)
-
-    def total_model_bytes(self) -> int:
-        return sum(int(i.model.nbytes) for i in self.instances())
 
     def create(self, spec: InstanceSpec) -> Instance:
         """Create, persist (first snapshot) and register an instance.
@@ -364,6 +366,7 @@ class Registry:
         files as they are; the others are served."""
         from fnc_service.storage.store import list_instances
 
+        self.flusher.start()
         self.claim_data_dir()
         try:
             names = list_instances(self.data_dir)
@@ -525,6 +528,7 @@ class Registry:
         for inst in self.instances():
             if inst.store is not None:
                 inst.store.close()
+        self.flusher.stop()
         if self._dir_lock is not None:
             self._dir_lock.release()
             self._dir_lock = None

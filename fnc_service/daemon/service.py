@@ -32,7 +32,13 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from fnc_service.daemon.config import Config, ConfigError, InstanceSpec, SessionOpenError
+from fnc_service.daemon.config import (
+    Config,
+    ConfigError,
+    InstanceSpec,
+    SessionOpenError,
+    describe_errors,
+)
 from fnc_service.daemon.instance import WAITING
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
@@ -398,19 +404,17 @@ class Service:
                 self._reject_reward(name, reward, result)
 
     def _durable_loop(self) -> None:
-        """Publish a ``durable`` event when an instance's durability advances, and fsync a
-        journal whose tail is an act-only completion once the instance goes quiet (the
-        store's own interval flush covers the stream; this covers the last message).
-        State is kept per instance object, so a re-created name starts afresh."""
+        """Publish a ``durable`` event when an instance's durability (as its store answers
+        it) advances. State is kept per instance object, so a re-created name starts
+        afresh."""
         seen: dict[Any, tuple[int | None, bool]] = {}
-        quiet: dict[Any, int | None] = {}
         troubled: dict[Any, str] = {}  # instance -> the storage problem last seen
         last_probe = 0.0
         while not self._stop.wait(0.1):
             now = time.monotonic()
             probe, last_probe = (True, now) if now - last_probe >= 0.5 else (False, last_probe)
             current = self.registry.instances()
-            for table in (seen, quiet, troubled):
+            for table in (seen, troubled):
                 for gone in set(table).difference(current):
                     del table[gone]
             for inst in current:
@@ -418,9 +422,6 @@ class Service:
                 if inst.waiting_rewards:
                     self._drain_rewards(inst.name, inst)  # expire those waiting too long
                 try:
-                    if quiet.get(inst, -1) == inst.last_seq:
-                        inst.sync_completion()
-                    quiet[inst] = inst.last_seq
                     state = inst.durability()
                 except FncError as exc:  # a store in trouble reports through info
                     log.debug("durability of %s unknown: %s", inst.name, exc)
@@ -681,7 +682,7 @@ class Service:
         try:
             spec = InstanceSpec.model_validate(obj)
         except ValidationError as exc:
-            raise InvalidError(f"create: {_describe(exc)}") from exc
+            raise InvalidError(f"create: {describe_errors(exc, 'payload')}") from exc
         inst = self.registry.create(spec)
         return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
 
@@ -781,14 +782,6 @@ def _only(obj: dict, allowed: set[str], what: str) -> None:
     extra = set(obj) - allowed
     if extra:
         raise InvalidError(f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}")
-
-
-def _describe(exc: ValidationError) -> str:
-    parts = []
-    for err in exc.errors():
-        where = ".".join(str(p) for p in err["loc"]) or "payload"
-        parts.append(f"{where}: {err['msg']}")
-    return "; ".join(parts)
 
 
 def _undeclare(entity: Any) -> None:

@@ -26,7 +26,7 @@ import socket
 import time
 from pathlib import Path
 
-from fnc_service.storage.snapshots import os_reason
+from fnc_service.storage.framing import os_reason
 from protocol.errors import StorageError
 
 __all__ = ["LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"]
@@ -75,7 +75,7 @@ class DataDirLock:
         except OSError as exc:
             os.close(dir_fd)
             if isinstance(exc, BlockingIOError):
-                who = _describe(_read_holder_at(path / LOCK_NAME))
+                who = _holder_text(_read_holder_at(path / LOCK_NAME))
                 raise DataDirLocked(
                     f"data directory {path}: in use by another fnc-service ({who}); stop it "
                     "or give this one another --data-dir") from None
@@ -98,7 +98,7 @@ class DataDirLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            who = _describe(_read_holder(fd))
+            who = _holder_text(_read_holder(fd))
             os.close(fd)
             raise DataDirLocked(
                 f"data directory {path}: in use by another fnc-service ({who}); stop it "
@@ -148,7 +148,7 @@ def _read_holder(fd: int) -> dict:
         return {}
 
 
-def _describe(holder: dict) -> str:
+def _holder_text(holder: dict) -> str:
     if not holder or set(holder) == {"note"}:
         return "holder unknown" + (f": {holder['note']}" if holder else "")
     parts = [f"pid {holder.get('pid')}"]

@@ -1,6 +1,7 @@
 """The background fsync of journals under the ``interval`` policy.
 
-One :class:`Flusher` is one thread that fsyncs each store whose interval has elapsed. Its
+One :class:`Flusher` is one thread that calls back each store whose deadline has come
+(its interval fsync, or the check of a completion at its journal's tail). Its
 owner starts and stops it: the daemon's registry shares one among all its stores (so 200
 instances cost one thread) and stops it when it closes; a store given none runs its own,
 started at its first need and stopped by :meth:`InstanceStore.close`. A store schedules
@@ -15,22 +16,20 @@ import itertools
 import threading
 import time
 import weakref
-from typing import Protocol
+from collections.abc import Callable
 
 __all__ = ["Flusher"]
 
 
-class _Flushable(Protocol):
-    def _background_flush(self) -> None: ...
-
-
 class Flusher:
-    """fsyncs scheduled stores when their deadline comes (see the module docstring)."""
+    """Calls scheduled store methods when their deadline comes (see the module docstring).
+
+    It holds them weakly: a store dropped without being closed is simply skipped."""
 
     def __init__(self, name: str = "fnc-journal-flusher") -> None:
         self._name = name
         self._cond = threading.Condition()
-        self._heap: list[tuple[float, int, weakref.ref[_Flushable]]] = []
+        self._heap: list[tuple[float, int, weakref.WeakMethod]] = []
         self._counter = itertools.count()
         self._thread: threading.Thread | None = None
         self._stopped = False
@@ -62,14 +61,15 @@ class Flusher:
         for _deadline, _n, ref in pending:
             _flush(ref)
 
-    def schedule(self, owner: _Flushable, deadline: float) -> bool:
-        """Flush ``owner`` at ``deadline`` (monotonic); False if not running (the owner
-        must then flush by itself)."""
+    def schedule(self, method: Callable[[], object], deadline: float) -> bool:
+        """Call the bound ``method`` at ``deadline`` (monotonic) in the flusher's thread;
+        False if it is not running (the caller must then do the work itself)."""
+        entry = (deadline, next(self._counter), weakref.WeakMethod(method))  # type: ignore[arg-type]
         with self._cond:
             if self._thread is None or self._stopped:
                 return False
-            heapq.heappush(self._heap, (deadline, next(self._counter), weakref.ref(owner)))
-            if self._heap[0][2]() is owner:
+            heapq.heappush(self._heap, entry)
+            if self._heap[0] is entry:
                 self._cond.notify()
             return True
 
@@ -89,10 +89,10 @@ class Flusher:
             _flush(ref)
 
 
-def _flush(ref: weakref.ref[_Flushable]) -> None:
-    owner = ref()
-    if owner is not None:
+def _flush(ref: weakref.WeakMethod) -> None:
+    method = ref()
+    if method is not None:
         try:
-            owner._background_flush()
+            method()
         except Exception:  # noqa: BLE001 - the store records its own failures
             pass

@@ -80,6 +80,7 @@ import threading
 import time
 import uuid
 import weakref
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -116,6 +117,10 @@ __all__ = [
 ]
 
 FSYNC_POLICIES = ("always", "interval", "never")
+#: Under ``interval``, a completion at the journal's tail is fsynced once no record has
+#: been appended for this long (SPEC section 12: "within ~0.2 s once the instance is
+#: quiet"), even when the interval is longer.
+TAIL_QUIET_S = 0.1
 
 
 def _max_seq(a: int | None, b: int | None) -> int | None:
@@ -190,6 +195,9 @@ class InstanceStore:
         # The latest completion appended: (the step seq it completes, its record number;
         # 0: a completion in the recovered state, durable). See durability().
         self._completion: tuple[int | None, int] = (None, 0)
+        # A tail check is scheduled (see _check_tail), and the record count it last saw.
+        self._tail_check = False
+        self._tail_seen = 0
         self._snapshot_seq: int | None = None
         self._dirty = False
         self._error: str | None = None  # sticky failure (fsync, or unrepairable tail)
@@ -297,20 +305,44 @@ class InstanceStore:
             self._offset += len(frame)
             self._appended += 1
             number = self._appended
+            tail_check = False
             if seq is not None:
                 self._written_seq = _max_seq(self._written_seq, seq)
                 if completes:
                     self._completion = (seq, number)
+                    if self._interval > TAIL_QUIET_S and self.fsync == "interval" \
+                            and not self._tail_check:
+                        self._tail_check = tail_check = True
+                        self._tail_seen = number
             if self.fsync == "always":
                 self._synced_seq = self._written_seq
                 self._synced_records = number
             elif self.fsync == "interval" and not self._dirty:
                 self._dirty = schedule = True
         if schedule:
-            self._schedule_flush()
+            self._schedule(self._background_flush, self._interval)
+        if tail_check:
+            self._schedule(self._check_tail, TAIL_QUIET_S)
         return number
 
-    def _schedule_flush(self) -> None:
+    def _check_tail(self) -> None:
+        """fsync a completion not yet durable once appends have paused for TAIL_QUIET_S
+        (the interval flush would come later); else look again after as long."""
+        with self._lock:
+            if self._closed or self._completion[1] <= self._synced_records:
+                self._tail_check = False
+                return
+            quiet = self._appended == self._tail_seen
+            self._tail_seen = self._appended
+            if quiet:
+                self._tail_check = False
+        if quiet:
+            self._background_flush()
+        else:
+            self._schedule(self._check_tail, TAIL_QUIET_S)
+
+    def _schedule(self, method: Callable[[], None], delay: float) -> None:
+        """Have the flusher call ``method`` in ``delay`` seconds (now, if none runs)."""
         flusher = self._flusher
         if flusher is None:
             with self._lock:
@@ -319,8 +351,8 @@ class InstanceStore:
                     own.start()
                     weakref.finalize(self, own.stop, 1.0)  # a store dropped unclosed
                 flusher = self._own_flusher
-        if flusher is None or not flusher.schedule(self, time.monotonic() + self._interval):
-            self._background_flush()  # no flusher running (closing down): sync now
+        if flusher is None or not flusher.schedule(method, time.monotonic() + delay):
+            method()  # no flusher running (not started yet, or stopping): do it now
 
     def flush(self) -> None:
         """fsync the journal now; raises :class:`StorageError` if the disk fails."""
@@ -414,7 +446,7 @@ class InstanceStore:
             self._cut_records[gen] = self._appended
             self._dirty = False
         if self.fsync == "interval":
-            self._schedule_flush()
+            self._schedule(self._background_flush, self._interval)
         return gen
 
     def _prepare_spare(self) -> None:
