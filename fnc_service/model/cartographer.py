@@ -53,7 +53,6 @@ The model is not thread-safe: the service serialises access per instance.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -67,6 +66,7 @@ from protocol.errors import (
     SnapshotError,
     ValueRangeError,
 )
+from protocol.replies import Prediction
 
 __all__ = ["Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"]
 
@@ -104,19 +104,6 @@ _STORAGE = ("auto", "dense", "sparse")
 DENSE_LIMIT_BYTES = 32 * 2**20
 #: Up to this many feature-action rows, traces are updated as whole arrays.
 WHOLE_TRACE_ROWS = 65536
-
-
-@dataclass(frozen=True, slots=True)
-class Prediction:
-    """What the model expects for each of the N+2 actions (last two: do-nothing, average).
-
-    ``outcomes`` is ``(N+2, M)``: p(s'_k | a_j); ``rewards`` and ``uncertainties``
-    are ``(N+2,)``. The arrays are read-only.
-    """
-
-    outcomes: np.ndarray
-    rewards: np.ndarray
-    uncertainties: np.ndarray
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
@@ -500,11 +487,16 @@ class Cartographer:
 
         Never changes the model.
         """
-        M = self.n_features
         if sensors is None:
+            return self.predict_valid(None)
+        return self.predict_valid(validate.unit_vector(sensors, self.n_features, "sensors"))
+
+    def predict_valid(self, s: np.ndarray | None) -> Prediction:
+        """:meth:`predict` for a what-if vector already checked by ``validate.unit_vector``
+        (float64, M values in [0, 1]; ``protocol.messages.check_predict`` makes one), or
+        None for the current trace."""
+        if s is None:
             s = self._f
-        else:
-            s = validate.unit_vector(sensors, M, "sensors")
         n2 = self._n2
         outcomes = self._t.outcomes(s, self._othr, self._occ, n2)
         zero_u = self.acts == 0 and self._zero_u0
