@@ -196,3 +196,35 @@ def test_recovery_does_not_import_the_store():
             "assert 'fnc_service.storage.store' not in sys.modules; "
             "assert r.Recovered.__module__ == 'fnc_service.storage.recovery'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_daemon_reports_an_act_only_completion_durable_under_a_long_interval(tmp_path):
+    """SPEC section 12: with fsync_interval_ms far above 0.2 s, the completion sent apart
+    still becomes durable (``durable_completed``) soon after the instance goes quiet."""
+    import zenoh
+    from support.daemon import start_daemon
+    from support.wire import Events, admin, info, step_publisher
+
+    from protocol import codec, keys
+    from protocol.messages import step_to_wire
+
+    cfg = tmp_path / "slow-fsync.toml"
+    cfg.write_text("[journal]\nfsync = \"interval\"\nfsync_interval_ms = 60000\n")
+    d = start_daemon(tmp_path / "data", config_file=cfg)
+    try:
+        with zenoh.open(d.client_config()) as s:
+            admin(s, "test", "create", name="a", n_features=2, n_actions=2)
+            with Events(s, keys.events("a")) as ev:
+                pub = step_publisher(s, "a")
+                pub.put(codec.encode(step_to_wire(0, [0.5, 0.5], [1.0])))
+                # The observation waits for the 60 s interval; the snapshot written at
+                # create does not hold it, so nothing is durable yet.
+                time.sleep(0.5)
+                assert info(s, "a")["durable_seq"] is None
+                pub.put(codec.encode(step_to_wire(0, actions=[1, 0])))
+                t0 = time.monotonic()
+                ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 0
+                            and e["durable_completed"] is True, timeout=5)
+                assert time.monotonic() - t0 < 2.0
+    finally:
+        d.stop()
