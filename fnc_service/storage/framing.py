@@ -95,7 +95,8 @@ def frame_head(payload: bytes | memoryview) -> bytes:
 
 def encode_frame(payload: bytes) -> bytes:
     """One whole record around ``payload`` (for small payloads written in one call)."""
-    return frame_head(payload) + payload
+    length = len(payload).to_bytes(4, "little")  # frame_head, inlined: once per append
+    return length + zlib.crc32(payload, zlib.crc32(length)).to_bytes(4, "little") + payload
 
 
 @dataclass
