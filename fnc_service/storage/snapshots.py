@@ -38,6 +38,7 @@ from fnc_service.storage.framing import (
     FILE_VERSION,
     HEADER_SIZE,
     MAX_RECORD_BYTES,
+    encode_frame,
     file_header,
     frame_head,
     parse_file_header,
@@ -124,15 +125,18 @@ def write_snapshot_file(path: Path, gen: int, meta: dict, blob: bytes) -> int:
         raise TypeError(f"meta is not msgpack-encodable: {exc}") from exc
     view = memoryview(blob)
     pieces = [view[i : i + MAX_RECORD_BYTES] for i in range(0, len(view), MAX_RECORD_BYTES)]
-    size = HEADER_SIZE
+    # The header and the meta record in one write; each piece of the model after its
+    # frame head, not copied into a bigger buffer.
+    first = file_header(_MAGIC, FILE_VERSION, gen) + encode_frame(meta_bytes)
+    size = len(first)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        write_all(fd, file_header(_MAGIC, FILE_VERSION, gen))
-        for payload in (meta_bytes, *pieces):
-            head = frame_head(payload)
+        write_all(fd, first)
+        for piece in pieces:
+            head = frame_head(piece)
             write_all(fd, head)
-            write_all(fd, payload)
-            size += len(head) + len(payload)
+            write_all(fd, piece)
+            size += len(head) + len(piece)
         os.fsync(fd)
     finally:
         os.close(fd)
