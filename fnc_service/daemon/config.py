@@ -48,7 +48,6 @@ from protocol.errors import InvalidError
 
 __all__ = [
     "ConfigError",
-    "describe_errors",
     "SessionOpenError",
     "ServiceSection",
     "ZenohSection",
