@@ -11,7 +11,7 @@
 Steps go out on their own Zenoh session through a publisher declared with
 ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE`` (no loss under load, order
 kept); queries (``predict``, ``info``) and the ``events`` subscription use a second
-session so a step flood does not delay them (ZENOH-NOTES, head-of-line blocking).
+session so a step flood does not delay them (docs/zenoh.md, Head-of-line blocking).
 
 Seq numbers: a new client continues after the instance's last observed seq (read from
 ``info``), so a restarted agent is not taken for a duplicate.
@@ -90,7 +90,8 @@ class AgentClient(ClientBase):
         super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
         #: This client's stream id (SPEC 3): random unless given.
-        self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
+        self.writer: str = writer or secrets.token_hex(8)
+        messages.parse_info({"writer": self.writer})  # FieldTypeError if not a writer id
         self.outbox_timeout = check_timeout(outbox_timeout)
         self._lock = threading.RLock()  # one publisher, one order: steps and resends
         self._acked = threading.Condition(self._lock)
@@ -144,7 +145,9 @@ class AgentClient(ClientBase):
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
-            if self._publisher.matching_status.matching:
+            # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
+            # (docs/zenoh.md, "Type stubs")
+            if self._publisher.matching_status.matching:  # type: ignore[attr-defined]
                 self._matching.set()
             # Puts made before the service's subscription reaches us would be dropped.
             if not self._matching.wait(self.timeout):
@@ -330,11 +333,11 @@ class AgentClient(ClientBase):
         mine = replies.stream_writer(event) in (None, self.writer)
         if durable is not None:
             self._ack(durable)
-        elif replies.conflict_for(event, self.writer) is not None:
-            self._conflict = replies.conflict_for(event, self.writer)
+        elif (conflict := replies.conflict_for(event, self.writer)) is not None:
+            self._conflict = conflict
             with self._acked:
                 self._acked.notify_all()
-            log.error("%s: %s", self.name, self._conflict.message)
+            log.error("%s: %s", self.name, conflict.message)
         elif replies.step_gap(event) and mine and self._replay_covers(event):
             pass  # refused while a replay from that very point was under way
         elif (replies.storage_refusal(event) or replies.step_gap(event)) and mine:
@@ -343,12 +346,11 @@ class AgentClient(ClientBase):
             self._replay_needed()
         elif replies.storage_recovered(event) and self._need_resend:
             self._reconnected.set()
-        elif replies.refused_step_seq(event) is not None and mine:
-            seq = replies.refused_step_seq(event)
+        elif (seq := replies.refused_step_seq(event)) is not None and mine:
             with self._acked:
-                self._refused.append(seq)  # type: ignore[arg-type]
+                self._refused.append(seq)
                 if self._outbox is not None:
-                    self._outbox.discard(seq)  # type: ignore[arg-type]
+                    self._outbox.discard(seq)
                 self._acked.notify_all()
 
     def _replay_covers(self, event: Event) -> bool:
@@ -490,9 +492,10 @@ class AgentClient(ClientBase):
             with self._lock:
                 done = len(self._outbox) == 0 or (
                     durable.completed is None
+                    and target is not None
                     and durable.seq == target
                     and info.get("pending") is False
-                    and self._outbox.only_completion_of(target)  # type: ignore[arg-type]
+                    and self._outbox.only_completion_of(target)
                 )
         return done
 

@@ -110,7 +110,7 @@ def front_config(section: ZenohSection, *,
         _insert(conf, "listen/endpoints", [DEFAULT_LISTEN])
         _insert(conf, "scouting/multicast/enabled", False)
         # A consumer stalled > 5 s (Zenoh's default) makes a BLOCK link close and lose
-        # what it carried (ZENOH-NOTES); give slow links 30 s instead.
+        # what it carried (docs/zenoh.md, BLOCK stalls); give slow links 30 s instead.
         _insert(conf, _BLOCK_WAIT, 30_000_000)
     _replies_drop(conf)
     _add_rule(conf, _forward_drop(prefix))

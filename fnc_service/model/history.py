@@ -218,11 +218,10 @@ class TraceHistory:
         average = np.array([n + 1])
         nothing = np.array([n, n + 1])
         dense = self.m * n2 <= _DENSE_ROWS
+        rows, vals = base
+        x = np.zeros(self.m * n2 if dense else 0)
         if dense:
-            x = np.zeros(self.m * n2)
-            x[base[0]] = base[1]
-        else:
-            rows, vals = base
+            x[rows] = vals
         for feats, fv, acts in steps:
             cols = np.flatnonzero(acts)
             cols = nothing if cols.size == 0 else np.concatenate((cols, average))
@@ -275,7 +274,7 @@ class TraceHistory:
         try:
             nxt = state["next"]
             base = (_a(state["base"][0], np.int64), _a(state["base"][1], np.float64))
-            blocks = collections.deque()
+            blocks: collections.deque[_Block] = collections.deque()
             for item in state["blocks"]:
                 first, seqs, indptr, feats, vals, acts, b0, b1 = item
                 seqs, indptr = _a(seqs, np.int64), _a(indptr, np.int64)

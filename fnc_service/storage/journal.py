@@ -18,6 +18,8 @@ from the middle of a chain is detected instead of silently skipped. A payload mu
 from __future__ import annotations
 
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +50,8 @@ __all__ = [
     "scan_segment",
     "check_record",
     "create_segment",
+    "fsync_segment",
+    "set_fsync_observer",
 ]
 
 JOURNAL_VERSION = 1
@@ -130,3 +134,31 @@ def create_segment(path: Path, gen: int, *, previous: int) -> int:
             pass
         raise StorageError(f"{path}: cannot create journal segment: {os_reason(exc)}") from exc
     return fd
+
+
+#: Called with the seconds each segment fsync took (the daemon's metrics endpoint sets
+#: it: ``fnc_journal_fsync_seconds``); None: fsyncs are not timed. One per process.
+_fsync_observer: Callable[[float], None] | None = None
+
+
+def set_fsync_observer(observer: Callable[[float], None] | None, *,
+                       only: Callable[[float], None] | None = None) -> None:
+    """Time every journal segment fsync with ``observer`` (None: stop). With ``only``,
+    the observer is replaced only if ``only`` is the one set (a stopping service clears
+    its own observer, never another's)."""
+    global _fsync_observer
+    if only is None or _fsync_observer == only:
+        _fsync_observer = observer
+
+
+def fsync_segment(fd: int) -> None:
+    """``os.fsync`` of a journal segment, timed when an observer is set."""
+    observer = _fsync_observer
+    if observer is None:
+        os.fsync(fd)
+        return
+    start = time.perf_counter()
+    try:
+        os.fsync(fd)
+    finally:
+        observer(time.perf_counter() - start)

@@ -94,7 +94,7 @@ from fnc_service.storage.framing import (
     os_reason,
     write_all,
 )
-from fnc_service.storage.journal import SEGMENT_HEADER_SIZE, create_segment
+from fnc_service.storage.journal import SEGMENT_HEADER_SIZE, create_segment, fsync_segment
 from fnc_service.storage.recovery import Recovered, recover_directory
 from fnc_service.storage.snapshots import (
     classify,
@@ -295,7 +295,7 @@ class InstanceStore:
             try:
                 write_all(fd, frame)
                 if self.fsync == "always":
-                    os.fsync(fd)
+                    fsync_segment(fd)
             except OSError as exc:
                 self._rollback_locked()
                 raise StorageError(
@@ -379,7 +379,7 @@ class InstanceStore:
         for old_fd, old_seq, old_gen in retired:
             try:
                 if failure is None:
-                    os.fsync(old_fd)
+                    fsync_segment(old_fd)
                     with self._lock:
                         self._synced_seq = _max_seq(self._synced_seq, old_seq)
             except OSError as exc:
@@ -388,7 +388,7 @@ class InstanceStore:
                 os.close(old_fd)
         if failure is None and fd is not None:
             try:
-                os.fsync(fd)
+                fsync_segment(fd)
             except OSError as exc:
                 failure = (gen, exc)
         if failure is not None:
