@@ -202,3 +202,30 @@ def test_a_daemon_learns_episodes_like_the_model_and_a_restart_replays_them(daem
         np.testing.assert_array_equal(p.uncertainties, ref.predict().uncertainties)
         np.testing.assert_array_equal(p.outcomes, ref.predict().outcomes)
         assert agent.info()["counters"]["episodes"] == 25
+
+
+def test_an_end_step_needs_no_completion_to_be_durable(daemon: Daemon):
+    """durable_completed is true once an end step without actions is durable, while the
+    daemon runs and after a restart alike (found by an outside attack: false until then)."""
+    import time
+
+    with AdminClient(connect=daemon.endpoint) as admin:
+        admin.create("d", n_features=M, n_actions=N, n_rewards=K)
+    with AgentClient("d", connect=daemon.endpoint) as agent:
+        agent.step([0.5] * M, [1.0], [1, 0])
+        seq = agent.observe([0.25] * M, [0.5], end=True)
+        agent.flush()
+        deadline = time.monotonic() + 10
+        while True:
+            info = agent.info()
+            if info["durable_seq"] == seq and info["durable_completed"]:
+                break
+            assert time.monotonic() < deadline, info
+            time.sleep(0.05)
+        assert info["pending"] is False
+    daemon.kill()
+    daemon.restart()
+    with AdminClient(connect=daemon.endpoint) as admin:
+        info = admin.info("d")
+    assert (info["durable_seq"], info["durable_completed"], info["pending"]) == (seq, True, False)
+

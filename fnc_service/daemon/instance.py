@@ -387,7 +387,8 @@ class Instance:
                 self._skip(checked.writer, checked.n)
                 raise
             try:
-                self._journal(record, completes=checked.actions is not None)
+                # an end step needs no completion: nothing of it is left to make durable
+                self._journal(record, completes=checked.actions is not None or checked.end)
             except StorageError:
                 if self.hole is None:
                     self.hole = _identity(checked)
