@@ -70,6 +70,20 @@ class AdminClient(ClientBase):
                 found.add(sid)
         return sorted(found)
 
+    def live_instances(self, *, timeout: float | None = None) -> list[str]:
+        """Names of the instances served now (their liveliness tokens, SPEC 10), sorted."""
+        self._check_open()
+        wait = self.timeout if timeout is None else float(timeout)
+        found = set()
+        for reply in self._session.liveliness().get(keys.live_all(self.prefix), timeout=wait):
+            if reply.ok is None:
+                continue
+            key = str(reply.ok.key_expr)
+            name = key.rsplit("/", 1)[-1]
+            if keys.NAME_PATTERN.fullmatch(name) and key == keys.live_instance(name, self.prefix):
+                found.add(name)
+        return sorted(found)
+
     def _target(self, op: str) -> str:
         if self.service is not None:
             return self.service

@@ -8,12 +8,14 @@
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
     fnc delete robot1
+    fnc watch robot1                 # live steps, rewards, predictions, events (Ctrl-C quits)
     fnc list --json                  # machine-readable output (or `fnc --json list`)
     fnc --version
     fnc --connect tcp/10.0.0.5:7447 --service lab list
 
 Exit codes: 0 success; 1 the service refused (the error code and message are printed);
-2 bad command line; 3 no service reachable or no reply in time.
+2 bad command line; 3 no service reachable or no reply in time (``fnc watch``: at its
+start; later outages are shown and watched through, Ctrl-C ends it with 0).
 """
 
 from __future__ import annotations
@@ -108,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("snapshot", help="write a snapshot of one instance, or of all")
     p.add_argument("name", nargs="?")
     p = sub.add_parser("delete", help="delete an instance")
+    p.add_argument("name")
+    p = sub.add_parser("watch", help="live view of an instance's steps, rewards and events "
+                       "(Ctrl-C quits)")
     p.add_argument("name")
     return parser
 
@@ -227,6 +232,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         opts = options_from_args(args)
+        if args.command == "watch":
+            from .watch_cli import run_watch
+
+            try:
+                return run_watch(opts, args.name, timeout=args.timeout, as_json=args.json)
+            except KeyboardInterrupt:
+                return 0
         with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
             result = _run(admin, args)
     except (ConnectionError, TimeoutError) as exc:  # UnreachableError included

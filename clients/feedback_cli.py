@@ -6,6 +6,7 @@
     fnc-feedback robot1 --channel comfort -0.5 --source alice
     fnc-feedback robot1 1 --at-seq 41     # rates step 41 (its trace), even if sent late
     fnc-feedback robot1 --interactive     # keys: + (+1)  - (-1)  0 (0)  q (quit)
+    fnc-feedback --web [robot1] [--port 0]  # a page in the browser: watch and rate
 
 Interactive mode shows the instance's newest step as the agent advances ("step 41"),
 reads single key presses from the terminal (no Enter), sends +1, -1 or 0 on the chosen
@@ -13,6 +14,8 @@ channel for the last step it showed (``at_seq``) and prints each value sent, so 
 watching an agent can reward what it just did; while no service is reachable it says so
 at each key (the value is kept and resent once the service is back). Exit codes as for
 ``fnc``: 0 success, 1 refused by the service, 2 bad command line, 3 service unreachable.
+
+``--web`` serves the feedback console (:mod:`clients.web`) on 127.0.0.1 until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from .admin_cli import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE
 from .config import add_connection_args, options_from_args
 from .feedback import FeedbackClient
 from .transport import DEFAULT_TIMEOUT
+from .web import server as web_server
+from .web.server import add_web_args
 
 __all__ = ["main", "build_parser", "KEYS"]
 
@@ -61,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="fnc-feedback", description="Send reward (feedback) to an fnc-service instance."
     )
     add_connection_args(parser)
-    parser.add_argument("name", help="instance name")
+    parser.add_argument("name", nargs="?", help="instance name (with --web: the one shown "
+                        "first; optional)")
     parser.add_argument("value", nargs="?", type=_value, help="the reward value to send")
     parser.add_argument(
         "--channel", "-c", type=_channel, default=0, help="reward channel index or name (default 0)"
@@ -77,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds to wait for the service"
     )
+    add_web_args(parser)
     return parser
 
 
@@ -184,6 +191,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     # Intermixed: `NAME --channel C VALUE` must work like `NAME VALUE --channel C`.
     args = parser.parse_intermixed_args(argv)
+    if args.web:
+        if args.interactive or args.value is not None or args.at_seq is not None:
+            parser.error("--web takes no VALUE, --interactive or --at-seq: rate on the page")
+        try:
+            opts = options_from_args(args)
+        except FncError as exc:
+            parser.error(exc.message)
+        return web_server.run(opts, name=args.name, host=args.host, port=args.port,
+                              allow_remote=args.allow_remote, timeout=args.timeout,
+                              source=args.source or "web")
+    if args.name is None:
+        parser.error("the instance name is required (except with --web)")
     if args.interactive == (args.value is not None):
         parser.error("give either a VALUE or --interactive")
     if args.interactive and not os.isatty(sys.stdin.fileno()):
