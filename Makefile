@@ -8,7 +8,7 @@ KSTAMP  := $(VENV)/.kernels
 KERNELS := fnc_service/_kernels.py fnc_service/_model_kernels.py fnc_service/build_kernels.py \
            tools/build_kernels.py
 
-.PHONY: serve test bench setup clean
+.PHONY: serve test bench setup clean chromium
 
 setup: $(STAMP) $(KSTAMP)
 
@@ -32,8 +32,17 @@ SERVE_ARGS = $(if $(CONFIG),--config $(CONFIG)) $(if $(PORT),--listen tcp/127.0.
 serve: setup
 	$(BIN)/fnc-service serve $(strip $(SERVE_ARGS))
 
+# Headless Chromium for the web console's browser tests (Debian's package; Playwright,
+# from the test extra, drives it). Nothing happens when it is already installed.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+		echo "installing chromium (apt-get) for the browser tests"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+		|| { echo "could not install chromium: run 'apt-get install -y chromium' as root" >&2; \
+		     exit 1; }; }
+
 # The whole test suite, exactly what CI runs.
-test: setup
+test: setup chromium
 	$(BIN)/python tools/ref_env.py --ensure || true
 	$(BIN)/python -m pytest
 

@@ -57,6 +57,9 @@ __all__ = ["InstanceWatch", "action_labels"]
 
 #: At most this many features of a step are listed (the strongest first); the rest counted.
 MAX_ACTIVE_SHOWN = 24
+#: The raw step payloads kept for decoding hold at most this many bytes in all (a flood
+#: of 4 MiB steps must not fill this process's memory).
+MAX_RAW_BYTES = 16 * 1024 * 1024
 
 
 def action_labels(n_actions: int) -> list[str]:
@@ -87,7 +90,13 @@ class InstanceWatch(ClientBase):
         self.max_steps = int(steps)
         self._cond = threading.Condition()
         self._version = 0
-        self._raw: collections.deque[bytes] = collections.deque(maxlen=4 * self.max_steps)
+        # (arrival number, payload) of the newest step messages, and what decoding them
+        # gave (each payload is decoded once, however many views ask).
+        self._raw: collections.deque[tuple[int, bytes]] = collections.deque()
+        self._raw_bytes = 0
+        self._decoded: dict[int, Any] = {}
+        self._state_cache: tuple[int, dict] | None = None
+        self._steps_lock = threading.Lock()  # one decoder at a time (the cache)
         self.step_messages = 0  # step puts seen (the deque keeps the newest)
         self._events: collections.deque[dict] = collections.deque(maxlen=int(events))
         self._event_id = 0
@@ -127,8 +136,12 @@ class InstanceWatch(ClientBase):
     def _on_step(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         with self._cond:
-            self._raw.append(payload)
             self.step_messages += 1
+            self._raw.append((self.step_messages, payload))
+            self._raw_bytes += len(payload)
+            while len(self._raw) > 4 * self.max_steps or (
+                    self._raw_bytes > MAX_RAW_BYTES and len(self._raw) > 1):
+                self._raw_bytes -= len(self._raw.popleft()[1])
             self._bump()
         self._wake.set()
 
@@ -173,7 +186,8 @@ class InstanceWatch(ClientBase):
                 return
             self._wake.clear()
             started = time.monotonic()
-            if started - last_info >= 1.0 or not self._poll_ok:
+            # info once a second, twice while steps come (its seq and counters move)
+            if started - last_info >= (0.5 if woke else 1.0) or not self._poll_ok:
                 last_info = started
                 self._poll_info()
             self._poll_predict()
@@ -269,19 +283,32 @@ class InstanceWatch(ClientBase):
     def steps(self) -> list[dict]:
         """The newest steps seen, newest first: ``{seq, active, n_active, rewards, actions,
         taken}``; ``actions``/``taken`` are None while the step waits for its actions."""
+        with self._steps_lock:
+            return self._steps()
+
+    def _steps(self) -> list[dict]:
         with self._cond:
             raw = list(self._raw)
             info = self._info
         if info is None:
             return []
         m, n, k = wire.dims_from_info(info)
+        decoded = {}
+        for number, payload in raw:
+            step = self._decoded.get(number)
+            if step is None:
+                try:
+                    step = messages.check_step(
+                        messages.parse_step(codec.decode_map(payload)), m, n, k)
+                except FncError:
+                    step = False  # the service refuses it too, and says so in an event
+            decoded[number] = step
+        self._decoded = decoded  # only the payloads still kept
         by_seq: dict[int, dict] = {}
-        for payload in raw:
-            try:
-                step = messages.check_step(messages.parse_step(codec.decode_map(payload)),
-                                           m, n, k)
-            except FncError:
-                continue  # the service refuses it too, and says so in an event
+        for number, _ in raw:
+            step = decoded[number]
+            if step is False:
+                continue
             entry = by_seq.setdefault(step.seq, {"seq": step.seq, "active": None,
                                                  "n_active": None, "rewards": None,
                                                  "actions": None, "taken": None})
@@ -303,12 +330,17 @@ class InstanceWatch(ClientBase):
             return [dict(e) for e in self._events]
 
     def state(self) -> dict:
-        """Everything a view shows, JSON-ready."""
+        """Everything a view shows, JSON-ready (built once per version, then shared:
+        treat it as read-only)."""
+        with self._cond:
+            version = self._version
+            if self._state_cache is not None and self._state_cache[0] == version:
+                return self._state_cache[1]
         steps = self.steps()
         with self._cond:
             info = self._info or {}
             down = not (self._poll_ok and self._token_up)
-            return {
+            state = {
                 "name": self.name,
                 "reachable": not down,
                 "problem": self._problem,
@@ -321,8 +353,10 @@ class InstanceWatch(ClientBase):
                 "step_messages": self.step_messages,
                 "prediction": self._prediction,
                 "events": [dict(e) for e in self._events],
-                "version": self._version,
+                "version": version,
             }
+            self._state_cache = (version, state)
+            return state
 
     # ----------------------------------------------------------------- closing
     def _before_close(self) -> None:

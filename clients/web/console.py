@@ -202,7 +202,7 @@ class Console:
 
     def state(self, name: Any) -> dict:
         watch = self.watch(name)
-        state = watch.state()
+        state = dict(watch.state())  # the watch's is shared by every view
         state["reward_names"] = watch.reward_names()
         state["ratings"] = self.ratings(watch.name)
         return state

@@ -78,10 +78,15 @@ def _static(name: str) -> bytes:
     return resources.files("clients.web").joinpath("static", name).read_bytes()
 
 
+#: Live streams open at once (each holds a thread); more get 503.
+MAX_LIVE = 32
+
+
 class _Handler(BaseHTTPRequestHandler):
     server: _Server
     server_version = "fnc-feedback-web"
     protocol_version = "HTTP/1.1"
+    timeout = 30  # seconds: a client that stops sending or reading loses its connection
 
     # ----------------------------------------------------------------- plumbing
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
@@ -174,6 +179,15 @@ class _Handler(BaseHTTPRequestHandler):
         """Server-Sent Events: the state, pushed on every change (at most 10 a second),
         and at least every 10 s (so a dead connection is noticed)."""
         console = self.server.console
+        if not self.server.live_slots.acquire(blocking=False):
+            return self._error(HTTPStatus.SERVICE_UNAVAILABLE, "too_large",
+                               f"{MAX_LIVE} live views are open already; close a tab")
+        try:
+            self._live_stream(console, name)
+        finally:
+            self.server.live_slots.release()
+
+    def _live_stream(self, console: Console, name: str) -> None:
         try:
             watch = console.watch(name)
         except NotFoundError as exc:
@@ -257,6 +271,7 @@ class _Server(ThreadingHTTPServer):
                  allow_remote: bool) -> None:
         self.console = console
         self.allow_remote = allow_remote
+        self.live_slots = threading.BoundedSemaphore(MAX_LIVE)
         super().__init__(address, _Handler)
 
 

@@ -108,7 +108,7 @@ function connect(name) {
   es.onerror = async () => {
     if (ui.source !== es) return;
     ui.liveOk = false;
-    let message = "the console (fnc-feedback --web) does not answer; retrying";
+    let message = "This page lost its console (fnc-feedback --web): retrying.";
     if (es.readyState === EventSource.CLOSED) {
       // An HTTP error (unknown instance, service unreachable): ask why, then retry.
       try {
@@ -117,8 +117,13 @@ function connect(name) {
       } catch (e) { /* the console itself is down */ }
       setTimeout(() => { if (ui.name === name && ui.source === es) connect(name); }, 1000);
     }
-    showBanner(message, "down");
+    showBanner(message, "down", ratingsNote());
   };
+}
+
+function ratingsNote() {
+  return ui.outbox.length ? `${ui.outbox.length} rating(s) kept in this page until it can send them.`
+    : "";
 }
 
 // ------------------------------------------------------------------ rating
@@ -192,10 +197,11 @@ function formError(message) {
 }
 
 // ------------------------------------------------------------------ drawing
-function showBanner(text, kind) {
+function showBanner(text, kind, detail) {
   const b = $("banner");
   b.hidden = !text;
-  b.textContent = text || "";
+  b.replaceChildren(...(text ? [el("strong", {}, text)] : []),
+                    ...(detail ? [el("span", { class: "detail" }, detail)] : []));
   b.className = "banner" + (kind === "warn" ? " warn" : "");
 }
 
@@ -210,8 +216,8 @@ function render() {
     const info = s.info || {};
     if (!s.reachable) {
       showBanner("fnc service unreachable" + (s.down_since ? " since " + clock(s.down_since) : "")
-        + ": " + (s.problem || "no reply") + ". Ratings are kept and sent when it is back.",
-        "down");
+        + ". Ratings you make are kept and sent when it is back.", "down",
+        s.problem || "no reply");
     } else if (s.problem) {
       showBanner(s.problem, "warn");
     } else if (info.storage_error) {
