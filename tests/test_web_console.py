@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import socket
 import subprocess
 import sys
 import threading
@@ -331,6 +332,26 @@ def test_bad_ratings_get_a_clear_error_and_change_nothing(daemon):
         for body, headers, status, text in raw:
             got, answer = _post(console.url, body, headers)
             assert (got, text in answer.get("message", "")) == (status, True), (body, answer)
+        # A huge body is cut off unread (the client may see a reset instead of the 413).
+        try:
+            got, answer = _post(console.url, b"x" * 10_000_000)
+            assert got == 413
+        except ConnectionError:
+            pass
+        u = urlsplit(console.url)
+        idle = [socket.create_connection((u.hostname, u.port)) for _ in range(5)]
+        try:  # silent clients hold a thread each, nobody else waits for them
+            with socket.create_connection((u.hostname, u.port), timeout=10) as raw:
+                raw.sendall(f"POST /api/rate HTTP/1.1\r\nHost: {u.netloc}\r\n"
+                            "Content-Type: application/json\r\n\r\n".encode())
+                head = b""
+                while chunk := raw.recv(4096):  # the console closes it after the answer
+                    head += chunk
+                head = head.decode()
+            assert head.startswith("HTTP/1.1 411") and "Content-Length header" in head
+        finally:
+            for sock in idle:
+                sock.close()
         # Nothing reached the service; the console still takes a good rating after all that.
         with AdminClient(connect=daemon.endpoint) as admin:
             assert admin.info("pet")["counters"]["feedback"] == 0

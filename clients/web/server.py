@@ -59,6 +59,7 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 7480
 #: The largest request body taken (a rating is ~150 bytes).
 MAX_BODY = 4096
+_MAX_DRAIN = 1024 * 1024  # a body up to this size is read before it is refused
 _STATIC = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8",
            "style.css": "text/css; charset=utf-8"}
 _LOOPBACK_NAMES = {"localhost", "127.0.0.1", "[::1]", "::1"}
@@ -243,7 +244,16 @@ class _Handler(BaseHTTPRequestHandler):
             return self._error(HTTPStatus.BAD_REQUEST, "invalid",
                                f"Content-Length: expected a whole number, got {length_text!r}")
         if length > MAX_BODY:
-            self.close_connection = True  # the body is not read
+            self.close_connection = True
+            if length <= _MAX_DRAIN:
+                # Read it (and drop it) so that the client, still sending, gets the answer
+                # instead of a reset connection; a larger one is cut off unread.
+                left = length
+                while left > 0:
+                    chunk = self.rfile.read(min(65536, left))
+                    if not chunk:
+                        break
+                    left -= len(chunk)
             return self._error(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "too_large",
                                f"body of {length} bytes: a rating takes at most {MAX_BODY}")
         body = self.rfile.read(length)
