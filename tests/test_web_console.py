@@ -352,16 +352,33 @@ def test_bad_ratings_get_a_clear_error_and_change_nothing(daemon):
         finally:
             for sock in idle:
                 sock.close()
-        # Nothing reached the service; the console still takes a good rating after all that.
+        # Nothing reached the service; the console still takes a good rating after all that,
+        # once however many tabs send it at the same moment.
         with AdminClient(connect=daemon.endpoint) as admin:
             assert admin.info("pet")["counters"]["feedback"] == 0
-        assert _post(console.url, json.dumps(ok).encode())[0] == 200
-        again = _post(console.url, json.dumps(ok).encode())
-        assert again[0] == 200 and again[1]["duplicate"] is True
+        # (on an instance the console has not opened yet: all of them pass the first look
+        # for the id while the first one opens the instance's watch)
+        _create(daemon, "pet2")
+        answers: list[tuple[int, dict]] = []
+        start = threading.Barrier(8)
+        body = json.dumps({**ok, "name": "pet2"}).encode()
+
+        def race() -> None:
+            start.wait()
+            answers.append(_post(console.url, body))
+
+        racers = [threading.Thread(target=race) for _ in range(8)]
+        for t in racers:
+            t.start()
+        for t in racers:
+            t.join()
+        assert sorted(a[1]["duplicate"] for a in answers) == [False] + [True] * 7, answers
+        assert {a[0] for a in answers} == {200}
         deadline = time.monotonic() + 10
         while True:
             with AdminClient(connect=daemon.endpoint) as admin:
-                counters = admin.info("pet")["counters"]
+                assert admin.info("pet")["counters"]["feedback"] == 0
+                counters = admin.info("pet2")["counters"]
             if counters["feedback"] or time.monotonic() > deadline:
                 break
             time.sleep(0.1)

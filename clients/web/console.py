@@ -82,6 +82,7 @@ class Console:
         self.max_instances = int(max_instances)
         self.max_ratings = int(max_ratings)
         self._lock = threading.Lock()  # guards the maps; a rating is taken under it
+        self._open_lock = threading.Lock()  # opening a watch or a FeedbackClient
         self._watches: dict[str, InstanceWatch] = {}
         self._feedback: dict[str, _Feedback] = {}
         self._ratings: collections.OrderedDict[str, dict] = collections.OrderedDict()
@@ -107,25 +108,38 @@ class Console:
         name = keys.validate_name(name)
         with self._lock:
             watch = self._watches.get(name)
-            if watch is not None:
-                return watch
-            if len(self._watches) >= self.max_instances:
-                raise InvalidError(f"this console already watches {len(self._watches)} "
-                                   f"instances (its limit); restart it to watch others")
+        if watch is not None:
+            return watch
+        with self._open_lock:  # one opening at a time; the maps stay free meanwhile
+            with self._lock:
+                watch = self._watches.get(name)
+                if watch is not None:
+                    return watch
+                if len(self._watches) >= self.max_instances:
+                    raise InvalidError(f"this console already watches {len(self._watches)} "
+                                       f"instances (its limit); restart it to watch others")
             if self.stopping.is_set():
                 raise ConnectionError("the console is stopping")
             watch = InstanceWatch(name, timeout=min(self.timeout, 2.0), **self.opts.kwargs())
-            self._watches[name] = watch
+            with self._lock:
+                self._watches[name] = watch
             return watch
 
-    def _feedback_for(self, name: str) -> _Feedback:
-        """(lock held) the instance's FeedbackClient, opened on first use."""
-        fb = self._feedback.get(name)
-        if fb is None:
+    def _open_feedback(self, name: str) -> None:
+        """The instance's FeedbackClient, opened on first use (not under the maps' lock)."""
+        with self._lock:
+            if name in self._feedback:
+                return
+        with self._open_lock:
+            with self._lock:
+                if name in self._feedback:
+                    return
+            if self.stopping.is_set():
+                raise ConnectionError("the console is stopping")
             client = FeedbackClient(name, timeout=self.timeout, source=self.source,
                                     **self.opts.kwargs())
-            fb = self._feedback[name] = _Feedback(client)
-        return fb
+            with self._lock:
+                self._feedback[name] = _Feedback(client)
 
     # ----------------------------------------------------------------- ratings
     def rate(self, body: Any) -> tuple[int, dict]:
@@ -137,35 +151,35 @@ class Console:
             return 400, {"error": "invalid", "message": exc.message}
         with self._lock:
             old = self._ratings.get(rating["id"])
+        if old is not None and old["name"] == rating["name"]:
+            with self._lock:
+                return 200, {**self._public(old), "duplicate": True}
+        # What the rating needs, opened once (slow the first time: a Zenoh session and an
+        # info query each), outside the lock that views need too.
+        try:
+            watch = self.watch(rating["name"])
+            self._open_feedback(rating["name"])
+        except NotFoundError as exc:
+            return 404, {"error": "not_found", "message": exc.message}
+        except InvalidError as exc:
+            return 400, {"error": "invalid", "message": exc.message}
+        except (FncError, ConnectionError, TimeoutError) as exc:
+            return 503, {"error": "unreachable", "message": f"rating not taken: {exc}; "
+                         "the page keeps it and sends it again"}
+        # One lock from the look for the id to the send: racing POSTs of one id send once.
+        with self._lock:
+            old = self._ratings.get(rating["id"])
             if old is not None:
                 if old["name"] != rating["name"]:
                     return 409, {"error": "conflict", "message":
                                  f"id: {rating['id']!r} was used for a rating of "
                                  f"{old['name']!r}; use a new id for a new rating"}
                 return 200, {**self._public(old), "duplicate": True}
-        try:
-            watch = self.watch(rating["name"])
-        except NotFoundError as exc:
-            return 404, {"error": "not_found", "message": exc.message}
-        except InvalidError as exc:
-            return 400, {"error": "invalid", "message": exc.message}
-        except (ConnectionError, TimeoutError) as exc:
-            return 503, {"error": "unreachable", "message": f"rating not taken: {exc}; "
-                         "the page keeps it and sends it again"}
-        try:
-            channel = _check_channel(rating["channel"], watch.reward_names())
-        except InvalidError as exc:
-            return 400, {"error": "invalid", "message": exc.message}
-        with self._lock:  # check-and-send under one lock: two racing POSTs send once
-            old = self._ratings.get(rating["id"])
-            if old is not None:
-                return 200, {**self._public(old), "duplicate": True}
+            fb = self._feedback[rating["name"]]
             try:
-                fb = self._feedback_for(rating["name"])
+                channel = _check_channel(rating["channel"], watch.reward_names())
                 msg = fb.client.send(rating["value"], channel=channel,
                                      at_seq=rating["at_seq"])
-            except NotFoundError as exc:
-                return 404, {"error": "not_found", "message": exc.message}
             except InvalidError as exc:
                 return 400, {"error": "invalid", "message": exc.message}
             except (FncError, ConnectionError, TimeoutError) as exc:

@@ -408,7 +408,9 @@ function onKey(e) {
 }
 
 function init() {
-  $("instance").addEventListener("change", (e) => choose(e.target.value));
+  // A choice made, the keys rate again (a focused select would take the arrows).
+  $("instance").addEventListener("change", (e) => { choose(e.target.value); e.target.blur(); });
+  $("channel").addEventListener("change", (e) => e.target.blur());
   $("rate-plus").addEventListener("click", (e) => rate(1, e.currentTarget));
   $("rate-zero").addEventListener("click", (e) => rate(0, e.currentTarget));
   $("rate-minus").addEventListener("click", (e) => rate(-1, e.currentTarget));
