@@ -35,20 +35,18 @@ Where each part comes from (nothing here changes the wire protocol or the servic
 from __future__ import annotations
 
 import collections
-import os
 import threading
 import time
-from collections.abc import Sequence
-from typing import Any
+from typing import Any, Unpack
 
 import zenoh
 
-from protocol import codec, keys, messages
+from protocol import codec, keys, messages, replies
 from protocol.errors import FncError, NotFoundError
 from protocol.messages import Event
 
-from . import wire
 from .base import ClientBase
+from .config import ConnectionKwargs, ConnectionOptions
 from .events import EventStream
 from .planner_client import predict_query
 from .transport import query_one
@@ -74,18 +72,14 @@ class InstanceWatch(ClientBase):
         self,
         name: str,
         *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = 2.0,
         steps: int = 30,
         events: int = 100,
         poll: float = 0.5,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
     ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
-        self.timeout = float(timeout)
         self.poll = float(poll)
         self.max_steps = int(steps)
         self._cond = threading.Condition()
@@ -197,7 +191,7 @@ class InstanceWatch(ClientBase):
     def _poll_info(self) -> None:
         try:
             info = query_one(self._session, self._key_info, timeout=self.timeout)
-            wire.protocol_from_reply(info)
+            replies.protocol_from_reply(info)
         except (FncError, TimeoutError, ConnectionError, zenoh.ZError) as exc:
             self._failed(exc)
             return
@@ -240,7 +234,7 @@ class InstanceWatch(ClientBase):
         self._problem = why
 
     def _set_info(self, info: dict) -> None:
-        wire.dims_from_info(info)  # checks the protocol revision and the dimensions
+        replies.dims_from_info(info)  # checks the protocol revision and the dimensions
         self._info = info
 
     def _bump(self) -> None:
@@ -269,7 +263,7 @@ class InstanceWatch(ClientBase):
     def dims(self) -> tuple[int, int, int]:
         with self._cond:
             assert self._info is not None  # set in __init__
-            return wire.dims_from_info(self._info)
+            return replies.dims_from_info(self._info)
 
     def reward_names(self) -> list[str]:
         with self._cond:
@@ -292,7 +286,7 @@ class InstanceWatch(ClientBase):
             info = self._info
         if info is None:
             return []
-        m, n, k = wire.dims_from_info(info)
+        m, n, k = replies.dims_from_info(info)
         decoded = {}
         for number, payload in raw:
             step = self._decoded.get(number)

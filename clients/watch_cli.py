@@ -146,7 +146,7 @@ def run_watch(opts: ConnectionOptions, name: str, *, timeout: float, as_json: bo
 
     previous = signal.signal(signal.SIGTERM, _stop)
     try:
-        with InstanceWatch(name, timeout=min(timeout, 2.0), **opts.kwargs()) as watch:
+        with InstanceWatch(name, connection=opts, timeout=min(timeout, 2.0)) as watch:
             names = watch.reward_names()
             if not tty and not as_json:
                 m, n, k = watch.dims()

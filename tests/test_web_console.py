@@ -27,7 +27,7 @@ from support.web import chromium, start_console
 
 from clients import AdminClient, AgentClient
 from fnc_service.model import Cartographer
-from fnc_service.store import read_snapshot
+from fnc_service.storage.store import read_snapshot
 from protocol import codec, keys
 
 M, N, K = 6, 2, 2

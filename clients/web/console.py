@@ -87,7 +87,7 @@ class Console:
         self._feedback: dict[str, _Feedback] = {}
         self._ratings: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self.stopping = threading.Event()
-        self._admin = AdminClient(timeout=min(self.timeout, 2.0), **opts.kwargs())
+        self._admin = AdminClient(connection=opts, timeout=min(self.timeout, 2.0))
         self._settler = threading.Thread(target=self._settle_loop, name="fnc-web-settle",
                                          daemon=True)
         self._settler.start()
@@ -120,7 +120,7 @@ class Console:
                                        f"instances (its limit); restart it to watch others")
             if self.stopping.is_set():
                 raise ConnectionError("the console is stopping")
-            watch = InstanceWatch(name, timeout=min(self.timeout, 2.0), **self.opts.kwargs())
+            watch = InstanceWatch(name, connection=self.opts, timeout=min(self.timeout, 2.0))
             with self._lock:
                 self._watches[name] = watch
             return watch
@@ -136,8 +136,8 @@ class Console:
                     return
             if self.stopping.is_set():
                 raise ConnectionError("the console is stopping")
-            client = FeedbackClient(name, timeout=self.timeout, source=self.source,
-                                    **self.opts.kwargs())
+            client = FeedbackClient(name, source=self.source, connection=self.opts,
+                                    timeout=self.timeout)
             with self._lock:
                 self._feedback[name] = _Feedback(client)
 
