@@ -229,11 +229,13 @@ class Console:
             for fb in pending:
                 fb.client.rejections()  # refusals are tracked by stream number instead
                 try:
-                    fb.client.confirm(timeout=0)
+                    fb.client.confirm(timeout=0.01)  # one look, no waiting
                 except (FncError, TimeoutError, ConnectionError) as exc:
                     log.debug("not all ratings durable yet: %s", exc)
                 except RuntimeError:  # closed meanwhile
                     return
+                except Exception:  # noqa: BLE001 - keep settling; say what went wrong
+                    log.exception("settling the ratings of %s failed", fb.client.name)
 
     # ----------------------------------------------------------------- closing
     def close(self) -> list[str]:
