@@ -31,6 +31,7 @@ from fnc_service.storage.store import read_snapshot
 from protocol import codec, keys
 
 M, N, K = 6, 2, 2
+WAIT = 60_000  # ms: what the page may take to show something on a loaded machine
 NAMES = ["task", "human"]  # channel 0: the task's reward in the steps; 1: the person
 pytestmark = pytest.mark.slow
 
@@ -78,20 +79,21 @@ def _check_model(daemon: Daemon, twin: _Twin, name: str = "pet") -> dict:
 
 def _open(browser, console, name: str = "pet"):
     page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page.set_default_timeout(WAIT)
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(console.url + f"?name={name}")
-    page.wait_for_function("() => window.fncChart !== undefined", timeout=20_000)
+    page.wait_for_function("() => window.fncChart !== undefined", timeout=WAIT)
     return page, errors
 
 
 def _wait_target(page, seq: int) -> None:
     page.wait_for_function(
         "s => document.getElementById('target-seq').textContent === s", arg=str(seq),
-        timeout=20_000)
+        timeout=WAIT)
 
 
-def _wait_ratings(page, status: str, count: int, timeout: float = 30_000) -> None:
+def _wait_ratings(page, status: str, count: int, timeout: float = WAIT) -> None:
     page.wait_for_function(
         "([st, n]) => document.querySelectorAll(`#ratings li[data-status=\"${st}\"]`).length"
         " === n", arg=[status, count], timeout=timeout)
@@ -136,7 +138,7 @@ def test_clicks_and_keys_change_the_model_exactly_as_ratings_sent_in_process(dae
                 twin.step(agent)
             page.wait_for_function(
                 "n => document.querySelectorAll('#ratings li:not([data-status=\"pending\"])')"
-                ".length === n", arg=i + 1, timeout=20_000)
+                ".length === n", arg=i + 1, timeout=WAIT)
         agent.flush()
         _wait_ratings(page, "durable", len(ratings))
         shown = page.eval_on_selector_all(
@@ -179,7 +181,7 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
         thread.join()
         agent.flush()
         final = last[-1]
-        page.wait_for_function("s => window.fncChart.seq === s", arg=final, timeout=20_000)
+        page.wait_for_function("s => window.fncChart.seq === s", arg=final, timeout=WAIT)
         drawn = page.evaluate("() => window.fncChart")
         with AdminClient(connect=daemon.endpoint) as admin:
             p = admin.predict("pet", outcomes=False)
@@ -189,7 +191,7 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
         with zenoh.open(daemon.client_config()) as session:
             session.put(keys.step("pet"), codec.encode({"seq": final + 1,
                                                         "sensors": [2.0] * M}))
-            page.wait_for_selector("#events li[data-kind='rejected']", timeout=20_000)
+            page.wait_for_selector("#events li[data-kind='rejected']", timeout=WAIT)
         feed = page.text_content("#events li[data-kind='rejected']")
         shot = tmp_path / "web-console.png"
         page.screenshot(path=str(shot), full_page=True)
@@ -226,7 +228,7 @@ def test_the_banner_shows_while_the_daemon_is_down_and_no_rating_is_lost(daemon,
         _wait_ratings(page, "durable", 1)
         assert page.is_hidden("#banner")
         assert daemon.stop() == 0  # SIGTERM
-        page.wait_for_selector("#banner", state="visible", timeout=15_000)
+        page.wait_for_selector("#banner", state="visible", timeout=WAIT)
         assert "unreachable" in page.text_content("#banner")
         page.keyboard.press("ArrowDown")
         page.click("#rate-plus")
@@ -237,8 +239,8 @@ def test_the_banner_shows_while_the_daemon_is_down_and_no_rating_is_lost(daemon,
         page.screenshot(path=str(down), full_page=True)
         print(f"\nscreenshot with the daemon down: {down}")
         daemon.restart()
-        page.wait_for_selector("#banner", state="hidden", timeout=30_000)
-        _wait_ratings(page, "durable", 3, timeout=30_000)
+        page.wait_for_selector("#banner", state="hidden", timeout=WAIT)
+        _wait_ratings(page, "durable", 3, timeout=WAIT)
         assert errors == []
     info = _check_model(daemon, twin)
     assert info["counters"]["feedback"] == 3
@@ -270,8 +272,15 @@ def test_a_rating_whose_answer_is_lost_is_resent_and_applied_once(daemon):
         page.route("**/api/rate", lose_first_answer)
         page.keyboard.press("1")
         twin.rate(1.0, seq)
+        deadline = time.monotonic() + 20
+        while len(posted) < 2:  # the page sends it again (after 1 s)
+            assert time.monotonic() < deadline, posted
+            page.wait_for_timeout(100)
         _wait_ratings(page, "durable", 1)
-        assert len(posted) >= 2 and len({p["id"] for p in posted}) == 1
+        page.wait_for_function("() => !JSON.parse(localStorage.getItem('fnc-web-outbox'))"
+                               ".length", timeout=WAIT)  # answered: out of the outbox
+        assert len({p["id"] for p in posted}) == 1
+        assert page.locator("#ratings li").count() == 1
         # Now the console is out of reach for the page: the rating stays in the page ...
         page.unroute("**/api/rate")
         page.route("**/api/rate", lambda route: route.abort("connectionrefused"))

@@ -173,7 +173,7 @@ async function flush() {
         delay = 1000;
         break;
       }
-      ui.outbox.shift();
+      ui.outbox = ui.outbox.filter((o) => o.id !== id);
       saveOutbox();
       if (r.ok) {
         ui.taken.set(id, answer);
@@ -380,7 +380,9 @@ function renderRatings(s) {
   for (const [id, a] of ui.taken) {
     if (byId.has(id)) ui.taken.delete(id); else if (a.name === ui.name) byId.set(id, a);
   }
-  const waiting = ui.outbox.filter((o) => o.name === ui.name)
+  // Still in the outbox but listed by the console: it took it, only the answer was lost
+  // (the page sends it again until it gets one; the console takes an id once).
+  const waiting = ui.outbox.filter((o) => o.name === ui.name && !byId.has(o.id))
     .map((o) => ({ ...o, status: "pending", reason: o.problem }));
   const all = [...waiting.reverse(), ...Array.from(byId.values())
     .sort((a, b) => (b.time || 0) - (a.time || 0))].slice(0, 30);
