@@ -27,9 +27,10 @@ Where each part comes from (nothing here changes the wire protocol or the servic
   an ``info`` query every second.
 - **events** (SPEC 7): a subscription to ``<prefix>/<name>/events``; consecutive
   ``durable`` events are folded into one line.
-- **reachable**: the last query succeeded and the instance's liveliness token
-  (``<prefix>/@live/instance/<name>``, SPEC 10) is up; a stopped daemon shows at once
-  (the token goes), a frozen one when a query times out.
+- **reachable**: the last query succeeded. The instance's liveliness token
+  (``<prefix>/@live/instance/<name>``, SPEC 10) going away marks it unreachable at once
+  (a stopped daemon) until a query succeeds again; a frozen daemon shows when a query
+  times out.
 """
 
 from __future__ import annotations
@@ -94,7 +95,6 @@ class InstanceWatch(ClientBase):
         self.step_messages = 0  # step puts seen (the deque keeps the newest)
         self._events: collections.deque[dict] = collections.deque(maxlen=int(events))
         self._event_id = 0
-        self._token_up = True  # until the liveliness subscription says otherwise
         self._poll_ok = False
         self._problem: str | None = None
         self._down_since: float | None = None
@@ -140,15 +140,14 @@ class InstanceWatch(ClientBase):
         self._wake.set()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        up = sample.kind == zenoh.SampleKind.PUT
-        with self._cond:
-            if up == self._token_up:
-                return
-            self._token_up = up
-            if not up:
+        # A hint, never the last word (liveliness events can be missed or doubled): a
+        # token that goes marks the instance down at once, and the next query decides.
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._cond:
+                self._poll_ok = False
                 self._mark_down("the instance's liveliness token went away (the service "
                                 "stopped, or the link to it is down)")
-            self._bump()
+                self._bump()
         self._wake.set()  # poll now: on the way back, clear the banner at once
 
     def _on_event(self, event: Event) -> None:
@@ -211,7 +210,7 @@ class InstanceWatch(ClientBase):
         with self._cond:
             changed = prediction != self._prediction or not self._poll_ok
             self._prediction = prediction
-            if not self._poll_ok or (self._problem and self._token_up):
+            if not self._poll_ok or self._problem:
                 self._poll_ok, self._problem, self._down_since = True, None, None
             if changed:
                 self._bump()
@@ -246,7 +245,7 @@ class InstanceWatch(ClientBase):
     @property
     def reachable(self) -> bool:
         with self._cond:
-            return self._poll_ok and self._token_up
+            return self._poll_ok
 
     @property
     def version(self) -> int:
@@ -333,7 +332,7 @@ class InstanceWatch(ClientBase):
         steps = self.steps()
         with self._cond:
             info = self._info or {}
-            down = not (self._poll_ok and self._token_up)
+            down = not self._poll_ok
             state = {
                 "name": self.name,
                 "reachable": not down,
