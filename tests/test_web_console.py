@@ -434,3 +434,12 @@ def test_the_console_serves_its_page_and_the_instances_from_liveliness(daemon):
             r.read()
         finally:
             conn.close()
+
+
+def test_a_missing_chromium_fails_the_browser_tests_naming_the_package(monkeypatch):
+    import support.web
+
+    monkeypatch.setattr(support.web.shutil, "which", lambda name: None)
+    with pytest.raises(pytest.fail.Exception, match="apt-get install -y chromium"):
+        with chromium():
+            pass
