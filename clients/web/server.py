@@ -49,6 +49,7 @@ from urllib.parse import parse_qs, urlsplit
 from protocol.errors import FncError, InvalidError, NotFoundError
 
 from ..config import ConnectionOptions
+from ..exits import EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
 from .console import Console
 
 __all__ = ["DEFAULT_PORT", "MAX_BODY", "make_server", "run", "is_loopback"]
@@ -312,8 +313,6 @@ def add_web_args(parser: argparse.ArgumentParser) -> None:
 def run(opts: ConnectionOptions, *, name: str | None, host: str, port: int,
         allow_remote: bool, timeout: float, source: str | None) -> int:
     """``fnc-feedback --web``: serve until SIGINT/SIGTERM. Exit codes as for ``fnc``."""
-    from ..admin_cli import EXIT_UNREACHABLE, EXIT_USAGE
-
     if not 0 <= port <= 65535:
         print(f"fnc-feedback: --port: expected 0..65535, got {port}", file=sys.stderr)
         return EXIT_USAGE
@@ -355,4 +354,4 @@ def run(opts: ConnectionOptions, *, name: str | None, host: str, port: int,
     for line in problems:
         print(f"fnc-feedback: {line}", file=sys.stderr)
     print("fnc-feedback: web console stopped", flush=True)
-    return EXIT_UNREACHABLE if problems else 0
+    return EXIT_UNREACHABLE if problems else EXIT_OK

@@ -81,13 +81,15 @@ class TransitionStore(Protocol):
 
     grows: bool  # False: its size is fixed at creation (growth_bytes is then 0)
 
+    def __init__(self, n_rows: int, n_cols: int) -> None: ...
+
     def add_outer(self, rows: Any, xs: Any, cols: Any, svals: Any) -> None: ...
     def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None: ...
     def outcomes(self, s: np.ndarray, thr: float, occ: np.ndarray, n2: int) -> np.ndarray: ...
     def growth_bytes(self, rows: np.ndarray, n_c: int) -> int: ...
     def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
     @classmethod
-    def from_csr(cls, n_rows: int, n_cols: int, ptr: np.ndarray, cols: np.ndarray,
+    def from_csr(cls, n_rows: int, n_cols: int, indptr: np.ndarray, cols: np.ndarray,
                  vals: np.ndarray) -> TransitionStore: ...
     @property
     def nnz(self) -> int: ...
@@ -487,11 +489,16 @@ class Cartographer:
 
         Never changes the model.
         """
-        M = self.n_features
         if sensors is None:
+            return self.predict_valid(None)
+        return self.predict_valid(validate.unit_vector(sensors, self.n_features, "sensors"))
+
+    def predict_valid(self, s: np.ndarray | None) -> Prediction:
+        """:meth:`predict` for a what-if vector already checked by ``validate.unit_vector``
+        (float64, M values in [0, 1]; ``protocol.messages.check_predict`` makes one), or
+        None for the current trace."""
+        if s is None:
             s = self._f
-        else:
-            s = validate.unit_vector(sensors, M, "sensors")
         n2 = self._n2
         outcomes = self._t.outcomes(s, self._othr, self._occ, n2)
         zero_u = self.acts == 0 and self._zero_u0
