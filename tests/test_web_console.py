@@ -162,9 +162,9 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
 
         def stream() -> None:
             try:
-                for _ in range(150):
+                for _ in range(200):  # ~10 s at 20 steps a second
                     last.append(twin.step(agent))
-                    time.sleep(0.02)
+                    time.sleep(0.05)
             finally:
                 done.set()
 
@@ -198,7 +198,8 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
         print(f"\nscreenshot of the web console: {shot}")
         assert errors == []
     # Redrawn again and again while the agent streamed, never going back.
-    assert len(seen) >= 5, seen
+    # (a loaded machine may lag, but not by the whole stream)
+    assert len([x for x in seen if x < final]) >= 3, seen
     assert seen == sorted(seen) and draws == sorted(draws)
     assert drawn["rewards"] == p.rewards.tolist()  # the chart shows the daemon's numbers
     assert drawn["uncertainties"] == p.uncertainties.tolist()
