@@ -387,6 +387,7 @@ function renderRatings(s) {
   const all = [...waiting.reverse(), ...Array.from(byId.values())
     .sort((a, b) => (b.time || 0) - (a.time || 0))].slice(0, 30);
   const names = (s && s.reward_names) || [];
+  $("ratings-empty").hidden = all.length > 0;
   $("ratings").replaceChildren(...all.map((r) => el("li", { "data-id": r.id, "data-status": r.status },
     el("span", { class: "v" }, fmtValue(r.value)),
     el("span", {}, `${r.at_seq === null || r.at_seq === undefined ? "current trace" : "step " + r.at_seq}`
