@@ -8,7 +8,7 @@ KSTAMP  := $(VENV)/.kernels
 KERNELS := fnc_service/model/kernels/transition_kernels.py fnc_service/model/kernels/model_kernels.py \
            fnc_service/model/kernels/build.py tools/build_kernels.py
 
-.PHONY: serve test bench setup clean chromium
+.PHONY: serve test check bench setup clean chromium
 
 setup: $(STAMP) $(KSTAMP)
 
@@ -41,8 +41,13 @@ chromium:
 		|| { echo "could not install chromium: run 'apt-get install -y chromium' as root" >&2; \
 		     exit 1; }; }
 
-# The whole test suite, exactly what CI runs.
-test: setup chromium
+# Lint (ruff) and type check (mypy; what it checks is set in pyproject.toml [tool.mypy]).
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+
+# The whole test suite, exactly what CI runs: lint and type check first, then pytest.
+test: setup check chromium
 	$(BIN)/python tools/ref_env.py --ensure || true
 	$(BIN)/python -m pytest
 
