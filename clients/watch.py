@@ -89,7 +89,7 @@ class InstanceWatch(ClientBase):
         # gave (each payload is decoded once, however many views ask).
         self._raw: collections.deque[tuple[int, bytes]] = collections.deque()
         self._raw_bytes = 0
-        self._decoded: dict[int, Any] = {}
+        self._decoded: dict[int, messages.CheckedStep | None] = {}
         self._state_cache: tuple[int, dict] | None = None
         self._steps_lock = threading.Lock()  # one decoder at a time (the cache)
         self.step_messages = 0  # step puts seen (the deque keeps the newest)
@@ -275,7 +275,8 @@ class InstanceWatch(ClientBase):
 
     def steps(self) -> list[dict]:
         """The newest steps seen, newest first: ``{seq, active, n_active, rewards, actions,
-        taken}``; ``actions``/``taken`` are None while the step waits for its actions."""
+        taken, end}``; ``actions``/``taken`` are None while the step waits for its actions,
+        ``end`` says it ends its episode."""
         with self._steps_lock:
             return self._steps()
 
@@ -286,31 +287,33 @@ class InstanceWatch(ClientBase):
         if info is None:
             return []
         m, n, k = replies.dims_from_info(info)
-        decoded = {}
+        decoded: dict[int, messages.CheckedStep | None] = {}
         for number, payload in raw:
-            step = self._decoded.get(number)
-            if step is None:
-                try:
-                    step = messages.check_step(
-                        messages.parse_step(codec.decode_map(payload)), m, n, k)
-                except FncError:
-                    step = False  # the service refuses it too, and says so in an event
-            decoded[number] = step
+            if number in self._decoded:
+                decoded[number] = self._decoded[number]
+                continue
+            try:
+                decoded[number] = messages.check_step(
+                    messages.parse_step(codec.decode_map(payload)), m, n, k)
+            except FncError:
+                decoded[number] = None  # the service refuses it too, and says so in an event
         self._decoded = decoded  # only the payloads still kept
         by_seq: dict[int, dict] = {}
         for number, _ in raw:
             step = decoded[number]
-            if step is False:
+            if step is None:
                 continue
             entry = by_seq.setdefault(step.seq, {"seq": step.seq, "active": None,
                                                  "n_active": None, "rewards": None,
-                                                 "actions": None, "taken": None})
+                                                 "actions": None, "taken": None,
+                                                 "end": False})
             if step.sensors is not None:
                 nz = step.sensors.nonzero()[0]
                 order = nz[(-step.sensors[nz]).argsort(kind="stable")][:MAX_ACTIVE_SHOWN]
                 entry["active"] = [[int(i), float(step.sensors[i])] for i in sorted(order)]
                 entry["n_active"] = int(nz.size)
                 entry["rewards"] = step.rewards
+                entry["end"] = step.end  # the last observation of its episode (SPEC 3.3)
             if step.actions is not None:
                 acts = step.actions.tolist()
                 entry["actions"] = [int(a) for a in acts]

@@ -45,7 +45,8 @@ def step_line(step: dict, reward_names: list[str]) -> str:
     rewards = "" if step["rewards"] is None else "  rewards " + " ".join(
         f"{reward_names[k] if k < len(reward_names) else k}={_num(r)}"
         for k, r in enumerate(step["rewards"]))
-    return f"step {step['seq']}  active {active}  action {taken}{rewards}"
+    end = "  (episode ends)" if step.get("end") else ""
+    return f"step {step['seq']}  active {active}  action {taken}{rewards}{end}"
 
 
 def _prediction_line(pred: dict) -> str:

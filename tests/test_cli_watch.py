@@ -84,8 +84,8 @@ def test_fnc_watch_prints_each_step_its_rewards_and_the_events_as_an_agent_strea
         out.until(lambda line: line.startswith("service reachable"))
         sent = {}
         with AgentClient("pet", connect=daemon.endpoint) as agent:
-            for s, r, a in _steps(30, seed=3):
-                sent[agent.step(s, r, a)] = (s, r, a)
+            for i, (s, r, a) in enumerate(_steps(30, seed=3)):
+                sent[agent.step(s, r, a, end=i in (9, 29))] = (s, r, a)  # two episodes end
                 time.sleep(0.03)
             agent.flush()
         last = max(sent)
@@ -96,6 +96,8 @@ def test_fnc_watch_prints_each_step_its_rewards_and_the_events_as_an_agent_strea
                 assert f"f{i}={s[i]:.3g}" in line, line
             taken = ", ".join(f"a{j}" for j in np.nonzero(a)[0]) or "nothing"
             assert f"action {taken} " in line and f"task={r[0]:.4g} human=-" in line, line
+        ends = [line.split()[1] for line in out.lines if line.endswith("(episode ends)\n")]
+        assert ends == [str(min(sent) + 9), str(last)]
         # every step once, in order
         seqs = [int(line.split()[1]) for line in out.lines if line.startswith("step ")]
         assert seqs == sorted(sent)

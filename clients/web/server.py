@@ -148,8 +148,8 @@ class _Handler(BaseHTTPRequestHandler):
         if path in ("/", "/index.html"):
             self._send(HTTPStatus.OK, _static("index.html"), _STATIC["index.html"])
         elif path.startswith("/static/") and path[len("/static/"):] in _STATIC:
-            name = path[len("/static/"):]
-            self._send(HTTPStatus.OK, _static(name), _STATIC[name])
+            file = path[len("/static/"):]
+            self._send(HTTPStatus.OK, _static(file), _STATIC[file])
         elif path == "/favicon.ico":
             self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon")
         elif path == "/api/instances":

@@ -265,7 +265,7 @@ function renderSteps(s) {
     const tr = el("tr", { "data-seq": String(st.seq), class: st.seq === t ? "target" : "" },
       el("td", {}, String(st.seq)),
       el("td", { class: "feat" }, st.active === null ? "(completion only)" : (feats || "(none)") + more),
-      el("td", {}, st.taken ? st.taken.join(", ") : "(waiting)"),
+      el("td", {}, (st.taken ? st.taken.join(", ") : "(waiting)") + (st.end ? " · episode ends" : "")),
       el("td", {}, rewards));
     tr.addEventListener("click", () => { ui.pinned = st.seq; render(); });
     return tr;
