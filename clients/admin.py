@@ -7,6 +7,9 @@
                      params={"learning_rate": 0.1})
         admin.list()                   # every instance of every service
         admin.snapshot("robot1")
+        data = admin.export("robot1")    # bytes; admin.import_("copy", data) recreates it
+        admin.fork("robot1", "robot1-b") # a live clone, for an A/B test
+        admin.checksum("robot1")         # sha256 of the live model's to_bytes()
         admin.delete("robot1")
 
 Services are found by their liveliness tokens (``<prefix>/@live/service/<id>``).
@@ -23,14 +26,18 @@ from collections.abc import Sequence
 from typing import Any, Unpack
 
 from protocol import keys, replies, validate
-from protocol.errors import FncError, InvalidError, NotFoundError
+from protocol.errors import FncError, InvalidError, NotFoundError, RemoteError
 
 from .base import ClientBase, plain
 from .config import ConnectionKwargs, ConnectionOptions
 from .planner_client import Prediction, predict_query
 from .transport import query_one
 
-__all__ = ["AdminClient"]
+__all__ = ["AdminClient", "MAX_REPLY_BYTES"]
+
+#: The largest admin reply this client accepts (an ``export`` of a big model, from a
+#: service whose ``limits.max_payload_bytes`` was raised).
+MAX_REPLY_BYTES = 1 << 31
 
 
 class AdminClient(ClientBase):
@@ -81,6 +88,7 @@ class AdminClient(ClientBase):
             keys.admin(self._target(op), op, self.prefix),
             request,
             timeout=self.timeout,
+            max_bytes=MAX_REPLY_BYTES,
         )
 
     def _any(self, op: str, request: dict) -> list[dict]:
@@ -98,7 +106,7 @@ class AdminClient(ClientBase):
         for sid in found:
             try:
                 ok.append(query_one(self._session, keys.admin(sid, op, self.prefix), request,
-                                    timeout=self.timeout))
+                                    timeout=self.timeout, max_bytes=MAX_REPLY_BYTES))
             except FncError as exc:
                 errors.append(exc)
             except (TimeoutError, ConnectionError) as exc:  # that one went away meanwhile
@@ -169,6 +177,51 @@ class AdminClient(ClientBase):
                 out.extend({"service": reply.get("service"), **s}
                            for s in items if isinstance(s, dict))
         return out
+
+    def export(self, name: str) -> bytes:
+        """The export of an instance (SPEC section 8.1): bytes that ``import_`` (or
+        ``fnc import``) turns into an instance again, anywhere. Raises ``TooLargeError``
+        when the export is over the service's ``limits.max_payload_bytes``."""
+        return self.export_reply(name)["data"]
+
+    def export_reply(self, name: str) -> dict:
+        """The whole ``export`` reply: ``{service, name, seq, format, model_sha256, bytes,
+        data}``."""
+        self._check_open()
+        reply = self._any("export", {"name": keys.validate_name(name)})[0]
+        data = reply.get("data")
+        if not isinstance(data, bytes):
+            raise RemoteError(f"export reply without data bytes: {sorted(reply)}")
+        return reply
+
+    def import_(self, name: str, data: bytes | bytearray | memoryview) -> dict:
+        """Create instance ``name`` from the bytes of an export; returns its ``info``.
+        Raises ``ExistsError`` (the name is in use), ``InvalidError`` (not an export, an
+        unknown format version, a bad checksum: the message names it), ``TooLargeError``
+        (over the service's ``limits.max_payload_bytes``)."""
+        self._check_open()
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise TypeError(f"data: expected bytes, got {type(data).__name__}")
+        reply = self._one("import", {"name": keys.validate_name(name), "data": bytes(data)})
+        replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
+        return reply
+
+    import_instance = import_
+
+    def fork(self, name: str, as_name: str) -> dict:
+        """Clone live instance ``name`` into a new instance ``as_name`` (its state at one
+        step boundary); returns the new instance's ``info``."""
+        self._check_open()
+        request = {"name": keys.validate_name(name), "as": keys.validate_name(as_name, "as")}
+        reply = self._any("fork", request)[0]
+        replies.protocol_from_reply(reply)
+        return reply
+
+    def checksum(self, name: str) -> dict:
+        """``{service, name, seq, model_sha256, model_bytes}``: the SHA-256 of the live
+        model's ``to_bytes()`` (what ``fnc replay`` prints for its data directory)."""
+        self._check_open()
+        return self._any("checksum", {"name": keys.validate_name(name)})[0]
 
     def info(self, name: str) -> dict:
         self._check_open()

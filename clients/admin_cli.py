@@ -8,12 +8,17 @@
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
     fnc delete robot1
+    fnc export robot1 -o robot1.fncx; fnc import copy robot1.fncx; fnc fork robot1 --as b
+    fnc checksum robot1              # sha256 of the live model
+    fnc replay var/robot1            # offline: rebuild from the data directory, print sha256
+    fnc load robot1 run.jsonl        # recorded steps (JSON lines or .npz) at full speed
     fnc list --json                  # machine-readable output (or `fnc --json list`)
     fnc --version
     fnc --connect tcp/10.0.0.5:7447 --service lab list
 
-Exit codes: 0 success; 1 the service refused (the error code and message are printed);
-2 bad command line; 3 no service reachable or no reply in time.
+Exit codes: 0 success; 1 the service refused (the error code and message are printed),
+or ``replay``/``load`` found the data or the file unusable; 2 bad command line or a local
+file that cannot be read or written; 3 no service reachable or no reply in time.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import datetime
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,7 +37,7 @@ from protocol.errors import FncError
 
 from .admin import AdminClient
 from .config import add_connection_args, options_from_args
-from .exits import exit_code
+from .exits import EXIT_USAGE, exit_code
 from .planner_client import Prediction
 from .transport import DEFAULT_TIMEOUT
 
@@ -107,6 +113,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?")
     p = sub.add_parser("delete", help="delete an instance")
     p.add_argument("name")
+    p = sub.add_parser("export", help="write an instance's export (model and state) to a file",
+                       description="Write the export of instance NAME (SPEC 8.1: its model, "
+                       "spec, counters and seq, checksummed) to FILE; `fnc import` makes an "
+                       "instance of it again. Over the service's limits.max_payload_bytes "
+                       "it is refused: use `fnc replay <data-dir>/NAME -o FILE` offline.")
+    p.add_argument("name")
+    p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
+    p = sub.add_parser("import", help="create an instance from an export file")
+    p.add_argument("name", help="the new instance's name")
+    p.add_argument("file", help="a file written by `fnc export` or `fnc replay -o`")
+    p = sub.add_parser("fork", help="clone a live instance into a new name")
+    p.add_argument("name")
+    p.add_argument("--as", dest="as_name", required=True, metavar="NEW",
+                   help="the new instance's name")
+    p = sub.add_parser("checksum", help="sha256 of the live model's to_bytes()")
+    p.add_argument("name")
+    p = sub.add_parser(
+        "replay", help="rebuild models offline from a data directory; print checksums",
+        description="Rebuild the model of every instance in DIR (an instance's directory "
+        "<data-dir>/<name>, or a whole data directory) from its snapshot and journal, with "
+        "the daemon's own recovery run on a private copy: DIR is only read (no lock, no "
+        "file written, so a running daemon's directory may be read), and print each "
+        "model's sha256, which equals `fnc checksum NAME` of the live model at that state. "
+        "No service is contacted.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("-o", "--output", metavar="FILE",
+                   help="also write the export of the (one) instance to FILE")
+    p = sub.add_parser(
+        "load", help="feed recorded experience (JSON lines or .npz) at full speed",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Send every step of FILE to instance NAME through one agent stream "
+        "(exactly-once), then wait until all are durable; print steps/s.\n\n"
+        "Formats:\n"
+        "  JSON lines: one step per line, e.g.\n"
+        '    {"sensors": [0.0, 1.0], "rewards": [0.5, null], "actions": [1, 0], '
+        '"end": false}\n'
+        "    sensors required (M numbers in [0, 1]); rewards: K numbers or null (absent);\n"
+        "    actions: N of 0/1 (left out: completed with no action by the next step);\n"
+        "    end: true on the last observation of an episode. Blank lines are skipped.\n"
+        "  .npz (numpy.savez): sensors (T, M); optional actions (T, N), rewards (T, K)\n"
+        "    with NaN = absent, ends (T,) bool.\n\n"
+        "The whole file is checked first against the instance's dimensions; a bad step\n"
+        "is reported with its line (or row) number and nothing is sent.")
+    p.add_argument("name")
+    p.add_argument("file")
+    p.add_argument("--format", choices=("jsonl", "npz"),
+                   help="file format (default: npz for *.npz, else jsonl)")
     return parser
 
 
@@ -138,6 +191,16 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
         return admin.snapshot(args.name)
     if args.command == "delete":
         return admin.delete(args.name)
+    if args.command == "export":
+        reply = admin.export_reply(args.name)
+        _write_file(args.output, reply.pop("data"))
+        return {**reply, "file": args.output}
+    if args.command == "import":
+        return admin.import_(args.name, _read_file(args.file))
+    if args.command == "fork":
+        return admin.fork(args.name, args.as_name)
+    if args.command == "checksum":
+        return admin.checksum(args.name)
     raise AssertionError(f"unhandled command {args.command!r}")  # argparse restricts choices
 
 
@@ -205,6 +268,20 @@ def _pretty(command: str, result: Any) -> str:
         return "\n".join(
             "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows
         )
+    if command == "replay":
+        return "\n".join(f"{r['name']}: seq {r['seq']} steps {r['steps']} sha256 "
+                         f"{r['model_sha256']}" + (f" -> {r['file']}" if r.get("file") else "")
+                         for r in result)
+    if command == "load":
+        return (f"{result['name']}: {result['steps']} steps from {result['file']} (seq "
+                f"{result['first_seq']}..{result['last_seq']}) in {result['seconds']:.2f} s, "
+                f"{result['steps_per_s']:.0f} steps/s, all durable (sent in "
+                f"{result['send_seconds']:.2f} s)")
+    if command == "export":
+        return (f"{result['name']}: seq {result['seq']}, {result['bytes']} bytes -> "
+                f"{result['file']} (model sha256 {result['model_sha256']})")
+    if command == "checksum":
+        return f"{result['name']}: seq {result['seq']} sha256 {result['model_sha256']}"
     if command == "snapshot" and isinstance(result, list):
         if not result:
             return "nothing to snapshot (no instances, or no data directory)"
@@ -220,13 +297,71 @@ def _pretty(command: str, result: Any) -> str:
     return json.dumps(result, indent=2)
 
 
+class _FileError(Exception):
+    """A local file that cannot be read or written (exit code 2, nothing sent)."""
+
+
+def _read_file(path: str) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as exc:
+        raise _FileError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+
+
+def _write_file(path: str, data: bytes) -> None:
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError as exc:
+        raise _FileError(f"{path}: cannot write: {exc.strerror or exc}") from exc
+
+
+def _replay(args: argparse.Namespace) -> Any:
+    from fnc_service.daemon.replay import replay
+
+    results = replay(Path(args.dir), with_export=args.output is not None)
+    if args.output is not None:
+        if len(results) != 1:
+            raise _FileError(f"-o: {args.dir} holds {len(results)} instances; give one "
+                             "instance's directory to export it")
+        _write_file(args.output, results[0].export)
+    for r in results:
+        for w in r.warnings:
+            print(f"fnc replay: {r.name}: {w}", file=sys.stderr)
+    return [{"name": r.name, "directory": str(r.directory), "seq": r.seq, "steps": r.steps,
+             "model_sha256": r.model_sha256, "model_bytes": r.model_bytes}
+            | ({"file": args.output} if args.output else {}) for r in results]
+
+
+def _load(args: argparse.Namespace, opts: Any) -> dict:
+    from .agent import AgentClient
+    from .load import check_experience, load, read_experience
+
+    steps = read_experience(Path(args.file), args.format)  # before any connection
+    with AgentClient(args.name, timeout=args.timeout, **opts.kwargs()) as agent:
+        check_experience(steps, agent.dims, args.file)
+        stats = load(agent, steps, timeout=max(args.timeout, 60.0))
+    return {"name": args.name, "file": args.file, **stats}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        opts = options_from_args(args)
-        with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
-            result = _run(admin, args)
+        if args.command == "replay":  # offline: no session
+            result = _replay(args)
+        else:
+            opts = options_from_args(args)
+            if args.command == "load":
+                result = _load(args, opts)
+            else:
+                with AdminClient(service=args.service, timeout=args.timeout,
+                                 **opts.kwargs()) as admin:
+                    result = _run(admin, args)
+    except _FileError as exc:
+        print(f"fnc {args.command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except (ConnectionError, TimeoutError, FncError) as exc:  # UnreachableError included
         return exit_code(exc, f"fnc {args.command}")
     if args.json:

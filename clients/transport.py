@@ -49,11 +49,13 @@ def _payload(obj: Any) -> bytes | None:
     return None if obj is None else codec.encode(obj)
 
 
-def decode_reply(reply: zenoh.Reply) -> dict | FncError | TimeoutError:
+def decode_reply(reply: zenoh.Reply, *, max_bytes: int = codec.DEFAULT_MAX_PAYLOAD
+                 ) -> dict | FncError | TimeoutError:
     """A reply's decoded map, or the error it carries (never raised here)."""
     if reply.ok is not None:
         try:
-            return codec.decode_map(reply.ok.payload.to_bytes(), empty_ok=True)
+            return codec.decode_map(reply.ok.payload.to_bytes(), max_bytes=max_bytes,
+                                    empty_ok=True)
         except FncError as exc:
             return RemoteError(f"malformed reply from the service: {exc.message}")
     raw = reply.err.payload.to_bytes()
@@ -67,9 +69,11 @@ def decode_reply(reply: zenoh.Reply) -> dict | FncError | TimeoutError:
 
 
 def query_one(
-    session: zenoh.Session, key: str, request: Any = None, *, timeout: float = DEFAULT_TIMEOUT
+    session: zenoh.Session, key: str, request: Any = None, *, timeout: float = DEFAULT_TIMEOUT,
+    max_bytes: int = codec.DEFAULT_MAX_PAYLOAD,
 ) -> dict:
-    """Send one query, return the first successful reply's map.
+    """Send one query, return the first successful reply's map (``max_bytes``: the
+    largest reply accepted, ``protocol.codec.DEFAULT_MAX_PAYLOAD`` by default).
 
     Several services may answer one instance key (each serves ``<prefix>/*/...``; those
     that do not host the instance say ``not_found``), so replies are not consolidated:
@@ -87,7 +91,7 @@ def query_one(
     errors: list[FncError] = []
     timed_out = False
     for reply in replies:
-        result = decode_reply(reply)
+        result = decode_reply(reply, max_bytes=max_bytes)
         if isinstance(result, dict):
             return result
         if isinstance(result, FncError):

@@ -49,7 +49,7 @@ DEFAULT_PREFIX = "fnc"
 # Always used with fullmatch: with match and "$", "abc\n" would pass (ZENOH-NOTES).
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 INSTANCE_TOPICS = ("step", "reward", "predict", "info", "events")
-ADMIN_OPS = ("create", "delete", "list", "snapshot")
+ADMIN_OPS = ("create", "delete", "list", "snapshot", "export", "import", "fork", "checksum")
 _PREFIX_CHUNK = re.compile(r"[A-Za-z0-9_.-]+")
 
 

@@ -54,6 +54,7 @@ from protocol.errors import (
     FncError,
     GapError,
     InvalidError,
+    NotFoundError,
     NotReadyError,
     SnapshotError,
     StorageError,
@@ -218,6 +219,26 @@ class Instance:
             raise SnapshotError("model dimensions differ from meta.spec")
         inst = cls(spec, model, store=store, on_advance=on_advance,
                    feedback_window=feedback_window, feedback_window_bytes=feedback_window_bytes)
+        inst._load_meta(meta)
+        # The snapshot just loaded is the last one (its record is what the store added).
+        inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
+                              "generation": meta.get("generation", rec.generation),
+                              "restored": True}
+        for i, record in enumerate(rec.records):
+            try:
+                inst._replay(record)
+            except InvalidError as exc:
+                # A record that does not apply is skipped, never half-applied (it was
+                # validated before it was written, so this means a corrupt journal).
+                warnings.append(f"journal record {i} skipped: {exc}")
+        inst._completion = (inst.last_seq, True, 0)  # everything recovered is on disk
+        return inst, warnings
+
+    def _load_meta(self, meta: dict, *, streams: bool = True) -> None:
+        """Set the state ``meta()`` saved besides the model (a snapshot's, or an export's
+        with ``streams=False``: a new instance holds no writer or feedback stream);
+        SnapshotError naming the field that is malformed."""
+        inst = self
         last_seq, pending = meta.get("last_seq"), meta.get("pending", False)
         counters = meta.get("counters", {})
         if last_seq is not None and (type(last_seq) is not int or last_seq < 0):
@@ -232,25 +253,13 @@ class Instance:
         inst.last_seq, inst.pending = last_seq, pending
         for k in _COUNTERS:
             inst.counters[k] = counters.get(k, 0)
-        inst._restore_streams(meta)
+        if streams:
+            inst._restore_streams(meta)
         if "trace_history" in meta:  # else: starts now (snapshots before at_seq existed)
             try:
                 inst.history.load_state(meta["trace_history"])
-            except ValueError as exc:
+            except (ValueError, TypeError, KeyError, IndexError) as exc:
                 raise SnapshotError(f"meta.trace_history: {exc}") from exc
-        # The snapshot just loaded is the last one (its record is what the store added).
-        inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
-                              "generation": meta.get("generation", rec.generation),
-                              "restored": True}
-        for i, record in enumerate(rec.records):
-            try:
-                inst._replay(record)
-            except InvalidError as exc:
-                # A record that does not apply is skipped, never half-applied (it was
-                # validated before it was written, so this means a corrupt journal).
-                warnings.append(f"journal record {i} skipped: {exc}")
-        inst._completion = (inst.last_seq, True, 0)  # everything recovered is on disk
-        return inst, warnings
 
     def _restore_streams(self, meta: dict) -> None:
         writer, next_n = meta.get("writer"), meta.get("next_n", 0)
@@ -283,6 +292,22 @@ class Instance:
             "feedback_streams": {w: st[0] for w, st in self.feedback_streams.items()},
             "trace_history": self.history.snapshot_state(self.model.trace()),
         }
+
+    def export_state(self) -> tuple[bytes, dict]:
+        """``(model.to_bytes(), meta())`` taken together under the lock: the instance at
+        one message boundary (admin ``export``, ``fork``, ``checksum``). NotFoundError
+        once the instance is deleted."""
+        with self.lock:
+            if self.deleted:
+                raise NotFoundError(f"instance {self.name!r} was deleted")
+            return self.model.to_bytes(), self.meta()
+
+    def model_state_bytes(self) -> tuple[bytes, int | None]:
+        """``(model.to_bytes(), last_seq)`` at one message boundary (admin ``checksum``)."""
+        with self.lock:
+            if self.deleted:
+                raise NotFoundError(f"instance {self.name!r} was deleted")
+            return self.model.to_bytes(), self.last_seq
 
     def count(self, counter: str) -> None:
         with self.lock:

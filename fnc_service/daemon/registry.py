@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from fnc_service.daemon.config import Config, ConfigError, InstanceSpec
 from fnc_service.daemon.instance import Instance
@@ -250,8 +251,11 @@ class Registry:
     def total_model_bytes(self) -> int:
         return sum(int(i.model.nbytes) for i in self.instances())
 
-    def create(self, spec: InstanceSpec) -> Instance:
-        """Create, persist (first snapshot) and register an instance.
+    def create(self, spec: InstanceSpec, *, model: Any = None, meta: dict | None = None,
+               how: str = "create") -> Instance:
+        """Create, persist (first snapshot) and register an instance: a fresh model, or
+        (``import``, ``fork``) ``model`` with the instance state of ``meta`` (an
+        ``Instance.meta()``; its streams are not taken over).
 
         Every refusal is logged (and raised: ExistsError, TooLargeError, InvalidError,
         StorageError).
@@ -260,18 +264,30 @@ class Registry:
             with self._names.hold(spec.name, lambda: ExistsError(
                     f"instance {spec.name!r}: another create or delete of that name is still "
                     f"running after {NAME_WAIT_S:g} s; retry once it has finished")):
-                inst = self._create(spec)
+                inst = self._create(spec, model, meta)
         except FncError as exc:
-            log.warning("create of %s refused: %s", spec.name, exc.message)
+            log.warning("%s of %s refused: %s", how, spec.name, exc.message)
             raise
         except Exception:
-            log.exception("create of %s failed", spec.name)
+            log.exception("%s of %s failed", how, spec.name)
             raise
-        log.info("instance created name=%s features=%d actions=%d rewards=%d", spec.name,
-                 spec.n_features, spec.n_actions, spec.n_rewards)
+        log.info("instance %s name=%s features=%d actions=%d rewards=%d seq=%s",
+                 {"create": "created", "import": "imported"}.get(how, how + "ed"), spec.name,
+                 spec.n_features, spec.n_actions, spec.n_rewards, inst.last_seq)
         return inst
 
-    def _create(self, spec: InstanceSpec) -> Instance:
+    def fork(self, source: str, spec_of: Callable[[InstanceSpec], InstanceSpec]) -> Instance:
+        """A new instance with ``source``'s model and state at one message boundary (its
+        lock held while both are taken); ``spec_of(source spec)`` gives the new spec."""
+        from fnc_service.model.cartographer import Cartographer
+
+        inst = self.get(source)
+        blob, meta = inst.export_state()
+        return self.create(spec_of(inst.spec), model=Cartographer.from_bytes(blob), meta=meta,
+                           how="fork")
+
+    def _create(self, spec: InstanceSpec, model: Any = None, meta: dict | None = None
+                ) -> Instance:
         """The name's lock held."""
         from fnc_service.daemon.instance import build_model
 
@@ -282,7 +298,7 @@ class Registry:
         self._check_descriptors()
         # Build once in memory first: bad params and the memory limit fail before
         # anything is written to disk.
-        probe = build_model(spec)
+        probe = build_model(spec) if model is None else model
         size = int(probe.nbytes)
         with self._lock:  # again: other names may have been created meanwhile
             self._check_limits(spec)
@@ -301,6 +317,8 @@ class Registry:
                             feedback_window=self.config.limits.feedback_window,
                             feedback_window_bytes=self.config.limits.feedback_window_bytes)
             inst.budget = self._budget
+            if meta is not None:
+                inst._load_meta(meta, streams=False)  # SnapshotError: nothing written yet
             try:
                 inst.snapshot()
             except BaseException:

@@ -25,8 +25,9 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
+from fnc_service.daemon import export
 from fnc_service.daemon.config import Config, InstanceSpec, SessionOpenError
-from fnc_service.daemon.instance import WAITING
+from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
 from fnc_service.daemon.waiters import Parked, Waiters
@@ -37,6 +38,7 @@ from protocol.errors import (
     InvalidError,
     NotFoundError,
     NotReadyError,
+    SnapshotError,
     TooLargeError,
     UnavailableError,
     error_to_wire,
@@ -613,13 +615,26 @@ class Service:
         op = key.rsplit("/", 1)[-1]
         try:
             handler = {"create": self._admin_create, "delete": self._admin_delete,
-                       "list": self._admin_list, "snapshot": self._admin_snapshot}.get(op)
+                       "list": self._admin_list, "snapshot": self._admin_snapshot,
+                       "export": self._admin_export, "import": self._admin_import,
+                       "fork": self._admin_fork, "checksum": self._admin_checksum}.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
                 raise InvalidError(_admin_refusal(key, op, self.id, self.prefix))
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            obj = codec.decode_map(payload, max_bytes=self.limits.max_payload_bytes,
-                                   empty_ok=True)
-            self._reply(query, key, handler(obj))
+            limit = self.limits.max_payload_bytes
+            if op == "import" and len(payload) > limit:
+                raise TooLargeError(
+                    "import: request bytes (limits.max_payload_bytes; raise it in the "
+                    "service config to import a bigger export, SPEC section 8.1)", limit,
+                    len(payload))
+            obj = codec.decode_map(payload, max_bytes=limit, empty_ok=True)
+            body = codec.encode(handler(obj))
+            if len(body) > limit:  # e.g. the export of a big model (SPEC 8.1, 11)
+                raise TooLargeError(
+                    f"{op}: reply bytes (limits.max_payload_bytes; export a bigger model "
+                    "offline with `fnc replay <data-dir>/<name> -o FILE`, or raise the "
+                    "limit, SPEC section 8.1)", limit, len(body))
+            query.reply(key, body, encoding=ENCODING)
         except FncError as exc:
             self._reply_err(query, exc, op)
         except Exception as exc:
@@ -647,6 +662,63 @@ class Service:
             for reward in inst.take_waiting_rewards():
                 self._reject_reward(name, reward, gone)
         return {"service": self.id, "name": name, "deleted": True}
+
+    def _admin_export(self, obj: dict) -> dict:
+        _only(obj, {"name"}, "export")
+        name = messages.instance_name(obj)
+        blob, meta = self.registry.get(name).export_state()
+        data = export.encode(blob, meta, name=name)
+        return {"service": self.id, "name": name, "seq": meta["last_seq"],
+                "format": export.EXPORT_VERSION, "model_sha256": export.model_sha256(blob),
+                "bytes": len(data), "data": data}
+
+    def _admin_checksum(self, obj: dict) -> dict:
+        _only(obj, {"name"}, "checksum")
+        name = messages.instance_name(obj)
+        blob, seq = self.registry.get(name).model_state_bytes()
+        return {"service": self.id, "name": name, "seq": seq,
+                "model_sha256": export.model_sha256(blob), "model_bytes": len(blob)}
+
+    def _admin_import(self, obj: dict) -> dict:
+        from fnc_service.model.cartographer import Cartographer
+
+        _only(obj, {"name", "data"}, "import")
+        name = messages.instance_name(obj)
+        if "data" not in obj:
+            raise InvalidError("import: data: missing (the bytes of an export, msgpack bin)")
+        blob, meta = export.decode(obj["data"])
+        inst_meta = meta["instance"]
+        if inst_meta.get("version") != META_VERSION:
+            raise InvalidError(f"import: data: instance meta version "
+                               f"{inst_meta.get('version')!r}, this service reads only "
+                               f"{META_VERSION}")
+        spec_map = inst_meta.get("spec")
+        if not isinstance(spec_map, dict):
+            raise InvalidError("import: data: meta.instance.spec: expected a map")
+        try:
+            spec = InstanceSpec.model_validate({**spec_map, "name": name})
+        except ValidationError as exc:
+            raise InvalidError(f"import: data: meta.instance.spec: {_describe(exc)}") from exc
+        try:
+            model = Cartographer.from_bytes(blob)
+            if (model.n_features, model.n_actions, model.n_rewards) != (
+                    spec.n_features, spec.n_actions, spec.n_rewards):
+                raise SnapshotError("model dimensions differ from meta.instance.spec")
+            if _plain(model.params) != _plain(build_model(spec).params):
+                raise SnapshotError("model options differ from meta.instance.spec")
+            inst = self.registry.create(spec, model=model, meta=inst_meta, how="import")
+        except SnapshotError as exc:
+            raise InvalidError(f"import: data: {exc.reason}") from exc
+        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+
+    def _admin_fork(self, obj: dict) -> dict:
+        _only(obj, {"name", "as"}, "fork")
+        name = messages.instance_name(obj)
+        new = keys.validate_name(obj.get("as"), "as")
+        if new == name:
+            raise InvalidError(f"fork: as: {new!r} is the instance forked; give a new name")
+        inst = self.registry.fork(name, lambda spec: spec.model_copy(update={"name": new}))
+        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
 
     def _admin_list(self, obj: dict) -> dict:
         _only(obj, set(), "list")

@@ -1,0 +1,127 @@
+"""``fnc replay DIR``: rebuild instances' models offline from their data directories.
+
+The recovery is the daemon's own (:meth:`fnc_service.daemon.instance.Instance.restore`:
+the newest valid snapshot, then the journal after it, torn tails and damaged files
+handled as at a start), but it runs on a **private copy** of the instance's snapshot and
+journal files in a temporary directory, so the directory read is never written: no
+file is created, renamed, truncated or removed there, and no lock is taken. That is why
+reading the directory of a running daemon is allowed: its files are copied newest
+journal segment first, then the older segments, then the snapshots, so the copy is a
+prefix of what the daemon wrote (a segment gets no record once a newer one has any),
+and a file removed meanwhile by the daemon's pruning makes the copy start again. A
+record the daemon was writing at that moment is cut off in the copy (a warning says
+so), exactly as a crash at that moment would::
+
+    results = replay(Path("var/robot1"))     # or a whole data directory: every instance
+    results[0].model_sha256                  # == the live ``checksum`` of that state
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fnc_service.daemon import export
+from fnc_service.storage.snapshots import classify
+from protocol.errors import StorageError
+
+__all__ = ["Replayed", "replay", "instance_dirs", "copy_instance_files"]
+
+#: Times a copy is started again when the daemon removes a file while it is copied.
+COPY_ATTEMPTS = 8
+
+
+@dataclass
+class Replayed:
+    """One instance rebuilt from its directory."""
+
+    name: str
+    directory: Path
+    seq: int | None
+    steps: int
+    model_sha256: str
+    model_bytes: int
+    warnings: list[str] = field(default_factory=list)
+    export: bytes | None = None  # the export file of this state, when asked for
+
+
+def _ours(directory: Path) -> list[tuple[str, int, str]]:
+    """``(kind, generation, file name)`` of the snapshots and segments in ``directory``."""
+    out = []
+    for name in os.listdir(directory):
+        got = classify(name)
+        if got is not None and got[0] in ("snapshot", "segment") and \
+                (directory / name).is_file() and not (directory / name).is_symlink():
+            out.append((got[0], got[1], name))
+    return out
+
+
+def instance_dirs(path: Path) -> list[Path]:
+    """``path`` itself if it is an instance directory (it holds snapshot or journal files),
+    else every instance directory under it (a daemon's data directory)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise StorageError(f"{path}: not a directory (give an instance's directory "
+                           "<data-dir>/<name>, or a data directory)")
+    try:
+        if _ours(path):
+            return [path]
+        from fnc_service.storage.store import list_instances
+
+        found = [path / n for n in list_instances(path)]
+    except OSError as exc:
+        raise StorageError(f"{path}: cannot read: {exc}") from exc
+    if not found:
+        raise StorageError(f"{path}: no instance data here (no snapshot-*.fncs or "
+                           "journal-*.fncj files, nor instance directories holding them)")
+    return found
+
+
+def copy_instance_files(src: Path, dst: Path) -> int:
+    """Copy ``src``'s snapshots and journal segments into the empty directory ``dst`` as
+    a consistent prefix (module docstring); returns the bytes copied. Only reads ``src``."""
+    for _attempt in range(COPY_ATTEMPTS):
+        files = _ours(src)
+        segments = sorted((f for f in files if f[0] == "segment"), key=lambda f: -f[1])
+        snapshots = sorted((f for f in files if f[0] == "snapshot"), key=lambda f: -f[1])
+        copied = 0
+        try:
+            for _kind, _gen, name in segments + snapshots:
+                shutil.copyfile(src / name, dst / name)
+                copied += (dst / name).stat().st_size
+            return copied
+        except FileNotFoundError:  # pruned by the daemon meanwhile: start again
+            for entry in os.listdir(dst):
+                os.unlink(dst / entry)
+    raise StorageError(f"{src}: its files kept changing while they were copied "
+                       f"({COPY_ATTEMPTS} attempts); try again")
+
+
+def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None
+           ) -> list[Replayed]:
+    """Rebuild every instance of ``path`` (see :func:`instance_dirs`), read-only."""
+    from fnc_service.daemon.instance import Instance
+    from fnc_service.storage.store import InstanceStore
+
+    out = []
+    for directory in instance_dirs(Path(path)):
+        with tempfile.TemporaryDirectory(prefix="fnc-replay-", dir=tmp_dir) as tmp:
+            work = Path(tmp) / directory.name
+            work.mkdir()
+            copy_instance_files(directory, work)
+            store = InstanceStore(work, fsync="never")
+            try:
+                inst, warnings = Instance.restore(store)
+                blob = inst.model.to_bytes()
+                data = export.encode(blob, inst.meta(), name=inst.name) if with_export \
+                    else None
+            finally:
+                store.close()
+        warnings = [w.replace(str(work), str(directory)) for w in warnings]
+        out.append(Replayed(name=directory.name, directory=directory, seq=inst.last_seq,
+                            steps=int(inst.model.steps), model_sha256=export.model_sha256(blob),
+                            model_bytes=len(blob), warnings=warnings, export=data))
+    return out
