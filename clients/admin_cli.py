@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR")
     p.add_argument("-o", "--output", metavar="FILE",
                    help="also write the export of the (one) instance to FILE")
+    p.add_argument("--config", metavar="FILE", dest="service_config",
+                   help="the daemon's config file, for its [limits] feedback_window and "
+                   "feedback_window_bytes if they are not the defaults")
     p = sub.add_parser(
         "load", help="feed recorded experience (JSON lines or .npz) at full speed",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -318,9 +321,15 @@ def _write_file(path: str, data: bytes) -> None:
 
 
 def _replay(args: argparse.Namespace) -> Any:
+    from fnc_service.daemon.config import load_config
     from fnc_service.daemon.replay import replay
 
-    results = replay(Path(args.dir), with_export=args.output is not None)
+    window = {}
+    if args.service_config is not None:
+        limits = load_config(args.service_config).limits
+        window = {"feedback_window": limits.feedback_window,
+                  "feedback_window_bytes": limits.feedback_window_bytes}
+    results = replay(Path(args.dir), with_export=args.output is not None, **window)
     if args.output is not None:
         if len(results) != 1:
             raise _FileError(f"-o: {args.dir} holds {len(results)} instances; give one "

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 from support.daemon import REPO_ROOT, start_daemon
 
-from protocol import codec
+from protocol import codec, keys
 
 
 def _tool():
@@ -74,7 +74,7 @@ def test_every_event_kind_and_admin_op_of_the_spec_has_a_vector():
     have = {golden.from_tagged(v["decoded"])["kind"] for v in VECTORS.values()
             if v["kind"] == "event"}
     assert kinds <= have, kinds - have
-    for op in ("create", "delete", "list", "snapshot"):
+    for op in keys.ADMIN_OPS:
         assert f"admin-{op}-request" in VECTORS and f"admin-{op}-reply" in VECTORS
     for name in ("step-observe", "step-complete", "step-full", "step-stream", "reward",
                  "reward-at-seq", "reward-stream", "predict-request", "predict-reply",

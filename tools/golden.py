@@ -109,6 +109,20 @@ def _k(topic: str, name: str = NAME) -> str:
     return f"{PREFIX}/{name}/{topic}"
 
 
+def export_file() -> bytes:
+    """The export (SPEC 8.1) of a fresh instance of :data:`CREATE`, built in process with
+    the service's own code (``Instance.meta``, ``Cartographer.to_bytes``, the export
+    encoder), so that no daemon is needed to make the import request."""
+    from fnc_service.daemon import export
+    from fnc_service.daemon.config import InstanceSpec
+    from fnc_service.daemon.instance import Instance, build_model
+
+    spec = InstanceSpec.model_validate(CREATE)
+    inst = Instance(spec, build_model(spec))
+    blob, meta = inst.export_state()
+    return export.encode(blob, meta, name=NAME)
+
+
 def message_vectors() -> dict[str, dict]:
     """Every request and message vector, by name (independent of any daemon)."""
     adm = f"{PREFIX}/@admin/{SERVICE_ID}"
@@ -190,6 +204,19 @@ def message_vectors() -> dict[str, dict]:
              "reply admin-list-reply", None, literal={}),
         _msg("admin-snapshot-request", f"{adm}/snapshot", "snapshot one instance ({} for all)",
              "reply admin-snapshot-reply", None, literal={"name": NAME}),
+        _msg("admin-export-request", f"{adm}/export", "export the instance (SPEC 8.1)",
+             "reply admin-export-reply (data: the export file's bytes)", None,
+             literal={"name": NAME}),
+        _msg("admin-checksum-request", f"{adm}/checksum", "the live model's sha256",
+             "reply admin-checksum-reply (the sha256 of admin-export-reply's model)", None,
+             literal={"name": NAME}),
+        _msg("admin-import-request", f"{adm}/import", "import, as w2, the export of a fresh "
+             "instance of admin-create-request (export_file())",
+             "reply admin-import-reply (w2's info: seq nil, counters 0)", None,
+             literal={"name": "w2", "data": export_file()}),
+        _msg("admin-fork-request", f"{adm}/fork", "clone w into w3",
+             "reply admin-fork-reply (w3's info: w's seq and counters)", None,
+             literal={"name": NAME, "as": "w3"}),
         _msg("admin-delete-request", f"{adm}/delete", "delete the instance and its files",
              "reply admin-delete-reply", None, literal={"name": NAME}),
     ]
@@ -414,6 +441,14 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         ask("admin-snapshot-request", "admin-snapshot-reply", "the snapshot written",
             ["snapshots.0.path", "snapshots.0.time", "snapshots.0.bytes",
              "snapshots.0.generation"])
+        ask("admin-export-request", "admin-export-reply", "format: the export format "
+            "version; data: the export file (SPEC 8.1)")
+        ask("admin-checksum-request", "admin-checksum-reply", "the sha256 of the model bytes "
+            "inside admin-export-reply's data")
+        ask("admin-import-request", "admin-import-reply", "the new instance's info",
+            [*_SNAP, *_DURABLE])
+        ask("admin-fork-request", "admin-fork-reply", "the clone's info: w's state",
+            [*_SNAP, *_DURABLE])
         ask("admin-delete-request", "admin-delete-reply", "deleted")
     finally:
         for p in pubs.values():

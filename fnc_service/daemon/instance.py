@@ -255,6 +255,7 @@ class Instance:
             inst.counters[k] = counters.get(k, 0)
         if streams:
             inst._restore_streams(meta)
+        inst._completion = (inst.last_seq, True, 0)  # loaded state is in the snapshot
         if "trace_history" in meta:  # else: starts now (snapshots before at_seq existed)
             try:
                 inst.history.load_state(meta["trace_history"])

@@ -100,11 +100,20 @@ def copy_instance_files(src: Path, dst: Path) -> int:
                        f"({COPY_ATTEMPTS} attempts); try again")
 
 
-def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None
+def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None,
+           feedback_window: int | None = None, feedback_window_bytes: int | None = None
            ) -> list[Replayed]:
-    """Rebuild every instance of ``path`` (see :func:`instance_dirs`), read-only."""
+    """Rebuild every instance of ``path`` (see :func:`instance_dirs`), read-only.
+    ``feedback_window*``: the daemon's ``[limits]`` of those names, if not the defaults
+    (a reward with ``at_seq`` is replayed with the trace the daemon's window kept)."""
     from fnc_service.daemon.instance import Instance
+    from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW
     from fnc_service.storage.store import InstanceStore
+
+    window = {"feedback_window": DEFAULT_WINDOW if feedback_window is None
+              else feedback_window,
+              "feedback_window_bytes": DEFAULT_MAX_BYTES if feedback_window_bytes is None
+              else feedback_window_bytes}
 
     out = []
     for directory in instance_dirs(Path(path)):
@@ -114,7 +123,7 @@ def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None
             copy_instance_files(directory, work)
             store = InstanceStore(work, fsync="never")
             try:
-                inst, warnings = Instance.restore(store)
+                inst, warnings = Instance.restore(store, **window)
                 blob = inst.model.to_bytes()
                 data = export.encode(blob, inst.meta(), name=inst.name) if with_export \
                     else None

@@ -349,7 +349,39 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
         inner = st.dictionaries(st.text(max_size=8), msg_int, min_size=1, max_size=3).map(
             lambda d: Query(codec.encode(d), "list field"))
         return _query_frame(inner, max_payload)
-    if op in ("delete", "snapshot"):
+    if op == "import":  # never a valid export: nothing can be created
+        not_export = st.one_of(st.binary(max_size=200), st.text(max_size=20), msg_int,
+                               st.none(), st.just(b"FNCX\x01\x00\x00\x00" + bytes(20)))
+        inner = st.one_of(
+            st.tuples(st.one_of(ghost_name, st.sampled_from(real_names)), not_export).map(
+                lambda t: Query(codec.encode({"name": t[0], "data": t[1]}), "not an export")),
+            bad_name.map(lambda n: Query(codec.encode({"name": n, "data": b""}), "bad name")),
+            ghost_name.map(lambda n: Query(codec.encode({"name": n}), "no data")),
+            st.tuples(ghost_name, unknown.filter(lambda s: s != "data")).map(
+                lambda t: Query(codec.encode({"name": t[0], "data": b"", t[1]: 1}),
+                                "unknown field")),
+        )
+        return _query_frame(inner, max_payload)
+    if op == "fork":  # a bad source, a bad or taken target: nothing can be created
+        inner = st.one_of(
+            st.tuples(ghost_name, ghost_name).filter(lambda t: t[0] != t[1]).map(
+                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "unknown source",
+                                frozenset({"not_found"}))),
+            st.tuples(st.sampled_from(real_names), st.one_of(bad_name, st.none())).map(
+                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "bad target")),
+            st.sampled_from(real_names).map(
+                lambda n: Query(codec.encode({"name": n, "as": n}), "target is the source")),
+            st.tuples(st.sampled_from(real_names), st.sampled_from(real_names)).filter(
+                lambda t: t[0] != t[1]).map(
+                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "target exists",
+                                frozenset({"exists"}))),
+            bad_name.map(lambda n: Query(codec.encode({"name": n, "as": "fzx"}), "bad name")),
+            st.tuples(st.sampled_from(real_names), unknown.filter(lambda s: s != "as")).map(
+                lambda t: Query(codec.encode({"name": t[0], "as": "fzx", t[1]: 1}),
+                                "unknown field")),
+        )
+        return _query_frame(inner, max_payload)
+    if op in ("delete", "snapshot", "export", "checksum"):
         inner = st.one_of(
             bad_name.map(lambda n: Query(codec.encode({"name": n}), "bad name")),
             ghost_name.map(lambda n: Query(codec.encode({"name": n}), "unknown name",
@@ -357,7 +389,7 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
             st.tuples(st.sampled_from(real_names), unknown).map(
                 lambda t: Query(codec.encode({"name": t[0], t[1]: 1}), "unknown field")),
         )
-        if op == "delete":
+        if op != "snapshot":  # (snapshot: no name or nil is "all")
             inner = st.one_of(inner, st.just(Query(codec.encode({}), "no name")),
                               st.just(Query(codec.encode({"name": None}), "nil name")))
         return _query_frame(inner, max_payload)
