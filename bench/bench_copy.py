@@ -66,6 +66,7 @@ def timed(fn, repeat: int = 1) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--repeat", type=int, default=2)
     args = ap.parse_args(argv)
     rows = make_rows(args.steps)
     with tempfile.TemporaryDirectory(prefix="fnc-bench-copy-") as tmp:
@@ -81,48 +82,59 @@ def main(argv: list[str] | None = None) -> int:
         try:
             conf = d.client_config()
             with AdminClient(config=conf, timeout=60) as admin:
-                for name in ("base", "jsonl", "npz"):
+                made: dict[str, int] = {}
+
+                def new_instance(kind: str) -> str:
+                    made[kind] = made.get(kind, -1) + 1
+                    name = f"{kind}{made[kind]}"
                     admin.create(name, n_features=M, n_actions=N, n_rewards=K)
+                    return name
 
                 def baseline() -> None:
-                    with AgentClient("base", config=conf) as agent:
+                    with AgentClient(new_instance("base"), config=conf) as agent:
                         for r in rows:
                             agent.step(r["sensors"], r["rewards"], r["actions"], end=r["end"])
                         agent.flush(timeout=120)
 
-                def from_file(name: str, path: Path) -> dict:
-                    with AgentClient(name, config=conf) as agent:
+                def from_file(kind: str, path: Path) -> dict:
+                    with AgentClient(new_instance(kind), config=conf) as agent:
                         steps = read_experience(path)
                         check_experience(steps, agent.dims, path)
                         return load(agent, steps, timeout=120)
 
-                t_base = timed(baseline)
-                t_json = timed(lambda: from_file("jsonl", jsonl))
-                t_npz = timed(lambda: from_file("npz", npz))
-                print(f"load, {args.steps} steps (M={M}, N={N}, K={K}), until all durable:")
+                # Interleaved, best of --repeat each, every run on a fresh instance (the
+                # machine's other load hits all three alike).
+                t_base = t_json = t_npz = float("inf")
+                for _ in range(args.repeat):
+                    t_base = min(t_base, timed(baseline))
+                    t_json = min(t_json, timed(lambda: from_file("jsonl", jsonl)))
+                    t_npz = min(t_npz, timed(lambda: from_file("npz", npz)))
+                print(f"load, {args.steps} steps (M={M}, N={N}, K={K}), until all durable, "
+                      f"best of {args.repeat}:")
                 print(f"  AgentClient loop from memory (baseline): {args.steps / t_base:8.0f} "
                       f"steps/s ({t_base:.2f} s)")
                 for label, t in (("fnc load, JSON lines", t_json), ("fnc load, .npz", t_npz)):
                     print(f"  {label:39s} {args.steps / t:8.0f} steps/s ({t:.2f} s), "
                           f"{t / t_base:.2f}x the baseline's time")
-                sums = {admin.checksum(n)["model_sha256"] for n in ("base", "jsonl", "npz")}
-                print(f"  the three models equal: {len(sums) == 1}")
+                names = [i["name"] for i in admin.list()]
+                sums = {admin.checksum(n)["model_sha256"] for n in names}
+                print(f"  all {len(names)} loaded models equal: {len(sums) == 1}")
 
-                t_info = timed(lambda: admin.info("jsonl"), repeat=20)
-                data = admin.export("jsonl")
+                t_info = timed(lambda: admin.info("jsonl0"), repeat=20)
+                data = admin.export("jsonl0")
                 counter = iter(range(10**6))
                 ops = {
-                    "checksum": lambda: admin.checksum("jsonl"),
-                    "export": lambda: admin.export("jsonl"),
+                    "checksum": lambda: admin.checksum("jsonl0"),
+                    "export": lambda: admin.export("jsonl0"),
                     "import": lambda: admin.import_(f"imp{next(counter)}", data),
-                    "fork": lambda: admin.fork("jsonl", f"fork{next(counter)}"),
+                    "fork": lambda: admin.fork("jsonl0", f"fork{next(counter)}"),
                 }
                 print(f"admin ops on that instance (export {len(data)} bytes), best of 5; "
                       f"info round trip (baseline) {t_info * 1000:.2f} ms:")
                 for op, fn in ops.items():
                     t = timed(fn, repeat=5)
                     print(f"  {op:8s} {t * 1000:8.2f} ms ({t / t_info:.1f}x info)")
-            directory = d.data_dir / "jsonl"
+            directory = d.data_dir / "jsonl0"
             t_read = timed(lambda: [p.read_bytes() for p in directory.iterdir()], repeat=3)
             t_replay = timed(lambda: replay(directory), repeat=3)
             size = sum(p.stat().st_size for p in directory.iterdir())
