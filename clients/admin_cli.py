@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib.util
 import json
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -136,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the daemon's own recovery run on a private copy: DIR is only read (no lock, no "
         "file written, so a running daemon's directory may be read), and print each "
         "model's sha256, which equals `fnc checksum NAME` of the live model at that state. "
-        "No service is contacted.")
+        "No service is contacted: this runs `fnc-service replay` (the fnc-service package).")
     p.add_argument("dir", metavar="DIR")
     p.add_argument("-o", "--output", metavar="FILE",
                    help="also write the export of the (one) instance to FILE")
@@ -271,10 +273,6 @@ def _pretty(command: str, result: Any) -> str:
         return "\n".join(
             "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows
         )
-    if command == "replay":
-        return "\n".join(f"{r['name']}: seq {r['seq']} steps {r['steps']} sha256 "
-                         f"{r['model_sha256']}" + (f" -> {r['file']}" if r.get("file") else "")
-                         for r in result)
     if command == "load":
         return (f"{result['name']}: {result['steps']} steps from {result['file']} (seq "
                 f"{result['first_seq']}..{result['last_seq']}) in {result['seconds']:.2f} s, "
@@ -320,27 +318,25 @@ def _write_file(path: str, data: bytes) -> None:
         raise _FileError(f"{path}: cannot write: {exc.strerror or exc}") from exc
 
 
-def _replay(args: argparse.Namespace) -> Any:
-    from fnc_service.daemon.config import load_config
-    from fnc_service.daemon.replay import replay
-
-    window = {}
-    if args.service_config is not None:
-        limits = load_config(args.service_config).limits
-        window = {"feedback_window": limits.feedback_window,
-                  "feedback_window_bytes": limits.feedback_window_bytes}
-    results = replay(Path(args.dir), with_export=args.output is not None, **window)
+def _replay(args: argparse.Namespace) -> int:
+    """``fnc replay`` is ``fnc-service replay`` (the clients import nothing of the service):
+    run in this interpreter, its output and exit code passed through."""
+    if importlib.util.find_spec("fnc_service") is None:
+        print("fnc replay: needs the fnc-service package (it runs `fnc-service replay`), "
+              "which this Python does not have", file=sys.stderr)
+        return EXIT_USAGE
+    cmd = [sys.executable, "-m", "fnc_service", "replay", args.dir]
     if args.output is not None:
-        if len(results) != 1:
-            raise _FileError(f"-o: {args.dir} holds {len(results)} instances; give one "
-                             "instance's directory to export it")
-        _write_file(args.output, results[0].export)
-    for r in results:
-        for w in r.warnings:
-            print(f"fnc replay: {r.name}: {w}", file=sys.stderr)
-    return [{"name": r.name, "directory": str(r.directory), "seq": r.seq, "steps": r.steps,
-             "model_sha256": r.model_sha256, "model_bytes": r.model_bytes}
-            | ({"file": args.output} if args.output else {}) for r in results]
+        cmd += ["-o", args.output]
+    if args.service_config is not None:
+        cmd += ["--config", args.service_config]
+    if args.json:
+        cmd.append("--json")
+    try:
+        return subprocess.run(cmd, check=False).returncode
+    except OSError as exc:
+        print(f"fnc replay: cannot run {' '.join(cmd[:4])}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 def _load(args: argparse.Namespace, opts: Any) -> dict:
@@ -359,7 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "replay":  # offline: no session
-            result = _replay(args)
+            return _replay(args)
         else:
             opts = options_from_args(args)
             if args.command == "load":

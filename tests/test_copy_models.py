@@ -356,23 +356,39 @@ def test_replay_equals_the_live_model_and_never_writes(tmp_path):
             admin.create("ep", n_features=5, n_actions=2, n_rewards=2, params=PARAMS)
             with AgentClient("ep", config=d.client_config()) as agent, \
                     FeedbackClient("ep", config=d.client_config()) as fb:
-                for t, (s, r, a) in enumerate(steps):
-                    if t % 37 == 36:
-                        agent.observe(s, r, end=True)          # an episode ends, no action
-                    elif t % 11 == 5:
-                        agent.observe(s, r)                    # completed by the next step
-                    else:
-                        seq = agent.step(s, r, a)
-                        if t % 7 == 0:
-                            fb.send(0.5, channel=1, at_seq=seq)   # rates a past step
-                        if t % 13 == 0:
-                            fb.send(-1.0, channel=0)              # the current trace
+
+                def send(part: range) -> None:
+                    for t in part:
+                        s, r, a = steps[t]
+                        if t % 37 == 36:
+                            agent.observe(s, r, end=True)          # an episode ends, no action
+                        elif t % 11 == 5:
+                            agent.observe(s, r)                    # completed by the next step
+                        else:
+                            seq = agent.step(s, r, a)
+                            if t % 7 == 0:
+                                fb.send(0.5, channel=1, at_seq=seq)   # rates that step
+                            if t % 13 == 0:
+                                fb.send(-1.0, channel=0)              # the current trace
+                    fb.confirm(timeout=30)
+                    agent.flush(timeout=30)
+
+                send(range(250))
+                deadline = time.monotonic() + 20
+                while admin.info("ep")["last_snapshot"]["seq"] is None:  # the periodic one
+                    assert time.monotonic() < deadline
+                    time.sleep(0.1)
+                snapped = admin.info("ep")["last_snapshot"]["seq"]
+                send(range(250, 300))  # fewer than 70: journalled after the snapshot
+                # a step inside the snapshot (not an episode's last, which has no trace)
+                fb.send(0.25, channel=0,
+                        at_seq=next(t for t in range(snapped - 3, 0, -1) if t % 37 != 36))
                 fb.confirm(timeout=30)
-                agent.flush(timeout=30)
             info = admin.info("ep")
             assert info["counters"]["episodes"] >= 7 and info["counters"]["feedback"] > 40
             assert info["counters"]["auto_completed"] > 10
-            assert info["last_snapshot"]["seq"] > 0  # snapshot + journal, not journal alone
+            assert info["last_snapshot"]["seq"] == snapped < info["seq"] == 299
+            assert info["counters"]["rejected"] == 0
             live = admin.checksum("ep")
         # While the daemon runs: the instance's directory, and the whole data directory
         # (once its snapshotter is through with what the stream made due).
@@ -409,12 +425,23 @@ def test_replay_equals_the_live_model_and_never_writes(tmp_path):
             d.stop()
 
 
-def test_replay_refuses_what_is_not_instance_data(tmp_path, capsys):
+def test_replay_refuses_what_is_not_instance_data(tmp_path, capfd):
     (tmp_path / "empty").mkdir()
-    code, _, err = fnc(capsys, "replay", str(tmp_path / "empty"))
+    (tmp_path / "empty" / "notes.txt").write_text("not ours")
+    code, _, err = fnc(capfd, "replay", str(tmp_path / "empty"))
     assert code == 1 and "no instance data" in err
-    code, _, err = fnc(capsys, "replay", str(tmp_path / "nope"))
+    code, _, err = fnc(capfd, "replay", str(tmp_path / "nope"))
     assert code == 1 and "not a directory" in err
+    # a directory whose only snapshot is damaged: nothing usable, said so, left as it is
+    inst = tmp_path / "data" / "x"
+    inst.mkdir(parents=True)
+    (inst / "snapshot-0000000001.fncs").write_bytes(b"FNCS" + bytes(40))
+    before = tree(tmp_path / "data")
+    code, _, err = fnc(capfd, "replay", str(inst))
+    assert code == 1 and "no usable snapshot" in err, err
+    assert tree(tmp_path / "data") == before
+    code, _, err = fnc(capfd, "replay", str(inst), "-o", str(tmp_path / "x.fncx"))
+    assert code == 1 and not (tmp_path / "x.fncx").exists()
 
 
 # ---------------------------------------------------------------------- load

@@ -7,6 +7,7 @@
     fnc-service serve --listen tcp/127.0.0.1:7500 --data-dir /tmp/fnc --id lab
     fnc-service serve --zenoh-config deploy/zenoh-router.json5 --connect tcp/10.0.0.2:7447
     fnc-service build-kernels                          # compile the fast (AOT) kernels once
+    fnc-service replay var/robot1 [-o FILE]            # offline: rebuild, print the sha256
     fnc-service --version
 
 Signals::
@@ -80,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     kernels = sub.add_parser("build-kernels", help="compile the AOT kernels (needs numba and "
                              "a C compiler); the daemon then starts without numba's JIT")
     kernels.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    sub.add_parser("replay", add_help=False, help="rebuild models offline from a data "
+                   "directory and print their sha256 (`fnc-service replay --help`)")
     serve = sub.add_parser("serve", help="run the daemon")
     serve.add_argument("--config", type=Path, help="TOML service config")
     serve.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config (transport)")
@@ -180,6 +183,11 @@ def raise_open_file_limit() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["replay"]:  # its own parser (fnc_service.daemon.replay)
+        from fnc_service.daemon.replay import main as replay_main
+
+        return replay_main(argv[1:])
     args = build_parser().parse_args(argv)
     if args.command == "build-kernels":
         from fnc_service.model.kernels.build import main as build_main

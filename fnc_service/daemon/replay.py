@@ -18,17 +18,20 @@ so), exactly as a crash at that moment would::
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from fnc_service.daemon import export
 from fnc_service.storage.snapshots import classify
-from protocol.errors import StorageError
+from protocol.errors import FncError, StorageError
 
-__all__ = ["Replayed", "replay", "instance_dirs", "copy_instance_files"]
+__all__ = ["Replayed", "replay", "instance_dirs", "copy_instance_files", "main"]
 
 #: Times a copy is started again when the daemon removes a file while it is copied.
 COPY_ATTEMPTS = 8
@@ -134,3 +137,70 @@ def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None
                             steps=int(inst.model.steps), model_sha256=export.model_sha256(blob),
                             model_bytes=len(blob), warnings=warnings, export=data))
     return out
+
+
+def build_parser(prog: str = "fnc-service replay") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=prog, description=(
+            "Rebuild the model of every instance in DIR (an instance's directory "
+            "<data-dir>/<name>, or a whole data directory) from its snapshot and journal, "
+            "with the daemon's own recovery run on a private copy: DIR is only read (no "
+            "lock, no file written, so a running daemon's directory may be read), and print "
+            "each model's sha256, which equals `fnc checksum NAME` of the live model at that "
+            "state. No service is contacted. Exit codes: 0 done, 1 DIR holds nothing that "
+            "can be replayed, 2 bad arguments or a file that cannot be read or written."))
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("-o", "--output", metavar="FILE",
+                   help="also write the export of the (one) instance to FILE")
+    p.add_argument("--config", metavar="FILE",
+                   help="the daemon's config file, for its [limits] feedback_window and "
+                   "feedback_window_bytes if they are not the defaults")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "fnc-service replay") -> int:
+    """``fnc-service replay`` (and ``fnc replay``, which runs it)."""
+    from fnc_service.daemon.config import ConfigError, load_config
+
+    args = build_parser(prog).parse_args(argv)
+    window = {}
+    try:
+        if args.config is not None:
+            limits = load_config(args.config).limits
+            window = {"feedback_window": limits.feedback_window,
+                      "feedback_window_bytes": limits.feedback_window_bytes}
+    except ConfigError as exc:
+        print(f"{prog}: {exc.message}", file=sys.stderr)
+        return 2
+    try:
+        results = replay(Path(args.dir), with_export=args.output is not None, **window)
+    except FncError as exc:  # StorageError, SnapshotError: nothing usable there
+        print(f"{prog}: error ({exc.code}): {exc.message}", file=sys.stderr)
+        return 1
+    if args.output is not None:
+        if len(results) != 1:
+            print(f"{prog}: -o: {args.dir} holds {len(results)} instances; give one "
+                  "instance's directory to export it", file=sys.stderr)
+            return 2
+        try:
+            Path(args.output).write_bytes(results[0].export or b"")
+        except OSError as exc:
+            print(f"{prog}: {args.output}: cannot write: {exc.strerror or exc}",
+                  file=sys.stderr)
+            return 2
+    out = []
+    for r in results:
+        for w in r.warnings:
+            print(f"{prog}: {r.name}: {w}", file=sys.stderr)
+        out.append({"name": r.name, "directory": str(r.directory), "seq": r.seq,
+                    "steps": r.steps, "model_sha256": r.model_sha256,
+                    "model_bytes": r.model_bytes}
+                   | ({"file": args.output} if args.output else {}))
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for r in out:
+            print(f"{r['name']}: seq {r['seq']} steps {r['steps']} sha256 {r['model_sha256']}"
+                  + (f" -> {r['file']}" if r.get("file") else ""))
+    return 0
