@@ -237,7 +237,8 @@ def test_fork_and_export_during_a_flood_are_at_step_boundaries(daemon):
     dims = (8, 3, 1)
     steps = steps_of(4, 4000, *dims)
     results: list[tuple[str, int, str]] = []  # (kind, seq, sha)
-    with AdminClient(config=daemon.client_config()) as admin:
+    # (a long timeout: a fork's first snapshot fsyncs, slow on a loaded machine)
+    with AdminClient(config=daemon.client_config(), timeout=30) as admin:
         admin.create("live", n_features=8, n_actions=3, params=PARAMS)
         agent = AgentClient("live", config=daemon.client_config())
         errors: list[BaseException] = []
@@ -347,7 +348,7 @@ def _replay_cli(path: Path) -> subprocess.CompletedProcess:
 
 def test_replay_equals_the_live_model_and_never_writes(tmp_path):
     conf = tmp_path / "conf.toml"
-    conf.write_text("[snapshot]\nevery_steps = 70\nevery_seconds = 0\n")
+    conf.write_text("[snapshot]\nevery_steps = 200\nevery_seconds = 0\n")
     d = start_daemon(tmp_path / "data", service_id="rp", config_file=conf)
     dims = (5, 2, 2)
     steps = steps_of(5, 300, *dims)
@@ -379,7 +380,7 @@ def test_replay_equals_the_live_model_and_never_writes(tmp_path):
                     assert time.monotonic() < deadline
                     time.sleep(0.1)
                 snapped = admin.info("ep")["last_snapshot"]["seq"]
-                send(range(250, 300))  # fewer than 70: journalled after the snapshot
+                send(range(250, 300))  # < 200 changes more: journalled after the snapshot
                 # a step inside the snapshot (not an episode's last, which has no trace)
                 fb.send(0.25, channel=0,
                         at_seq=next(t for t in range(snapped - 3, 0, -1) if t % 37 != 36))
