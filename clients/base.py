@@ -52,6 +52,8 @@ def _register_at_exit() -> None:
         if _at_exit_registered:
             return
         try:
+            # private CPython hook (not in the stubs): runs before non-daemon threads are
+            # joined at exit, which atexit does not
             threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
         except RuntimeError:  # the interpreter is already shutting down
             return
@@ -95,7 +97,7 @@ class ClientBase:
     """Opens one Zenoh session from the shared config; ``close()`` is idempotent.
 
     Subclasses call :meth:`_open` for each extra session they need (the agent keeps
-    its step stream and its queries apart, see docs/zenoh.md on head-of-line blocking).
+    its step stream and its queries apart: docs/zenoh.md, Head-of-line blocking).
     """
 
     def __init__(self, *, connection: ConnectionOptions | None = None,
