@@ -15,9 +15,10 @@
 Services are found by their liveliness tokens (``<prefix>/@live/service/<id>``).
 ``create`` and ``import_`` go to the one service there is, or to ``service=`` when there
 are several; ``list`` asks every service; ``delete``, ``snapshot``, ``export``, ``fork``
-and ``checksum`` go to ``service=`` or to every service, succeeding if one of them does. Each service is asked on its own
-concrete key ``<prefix>/@admin/<id>/<op>`` (services refuse admin queries on wildcard
-keys, SPEC section 8). Dimensions and ``params`` may be numpy scalars.
+and ``checksum`` go to ``service=`` or to every service, succeeding if one of them does.
+Each service is asked on its own concrete key ``<prefix>/@admin/<id>/<op>`` (services
+refuse admin queries on wildcard keys, SPEC section 8). Dimensions and ``params`` may be
+numpy scalars.
 """
 
 from __future__ import annotations
