@@ -543,3 +543,14 @@ def test_load_help_documents_both_formats():
                           cwd=str(REPO_ROOT), timeout=60)
     assert proc.returncode == 0
     assert "JSON lines" in proc.stdout and ".npz" in proc.stdout and "NaN" in proc.stdout
+
+
+def test_the_client_side_imports_nothing_of_the_service():
+    """``fnc replay`` runs ``fnc-service replay``; ``fnc load`` and the copy ops are pure
+    clients (README "Layout": clients/ never imports fnc_service/)."""
+    code = ("import sys, clients, clients.admin_cli, clients.load; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'fnc_service'); "
+            "assert not bad, bad")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=client_env(), cwd=str(REPO_ROOT), timeout=60)
+    assert proc.returncode == 0, proc.stderr
