@@ -15,7 +15,7 @@ from .config import add_connection_args, client_config, options_from_args
 from .events import EventStream
 from .feedback import FeedbackClient
 from .outbox import Outbox
-from .planner import CuriousPlanner
+from .planner import CuriousPlanner, Planner
 from .planner_client import PlannerClient, Prediction
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "EventStream",
     "FeedbackClient",
     "Outbox",
+    "Planner",
     "PlannerClient",
     "Prediction",
     "add_connection_args",

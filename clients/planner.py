@@ -1,11 +1,15 @@
-"""A reference planner for FNC predictions: one-step lookahead plus curiosity.
+"""Planners for FNC predictions: :class:`Planner` (recommended) and :class:`CuriousPlanner`.
 
-The paper leaves planning to the user (section 4); this is a sound default. Pure
-numpy, no Zenoh: feed it any object with ``rewards`` and ``uncertainties`` arrays of
-N+2 entries (a :class:`~clients.planner_client.Prediction`, say).
+The paper leaves planning to the user (section 4). Both are pure numpy, no Zenoh: feed
+them any object with ``rewards`` and ``uncertainties`` arrays of N+2 entries (and
+``outcomes`` for :class:`Planner`), a :class:`~clients.planner_client.Prediction` say.
+:class:`Planner` (below) looks ahead through the predicted outcomes and is what an agent
+should use; ``CuriousPlanner`` is the one-step planner it replaced, kept for one-step
+worlds where outcomes are not worth their bytes. Figures: README, "Learning".
 
-For each candidate action ``j`` (the N real actions, and "no action" = the model's
-do-nothing column ``N`` unless ``allow_nothing=False``) the score is::
+``CuriousPlanner``: for each candidate action ``j`` (the N real actions, and "no
+action" = the model's do-nothing column ``N`` unless ``allow_nothing=False``) the
+score is::
 
     score_j = Q_j + curiosity * delta_j
 
@@ -15,9 +19,13 @@ falls as ``1/(1+n)``: an optimistic bonus, like UCB with FNC's own count. With
 probability ``epsilon`` a uniformly random candidate is taken instead (keeps exploring
 in a world that changes). Ties (scores within ``tie_tolerance``) are broken uniformly
 at random, so an untrained model does not always pick action 0. Every random choice
-comes from the planner's own seeded ``numpy.random.Generator``.
+comes from the planner's own seeded ``numpy.random.Generator``. Cost per decision over the
+wire: one ``predict`` with ``outcomes=False`` (N+2 rewards and uncertainties).
 
 ::
+
+    planner = Planner(seed=1)
+    actions = planner.choose(prediction, sensors)   # prediction with outcomes
 
     planner = CuriousPlanner(curiosity=0.5, epsilon=0.05, seed=1)
     actions = planner.choose(prediction)    # N values 0/1: one action, or all zeros
@@ -29,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CuriousPlanner"]
+__all__ = ["CuriousPlanner", "Planner"]
 
 
 class CuriousPlanner:
@@ -87,6 +95,141 @@ class CuriousPlanner:
     def choose(self, prediction: Any) -> np.ndarray:
         """The N-length 0/1 action vector: one action set, or none for "no action"."""
         j = self.choose_index(prediction)
+        n = np.asarray(prediction.rewards).shape[0] - 2
+        actions = np.zeros(n, dtype=np.int64)
+        if j < n:
+            actions[j] = 1
+        return actions
+
+
+
+
+class Planner:
+    """The recommended planner: lookahead through predicted outcomes, plus UCB curiosity.
+
+    What it is for: any agent whose N actions are alternatives (it takes exactly one
+    each step, or "no action" when ``allow_nothing=True``), on an instance with default
+    params, in bandits and in episodic worlds alike: it learns values of states from the
+    model's own predictions, so reward that comes only at the end of a path (FrozenLake's
+    goal) reaches the first steps of that path. Construct it with ``seed=`` only; the
+    other keywords are the settings measured in ``bench/bench_learning.py``.
+
+    Each decision, from one prediction of the current trace (with ``outcomes``) and the
+    sensors of the step (pass them: ``choose(prediction, sensors)``)::
+
+        look_j  = gamma * ((1 - delta_j) * V(o_j) + delta_j * max(V))
+        value_j = Q_j + look_j
+        score_j = value_j + bonus * scale * sqrt(ln(1 + t) / (n_j + 0.01))
+        V_i    += step * s_i * (max_j value_j - V(s))        for the sensed features i
+
+    ``Q_j`` is the predicted reward, ``delta_j`` the uncertainty (eq 9-10) and
+    ``n_j = max(s) / delta_j - 1`` the occupancy it implies (how often action j was taken
+    in these features); ``o_j`` the predicted next features (eq 7-8); ``V`` a value per
+    feature kept by the planner, ``V(x) = sum x_i V_i / sum x_i`` (0 where nothing is
+    predicted, e.g. after the last step of an episode). An action little tried is looked
+    ahead optimistically (towards the best value known). The bonus is UCB1's, with the
+    model's occupancy as the count: it is huge for an action never taken in the active
+    features and grows with the number of decisions ``t`` for those left untried;
+    ``scale`` is a running mean of ``max_j |Q_j|``, so rewards of any unit work. Ties are
+    broken at random from the planner's own seeded generator; ``sample > 0`` adds
+    Thompson-style noise ``sample * scale * sqrt(delta_j) * z``.
+
+    Without ``sensors`` V is not updated (the lookahead then uses V as it is); with a
+    prediction without outcomes (``outcomes=False``) it is a one-step UCB planner.
+
+    Cost per decision over the wire: one ``predict`` query with outcomes, an (N+2) x M
+    table of floats (M=16, N=4: about 1 KB; M=500, N=6: 32 KB), plus the agent's
+    observation and completion puts; O(N M) arithmetic in the client. See README
+    "Learning" for what the lock-step loop achieves.
+    """
+
+    wants_outcomes = True
+    wants_sensors = True
+
+    def __init__(
+        self,
+        *,
+        seed: int | np.random.Generator | None = None,
+        bonus: float = 0.3,
+        gamma: float = 0.98,
+        step: float = 0.5,
+        sample: float = 0.0,
+        allow_nothing: bool = False,
+    ) -> None:
+        for name, v, lo, hi in (("bonus", bonus, 0.0, np.inf), ("gamma", gamma, 0.0, 1.0),
+                                ("step", step, 0.0, 1.0), ("sample", sample, 0.0, np.inf)):
+            if isinstance(v, bool) or not isinstance(v, int | float | np.floating) or not (
+                    np.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name}: expected a number in [{lo:g}, {hi:g}], got {v!r}")
+        if gamma >= 1.0:
+            raise ValueError(f"gamma: expected a number in [0, 1), got {gamma!r}")
+        self.bonus, self.gamma, self.step = float(bonus), float(gamma), float(step)
+        self.sample = float(sample)
+        self.allow_nothing = bool(allow_nothing)
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        #: Decisions made so far (t of the bonus).
+        self.decisions = 0
+        #: Running mean of max_j |Q_j|: the unit of the bonus.
+        self.scale = 0.0
+        #: V, one value per feature (None until the first prediction with outcomes).
+        self.values: np.ndarray | None = None
+        #: Index of the last choice (N means "no action"), for logging.
+        self.last_choice: int | None = None
+
+    def _lookahead(self, outcomes: np.ndarray, d: np.ndarray) -> np.ndarray:
+        v = self.values
+        assert v is not None
+        mass = outcomes.sum(axis=1)
+        nxt = np.where(mass > 0, outcomes @ v / np.where(mass > 0, mass, 1.0), 0.0)
+        conf = np.clip(1.0 - d, 0.0, 1.0)
+        return self.gamma * (conf * nxt + (1.0 - conf) * float(v.max()))
+
+    def choose_index(self, prediction: Any, sensors: Any = None) -> int:
+        """The chosen candidate: ``0..N-1`` a real action, ``N`` no action."""
+        q = np.asarray(prediction.rewards, dtype=np.float64)
+        d = np.asarray(prediction.uncertainties, dtype=np.float64)
+        if q.ndim != 1 or q.shape != d.shape or q.shape[0] < 3:
+            raise ValueError(f"rewards {q.shape} and uncertainties {d.shape}: expected two "
+                             "arrays of N+2 entries with N >= 1")
+        if not (np.isfinite(q).all() and np.isfinite(d).all()):
+            raise ValueError("rewards and uncertainties must be finite")
+        n = q.shape[0] - 2
+        stop = n + 1 if self.allow_nothing else n
+        q, d = q[:stop], d[:stop]
+        self.decisions += 1
+        self.scale += (float(np.abs(q).max()) - self.scale) / min(self.decisions, 100)
+        value = q.copy()
+        outcomes = getattr(prediction, "outcomes", None)
+        s = None if sensors is None else np.asarray(sensors, dtype=np.float64).ravel()
+        if outcomes is not None and self.gamma > 0:
+            o = np.asarray(outcomes, dtype=np.float64)
+            if o.ndim != 2 or o.shape[0] != n + 2:
+                raise ValueError(f"outcomes {o.shape}: expected (N+2, M) = ({n + 2}, M)")
+            if self.values is None or self.values.shape[0] != o.shape[1]:
+                self.values = np.zeros(o.shape[1])
+            value += self._lookahead(o[:stop], d)
+            if s is not None:
+                if s.shape != self.values.shape:
+                    raise ValueError(f"sensors: expected {self.values.shape[0]} values, got "
+                                     f"{s.shape[0]}")
+                tot = float(s.sum())
+                if tot > 0:
+                    cur = float(s @ self.values) / tot
+                    self.values += self.step * s * (float(value.max()) - cur)
+        scale = self.scale if self.scale > 0 else 1.0
+        smax = 1.0 if s is None else (float(s.max(initial=0.0)) or 1.0)
+        count = np.maximum(smax / np.maximum(d, 1e-300) - 1.0, 0.0)
+        score = value + scale * self.bonus * np.sqrt(np.log1p(self.decisions) / (count + 0.01))
+        if self.sample:
+            score = score + scale * self.sample * np.sqrt(d) * self.rng.standard_normal(stop)
+        best = np.flatnonzero(score >= score.max() - 1e-12 * max(1.0, abs(score.max())))
+        j = int(best[0]) if best.shape[0] == 1 else int(self.rng.choice(best))
+        self.last_choice = j
+        return j
+
+    def choose(self, prediction: Any, sensors: Any = None) -> np.ndarray:
+        """The N-length 0/1 action vector: one action set (or none for "no action")."""
+        j = self.choose_index(prediction, sensors)
         n = np.asarray(prediction.rewards).shape[0] - 2
         actions = np.zeros(n, dtype=np.int64)
         if j < n:

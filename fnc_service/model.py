@@ -139,7 +139,9 @@ def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
 class Cartographer:
     """An online FNC learner: transition probabilities, rewards and uncertainties.
 
-    Keyword options (defaults follow the paper): ``feature_memory`` (gamma_f),
+    Keyword options (defaults chosen from ``bench/bench_learning.py``, README "Learning";
+    the paper's are ``trace_memory=0.7, learning_rate=0.01, reward_boost=False``):
+    ``feature_memory`` (gamma_f),
     ``trace_memory`` (gamma_r), ``learning_rate`` (alpha), ``trace_floor``
     (0.0 = exact), and the options that reproduce naive-cartographer's
     documented differences from the paper:
@@ -166,10 +168,10 @@ class Cartographer:
         n_rewards: int = 1,
         *,
         feature_memory: float = 0.0,
-        trace_memory: float = 0.7,
-        learning_rate: float = 0.01,
+        trace_memory: float = 0.0,
+        learning_rate: float = 0.02,
         trace_floor: float = DEFAULT_TRACE_FLOOR,
-        reward_boost: bool = False,
+        reward_boost: bool = True,
         transition_threshold: float = 0.0,
         outcome_threshold: float = 0.0,
         reward_aggregation: str = "mean",

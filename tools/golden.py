@@ -51,7 +51,8 @@ NAME = "w"
 PREFIX = "fnc"
 #: The instance of the vectors and of the SPEC's worked example (section 14.2).
 CREATE = {"name": NAME, "n_features": 2, "n_actions": 1, "reward_names": ["task"],
-          "params": {"feature_memory": 0.5, "trace_memory": 0.5, "learning_rate": 0.5}}
+          "params": {"feature_memory": 0.5, "trace_memory": 0.5, "learning_rate": 0.5,
+                     "reward_boost": False}}
 INT64_MAX = 2**63 - 1
 
 _SNAP = ["last_snapshot.path", "last_snapshot.time", "last_snapshot.bytes",
