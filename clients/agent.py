@@ -41,31 +41,30 @@ from __future__ import annotations
 
 import collections
 import logging
-import os
 import secrets
 import threading
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Unpack
 
 import zenoh
 
-from protocol import codec, keys, messages, validate
+from protocol import codec, keys, messages, replies, validate
 from protocol.errors import (
     ConflictError,
     DeliveryError,
+    FieldTypeError,
     FncError,
     InvalidError,
     StorageError,
 )
 from protocol.messages import Event
 
-from . import wire
 from .base import ClientBase, length_of, reward_list
+from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
 from .outbox import Outbox
 from .planner_client import PlannerClient, Prediction
-from .transport import DEFAULT_TIMEOUT
 
 __all__ = ["AgentClient"]
 
@@ -79,24 +78,20 @@ class AgentClient(ClientBase):
         self,
         name: str,
         *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
         start_seq: int | None = None,
         validate_steps: bool = True,
         outbox: int = 10_000,
         outbox_timeout: float = 30.0,
         on_event: Callable[[Event], None] | None = None,
         writer: str | None = None,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
     ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
         #: This client's stream id (SPEC 3): random unless given.
         self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
-        self.timeout = float(timeout)
-        self.outbox_timeout = float(outbox_timeout)
+        self.outbox_timeout = check_timeout(outbox_timeout)
         self._lock = threading.RLock()  # one publisher, one order: steps and resends
         self._acked = threading.Condition(self._lock)
         self._matching = threading.Event()
@@ -119,13 +114,11 @@ class AgentClient(ClientBase):
         self._refused: collections.deque[int] = collections.deque(maxlen=1024)
         try:
             # Queries first: they tell us whether the instance exists at all.
-            self._planner = PlannerClient(
-                self.name, prefix=self.prefix, config=self._new_config(), timeout=timeout
-            )
+            self._planner = PlannerClient(self.name, connection=self.connection)
             info = self._planner.info()
             self._streams = "next_n" in info
-            self.dims = wire.dims_from_info(info) if validate_steps else None
-            durable = wire.durability_from_info(info)
+            self.dims = replies.dims_from_info(info) if validate_steps else None
+            durable = replies.durability_from_info(info)
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
             if durable is not None:
                 self._ack(durable)
@@ -134,11 +127,11 @@ class AgentClient(ClientBase):
                 # given a fixed id): go on with its numbering, or every message up to the
                 # service's next_n would be taken for a resend.
                 self._n = validate.whole_number(info.get("next_n"), "info.next_n", 0)
-            last = wire.last_seq_from_info(info)
+            last = replies.last_seq_from_info(info)
             if start_seq is None:
                 self._next_seq = 0 if last is None else last + 1
             else:
-                self._next_seq = validate.whole_number(start_seq, "start_seq", 0)
+                self._next_seq = validate.seq_number(start_seq, "start_seq")
             self._pending: int | None = None
             self.events = EventStream(
                 self._planner.session, self.name, prefix=self.prefix, callback=on_event
@@ -212,15 +205,20 @@ class AgentClient(ClientBase):
             raise self._conflict
 
     # ----------------------------------------------------------------- steps
-    def observe(self, sensors: Any, rewards: Any = None) -> int:
-        """Observe a new step; returns its seq. Complete it with :meth:`act`."""
+    def observe(self, sensors: Any, rewards: Any = None, *, end: bool = False) -> int:
+        """Observe a new step; returns its seq. Complete it with :meth:`act`.
+
+        ``end=True``: this observation is the last of its episode (Gymnasium's
+        ``terminated or truncated``; SPEC 3.3): the service learns the transition into it
+        and its rewards, then restarts the traces, and no action follows it (there is
+        then nothing to :meth:`act` on)."""
         with self._lock:
             self._check_writable()
             seq = self._next_seq
-            wire_msg = self._build(seq, sensors, rewards, None)
+            wire_msg = self._build(seq, sensors, rewards, None, end)
             self._send(seq, True, wire_msg)
             self._next_seq = seq + 1
-            self._pending = seq
+            self._pending = None if end else seq
             return seq
 
     def act(self, actions: Any) -> int:
@@ -235,36 +233,39 @@ class AgentClient(ClientBase):
             self._pending = None
             return seq
 
-    def step(self, sensors: Any, rewards: Any = None, actions: Any = None) -> int:
-        """Observe and complete a step in one message; returns its seq."""
+    def step(self, sensors: Any, rewards: Any = None, actions: Any = None, *,
+             end: bool = False) -> int:
+        """Observe and complete a step in one message; returns its seq. ``end=True``:
+        the last observation of its episode (see :meth:`observe`)."""
         with self._lock:
             self._check_writable()
             seq = self._next_seq
-            wire_msg = self._build(seq, sensors, rewards, actions)
+            wire_msg = self._build(seq, sensors, rewards, actions, end)
             self._send(seq, True, wire_msg)
             self._next_seq = seq + 1
-            self._pending = seq if actions is None else None
+            self._pending = seq if actions is None and not end else None
             return seq
 
-    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any) -> dict:
+    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any,
+               end: bool = False) -> dict:
+        """The wire map of a step, checked here with the service's own rules (the
+        instance's dimensions when known), so a bad step fails in the caller."""
+        if type(end) is not bool:
+            raise FieldTypeError("end", "True or False", end)
         rewards = reward_list(rewards, None if self.dims is None else self.dims[2])
-        if self.dims is not None:
-            m, n, k = self.dims
-            if sensors is not None:
-                sensors = validate.unit_vector(sensors, m, "sensors")
-                if rewards is not None:
-                    vals, present = validate.reward_vector(rewards, k, "rewards")
-                    rewards = [float(v) if p else None for v, p in zip(vals, present, strict=True)]
-            if actions is not None:
-                actions = validate.binary_vector(actions, n, "actions")
-        else:
-            if sensors is not None:
-                sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
-            if actions is not None:
-                actions = validate.binary_vector(actions, length_of(actions, "actions"), "actions")
         if sensors is None and rewards is not None:
             raise InvalidError("rewards given without sensors: rewards belong to an observation")
-        return messages.step_to_wire(seq, sensors, rewards, actions)
+        if self.dims is not None:
+            checked = messages.check_step(
+                messages.Step(seq, sensors, rewards, actions, end=end), *self.dims)
+            return messages.step_to_wire(
+                seq, checked.sensors, None if rewards is None else checked.rewards,
+                checked.actions, end=end)
+        if sensors is not None:
+            sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
+        if actions is not None:
+            actions = validate.binary_vector(actions, length_of(actions, "actions"), "actions")
+        return messages.step_to_wire(seq, sensors, rewards, actions, end=end)
 
     def _send(self, seq: int, observes: bool, wire_msg: dict) -> None:
         n = None
@@ -305,11 +306,11 @@ class AgentClient(ClientBase):
         except (TimeoutError, ConnectionError) as exc:
             log.debug("info for durable_seq failed: %s", exc)
             return
-        durable = wire.durability_from_info(info)
+        durable = replies.durability_from_info(info)
         if durable is not None:
             self._ack(durable)
 
-    def _ack(self, durable: wire.Durability) -> None:
+    def _ack(self, durable: replies.Durability) -> None:
         with self._acked:
             if self._outbox is not None and self._outbox.ack(durable.seq, durable.completed):
                 self._acked.notify_all()
@@ -325,25 +326,25 @@ class AgentClient(ClientBase):
         self._reconnected.set()
 
     def _on_event(self, event: Event) -> None:
-        durable = wire.durability_from_event(event)
-        mine = wire.stream_writer(event) in (None, self.writer)
+        durable = replies.durability_from_event(event)
+        mine = replies.stream_writer(event) in (None, self.writer)
         if durable is not None:
             self._ack(durable)
-        elif wire.conflict_for(event, self.writer) is not None:
-            self._conflict = wire.conflict_for(event, self.writer)
+        elif replies.conflict_for(event, self.writer) is not None:
+            self._conflict = replies.conflict_for(event, self.writer)
             with self._acked:
                 self._acked.notify_all()
             log.error("%s: %s", self.name, self._conflict.message)
-        elif wire.step_gap(event) and mine and self._replay_covers(event):
+        elif replies.step_gap(event) and mine and self._replay_covers(event):
             pass  # refused while a replay from that very point was under way
-        elif (wire.storage_refusal(event) or wire.step_gap(event)) and mine:
+        elif (replies.storage_refusal(event) or replies.step_gap(event)) and mine:
             # A step was not journalled, or one of ours was missed: hold new steps in
             # the outbox and replay from what the service has, once it can take them.
             self._replay_needed()
-        elif wire.storage_recovered(event) and self._need_resend:
+        elif replies.storage_recovered(event) and self._need_resend:
             self._reconnected.set()
-        elif wire.refused_step_seq(event) is not None and mine:
-            seq = wire.refused_step_seq(event)
+        elif replies.refused_step_seq(event) is not None and mine:
+            seq = replies.refused_step_seq(event)
             with self._acked:
                 self._refused.append(seq)  # type: ignore[arg-type]
                 if self._outbox is not None:
@@ -396,7 +397,7 @@ class AgentClient(ClientBase):
         if info.get("storage_error"):
             raise StorageError(f"{self.name}: {info['storage_error']} (resend postponed)")
         with self._lock:
-            durable = wire.durability_from_info(info)
+            durable = replies.durability_from_info(info)
             if durable is not None:
                 self._ack(durable)
             # Messages the service already took (stream position) need no resend.
@@ -439,7 +440,7 @@ class AgentClient(ClientBase):
         reports ``durable_completed``; a service that does not is trusted once it shows
         the step completed (``pending`` false) and ``durable_seq`` at that step.
         """
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self._wait(timeout)
         deadline = time.monotonic() + wait
         with self._lock:
             target, acted, sent_n = self.last_seq, self._pending is None, self._n
@@ -455,8 +456,8 @@ class AgentClient(ClientBase):
             except (TimeoutError, ConnectionError) as exc:
                 info, problem = None, exc  # an outage: keep trying until the deadline
             if info is not None:
-                last = wire.last_seq_from_info(info)
-                durable = wire.durability_from_info(info)
+                last = replies.last_seq_from_info(info)
+                durable = replies.durability_from_info(info)
                 if self._is_done(info, target, acted, sent_n, last, durable):
                     return info
             if time.monotonic() >= deadline:
@@ -470,7 +471,7 @@ class AgentClient(ClientBase):
             time.sleep(0.01)
 
     def _is_done(self, info: dict, target: int | None, acted: bool, sent_n: int,
-                 last: int | None, durable: wire.Durability | None) -> bool:
+                 last: int | None, durable: replies.Durability | None) -> bool:
         if self._streams and sent_n:
             # Every message of ours was judged by the service, in our stream.
             done = info.get("writer") == self.writer and info.get("next_n", 0) >= sent_n

@@ -25,23 +25,21 @@ from __future__ import annotations
 
 import collections
 import logging
-import os
 import secrets
 import threading
 import time
-from collections.abc import Sequence
-from typing import Any
+from typing import Any, Unpack
 
 import zenoh
 
-from protocol import codec, keys, messages
+from protocol import codec, keys, messages, replies
 from protocol.errors import DeliveryError, FncError, error_from_wire
 from protocol.messages import Event
 
-from . import wire
 from .base import ClientBase
+from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
-from .transport import DEFAULT_TIMEOUT, query_one
+from .transport import query_one
 
 __all__ = ["FeedbackClient"]
 
@@ -55,20 +53,16 @@ class FeedbackClient(ClientBase):
         self,
         name: str,
         *,
-        connect: str | Sequence[str] | None = None,
-        zenoh_config: str | os.PathLike[str] | None = None,
-        prefix: str = keys.DEFAULT_PREFIX,
-        config: zenoh.Config | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
         source: str | None = None,
         outbox: int = 10_000,
         outbox_timeout: float = 30.0,
         writer: str | None = None,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
     ) -> None:
-        super().__init__(connect=connect, zenoh_config=zenoh_config, prefix=prefix, config=config)
+        super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
-        self.timeout = float(timeout)
-        self.outbox_timeout = float(outbox_timeout)
+        self.outbox_timeout = check_timeout(outbox_timeout)
         if isinstance(outbox, bool) or not isinstance(outbox, int) or outbox < 1:
             raise ValueError(f"outbox: expected an integer >= 1, got {outbox!r}")
         self.capacity = outbox
@@ -97,10 +91,10 @@ class FeedbackClient(ClientBase):
                               {"writer": self.writer}, timeout=self.timeout) \
                 if writer is not None else self.info()
             self._streams = "next_n" in first
-            self._baseline = wire.feedback_count_from_info(first)
+            self._baseline = replies.feedback_count_from_info(first)
             if self._streams and writer is not None:
                 # A fixed writer id used before (a restarted tool): continue its numbering.
-                self._n = self._n0 = wire.feedback_stream_from_info(first, self.writer)[0]
+                self._n = self._n0 = replies.feedback_stream_from_info(first, self.writer)[0]
             self.events = EventStream(self._session, self.name, prefix=self.prefix)
             self.events.add_callback(self._on_event)
             self._publisher = self._session.declare_publisher(
@@ -253,7 +247,7 @@ class FeedbackClient(ClientBase):
         info = self.info()
         if info.get("storage_error"):
             raise FncError(f"{self.name}: {info['storage_error']} (resend postponed)")
-        nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
+        nxt, durable, waiting = replies.feedback_stream_from_info(info, self.writer)
         with self._lock:
             self._ack(durable)
             if self._outbox and nxt + waiting < self._outbox[0][0]:
@@ -302,7 +296,7 @@ class FeedbackClient(ClientBase):
     def confirm(self, *, timeout: float | None = None) -> int:
         """Wait until the service made every message sent durable (or refused it); returns
         how many it applied. Raises the first rejection announced, or ``TimeoutError``."""
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self._wait(timeout)
         deadline = time.monotonic() + wait
         problem: BaseException | None = None
         while True:
@@ -318,7 +312,7 @@ class FeedbackClient(ClientBase):
                 info, problem = None, exc  # an outage: keep trying until the deadline
             if info is not None:
                 if self._streams:
-                    nxt, durable, waiting = wire.feedback_stream_from_info(info, self.writer)
+                    nxt, durable, waiting = replies.feedback_stream_from_info(info, self.writer)
                     with self._lock:
                         self._ack(durable)
                     if durable >= last:
@@ -326,7 +320,7 @@ class FeedbackClient(ClientBase):
                     if nxt + waiting < last:
                         self._replay_needed()  # the service misses some: resend them
                 else:  # a service without streams: count what it applied
-                    applied = wire.feedback_count_from_info(info) - self._baseline
+                    applied = replies.feedback_count_from_info(info) - self._baseline
                     if applied >= sent - refused:
                         return sent - refused
             if time.monotonic() > deadline:
