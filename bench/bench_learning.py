@@ -60,6 +60,7 @@ import itertools
 import json
 import math
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -77,7 +78,7 @@ sys.path.insert(0, str(ROOT))
 
 from clients import CuriousPlanner, Planner  # noqa: E402
 from clients.gym import _choose  # noqa: E402
-from clients.planner_client import Prediction  # noqa: E402
+from protocol.replies import Prediction  # noqa: E402
 
 __all__ = ["WORLDS", "LocalAgent", "run_bandit", "main"]
 
@@ -324,7 +325,9 @@ class LocalAgent:
             self.act(np.zeros(self.dims[1]))
         self.seq += 1
         self.model.observe(sensors, rewards)
-        self.pending = True
+        self.pending = not end
+        if end:
+            self.model.end_episode()
         return self.seq
 
     def act(self, actions: Any) -> int:
@@ -337,7 +340,8 @@ class LocalAgent:
     def predict(self, sensors: Any = None, *, min_seq: int | None = None,
                 outcomes: bool = True, timeout: float | None = None) -> Prediction:
         p = self.model.predict(sensors)
-        return Prediction(self.seq, p.rewards, p.uncertainties, p.outcomes if outcomes else None)
+        return Prediction(outcomes=p.outcomes if outcomes else None, rewards=p.rewards,
+                          uncertainties=p.uncertainties, seq=self.seq)
 
     def rate(self, value: float, at_seq: int) -> None:
         rows, values = self.traces[at_seq]
@@ -776,6 +780,8 @@ def main(argv: list[str] | None = None) -> int:
     for p in planners:
         if p not in PLANNERS:
             ap.error(f"unknown planner {p!r}; known: {', '.join(PLANNERS)}")
+    # A SIGTERM stops the run like Ctrl-C does: the daemon started here is stopped too.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     params = json.loads(args.params)
     extra = json.loads(args.planner_args)
     if extra:

@@ -2,7 +2,7 @@
 
 The paper leaves planning to the user (section 4). Both are pure numpy, no Zenoh: feed
 them any object with ``rewards`` and ``uncertainties`` arrays of N+2 entries (and
-``outcomes`` for :class:`Planner`), a :class:`~clients.planner_client.Prediction` say.
+``outcomes`` for :class:`Planner`), a :class:`~protocol.replies.Prediction` say.
 :class:`Planner` (below) looks ahead through the predicted outcomes and is what an agent
 should use; ``CuriousPlanner`` is the one-step planner it replaced, kept for one-step
 worlds where outcomes are not worth their bytes. Figures: README, "Learning".
