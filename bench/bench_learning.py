@@ -687,7 +687,7 @@ def _lengths(world: str, returns: list[float], ends: list[int]) -> list[float]:
 
 METRIC = {
     "bandit": "reward/step", "contextual": "reward/step", "channels": "value/step",
-    "nonstationary": "reward/step", "human": "rating/step", "frozenlake": "success rate",
+    "nonstationary": "reward/step", "human": "rating/step", "frozenlake": "success rate", "frozenlake-still": "success rate",
     "cliffwalking": "return/episode", "taxi": "return/episode", "cartpole": "steps balanced",
 }
 

@@ -130,7 +130,8 @@ class Planner:
     ahead optimistically (towards the best value known). The bonus is UCB1's, with the
     model's occupancy as the count: it is huge for an action never taken in the active
     features and grows with the number of decisions ``t`` for those left untried;
-    ``scale`` is a running mean of ``max_j |Q_j|``, so rewards of any unit work. Ties are
+    ``scale`` is the largest ``|Q_j|`` predicted so far (1 before any), so rewards of any
+    unit work and a sparse reward (a goal found once) keeps the bonus alive. Ties are
     broken at random from the planner's own seeded generator; ``sample > 0`` adds
     Thompson-style noise ``sample * scale * sqrt(delta_j) * z``.
 
@@ -169,7 +170,7 @@ class Planner:
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         #: Decisions made so far (t of the bonus).
         self.decisions = 0
-        #: Running mean of max_j |Q_j|: the unit of the bonus.
+        #: The largest |Q_j| predicted so far (1 until one is not 0): the unit of the bonus.
         self.scale = 0.0
         #: V, one value per feature (None until the first prediction with outcomes).
         self.values: np.ndarray | None = None
@@ -197,7 +198,7 @@ class Planner:
         stop = n + 1 if self.allow_nothing else n
         q, d = q[:stop], d[:stop]
         self.decisions += 1
-        self.scale += (float(np.abs(q).max()) - self.scale) / min(self.decisions, 100)
+        self.scale = max(self.scale, float(np.abs(q).max()))
         value = q.copy()
         outcomes = getattr(prediction, "outcomes", None)
         s = None if sensors is None else np.asarray(sensors, dtype=np.float64).ravel()

@@ -60,10 +60,13 @@ class Oracle:
         n_rewards: int = 1,
         *,
         feature_memory: float = 0.0,
-        trace_memory: float = 0.7,
-        learning_rate: float = 0.01,
-        # Compat switches (all off = paper mode):
-        reward_boost: bool = False,
+        # The model's defaults (fnc_service.model.Cartographer), so that the two built
+        # with the same keywords compute the same thing; the paper's example values are
+        # trace_memory=0.7, learning_rate=0.01, reward_boost=False.
+        trace_memory: float = 0.0,
+        learning_rate: float = 0.02,
+        reward_boost: bool = True,
+        # Compat switches (all off but reward_boost = the paper's equations):
         transition_threshold: float | None = None,
         outcome_threshold: float | None = None,
         reward_aggregation: str = "mean",

@@ -27,8 +27,12 @@ RANGE_WORDS = ("[0, 1]", "0 and 1", "0..1", "[0,1]")
 BINARY_WORDS = ("0 or 1", "0/1", "{0, 1}", "binary")
 
 
+#: The paper's example settings (the model's defaults differ since the learning suite).
+PAPER = {"trace_memory": 0.7, "learning_rate": 0.01, "reward_boost": False}
+
+
 def _paper(**kw):
-    return Cartographer(n_features=M, n_actions=N, n_rewards=K, **kw)
+    return Cartographer(n_features=M, n_actions=N, n_rewards=K, **{**PAPER, **kw})
 
 
 def _compat():

@@ -96,7 +96,8 @@ def test_cartographer_options_are_keyword_only_with_the_documented_defaults():
     params = inspect.signature(Cartographer).parameters
     for name in ("n_features", "n_actions", "n_rewards"):
         assert name in params
-    documented = {"feature_memory": 0.0, "trace_memory": 0.7, "learning_rate": 0.01}
+    documented = {"feature_memory": 0.0, "trace_memory": 0.0, "learning_rate": 0.02,
+                  "reward_boost": True}
     for name, default in documented.items():
         assert params[name].kind is inspect.Parameter.KEYWORD_ONLY, name
         assert params[name].default == default, name
