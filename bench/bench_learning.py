@@ -687,7 +687,8 @@ def _lengths(world: str, returns: list[float], ends: list[int]) -> list[float]:
 
 METRIC = {
     "bandit": "reward/step", "contextual": "reward/step", "channels": "value/step",
-    "nonstationary": "reward/step", "human": "rating/step", "frozenlake": "success rate", "frozenlake-still": "success rate",
+    "nonstationary": "reward/step", "human": "rating/step", "frozenlake": "success rate",
+    "frozenlake-still": "success rate",
     "cliffwalking": "return/episode", "taxi": "return/episode", "cartpole": "steps balanced",
 }
 
@@ -747,10 +748,16 @@ def speed(runner: FnCRunner, steps: int) -> None:
     """Lock-step decisions/s (observe, predict, choose, act) of each planner."""
     print(f"\nLock-step decisions/s over loopback ({runner.backend}), contextual world, "
           f"{steps:,} decisions:")
-    for p in PLANNERS:
+    class Fixed:
+        """No planning at all (always action 0, no outcomes): the loop's own cost."""
+
+        def choose(self, prediction: Any) -> np.ndarray:
+            return _one_hot(prediction.rewards.shape[0] - 2, 0)
+
+    for p, make in [("no planner (baseline)", lambda seed: Fixed()), *PLANNERS.items()]:
         world = Shuffled(0)
         t0 = time.monotonic()
-        runner.bandit(world, PLANNERS[p](0), steps)
+        runner.bandit(world, make(0), steps)
         rate = steps / (time.monotonic() - t0)
         print(f"  {p}: {rate:,.0f} decisions/s "
               f"({'PASS' if rate >= 1000 else 'MISS'} >= 1,000)")
