@@ -14,11 +14,11 @@ import clients
 CLIENT_NAMES = {
     "AdminClient", "AgentClient", "CuriousPlanner", "EventStream", "FeedbackClient", "Outbox",
     "PlannerClient", "Prediction", "add_connection_args", "client_config", "options_from_args",
-    "ConnectionOptions",
+    "ConnectionOptions", "Planner",
 }
 MODULES = ["admin", "admin_cli", "agent", "base", "config", "events", "exits", "feedback",
            "feedback_cli",
-           "outbox", "planner", "planner_client", "transport"]
+           "gym", "outbox", "planner", "planner_client", "transport"]
 
 
 def test_the_public_names_are_pinned():
