@@ -81,8 +81,10 @@ def test_the_window_bounds_what_is_kept_and_the_state_round_trips():
 
 def test_feedback_with_a_past_trace_equals_feedback_at_that_step():
     """Rating step s later with its trace = rating it at once, when no other update of that
-    channel comes between (here: task reward on channel 0, ratings on channel 1)."""
-    params = dict(n_features=10, n_actions=3, n_rewards=2)
+    channel comes between (here: task reward on channel 0, ratings on channel 1), and the
+    rate does not depend on the occupancy (no reward_boost: with it, a late rating's rate
+    uses the occupancy current when it is applied, SPEC 4)."""
+    params = dict(n_features=10, n_actions=3, n_rewards=2, reward_boost=False)
     rng = np.random.default_rng(3)
     now, late = Cartographer(**params), Cartographer(**params)
     p = late.params
