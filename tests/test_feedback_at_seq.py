@@ -24,7 +24,10 @@ from fnc_service.storage.store import read_snapshot
 from protocol.errors import DeliveryError, InvalidError, NotReadyError, TooLargeError
 
 M, N, K = 6, 2, 2  # channel 0: the task's reward in the steps; channel 1: a person
-PARAMS = {"trace_floor": 0.0}  # exact, so that the oracle (no floor) applies
+# Exact, so that the oracle (no floor) applies; the plain rate, so that a reference that
+# applies a rating at its step equals the service applying it on arrival (with the boosted
+# default the rate uses the occupancy current on arrival, SPEC 4).
+PARAMS = {"trace_floor": 0.0, "reward_boost": False}
 
 
 def _steps(n: int, seed: int):
@@ -43,7 +46,7 @@ class _Twins:
 
     def __init__(self) -> None:
         self.model = Cartographer(n_features=M, n_actions=N, n_rewards=K, **PARAMS)
-        self.oracle = Oracle(M, N, K)
+        self.oracle = Oracle(M, N, K, reward_boost=PARAMS["reward_boost"])
         self.traces: dict[int, tuple] = {}
         self.oracle_traces: dict[int, list] = {}
 
