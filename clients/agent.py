@@ -11,7 +11,7 @@
 Steps go out on their own Zenoh session through a publisher declared with
 ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE`` (no loss under load, order
 kept); queries (``predict``, ``info``) and the ``events`` subscription use a second
-session so a step flood does not delay them (ZENOH-NOTES, head-of-line blocking).
+session so a step flood does not delay them (docs/zenoh.md, Head-of-line blocking).
 
 Seq numbers: a new client continues after the instance's last observed seq (read from
 ``info``), so a restarted agent is not taken for a duplicate.
@@ -47,6 +47,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Unpack
 
+import numpy as np
 import zenoh
 
 from protocol import codec, keys, messages, replies, validate
@@ -90,7 +91,8 @@ class AgentClient(ClientBase):
         super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
         #: This client's stream id (SPEC 3): random unless given.
-        self.writer = messages.parse_info({"writer": writer or secrets.token_hex(8)})
+        self.writer: str = writer or secrets.token_hex(8)
+        messages.parse_info({"writer": self.writer})  # FieldTypeError if not a writer id
         self.outbox_timeout = check_timeout(outbox_timeout)
         self._lock = threading.RLock()  # one publisher, one order: steps and resends
         self._acked = threading.Condition(self._lock)
@@ -144,7 +146,9 @@ class AgentClient(ClientBase):
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
-            if self._publisher.matching_status.matching:
+            # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
+            # (docs/zenoh.md, "Type stubs")
+            if self._publisher.matching_status.matching:  # type: ignore[attr-defined]
                 self._matching.set()
             # Puts made before the service's subscription reaches us would be dropped.
             if not self._matching.wait(self.timeout):
@@ -250,8 +254,10 @@ class AgentClient(ClientBase):
                end: bool = False) -> dict:
         """The wire map of a step, checked here with the service's own rules (the
         instance's dimensions when known), so a bad step fails in the caller."""
-        if type(end) is not bool:
-            raise FieldTypeError("end", "True or False", end)
+        if end is None or isinstance(end, (bool, np.bool_)):
+            end = bool(end)  # numpy's bool too (a Gymnasium env's terminated)
+        else:
+            raise FieldTypeError("end", "a bool (True or False)", end)
         rewards = reward_list(rewards, None if self.dims is None else self.dims[2])
         if sensors is None and rewards is not None:
             raise InvalidError("rewards given without sensors: rewards belong to an observation")
@@ -330,11 +336,11 @@ class AgentClient(ClientBase):
         mine = replies.stream_writer(event) in (None, self.writer)
         if durable is not None:
             self._ack(durable)
-        elif replies.conflict_for(event, self.writer) is not None:
-            self._conflict = replies.conflict_for(event, self.writer)
+        elif (conflict := replies.conflict_for(event, self.writer)) is not None:
+            self._conflict = conflict
             with self._acked:
                 self._acked.notify_all()
-            log.error("%s: %s", self.name, self._conflict.message)
+            log.error("%s: %s", self.name, conflict.message)
         elif replies.step_gap(event) and mine and self._replay_covers(event):
             pass  # refused while a replay from that very point was under way
         elif (replies.storage_refusal(event) or replies.step_gap(event)) and mine:
@@ -343,12 +349,11 @@ class AgentClient(ClientBase):
             self._replay_needed()
         elif replies.storage_recovered(event) and self._need_resend:
             self._reconnected.set()
-        elif replies.refused_step_seq(event) is not None and mine:
-            seq = replies.refused_step_seq(event)
+        elif (seq := replies.refused_step_seq(event)) is not None and mine:
             with self._acked:
-                self._refused.append(seq)  # type: ignore[arg-type]
+                self._refused.append(seq)
                 if self._outbox is not None:
-                    self._outbox.discard(seq)  # type: ignore[arg-type]
+                    self._outbox.discard(seq)
                 self._acked.notify_all()
 
     def _replay_covers(self, event: Event) -> bool:
@@ -490,9 +495,10 @@ class AgentClient(ClientBase):
             with self._lock:
                 done = len(self._outbox) == 0 or (
                     durable.completed is None
+                    and target is not None
                     and durable.seq == target
                     and info.get("pending") is False
-                    and self._outbox.only_completion_of(target)  # type: ignore[arg-type]
+                    and self._outbox.only_completion_of(target)
                 )
         return done
 

@@ -142,6 +142,10 @@ class Instance:
         self._act_gen = 0
         self._act_flushed = 0
         self.counters = dict.fromkeys(_COUNTERS, 0)
+        # Refusals by error code (the service counts them as it reports them in events;
+        # metrics only, in memory) and failed snapshot attempts.
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self.snapshot_failures = 0
         self.last_snapshot: dict | None = None
         self.storage_error: str | None = None
         self.changes_since_snapshot = 0
@@ -157,7 +161,7 @@ class Instance:
         self.takeover_unannounced = False
         # The first message refused for storage and not yet resent: (seq, sensors?,
         # actions?). Nothing newer is applied while it is set (in memory only).
-        self.hole: tuple[int, bool, bool] | None = None
+        self.hole: tuple[int, bool, bool, bool] | None = None
         self._probe_bytes = 0  # size of the largest record refused for storage
         # Feedback streams: writer -> [next n, the store's number of its last record,
         # how many of its messages are known durable].
@@ -451,7 +455,7 @@ class Instance:
                     writer=writer, n=n, holder=self.writer)
             return "takeover"
         if self.hole is not None and verdict == "apply" and _identity(step) != self.hole:
-            seq, obs, act = self.hole
+            seq, obs, act, _ = self.hole
             what = "observation" if obs else "completion"
             raise GapError(
                 f"step seq {step.seq}: the {what} of step {seq} was refused for storage and "
@@ -526,8 +530,7 @@ class Instance:
         if step.end:
             # The episode ends with this observation (SPEC 3.3): traces restart from zero,
             # so nothing is learned from it to the next episode's first observation.
-            self.history.restart(model.trace(),
-                                 uncompleted=None if step.actions is not None else step.seq)
+            self.history.restart(uncompleted=None if step.actions is not None else step.seq)
             model.end_episode()
             self.pending = False
             self.counters["episodes"] += 1
@@ -810,13 +813,16 @@ class Instance:
         with self.lock:
             m = self.model
             hole = None if self.hole is None else {
-                "seq": self.hole[0], "sensors": self.hole[1], "actions": self.hole[2]}
+                "seq": self.hole[0], "sensors": self.hole[1], "actions": self.hole[2],
+                "end": self.hole[3]}
             return {
                 "name": self.name,
                 "n_features": m.n_features,
                 "n_actions": m.n_actions,
                 "n_rewards": m.n_rewards,
                 "reward_names": list(self.channel_names),
+                "feature_names": None if self.spec.feature_names is None
+                else list(self.spec.feature_names),
                 "preset": self.spec.preset,
                 "params": self._create_params(),
                 "seq": self.last_seq,
@@ -857,7 +863,11 @@ class Instance:
         with self.lock:
             blob = self.model.to_bytes()
             seq, meta = self.last_seq, self.meta()
-            cut = self.store.cut()  # raises StorageError: nothing reset, retried next tick
+            try:
+                cut = self.store.cut()  # raises StorageError: nothing reset, retried next tick
+            except BaseException:
+                self.snapshot_failures += 1
+                raise
             self.changes_since_snapshot = 0
             self.last_snapshot_mono = time.monotonic()
         try:
@@ -865,6 +875,7 @@ class Instance:
         except BaseException:
             with self.lock:  # try again at the next tick
                 self.changes_since_snapshot += 1
+                self.snapshot_failures += 1
             raise
         record = _plain(dict(record))
         with self.lock:
@@ -891,9 +902,10 @@ class Instance:
         return bool(every_seconds) and now - self.last_snapshot_mono >= every_seconds
 
 
-def _identity(step: messages.CheckedStep) -> tuple[int, bool, bool]:
-    """What a resend must repeat to fill a hole: the seq and which parts it carries."""
-    return step.seq, step.sensors is not None, step.actions is not None
+def _identity(step: messages.CheckedStep) -> tuple[int, bool, bool, bool]:
+    """What a resend must repeat to fill a hole: the seq, which parts it carries, and
+    whether it ends its episode."""
+    return step.seq, step.sensors is not None, step.actions is not None, step.end
 
 
 def _plain(obj: Any) -> Any:
