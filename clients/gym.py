@@ -89,7 +89,7 @@ class ActionError(ValueError):
     """An action vector or env action that the action map cannot translate."""
 
 
-def _spaces():
+def _spaces() -> Any:
     try:
         from gymnasium import spaces
     except ImportError as exc:  # pragma: no cover - depends on the install
@@ -367,8 +367,8 @@ def observe(agent: Any, sensors: Any, rewards: Any = None, *, end: bool = False)
     """``agent.observe(sensors, rewards, end=end)``; without ``end`` support the
     observation goes out plain (its traces then carry into the next episode)."""
     if end and _takes_end(agent.observe):
-        return agent.observe(sensors, rewards, end=True)
-    return agent.observe(sensors, rewards)
+        return int(agent.observe(sensors, rewards, end=True))
+    return int(agent.observe(sensors, rewards))
 
 
 def _choose(planner: Any, prediction: Any, sensors: np.ndarray) -> Any:
@@ -423,7 +423,7 @@ def run(env: Any, instance: Any, planner: Any, steps: int, *, adapter: GymAdapte
                 f"this env needs {want}: create it with adapter.dimensions()")
     if outcomes is None:
         outcomes = bool(getattr(planner, "wants_outcomes", False))
-    from tqdm import tqdm
+    from tqdm import tqdm  # type: ignore[import-untyped]  # no stubs; an optional extra
 
     returns = Returns()
     bar = tqdm(total=steps, desc=desc or getattr(env.spec, "id", None) or "run",

@@ -183,7 +183,8 @@ class Planner:
         mass = outcomes.sum(axis=1)
         nxt = np.where(mass > 0, outcomes @ v / np.where(mass > 0, mass, 1.0), 0.0)
         conf = np.clip(1.0 - d, 0.0, 1.0)
-        return self.gamma * (conf * nxt + (1.0 - conf) * float(v.max()))
+        look: np.ndarray = self.gamma * (conf * nxt + (1.0 - conf) * float(v.max()))
+        return look
 
     def choose_index(self, prediction: Any, sensors: Any = None) -> int:
         """The chosen candidate: ``0..N-1`` a real action, ``N`` no action."""
