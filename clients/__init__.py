@@ -15,7 +15,7 @@ from .config import ConnectionOptions, add_connection_args, client_config, optio
 from .events import EventStream
 from .feedback import FeedbackClient
 from .outbox import Outbox
-from .planner import CuriousPlanner
+from .planner import CuriousPlanner, Planner
 from .planner_client import PlannerClient, Prediction
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "EventStream",
     "FeedbackClient",
     "Outbox",
+    "Planner",
     "PlannerClient",
     "Prediction",
     "add_connection_args",
