@@ -369,7 +369,7 @@ def run(args: argparse.Namespace) -> int:
                 floods = [f"flood-{i}" for i in range(args.flooders)]
                 for name in ("ingest", "query", *floods):
                     admin(dq, SERVICE_ID, "create", name=name, n_features=M, n_actions=N,
-                          n_rewards=K)
+                          n_rewards=K, **({"params": args.params} if args.params else {}))
                 # A history, so that predict does real work and the reply has its real size.
                 qpub = step_publisher(dp, "query")
                 _wait_matching(qpub)
@@ -471,6 +471,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--queries", type=int, default=3_000,
                     help="sequential predict queries per server (default 3000)")
     ap.add_argument("--quick", action="store_true", help="5,000 steps and 600 queries")
+    ap.add_argument("--params", type=json.loads, metavar="JSON",
+                    help="instance params of the three instances, e.g. the defaults of an "
+                         "older release to compare with it: '{\"trace_memory\": 0.7, "
+                         "\"learning_rate\": 0.01, \"reward_boost\": false}'")
     ap.add_argument("--flood-seconds", type=float, default=10.0,
                     help="longest time spent querying under each flood (default 10)")
     ap.add_argument("--flooders", type=int, default=1,
