@@ -47,3 +47,22 @@ def test_the_demo_says_so_when_no_service_is_running():
     )
     assert done.returncode == 3
     assert "cannot open a Zenoh session" in done.stderr
+
+
+def test_the_gymnasium_examples_run_through_the_daemon_and_draw_their_curves(daemon, tmp_path):
+    """examples/gym_learning.py on two envs (a short run): exit 0 and one readable PNG of
+    return curves per env (the learning itself is checked in tests/test_learning.py)."""
+    from PIL import Image
+
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    done = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "examples" / "gym_learning.py"),
+         "--connect", daemon.endpoint, "--env", "frozenlake", "--env", "cartpole",
+         "--steps", "600", "--out", str(tmp_path), "--quiet"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    for name in ("frozenlake", "cartpole"):
+        png = tmp_path / f"{name}.png"
+        with Image.open(png) as im:
+            assert im.format == "PNG" and im.size[0] >= 400 and im.size[1] >= 250, im.size
