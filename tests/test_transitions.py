@@ -437,3 +437,48 @@ def test_blocks_rows_leave_are_reused_so_growth_needs_fewer_compactions():
     assert freed and reused
     _assert_same_coo(stores[True].to_coo(), stores[False].to_coo())
     assert counts[True] < counts[False], counts
+
+
+@pytest.mark.skipif(len(PATHS) == 1, reason="the compiled kernels are not available here")
+def test_full_rows_skip_only_updates_that_round_to_nothing():
+    # Rows made full (every column stored) get increments from far below to just above
+    # the skip bound (entry / 2**54, with the largest s of the call): the kernel store
+    # skips some rows whole and must still hold exactly what the plain loop holds.
+    from fnc_service.model.kernels.transition_kernels import LB_REFRESH
+
+    rng = np.random.default_rng(5)
+    n_rows, n_cols = 8, 16
+    ref = DictReference()
+    t = SparseTransitions(n_rows, n_cols, use_numba=True, merge_min=1, dense_fill=0.25)
+    numpy_store = SparseTransitions(n_rows, n_cols, use_numba=False, merge_min=1)
+    stores = (ref, t, numpy_store)
+    every = np.arange(n_cols)
+    for _ in range(3):  # rows 0..5 full
+        xs, svals = rng.random(6) + 0.5, rng.random(n_cols) + 0.5
+        for store in stores:
+            store.add_outer(np.arange(6), xs, every, svals)
+    assert np.all(t._length[:6] == n_cols)
+    least = min(v for (r, _), v in ref.d.items() if r < 6)
+    skipped = []
+    for step in range(4 * LB_REFRESH):
+        rows = np.sort(rng.choice(n_rows, 5, replace=False))
+        cols = np.sort(rng.choice(n_cols, int(rng.integers(1, 6)), replace=False))
+        svals = rng.random(cols.size) * (3.0 if step % 3 == 0 else 1.0) + 1e-3
+        smax = float(svals.max())
+        # x * smax around least / 2**54: some rows skipped, some just not, half-ulp ties
+        scale = rng.choice([1e-30, 0.25, 0.999, 1.0, 1.001, 2.0, 4.0, 1e6], rows.size)
+        xs = least * 2.0**-54 / smax * scale
+        xs[rng.random(rows.size) < 0.2] = rng.random() + 0.1  # a big one: entries grow
+        before = t.rows_skipped
+        for store in stores:
+            store.add_outer(rows, xs, cols, svals)
+        skipped.append(t.rows_skipped - before)
+    assert sum(skipped) > 0 and t.rows_skipped == sum(skipped)
+    assert numpy_store.rows_skipped == 0  # the numpy path does every add
+    _assert_same_coo(t.to_coo(), ref.to_coo())
+    _assert_same_coo(numpy_store.to_coo(), ref.to_coo())
+    # the bound is a true lower bound of each full row, and only full rows have one
+    for r in range(n_rows):
+        if t._lb[r, 0] > 0:
+            assert t._length[r] == n_cols
+            assert all(t._lb[r, 0] <= v for (rr, _), v in ref.d.items() if rr == r)

@@ -201,8 +201,8 @@ class SparseTransitions:
         # the row scans of add_outer read half the memory
         self._cols = np.empty(0, dtype=_col_dtype(self.n_cols))
         self._vals = np.empty(0, dtype=_F64)
-        # used slots, sum of caps, entries, dense rows, slots on free lists
-        self._st = np.zeros(5, dtype=_I64)
+        # used slots, sum of caps, entries, dense rows, slots on free lists, rows skipped
+        self._st = np.zeros(6, dtype=_I64)
         # arena block sizes 1, 2, 3, 4, 6, 9, ... (about 1.5x apart) up to n_cols, and the
         # head of each size's free list (-1: empty); the kernel path reuses freed blocks
         sizes = [1, 2, 3, 4]
@@ -215,6 +215,10 @@ class SparseTransitions:
         self._promote = max(1, int(np.ceil(dense_fill * self.n_cols)))
         self._slot = np.full(self.n_rows, -1, dtype=_I64)
         self._pool = np.zeros((0, self.n_cols), dtype=_F64)
+        # kernel path: a full row's lower bound on its entries (0: none) and its updates
+        # since the bound was taken; a row whose increments all round away is skipped
+        # (transition_kernels' module doc). Derived data: never saved, rebuilt as rows fill.
+        self._lb = np.zeros((self.n_rows, 2), dtype=_F64)
         self._scratch = None  # add_outer_where's selection buffers, made on first use
         self._longest = 0  # bound on row length for the numpy binary search
         self._touch = np.zeros(self.n_rows, dtype=_I64)  # add_outer call that last grew a row
@@ -250,7 +254,7 @@ class SparseTransitions:
                     self._start, self._length, self._cap, self._cols,
                     self._vals, self._st, r, x, cols, svals, self.n_cols, self._touch,
                     self._clock, self._slot, self._pool, self._promote, a, self._csize,
-                    self._fhead)
+                    self._fhead, self._lb)
                 if a >= 0:
                     self._make_room(r[a:], n_c)
         self._longest = min(self.n_cols, self._longest + n_c)
@@ -332,7 +336,7 @@ class SparseTransitions:
                 self._start, self._length, self._cap, self._cols, self._vals,
                 self._st, x, s, thr, self.n_cols, self._touch, self._clock, self._slot,
                 self._pool, self._promote, a, rows, xs, cols, svals, info, self._csize,
-                self._fhead)
+                self._fhead, self._lb)
             if a >= 0:
                 self._make_room(rows[a:info[0]], int(info[1]))
 
@@ -488,9 +492,16 @@ class SparseTransitions:
         return int(self._st[2])
 
     @property
+    def rows_skipped(self) -> int:
+        """Row updates skipped so far because every increment rounded to nothing (kernel
+        path; the bits are those of doing them: ``transition_kernels``' module doc)."""
+        return int(self._st[5])
+
+    @property
     def nbytes(self) -> int:
         arrs = (self._start, self._length, self._cap, self._touch, self._cols, self._vals,
-                self._slot, self._pool, self._csize, self._fhead, *(self._scratch or ()))
+                self._slot, self._pool, self._csize, self._fhead, self._lb,
+                *(self._scratch or ()))
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:

@@ -13,7 +13,17 @@ is holes left by relocated rows), stored entries. Blocks come in size classes ``
 (about 1.5x apart); a block a row leaves goes on its class's free list (``fhead``) and
 the next row that grows into that class reuses it, so relocations leave few holes for
 compactions to close. Kernels never allocate: Python grows the arena and the pool
-(realloc) beforehand.
+(realloc) beforehand. ``st[5]`` counts the rows an outer product skipped (below).
+
+Rows whose update is exactly nothing are skipped: ``lb[r, 0] > 0`` means row r is full
+(all n_cols entries stored, so a dense row) and every entry is >= ``lb[r, 0]`` (entries
+only grow, so a bound once true stays true). For an increment ``inc = x * s`` with
+``s <= smax``, rounding is monotone, so ``inc <= fl(x * smax)``; when
+``fl(x * smax) * 2**54 < lb`` (the scaling is exact), ``inc`` is below ``entry * 2**-54``,
+less than half an ulp of the entry, and ``entry + inc`` rounds to ``entry``: the row's
+update changes no bit and is not done (nor its memory read). ``lb[r, 1]`` counts the
+row's updates since the bound was last taken; every ``LB_REFRESH``-th one takes it again
+(the entries grew), reading the row once.
 """
 
 from __future__ import annotations
@@ -23,6 +33,11 @@ from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
+
+#: 2**54: an increment below entry / 2**54 is less than half an ulp of the entry
+TWO54 = 18014398509481984.0
+#: A full row's lower bound is taken again after this many updates of the row
+LB_REFRESH = 32
 
 __all__ = ["room_kernel", "add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
            "max_into_where_kernel", "compact_kernel", "get_kernel"]
@@ -177,7 +192,7 @@ def _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead
 
 @njit(cache=True, error_model="numpy")
 def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_cols,
-              touch, clock, slot, dense, promote, a0, csize, fhead):
+              touch, clock, slot, dense, promote, a0, csize, fhead, lb):
     """Rows a0.. of an outer product; returns the first row without room, or -1 (done).
 
     The per-entry work calls no helper that takes arrays unless numba inlines it
@@ -193,9 +208,17 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
     flat = dense.reshape(-1)
     free = acols.shape[0]
     n_dense = dense.shape[0]
+    smax = 0.0
+    for b in range(n_c):
+        if svals[b] > smax:
+            smax = svals[b]
     for a in range(a0, n_r):
         r = rows[a]
         xa = xs[a]
+        bound = lb[r, 0]
+        if bound > 0.0 and (xa * smax) * TWO54 < bound:
+            st[5] += 1  # every entry + its increment rounds to the entry (module doc)
+            continue
         # room for this row's worst case (room_kernel's rule), else stop here
         if slot[r] < 0:
             if length[r] >= promote:
@@ -207,7 +230,10 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
         if a + 2 < n_r:
             r2 = rows[a + 2]
             sl2 = slot[r2]
-            if sl2 < 0:
+            b2 = lb[r2, 0]
+            if b2 > 0.0 and (xs[a + 2] * smax) * TWO54 < b2:
+                pass  # that row will be skipped: nothing to fetch
+            elif sl2 < 0:
                 _prefetch_row(acols, avals, start[r2], length[r2])
             else:  # only the cells this call adds to, not the whole dense row
                 for b in range(n_c):
@@ -230,6 +256,16 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
             length[r] += n_new
             touch[r] = clock
             st[2] += n_new
+            if length[r] == n_cols:  # full: every cell > 0
+                if bound == 0.0 or lb[r, 1] >= LB_REFRESH:
+                    least = flat[base]
+                    for k in range(1, n_cols):
+                        v = flat[base + np.uint64(k)]
+                        least = v if v < least else least
+                    lb[r, 0] = least
+                    lb[r, 1] = 0.0
+                else:
+                    lb[r, 1] += 1.0
             continue
         s = start[r]
         ln = length[r]
@@ -319,7 +355,7 @@ def _select_above(v, thr, idx, vals):
 
 @njit(cache=True, error_model="numpy")
 def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals,
-                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead):
+                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead, lb):
     """sum[rows[a], cols[b]] += xs[a] * svals[b] for a >= a0.
 
     Returns -1 when done, or the first row index a it had no room for (Python makes
@@ -328,16 +364,16 @@ def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals
     from the row's end (entries before the first new one do not move), or while the row
     is copied to a bigger block when it is full (the block it leaves is freed). A row
     that holds ``promote`` entries when touched moves to dense row ``slot[r]`` (0.0 =
-    absent) for good.
+    absent) for good. Rows whose update rounds to nothing are skipped (``lb``, module doc).
     """
     return _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals,
-                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead)
+                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead, lb)
 
 
 @njit(cache=True, error_model="numpy")
 def add_outer_where_kernel(start, length, cap, acols, avals, st, x, s, thr, n_cols,
                            touch, clock, slot, dense, promote, a0, rows, xs, cols, svals, info,
-                           csize, fhead):
+                           csize, fhead, lb):
     """add_outer over the rows with x[r] > thr and the columns with s[k] > thr (thr >= 0).
 
     ``rows, xs, cols, svals`` are scratch of n_rows / n_cols; ``info`` gets the number of
@@ -352,7 +388,7 @@ def add_outer_where_kernel(start, length, cap, acols, avals, st, x, s, thr, n_co
         return -1
     return _add_rows(start, length, cap, acols, avals, st, rows[:n_r], xs[:n_r],
                      cols[:n_c], svals[:n_c], n_cols, touch, clock, slot, dense, promote, a0,
-                     csize, fhead)
+                     csize, fhead, lb)
 
 
 @njit(cache=True, error_model="numpy")
