@@ -315,6 +315,31 @@ def test_predict_never_changes_the_state(kind, end):
     _assert_same_predictions(model.predict(), _trained(kind, end=end).predict(), "after writes")
 
 
+@pytest.mark.parametrize("kind", list(MAKERS))
+@pytest.mark.parametrize("end", ["fresh", "observed", "acted"])
+def test_predict_without_outcomes_gives_the_same_rewards_and_uncertainties(kind, end):
+    model = _trained(kind, end=end)
+    blob = model.to_bytes()
+    for whatif in (None, [1.0, 0.0, 0.5, 0.1], np.zeros(M)):
+        full = model.predict(whatif)
+        light = model.predict(whatif, outcomes=False)
+        assert light.outcomes is None and full.outcomes is not None
+        for name in ("rewards", "uncertainties"):
+            a, b = getattr(full, name), getattr(light, name)
+            assert a.tobytes() == b.tobytes(), (name, whatif)
+            assert not b.flags.writeable
+    assert model.to_bytes() == blob
+
+
+@pytest.mark.parametrize("bad", [0, 1, "no", None, np.bool_(False)])
+def test_predict_outcomes_flag_must_be_a_bool(bad):
+    model = _trained()
+    blob = model.to_bytes()
+    with pytest.raises(InvalidError, match="outcomes"):
+        model.predict(outcomes=bad)
+    assert model.to_bytes() == blob
+
+
 def test_inputs_are_never_mutated_nor_aliased():
     rng = np.random.default_rng(3)
     model, twin = _trained(), _trained()

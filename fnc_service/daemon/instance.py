@@ -791,12 +791,12 @@ class Instance:
                                   and s.shape == (self.model.n_features,)):
             req = messages.check_predict(req, self.model.n_features)
         with self.lock:
-            p = self.model.predict_valid(req.sensors)
+            p = self.model.predict_valid(req.sensors, outcomes=req.outcomes)
             seq = self.last_seq
             # Copy under the lock: the arrays may be views of live model state.
             rewards = np.array(p.rewards, dtype=np.float64)
             unc = np.array(p.uncertainties, dtype=np.float64)
-            outcomes = np.array(p.outcomes, dtype=np.float64) if req.outcomes else None
+            outcomes = None if p.outcomes is None else np.array(p.outcomes, dtype=np.float64)
         return messages.prediction_to_wire(seq, rewards, unc, outcomes)
 
     def seq_reached(self, min_seq: int) -> bool:

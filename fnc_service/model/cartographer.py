@@ -482,32 +482,39 @@ class Cartographer:
 
     # ----------------------------------------------------------------- prediction
 
-    def predict(self, sensors: Any = None) -> Prediction:
+    def predict(self, sensors: Any = None, *, outcomes: bool = True) -> Prediction:
         """Predictions for the current feature trace, or for a what-if vector ``sensors``.
 
-        Never changes the model.
+        ``outcomes=False`` leaves the outcome prediction out (``Prediction.outcomes`` is
+        None): the transition rows, the bulk of a long trace's memory traffic, are then
+        not read. Rewards and uncertainties are the same bits either way. Never changes
+        the model.
         """
+        if not isinstance(outcomes, bool):
+            raise FieldTypeError("outcomes", "a bool", outcomes)
         if sensors is None:
-            return self.predict_valid(None)
-        return self.predict_valid(validate.unit_vector(sensors, self.n_features, "sensors"))
+            return self.predict_valid(None, outcomes=outcomes)
+        return self.predict_valid(validate.unit_vector(sensors, self.n_features, "sensors"),
+                                  outcomes=outcomes)
 
-    def predict_valid(self, s: np.ndarray | None) -> Prediction:
+    def predict_valid(self, s: np.ndarray | None, *, outcomes: bool = True) -> Prediction:
         """:meth:`predict` for a what-if vector already checked by ``validate.unit_vector``
         (float64, M values in [0, 1]; ``protocol.messages.check_predict`` makes one), or
-        None for the current trace."""
+        None for the current trace; ``outcomes`` a bool."""
         if s is None:
             s = self._f
         n2 = self._n2
-        outcomes = self._t.outcomes(s, self._othr, self._occ, n2)
+        out = self._t.outcomes(s, self._othr, self._occ, n2) if outcomes else None
         zero_u = self.acts == 0 and self._zero_u0
         if self._pk is not None:
             unc, rewards = self._pk.unc_rewards(self._occ, s, self._q, self._max_rewards,
                                                 zero_u, n2)
         else:
             unc, rewards = self._unc_rewards_np(s, zero_u)
-        for arr in (outcomes, rewards, unc):
-            arr.flags.writeable = False
-        return Prediction(outcomes, rewards, unc)
+        for arr in (out, rewards, unc):
+            if arr is not None:
+                arr.flags.writeable = False
+        return Prediction(out, rewards, unc)
 
     def _unc_rewards_np(self, s: np.ndarray, zero_u: bool) -> tuple[np.ndarray, np.ndarray]:
         """Uncertainties (eq 9-10) and rewards (eq 12 or max) over the features s_i > 0.
