@@ -16,7 +16,10 @@ calls only. Three runs a round, each in its own fresh process, in this order:
   warmed up on a throw-away model so numba's compile time is excluded;
 * ``compat``: ``Cartographer.like_naive_cartographer`` (the library's numbers);
 * ``paper``: paper mode without a floor, ``Cartographer(1000, 10, 2, trace_floor=0.0)``
-  (no thresholds: every non-zero X_ij takes part in every transition update, eq 7).
+  (no thresholds: every non-zero X_ij takes part in every transition update, eq 7);
+* ``light`` (only with ``--modes ...,light``): ``compat`` predicting with
+  ``outcomes=False`` (rewards and uncertainties only, what a query with
+  ``outcomes: false`` asks); not the library's work, so not a like-for-like ratio.
 
 and a memory-bandwidth probe before each round (numpy over 256 MiB: a read-only sum and a
 copy, best of 5, in its own process). Figures are steps/s over the first N steps (as
@@ -83,7 +86,7 @@ def _bandwidth() -> dict:
             "copy_best": max(copies), "copy_median": statistics.median(copies)}
 
 
-def _traffic_ours(model, s_next) -> dict:
+def _traffic_ours(model, s_next, outcomes: bool = True) -> dict:
     """Bytes the next step touches (see the module doc), from the model's state."""
     import numpy as np
 
@@ -99,10 +102,10 @@ def _traffic_ours(model, s_next) -> dict:
         def row_bytes(r, per_dense):
             dense = t._slot[r] >= 0
             return int(np.count_nonzero(dense)) * per_dense + int(t._length[r][~dense].sum()) * 10
-        predict = row_bytes(prow, 8 * m)
+        predict = row_bytes(prow, 8 * m) if outcomes else 0
         update = row_bytes(sel, 2 * LINE * n_c) if n_c else 0
     else:  # a dense store: every row dense
-        predict = prow.size * 8 * m
+        predict = prow.size * 8 * m if outcomes else 0
         update = sel.size * 2 * LINE * n_c
     k = model.n_rewards
     arrays = 8 * rows * (4 + 1 + 2 + 2 * k)  # act (x, occ r/w), select, rewards (x, occ, q r/w)
@@ -143,15 +146,19 @@ def _worker(impl: str, checkpoints: list[int]) -> dict:
         from fnc_service.model import Cartographer
 
         def build():
-            if impl == "compat":
+            if impl in ("compat", "light"):
                 return Cartographer.like_naive_cartographer(m, n, n_rewards=k)
             return Cartographer(m, n, k, trace_floor=0.0)
 
+        outcomes = impl != "light"
+
         def step(model, sensors, rewards, actions):
             model.observe(sensors, rewards)
-            model.predict()
+            model.predict(outcomes=outcomes)
             model.act(actions)
-        traffic = _traffic_ours
+
+        def traffic(model, s_next):
+            return _traffic_ours(model, s_next, outcomes)
 
     warm = build()
     for t in range(3):
@@ -201,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="rounds (each: bandwidth, ref, ours)")
     ap.add_argument("--modes", default="compat,paper", help="our runs: compat, paper")
     ap.add_argument("--quick", action="store_true", help="500,1000 steps, one round")
-    ap.add_argument("--worker", choices=["ref", "compat", "paper", "bandwidth"],
+    ap.add_argument("--json", help="write every round's raw figures to this file as it ends")
+    ap.add_argument("--worker", choices=["ref", "compat", "paper", "light", "bandwidth"],
                     help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     checkpoints = [500, 1000] if args.quick else [int(v) for v in args.steps.split(",")]
@@ -230,17 +238,19 @@ def main(argv: list[str] | None = None) -> int:
             if r[mode]["trace"] != r["ref"]["trace"]:
                 raise RuntimeError("our trace differs from the reference's")
         rounds.append(r)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rounds, indent=1))
+        last = {name: r[name]["points"][-1] for name in ["ref", *modes]}
         print(f"round {rnd + 1}/{args.repeat}: read bandwidth {r['bw']['read_best']:.1f} GB/s, "
-              + ", ".join(f"{name} {r[name]['points'][-1]['steps'] / r[name]['points'][-1]['wall']:,.0f}"
-                          for name in ["ref", *modes]) + f" steps/s over {max(checkpoints)} steps",
-              flush=True)
+              + ", ".join(f"{name} {p['steps'] / p['wall']:,.0f}" for name, p in last.items())
+              + f" steps/s over {max(checkpoints)} steps", flush=True)
 
     bw = [r["bw"]["read_best"] for r in rounds]
     cp = [r["bw"]["copy_best"] for r in rounds]
     print()
-    print(f"read bandwidth (numpy sum of 256 MiB, best of 5 per round): {_spread(bw, '.1f')} GB/s; "
-          f"copy (read + write): {_spread(cp, '.1f')} GB/s; kernels: {rounds[0][modes[0]]['kernels']}"
-          if modes else "")
+    kern = rounds[0][modes[0]]["kernels"] if modes else "-"
+    print(f"read bandwidth (numpy sum of 256 MiB, best of 5 per round): {_spread(bw, '.1f')} "
+          f"GB/s; copy (read + write): {_spread(cp, '.1f')} GB/s; kernels: {kern}")
     print(f"{args.repeat} round(s); figures: median (min-max) over rounds; ratio = ours / ref of "
           "the same round")
     head = (f"{'run':7s} {'steps':>6s} {'steps/s (wall)':>22s} {'ratio wall':>18s} "
