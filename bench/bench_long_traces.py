@@ -209,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="compat,paper", help="our runs: compat, paper")
     ap.add_argument("--quick", action="store_true", help="500,1000 steps, one round")
     ap.add_argument("--json", help="write every round's raw figures to this file as it ends")
+    ap.add_argument("--from-json", help="print the tables of a file --json wrote, and exit")
     ap.add_argument("--worker", choices=["ref", "compat", "paper", "light", "bandwidth"],
                     help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -220,6 +221,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.worker:
         print(json.dumps(_worker(args.worker, checkpoints)))
+        return 0
+    if args.from_json:
+        rounds = json.loads(Path(args.from_json).read_text())
+        names = [k for k in rounds[0] if k not in ("bw", "ref")]
+        _report(rounds, [p["steps"] for p in rounds[0]["ref"]["points"]], names)
         return 0
 
     ref_py = _ref_python()
@@ -245,13 +251,18 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"{name} {p['steps'] / p['wall']:,.0f}" for name, p in last.items())
               + f" steps/s over {max(checkpoints)} steps", flush=True)
 
+    _report(rounds, checkpoints, modes)
+    return 0
+
+
+def _report(rounds: list[dict], checkpoints: list[int], modes: list[str]) -> None:
     bw = [r["bw"]["read_best"] for r in rounds]
     cp = [r["bw"]["copy_best"] for r in rounds]
     print()
     kern = rounds[0][modes[0]]["kernels"] if modes else "-"
     print(f"read bandwidth (numpy sum of 256 MiB, best of 5 per round): {_spread(bw, '.1f')} "
           f"GB/s; copy (read + write): {_spread(cp, '.1f')} GB/s; kernels: {kern}")
-    print(f"{args.repeat} round(s); figures: median (min-max) over rounds; ratio = ours / ref of "
+    print(f"{len(rounds)} round(s); figures: median (min-max) over rounds; ratio = ours / ref of "
           "the same round")
     head = (f"{'run':7s} {'steps':>6s} {'steps/s (wall)':>22s} {'ratio wall':>18s} "
             f"{'ratio CPU':>18s} {'table KB/step':>13s} {'limit us':>8s} {'% of limit':>10s}")
@@ -294,7 +305,6 @@ def main(argv: list[str] | None = None) -> int:
                          f"entries {med['entries']:,.0f}, arrays {med['arrays'] / 1024:,.0f} KB")
             print(f"  {name:7s} {n:>6d}: predict {med['predict'] / 1024:,.0f} KB, update "
                   f"{med['update'] / 1024:,.0f} KB, rows {med['rows_updated']:,.0f}{extra}")
-    return 0
 
 
 if __name__ == "__main__":
