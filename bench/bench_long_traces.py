@@ -1,4 +1,4 @@
-"""Long traces (issue 14): the model against naive-cartographer 3.0.1 at 2,000, 10,000
+"""Long traces: the model against naive-cartographer 3.0.1 at 2,000, 10,000
 and 50,000 steps, with the memory traffic each step needs against the machine's bandwidth.
 
 Usage::
