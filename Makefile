@@ -41,9 +41,11 @@ chromium:
 		|| { echo "could not install chromium: run 'apt-get install -y chromium' as root" >&2; \
 		     exit 1; }; }
 
-# Lint (ruff) and type check (mypy; what it checks is set in pyproject.toml [tool.mypy]).
+# Lint and format check (ruff) and type check (mypy; what it checks is set in pyproject.toml
+# [tool.mypy]). `ruff format .` fixes the format.
 check: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
 # The whole test suite, exactly what CI runs: lint and type check first, then pytest.

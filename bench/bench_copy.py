@@ -49,8 +49,9 @@ def make_rows(steps: int, seed: int = 0) -> list[dict]:
         s = np.where(rng.random(M) < 0.25, rng.random(M), 0.0)
         r = [None if rng.random() < 0.3 else float(rng.normal()) for _ in range(K)]
         a = (rng.random(N) < 0.3).astype(int)
-        rows.append({"sensors": s.tolist(), "rewards": r, "actions": a.tolist(),
-                     "end": t % 200 == 199})
+        rows.append(
+            {"sensors": s.tolist(), "rewards": r, "actions": a.tolist(), "end": t % 200 == 199}
+        )
     return rows
 
 
@@ -73,11 +74,13 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp)
         jsonl, npz = tmp / "run.jsonl", tmp / "run.npz"
         jsonl.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
-        np.savez(npz, sensors=np.array([r["sensors"] for r in rows]),
-                 actions=np.array([r["actions"] for r in rows]),
-                 rewards=np.array([[np.nan if v is None else v for v in r["rewards"]]
-                                   for r in rows]),
-                 ends=np.array([r["end"] for r in rows]))
+        np.savez(
+            npz,
+            sensors=np.array([r["sensors"] for r in rows]),
+            actions=np.array([r["actions"] for r in rows]),
+            rewards=np.array([[np.nan if v is None else v for v in r["rewards"]] for r in rows]),
+            ends=np.array([r["end"] for r in rows]),
+        )
         d = start_daemon(tmp / "data", service_id="bench")
         try:
             conf = d.client_config()
@@ -109,13 +112,19 @@ def main(argv: list[str] | None = None) -> int:
                     t_base = min(t_base, timed(baseline))
                     t_json = min(t_json, timed(lambda: from_file("jsonl", jsonl)))
                     t_npz = min(t_npz, timed(lambda: from_file("npz", npz)))
-                print(f"load, {args.steps} steps (M={M}, N={N}, K={K}), until all durable, "
-                      f"best of {args.repeat}:")
-                print(f"  AgentClient loop from memory (baseline): {args.steps / t_base:8.0f} "
-                      f"steps/s ({t_base:.2f} s)")
+                print(
+                    f"load, {args.steps} steps (M={M}, N={N}, K={K}), until all durable, "
+                    f"best of {args.repeat}:"
+                )
+                print(
+                    f"  AgentClient loop from memory (baseline): {args.steps / t_base:8.0f} "
+                    f"steps/s ({t_base:.2f} s)"
+                )
                 for label, t in (("fnc load, JSON lines", t_json), ("fnc load, .npz", t_npz)):
-                    print(f"  {label:39s} {args.steps / t:8.0f} steps/s ({t:.2f} s), "
-                          f"{t / t_base:.2f}x the baseline's time")
+                    print(
+                        f"  {label:39s} {args.steps / t:8.0f} steps/s ({t:.2f} s), "
+                        f"{t / t_base:.2f}x the baseline's time"
+                    )
                 names = [i["name"] for i in admin.list()]
                 sums = {admin.checksum(n)["model_sha256"] for n in names}
                 print(f"  all {len(names)} loaded models equal: {len(sums) == 1}")
@@ -129,8 +138,10 @@ def main(argv: list[str] | None = None) -> int:
                     "import": lambda: admin.import_(f"imp{next(counter)}", data),
                     "fork": lambda: admin.fork("jsonl0", f"fork{next(counter)}"),
                 }
-                print(f"admin ops on that instance (export {len(data)} bytes), best of 5; "
-                      f"info round trip (baseline) {t_info * 1000:.2f} ms:")
+                print(
+                    f"admin ops on that instance (export {len(data)} bytes), best of 5; "
+                    f"info round trip (baseline) {t_info * 1000:.2f} ms:"
+                )
                 for op, fn in ops.items():
                     t = timed(fn, repeat=5)
                     print(f"  {op:8s} {t * 1000:8.2f} ms ({t / t_info:.1f}x info)")
@@ -138,8 +149,10 @@ def main(argv: list[str] | None = None) -> int:
             t_read = timed(lambda: [p.read_bytes() for p in directory.iterdir()], repeat=3)
             t_replay = timed(lambda: replay(directory), repeat=3)
             size = sum(p.stat().st_size for p in directory.iterdir())
-            print(f"fnc replay of its directory ({size} bytes): {t_replay * 1000:.0f} ms; "
-                  f"reading its files (baseline) {t_read * 1000:.1f} ms")
+            print(
+                f"fnc replay of its directory ({size} bytes): {t_replay * 1000:.0f} ms; "
+                f"reading its files (baseline) {t_read * 1000:.1f} ms"
+            )
         finally:
             if d.running:
                 d.stop()

@@ -21,8 +21,7 @@ from fnc_service.model.history import TraceHistory
 CASES = {
     "M=16 N=4 (3 active), paper mode": dict(m=16, n=4, active=3, params={}),
     "M=1000 N=10 (1% active), paper mode": dict(m=1000, n=10, active=10, params={}),
-    "M=1000 N=10 (1% active), no floor": dict(m=1000, n=10, active=10,
-                                               params={"trace_floor": 0.0}),
+    "M=1000 N=10 (1% active), no floor": dict(m=1000, n=10, active=10, params={"trace_floor": 0.0}),
 }
 
 
@@ -39,11 +38,15 @@ def _trace(m: int, n: int, active: int, steps: int, seed: int = 0):
 
 
 def _run(case: dict, steps: int, window: int, keep: bool) -> tuple[float, Any, Any]:
-    model = Cartographer(n_features=case["m"], n_actions=case["n"], n_rewards=1,
-                         **case["params"])
+    model = Cartographer(n_features=case["m"], n_actions=case["n"], n_rewards=1, **case["params"])
     p = model.params
-    hist = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
-                        window=window, gamma=p["trace_memory"], floor=p["trace_floor"])
+    hist = TraceHistory(
+        n_features=model.n_features,
+        n_actions=model.n_actions,
+        window=window,
+        gamma=p["trace_memory"],
+        floor=p["trace_floor"],
+    )
     hist.start(*model.trace())
     trace = _trace(case["m"], case["n"], case["active"], steps)
     t0 = time.perf_counter()
@@ -60,11 +63,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12_000)
     ap.add_argument("--window", type=int, default=10_000)
     args = ap.parse_args()
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
-                if line.startswith("model name")), platform.processor())
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in open("/proc/cpuinfo")
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
     print(f"machine: {cpu}; steps {args.steps}, window {args.window}")
-    print(f"{'case':40} {'base us/step':>12} {'with us/step':>12} {'+us':>6} "
-          f"{'history MB':>10} {'meta MB':>8} {'rebuild ms':>10}")
+    print(
+        f"{'case':40} {'base us/step':>12} {'with us/step':>12} {'+us':>6} "
+        f"{'history MB':>10} {'meta MB':>8} {'rebuild ms':>10}"
+    )
     for name, case in CASES.items():
         base, _, _ = _run(case, args.steps, args.window, keep=False)
         with_h, hist, model = _run(case, args.steps, args.window, keep=True)
@@ -78,8 +89,10 @@ def main() -> None:
             hist.trace_at(seq)
             rebuild.append((time.perf_counter() - t0) * 1e3)
         b, w = base / args.steps * 1e6, with_h / args.steps * 1e6
-        print(f"{name:40} {b:12.1f} {w:12.1f} {w - b:6.1f} {held / 1e6:10.2f} "
-              f"{meta / 1e6:8.2f} {max(rebuild):10.2f}")
+        print(
+            f"{name:40} {b:12.1f} {w:12.1f} {w - b:6.1f} {held / 1e6:10.2f} "
+            f"{meta / 1e6:8.2f} {max(rebuild):10.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -67,8 +67,9 @@ def fmt(xs: list[float]) -> str:
     return f"p50 {p50:8.2f} ms  p99 {p99:8.2f} ms  max {max(xs) * 1e3:8.1f} ms  (n={len(xs)})"
 
 
-def ask(session: zenoh.Session, name: str, n: int, *, pause: float = 0.005,
-        timeout: float = 60.0) -> list[float]:
+def ask(
+    session: zenoh.Session, name: str, n: int, *, pause: float = 0.005, timeout: float = 60.0
+) -> list[float]:
     """n predict round trips (outcomes off) on ``name``; seconds each."""
     out = []
     payload = codec.encode({"outcomes": False})
@@ -86,31 +87,41 @@ def stuck(queries: int, stuck_queries: int, config: str) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "svc.toml"
         cfg.write_text(config)
-        with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
-                zenoh.open(d.client_config()) as s:
+        with (
+            start_daemon(Path(tmp) / "data", config_file=cfg) as d,
+            zenoh.open(d.client_config()) as s,
+        ):
             admin(s, "test", "create", name="tiny", n_features=4, n_actions=2)
             admin(s, "test", "create", name="big", n_features=4000, n_actions=30)
             base = ask(s, "tiny", queries)
             print(f"stuck: victim predict, no hostile client   {fmt(base)}", flush=True)
-            proc = start_stuck_querier(d.endpoint, keys.predict("big"), stuck_queries,
-                                       codec.encode({"outcomes": True}))
+            proc = start_stuck_querier(
+                d.endpoint, keys.predict("big"), stuck_queries, codec.encode({"outcomes": True})
+            )
             try:
                 t0 = time.monotonic()
                 hurt = ask(s, "tiny", queries)
-                print(f"stuck: victim predict, hostile SIGSTOPped  {fmt(hurt)}  "
-                      f"({time.monotonic() - t0:.1f} s)", flush=True)
+                print(
+                    f"stuck: victim predict, hostile SIGSTOPped  {fmt(hurt)}  "
+                    f"({time.monotonic() - t0:.1f} s)",
+                    flush=True,
+                )
             finally:
                 release(proc)
 
 
 def heavy(queries: int, m: int, steps: int, budget: int) -> None:
-    config = ("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n"
-              f"[limits]\nmax_model_bytes = {budget}\n")
+    config = (
+        f"[snapshot]\nevery_steps = 0\nevery_seconds = 0\n[limits]\nmax_model_bytes = {budget}\n"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "svc.toml"
         cfg.write_text(config)
-        with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
-                zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as hs:
+        with (
+            start_daemon(Path(tmp) / "data", config_file=cfg) as d,
+            zenoh.open(d.client_config()) as s,
+            zenoh.open(d.client_config()) as hs,
+        ):
             admin(s, "test", "create", name="tiny", n_features=4, n_actions=2)
             admin(s, "test", "create", name="heavy", n_features=m, n_actions=1)
             base = ask(s, "tiny", queries)
@@ -142,10 +153,12 @@ def heavy(queries: int, m: int, steps: int, budget: int) -> None:
             feeder.join()
             got = info(s, "heavy")
             print(f"heavy: victim predict, heavy instance steps  {fmt(hurt)}", flush=True)
-            print(f"heavy: M={m} N=1, {steps} all-ones steps in {took['s']:.1f} s: "
-                  f"applied {got['counters']['steps']}, refused {got['counters']['rejected']}, "
-                  f"model_bytes {got['model_bytes'] / 1e6:.0f} MB (budget {budget / 1e6:.0f} MB)",
-                  flush=True)
+            print(
+                f"heavy: M={m} N=1, {steps} all-ones steps in {took['s']:.1f} s: "
+                f"applied {got['counters']['steps']}, refused {got['counters']['rejected']}, "
+                f"model_bytes {got['model_bytes'] / 1e6:.0f} MB (budget {budget / 1e6:.0f} MB)",
+                flush=True,
+            )
 
 
 #: The daemon's embedded Zenoh defaults (fnc_service/zconfig.py) as a file, with the
@@ -161,8 +174,9 @@ _WITHOUT_FORWARD_DROP = """{
 """
 
 
-def _y_steps(s: zenoh.Session, planner: zenoh.Session, first: int, count: int,
-             limit: float) -> list[float]:
+def _y_steps(
+    s: zenoh.Session, planner: zenoh.Session, first: int, count: int, limit: float
+) -> list[float]:
     """Seconds until each of ``count`` y steps is seen by ``planner``'s info (``limit``
     if never: then the rest are skipped and counted as ``limit`` too)."""
     pub = step_publisher(s, "y")
@@ -172,8 +186,11 @@ def _y_steps(s: zenoh.Session, planner: zenoh.Session, first: int, count: int,
         pub.put(codec.encode(step_to_wire(seq, [0.5, 0.5], [1.0], [1.0])))
         while time.monotonic() - t < limit:
             replies = list(planner.get(keys.info("y"), timeout=min(5.0, limit)))
-            if replies and replies[0].ok is not None and \
-                    codec.decode(replies[0].ok.payload.to_bytes())["seq"] == seq:
+            if (
+                replies
+                and replies[0].ok is not None
+                and codec.decode(replies[0].ok.payload.to_bytes())["seq"] == seq
+            ):
                 break
             time.sleep(0.01)
         out.append(min(time.monotonic() - t, limit))
@@ -193,8 +210,10 @@ def _x_taken(session: zenoh.Session) -> int | None:
 
 
 def subscriber(y_steps: int, limit: float) -> None:
-    for label, zconf in (("rule replaced (before)", _WITHOUT_FORWARD_DROP),
-                         ("as shipped (after)", None)):
+    for label, zconf in (
+        ("rule replaced (before)", _WITHOUT_FORWARD_DROP),
+        ("as shipped (after)", None),
+    ):
         _subscriber_run(label, zconf, y_steps, limit)
 
 
@@ -206,10 +225,12 @@ def _subscriber_run(label: str, zconf: str | None, y_steps: int, limit: float) -
         if zconf is not None:
             zpath = Path(tmp) / "zenoh.json5"
             zpath.write_text(zconf)
-        with start_daemon(Path(tmp) / "data", config_file=cfg, zenoh_config=zpath) as d, \
-                zenoh.open(d.client_config()) as s, \
-                zenoh.open(d.client_config()) as flooder, \
-                zenoh.open(d.client_config()) as planner:
+        with (
+            start_daemon(Path(tmp) / "data", config_file=cfg, zenoh_config=zpath) as d,
+            zenoh.open(d.client_config()) as s,
+            zenoh.open(d.client_config()) as flooder,
+            zenoh.open(d.client_config()) as planner,
+        ):
             admin(s, "test", "create", name="x", n_features=2, n_actions=1)
             admin(s, "test", "create", name="y", n_features=2, n_actions=1)
             flood = StepFlood(flooder, "x").start()
@@ -217,10 +238,12 @@ def _subscriber_run(label: str, zconf: str | None, y_steps: int, limit: float) -
             n0, t0 = flood.sent, time.monotonic()
             base = _y_steps(s, planner, 0, y_steps, limit)
             rate = (flood.sent - n0) / (time.monotonic() - t0)
-            print(f"subscriber [{label}]: flood only       y applied after "
-                  f"p50 {np.median(base) * 1e3:8.1f} ms  max {max(base) * 1e3:8.1f} ms  "
-                  f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all",
-                  flush=True)
+            print(
+                f"subscriber [{label}]: flood only       y applied after "
+                f"p50 {np.median(base) * 1e3:8.1f} ms  max {max(base) * 1e3:8.1f} ms  "
+                f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all",
+                flush=True,
+            )
             proc = start_stuck_subscriber(d.endpoint, f"{keys.DEFAULT_PREFIX}/**")
             try:
                 time.sleep(2.0)
@@ -228,10 +251,13 @@ def _subscriber_run(label: str, zconf: str | None, y_steps: int, limit: float) -
                 hurt = _y_steps(s, planner, y_steps, y_steps, limit)
                 rate = (flood.sent - n0) / (time.monotonic() - t0)
                 late = sum(x >= limit for x in hurt)
-                print(f"subscriber [{label}]: + fnc/** SIGSTOPped y applied after "
-                      f"p50 {np.median(hurt) * 1e3:8.1f} ms  max {max(hurt) * 1e3:8.1f} ms  "
-                      f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all "
-                      f"({late} of {y_steps} y steps not within {limit:.0f} s)", flush=True)
+                print(
+                    f"subscriber [{label}]: + fnc/** SIGSTOPped y applied after "
+                    f"p50 {np.median(hurt) * 1e3:8.1f} ms  max {max(hurt) * 1e3:8.1f} ms  "
+                    f"flood {rate:7,.0f} puts/s sent, daemon took {_x_taken(s)} in all "
+                    f"({late} of {y_steps} y steps not within {limit:.0f} s)",
+                    flush=True,
+                )
             finally:
                 flood.stop(60)
                 release(proc)
@@ -241,8 +267,10 @@ def _intake(session: zenoh.Session, name: str, first: int, count: int) -> float:
     """Steps/s for ``count`` M=16, N=4 steps from seq ``first``, until all are observed."""
     pub = step_publisher(session, name)
     rng = np.random.default_rng(first)
-    msgs = [codec.encode(step_to_wire(first + i, rng.random(16).round(3), [1.0],
-                                      [1.0, 0.0, 0.0, 1.0])) for i in range(count)]
+    msgs = [
+        codec.encode(step_to_wire(first + i, rng.random(16).round(3), [1.0], [1.0, 0.0, 0.0, 1.0]))
+        for i in range(count)
+    ]
     t = time.perf_counter()
     for m in msgs:
         pub.put(m)
@@ -254,50 +282,80 @@ def _intake(session: zenoh.Session, name: str, first: int, count: int) -> float:
 def parked(steps: int, parks: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "svc.toml"
-        cfg.write_text("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n"
-                       "[limits]\nmax_wait_ms = 60000\n")
-        with start_daemon(Path(tmp) / "data", config_file=cfg) as d, \
-                zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as hs:
+        cfg.write_text(
+            "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n[limits]\nmax_wait_ms = 60000\n"
+        )
+        with (
+            start_daemon(Path(tmp) / "data", config_file=cfg) as d,
+            zenoh.open(d.client_config()) as s,
+            zenoh.open(d.client_config()) as hs,
+        ):
             admin(s, "test", "create", name="a", n_features=16, n_actions=4)
             base = _intake(s, "a", 0, steps)
             print(f"parked: intake, nothing parked            {base:9,.0f} steps/s", flush=True)
             t = time.perf_counter()
-            handlers = [hs.get(keys.predict("a"), timeout=120, payload=codec.encode(
-                {"min_seq": 10**9 + i, "outcomes": False, "timeout_ms": 60_000}))
-                for i in range(parks)]
+            handlers = [
+                hs.get(
+                    keys.predict("a"),
+                    timeout=120,
+                    payload=codec.encode(
+                        {"min_seq": 10**9 + i, "outcomes": False, "timeout_ms": 60_000}
+                    ),
+                )
+                for i in range(parks)
+            ]
             sent = time.perf_counter() - t
             time.sleep(0.5)
             hurt = _intake(s, "a", steps, steps)
-            print(f"parked: intake, {parks:,} min_seq predicts sent in {sent:.2f} s "
-                  f"{hurt:9,.0f} steps/s", flush=True)
-            other = list(s.get(keys.predict("a"), timeout=5, payload=codec.encode(
-                {"min_seq": 10**9, "outcomes": False, "timeout_ms": 100})))
-            err = codec.decode(other[0].err.payload.to_bytes()) if other and \
-                other[0].err is not None else None
+            print(
+                f"parked: intake, {parks:,} min_seq predicts sent in {sent:.2f} s "
+                f"{hurt:9,.0f} steps/s",
+                flush=True,
+            )
+            other = list(
+                s.get(
+                    keys.predict("a"),
+                    timeout=5,
+                    payload=codec.encode({"min_seq": 10**9, "outcomes": False, "timeout_ms": 100}),
+                )
+            )
+            err = (
+                codec.decode(other[0].err.payload.to_bytes())
+                if other and other[0].err is not None
+                else None
+            )
             print(f"parked: another client's min_seq predict: {err}", flush=True)
             del handlers
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", choices=("stuck", "heavy", "subscriber", "parked", "all"),
-                    default="all")
+    ap.add_argument(
+        "--scenario", choices=("stuck", "heavy", "subscriber", "parked", "all"), default="all"
+    )
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--stuck-queries", type=int, default=400)
     ap.add_argument("--heavy-m", type=int, default=4000)
     ap.add_argument("--heavy-steps", type=int, default=12)
-    ap.add_argument("--budget", type=int, default=1_000_000_000,
-                    help="limits.max_model_bytes in the heavy scenario")
+    ap.add_argument(
+        "--budget",
+        type=int,
+        default=1_000_000_000,
+        help="limits.max_model_bytes in the heavy scenario",
+    )
     ap.add_argument("--intake-steps", type=int, default=20_000)
     ap.add_argument("--parks", type=int, default=10_000)
     ap.add_argument("--y-steps", type=int, default=8)
-    ap.add_argument("--y-limit", type=float, default=20.0,
-                    help="seconds to wait for one y step in the subscriber scenario")
+    ap.add_argument(
+        "--y-limit",
+        type=float,
+        default=20.0,
+        help="seconds to wait for one y step in the subscriber scenario",
+    )
     args = ap.parse_args()
     print(f"machine: nproc={os.cpu_count()}", flush=True)
     if args.scenario in ("stuck", "all"):
-        stuck(args.queries, args.stuck_queries,
-              "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
+        stuck(args.queries, args.stuck_queries, "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n")
     if args.scenario in ("heavy", "all"):
         heavy(args.queries, args.heavy_m, args.heavy_steps, args.budget)
     if args.scenario in ("subscriber", "all"):

@@ -116,13 +116,19 @@ def _cpu() -> str:
 def build_aot(work: Path) -> float:
     """Copy the package to ``work`` and build its AOT module there; seconds taken."""
     for pkg in ("fnc_service", "protocol"):
-        shutil.copytree(ROOT / pkg, work / pkg,
-                        ignore=shutil.ignore_patterns("_aot_kernels*", "__pycache__"))
+        shutil.copytree(
+            ROOT / pkg, work / pkg, ignore=shutil.ignore_patterns("_aot_kernels*", "__pycache__")
+        )
     cache = work / "numba-cache-build"
     env = dict(os.environ, PYTHONPATH=str(work), NUMBA_CACHE_DIR=str(cache))
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "fnc_service.model.kernels.build", "--force"],
-                       cwd=work, env=env, capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "fnc_service.model.kernels.build", "--force"],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     took = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"AOT build failed:\n{r.stdout[-2000:]}{r.stderr[-3000:]}")
@@ -137,23 +143,49 @@ def build_c(out_dir: Path) -> float:
     target = out_dir / ("_fnc_ckernels" + (sysconfig.get_config_var("EXT_SUFFIX") or ".so"))
     # -march=native: like the AOT build's target_cpu="host"; no fast-math and no FP
     # contraction (an FMA rounds once, where numba rounds the product and the sum).
-    cmd = [cc, "-O3", "-march=native", "-ffp-contract=off", "-fno-fast-math", "-shared",
-           "-fPIC", f"-I{sysconfig.get_paths()['include']}", str(C_SOURCE), "-o", str(target)]
+    cmd = [
+        cc,
+        "-O3",
+        "-march=native",
+        "-ffp-contract=off",
+        "-fno-fast-math",
+        "-shared",
+        "-fPIC",
+        f"-I{sysconfig.get_paths()['include']}",
+        str(C_SOURCE),
+        "-o",
+        str(target),
+    ]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     return time.perf_counter() - t0
 
 
-def run_child(case: str, variant: str, trace_file: Path, warm: int, steps: int,
-              env_extra: dict[str, str], pythonpath: list[Path]) -> dict:
-    env = dict(os.environ, BENCH_DIR=str(ROOT / "bench"),
-               PYTHONPATH=os.pathsep.join(str(p) for p in pythonpath), **env_extra)
+def run_child(
+    case: str,
+    variant: str,
+    trace_file: Path,
+    warm: int,
+    steps: int,
+    env_extra: dict[str, str],
+    pythonpath: list[Path],
+) -> dict:
+    env = dict(
+        os.environ,
+        BENCH_DIR=str(ROOT / "bench"),
+        PYTHONPATH=os.pathsep.join(str(p) for p in pythonpath),
+        **env_extra,
+    )
     for key in ("FNC_NO_AOT", "FNC_NO_NUMBA"):
         if key not in env_extra:
             env.pop(key, None)
     t0 = time.time()
-    r = subprocess.run([sys.executable, "-c", CHILD, case, variant, str(trace_file),
-                        str(warm), str(steps)], capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD, case, variant, str(trace_file), str(warm), str(steps)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     if r.returncode != 0:
         raise SystemExit(f"{case}/{variant} failed:\n{r.stderr[-3000:]}")
     row = json.loads(r.stdout.strip().splitlines()[-1])
@@ -177,8 +209,11 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp)
         (work / "aot").mkdir()
         (work / "c").mkdir()
-        print(f"machine: {os.cpu_count()} CPUs, {_cpu()}; Python {platform.python_version()}; "
-              f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}", flush=True)
+        print(
+            f"machine: {os.cpu_count()} CPUs, {_cpu()}; Python {platform.python_version()}; "
+            f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}",
+            flush=True,
+        )
         builds = {"aot": build_aot(work / "aot"), "c": build_c(work / "c")}
         print(f"build: aot {builds['aot']:.1f} s, c {builds['c']:.2f} s", flush=True)
         traces = {}
@@ -197,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         # Repetitions outer, variants inner: on a shared machine every variant sees the
         # same spread of load, so the ratios hold even when the absolute figures move.
         results: dict[tuple[str, str], list[dict]] = {
-            (case, variant): [] for case in CASES for variant in variants}
+            (case, variant): [] for case in CASES for variant in variants
+        }
         for rep in range(args.reps):
             for case in CASES:
                 for variant, (extra, path) in variants.items():
@@ -213,19 +249,25 @@ def main(argv: list[str] | None = None) -> int:
                     if variant == "aot" and r["kernels"] != "aot":
                         raise SystemExit("the freshly built AOT module was not used")
                     results[case, variant].append(r)
-                    print(f"  rep {rep + 1} {case:6s} {variant:8s} kernels={r['kernels']:5s} "
-                          f"numba imported={r['numba_imported']!s:5s} "
-                          f"start-up {r['startup']:.3f} s ({r['first_cpu']:.2f} s CPU), "
-                          f"RSS {r['rss_mb']:.0f} MB, {r['per_step_cpu'] * 1e6:.1f} us/step CPU",
-                          flush=True)
+                    print(
+                        f"  rep {rep + 1} {case:6s} {variant:8s} kernels={r['kernels']:5s} "
+                        f"numba imported={r['numba_imported']!s:5s} "
+                        f"start-up {r['startup']:.3f} s ({r['first_cpu']:.2f} s CPU), "
+                        f"RSS {r['rss_mb']:.0f} MB, {r['per_step_cpu'] * 1e6:.1f} us/step CPU",
+                        flush=True,
+                    )
 
     med = statistics.median
     print()
-    print(f"reps={args.reps} per figure (median); steady steps: small {steady['small']}, "
-          f"compat {steady['compat']} after {warm} warm-up steps; ratios = variant / aot")
-    head = (f"{'case':13s} {'variant':9s} {'build s':>7s} {'start-up s':>10s} {'x aot':>6s} "
-            f"{'CPU s':>6s} {'x aot':>6s} {'RSS MB':>6s} {'x aot':>6s} {'us/step':>7s} "
-            f"{'x aot':>6s} {'wall us':>7s} {'store':>5s}  digest")
+    print(
+        f"reps={args.reps} per figure (median); steady steps: small {steady['small']}, "
+        f"compat {steady['compat']} after {warm} warm-up steps; ratios = variant / aot"
+    )
+    head = (
+        f"{'case':13s} {'variant':9s} {'build s':>7s} {'start-up s':>10s} {'x aot':>6s} "
+        f"{'CPU s':>6s} {'x aot':>6s} {'RSS MB':>6s} {'x aot':>6s} {'us/step':>7s} "
+        f"{'x aot':>6s} {'wall us':>7s} {'store':>5s}  digest"
+    )
     print(head)
     print("-" * len(head))
     digests_ok = True
@@ -237,30 +279,40 @@ def main(argv: list[str] | None = None) -> int:
 
         for variant in variants:
             rows = results[case, variant]
-            ratio = {k: fig(rows, k) / fig(base, k)
-                     for k in ("startup", "first_cpu", "rss_mb", "per_step_cpu")}
+            ratio = {
+                k: fig(rows, k) / fig(base, k)
+                for k in ("startup", "first_cpu", "rss_mb", "per_step_cpu")
+            }
             digests = {r["digest"] for r in rows}
             kernels = ",".join(sorted({r["kernels"] for r in rows}))
             same = digests == {base[0]["digest"]}
             digests_ok &= same
             build = builds.get(variant)
             name = "c+aot" if variant == "c" and case == "compat" else variant
-            print(f"{case + ' ' + label:13s} {name:9s} "
-                  f"{(f'{build:.1f}' if build is not None else '-'):>7s} "
-                  f"{fig(rows, 'startup'):>10.3f} {ratio['startup']:>5.2f}x "
-                  f"{fig(rows, 'first_cpu'):>6.2f} {ratio['first_cpu']:>5.2f}x "
-                  f"{fig(rows, 'rss_mb'):>6.0f} {ratio['rss_mb']:>5.2f}x "
-                  f"{fig(rows, 'per_step_cpu') * 1e6:>7.1f} {ratio['per_step_cpu']:>5.2f}x "
-                  f"{fig(rows, 'per_step') * 1e6:>7.1f} {kernels:>5s}  "
-                  f"{'same' if same else 'DIFFERS ' + ','.join(sorted(digests))}")
+            print(
+                f"{case + ' ' + label:13s} {name:9s} "
+                f"{(f'{build:.1f}' if build is not None else '-'):>7s} "
+                f"{fig(rows, 'startup'):>10.3f} {ratio['startup']:>5.2f}x "
+                f"{fig(rows, 'first_cpu'):>6.2f} {ratio['first_cpu']:>5.2f}x "
+                f"{fig(rows, 'rss_mb'):>6.0f} {ratio['rss_mb']:>5.2f}x "
+                f"{fig(rows, 'per_step_cpu') * 1e6:>7.1f} {ratio['per_step_cpu']:>5.2f}x "
+                f"{fig(rows, 'per_step') * 1e6:>7.1f} {kernels:>5s}  "
+                f"{'same' if same else 'DIFFERS ' + ','.join(sorted(digests))}"
+            )
     print(f"load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
-    print("start-up s = wall time from spawning the interpreter to the first step applied; "
-          "CPU s = the process's user+system CPU by then (less sensitive to other load)\n"
-          "us/step = process CPU time per steady step; wall us = the same by wall clock")
-    print("store = kernels.kernel_path() (the sparse store's kernels; at M=16 the c row "
-          "runs the model kernels in C and no store kernel)")
-    print("build s: aot = fnc_service.model.kernels.build --force (cold numba cache), c = gcc -O3 "
-          "of the five model kernels; jit pays its compilation in the cold start-up instead")
+    print(
+        "start-up s = wall time from spawning the interpreter to the first step applied; "
+        "CPU s = the process's user+system CPU by then (less sensitive to other load)\n"
+        "us/step = process CPU time per steady step; wall us = the same by wall clock"
+    )
+    print(
+        "store = kernels.kernel_path() (the sparse store's kernels; at M=16 the c row "
+        "runs the model kernels in C and no store kernel)"
+    )
+    print(
+        "build s: aot = fnc_service.model.kernels.build --force (cold numba cache), c = gcc -O3 "
+        "of the five model kernels; jit pays its compilation in the cold start-up instead"
+    )
     if not digests_ok:
         print("ERROR: some variant gave other bits than aot")
         return 1

@@ -46,8 +46,13 @@ print(json.dumps({"path": kernels.kernel_path(), "build": build, "steps": times,
 
 def run(env_extra: dict[str, str], m: int, n: int, steps: int) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT), **env_extra)
-    out = subprocess.run([sys.executable, "-c", CHILD, str(m), str(n), str(steps)],
-                         capture_output=True, text=True, env=env, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, str(m), str(n), str(steps)],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -58,22 +63,31 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=5)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="fnc-numba-cache-") as cache:
-        cases = [("aot", {}), ("jit, cold cache", {"FNC_NO_AOT": "1", "NUMBA_CACHE_DIR": cache}),
-                 ("jit, warm cache", {"FNC_NO_AOT": "1", "NUMBA_CACHE_DIR": cache}),
-                 ("numpy", {"FNC_NO_NUMBA": "1"})]
-        print(f"M={args.features} N={args.actions}: first {args.steps} steps "
-              "(observe+act+predict) of a fresh process")
+        cases = [
+            ("aot", {}),
+            ("jit, cold cache", {"FNC_NO_AOT": "1", "NUMBA_CACHE_DIR": cache}),
+            ("jit, warm cache", {"FNC_NO_AOT": "1", "NUMBA_CACHE_DIR": cache}),
+            ("numpy", {"FNC_NO_NUMBA": "1"}),
+        ]
+        print(
+            f"M={args.features} N={args.actions}: first {args.steps} steps "
+            "(observe+act+predict) of a fresh process"
+        )
         base = None
         for label, extra in cases:
             r = run(extra, args.features, args.actions, args.steps)
             first = sum(r["steps"])
             base = first if base is None else base
             steps = " ".join(f"{t:.3f}" for t in r["steps"])
-            print(f"  {label:16s} path={r['path']:5s} steps [{steps}] s, sum {first:.2f} s "
-                  f"({first / base:.1f}x the first line), peak RSS {r['rss_mb']:.0f} MB")
+            print(
+                f"  {label:16s} path={r['path']:5s} steps [{steps}] s, sum {first:.2f} s "
+                f"({first / base:.1f}x the first line), peak RSS {r['rss_mb']:.0f} MB"
+            )
             if label == "aot" and r["path"] != "aot":
-                print("    (no usable AOT module: run `fnc-service build-kernels`; the line "
-                      "above is the JIT path)")
+                print(
+                    "    (no usable AOT module: run `fnc-service build-kernels`; the line "
+                    "above is the JIT path)"
+                )
     return 0
 
 

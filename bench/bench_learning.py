@@ -278,8 +278,9 @@ def make_adapter(world: str, env: Any) -> Any:
     from clients.gym import GymAdapter
 
     if world == "cartpole":
-        return GymAdapter(env, bins=6, low=[-2.4, -3.0, -0.21, -3.5],
-                          high=[2.4, 3.0, 0.21, 3.5], clip=True)
+        return GymAdapter(
+            env, bins=6, low=[-2.4, -3.0, -0.21, -3.5], high=[2.4, 3.0, 0.21, 3.5], clip=True
+        )
     return GymAdapter(env)
 
 
@@ -337,11 +338,21 @@ class LocalAgent:
         self.traces.pop(self.seq - 64, None)
         return self.seq
 
-    def predict(self, sensors: Any = None, *, min_seq: int | None = None,
-                outcomes: bool = True, timeout: float | None = None) -> Prediction:
+    def predict(
+        self,
+        sensors: Any = None,
+        *,
+        min_seq: int | None = None,
+        outcomes: bool = True,
+        timeout: float | None = None,
+    ) -> Prediction:
         p = self.model.predict(sensors)
-        return Prediction(outcomes=p.outcomes if outcomes else None, rewards=p.rewards,
-                          uncertainties=p.uncertainties, seq=self.seq)
+        return Prediction(
+            outcomes=p.outcomes if outcomes else None,
+            rewards=p.rewards,
+            uncertainties=p.uncertainties,
+            seq=self.seq,
+        )
 
     def rate(self, value: float, at_seq: int) -> None:
         rows, values = self.traces[at_seq]
@@ -349,8 +360,9 @@ class LocalAgent:
 
 
 # ============================================================== runs
-def run_bandit(world: BanditWorld, agent: Any, planner: Any, steps: int,
-               feedback: Any = None) -> np.ndarray:
+def run_bandit(
+    world: BanditWorld, agent: Any, planner: Any, steps: int, feedback: Any = None
+) -> np.ndarray:
     """Expected reward of each pull (pseudo-reward) of ``planner`` on ``world``.
 
     The reward of a pull goes out with the next observation; a rated world's ratings go
@@ -462,8 +474,9 @@ TUNING_SEEDS = (100, 101)
 UCB_GRID = [(c, g) for c in (0.1, 0.3, 1.0, 2.0) for g in (1.0, 0.99, 0.95)]
 
 
-def q_learning(env: Any, adapter: Any, steps: int, seed: int, alpha: float, gamma: float,
-               eps: float) -> tuple[list[float], list[int]]:
+def q_learning(
+    env: Any, adapter: Any, steps: int, seed: int, alpha: float, gamma: float, eps: float
+) -> tuple[list[float], list[int]]:
     """Tabular Q-learning (epsilon-greedy, Q = 0 initially) on the encoded observation;
     returns each finished episode's return and the step it ended at."""
     rng = np.random.default_rng([seed, 11])
@@ -611,8 +624,9 @@ PLANNERS = {
 }
 
 
-def evaluate_world(world: str, runner: FnCRunner, planners: list[str], steps: int,
-                   seeds: list[int], log: Any) -> dict:
+def evaluate_world(
+    world: str, runner: FnCRunner, planners: list[str], steps: int, seeds: list[int], log: Any
+) -> dict:
     """Every agent on ``world`` for every seed: {agent: {"score": [..], "regret": [..]}}."""
     res: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     half = steps // 2
@@ -631,13 +645,20 @@ def evaluate_world(world: str, runner: FnCRunner, planners: list[str], steps: in
                 t0 = time.monotonic()
                 got = runner.bandit(make(seed, steps), PLANNERS[p](seed), steps)
                 add(p, got)
-                log(f"  {world} seed {seed} {p}: {got[half:].mean():.3f} "
-                    f"({steps / (time.monotonic() - t0):.0f} decisions/s)")
+                log(
+                    f"  {world} seed {seed} {p}: {got[half:].mean():.3f} "
+                    f"({steps / (time.monotonic() - t0):.0f} decisions/s)"
+                )
+
         # The tuned baseline: the grid point with the least mean regret on the tuning
         # seeds (not the seeds reported), then run on the seeds reported.
         def regret(g: tuple, s: int) -> float:
-            return float((optimum_bandit(make(s, steps), steps)
-                          - ucb_bandit(make(s, steps), steps, g[0], g[1], s)).sum())
+            return float(
+                (
+                    optimum_bandit(make(s, steps), steps)
+                    - ucb_bandit(make(s, steps), steps, g[0], g[1], s)
+                ).sum()
+            )
 
         best = min(UCB_GRID, key=lambda g: np.mean([regret(g, s) for s in TUNING_SEEDS]))
         for s in seeds:
@@ -645,8 +666,9 @@ def evaluate_world(world: str, runner: FnCRunner, planners: list[str], steps: in
             r = ucb_bandit(make(s, steps), steps, best[0], best[1], s)
             res["baseline"]["score"].append(float(r[half:].mean()))
             res["baseline"]["regret"].append(float((o - r).sum()))
-        res["baseline"]["setting"] = [f"UCB c={best[0]:g}" + (
-            f" discount {best[1]:g}" if best[1] < 1 else "")]  # type: ignore[list-item]
+        res["baseline"]["setting"] = [
+            f"UCB c={best[0]:g}" + (f" discount {best[1]:g}" if best[1] < 1 else "")
+        ]  # type: ignore[list-item]
         return res
     env = make_env(world)
     adapter = make_adapter(world, env)
@@ -654,6 +676,7 @@ def evaluate_world(world: str, runner: FnCRunner, planners: list[str], steps: in
     opt = gym_optimum(env)
     if world == "cartpole":
         opt = float(env.spec.max_episode_steps)
+
     def q_score(g: tuple, s: int) -> float:
         r, e = q_learning(make_env(world), adapter, steps, s, *g)
         return late_mean(_lengths(world, r, e), e, steps)
@@ -673,8 +696,10 @@ def evaluate_world(world: str, runner: FnCRunner, planners: list[str], steps: in
             ends = [x - 1 for x in ends]
             score = late_mean(measure(rets), ends, steps)
             res[p]["score"].append(score)
-            log(f"  {world} seed {seed} {p}: {score:.3f} ({len(rets)} episodes, "
-                f"{steps / (time.monotonic() - t0):.0f} decisions/s)")
+            log(
+                f"  {world} seed {seed} {p}: {score:.3f} ({len(rets)} episodes, "
+                f"{steps / (time.monotonic() - t0):.0f} decisions/s)"
+            )
     return res
 
 
@@ -686,10 +711,16 @@ def _lengths(world: str, returns: list[float], ends: list[int]) -> list[float]:
 
 
 METRIC = {
-    "bandit": "reward/step", "contextual": "reward/step", "channels": "value/step",
-    "nonstationary": "reward/step", "human": "rating/step", "frozenlake": "success rate",
+    "bandit": "reward/step",
+    "contextual": "reward/step",
+    "channels": "value/step",
+    "nonstationary": "reward/step",
+    "human": "rating/step",
+    "frozenlake": "success rate",
     "frozenlake-still": "success rate",
-    "cliffwalking": "return/episode", "taxi": "return/episode", "cartpole": "steps balanced",
+    "cliffwalking": "return/episode",
+    "taxi": "return/episode",
+    "cartpole": "steps balanced",
 }
 
 
@@ -704,15 +735,18 @@ def fmt(values: list[float] | None) -> str:
 
 def print_table(results: dict, planners: list[str], steps: int, seeds: list[int]) -> None:
     cols = ["random", "baseline", *planners, "optimum"]
-    print(f"\n{steps:,} steps x {len(seeds)} seeds {seeds}; mean over seeds of the last-half "
-          "mean (bandits: also cumulative pseudo-regret over all steps)\n")
+    print(
+        f"\n{steps:,} steps x {len(seeds)} seeds {seeds}; mean over seeds of the last-half "
+        "mean (bandits: also cumulative pseudo-regret over all steps)\n"
+    )
     head = f"| world | metric | {' | '.join(cols)} | baseline setting |"
     print(head)
     print("|" + "---|" * (len(cols) + 3))
     for world, res in results.items():
         cells = [fmt(res.get(c, {}).get("score")) for c in cols]
-        print(f"| {world} | {METRIC[world]} | {' | '.join(cells)} | "
-              f"{res['baseline']['setting'][0]} |")
+        print(
+            f"| {world} | {METRIC[world]} | {' | '.join(cells)} | {res['baseline']['setting'][0]} |"
+        )
         if world in BANDITS:
             cells = [fmt(res.get(c, {}).get("regret")) for c in cols]
             print(f"| {world} | regret | {' | '.join(cells)} | |")
@@ -736,8 +770,10 @@ def check_targets(results: dict) -> None:
             line(pr <= br, f"{world}: regret {pr:.0f} <= tuned baseline's {br:.0f}")
         if world == "frozenlake":
             r, b = np.mean(res["random"]["score"]), np.mean(res["baseline"]["score"])
-            line(p >= b and p > 3 * r + 0.05,
-                 f"frozenlake: success {p:.3f} >= tabular {b:.3f}, well above random {r:.3f}")
+            line(
+                p >= b and p > 3 * r + 0.05,
+                f"frozenlake: success {p:.3f} >= tabular {b:.3f}, well above random {r:.3f}",
+            )
         if world == "cartpole":
             r = np.mean(res["random"]["score"])
             line(p > 1.5 * r, f"cartpole: {p:.1f} steps balanced, random {r:.1f}")
@@ -746,8 +782,11 @@ def check_targets(results: dict) -> None:
 # ============================================================== speed
 def speed(runner: FnCRunner, steps: int) -> None:
     """Lock-step decisions/s (observe, predict, choose, act) of each planner."""
-    print(f"\nLock-step decisions/s over loopback ({runner.backend}), contextual world, "
-          f"{steps:,} decisions:")
+    print(
+        f"\nLock-step decisions/s over loopback ({runner.backend}), contextual world, "
+        f"{steps:,} decisions:"
+    )
+
     class Fixed:
         """No planning at all (always action 0, no outcomes): the loop's own cost."""
 
@@ -759,8 +798,7 @@ def speed(runner: FnCRunner, steps: int) -> None:
         t0 = time.monotonic()
         runner.bandit(world, make(0), steps)
         rate = steps / (time.monotonic() - t0)
-        print(f"  {p}: {rate:,.0f} decisions/s "
-              f"({'PASS' if rate >= 1000 else 'MISS'} >= 1,000)")
+        print(f"  {p}: {rate:,.0f} decisions/s ({'PASS' if rate >= 1000 else 'MISS'} >= 1,000)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -771,8 +809,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--planners", default=",".join(PLANNERS))
     ap.add_argument("--backend", choices=("daemon", "model"), default="daemon")
     ap.add_argument("--params", default="{}", help="instance params (JSON); default: none")
-    ap.add_argument("--planner-args", default="{}",
-                    help="keyword arguments of Planner (JSON), to measure other settings")
+    ap.add_argument(
+        "--planner-args",
+        default="{}",
+        help="keyword arguments of Planner (JSON), to measure other settings",
+    )
     ap.add_argument("--quick", action="store_true", help="2,000 steps x 2 seeds")
     ap.add_argument("--speed", action="store_true", help="only the decisions/s figures")
     ap.add_argument("--json", help="also write the results to this file")
@@ -810,8 +851,9 @@ def main(argv: list[str] | None = None) -> int:
         for w in worlds:
             results[w] = evaluate_world(w, runner, planners, args.steps, seeds, log)
         print_table(results, planners, args.steps, seeds)
-        print(f"\nbackend {args.backend}, params {params or 'default'}; "
-              f"{time.monotonic() - t0:.0f} s")
+        print(
+            f"\nbackend {args.backend}, params {params or 'default'}; {time.monotonic() - t0:.0f} s"
+        )
         check_targets(results)
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=1, default=str))

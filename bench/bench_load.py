@@ -37,16 +37,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=300, help="observed steps per instance")
     ap.add_argument("--agents", type=int, default=4, help="agent processes")
     ap.add_argument("--planners", type=int, default=4, help="planner threads (own sessions)")
-    ap.add_argument("--idle-seconds", type=float, default=3.0,
-                    help="planners query this long before the stream (idle baseline)")
+    ap.add_argument(
+        "--idle-seconds",
+        type=float,
+        default=3.0,
+        help="planners query this long before the stream (idle baseline)",
+    )
     ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--timeout", type=float, default=120.0,
-                    help="longest wait for every step to be counted (s)")
+    ap.add_argument(
+        "--timeout", type=float, default=120.0, help="longest wait for every step to be counted (s)"
+    )
     ap.add_argument("--daemon-config", metavar="TOML", help="service config for the daemon")
-    ap.add_argument("--zenoh-runtime", metavar="RON",
-                    help="ZENOH_RUNTIME for the daemon only, e.g. '(rx: (worker_threads: 8))'")
-    ap.add_argument("--planner-interval-ms", type=float, default=0.0,
-                    help="pause of each planner between queries (default 0: back to back)")
+    ap.add_argument(
+        "--zenoh-runtime",
+        metavar="RON",
+        help="ZENOH_RUNTIME for the daemon only, e.g. '(rx: (worker_threads: 8))'",
+    )
+    ap.add_argument(
+        "--planner-interval-ms",
+        type=float,
+        default=0.0,
+        help="pause of each planner between queries (default 0: back to back)",
+    )
     ap.add_argument("--quick", action="store_true", help="50 steps, 1 s idle baseline")
     args = ap.parse_args(argv)
     if args.quick:
@@ -54,13 +66,20 @@ def main(argv: list[str] | None = None) -> int:
     plans = make_plans(args.instances, seed=args.seed)
     with tempfile.TemporaryDirectory(prefix="fnc-load-") as tmp:
         env = {"ZENOH_RUNTIME": args.zenoh_runtime} if args.zenoh_runtime else None
-        d = start_daemon(Path(tmp) / "data", service_id="load", config_file=args.daemon_config,
-                         env=env)
+        d = start_daemon(
+            Path(tmp) / "data", service_id="load", config_file=args.daemon_config, env=env
+        )
         try:
-            run = run_scenario(d, plans, steps=args.steps, agents=args.agents,
-                               planners=args.planners, idle_seconds=args.idle_seconds,
-                               timeout=args.timeout,
-                               planner_interval=args.planner_interval_ms / 1000.0)
+            run = run_scenario(
+                d,
+                plans,
+                steps=args.steps,
+                agents=args.agents,
+                planners=args.planners,
+                idle_seconds=args.idle_seconds,
+                timeout=args.timeout,
+                planner_interval=args.planner_interval_ms / 1000.0,
+            )
         except TimeoutError as exc:  # steps lost (or a daemon far too slow): say so, exit 1
             print(f"FAILED: {exc}\ndaemon log tail:\n{d.log()[-2000:]}")
             return 1
@@ -76,21 +95,31 @@ def main(argv: list[str] | None = None) -> int:
     steps = sum(i["counters"]["steps"] for i in run.infos.values())
     dups = sum(i["counters"]["duplicates"] for i in run.infos.values())
     rejected = sum(i["counters"]["rejected"] for i in run.infos.values())
-    print(f"\nfnc-service under load: {args.instances} instances, {args.agents} agent processes, "
-          f"{args.planners} planner sessions (pause {args.planner_interval_ms:g} ms), "
-          f"{os.cpu_count()} cores"
-          + (f", daemon ZENOH_RUNTIME={args.zenoh_runtime}" if args.zenoh_runtime else ""))
-    print(f"stream   {run.sent:,} messages ({steps:,} steps, {dups:,} resends recognised, "
-          f"{rejected} rejected) in {run.stream_seconds:.2f} s = "
-          f"{run.sent / run.stream_seconds:,.0f} msgs/s, {steps / run.stream_seconds:,.0f} "
-          f"steps/s")
-    print(f"predict  idle        p50 {i50:7.2f} ms  p99 {i99:7.2f} ms  "
-          f"({len(run.idle_latencies):,} queries)")
-    print(f"predict  under load  p50 {l50:7.2f} ms  p99 {l99:7.2f} ms  "
-          f"({len(run.latencies):,} queries, {len(run.latencies) / run.stream_seconds:,.0f}/s)")
-    print(f"exactness: {len(run.replies):,} replies and {len(run.infos)} final states checked "
-          f"against in-process models: "
-          + ("all equal" if not problems else f"{len(problems)} PROBLEMS"))
+    print(
+        f"\nfnc-service under load: {args.instances} instances, {args.agents} agent processes, "
+        f"{args.planners} planner sessions (pause {args.planner_interval_ms:g} ms), "
+        f"{os.cpu_count()} cores"
+        + (f", daemon ZENOH_RUNTIME={args.zenoh_runtime}" if args.zenoh_runtime else "")
+    )
+    print(
+        f"stream   {run.sent:,} messages ({steps:,} steps, {dups:,} resends recognised, "
+        f"{rejected} rejected) in {run.stream_seconds:.2f} s = "
+        f"{run.sent / run.stream_seconds:,.0f} msgs/s, {steps / run.stream_seconds:,.0f} "
+        f"steps/s"
+    )
+    print(
+        f"predict  idle        p50 {i50:7.2f} ms  p99 {i99:7.2f} ms  "
+        f"({len(run.idle_latencies):,} queries)"
+    )
+    print(
+        f"predict  under load  p50 {l50:7.2f} ms  p99 {l99:7.2f} ms  "
+        f"({len(run.latencies):,} queries, {len(run.latencies) / run.stream_seconds:,.0f}/s)"
+    )
+    print(
+        f"exactness: {len(run.replies):,} replies and {len(run.infos)} final states checked "
+        f"against in-process models: "
+        + ("all equal" if not problems else f"{len(problems)} PROBLEMS")
+    )
     for p in problems[:20]:
         print("  " + p)
     if code != 0:

@@ -82,8 +82,12 @@ def _bandwidth() -> dict:
         t0 = time.perf_counter()
         np.copyto(dst, src)
         copies.append(2 * src.nbytes / (time.perf_counter() - t0) / 1e9)
-    return {"read_best": max(reads), "read_median": statistics.median(reads),
-            "copy_best": max(copies), "copy_median": statistics.median(copies)}
+    return {
+        "read_best": max(reads),
+        "read_median": statistics.median(reads),
+        "copy_best": max(copies),
+        "copy_median": statistics.median(copies),
+    }
 
 
 def _traffic_ours(model, s_next, outcomes: bool = True) -> dict:
@@ -99,9 +103,11 @@ def _traffic_ours(model, s_next, outcomes: bool = True) -> dict:
     feats = np.flatnonzero(s_next > model._params["outcome_threshold"])
     prow = (feats[:, None] * n2 + np.arange(n2)).ravel()
     if hasattr(t, "_slot"):
+
         def row_bytes(r, per_dense):
             dense = t._slot[r] >= 0
             return int(np.count_nonzero(dense)) * per_dense + int(t._length[r][~dense].sum()) * 10
+
         predict = row_bytes(prow, 8 * m) if outcomes else 0
         update = row_bytes(sel, 2 * LINE * n_c) if n_c else 0
     else:  # a dense store: every row dense
@@ -109,10 +115,16 @@ def _traffic_ours(model, s_next, outcomes: bool = True) -> dict:
         update = sel.size * 2 * LINE * n_c
     k = model.n_rewards
     arrays = 8 * rows * (4 + 1 + 2 + 2 * k)  # act (x, occ r/w), select, rewards (x, occ, q r/w)
-    return {"predict": predict, "update": update, "table": predict + update, "arrays": arrays,
-            "rows_updated": int(sel.size), "x_nonzero": int(np.count_nonzero(x)),
-            "x_subnormal": int(np.count_nonzero((x > 0) & (x < np.finfo(float).tiny))),
-            "entries": int(t.nnz)}
+    return {
+        "predict": predict,
+        "update": update,
+        "table": predict + update,
+        "arrays": arrays,
+        "rows_updated": int(sel.size),
+        "x_nonzero": int(np.count_nonzero(x)),
+        "x_subnormal": int(np.count_nonzero((x > 0) & (x < np.finfo(float).tiny))),
+        "entries": int(t.nnz),
+    }
 
 
 def _traffic_ref(model, s_next) -> dict:
@@ -123,8 +135,12 @@ def _traffic_ref(model, s_next) -> dict:
     n_c = int(np.count_nonzero(s_next > THRESHOLD))
     predict = int(np.count_nonzero(s_next > THRESHOLD)) * n2 * 8 * m
     update = n_pairs * n_c * 2 * LINE
-    return {"predict": predict, "update": update, "table": predict + update,
-            "rows_updated": n_pairs}
+    return {
+        "predict": predict,
+        "update": update,
+        "table": predict + update,
+        "rows_updated": n_pairs,
+    }
 
 
 def _worker(impl: str, checkpoints: list[int]) -> dict:
@@ -141,6 +157,7 @@ def _worker(impl: str, checkpoints: list[int]) -> dict:
             model.update_sensors_and_rewards(sensors, rewards)
             model.predict()
             model.update_actions(actions)
+
         traffic = _traffic_ref
     else:
         from fnc_service.model import Cartographer
@@ -182,6 +199,7 @@ def _worker(impl: str, checkpoints: list[int]) -> dict:
     out = {"impl": impl, "trace": trace["sha256"], "points": points}
     if impl != "ref":
         from fnc_service.model import kernels
+
         out["kernels"] = kernels.kernel_path()
     return out
 
@@ -210,8 +228,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="500,1000 steps, one round")
     ap.add_argument("--json", help="write every round's raw figures to this file as it ends")
     ap.add_argument("--from-json", help="print the tables of a file --json wrote, and exit")
-    ap.add_argument("--worker", choices=["ref", "compat", "paper", "light", "bandwidth"],
-                    help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--worker", choices=["ref", "compat", "paper", "light", "bandwidth"], help=argparse.SUPPRESS
+    )
     args = ap.parse_args(argv)
     checkpoints = [500, 1000] if args.quick else [int(v) for v in args.steps.split(",")]
     if args.quick:
@@ -230,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
 
     ref_py = _ref_python()
     if ref_py is None:
-        print("bench_long_traces: .venv-ref is absent: run `python tools/ref_env.py --ensure`",
-              file=sys.stderr)
+        print(
+            "bench_long_traces: .venv-ref is absent: run `python tools/ref_env.py --ensure`",
+            file=sys.stderr,
+        )
         return 1
     modes = [v for v in args.modes.split(",") if v]
     steps_arg = ["--steps", ",".join(map(str, checkpoints))]
@@ -247,9 +268,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(rounds, indent=1))
         last = {name: r[name]["points"][-1] for name in ["ref", *modes]}
-        print(f"round {rnd + 1}/{args.repeat}: read bandwidth {r['bw']['read_best']:.1f} GB/s, "
-              + ", ".join(f"{name} {p['steps'] / p['wall']:,.0f}" for name, p in last.items())
-              + f" steps/s over {max(checkpoints)} steps", flush=True)
+        print(
+            f"round {rnd + 1}/{args.repeat}: read bandwidth {r['bw']['read_best']:.1f} GB/s, "
+            + ", ".join(f"{name} {p['steps'] / p['wall']:,.0f}" for name, p in last.items())
+            + f" steps/s over {max(checkpoints)} steps",
+            flush=True,
+        )
 
     _report(rounds, checkpoints, modes)
     return 0
@@ -260,12 +284,18 @@ def _report(rounds: list[dict], checkpoints: list[int], modes: list[str]) -> Non
     cp = [r["bw"]["copy_best"] for r in rounds]
     print()
     kern = rounds[0][modes[0]]["kernels"] if modes else "-"
-    print(f"read bandwidth (numpy sum of 256 MiB, best of 5 per round): {_spread(bw, '.1f')} "
-          f"GB/s; copy (read + write): {_spread(cp, '.1f')} GB/s; kernels: {kern}")
-    print(f"{len(rounds)} round(s); figures: median (min-max) over rounds; ratio = ours / ref of "
-          "the same round")
-    head = (f"{'run':7s} {'steps':>6s} {'steps/s (wall)':>22s} {'ratio wall':>18s} "
-            f"{'ratio CPU':>18s} {'table KB/step':>13s} {'limit us':>8s} {'% of limit':>10s}")
+    print(
+        f"read bandwidth (numpy sum of 256 MiB, best of 5 per round): {_spread(bw, '.1f')} "
+        f"GB/s; copy (read + write): {_spread(cp, '.1f')} GB/s; kernels: {kern}"
+    )
+    print(
+        f"{len(rounds)} round(s); figures: median (min-max) over rounds; ratio = ours / ref of "
+        "the same round"
+    )
+    head = (
+        f"{'run':7s} {'steps':>6s} {'steps/s (wall)':>22s} {'ratio wall':>18s} "
+        f"{'ratio CPU':>18s} {'table KB/step':>13s} {'limit us':>8s} {'% of limit':>10s}"
+    )
     print(head)
     print("-" * len(head))
     for i, n in enumerate(checkpoints):
@@ -276,35 +306,65 @@ def _report(rounds: list[dict], checkpoints: list[int], modes: list[str]) -> Non
             if name == "ref":
                 rw = rc = "-"
             else:
-                rw = _spread([p["steps"] / p["wall"] / (q["steps"] / q["wall"])
-                              for p, q in zip(pts, refs, strict=True)], ".1f") + "x"
-                rc = _spread([p["steps"] / p["cpu"] / (q["steps"] / q["cpu"])
-                              for p, q in zip(pts, refs, strict=True)], ".1f") + "x"
+                rw = (
+                    _spread(
+                        [
+                            p["steps"] / p["wall"] / (q["steps"] / q["wall"])
+                            for p, q in zip(pts, refs, strict=True)
+                        ],
+                        ".1f",
+                    )
+                    + "x"
+                )
+                rc = (
+                    _spread(
+                        [
+                            p["steps"] / p["cpu"] / (q["steps"] / q["cpu"])
+                            for p, q in zip(pts, refs, strict=True)
+                        ],
+                        ".1f",
+                    )
+                    + "x"
+                )
             table = statistics.median(p["table"] for p in pts)
             # least time the table traffic takes at this round's read bandwidth, over the
             # CPU time of one step (the step time least inflated by other load)
-            limit = [p["table"] / (r["bw"]["read_best"] * 1e9) * 1e6 for p, r in
-                     zip(pts, rounds, strict=True)]
-            frac = [lim / (p["cpu"] / p["steps"] * 1e6) * 100 for lim, p in
-                    zip(limit, pts, strict=True)]
-            print(f"{name:7s} {n:>6d} {_spread(rate, ',.0f'):>22s} {rw:>18s} {rc:>18s} "
-                  f"{table / 1024:>13,.0f} {statistics.median(limit):>8.0f} "
-                  f"{_spread(frac, '.0f'):>10s}")
+            limit = [
+                p["table"] / (r["bw"]["read_best"] * 1e9) * 1e6
+                for p, r in zip(pts, rounds, strict=True)
+            ]
+            frac = [
+                lim / (p["cpu"] / p["steps"] * 1e6) * 100 for lim, p in zip(limit, pts, strict=True)
+            ]
+            print(
+                f"{name:7s} {n:>6d} {_spread(rate, ',.0f'):>22s} {rw:>18s} {rc:>18s} "
+                f"{table / 1024:>13,.0f} {statistics.median(limit):>8.0f} "
+                f"{_spread(frac, '.0f'):>10s}"
+            )
     print()
-    print("details at each checkpoint (median over rounds): predict / update = table bytes of "
-          "the outcome rows and of eq 7; rows = pairs updated by eq 7; X>0 and subnormal X = "
-          "trace entries")
+    print(
+        "details at each checkpoint (median over rounds): predict / update = table bytes of "
+        "the outcome rows and of eq 7; rows = pairs updated by eq 7; X>0 and subnormal X = "
+        "trace entries"
+    )
     for i, n in enumerate(checkpoints):
         for name in ["ref", *modes]:
             pts = [r[name]["points"][i] for r in rounds]
-            med = {key: statistics.median(p[key] for p in pts) for key in pts[0]
-                   if isinstance(pts[0][key], int | float)}
+            med = {
+                key: statistics.median(p[key] for p in pts)
+                for key in pts[0]
+                if isinstance(pts[0][key], int | float)
+            }
             extra = ""
             if "x_nonzero" in med:
-                extra = (f", X>0 {med['x_nonzero']:,.0f}, subnormal X {med['x_subnormal']:,.0f}, "
-                         f"entries {med['entries']:,.0f}, arrays {med['arrays'] / 1024:,.0f} KB")
-            print(f"  {name:7s} {n:>6d}: predict {med['predict'] / 1024:,.0f} KB, update "
-                  f"{med['update'] / 1024:,.0f} KB, rows {med['rows_updated']:,.0f}{extra}")
+                extra = (
+                    f", X>0 {med['x_nonzero']:,.0f}, subnormal X {med['x_subnormal']:,.0f}, "
+                    f"entries {med['entries']:,.0f}, arrays {med['arrays'] / 1024:,.0f} KB"
+                )
+            print(
+                f"  {name:7s} {n:>6d}: predict {med['predict'] / 1024:,.0f} KB, update "
+                f"{med['update'] / 1024:,.0f} KB, rows {med['rows_updated']:,.0f}{extra}"
+            )
 
 
 if __name__ == "__main__":

@@ -89,8 +89,10 @@ def main() -> int:
     ap.add_argument("--instances", type=int, default=100, help="instances in the scrape")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    insts = [Instance.create(InstanceSpec(name=f"i{n}", n_features=M, n_actions=N,
-                                          n_rewards=K)) for n in range(args.instances)]
+    insts = [
+        Instance.create(InstanceSpec(name=f"i{n}", n_features=M, n_actions=N, n_rewards=K))
+        for n in range(args.instances)
+    ]
     inst = insts[0]
     metrics = Metrics(_Service(insts))
     seq = iter(range(10**9))
@@ -98,8 +100,9 @@ def main() -> int:
 
     def step() -> None:
         s = next(seq)
-        inst.apply_message({"seq": s, "sensors": sensors[s % 64], "rewards": [0.1, 0.2],
-                            "actions": [1, 0, 0, 0]})
+        inst.apply_message(
+            {"seq": s, "sensors": sensors[s % 64], "rewards": [0.1, 0.2], "actions": [1, 0, 0, 0]}
+        )
 
     for _ in range(500):
         step()
@@ -113,17 +116,21 @@ def main() -> int:
         inst.predict(req)
         metrics.observe_predict(inst, time.perf_counter() - start)
 
-    print(f"fnc-service metrics cost (M={M} N={N} K={K}; {os.cpu_count()} cores; "
-          f"min over repeats)")
+    print(f"fnc-service metrics cost (M={M} N={N} K={K}; {os.cpu_count()} cores; min over repeats)")
     a, b = _pair(step, step, 1000, 15)
-    print(f"step (same code with or without metrics)   {a:8.2f} us   {b:8.2f} us   "
-          f"(noise floor x{b / a:.3f})")
+    print(
+        f"step (same code with or without metrics)   {a:8.2f} us   {b:8.2f} us   "
+        f"(noise floor x{b / a:.3f})"
+    )
     a, b = _pair(predict, predict_timed, 1000, 15)
-    print(f"predict without / with latency timing      {a:8.2f} us   {b:8.2f} us   "
-          f"(+{b - a:.2f} us, x{b / a:.3f})")
+    print(
+        f"predict without / with latency timing      {a:8.2f} us   {b:8.2f} us   "
+        f"(+{b - a:.2f} us, x{b / a:.3f})"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         fd = os.open(Path(tmp) / "seg", os.O_WRONLY | os.O_CREAT)
         try:
+
             def write_sync() -> None:
                 os.write(fd, b"x" * 64)
                 journal.fsync_segment(fd)
@@ -138,12 +145,16 @@ def main() -> int:
             a, b = _pair(write_sync, write_sync_timed, 100, 10)
         finally:
             os.close(fd)
-    print(f"journal write+fsync without / with timing  {a:8.2f} us   {b:8.2f} us   "
-          f"(x{b / a:.3f}; fsync dominates)")
+    print(
+        f"journal write+fsync without / with timing  {a:8.2f} us   {b:8.2f} us   "
+        f"(x{b / a:.3f}; fsync dominates)"
+    )
     scrape = _best(lambda: generate_latest(metrics.registry), 5, 5)
     size = len(generate_latest(metrics.registry))
-    print(f"one scrape of {args.instances} instances                 {scrape / 1000:8.2f} ms"
-          f"   ({size:,} bytes of text)")
+    print(
+        f"one scrape of {args.instances} instances                 {scrape / 1000:8.2f} ms"
+        f"   ({size:,} bytes of text)"
+    )
     return 0
 
 

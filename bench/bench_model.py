@@ -94,11 +94,23 @@ def make_trace(case: str, steps: int, seed: int = SEED) -> dict:
     rewards = rng.uniform(-1.0, 1.0, size=(steps, k))
     rewards[rng.random((steps, k)) < 0.3] = np.nan
     digest = hashlib.sha256()
-    for arr in (idx.astype(np.int64), val.astype(np.float64), action.astype(np.int64),
-                np.nan_to_num(rewards, nan=-99.0)):
+    for arr in (
+        idx.astype(np.int64),
+        val.astype(np.float64),
+        action.astype(np.int64),
+        np.nan_to_num(rewards, nan=-99.0),
+    ):
         digest.update(np.ascontiguousarray(arr).tobytes())
-    return {"m": m, "n": n, "k": k, "idx": idx, "val": val, "action": action,
-            "rewards": rewards, "sha256": digest.hexdigest()[:16]}
+    return {
+        "m": m,
+        "n": n,
+        "k": k,
+        "idx": idx,
+        "val": val,
+        "action": action,
+        "rewards": rewards,
+        "sha256": digest.hexdigest()[:16],
+    }
 
 
 def _inputs(trace: dict, t: int):
@@ -152,6 +164,7 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
             model.predict()
             model.update_actions(actions)
     else:
+
         def build(mm, nn, kk):
             return _ours(case, mm, nn, kk)
 
@@ -180,8 +193,13 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
         step(model, sensors, rewards, actions)
         elapsed += time.perf_counter() - t0
         cpu += time.process_time() - c0
-    row = {"case": case, "impl": impl, "steps": steps, "trace": trace["sha256"],
-           "python": f"{sys.version_info[0]}.{sys.version_info[1]}"}
+    row = {
+        "case": case,
+        "impl": impl,
+        "steps": steps,
+        "trace": trace["sha256"],
+        "python": f"{sys.version_info[0]}.{sys.version_info[1]}",
+    }
     if impl != "ref":
         from fnc_service.model import kernels
 
@@ -193,8 +211,13 @@ def _worker(case: str, impl: str, steps: int, measure: str) -> dict:
         tracemalloc.stop()
         row["tracemalloc_mb"] = peak / 2**20
     else:
-        row.update(seconds=elapsed, steps_per_s=steps / elapsed, peak_rss_mb=_rss_mb(),
-                   cpu_steps_per_s=steps / max(cpu, 1e-9), base_rss_mb=base_rss)
+        row.update(
+            seconds=elapsed,
+            steps_per_s=steps / elapsed,
+            peak_rss_mb=_rss_mb(),
+            cpu_steps_per_s=steps / max(cpu, 1e-9),
+            base_rss_mb=base_rss,
+        )
         nbytes = getattr(model, "nbytes", None)
         if nbytes is None and impl == "ref":
             nbytes = sum(v.nbytes for v in vars(model).values() if hasattr(v, "nbytes"))
@@ -212,8 +235,18 @@ def _ref_python() -> Path | None:
 
 
 def _spawn(python: str, case: str, impl: str, steps: int, measure: str) -> dict:
-    cmd = [python, str(Path(__file__).resolve()), "--worker", case, "--impl", impl,
-           "--steps", str(steps), "--measure", measure]
+    cmd = [
+        python,
+        str(Path(__file__).resolve()),
+        "--worker",
+        case,
+        "--impl",
+        impl,
+        "--steps",
+        str(steps),
+        "--measure",
+        measure,
+    ]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     if impl == "ours-np":
         env["FNC_NO_NUMBA"] = "1"  # fnc_service.model.transitions then takes its pure-numpy path
@@ -235,21 +268,35 @@ def _fmt(v, spec):
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="FNC model benchmark (issue 2)")
     parser.add_argument("--case", choices=[*CASES, "all"], default="all")
-    parser.add_argument("--steps", type=int, default=None, help="steps per case (default: "
-                        "compat 2000, drift 10000, small 20000)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="steps per case (default: compat 2000, drift 10000, small 20000)",
+    )
     parser.add_argument("--quick", action="store_true", help="short runs (smoke check)")
     parser.add_argument("--no-ref", action="store_true", help="skip the reference library")
     parser.add_argument("--no-tracemalloc", action="store_true", help="skip the tracemalloc run")
-    parser.add_argument("--repeat", type=int, default=1,
-                        help="timing runs per case; the fastest is kept (shared machines)")
+    parser.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="timing runs per case; the fastest is kept (shared machines)",
+    )
     parser.add_argument("--worker", choices=list(CASES), help=argparse.SUPPRESS)
-    parser.add_argument("--numba", choices=["both", "on", "off"], default="both",
-                        help="our model with numba kernels (on), the pure-numpy path (off, "
-                        "FNC_NO_NUMBA=1) or both (default), so numba must earn its place")
-    parser.add_argument("--impl", choices=["ours", "ours-np", "ref"], default="ours",
-                        help=argparse.SUPPRESS)
-    parser.add_argument("--measure", choices=["time", "mem"], default="time",
-                        help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--numba",
+        choices=["both", "on", "off"],
+        default="both",
+        help="our model with numba kernels (on), the pure-numpy path (off, "
+        "FNC_NO_NUMBA=1) or both (default), so numba must earn its place",
+    )
+    parser.add_argument(
+        "--impl", choices=["ours", "ours-np", "ref"], default="ours", help=argparse.SUPPRESS
+    )
+    parser.add_argument(
+        "--measure", choices=["time", "mem"], default="time", help=argparse.SUPPRESS
+    )
     args = parser.parse_args(argv)
 
     if args.worker:
@@ -267,51 +314,71 @@ def main(argv: list[str] | None = None) -> int:
             row = _best(sys.executable, case, impl, steps, args.repeat)
             # The pure-numpy path is slow under tracemalloc; its peak RSS is still printed.
             if not args.no_tracemalloc and (impl == "ours" or args.numba == "off"):
-                row["tracemalloc_mb"] = _spawn(sys.executable, case, impl, steps,
-                                               "mem")["tracemalloc_mb"]
+                row["tracemalloc_mb"] = _spawn(sys.executable, case, impl, steps, "mem")[
+                    "tracemalloc_mb"
+                ]
             rows.append(row)
             mine.append(row)
-            print(f"{case:7s} {impl} ({row.get('kernels', 'numpy')}): "
-                  f"{row['steps_per_s']:,.0f} steps/s over {steps} steps, "
-                  f"peak RSS {row['peak_rss_mb']:.1f} MB", flush=True)
+            print(
+                f"{case:7s} {impl} ({row.get('kernels', 'numpy')}): "
+                f"{row['steps_per_s']:,.0f} steps/s over {steps} steps, "
+                f"peak RSS {row['peak_rss_mb']:.1f} MB",
+                flush=True,
+            )
         if case == "compat":
             if ref_py is None:
-                print("compat  reference: skipped ("
-                      + ("--no-ref" if args.no_ref else ".venv-ref absent: run "
-                         "`python tools/ref_env.py --ensure`") + ")")
+                print(
+                    "compat  reference: skipped ("
+                    + (
+                        "--no-ref"
+                        if args.no_ref
+                        else ".venv-ref absent: run `python tools/ref_env.py --ensure`"
+                    )
+                    + ")"
+                )
             else:
                 ref = _best(str(ref_py), case, "ref", steps, args.repeat)
                 if not args.no_tracemalloc:
-                    ref["tracemalloc_mb"] = _spawn(str(ref_py), case, "ref", steps,
-                                                   "mem")["tracemalloc_mb"]
+                    ref["tracemalloc_mb"] = _spawn(str(ref_py), case, "ref", steps, "mem")[
+                        "tracemalloc_mb"
+                    ]
                 rows.append(ref)
                 for row in mine:
                     same = "same trace" if ref["trace"] == row["trace"] else "TRACE DIFFERS"
                     row["ratio"] = row["steps_per_s"] / ref["steps_per_s"]
                     row["cpu_ratio"] = row["cpu_steps_per_s"] / ref["cpu_steps_per_s"]
-                    print(f"compat  naive-cartographer 3.0.1 (Python {ref['python']}, own "
-                          f"process): {ref['steps_per_s']:,.0f} steps/s, {same}; "
-                          f"{row['impl']}/ref = {row['ratio']:.1f}x wall, "
-                          f"{row['cpu_ratio']:.1f}x CPU", flush=True)
+                    print(
+                        f"compat  naive-cartographer 3.0.1 (Python {ref['python']}, own "
+                        f"process): {ref['steps_per_s']:,.0f} steps/s, {same}; "
+                        f"{row['impl']}/ref = {row['ratio']:.1f}x wall, "
+                        f"{row['cpu_ratio']:.1f}x CPU",
+                        flush=True,
+                    )
 
     print()
-    print("steps/s = wall clock around observe+predict+act; CPU st/s = the same by process "
-          "CPU time (less sensitive to other load); ratio = ours/reference, wall clock\n"
-          "peak RSS = ru_maxrss of the timing process; base RSS = VmRSS before the model; "
-          "tracemalloc = peak Python+numpy allocations (separate run); model = nbytes")
-    head = (f"{'case':7s} {'impl':7s} {'steps':>6s} {'steps/s':>10s} {'CPU st/s':>10s} "
-            f"{'ratio':>6s} "
-            f"{'peak RSS MB':>11s} {'base RSS':>8s} {'tracemalloc MB':>14s} "
-            f"{'model MB':>8s}  target")
+    print(
+        "steps/s = wall clock around observe+predict+act; CPU st/s = the same by process "
+        "CPU time (less sensitive to other load); ratio = ours/reference, wall clock\n"
+        "peak RSS = ru_maxrss of the timing process; base RSS = VmRSS before the model; "
+        "tracemalloc = peak Python+numpy allocations (separate run); model = nbytes"
+    )
+    head = (
+        f"{'case':7s} {'impl':7s} {'steps':>6s} {'steps/s':>10s} {'CPU st/s':>10s} "
+        f"{'ratio':>6s} "
+        f"{'peak RSS MB':>11s} {'base RSS':>8s} {'tracemalloc MB':>14s} "
+        f"{'model MB':>8s}  target"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['case']:7s} {r['impl']:7s} {r['steps']:>6d} {r['steps_per_s']:>10,.0f} "
-              f"{r['cpu_steps_per_s']:>10,.0f} "
-              f"{_fmt(r.get('ratio'), '>5.1f') + ('x' if r.get('ratio') else ''):>6s} "
-              f"{r['peak_rss_mb']:>11.1f} {r['base_rss_mb']:>8.1f} "
-              f"{_fmt(r.get('tracemalloc_mb'), '>14.1f'):>14s} {r['model_mb']:>8.1f}  "
-              f"{'(reference)' if r['impl'] == 'ref' else TARGETS[r['case']]}")
+        print(
+            f"{r['case']:7s} {r['impl']:7s} {r['steps']:>6d} {r['steps_per_s']:>10,.0f} "
+            f"{r['cpu_steps_per_s']:>10,.0f} "
+            f"{_fmt(r.get('ratio'), '>5.1f') + ('x' if r.get('ratio') else ''):>6s} "
+            f"{r['peak_rss_mb']:>11.1f} {r['base_rss_mb']:>8.1f} "
+            f"{_fmt(r.get('tracemalloc_mb'), '>14.1f'):>14s} {r['model_mb']:>8.1f}  "
+            f"{'(reference)' if r['impl'] == 'ref' else TARGETS[r['case']]}"
+        )
     return 0
 
 

@@ -68,8 +68,7 @@ def _conf(mode: str, *, listen: int | None = None, connect: int | None = None) -
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(
-        [f"tcp/127.0.0.1:{listen}"] if listen else []))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen}"] if listen else []))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
         conf.insert_json5("connect/timeout_ms", "10000")
@@ -142,10 +141,13 @@ def role_daemon(a: argparse.Namespace) -> None:
         if a.mech == "advanced":
             keep.append(s.liveliness().declare_subscriber(f"{KEY}/@adv/**", on_token, history=True))
             sub = zx.declare_advanced_subscriber(
-                s, KEY, on_sample,
+                s,
+                KEY,
+                on_sample,
                 history=zx.HistoryConfig(detect_late_publishers=True),
                 recovery=zx.RecoveryConfig(heartbeat=True),
-                subscriber_detection=True)
+                subscriber_detection=True,
+            )
             keep.append(sub.sample_miss_listener(lambda m: _err(f"MISS {m.nb} {m.source}")))
         else:
             sub = s.declare_subscriber(KEY, on_sample)
@@ -178,20 +180,31 @@ def role_pub(a: argparse.Namespace) -> None:
     zenoh.init_log_from_env_or("warn")
     rng = np.random.default_rng(0)
     # A realistic step (16 sensors, 1 reward, 4 actions): ~200 B of msgpack.
-    msgs = [msgpack.packb({"seq": i, "sensors": rng.random(16).tolist(),
-                           "rewards": [float(rng.random())],
-                           "actions": (rng.random(4) < 0.5).astype(int).tolist()})
-            for i in range(a.n)]
+    msgs = [
+        msgpack.packb(
+            {
+                "seq": i,
+                "sensors": rng.random(16).tolist(),
+                "rewards": [float(rng.random())],
+                "actions": (rng.random(4) < 0.5).astype(int).tolist(),
+            }
+        )
+        for i in range(a.n)
+    ]
     block, rel = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
     stats: dict = {"bytes": len(msgs[0]), "resent": 0, "resends": 0, "acks": 0}
     conf = _conf("client", connect=a.connect)
     with zenoh.open(conf) as s, zenoh.open(conf) as qs:
         if a.mech == "advanced":
             pub = zx.declare_advanced_publisher(
-                s, KEY, congestion_control=block, reliability=rel,
+                s,
+                KEY,
+                congestion_control=block,
+                reliability=rel,
                 cache=zx.CacheConfig(max_samples=a.cache),
                 sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5),
-                publisher_detection=True)
+                publisher_detection=True,
+            )
         else:
             pub = s.declare_publisher(KEY, congestion_control=block, reliability=rel)
         # A put-less publisher on the same key only to watch the route (the advanced
@@ -235,8 +248,12 @@ def role_pub(a: argparse.Namespace) -> None:
                 with lock:
                     while box and box[0][0] <= last:
                         box.popleft()
-                    stale = box and not flags["need_resend"] and done.is_set() and \
-                        time.monotonic() - flags.get("last_progress", 0) > 1.0
+                    stale = (
+                        box
+                        and not flags["need_resend"]
+                        and done.is_set()
+                        and time.monotonic() - flags.get("last_progress", 0) > 1.0
+                    )
                     if flags["need_resend"] or stale:
                         for _, m in box:
                             pub.put(m)
@@ -295,9 +312,13 @@ class Proc:
     def __init__(self, log: Path, *args: str | int) -> None:
         self.log = open(log, "ab")
         self.p = subprocess.Popen(
-            [sys.executable, __file__, *map(str, args)], stdout=subprocess.PIPE,
-            stderr=self.log, stdin=subprocess.DEVNULL, text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            [sys.executable, __file__, *map(str, args)],
+            stdout=subprocess.PIPE,
+            stderr=self.log,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
         self.lines: list[str] = []
         self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()
@@ -364,9 +385,23 @@ def run_one(scenario: str, mech: str, a: argparse.Namespace, tmp: Path, run: int
     try:
         dmn = daemon()
         rly = relay() if scenario == "link" else None
-        pub = Proc(log, "--role", "pub", "--mech", mech, "--connect",
-                   r_port if rly else d_port, "--n", a.messages, "--rate", rate,
-                   "--cache", a.cache or a.messages, "--outbox", a.outbox)
+        pub = Proc(
+            log,
+            "--role",
+            "pub",
+            "--mech",
+            mech,
+            "--connect",
+            r_port if rly else d_port,
+            "--n",
+            a.messages,
+            "--rate",
+            rate,
+            "--cache",
+            a.cache or a.messages,
+            "--outbox",
+            a.outbox,
+        )
         procs.append(pub)
         t0 = float(pub.wait_for("START", 30).split()[1])
         if scenario != "none":
@@ -406,11 +441,19 @@ def run_one(scenario: str, mech: str, a: argparse.Namespace, tmp: Path, run: int
     warns = [ln for ln in text.splitlines() if " WARN " in ln or " ERROR " in ln]
     advkeys = sorted({ln.split()[1] for ln in text.splitlines() if ln.startswith("ADVKEY ")})
     return {
-        "scenario": scenario, "mech": mech, "n": a.messages, "unique": uniq,
-        "lost": a.messages - uniq, "dups": len(recs) - uniq,
-        "rate": uniq / max(t_end - t0, 1e-9), "misses": misses, "warns": len(warns),
+        "scenario": scenario,
+        "mech": mech,
+        "n": a.messages,
+        "unique": uniq,
+        "lost": a.messages - uniq,
+        "dups": len(recs) - uniq,
+        "rate": uniq / max(t_end - t0, 1e-9),
+        "misses": misses,
+        "warns": len(warns),
         "warn_sample": sorted({w.split(" ", 3)[-1][:140] for w in warns})[:4],
-        "advkeys": advkeys, "rss_mb": sent.get("rss_mb"), "resent": sent.get("resent"),
+        "advkeys": advkeys,
+        "rss_mb": sent.get("rss_mb"),
+        "resent": sent.get("resent"),
         "bytes": sent.get("bytes"),
         "first_after": first_after,
         "outage_s": (outage["back"] - outage["killed"]) if outage else 0.0,
@@ -423,11 +466,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--messages", type=int, default=10000, help="messages per run")
     ap.add_argument("--rate", type=int, default=1000, help="msgs/s in outage scenarios")
     ap.add_argument("--quick", action="store_true", help="5,000 messages, shorter settle")
-    ap.add_argument("--cache", type=int, default=0,
-                    help="advanced publisher cache max_samples (0: = --messages)")
+    ap.add_argument(
+        "--cache",
+        type=int,
+        default=0,
+        help="advanced publisher cache max_samples (0: = --messages)",
+    )
     ap.add_argument("--outbox", type=int, default=10000, help="outbox capacity")
-    ap.add_argument("--outage", type=float, default=1.5,
-                    help="s between SIGKILL and restart (router open adds ~0.5 s)")
+    ap.add_argument(
+        "--outage",
+        type=float,
+        default=1.5,
+        help="s between SIGKILL and restart (router open adds ~0.5 s)",
+    )
     ap.add_argument("--cut-at", type=float, default=0.3, help="fraction of the stream")
     ap.add_argument("--settle", type=float, default=4.0, help="s without progress = done")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -465,20 +516,26 @@ def main(argv: list[str] | None = None) -> int:
             print(f"logs and records kept in {tmp}")
         else:
             shutil.rmtree(tmp, ignore_errors=True)
-    print(f"\nN={a.messages} msgs of {rows[0]['bytes']} B; outage scenarios paced at "
-          f"{a.rate}/s, cut at {a.cut_at:.0%} of the stream; advanced cache "
-          f"max_samples={a.cache or a.messages}; outbox capacity {a.outbox}")
-    hdr = (f"{'scenario':8s} {'mechanism':9s} {'outage':>6s} {'unique':>6s} {'lost':>6s} "
-           f"{'dups':>6s} {'1st-after':>9s} {'resent':>6s} {'msg/s':>8s} "
-           f"{'misses':>6s} {'warn':>4s} {'pubRSS':>7s}")
+    print(
+        f"\nN={a.messages} msgs of {rows[0]['bytes']} B; outage scenarios paced at "
+        f"{a.rate}/s, cut at {a.cut_at:.0%} of the stream; advanced cache "
+        f"max_samples={a.cache or a.messages}; outbox capacity {a.outbox}"
+    )
+    hdr = (
+        f"{'scenario':8s} {'mechanism':9s} {'outage':>6s} {'unique':>6s} {'lost':>6s} "
+        f"{'dups':>6s} {'1st-after':>9s} {'resent':>6s} {'msg/s':>8s} "
+        f"{'misses':>6s} {'warn':>4s} {'pubRSS':>7s}"
+    )
     print(hdr)
     print("-" * len(hdr))
     # 1st-after: the first seq any consumer recorded after the cut (0 = history replayed
     # from the start, cut point = gap refilled, later = gap skipped).
     for r in rows:
-        print(f"{r['scenario']:8s} {r['mech']:9s} {r['outage_s']:5.1f}s {r['unique']:6d} "
-              f"{r['lost']:6d} {r['dups']:6d} {r['first_after']:9d} {r['resent'] or 0:6d} "
-              f"{r['rate']:8.0f} {r['misses']:6d} {r['warns']:4d} {r['rss_mb'] or 0:6.0f}M")
+        print(
+            f"{r['scenario']:8s} {r['mech']:9s} {r['outage_s']:5.1f}s {r['unique']:6d} "
+            f"{r['lost']:6d} {r['dups']:6d} {r['first_after']:9d} {r['resent'] or 0:6d} "
+            f"{r['rate']:8.0f} {r['misses']:6d} {r['warns']:4d} {r['rss_mb'] or 0:6.0f}M"
+        )
     keys = sorted({k for r in rows for k in r["advkeys"]})
     if keys:
         print(f"\nliveliness tokens the advanced pub/sub declared (ACL must allow {KEY}/@adv/**):")

@@ -95,8 +95,14 @@ def _ok_payload(replies: list) -> bytes:
     return replies[0].ok.payload.to_bytes()
 
 
-def _time_queries(session: zenoh.Session, key: str, payload: bytes | None, n: int, *,
-                  max_seconds: float = float("inf")) -> list[float]:
+def _time_queries(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | None,
+    n: int,
+    *,
+    max_seconds: float = float("inf"),
+) -> list[float]:
     out = []
     end = time.perf_counter() + max_seconds
     for _ in range(n):
@@ -126,8 +132,13 @@ class _Child:
         env = {**os.environ, **extra}
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
         env.setdefault("RUST_LOG", "warn")
-        self.proc = subprocess.Popen([sys.executable, __file__, *args], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True, env=env)
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, *args],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         line = self.proc.stdout.readline()  # type: ignore[union-attr]
         if not line.startswith("ready"):
             self.proc.kill()
@@ -183,8 +194,11 @@ def flood_client(endpoint: str, key: str, start: int) -> None:
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     batch = 2_000
     with zenoh.open(client_config(endpoint)) as s:
-        pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                  reliability=zenoh.Reliability.RELIABLE)
+        pub = s.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         deadline = time.monotonic() + 10
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -231,8 +245,14 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def ingest_daemon(qs: zenoh.Session, ps: zenoh.Session, name: str, msgs: list[bytes],
-                  profile: str | None, pid: int) -> dict:
+def ingest_daemon(
+    qs: zenoh.Session,
+    ps: zenoh.Session,
+    name: str,
+    msgs: list[bytes],
+    profile: str | None,
+    pid: int,
+) -> dict:
     pub = step_publisher(ps, name)
     _wait_matching(pub)
     spy = _start_profile(profile, pid)
@@ -245,14 +265,24 @@ def ingest_daemon(qs: zenoh.Session, ps: zenoh.Session, name: str, msgs: list[by
     cpu = cpu_seconds(pid) - cpu0
     _stop_profile(spy, profile)
     pub.undeclare()
-    return {"rate": steps / (t_done - t0), "sent_s": t_sent, "sent": len(msgs), "counted": steps,
-            "cpu_us": cpu / max(steps, 1) * 1e6,
-            "dups": dups, "rejected": rej, "loss": len(msgs) - steps - dups - rej}
+    return {
+        "rate": steps / (t_done - t0),
+        "sent_s": t_sent,
+        "sent": len(msgs),
+        "counted": steps,
+        "cpu_us": cpu / max(steps, 1) * 1e6,
+        "dups": dups,
+        "rejected": rej,
+        "loss": len(msgs) - steps - dups - rej,
+    }
 
 
 def ingest_bare(qs: zenoh.Session, ps: zenoh.Session, msgs: list[bytes], pid: int) -> dict:
-    pub = ps.declare_publisher(BARE_STEP, congestion_control=zenoh.CongestionControl.BLOCK,
-                               reliability=zenoh.Reliability.RELIABLE)
+    pub = ps.declare_publisher(
+        BARE_STEP,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
     _wait_matching(pub)
 
     def read() -> tuple[int]:
@@ -267,9 +297,16 @@ def ingest_bare(qs: zenoh.Session, ps: zenoh.Session, msgs: list[bytes], pid: in
     t_done, (got,) = _wait_counted(lambda: (read()[0] - base,), len(msgs))
     cpu = cpu_seconds(pid) - cpu0
     pub.undeclare()
-    return {"rate": got / (t_done - t0), "sent_s": t_sent, "sent": len(msgs), "counted": got,
-            "cpu_us": cpu / max(got, 1) * 1e6,
-            "dups": 0, "rejected": 0, "loss": len(msgs) - got}
+    return {
+        "rate": got / (t_done - t0),
+        "sent_s": t_sent,
+        "sent": len(msgs),
+        "counted": got,
+        "cpu_us": cpu / max(got, 1) * 1e6,
+        "dups": 0,
+        "rejected": 0,
+        "loss": len(msgs) - got,
+    }
 
 
 def _wait_matching(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
@@ -286,14 +323,31 @@ def _start_profile(out: str | None, pid: int):
     spy = shutil.which("py-spy") or str(ROOT / ".venv" / "bin" / "py-spy")
     if not Path(spy).exists():
         raise SystemExit("--profile needs py-spy (pip install py-spy into .venv)")
-    fmt = "speedscope" if out.endswith(".json") else ("flamegraph" if out.endswith(".svg")
-                                                      else "raw")
+    fmt = (
+        "speedscope" if out.endswith(".json") else ("flamegraph" if out.endswith(".svg") else "raw")
+    )
     # FNC_PYSPY_ARGS replaces the default "--nonblocking" (e.g. "--native": Rust frames
     # too, at the price of pausing the daemon at each sample).
     extra = os.environ.get("FNC_PYSPY_ARGS", "--nonblocking").split()
-    proc = subprocess.Popen([spy, "record", "--pid", str(pid), "--threads", "--rate", "1000",
-                             "--format", fmt, "-o", out, *extra],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            spy,
+            "record",
+            "--pid",
+            str(pid),
+            "--threads",
+            "--rate",
+            "1000",
+            "--format",
+            fmt,
+            "-o",
+            out,
+            *extra,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(1.0)  # py-spy needs a moment to attach
     return proc
 
@@ -307,12 +361,17 @@ def _stop_profile(proc, out: str | None) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         _, err = proc.communicate()
-    print(f"py-spy profile written to {out}" if Path(out).exists()  # type: ignore[arg-type]
-          else f"py-spy failed: {err.strip()[-500:]}", file=sys.stderr)
+    print(
+        f"py-spy profile written to {out}"
+        if Path(out).exists()  # type: ignore[arg-type]
+        else f"py-spy failed: {err.strip()[-500:]}",
+        file=sys.stderr,
+    )
 
 
-def queries_interleaved(ds: zenoh.Session, bs: zenoh.Session, name: str, n: int,
-                        block: int = 250) -> tuple[list[float], list[float]]:
+def queries_interleaved(
+    ds: zenoh.Session, bs: zenoh.Session, name: str, n: int, block: int = 250
+) -> tuple[list[float], list[float]]:
     """``n`` daemon and ``n`` bare round trips, alternating blocks of ``block``."""
     req = codec.encode(predict_to_wire())
     d: list[float] = []
@@ -326,9 +385,16 @@ def queries_interleaved(ds: zenoh.Session, bs: zenoh.Session, name: str, n: int,
     return d, b
 
 
-def queries_under_flood(session: zenoh.Session, key: str, n: int, endpoint: str,
-                        flood_keys: list[str], read_count, *,
-                        max_seconds: float) -> tuple[list[float], int, float]:
+def queries_under_flood(
+    session: zenoh.Session,
+    key: str,
+    n: int,
+    endpoint: str,
+    flood_keys: list[str],
+    read_count,
+    *,
+    max_seconds: float,
+) -> tuple[list[float], int, float]:
     """Up to ``n`` round trips on ``key`` (at most ``max_seconds``) while one flood client
     process per entry of ``flood_keys`` publishes to it; returns (latencies, messages the
     receiver counted during the queries, their duration)."""
@@ -361,28 +427,51 @@ def run(args: argparse.Namespace) -> int:
     steps, queries = args.steps, args.queries
     msgs = make_steps(steps, seed=1)
     with tempfile.TemporaryDirectory(prefix="fnc-bench-") as tmp:
-        d = start_daemon(Path(tmp) / "data", service_id=SERVICE_ID,
-                         config_file=args.daemon_config, env=_server_env(args))
+        d = start_daemon(
+            Path(tmp) / "data",
+            service_id=SERVICE_ID,
+            config_file=args.daemon_config,
+            env=_server_env(args),
+        )
         bare = slow = None
         try:
             with zenoh.open(d.client_config()) as dq, zenoh.open(d.client_config()) as dp:
                 floods = [f"flood-{i}" for i in range(args.flooders)]
                 for name in ("ingest", "query", *floods):
-                    admin(dq, SERVICE_ID, "create", name=name, n_features=M, n_actions=N,
-                          n_rewards=K, **({"params": args.params} if args.params else {}))
+                    admin(
+                        dq,
+                        SERVICE_ID,
+                        "create",
+                        name=name,
+                        n_features=M,
+                        n_actions=N,
+                        n_rewards=K,
+                        **({"params": args.params} if args.params else {}),
+                    )
                 # A history, so that predict does real work and the reply has its real size.
                 qpub = step_publisher(dp, "query")
                 _wait_matching(qpub)
                 for m in make_steps(2_000, seed=2):
                     qpub.put(m)
                 _wait_counted(lambda: _counted(dq, "query"), 2_000)
-                reply_bytes = len(_ok_payload(list(dq.get(
-                    keys.predict("query"), payload=codec.encode(predict_to_wire()), timeout=5))))
+                reply_bytes = len(
+                    _ok_payload(
+                        list(
+                            dq.get(
+                                keys.predict("query"),
+                                payload=codec.encode(predict_to_wire()),
+                                timeout=5,
+                            )
+                        )
+                    )
+                )
 
                 bare_ep = f"tcp/127.0.0.1:{free_port()}"
                 bare = _Child("--bare-server", bare_ep, str(reply_bytes), env=_server_env(args))
-                with zenoh.open(client_config(bare_ep)) as bq, \
-                        zenoh.open(client_config(bare_ep)) as bp:
+                with (
+                    zenoh.open(client_config(bare_ep)) as bq,
+                    zenoh.open(client_config(bare_ep)) as bp,
+                ):
                     ing_b = ingest_bare(bq, bp, msgs, bare.proc.pid)
                     ing_d = ingest_daemon(dq, dp, "ingest", msgs, args.profile, d.proc.pid)
                     lat_d, lat_b = queries_interleaved(dq, bq, "query", queries)
@@ -392,19 +481,34 @@ def run(args: argparse.Namespace) -> int:
                         return codec.decode(_ok_payload(list(bq.get(BARE_COUNT, timeout=5))))
 
                     fl_d, fc_d, ft_d = queries_under_flood(
-                        dq, keys.predict("query"), nf, d.endpoint,
+                        dq,
+                        keys.predict("query"),
+                        nf,
+                        d.endpoint,
                         [keys.step(f) for f in floods],
                         lambda: sum(_counted(dq, f)[0] for f in floods),
-                        max_seconds=args.flood_seconds)
+                        max_seconds=args.flood_seconds,
+                    )
                     fl_b, fc_b, ft_b = queries_under_flood(
-                        bq, BARE_PREDICT, nf, bare_ep, [BARE_STEP] * args.flooders, bare_count,
-                        max_seconds=args.flood_seconds)
+                        bq,
+                        BARE_PREDICT,
+                        nf,
+                        bare_ep,
+                        [BARE_STEP] * args.flooders,
+                        bare_count,
+                        max_seconds=args.flood_seconds,
+                    )
                 # The same, with a bare subscriber that takes as long per message as the
                 # daemon did per step.
                 work_us = 1e6 / ing_d["rate"]
                 slow_ep = f"tcp/127.0.0.1:{free_port()}"
-                slow = _Child("--bare-server", slow_ep, str(reply_bytes), f"{work_us:.1f}",
-                              env=_server_env(args))
+                slow = _Child(
+                    "--bare-server",
+                    slow_ep,
+                    str(reply_bytes),
+                    f"{work_us:.1f}",
+                    env=_server_env(args),
+                )
                 with zenoh.open(client_config(slow_ep)) as sq:
                     _time_queries(sq, BARE_PREDICT, None, 50)
 
@@ -412,8 +516,14 @@ def run(args: argparse.Namespace) -> int:
                         return codec.decode(_ok_payload(list(sq.get(BARE_COUNT, timeout=5))))
 
                     fl_s, fc_s, ft_s = queries_under_flood(
-                        sq, BARE_PREDICT, nf, slow_ep, [BARE_STEP] * args.flooders, slow_count,
-                        max_seconds=args.flood_seconds)
+                        sq,
+                        BARE_PREDICT,
+                        nf,
+                        slow_ep,
+                        [BARE_STEP] * args.flooders,
+                        slow_count,
+                        max_seconds=args.flood_seconds,
+                    )
         finally:
             if bare is not None:
                 bare.finish()
@@ -429,34 +539,76 @@ def run(args: argparse.Namespace) -> int:
     f50b, f99b = percentiles(fl_b)
     f50s, f99s = percentiles(fl_s)
     rows = [
-        ("ingest steps/s (1 client)", f"{ing_d['rate']:,.0f}", f"{ing_b['rate']:,.0f}",
-         f"{ing_d['rate'] / ing_b['rate']:.2f}",
-         f">= {TARGET_STEPS_PER_S:,}  {_verdict(ing_d['rate'] >= TARGET_STEPS_PER_S)}"),
-        ("ingest server CPU us/step", f"{ing_d['cpu_us']:.1f}", f"{ing_b['cpu_us']:.1f}",
-         f"{ing_d['cpu_us'] / ing_b['cpu_us']:.1f}", "(user+system, whole process)"),
-        ("ingest loss (of sent)", f"{ing_d['loss']} of {ing_d['sent']:,}",
-         f"{ing_b['loss']} of {ing_b['sent']:,}", "",
-         f"0  {_verdict(ing_d['loss'] == 0)}"),
-        ("predict p50 (us)", f"{p50d:,.0f}", f"{p50b:,.0f}", f"{p50d / p50b:.2f}",
-         f"<= {TARGET_P50_RATIO:g}x  {_verdict(p50d <= TARGET_P50_RATIO * p50b)}"),
-        ("predict p99 (us)", f"{p99d:,.0f}", f"{p99b:,.0f}", f"{p99d / p99b:.2f}",
-         f"<= {TARGET_P99_RATIO:g}x  {_verdict(p99d <= TARGET_P99_RATIO * p99b)}"),
-        ("flood: predict p50 (us)", f"{f50d:,.0f}", f"{f50b:,.0f}", f"{f50d / f50b:.2f}",
-         f"unloaded x{f50d / p50d:.2f} (bare x{f50b / p50b:.2f})"),
-        ("flood: predict p99 (us)", f"{f99d:,.0f}", f"{f99b:,.0f}", f"{f99d / f99b:.2f}",
-         f"unloaded x{f99d / p99d:.2f} (bare x{f99b / p99b:.2f})"),
+        (
+            "ingest steps/s (1 client)",
+            f"{ing_d['rate']:,.0f}",
+            f"{ing_b['rate']:,.0f}",
+            f"{ing_d['rate'] / ing_b['rate']:.2f}",
+            f">= {TARGET_STEPS_PER_S:,}  {_verdict(ing_d['rate'] >= TARGET_STEPS_PER_S)}",
+        ),
+        (
+            "ingest server CPU us/step",
+            f"{ing_d['cpu_us']:.1f}",
+            f"{ing_b['cpu_us']:.1f}",
+            f"{ing_d['cpu_us'] / ing_b['cpu_us']:.1f}",
+            "(user+system, whole process)",
+        ),
+        (
+            "ingest loss (of sent)",
+            f"{ing_d['loss']} of {ing_d['sent']:,}",
+            f"{ing_b['loss']} of {ing_b['sent']:,}",
+            "",
+            f"0  {_verdict(ing_d['loss'] == 0)}",
+        ),
+        (
+            "predict p50 (us)",
+            f"{p50d:,.0f}",
+            f"{p50b:,.0f}",
+            f"{p50d / p50b:.2f}",
+            f"<= {TARGET_P50_RATIO:g}x  {_verdict(p50d <= TARGET_P50_RATIO * p50b)}",
+        ),
+        (
+            "predict p99 (us)",
+            f"{p99d:,.0f}",
+            f"{p99b:,.0f}",
+            f"{p99d / p99b:.2f}",
+            f"<= {TARGET_P99_RATIO:g}x  {_verdict(p99d <= TARGET_P99_RATIO * p99b)}",
+        ),
+        (
+            "flood: predict p50 (us)",
+            f"{f50d:,.0f}",
+            f"{f50b:,.0f}",
+            f"{f50d / f50b:.2f}",
+            f"unloaded x{f50d / p50d:.2f} (bare x{f50b / p50b:.2f})",
+        ),
+        (
+            "flood: predict p99 (us)",
+            f"{f99d:,.0f}",
+            f"{f99b:,.0f}",
+            f"{f99d / f99b:.2f}",
+            f"unloaded x{f99d / p99d:.2f} (bare x{f99b / p99b:.2f})",
+        ),
         ("flood: steps/s taken", f"{fc_d / ft_d:,.0f}", f"{fc_b / ft_b:,.0f}", "", ""),
-        (f"flood, bare sub {work_us:.0f} us/msg", "", f"p50 {f50s:,.0f}", "",
-         f"p99 {f99s:,.0f} us, {fc_s / ft_s:,.0f} msgs/s: Zenoh with a consumer as slow as "
-         "the daemon"),
+        (
+            f"flood, bare sub {work_us:.0f} us/msg",
+            "",
+            f"p50 {f50s:,.0f}",
+            "",
+            f"p99 {f99s:,.0f} us, {fc_s / ft_s:,.0f} msgs/s: Zenoh with a consumer as slow as "
+            "the daemon",
+        ),
     ]
-    print(f"\nfnc-service vs bare Zenoh  (M={M} N={N} K={K}; {steps:,} steps, "
-          f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under a flood by "
-          f"{args.flooders} client(s); "
-          f"predict reply {reply_bytes:,} B; {os.cpu_count()} cores)")
-    print(f"ingest: daemon put {ing_d['sent']:,} in {ing_d['sent_s']:.2f} s, counted "
-          f"{ing_d['counted']:,} steps, {ing_d['dups']} duplicates, {ing_d['rejected']} rejected; "
-          f"bare counted {ing_b['counted']:,}")
+    print(
+        f"\nfnc-service vs bare Zenoh  (M={M} N={N} K={K}; {steps:,} steps, "
+        f"{queries:,} queries, {len(fl_d):,}/{len(fl_b):,} under a flood by "
+        f"{args.flooders} client(s); "
+        f"predict reply {reply_bytes:,} B; {os.cpu_count()} cores)"
+    )
+    print(
+        f"ingest: daemon put {ing_d['sent']:,} in {ing_d['sent_s']:.2f} s, counted "
+        f"{ing_d['counted']:,} steps, {ing_d['dups']} duplicates, {ing_d['rejected']} rejected; "
+        f"bare counted {ing_b['counted']:,}"
+    )
     widths = (28, 16, 16, 7, 0)
     head = ("", "daemon", "bare zenoh", "ratio", "target")
     print("  ".join(h.ljust(w) if w else h for h, w in zip(head, widths, strict=True)))
@@ -468,32 +620,57 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=30_000, help="steps to ingest (default 30000)")
-    ap.add_argument("--queries", type=int, default=3_000,
-                    help="sequential predict queries per server (default 3000)")
+    ap.add_argument(
+        "--queries",
+        type=int,
+        default=3_000,
+        help="sequential predict queries per server (default 3000)",
+    )
     ap.add_argument("--quick", action="store_true", help="5,000 steps and 600 queries")
-    ap.add_argument("--params", type=json.loads, metavar="JSON",
-                    help="instance params of the three instances, e.g. the defaults of an "
-                         "older release to compare with it: '{\"trace_memory\": 0.7, "
-                         "\"learning_rate\": 0.01, \"reward_boost\": false}'")
-    ap.add_argument("--flood-seconds", type=float, default=10.0,
-                    help="longest time spent querying under each flood (default 10)")
-    ap.add_argument("--flooders", type=int, default=1,
-                    help="flood client processes in (c) (default 1; the daemon gets one "
-                         "instance each)")
-    ap.add_argument("--zenoh-runtime", metavar="RON",
-                    help="ZENOH_RUNTIME for the servers only, e.g. '(rx: (worker_threads: 8))'")
-    ap.add_argument("--daemon-config", metavar="TOML",
-                    help="service config for the daemon (TOML)")
-    ap.add_argument("--profile", metavar="OUT",
-                    help="record the daemon with py-spy during ingestion (.svg, .json or raw)")
-    ap.add_argument("--bare-server", nargs="+", metavar="ENDPOINT REPLY_BYTES [WORK_US]",
-                    help=argparse.SUPPRESS)
-    ap.add_argument("--flood-client", nargs=3, metavar=("ENDPOINT", "KEY", "START"),
-                    help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--params",
+        type=json.loads,
+        metavar="JSON",
+        help="instance params of the three instances, e.g. the defaults of an "
+        'older release to compare with it: \'{"trace_memory": 0.7, '
+        '"learning_rate": 0.01, "reward_boost": false}\'',
+    )
+    ap.add_argument(
+        "--flood-seconds",
+        type=float,
+        default=10.0,
+        help="longest time spent querying under each flood (default 10)",
+    )
+    ap.add_argument(
+        "--flooders",
+        type=int,
+        default=1,
+        help="flood client processes in (c) (default 1; the daemon gets one instance each)",
+    )
+    ap.add_argument(
+        "--zenoh-runtime",
+        metavar="RON",
+        help="ZENOH_RUNTIME for the servers only, e.g. '(rx: (worker_threads: 8))'",
+    )
+    ap.add_argument("--daemon-config", metavar="TOML", help="service config for the daemon (TOML)")
+    ap.add_argument(
+        "--profile",
+        metavar="OUT",
+        help="record the daemon with py-spy during ingestion (.svg, .json or raw)",
+    )
+    ap.add_argument(
+        "--bare-server", nargs="+", metavar="ENDPOINT REPLY_BYTES [WORK_US]", help=argparse.SUPPRESS
+    )
+    ap.add_argument(
+        "--flood-client", nargs=3, metavar=("ENDPOINT", "KEY", "START"), help=argparse.SUPPRESS
+    )
     args = ap.parse_args(argv)
     if args.bare_server:
-        bare_server(args.bare_server[0], int(args.bare_server[1]),
-                    float(args.bare_server[2]) if len(args.bare_server) > 2 else 0.0)
+        bare_server(
+            args.bare_server[0],
+            int(args.bare_server[1]),
+            float(args.bare_server[2]) if len(args.bare_server) > 2 else 0.0,
+        )
         return 0
     if args.flood_client:
         flood_client(args.flood_client[0], args.flood_client[1], int(args.flood_client[2]))

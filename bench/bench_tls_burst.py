@@ -92,14 +92,18 @@ class Run:
         first = "-" if self.first_ok is None else f"{self.first_ok:.2f}"
         kept = f"{self.kept_out:.2f}" + ("+" if self.capped else " ")
         held = f"{max(self.held) * 1e3:12.0f}" if self.held else "           -"
-        return (f"{self.config:9} {self.kind:8} {self.k:4d} {self.burst_s * 1e3:8.1f} "
-                f"{first:>10} {kept:>11} {len(ok):5d} {p50} {worst} {self.failed:6d} "
-                f"{held} {self.held_lost:9d}")
+        return (
+            f"{self.config:9} {self.kind:8} {self.k:4d} {self.burst_s * 1e3:8.1f} "
+            f"{first:>10} {kept:>11} {len(ok):5d} {p50} {worst} {self.failed:6d} "
+            f"{held} {self.held_lost:9d}"
+        )
 
 
-HEADER = (f"{'config':9} {'kind':8} {'K':>4} {'burst ms':>8} {'first ok s':>10} "
-          f"{'kept out s':>11} {'opens':>5} {'p50 ms':>8} {'max ms':>8} {'failed':>6} "
-          f"{'held max ms':>12} {'held lost':>9}")
+HEADER = (
+    f"{'config':9} {'kind':8} {'K':>4} {'burst ms':>8} {'first ok s':>10} "
+    f"{'kept out s':>11} {'opens':>5} {'p50 ms':>8} {'max ms':>8} {'failed':>6} "
+    f"{'held max ms':>12} {'held lost':>9}"
+)
 
 
 def hold(session: zenoh.Session, run: Run, stop: threading.Event) -> None:
@@ -115,8 +119,14 @@ def hold(session: zenoh.Session, run: Run, stop: threading.Event) -> None:
         stop.wait(0.1)
 
 
-def probe(open_session: Callable[[], zenoh.Session], run: Run, *, t0: float,
-          quiet_after: float, cap: float) -> None:
+def probe(
+    open_session: Callable[[], zenoh.Session],
+    run: Run,
+    *,
+    t0: float,
+    quiet_after: float,
+    cap: float,
+) -> None:
     """Open sessions back to back from ``t0`` until ``quiet_after`` s have passed and
     three opens in a row took under a second, or ``cap`` s have passed."""
     last_ok = t0
@@ -208,8 +218,12 @@ def main() -> None:
     ap.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
     ap.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS))
     ap.add_argument("--cap", type=float, default=60.0, help="longest probe window of a run, s")
-    ap.add_argument("--quiet-after", type=float, default=12.0,
-                    help="probe at least this long (idle TLS handshakes time out after 10 s)")
+    ap.add_argument(
+        "--quiet-after",
+        type=float,
+        default=12.0,
+        help="probe at least this long (idle TLS handshakes time out after 10 s)",
+    )
     args = ap.parse_args()
     if not openssl_available():
         sys.exit("the openssl CLI is needed to generate the certificates")
@@ -217,8 +231,10 @@ def main() -> None:
     for k in args.k:
         for kind in args.kinds:
             for config in args.configs:
-                print(one(config, kind, k, cap=args.cap, quiet_after=args.quiet_after).row(),
-                      flush=True)
+                print(
+                    one(config, kind, k, cap=args.cap, quiet_after=args.quiet_after).row(),
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -99,11 +99,18 @@ def run_case(case: str, steps: int, use_numba: bool, traced: bool) -> dict:
         times[n] = time.perf_counter() - t0
         cpu[n] = time.thread_time() - c0
     res = {
-        "case": case, "path": "numba" if use_numba else "numpy", "steps": steps,
-        "pairs_per_step": pairs / steps, "nnz": t.nnz, "nbytes": t.nbytes,
-        "cpu_mean_us": cpu.mean() * 1e6, "cpu_last1000_us": cpu[-1000:].mean() * 1e6,
-        "mean_us": times.mean() * 1e6, "p50_us": np.median(times) * 1e6,
-        "p99_us": np.percentile(times, 99) * 1e6, "max_us": times.max() * 1e6,
+        "case": case,
+        "path": "numba" if use_numba else "numpy",
+        "steps": steps,
+        "pairs_per_step": pairs / steps,
+        "nnz": t.nnz,
+        "nbytes": t.nbytes,
+        "cpu_mean_us": cpu.mean() * 1e6,
+        "cpu_last1000_us": cpu[-1000:].mean() * 1e6,
+        "mean_us": times.mean() * 1e6,
+        "p50_us": np.median(times) * 1e6,
+        "p99_us": np.percentile(times, 99) * 1e6,
+        "max_us": times.max() * 1e6,
         "last1000_us": times[-1000:].mean() * 1e6,
         "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "base_rss_mb": base_rss,
@@ -131,10 +138,12 @@ def main() -> None:
         return
     cases = [args.case] if args.case else sorted(CASES)
     paths = [args.path] if args.path else ["numba", "numpy"]
-    print(f"{'case':7} {'path':6} {'steps':>6} {'pairs':>6} {'cpu us':>7} {'cpu1k':>7} "
-          f"{'mean us':>8} {'p50':>7} "
-          f"{'p99':>7} {'max':>9} {'last1k':>7} {'nnz':>10} {'MB held':>8} {'trace MB':>8} "
-          f"{'rss MB':>7} {'base':>5} {'to_coo ms':>9} check")
+    print(
+        f"{'case':7} {'path':6} {'steps':>6} {'pairs':>6} {'cpu us':>7} {'cpu1k':>7} "
+        f"{'mean us':>8} {'p50':>7} "
+        f"{'p99':>7} {'max':>9} {'last1k':>7} {'nnz':>10} {'MB held':>8} {'trace MB':>8} "
+        f"{'rss MB':>7} {'base':>5} {'to_coo ms':>9} check"
+    )
     for case in cases:
         for path in paths:
             env = dict(os.environ)
@@ -144,13 +153,16 @@ def main() -> None:
             cmd += ["--steps", str(args.steps or CASES[case])]
             out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
             r = rt = json.loads(out.stdout)
-            print(f"{case:7} {path:6} {r['steps']:6d} {r['pairs_per_step']:6.0f} "
-                  f"{r['cpu_mean_us']:7.1f} {r['cpu_last1000_us']:7.1f} "
-                  f"{r['mean_us']:8.1f} {r['p50_us']:7.1f} {r['p99_us']:7.1f} "
-                  f"{r['max_us']:9.0f} {r['last1000_us']:7.1f} {r['nnz']:10d} "
-                  f"{r['nbytes'] / 2**20:8.1f} {rt['tracemalloc_peak_mb']:8.1f} "
-                  f"{r['maxrss_mb']:7.1f} {r['base_rss_mb']:5.0f} {r['to_coo_ms']:9.1f} "
-                  f"{r['check']!r}", flush=True)
+            print(
+                f"{case:7} {path:6} {r['steps']:6d} {r['pairs_per_step']:6.0f} "
+                f"{r['cpu_mean_us']:7.1f} {r['cpu_last1000_us']:7.1f} "
+                f"{r['mean_us']:8.1f} {r['p50_us']:7.1f} {r['p99_us']:7.1f} "
+                f"{r['max_us']:9.0f} {r['last1000_us']:7.1f} {r['nnz']:10d} "
+                f"{r['nbytes'] / 2**20:8.1f} {rt['tracemalloc_peak_mb']:8.1f} "
+                f"{r['maxrss_mb']:7.1f} {r['base_rss_mb']:5.0f} {r['to_coo_ms']:9.1f} "
+                f"{r['check']!r}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -64,8 +64,14 @@ def _page(url: str, name: str, stop: threading.Event, pushes: list[int]) -> None
 
 def _stream(endpoint: str, name: str, steps: int, m: int, seed: int) -> float:
     rng = np.random.default_rng(seed)
-    data = [((rng.random(m) < 0.2) * rng.random(m), [float(rng.normal())],
-             (rng.random(4) < 0.5).astype(int)) for _ in range(steps)]
+    data = [
+        (
+            (rng.random(m) < 0.2) * rng.random(m),
+            [float(rng.normal())],
+            (rng.random(4) < 0.5).astype(int),
+        )
+        for _ in range(steps)
+    ]
     with AgentClient(name, connect=endpoint) as agent:
         t0 = time.perf_counter()
         for s, r, a in data:
@@ -104,8 +110,9 @@ def main() -> None:
                         stop, pushes = threading.Event(), [0]
                         page = None
                         if way != "alone":
-                            page = threading.Thread(target=_page, daemon=True,
-                                                    args=(console.url, name, stop, pushes))
+                            page = threading.Thread(
+                                target=_page, daemon=True, args=(console.url, name, stop, pushes)
+                            )
                             page.start()
                             time.sleep(1.0)  # the console opens the instance's watch
                         if way == "stopped":
@@ -121,9 +128,11 @@ def main() -> None:
                             page.join(timeout=15)
                         pushes_total += pushes[0]
                         rates[way].append(rate)
-                        print(f"run {i} {way:>8}: {rate:8.0f} steps/s"
-                              + (f"  ({pushes[0]} pushes to the page)" if page else ""),
-                              flush=True)
+                        print(
+                            f"run {i} {way:>8}: {rate:8.0f} steps/s"
+                            + (f"  ({pushes[0]} pushes to the page)" if page else ""),
+                            flush=True,
+                        )
             finally:
                 console.proc.send_signal(signal.SIGCONT)
                 console.stop()
@@ -134,8 +143,10 @@ def main() -> None:
     for way, xs in rates.items():
         med = statistics.median(xs)
         print(f"  {way:>8}: median {med:8.0f} steps/s  ({med / base:.2f}x alone)")
-    print(f"  console CPU while a page watched: {cpu:.2f} s over {args.repeat} runs of "
-          f"{args.steps} steps")
+    print(
+        f"  console CPU while a page watched: {cpu:.2f} s over {args.repeat} runs of "
+        f"{args.steps} steps"
+    )
 
 
 if __name__ == "__main__":

@@ -46,9 +46,13 @@ MAX_REPLY_BYTES = 1 << 31
 class AdminClient(ClientBase):
     """Admin operations over one Zenoh session (``service=`` picks one service by id)."""
 
-    def __init__(self, *, service: str | None = None,
-                 connection: ConnectionOptions | None = None,
-                 **options: Unpack[ConnectionKwargs]) -> None:
+    def __init__(
+        self,
+        *,
+        service: str | None = None,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
+    ) -> None:
         super().__init__(connection=connection, **options)
         self.service = None if service is None else keys.validate_name(service, "service id")
         self._session = self._open()
@@ -116,14 +120,22 @@ class AdminClient(ClientBase):
         if not found:
             raise ConnectionError(
                 f"no fnc service found under prefix {self.prefix!r}: is `fnc-service serve` "
-                "running and reachable?")
+                "running and reachable?"
+            )
         ok: list[dict] = []
         errors: list[FncError] = []
         silent: list[Exception] = []
         for sid in found:
             try:
-                ok.append(query_one(self._session, keys.admin(sid, op, self.prefix), request,
-                                    timeout=self.timeout, max_bytes=MAX_REPLY_BYTES))
+                ok.append(
+                    query_one(
+                        self._session,
+                        keys.admin(sid, op, self.prefix),
+                        request,
+                        timeout=self.timeout,
+                        max_bytes=MAX_REPLY_BYTES,
+                    )
+                )
             except FncError as exc:
                 errors.append(exc)
             except (TimeoutError, ConnectionError) as exc:  # that one went away meanwhile
@@ -161,8 +173,10 @@ class AdminClient(ClientBase):
             request["reward_names"] = [plain(n) for n in reward_names]
         if feature_names is not None:  # protocol 1.3
             if isinstance(feature_names, (str, bytes)):  # would be read letter by letter
-                raise InvalidError("feature_names: expected a list of n_features names, got "
-                                   f"a string {feature_names[:40]!r}")
+                raise InvalidError(
+                    "feature_names: expected a list of n_features names, got "
+                    f"a string {feature_names[:40]!r}"
+                )
             request["feature_names"] = [plain(n) for n in feature_names]
         if params:
             request["params"] = plain(dict(params))
@@ -198,8 +212,9 @@ class AdminClient(ClientBase):
             for field in ("snapshots", "errors"):
                 items = reply.get(field)
                 items = items if isinstance(items, list) else [items] if items else []
-                out.extend({"service": reply.get("service"), **s}
-                           for s in items if isinstance(s, dict))
+                out.extend(
+                    {"service": reply.get("service"), **s} for s in items if isinstance(s, dict)
+                )
         return out
 
     def export(self, name: str) -> bytes:

@@ -51,7 +51,6 @@ from .transport import DEFAULT_TIMEOUT
 __all__ = ["main", "build_parser"]
 
 
-
 def _param(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
     if not sep or not key:
@@ -86,8 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
         p = _add(*args, **kwargs)
         # Also after the subcommand (`fnc list --json`); SUPPRESS keeps a --json given
         # before it.
-        p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
-                       help="print JSON instead of text")
+        p.add_argument(
+            "--json",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="print JSON instead of text",
+        )
         return p
 
     # argparse has no hook for options shared by every subcommand: wrap its method
@@ -99,8 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actions", "-n", type=int, required=True, help="N, actions")
     p.add_argument("--rewards", "-k", type=int, default=1, help="K, reward channels (default 1)")
     p.add_argument("--reward-names", help="comma-separated names of the K channels")
-    p.add_argument("--feature-names", help="comma-separated names of the M features "
-                   "(labels in info and `fnc plot`)")
+    p.add_argument(
+        "--feature-names",
+        help="comma-separated names of the M features (labels in info and `fnc plot`)",
+    )
     p.add_argument(
         "--param",
         type=_param,
@@ -119,29 +124,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", type=_floats, help="what-if feature vector: comma-separated")
     p.add_argument("--min-seq", type=int, help="wait until this step has been observed")
     p.add_argument("--no-outcomes", action="store_true", help="leave out the outcome table")
-    p = sub.add_parser("plot", help="PNG heatmaps of Q and uncertainty per feature and "
-                       "action, the strongest transitions and the reward curve (needs "
-                       "matplotlib: the `plot` extra)")
+    p = sub.add_parser(
+        "plot",
+        help="PNG heatmaps of Q and uncertainty per feature and "
+        "action, the strongest transitions and the reward curve (needs "
+        "matplotlib: the `plot` extra)",
+    )
     p.add_argument("name")
-    p.add_argument("-o", "--output", default="plots", metavar="DIR",
-                   help="directory for the PNGs (default: plots)")
-    p.add_argument("--window", type=float, default=3.0, metavar="SECONDS",
-                   help="watch the instance's step messages this long for the reward "
-                        "curve (default 3; 0: no curve)")
-    p.add_argument("--max-features", type=int, default=64, metavar="M",
-                   help="query and draw at most the first M features (default 64)")
+    p.add_argument(
+        "-o",
+        "--output",
+        default="plots",
+        metavar="DIR",
+        help="directory for the PNGs (default: plots)",
+    )
+    p.add_argument(
+        "--window",
+        type=float,
+        default=3.0,
+        metavar="SECONDS",
+        help="watch the instance's step messages this long for the reward "
+        "curve (default 3; 0: no curve)",
+    )
+    p.add_argument(
+        "--max-features",
+        type=int,
+        default=64,
+        metavar="M",
+        help="query and draw at most the first M features (default 64)",
+    )
     p = sub.add_parser("snapshot", help="write a snapshot of one instance, or of all")
     p.add_argument("name", nargs="?")
     p = sub.add_parser("delete", help="delete an instance")
     p.add_argument("name")
-    p = sub.add_parser("watch", help="live view of an instance's steps, rewards and events "
-                       "(Ctrl-C quits)")
+    p = sub.add_parser(
+        "watch", help="live view of an instance's steps, rewards and events (Ctrl-C quits)"
+    )
     p.add_argument("name")
-    p = sub.add_parser("export", help="write an instance's export (model and state) to a file",
-                       description="Write the export of instance NAME (SPEC 8.1: its model, "
-                       "spec, counters and seq, checksummed) to FILE; `fnc import` makes an "
-                       "instance of it again. Over the service's limits.max_payload_bytes "
-                       "it is refused: use `fnc replay <data-dir>/NAME -o FILE` offline.")
+    p = sub.add_parser(
+        "export",
+        help="write an instance's export (model and state) to a file",
+        description="Write the export of instance NAME (SPEC 8.1: its model, "
+        "spec, counters and seq, checksummed) to FILE; `fnc import` makes an "
+        "instance of it again. Over the service's limits.max_payload_bytes "
+        "it is refused: use `fnc replay <data-dir>/NAME -o FILE` offline.",
+    )
     p.add_argument("name")
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
     p = sub.add_parser("import", help="create an instance from an export file")
@@ -149,26 +176,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="a file written by `fnc export` or `fnc replay -o`")
     p = sub.add_parser("fork", help="clone a live instance into a new name")
     p.add_argument("name")
-    p.add_argument("--as", dest="as_name", required=True, metavar="NEW",
-                   help="the new instance's name")
+    p.add_argument(
+        "--as", dest="as_name", required=True, metavar="NEW", help="the new instance's name"
+    )
     p = sub.add_parser("checksum", help="sha256 of the live model's to_bytes()")
     p.add_argument("name")
     p = sub.add_parser(
-        "replay", help="rebuild models offline from a data directory; print checksums",
+        "replay",
+        help="rebuild models offline from a data directory; print checksums",
         description="Rebuild the model of every instance in DIR (an instance's directory "
         "<data-dir>/<name>, or a whole data directory) from its snapshot and journal, with "
         "the daemon's own recovery run on a private copy: DIR is only read (no lock, no "
         "file written, so a running daemon's directory may be read), and print each "
         "model's sha256, which equals `fnc checksum NAME` of the live model at that state. "
-        "No service is contacted: this runs `fnc-service replay` (the fnc-service package).")
+        "No service is contacted: this runs `fnc-service replay` (the fnc-service package).",
+    )
     p.add_argument("dir", metavar="DIR")
-    p.add_argument("-o", "--output", metavar="FILE",
-                   help="also write the export of the (one) instance to FILE")
-    p.add_argument("--config", metavar="FILE", dest="service_config",
-                   help="the daemon's config file, for its [limits] feedback_window and "
-                   "feedback_window_bytes if they are not the defaults")
+    p.add_argument(
+        "-o", "--output", metavar="FILE", help="also write the export of the (one) instance to FILE"
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        dest="service_config",
+        help="the daemon's config file, for its [limits] feedback_window and "
+        "feedback_window_bytes if they are not the defaults",
+    )
     p = sub.add_parser(
-        "load", help="feed recorded experience (JSON lines or .npz) at full speed",
+        "load",
+        help="feed recorded experience (JSON lines or .npz) at full speed",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Send every step of FILE to instance NAME through one agent stream "
         "(exactly-once), then wait until all are durable; print steps/s.\n\n"
@@ -182,11 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
         "  .npz (numpy.savez): sensors (T, M); optional actions (T, N), rewards (T, K)\n"
         "    with NaN = absent, ends (T,) bool.\n\n"
         "The whole file is checked first against the instance's dimensions; a bad step\n"
-        "is reported with its line (or row) number and nothing is sent.")
+        "is reported with its line (or row) number and nothing is sent.",
+    )
     p.add_argument("name")
     p.add_argument("file")
-    p.add_argument("--format", choices=("jsonl", "npz"),
-                   help="file format (default: npz for *.npz, else jsonl)")
+    p.add_argument(
+        "--format",
+        choices=("jsonl", "npz"),
+        help="file format (default: npz for *.npz, else jsonl)",
+    )
     return parser
 
 
@@ -203,7 +243,8 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
             n_actions=args.actions,
             n_rewards=args.rewards,
             reward_names=names,
-            feature_names=None if args.feature_names is None
+            feature_names=None
+            if args.feature_names is None
             else [s.strip() for s in args.feature_names.split(",")],
             params=dict(args.param) or None,
             preset=args.preset,
@@ -288,8 +329,7 @@ def _pretty(command: str, result: Any) -> str:
                 str(i.get("n_rewards")),
                 str(i.get("seq")),
                 # A failed instance (its recovery at start failed) says why.
-                str(i.get("state") or "ready")
-                + (f": {i['error']}" if i.get("error") else ""),
+                str(i.get("state") or "ready") + (f": {i['error']}" if i.get("error") else ""),
             )
             for i in result
         ]
@@ -298,13 +338,17 @@ def _pretty(command: str, result: Any) -> str:
             "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows
         )
     if command == "load":
-        return (f"{result['name']}: {result['steps']} steps from {result['file']} (seq "
-                f"{result['first_seq']}..{result['last_seq']}) in {result['seconds']:.2f} s, "
-                f"{result['steps_per_s']:.0f} steps/s, all durable (sent in "
-                f"{result['send_seconds']:.2f} s)")
+        return (
+            f"{result['name']}: {result['steps']} steps from {result['file']} (seq "
+            f"{result['first_seq']}..{result['last_seq']}) in {result['seconds']:.2f} s, "
+            f"{result['steps_per_s']:.0f} steps/s, all durable (sent in "
+            f"{result['send_seconds']:.2f} s)"
+        )
     if command == "export":
-        return (f"{result['name']}: seq {result['seq']}, {result['bytes']} bytes -> "
-                f"{result['file']} (model sha256 {result['model_sha256']})")
+        return (
+            f"{result['name']}: seq {result['seq']}, {result['bytes']} bytes -> "
+            f"{result['file']} (model sha256 {result['model_sha256']})"
+        )
     if command == "checksum":
         return f"{result['name']}: seq {result['seq']} sha256 {result['model_sha256']}"
     if command == "snapshot" and isinstance(result, list):
@@ -312,8 +356,8 @@ def _pretty(command: str, result: Any) -> str:
             return "nothing to snapshot (no instances, or no data directory)"
         return "\n".join(
             f"{s.get('name')}: snapshot FAILED ({s['error']}): {s.get('message')}"
-            if s.get("error") else
-            f"{s.get('name')}: snapshot at seq {s.get('seq')}"
+            if s.get("error")
+            else f"{s.get('name')}: snapshot at seq {s.get('seq')}"
             + (f" -> {s['path']}" if s.get("path") else "")
             for s in result
         )
@@ -346,8 +390,11 @@ def _replay(args: argparse.Namespace) -> int:
     """``fnc replay`` is ``fnc-service replay`` (the clients import nothing of the service):
     run in this interpreter, its output and exit code passed through."""
     if importlib.util.find_spec("fnc_service") is None:
-        print("fnc replay: needs the fnc-service package (it runs `fnc-service replay`), "
-              "which this Python does not have", file=sys.stderr)
+        print(
+            "fnc replay: needs the fnc-service package (it runs `fnc-service replay`), "
+            "which this Python does not have",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     cmd = [sys.executable, "-m", "fnc_service", "replay", args.dir]
     if args.output is not None:
@@ -384,8 +431,13 @@ def _plot(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     try:
         opts = options_from_args(args)
-        data = collect(args.name, window=args.window, max_features=args.max_features,
-                       timeout=args.timeout, **opts.kwargs())
+        data = collect(
+            args.name,
+            window=args.window,
+            max_features=args.max_features,
+            timeout=args.timeout,
+            **opts.kwargs(),
+        )
     except (ConnectionError, TimeoutError, FncError) as exc:
         return exit_code(exc, "fnc plot")
     try:
@@ -394,13 +446,24 @@ def _plot(args: argparse.Namespace) -> int:
         print(f"fnc plot: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.json:
-        print(json.dumps({"files": [str(p) for p in paths], "seq": data.seq,
-                          "features": len(data.features), "steps": len(data.steps)}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "files": [str(p) for p in paths],
+                    "seq": data.seq,
+                    "features": len(data.features),
+                    "steps": len(data.steps),
+                },
+                indent=2,
+            )
+        )
     else:
         for path, fname in zip(paths, FILES, strict=True):
             print(f"{fname:16} {path}")
-        print(f"{len(data.features)} of {data.n_features} features, seq {data.seq}, "
-              f"{len(data.steps)} steps watched in {data.window:g} s")
+        print(
+            f"{len(data.features)} of {data.n_features} features, seq {data.seq}, "
+            f"{len(data.steps)} steps watched in {data.window:g} s"
+        )
     return 0
 
 
@@ -423,8 +486,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "load":
             result = _load(args, opts)
         else:
-            with AdminClient(service=args.service, timeout=args.timeout,
-                             **opts.kwargs()) as admin:
+            with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
                 result = _run(admin, args)
     except _FileError as exc:
         print(f"fnc {args.command}: {exc}", file=sys.stderr)

@@ -237,8 +237,9 @@ class AgentClient(ClientBase):
             self._pending = None
             return seq
 
-    def step(self, sensors: Any, rewards: Any = None, actions: Any = None, *,
-             end: bool = False) -> int:
+    def step(
+        self, sensors: Any, rewards: Any = None, actions: Any = None, *, end: bool = False
+    ) -> int:
         """Observe and complete a step in one message; returns its seq. ``end=True``:
         the last observation of its episode (see :meth:`observe`)."""
         with self._lock:
@@ -250,8 +251,7 @@ class AgentClient(ClientBase):
             self._pending = seq if actions is None and not end else None
             return seq
 
-    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any,
-               end: bool = False) -> dict:
+    def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any, end: bool = False) -> dict:
         """The wire map of a step, checked here with the service's own rules (the
         instance's dimensions when known), so a bad step fails in the caller."""
         if end is None or isinstance(end, (bool, np.bool_)):
@@ -263,10 +263,15 @@ class AgentClient(ClientBase):
             raise InvalidError("rewards given without sensors: rewards belong to an observation")
         if self.dims is not None:
             checked = messages.check_step(
-                messages.Step(seq, sensors, rewards, actions, end=end), *self.dims)
+                messages.Step(seq, sensors, rewards, actions, end=end), *self.dims
+            )
             return messages.step_to_wire(
-                seq, checked.sensors, None if rewards is None else checked.rewards,
-                checked.actions, end=end)
+                seq,
+                checked.sensors,
+                None if rewards is None else checked.rewards,
+                checked.actions,
+                end=end,
+            )
         if sensors is not None:
             sensors = validate.unit_vector(sensors, length_of(sensors, "sensors"), "sensors")
         if actions is not None:
@@ -455,8 +460,7 @@ class AgentClient(ClientBase):
             if self._conflict is not None:
                 raise self._conflict
             try:
-                info = self._planner.info(
-                    timeout=max(0.1, min(1.0, deadline - time.monotonic())))
+                info = self._planner.info(timeout=max(0.1, min(1.0, deadline - time.monotonic())))
                 problem = None
             except (TimeoutError, ConnectionError) as exc:
                 info, problem = None, exc  # an outage: keep trying until the deadline
@@ -466,17 +470,30 @@ class AgentClient(ClientBase):
                 if self._is_done(info, target, acted, sent_n, last, durable):
                     return info
             if time.monotonic() >= deadline:
-                holder = "" if info is None or not self._streams or info.get("writer") in (
-                    None, self.writer) else f"; the instance is written by {info['writer']!r}"
+                holder = (
+                    ""
+                    if info is None
+                    or not self._streams
+                    or info.get("writer") in (None, self.writer)
+                    else f"; the instance is written by {info['writer']!r}"
+                )
                 raise TimeoutError(
                     f"flush: the service is at seq {last} (durable {durable}), the client sent "
                     f"up to {target}; {self.unacknowledged} message(s) not acknowledged"
-                    + holder + ("" if problem is None else f"; last query: {problem}")
+                    + holder
+                    + ("" if problem is None else f"; last query: {problem}")
                 )
             time.sleep(0.01)
 
-    def _is_done(self, info: dict, target: int | None, acted: bool, sent_n: int,
-                 last: int | None, durable: replies.Durability | None) -> bool:
+    def _is_done(
+        self,
+        info: dict,
+        target: int | None,
+        acted: bool,
+        sent_n: int,
+        last: int | None,
+        durable: replies.Durability | None,
+    ) -> bool:
         if self._streams and sent_n:
             # Every message of ours was judged by the service, in our stream.
             done = info.get("writer") == self.writer and info.get("next_n", 0) >= sent_n
@@ -522,5 +539,6 @@ class AgentClient(ClientBase):
                 f"{self.name}: closed with {count} step message(s) not acknowledged as "
                 f"durable by the service ({failure}); they were not delivered for sure: "
                 "resend them (error.entries) after the service is back",
-                undelivered=len(entries), entries=entries,
+                undelivered=len(entries),
+                entries=entries,
             ) from failure

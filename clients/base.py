@@ -42,8 +42,11 @@ def _close_all_at_exit() -> None:
         except DeliveryError as err:
             print(f"{type(client).__name__}: {err}", file=sys.stderr, flush=True)
         except Exception as err:  # noqa: BLE001 - at exit: report, never raise
-            print(f"{type(client).__name__}: close at exit failed: {type(err).__name__}: {err}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"{type(client).__name__}: close at exit failed: {type(err).__name__}: {err}",
+                file=sys.stderr,
+                flush=True,
+            )
 
 
 def _register_at_exit() -> None:
@@ -84,12 +87,17 @@ def plain(value: Any) -> Any:
 
 def reward_list(rewards: Any, k: int | None) -> Any:
     """A single number as the rewards of an instance with one channel: ``[r]``."""
-    if rewards is None or isinstance(rewards, (bool, np.bool_)) or not isinstance(
-            rewards, (int, float, np.integer, np.floating)):
+    if (
+        rewards is None
+        or isinstance(rewards, (bool, np.bool_))
+        or not isinstance(rewards, (int, float, np.integer, np.floating))
+    ):
         return rewards  # a list, or something the validators will name
     if k not in (None, 1):
-        raise InvalidError(f"rewards: a single number is only for an instance with one reward "
-                           f"channel; this one has {k}: give a list of {k} (nil for none)")
+        raise InvalidError(
+            f"rewards: a single number is only for an instance with one reward "
+            f"channel; this one has {k}: give a list of {k} (nil for none)"
+        )
     return [rewards]
 
 
@@ -100,8 +108,9 @@ class ClientBase:
     its step stream and its queries apart: docs/zenoh.md, Head-of-line blocking).
     """
 
-    def __init__(self, *, connection: ConnectionOptions | None = None,
-                 **options: Unpack[ConnectionKwargs]) -> None:
+    def __init__(
+        self, *, connection: ConnectionOptions | None = None, **options: Unpack[ConnectionKwargs]
+    ) -> None:
         #: How this client reaches the service (also passed to the clients it opens).
         self.connection = ConnectionOptions.of(connection, options)
         self.prefix = self.connection.prefix

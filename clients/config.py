@@ -75,8 +75,9 @@ def _endpoint_list(connect: str | Sequence[str] | None) -> list[str] | None:
     elif isinstance(connect, Sequence) and not isinstance(connect, (bytes, bytearray)):
         items = list(connect)
     else:
-        raise InvalidError(f"connect: expected an endpoint string or a list of them, "
-                           f"got {connect!r:.60}")
+        raise InvalidError(
+            f"connect: expected an endpoint string or a list of them, got {connect!r:.60}"
+        )
     out: list[str] = []
     for item in items:
         if not isinstance(item, str):
@@ -152,13 +153,16 @@ class ConnectionOptions:
             raise InvalidError(f"config: expected a zenoh.Config, got {self.config!r:.60}")
 
     @classmethod
-    def of(cls, connection: ConnectionOptions | None, options: Mapping[str, Any]
-           ) -> ConnectionOptions:
+    def of(
+        cls, connection: ConnectionOptions | None, options: Mapping[str, Any]
+    ) -> ConnectionOptions:
         """``connection``, with ``options`` (keywords of :class:`ConnectionKwargs`) over it."""
         unknown = set(options) - _OPTION_NAMES
         if unknown:
-            raise TypeError(f"unexpected keyword argument(s) {sorted(unknown)}; connection "
-                            f"options are {sorted(_OPTION_NAMES)}")
+            raise TypeError(
+                f"unexpected keyword argument(s) {sorted(unknown)}; connection "
+                f"options are {sorted(_OPTION_NAMES)}"
+            )
         base = connection if connection is not None else cls()
         if not isinstance(base, cls):
             raise TypeError(f"connection: expected a ConnectionOptions, got {base!r:.60}")
@@ -195,8 +199,11 @@ _OPTION_NAMES = frozenset(f.name for f in fields(ConnectionOptions))
 
 def check_timeout(timeout: Any) -> float:
     """A timeout in seconds: a finite number > 0 (ValueError naming it otherwise)."""
-    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not (
-            math.isfinite(timeout) and timeout > 0):
+    if (
+        isinstance(timeout, bool)
+        or not isinstance(timeout, (int, float))
+        or not (math.isfinite(timeout) and timeout > 0)
+    ):
         raise ValueError(f"timeout: expected a number of seconds > 0, got {timeout!r}")
     return float(timeout)
 
@@ -238,5 +245,6 @@ def add_connection_args(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 
 def options_from_args(args: argparse.Namespace) -> ConnectionOptions:
     """The connection options of a namespace parsed with :func:`add_connection_args`."""
-    return ConnectionOptions(connect=args.connect, zenoh_config=args.zenoh_config,
-                             prefix=args.prefix)
+    return ConnectionOptions(
+        connect=args.connect, zenoh_config=args.zenoh_config, prefix=args.prefix
+    )

@@ -92,9 +92,16 @@ class FeedbackClient(ClientBase):
         try:
             self._session = self._open()
             # Also tells us at once whether the instance exists (NotFoundError).
-            first = query_one(self._session, keys.info(self.name, self.prefix),
-                              {"writer": self.writer}, timeout=self.timeout) \
-                if writer is not None else self.info()
+            first = (
+                query_one(
+                    self._session,
+                    keys.info(self.name, self.prefix),
+                    {"writer": self.writer},
+                    timeout=self.timeout,
+                )
+                if writer is not None
+                else self.info()
+            )
             self._streams = "next_n" in first
             self._baseline = replies.feedback_count_from_info(first)
             if self._streams and writer is not None:
@@ -115,11 +122,14 @@ class FeedbackClient(ClientBase):
                 self._matching.set()
             # A put before the service's subscription reaches this session is dropped.
             if not self._matching.wait(self.timeout):
-                raise TimeoutError(f"no subscriber for {keys.reward(self.name, self.prefix)} "
-                                   f"within {self.timeout:g} s: is the service up?")
+                raise TimeoutError(
+                    f"no subscriber for {keys.reward(self.name, self.prefix)} "
+                    f"within {self.timeout:g} s: is the service up?"
+                )
             if self._streams:
                 self._resender = threading.Thread(
-                    target=self._resend_loop, name=f"fnc-feedback-{self.name}", daemon=True)
+                    target=self._resend_loop, name=f"fnc-feedback-{self.name}", daemon=True
+                )
                 self._resender.start()
         except BaseException:
             self.close()
@@ -141,12 +151,19 @@ class FeedbackClient(ClientBase):
         client's writer id unless given)."""
         streams = getattr(self, "_streams", False)
         request = {"writer": writer or self.writer} if streams else None
-        return query_one(self._session, keys.info(self.name, self.prefix), request,
-                         timeout=self.timeout)
+        return query_one(
+            self._session, keys.info(self.name, self.prefix), request, timeout=self.timeout
+        )
 
     # ----------------------------------------------------------------- sending
-    def send(self, value: float, channel: int | str = 0, source: str | None = None, *,
-             at_seq: int | None = None) -> dict:
+    def send(
+        self,
+        value: float,
+        channel: int | str = 0,
+        source: str | None = None,
+        *,
+        at_seq: int | None = None,
+    ) -> dict:
         """Publish one feedback value; returns the message sent. Bad input raises here.
 
         ``at_seq``: the step this rates (e.g. the seq ``AgentClient.step`` returned): the
@@ -164,8 +181,13 @@ class FeedbackClient(ClientBase):
         with self._lock:
             n = self._n
             wire_msg = messages.reward_to_wire(
-                checked.channel, checked.value, checked.source,
-                writer=self.writer if self._streams else None, n=n, at_seq=checked.at_seq)
+                checked.channel,
+                checked.value,
+                checked.source,
+                writer=self.writer if self._streams else None,
+                n=n,
+                at_seq=checked.at_seq,
+            )
             payload = codec.encode(wire_msg)
             if self._streams:
                 self._wait_for_room()
@@ -183,7 +205,8 @@ class FeedbackClient(ClientBase):
             if left <= 0:
                 raise TimeoutError(
                     f"outbox full: {len(self._outbox)} feedback messages to {self.name!r} "
-                    f"not durable at the service after {self.outbox_timeout:g} s")
+                    f"not durable at the service after {self.outbox_timeout:g} s"
+                )
             self._wake.set()  # the resender asks the service how far it got
             self._acked.wait(min(left, 0.2))
 
@@ -293,8 +316,13 @@ class FeedbackClient(ClientBase):
         self._outbox = renumbered
         self._n, self._n0 = len(renumbered), 0
         self.restreams += 1
-        log.warning("%s: the service forgot feedback writer %s; resending %d message(s) as "
-                    "writer %s", self.name, old, len(renumbered), self.writer)
+        log.warning(
+            "%s: the service forgot feedback writer %s; resending %d message(s) as writer %s",
+            self.name,
+            old,
+            len(renumbered),
+            self.writer,
+        )
 
     # ----------------------------------------------------------------- confirmation
     def rejections(self) -> list[FncError]:
@@ -352,7 +380,8 @@ class FeedbackClient(ClientBase):
                 raise TimeoutError(
                     f"{self.unacknowledged} of {sent} feedback messages to {self.name!r} not "
                     f"acknowledged as durable within {wait:g} s"
-                    + ("" if problem is None else f" (last query: {problem})"))
+                    + ("" if problem is None else f" (last query: {problem})")
+                )
             time.sleep(0.01)
 
     def _before_close(self) -> None:
@@ -370,8 +399,10 @@ class FeedbackClient(ClientBase):
             entries = list(self._outbox)
             raise DeliveryError(
                 f"{self.name}: closed with {len(entries)} feedback message(s) not acknowledged "
-                f"as durable by the service ({failure})", undelivered=len(entries),
-                entries=entries) from failure
+                f"as durable by the service ({failure})",
+                undelivered=len(entries),
+                entries=entries,
+            ) from failure
         if failure is not None and not isinstance(failure, (TimeoutError, ConnectionError)):
             raise failure  # a rejection the caller has not seen yet
 

@@ -66,17 +66,22 @@ def build_parser() -> argparse.ArgumentParser:
         prog="fnc-feedback", description="Send reward (feedback) to an fnc-service instance."
     )
     add_connection_args(parser)
-    parser.add_argument("name", nargs="?", help="instance name (with --web: the one shown "
-                        "first; optional)")
+    parser.add_argument(
+        "name", nargs="?", help="instance name (with --web: the one shown first; optional)"
+    )
     parser.add_argument("value", nargs="?", type=_value, help="the reward value to send")
     parser.add_argument(
         "--channel", "-c", type=_channel, default=0, help="reward channel index or name (default 0)"
     )
     parser.add_argument("--source", help="who sends it (logged by the service)")
     parser.add_argument(
-        "--at-seq", type=int, default=None, metavar="SEQ",
+        "--at-seq",
+        type=int,
+        default=None,
+        metavar="SEQ",
         help="the step this rates: applied with the trace right after step SEQ "
-             "(interactive mode rates the last step it shows)")
+        "(interactive mode rates the last step it shows)",
+    )
     parser.add_argument(
         "--interactive", "-i", action="store_true", help="send +1/-1/0 with the keys + - 0; q quits"
     )
@@ -108,13 +113,13 @@ class _StepWatch:
     """Shows the instance's newest step as it advances (polling ``info``), and remembers
     the last one shown: that is the step a key press rates (``at_seq``)."""
 
-    def __init__(self, client: FeedbackClient, out: IO[str], lock: threading.Lock,
-                 period: float = 0.25) -> None:
+    def __init__(
+        self, client: FeedbackClient, out: IO[str], lock: threading.Lock, period: float = 0.25
+    ) -> None:
         self.client, self.out, self.lock, self.period = client, out, lock, period
         self.shown: int | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="fnc-feedback-watch",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._run, name="fnc-feedback-watch", daemon=True)
 
     def __enter__(self) -> _StepWatch:
         self.poll()
@@ -142,8 +147,14 @@ class _StepWatch:
             self.poll()
 
 
-def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], out: IO[str],
-                at_steps: bool = True) -> int:
+def interactive(
+    client: FeedbackClient,
+    channel: int | str,
+    *,
+    stdin: IO[str],
+    out: IO[str],
+    at_steps: bool = True,
+) -> int:
     """The key loop; returns how many values were sent. With ``at_steps``, the newest
     step is shown as the agent advances and each key rates the last step shown."""
     sent = 0
@@ -178,9 +189,11 @@ def interactive(client: FeedbackClient, channel: int | str, *, stdin: IO[str], o
                 if client.connected:
                     out.write(f"sent {_fmt(value)}{rated} (#{sent})\n")
                 else:  # say so now, not only at exit: the value waits in the outbox
-                    out.write(f"not sent {_fmt(value)}{rated} (#{sent}): no fnc service is "
-                              "reachable; kept and resent when it is back (q reports what "
-                              "was lost)\n")
+                    out.write(
+                        f"not sent {_fmt(value)}{rated} (#{sent}): no fnc service is "
+                        "reachable; kept and resent when it is back (q reports what "
+                        "was lost)\n"
+                    )
                 for err in client.rejections():
                     out.write(f"  refused by the service: {err.message}\n")
                 out.flush()
@@ -198,9 +211,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             opts = options_from_args(args)
         except FncError as exc:
             parser.error(exc.message)
-        return web_server.run(opts, name=args.name, host=args.host, port=args.port,
-                              allow_remote=args.allow_remote, timeout=args.timeout,
-                              source=args.source or "web")
+        return web_server.run(
+            opts,
+            name=args.name,
+            host=args.host,
+            port=args.port,
+            allow_remote=args.allow_remote,
+            timeout=args.timeout,
+            source=args.source or "web",
+        )
     if args.name is None:
         parser.error("the instance name is required (except with --web)")
     if args.interactive == (args.value is not None):

@@ -93,9 +93,7 @@ def _spaces() -> Any:
     try:
         from gymnasium import spaces
     except ImportError as exc:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "clients.gym needs gymnasium: pip install 'fnc-service[gym]'"
-        ) from exc
+        raise ImportError("clients.gym needs gymnasium: pip install 'fnc-service[gym]'") from exc
     return spaces
 
 
@@ -113,8 +111,10 @@ class Encoder:
 
 def _whole(value: Any, what: str) -> int:
     arr = np.asarray(value)
-    if arr.shape != () or not (np.issubdtype(arr.dtype, np.integer) or (
-            np.issubdtype(arr.dtype, np.floating) and np.isfinite(arr) and arr == np.round(arr))):
+    if arr.shape != () or not (
+        np.issubdtype(arr.dtype, np.integer)
+        or (np.issubdtype(arr.dtype, np.floating) and np.isfinite(arr) and arr == np.round(arr))
+    ):
         raise ObservationError(f"{what}: expected an integer, got {value!r}")
     return int(arr)
 
@@ -133,7 +133,8 @@ class DiscreteEncoder(Encoder):
         if not self.start <= x < self.start + self.n:
             raise ObservationError(
                 f"{self.name}: {x} is outside Discrete({self.n}, start={self.start}), "
-                f"i.e. [{self.start}, {self.start + self.n - 1}]")
+                f"i.e. [{self.start}, {self.start + self.n - 1}]"
+            )
         out = np.zeros(self.n)
         out[x - self.start] = 1.0
         return out
@@ -142,11 +143,13 @@ class DiscreteEncoder(Encoder):
 class MultiDiscreteEncoder(Encoder):
     """``MultiDiscrete(nvec, start)``: one one-hot block per entry, concatenated."""
 
-    def __init__(self, nvec: Sequence[int], start: Sequence[int] | None = None, *,
-                 name: str = "observation") -> None:
+    def __init__(
+        self, nvec: Sequence[int], start: Sequence[int] | None = None, *, name: str = "observation"
+    ) -> None:
         self.nvec = np.asarray(nvec, dtype=np.int64).ravel()
-        self.start = (np.zeros_like(self.nvec) if start is None
-                      else np.asarray(start, dtype=np.int64).ravel())
+        self.start = (
+            np.zeros_like(self.nvec) if start is None else np.asarray(start, dtype=np.int64).ravel()
+        )
         if (self.nvec < 1).any() or self.start.shape != self.nvec.shape:
             raise ValueError(f"{name}: MultiDiscrete needs every n >= 1, got {self.nvec}")
         self.name = name
@@ -156,11 +159,11 @@ class MultiDiscreteEncoder(Encoder):
     def encode(self, obs: Any) -> np.ndarray:
         x = np.asarray(obs)
         if x.size != self.nvec.size or not np.issubdtype(x.dtype, np.number):
-            raise ObservationError(
-                f"{self.name}: expected {self.nvec.size} integers, got {obs!r}")
+            raise ObservationError(f"{self.name}: expected {self.nvec.size} integers, got {obs!r}")
         x = x.ravel()
-        if np.issubdtype(x.dtype, np.floating) and not (np.isfinite(x).all()
-                                                        and (x == np.round(x)).all()):
+        if np.issubdtype(x.dtype, np.floating) and not (
+            np.isfinite(x).all() and (x == np.round(x)).all()
+        ):
             raise ObservationError(f"{self.name}: expected integers, got {obs!r}")
         x = x.astype(np.int64) - self.start
         bad = np.flatnonzero((x < 0) | (x >= self.nvec))
@@ -168,7 +171,8 @@ class MultiDiscreteEncoder(Encoder):
             i = int(bad[0])
             raise ObservationError(
                 f"{self.name}[{i}]: {int(x[i] + self.start[i])} is outside "
-                f"[{int(self.start[i])}, {int(self.start[i] + self.nvec[i] - 1)}]")
+                f"[{int(self.start[i])}, {int(self.start[i] + self.nvec[i] - 1)}]"
+            )
         out = np.zeros(self.n_features)
         out[self.offsets + x] = 1.0
         return out
@@ -177,13 +181,23 @@ class MultiDiscreteEncoder(Encoder):
 class BoxEncoder(Encoder):
     """``Box``: ``bins`` features per entry, crisp bins or fuzzy triangles (module doc)."""
 
-    def __init__(self, low: Any, high: Any, *, shape: Sequence[int] | None = None, bins: int = 8,
-                 mode: str = "bins", clip: bool = False, name: str = "observation") -> None:
+    def __init__(
+        self,
+        low: Any,
+        high: Any,
+        *,
+        shape: Sequence[int] | None = None,
+        bins: int = 8,
+        mode: str = "bins",
+        clip: bool = False,
+        name: str = "observation",
+    ) -> None:
         if mode not in ("bins", "fuzzy"):
             raise ValueError(f"mode: expected 'bins' or 'fuzzy', got {mode!r}")
         if isinstance(bins, bool) or int(bins) != bins or bins < (2 if mode == "fuzzy" else 1):
-            raise ValueError(f"bins: expected an integer >= {2 if mode == 'fuzzy' else 1}, "
-                             f"got {bins!r}")
+            raise ValueError(
+                f"bins: expected an integer >= {2 if mode == 'fuzzy' else 1}, got {bins!r}"
+            )
         shape = tuple(np.shape(low)) if shape is None else tuple(shape)
         self.shape = shape
         size = int(np.prod(shape)) if shape else 1
@@ -194,7 +208,8 @@ class BoxEncoder(Encoder):
             if not (np.isfinite(lo) and np.isfinite(hi)) or abs(lo) > 1e30 or abs(hi) > 1e30:
                 raise ValueError(
                     f"{name}[{i}]: the Box bound [{lo:g}, {hi:g}] is not finite: give the range "
-                    "to encode with low= and high= (a number or one per entry)")
+                    "to encode with low= and high= (a number or one per entry)"
+                )
             if not hi > lo:
                 raise ValueError(f"{name}[{i}]: expected low < high, got [{lo:g}, {hi:g}]")
         self.bins, self.mode, self.clip, self.name = int(bins), mode, bool(clip), name
@@ -208,8 +223,8 @@ class BoxEncoder(Encoder):
             raise ObservationError(f"{self.name}: expected numbers, got {obs!r}") from None
         if x.size != self.size:
             raise ObservationError(
-                f"{self.name}: expected shape {self.shape} ({self.size} values), got "
-                f"{x.shape}")
+                f"{self.name}: expected shape {self.shape} ({self.size} values), got {x.shape}"
+            )
         x = x.ravel()
         bad = np.flatnonzero(~np.isfinite(x))
         if bad.size:
@@ -222,7 +237,8 @@ class BoxEncoder(Encoder):
                 i = int(bad[0])
                 raise ObservationError(
                     f"{self.name}[{i}]: {x[i]:g} is outside [{self.low[i]:g}, {self.high[i]:g}] "
-                    "(build the encoder with clip=True to clip instead)")
+                    "(build the encoder with clip=True to clip instead)"
+                )
         u = (x - self.low) / (self.high - self.low)  # in [0, 1]
         out = np.zeros((self.size, self.bins))
         rows = np.arange(self.size)
@@ -248,8 +264,16 @@ class ConcatEncoder(Encoder):
         return np.concatenate([e.encode(obs[k]) for k, e in self.parts])
 
 
-def encoder_for(space: Any, *, bins: int = 8, mode: str = "bins", low: Any = None,
-                high: Any = None, clip: bool = False, name: str = "observation") -> Encoder:
+def encoder_for(
+    space: Any,
+    *,
+    bins: int = 8,
+    mode: str = "bins",
+    low: Any = None,
+    high: Any = None,
+    clip: bool = False,
+    name: str = "observation",
+) -> Encoder:
     """The encoder of a Gymnasium observation space (see the module docstring)."""
     spaces = _spaces()
     if isinstance(space, spaces.Discrete):
@@ -264,15 +288,23 @@ def encoder_for(space: Any, *, bins: int = 8, mode: str = "bins", low: Any = Non
         hi = space.high if high is None else np.broadcast_to(high, space.shape)
         return BoxEncoder(lo, hi, shape=space.shape, bins=bins, mode=mode, clip=clip, name=name)
     if isinstance(space, spaces.Tuple):
-        return ConcatEncoder([(i, encoder_for(s, bins=bins, mode=mode, clip=clip,
-                                              name=f"{name}[{i}]"))
-                              for i, s in enumerate(space.spaces)])
+        return ConcatEncoder(
+            [
+                (i, encoder_for(s, bins=bins, mode=mode, clip=clip, name=f"{name}[{i}]"))
+                for i, s in enumerate(space.spaces)
+            ]
+        )
     if isinstance(space, spaces.Dict):
-        return ConcatEncoder([(k, encoder_for(s, bins=bins, mode=mode, clip=clip,
-                                              name=f"{name}[{k!r}]"))
-                              for k, s in space.spaces.items()])
-    raise TypeError(f"{name}: no encoder for {type(space).__name__} spaces (Discrete, "
-                    "MultiDiscrete, MultiBinary, Box, Tuple and Dict are supported)")
+        return ConcatEncoder(
+            [
+                (k, encoder_for(s, bins=bins, mode=mode, clip=clip, name=f"{name}[{k!r}]"))
+                for k, s in space.spaces.items()
+            ]
+        )
+    raise TypeError(
+        f"{name}: no encoder for {type(space).__name__} spaces (Discrete, "
+        "MultiDiscrete, MultiBinary, Box, Tuple and Dict are supported)"
+    )
 
 
 class ActionMap:
@@ -290,12 +322,16 @@ class ActionMap:
             self.shape = space.nvec.shape
             self.multi = True
         else:
-            raise TypeError(f"actions: {type(space).__name__} spaces cannot be mapped to binary "
-                            "actions (Discrete and MultiDiscrete can)")
+            raise TypeError(
+                f"actions: {type(space).__name__} spaces cannot be mapped to binary "
+                "actions (Discrete and MultiDiscrete can)"
+            )
         n = math.prod(int(v) for v in self.nvec)
         if n > MAX_ACTIONS:
-            raise ValueError(f"actions: {n} combinations of {self.nvec.tolist()} is more than "
-                             f"MAX_ACTIONS = {MAX_ACTIONS}")
+            raise ValueError(
+                f"actions: {n} combinations of {self.nvec.tolist()} is more than "
+                f"MAX_ACTIONS = {MAX_ACTIONS}"
+            )
         self.n_actions = n
         self.noop = None if noop is None else self.index(noop)
 
@@ -323,7 +359,8 @@ class ActionMap:
                 raise ActionError(
                     "actions: all zero ('do nothing'), and this env has no such action: use a "
                     "planner that always acts (Planner, or CuriousPlanner(allow_nothing=False)) "
-                    "or give ActionMap a noop=")
+                    "or give ActionMap a noop="
+                )
             j = self.noop
         elif on.size > 1:
             raise ActionError(f"actions: {on.size} actions set ({on.tolist()}); the env takes one")
@@ -338,8 +375,14 @@ class ActionMap:
 class GymAdapter:
     """An env's observation encoder and action map (see :func:`encoder_for`, :class:`ActionMap`)."""
 
-    def __init__(self, env: Any, *, encoder: Encoder | None = None,
-                 actions: ActionMap | None = None, **encoder_options: Any) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        encoder: Encoder | None = None,
+        actions: ActionMap | None = None,
+        **encoder_options: Any,
+    ) -> None:
         self.encoder = encoder or encoder_for(env.observation_space, **encoder_options)
         self.actions = actions or ActionMap(env.action_space)
 
@@ -389,9 +432,19 @@ class Returns(list):
         self.partial = 0.0
 
 
-def run(env: Any, instance: Any, planner: Any, steps: int, *, adapter: GymAdapter | None = None,
-        seed: int | None = None, progress: bool = True, outcomes: bool | None = None,
-        desc: str | None = None, **client_options: Any) -> Returns:
+def run(
+    env: Any,
+    instance: Any,
+    planner: Any,
+    steps: int,
+    *,
+    adapter: GymAdapter | None = None,
+    seed: int | None = None,
+    progress: bool = True,
+    outcomes: bool | None = None,
+    desc: str | None = None,
+    **client_options: Any,
+) -> Returns:
     """Run ``env`` for ``steps`` env steps, choosing each action with ``planner`` from the
     instance's predictions; returns the finished episodes' returns (:class:`Returns`).
 
@@ -411,8 +464,17 @@ def run(env: Any, instance: Any, planner: Any, steps: int, *, adapter: GymAdapte
         from .agent import AgentClient
 
         with AgentClient(instance, **client_options) as agent:
-            return run(env, agent, planner, steps, adapter=adapter, seed=seed,
-                       progress=progress, outcomes=outcomes, desc=desc)
+            return run(
+                env,
+                agent,
+                planner,
+                steps,
+                adapter=adapter,
+                seed=seed,
+                progress=progress,
+                outcomes=outcomes,
+                desc=desc,
+            )
     agent = instance
     dims = getattr(agent, "dims", None)
     if dims is not None:
@@ -420,14 +482,21 @@ def run(env: Any, instance: Any, planner: Any, steps: int, *, adapter: GymAdapte
         if tuple(int(d) for d in dims) != want:
             raise ValueError(
                 f"instance dimensions (n_features, n_actions, n_rewards) = {tuple(dims)}, but "
-                f"this env needs {want}: create it with adapter.dimensions()")
+                f"this env needs {want}: create it with adapter.dimensions()"
+            )
     if outcomes is None:
         outcomes = bool(getattr(planner, "wants_outcomes", False))
     from tqdm import tqdm  # type: ignore[import-untyped]  # no stubs; an optional extra
 
     returns = Returns()
-    bar = tqdm(total=steps, desc=desc or getattr(env.spec, "id", None) or "run",
-               disable=not progress, unit="step", leave=False, mininterval=0.5)
+    bar = tqdm(
+        total=steps,
+        desc=desc or getattr(env.spec, "id", None) or "run",
+        disable=not progress,
+        unit="step",
+        leave=False,
+        mininterval=0.5,
+    )
     try:
         obs, _ = env.reset(seed=seed)
         reward: float | None = None
@@ -452,8 +521,9 @@ def run(env: Any, instance: Any, planner: Any, steps: int, *, adapter: GymAdapte
                 obs, _ = env.reset()
                 if progress:
                     recent = returns[-20:]
-                    bar.set_postfix(episodes=len(returns), ret=f"{sum(recent) / len(recent):.3g}",
-                                    refresh=False)
+                    bar.set_postfix(
+                        episodes=len(returns), ret=f"{sum(recent) / len(recent):.3g}", refresh=False
+                    )
             bar.update(1)
         if reward is not None:
             # Deliver the last action's reward, so the model has seen everything that happened.

@@ -85,8 +85,10 @@ def _read_jsonl(path: Path) -> list[Recorded]:
                     continue
                 out.append(_json_step(path, number, line))
         except UnicodeDecodeError as exc:
-            raise ExperienceError(f"{path}: not UTF-8 text ({exc}); a .npz file must end "
-                                  "in .npz (or give --format npz)") from exc
+            raise ExperienceError(
+                f"{path}: not UTF-8 text ({exc}); a .npz file must end "
+                "in .npz (or give --format npz)"
+            ) from exc
     if not out:
         raise ExperienceError(f"{path}: no steps (empty file)")
     return out
@@ -97,25 +99,31 @@ def _json_step(path: Path, number: int, line: str) -> Recorded:
     try:
         obj = json.loads(line)
     except json.JSONDecodeError as exc:
-        raise ExperienceError(f"{path}: {where}: not JSON ({exc.msg} at column "
-                              f"{exc.colno})") from None
+        raise ExperienceError(
+            f"{path}: {where}: not JSON ({exc.msg} at column {exc.colno})"
+        ) from None
     if not isinstance(obj, dict):
-        raise ExperienceError(f"{path}: {where}: expected a JSON object "
-                              f'{{"sensors": [...], ...}}, got {type(obj).__name__}')
+        raise ExperienceError(
+            f"{path}: {where}: expected a JSON object "
+            f'{{"sensors": [...], ...}}, got {type(obj).__name__}'
+        )
     unknown = sorted(set(obj) - set(_KEYS))
     if unknown:
-        raise ExperienceError(f"{path}: {where}: unknown key(s) {unknown}; a step has "
-                              f"{', '.join(_KEYS)}")
+        raise ExperienceError(
+            f"{path}: {where}: unknown key(s) {unknown}; a step has {', '.join(_KEYS)}"
+        )
     if obj.get("sensors") is None:
-        raise ExperienceError(f"{path}: {where}: missing 'sensors' (every line is one "
-                              "observed step)")
+        raise ExperienceError(
+            f"{path}: {where}: missing 'sensors' (every line is one observed step)"
+        )
     end = obj.get("end", False)
     if type(end) is not bool:
         raise ExperienceError(f"{path}: {where}: end: expected true or false, got {end!r}")
     for key in ("sensors", "rewards", "actions"):
         if obj.get(key) is not None and not isinstance(obj[key], list):
-            raise ExperienceError(f"{path}: {where}: {key}: expected a list, got "
-                                  f"{type(obj[key]).__name__}")
+            raise ExperienceError(
+                f"{path}: {where}: {key}: expected a list, got {type(obj[key]).__name__}"
+            )
     return Recorded(where, obj["sensors"], obj.get("rewards"), obj.get("actions"), end)
 
 
@@ -127,21 +135,26 @@ def _read_npz(path: Path) -> list[Recorded]:
         raise ExperienceError(f"{path}: not a readable .npz file ({exc})") from exc
     unknown = sorted(set(arrays) - set(_ARRAYS))
     if unknown:
-        raise ExperienceError(f"{path}: unknown array(s) {unknown}; expected sensors (T, M), "
-                              "and optionally actions (T, N), rewards (T, K), ends (T,)")
+        raise ExperienceError(
+            f"{path}: unknown array(s) {unknown}; expected sensors (T, M), "
+            "and optionally actions (T, N), rewards (T, K), ends (T,)"
+        )
     if "sensors" not in arrays:
         raise ExperienceError(f"{path}: missing array 'sensors' (T, M)")
     sensors = arrays["sensors"]
     if sensors.ndim != 2 or sensors.shape[0] == 0:
-        raise ExperienceError(f"{path}: sensors: expected a 2-d array (T, M) with T >= 1, "
-                              f"got shape {sensors.shape}")
+        raise ExperienceError(
+            f"{path}: sensors: expected a 2-d array (T, M) with T >= 1, got shape {sensors.shape}"
+        )
     steps = sensors.shape[0]
     for name, ndim in (("actions", 2), ("rewards", 2), ("ends", 1)):
         a = arrays.get(name)
         if a is not None and (a.ndim != ndim or a.shape[0] != steps):
             want = f"({steps},)" if ndim == 1 else f"({steps}, ...)"
-            raise ExperienceError(f"{path}: {name}: expected shape {want} (one row per "
-                                  f"step of sensors), got {a.shape}")
+            raise ExperienceError(
+                f"{path}: {name}: expected shape {want} (one row per "
+                f"step of sensors), got {a.shape}"
+            )
     for name in ("sensors", "actions", "rewards"):
         a = arrays.get(name)
         if a is not None and a.dtype.kind not in "biuf":
@@ -155,9 +168,15 @@ def _read_npz(path: Path) -> list[Recorded]:
         r = None
         if rewards is not None:
             r = [None if math.isnan(v) else v for v in rewards[t].astype(np.float64).tolist()]
-        out.append(Recorded(f"row {t}", sensors[t],
-                            r, None if actions is None else actions[t],
-                            bool(ends[t]) if ends is not None else False))
+        out.append(
+            Recorded(
+                f"row {t}",
+                sensors[t],
+                r,
+                None if actions is None else actions[t],
+                bool(ends[t]) if ends is not None else False,
+            )
+        )
     return out
 
 
@@ -166,12 +185,15 @@ def check_experience(steps: list[Recorded], dims: tuple[int, int, int], path: An
     service's rules; ExperienceError naming the first bad line or row."""
     for step in steps:
         try:
-            messages.check_step(messages.Step(0, step.sensors, step.rewards, step.actions,
-                                              end=step.end), *dims)
+            messages.check_step(
+                messages.Step(0, step.sensors, step.rewards, step.actions, end=step.end), *dims
+            )
         except InvalidError as exc:
-            raise ExperienceError(f"{path}: {step.where}: {exc.message} (instance "
-                                  f"dimensions M={dims[0]}, N={dims[1]}, K={dims[2]}); "
-                                  "nothing was sent") from None
+            raise ExperienceError(
+                f"{path}: {step.where}: {exc.message} (instance "
+                f"dimensions M={dims[0]}, N={dims[1]}, K={dims[2]}); "
+                "nothing was sent"
+            ) from None
 
 
 def load(agent: Any, steps: list[Recorded], *, timeout: float = 60.0) -> dict:
@@ -189,6 +211,11 @@ def load(agent: Any, steps: list[Recorded], *, timeout: float = 60.0) -> dict:
     agent.flush(timeout=timeout)
     done = time.perf_counter()
     seconds = done - started
-    return {"steps": len(steps), "first_seq": first, "last_seq": last,
-            "send_seconds": sent - started, "seconds": seconds,
-            "steps_per_s": len(steps) / seconds if seconds > 0 else float("inf")}
+    return {
+        "steps": len(steps),
+        "first_seq": first,
+        "last_seq": last,
+        "send_seconds": sent - started,
+        "seconds": seconds,
+        "steps_per_s": len(steps) / seconds if seconds > 0 else float("inf"),
+    }

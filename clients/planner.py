@@ -102,8 +102,6 @@ class CuriousPlanner:
         return actions
 
 
-
-
 class Planner:
     """The recommended planner: lookahead through predicted outcomes, plus UCB curiosity.
 
@@ -157,10 +155,17 @@ class Planner:
         sample: float = 0.0,
         allow_nothing: bool = False,
     ) -> None:
-        for name, v, lo, hi in (("bonus", bonus, 0.0, np.inf), ("gamma", gamma, 0.0, 1.0),
-                                ("step", step, 0.0, 1.0), ("sample", sample, 0.0, np.inf)):
-            if isinstance(v, bool) or not isinstance(v, int | float | np.floating) or not (
-                    np.isfinite(v) and lo <= v <= hi):
+        for name, v, lo, hi in (
+            ("bonus", bonus, 0.0, np.inf),
+            ("gamma", gamma, 0.0, 1.0),
+            ("step", step, 0.0, 1.0),
+            ("sample", sample, 0.0, np.inf),
+        ):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float | np.floating)
+                or not (np.isfinite(v) and lo <= v <= hi)
+            ):
                 raise ValueError(f"{name}: expected a number in [{lo:g}, {hi:g}], got {v!r}")
         if gamma >= 1.0:
             raise ValueError(f"gamma: expected a number in [0, 1), got {gamma!r}")
@@ -191,8 +196,10 @@ class Planner:
         q = np.asarray(prediction.rewards, dtype=np.float64)
         d = np.asarray(prediction.uncertainties, dtype=np.float64)
         if q.ndim != 1 or q.shape != d.shape or q.shape[0] < 3:
-            raise ValueError(f"rewards {q.shape} and uncertainties {d.shape}: expected two "
-                             "arrays of N+2 entries with N >= 1")
+            raise ValueError(
+                f"rewards {q.shape} and uncertainties {d.shape}: expected two "
+                "arrays of N+2 entries with N >= 1"
+            )
         if not (np.isfinite(q).all() and np.isfinite(d).all()):
             raise ValueError("rewards and uncertainties must be finite")
         n = q.shape[0] - 2
@@ -212,8 +219,9 @@ class Planner:
             value += self._lookahead(o[:stop], d)
             if s is not None:
                 if s.shape != self.values.shape:
-                    raise ValueError(f"sensors: expected {self.values.shape[0]} values, got "
-                                     f"{s.shape[0]}")
+                    raise ValueError(
+                        f"sensors: expected {self.values.shape[0]} values, got {s.shape[0]}"
+                    )
                 tot = float(s.sum())
                 if tot > 0:
                     cur = float(s @ self.values) / tot

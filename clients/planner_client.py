@@ -62,8 +62,13 @@ def predict_query(
 class PlannerClient(ClientBase):
     """Queries ``predict`` and ``info`` of one instance over its own Zenoh session."""
 
-    def __init__(self, name: str, *, connection: ConnectionOptions | None = None,
-                 **options: Unpack[ConnectionKwargs]) -> None:
+    def __init__(
+        self,
+        name: str,
+        *,
+        connection: ConnectionOptions | None = None,
+        **options: Unpack[ConnectionKwargs],
+    ) -> None:
         super().__init__(connection=connection, **options)
         self.name = keys.validate_name(name)
         self._predict_key = keys.predict(self.name, self.prefix)
@@ -89,8 +94,14 @@ class PlannerClient(ClientBase):
         raises ``NotReadyError`` if it has not by then.
         """
         self._check_open()
-        return predict_query(self._session, self._predict_key, sensors, min_seq=min_seq,
-                             outcomes=outcomes, timeout=self._wait(timeout))
+        return predict_query(
+            self._session,
+            self._predict_key,
+            sensors,
+            min_seq=min_seq,
+            outcomes=outcomes,
+            timeout=self._wait(timeout),
+        )
 
     def info(self, *, timeout: float | None = None) -> dict:
         """The instance's ``info`` map: dimensions, params, last seq, counters, snapshot."""

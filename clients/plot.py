@@ -42,8 +42,15 @@ from protocol.errors import InvalidError
 from .config import ConnectionKwargs, ConnectionOptions
 from .planner_client import PlannerClient
 
-__all__ = ["PlotData", "collect", "render", "transitions", "PlotExtraMissing",
-           "require_matplotlib", "FILES"]
+__all__ = [
+    "PlotData",
+    "collect",
+    "render",
+    "transitions",
+    "PlotExtraMissing",
+    "require_matplotlib",
+    "FILES",
+]
 
 #: The files :func:`render` writes, in order.
 FILES = ("q.png", "uncertainty.png", "transitions.png", "rewards.png")
@@ -67,17 +74,17 @@ class PlotData:
     name: str
     n_features: int
     n_actions: int
-    feature_labels: list[str]      # the instance's feature_names, else "f0", "f1", ...
-    action_labels: list[str]       # "a0" ... "a{N-1}", "nothing", "average"
+    feature_labels: list[str]  # the instance's feature_names, else "f0", "f1", ...
+    action_labels: list[str]  # "a0" ... "a{N-1}", "nothing", "average"
     reward_names: list[str]
-    features: list[int]            # which features were queried (rows of the arrays)
-    q: np.ndarray                  # (len(features), N+2): predict(e_i).rewards
-    uncertainty: np.ndarray        # (len(features), N+2): predict(e_i).uncertainties
+    features: list[int]  # which features were queried (rows of the arrays)
+    q: np.ndarray  # (len(features), N+2): predict(e_i).rewards
+    uncertainty: np.ndarray  # (len(features), N+2): predict(e_i).uncertainties
     #: (len(features), N+2, M): predict(e_i).outcomes; None when that would pass
     #: OUTCOME_CELLS floats (large M): then only ``strongest`` is kept.
     outcomes: np.ndarray | None
-    seq: int | None                # the instance's seq the predicts reflect (the last one)
-    window: float = 0.0            # seconds the step messages were watched
+    seq: int | None  # the instance's seq the predicts reflect (the last one)
+    window: float = 0.0  # seconds the step messages were watched
     steps: list[tuple[int, list[float]]] = field(default_factory=list)  # (seq, rewards)
     #: The TOP_TRANSITIONS strongest (i, j, k, value), as :func:`transitions` ranks them.
     strongest: list[tuple[int, int, int, float]] = field(default_factory=list)
@@ -99,8 +106,9 @@ def transitions(data: PlotData, top: int = TOP_TRANSITIONS) -> list[tuple[int, i
     return [(i, j, k, -neg) for neg, i, j, k in rows]
 
 
-def _strongest(best: list[tuple[float, int, int, int]], outcomes: np.ndarray, i: int,
-               n: int, top: int) -> list[tuple[float, int, int, int]]:
+def _strongest(
+    best: list[tuple[float, int, int, int]], outcomes: np.ndarray, i: int, n: int, top: int
+) -> list[tuple[float, int, int, int]]:
     """``best`` (sorted ``(-value, i, j, k)``) merged with feature ``i``'s outcomes."""
     real = np.asarray(outcomes[:n], dtype=np.float64)
     flat = real.ravel()
@@ -114,13 +122,17 @@ def _strongest(best: list[tuple[float, int, int, int]], outcomes: np.ndarray, i:
     return sorted(best + cand)[:top]
 
 
-def collect(name: str, *, window: float = 3.0, max_features: int = MAX_FEATURES,
-            connection: ConnectionOptions | None = None,
-            **options: Unpack[ConnectionKwargs]) -> PlotData:
+def collect(
+    name: str,
+    *,
+    window: float = 3.0,
+    max_features: int = MAX_FEATURES,
+    connection: ConnectionOptions | None = None,
+    **options: Unpack[ConnectionKwargs],
+) -> PlotData:
     """Query ``name`` (info, then one what-if predict per feature) and watch its step
     messages for ``window`` seconds (0: no reward curve)."""
-    if not isinstance(window, (int, float)) or isinstance(window, bool) or not \
-            0 <= window <= 3600:
+    if not isinstance(window, (int, float)) or isinstance(window, bool) or not 0 <= window <= 3600:
         raise InvalidError(f"window: expected seconds in [0, 3600], got {window!r}")
     if type(max_features) is not int or max_features < 1:
         raise InvalidError(f"max_features: expected an int >= 1, got {max_features!r}")
@@ -140,8 +152,11 @@ def collect(name: str, *, window: float = 3.0, max_features: int = MAX_FEATURES,
                 steps.setdefault(step.seq, values)  # a resend keeps the first
 
         started = time.monotonic()
-        sub = planner.session.declare_subscriber(keys.step(planner.name, planner.prefix),
-                                                 on_step) if window > 0 else None
+        sub = (
+            planner.session.declare_subscriber(keys.step(planner.name, planner.prefix), on_step)
+            if window > 0
+            else None
+        )
         try:
             info = planner.info()
             m, n, k = replies.dims_from_info(info)
@@ -168,18 +183,35 @@ def collect(name: str, *, window: float = 3.0, max_features: int = MAX_FEATURES,
             if sub is not None:
                 sub.undeclare()
     names = info.get("feature_names")
-    feature_labels = [str(s) for s in names] if isinstance(names, list) and len(names) == m \
+    feature_labels = (
+        [str(s) for s in names]
+        if isinstance(names, list) and len(names) == m
         else [f"f{i}" for i in range(m)]
+    )
     rnames = info.get("reward_names")
-    reward_names = [str(s) for s in rnames] if isinstance(rnames, list) and len(rnames) == k \
+    reward_names = (
+        [str(s) for s in rnames]
+        if isinstance(rnames, list) and len(rnames) == k
         else [str(c) for c in range(k)]
+    )
     with lock:
         observed = sorted(steps.items())
-    return PlotData(name=name, n_features=m, n_actions=n, feature_labels=feature_labels,
-                    action_labels=[f"a{j}" for j in range(n)] + ["nothing", "average"],
-                    reward_names=reward_names, features=features, q=q, uncertainty=unc,
-                    outcomes=out, seq=seq, window=float(window), steps=observed,
-                    strongest=[(i, j, kk, -neg) for neg, i, j, kk in best])
+    return PlotData(
+        name=name,
+        n_features=m,
+        n_actions=n,
+        feature_labels=feature_labels,
+        action_labels=[f"a{j}" for j in range(n)] + ["nothing", "average"],
+        reward_names=reward_names,
+        features=features,
+        q=q,
+        uncertainty=unc,
+        outcomes=out,
+        seq=seq,
+        window=float(window),
+        steps=observed,
+        strongest=[(i, j, kk, -neg) for neg, i, j, kk in best],
+    )
 
 
 # ---------------------------------------------------------------------- figures
@@ -190,7 +222,8 @@ def require_matplotlib() -> None:
     except ImportError as exc:
         raise PlotExtraMissing(
             "fnc plot needs matplotlib, which is not installed: pip install "
-            "'fnc-service[plot]' (or pip install matplotlib)") from exc
+            "'fnc-service[plot]' (or pip install matplotlib)"
+        ) from exc
 
 
 def _pyplot_free_figure(**kwargs: Any) -> Any:
@@ -216,13 +249,13 @@ def render(data: PlotData, out_dir: Path | str, *, dpi: int = 110) -> list[Path]
 
 def _title(data: PlotData, what: str) -> str:
     seq = "no step yet" if data.seq is None else f"seq {data.seq}"
-    left = f", features 0-{len(data.features) - 1} of {data.n_features}" if data.partial \
-        else ""
+    left = f", features 0-{len(data.features) - 1} of {data.n_features}" if data.partial else ""
     return f"{data.name}: {what} ({seq}{left})"
 
 
-def _heatmap(data: PlotData, values: np.ndarray, what: str, cbar: str, cmap: str,
-             centered: bool) -> Any:
+def _heatmap(
+    data: PlotData, values: np.ndarray, what: str, cbar: str, cmap: str, centered: bool
+) -> Any:
     rows, cols = values.shape
     fig = _pyplot_free_figure(figsize=(max(5.5, 0.9 * cols + 3), max(3.0, 0.38 * rows + 1.8)))
     ax = fig.add_subplot()
@@ -245,8 +278,15 @@ def _heatmap(data: PlotData, values: np.ndarray, what: str, cbar: str, cmap: str
                 level = float(np.clip(norm(v), 0.0, 1.0))
                 # White on the dark ends of the map: both ends of RdBu, the low end of viridis.
                 dark = (level > 0.7 or level < 0.3) if centered else level < 0.6
-                ax.text(c, r, f"{v:.3g}", ha="center", va="center", fontsize=8,
-                        color="white" if dark else "black")
+                ax.text(
+                    c,
+                    r,
+                    f"{v:.3g}",
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    color="white" if dark else "black",
+                )
     fig.colorbar(im, ax=ax, label=cbar)
     return fig
 
@@ -271,8 +311,9 @@ def _q(data: PlotData) -> Any:
 
 
 def _uncertainty(data: PlotData) -> Any:
-    return _heatmap(data, data.uncertainty, "uncertainty (eq 9-10)", "uncertainty",
-                    "viridis", False)
+    return _heatmap(
+        data, data.uncertainty, "uncertainty (eq 9-10)", "uncertainty", "viridis", False
+    )
 
 
 def _transitions(data: PlotData) -> Any:
@@ -281,12 +322,20 @@ def _transitions(data: PlotData) -> Any:
     ax = fig.add_subplot()
     ax.set_title(_title(data, "strongest transitions"), fontsize=11)
     if not top:
-        ax.text(0.5, 0.5, "no transition learned yet\n(every predicted outcome is 0)",
-                ha="center", va="center", transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no transition learned yet\n(every predicted outcome is 0)",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
         ax.set_axis_off()
         return fig
-    labels = [f"{data.feature_labels[i]}  --{data.action_labels[j]}-->  "
-              f"{data.feature_labels[k]}" for i, j, k, _ in top]
+    labels = [
+        f"{data.feature_labels[i]}  --{data.action_labels[j]}-->  {data.feature_labels[k]}"
+        for i, j, k, _ in top
+    ]
     values = [v for *_, v in top]
     ypos = np.arange(len(top))
     ax.barh(ypos, values, color="tab:blue")
@@ -302,22 +351,33 @@ def _transitions(data: PlotData) -> Any:
 def _rewards(data: PlotData) -> Any:
     fig = _pyplot_free_figure(figsize=(8.0, 4.0))
     ax = fig.add_subplot()
-    ax.set_title(f"{data.name}: rewards of the steps sent in {data.window:g} s of watching",
-                 fontsize=11)
+    ax.set_title(
+        f"{data.name}: rewards of the steps sent in {data.window:g} s of watching", fontsize=11
+    )
     if not data.steps:
-        why = "the reward curve was not asked for (window 0)" if data.window <= 0 else \
-            (f"no step with rewards was published on {data.name}/step\nin the "
-             f"{data.window:g} s window: run it while the agent runs (--window SECONDS)")
+        why = (
+            "the reward curve was not asked for (window 0)"
+            if data.window <= 0
+            else (
+                f"no step with rewards was published on {data.name}/step\nin the "
+                f"{data.window:g} s window: run it while the agent runs (--window SECONDS)"
+            )
+        )
         ax.text(0.5, 0.5, why, ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()
         return fig
     seqs = np.array([s for s, _ in data.steps])
     values = np.array([r for _, r in data.steps], dtype=np.float64)
     span = max(1, min(50, len(seqs) // 10))
-    for c, cname in enumerate(data.reward_names[:values.shape[1]]):
-        line, = ax.plot(seqs, values[:, c], ".", markersize=3, alpha=0.45)
-        ax.plot(seqs, _running_mean(values[:, c], span), "-", color=line.get_color(),
-                label=f"{cname} (mean of {span})")
+    for c, cname in enumerate(data.reward_names[: values.shape[1]]):
+        (line,) = ax.plot(seqs, values[:, c], ".", markersize=3, alpha=0.45)
+        ax.plot(
+            seqs,
+            _running_mean(values[:, c], span),
+            "-",
+            color=line.get_color(),
+            label=f"{cname} (mean of {span})",
+        )
     ax.set_xlabel("step seq")
     ax.set_ylabel("reward")
     ax.grid(alpha=0.3)
@@ -329,7 +389,7 @@ def _running_mean(v: np.ndarray, span: int) -> np.ndarray:
     """Mean of the last ``span`` values at each point (NaN, an absent channel, skipped)."""
     out = np.full(v.shape, np.nan)
     for i in range(len(v)):
-        window = v[max(0, i - span + 1):i + 1]
+        window = v[max(0, i - span + 1) : i + 1]
         window = window[~np.isnan(window)]
         if window.size:
             out[i] = window.mean()

@@ -23,8 +23,7 @@ from protocol.errors import (
     error_from_wire,
 )
 
-__all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply",
-           "no_reply"]
+__all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply", "no_reply"]
 
 #: Seconds a query waits for its reply unless told otherwise.
 DEFAULT_TIMEOUT = 5.0
@@ -49,13 +48,13 @@ def _payload(obj: Any) -> bytes | None:
     return None if obj is None else codec.encode(obj)
 
 
-def decode_reply(reply: zenoh.Reply, *, max_bytes: int = codec.DEFAULT_MAX_PAYLOAD
-                 ) -> dict | FncError | TimeoutError:
+def decode_reply(
+    reply: zenoh.Reply, *, max_bytes: int = codec.DEFAULT_MAX_PAYLOAD
+) -> dict | FncError | TimeoutError:
     """A reply's decoded map, or the error it carries (never raised here)."""
     if reply.ok is not None:
         try:
-            return codec.decode_map(reply.ok.payload.to_bytes(), max_bytes=max_bytes,
-                                    empty_ok=True)
+            return codec.decode_map(reply.ok.payload.to_bytes(), max_bytes=max_bytes, empty_ok=True)
         except FncError as exc:
             return RemoteError(f"malformed reply from the service: {exc.message}")
     if reply.err is None:  # neither a sample nor an error: not a reply Zenoh documents
@@ -71,7 +70,11 @@ def decode_reply(reply: zenoh.Reply, *, max_bytes: int = codec.DEFAULT_MAX_PAYLO
 
 
 def query_one(
-    session: zenoh.Session, key: str, request: Any = None, *, timeout: float = DEFAULT_TIMEOUT,
+    session: zenoh.Session,
+    key: str,
+    request: Any = None,
+    *,
+    timeout: float = DEFAULT_TIMEOUT,
     max_bytes: int = codec.DEFAULT_MAX_PAYLOAD,
 ) -> dict:
     """Send one query, return the first successful reply's map (``max_bytes``: the

@@ -112,15 +112,21 @@ class InstanceWatch(ClientBase):
             # and whether anything serves it (UnreachableError).
             self._set_info(query_one(self._session, self._key_info, timeout=self.timeout))
             self._poll_ok = True
-            self._subs.append(self._session.declare_subscriber(
-                keys.step(self.name, self.prefix), self._on_step))
-            self._subs.append(self._session.liveliness().declare_subscriber(
-                keys.live_instance(self.name, self.prefix), self._on_token, history=True))
-            self.events = EventStream(self._session, self.name, prefix=self.prefix,
-                                      callback=self._on_event, maxlen=16)
+            self._subs.append(
+                self._session.declare_subscriber(keys.step(self.name, self.prefix), self._on_step)
+            )
+            self._subs.append(
+                self._session.liveliness().declare_subscriber(
+                    keys.live_instance(self.name, self.prefix), self._on_token, history=True
+                )
+            )
+            self.events = EventStream(
+                self._session, self.name, prefix=self.prefix, callback=self._on_event, maxlen=16
+            )
             self._poll_predict()
-            self._poller = threading.Thread(target=self._run, name=f"fnc-watch-{self.name}",
-                                            daemon=True)
+            self._poller = threading.Thread(
+                target=self._run, name=f"fnc-watch-{self.name}", daemon=True
+            )
             self._poller.start()
         except BaseException:
             self.close()
@@ -134,7 +140,8 @@ class InstanceWatch(ClientBase):
             self._raw.append((self.step_messages, payload))
             self._raw_bytes += len(payload)
             while len(self._raw) > 4 * self.max_steps or (
-                    self._raw_bytes > MAX_RAW_BYTES and len(self._raw) > 1):
+                self._raw_bytes > MAX_RAW_BYTES and len(self._raw) > 1
+            ):
                 self._raw_bytes -= len(self._raw.popleft()[1])
             self._bump()
         self._wake.set()
@@ -145,14 +152,15 @@ class InstanceWatch(ClientBase):
         if sample.kind == zenoh.SampleKind.DELETE:
             with self._cond:
                 self._poll_ok = False
-                self._mark_down("the instance's liveliness token went away (the service "
-                                "stopped, or the link to it is down)")
+                self._mark_down(
+                    "the instance's liveliness token went away (the service "
+                    "stopped, or the link to it is down)"
+                )
                 self._bump()
         self._wake.set()  # poll now: on the way back, clear the banner at once
 
     def _on_event(self, event: Event) -> None:
-        record: dict[str, Any] = {"kind": event.kind, "reason": event.reason,
-                                  "time": time.time()}
+        record: dict[str, Any] = {"kind": event.kind, "reason": event.reason, "time": time.time()}
         if event.seq is not None:
             record["seq"] = event.seq
         for k, v in (event.extra or {}).items():
@@ -200,13 +208,18 @@ class InstanceWatch(ClientBase):
 
     def _poll_predict(self) -> None:
         try:
-            p = predict_query(self._session, self._key_predict, outcomes=False,
-                              timeout=self.timeout)
+            p = predict_query(
+                self._session, self._key_predict, outcomes=False, timeout=self.timeout
+            )
         except (FncError, TimeoutError, ConnectionError, zenoh.ZError) as exc:
             self._failed(exc)
             return
-        prediction = {"seq": p.seq, "labels": action_labels(p.n_actions),
-                      "rewards": p.rewards.tolist(), "uncertainties": p.uncertainties.tolist()}
+        prediction = {
+            "seq": p.seq,
+            "labels": action_labels(p.n_actions),
+            "rewards": p.rewards.tolist(),
+            "uncertainties": p.uncertainties.tolist(),
+        }
         with self._cond:
             changed = prediction != self._prediction or not self._poll_ok
             self._prediction = prediction
@@ -222,8 +235,9 @@ class InstanceWatch(ClientBase):
                 self._problem = f"instance {self.name!r} not found: {exc.message}"
                 self._down_since = None
             else:
-                self._mark_down(str(exc) if not isinstance(exc, FncError) else
-                                f"{exc.code}: {exc.message}")
+                self._mark_down(
+                    str(exc) if not isinstance(exc, FncError) else f"{exc.code}: {exc.message}"
+                )
             self._bump()
 
     def _mark_down(self, why: str) -> None:
@@ -294,7 +308,8 @@ class InstanceWatch(ClientBase):
                 continue
             try:
                 decoded[number] = messages.check_step(
-                    messages.parse_step(codec.decode_map(payload)), m, n, k)
+                    messages.parse_step(codec.decode_map(payload)), m, n, k
+                )
             except FncError:
                 decoded[number] = None  # the service refuses it too, and says so in an event
         self._decoded = decoded  # only the payloads still kept
@@ -303,10 +318,18 @@ class InstanceWatch(ClientBase):
             step = decoded[number]
             if step is None:
                 continue
-            entry = by_seq.setdefault(step.seq, {"seq": step.seq, "active": None,
-                                                 "n_active": None, "rewards": None,
-                                                 "actions": None, "taken": None,
-                                                 "end": False})
+            entry = by_seq.setdefault(
+                step.seq,
+                {
+                    "seq": step.seq,
+                    "active": None,
+                    "n_active": None,
+                    "rewards": None,
+                    "actions": None,
+                    "taken": None,
+                    "end": False,
+                },
+            )
             if step.sensors is not None:
                 nz = step.sensors.nonzero()[0]
                 order = nz[(-step.sensors[nz]).argsort(kind="stable")][:MAX_ACTIVE_SHOWN]
@@ -341,10 +364,24 @@ class InstanceWatch(ClientBase):
                 "reachable": not down,
                 "problem": self._problem,
                 "down_since": self._down_since,
-                "info": {key: info.get(key) for key in (
-                    "service", "n_features", "n_actions", "n_rewards", "reward_names", "seq",
-                    "pending", "durable_seq", "durable_completed", "counters",
-                    "storage_error", "writer", "hole")},
+                "info": {
+                    key: info.get(key)
+                    for key in (
+                        "service",
+                        "n_features",
+                        "n_actions",
+                        "n_rewards",
+                        "reward_names",
+                        "seq",
+                        "pending",
+                        "durable_seq",
+                        "durable_completed",
+                        "counters",
+                        "storage_error",
+                        "writer",
+                        "hole",
+                    )
+                },
                 "steps": steps,
                 "step_messages": self.step_messages,
                 "prediction": self._prediction,

@@ -42,16 +42,24 @@ def step_line(step: dict, reward_names: list[str]) -> str:
         if step["n_active"] > len(step["active"]):
             active += f" (+{step['n_active'] - len(step['active'])} more)"
     taken = ", ".join(step["taken"]) if step["taken"] else "(waiting)"
-    rewards = "" if step["rewards"] is None else "  rewards " + " ".join(
-        f"{reward_names[k] if k < len(reward_names) else k}={_num(r)}"
-        for k, r in enumerate(step["rewards"]))
+    rewards = (
+        ""
+        if step["rewards"] is None
+        else "  rewards "
+        + " ".join(
+            f"{reward_names[k] if k < len(reward_names) else k}={_num(r)}"
+            for k, r in enumerate(step["rewards"])
+        )
+    )
     end = "  (episode ends)" if step.get("end") else ""
     return f"step {step['seq']}  active {active}  action {taken}{rewards}{end}"
 
 
 def _prediction_line(pred: dict) -> str:
-    cols = "  ".join(f"{label} {r:+.4g}±{u:.3g}" for label, r, u in
-                     zip(pred["labels"], pred["rewards"], pred["uncertainties"], strict=True))
+    cols = "  ".join(
+        f"{label} {r:+.4g}±{u:.3g}"
+        for label, r, u in zip(pred["labels"], pred["rewards"], pred["uncertainties"], strict=True)
+    )
     seq = "no step yet" if pred["seq"] is None else f"after step {pred['seq']}"
     return f"predict ({seq}): {cols}"
 
@@ -79,12 +87,12 @@ class _Lines:
     def update(self, state: dict, names: list[str]) -> None:
         if state["reachable"] != self.reachable:
             if state["reachable"]:
-                text = "service reachable" if self.reachable is None else \
-                    "service reachable again"
+                text = "service reachable" if self.reachable is None else "service reachable again"
             else:
                 text = f"service unreachable: {state['problem']}"
-            self.emit("status", text, {"reachable": state["reachable"],
-                                       "problem": state["problem"]})
+            self.emit(
+                "status", text, {"reachable": state["reachable"], "problem": state["problem"]}
+            )
             self.reachable = state["reachable"]
         steps = state["steps"]
         newest = steps[0]["seq"] if steps else None
@@ -110,9 +118,11 @@ class _Lines:
 def _screen(state: dict, names: list[str], width: int, height: int) -> str:
     """The refreshing view: one screenful."""
     info = state["info"]
-    lines = [f"fnc watch {state['name']}  service {info.get('service')}  "
-             f"M={info.get('n_features')} N={info.get('n_actions')} K={info.get('n_rewards')}"
-             f"  seq {info.get('seq')}  durable {info.get('durable_seq')}   (Ctrl-C quits)"]
+    lines = [
+        f"fnc watch {state['name']}  service {info.get('service')}  "
+        f"M={info.get('n_features')} N={info.get('n_actions')} K={info.get('n_rewards')}"
+        f"  seq {info.get('seq')}  durable {info.get('durable_seq')}   (Ctrl-C quits)"
+    ]
     if not state["reachable"]:
         lines.append(f"!! SERVICE UNREACHABLE: {state['problem']}")
     elif state["problem"]:
@@ -122,8 +132,7 @@ def _screen(state: dict, names: list[str], width: int, height: int) -> str:
         seq = "no step yet" if pred["seq"] is None else f"after step {pred['seq']}"
         lines += ["", f"predicted reward ± uncertainty ({seq})"]
         scale = max([abs(r) for r in pred["rewards"]] + [1e-12])
-        for label, r, u in zip(pred["labels"], pred["rewards"], pred["uncertainties"],
-                               strict=True):
+        for label, r, u in zip(pred["labels"], pred["rewards"], pred["uncertainties"], strict=True):
             bar = "#" * int(round(20 * abs(r) / scale))
             lines.append(f"  {label:>8} {r:+11.4g} ± {u:<9.3g} {'-' if r < 0 else '+'}{bar}")
     events = state["events"][-5:]
@@ -135,8 +144,15 @@ def _screen(state: dict, names: list[str], width: int, height: int) -> str:
     return "\n".join(line[:width] for line in lines)
 
 
-def run_watch(opts: ConnectionOptions, name: str, *, timeout: float, as_json: bool,
-              out: IO[str] | None = None, tty: bool | None = None) -> int:
+def run_watch(
+    opts: ConnectionOptions,
+    name: str,
+    *,
+    timeout: float,
+    as_json: bool,
+    out: IO[str] | None = None,
+    tty: bool | None = None,
+) -> int:
     """The command's body; raises what opening the watch raises (the caller maps it to an
     exit code), returns 0 after Ctrl-C or SIGTERM."""
     out = sys.stdout if out is None else out
@@ -161,8 +177,7 @@ def run_watch(opts: ConnectionOptions, name: str, *, timeout: float, as_json: bo
                     names = state["info"].get("reward_names") or names
                     if tty:
                         size = shutil.get_terminal_size()
-                        out.write("\x1b[H\x1b[2J" + _screen(state, names, size.columns,
-                                                            size.lines))
+                        out.write("\x1b[H\x1b[2J" + _screen(state, names, size.columns, size.lines))
                         out.flush()
                     else:
                         lines.update(state, names)

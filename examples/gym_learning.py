@@ -58,8 +58,9 @@ def make(name: str):
     else:
         env = gym.make("CartPole-v1", sutton_barto_reward=True)
     if name == "cartpole":
-        adapter = GymAdapter(env, bins=6, low=[-2.4, -3.0, -0.21, -3.5],
-                             high=[2.4, 3.0, 0.21, 3.5], clip=True)
+        adapter = GymAdapter(
+            env, bins=6, low=[-2.4, -3.0, -0.21, -3.5], high=[2.4, 3.0, 0.21, 3.5], clip=True
+        )
     else:
         adapter = GymAdapter(env)
     return env, adapter
@@ -74,8 +75,11 @@ def q_learning(env, adapter, steps: int, seed: int, alpha=0.5, gamma=0.99, eps=0
     s = adapter.encoder.encode(obs).tobytes()
     returns, lengths, total, length = [], [], 0.0, 0
     for _ in range(steps):
-        a = int(rng.integers(n)) if rng.random() < eps else int(
-            rng.choice(np.flatnonzero(q[s] >= q[s].max())))
+        a = (
+            int(rng.integers(n))
+            if rng.random() < eps
+            else int(rng.choice(np.flatnonzero(q[s] >= q[s].max())))
+        )
         obs, r, term, trunc, _ = env.step(adapter.actions.to_env(np.eye(n, dtype=int)[a]))
         s2 = adapter.encoder.encode(obs).tobytes()
         q[s][a] += alpha * (r + (0.0 if term else gamma * q[s2].max()) - q[s][a])
@@ -111,8 +115,13 @@ def plot(name: str, series: dict, steps: int, out: Path) -> Path:
             continue
         window = max(10, len(returns) // 20)
         x, y = curve(returns, lengths, window)
-        ax.plot(x, y, label=f"{label} ({len(returns)} episodes; mean of {window})",
-                color=colours.get(label), linewidth=2)
+        ax.plot(
+            x,
+            y,
+            label=f"{label} ({len(returns)} episodes; mean of {window})",
+            color=colours.get(label),
+            linewidth=2,
+        )
     ax.set_title(TITLES[name], fontsize=13)
     ax.set_xlabel("env steps", fontsize=11)
     ax.set_ylabel("steps balanced" if name == "cartpole" else "episode return", fontsize=11)
@@ -145,9 +154,16 @@ def main(argv: list[str] | None = None) -> int:
                 admin.create(inst, **adapter.dimensions())
                 try:
                     with AgentClient(inst, **opts.kwargs()) as agent:
-                        fnc = run(env, agent, Planner(seed=args.seed), args.steps,
-                                  adapter=adapter, seed=args.seed, progress=not args.quiet,
-                                  desc=name)
+                        fnc = run(
+                            env,
+                            agent,
+                            Planner(seed=args.seed),
+                            args.steps,
+                            adapter=adapter,
+                            seed=args.seed,
+                            progress=not args.quiet,
+                            desc=name,
+                        )
                 finally:
                     admin.delete(inst)
                 tab = q_learning(make(name)[0], adapter, args.steps, args.seed)
@@ -155,10 +171,15 @@ def main(argv: list[str] | None = None) -> int:
                 if name == "cartpole":  # steps balanced, not the -1 at the end
                     series = {k: (list(map(float, v[1])), v[1]) for k, v in series.items()}
                 path = plot(name, series, args.steps, args.out)
-                late = {k: np.mean(v[0][len(v[0]) // 2:]) if v[0] else float("nan")
-                        for k, v in series.items()}
-                print(f"{name}: last half of the episodes, mean "
-                      + ", ".join(f"{k} {v:.3f}" for k, v in late.items()) + f" -> {path}")
+                late = {
+                    k: np.mean(v[0][len(v[0]) // 2 :]) if v[0] else float("nan")
+                    for k, v in series.items()
+                }
+                print(
+                    f"{name}: last half of the episodes, mean "
+                    + ", ".join(f"{k} {v:.3f}" for k, v in late.items())
+                    + f" -> {path}"
+                )
     except FncError as exc:
         print(f"gym_learning: error ({exc.code}): {exc.message}", file=sys.stderr)
         return 1

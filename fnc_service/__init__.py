@@ -18,8 +18,10 @@ def __getattr__(name: str) -> Any:
     # missing optional part does not break the others.
     if name in ("Cartographer", "Prediction"):
         from fnc_service import model
+
         return getattr(model, name)
     if name in ("Config", "load_config"):
         from fnc_service.daemon import config
+
         return getattr(config, name)
     raise AttributeError(f"module 'fnc_service' has no attribute {name!r}")

@@ -9,5 +9,16 @@ from .version import (
     ProtocolVersionError,
 )
 
-__all__ = ["PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
-           "codec", "errors", "keys", "messages", "replies", "version", *errors.__all__]
+__all__ = [
+    "PROTOCOL_VERSION",
+    "PROTOCOL_MINOR",
+    "PROTOCOL_REVISION",
+    "ProtocolVersionError",
+    "codec",
+    "errors",
+    "keys",
+    "messages",
+    "replies",
+    "version",
+    *errors.__all__,
+]

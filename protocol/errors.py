@@ -108,9 +108,7 @@ class FieldTypeError(InvalidError):
     def __init__(self, field: str, expected: str, got: Any, index: int | None = None) -> None:
         self.field, self.expected, self.got, self.index = field, expected, got, index
         where = f"{field}[{index}]" if index is not None else field
-        super().__init__(
-            f"{where}: expected {expected}, got {type(got).__name__} {_short(got)}"
-        )
+        super().__init__(f"{where}: expected {expected}, got {type(got).__name__} {_short(got)}")
 
 
 class SnapshotError(InvalidError):
@@ -191,6 +189,8 @@ class DeliveryError(FncError):
         super().__init__(message)
         self.undelivered = undelivered
         self.entries = list(entries)
+
+
 class UnavailableError(FncError):
     """An instance that exists on disk but could not be recovered at start (the message
     says why); its files are kept until an operator fixes the cause."""
@@ -219,8 +219,9 @@ _BY_CODE: dict[str, type[FncError]] = {
 }
 
 
-def error_to_wire(exc: BaseException, *, service: str | None = None,
-                  op: str | None = None) -> dict[str, str]:
+def error_to_wire(
+    exc: BaseException, *, service: str | None = None, op: str | None = None
+) -> dict[str, str]:
     """The ``{error, message, service?, op?}`` map a queryable sends with ``reply_err``."""
     if isinstance(exc, FncError):
         out = {"error": exc.code, "message": exc.message}

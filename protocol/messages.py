@@ -54,9 +54,7 @@ _MAX_SEQ = validate.SEQ_MAX
 def _reject_unknown(obj: dict[str, Any], allowed: frozenset[str], what: str) -> None:
     extra = set(obj) - allowed
     if extra:
-        raise InvalidError(
-            f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}"
-        )
+        raise InvalidError(f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}")
 
 
 def _list_or_none(obj: dict[str, Any], field: str) -> list[Any] | None:
@@ -121,9 +119,10 @@ class CheckedStep:
         """The rewards as a list of float-or-None (None: no observation)."""
         if self.reward_values is None or self.reward_present is None:
             return None
-        return [float(v) if p else None
-                for v, p in zip(self.reward_values.tolist(), self.reward_present.tolist(),
-                                strict=True)]
+        return [
+            float(v) if p else None
+            for v, p in zip(self.reward_values.tolist(), self.reward_present.tolist(), strict=True)
+        ]
 
 
 def parse_stream(obj: dict[str, Any], what: str) -> tuple[str | None, int | None]:
@@ -132,8 +131,9 @@ def parse_stream(obj: dict[str, Any], what: str) -> tuple[str | None, int | None
     if writer is None and n is None:
         return None, None
     if writer is None or n is None:
-        raise InvalidError(f"{what}: 'writer' and 'n' go together; got only "
-                           f"{'writer' if n is None else 'n'}")
+        raise InvalidError(
+            f"{what}: 'writer' and 'n' go together; got only {'writer' if n is None else 'n'}"
+        )
     if not isinstance(writer, str) or not WRITER_PATTERN.fullmatch(writer):
         raise FieldTypeError("writer", "1-64 characters of [A-Za-z0-9_.-]", writer)
     return writer, validate.seq_number(n, "n")
@@ -167,8 +167,9 @@ def _parse_step(obj: dict[str, Any]) -> Step:
                 "step: needs 'sensors' (observe) or 'actions' (complete), got neither"
             )
         if end:
-            raise InvalidError("step: 'end' marks the last observation of an episode; "
-                               "it needs 'sensors'")
+            raise InvalidError(
+                "step: 'end' marks the last observation of an episode; it needs 'sensors'"
+            )
     return Step(seq, sensors, rewards, actions, writer, n, end)
 
 
@@ -187,8 +188,11 @@ def _parse_step_fast(obj: dict[str, Any]) -> Step | None:
         return None
     writer, n = obj.get("writer"), obj.get("n")
     if (writer is not None or n is not None) and (
-            type(writer) is not str or type(n) is not _INT or not 0 <= n <= _MAX_SEQ
-            or not _WRITER(writer)):
+        type(writer) is not str
+        or type(n) is not _INT
+        or not 0 <= n <= _MAX_SEQ
+        or not _WRITER(writer)
+    ):
         return None
     end = obj.get("end", False)
     if end is not False and (end is not True or sensors is None):
@@ -200,8 +204,7 @@ def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> C
     """Validate lengths and values against an instance's dimensions (M, N, K): the one
     check a step gets. InvalidError naming the field otherwise."""
     checked = _check_step_fast(step, n_features, n_actions, n_rewards)
-    return checked if checked is not None else _check_step(
-        step, n_features, n_actions, n_rewards)
+    return checked if checked is not None else _check_step(step, n_features, n_actions, n_rewards)
 
 
 def _check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> CheckedStep:
@@ -256,14 +259,22 @@ def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
     return CheckedStep(step, s_arr, values, present, a_arr)
 
 
-def step_to_wire(seq: int, sensors: Any = None, rewards: Any = None, actions: Any = None,
-                 *, writer: str | None = None, n: int | None = None,
-                 end: bool = False) -> dict[str, Any]:
+def step_to_wire(
+    seq: int,
+    sensors: Any = None,
+    rewards: Any = None,
+    actions: Any = None,
+    *,
+    writer: str | None = None,
+    n: int | None = None,
+    end: bool = False,
+) -> dict[str, Any]:
     out: dict[str, Any] = {"seq": int(seq)}
     if end:
         if sensors is None:
-            raise InvalidError("step: 'end' marks the last observation of an episode; "
-                               "it needs 'sensors'")
+            raise InvalidError(
+                "step: 'end' marks the last observation of an episode; it needs 'sensors'"
+            )
         out["end"] = True
     if writer is not None:
         if n is None:
@@ -314,9 +325,15 @@ def parse_reward(obj: dict[str, Any]) -> Reward:
     return Reward(channel, value, source, writer, n, at_seq)
 
 
-def reward_to_wire(channel: int | str, value: float, source: str | None = None, *,
-                   writer: str | None = None, n: int | None = None,
-                   at_seq: int | None = None) -> dict[str, Any]:
+def reward_to_wire(
+    channel: int | str,
+    value: float,
+    source: str | None = None,
+    *,
+    writer: str | None = None,
+    n: int | None = None,
+    at_seq: int | None = None,
+) -> dict[str, Any]:
     out: dict[str, Any] = {"channel": channel, "value": float(value)}
     if source is not None:
         out["source"] = source
@@ -333,8 +350,7 @@ def parse_info(obj: dict[str, Any]) -> str | None:
     """An ``info`` request: ``{}`` or ``{writer}`` (adds that writer's feedback stream)."""
     _reject_unknown(obj, _INFO_KEYS, "info")
     writer = obj.get("writer")
-    if writer is not None and (not isinstance(writer, str)
-                               or not WRITER_PATTERN.fullmatch(writer)):
+    if writer is not None and (not isinstance(writer, str) or not WRITER_PATTERN.fullmatch(writer)):
         raise FieldTypeError("writer", "1-64 characters of [A-Za-z0-9_.-]", writer)
     return writer
 
@@ -370,7 +386,9 @@ def check_predict(req: PredictRequest, n_features: int) -> PredictRequest:
     if req.sensors is None:
         return req
     return PredictRequest(
-        validate.unit_vector(req.sensors, n_features, "sensors"), req.min_seq, req.outcomes,
+        validate.unit_vector(req.sensors, n_features, "sensors"),
+        req.min_seq,
+        req.outcomes,
         req.timeout_ms,
     )
 

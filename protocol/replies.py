@@ -230,8 +230,10 @@ def conflict_for(event: Event, writer: str, topic: str = "step") -> ConflictErro
     if event.kind == "conflict" and extra.get("writer") == writer:
         return ConflictError(event.reason, holder=extra.get("holder"))
     if event.kind == "writer" and extra.get("previous") == writer:
-        return ConflictError(f"{event.reason}: this client's steps are refused from now on",
-                             holder=extra.get("writer"))
+        return ConflictError(
+            f"{event.reason}: this client's steps are refused from now on",
+            holder=extra.get("writer"),
+        )
     return None
 
 
@@ -242,5 +244,8 @@ def feedback_stream_from_info(info: dict[str, Any], writer: str) -> tuple[int, i
     if not isinstance(stream, dict) or stream.get("writer") != writer:
         raise RemoteError(f"info reply: no 'feedback_stream' for writer {writer!r}")
     waiting = stream.get("waiting", 0)
-    return _count(stream, "next"), _count(stream, "durable"), \
-        waiting if isinstance(waiting, int) and not isinstance(waiting, bool) else 0
+    return (
+        _count(stream, "next"),
+        _count(stream, "durable"),
+        waiting if isinstance(waiting, int) and not isinstance(waiting, bool) else 0,
+    )

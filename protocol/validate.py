@@ -15,8 +15,15 @@ import numpy as np
 
 from .errors import DimensionError, FieldTypeError, ValueRangeError
 
-__all__ = ["unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number",
-           "SEQ_MAX", "seq_number"]
+__all__ = [
+    "unit_vector",
+    "binary_vector",
+    "reward_vector",
+    "finite_number",
+    "whole_number",
+    "SEQ_MAX",
+    "seq_number",
+]
 
 #: The largest seq, message number or other counter on the wire: int64 (SPEC 17).
 SEQ_MAX = 2**63 - 1

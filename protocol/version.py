@@ -18,8 +18,14 @@ from typing import Any
 
 from .errors import FncError
 
-__all__ = ["PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
-           "parse_revision", "check_revision"]
+__all__ = [
+    "PROTOCOL_VERSION",
+    "PROTOCOL_MINOR",
+    "PROTOCOL_REVISION",
+    "ProtocolVersionError",
+    "parse_revision",
+    "check_revision",
+]
 
 #: The major version: a service and a client of different majors cannot talk.
 PROTOCOL_VERSION = 1
@@ -41,8 +47,9 @@ def parse_revision(value: Any) -> tuple[int, int]:
     """``(major, minor)`` of a ``"<major>.<minor>"`` string; ProtocolVersionError otherwise."""
     if not isinstance(value, str) or not _REVISION.fullmatch(value):
         raise ProtocolVersionError(
-            f"protocol: expected a revision \"<major>.<minor>\" such as "
-            f"{PROTOCOL_REVISION!r}, got {value!r:.40}")
+            f'protocol: expected a revision "<major>.<minor>" such as '
+            f"{PROTOCOL_REVISION!r}, got {value!r:.40}"
+        )
     major, minor = value.split(".")
     return int(major), int(minor)
 
@@ -57,5 +64,6 @@ def check_revision(value: Any, *, missing: bool = False) -> tuple[int, int]:
         raise ProtocolVersionError(
             f"protocol: the service speaks revision {value!r}, this client speaks "
             f"{PROTOCOL_REVISION!r} (major {PROTOCOL_VERSION}); use a client of major "
-            f"{major}")
+            f"{major}"
+        )
     return major, minor

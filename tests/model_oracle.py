@@ -105,7 +105,9 @@ class Oracle:
     ) -> Oracle:
         """The compat semantics of issue 2, section "Compatibility with naive-cartographer"."""
         return cls(
-            n_sensors, n_actions, n_rewards,
+            n_sensors,
+            n_actions,
+            n_rewards,
             feature_memory=1.0 - feature_decay_rate,
             trace_memory=1.0 - trace_decay_rate,
             learning_rate=reward_update_rate,
@@ -286,22 +288,26 @@ def random_actions(rng, n: int) -> list[int]:
     return [int(v) for v in (rng.random(n) < 0.5)]
 
 
-def random_trace(rng, m: int, n: int, k: int, steps: int, *, p_absent: float = 0.3,
-                 p_whatif: float = 0.25) -> list[dict]:
+def random_trace(
+    rng, m: int, n: int, k: int, steps: int, *, p_absent: float = 0.3, p_whatif: float = 0.25
+) -> list[dict]:
     """A list of steps ``{sensors, rewards, actions, whatif}`` (whatif may be None)."""
     trace = []
     for _ in range(steps):
-        trace.append({
-            "sensors": fuzzy_vector(rng, m),
-            "rewards": random_rewards(rng, k, p_absent),
-            "actions": random_actions(rng, n),
-            "whatif": fuzzy_vector(rng, m) if rng.random() < p_whatif else None,
-        })
+        trace.append(
+            {
+                "sensors": fuzzy_vector(rng, m),
+                "rewards": random_rewards(rng, k, p_absent),
+                "actions": random_actions(rng, n),
+                "whatif": fuzzy_vector(rng, m) if rng.random() < p_whatif else None,
+            }
+        )
     return trace
 
 
-def irregular_calls(rng, trace: list[dict], *, p_skip_act: float = 0.15,
-                    p_extra_act: float = 0.1) -> list[tuple]:
+def irregular_calls(
+    rng, trace: list[dict], *, p_skip_act: float = 0.15, p_extra_act: float = 0.1
+) -> list[tuple]:
     """The trace as a call list with some acts missing and some doubled.
 
     The equations say what observe and act each do, whatever the order: a second observe

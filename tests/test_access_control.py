@@ -80,8 +80,7 @@ def _reward(value: float = 1.0) -> bytes:
 
 
 def _create(session: zenoh.Session, name: str) -> dict:
-    return admin(session, SERVICE_ID, "create", name=name, n_features=M, n_actions=N,
-                 n_rewards=1)
+    return admin(session, SERVICE_ID, "create", name=name, n_features=M, n_actions=N, n_rewards=1)
 
 
 def _listed(session: zenoh.Session) -> set[str]:
@@ -129,8 +128,11 @@ def _learn_one(env: Env) -> int:
     seq = env.next_seq()
     pub = step_publisher(env["agent"], AGENT_INSTANCE)
     try:
-        wait_until(lambda: pub.matching_status.matching, timeout=WAIT,
-                   what="agent publisher matched by the service's step subscriber")
+        wait_until(
+            lambda: pub.matching_status.matching,
+            timeout=WAIT,
+            what="agent publisher matched by the service's step subscriber",
+        )
         pub.put(_step(seq))
     finally:
         pub.undeclare()
@@ -153,8 +155,14 @@ def test_admin_creates_lists_and_snapshots_and_no_other_role_can(env: Env) -> No
         s = env[role]
         assert _no_replies(s, keys.admin(SERVICE_ID, "list")) == [], role
         assert _no_replies(s, keys.admin_any("list")) == [], role
-        assert _no_replies(s, keys.admin(SERVICE_ID, "create"),
-                           {"name": f"by-{role}", "n_features": M, "n_actions": N}) == [], role
+        assert (
+            _no_replies(
+                s,
+                keys.admin(SERVICE_ID, "create"),
+                {"name": f"by-{role}", "n_features": M, "n_actions": N},
+            )
+            == []
+        ), role
         assert _no_replies(s, keys.admin(SERVICE_ID, "delete"), {"name": "extra"}) == [], role
         assert _no_replies(s, keys.admin(SERVICE_ID, "snapshot"), {}) == [], role
     # Control: the same queries from admin are answered, and nothing they asked happened.
@@ -191,12 +199,15 @@ def test_agent_cannot_teach_other_instances_nor_impersonate_the_service(env: Env
     # fake predict queryable.
     agent.put(keys.step(OTHER_INSTANCE), _step(10**6))
     fake_token = agent.liveliness().declare_token(keys.live_instance("ghost"))
-    fake_q = agent.declare_queryable(keys.predict(AGENT_INSTANCE),
-                                     lambda q: q.reply(q.key_expr, b"fake"))
+    fake_q = agent.declare_queryable(
+        keys.predict(AGENT_INSTANCE), lambda q: q.reply(q.key_expr, b"fake")
+    )
     with Events(adm, keys.events(AGENT_INSTANCE)) as events:
         time.sleep(0.2)
-        agent.put(keys.events(AGENT_INSTANCE), codec.encode(
-            messages.event_to_wire("rejected", "forged by the agent")))
+        agent.put(
+            keys.events(AGENT_INSTANCE),
+            codec.encode(messages.event_to_wire("rejected", "forged by the agent")),
+        )
         # Controls: a real step is learned, a real rejection event reaches the admin.
         seq = _learn_one(env)
         agent.put(keys.step(AGENT_INSTANCE), _step(env.next_seq(), bad=True))
@@ -209,8 +220,11 @@ def test_agent_cannot_teach_other_instances_nor_impersonate_the_service(env: Env
         assert demo1["seq"] == seq
         assert demo1["counters"]["steps"] == demo0["counters"]["steps"] + 1
         assert demo1["counters"]["duplicates"] == demo0["counters"]["duplicates"]
-        live = {str(r.ok.key_expr) for r in adm.liveliness().get(keys.live_all(), timeout=2)
-                if r.ok is not None}
+        live = {
+            str(r.ok.key_expr)
+            for r in adm.liveliness().get(keys.live_all(), timeout=2)
+            if r.ok is not None
+        }
         assert keys.live_service(SERVICE_ID) in live, live  # control
         assert keys.live_instance(AGENT_INSTANCE) in live, live
         assert keys.live_instance("ghost") not in live, live
@@ -231,8 +245,11 @@ def test_feedback_reward_arrives_but_its_step_and_predict_are_refused(env: Env) 
     before = env.info()
     fb.put(keys.step(AGENT_INSTANCE), _step(10**7))  # refused
     fb.put(keys.reward(AGENT_INSTANCE), _reward())  # control, same session, sent after
-    wait_until(lambda: env.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
-               timeout=WAIT, what="feedback reward applied")
+    wait_until(
+        lambda: env.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
+        timeout=WAIT,
+        what="feedback reward applied",
+    )
     after = _settled(env)
     assert after["seq"] == before["seq"]
     for counter in ("steps", "duplicates", "rejected"):
@@ -262,8 +279,11 @@ def test_planner_predicts_but_cannot_teach_or_administer(env: Env) -> None:
     # Controls: the roles that may teach do, after the planner tried.
     seq = _learn_one(env)
     env["feedback"].put(keys.reward(AGENT_INSTANCE), _reward())
-    wait_until(lambda: env.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
-               timeout=WAIT, what="feedback reward applied")
+    wait_until(
+        lambda: env.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
+        timeout=WAIT,
+        what="feedback reward applied",
+    )
     after = _settled(env)
     assert after["seq"] == seq
     assert after["counters"]["steps"] == before["counters"]["steps"] + 1
@@ -291,8 +311,11 @@ def test_the_real_clients_work_with_their_role_configs(env: Env) -> None:
     with FeedbackClient(AGENT_INSTANCE, config=setup.client("feedback")) as fb:
         fb.send(-1.0)
     with PlannerClient(AGENT_INSTANCE, config=setup.client("planner")) as planner:
-        wait_until(lambda: planner.info()["counters"]["feedback"]
-                   == before["counters"]["feedback"] + 1, timeout=WAIT, what="feedback applied")
+        wait_until(
+            lambda: planner.info()["counters"]["feedback"] == before["counters"]["feedback"] + 1,
+            timeout=WAIT,
+            what="feedback applied",
+        )
         pred = planner.predict()
         assert pred.rewards.shape == (N + 2,)
     after = env.info()
@@ -307,16 +330,13 @@ def test_router_configs_listen_on_tls_only() -> None:
         assert endpoints and all(e.startswith("tls/") for e in endpoints), (name, endpoints)
 
 
-
 # --------------------------------------------------------------------------- authentication
 
 
 @pytest.mark.parametrize(
     "how", ["wrong password", "no credentials", "unknown user", "plain tcp", "untrusted CA"]
 )
-def test_unauthenticated_clients_are_refused_at_open(
-    env: Env, how: str, tmp_path: Path
-) -> None:
+def test_unauthenticated_clients_are_refused_at_open(env: Env, how: str, tmp_path: Path) -> None:
     setup = env.setup
     if how == "wrong password":
         conf = setup.client("agent", password="not-" + setup.passwords["agent-1"])
@@ -359,11 +379,20 @@ def test_mtls_needs_the_roles_own_certificate_and_password(tmp_path: Path) -> No
     try:
         with pytest.raises(zenoh.ZError):  # no client certificate at all
             zenoh.open(setup.client("agent", client_cert=False)).close()
-        with (zenoh.open(setup.client("admin")) as adm,
-              zenoh.open(setup.client("agent")) as agent,
-              zenoh.open(setup.client("agent", cert_of="planner")) as mixed):
-            admin(adm, SERVICE_ID, "create", name=AGENT_INSTANCE, n_features=M, n_actions=N,
-                  n_rewards=1)
+        with (
+            zenoh.open(setup.client("admin")) as adm,
+            zenoh.open(setup.client("agent")) as agent,
+            zenoh.open(setup.client("agent", cert_of="planner")) as mixed,
+        ):
+            admin(
+                adm,
+                SERVICE_ID,
+                "create",
+                name=AGENT_INSTANCE,
+                n_features=M,
+                n_actions=N,
+                n_rewards=1,
+            )
             # Refused: agent-1's password with planner-1's certificate matches no subject.
             mixed.put(keys.step(AGENT_INSTANCE), _step(10**6))
             assert _no_replies(mixed, keys.info(AGENT_INSTANCE)) == []
@@ -371,8 +400,9 @@ def test_mtls_needs_the_roles_own_certificate_and_password(tmp_path: Path) -> No
             pub = step_publisher(agent, AGENT_INSTANCE)
             wait_until(lambda: pub.matching_status.matching, timeout=WAIT, what="agent matched")
             pub.put(_step(1))
-            wait_until(lambda: info(adm, AGENT_INSTANCE)["seq"] == 1, timeout=WAIT,
-                       what="agent step 1")
+            wait_until(
+                lambda: info(adm, AGENT_INSTANCE)["seq"] == 1, timeout=WAIT, what="agent step 1"
+            )
             time.sleep(GRACE)
             got = info(adm, AGENT_INSTANCE)
             assert got["seq"] == 1 and got["counters"]["steps"] == 1

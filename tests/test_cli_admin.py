@@ -28,8 +28,23 @@ def fnc(capsys, *args: str) -> tuple[int, str, str]:
 
 def test_every_admin_command_works_end_to_end(daemon, capsys):
     c = ["--connect", daemon.endpoint]
-    code, out, err = fnc(capsys, *c, "--json", "create", "robot", "-m", "4", "-n", "2", "-k", "2",
-                         "--reward-names", "task,human", "--param", "learning_rate=0.2")
+    code, out, err = fnc(
+        capsys,
+        *c,
+        "--json",
+        "create",
+        "robot",
+        "-m",
+        "4",
+        "-n",
+        "2",
+        "-k",
+        "2",
+        "--reward-names",
+        "task,human",
+        "--param",
+        "learning_rate=0.2",
+    )
     assert code == 0, err
     created = json.loads(out)
     assert (created["n_features"], created["n_actions"], created["n_rewards"]) == (4, 2, 2)
@@ -91,8 +106,12 @@ def test_refusals_print_the_error_code_and_exit_nonzero(daemon, capsys):
 
 
 def test_bad_command_lines_exit_with_usage(capsys):
-    for args in (["create", "a", "-m", "3"], ["create", "a", "-m", "3", "-n", "1", "--param", "x"],
-                 ["frobnicate"], ["predict", "a", "--sensors", "one,two"]):
+    for args in (
+        ["create", "a", "-m", "3"],
+        ["create", "a", "-m", "3", "-n", "1", "--param", "x"],
+        ["frobnicate"],
+        ["predict", "a", "--sensors", "one,two"],
+    ):
         code, _, err = fnc(capsys, *args)
         assert code == EXIT_USAGE, args
         assert "usage:" in err
@@ -106,8 +125,19 @@ def test_no_service_to_talk_to_exits_3(capsys):
 def test_no_service_under_the_prefix_exits_3(daemon, capsys):
     code, _, err = fnc(capsys, "--connect", daemon.endpoint, "--prefix", "other", "list")
     assert code == EXIT_UNREACHABLE and "no fnc service" in err
-    code, _, err = fnc(capsys, "--connect", daemon.endpoint, "--prefix", "other", "create", "a",
-                       "-m", "1", "-n", "1")
+    code, _, err = fnc(
+        capsys,
+        "--connect",
+        daemon.endpoint,
+        "--prefix",
+        "other",
+        "create",
+        "a",
+        "-m",
+        "1",
+        "-n",
+        "1",
+    )
     assert code == EXIT_UNREACHABLE and "no fnc service found" in err
 
 
@@ -130,8 +160,9 @@ def test_several_services_are_listed_together_and_create_needs_a_choice(daemon, 
     from support.daemon import start_daemon
 
     # A second daemon joins the first one's fabric; clients still connect to the first.
-    other = start_daemon(tmp_path / "other", service_id="other",
-                         extra_args=["--connect", daemon.endpoint])
+    other = start_daemon(
+        tmp_path / "other", service_id="other", extra_args=["--connect", daemon.endpoint]
+    )
     try:
         c = ["--connect", daemon.endpoint]
         deadline = time.monotonic() + 10
@@ -148,8 +179,10 @@ def test_several_services_are_listed_together_and_create_needs_a_choice(daemon, 
         assert fnc(capsys, *c, "--service", "test", "create", "y", "-m", "3", "-n", "1")[0] == 0
         code, out, _ = fnc(capsys, *c, "--json", "list")
         assert code == 0
-        assert [(i["name"], i["service"]) for i in json.loads(out)] == [("x", "other"),
-                                                                       ("y", "test")]
+        assert [(i["name"], i["service"]) for i in json.loads(out)] == [
+            ("x", "other"),
+            ("y", "test"),
+        ]
         code, out, _ = fnc(capsys, *c, "info", "x")  # info is routed by the instance key
         assert code == 0 and 'service: "other"' in out
         code, out, _ = fnc(capsys, *c, "delete", "x")  # delete finds the service hosting x

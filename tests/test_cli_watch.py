@@ -25,14 +25,17 @@ M, N = 5, 2
 
 def _create(daemon: Daemon, name: str = "pet") -> None:
     with AdminClient(connect=daemon.endpoint) as admin:
-        admin.create(name, n_features=M, n_actions=N, n_rewards=2,
-                     reward_names=["task", "human"])
+        admin.create(name, n_features=M, n_actions=N, n_rewards=2, reward_names=["task", "human"])
 
 
 def _watch(daemon_endpoint: str, *args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "clients.admin_cli", "--connect", daemon_endpoint, *args],
-        env=client_env(), cwd=str(REPO_ROOT), text=True, **kw)
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        text=True,
+        **kw,
+    )
 
 
 class _Reader:
@@ -76,8 +79,7 @@ def _steps(n: int, seed: int):
 
 def test_fnc_watch_prints_each_step_its_rewards_and_the_events_as_an_agent_streams(daemon):
     _create(daemon)
-    proc = _watch(daemon.endpoint, "watch", "pet", stdout=subprocess.PIPE,
-                  stderr=subprocess.PIPE)
+    proc = _watch(daemon.endpoint, "watch", "pet", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out = _Reader(proc.stdout)
     try:
         out.until(lambda line: line.startswith("watching 'pet' (M=5 N=2 K=2)"))
@@ -105,8 +107,11 @@ def test_fnc_watch_prints_each_step_its_rewards_and_the_events_as_an_agent_strea
         # a step the daemon refuses shows as an event
         with zenoh.open(daemon.client_config()) as session:
             session.put(keys.step("pet"), codec.encode({"seq": last + 1, "sensors": [7] * M}))
-            out.until(lambda line: line.startswith("event rejected: sensors[0]: expected a "
-                                                   "number in [0, 1], got 7"))
+            out.until(
+                lambda line: line.startswith(
+                    "event rejected: sensors[0]: expected a number in [0, 1], got 7"
+                )
+            )
         proc.send_signal(signal.SIGINT)  # Ctrl-C
         assert proc.wait(timeout=20) == 0
     finally:
@@ -117,14 +122,16 @@ def test_fnc_watch_json_lines_and_an_outage_watched_through(daemon):
     """--json: one object a line. The daemon is stopped (SIGTERM) and restarted: the
     watch says so both ways and goes on; SIGTERM ends it with 0."""
     _create(daemon)
-    proc = _watch(daemon.endpoint, "--json", "watch", "pet", stdout=subprocess.PIPE,
-                  stderr=subprocess.PIPE)
+    proc = _watch(
+        daemon.endpoint, "--json", "watch", "pet", stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
     out = _Reader(proc.stdout)
 
     def has(kind, test=lambda obj: True):
         def check(line):
             obj = json.loads(line)
             return kind in obj and test(obj[kind])
+
         return check
 
     try:
@@ -142,8 +149,12 @@ def test_fnc_watch_json_lines_and_an_outage_watched_through(daemon):
         out.until(has("status", lambda st: not st["reachable"] and st["problem"]))
         daemon.restart()
         n_down = len(out.lines)
-        out.until(lambda line: line in out.lines[n_down:] and has(
-            "status", lambda st: st["reachable"])(line), timeout=30)
+        out.until(
+            lambda line: (
+                line in out.lines[n_down:] and has("status", lambda st: st["reachable"])(line)
+            ),
+            timeout=30,
+        )
         with AgentClient("pet", connect=daemon.endpoint) as agent:
             seq = agent.step(*steps[0])
             agent.flush()
@@ -157,8 +168,15 @@ def test_fnc_watch_json_lines_and_an_outage_watched_through(daemon):
 def test_fnc_watch_on_a_terminal_redraws_a_view_and_shows_an_outage(daemon):
     _create(daemon)
     fd, slave = pty.openpty()
-    proc = _watch(daemon.endpoint, "watch", "pet", stdin=slave, stdout=slave, stderr=slave,
-                  start_new_session=True)
+    proc = _watch(
+        daemon.endpoint,
+        "watch",
+        "pet",
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        start_new_session=True,
+    )
     os.close(slave)
     try:
         screen = read_until(fd, "last steps")
@@ -189,12 +207,28 @@ def test_fnc_watch_on_a_terminal_redraws_a_view_and_shows_an_outage(daemon):
 
 def test_fnc_watch_exit_codes_unknown_instance_and_no_service(daemon):
     unknown = subprocess.run(
-        [sys.executable, "-m", "clients.admin_cli", "--connect", daemon.endpoint, "watch",
-         "ghost"], capture_output=True, text=True, env=client_env(), cwd=str(REPO_ROOT),
-        timeout=60)
+        [sys.executable, "-m", "clients.admin_cli", "--connect", daemon.endpoint, "watch", "ghost"],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
     assert unknown.returncode == 1 and "not_found" in unknown.stderr
     nobody = subprocess.run(
-        [sys.executable, "-m", "clients.admin_cli", "--connect",
-         f"tcp/127.0.0.1:{free_port()}", "watch", "pet"], capture_output=True, text=True,
-        env=client_env(), cwd=str(REPO_ROOT), timeout=60)
+        [
+            sys.executable,
+            "-m",
+            "clients.admin_cli",
+            "--connect",
+            f"tcp/127.0.0.1:{free_port()}",
+            "watch",
+            "pet",
+        ],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
     assert nobody.returncode == 3 and "cannot open a Zenoh session" in nobody.stderr

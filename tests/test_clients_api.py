@@ -12,13 +12,36 @@ import pytest
 import clients
 
 CLIENT_NAMES = {
-    "AdminClient", "AgentClient", "CuriousPlanner", "EventStream", "FeedbackClient", "Outbox",
-    "PlannerClient", "Prediction", "add_connection_args", "client_config", "options_from_args",
-    "ConnectionOptions", "Planner",
+    "AdminClient",
+    "AgentClient",
+    "CuriousPlanner",
+    "EventStream",
+    "FeedbackClient",
+    "Outbox",
+    "PlannerClient",
+    "Prediction",
+    "add_connection_args",
+    "client_config",
+    "options_from_args",
+    "ConnectionOptions",
+    "Planner",
 }
-MODULES = ["admin", "admin_cli", "agent", "base", "config", "events", "exits", "feedback",
-           "feedback_cli",
-           "gym", "outbox", "planner", "planner_client", "transport"]
+MODULES = [
+    "admin",
+    "admin_cli",
+    "agent",
+    "base",
+    "config",
+    "events",
+    "exits",
+    "feedback",
+    "feedback_cli",
+    "gym",
+    "outbox",
+    "planner",
+    "planner_client",
+    "transport",
+]
 
 
 def test_the_public_names_are_pinned():
@@ -60,8 +83,12 @@ def test_the_reference_planner_does_not_need_zenoh():
 def test_client_options_are_keyword_only_and_the_connection_is_one_object():
     from clients.config import ConnectionOptions
 
-    for cls in (clients.AgentClient, clients.PlannerClient, clients.FeedbackClient,
-                clients.AdminClient):
+    for cls in (
+        clients.AgentClient,
+        clients.PlannerClient,
+        clients.FeedbackClient,
+        clients.AdminClient,
+    ):
         params = list(inspect.signature(cls).parameters.values())
         if cls is not clients.AdminClient:
             assert params[0].name == "name"
@@ -70,7 +97,8 @@ def test_client_options_are_keyword_only_and_the_connection_is_one_object():
         # the connection options: one object, or its fields as keywords (one TypedDict)
         assert "connection" in {p.name for p in params}, cls
         assert params[-1].kind is inspect.Parameter.VAR_KEYWORD and "ConnectionKwargs" in str(
-            params[-1].annotation), cls
+            params[-1].annotation
+        ), cls
     with pytest.raises(TypeError, match="conect"):
         clients.PlannerClient("x", conect="tcp/127.0.0.1:1")
     assert clients.ConnectionOptions is ConnectionOptions

@@ -36,7 +36,9 @@ def test_default_config_is_a_client_of_localhost_without_multicast():
 def test_connect_accepts_a_list_or_comma_separated_endpoints():
     conf = client_config(connect=["tcp/127.0.0.1:1", "tcp/127.0.0.1:2,tcp/127.0.0.1:3"], env={})
     assert _get(conf, "connect/endpoints") == [
-        "tcp/127.0.0.1:1", "tcp/127.0.0.1:2", "tcp/127.0.0.1:3",
+        "tcp/127.0.0.1:1",
+        "tcp/127.0.0.1:2",
+        "tcp/127.0.0.1:3",
     ]
 
 

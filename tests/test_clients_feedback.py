@@ -40,8 +40,13 @@ def test_feedback_changes_the_predicted_reward_like_the_model_update(daemon):
     ref = _setup(daemon)
     before = _human_reward(daemon)
     with FeedbackClient("pet", connect=daemon.endpoint, source="test") as fb:
-        assert fb.send(1.0, channel="human") == {"channel": "human", "value": 1.0, "source": "test",
-                                                 "writer": fb.writer, "n": 0}
+        assert fb.send(1.0, channel="human") == {
+            "channel": "human",
+            "value": 1.0,
+            "source": "test",
+            "writer": fb.writer,
+            "n": 0,
+        }
         fb.send(0.5, channel=0)
         assert fb.confirm() == 2
     ref.feedback(1, 1.0)
@@ -75,8 +80,12 @@ def test_bad_feedback_values_are_refused_before_sending(daemon):
 
 def _cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "clients.feedback_cli", *args], capture_output=True, text=True,
-        env=client_env(), cwd=str(REPO_ROOT), timeout=timeout,
+        [sys.executable, "-m", "clients.feedback_cli", *args],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=timeout,
     )
 
 
@@ -102,9 +111,22 @@ def test_interactive_feedback_sends_a_value_per_key_press_through_a_terminal(dae
     # the master side, one key at a time, as a person would.
     fd, slave = pty.openpty()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "clients.feedback_cli", "--connect", daemon.endpoint, "pet",
-         "--channel", "human", "--interactive"],
-        stdin=slave, stdout=slave, stderr=slave, env=client_env(), cwd=str(REPO_ROOT),
+        [
+            sys.executable,
+            "-m",
+            "clients.feedback_cli",
+            "--connect",
+            daemon.endpoint,
+            "pet",
+            "--channel",
+            "human",
+            "--interactive",
+        ],
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
         start_new_session=True,
     )
     os.close(slave)

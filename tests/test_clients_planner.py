@@ -79,8 +79,12 @@ def test_choosing_does_not_mutate_the_prediction():
 
 @pytest.mark.parametrize(
     "kwargs, match",
-    [({"curiosity": -1}, "curiosity"), ({"curiosity": float("nan")}, "curiosity"),
-     ({"epsilon": 1.5}, "epsilon"), ({"tie_tolerance": -1}, "tie_tolerance")],
+    [
+        ({"curiosity": -1}, "curiosity"),
+        ({"curiosity": float("nan")}, "curiosity"),
+        ({"epsilon": 1.5}, "epsilon"),
+        ({"tie_tolerance": -1}, "tie_tolerance"),
+    ],
 )
 def test_bad_options_are_rejected_naming_them(kwargs, match):
     with pytest.raises(ValueError, match=match):

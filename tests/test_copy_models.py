@@ -68,8 +68,11 @@ def tree(path: Path) -> dict:
     for p in sorted(path.rglob("*")):
         if p.is_file():
             st = p.stat()
-            out[str(p.relative_to(path))] = (st.st_size, st.st_mtime_ns,
-                                             hashlib.sha256(p.read_bytes()).hexdigest())
+            out[str(p.relative_to(path))] = (
+                st.st_size,
+                st.st_mtime_ns,
+                hashlib.sha256(p.read_bytes()).hexdigest(),
+            )
     return out
 
 
@@ -82,8 +85,14 @@ def test_export_import_recreates_the_instance_bit_for_bit(daemon, capsys, tmp_pa
     dims = (6, 3, 2)
     steps = steps_of(1, 200, *dims)
     with AdminClient(config=daemon.client_config()) as admin:
-        admin.create("src", n_features=6, n_actions=3, n_rewards=2,
-                     reward_names=["task", "human"], params=PARAMS)
+        admin.create(
+            "src",
+            n_features=6,
+            n_actions=3,
+            n_rewards=2,
+            reward_names=["task", "human"],
+            params=PARAMS,
+        )
         with AgentClient("src", config=daemon.client_config()) as agent:
             for s, r, a in steps[:150]:
                 agent.step(s, r, a)
@@ -99,15 +108,24 @@ def test_export_import_recreates_the_instance_bit_for_bit(daemon, capsys, tmp_pa
 
         info = admin.import_("copy", data)
         src_info = admin.info("src")
-        for field in ("n_features", "n_actions", "n_rewards", "reward_names", "params",
-                      "preset", "seq", "pending", "counters", "model_steps"):
+        for field in (
+            "n_features",
+            "n_actions",
+            "n_rewards",
+            "reward_names",
+            "params",
+            "preset",
+            "seq",
+            "pending",
+            "counters",
+            "model_steps",
+        ):
             assert info[field] == src_info[field], field
         assert info["name"] == "copy" and info["writer"] is None and info["next_n"] == 0
         assert info["durable_seq"] == 150  # snapshotted at once
         assert admin.checksum("copy")["model_sha256"] == live["model_sha256"]
         p1, p2 = admin.predict("src"), admin.predict("copy")
-        assert np.array_equal(p1.outcomes, p2.outcomes) and np.array_equal(p1.rewards,
-                                                                           p2.rewards)
+        assert np.array_equal(p1.outcomes, p2.outcomes) and np.array_equal(p1.rewards, p2.rewards)
         # Both go on identically: the same next steps give the same model.
         for name in ("src", "copy"):
             with AgentClient(name, config=daemon.client_config()) as agent:
@@ -136,8 +154,9 @@ def test_export_import_recreates_the_instance_bit_for_bit(daemon, capsys, tmp_pa
     assert code == 1 and "error (exists)" in err and "'cli-copy'" in err
 
 
-def _variant(data: bytes, *, version: int | None = None, flip: int | None = None,
-             fix_crc: bool = True) -> bytes:
+def _variant(
+    data: bytes, *, version: int | None = None, flip: int | None = None, fix_crc: bool = True
+) -> bytes:
     b = bytearray(data)
     if version is not None:
         struct.pack_into("<H", b, 4, version)
@@ -160,20 +179,18 @@ def test_import_refusals_name_what_is_wrong_and_create_nothing(daemon):
         header = struct.calcsize("<4sHHIQ")
         cases = [
             (_variant(good, version=2), "export format version 2", InvalidError),
-            (_variant(good, flip=len(good) - 10, fix_crc=False), "checksum mismatch",
-             InvalidError),
+            (_variant(good, flip=len(good) - 10, fix_crc=False), "checksum mismatch", InvalidError),
             # a damaged model whose crc was recomputed: the model's own checksum catches it
             (_variant(good, flip=len(good) - 10), "model_sha256", InvalidError),
             (b"not an export at all", "not an fnc export", InvalidError),
             (good[:-5], "truncated", InvalidError),
-            (good[:header] + b"\x00" + good[header + 1:], "", InvalidError),
+            (good[:header] + b"\x00" + good[header + 1 :], "", InvalidError),
         ]
         for data, words, cls in cases:
             with pytest.raises(cls) as err:
                 admin.import_("newone", data)
             assert err.value.code == "invalid"
-            assert "data:" in err.value.message and words in err.value.message, \
-                err.value.message
+            assert "data:" in err.value.message and words in err.value.message, err.value.message
         with pytest.raises(ExistsError, match="'src' already exists"):
             admin.import_("src", good)
         # a meta whose spec disagrees with the model (crc and sha right): refused
@@ -211,10 +228,22 @@ def test_payload_limit_refuses_big_exports_and_imports_and_replay_moves_them(tmp
             assert admin.info("wide")["seq"] == 29  # the daemon serves on
         # Offline: the export from its data directory, while the daemon runs.
         out = tmp_path / "wide.fncx"
-        proc = subprocess.run([sys.executable, "-m", "clients.admin_cli", "replay",
-                               str(small.data_dir / "wide"), "-o", str(out)],
-                              capture_output=True, text=True, env=client_env(),
-                              cwd=str(REPO_ROOT), timeout=120)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "clients.admin_cli",
+                "replay",
+                str(small.data_dir / "wide"),
+                "-o",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            env=client_env(),
+            cwd=str(REPO_ROOT),
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr
         assert live in proc.stdout
         data = out.read_bytes()
@@ -335,15 +364,19 @@ def test_two_imports_of_one_name_exactly_one_wins(daemon):
             t.join(30)
         assert sorted(got) == ["exists", "ok"], got
     with AdminClient(config=daemon.client_config()) as admin:
-        assert [i["name"] for i in admin.list()] == ["dup0", "dup1", "dup2", "dup3", "dup4",
-                                                    "src"]
+        assert [i["name"] for i in admin.list()] == ["dup0", "dup1", "dup2", "dup3", "dup4", "src"]
 
 
 # ---------------------------------------------------------------------- replay
 def _replay_cli(path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "clients.admin_cli", "--json", "replay",
-                           str(path)], capture_output=True, text=True, env=client_env(),
-                          cwd=str(REPO_ROOT), timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "clients.admin_cli", "--json", "replay", str(path)],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=120,
+    )
 
 
 def test_replay_equals_the_live_model_and_never_writes(tmp_path):
@@ -355,22 +388,24 @@ def test_replay_equals_the_live_model_and_never_writes(tmp_path):
     try:
         with AdminClient(config=d.client_config()) as admin:
             admin.create("ep", n_features=5, n_actions=2, n_rewards=2, params=PARAMS)
-            with AgentClient("ep", config=d.client_config()) as agent, \
-                    FeedbackClient("ep", config=d.client_config()) as fb:
+            with (
+                AgentClient("ep", config=d.client_config()) as agent,
+                FeedbackClient("ep", config=d.client_config()) as fb,
+            ):
 
                 def send(part: range) -> None:
                     for t in part:
                         s, r, a = steps[t]
                         if t % 37 == 36:
-                            agent.observe(s, r, end=True)          # an episode ends, no action
+                            agent.observe(s, r, end=True)  # an episode ends, no action
                         elif t % 11 == 5:
-                            agent.observe(s, r)                    # completed by the next step
+                            agent.observe(s, r)  # completed by the next step
                         else:
                             seq = agent.step(s, r, a)
                             if t % 7 == 0:
-                                fb.send(0.5, channel=1, at_seq=seq)   # rates that step
+                                fb.send(0.5, channel=1, at_seq=seq)  # rates that step
                             if t % 13 == 0:
-                                fb.send(-1.0, channel=0)              # the current trace
+                                fb.send(-1.0, channel=0)  # the current trace
                     fb.confirm(timeout=30)
                     agent.flush(timeout=30)
 
@@ -382,8 +417,11 @@ def test_replay_equals_the_live_model_and_never_writes(tmp_path):
                 snapped = admin.info("ep")["last_snapshot"]["seq"]
                 send(range(250, 300))  # < 200 changes more: journalled after the snapshot
                 # a step inside the snapshot (not an episode's last, which has no trace)
-                fb.send(0.25, channel=0,
-                        at_seq=next(t for t in range(snapped - 3, 0, -1) if t % 37 != 36))
+                fb.send(
+                    0.25,
+                    channel=0,
+                    at_seq=next(t for t in range(snapped - 3, 0, -1) if t % 37 != 36),
+                )
                 fb.confirm(timeout=30)
             info = admin.info("ep")
             assert info["counters"]["episodes"] >= 7 and info["counters"]["feedback"] > 40
@@ -494,11 +532,13 @@ def test_load_jsonl_and_npz_equal_an_in_process_model(daemon, capsys, tmp_path):
         rest = rows[300:]
         for r in rest:  # npz needs actions on every row: complete them all here
             r.setdefault("actions", [0, 0, 0])
-        np.savez(z, sensors=np.array([r["sensors"] for r in rest]),
-                 actions=np.array([r["actions"] for r in rest]),
-                 rewards=np.array([[np.nan if v is None else v for v in r["rewards"]]
-                                   for r in rest]),
-                 ends=np.array([bool(r.get("end")) for r in rest]))
+        np.savez(
+            z,
+            sensors=np.array([r["sensors"] for r in rest]),
+            actions=np.array([r["actions"] for r in rest]),
+            rewards=np.array([[np.nan if v is None else v for v in r["rewards"]] for r in rest]),
+            ends=np.array([bool(r.get("end")) for r in rest]),
+        )
         code, out, err = fnc(capsys, *c, "--json", "load", "j", str(z))
         assert code == 0, err
         stats = json.loads(out)
@@ -538,9 +578,14 @@ def test_load_refuses_a_bad_file_and_sends_nothing(daemon, capsys, tmp_path):
 
 
 def test_load_help_documents_both_formats():
-    proc = subprocess.run([sys.executable, "-m", "clients.admin_cli", "load", "--help"],
-                          capture_output=True, text=True, env=client_env(),
-                          cwd=str(REPO_ROOT), timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "clients.admin_cli", "load", "--help"],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
     assert proc.returncode == 0
     assert "JSON lines" in proc.stdout and ".npz" in proc.stdout and "NaN" in proc.stdout
 
@@ -548,9 +593,17 @@ def test_load_help_documents_both_formats():
 def test_the_client_side_imports_nothing_of_the_service():
     """``fnc replay`` runs ``fnc-service replay``; ``fnc load`` and the copy ops are pure
     clients (README "Layout": clients/ never imports fnc_service/)."""
-    code = ("import sys, clients, clients.admin_cli, clients.load; "
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'fnc_service'); "
-            "assert not bad, bad")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=client_env(), cwd=str(REPO_ROOT), timeout=60)
+    code = (
+        "import sys, clients, clients.admin_cli, clients.load; "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'fnc_service'); "
+        "assert not bad, bad"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr

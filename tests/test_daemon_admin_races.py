@@ -27,14 +27,20 @@ BIG_M, BIG_N, BIG_STEPS = 2000, 4, 30  # ~130 MB of transitions: a snapshot take
 def _tokens(session: zenoh.Session) -> set[str]:
     prefix = keys.live_instance("x")[: -len("x")]
     replies = session.liveliness().get(keys.live_all(), timeout=2.0)
-    return {str(r.ok.key_expr)[len(prefix):] for r in replies
-            if r.ok is not None and str(r.ok.key_expr).startswith(prefix)}
+    return {
+        str(r.ok.key_expr)[len(prefix) :]
+        for r in replies
+        if r.ok is not None and str(r.ok.key_expr).startswith(prefix)
+    }
 
 
 def _stored(data_dir) -> set[str]:
     """Names whose directory holds a snapshot (what a restart would restore)."""
-    return {d.name for d in data_dir.iterdir()
-            if d.is_dir() and not d.name.startswith(".") and any(d.glob("snapshot-*.fncs"))}
+    return {
+        d.name
+        for d in data_dir.iterdir()
+        if d.is_dir() and not d.name.startswith(".") and any(d.glob("snapshot-*.fncs"))
+    }
 
 
 def _in_thread(fn, out: dict, key: str) -> threading.Thread:
@@ -43,17 +49,19 @@ def _in_thread(fn, out: dict, key: str) -> threading.Thread:
             out[key] = fn()
         except Exception as exc:  # noqa: BLE001 - the test inspects what came back
             out[key] = exc
+
     t = threading.Thread(target=run, daemon=True)
     t.start()
     return t
 
 
-def test_a_create_during_a_slow_delete_waits_and_the_delete_leaves_the_new_instance_alone(
-        daemon):
+def test_a_create_during_a_slow_delete_waits_and_the_delete_leaves_the_new_instance_alone(daemon):
     rng = np.random.default_rng(0)
-    with zenoh.open(daemon.client_config()) as s, \
-            zenoh.open(daemon.client_config()) as s2, \
-            zenoh.open(daemon.client_config()) as s3:
+    with (
+        zenoh.open(daemon.client_config()) as s,
+        zenoh.open(daemon.client_config()) as s2,
+        zenoh.open(daemon.client_config()) as s3,
+    ):
         admin(s, "test", "create", name="a", n_features=BIG_M, n_actions=BIG_N)
         pub = step_publisher(s, "a")
         for seq in range(BIG_STEPS):
@@ -63,17 +71,18 @@ def test_a_create_during_a_slow_delete_waits_and_the_delete_leaves_the_new_insta
         wait_for_seq(s, "a", BIG_STEPS - 1, timeout=30)
 
         out: dict = {}
-        snap = _in_thread(lambda: admin(s2, "test", "snapshot", name="a", timeout=60),
-                          out, "snapshot")
+        snap = _in_thread(
+            lambda: admin(s2, "test", "snapshot", name="a", timeout=60), out, "snapshot"
+        )
         threading.Event().wait(0.2)  # the snapshot is under way
-        delete = _in_thread(lambda: admin(s3, "test", "delete", name="a", timeout=60),
-                            out, "delete")
+        delete = _in_thread(
+            lambda: admin(s3, "test", "delete", name="a", timeout=60), out, "delete"
+        )
         threading.Event().wait(0.3)  # what an admin does when `fnc delete` times out
         # Otherwise this test would not test the race: the snapshot must be slower.
         assert delete.is_alive(), "the delete was over before the create was sent"
         try:
-            created = admin(s, "test", "create", name="a", n_features=3, n_actions=2,
-                            timeout=60)
+            created = admin(s, "test", "create", name="a", n_features=3, n_actions=2, timeout=60)
         except ExistsError as exc:  # refused clearly is allowed too
             created = exc
         if not isinstance(created, ExistsError):
@@ -90,7 +99,8 @@ def test_a_create_during_a_slow_delete_waits_and_the_delete_leaves_the_new_insta
         delete.join(60)
         assert out["delete"] == {"service": "test", "name": "a", "deleted": True}
         assert not isinstance(out["snapshot"], Exception) or isinstance(
-            out["snapshot"], FncError), out["snapshot"]
+            out["snapshot"], FncError
+        ), out["snapshot"]
         listed = {i["name"] for i in admin(s, "test", "list")["instances"]}
         expect = set() if isinstance(created, ExistsError) else {"a"}
         assert listed == expect

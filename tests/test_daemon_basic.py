@@ -165,8 +165,9 @@ def test_predict_with_min_seq_waits_for_that_step(daemon, zsession):
     result: dict = {}
 
     def ask() -> None:
-        result["reply"] = query(zsession, keys.predict("a"), predict_to_wire(min_seq=2),
-                                timeout=8.0)
+        result["reply"] = query(
+            zsession, keys.predict("a"), predict_to_wire(min_seq=2), timeout=8.0
+        )
 
     t = threading.Thread(target=ask)
     t.start()
@@ -193,8 +194,15 @@ def test_admin_errors_are_typed(daemon, zsession):
     with pytest.raises(InvalidError, match="bogus"):
         admin(zsession, "test", "create", name="b", n_features=2, n_actions=2, bogus=1)
     with pytest.raises(InvalidError, match="params"):
-        admin(zsession, "test", "create", name="b", n_features=2, n_actions=2,
-              params={"no_such_option": 1})
+        admin(
+            zsession,
+            "test",
+            "create",
+            name="b",
+            n_features=2,
+            n_actions=2,
+            params={"no_such_option": 1},
+        )
     with pytest.raises(InvalidError, match="msgpack"):
         query(zsession, keys.admin("test", "create"), raw=b"\xc1\xc1")
     listed = admin(zsession, "test", "list")
@@ -226,6 +234,15 @@ def test_the_removed_sessions_option_is_refused_naming_it(tmp_path):
 
     cfg = tmp_path / "svc.toml"
     cfg.write_text("[service]\nsessions = 'split-intake'\n")
-    code = main(["serve", "--config", str(cfg), "--data-dir", str(tmp_path / "data"),
-                 "--listen", f"tcp/127.0.0.1:{free_port()}"])
+    code = main(
+        [
+            "serve",
+            "--config",
+            str(cfg),
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        ]
+    )
     assert code == EXIT_CONFIG

@@ -30,11 +30,15 @@ def test_no_file_gives_the_embedded_default():
 
 def test_flags_override_the_file_and_the_file_overrides_the_zenoh_file(tmp_path):
     zfile = tmp_path / "z.json5"
-    zfile.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:9001"] },'
-                     ' scouting: { multicast: { enabled: false } } }')
+    zfile.write_text(
+        '{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:9001"] },'
+        " scouting: { multicast: { enabled: false } } }"
+    )
     toml = tmp_path / "s.toml"
-    toml.write_text('[service]\nid = "fromfile"\ndata_dir = "d"\n'
-                    '[zenoh]\nconfig_file = "z.json5"\nconnect = ["tcp/127.0.0.1:9100"]\n')
+    toml.write_text(
+        '[service]\nid = "fromfile"\ndata_dir = "d"\n'
+        '[zenoh]\nconfig_file = "z.json5"\nconnect = ["tcp/127.0.0.1:9100"]\n'
+    )
     cfg = load_config(toml)
     assert cfg.service.data_dir == tmp_path / "d"  # relative to the file
     assert cfg.zenoh.config_file == zfile
@@ -49,17 +53,25 @@ def test_flags_override_the_file_and_the_file_overrides_the_zenoh_file(tmp_path)
     assert listen_endpoints(conf) == ["tcp/127.0.0.1:9002"]
 
 
-@pytest.mark.parametrize("text, words", [
-    ("[service]\nid = ''\n", "service.id"),
-    ("[service]\nprefix = 'a/*'\n", "service.prefix"),
-    ("[service]\nunknown = 1\n", "service.unknown"),
-    ("[journal]\nfsync = 'sometimes'\n", "journal.fsync"),
-    ("[snapshot]\nevery_steps = -1\n", "snapshot.every_steps"),
-    ("[[instances]]\nname='a'\nn_features=2\nn_actions=1\n"
-     "[[instances]]\nname='a'\nn_features=2\nn_actions=1\n", "declared twice"),
-    ("[[instances]]\nname='a'\nn_features=2\nn_actions=1\nn_rewards=2\nreward_names=['x']\n",
-     "reward_names"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[service]\nid = ''\n", "service.id"),
+        ("[service]\nprefix = 'a/*'\n", "service.prefix"),
+        ("[service]\nunknown = 1\n", "service.unknown"),
+        ("[journal]\nfsync = 'sometimes'\n", "journal.fsync"),
+        ("[snapshot]\nevery_steps = -1\n", "snapshot.every_steps"),
+        (
+            "[[instances]]\nname='a'\nn_features=2\nn_actions=1\n"
+            "[[instances]]\nname='a'\nn_features=2\nn_actions=1\n",
+            "declared twice",
+        ),
+        (
+            "[[instances]]\nname='a'\nn_features=2\nn_actions=1\nn_rewards=2\nreward_names=['x']\n",
+            "reward_names",
+        ),
+    ],
+)
 def test_bad_files_are_refused_naming_the_key(tmp_path, text, words):
     p = tmp_path / "bad.toml"
     p.write_text(text)
@@ -88,26 +100,52 @@ def test_the_deploy_examples_are_valid():
 
 def test_instance_spec_channel_names():
     assert InstanceSpec(name="a", n_features=1, n_actions=1, n_rewards=2).channel_names() == [
-        "0", "1"]
+        "0",
+        "1",
+    ]
     spec = InstanceSpec(name="a", n_features=1, n_actions=1, n_rewards=2, reward_names=["x", "y"])
     assert spec.channel_names() == ["x", "y"]
 
 
 SERVICE_NAMES = {
     "fnc_service.daemon.config": {
-                           "ConfigError", "SessionOpenError", "ServiceSection", "ZenohSection",
-                           "SnapshotSection", "JournalSection", "LimitsSection", "InstanceSpec",
-                           "Config", "DEFAULT_LISTEN", "PRESETS", "load_config",
-                           "MetricsSection", "metrics_address"},
-    "fnc_service.daemon.metrics": {"Metrics", "LatencyHistogram", "PREDICT_BUCKETS",
-                                   "FSYNC_BUCKETS"},
+        "ConfigError",
+        "SessionOpenError",
+        "ServiceSection",
+        "ZenohSection",
+        "SnapshotSection",
+        "JournalSection",
+        "LimitsSection",
+        "InstanceSpec",
+        "Config",
+        "DEFAULT_LISTEN",
+        "PRESETS",
+        "load_config",
+        "MetricsSection",
+        "metrics_address",
+    },
+    "fnc_service.daemon.metrics": {
+        "Metrics",
+        "LatencyHistogram",
+        "PREDICT_BUCKETS",
+        "FSYNC_BUCKETS",
+    },
     "fnc_service.daemon.service": {"Service", "ENCODING"},
     "fnc_service.daemon.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
     "fnc_service.storage.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
     "fnc_service.daemon.instance": {"Instance", "build_model", "META_VERSION"},
-    "fnc_service.daemon.cli": {"main", "build_parser", "raise_open_file_limit", "log_kernel_path",
-                        "STOP_SIGNALS", "EXIT_OK", "EXIT_TRANSIENT", "EXIT_CONFIG",
-                        "EXIT_DATA_DIR", "EXIT_LOCKED"},
+    "fnc_service.daemon.cli": {
+        "main",
+        "build_parser",
+        "raise_open_file_limit",
+        "log_kernel_path",
+        "STOP_SIGNALS",
+        "EXIT_OK",
+        "EXIT_TRANSIENT",
+        "EXIT_CONFIG",
+        "EXIT_DATA_DIR",
+        "EXIT_LOCKED",
+    },
 }
 
 
@@ -148,9 +186,11 @@ def test_forwarded_puts_are_droppable_on_every_link_to_another_process(tmp_path)
         assert "unixsock-stream" in rule["link_protocols"]
         assert _rule(conf, "fnc-replies-drop") is not None
     zfile = tmp_path / "z.json5"
-    zfile.write_text('{ mode: "router", qos: { network: [ { id: "fnc-forward-drop",'
-                     ' messages: ["put"], flows: ["egress"], key_exprs: ["other/**"],'
-                     ' overwrite: { congestion_control: "drop" } } ] } }')
+    zfile.write_text(
+        '{ mode: "router", qos: { network: [ { id: "fnc-forward-drop",'
+        ' messages: ["put"], flows: ["egress"], key_exprs: ["other/**"],'
+        ' overwrite: { congestion_control: "drop" } } ] } }'
+    )
     toml = tmp_path / "s.toml"
     toml.write_text('[zenoh]\nconfig_file = "z.json5"\n')
     conf = front_config(load_config(toml).zenoh)

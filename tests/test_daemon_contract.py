@@ -53,8 +53,7 @@ WILDCARD_ADMIN = [
 
 
 @pytest.mark.parametrize("key,body", WILDCARD_ADMIN, ids=[k for k, _ in WILDCARD_ADMIN])
-def test_admin_query_on_a_wildcard_key_is_refused_and_changes_nothing(daemon, zsession,
-                                                                      key, body):
+def test_admin_query_on_a_wildcard_key_is_refused_and_changes_nothing(daemon, zsession, key, body):
     _create(zsession)
     before = _state(zsession)
     errs = _errors(query_replies(zsession, key, codec.encode(body)))
@@ -74,10 +73,8 @@ def test_unknown_admin_op_is_answered_invalid_naming_the_ops(daemon, zsession):
         assert op in err["message"]
 
 
-@pytest.mark.parametrize("key", ["fnc/a/step", "fnc/a/reward", "fnc/a/events",
-                                 "fnc/@events/test"])
-def test_query_on_a_put_only_key_is_answered_invalid_naming_what_to_query(
-        daemon, zsession, key):
+@pytest.mark.parametrize("key", ["fnc/a/step", "fnc/a/reward", "fnc/a/events", "fnc/@events/test"])
+def test_query_on_a_put_only_key_is_answered_invalid_naming_what_to_query(daemon, zsession, key):
     _create(zsession)
     (err,) = _errors(query_replies(zsession, key))
     assert err["error"] == "invalid" and err["service"] == "test", err
@@ -105,8 +102,11 @@ def test_create_refuses_dimensions_that_are_not_integers(daemon, zsession, field
 
 def test_error_replies_to_wildcard_queries_name_the_service_and_the_op(daemon, zsession):
     _create(zsession)
-    for key, op in (("fnc/*/predict", "predict"), ("fnc/*/info", "info"),
-                    ("fnc/@admin/*/list", "list")):
+    for key, op in (
+        ("fnc/*/predict", "predict"),
+        ("fnc/*/info", "info"),
+        ("fnc/@admin/*/list", "list"),
+    ):
         (err,) = _errors(query_replies(zsession, key))
         assert (err["service"], err["op"]) == ("test", op), err
     # A concrete query's error names them too, and the client keeps them.
@@ -146,8 +146,12 @@ def _fabric(tmp_path, cfg_a: str = "", cfg_b: str = ""):
     fb.write_text(cfg_b)
     a = start_daemon(tmp_path / "data-a", service_id="A", config_file=fa)
     try:
-        b = start_daemon(tmp_path / "data-b", service_id="B", config_file=fb,
-                         extra_args=["--connect", a.endpoint])
+        b = start_daemon(
+            tmp_path / "data-b",
+            service_id="B",
+            config_file=fb,
+            extra_args=["--connect", a.endpoint],
+        )
     except BaseException:
         a.stop()
         raise
@@ -193,8 +197,13 @@ def test_a_lone_service_answers_not_found_for_names_it_does_not_host(daemon, zse
 
 def test_admin_client_takes_numpy_integers_and_scalars(daemon):
     with AdminClient(connect=daemon.endpoint) as adm:
-        made = adm.create("np", n_features=np.int64(M), n_actions=np.int32(N),
-                          n_rewards=np.uint8(1), params={"learning_rate": np.float32(0.25)})
+        made = adm.create(
+            "np",
+            n_features=np.int64(M),
+            n_actions=np.int32(N),
+            n_rewards=np.uint8(1),
+            params={"learning_rate": np.float32(0.25)},
+        )
         assert (made["n_features"], made["n_actions"], made["n_rewards"]) == (M, N, 1)
         assert made["params"]["learning_rate"] == pytest.approx(0.25)
         with pytest.raises(InvalidError, match="n_features"):

@@ -68,10 +68,16 @@ INSTANCES = {
 FUZZED = ("alpha", "beta")  # gamma is only for the bool probe
 VALID_STEPS = 20
 RSS_BOUND_MB = 25
-SETTINGS = dict(deadline=None, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                       HealthCheck.filter_too_much,
-                                       HealthCheck.large_base_example])
+SETTINGS = dict(
+    deadline=None,
+    database=None,
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.filter_too_much,
+        HealthCheck.large_base_example,
+    ],
+)
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
@@ -87,19 +93,19 @@ class Storm:
 
     def __init__(self, d: Daemon) -> None:
         self.d = d
-        self.tx = zenoh.open(d.client_config())   # puts
-        self.rx = zenoh.open(d.client_config())   # queries and event subscribers
+        self.tx = zenoh.open(d.client_config())  # puts
+        self.rx = zenoh.open(d.client_config())  # queries and event subscribers
         self.events = EventLog(self.rx, SERVICE)
-        self.expected: Counter = Counter()        # (where, kind, topic, code) -> events
-        self.rejected: Counter = Counter()        # instance -> bad steps/rewards sent
+        self.expected: Counter = Counter()  # (where, kind, topic, code) -> events
+        self.rejected: Counter = Counter()  # instance -> bad steps/rewards sent
         self.bad_key = 0
         self.unknown = 0
         self.puts = 0
         self.queries = 0
-        self.replies = Counter()                  # error code -> replies seen
+        self.replies = Counter()  # error code -> replies seen
         self.baseline: dict = {}
         self.rss_warm_kb = 0
-        self.ran: set[str] = set()                # property tests that ran
+        self.ran: set[str] = set()  # property tests that ran
         self.rss_trace: list[tuple[str, int]] = []  # (test, MB) after each test
 
     # -------------------------------------------------------------- sending
@@ -139,13 +145,15 @@ class Storm:
         self.queries += 1
         assert replies, f"no reply (timeout) on {key} for {q.label}: {q.payload[:80]!r}"
         for r in replies:
-            assert r.ok is None, (f"{key} accepted {q.label} {q.payload[:120]!r}: "
-                                  f"{r.ok.payload.to_bytes()[:200]!r}")
+            assert r.ok is None, (
+                f"{key} accepted {q.label} {q.payload[:120]!r}: {r.ok.payload.to_bytes()[:200]!r}"
+            )
             body = codec.decode(r.err.payload.to_bytes())
             code = body.get("error") if isinstance(body, dict) else None
             self.replies[code] += 1
             assert code in KNOWN_CODES and code in q.codes, (
-                f"{key} {q.label} {q.payload[:120]!r}: got {body!r}, expected {set(q.codes)}")
+                f"{key} {q.label} {q.payload[:120]!r}: got {body!r}, expected {set(q.codes)}"
+            )
             assert isinstance(body.get("message"), str) and body["message"]
 
     # -------------------------------------------------------------- checking
@@ -159,7 +167,8 @@ class Storm:
             self._resync(got)
             raise AssertionError(
                 f"events differ from what was sent: missing {missing}, extra {extra}; "
-                f"recent {recent}; log tail:\n{self.d.log()[-2000:]}")
+                f"recent {recent}; log tail:\n{self.d.log()[-2000:]}"
+            )
         assert not self.events.malformed, self.events.malformed[:3]
 
     def _resync(self, got: Counter) -> None:
@@ -168,19 +177,25 @@ class Storm:
         still checks that no ``internal`` event was ever published)."""
         self.expected = Counter(got)
         for name in INSTANCES:
-            self.rejected[name] = info(self.rx, name)["counters"]["rejected"] - \
-                self.baseline[name][2]["rejected"]
+            self.rejected[name] = (
+                info(self.rx, name)["counters"]["rejected"] - self.baseline[name][2]["rejected"]
+            )
 
     def state(self, name: str) -> tuple[dict, dict, dict]:
         i = info(self.rx, name)
         counters = dict(i.pop("counters"))
         rejected = counters.pop("rejected")
         m = i["n_features"]
-        return ({"info": i, "counters": counters},
-                {"predict": query(self.rx, keys.predict(name)),
-                 "what_if": query(self.rx, keys.predict(name),
-                                  {"sensors": [0.25] * m, "outcomes": True})},
-                {"rejected": rejected})
+        return (
+            {"info": i, "counters": counters},
+            {
+                "predict": query(self.rx, keys.predict(name)),
+                "what_if": query(
+                    self.rx, keys.predict(name), {"sensors": [0.25] * m, "outcomes": True}
+                ),
+            },
+            {"rejected": rejected},
+        )
 
     def close(self) -> None:
         self.events.close()
@@ -189,14 +204,17 @@ class Storm:
 
 
 def _write_config(path: Path) -> None:
-    blocks = "\n".join(f"""
+    blocks = "\n".join(
+        f"""
 [[instances]]
 name = "{name}"
 n_features = {m}
 n_actions = {n}
 n_rewards = {k}
 {extra}
-""" for name, (m, n, k, extra) in INSTANCES.items())
+"""
+        for name, (m, n, k, extra) in INSTANCES.items()
+    )
     path.write_text(f"""
 [snapshot]
 every_steps = 0
@@ -211,23 +229,29 @@ max_instances = 8
 
 def _feed_valid_steps(s: Storm) -> None:
     for name, (m, n, k, _) in INSTANCES.items():
-        pub = s.tx.declare_publisher(keys.step(name), congestion_control=BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
+        pub = s.tx.declare_publisher(
+            keys.step(name), congestion_control=BLOCK, reliability=zenoh.Reliability.RELIABLE
+        )
         for seq in range(VALID_STEPS):
             sensors = [((seq * 7 + j * 3) % 11) / 10 for j in range(m)]
             rewards = [float((seq + c) % 3 - 1) for c in range(k)]
             actions = [int((seq + j) % n == 0) for j in range(n)]
             pub.put(codec.encode(step_to_wire(seq, sensors, rewards, actions)))
-        s.tx.put(keys.reward(name), codec.encode({"channel": 0, "value": 0.5}),
-                 congestion_control=BLOCK)
+        s.tx.put(
+            keys.reward(name), codec.encode({"channel": 0, "value": 0.5}), congestion_control=BLOCK
+        )
         wait_for_seq(s.rx, name, VALID_STEPS - 1)
         pub.undeclare()
 
     def settled() -> bool:
         for name in INSTANCES:
             i = info(s.rx, name)
-            if not (i["durable_seq"] == VALID_STEPS - 1 and i["durable_completed"]
-                    and i["counters"]["feedback"] == 1 and not i["pending"]):
+            if not (
+                i["durable_seq"] == VALID_STEPS - 1
+                and i["durable_completed"]
+                and i["counters"]["feedback"] == 1
+                and not i["pending"]
+            ):
                 return False
         return True
 
@@ -237,8 +261,13 @@ def _feed_valid_steps(s: Storm) -> None:
 def _warm_up(s: Storm) -> None:
     """A fixed mixed batch, so that the RSS baseline includes every code path's caches."""
     for name in FUZZED:
-        for p in (b"\xc1garbage", deep_bytes(2000), b"\x00" * (MAX_PAYLOAD + 1),
-                  codec.encode([1, 2]), codec.encode({"seq": -1, "sensors": [0.5]})):
+        for p in (
+            b"\xc1garbage",
+            deep_bytes(2000),
+            b"\x00" * (MAX_PAYLOAD + 1),
+            codec.encode([1, 2]),
+            codec.encode({"seq": -1, "sensors": [0.5]}),
+        ):
             big = len(p) > MAX_PAYLOAD
             for _ in range(20):
                 s.put_instance(name, "step", Put(p, "warm-up", too_large=big))
@@ -247,12 +276,19 @@ def _warm_up(s: Storm) -> None:
         for _ in range(20):
             s.ask(keys.predict(name), Query(b"\xc1", "warm-up"))
             s.ask(keys.info(name), Query(codec.encode({"x": 1}), "warm-up"))
-            s.ask(keys.predict(name), Query(b"\x00" * (4 * MAX_PAYLOAD), "warm-up",
-                                            frozenset({"too_large"})))
+            s.ask(
+                keys.predict(name),
+                Query(b"\x00" * (4 * MAX_PAYLOAD), "warm-up", frozenset({"too_large"})),
+            )
             s.ask(keys.predict(name), Query(deep_bytes(3000), "warm-up"))
             s.ask(keys.predict(name), Query(codec.encode({"sensors": [0.5] * 300}), "warm-up"))
-            for body in ({"sensors": [2.0] * m}, {"sensors": [0.5] * (m + 1)},
-                         {"sensors": [[0.5]] * m}, {"min_seq": -1}, {"outcomes": 1}):
+            for body in (
+                {"sensors": [2.0] * m},
+                {"sensors": [0.5] * (m + 1)},
+                {"sensors": [[0.5]] * m},
+                {"min_seq": -1},
+                {"outcomes": 1},
+            ):
                 s.ask(keys.predict(name), Query(codec.encode(body), "warm-up"))
     for op in keys.ADMIN_OPS:
         for _ in range(10):
@@ -287,8 +323,9 @@ def _rss_trace(storm: Storm, request):
     """The daemon's RSS after each test: growth that levels off is caches, not a leak."""
     yield
     if storm.d.running:
-        storm.rss_trace.append((request.node.name.removeprefix("test_")[:24],
-                                _rss_kb(storm.d.proc.pid) // 1024))
+        storm.rss_trace.append(
+            (request.node.name.removeprefix("test_")[:24], _rss_kb(storm.d.proc.pid) // 1024)
+        )
 
 
 def _instance(data: st.DataObject) -> tuple[str, int, int, int]:
@@ -302,8 +339,13 @@ def _instance(data: st.DataObject) -> tuple[str, int, int, int]:
 def test_malformed_steps_are_rejected_with_an_event_each(storm: Storm, data) -> None:
     storm.ran.add("steps")
     name, m, n, k = _instance(data)
-    batch = data.draw(st.lists(bad_step(m, n, k, max_payload=MAX_PAYLOAD,
-                                        last_seq=VALID_STEPS - 1), min_size=1, max_size=8))
+    batch = data.draw(
+        st.lists(
+            bad_step(m, n, k, max_payload=MAX_PAYLOAD, last_seq=VALID_STEPS - 1),
+            min_size=1,
+            max_size=8,
+        )
+    )
     for p in batch:
         storm.put_instance(name, "step", p)
     storm.settle()
@@ -315,8 +357,9 @@ def test_malformed_feedback_is_rejected_with_an_event_each(storm: Storm, data) -
     storm.ran.add("feedback")
     name, m, n, k = _instance(data)
     names = ["r0", "r1"] if name == "alpha" else ["0"]
-    batch = data.draw(st.lists(bad_reward(k, names, max_payload=MAX_PAYLOAD),
-                               min_size=1, max_size=8))
+    batch = data.draw(
+        st.lists(bad_reward(k, names, max_payload=MAX_PAYLOAD), min_size=1, max_size=8)
+    )
     for p in batch:
         storm.put_instance(name, "reward", p)
     storm.settle()
@@ -327,8 +370,7 @@ def test_malformed_feedback_is_rejected_with_an_event_each(storm: Storm, data) -
 def test_malformed_predict_and_info_queries_get_error_replies(storm: Storm, data) -> None:
     storm.ran.add("queries")
     name, m, n, k = _instance(data)
-    for q in data.draw(st.lists(bad_predict(m, max_payload=MAX_PAYLOAD), min_size=1,
-                                max_size=5)):
+    for q in data.draw(st.lists(bad_predict(m, max_payload=MAX_PAYLOAD), min_size=1, max_size=5)):
         storm.ask(keys.predict(name), q)
     for q in data.draw(st.lists(bad_info(max_payload=MAX_PAYLOAD), min_size=1, max_size=3)):
         storm.ask(keys.info(name), q)
@@ -340,8 +382,11 @@ def test_malformed_predict_and_info_queries_get_error_replies(storm: Storm, data
 def test_malformed_admin_requests_change_nothing(storm: Storm, data) -> None:
     storm.ran.add("admin")
     for op in data.draw(st.lists(st.sampled_from(keys.ADMIN_OPS), min_size=1, max_size=6)):
-        q = data.draw(bad_admin(op, real_names=list(INSTANCES), max_payload=MAX_PAYLOAD,
-                                max_features=MAX_FEATURES))
+        q = data.draw(
+            bad_admin(
+                op, real_names=list(INSTANCES), max_payload=MAX_PAYLOAD, max_features=MAX_FEATURES
+            )
+        )
         # The service's own key, or a wildcard one: refused as such whatever the payload
         # (SPEC 8: an admin op runs only for its concrete key).
         key = data.draw(st.sampled_from([keys.admin(SERVICE, op), keys.admin_any(op)]))
@@ -355,13 +400,15 @@ def test_malformed_admin_requests_change_nothing(storm: Storm, data) -> None:
 @given(st.data())
 def test_unknown_instances_and_wildcard_keys_are_refused(storm: Storm, data) -> None:
     storm.ran.add("keys")
-    payload = st.one_of(junk_bytes, st.just(codec.encode(step_to_wire(10**6, [0.5] * 5,
-                                                                     [1.0, None], [1, 0, 0]))),
-                        st.just(codec.encode({"channel": 0, "value": 1.0})))
+    payload = st.one_of(
+        junk_bytes,
+        st.just(codec.encode(step_to_wire(10**6, [0.5] * 5, [1.0, None], [1, 0, 0]))),
+        st.just(codec.encode({"channel": 0, "value": 1.0})),
+    )
     for kind in data.draw(st.lists(st.integers(0, 4), min_size=1, max_size=6)):
         body = data.draw(payload)
         topic = data.draw(st.sampled_from(["step", "reward"]))
-        if kind == 0:    # an instance nobody hosts
+        if kind == 0:  # an instance nobody hosts
             storm.put_ghost(data.draw(ghost_name), topic, body)
         elif kind == 1:  # a wildcard key: refused, one event per intake subscriber reached
             key = data.draw(st.sampled_from(sorted(WILDCARD_PUT_KEYS)))
@@ -374,10 +421,9 @@ def test_unknown_instances_and_wildcard_keys_are_refused(storm: Storm, data) -> 
             ghost = data.draw(ghost_name)
             storm.ask(f"fnc/{ghost}/{t}", Query(b"", "ghost", frozenset({"not_found"})))
             storm.ask(f"fnc/{data.draw(bad_chunk)}/{t}", Query(b"", "bad chunk"))
-        else:            # wildcard queries
+        else:  # wildcard queries
             key = data.draw(st.sampled_from(WILDCARD_QUERY_KEYS))
-            storm.ask(key, Query(data.draw(st.sampled_from([b"", codec.encode({})])),
-                                 "wildcard"))
+            storm.ask(key, Query(data.draw(st.sampled_from([b"", codec.encode({})])), "wildcard"))
     storm.settle()
 
 
@@ -387,15 +433,17 @@ def test_nesting_msgpack_accepts_is_invalid_not_internal(storm: Storm, depth: in
     ``invalid`` (an event per put), not fail inside the daemon."""
     nested = deep_bytes(depth)
     for field_ in ("sensors", "actions"):
-        storm.put_instance("beta", "step", Put(with_raw_field({"seq": 5}, field_, nested),
-                                               field_))
-    storm.put_instance("beta", "step", Put(
-        with_raw_field({"seq": 5, "sensors": [0.5] * 3}, "rewards", nested), "rewards"))
-    storm.put_instance("beta", "reward", Put(with_raw_field({"channel": 0}, "value", nested),
-                                             "value"))
+        storm.put_instance("beta", "step", Put(with_raw_field({"seq": 5}, field_, nested), field_))
+    storm.put_instance(
+        "beta",
+        "step",
+        Put(with_raw_field({"seq": 5, "sensors": [0.5] * 3}, "rewards", nested), "rewards"),
+    )
+    storm.put_instance(
+        "beta", "reward", Put(with_raw_field({"channel": 0}, "value", nested), "value")
+    )
     try:
-        storm.ask(keys.predict("beta"), Query(with_raw_field({}, "sensors", nested),
-                                              "sensors"))
+        storm.ask(keys.predict("beta"), Query(with_raw_field({}, "sensors", nested), "sensors"))
     finally:
         storm.settle()
 
@@ -439,28 +487,33 @@ def test_the_storm_left_the_daemon_intact(storm: Storm) -> None:
             assert pred == b_pred, name
         assert rej["rejected"] - b_rej["rejected"] == s.rejected[name], name
     listing = admin(s.rx, SERVICE, "list")
-    assert [i for i in listing["instances"] if i["name"] != "gamma"] == \
-        [i for i in s.baseline_list["instances"] if i["name"] != "gamma"]
+    assert [i for i in listing["instances"] if i["name"] != "gamma"] == [
+        i for i in s.baseline_list["instances"] if i["name"] != "gamma"
+    ]
     assert [i["name"] for i in listing["instances"]] == list(INSTANCES)
     before, after = s.baseline_list["counters"], listing["counters"]
     assert after["bad_key"] - before["bad_key"] == s.bad_key
     assert after["unknown_instance"] - before["unknown_instance"] == s.unknown
     # Positive control: a valid step after the storm is accepted and learned.
     m, n, k, _ = INSTANCES["alpha"]
-    s.put(keys.step("alpha"), codec.encode(step_to_wire(VALID_STEPS, [1.0] * m, [1.0, None],
-                                                        [1, 0, 0])))
+    s.put(
+        keys.step("alpha"),
+        codec.encode(step_to_wire(VALID_STEPS, [1.0] * m, [1.0, None], [1, 0, 0])),
+    )
     i = wait_for_seq(s.rx, "alpha", VALID_STEPS)
     assert i["counters"]["steps"] == VALID_STEPS + 1
     assert query(s.rx, keys.predict("alpha")) != s.baseline["alpha"][1]["predict"]
     rss_end = _rss_kb(s.d.proc.pid)
     growth_mb = (rss_end - s.rss_warm_kb) / 1024
     events = sum(s.events.relevant().values())
-    print(f"\nfuzz: {s.puts} puts + {s.queries} queries sent; {events} events seen "
-          f"(expected {sum(s.expected.values())}); error replies {dict(s.replies)}; "
-          f"rejected per instance {dict(s.rejected)}; daemon RSS after warm-up "
-          f"{s.rss_warm_kb / 1024:.1f} MB, at the end {rss_end / 1024:.1f} MB "
-          f"(growth {growth_mb:+.1f} MB, bound {RSS_BOUND_MB} MB); MB after each test "
-          f"{s.rss_trace}")
+    print(
+        f"\nfuzz: {s.puts} puts + {s.queries} queries sent; {events} events seen "
+        f"(expected {sum(s.expected.values())}); error replies {dict(s.replies)}; "
+        f"rejected per instance {dict(s.rejected)}; daemon RSS after warm-up "
+        f"{s.rss_warm_kb / 1024:.1f} MB, at the end {rss_end / 1024:.1f} MB "
+        f"(growth {growth_mb:+.1f} MB, bound {RSS_BOUND_MB} MB); MB after each test "
+        f"{s.rss_trace}"
+    )
     internal = {k: v for k, v in s.events.relevant().items() if k[1] == "internal"}
     assert not internal, f"the daemon reported bugs (internal events): {internal}"
     assert not s.replies.get("internal"), f"{s.replies['internal']} internal error replies"

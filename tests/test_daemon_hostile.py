@@ -63,17 +63,28 @@ BAD_STEPS = [
     ("long sensors", codec.encode({"seq": 50, "sensors": [0.0] * (M + 1)}), "sensors"),
     ("sensor above 1", codec.encode({"seq": 50, "sensors": [0.0, 1.5, 0.0, 0.0]}), "sensors[1]"),
     ("NaN sensor", codec.encode({"seq": 50, "sensors": [math.nan, 0, 0, 0]}), "sensors[0]"),
-    ("inf reward", codec.encode({"seq": 50, "sensors": [0.0] * M, "rewards": [math.inf]}),
-     "rewards[0]"),
-    ("text reward", codec.encode({"seq": 50, "sensors": [0.0] * M, "rewards": ["1"]}),
-     "rewards[0]"),
+    (
+        "inf reward",
+        codec.encode({"seq": 50, "sensors": [0.0] * M, "rewards": [math.inf]}),
+        "rewards[0]",
+    ),
+    (
+        "text reward",
+        codec.encode({"seq": 50, "sensors": [0.0] * M, "rewards": ["1"]}),
+        "rewards[0]",
+    ),
     ("nested sensors", codec.encode({"seq": 50, "sensors": [[0.0]] * M}), "sensors"),
-    ("action 0.5", codec.encode({"seq": 50, "sensors": [0.0] * M, "actions": [0.5, 0]}),
-     "actions[0]"),
-    ("short actions", codec.encode({"seq": 50, "sensors": [0.0] * M, "actions": [1]}),
-     "actions"),
-    ("rewards without sensors", codec.encode({"seq": 50, "rewards": [1.0], "actions": [0, 1]}),
-     "rewards"),
+    (
+        "action 0.5",
+        codec.encode({"seq": 50, "sensors": [0.0] * M, "actions": [0.5, 0]}),
+        "actions[0]",
+    ),
+    ("short actions", codec.encode({"seq": 50, "sensors": [0.0] * M, "actions": [1]}), "actions"),
+    (
+        "rewards without sensors",
+        codec.encode({"seq": 50, "rewards": [1.0], "actions": [0, 1]}),
+        "rewards",
+    ),
     ("nothing to do", codec.encode({"seq": 50}), "neither"),
     ("act on an unobserved step", codec.encode({"seq": 50, "actions": [0, 1]}), "seq"),
     ("deep nesting", _deep(3000), "msgpack"),
@@ -94,8 +105,11 @@ def test_every_kind_of_bad_step_is_rejected_with_an_event_and_changes_nothing(sm
         with Events(s, keys.events("a")) as ev:
             for _label, raw, _ in BAD_STEPS:
                 pub.put(raw)
-            wait_until(lambda: len(ev.of_kind("rejected")) >= len(BAD_STEPS), timeout=10,
-                       what="one event per bad step")
+            wait_until(
+                lambda: len(ev.of_kind("rejected")) >= len(BAD_STEPS),
+                timeout=10,
+                what="one event per bad step",
+            )
             events = ev.of_kind("rejected")
         assert len(events) == len(BAD_STEPS)
         # Events arrive in publication order: each names what was wrong with its message.
@@ -116,8 +130,10 @@ def test_wildcard_and_unknown_instance_keys_are_refused(small_daemon):
 
     with zenoh.open(small_daemon.client_config()) as s:
         good = codec.encode(step_to_wire(0, [0.5] * M, [1.0], [1, 0]))
-        with Events(s, keys.service_events("test")) as svc_ev, \
-                Events(s, keys.events("ghost")) as ghost_ev:
+        with (
+            Events(s, keys.service_events("test")) as svc_ev,
+            Events(s, keys.events("ghost")) as ghost_ev,
+        ):
             for key in ("fnc/*/step", "fnc/**/step", "fnc/a*/step"):
                 try:
                     s.put(key, good)
@@ -127,8 +143,7 @@ def test_wildcard_and_unknown_instance_keys_are_refused(small_daemon):
             s.put(keys.reward("ghost"), codec.encode({"channel": 0, "value": 1.0}))
             svc_ev.wait_for(lambda e: e["kind"] == "bad_key" and "*" in e["key"])
             ghost_ev.wait_for(lambda e: e["kind"] == "unknown_instance" and e["topic"] == "step")
-            ghost_ev.wait_for(lambda e: e["kind"] == "unknown_instance" and
-                              e["topic"] == "reward")
+            ghost_ev.wait_for(lambda e: e["kind"] == "unknown_instance" and e["topic"] == "reward")
             svc_ev.wait_for(lambda e: e["kind"] == "unknown_instance" and "ghost" in e["reason"])
         i = info(s, "a")
         assert i["seq"] is None and i["counters"]["steps"] == 0
@@ -162,8 +177,11 @@ def test_bad_feedback_is_rejected_and_changes_nothing(small_daemon):
             for body in bad:
                 s.put(keys.reward("a"), codec.encode(body))
             s.put(keys.reward("a"), b"\x00\x01\x02garbage")
-            wait_until(lambda: len(ev.of_kind("rejected")) >= len(bad) + 1, timeout=10,
-                       what="one event per bad reward")
+            wait_until(
+                lambda: len(ev.of_kind("rejected")) >= len(bad) + 1,
+                timeout=10,
+                what="one event per bad reward",
+            )
         i, after = _state(s)
         assert after == before
         assert i["counters"]["feedback"] == 0
@@ -194,8 +212,16 @@ def test_bad_queries_get_typed_error_replies(small_daemon):
             admin(s, "test", "create", name="d", n_features=2, n_actions=2)
         with pytest.raises(InvalidError, match="reward_names"):
             admin(s, "test", "delete", name="b")  # frees a slot
-            admin(s, "test", "create", name="d", n_features=2, n_actions=2, n_rewards=2,
-                  reward_names=["x"])
+            admin(
+                s,
+                "test",
+                "create",
+                name="d",
+                n_features=2,
+                n_actions=2,
+                n_rewards=2,
+                reward_names=["x"],
+            )
         with pytest.raises(InvalidError, match="preset"):
             admin(s, "test", "create", name="d", n_features=2, n_actions=2, preset="other")
         # The daemon is still up and serving.

@@ -19,8 +19,26 @@ from protocol.messages import _check_step, _check_step_fast, _parse_step, _parse
 
 M, N, K = 4, 2, 2
 
-_odd = st.sampled_from([0, 1, 0.5, -0.0, 1.5, -1, math.nan, math.inf, -math.inf, True, False,
-                        "1", None, [0.1], 2**70, 1e-300])
+_odd = st.sampled_from(
+    [
+        0,
+        1,
+        0.5,
+        -0.0,
+        1.5,
+        -1,
+        math.nan,
+        math.inf,
+        -math.inf,
+        True,
+        False,
+        "1",
+        None,
+        [0.1],
+        2**70,
+        1e-300,
+    ]
+)
 _unit = st.floats(0, 1) | st.integers(0, 1)
 
 
@@ -29,9 +47,11 @@ def _vec(elem, n):
 
 
 @settings(max_examples=400, deadline=None)
-@given(sensors=st.none() | _vec(_unit | _odd, M),
-       rewards=st.none() | _vec(st.floats(allow_nan=True) | st.none() | _odd, K),
-       actions=st.none() | _vec(st.integers(0, 1) | _odd, N))
+@given(
+    sensors=st.none() | _vec(_unit | _odd, M),
+    rewards=st.none() | _vec(st.floats(allow_nan=True) | st.none() | _odd, K),
+    actions=st.none() | _vec(st.integers(0, 1) | _odd, N),
+)
 def test_fast_validation_accepts_exactly_what_check_step_accepts(sensors, rewards, actions):
     step = messages.Step(3, sensors, rewards if sensors is not None else None, actions)
     try:
@@ -54,8 +74,11 @@ def test_fast_validation_accepts_exactly_what_check_step_accepts(sensors, reward
 
 
 def _inst(**kw) -> Instance:
-    return Instance(InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K),
-                    Cartographer(n_features=M, n_actions=N, n_rewards=K), **kw)
+    return Instance(
+        InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K),
+        Cartographer(n_features=M, n_actions=N, n_rewards=K),
+        **kw,
+    )
 
 
 def _step(seq, sensors=None, rewards=None, actions=None) -> messages.Step:
@@ -75,11 +98,16 @@ def test_state_machine_of_observe_act_duplicates_and_completion():
     assert inst.apply_step(_step(5, actions=[0, 1])) == "duplicate"  # already completed
     assert inst.apply_step(_step(4, [0.2] * M)) == "duplicate"
     assert inst.apply_step(_step(5, [0.2] * M)) == "duplicate"
-    assert inst.apply_step(_step(9, [0.3] * M)) == "applied"   # seqs may skip
+    assert inst.apply_step(_step(9, [0.3] * M)) == "applied"  # seqs may skip
     assert inst.apply_step(_step(10, [0.4] * M, actions=[1, 1])) == "applied"  # auto-completes 9
     c = inst.counters
     assert (c["steps"], c["actions"], c["auto_completed"], c["duplicates"], c["rejected"]) == (
-        3, 2, 1, 3, 2)
+        3,
+        2,
+        1,
+        3,
+        2,
+    )
     ref = Cartographer(n_features=M, n_actions=N, n_rewards=K)
     ref.observe([0.1] * M, [1.0, None])
     ref.act([1, 0])
@@ -94,9 +122,11 @@ def test_a_rejected_message_changes_nothing():
     inst = _inst()
     inst.apply_step(_step(0, [0.5] * M, [1.0, 2.0], [1, 0]))
     before = inst.model.to_bytes()
-    for bad in ({"seq": 1, "sensors": [0.5] * M, "actions": [1, 2]},      # bad actions
-                {"seq": 1, "sensors": [0.5] * (M + 1)},
-                {"seq": 1, "sensors": [0.5] * M, "rewards": [math.nan, 0]}):
+    for bad in (
+        {"seq": 1, "sensors": [0.5] * M, "actions": [1, 2]},  # bad actions
+        {"seq": 1, "sensors": [0.5] * (M + 1)},
+        {"seq": 1, "sensors": [0.5] * M, "rewards": [math.nan, 0]},
+    ):
         with pytest.raises(InvalidError):
             inst.apply_step(messages.parse_step(bad))
     assert inst.model.to_bytes() == before
@@ -105,24 +135,25 @@ def test_a_rejected_message_changes_nothing():
 
 def test_restore_replays_the_journal_bit_identically(tmp_path):
     rng = np.random.default_rng(0)
-    spec = InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K,
-                        reward_names=["task", "human"])
+    spec = InstanceSpec(
+        name="a", n_features=M, n_actions=N, n_rewards=K, reward_names=["task", "human"]
+    )
     inst = Instance.create(spec, store=InstanceStore(tmp_path / "a"))
     for seq in range(300):
         s = rng.random(M).round(3)
         r = [float(rng.normal()), None]
         a = (rng.random(N) < 0.5).astype(int)
         if seq % 3 == 0:
-            inst.apply_step(_step(seq, s, r))                 # observe ...
-            inst.apply_step(_step(seq, actions=a))            # ... then act
+            inst.apply_step(_step(seq, s, r))  # observe ...
+            inst.apply_step(_step(seq, actions=a))  # ... then act
         elif seq % 3 == 1:
             inst.apply_step(_step(seq, s, r, a))
         else:
-            inst.apply_step(_step(seq, s, r))                 # completed by the next one
+            inst.apply_step(_step(seq, s, r))  # completed by the next one
         if seq % 50 == 7:
             inst.feedback(messages.parse_reward({"channel": "human", "value": 2.0}))
         if seq == 150:
-            inst.snapshot()                                   # replay starts after it
+            inst.snapshot()  # replay starts after it
     blob, counters, meta = inst.model.to_bytes(), dict(inst.counters), inst.meta()
     inst.store.close()
     back, warnings = Instance.restore(InstanceStore(tmp_path / "a"))
@@ -134,15 +165,25 @@ def test_restore_replays_the_journal_bit_identically(tmp_path):
     back.store.close()
 
 
-@pytest.mark.parametrize("field, value", [
-    ("last_seq", -1), ("last_seq", "7"), ("pending", 1), ("counters", {"steps": -2}),
-    ("counters", [1]), ("version", 99), ("spec", {"name": "../x"}),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("last_seq", -1),
+        ("last_seq", "7"),
+        ("pending", 1),
+        ("counters", {"steps": -2}),
+        ("counters", [1]),
+        ("version", 99),
+        ("spec", {"name": "../x"}),
+    ],
+)
 def test_restore_validates_every_meta_field(tmp_path, field, value):
     from protocol.errors import SnapshotError
 
-    inst = Instance.create(InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K),
-                           store=InstanceStore(tmp_path / "a"))
+    inst = Instance.create(
+        InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K),
+        store=InstanceStore(tmp_path / "a"),
+    )
     inst.apply_step(_step(0, [0.5] * M, [1.0, None]))
     meta = {**inst.meta(), field: value}
     inst.store.save_snapshot(inst.model.to_bytes(), seq=0, meta=meta)
@@ -152,10 +193,17 @@ def test_restore_validates_every_meta_field(tmp_path, field, value):
 
 
 @settings(max_examples=300, deadline=None)
-@given(obj=st.dictionaries(
-    st.sampled_from(["seq", "sensors", "rewards", "actions", "end", "extra"]),
-    st.none() | st.integers(-2, 2**64) | st.booleans() | st.floats() | st.text(max_size=2)
-    | st.lists(st.floats(0, 1) | st.integers(0, 1) | st.none(), min_size=1, max_size=4)))
+@given(
+    obj=st.dictionaries(
+        st.sampled_from(["seq", "sensors", "rewards", "actions", "end", "extra"]),
+        st.none()
+        | st.integers(-2, 2**64)
+        | st.booleans()
+        | st.floats()
+        | st.text(max_size=2)
+        | st.lists(st.floats(0, 1) | st.integers(0, 1) | st.none(), min_size=1, max_size=4),
+    )
+)
 def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
     raw = _parse_step_fast(obj)
     fast = None if raw is None else _check_step_fast(raw, 3, 2, 1)
@@ -173,9 +221,11 @@ def test_the_fast_path_accepts_only_what_parse_and_check_step_accept(obj):
 
 
 def test_the_fast_path_takes_the_usual_messages():
-    for obj in ({"seq": 3, "sensors": [0.5, 1, 0], "rewards": [None], "actions": [1, 0]},
-                {"seq": 4, "sensors": [0.0, 0.25, 1.0]},
-                {"seq": 4, "actions": [0, 1.0]},
-                {"seq": 5, "sensors": [0.0, 0.25, 1.0], "end": True}):
+    for obj in (
+        {"seq": 3, "sensors": [0.5, 1, 0], "rewards": [None], "actions": [1, 0]},
+        {"seq": 4, "sensors": [0.0, 0.25, 1.0]},
+        {"seq": 4, "actions": [0, 1.0]},
+        {"seq": 5, "sensors": [0.0, 0.25, 1.0], "end": True},
+    ):
         raw = _parse_step_fast(obj)
         assert raw is not None and _check_step_fast(raw, 3, 2, 1) is not None, obj

@@ -15,8 +15,10 @@ from protocol.messages import step_to_wire
 
 def _trace(m: int, n: int, length: int, seed: int):
     rng = np.random.default_rng(seed)
-    return [(rng.random(m).round(3), [float(rng.normal())], (rng.random(n) < 0.5).astype(float))
-            for _ in range(length)]
+    return [
+        (rng.random(m).round(3), [float(rng.normal())], (rng.random(n) < 0.5).astype(float))
+        for _ in range(length)
+    ]
 
 
 def _predictions_after_each_step(m: int, n: int, trace) -> list[dict]:
@@ -26,8 +28,13 @@ def _predictions_after_each_step(m: int, n: int, trace) -> list[dict]:
         model.observe(s, r)
         model.act(a)
         p = model.predict()
-        out.append({"rewards": p.rewards.tolist(), "uncertainties": p.uncertainties.tolist(),
-                    "outcomes": p.outcomes.tolist()})
+        out.append(
+            {
+                "rewards": p.rewards.tolist(),
+                "uncertainties": p.uncertainties.tolist(),
+                "outcomes": p.outcomes.tolist(),
+            }
+        )
     return out
 
 
@@ -43,8 +50,10 @@ def test_two_instances_learn_only_their_own_steps(daemon, zsession):
                 pub.put(codec.encode(step_to_wire(seq, sv, r, a)))
             wait_for_seq(s, name, len(trace) - 1)
 
-    threads = [threading.Thread(target=feed, args=("a", ta)),
-               threading.Thread(target=feed, args=("b", tb))]
+    threads = [
+        threading.Thread(target=feed, args=("a", ta)),
+        threading.Thread(target=feed, args=("b", tb)),
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -119,8 +128,9 @@ def _stuck_client_case(daemon, zsession) -> None:
 
     admin(zsession, "test", "create", name="tiny", n_features=4, n_actions=2)
     admin(zsession, "test", "create", name="big", n_features=4000, n_actions=30)
-    proc = start_stuck_querier(daemon.endpoint, keys.predict("big"), 400,
-                               codec.encode({"outcomes": True}))
+    proc = start_stuck_querier(
+        daemon.endpoint, keys.predict("big"), 400, codec.encode({"outcomes": True})
+    )
     try:
         took = []
         for _ in range(60):
@@ -152,25 +162,42 @@ def test_one_session_parking_min_seq_predicts_cannot_take_every_slot(daemon, zse
     admin(zsession, "test", "create", name="a", n_features=3, n_actions=2)
     admin(zsession, "test", "create", name="b", n_features=3, n_actions=2)
     with zenoh.open(daemon.client_config()) as hostile:
-        early = [hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
-            {"min_seq": 2, "outcomes": False})) for _ in range(3)]
+        early = [
+            hostile.get(
+                keys.predict("a"),
+                timeout=30,
+                payload=codec.encode({"min_seq": 2, "outcomes": False}),
+            )
+            for _ in range(3)
+        ]
         handlers = []
         for i in range(10_000):
-            handlers.append(hostile.get(keys.predict("a"), timeout=30, payload=codec.encode(
-                {"min_seq": 1_000_000 + i, "outcomes": False, "timeout_ms": 20_000})))
+            handlers.append(
+                hostile.get(
+                    keys.predict("a"),
+                    timeout=30,
+                    payload=codec.encode(
+                        {"min_seq": 1_000_000 + i, "outcomes": False, "timeout_ms": 20_000}
+                    ),
+                )
+            )
             if i % 250 == 249:
                 # Paced (10,000 in ~1 s) so that the queue of predicts waiting for a query
                 # thread (limits.max_queued_queries, also 1,000) is not what refuses them.
                 time.sleep(0.02)
         # A different client, instance b: parks, then is answered when step 0 arrives.
-        waiting = zsession.get(keys.predict("b"), timeout=15, payload=codec.encode(
-            {"min_seq": 0, "outcomes": False, "timeout_ms": 8000}))
+        waiting = zsession.get(
+            keys.predict("b"),
+            timeout=15,
+            payload=codec.encode({"min_seq": 0, "outcomes": False, "timeout_ms": 8000}),
+        )
         time.sleep(0.5)
         pub_b = step_publisher(zsession, "b")
         pub_b.put(codec.encode(step_to_wire(0, [0.5] * 3, [1.0], [1.0, 0.0])))
         got_b = list(waiting)
-        assert got_b and got_b[0].ok is not None, \
+        assert got_b and got_b[0].ok is not None, (
             f"b's min_seq predict was not answered: {[_error_of(r) for r in got_b]}"
+        )
         assert codec.decode(got_b[0].ok.payload.to_bytes())["seq"] == 0
 
         # The over-limit ones were refused at once, naming the limit (not "not_ready").
@@ -180,14 +207,22 @@ def test_one_session_parking_min_seq_predicts_cannot_take_every_slot(daemon, zse
             assert len(replies) == 1
             refused.append(_error_of(replies[0]))
         assert all(e is not None and e["error"] == "too_large" for e in refused), refused[:3]
-        assert all("limits.max_parked_per_instance" in e["message"] or
-                   "limits.max_queued_queries" in e["message"] for e in refused), refused[:3]
+        assert all(
+            "limits.max_parked_per_instance" in e["message"]
+            or "limits.max_queued_queries" in e["message"]
+            for e in refused
+        ), refused[:3]
         named = [e for e in refused if "max_parked_per_instance" in e["message"]]
         assert named and "limit is 1000" in named[0]["message"], refused[:3]
 
         # Another client on a: refused the same way while a's slots are taken.
-        err = list(zsession.get(keys.predict("a"), timeout=5, payload=codec.encode(
-            {"min_seq": 5, "outcomes": False})))
+        err = list(
+            zsession.get(
+                keys.predict("a"),
+                timeout=5,
+                payload=codec.encode({"min_seq": 5, "outcomes": False}),
+            )
+        )
         assert _error_of(err[0])["error"] == "too_large"
 
         # Intake on a still works and wakes the queries waiting for seq 2, only those.
@@ -207,8 +242,10 @@ def _budget_daemon(tmp_path, **limits):
     from support.daemon import start_daemon
 
     cfg = tmp_path / "svc.toml"
-    cfg.write_text("[snapshot]\nevery_steps = 0\nevery_seconds = 0\n[limits]\n" + "".join(
-        f"{k} = {v}\n" for k, v in limits.items()))
+    cfg.write_text(
+        "[snapshot]\nevery_steps = 0\nevery_seconds = 0\n[limits]\n"
+        + "".join(f"{k} = {v}\n" for k, v in limits.items())
+    )
     return start_daemon(tmp_path / "data", config_file=cfg)
 
 
@@ -219,8 +256,10 @@ def test_steps_that_would_grow_a_model_past_the_memory_budget_are_refused(tmp_pa
     journalled: model, seq and predictions unchanged; steps that fit still apply."""
     m = 4000
     ones = [1.0] * m
-    with _budget_daemon(tmp_path, max_model_bytes=100_000_000) as d, \
-            zenoh.open(d.client_config()) as s:
+    with (
+        _budget_daemon(tmp_path, max_model_bytes=100_000_000) as d,
+        zenoh.open(d.client_config()) as s,
+    ):
         for name, extra in (("big", {}), ("own", {"max_model_bytes": 2_000_000})):
             admin(s, "test", "create", name=name, n_features=m, n_actions=1, **extra)
             pub = step_publisher(s, name)
@@ -231,8 +270,9 @@ def test_steps_that_would_grow_a_model_past_the_memory_budget_are_refused(tmp_pa
                 pred = query(s, keys.predict(name), {"outcomes": True})
                 for seq in (1, 2, 3):
                     pub.put(codec.encode(step_to_wire(seq, ones, [1.0], [1.0])))
-                ev.wait_for(lambda e: e.get("code") == "too_large" and e.get("seq") == 3,
-                            timeout=20)
+                ev.wait_for(
+                    lambda e: e.get("code") == "too_large" and e.get("seq") == 3, timeout=20
+                )
                 refused = [e for e in ev.items if e.get("code") == "too_large"]
                 assert [e["seq"] for e in refused] == [1, 2, 3], ev.items
                 assert "max_model_bytes" in refused[0]["reason"]
@@ -267,9 +307,12 @@ def test_a_stopped_subscriber_beside_a_step_flood_does_not_stall_the_daemon(tmp_
     from support.daemon import start_daemon
     from support.hostile import StepFlood, release, start_stuck_subscriber
 
-    with start_daemon(tmp_path / "data") as d, \
-            zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as flooder, \
-            zenoh.open(d.client_config()) as planner:
+    with (
+        start_daemon(tmp_path / "data") as d,
+        zenoh.open(d.client_config()) as s,
+        zenoh.open(d.client_config()) as flooder,
+        zenoh.open(d.client_config()) as planner,
+    ):
         admin(s, "test", "create", name="x", n_features=2, n_actions=1)
         admin(s, "test", "create", name="y", n_features=2, n_actions=1)
         proc = start_stuck_subscriber(d.endpoint, f"{keys.DEFAULT_PREFIX}/**")

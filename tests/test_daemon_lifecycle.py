@@ -97,13 +97,14 @@ def test_sigkill_then_restart_replays_the_journal(daemon):
 def test_periodic_snapshots_and_on_demand_snapshot(tmp_path):
     cfg = tmp_path / "svc.toml"
     cfg.write_text("[snapshot]\nevery_steps = 40\nevery_seconds = 0\n")
-    with start_daemon(tmp_path / "data", config_file=cfg) as d, \
-            zenoh.open(d.client_config()) as s:
+    with start_daemon(tmp_path / "data", config_file=cfg) as d, zenoh.open(d.client_config()) as s:
         admin(s, "test", "create", name="a", n_features=M, n_actions=N)
         _stream(s, "a", 0, 100, seed=5)
         wait_for_seq(s, "a", 99)
-        wait_until(lambda: (info(s, "a")["last_snapshot"] or {}).get("seq") is not None,
-                   what="a periodic snapshot")
+        wait_until(
+            lambda: (info(s, "a")["last_snapshot"] or {}).get("seq") is not None,
+            what="a periodic snapshot",
+        )
         snap_seq = info(s, "a")["last_snapshot"]["seq"]
         assert 39 <= snap_seq <= 99
         out = admin(s, "test", "snapshot", name="a")
@@ -148,7 +149,9 @@ params = { trace_decay_rate = 0.4 }
         d.restart()
         with zenoh.open(d.client_config()) as s:
             assert [i["name"] for i in admin(s, "flagid", "list")["instances"]] == [
-                "bandit", "compat"]
+                "bandit",
+                "compat",
+            ]
     finally:
         d.stop()
 
@@ -167,26 +170,37 @@ def test_liveliness_tokens_for_the_service_and_each_instance(daemon):
         admin(s, "test", "create", name="a", n_features=2, n_actions=2)
         wait_until(lambda: keys.live_instance("a") in seen, what="instance token")
         admin(s, "test", "delete", name="a")
-        wait_until(lambda: "DELETE" in seen.get(keys.live_instance("a"), ""),
-                   what="instance token gone")
+        wait_until(
+            lambda: "DELETE" in seen.get(keys.live_instance("a"), ""), what="instance token gone"
+        )
         daemon.kill()
-        wait_until(lambda: "DELETE" in seen.get(keys.live_service("test"), ""),
-                   what="service token gone after SIGKILL")
+        wait_until(
+            lambda: "DELETE" in seen.get(keys.live_service("test"), ""),
+            what="service token gone after SIGKILL",
+        )
         sub.undeclare()
 
 
 def _serve(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fnc_service", "serve", *args],
-                          capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "fnc_service", "serve", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO_ROOT,
+    )
 
 
-@pytest.mark.parametrize("text, words", [
-    ("[service]\nid = 'bad id!'\n", "service.id"),
-    ("[limits]\nmax_instances = 0\n", "limits.max_instances"),
-    ("[snapshots]\nevery_steps = 5\n", "snapshots"),
-    ("[[instances]]\nname = 'a'\nn_features = 2\n", "instances.0.n_actions"),
-    ("not toml at all [", "TOML"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[service]\nid = 'bad id!'\n", "service.id"),
+        ("[limits]\nmax_instances = 0\n", "limits.max_instances"),
+        ("[snapshots]\nevery_steps = 5\n", "snapshots"),
+        ("[[instances]]\nname = 'a'\nn_features = 2\n", "instances.0.n_actions"),
+        ("not toml at all [", "TOML"),
+    ],
+)
 def test_a_bad_config_exits_2_naming_the_key(tmp_path, text, words):
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text)
@@ -211,16 +225,31 @@ def test_durable_seq_and_completion_are_reported_in_info_and_events(daemon):
         with Events(s, keys.events("a")) as ev:
             pub = step_publisher(s, "a")
             pub.put(codec.encode(step_to_wire(0, [0.5] * M, [1.0], [1, 0, 0])))
-            ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 0
-                        and e["durable_completed"] is True)
+            ev.wait_for(
+                lambda e: (
+                    e["kind"] == "durable"
+                    and e["durable_seq"] == 0
+                    and e["durable_completed"] is True
+                )
+            )
             pub.put(codec.encode(step_to_wire(1, [0.5] * M, [1.0])))  # observe only
-            ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 1
-                        and e["durable_completed"] is False)
+            ev.wait_for(
+                lambda e: (
+                    e["kind"] == "durable"
+                    and e["durable_seq"] == 1
+                    and e["durable_completed"] is False
+                )
+            )
             got = info(s, "a")
             assert got["pending"] is True and got["durable_completed"] is False
             pub.put(codec.encode(step_to_wire(1, actions=[0, 0, 1])))  # complete it
-            ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 1
-                        and e["durable_completed"] is True)
+            ev.wait_for(
+                lambda e: (
+                    e["kind"] == "durable"
+                    and e["durable_seq"] == 1
+                    and e["durable_completed"] is True
+                )
+            )
         got = info(s, "a")
         assert (got["durable_seq"], got["durable_completed"], got["pending"]) == (1, True, False)
     daemon.kill()

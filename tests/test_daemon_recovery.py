@@ -65,8 +65,9 @@ def test_a_corrupt_newest_snapshot_falls_back_to_the_previous_one_and_its_journa
         _assert_predicts_like(query(s, keys.predict("a")), _reference(trace))
     log = daemon.log()
     assert path.name in log, "the log names the snapshot it skipped"
-    assert not path.exists() and any(p.name.startswith(path.name) and p.name.endswith(".corrupt")
-                                     for p in path.parent.iterdir())
+    assert not path.exists() and any(
+        p.name.startswith(path.name) and p.name.endswith(".corrupt") for p in path.parent.iterdir()
+    )
 
 
 def test_a_torn_journal_tail_is_cut_off_and_appends_continue_cleanly(daemon):
@@ -134,8 +135,7 @@ def test_a_stray_file_with_a_wide_generation_loses_nothing_and_is_named_in_the_l
         _durable(s, "a", 49)
     assert daemon.stop() == 0
     inst = daemon.data_dir / "a"
-    strays = ["snapshot-9999999999.fncs.orig", "journal-99999999999999999999999.fncj",
-              "notes.txt"]
+    strays = ["snapshot-9999999999.fncs.orig", "journal-99999999999999999999999.fncj", "notes.txt"]
     for name in strays:
         (inst / name).write_bytes(b"not ours")
     daemon.restart()

@@ -38,16 +38,22 @@ def _env() -> dict[str, str]:
 def _serve(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
     """Run ``fnc-service serve`` expecting it to exit by itself; a daemon that stays up
     (it should have refused to start) is stopped and reported."""
-    proc = subprocess.Popen([sys.executable, "-m", "fnc_service", "serve", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=_env(), cwd=REPO_ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fnc_service", "serve", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+        cwd=REPO_ROOT,
+    )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired as exc:
         proc.terminate()
         out, err = proc.communicate(timeout=30)
         raise AssertionError(
-            f"the daemon kept running instead of refusing to start:\n{err}") from exc
+            f"the daemon kept running instead of refusing to start:\n{err}"
+        ) from exc
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
@@ -66,8 +72,14 @@ def test_a_second_daemon_on_the_same_data_dir_exits_at_once_naming_the_holder(tm
             trace = steps.stream(s, "a", 0, 40, seed=1, m=M, n_actions=N)
             wait_for_seq(s, "a", 39)
         started = time.monotonic()
-        res = _serve("--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
-                     str(tmp_path / "data"), "--id", "two")
+        res = _serve(
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--id",
+            "two",
+        )
         assert time.monotonic() - started < 15
         assert res.returncode == EXIT_LOCKED, res.stderr
         line = _one_clear_line(res.stderr)
@@ -82,8 +94,9 @@ def test_a_second_daemon_on_the_same_data_dir_exits_at_once_naming_the_holder(tm
         first.restart()
         with zenoh.open(first.client_config()) as s:
             assert info(s, "a")["seq"] == 49
-            steps.assert_predicts_like(query(s, keys.predict("a")),
-                                       steps.reference(trace, m=M, n_actions=N))
+            steps.assert_predicts_like(
+                query(s, keys.predict("a")), steps.reference(trace, m=M, n_actions=N)
+            )
     finally:
         first.stop()
     # The lock dies with its holder: after a SIGKILL the next daemon starts.
@@ -99,8 +112,14 @@ def test_removing_the_lock_file_does_not_let_a_second_daemon_in(tmp_path):
     first = start_daemon(tmp_path / "data", service_id="one")
     try:
         (tmp_path / "data" / ".fnc-service.lock").unlink()
-        res = _serve("--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
-                     str(tmp_path / "data"), "--id", "two")
+        res = _serve(
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--id",
+            "two",
+        )
         assert res.returncode == EXIT_LOCKED, res.stderr
         assert "lock file was removed" in _one_clear_line(res.stderr)
     finally:
@@ -125,8 +144,7 @@ def test_a_read_only_data_dir_exits_with_the_data_dir_code(tmp_path):
                 admin(s, "test", "create", name="a", n_features=M, n_actions=N)
         finally:
             assert d.stop() == 0
-        ro = subprocess.run(["mount", "-o", "remount,ro", str(mnt)], capture_output=True,
-                            text=True)
+        ro = subprocess.run(["mount", "-o", "remount,ro", str(mnt)], capture_output=True, text=True)
         if ro.returncode != 0:
             pytest.skip(f"cannot remount read-only: {ro.stderr.strip()}")
         res = _serve("--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir", str(data))
@@ -139,8 +157,7 @@ def test_a_read_only_data_dir_exits_with_the_data_dir_code(tmp_path):
 def test_exit_codes_a_bad_config_and_a_port_in_use(daemon, tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[limits]\nmax_instances = 0\n")
-    assert _serve("--config", str(cfg), "--data-dir", str(tmp_path / "d")).returncode \
-        == EXIT_CONFIG
+    assert _serve("--config", str(cfg), "--data-dir", str(tmp_path / "d")).returncode == EXIT_CONFIG
     res = _serve("--listen", daemon.endpoint, "--data-dir", str(tmp_path / "d2"))
     assert res.returncode == EXIT_TRANSIENT, res.stderr
     assert "cannot open Zenoh session" in _one_clear_line(res.stderr)
@@ -195,8 +212,9 @@ def test_creates_are_refused_before_descriptors_run_out_and_each_refusal_is_logg
                         break
             assert len(refused) == 3, f"{created} creates and never refused"
             assert created >= 50
-            assert all("file descriptors" in e.message and "300" in e.message
-                       for e in refused), refused[0].message
+            assert all("file descriptors" in e.message and "300" in e.message for e in refused), (
+                refused[0].message
+            )
             # Nothing broke: new client sessions, snapshots and steps still work.
             sessions = [zenoh.open(d.client_config()) for _ in range(20)]
             try:
@@ -209,8 +227,11 @@ def test_creates_are_refused_before_descriptors_run_out_and_each_refusal_is_logg
             steps.stream(s, "i0", 0, 5, seed=3, m=2, n_actions=2)
             wait_until(lambda: info(s, "i0")["durable_seq"] == 4, what="durable_seq 4")
         log = d.log()
-        refusals = [line for line in log.splitlines() if "create of" in line and
-                    "refused" in line and "file descriptors" in line]
+        refusals = [
+            line
+            for line in log.splitlines()
+            if "create of" in line and "refused" in line and "file descriptors" in line
+        ]
         assert len(refusals) == 3, log[-3000:]
         assert d.stop() == 0
         assert f"final snapshots written count={created}" in d.log()
@@ -218,8 +239,7 @@ def test_creates_are_refused_before_descriptors_run_out_and_each_refusal_is_logg
         d.stop()
 
 
-def test_a_restart_under_a_lower_descriptor_limit_restores_what_fits_and_lists_the_rest(
-        tmp_path):
+def test_a_restart_under_a_lower_descriptor_limit_restores_what_fits_and_lists_the_rest(tmp_path):
     d = start_daemon(tmp_path / "data")
     names = [f"i{i:02d}" for i in range(40)]
     try:

@@ -32,8 +32,7 @@ def _fill(path) -> None:
             pass
 
 
-def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
-        tmp_path, small_fs):
+def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(tmp_path, small_fs):
     # The log stays on the normal disk (a later --data-dir wins over the helper's).
     d = start_daemon(tmp_path / "data", extra_args=["--data-dir", str(small_fs / "data")])
     try:
@@ -47,8 +46,9 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
             with Events(s, keys.events("a")) as ev:
                 for m in msgs:
                     pub.put(m)
-                ev.wait_for(lambda e: e["kind"] in ("storage", "gap") and e.get("seq") == n - 1,
-                            timeout=10)
+                ev.wait_for(
+                    lambda e: e["kind"] in ("storage", "gap") and e.get("seq") == n - 1, timeout=10
+                )
                 refused = ev.of_kind("storage")
                 gaps = ev.of_kind("gap")
                 got = info(s, "a")
@@ -69,8 +69,9 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(
                 assert str(small_fs) not in got["storage_error"]
                 filler.unlink()
                 # The daemon notices by itself that the disk works again (no step needed).
-                ev.wait_for(lambda e: e["kind"] == "storage" and e.get("recovered") is True,
-                            timeout=5)
+                ev.wait_for(
+                    lambda e: e["kind"] == "storage" and e.get("recovered") is True, timeout=5
+                )
                 assert info(s, "a")["storage_error"] is None
             for m in msgs:  # the agent resends what was refused; the rest are duplicates
                 pub.put(m)

@@ -58,8 +58,7 @@ def test_stream_gaps_duplicates_takeovers_and_conflicts(tmp_path):
                 ev.wait_for(lambda e: e["kind"] == "conflict" and e["writer"] == "w3")
                 pub.put(_step(5, "w2", 1))
                 # An invalid message uses up its number: the writer goes on after it.
-                pub.put(codec.encode({"seq": 6, "sensors": [2.0, 0, 0], "writer": "w2",
-                                      "n": 2}))
+                pub.put(codec.encode({"seq": 6, "sensors": [2.0, 0, 0], "writer": "w2", "n": 2}))
                 ev.wait_for(lambda e: e["kind"] == "rejected" and e.get("seq") == 6)
                 pub.put(_step(6, "w2", 3))
                 wait_until(lambda: info(s, "a")["seq"] == 6, what="seq 6")
@@ -98,8 +97,7 @@ def test_a_raw_step_ends_a_streams_hold(tmp_path):
             assert (got["seq"], got["writer"]) == (1, None)
             with Events(s, keys.events("a")) as ev:
                 # An invalid message 0 of a new writer takes the instance over too: said so.
-                pub.put(codec.encode({"seq": 2, "sensors": [2.0, 0, 0], "writer": "w9",
-                                      "n": 0}))
+                pub.put(codec.encode({"seq": 2, "sensors": [2.0, 0, 0], "writer": "w9", "n": 0}))
                 took = ev.wait_for(lambda e: e["kind"] == "writer")
                 assert (took["writer"], took["previous"]) == ("w9", None)
     finally:
@@ -112,8 +110,9 @@ def test_feedback_streams_are_exactly_once_and_report_what_is_durable(tmp_path):
         with zenoh.open(d.client_config()) as s:
             admin(s, "test", "create", name="a", n_features=3, n_actions=2)
             step_publisher(s, "a").put(_step(0))
-            pub = s.declare_publisher(keys.reward("a"),
-                                      congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = s.declare_publisher(
+                keys.reward("a"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
 
             def fb(n: int, value: float = 1.0, writer: str = "h1", channel=0) -> None:
                 pub.put(codec.encode(reward_to_wire(channel, value, writer=writer, n=n)))
@@ -148,8 +147,7 @@ def test_feedback_streams_are_exactly_once_and_report_what_is_durable(tmp_path):
             d.stop()
 
 
-def test_a_delete_answers_what_waited_on_the_instance_and_snapshot_all_survives_a_failure(
-        tmp_path):
+def test_a_delete_answers_what_waited_on_the_instance_and_snapshot_all_survives_a_failure(tmp_path):
     """A predict waiting for a step of a deleted instance is not answered by a new one of
     the same name; rewards that waited get an event; one instance whose snapshot fails
     does not stop a snapshot of all (found by an outside attack)."""
@@ -175,14 +173,16 @@ def test_a_delete_answers_what_waited_on_the_instance_and_snapshot_all_survives_
             thread.start()
             time.sleep(0.3)
             with Events(s, keys.events("a")) as ev:
-                pub = s.declare_publisher(keys.reward("a"),
-                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                pub = s.declare_publisher(
+                    keys.reward("a"), congestion_control=zenoh.CongestionControl.BLOCK
+                )
                 pub.put(codec.encode(reward_to_wire(0, 1.0, at_seq=3)))
                 wait_until(lambda: info(s, "a")["counters"]["feedback"] == 0, what="sent")
                 time.sleep(0.2)
                 admin(s, "test", "delete", name="a")
-                gone = ev.wait_for(lambda e: e["kind"] == "unknown_instance"
-                                   or e.get("code") == "not_found")
+                gone = ev.wait_for(
+                    lambda e: e["kind"] == "unknown_instance" or e.get("code") == "not_found"
+                )
                 assert "deleted while the reward waited" in gone["reason"]
             admin(s, "test", "create", name="a", n_features=3, n_actions=2)
             step_publisher(s, "a").put(_step(6))

@@ -22,9 +22,21 @@ MARGIN = 0.30
 def test_the_bandit_demo_beats_a_random_agent_by_a_clear_margin(daemon):
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     done = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "examples" / "bandit_demo.py"),
-         "--connect", daemon.endpoint, "--seed", "3", "--steps", "1500", "--json"],
-        capture_output=True, text=True, env=env, timeout=120,
+        [
+            sys.executable,
+            str(REPO_ROOT / "examples" / "bandit_demo.py"),
+            "--connect",
+            daemon.endpoint,
+            "--seed",
+            "3",
+            "--steps",
+            "1500",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
     )
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -41,9 +53,17 @@ def test_the_demo_says_so_when_no_service_is_running():
 
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     done = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "examples" / "bandit_demo.py"),
-         "--connect", f"tcp/127.0.0.1:{free_port()}", "--quiet"],
-        capture_output=True, text=True, env=env, timeout=60,
+        [
+            sys.executable,
+            str(REPO_ROOT / "examples" / "bandit_demo.py"),
+            "--connect",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
     )
     assert done.returncode == 3
     assert "cannot open a Zenoh session" in done.stderr
@@ -56,10 +76,25 @@ def test_the_gymnasium_examples_run_through_the_daemon_and_draw_their_curves(dae
 
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     done = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "examples" / "gym_learning.py"),
-         "--connect", daemon.endpoint, "--env", "frozenlake", "--env", "cartpole",
-         "--steps", "600", "--out", str(tmp_path), "--quiet"],
-        capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            str(REPO_ROOT / "examples" / "gym_learning.py"),
+            "--connect",
+            daemon.endpoint,
+            "--env",
+            "frozenlake",
+            "--env",
+            "cartpole",
+            "--steps",
+            "600",
+            "--out",
+            str(tmp_path),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     for name in ("frozenlake", "cartpole"):

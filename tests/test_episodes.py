@@ -53,8 +53,10 @@ def test_no_transition_or_reward_crosses_an_episode_boundary():
     alone.act([1, 0])
     alone.observe([1, 0, 0, 0], [1.0])
     for field in ("rewards", "uncertainties", "outcomes"):
-        assert getattr(ended.predict(first), field).tobytes() == \
-            getattr(alone.predict(first), field).tobytes(), field
+        assert (
+            getattr(ended.predict(first), field).tobytes()
+            == getattr(alone.predict(first), field).tobytes()
+        ), field
     assert carried.predict(first).rewards.max() > alone.predict(first).rewards.max()
 
 
@@ -70,8 +72,9 @@ def test_an_ended_model_predicts_nothing_until_it_observes_again():
 
 
 def _instance() -> Instance:
-    spec = InstanceSpec(name="e", n_features=M, n_actions=N, n_rewards=K,
-                        params={"trace_floor": 0.0})
+    spec = InstanceSpec(
+        name="e", n_features=M, n_actions=N, n_rewards=K, params={"trace_floor": 0.0}
+    )
     return Instance(spec, _model())
 
 
@@ -105,10 +108,12 @@ def test_end_is_checked_and_a_bad_one_changes_nothing():
     inst = _instance()
     inst.apply_message(messages.step_to_wire(0, [0.5] * M, [1.0]))
     before = inst.model.to_bytes()
-    for bad, err in (({"seq": 1, "actions": [1, 0], "end": True}, InvalidError),
-                     ({"seq": 1, "sensors": [0.5] * M, "end": 1}, FieldTypeError),
-                     ({"seq": 1, "sensors": [0.5] * M, "end": "yes"}, FieldTypeError),
-                     ({"seq": 1, "sensors": [0.5] * M, "end": [True]}, FieldTypeError)):
+    for bad, err in (
+        ({"seq": 1, "actions": [1, 0], "end": True}, InvalidError),
+        ({"seq": 1, "sensors": [0.5] * M, "end": 1}, FieldTypeError),
+        ({"seq": 1, "sensors": [0.5] * M, "end": "yes"}, FieldTypeError),
+        ({"seq": 1, "sensors": [0.5] * M, "end": [True]}, FieldTypeError),
+    ):
         with pytest.raises(err, match="end"):
             inst.apply_message(bad)
     assert inst.model.to_bytes() == before and inst.pending
@@ -119,6 +124,7 @@ def test_end_is_checked_and_a_bad_one_changes_nothing():
     assert inst.apply_message({"seq": 1, "sensors": [0.5] * M, "end": None}) == "applied"
     assert inst.apply_message({"seq": 1, "actions": [1, 0], "end": None}) == "applied"
     assert inst.counters["episodes"] == 0
+
 
 def test_a_completion_after_an_end_is_a_duplicate_and_an_at_seq_of_it_is_refused():
     inst = _instance()
@@ -159,8 +165,7 @@ def test_at_seq_rewards_across_episodes_rate_their_own_step():
 
 def test_a_daemon_learns_episodes_like_the_model_and_a_restart_replays_them(daemon: Daemon):
     with AdminClient(connect=daemon.endpoint) as admin:
-        admin.create("ep", n_features=M, n_actions=N, n_rewards=K,
-                     params={"trace_floor": 0.0})
+        admin.create("ep", n_features=M, n_actions=N, n_rewards=K, params={"trace_floor": 0.0})
     ref = _model()
     rng = np.random.default_rng(11)
     with AgentClient("ep", connect=daemon.endpoint) as agent:
@@ -228,4 +233,3 @@ def test_an_end_step_needs_no_completion_to_be_durable(daemon: Daemon):
     with AdminClient(connect=daemon.endpoint) as admin:
         info = admin.info("d")
     assert (info["durable_seq"], info["durable_completed"], info["pending"]) == (seq, True, False)
-

@@ -94,8 +94,10 @@ def test_ratings_from_their_own_session_land_on_the_step_they_rate(daemon):
     twins = _Twins()
     rng = np.random.default_rng(2)
     late: list[tuple[float, int]] = []
-    with AgentClient("pet", connect=daemon.endpoint) as agent, \
-            FeedbackClient("pet", connect=daemon.endpoint) as fb:
+    with (
+        AgentClient("pet", connect=daemon.endpoint) as agent,
+        FeedbackClient("pet", connect=daemon.endpoint) as fb,
+    ):
         for s, r, a in steps:
             seq = agent.step(s, r, a)
             twins.step(seq, s, r, a)
@@ -119,8 +121,10 @@ def test_a_rating_sent_before_its_step_waits_for_it_and_order_is_kept(daemon):
     _create(daemon, "early")
     steps = _steps(40, seed=3)
     twins = _Twins()
-    with AgentClient("early", connect=daemon.endpoint) as agent, \
-            FeedbackClient("early", connect=daemon.endpoint) as fb:
+    with (
+        AgentClient("early", connect=daemon.endpoint) as agent,
+        FeedbackClient("early", connect=daemon.endpoint) as fb,
+    ):
         for seq, (s, r, a) in enumerate(steps[:10]):
             agent.step(s, r, a)
             twins.step(seq, s, r, a)
@@ -149,8 +153,10 @@ def test_ratings_survive_a_crash_and_a_restart_exactly(tmp_path):
         _create(d, "pet")
         steps = _steps(120, seed=4)
         twins = _Twins()
-        with AgentClient("pet", connect=d.endpoint) as agent, \
-                FeedbackClient("pet", connect=d.endpoint) as fb:
+        with (
+            AgentClient("pet", connect=d.endpoint) as agent,
+            FeedbackClient("pet", connect=d.endpoint) as fb,
+        ):
             for seq, (s, r, a) in enumerate(steps[:100]):
                 agent.step(s, r, a)
                 twins.step(seq, s, r, a)
@@ -214,13 +220,16 @@ def test_a_rating_waiting_when_its_step_arrives_from_another_thread(daemon):
     _create(daemon, "race")
     steps = _steps(60, seed=6)
     twins = _Twins()
-    with AgentClient("race", connect=daemon.endpoint) as agent, \
-            FeedbackClient("race", connect=daemon.endpoint) as fb:
+    with (
+        AgentClient("race", connect=daemon.endpoint) as agent,
+        FeedbackClient("race", connect=daemon.endpoint) as fb,
+    ):
         for seq, (s, r, a) in enumerate(steps):
             twins.step(seq, s, r, a)
             v = float(seq % 5) - 2.0
-            sender = threading.Thread(target=fb.send, args=(v,), kwargs={"channel": 1,
-                                                                          "at_seq": seq})
+            sender = threading.Thread(
+                target=fb.send, args=(v,), kwargs={"channel": 1, "at_seq": seq}
+            )
             sender.start()
             agent.step(s, r, a)
             sender.join()

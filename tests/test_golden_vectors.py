@@ -17,8 +17,7 @@ from protocol import codec, keys
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("golden_tool", REPO_ROOT / "tools" /
-                                                  "golden.py")
+    spec = importlib.util.spec_from_file_location("golden_tool", REPO_ROOT / "tools" / "golden.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules["golden_tool"] = mod
     spec.loader.exec_module(mod)
@@ -65,21 +64,34 @@ def test_vector_is_rebuilt_by_the_builders(name):
 
 def _section(number: int) -> str:
     start = SPEC.index(f"\n## {number}. ")
-    return SPEC[start:SPEC.index("\n## ", start + 1)]
+    return SPEC[start : SPEC.index("\n## ", start + 1)]
 
 
 def test_every_event_kind_and_admin_op_of_the_spec_has_a_vector():
     kinds = set(re.findall(r"^\| `([a-z_]+)`", _section(7), re.M))
     assert {"rejected", "storage", "gap", "conflict", "writer", "durable"} <= kinds
-    have = {golden.from_tagged(v["decoded"])["kind"] for v in VECTORS.values()
-            if v["kind"] == "event"}
+    have = {
+        golden.from_tagged(v["decoded"])["kind"] for v in VECTORS.values() if v["kind"] == "event"
+    }
     assert kinds <= have, kinds - have
     for op in keys.ADMIN_OPS:
         assert f"admin-{op}-request" in VECTORS and f"admin-{op}-reply" in VECTORS
-    for name in ("step-observe", "step-complete", "step-full", "step-stream", "reward",
-                 "reward-at-seq", "reward-stream", "predict-request", "predict-reply",
-                 "info-request", "info-reply", "info-request-writer", "info-reply-writer",
-                 "error-reply"):
+    for name in (
+        "step-observe",
+        "step-complete",
+        "step-full",
+        "step-stream",
+        "reward",
+        "reward-at-seq",
+        "reward-stream",
+        "predict-request",
+        "predict-reply",
+        "info-request",
+        "info-reply",
+        "info-request-writer",
+        "info-reply-writer",
+        "error-reply",
+    ):
         assert name in VECTORS, name
 
 
@@ -97,10 +109,12 @@ def test_a_real_daemon_gives_the_golden_vectors(tmp_path):
         if d.running:
             d.stop()
     assert golden.differences(VECTORS, got) == []
-    exact = [n for n, v in VECTORS.items() if v["daemon"] and v["kind"] != "message"
-             and not v["volatile"]]
-    assert {"predict-reply", "predict-reply-what-if", "error-reply", "event-writer"} <= \
-        set(exact)
+    exact = [
+        n
+        for n, v in VECTORS.items()
+        if v["daemon"] and v["kind"] != "message" and not v["volatile"]
+    ]
+    assert {"predict-reply", "predict-reply-what-if", "error-reply", "event-writer"} <= set(exact)
     for name in exact:
         assert got[name]["hex"] == VECTORS[name]["hex"], name
 
@@ -109,6 +123,8 @@ def test_the_byte_listings_of_the_spec_are_the_golden_bytes():
     listings = re.findall(r"<!-- bytes: ([a-z0-9-]+) -->\s*```\n(.*?)\n```", SPEC, re.S)
     assert listings
     for name, text in listings:
-        data = b"".join(bytes(tok[1:-1], "utf-8") if tok.startswith('"') else
-                        bytes.fromhex(tok) for tok in re.findall(r'"[^"]*"|[0-9a-f]+', text))
+        data = b"".join(
+            bytes(tok[1:-1], "utf-8") if tok.startswith('"') else bytes.fromhex(tok)
+            for tok in re.findall(r'"[^"]*"|[0-9a-f]+', text)
+        )
         assert data.hex() == VECTORS[name]["hex"], name

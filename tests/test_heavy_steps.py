@@ -34,7 +34,7 @@ def _run(store: SparseTransitions, seed: int) -> None:
 def test_sliced_adds_give_the_same_bits_as_one_call(monkeypatch, use_numba, seed):
     whole = SparseTransitions(60, 90, use_numba=use_numba, merge_min=4, dense_fill=0.3)
     _run(whole, seed)
-    monkeypatch.setattr(tr, "CHUNK_WORK", 7)       # a slice of one row or a few
+    monkeypatch.setattr(tr, "CHUNK_WORK", 7)  # a slice of one row or a few
     monkeypatch.setattr(tr, "GROW_STEP_BYTES", 64)  # the arena grows in many steps
     sliced = SparseTransitions(60, 90, use_numba=use_numba, merge_min=4, dense_fill=0.3)
     _run(sliced, seed)
@@ -125,14 +125,25 @@ def test_snapshot_container_bytes_are_unchanged_by_packing_views():
     import msgpack
 
     from fnc_service.model import arrayfile
-    arrays = {"a": np.arange(7, dtype=np.int64), "b": np.zeros((0, 5)), "c": np.ones(3) * 2.5,
-              "d": np.arange(12, dtype=np.uint16).reshape(3, 4), "e": np.zeros(0)}
+
+    arrays = {
+        "a": np.arange(7, dtype=np.int64),
+        "b": np.zeros((0, 5)),
+        "c": np.ones(3) * 2.5,
+        "d": np.arange(12, dtype=np.uint16).reshape(3, 4),
+        "e": np.zeros(0),
+    }
     blob = arrayfile.pack(b"FNCTEST0", 3, {"k": 1}, arrays)
-    header = {"k": 1, "arrays": [[n, a.dtype.str, list(a.shape), int(a.nbytes)]
-                                 for n, a in arrays.items()]}
+    header = {
+        "k": 1,
+        "arrays": [[n, a.dtype.str, list(a.shape), int(a.nbytes)] for n, a in arrays.items()],
+    }
     hb = msgpack.packb(header, use_bin_type=True)
-    body = struct.pack("<8sHI", b"FNCTEST0", 3, len(hb)) + hb + b"".join(
-        a.tobytes() for a in arrays.values())
+    body = (
+        struct.pack("<8sHI", b"FNCTEST0", 3, len(hb))
+        + hb
+        + b"".join(a.tobytes() for a in arrays.values())
+    )
     assert blob == body + struct.pack("<I", zlib.crc32(body))
     _, got_header, got = arrayfile.unpack(blob, b"FNCTEST0", 3)
     assert got_header["k"] == 1

@@ -37,7 +37,8 @@ def _built_module():
 AOT = _built_module()
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
 pytestmark = pytest.mark.skipif(
-    AOT is None, reason="AOT kernels not built (or stale): run tools/build_kernels.py")
+    AOT is None, reason="AOT kernels not built (or stale): run tools/build_kernels.py"
+)
 CLEAN_ENV = {k: v for k, v in os.environ.items() if k not in ("FNC_NO_NUMBA", "FNC_NO_AOT")}
 
 
@@ -51,6 +52,7 @@ def _use(monkeypatch, path: str) -> None:
         if not HAS_NUMBA:
             pytest.skip("numba is not installed: no JIT path to compare with")
         from fnc_service.model.kernels import transition_kernels as _kernels
+
         monkeypatch.setattr(kernels, "_source", ("jit", _kernels))
     else:
         monkeypatch.setattr(kernels, "_source", ("numpy", None))
@@ -99,8 +101,9 @@ def test_aot_is_the_default_and_needs_no_numba():
         "      k.__name__,\n"
         "      'numba' in sys.modules)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                         text=True, env=CLEAN_ENV).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, env=CLEAN_ENV
+    ).stdout.split()
     assert out == ["aot", "False", "module", "add_outer_kernel__u2", "False"]
 
 
@@ -114,18 +117,26 @@ def test_no_numba_environment_still_selects_numpy():
         "      kernels.AOT_MODULE in sys.modules, 'numba' in sys.modules)\n"
     )
     env = dict(CLEAN_ENV, FNC_NO_NUMBA="1")
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                         text=True, env=env).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env
+    ).stdout.split()
     assert out == ["numpy", "None", "None", "None", "False", "False", "False"]
 
 
 def test_no_aot_environment_selects_jit():
     if not HAS_NUMBA:
         pytest.skip("numba is not installed")
-    code = ("import sys\nfrom fnc_service.model import kernels, transitions as tr\n"
-            "tr.SparseTransitions(10, 10)\nprint(kernels.kernel_path(), 'numba' in sys.modules)\n")
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                         text=True, env=dict(CLEAN_ENV, FNC_NO_AOT="1")).stdout.split()
+    code = (
+        "import sys\nfrom fnc_service.model import kernels, transitions as tr\n"
+        "tr.SparseTransitions(10, 10)\nprint(kernels.kernel_path(), 'numba' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=dict(CLEAN_ENV, FNC_NO_AOT="1"),
+    ).stdout.split()
     assert out == ["jit", "True"]
 
 
@@ -152,9 +163,17 @@ def test_each_store_gets_the_variant_of_its_column_dtype(monkeypatch):
     "kw",
     [
         dict(n_features=9, n_actions=3, n_rewards=2, trace_floor=0.05),
-        dict(n_features=6, n_actions=2, n_rewards=3, trace_floor=0.0, reward_boost=True,
-             transition_threshold=0.1, outcome_threshold=0.1, reward_aggregation="max",
-             uncertainty_before_first_act="zero"),
+        dict(
+            n_features=6,
+            n_actions=2,
+            n_rewards=3,
+            trace_floor=0.0,
+            reward_boost=True,
+            transition_threshold=0.1,
+            outcome_threshold=0.1,
+            reward_aggregation="max",
+            uncertainty_before_first_act="zero",
+        ),
         dict(n_features=12, n_actions=2, n_rewards=2, storage="sparse", trace_floor=0.0),
     ],
     ids=["dense", "dense-boost-max", "sparse-whole"],

@@ -56,12 +56,13 @@ def test_multidiscrete_is_one_block_per_entry():
 
 
 def test_box_bins_cover_the_range_edges_included():
-    enc = encoder_for(spaces.Box(low=np.array([0.0, -1.0]), high=np.array([1.0, 1.0]),
-                                 dtype=np.float64), bins=4)
+    enc = encoder_for(
+        spaces.Box(low=np.array([0.0, -1.0]), high=np.array([1.0, 1.0]), dtype=np.float64), bins=4
+    )
     assert enc.n_features == 8
-    assert enc.encode([0.0, -1.0]).tolist() == [1, 0, 0, 0, 1, 0, 0, 0]   # low: first bin
-    assert enc.encode([1.0, 1.0]).tolist() == [0, 0, 0, 1, 0, 0, 0, 1]    # high: last bin
-    assert enc.encode([0.25, 0.0]).tolist() == [0, 1, 0, 0, 0, 0, 1, 0]   # a bin's left edge
+    assert enc.encode([0.0, -1.0]).tolist() == [1, 0, 0, 0, 1, 0, 0, 0]  # low: first bin
+    assert enc.encode([1.0, 1.0]).tolist() == [0, 0, 0, 1, 0, 0, 0, 1]  # high: last bin
+    assert enc.encode([0.25, 0.0]).tolist() == [0, 1, 0, 0, 0, 0, 1, 0]  # a bin's left edge
     assert enc.encode([np.nextafter(0.25, 0), 0.0])[:4].tolist() == [1, 0, 0, 0]
     with pytest.raises(ObservationError, match=r"observation\[0\]: 1.5 is outside \[0, 1\]"):
         enc.encode([1.5, 0.0])
@@ -159,8 +160,7 @@ def test_run_returns_the_returns_the_env_gave(daemon):
     adapter = GymAdapter(env)
     _instance(daemon, "cliff", adapter)
     with AgentClient("cliff", connect=daemon.endpoint) as agent:
-        returns = run(env, agent, Planner(seed=0), 300, adapter=adapter, seed=0,
-                      progress=False)
+        returns = run(env, agent, Planner(seed=0), 300, adapter=adapter, seed=0, progress=False)
         info = agent.info()
     assert len(returns) == len(env.episodes) >= 5
     assert returns == [sum(e) for e in env.episodes]
@@ -175,8 +175,10 @@ def test_run_refuses_an_instance_of_other_dimensions(daemon):
     env = gym.make("FrozenLake-v1")
     with AdminClient(connect=daemon.endpoint) as admin:
         admin.create("other", n_features=5, n_actions=4)
-    with AgentClient("other", connect=daemon.endpoint) as agent, pytest.raises(
-            ValueError, match=r"\(5, 4, 1\), but this env needs \(16, 4, 1\)"):
+    with (
+        AgentClient("other", connect=daemon.endpoint) as agent,
+        pytest.raises(ValueError, match=r"\(5, 4, 1\), but this env needs \(16, 4, 1\)"),
+    ):
         run(env, agent, Planner(seed=0), 10, progress=False)
 
 
@@ -190,7 +192,7 @@ def test_planner_beats_random_on_the_shuffled_contextual_bandit(daemon):
     with AgentClient("ctx", connect=daemon.endpoint) as agent:
         got = bl.run_bandit(world, agent, Planner(seed=3), steps)
     rand = bl.random_bandit(bl.Shuffled(3), steps, 3)
-    assert got[steps // 2:].mean() >= rand[steps // 2:].mean() + 0.25
+    assert got[steps // 2 :].mean() >= rand[steps // 2 :].mean() + 0.25
 
 
 def test_planner_beats_random_and_the_one_step_planner_on_slippery_frozenlake(daemon):
@@ -200,17 +202,28 @@ def test_planner_beats_random_and_the_one_step_planner_on_slippery_frozenlake(da
     # CuriousPlanner. The run is deterministic (seeded env, planner and model).
     steps = 3000
     results = {}
-    for name, planner in (("lake-p", Planner(seed=3)),
-                          ("lake-c", CuriousPlanner(seed=3, allow_nothing=False))):
+    for name, planner in (
+        ("lake-p", Planner(seed=3)),
+        ("lake-c", CuriousPlanner(seed=3, allow_nothing=False)),
+    ):
         env = gym.make("FrozenLake-v1", is_slippery=True)
         adapter = GymAdapter(env)
         _instance(daemon, name, adapter)
-        returns = run(env, name, planner, steps, adapter=adapter, seed=3, progress=False,
-                      connect=daemon.endpoint)
-        late = returns[len(returns) // 2:]
+        returns = run(
+            env,
+            name,
+            planner,
+            steps,
+            adapter=adapter,
+            seed=3,
+            progress=False,
+            connect=daemon.endpoint,
+        )
+        late = returns[len(returns) // 2 :]
         results[name] = sum(late) / len(late)
-    rand, ends = bl.random_gym(gym.make("FrozenLake-v1", is_slippery=True),
-                               GymAdapter(env), steps, 3)
+    rand, ends = bl.random_gym(
+        gym.make("FrozenLake-v1", is_slippery=True), GymAdapter(env), steps, 3
+    )
     random_rate = sum(rand) / len(rand)
     assert results["lake-p"] >= max(0.2, random_rate + 0.1), (results, random_rate)
     assert results["lake-p"] > results["lake-c"], results

@@ -209,8 +209,7 @@ def test_a_journal_that_cannot_grow_for_a_while_loses_no_acknowledged_step(daemo
         elif event.kind == "gap" and (event.extra or {}).get("storage"):
             storage_gaps.append(event)  # the gap says why: wait for recovery
 
-    with AgentClient("big", connect=daemon.endpoint, outbox_timeout=60,
-                     on_event=on_event) as agent:
+    with AgentClient("big", connect=daemon.endpoint, outbox_timeout=60, on_event=on_event) as agent:
 
         def limit() -> None:
             while agent.next_seq < 2000:
@@ -219,8 +218,9 @@ def test_a_journal_that_cannot_grow_for_a_while_loses_no_acknowledged_step(daemo
             resource.prlimit(pid, resource.RLIMIT_FSIZE, (size + 4096, resource.RLIM_INFINITY))
             limit_set.set()
             time.sleep(1.5)
-            resource.prlimit(pid, resource.RLIMIT_FSIZE,
-                             (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+            resource.prlimit(
+                pid, resource.RLIMIT_FSIZE, (resource.RLIM_INFINITY, resource.RLIM_INFINITY)
+            )
 
         thread = threading.Thread(target=limit, daemon=True)
         thread.start()
@@ -233,8 +233,7 @@ def test_a_journal_that_cannot_grow_for_a_while_loses_no_acknowledged_step(daemo
         info = agent.flush(timeout=60)
     assert any((e.extra or {}).get("recovered") for e in storage_events)
     assert any("File too large" in e.reason for e in storage_events)
-    assert storage_gaps and all("once the journal works again" in e.reason
-                                for e in storage_gaps)
+    assert storage_gaps and all("once the journal works again" in e.reason for e in storage_gaps)
     assert info["model_steps"] == len(steps) and info["storage_error"] is None
     assert _snapshot_blob(daemon, "big") == _reference(steps).to_bytes()
 
@@ -260,8 +259,7 @@ def test_a_restarted_client_with_the_same_writer_id_goes_on_with_its_stream(daem
         counters = admin.info("same")["counters"]
     assert (counters["steps"], counters["duplicates"]) == (40, 0)
     assert (counters["feedback"], counters["feedback_duplicates"]) == (4, 0)
-    assert _snapshot_blob(daemon, "same") == _reference(
-        steps, [(0, v) for v in values]).to_bytes()
+    assert _snapshot_blob(daemon, "same") == _reference(steps, [(0, v) for v in values]).to_bytes()
 
 
 def test_a_flood_of_other_feedback_writers_cannot_knock_a_client_out(daemon):
@@ -281,8 +279,9 @@ def test_a_flood_of_other_feedback_writers_cannot_knock_a_client_out(daemon):
             fb.send(v)
         assert fb.confirm() == 3
         with zenoh.open(daemon.client_config()) as s:
-            pub = s.declare_publisher(keys.reward("flood"),
-                                      congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = s.declare_publisher(
+                keys.reward("flood"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
             for i in range(4200):
                 pub.put(codec.encode(reward_to_wire(0, 0.0, writer=f"forged-{i}", n=0)))
         with AdminClient(connect=daemon.endpoint) as admin:

@@ -29,8 +29,14 @@ def load_run(tmp_path_factory: pytest.TempPathFactory):
     try:
         # Paced over >= 3 s: with a fast daemon an unpaced stream can end before the
         # planners' first replies, and the mid-stream checks below would see nothing.
-        run = run_scenario(d, make_plans(N_INSTANCES, seed=7), steps=STEPS, agents=4,
-                           planners=3, min_stream_seconds=3.0)
+        run = run_scenario(
+            d,
+            make_plans(N_INSTANCES, seed=7),
+            steps=STEPS,
+            agents=4,
+            planners=3,
+            min_stream_seconds=3.0,
+        )
     finally:
         code = d.stop()
     assert code == 0, d.log()[-3000:]
@@ -49,8 +55,10 @@ def test_the_plans_would_expose_a_mix_up():
 def test_every_message_of_every_instance_is_counted_exactly_once(load_run):
     assert load_run.errors == []
     assert load_run.sent == sum(len(messages_for(p, STEPS)) for p in load_run.plans)
-    total = {k: sum(i["counters"][k] for i in load_run.infos.values())
-             for k in ("steps", "duplicates", "rejected")}
+    total = {
+        k: sum(i["counters"][k] for i in load_run.infos.values())
+        for k in ("steps", "duplicates", "rejected")
+    }
     assert total["steps"] == N_INSTANCES * STEPS
     assert total["rejected"] == 0
     assert total["duplicates"] > 0  # resends happened and were recognised
@@ -73,8 +81,9 @@ def test_verify_notices_a_reply_taken_from_another_instance(load_run):
     # The check above can fail: swap one recorded reply onto another instance's name.
     replies = [r for r in load_run.replies if r.seq is not None]
     a = replies[0]
-    other = next(p for p in load_run.plans if p.name != a.name
-                 and p.n_actions == len(a.rewards) - 2)
+    other = next(
+        p for p in load_run.plans if p.name != a.name and p.n_actions == len(a.rewards) - 2
+    )
     bad = Reply(other.name, a.seq, a.rewards, a.uncertainties, a.outcomes)
     load_run.replies.append(bad)
     try:

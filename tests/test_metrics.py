@@ -57,11 +57,15 @@ def test_a_scrape_gives_the_numbers_of_info(metered):
     d, port = metered
     c = {"connect": d.endpoint}
     with AdminClient(**c) as admin:
-        admin.create("robot", n_features=3, n_actions=2, n_rewards=2,
-                     reward_names=["task", "human"])
+        admin.create(
+            "robot", n_features=3, n_actions=2, n_rewards=2, reward_names=["task", "human"]
+        )
     rng = np.random.default_rng(3)
-    with AgentClient("robot", **c) as agent, FeedbackClient("robot", **c) as fb, \
-            PlannerClient("robot", **c) as planner:
+    with (
+        AgentClient("robot", **c) as agent,
+        FeedbackClient("robot", **c) as fb,
+        PlannerClient("robot", **c) as planner,
+    ):
         for t in range(40):
             agent.step(rng.random(3), [float(t % 3), 0.5], [t % 2, 1], end=(t % 10 == 9))
         agent.flush()
@@ -74,13 +78,18 @@ def test_a_scrape_gives_the_numbers_of_info(metered):
         # A predict parked for a step not seen yet, and a reward waiting for its step.
         last = agent.last_seq
         parked: list = []
-        waiter = threading.Thread(target=lambda: parked.append(
-            planner.predict(min_seq=last + 1, timeout=10)))
+        waiter = threading.Thread(
+            target=lambda: parked.append(planner.predict(min_seq=last + 1, timeout=10))
+        )
         waiter.start()
         fb.send(2.0, "task", at_seq=last + 1)
-        wait_until(lambda: of(scrape(port), "fnc_waiting_predicts", instance="robot") == 1
-                   and of(scrape(port), "fnc_waiting_rewards", instance="robot") == 1,
-                   what="a parked predict and a waiting reward in the scrape")
+        wait_until(
+            lambda: (
+                of(scrape(port), "fnc_waiting_predicts", instance="robot") == 1
+                and of(scrape(port), "fnc_waiting_rewards", instance="robot") == 1
+            ),
+            what="a parked predict and a waiting reward in the scrape",
+        )
         agent.step(rng.random(3), [0.0, 0.0], [1, 0])
         waiter.join(10)
         assert parked and parked[0].seq == last + 1
@@ -88,19 +97,33 @@ def test_a_scrape_gives_the_numbers_of_info(metered):
         agent.flush()
     # A duplicate (a resend of seq 0) and an invalid step (4 sensors for M=3), raw.
     import zenoh
+
     with zenoh.open(d.client_config()) as z:
         pub = step_publisher(z, "robot")
         pub.put(codec.encode({"seq": 0, "sensors": [0.0, 0.0, 0.0]}))
         pub.put(codec.encode({"seq": 10**6, "sensors": [0.0, 0.0, 0.0, 0.0]}))
-        wait_until(lambda: info(z, "robot")["counters"]["rejected"] == 1
-                   and info(z, "robot")["counters"]["duplicates"] == 1, what="both counted")
+        wait_until(
+            lambda: (
+                info(z, "robot")["counters"]["rejected"] == 1
+                and info(z, "robot")["counters"]["duplicates"] == 1
+            ),
+            what="both counted",
+        )
         got = info(z, "robot")
         s = scrape(port)
 
     counters = got["counters"]
     assert counters["steps"] == 41 and counters["episodes"] == 4 and counters["feedback"] == 4
-    for key in ("steps", "actions", "auto_completed", "episodes", "duplicates", "rejected",
-                "feedback", "feedback_duplicates"):
+    for key in (
+        "steps",
+        "actions",
+        "auto_completed",
+        "episodes",
+        "duplicates",
+        "rejected",
+        "feedback",
+        "feedback_duplicates",
+    ):
         assert of(s, f"fnc_{key}_total", instance="robot") == counters[key], key
     assert of(s, "fnc_seq", instance="robot") == got["seq"]
     assert of(s, "fnc_durable_seq", instance="robot") == got["durable_seq"]
@@ -117,18 +140,29 @@ def test_a_scrape_gives_the_numbers_of_info(metered):
     assert of(s, "fnc_instances", state="ready") == 1
     assert of(s, "fnc_instances", state="failed") == 0
     assert of(s, "fnc_sessions", mode="client") >= 1  # the raw session was still open
-    assert of(s, "fnc_events_published_total") >= 1   # at least the rejection's event
+    assert of(s, "fnc_events_published_total") >= 1  # at least the rejection's event
     assert of(s, "fnc_storage_errors_total") == 0
     # The interval flusher fsynced the journal at least once.
     assert of(s, "fnc_journal_fsync_seconds_count") >= 1
-    assert of(s, "fnc_journal_fsync_seconds_bucket", le="+Inf") == \
-        of(s, "fnc_journal_fsync_seconds_count")
-    assert of(s, "fnc_service", service="test", prefix="fnc", protocol=got["protocol"],
-              version=_version()) == 1
+    assert of(s, "fnc_journal_fsync_seconds_bucket", le="+Inf") == of(
+        s, "fnc_journal_fsync_seconds_count"
+    )
+    assert (
+        of(
+            s,
+            "fnc_service",
+            service="test",
+            prefix="fnc",
+            protocol=got["protocol"],
+            version=_version(),
+        )
+        == 1
+    )
 
 
 def _version() -> str:
     from fnc_service import __version__
+
     return __version__
 
 
@@ -165,14 +199,39 @@ def test_metrics_are_off_unless_configured(tmp_path):
 
 def _serve(tmp_path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "fnc_service", "serve", "--data-dir", str(tmp_path / "data"),
-         "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
-        capture_output=True, text=True, timeout=60, env=client_env(), cwd=REPO_ROOT)
+        [
+            sys.executable,
+            "-m",
+            "fnc_service",
+            "serve",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=client_env(),
+        cwd=REPO_ROOT,
+    )
 
 
-@pytest.mark.parametrize("listen", ["9464", "127.0.0.1", ":9464", "127.0.0.1:0",
-                                    "127.0.0.1:65536", "metrics.example:80", "[127.0.0.1]:80",
-                                    "::1:9464", "127.0.0.1:94x"])
+@pytest.mark.parametrize(
+    "listen",
+    [
+        "9464",
+        "127.0.0.1",
+        ":9464",
+        "127.0.0.1:0",
+        "127.0.0.1:65536",
+        "metrics.example:80",
+        "[127.0.0.1]:80",
+        "::1:9464",
+        "127.0.0.1:94x",
+    ],
+)
 def test_a_bad_metrics_address_in_the_config_is_refused_at_start(tmp_path, listen):
     conf = tmp_path / "fnc.toml"
     conf.write_text(f'[metrics]\nlisten = "{listen}"\n')
@@ -186,10 +245,10 @@ def test_bad_metrics_flags_and_keys_are_refused_with_the_config_exit_code(tmp_pa
     proc = _serve(tmp_path, "--metrics", "localhost")
     assert proc.returncode == EXIT_CONFIG and "metrics.listen" in proc.stderr, proc.stderr
     conf = tmp_path / "fnc.toml"
-    conf.write_text('[metrics]\nport = 9464\n')
+    conf.write_text("[metrics]\nport = 9464\n")
     proc = _serve(tmp_path, "--config", str(conf))
     assert proc.returncode == EXIT_CONFIG and "metrics.port" in proc.stderr, proc.stderr
-    conf.write_text('[metrics]\nlisten = 9464\n')
+    conf.write_text("[metrics]\nlisten = 9464\n")
     proc = _serve(tmp_path, "--config", str(conf))
     assert proc.returncode == EXIT_CONFIG and "metrics.listen" in proc.stderr, proc.stderr
 

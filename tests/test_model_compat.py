@@ -47,7 +47,9 @@ class RefBridge:
     def __init__(self, python: Path) -> None:
         self.proc = subprocess.Popen(
             [str(python), str(BRIDGE)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
         )
         self.unpacker = msgpack.Unpacker(raw=False)
 
@@ -57,8 +59,10 @@ class RefBridge:
         while True:
             for reply in self.unpacker:
                 if not reply.get("ok"):
-                    raise AssertionError(f"reference library failed on {cmd.get('op')}: "
-                                         f"{reply.get('error')}\n{reply.get('trace', '')}")
+                    raise AssertionError(
+                        f"reference library failed on {cmd.get('op')}: "
+                        f"{reply.get('error')}\n{reply.get('trace', '')}"
+                    )
                 return reply
             chunk = self.proc.stdout.read1(1 << 20)
             if not chunk:
@@ -84,11 +88,17 @@ def bridge():
     python = ref_env.ref_python()
     if python is None:
         base, tried = ref_env.find_python312()
-        why = ("no Python 3.12 on this machine (tried: "
-               + (", ".join(tried) or "python3.12 on PATH, $(pyenv root)/versions/3.12.*") + ")"
-               if base is None else f"Python 3.12 found at {base} but .venv-ref is not set up")
-        pytest.skip(f"naive-cartographer==3.0.1 reference unavailable: {why}; "
-                    f"run `python tools/ref_env.py --ensure` (make test does)")
+        why = (
+            "no Python 3.12 on this machine (tried: "
+            + (", ".join(tried) or "python3.12 on PATH, $(pyenv root)/versions/3.12.*")
+            + ")"
+            if base is None
+            else f"Python 3.12 found at {base} but .venv-ref is not set up"
+        )
+        pytest.skip(
+            f"naive-cartographer==3.0.1 reference unavailable: {why}; "
+            f"run `python tools/ref_env.py --ensure` (make test does)"
+        )
     b = RefBridge(python)
     try:
         yield b
@@ -121,8 +131,10 @@ def _assert_close(name, got, want, step):
     want = np.asarray(want, dtype=np.float64)
     assert got.shape == want.shape, f"step {step}: {name} shape {got.shape} != {want.shape}"
     err = float(np.max(np.abs(got - want))) if got.size else 0.0
-    assert err <= TOL, (f"step {step}: {name} differs from naive-cartographer by {err:.3e}\n"
-                        f"ours={got!r}\nlibrary={want!r}")
+    assert err <= TOL, (
+        f"step {step}: {name} differs from naive-cartographer by {err:.3e}\n"
+        f"ours={got!r}\nlibrary={want!r}"
+    )
 
 
 CONFIGS = [
@@ -146,8 +158,9 @@ def _drive(bridge, model_factory, m, n, k, kwargs, seed, steps=60):
     keep = 1.0 - kwargs.get("feature_decay_rate", 1.0)
     features = np.zeros(m)
     for t, step in enumerate(trace):
-        bridge.call(op="observe", sensors=step["sensors"],
-                    rewards=_library_rewards_arg(step["rewards"], k))
+        bridge.call(
+            op="observe", sensors=step["sensors"], rewards=_library_rewards_arg(step["rewards"], k)
+        )
         ours.observe(step["sensors"], step["rewards"])
         features = np.maximum(np.asarray(step["sensors"]), keep * features)
         queries = [None] if step["whatif"] is None else [None, step["whatif"]]
@@ -155,13 +168,15 @@ def _drive(bridge, model_factory, m, n, k, kwargs, seed, steps=60):
         # features can hide behind a stronger feature.
         queries += [[1.0 if i == h else 0.0 for i in range(m)] for h in range(m)]
         for sensors in queries:
-            ref = bridge.call(op="predict") if sensors is None else bridge.call(
-                op="predict", sensors=sensors)
+            ref = (
+                bridge.call(op="predict")
+                if sensors is None
+                else bridge.call(op="predict", sensors=sensors)
+            )
             mine = ours.predict() if sensors is None else ours.predict(sensors)
             outcomes, rewards, uncertainties = _as_triple(mine)
             basis = features if sensors is None else sensors
-            ref_outcomes = library_outcomes_with_issue_zero_rule(
-                np.asarray(ref["outcomes"]), basis)
+            ref_outcomes = library_outcomes_with_issue_zero_rule(np.asarray(ref["outcomes"]), basis)
             what = f"{'what-if ' if sensors is not None else ''}predict"
             _assert_close(f"{what} outcomes", outcomes, ref_outcomes, t)
             _assert_close(f"{what} rewards", rewards, ref["rewards"], t)
@@ -192,8 +207,9 @@ def _oracle(m, n, k, kwargs):
 
 @pytest.mark.parametrize("m,n,k,kwargs", CONFIGS)
 @pytest.mark.parametrize("seed", [11, 12])
-def test_like_naive_cartographer_matches_the_library_after_every_step(bridge, m, n, k, kwargs,
-                                                                     seed):
+def test_like_naive_cartographer_matches_the_library_after_every_step(
+    bridge, m, n, k, kwargs, seed
+):
     _drive(bridge, _cartographer, m, n, k, kwargs, seed)
 
 
@@ -202,8 +218,7 @@ def test_sparse_storage_matches_the_library(bridge, m, n, k, kwargs):
     _drive(bridge, _cartographer_sparse, m, n, k, kwargs, seed=21, steps=80)
 
 
-@pytest.mark.parametrize("factory", [_cartographer, _cartographer_sparse],
-                         ids=["dense", "sparse"])
+@pytest.mark.parametrize("factory", [_cartographer, _cartographer_sparse], ids=["dense", "sparse"])
 def test_irregular_call_order_matches_the_library(bridge, factory):
     # Repeated observes and acts, and an act before the first observe: the library simply
     # applies its updates in whatever order they come, and so must we.
@@ -213,8 +228,7 @@ def test_irregular_call_order_matches_the_library(bridge, factory):
     ours = factory(m, n, k, kwargs)
     for c, call in enumerate(irregular_calls(rng, random_trace(rng, m, n, k, 60))):
         if call[0] == "observe":
-            bridge.call(op="observe", sensors=call[1],
-                        rewards=_library_rewards_arg(call[2], k))
+            bridge.call(op="observe", sensors=call[1], rewards=_library_rewards_arg(call[2], k))
             ours.observe(call[1], call[2])
         else:
             bridge.call(op="act", actions=call[1])
@@ -222,9 +236,12 @@ def test_irregular_call_order_matches_the_library(bridge, factory):
         ref = bridge.call(op="predict")
         mine = ours.predict()
         basis = ours.feature_trace  # only decides whether the -1e10 rule applies
-        _assert_close("outcomes", mine.outcomes,
-                      library_outcomes_with_issue_zero_rule(np.asarray(ref["outcomes"]), basis),
-                      c)
+        _assert_close(
+            "outcomes",
+            mine.outcomes,
+            library_outcomes_with_issue_zero_rule(np.asarray(ref["outcomes"]), basis),
+            c,
+        )
         _assert_close("rewards", mine.rewards, ref["rewards"], c)
         _assert_close("uncertainties", mine.uncertainties, ref["uncertainties"], c)
 
@@ -237,8 +254,9 @@ def test_slow_oracle_compat_semantics_match_the_library(bridge, m, n, k, kwargs)
 
 def test_zero_rule_helper_only_rewrites_the_all_inactive_case():
     inactive = np.full((3, 2), -1e10)
-    assert np.array_equal(library_outcomes_with_issue_zero_rule(inactive, [0.1, 0.0]),
-                          np.zeros((3, 2)))
+    assert np.array_equal(
+        library_outcomes_with_issue_zero_rule(inactive, [0.1, 0.0]), np.zeros((3, 2))
+    )
     active = np.array([[0.5, 0.0], [0.0, 0.25]])
     assert library_outcomes_with_issue_zero_rule(active, [0.2, 0.0]) is active
     with pytest.raises(AssertionError):
@@ -252,8 +270,12 @@ def test_ref_env_ensure_is_idempotent_once_set_up(bridge):
     # ``bridge`` is only here to skip (with its reason) where .venv-ref cannot exist.
     import sys
 
-    res = subprocess.run([sys.executable, str(ROOT / "tools" / "ref_env.py"), "--ensure"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "ref_env.py"), "--ensure"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0
     assert "nothing to do" in res.stdout, res.stdout
 
@@ -270,9 +292,22 @@ def test_benchmark_script_runs_and_prints_its_table():
     import sys
 
     res = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "bench_model.py"), "--case", "small",
-         "--steps", "50", "--numba", "off", "--no-ref", "--no-tracemalloc"],
-        capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            str(ROOT / "bench" / "bench_model.py"),
+            "--case",
+            "small",
+            "--steps",
+            "50",
+            "--numba",
+            "off",
+            "--no-ref",
+            "--no-tracemalloc",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert "steps/s" in res.stdout and "small   ours-np" in res.stdout, res.stdout
 

@@ -103,11 +103,13 @@ def _assert_rejected(call, model, twin, field, expected_words=(), got_words=(), 
     msg = str(err)
     assert field in msg, f"message does not name the field {field!r}: {msg!r}"
     if expected_words:
-        assert any(w in msg for w in expected_words), \
+        assert any(w in msg for w in expected_words), (
             f"message does not say what was expected ({expected_words}): {msg!r}"
+        )
     if got_words:
-        assert any(w in msg for w in got_words), \
+        assert any(w in msg for w in got_words), (
             f"message does not show what was received ({got_words}): {msg!r}"
+        )
     assert model.to_bytes() == before, "a rejected call changed the model"
     mine = _continue(model, pending=pending)
     theirs = _continue(twin, pending=pending)
@@ -161,8 +163,9 @@ def test_observe_with_bad_sensors_is_rejected_and_changes_nothing(kind, case):
     _, make, exp, got = case
     exp, got = _words(exp, M, got)
     bad = make(M)
-    _assert_rejected(lambda m: m.observe(bad, [1.0, None]), _trained(kind),
-                     _trained(kind), "sensors", exp, got)
+    _assert_rejected(
+        lambda m: m.observe(bad, [1.0, None]), _trained(kind), _trained(kind), "sensors", exp, got
+    )
 
 
 # predict(None) is the default (the feature trace), so it is no bad input there.
@@ -174,8 +177,15 @@ def test_what_if_predict_with_bad_sensors_is_rejected(case):
     _, make, exp, got = case
     exp, got = _words(exp, M, got)
     bad = make(M)
-    _assert_rejected(lambda m: m.predict(bad), _trained(end="observed"),
-                     _trained(end="observed"), "sensors", exp, got, pending=True)
+    _assert_rejected(
+        lambda m: m.predict(bad),
+        _trained(end="observed"),
+        _trained(end="observed"),
+        "sensors",
+        exp,
+        got,
+        pending=True,
+    )
 
 
 @pytest.mark.parametrize("kind", ["paper_sparse", "compat"])
@@ -184,8 +194,15 @@ def test_act_with_bad_actions_is_rejected_and_changes_nothing(kind, case):
     _, make, exp, got = case
     exp, got = _words(exp, N, got)
     bad = make(N)
-    _assert_rejected(lambda m: m.act(bad), _trained(kind, end="observed"),
-                     _trained(kind, end="observed"), "actions", exp, got, pending=True)
+    _assert_rejected(
+        lambda m: m.act(bad),
+        _trained(kind, end="observed"),
+        _trained(kind, end="observed"),
+        "actions",
+        exp,
+        got,
+        pending=True,
+    )
 
 
 BAD_REWARDS = [
@@ -207,8 +224,14 @@ BAD_REWARDS = [
 @pytest.mark.parametrize("case", BAD_REWARDS, ids=[c[0] for c in BAD_REWARDS])
 def test_observe_with_bad_rewards_is_rejected_even_when_the_sensors_are_fine(kind, case):
     _, bad, exp, got = case
-    _assert_rejected(lambda m: m.observe([0.2, 0.0, 1.0, 0.5], bad), _trained(kind),
-                     _trained(kind), "rewards", exp, got)
+    _assert_rejected(
+        lambda m: m.observe([0.2, 0.0, 1.0, 0.5], bad),
+        _trained(kind),
+        _trained(kind),
+        "rewards",
+        exp,
+        got,
+    )
 
 
 BAD_FEEDBACK = [
@@ -234,23 +257,50 @@ def test_feedback_with_bad_arguments_is_rejected(case):
 
 GOOD_CTOR = dict(n_features=3, n_actions=2, n_rewards=1)
 BAD_CTOR = [
-    ("n_features", 0), ("n_features", -1), ("n_features", 2.5), ("n_features", "4"),
-    ("n_features", None), ("n_features", NAN),
-    ("n_actions", -1), ("n_actions", 1.5), ("n_actions", "2"), ("n_actions", None),
-    ("n_rewards", -1), ("n_rewards", 1.5), ("n_rewards", None),
-    ("feature_memory", -0.1), ("feature_memory", 1.1), ("feature_memory", NAN),
-    ("feature_memory", "0.5"), ("feature_memory", None),
-    ("trace_memory", -0.1), ("trace_memory", 1.1), ("trace_memory", NAN),
-    ("trace_memory", INF), ("trace_memory", "0.7"),
-    ("learning_rate", -0.1), ("learning_rate", 1.5), ("learning_rate", NAN),
-    ("learning_rate", INF), ("learning_rate", "x"), ("learning_rate", None),
-    ("trace_floor", -0.1), ("trace_floor", 1.5), ("trace_floor", NAN), ("trace_floor", "0"),
+    ("n_features", 0),
+    ("n_features", -1),
+    ("n_features", 2.5),
+    ("n_features", "4"),
+    ("n_features", None),
+    ("n_features", NAN),
+    ("n_actions", -1),
+    ("n_actions", 1.5),
+    ("n_actions", "2"),
+    ("n_actions", None),
+    ("n_rewards", -1),
+    ("n_rewards", 1.5),
+    ("n_rewards", None),
+    ("feature_memory", -0.1),
+    ("feature_memory", 1.1),
+    ("feature_memory", NAN),
+    ("feature_memory", "0.5"),
+    ("feature_memory", None),
+    ("trace_memory", -0.1),
+    ("trace_memory", 1.1),
+    ("trace_memory", NAN),
+    ("trace_memory", INF),
+    ("trace_memory", "0.7"),
+    ("learning_rate", -0.1),
+    ("learning_rate", 1.5),
+    ("learning_rate", NAN),
+    ("learning_rate", INF),
+    ("learning_rate", "x"),
+    ("learning_rate", None),
+    ("trace_floor", -0.1),
+    ("trace_floor", 1.5),
+    ("trace_floor", NAN),
+    ("trace_floor", "0"),
     # the named compat options
-    ("reward_boost", "yes"), ("reward_boost", 1.5),
-    ("transition_threshold", -0.1), ("transition_threshold", NAN),
-    ("outcome_threshold", 1.5), ("outcome_threshold", "0.1"),
-    ("reward_aggregation", "median"), ("reward_aggregation", None),
-    ("uncertainty_before_first_act", "never"), ("storage", "gpu"),
+    ("reward_boost", "yes"),
+    ("reward_boost", 1.5),
+    ("transition_threshold", -0.1),
+    ("transition_threshold", NAN),
+    ("outcome_threshold", 1.5),
+    ("outcome_threshold", "0.1"),
+    ("reward_aggregation", "median"),
+    ("reward_aggregation", None),
+    ("uncertainty_before_first_act", "never"),
+    ("storage", "gpu"),
 ]
 
 
@@ -270,9 +320,16 @@ def test_constructor_rejects_bad_arguments_naming_them(field, value):
 
 
 BAD_PRESET = [
-    ("n_sensors", 0), ("n_sensors", "3"), ("n_actions", -2), ("n_rewards", 0.5),
-    ("feature_decay_rate", 1.5), ("feature_decay_rate", -0.1), ("feature_decay_rate", NAN),
-    ("trace_decay_rate", NAN), ("trace_decay_rate", 2.0), ("reward_update_rate", -1.0),
+    ("n_sensors", 0),
+    ("n_sensors", "3"),
+    ("n_actions", -2),
+    ("n_rewards", 0.5),
+    ("feature_decay_rate", 1.5),
+    ("feature_decay_rate", -0.1),
+    ("feature_decay_rate", NAN),
+    ("trace_decay_rate", NAN),
+    ("trace_decay_rate", 2.0),
+    ("reward_update_rate", -1.0),
     ("reward_update_rate", "0.01"),
 ]
 
@@ -285,8 +342,12 @@ def test_naive_preset_rejects_bad_arguments_naming_them(field, value):
         Cartographer.like_naive_cartographer(**args)
     msg = str(info.value)
     # The message may use the preset's keyword or the option it maps to.
-    mapped = {"n_sensors": "n_features", "feature_decay_rate": "feature_memory",
-              "trace_decay_rate": "trace_memory", "reward_update_rate": "learning_rate"}
+    mapped = {
+        "n_sensors": "n_features",
+        "feature_decay_rate": "feature_memory",
+        "trace_decay_rate": "trace_memory",
+        "reward_update_rate": "learning_rate",
+    }
     assert field in msg or mapped.get(field, field) in msg, msg
 
 
@@ -411,7 +472,11 @@ def test_snapshot_restore_continues_bit_identically(kind, end):
     assert restored.to_bytes() == blob
     assert restored.params == model.params
     assert (restored.n_features, restored.n_actions, restored.n_rewards, restored.steps) == (
-        model.n_features, model.n_actions, model.n_rewards, model.steps)
+        model.n_features,
+        model.n_actions,
+        model.n_rewards,
+        model.steps,
+    )
     _assert_same_predictions(restored.predict(), model.predict(), "right after restore")
     pa = _continue(model, steps=15, pending=end == "observed")
     pb = _continue(restored, steps=15, pending=end == "observed")
@@ -426,8 +491,9 @@ def _blob():
 
 def test_every_flipped_byte_is_detected():
     blob = _blob()
-    positions = range(len(blob)) if len(blob) <= 4096 else np.linspace(
-        0, len(blob) - 1, 4096).astype(int)
+    positions = (
+        range(len(blob)) if len(blob) <= 4096 else np.linspace(0, len(blob) - 1, 4096).astype(int)
+    )
     for pos in positions:
         bad = bytearray(blob)
         bad[pos] ^= 0x5A
@@ -437,16 +503,24 @@ def test_every_flipped_byte_is_detected():
 
 def test_every_truncation_is_detected():
     blob = _blob()
-    cuts = range(len(blob)) if len(blob) <= 4096 else np.linspace(
-        0, len(blob) - 1, 4096).astype(int)
+    cuts = (
+        range(len(blob)) if len(blob) <= 4096 else np.linspace(0, len(blob) - 1, 4096).astype(int)
+    )
     for cut in cuts:
         with pytest.raises(SnapshotError):
             Cartographer.from_bytes(blob[:cut])
 
 
-@pytest.mark.parametrize("junk", [b"", b"\x00" * 64, b"PK\x03\x04" + b"\x00" * 60,
-                                  b"\x80\x04\x95" + b"\x00" * 40],  # zip, pickle headers
-                         ids=["empty", "zeros", "zip", "pickle"])
+@pytest.mark.parametrize(
+    "junk",
+    [
+        b"",
+        b"\x00" * 64,
+        b"PK\x03\x04" + b"\x00" * 60,
+        b"\x80\x04\x95" + b"\x00" * 40,
+    ],  # zip, pickle headers
+    ids=["empty", "zeros", "zip", "pickle"],
+)
 def test_foreign_blobs_are_rejected(junk):
     with pytest.raises(SnapshotError):
         Cartographer.from_bytes(junk)
@@ -511,21 +585,36 @@ def worlds(draw):
     compat = draw(st.booleans())
     if compat:
         model = Cartographer.like_naive_cartographer(
-            m, n, n_rewards=k, feature_decay_rate=draw(st.floats(0.0, 1.0)),
+            m,
+            n,
+            n_rewards=k,
+            feature_decay_rate=draw(st.floats(0.0, 1.0)),
             trace_decay_rate=draw(st.floats(0.0, 1.0)),
-            reward_update_rate=draw(st.floats(0.0, 1.0)))
+            reward_update_rate=draw(st.floats(0.0, 1.0)),
+        )
     else:
         model = Cartographer(
-            n_features=m, n_actions=n, n_rewards=k, feature_memory=draw(st.floats(0.0, 1.0)),
-            trace_memory=draw(st.floats(0.0, 1.0)), learning_rate=draw(st.floats(0.0, 1.0)),
-            trace_floor=draw(st.sampled_from([0.0, 1e-3, 0.05])))
-    steps = draw(st.lists(st.tuples(
-        st.lists(unit, min_size=m, max_size=m),
-        st.lists(reward, min_size=k, max_size=k),
-        st.lists(st.sampled_from([0, 1]), min_size=n, max_size=n),
-        st.one_of(st.none(), st.lists(unit, min_size=m, max_size=m)),
-        st.one_of(st.none(), st.tuples(st.integers(0, k - 1), st.floats(-10, 10))),
-    ), min_size=1, max_size=12))
+            n_features=m,
+            n_actions=n,
+            n_rewards=k,
+            feature_memory=draw(st.floats(0.0, 1.0)),
+            trace_memory=draw(st.floats(0.0, 1.0)),
+            learning_rate=draw(st.floats(0.0, 1.0)),
+            trace_floor=draw(st.sampled_from([0.0, 1e-3, 0.05])),
+        )
+    steps = draw(
+        st.lists(
+            st.tuples(
+                st.lists(unit, min_size=m, max_size=m),
+                st.lists(reward, min_size=k, max_size=k),
+                st.lists(st.sampled_from([0, 1]), min_size=n, max_size=n),
+                st.one_of(st.none(), st.lists(unit, min_size=m, max_size=m)),
+                st.one_of(st.none(), st.tuples(st.integers(0, k - 1), st.floats(-10, 10))),
+            ),
+            min_size=1,
+            max_size=12,
+        )
+    )
     return model, steps
 
 
@@ -585,11 +674,14 @@ def _unpack(blob):
     import msgpack
 
     magic, version, hlen = struct.unpack_from("<8sHI", blob, 0)
-    header = msgpack.unpackb(blob[14:14 + hlen], raw=False)
+    header = msgpack.unpackb(blob[14 : 14 + hlen], raw=False)
     arrays, off = {}, 14 + hlen
     for name, dtype, shape, nbytes in header["arrays"]:
-        arrays[name] = np.frombuffer(blob, dtype=dtype, count=nbytes // np.dtype(dtype).itemsize,
-                                     offset=off).reshape(shape).copy()
+        arrays[name] = (
+            np.frombuffer(blob, dtype=dtype, count=nbytes // np.dtype(dtype).itemsize, offset=off)
+            .reshape(shape)
+            .copy()
+        )
         off += nbytes
     return magic, version, header, arrays
 
@@ -603,8 +695,11 @@ def _pack(magic, version, header, arrays):
     header = dict(header)
     header["arrays"] = [[n, a.dtype.str, list(a.shape), int(a.nbytes)] for n, a in arrays.items()]
     hb = msgpack.packb(header, use_bin_type=True)
-    body = struct.pack("<8sHI", magic, version, len(hb)) + hb + b"".join(
-        np.ascontiguousarray(a).tobytes() for a in arrays.values())
+    body = (
+        struct.pack("<8sHI", magic, version, len(hb))
+        + hb
+        + b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
+    )
     return body + struct.pack("<I", zlib.crc32(body))
 
 
@@ -626,6 +721,7 @@ def _set(d, key, value):
 def _poke(name, index, value):
     def edit(header, arrays):
         arrays[name].flat[index] = value
+
     return edit
 
 

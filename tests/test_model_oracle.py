@@ -31,8 +31,9 @@ def _check(model, oracle, where, sensors=None):
         want = np.asarray(want, dtype=np.float64)
         assert got.shape == shape, f"{where}: {name} has shape {got.shape}, expected {shape}"
         err = float(np.max(np.abs(got - want)))
-        assert err <= TOL, (f"{where}: {name} off by {err:.3e} from the oracle\n"
-                            f"model ={got!r}\noracle={want!r}")
+        assert err <= TOL, (
+            f"{where}: {name} off by {err:.3e} from the oracle\nmodel ={got!r}\noracle={want!r}"
+        )
     return p
 
 
@@ -84,8 +85,16 @@ STORAGES = ["dense", "sparse"]
 
 
 def _paper_pair(m, n, k, fm, tm, lr, storage="auto"):
-    model = Cartographer(n_features=m, n_actions=n, n_rewards=k, feature_memory=fm,
-                         trace_memory=tm, learning_rate=lr, trace_floor=0.0, storage=storage)
+    model = Cartographer(
+        n_features=m,
+        n_actions=n,
+        n_rewards=k,
+        feature_memory=fm,
+        trace_memory=tm,
+        learning_rate=lr,
+        trace_floor=0.0,
+        storage=storage,
+    )
     oracle = Oracle(m, n, k, feature_memory=fm, trace_memory=tm, learning_rate=lr)
     return model, oracle
 
@@ -161,8 +170,9 @@ def test_irregular_call_order_still_follows_the_equations(preset, storage):
     if preset == "paper":
         model, oracle = _paper_pair(m, n, k, 0.5, 0.8, 0.3, storage)
     else:
-        model = _with_storage(Cartographer.like_naive_cartographer(
-            m, n, n_rewards=k, feature_decay_rate=0.5), storage)
+        model = _with_storage(
+            Cartographer.like_naive_cartographer(m, n, n_rewards=k, feature_decay_rate=0.5), storage
+        )
         oracle = Oracle.like_naive_cartographer(m, n, n_rewards=k, feature_decay_rate=0.5)
     for c, call in enumerate(irregular_calls(rng, random_trace(rng, m, n, k, 60))):
         for x in (model, oracle):
@@ -219,8 +229,7 @@ def _with_storage(model, storage):
 @pytest.mark.parametrize("storage", STORAGES)
 @pytest.mark.parametrize("m,n,k,fdr,tdr,rur", COMPAT_CONFIGS)
 @pytest.mark.parametrize("seed", [4, 5])
-def test_like_naive_cartographer_matches_the_compat_oracle(m, n, k, fdr, tdr, rur, seed,
-                                                           storage):
+def test_like_naive_cartographer_matches_the_compat_oracle(m, n, k, fdr, tdr, rur, seed, storage):
     rng = np.random.default_rng(seed)
     kw = dict(feature_decay_rate=fdr, trace_decay_rate=tdr, reward_update_rate=rur)
     model = _with_storage(Cartographer.like_naive_cartographer(m, n, n_rewards=k, **kw), storage)
@@ -235,8 +244,10 @@ SINGLE_OPTIONS = {
     "transition_threshold": ({"transition_threshold": 0.1}, {"transition_threshold": 0.1}),
     "outcome_threshold": ({"outcome_threshold": 0.1}, {"outcome_threshold": 0.1}),
     "reward_aggregation": ({"reward_aggregation": "max"}, {"reward_aggregation": "max"}),
-    "uncertainty_before_first_act": ({"uncertainty_before_first_act": "zero"},
-                                     {"uncertainty_zero_before_act": True}),
+    "uncertainty_before_first_act": (
+        {"uncertainty_before_first_act": "zero"},
+        {"uncertainty_zero_before_act": True},
+    ),
 }
 
 
@@ -320,8 +331,15 @@ def _read_back_sums(model, m, n2):
 
 
 def _floor_run(trace, m, n, k, fm, tm, lr, storage="auto"):
-    model = Cartographer(n_features=m, n_actions=n, n_rewards=k, feature_memory=fm,
-                         trace_memory=tm, learning_rate=lr, storage=storage)  # default floor
+    model = Cartographer(
+        n_features=m,
+        n_actions=n,
+        n_rewards=k,
+        feature_memory=fm,
+        trace_memory=tm,
+        learning_rate=lr,
+        storage=storage,
+    )  # default floor
     oracle = Oracle(m, n, k, feature_memory=fm, trace_memory=tm, learning_rate=lr)
     activations = np.zeros((m, n + 2))  # acts with a fresh f_i * A_j > 0, per pair
     errs = {"outcomes": 0.0, "rewards": 0.0, "uncertainties": 0.0}
@@ -329,9 +347,12 @@ def _floor_run(trace, m, n, k, fm, tm, lr, storage="auto"):
         for x in (model, oracle):
             x.observe(step["sensors"], step["rewards"])
         p = model.predict()
-        for name, got, want in zip(("outcomes", "rewards", "uncertainties"),
-                                   (p.outcomes, p.rewards, p.uncertainties), oracle.predict(),
-                                   strict=True):
+        for name, got, want in zip(
+            ("outcomes", "rewards", "uncertainties"),
+            (p.outcomes, p.rewards, p.uncertainties),
+            oracle.predict(),
+            strict=True,
+        ):
             errs[name] = max(errs[name], float(np.max(np.abs(np.asarray(got) - np.asarray(want)))))
         a = list(step["actions"]) + [max(1 - sum(step["actions"]), 0), 1]
         activations += (np.asarray(oracle.f)[:, None] * np.asarray(a)[None, :]) > 0
@@ -364,8 +385,9 @@ def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(
     m, n, k, lr = 6, 2, 2, 0.2
     # Quiet phases long enough for gamma^t to fall through the floor (t > log(floor)/log(tm)).
     phase = int(np.log(floor) / np.log(tm)) + 20
-    model, oracle, _, errs = _floor_run(_binary_trace(rng, m, n, k, 3 * phase, phase),
-                                        m, n, k, 0.0, tm, lr, storage)
+    model, oracle, _, errs = _floor_run(
+        _binary_trace(rng, m, n, k, 3 * phase, phase), m, n, k, 0.0, tm, lr, storage
+    )
     occ_f, trans_f = _read_back_sums(model, m, n + 2)
     occ_e, trans_e = np.asarray(oracle.occ), np.asarray(oracle.trans)
     lost = occ_e - occ_f
@@ -373,11 +395,13 @@ def test_default_floor_on_binary_features_loses_at_most_the_documented_fraction(
     assert np.all(lost >= -slack), "the floor must only ever remove trace mass"
     assert np.all(lost <= floor * occ_e + slack), (
         f"occurrences lost {np.max(lost / np.maximum(occ_e, 1e-300)):.4f} of their mass, "
-        f"more than the documented fraction trace_floor={floor}")
+        f"more than the documented fraction trace_floor={floor}"
+    )
     tlost = trans_e - trans_f
     assert np.all(tlost >= -1e-9 * (1.0 + trans_e))
-    assert np.all(tlost <= lost[:, :, None] + slack[:, :, None]), \
+    assert np.all(tlost <= lost[:, :, None] + slack[:, :, None]), (
         "transition sums lost more than the occurrences did"
+    )
     # What those sums imply for predictions (see the derivation in the report):
     # |d outcome| and |d uncertainty| <= floor / (1 - floor).
     pred_bound = floor / (1.0 - floor)
@@ -395,8 +419,16 @@ def test_a_decayed_value_exactly_at_the_floor_is_kept_and_below_it_dropped(stora
     # "falls below trace_floor" is strict: 0.02 * 0.5 == 0.01 exactly in binary floating
     # point, so with trace_floor=0.01 that value stays and the next one (0.005) goes.
     m, n, k = 2, 1, 1
-    model = Cartographer(m, n, k, feature_memory=0.5, trace_memory=0.5, learning_rate=0.5,
-                         trace_floor=0.01, storage=storage)
+    model = Cartographer(
+        m,
+        n,
+        k,
+        feature_memory=0.5,
+        trace_memory=0.5,
+        learning_rate=0.5,
+        trace_floor=0.01,
+        storage=storage,
+    )
     oracle = Oracle(m, n, k, feature_memory=0.5, trace_memory=0.5, learning_rate=0.5)
     assert 0.02 * 0.5 == 0.01
     steps = [([0.02, 1.0], [1.0], [1]), ([0.0, 1.0], [1.0], [0]), ([0.0, 1.0], [1.0], [0])]
@@ -466,8 +498,9 @@ def test_default_floor_on_the_feature_trace_drops_only_values_below_it():
         f_model = np.asarray(model.feature_trace)
         f_exact = np.asarray(oracle.f)
         assert np.all(f_model <= f_exact + 1e-12)
-        assert np.all((f_exact - f_model <= 1e-12) | (f_exact < floor)), \
+        assert np.all((f_exact - f_model <= 1e-12) | (f_exact < floor)), (
             "a feature-trace value at or above the floor was dropped"
+        )
         for x in (model, oracle):
             x.act(step["actions"])
 
@@ -491,8 +524,7 @@ def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None, preset=
         if floor is not None:
             kw["trace_floor"] = floor
     else:
-        kw = Cartographer.like_naive_cartographer(m, n, n_rewards=k,
-                                                  feature_decay_rate=0.4).params
+        kw = Cartographer.like_naive_cartographer(m, n, n_rewards=k, feature_decay_rate=0.4).params
     kw.pop("storage", None)
     sparse = Cartographer(m, n, k, **kw, storage="sparse")
     dense = Cartographer(m, n, k, **kw, storage="dense")
@@ -508,8 +540,9 @@ def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None, preset=
         for query in (None, whatif):
             a, b = sparse.predict(query), dense.predict(query)
             for name in ("outcomes", "rewards", "uncertainties"):
-                err = float(np.max(np.abs(np.asarray(getattr(a, name)) -
-                                          np.asarray(getattr(b, name)))))
+                err = float(
+                    np.max(np.abs(np.asarray(getattr(a, name)) - np.asarray(getattr(b, name))))
+                )
                 assert err <= TOL, f"step {t}: sparse {name} off dense by {err:.3e}"
         if t % 7 == 3:
             for x in (sparse, dense):
@@ -524,8 +557,11 @@ def sparse_matches_dense(m=300, n=4, k=2, steps=90, seed=51, floor=None, preset=
     return sparse.n_transitions
 
 
-@pytest.mark.parametrize("preset,floor", [("paper", 0.0), ("paper", None), ("naive", None)],
-                         ids=["exact", "default_floor", "naive"])
+@pytest.mark.parametrize(
+    "preset,floor",
+    [("paper", 0.0), ("paper", None), ("naive", None)],
+    ids=["exact", "default_floor", "naive"],
+)
 def test_sparse_storage_matches_dense_at_scale(preset, floor):
     n_entries = sparse_matches_dense(floor=floor, preset=preset)
     assert n_entries > (1 << 16 if preset == "paper" else 1 << 12)  # enough to force merges
@@ -539,11 +575,18 @@ def test_sparse_storage_matches_dense_without_numba():
     from pathlib import Path
 
     here = Path(__file__).resolve().parent
-    code = (f"import sys; sys.path.insert(0, {str(here)!r}); import test_model_oracle as t; "
-            "import fnc_service.model.kernels as k; assert not k.HAVE_NUMBA; "
-            "print(t.sparse_matches_dense(steps=60))")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "FNC_NO_NUMBA": "1"}, timeout=300)
+    code = (
+        f"import sys; sys.path.insert(0, {str(here)!r}); import test_model_oracle as t; "
+        "import fnc_service.model.kernels as k; assert not k.HAVE_NUMBA; "
+        "print(t.sparse_matches_dense(steps=60))"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "FNC_NO_NUMBA": "1"},
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
 
 
@@ -562,21 +605,39 @@ def _worlds(draw):
     a, b, c = draw(rates), draw(rates), draw(rates)
     storage = draw(st.sampled_from(STORAGES))
     if draw(st.booleans()):
-        model = _with_storage(Cartographer.like_naive_cartographer(
-            m, n, n_rewards=k, feature_decay_rate=a, trace_decay_rate=b,
-            reward_update_rate=c), storage)
-        oracle = Oracle.like_naive_cartographer(m, n, n_rewards=k, feature_decay_rate=a,
-                                                trace_decay_rate=b, reward_update_rate=c)
+        model = _with_storage(
+            Cartographer.like_naive_cartographer(
+                m, n, n_rewards=k, feature_decay_rate=a, trace_decay_rate=b, reward_update_rate=c
+            ),
+            storage,
+        )
+        oracle = Oracle.like_naive_cartographer(
+            m, n, n_rewards=k, feature_decay_rate=a, trace_decay_rate=b, reward_update_rate=c
+        )
     else:
         model, oracle = _paper_pair(m, n, k, a, b, c, storage)
-    calls = draw(st.lists(st.one_of(
-        st.tuples(st.just("observe"), st.lists(_unit, min_size=m, max_size=m),
-                  st.lists(st.one_of(st.none(), st.floats(-5, 5)), min_size=k, max_size=k)),
-        st.tuples(st.just("act"), st.lists(st.sampled_from([0, 1]), min_size=n, max_size=n)),
-        st.tuples(st.just("predict"), st.lists(_unit, min_size=m, max_size=m)),
-        *([st.tuples(st.just("feedback"), st.integers(0, k - 1), st.floats(-5, 5))]
-          if k else []),
-    ), min_size=1, max_size=25))
+    calls = draw(
+        st.lists(
+            st.one_of(
+                st.tuples(
+                    st.just("observe"),
+                    st.lists(_unit, min_size=m, max_size=m),
+                    st.lists(st.one_of(st.none(), st.floats(-5, 5)), min_size=k, max_size=k),
+                ),
+                st.tuples(
+                    st.just("act"), st.lists(st.sampled_from([0, 1]), min_size=n, max_size=n)
+                ),
+                st.tuples(st.just("predict"), st.lists(_unit, min_size=m, max_size=m)),
+                *(
+                    [st.tuples(st.just("feedback"), st.integers(0, k - 1), st.floats(-5, 5))]
+                    if k
+                    else []
+                ),
+            ),
+            min_size=1,
+            max_size=25,
+        )
+    )
     return model, oracle, calls
 
 

@@ -30,11 +30,26 @@ def _pair(monkeypatch, **kw):
     "kw",
     [
         dict(n_features=7, n_actions=3, n_rewards=2, trace_floor=0.05, storage="sparse"),
-        dict(n_features=6, n_actions=2, n_rewards=3, trace_floor=0.2, feature_memory=0.6,
-             trace_memory=0.9, storage="sparse"),
-        dict(n_features=5, n_actions=4, n_rewards=1, trace_floor=0.01, reward_boost=True,
-             transition_threshold=0.1, outcome_threshold=0.1, reward_aggregation="max",
-             storage="sparse"),
+        dict(
+            n_features=6,
+            n_actions=2,
+            n_rewards=3,
+            trace_floor=0.2,
+            feature_memory=0.6,
+            trace_memory=0.9,
+            storage="sparse",
+        ),
+        dict(
+            n_features=5,
+            n_actions=4,
+            n_rewards=1,
+            trace_floor=0.01,
+            reward_boost=True,
+            transition_threshold=0.1,
+            outcome_threshold=0.1,
+            reward_aggregation="max",
+            storage="sparse",
+        ),
     ],
 )
 def test_active_row_traces_equal_whole_array_traces_bit_for_bit(monkeypatch, kw, seed):
@@ -57,8 +72,15 @@ def test_active_row_traces_equal_whole_array_traces_bit_for_bit(monkeypatch, kw,
 
 
 def test_the_floor_really_prunes_the_active_rows(monkeypatch):
-    whole, active = _pair(monkeypatch, n_features=4, n_actions=1, n_rewards=1,
-                          trace_floor=0.1, trace_memory=0.5, storage="sparse")
+    whole, active = _pair(
+        monkeypatch,
+        n_features=4,
+        n_actions=1,
+        n_rewards=1,
+        trace_floor=0.1,
+        trace_memory=0.5,
+        storage="sparse",
+    )
     active.observe([1, 0, 0, 0], [None])
     active.act([1])
     assert active._xa.size == 2  # feature 0 with the action and with "average"
@@ -71,17 +93,27 @@ def test_the_floor_really_prunes_the_active_rows(monkeypatch):
     assert active._xa.size == 0
 
 
-@pytest.mark.skipif(kernels.model_table() is None,
-                    reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)")
+@pytest.mark.skipif(
+    kernels.model_table() is None,
+    reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)",
+)
 @pytest.mark.parametrize("seed", [4, 5])
 @pytest.mark.parametrize(
     "kw",
     [
         dict(n_features=9, n_actions=3, n_rewards=2, trace_floor=0.05),
         dict(n_features=6, n_actions=2, n_rewards=3, trace_floor=0.0, feature_memory=0.5),
-        dict(n_features=5, n_actions=4, n_rewards=2, trace_floor=0.0, reward_boost=True,
-             transition_threshold=0.1, outcome_threshold=0.1, reward_aggregation="max",
-             uncertainty_before_first_act="zero"),
+        dict(
+            n_features=5,
+            n_actions=4,
+            n_rewards=2,
+            trace_floor=0.0,
+            reward_boost=True,
+            transition_threshold=0.1,
+            outcome_threshold=0.1,
+            reward_aggregation="max",
+            uncertainty_before_first_act="zero",
+        ),
         dict(n_features=7, n_actions=3, n_rewards=1, storage="sparse", trace_floor=0.0),
     ],
 )

@@ -45,9 +45,15 @@ print("sent", flush=True)
 
 
 def _script(endpoint: str) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", UNCLOSED, endpoint], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=client_env(), cwd=str(REPO_ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", UNCLOSED, endpoint],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+    )
     assert proc.stdout.readline().strip() == "connected", proc.stderr.read()
     return proc
 
@@ -97,6 +103,7 @@ def test_a_script_that_never_closes_its_clients_reports_what_was_not_delivered(t
 
 # ------------------------------------------------------------------ interactive feedback
 
+
 def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path):
     d = start_daemon(tmp_path / "data")
     fd, slave = pty.openpty()
@@ -104,10 +111,24 @@ def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path
     try:
         _create(d.endpoint)
         proc = subprocess.Popen(
-            [sys.executable, "-m", "clients.feedback_cli", "--connect", d.endpoint, "pet",
-             "--interactive", "--timeout", "2"],
-            stdin=slave, stdout=slave, stderr=slave, env=client_env(), cwd=str(REPO_ROOT),
-            start_new_session=True)
+            [
+                sys.executable,
+                "-m",
+                "clients.feedback_cli",
+                "--connect",
+                d.endpoint,
+                "pet",
+                "--interactive",
+                "--timeout",
+                "2",
+            ],
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env=client_env(),
+            cwd=str(REPO_ROOT),
+            start_new_session=True,
+        )
         os.close(slave)
         slave = -1
         read_until(fd, "q quits")
@@ -138,35 +159,70 @@ def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path
 
 # ------------------------------------------------------------------ config and exit codes
 
-@pytest.mark.parametrize("body,key", [
-    ("[limits]\nmax_instances = true\n", "limits.max_instances"),
-    ("[limits]\nmax_payload_bytes = 4096.0\n", "limits.max_payload_bytes"),
-    ("[snapshot]\nevery_seconds = \"5\"\n", "snapshot.every_seconds"),
-    ("[snapshot]\nevery_steps = false\n", "snapshot.every_steps"),
-    ("[service]\nserve_unknown = 1\n", "service.serve_unknown"),
-    ("[journal]\nfsync_interval_ms = 5.5\n", "journal.fsync_interval_ms"),
-    ("[[instances]]\nname = \"a\"\nn_features = 3.0\nn_actions = 2\n", "n_features"),
-])
+
+@pytest.mark.parametrize(
+    "body,key",
+    [
+        ("[limits]\nmax_instances = true\n", "limits.max_instances"),
+        ("[limits]\nmax_payload_bytes = 4096.0\n", "limits.max_payload_bytes"),
+        ('[snapshot]\nevery_seconds = "5"\n', "snapshot.every_seconds"),
+        ("[snapshot]\nevery_steps = false\n", "snapshot.every_steps"),
+        ("[service]\nserve_unknown = 1\n", "service.serve_unknown"),
+        ("[journal]\nfsync_interval_ms = 5.5\n", "journal.fsync_interval_ms"),
+        ('[[instances]]\nname = "a"\nn_features = 3.0\nn_actions = 2\n', "n_features"),
+    ],
+)
 def test_config_values_of_the_wrong_type_are_refused_with_the_permanent_exit_code(
-        tmp_path, body, key):
+    tmp_path, body, key
+):
     cfg = tmp_path / "svc.toml"
     cfg.write_text(body)
-    r = subprocess.run([sys.executable, "-m", "fnc_service", "serve", "--config", str(cfg),
-                        "--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
-                        str(tmp_path / "data")], capture_output=True, text=True, env=client_env(),
-                       timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fnc_service",
+            "serve",
+            "--config",
+            str(cfg),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        timeout=60,
+    )
     assert r.returncode == 2, r.stderr
     assert key in r.stderr and "configuration error" in r.stderr
 
 
 def test_a_bad_instance_parameter_in_the_config_is_a_permanent_error(tmp_path):
     cfg = tmp_path / "svc.toml"
-    cfg.write_text("[[instances]]\nname = \"a\"\nn_features = 3\nn_actions = 2\n"
-                   "params = { no_such_option = 1 }\n")
-    r = subprocess.run([sys.executable, "-m", "fnc_service", "serve", "--config", str(cfg),
-                        "--listen", f"tcp/127.0.0.1:{free_port()}", "--data-dir",
-                        str(tmp_path / "data")], capture_output=True, text=True, env=client_env(),
-                       timeout=60)
+    cfg.write_text(
+        '[[instances]]\nname = "a"\nn_features = 3\nn_actions = 2\n'
+        "params = { no_such_option = 1 }\n"
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fnc_service",
+            "serve",
+            "--config",
+            str(cfg),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        timeout=60,
+    )
     assert r.returncode == 2, r.stderr
     assert "no_such_option" in r.stderr and "learning_rate" in r.stderr
     assert "__init__()" not in r.stderr and "keyword argument" not in r.stderr
@@ -174,15 +230,18 @@ def test_a_bad_instance_parameter_in_the_config_is_a_permanent_error(tmp_path):
 
 def test_the_unit_does_not_restart_permanent_exit_codes_and_restarts_transient_ones():
     from fnc_service.daemon import cli
+
     unit = (REPO_ROOT / "deploy" / "fnc-service.service").read_text()
     prevent = re.search(r"^RestartPreventExitStatus=(.*)$", unit, re.M).group(1).split()
     assert re.search(r"^Restart=on-failure$", unit, re.M)
     assert sorted(int(c) for c in prevent) == sorted(
-        [cli.EXIT_CONFIG, cli.EXIT_DATA_DIR, cli.EXIT_LOCKED])
+        [cli.EXIT_CONFIG, cli.EXIT_DATA_DIR, cli.EXIT_LOCKED]
+    )
     assert str(cli.EXIT_TRANSIENT) not in prevent
 
 
 # ------------------------------------------------------------------ signals
+
 
 def test_sigusr1_snapshots_every_instance_and_keeps_running(tmp_path):
     d = start_daemon(tmp_path / "data")
@@ -194,6 +253,7 @@ def test_sigusr1_snapshots_every_instance_and_keeps_running(tmp_path):
 
             from protocol import codec
             from protocol.messages import step_to_wire
+
             pub = step_publisher(s, "pet")
             for seq in range(5):
                 pub.put(codec.encode(step_to_wire(seq, [0.5] * M, [1.0], [1, 0])))
@@ -219,6 +279,7 @@ def test_sighup_and_sigquit_stop_cleanly_with_final_snapshots(tmp_path, sig):
 
             from protocol import codec
             from protocol.messages import step_to_wire
+
             pub = step_publisher(s, "pet")
             for seq in range(3):
                 pub.put(codec.encode(step_to_wire(seq, [0.5] * M, [1.0], [1, 0])))
@@ -233,10 +294,16 @@ def test_sighup_and_sigquit_stop_cleanly_with_final_snapshots(tmp_path, sig):
 
 # ------------------------------------------------------------------ CLIs
 
+
 def _fnc(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "clients.admin_cli", *args],
-                          capture_output=True, text=True, env=client_env(), cwd=str(REPO_ROOT),
-                          timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "clients.admin_cli", *args],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
 
 
 def test_fnc_takes_json_after_the_subcommand_too(daemon):
@@ -259,8 +326,9 @@ def test_fnc_info_prints_times_as_utc_dates(daemon):
 
 
 def test_fnc_create_with_an_unknown_param_names_the_accepted_ones(daemon):
-    r = _fnc("--connect", daemon.endpoint, "create", "pet", "-m", "3", "-n", "2",
-             "--param", "bogus=1")
+    r = _fnc(
+        "--connect", daemon.endpoint, "create", "pet", "-m", "3", "-n", "2", "--param", "bogus=1"
+    )
     assert r.returncode == 1
     assert "bogus" in r.stderr and "learning_rate" in r.stderr
     assert "__init__()" not in r.stderr and "keyword argument" not in r.stderr
@@ -269,16 +337,35 @@ def test_fnc_create_with_an_unknown_param_names_the_accepted_ones(daemon):
 @pytest.mark.parametrize("module", ["fnc_service", "clients.admin_cli", "clients.feedback_cli"])
 def test_every_cli_has_a_version_flag(module):
     from fnc_service import __version__
-    r = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True,
-                       text=True, env=client_env(), cwd=str(REPO_ROOT), timeout=60)
+
+    r = subprocess.run(
+        [sys.executable, "-m", module, "--version"],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     assert __version__ in r.stdout
 
 
 def test_make_serve_takes_port_and_data_dir_variables():
-    r = subprocess.run(["make", "-n", "-C", str(REPO_ROOT), "serve", "PORT=7511",
-                        "DATA=/tmp/fnc-elsewhere", "ID=lab"], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [
+            "make",
+            "-n",
+            "-C",
+            str(REPO_ROOT),
+            "serve",
+            "PORT=7511",
+            "DATA=/tmp/fnc-elsewhere",
+            "ID=lab",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     line = next(x for x in r.stdout.splitlines() if "fnc-service serve" in x)
     assert "tcp/127.0.0.1:7511" in line and "/tmp/fnc-elsewhere" in line and "lab" in line

@@ -41,8 +41,14 @@ def _train(endpoint: str, name: str, steps: int = 60, start_t: int = 0) -> list:
 @pytest.fixture
 def trained(daemon):
     with AdminClient(connect=daemon.endpoint) as admin:
-        admin.create("door", n_features=4, n_actions=2, n_rewards=2,
-                     reward_names=["task", "human"], feature_names=NAMES)
+        admin.create(
+            "door",
+            n_features=4,
+            n_actions=2,
+            n_rewards=2,
+            reward_names=["task", "human"],
+            feature_names=NAMES,
+        )
     _train(daemon.endpoint, "door")
     return daemon
 
@@ -62,8 +68,13 @@ def test_the_plotted_numbers_are_the_one_hot_predictions(trained):
     assert np.any(data.q != 0) and np.any(data.outcomes > 0)  # it did learn something
     # The strongest transitions, ranked independently from the same predictions.
     top = fplot.transitions(data, top=5)
-    flat = sorted((-data.outcomes[i, j, k], i, j, k) for i in range(4) for j in range(2)
-                   for k in range(4) if data.outcomes[i, j, k] > 0)[:5]
+    flat = sorted(
+        (-data.outcomes[i, j, k], i, j, k)
+        for i in range(4)
+        for j in range(2)
+        for k in range(4)
+        if data.outcomes[i, j, k] > 0
+    )[:5]
     assert top == [(i, j, k, -v) for v, i, j, k in flat]
     assert [v for *_, v in top] == sorted((v for *_, v in top), reverse=True)
     assert data.strongest == fplot.transitions(data)  # kept while querying, the same
@@ -129,14 +140,25 @@ def test_the_reward_curve_is_the_steps_sent_while_plotting(trained, tmp_path):
 
 def test_fnc_plot_writes_the_pngs(trained, tmp_path, capsys):
     out = tmp_path / "plots"
-    code = main(["--connect", trained.endpoint, "plot", "door", "-o", str(out),
-                 "--window", "0", "--max-features", "3"])
+    code = main(
+        [
+            "--connect",
+            trained.endpoint,
+            "plot",
+            "door",
+            "-o",
+            str(out),
+            "--window",
+            "0",
+            "--max-features",
+            "3",
+        ]
+    )
     printed = capsys.readouterr()
     assert code == 0, printed.err
     assert sorted(p.name for p in out.iterdir()) == sorted(fplot.FILES)
     assert "3 of 4 features" in printed.out
-    code = main(["--connect", trained.endpoint, "plot", "nothere", "-o", str(out),
-                 "--window", "0"])
+    code = main(["--connect", trained.endpoint, "plot", "nothere", "-o", str(out), "--window", "0"])
     assert code == 1 and "not_found" in capsys.readouterr().err
 
 
@@ -144,12 +166,27 @@ def test_fnc_plot_without_matplotlib_names_the_extra(tmp_path):
     blocker = tmp_path / "block"
     (blocker / "matplotlib").mkdir(parents=True)
     (blocker / "matplotlib" / "__init__.py").write_text(
-        "raise ImportError('No module named matplotlib (blocked by the test)')\n")
+        "raise ImportError('No module named matplotlib (blocked by the test)')\n"
+    )
     env = client_env()
     env["PYTHONPATH"] = f"{blocker}:{REPO_ROOT}"
-    proc = subprocess.run([sys.executable, "-m", "clients.admin_cli", "--connect",
-                           "tcp/127.0.0.1:1", "plot", "x", "-o", str(tmp_path / "o")],
-                          capture_output=True, text=True, env=env, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "clients.admin_cli",
+            "--connect",
+            "tcp/127.0.0.1:1",
+            "plot",
+            "x",
+            "-o",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert "pip install 'fnc-service[plot]'" in proc.stderr
     assert not (tmp_path / "o").exists()
@@ -157,9 +194,13 @@ def test_fnc_plot_without_matplotlib_names_the_extra(tmp_path):
 
 def test_feature_names_are_checked_reported_and_kept_across_a_restart(daemon):
     with AdminClient(connect=daemon.endpoint) as admin:
-        for bad, what in ((["a"], "expected 2 names"), (["a", "a"], "distinct"),
-                          (["a", ""], "non-empty"), (["a", 3], "feature_names"),
-                          ("ab", "feature_names")):
+        for bad, what in (
+            (["a"], "expected 2 names"),
+            (["a", "a"], "distinct"),
+            (["a", ""], "non-empty"),
+            (["a", 3], "feature_names"),
+            ("ab", "feature_names"),
+        ):
             with pytest.raises(InvalidError, match=what):
                 admin.create("x", n_features=2, n_actions=1, feature_names=bad)
         assert admin.list() == []  # nothing was created by a refused create

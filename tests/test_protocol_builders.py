@@ -8,10 +8,13 @@ from protocol import messages
 from protocol.errors import InvalidError
 
 
-@pytest.mark.parametrize("build", [
-    lambda: messages.step_to_wire(3, [0.5], [1.0], writer="w1"),
-    lambda: messages.reward_to_wire(0, 1.0, writer="w1"),
-])
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda: messages.step_to_wire(3, [0.5], [1.0], writer="w1"),
+        lambda: messages.reward_to_wire(0, 1.0, writer="w1"),
+    ],
+)
 def test_a_writer_without_n_is_refused_naming_both(build):
     with pytest.raises(InvalidError, match="'writer' and 'n' go together"):
         build()

@@ -14,55 +14,161 @@ import pytest
 
 PROTOCOL_NAMES = {
     "protocol": {
-        "PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
-        "codec", "errors", "keys", "messages", "replies", "version",
-        "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
-        "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
-        "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
-        "UnavailableError", "RemoteError", "error_to_wire", "error_from_wire",
+        "PROTOCOL_VERSION",
+        "PROTOCOL_MINOR",
+        "PROTOCOL_REVISION",
+        "ProtocolVersionError",
+        "codec",
+        "errors",
+        "keys",
+        "messages",
+        "replies",
+        "version",
+        "FncError",
+        "InvalidError",
+        "DimensionError",
+        "ValueRangeError",
+        "FieldTypeError",
+        "SnapshotError",
+        "TooLargeError",
+        "NotFoundError",
+        "ExistsError",
+        "NotReadyError",
+        "StorageError",
+        "GapError",
+        "ConflictError",
+        "UnreachableError",
+        "DeliveryError",
+        "UnavailableError",
+        "RemoteError",
+        "error_to_wire",
+        "error_from_wire",
     },
     "protocol.errors": {
-        "FncError", "InvalidError", "DimensionError", "ValueRangeError", "FieldTypeError",
-        "SnapshotError", "TooLargeError", "NotFoundError", "ExistsError", "NotReadyError",
-        "StorageError", "GapError", "ConflictError", "UnreachableError", "DeliveryError",
-        "UnavailableError", "RemoteError", "error_to_wire", "error_from_wire",
+        "FncError",
+        "InvalidError",
+        "DimensionError",
+        "ValueRangeError",
+        "FieldTypeError",
+        "SnapshotError",
+        "TooLargeError",
+        "NotFoundError",
+        "ExistsError",
+        "NotReadyError",
+        "StorageError",
+        "GapError",
+        "ConflictError",
+        "UnreachableError",
+        "DeliveryError",
+        "UnavailableError",
+        "RemoteError",
+        "error_to_wire",
+        "error_from_wire",
     },
     "protocol.version": {
-        "PROTOCOL_VERSION", "PROTOCOL_MINOR", "PROTOCOL_REVISION", "ProtocolVersionError",
-        "parse_revision", "check_revision",
+        "PROTOCOL_VERSION",
+        "PROTOCOL_MINOR",
+        "PROTOCOL_REVISION",
+        "ProtocolVersionError",
+        "parse_revision",
+        "check_revision",
     },
     "protocol.codec": {"DEFAULT_MAX_PAYLOAD", "encode", "decode", "decode_map"},
     "protocol.keys": {
-        "DEFAULT_PREFIX", "NAME_PATTERN", "INSTANCE_TOPICS", "ADMIN_OPS", "validate_name",
-        "validate_prefix", "step", "reward", "predict", "info", "events", "admin", "admin_any",
-        "live_service", "live_instance", "live_all", "live_services", "service_events",
+        "DEFAULT_PREFIX",
+        "NAME_PATTERN",
+        "INSTANCE_TOPICS",
+        "ADMIN_OPS",
+        "validate_name",
+        "validate_prefix",
+        "step",
+        "reward",
+        "predict",
+        "info",
+        "events",
+        "admin",
+        "admin_any",
+        "live_service",
+        "live_instance",
+        "live_all",
+        "live_services",
+        "service_events",
         "instance_wildcard",
         "parse_instance_key",
     },
     "protocol.messages": {
-        "Step", "CheckedStep", "Reward", "WRITER_PATTERN", "parse_stream", "parse_info",
-        "PredictRequest", "Event", "parse_step", "parse_reward",
-        "parse_predict", "parse_event", "check_step", "check_predict", "step_to_wire",
-        "reward_to_wire", "predict_to_wire", "prediction_to_wire", "event_to_wire",
+        "Step",
+        "CheckedStep",
+        "Reward",
+        "WRITER_PATTERN",
+        "parse_stream",
+        "parse_info",
+        "PredictRequest",
+        "Event",
+        "parse_step",
+        "parse_reward",
+        "parse_predict",
+        "parse_event",
+        "check_step",
+        "check_predict",
+        "step_to_wire",
+        "reward_to_wire",
+        "predict_to_wire",
+        "prediction_to_wire",
+        "event_to_wire",
     },
     "protocol.replies": {
-        "Prediction", "parse_prediction", "protocol_from_reply", "Durability", "dims_from_info",
-        "last_seq_from_info", "durability_from_info", "durability_from_event",
-        "feedback_count_from_info", "refused_step_seq", "storage_refusal", "storage_recovered",
-        "step_gap", "stream_writer", "conflict_for", "feedback_stream_from_info",
+        "Prediction",
+        "parse_prediction",
+        "protocol_from_reply",
+        "Durability",
+        "dims_from_info",
+        "last_seq_from_info",
+        "durability_from_info",
+        "durability_from_event",
+        "feedback_count_from_info",
+        "refused_step_seq",
+        "storage_refusal",
+        "storage_recovered",
+        "step_gap",
+        "stream_writer",
+        "conflict_for",
+        "feedback_stream_from_info",
     },
     "protocol.validate": {
-        "unit_vector", "binary_vector", "reward_vector", "finite_number", "whole_number",
-        "SEQ_MAX", "seq_number",
+        "unit_vector",
+        "binary_vector",
+        "reward_vector",
+        "finite_number",
+        "whole_number",
+        "SEQ_MAX",
+        "seq_number",
     },
 }
 
 MODEL_NAMES = {"Cartographer", "Prediction", "DEFAULT_TRACE_FLOOR", "SNAPSHOT_VERSION"}
 CARTOGRAPHER_MEMBERS = {
-    "observe", "predict", "act", "feedback", "to_bytes", "from_bytes",
-    "like_naive_cartographer", "n_features", "n_actions", "n_rewards", "params", "steps",
-    "nbytes", "trace", "feedback_trace", "feature_trace_ref", "naive_cartographer_options",
-    "end_episode", "state", "from_state", "predict_valid",
+    "observe",
+    "predict",
+    "act",
+    "feedback",
+    "to_bytes",
+    "from_bytes",
+    "like_naive_cartographer",
+    "n_features",
+    "n_actions",
+    "n_rewards",
+    "params",
+    "steps",
+    "nbytes",
+    "trace",
+    "feedback_trace",
+    "feature_trace_ref",
+    "naive_cartographer_options",
+    "end_episode",
+    "state",
+    "from_state",
+    "predict_valid",
 }
 
 
@@ -96,8 +202,12 @@ def test_cartographer_options_are_keyword_only_with_the_documented_defaults():
     params = inspect.signature(Cartographer).parameters
     for name in ("n_features", "n_actions", "n_rewards"):
         assert name in params
-    documented = {"feature_memory": 0.0, "trace_memory": 0.0, "learning_rate": 0.02,
-                  "reward_boost": True}
+    documented = {
+        "feature_memory": 0.0,
+        "trace_memory": 0.0,
+        "learning_rate": 0.02,
+        "reward_boost": True,
+    }
     for name, default in documented.items():
         assert params[name].kind is inspect.Parameter.KEYWORD_ONLY, name
         assert params[name].default == default, name
@@ -109,10 +219,15 @@ def test_naive_preset_has_the_libraries_signature():
 
     params = inspect.signature(Cartographer.like_naive_cartographer).parameters
     assert list(params)[:2] == ["n_sensors", "n_actions"]
-    assert {k: params[k].default for k in
-            ("n_rewards", "feature_decay_rate", "trace_decay_rate", "reward_update_rate")} == {
-        "n_rewards": 1, "feature_decay_rate": 1.0, "trace_decay_rate": 0.3,
-        "reward_update_rate": 0.01}
+    assert {
+        k: params[k].default
+        for k in ("n_rewards", "feature_decay_rate", "trace_decay_rate", "reward_update_rate")
+    } == {
+        "n_rewards": 1,
+        "feature_decay_rate": 1.0,
+        "trace_decay_rate": 0.3,
+        "reward_update_rate": 0.01,
+    }
 
 
 def test_prediction_carries_the_three_arrays():
@@ -130,21 +245,25 @@ def test_one_prediction_class_for_the_model_the_wire_and_the_clients():
 
     assert Prediction is replies.Prediction is clients.Prediction
     p = Cartographer(n_features=3, n_actions=2, n_rewards=1).predict([1.0, 0.0, 0.5])
-    back = replies.parse_prediction(messages.prediction_to_wire(7, p.rewards, p.uncertainties,
-                                                                p.outcomes))
+    back = replies.parse_prediction(
+        messages.prediction_to_wire(7, p.rewards, p.uncertainties, p.outcomes)
+    )
     assert back.seq == 7 and (back.n_actions, back.do_nothing, back.average) == (2, 2, 3)
     for field in ("rewards", "uncertainties", "outcomes"):
         assert getattr(back, field).tobytes() == getattr(p, field).tobytes()
 
 
-@pytest.mark.parametrize("reply, what", [
-    ([], "expected a map"),
-    ({"rewards": [0.0, 0.0, 0.0]}, "uncertainties"),
-    ({"rewards": [0.0, 0.0], "uncertainties": [0.0, 0.0, 0.0]}, "N\\+2"),
-    ({"rewards": ["x", 0, 0], "uncertainties": [0.0, 0.0, 0.0]}, "not numeric"),
-    ({"rewards": [0.0] * 3, "uncertainties": [0.0] * 3, "outcomes": [[0.0]]}, "rows"),
-    ({"rewards": [0.0] * 3, "uncertainties": [0.0] * 3, "seq": True}, "seq"),
-])
+@pytest.mark.parametrize(
+    "reply, what",
+    [
+        ([], "expected a map"),
+        ({"rewards": [0.0, 0.0, 0.0]}, "uncertainties"),
+        ({"rewards": [0.0, 0.0], "uncertainties": [0.0, 0.0, 0.0]}, "N\\+2"),
+        ({"rewards": ["x", 0, 0], "uncertainties": [0.0, 0.0, 0.0]}, "not numeric"),
+        ({"rewards": [0.0] * 3, "uncertainties": [0.0] * 3, "outcomes": [[0.0]]}, "rows"),
+        ({"rewards": [0.0] * 3, "uncertainties": [0.0] * 3, "seq": True}, "seq"),
+    ],
+)
 def test_a_malformed_predict_reply_is_refused_naming_the_field(reply, what):
     from protocol import replies
     from protocol.errors import RemoteError

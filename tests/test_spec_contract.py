@@ -14,27 +14,40 @@ from fnc_service.model import Cartographer
 from protocol import codec, keys, replies
 from protocol.errors import InvalidError
 
-_CREATE_FIELDS = ("n_features", "n_actions", "n_rewards", "reward_names", "feature_names",
-                  "params", "preset")
+_CREATE_FIELDS = (
+    "n_features",
+    "n_actions",
+    "n_rewards",
+    "reward_names",
+    "feature_names",
+    "params",
+    "preset",
+)
 
 
 def _steps(session: zenoh.Session, name: str) -> None:
     pub = step_publisher(session, name)
     for seq, s in enumerate(([1.0, 0.0, 0.3], [0.0, 1.0, 0.6], [0.5, 0.5, 0.0])):
-        pub.put(codec.encode({"seq": seq, "sensors": s, "rewards": [float(seq)],
-                              "actions": [seq % 2, 1]}))
+        pub.put(
+            codec.encode(
+                {"seq": seq, "sensors": s, "rewards": [float(seq)], "actions": [seq % 2, 1]}
+            )
+        )
     wait_for_seq(session, name, 2)
 
 
-@pytest.mark.parametrize("create", [
-    {"preset": "naive-cartographer", "params": {"trace_decay_rate": 0.4}},
-    {"preset": "naive-cartographer"},
-    {"params": {"trace_memory": 0.4, "reward_boost": True, "storage": "sparse"}},
-], ids=["preset-with-params", "preset-defaults", "paper"])
+@pytest.mark.parametrize(
+    "create",
+    [
+        {"preset": "naive-cartographer", "params": {"trace_decay_rate": 0.4}},
+        {"preset": "naive-cartographer"},
+        {"params": {"trace_memory": 0.4, "reward_boost": True, "storage": "sparse"}},
+    ],
+    ids=["preset-with-params", "preset-defaults", "paper"],
+)
 def test_info_fed_back_to_create_makes_the_same_model(daemon, zsession, create):
     first = admin(zsession, "test", "create", name="a", n_features=3, n_actions=2, **create)
-    again = admin(zsession, "test", "create", name="b",
-                  **{k: first[k] for k in _CREATE_FIELDS})
+    again = admin(zsession, "test", "create", name="b", **{k: first[k] for k in _CREATE_FIELDS})
     assert again["params"] == first["params"]
     assert again["preset"] == first["preset"]
     for name in ("a", "b"):
@@ -43,10 +56,20 @@ def test_info_fed_back_to_create_makes_the_same_model(daemon, zsession, create):
 
 
 def test_preset_info_params_are_its_keywords_with_their_defaults(daemon, zsession):
-    got = admin(zsession, "test", "create", name="a", n_features=2, n_actions=1,
-                preset="naive-cartographer", params={"reward_update_rate": 0.25})
-    assert got["params"] == {**Cartographer.naive_cartographer_options(),
-                             "reward_update_rate": 0.25}
+    got = admin(
+        zsession,
+        "test",
+        "create",
+        name="a",
+        n_features=2,
+        n_actions=1,
+        preset="naive-cartographer",
+        params={"reward_update_rate": 0.25},
+    )
+    assert got["params"] == {
+        **Cartographer.naive_cartographer_options(),
+        "reward_update_rate": 0.25,
+    }
 
 
 def test_preset_keyword_errors_name_the_keyword_sent():
@@ -78,21 +101,32 @@ def test_info_and_list_carry_the_protocol_revision(daemon, zsession):
     major, minor = protocol.PROTOCOL_REVISION.split(".")
     assert (int(major), int(minor)) == (protocol.PROTOCOL_VERSION, protocol.PROTOCOL_MINOR)
     with PlannerClient("a", config=daemon.client_config()) as planner:
-        assert replies.protocol_from_reply(planner.info()) == (protocol.PROTOCOL_VERSION,
-                                                            protocol.PROTOCOL_MINOR)
+        assert replies.protocol_from_reply(planner.info()) == (
+            protocol.PROTOCOL_VERSION,
+            protocol.PROTOCOL_MINOR,
+        )
 
 
-_INFO = {"n_features": 2, "n_actions": 1, "n_rewards": 1, "seq": None, "durable_seq": None,
-         "counters": {"feedback": 0}, "feedback_stream": {"writer": "w", "next": 0,
-                                                          "durable": 0}}
+_INFO = {
+    "n_features": 2,
+    "n_actions": 1,
+    "n_rewards": 1,
+    "seq": None,
+    "durable_seq": None,
+    "counters": {"feedback": 0},
+    "feedback_stream": {"writer": "w", "next": 0, "durable": 0},
+}
 
 
-@pytest.mark.parametrize("revision", [
-    f"{protocol.PROTOCOL_VERSION}.{protocol.PROTOCOL_MINOR}",
-    f"{protocol.PROTOCOL_VERSION}.{protocol.PROTOCOL_MINOR + 7}",
-    f"{protocol.PROTOCOL_VERSION}.0",
-    None,
-])
+@pytest.mark.parametrize(
+    "revision",
+    [
+        f"{protocol.PROTOCOL_VERSION}.{protocol.PROTOCOL_MINOR}",
+        f"{protocol.PROTOCOL_VERSION}.{protocol.PROTOCOL_MINOR + 7}",
+        f"{protocol.PROTOCOL_VERSION}.0",
+        None,
+    ],
+)
 def test_clients_use_a_reply_of_their_major_revision(revision):
     reply = dict(_INFO) if revision is None else {**_INFO, "protocol": revision}
     assert replies.dims_from_info(reply) == (2, 1, 1)
@@ -102,13 +136,19 @@ def test_clients_use_a_reply_of_their_major_revision(revision):
     assert replies.feedback_stream_from_info(reply, "w") == (0, 0, 0)
 
 
-@pytest.mark.parametrize("revision", [
-    f"{protocol.PROTOCOL_VERSION + 1}.0", "0.9", "1", "1.x", "v1.1", 1.1, 2, "", " 1.1"])
+@pytest.mark.parametrize(
+    "revision",
+    [f"{protocol.PROTOCOL_VERSION + 1}.0", "0.9", "1", "1.x", "v1.1", 1.1, 2, "", " 1.1"],
+)
 def test_clients_refuse_a_reply_of_another_major_or_malformed_revision(revision):
     reply = {**_INFO, "protocol": revision}
-    readers = (replies.dims_from_info, replies.last_seq_from_info,
-               replies.durability_from_info, replies.feedback_count_from_info,
-               lambda r: replies.feedback_stream_from_info(r, "w"))
+    readers = (
+        replies.dims_from_info,
+        replies.last_seq_from_info,
+        replies.durability_from_info,
+        replies.feedback_count_from_info,
+        lambda r: replies.feedback_stream_from_info(r, "w"),
+    )
     for read in readers:
         with pytest.raises(protocol.ProtocolVersionError, match="protocol") as err:
             read(reply)
@@ -117,21 +157,46 @@ def test_clients_refuse_a_reply_of_another_major_or_malformed_revision(revision)
 
 def test_nil_fields_mean_absent(daemon, zsession):
     """SPEC 1: an optional field set to nil is the field left out."""
-    created = admin(zsession, "test", "create", name="a", n_features=2, n_actions=1,
-                    reward_names=None, preset=None, max_model_bytes=None)
+    created = admin(
+        zsession,
+        "test",
+        "create",
+        name="a",
+        n_features=2,
+        n_actions=1,
+        reward_names=None,
+        preset=None,
+        max_model_bytes=None,
+    )
     assert created["reward_names"] == ["0"] and created["preset"] is None
     pub = step_publisher(zsession, "a")
-    pub.put(codec.encode({"seq": 0, "sensors": [1.0, 0.0], "rewards": None, "actions": None,
-                          "writer": None, "n": None}))
+    pub.put(
+        codec.encode(
+            {
+                "seq": 0,
+                "sensors": [1.0, 0.0],
+                "rewards": None,
+                "actions": None,
+                "writer": None,
+                "n": None,
+            }
+        )
+    )
     pub.put(codec.encode({"seq": 0, "sensors": None, "rewards": None, "actions": [1]}))
     wait_for_seq(zsession, "a", 0)
     rewards = zsession.declare_publisher(keys.reward("a"))
-    rewards.put(codec.encode({"channel": 0, "value": 1.0, "source": None, "writer": None,
-                              "n": None, "at_seq": None}))
+    rewards.put(
+        codec.encode(
+            {"channel": 0, "value": 1.0, "source": None, "writer": None, "n": None, "at_seq": None}
+        )
+    )
     wait_until(lambda: info(zsession, "a")["counters"]["feedback"] == 1, what="reward")
     got = info(zsession, "a")
-    assert (got["pending"], got["counters"]["actions"], got["counters"]["rejected"]) == \
-        (False, 1, 0)
+    assert (got["pending"], got["counters"]["actions"], got["counters"]["rejected"]) == (
+        False,
+        1,
+        0,
+    )
     assert got["writer"] is None
     nil = {"sensors": None, "min_seq": None, "outcomes": None, "timeout_ms": None}
     assert query(zsession, keys.predict("a"), nil) == query(zsession, keys.predict("a"), {})
@@ -153,25 +218,37 @@ def test_clients_refuse_a_service_of_another_major(daemon, zsession):
     from clients.feedback import FeedbackClient
 
     other = f"{protocol.PROTOCOL_VERSION + 1}.0"
-    body = {**_INFO, "service": "v2svc", "protocol": other, "name": "v2", "pending": False,
-            "next_n": 0}
+    body = {
+        **_INFO,
+        "service": "v2svc",
+        "protocol": other,
+        "name": "v2",
+        "pending": False,
+        "next_n": 0,
+    }
 
     def answer(query: zenoh.Query) -> None:
         query.reply(str(query.key_expr), codec.encode(body))
 
     def answer_list(query: zenoh.Query) -> None:
-        query.reply(str(query.key_expr), codec.encode(
-            {"service": "v2svc", "prefix": "fnc", "protocol": other, "instances": []}))
+        query.reply(
+            str(query.key_expr),
+            codec.encode({"service": "v2svc", "prefix": "fnc", "protocol": other, "instances": []}),
+        )
 
     with zenoh.open(daemon.client_config()) as fake:
         q1 = fake.declare_queryable(keys.info("v2"), answer)
         q2 = fake.declare_queryable(keys.admin("v2svc", "list"), answer_list)
         token = fake.liveliness().declare_token(keys.live_service("v2svc"))  # found by fnc list
         try:
-            wait_until(lambda: any(r.ok is not None for r in zsession.get(
-                keys.info("v2"), timeout=1.0)), what="the fake service's queryable")
-            with PlannerClient("v2", config=daemon.client_config()) as planner, \
-                    pytest.raises(protocol.ProtocolVersionError, match=other):
+            wait_until(
+                lambda: any(r.ok is not None for r in zsession.get(keys.info("v2"), timeout=1.0)),
+                what="the fake service's queryable",
+            )
+            with (
+                PlannerClient("v2", config=daemon.client_config()) as planner,
+                pytest.raises(protocol.ProtocolVersionError, match=other),
+            ):
                 planner.info()
             with pytest.raises(protocol.ProtocolVersionError, match=other):
                 AgentClient("v2", connect=daemon.endpoint).close()
@@ -183,8 +260,10 @@ def test_clients_refuse_a_service_of_another_major(daemon, zsession):
                 with pytest.raises(protocol.ProtocolVersionError, match=other):
                     adm.list()
             with AdminClient(config=daemon.client_config(), service="test") as adm:
-                assert adm.create("a", n_features=2, n_actions=1)["protocol"] == \
-                    protocol.PROTOCOL_REVISION
+                assert (
+                    adm.create("a", n_features=2, n_actions=1)["protocol"]
+                    == protocol.PROTOCOL_REVISION
+                )
                 assert [i["name"] for i in adm.list()] == ["a"]
         finally:
             q1.undeclare()

@@ -27,14 +27,22 @@ def _example() -> dict:
 
 def _state(m: Cartographer) -> dict:
     M, n2 = m.n_features, m.n_actions + 2
-    return {"f": m._f.tolist(), "X": m._x.reshape(M, n2).tolist(),
-            "occ": m._occ.reshape(M, n2).tolist(), "Q": m._q.reshape(-1, M, n2)[0].tolist(),
-            "T": m._t._a.reshape(M, n2, M).tolist()}
+    return {
+        "f": m._f.tolist(),
+        "X": m._x.reshape(M, n2).tolist(),
+        "occ": m._occ.reshape(M, n2).tolist(),
+        "Q": m._q.reshape(-1, M, n2)[0].tolist(),
+        "T": m._t._a.reshape(M, n2, M).tolist(),
+    }
 
 
 def _reply(p, seq) -> dict:
-    return {"seq": seq, "rewards": p.rewards.tolist(), "uncertainties": p.uncertainties.tolist(),
-            "outcomes": p.outcomes.tolist()}
+    return {
+        "seq": seq,
+        "rewards": p.rewards.tolist(),
+        "uncertainties": p.uncertainties.tolist(),
+        "outcomes": p.outcomes.tolist(),
+    }
 
 
 def test_the_worked_example_is_what_the_model_computes():
@@ -91,8 +99,9 @@ def test_the_worked_example_is_what_a_daemon_answers(daemon, zsession):
                 np.testing.assert_array_equal(got[key], entry["reply"][key])
         else:
             r = entry["reward"]
-            rewards.put(codec.encode(reward_to_wire(r["channel"], r["value"],
-                                                    at_seq=r.get("at_seq"))))
+            rewards.put(
+                codec.encode(reward_to_wire(r["channel"], r["value"], at_seq=r.get("at_seq")))
+            )
             want["feedback"] += 1
             wait_until(reached, what=f"{r} applied")
 
@@ -216,25 +225,46 @@ class SpecModel:
         return {"rewards": rewards, "uncertainties": unc, "outcomes": outcomes}
 
 
-@pytest.mark.parametrize("create", [
-    {},
-    {"params": {"trace_floor": 0.0, "feature_memory": 0.6}},
-    {"params": {"reward_boost": True, "transition_threshold": 0.2, "outcome_threshold": 0.3,
-                "feature_memory": 0.4, "trace_memory": 0.8, "learning_rate": 0.2}},
-    {"params": {"reward_aggregation": "max", "uncertainty_before_first_act": "zero",
-                "storage": "sparse", "trace_floor": 0.05, "feature_memory": 0.5}},
-    {"preset": "naive-cartographer"},
-    {"preset": "naive-cartographer", "params": {"feature_decay_rate": 0.3,
-                                                "reward_update_rate": 0.7,
-                                                "storage": "sparse"}},
-], ids=["paper", "exact", "boost-thresholds", "max-zero-sparse", "preset", "preset-tuned"])
+@pytest.mark.parametrize(
+    "create",
+    [
+        {},
+        {"params": {"trace_floor": 0.0, "feature_memory": 0.6}},
+        {
+            "params": {
+                "reward_boost": True,
+                "transition_threshold": 0.2,
+                "outcome_threshold": 0.3,
+                "feature_memory": 0.4,
+                "trace_memory": 0.8,
+                "learning_rate": 0.2,
+            }
+        },
+        {
+            "params": {
+                "reward_aggregation": "max",
+                "uncertainty_before_first_act": "zero",
+                "storage": "sparse",
+                "trace_floor": 0.05,
+                "feature_memory": 0.5,
+            }
+        },
+        {"preset": "naive-cartographer"},
+        {
+            "preset": "naive-cartographer",
+            "params": {"feature_decay_rate": 0.3, "reward_update_rate": 0.7, "storage": "sparse"},
+        },
+    ],
+    ids=["paper", "exact", "boost-thresholds", "max-zero-sparse", "preset", "preset-tuned"],
+)
 def test_section_15_as_written_agrees_with_the_service_to_the_bit(create):
     from fnc_service.daemon.config import InstanceSpec
     from fnc_service.daemon.instance import build_model
 
     M, N, K = 4, 2, 2
-    spec = InstanceSpec.model_validate({"name": "x", "n_features": M, "n_actions": N,
-                                        "n_rewards": K, **create})
+    spec = InstanceSpec.model_validate(
+        {"name": "x", "n_features": M, "n_actions": N, "n_rewards": K, **create}
+    )
     model = build_model(spec)
     ref = SpecModel(M, N, K, model.params)
     rng = np.random.default_rng(15)

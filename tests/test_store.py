@@ -59,8 +59,13 @@ def test_snapshot_and_journal_roundtrip_through_a_new_store(tmp_path):
     assert info["generation"] == 1 and abs(info["time"] - time.time()) < 60
     rec = reopen(tmp_path / "a")
     assert rec.blob == b"model-at-4"
-    assert rec.meta == {"n_features": 4, "names": ["r"], "seq": 4, "time": info["time"],
-                        "generation": 1}
+    assert rec.meta == {
+        "n_features": 4,
+        "names": ["r"],
+        "seq": 4,
+        "time": info["time"],
+        "generation": 1,
+    }
     assert rec.records == [step(5), {"kind": "feedback", "channel": 0, "value": -1.0}]
     assert rec.warnings == [] and rec.generation == 1 and not rec.lost
 
@@ -101,8 +106,17 @@ def test_recover_twice_gives_the_same_state_and_appends_continue(tmp_path):
 
 
 def test_values_of_every_msgpack_type_survive(tmp_path):
-    record = {"seq": 3, "f": 0.1, "n": None, "b": True, "s": "é", "bin": b"\x00\xff",
-              "nested": {"x": [1, [2, 3]]}, "big": 2**63 - 1, "neg": -5}
+    record = {
+        "seq": 3,
+        "f": 0.1,
+        "n": None,
+        "b": True,
+        "s": "é",
+        "bin": b"\x00\xff",
+        "nested": {"x": [1, [2, 3]]},
+        "big": 2**63 - 1,
+        "neg": -5,
+    }
     s = InstanceStore(tmp_path / "a")
     s.append(record)
     s.close()
@@ -125,8 +139,7 @@ def test_only_the_last_k_snapshots_and_the_journal_they_need_are_kept(tmp_path, 
     kept = list(range(7 - keep, 7))
     # journal-7 is the next segment, created ahead so the next cut() does no disk I/O.
     assert names(tmp_path / "a") == sorted(
-        [f"snapshot-{g:010d}.fncs" for g in kept]
-        + [f"journal-{g:010d}.fncj" for g in kept + [7]]
+        [f"snapshot-{g:010d}.fncs" for g in kept] + [f"journal-{g:010d}.fncj" for g in kept + [7]]
     )
     rec = reopen(tmp_path / "a")
     assert rec.blob == b"state-17" and rec.records == [step(18)]
@@ -252,8 +265,14 @@ def test_concurrent_appends_and_snapshots_lose_and_repeat_nothing(tmp_path):
 # --------------------------------------------------------------------- bad arguments
 @pytest.mark.parametrize(
     "options",
-    [{"keep": 0}, {"keep": 1.5}, {"fsync": "sometimes"}, {"fsync_interval_ms": 0},
-     {"fsync_interval_ms": float("nan")}, {"fsync_interval_ms": "50"}],
+    [
+        {"keep": 0},
+        {"keep": 1.5},
+        {"fsync": "sometimes"},
+        {"fsync_interval_ms": 0},
+        {"fsync_interval_ms": float("nan")},
+        {"fsync_interval_ms": "50"},
+    ],
 )
 def test_bad_options_are_rejected_with_their_name(tmp_path, options):
     with pytest.raises(ValueError, match=next(iter(options))):
@@ -339,7 +358,7 @@ def test_a_late_delete_leaves_a_newer_instance_of_the_same_name_alone(tmp_path):
     old.append(step(0))
     old.save_snapshot(b"old", seq=0, meta={})
     os.rename(tmp_path / "a", tmp_path / "gone")  # the old directory, moved away
-    new = InstanceStore(tmp_path / "a")             # a newer instance of that name
+    new = InstanceStore(tmp_path / "a")  # a newer instance of that name
     new.append(step(5))
     new.save_snapshot(b"new", seq=5, meta={})
     before = names(tmp_path / "a")
@@ -354,8 +373,13 @@ def test_files_of_any_generation_width_are_ours_and_others_are_left_alone(tmp_pa
     s.recover()
     s.close()
     d = tmp_path / "a"
-    strays = ["snapshot-9999999999.fncs.orig", "journal-0000000001.fncj.bak", "notes.tmp",
-              "snapshot-00000000002.fncs", "journal-99999999999999999999999.fncj"]
+    strays = [
+        "snapshot-9999999999.fncs.orig",
+        "journal-0000000001.fncj.bak",
+        "notes.tmp",
+        "snapshot-00000000002.fncs",
+        "journal-99999999999999999999999.fncj",
+    ]
     for name in strays:
         (d / name).write_bytes(b"not ours")
     s = InstanceStore(d, keep=1)
@@ -414,8 +438,13 @@ def test_snapshot_file_format_is_the_documented_one(tmp_path):
     magic, version, flags, gen, previous = struct.unpack_from("<4sHHQq", data, 0)
     assert (magic, version, flags, gen, previous) == (b"FNCS", framing.FILE_VERSION, 0, 1, -1)
     meta, *pieces = _records(data, 24)
-    assert msgpack.unpackb(meta) == {"k": "v", "seq": 2, "time": info["time"],
-                                     "generation": 1, "blob_bytes": 4}
+    assert msgpack.unpackb(meta) == {
+        "k": "v",
+        "seq": 2,
+        "time": info["time"],
+        "generation": 1,
+        "blob_bytes": 4,
+    }
     assert pieces == [b"BLOB"] and len(data) == info["bytes"]
 
 
@@ -444,17 +473,21 @@ def _write_v1_snapshot(path: Path, gen: int, meta: dict, blob: bytes) -> None:
 def test_version_1_snapshots_are_still_read_and_checked(tmp_path):
     d = tmp_path / "a"
     d.mkdir()
-    _write_v1_snapshot(d / "snapshot-0000000001.fncs", 1,
-                       {"k": "v", "seq": 4, "time": 1.5, "generation": 1}, b"OLD ONE")
-    _write_v1_snapshot(d / "snapshot-0000000002.fncs", 2,
-                       {"seq": 9, "time": 2.5, "generation": 2}, b"OLD TWO")
+    _write_v1_snapshot(
+        d / "snapshot-0000000001.fncs",
+        1,
+        {"k": "v", "seq": 4, "time": 1.5, "generation": 1},
+        b"OLD ONE",
+    )
+    _write_v1_snapshot(
+        d / "snapshot-0000000002.fncs", 2, {"seq": 9, "time": 2.5, "generation": 2}, b"OLD TWO"
+    )
     bad = bytearray((d / "snapshot-0000000002.fncs").read_bytes())
     bad[30] ^= 0x40
     (d / "snapshot-0000000002.fncs").write_bytes(bytes(bad))
     s = InstanceStore(d)
     rec = s.recover()
-    assert rec.blob == b"OLD ONE" and rec.meta == {"k": "v", "seq": 4, "time": 1.5,
-                                                   "generation": 1}
+    assert rec.blob == b"OLD ONE" and rec.meta == {"k": "v", "seq": 4, "time": 1.5, "generation": 1}
     assert any("snapshot-0000000002.fncs: checksum mismatch" in w for w in rec.warnings)
     assert s.durable_seq == 4
     info = s.save_snapshot(b"NEW", seq=5, meta={})  # written in the current version
@@ -463,8 +496,9 @@ def test_version_1_snapshots_are_still_read_and_checked(tmp_path):
     assert reopen(d).blob == b"NEW"
 
 
-@pytest.mark.parametrize("damage", ["cut_in_piece", "cut_at_record", "extra_record",
-                                    "previous", "flags"])
+@pytest.mark.parametrize(
+    "damage", ["cut_in_piece", "cut_at_record", "extra_record", "previous", "flags"]
+)
 def test_a_damaged_version_2_snapshot_is_refused_with_its_reason(tmp_path, damage):
     from fnc_service.storage.snapshots import SnapshotDamaged, read_snapshot
 
@@ -491,15 +525,31 @@ def test_a_damaged_version_2_snapshot_is_refused_with_its_reason(tmp_path, damag
 # ------------------------------------------------------------------------ public API
 def test_store_public_names_are_pinned():
     assert set(store.__all__) == {
-        "FSYNC_POLICIES", "FILE_VERSION", "Flusher", "InstanceStore", "Recovered",
-        "list_instances", "read_snapshot",
+        "FSYNC_POLICIES",
+        "FILE_VERSION",
+        "Flusher",
+        "InstanceStore",
+        "Recovered",
+        "list_instances",
+        "read_snapshot",
     }
     assert set(journal.__all__) >= {"encode_frame", "scan_segment", "MAX_RECORD_BYTES"}
     for module in (store, journal):
         for name in module.__all__:
             assert hasattr(module, name), name
-    members = {"append", "flush", "durable_seq", "durability", "recovered_completion",
-               "recover", "save_snapshot", "cut", "delete", "close", "error"}
+    members = {
+        "append",
+        "flush",
+        "durable_seq",
+        "durability",
+        "recovered_completion",
+        "recover",
+        "save_snapshot",
+        "cut",
+        "delete",
+        "close",
+        "error",
+    }
     assert members <= set(dir(InstanceStore))
 
 

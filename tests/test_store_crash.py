@@ -178,8 +178,10 @@ def test_a_torn_segment_header_from_a_crash_during_cut_is_rewritten(tmp_path):
         (lambda p: os.truncate(p, 10), "shorter than the header"),
         (lambda p: p.write_bytes(b""), "shorter than the header"),
         (lambda p: p.write_bytes(p.read_bytes() + b"x"), "trailing bytes"),
-        (lambda p: p.write_bytes(p.read_bytes()[:4] + b"\x03\x00" + p.read_bytes()[6:]),
-         "format version 3"),
+        (
+            lambda p: p.write_bytes(p.read_bytes()[:4] + b"\x03\x00" + p.read_bytes()[6:]),
+            "format version 3",
+        ),
     ],
     ids=["flip", "magic", "tail", "head", "empty", "trailing", "future"],
 )
@@ -353,13 +355,16 @@ _WRITER = textwrap.dedent(
 )
 
 
-@pytest.mark.parametrize("policy, kill_after", [("interval", 150), ("never", 400),
-                                                ("interval", 777), ("always", 60)])
+@pytest.mark.parametrize(
+    "policy, kill_after", [("interval", 150), ("never", 400), ("interval", 777), ("always", 60)]
+)
 def test_sigkill_mid_stream_loses_no_acknowledged_record(tmp_path, policy, kill_after):
     d = tmp_path / "a"
     proc = subprocess.Popen(
         [sys.executable, "-c", _WRITER, str(d), policy],
-        stdout=subprocess.PIPE, cwd=REPO, text=True,
+        stdout=subprocess.PIPE,
+        cwd=REPO,
+        text=True,
     )
     try:
         acked = -1
@@ -386,8 +391,9 @@ def test_sigkill_mid_stream_loses_no_acknowledged_record(tmp_path, policy, kill_
     # fatal signal is pending), so a torn tail is expected; the segment made in advance
     # for the next snapshot then lies after the damage and is set aside ("not replayed").
     # Neither may cost an acknowledged record, which the two assertions above check.
-    assert all("torn" in w or "temporary" in w or "not replayed" in w
-               for w in rec.warnings), rec.warnings
+    assert all("torn" in w or "temporary" in w or "not replayed" in w for w in rec.warnings), (
+        rec.warnings
+    )
 
 
 @settings(max_examples=80, deadline=None)

@@ -52,8 +52,7 @@ def test_a_step_observed_and_completed_in_one_record_is_completed_once_fsynced(t
     s.close()
 
 
-def test_an_act_only_completion_at_the_tail_is_fsynced_without_waiting_for_the_interval(
-        tmp_path):
+def test_an_act_only_completion_at_the_tail_is_fsynced_without_waiting_for_the_interval(tmp_path):
     s = InstanceStore(tmp_path / "a", fsync="interval", fsync_interval_ms=60_000)
     s.append(observe(3))
     s.flush()
@@ -150,8 +149,10 @@ def test_a_shared_flusher_serves_many_stores_with_one_thread(tmp_path):
     before = set(flusher_threads())
     flusher = Flusher()
     flusher.start()
-    stores = [InstanceStore(tmp_path / f"s{i}", fsync="interval", fsync_interval_ms=10,
-                            flusher=flusher) for i in range(5)]
+    stores = [
+        InstanceStore(tmp_path / f"s{i}", fsync="interval", fsync_interval_ms=10, flusher=flusher)
+        for i in range(5)
+    ]
     for i, s in enumerate(stores):
         s.append(observe(i))
     assert wait_for(lambda: [s.durable_seq for s in stores] == [0, 1, 2, 3, 4])
@@ -167,8 +168,7 @@ def test_a_shared_flusher_serves_many_stores_with_one_thread(tmp_path):
 def test_stopping_a_flusher_runs_what_was_still_scheduled(tmp_path):
     flusher = Flusher()
     flusher.start()
-    s = InstanceStore(tmp_path / "a", fsync="interval", fsync_interval_ms=60_000,
-                      flusher=flusher)
+    s = InstanceStore(tmp_path / "a", fsync="interval", fsync_interval_ms=60_000, flusher=flusher)
     s.append(observe(7))
     assert s.durable_seq is None
     flusher.stop()
@@ -192,9 +192,11 @@ def test_the_registry_starts_its_flusher_and_close_stops_it(tmp_path):
 
 def test_recovery_does_not_import_the_store():
     """No import cycle: recovery returns a value that the store applies."""
-    code = ("import sys, fnc_service.storage.recovery as r; "
-            "assert 'fnc_service.storage.store' not in sys.modules; "
-            "assert r.Recovered.__module__ == 'fnc_service.storage.recovery'")
+    code = (
+        "import sys, fnc_service.storage.recovery as r; "
+        "assert 'fnc_service.storage.store' not in sys.modules; "
+        "assert r.Recovered.__module__ == 'fnc_service.storage.recovery'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -209,7 +211,7 @@ def test_the_daemon_reports_an_act_only_completion_durable_under_a_long_interval
     from protocol.messages import step_to_wire
 
     cfg = tmp_path / "slow-fsync.toml"
-    cfg.write_text("[journal]\nfsync = \"interval\"\nfsync_interval_ms = 60000\n")
+    cfg.write_text('[journal]\nfsync = "interval"\nfsync_interval_ms = 60000\n')
     d = start_daemon(tmp_path / "data", config_file=cfg)
     try:
         with zenoh.open(d.client_config()) as s:
@@ -223,8 +225,14 @@ def test_the_daemon_reports_an_act_only_completion_durable_under_a_long_interval
                 assert info(s, "a")["durable_seq"] is None
                 pub.put(codec.encode(step_to_wire(0, actions=[1, 0])))
                 t0 = time.monotonic()
-                ev.wait_for(lambda e: e["kind"] == "durable" and e["durable_seq"] == 0
-                            and e["durable_completed"] is True, timeout=5)
+                ev.wait_for(
+                    lambda e: (
+                        e["kind"] == "durable"
+                        and e["durable_seq"] == 0
+                        and e["durable_completed"] is True
+                    ),
+                    timeout=5,
+                )
                 assert time.monotonic() - t0 < 2.0
     finally:
         d.stop()

@@ -23,8 +23,7 @@ FIXTURE = Path(__file__).parent / "fixtures" / "datadir-v1"
 
 
 def _reference() -> Cartographer:
-    model = Cartographer(n_features=v1_datadir.M, n_actions=v1_datadir.N,
-                         n_rewards=v1_datadir.K)
+    model = Cartographer(n_features=v1_datadir.M, n_actions=v1_datadir.N, n_rewards=v1_datadir.K)
     for _seq, s, r, a in v1_datadir.trace():
         if s is not None:
             model.observe(np.array(s), r)

@@ -49,8 +49,10 @@ def _seconds_until_admitted(setup: SecureSetup, t0: float, bound: float) -> floa
             return elapsed
         elapsed = time.perf_counter() - t0
         if elapsed > bound:
-            pytest.fail(f"no session {elapsed:.1f} s after a burst of {K} garbage connections "
-                        f"({len(errors)} failed opens, last: {errors[-1]})")
+            pytest.fail(
+                f"no session {elapsed:.1f} s after a burst of {K} garbage connections "
+                f"({len(errors)} failed opens, last: {errors[-1]})"
+            )
 
 
 def _kept_out(tmp_path: Path, router_file: str, kind: str, bound: float) -> float:

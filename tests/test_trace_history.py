@@ -14,8 +14,7 @@ CASES = {
     # active-rows path: many rows, a floor
     "active": dict(n_features=30_000, n_actions=2, n_rewards=1),
     # no floor (the naive-cartographer preset's setting): traces never drop
-    "no-floor": dict(n_features=20, n_actions=3, n_rewards=1, trace_floor=0.0,
-                     trace_memory=0.9),
+    "no-floor": dict(n_features=20, n_actions=3, n_rewards=1, trace_floor=0.0, trace_memory=0.9),
     # a feature trace that lingers (gamma_f > 0)
     "feature-memory": dict(n_features=15, n_actions=2, n_rewards=1, feature_memory=0.5),
 }
@@ -25,9 +24,14 @@ def _run(params: dict, steps: int, seed: int, window: int, every: int, ends: flo
     rng = np.random.default_rng(seed)
     model = Cartographer(**params)
     p = model.params
-    hist = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
-                        window=window, gamma=p["trace_memory"], floor=p["trace_floor"],
-                        checkpoint_every=every)
+    hist = TraceHistory(
+        n_features=model.n_features,
+        n_actions=model.n_actions,
+        window=window,
+        gamma=p["trace_memory"],
+        floor=p["trace_floor"],
+        checkpoint_every=every,
+    )
     hist.start(*model.trace())
     m, n = model.n_features, model.n_actions
     exact = {}
@@ -67,8 +71,14 @@ def test_the_window_bounds_what_is_kept_and_the_state_round_trips():
     model, hist, exact = _run(CASES["whole"], steps=1000, seed=2, window=100, every=16)
     kept = [seq for seq in exact if seq in hist]
     assert 100 <= len(kept) < 100 + 2 * 16  # evicted a block at a time
-    clone = TraceHistory(n_features=hist.m, n_actions=hist.n, window=100, gamma=hist.gamma,
-                         floor=hist.floor, checkpoint_every=16)
+    clone = TraceHistory(
+        n_features=hist.m,
+        n_actions=hist.n,
+        window=100,
+        gamma=hist.gamma,
+        floor=hist.floor,
+        checkpoint_every=16,
+    )
     clone.load_state(hist.snapshot_state(model.trace()))
     kept = [seq for seq in exact if seq in hist]  # packing may have dropped a block
     assert len(kept) >= 100 and [seq for seq in exact if seq in clone] == kept
@@ -88,8 +98,7 @@ def test_feedback_with_a_past_trace_equals_feedback_at_that_step():
     rng = np.random.default_rng(3)
     now, late = Cartographer(**params), Cartographer(**params)
     p = late.params
-    hist = TraceHistory(n_features=10, n_actions=3, gamma=p["trace_memory"],
-                        floor=p["trace_floor"])
+    hist = TraceHistory(n_features=10, n_actions=3, gamma=p["trace_memory"], floor=p["trace_floor"])
     hist.start(*late.trace())
     ratings = []
     for t in range(200):
@@ -116,8 +125,13 @@ def test_feedback_with_a_past_trace_equals_feedback_at_that_step():
 def test_a_byte_cap_drops_the_oldest_steps_first():
     model = Cartographer(n_features=600, n_actions=1, n_rewards=1)
     p = model.params
-    hist = TraceHistory(n_features=600, n_actions=1, gamma=p["trace_memory"],
-                        floor=p["trace_floor"], max_bytes=2_000_000)
+    hist = TraceHistory(
+        n_features=600,
+        n_actions=1,
+        gamma=p["trace_memory"],
+        floor=p["trace_floor"],
+        max_bytes=2_000_000,
+    )
     hist.start(*model.trace())
     for t in range(2000):  # every feature on: ~7 KB a step
         model.observe(np.ones(600), [None])
@@ -138,9 +152,14 @@ def test_episode_ends_cost_no_block_and_survive_a_snapshot_of_the_history():
     model, hist, exact = _run(params, steps=640, seed=4, window=10_000, every=64, ends=0.9)
     assert len(hist._blocks) <= 640 // 64  # not one per episode
     state = hist.snapshot_state(model.trace())
-    again = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
-                         window=10_000, gamma=model.params["trace_memory"],
-                         floor=model.params["trace_floor"], checkpoint_every=64)
+    again = TraceHistory(
+        n_features=model.n_features,
+        n_actions=model.n_actions,
+        window=10_000,
+        gamma=model.params["trace_memory"],
+        floor=model.params["trace_floor"],
+        checkpoint_every=64,
+    )
     again.load_state(state)
     for seq in list(exact)[::7]:
         rows, vals = again.trace_at(seq)

@@ -25,12 +25,14 @@ def _stores(n_rows, n_cols, merge_min=4, dense=True):
         path = "numba" if use_numba else "numpy"
         if dense and path == "numpy":
             stores["dense"] = DenseTransitions(n_rows, n_cols)
-        stores["sparse-" + path] = SparseTransitions(n_rows, n_cols, use_numba=use_numba,
-                                                     merge_min=merge_min)
+        stores["sparse-" + path] = SparseTransitions(
+            n_rows, n_cols, use_numba=use_numba, merge_min=merge_min
+        )
         if use_numba:
             # rows turn dense early: sparse and dense rows side by side in one store
             stores["sparse-numba-rows"] = SparseTransitions(
-                n_rows, n_cols, use_numba=True, merge_min=merge_min, dense_fill=0.2)
+                n_rows, n_cols, use_numba=True, merge_min=merge_min, dense_fill=0.2
+            )
     return stores
 
 
@@ -294,13 +296,18 @@ def test_numpy_path_is_used_when_numba_is_disabled_by_environment():
         "sys.stdout.write(repr((len(v), float(v.sum()))))\n"
     )
     env = dict(os.environ, FNC_NO_NUMBA="1")
-    got = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                         text=True, check=True).stdout
+    got = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    ).stdout
     rng = np.random.default_rng(5)
     t = DenseTransitions(400, 100)
     for _ in range(50):
-        t.add_outer(np.sort(rng.choice(400, 30, replace=False)), rng.random(30) + .1,
-                    np.sort(rng.choice(100, 5, replace=False)), rng.random(5) + .1)
+        t.add_outer(
+            np.sort(rng.choice(400, 30, replace=False)),
+            rng.random(30) + 0.1,
+            np.sort(rng.choice(100, 5, replace=False)),
+            rng.random(5) + 0.1,
+        )
     v = t.to_coo()[2]
     assert got == repr((len(v), float(v.sum())))
 
@@ -411,8 +418,10 @@ def test_blocks_rows_leave_are_reused_so_growth_needs_fewer_compactions():
     # lists) is the baseline
     rng = np.random.default_rng(5)
     n_rows, n_cols = 600, 400
-    stores = {p: SparseTransitions(n_rows, n_cols, use_numba=p, merge_min=1, dense_fill=1.0)
-              for p in PATHS}
+    stores = {
+        p: SparseTransitions(n_rows, n_cols, use_numba=p, merge_min=1, dense_fill=1.0)
+        for p in PATHS
+    }
     counts = dict.fromkeys(PATHS, 0)
     for p, t in stores.items():
         orig = t._compact

@@ -89,14 +89,16 @@ def _open(browser, console, name: str = "pet"):
 
 def _wait_target(page, seq: int) -> None:
     page.wait_for_function(
-        "s => document.getElementById('target-seq').textContent === s", arg=str(seq),
-        timeout=WAIT)
+        "s => document.getElementById('target-seq').textContent === s", arg=str(seq), timeout=WAIT
+    )
 
 
 def _wait_ratings(page, status: str, count: int, timeout: float = WAIT) -> None:
     page.wait_for_function(
-        "([st, n]) => document.querySelectorAll(`#ratings li[data-status=\"${st}\"]`).length"
-        " === n", arg=[status, count], timeout=timeout)
+        '([st, n]) => document.querySelectorAll(`#ratings li[data-status="${st}"]`).length === n',
+        arg=[status, count],
+        timeout=timeout,
+    )
 
 
 def test_clicks_and_keys_change_the_model_exactly_as_ratings_sent_in_process(daemon, tmp_path):
@@ -106,14 +108,24 @@ def test_clicks_and_keys_change_the_model_exactly_as_ratings_sent_in_process(dae
     twin = _Twin()
     # (how, what, value, pin): the buttons, every documented key, and the value form;
     # pin: rate the step 2 back, clicked in the table (Esc goes back to the newest).
-    ratings = [("click", "#rate-plus", 1.0, False), ("key", "ArrowDown", -1.0, True),
-               ("key", "0", 0.0, False), ("click", "#rate-minus", -1.0, True),
-               ("key", "1", 1.0, False), ("key", "-", -1.0, True),
-               ("key", "ArrowUp", 1.0, False), ("key", "+", 1.0, True),
-               ("form", "0.25", 0.25, False), ("click", "#rate-zero", 0.0, True),
-               ("form", "-3e-2", -0.03, True)]
-    with start_console(daemon.endpoint) as console, chromium() as browser, \
-            AgentClient("pet", connect=daemon.endpoint) as agent:
+    ratings = [
+        ("click", "#rate-plus", 1.0, False),
+        ("key", "ArrowDown", -1.0, True),
+        ("key", "0", 0.0, False),
+        ("click", "#rate-minus", -1.0, True),
+        ("key", "1", 1.0, False),
+        ("key", "-", -1.0, True),
+        ("key", "ArrowUp", 1.0, False),
+        ("key", "+", 1.0, True),
+        ("form", "0.25", 0.25, False),
+        ("click", "#rate-zero", 0.0, True),
+        ("form", "-3e-2", -0.03, True),
+    ]
+    with (
+        start_console(daemon.endpoint) as console,
+        chromium() as browser,
+        AgentClient("pet", connect=daemon.endpoint) as agent,
+    ):
         page, errors = _open(browser, console)
         page.select_option("#channel", "1")
         for i, (how, what, value, pin) in enumerate(ratings):
@@ -138,11 +150,13 @@ def test_clicks_and_keys_change_the_model_exactly_as_ratings_sent_in_process(dae
                 twin.step(agent)
             page.wait_for_function(
                 "n => document.querySelectorAll('#ratings li:not([data-status=\"pending\"])')"
-                ".length === n", arg=i + 1, timeout=WAIT)
+                ".length === n",
+                arg=i + 1,
+                timeout=WAIT,
+            )
         agent.flush()
         _wait_ratings(page, "durable", len(ratings))
-        shown = page.eval_on_selector_all(
-            "#ratings li", "els => els.map(e => e.textContent)")
+        shown = page.eval_on_selector_all("#ratings li", "els => els.map(e => e.textContent)")
         assert errors == []
     info = _check_model(daemon, twin)
     assert info["counters"]["feedback"] == len(ratings)
@@ -154,8 +168,11 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
     _create(daemon)
     twin = _Twin()
     seen: list[int] = []
-    with start_console(daemon.endpoint) as console, chromium() as browser, \
-            AgentClient("pet", connect=daemon.endpoint) as agent:
+    with (
+        start_console(daemon.endpoint) as console,
+        chromium() as browser,
+        AgentClient("pet", connect=daemon.endpoint) as agent,
+    ):
         page, errors = _open(browser, console)
         done = threading.Event()
         last: list[int] = []
@@ -172,8 +189,10 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
         thread.start()
         draws = []
         while not done.is_set():
-            got = page.evaluate("() => [window.fncChart.seq, "
-                                "Number(document.getElementById('chart').dataset.draws)]")
+            got = page.evaluate(
+                "() => [window.fncChart.seq, "
+                "Number(document.getElementById('chart').dataset.draws)]"
+            )
             if got[0] is not None and (not seen or got[0] != seen[-1]):
                 seen.append(got[0])
                 draws.append(got[1])
@@ -189,8 +208,7 @@ def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path)
         row = page.text_content(f"#steps tr[data-seq='{final}']")
         # A step the daemon refuses shows in the events feed.
         with zenoh.open(daemon.client_config()) as session:
-            session.put(keys.step("pet"), codec.encode({"seq": final + 1,
-                                                        "sensors": [2.0] * M}))
+            session.put(keys.step("pet"), codec.encode({"seq": final + 1, "sensors": [2.0] * M}))
             page.wait_for_selector("#events li[data-kind='rejected']", timeout=WAIT)
         feed = page.text_content("#events li[data-kind='rejected']")
         shot = tmp_path / "web-console.png"
@@ -278,8 +296,9 @@ def test_a_rating_whose_answer_is_lost_is_resent_and_applied_once(daemon):
             assert time.monotonic() < deadline, posted
             page.wait_for_timeout(100)
         _wait_ratings(page, "durable", 1)
-        page.wait_for_function("() => !JSON.parse(localStorage.getItem('fnc-web-outbox'))"
-                               ".length", timeout=WAIT)  # answered: out of the outbox
+        page.wait_for_function(
+            "() => !JSON.parse(localStorage.getItem('fnc-web-outbox')).length", timeout=WAIT
+        )  # answered: out of the outbox
         assert len({p["id"] for p in posted}) == 1
         assert page.locator("#ratings li").count() == 1
         # Now the console is out of reach for the page: the rating stays in the page ...
@@ -352,8 +371,10 @@ def test_bad_ratings_get_a_clear_error_and_change_nothing(daemon):
         idle = [socket.create_connection((u.hostname, u.port)) for _ in range(5)]
         try:  # silent clients hold a thread each, nobody else waits for them
             with socket.create_connection((u.hostname, u.port), timeout=10) as raw:
-                raw.sendall(f"POST /api/rate HTTP/1.1\r\nHost: {u.netloc}\r\n"
-                            "Content-Type: application/json\r\n\r\n".encode())
+                raw.sendall(
+                    f"POST /api/rate HTTP/1.1\r\nHost: {u.netloc}\r\n"
+                    "Content-Type: application/json\r\n\r\n".encode()
+                )
                 head = b""
                 while chunk := raw.recv(4096):  # the console closes it after the answer
                     head += chunk
@@ -397,9 +418,14 @@ def test_bad_ratings_get_a_clear_error_and_change_nothing(daemon):
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "clients.feedback_cli", *args],
-                          capture_output=True, text=True, env=client_env(), cwd=str(REPO_ROOT),
-                          timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "clients.feedback_cli", *args],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        cwd=str(REPO_ROOT),
+        timeout=60,
+    )
 
 
 def test_the_console_binds_loopback_only_unless_told_and_needs_a_service():
@@ -420,8 +446,11 @@ def test_the_console_serves_its_page_and_the_instances_from_liveliness(daemon):
         u = urlsplit(console.url)
         conn = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
         try:
-            for path, ctype in (("/", "text/html"), ("/static/app.js", "text/javascript"),
-                                ("/static/style.css", "text/css")):
+            for path, ctype in (
+                ("/", "text/html"),
+                ("/static/app.js", "text/javascript"),
+                ("/static/style.css", "text/css"),
+            ):
                 conn.request("GET", path)
                 r = conn.getresponse()
                 assert (r.status, r.getheader("Content-Type").split(";")[0]) == (200, ctype)

@@ -50,13 +50,26 @@ SERVICE_ID = "golden"
 NAME = "w"
 PREFIX = "fnc"
 #: The instance of the vectors and of the SPEC's worked example (section 14.2).
-CREATE = {"name": NAME, "n_features": 2, "n_actions": 1, "reward_names": ["task"],
-          "params": {"feature_memory": 0.5, "trace_memory": 0.5, "learning_rate": 0.5,
-                     "reward_boost": False}}
+CREATE = {
+    "name": NAME,
+    "n_features": 2,
+    "n_actions": 1,
+    "reward_names": ["task"],
+    "params": {
+        "feature_memory": 0.5,
+        "trace_memory": 0.5,
+        "learning_rate": 0.5,
+        "reward_boost": False,
+    },
+}
 INT64_MAX = 2**63 - 1
 
-_SNAP = ["last_snapshot.path", "last_snapshot.time", "last_snapshot.bytes",
-         "last_snapshot.generation"]
+_SNAP = [
+    "last_snapshot.path",
+    "last_snapshot.time",
+    "last_snapshot.bytes",
+    "last_snapshot.generation",
+]
 #: info replies (not admin ones) carry no server paths (SPEC 6).
 _INFO_SNAP = [f for f in _SNAP if f != "last_snapshot.path"]
 _DURABLE = ["durable_seq", "durable_completed"]
@@ -92,18 +105,37 @@ def from_tagged(obj: Any) -> Any:
 
 
 # ---------------------------------------------------------------------- messages
-def _msg(name: str, key: str, note: str, outcome: str, fn: str | None, *args: Any,
-         literal: Any = None, **kwargs: Any) -> dict:
+def _msg(
+    name: str,
+    key: str,
+    note: str,
+    outcome: str,
+    fn: str | None,
+    *args: Any,
+    literal: Any = None,
+    **kwargs: Any,
+) -> dict:
     """A message vector: built by ``protocol.messages.<fn>(*args, **kwargs)`` (or the
     ``literal`` map where no builder exists), encoded by ``protocol.codec``."""
     body = literal if fn is None else getattr(messages, fn)(*args, **kwargs)
     data = codec.encode(body)
-    return {"name": name, "kind": "message", "key": key, "hex": data.hex(),
-            "decoded": to_tagged(codec.decode(data)),
-            "build": None if fn is None else {"fn": f"protocol.messages.{fn}",
-                                               "args": to_tagged(list(args)),
-                                               "kwargs": to_tagged(kwargs)},
-            "note": note, "outcome": outcome, "daemon": True}
+    return {
+        "name": name,
+        "kind": "message",
+        "key": key,
+        "hex": data.hex(),
+        "decoded": to_tagged(codec.decode(data)),
+        "build": None
+        if fn is None
+        else {
+            "fn": f"protocol.messages.{fn}",
+            "args": to_tagged(list(args)),
+            "kwargs": to_tagged(kwargs),
+        },
+        "note": note,
+        "outcome": outcome,
+        "daemon": True,
+    }
 
 
 def _k(topic: str, name: str = NAME) -> str:
@@ -128,98 +160,308 @@ def message_vectors() -> dict[str, dict]:
     """Every request and message vector, by name (independent of any daemon)."""
     adm = f"{PREFIX}/@admin/{SERVICE_ID}"
     out = [
-        _msg("admin-create-request", f"{adm}/create",
-             "create the instance of the worked example (SPEC 14.2): M=2, N=1, K=1",
-             "reply admin-create-reply (the instance's info)", None, literal=CREATE),
-        _msg("step-observe", _k("step"), "observe step 0; no rewards (all nil), no actions",
-             "seq 0, pending true, counters.steps 1", "step_to_wire", 0, [1.0, 0.0]),
-        _msg("step-complete", _k("step"), "complete step 0 (the actions taken)",
-             "pending false, counters.actions 1", "step_to_wire", 0, actions=[1]),
-        _msg("step-full", _k("step"), "observe and complete step 1 in one message, with a "
-             "reward on channel 0", "seq 1, pending false, counters.steps 2, actions 2",
-             "step_to_wire", 1, [0.0, 1.0], [1.0], [0]),
-        _msg("predict-request", _k("predict"), "predict with the feature trace (eq 4)",
-             "reply predict-reply", "predict_to_wire"),
-        _msg("predict-request-nil", _k("predict"), "a msgpack nil payload means {} "
-             "(as does an empty payload)", "reply identical to predict-reply", None,
-             literal=None),
-        _msg("predict-request-what-if", _k("predict"), "a what-if feature vector (used "
-             "as given, instead of the trace), min_seq and timeout_ms",
-             "reply predict-reply-what-if", "predict_to_wire", [1.0, 0.0], 1, True,
-             timeout_ms=1000),
-        _msg("predict-request-no-outcomes", _k("predict"), "outcomes: false",
-             "reply predict-reply-no-outcomes (outcomes nil)", "predict_to_wire",
-             outcomes=False),
-        _msg("info-request", _k("info"), "info; an empty or nil payload is the same",
-             "reply info-reply", None, literal={}),
-        _msg("reward", _k("reward"), "a reward by channel name, with the current trace",
-             "counters.feedback 1", "reward_to_wire", "task", 0.5, "operator"),
-        _msg("reward-at-seq", _k("reward"), "a reward by channel index for step 0: the "
-             "trace right after step 0 was completed", "counters.feedback 2",
-             "reward_to_wire", 0, 1.0, at_seq=0),
-        _msg("reward-stream", _k("reward"), "message 0 of feedback writer fb1",
-             "counters.feedback 3; info {writer: fb1} says next 1", "reward_to_wire", 0,
-             0.0, writer="fb1", n=0),
-        _msg("info-request-writer", _k("info"), "info with a feedback writer's position",
-             "reply info-reply-writer", None, literal={"writer": "fb1"}),
-        _msg("step-stream", _k("step"), "message 0 of step writer agentA on a new step: "
-             "takes the instance over", "event event-writer; info writer agentA, next_n 1",
-             "step_to_wire", 2, [0.5, 0.5], writer="agentA", n=0),
-        _msg("step-stream-gap", _k("step"), "message 2 of agentA while 1 is expected",
-             "event event-gap-stream; nothing applied", "step_to_wire", 3, [0.5, 0.5],
-             writer="agentA", n=2),
-        _msg("step-stream-conflict", _k("step"), "message 5 of agentB while agentA holds "
-             "the instance", "event event-conflict; nothing applied", "step_to_wire", 3,
-             [0.5, 0.5], writer="agentB", n=5),
-        _msg("step-invalid", _k("step"), "a sensor outside [0, 1]",
-             "event event-rejected; nothing applied", "step_to_wire", 3, [1.5, 0.0]),
-        _msg("step-bin-string", _k("step"), "a string sent as msgpack bin (writer): refused, "
-             "strings are msgpack str", "event event-rejected-bin; nothing applied", None,
-             literal={"seq": 3, "sensors": [0.0, 1.0], "writer": b"agentA", "n": 1}),
-        _msg("step-seq-over-int64", _k("step"), "seq 2^63 (msgpack uint 64): outside int64",
-             "event event-rejected-seq (no seq echoed); nothing applied", "step_to_wire",
-             2**63, [0.0, 1.0]),
-        _msg("step-storage", _k("step"), "a raw step while the journal cannot grow (the "
-             "daemon's file size limit is at the journal's size): refused, remembered as "
-             "the hole; sent again once the journal works, it is applied",
-             "event event-storage; info.hole {seq 3, sensors true, actions false}; resent: "
-             "seq 3 (step 2 auto-completed), hole nil", "step_to_wire", 3, [0.0, 1.0]),
-        _msg("step-after-hole", _k("step"), "a newer step while the hole of step 3 is open",
-             "event event-gap-hole (resend_from 3); nothing applied", "step_to_wire", 4,
-             [1.0, 0.0]),
-        _msg("step-end", _k("step"), "observe step 4, the last of its episode (SPEC 3.3): "
-             "no action follows; the traces restart from zero",
-             "seq 4, pending false, counters.episodes 1", "step_to_wire", 4, [1.0, 0.0],
-             end=True),
-        _msg("step-seq-int64-max", _k("step"), "seq 2^63-1, the largest seq; a raw step "
-             "(no writer) also ends agentA's hold", "seq 9223372036854775807, writer nil",
-             "step_to_wire", INT64_MAX, [0.0, 1.0], actions=[1]),
-        _msg("step-unknown-instance", _k("step", "nosuch"), "a step for an instance no "
-             "service hosts", "event event-unknown-instance (on both event keys)",
-             "step_to_wire", 0, [1.0, 0.0]),
-        _msg("step-wildcard-key", f"{PREFIX}/*/step", "a put on a wildcard key",
-             "event event-bad-key on fnc/@events/golden", "step_to_wire", 0, [1.0, 0.0]),
-        _msg("predict-request-invalid", _k("predict"), "a what-if vector outside [0, 1]",
-             "reply_err error-reply", None, literal={"sensors": [2.0, 0.0]}),
-        _msg("admin-list-request", f"{adm}/list", "list (an empty payload is the same)",
-             "reply admin-list-reply", None, literal={}),
-        _msg("admin-snapshot-request", f"{adm}/snapshot", "snapshot one instance ({} for all)",
-             "reply admin-snapshot-reply", None, literal={"name": NAME}),
-        _msg("admin-export-request", f"{adm}/export", "export the instance (SPEC 8.1)",
-             "reply admin-export-reply (data: the export file's bytes)", None,
-             literal={"name": NAME}),
-        _msg("admin-checksum-request", f"{adm}/checksum", "the live model's sha256",
-             "reply admin-checksum-reply (the sha256 of admin-export-reply's model)", None,
-             literal={"name": NAME}),
-        _msg("admin-import-request", f"{adm}/import", "import, as w2, the export of a fresh "
-             "instance of admin-create-request (export_file())",
-             "reply admin-import-reply (w2's info: seq nil, counters 0)", None,
-             literal={"name": "w2", "data": export_file()}),
-        _msg("admin-fork-request", f"{adm}/fork", "clone w into w3",
-             "reply admin-fork-reply (w3's info: w's seq and counters)", None,
-             literal={"name": NAME, "as": "w3"}),
-        _msg("admin-delete-request", f"{adm}/delete", "delete the instance and its files",
-             "reply admin-delete-reply", None, literal={"name": NAME}),
+        _msg(
+            "admin-create-request",
+            f"{adm}/create",
+            "create the instance of the worked example (SPEC 14.2): M=2, N=1, K=1",
+            "reply admin-create-reply (the instance's info)",
+            None,
+            literal=CREATE,
+        ),
+        _msg(
+            "step-observe",
+            _k("step"),
+            "observe step 0; no rewards (all nil), no actions",
+            "seq 0, pending true, counters.steps 1",
+            "step_to_wire",
+            0,
+            [1.0, 0.0],
+        ),
+        _msg(
+            "step-complete",
+            _k("step"),
+            "complete step 0 (the actions taken)",
+            "pending false, counters.actions 1",
+            "step_to_wire",
+            0,
+            actions=[1],
+        ),
+        _msg(
+            "step-full",
+            _k("step"),
+            "observe and complete step 1 in one message, with a reward on channel 0",
+            "seq 1, pending false, counters.steps 2, actions 2",
+            "step_to_wire",
+            1,
+            [0.0, 1.0],
+            [1.0],
+            [0],
+        ),
+        _msg(
+            "predict-request",
+            _k("predict"),
+            "predict with the feature trace (eq 4)",
+            "reply predict-reply",
+            "predict_to_wire",
+        ),
+        _msg(
+            "predict-request-nil",
+            _k("predict"),
+            "a msgpack nil payload means {} (as does an empty payload)",
+            "reply identical to predict-reply",
+            None,
+            literal=None,
+        ),
+        _msg(
+            "predict-request-what-if",
+            _k("predict"),
+            "a what-if feature vector (used "
+            "as given, instead of the trace), min_seq and timeout_ms",
+            "reply predict-reply-what-if",
+            "predict_to_wire",
+            [1.0, 0.0],
+            1,
+            True,
+            timeout_ms=1000,
+        ),
+        _msg(
+            "predict-request-no-outcomes",
+            _k("predict"),
+            "outcomes: false",
+            "reply predict-reply-no-outcomes (outcomes nil)",
+            "predict_to_wire",
+            outcomes=False,
+        ),
+        _msg(
+            "info-request",
+            _k("info"),
+            "info; an empty or nil payload is the same",
+            "reply info-reply",
+            None,
+            literal={},
+        ),
+        _msg(
+            "reward",
+            _k("reward"),
+            "a reward by channel name, with the current trace",
+            "counters.feedback 1",
+            "reward_to_wire",
+            "task",
+            0.5,
+            "operator",
+        ),
+        _msg(
+            "reward-at-seq",
+            _k("reward"),
+            "a reward by channel index for step 0: the trace right after step 0 was completed",
+            "counters.feedback 2",
+            "reward_to_wire",
+            0,
+            1.0,
+            at_seq=0,
+        ),
+        _msg(
+            "reward-stream",
+            _k("reward"),
+            "message 0 of feedback writer fb1",
+            "counters.feedback 3; info {writer: fb1} says next 1",
+            "reward_to_wire",
+            0,
+            0.0,
+            writer="fb1",
+            n=0,
+        ),
+        _msg(
+            "info-request-writer",
+            _k("info"),
+            "info with a feedback writer's position",
+            "reply info-reply-writer",
+            None,
+            literal={"writer": "fb1"},
+        ),
+        _msg(
+            "step-stream",
+            _k("step"),
+            "message 0 of step writer agentA on a new step: takes the instance over",
+            "event event-writer; info writer agentA, next_n 1",
+            "step_to_wire",
+            2,
+            [0.5, 0.5],
+            writer="agentA",
+            n=0,
+        ),
+        _msg(
+            "step-stream-gap",
+            _k("step"),
+            "message 2 of agentA while 1 is expected",
+            "event event-gap-stream; nothing applied",
+            "step_to_wire",
+            3,
+            [0.5, 0.5],
+            writer="agentA",
+            n=2,
+        ),
+        _msg(
+            "step-stream-conflict",
+            _k("step"),
+            "message 5 of agentB while agentA holds the instance",
+            "event event-conflict; nothing applied",
+            "step_to_wire",
+            3,
+            [0.5, 0.5],
+            writer="agentB",
+            n=5,
+        ),
+        _msg(
+            "step-invalid",
+            _k("step"),
+            "a sensor outside [0, 1]",
+            "event event-rejected; nothing applied",
+            "step_to_wire",
+            3,
+            [1.5, 0.0],
+        ),
+        _msg(
+            "step-bin-string",
+            _k("step"),
+            "a string sent as msgpack bin (writer): refused, strings are msgpack str",
+            "event event-rejected-bin; nothing applied",
+            None,
+            literal={"seq": 3, "sensors": [0.0, 1.0], "writer": b"agentA", "n": 1},
+        ),
+        _msg(
+            "step-seq-over-int64",
+            _k("step"),
+            "seq 2^63 (msgpack uint 64): outside int64",
+            "event event-rejected-seq (no seq echoed); nothing applied",
+            "step_to_wire",
+            2**63,
+            [0.0, 1.0],
+        ),
+        _msg(
+            "step-storage",
+            _k("step"),
+            "a raw step while the journal cannot grow (the "
+            "daemon's file size limit is at the journal's size): refused, remembered as "
+            "the hole; sent again once the journal works, it is applied",
+            "event event-storage; info.hole {seq 3, sensors true, actions false}; resent: "
+            "seq 3 (step 2 auto-completed), hole nil",
+            "step_to_wire",
+            3,
+            [0.0, 1.0],
+        ),
+        _msg(
+            "step-after-hole",
+            _k("step"),
+            "a newer step while the hole of step 3 is open",
+            "event event-gap-hole (resend_from 3); nothing applied",
+            "step_to_wire",
+            4,
+            [1.0, 0.0],
+        ),
+        _msg(
+            "step-end",
+            _k("step"),
+            "observe step 4, the last of its episode (SPEC 3.3): "
+            "no action follows; the traces restart from zero",
+            "seq 4, pending false, counters.episodes 1",
+            "step_to_wire",
+            4,
+            [1.0, 0.0],
+            end=True,
+        ),
+        _msg(
+            "step-seq-int64-max",
+            _k("step"),
+            "seq 2^63-1, the largest seq; a raw step (no writer) also ends agentA's hold",
+            "seq 9223372036854775807, writer nil",
+            "step_to_wire",
+            INT64_MAX,
+            [0.0, 1.0],
+            actions=[1],
+        ),
+        _msg(
+            "step-unknown-instance",
+            _k("step", "nosuch"),
+            "a step for an instance no service hosts",
+            "event event-unknown-instance (on both event keys)",
+            "step_to_wire",
+            0,
+            [1.0, 0.0],
+        ),
+        _msg(
+            "step-wildcard-key",
+            f"{PREFIX}/*/step",
+            "a put on a wildcard key",
+            "event event-bad-key on fnc/@events/golden",
+            "step_to_wire",
+            0,
+            [1.0, 0.0],
+        ),
+        _msg(
+            "predict-request-invalid",
+            _k("predict"),
+            "a what-if vector outside [0, 1]",
+            "reply_err error-reply",
+            None,
+            literal={"sensors": [2.0, 0.0]},
+        ),
+        _msg(
+            "admin-list-request",
+            f"{adm}/list",
+            "list (an empty payload is the same)",
+            "reply admin-list-reply",
+            None,
+            literal={},
+        ),
+        _msg(
+            "admin-snapshot-request",
+            f"{adm}/snapshot",
+            "snapshot one instance ({} for all)",
+            "reply admin-snapshot-reply",
+            None,
+            literal={"name": NAME},
+        ),
+        _msg(
+            "admin-export-request",
+            f"{adm}/export",
+            "export the instance (SPEC 8.1)",
+            "reply admin-export-reply (data: the export file's bytes)",
+            None,
+            literal={"name": NAME},
+        ),
+        _msg(
+            "admin-checksum-request",
+            f"{adm}/checksum",
+            "the live model's sha256",
+            "reply admin-checksum-reply (the sha256 of admin-export-reply's model)",
+            None,
+            literal={"name": NAME},
+        ),
+        _msg(
+            "admin-import-request",
+            f"{adm}/import",
+            "import, as w2, the export of a fresh instance of admin-create-request (export_file())",
+            "reply admin-import-reply (w2's info: seq nil, counters 0)",
+            None,
+            literal={"name": "w2", "data": export_file()},
+        ),
+        _msg(
+            "admin-fork-request",
+            f"{adm}/fork",
+            "clone w into w3",
+            "reply admin-fork-reply (w3's info: w's seq and counters)",
+            None,
+            literal={"name": NAME, "as": "w3"},
+        ),
+        _msg(
+            "admin-delete-request",
+            f"{adm}/delete",
+            "delete the instance and its files",
+            "reply admin-delete-reply",
+            None,
+            literal={"name": NAME},
+        ),
     ]
     return {v["name"]: v for v in out}
 
@@ -236,8 +478,7 @@ class _Events:
             self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
             self._cond.notify_all()
 
-    def take(self, pred: Callable[[str, dict], bool], what: str, timeout: float = 10.0
-             ) -> bytes:
+    def take(self, pred: Callable[[str, dict], bool], what: str, timeout: float = 10.0) -> bytes:
         """The first event (raw bytes) matching ``pred(key, decoded)``, removed."""
         deadline = time.monotonic() + timeout
         with self._cond:
@@ -257,13 +498,15 @@ class _Events:
 
 
 def _get(session: zenoh.Session, key: str, payload: bytes | None) -> tuple[bool, bytes]:
-    replies = list(session.get(key, payload=payload, timeout=10.0,
-                               consolidation=zenoh.ConsolidationMode.NONE))
+    replies = list(
+        session.get(key, payload=payload, timeout=10.0, consolidation=zenoh.ConsolidationMode.NONE)
+    )
     if len(replies) != 1:
         raise AssertionError(f"{key}: {len(replies)} replies, expected 1")
     r = replies[0]
-    return (True, r.ok.payload.to_bytes()) if r.ok is not None else \
-        (False, r.err.payload.to_bytes())
+    return (
+        (True, r.ok.payload.to_bytes()) if r.ok is not None else (False, r.err.payload.to_bytes())
+    )
 
 
 def _wait_info(session: zenoh.Session, pred: Callable[[dict], bool], what: str) -> dict:
@@ -278,18 +521,35 @@ def _wait_info(session: zenoh.Session, pred: Callable[[dict], bool], what: str) 
         time.sleep(0.02)
 
 
-def _reply(name: str, key: str, request: str, data: bytes, note: str,
-           volatile: list[str] = ()) -> dict:
-    return {"name": name, "kind": "reply", "key": key, "request": request, "hex": data.hex(),
-            "decoded": to_tagged(codec.decode(data)), "note": note,
-            "volatile": list(volatile), "daemon": True}
+def _reply(
+    name: str, key: str, request: str, data: bytes, note: str, volatile: list[str] = ()
+) -> dict:
+    return {
+        "name": name,
+        "kind": "reply",
+        "key": key,
+        "request": request,
+        "hex": data.hex(),
+        "decoded": to_tagged(codec.decode(data)),
+        "note": note,
+        "volatile": list(volatile),
+        "daemon": True,
+    }
 
 
-def _event(name: str, key: str, data: bytes, note: str, volatile: list[str] = (),
-           daemon: bool = True) -> dict:
-    return {"name": name, "kind": "event", "key": key, "hex": data.hex(),
-            "decoded": to_tagged(codec.decode(data)), "note": note,
-            "volatile": list(volatile), "daemon": daemon}
+def _event(
+    name: str, key: str, data: bytes, note: str, volatile: list[str] = (), daemon: bool = True
+) -> dict:
+    return {
+        "name": name,
+        "kind": "event",
+        "key": key,
+        "hex": data.hex(),
+        "decoded": to_tagged(codec.decode(data)),
+        "note": note,
+        "volatile": list(volatile),
+        "daemon": daemon,
+    }
 
 
 def _journal_bytes(data_dir: Path) -> int:
@@ -314,12 +574,15 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
             return
         if key not in pubs:
             pubs[key] = session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE)
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
         pubs[key].put(raw[name])
 
-    def ask(request: str, reply: str, note: str, volatile: list[str] = (),
-            payload: bytes | None = None) -> bytes:
+    def ask(
+        request: str, reply: str, note: str, volatile: list[str] = (), payload: bytes | None = None
+    ) -> bytes:
         key = msgs[request]["key"]
         ok, data = _get(session, key, raw[request] if payload is None else payload)
         if not ok:
@@ -327,129 +590,230 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         out[reply] = _reply(reply, key, request, data, note, volatile)
         return data
 
-    ask("admin-create-request", "admin-create-reply", "the new instance's info map "
-        "(service and protocol first)", [*_SNAP, *_DURABLE])
+    ask(
+        "admin-create-request",
+        "admin-create-reply",
+        "the new instance's info map (service and protocol first)",
+        [*_SNAP, *_DURABLE],
+    )
     inst_events = _Events(session, _k("events"))
     svc_events = _Events(session, f"{PREFIX}/@events/{SERVICE_ID}")
     other_events = _Events(session, _k("events", "nosuch"))
     try:
         put("step-observe")
-        _wait_info(session, lambda i: i["seq"] == 0 and i["pending"]
-                   and i["counters"]["steps"] == 1, "step 0 observed")
+        _wait_info(
+            session,
+            lambda i: i["seq"] == 0 and i["pending"] and i["counters"]["steps"] == 1,
+            "step 0 observed",
+        )
         put("step-complete")
-        _wait_info(session, lambda i: not i["pending"] and i["counters"]["actions"] == 1,
-                   "step 0 completed")
+        _wait_info(
+            session,
+            lambda i: not i["pending"] and i["counters"]["actions"] == 1,
+            "step 0 completed",
+        )
         put("step-full")
-        _wait_info(session, lambda i: i["seq"] == 1 and not i["pending"]
-                   and i["counters"]["steps"] == 2 and i["counters"]["actions"] == 2,
-                   "step 1 observed and completed")
-        default = ask("predict-request", "predict-reply", "the worked example's "
-                      "prediction (SPEC 14.2)")
+        _wait_info(
+            session,
+            lambda i: (
+                i["seq"] == 1
+                and not i["pending"]
+                and i["counters"]["steps"] == 2
+                and i["counters"]["actions"] == 2
+            ),
+            "step 1 observed and completed",
+        )
+        default = ask(
+            "predict-request", "predict-reply", "the worked example's prediction (SPEC 14.2)"
+        )
         for payload in (b"\xc0", b""):
             ok, data = _get(session, msgs["predict-request-nil"]["key"], payload)
             if not ok or data != default:
                 raise AssertionError(f"predict with payload {payload!r}: {data!r}")
-        ask("predict-request-what-if", "predict-reply-what-if", "the worked example's "
-            "what-if prediction")
+        ask(
+            "predict-request-what-if",
+            "predict-reply-what-if",
+            "the worked example's what-if prediction",
+        )
         ask("predict-request-no-outcomes", "predict-reply-no-outcomes", "outcomes nil")
-        ask("info-request", "info-reply", "after the worked example's two steps",
-            [*_INFO_SNAP, *_DURABLE])
+        ask(
+            "info-request",
+            "info-reply",
+            "after the worked example's two steps",
+            [*_INFO_SNAP, *_DURABLE],
+        )
         put("reward")
         _wait_info(session, lambda i: i["counters"]["feedback"] == 1, "reward applied")
         put("reward-at-seq")
         _wait_info(session, lambda i: i["counters"]["feedback"] == 2, "reward applied")
         put("reward-stream")
         _wait_info(session, lambda i: i["counters"]["feedback"] == 3, "reward applied")
-        ask("predict-request", "predict-reply-after-rewards", "the worked example's "
-            "prediction after its three rewards (SPEC 14.2)")
-        ask("info-request-writer", "info-reply-writer", "with feedback_stream",
-            [*_INFO_SNAP, *_DURABLE, "feedback_stream.durable"])
+        ask(
+            "predict-request",
+            "predict-reply-after-rewards",
+            "the worked example's prediction after its three rewards (SPEC 14.2)",
+        )
+        ask(
+            "info-request-writer",
+            "info-reply-writer",
+            "with feedback_stream",
+            [*_INFO_SNAP, *_DURABLE, "feedback_stream.durable"],
+        )
         put("step-stream")
         data = inst_events.take(lambda k, e: e["kind"] == "writer", "writer")
-        out["event-writer"] = _event("event-writer", _k("events"), data,
-                                     "a writer took the instance over (previous: nil)")
-        _wait_info(session, lambda i: i["writer"] == "agentA" and i["next_n"] == 1,
-                   "agentA holds the instance")
+        out["event-writer"] = _event(
+            "event-writer", _k("events"), data, "a writer took the instance over (previous: nil)"
+        )
+        _wait_info(
+            session,
+            lambda i: i["writer"] == "agentA" and i["next_n"] == 1,
+            "agentA holds the instance",
+        )
         for name, kind, event, note in (
-                ("step-stream-gap", "gap", "event-gap-stream", "resend from expected_n"),
-                ("step-stream-conflict", "conflict", "event-conflict", "agentA holds it"),
-                ("step-invalid", "rejected", "event-rejected", "reason names the field"),
-                ("step-bin-string", "rejected", "event-rejected-bin", "bin is not str"),
-                ("step-seq-over-int64", "rejected", "event-rejected-seq", "no seq echoed")):
+            ("step-stream-gap", "gap", "event-gap-stream", "resend from expected_n"),
+            ("step-stream-conflict", "conflict", "event-conflict", "agentA holds it"),
+            ("step-invalid", "rejected", "event-rejected", "reason names the field"),
+            ("step-bin-string", "rejected", "event-rejected-bin", "bin is not str"),
+            ("step-seq-over-int64", "rejected", "event-rejected-seq", "no seq echoed"),
+        ):
             put(name)
             data = inst_events.take(lambda k, e, kind=kind: e["kind"] == kind, kind)
             out[event] = _event(event, _k("events"), data, note)
         unlimited = (resource.RLIM_INFINITY, resource.RLIM_INFINITY)
-        resource.prlimit(pid, resource.RLIMIT_FSIZE, (_journal_bytes(data_dir),
-                                                      resource.RLIM_INFINITY))
+        resource.prlimit(
+            pid, resource.RLIMIT_FSIZE, (_journal_bytes(data_dir), resource.RLIM_INFINITY)
+        )
         try:
             put("step-storage")
             data = inst_events.take(lambda k, e: e["kind"] == "storage", "storage")
-            out["event-storage"] = _event("event-storage", _k("events"), data,
-                                          "nothing applied; reason names the journal file",
-                                          ["reason"])
-            _wait_info(session, lambda i: i["hole"] == {"seq": 3, "sensors": True,
-                                                        "actions": False, "end": False}
-                       and i["storage_error"] is not None and i["counters"]["rejected"] == 5,
-                       "the hole of step 3 (a storage refusal is not counted)")
+            out["event-storage"] = _event(
+                "event-storage",
+                _k("events"),
+                data,
+                "nothing applied; reason names the journal file",
+                ["reason"],
+            )
+            _wait_info(
+                session,
+                lambda i: (
+                    i["hole"] == {"seq": 3, "sensors": True, "actions": False, "end": False}
+                    and i["storage_error"] is not None
+                    and i["counters"]["rejected"] == 5
+                ),
+                "the hole of step 3 (a storage refusal is not counted)",
+            )
             put("step-after-hole")
             data = inst_events.take(lambda k, e: e["kind"] == "gap", "gap")
-            out["event-gap-hole"] = _event("event-gap-hole", _k("events"), data,
-                                           "resend from resend_from")
+            out["event-gap-hole"] = _event(
+                "event-gap-hole", _k("events"), data, "resend from resend_from"
+            )
         finally:
             resource.prlimit(pid, resource.RLIMIT_FSIZE, unlimited)
-        data = inst_events.take(lambda k, e: e["kind"] == "storage"
-                                and e.get("recovered") is True, "recovered")
+        data = inst_events.take(
+            lambda k, e: e["kind"] == "storage" and e.get("recovered") is True, "recovered"
+        )
         out["event-storage-recovered"] = _event(
-            "event-storage-recovered", _k("events"), data, "no topic: resend from hole.seq")
+            "event-storage-recovered", _k("events"), data, "no topic: resend from hole.seq"
+        )
         put("step-storage")
-        _wait_info(session, lambda i: i["seq"] == 3 and i["hole"] is None
-                   and i["counters"]["auto_completed"] == 1
-                   and i["counters"]["rejected"] == 6, "step 3 applied after its resend")
+        _wait_info(
+            session,
+            lambda i: (
+                i["seq"] == 3
+                and i["hole"] is None
+                and i["counters"]["auto_completed"] == 1
+                and i["counters"]["rejected"] == 6
+            ),
+            "step 3 applied after its resend",
+        )
         put("step-end")
-        _wait_info(session, lambda i: i["seq"] == 4 and not i["pending"]
-                   and i["counters"]["episodes"] == 1, "step 4 ended its episode")
+        _wait_info(
+            session,
+            lambda i: i["seq"] == 4 and not i["pending"] and i["counters"]["episodes"] == 1,
+            "step 4 ended its episode",
+        )
         put("step-seq-int64-max")
-        _wait_info(session, lambda i: i["seq"] == INT64_MAX and i["writer"] is None
-                   and i["counters"]["steps"] == 6 and i["counters"]["rejected"] == 6,
-                   "step 2^63-1 applied, 6 refusals counted")
+        _wait_info(
+            session,
+            lambda i: (
+                i["seq"] == INT64_MAX
+                and i["writer"] is None
+                and i["counters"]["steps"] == 6
+                and i["counters"]["rejected"] == 6
+            ),
+            "step 2^63-1 applied, 6 refusals counted",
+        )
         put("step-unknown-instance")
         data = svc_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")
         mine = other_events.take(lambda k, e: e["kind"] == "unknown_instance", "unknown")
         if mine != data:
             raise AssertionError("unknown_instance differs on the two event keys")
         out["event-unknown-instance"] = _event(
-            "event-unknown-instance", f"{PREFIX}/@events/{SERVICE_ID}", data,
-            "the same bytes are published on fnc/nosuch/events")
+            "event-unknown-instance",
+            f"{PREFIX}/@events/{SERVICE_ID}",
+            data,
+            "the same bytes are published on fnc/nosuch/events",
+        )
         put("step-wildcard-key")
         data = svc_events.take(lambda k, e: e["kind"] == "bad_key", "bad_key")
-        out["event-bad-key"] = _event("event-bad-key", f"{PREFIX}/@events/{SERVICE_ID}",
-                                      data, "key: the key put to")
+        out["event-bad-key"] = _event(
+            "event-bad-key", f"{PREFIX}/@events/{SERVICE_ID}", data, "key: the key put to"
+        )
         data = inst_events.take(lambda k, e: e["kind"] == "durable", "durable")
-        out["event-durable"] = _event("event-durable", _k("events"), data,
-                                      "checked every 100 ms; values depend on timing",
-                                      ["reason", "durable_seq", "durable_completed"])
-        ok, data = _get(session, msgs["predict-request-invalid"]["key"],
-                        raw["predict-request-invalid"])
+        out["event-durable"] = _event(
+            "event-durable",
+            _k("events"),
+            data,
+            "checked every 100 ms; values depend on timing",
+            ["reason", "durable_seq", "durable_completed"],
+        )
+        ok, data = _get(
+            session, msgs["predict-request-invalid"]["key"], raw["predict-request-invalid"]
+        )
         if ok:
             raise AssertionError("an invalid predict was answered")
-        out["error-reply"] = _reply("error-reply", msgs["predict-request-invalid"]["key"],
-                                    "predict-request-invalid", data,
-                                    "the payload of a Zenoh reply_err")
+        out["error-reply"] = _reply(
+            "error-reply",
+            msgs["predict-request-invalid"]["key"],
+            "predict-request-invalid",
+            data,
+            "the payload of a Zenoh reply_err",
+        )
         out["error-reply"]["kind"] = "error"
-        ask("admin-list-request", "admin-list-reply", "every instance of the service",
-            ["counters.events"])
-        ask("admin-snapshot-request", "admin-snapshot-reply", "the snapshot written",
-            ["snapshots.0.path", "snapshots.0.time", "snapshots.0.bytes",
-             "snapshots.0.generation"])
-        ask("admin-export-request", "admin-export-reply", "format: the export format "
-            "version; data: the export file (SPEC 8.1)")
-        ask("admin-checksum-request", "admin-checksum-reply", "the sha256 of the model bytes "
-            "inside admin-export-reply's data")
-        ask("admin-import-request", "admin-import-reply", "the new instance's info",
-            [*_SNAP, *_DURABLE])
-        ask("admin-fork-request", "admin-fork-reply", "the clone's info: w's state",
-            [*_SNAP, *_DURABLE])
+        ask(
+            "admin-list-request",
+            "admin-list-reply",
+            "every instance of the service",
+            ["counters.events"],
+        )
+        ask(
+            "admin-snapshot-request",
+            "admin-snapshot-reply",
+            "the snapshot written",
+            ["snapshots.0.path", "snapshots.0.time", "snapshots.0.bytes", "snapshots.0.generation"],
+        )
+        ask(
+            "admin-export-request",
+            "admin-export-reply",
+            "format: the export format version; data: the export file (SPEC 8.1)",
+        )
+        ask(
+            "admin-checksum-request",
+            "admin-checksum-reply",
+            "the sha256 of the model bytes inside admin-export-reply's data",
+        )
+        ask(
+            "admin-import-request",
+            "admin-import-reply",
+            "the new instance's info",
+            [*_SNAP, *_DURABLE],
+        )
+        ask(
+            "admin-fork-request",
+            "admin-fork-reply",
+            "the clone's info: w's state",
+            [*_SNAP, *_DURABLE],
+        )
         ask("admin-delete-request", "admin-delete-reply", "deleted")
     finally:
         for p in pubs.values():
@@ -464,11 +828,17 @@ def built_events() -> dict[str, dict]:
     """Event kinds a daemon does not produce on demand (a bug), built as the service
     builds them (``Service._step``)."""
     items = [
-        ("event-internal", f"{PREFIX}/@events/{SERVICE_ID}", messages.event_to_wire(
-            "internal", "KeyError: 'x'", topic="step"), "a bug; the message was not applied"),
+        (
+            "event-internal",
+            f"{PREFIX}/@events/{SERVICE_ID}",
+            messages.event_to_wire("internal", "KeyError: 'x'", topic="step"),
+            "a bug; the message was not applied",
+        ),
     ]
-    return {name: _event(name, key, codec.encode(body), note, daemon=False)
-            for name, key, body, note in items}
+    return {
+        name: _event(name, key, codec.encode(body), note, daemon=False)
+        for name, key, body, note in items
+    }
 
 
 # ---------------------------------------------------------------------- compare
@@ -517,8 +887,9 @@ def differences(want: dict, got: dict) -> list[str]:
 
 
 def load(directory: Path = GOLDEN_DIR) -> dict[str, dict]:
-    return {p.stem: json.loads(p.read_text(encoding="utf-8"))
-            for p in sorted(directory.glob("*.json"))}
+    return {
+        p.stem: json.loads(p.read_text(encoding="utf-8")) for p in sorted(directory.glob("*.json"))
+    }
 
 
 def rebuild(vector: dict) -> bytes:
@@ -531,15 +902,21 @@ def rebuild(vector: dict) -> bytes:
         return codec.encode(fn(*from_tagged(build["args"]), **from_tagged(build["kwargs"])))
     if vector["kind"] == "event":
         rest = {k: v for k, v in decoded.items() if k not in ("kind", "reason", "seq")}
-        return codec.encode(messages.event_to_wire(decoded["kind"], decoded["reason"],
-                                                   decoded.get("seq"), **rest))
+        return codec.encode(
+            messages.event_to_wire(decoded["kind"], decoded["reason"], decoded.get("seq"), **rest)
+        )
     if vector["kind"] == "error":
-        return codec.encode(error_to_wire(error_from_wire(decoded), service=decoded.get("service"),
-                                          op=decoded.get("op")))
+        return codec.encode(
+            error_to_wire(
+                error_from_wire(decoded), service=decoded.get("service"), op=decoded.get("op")
+            )
+        )
     if vector["name"].startswith("predict-reply"):
-        return codec.encode(messages.prediction_to_wire(
-            decoded["seq"], decoded["rewards"], decoded["uncertainties"],
-            decoded["outcomes"]))
+        return codec.encode(
+            messages.prediction_to_wire(
+                decoded["seq"], decoded["rewards"], decoded["uncertainties"], decoded["outcomes"]
+            )
+        )
     return codec.encode(decoded)
 
 
@@ -565,7 +942,8 @@ def write(vectors: dict[str, dict], directory: Path = GOLDEN_DIR) -> None:
             old.unlink()
     for name, v in vectors.items():
         (directory / f"{name}.json").write_text(
-            json.dumps(v, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
+            json.dumps(v, indent=1, ensure_ascii=False) + "\n", encoding="utf-8"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -88,8 +88,11 @@ def main() -> int:
             try:
                 reply = _handle(state, cmd if isinstance(cmd, dict) else {})
             except Exception as exc:  # the caller wants to see every failure as data
-                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}",
-                         "trace": traceback.format_exc(limit=3)}
+                reply = {
+                    "ok": False,
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "trace": traceback.format_exc(limit=3),
+                }
             out.write(msgpack.packb(reply, use_bin_type=True))
             out.flush()
             if isinstance(cmd, dict) and cmd.get("op") == "quit":

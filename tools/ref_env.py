@@ -48,7 +48,9 @@ def _runs_312(candidate: str) -> bool:
     try:
         out = subprocess.run(
             [candidate, "-c", "import sys; print(sys.version_info[:2] == (3, 12))"],
-            capture_output=True, text=True, timeout=30,
+            capture_output=True,
+            text=True,
+            timeout=30,
         )
     except (OSError, subprocess.TimeoutExpired):
         return False
@@ -76,8 +78,9 @@ def find_python312() -> tuple[str | None, list[str]]:
             pass
     roots.append(str(Path.home() / ".pyenv"))
     for root in dict.fromkeys(roots):
-        for cand in sorted(glob.glob(os.path.join(root, "versions", "3.12.*", "bin", "python")),
-                           reverse=True):
+        for cand in sorted(
+            glob.glob(os.path.join(root, "versions", "3.12.*", "bin", "python")), reverse=True
+        ):
             tried.append(cand)
             if _runs_312(cand):
                 return cand, tried
@@ -123,7 +126,8 @@ def ensure() -> tuple[bool, str]:
         steps.append(f"created {REF_VENV} with {base}")
     res = subprocess.run(
         [str(py), "-m", "pip", "install", "-q", REQUIREMENT, "msgpack>=1.0"],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     if res.returncode != 0:
         return False, (
@@ -132,7 +136,8 @@ def ensure() -> tuple[bool, str]:
         )
     check = subprocess.run(
         [str(py), "-c", "import cartographer.model, msgpack; print('ok')"],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     if check.returncode != 0 or check.stdout.strip() != "ok":
         return False, f"{REQUIREMENT} installed but does not import: {check.stderr.strip()[-500:]}"

@@ -63,19 +63,28 @@ class _Feedback:
 
     def _on_event(self, event: Event) -> None:
         extra = event.extra or {}
-        if (event.kind in ("rejected", "conflict") and extra.get("topic") == "reward"
-                and extra.get("writer") == self.client.writer
-                and isinstance(extra.get("n"), int)
-                and extra.get("code") != "too_large"):  # too many waiting: resent later
+        if (
+            event.kind in ("rejected", "conflict")
+            and extra.get("topic") == "reward"
+            and extra.get("writer") == self.client.writer
+            and isinstance(extra.get("n"), int)
+            and extra.get("code") != "too_large"
+        ):  # too many waiting: resent later
             self.refused[extra["n"]] = event.reason
 
 
 class Console:
     """The page's view of the service (see the module docstring)."""
 
-    def __init__(self, opts: ConnectionOptions, *, timeout: float = 5.0,
-                 source: str | None = "web", max_instances: int = 16,
-                 max_ratings: int = 10_000) -> None:
+    def __init__(
+        self,
+        opts: ConnectionOptions,
+        *,
+        timeout: float = 5.0,
+        source: str | None = "web",
+        max_instances: int = 16,
+        max_ratings: int = 10_000,
+    ) -> None:
         self.opts = opts
         self.timeout = float(timeout)
         self.source = source
@@ -88,19 +97,18 @@ class Console:
         self._ratings: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self.stopping = threading.Event()
         self._admin = AdminClient(connection=opts, timeout=min(self.timeout, 2.0))
-        self._settler = threading.Thread(target=self._settle_loop, name="fnc-web-settle",
-                                         daemon=True)
+        self._settler = threading.Thread(
+            target=self._settle_loop, name="fnc-web-settle", daemon=True
+        )
         self._settler.start()
 
     # ----------------------------------------------------------------- instances
     def instances(self) -> dict:
         """``{instances, reachable, problem}``: the names served now (liveliness)."""
         try:
-            return {"instances": self._admin.live_instances(), "reachable": True,
-                    "problem": None}
+            return {"instances": self._admin.live_instances(), "reachable": True, "problem": None}
         except (FncError, ConnectionError, TimeoutError) as exc:
-            return {"instances": sorted(self._watches), "reachable": False,
-                    "problem": str(exc)}
+            return {"instances": sorted(self._watches), "reachable": False, "problem": str(exc)}
 
     def watch(self, name: Any) -> InstanceWatch:
         """The instance's watch, started on first use. Raises ``InvalidError`` (a bad
@@ -116,8 +124,10 @@ class Console:
                 if watch is not None:
                     return watch
                 if len(self._watches) >= self.max_instances:
-                    raise InvalidError(f"this console already watches {len(self._watches)} "
-                                       f"instances (its limit); restart it to watch others")
+                    raise InvalidError(
+                        f"this console already watches {len(self._watches)} "
+                        f"instances (its limit); restart it to watch others"
+                    )
             if self.stopping.is_set():
                 raise ConnectionError("the console is stopping")
             watch = InstanceWatch(name, connection=self.opts, timeout=min(self.timeout, 2.0))
@@ -136,8 +146,9 @@ class Console:
                     return
             if self.stopping.is_set():
                 raise ConnectionError("the console is stopping")
-            client = FeedbackClient(name, source=self.source, connection=self.opts,
-                                    timeout=self.timeout)
+            client = FeedbackClient(
+                name, source=self.source, connection=self.opts, timeout=self.timeout
+            )
             with self._lock:
                 self._feedback[name] = _Feedback(client)
 
@@ -164,29 +175,39 @@ class Console:
         except InvalidError as exc:
             return 400, {"error": "invalid", "message": exc.message}
         except (FncError, ConnectionError, TimeoutError) as exc:
-            return 503, {"error": "unreachable", "message": f"rating not taken: {exc}; "
-                         "the page keeps it and sends it again"}
+            return 503, {
+                "error": "unreachable",
+                "message": f"rating not taken: {exc}; the page keeps it and sends it again",
+            }
         # One lock from the look for the id to the send: racing POSTs of one id send once.
         with self._lock:
             old = self._ratings.get(rating["id"])
             if old is not None:
                 if old["name"] != rating["name"]:
-                    return 409, {"error": "conflict", "message":
-                                 f"id: {rating['id']!r} was used for a rating of "
-                                 f"{old['name']!r}; use a new id for a new rating"}
+                    return 409, {
+                        "error": "conflict",
+                        "message": f"id: {rating['id']!r} was used for a rating of "
+                        f"{old['name']!r}; use a new id for a new rating",
+                    }
                 return 200, {**self._public(old), "duplicate": True}
             fb = self._feedback[rating["name"]]
             try:
                 channel = _check_channel(rating["channel"], watch.reward_names())
-                msg = fb.client.send(rating["value"], channel=channel,
-                                     at_seq=rating["at_seq"])
+                msg = fb.client.send(rating["value"], channel=channel, at_seq=rating["at_seq"])
             except InvalidError as exc:
                 return 400, {"error": "invalid", "message": exc.message}
             except (FncError, ConnectionError, TimeoutError) as exc:
-                return 503, {"error": "unreachable", "message": f"rating not taken: {exc}; "
-                             "the page keeps it and sends it again"}
-            record = {**rating, "channel": channel, "n": msg.get("n"),
-                      "index": fb.client.sent - 1, "time": time.time()}
+                return 503, {
+                    "error": "unreachable",
+                    "message": f"rating not taken: {exc}; the page keeps it and sends it again",
+                }
+            record = {
+                **rating,
+                "channel": channel,
+                "n": msg.get("n"),
+                "index": fb.client.sent - 1,
+                "time": time.time(),
+            }
             self._ratings[rating["id"]] = record
             while len(self._ratings) > self.max_ratings:
                 self._ratings.popitem(last=False)
@@ -266,8 +287,9 @@ def _check_rating(body: Any) -> dict:
         raise InvalidError(f"rating: expected a JSON object, got {type(body).__name__}")
     extra = set(body) - RATING_FIELDS
     if extra:
-        raise InvalidError(f"rating: unknown field(s) {sorted(extra)}; allowed: "
-                           f"{sorted(RATING_FIELDS)}")
+        raise InvalidError(
+            f"rating: unknown field(s) {sorted(extra)}; allowed: {sorted(RATING_FIELDS)}"
+        )
     missing = {"name", "id", "value"} - set(body)
     if missing:
         raise InvalidError(f"rating: missing field(s) {sorted(missing)}")
@@ -276,19 +298,17 @@ def _check_rating(body: Any) -> dict:
         raise InvalidError(f"id: expected 1-64 characters of [A-Za-z0-9_.-], got {rid!r}")
     name = keys.validate_name(body["name"])
     value = body["value"]
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-            not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise InvalidError(f"value: expected a finite number, got {value!r}")
     at_seq = body.get("at_seq")
-    if at_seq is not None and (isinstance(at_seq, bool) or not isinstance(at_seq, int)
-                               or not 0 <= at_seq <= 2**63 - 1):
-        raise InvalidError(f"at_seq: expected an integer in [0, 2^63-1] or null, got "
-                           f"{at_seq!r}")
+    if at_seq is not None and (
+        isinstance(at_seq, bool) or not isinstance(at_seq, int) or not 0 <= at_seq <= 2**63 - 1
+    ):
+        raise InvalidError(f"at_seq: expected an integer in [0, 2^63-1] or null, got {at_seq!r}")
     channel = body.get("channel", 0)
     if isinstance(channel, bool) or not isinstance(channel, (int, str)):
         raise InvalidError(f"channel: expected a channel index or name, got {channel!r}")
-    return {"id": rid, "name": name, "value": float(value), "channel": channel,
-            "at_seq": at_seq}
+    return {"id": rid, "name": name, "value": float(value), "channel": channel, "at_seq": at_seq}
 
 
 def _check_channel(channel: int | str, names: list[str]) -> int:
@@ -296,9 +316,13 @@ def _check_channel(channel: int | str, names: list[str]) -> int:
     if isinstance(channel, int):
         if 0 <= channel < len(names):
             return channel
-        raise InvalidError(f"channel: unknown channel {channel}; this instance has channels "
-                           f"0..{len(names) - 1} ({', '.join(names)})")
+        raise InvalidError(
+            f"channel: unknown channel {channel}; this instance has channels "
+            f"0..{len(names) - 1} ({', '.join(names)})"
+        )
     if channel in names:
         return names.index(channel)
-    raise InvalidError(f"channel: unknown channel {channel!r}; this instance has "
-                       f"{', '.join(repr(n) for n in names)}")
+    raise InvalidError(
+        f"channel: unknown channel {channel!r}; this instance has "
+        f"{', '.join(repr(n) for n in names)}"
+    )

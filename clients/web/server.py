@@ -61,8 +61,11 @@ DEFAULT_PORT = 7480
 #: The largest request body taken (a rating is ~150 bytes).
 MAX_BODY = 4096
 _MAX_DRAIN = 1024 * 1024  # a body up to this size is read before it is refused
-_STATIC = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8",
-           "style.css": "text/css; charset=utf-8"}
+_STATIC = {
+    "index.html": "text/html; charset=utf-8",
+    "app.js": "text/javascript; charset=utf-8",
+    "style.css": "text/css; charset=utf-8",
+}
 _LOOPBACK_NAMES = {"localhost", "127.0.0.1", "[::1]", "::1"}
 
 
@@ -94,15 +97,18 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
         log.debug("%s %s", self.address_string(), format % args)
 
-    def _send(self, status: int, body: bytes, content_type: str,
-              extra: dict[str, str] | None = None) -> None:
+    def _send(
+        self, status: int, body: bytes, content_type: str, extra: dict[str, str] | None = None
+    ) -> None:
         self.send_response(status)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
-        self.send_header("Content-Security-Policy",
-                         "default-src 'self'; img-src 'self' data:; frame-ancestors 'none'")
+        self.send_header(
+            "Content-Security-Policy",
+            "default-src 'self'; img-src 'self' data:; frame-ancestors 'none'",
+        )
         for k, v in (extra or {}).items():
             self.send_header(k, v)
         self.end_headers()
@@ -110,8 +116,9 @@ class _Handler(BaseHTTPRequestHandler):
             self.wfile.write(body)
 
     def _json(self, status: int, obj: Any) -> None:
-        self._send(status, json.dumps(obj, allow_nan=False).encode(),
-                   "application/json; charset=utf-8")
+        self._send(
+            status, json.dumps(obj, allow_nan=False).encode(), "application/json; charset=utf-8"
+        )
 
     def _error(self, status: int, code: str, message: str) -> None:
         self._json(status, {"error": code, "message": message})
@@ -122,9 +129,12 @@ class _Handler(BaseHTTPRequestHandler):
         host = self.headers.get("Host", "")
         name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
         if name not in _LOOPBACK_NAMES:
-            self._error(HTTPStatus.FORBIDDEN, "invalid",
-                        f"Host header {host!r} is not a loopback name: open the page as "
-                        f"http://127.0.0.1:{self.server.server_port}/")
+            self._error(
+                HTTPStatus.FORBIDDEN,
+                "invalid",
+                f"Host header {host!r} is not a loopback name: open the page as "
+                f"http://127.0.0.1:{self.server.server_port}/",
+            )
             return False
         return True
 
@@ -147,8 +157,8 @@ class _Handler(BaseHTTPRequestHandler):
         path = url.path
         if path in ("/", "/index.html"):
             self._send(HTTPStatus.OK, _static("index.html"), _STATIC["index.html"])
-        elif path.startswith("/static/") and path[len("/static/"):] in _STATIC:
-            file = path[len("/static/"):]
+        elif path.startswith("/static/") and path[len("/static/") :] in _STATIC:
+            file = path[len("/static/") :]
             self._send(HTTPStatus.OK, _static(file), _STATIC[file])
         elif path == "/favicon.ico":
             self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon")
@@ -182,8 +192,11 @@ class _Handler(BaseHTTPRequestHandler):
         and at least every 10 s (so a dead connection is noticed)."""
         console = self.server.console
         if not self.server.live_slots.acquire(blocking=False):
-            return self._error(HTTPStatus.SERVICE_UNAVAILABLE, "too_large",
-                               f"{MAX_LIVE} live views are open already; close a tab")
+            return self._error(
+                HTTPStatus.SERVICE_UNAVAILABLE,
+                "too_large",
+                f"{MAX_LIVE} live views are open already; close a tab",
+            )
         try:
             self._live_stream(console, name)
         finally:
@@ -229,21 +242,26 @@ class _Handler(BaseHTTPRequestHandler):
         host = self.headers.get("Host", "")
         if origin is not None and origin not in (f"http://{host}", f"https://{host}"):
             self.close_connection = True
-            return self._error(HTTPStatus.FORBIDDEN, "invalid",
-                               f"Origin {origin!r} is not this console ({host})")
+            return self._error(
+                HTTPStatus.FORBIDDEN, "invalid", f"Origin {origin!r} is not this console ({host})"
+            )
         length_text = self.headers.get("Content-Length")
         if length_text is None:
             self.close_connection = True
-            return self._error(HTTPStatus.LENGTH_REQUIRED, "invalid",
-                               "a rating needs a Content-Length header")
+            return self._error(
+                HTTPStatus.LENGTH_REQUIRED, "invalid", "a rating needs a Content-Length header"
+            )
         try:
             length = int(length_text)
             if length < 0:
                 raise ValueError
         except ValueError:
             self.close_connection = True
-            return self._error(HTTPStatus.BAD_REQUEST, "invalid",
-                               f"Content-Length: expected a whole number, got {length_text!r}")
+            return self._error(
+                HTTPStatus.BAD_REQUEST,
+                "invalid",
+                f"Content-Length: expected a whole number, got {length_text!r}",
+            )
         if length > MAX_BODY:
             self.close_connection = True
             if length <= _MAX_DRAIN:
@@ -255,13 +273,19 @@ class _Handler(BaseHTTPRequestHandler):
                     if not chunk:
                         break
                     left -= len(chunk)
-            return self._error(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "too_large",
-                               f"body of {length} bytes: a rating takes at most {MAX_BODY}")
+            return self._error(
+                HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+                "too_large",
+                f"body of {length} bytes: a rating takes at most {MAX_BODY}",
+            )
         body = self.rfile.read(length)
         ctype = self.headers.get("Content-Type", "").split(";")[0].strip().lower()
         if ctype != "application/json":
-            return self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "invalid",
-                               f"Content-Type: expected application/json, got {ctype!r}")
+            return self._error(
+                HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
+                "invalid",
+                f"Content-Type: expected application/json, got {ctype!r}",
+            )
         try:
             obj = json.loads(body, parse_constant=_no_constant)
         except (ValueError, RecursionError) as exc:
@@ -278,47 +302,76 @@ class _Server(ThreadingHTTPServer):
     daemon_threads = True  # an open live stream never holds up the exit
     allow_reuse_address = True
 
-    def __init__(self, address: tuple[str, int], console: Console, *,
-                 allow_remote: bool) -> None:
+    def __init__(self, address: tuple[str, int], console: Console, *, allow_remote: bool) -> None:
         self.console = console
         self.allow_remote = allow_remote
         self.live_slots = threading.BoundedSemaphore(MAX_LIVE)
         super().__init__(address, _Handler)
 
 
-def make_server(console: Console, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
-                allow_remote: bool = False) -> _Server:
+def make_server(
+    console: Console,
+    host: str = "127.0.0.1",
+    port: int = DEFAULT_PORT,
+    *,
+    allow_remote: bool = False,
+) -> _Server:
     """Bind the console's HTTP server (not started). ``InvalidError`` for a non-loopback
     ``host`` without ``allow_remote``; ``OSError`` if the port is taken."""
     if not allow_remote and not is_loopback(host):
         raise InvalidError(
             f"--host {host!r} is not a loopback address: the page has no authentication, "
             "so anyone who reaches it could rate your instances; add --allow-remote to "
-            "serve it there anyway")
+            "serve it there anyway"
+        )
     return _Server((host, port), console, allow_remote=allow_remote)
 
 
 def add_web_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("web console (--web)")
-    group.add_argument("--web", action="store_true",
-                       help="serve the feedback console page (watch and rate in a browser)")
-    group.add_argument("--port", type=int, default=DEFAULT_PORT,
-                       help=f"port of the page (default {DEFAULT_PORT}; 0: any free port)")
-    group.add_argument("--host", default="127.0.0.1",
-                       help="address to bind (default 127.0.0.1; others need --allow-remote)")
-    group.add_argument("--allow-remote", action="store_true",
-                       help="allow a non-loopback --host (the page has no authentication)")
+    group.add_argument(
+        "--web",
+        action="store_true",
+        help="serve the feedback console page (watch and rate in a browser)",
+    )
+    group.add_argument(
+        "--port",
+        type=int,
+        default=DEFAULT_PORT,
+        help=f"port of the page (default {DEFAULT_PORT}; 0: any free port)",
+    )
+    group.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1; others need --allow-remote)",
+    )
+    group.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a non-loopback --host (the page has no authentication)",
+    )
 
 
-def run(opts: ConnectionOptions, *, name: str | None, host: str, port: int,
-        allow_remote: bool, timeout: float, source: str | None) -> int:
+def run(
+    opts: ConnectionOptions,
+    *,
+    name: str | None,
+    host: str,
+    port: int,
+    allow_remote: bool,
+    timeout: float,
+    source: str | None,
+) -> int:
     """``fnc-feedback --web``: serve until SIGINT/SIGTERM. Exit codes as for ``fnc``."""
     if not 0 <= port <= 65535:
         print(f"fnc-feedback: --port: expected 0..65535, got {port}", file=sys.stderr)
         return EXIT_USAGE
     if not allow_remote and not is_loopback(host):
-        print(f"fnc-feedback: --host {host!r} is not a loopback address; the page has no "
-              "authentication: add --allow-remote to serve it there anyway", file=sys.stderr)
+        print(
+            f"fnc-feedback: --host {host!r} is not a loopback address; the page has no "
+            "authentication: add --allow-remote to serve it there anyway",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     try:
         console = Console(opts, timeout=timeout, source=source)
@@ -329,12 +382,16 @@ def run(opts: ConnectionOptions, *, name: str | None, host: str, port: int,
         server = make_server(console, host, port, allow_remote=allow_remote)
     except OSError as exc:
         console.close()
-        print(f"fnc-feedback: cannot serve on {host}:{port}: {exc.strerror or exc}; choose "
-              "another --port (0 picks a free one)", file=sys.stderr)
+        print(
+            f"fnc-feedback: cannot serve on {host}:{port}: {exc.strerror or exc}; choose "
+            "another --port (0 picks a free one)",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {
+        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     shown = f"[{shown}]" if ":" in shown else shown
     url = f"http://{shown}:{server.server_port}/" + (f"?name={name}" if name else "")

@@ -55,9 +55,18 @@ from fnc_service.daemon.logs import setup_logging
 from fnc_service.storage.datadir import DataDirError, DataDirLocked
 from protocol.errors import FncError
 
-__all__ = ["main", "build_parser", "raise_open_file_limit", "log_kernel_path", "STOP_SIGNALS",
-           "EXIT_OK", "EXIT_TRANSIENT",
-           "EXIT_CONFIG", "EXIT_DATA_DIR", "EXIT_LOCKED"]
+__all__ = [
+    "main",
+    "build_parser",
+    "raise_open_file_limit",
+    "log_kernel_path",
+    "STOP_SIGNALS",
+    "EXIT_OK",
+    "EXIT_TRANSIENT",
+    "EXIT_CONFIG",
+    "EXIT_DATA_DIR",
+    "EXIT_LOCKED",
+]
 
 log = logging.getLogger("fnc_service.daemon.cli")
 
@@ -79,27 +88,40 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fnc-service", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=f"fnc-service {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    kernels = sub.add_parser("build-kernels", help="compile the AOT kernels (needs numba and "
-                             "a C compiler); the daemon then starts without numba's JIT")
+    kernels = sub.add_parser(
+        "build-kernels",
+        help="compile the AOT kernels (needs numba and "
+        "a C compiler); the daemon then starts without numba's JIT",
+    )
     kernels.add_argument("--force", action="store_true", help="rebuild even if up to date")
-    sub.add_parser("replay", add_help=False, help="rebuild models offline from a data "
-                   "directory and print their sha256 (`fnc-service replay --help`)")
+    sub.add_parser(
+        "replay",
+        add_help=False,
+        help="rebuild models offline from a data "
+        "directory and print their sha256 (`fnc-service replay --help`)",
+    )
     serve = sub.add_parser("serve", help="run the daemon")
     serve.add_argument("--config", type=Path, help="TOML service config")
     serve.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config (transport)")
-    serve.add_argument("--listen", type=_endpoints, action="extend",
-                       help="Zenoh endpoint(s) to listen on, e.g. tcp/127.0.0.1:7447 "
-                            "(repeat or comma-separate)")
-    serve.add_argument("--connect", type=_endpoints, action="extend",
-                       help="Zenoh endpoint(s) to connect to")
+    serve.add_argument(
+        "--listen",
+        type=_endpoints,
+        action="extend",
+        help="Zenoh endpoint(s) to listen on, e.g. tcp/127.0.0.1:7447 (repeat or comma-separate)",
+    )
+    serve.add_argument(
+        "--connect", type=_endpoints, action="extend", help="Zenoh endpoint(s) to connect to"
+    )
     serve.add_argument("--mode", choices=("router", "peer", "client"), help="Zenoh mode")
     serve.add_argument("--data-dir", type=Path, help="where snapshots and journals live")
     serve.add_argument("--id", dest="service_id", help="service id (admin key space)")
-    serve.add_argument("--metrics", metavar="HOST:PORT",
-                       help="serve Prometheus metrics on http://HOST:PORT/metrics, e.g. "
-                            "127.0.0.1:9464 (overrides [metrics] listen)")
-    serve.add_argument("--log-level", default="info",
-                       choices=("debug", "info", "warning", "error"))
+    serve.add_argument(
+        "--metrics",
+        metavar="HOST:PORT",
+        help="serve Prometheus metrics on http://HOST:PORT/metrics, e.g. "
+        "127.0.0.1:9464 (overrides [metrics] listen)",
+    )
+    serve.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return parser
 
 
@@ -107,9 +129,14 @@ def _serve(args: argparse.Namespace) -> int:
     from fnc_service.daemon.service import Service  # late: imports zenoh and the model
 
     cfg = load_config(args.config).with_overrides(
-        service_id=args.service_id, data_dir=args.data_dir, listen=args.listen,
-        connect=args.connect, zenoh_config=args.zenoh_config, mode=args.mode,
-        metrics=args.metrics)
+        service_id=args.service_id,
+        data_dir=args.data_dir,
+        listen=args.listen,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        mode=args.mode,
+        metrics=args.metrics,
+    )
     received: list[int] = []
     snapshot_requests: list[int] = []
 
@@ -163,12 +190,16 @@ def log_kernel_path() -> None:
     if path == "aot":
         log.info("kernels: aot (compiled ahead of time; no numba import)")
     elif path == "jit":
-        log.info("kernels: jit (numba compiles each kernel on first use: an instance's first "
-                 "steps take seconds and the process ~130 MB more; run `fnc-service "
-                 "build-kernels` once for the AOT module)")
+        log.info(
+            "kernels: jit (numba compiles each kernel on first use: an instance's first "
+            "steps take seconds and the process ~130 MB more; run `fnc-service "
+            "build-kernels` once for the AOT module)"
+        )
     else:
-        log.warning("kernels: numpy (numba missing or FNC_NO_NUMBA set: same results, several "
-                    "times slower; install numba, then run `fnc-service build-kernels`)")
+        log.warning(
+            "kernels: numpy (numba missing or FNC_NO_NUMBA set: same results, several "
+            "times slower; install numba, then run `fnc-service build-kernels`)"
+        )
 
 
 def raise_open_file_limit() -> None:
@@ -181,8 +212,7 @@ def raise_open_file_limit() -> None:
     try:
         resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
     except (ValueError, OSError) as exc:
-        log.warning("open-file limit stays at %d (raising it to %d failed: %s)", soft,
-                    target, exc)
+        log.warning("open-file limit stays at %d (raising it to %d failed: %s)", soft, target, exc)
         return
     log.info("open-file limit raised from %d to %d", soft, target)
 

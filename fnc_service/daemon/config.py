@@ -186,8 +186,10 @@ def metrics_address(text: str) -> tuple[str, int]:
         if not _is_ip(host, 6):
             raise ValueError(f"{text!r}: {host!r} in brackets is not an IPv6 address")
     elif host != "localhost" and not _is_ip(host, 4):
-        raise ValueError(f"{text!r}: the host must be an IPv4 address, [IPv6] or localhost "
-                         f"({example}), got {host!r}")
+        raise ValueError(
+            f"{text!r}: the host must be an IPv4 address, [IPv6] or localhost "
+            f"({example}), got {host!r}"
+        )
     if not (port_text.isascii() and port_text.isdigit()) or not 1 <= int(port_text) <= 65535:
         raise ValueError(f"{text!r}: the port must be a number in 1..65535, got {port_text!r}")
     return host, int(port_text)
@@ -246,17 +248,22 @@ class InstanceSpec(_Section):
         names = self.feature_names
         if names is not None:
             if len(names) != self.n_features:
-                raise ValueError(f"feature_names: expected {self.n_features} names "
-                                 f"(n_features), got {len(names)}")
+                raise ValueError(
+                    f"feature_names: expected {self.n_features} names "
+                    f"(n_features), got {len(names)}"
+                )
             empty = [i for i, n in enumerate(names) if not n]
             if empty:
-                raise ValueError(f"feature_names: names must be non-empty; name {empty[0]} "
-                                 "is empty")
+                raise ValueError(
+                    f"feature_names: names must be non-empty; name {empty[0]} is empty"
+                )
             seen: dict[str, int] = {}
             for i, n in enumerate(names):
                 if n in seen:
-                    raise ValueError(f"feature_names: names must be distinct; {n!r} is "
-                                     f"name {seen[n]} and name {i}")
+                    raise ValueError(
+                        f"feature_names: names must be distinct; {n!r} is "
+                        f"name {seen[n]} and name {i}"
+                    )
                 seen[n] = i
         return self
 
@@ -301,8 +308,12 @@ class Config(_Section):
             raw["service"]["id"] = service_id
         if data_dir is not None:
             raw["service"]["data_dir"] = data_dir
-        for key, value in (("listen", listen), ("connect", connect), ("mode", mode),
-                           ("config_file", zenoh_config)):
+        for key, value in (
+            ("listen", listen),
+            ("connect", connect),
+            ("mode", mode),
+            ("config_file", zenoh_config),
+        ):
             if value is not None:
                 raw["zenoh"][key] = value
         if metrics is not None:

@@ -52,8 +52,12 @@ def model_sha256(blob: bytes) -> str:
 
 def encode(blob: bytes, instance_meta: dict, *, name: str) -> bytes:
     """The export file of a model blob and its instance meta (``Instance.meta()``)."""
-    meta = {"format": "fnc-export", "name": name, "model_sha256": model_sha256(blob),
-            "instance": instance_meta}
+    meta = {
+        "format": "fnc-export",
+        "name": name,
+        "model_sha256": model_sha256(blob),
+        "instance": instance_meta,
+    }
     meta_bytes = msgpack.packb(meta, use_bin_type=True)
     header = _HEADER.pack(MAGIC, EXPORT_VERSION, 0, len(meta_bytes), len(blob))
     crc = zlib.crc32(blob, zlib.crc32(meta_bytes, zlib.crc32(header)))
@@ -76,8 +80,10 @@ def decode(data: Any) -> tuple[bytes, dict]:
     if magic != MAGIC:
         raise _bad(f"bad magic {magic!r} (expected {MAGIC!r}): not an fnc export file")
     if version != EXPORT_VERSION:
-        raise _bad(f"export format version {version}; this service reads only version "
-                   f"{EXPORT_VERSION} (export it again with a service of this version)")
+        raise _bad(
+            f"export format version {version}; this service reads only version "
+            f"{EXPORT_VERSION} (export it again with a service of this version)"
+        )
     if flags != 0:
         raise _bad(f"unknown flags {flags:#x} in an export of version {version}")
     expected = _HEADER.size + meta_len + blob_len + _CRC.size
@@ -89,12 +95,12 @@ def decode(data: Any) -> tuple[bytes, dict]:
         raise _bad("checksum mismatch (crc32): the export is damaged")
     start = _HEADER.size
     try:
-        meta = msgpack.unpackb(data[start:start + meta_len], raw=False, strict_map_key=True)
+        meta = msgpack.unpackb(data[start : start + meta_len], raw=False, strict_map_key=True)
     except Exception as exc:  # noqa: BLE001 - any decode failure is damage
         raise _bad(f"meta is not valid msgpack ({exc})") from exc
     if not isinstance(meta, dict) or meta.get("format") != "fnc-export":
         raise _bad("meta is not an fnc-export map")
-    blob = data[start + meta_len:start + meta_len + blob_len]
+    blob = data[start + meta_len : start + meta_len + blob_len]
     if meta.get("model_sha256") != model_sha256(blob):
         raise _bad("model_sha256 does not match the model bytes")
     if not isinstance(meta.get("instance"), dict):

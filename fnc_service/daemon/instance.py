@@ -69,8 +69,16 @@ __all__ = ["Instance", "build_model", "META_VERSION"]
 
 #: Version of the ``meta`` map saved with every snapshot.
 META_VERSION = 1
-_COUNTERS = ("steps", "actions", "auto_completed", "duplicates", "rejected", "feedback",
-             "feedback_duplicates", "episodes")
+_COUNTERS = (
+    "steps",
+    "actions",
+    "auto_completed",
+    "duplicates",
+    "rejected",
+    "feedback",
+    "feedback_duplicates",
+    "episodes",
+)
 #: Feedback writers whose stream position is remembered (least recently used go first).
 MAX_FEEDBACK_WRITERS = 4096
 #: Rewards that may wait for the step they rate, per instance and per feedback writer.
@@ -93,7 +101,9 @@ def build_model(spec: InstanceSpec) -> Any:
                 spec.n_features, spec.n_actions, spec.n_rewards, **spec.params
             )
         return Cartographer(
-            n_features=spec.n_features, n_actions=spec.n_actions, n_rewards=spec.n_rewards,
+            n_features=spec.n_features,
+            n_actions=spec.n_actions,
+            n_rewards=spec.n_rewards,
             **spec.params,
         )
     except TypeError as exc:
@@ -110,24 +120,33 @@ def _check_params(spec: InstanceSpec, cls: Any) -> None:
     sig = inspect.signature(func)
     if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
         return
-    named = [p.name for p in sig.parameters.values()
-             if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self"]
-    accepted = [n for n in named[fixed:]
-                if n not in ("n_features", "n_actions", "n_rewards")]
+    named = [
+        p.name
+        for p in sig.parameters.values()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self"
+    ]
+    accepted = [n for n in named[fixed:] if n not in ("n_features", "n_actions", "n_rewards")]
     unknown = sorted(set(spec.params) - set(accepted))
     if unknown:
         what = "the naive-cartographer preset" if fixed else "the model"
-        raise InvalidError(f"params: unknown option(s) {unknown} for {what}; accepted: "
-                           f"{', '.join(accepted)}")
+        raise InvalidError(
+            f"params: unknown option(s) {unknown} for {what}; accepted: {', '.join(accepted)}"
+        )
 
 
 class Instance:
     """A named model plus everything the service keeps about it. Thread-safe."""
 
-    def __init__(self, spec: InstanceSpec, model: Any, *, store: InstanceStore | None = None,
-                 on_advance: Callable[[str], None] | None = None,
-                 feedback_window: int = DEFAULT_WINDOW,
-                 feedback_window_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    def __init__(
+        self,
+        spec: InstanceSpec,
+        model: Any,
+        *,
+        store: InstanceStore | None = None,
+        on_advance: Callable[[str], None] | None = None,
+        feedback_window: int = DEFAULT_WINDOW,
+        feedback_window_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> None:
         self.spec = spec
         self.name = spec.name
         self.model = model
@@ -166,9 +185,14 @@ class Instance:
         # Traces of recent steps, for rewards that name the step they rate (``at_seq``),
         # and such rewards waiting for their step, in arrival order: (deadline, reward).
         p = model.params
-        self.history = TraceHistory(n_features=model.n_features, n_actions=model.n_actions,
-                                    window=feedback_window, gamma=p["trace_memory"],
-                                    floor=p["trace_floor"], max_bytes=feedback_window_bytes)
+        self.history = TraceHistory(
+            n_features=model.n_features,
+            n_actions=model.n_actions,
+            window=feedback_window,
+            gamma=p["trace_memory"],
+            floor=p["trace_floor"],
+            max_bytes=feedback_window_bytes,
+        )
         self.history.start(*model.trace())
         # One queue per feedback writer (None: rewards without one), so that one sender's
         # rewards waiting for a step never hold up another's.
@@ -177,23 +201,38 @@ class Instance:
 
     # ------------------------------------------------------------------ creation
     @classmethod
-    def create(cls, spec: InstanceSpec, *, store: InstanceStore | None = None,
-               on_advance: Callable[[str], None] | None = None,
-               feedback_window: int = DEFAULT_WINDOW,
-               feedback_window_bytes: int = DEFAULT_MAX_BYTES) -> Instance:
+    def create(
+        cls,
+        spec: InstanceSpec,
+        *,
+        store: InstanceStore | None = None,
+        on_advance: Callable[[str], None] | None = None,
+        feedback_window: int = DEFAULT_WINDOW,
+        feedback_window_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> Instance:
         """A new instance; with a store, its first snapshot is written at once (so it
         survives a crash before any step)."""
-        inst = cls(spec, build_model(spec), store=store, on_advance=on_advance,
-                   feedback_window=feedback_window, feedback_window_bytes=feedback_window_bytes)
+        inst = cls(
+            spec,
+            build_model(spec),
+            store=store,
+            on_advance=on_advance,
+            feedback_window=feedback_window,
+            feedback_window_bytes=feedback_window_bytes,
+        )
         if store is not None:
             inst.snapshot()
         return inst
 
     @classmethod
-    def restore(cls, store: InstanceStore, *,
-                on_advance: Callable[[str], None] | None = None,
-                feedback_window: int = DEFAULT_WINDOW,
-                feedback_window_bytes: int = DEFAULT_MAX_BYTES) -> tuple[Instance, list[str]]:
+    def restore(
+        cls,
+        store: InstanceStore,
+        *,
+        on_advance: Callable[[str], None] | None = None,
+        feedback_window: int = DEFAULT_WINDOW,
+        feedback_window_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> tuple[Instance, list[str]]:
         """Load the newest good snapshot and replay the journal after it.
 
         Returns the instance and the warnings of the recovery (what was skipped).
@@ -213,15 +252,27 @@ class Instance:
             raise SnapshotError(f"meta.spec invalid: {exc}") from exc
         model = Cartographer.from_bytes(rec.blob)
         if (model.n_features, model.n_actions, model.n_rewards) != (
-                spec.n_features, spec.n_actions, spec.n_rewards):
+            spec.n_features,
+            spec.n_actions,
+            spec.n_rewards,
+        ):
             raise SnapshotError("model dimensions differ from meta.spec")
-        inst = cls(spec, model, store=store, on_advance=on_advance,
-                   feedback_window=feedback_window, feedback_window_bytes=feedback_window_bytes)
+        inst = cls(
+            spec,
+            model,
+            store=store,
+            on_advance=on_advance,
+            feedback_window=feedback_window,
+            feedback_window_bytes=feedback_window_bytes,
+        )
         inst._load_meta(meta)
         # The snapshot just loaded is the last one (its record is what the store added).
-        inst.last_snapshot = {"seq": meta.get("seq"), "time": meta.get("time"),
-                              "generation": meta.get("generation", rec.generation),
-                              "restored": True}
+        inst.last_snapshot = {
+            "seq": meta.get("seq"),
+            "time": meta.get("time"),
+            "generation": meta.get("generation", rec.generation),
+            "restored": True,
+        }
         for i, record in enumerate(rec.records):
             try:
                 inst._replay(record)
@@ -244,11 +295,12 @@ class Instance:
         if last_seq is not None and (type(last_seq) is not int or last_seq < 0):
             raise SnapshotError(f"meta.last_seq: expected an int >= 0 or nil, got {last_seq!r}")
         if type(pending) is not bool or (pending and last_seq is None):
-            raise SnapshotError(f"meta.pending: expected a bool (false before any step), "
-                                f"got {pending!r}")
+            raise SnapshotError(
+                f"meta.pending: expected a bool (false before any step), got {pending!r}"
+            )
         if not isinstance(counters, dict) or any(
-                type(counters.get(k, 0)) is not int or counters.get(k, 0) < 0
-                for k in _COUNTERS):
+            type(counters.get(k, 0)) is not int or counters.get(k, 0) < 0 for k in _COUNTERS
+        ):
             raise SnapshotError(f"meta.counters: expected whole numbers, got {counters!r}")
         inst.last_seq, inst.pending = last_seq, pending
         for k in _COUNTERS:
@@ -263,16 +315,19 @@ class Instance:
 
     def _restore_streams(self, meta: dict) -> None:
         writer, next_n = meta.get("writer"), meta.get("next_n", 0)
-        if writer is not None and (type(writer) is not str
-                                   or not messages.WRITER_PATTERN.fullmatch(writer)):
+        if writer is not None and (
+            type(writer) is not str or not messages.WRITER_PATTERN.fullmatch(writer)
+        ):
             raise SnapshotError(f"meta.writer: expected a writer id or nil, got {writer!r}")
         if type(next_n) is not int or next_n < 0:
             raise SnapshotError(f"meta.next_n: expected an int >= 0, got {next_n!r}")
         streams = meta.get("feedback_streams", {})
         if not isinstance(streams, dict) or any(
-                type(w) is not str or type(n) is not int or n < 0 for w, n in streams.items()):
-            raise SnapshotError(f"meta.feedback_streams: expected writer -> int, got "
-                                f"{str(streams)[:80]}")
+            type(w) is not str or type(n) is not int or n < 0 for w, n in streams.items()
+        ):
+            raise SnapshotError(
+                f"meta.feedback_streams: expected writer -> int, got {str(streams)[:80]}"
+            )
         self.writer, self.next_n = writer, next_n
         # Restored state is durable: record number 0 precedes every new record.
         self.feedback_streams = OrderedDict((w, [n, 0, n]) for w, n in streams.items())
@@ -353,8 +408,11 @@ class Instance:
         """Count an invalid step; the stream number it carries is used up (and journalled)
         if it is the one the stream expects, so that the writer's next message fits."""
         try:
-            writer, n = (msg.writer, msg.n) if isinstance(msg, messages.Step) else \
-                messages.parse_stream(msg, "step")
+            writer, n = (
+                (msg.writer, msg.n)
+                if isinstance(msg, messages.Step)
+                else messages.parse_stream(msg, "step")
+            )
         except InvalidError:
             writer = n = None
         with self.lock:
@@ -392,8 +450,11 @@ class Instance:
                 raise
             if verdict == "duplicate":
                 self.counters["duplicates"] += 1
-                if checked.writer is not None and checked.n == self.next_n \
-                        and checked.writer == self.writer:
+                if (
+                    checked.writer is not None
+                    and checked.n == self.next_n
+                    and checked.writer == self.writer
+                ):
                     self._skip(checked.writer, checked.n)
                 return verdict
             # The message as received (already validated): cheaper than re-encoding the
@@ -436,10 +497,12 @@ class Instance:
                 raise GapError(
                     f"step seq {step.seq}: message {n} of writer {writer!r} skips one; "
                     f"resend from message {self.next_n}"
-                    + (" once the journal works again (see the storage event)"
-                       if storage else ""),
-                    writer=writer, n=n, expected_n=self.next_n,
-                    **({"storage": True} if storage else {}))
+                    + (" once the journal works again (see the storage event)" if storage else ""),
+                    writer=writer,
+                    n=n,
+                    expected_n=self.next_n,
+                    **({"storage": True} if storage else {}),
+                )
         verdict = self._classify(step)
         if writer is not None and writer != self.writer:
             if n != 0 or verdict == "duplicate":
@@ -448,7 +511,10 @@ class Instance:
                     f"step seq {step.seq}: instance {self.name!r} is written by {holder}; "
                     f"message {n} of writer {writer!r} is refused (a writer takes an "
                     f"instance over with its message 0 on a new step)",
-                    writer=writer, n=n, holder=self.writer)
+                    writer=writer,
+                    n=n,
+                    holder=self.writer,
+                )
             return "takeover"
         if self.hole is not None and verdict == "apply" and _identity(step) != self.hole:
             seq, obs, act, _ = self.hole
@@ -456,7 +522,8 @@ class Instance:
             raise GapError(
                 f"step seq {step.seq}: the {what} of step {seq} was refused for storage and "
                 f"must be resent first (nothing newer is applied before it)",
-                resend_from=seq)
+                resend_from=seq,
+            )
         return verdict
 
     def _advance_stream(self, step: messages.CheckedStep) -> str:
@@ -500,7 +567,8 @@ class Instance:
         if last is None or step.seq > last:
             with_last = "no step observed yet" if last is None else f"last observed is {last}"
             raise ValueRangeError(
-                "seq", f"the seq of the last observed step to complete ({with_last})", step.seq)
+                "seq", f"the seq of the last observed step to complete ({with_last})", step.seq
+            )
         if step.seq < last or not self.pending:
             return "duplicate"
         return "apply"
@@ -546,7 +614,8 @@ class Instance:
             raise ValueRangeError("channel", f"one of {self.channel_names}", channel)
         if not 0 <= channel < self.model.n_rewards:
             raise ValueRangeError(
-                "channel", f"a channel index in [0, {self.model.n_rewards - 1}]", channel)
+                "channel", f"a channel index in [0, {self.model.n_rewards - 1}]", channel
+            )
         return channel
 
     def feedback(self, reward: messages.Reward, *, wait_s: float = 10.0) -> int | str | None:
@@ -561,10 +630,17 @@ class Instance:
             if queue or (reward.at_seq is not None and not self._completed(reward.at_seq)):
                 mine = 0 if queue is None else len(queue)
                 for what, limit, got in (
-                        ("rewards waiting for their step", MAX_WAITING_REWARDS,
-                         self.waiting_rewards + 1),
-                        ("rewards of one writer waiting for their step",
-                         MAX_WAITING_PER_WRITER, mine + 1)):
+                    (
+                        "rewards waiting for their step",
+                        MAX_WAITING_REWARDS,
+                        self.waiting_rewards + 1,
+                    ),
+                    (
+                        "rewards of one writer waiting for their step",
+                        MAX_WAITING_PER_WRITER,
+                        mine + 1,
+                    ),
+                ):
                     if got > limit:
                         self.counters["rejected"] += 1
                         raise TooLargeError(what, limit, got)
@@ -593,7 +669,8 @@ class Instance:
                         error = NotReadyError(
                             f"reward at_seq {reward.at_seq}: that step was not completed "
                             f"within the wait (last observed {self.last_seq}, "
-                            f"{'pending' if self.pending else 'completed'})")
+                            f"{'pending' if self.pending else 'completed'})"
+                        )
                         out.append((reward, self._judged(reward, error)))
                         continue
                     waiting.popleft()
@@ -643,7 +720,11 @@ class Instance:
                 self.counters["rejected"] += 1
                 raise GapError(
                     f"reward: message {n} of writer {writer!r} skips one; resend from "
-                    f"message {expected}", writer=writer, n=n, expected_n=expected)
+                    f"message {expected}",
+                    writer=writer,
+                    n=n,
+                    expected_n=expected,
+                )
         try:
             k = self.resolve_channel(reward.channel)
             trace = None if reward.at_seq is None else self._trace_at(reward.at_seq)
@@ -667,11 +748,13 @@ class Instance:
         try:
             return self.history.trace_at(seq)
         except HistoryError as exc:
-            raise ValueRangeError("at_seq", "a completed step within the feedback window "
-                                  f"({exc})", seq) from None
+            raise ValueRangeError(
+                "at_seq", f"a completed step within the feedback window ({exc})", seq
+            ) from None
 
-    def _apply_feedback(self, k: int, value: float,
-                        trace: tuple[np.ndarray, np.ndarray] | None) -> None:
+    def _apply_feedback(
+        self, k: int, value: float, trace: tuple[np.ndarray, np.ndarray] | None
+    ) -> None:
         if trace is None:
             self.model.feedback(k, value)  # the current trace
         else:
@@ -697,13 +780,16 @@ class Instance:
         with self.lock:
             state = self.feedback_streams.get(writer)
             if state is None:
-                return {"writer": writer, "next": 0, "durable": 0,
-                        "waiting": len(self._waiting.get(writer, ()))}
+                return {
+                    "writer": writer,
+                    "next": 0,
+                    "durable": 0,
+                    "waiting": len(self._waiting.get(writer, ())),
+                }
             if self.store is None or state[1] <= self.store.durable_records:
                 state[2] = state[0]
             waiting = len(self._waiting.get(writer, ()))
-            return {"writer": writer, "next": state[0], "durable": state[2],
-                    "waiting": waiting}
+            return {"writer": writer, "next": state[0], "durable": state[2], "waiting": waiting}
 
     def _journal(self, record: dict, *, completes: bool = False) -> int:
         if self.store is None:
@@ -745,19 +831,27 @@ class Instance:
     def _replay(self, record: dict) -> None:
         kind = record.get("t") if isinstance(record, dict) else None
         if kind == "step":
-            wire = {k: record.get(k) for k in ("seq", "sensors", "rewards", "actions",
-                                               "writer", "n", "end")
-                    if record.get(k) is not None}
-            checked = messages.check_step(messages.parse_step(wire), self.model.n_features,
-                                          self.model.n_actions, self.model.n_rewards)
+            wire = {
+                k: record.get(k)
+                for k in ("seq", "sensors", "rewards", "actions", "writer", "n", "end")
+                if record.get(k) is not None
+            }
+            checked = messages.check_step(
+                messages.parse_step(wire),
+                self.model.n_features,
+                self.model.n_actions,
+                self.model.n_rewards,
+            )
             if self._admit(checked) != "duplicate":
                 self._apply(checked)
                 self._advance_stream(checked)
         elif kind == "skip":
             writer, n = messages.parse_stream(record, "skip")
             if writer is None or not (n == self.next_n if writer == self.writer else n == 0):
-                raise InvalidError(f"skip record of message {n} of writer {writer!r} does not "
-                                   f"follow the stream ({self.writer!r} at {self.next_n})")
+                raise InvalidError(
+                    f"skip record of message {n} of writer {writer!r} does not "
+                    f"follow the stream ({self.writer!r} at {self.next_n})"
+                )
             if writer != self.writer:
                 self.writer, self.hole = writer, None
             self.next_n = n + 1  # type: ignore[operator]
@@ -786,8 +880,11 @@ class Instance:
         it (what-if sensors a checked float64 array), which the service makes once; a
         request with sensors not checked yet is checked here."""
         s = req.sensors
-        if s is not None and not (isinstance(s, np.ndarray) and s.dtype == np.float64
-                                  and s.shape == (self.model.n_features,)):
+        if s is not None and not (
+            isinstance(s, np.ndarray)
+            and s.dtype == np.float64
+            and s.shape == (self.model.n_features,)
+        ):
             req = messages.check_predict(req, self.model.n_features)
         with self.lock:
             p = self.model.predict_valid(req.sensors, outcomes=req.outcomes)
@@ -808,16 +905,24 @@ class Instance:
         extra = {} if writer is None else {"feedback_stream": self.feedback_stream(writer)}
         with self.lock:
             m = self.model
-            hole = None if self.hole is None else {
-                "seq": self.hole[0], "sensors": self.hole[1], "actions": self.hole[2],
-                "end": self.hole[3]}
+            hole = (
+                None
+                if self.hole is None
+                else {
+                    "seq": self.hole[0],
+                    "sensors": self.hole[1],
+                    "actions": self.hole[2],
+                    "end": self.hole[3],
+                }
+            )
             return {
                 "name": self.name,
                 "n_features": m.n_features,
                 "n_actions": m.n_actions,
                 "n_rewards": m.n_rewards,
                 "reward_names": list(self.channel_names),
-                "feature_names": None if self.spec.feature_names is None
+                "feature_names": None
+                if self.spec.feature_names is None
                 else list(self.spec.feature_names),
                 "preset": self.spec.preset,
                 "params": self._create_params(),
@@ -830,8 +935,8 @@ class Instance:
                 "model_bytes": int(m.nbytes),
                 "history_bytes": int(self.history.nbytes),
                 "last_snapshot": self.last_snapshot,
-                "storage_error": self.storage_error or (
-                    self.store.error if self.store is not None else None),
+                "storage_error": self.storage_error
+                or (self.store.error if self.store is not None else None),
                 "writer": self.writer,
                 "next_n": self.next_n,
                 "hole": hole,

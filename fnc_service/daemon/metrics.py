@@ -51,26 +51,64 @@ log = logging.getLogger("fnc_service.daemon.metrics")
 
 #: Upper bounds (seconds) of the predict latency buckets: a loopback predict takes a few
 #: hundred microseconds (README, "Speed"), a loaded one milliseconds.
-PREDICT_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1,
-                   0.25, 0.5, 1.0, 2.5)
+PREDICT_BUCKETS = (
+    0.0001,
+    0.00025,
+    0.0005,
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+)
 #: ... of journal fsyncs: tens of microseconds on tmpfs, milliseconds to seconds on disks.
-FSYNC_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1,
-                 0.25, 0.5, 1.0, 2.5, 5.0)
+FSYNC_BUCKETS = (
+    0.0001,
+    0.00025,
+    0.0005,
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+)
 
 #: The info counters exported per instance: counter key -> (metric name, help).
 _COUNTER_METRICS = {
     "steps": ("fnc_steps", "observations applied (info counters.steps)"),
     "actions": ("fnc_actions", "completions applied (info counters.actions)"),
-    "auto_completed": ("fnc_auto_completed", "steps completed with no action because the "
-                       "next observation came first (info counters.auto_completed)"),
-    "episodes": ("fnc_episodes", "episodes ended by a step with end: true "
-                 "(info counters.episodes)"),
+    "auto_completed": (
+        "fnc_auto_completed",
+        "steps completed with no action because the "
+        "next observation came first (info counters.auto_completed)",
+    ),
+    "episodes": (
+        "fnc_episodes",
+        "episodes ended by a step with end: true (info counters.episodes)",
+    ),
     "duplicates": ("fnc_duplicates", "resent steps ignored (info counters.duplicates)"),
-    "rejected": ("fnc_rejected", "steps and rewards refused, every code together "
-                 "(info counters.rejected)"),
+    "rejected": (
+        "fnc_rejected",
+        "steps and rewards refused, every code together (info counters.rejected)",
+    ),
     "feedback": ("fnc_feedback", "rewards applied (info counters.feedback)"),
-    "feedback_duplicates": ("fnc_feedback_duplicates", "resent rewards ignored "
-                            "(info counters.feedback_duplicates)"),
+    "feedback_duplicates": (
+        "fnc_feedback_duplicates",
+        "resent rewards ignored (info counters.feedback_duplicates)",
+    ),
 }
 
 
@@ -105,14 +143,18 @@ class Metrics:
 
     def __init__(self, service: Service) -> None:
         self.service = service
-        self.address = metrics_address(service.config.metrics.listen) \
-            if service.config.metrics.listen is not None else None
+        self.address = (
+            metrics_address(service.config.metrics.listen)
+            if service.config.metrics.listen is not None
+            else None
+        )
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(_Collector(self))
         self.fsync = LatencyHistogram(FSYNC_BUCKETS)
         # Per instance object: a name deleted and created again starts afresh.
-        self._predict: weakref.WeakKeyDictionary[Instance, LatencyHistogram] = \
+        self._predict: weakref.WeakKeyDictionary[Instance, LatencyHistogram] = (
             weakref.WeakKeyDictionary()
+        )
         self._predict_lock = threading.Lock()
         self._server: Any = None
         self._thread: threading.Thread | None = None
@@ -126,8 +168,9 @@ class Metrics:
         try:
             self._server, self._thread = start_http_server(port, host, registry=self.registry)
         except OSError as exc:  # in use (perhaps by a daemon still exiting), not assignable
-            raise SessionOpenError(f"cannot serve metrics on {host}:{port}: "
-                                   f"{exc.strerror or exc}") from exc
+            raise SessionOpenError(
+                f"cannot serve metrics on {host}:{port}: {exc.strerror or exc}"
+            ) from exc
         journal.set_fsync_observer(self.fsync.observe)
         log.info("metrics on http://%s/metrics", self.url_host())
 
@@ -178,72 +221,123 @@ class _Collector:
 
 
 def _service_level(m: Metrics, svc: Service) -> Iterator[Metric]:
-    info = GaugeMetricFamily("fnc_service", "this service (always 1), its id and versions",
-                             labels=["service", "prefix", "protocol", "version"])
+    info = GaugeMetricFamily(
+        "fnc_service",
+        "this service (always 1), its id and versions",
+        labels=["service", "prefix", "protocol", "version"],
+    )
     info.add_metric([svc.id, svc.prefix, PROTOCOL_REVISION, __version__], 1)
     yield info
-    instances = GaugeMetricFamily("fnc_instances", "instances stored on this service, "
-                                  "by state (ready: served; failed: recovery failed at start)",
-                                  labels=["state"])
+    instances = GaugeMetricFamily(
+        "fnc_instances",
+        "instances stored on this service, "
+        "by state (ready: served; failed: recovery failed at start)",
+        labels=["state"],
+    )
     instances.add_metric(["ready"], len(svc.registry))
     instances.add_metric(["failed"], len(svc.registry.failed()))
     yield instances
-    sessions = GaugeMetricFamily("fnc_sessions", "Zenoh sessions connected to the daemon's "
-                                 "session now, by their mode", labels=["mode"])
+    sessions = GaugeMetricFamily(
+        "fnc_sessions",
+        "Zenoh sessions connected to the daemon's session now, by their mode",
+        labels=["mode"],
+    )
     for mode, n in sorted(svc.zenoh_sessions().items()):
         sessions.add_metric([mode], n)
     yield sessions
     counters = dict(svc.counters)
-    yield _counter("fnc_events_published", "events published (instance and service keys)",
-                   counters.get("events", 0))
-    yield _counter("fnc_bad_keys", "puts on a wildcard or malformed key (bad_key events)",
-                   counters.get("bad_key", 0))
-    yield _counter("fnc_unknown_instance", "puts for a name this service does not host "
-                   "(unknown_instance events)", counters.get("unknown_instance", 0))
-    yield _counter("fnc_storage_errors", "steps and rewards refused because they could not be "
-                   "journalled (code storage) or their instance failed at start (code "
-                   "unavailable), over the service's life", svc.storage_errors)
-    waiting = GaugeMetricFamily("fnc_waiting_predicts_all", "predicts waiting for min_seq, "
-                                "every instance together (limits.max_parked)")
+    yield _counter(
+        "fnc_events_published",
+        "events published (instance and service keys)",
+        counters.get("events", 0),
+    )
+    yield _counter(
+        "fnc_bad_keys",
+        "puts on a wildcard or malformed key (bad_key events)",
+        counters.get("bad_key", 0),
+    )
+    yield _counter(
+        "fnc_unknown_instance",
+        "puts for a name this service does not host (unknown_instance events)",
+        counters.get("unknown_instance", 0),
+    )
+    yield _counter(
+        "fnc_storage_errors",
+        "steps and rewards refused because they could not be "
+        "journalled (code storage) or their instance failed at start (code "
+        "unavailable), over the service's life",
+        svc.storage_errors,
+    )
+    waiting = GaugeMetricFamily(
+        "fnc_waiting_predicts_all",
+        "predicts waiting for min_seq, every instance together (limits.max_parked)",
+    )
     waiting.add_metric([], len(svc.waiters))
     yield waiting
-    yield _histogram("fnc_journal_fsync_seconds", "duration of each journal fsync (every "
-                     "instance; with [journal] fsync = never there are none)", [], [],
-                     m.fsync)
+    yield _histogram(
+        "fnc_journal_fsync_seconds",
+        "duration of each journal fsync (every "
+        "instance; with [journal] fsync = never there are none)",
+        [],
+        [],
+        m.fsync,
+    )
 
 
 def _per_instance(m: Metrics, svc: Service) -> Iterator[Metric]:
     label = ["instance"]
-    families = {key: CounterMetricFamily(name, help_, labels=label)
-                for key, (name, help_) in _COUNTER_METRICS.items()}
-    rejections = CounterMetricFamily("fnc_rejections", "refusals reported by events, by "
-                                     "their code (invalid, too_large, gap, conflict, "
-                                     "not_ready, storage, unavailable)",
-                                     labels=["instance", "code"])
-    snapshots_failed = CounterMetricFamily("fnc_snapshot_failures", "snapshot attempts that "
-                                           "failed (disk full, fsync error)", labels=label)
-    gauges = {
-        "seq": GaugeMetricFamily("fnc_seq", "last observed step (info seq; absent before "
-                                 "the first)", labels=label),
-        "durable_seq": GaugeMetricFamily("fnc_durable_seq", "highest step on disk "
-                                         "(info durable_seq; absent before the first)",
-                                         labels=label),
-        "model_bytes": GaugeMetricFamily("fnc_model_bytes", "approximate memory of the "
-                                         "model (info model_bytes)", labels=label),
-        "history_bytes": GaugeMetricFamily("fnc_history_bytes", "memory of the traces kept "
-                                           "for rewards with at_seq (info history_bytes)",
-                                           labels=label),
-        "waiting_rewards": GaugeMetricFamily("fnc_waiting_rewards", "rewards waiting for the "
-                                             "step they rate (at_seq)", labels=label),
-        "waiting_predicts": GaugeMetricFamily("fnc_waiting_predicts", "predicts waiting for "
-                                              "min_seq (parked)", labels=label),
-        "storage_error": GaugeMetricFamily("fnc_storage_error", "1 while the journal cannot "
-                                           "be written (info storage_error), else 0",
-                                           labels=label),
+    families = {
+        key: CounterMetricFamily(name, help_, labels=label)
+        for key, (name, help_) in _COUNTER_METRICS.items()
     }
-    latency = HistogramMetricFamily("fnc_predict_seconds", "predicts answered at once (not "
-                                    "parked for min_seq): from the query reaching the "
-                                    "daemon to its reply handed to Zenoh", labels=label)
+    rejections = CounterMetricFamily(
+        "fnc_rejections",
+        "refusals reported by events, by "
+        "their code (invalid, too_large, gap, conflict, "
+        "not_ready, storage, unavailable)",
+        labels=["instance", "code"],
+    )
+    snapshots_failed = CounterMetricFamily(
+        "fnc_snapshot_failures",
+        "snapshot attempts that failed (disk full, fsync error)",
+        labels=label,
+    )
+    gauges = {
+        "seq": GaugeMetricFamily(
+            "fnc_seq", "last observed step (info seq; absent before the first)", labels=label
+        ),
+        "durable_seq": GaugeMetricFamily(
+            "fnc_durable_seq",
+            "highest step on disk (info durable_seq; absent before the first)",
+            labels=label,
+        ),
+        "model_bytes": GaugeMetricFamily(
+            "fnc_model_bytes", "approximate memory of the model (info model_bytes)", labels=label
+        ),
+        "history_bytes": GaugeMetricFamily(
+            "fnc_history_bytes",
+            "memory of the traces kept for rewards with at_seq (info history_bytes)",
+            labels=label,
+        ),
+        "waiting_rewards": GaugeMetricFamily(
+            "fnc_waiting_rewards", "rewards waiting for the step they rate (at_seq)", labels=label
+        ),
+        "waiting_predicts": GaugeMetricFamily(
+            "fnc_waiting_predicts", "predicts waiting for min_seq (parked)", labels=label
+        ),
+        "storage_error": GaugeMetricFamily(
+            "fnc_storage_error",
+            "1 while the journal cannot be written (info storage_error), else 0",
+            labels=label,
+        ),
+    }
+    latency = HistogramMetricFamily(
+        "fnc_predict_seconds",
+        "predicts answered at once (not "
+        "parked for min_seq): from the query reaching the "
+        "daemon to its reply handed to Zenoh",
+        labels=label,
+    )
     for inst in svc.registry.instances():
         values = _read(inst)
         if values is None:
@@ -296,8 +390,9 @@ def _counter(name: str, help_: str, value: float) -> CounterMetricFamily:
     return fam
 
 
-def _histogram(name: str, help_: str, labels: list[str], values: list[str],
-               hist: LatencyHistogram) -> HistogramMetricFamily:
+def _histogram(
+    name: str, help_: str, labels: list[str], values: list[str], hist: LatencyHistogram
+) -> HistogramMetricFamily:
     fam = HistogramMetricFamily(name, help_, labels=labels)
     buckets, total = hist.read()
     fam.add_metric(values, buckets, total)

@@ -27,8 +27,9 @@ log = logging.getLogger("fnc_service.daemon.querypool")
 class QueryPool:
     """Per-key FIFO queues served round robin by ``threads`` workers."""
 
-    def __init__(self, *, threads: int = 4, max_queued: int = 1000,
-                 per_key: int | None = None) -> None:
+    def __init__(
+        self, *, threads: int = 4, max_queued: int = 1000, per_key: int | None = None
+    ) -> None:
         if threads < 1 or max_queued < 1:
             raise ValueError("threads and max_queued must be >= 1")
         self.threads = threads
@@ -41,8 +42,10 @@ class QueryPool:
         self._turns: deque[str] = deque()  # keys with queued work and a free worker slot
         self._in_turns: set[str] = set()
         self._closing = False
-        self._workers = [threading.Thread(target=self._run, name=f"fnc-query-{i}", daemon=True)
-                         for i in range(threads)]
+        self._workers = [
+            threading.Thread(target=self._run, name=f"fnc-query-{i}", daemon=True)
+            for i in range(threads)
+        ]
 
     def start(self) -> None:
         for t in self._workers:
@@ -73,8 +76,11 @@ class QueryPool:
 
     def _offer(self, key: str) -> None:
         # Lock held. Give the key a turn if it has work and may use one more worker.
-        if key not in self._in_turns and self._queues.get(key) and \
-                self._running.get(key, 0) < self.per_key:
+        if (
+            key not in self._in_turns
+            and self._queues.get(key)
+            and self._running.get(key, 0) < self.per_key
+        ):
             self._turns.append(key)
             self._in_turns.add(key)
             self._cond.notify()

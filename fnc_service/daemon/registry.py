@@ -71,11 +71,15 @@ class DescriptorBudgetError(TooLargeError):
 
     def __init__(self, soft: int, need: int, instances: int) -> None:
         self.what, self.limit, self.got = "open file descriptors", soft, need
-        InvalidError.__init__(self, (
-            f"open file descriptors: {instances + 1} instances would need {need} of the "
-            f"limit {soft} (RLIMIT_NOFILE): {FDS_PER_INSTANCE} each, the service's own, and "
-            f"{FD_RESERVE} kept free for client sessions and snapshots; raise the daemon's "
-            "open-file limit (systemd LimitNOFILE=) or delete instances"))
+        InvalidError.__init__(
+            self,
+            (
+                f"open file descriptors: {instances + 1} instances would need {need} of the "
+                f"limit {soft} (RLIMIT_NOFILE): {FDS_PER_INSTANCE} each, the service's own, and "
+                f"{FD_RESERVE} kept free for client sessions and snapshots; raise the daemon's "
+                "open-file limit (systemd LimitNOFILE=) or delete instances"
+            ),
+        )
 
 
 def _open_fds() -> int | None:
@@ -116,12 +120,17 @@ class _NameLocks:
 class Registry:
     """Name -> :class:`Instance`, with the configured limits enforced on create."""
 
-    def __init__(self, config: Config, *, on_advance: Callable[[str], None] | None = None,
-                 on_change: Callable[[str, bool], None] | None = None) -> None:
+    def __init__(
+        self,
+        config: Config,
+        *,
+        on_advance: Callable[[str], None] | None = None,
+        on_change: Callable[[str, bool], None] | None = None,
+    ) -> None:
         self.config = config
         self.data_dir = Path(config.service.data_dir)
         self._instances: dict[str, Instance] = {}
-        self._failed: dict[str, str] = {}    # stored instances whose recovery failed: why
+        self._failed: dict[str, str] = {}  # stored instances whose recovery failed: why
         self._creating: dict[str, int] = {}  # creates under way: model bytes reserved
         self._lock = threading.Lock()  # guards the dicts, not the instances
         self._names = _NameLocks()
@@ -146,7 +155,8 @@ class Registry:
                 raise UnavailableError(
                     f"instance {name!r} is unavailable: {reason}; its files in "
                     f"{self.data_dir / name} are kept (nothing is deleted): fix the cause and "
-                    "restart the service (or delete the instance)")
+                    "restart the service (or delete the instance)"
+                )
             raise NotFoundError(f"no instance named {name!r} on service {self.config.service.id!r}")
         return inst
 
@@ -186,16 +196,22 @@ class Registry:
         from fnc_service.storage.store import InstanceStore
 
         j = self.config.journal
-        return InstanceStore(self.data_dir / name, keep=self.config.snapshot.keep,
-                             fsync=j.fsync, fsync_interval_ms=j.fsync_interval_ms,
-                             flusher=self.flusher)
+        return InstanceStore(
+            self.data_dir / name,
+            keep=self.config.snapshot.keep,
+            fsync=j.fsync,
+            fsync_interval_ms=j.fsync_interval_ms,
+            flusher=self.flusher,
+        )
 
     def _check_limits(self, spec: InstanceSpec) -> None:
         """Dimensions and instance count; registry lock held."""
         lim = self.config.limits
-        for what, got, limit in (("n_features", spec.n_features, lim.max_features),
-                                 ("n_actions", spec.n_actions, lim.max_actions),
-                                 ("n_rewards", spec.n_rewards, lim.max_rewards)):
+        for what, got, limit in (
+            ("n_features", spec.n_features, lim.max_features),
+            ("n_actions", spec.n_actions, lim.max_actions),
+            ("n_rewards", spec.n_rewards, lim.max_rewards),
+        ):
             if got > limit:
                 raise TooLargeError(what, limit, got)
         count = len(self._instances) + len(self._failed) + len(self._creating)
@@ -207,8 +223,10 @@ class Registry:
         if name in self._instances:
             raise ExistsError(f"instance {name!r} already exists")
         if name in self._failed:
-            raise ExistsError(f"instance {name!r} exists but is unavailable "
-                              f"({self._failed[name]}); delete it first")
+            raise ExistsError(
+                f"instance {name!r} exists but is unavailable "
+                f"({self._failed[name]}); delete it first"
+            )
 
     def _check_descriptors(self) -> None:
         """Refuse one more instance unless every instance (this one included) can hold
@@ -230,8 +248,11 @@ class Registry:
     def instance_budget(self, spec: InstanceSpec) -> int | None:
         """An instance's own memory limit: the lower of its ``max_model_bytes`` and
         ``limits.max_instance_model_bytes`` (None: neither is set)."""
-        limits = [v for v in (spec.max_model_bytes, self.config.limits.max_instance_model_bytes)
-                  if v is not None]
+        limits = [
+            v
+            for v in (spec.max_model_bytes, self.config.limits.max_instance_model_bytes)
+            if v is not None
+        ]
         return min(limits) if limits else None
 
     def _budget(self, inst: Instance, growth: int) -> None:
@@ -244,17 +265,28 @@ class Registry:
         if limit is not None and own + growth > limit:
             raise TooLargeError(
                 f"model bytes of instance {inst.name!r} if this step were applied (worst "
-                f"case; its max_model_bytes / limits.max_instance_model_bytes)", limit,
-                own + growth)
+                f"case; its max_model_bytes / limits.max_instance_model_bytes)",
+                limit,
+                own + growth,
+            )
         limit_total = self.config.limits.max_model_bytes
         total = sum(i.nbytes for i in list(self._instances.values()) if i is not inst)
         if total + own + growth > limit_total:
             raise TooLargeError(
                 f"model bytes of all instances if this step of {inst.name!r} were applied "
-                f"(worst case; limits.max_model_bytes)", limit_total, total + own + growth)
+                f"(worst case; limits.max_model_bytes)",
+                limit_total,
+                total + own + growth,
+            )
 
-    def create(self, spec: InstanceSpec, *, model: Any = None, meta: dict | None = None,
-               how: str = "create") -> Instance:
+    def create(
+        self,
+        spec: InstanceSpec,
+        *,
+        model: Any = None,
+        meta: dict | None = None,
+        how: str = "create",
+    ) -> Instance:
         """Create, persist (first snapshot) and register an instance: a fresh model, or
         (``import``, ``fork``) ``model`` with the instance state of ``meta`` (an
         ``Instance.meta()``; its streams are not taken over).
@@ -263,9 +295,13 @@ class Registry:
         StorageError).
         """
         try:
-            with self._names.hold(spec.name, lambda: ExistsError(
+            with self._names.hold(
+                spec.name,
+                lambda: ExistsError(
                     f"instance {spec.name!r}: another create or delete of that name is still "
-                    f"running after {NAME_WAIT_S:g} s; retry once it has finished")):
+                    f"running after {NAME_WAIT_S:g} s; retry once it has finished"
+                ),
+            ):
                 inst = self._create(spec, model, meta)
         except FncError as exc:
             log.warning("%s of %s refused: %s", how, spec.name, exc.message)
@@ -273,9 +309,15 @@ class Registry:
         except Exception:
             log.exception("%s of %s failed", how, spec.name)
             raise
-        log.info("instance %s name=%s features=%d actions=%d rewards=%d seq=%s",
-                 {"create": "created", "import": "imported"}.get(how, how + "ed"), spec.name,
-                 spec.n_features, spec.n_actions, spec.n_rewards, inst.last_seq)
+        log.info(
+            "instance %s name=%s features=%d actions=%d rewards=%d seq=%s",
+            {"create": "created", "import": "imported"}.get(how, how + "ed"),
+            spec.name,
+            spec.n_features,
+            spec.n_actions,
+            spec.n_rewards,
+            inst.last_seq,
+        )
         return inst
 
     def fork(self, source: str, spec_of: Callable[[InstanceSpec], InstanceSpec]) -> Instance:
@@ -285,11 +327,11 @@ class Registry:
 
         inst = self.get(source)
         blob, meta = inst.export_state()
-        return self.create(spec_of(inst.spec), model=Cartographer.from_bytes(blob), meta=meta,
-                           how="fork")
+        return self.create(
+            spec_of(inst.spec), model=Cartographer.from_bytes(blob), meta=meta, how="fork"
+        )
 
-    def _create(self, spec: InstanceSpec, model: Any = None, meta: dict | None = None
-                ) -> Instance:
+    def _create(self, spec: InstanceSpec, model: Any = None, meta: dict | None = None) -> Instance:
         """The name's lock held."""
         from fnc_service.daemon.instance import build_model
 
@@ -315,9 +357,14 @@ class Registry:
             self._creating[name] = size
         try:
             store = self._store(name)
-            inst = Instance(spec, probe, store=store, on_advance=self._on_advance,
-                            feedback_window=self.config.limits.feedback_window,
-                            feedback_window_bytes=self.config.limits.feedback_window_bytes)
+            inst = Instance(
+                spec,
+                probe,
+                store=store,
+                on_advance=self._on_advance,
+                feedback_window=self.config.limits.feedback_window,
+                feedback_window_bytes=self.config.limits.feedback_window_bytes,
+            )
             inst.budget = self._budget
             if meta is not None:
                 inst._load_meta(meta, streams=False)  # SnapshotError: nothing written yet
@@ -327,8 +374,9 @@ class Registry:
                 try:
                     store.delete()
                 except StorageError as exc:
-                    log.error("instance %s: files of the failed create not removed: %s",
-                              name, exc.message)
+                    log.error(
+                        "instance %s: files of the failed create not removed: %s", name, exc.message
+                    )
                 raise
             # The first snapshot holds the whole state: the completion of its last step too
             # (an imported or forked one may have one), unless that step is pending.
@@ -344,9 +392,13 @@ class Registry:
     def delete(self, name: str) -> None:
         """Remove an instance and its files (a failed one too); refusals are logged."""
         try:
-            with self._names.hold(name, lambda: NotReadyError(
+            with self._names.hold(
+                name,
+                lambda: NotReadyError(
                     f"instance {name!r}: another create or delete of that name is still "
-                    f"running after {NAME_WAIT_S:g} s; retry once it has finished")):
+                    f"running after {NAME_WAIT_S:g} s; retry once it has finished"
+                ),
+            ):
                 self._delete(name)
         except FncError as exc:
             log.warning("delete of %s refused: %s", name, exc.message)
@@ -359,8 +411,7 @@ class Registry:
             inst = self._instances.pop(name, None)
             failed = name in self._failed
         if inst is None and not failed:
-            raise NotFoundError(f"no instance named {name!r} on service "
-                                f"{self.config.service.id!r}")
+            raise NotFoundError(f"no instance named {name!r} on service {self.config.service.id!r}")
         if inst is None:
             self._store(name).delete()  # raises StorageError: it then stays listed failed
             with self._lock:
@@ -400,34 +451,47 @@ class Registry:
             except TooLargeError as exc:
                 with self._lock:
                     self._failed[name] = f"not restored: {exc.message}"
-                log.error("instance %s not restored (listed as failed, files left as they "
-                          "are): %s", name, exc.message)
+                log.error(
+                    "instance %s not restored (listed as failed, files left as they are): %s",
+                    name,
+                    exc.message,
+                )
                 continue
             store = self._store(name)
             try:
                 inst, warnings = Instance.restore(
-                    store, on_advance=self._on_advance,
+                    store,
+                    on_advance=self._on_advance,
                     feedback_window=self.config.limits.feedback_window,
-                    feedback_window_bytes=self.config.limits.feedback_window_bytes)
+                    feedback_window_bytes=self.config.limits.feedback_window_bytes,
+                )
             except Exception as exc:  # anything: it stays inside this instance
-                reason = exc.message if isinstance(exc, FncError) else \
-                    f"{type(exc).__name__}: {exc}"
+                reason = (
+                    exc.message if isinstance(exc, FncError) else f"{type(exc).__name__}: {exc}"
+                )
                 try:
                     store.close()
                 except Exception:  # noqa: BLE001 - already failed; the reason is above
                     pass
                 with self._lock:
                     self._failed[name] = f"recovery at start failed: {reason}"
-                log.error("instance %s not restored (listed as failed, files left as they "
-                          "are): %s", name, reason)
+                log.error(
+                    "instance %s not restored (listed as failed, files left as they are): %s",
+                    name,
+                    reason,
+                )
                 continue
             for w in warnings:
                 log.warning("instance %s restore: %s", name, w)
             inst.budget = self._budget
             with self._lock:
                 self._instances[name] = inst
-            log.info("instance restored name=%s seq=%s steps=%d", name, inst.last_seq,
-                     inst.counters["steps"])
+            log.info(
+                "instance restored name=%s seq=%s steps=%d",
+                name,
+                inst.last_seq,
+                inst.counters["steps"],
+            )
             self._changed(name)
 
     def _report_strays(self, names: set[str]) -> None:
@@ -443,22 +507,34 @@ class Registry:
                 shutil.rmtree(entry.path, ignore_errors=True)
                 log.info("removed %s, left by a delete that a crash interrupted", entry.name)
                 continue
-            log.warning("data directory entry %s is not an instance (no snapshot or journal "
-                        "file in it); left as it is and ignored", entry.name)
+            log.warning(
+                "data directory entry %s is not an instance (no snapshot or journal "
+                "file in it); left as it is and ignored",
+                entry.name,
+            )
 
     def ensure_declared(self) -> None:
         """Create the ``[[instances]]`` of the config that do not exist yet."""
         for spec in self.config.instances:
             if spec.name in self._failed:
-                log.warning("instance %s declared in the config: its stored state could not "
-                            "be recovered; not re-created over it", spec.name)
+                log.warning(
+                    "instance %s declared in the config: its stored state could not "
+                    "be recovered; not re-created over it",
+                    spec.name,
+                )
                 continue
             if spec.name in self._instances:
                 existing = self._instances[spec.name].spec
                 if (existing.n_features, existing.n_actions, existing.n_rewards) != (
-                        spec.n_features, spec.n_actions, spec.n_rewards):
-                    log.warning("instance %s: stored dimensions differ from the config; "
-                                "keeping the stored instance", spec.name)
+                    spec.n_features,
+                    spec.n_actions,
+                    spec.n_rewards,
+                ):
+                    log.warning(
+                        "instance %s: stored dimensions differ from the config; "
+                        "keeping the stored instance",
+                        spec.name,
+                    )
                 continue
             try:
                 self.create(spec)
@@ -466,12 +542,12 @@ class Registry:
                 raise ConfigError(f"[[instances]] {spec.name}: {exc.message}") from exc
             except FncError as exc:  # e.g. the disk: only this instance is affected
                 with self._lock:
-                    self._failed[spec.name] = (f"declared in the config, but creating it at "
-                                               f"start failed: {exc.message}")
+                    self._failed[spec.name] = (
+                        f"declared in the config, but creating it at start failed: {exc.message}"
+                    )
 
     # ------------------------------------------------------------------ snapshots
-    def snapshot(self, name: str | None = None,
-                 errors: list[dict] | None = None) -> list[dict]:
+    def snapshot(self, name: str | None = None, errors: list[dict] | None = None) -> list[dict]:
         """Snapshot one instance (its failure raises) or all of them: then one failure
         does not stop the others; each is appended to ``errors`` as ``{name, error,
         message}`` (raised if ``errors`` is None)."""
@@ -520,7 +596,8 @@ class Registry:
             now = time.monotonic()
             for inst in self.instances():
                 if inst.deleted or not inst.snapshot_due(
-                        every_steps=snap.every_steps, every_seconds=snap.every_seconds, now=now):
+                    every_steps=snap.every_steps, every_seconds=snap.every_seconds, now=now
+                ):
                     continue
                 try:
                     record = inst.snapshot()
@@ -529,14 +606,19 @@ class Registry:
                         log.error("periodic snapshot of %s failed: %s", inst.name, exc)
                     continue
                 if record is not None:
-                    log.info("snapshot name=%s seq=%s bytes=%s", inst.name, record.get("seq"),
-                             record.get("bytes"))
+                    log.info(
+                        "snapshot name=%s seq=%s bytes=%s",
+                        inst.name,
+                        record.get("seq"),
+                        record.get("bytes"),
+                    )
 
     def start_snapshotter(self) -> None:
         # Always running, even with periodic snapshots off: it also retries snapshots of
         # instances whose journal is blocked by a storage failure.
-        self._thread = threading.Thread(target=self._snapshot_loop, name="fnc-snapshotter",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._snapshot_loop, name="fnc-snapshotter", daemon=True
+        )
         self._thread.start()
 
     def stop_snapshotter(self) -> None:

@@ -56,8 +56,12 @@ def _ours(directory: Path) -> list[tuple[str, int, str]]:
     out = []
     for name in os.listdir(directory):
         got = classify(name)
-        if got is not None and got[0] in ("snapshot", "segment") and \
-                (directory / name).is_file() and not (directory / name).is_symlink():
+        if (
+            got is not None
+            and got[0] in ("snapshot", "segment")
+            and (directory / name).is_file()
+            and not (directory / name).is_symlink()
+        ):
             out.append((got[0], got[1], name))
     return out
 
@@ -67,8 +71,10 @@ def instance_dirs(path: Path) -> list[Path]:
     else every instance directory under it (a daemon's data directory)."""
     path = Path(path)
     if not path.is_dir():
-        raise StorageError(f"{path}: not a directory (give an instance's directory "
-                           "<data-dir>/<name>, or a data directory)")
+        raise StorageError(
+            f"{path}: not a directory (give an instance's directory "
+            "<data-dir>/<name>, or a data directory)"
+        )
     try:
         if _ours(path):
             return [path]
@@ -78,8 +84,10 @@ def instance_dirs(path: Path) -> list[Path]:
     except OSError as exc:
         raise StorageError(f"{path}: cannot read: {exc}") from exc
     if not found:
-        raise StorageError(f"{path}: no instance data here (no snapshot-*.fncs or "
-                           "journal-*.fncj files, nor instance directories holding them)")
+        raise StorageError(
+            f"{path}: no instance data here (no snapshot-*.fncs or "
+            "journal-*.fncj files, nor instance directories holding them)"
+        )
     return found
 
 
@@ -99,13 +107,20 @@ def copy_instance_files(src: Path, dst: Path) -> int:
         except FileNotFoundError:  # pruned by the daemon meanwhile: start again
             for entry in os.listdir(dst):
                 os.unlink(dst / entry)
-    raise StorageError(f"{src}: its files kept changing while they were copied "
-                       f"({COPY_ATTEMPTS} attempts); try again")
+    raise StorageError(
+        f"{src}: its files kept changing while they were copied "
+        f"({COPY_ATTEMPTS} attempts); try again"
+    )
 
 
-def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None,
-           feedback_window: int | None = None, feedback_window_bytes: int | None = None
-           ) -> list[Replayed]:
+def replay(
+    path: Path,
+    *,
+    with_export: bool = False,
+    tmp_dir: Path | None = None,
+    feedback_window: int | None = None,
+    feedback_window_bytes: int | None = None,
+) -> list[Replayed]:
     """Rebuild every instance of ``path`` (see :func:`instance_dirs`), read-only.
     ``feedback_window*``: the daemon's ``[limits]`` of those names, if not the defaults
     (a reward with ``at_seq`` is replayed with the trace the daemon's window kept)."""
@@ -113,10 +128,12 @@ def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None
     from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW
     from fnc_service.storage.store import InstanceStore
 
-    window = {"feedback_window": DEFAULT_WINDOW if feedback_window is None
-              else feedback_window,
-              "feedback_window_bytes": DEFAULT_MAX_BYTES if feedback_window_bytes is None
-              else feedback_window_bytes}
+    window = {
+        "feedback_window": DEFAULT_WINDOW if feedback_window is None else feedback_window,
+        "feedback_window_bytes": DEFAULT_MAX_BYTES
+        if feedback_window_bytes is None
+        else feedback_window_bytes,
+    }
 
     out = []
     for directory in instance_dirs(Path(path)):
@@ -128,33 +145,48 @@ def replay(path: Path, *, with_export: bool = False, tmp_dir: Path | None = None
             try:
                 inst, warnings = Instance.restore(store, **window)
                 blob = inst.model.to_bytes()
-                data = export.encode(blob, inst.meta(), name=inst.name) if with_export \
-                    else None
+                data = export.encode(blob, inst.meta(), name=inst.name) if with_export else None
             finally:
                 store.close()
         warnings = [w.replace(str(work), str(directory)) for w in warnings]
-        out.append(Replayed(name=directory.name, directory=directory, seq=inst.last_seq,
-                            steps=int(inst.model.steps), model_sha256=export.model_sha256(blob),
-                            model_bytes=len(blob), warnings=warnings, export=data))
+        out.append(
+            Replayed(
+                name=directory.name,
+                directory=directory,
+                seq=inst.last_seq,
+                steps=int(inst.model.steps),
+                model_sha256=export.model_sha256(blob),
+                model_bytes=len(blob),
+                warnings=warnings,
+                export=data,
+            )
+        )
     return out
 
 
 def build_parser(prog: str = "fnc-service replay") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog=prog, description=(
+        prog=prog,
+        description=(
             "Rebuild the model of every instance in DIR (an instance's directory "
             "<data-dir>/<name>, or a whole data directory) from its snapshot and journal, "
             "with the daemon's own recovery run on a private copy: DIR is only read (no "
             "lock, no file written, so a running daemon's directory may be read), and print "
             "each model's sha256, which equals `fnc checksum NAME` of the live model at that "
             "state. No service is contacted. Exit codes: 0 done, 1 DIR holds nothing that "
-            "can be replayed, 2 bad arguments or a file that cannot be read or written."))
+            "can be replayed, 2 bad arguments or a file that cannot be read or written."
+        ),
+    )
     p.add_argument("dir", metavar="DIR")
-    p.add_argument("-o", "--output", metavar="FILE",
-                   help="also write the export of the (one) instance to FILE")
-    p.add_argument("--config", metavar="FILE",
-                   help="the daemon's config file, for its [limits] feedback_window and "
-                   "feedback_window_bytes if they are not the defaults")
+    p.add_argument(
+        "-o", "--output", metavar="FILE", help="also write the export of the (one) instance to FILE"
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the daemon's config file, for its [limits] feedback_window and "
+        "feedback_window_bytes if they are not the defaults",
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     return p
 
@@ -168,8 +200,10 @@ def main(argv: list[str] | None = None, prog: str = "fnc-service replay") -> int
     try:
         if args.config is not None:
             limits = load_config(args.config).limits
-            window = {"feedback_window": limits.feedback_window,
-                      "feedback_window_bytes": limits.feedback_window_bytes}
+            window = {
+                "feedback_window": limits.feedback_window,
+                "feedback_window_bytes": limits.feedback_window_bytes,
+            }
     except ConfigError as exc:
         print(f"{prog}: {exc.message}", file=sys.stderr)
         return 2
@@ -180,27 +214,38 @@ def main(argv: list[str] | None = None, prog: str = "fnc-service replay") -> int
         return 1
     if args.output is not None:
         if len(results) != 1:
-            print(f"{prog}: -o: {args.dir} holds {len(results)} instances; give one "
-                  "instance's directory to export it", file=sys.stderr)
+            print(
+                f"{prog}: -o: {args.dir} holds {len(results)} instances; give one "
+                "instance's directory to export it",
+                file=sys.stderr,
+            )
             return 2
         try:
             Path(args.output).write_bytes(results[0].export or b"")
         except OSError as exc:
-            print(f"{prog}: {args.output}: cannot write: {exc.strerror or exc}",
-                  file=sys.stderr)
+            print(f"{prog}: {args.output}: cannot write: {exc.strerror or exc}", file=sys.stderr)
             return 2
     out = []
     for r in results:
         for w in r.warnings:
             print(f"{prog}: {r.name}: {w}", file=sys.stderr)
-        out.append({"name": r.name, "directory": str(r.directory), "seq": r.seq,
-                    "steps": r.steps, "model_sha256": r.model_sha256,
-                    "model_bytes": r.model_bytes}
-                   | ({"file": args.output} if args.output else {}))
+        out.append(
+            {
+                "name": r.name,
+                "directory": str(r.directory),
+                "seq": r.seq,
+                "steps": r.steps,
+                "model_sha256": r.model_sha256,
+                "model_bytes": r.model_bytes,
+            }
+            | ({"file": args.output} if args.output else {})
+        )
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         for r in out:
-            print(f"{r['name']}: seq {r['seq']} steps {r['steps']} sha256 {r['model_sha256']}"
-                  + (f" -> {r['file']}" if r.get("file") else ""))
+            print(
+                f"{r['name']}: seq {r['seq']} steps {r['steps']} sha256 {r['model_sha256']}"
+                + (f" -> {r['file']}" if r.get("file") else "")
+            )
     return 0

@@ -61,13 +61,18 @@ class Service:
         self.prefix = config.service.prefix
         self.limits = config.limits
         self.registry = Registry(config, on_advance=self._on_advance, on_change=self._on_change)
-        self.waiters = Waiters(answer=self._answer_parked, expire=self._expire_parked,
-                               seq_of=self._seq_of, max_parked=config.limits.max_parked,
-                               max_per_instance=config.limits.max_parked_per_instance)
+        self.waiters = Waiters(
+            answer=self._answer_parked,
+            expire=self._expire_parked,
+            seq_of=self._seq_of,
+            max_parked=config.limits.max_parked,
+            max_per_instance=config.limits.max_parked_per_instance,
+        )
         # Predict and info are answered here, not on the Zenoh callback thread: a reply
         # can wait on a querier that stopped reading (SPEC §11, ``max_queued_queries``).
-        self.queries = QueryPool(threads=config.service.query_threads,
-                                 max_queued=config.limits.max_queued_queries)
+        self.queries = QueryPool(
+            threads=config.service.query_threads, max_queued=config.limits.max_queued_queries
+        )
         self.counters = {"bad_key": 0, "unknown_instance": 0, "events": 0}
         # Refusals for storage (codes storage, unavailable) over the service's life, and
         # the per-instance counts by code (Instance.rejections): metrics only.
@@ -75,8 +80,8 @@ class Service:
         self._rejections_lock = threading.Lock()
         self.metrics = Metrics(self)
         self._front: zenoh.Session | None = None
-        self._decl: list[Any] = []       # queryables + service token
-        self._subs: list[Any] = []       # intake subscribers
+        self._decl: list[Any] = []  # queryables + service token
+        self._subs: list[Any] = []  # intake subscribers
         self._tokens: dict[str, Any] = {}
         self._token_lock = threading.Lock()
         self._intake_open = False
@@ -94,8 +99,9 @@ class Service:
         self._others: set[str] = set()
         # The data directory as it may appear in messages (resolved once: info is polled).
         data_dir = config.service.data_dir
-        self._path_roots = tuple(sorted({str(data_dir.resolve()), str(data_dir.absolute())},
-                                        key=len, reverse=True))
+        self._path_roots = tuple(
+            sorted({str(data_dir.resolve()), str(data_dir.absolute())}, key=len, reverse=True)
+        )
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -111,10 +117,12 @@ class Service:
             self._front = zenoh.open(front_conf)
         except zenoh.ZError as exc:
             self._close_sessions()
-            raise SessionOpenError(f"cannot open Zenoh session on {self.endpoints}: {exc}") \
-                from exc
-        log.info("zenoh session open mode=%s endpoints=%s",
-                 front_conf.get_json("mode"), ",".join(self.endpoints))
+            raise SessionOpenError(f"cannot open Zenoh session on {self.endpoints}: {exc}") from exc
+        log.info(
+            "zenoh session open mode=%s endpoints=%s",
+            front_conf.get_json("mode"),
+            ",".join(self.endpoints),
+        )
         # Import the model (and compile its kernels) now, not on the first create.
         from fnc_service.model import cartographer as model  # noqa: F401
 
@@ -124,25 +132,34 @@ class Service:
         self.queries.start()
         self._declare()
         self.registry.start_snapshotter()
-        self._durable_thread = threading.Thread(target=self._durable_loop, name="fnc-durable",
-                                                daemon=True)
+        self._durable_thread = threading.Thread(
+            target=self._durable_loop, name="fnc-durable", daemon=True
+        )
         self._durable_thread.start()
-        log.info("fnc-service ready id=%s endpoints=%s instances=%d", self.id,
-                 ",".join(self.endpoints), len(self.registry))
+        log.info(
+            "fnc-service ready id=%s endpoints=%s instances=%d",
+            self.id,
+            ",".join(self.endpoints),
+            len(self.registry),
+        )
 
     def _declare(self) -> None:
         front = intake = queries = self._front
         p = self.prefix
         assert front is not None and intake is not None and queries is not None
         self._intake_open = True
-        self._subs.append(intake.declare_subscriber(keys.instance_wildcard("step", p),
-                                                    self._on_step))
-        self._subs.append(intake.declare_subscriber(keys.instance_wildcard("reward", p),
-                                                    self._on_reward))
-        self._decl.append(queries.declare_queryable(keys.instance_wildcard("predict", p),
-                                                    self._on_predict))
-        self._decl.append(queries.declare_queryable(keys.instance_wildcard("info", p),
-                                                    self._on_info))
+        self._subs.append(
+            intake.declare_subscriber(keys.instance_wildcard("step", p), self._on_step)
+        )
+        self._subs.append(
+            intake.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward)
+        )
+        self._decl.append(
+            queries.declare_queryable(keys.instance_wildcard("predict", p), self._on_predict)
+        )
+        self._decl.append(
+            queries.declare_queryable(keys.instance_wildcard("info", p), self._on_info)
+        )
         self._declare_contract(front, queries)
         # Liveliness last: whoever sees a token can use what it announces.
         self._serving = True
@@ -226,29 +243,35 @@ class Service:
                 return
             if present:
                 self._tokens[name] = front.liveliness().declare_token(
-                    keys.live_instance(name, self.prefix))
+                    keys.live_instance(name, self.prefix)
+                )
             else:
                 _undeclare(self._tokens.pop(name))
 
     # ------------------------------------------------------------------ events
-    def _event(self, name: str | None, kind: str, reason: str, seq: int | None = None,
-               **extra: Any) -> None:
+    def _event(
+        self, name: str | None, kind: str, reason: str, seq: int | None = None, **extra: Any
+    ) -> None:
         session = self._front
         if session is None:
             return
         if name is not None:  # whoever may watch an instance sees no server paths
             reason = _redacted(reason, self._path_roots)
         payload = codec.encode(messages.event_to_wire(kind, reason, seq, **extra))
-        key = keys.events(name, self.prefix) if name is not None else \
-            keys.service_events(self.id, self.prefix)
+        key = (
+            keys.events(name, self.prefix)
+            if name is not None
+            else keys.service_events(self.id, self.prefix)
+        )
         try:
             session.put(key, payload, encoding=ENCODING)
             self.counters["events"] += 1
         except zenoh.ZError as exc:
             log.warning("event not published on %s: %s", key, exc)
 
-    def _reject(self, name: str | None, topic: str, exc: FncError, seq: int | None = None,
-                **extra: Any) -> None:
+    def _reject(
+        self, name: str | None, topic: str, exc: FncError, seq: int | None = None, **extra: Any
+    ) -> None:
         kind = _EVENT_KIND.get(exc.code, "rejected")
         log.debug("rejected %s for %s: %s", topic, name, exc.message)
         self._count_rejection(name, exc.code)
@@ -298,8 +321,9 @@ class Service:
                 self._reject(name, topic, exc)
             return None
         try:
-            obj = codec.decode_map(sample.payload.to_bytes(),
-                                   max_bytes=self.limits.max_payload_bytes)
+            obj = codec.decode_map(
+                sample.payload.to_bytes(), max_bytes=self.limits.max_payload_bytes
+            )
         except InvalidError as exc:
             inst.count("rejected")
             self._reject(name, topic, exc)
@@ -367,15 +391,21 @@ class Service:
                 return
             if k is None or k == WAITING:
                 return  # a resend already applied, or waiting for the step it rates
-            log.debug("feedback name=%s channel=%d value=%s source=%s", name, k, reward.value,
-                      reward.source)
+            log.debug(
+                "feedback name=%s channel=%d value=%s source=%s",
+                name,
+                k,
+                reward.value,
+                reward.source,
+            )
         except Exception as exc:
             log.exception("reward callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="reward")
 
     def _reject_reward(self, name: str, reward: messages.Reward, exc: FncError) -> None:
-        extra: dict[str, Any] = {} if reward.writer is None else {"writer": reward.writer,
-                                                                  "n": reward.n}
+        extra: dict[str, Any] = (
+            {} if reward.writer is None else {"writer": reward.writer, "n": reward.n}
+        )
         if reward.at_seq is not None:
             extra["at_seq"] = reward.at_seq
         self._reject(name, "reward", exc, **extra)
@@ -412,8 +442,13 @@ class Service:
                 d, completed = state
                 if d is not None and seen.get(inst) != state:
                     seen[inst] = state
-                    self._event(inst.name, "durable", f"steps up to {d} are on disk",
-                                durable_seq=d, durable_completed=completed)
+                    self._event(
+                        inst.name,
+                        "durable",
+                        f"steps up to {d} are on disk",
+                        durable_seq=d,
+                        durable_completed=completed,
+                    )
 
     def _watch_storage(self, inst: Any, troubled: dict[Any, str], probe: bool) -> None:
         """Notice by itself that an instance's journal works again: a failed append is
@@ -427,8 +462,12 @@ class Service:
                 problem = inst.storage_problem()
         if problem is None and troubled.pop(inst, None) is not None:
             log.info("instance %s: journal writable again", inst.name)
-            self._event(inst.name, "storage", "the journal is writable again; resend what "
-                        "was refused", recovered=True)
+            self._event(
+                inst.name,
+                "storage",
+                "the journal is writable again; resend what was refused",
+                recovered=True,
+            )
 
     # ------------------------------------------------------------------ queries
     def _reply(self, query: zenoh.Query, key: str, body: Any) -> None:
@@ -456,12 +495,16 @@ class Service:
     def _query_instance(self, query: zenoh.Query, topic: str):
         name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)
         inst = self.registry.get(name)
-        obj = codec.decode_map(query.payload.to_bytes() if query.payload is not None else b"",
-                               max_bytes=self.limits.max_payload_bytes, empty_ok=True)
+        obj = codec.decode_map(
+            query.payload.to_bytes() if query.payload is not None else b"",
+            max_bytes=self.limits.max_payload_bytes,
+            empty_ok=True,
+        )
         return name, inst, obj
 
-    def _dispatch(self, query: zenoh.Query, topic: str,
-                  handler: Callable[[zenoh.Query], bool]) -> None:
+    def _dispatch(
+        self, query: zenoh.Query, topic: str, handler: Callable[[zenoh.Query], bool]
+    ) -> None:
         """Queryable callback: queue ``handler(query)`` on the query pool under the
         instance's name (True from it: the query was kept, e.g. parked; else dropped)."""
         try:
@@ -481,9 +524,14 @@ class Service:
         if self.queries.closing:  # shutting down: answer here, as before the pool
             job()
         elif not self.queries.submit(name, job):
-            self._reply_err(query, TooLargeError(
-                f"queued queries on instance {name!r} (limits.max_queued_queries)",
-                self.queries.max_queued, self.queries.max_queued + 1))
+            self._reply_err(
+                query,
+                TooLargeError(
+                    f"queued queries on instance {name!r} (limits.max_queued_queries)",
+                    self.queries.max_queued,
+                    self.queries.max_queued + 1,
+                ),
+            )
 
     def _on_predict(self, query: zenoh.Query) -> None:
         if self.metrics.enabled:
@@ -506,8 +554,14 @@ class Service:
                 wait_ms = self.limits.max_wait_ms
                 if req.timeout_ms is not None:
                     wait_ms = min(wait_ms, req.timeout_ms)
-                parked = Parked(name, req.min_seq, time.monotonic() + wait_ms / 1000.0,
-                                query, req, extra={"instance": inst})
+                parked = Parked(
+                    name,
+                    req.min_seq,
+                    time.monotonic() + wait_ms / 1000.0,
+                    query,
+                    req,
+                    extra={"instance": inst},
+                )
                 if wait_ms > 0 and self.waiters.park(parked):
                     return True  # answered by the waiter thread
                 raise _not_ready(inst, req.min_seq)
@@ -528,8 +582,9 @@ class Service:
             if inst is not p.extra.get("instance", inst):
                 # Deleted (and perhaps created anew) while the predict waited: the step it
                 # waits for would be another instance's.
-                raise NotFoundError(f"instance {p.name!r} was deleted while the predict "
-                                    f"waited for step {p.min_seq}")
+                raise NotFoundError(
+                    f"instance {p.name!r} was deleted while the predict waited for step {p.min_seq}"
+                )
         except NotFoundError as exc:
             self._finish_parked(p, exc)
             return True
@@ -578,9 +633,13 @@ class Service:
                     return False
                 raise
             writer = messages.parse_info(obj)
-            self._reply(query, keys.info(name, self.prefix),
-                        self._public({"service": self.id, "protocol": PROTOCOL_REVISION,
-                                      **inst.info(writer)}))
+            self._reply(
+                query,
+                keys.info(name, self.prefix),
+                self._public(
+                    {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info(writer)}
+                ),
+            )
         except FncError as exc:
             self._reply_err(query, exc)
         except Exception as exc:
@@ -595,16 +654,21 @@ class Service:
         p = self.prefix
         # One queryable for the whole admin space of this service: an op runs only for its
         # concrete key; a wildcard or an unknown op is answered `invalid` and runs nothing.
-        self._decl.append(queries.declare_queryable(f"{p}/@admin/{self.id}/**",
-                                                    self._on_admin, complete=True))
+        self._decl.append(
+            queries.declare_queryable(f"{p}/@admin/{self.id}/**", self._on_admin, complete=True)
+        )
         for topic in PUT_ONLY_TOPICS:
-            self._decl.append(queries.declare_queryable(keys.instance_wildcard(topic, p),
-                                                        self._on_put_only))
-        self._decl.append(queries.declare_queryable(keys.service_events(self.id, p),
-                                                    self._on_put_only))
-        self._decl.append(front.liveliness().declare_subscriber(
-            keys.live_services(p),
-            self._on_service_token, history=True))
+            self._decl.append(
+                queries.declare_queryable(keys.instance_wildcard(topic, p), self._on_put_only)
+            )
+        self._decl.append(
+            queries.declare_queryable(keys.service_events(self.id, p), self._on_put_only)
+        )
+        self._decl.append(
+            front.liveliness().declare_subscriber(
+                keys.live_services(p), self._on_service_token, history=True
+            )
+        )
 
     def _answers_unknown(self) -> bool:
         """Whether to answer for a name this service does not host (``serve_unknown``)."""
@@ -618,8 +682,12 @@ class Service:
         if sample.kind == zenoh.SampleKind.PUT:
             if sid not in self._others:
                 self._others.add(sid)
-                log.info("other service on prefix %s: %s (serve_unknown=%s)", self.prefix,
-                         sid, self.config.service.serve_unknown)
+                log.info(
+                    "other service on prefix %s: %s (serve_unknown=%s)",
+                    self.prefix,
+                    sid,
+                    self.config.service.serve_unknown,
+                )
         elif sid in self._others:
             self._others.discard(sid)
             log.info("service %s on prefix %s is gone", sid, self.prefix)
@@ -630,18 +698,23 @@ class Service:
         try:
             if topic in PUT_ONLY_TOPICS and not _is_wildcard(key):
                 name = keys.parse_instance_key(key, topic, self.prefix)
-                if not self.registry.serves(name) and not self.registry.failed().get(name) \
-                        and not self._answers_unknown():
+                if (
+                    not self.registry.serves(name)
+                    and not self.registry.failed().get(name)
+                    and not self._answers_unknown()
+                ):
                     return  # not ours: the service hosting it answers
                 what = f"{self.prefix}/{name}"
             else:
                 what = f"{self.prefix}/<name>"
-            kind = "published by the service" if topic == "events" or "@events" in key \
-                else "put only"
+            kind = (
+                "published by the service" if topic == "events" or "@events" in key else "put only"
+            )
             raise InvalidError(
                 f"{key} takes no queries ({kind}); query {what}/predict or {what}/info, "
                 f"or the admin ops {self.prefix}/@admin/{self.id}/<op> "
-                f"({', '.join(keys.ADMIN_OPS)})")
+                f"({', '.join(keys.ADMIN_OPS)})"
+            )
         except FncError as exc:
             self._reply_err(query, exc)
         except Exception as exc:
@@ -653,10 +726,16 @@ class Service:
         key = str(query.key_expr)
         op = key.rsplit("/", 1)[-1]
         try:
-            handler = {"create": self._admin_create, "delete": self._admin_delete,
-                       "list": self._admin_list, "snapshot": self._admin_snapshot,
-                       "export": self._admin_export, "import": self._admin_import,
-                       "fork": self._admin_fork, "checksum": self._admin_checksum}.get(op)
+            handler = {
+                "create": self._admin_create,
+                "delete": self._admin_delete,
+                "list": self._admin_list,
+                "snapshot": self._admin_snapshot,
+                "export": self._admin_export,
+                "import": self._admin_import,
+                "fork": self._admin_fork,
+                "checksum": self._admin_checksum,
+            }.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
                 raise InvalidError(_admin_refusal(key, op, self.id, self.prefix))
             payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -664,15 +743,20 @@ class Service:
             if op == "import" and len(payload) > limit:
                 raise TooLargeError(
                     "import: request bytes (limits.max_payload_bytes; raise it in the "
-                    "service config to import a bigger export, SPEC section 8.1)", limit,
-                    len(payload))
+                    "service config to import a bigger export, SPEC section 8.1)",
+                    limit,
+                    len(payload),
+                )
             obj = codec.decode_map(payload, max_bytes=limit, empty_ok=True)
             body = codec.encode(handler(obj))
             if len(body) > limit:  # e.g. the export of a big model (SPEC 8.1, 11)
                 raise TooLargeError(
                     f"{op}: reply bytes (limits.max_payload_bytes; export a bigger model "
                     "offline with `fnc replay <data-dir>/<name> -o FILE`, or raise the "
-                    "limit, SPEC section 8.1)", limit, len(body))
+                    "limit, SPEC section 8.1)",
+                    limit,
+                    len(body),
+                )
             query.reply(key, body, encoding=ENCODING)
         except FncError as exc:
             self._reply_err(query, exc, op)
@@ -707,16 +791,27 @@ class Service:
         name = messages.instance_name(obj)
         blob, meta = self.registry.get(name).export_state()
         data = export.encode(blob, meta, name=name)
-        return {"service": self.id, "name": name, "seq": meta["last_seq"],
-                "format": export.EXPORT_VERSION, "model_sha256": export.model_sha256(blob),
-                "bytes": len(data), "data": data}
+        return {
+            "service": self.id,
+            "name": name,
+            "seq": meta["last_seq"],
+            "format": export.EXPORT_VERSION,
+            "model_sha256": export.model_sha256(blob),
+            "bytes": len(data),
+            "data": data,
+        }
 
     def _admin_checksum(self, obj: dict) -> dict:
         _only(obj, {"name"}, "checksum")
         name = messages.instance_name(obj)
         blob, seq = self.registry.get(name).model_state_bytes()
-        return {"service": self.id, "name": name, "seq": seq,
-                "model_sha256": export.model_sha256(blob), "model_bytes": len(blob)}
+        return {
+            "service": self.id,
+            "name": name,
+            "seq": seq,
+            "model_sha256": export.model_sha256(blob),
+            "model_bytes": len(blob),
+        }
 
     def _admin_import(self, obj: dict) -> dict:
         from fnc_service.model.cartographer import Cartographer
@@ -728,9 +823,11 @@ class Service:
         blob, meta = export.decode(obj["data"])
         inst_meta = meta["instance"]
         if inst_meta.get("version") != META_VERSION:
-            raise InvalidError(f"import: data: instance meta version "
-                               f"{inst_meta.get('version')!r}, this service reads only "
-                               f"{META_VERSION}")
+            raise InvalidError(
+                f"import: data: instance meta version "
+                f"{inst_meta.get('version')!r}, this service reads only "
+                f"{META_VERSION}"
+            )
         spec_map = inst_meta.get("spec")
         if not isinstance(spec_map, dict):
             raise InvalidError("import: data: meta.instance.spec: expected a map")
@@ -741,7 +838,10 @@ class Service:
         try:
             model = Cartographer.from_bytes(blob)
             if (model.n_features, model.n_actions, model.n_rewards) != (
-                    spec.n_features, spec.n_actions, spec.n_rewards):
+                spec.n_features,
+                spec.n_actions,
+                spec.n_rewards,
+            ):
                 raise SnapshotError("model dimensions differ from meta.instance.spec")
             if _plain(model.params) != _plain(build_model(spec).params):
                 raise SnapshotError("model options differ from meta.instance.spec")
@@ -764,16 +864,37 @@ class Service:
         out = []
         for inst in self.registry.instances():
             m = inst.model
-            out.append({"name": inst.name, "n_features": m.n_features, "n_actions": m.n_actions,
-                        "n_rewards": m.n_rewards, "seq": inst.last_seq, "state": "ready",
-                        "error": None})
+            out.append(
+                {
+                    "name": inst.name,
+                    "n_features": m.n_features,
+                    "n_actions": m.n_actions,
+                    "n_rewards": m.n_rewards,
+                    "seq": inst.last_seq,
+                    "state": "ready",
+                    "error": None,
+                }
+            )
         for name, reason in self.registry.failed().items():
-            out.append({"name": name, "n_features": None, "n_actions": None,
-                        "n_rewards": None, "seq": None, "state": "failed", "error": reason})
+            out.append(
+                {
+                    "name": name,
+                    "n_features": None,
+                    "n_actions": None,
+                    "n_rewards": None,
+                    "seq": None,
+                    "state": "failed",
+                    "error": reason,
+                }
+            )
         out.sort(key=lambda entry: entry["name"])
-        return {"service": self.id, "prefix": self.prefix, "protocol": PROTOCOL_REVISION,
-                "instances": out,
-                "counters": dict(self.counters)}
+        return {
+            "service": self.id,
+            "prefix": self.prefix,
+            "protocol": PROTOCOL_REVISION,
+            "instances": out,
+            "counters": dict(self.counters),
+        }
 
     def _admin_snapshot(self, obj: dict) -> dict:
         _only(obj, {"name"}, "snapshot")
@@ -786,8 +907,13 @@ class Service:
 
 
 #: Event kind for each refusal code (SPEC section 7); anything else is ``rejected``.
-_EVENT_KIND = {"storage": "storage", "unavailable": "storage",
-               "not_found": "unknown_instance", "gap": "gap", "conflict": "conflict"}
+_EVENT_KIND = {
+    "storage": "storage",
+    "unavailable": "storage",
+    "not_found": "unknown_instance",
+    "gap": "gap",
+    "conflict": "conflict",
+}
 
 
 def _stream_of(obj: dict) -> dict:
@@ -811,11 +937,15 @@ def _is_wildcard(key: str) -> bool:
 def _admin_refusal(key: str, op: str, sid: str, prefix: str) -> str:
     ops = ", ".join(keys.ADMIN_OPS)
     if _is_wildcard(key):
-        return (f"admin ops answer only their concrete key {prefix}/@admin/{sid}/<op> "
-                f"(<op>: {ops}); {key!r} is a wildcard, so nothing was done. To reach every "
-                f"service, find them by their tokens {prefix}/@live/service/* and query each")
-    return (f"unknown admin op {op!r} on {key!r}; the ops are {ops}, each on its concrete "
-            f"key {prefix}/@admin/{sid}/<op>")
+        return (
+            f"admin ops answer only their concrete key {prefix}/@admin/{sid}/<op> "
+            f"(<op>: {ops}); {key!r} is a wildcard, so nothing was done. To reach every "
+            f"service, find them by their tokens {prefix}/@live/service/* and query each"
+        )
+    return (
+        f"unknown admin op {op!r} on {key!r}; the ops are {ops}, each on its concrete "
+        f"key {prefix}/@admin/{sid}/<op>"
+    )
 
 
 def _redacted(value: Any, roots: tuple[str, ...]) -> Any:
@@ -833,8 +963,8 @@ def _redacted(value: Any, roots: tuple[str, ...]) -> Any:
 
 def _not_ready(inst: Any, min_seq: int) -> NotReadyError:
     return NotReadyError(
-        f"instance {inst.name!r}: step {min_seq} not observed yet (last observed: "
-        f"{inst.last_seq})")
+        f"instance {inst.name!r}: step {min_seq} not observed yet (last observed: {inst.last_seq})"
+    )
 
 
 def _only(obj: dict, allowed: set[str], what: str) -> None:

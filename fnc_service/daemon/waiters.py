@@ -54,9 +54,15 @@ class Waiters:
     ``expire(p)`` replies ``not_ready``; both are called on the waiter thread.
     ``seq_of(name)`` is the instance's last observed seq (None: none, or no instance)."""
 
-    def __init__(self, *, answer: Callable[[Parked], bool], expire: Callable[[Parked], None],
-                 seq_of: Callable[[str], int | None],
-                 max_parked: int = 10_000, max_per_instance: int = 1_000) -> None:
+    def __init__(
+        self,
+        *,
+        answer: Callable[[Parked], bool],
+        expire: Callable[[Parked], None],
+        seq_of: Callable[[str], int | None],
+        max_parked: int = 10_000,
+        max_per_instance: int = 1_000,
+    ) -> None:
         self._answer = answer
         self._expire = expire
         self._seq_of = seq_of
@@ -93,10 +99,16 @@ class Waiters:
             if n >= self.max_per_instance:
                 raise TooLargeError(
                     f"predicts waiting for min_seq on instance {p.name!r} "
-                    f"(limits.max_parked_per_instance)", self.max_per_instance, n + 1)
+                    f"(limits.max_parked_per_instance)",
+                    self.max_per_instance,
+                    n + 1,
+                )
             if self._count >= self.max_parked:
-                raise TooLargeError("predicts waiting for min_seq on this service "
-                                    "(limits.max_parked)", self.max_parked, self._count + 1)
+                raise TooLargeError(
+                    "predicts waiting for min_seq on this service (limits.max_parked)",
+                    self.max_parked,
+                    self._count + 1,
+                )
             self._push(p)
             # The seq may have advanced between the caller's check and now.
             self._dirty.add(p.name)

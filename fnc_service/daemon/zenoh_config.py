@@ -46,14 +46,27 @@ _BLOCK_WAIT = "transport/link/tx/queue/congestion_control/block/wait_before_clos
 #: incoming query DROP makes its replies DROP: a stuck querier loses its own replies
 #: (after at most ``wait_before_drop`` / ``max_wait_before_drop_fragments``) instead of
 #: stalling the daemon. Steps and other puts keep their BLOCK.
-_REPLIES_DROP = {"id": "fnc-replies-drop", "messages": ["query"], "flows": ["ingress"],
-                 "overwrite": {"congestion_control": "drop"}}
+_REPLIES_DROP = {
+    "id": "fnc-replies-drop",
+    "messages": ["query"],
+    "flows": ["ingress"],
+    "overwrite": {"congestion_control": "drop"},
+}
 
 
 #: The link protocols Zenoh 1.10 names in a ``qos/network`` rule: every link to
 #: another process.
-_REMOTE_LINKS = ["tcp", "udp", "tls", "quic", "serial", "unixpipe", "unixsock-stream",
-                 "vsock", "ws"]
+_REMOTE_LINKS = [
+    "tcp",
+    "udp",
+    "tls",
+    "quic",
+    "serial",
+    "unixpipe",
+    "unixsock-stream",
+    "vsock",
+    "ws",
+]
 
 
 def _forward_drop(prefix: str) -> dict[str, Any]:
@@ -70,9 +83,14 @@ def _forward_drop(prefix: str) -> dict[str, Any]:
     the router's own session) keeps the publisher's BLOCK, so an agent's steps stay
     loss-free up to the daemon. What this
     router forwards to another router over a network link (a fabric) is droppable too."""
-    return {"id": "fnc-forward-drop", "messages": ["put", "delete"], "flows": ["egress"],
-            "key_exprs": [f"{prefix}/**"], "link_protocols": list(_REMOTE_LINKS),
-            "overwrite": {"congestion_control": "drop"}}
+    return {
+        "id": "fnc-forward-drop",
+        "messages": ["put", "delete"],
+        "flows": ["egress"],
+        "key_exprs": [f"{prefix}/**"],
+        "link_protocols": list(_REMOTE_LINKS),
+        "overwrite": {"congestion_control": "drop"},
+    }
 
 
 def _add_rule(conf: zenoh.Config, rule: dict[str, Any]) -> None:
@@ -93,8 +111,7 @@ def listen_endpoints(conf: zenoh.Config) -> list[str]:
     return [str(e) for e in raw or []]
 
 
-def front_config(section: ZenohSection, *,
-                 prefix: str = keys.DEFAULT_PREFIX) -> zenoh.Config:
+def front_config(section: ZenohSection, *, prefix: str = keys.DEFAULT_PREFIX) -> zenoh.Config:
     """The main session: the Zenoh file (or the embedded default), then the section's keys.
 
     Rules ``fnc-replies-drop`` and ``fnc-forward-drop`` are appended to the file's

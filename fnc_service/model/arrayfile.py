@@ -37,8 +37,7 @@ _CRC = struct.Struct("<I")
 def pack(magic: bytes, version: int, header: dict, arrays: dict[str, np.ndarray]) -> bytes:
     """The container bytes for ``header`` (msgpack-able fields) and ``arrays``."""
     le = {
-        name: np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
-        for name, a in arrays.items()
+        name: np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")) for name, a in arrays.items()
     }
     full = dict(header)
     full["arrays"] = [[name, a.dtype.str, list(a.shape), int(a.nbytes)] for name, a in le.items()]
@@ -47,8 +46,10 @@ def pack(magic: bytes, version: int, header: dict, arrays: dict[str, np.ndarray]
     # Views, not tobytes() copies, and the CRC computed part by part: the one copy left
     # (join) and crc32 release the GIL on large buffers, where each extra copy of a large
     # model held it for a few hundred ms (other instances' queries waited).
-    parts += [memoryview(a).cast("B") if a.size else b""  # type: ignore[arg-type]  # numpy arrays are buffers; its stubs do not say so
-              for a in le.values()]
+    parts += [
+        memoryview(a).cast("B") if a.size else b""  # type: ignore[arg-type]  # numpy arrays are buffers; its stubs do not say so
+        for a in le.values()
+    ]
     crc = 0
     for part in parts:
         crc = zlib.crc32(part, crc)

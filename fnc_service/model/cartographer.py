@@ -89,8 +89,9 @@ class TransitionStore(Protocol):
     def growth_bytes(self, rows: np.ndarray, n_c: int) -> int: ...
     def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
     @classmethod
-    def from_csr(cls, n_rows: int, n_cols: int, indptr: np.ndarray, cols: np.ndarray,
-                 vals: np.ndarray) -> TransitionStore: ...
+    def from_csr(
+        cls, n_rows: int, n_cols: int, indptr: np.ndarray, cols: np.ndarray, vals: np.ndarray
+    ) -> TransitionStore: ...
     @property
     def nnz(self) -> int: ...
     @property
@@ -244,8 +245,9 @@ class Cartographer:
         ``reward_aggregation="max"``, ``uncertainty_before_first_act="zero"`` and no floor.
         ``storage`` is passed on (results do not depend on it).
         """
-        o = cls.naive_cartographer_options(feature_decay_rate, trace_decay_rate,
-                                           reward_update_rate, storage=storage)
+        o = cls.naive_cartographer_options(
+            feature_decay_rate, trace_decay_rate, reward_update_rate, storage=storage
+        )
         return cls(
             n_sensors,
             n_actions,
@@ -356,8 +358,9 @@ class Cartographer:
         self._t.add_outer_where_valid(x, s, self._tthr)
         if k is not None:
             if self.n_rewards:
-                k.rewards_whole(x, self._q, r, present, self._occ, self._alpha,
-                                self._params["reward_boost"])
+                k.rewards_whole(
+                    x, self._q, r, present, self._occ, self._alpha, self._params["reward_boost"]
+                )
         else:
             rate = self._rate()
             for ch in np.flatnonzero(present):
@@ -394,12 +397,11 @@ class Cartographer:
                 q += (v - q) * self._x * self._rate()
             return
         if self._xa.size:
-            self._update_rewards(
-                self._xa, self._x[self._xa], np.array([k]), np.array([v])
-            )
+            self._update_rewards(self._xa, self._x[self._xa], np.array([k]), np.array([v]))
 
-    def feedback_trace(self, channel: int, value: float, rows: np.ndarray,
-                       values: np.ndarray) -> None:
+    def feedback_trace(
+        self, channel: int, value: float, rows: np.ndarray, values: np.ndarray
+    ) -> None:
         """One reward update of one channel (eq 11) with a given feature-action trace:
         ``rows`` (sorted, unique row indices i*(N+2)+j) and their X values, as returned by
         :meth:`trace` (or rebuilt by :class:`fnc_service.model.history.TraceHistory`).
@@ -408,8 +410,9 @@ class Cartographer:
         v = validate.finite_number(value, "value")
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size:
-            self._update_rewards(rows, np.asarray(values, dtype=np.float64),
-                                 np.array([k]), np.array([v]))
+            self._update_rewards(
+                rows, np.asarray(values, dtype=np.float64), np.array([k]), np.array([v])
+            )
 
     def trace(self) -> tuple[np.ndarray, np.ndarray]:
         """The feature-action trace X (eq 5) as ``(rows, values)``: the sorted rows
@@ -498,8 +501,9 @@ class Cartographer:
             raise FieldTypeError("outcomes", "a bool", outcomes)
         if sensors is None:
             return self.predict_valid(None, outcomes=outcomes)
-        return self.predict_valid(validate.unit_vector(sensors, self.n_features, "sensors"),
-                                  outcomes=outcomes)
+        return self.predict_valid(
+            validate.unit_vector(sensors, self.n_features, "sensors"), outcomes=outcomes
+        )
 
     def predict_valid(self, s: np.ndarray | None, *, outcomes: bool = True) -> Prediction:
         """:meth:`predict` for a what-if vector already checked by ``validate.unit_vector``
@@ -511,8 +515,9 @@ class Cartographer:
         out = self._t.outcomes(s, self._othr, self._occ, n2) if outcomes else None
         zero_u = self.acts == 0 and self._zero_u0
         if self._pk is not None:
-            unc, rewards = self._pk.unc_rewards(self._occ, s, self._q, self._max_rewards,
-                                                zero_u, n2)
+            unc, rewards = self._pk.unc_rewards(
+                self._occ, s, self._q, self._max_rewards, zero_u, n2
+            )
         else:
             unc, rewards = self._unc_rewards_np(s, zero_u)
         for arr in (out, rewards, unc):
@@ -619,9 +624,18 @@ class Cartographer:
         rows = np.flatnonzero(self._x)
         return codec.ModelState(
             dims=(self.n_features, self.n_actions, self.n_rewards),
-            params=dict(self._params), steps=self.steps, acts=self.acts,
-            f=self._f, x_rows=rows.astype(np.int64), x_vals=self._x[rows], occ=self._occ,
-            q=self._q, t_ptr=ptr, t_cols=cols, t_vals=vals)
+            params=dict(self._params),
+            steps=self.steps,
+            acts=self.acts,
+            f=self._f,
+            x_rows=rows.astype(np.int64),
+            x_vals=self._x[rows],
+            occ=self._occ,
+            q=self._q,
+            t_ptr=ptr,
+            t_cols=cols,
+            t_vals=vals,
+        )
 
     @classmethod
     def from_state(cls, state: codec.ModelState) -> Cartographer:
@@ -637,8 +651,9 @@ class Cartographer:
         model._x = np.zeros(rows)
         model._x[state.x_rows] = state.x_vals
         # Whole-array traces keep no list of active rows.
-        model._xa = (np.zeros(0, np.int64) if model._whole
-                     else state.x_rows.astype(np.int64, copy=True))
+        model._xa = (
+            np.zeros(0, np.int64) if model._whole else state.x_rows.astype(np.int64, copy=True)
+        )
         model._occ = state.occ.astype(np.float64, copy=True)
         model._q = np.array(state.q, dtype=np.float64, order="C", copy=True)
         model.steps, model.acts = state.steps, state.acts

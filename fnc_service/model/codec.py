@@ -100,8 +100,11 @@ def decode(blob: Any) -> ModelState:
     # The dimensions are checked against the arrays actually present before anything
     # of that size is allocated: a lying header must not make us allocate gigabytes.
     f = arrays.get("f")
-    if f is None or f.shape != (M,) or arrays.get("occ") is None or (
-        arrays["occ"].shape != (rows,)
+    if (
+        f is None
+        or f.shape != (M,)
+        or arrays.get("occ") is None
+        or (arrays["occ"].shape != (rows,))
     ):
         raise SnapshotError(f"dims {[M, N, K]} do not match the stored arrays")
     f = need("f", (M,), "f")
@@ -131,5 +134,16 @@ def decode(blob: Any) -> ModelState:
     if not np.all(np.isfinite(vals)) or np.any(vals < 0):
         raise SnapshotError("transition sums not finite and non-negative")
     return ModelState(
-        dims=(M, N, K), params=params, steps=steps, acts=acts, f=f, x_rows=xa, x_vals=xv,
-        occ=occ, q=q.reshape(rows, K).T, t_ptr=ptr, t_cols=cols, t_vals=vals)
+        dims=(M, N, K),
+        params=params,
+        steps=steps,
+        acts=acts,
+        f=f,
+        x_rows=xa,
+        x_vals=xv,
+        occ=occ,
+        q=q.reshape(rows, K).T,
+        t_ptr=ptr,
+        t_cols=cols,
+        t_vals=vals,
+    )

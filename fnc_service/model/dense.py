@@ -68,8 +68,15 @@ class DenseStore:
         return ptr, cols, self._a[rows, cols]
 
     @classmethod
-    def from_csr(cls, n_rows: int, n_cols: int, indptr: np.ndarray, cols: np.ndarray,
-                 vals: np.ndarray, **_: Any) -> DenseStore:
+    def from_csr(
+        cls,
+        n_rows: int,
+        n_cols: int,
+        indptr: np.ndarray,
+        cols: np.ndarray,
+        vals: np.ndarray,
+        **_: Any,
+    ) -> DenseStore:
         """From CSR arrays already checked by the model's snapshot codec."""
         t = cls(n_rows, n_cols)
         rows = np.repeat(np.arange(n_rows, dtype=np.int64), np.diff(indptr))

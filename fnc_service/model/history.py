@@ -34,8 +34,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["TraceHistory", "DEFAULT_WINDOW", "DEFAULT_MAX_BYTES", "CHECKPOINT_EVERY",
-           "HistoryError"]
+__all__ = [
+    "TraceHistory",
+    "DEFAULT_WINDOW",
+    "DEFAULT_MAX_BYTES",
+    "CHECKPOINT_EVERY",
+    "HistoryError",
+]
 
 #: Completed steps whose trace stays available for a late reward.
 DEFAULT_WINDOW = 10_000
@@ -58,14 +63,14 @@ class HistoryError(LookupError):
 class _Block:
     """``count`` consecutive completed steps and the trace X before the first of them."""
 
-    first: int                # index of its first step
-    seqs: np.ndarray          # int64 (count,)
-    indptr: np.ndarray        # int64 (count + 1,): each step's slice of feats/vals
-    feats: np.ndarray         # int32: features with s_bar > 0 at the act
-    vals: np.ndarray          # float64: their s_bar
-    acts: np.ndarray          # bool (count, N): the actions
+    first: int  # index of its first step
+    seqs: np.ndarray  # int64 (count,)
+    indptr: np.ndarray  # int64 (count + 1,): each step's slice of feats/vals
+    feats: np.ndarray  # int32: features with s_bar > 0 at the act
+    vals: np.ndarray  # float64: their s_bar
+    acts: np.ndarray  # bool (count, N): the actions
     base: tuple[np.ndarray, np.ndarray]  # X (rows int64, values float64) before `first`
-    resets: np.ndarray        # bool (count,): X restarted from zero before this step's act
+    resets: np.ndarray  # bool (count,): X restarted from zero before this step's act
 
     @property
     def count(self) -> int:
@@ -73,17 +78,24 @@ class _Block:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self.seqs, self.indptr, self.feats, self.vals, self.acts, self.resets,
-                  *self.base)
+        arrays = (self.seqs, self.indptr, self.feats, self.vals, self.acts, self.resets, *self.base)
         return sum(a.nbytes for a in arrays) + 600
 
 
 class TraceHistory:
     """See the module docstring."""
 
-    def __init__(self, *, n_features: int, n_actions: int, gamma: float, floor: float,
-                 window: int = DEFAULT_WINDOW, checkpoint_every: int = CHECKPOINT_EVERY,
-                 max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    def __init__(
+        self,
+        *,
+        n_features: int,
+        n_actions: int,
+        gamma: float,
+        floor: float,
+        window: int = DEFAULT_WINDOW,
+        checkpoint_every: int = CHECKPOINT_EVERY,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or window < 0:
             raise ValueError(f"window: expected an integer >= 0, got {window!r}")
         self.max_bytes = max_bytes
@@ -112,8 +124,13 @@ class TraceHistory:
         self._reset_next = False
         self._base = (np.asarray(rows, np.int64).copy(), np.asarray(values, np.float64).copy())
 
-    def record(self, seq: int, s_bar: np.ndarray, actions: np.ndarray,
-               trace: Callable[[], tuple[np.ndarray, np.ndarray]]) -> None:
+    def record(
+        self,
+        seq: int,
+        s_bar: np.ndarray,
+        actions: np.ndarray,
+        trace: Callable[[], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
         """Step ``seq`` was just completed by an act with ``actions`` while the feature
         trace was ``s_bar`` (both kept by reference until packed: never modify them);
         ``trace()`` gives the whole X now (called once per block)."""
@@ -155,16 +172,25 @@ class TraceHistory:
         np.cumsum(counts, out=indptr[1:])
         acts = np.stack([np.asarray(p[2]) != 0 for p in pending]).reshape(count, self.n)
         resets = np.fromiter((p[3] for p in pending), bool, count)
-        block = _Block(self._next - count, seqs, indptr, feats.astype(np.int32),
-                       vals.astype(np.float64), acts, self._base, resets)
+        block = _Block(
+            self._next - count,
+            seqs,
+            indptr,
+            feats.astype(np.int32),
+            vals.astype(np.float64),
+            acts,
+            self._base,
+            resets,
+        )
         self._blocks.append(block)
         self._held += block.nbytes
         self._base = (after[0].astype(np.int64), after[1].astype(np.float64))
         # Keep at least `window` steps: drop whole blocks that are older than that, and
         # the oldest ones while the history is over its bytes.
         while self._blocks and (
-                self._next - self._blocks[0].first - self._blocks[0].count >= self.window
-                or self._held > self.max_bytes):
+            self._next - self._blocks[0].first - self._blocks[0].count >= self.window
+            or self._held > self.max_bytes
+        ):
             old = self._blocks.popleft()
             self._held -= old.nbytes
             for seq in old.seqs.tolist():
@@ -188,14 +214,20 @@ class TraceHistory:
         index = self._index.get(seq)
         if index is None:
             if seq in self._ended:
-                raise HistoryError(f"step {seq} ended its episode with no action taken: "
-                                   "there is no trace right after it to rate")
+                raise HistoryError(
+                    f"step {seq} ended its episode with no action taken: "
+                    "there is no trace right after it to rate"
+                )
             oldest = self.oldest()
             if oldest is not None and seq < oldest:
-                raise HistoryError(f"step {seq} is older than the feedback window "
-                                   f"({self.window} steps; the oldest kept is {oldest})")
-            raise HistoryError(f"no completed step {seq} in the history (a step that ended "
-                               "its episode with no action taken has no trace to rate)")
+                raise HistoryError(
+                    f"step {seq} is older than the feedback window "
+                    f"({self.window} steps; the oldest kept is {oldest})"
+                )
+            raise HistoryError(
+                f"no completed step {seq} in the history (a step that ended "
+                "its episode with no action taken has no trace to rate)"
+            )
         # (feats, vals, acts, reset) of each step from the base on
         steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]] = []
         block = next((b for b in self._blocks if b.first <= index < b.first + b.count), None)
@@ -203,8 +235,9 @@ class TraceHistory:
             base = block.base
             for i in range(index - block.first + 1):
                 lo, hi = block.indptr[i], block.indptr[i + 1]
-                steps.append((block.feats[lo:hi], block.vals[lo:hi], block.acts[i],
-                              bool(block.resets[i])))
+                steps.append(
+                    (block.feats[lo:hi], block.vals[lo:hi], block.acts[i], bool(block.resets[i]))
+                )
         else:  # among the pending steps
             base = self._base
             first = self._next - len(self._pending)
@@ -213,9 +246,11 @@ class TraceHistory:
                 steps.append((feats, f[feats], np.asarray(a) != 0, reset))
         return self._replay(base, steps)
 
-    def _replay(self, base: tuple[np.ndarray, np.ndarray],
-                steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]],
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def _replay(
+        self,
+        base: tuple[np.ndarray, np.ndarray],
+        steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]],
+    ) -> tuple[np.ndarray, np.ndarray]:
         n, n2, gamma, floor = self.n, self.n2, self.gamma, self.floor
         average = np.array([n + 1])
         nothing = np.array([n, n + 1])
@@ -269,12 +304,20 @@ class TraceHistory:
             "next": self._next,
             "reset_next": self._reset_next,
             "base": [_b(self._base[0], np.int64), _b(self._base[1], np.float64)],
-            "blocks": [[b.first, _b(b.seqs, np.int64), _b(b.indptr, np.int64),
-                        _b(b.feats, np.int32), _b(b.vals, np.float64),
-                        np.packbits(b.acts, axis=None).tobytes(),
-                        _b(b.base[0], np.int64), _b(b.base[1], np.float64),
-                        np.packbits(b.resets).tobytes()]
-                       for b in self._blocks],
+            "blocks": [
+                [
+                    b.first,
+                    _b(b.seqs, np.int64),
+                    _b(b.indptr, np.int64),
+                    _b(b.feats, np.int32),
+                    _b(b.vals, np.float64),
+                    np.packbits(b.acts, axis=None).tobytes(),
+                    _b(b.base[0], np.int64),
+                    _b(b.base[1], np.float64),
+                    np.packbits(b.resets).tobytes(),
+                ]
+                for b in self._blocks
+            ],
         }
 
     def load_state(self, state: Any) -> None:
@@ -295,12 +338,22 @@ class TraceHistory:
                         raise ValueError("a block's resets are short")
                 else:
                     resets = np.zeros(count, np.uint8)
-                block = _Block(int(first), seqs, indptr, _a(feats, np.int32),
-                               _a(vals, np.float64), bits.astype(bool).reshape(count, self.n),
-                               (_a(b0, np.int64), _a(b1, np.float64)), resets.astype(bool))
-                if (indptr.size != count + 1 or indptr[-1] != block.feats.size
-                        or block.vals.size != block.feats.size
-                        or block.base[0].size != block.base[1].size):
+                block = _Block(
+                    int(first),
+                    seqs,
+                    indptr,
+                    _a(feats, np.int32),
+                    _a(vals, np.float64),
+                    bits.astype(bool).reshape(count, self.n),
+                    (_a(b0, np.int64), _a(b1, np.float64)),
+                    resets.astype(bool),
+                )
+                if (
+                    indptr.size != count + 1
+                    or indptr[-1] != block.feats.size
+                    or block.vals.size != block.feats.size
+                    or block.base[0].size != block.base[1].size
+                ):
                     raise ValueError("a block's arrays disagree")
                 blocks.append(block)
         except (KeyError, IndexError, TypeError, ValueError) as exc:

@@ -100,8 +100,13 @@ def _outer_args(store, rows, xs, cols, svals) -> tuple:
 
 def _check_max_into(store, out, feats, weights) -> int:
     n_a2 = out.shape[0] if getattr(out, "ndim", 0) == 2 else 0
-    if (n_a2 == 0 or out.shape[1] != store.n_cols or out.dtype != _F64
-            or not out.flags.c_contiguous or store.n_rows % n_a2):
+    if (
+        n_a2 == 0
+        or out.shape[1] != store.n_cols
+        or out.dtype != _F64
+        or not out.flags.c_contiguous
+        or store.n_rows % n_a2
+    ):
         raise ValueError("max_into: out must be C-contiguous float64 (n_actions2, n_cols)")
     _check_bounds("feats", feats, store.n_rows // n_a2)
     if feats.shape[0] != weights.shape[0]:
@@ -138,31 +143,39 @@ def _check_coo(n_rows: int, n_cols: int, rows, cols, vals):
         if a.ndim != 1:
             raise SnapshotError(f"transitions: {name} must be 1-D, got shape {a.shape}")
         if a.dtype.kind not in kinds:
-            raise SnapshotError(f"transitions: {name} has dtype {a.dtype}, expected "
-                                f"{'integers' if kinds == 'iu' else 'floats'}")
+            raise SnapshotError(
+                f"transitions: {name} has dtype {a.dtype}, expected "
+                f"{'integers' if kinds == 'iu' else 'floats'}"
+            )
         arrs.append(a)
     rows, cols, vals = arrs
     if not rows.shape[0] == cols.shape[0] == vals.shape[0]:
-        raise SnapshotError(f"transitions: rows, cols, vals have lengths {rows.shape[0]}, "
-                            f"{cols.shape[0]}, {vals.shape[0]}")
+        raise SnapshotError(
+            f"transitions: rows, cols, vals have lengths {rows.shape[0]}, "
+            f"{cols.shape[0]}, {vals.shape[0]}"
+        )
     for name, a, limit in (("rows", rows, n_rows), ("cols", cols, n_cols)):
         bad = np.flatnonzero((a < 0) | (a >= limit))
         if bad.size:
-            raise SnapshotError(f"transitions: {name}[{bad[0]}] = {a[bad[0]]} is outside "
-                                f"[0, {limit})")
+            raise SnapshotError(
+                f"transitions: {name}[{bad[0]}] = {a[bad[0]]} is outside [0, {limit})"
+            )
     bad = np.flatnonzero(~(np.isfinite(vals) & (vals > 0)))
     if bad.size:
-        raise SnapshotError(f"transitions: vals[{bad[0]}] = {vals[bad[0]]!r}, expected a "
-                            "finite value > 0")
+        raise SnapshotError(
+            f"transitions: vals[{bad[0]}] = {vals[bad[0]]!r}, expected a finite value > 0"
+        )
     rows, cols, vals = rows.astype(_I64), cols.astype(_I64), vals.astype(_F64)
     if rows.shape[0] > 1:
         ok = (rows[1:] > rows[:-1]) | ((rows[1:] == rows[:-1]) & (cols[1:] > cols[:-1]))
         bad = np.flatnonzero(~ok)
         if bad.size:
             b = bad[0] + 1
-            raise SnapshotError(f"transitions: entry {b} ({rows[b]}, {cols[b]}) is not after "
-                                f"entry {b - 1} ({rows[b - 1]}, {cols[b - 1]}); entries must be "
-                                "sorted by (row, col) without duplicates")
+            raise SnapshotError(
+                f"transitions: entry {b} ({rows[b]}, {cols[b]}) is not after "
+                f"entry {b - 1} ({rows[b - 1]}, {cols[b - 1]}); entries must be "
+                "sorted by (row, col) without duplicates"
+            )
     return n_rows, n_cols, rows, cols, vals
 
 
@@ -185,8 +198,15 @@ class SparseTransitions:
     #: Memory grows with the entries stored (the model's budget checks ask growth_bytes).
     grows = True
 
-    def __init__(self, n_rows: int, n_cols: int, *, use_numba: bool | None = None,
-                 merge_min: int = 1 << 16, dense_fill: float = DENSE_ROW_FILL) -> None:
+    def __init__(
+        self,
+        n_rows: int,
+        n_cols: int,
+        *,
+        use_numba: bool | None = None,
+        merge_min: int = 1 << 16,
+        dense_fill: float = DENSE_ROW_FILL,
+    ) -> None:
         self.n_rows, self.n_cols = _check_shape(n_rows, n_cols)
         if not 0.0 < dense_fill <= 1.0:
             raise ValueError(f"dense_fill must be in (0, 1], got {dense_fill!r}")
@@ -245,17 +265,34 @@ class SparseTransitions:
         if n_r > step:
             self._reserve(rows, n_c)
         for lo in range(0, n_r, step):
-            r, x = rows[lo:lo + step], xs[lo:lo + step]
+            r, x = rows[lo : lo + step], xs[lo : lo + step]
             if not self._numba:
                 self._np_add_outer(r, x, cols, svals)
                 continue
             a = 0
             while a >= 0:  # the kernel stops at the first row it has no room for
                 a = self._kn.add_outer_kernel(
-                    self._start, self._length, self._cap, self._cols,
-                    self._vals, self._st, r, x, cols, svals, self.n_cols, self._touch,
-                    self._clock, self._slot, self._pool, self._promote, a, self._csize,
-                    self._fhead, self._lb)
+                    self._start,
+                    self._length,
+                    self._cap,
+                    self._cols,
+                    self._vals,
+                    self._st,
+                    r,
+                    x,
+                    cols,
+                    svals,
+                    self.n_cols,
+                    self._touch,
+                    self._clock,
+                    self._slot,
+                    self._pool,
+                    self._promote,
+                    a,
+                    self._csize,
+                    self._fhead,
+                    self._lb,
+                )
                 if a >= 0:
                     self._make_room(r[a:], n_c)
         self._longest = min(self.n_cols, self._longest + n_c)
@@ -264,8 +301,9 @@ class SparseTransitions:
         """(arena slots, dense pool rows) adding ``n_c`` new columns to each of ``rows``
         may need at most (what the add itself reserves, on its path)."""
         if self._numba:
-            slots, n_dense = self._kn.room_kernel(self._length, self._slot, rows, n_c,
-                                                  self.n_cols, self._promote, self._csize)
+            slots, n_dense = self._kn.room_kernel(
+                self._length, self._slot, rows, n_c, self.n_cols, self._promote, self._csize
+            )
             return int(slots), int(n_dense)
         need = self._length[rows].astype(_I64) + n_c
         return int(np.minimum(need + (need >> 1) + 4, self.n_cols).sum()), 0
@@ -326,20 +364,45 @@ class SparseTransitions:
                 self._add_rows_sliced(rows, x[rows], cols, s[cols])
             return
         if self._scratch is None:
-            self._scratch = (np.empty(self.n_rows, _I64), np.empty(self.n_rows, _F64),
-                             np.empty(self.n_cols, _I64), np.empty(self.n_cols, _F64),
-                             np.zeros(2, _I64))
+            self._scratch = (
+                np.empty(self.n_rows, _I64),
+                np.empty(self.n_rows, _F64),
+                np.empty(self.n_cols, _I64),
+                np.empty(self.n_cols, _F64),
+                np.zeros(2, _I64),
+            )
         rows, xs, cols, svals, info = self._scratch
         self._clock += 1
         a = 0
         while a >= 0:
             a = self._kn.add_outer_where_kernel(
-                self._start, self._length, self._cap, self._cols, self._vals,
-                self._st, x, s, thr, self.n_cols, self._touch, self._clock, self._slot,
-                self._pool, self._promote, a, rows, xs, cols, svals, info, self._csize,
-                self._fhead, self._lb)
+                self._start,
+                self._length,
+                self._cap,
+                self._cols,
+                self._vals,
+                self._st,
+                x,
+                s,
+                thr,
+                self.n_cols,
+                self._touch,
+                self._clock,
+                self._slot,
+                self._pool,
+                self._promote,
+                a,
+                rows,
+                xs,
+                cols,
+                svals,
+                info,
+                self._csize,
+                self._fhead,
+                self._lb,
+            )
             if a >= 0:
-                self._make_room(rows[a:info[0]], int(info[1]))
+                self._make_room(rows[a : info[0]], int(info[1]))
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))`` per stored entry."""
@@ -348,8 +411,18 @@ class SparseTransitions:
             return
         _, feats, weights, occ = args
         if self._numba:
-            self._kn.max_into_kernel(self._start, self._length, self._cols, self._vals, out, feats,
-                                     weights, occ, self._slot, self._pool)
+            self._kn.max_into_kernel(
+                self._start,
+                self._length,
+                self._cols,
+                self._vals,
+                out,
+                feats,
+                weights,
+                occ,
+                self._slot,
+                self._pool,
+            )
         else:
             self._np_max_into(out, feats, weights, occ)
 
@@ -361,19 +434,29 @@ class SparseTransitions:
             raise ValueError(f"max_into_where: s must be ({self.n_rows // n_a2},), got {s.shape}")
         occ = _as(occ, _F64)
         if occ.shape != (s.shape[0], n_a2):
-            raise ValueError(f"max_into_where: occ must be ({s.shape[0]}, {n_a2}), got "
-                             f"{occ.shape}")
+            raise ValueError(f"max_into_where: occ must be ({s.shape[0]}, {n_a2}), got {occ.shape}")
         self.max_into_where_valid(out, s, float(thr), occ)
 
-    def max_into_where_valid(self, out: np.ndarray, s: np.ndarray, thr: float,
-                             occ: np.ndarray) -> None:
+    def max_into_where_valid(
+        self, out: np.ndarray, s: np.ndarray, thr: float, occ: np.ndarray
+    ) -> None:
         """:meth:`max_into_where` for arguments known to be right: no checks."""
         if not self._numba:
             feats = np.flatnonzero(s > thr)
             self.max_into(out, feats, s[feats], occ)
             return
-        self._kn.max_into_where_kernel(self._start, self._length, self._cols, self._vals, out, s,
-                                       thr, occ, self._slot, self._pool)
+        self._kn.max_into_where_kernel(
+            self._start,
+            self._length,
+            self._cols,
+            self._vals,
+            out,
+            s,
+            thr,
+            occ,
+            self._slot,
+            self._pool,
+        )
 
     def outcomes(self, s: np.ndarray, thr: float, occ: np.ndarray, n2: int) -> np.ndarray:
         """The outcome prediction (eq 7-8) for the features with ``s_i > thr``: a new
@@ -416,7 +499,7 @@ class SparseTransitions:
         dense_rows = np.flatnonzero(self._slot >= 0)
         step = max(1, _GATHER_BLOCK // self.n_cols)
         for b in range(0, dense_rows.shape[0], step):
-            rr = dense_rows[b:b + step]
+            rr = dense_rows[b : b + step]
             block = self._pool[self._slot[rr]]
             which, cc = np.nonzero(block)  # row-major: by row, then column
             first = np.cumsum(self._length[rr].astype(_I64)) - self._length[rr]
@@ -434,8 +517,10 @@ class SparseTransitions:
             raise SnapshotError(f"transitions: {exc}") from None
         indptr = np.asarray(indptr)
         if indptr.ndim != 1 or indptr.dtype.kind not in "iu" or indptr.shape[0] != n_rows + 1:
-            raise SnapshotError(f"transitions: indptr must be {n_rows + 1} integers, got "
-                                f"{indptr.dtype} {indptr.shape}")
+            raise SnapshotError(
+                f"transitions: indptr must be {n_rows + 1} integers, got "
+                f"{indptr.dtype} {indptr.shape}"
+            )
         lengths = np.diff(indptr)
         if indptr[0] != 0 or np.any(lengths < 0):
             raise SnapshotError("transitions: indptr must start at 0 and never decrease")
@@ -445,9 +530,11 @@ class SparseTransitions:
         nnz = int(indptr[-1])
         for name, a, kinds in (("cols", cols, "iu"), ("vals", vals, "f")):
             if a.ndim != 1 or a.shape[0] != nnz or a.dtype.kind not in kinds:
-                raise SnapshotError(f"transitions: {name} must be {nnz} "
-                                    f"{'integers' if kinds == 'iu' else 'floats'}, got "
-                                    f"{a.dtype} {a.shape}")
+                raise SnapshotError(
+                    f"transitions: {name} must be {nnz} "
+                    f"{'integers' if kinds == 'iu' else 'floats'}, got "
+                    f"{a.dtype} {a.shape}"
+                )
         if nnz and (int(cols.min()) < 0 or int(cols.max()) >= n_cols):
             raise SnapshotError(f"transitions: a column is outside [0, {n_cols})")
         if nnz > 1:
@@ -457,12 +544,15 @@ class SparseTransitions:
             ok[firsts - 1] = True
             bad = np.flatnonzero(~ok)
             if bad.size:
-                raise SnapshotError(f"transitions: cols[{bad[0] + 1}] = {cols[bad[0] + 1]} "
-                                    "is not after the previous column of its row")
+                raise SnapshotError(
+                    f"transitions: cols[{bad[0] + 1}] = {cols[bad[0] + 1]} "
+                    "is not after the previous column of its row"
+                )
         bad = np.flatnonzero(~(np.isfinite(vals) & (vals > 0)))
         if bad.size:
-            raise SnapshotError(f"transitions: vals[{bad[0]}] = {vals[bad[0]]!r}, expected a "
-                                "finite value > 0")
+            raise SnapshotError(
+                f"transitions: vals[{bad[0]}] = {vals[bad[0]]!r}, expected a finite value > 0"
+            )
         t = cls(n_rows, n_cols, **options)
         t._start[:] = indptr[:-1]
         t._length[:] = lengths
@@ -501,9 +591,19 @@ class SparseTransitions:
     @property
     def nbytes(self) -> int:
         arrs: tuple[np.ndarray, ...] = (
-            self._start, self._length, self._cap, self._touch, self._cols, self._vals,
-            self._slot, self._pool, self._csize, self._fhead, self._lb,
-            *(self._scratch or ()))
+            self._start,
+            self._length,
+            self._cap,
+            self._touch,
+            self._cols,
+            self._vals,
+            self._slot,
+            self._pool,
+            self._csize,
+            self._fhead,
+            self._lb,
+            *(self._scratch or ()),
+        )
         return int(sum(a.nbytes for a in arrs))
 
     def get(self, r: int, k: int) -> float:
@@ -511,8 +611,11 @@ class SparseTransitions:
         if not (0 <= r < self.n_rows and 0 <= k < self.n_cols):
             raise IndexError(f"({r}, {k}) is outside {self.n_rows} x {self.n_cols}")
         if self._numba:
-            return float(self._kn.get_kernel(self._start, self._length, self._cols, self._vals,
-                                             r, k, self._slot, self._pool))
+            return float(
+                self._kn.get_kernel(
+                    self._start, self._length, self._cols, self._vals, r, k, self._slot, self._pool
+                )
+            )
         s = int(self._start[r])
         e = s + int(self._length[r])
         p = s + int(np.searchsorted(self._cols[s:e], k))
@@ -536,8 +639,9 @@ class SparseTransitions:
 
     def _make_room(self, rows: np.ndarray, n_c: int) -> None:
         """Arena and pool room for add_outer of ``n_c`` columns on ``rows``, worst case."""
-        slots, n_dense = self._kn.room_kernel(self._length, self._slot, rows, n_c, self.n_cols,
-                                              self._promote, self._csize)
+        slots, n_dense = self._kn.room_kernel(
+            self._length, self._slot, rows, n_c, self.n_cols, self._promote, self._csize
+        )
         self._ensure_room(slots)
         if n_dense:
             self._ensure_pool(n_dense)
@@ -558,8 +662,17 @@ class SparseTransitions:
         order = live[np.argsort(self._start[live], kind="stable")]
         recent = self._clock - _HOT_CALLS
         if self._numba:
-            self._kn.compact_kernel(self._start, self._length, self._cap, self._cols, self._vals,
-                                    order, self._st, self._touch, recent)
+            self._kn.compact_kernel(
+                self._start,
+                self._length,
+                self._cap,
+                self._cols,
+                self._vals,
+                order,
+                self._st,
+                self._touch,
+                recent,
+            )
             return
         cold = order[self._touch[order] < recent]
         self._cap[cold] = self._length[cold]
@@ -567,8 +680,8 @@ class SparseTransitions:
         for r in order.tolist():
             s, ln = int(self._start[r]), int(self._length[r])
             if s != w:  # overlapping slices: numpy copies through a buffer when needed
-                self._cols[w:w + ln] = self._cols[s:s + ln]
-                self._vals[w:w + ln] = self._vals[s:s + ln]
+                self._cols[w : w + ln] = self._cols[s : s + ln]
+                self._vals[w : w + ln] = self._vals[s : s + ln]
                 self._start[r] = w
             w += int(self._cap[r])
         self._st[0] = self._st[1] = w
@@ -652,8 +765,9 @@ class SparseTransitions:
         d = (1.0 / (occ[feats] + 1.0)).ravel()[rep]
         t = np.repeat(weights, n_a2)[rep] * (self._vals[pos] * d)
         flat = out.reshape(-1)
-        np.maximum.at(flat, np.tile(np.arange(n_a2), feats.shape[0])[rep] * self.n_cols
-                      + self._cols[pos], t)
+        np.maximum.at(
+            flat, np.tile(np.arange(n_a2), feats.shape[0])[rep] * self.n_cols + self._cols[pos], t
+        )
 
 
 #: ndarray.resize zero-fills what it adds while holding the GIL (hundreds of ms for a

@@ -62,7 +62,8 @@ class DataDirLock:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise DataDirError(
-                f"data directory {path}: cannot create it: {os_reason(exc)}") from exc
+                f"data directory {path}: cannot create it: {os_reason(exc)}"
+            ) from exc
         # The directory itself is what is locked: a lock on the file alone would be lost
         # by a careless `rm` of the file while the daemon runs (then a second daemon
         # could lock a new file). The file only names the holder.
@@ -78,7 +79,8 @@ class DataDirLock:
                 who = _holder_text(_read_holder_at(path / LOCK_NAME))
                 raise DataDirLocked(
                     f"data directory {path}: in use by another fnc-service ({who}); stop it "
-                    "or give this one another --data-dir") from None
+                    "or give this one another --data-dir"
+                ) from None
             raise DataDirError(f"data directory {path}: cannot lock: {os_reason(exc)}") from exc
         try:
             return cls._acquire_file(path, dir_fd, holder)
@@ -102,7 +104,8 @@ class DataDirLock:
             os.close(fd)
             raise DataDirLocked(
                 f"data directory {path}: in use by another fnc-service ({who}); stop it "
-                "or give this one another --data-dir") from None
+                "or give this one another --data-dir"
+            ) from None
         except OSError as exc:
             os.close(fd)
             raise DataDirError(
@@ -111,14 +114,19 @@ class DataDirLock:
         if not os.access(path, os.W_OK | os.X_OK):
             os.close(fd)
             raise DataDirError(f"data directory {path}: not writable by this user")
-        info = {"pid": os.getpid(), "host": socket.gethostname(),
-                "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **(holder or {})}
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            **(holder or {}),
+        }
         try:
             os.ftruncate(fd, 0)
             os.pwrite(fd, (json.dumps(info, default=str) + "\n").encode(), 0)
         except OSError as exc:  # a full disk: the lock holds, only its label is missing
-            log.warning("data directory %s: holder not recorded in %s: %s", path, LOCK_NAME,
-                        os_reason(exc))
+            log.warning(
+                "data directory %s: holder not recorded in %s: %s", path, LOCK_NAME, os_reason(exc)
+            )
         return cls(path, fd, dir_fd)
 
     def release(self) -> None:

@@ -44,8 +44,7 @@ class Flusher:
             if self._stopped:
                 raise RuntimeError("flusher: stopped, cannot start again")
             if self._thread is None:
-                self._thread = threading.Thread(target=self._run, name=self._name,
-                                                daemon=True)
+                self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
                 self._thread.start()
 
     def stop(self, timeout: float = 10.0) -> None:

@@ -67,8 +67,9 @@ def file_header(magic: bytes, version: int, generation: int, previous: int = -1)
     return _HEADER.pack(magic, version, 0, generation, previous)
 
 
-def parse_file_header(data: bytes | memoryview, magic: bytes, versions: tuple[int, ...],
-                      generation: int, what: str) -> tuple[int, int] | str:
+def parse_file_header(
+    data: bytes | memoryview, magic: bytes, versions: tuple[int, ...], generation: int, what: str
+) -> tuple[int, int] | str:
     """``(version, previous generation)`` of a good header, else the reason it is not."""
     if len(data) < HEADER_SIZE:
         return f"header truncated ({len(data)} of {HEADER_SIZE} bytes)"
@@ -109,8 +110,9 @@ class RecordScan:
     problem_offset: int = 0
 
 
-def scan_records(view: memoryview, pos: int,
-                 decode: Callable[[memoryview], tuple[Any, str]]) -> RecordScan:
+def scan_records(
+    view: memoryview, pos: int, decode: Callable[[memoryview], tuple[Any, str]]
+) -> RecordScan:
     """Read the records of ``view`` from ``pos`` to its end, stopping at the first damaged
     one. ``decode(payload)`` returns ``(record, "")`` or ``(None, why it is no good)``."""
     scan = RecordScan(good_end=pos)

@@ -111,8 +111,9 @@ def scan_segment(path: Path, generation: int) -> SegmentScan:
     if previous is None:
         return SegmentScan(None, size=len(data), problem=reason, problem_offset=0)
     found = scan_records(memoryview(data), SEGMENT_HEADER_SIZE, _decode)
-    return SegmentScan(previous, found.records, found.good_end, len(data), found.problem,
-                       found.problem_offset)
+    return SegmentScan(
+        previous, found.records, found.good_end, len(data), found.problem, found.problem_offset
+    )
 
 
 def create_segment(path: Path, gen: int, *, previous: int) -> int:
@@ -141,8 +142,9 @@ def create_segment(path: Path, gen: int, *, previous: int) -> int:
 _fsync_observer: Callable[[float], None] | None = None
 
 
-def set_fsync_observer(observer: Callable[[float], None] | None, *,
-                       only: Callable[[float], None] | None = None) -> None:
+def set_fsync_observer(
+    observer: Callable[[float], None] | None, *, only: Callable[[float], None] | None = None
+) -> None:
     """Time every journal segment fsync with ``observer`` (None: stop). With ``only``,
     the observer is replaced only if ``only`` is the one set (a stopping service clears
     its own observer, never another's)."""

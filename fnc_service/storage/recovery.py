@@ -136,7 +136,8 @@ def recover_directory(directory: Path) -> Recovered:
         warnings.append(
             f"{', '.join(unknown)}: not written by fnc-service (or not in a form it writes);"
             " left in place and ignored: recovery uses only snapshot-<generation>.fncs and"
-            " journal-<generation>.fncj files (move the others out to silence this)")
+            " journal-<generation>.fncj files (move the others out to silence this)"
+        )
     had_data = bool(snaps or segs)
 
     # 2. The base snapshot: newest that validates.
@@ -261,12 +262,22 @@ def recover_directory(directory: Path) -> Recovered:
     seqs = [r["seq"] for r in records if r.get("seq") is not None]
     last_seq = max(seqs) if seqs else None
     return Recovered(
-        blob=blob, meta=meta, records=records, warnings=warnings, generation=base, lost=lost,
-        tail=JournalTail(fd=fd, generation=tail[0], offset=tail[1],
-                         next_generation=max(max_gen, tail[0]) + 1,
-                         dir_id=(st.st_dev, st.st_ino),
-                         snapshot_seq=meta.get("seq") if blob is not None else None,
-                         last_seq=last_seq))
+        blob=blob,
+        meta=meta,
+        records=records,
+        warnings=warnings,
+        generation=base,
+        lost=lost,
+        tail=JournalTail(
+            fd=fd,
+            generation=tail[0],
+            offset=tail[1],
+            next_generation=max(max_gen, tail[0]) + 1,
+            dir_id=(st.st_dev, st.st_ino),
+            snapshot_seq=meta.get("seq") if blob is not None else None,
+            last_seq=last_seq,
+        ),
+    )
 
 
 def _set_aside(path: Path) -> str:
@@ -300,7 +311,8 @@ def _copy_aside(path: Path, copy: Path) -> None:
             pass
         raise StorageError(
             f"{path}: damaged in the middle of the journal, and it cannot be copied aside"
-            f" before the damage is cut off: {os_reason(exc)}") from exc
+            f" before the damage is cut off: {os_reason(exc)}"
+        ) from exc
 
 
 def _truncate(path: Path, size: int) -> None:

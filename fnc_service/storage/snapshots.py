@@ -72,7 +72,8 @@ SNAPSHOT_RE = re.compile(r"^snapshot-(\d{10,})\.fncs$")
 SEGMENT_RE = re.compile(r"^journal-(\d{10,})\.fncj$")
 #: Any file of a generation: live, ``.tmp`` or ``.corrupt`` (used to allocate and prune).
 GENERATION_RE = re.compile(
-    r"^(?:snapshot-(\d{10,})\.fncs|journal-(\d{10,})\.fncj)(?:\.tmp|(?:\.\d+)?\.corrupt)?$")
+    r"^(?:snapshot-(\d{10,})\.fncs|journal-(\d{10,})\.fncj)(?:\.tmp|(?:\.\d+)?\.corrupt)?$"
+)
 #: Far beyond any generation a daemon reaches (one per snapshot), and within the u64 /
 #: i64 header fields: a bigger number in a name was not written by us.
 MAX_GENERATION = 2**62
@@ -190,8 +191,10 @@ def _read_records(data: bytes, previous: int) -> tuple[bytes, dict]:
         raise SnapshotDamaged(f"meta blob_bytes {want!r} is not an int >= 0")
     got = sum(len(p) for p in pieces)
     if got > want or (got == want and scan.problem):
-        raise SnapshotDamaged(f"trailing bytes: meta promises {want} bytes of model, the"
-                              f" file holds more from offset {scan.good_end}")
+        raise SnapshotDamaged(
+            f"trailing bytes: meta promises {want} bytes of model, the"
+            f" file holds more from offset {scan.good_end}"
+        )
     if scan.problem:
         torn = "truncated: " if scan.problem.startswith("torn") else ""
         raise SnapshotDamaged(f"{torn}offset {scan.problem_offset}: {scan.problem}")
@@ -232,6 +235,4 @@ def _check_meta(meta: Any, generation: int) -> None:
     if not isinstance(stamp, (int, float)) or isinstance(stamp, bool) or not math.isfinite(stamp):
         raise SnapshotDamaged(f"meta time {stamp!r} is not a finite number")
     if meta.get("generation") != generation:
-        raise SnapshotDamaged(
-            f"meta generation {meta.get('generation')!r} is not {generation}"
-        )
+        raise SnapshotDamaged(f"meta generation {meta.get('generation')!r} is not {generation}")

@@ -152,9 +152,7 @@ class InstanceStore:
             or not math.isfinite(fsync_interval_ms)
             or fsync_interval_ms <= 0
         ):
-            raise ValueError(
-                f"fsync_interval_ms: expected a number > 0, got {fsync_interval_ms!r}"
-            )
+            raise ValueError(f"fsync_interval_ms: expected a number > 0, got {fsync_interval_ms!r}")
         self.directory = Path(directory)
         self.keep = keep
         self.fsync = fsync
@@ -251,7 +249,7 @@ class InstanceStore:
     @property
     def open_descriptors(self) -> int:
         """Journal descriptors this store holds now (a racy count, for budgeting)."""
-        return ((self._fd is not None) + (self._spare is not None) + len(self._retired))
+        return (self._fd is not None) + (self._spare is not None) + len(self._retired)
 
     @property
     def error(self) -> str | None:
@@ -310,8 +308,11 @@ class InstanceStore:
                 self._written_seq = _max_seq(self._written_seq, seq)
                 if completes:
                     self._completion = (seq, number)
-                    if self._interval > TAIL_QUIET_S and self.fsync == "interval" \
-                            and not self._tail_check:
+                    if (
+                        self._interval > TAIL_QUIET_S
+                        and self.fsync == "interval"
+                        and not self._tail_check
+                    ):
                         self._tail_check = tail_check = True
                         self._tail_seen = number
             if self.fsync == "always":
@@ -403,8 +404,7 @@ class InstanceStore:
         gen = self._gen if gen is None else gen
         if self._error is None:
             self._error = (
-                f"{self._seg_path(gen)}: {what}; journal writes paused until a"
-                " snapshot succeeds"
+                f"{self._seg_path(gen)}: {what}; journal writes paused until a snapshot succeeds"
             )
             self._error_gen = gen
 

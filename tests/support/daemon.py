@@ -26,8 +26,15 @@ from pathlib import Path
 
 import zenoh
 
-__all__ = ["free_port", "Daemon", "start_daemon", "client_config", "client_env", "READY_MARK",
-           "REPO_ROOT"]
+__all__ = [
+    "free_port",
+    "Daemon",
+    "start_daemon",
+    "client_config",
+    "client_env",
+    "READY_MARK",
+    "REPO_ROOT",
+]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 READY_MARK = "fnc-service ready id="
@@ -67,9 +74,18 @@ def client_config(endpoint: str, *, timeout_ms: int = 5000) -> zenoh.Config:
 class Daemon:
     """A running ``fnc-service serve`` subprocess."""
 
-    def __init__(self, *, data_dir: Path, service_id: str, port: int, args: list[str],
-                 env: dict[str, str], log_path: Path, ready_timeout: float,
-                 preexec_fn=None) -> None:
+    def __init__(
+        self,
+        *,
+        data_dir: Path,
+        service_id: str,
+        port: int,
+        args: list[str],
+        env: dict[str, str],
+        log_path: Path,
+        ready_timeout: float,
+        preexec_fn=None,
+    ) -> None:
         self.data_dir = data_dir
         self.service_id = service_id
         self.port = port
@@ -90,8 +106,12 @@ class Daemon:
         self._log_offset = self.log_path.stat().st_size
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "fnc_service", "serve", *self._args],
-            stdin=subprocess.DEVNULL, stdout=self._log_file, stderr=subprocess.STDOUT,
-            env=self._env, cwd=str(self.data_dir.parent), preexec_fn=self._preexec_fn,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log_file,
+            stderr=subprocess.STDOUT,
+            env=self._env,
+            cwd=str(self.data_dir.parent),
+            preexec_fn=self._preexec_fn,
         )
         try:
             self._wait_ready()
@@ -118,10 +138,12 @@ class Daemon:
             if self.proc.poll() is not None:
                 raise RuntimeError(
                     f"fnc-service exited with {self.proc.returncode} before it was ready; "
-                    f"log:\n{self._run_log()}")
+                    f"log:\n{self._run_log()}"
+                )
             time.sleep(0.02)
-        raise TimeoutError(f"fnc-service not ready after {self.ready_timeout} s; log:\n"
-                           f"{self._run_log()}")
+        raise TimeoutError(
+            f"fnc-service not ready after {self.ready_timeout} s; log:\n{self._run_log()}"
+        )
 
     def _reap(self) -> None:
         if self._log_file is not None:
@@ -144,7 +166,8 @@ class Daemon:
                 self._reap()
                 raise TimeoutError(
                     f"fnc-service did not exit {timeout} s after {signal.Signals(sig).name}; "
-                    f"log:\n{self._run_log()}") from None
+                    f"log:\n{self._run_log()}"
+                ) from None
         self._reap()
         return self.proc.returncode
 
@@ -200,9 +223,18 @@ def start_daemon(
     full_env = dict(os.environ)
     # The checkout first, so the subprocess runs this tree's code whatever is installed.
     full_env["PYTHONPATH"] = os.pathsep.join(
-        [str(REPO_ROOT), *filter(None, [full_env.get("PYTHONPATH")])])
+        [str(REPO_ROOT), *filter(None, [full_env.get("PYTHONPATH")])]
+    )
     if env:
         full_env.update(env)
     log_path = data_dir.parent / f"daemon-{service_id}-{port}.log"
-    return Daemon(data_dir=data_dir, service_id=service_id, port=port, args=args, env=full_env,
-                  log_path=log_path, ready_timeout=ready_timeout, preexec_fn=preexec_fn)
+    return Daemon(
+        data_dir=data_dir,
+        service_id=service_id,
+        port=port,
+        args=args,
+        env=full_env,
+        log_path=log_path,
+        ready_timeout=ready_timeout,
+        preexec_fn=preexec_fn,
+    )

@@ -26,10 +26,26 @@ from hypothesis import strategies as st
 from protocol import codec, keys
 from protocol.errors import FncError
 
-__all__ = ["Put", "Query", "EventLog", "junk_bytes", "deep_bytes", "with_raw_field",
-           "oversized", "bad_step", "bad_reward", "bad_predict", "bad_info", "bad_admin",
-           "ghost_name", "bad_chunk", "WILDCARD_PUT_KEYS", "WILDCARD_QUERY_KEYS", "KNOWN_CODES",
-           "MSGPACK_DEPTH"]
+__all__ = [
+    "Put",
+    "Query",
+    "EventLog",
+    "junk_bytes",
+    "deep_bytes",
+    "with_raw_field",
+    "oversized",
+    "bad_step",
+    "bad_reward",
+    "bad_predict",
+    "bad_info",
+    "bad_admin",
+    "ghost_name",
+    "bad_chunk",
+    "WILDCARD_PUT_KEYS",
+    "WILDCARD_QUERY_KEYS",
+    "KNOWN_CODES",
+    "MSGPACK_DEPTH",
+]
 
 #: Codes a reply_err may carry (SPEC section 9); "internal" means a daemon bug.
 KNOWN_CODES = frozenset({"invalid", "too_large", "not_found", "exists", "not_ready", "storage"})
@@ -39,10 +55,25 @@ _MAX_SEQ = 2**63 - 1
 
 #: Wildcard put keys and how many of the daemon's intake subscribers each one reaches
 #: (``fnc/*/step`` and ``fnc/*/reward``): one ``bad_key`` event per subscriber reached.
-WILDCARD_PUT_KEYS = {"fnc/*/step": 1, "fnc/**/step": 1, "fnc/*/reward": 1,
-                     "fnc/**/reward": 1, "*/*/step": 1, "**/reward": 1, "**/step": 1}
-WILDCARD_QUERY_KEYS = ("fnc/*/predict", "fnc/**/predict", "fnc/*/info", "fnc/**/info",
-                       "fnc/**", "fnc/*/*", "**/predict", "*/*/info")
+WILDCARD_PUT_KEYS = {
+    "fnc/*/step": 1,
+    "fnc/**/step": 1,
+    "fnc/*/reward": 1,
+    "fnc/**/reward": 1,
+    "*/*/step": 1,
+    "**/reward": 1,
+    "**/step": 1,
+}
+WILDCARD_QUERY_KEYS = (
+    "fnc/*/predict",
+    "fnc/**/predict",
+    "fnc/*/info",
+    "fnc/**/info",
+    "fnc/**",
+    "fnc/*/*",
+    "**/predict",
+    "*/*/info",
+)
 
 
 @dataclass(frozen=True)
@@ -99,6 +130,7 @@ def with_raw_field(obj: dict, name: str, raw: bytes) -> bytes:
 
 def oversized(max_payload: int) -> st.SearchStrategy[bytes]:
     """A well-formed map just over ``max_payload`` bytes (junk fields or a long list)."""
+
     def build(extra: int, kind: int) -> bytes:
         n = max_payload + extra
         if kind == 0:
@@ -106,14 +138,18 @@ def oversized(max_payload: int) -> st.SearchStrategy[bytes]:
         if kind == 1:
             return codec.encode({"pad": "x" * n})
         return b"\x00" * n
+
     return st.builds(build, st.integers(1, 3 * max_payload), st.integers(0, 2))
 
 
 def huge_list(values: st.SearchStrategy, n: int, max_payload: int) -> st.SearchStrategy[list]:
     """A list of the wrong length, up to what fits under the payload limit."""
     top = max(n + 2, (max_payload - 200) // 10)
-    return st.integers(0, top).filter(lambda k: k != n).flatmap(
-        lambda k: st.lists(values, min_size=k, max_size=k))
+    return (
+        st.integers(0, top)
+        .filter(lambda k: k != n)
+        .flatmap(lambda k: st.lists(values, min_size=k, max_size=k))
+    )
 
 
 #: Any integer msgpack can encode.
@@ -121,83 +157,127 @@ msg_int = st.integers(-(2**63), 2**64 - 1)
 unit = st.one_of(st.floats(0.0, 1.0), st.sampled_from([0, 1, -0.0, 0.0, 1.0]))
 #: Anything msgpack can carry that is not a number (bools are probed separately).
 not_number = st.one_of(
-    st.none(), st.text(max_size=8), st.binary(max_size=8),
-    st.lists(st.integers(0, 1), max_size=3), st.dictionaries(st.text(max_size=3),
-                                                           msg_int, max_size=2))
+    st.none(),
+    st.text(max_size=8),
+    st.binary(max_size=8),
+    st.lists(st.integers(0, 1), max_size=3),
+    st.dictionaries(st.text(max_size=3), msg_int, max_size=2),
+)
 non_finite = st.sampled_from([math.nan, math.inf, -math.inf])
 out_of_unit = st.one_of(
-    non_finite, st.floats(1.0, 1e308, exclude_min=True), st.floats(-1e308, 0.0, exclude_max=True),
-    st.integers(2, 2**64 - 1), st.integers(-(2**63), -1))
+    non_finite,
+    st.floats(1.0, 1e308, exclude_min=True),
+    st.floats(-1e308, 0.0, exclude_max=True),
+    st.integers(2, 2**64 - 1),
+    st.integers(-(2**63), -1),
+)
 bad_unit = st.one_of(out_of_unit, not_number)
 bad_binary = st.one_of(
-    non_finite, st.floats(allow_nan=False).filter(lambda v: v not in (0.0, 1.0)),
-    st.integers(2, 2**64 - 1), st.integers(-(2**63), -1), not_number)
-bad_reward_entry = st.one_of(non_finite, st.text(max_size=8), st.binary(max_size=8),
-                             st.lists(st.floats(0, 1), max_size=3), st.dictionaries(
-                                 st.text(max_size=3), msg_int, max_size=2))
+    non_finite,
+    st.floats(allow_nan=False).filter(lambda v: v not in (0.0, 1.0)),
+    st.integers(2, 2**64 - 1),
+    st.integers(-(2**63), -1),
+    not_number,
+)
+bad_reward_entry = st.one_of(
+    non_finite,
+    st.text(max_size=8),
+    st.binary(max_size=8),
+    st.lists(st.floats(0, 1), max_size=3),
+    st.dictionaries(st.text(max_size=3), msg_int, max_size=2),
+)
 #: Not an integer in [0, 2^63-1] (``True`` included: a bool is not a seq).
-bad_seq = st.one_of(st.integers(-(2**63), -1), st.integers(_MAX_SEQ + 1, 2**64 - 1),
-                    st.floats(), st.booleans(), st.text(max_size=8), st.binary(max_size=8),
-                    st.lists(msg_int, max_size=2), st.none())
-not_a_list = st.one_of(st.integers(-(2**63), 2**64 - 1), st.floats(), st.text(max_size=8),
-                       st.binary(max_size=8), st.booleans(),
-                       st.dictionaries(st.text(max_size=3), msg_int, max_size=2))
+bad_seq = st.one_of(
+    st.integers(-(2**63), -1),
+    st.integers(_MAX_SEQ + 1, 2**64 - 1),
+    st.floats(),
+    st.booleans(),
+    st.text(max_size=8),
+    st.binary(max_size=8),
+    st.lists(msg_int, max_size=2),
+    st.none(),
+)
+not_a_list = st.one_of(
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(),
+    st.text(max_size=8),
+    st.binary(max_size=8),
+    st.booleans(),
+    st.dictionaries(st.text(max_size=3), msg_int, max_size=2),
+)
 top_level_not_map = st.one_of(
-    st.integers(-(2**63), 2**64 - 1), st.floats(), st.text(max_size=20), st.binary(max_size=20),
-    st.booleans(), st.lists(msg_int, max_size=5)).map(codec.encode)
-non_string_keys = st.dictionaries(st.integers(-5, 5), msg_int, min_size=1, max_size=3
-                                  ).map(lambda d: msgpack.packb(d))
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(),
+    st.text(max_size=20),
+    st.binary(max_size=20),
+    st.booleans(),
+    st.lists(msg_int, max_size=5),
+).map(codec.encode)
+non_string_keys = st.dictionaries(st.integers(-5, 5), msg_int, min_size=1, max_size=3).map(
+    lambda d: msgpack.packb(d)
+)
 unknown_field = st.text(min_size=1, max_size=10)
 #: Nesting msgpack accepts inside a field (the enclosing map takes one level): often
 #: close to the limit, where recursive code (repr, validation) runs out of stack.
-inner_depth = st.one_of(st.integers(2, 64), st.integers(MSGPACK_DEPTH - 100, MSGPACK_DEPTH - 2),
-                        st.integers(MSGPACK_DEPTH - 40, MSGPACK_DEPTH - 2))
+inner_depth = st.one_of(
+    st.integers(2, 64),
+    st.integers(MSGPACK_DEPTH - 100, MSGPACK_DEPTH - 2),
+    st.integers(MSGPACK_DEPTH - 40, MSGPACK_DEPTH - 2),
+)
 ghost_name = st.from_regex(r"\Afz[A-Za-z0-9_.-]{0,20}\Z")
 
 
-def _bad_vector(good: st.SearchStrategy, bad: st.SearchStrategy, n: int,
-                max_payload: int) -> st.SearchStrategy:
+def _bad_vector(
+    good: st.SearchStrategy, bad: st.SearchStrategy, n: int, max_payload: int
+) -> st.SearchStrategy:
     """A vector meant to hold ``n`` values, broken in one of several ways."""
+
     def one_bad(vals: list, i: int, v: object) -> list:
         vals = list(vals)
         vals[i % len(vals)] = v
         return vals
+
     return st.one_of(
         huge_list(good, n, max_payload),
         st.builds(one_bad, st.lists(good, min_size=n, max_size=n), st.integers(0, n - 1), bad),
         st.lists(st.lists(good, min_size=1, max_size=2), min_size=n, max_size=n),  # nested
-        not_a_list)
+        not_a_list,
+    )
 
 
 def _frame(inner: st.SearchStrategy[bytes], max_payload: int) -> st.SearchStrategy[Put]:
     """A put payload: the field-level defect ``inner`` or a top-level one."""
     field_level = inner.map(lambda b: Put(b, "field"))
     return st.one_of(
-        field_level, field_level, field_level,  # the richest kind: drawn most often
+        field_level,
+        field_level,
+        field_level,  # the richest kind: drawn most often
         junk_bytes.map(lambda b: Put(b, "junk bytes")),
         top_level_not_map.map(lambda b: Put(b, "not a map")),
         non_string_keys.map(lambda b: Put(b, "non-string keys")),
         st.just(codec.encode(None)).map(lambda b: Put(b, "nil")),
         st.integers(MSGPACK_DEPTH + 1, max_payload - 1).map(
-            lambda d: Put(deep_bytes(d), "nested beyond msgpack's limit")),
+            lambda d: Put(deep_bytes(d), "nested beyond msgpack's limit")
+        ),
         st.integers(MSGPACK_DEPTH + 1, (max_payload - 1) // 3).map(
-            lambda d: Put(deep_bytes(d, maps=True), "nested maps beyond msgpack's limit")),
+            lambda d: Put(deep_bytes(d, maps=True), "nested maps beyond msgpack's limit")
+        ),
         oversized(max_payload).map(lambda b: Put(b, "oversized", too_large=True)),
     )
 
 
 # ---------------------------------------------------------------------- steps
-def bad_step(m: int, n: int, k: int, *, max_payload: int, last_seq: int
-             ) -> st.SearchStrategy[Put]:
+def bad_step(m: int, n: int, k: int, *, max_payload: int, last_seq: int) -> st.SearchStrategy[Put]:
     """A step put that must be rejected by an instance (M, N, K) whose last step is
     ``last_seq`` and completed (so an act-only message at ``seq > last_seq`` is invalid)."""
     seqs = st.integers(0, _MAX_SEQ)
     base = st.fixed_dictionaries(
         {"seq": seqs, "sensors": st.lists(unit, min_size=m, max_size=m)},
-        optional={"rewards": st.lists(st.one_of(st.none(), st.floats(-1e9, 1e9)),
-                                      min_size=k, max_size=k),
-                  "actions": st.lists(st.sampled_from([0, 1, 0.0, 1.0]), min_size=n,
-                                      max_size=n)})
+        optional={
+            "rewards": st.lists(st.one_of(st.none(), st.floats(-1e9, 1e9)), min_size=k, max_size=k),
+            "actions": st.lists(st.sampled_from([0, 1, 0.0, 1.0]), min_size=n, max_size=n),
+        },
+    )
 
     def field_defect(obj: dict, which: int, data: st.DataObject) -> bytes:
         obj = dict(obj)
@@ -208,11 +288,13 @@ def bad_step(m: int, n: int, k: int, *, max_payload: int, last_seq: int
         elif which == 2:
             obj["sensors"] = data.draw(_bad_vector(unit, bad_unit, m, max_payload))
         elif which == 3:
-            obj["rewards"] = data.draw(_bad_vector(st.floats(-1, 1), bad_reward_entry, k,
-                                                   max_payload))
+            obj["rewards"] = data.draw(
+                _bad_vector(st.floats(-1, 1), bad_reward_entry, k, max_payload)
+            )
         elif which == 4:
-            obj["actions"] = data.draw(_bad_vector(st.sampled_from([0, 1]), bad_binary, n,
-                                                   max_payload))
+            obj["actions"] = data.draw(
+                _bad_vector(st.sampled_from([0, 1]), bad_binary, n, max_payload)
+            )
         elif which == 5:  # rewards without sensors
             del obj["sensors"]
             obj["rewards"] = [0.0] * k
@@ -222,8 +304,7 @@ def bad_step(m: int, n: int, k: int, *, max_payload: int, last_seq: int
             key = data.draw(unknown_field.filter(lambda s: s not in obj))
             obj[key] = data.draw(st.one_of(msg_int, st.text(max_size=5), st.none()))
         elif which == 8:  # complete a step that was never observed
-            obj = {"seq": data.draw(st.integers(last_seq + 1, _MAX_SEQ)),
-                   "actions": [0] * n}
+            obj = {"seq": data.draw(st.integers(last_seq + 1, _MAX_SEQ)), "actions": [0] * n}
         elif which == 9:  # nesting msgpack accepts, in a vector field
             depth = data.draw(inner_depth)
             name = data.draw(st.sampled_from(["sensors", "rewards", "actions"]))
@@ -238,19 +319,40 @@ def bad_step(m: int, n: int, k: int, *, max_payload: int, last_seq: int
 # ---------------------------------------------------------------------- rewards
 def bad_reward(k: int, names: list[str], *, max_payload: int) -> st.SearchStrategy[Put]:
     base = st.fixed_dictionaries(
-        {"channel": st.one_of(st.integers(0, k - 1), st.sampled_from(names)),
-         "value": st.floats(-1e6, 1e6)},
-        optional={"source": st.text(max_size=20)})
+        {
+            "channel": st.one_of(st.integers(0, k - 1), st.sampled_from(names)),
+            "value": st.floats(-1e6, 1e6),
+        },
+        optional={"source": st.text(max_size=20)},
+    )
     bad_channel = st.one_of(
-        st.integers(-(2**63), -1), st.integers(k, 2**64 - 1), st.floats(), st.booleans(),
-        st.none(), st.just(""), st.text(max_size=10).filter(lambda s: s not in names),
-        st.lists(st.integers(0, 1), max_size=2), st.binary(max_size=4))
-    bad_value = st.one_of(non_finite, st.booleans(), st.none(), st.text(max_size=8),
-                          st.binary(max_size=4), st.lists(st.floats(0, 1), max_size=2),
-                          st.dictionaries(st.text(max_size=2), msg_int, max_size=2))
-    bad_source = st.one_of(msg_int, st.floats(), st.booleans(), st.binary(max_size=4),
-                           st.lists(st.text(max_size=2), max_size=2),
-                           st.text(min_size=257, max_size=400))
+        st.integers(-(2**63), -1),
+        st.integers(k, 2**64 - 1),
+        st.floats(),
+        st.booleans(),
+        st.none(),
+        st.just(""),
+        st.text(max_size=10).filter(lambda s: s not in names),
+        st.lists(st.integers(0, 1), max_size=2),
+        st.binary(max_size=4),
+    )
+    bad_value = st.one_of(
+        non_finite,
+        st.booleans(),
+        st.none(),
+        st.text(max_size=8),
+        st.binary(max_size=4),
+        st.lists(st.floats(0, 1), max_size=2),
+        st.dictionaries(st.text(max_size=2), msg_int, max_size=2),
+    )
+    bad_source = st.one_of(
+        msg_int,
+        st.floats(),
+        st.booleans(),
+        st.binary(max_size=4),
+        st.lists(st.text(max_size=2), max_size=2),
+        st.text(min_size=257, max_size=400),
+    )
 
     def field_defect(obj: dict, which: int, data: st.DataObject) -> bytes:
         obj = dict(obj)
@@ -266,8 +368,7 @@ def bad_reward(k: int, names: list[str], *, max_payload: int) -> st.SearchStrate
             key = data.draw(unknown_field.filter(lambda s: s not in obj))
             obj[key] = 1
         elif which == 5:
-            return with_raw_field({"channel": 0}, "value",
-                                  deep_bytes(data.draw(inner_depth)))
+            return with_raw_field({"channel": 0}, "value", deep_bytes(data.draw(inner_depth)))
         return codec.encode(obj)
 
     inner = st.builds(field_defect, base, st.sampled_from(range(6)), st.data())
@@ -277,24 +378,38 @@ def bad_reward(k: int, names: list[str], *, max_payload: int) -> st.SearchStrate
 # ---------------------------------------------------------------------- queries
 def _query_frame(inner: st.SearchStrategy[Query], max_payload: int) -> st.SearchStrategy[Query]:
     return st.one_of(
-        inner, inner, inner,  # the richest kind: drawn most often
+        inner,
+        inner,
+        inner,  # the richest kind: drawn most often
         junk_bytes.map(lambda b: Query(b, "junk bytes")),
         top_level_not_map.map(lambda b: Query(b, "not a map")),
         non_string_keys.map(lambda b: Query(b, "non-string keys")),
         st.integers(MSGPACK_DEPTH + 1, max_payload - 1).map(
-            lambda d: Query(deep_bytes(d), "nested beyond msgpack's limit")),
+            lambda d: Query(deep_bytes(d), "nested beyond msgpack's limit")
+        ),
         oversized(max_payload).map(lambda b: Query(b, "oversized", frozenset({"too_large"}))),
     )
 
 
 def bad_predict(m: int, *, max_payload: int) -> st.SearchStrategy[Query]:
-    bad_outcomes = st.one_of(msg_int, st.floats(), st.text(max_size=5),
-                             st.binary(max_size=3), st.lists(st.booleans(), max_size=2))
-    bad_ms = st.one_of(st.integers(-(2**63), -1), st.integers(_MAX_SEQ + 1, 2**64 - 1),
-                       st.floats(), st.booleans(), st.text(max_size=5), st.lists(msg_int,
-                                                                             max_size=2))
-    base = st.fixed_dictionaries({}, optional={
-        "sensors": st.lists(unit, min_size=m, max_size=m), "outcomes": st.booleans()})
+    bad_outcomes = st.one_of(
+        msg_int,
+        st.floats(),
+        st.text(max_size=5),
+        st.binary(max_size=3),
+        st.lists(st.booleans(), max_size=2),
+    )
+    bad_ms = st.one_of(
+        st.integers(-(2**63), -1),
+        st.integers(_MAX_SEQ + 1, 2**64 - 1),
+        st.floats(),
+        st.booleans(),
+        st.text(max_size=5),
+        st.lists(msg_int, max_size=2),
+    )
+    base = st.fixed_dictionaries(
+        {}, optional={"sensors": st.lists(unit, min_size=m, max_size=m), "outcomes": st.booleans()}
+    )
 
     def field_defect(obj: dict, which: int, data: st.DataObject) -> Query:
         obj = dict(obj)
@@ -310,8 +425,9 @@ def bad_predict(m: int, *, max_payload: int) -> st.SearchStrategy[Query]:
             key = data.draw(unknown_field.filter(lambda s: s not in obj))
             obj[key] = 0
         elif which == 5:
-            raw = with_raw_field(obj | {"outcomes": False}, "sensors",
-                                 deep_bytes(data.draw(inner_depth)))
+            raw = with_raw_field(
+                obj | {"outcomes": False}, "sensors", deep_bytes(data.draw(inner_depth))
+            )
             return Query(raw, "nested sensors")
         return Query(codec.encode(obj), f"predict field {which}")
 
@@ -321,15 +437,18 @@ def bad_predict(m: int, *, max_payload: int) -> st.SearchStrategy[Query]:
 
 def bad_info(*, max_payload: int) -> st.SearchStrategy[Query]:
     """``info`` takes no field: any non-empty map is invalid."""
-    nonempty = st.dictionaries(st.text(max_size=10), st.one_of(msg_int, st.none(),
-                                                                st.text(max_size=5)),
-                               min_size=1, max_size=4)
-    return _query_frame(nonempty.map(lambda d: Query(codec.encode(d), "info field")),
-                        max_payload)
+    nonempty = st.dictionaries(
+        st.text(max_size=10),
+        st.one_of(msg_int, st.none(), st.text(max_size=5)),
+        min_size=1,
+        max_size=4,
+    )
+    return _query_frame(nonempty.map(lambda d: Query(codec.encode(d), "info field")), max_payload)
 
 
-def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features: int
-              ) -> st.SearchStrategy[Query]:
+def bad_admin(
+    op: str, *, real_names: list[str], max_payload: int, max_features: int
+) -> st.SearchStrategy[Query]:
     """An admin request that must fail (and so never create, delete or snapshot anything).
 
     Names are ghost names ("fz...") or, with another defect, the real instances' names.
@@ -337,72 +456,113 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
     # Not None: a snapshot request with ``name: nil`` means "all instances" (valid).
     bad_name = st.one_of(
         st.text(max_size=70).filter(lambda s: not keys.NAME_PATTERN.fullmatch(s)),
-        msg_int, st.floats(), st.booleans(),
+        msg_int,
+        st.floats(),
+        st.booleans(),
         # (pydantic's lax mode reads bytes as text)
         st.binary(max_size=5).filter(
-            lambda b: not keys.NAME_PATTERN.fullmatch(b.decode("utf-8", "replace"))),
-        st.lists(st.text(max_size=3), max_size=2))
-    unknown = unknown_field.filter(lambda s: s not in {"name", "n_features", "n_actions",
-                                                       "n_rewards", "reward_names", "params",
-                                                       "preset"})
+            lambda b: not keys.NAME_PATTERN.fullmatch(b.decode("utf-8", "replace"))
+        ),
+        st.lists(st.text(max_size=3), max_size=2),
+    )
+    unknown = unknown_field.filter(
+        lambda s: (
+            s
+            not in {
+                "name",
+                "n_features",
+                "n_actions",
+                "n_rewards",
+                "reward_names",
+                "params",
+                "preset",
+            }
+        )
+    )
     if op == "list":
         inner = st.dictionaries(st.text(max_size=8), msg_int, min_size=1, max_size=3).map(
-            lambda d: Query(codec.encode(d), "list field"))
+            lambda d: Query(codec.encode(d), "list field")
+        )
         return _query_frame(inner, max_payload)
     if op == "import":  # never a valid export: nothing can be created
-        not_export = st.one_of(st.binary(max_size=200), st.text(max_size=20), msg_int,
-                               st.none(), st.just(b"FNCX\x01\x00\x00\x00" + bytes(20)))
+        not_export = st.one_of(
+            st.binary(max_size=200),
+            st.text(max_size=20),
+            msg_int,
+            st.none(),
+            st.just(b"FNCX\x01\x00\x00\x00" + bytes(20)),
+        )
         inner = st.one_of(
             st.tuples(st.one_of(ghost_name, st.sampled_from(real_names)), not_export).map(
-                lambda t: Query(codec.encode({"name": t[0], "data": t[1]}), "not an export")),
+                lambda t: Query(codec.encode({"name": t[0], "data": t[1]}), "not an export")
+            ),
             bad_name.map(lambda n: Query(codec.encode({"name": n, "data": b""}), "bad name")),
             ghost_name.map(lambda n: Query(codec.encode({"name": n}), "no data")),
             st.tuples(ghost_name, unknown.filter(lambda s: s != "data")).map(
-                lambda t: Query(codec.encode({"name": t[0], "data": b"", t[1]: 1}),
-                                "unknown field")),
+                lambda t: Query(codec.encode({"name": t[0], "data": b"", t[1]: 1}), "unknown field")
+            ),
         )
         return _query_frame(inner, max_payload)
     if op == "fork":  # a bad source, a bad or taken target: nothing can be created
         inner = st.one_of(
-            st.tuples(ghost_name, ghost_name).filter(lambda t: t[0] != t[1]).map(
-                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "unknown source",
-                                frozenset({"not_found"}))),
+            st.tuples(ghost_name, ghost_name)
+            .filter(lambda t: t[0] != t[1])
+            .map(
+                lambda t: Query(
+                    codec.encode({"name": t[0], "as": t[1]}),
+                    "unknown source",
+                    frozenset({"not_found"}),
+                )
+            ),
             st.tuples(st.sampled_from(real_names), st.one_of(bad_name, st.none())).map(
-                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "bad target")),
+                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "bad target")
+            ),
             st.sampled_from(real_names).map(
-                lambda n: Query(codec.encode({"name": n, "as": n}), "target is the source")),
-            st.tuples(st.sampled_from(real_names), st.sampled_from(real_names)).filter(
-                lambda t: t[0] != t[1]).map(
-                lambda t: Query(codec.encode({"name": t[0], "as": t[1]}), "target exists",
-                                frozenset({"exists"}))),
+                lambda n: Query(codec.encode({"name": n, "as": n}), "target is the source")
+            ),
+            st.tuples(st.sampled_from(real_names), st.sampled_from(real_names))
+            .filter(lambda t: t[0] != t[1])
+            .map(
+                lambda t: Query(
+                    codec.encode({"name": t[0], "as": t[1]}), "target exists", frozenset({"exists"})
+                )
+            ),
             bad_name.map(lambda n: Query(codec.encode({"name": n, "as": "fzx"}), "bad name")),
             st.tuples(st.sampled_from(real_names), unknown.filter(lambda s: s != "as")).map(
-                lambda t: Query(codec.encode({"name": t[0], "as": "fzx", t[1]: 1}),
-                                "unknown field")),
+                lambda t: Query(codec.encode({"name": t[0], "as": "fzx", t[1]: 1}), "unknown field")
+            ),
         )
         return _query_frame(inner, max_payload)
     if op in ("delete", "snapshot", "export", "checksum"):
         inner = st.one_of(
             bad_name.map(lambda n: Query(codec.encode({"name": n}), "bad name")),
-            ghost_name.map(lambda n: Query(codec.encode({"name": n}), "unknown name",
-                                           frozenset({"not_found"}))),
+            ghost_name.map(
+                lambda n: Query(codec.encode({"name": n}), "unknown name", frozenset({"not_found"}))
+            ),
             st.tuples(st.sampled_from(real_names), unknown).map(
-                lambda t: Query(codec.encode({"name": t[0], t[1]: 1}), "unknown field")),
+                lambda t: Query(codec.encode({"name": t[0], t[1]: 1}), "unknown field")
+            ),
         )
         if op != "snapshot":  # (snapshot: no name or nil is "all")
-            inner = st.one_of(inner, st.just(Query(codec.encode({}), "no name")),
-                              st.just(Query(codec.encode({"name": None}), "nil name")))
+            inner = st.one_of(
+                inner,
+                st.just(Query(codec.encode({}), "no name")),
+                st.just(Query(codec.encode({"name": None}), "nil name")),
+            )
         return _query_frame(inner, max_payload)
     assert op == "create"
     spec = st.fixed_dictionaries(
         {"name": ghost_name, "n_features": st.integers(1, 8), "n_actions": st.integers(1, 4)},
-        optional={"n_rewards": st.just(1), "preset": st.just("naive-cartographer")})
+        optional={"n_rewards": st.just(1), "preset": st.just("naive-cartographer")},
+    )
     # Not even what pydantic's lax mode turns into an int ("3", b"3", 3.0, "1_000").
-    not_int = st.one_of(st.floats().filter(lambda v: not (math.isfinite(v) and v == int(v))),
-                        st.text(max_size=5).filter(lambda s: not _numeric(s)),
-                        st.binary(max_size=3).filter(
-                            lambda b: not _numeric(b.decode("utf-8", "replace"))),
-                        st.none(), st.lists(msg_int, max_size=2))
+    not_int = st.one_of(
+        st.floats().filter(lambda v: not (math.isfinite(v) and v == int(v))),
+        st.text(max_size=5).filter(lambda s: not _numeric(s)),
+        st.binary(max_size=3).filter(lambda b: not _numeric(b.decode("utf-8", "replace"))),
+        st.none(),
+        st.lists(msg_int, max_size=2),
+    )
 
     def defect(obj: dict, which: int, data: st.DataObject) -> Query:
         obj = dict(obj)
@@ -419,20 +579,34 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
             del obj[data.draw(st.sampled_from(["name", "n_features", "n_actions"]))]
         elif which == 4:
             k = obj.get("n_rewards", 1)
-            obj["reward_names"] = data.draw(st.one_of(
-                st.lists(st.text(min_size=1, max_size=4), unique=True).filter(
-                    lambda v: len(v) != k),
-                st.just([""] * k), not_a_list.filter(lambda v: not isinstance(v, dict))))
+            obj["reward_names"] = data.draw(
+                st.one_of(
+                    st.lists(st.text(min_size=1, max_size=4), unique=True).filter(
+                        lambda v: len(v) != k
+                    ),
+                    st.just([""] * k),
+                    not_a_list.filter(lambda v: not isinstance(v, dict)),
+                )
+            )
         elif which == 5:
-            obj["preset"] = data.draw(st.one_of(
-                st.text(max_size=20).filter(lambda s: s != "naive-cartographer"),
-                msg_int, st.booleans(), st.lists(st.text(max_size=2), max_size=2)))
+            obj["preset"] = data.draw(
+                st.one_of(
+                    st.text(max_size=20).filter(lambda s: s != "naive-cartographer"),
+                    msg_int,
+                    st.booleans(),
+                    st.lists(st.text(max_size=2), max_size=2),
+                )
+            )
         elif which == 6:
-            obj["params"] = data.draw(st.one_of(
-                st.dictionaries(st.from_regex(r"\Azz_[a-z]{1,8}\Z"), st.floats(0, 1),
-                                min_size=1, max_size=3),
-                not_a_list.filter(lambda v: not isinstance(v, dict)),
-                st.lists(msg_int, max_size=2)))
+            obj["params"] = data.draw(
+                st.one_of(
+                    st.dictionaries(
+                        st.from_regex(r"\Azz_[a-z]{1,8}\Z"), st.floats(0, 1), min_size=1, max_size=3
+                    ),
+                    not_a_list.filter(lambda v: not isinstance(v, dict)),
+                    st.lists(msg_int, max_size=2),
+                )
+            )
         elif which == 7:
             obj[data.draw(unknown)] = data.draw(st.one_of(msg_int, st.text(max_size=4)))
         elif which == 8:  # a valid spec under an existing name
@@ -447,8 +621,9 @@ def bad_admin(op: str, *, real_names: list[str], max_payload: int, max_features:
 #: A key chunk Zenoh may accept that is not a legal instance name.
 bad_chunk = st.text(
     alphabet=st.characters(blacklist_characters="/#?$*", blacklist_categories=("Cs",)),
-    min_size=1, max_size=80).filter(
-        lambda s: not keys.NAME_PATTERN.fullmatch(s) and not s.startswith("@"))
+    min_size=1,
+    max_size=80,
+).filter(lambda s: not keys.NAME_PATTERN.fullmatch(s) and not s.startswith("@"))
 
 
 # ---------------------------------------------------------------------- events
@@ -462,8 +637,10 @@ class EventLog:
         self.counts: Counter = Counter()
         self.malformed: list = []
         self.samples: list[dict] = []  # the last few, for failure messages
-        self._subs = [session.declare_subscriber("fnc/*/events", self._on),
-                      session.declare_subscriber(keys.service_events(service_id), self._on)]
+        self._subs = [
+            session.declare_subscriber("fnc/*/events", self._on),
+            session.declare_subscriber(keys.service_events(service_id), self._on),
+        ]
 
     def _on(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -494,7 +671,8 @@ class EventLog:
             while True:
                 got = Counter({k: v for k, v in self.counts.items() if k[1] != "durable"})
                 if all(got[k] >= v for k, v in expected.items()) or (
-                        got - expected and got.total() >= expected.total()):
+                    got - expected and got.total() >= expected.total()
+                ):
                     return got
                 left = deadline - time.monotonic()
                 if left <= 0:

@@ -50,8 +50,11 @@ class StepFlood:
     def _run(self) -> None:
         junk = "A" * 3000
         while not self._done.is_set():
-            self._pub.put(self._encode({"seq": self.sent, "sensors": [1.0, 0.0],
-                                        "actions": [1.0], "junk": junk}))
+            self._pub.put(
+                self._encode(
+                    {"seq": self.sent, "sensors": [1.0, 0.0], "actions": [1.0], "junk": junk}
+                )
+            )
             self.sent += 1
 
     def start(self) -> StepFlood:
@@ -73,8 +76,9 @@ class StepFlood:
         self.stop()
 
 
-def start_stuck_querier(endpoint: str, key: str, count: int, payload: bytes, *,
-                        settle: float = 0.3) -> subprocess.Popen:
+def start_stuck_querier(
+    endpoint: str, key: str, count: int, payload: bytes, *, settle: float = 0.3
+) -> subprocess.Popen:
     """Start the process, wait for ``sent``, give the queries ``settle`` s to reach the
     daemon, then SIGSTOP it. The caller must :func:`release` it (in ``finally``)."""
     return _start_stopped([endpoint, key, str(count), payload.hex()], "sent", settle)
@@ -88,10 +92,16 @@ def start_stuck_subscriber(endpoint: str, key: str, *, settle: float = 0.5) -> s
 
 def _start_stopped(argv: list[str], ready: str, settle: float) -> subprocess.Popen:
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), str(_TESTS),
-                                         *filter(None, [env.get("PYTHONPATH")])])
-    proc = subprocess.Popen([sys.executable, __file__, *argv], stdout=subprocess.PIPE,
-                            stdin=subprocess.DEVNULL, env=env, text=True)
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(_ROOT), str(_TESTS), *filter(None, [env.get("PYTHONPATH")])]
+    )
+    proc = subprocess.Popen(
+        [sys.executable, __file__, *argv],
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        text=True,
+    )
     try:
         line = proc.stdout.readline() if proc.stdout is not None else ""
         if line.strip() != ready:
@@ -125,8 +135,12 @@ def _main() -> None:
         time.sleep(3600)
         del sub
         return
-    endpoint, key, count, payload = sys.argv[1], sys.argv[2], int(sys.argv[3]), \
-        bytes.fromhex(sys.argv[4])
+    endpoint, key, count, payload = (
+        sys.argv[1],
+        sys.argv[2],
+        int(sys.argv[3]),
+        bytes.fromhex(sys.argv[4]),
+    )
     session = zenoh.open(client_config(endpoint))
     # Keep the handlers (never read): the replies pile up in this process's socket.
     pending = [session.get(key, payload=payload, timeout=120) for _ in range(count)]

@@ -49,8 +49,19 @@ from protocol.messages import predict_to_wire  # noqa: E402
 from support.daemon import REPO_ROOT, Daemon, client_config  # noqa: E402
 from support.wire import admin, info, query  # noqa: E402
 
-__all__ = ["Plan", "Expected", "Reply", "Run", "make_plans", "messages_for", "expected_for",
-           "create_all", "run_scenario", "verify", "percentiles"]
+__all__ = [
+    "Plan",
+    "Expected",
+    "Reply",
+    "Run",
+    "make_plans",
+    "messages_for",
+    "expected_for",
+    "create_all",
+    "run_scenario",
+    "verify",
+    "percentiles",
+]
 
 SERVICE_ID = "load"
 
@@ -71,9 +82,13 @@ class Plan:
     family: int  # the ``seed`` of make_plans: an agent process rebuilds the plans from it
 
     def create_request(self) -> dict:
-        req: dict[str, Any] = {"name": self.name, "n_features": self.n_features,
-                               "n_actions": self.n_actions, "n_rewards": self.n_rewards,
-                               "params": dict(self.params)}
+        req: dict[str, Any] = {
+            "name": self.name,
+            "n_features": self.n_features,
+            "n_actions": self.n_actions,
+            "n_rewards": self.n_rewards,
+            "params": dict(self.params),
+        }
         if self.preset is not None:
             req["preset"] = self.preset
         return req
@@ -85,9 +100,14 @@ class Plan:
 
         if self.preset == "naive-cartographer":
             return Cartographer.like_naive_cartographer(
-                self.n_features, self.n_actions, self.n_rewards, **self.params)
-        return Cartographer(n_features=self.n_features, n_actions=self.n_actions,
-                            n_rewards=self.n_rewards, **self.params)
+                self.n_features, self.n_actions, self.n_rewards, **self.params
+            )
+        return Cartographer(
+            n_features=self.n_features,
+            n_actions=self.n_actions,
+            n_rewards=self.n_rewards,
+            **self.params,
+        )
 
 
 def make_plans(n: int, *, seed: int = 0) -> list[Plan]:
@@ -97,19 +117,22 @@ def make_plans(n: int, *, seed: int = 0) -> list[Plan]:
     for i in range(n):
         m, a, k = 4 + i % 20, 1 + (i // 20) % 5, 1 + (i // 100) % 2
         if i % 10 == 3:
-            params = {"feature_decay_rate": 0.5 + 0.05 * (i % 7),
-                      "trace_decay_rate": 0.2 + 0.05 * (i % 5),
-                      "reward_update_rate": 0.01 * (1 + i % 4)}
+            params = {
+                "feature_decay_rate": 0.5 + 0.05 * (i % 7),
+                "trace_decay_rate": 0.2 + 0.05 * (i % 5),
+                "reward_update_rate": 0.01 * (1 + i % 4),
+            }
             preset = "naive-cartographer"
         else:
-            params = {"feature_memory": 0.3 * (i % 3 == 0),
-                      "trace_memory": 0.5 + 0.04 * (i % 10),
-                      "learning_rate": 0.01 + 0.003 * (i % 7)}
+            params = {
+                "feature_memory": 0.3 * (i % 3 == 0),
+                "trace_memory": 0.5 + 0.04 * (i % 10),
+                "learning_rate": 0.01 + 0.003 * (i % 7),
+            }
             if i % 4 == 1:
                 params["trace_floor"] = 0.0
             preset = None
-        out.append(Plan(i, f"load-{i:04d}", m, a, k, params, preset,
-                        seed * 100_003 + i, seed))
+        out.append(Plan(i, f"load-{i:04d}", m, a, k, params, preset, seed * 100_003 + i, seed))
     return out
 
 
@@ -122,18 +145,19 @@ def messages_for(plan: Plan, steps: int) -> list[dict]:
     for _ in range(steps):
         seq += int(rng.integers(1, 3))  # gaps are legal: only the order matters
         s = rng.random(plan.n_features) * (rng.random(plan.n_features) < 0.6)
-        rewards = [None if rng.random() < 0.3 else float(rng.normal())
-                   for _ in range(plan.n_rewards)]
+        rewards = [
+            None if rng.random() < 0.3 else float(rng.normal()) for _ in range(plan.n_rewards)
+        ]
         actions = [int(x) for x in rng.random(plan.n_actions) < 0.35]
         obs = {"seq": seq, "sensors": s.tolist(), "rewards": rewards}
         form = rng.random()
         if form < 0.6:
-            sent.append({**obs, "actions": actions})            # one message
+            sent.append({**obs, "actions": actions})  # one message
         elif form < 0.85:
-            sent.append(obs)                                     # observe ...
-            sent.append({"seq": seq, "actions": actions})        # ... then act
+            sent.append(obs)  # observe ...
+            sent.append({"seq": seq, "actions": actions})  # ... then act
         else:
-            sent.append(obs)                                     # auto-completed later
+            sent.append(obs)  # auto-completed later
         if rng.random() < 0.06:
             sent.append(dict(sent[int(rng.integers(0, len(sent)))]))  # a resend
     return sent
@@ -153,8 +177,9 @@ class _NoModel:
     def act(self, *_: Any) -> None: ...
 
 
-def expected_for(plan: Plan, msgs: list[dict], *, visit=None,
-                 with_model: bool = True) -> tuple[Any, Expected]:
+def expected_for(
+    plan: Plan, msgs: list[dict], *, visit=None, with_model: bool = True
+) -> tuple[Any, Expected]:
     """Run the step protocol (protocol/SPEC.md section 3) on a reference model.
 
     ``visit(model, seq)`` is called at every state a reader could observe: the start and
@@ -162,8 +187,19 @@ def expected_for(plan: Plan, msgs: list[dict], *, visit=None,
     ``with_model=False`` only the counters are worked out (the model is a stand-in).
     """
     model = plan.reference() if with_model else _NoModel()
-    c = dict.fromkeys(("steps", "actions", "auto_completed", "duplicates", "rejected",
-                       "feedback", "feedback_duplicates", "episodes"), 0)
+    c = dict.fromkeys(
+        (
+            "steps",
+            "actions",
+            "auto_completed",
+            "duplicates",
+            "rejected",
+            "feedback",
+            "feedback_duplicates",
+            "episodes",
+        ),
+        0,
+    )
     last: int | None = None
     pending = False
     if visit is not None:
@@ -210,14 +246,14 @@ class Reply:
 class Run:
     plans: list[Plan]
     steps: int
-    latencies: list[float] = field(default_factory=list)       # under load (s)
+    latencies: list[float] = field(default_factory=list)  # under load (s)
     idle_latencies: list[float] = field(default_factory=list)  # before the stream
     replies: list[Reply] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     sent: int = 0
     stream_seconds: float = 0.0
     infos: dict = field(default_factory=dict)
-    final: dict = field(default_factory=dict)     # name -> (plain reply, what-if reply)
+    final: dict = field(default_factory=dict)  # name -> (plain reply, what-if reply)
     list_counters: dict = field(default_factory=dict)
 
 
@@ -229,16 +265,31 @@ def create_all(session: zenoh.Session, plans: list[Plan], *, service_id: str = S
 class _Agent:
     """An agent subprocess streaming the steps of ``plans[first:last]``."""
 
-    def __init__(self, endpoint: str, first: int, last: int, n_plans: int, steps: int,
-                 seed: int) -> None:
+    def __init__(
+        self, endpoint: str, first: int, last: int, n_plans: int, steps: int, seed: int
+    ) -> None:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(
-            [str(REPO_ROOT), str(REPO_ROOT / "tests"), *filter(None, [env.get("PYTHONPATH")])])
+            [str(REPO_ROOT), str(REPO_ROOT / "tests"), *filter(None, [env.get("PYTHONPATH")])]
+        )
         env.setdefault("RUST_LOG", "warn")
         self.proc = subprocess.Popen(
-            [sys.executable, str(Path(__file__).resolve()), "agent", endpoint, str(first),
-             str(last), str(n_plans), str(steps), str(seed)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+            [
+                sys.executable,
+                str(Path(__file__).resolve()),
+                "agent",
+                endpoint,
+                str(first),
+                str(last),
+                str(n_plans),
+                str(steps),
+                str(seed),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
 
     def expect(self, word: str, timeout: float = 60.0) -> str:
         line = _readline(self.proc, timeout)
@@ -274,8 +325,16 @@ def _readline(proc: subprocess.Popen, timeout: float) -> str:
     return box[0]
 
 
-def _planner(endpoint: str, names: list[str], stop: threading.Event, run: Run,
-             sink: list[float], seed: int, record: bool, interval: float) -> None:
+def _planner(
+    endpoint: str,
+    names: list[str],
+    stop: threading.Event,
+    run: Run,
+    sink: list[float],
+    seed: int,
+    record: bool,
+    interval: float,
+) -> None:
     rnd = random.Random(seed)
     with_outcomes = codec.encode(predict_to_wire())
     without = codec.encode(predict_to_wire(outcomes=False))
@@ -296,29 +355,46 @@ def _planner(endpoint: str, names: list[str], stop: threading.Event, run: Run,
                 continue
             if record:
                 body = codec.decode(replies[0].ok.payload.to_bytes())
-                got.append(Reply(name, body["seq"], body["rewards"], body["uncertainties"],
-                                 body["outcomes"]))
+                got.append(
+                    Reply(
+                        name, body["seq"], body["rewards"], body["uncertainties"], body["outcomes"]
+                    )
+                )
     sink.extend(lat)
     run.replies.extend(got)
 
 
-def _planners(endpoint: str, run: Run, n: int, sink: list[float], *, record: bool,
-              interval: float = 0.0):
+def _planners(
+    endpoint: str, run: Run, n: int, sink: list[float], *, record: bool, interval: float = 0.0
+):
     stop = threading.Event()
     names = [p.name for p in run.plans]
-    threads = [threading.Thread(target=_planner, name=f"planner-{i}",
-                                args=(endpoint, names, stop, run, sink, 1000 + i, record,
-                                      interval))
-               for i in range(n)]
+    threads = [
+        threading.Thread(
+            target=_planner,
+            name=f"planner-{i}",
+            args=(endpoint, names, stop, run, sink, 1000 + i, record, interval),
+        )
+        for i in range(n)
+    ]
     for t in threads:
         t.start()
     return stop, threads
 
 
-def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int = 4,
-                 planners: int = 3, idle_seconds: float = 0.0,
-                 record_replies: bool = True, timeout: float = 120.0,
-                 planner_interval: float = 0.0, min_stream_seconds: float = 0.0) -> Run:
+def run_scenario(
+    daemon: Daemon,
+    plans: list[Plan],
+    *,
+    steps: int,
+    agents: int = 4,
+    planners: int = 3,
+    idle_seconds: float = 0.0,
+    record_replies: bool = True,
+    timeout: float = 120.0,
+    planner_interval: float = 0.0,
+    min_stream_seconds: float = 0.0,
+) -> Run:
     """Create every instance, stream while planners query, then collect the final state.
 
     ``min_stream_seconds`` paces the agents so the stream lasts at least that long,
@@ -330,20 +406,35 @@ def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int =
         bounds = np.linspace(0, len(plans), agents + 1).astype(int)
         if plans != make_plans(len(plans), seed=plans[0].family):
             raise ValueError("plans must be make_plans(n, seed=...) as made (agents rebuild them)")
-        procs = [_Agent(daemon.endpoint, int(a), int(b), len(plans), steps, plans[0].family)
-                 for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+        procs = [
+            _Agent(daemon.endpoint, int(a), int(b), len(plans), steps, plans[0].family)
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+            if b > a
+        ]
         try:
             for a in procs:
                 a.expect("ready")
             if idle_seconds > 0:
-                stop, threads = _planners(daemon.endpoint, run, planners, run.idle_latencies,
-                                          record=False, interval=planner_interval)
+                stop, threads = _planners(
+                    daemon.endpoint,
+                    run,
+                    planners,
+                    run.idle_latencies,
+                    record=False,
+                    interval=planner_interval,
+                )
                 time.sleep(idle_seconds)
                 stop.set()
                 for t in threads:
                     t.join()
-            stop, threads = _planners(daemon.endpoint, run, planners, run.latencies,
-                                      record=record_replies, interval=planner_interval)
+            stop, threads = _planners(
+                daemon.endpoint,
+                run,
+                planners,
+                run.latencies,
+                record=record_replies,
+                interval=planner_interval,
+            )
             try:
                 time.sleep(0.2)  # the planners are connected and querying
                 t0 = time.perf_counter()
@@ -351,8 +442,9 @@ def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int =
                     a.send(f"go {min_stream_seconds}\n")
                 for a in procs:
                     run.sent += int(a.expect("sent").split()[1])
-                _wait_all_seen(s, daemon.service_id, plans, steps,
-                               deadline=time.monotonic() + timeout)
+                _wait_all_seen(
+                    s, daemon.service_id, plans, steps, deadline=time.monotonic() + timeout
+                )
                 run.stream_seconds = time.perf_counter() - t0
             finally:
                 stop.set()
@@ -365,11 +457,11 @@ def run_scenario(daemon: Daemon, plans: list[Plan], *, steps: int, agents: int =
     return run
 
 
-def _wait_all_seen(s: zenoh.Session, service_id: str, plans: list[Plan], steps: int, *,
-                   deadline: float) -> None:
+def _wait_all_seen(
+    s: zenoh.Session, service_id: str, plans: list[Plan], steps: int, *, deadline: float
+) -> None:
     """Until ``list`` shows every instance at its last seq (one query for all)."""
-    want = {p.name: expected_for(p, messages_for(p, steps), with_model=False)[1].seq
-            for p in plans}
+    want = {p.name: expected_for(p, messages_for(p, steps), with_model=False)[1].seq for p in plans}
     while True:
         try:
             listed = admin(s, service_id, "list", timeout=10.0)["instances"]
@@ -380,8 +472,9 @@ def _wait_all_seen(s: zenoh.Session, service_id: str, plans: list[Plan], steps: 
             return
         if time.monotonic() > deadline:
             behind = [n for n, seq in want.items() if got.get(n) != seq]
-            raise TimeoutError(f"{len(behind)} instances never reached their last seq, "
-                               f"e.g. {behind[:5]}")
+            raise TimeoutError(
+                f"{len(behind)} instances never reached their last seq, e.g. {behind[:5]}"
+            )
         time.sleep(0.05)
 
 
@@ -398,18 +491,24 @@ def _collect(s: zenoh.Session, service_id: str, run: Run, timeout: float) -> Non
             time.sleep(0.02)
         run.infos[p.name] = got
         what_if = np.random.default_rng(p.seed + 1).random(p.n_features).tolist()
-        run.final[p.name] = (query(s, keys.predict(p.name), predict_to_wire()),
-                             query(s, keys.predict(p.name), predict_to_wire(what_if)))
+        run.final[p.name] = (
+            query(s, keys.predict(p.name), predict_to_wire()),
+            query(s, keys.predict(p.name), predict_to_wire(what_if)),
+        )
     run.list_counters = admin(s, service_id, "list")["counters"]
 
 
 # ---------------------------------------------------------------------- checks
 def _same(pred, body: dict, with_outcomes: bool, atol: float = 1e-12) -> bool:
-    ok = (np.allclose(pred.rewards, body["rewards"], rtol=0, atol=atol)
-          and np.allclose(pred.uncertainties, body["uncertainties"], rtol=0, atol=atol))
+    ok = np.allclose(pred.rewards, body["rewards"], rtol=0, atol=atol) and np.allclose(
+        pred.uncertainties, body["uncertainties"], rtol=0, atol=atol
+    )
     if with_outcomes:
-        ok = ok and body["outcomes"] is not None and np.allclose(
-            pred.outcomes, body["outcomes"], rtol=0, atol=atol)
+        ok = (
+            ok
+            and body["outcomes"] is not None
+            and np.allclose(pred.outcomes, body["outcomes"], rtol=0, atol=atol)
+        )
     return bool(ok)
 
 
@@ -440,8 +539,10 @@ def verify(run: Run) -> list[str]:
         model, exp = expected_for(p, messages_for(p, run.steps), visit=visit)
         if unmatched:
             r = next(iter(unmatched.values()))
-            problems.append(f"{p.name}: {len(unmatched)} of {len(replies)} replies during the "
-                            f"run match no state of the reference (first: seq {r.seq})")
+            problems.append(
+                f"{p.name}: {len(unmatched)} of {len(replies)} replies during the "
+                f"run match no state of the reference (first: seq {r.seq})"
+            )
         got = run.infos.get(p.name)
         if got is None:
             problems.append(f"{p.name}: no info")
@@ -452,10 +553,15 @@ def verify(run: Run) -> list[str]:
         if got["counters"] != exp.counters:
             problems.append(f"{p.name}: counters {got['counters']}, expected {exp.counters}")
         if (got["seq"], got["pending"], got["model_steps"]) != (
-                exp.seq, exp.pending, exp.counters["steps"]):
-            problems.append(f"{p.name}: seq/pending/model_steps {got['seq']}/{got['pending']}/"
-                            f"{got['model_steps']}, expected {exp.seq}/{exp.pending}/"
-                            f"{exp.counters['steps']}")
+            exp.seq,
+            exp.pending,
+            exp.counters["steps"],
+        ):
+            problems.append(
+                f"{p.name}: seq/pending/model_steps {got['seq']}/{got['pending']}/"
+                f"{got['model_steps']}, expected {exp.seq}/{exp.pending}/"
+                f"{exp.counters['steps']}"
+            )
         plain, what_if = run.final[p.name]
         if plain["seq"] != exp.seq or not _same(model.predict(), plain, True):
             problems.append(f"{p.name}: final prediction differs from the reference model")
@@ -474,14 +580,18 @@ def percentiles(xs: list[float]) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------------- agent process
-def _agent_main(endpoint: str, first: int, last: int, n_plans: int, steps: int,
-                seed: int) -> None:
+def _agent_main(endpoint: str, first: int, last: int, n_plans: int, steps: int, seed: int) -> None:
     plans = make_plans(n_plans, seed=seed)[first:last]
     encoded = [[codec.encode(m) for m in messages_for(p, steps)] for p in plans]
     with zenoh.open(client_config(endpoint)) as s:
-        pubs = [s.declare_publisher(keys.step(p.name),
-                                    congestion_control=zenoh.CongestionControl.BLOCK,
-                                    reliability=zenoh.Reliability.RELIABLE) for p in plans]
+        pubs = [
+            s.declare_publisher(
+                keys.step(p.name),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            for p in plans
+        ]
         deadline = time.monotonic() + 20
         while not all(pub.matching_status.matching for pub in pubs):
             if time.monotonic() > deadline:

@@ -56,7 +56,10 @@ def make_certs(out: Path) -> Path:
     """Run ``deploy/secure/gen-certs.sh`` (the script users run) into ``out``."""
     subprocess.run(
         ["sh", str(DEPLOY_DIR / "gen-certs.sh"), str(out)],
-        check=True, capture_output=True, text=True, timeout=60,
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     return out
 
@@ -153,12 +156,18 @@ class SecureSetup:
         user, filename = ROLES[role]
         conf = client_config(connect=endpoint, zenoh_config=DEPLOY_DIR / filename, env={})
         if endpoint is None:
-            _insert(conf, "connect/endpoints",
-                    [self._local(e) for e in json.loads(conf.get_json("connect/endpoints"))])
+            _insert(
+                conf,
+                "connect/endpoints",
+                [self._local(e) for e in json.loads(conf.get_json("connect/endpoints"))],
+            )
         _insert(conf, "transport/link/tls/root_ca_certificate", str(ca or self.certs / "ca.pem"))
         if credentials:
-            _insert(conf, "transport/auth/usrpwd/password",
-                    self.passwords[user] if password is None else password)
+            _insert(
+                conf,
+                "transport/auth/usrpwd/password",
+                self.passwords[user] if password is None else password,
+            )
         else:
             _insert(conf, "transport/auth/usrpwd", {"user": None, "password": None})
         if self.mtls and client_cert:
@@ -172,8 +181,10 @@ class SecureSetup:
     def _local(self, endpoint: str) -> str:
         proto, host, shipped, tail = _split_endpoint(endpoint)
         if shipped not in self.ports:
-            raise ValueError(f"client endpoint {endpoint!r} names a port the router file "
-                             f"does not listen on ({sorted(self.ports)})")
+            raise ValueError(
+                f"client endpoint {endpoint!r} names a port the router file "
+                f"does not listen on ({sorted(self.ports)})"
+            )
         return f"{proto}/{host}:{self.ports[shipped]}{tail}"
 
 
@@ -191,15 +202,27 @@ def start_secure_daemon(
     replaces the config's TLS endpoint with a plain-TCP one.
     """
     data_dir.mkdir(parents=True, exist_ok=True)
-    args = ["--zenoh-config", str(setup.router_config), "--data-dir", str(data_dir),
-            "--id", service_id]
+    args = [
+        "--zenoh-config",
+        str(setup.router_config),
+        "--data-dir",
+        str(data_dir),
+        "--id",
+        service_id,
+    ]
     if config_file is not None:
         args += ["--config", str(config_file)]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
     env.setdefault("RUST_LOG", "warn")
-    daemon = Daemon(data_dir=data_dir, service_id=service_id, port=setup.port, args=args,
-                    env=env, log_path=data_dir.parent / f"daemon-{service_id}.log",
-                    ready_timeout=ready_timeout)
+    daemon = Daemon(
+        data_dir=data_dir,
+        service_id=service_id,
+        port=setup.port,
+        args=args,
+        env=env,
+        log_path=data_dir.parent / f"daemon-{service_id}.log",
+        ready_timeout=ready_timeout,
+    )
     daemon.endpoint = setup.endpoint
     return daemon

@@ -14,8 +14,9 @@ from .wire import step_publisher
 __all__ = ["stream", "reference", "assert_predicts_like"]
 
 
-def stream(session: zenoh.Session, name: str, start: int, n: int, seed: int, *,
-           m: int, n_actions: int) -> list:
+def stream(
+    session: zenoh.Session, name: str, start: int, n: int, seed: int, *, m: int, n_actions: int
+) -> list:
     """Publish steps ``start .. start+n-1`` (sensors, one reward, actions); returns them."""
     rng = np.random.default_rng(seed)
     pub = step_publisher(session, name)

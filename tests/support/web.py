@@ -38,10 +38,24 @@ class Console:
 
     def __init__(self, endpoint: str, args: Sequence[str] = (), timeout: float = 30.0) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "clients.feedback_cli", "--connect", endpoint, "--web",
-             "--port", "0", *args],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            env=client_env(), cwd=str(REPO_ROOT), text=True)
+            [
+                sys.executable,
+                "-m",
+                "clients.feedback_cli",
+                "--connect",
+                endpoint,
+                "--web",
+                "--port",
+                "0",
+                *args,
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            env=client_env(),
+            cwd=str(REPO_ROOT),
+            text=True,
+        )
         self.output = ""
         deadline = time.monotonic() + timeout
         while (m := _URL.search(self.output)) is None:
@@ -50,8 +64,10 @@ class Console:
             line = self.proc.stdout.readline() if ready else ""
             if not line:
                 self.stop()
-                raise AssertionError(f"the console printed no URL; exit {self.proc.returncode}"
-                                     f"\nstdout:\n{self.output}\nstderr:\n{self.stderr}")
+                raise AssertionError(
+                    f"the console printed no URL; exit {self.proc.returncode}"
+                    f"\nstdout:\n{self.output}\nstderr:\n{self.stderr}"
+                )
             self.output += line
         self.url = m.group(1)
         self.stderr = ""
@@ -88,12 +104,16 @@ def chromium() -> Iterator:
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        pytest.fail("Playwright is missing: `pip install -e '.[test]'` (or `make test`, which "
-                    "installs it); the browser tests are not optional")
+        pytest.fail(
+            "Playwright is missing: `pip install -e '.[test]'` (or `make test`, which "
+            "installs it); the browser tests are not optional"
+        )
     exe = shutil.which("chromium")
     if exe is None:
-        pytest.fail("no `chromium` on PATH: `apt-get install -y chromium` (Debian's package; "
-                    "`make test` installs it); the browser tests are not optional")
+        pytest.fail(
+            "no `chromium` on PATH: `apt-get install -y chromium` (Debian's package; "
+            "`make test` installs it); the browser tests are not optional"
+        )
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=exe, args=["--no-sandbox"])
         try:

@@ -20,18 +20,36 @@ import zenoh
 from protocol import codec, keys
 from protocol.errors import FncError, error_from_wire
 
-__all__ = ["query", "query_replies", "admin", "Events", "step_publisher", "wait_until",
-           "info", "wait_for_seq"]
+__all__ = [
+    "query",
+    "query_replies",
+    "admin",
+    "Events",
+    "step_publisher",
+    "wait_until",
+    "info",
+    "wait_for_seq",
+]
 
 
-def query_replies(session: zenoh.Session, key: str, payload: bytes | None = None, *,
-                  timeout: float = 5.0) -> list[zenoh.Reply]:
-    return list(session.get(key, payload=payload, timeout=timeout,
-                            consolidation=zenoh.ConsolidationMode.NONE))
+def query_replies(
+    session: zenoh.Session, key: str, payload: bytes | None = None, *, timeout: float = 5.0
+) -> list[zenoh.Reply]:
+    return list(
+        session.get(
+            key, payload=payload, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+        )
+    )
 
 
-def query(session: zenoh.Session, key: str, body: Any = None, *, raw: bytes | None = None,
-          timeout: float = 5.0) -> Any:
+def query(
+    session: zenoh.Session,
+    key: str,
+    body: Any = None,
+    *,
+    raw: bytes | None = None,
+    timeout: float = 5.0,
+) -> Any:
     """One query; the decoded ok reply, or the rebuilt FncError raised; TimeoutError if none."""
     payload = raw if raw is not None else (None if body is None else codec.encode(body))
     replies = query_replies(session, key, payload, timeout=timeout)
@@ -50,8 +68,9 @@ def query(session: zenoh.Session, key: str, body: Any = None, *, raw: bytes | No
     raise error_from_wire(decoded)
 
 
-def admin(session: zenoh.Session, service_id: str, op: str, *, timeout: float = 5.0,
-          **body: Any) -> Any:
+def admin(
+    session: zenoh.Session, service_id: str, op: str, *, timeout: float = 5.0, **body: Any
+) -> Any:
     return query(session, keys.admin(service_id, op), body, timeout=timeout)
 
 
@@ -61,13 +80,20 @@ def info(session: zenoh.Session, name: str) -> dict:
 
 def step_publisher(session: zenoh.Session, name: str) -> zenoh.Publisher:
     """Loss-free publisher: BLOCK + RELIABLE (docs/zenoh.md, Loss-free publishing)."""
-    return session.declare_publisher(keys.step(name),
-                                     congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
+    return session.declare_publisher(
+        keys.step(name),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
 
 
-def wait_until(pred: Callable[[], bool], *, timeout: float = 10.0, what: str = "condition",
-               interval: float = 0.02) -> None:
+def wait_until(
+    pred: Callable[[], bool],
+    *,
+    timeout: float = 10.0,
+    what: str = "condition",
+    interval: float = 0.02,
+) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if pred():

@@ -48,11 +48,16 @@ _HERE = Path(__file__).resolve().parent
 SOURCES = ("transition_kernels.py", "model_kernels.py")
 AOT_MODULE = __name__ + "._aot_kernels"
 # kernels taking the arena's columns: exported once per column dtype, "<name>__u2" / "__i4"
-TYPED_KERNELS = ("add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
-                 "max_into_where_kernel", "compact_kernel", "get_kernel")
+TYPED_KERNELS = (
+    "add_outer_kernel",
+    "add_outer_where_kernel",
+    "max_into_kernel",
+    "max_into_where_kernel",
+    "compact_kernel",
+    "get_kernel",
+)
 PLAIN_KERNELS = ("room_kernel",)
-MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "outcomes_dense",
-                 "unc_rewards")
+MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "outcomes_dense", "unc_rewards")
 COL_TAGS = ("u2", "i4")  # np.dtype(...).str[1:] of the two column dtypes
 
 _disabled = os.environ.get("FNC_NO_NUMBA", "") not in ("", "0")
@@ -126,8 +131,10 @@ def transition_table(col_dtype: Any = None, use_numba: bool | None = None) -> An
     path, mod = source()
     if mod is None:
         if use_numba:
-            raise RuntimeError("use_numba=True but no compiled kernels are available "
-                               "(numba not importable, or FNC_NO_NUMBA=1)")
+            raise RuntimeError(
+                "use_numba=True but no compiled kernels are available "
+                "(numba not importable, or FNC_NO_NUMBA=1)"
+            )
         return None
     if path == "jit":
         return mod  # dispatchers type each call themselves
@@ -136,7 +143,8 @@ def transition_table(col_dtype: Any = None, use_numba: bool | None = None) -> An
     if table is None:
         table = types.SimpleNamespace(
             **{n: getattr(mod, n) for n in PLAIN_KERNELS},
-            **{n: getattr(mod, f"{n}__{tag}") for n in TYPED_KERNELS})
+            **{n: getattr(mod, f"{n}__{tag}") for n in TYPED_KERNELS},
+        )
         _tables[tag] = table
     return table
 

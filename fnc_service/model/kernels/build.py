@@ -46,10 +46,11 @@ class BuildError(Exception):
 
 def _current_hash_of_built() -> int | None:
     """source_hash() of the module present, read in a fresh process (None if unusable)."""
-    code = ("import fnc_service.model.kernels._aot_kernels as m; print(m.source_hash())")
+    code = "import fnc_service.model.kernels._aot_kernels as m; print(m.source_hash())"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       env=env, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT
+    )
     try:
         return int(r.stdout.strip()) if r.returncode == 0 else None
     except ValueError:
@@ -65,8 +66,9 @@ def _exercise() -> None:
     from fnc_service.model.cartographer import Cartographer
 
     if kernels.kernel_path() != "jit":
-        raise BuildError(f"expected the numba JIT kernels, got {kernels.kernel_path()!r} "
-                         "(is numba installed?)")
+        raise BuildError(
+            f"expected the numba JIT kernels, got {kernels.kernel_path()!r} (is numba installed?)"
+        )
     rng = np.random.default_rng(0)
     for n_cols in (50, (1 << 16) + 10):  # uint16 and int32 arena columns
         t = tr.SparseTransitions(40, n_cols, merge_min=1)
@@ -84,9 +86,16 @@ def _exercise() -> None:
         # (larger ones are sliced in Python), so the int32 variant needs a one-row store.
         one = tr.SparseTransitions(1, n_cols, merge_min=1)
         one.add_outer_where(np.array([0.5]), rng.random(n_cols), 0.1)
-    for kw in (dict(), dict(reward_boost=True, reward_aggregation="max",
-                            uncertainty_before_first_act="zero", trace_floor=0.0),
-               dict(storage="sparse", n_rewards=0)):
+    for kw in (
+        dict(),
+        dict(
+            reward_boost=True,
+            reward_aggregation="max",
+            uncertainty_before_first_act="zero",
+            trace_floor=0.0,
+        ),
+        dict(storage="sparse", n_rewards=0),
+    ):
         opts: dict[str, Any] = dict(n_features=6, n_actions=2, n_rewards=2)
         opts.update(kw)
         m = Cartographer(**opts)
@@ -102,6 +111,7 @@ def _signatures() -> list[tuple[str, object, object]]:
     """(exported name, python function, signature) for every kernel variant used."""
     from fnc_service.model.kernels import model_kernels as _model_kernels
     from fnc_service.model.kernels import transition_kernels as _kernels
+
     exports = []
     for mod in (_kernels, _model_kernels):
         for name in mod.__all__:
@@ -119,8 +129,10 @@ def _signatures() -> list[tuple[str, object, object]]:
                 by_tag.setdefault(tag, []).append(c.signature)
             for tag, sigs in by_tag.items():
                 if len(sigs) != 1:
-                    raise BuildError(f"{name}{tag} is called with {len(sigs)} signatures "
-                                     f"({sigs}): the loader could not pick one")
+                    raise BuildError(
+                        f"{name}{tag} is called with {len(sigs)} signatures "
+                        f"({sigs}): the loader could not pick one"
+                    )
                 exports.append((name + tag, disp.py_func, sigs[0]))
     return exports
 
@@ -160,6 +172,7 @@ def build(force: bool = False) -> int:
     except ImportError as exc:
         raise BuildError(f"numba is not importable ({exc})") from None
     from fnc_service.model import kernels
+
     want = kernels.source_hash()
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     target = PKG / (MODULE + suffix)
@@ -192,8 +205,10 @@ def build(force: bool = False) -> int:
     if _current_hash_of_built() != want:
         target.unlink(missing_ok=True)
         raise BuildError("the built module does not import (removed)")
-    print(f"build_kernels: built {target.relative_to(ROOT)} with numba {numba.__version__} "
-          f"in {time.perf_counter() - t0:.0f} s, {len(exports)} kernels:")
+    print(
+        f"build_kernels: built {target.relative_to(ROOT)} with numba {numba.__version__} "
+        f"in {time.perf_counter() - t0:.0f} s, {len(exports)} kernels:"
+    )
     for name, _, sig in exports:
         print(f"  {name}{sig}")
     return 0
@@ -206,12 +221,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     try:
         return build(force=args.force)
     except BuildError as exc:
-        print(f"build_kernels: FAILED: {exc}; the JIT kernels (or numpy) will be used",
-              file=sys.stderr)
+        print(
+            f"build_kernels: FAILED: {exc}; the JIT kernels (or numpy) will be used",
+            file=sys.stderr,
+        )
         return 1
     except Exception as exc:  # a numba/compiler failure: say so, never a silent success
-        print(f"build_kernels: FAILED: {type(exc).__name__}: {exc}; the JIT kernels (or numpy) "
-              "will be used", file=sys.stderr)
+        print(
+            f"build_kernels: FAILED: {type(exc).__name__}: {exc}; the JIT kernels (or numpy) "
+            "will be used",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -39,8 +39,15 @@ TWO54 = 18014398509481984.0
 #: A full row's lower bound is taken again after this many updates of the row
 LB_REFRESH = 32
 
-__all__ = ["room_kernel", "add_outer_kernel", "add_outer_where_kernel", "max_into_kernel",
-           "max_into_where_kernel", "compact_kernel", "get_kernel"]
+__all__ = [
+    "room_kernel",
+    "add_outer_kernel",
+    "add_outer_where_kernel",
+    "max_into_kernel",
+    "max_into_where_kernel",
+    "compact_kernel",
+    "get_kernel",
+]
 
 
 @intrinsic
@@ -52,8 +59,8 @@ def _prefetch(typingctx, arr, idx):
         ary = context.make_array(signature.args[0])(context, builder, args[0])
         i8p, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
         fn = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
-            "llvm.prefetch")
+            builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), "llvm.prefetch"
+        )
         ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
         # read, high temporal locality, data cache
         builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
@@ -191,8 +198,28 @@ def _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead
 
 
 @njit(cache=True, error_model="numpy")
-def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_cols,
-              touch, clock, slot, dense, promote, a0, csize, fhead, lb):
+def _add_rows(
+    start,
+    length,
+    cap,
+    acols,
+    avals,
+    st,
+    rows,
+    xs,
+    cols,
+    svals,
+    n_cols,
+    touch,
+    clock,
+    slot,
+    dense,
+    promote,
+    a0,
+    csize,
+    fhead,
+    lb,
+):
     """Rows a0.. of an outer product; returns the first row without room, or -1 (done).
 
     The per-entry work calls no helper that takes arrays unless numba inlines it
@@ -225,7 +252,8 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
                 if st[3] >= n_dense:
                     return a
             elif free - st[0] < n_cols and (  # no block is larger than n_cols
-                    free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]):
+                free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]
+            ):
                 return a
         if a + 2 < n_r:
             r2 = rows[a + 2]
@@ -240,8 +268,7 @@ def _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals, n_col
                     _prefetch(flat, sl2 * n_cols + cols[b])
         sl = slot[r]
         if sl < 0 and length[r] >= promote:
-            sl = _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize,
-                           fhead)
+            sl = _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead)
         if sl >= 0:
             n_new = 0
             base = np.uint64(sl * n_cols)
@@ -354,8 +381,28 @@ def _select_above(v, thr, idx, vals):
 
 
 @njit(cache=True, error_model="numpy")
-def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals,
-                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead, lb):
+def add_outer_kernel(
+    start,
+    length,
+    cap,
+    acols,
+    avals,
+    st,
+    rows,
+    xs,
+    cols,
+    svals,
+    n_cols,
+    touch,
+    clock,
+    slot,
+    dense,
+    promote,
+    a0,
+    csize,
+    fhead,
+    lb,
+):
     """sum[rows[a], cols[b]] += xs[a] * svals[b] for a >= a0.
 
     Returns -1 when done, or the first row index a it had no room for (Python makes
@@ -366,14 +413,57 @@ def add_outer_kernel(start, length, cap, acols, avals, st, rows, xs, cols, svals
     that holds ``promote`` entries when touched moves to dense row ``slot[r]`` (0.0 =
     absent) for good. Rows whose update rounds to nothing are skipped (``lb``, module doc).
     """
-    return _add_rows(start, length, cap, acols, avals, st, rows, xs, cols, svals,
-                     n_cols, touch, clock, slot, dense, promote, a0, csize, fhead, lb)
+    return _add_rows(
+        start,
+        length,
+        cap,
+        acols,
+        avals,
+        st,
+        rows,
+        xs,
+        cols,
+        svals,
+        n_cols,
+        touch,
+        clock,
+        slot,
+        dense,
+        promote,
+        a0,
+        csize,
+        fhead,
+        lb,
+    )
 
 
 @njit(cache=True, error_model="numpy")
-def add_outer_where_kernel(start, length, cap, acols, avals, st, x, s, thr, n_cols,
-                           touch, clock, slot, dense, promote, a0, rows, xs, cols, svals, info,
-                           csize, fhead, lb):
+def add_outer_where_kernel(
+    start,
+    length,
+    cap,
+    acols,
+    avals,
+    st,
+    x,
+    s,
+    thr,
+    n_cols,
+    touch,
+    clock,
+    slot,
+    dense,
+    promote,
+    a0,
+    rows,
+    xs,
+    cols,
+    svals,
+    info,
+    csize,
+    fhead,
+    lb,
+):
     """add_outer over the rows with x[r] > thr and the columns with s[k] > thr (thr >= 0).
 
     ``rows, xs, cols, svals`` are scratch of n_rows / n_cols; ``info`` gets the number of
@@ -386,9 +476,28 @@ def add_outer_where_kernel(start, length, cap, acols, avals, st, x, s, thr, n_co
     info[1] = n_c
     if n_r == 0:
         return -1
-    return _add_rows(start, length, cap, acols, avals, st, rows[:n_r], xs[:n_r],
-                     cols[:n_c], svals[:n_c], n_cols, touch, clock, slot, dense, promote, a0,
-                     csize, fhead, lb)
+    return _add_rows(
+        start,
+        length,
+        cap,
+        acols,
+        avals,
+        st,
+        rows[:n_r],
+        xs[:n_r],
+        cols[:n_c],
+        svals[:n_c],
+        n_cols,
+        touch,
+        clock,
+        slot,
+        dense,
+        promote,
+        a0,
+        csize,
+        fhead,
+        lb,
+    )
 
 
 @njit(cache=True, error_model="numpy")
