@@ -25,7 +25,7 @@ numpy scalars.
 from __future__ import annotations
 
 import builtins
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Unpack
 
 from protocol import keys, replies, validate
@@ -60,30 +60,26 @@ class AdminClient(ClientBase):
     # ----------------------------------------------------------------- discovery
     def services(self, *, timeout: float | None = None) -> list[str]:
         """Ids of the services alive now, sorted."""
-        self._check_open()
-        wait = self._wait(timeout)
-        found = set()
-        for reply in self._session.liveliness().get(keys.live_all(self.prefix), timeout=wait):
-            if reply.ok is None:
-                continue
-            key = str(reply.ok.key_expr)
-            sid = key.rsplit("/", 1)[-1]
-            # Recognise a service token by rebuilding its key with the one key function.
-            if keys.NAME_PATTERN.fullmatch(sid) and key == keys.live_service(sid, self.prefix):
-                found.add(sid)
-        return sorted(found)
+        return self._live(keys.live_service, timeout)
 
     def live_instances(self, *, timeout: float | None = None) -> list[str]:
         """Names of the instances served now (their liveliness tokens, SPEC 10), sorted."""
+        return self._live(keys.live_instance, timeout)
+
+    def _live(self, key_of: Callable[[str, str], str], timeout: float | None) -> list[str]:
+        """The names whose liveliness token ``key_of(name, prefix)`` is declared now: a
+        token is recognised by rebuilding its key with the one key function."""
         self._check_open()
-        wait = self._wait(timeout)
         found = set()
-        for reply in self._session.liveliness().get(keys.live_all(self.prefix), timeout=wait):
+        replies = self._session.liveliness().get(
+            keys.live_all(self.prefix), timeout=self._wait(timeout)
+        )
+        for reply in replies:
             if reply.ok is None:
                 continue
             key = str(reply.ok.key_expr)
             name = key.rsplit("/", 1)[-1]
-            if keys.NAME_PATTERN.fullmatch(name) and key == keys.live_instance(name, self.prefix):
+            if keys.NAME_PATTERN.fullmatch(name) and key == key_of(name, self.prefix):
                 found.add(name)
         return sorted(found)
 

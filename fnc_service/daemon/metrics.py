@@ -68,23 +68,7 @@ PREDICT_BUCKETS = (
     2.5,
 )
 #: ... of journal fsyncs: tens of microseconds on tmpfs, milliseconds to seconds on disks.
-FSYNC_BUCKETS = (
-    0.0001,
-    0.00025,
-    0.0005,
-    0.001,
-    0.0025,
-    0.005,
-    0.01,
-    0.025,
-    0.05,
-    0.1,
-    0.25,
-    0.5,
-    1.0,
-    2.5,
-    5.0,
-)
+FSYNC_BUCKETS = (*PREDICT_BUCKETS, 5.0)
 
 #: The info counters exported per instance: counter key -> (metric name, help).
 _COUNTER_METRICS = {
