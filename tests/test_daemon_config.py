@@ -133,7 +133,14 @@ SERVICE_NAMES = {
     "fnc_service.daemon.service": {"Service", "ENCODING"},
     "fnc_service.daemon.registry": {"Registry", "FDS_PER_INSTANCE", "FD_RESERVE", "NAME_WAIT_S"},
     "fnc_service.storage.datadir": {"LOCK_NAME", "DataDirError", "DataDirLocked", "DataDirLock"},
-    "fnc_service.daemon.instance": {"Instance", "build_model", "META_VERSION"},
+    "fnc_service.daemon.instance": {"Instance", "build_model", "META_VERSION", "WAITING"},
+    "fnc_service.daemon.feedback": {
+        "Feedback",
+        "WAITING",
+        "MAX_FEEDBACK_WRITERS",
+        "MAX_WAITING_REWARDS",
+        "MAX_WAITING_PER_WRITER",
+    },
     "fnc_service.daemon.cli": {
         "main",
         "build_parser",

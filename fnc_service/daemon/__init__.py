@@ -6,7 +6,8 @@
 ``zenoh_config``       the Zenoh session configurations derived from it
 ``service``            the Zenoh adapter: parses, dispatches, publishes
 ``registry``           the named instances of one data directory
-``instance``           one instance: streams, holes, waiting rewards, model and store
+``instance``           one instance: steps, streams, holes, model and store
+``feedback``           an instance's reward intake: at_seq, waiting rewards, feedback streams
 ``waiters``            predicts waiting for a ``min_seq``
 ``querypool``          the threads that answer queries
 ``logs``               logging set-up
