@@ -161,7 +161,7 @@ def test_run_returns_the_returns_the_env_gave(daemon):
     _instance(daemon, "cliff", adapter)
     with AgentClient("cliff", connect=daemon.endpoint) as agent:
         returns = run(env, agent, Planner(seed=0), 300, adapter=adapter, seed=0, progress=False)
-        info = agent.info()
+        info = agent.flush()  # every step applied (the last ones may still be in flight)
     assert len(returns) == len(env.episodes) >= 5
     assert returns == [sum(e) for e in env.episodes]
     assert returns.lengths == [len(e) for e in env.episodes]
