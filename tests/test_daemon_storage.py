@@ -62,7 +62,7 @@ def test_a_full_disk_pauses_intake_with_events_and_resumes_when_space_returns(tm
                 assert [e["seq"] for e in gaps] == list(range(taken + 1, n))
                 assert {e["resend_from"] for e in gaps} == {taken}
                 assert got["seq"] == (taken - 1 if taken else None)
-                assert got["hole"] == {"seq": taken, "sensors": True, "actions": True}
+                assert got["hole"] == {"seq": taken, "sensors": True, "actions": True, "end": False}
                 assert "No space left" in got["storage_error"]
                 # Any planner reads info: the server's paths are not shown (SPEC 6).
                 assert "<data-dir>" in got["storage_error"], got["storage_error"]

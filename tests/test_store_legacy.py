@@ -22,8 +22,15 @@ from protocol import keys
 FIXTURE = Path(__file__).parent / "fixtures" / "datadir-v1"
 
 
+#: The model defaults of the release that wrote the fixture (they changed since, and a
+#: restored model keeps the params it was created with).
+FIXTURE_PARAMS = {"trace_memory": 0.7, "learning_rate": 0.01, "reward_boost": False}
+
+
 def _reference() -> Cartographer:
-    model = Cartographer(n_features=v1_datadir.M, n_actions=v1_datadir.N, n_rewards=v1_datadir.K)
+    model = Cartographer(
+        n_features=v1_datadir.M, n_actions=v1_datadir.N, n_rewards=v1_datadir.K, **FIXTURE_PARAMS
+    )
     for _seq, s, r, a in v1_datadir.trace():
         if s is not None:
             model.observe(np.array(s), r)
