@@ -160,6 +160,28 @@ def test_interactive_feedback_says_at_once_when_no_service_is_reachable(tmp_path
 # ------------------------------------------------------------------ config and exit codes
 
 
+def _serve_once(cfg, tmp_path) -> subprocess.CompletedProcess:
+    """``fnc-service serve --config cfg`` on a free port, run to its exit (a refusal)."""
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fnc_service",
+            "serve",
+            "--config",
+            str(cfg),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        capture_output=True,
+        text=True,
+        env=client_env(),
+        timeout=60,
+    )
+
+
 @pytest.mark.parametrize(
     "body,key",
     [
@@ -177,24 +199,7 @@ def test_config_values_of_the_wrong_type_are_refused_with_the_permanent_exit_cod
 ):
     cfg = tmp_path / "svc.toml"
     cfg.write_text(body)
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fnc_service",
-            "serve",
-            "--config",
-            str(cfg),
-            "--listen",
-            f"tcp/127.0.0.1:{free_port()}",
-            "--data-dir",
-            str(tmp_path / "data"),
-        ],
-        capture_output=True,
-        text=True,
-        env=client_env(),
-        timeout=60,
-    )
+    r = _serve_once(cfg, tmp_path)
     assert r.returncode == 2, r.stderr
     assert key in r.stderr and "configuration error" in r.stderr
 
@@ -205,24 +210,7 @@ def test_a_bad_instance_parameter_in_the_config_is_a_permanent_error(tmp_path):
         '[[instances]]\nname = "a"\nn_features = 3\nn_actions = 2\n'
         "params = { no_such_option = 1 }\n"
     )
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fnc_service",
-            "serve",
-            "--config",
-            str(cfg),
-            "--listen",
-            f"tcp/127.0.0.1:{free_port()}",
-            "--data-dir",
-            str(tmp_path / "data"),
-        ],
-        capture_output=True,
-        text=True,
-        env=client_env(),
-        timeout=60,
-    )
+    r = _serve_once(cfg, tmp_path)
     assert r.returncode == 2, r.stderr
     assert "no_such_option" in r.stderr and "learning_rate" in r.stderr
     assert "__init__()" not in r.stderr and "keyword argument" not in r.stderr
