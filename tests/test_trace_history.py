@@ -89,6 +89,32 @@ def test_the_window_bounds_what_is_kept_and_the_state_round_trips():
         clone.load_state({"next": 5, "base": [b"", b"x"], "blocks": []})
 
 
+def test_writing_the_state_is_a_read_that_leaves_the_history_as_it_was():
+    # 1000 steps at 16 a block: 8 steps are pending when the state is written (as a
+    # checksum or an export does between two snapshots).
+    model, hist, exact = _run(CASES["active"], steps=1000, seed=4, window=100, every=16)
+    assert len(hist._pending) == 1000 % 16
+    before = (hist.nbytes, len(hist._blocks), len(hist._pending))
+    first = hist.snapshot_state(model.trace())
+    assert (hist.nbytes, len(hist._blocks), len(hist._pending)) == before
+    assert hist.snapshot_state(model.trace()) == first  # and the same bytes each time
+    clone = TraceHistory(
+        n_features=hist.m,
+        n_actions=hist.n,
+        window=100,
+        gamma=hist.gamma,
+        floor=hist.floor,
+        checkpoint_every=16,
+    )
+    clone.load_state(first)
+    kept = [seq for seq in exact if seq in hist]
+    assert kept[-1] == max(exact) and [seq for seq in exact if seq in clone] == kept
+    for seq in kept:  # the pending steps too, in the clone and in the original
+        for h in (hist, clone):
+            for a, b in zip(h.trace_at(seq), exact[seq], strict=True):
+                assert a.tobytes() == b.tobytes(), seq
+
+
 def test_feedback_with_a_past_trace_equals_feedback_at_that_step():
     """Rating step s later with its trace = rating it at once, when no other update of that
     channel comes between (here: task reward on channel 0, ratings on channel 1), and the

@@ -155,7 +155,25 @@ class TraceHistory:
 
     def _pack(self, after: tuple[np.ndarray, np.ndarray]) -> None:
         """Pack the pending steps into a block; ``after`` is X after the last of them."""
-        pending, self._pending = self._pending, []
+        block = self._block_of_pending()
+        self._pending = []
+        self._blocks.append(block)
+        self._held += block.nbytes
+        self._base = (after[0].astype(np.int64), after[1].astype(np.float64))
+        # Keep at least `window` steps: drop whole blocks that are older than that, and
+        # the oldest ones while the history is over its bytes.
+        while self._blocks and (
+            self._next - self._blocks[0].first - self._blocks[0].count >= self.window
+            or self._held > self.max_bytes
+        ):
+            old = self._blocks.popleft()
+            self._held -= old.nbytes
+            for seq in old.seqs.tolist():
+                self._index.pop(seq, None)
+
+    def _block_of_pending(self) -> _Block:
+        """The pending steps as one block (the history itself is left as it is)."""
+        pending = self._pending
         count = len(pending)
         seqs = np.fromiter((p[0] for p in pending), np.int64, count)
         if self.m <= 4096:
@@ -172,7 +190,7 @@ class TraceHistory:
         np.cumsum(counts, out=indptr[1:])
         acts = np.stack([np.asarray(p[2]) != 0 for p in pending]).reshape(count, self.n)
         resets = np.fromiter((p[3] for p in pending), bool, count)
-        block = _Block(
+        return _Block(
             self._next - count,
             seqs,
             indptr,
@@ -182,19 +200,6 @@ class TraceHistory:
             self._base,
             resets,
         )
-        self._blocks.append(block)
-        self._held += block.nbytes
-        self._base = (after[0].astype(np.int64), after[1].astype(np.float64))
-        # Keep at least `window` steps: drop whole blocks that are older than that, and
-        # the oldest ones while the history is over its bytes.
-        while self._blocks and (
-            self._next - self._blocks[0].first - self._blocks[0].count >= self.window
-            or self._held > self.max_bytes
-        ):
-            old = self._blocks.popleft()
-            self._held -= old.nbytes
-            for seq in old.seqs.tolist():
-                self._index.pop(seq, None)
 
     # ----------------------------------------------------------------- lookup
     def oldest(self) -> int | None:
@@ -297,13 +302,20 @@ class TraceHistory:
         return self._held + self._base[0].nbytes * 2 + pending + 90 * len(self._index)
 
     def snapshot_state(self, trace: tuple[np.ndarray, np.ndarray]) -> dict:
-        """Everything, msgpack-able (snapshot meta). ``trace``: the model's X now."""
+        """Everything, msgpack-able (snapshot meta). ``trace``: the model's X now.
+
+        A read: the pending steps are written as one more block, but the history in
+        memory is not packed by it (so a checksum or an export leaves ``nbytes`` and
+        the blocks exactly as they were)."""
+        blocks = list(self._blocks)
+        base = self._base
         if self._pending:
-            self._pack(trace)
+            blocks.append(self._block_of_pending())
+            base = (np.asarray(trace[0], np.int64), np.asarray(trace[1], np.float64))
         return {
             "next": self._next,
             "reset_next": self._reset_next,
-            "base": [_b(self._base[0], np.int64), _b(self._base[1], np.float64)],
+            "base": [_b(base[0], np.int64), _b(base[1], np.float64)],
             "blocks": [
                 [
                     b.first,
@@ -316,7 +328,7 @@ class TraceHistory:
                     _b(b.base[1], np.float64),
                     np.packbits(b.resets).tobytes(),
                 ]
-                for b in self._blocks
+                for b in blocks
             ],
         }
 
