@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,7 +14,7 @@ from fnc_service.daemon.config import InstanceSpec
 from fnc_service.daemon.instance import Instance
 from fnc_service.model import Cartographer
 from fnc_service.storage.store import InstanceStore
-from protocol import messages
+from protocol import codec, messages
 from protocol.errors import InvalidError
 from protocol.messages import _check_step, _check_step_fast, _parse_step, _parse_step_fast
 
@@ -163,6 +164,58 @@ def test_restore_replays_the_journal_bit_identically(tmp_path):
     assert (back.last_seq, back.pending) == (meta["last_seq"], meta["pending"])
     assert back.channel_names == ["task", "human"]
     back.store.close()
+
+
+def _map16(obj: dict) -> bytes:
+    """``obj`` encoded with a map16 header (legal msgpack some encoders write for small
+    maps): not the fixmap the journal extends in place."""
+    body = b"".join(msgpack.packb(k) + msgpack.packb(v) for k, v in obj.items())
+    return b"\xde" + len(obj).to_bytes(2, "big") + body
+
+
+def test_steps_journalled_as_received_replay_like_encoded_ones(tmp_path):
+    """The step intake journals a message's own bytes: every encoding a client may use
+    (nil fields, float32 values, a stream, episode ends, a map16 header, a repeated key)
+    restores to the model the in-memory instance has, and to the model of an instance
+    that journals the parsed step instead."""
+    rng = np.random.default_rng(3)
+    spec = InstanceSpec(name="a", n_features=M, n_actions=N, n_rewards=K)
+    raw_inst = Instance.create(spec, store=InstanceStore(tmp_path / "raw"))
+    ref_inst = Instance.create(spec, store=InstanceStore(tmp_path / "ref"))
+    for seq in range(200):
+        s = rng.random(M).round(3).tolist()
+        wire = {"seq": seq, "sensors": s, "rewards": [float(rng.normal()), None]}
+        wire["actions"] = [int(v) for v in rng.random(N) < 0.5]
+        wire["writer"], wire["n"] = "w1", seq
+        kind = seq % 6
+        if kind == 1:
+            wire["rewards"] = None  # nil: the field left out
+        if kind == 2:
+            wire["end"] = seq % 4 == 0
+        if kind == 3:
+            raw = msgpack.packb(wire, use_single_float=True)  # float32 on the wire
+        elif kind == 4:
+            raw = _map16(wire)
+        elif kind == 5:
+            head = bytes((0x80 | (len(wire) + 1),))  # "n" twice: the last one counts
+            raw = head + msgpack.packb(wire)[1:] + msgpack.packb("n") + msgpack.packb(seq)
+        else:
+            raw = msgpack.packb(wire)
+        obj = codec.decode_map(raw)
+        assert raw_inst.apply_message(obj, raw) in ("applied", "takeover")
+        ref_inst.apply_step(messages.parse_step(obj))
+    assert raw_inst.model.to_bytes() == ref_inst.model.to_bytes()
+    blob, counters = raw_inst.model.to_bytes(), dict(raw_inst.counters)
+    for inst in (raw_inst, ref_inst):
+        inst.store.close()
+    for name in ("raw", "ref"):
+        back, warnings = Instance.restore(InstanceStore(tmp_path / name))
+        assert warnings == []
+        assert back.model.to_bytes() == blob and back.counters == counters, name
+        assert (back.writer, back.next_n) == ("w1", 200)
+        back.store.close()
+    journal = b"".join(f.read_bytes() for f in sorted((tmp_path / "raw").glob("journal-*")))
+    assert msgpack.packb(wire)[1:] in journal  # the last message, verbatim after "t"
 
 
 @pytest.mark.parametrize(

@@ -44,9 +44,9 @@ import argparse
 import logging
 import os
 import resource
+import select
 import signal
 import sys
-import time
 from pathlib import Path
 
 from fnc_service import __version__
@@ -161,9 +161,19 @@ def _serve(args: argparse.Namespace) -> int:
     except BaseException:
         svc.stop()
         raise
+    # A signal writes a byte to this pipe (besides running its handler), which ends the
+    # wait at once: a sleep would be resumed after the handler and finish its time.
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_r, False)
+    os.set_blocking(wake_w, False)
+    previous_wakeup = signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
     try:
         while not received:
-            time.sleep(0.2)  # a handler runs at once; the loop sees it within 0.2 s
+            select.select([wake_r], [], [], 1.0)
+            try:
+                os.read(wake_r, 512)
+            except BlockingIOError:
+                pass
             if snapshot_requests and not received:
                 del snapshot_requests[:]
                 log.info("signal SIGUSR1 received: snapshotting every instance")
@@ -171,6 +181,9 @@ def _serve(args: argparse.Namespace) -> int:
                 log.info("SIGUSR1: snapshots written count=%d", len(done))
         log.info("signal %s received", signal.Signals(received[0]).name)
     finally:
+        signal.set_wakeup_fd(previous_wakeup)
+        os.close(wake_r)
+        os.close(wake_w)
         svc.stop()
     return 0
 

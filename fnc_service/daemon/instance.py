@@ -125,6 +125,28 @@ def _check_params(spec: InstanceSpec, cls: Any) -> None:
         )
 
 
+_STEP_TAG = msgpack.packb("t") + msgpack.packb("step")
+
+
+def _step_record(step: messages.Step, raw: bytes | None) -> dict | tuple[bytes, int]:
+    """The journal record of an accepted step: ``{"t": "step", **the message}``.
+
+    From ``raw``, the message's own bytes (a map of at most 14 fields: every step map the
+    parser accepts, unless it repeats keys), the record is those bytes with one field
+    put in front, with no encoding (``(bytes, seq)``); otherwise the map to encode.
+    Replay reads both alike: nil fields count as absent, as in a message (SPEC 1)."""
+    if raw and 0x81 <= raw[0] <= 0x8E:  # fixmap of 1..14 fields
+        return bytes((raw[0] + 1,)) + _STEP_TAG + raw[1:], step.seq
+    record: dict[str, Any] = {"t": "step", "seq": step.seq}
+    for field in ("sensors", "rewards", "actions", "writer", "n"):
+        value = getattr(step, field)
+        if value is not None:
+            record[field] = value
+    if step.end:
+        record["end"] = True
+    return record
+
+
 class Instance(Feedback):
     """A named model plus everything the service keeps about it. Thread-safe."""
 
@@ -369,16 +391,18 @@ class Instance(Feedback):
         return (None, False) if self.store is None else self.store.durability()
 
     # ------------------------------------------------------------------ intake
-    def apply_message(self, obj: dict) -> str:
-        """Parse, check and apply one decoded step map (as :meth:`apply_step`)."""
+    def apply_message(self, obj: dict, raw: bytes | None = None) -> str:
+        """Parse, check and apply one decoded step map (as :meth:`apply_step`); ``raw``:
+        the msgpack bytes ``obj`` was decoded from, if at hand (journalled as received,
+        which saves encoding the record again)."""
         try:
             step = messages.parse_step(obj)
         except InvalidError:
             self._refused_invalid(obj)
             raise
-        return self.apply_step(step)
+        return self.apply_step(step, raw)
 
-    def apply_step(self, step: messages.Step) -> str:
+    def apply_step(self, step: messages.Step, raw: bytes | None = None) -> str:
         """Check one parsed step against the model's dimensions and apply it; returns
         ``"applied"``, ``"takeover"`` (applied, and its writer took the instance over:
         see :attr:`last_takeover`) or ``"duplicate"``.
@@ -393,7 +417,7 @@ class Instance(Feedback):
         except InvalidError:
             self._refused_invalid(step)
             raise
-        return self._commit(checked)
+        return self._commit(checked, raw)
 
     def _refused_invalid(self, msg: messages.Step | dict) -> None:
         """Count an invalid step; the stream number it carries is used up (and journalled)
@@ -425,7 +449,7 @@ class Instance(Feedback):
             self.writer, self.hole = writer, None
         self.next_n = n + 1  # type: ignore[operator]
 
-    def _commit(self, checked: messages.CheckedStep) -> str:
+    def _commit(self, checked: messages.CheckedStep, raw: bytes | None = None) -> str:
         """Journal and apply a checked step, under the lock."""
         with self.lock:
             if self.deleted:
@@ -450,14 +474,7 @@ class Instance(Feedback):
                 return verdict
             # The message as received (already validated): cheaper than re-encoding the
             # arrays, and replay validates it again into exactly the same arrays.
-            step = checked.source
-            record: dict[str, Any] = {"t": "step", "seq": step.seq}
-            for field in ("sensors", "rewards", "actions", "writer", "n"):
-                value = getattr(step, field)
-                if value is not None:
-                    record[field] = value
-            if step.end:
-                record["end"] = True
+            record = _step_record(checked.source, raw)
             try:
                 self._check_budget(checked)  # counts its refusal
             except InvalidError:  # TooLargeError: judged, so its stream number is used up
@@ -598,16 +615,21 @@ class Instance(Feedback):
         model.act_valid(actions)
         self.history.record(seq, model.feature_trace_ref(), actions, model.trace)
 
-    def _journal(self, record: dict, *, completes: bool = False) -> int:
+    def _journal(self, record: dict | tuple[bytes, int], *, completes: bool = False) -> int:
+        """Journal ``record``: a map, or (its msgpack bytes, its seq) from _step_record."""
         if self.store is None:
             return 0
         try:
-            number = self.store.append(record, completes=completes)
+            if type(record) is tuple:
+                number = self.store.append_packed(record[0], seq=record[1], completes=completes)
+            else:
+                number = self.store.append(record, completes=completes)  # type: ignore[arg-type]
         except StorageError as exc:
             self.storage_error = exc.message
             # The probe must need as much room as what failed (a tiny record may fit
             # in a page the journal already has while the disk is still full).
-            self._probe_bytes = max(self._probe_bytes, len(msgpack.packb(record)))
+            size = len(record[0]) if type(record) is tuple else len(msgpack.packb(record))
+            self._probe_bytes = max(self._probe_bytes, size)
             raise
         except OSError as exc:
             self.storage_error = f"journal write failed: {exc}"

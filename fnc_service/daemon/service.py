@@ -297,7 +297,7 @@ class Service:
 
     # ------------------------------------------------------------------ intake
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
-        """(name, instance, decoded map) or None when rejected (event already sent)."""
+        """(name, instance, decoded map, its bytes) or None when rejected (event sent)."""
         key = str(sample.key_expr)
         cache = self._names[topic]
         name = cache.get(key)
@@ -320,15 +320,14 @@ class Service:
                 self.counters["unknown_instance"] += 1
                 self._reject(name, topic, exc)
             return None
+        raw = sample.payload.to_bytes()
         try:
-            obj = codec.decode_map(
-                sample.payload.to_bytes(), max_bytes=self.limits.max_payload_bytes
-            )
+            obj = codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes)
         except InvalidError as exc:
             inst.count("rejected")
             self._reject(name, topic, exc)
             return None
-        return name, inst, obj
+        return name, inst, obj, raw
 
     def _on_step(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["step"]:
@@ -340,9 +339,9 @@ class Service:
             got = self._intake_instance(sample, "step")
             if got is None:
                 return
-            name, inst, obj = got
+            name, inst, obj, raw = got
             try:
-                verdict = inst.apply_message(obj)  # counts its own rejections
+                verdict = inst.apply_message(obj, raw)  # counts its own rejections
             except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
                 seq = obj.get("seq")
                 ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
@@ -377,7 +376,7 @@ class Service:
             got = self._intake_instance(sample, "reward")
             if got is None:
                 return
-            name, inst, obj = got
+            name, inst, obj, _ = got
             try:
                 reward = messages.parse_reward(obj)
             except InvalidError as exc:

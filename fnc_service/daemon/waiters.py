@@ -51,7 +51,8 @@ class Parked:
 
 class Waiters:
     """Parked predict queries. ``answer(p) -> bool`` replies if ready (True = done);
-    ``expire(p)`` replies ``not_ready``; both are called on the waiter thread.
+    ``expire(p)`` replies ``not_ready``; both are called on the waiter thread, and
+    ``answer`` also on the thread that calls :meth:`notify`.
     ``seq_of(name)`` is the instance's last observed seq (None: none, or no instance)."""
 
     def __init__(
@@ -138,13 +139,19 @@ class Waiters:
 
     def notify(self, name: str, seq: int | None) -> None:
         """Step ``seq`` of ``name`` was observed. Cheap unless a query parked on ``name``
-        waits for a seq this low: it runs once per accepted step."""
+        waits for a seq this low: it runs once per accepted step. The queries it makes
+        ready are answered here, on the caller's thread (``answer`` only hands each to
+        the query pool), rather than by waking the waiter thread: one thread hop less
+        between a step and the predict that waited for it."""
         head = self._head.get(name)
         if head is None or seq is None or seq < head:
             return
         with self._cond:
-            self._dirty.add(name)
-            self._cond.notify()
+            if self._closing:  # close() answers everything from the waiter thread
+                return
+            ready = self._take_ready(name)
+        if ready:
+            self._settle(ready, [], closing=False)
 
     def _fix_head(self, name: str) -> None:
         # Lock held: drop stale entries from the top; keep _head true.
@@ -209,30 +216,46 @@ class Waiters:
                 closing = self._closing
                 ready = [p for name in sorted(dirty) for p in self._take_ready(name)]
                 expired = self._take_expired(time.monotonic(), closing)
-            again: list[Parked] = []
-            now = time.monotonic()
-            for p in ready:
-                try:
-                    if self._answer(p):
-                        pass
-                    elif closing or p.deadline <= now:
-                        self._expire(p)
-                    else:
-                        again.append(p)
-                except Exception:  # one broken reply must not stop the others
-                    log.exception("answering a parked predict failed")
-            for p in expired:
-                try:
+            self._settle(ready, expired, closing=closing)
+            if closing:
+                with self._cond:
+                    if self._count == 0:
+                        return
+
+    def _settle(self, ready: list[Parked], expired: list[Parked], *, closing: bool) -> None:
+        """Answer the taken queries (lock not held): ``ready`` ones whose seq was reached
+        (parked again if ``answer`` says not yet), ``expired`` ones with ``not_ready``."""
+        again: list[Parked] = []
+        now = time.monotonic()
+        for p in ready:
+            try:
+                if self._answer(p):
+                    pass
+                elif closing or p.deadline <= now:
                     self._expire(p)
-                except Exception:
-                    log.exception("expiring a parked predict failed")
-            with self._cond:
-                for p in ready + expired:
-                    p.state = 2
-                for p in again:  # not ready after all: park it again
-                    self._push(p)
-                if closing and self._count == 0:
-                    return
+                else:
+                    again.append(p)
+            except Exception:  # one broken reply must not stop the others
+                log.exception("answering a parked predict failed")
+        for p in expired:
+            try:
+                self._expire(p)
+            except Exception:
+                log.exception("expiring a parked predict failed")
+        with self._cond:
+            for p in ready + expired:
+                p.state = 2
+            late = again if self._closing and not closing else []
+            for p in [] if late else again:  # not ready after all: park it again
+                self._push(p)
+            if again:
+                self._cond.notify()  # the waiter thread keeps their deadlines
+        for p in late:  # close() began meanwhile: the waiter thread may be gone
+            try:
+                self._expire(p)
+            except Exception:
+                log.exception("expiring a parked predict failed")
+            p.state = 2
 
     def close(self) -> None:
         """Answer (or expire) every parked query and stop the thread."""

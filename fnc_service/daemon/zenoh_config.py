@@ -137,4 +137,9 @@ def front_config(section: ZenohSection, *, prefix: str = keys.DEFAULT_PREFIX) ->
         _insert(conf, "listen/endpoints", list(section.listen))
     if section.connect is not None:
         _insert(conf, "connect/endpoints", list(section.connect))
+    elif section.config_file is None:
+        # Nothing to scout for (multicast off, no router to connect to): without this, a
+        # router's open() waits scouting.delay (500 ms) for remote sessions that cannot
+        # come (docs/zenoh.md, Startup).
+        _insert(conf, "scouting/delay", 0)
     return conf

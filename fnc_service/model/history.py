@@ -177,7 +177,8 @@ class TraceHistory:
         count = len(pending)
         seqs = np.fromiter((p[0] for p in pending), np.int64, count)
         if self.m <= 4096:
-            f = np.stack([p[1] for p in pending])
+            # (concatenate, not stack: stack costs ~1 us an array to reshape each)
+            f = np.concatenate([p[1] for p in pending]).reshape(count, self.m)
             step_of, feats = np.nonzero(f)
             vals = f[step_of, feats]
             counts = np.bincount(step_of, minlength=count)
@@ -188,7 +189,7 @@ class TraceHistory:
             counts = np.fromiter((z.size for z in nz), np.int64, count)
         indptr = np.zeros(count + 1, np.int64)
         np.cumsum(counts, out=indptr[1:])
-        acts = np.stack([np.asarray(p[2]) != 0 for p in pending]).reshape(count, self.n)
+        acts = (np.concatenate([p[2] for p in pending]) != 0).reshape(count, self.n)
         resets = np.fromiter((p[3] for p in pending), bool, count)
         return _Block(
             self._next - count,

@@ -274,15 +274,30 @@ class InstanceStore:
             raise ValueError("completes: the record has no seq (no step to complete)")
         if not self._opened:
             self._ensure_open()
-        schedule = False
         with self._lock:
-            if self._closed:
-                raise RuntimeError(f"{self.directory}: store is closed")
             try:
                 payload = self._packer.pack(record)
             except Exception as exc:
                 self._packer.reset()
                 raise TypeError(f"record is not msgpack-encodable: {exc}") from exc
+        return self._append(payload, seq, completes)
+
+    def append_packed(self, payload: bytes, *, seq: int, completes: bool = False) -> int:
+        """:meth:`append` for a record already msgpack-encoded by the caller (a map with
+        ``"t"`` and ``"seq"`` equal to ``seq``, as :meth:`append` would write it): the
+        step intake journals the message bytes it received instead of encoding them
+        again. The caller vouches that ``payload`` decodes to such a map."""
+        if type(seq) is not int or seq < 0:
+            raise ValueError(f"record seq: expected an int >= 0, got {seq!r}")
+        if not self._opened:
+            self._ensure_open()
+        return self._append(payload, seq, completes)
+
+    def _append(self, payload: bytes, seq: int | None, completes: bool) -> int:
+        schedule = False
+        with self._lock:
+            if self._closed:
+                raise RuntimeError(f"{self.directory}: store is closed")
             if len(payload) > MAX_RECORD_BYTES:
                 raise ValueError(f"record: {len(payload)} bytes, limit {MAX_RECORD_BYTES}")
             if self._error is not None:
@@ -291,7 +306,9 @@ class InstanceStore:
             fd = self._fd
             assert fd is not None  # _ensure_open guarantees a segment
             try:
-                write_all(fd, frame)
+                written = os.write(fd, frame)
+                if written != len(frame):  # a short write: only near ENOSPC
+                    write_all(fd, memoryview(frame)[written:])
                 if self.fsync == "always":
                     fsync_segment(fd)
             except OSError as exc:
