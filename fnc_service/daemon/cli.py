@@ -181,6 +181,12 @@ def _serve(args: argparse.Namespace) -> int:
                 log.info("SIGUSR1: snapshots written count=%d", len(done))
         log.info("signal %s received", signal.Signals(received[0]).name)
     finally:
+        # Stopping now: later stop signals change nothing (the handler only noted them).
+        # Ignored rather than handled, because at exit Python puts the default action
+        # back on handled signals, and one more SIGTERM of a burst would then kill the
+        # process during its last milliseconds (exit -15 instead of 0).
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
         signal.set_wakeup_fd(previous_wakeup)
         os.close(wake_r)
         os.close(wake_w)
