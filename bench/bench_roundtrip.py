@@ -118,18 +118,17 @@ def run(args: argparse.Namespace) -> int:
             with AgentClient("rt", connect=d.endpoint) as agent:
                 agent_loop(agent, 200, seed=99)  # warm-up: sessions, caches, a history
                 p = agent.predict(outcomes=False)
-                full = agent.predict()
                 reply_bytes = len(
                     codec.encode(
                         {"rewards": list(p.rewards), "uncertainties": list(p.uncertainties)}
                     )
                 )
-                del full
                 bare_ep = f"tcp/127.0.0.1:{free_port()}"
                 bare = bs._Child("--bare-server", bare_ep, str(reply_bytes))
                 results: dict[str, list[float]] = {"agent": [], "bare2": [], "bare3": []}
                 cpu: list[float] = []
                 bare_cpu: list[float] = []
+                agent_cpu: list[float] = []
                 threads: dict[str, float] = {}
                 with zenoh.open(client_config(bare_ep)) as bs_session:
                     bpub = bs_session.declare_publisher(
@@ -142,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
                     for r in range(args.rounds):
                         spy = bs._start_profile(args.profile if r == 0 else None, d.proc.pid)
                         c0, t0 = bs.cpu_seconds(d.proc.pid), thread_cpu(d.proc.pid)
+                        a0 = time.process_time()
                         results["agent"] += agent_loop(agent, n, seed=r)
+                        agent_cpu.append((time.process_time() - a0) / n)
                         cpu.append((bs.cpu_seconds(d.proc.pid) - c0) / n)
                         t1 = thread_cpu(d.proc.pid)
                         for name, v in t1.items():
@@ -190,7 +191,8 @@ def run(args: argparse.Namespace) -> int:
     per = ", ".join(f"{k} {v / (n * args.rounds) * 1e6:.0f}" for k, v in busy if v > 0)
     print(
         f"daemon CPU per decision: {np.median(cpu) * 1e6:.0f} us (median of rounds; by "
-        f"thread, us: {per}); bare server per put+get+put: {np.median(bare_cpu) * 1e6:.0f} us; "
+        f"thread, us: {per}); agent process: {np.median(agent_cpu) * 1e6:.0f} us; bare server "
+        f"per put+get+put: {np.median(bare_cpu) * 1e6:.0f} us; "
         f"target >= {TARGET:,} decisions/s: {'PASS' if rate >= TARGET else 'MISS'}"
     )
     return 0

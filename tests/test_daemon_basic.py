@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zenoh
-from support.wire import Events, admin, info, query, step_publisher, wait_for_seq
+from support.wire import Events, admin, info, query, step_publisher, wait_for_seq, wait_until
 
 from clients import AdminClient
 from fnc_service.model import Cartographer
@@ -84,6 +84,8 @@ def test_observe_then_act_in_two_messages_equals_one_message(daemon, zsession):
         pub.put(codec.encode(step_to_wire(seq, s, r)))
         pub.put(codec.encode(step_to_wire(seq, actions=a)))
     wait_for_seq(zsession, "a", len(trace) - 1)
+    # The last act is a message of its own: it may land after info saw its observation.
+    wait_until(lambda: info(zsession, "a")["counters"]["actions"] == len(trace), what="last act")
     i = info(zsession, "a")
     assert i["counters"]["actions"] == len(trace)
     assert i["pending"] is False

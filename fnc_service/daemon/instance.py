@@ -125,6 +125,10 @@ def _check_params(spec: InstanceSpec, cls: Any) -> None:
         )
 
 
+#: Model size (features x (actions + 2) x reward channels) up to which a predict is
+#: answered on the thread that received it: ~10-30 us, less than a thread hop.
+CHEAP_QUERY_ENTRIES = 4096
+
 _STEP_TAG = msgpack.packb("t") + msgpack.packb("step")
 
 
@@ -163,6 +167,12 @@ class Instance(Feedback):
         self.spec = spec
         self.name = spec.name
         self.model = model
+        #: A predict costs less than handing it to another thread (the service answers
+        #: it on the thread that received it: see Service._dispatch).
+        self.cheap_queries = (
+            model.n_features * (model.n_actions + 2) * max(1, model.n_rewards)
+            <= CHEAP_QUERY_ENTRIES
+        )
         self.store = store
         self.lock = threading.Lock()
         self.channel_names = spec.channel_names()

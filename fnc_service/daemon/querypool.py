@@ -59,6 +59,12 @@ class QueryPool:
         q = self._queues.get(key)
         return 0 if q is None else len(q)
 
+    def idle(self, key: str) -> bool:
+        """Nothing of ``key`` is queued or running (a racy read: for choosing to answer
+        a cheap query on the caller's thread, where order against a job queued this
+        very moment does not matter)."""
+        return key not in self._queues and key not in self._running
+
     def submit(self, key: str, job: Callable[[], None]) -> bool:
         """Queue ``job`` under ``key``; False (nothing queued) if the key's queue is full
         or the pool is closing."""

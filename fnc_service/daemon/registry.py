@@ -160,6 +160,10 @@ class Registry:
             raise NotFoundError(f"no instance named {name!r} on service {self.config.service.id!r}")
         return inst
 
+    def peek(self, name: str) -> Instance | None:
+        """The ready instance ``name``, or None (no error: for quick decisions)."""
+        return self._instances.get(name)
+
     def serves(self, name: str) -> bool:
         """True while ``name`` is a ready instance (what a liveliness token announces)."""
         return name in self._instances

@@ -502,10 +502,20 @@ class Service:
         return name, inst, obj
 
     def _dispatch(
-        self, query: zenoh.Query, topic: str, handler: Callable[[zenoh.Query], bool]
+        self,
+        query: zenoh.Query,
+        topic: str,
+        handler: Callable[[zenoh.Query], bool],
+        *,
+        inline_cheap: bool = False,
     ) -> None:
         """Queryable callback: queue ``handler(query)`` on the query pool under the
-        instance's name (True from it: the query was kept, e.g. parked; else dropped)."""
+        instance's name (True from it: the query was kept, e.g. parked; else dropped).
+
+        ``inline_cheap``: run it here instead when the instance's queries are cheap
+        (:attr:`Instance.cheap_queries`) and none of its queries is queued or running:
+        a thread hop costs more than such a predict, and answering one takes this
+        thread no longer than decoding a step takes the step intake's."""
         try:
             name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)
         except InvalidError as exc:
@@ -522,6 +532,8 @@ class Service:
 
         if self.queries.closing:  # shutting down: answer here, as before the pool
             job()
+        elif inline_cheap and self._cheap(name) and self.queries.idle(name):
+            job()
         elif not self.queries.submit(name, job):
             self._reply_err(
                 query,
@@ -532,12 +544,16 @@ class Service:
                 ),
             )
 
+    def _cheap(self, name: str) -> bool:
+        inst = self.registry.peek(name)
+        return inst is not None and inst.cheap_queries
+
     def _on_predict(self, query: zenoh.Query) -> None:
         if self.metrics.enabled:
             start = time.perf_counter()
-            self._dispatch(query, "predict", lambda q: self._predict(q, start))
+            self._dispatch(query, "predict", lambda q: self._predict(q, start), inline_cheap=True)
         else:
-            self._dispatch(query, "predict", self._predict)
+            self._dispatch(query, "predict", self._predict, inline_cheap=True)
 
     def _predict(self, query: zenoh.Query, start: float | None = None) -> bool:
         try:
@@ -598,7 +614,9 @@ class Service:
             finally:
                 p.query.drop()
 
-        if not self.queries.submit(p.name, job):
+        if inst.cheap_queries and self.queries.idle(p.name):
+            job()  # cheaper than a thread hop (see _dispatch)
+        elif not self.queries.submit(p.name, job):
             job()  # the pool is full or closing: answer here rather than not at all
         return True
 
