@@ -50,6 +50,9 @@ __all__ = ["Service", "ENCODING"]
 
 log = logging.getLogger("fnc_service.daemon.service")
 ENCODING = "application/msgpack"
+#: The largest predict request answered on the queryable's thread (what-if sensors of
+#: the largest cheap instance fit: see Service._dispatch).
+CHEAP_REQUEST_BYTES = 16_384
 
 
 class Service:
@@ -532,7 +535,7 @@ class Service:
 
         if self.queries.closing:  # shutting down: answer here, as before the pool
             job()
-        elif inline_cheap and self._cheap(name) and self.queries.idle(name):
+        elif inline_cheap and self._cheap(name, query) and self.queries.idle(name):
             job()
         elif not self.queries.submit(name, job):
             self._reply_err(
@@ -544,9 +547,14 @@ class Service:
                 ),
             )
 
-    def _cheap(self, name: str) -> bool:
+    def _cheap(self, name: str, query: zenoh.Query) -> bool:
+        """A cheap instance and a small request (a large payload is decoded by the pool:
+        decoding a megabyte here would hold up every other predict)."""
         inst = self.registry.peek(name)
-        return inst is not None and inst.cheap_queries
+        if inst is None or not inst.cheap_queries:
+            return False
+        payload = query.payload
+        return payload is None or len(payload) <= CHEAP_REQUEST_BYTES
 
     def _on_predict(self, query: zenoh.Query) -> None:
         if self.metrics.enabled:
