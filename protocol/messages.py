@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -223,12 +224,12 @@ def _check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> 
 #: Validated action vectors and reward presence masks, by (kind, value): read-only arrays
 #: shared by every step that carries the same values (an agent has few distinct ones), so
 #: the common step makes one array (its sensors) and one more for its reward values.
-_SHARED: dict[tuple, np.ndarray] = {}
+_SHARED: dict[tuple[Any, ...], np.ndarray] = {}
 _SHARED_MAX = 4096
 _F64 = np.dtype(np.float64)
 
 
-def _shared(key: tuple, make: Any) -> np.ndarray:
+def _shared(key: tuple[Any, ...], make: Callable[[], np.ndarray]) -> np.ndarray:
     arr = _SHARED.get(key)
     if arr is None:
         arr = make()
