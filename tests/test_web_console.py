@@ -40,7 +40,7 @@ class _Twin:
     """The in-process model, fed what the daemon gets, keeping each step's trace."""
 
     def __init__(self) -> None:
-        self.model = Cartographer(n_features=M, n_actions=N, n_rewards=K)
+        self.model = Cartographer(n_features=M, n_actions=N, n_rewards=K, reward_boost=False)
         self.traces: dict[int, tuple] = {}
         self.rng = np.random.default_rng(7)
 
@@ -60,8 +60,19 @@ class _Twin:
 
 
 def _create(daemon: Daemon, name: str = "pet") -> None:
+    # reward_boost off: a rating races the agent's next steps, and a boosted rate depends
+    # on the occupancy those steps raise, so the daemon's model would equal the twin's
+    # only when the rating landed before them. Unboosted, a rating on the human channel
+    # (which the steps leave absent) commutes with the steps.
     with AdminClient(connect=daemon.endpoint) as admin:
-        admin.create(name, n_features=M, n_actions=N, n_rewards=K, reward_names=NAMES)
+        admin.create(
+            name,
+            n_features=M,
+            n_actions=N,
+            n_rewards=K,
+            reward_names=NAMES,
+            params={"reward_boost": False},
+        )
 
 
 def _check_model(daemon: Daemon, twin: _Twin, name: str = "pet") -> dict:
