@@ -74,11 +74,13 @@ def test_a_create_during_a_slow_delete_waits_and_the_delete_leaves_the_new_insta
         snap = _in_thread(
             lambda: admin(s2, "test", "snapshot", name="a", timeout=60), out, "snapshot"
         )
-        threading.Event().wait(0.2)  # the snapshot is under way
+        threading.Event().wait(0.05)  # the snapshot is under way
         delete = _in_thread(
             lambda: admin(s3, "test", "delete", name="a", timeout=60), out, "delete"
         )
-        threading.Event().wait(0.3)  # what an admin does when `fnc delete` times out
+        # What an admin does when `fnc delete` times out; short, so that the snapshot
+        # (~130 MB to encode, write and fsync) is still running on a quick machine.
+        threading.Event().wait(0.1)
         # Otherwise this test would not test the race: the snapshot must be slower.
         assert delete.is_alive(), "the delete was over before the create was sent"
         try:
