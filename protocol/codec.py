@@ -32,13 +32,57 @@ def decode(data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> Any:
         raise InvalidError(f"payload: not valid msgpack ({exc})") from exc
 
 
+def _map_length(data: bytes) -> int | None:
+    """The entry count in the header of the msgpack map ``data`` starts with."""
+    head = data[0]
+    if 0x80 <= head <= 0x8F:
+        return head & 0x0F
+    if head == 0xDE:
+        return int.from_bytes(data[1:3], "big")
+    if head == 0xDF:
+        return int.from_bytes(data[1:5], "big")
+    return None
+
+
+def _no_repeats(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[Any] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise InvalidError(f"payload: key {key!r} appears more than once in a map")
+            seen.add(key)
+    return out
+
+
 def decode_map(
-    data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD, empty_ok: bool = False
+    data: bytes,
+    *,
+    max_bytes: int = DEFAULT_MAX_PAYLOAD,
+    empty_ok: bool = False,
+    nested: bool = False,
 ) -> dict[str, Any]:
-    """Decode a payload that must be a map with string keys (``b""`` gives ``{}`` if allowed)."""
+    """Decode a payload that must be a map with string keys (``b""`` gives ``{}`` if allowed).
+
+    A key repeated in the map is refused (SPEC 1), naming it; ``nested``: in the maps
+    inside it too (an admin request's ``params``), at the price of a slower decode."""
     if empty_ok and len(data) == 0:
         return {}
-    obj = decode(data, max_bytes=max_bytes)
+    if nested:
+        if len(data) > max_bytes:
+            raise TooLargeError("payload bytes", max_bytes, len(data))
+        try:
+            obj = msgpack.unpackb(
+                data, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=_no_repeats
+            )
+        except InvalidError:
+            raise
+        except msgpack.exceptions.StackError as exc:
+            raise InvalidError("payload: msgpack nested too deeply") from exc
+        except (ValueError, TypeError, msgpack.exceptions.UnpackException) as exc:
+            raise InvalidError(f"payload: not valid msgpack ({exc})") from exc
+    else:
+        obj = decode(data, max_bytes=max_bytes)
     if obj is None and empty_ok:
         return {}
     if not isinstance(obj, dict):
@@ -46,4 +90,6 @@ def decode_map(
     for key in obj:
         if not isinstance(key, str):
             raise FieldTypeError("payload key", "a string", key)
+    if not nested and _map_length(data) != len(obj):  # a repeated key: name it
+        decode_map(data, max_bytes=max_bytes, nested=True)
     return obj

@@ -9,7 +9,6 @@ The language-neutral description is ``protocol/SPEC.md``.
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,12 +49,16 @@ _INFO_KEYS = frozenset({"writer"})
 WRITER_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _PREDICT_KEYS = frozenset({"sensors", "min_seq", "outcomes", "timeout_ms"})
 _MAX_SEQ = validate.SEQ_MAX
+_REWARD_MAX = validate.REWARD_MAX
 
 
-def _reject_unknown(obj: dict[str, Any], allowed: frozenset[str], what: str) -> None:
+def reject_unknown(obj: dict[str, Any], allowed: frozenset[str], what: str) -> None:
     extra = set(obj) - allowed
     if extra:
-        raise InvalidError(f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}")
+        names = sorted(map(str, extra))
+        shown = [name if len(name) <= 64 else name[:61] + "..." for name in names[:10]]
+        more = f" and {len(names) - 10} more" if len(names) > 10 else ""
+        raise InvalidError(f"{what}: unknown field(s) {shown}{more}; allowed: {sorted(allowed)}")
 
 
 def _list_or_none(obj: dict[str, Any], field: str) -> list[Any] | None:
@@ -147,7 +150,7 @@ def parse_step(obj: dict[str, Any]) -> Step:
 
 
 def _parse_step(obj: dict[str, Any]) -> Step:
-    _reject_unknown(obj, _STEP_KEYS, "step")
+    reject_unknown(obj, _STEP_KEYS, "step")
     if "seq" not in obj:
         raise InvalidError("step: missing field 'seq'")
     seq = validate.seq_number(obj["seq"], "seq")
@@ -271,8 +274,8 @@ def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
                     seen = False
                     continue
                 t = type(v)
-                if (t is not _FLOAT and t is not _INT) or not math.isfinite(v):
-                    return None
+                if (t is not _FLOAT and t is not _INT) or not -_REWARD_MAX <= v <= _REWARD_MAX:
+                    return None  # also NaN and +-inf
             if seen:
                 values = np.array(rewards, _F64)
                 present = _shared(("all", k), lambda: np.ones(k, dtype=bool))
@@ -338,7 +341,7 @@ class Reward:
 
 
 def parse_reward(obj: dict[str, Any]) -> Reward:
-    _reject_unknown(obj, _REWARD_KEYS, "reward")
+    reject_unknown(obj, _REWARD_KEYS, "reward")
     if "channel" not in obj or "value" not in obj:
         raise InvalidError("reward: needs fields 'channel' and 'value'")
     channel = obj["channel"]
@@ -347,7 +350,7 @@ def parse_reward(obj: dict[str, Any]) -> Reward:
             raise FieldTypeError("channel", "a channel index or a non-empty name", channel)
     else:
         channel = validate.whole_number(channel, "channel", 0)
-    value = validate.finite_number(obj["value"], "value")
+    value = validate.reward_value(obj["value"], "value")
     source = obj.get("source")
     if source is not None and not isinstance(source, str):
         raise FieldTypeError("source", "a string", source)
@@ -383,7 +386,7 @@ def reward_to_wire(
 
 def parse_info(obj: dict[str, Any]) -> str | None:
     """An ``info`` request: ``{}`` or ``{writer}`` (adds that writer's feedback stream)."""
-    _reject_unknown(obj, _INFO_KEYS, "info")
+    reject_unknown(obj, _INFO_KEYS, "info")
     writer = obj.get("writer")
     if writer is not None and (not isinstance(writer, str) or not WRITER_PATTERN.fullmatch(writer)):
         raise FieldTypeError("writer", "1-64 characters of [A-Za-z0-9_.-]", writer)
@@ -401,7 +404,7 @@ class PredictRequest:
 
 
 def parse_predict(obj: dict[str, Any]) -> PredictRequest:
-    _reject_unknown(obj, _PREDICT_KEYS, "predict")
+    reject_unknown(obj, _PREDICT_KEYS, "predict")
     sensors = _list_or_none(obj, "sensors")
     min_seq = obj.get("min_seq")
     if min_seq is not None:

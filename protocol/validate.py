@@ -20,6 +20,8 @@ __all__ = [
     "binary_vector",
     "reward_vector",
     "finite_number",
+    "reward_value",
+    "REWARD_MAX",
     "whole_number",
     "SEQ_MAX",
     "seq_number",
@@ -117,12 +119,32 @@ def reward_vector(values: Any, k: int, field: str = "rewards") -> tuple[np.ndarr
             fv = _to_float(v)
         else:
             raise FieldTypeError(field, "a number or nil", v, index=i)
-        if not math.isfinite(fv):
-            got = v if isinstance(v, int) else fv  # an int only gets here by overflowing
-            raise ValueRangeError(field, "a finite number or nil", got, index=i)
+        if not math.isfinite(fv) or abs(fv) > REWARD_MAX:
+            got = v if isinstance(v, int) and not math.isfinite(fv) else fv
+            raise ValueRangeError(
+                field, f"a finite number within +-{REWARD_MAX:g} or nil", got, index=i
+            )
         out[i] = fv
         present[i] = True
     return np.array(out, dtype=np.float64), np.array(present, dtype=bool)
+
+
+#: The largest reward magnitude (SPEC 1): eq 11 moves an estimate by a rate of at most 2
+#: times the difference between the reward and it, and eq 12 sums channels, so rewards
+#: within +-1e100 keep every estimate and prediction finite, where two rewards near the
+#: float64 limit (1.7e308) of opposite sign would overflow to inf and then NaN.
+REWARD_MAX = 1e100
+
+
+def reward_value(value: Any, field: str = "value", index: int | None = None) -> float:
+    """A reward: a finite number with magnitude <= REWARD_MAX."""
+    if not _is_number(value) or isinstance(value, bool):
+        raise FieldTypeError(field, "a number", value, index=index)
+    fv = _to_float(value)
+    if not math.isfinite(fv) or abs(fv) > REWARD_MAX:
+        got = value if isinstance(value, int) and not math.isfinite(fv) else fv
+        raise ValueRangeError(field, f"a finite number within +-{REWARD_MAX:g}", got, index=index)
+    return fv
 
 
 def finite_number(value: Any, field: str) -> float:

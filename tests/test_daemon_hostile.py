@@ -87,6 +87,24 @@ BAD_STEPS = [
     ),
     ("nothing to do", codec.encode({"seq": 50}), "neither"),
     ("act on an unobserved step", codec.encode({"seq": 50, "actions": [0, 1]}), "seq"),
+    (
+        "reward beyond 1e100 (two of them near the float limit made Q inf, then NaN)",
+        codec.encode({"seq": 50, "sensors": [0.0] * M, "rewards": [1.7e308]}),
+        "rewards[0]",
+    ),
+    (
+        "a key twice (which value counts was the decoder's choice)",
+        b"\x83"
+        + codec.encode({"seq": 50, "sensors": [0.0] * M})[1:]
+        + codec.encode("seq")
+        + codec.encode(51),
+        "'seq' appears more than once",
+    ),
+    (
+        "many unknown keys (the reason names a few, not all)",
+        codec.encode({"seq": 50, **{f"k{i:03d}": 0 for i in range(300)}}),
+        "and 290 more",
+    ),
     ("deep nesting", _deep(3000), "msgpack"),
     ("oversized", codec.encode({"seq": 50, "sensors": [0.5] * 2000}), "limit"),
 ]
@@ -172,6 +190,7 @@ def test_bad_feedback_is_rejected_and_changes_nothing(small_daemon):
             {"value": 1.0},
             {"channel": 0, "value": 1.0, "source": 7},
             {"channel": 0, "value": 1.0, "extra": 1},
+            {"channel": 0, "value": -1.7e308},  # beyond +-1e100 (SPEC 1)
         ]
         with Events(s, keys.events("a")) as ev:
             for body in bad:
@@ -226,3 +245,27 @@ def test_bad_queries_get_typed_error_replies(small_daemon):
             admin(s, "test", "create", name="d", n_features=2, n_actions=2, preset="other")
         # The daemon is still up and serving.
         assert info(s, "a")["name"] == "a"
+
+
+def test_a_dense_create_too_large_to_allocate_is_refused_before_allocating(daemon):
+    """Found by an outside attack: the size was checked after the arrays were made, so
+    a dense model of 18.8 TiB (within max_features and max_actions) was an ``internal``
+    MemoryError, and one that fits in memory cost it before the refusal."""
+    import zenoh
+
+    with zenoh.open(daemon.client_config()) as s:
+        for m, n, extra in [(100_000, 256, {}), (2_000, 8, {"max_model_bytes": 10**6})]:
+            with pytest.raises(TooLargeError, match="model bytes"):
+                admin(
+                    s,
+                    "test",
+                    "create",
+                    name="huge",
+                    n_features=m,
+                    n_actions=n,
+                    params={"storage": "dense"},
+                    **extra,
+                )
+        assert admin(s, "test", "list")["instances"] == []
+    assert "MemoryError" not in daemon.log()
+    assert "instance created" not in daemon.log()

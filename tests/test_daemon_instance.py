@@ -175,7 +175,7 @@ def _map16(obj: dict) -> bytes:
 
 def test_steps_journalled_as_received_replay_like_encoded_ones(tmp_path):
     """The step intake journals a message's own bytes: every encoding a client may use
-    (nil fields, float32 values, a stream, episode ends, a map16 header, a repeated key)
+    (nil fields, float32 values, a stream, episode ends, a map16 header)
     restores to the model the in-memory instance has, and to the model of an instance
     that journals the parsed step instead."""
     rng = np.random.default_rng(3)
@@ -196,9 +196,12 @@ def test_steps_journalled_as_received_replay_like_encoded_ones(tmp_path):
             raw = msgpack.packb(wire, use_single_float=True)  # float32 on the wire
         elif kind == 4:
             raw = _map16(wire)
-        elif kind == 5:
-            head = bytes((0x80 | (len(wire) + 1),))  # "n" twice: the last one counts
-            raw = head + msgpack.packb(wire)[1:] + msgpack.packb("n") + msgpack.packb(seq)
+        elif kind == 5:  # a repeated key is refused (SPEC 1), naming it
+            head = bytes((0x80 | (len(wire) + 1),))
+            twice = head + msgpack.packb(wire)[1:] + msgpack.packb("n") + msgpack.packb(seq)
+            with pytest.raises(InvalidError, match="'n' appears more than once"):
+                codec.decode_map(twice)
+            raw = msgpack.packb(wire)
         else:
             raw = msgpack.packb(wire)
         obj = codec.decode_map(raw)

@@ -105,6 +105,19 @@ _UNCERTAINTY_START = ("paper", "zero")
 _STORAGE = ("auto", "dense", "sparse")
 #: "auto" storage keeps transition sums in a dense array up to this size.
 DENSE_LIMIT_BYTES = 32 * 2**20
+
+
+def initial_bytes(n_features: int, n_actions: int, n_rewards: int, storage: str = "auto") -> int:
+    """The bytes a new model allocates (its whole arrays and, if dense, its transition
+    sums), known before allocating them: what a service checks a ``create`` against."""
+    rows = n_features * (n_actions + 2)
+    whole = (n_features + 2 * rows + max(0, n_rewards) * rows) * 8
+    dense = rows * n_features * 8
+    if storage == "dense" or (storage == "auto" and dense <= DENSE_LIMIT_BYTES):
+        return whole + dense
+    return whole
+
+
 #: Up to this many feature-action rows, traces are updated as whole arrays.
 WHOLE_TRACE_ROWS = 65536
 
@@ -390,7 +403,7 @@ class Cartographer:
         This is how intermittent, human-given reward reaches the model between steps.
         """
         k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
-        v = validate.finite_number(value, "value")
+        v = validate.reward_value(value, "value")
         if self._whole:
             if self.acts:
                 q = self._q[k]
@@ -407,7 +420,7 @@ class Cartographer:
         :meth:`trace` (or rebuilt by :class:`fnc_service.model.history.TraceHistory`).
         With ``reward_boost`` the rate uses the occupancy as it is now."""
         k = validate.whole_number(channel, "channel", 0, self.n_rewards - 1)
-        v = validate.finite_number(value, "value")
+        v = validate.reward_value(value, "value")
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size:
             self._update_rewards(
