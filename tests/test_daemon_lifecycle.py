@@ -10,7 +10,7 @@ import threading
 import pytest
 import zenoh
 from support import steps
-from support.daemon import REPO_ROOT, start_daemon
+from support.daemon import REPO_ROOT, client_env, free_port, start_daemon
 from support.wire import admin, info, query, step_publisher, wait_for_seq, wait_until
 
 from fnc_service.model import Cartographer
@@ -74,8 +74,42 @@ def test_a_burst_of_signals_still_stops_it(daemon):
     for _ in range(200):
         daemon.proc.send_signal(signal.SIGTERM)
         daemon.proc.send_signal(signal.SIGINT)
+        daemon.proc.send_signal(signal.SIGUSR1)  # after the stop began: ignored
+        daemon.proc.send_signal(signal.SIGHUP)
     assert daemon.stop(signal.SIGTERM, timeout=20) == 0
     assert "fnc-service stopped" in daemon.log()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT, signal.SIGUSR1])
+@pytest.mark.parametrize("delay", [0.1, 0.3])
+def test_a_signal_during_start_up_is_served_once_up(tmp_path, sig, delay):
+    """A signal in the first ~0.5 s (the imports) is noted, not left its default action
+    (which killed the process with no log line): a stop signal stops it cleanly once up,
+    a SIGUSR1 snapshots once up and the daemon goes on."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fnc_service", "serve", "--data-dir", str(tmp_path / "d")]
+        + ["--listen", f"tcp/127.0.0.1:{free_port()}", "--id", "early"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=client_env(),
+    )
+    try:
+        threading.Event().wait(delay)
+        proc.send_signal(sig)
+        if sig == signal.SIGUSR1:
+            threading.Event().wait(0.2)
+            assert proc.poll() is None, "SIGUSR1 must not stop the daemon"
+            proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    assert "fnc-service stopped" in err
+    if sig == signal.SIGUSR1:
+        assert "SIGUSR1 received" in err or "signal SIGTERM received" in err
 
 
 def test_sigkill_then_restart_replays_the_journal(daemon):

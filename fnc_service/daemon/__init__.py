@@ -1,6 +1,7 @@
 """The daemon: many named instances served over Zenoh.
 
 =====================  ==========================================================
+``signals``            the entry point: stop signals and SIGUSR1 noted from the start
 ``cli``                ``fnc-service``: serve, check-config, build-kernels; exit codes
 ``config``             the validated service configuration (TOML)
 ``zenoh_config``       the Zenoh session configurations derived from it

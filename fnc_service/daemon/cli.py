@@ -50,6 +50,7 @@ import sys
 from pathlib import Path
 
 from fnc_service import __version__
+from fnc_service.daemon import signals
 from fnc_service.daemon.config import ConfigError, SessionOpenError, load_config
 from fnc_service.daemon.logs import setup_logging
 from fnc_service.storage.datadir import DataDirError, DataDirLocked
@@ -70,8 +71,7 @@ __all__ = [
 
 log = logging.getLogger("fnc_service.daemon.cli")
 
-#: Signals that stop the daemon cleanly (final snapshots, exit 0); SIGUSR1 snapshots.
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
+STOP_SIGNALS = signals.STOP_SIGNALS  # stop cleanly (final snapshots, exit 0)
 
 EXIT_OK = 0
 EXIT_TRANSIENT = 1
@@ -137,20 +137,11 @@ def _serve(args: argparse.Namespace) -> int:
         mode=args.mode,
         metrics=args.metrics,
     )
-    received: list[int] = []
-    snapshot_requests: list[int] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        # No locks here (so no threading.Event.set): a handler interrupts whatever the
-        # main thread runs, including an Event's own lock or a handler taking it for an
-        # earlier signal, and a second signal in that window would deadlock the daemon.
-        received.append(signum)
-
-    # Installed before start so a signal during start-up still stops cleanly (and a
-    # SIGUSR1 then is served once the instances are up).
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, on_signal)
-    signal.signal(signal.SIGUSR1, lambda signum, _frame: snapshot_requests.append(signum))
+    # Installed before start (by the entry point, before the imports, when it is
+    # fnc_service.daemon.signals.main) so a signal during start-up still stops cleanly,
+    # and a SIGUSR1 then is served once the instances are up.
+    signals.install()
+    received, snapshot_requests = signals.received, signals.snapshot_requests
     raise_open_file_limit()
     log_kernel_path()
     svc = Service(cfg)
@@ -181,12 +172,7 @@ def _serve(args: argparse.Namespace) -> int:
                 log.info("SIGUSR1: snapshots written count=%d", len(done))
         log.info("signal %s received", signal.Signals(received[0]).name)
     finally:
-        # Stopping now: later stop signals change nothing (the handler only noted them).
-        # Ignored rather than handled, because at exit Python puts the default action
-        # back on handled signals, and one more SIGTERM of a burst would then kill the
-        # process during its last milliseconds (exit -15 instead of 0).
-        for sig in STOP_SIGNALS:
-            signal.signal(sig, signal.SIG_IGN)
+        signals.ignore()  # stopping: later signals change nothing (see the module)
         signal.set_wakeup_fd(previous_wakeup)
         os.close(wake_r)
         os.close(wake_w)
