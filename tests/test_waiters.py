@@ -124,3 +124,30 @@ def test_steps_racing_parks_from_many_threads_answer_every_query_once(world):
     w.wait_for(lambda: len(w.answered) == len(names) * per)
     assert sorted(a[:2] for a in w.answered) == sorted((n, s) for n in names for s in range(per))
     assert not w.expired and len(waiters) == 0
+
+
+def test_release_answers_what_its_answer_refuses_and_parks_the_rest_again(world):
+    w, waiters = world
+    _park(waiters, "a", 50)
+    _park(waiters, "a", 60)
+    _park(waiters, "b", 50)
+    gone = {"a"}  # "a" was deleted: answer() refuses its queries (the service's not_found)
+    real_answer = w.answer
+
+    def answer(p: Parked) -> bool:
+        if p.name in gone:
+            with w.done:
+                w.answered.append((p.name, p.min_seq, "refused"))
+                w.done.notify_all()
+            return True
+        return real_answer(p)
+
+    waiters._answer = answer
+    waiters.release("a")
+    assert sorted(w.answered) == [("a", 50, "refused"), ("a", 60, "refused")]
+    assert waiters.parked("a") == 0 and len(waiters) == 1  # the slots are free at once
+    waiters.release("b")  # not deleted: looked at, not ready, parked again
+    assert waiters.parked("b") == 1 and len(w.answered) == 2
+    w.seq["b"] = 50
+    waiters.notify("b", 50)
+    assert w.answered[-1][:2] == ("b", 50) and len(waiters) == 0

@@ -135,9 +135,10 @@ _STEP_TAG = msgpack.packb("t") + msgpack.packb("step")
 def _step_record(step: messages.Step, raw: bytes | None) -> dict | tuple[bytes, int]:
     """The journal record of an accepted step: ``{"t": "step", **the message}``.
 
-    From ``raw``, the message's own bytes (a map of at most 14 fields: every step map the
-    parser accepts, unless it repeats keys), the record is those bytes with one field
-    put in front, with no encoding (``(bytes, seq)``); otherwise the map to encode.
+    From ``raw``, the message's own bytes (a fixmap of at most 14 fields: every step map
+    the parser accepts, written by a usual encoder; keys are never repeated, which the
+    decoder refuses), the record is those bytes with one field put in front, with no
+    encoding (``(bytes, seq)``); otherwise the map to encode.
     Replay reads both alike: nil fields count as absent, as in a message (SPEC 1)."""
     if raw and 0x81 <= raw[0] <= 0x8E:  # fixmap of 1..14 fields
         return bytes((raw[0] + 1,)) + _STEP_TAG + raw[1:], step.seq

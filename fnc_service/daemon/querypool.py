@@ -108,6 +108,9 @@ class QueryPool:
                 job()
             except Exception:  # a job reports its own errors; this is a bug
                 log.exception("query job failed")
+            # Not kept until the next job: a finished job may still hold a zenoh.Query,
+            # whose final reply goes out only when the last reference to it does.
+            job = None  # type: ignore[assignment]
             with self._cond:
                 n = self._running[key] - 1
                 if n:

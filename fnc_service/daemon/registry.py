@@ -249,6 +249,18 @@ class Registry:
         if need > soft:
             raise DescriptorBudgetError(soft, need, count)
 
+    def _check_size(self, spec: InstanceSpec, size: int) -> None:
+        """TooLargeError if a new instance of ``size`` bytes would pass its own limit or
+        ``limits.max_model_bytes`` (lock held)."""
+        used = sum(int(i.model.nbytes) for i in self._instances.values())
+        used += sum(self._creating.values())
+        limit = self.config.limits.max_model_bytes
+        if used + size > limit:
+            raise TooLargeError("total model bytes", limit, used + size)
+        own = self.instance_budget(spec)
+        if own is not None and size > own:
+            raise TooLargeError(f"model bytes of instance {spec.name!r}", own, size)
+
     def instance_budget(self, spec: InstanceSpec) -> int | None:
         """An instance's own memory limit: the lower of its ``max_model_bytes`` and
         ``limits.max_instance_model_bytes`` (None: neither is set)."""
@@ -338,26 +350,33 @@ class Registry:
     def _create(self, spec: InstanceSpec, model: Any = None, meta: dict | None = None) -> Instance:
         """The name's lock held."""
         from fnc_service.daemon.instance import build_model
+        from fnc_service.model.cartographer import initial_bytes
 
         name = spec.name
         with self._lock:
             self._check_name_free(name)
             self._check_limits(spec)
         self._check_descriptors()
+        if model is None:  # the size it will allocate, before allocating it
+            params = spec.params or {}
+            storage = params.get("storage", "auto")
+            with self._lock:
+                self._check_size(
+                    spec,
+                    initial_bytes(
+                        spec.n_features,
+                        spec.n_actions,
+                        spec.n_rewards,
+                        storage if storage in ("auto", "dense", "sparse") else "auto",
+                    ),
+                )
         # Build once in memory first: bad params and the memory limit fail before
         # anything is written to disk.
         probe = build_model(spec) if model is None else model
         size = int(probe.nbytes)
         with self._lock:  # again: other names may have been created meanwhile
             self._check_limits(spec)
-            used = sum(int(i.model.nbytes) for i in self._instances.values())
-            used += sum(self._creating.values())
-            limit = self.config.limits.max_model_bytes
-            if used + size > limit:
-                raise TooLargeError("total model bytes", limit, used + size)
-            own = self.instance_budget(spec)
-            if own is not None and size > own:
-                raise TooLargeError(f"model bytes of instance {name!r}", own, size)
+            self._check_size(spec, size)
             self._creating[name] = size
         try:
             store = self._store(name)

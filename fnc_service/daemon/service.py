@@ -236,7 +236,10 @@ class Service:
 
     def _on_change(self, name: str, present: bool) -> None:
         """Make the instance's token match what the registry serves *now* (``present``
-        is the caller's view, which a later change of the same name may have overtaken)."""
+        is the caller's view, which a later change of the same name may have overtaken).
+        Predicts parked on the name are looked at again (those of a deleted instance are
+        answered ``not_found`` now)."""
+        self.waiters.release(name)
         front = self._front
         if front is None or not self._serving:
             return
@@ -599,17 +602,21 @@ class Service:
         return False
 
     def _answer_parked(self, p: Parked) -> bool:
-        """Waiter thread: True once the query's answer is handed to the query pool."""
-        try:
-            inst = self.registry.get(p.name)
-            if inst is not p.extra.get("instance", inst):
-                # Deleted (and perhaps created anew) while the predict waited: the step it
-                # waits for would be another instance's.
-                raise NotFoundError(
+        """Waiter thread, a step's or a delete's: True once the query's answer is handed
+        to the query pool (or given)."""
+        inst = self.registry.peek(p.name)
+        if inst is None or inst is not p.extra.get("instance", inst):
+            # Deleted (and perhaps created anew) while the predict waited: the step it
+            # waits for would be another instance's. (An error made here, not raised: a
+            # traceback kept by the answer job would keep its frames' objects alive
+            # through f_back, e.g. the admin query of a delete, whose final reply Zenoh
+            # sends only when it is dropped.)
+            self._finish_parked(
+                p,
+                NotFoundError(
                     f"instance {p.name!r} was deleted while the predict waited for step {p.min_seq}"
-                )
-        except NotFoundError as exc:
-            self._finish_parked(p, exc)
+                ),
+            )
             return True
         if not inst.seq_reached(p.min_seq):
             return False
@@ -633,7 +640,7 @@ class Service:
             inst = self.registry.get(p.name)
             exc: FncError = _not_ready(inst, p.min_seq)
         except NotFoundError as nf:
-            exc = nf
+            exc = nf.with_traceback(None)  # (see _answer_parked)
         self._finish_parked(p, exc)
 
     def _finish_parked(self, p: Parked, exc: FncError) -> None:
@@ -772,7 +779,7 @@ class Service:
                     limit,
                     len(payload),
                 )
-            obj = codec.decode_map(payload, max_bytes=limit, empty_ok=True)
+            obj = codec.decode_map(payload, max_bytes=limit, empty_ok=True, nested=True)
             body = codec.encode(handler(obj))
             if len(body) > limit:  # e.g. the export of a big model (SPEC 8.1, 11)
                 raise TooLargeError(
@@ -993,9 +1000,7 @@ def _not_ready(inst: Any, min_seq: int) -> NotReadyError:
 
 
 def _only(obj: dict, allowed: set[str], what: str) -> None:
-    extra = set(obj) - allowed
-    if extra:
-        raise InvalidError(f"{what}: unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}")
+    messages.reject_unknown(obj, frozenset(allowed), what)
 
 
 def _undeclare(entity: Any) -> None:

@@ -153,6 +153,26 @@ class Waiters:
         if ready:
             self._settle(ready, [], closing=False)
 
+    def release(self, name: str) -> None:
+        """Look again, now, at every query parked on ``name`` whatever its ``min_seq``
+        (the instance was deleted or replaced: ``answer`` refuses those that waited for
+        the old one, and the rest are parked again), so that a delete frees its waiters'
+        slots at once instead of at their deadlines."""
+        with self._cond:
+            if self._closing:
+                return
+            heap = self._by_name.get(name)
+            if not heap:
+                return
+            taken = []
+            for _, _, p in heap:
+                if p.state == 0:
+                    self._take(p)
+                    taken.append(p)
+            self._fix_head(name)
+        if taken:
+            self._settle(taken, [], closing=False)
+
     def _fix_head(self, name: str) -> None:
         # Lock held: drop stale entries from the top; keep _head true.
         heap = self._by_name.get(name)
