@@ -203,6 +203,27 @@ def test_import_refusals_name_what_is_wrong_and_create_nothing(daemon):
         meta["instance"]["counters"]["steps"] = -1
         with pytest.raises(InvalidError, match="meta.counters"):
             admin.import_("newone", export.encode(blob, meta["instance"], name="src"))
+        meta["instance"]["counters"]["steps"] = 20
+        # trace-history mutations an outside attack got through (the at_seq rewards of
+        # the copy then differed from the source's): each refused, naming it
+        history = meta["instance"]["trace_history"]
+        seqs = np.frombuffer(history["blocks"][0][1], np.int64)
+
+        def with_seqs(new: np.ndarray) -> dict:
+            h = {**history, "blocks": [list(b) for b in history["blocks"]]}
+            h["blocks"][0][1] = new.astype(np.int64).tobytes()
+            return {**meta["instance"], "trace_history": h}
+
+        mutations = [
+            (with_seqs(seqs - seqs[0] - 1), "seqs not increasing from 0"),  # starts at -1
+            (with_seqs(np.r_[seqs[:1], seqs[:-1]]), "seqs not increasing"),  # a repeat
+            (with_seqs(seqs[::-1].copy()), "seqs not increasing"),
+            ({**meta["instance"], "trace_history": {**history, "next": -1}}, "next/base"),
+            ({**meta["instance"], "last_seq": int(seqs[-1]) - 1}, "after meta.last_seq"),
+        ]
+        for bad_meta, words in mutations:
+            with pytest.raises(InvalidError, match=words):
+                admin.import_("newone", export.encode(blob, bad_meta, name="src"))
         assert admin.list() == before_list
         assert instance_dirs(daemon.data_dir) == before_dirs
         # and the good one still imports

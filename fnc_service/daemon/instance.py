@@ -336,6 +336,11 @@ class Instance(Feedback):
                 inst.history.load_state(meta["trace_history"])
             except (ValueError, TypeError, KeyError, IndexError) as exc:
                 raise SnapshotError(f"meta.trace_history: {exc}") from exc
+            newest = inst.history.newest()
+            if newest is not None and (last_seq is None or newest > last_seq):
+                raise SnapshotError(
+                    f"meta.trace_history: step {newest} recorded, after meta.last_seq {last_seq!r}"
+                )
 
     def _restore_streams(self, meta: dict) -> None:
         writer, next_n = meta.get("writer"), meta.get("next_n", 0)

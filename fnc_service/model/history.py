@@ -203,6 +203,15 @@ class TraceHistory:
         )
 
     # ----------------------------------------------------------------- lookup
+    def newest(self) -> int | None:
+        """The newest seq recorded (None: nothing recorded)."""
+        if self._pending:
+            return self._pending[-1][0]
+        for b in reversed(self._blocks):
+            if b.seqs.size:
+                return int(b.seqs[-1])
+        return None
+
     def oldest(self) -> int | None:
         """The oldest seq that :meth:`trace_at` can answer (None: nothing recorded)."""
         if self._blocks:
@@ -371,8 +380,25 @@ class TraceHistory:
                 blocks.append(block)
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise ValueError(f"trace history malformed: {exc}") from None
-        if type(nxt) is not int or base[0].size != base[1].size:
+        if type(nxt) is not int or nxt < 0 or base[0].size != base[1].size:
             raise ValueError("trace history malformed: next/base")
+        # The blocks are consecutive steps, their seqs non-negative and increasing (the
+        # index maps each seq to one step), all before `next`.
+        last_seq, end = -1, None
+        for b in blocks:
+            seqs = b.seqs
+            if b.first < 0 or (end is not None and b.first != end):
+                raise ValueError("trace history malformed: blocks not consecutive")
+            if seqs.size and (seqs[0] <= last_seq or np.any(np.diff(seqs) <= 0)):
+                raise ValueError("trace history malformed: seqs not increasing from 0")
+            if np.any(np.diff(b.indptr) < 0) or (b.indptr.size and b.indptr[0] != 0):
+                raise ValueError("trace history malformed: a block's offsets")
+            if b.feats.size and (b.feats.min() < 0 or b.feats.max() >= self.m):
+                raise ValueError("trace history malformed: a feature index out of range")
+            last_seq = int(seqs[-1]) if seqs.size else last_seq
+            end = b.first + b.count
+        if end is not None and end > nxt:
+            raise ValueError("trace history malformed: next before the last block's end")
         reset_next = state.get("reset_next", False) if isinstance(state, dict) else False
         if type(reset_next) is not bool:
             raise ValueError("trace history malformed: reset_next")
