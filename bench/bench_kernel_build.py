@@ -64,10 +64,10 @@ if variant == "c":
         out = np.zeros((n2, s.shape[0]))
         ck.outcomes_dense(out, td, occ, s, othr, n2)
         return out
-    def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
-        unc, rewards = np.zeros(n2), np.zeros(n2)
+    def unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2):
+        unc[:] = 0.0
+        rewards[:] = 0.0
         ck.unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2)
-        return unc, rewards
     kernels._model = types.SimpleNamespace(  # what kernels.model_table() hands the model
         transitions_dense=ck.transitions_dense, rewards_whole=ck.rewards_whole,
         act_whole=ck.act_whole, outcomes_dense=outcomes_dense, unc_rewards=unc_rewards)

@@ -515,9 +515,8 @@ class Cartographer:
         out = self._t.outcomes(s, self._othr, self._occ, n2) if outcomes else None
         zero_u = self.acts == 0 and self._zero_u0
         if self._pk is not None:
-            unc, rewards = self._pk.unc_rewards(
-                self._occ, s, self._q, self._max_rewards, zero_u, n2
-            )
+            unc, rewards = np.empty(n2), np.empty(n2)
+            self._pk.unc_rewards(unc, rewards, self._occ, s, self._q, self._max_rewards, zero_u, n2)
         else:
             unc, rewards = self._unc_rewards_np(s, zero_u)
         for arr in (out, rewards, unc):

@@ -38,6 +38,9 @@ read 0.0 there), which keeps ``to_coo`` equal to that of a dense table fed the s
 
 from __future__ import annotations
 
+import mmap
+import sys
+
 import numpy as np
 
 from fnc_service.model import kernels
@@ -235,6 +238,10 @@ class SparseTransitions:
         self._promote = max(1, int(np.ceil(dense_fill * self.n_cols)))
         self._slot = np.full(self.n_rows, -1, dtype=_I64)
         self._pool = np.zeros((0, self.n_cols), dtype=_F64)
+        # the pool's address space, reserved on its first growth when it can be (_reserve):
+        # the pool then grows in place, with neither copies nor zero-filling, on huge pages
+        self._pool_map: mmap.mmap | None = None
+        self._pool_tried = False
         # kernel path: a full row's lower bound on its entries (0: none) and its updates
         # since the bound was taken; a row whose increments all round away is skipped
         # (transition_kernels' module doc). Derived data: never saved, rebuilt as rows fill.
@@ -353,14 +360,12 @@ class SparseTransitions:
     def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None:
         """:meth:`add_outer_where` for arguments known to be right (the model's own
         contiguous float64 arrays, values >= 0, ``thr`` a float >= 0): no checks."""
-        if not self._numba or self.n_rows * self.n_cols > CHUNK_WORK:
-            # numpy, or possibly a large product: select here, add in slices (same bits:
-            # the kernel below selects the same rows and columns, then adds the same way)
+        if not self._numba:
+            # select here, add in slices (same bits: the kernel below selects the same
+            # rows and columns, then adds the same way)
             rows, cols = np.flatnonzero(x > thr), np.flatnonzero(s > thr)
-            empty = not (rows.shape[0] and cols.shape[0])
-            if self._numba or not empty:  # the clock advances as on each path before
+            if rows.shape[0] and cols.shape[0]:
                 self._clock += 1
-            if not empty:
                 self._add_rows_sliced(rows, x[rows], cols, s[cols])
             return
         if self._scratch is None:
@@ -375,6 +380,8 @@ class SparseTransitions:
         self._clock += 1
         a = 0
         while a >= 0:
+            # the kernel selects, and adds when the selection is at most CHUNK_WORK entry
+            # updates (one call, the usual case); a larger one it leaves to the slices
             a = self._kn.add_outer_where_kernel(
                 self._start,
                 self._length,
@@ -400,7 +407,12 @@ class SparseTransitions:
                 self._csize,
                 self._fhead,
                 self._lb,
+                CHUNK_WORK,
             )
+            if a == -2:
+                n_r, n_c = int(info[0]), int(info[1])
+                self._add_rows_sliced(rows[:n_r], xs[:n_r], cols[:n_c], svals[:n_c])
+                return
             if a >= 0:
                 self._make_room(rows[a : info[0]], int(info[1]))
 
@@ -651,8 +663,26 @@ class SparseTransitions:
         used = int(self._st[3])
         if used + n_dense > have:
             size = max(used + n_dense, have + (have >> 2), 16)
-            # realloc; the rows added are zeros (ndarray.resize fills with zeros)
-            _grow(self._pool, size)
+            if self._pool_map is None and not self._pool_tried:
+                self._pool_tried = True
+                self._pool_map = _reserve(self.n_rows * self.n_cols * 8)
+                if self._pool_map is not None:
+                    old = self._pool
+                    self._pool = self._pool_rows(have)
+                    self._pool[:] = old
+            if self._pool_map is not None:
+                # every row is dense at most once: n_rows rows are the most ever needed
+                self._pool = self._pool_rows(min(size, self.n_rows))
+            else:
+                # realloc; the rows added are zeros (ndarray.resize fills with zeros)
+                _grow(self._pool, size)
+
+    def _pool_rows(self, n: int) -> np.ndarray:
+        """The first ``n`` rows of the pool's reserved mapping (never-touched pages read
+        as zeros, so rows not handed out yet are zeros, as ``resize`` would make them)."""
+        return np.frombuffer(self._pool_map, dtype=_F64, count=n * self.n_cols).reshape(
+            n, self.n_cols
+        )
 
     def _compact(self) -> None:
         # every hole closes, free blocks included
@@ -783,6 +813,49 @@ def _grow(a: np.ndarray, n: int) -> None:
     while have < n:
         have = min(n, have + step)
         a.resize((have, *a.shape[1:]), refcheck=False)
+
+
+#: A pool of at least this many bytes (n_rows x n_cols float64, every row dense) is reserved
+#: at once as address space (``_reserve``); a smaller one grows with ``resize``.
+RESERVE_MIN_BYTES = 4 << 20
+#: ... and of at most this many (address space only: pages are mapped as rows are used).
+RESERVE_MAX_BYTES = 1 << 40
+_MAP_NORESERVE = 0x4000  # <sys/mman.h> on Linux (Python's mmap module does not name it)
+
+
+def _reserve(n_bytes: int) -> mmap.mmap | None:
+    """An anonymous, zero, private mapping of ``n_bytes`` advised to use transparent huge
+    pages, or None where that cannot be had (then the pool grows with ``resize``).
+
+    Why: the dense rows of the pool are most of a long trace's table (77 of 92 MB on the
+    compat trace at 10,000 steps) and each step reads ~120 of them at scattered places;
+    on 4 KiB pages nearly every row read is also a TLB miss. numpy advises huge pages
+    for the arrays it allocates but not for those ``resize`` reallocates, and a
+    reallocation that moves the data splits huge pages anyway. A reservation made once
+    never moves: pages are mapped (zeros, 2 MiB at a time where the kernel can) only as
+    rows are written, so memory use is that of the rows handed out, as before.
+
+    Linux only (``MAP_NORESERVE``: the address space is not charged as memory); not
+    with an address-space limit (``RLIMIT_AS``), which the reservation would use up.
+    """
+    if not (RESERVE_MIN_BYTES <= n_bytes <= RESERVE_MAX_BYTES) or not sys.platform.startswith(
+        "linux"
+    ):
+        return None
+    try:
+        import resource
+
+        if resource.getrlimit(resource.RLIMIT_AS)[0] != resource.RLIM_INFINITY:
+            return None
+        flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE
+        mm = mmap.mmap(-1, n_bytes, flags=flags, prot=mmap.PROT_READ | mmap.PROT_WRITE)
+    except (ImportError, OSError, ValueError, OverflowError):
+        return None
+    try:
+        mm.madvise(mmap.MADV_HUGEPAGE)
+    except (AttributeError, OSError):
+        pass  # still reserved: the pool grows in place, on 4 KiB pages
+    return mm
 
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -138,17 +138,21 @@ def outcomes_dense(td, occ, s, othr, n2):
 
 
 @njit(cache=True, error_model="numpy")
-def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
-    """Uncertainties (eq 9-10) and rewards (eq 12, or the max form) over features s_i > 0.
+def unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2):
+    """Uncertainties (eq 9-10) and rewards (eq 12, or the max form) over features s_i > 0,
+    written into ``unc`` and ``rewards`` (n2 each; every entry is written).
 
     The same operations in the same order as Cartographer._unc_rewards_np: maxima over
     the active features in index order (ties keep the earlier), sums over them
     sequentially from the first, the channel sum sequentially from channel 0.
+    The output arrays come from the caller: a compiled function returning new arrays
+    costs ~3 us a call in boxing them (measured on the AOT module).
     """
     m = s.shape[0]
     k_n = q.shape[0]
-    unc = np.zeros(n2)
-    rewards = np.zeros(n2)
+    for j in range(n2):
+        unc[j] = 0.0
+        rewards[j] = 0.0
     acc = np.zeros((n2, k_n))
     n_act = 0
     total = 0.0
@@ -172,7 +176,7 @@ def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
                 elif not max_rewards:
                     acc[j, k] += v
     if n_act == 0 or k_n == 0:
-        return unc, rewards
+        return
     for j in range(n2):
         for k in range(k_n):
             if max_rewards:
@@ -182,4 +186,3 @@ def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
             else:
                 v = acc[j, k] / total
             rewards[j] = v if k == 0 else rewards[j] + v
-    return unc, rewards

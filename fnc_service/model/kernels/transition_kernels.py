@@ -38,6 +38,10 @@ from numba.extending import intrinsic
 TWO54 = 18014398509481984.0
 #: A full row's lower bound is taken again after this many updates of the row
 LB_REFRESH = 32
+#: Rows ahead of the one worked on that the outcome prediction asks for (into L2)
+MAX_AHEAD = 2
+#: Rows ahead of the one worked on that add_outer asks for
+ADD_AHEAD = 2
 
 __all__ = [
     "room_kernel",
@@ -50,10 +54,9 @@ __all__ = [
 ]
 
 
-@intrinsic
-def _prefetch(typingctx, arr, idx):
-    """Hint the CPU to load ``arr[idx]``'s cache line (llvm.prefetch; never faults)."""
-    sig = types.void(arr, idx)
+def _prefetch_codegen(locality: int):
+    """llvm.prefetch of ``arr[idx]``'s cache line: a read, temporal ``locality`` 0-3, data
+    cache (x86: 3 is prefetcht0, into L1; 2 is prefetcht1, into L2). Never faults."""
 
     def codegen(context, builder, signature, args):
         ary = context.make_array(signature.args[0])(context, builder, args[0])
@@ -62,11 +65,28 @@ def _prefetch(typingctx, arr, idx):
             builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), "llvm.prefetch"
         )
         ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
-        # read, high temporal locality, data cache
-        builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        const = [ir.Constant(i32, 0), ir.Constant(i32, locality), ir.Constant(i32, 1)]
+        builder.call(fn, [ptr, *const])
         return context.get_dummy_value()
 
-    return sig, codegen
+    return codegen
+
+
+# Two intrinsics, each its own function: numba keys an intrinsic by its function's name,
+# so one factory making both would compile the second as the first.
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """Hint the CPU to load ``arr[idx]``'s cache line into L1, for the few lines a step is
+    about to use."""
+    return types.void(arr, idx), _prefetch_codegen(3)
+
+
+@intrinsic
+def _prefetch_l2(typingctx, arr, idx):
+    """Hint the CPU to load ``arr[idx]``'s cache line into L2 (not L1), for streams: a
+    whole row asked for into the 32 KiB L1 evicts itself before it is read (measured on
+    the compat trace's predict, module doc)."""
+    return types.void(arr, idx), _prefetch_codegen(2)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -78,6 +98,14 @@ def _prefetch_row(acols, avals, s, ln):
         _prefetch(acols, s + z)
     for z in range(0, ln, 8):
         _prefetch(avals, s + z)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_row_l2(acols, avals, s, ln):
+    for z in range(0, ln, 32):  # 2-byte columns: 32 a line (4-byte: 16, every other line)
+        _prefetch_l2(acols, s + z)
+    for z in range(0, ln, 8):
+        _prefetch_l2(avals, s + z)
 
 
 @njit(cache=True, error_model="numpy")
@@ -197,6 +225,23 @@ def _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead
     return sl
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_add_row(rows, xs, a, smax, lb, slot, start, length, acols, avals, flat, cols, n_cols):
+    """Ask for what add_outer will touch in row ``rows[a]``: nothing if it will be
+    skipped, a sparse row whole, a dense row's cells of ``cols`` only."""
+    r = rows[a]
+    b = lb[r, 0]
+    if b > 0.0 and (xs[a] * smax) * TWO54 < b:
+        return  # that row will be skipped: nothing to fetch
+    sl = slot[r]
+    if sl < 0:
+        _prefetch_row(acols, avals, start[r], length[r])
+    else:
+        base = sl * n_cols
+        for c in range(cols.shape[0]):
+            _prefetch(flat, base + cols[c])
+
+
 @njit(cache=True, error_model="numpy")
 def _add_rows(
     start,
@@ -239,7 +284,27 @@ def _add_rows(
     for b in range(n_c):
         if svals[b] > smax:
             smax = svals[b]
+    for a in range(a0, min(a0 + ADD_AHEAD, n_r)):
+        _prefetch_add_row(
+            rows, xs, a, smax, lb, slot, start, length, acols, avals, flat, cols, n_cols
+        )
     for a in range(a0, n_r):
+        if a + ADD_AHEAD < n_r:
+            _prefetch_add_row(
+                rows,
+                xs,
+                a + ADD_AHEAD,
+                smax,
+                lb,
+                slot,
+                start,
+                length,
+                acols,
+                avals,
+                flat,
+                cols,
+                n_cols,
+            )
         r = rows[a]
         xa = xs[a]
         bound = lb[r, 0]
@@ -255,17 +320,6 @@ def _add_rows(
                 free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]
             ):
                 return a
-        if a + 2 < n_r:
-            r2 = rows[a + 2]
-            sl2 = slot[r2]
-            b2 = lb[r2, 0]
-            if b2 > 0.0 and (xs[a + 2] * smax) * TWO54 < b2:
-                pass  # that row will be skipped: nothing to fetch
-            elif sl2 < 0:
-                _prefetch_row(acols, avals, start[r2], length[r2])
-            else:  # only the cells this call adds to, not the whole dense row
-                for b in range(n_c):
-                    _prefetch(flat, sl2 * n_cols + cols[b])
         sl = slot[r]
         if sl < 0 and length[r] >= promote:
             sl = _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead)
@@ -463,12 +517,15 @@ def add_outer_where_kernel(
     csize,
     fhead,
     lb,
+    max_work,
 ):
     """add_outer over the rows with x[r] > thr and the columns with s[k] > thr (thr >= 0).
 
     ``rows, xs, cols, svals`` are scratch of n_rows / n_cols; ``info`` gets the number of
     rows and columns selected. Returns as add_outer_kernel; the selection is the same on
-    a repeated call (x and s are not changed).
+    a repeated call (x and s are not changed). A selection of more than ``max_work``
+    entry updates is not added: -2 is returned, and the caller adds the selection left
+    in the scratch in slices (the kernels hold the GIL).
     """
     n_c = _select_above(s, thr, cols, svals)
     n_r = _select_above(x, thr, rows, xs) if n_c else 0
@@ -476,6 +533,8 @@ def add_outer_where_kernel(
     info[1] = n_c
     if n_r == 0:
         return -1
+    if n_r * n_c > max_work:
+        return -2
     return _add_rows(
         start,
         length,
@@ -541,42 +600,49 @@ def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense
     n_f = feats.shape[0]
     n_cols = out.shape[1]
     flat = dense.reshape(-1)
-    for n in range(-1, n_f):
-        # The rows lie scattered over the arena and the pool and are mostly cold (a
-        # feature's rows were last read when it was last active): ask for all rows of
-        # the next feature while this one is worked on (measured 1.4x over asking for
-        # the next row only on the compat trace).
-        if n + 1 < n_f:
-            base = feats[n + 1] * n_a2
-            for j in range(n_a2):
-                sl = slot[base + j]
-                if sl < 0:
-                    _prefetch_row(acols, avals, start[base + j], length[base + j])
-                else:
-                    for z in range(sl * n_cols, (sl + 1) * n_cols, 8):
-                        _prefetch(flat, z)
-        if n < 0:
+    oflat = out.reshape(-1)
+    n_rows = n_f * n_a2
+    # The rows lie scattered over the arena and the pool and are mostly cold (a feature's
+    # rows were last read when it was last active): row q + MAX_AHEAD is asked for, into
+    # L2, while row q is worked on (module doc: measured 1.5x over asking for a whole
+    # feature's rows at once into L1).
+    for q in range(-MAX_AHEAD, n_rows):
+        qa = q + MAX_AHEAD
+        if qa < n_rows:
+            fa = qa // n_a2
+            r2 = feats[fa] * n_a2 + (qa - fa * n_a2)
+            sl2 = slot[r2]
+            if sl2 < 0:
+                _prefetch_row_l2(acols, avals, start[r2], length[r2])
+            else:
+                for z in range(sl2 * n_cols, (sl2 + 1) * n_cols, 8):
+                    _prefetch_l2(flat, z)
+        if q < 0:
             continue
+        n = q // n_a2
+        j = q - n * n_a2
         i = feats[n]
         w = weights[n]
-        for j in range(n_a2):
-            r = i * n_a2 + j
-            d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
-            sl = slot[r]
-            if sl >= 0:
-                for k in range(n_cols):
-                    t = w * (dense[sl, k] * d)
-                    o = out[j, k]
-                    out[j, k] = t if t > o else o
-                continue
-            s = np.uint64(start[r])
-            for u in range(length[r]):
-                p = s + np.uint64(u)
-                k = acols[p]
-                t = w * (avals[p] * d)
-                # a select, not a branch: which of the two wins is a coin toss (2x faster)
-                o = out[j, k]
-                out[j, k] = t if t > o else o
+        r = i * n_a2 + j
+        d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
+        sl = slot[r]
+        ob = np.uint64(j * n_cols)
+        if sl >= 0:
+            base = np.uint64(sl * n_cols)
+            for k in range(n_cols):
+                uk = np.uint64(k)
+                t = w * (flat[base + uk] * d)
+                o = oflat[ob + uk]
+                oflat[ob + uk] = t if t > o else o
+            continue
+        s = np.uint64(start[r])
+        for u in range(length[r]):
+            p = s + np.uint64(u)
+            uk = ob + np.uint64(acols[p])
+            t = w * (avals[p] * d)
+            # a select, not a branch: which of the two wins is a coin toss (2x faster)
+            o = oflat[uk]
+            oflat[uk] = t if t > o else o
 
 
 @njit(cache=True, error_model="numpy")
