@@ -64,13 +64,17 @@ if variant == "c":
         out = np.zeros((n2, s.shape[0]))
         ck.outcomes_dense(out, td, occ, s, othr, n2)
         return out
+    def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
+        ck.act_whole(x, f, a, n2, gr, floor, occ)
+        return -1  # no list of rows: the next observation scans X itself
+
     def unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2):
         unc[:] = 0.0
         rewards[:] = 0.0
         ck.unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2)
     kernels._model = types.SimpleNamespace(  # what kernels.model_table() hands the model
         transitions_dense=ck.transitions_dense, rewards_whole=ck.rewards_whole,
-        act_whole=ck.act_whole, outcomes_dense=outcomes_dense, unc_rewards=unc_rewards)
+        act_whole=act_whole, outcomes_dense=outcomes_dense, unc_rewards=unc_rewards)
 z = np.load(trace_file)
 trace = {k: z[k] for k in z.files}
 trace.update(m=int(trace["m"]), n=int(trace["n"]), k=int(trace["k"]))

@@ -84,7 +84,13 @@ class TransitionStore(Protocol):
     def __init__(self, n_rows: int, n_cols: int) -> None: ...
 
     def add_outer(self, rows: Any, xs: Any, cols: Any, svals: Any) -> None: ...
-    def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None: ...
+    def add_outer_where_valid(
+        self,
+        x: np.ndarray,
+        s: np.ndarray,
+        thr: float,
+        selected: tuple[np.ndarray, np.ndarray, int] | None = None,
+    ) -> None: ...
     def outcomes(self, s: np.ndarray, thr: float, occ: np.ndarray, n2: int) -> np.ndarray: ...
     def growth_bytes(self, rows: np.ndarray, n_c: int) -> int: ...
     def to_csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
@@ -220,6 +226,13 @@ class Cartographer:
         # updates on the whole-array path.
         self._pk = kernels.model_table()
         self._k = self._pk if self._whole else None
+        # The compiled act lists the rows of X > transition_threshold (ascending) and their
+        # values here, for the next observation's eq 7: (rows, values, count), the count
+        # -1 while unknown (no act yet on this object, or X changed otherwise).
+        self._sel: tuple[np.ndarray, np.ndarray, int] | None = None
+        if self._k is not None:
+            # two lists, used in turn: each act reads the one the previous act made
+            self._sel_bufs = [(np.empty(rows, dtype=np.int64), np.empty(rows)) for _ in "ab"]
         self.steps = 0  # observations so far
         self.acts = 0  # actions so far
 
@@ -355,7 +368,7 @@ class Cartographer:
             return  # X is all zeros before the first act
         x = self._x
         k = self._k
-        self._t.add_outer_where_valid(x, s, self._tthr)
+        self._t.add_outer_where_valid(x, s, self._tthr, self._sel)
         if k is not None:
             if self.n_rewards:
                 k.rewards_whole(
@@ -434,6 +447,7 @@ class Cartographer:
         self._f = np.zeros(self.n_features)  # a new array: feature_trace_ref stays valid
         self._x = np.zeros(self._x.shape[0])
         self._xa = np.zeros(0, dtype=np.int64)
+        self._sel = None  # X changed: the rows act listed no longer hold
 
     def act(self, actions: Any) -> None:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
@@ -471,7 +485,25 @@ class Cartographer:
 
     def _act_whole(self, a: np.ndarray) -> None:
         if self._k is not None:
-            self._k.act_whole(self._x, self._f, a, self._n2, self._gr, self._floor, self._occ)
+            prev = self._sel
+            # the list not holding the previous one
+            busy = prev is not None and prev[0] is self._sel_bufs[0][0]
+            rows, vals = self._sel_bufs[1 if busy else 0]
+            n = self._k.act_whole(
+                self._x,
+                self._f,
+                a,
+                self._n2,
+                self._gr,
+                self._floor,
+                self._occ,
+                self._tthr,
+                prev[0] if prev is not None else rows,
+                prev[2] if prev is not None else -1,
+                rows,
+                vals,
+            )
+            self._sel = (rows, vals, n) if n >= 0 else None
             self.acts += 1
             return
         n = self.n_actions

@@ -36,8 +36,16 @@ class DenseStore:
         xs, svals = np.asarray(xs, np.float64), np.asarray(svals, np.float64)
         self._a[rows[:, None], cols[None, :]] += xs[:, None] * svals
 
-    def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None:
-        """``sum[r, k] += x[r] * s[k]`` where ``x[r] > thr`` and ``s[k] > thr`` (eq 7)."""
+    def add_outer_where_valid(
+        self,
+        x: np.ndarray,
+        s: np.ndarray,
+        thr: float,
+        selected: tuple[np.ndarray, np.ndarray, int] | None = None,
+    ) -> None:
+        """``sum[r, k] += x[r] * s[k]`` where ``x[r] > thr`` and ``s[k] > thr`` (eq 7).
+        ``selected`` (the rows of x > thr, listed by the model's act) is not needed: a
+        dense table takes whole rows."""
         if self._k is not None:
             self._k.transitions_dense(self._a, x, s, thr)
             return

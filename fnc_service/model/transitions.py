@@ -357,9 +357,19 @@ class SparseTransitions:
             raise ValueError(f"add_outer_where: thr must be >= 0, got {thr!r}")
         self.add_outer_where_valid(x, s, thr)
 
-    def add_outer_where_valid(self, x: np.ndarray, s: np.ndarray, thr: float) -> None:
+    def add_outer_where_valid(
+        self,
+        x: np.ndarray,
+        s: np.ndarray,
+        thr: float,
+        selected: tuple[np.ndarray, np.ndarray, int] | None = None,
+    ) -> None:
         """:meth:`add_outer_where` for arguments known to be right (the model's own
-        contiguous float64 arrays, values >= 0, ``thr`` a float >= 0): no checks."""
+        contiguous float64 arrays, values >= 0, ``thr`` a float >= 0): no checks.
+
+        ``selected = (rows, xs, n)``: ``rows[:n]`` (int64, ascending) are exactly the
+        rows with ``x > thr`` and ``xs[:n]`` their values (contiguous buffers of n_rows);
+        the compiled path then does not scan x (the bits are the same either way)."""
         if not self._numba:
             # select here, add in slices (same bits: the kernel below selects the same
             # rows and columns, then adds the same way)
@@ -377,6 +387,9 @@ class SparseTransitions:
                 np.zeros(2, _I64),
             )
         rows, xs, cols, svals, info = self._scratch
+        n_given = -1
+        if selected is not None:
+            rows, xs, n_given = selected
         self._clock += 1
         a = 0
         while a >= 0:
@@ -408,6 +421,7 @@ class SparseTransitions:
                 self._fhead,
                 self._lb,
                 CHUNK_WORK,
+                n_given,
             )
             if a == -2:
                 n_r, n_c = int(info[0]), int(info[1])

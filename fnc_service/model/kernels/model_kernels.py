@@ -89,8 +89,18 @@ def rewards_whole(x, q, r, present, occ, alpha, boost):
 
 
 @njit(cache=True, error_model="numpy")
-def act_whole(x, f, a, n2, gr, floor, occ):
-    """Feature-action trace (eq 5-6) with the internal actions, and occurrences."""
+def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
+    """Feature-action trace (eq 5-6) with the internal actions, and occurrences.
+
+    Also lists the rows whose new X is > ``thr`` in ascending order (``sel``, their X in
+    ``selx``, both n_rows long) and returns how many: the next observation's transition
+    update (eq 7) takes them instead of scanning X (a pass over X after the outcome
+    prediction has pushed it out of the caches). ``old[:n_old]`` is the list the
+    previous act made (X unchanged since), or ``n_old < 0`` (unknown: X is scanned).
+    A row's new X is max(its old X * gr, floored, fresh): above thr >= 0 only if its old
+    X was (then it is in ``old``: gr <= 1) or it is fresh (f_i > 0 and A_j = 1), so
+    those candidates are all that is read.
+    """
     m = f.shape[0]
     n = a.shape[0]
     big_a = np.empty(n2)  # A = [a, do-nothing, average]
@@ -114,6 +124,50 @@ def act_whole(x, f, a, n2, gr, floor, occ):
                 v = fresh
             x[q] = v
             occ[q] += v
+    # the list in loops of their own: a branch in the one above keeps it from
+    # vectorising (measured 2.5x slower)
+    n_sel = 0
+    if n_old < 0:
+        for q in range(x.shape[0]):
+            v = x[q]
+            if v > thr:
+                sel[n_sel] = q
+                selx[n_sel] = v
+                n_sel += 1
+        return n_sel
+    p = 0  # next entry of old
+    for i in range(m):
+        if f[i] == 0.0:
+            continue
+        base = i * n2
+        for j in range(n2):
+            if big_a[j] == 0.0:
+                continue
+            r = base + j  # a fresh row: the old rows before it come first
+            while p < n_old and old[p] <= r:
+                q = old[p]
+                p += 1
+                if q == r:
+                    break  # the same row: read once, below
+                v = x[q]
+                if v > thr:
+                    sel[n_sel] = q
+                    selx[n_sel] = v
+                    n_sel += 1
+            v = x[r]
+            if v > thr:
+                sel[n_sel] = r
+                selx[n_sel] = v
+                n_sel += 1
+    while p < n_old:
+        q = old[p]
+        p += 1
+        v = x[q]
+        if v > thr:
+            sel[n_sel] = q
+            selx[n_sel] = v
+            n_sel += 1
+    return n_sel
 
 
 @njit(cache=True, error_model="numpy")

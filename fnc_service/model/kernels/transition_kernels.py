@@ -42,6 +42,8 @@ LB_REFRESH = 32
 MAX_AHEAD = 2
 #: Rows ahead of the one worked on that add_outer asks for
 ADD_AHEAD = 2
+#: Rows ahead whose bookkeeping add_outer asks for (it must be there to ask for the row)
+META_AHEAD = 8
 
 __all__ = [
     "room_kernel",
@@ -242,6 +244,17 @@ def _prefetch_add_row(rows, xs, a, smax, lb, slot, start, length, acols, avals, 
             _prefetch(flat, base + cols[c])
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_meta(r, lb, slot, start, length, touch):
+    """Ask for row r's bookkeeping (bound, slot, start, length, touch): five arrays of
+    n_rows entries each, which the step's outcome prediction has pushed out of L2."""
+    _prefetch(lb, 2 * r)
+    _prefetch(slot, r)
+    _prefetch(start, r)
+    _prefetch(length, r)
+    _prefetch(touch, r)
+
+
 @njit(cache=True, error_model="numpy")
 def _add_rows(
     start,
@@ -288,7 +301,11 @@ def _add_rows(
         _prefetch_add_row(
             rows, xs, a, smax, lb, slot, start, length, acols, avals, flat, cols, n_cols
         )
+    for a in range(a0, min(a0 + META_AHEAD, n_r)):
+        _prefetch_meta(rows[a], lb.reshape(-1), slot, start, length, touch)
     for a in range(a0, n_r):
+        if a + META_AHEAD < n_r:
+            _prefetch_meta(rows[a + META_AHEAD], lb.reshape(-1), slot, start, length, touch)
         if a + ADD_AHEAD < n_r:
             _prefetch_add_row(
                 rows,
@@ -518,6 +535,7 @@ def add_outer_where_kernel(
     fhead,
     lb,
     max_work,
+    n_given,
 ):
     """add_outer over the rows with x[r] > thr and the columns with s[k] > thr (thr >= 0).
 
@@ -525,10 +543,15 @@ def add_outer_where_kernel(
     rows and columns selected. Returns as add_outer_kernel; the selection is the same on
     a repeated call (x and s are not changed). A selection of more than ``max_work``
     entry updates is not added: -2 is returned, and the caller adds the selection left
-    in the scratch in slices (the kernels hold the GIL).
+    in the scratch in slices (the kernels hold the GIL). ``n_given >= 0``: the first
+    ``n_given`` entries of ``rows, xs`` already are the rows of x > thr and their values
+    (the model's act listed them), and x is not read.
     """
     n_c = _select_above(s, thr, cols, svals)
-    n_r = _select_above(x, thr, rows, xs) if n_c else 0
+    if n_given >= 0:
+        n_r = n_given if n_c else 0
+    else:
+        n_r = _select_above(x, thr, rows, xs) if n_c else 0
     info[0] = n_r
     info[1] = n_c
     if n_r == 0:
