@@ -40,6 +40,8 @@ TWO54 = 18014398509481984.0
 LB_REFRESH = 32
 #: Rows ahead of the one worked on that the outcome prediction asks for (into L2)
 MAX_AHEAD = 2
+#: Features ahead whose rows' bookkeeping the outcome prediction asks for
+FEAT_AHEAD = 3
 #: Rows ahead of the one worked on that add_outer asks for
 ADD_AHEAD = 2
 #: Rows ahead whose bookkeeping add_outer asks for (it must be there to ask for the row)
@@ -617,6 +619,19 @@ def get_kernel(start, length, acols, avals, r, k, slot, dense):
     return avals[p] if p < e and acols[p] == k else 0.0
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_feature(b, n_a2, slot, start, length, occf):
+    """Ask for the bookkeeping of rows b .. b + n_a2 - 1 (one feature's)."""
+    _prefetch(slot, b)
+    _prefetch(slot, b + n_a2 - 1)
+    _prefetch(start, b)
+    _prefetch(start, b + n_a2 - 1)
+    _prefetch(length, b)
+    _prefetch(length, b + n_a2 - 1)
+    _prefetch(occf, b)
+    _prefetch(occf, b + n_a2 - 1)
+
+
 @njit(cache=True, error_model="numpy")
 def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense):
     n_a2 = out.shape[0]
@@ -624,13 +639,20 @@ def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense
     n_cols = out.shape[1]
     flat = dense.reshape(-1)
     oflat = out.reshape(-1)
+    occf = occ.reshape(-1)
     n_rows = n_f * n_a2
+    for n in range(min(n_f, FEAT_AHEAD)):
+        _prefetch_feature(feats[n] * n_a2, n_a2, slot, start, length, occf)
     # The rows lie scattered over the arena and the pool and are mostly cold (a feature's
     # rows were last read when it was last active): row q + MAX_AHEAD is asked for, into
     # L2, while row q is worked on (module doc: measured 1.5x over asking for a whole
     # feature's rows at once into L1).
     for q in range(-MAX_AHEAD, n_rows):
         qa = q + MAX_AHEAD
+        if q >= 0 and q % n_a2 == 0 and q // n_a2 + FEAT_AHEAD < n_f:
+            # a feature's bookkeeping (slot, start, length, occ of its rows), further ahead:
+            # the row prefetch below must read it to know where the row is
+            _prefetch_feature(feats[q // n_a2 + FEAT_AHEAD] * n_a2, n_a2, slot, start, length, occf)
         if qa < n_rows:
             fa = qa // n_a2
             r2 = feats[fa] * n_a2 + (qa - fa * n_a2)
