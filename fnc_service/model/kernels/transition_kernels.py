@@ -24,6 +24,20 @@ less than half an ulp of the entry, and ``entry + inc`` rounds to ``entry``: the
 update changes no bit and is not done (nor its memory read). ``lb[r, 1]`` counts the
 row's updates since the bound was last taken; every ``LB_REFRESH``-th one takes it again
 (the entries grew), reading the row once.
+
+Prefetching. The table is far larger than the caches and a step reads it at scattered
+places, so the kernels ask for rows ahead of use (``llvm.prefetch``, a hint: it changes
+no value). The outcome prediction streams ~120 rows of 8 KB a step on the compat
+trace; asked for into L1 (``_prefetch``, x86 ``prefetcht0``) a whole row evicts itself
+from the 32 KiB L1 before it is read, so those rows are asked for into L2
+(``_prefetch_l2``, ``prefetcht1``) one row at a time, ``MAX_AHEAD`` rows ahead, and the
+bookkeeping of their rows (slot, start, length, occ) ``FEAT_AHEAD`` features ahead.
+Measured on that trace at 10,000 steps, one prediction with fresh inputs: 136-164 us
+asking for a whole feature's rows into L1, 92-98 us asking into L2 a row at a time,
+~68 us with the pool on huge pages as well (``transitions._reserve``); in the same
+process, alternating call by call, the bookkeeping prefetch took 111 us to 107 us.
+``add_outer`` asks for a row's cells ``ADD_AHEAD`` rows ahead and for the row's
+bookkeeping ``META_AHEAD`` rows ahead (it must be read before the row can be asked for).
 """
 
 from __future__ import annotations
@@ -88,8 +102,8 @@ def _prefetch(typingctx, arr, idx):
 @intrinsic
 def _prefetch_l2(typingctx, arr, idx):
     """Hint the CPU to load ``arr[idx]``'s cache line into L2 (not L1), for streams: a
-    whole row asked for into the 32 KiB L1 evicts itself before it is read (measured on
-    the compat trace's predict, module doc)."""
+    whole row asked for into the 32 KiB L1 evicts itself before it is read (module doc,
+    "Prefetching")."""
     return types.void(arr, idx), _prefetch_codegen(2)
 
 
@@ -645,7 +659,7 @@ def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense
         _prefetch_feature(feats[n] * n_a2, n_a2, slot, start, length, occf)
     # The rows lie scattered over the arena and the pool and are mostly cold (a feature's
     # rows were last read when it was last active): row q + MAX_AHEAD is asked for, into
-    # L2, while row q is worked on (module doc: measured 1.5x over asking for a whole
+    # L2, while row q is worked on (module doc, "Prefetching": 1.5x over asking for a whole
     # feature's rows at once into L1).
     for q in range(-MAX_AHEAD, n_rows):
         qa = q + MAX_AHEAD
