@@ -50,6 +50,9 @@ __all__ = ["Service", "ENCODING"]
 
 log = logging.getLogger("fnc_service.daemon.service")
 ENCODING = "application/msgpack"
+#: The largest predict request answered on the queryable's thread (what-if sensors of
+#: the largest cheap instance fit: see Service._dispatch).
+CHEAP_REQUEST_BYTES = 16_384
 
 
 class Service:
@@ -297,7 +300,7 @@ class Service:
 
     # ------------------------------------------------------------------ intake
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
-        """(name, instance, decoded map) or None when rejected (event already sent)."""
+        """(name, instance, decoded map, its bytes) or None when rejected (event sent)."""
         key = str(sample.key_expr)
         cache = self._names[topic]
         name = cache.get(key)
@@ -320,15 +323,14 @@ class Service:
                 self.counters["unknown_instance"] += 1
                 self._reject(name, topic, exc)
             return None
+        raw = sample.payload.to_bytes()
         try:
-            obj = codec.decode_map(
-                sample.payload.to_bytes(), max_bytes=self.limits.max_payload_bytes
-            )
+            obj = codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes)
         except InvalidError as exc:
             inst.count("rejected")
             self._reject(name, topic, exc)
             return None
-        return name, inst, obj
+        return name, inst, obj, raw
 
     def _on_step(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["step"]:
@@ -340,9 +342,9 @@ class Service:
             got = self._intake_instance(sample, "step")
             if got is None:
                 return
-            name, inst, obj = got
+            name, inst, obj, raw = got
             try:
-                verdict = inst.apply_message(obj)  # counts its own rejections
+                verdict = inst.apply_message(obj, raw)  # counts its own rejections
             except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
                 seq = obj.get("seq")
                 ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
@@ -377,7 +379,7 @@ class Service:
             got = self._intake_instance(sample, "reward")
             if got is None:
                 return
-            name, inst, obj = got
+            name, inst, obj, _ = got
             try:
                 reward = messages.parse_reward(obj)
             except InvalidError as exc:
@@ -503,10 +505,20 @@ class Service:
         return name, inst, obj
 
     def _dispatch(
-        self, query: zenoh.Query, topic: str, handler: Callable[[zenoh.Query], bool]
+        self,
+        query: zenoh.Query,
+        topic: str,
+        handler: Callable[[zenoh.Query], bool],
+        *,
+        inline_cheap: bool = False,
     ) -> None:
         """Queryable callback: queue ``handler(query)`` on the query pool under the
-        instance's name (True from it: the query was kept, e.g. parked; else dropped)."""
+        instance's name (True from it: the query was kept, e.g. parked; else dropped).
+
+        ``inline_cheap``: run it here instead when the instance's queries are cheap
+        (:attr:`Instance.cheap_queries`) and none of its queries is queued or running:
+        a thread hop costs more than such a predict, and answering one takes this
+        thread no longer than decoding a step takes the step intake's."""
         try:
             name = keys.parse_instance_key(str(query.key_expr), topic, self.prefix)
         except InvalidError as exc:
@@ -523,6 +535,8 @@ class Service:
 
         if self.queries.closing:  # shutting down: answer here, as before the pool
             job()
+        elif inline_cheap and self._cheap(name, query) and self.queries.idle(name):
+            job()
         elif not self.queries.submit(name, job):
             self._reply_err(
                 query,
@@ -533,12 +547,21 @@ class Service:
                 ),
             )
 
+    def _cheap(self, name: str, query: zenoh.Query) -> bool:
+        """A cheap instance and a small request (a large payload is decoded by the pool:
+        decoding a megabyte here would hold up every other predict)."""
+        inst = self.registry.peek(name)
+        if inst is None or not inst.cheap_queries:
+            return False
+        payload = query.payload
+        return payload is None or len(payload) <= CHEAP_REQUEST_BYTES
+
     def _on_predict(self, query: zenoh.Query) -> None:
         if self.metrics.enabled:
             start = time.perf_counter()
-            self._dispatch(query, "predict", lambda q: self._predict(q, start))
+            self._dispatch(query, "predict", lambda q: self._predict(q, start), inline_cheap=True)
         else:
-            self._dispatch(query, "predict", self._predict)
+            self._dispatch(query, "predict", self._predict, inline_cheap=True)
 
     def _predict(self, query: zenoh.Query, start: float | None = None) -> bool:
         try:
@@ -599,7 +622,9 @@ class Service:
             finally:
                 p.query.drop()
 
-        if not self.queries.submit(p.name, job):
+        if inst.cheap_queries and self.queries.idle(p.name):
+            job()  # cheaper than a thread hop (see _dispatch)
+        elif not self.queries.submit(p.name, job):
             job()  # the pool is full or closing: answer here rather than not at all
         return True
 
