@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from model_oracle import random_trace
+from model_oracle import irregular_calls, random_trace
 
 import fnc_service.model.cartographer as model_module
 from fnc_service.model import Cartographer, kernels
@@ -137,3 +137,74 @@ def test_compiled_and_numpy_whole_array_paths_agree(monkeypatch, kw, seed):
         for m in (compiled, plain):
             m.act(step["actions"])
         assert compiled.to_bytes() == plain.to_bytes(), f"state diverged at step {t}"
+
+
+@pytest.mark.skipif(
+    kernels.model_table() is None,
+    reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)",
+)
+@pytest.mark.parametrize("seed", [6, 7, 8])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        # the naive-cartographer preset's options: thresholds 0.1, no floor
+        dict(
+            n_features=40,
+            n_actions=3,
+            n_rewards=2,
+            storage="sparse",
+            trace_floor=0.0,
+            trace_memory=0.7,
+            transition_threshold=0.1,
+            outcome_threshold=0.1,
+            reward_aggregation="max",
+            uncertainty_before_first_act="zero",
+        ),
+        dict(
+            n_features=30,
+            n_actions=2,
+            n_rewards=1,
+            storage="sparse",
+            trace_floor=0.05,
+            trace_memory=0.8,
+            feature_memory=0.5,
+            transition_threshold=0.2,
+        ),
+        dict(n_features=30, n_actions=2, n_rewards=1, storage="sparse", trace_memory=0.9),
+    ],
+)
+def test_the_rows_act_lists_give_the_bits_of_scanning_x(kw, seed):
+    """The compiled act lists the rows of X above the transition threshold for the next
+    observation (from its previous list and the fresh rows only); a model made to scan X
+    at every observation computes the same bytes, through skipped and doubled acts,
+    episode ends, feedback and a snapshot round trip."""
+    listed, scanning = Cartographer(**kw), Cartographer(**kw)
+    assert listed._k is not None and listed._t.grows
+    rng = np.random.default_rng(seed)
+    m_, n_, k_ = kw["n_features"], kw["n_actions"], kw["n_rewards"]
+    calls = irregular_calls(rng, random_trace(rng, m_, n_, k_, 150))
+    used = 0
+    for i, call in enumerate(calls):
+        if call[0] == "observe":
+            used += listed._sel is not None
+            for m in (listed, scanning):
+                m.observe(call[1], call[2])
+        else:
+            for m in (listed, scanning):
+                m.act(call[1])
+            rows, vals, n = listed._sel
+            want = np.flatnonzero(listed._x > kw.get("transition_threshold", 0.0))
+            assert np.array_equal(rows[:n], want) and np.array_equal(vals[:n], listed._x[want])
+        scanning._sel = None  # forgets the list: its next observation scans X
+        if i % 37 == 36:
+            for m in (listed, scanning):
+                m.end_episode()
+        if i % 23 == 22:
+            value = float(rng.uniform(-1, 1))
+            for m in (listed, scanning):
+                m.feedback(0, value)
+        if i == 101:
+            listed = Cartographer.from_bytes(listed.to_bytes())
+            assert listed._sel is None  # a restored model scans X once, then lists again
+        assert listed.to_bytes() == scanning.to_bytes(), f"diverged at call {i}"
+    assert used > len(calls) // 4  # the listed rows really were what eq 7 took

@@ -491,3 +491,41 @@ def test_full_rows_skip_only_updates_that_round_to_nothing():
         if t._lb[r, 0] > 0:
             assert t._length[r] == n_cols
             assert all(t._lb[r, 0] <= v for (rr, _), v in ref.d.items() if rr == r)
+
+
+@pytest.mark.skipif(not kernels.transition_table(), reason="the dense-row pool is kernel-only")
+def test_a_reserved_pool_gives_the_bits_and_sizes_of_a_resized_one():
+    """A pool of at least RESERVE_MIN_BYTES capacity lives in one reserved mapping that
+    grows in place (huge pages where the kernel gives them); a store made to grow its
+    pool with resize holds the same entries and both read back the same rows; growth
+    stays within growth_bytes (the service's memory budget relies on it)."""
+    import fnc_service.model.transitions as tr
+
+    n_rows, n_cols = 700, 800  # 4.5 MB of pool capacity
+    assert n_rows * n_cols * 8 >= tr.RESERVE_MIN_BYTES
+    reserved = SparseTransitions(n_rows, n_cols, dense_fill=0.05)
+    resized = SparseTransitions(n_rows, n_cols, dense_fill=0.05)
+    resized._pool_tried = True  # as where no reservation can be had: it grows by resize
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        rows = np.sort(rng.choice(n_rows, rng.integers(1, 300), replace=False))
+        cols = np.sort(rng.choice(n_cols, rng.integers(1, 120), replace=False))
+        xs, svals = rng.random(rows.size) + 0.01, rng.random(cols.size) + 0.01
+        bound, before = reserved.growth_bytes(rows, cols.size), reserved.nbytes
+        for t in (reserved, resized):
+            t.add_outer(rows, xs, cols, svals)
+        # the budget's bound holds; the reserved pool never holds more than n_rows rows
+        # (resize rounds its growth up past them), so it is never the larger
+        assert reserved.nbytes - before <= bound
+        assert reserved.nbytes <= resized.nbytes and reserved._pool.shape[0] <= n_rows
+    if sys.platform.startswith("linux"):
+        assert reserved._pool_map is not None  # the reservation really was made
+    assert resized._pool_map is None and int(reserved._st[3]) > 100  # many dense rows
+    for a, b in zip(reserved.to_coo(), resized.to_coo(), strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    out_a, out_b = np.zeros((7, n_cols)), np.zeros((7, n_cols))
+    occ = rng.random((n_rows // 7, 7))
+    s = rng.random(n_rows // 7)
+    reserved.max_into_where(out_a, s, 0.3, occ)
+    resized.max_into_where(out_b, s, 0.3, occ)
+    assert np.array_equal(out_a, out_b)
