@@ -6,6 +6,7 @@ Usage::
     .venv/bin/python bench/bench_long_traces.py                  # 2k/10k/50k, 3 rounds
     .venv/bin/python bench/bench_long_traces.py --steps 2000,10000 --repeat 2
     .venv/bin/python bench/bench_long_traces.py --quick          # 500/1000 steps, smoke
+    .venv/bin/python bench/bench_long_traces.py --phases --repeat 2  # observe/predict/act apart
 
 The trace is ``bench_model.py``'s compat case (M=1000, N=10, K=2, 1% of the features
 active each step, fuzzy values, one random action, 30% of rewards absent), seeded, run
@@ -204,6 +205,74 @@ def _worker(impl: str, checkpoints: list[int]) -> dict:
     return out
 
 
+def _phases_worker(impl: str, checkpoints: list[int]) -> dict:
+    """Our model on the trace with observe, predict and act timed apart (thread CPU
+    time, so another process's load is not counted), summed over the windows between
+    checkpoints: where a step's time goes as the table fills."""
+    from fnc_service.model import Cartographer, kernels
+
+    steps = max(checkpoints)
+    trace = make_trace("compat", steps + 1)
+    m, n, k = trace["m"], trace["n"], trace["k"]
+
+    def build():
+        if impl in ("compat", "light"):
+            return Cartographer.like_naive_cartographer(m, n, n_rewards=k)
+        return Cartographer(m, n, k, trace_floor=0.0)
+
+    outcomes = impl != "light"
+    warm = build()
+    for t in range(3):
+        sensors, rewards, actions = _inputs(trace, t)
+        warm.observe(sensors, rewards)
+        warm.predict(outcomes=outcomes)
+        warm.act(actions)
+    del warm
+    model = build()
+    clock = time.thread_time
+    acc = [0.0, 0.0, 0.0]
+    windows, lo = [], 0
+    want = sorted(set(checkpoints))
+    for t in range(steps):
+        sensors, rewards, actions = _inputs(trace, t)
+        t0 = clock()
+        model.observe(sensors, rewards)
+        t1 = clock()
+        model.predict(outcomes=outcomes)
+        t2 = clock()
+        model.act(actions)
+        t3 = clock()
+        acc[0] += t1 - t0
+        acc[1] += t2 - t1
+        acc[2] += t3 - t2
+        if t + 1 == want[0]:
+            want.pop(0)
+            windows.append(
+                {"from": lo, "to": t + 1, "observe": acc[0], "predict": acc[1], "act": acc[2]}
+            )
+            acc, lo = [0.0, 0.0, 0.0], t + 1
+    return {"impl": impl, "kernels": kernels.kernel_path(), "windows": windows}
+
+
+def _print_phases(runs: list[dict]) -> None:
+    print("thread CPU per step, us, in each window of steps (median over runs):")
+    print(f"{'run':7s} {'steps':>13s} {'observe':>8s} {'predict':>8s} {'act':>8s} {'step':>8s}")
+    for i in range(len(runs[0]["windows"])):
+        ws = [r["windows"][i] for r in runs]
+        per = {
+            key: statistics.median(w[key] / (w["to"] - w["from"]) * 1e6 for w in ws)
+            for key in ("observe", "predict", "act")
+        }
+        total = statistics.median(
+            (w["observe"] + w["predict"] + w["act"]) / (w["to"] - w["from"]) * 1e6 for w in ws
+        )
+        span = f"{ws[0]['from']}-{ws[0]['to']}"
+        print(
+            f"{runs[0]['impl']:7s} {span:>13s} {per['observe']:>8.1f} {per['predict']:>8.1f} "
+            f"{per['act']:>8.1f} {total:>8.1f}"
+        )
+
+
 def _spawn(python: str, args: list[str]) -> dict:
     cmd = [python, str(Path(__file__).resolve()), *args]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -229,6 +298,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write every round's raw figures to this file as it ends")
     ap.add_argument("--from-json", help="print the tables of a file --json wrote, and exit")
     ap.add_argument(
+        "--phases",
+        action="store_true",
+        help="only our runs, observe / predict / act timed apart (thread CPU), no library",
+    )
+    ap.add_argument(
         "--worker", choices=["ref", "compat", "paper", "light", "bandwidth"], help=argparse.SUPPRESS
     )
     args = ap.parse_args(argv)
@@ -239,12 +313,23 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(_bandwidth()))
         return 0
     if args.worker:
-        print(json.dumps(_worker(args.worker, checkpoints)))
+        work = _phases_worker if args.phases else _worker
+        print(json.dumps(work(args.worker, checkpoints)))
         return 0
     if args.from_json:
         rounds = json.loads(Path(args.from_json).read_text())
         names = [k for k in rounds[0] if k not in ("bw", "ref")]
         _report(rounds, [p["steps"] for p in rounds[0]["ref"]["points"]], names)
+        return 0
+
+    if args.phases:
+        steps_arg = ["--steps", ",".join(map(str, checkpoints)), "--phases"]
+        for mode in [v for v in args.modes.split(",") if v]:
+            runs = [
+                _spawn(sys.executable, ["--worker", mode, *steps_arg]) for _ in range(args.repeat)
+            ]
+            print(f"kernels: {runs[0]['kernels']}, {args.repeat} run(s)")
+            _print_phases(runs)
         return 0
 
     ref_py = _ref_python()

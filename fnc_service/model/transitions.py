@@ -694,6 +694,7 @@ class SparseTransitions:
     def _pool_rows(self, n: int) -> np.ndarray:
         """The first ``n`` rows of the pool's reserved mapping (never-touched pages read
         as zeros, so rows not handed out yet are zeros, as ``resize`` would make them)."""
+        assert self._pool_map is not None
         return np.frombuffer(self._pool_map, dtype=_F64, count=n * self.n_cols).reshape(
             n, self.n_cols
         )
