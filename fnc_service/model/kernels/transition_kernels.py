@@ -90,8 +90,7 @@ def _prefetch_codegen(locality: int):
     return codegen
 
 
-# Two intrinsics, each its own function: numba keys an intrinsic by its function's name,
-# so one factory making both would compile the second as the first.
+# Two intrinsics, one for each hint, sharing their code generation.
 @intrinsic
 def _prefetch(typingctx, arr, idx):
     """Hint the CPU to load ``arr[idx]``'s cache line into L1, for the few lines a step is
