@@ -89,8 +89,18 @@ def rewards_whole(x, q, r, present, occ, alpha, boost):
 
 
 @njit(cache=True, error_model="numpy")
-def act_whole(x, f, a, n2, gr, floor, occ):
-    """Feature-action trace (eq 5-6) with the internal actions, and occurrences."""
+def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
+    """Feature-action trace (eq 5-6) with the internal actions, and occurrences.
+
+    Also lists the rows whose new X is > ``thr`` in ascending order (``sel``, their X in
+    ``selx``, both n_rows long) and returns how many: the next observation's transition
+    update (eq 7) takes them instead of scanning X (a pass over X after the outcome
+    prediction has pushed it out of the caches). ``old[:n_old]`` is the list the
+    previous act made (X unchanged since), or ``n_old < 0`` (unknown: X is scanned).
+    A row's new X is max(its old X * gr, floored, fresh): above thr >= 0 only if its old
+    X was (then it is in ``old``: gr <= 1) or it is fresh (f_i > 0 and A_j = 1), so
+    those candidates are all that is read.
+    """
     m = f.shape[0]
     n = a.shape[0]
     big_a = np.empty(n2)  # A = [a, do-nothing, average]
@@ -114,6 +124,50 @@ def act_whole(x, f, a, n2, gr, floor, occ):
                 v = fresh
             x[q] = v
             occ[q] += v
+    # the list in loops of their own: a branch in the one above keeps it from
+    # vectorising (measured 2.5x slower)
+    n_sel = 0
+    if n_old < 0:
+        for q in range(x.shape[0]):
+            v = x[q]
+            if v > thr:
+                sel[n_sel] = q
+                selx[n_sel] = v
+                n_sel += 1
+        return n_sel
+    p = 0  # next entry of old
+    for i in range(m):
+        if f[i] == 0.0:
+            continue
+        base = i * n2
+        for j in range(n2):
+            if big_a[j] == 0.0:
+                continue
+            r = base + j  # a fresh row: the old rows before it come first
+            while p < n_old and old[p] <= r:
+                q = old[p]
+                p += 1
+                if q == r:
+                    break  # the same row: read once, below
+                v = x[q]
+                if v > thr:
+                    sel[n_sel] = q
+                    selx[n_sel] = v
+                    n_sel += 1
+            v = x[r]
+            if v > thr:
+                sel[n_sel] = r
+                selx[n_sel] = v
+                n_sel += 1
+    while p < n_old:
+        q = old[p]
+        p += 1
+        v = x[q]
+        if v > thr:
+            sel[n_sel] = q
+            selx[n_sel] = v
+            n_sel += 1
+    return n_sel
 
 
 @njit(cache=True, error_model="numpy")
@@ -138,17 +192,21 @@ def outcomes_dense(td, occ, s, othr, n2):
 
 
 @njit(cache=True, error_model="numpy")
-def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
-    """Uncertainties (eq 9-10) and rewards (eq 12, or the max form) over features s_i > 0.
+def unc_rewards(unc, rewards, occ, s, q, max_rewards, zero_u, n2):
+    """Uncertainties (eq 9-10) and rewards (eq 12, or the max form) over features s_i > 0,
+    written into ``unc`` and ``rewards`` (n2 each; every entry is written).
 
     The same operations in the same order as Cartographer._unc_rewards_np: maxima over
     the active features in index order (ties keep the earlier), sums over them
     sequentially from the first, the channel sum sequentially from channel 0.
+    The output arrays come from the caller: a compiled function returning new arrays
+    costs ~3 us a call in boxing them (measured on the AOT module).
     """
     m = s.shape[0]
     k_n = q.shape[0]
-    unc = np.zeros(n2)
-    rewards = np.zeros(n2)
+    for j in range(n2):
+        unc[j] = 0.0
+        rewards[j] = 0.0
     acc = np.zeros((n2, k_n))
     n_act = 0
     total = 0.0
@@ -172,7 +230,7 @@ def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
                 elif not max_rewards:
                     acc[j, k] += v
     if n_act == 0 or k_n == 0:
-        return unc, rewards
+        return
     for j in range(n2):
         for k in range(k_n):
             if max_rewards:
@@ -182,4 +240,3 @@ def unc_rewards(occ, s, q, max_rewards, zero_u, n2):
             else:
                 v = acc[j, k] / total
             rewards[j] = v if k == 0 else rewards[j] + v
-    return unc, rewards

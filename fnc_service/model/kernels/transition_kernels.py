@@ -24,6 +24,20 @@ less than half an ulp of the entry, and ``entry + inc`` rounds to ``entry``: the
 update changes no bit and is not done (nor its memory read). ``lb[r, 1]`` counts the
 row's updates since the bound was last taken; every ``LB_REFRESH``-th one takes it again
 (the entries grew), reading the row once.
+
+Prefetching. The table is far larger than the caches and a step reads it at scattered
+places, so the kernels ask for rows ahead of use (``llvm.prefetch``, a hint: it changes
+no value). The outcome prediction streams ~120 rows of 8 KB a step on the compat
+trace; asked for into L1 (``_prefetch``, x86 ``prefetcht0``) a whole row evicts itself
+from the 32 KiB L1 before it is read, so those rows are asked for into L2
+(``_prefetch_l2``, ``prefetcht1``) one row at a time, ``MAX_AHEAD`` rows ahead, and the
+bookkeeping of their rows (slot, start, length, occ) ``FEAT_AHEAD`` features ahead.
+Measured on that trace at 10,000 steps, one prediction with fresh inputs: 136-164 us
+asking for a whole feature's rows into L1, 92-98 us asking into L2 a row at a time,
+~68 us with the pool on huge pages as well (``transitions._reserve``); in the same
+process, alternating call by call, the bookkeeping prefetch took 111 us to 107 us.
+``add_outer`` asks for a row's cells ``ADD_AHEAD`` rows ahead and for the row's
+bookkeeping ``META_AHEAD`` rows ahead (it must be read before the row can be asked for).
 """
 
 from __future__ import annotations
@@ -38,6 +52,14 @@ from numba.extending import intrinsic
 TWO54 = 18014398509481984.0
 #: A full row's lower bound is taken again after this many updates of the row
 LB_REFRESH = 32
+#: Rows ahead of the one worked on that the outcome prediction asks for (into L2)
+MAX_AHEAD = 2
+#: Features ahead whose rows' bookkeeping the outcome prediction asks for
+FEAT_AHEAD = 3
+#: Rows ahead of the one worked on that add_outer asks for
+ADD_AHEAD = 2
+#: Rows ahead whose bookkeeping add_outer asks for (it must be there to ask for the row)
+META_AHEAD = 8
 
 __all__ = [
     "room_kernel",
@@ -50,10 +72,9 @@ __all__ = [
 ]
 
 
-@intrinsic
-def _prefetch(typingctx, arr, idx):
-    """Hint the CPU to load ``arr[idx]``'s cache line (llvm.prefetch; never faults)."""
-    sig = types.void(arr, idx)
+def _prefetch_codegen(locality: int):
+    """llvm.prefetch of ``arr[idx]``'s cache line: a read, temporal ``locality`` 0-3, data
+    cache (x86: 3 is prefetcht0, into L1; 2 is prefetcht1, into L2). Never faults."""
 
     def codegen(context, builder, signature, args):
         ary = context.make_array(signature.args[0])(context, builder, args[0])
@@ -62,11 +83,27 @@ def _prefetch(typingctx, arr, idx):
             builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), "llvm.prefetch"
         )
         ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
-        # read, high temporal locality, data cache
-        builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        const = [ir.Constant(i32, 0), ir.Constant(i32, locality), ir.Constant(i32, 1)]
+        builder.call(fn, [ptr, *const])
         return context.get_dummy_value()
 
-    return sig, codegen
+    return codegen
+
+
+# Two intrinsics, one for each hint, sharing their code generation.
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """Hint the CPU to load ``arr[idx]``'s cache line into L1, for the few lines a step is
+    about to use."""
+    return types.void(arr, idx), _prefetch_codegen(3)
+
+
+@intrinsic
+def _prefetch_l2(typingctx, arr, idx):
+    """Hint the CPU to load ``arr[idx]``'s cache line into L2 (not L1), for streams: a
+    whole row asked for into the 32 KiB L1 evicts itself before it is read (module doc,
+    "Prefetching")."""
+    return types.void(arr, idx), _prefetch_codegen(2)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -78,6 +115,14 @@ def _prefetch_row(acols, avals, s, ln):
         _prefetch(acols, s + z)
     for z in range(0, ln, 8):
         _prefetch(avals, s + z)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_row_l2(acols, avals, s, ln):
+    for z in range(0, ln, 32):  # 2-byte columns: 32 a line (4-byte: 16, every other line)
+        _prefetch_l2(acols, s + z)
+    for z in range(0, ln, 8):
+        _prefetch_l2(avals, s + z)
 
 
 @njit(cache=True, error_model="numpy")
@@ -197,6 +242,34 @@ def _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead
     return sl
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_add_row(rows, xs, a, smax, lb, slot, start, length, acols, avals, flat, cols, n_cols):
+    """Ask for what add_outer will touch in row ``rows[a]``: nothing if it will be
+    skipped, a sparse row whole, a dense row's cells of ``cols`` only."""
+    r = rows[a]
+    b = lb[r, 0]
+    if b > 0.0 and (xs[a] * smax) * TWO54 < b:
+        return  # that row will be skipped: nothing to fetch
+    sl = slot[r]
+    if sl < 0:
+        _prefetch_row(acols, avals, start[r], length[r])
+    else:
+        base = sl * n_cols
+        for c in range(cols.shape[0]):
+            _prefetch(flat, base + cols[c])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_meta(r, lb, slot, start, length, touch):
+    """Ask for row r's bookkeeping (bound, slot, start, length, touch): five arrays of
+    n_rows entries each, which the step's outcome prediction has pushed out of L2."""
+    _prefetch(lb, 2 * r)
+    _prefetch(slot, r)
+    _prefetch(start, r)
+    _prefetch(length, r)
+    _prefetch(touch, r)
+
+
 @njit(cache=True, error_model="numpy")
 def _add_rows(
     start,
@@ -239,7 +312,31 @@ def _add_rows(
     for b in range(n_c):
         if svals[b] > smax:
             smax = svals[b]
+    for a in range(a0, min(a0 + ADD_AHEAD, n_r)):
+        _prefetch_add_row(
+            rows, xs, a, smax, lb, slot, start, length, acols, avals, flat, cols, n_cols
+        )
+    for a in range(a0, min(a0 + META_AHEAD, n_r)):
+        _prefetch_meta(rows[a], lb.reshape(-1), slot, start, length, touch)
     for a in range(a0, n_r):
+        if a + META_AHEAD < n_r:
+            _prefetch_meta(rows[a + META_AHEAD], lb.reshape(-1), slot, start, length, touch)
+        if a + ADD_AHEAD < n_r:
+            _prefetch_add_row(
+                rows,
+                xs,
+                a + ADD_AHEAD,
+                smax,
+                lb,
+                slot,
+                start,
+                length,
+                acols,
+                avals,
+                flat,
+                cols,
+                n_cols,
+            )
         r = rows[a]
         xa = xs[a]
         bound = lb[r, 0]
@@ -255,17 +352,6 @@ def _add_rows(
                 free - st[0] < csize[grow_class(csize, np.int64(length[r] + n_c), n_cols)]
             ):
                 return a
-        if a + 2 < n_r:
-            r2 = rows[a + 2]
-            sl2 = slot[r2]
-            b2 = lb[r2, 0]
-            if b2 > 0.0 and (xs[a + 2] * smax) * TWO54 < b2:
-                pass  # that row will be skipped: nothing to fetch
-            elif sl2 < 0:
-                _prefetch_row(acols, avals, start[r2], length[r2])
-            else:  # only the cells this call adds to, not the whole dense row
-                for b in range(n_c):
-                    _prefetch(flat, sl2 * n_cols + cols[b])
         sl = slot[r]
         if sl < 0 and length[r] >= promote:
             sl = _to_dense(start, length, cap, acols, avals, st, slot, dense, r, csize, fhead)
@@ -463,19 +549,30 @@ def add_outer_where_kernel(
     csize,
     fhead,
     lb,
+    max_work,
+    n_given,
 ):
     """add_outer over the rows with x[r] > thr and the columns with s[k] > thr (thr >= 0).
 
     ``rows, xs, cols, svals`` are scratch of n_rows / n_cols; ``info`` gets the number of
     rows and columns selected. Returns as add_outer_kernel; the selection is the same on
-    a repeated call (x and s are not changed).
+    a repeated call (x and s are not changed). A selection of more than ``max_work``
+    entry updates is not added: -2 is returned, and the caller adds the selection left
+    in the scratch in slices (the kernels hold the GIL). ``n_given >= 0``: the first
+    ``n_given`` entries of ``rows, xs`` already are the rows of x > thr and their values
+    (the model's act listed them), and x is not read.
     """
     n_c = _select_above(s, thr, cols, svals)
-    n_r = _select_above(x, thr, rows, xs) if n_c else 0
+    if n_given >= 0:
+        n_r = n_given if n_c else 0
+    else:
+        n_r = _select_above(x, thr, rows, xs) if n_c else 0
     info[0] = n_r
     info[1] = n_c
     if n_r == 0:
         return -1
+    if n_r * n_c > max_work:
+        return -2
     return _add_rows(
         start,
         length,
@@ -535,48 +632,75 @@ def get_kernel(start, length, acols, avals, r, k, slot, dense):
     return avals[p] if p < e and acols[p] == k else 0.0
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _prefetch_feature(b, n_a2, slot, start, length, occf):
+    """Ask for the bookkeeping of rows b .. b + n_a2 - 1 (one feature's)."""
+    _prefetch(slot, b)
+    _prefetch(slot, b + n_a2 - 1)
+    _prefetch(start, b)
+    _prefetch(start, b + n_a2 - 1)
+    _prefetch(length, b)
+    _prefetch(length, b + n_a2 - 1)
+    _prefetch(occf, b)
+    _prefetch(occf, b + n_a2 - 1)
+
+
 @njit(cache=True, error_model="numpy")
 def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense):
     n_a2 = out.shape[0]
     n_f = feats.shape[0]
     n_cols = out.shape[1]
     flat = dense.reshape(-1)
-    for n in range(-1, n_f):
-        # The rows lie scattered over the arena and the pool and are mostly cold (a
-        # feature's rows were last read when it was last active): ask for all rows of
-        # the next feature while this one is worked on (measured 1.4x over asking for
-        # the next row only on the compat trace).
-        if n + 1 < n_f:
-            base = feats[n + 1] * n_a2
-            for j in range(n_a2):
-                sl = slot[base + j]
-                if sl < 0:
-                    _prefetch_row(acols, avals, start[base + j], length[base + j])
-                else:
-                    for z in range(sl * n_cols, (sl + 1) * n_cols, 8):
-                        _prefetch(flat, z)
-        if n < 0:
+    oflat = out.reshape(-1)
+    occf = occ.reshape(-1)
+    n_rows = n_f * n_a2
+    for n in range(min(n_f, FEAT_AHEAD)):
+        _prefetch_feature(feats[n] * n_a2, n_a2, slot, start, length, occf)
+    # The rows lie scattered over the arena and the pool and are mostly cold (a feature's
+    # rows were last read when it was last active): row q + MAX_AHEAD is asked for, into
+    # L2, while row q is worked on (module doc, "Prefetching": 1.5x over asking for a whole
+    # feature's rows at once into L1).
+    for q in range(-MAX_AHEAD, n_rows):
+        qa = q + MAX_AHEAD
+        if q >= 0 and q % n_a2 == 0 and q // n_a2 + FEAT_AHEAD < n_f:
+            # a feature's bookkeeping (slot, start, length, occ of its rows), further ahead:
+            # the row prefetch below must read it to know where the row is
+            _prefetch_feature(feats[q // n_a2 + FEAT_AHEAD] * n_a2, n_a2, slot, start, length, occf)
+        if qa < n_rows:
+            fa = qa // n_a2
+            r2 = feats[fa] * n_a2 + (qa - fa * n_a2)
+            sl2 = slot[r2]
+            if sl2 < 0:
+                _prefetch_row_l2(acols, avals, start[r2], length[r2])
+            else:
+                for z in range(sl2 * n_cols, (sl2 + 1) * n_cols, 8):
+                    _prefetch_l2(flat, z)
+        if q < 0:
             continue
+        n = q // n_a2
+        j = q - n * n_a2
         i = feats[n]
         w = weights[n]
-        for j in range(n_a2):
-            r = i * n_a2 + j
-            d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
-            sl = slot[r]
-            if sl >= 0:
-                for k in range(n_cols):
-                    t = w * (dense[sl, k] * d)
-                    o = out[j, k]
-                    out[j, k] = t if t > o else o
-                continue
-            s = np.uint64(start[r])
-            for u in range(length[r]):
-                p = s + np.uint64(u)
-                k = acols[p]
-                t = w * (avals[p] * d)
-                # a select, not a branch: which of the two wins is a coin toss (2x faster)
-                o = out[j, k]
-                out[j, k] = t if t > o else o
+        r = i * n_a2 + j
+        d = 1.0 / (occ[i, j] + 1.0)  # one division a row, not one an entry
+        sl = slot[r]
+        ob = np.uint64(j * n_cols)
+        if sl >= 0:
+            base = np.uint64(sl * n_cols)
+            for k in range(n_cols):
+                uk = np.uint64(k)
+                t = w * (flat[base + uk] * d)
+                o = oflat[ob + uk]
+                oflat[ob + uk] = t if t > o else o
+            continue
+        s = np.uint64(start[r])
+        for u in range(length[r]):
+            p = s + np.uint64(u)
+            uk = ob + np.uint64(acols[p])
+            t = w * (avals[p] * d)
+            # a select, not a branch: which of the two wins is a coin toss (2x faster)
+            o = oflat[uk]
+            oflat[uk] = t if t > o else o
 
 
 @njit(cache=True, error_model="numpy")
