@@ -139,6 +139,8 @@ PROTOCOL_NAMES = {
         "unit_vector",
         "binary_vector",
         "reward_vector",
+        "reward_value",
+        "REWARD_MAX",
         "finite_number",
         "whole_number",
         "SEQ_MAX",
