@@ -282,17 +282,20 @@ def test_steps_that_would_grow_a_model_past_the_memory_budget_are_refused(tmp_pa
                 got = query(s, keys.predict(name), {"outcomes": True})
             assert after["counters"]["steps"] == before["counters"]["steps"] + 1
             assert after["counters"]["rejected"] == before["counters"]["rejected"] + 3
-            assert after["model_bytes"] == before["model_bytes"] < 100_000_000
-            # Nothing of the refused steps reached the model: steps 0 and 4 offline.
+            assert before["model_bytes"] < 100_000_000
+            # Nothing of the refused steps reached the model: steps 0 and 4 offline (step
+            # 4 adds no transition, but its eq 7 pass makes the store's selection buffers).
             model = Cartographer(n_features=m, n_actions=1, n_rewards=1)
             model.observe(np.ones(m), [1.0])
             model.act([1.0])
             assert pred["outcomes"] == model.predict().outcomes.tolist()
+            assert before["model_bytes"] == model.nbytes
             model.observe(np.zeros(m), [0.5])
             model.act([0.0])
             p = model.predict()
             assert got["outcomes"] == p.outcomes.tolist()
             assert got["rewards"] == p.rewards.tolist()
+            assert after["model_bytes"] == model.nbytes
         assert d.stop() == 0
 
 
