@@ -10,7 +10,6 @@ The language-neutral description is ``protocol/SPEC.md``.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -224,67 +223,34 @@ def _check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> 
     return CheckedStep(step, sensors, values, present, actions)
 
 
-#: Validated action vectors and reward presence masks, by (kind, value): read-only arrays
-#: shared by every step that carries the same values (an agent has few distinct ones), so
-#: the common step makes one array (its sensors) and one more for its reward values.
-_SHARED: dict[tuple[Any, ...], np.ndarray] = {}
-_SHARED_MAX = 4096
-_F64 = np.dtype(np.float64)
-
-
-def _shared(key: tuple[Any, ...], make: Callable[[], np.ndarray]) -> np.ndarray:
-    arr = _SHARED.get(key)
-    if arr is None:
-        arr = make()
-        arr.flags.writeable = False  # shared: whoever keeps it must not change it
-        if len(_SHARED) < _SHARED_MAX:
-            _SHARED[key] = arr
-    return arr
-
-
 def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
     """:func:`_check_step` for the common message of plain lists, in one Python pass
     (several times faster than numpy on small vectors). None: anything unusual, so that
     the full check decides and names the error. Accepts exactly what it accepts, and
-    gives equal arrays (``tests/test_daemon_instance.py`` holds it to that); the action
-    and presence arrays are shared and read-only."""
+    gives the same arrays (``tests/test_daemon_instance.py`` holds it to that)."""
     sensors, rewards, actions = step.sensors, step.rewards, step.actions
     s_arr = a_arr = values = present = None
     if sensors is not None:
         if type(sensors) is not list or len(sensors) != m:
             return None
-        floats = True
         for v in sensors:
             t = type(v)
-            if t is not _FLOAT:
-                if t is not _INT:
-                    return None
-                floats = False
-            if not 0.0 <= v <= 1.0:
+            if (t is not _FLOAT and t is not _INT) or not 0.0 <= v <= 1.0:
                 return None  # also NaN: every comparison with it is False
         if rewards is None:
-            values = np.zeros(k)
-            present = _shared(("absent", k), lambda: np.zeros(k, dtype=bool))
+            values, present = np.zeros(k), np.zeros(k, dtype=bool)
         else:
             if type(rewards) is not list or len(rewards) != k:
                 return None
-            seen = True
             for v in rewards:
                 if v is None:
-                    seen = False
                     continue
                 t = type(v)
                 if (t is not _FLOAT and t is not _INT) or not -_REWARD_MAX <= v <= _REWARD_MAX:
                     return None  # also NaN and +-inf
-            if seen:
-                values = np.array(rewards, _F64)
-                present = _shared(("all", k), lambda: np.ones(k, dtype=bool))
-            else:
-                values = np.array([0.0 if v is None else v for v in rewards], _F64)
-                mask = tuple(v is not None for v in rewards)
-                present = _shared(("mask", mask), lambda: np.array(mask, dtype=bool))
-        # np.array of a list of floats is float64 already, and faster without a dtype
-        s_arr = np.array(sensors) if floats else np.array(sensors, _F64)
+            values = np.array([0.0 if v is None else v for v in rewards], dtype=np.float64)
+            present = np.array([v is not None for v in rewards], dtype=bool)
+        s_arr = np.array(sensors, dtype=np.float64)
     if actions is not None:
         if type(actions) is not list or len(actions) != n:
             return None
@@ -292,8 +258,7 @@ def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
             t = type(v)
             if (t is not _FLOAT and t is not _INT) or (v != 0 and v != 1):
                 return None
-        key = tuple(actions)  # (True, False) == (1, 0): tagged apart from the masks
-        a_arr = _shared(("actions", key), lambda: np.array(key, _F64))
+        a_arr = np.array(actions, dtype=np.float64)
     return CheckedStep(step, s_arr, values, present, a_arr)
 
 
