@@ -22,14 +22,27 @@ def encode(obj: Any) -> bytes:
 
 def decode(data: bytes, *, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> Any:
     """Unpack one msgpack object, turning every failure into :class:`InvalidError`."""
+    return _unpack(data, max_bytes, None)
+
+
+def _unpack(data: bytes, max_bytes: int, pairs_hook: Any) -> Any:
     if len(data) > max_bytes:
         raise TooLargeError("payload bytes", max_bytes, len(data))
     try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+        if pairs_hook is None:
+            return msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+        return msgpack.unpackb(
+            data, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=pairs_hook
+        )
+    except InvalidError:  # the hook's own refusal
+        raise
     except msgpack.exceptions.StackError as exc:
         raise InvalidError("payload: msgpack nested too deeply") from exc
     except (ValueError, TypeError, msgpack.exceptions.UnpackException) as exc:
-        raise InvalidError(f"payload: not valid msgpack ({exc})") from exc
+        # (msgpack says nothing for some bytes, e.g. 0xc1, "never used": name the kind)
+        raise InvalidError(
+            f"payload: not valid msgpack ({str(exc) or type(exc).__name__})"
+        ) from exc
 
 
 def _map_length(data: bytes) -> int | None:
@@ -68,21 +81,7 @@ def decode_map(
     inside it too (an admin request's ``params``), at the price of a slower decode."""
     if empty_ok and len(data) == 0:
         return {}
-    if nested:
-        if len(data) > max_bytes:
-            raise TooLargeError("payload bytes", max_bytes, len(data))
-        try:
-            obj = msgpack.unpackb(
-                data, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=_no_repeats
-            )
-        except InvalidError:
-            raise
-        except msgpack.exceptions.StackError as exc:
-            raise InvalidError("payload: msgpack nested too deeply") from exc
-        except (ValueError, TypeError, msgpack.exceptions.UnpackException) as exc:
-            raise InvalidError(f"payload: not valid msgpack ({exc})") from exc
-    else:
-        obj = decode(data, max_bytes=max_bytes)
+    obj = _unpack(data, max_bytes, _no_repeats if nested else None)
     if obj is None and empty_ok:
         return {}
     if not isinstance(obj, dict):

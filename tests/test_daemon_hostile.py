@@ -52,6 +52,7 @@ def _deep(n: int) -> bytes:
 # (label, raw payload, words the event's reason must contain)
 BAD_STEPS = [
     ("garbage bytes", b"\xc1\xff\x00garbage", "msgpack"),
+    ("the byte msgpack never uses (its error said nothing)", b"\xc1", "FormatError"),
     ("not a map", codec.encode([1, 2, 3]), "map"),
     ("non-string key", msgpack.packb({1: 2}), "key"),
     ("missing seq", codec.encode({"sensors": [0.0] * M}), "seq"),

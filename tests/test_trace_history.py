@@ -49,6 +49,18 @@ def _run(params: dict, steps: int, seed: int, window: int, every: int, ends: flo
     return model, hist, exact
 
 
+def _empty_like(hist: TraceHistory) -> TraceHistory:
+    """A history of the same shape as those of _run (window 100, blocks of 16)."""
+    return TraceHistory(
+        n_features=hist.m,
+        n_actions=hist.n,
+        window=100,
+        gamma=hist.gamma,
+        floor=hist.floor,
+        checkpoint_every=16,
+    )
+
+
 @pytest.mark.parametrize("ends", [0.0, 0.15], ids=["one-episode", "episodes"])
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_the_trace_after_each_kept_step_is_rebuilt_exactly(case, ends):
@@ -71,14 +83,7 @@ def test_the_window_bounds_what_is_kept_and_the_state_round_trips():
     model, hist, exact = _run(CASES["whole"], steps=1000, seed=2, window=100, every=16)
     kept = [seq for seq in exact if seq in hist]
     assert 100 <= len(kept) < 100 + 2 * 16  # evicted a block at a time
-    clone = TraceHistory(
-        n_features=hist.m,
-        n_actions=hist.n,
-        window=100,
-        gamma=hist.gamma,
-        floor=hist.floor,
-        checkpoint_every=16,
-    )
+    clone = _empty_like(hist)
     clone.load_state(hist.snapshot_state(model.trace()))
     kept = [seq for seq in exact if seq in hist]  # packing may have dropped a block
     assert len(kept) >= 100 and [seq for seq in exact if seq in clone] == kept
@@ -98,14 +103,7 @@ def test_writing_the_state_is_a_read_that_leaves_the_history_as_it_was():
     first = hist.snapshot_state(model.trace())
     assert (hist.nbytes, len(hist._blocks), len(hist._pending)) == before
     assert hist.snapshot_state(model.trace()) == first  # and the same bytes each time
-    clone = TraceHistory(
-        n_features=hist.m,
-        n_actions=hist.n,
-        window=100,
-        gamma=hist.gamma,
-        floor=hist.floor,
-        checkpoint_every=16,
-    )
+    clone = _empty_like(hist)
     clone.load_state(first)
     kept = [seq for seq in exact if seq in hist]
     assert kept[-1] == max(exact) and [seq for seq in exact if seq in clone] == kept
