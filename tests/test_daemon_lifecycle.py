@@ -86,30 +86,38 @@ def test_a_signal_during_start_up_is_served_once_up(tmp_path, sig, delay):
     """A signal in the first ~0.5 s (the imports) is noted, not left its default action
     (which killed the process with no log line): a stop signal stops it cleanly once up,
     a SIGUSR1 snapshots once up and the daemon goes on."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fnc_service", "serve", "--data-dir", str(tmp_path / "d")]
-        + ["--listen", f"tcp/127.0.0.1:{free_port()}", "--id", "early"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=client_env(),
-    )
+    log = tmp_path / "stderr.log"
+    with log.open("w") as err_file:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fnc_service", "serve", "--data-dir", str(tmp_path / "d")]
+            + ["--listen", f"tcp/127.0.0.1:{free_port()}", "--id", "early"],
+            stdout=subprocess.DEVNULL,
+            stderr=err_file,
+            env=client_env(),
+        )
     try:
         threading.Event().wait(delay)
         proc.send_signal(sig)
         if sig == signal.SIGUSR1:
-            threading.Event().wait(0.2)
+            wait_until(
+                lambda: "SIGUSR1: snapshots written" in log.read_text() or proc.poll() is not None,
+                timeout=20,
+                what="the SIGUSR1 served once up",
+            )
             assert proc.poll() is None, "SIGUSR1 must not stop the daemon"
             proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    err = log.read_text()
     assert proc.returncode == 0, err[-2000:]
     assert "fnc-service stopped" in err
     if sig == signal.SIGUSR1:
-        assert "SIGUSR1 received" in err or "signal SIGTERM received" in err
+        assert "signal SIGUSR1 received: snapshotting every instance" in err
+    else:
+        assert f"signal {signal.Signals(sig).name} received" in err
 
 
 def test_sigkill_then_restart_replays_the_journal(daemon):
