@@ -32,7 +32,10 @@ Worlds:
 ``taxi``           Taxi-v4 (500 states, 6 actions).
 ``cartpole``       CartPole-v1 with Sutton & Barto's reward (0 per step, -1 when the pole
                    falls; the model's reward estimates are averages, so a constant +1 per
-                   step carries nothing), 4 entries x 6 bins (velocities clipped).
+                   step carries nothing), 4 entries (velocities clipped) as 6 fuzzy
+                   memberships each (``GymAdapter(mode="fuzzy")``); the tabular baseline
+                   gets 6 crisp bins per entry on the same ranges (its table needs
+                   discrete keys).
 
 In every world the reward of a decision reaches the model with the next observation
 (the protocol's place for it, one step after the action).
@@ -274,12 +277,20 @@ def make_env(world: str) -> Any:
     raise KeyError(world)
 
 
-def make_adapter(world: str, env: Any) -> Any:
+def make_adapter(world: str, env: Any, *, tabular: bool = False) -> Any:
+    """The observation encoding of ``world``: CartPole's 4 entries as 6 fuzzy (triangular)
+    memberships each for the service's agents, 6 crisp bins each for the tabular
+    baseline (``tabular=True``: its table needs discrete keys; the same ranges)."""
     from clients.gym import GymAdapter
 
     if world == "cartpole":
         return GymAdapter(
-            env, bins=6, low=[-2.4, -3.0, -0.21, -3.5], high=[2.4, 3.0, 0.21, 3.5], clip=True
+            env,
+            bins=6,
+            mode="bins" if tabular else "fuzzy",
+            low=[-2.4, -3.0, -0.21, -3.5],
+            high=[2.4, 3.0, 0.21, 3.5],
+            clip=True,
         )
     return GymAdapter(env)
 
@@ -671,7 +682,7 @@ def evaluate_world(
         ]  # type: ignore[list-item]
         return res
     env = make_env(world)
-    adapter = make_adapter(world, env)
+    adapter = make_adapter(world, env, tabular=True)  # the baseline's (and random's)
     measure = cartpole_lengths if world == "cartpole" else list
     opt = gym_optimum(env)
     if world == "cartpole":

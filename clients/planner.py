@@ -109,8 +109,10 @@ class Planner:
     each step, or "no action" when ``allow_nothing=True``), on an instance with default
     params, in bandits and in episodic worlds alike: it learns values of states from the
     model's own predictions, so reward that comes only at the end of a path (FrozenLake's
-    goal) reaches the first steps of that path. Construct it with ``seed=`` only; the
-    other keywords are the settings measured in ``bench/bench_learning.py``.
+    goal) reaches the first steps of that path; and it re-explores an action left
+    untried for long, so a world that changes (the best arm becoming the worst) is
+    learned again. Construct it with ``seed=`` only; the other keywords are the settings
+    measured in ``bench/bench_learning.py``.
 
     Each decision, from one prediction of the current trace (with ``outcomes``) and the
     sensors of the step (pass them: ``choose(prediction, sensors)``)::
@@ -120,26 +122,39 @@ class Planner:
         score_j = value_j + bonus * scale * sqrt(ln(1 + t) / (n_j + 0.01))
         V_i    += step * s_i * (max_j value_j - V(s))        for the sensed features i
 
-    ``Q_j`` is the predicted reward, ``delta_j`` the uncertainty (eq 9-10) and
-    ``n_j = max(s) / delta_j - 1`` the occupancy it implies (how often action j was taken
-    in these features); ``o_j`` the predicted next features (eq 7-8); ``V`` a value per
-    feature kept by the planner, ``V(x) = sum x_i V_i / sum x_i`` (0 where nothing is
-    predicted, e.g. after the last step of an episode). An action little tried is looked
-    ahead optimistically (towards the best value known). The bonus is UCB1's, with the
-    model's occupancy as the count: it is huge for an action never taken in the active
-    features and grows with the number of decisions ``t`` for those left untried;
+    ``Q_j`` is the predicted reward (eq 12), ``delta_j`` the uncertainty (eq 9-10),
+    ``o_j`` the predicted next features (eq 7-8); ``V`` a value per feature kept by the
+    planner, ``V(x) = sum x_i V_i / sum x_i`` (0 where nothing is predicted, e.g. after
+    the last step of an episode). An action little tried is looked ahead optimistically
+    (towards the best value known). The bonus is UCB1's; ``t`` counts decisions and
     ``scale`` is the largest ``|Q_j|`` predicted so far (1 before any), so rewards of any
-    unit work and a sparse reward (a goal found once) keeps the bonus alive. Ties are
-    broken at random from the planner's own seeded generator; ``sample > 0`` adds
-    Thompson-style noise ``sample * scale * sqrt(delta_j) * z``.
+    unit work and a sparse reward (a goal found once) keeps the bonus alive.
 
-    Without ``sensors`` V is not updated (the lookahead then uses V as it is); with a
-    prediction without outcomes (``outcomes=False``) it is a one-step UCB planner.
+    ``n_j``, the count of the bonus, is kept by the planner from the sensors and its own
+    choices: ``c_ij`` sums ``s_i`` over the decisions that took ``j`` while feature ``i``
+    was sensed. Since ``Q_j`` is a weighted mean of per-feature estimates (eq 12, weights
+    ``w_i = s_i / sum s``), its variance goes as ``sum_i w_i^2 / (1 + c_ij)``, and ``n_j``
+    is the count that variance implies: ``n_j = 1 / sum_i (w_i^2 / (1 + c'_ij)) -
+    1 / sum_i w_i^2`` (0 for an action never taken in these features, ``c_ij`` for a
+    single feature). Not the model's occupancy through ``delta_j``: eq 10 keeps the
+    least-visited feature, and with several features sensed at once (a contextual bandit)
+    that made every decision look untried and the planner explore far too long. The count
+    is discounted for being left untried: ``c'_ij = c_ij * patience / (patience +
+    idle_ij)``, with ``idle_ij`` the weight of feature ``i`` sensed since ``j`` was last
+    taken with it, so an action not taken for about ``patience`` visits of its features
+    counts half, and an estimate gone stale (the model's reward estimates forget at rate
+    alpha only when the action is taken) is tried again. Without ``sensors`` the count is
+    the model's occupancy ``max(s) / delta_j - 1`` and V is not updated.
+
+    Ties are broken at random from the planner's own seeded generator; ``sample > 0``
+    adds Thompson-style noise ``sample * scale * sqrt(delta_j) * z``. With a prediction
+    without outcomes (``outcomes=False``) it is a one-step UCB planner.
 
     Cost per decision over the wire: one ``predict`` query with outcomes, an (N+2) x M
     table of floats (M=16, N=4: about 1 KB; M=500, N=6: 32 KB), plus the agent's
-    observation and completion puts; O(N M) arithmetic in the client. See README
-    "Learning" for what the lock-step loop achieves.
+    observation and completion puts; O(N M) arithmetic in the client, and three M x N
+    arrays of float64 kept (Taxi: 24 KB each). See README "Learning" for what the
+    lock-step loop achieves.
     """
 
     wants_outcomes = True
@@ -152,6 +167,7 @@ class Planner:
         bonus: float = 0.3,
         gamma: float = 0.98,
         step: float = 0.5,
+        patience: float = 2000.0,
         sample: float = 0.0,
         allow_nothing: bool = False,
     ) -> None:
@@ -159,6 +175,7 @@ class Planner:
             ("bonus", bonus, 0.0, np.inf),
             ("gamma", gamma, 0.0, 1.0),
             ("step", step, 0.0, 1.0),
+            ("patience", patience, 0.0, np.inf),
             ("sample", sample, 0.0, np.inf),
         ):
             if (
@@ -169,7 +186,10 @@ class Planner:
                 raise ValueError(f"{name}: expected a number in [{lo:g}, {hi:g}], got {v!r}")
         if gamma >= 1.0:
             raise ValueError(f"gamma: expected a number in [0, 1), got {gamma!r}")
+        if patience <= 0:
+            raise ValueError(f"patience: expected a number > 0, got {patience!r}")
         self.bonus, self.gamma, self.step = float(bonus), float(gamma), float(step)
+        self.patience = float(patience)
         self.sample = float(sample)
         self.allow_nothing = bool(allow_nothing)
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -179,6 +199,12 @@ class Planner:
         self.scale = 0.0
         #: V, one value per feature (None until the first prediction with outcomes).
         self.values: np.ndarray | None = None
+        #: c_ij: sum of s_i over the decisions that took candidate j (M x candidates).
+        self.counts: np.ndarray | None = None
+        #: Sum of s_i over all decisions, per feature (the clock of idle_ij).
+        self.visits: np.ndarray | None = None
+        #: ``visits_i`` when candidate j was last taken with feature i sensed.
+        self.last: np.ndarray | None = None
         #: Index of the last choice (N means "no action"), for logging.
         self.last_choice: int | None = None
 
@@ -190,6 +216,22 @@ class Planner:
         conf = np.clip(1.0 - d, 0.0, 1.0)
         look: np.ndarray = self.gamma * (conf * nxt + (1.0 - conf) * float(v.max()))
         return look
+
+    def _counts(self, s: np.ndarray, stop: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(n_j, the sensed features' indices), or None when no feature is sensed."""
+        if self.counts is None or self.counts.shape != (s.shape[0], stop):
+            self.counts = np.zeros((s.shape[0], stop))
+            self.last = np.zeros((s.shape[0], stop))
+            self.visits = np.zeros(s.shape[0])
+        assert self.last is not None and self.visits is not None
+        act = np.flatnonzero(s > 0)
+        if not act.size:
+            return None
+        w2 = (s[act] / s[act].sum()) ** 2
+        idle = self.visits[act][:, None] - self.last[act]
+        c = self.counts[act] * (self.patience / (self.patience + idle))
+        var = (w2[:, None] / (1.0 + c)).sum(axis=0)
+        return np.maximum(1.0 / var - 1.0 / float(w2.sum()), 0.0), act
 
     def choose_index(self, prediction: Any, sensors: Any = None) -> int:
         """The chosen candidate: ``0..N-1`` a real action, ``N`` no action."""
@@ -205,35 +247,50 @@ class Planner:
         n = q.shape[0] - 2
         stop = n + 1 if self.allow_nothing else n
         q, d = q[:stop], d[:stop]
+        s = None if sensors is None else np.asarray(sensors, dtype=np.float64).ravel()
+        if s is not None:
+            if not np.isfinite(s).all():
+                raise ValueError("sensors must be finite")
+            if self.values is not None and s.shape != self.values.shape:
+                raise ValueError(
+                    f"sensors: expected {self.values.shape[0]} values, got {s.shape[0]}"
+                )
         self.decisions += 1
         self.scale = max(self.scale, float(np.abs(q).max()))
         value = q.copy()
         outcomes = getattr(prediction, "outcomes", None)
-        s = None if sensors is None else np.asarray(sensors, dtype=np.float64).ravel()
         if outcomes is not None and self.gamma > 0:
             o = np.asarray(outcomes, dtype=np.float64)
             if o.ndim != 2 or o.shape[0] != n + 2:
                 raise ValueError(f"outcomes {o.shape}: expected (N+2, M) = ({n + 2}, M)")
+            if s is not None and s.shape[0] != o.shape[1]:
+                raise ValueError(f"sensors: expected {o.shape[1]} values, got {s.shape[0]}")
             if self.values is None or self.values.shape[0] != o.shape[1]:
                 self.values = np.zeros(o.shape[1])
             value += self._lookahead(o[:stop], d)
             if s is not None:
-                if s.shape != self.values.shape:
-                    raise ValueError(
-                        f"sensors: expected {self.values.shape[0]} values, got {s.shape[0]}"
-                    )
                 tot = float(s.sum())
                 if tot > 0:
                     cur = float(s @ self.values) / tot
                     self.values += self.step * s * (float(value.max()) - cur)
         scale = self.scale if self.scale > 0 else 1.0
-        smax = 1.0 if s is None else (float(s.max(initial=0.0)) or 1.0)
-        count = np.maximum(smax / np.maximum(d, 1e-300) - 1.0, 0.0)
+        own = None if s is None else self._counts(s, stop)
+        if own is not None:
+            count = own[0]
+        else:
+            smax = 1.0 if s is None else (float(s.max(initial=0.0)) or 1.0)
+            count = np.maximum(smax / np.maximum(d, 1e-300) - 1.0, 0.0)
         score = value + scale * self.bonus * np.sqrt(np.log1p(self.decisions) / (count + 0.01))
         if self.sample:
             score = score + scale * self.sample * np.sqrt(d) * self.rng.standard_normal(stop)
         best = np.flatnonzero(score >= score.max() - 1e-12 * max(1.0, abs(score.max())))
         j = int(best[0]) if best.shape[0] == 1 else int(self.rng.choice(best))
+        if own is not None:
+            assert self.counts is not None and self.visits is not None and self.last is not None
+            act = own[1]
+            self.visits[act] += s[act]  # type: ignore[index]
+            self.counts[act, j] += s[act]  # type: ignore[index]
+            self.last[act, j] = self.visits[act]
         self.last_choice = j
         return j
 

@@ -64,7 +64,7 @@ class Oracle:
         # with the same keywords compute the same thing; the paper's example values are
         # trace_memory=0.7, learning_rate=0.01, reward_boost=False.
         trace_memory: float = 0.0,
-        learning_rate: float = 0.02,
+        learning_rate: float = 0.03,
         reward_boost: bool = True,
         # Compat switches (all off but reward_boost = the paper's equations):
         transition_threshold: float | None = None,

@@ -207,7 +207,7 @@ def test_cartographer_options_are_keyword_only_with_the_documented_defaults():
     documented = {
         "feature_memory": 0.0,
         "trace_memory": 0.0,
-        "learning_rate": 0.02,
+        "learning_rate": 0.03,
         "reward_boost": True,
     }
     for name, default in documented.items():

@@ -178,7 +178,7 @@ class Cartographer:
         *,
         feature_memory: float = 0.0,
         trace_memory: float = 0.0,
-        learning_rate: float = 0.02,
+        learning_rate: float = 0.03,
         trace_floor: float = DEFAULT_TRACE_FLOOR,
         reward_boost: bool = True,
         transition_threshold: float = 0.0,
