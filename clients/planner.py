@@ -233,6 +233,18 @@ class Planner:
         var = (w2[:, None] / (1.0 + c)).sum(axis=0)
         return np.maximum(1.0 / var - 1.0 / float(w2.sum()), 0.0), act
 
+    def bonus_counts(self, sensors: Any) -> np.ndarray:
+        """The counts ``n_j`` the bonus would use for these sensors now (idle discount
+        included), one per candidate; read-only, for logging. Needs one decision made
+        with sensors first (it sets M and the number of candidates)."""
+        if self.counts is None:
+            raise ValueError("bonus_counts: no decision with sensors made yet")
+        s = np.asarray(sensors, dtype=np.float64).ravel()
+        if s.shape[0] != self.counts.shape[0] or not np.isfinite(s).all():
+            raise ValueError(f"sensors: expected {self.counts.shape[0]} finite values")
+        own = self._counts(s, self.counts.shape[1])
+        return np.zeros(self.counts.shape[1]) if own is None else own[0]
+
     def choose_index(self, prediction: Any, sensors: Any = None) -> int:
         """The chosen candidate: ``0..N-1`` a real action, ``N`` no action."""
         q = np.asarray(prediction.rewards, dtype=np.float64)

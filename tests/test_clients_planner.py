@@ -1,13 +1,14 @@
-"""The reference planner (pure numpy): lookahead + curiosity, seeded, tie-breaking."""
+"""The planners (pure numpy): curiosity, seeded tie-breaking, the Planner's own counts."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from clients.planner import CuriousPlanner
+from clients.planner import CuriousPlanner, Planner
 
 
 @dataclass
@@ -97,3 +98,61 @@ def test_a_prediction_of_the_wrong_shape_is_rejected():
         planner.choose(pred([0.1, 0.2, 0.3], [0.1, 0.2]))
     with pytest.raises(ValueError, match="finite"):
         planner.choose(pred([0.1, np.nan, 0.3], [0.1, 0.2, 0.3]))
+
+
+# ------------------------------------------------------------------ Planner
+def _pred(q):
+    """A prediction without outcomes for N = len(q) actions (average and do-nothing 0)."""
+    q = np.asarray([*q, 0.0, 0.0], dtype=np.float64)
+    return SimpleNamespace(rewards=q, uncertainties=np.full(q.shape, 0.5), outcomes=None)
+
+
+def test_planner_counts_are_the_eq12_variance_counts_of_its_own_choices():
+    # Three features, two or three sensed at a time with graded values; the planner's
+    # counts are checked against c_ij rebuilt here from the choices it made.
+    rng = np.random.default_rng(5)
+    planner = Planner(seed=1, patience=1e12)  # no idle discount to speak of
+    c = np.zeros((3, 2))
+    for _ in range(40):
+        s = rng.random(3) * (rng.random(3) < 0.8)
+        j = planner.choose_index(_pred(rng.random(2)), s)
+        c[:, j] += s
+    s = np.array([1.0, 0.5, 0.0])
+    w = s[:2] / s[:2].sum()
+    want = 1.0 / ((w[:, None] ** 2) / (1.0 + c[:2])).sum(axis=0) - 1.0 / (w**2).sum()
+    assert np.allclose(planner.bonus_counts(s), np.maximum(want, 0.0), rtol=1e-9)
+    # One feature: the count is c_ij itself; nothing sensed: 0.
+    assert np.allclose(planner.bonus_counts([0.0, 0.0, 1.0]), c[2], rtol=1e-6, atol=1e-6)
+    assert planner.bonus_counts([0.0, 0.0, 0.0]).tolist() == [0.0, 0.0]
+    with pytest.raises(ValueError, match="expected 3 finite values"):
+        planner.bonus_counts([1.0, 0.0])
+
+
+def test_planner_tries_again_an_action_left_untried_for_about_patience_decisions():
+    # One feature, action 1 predicted 0.5, action 0 predicted 0 (after one try each):
+    # UCB alone would not try action 0 again within 1,000 decisions (its bonus
+    # 0.15 sqrt(ln t) stays below 0.5 until ln t > 11); with patience 50 its count
+    # halves after 50 decisions without it, so it is tried again (measured: at decisions
+    # 95, 268, 510 and 817, ever less often as its count grows).
+    def run(patience):
+        planner = Planner(seed=0, patience=patience)
+        return [planner.choose_index(_pred([0.0, 0.5]), [1.0]) for _ in range(1000)]
+
+    slow, quick = run(1e12), run(50.0)
+    assert slow[:2] == [1, 0] == quick[:2]  # both tried once first (never tried: huge bonus)
+    assert 0 not in slow[2:]
+    tries = [t for t, j in enumerate(quick) if j == 0 and t >= 2]
+    assert len(tries) >= 3 and tries[0] >= 20, tries
+    counts = Planner(seed=0, patience=50.0)
+    for _ in range(2):
+        counts.choose_index(_pred([0.0, 0.5]), [1.0])
+    # One try each; action 1 was taken one decision before action 0: 1 * 50 / (50 + 1).
+    assert np.allclose(counts.bonus_counts([1.0]), [1.0, 50 / 51])
+
+
+def test_planner_refuses_sensors_it_cannot_use():
+    planner = Planner(seed=0)
+    with pytest.raises(ValueError, match="sensors must be finite"):
+        planner.choose_index(_pred([0.0, 1.0]), [np.nan])
+    with pytest.raises(ValueError, match="bonus_counts: no decision"):
+        planner.bonus_counts([1.0])
