@@ -41,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", default=str(Path(__file__).resolve().parents[1]))
     ap.add_argument("--steps", type=int, default=7_000, help="steps per round")
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=256, help="messages per step batch")
     args = ap.parse_args(argv)
     sys.path.insert(0, args.root)
     from fnc_service.daemon.config import InstanceSpec
@@ -79,6 +80,31 @@ def main(argv: list[str] | None = None) -> int:
             for r in range(args.rounds)
         ]
         inst.store.close()
+        batched = None
+        if hasattr(Instance, "apply_batch"):  # step batches (SPEC 3.4) in groups
+            from fnc_service.daemon.service import BATCH_GROUP, _screen
+
+            binst = Instance.create(spec, store=InstanceStore(Path(tmp) / "batch"))
+            size = args.batch
+            payloads = [codec.batch_payload(msgs[i : i + size]) for i in range(0, total, size)]
+
+            def batch(b: bytes) -> None:
+                obj = codec.decode_map(b, max_bytes=1 << 22)
+                items = messages.parse_batch(obj, 1 << 20)
+                raws = codec.map_items_raw(b, messages.BATCH_FIELD)
+                group = [(m, r, _screen(m, r)) for m, r in zip(items, raws, strict=True)]
+                for i in range(0, len(group), BATCH_GROUP):
+                    binst.apply_batch(group[i : i + BATCH_GROUP])
+
+            warm = 5_000 // size
+            for b in payloads[:warm]:
+                batch(b)
+            per = args.steps // size
+            batched = [
+                _timed(batch, payloads[warm + r * per : warm + (r + 1) * per]) / size
+                for r in range(args.rounds)
+            ]
+            binst.store.close()
         sample = msgs[:5_000]
         steps = [messages.parse_step(codec.decode_map(b)) for b in sample]
         store = InstanceStore(Path(tmp) / "b")
@@ -112,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{min(per_round):.1f} us a step (min of {args.rounds} x {args.steps:,}; all "
         f"{', '.join(f'{v:.1f}' for v in per_round)})"
     )
+    if batched is not None:
+        print(
+            f"  in batches of {args.batch} (one journal write per group of up to 64): "
+            f"{min(batched):.1f} us a step (all {', '.join(f'{v:.1f}' for v in batched)})"
+        )
     for name, us in pieces.items():
         print(f"  {name:22s} {us:5.2f} us")
     return 0

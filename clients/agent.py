@@ -60,6 +60,7 @@ from protocol.errors import (
     StorageError,
 )
 from protocol.messages import Event
+from protocol.version import parse_revision
 
 from .base import ClientBase, length_of, reward_list
 from .config import ConnectionKwargs, ConnectionOptions, check_timeout
@@ -67,7 +68,11 @@ from .events import EventStream
 from .outbox import Outbox
 from .planner_client import PlannerClient, Prediction
 
-__all__ = ["AgentClient"]
+__all__ = ["AgentClient", "BATCH_STEPS"]
+
+#: Messages per step batch sent by :meth:`AgentClient.step_batch` (the service's default
+#: ``max_batch_steps`` is 1024, SPEC 11).
+BATCH_STEPS = 256
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +124,8 @@ class AgentClient(ClientBase):
             self._planner = PlannerClient(self.name, connection=self.connection)
             info = self._planner.info()
             self._streams = "next_n" in info
+            revision = info.get("protocol")
+            self._batches = isinstance(revision, str) and parse_revision(revision) >= (1, 5)
             self.dims = replies.dims_from_info(info) if validate_steps else None
             durable = replies.durability_from_info(info)
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
@@ -251,6 +258,106 @@ class AgentClient(ClientBase):
             self._pending = seq if actions is None and not end else None
             return seq
 
+    def step_batch(
+        self, sensors: Any, rewards: Any = None, actions: Any = None, *, ends: Any = None
+    ) -> list[int]:
+        """Send T steps at once (recorded experience, a high-rate agent); returns their seqs.
+
+        ``sensors``: T rows of M values; ``rewards``: None or T rows of K entries (None
+        = absent), ``actions``: None (each step left to be completed by the next one, the
+        last pending) or T rows of N binary values; ``ends``: None or T bools (SPEC 3.3).
+        Every row is checked first: a bad one raises naming its row and field, and
+        nothing is sent. Each step is its own message (its own seq and stream number, kept
+        in the outbox and resent alone); they travel in batches of up to
+        :data:`BATCH_STEPS` messages (SPEC 3.4) to a service of revision 1.5 or later, one
+        by one to an older one."""
+        rows = self._batch_rows(sensors, rewards, actions, ends)
+        with self._lock:
+            self._check_writable()
+            first = self._next_seq
+            seqs = list(range(first, first + len(rows)))
+            pending = self._pending
+            chunk: list[bytes] = []
+            for seq, (s, r, a, end) in zip(seqs, rows, strict=True):
+                wire_msg = messages.step_to_wire(seq, s, r, a, end=end)
+                payload, n = self._stamp(wire_msg)
+                if self._outbox is not None:
+                    if self._outbox.full and chunk:  # what waits for room must be out
+                        self._publisher.put(codec.batch_payload(chunk))
+                        chunk = []
+                    self._wait_for_room()
+                    self._outbox.add(seq, True, payload, n)
+                if n is not None:
+                    self._n = n + 1
+                self._sent += 1
+                self._next_seq = seq + 1
+                pending = seq if a is None and not end else None
+                if self._outbox is not None and self._need_resend:
+                    continue  # resend() sends it, in order
+                if not self._batches:
+                    self._publisher.put(payload)
+                    continue
+                chunk.append(payload)
+                if len(chunk) == BATCH_STEPS:
+                    self._publisher.put(codec.batch_payload(chunk))
+                    chunk = []
+            if chunk:
+                self._publisher.put(codec.batch_payload(chunk))
+            self._pending = pending
+            return seqs
+
+    def _batch_rows(self, sensors: Any, rewards: Any, actions: Any, ends: Any) -> list[tuple]:
+        """``(sensors, rewards, actions, end)`` per row, checked with the service's rules."""
+        try:
+            s = np.asarray(sensors, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise FieldTypeError("sensors", "T rows of M numbers", sensors) from exc
+        if s.ndim != 2 or s.shape[0] == 0:
+            raise InvalidError(f"sensors: expected T >= 1 rows of M numbers, got shape {s.shape}")
+        t = s.shape[0]
+        for field, value in (("rewards", rewards), ("actions", actions), ("ends", ends)):
+            if value is not None and length_of(value, field) != t:
+                raise InvalidError(
+                    f"{field}: expected {t} rows (one per row of sensors), got {len(value)}"
+                )
+        dims = self.dims
+        k = None if dims is None else dims[2]
+        m = s.shape[1] if dims is None else dims[0]
+        if not (np.isfinite(s).all() and s.min() >= 0.0 and s.max() <= 1.0) or s.shape[1] != m:
+            for i in range(t):  # name the first bad row
+                try:
+                    validate.unit_vector(s[i], m, "sensors")
+                except InvalidError as exc:
+                    raise InvalidError(f"row {i}: {exc.message}") from exc
+        out = []
+        for i in range(t):
+            r = None if rewards is None else reward_list(rewards[i], k)
+            a = None if actions is None else actions[i]
+            end = False if ends is None else ends[i]
+            if not isinstance(end, (bool, np.bool_)):
+                raise FieldTypeError(f"ends[{i}]", "a bool (True or False)", end)
+            try:
+                if dims is not None:
+                    step = messages.Step(0, s[i], r, a, end=bool(end))
+                    checked = messages.check_step(step, *dims)
+                    a = checked.actions
+                    r = None if r is None else checked.rewards
+                elif a is not None:
+                    a = validate.binary_vector(a, length_of(a, "actions"), "actions")
+            except InvalidError as exc:
+                raise InvalidError(f"row {i}: {exc.message}") from exc
+            out.append((s[i], r, a, bool(end)))
+        return out
+
+    def _stamp(self, wire_msg: dict) -> tuple[bytes, int | None]:
+        """The message encoded with its number in this writer's stream (if the service
+        knows streams), and that number; the caller uses it up once the message is kept."""
+        n = None
+        if self._streams:
+            n = self._n
+            wire_msg["writer"], wire_msg["n"] = self.writer, n
+        return codec.encode(wire_msg), n
+
     def _build(self, seq: int, sensors: Any, rewards: Any, actions: Any, end: bool = False) -> dict:
         """The wire map of a step, checked here with the service's own rules (the
         instance's dimensions when known), so a bad step fails in the caller."""
@@ -279,11 +386,7 @@ class AgentClient(ClientBase):
         return messages.step_to_wire(seq, sensors, rewards, actions, end=end)
 
     def _send(self, seq: int, observes: bool, wire_msg: dict) -> None:
-        n = None
-        if self._streams:
-            n = self._n
-            wire_msg["writer"], wire_msg["n"] = self.writer, n
-        payload = codec.encode(wire_msg)
+        payload, n = self._stamp(wire_msg)
         if self._outbox is not None:
             self._wait_for_room()
             self._outbox.add(seq, observes, payload, n)

@@ -17,7 +17,8 @@ The whole file is read and every step checked with the service's own rules
 before anything is sent: a bad step is reported with its line (JSON lines) or row (npz)
 number and nothing is sent. Then the steps go out through one
 :class:`~clients.agent.AgentClient` (exactly-once, numbered after the instance's last
-seq) and the client waits until the service has made every one durable::
+seq; in step batches, SPEC 3.4, to a service of revision 1.5 or later) and the client
+waits until the service has made every one durable::
 
     steps = read_experience(Path("run.jsonl"))   # ExperienceError naming the line
     check_experience(steps, (M, N, K), "run.jsonl")
@@ -42,6 +43,7 @@ from protocol.errors import InvalidError
 __all__ = ["ExperienceError", "Recorded", "read_experience", "check_experience", "load"]
 
 _KEYS = ("sensors", "rewards", "actions", "end")
+_CHUNK = 4096  # steps handed to AgentClient.step_batch at a time
 _ARRAYS = ("sensors", "actions", "rewards", "ends")
 
 
@@ -201,12 +203,16 @@ def load(agent: Any, steps: list[Recorded], *, timeout: float = 60.0) -> dict:
     durable; returns ``{steps, first_seq, last_seq, send_seconds, seconds, steps_per_s}``."""
     started = time.perf_counter()
     first = last = None
-    for step in steps:
-        if step.actions is None:
-            last = agent.observe(step.sensors, step.rewards, end=step.end)
-        else:
-            last = agent.step(step.sensors, step.rewards, step.actions, end=step.end)
-        first = last if first is None else first
+    for i in range(0, len(steps), _CHUNK):  # step batches (SPEC 3.4) where the service has them
+        chunk = steps[i : i + _CHUNK]
+        seqs = agent.step_batch(
+            [st.sensors for st in chunk],
+            [st.rewards for st in chunk],
+            [st.actions for st in chunk],
+            ends=[bool(st.end) for st in chunk],
+        )
+        first = seqs[0] if first is None else first
+        last = seqs[-1]
     sent = time.perf_counter()
     agent.flush(timeout=timeout)
     done = time.perf_counter()

@@ -8,7 +8,15 @@ import msgpack
 
 from .errors import FieldTypeError, InvalidError, TooLargeError
 
-__all__ = ["DEFAULT_MAX_PAYLOAD", "encode", "decode", "decode_map"]
+__all__ = [
+    "DEFAULT_MAX_PAYLOAD",
+    "encode",
+    "decode",
+    "decode_map",
+    "map_items_raw",
+    "map_is_unique",
+    "batch_payload",
+]
 
 #: Default cap on an incoming payload (bytes); the service makes it configurable.
 DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
@@ -92,3 +100,43 @@ def decode_map(
     if not nested and _map_length(data) != len(obj):  # a repeated key: name it
         decode_map(data, max_bytes=max_bytes, nested=True)
     return obj
+
+
+def map_items_raw(data: bytes, field: str) -> list[bytes]:
+    """The msgpack bytes of each element of the list under ``field`` in the map that
+    ``data`` holds (a payload :func:`decode_map` accepted, so it is well formed): a step
+    batch's messages as received, to check and journal each one like a single step."""
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=len(data) + 1)
+    unpacker.feed(data)
+    out: list[bytes] = []
+    for _ in range(unpacker.read_map_header()):
+        if unpacker.unpack() != field:
+            unpacker.skip()
+            continue
+        for _ in range(unpacker.read_array_header()):
+            begin = unpacker.tell()
+            unpacker.skip()
+            out.append(data[begin : unpacker.tell()])
+    return out
+
+
+def map_is_unique(data: bytes, obj: dict[str, Any]) -> bool:
+    """Whether the msgpack map ``data`` (decoded as ``obj``) has no repeated key: its
+    header counts as many entries as ``obj`` holds."""
+    return _map_length(data) == len(obj)
+
+
+_BATCH_HEAD = msgpack.packb({"steps": []})[:-1]  # fixmap 1, "steps", then the list header
+
+
+def batch_payload(messages: list[bytes]) -> bytes:
+    """A step batch ``{"steps": [m0, m1, ...]}`` from messages already encoded (SPEC 3.4),
+    without decoding them again."""
+    count = len(messages)
+    if count < 16:
+        head = bytes((0x90 | count,))
+    elif count < 1 << 16:
+        head = b"\xdc" + count.to_bytes(2, "big")
+    else:
+        head = b"\xdd" + count.to_bytes(4, "big")
+    return b"".join((_BATCH_HEAD, head, *messages))

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import validate
-from .errors import FieldTypeError, InvalidError
+from .errors import FieldTypeError, InvalidError, ValueRangeError
 from .keys import validate_name
 
 __all__ = [
@@ -29,6 +29,9 @@ __all__ = [
     "PredictRequest",
     "Event",
     "parse_step",
+    "parse_batch",
+    "BATCH_FIELD",
+    "DEFAULT_MAX_BATCH_STEPS",
     "parse_reward",
     "parse_predict",
     "parse_event",
@@ -142,10 +145,66 @@ def parse_stream(obj: dict[str, Any], what: str) -> tuple[str | None, int | None
     return writer, validate.seq_number(n, "n")
 
 
+# The fast paths build their (frozen) values through the slots' own setters: a frozen
+# dataclass's __init__ sets each field through object.__setattr__, about 1 us a value on
+# this project's machine, paid twice for every step message (Step and CheckedStep).
+_new = object.__new__
+_STEP_SET = tuple(getattr(Step, f).__set__ for f in Step.__slots__)
+_CHECKED_SET = tuple(getattr(CheckedStep, f).__set__ for f in CheckedStep.__slots__)
+
+
+def _new_step(
+    seq: int, sensors: Any, rewards: Any, actions: Any, writer: Any, n: Any, end: bool
+) -> Step:
+    """``Step(seq, sensors, rewards, actions, writer, n, end)``, faster."""
+    st = _new(Step)
+    s_seq, s_sensors, s_rewards, s_actions, s_writer, s_n, s_end = _STEP_SET
+    s_seq(st, seq)
+    s_sensors(st, sensors)
+    s_rewards(st, rewards)
+    s_actions(st, actions)
+    s_writer(st, writer)
+    s_n(st, n)
+    s_end(st, end)
+    return st
+
+
+def _new_checked(step: Step, sensors: Any, values: Any, present: Any, actions: Any) -> CheckedStep:
+    """``CheckedStep(step, sensors, values, present, actions)``, faster."""
+    ch = _new(CheckedStep)
+    s_source, s_sensors, s_values, s_present, s_actions = _CHECKED_SET
+    s_source(ch, step)
+    s_sensors(ch, sensors)
+    s_values(ch, values)
+    s_present(ch, present)
+    s_actions(ch, actions)
+    return ch
+
+
 def parse_step(obj: dict[str, Any]) -> Step:
     """The step in a decoded wire map; InvalidError naming the field otherwise."""
     step = _parse_step_fast(obj)
     return step if step is not None else _parse_step(obj)
+
+
+#: The one field of a step batch (SPEC 3.4, revision 1.5): ``{"steps": [step, ...]}``.
+BATCH_FIELD = "steps"
+#: Default of the service limit ``max_batch_steps`` (SPEC 11).
+DEFAULT_MAX_BATCH_STEPS = 1024
+
+
+def parse_batch(obj: dict[str, Any], max_steps: int = DEFAULT_MAX_BATCH_STEPS) -> list[Any]:
+    """The messages of a step batch (a decoded map holding ``steps``), unchecked: each is
+    judged on its own as a step. InvalidError for the batch as a whole otherwise (a field
+    beside ``steps``, not a list, empty, or more than ``max_steps`` messages)."""
+    if len(obj) != 1:
+        reject_unknown(obj, frozenset({BATCH_FIELD}), "step batch")
+    steps = obj[BATCH_FIELD]
+    if type(steps) is not list:
+        raise FieldTypeError(BATCH_FIELD, "a list of step messages", steps)
+    if not 1 <= len(steps) <= max_steps:
+        raise ValueRangeError(BATCH_FIELD, f"1 to {max_steps} step messages", len(steps))
+    return steps
 
 
 def _parse_step(obj: dict[str, Any]) -> Step:
@@ -200,7 +259,7 @@ def _parse_step_fast(obj: dict[str, Any]) -> Step | None:
     end = obj.get("end", False)
     if end is not False and (end is not True or sensors is None):
         return None
-    return Step(seq, sensors, rewards, actions, writer, n, end)
+    return _new_step(seq, sensors, rewards, actions, writer, n, end)
 
 
 def check_step(step: Step, n_features: int, n_actions: int, n_rewards: int) -> CheckedStep:
@@ -259,7 +318,7 @@ def _check_step_fast(step: Step, m: int, n: int, k: int) -> CheckedStep | None:
             if (t is not _FLOAT and t is not _INT) or (v != 0 and v != 1):
                 return None
         a_arr = np.array(actions, dtype=np.float64)
-    return CheckedStep(step, s_arr, values, present, a_arr)
+    return _new_checked(step, s_arr, values, present, a_arr)
 
 
 def step_to_wire(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from protocol import messages
@@ -27,3 +28,20 @@ def test_a_writer_with_n_is_kept_and_parses_back():
     assert (step.seq, step.writer, step.n) == (3, "w1", 7)
     reward = messages.reward_to_wire(0, 1.0, writer="w1", n=2)
     assert (reward["writer"], reward["n"]) == ("w1", 2)
+
+
+def test_the_fast_constructors_build_the_dataclasses_field_for_field():
+    import dataclasses
+
+    from protocol import messages as msg
+
+    args = (7, [0.5, 1.0], [1.0, None], [0, 1], "w", 3, True)
+    fast, slow = msg._new_step(*args), msg.Step(*args)
+    assert fast == slow and type(fast) is msg.Step
+    assert [f.name for f in dataclasses.fields(msg.Step)] == list(msg.Step.__slots__)
+    checked = (slow, np.ones(2), np.zeros(2), np.ones(2, dtype=bool), np.zeros(2))
+    fast_c, slow_c = msg._new_checked(*checked), msg.CheckedStep(*checked)
+    for f in dataclasses.fields(msg.CheckedStep):
+        assert getattr(fast_c, f.name) is getattr(slow_c, f.name), f.name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.seq = 8  # type: ignore[misc]

@@ -399,6 +399,17 @@ def message_vectors() -> dict[str, dict]:
             [1.0, 0.0],
         ),
         _msg(
+            "step-batch",
+            _k("step"),
+            "a step batch (SPEC 3.4, revision 1.5): each message judged as if it came alone; "
+            "here a duplicate (seq 5 <= 2^63-1) and an invalid one",
+            "event event-rejected-batch (index 1); the duplicate counted",
+            None,
+            literal={
+                "steps": [{"seq": 5, "sensors": [1.0, 0.0]}, {"seq": 6, "sensors": [1.5, 0.0]}]
+            },
+        ),
+        _msg(
             "predict-request-invalid",
             _k("predict"),
             "a what-if vector outside [0, 1]",
@@ -758,6 +769,19 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         data = svc_events.take(lambda k, e: e["kind"] == "bad_key", "bad_key")
         out["event-bad-key"] = _event(
             "event-bad-key", f"{PREFIX}/@events/{SERVICE_ID}", data, "key: the key put to"
+        )
+        put("step-batch")
+        data = inst_events.take(lambda k, e: e.get("index") == 1, "batch message refused")
+        out["event-rejected-batch"] = _event(
+            "event-rejected-batch",
+            _k("events"),
+            data,
+            "the refused message of a batch: index is its place in the batch",
+        )
+        _wait_info(
+            session,
+            lambda i: i["counters"]["duplicates"] >= 1 and i["counters"]["rejected"] == 7,
+            "the batch's duplicate and refusal counted",
         )
         data = inst_events.take(lambda k, e: e["kind"] == "durable", "durable")
         out["event-durable"] = _event(

@@ -48,7 +48,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from protocol import keys
+from protocol import keys, messages
 from protocol.errors import InvalidError
 
 __all__ = [
@@ -169,6 +169,8 @@ class LimitsSection(_Section):
     #: a predict beyond either is refused ``too_large`` naming the limit.
     max_parked_per_instance: int = Field(1000, ge=1, strict=True)
     max_parked: int = Field(10_000, ge=1, strict=True)
+    #: Messages in one step batch (SPEC 3.4); a longer batch is refused whole.
+    max_batch_steps: int = Field(messages.DEFAULT_MAX_BATCH_STEPS, ge=1, le=1 << 20, strict=True)
 
 
 def metrics_address(text: str) -> tuple[str, int]:

@@ -52,6 +52,7 @@ from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW, TraceHi
 from protocol import messages
 from protocol.errors import (
     ConflictError,
+    FncError,
     GapError,
     InvalidError,
     NotFoundError,
@@ -130,6 +131,11 @@ def _check_params(spec: InstanceSpec, cls: Any) -> None:
 CHEAP_QUERY_ENTRIES = 4096
 
 _STEP_TAG = msgpack.packb("t") + msgpack.packb("step")
+
+#: What :meth:`Instance.apply_batch` says of one message: its verdict (``"applied"``,
+#: ``"takeover"``, ``"duplicate"``) or the error that refused it, and the takeover it
+#: made, ``(previous writer, writer)``, if it made one (None otherwise).
+Outcome = tuple[Any, tuple[str | None, str] | None]
 
 
 def _step_record(step: messages.Step, raw: bytes | None) -> dict | tuple[bytes, int]:
@@ -222,6 +228,10 @@ class Instance(Feedback):
         # rewards waiting for a step never hold up another's.
         self._waiting: dict[str | None, collections.deque[tuple[float, messages.Reward]]] = {}
         self.waiting_rewards = 0
+        # While a group of batch messages is judged (apply_batch): the journal records
+        # and the model work deferred until the group's one journal write succeeded.
+        self._group: list[tuple[bytes, int | None, bool]] | None = None
+        self._deferred: list[tuple[Callable[..., None], tuple]] = []
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -435,6 +445,160 @@ class Instance(Feedback):
             raise
         return self._commit(checked, raw)
 
+    def groups_batches(self) -> bool:
+        """Whether :meth:`apply_batch` may judge messages in groups now: a model of fixed
+        size (the budget check needs no up-to-date model), a healthy journal, no hole and
+        no reward waiting for a step (those are applied between single messages)."""
+        return (
+            not getattr(self.model, "grows", True)
+            and self.storage_error is None
+            and self.hole is None
+            and not self.waiting_rewards
+        )
+
+    def apply_batch(self, items: list[tuple[Any, bytes | None, FncError | None]]) -> list[Outcome]:
+        """Judge and apply step messages in order exactly as :meth:`apply_message` would
+        one by one (SPEC 3.4), with one journal write for them all: each message is
+        judged against the state its predecessors left, its record kept, and the model
+        work deferred; then the records are written at once and the model work done.
+        Should that write fail, nothing of the group stays (the state is put back as it
+        was) and the messages go through :meth:`apply_message` one by one, which gives
+        each the verdict it gets alone (a storage refusal, then gaps).
+
+        ``items``: ``(decoded message, its bytes, None)``, or ``(_, _, error)`` for a
+        message the caller found invalid before parsing (counted here, in order).
+        Returns one :data:`Outcome` per item."""
+        m = self.model
+        # Parsing and checking change nothing: done before the lock is taken.
+        judged: list[Any] = []
+        for obj, _, error in items:
+            what: Any = error
+            if error is None:
+                try:
+                    what = messages.parse_step(obj)
+                except InvalidError as exc:
+                    what = exc
+            judged.append(what)
+        for i, x in enumerate(judged):
+            if type(x) is messages.Step:
+                try:
+                    judged[i] = messages.check_step(x, m.n_features, m.n_actions, m.n_rewards)
+                except InvalidError as exc:
+                    judged[i] = exc
+        outcomes: list[Outcome] = []
+        advanced = False
+        with self.lock:
+            saved = self._state_of_streams()
+            self._group, self._deferred = [], []
+            try:
+                for (obj, raw, error), what in zip(items, judged, strict=True):
+                    outcome, moved = self._judge_locked(obj, raw, error, what)
+                    outcomes.append(outcome)
+                    advanced |= moved
+                records, deferred = self._group, self._deferred
+            finally:
+                self._group, self._deferred = None, []
+            try:
+                if records and self.store is not None:
+                    self._journal_many(records)
+            except StorageError:
+                self._restore_streams_state(saved)
+                outcomes = []
+            else:
+                for fn, args in deferred:
+                    fn(*args)
+        if not outcomes:  # the group's write failed: each message on its own
+            return [self.apply_one(obj, raw, error) for obj, raw, error in items]
+        if advanced and self._on_advance is not None:
+            self._on_advance(self.name)
+        return outcomes
+
+    def _judge_locked(
+        self, obj: Any, raw: bytes | None, error: FncError | None, what: Any
+    ) -> tuple[Outcome, bool]:
+        """One message of a group (lock held): its outcome and whether seq advanced.
+        ``what``: its CheckedStep, or the error that refused it (``error``: before it was
+        parsed; a parse error; a check error)."""
+        self.takeover_unannounced = False
+        if error is not None:
+            self.counters["rejected"] += 1
+            return (error, None), False
+        if isinstance(what, FncError):  # refused by parse_step or check_step
+            if isinstance(what, InvalidError) and type(obj) is dict:
+                try:
+                    writer, n = messages.parse_stream(obj, "step")
+                except InvalidError:
+                    writer = n = None
+                self._refused_locked(writer, n)
+            else:
+                self.counters["rejected"] += 1
+            return (what, self._takeover_said()), False
+        try:
+            verdict, moved = self._commit_locked(what, raw)
+        except FncError as exc:
+            return (exc, self._takeover_said()), False
+        return (verdict, self.last_takeover if verdict == "takeover" else None), moved
+
+    def _takeover_said(self) -> tuple[str | None, str] | None:
+        """The takeover an invalid message 0 made, if it made one (to announce)."""
+        if not self.takeover_unannounced:
+            return None
+        self.takeover_unannounced = False
+        return self.last_takeover
+
+    def apply_one(self, obj: Any, raw: bytes | None, error: FncError | None) -> Outcome:
+        """One message applied on its own (:meth:`apply_message`), as an :data:`Outcome`
+        (``error``: the caller found it invalid before parsing; it is counted)."""
+        if error is not None:
+            self.count("rejected")
+            return error, None
+        try:
+            verdict = self.apply_message(obj, raw)
+        except FncError as exc:
+            return exc, self._takeover_said()
+        return verdict, self.last_takeover if verdict == "takeover" else None
+
+    def _state_of_streams(self) -> tuple:
+        """What judging messages changes besides the model (put back by the next method)."""
+        return (
+            self.last_seq,
+            self.pending,
+            self.writer,
+            self.next_n,
+            self.hole,
+            self.last_takeover,
+            dict(self.counters),
+            self.changes_since_snapshot,
+        )
+
+    def _restore_streams_state(self, saved: tuple) -> None:
+        (
+            self.last_seq,
+            self.pending,
+            self.writer,
+            self.next_n,
+            self.hole,
+            self.last_takeover,
+            counters,
+            self.changes_since_snapshot,
+        ) = saved
+        self.counters.update(counters)
+        self.takeover_unannounced = False
+
+    def _journal_many(self, records: list[tuple[bytes, int | None, bool]]) -> None:
+        """Write a group's records at once (lock held); storage errors as :meth:`_journal`."""
+        assert self.store is not None
+        try:
+            self.store.append_many(records)
+        except StorageError as exc:
+            self.storage_error = exc.message
+            self._probe_bytes = max(self._probe_bytes, max(len(r[0]) for r in records))
+            raise
+        except OSError as exc:
+            self.storage_error = f"journal write failed: {exc}"
+            raise StorageError(self.storage_error) from exc
+        self.storage_error = None
+
     def _refused_invalid(self, msg: messages.Step | dict) -> None:
         """Count an invalid step; the stream number it carries is used up (and journalled)
         if it is the one the stream expects, so that the writer's next message fits."""
@@ -447,9 +611,12 @@ class Instance(Feedback):
         except InvalidError:
             writer = n = None
         with self.lock:
-            self.counters["rejected"] += 1
-            if not self.deleted:
-                self._skip(writer, n)
+            self._refused_locked(writer, n)
+
+    def _refused_locked(self, writer: str | None, n: int | None) -> None:
+        self.counters["rejected"] += 1
+        if not self.deleted:
+            self._skip(writer, n)
 
     def _skip(self, writer: str | None, n: int | None) -> None:
         """Journal that stream message ``n`` was judged without being applied, if it is the
@@ -468,46 +635,51 @@ class Instance(Feedback):
     def _commit(self, checked: messages.CheckedStep, raw: bytes | None = None) -> str:
         """Journal and apply a checked step, under the lock."""
         with self.lock:
-            if self.deleted:
-                raise InvalidError(f"instance {self.name!r} was deleted")
-            try:
-                verdict = self._admit(checked)
-            except InvalidError:
-                self.counters["rejected"] += 1
-                self._skip(checked.writer, checked.n)
-                raise
-            except (GapError, ConflictError):
-                self.counters["rejected"] += 1
-                raise
-            if verdict == "duplicate":
-                self.counters["duplicates"] += 1
-                if (
-                    checked.writer is not None
-                    and checked.n == self.next_n
-                    and checked.writer == self.writer
-                ):
-                    self._skip(checked.writer, checked.n)
-                return verdict
-            # The message as received (already validated): cheaper than re-encoding the
-            # arrays, and replay validates it again into exactly the same arrays.
-            record = _step_record(checked.source, raw)
-            try:
-                self._check_budget(checked)  # counts its refusal
-            except InvalidError:  # TooLargeError: judged, so its stream number is used up
-                self._skip(checked.writer, checked.n)
-                raise
-            try:
-                # an end step needs no completion: nothing of it is left to make durable
-                self._journal(record, completes=checked.actions is not None or checked.end)
-            except StorageError:
-                if self.hole is None:
-                    self.hole = _identity(checked)
-                raise
-            advanced = self._apply(checked)
-            verdict = self._advance_stream(checked)
+            verdict, advanced = self._commit_locked(checked, raw)
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)
         return verdict
+
+    def _commit_locked(self, checked: messages.CheckedStep, raw: bytes | None) -> tuple[str, bool]:
+        """:meth:`_commit` with the lock held: ``(verdict, whether seq advanced)``."""
+        if self.deleted:
+            raise InvalidError(f"instance {self.name!r} was deleted")
+        try:
+            verdict = self._admit(checked)
+        except InvalidError:
+            self.counters["rejected"] += 1
+            self._skip(checked.writer, checked.n)
+            raise
+        except (GapError, ConflictError):
+            self.counters["rejected"] += 1
+            raise
+        if verdict == "duplicate":
+            self.counters["duplicates"] += 1
+            if (
+                checked.writer is not None
+                and checked.n == self.next_n
+                and checked.writer == self.writer
+            ):
+                self._skip(checked.writer, checked.n)
+            return verdict, False
+        # The message as received (already validated): cheaper than re-encoding the
+        # arrays, and replay validates it again into exactly the same arrays.
+        record = _step_record(checked.source, raw)
+        try:
+            self._check_budget(checked)  # counts its refusal
+        except InvalidError:  # TooLargeError: judged, so its stream number is used up
+            self._skip(checked.writer, checked.n)
+            raise
+        try:
+            # an end step needs no completion: nothing of it is left to make durable
+            self._journal(record, completes=checked.actions is not None or checked.end)
+        except StorageError:
+            if self.hole is None:
+                self.hole = _identity(checked)
+            raise
+        advanced = self._apply(checked)
+        verdict = self._advance_stream(checked)
+        return verdict, advanced
 
     def _admit(self, step: messages.CheckedStep) -> str:
         """``"apply"``, ``"takeover"`` or ``"duplicate"`` for a checked step (lock held);
@@ -601,29 +773,40 @@ class Instance(Feedback):
         """Run a classified, checked step on the model (lock held). True if seq advanced."""
         model = self.model
         advanced = False
+        run = self._run
         if step.sensors is not None:
             if self.pending:
-                self._act(self.last_seq, np.zeros(model.n_actions))  # type: ignore[arg-type]
+                run(self._act, self.last_seq, np.zeros(model.n_actions))
                 self.counters["auto_completed"] += 1
             # check_step validated everything: skip the model's own checks (per-step cost).
-            model.observe_valid(step.sensors, step.reward_values, step.reward_present)
+            run(model.observe_valid, step.sensors, step.reward_values, step.reward_present)
             self.last_seq = step.seq
             self.pending = True
             self.counters["steps"] += 1
             advanced = True
         if step.actions is not None:
-            self._act(step.seq, step.actions)
+            run(self._act, step.seq, step.actions)
             self.pending = False
             self.counters["actions"] += 1
         if step.end:
             # The episode ends with this observation (SPEC 3.3): traces restart from zero,
             # so nothing is learned from it to the next episode's first observation.
-            self.history.restart(uncompleted=None if step.actions is not None else step.seq)
-            model.end_episode()
+            run(self._restart_history, None if step.actions is not None else step.seq)
+            run(model.end_episode)
             self.pending = False
             self.counters["episodes"] += 1
         self.changes_since_snapshot += 1
         return advanced
+
+    def _restart_history(self, uncompleted: int | None) -> None:
+        self.history.restart(uncompleted=uncompleted)
+
+    def _run(self, fn: Callable[..., None], *args: Any) -> None:
+        """Do model work now, or after the journal write of the group being judged."""
+        if self._group is None:
+            fn(*args)
+        else:
+            self._deferred.append((fn, args))
 
     def _act(self, seq: int, actions: np.ndarray) -> None:
         """Complete step ``seq`` on the model, keeping its trace for late rewards."""
@@ -634,6 +817,13 @@ class Instance(Feedback):
     def _journal(self, record: dict | tuple[bytes, int], *, completes: bool = False) -> int:
         """Journal ``record``: a map, or (its msgpack bytes, its seq) from _step_record."""
         if self.store is None:
+            return 0
+        group = self._group
+        if group is not None:  # written with the group's other records (apply_batch)
+            if type(record) is tuple:
+                group.append((record[0], record[1], completes))
+            else:
+                group.append((msgpack.packb(record), record.get("seq"), completes))  # type: ignore[union-attr]
             return 0
         try:
             if type(record) is tuple:

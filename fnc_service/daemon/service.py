@@ -35,6 +35,7 @@ from fnc_service.daemon.waiters import Parked, Waiters
 from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
 from protocol import codec, keys, messages, validate
 from protocol.errors import (
+    FieldTypeError,
     FncError,
     InvalidError,
     NotFoundError,
@@ -346,31 +347,84 @@ class Service:
             if got is None:
                 return
             name, inst, obj, raw = got
-            try:
-                verdict = inst.apply_message(obj, raw)  # counts its own rejections
-            except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
-                seq = obj.get("seq")
-                ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
-                self._reject(name, "step", exc, seq if ok else None, **_stream_of(obj))
-                if inst.takeover_unannounced:  # a writer's invalid message 0 took it over
-                    inst.takeover_unannounced = False
-                    self._takeover(name, inst, seq if ok else None)
-                return
-            if verdict == "takeover":
-                self._takeover(name, inst, obj.get("seq"))
-            if inst.waiting_rewards:
-                self._drain_rewards(name, inst)  # rewards waiting for this very step
+            if messages.BATCH_FIELD in obj:
+                self._step_batch(name, inst, obj, raw)
+            else:
+                self._step_one(name, inst, obj, raw)
         except Exception as exc:  # a bug must not kill the subscriber thread
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
 
-    def _takeover(self, name: str, inst: Any, seq: int) -> None:
-        previous, writer = inst.last_takeover or (None, None)
+    def _step_one(
+        self, name: str, inst: Any, obj: Any, raw: bytes | None, index: int | None = None
+    ) -> None:
+        """Apply one step message (``index``: its place in a batch, for its events)."""
+        error = None
+        if type(obj) is not dict:  # only a batch's messages can be other than a map
+            error = FieldTypeError("step", "a msgpack map with string keys", obj)
+        self._announce(name, inst, obj, inst.apply_one(obj, raw, error), index)
+        if inst.waiting_rewards:
+            self._drain_rewards(name, inst)  # rewards waiting for this very step
+
+    def _announce(self, name: str, inst: Any, obj: Any, outcome: Any, index: int | None) -> None:
+        """The events of one message's outcome (``Instance.apply_one``/``apply_batch``)."""
+        verdict, takeover = outcome
+        where = {} if index is None else {"index": index}
+        if isinstance(verdict, FncError):
+            seq = obj.get("seq") if type(obj) is dict else None
+            ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
+            stream = _stream_of(obj) if type(obj) is dict else {}
+            self._reject(name, "step", verdict, seq if ok else None, **stream, **where)
+            if takeover is not None:  # a writer's invalid message 0 took it over
+                self._takeover(name, takeover, seq if ok else None, **where)
+        elif takeover is not None:
+            self._takeover(name, takeover, obj.get("seq"), **where)
+
+    def _step_batch(self, name: str, inst: Any, obj: dict, raw: bytes) -> None:
+        """A step batch (SPEC 3.4): each message judged and applied as if it had come
+        alone, in order (in groups of up to BATCH_GROUP with one journal write each,
+        where the instance allows: ``Instance.apply_batch``); the batch itself is
+        refused whole only when malformed."""
+        try:
+            steps = messages.parse_batch(obj, self.limits.max_batch_steps)
+            raws = codec.map_items_raw(raw, messages.BATCH_FIELD)
+        except InvalidError as exc:
+            inst.count("rejected")
+            self._reject(name, "step", exc)
+            return
+        items = [
+            (message, message_raw, _screen(message, message_raw))
+            for message, message_raw in zip(steps, raws, strict=True)
+        ]
+        index = 0
+        while index < len(items):
+            if inst.deleted:
+                return  # the rest would only be refused one by one
+            if inst.groups_batches():
+                group = items[index : index + BATCH_GROUP]
+                for k, outcome in enumerate(inst.apply_batch(group)):
+                    self._announce(name, inst, group[k][0], outcome, index + k)
+                index += len(group)
+                if inst.waiting_rewards:
+                    self._drain_rewards(name, inst)
+                continue
+            message, message_raw, error = items[index]
+            self._announce(name, inst, message, inst.apply_one(message, message_raw, error), index)
+            if inst.waiting_rewards:
+                self._drain_rewards(name, inst)
+            index += 1
+
+    def _takeover(
+        self, name: str, takeover: tuple[str | None, str], seq: int | None, **where: int
+    ) -> None:
+        previous, writer = takeover
         reason = f"writer {writer!r} now writes instance {name!r}"
         if previous is not None:
             reason += f", taken over from writer {previous!r}"
         log.info("instance %s: %s at seq %s", name, reason, seq)
-        self._event(name, "writer", reason, seq, topic="step", writer=writer, previous=previous)
+        self._event(
+            name, "writer", reason, seq, topic="step", writer=writer, previous=previous, **where
+        )
 
     def _on_reward(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["reward"]:
@@ -946,6 +1000,24 @@ _EVENT_KIND = {
     "gap": "gap",
     "conflict": "conflict",
 }
+
+
+#: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
+#: instance is locked for a group at a time (about 0.5 ms for M=16).
+BATCH_GROUP = 64
+
+
+def _screen(message: Any, raw: bytes) -> FncError | None:
+    """Why a batch's message is refused before it is parsed, or None: not a map, or a
+    key repeated in it (SPEC 1), named as a single message's decode would name it."""
+    if type(message) is not dict:
+        return FieldTypeError("step", "a msgpack map with string keys", message)
+    if not codec.map_is_unique(raw, message):
+        try:
+            codec.decode_map(raw, nested=True)
+        except InvalidError as exc:
+            return exc
+    return None
 
 
 def _stream_of(obj: dict) -> dict:

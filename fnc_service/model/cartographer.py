@@ -628,6 +628,12 @@ class Cartographer:
         return int(self._t.growth_bytes(rows, n_c)) if rows.size else 0
 
     @property
+    def grows(self) -> bool:
+        """Whether the model's size can grow with what it learns (its sparse transition
+        store); False: fixed at creation, :meth:`growth_bound` is always 0."""
+        return bool(self._t.grows)
+
+    @property
     def feature_trace(self) -> np.ndarray:
         """A copy of s_bar (eq 4)."""
         return self._f.copy()

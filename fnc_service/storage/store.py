@@ -82,6 +82,7 @@ import uuid
 import weakref
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import msgpack
 
@@ -293,16 +294,43 @@ class InstanceStore:
             self._ensure_open()
         return self._append(payload, seq, completes)
 
-    def _append(self, payload: bytes, seq: int | None, completes: bool) -> int:
+    def append_many(self, records: list[tuple[bytes, int | None, bool]]) -> int:
+        """Journal several records already msgpack-encoded, in order, with one write:
+        ``(payload, seq or None, completes)`` each, as :meth:`append_packed` takes them
+        (the caller vouches for each payload). All or none of them are stored: on a disk
+        failure the partial write is cut off and :class:`StorageError` raised. Returns the
+        number of the last record (the current count for none)."""
+        for _payload, seq, completes in records:
+            if seq is not None and (type(seq) is not int or seq < 0):
+                raise ValueError(f"record seq: expected an int >= 0, got {seq!r}")
+            if completes and seq is None:
+                raise ValueError("completes: the record has no seq (no step to complete)")
+        if not records:
+            return self._appended
+        if not self._opened:
+            self._ensure_open()
+        return self._append(records)
+
+    def _append(self, records: Any, seq: int | None = None, completes: bool = False) -> int:
+        """Write one record (``records``: its payload, with ``seq`` and ``completes``) or
+        several (a list of ``(payload, seq, completes)``) in one write."""
         schedule = False
         with self._lock:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
-            if len(payload) > MAX_RECORD_BYTES:
-                raise ValueError(f"record: {len(payload)} bytes, limit {MAX_RECORD_BYTES}")
+            if type(records) is bytes:
+                if len(records) > MAX_RECORD_BYTES:
+                    raise ValueError(f"record: {len(records)} bytes, limit {MAX_RECORD_BYTES}")
+                frame = encode_frame(records)
+                items: Any = ((records, seq, completes),)
+            else:
+                items = records
+                for payload, _, _ in items:
+                    if len(payload) > MAX_RECORD_BYTES:
+                        raise ValueError(f"record: {len(payload)} bytes, limit {MAX_RECORD_BYTES}")
+                frame = b"".join([encode_frame(payload) for payload, _, _ in items])
             if self._error is not None:
                 raise StorageError(self._error)
-            frame = encode_frame(payload)
             fd = self._fd
             assert fd is not None  # _ensure_open guarantees a segment
             try:
@@ -313,25 +341,28 @@ class InstanceStore:
                     fsync_segment(fd)
             except OSError as exc:
                 self._rollback_locked()
+                what = "record" if len(items) == 1 else f"{len(items)} records"
                 raise StorageError(
-                    f"{self._seg_path(self._gen)}: cannot journal record: {os_reason(exc)};"
-                    " record not stored"
+                    f"{self._seg_path(self._gen)}: cannot journal {what}: {os_reason(exc)};"
+                    f" {what} not stored"
                 ) from exc
             self._offset += len(frame)
-            self._appended += 1
-            number = self._appended
             tail_check = False
-            if seq is not None:
+            for _, seq, completes in items:
+                self._appended += 1
+                if seq is None:
+                    continue
                 self._written_seq = _max_seq(self._written_seq, seq)
                 if completes:
-                    self._completion = (seq, number)
+                    self._completion = (seq, self._appended)
                     if (
                         self._interval > TAIL_QUIET_S
                         and self.fsync == "interval"
                         and not self._tail_check
                     ):
                         self._tail_check = tail_check = True
-                        self._tail_seen = number
+                        self._tail_seen = self._appended
+            number = self._appended
             if self.fsync == "always":
                 self._synced_seq = self._written_seq
                 self._synced_records = number

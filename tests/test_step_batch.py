@@ -1,0 +1,298 @@
+"""Step batches (SPEC 3.4, revision 1.5): ``{"steps": [step, ...]}`` on the step key.
+
+Each message of a batch is judged and applied exactly as if it had come alone, in
+order: the same model (checksum), counters and events as the same messages sent one by
+one, through a real daemon; a malformed batch is refused whole and changes nothing; a
+batch survives a restart (journal replay); ``AgentClient.step_batch`` sends recorded
+steps that way.
+"""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from support.daemon import start_daemon
+from support.tmpfs import small_tmpfs
+from support.wire import Events, admin, info, step_publisher, wait_until
+
+from clients import AdminClient, AgentClient
+from clients.agent import BATCH_STEPS
+from protocol import codec, keys
+from protocol.errors import InvalidError
+from protocol.messages import step_to_wire
+
+M, N, K = 5, 3, 2
+
+
+def _messages(seed: int, count: int) -> list[dict]:
+    """A stream of step maps of writer ``w`` with every kind of verdict in it: full
+    steps, observations completed later, episode ends, resends (duplicates), invalid
+    messages (their stream number used up), a message that skips a number (a gap) and
+    its resend."""
+    rng = np.random.default_rng(seed)
+    out: list[dict] = []
+    seq = n = 0
+    while len(out) < count:
+        roll = rng.random()
+        sensors = np.round(rng.random(M), 3).tolist()
+        rewards = [None if rng.random() < 0.3 else float(np.round(rng.normal(), 3)), None]
+        actions = [int(v) for v in rng.random(N) < 0.4]
+        if roll < 0.5:
+            msg = step_to_wire(seq, sensors, rewards, actions, writer="w", n=n)
+        elif roll < 0.65:
+            out.append(step_to_wire(seq, sensors, rewards, writer="w", n=n))
+            n += 1
+            msg = step_to_wire(seq, actions=actions, writer="w", n=n)
+        elif roll < 0.72:
+            msg = step_to_wire(seq, sensors, rewards, writer="w", n=n, end=True)
+        elif roll < 0.8 and out:
+            out.append(dict(out[int(rng.integers(len(out)))]))  # a resend: a duplicate
+            continue
+        elif roll < 0.88:
+            bad = dict(step_to_wire(seq, sensors, None, actions, writer="w", n=n))
+            bad["sensors"] = [*sensors[:-1], 1.5]
+            out.append(bad)
+            n += 1
+            continue
+        elif roll < 0.92:
+            out.append(step_to_wire(seq + 1, sensors, writer="w", n=n + 1))  # skips n: gap
+            continue
+        else:
+            msg = step_to_wire(seq, sensors, rewards, actions, writer="w", n=n)
+            seq += int(rng.integers(1, 4))  # seqs may skip values
+            msg["seq"] = seq
+        out.append(msg)
+        seq += 1
+        n += 1
+    return out
+
+
+def _verdicts(events: list[dict]) -> list[tuple]:
+    return [
+        (e["kind"], e.get("code"), e.get("seq"), e.get("writer"), e.get("n"))
+        for e in events
+        if e["kind"] != "durable"
+    ]
+
+
+def _create(s: zenoh.Session, *names: str) -> None:
+    for name in names:
+        admin(s, "test", "create", name=name, n_features=M, n_actions=N, n_rewards=K)
+
+
+def _same_state(s: zenoh.Session, a: str, b: str, fields=("writer", "next_n")) -> None:
+    ia, ib = info(s, a), info(s, b)
+    for field in ("seq", "pending", "counters", *fields):
+        assert ia[field] == ib[field], field
+    ca = admin(s, "test", "checksum", name=a)["model_sha256"]
+    assert ca == admin(s, "test", "checksum", name=b)["model_sha256"]
+
+
+def test_a_batch_is_judged_message_by_message_as_if_each_came_alone(tmp_path):
+    d = start_daemon(tmp_path / "data")
+    try:
+        with zenoh.open(d.client_config()) as s:
+            _create(s, "one", "many")
+            msgs = _messages(1, 1500)
+            raw = [codec.encode(m) for m in msgs]
+            one, many = step_publisher(s, "one"), step_publisher(s, "many")
+            rng = np.random.default_rng(2)
+            with Events(s, keys.events("one")) as ev1, Events(s, keys.events("many")) as ev2:
+                for r in raw:
+                    one.put(r)
+                i = 0
+                while i < len(raw):  # batches of 1 to 40 messages
+                    size = int(rng.integers(1, 41))
+                    many.put(codec.batch_payload(raw[i : i + size]))
+                    i += size
+                last = msgs[-1]
+                for name in ("one", "many"):
+                    wait_until(
+                        lambda name=name: info(s, name)["next_n"] >= last["n"],
+                        what=f"{name} caught up",
+                    )
+                wait_until(
+                    lambda: info(s, "many")["counters"] == info(s, "one")["counters"],
+                    what="same counters",
+                )
+                _same_state(s, "one", "many")
+                got1, got2 = _verdicts(ev1.items), _verdicts(ev2.items)
+            kinds = {v[0] for v in got1}
+            assert {"rejected", "gap"} <= kinds, kinds  # the stream had them all
+            assert got1 == got2
+            counters = info(s, "one")["counters"]
+            assert counters["duplicates"] > 0 and counters["episodes"] > 0
+            assert counters["auto_completed"] >= 0 and counters["steps"] > 500
+            # Each refused message of a batch says where it was in its batch.
+            assert all(type(e.get("index")) is int for e in ev2.items if e["kind"] != "durable")
+            assert not any("index" in e for e in ev1.items)
+
+            # The journal replays batches to the same model.
+            before = admin(s, "test", "checksum", name="many")["model_sha256"]
+        d.restart()
+        with zenoh.open(d.client_config()) as s:
+            assert admin(s, "test", "checksum", name="many")["model_sha256"] == before
+            _same_state(s, "one", "many")
+    finally:
+        d.stop()
+
+
+def _raw_map(*pairs: tuple[str, object]) -> bytes:
+    """A msgpack map written pair by pair (a key may repeat)."""
+    out = bytes((0x80 | len(pairs),))
+    for key, value in pairs:
+        out += msgpack.packb(key) + msgpack.packb(value)
+    return out
+
+
+def test_malformed_batches_are_refused_whole_and_bad_messages_alone(tmp_path):
+    config = tmp_path / "fnc.toml"
+    config.write_text("[limits]\nmax_batch_steps = 8\n")
+    d = start_daemon(tmp_path / "data", config_file=config)
+    try:
+        with zenoh.open(d.client_config()) as s:
+            _create(s, "a")
+            pub = step_publisher(s, "a")
+            good = codec.encode(step_to_wire(0, [0.5] * M, [1.0, None], [1, 0, 0]))
+            pub.put(good)
+            wait_until(lambda: info(s, "a")["seq"] == 0, what="step 0")
+            sha = admin(s, "test", "checksum", name="a")["model_sha256"]
+            nxt = codec.encode(step_to_wire(1, [0.5] * M, [1.0, None], [1, 0, 0]))
+            whole = {
+                "a list": (codec.encode({"steps": {"seq": 1}}), "steps: expected a list"),
+                "empty": (codec.encode({"steps": []}), "steps: expected 1 to 8 step messages"),
+                "too many": (
+                    codec.batch_payload([nxt] * 9),
+                    "expected 1 to 8 step messages, got 9",
+                ),
+                "beside": (
+                    codec.encode({"steps": [step_to_wire(1, [0.5] * M)], "seq": 1}),
+                    "step batch: unknown field(s) ['seq']",
+                ),
+            }
+            with Events(s, keys.events("a")) as ev:
+                for what, (payload, reason) in whole.items():
+                    pub.put(payload)
+                    e = ev.wait_for(lambda e, reason=reason: reason in e["reason"], timeout=5)
+                    assert e["kind"] == "rejected" and e["code"] == "invalid", what
+                    assert "seq" not in e and "index" not in e, what
+            assert admin(s, "test", "checksum", name="a")["model_sha256"] == sha
+            assert info(s, "a")["seq"] == 0
+
+            # Bad messages inside a good batch: refused alone, named by index; the others land.
+            items = [
+                codec.encode(7),  # not a map
+                _raw_map(("seq", 1), ("seq", 2), ("sensors", [0.5] * M)),  # a repeated key
+                codec.encode({"steps": [step_to_wire(1, [0.5] * M)]}),  # no nesting
+                codec.encode(step_to_wire(1, [0.5] * M, [2e100, None])),  # reward bound
+                nxt,
+                codec.encode(step_to_wire(2, [0.25] * M, None, [0, 0, 1])),
+            ]
+            with Events(s, keys.events("a")) as ev:
+                pub.put(codec.batch_payload(items))
+                wait_until(lambda: info(s, "a")["seq"] == 2, what="the two good messages")
+                wait_until(lambda: len(ev.of_kind("rejected")) == 4, what="4 refusals")
+                refused = {e["index"]: e for e in ev.of_kind("rejected")}
+            assert sorted(refused) == [0, 1, 2, 3]
+            assert "step: expected a msgpack map" in refused[0]["reason"]
+            assert "'seq' appears more than once" in refused[1]["reason"]
+            assert "unknown field(s) ['steps']" in refused[2]["reason"]
+            assert "rewards[0]" in refused[3]["reason"] and refused[3]["seq"] == 1
+            counters = info(s, "a")["counters"]
+            assert counters["steps"] == 3 and counters["rejected"] == len(whole) + 4
+            assert d.running
+    finally:
+        d.stop()
+
+
+def test_agent_step_batch_sends_recorded_steps_like_step(tmp_path):
+    d = start_daemon(tmp_path / "data")
+    try:
+        rng = np.random.default_rng(3)
+        t = 700
+        sensors = rng.random((t, M))
+        rewards = [[float(v), None] if rng.random() < 0.7 else [None, None] for v in rng.random(t)]
+        actions = (rng.random((t, N)) < 0.4).astype(int)
+        ends = rng.random(t) < 0.05
+        with AdminClient(connect=d.endpoint) as adm:
+            for name in ("loop", "batch"):
+                adm.create(name, n_features=M, n_actions=N, n_rewards=K)
+        with AgentClient("loop", connect=d.endpoint) as agent:
+            for i in range(t):
+                agent.step(sensors[i], rewards[i], actions[i], end=bool(ends[i]))
+            agent.flush()
+        # A small outbox: the batch client must send what waits for room, not hold it.
+        with AgentClient("batch", outbox=50, connect=d.endpoint) as agent:
+            with pytest.raises(InvalidError, match=r"row 3: sensors\[1\]"):
+                bad = sensors.copy()
+                bad[3, 1] = 1.5
+                agent.step_batch(bad, rewards, actions, ends=ends)
+            with pytest.raises(InvalidError, match="actions: expected 700 rows"):
+                agent.step_batch(sensors, rewards, actions[:-1], ends=ends)
+            assert agent.next_seq == 0 and agent.unacknowledged == 0  # nothing sent
+            seqs = agent.step_batch(sensors[:400], rewards[:400], actions[:400], ends=ends[:400])
+            seqs += agent.step_batch(sensors[400:], rewards[400:], actions[400:], ends=ends[400:])
+            assert seqs == list(range(t))
+            agent.flush()
+        with zenoh.open(d.client_config()) as s:
+            _same_state(s, "loop", "batch", fields=("next_n",))  # two writers
+    finally:
+        d.stop()
+
+
+def test_a_full_disk_mid_batch_leaves_a_hole_that_the_agent_fills(tmp_path):
+    """The journal fails inside a batch: its first message that cannot be journalled is
+    refused for storage, every later one is a gap naming it (SPEC 3.1), exactly as for
+    single messages; the agent's outbox resends once the disk works again, and the model
+    ends as if nothing had happened."""
+    with small_tmpfs(tmp_path / "mnt", "512k") as mnt:
+        d = start_daemon(tmp_path / "data", extra_args=["--data-dir", str(mnt / "data")])
+        try:
+            rng = np.random.default_rng(4)
+            t = 600
+            sensors, actions = rng.random((t, M)).round(3), (rng.random((t, N)) < 0.4).astype(int)
+            rewards = [[float(v), None] for v in rng.random(t).round(3)]
+            with AdminClient(connect=d.endpoint) as adm:
+                for name in ("loop", "batch"):
+                    adm.create(name, n_features=M, n_actions=N, n_rewards=K)
+            with AgentClient("loop", connect=d.endpoint, outbox=0) as agent:
+                for i in range(t):
+                    agent.step(sensors[i], rewards[i], actions[i])
+            with zenoh.open(d.client_config()) as s:
+                wait_until(lambda: info(s, "loop")["seq"] == t - 1, what="loop applied")
+                filler = mnt / "filler"
+                with open(filler, "wb", buffering=0) as f:
+                    try:
+                        while True:
+                            f.write(b"x" * 4096)
+                    except OSError:
+                        pass
+                with (
+                    Events(s, keys.events("batch")) as ev,
+                    AgentClient("batch", connect=d.endpoint) as agent,
+                ):
+                    agent.step_batch(sensors, rewards, actions)
+                    refused = ev.wait_for(lambda e: e["kind"] == "storage", timeout=10)
+                    taken = info(s, "batch")["counters"]["steps"]
+                    assert refused["seq"] == taken < t
+                    assert refused["index"] == taken % BATCH_STEPS  # batches of 256 from 0
+                    filler.unlink()
+                    agent.flush(timeout=20)
+                # Newer messages were gaps naming the hole, each with its place in its
+                # batch (how many depends on when the agent saw the storage event).
+                gaps = ev.of_kind("gap")
+                assert gaps and [e["seq"] for e in gaps] == list(
+                    range(taken + 1, taken + 1 + len(gaps))
+                )
+                assert all(e["index"] == e["seq"] % BATCH_STEPS for e in gaps)
+                assert {e["expected_n"] for e in gaps} == {taken}
+                ia, ib = info(s, "loop"), info(s, "batch")
+                assert (ia["seq"], ia["pending"]) == (ib["seq"], ib["pending"]) == (t - 1, False)
+                assert ib["counters"]["steps"] == t and ib["counters"]["rejected"] == len(gaps)
+                sha = admin(s, "test", "checksum", name="loop")["model_sha256"]
+                assert admin(s, "test", "checksum", name="batch")["model_sha256"] == sha
+        finally:
+            if d.running:
+                d.stop()
