@@ -9,6 +9,8 @@ steps that way.
 
 from __future__ import annotations
 
+import time
+
 import msgpack
 import numpy as np
 import pytest
@@ -21,7 +23,7 @@ from clients import AdminClient, AgentClient
 from clients.agent import BATCH_STEPS
 from protocol import codec, keys
 from protocol.errors import InvalidError
-from protocol.messages import step_to_wire
+from protocol.messages import reward_to_wire, step_to_wire
 
 M, N, K = 5, 3, 2
 
@@ -77,9 +79,18 @@ def _verdicts(events: list[dict]) -> list[tuple]:
     ]
 
 
-def _create(s: zenoh.Session, *names: str) -> None:
+def _create(s: zenoh.Session, *names: str, params: dict | None = None) -> None:
     for name in names:
-        admin(s, "test", "create", name=name, n_features=M, n_actions=N, n_rewards=K)
+        admin(
+            s,
+            "test",
+            "create",
+            name=name,
+            n_features=M,
+            n_actions=N,
+            n_rewards=K,
+            params=params or {},
+        )
 
 
 def _same_state(s: zenoh.Session, a: str, b: str, fields=("writer", "next_n")) -> None:
@@ -90,15 +101,24 @@ def _same_state(s: zenoh.Session, a: str, b: str, fields=("writer", "next_n")) -
     assert ca == admin(s, "test", "checksum", name=b)["model_sha256"]
 
 
-def test_a_batch_is_judged_message_by_message_as_if_each_came_alone(tmp_path):
+@pytest.mark.parametrize("storage", ["dense", "sparse"])
+def test_a_batch_is_judged_message_by_message_as_if_each_came_alone(tmp_path, storage):
+    """Dense models are judged in groups with one journal write; sparse ones (whose
+    budget check needs the model as it is) one message at a time. A reward waiting for
+    a step of the stream (``at_seq``) is applied right after that step, as for single
+    messages."""
     d = start_daemon(tmp_path / "data")
     try:
         with zenoh.open(d.client_config()) as s:
-            _create(s, "one", "many")
+            _create(s, "one", "many", params={"storage": storage, "trace_memory": 0.5})
             msgs = _messages(1, 1500)
             raw = [codec.encode(m) for m in msgs]
             one, many = step_publisher(s, "one"), step_publisher(s, "many")
             rng = np.random.default_rng(2)
+            late = next(m["seq"] for m in msgs[900:] if "actions" in m and "sensors" in m)
+            for name in ("one", "many"):  # waits (up to max_wait_ms) for step `late`
+                s.put(keys.reward(name), codec.encode(reward_to_wire(0, 5.0, at_seq=late)))
+            time.sleep(0.3)  # both wait before the steps start (far ahead of step `late`)
             with Events(s, keys.events("one")) as ev1, Events(s, keys.events("many")) as ev2:
                 for r in raw:
                     one.put(r)
@@ -123,6 +143,7 @@ def test_a_batch_is_judged_message_by_message_as_if_each_came_alone(tmp_path):
             assert {"rejected", "gap"} <= kinds, kinds  # the stream had them all
             assert got1 == got2
             counters = info(s, "one")["counters"]
+            assert counters["feedback"] == 1  # the reward that waited for step `late`
             assert counters["duplicates"] > 0 and counters["episodes"] > 0
             assert counters["auto_completed"] >= 0 and counters["steps"] > 500
             # Each refused message of a batch says where it was in its batch.
