@@ -3,7 +3,8 @@
 One real daemon (module scope, ``max_payload_bytes = 4096``) hosts ``alpha`` (M=5, N=3,
 K=2, named channels), ``beta`` (naive-cartographer preset, M=3, N=2) and ``gamma``
 (M=2, N=2, only for the bool probe). After some valid steps, hypothesis sends malformed
-payloads to every key the daemon serves: step/reward puts, predict/info queries, every
+payloads to every key the daemon serves: step/reward puts (steps also in batches),
+predict/info queries, every
 admin op, unknown instances, malformed and wildcard keys. Each example checks that
 
 - the daemon is alive;
@@ -54,6 +55,7 @@ from support.fuzz import (
 from support.wire import admin, info, query, query_replies, wait_for_seq, wait_until
 
 from protocol import codec, keys
+from protocol.errors import InvalidError, TooLargeError
 from protocol.messages import step_to_wire
 
 MAX_PAYLOAD = 4096
@@ -353,6 +355,38 @@ def test_malformed_steps_are_rejected_with_an_event_each(storm: Storm, data) -> 
 
 @settings(max_examples=150, **SETTINGS)
 @given(st.data())
+def test_malformed_steps_in_a_batch_are_rejected_with_an_event_each(storm: Storm, data) -> None:
+    """A step batch (SPEC 3.4) of malformed messages: one event per message when the
+    batch itself is well formed, else one for the whole batch; nothing applied."""
+    storm.ran.add("batches")
+    name, m, n, k = _instance(data)
+    puts = data.draw(
+        st.lists(
+            bad_step(m, n, k, max_payload=MAX_PAYLOAD, last_seq=VALID_STEPS - 1).filter(
+                lambda p: p.label == "field"
+            ),
+            min_size=1,
+            max_size=8,
+        )
+    )
+    payload = codec.batch_payload([p.payload for p in puts])
+    assert storm.put(keys.step(name), payload)
+    try:
+        codec.decode_map(payload, max_bytes=MAX_PAYLOAD)
+    except TooLargeError:
+        storm.rejected[name] += 1
+        storm.expected[(name, "rejected", "step", "too_large")] += 1
+    except InvalidError:  # e.g. nesting that msgpack accepts alone, but not one level deeper
+        storm.rejected[name] += 1
+        storm.expected[(name, "rejected", "step", "invalid")] += 1
+    else:
+        storm.rejected[name] += len(puts)
+        storm.expected[(name, "rejected", "step", "invalid")] += len(puts)
+    storm.settle()
+
+
+@settings(max_examples=150, **SETTINGS)
+@given(st.data())
 def test_malformed_feedback_is_rejected_with_an_event_each(storm: Storm, data) -> None:
     storm.ran.add("feedback")
     name, m, n, k = _instance(data)
@@ -517,7 +551,7 @@ def test_the_storm_left_the_daemon_intact(storm: Storm) -> None:
     internal = {k: v for k, v in s.events.relevant().items() if k[1] == "internal"}
     assert not internal, f"the daemon reported bugs (internal events): {internal}"
     assert not s.replies.get("internal"), f"{s.replies['internal']} internal error replies"
-    if s.ran >= {"steps", "feedback", "queries", "admin", "keys"}:  # the whole file ran
+    if s.ran >= {"steps", "batches", "feedback", "queries", "admin", "keys"}:  # the whole file ran
         assert s.puts + s.queries >= 3000
     assert growth_mb < RSS_BOUND_MB
     assert math.isfinite(growth_mb)
