@@ -127,7 +127,6 @@ def run(args: argparse.Namespace) -> int:
 
                 for r in range(args.rounds + 1):  # round 0 warms up (sessions, caches)
                     steps = n if r else min(n, 5_000)
-                    spy = bs._start_profile(args.profile if r == 1 else None, d.proc.pid)
                     cases = [("daemon single", "single", fresh("single", steps, r), 1)]
                     for b in sizes:
                         cases.append(
@@ -138,11 +137,13 @@ def run(args: argparse.Namespace) -> int:
                                 b,
                             )
                         )
-                    for label, key, payloads, _b in cases:
+                    for label, key, payloads, b in cases:
+                        profile = args.profile if r == 1 and b == sizes[-1] else None
+                        spy = bs._start_profile(profile, d.proc.pid)
                         got = into_daemon(qs, pubs[key], key, payloads, steps, d.proc.pid)
+                        bs._stop_profile(spy, profile)
                         if r:
                             results.setdefault(label, []).append(got)
-                    bs._stop_profile(spy, args.profile)
                     got = with_agent(d.endpoint, "agent", qs, steps, r, d.proc.pid)
                     if r:
                         results.setdefault("AgentClient.step_batch", []).append(got)
@@ -194,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
         default=[16, 256, 1024],
         help="batch sizes, comma-separated (default 16,256,1024)",
     )
-    ap.add_argument("--profile", help="write a py-spy profile of the daemon (first round)")
+    ap.add_argument(
+        "--profile", help="write a py-spy profile of the daemon (first round, largest batch)"
+    )
     return run(ap.parse_args(argv))
 
 
