@@ -14,8 +14,10 @@
         admin.delete("robot1")
 
 Services are found by their liveliness tokens (``<prefix>/@live/service/<id>``).
-``create`` and ``import_`` go to the one service there is, or to ``service=`` when there
-are several; ``list`` asks every service; ``delete``, ``snapshot``, ``export``, ``fork``
+``create`` and ``import_`` go to ``service=``, or to the one service there is, or, with
+several, to the one with the fewest model bytes (then instances, then the lowest id;
+the reply's ``service`` says which); names are unique across services (SPEC 8.2);
+``list`` and ``services_load`` ask every service; ``delete``, ``snapshot``, ``export``, ``fork``
 and ``checksum`` go to ``service=`` or to every service, succeeding if one of them does.
 Each service is asked on its own concrete key ``<prefix>/@admin/<id>/<op>`` (services
 refuse admin queries on wildcard keys, SPEC section 8). Dimensions and ``params`` may be
@@ -41,6 +43,11 @@ __all__ = ["AdminClient", "MAX_REPLY_BYTES"]
 #: The largest admin reply this client accepts (an ``export`` of a big model, from a
 #: service whose ``limits.max_payload_bytes`` was raised).
 MAX_REPLY_BYTES = 1 << 31
+
+
+#: Ops that make a new instance: without ``service=`` and with several services up,
+#: they go where :meth:`AdminClient._place` says (SPEC 8.2).
+PLACED_OPS = ("create", "import")
 
 
 class AdminClient(ClientBase):
@@ -93,11 +100,50 @@ class AdminClient(ClientBase):
                 "running and reachable?"
             )
         if len(found) > 1:
+            if op in PLACED_OPS:
+                return self._place(found)
             raise InvalidError(
                 f"{op}: {len(found)} services are up ({', '.join(found)}); choose one with "
                 "service= (--service on the command line)"
             )
         return found[0]
+
+    def _place(self, found: builtins.list[str]) -> str:
+        """Where a new instance goes when no service is named (SPEC 8.2): the service
+        with the fewest model bytes, then the fewest instances, then the lowest id; a
+        service that does not answer ``list`` (or predates its ``load``) comes last."""
+
+        def rank(entry: dict) -> tuple:
+            load = entry.get("load")
+            if not isinstance(load, dict):
+                return (1, 0, 0, entry["service"])
+            return (0, load.get("model_bytes") or 0, load.get("instances") or 0, entry["service"])
+
+        loads = [e for e in self.services_load() if e["service"] in found] or [
+            {"service": sid} for sid in found
+        ]
+        return str(min(loads, key=rank)["service"])
+
+    def services_load(self) -> builtins.list[dict]:
+        """Each service alive with its load (``list``, SPEC 8): ``{service, protocol,
+        load: {instances, model_bytes, steps_per_s}}``, sorted by id; ``load`` is None for
+        a service older than revision 1.5 (then ``instances`` is counted here)."""
+        self._check_open()
+        out = []
+        for reply in self._any("list", {}, every=True):
+            replies.protocol_from_reply(reply)
+            load = reply.get("load")
+            if not isinstance(load, dict):
+                load = None
+            out.append(
+                {
+                    "service": reply.get("service"),
+                    "protocol": reply.get("protocol"),
+                    "instances": len(reply.get("instances") or []),
+                    "load": load,
+                }
+            )
+        return sorted(out, key=lambda e: str(e["service"]))
 
     def _one(self, op: str, request: dict) -> dict:
         return query_one(
@@ -108,8 +154,11 @@ class AdminClient(ClientBase):
             max_bytes=MAX_REPLY_BYTES,
         )
 
-    def _any(self, op: str, request: dict) -> list[dict]:
-        """Send to ``service=`` or to every service; the successful replies, else the error."""
+    def _any(self, op: str, request: dict, *, every: bool = False) -> list[dict]:
+        """Send to ``service=`` or to every service; the successful replies, else the error.
+        ``every``: a reply that is an error is raised even if others succeeded (``list``
+        must not leave a service's instances out without saying so); a service that
+        went away meanwhile (no reply) is left out."""
         if self.service is not None:
             return [self._one(op, request)]
         found = self.services()
@@ -136,6 +185,8 @@ class AdminClient(ClientBase):
                 errors.append(exc)
             except (TimeoutError, ConnectionError) as exc:  # that one went away meanwhile
                 silent.append(exc)
+        if errors and every:
+            raise errors[0]
         if ok:
             return ok
         # Prefer the most informative error: "not found" from every service says least.
@@ -190,7 +241,7 @@ class AdminClient(ClientBase):
         """Every instance of every service, each map with its ``service`` id added."""
         self._check_open()
         out: list[dict] = []
-        for reply in self._any("list", {}):
+        for reply in self._any("list", {}, every=True):
             replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
             for inst in reply.get("instances") or []:
                 if isinstance(inst, dict):

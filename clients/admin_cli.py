@@ -5,7 +5,8 @@
     fnc create robot1 --features 16 --actions 4 --rewards 1 --param learning_rate=0.1
     fnc create door -m 2 -n 2 --feature-names open,closed
     fnc plot robot1 -o plots/        # PNGs of what it learned (needs the `plot` extra)
-    fnc list
+    fnc list                         # every instance of every service, with its host
+    fnc services                     # the services, their instances, model bytes, steps/s
     fnc info robot1
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
@@ -73,7 +74,12 @@ def _floats(text: str) -> list[float]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fnc", description="Administer fnc-service instances.")
     add_connection_args(parser)
-    parser.add_argument("--service", metavar="ID", help="talk to this service id only")
+    parser.add_argument(
+        "--service",
+        metavar="ID",
+        help="talk to this service id only (create/import without it: the service with "
+        "the fewest model bytes)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of text")
     parser.add_argument(
         "--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds to wait for replies"
@@ -117,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", help='e.g. "naive-cartographer" (then --param takes its keywords)')
 
     sub.add_parser("list", help="list the instances of every service")
+    sub.add_parser(
+        "services", help="the services alive, with their load (instances, model bytes, steps/s)"
+    )
     p = sub.add_parser("info", help="dimensions, parameters, counters of an instance")
     p.add_argument("name")
     p = sub.add_parser("predict", help="predicted reward, uncertainty (and outcomes) per action")
@@ -251,6 +260,8 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
         )
     if args.command == "list":
         return admin.list()
+    if args.command == "services":
+        return admin.services_load()
     if args.command == "info":
         return admin.info(args.name)
     if args.command == "predict":
@@ -336,6 +347,27 @@ def _pretty(command: str, result: Any) -> str:
         widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
         return "\n".join(
             "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows
+        )
+    if command == "services":
+        if not result:
+            return "no services"
+        table: list[tuple[str, ...]] = [
+            ("SERVICE", "INSTANCES", "MODEL BYTES", "STEPS/S", "PROTOCOL")
+        ]
+        for e in result:
+            load = e.get("load") or {}
+            table.append(
+                (
+                    str(e.get("service")),
+                    str(load.get("instances", e.get("instances"))),
+                    str(load.get("model_bytes", "?")),
+                    f"{load['steps_per_s']:.0f}" if "steps_per_s" in load else "?",
+                    str(e.get("protocol")),
+                )
+            )
+        widths = [max(len(r[c]) for r in table) for c in range(len(table[0]))]
+        return "\n".join(
+            "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in table
         )
     if command == "load":
         return (

@@ -40,6 +40,8 @@ __all__ = [
     "live_instance",
     "live_all",
     "live_services",
+    "claim",
+    "claims",
     "service_events",
     "instance_wildcard",
     "parse_instance_key",
@@ -123,6 +125,16 @@ def live_service(service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
 
 def live_instance(name: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/@live/instance/{validate_name(name)}"
+
+
+def claim(name: str, service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """Liveliness token of a service about to create instance ``name`` (SPEC 8.2)."""
+    return f"{prefix}/@claim/{validate_name(name)}/{validate_name(service_id, 'service id')}"
+
+
+def claims(name: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """``<prefix>/@claim/<name>/*``: every service's claim on the name ``name``."""
+    return f"{prefix}/@claim/{validate_name(name)}/*"
 
 
 def service_events(service_id: str, prefix: str = DEFAULT_PREFIX) -> str:

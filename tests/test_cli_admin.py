@@ -156,7 +156,7 @@ def test_the_installed_entry_point_runs_as_a_program(daemon, tmp_path, how):
     assert json.loads(done.stdout) == []
 
 
-def test_several_services_are_listed_together_and_create_needs_a_choice(daemon, tmp_path, capsys):
+def test_several_services_are_listed_together_and_create_is_placed(daemon, tmp_path, capsys):
     from support.daemon import start_daemon
 
     # A second daemon joins the first one's fabric; clients still connect to the first.
@@ -172,21 +172,24 @@ def test_several_services_are_listed_together_and_create_needs_a_choice(daemon, 
                     break
             assert time.monotonic() < deadline, "second service never showed up"
             time.sleep(0.05)
-        code, _, err = fnc(capsys, *c, "create", "x", "-m", "2", "-n", "1")
-        assert code == EXIT_REFUSED and "2 services are up (other, test)" in err
-        assert "--service" in err
-        assert fnc(capsys, *c, "--service", "other", "create", "x", "-m", "2", "-n", "1")[0] == 0
-        assert fnc(capsys, *c, "--service", "test", "create", "y", "-m", "3", "-n", "1")[0] == 0
+        # Without --service, create goes to the service with the fewest model bytes.
+        with AdminClient(connect=daemon.endpoint) as admin:
+            load = {e["service"]: e["load"]["model_bytes"] for e in admin.services_load()}
+        placed = min(load, key=lambda sid: (load[sid], sid))
+        rest = ({"other", "test"} - {placed}).pop()
+        code, out, _ = fnc(capsys, *c, "--json", "create", "x", "-m", "2", "-n", "1")
+        assert code == 0 and json.loads(out)["service"] == placed
+        assert fnc(capsys, *c, "--service", rest, "create", "y", "-m", "3", "-n", "1")[0] == 0
         code, out, _ = fnc(capsys, *c, "--json", "list")
         assert code == 0
-        assert [(i["name"], i["service"]) for i in json.loads(out)] == [
-            ("x", "other"),
-            ("y", "test"),
+        assert [(i["name"], i["service"]) for i in json.loads(out) if i["name"] in "xy"] == [
+            ("x", placed),
+            ("y", rest),
         ]
         code, out, _ = fnc(capsys, *c, "info", "x")  # info is routed by the instance key
-        assert code == 0 and 'service: "other"' in out
+        assert code == 0 and f'service: "{placed}"' in out
         code, out, _ = fnc(capsys, *c, "delete", "x")  # delete finds the service hosting x
-        assert code == 0 and 'service: "other"' in out
+        assert code == 0 and f'service: "{placed}"' in out
         code, _, err = fnc(capsys, *c, "delete", "x")
         assert code == EXIT_REFUSED and "not_found" in err
     finally:

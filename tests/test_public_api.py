@@ -100,6 +100,8 @@ PROTOCOL_NAMES = {
         "live_instance",
         "live_all",
         "live_services",
+        "claim",
+        "claims",
         "service_events",
         "instance_wildcard",
         "parse_instance_key",

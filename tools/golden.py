@@ -807,8 +807,8 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         ask(
             "admin-list-request",
             "admin-list-reply",
-            "every instance of the service",
-            ["counters.events"],
+            "every instance of the service; load.steps_per_s depends on timing",
+            ["counters.events", "load.steps_per_s"],
         )
         ask(
             "admin-snapshot-request",

@@ -105,6 +105,10 @@ class ServiceSection(_Section):
     #: Python's GIL switch interval in the daemon (``sys.setswitchinterval``; Python's
     #: default is 5 ms): how long a busy thread may keep the GIL from a waiting query.
     gil_switch_interval_ms: float = Field(1.0, gt=0, le=100)
+    #: With other services on the prefix: how long a create (import, fork) waits after
+    #: claiming a name before it looks for rival claims (SPEC 8.2). Must exceed the time
+    #: a liveliness token takes to reach every service of the fabric.
+    create_settle_ms: int = Field(300, ge=0, le=60_000, strict=True)
 
     @field_validator("id")
     @classmethod

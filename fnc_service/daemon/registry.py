@@ -140,6 +140,10 @@ class Registry:
         # Called with the name's lock held, after the change, so calls for one name
         # arrive in order; ``serves(name)`` is the truth at that moment.
         self._on_change = on_change
+        #: Set by the service: ``claim(name)``, a context manager held around the creation
+        #: of a new name, which raises ExistsError if another service of the fabric hosts
+        #: the name or wins the race to create it (SPEC 8.2). None: no fabric to ask.
+        self.claim: Callable[[str], contextlib.AbstractContextManager[None]] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         # One thread fsyncs every store's journal on its interval (started by
@@ -318,7 +322,10 @@ class Registry:
                     f"running after {NAME_WAIT_S:g} s; retry once it has finished"
                 ),
             ):
-                inst = self._create(spec, model, meta)
+                with self._lock:
+                    self._check_name_free(spec.name)  # here: before any fabric round trip
+                with self.claim(spec.name) if self.claim else contextlib.nullcontext():
+                    inst = self._create(spec, model, meta)
         except FncError as exc:
             log.warning("%s of %s refused: %s", how, spec.name, exc.message)
             raise

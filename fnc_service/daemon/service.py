@@ -15,11 +15,13 @@ raises into Zenoh; nothing here changes a model except through
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import logging
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import zenoh
@@ -35,6 +37,7 @@ from fnc_service.daemon.waiters import Parked, Waiters
 from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
 from protocol import codec, keys, messages, validate
 from protocol.errors import (
+    ExistsError,
     FieldTypeError,
     FncError,
     InvalidError,
@@ -65,6 +68,7 @@ class Service:
         self.prefix = config.service.prefix
         self.limits = config.limits
         self.registry = Registry(config, on_advance=self._on_advance, on_change=self._on_change)
+        self.registry.claim = self._claim
         self.waiters = Waiters(
             answer=self._answer_parked,
             expire=self._expire_parked,
@@ -101,6 +105,8 @@ class Service:
         # Ids of the other services alive on this prefix (their liveliness tokens): with
         # serve_unknown "auto", names this service does not host get no answer meanwhile.
         self._others: set[str] = set()
+        # (monotonic time, total steps applied) about once a second (_sample_steps).
+        self._step_samples: collections.deque[tuple[float, int]] = collections.deque()
         # The data directory as it may appear in messages (resolved once: info is polled).
         data_dir = config.service.data_dir
         self._path_roots = tuple(
@@ -486,6 +492,7 @@ class Service:
             now = time.monotonic()
             probe, last_probe = (True, now) if now - last_probe >= 0.5 else (False, last_probe)
             current = self.registry.instances()
+            self._sample_steps(now, current)
             for table in (seen, troubled):
                 for gone in set(table).difference(current):
                     del table[gone]
@@ -508,6 +515,25 @@ class Service:
                         durable_seq=d,
                         durable_completed=completed,
                     )
+
+    def _sample_steps(self, now: float, current: list[Any]) -> None:
+        """Keep (time, steps applied by every instance) about once a second for the last
+        ``STEPS_RATE_WINDOW_S``: the ``steps_per_s`` of ``list`` (SPEC 8)."""
+        samples = self._step_samples
+        if samples and now - samples[-1][0] < 1.0:
+            return
+        samples.append((now, sum(inst.counters["steps"] for inst in current)))
+        while len(samples) > 2 and now - samples[1][0] >= STEPS_RATE_WINDOW_S:
+            samples.popleft()
+
+    def steps_per_s(self) -> float:
+        """Observations applied per second over the last ~10 s, by every instance (an
+        instance deleted meanwhile makes it low for that long)."""
+        samples = list(self._step_samples)
+        if len(samples) < 2:
+            return 0.0
+        (t0, s0), (t1, s1) = samples[0], samples[-1]
+        return max(0.0, (s1 - s0) / (t1 - t0)) if t1 > t0 else 0.0
 
     def _watch_storage(self, inst: Any, troubled: dict[Any, str], probe: bool) -> None:
         """Notice by itself that an instance's journal works again: a failed append is
@@ -756,6 +782,55 @@ class Service:
             )
         )
 
+    @contextlib.contextmanager
+    def _claim(self, name: str) -> Iterator[None]:
+        """Names are unique across a fabric (SPEC 8.2): held around the creation of
+        ``name``. Alone on the prefix there is nobody to ask. Otherwise: declare the
+        claim token ``<prefix>/@claim/<name>/<id>``, wait ``create_settle_ms`` for it to
+        reach every service (and theirs to reach us), then refuse (ExistsError) if a
+        service serves the name or another claims it too and has the lower id. The claim
+        is withdrawn after the instance's own token is declared, so a later claimant
+        sees one or the other."""
+        front = self._front
+        if front is None or not self._others:
+            yield
+            return
+        token = front.liveliness().declare_token(keys.claim(name, self.id, self.prefix))
+        try:
+            time.sleep(self.config.service.create_settle_ms / 1000)
+            if _live_keys(front, keys.live_instance(name, self.prefix)):
+                raise ExistsError(
+                    f"instance {name!r} exists on another service of this fabric"
+                    f"{self._host_of(front, name)}; names are unique across services"
+                )
+            rivals = {
+                key.rsplit("/", 1)[-1] for key in _live_keys(front, keys.claims(name, self.prefix))
+            } - {self.id}
+            first = min(rivals | {self.id})
+            if first != self.id:
+                raise ExistsError(
+                    f"instance {name!r} is being created on service {first!r} at the same "
+                    f"time (of two creates of one name, the lower service id wins)"
+                )
+            yield
+        finally:
+            try:
+                token.undeclare()
+            except zenoh.ZError as exc:  # closing
+                log.debug("claim on %s not withdrawn: %s", name, exc)
+
+    def _host_of(self, front: zenoh.Session, name: str) -> str:
+        """`` (service X)`` from the name's own info, or "" if it does not say."""
+        try:
+            for reply in front.get(keys.info(name, self.prefix), timeout=1.0):
+                if reply.ok is not None:
+                    service = codec.decode(reply.ok.payload.to_bytes()).get("service")
+                    if isinstance(service, str):
+                        return f" (service {service!r})"
+        except (zenoh.ZError, FncError, AttributeError):
+            pass
+        return ""
+
     def _answers_unknown(self) -> bool:
         """Whether to answer for a name this service does not host (``serve_unknown``)."""
         mode = self.config.service.serve_unknown
@@ -948,8 +1023,11 @@ class Service:
     def _admin_list(self, obj: dict) -> dict:
         _only(obj, set(), "list")
         out = []
+        model_bytes = 0
         for inst in self.registry.instances():
             m = inst.model
+            size = inst.nbytes
+            model_bytes += size
             out.append(
                 {
                     "name": inst.name,
@@ -959,6 +1037,7 @@ class Service:
                     "seq": inst.last_seq,
                     "state": "ready",
                     "error": None,
+                    "model_bytes": size,
                 }
             )
         for name, reason in self.registry.failed().items():
@@ -971,6 +1050,7 @@ class Service:
                     "seq": None,
                     "state": "failed",
                     "error": reason,
+                    "model_bytes": None,
                 }
             )
         out.sort(key=lambda entry: entry["name"])
@@ -980,6 +1060,11 @@ class Service:
             "protocol": PROTOCOL_REVISION,
             "instances": out,
             "counters": dict(self.counters),
+            "load": {
+                "instances": len(out),
+                "model_bytes": model_bytes,
+                "steps_per_s": round(self.steps_per_s(), 1),
+            },
         }
 
     def _admin_snapshot(self, obj: dict) -> dict:
@@ -1002,9 +1087,21 @@ _EVENT_KIND = {
 }
 
 
+#: The window of ``steps_per_s`` in the ``list`` reply (seconds).
+STEPS_RATE_WINDOW_S = 10.0
+
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
+
+
+def _live_keys(session: zenoh.Session, key_expr: str) -> list[str]:
+    """The keys of the liveliness tokens matching ``key_expr`` declared now."""
+    found = []
+    for reply in session.liveliness().get(key_expr, timeout=2.0):
+        if reply.ok is not None:
+            found.append(str(reply.ok.key_expr))
+    return found
 
 
 def _screen(message: Any, raw: bytes) -> FncError | None:

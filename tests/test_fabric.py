@@ -1,0 +1,158 @@
+"""A fabric of daemons (issue 13, SPEC 8.2): one namespace over several services.
+
+Three real daemons on loopback: A listens, B and C connect to A (Zenoh routers mesh).
+A client connected to any of them reaches every instance by name with the same keys;
+``list`` shows each instance with the service hosting it; ``services`` their load;
+names are unique across the fabric, also when two creates of one name race on two
+daemons (exactly one instance and one ``exists``, every time); ``create`` without a
+service goes to the service with the fewest model bytes.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+
+import numpy as np
+import pytest
+from support.daemon import start_daemon
+from support.wire import wait_until
+
+from clients import AdminClient, AgentClient, PlannerClient
+from clients.admin_cli import main as fnc_main
+from protocol.errors import ExistsError
+
+SETTLE_MS = 100  # create_settle_ms of these daemons (loopback: tokens travel in ~ms)
+
+
+@pytest.fixture(scope="module")
+def fabric(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fabric")
+    config = root / "fnc.toml"
+    config.write_text(f"[service]\ncreate_settle_ms = {SETTLE_MS}\n")
+    started = []
+    try:
+        a = start_daemon(root / "a", service_id="A", config_file=config)
+        started.append(a)
+        for sid in ("B", "C"):
+            started.append(
+                start_daemon(
+                    root / sid.lower(),
+                    service_id=sid,
+                    config_file=config,
+                    extra_args=["--connect", a.endpoint],
+                )
+            )
+        with AdminClient(connect=a.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["A", "B", "C"], what="three services")
+        for d in started:  # each has seen the other two (they stay silent for their names)
+            wait_until(lambda d=d: d.log().count("other service on prefix") >= 2, what="peers")
+        yield {d.service_id: d for d in started}
+    finally:
+        for d in started:
+            if d.running:
+                d.stop()
+
+
+def test_a_client_on_any_daemon_reaches_every_instance_and_list_names_its_host(fabric, capsys):
+    a, c = fabric["A"], fabric["C"]
+    with AdminClient(connect=a.endpoint, service="C") as on_c:
+        on_c.create("far", n_features=4, n_actions=2)
+    rng = np.random.default_rng(0)
+    with AgentClient("far", connect=a.endpoint) as agent:  # connected to A, the host is C
+        for _ in range(200):
+            agent.step(rng.random(4), [float(rng.random())], [1, 0])
+        agent.flush()
+    with PlannerClient("far", connect=fabric["B"].endpoint) as planner:
+        p = planner.predict(min_seq=199)
+        assert p.seq == 199 and p.rewards.shape == (4,)
+        assert planner.info()["service"] == "C"
+    with AdminClient(connect=c.endpoint) as adm:
+        hosts = {i["name"]: i["service"] for i in adm.list()}
+        assert hosts["far"] == "C"
+        load = {e["service"]: e["load"] for e in adm.services_load()}
+    assert set(load) == {"A", "B", "C"}
+    assert load["C"]["instances"] >= 1 and load["C"]["model_bytes"] > 0
+    assert all(v["steps_per_s"] >= 0 for v in load.values())
+    assert fnc_main(["--connect", a.endpoint, "services"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split() == ["SERVICE", "INSTANCES", "MODEL", "BYTES", "STEPS/S", "PROTOCOL"]
+    assert [line.split()[0] for line in out[1:]] == ["A", "B", "C"]
+    assert fnc_main(["--connect", a.endpoint, "--json", "list"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert {"name": "far", "service": "C"}.items() <= next(
+        i for i in listed if i["name"] == "far"
+    ).items()
+
+
+def test_create_refuses_a_name_that_another_service_hosts(fabric):
+    a = fabric["A"]
+    with AdminClient(connect=a.endpoint, service="C") as on_c:
+        on_c.create("taken", n_features=2, n_actions=1)
+    for sid in ("A", "B"):
+        with AdminClient(connect=a.endpoint, service=sid) as adm:
+            with pytest.raises(ExistsError, match=r"'taken' exists on another service.*'C'"):
+                adm.create("taken", n_features=2, n_actions=1)
+    with AdminClient(connect=a.endpoint) as adm:
+        assert [i["service"] for i in adm.list() if i["name"] == "taken"] == ["C"]
+        # The same holds for the other ops that make a name: fork and import.
+        with AdminClient(connect=a.endpoint, service="B") as on_b:
+            on_b.create("src", n_features=2, n_actions=1)
+            with pytest.raises(ExistsError, match="exists on another service"):
+                on_b.fork("src", "taken")
+        data = adm.export("taken")
+        with pytest.raises(ExistsError, match="exists on another service"):
+            AdminClient(connect=a.endpoint, service="A").import_("taken", data)
+
+
+def test_two_simultaneous_creates_of_one_name_end_with_exactly_one_instance(fabric):
+    a, b = fabric["A"], fabric["B"]
+    rounds = 100
+    clients = {sid: AdminClient(connect=fabric[sid].endpoint, service=sid) for sid in ("A", "B")}
+
+    def create(sid: str, name: str) -> str:
+        try:
+            clients[sid].create(name, n_features=2, n_actions=1)
+        except ExistsError:
+            return "exists"
+        return "created"
+
+    try:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=16) as pool:
+            futures = {
+                f"race{i}": (
+                    pool.submit(create, "A", f"race{i}"),
+                    pool.submit(create, "B", f"race{i}"),
+                )
+                for i in range(rounds)
+            }
+            results = {name: sorted(f.result() for f in pair) for name, pair in futures.items()}
+    finally:
+        for c in clients.values():
+            c.close()
+    assert all(r == ["created", "exists"] for r in results.values()), {
+        n: r for n, r in results.items() if r != ["created", "exists"]
+    }
+    with AdminClient(connect=a.endpoint) as adm:
+        hosted = [i for i in adm.list() if i["name"].startswith("race")]
+    assert len(hosted) == rounds and len({i["name"] for i in hosted}) == rounds
+    # Of two creates of one name at the same time, the lower service id wins.
+    assert {i["service"] for i in hosted} <= {"A", "B"}
+    del b
+
+
+def test_create_without_a_service_goes_where_the_fewest_model_bytes_are(fabric):
+    a = fabric["A"]
+    with AdminClient(connect=a.endpoint) as adm:
+        load = {e["service"]: e["load"]["model_bytes"] for e in adm.services_load()}
+        want = min(load, key=lambda sid: (load[sid], sid))
+        reply = adm.create("placed", n_features=2, n_actions=1)
+        assert reply["service"] == want
+        # Make that service the biggest: the next one goes elsewhere.
+        AdminClient(connect=a.endpoint, service=want).create(
+            "placed-big", n_features=200, n_actions=4
+        )
+        load = {e["service"]: e["load"]["model_bytes"] for e in adm.services_load()}
+        nxt = min(load, key=lambda sid: (load[sid], sid))
+        assert nxt != want
+        assert adm.create("placed-2", n_features=2, n_actions=1)["service"] == nxt
