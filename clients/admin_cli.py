@@ -15,13 +15,15 @@
     fnc checksum robot1              # sha256 of the live model
     fnc replay var/robot1            # offline: rebuild from the data directory, print sha256
     fnc load robot1 run.jsonl        # recorded steps (JSON lines or .npz) at full speed
+    fnc evaluate var/robot1 --grid learning_rate=0.01,0.05   # offline: other params scored
+    fnc apprentice robot1            # live: would clients.Planner take the agent's actions?
     fnc list --json                  # machine-readable output (or `fnc --json list`)
     fnc --version
     fnc --connect tcp/10.0.0.5:7447 --service lab list
 
 Exit codes: 0 success; 1 the service refused (the error code and message are printed),
-or ``replay``/``load`` found the data or the file unusable; 2 bad command line or a local
-file that cannot be read or written; 3 no service reachable or no reply in time
+or ``replay``/``load``/``evaluate`` found the data or the file unusable; 2 bad command
+line or a local file that cannot be read or written; 3 no service reachable or no reply in time
 (``fnc watch``: at its start; later outages are shown and watched through, Ctrl-C ends it
 with 0).
 """
@@ -226,6 +228,59 @@ def build_parser() -> argparse.ArgumentParser:
         "--format",
         choices=("jsonl", "npz"),
         help="file format (default: npz for *.npz, else jsonl)",
+    )
+    p = sub.add_parser(
+        "evaluate",
+        help="offline: replay a journal or step log into models with other params; "
+        "score their predictions (and clients.Planner)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Replay a recorded stream (an instance's journal, read only, or a step "
+        "log in `fnc load`'s format) into fresh in-process models, one per candidate "
+        "(0: the recorded params; then each --params; then the --grid product), with the "
+        "daemon's own replay code, and report per candidate:\n"
+        "  mae/rmse[c]  reward prediction error of channel c: the prediction for the "
+        "action taken,\n"
+        "               made when the step was completed, against the reward that then "
+        "rated it\n"
+        "  ll/step      log-likelihood of the next observation under the predicted "
+        "outcomes\n"
+        "               (Bernoulli, the fuzzy values as targets, p clipped to "
+        "[1e-6, 1-1e-6])\n"
+        "  agree        how often clients.Planner(seed=) would have chosen the logged "
+        "action\n"
+        "  replay       with --planner-replay: the Planner's reward by the replay method "
+        "of\n"
+        "               Li et al. 2011 (unbiased when the logged actions were uniformly "
+        "random)\n"
+        "Needs the fnc-service package; no service is contacted.",
+    )
+    from .evaluate import add_parser_args
+
+    add_parser_args(p)
+    p = sub.add_parser(
+        "apprentice",
+        help="live: how often clients.Planner would choose the action an instance's agent "
+        "takes (listens only)",
+        description="Listen to instance NAME's step stream and, for every observation, "
+        "query predict (min_seq: the step's seq) as the agent's planner would, feed "
+        "clients.Planner(seed=) with it, and compare its choice with the action that "
+        "arrives; print the rolling agreement rate. Sends nothing to the instance "
+        "(no puts): only predict and info queries. Ctrl-C ends it (exit 0).",
+    )
+    p.add_argument("name")
+    p.add_argument(
+        "--window", type=int, default=100, metavar="N", help="rolling window (default 100)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="the planner's seed (default 0)")
+    p.add_argument(
+        "--every",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="print a line this often (default 1)",
+    )
+    p.add_argument(
+        "--steps", type=int, metavar="N", help="stop after N compared decisions (default: never)"
     )
     return parser
 
@@ -472,9 +527,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "plot":
         return _plot(args)
+    if args.command == "evaluate":  # offline: no session
+        from .evaluate import main as evaluate_main
+
+        return evaluate_main(args)
     try:
         if args.command == "replay":  # offline: no session
             return _replay(args)
+        if args.command == "apprentice":
+            from .apprentice import run_apprentice
+
+            try:
+                return run_apprentice(options_from_args(args), args)
+            except KeyboardInterrupt:
+                return 0
         opts = options_from_args(args)
         if args.command == "watch":
             from .watch_cli import run_watch
