@@ -66,7 +66,7 @@ from fnc_service.daemon.replay import copy_instance_files
 from fnc_service.storage.recovery import recover_directory
 from fnc_service.storage.snapshots import SnapshotDamaged, classify, read_snapshot, snapshot_name
 from protocol import messages
-from protocol.errors import InvalidError, SnapshotError, StorageError
+from protocol.errors import ConflictError, GapError, InvalidError, SnapshotError, StorageError
 
 __all__ = [
     "EPS",
@@ -149,15 +149,18 @@ def read_journal(directory: Path, *, tmp_dir: Path | None = None) -> Stream:
         except Exception as exc:  # pydantic ValidationError, KeyError
             raise SnapshotError(f"{directory}: snapshot meta.spec invalid: {exc}") from exc
         start: dict | None = None
+        oldest = min(metas)
         if 0 in segs:
             keep = None  # the journal from the beginning: every snapshot goes
+        elif _empty(metas[oldest]):
+            keep = oldest  # the snapshot taken at create: the stream starts there
         else:
-            keep = min(metas)
+            keep = oldest
             start = metas[keep]
             warnings.append(
-                f"the journal before snapshot {keep} (seq {start.get('seq')}) was pruned with "
-                "its snapshots ([snapshot] keep): the evaluation covers the steps after it, "
-                "from empty models"
+                f"the journal before snapshot {keep} (seq {start.get('last_seq')}) was "
+                "pruned with its snapshots ([snapshot] keep): the evaluation covers the "
+                "steps after it, from empty models"
             )
         for gen in snaps:
             if gen != keep:
@@ -198,6 +201,14 @@ def stream_from_steps(
         records.append(rec)
     spec = InstanceSpec(name=name, n_features=n_features, n_actions=n_actions, n_rewards=n_rewards)
     return Stream(source=source, spec=spec, records=records)
+
+
+def _empty(meta: dict) -> bool:
+    """A snapshot of an instance before anything was applied (the one ``create`` takes)."""
+    counters = meta.get("counters") or {}
+    return (
+        meta.get("last_seq") is None and not counters.get("steps") and not counters.get("feedback")
+    )
 
 
 # ---------------------------------------------------------------------- model reads
@@ -562,7 +573,7 @@ def evaluate(
                 if isinstance(record, dict) and record.get("t") == "feedback":
                     fb = scorer.before_feedback(inst, record)
                 inst._replay(record)
-            except InvalidError as exc:
+            except (InvalidError, GapError, ConflictError) as exc:  # skipped, never half-applied
                 result.skipped += 1
                 scorer.incoming = None
                 if len(result.warnings) < 10:
