@@ -259,6 +259,68 @@ def test_a_journal_whose_beginning_was_pruned_starts_after_the_oldest_snapshot(d
     assert result.decisions == 120 - 1 - stream.start["last_seq"] + 1
 
 
+def test_evaluate_reads_a_journal_while_the_daemon_appends_to_it(daemon):
+    import threading
+
+    with AdminClient(config=daemon.client_config()) as admin:
+        admin.create("busy", n_features=4, n_actions=2, n_rewards=1)
+    stop = threading.Event()
+    failures: list[BaseException] = []
+
+    def stream() -> None:
+        rng = np.random.default_rng(11)
+        try:
+            with AgentClient("busy", config=daemon.client_config()) as agent:
+                while not stop.is_set():
+                    agent.step(rng.random(4), [float(rng.random())], np.eye(2)[rng.integers(2)])
+                    time.sleep(0.0005)
+                agent.flush(timeout=30)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            failures.append(exc)
+
+    writer = threading.Thread(target=stream)
+    writer.start()
+    try:
+        seen = []
+        for _ in range(4):
+            time.sleep(0.15)
+            stream_ = read_journal(daemon.data_dir / "busy")
+            (result,) = evaluate(stream_, [{}])
+            assert result.skipped == 0, result.warnings
+            assert result.decisions == len(stream_.records)  # one completion a record
+            seen.append(len(stream_.records))
+    finally:
+        stop.set()
+        writer.join(timeout=30)
+    assert not failures, failures
+    assert seen == sorted(seen) and seen[-1] > seen[0] > 0
+
+
+def test_steps_with_several_actions_are_counted_not_scored(tmp_path):
+    path = tmp_path / "multi.jsonl"
+    with StepLog(path) as log:
+        log.observe([1.0, 0.0], [0.5])
+        log.act([1, 1])  # two actions at once
+        log.observe([0.0, 1.0], [1.0])  # rates the double action: not compared
+        log.act([0, 1])
+        log.observe([1.0, 0.0], [0.0], end=True)  # rates [0, 1]
+        log.observe([0.0, 1.0], [2.0])  # first of an episode: rates nothing
+    from clients.load import read_experience
+    from fnc_service.daemon.evaluate import stream_from_steps
+
+    steps = [
+        {"sensors": r.sensors, "rewards": r.rewards, "actions": r.actions, "end": r.end}
+        for r in read_experience(path)
+    ]
+    assert [s["actions"] for s in steps] == [[1, 1], [0, 1], None, None]
+    (result,) = evaluate(
+        stream_from_steps(steps, n_features=2, n_actions=2, n_rewards=1, source=str(path)), [{}]
+    )
+    s = result.summary()
+    assert (s["decisions"], s["multi_action_steps"]) == (2, 1)  # the last two: no action
+    assert s["reward_error"]["0"]["n"] == 1 and s["log_likelihood"]["n"] == 1
+
+
 def bandit_log(path: Path, steps: int, seed: int) -> tuple[np.ndarray, list]:
     """A contextual bandit (4 contexts one-hot, 3 arms) logged by a uniformly random
     policy, its reward arriving with the next observation; written by StepLog."""
@@ -338,6 +400,14 @@ def run_agent(daemon, name: str, steps: int, *, planner: Planner | None, seed: i
 def test_apprentice_agrees_with_an_agent_driven_by_the_same_planner(daemon):
     with AdminClient(config=daemon.client_config()) as admin:
         admin.create("twin", n_features=4, n_actions=4)
+    import zenoh
+
+    puts: list[str] = []
+    watcher = zenoh.open(daemon.client_config())
+    subs = [
+        watcher.declare_subscriber(f"fnc/twin/{topic}", lambda s: puts.append(str(s.key_expr)))
+        for topic in ("step", "reward")
+    ]
     with Apprentice(
         "twin", planner=Planner(seed=3), window=50, config=daemon.client_config()
     ) as app:
@@ -347,6 +417,11 @@ def test_apprentice_agrees_with_an_agent_driven_by_the_same_planner(daemon):
         report = app.report()
     assert report["decisions"] >= 149 and report["late"] + report["missed"] <= 1
     assert report["rate"] >= 0.97, report
+    time.sleep(0.2)
+    for sub in subs:
+        sub.undeclare()
+    watcher.close()
+    assert puts.count("fnc/twin/step") == 300 and len(puts) == 300  # the agent's alone
     with AdminClient(config=daemon.client_config()) as admin:
         info = admin.info("twin")
     assert info["counters"]["steps"] == 150 and info["counters"]["rejected"] == 0

@@ -249,7 +249,6 @@ class _Done:
     column: int | None
     rewards: np.ndarray | None  # (K,) per channel, for the column
     outcomes: np.ndarray | None  # (M,) for the column
-    replay: int | None = None  # its seq in the planner-replay model, when matched
 
 
 @dataclass
@@ -476,14 +475,13 @@ class _Scorer:
                 "actions": np.asarray(actions).tolist(),
             }
         )
-        done.replay = seq
         self.decision = (done, 1, sensors, actions)
 
     def _replay_rated(self, step: messages.CheckedStep) -> None:
         """The reward of the pending replay decision arrived with ``step``."""
         if self.decision is None:
             return
-        done, matched, _s, _a = self.decision
+        _done, matched, _s, _a = self.decision
         self.decision = None
         present = step.reward_present
         if present is None or not present.any():
@@ -495,13 +493,15 @@ class _Scorer:
             assert self.filtered is not None
             self.r.replay_matched += 1
             self.r.replay_reward += total
+            # Right after that step's completion, before any other step of the filtered
+            # model: the current trace is the one the step left (``at_seq`` without the
+            # history's replay of it).
             for k in np.flatnonzero(present).tolist():
                 self.filtered._replay(
                     {
                         "t": "feedback",
                         "channel": k,
                         "value": float(step.reward_values[k]),  # type: ignore[index]
-                        "at_seq": done.replay,
                     }
                 )
 
