@@ -234,25 +234,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="offline: replay a journal or step log into models with other params; "
         "score their predictions (and clients.Planner)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Replay a recorded stream (an instance's journal, read only, or a step "
-        "log in `fnc load`'s format) into fresh in-process models, one per candidate "
-        "(0: the recorded params; then each --params; then the --grid product), with the "
-        "daemon's own replay code, and report per candidate:\n"
-        "  mae/rmse[c]  reward prediction error of channel c: the prediction for the "
-        "action taken,\n"
-        "               made when the step was completed, against the reward that then "
-        "rated it\n"
-        "  ll/step      log-likelihood of the next observation under the predicted "
-        "outcomes\n"
-        "               (Bernoulli, the fuzzy values as targets, p clipped to "
-        "[1e-6, 1-1e-6])\n"
-        "  agree        how often clients.Planner(seed=) would have chosen the logged "
-        "action\n"
-        "  replay       with --planner-replay: the Planner's reward by the replay method "
-        "of\n"
-        "               Li et al. 2011 (unbiased when the logged actions were uniformly "
-        "random)\n"
-        "Needs the fnc-service package; no service is contacted.",
+        description="Replay a recorded stream (an instance's journal, read only, or a "
+        "step log in `fnc load`'s format) into fresh in-process models, one per\n"
+        "candidate (0: the recorded params; then each --params; then the --grid\n"
+        "product), with the daemon's own replay code, and report per candidate:\n"
+        "  mae/rmse[c]  reward prediction error of channel c: the prediction for the\n"
+        "               action taken, made right after the step's observation, against\n"
+        "               the reward that then rated the step\n"
+        "  ll/step      log-likelihood of the next observation under the predicted\n"
+        "               outcomes (Bernoulli, the fuzzy values as targets, p clipped to\n"
+        "               [1e-6, 1-1e-6])\n"
+        "  agree        how often clients.Planner(seed=) would have chosen the logged\n"
+        "               action (overall, and over the last --window decisions)\n"
+        "  replay       with --planner-replay: the Planner's reward by the replay method\n"
+        "               of Li et al. 2011 (unbiased when the logged actions were chosen\n"
+        "               uniformly at random, in a bandit)\n"
+        "Needs the fnc-service package; no service is contacted. Exit codes: 0; 1 the\n"
+        "data is unusable (no valid snapshot, a bad log line); 2 bad arguments or\n"
+        "params, a path that does not exist, an unknown instance.",
     )
     from .evaluate import add_parser_args
 
@@ -265,7 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
         "query predict (min_seq: the step's seq) as the agent's planner would, feed "
         "clients.Planner(seed=) with it, and compare its choice with the action that "
         "arrives; print the rolling agreement rate. Sends nothing to the instance "
-        "(no puts): only predict and info queries. Ctrl-C ends it (exit 0).",
+        "(no puts): only predict and info queries. Ctrl-C ends it (exit 0). A rolling "
+        "agreement near 100% means switching the agent to clients.Planner changes "
+        "little (README: when to switch the planner on).",
     )
     p.add_argument("name")
     p.add_argument(

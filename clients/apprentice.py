@@ -154,7 +154,7 @@ class Apprentice(ClientBase):
         seq = step.seq
         if step.sensors is None:  # a completion
             if self._open_choice is not None and self._open_choice[0] == seq:
-                self._compare(self._open_choice[1], step.actions)  # type: ignore[arg-type]
+                self._compare(self._open_choice[1], step.actions)
                 self._open_choice = None
             return
         if self.last_seq is not None and seq <= self.last_seq:

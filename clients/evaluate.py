@@ -153,10 +153,9 @@ def _source(engine: Any, args: argparse.Namespace) -> Any:
             raise UsageError(f"--data {data}: no such directory")
         directory = data / args.source
         if not directory.is_dir():
-            from fnc_service.storage.store import list_instances
-
+            store = importlib.import_module("fnc_service.storage.store")
             try:
-                names = list_instances(data)
+                names = store.list_instances(data)
             except OSError:
                 names = []
             raise UsageError(
@@ -179,7 +178,9 @@ def run(args: argparse.Namespace) -> tuple[Any, list[dict]]:
             "needs the fnc-service package (it replays with the daemon's code), "
             "which this Python does not have"
         )
-    from fnc_service.daemon import evaluate as engine  # the one client import of it
+    # The one client import of fnc_service (README, Layout); by name, so that the type
+    # check of the clients does not take in the daemon.
+    engine = importlib.import_module("fnc_service.daemon.evaluate")
 
     from .planner import Planner
 

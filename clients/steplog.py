@@ -34,7 +34,7 @@ def _plain(values: Any) -> list | None:
         return None
     if np.isscalar(values):
         values = [values]
-    out = []
+    out: list[Any] = []
     for v in np.asarray(values, dtype=object).ravel().tolist():
         if v is None:
             out.append(None)

@@ -65,8 +65,9 @@ def wait_feedback(agent: AgentClient, count: int) -> None:
 @pytest.fixture(scope="module")
 def live(daemon):
     """A stream with every kind of record: separate observe/act, one-message steps,
-    auto-completions (no act), an episode end, feedback with and without at_seq, and
-    absent rewards; the live predictions between observe and act at a few seqs."""
+    auto-completions (no act), an episode end, feedback with and without at_seq (also
+    between a step's observation and its action), and absent rewards; the live
+    predictions between observe and act at a few seqs."""
     rng = np.random.default_rng(7)
     with AdminClient(config=daemon.client_config()) as admin:
         admin.create(
@@ -96,6 +97,10 @@ def live(daemon):
                 continue
             if t % 5 == 0:
                 predicted[seq] = agent.predict(min_seq=seq)
+            if t % 20 == 10:  # a rating between observe and act: not in the prediction above
+                fb.send(float(rng.normal()), channel="human")
+                sent_feedback += 1
+                wait_feedback(agent, sent_feedback)
             if t % 11 != 3:  # else: completed with no action by the next observation
                 agent.act(a)
             if t % 13 == 6:

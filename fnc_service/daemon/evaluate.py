@@ -18,10 +18,11 @@ completed, so nothing of the daemon's semantics is written twice::
 
 What is measured, per candidate (README, "Offline evaluation"):
 
-- **Reward prediction error**, per channel: when step t is completed (its observation
-  applied, its action not yet: the state a planner querying ``predict`` between observe
-  and act sees), the model's prediction of channel k for the action taken (column j; all
-  zeros: "do nothing", column N) is kept; the reward of channel k that then rates step
+- **Reward prediction error**, per channel: right after step t's observation is applied
+  (before its action: the prediction a planner querying ``predict`` between observe and
+  act sees; a feedback message that arrives before the action does not change it), the
+  model's prediction of channel k for the action then taken (column j; all zeros: "do
+  nothing", column N) is kept; the reward of channel k that then rates step
   t (the next observation's, or a feedback record's naming ``at_seq: t``, or without
   ``at_seq`` the last completed step) is compared with it. MAE and RMSE per channel;
   an absent reward is skipped and counted. Steps whose action sets several actions at
@@ -31,8 +32,8 @@ What is measured, per candidate (README, "Offline evaluation"):
   clipped to ``[1e-6, 1 - 1e-6]``, and ``y`` the sensors observed at step t+1 (fuzzy
   values are the targets of a Bernoulli cross-entropy); the mean per step. Nothing is
   paired across an episode end.
-- **Agreement** (with ``planner``): a planner fed the candidate's prediction and the
-  step's sensors at every completion, as an agent's planner would be; how often its
+- **Agreement** (with ``planner``): a planner fed, at every completed step, the
+  candidate's prediction above and the step's sensors, as an agent's planner would be; how often its
   choice equals the action logged (overall and over the last ``window`` decisions).
 - **Planner replay** (with ``planner`` and ``replay=True``): the replay method of Li et
   al. (2011), "Unbiased offline evaluation of contextual-bandit-based news article
@@ -63,6 +64,7 @@ import numpy as np
 from fnc_service.daemon.config import InstanceSpec
 from fnc_service.daemon.instance import Instance, build_model
 from fnc_service.daemon.replay import copy_instance_files
+from fnc_service.model import Prediction
 from fnc_service.storage.recovery import recover_directory
 from fnc_service.storage.snapshots import SnapshotDamaged, classify, read_snapshot, snapshot_name
 from protocol import messages
@@ -232,6 +234,15 @@ def channel_rewards(model: Any, sensors: np.ndarray | None = None) -> np.ndarray
     return np.asarray(per)
 
 
+def _view(model: Any) -> tuple[Prediction, np.ndarray]:
+    """The model's prediction now (copies) and its rewards per channel."""
+    p = model.predict_valid(None, outcomes=True)
+    return (
+        Prediction(np.array(p.outcomes), np.array(p.rewards), np.array(p.uncertainties)),
+        channel_rewards(model).copy(),
+    )
+
+
 def _column(actions: np.ndarray, n: int) -> int | None:
     """The prediction column of an action vector: j, N for none, None for several."""
     ones = np.flatnonzero(actions)
@@ -326,7 +337,8 @@ class CandidateResult:
 
 
 class _Probe(Instance):
-    """An instance that tells its scorer when a step is about to be completed."""
+    """An instance that tells its scorer about each message it applies and each step it
+    is about to complete."""
 
     scorer: _Scorer
 
@@ -369,6 +381,9 @@ class _Scorer:
         self.paired = False
         self.sensors: np.ndarray | None = None  # of the last observed step
         self.decision: tuple[_Done, int, np.ndarray, np.ndarray] | None = None
+        # The prediction (and its channels) right after the last observation, while that
+        # step waits for its action: what a planner querying predict then sees.
+        self.observed: tuple[int, Any, np.ndarray] | None = None
 
     # -- hooks (the instance's lock is not taken in replay; single thread)
     def before_apply(self, inst: Instance, step: messages.CheckedStep) -> None:
@@ -382,7 +397,11 @@ class _Scorer:
         sensors = step.sensors if own else self.sensors  # type: ignore[union-attr]
         model = inst.model
         n = model.n_actions
-        p = model.predict_valid(None, outcomes=True)
+        if self.observed is not None and self.observed[0] == seq:
+            _seq, p, per = self.observed  # taken when the step's observation was applied
+        else:  # observation and action in one message: this is that moment
+            p, per = _view(model)
+        self.observed = None
         if seq in self.keep:
             self.r.predictions[seq] = p
         j = _column(actions, n)
@@ -391,7 +410,7 @@ class _Scorer:
         if j is None:
             self.r.multi_action += 1
         else:
-            done.rewards = channel_rewards(model)[j].copy()
+            done.rewards = per[j].copy()
             done.outcomes = np.array(p.outcomes[j])
         if self.agreer is not None and j is not None and sensors is not None:
             agreed = int(self.agreer.choose_index(p, sensors) == j)
@@ -412,6 +431,8 @@ class _Scorer:
             self._pair_observation(step)
         if step.sensors is not None:
             self.sensors = step.sensors
+            if step.actions is None and not step.end:  # its action comes later
+                self.observed = (step.seq, *_view(inst.model))
         if step.end:
             self.last = None  # nothing rates the end step; the next episode starts fresh
             self._replay_unrated()
@@ -528,7 +549,7 @@ def evaluate(
     ones; ``{}`` is the baseline) and score each (module docstring). ``planner``: a
     factory of planners (``lambda: Planner(seed=0)``) for the agreement and, with
     ``replay``, the planner replay. ``keep_predictions``: seqs whose prediction (taken
-    when the step was completed) is kept in ``CandidateResult.predictions``.
+    right after the step's observation) is kept in ``CandidateResult.predictions``.
 
     InvalidError naming the candidate and the option for params the model refuses."""
     if not isinstance(window, int) or window < 1:
