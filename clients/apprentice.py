@@ -16,6 +16,8 @@ How, with nothing on the wire that was not there (SPEC 2, 3, 5):
   subscribers as droppable (README, Isolation): an apprentice that falls behind loses
   copies, never slows the agent. Messages are decoded and checked with
   :mod:`protocol.messages`; resends (a seq not above the last one seen) are ignored.
+  What is compared is what was published on the key, as ``fnc watch`` shows it: a
+  message the service refused (another writer's, say) is compared too.
 - For each observation (``sensors``) of step ``seq``: a ``predict`` query with
   ``min_seq: seq`` (outcomes when the planner wants them), the prediction a planner of
   the agent querying after its observation sees; the planner is fed it and the step's

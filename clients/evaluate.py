@@ -87,6 +87,13 @@ def add_parser_args(p: argparse.ArgumentParser) -> None:
         "--rewards", type=int, metavar="K", help="a log's K (default: from its rewards, else 1)"
     )
     p.add_argument("--format", choices=("jsonl", "npz"), help="a log's format (default: by suffix)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        dest="service_config",
+        help="the daemon's config file, for its [limits] feedback_window and "
+        "feedback_window_bytes if they are not the defaults",
+    )
 
 
 def _value(text: str) -> Any:
@@ -187,6 +194,17 @@ def run(args: argparse.Namespace) -> tuple[Any, list[dict]]:
     if args.window < 1:
         raise UsageError(f"--window: expected N >= 1, got {args.window}")
     candidates = candidates_from_args(args.params, args.grid)
+    window = {}
+    if args.service_config is not None:
+        config = importlib.import_module("fnc_service.daemon.config")
+        try:
+            limits = config.load_config(args.service_config).limits
+        except config.ConfigError as exc:
+            raise UsageError(f"--config: {exc.message}") from None
+        window = {
+            "feedback_window": limits.feedback_window,
+            "feedback_window_bytes": limits.feedback_window_bytes,
+        }
     stream = _source(engine, args)
     seed = args.seed
     try:
@@ -196,6 +214,7 @@ def run(args: argparse.Namespace) -> tuple[Any, list[dict]]:
             planner=lambda: Planner(seed=seed),
             replay=args.planner_replay,
             window=args.window,
+            **window,
         )
     except InvalidError as exc:
         raise UsageError(f"params: {exc.message}") from None

@@ -210,6 +210,18 @@ def test_bad_input_is_named_with_its_exit_code(live, tmp_path, capsys):
         code, out, err = fnc(capsys, *args)
         assert (code, out) == (want_code, ""), (args, err)
         assert want in err, (args, err)
+    config = tmp_path / "bad.toml"
+    config.write_text("[limits]\nfeedback_windw = 5\n")
+    code, _out, err = fnc(capsys, "evaluate", str(directory), "--config", str(config))
+    assert code == 2 and "--config" in err and "feedback_windw" in err, err
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(directory, broken)
+    for snap in broken.glob("snapshot-*.fncs"):
+        snap.write_bytes(b"not a snapshot")
+    code, _out, err = fnc(capsys, "evaluate", str(broken))
+    assert code == 1 and "no valid snapshot" in err and str(broken) in err, err
     log = tmp_path / "bad.jsonl"
     log.write_text('{"sensors": [0.5, 1], "actions": [1]}\n{"sensors": [0.5, 2], "actions": [1]}\n')
     code, _out, err = fnc(capsys, "evaluate", str(log))

@@ -65,6 +65,7 @@ from fnc_service.daemon.config import InstanceSpec
 from fnc_service.daemon.instance import Instance, build_model
 from fnc_service.daemon.replay import copy_instance_files
 from fnc_service.model import Prediction
+from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW
 from fnc_service.storage.recovery import recover_directory
 from fnc_service.storage.snapshots import SnapshotDamaged, classify, read_snapshot, snapshot_name
 from protocol import messages
@@ -544,12 +545,16 @@ def evaluate(
     replay: bool = False,
     window: int = 1000,
     keep_predictions: Iterable[int] = (),
+    feedback_window: int | None = None,
+    feedback_window_bytes: int | None = None,
 ) -> list[CandidateResult]:
     """Replay ``stream`` once per candidate (a dict of params overriding the recorded
     ones; ``{}`` is the baseline) and score each (module docstring). ``planner``: a
     factory of planners (``lambda: Planner(seed=0)``) for the agreement and, with
     ``replay``, the planner replay. ``keep_predictions``: seqs whose prediction (taken
     right after the step's observation) is kept in ``CandidateResult.predictions``.
+    ``feedback_window*``: the daemon's ``[limits]`` of those names, if not the defaults
+    (rewards with ``at_seq`` then rate the steps that window kept, as live).
 
     InvalidError naming the candidate and the option for params the model refuses."""
     if not isinstance(window, int) or window < 1:
@@ -568,6 +573,12 @@ def evaluate(
             raise InvalidError(f"candidate {i} ({_label(overrides)}): {msg}") from None
         specs.append((overrides, spec, model))
     keep = set(keep_predictions)
+    history = {
+        "feedback_window": DEFAULT_WINDOW if feedback_window is None else feedback_window,
+        "feedback_window_bytes": DEFAULT_MAX_BYTES
+        if feedback_window_bytes is None
+        else feedback_window_bytes,
+    }
     channels = stream.spec.channel_names()
     out = []
     for overrides, spec, model in specs:
@@ -582,7 +593,7 @@ def evaluate(
             err_sq=np.zeros(K),
             absent=np.zeros(K, dtype=np.int64),
         )
-        inst = _Probe(spec, model)
+        inst = _Probe(spec, model, **history)
         scorer = _Scorer(result, spec, planner=planner, replay=replay, window=window, keep=keep)
         inst.scorer = scorer
         if stream.start is not None:  # the stream starts after a snapshot: its positions
