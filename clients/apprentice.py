@@ -12,7 +12,8 @@ evaluation and the apprentice report")::
 How, with nothing on the wire that was not there (SPEC 2, 3, 5):
 
 - A subscription to the instance's step key ``<prefix>/<name>/step``: every subscriber
-  of a key gets the agent's puts (as ``fnc watch`` does). The service forwards them to
+  of a key gets the agent's puts (as ``fnc watch`` does), single messages and batches
+  (SPEC 3.4: each message of a batch is taken as if it had come alone). The service forwards them to
   subscribers as droppable (README, Isolation): an apprentice that falls behind loses
   copies, never slows the agent. Messages are decoded and checked with
   :mod:`protocol.messages`; resends (a seq not above the last one seen) are ignored.
@@ -145,12 +146,24 @@ class Apprentice(ClientBase):
                     return
                 payload = self._queue.popleft()
             try:
-                step = messages.check_step(messages.parse_step(codec.decode(payload)), *self.dims)
+                obj = codec.decode(payload)
+                entries = (
+                    messages.parse_batch(obj)
+                    if isinstance(obj, dict) and messages.BATCH_FIELD in obj
+                    else [obj]
+                )
             except (InvalidError, ValueError):
                 with self._cond:
                     self.invalid += 1
                 continue
-            self._handle(step)
+            for entry in entries:  # a batch's messages, as if each came alone (SPEC 3.4)
+                try:
+                    step = messages.check_step(messages.parse_step(entry), *self.dims)
+                except (InvalidError, ValueError):
+                    with self._cond:
+                        self.invalid += 1
+                    continue
+                self._handle(step)
 
     def _handle(self, step: messages.CheckedStep) -> None:
         seq = step.seq

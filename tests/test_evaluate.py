@@ -483,6 +483,29 @@ def test_fnc_apprentice_with_a_random_agent_agrees_about_one_in_n(daemon):
     assert 0.12 < report["rate"] < 0.40, report  # 1/N = 0.25 for a random policy
 
 
+def test_apprentice_takes_each_message_of_a_batch_as_if_it_came_alone(daemon):
+    with AdminClient(config=daemon.client_config()) as admin:
+        admin.create("batched", n_features=4, n_actions=4)
+    rng = np.random.default_rng(4)
+    sensors = np.eye(4)[rng.integers(4, size=120)]
+    actions = np.eye(4, dtype=int)[rng.integers(4, size=120)]
+    rewards = [[float(v)] for v in rng.random(120)]
+    with Apprentice("batched", window=50, config=daemon.client_config()) as app:
+        time.sleep(0.3)
+        with AgentClient("batched", config=daemon.client_config()) as agent:
+            agent.step_batch(sensors, rewards, actions)
+        assert app.wait(120, timeout=10), app.report()
+        report = app.report()
+    assert report["invalid"] == 0 and report["after_action"] == 120, report
+    assert 0.08 < report["rate"] < 0.45, report  # random actions: about 1/N
+    (result,) = evaluate(read_journal(daemon.data_dir / "batched"), [{}])  # batches journalled
+    assert (result.decisions, result.skipped, result.summary()["reward_error"]["0"]["n"]) == (
+        120,
+        0,
+        119,
+    )
+
+
 def test_fnc_apprentice_names_an_unknown_instance(daemon, capsys):
     code, _out, err = fnc(
         capsys, "--connect", daemon.endpoint, "apprentice", "nobody", "--steps", "1"
