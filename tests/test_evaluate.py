@@ -161,6 +161,48 @@ def test_per_channel_rewards_sum_to_the_models_prediction():
         assert np.allclose(per.sum(axis=1), m.predict().rewards, rtol=0, atol=1e-12)
 
 
+def test_each_reward_is_compared_with_the_prediction_for_the_step_it_rates():
+    """Rewards of the next observation rate the step before; a feedback record with
+    at_seq rates that step, one without it the last completed step."""
+    from fnc_service.daemon.evaluate import Stream, stream_from_steps
+
+    rng = np.random.default_rng(2)
+    steps = [
+        {
+            "sensors": np.where(rng.random(3) < 0.7, rng.random(3), 0.0).tolist(),
+            "rewards": [float(rng.normal()), float(rng.normal()) if t % 2 else None],
+            "actions": np.eye(2, dtype=int)[rng.integers(2)].tolist(),
+        }
+        for t in range(20)
+    ]
+    base = stream_from_steps(steps, n_features=3, n_actions=2, n_rewards=2, source="x")
+    feedback = [
+        {"t": "feedback", "channel": 1, "value": 0.5, "at_seq": 10},
+        {"t": "feedback", "channel": 1, "value": -1.0},
+    ]
+    stream = Stream(source="x", spec=base.spec, records=base.records + feedback)
+    (result,) = evaluate(stream, [{}])
+    model = Cartographer(3, 2, 2)
+    per = []
+    for st in steps:
+        model.observe(st["sensors"], st["rewards"])
+        per.append(channel_rewards(model)[int(np.argmax(st["actions"]))].copy())
+        model.act(st["actions"])
+    errors: list[list[float]] = [[], []]
+    for t in range(1, 20):
+        for k, r in enumerate(steps[t]["rewards"]):
+            if r is not None:
+                errors[k].append(r - per[t - 1][k])
+    errors[1] += [0.5 - per[10][1], -1.0 - per[19][1]]
+    got = result.summary()["reward_error"]
+    for k, name in enumerate(("0", "1")):
+        e = np.array(errors[k])
+        assert got[name]["n"] == len(e)
+        assert got[name]["mae"] == pytest.approx(np.abs(e).mean(), abs=1e-12)
+        assert got[name]["rmse"] == pytest.approx(np.sqrt((e**2).mean()), abs=1e-12)
+    assert got["1"]["absent"] == 9  # the even steps 2..18 (step 0 rates nothing)
+
+
 def test_fnc_evaluate_prints_a_table_and_json(live, capsys):
     directory, _ = live
     code, out, err = fnc(

@@ -83,7 +83,8 @@ __all__ = [
 
 #: Probabilities are clipped to [EPS, 1 - EPS] in the log-likelihood.
 EPS = 1e-6
-#: Completed steps remembered for rewards that name their step (``at_seq``).
+#: Completed steps whose predictions are remembered for rewards that name their step
+#: (``at_seq``): the feedback window's length (``[limits] feedback_window``).
 PAIR_WINDOW = 10_000
 
 
@@ -366,8 +367,10 @@ class _Scorer:
         replay: bool,
         window: int,
         keep: set[int],
+        pair_window: int = PAIR_WINDOW,
     ) -> None:
         self.r = result
+        self.pair_window = pair_window
         self.keep = keep
         self.window = window
         self.agreer = planner() if planner is not None else None
@@ -424,7 +427,7 @@ class _Scorer:
             self._replay_decide(done, sensors, actions)
         self.last = done
         self.done[seq] = done
-        if len(self.done) > PAIR_WINDOW:
+        if len(self.done) > self.pair_window:
             self.done.popitem(last=False)
 
     def after_apply(self, inst: Instance, step: messages.CheckedStep) -> None:
@@ -475,6 +478,7 @@ class _Scorer:
         p = np.clip(done.outcomes, EPS, 1.0 - EPS)  # type: ignore[arg-type]
         self.r.ll_n += 1
         self.r.ll_sum += float(np.sum(y * np.log(p) + (1.0 - y) * np.log1p(-p)))  # type: ignore[operator]
+        done.outcomes = None  # kept for at_seq rewards: only its K predicted rewards
         self._replay_rated(step)
 
     # -- the replay method (Li et al. 2011)
@@ -594,7 +598,15 @@ def evaluate(
             absent=np.zeros(K, dtype=np.int64),
         )
         inst = _Probe(spec, model, **history)
-        scorer = _Scorer(result, spec, planner=planner, replay=replay, window=window, keep=keep)
+        scorer = _Scorer(
+            result,
+            spec,
+            planner=planner,
+            replay=replay,
+            window=window,
+            keep=keep,
+            pair_window=history["feedback_window"],
+        )
         inst.scorer = scorer
         if stream.start is not None:  # the stream starts after a snapshot: its positions
             inst._load_meta({k: v for k, v in stream.start.items() if k != "trace_history"})
