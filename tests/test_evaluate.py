@@ -203,6 +203,30 @@ def test_each_reward_is_compared_with_the_prediction_for_the_step_it_rates():
     assert got["1"]["absent"] == 9  # the even steps 2..18 (step 0 rates nothing)
 
 
+def test_records_that_do_not_apply_are_skipped_and_named():
+    from fnc_service.daemon.evaluate import Stream, stream_from_steps
+
+    step = {"sensors": [1.0, 0.0], "rewards": [1.0], "actions": [1, 0]}
+    base = stream_from_steps([step] * 5, n_features=2, n_actions=2, n_rewards=1, source="x")
+    bad = [
+        {"t": "feedback", "channel": 0, "value": "x"},
+        {"t": "feedback", "channel": 7, "value": 1.0},
+        {"t": "weird"},
+        "not a map",
+        {"t": "step", "seq": 99, "sensors": [2.0, 0.0]},
+        {"t": "feedback", "channel": 0, "value": 1.0, "at_seq": 1234},
+    ]
+    (clean,) = evaluate(base, [{}])
+    (result,) = evaluate(Stream(source="x", spec=base.spec, records=base.records + bad), [{}])
+    assert result.skipped == len(bad)
+    for i, what in enumerate(("value", "channel", "'weird'", "None", "sensors[0]", "at_seq")):
+        assert (
+            result.warnings[i].startswith(f"record {5 + i} skipped: ")
+            and what in result.warnings[i]
+        )
+    assert result.summary()["reward_error"] == clean.summary()["reward_error"]
+
+
 def test_fnc_evaluate_prints_a_table_and_json(live, capsys):
     directory, _ = live
     code, out, err = fnc(

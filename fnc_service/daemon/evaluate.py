@@ -443,10 +443,14 @@ class _Scorer:
         self.incoming = None
 
     def before_feedback(self, inst: Instance, record: dict) -> tuple[int, float, _Done | None]:
+        """What a feedback record will rate (before it is applied; InvalidError for a
+        channel the instance does not have, as its replay would raise)."""
         k = inst.resolve_channel(record.get("channel"))  # type: ignore[arg-type]
-        at = record.get("at_seq")
+        at, value = record.get("at_seq"), record.get("value")
         target = self.last if at is None else self.done.get(at)
-        return k, float(record.get("value")), target  # type: ignore[arg-type]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return k, 0.0, None  # not a number: the replay refuses the record
+        return k, float(value), target
 
     def feedback_applied(self, k: int, value: float, target: _Done | None) -> None:
         if target is not None and target.rewards is not None:
