@@ -27,6 +27,7 @@ numpy scalars.
 from __future__ import annotations
 
 import builtins
+import concurrent.futures
 from collections.abc import Callable, Sequence
 from typing import Any, Unpack
 
@@ -62,6 +63,9 @@ class AdminClient(ClientBase):
     ) -> None:
         super().__init__(connection=connection, **options)
         self.service = None if service is None else keys.validate_name(service, "service id")
+        #: Services that were asked by the last op sent to every service and did not
+        #: answer within ``timeout`` (gone or frozen meanwhile): their part is missing.
+        self.unanswered: builtins.list[str] = []
         self._session = self._open()
 
     # ----------------------------------------------------------------- discovery
@@ -170,21 +174,28 @@ class AdminClient(ClientBase):
         ok: list[dict] = []
         errors: list[FncError] = []
         silent: list[Exception] = []
-        for sid in found:
-            try:
-                ok.append(
-                    query_one(
-                        self._session,
-                        keys.admin(sid, op, self.prefix),
-                        request,
-                        timeout=self.timeout,
-                        max_bytes=MAX_REPLY_BYTES,
-                    )
-                )
-            except FncError as exc:
-                errors.append(exc)
-            except (TimeoutError, ConnectionError) as exc:  # that one went away meanwhile
-                silent.append(exc)
+        self.unanswered = []
+
+        def ask(sid: str) -> dict:
+            return query_one(
+                self._session,
+                keys.admin(sid, op, self.prefix),
+                request,
+                timeout=self.timeout,
+                max_bytes=MAX_REPLY_BYTES,
+            )
+
+        # All at once: one frozen service costs one timeout, not one per service after it.
+        with concurrent.futures.ThreadPoolExecutor(max_workers=min(16, len(found))) as pool:
+            asked = [(sid, pool.submit(ask, sid)) for sid in found]
+            for sid, future in asked:
+                try:
+                    ok.append(future.result())
+                except FncError as exc:
+                    errors.append(exc)
+                except (TimeoutError, ConnectionError) as exc:  # gone or frozen meanwhile
+                    silent.append(exc)
+                    self.unanswered.append(sid)
         if errors and every:
             raise errors[0]
         if ok:

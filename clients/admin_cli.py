@@ -587,6 +587,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
                 result = _run(admin, args)
+                for sid in admin.unanswered:
+                    print(
+                        f"fnc {args.command}: service {sid!r} did not answer within "
+                        f"{args.timeout:g} s: its part is missing (frozen or just gone?)",
+                        file=sys.stderr,
+                    )
     except _FileError as exc:
         print(f"fnc {args.command}: {exc}", file=sys.stderr)
         return EXIT_USAGE

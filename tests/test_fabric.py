@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
+import os
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -156,3 +159,44 @@ def test_create_without_a_service_goes_where_the_fewest_model_bytes_are(fabric):
         nxt = min(load, key=lambda sid: (load[sid], sid))
         assert nxt != want
         assert adm.create("placed-2", n_features=2, n_actions=1)["service"] == nxt
+
+
+def test_a_killed_daemon_leaves_the_list_and_a_frozen_one_is_named(tmp_path, capsys):
+    """SIGKILL: the dead service's tokens vanish (its link closes) and ``list`` stops
+    showing its instances within a second; SIGSTOP: ``list`` still answers (every service
+    is asked at once, a frozen one costs one timeout) and names the one that did not."""
+    a = start_daemon(tmp_path / "a", service_id="A")
+    others = []
+    try:
+        for sid in ("B", "C"):
+            others.append(
+                start_daemon(tmp_path / sid, service_id=sid, extra_args=["--connect", a.endpoint])
+            )
+        b, c = others
+        with AdminClient(connect=a.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["A", "B", "C"], what="three services")
+            AdminClient(connect=a.endpoint, service="B").create("on-b", n_features=2, n_actions=1)
+            AdminClient(connect=a.endpoint, service="C").create("on-c", n_features=2, n_actions=1)
+            assert {"on-b", "on-c"} <= {i["name"] for i in adm.list()}
+            b.kill()
+            t0 = time.monotonic()
+            wait_until(lambda: "B" not in adm.services(), timeout=5, what="B's token gone")
+            gone_after = time.monotonic() - t0
+            assert gone_after < 1.0, gone_after
+            assert "on-b" not in {i["name"] for i in adm.list()}
+            assert "on-b" not in adm.live_instances()
+        os.kill(c.proc.pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            code = fnc_main(["--connect", a.endpoint, "--timeout", "1", "--json", "list"])
+            took = time.monotonic() - t0
+            captured = capsys.readouterr()
+        finally:
+            os.kill(c.proc.pid, signal.SIGCONT)
+        assert code == 0 and took < 4.0, took
+        assert "service 'C' did not answer within 1 s" in captured.err
+        assert "on-c" not in {i["name"] for i in json.loads(captured.out)}
+    finally:
+        for d in (*others, a):
+            if d.running:
+                d.stop()
