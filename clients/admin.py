@@ -244,6 +244,47 @@ class AdminClient(ClientBase):
         replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply
 
+    def move(self, name: str, to: str, *, timeout: float | None = None) -> dict:
+        """Move instance ``name`` to service ``to`` (SPEC 8.3), waiting up to ``timeout``
+        (default: the larger of the client's timeout and 120 s) for the move to finish;
+        returns ``{service, name, to, seq, bytes, parts, transfer_ms, pause_ms, info}``.
+        Agents streaming to it go on unchanged (their outboxes resend what the old host
+        refused meanwhile); a move that fails leaves the instance where it was."""
+        self._check_open()
+        name = keys.validate_name(name)
+        to = keys.validate_name(to, "to")
+        host = self.host_of(name)
+        reply = query_one(
+            self._session,
+            keys.admin(host, "move", self.prefix),
+            {"name": name, "to": to},
+            timeout=max(self.timeout, 120.0) if timeout is None else timeout,
+            max_bytes=MAX_REPLY_BYTES,
+        )
+        return reply
+
+    def drain(self, service: str, *, timeout: float | None = None) -> builtins.list[dict]:
+        """Move every instance of ``service`` to the other services (each to where
+        :meth:`_place` says at that moment), before a planned stop; the moves' replies."""
+        service = keys.validate_name(service, "service id")
+        others = [sid for sid in self.services() if sid != service]
+        if not others:
+            raise InvalidError(f"drain: {service!r} is the only service: nowhere to move to")
+        moved = []
+        for inst in self.list():
+            if inst.get("service") == service and inst.get("state", "ready") == "ready":
+                moved.append(self.move(inst["name"], self._place(others), timeout=timeout))
+        return moved
+
+    def host_of(self, name: str) -> str:
+        """The id of the service hosting instance ``name`` (its ``info``)."""
+        key = keys.info(keys.validate_name(name), self.prefix)
+        reply = query_one(self._session, key, {}, timeout=self.timeout)
+        host = reply.get("service")
+        if not isinstance(host, str):
+            raise InvalidError(f"info of {name!r} names no service")
+        return host
+
     def delete(self, name: str) -> dict:
         self._check_open()
         return self._any("delete", {"name": keys.validate_name(name)})[0]

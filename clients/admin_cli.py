@@ -7,6 +7,8 @@
     fnc plot robot1 -o plots/        # PNGs of what it learned (needs the `plot` extra)
     fnc list                         # every instance of every service, with its host
     fnc services                     # the services, their instances, model bytes, steps/s
+    fnc move robot1 --to B           # to another service; its agents go on unchanged
+    fnc drain A                      # move every instance of A away (before stopping A)
     fnc info robot1
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
@@ -128,6 +130,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser(
         "services", help="the services alive, with their load (instances, model bytes, steps/s)"
     )
+    p = sub.add_parser(
+        "move", help="move an instance to another service; its agents go on unchanged"
+    )
+    p.add_argument("name")
+    p.add_argument("--to", required=True, metavar="SERVICE", help="the service to move it to")
+    p = sub.add_parser(
+        "drain", help="move every instance of a service to the others (before a planned stop)"
+    )
+    p.add_argument("service_id", metavar="SERVICE")
     p = sub.add_parser("info", help="dimensions, parameters, counters of an instance")
     p.add_argument("name")
     p = sub.add_parser("predict", help="predicted reward, uncertainty (and outcomes) per action")
@@ -318,6 +329,10 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
         return admin.list()
     if args.command == "services":
         return admin.services_load()
+    if args.command == "move":
+        return admin.move(args.name, args.to)
+    if args.command == "drain":
+        return admin.drain(args.service_id)
     if args.command == "info":
         return admin.info(args.name)
     if args.command == "predict":
@@ -432,6 +447,16 @@ def _pretty(command: str, result: Any) -> str:
             f"{result['steps_per_s']:.0f} steps/s, all durable (sent in "
             f"{result['send_seconds']:.2f} s)"
         )
+    if command == "move":
+        return (
+            f"{result['name']}: moved from {result['service']} to {result['to']} at seq "
+            f"{result['seq']} ({result['bytes']} bytes in {result['parts']} parts; paused "
+            f"{result['pause_ms']:.0f} ms)"
+        )
+    if command == "drain":
+        if not result:
+            return "nothing to move"
+        return "\n".join(_pretty("move", r) for r in result)
     if command == "export":
         return (
             f"{result['name']}: seq {result['seq']}, {result['bytes']} bytes -> "

@@ -52,7 +52,19 @@ DEFAULT_PREFIX = "fnc"
 # Instance names).
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 INSTANCE_TOPICS = ("step", "reward", "predict", "info", "events")
-ADMIN_OPS = ("create", "delete", "list", "snapshot", "export", "import", "fork", "checksum")
+ADMIN_OPS = (
+    "create",
+    "delete",
+    "list",
+    "snapshot",
+    "export",
+    "import",
+    "fork",
+    "checksum",
+    "move",
+    "receive",
+    "activate",
+)
 _PREFIX_CHUNK = re.compile(r"[A-Za-z0-9_.-]+")
 
 

@@ -15,6 +15,7 @@ import json
 import os
 import signal
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from support.wire import wait_until
 
 from clients import AdminClient, AgentClient, PlannerClient
 from clients.admin_cli import main as fnc_main
-from protocol.errors import ExistsError
+from protocol.errors import ExistsError, FncError, InvalidError, NotFoundError
 
 SETTLE_MS = 100  # create_settle_ms of these daemons (loopback: tokens travel in ~ms)
 
@@ -200,3 +201,118 @@ def test_a_killed_daemon_leaves_the_list_and_a_frozen_one_is_named(tmp_path, cap
         for d in (*others, a):
             if d.running:
                 d.stop()
+
+
+def _stream(name: str, endpoint: str, sensors, rewards, actions, progress: list) -> None:
+    with AgentClient(name, connect=endpoint, timeout=10) as agent:
+        for i in range(len(sensors)):
+            if i % 50 == 25:  # some steps in batches (SPEC 3.4), the rest one by one
+                continue
+            if i % 50 == 24:
+                agent.step_batch(sensors[i : i + 2], rewards[i : i + 2], actions[i : i + 2])
+            else:
+                agent.step(sensors[i], rewards[i], actions[i])
+            progress.append(i)
+            time.sleep(0.0005)
+        agent.flush(timeout=30)
+
+
+def test_an_instance_moves_under_load_with_nothing_lost_or_applied_twice(fabric):
+    a = fabric["A"]
+    rng = np.random.default_rng(5)
+    t = 3000
+    sensors = rng.random((t, 6)).round(3)
+    rewards = [[float(v)] for v in rng.random(t).round(3)]
+    actions = np.eye(3, dtype=int)[rng.integers(0, 3, t)]
+    with AdminClient(connect=a.endpoint, service="B") as on_b:
+        on_b.create("mover", n_features=6, n_actions=3)
+    with AdminClient(connect=a.endpoint, service="A") as on_a:
+        on_a.create("twin", n_features=6, n_actions=3)
+    progress: list[int] = []
+    errors: list[str] = []
+    stop = False
+
+    def plan() -> None:
+        with PlannerClient("mover", connect=a.endpoint, timeout=2) as planner:
+            while not stop:
+                try:
+                    planner.predict(outcomes=False)
+                except Exception as exc:  # noqa: BLE001 - counted by kind
+                    errors.append(type(exc).__name__)
+                    time.sleep(0.01)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=3) as pool:
+        agent = pool.submit(_stream, "mover", a.endpoint, sensors, rewards, actions, progress)
+        twin = pool.submit(_stream, "twin", a.endpoint, sensors, rewards, actions, [])
+        planner = pool.submit(plan)
+        wait_until(lambda: len(progress) > t // 3, timeout=60, what="a third streamed")
+        with AdminClient(connect=a.endpoint, timeout=30) as adm:
+            moved = adm.move("mover", "C")
+        assert moved["service"] == "B" and moved["to"] == "C" and moved["info"]["service"] == "C"
+        assert len(progress) < t, "the stream ended before the move: nothing was tested"
+        agent.result(timeout=60)
+        twin.result(timeout=60)
+        stop = True
+        planner.result(timeout=30)
+    with AdminClient(connect=a.endpoint) as adm:
+        assert [i["service"] for i in adm.list() if i["name"] == "mover"] == ["C"]
+        got, want = adm.checksum("mover"), adm.checksum("twin")
+        assert got["model_sha256"] == want["model_sha256"]  # 0 lost, 0 applied twice
+        assert got["seq"] == want["seq"] == t - 1
+        assert adm.info("mover")["counters"]["steps"] == t
+    # Planners saw at most not-ready answers (or a timeout) around the switch.
+    assert set(errors) <= {"NotReadyError", "TimeoutError", "UnreachableError"}, Counter(errors)
+    assert moved["pause_ms"] < 5000
+
+
+def test_a_move_that_fails_leaves_the_instance_where_it_was(fabric, tmp_path):
+    a = fabric["A"]
+    with AdminClient(connect=a.endpoint, service="B") as on_b:
+        on_b.create("stayer", n_features=3, n_actions=2)
+    with AdminClient(connect=a.endpoint) as adm:
+        with pytest.raises(NotFoundError, match="no service 'Z' is alive"):
+            adm.move("stayer", "Z")
+        with pytest.raises(InvalidError, match="is this service"):
+            adm.move("stayer", "B")
+        # A target that refuses it: a small daemon joins with a tiny memory budget.
+        cfg = tmp_path / "small.toml"
+        cfg.write_text("[limits]\nmax_model_bytes = 1024\n")
+        small = start_daemon(
+            tmp_path / "small",
+            service_id="S",
+            config_file=cfg,
+            extra_args=["--connect", a.endpoint],
+        )
+        try:
+            wait_until(lambda: "S" in adm.services(), what="S up")
+            wait_until(
+                lambda: "other service on prefix fnc: S" in fabric["B"].log(), what="B sees S"
+            )
+            with AgentClient("stayer", connect=a.endpoint) as agent:
+                agent.step([0.5, 0.5, 0.5], [1.0], [1, 0])
+                agent.flush()
+                with pytest.raises(FncError):
+                    adm.move("stayer", "S")
+                agent.step([0.25, 0.5, 0.5], [0.0], [0, 1])  # still taken, on B
+                agent.flush(timeout=20)
+            got = adm.info("stayer")
+            assert got["service"] == "B" and got["seq"] == 1 and got["storage_error"] is None
+        finally:
+            small.stop()
+
+
+def test_drain_moves_every_instance_away_and_a_restart_does_not_bring_them_back(fabric):
+    a, c = fabric["A"], fabric["C"]
+    with AdminClient(connect=a.endpoint, service="C") as on_c:
+        for i in range(3):
+            on_c.create(f"drained{i}", n_features=2, n_actions=1)
+    assert fnc_main(["--connect", a.endpoint, "--json", "drain", "C"]) == 0
+    with AdminClient(connect=a.endpoint) as adm:
+        hosts = {i["name"]: i["service"] for i in adm.list()}
+        assert all(hosts[f"drained{i}"] in ("A", "B") for i in range(3)), hosts
+        assert not [n for n, sid in hosts.items() if sid == "C"]
+    c.restart()  # its data directory no longer holds them
+    with AdminClient(connect=a.endpoint) as adm:
+        wait_until(lambda: "C" in adm.services(), what="C back")
+        hosts = [(i["name"], i["service"]) for i in adm.list()]
+        assert not [h for h in hosts if h[1] == "C"], hosts

@@ -466,6 +466,38 @@ def message_vectors() -> dict[str, dict]:
             literal={"name": NAME, "as": "w3"},
         ),
         _msg(
+            "admin-receive-request",
+            f"{adm}/receive",
+            "from a service moving w4 here (this tool acts as service 'tool'): the one "
+            "part of the export of a fresh instance of admin-create-request",
+            "reply admin-receive-reply; w4 is created, not served yet (SPEC 8.3)",
+            None,
+            literal={
+                "transfer": "t1",
+                "name": "w4",
+                "from": "tool",
+                "part": 0,
+                "parts": 1,
+                "data": export_file(),
+            },
+        ),
+        _msg(
+            "admin-activate-request",
+            f"{adm}/activate",
+            "serve the instance received by transfer t1",
+            "reply admin-activate-reply (w4's info); a storage event recovered: true on w4",
+            None,
+            literal={"transfer": "t1", "name": "w4"},
+        ),
+        _msg(
+            "admin-move-request",
+            f"{adm}/move",
+            "move w4 to service 'peer' (this tool answers peer's receive and activate)",
+            "reply admin-move-reply; w4 no longer served here",
+            None,
+            literal={"name": "w4", "to": "peer"},
+        ),
+        _msg(
             "admin-delete-request",
             f"{adm}/delete",
             "delete the instance and its files",
@@ -838,6 +870,20 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
             "the clone's info: w's state",
             [*_SNAP, *_DURABLE],
         )
+        ask(
+            "admin-receive-request",
+            "admin-receive-reply",
+            "the last part: the instance exists here, not served until activate",
+        )
+        if _live_instance(session, "w4"):
+            raise AssertionError("w4 served before its activation")
+        ask(
+            "admin-activate-request",
+            "admin-activate-reply",
+            "w4's info, now served",
+            [*_SNAP, *_DURABLE],
+        )
+        _capture_move(session, ask)
         ask("admin-delete-request", "admin-delete-reply", "deleted")
     finally:
         for p in pubs.values():
@@ -846,6 +892,54 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
             ev.close()
     out.update(built_events())
     return out
+
+
+def _live_instance(session: zenoh.Session, name: str) -> bool:
+    key = f"{PREFIX}/@live/instance/{name}"
+    return any(r.ok is not None for r in session.liveliness().get(key, timeout=2.0))
+
+
+def _capture_move(session: zenoh.Session, ask: Callable[..., bytes]) -> None:
+    """``move`` of w4 to a service ``peer`` played by this tool: its liveliness token,
+    and queryables for its ``receive`` (each part acknowledged) and ``activate``."""
+    got: list[dict] = []
+
+    def on_receive(query: zenoh.Query) -> None:
+        body = codec.decode(query.payload.to_bytes())
+        got.append(body)
+        query.reply(query.key_expr, codec.encode({"service": "peer", "part": body["part"]}))
+
+    def on_activate(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, codec.encode({"service": "peer", "name": "w4"}))
+
+    token = session.liveliness().declare_token(f"{PREFIX}/@live/service/peer")
+    queryables = [
+        session.declare_queryable(f"{PREFIX}/@admin/peer/receive", on_receive),
+        session.declare_queryable(f"{PREFIX}/@admin/peer/activate", on_activate),
+    ]
+    try:
+        deadline = time.monotonic() + 10
+        while True:  # the daemon must have seen peer's token: a move needs the target up
+            probe = codec.encode({"name": "nosuch", "to": "peer"})  # not_found either way
+            ok, data = _get(session, f"{PREFIX}/@admin/{SERVICE_ID}/move", probe)
+            if b"is alive" not in data or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        ask(
+            "admin-move-request",
+            "admin-move-reply",
+            "the move done: bytes and parts of the export sent, the times it took, and the "
+            "target's activate reply",
+            ["bytes", "transfer_ms", "pause_ms"],
+        )
+        if [b["part"] for b in got] != [0] or got[0]["name"] != "w4":
+            raise AssertionError(f"move: peer received {[(b['name'], b['part']) for b in got]}")
+        if _live_instance(session, "w4"):
+            raise AssertionError("w4 still served after its move")
+    finally:
+        for q in queryables:
+            q.undeclare()
+        token.undeclare()
 
 
 def built_events() -> dict[str, dict]:

@@ -230,6 +230,9 @@ class Instance(Feedback):
         self.waiting_rewards = 0
         # While a group of batch messages is judged (apply_batch): the journal records
         # and the model work deferred until the group's one journal write succeeded.
+        #: The service this instance is being moved to (SPEC 8.3): while set, every
+        #: message is refused for storage (its sender resends it to the new host).
+        self.moving: str | None = None
         self._group: list[tuple[bytes, int | None, bool]] | None = None
         self._deferred: list[tuple[Callable[..., None], tuple]] = []
 
@@ -444,6 +447,24 @@ class Instance(Feedback):
             self._refused_invalid(step)
             raise
         return self._commit(checked, raw)
+
+    def freeze(self, to: str) -> None:
+        """A move to service ``to`` begins (SPEC 8.3): from the next message on, nothing
+        changes the instance; every message is refused for storage, naming ``to``."""
+        with self.lock:
+            self.moving = to
+            self.storage_error = (
+                f"instance {self.name!r} is moving to service {to!r}: what is refused now "
+                "is applied once it is resent there (a storage event with recovered: true "
+                "says when)"
+            )
+
+    def thaw(self) -> None:
+        """The move failed: take messages again (the hole of a refused one stays: it is
+        resent first, SPEC 3.1)."""
+        with self.lock:
+            self.moving = None
+            self.storage_error = None
 
     def groups_batches(self) -> bool:
         """Whether :meth:`apply_batch` may judge messages in groups now: a model of fixed
@@ -816,6 +837,8 @@ class Instance(Feedback):
 
     def _journal(self, record: dict | tuple[bytes, int], *, completes: bool = False) -> int:
         """Journal ``record``: a map, or (its msgpack bytes, its seq) from _step_record."""
+        if self.moving is not None:
+            raise StorageError(self.storage_error or f"instance {self.name!r} is moving")
         if self.store is None:
             return 0
         group = self._group
@@ -846,7 +869,12 @@ class Instance(Feedback):
     def probe_storage(self) -> bool:
         """If journal writes failed, try one now (a record that changes nothing, fsynced);
         True if the journal is writable again. Called by the service's housekeeping."""
-        if self.store is None or self.storage_error is None or self.store.error is not None:
+        if (
+            self.store is None
+            or self.storage_error is None
+            or self.store.error is not None
+            or self.moving is not None
+        ):
             return False  # a sticky fsync failure is cleared by a snapshot, not here
         with self.lock:
             if self.storage_error is None or self.deleted:

@@ -36,6 +36,7 @@ from fnc_service.daemon.config import Config, ConfigError, InstanceSpec
 from fnc_service.daemon.instance import Instance
 from fnc_service.storage.datadir import LOCK_NAME, DataDirError, DataDirLock
 from fnc_service.storage.flusher import Flusher
+from fnc_service.storage.framing import fsync_dir
 from protocol.errors import (
     ExistsError,
     FncError,
@@ -117,6 +118,33 @@ class _NameLocks:
                     del self._locks[name]
 
 
+#: Marks in an instance's directory during a move (SPEC 8.3): ``ARRIVING`` on the target
+#: until it serves the instance (a restart drops such a directory), ``MOVING`` on the
+#: source from when it stops serving (a restart lists it failed, files kept).
+ARRIVING, MOVING = "ARRIVING", "MOVING"
+#: How long a received instance waits for its activation before it is dropped.
+ARRIVAL_TIMEOUT_S = 60.0
+
+
+def _mark(directory: Path, mark: str, text: str) -> None:
+    """Write (and fsync) a mark file in an instance's directory."""
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / mark
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    fsync_dir(directory)
+
+
+def _unmark(directory: Path, mark: str) -> None:
+    try:
+        (directory / mark).unlink()
+    except FileNotFoundError:
+        return
+    fsync_dir(directory)
+
+
 class Registry:
     """Name -> :class:`Instance`, with the configured limits enforced on create."""
 
@@ -132,6 +160,10 @@ class Registry:
         self._instances: dict[str, Instance] = {}
         self._failed: dict[str, str] = {}  # stored instances whose recovery failed: why
         self._creating: dict[str, int] = {}  # creates under way: model bytes reserved
+        # Moves (SPEC 8.3): instances received and not yet served (name -> (instance,
+        # deadline)), and instances being moved away, no longer served (name -> instance).
+        self._arriving: dict[str, tuple[Instance, float]] = {}
+        self._leaving: dict[str, Instance] = {}
         self._lock = threading.Lock()  # guards the dicts, not the instances
         self._names = _NameLocks()
         self._dir_lock: DataDirLock | None = None
@@ -230,6 +262,8 @@ class Registry:
         """Registry lock held."""
         if name in self._instances:
             raise ExistsError(f"instance {name!r} already exists")
+        if name in self._arriving or name in self._leaving:
+            raise ExistsError(f"instance {name!r} is being moved (SPEC 8.3); retry once it is done")
         if name in self._failed:
             raise ExistsError(
                 f"instance {name!r} exists but is unavailable "
@@ -324,8 +358,10 @@ class Registry:
             ):
                 with self._lock:
                     self._check_name_free(spec.name)  # here: before any fabric round trip
-                with self.claim(spec.name) if self.claim else contextlib.nullcontext():
-                    inst = self._create(spec, model, meta)
+                moving_in = how == "move"  # the name is the mover's: nothing to claim
+                claim = self.claim if self.claim is not None and not moving_in else None
+                with claim(spec.name) if claim else contextlib.nullcontext():
+                    inst = self._create(spec, model, meta, arriving=moving_in)
         except FncError as exc:
             log.warning("%s of %s refused: %s", how, spec.name, exc.message)
             raise
@@ -354,8 +390,17 @@ class Registry:
             spec_of(inst.spec), model=Cartographer.from_bytes(blob), meta=meta, how="fork"
         )
 
-    def _create(self, spec: InstanceSpec, model: Any = None, meta: dict | None = None) -> Instance:
-        """The name's lock held."""
+    def _create(
+        self,
+        spec: InstanceSpec,
+        model: Any = None,
+        meta: dict | None = None,
+        *,
+        arriving: bool = False,
+    ) -> Instance:
+        """The name's lock held. ``arriving``: the target of a move (SPEC 8.3): the
+        instance takes over the streams of ``meta`` and is kept, not served, until
+        :meth:`activate` (its directory marked ``ARRIVING`` meanwhile)."""
         from fnc_service.daemon.instance import build_model
         from fnc_service.model.cartographer import initial_bytes
 
@@ -396,9 +441,11 @@ class Registry:
                 feedback_window_bytes=self.config.limits.feedback_window_bytes,
             )
             inst.budget = self._budget
-            if meta is not None:
-                inst._load_meta(meta, streams=False)  # SnapshotError: nothing written yet
+            if meta is not None:  # SnapshotError: nothing written yet
+                inst._load_meta(meta, streams=arriving)
             try:
+                if arriving:
+                    _mark(self.data_dir / name, ARRIVING, "the target of a move, not served yet")
                 inst.snapshot()
             except BaseException:
                 try:
@@ -412,12 +459,120 @@ class Registry:
             # (an imported or forked one may have one), unless that step is pending.
             store.recovered_completion(None if inst.pending else inst.last_seq)
             with self._lock:
-                self._instances[name] = inst
+                if arriving:
+                    self._arriving[name] = (inst, time.monotonic() + ARRIVAL_TIMEOUT_S)
+                else:
+                    self._instances[name] = inst
         finally:
             with self._lock:
                 self._creating.pop(name, None)
+        if not arriving:
+            self._changed(name)
+        return inst
+
+    # ------------------------------------------------------------------ moves
+    def _moved_away(self, name: str) -> bool:
+        """At start: an instance directory marked by a move is not served (SPEC 8.3). An
+        arrival never activated is removed; a directory whose instance moved away (or
+        whose move was interrupted) is listed failed with its files kept."""
+        directory = self.data_dir / name
+        if (directory / ARRIVING).exists():
+            log.warning("instance %s: received by a move that never finished: removed", name)
+            try:
+                self._store(name).delete()
+            except StorageError as exc:
+                with self._lock:
+                    self._failed[name] = f"an unfinished move's arrival: {exc.message}"
+            return True
+        if (directory / MOVING).exists():
+            try:
+                to = (directory / MOVING).read_text(encoding="utf-8").strip()
+            except OSError:
+                to = "?"
+            reason = (
+                f"moved to service {to!r} (or its move was interrupted): not served here. "
+                f"If {to!r} does not serve it, remove the file {MOVING} in its directory "
+                "and restart to serve it here; delete it to remove its files"
+            )
+            with self._lock:
+                self._failed[name] = reason
+            log.warning("instance %s not restored: %s", name, reason)
+            return True
+        return False
+
+    def activate(self, name: str) -> Instance:
+        """Serve an instance received by a move (its ``ARRIVING`` mark removed first, so a
+        restart serves it too). NotFoundError if none arrived (or it expired)."""
+        with self._lock:
+            got = self._arriving.pop(name, None)
+        if got is None:
+            raise NotFoundError(
+                f"no instance {name!r} arriving on service {self.config.service.id!r}"
+            )
+        inst = got[0]
+        _unmark(self.data_dir / name, ARRIVING)
+        with self._lock:
+            self._instances[name] = inst
+        self._changed(name)
+        log.info("instance activated name=%s (moved in) seq=%s", name, inst.last_seq)
+        return inst
+
+    def detach(self, name: str, to: str) -> Instance:
+        """Stop serving ``name`` for a move to service ``to``: out of the served set (its
+        token goes), its directory marked ``MOVING`` (a restart then does not serve it),
+        kept until :meth:`finish_leave` or :meth:`reattach`."""
+        with self._lock:
+            inst = self._instances.get(name)
+            if inst is None:
+                raise NotFoundError(
+                    f"no instance named {name!r} on service {self.config.service.id!r}"
+                )
+        _mark(self.data_dir / name, MOVING, to)
+        with self._lock:
+            self._instances.pop(name, None)
+            self._leaving[name] = inst
         self._changed(name)
         return inst
+
+    def reattach(self, name: str) -> None:
+        """A move failed: serve ``name`` here again."""
+        with self._lock:
+            inst = self._leaving.pop(name, None)
+        if inst is None:
+            return
+        _unmark(self.data_dir / name, MOVING)
+        with self._lock:
+            self._instances[name] = inst
+        self._changed(name)
+
+    def finish_leave(self, name: str) -> None:
+        """The move is done (the target serves it): remove the files here."""
+        with self._lock:
+            inst = self._leaving.pop(name, None)
+        if inst is None:
+            return
+        with inst.lock:
+            inst.deleted = True
+        if inst.store is not None:
+            inst.store.delete()
+
+    def expire_arrivals(self, now: float | None = None) -> list[str]:
+        """Drop received instances never activated within ARRIVAL_TIMEOUT_S (the mover
+        gave up or died): their files go. Returns their names."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            old = [n for n, (_, deadline) in self._arriving.items() if deadline <= now]
+            gone = [self._arriving.pop(n)[0] for n in old]
+        for inst in gone:
+            log.warning("instance %s: arrived by a move, never activated: dropped", inst.name)
+            with inst.lock:
+                inst.deleted = True
+            if inst.store is not None:
+                try:
+                    inst.store.delete()
+                except StorageError as exc:
+                    log.error("instance %s: files of the dropped arrival kept: %s", inst.name, exc)
+        return old
 
     def delete(self, name: str) -> None:
         """Remove an instance and its files (a failed one too); refusals are logged."""
@@ -486,6 +641,8 @@ class Registry:
                     name,
                     exc.message,
                 )
+                continue
+            if self._moved_away(name):
                 continue
             store = self._store(name)
             try:

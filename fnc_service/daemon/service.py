@@ -21,6 +21,7 @@ import logging
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -44,8 +45,10 @@ from protocol.errors import (
     NotFoundError,
     NotReadyError,
     SnapshotError,
+    StorageError,
     TooLargeError,
     UnavailableError,
+    error_from_wire,
     error_to_wire,
 )
 from protocol.version import PROTOCOL_REVISION
@@ -105,6 +108,11 @@ class Service:
         # Ids of the other services alive on this prefix (their liveliness tokens): with
         # serve_unknown "auto", names this service does not host get no answer meanwhile.
         self._others: set[str] = set()
+        # Moves (SPEC 8.3): names moved away recently -> the service they went to; the
+        # transfers being received: id -> {name, source, parts, chunks, bytes, deadline}.
+        self._moved: dict[str, str] = {}
+        self._incoming: dict[str, dict] = {}
+        self._moves_lock = threading.Lock()
         # (monotonic time, total steps applied) about once a second (_sample_steps).
         self._step_samples: collections.deque[tuple[float, int]] = collections.deque()
         # The data directory as it may appear in messages (resolved once: info is polled).
@@ -493,6 +501,7 @@ class Service:
             probe, last_probe = (True, now) if now - last_probe >= 0.5 else (False, last_probe)
             current = self.registry.instances()
             self._sample_steps(now, current)
+            self._expire_moves(now)
             for table in (seen, troubled):
                 for gone in set(table).difference(current):
                     del table[gone]
@@ -691,9 +700,15 @@ class Service:
             # traceback kept by the answer job would keep its frames' objects alive
             # through f_back, e.g. the admin query of a delete, whose final reply Zenoh
             # sends only when it is dropped.)
+            to = self._moved.get(p.name)
             self._finish_parked(
                 p,
-                NotFoundError(
+                NotReadyError(
+                    f"instance {p.name!r} moved to service {to!r} while the predict waited "
+                    f"for step {p.min_seq}; ask again (SPEC 8.3)"
+                )
+                if to is not None
+                else NotFoundError(
                     f"instance {p.name!r} was deleted while the predict waited for step {p.min_seq}"
                 ),
             )
@@ -896,6 +911,9 @@ class Service:
                 "import": self._admin_import,
                 "fork": self._admin_fork,
                 "checksum": self._admin_checksum,
+                "move": self._admin_move,
+                "receive": self._admin_receive,
+                "activate": self._admin_activate,
             }.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
                 raise InvalidError(_admin_refusal(key, op, self.id, self.prefix))
@@ -975,27 +993,34 @@ class Service:
         }
 
     def _admin_import(self, obj: dict) -> dict:
-        from fnc_service.model.cartographer import Cartographer
-
         _only(obj, {"name", "data"}, "import")
         name = messages.instance_name(obj)
         if "data" not in obj:
             raise InvalidError("import: data: missing (the bytes of an export, msgpack bin)")
-        blob, meta = export.decode(obj["data"])
+        inst = self._create_from_export(name, obj["data"], "import")
+        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+
+    def _create_from_export(self, name: str, data: Any, how: str) -> Any:
+        """``registry.create`` of instance ``name`` from the bytes of an export file
+        (``how``: ``import``, or ``move``: the streams are taken over and the instance
+        waits for its activation)."""
+        from fnc_service.model.cartographer import Cartographer
+
+        blob, meta = export.decode(data)
         inst_meta = meta["instance"]
         if inst_meta.get("version") != META_VERSION:
             raise InvalidError(
-                f"import: data: instance meta version "
+                f"{how}: data: instance meta version "
                 f"{inst_meta.get('version')!r}, this service reads only "
                 f"{META_VERSION}"
             )
         spec_map = inst_meta.get("spec")
         if not isinstance(spec_map, dict):
-            raise InvalidError("import: data: meta.instance.spec: expected a map")
+            raise InvalidError(f"{how}: data: meta.instance.spec: expected a map")
         try:
             spec = InstanceSpec.model_validate({**spec_map, "name": name})
         except ValidationError as exc:
-            raise InvalidError(f"import: data: meta.instance.spec: {describe_errors(exc)}") from exc
+            raise InvalidError(f"{how}: data: meta.instance.spec: {describe_errors(exc)}") from exc
         try:
             model = Cartographer.from_bytes(blob)
             if (model.n_features, model.n_actions, model.n_rewards) != (
@@ -1006,10 +1031,200 @@ class Service:
                 raise SnapshotError("model dimensions differ from meta.instance.spec")
             if _plain(model.params) != _plain(build_model(spec).params):
                 raise SnapshotError("model options differ from meta.instance.spec")
-            inst = self.registry.create(spec, model=model, meta=inst_meta, how="import")
+            return self.registry.create(spec, model=model, meta=inst_meta, how=how)
         except SnapshotError as exc:
-            raise InvalidError(f"import: data: {exc.reason}") from exc
+            raise InvalidError(f"{how}: data: {exc.reason}") from exc
+
+    # ------------------------------------------------------------------ moves (SPEC 8.3)
+    def _admin_move(self, obj: dict) -> dict:
+        """Move instance ``name`` to service ``to``: freeze it here (steps and rewards are
+        refused for storage, so their senders resend them later), send its export to
+        ``to`` in parts, stop serving it here, have ``to`` serve it, remove it here. A
+        failure before ``to`` serves it serves it here again."""
+        _only(obj, {"name", "to"}, "move")
+        name = messages.instance_name(obj)
+        to = keys.validate_name(obj.get("to"), "to")
+        if to == self.id:
+            raise InvalidError(f"move: to: {to!r} is this service; name another one")
+        if to not in self._others:
+            raise NotFoundError(f"move: to: no service {to!r} is alive on prefix {self.prefix!r}")
+        inst = self.registry.get(name)
+        started = time.monotonic()
+        inst.freeze(to)
+        detached = False
+        try:
+            blob, meta = inst.export_state()
+            data = export.encode(blob, meta, name=name)
+            transfer = uuid.uuid4().hex
+            parts = [data[i : i + MOVE_PART_BYTES] for i in range(0, len(data), MOVE_PART_BYTES)]
+            for i, part in enumerate(parts):
+                self._ask(
+                    to,
+                    "receive",
+                    {
+                        "transfer": transfer,
+                        "name": name,
+                        "from": self.id,
+                        "part": i,
+                        "parts": len(parts),
+                        "data": part,
+                    },
+                )
+            sent = time.monotonic()
+            with self._moves_lock:
+                self._moved[name] = to
+            self.registry.detach(name, to)  # not served here from now on
+            detached = True
+            reply = self._ask(to, "activate", {"transfer": transfer, "name": name})
+        except BaseException:
+            with self._moves_lock:
+                self._moved.pop(name, None)
+            if detached:
+                self.registry.reattach(name)
+            inst.thaw()
+            self._event(
+                name,
+                "storage",
+                f"instance {name!r} stays on service {self.id!r}: its move to {to!r} failed",
+                recovered=True,
+            )
+            raise
+        done = time.monotonic()
+        try:
+            self.registry.finish_leave(name)
+        except StorageError as exc:
+            log.error(
+                "instance %s moved to %s; its files here not removed: %s", name, to, exc.message
+            )
+        log.info(
+            "instance %s moved to %s: %d bytes in %d parts, %.0f ms",
+            name,
+            to,
+            len(data),
+            len(parts),
+            (done - started) * 1e3,
+        )
+        return {
+            "service": self.id,
+            "name": name,
+            "to": to,
+            "seq": meta.get("last_seq"),
+            "bytes": len(data),
+            "parts": len(parts),
+            "transfer_ms": round((sent - started) * 1e3, 1),
+            "pause_ms": round((done - started) * 1e3, 1),
+            "info": reply,
+        }
+
+    def _ask(self, sid: str, op: str, body: dict) -> dict:
+        """An admin op on another service of the fabric (its error raised as here)."""
+        front = self._front
+        if front is None:
+            raise UnavailableError("the service is stopping")
+        key = keys.admin(sid, op, self.prefix)
+        replies = list(front.get(key, payload=codec.encode(body), timeout=MOVE_TIMEOUT_S))
+        if not replies:
+            raise UnavailableError(
+                f"move: service {sid!r} did not answer {op} within {MOVE_TIMEOUT_S:g} s"
+            )
+        r = replies[0]
+        if r.ok is not None:
+            got = codec.decode(r.ok.payload.to_bytes())
+            return got if isinstance(got, dict) else {}
+        err = codec.decode(r.err.payload.to_bytes())
+        raise error_from_wire(err) if isinstance(err, dict) else UnavailableError(str(err))
+
+    def _admin_receive(self, obj: dict) -> dict:
+        """One part of a moved instance's export (from the service moving it here); the
+        last part creates the instance, not served until ``activate``."""
+        _only(obj, {"transfer", "name", "from", "part", "parts", "data"}, "receive")
+        name = messages.instance_name(obj)
+        source = keys.validate_name(obj.get("from"), "from")
+        transfer = obj.get("transfer")
+        if type(transfer) is not str or not 1 <= len(transfer) <= 64:
+            raise FieldTypeError("transfer", "a transfer id (1 to 64 characters)", transfer)
+        part = validate.whole_number(obj.get("part"), "part", 0)
+        parts = validate.whole_number(obj.get("parts"), "parts", 1)
+        data = obj.get("data")
+        if not isinstance(data, bytes) or not data:
+            raise FieldTypeError("data", "msgpack bin (a part of an export)", data)
+        cap = self.limits.max_model_bytes
+        with self._moves_lock:
+            got = self._incoming.get(transfer)
+            if got is None:
+                if part != 0:
+                    raise InvalidError(f"receive: transfer {transfer!r}: part {part} before part 0")
+                if len(self._incoming) >= MAX_INCOMING_MOVES:
+                    raise TooLargeError(
+                        "receive: moves received at once",
+                        MAX_INCOMING_MOVES,
+                        len(self._incoming) + 1,
+                    )
+                got = self._incoming[transfer] = {
+                    "name": name,
+                    "from": source,
+                    "parts": parts,
+                    "chunks": [],
+                    "bytes": 0,
+                }
+            if (got["name"], got["from"], got["parts"]) != (name, source, parts):
+                raise InvalidError(f"receive: transfer {transfer!r}: name, from or parts changed")
+            if part != len(got["chunks"]):
+                raise InvalidError(
+                    f"receive: transfer {transfer!r}: expected part "
+                    f"{len(got['chunks'])}, got {part}"
+                )
+            if got["bytes"] + len(data) > cap:
+                self._incoming.pop(transfer, None)
+                raise TooLargeError(
+                    "receive: export bytes (limits.max_model_bytes)", cap, got["bytes"] + len(data)
+                )
+            got["chunks"].append(data)
+            got["bytes"] += len(data)
+            got["deadline"] = time.monotonic() + MOVE_TIMEOUT_S
+            last = part == parts - 1
+            if last:
+                self._incoming.pop(transfer, None)
+        if not last:
+            return {"service": self.id, "transfer": transfer, "part": part}
+        inst = self._create_from_export(name, b"".join(got["chunks"]), "move")
+        return {
+            "service": self.id,
+            "transfer": transfer,
+            "part": part,
+            "name": name,
+            "seq": inst.last_seq,
+        }
+
+    def _admin_activate(self, obj: dict) -> dict:
+        """Serve an instance a move sent here; tell its senders to resend what the old
+        host refused meanwhile (a ``storage`` event with ``recovered: true``)."""
+        _only(obj, {"transfer", "name"}, "activate")
+        name = messages.instance_name(obj)
+        inst = self.registry.activate(name)
+        with self._moves_lock:
+            self._moved.pop(name, None)
+        self._event(
+            name,
+            "storage",
+            f"instance {name!r} is served by service {self.id!r} "
+            "(moved here): resend what was refused",
+            recovered=True,
+        )
         return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+
+    def _expire_moves(self, now: float) -> None:
+        """Drop transfers and arrivals whose mover went silent (housekeeping)."""
+        with self._moves_lock:
+            for transfer in [t for t, g in self._incoming.items() if g.get("deadline", now) < now]:
+                log.warning(
+                    "move transfer %s of %s: no part for %g s: dropped",
+                    transfer,
+                    self._incoming[transfer]["name"],
+                    MOVE_TIMEOUT_S,
+                )
+                del self._incoming[transfer]
+        self.registry.expire_arrivals(now)
 
     def _admin_fork(self, obj: dict) -> dict:
         _only(obj, {"name", "as"}, "fork")
@@ -1086,6 +1301,14 @@ _EVENT_KIND = {
     "conflict": "conflict",
 }
 
+
+#: A moved instance's export travels in parts of this size (SPEC 8.3): below the
+#: default ``limits.max_payload_bytes`` (4 MiB) with room for the request's other fields.
+MOVE_PART_BYTES = 1 << 20
+#: How long a move waits for each answer of the target (and a target for the next part).
+MOVE_TIMEOUT_S = 30.0
+#: Transfers a service receives at once.
+MAX_INCOMING_MOVES = 4
 
 #: The window of ``steps_per_s`` in the ``list`` reply (seconds).
 STEPS_RATE_WINDOW_S = 10.0
