@@ -14,8 +14,10 @@
         admin.delete("robot1")
 
 Services are found by their liveliness tokens (``<prefix>/@live/service/<id>``).
-``create`` and ``import_`` go to the one service there is, or to ``service=`` when there
-are several; ``list`` asks every service; ``delete``, ``snapshot``, ``export``, ``fork``
+``create`` and ``import_`` go to ``service=``, or to the one service there is, or, with
+several, to the one with the fewest model bytes (then instances, then the lowest id;
+the reply's ``service`` says which); names are unique across services (SPEC 8.2);
+``list`` and ``services_load`` ask every service; ``delete``, ``snapshot``, ``export``, ``fork``
 and ``checksum`` go to ``service=`` or to every service, succeeding if one of them does.
 Each service is asked on its own concrete key ``<prefix>/@admin/<id>/<op>`` (services
 refuse admin queries on wildcard keys, SPEC section 8). Dimensions and ``params`` may be
@@ -25,6 +27,7 @@ numpy scalars.
 from __future__ import annotations
 
 import builtins
+import concurrent.futures
 from collections.abc import Callable, Sequence
 from typing import Any, Unpack
 
@@ -43,6 +46,11 @@ __all__ = ["AdminClient", "MAX_REPLY_BYTES"]
 MAX_REPLY_BYTES = 1 << 31
 
 
+#: Ops that make a new instance: without ``service=`` and with several services up,
+#: they go where :meth:`AdminClient._place` says (SPEC 8.2).
+PLACED_OPS = ("create", "import")
+
+
 class AdminClient(ClientBase):
     """Admin operations over one Zenoh session (``service=`` picks one service by id)."""
 
@@ -55,6 +63,9 @@ class AdminClient(ClientBase):
     ) -> None:
         super().__init__(connection=connection, **options)
         self.service = None if service is None else keys.validate_name(service, "service id")
+        #: Services that were asked by the last op sent to every service and did not
+        #: answer within ``timeout`` (gone or frozen meanwhile): their part is missing.
+        self.unanswered: builtins.list[str] = []
         self._session = self._open()
 
     # ----------------------------------------------------------------- discovery
@@ -93,11 +104,50 @@ class AdminClient(ClientBase):
                 "running and reachable?"
             )
         if len(found) > 1:
+            if op in PLACED_OPS:
+                return self._place(found)
             raise InvalidError(
                 f"{op}: {len(found)} services are up ({', '.join(found)}); choose one with "
                 "service= (--service on the command line)"
             )
         return found[0]
+
+    def _place(self, found: builtins.list[str]) -> str:
+        """Where a new instance goes when no service is named (SPEC 8.2): the service
+        with the fewest model bytes, then the fewest instances, then the lowest id; a
+        service that does not answer ``list`` (or predates its ``load``) comes last."""
+
+        def rank(entry: dict) -> tuple:
+            load = entry.get("load")
+            if not isinstance(load, dict):
+                return (1, 0, 0, entry["service"])
+            return (0, load.get("model_bytes") or 0, load.get("instances") or 0, entry["service"])
+
+        loads = [e for e in self.services_load() if e["service"] in found] or [
+            {"service": sid} for sid in found
+        ]
+        return str(min(loads, key=rank)["service"])
+
+    def services_load(self) -> builtins.list[dict]:
+        """Each service alive with its load (``list``, SPEC 8): ``{service, protocol,
+        load: {instances, model_bytes, steps_per_s}}``, sorted by id; ``load`` is None for
+        a service older than revision 1.5 (then ``instances`` is counted here)."""
+        self._check_open()
+        out = []
+        for reply in self._any("list", {}, every=True):
+            replies.protocol_from_reply(reply)
+            load = reply.get("load")
+            if not isinstance(load, dict):
+                load = None
+            out.append(
+                {
+                    "service": reply.get("service"),
+                    "protocol": reply.get("protocol"),
+                    "instances": len(reply.get("instances") or []),
+                    "load": load,
+                }
+            )
+        return sorted(out, key=lambda e: str(e["service"]))
 
     def _one(self, op: str, request: dict) -> dict:
         return query_one(
@@ -108,8 +158,11 @@ class AdminClient(ClientBase):
             max_bytes=MAX_REPLY_BYTES,
         )
 
-    def _any(self, op: str, request: dict) -> list[dict]:
-        """Send to ``service=`` or to every service; the successful replies, else the error."""
+    def _any(self, op: str, request: dict, *, every: bool = False) -> list[dict]:
+        """Send to ``service=`` or to every service; the successful replies, else the error.
+        ``every``: a reply that is an error is raised even if others succeeded (``list``
+        must not leave a service's instances out without saying so); a service that
+        went away meanwhile (no reply) is left out."""
         if self.service is not None:
             return [self._one(op, request)]
         found = self.services()
@@ -121,21 +174,30 @@ class AdminClient(ClientBase):
         ok: list[dict] = []
         errors: list[FncError] = []
         silent: list[Exception] = []
-        for sid in found:
-            try:
-                ok.append(
-                    query_one(
-                        self._session,
-                        keys.admin(sid, op, self.prefix),
-                        request,
-                        timeout=self.timeout,
-                        max_bytes=MAX_REPLY_BYTES,
-                    )
-                )
-            except FncError as exc:
-                errors.append(exc)
-            except (TimeoutError, ConnectionError) as exc:  # that one went away meanwhile
-                silent.append(exc)
+        self.unanswered = []
+
+        def ask(sid: str) -> dict:
+            return query_one(
+                self._session,
+                keys.admin(sid, op, self.prefix),
+                request,
+                timeout=self.timeout,
+                max_bytes=MAX_REPLY_BYTES,
+            )
+
+        # All at once: one frozen service costs one timeout, not one per service after it.
+        with concurrent.futures.ThreadPoolExecutor(max_workers=min(16, len(found))) as pool:
+            asked = [(sid, pool.submit(ask, sid)) for sid in found]
+            for sid, future in asked:
+                try:
+                    ok.append(future.result())
+                except FncError as exc:
+                    errors.append(exc)
+                except (TimeoutError, ConnectionError) as exc:  # gone or frozen meanwhile
+                    silent.append(exc)
+                    self.unanswered.append(sid)
+        if errors and every:
+            raise errors[0]
         if ok:
             return ok
         # Prefer the most informative error: "not found" from every service says least.
@@ -182,6 +244,47 @@ class AdminClient(ClientBase):
         replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
         return reply
 
+    def move(self, name: str, to: str, *, timeout: float | None = None) -> dict:
+        """Move instance ``name`` to service ``to`` (SPEC 8.3), waiting up to ``timeout``
+        (default: the larger of the client's timeout and 120 s) for the move to finish;
+        returns ``{service, name, to, seq, bytes, parts, transfer_ms, pause_ms, info}``.
+        Agents streaming to it go on unchanged (their outboxes resend what the old host
+        refused meanwhile); a move that fails leaves the instance where it was."""
+        self._check_open()
+        name = keys.validate_name(name)
+        to = keys.validate_name(to, "to")
+        host = self.host_of(name)
+        reply = query_one(
+            self._session,
+            keys.admin(host, "move", self.prefix),
+            {"name": name, "to": to},
+            timeout=max(self.timeout, 120.0) if timeout is None else timeout,
+            max_bytes=MAX_REPLY_BYTES,
+        )
+        return reply
+
+    def drain(self, service: str, *, timeout: float | None = None) -> builtins.list[dict]:
+        """Move every instance of ``service`` to the other services (each to where
+        :meth:`_place` says at that moment), before a planned stop; the moves' replies."""
+        service = keys.validate_name(service, "service id")
+        others = [sid for sid in self.services() if sid != service]
+        if not others:
+            raise InvalidError(f"drain: {service!r} is the only service: nowhere to move to")
+        moved = []
+        for inst in self.list():
+            if inst.get("service") == service and inst.get("state", "ready") == "ready":
+                moved.append(self.move(inst["name"], self._place(others), timeout=timeout))
+        return moved
+
+    def host_of(self, name: str) -> str:
+        """The id of the service hosting instance ``name`` (its ``info``)."""
+        key = keys.info(keys.validate_name(name), self.prefix)
+        reply = query_one(self._session, key, {}, timeout=self.timeout)
+        host = reply.get("service")
+        if not isinstance(host, str):
+            raise InvalidError(f"info of {name!r} names no service")
+        return host
+
     def delete(self, name: str) -> dict:
         self._check_open()
         return self._any("delete", {"name": keys.validate_name(name)})[0]
@@ -190,7 +293,7 @@ class AdminClient(ClientBase):
         """Every instance of every service, each map with its ``service`` id added."""
         self._check_open()
         out: list[dict] = []
-        for reply in self._any("list", {}):
+        for reply in self._any("list", {}, every=True):
             replies.protocol_from_reply(reply)  # another major: ProtocolVersionError (SPEC 13)
             for inst in reply.get("instances") or []:
                 if isinstance(inst, dict):

@@ -5,7 +5,10 @@
     fnc create robot1 --features 16 --actions 4 --rewards 1 --param learning_rate=0.1
     fnc create door -m 2 -n 2 --feature-names open,closed
     fnc plot robot1 -o plots/        # PNGs of what it learned (needs the `plot` extra)
-    fnc list
+    fnc list                         # every instance of every service, with its host
+    fnc services                     # the services, their instances, model bytes, steps/s
+    fnc move robot1 --to B           # to another service; its agents go on unchanged
+    fnc drain A                      # move every instance of A away (before stopping A)
     fnc info robot1
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
@@ -15,13 +18,15 @@
     fnc checksum robot1              # sha256 of the live model
     fnc replay var/robot1            # offline: rebuild from the data directory, print sha256
     fnc load robot1 run.jsonl        # recorded steps (JSON lines or .npz) at full speed
+    fnc evaluate var/robot1 --grid learning_rate=0.01,0.05   # offline: other params scored
+    fnc apprentice robot1            # live: would clients.Planner take the agent's actions?
     fnc list --json                  # machine-readable output (or `fnc --json list`)
     fnc --version
     fnc --connect tcp/10.0.0.5:7447 --service lab list
 
 Exit codes: 0 success; 1 the service refused (the error code and message are printed),
-or ``replay``/``load`` found the data or the file unusable; 2 bad command line or a local
-file that cannot be read or written; 3 no service reachable or no reply in time
+or ``replay``/``load``/``evaluate`` found the data or the file unusable; 2 bad command
+line or a local file that cannot be read or written; 3 no service reachable or no reply in time
 (``fnc watch``: at its start; later outages are shown and watched through, Ctrl-C ends it
 with 0).
 """
@@ -73,7 +78,12 @@ def _floats(text: str) -> list[float]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fnc", description="Administer fnc-service instances.")
     add_connection_args(parser)
-    parser.add_argument("--service", metavar="ID", help="talk to this service id only")
+    parser.add_argument(
+        "--service",
+        metavar="ID",
+        help="talk to this service id only (create/import without it: the service with "
+        "the fewest model bytes)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of text")
     parser.add_argument(
         "--timeout", type=float, default=DEFAULT_TIMEOUT, help="seconds to wait for replies"
@@ -117,6 +127,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", help='e.g. "naive-cartographer" (then --param takes its keywords)')
 
     sub.add_parser("list", help="list the instances of every service")
+    sub.add_parser(
+        "services", help="the services alive, with their load (instances, model bytes, steps/s)"
+    )
+    p = sub.add_parser(
+        "move", help="move an instance to another service; its agents go on unchanged"
+    )
+    p.add_argument("name")
+    p.add_argument("--to", required=True, metavar="SERVICE", help="the service to move it to")
+    p = sub.add_parser(
+        "drain", help="move every instance of a service to the others (before a planned stop)"
+    )
+    p.add_argument("service_id", metavar="SERVICE")
     p = sub.add_parser("info", help="dimensions, parameters, counters of an instance")
     p.add_argument("name")
     p = sub.add_parser("predict", help="predicted reward, uncertainty (and outcomes) per action")
@@ -227,6 +249,60 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("jsonl", "npz"),
         help="file format (default: npz for *.npz, else jsonl)",
     )
+    p = sub.add_parser(
+        "evaluate",
+        help="offline: replay a journal or step log into models with other params; "
+        "score their predictions (and clients.Planner)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Replay a recorded stream (an instance's journal, read only, or a "
+        "step log in `fnc load`'s format) into fresh in-process models, one per\n"
+        "candidate (0: the recorded params; then each --params; then the --grid\n"
+        "product), with the daemon's own replay code, and report per candidate:\n"
+        "  mae/rmse[c]  reward prediction error of channel c: the prediction for the\n"
+        "               action taken, made right after the step's observation, against\n"
+        "               the reward that then rated the step\n"
+        "  ll/step      log-likelihood of the next observation under the predicted\n"
+        "               outcomes (Bernoulli, the fuzzy values as targets, p clipped to\n"
+        "               [1e-6, 1-1e-6])\n"
+        "  agree        how often clients.Planner(seed=) would have chosen the logged\n"
+        "               action (overall, and over the last --window decisions)\n"
+        "  replay       with --planner-replay: the Planner's reward by the replay method\n"
+        "               of Li et al. 2011 (unbiased when the logged actions were chosen\n"
+        "               uniformly at random, in a bandit)\n"
+        "Needs the fnc-service package; no service is contacted. Exit codes: 0; 1 the\n"
+        "data is unusable (no valid snapshot, a bad log line); 2 bad arguments or\n"
+        "params, a path that does not exist, an unknown instance.",
+    )
+    from .evaluate import add_parser_args
+
+    add_parser_args(p)
+    p = sub.add_parser(
+        "apprentice",
+        help="live: how often clients.Planner would choose the action an instance's agent "
+        "takes (listens only)",
+        description="Listen to instance NAME's step stream and, for every observation, "
+        "query predict (min_seq: the step's seq) as the agent's planner would, feed "
+        "clients.Planner(seed=) with it, and compare its choice with the action that "
+        "arrives; print the rolling agreement rate. Sends nothing to the instance "
+        "(no puts): only predict and info queries. Ctrl-C ends it (exit 0). A rolling "
+        "agreement near 100% means switching the agent to clients.Planner changes "
+        "little (README: when to switch the planner on).",
+    )
+    p.add_argument("name")
+    p.add_argument(
+        "--window", type=int, default=100, metavar="N", help="rolling window (default 100)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="the planner's seed (default 0)")
+    p.add_argument(
+        "--every",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="print a line this often (default 1)",
+    )
+    p.add_argument(
+        "--steps", type=int, metavar="N", help="stop after N compared decisions (default: never)"
+    )
     return parser
 
 
@@ -251,6 +327,12 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
         )
     if args.command == "list":
         return admin.list()
+    if args.command == "services":
+        return admin.services_load()
+    if args.command == "move":
+        return admin.move(args.name, args.to)
+    if args.command == "drain":
+        return admin.drain(args.service_id)
     if args.command == "info":
         return admin.info(args.name)
     if args.command == "predict":
@@ -337,6 +419,27 @@ def _pretty(command: str, result: Any) -> str:
         return "\n".join(
             "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows
         )
+    if command == "services":
+        if not result:
+            return "no services"
+        table: list[tuple[str, ...]] = [
+            ("SERVICE", "INSTANCES", "MODEL BYTES", "STEPS/S", "PROTOCOL")
+        ]
+        for e in result:
+            load = e.get("load") or {}
+            table.append(
+                (
+                    str(e.get("service")),
+                    str(load.get("instances", e.get("instances"))),
+                    str(load.get("model_bytes", "?")),
+                    f"{load['steps_per_s']:.0f}" if "steps_per_s" in load else "?",
+                    str(e.get("protocol")),
+                )
+            )
+        widths = [max(len(r[c]) for r in table) for c in range(len(table[0]))]
+        return "\n".join(
+            "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in table
+        )
     if command == "load":
         return (
             f"{result['name']}: {result['steps']} steps from {result['file']} (seq "
@@ -344,6 +447,16 @@ def _pretty(command: str, result: Any) -> str:
             f"{result['steps_per_s']:.0f} steps/s, all durable (sent in "
             f"{result['send_seconds']:.2f} s)"
         )
+    if command == "move":
+        return (
+            f"{result['name']}: moved from {result['service']} to {result['to']} at seq "
+            f"{result['seq']} ({result['bytes']} bytes in {result['parts']} parts; paused "
+            f"{result['pause_ms']:.0f} ms)"
+        )
+    if command == "drain":
+        if not result:
+            return "nothing to move"
+        return "\n".join(_pretty("move", r) for r in result)
     if command == "export":
         return (
             f"{result['name']}: seq {result['seq']}, {result['bytes']} bytes -> "
@@ -472,9 +585,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "plot":
         return _plot(args)
+    if args.command == "evaluate":  # offline: no session
+        from .evaluate import main as evaluate_main
+
+        return evaluate_main(args)
     try:
         if args.command == "replay":  # offline: no session
             return _replay(args)
+        if args.command == "apprentice":
+            from .apprentice import run_apprentice
+
+            try:
+                return run_apprentice(options_from_args(args), args)
+            except KeyboardInterrupt:
+                return 0
         opts = options_from_args(args)
         if args.command == "watch":
             from .watch_cli import run_watch
@@ -488,6 +612,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             with AdminClient(service=args.service, timeout=args.timeout, **opts.kwargs()) as admin:
                 result = _run(admin, args)
+                for sid in admin.unanswered:
+                    print(
+                        f"fnc {args.command}: service {sid!r} did not answer within "
+                        f"{args.timeout:g} s: its part is missing (frozen or just gone?)",
+                        file=sys.stderr,
+                    )
     except _FileError as exc:
         print(f"fnc {args.command}: {exc}", file=sys.stderr)
         return EXIT_USAGE

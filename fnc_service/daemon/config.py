@@ -48,7 +48,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from protocol import keys
+from protocol import keys, messages
 from protocol.errors import InvalidError
 
 __all__ = [
@@ -105,6 +105,10 @@ class ServiceSection(_Section):
     #: Python's GIL switch interval in the daemon (``sys.setswitchinterval``; Python's
     #: default is 5 ms): how long a busy thread may keep the GIL from a waiting query.
     gil_switch_interval_ms: float = Field(1.0, gt=0, le=100)
+    #: With other services on the prefix: how long a create (import, fork) waits after
+    #: claiming a name before it looks for rival claims (SPEC 8.2). Must exceed the time
+    #: a liveliness token takes to reach every service of the fabric.
+    create_settle_ms: int = Field(300, ge=0, le=60_000, strict=True)
 
     @field_validator("id")
     @classmethod
@@ -169,6 +173,8 @@ class LimitsSection(_Section):
     #: a predict beyond either is refused ``too_large`` naming the limit.
     max_parked_per_instance: int = Field(1000, ge=1, strict=True)
     max_parked: int = Field(10_000, ge=1, strict=True)
+    #: Messages in one step batch (SPEC 3.4); a longer batch is refused whole.
+    max_batch_steps: int = Field(messages.DEFAULT_MAX_BATCH_STEPS, ge=1, le=1 << 20, strict=True)
 
 
 def metrics_address(text: str) -> tuple[str, int]:

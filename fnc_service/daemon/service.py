@@ -15,11 +15,14 @@ raises into Zenoh; nothing here changes a model except through
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import logging
 import sys
 import threading
 import time
-from collections.abc import Callable
+import uuid
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import zenoh
@@ -35,13 +38,17 @@ from fnc_service.daemon.waiters import Parked, Waiters
 from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
 from protocol import codec, keys, messages, validate
 from protocol.errors import (
+    ExistsError,
+    FieldTypeError,
     FncError,
     InvalidError,
     NotFoundError,
     NotReadyError,
     SnapshotError,
+    StorageError,
     TooLargeError,
     UnavailableError,
+    error_from_wire,
     error_to_wire,
 )
 from protocol.version import PROTOCOL_REVISION
@@ -64,6 +71,7 @@ class Service:
         self.prefix = config.service.prefix
         self.limits = config.limits
         self.registry = Registry(config, on_advance=self._on_advance, on_change=self._on_change)
+        self.registry.claim = self._claim
         self.waiters = Waiters(
             answer=self._answer_parked,
             expire=self._expire_parked,
@@ -100,6 +108,13 @@ class Service:
         # Ids of the other services alive on this prefix (their liveliness tokens): with
         # serve_unknown "auto", names this service does not host get no answer meanwhile.
         self._others: set[str] = set()
+        # Moves (SPEC 8.3): names moved away recently -> the service they went to; the
+        # transfers being received: id -> {name, source, parts, chunks, bytes, deadline}.
+        self._moved: dict[str, str] = {}
+        self._incoming: dict[str, dict] = {}
+        self._moves_lock = threading.Lock()
+        # (monotonic time, total steps applied) about once a second (_sample_steps).
+        self._step_samples: collections.deque[tuple[float, int]] = collections.deque()
         # The data directory as it may appear in messages (resolved once: info is polled).
         data_dir = config.service.data_dir
         self._path_roots = tuple(
@@ -346,31 +361,84 @@ class Service:
             if got is None:
                 return
             name, inst, obj, raw = got
-            try:
-                verdict = inst.apply_message(obj, raw)  # counts its own rejections
-            except FncError as exc:  # InvalidError, StorageError, GapError, ConflictError
-                seq = obj.get("seq")
-                ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
-                self._reject(name, "step", exc, seq if ok else None, **_stream_of(obj))
-                if inst.takeover_unannounced:  # a writer's invalid message 0 took it over
-                    inst.takeover_unannounced = False
-                    self._takeover(name, inst, seq if ok else None)
-                return
-            if verdict == "takeover":
-                self._takeover(name, inst, obj.get("seq"))
-            if inst.waiting_rewards:
-                self._drain_rewards(name, inst)  # rewards waiting for this very step
+            if messages.BATCH_FIELD in obj:
+                self._step_batch(name, inst, obj, raw)
+            else:
+                self._step_one(name, inst, obj, raw)
         except Exception as exc:  # a bug must not kill the subscriber thread
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
 
-    def _takeover(self, name: str, inst: Any, seq: int) -> None:
-        previous, writer = inst.last_takeover or (None, None)
+    def _step_one(
+        self, name: str, inst: Any, obj: Any, raw: bytes | None, index: int | None = None
+    ) -> None:
+        """Apply one step message (``index``: its place in a batch, for its events)."""
+        error = None
+        if type(obj) is not dict:  # only a batch's messages can be other than a map
+            error = FieldTypeError("step", "a msgpack map with string keys", obj)
+        self._announce(name, inst, obj, inst.apply_one(obj, raw, error), index)
+        if inst.waiting_rewards:
+            self._drain_rewards(name, inst)  # rewards waiting for this very step
+
+    def _announce(self, name: str, inst: Any, obj: Any, outcome: Any, index: int | None) -> None:
+        """The events of one message's outcome (``Instance.apply_one``/``apply_batch``)."""
+        verdict, takeover = outcome
+        where = {} if index is None else {"index": index}
+        if isinstance(verdict, FncError):
+            seq = obj.get("seq") if type(obj) is dict else None
+            ok = type(seq) is int and 0 <= seq <= validate.SEQ_MAX  # echo int64 only (SPEC 1)
+            stream = _stream_of(obj) if type(obj) is dict else {}
+            self._reject(name, "step", verdict, seq if ok else None, **stream, **where)
+            if takeover is not None:  # a writer's invalid message 0 took it over
+                self._takeover(name, takeover, seq if ok else None, **where)
+        elif takeover is not None:
+            self._takeover(name, takeover, obj.get("seq"), **where)
+
+    def _step_batch(self, name: str, inst: Any, obj: dict, raw: bytes) -> None:
+        """A step batch (SPEC 3.4): each message judged and applied as if it had come
+        alone, in order (in groups of up to BATCH_GROUP with one journal write each,
+        where the instance allows: ``Instance.apply_batch``); the batch itself is
+        refused whole only when malformed."""
+        try:
+            steps = messages.parse_batch(obj, self.limits.max_batch_steps)
+            raws = codec.map_items_raw(raw, messages.BATCH_FIELD)
+        except InvalidError as exc:
+            inst.count("rejected")
+            self._reject(name, "step", exc)
+            return
+        items = [
+            (message, message_raw, _screen(message, message_raw))
+            for message, message_raw in zip(steps, raws, strict=True)
+        ]
+        index = 0
+        while index < len(items):
+            if inst.deleted:
+                return  # the rest would only be refused one by one
+            if inst.groups_batches():
+                group = items[index : index + BATCH_GROUP]
+                for k, outcome in enumerate(inst.apply_batch(group)):
+                    self._announce(name, inst, group[k][0], outcome, index + k)
+                index += len(group)
+                if inst.waiting_rewards:
+                    self._drain_rewards(name, inst)
+                continue
+            message, message_raw, error = items[index]
+            self._announce(name, inst, message, inst.apply_one(message, message_raw, error), index)
+            if inst.waiting_rewards:
+                self._drain_rewards(name, inst)
+            index += 1
+
+    def _takeover(
+        self, name: str, takeover: tuple[str | None, str], seq: int | None, **where: int
+    ) -> None:
+        previous, writer = takeover
         reason = f"writer {writer!r} now writes instance {name!r}"
         if previous is not None:
             reason += f", taken over from writer {previous!r}"
         log.info("instance %s: %s at seq %s", name, reason, seq)
-        self._event(name, "writer", reason, seq, topic="step", writer=writer, previous=previous)
+        self._event(
+            name, "writer", reason, seq, topic="step", writer=writer, previous=previous, **where
+        )
 
     def _on_reward(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["reward"]:
@@ -432,6 +500,8 @@ class Service:
             now = time.monotonic()
             probe, last_probe = (True, now) if now - last_probe >= 0.5 else (False, last_probe)
             current = self.registry.instances()
+            self._sample_steps(now, current)
+            self._expire_moves(now)
             for table in (seen, troubled):
                 for gone in set(table).difference(current):
                     del table[gone]
@@ -454,6 +524,25 @@ class Service:
                         durable_seq=d,
                         durable_completed=completed,
                     )
+
+    def _sample_steps(self, now: float, current: list[Any]) -> None:
+        """Keep (time, steps applied by every instance) about once a second for the last
+        ``STEPS_RATE_WINDOW_S``: the ``steps_per_s`` of ``list`` (SPEC 8)."""
+        samples = self._step_samples
+        if samples and now - samples[-1][0] < 1.0:
+            return
+        samples.append((now, sum(inst.counters["steps"] for inst in current)))
+        while len(samples) > 2 and now - samples[1][0] >= STEPS_RATE_WINDOW_S:
+            samples.popleft()
+
+    def steps_per_s(self) -> float:
+        """Observations applied per second over the last ~10 s, by every instance (an
+        instance deleted meanwhile makes it low for that long)."""
+        samples = list(self._step_samples)
+        if len(samples) < 2:
+            return 0.0
+        (t0, s0), (t1, s1) = samples[0], samples[-1]
+        return max(0.0, (s1 - s0) / (t1 - t0)) if t1 > t0 else 0.0
 
     def _watch_storage(self, inst: Any, troubled: dict[Any, str], probe: bool) -> None:
         """Notice by itself that an instance's journal works again: a failed append is
@@ -611,9 +700,15 @@ class Service:
             # traceback kept by the answer job would keep its frames' objects alive
             # through f_back, e.g. the admin query of a delete, whose final reply Zenoh
             # sends only when it is dropped.)
+            to = self._moved.get(p.name)
             self._finish_parked(
                 p,
-                NotFoundError(
+                NotReadyError(
+                    f"instance {p.name!r} moved to service {to!r} while the predict waited "
+                    f"for step {p.min_seq}; ask again (SPEC 8.3)"
+                )
+                if to is not None
+                else NotFoundError(
                     f"instance {p.name!r} was deleted while the predict waited for step {p.min_seq}"
                 ),
             )
@@ -702,6 +797,55 @@ class Service:
             )
         )
 
+    @contextlib.contextmanager
+    def _claim(self, name: str) -> Iterator[None]:
+        """Names are unique across a fabric (SPEC 8.2): held around the creation of
+        ``name``. Alone on the prefix there is nobody to ask. Otherwise: declare the
+        claim token ``<prefix>/@claim/<name>/<id>``, wait ``create_settle_ms`` for it to
+        reach every service (and theirs to reach us), then refuse (ExistsError) if a
+        service serves the name or another claims it too and has the lower id. The claim
+        is withdrawn after the instance's own token is declared, so a later claimant
+        sees one or the other."""
+        front = self._front
+        if front is None or not self._others:
+            yield
+            return
+        token = front.liveliness().declare_token(keys.claim(name, self.id, self.prefix))
+        try:
+            time.sleep(self.config.service.create_settle_ms / 1000)
+            if _live_keys(front, keys.live_instance(name, self.prefix)):
+                raise ExistsError(
+                    f"instance {name!r} exists on another service of this fabric"
+                    f"{self._host_of(front, name)}; names are unique across services"
+                )
+            rivals = {
+                key.rsplit("/", 1)[-1] for key in _live_keys(front, keys.claims(name, self.prefix))
+            } - {self.id}
+            first = min(rivals | {self.id})
+            if first != self.id:
+                raise ExistsError(
+                    f"instance {name!r} is being created on service {first!r} at the same "
+                    f"time (of two creates of one name, the lower service id wins)"
+                )
+            yield
+        finally:
+            try:
+                token.undeclare()
+            except zenoh.ZError as exc:  # closing
+                log.debug("claim on %s not withdrawn: %s", name, exc)
+
+    def _host_of(self, front: zenoh.Session, name: str) -> str:
+        """`` (service X)`` from the name's own info, or "" if it does not say."""
+        try:
+            for reply in front.get(keys.info(name, self.prefix), timeout=1.0):
+                if reply.ok is not None:
+                    service = codec.decode(reply.ok.payload.to_bytes()).get("service")
+                    if isinstance(service, str):
+                        return f" (service {service!r})"
+        except (zenoh.ZError, FncError, AttributeError):
+            pass
+        return ""
+
     def _answers_unknown(self) -> bool:
         """Whether to answer for a name this service does not host (``serve_unknown``)."""
         mode = self.config.service.serve_unknown
@@ -767,6 +911,9 @@ class Service:
                 "import": self._admin_import,
                 "fork": self._admin_fork,
                 "checksum": self._admin_checksum,
+                "move": self._admin_move,
+                "receive": self._admin_receive,
+                "activate": self._admin_activate,
             }.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
                 raise InvalidError(_admin_refusal(key, op, self.id, self.prefix))
@@ -846,27 +993,34 @@ class Service:
         }
 
     def _admin_import(self, obj: dict) -> dict:
-        from fnc_service.model.cartographer import Cartographer
-
         _only(obj, {"name", "data"}, "import")
         name = messages.instance_name(obj)
         if "data" not in obj:
             raise InvalidError("import: data: missing (the bytes of an export, msgpack bin)")
-        blob, meta = export.decode(obj["data"])
+        inst = self._create_from_export(name, obj["data"], "import")
+        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+
+    def _create_from_export(self, name: str, data: Any, how: str) -> Any:
+        """``registry.create`` of instance ``name`` from the bytes of an export file
+        (``how``: ``import``, or ``move``: the streams are taken over and the instance
+        waits for its activation)."""
+        from fnc_service.model.cartographer import Cartographer
+
+        blob, meta = export.decode(data)
         inst_meta = meta["instance"]
         if inst_meta.get("version") != META_VERSION:
             raise InvalidError(
-                f"import: data: instance meta version "
+                f"{how}: data: instance meta version "
                 f"{inst_meta.get('version')!r}, this service reads only "
                 f"{META_VERSION}"
             )
         spec_map = inst_meta.get("spec")
         if not isinstance(spec_map, dict):
-            raise InvalidError("import: data: meta.instance.spec: expected a map")
+            raise InvalidError(f"{how}: data: meta.instance.spec: expected a map")
         try:
             spec = InstanceSpec.model_validate({**spec_map, "name": name})
         except ValidationError as exc:
-            raise InvalidError(f"import: data: meta.instance.spec: {describe_errors(exc)}") from exc
+            raise InvalidError(f"{how}: data: meta.instance.spec: {describe_errors(exc)}") from exc
         try:
             model = Cartographer.from_bytes(blob)
             if (model.n_features, model.n_actions, model.n_rewards) != (
@@ -877,10 +1031,200 @@ class Service:
                 raise SnapshotError("model dimensions differ from meta.instance.spec")
             if _plain(model.params) != _plain(build_model(spec).params):
                 raise SnapshotError("model options differ from meta.instance.spec")
-            inst = self.registry.create(spec, model=model, meta=inst_meta, how="import")
+            return self.registry.create(spec, model=model, meta=inst_meta, how=how)
         except SnapshotError as exc:
-            raise InvalidError(f"import: data: {exc.reason}") from exc
+            raise InvalidError(f"{how}: data: {exc.reason}") from exc
+
+    # ------------------------------------------------------------------ moves (SPEC 8.3)
+    def _admin_move(self, obj: dict) -> dict:
+        """Move instance ``name`` to service ``to``: freeze it here (steps and rewards are
+        refused for storage, so their senders resend them later), send its export to
+        ``to`` in parts, stop serving it here, have ``to`` serve it, remove it here. A
+        failure before ``to`` serves it serves it here again."""
+        _only(obj, {"name", "to"}, "move")
+        name = messages.instance_name(obj)
+        to = keys.validate_name(obj.get("to"), "to")
+        if to == self.id:
+            raise InvalidError(f"move: to: {to!r} is this service; name another one")
+        if to not in self._others:
+            raise NotFoundError(f"move: to: no service {to!r} is alive on prefix {self.prefix!r}")
+        inst = self.registry.get(name)
+        started = time.monotonic()
+        inst.freeze(to)
+        detached = False
+        try:
+            blob, meta = inst.export_state()
+            data = export.encode(blob, meta, name=name)
+            transfer = uuid.uuid4().hex
+            parts = [data[i : i + MOVE_PART_BYTES] for i in range(0, len(data), MOVE_PART_BYTES)]
+            for i, part in enumerate(parts):
+                self._ask(
+                    to,
+                    "receive",
+                    {
+                        "transfer": transfer,
+                        "name": name,
+                        "from": self.id,
+                        "part": i,
+                        "parts": len(parts),
+                        "data": part,
+                    },
+                )
+            sent = time.monotonic()
+            with self._moves_lock:
+                self._moved[name] = to
+            self.registry.detach(name, to)  # not served here from now on
+            detached = True
+            reply = self._ask(to, "activate", {"transfer": transfer, "name": name})
+        except BaseException:
+            with self._moves_lock:
+                self._moved.pop(name, None)
+            if detached:
+                self.registry.reattach(name)
+            inst.thaw()
+            self._event(
+                name,
+                "storage",
+                f"instance {name!r} stays on service {self.id!r}: its move to {to!r} failed",
+                recovered=True,
+            )
+            raise
+        done = time.monotonic()
+        try:
+            self.registry.finish_leave(name)
+        except StorageError as exc:
+            log.error(
+                "instance %s moved to %s; its files here not removed: %s", name, to, exc.message
+            )
+        log.info(
+            "instance %s moved to %s: %d bytes in %d parts, %.0f ms",
+            name,
+            to,
+            len(data),
+            len(parts),
+            (done - started) * 1e3,
+        )
+        return {
+            "service": self.id,
+            "name": name,
+            "to": to,
+            "seq": meta.get("last_seq"),
+            "bytes": len(data),
+            "parts": len(parts),
+            "transfer_ms": round((sent - started) * 1e3, 1),
+            "pause_ms": round((done - started) * 1e3, 1),
+            "info": reply,
+        }
+
+    def _ask(self, sid: str, op: str, body: dict) -> dict:
+        """An admin op on another service of the fabric (its error raised as here)."""
+        front = self._front
+        if front is None:
+            raise UnavailableError("the service is stopping")
+        key = keys.admin(sid, op, self.prefix)
+        replies = list(front.get(key, payload=codec.encode(body), timeout=MOVE_TIMEOUT_S))
+        if not replies:
+            raise UnavailableError(
+                f"move: service {sid!r} did not answer {op} within {MOVE_TIMEOUT_S:g} s"
+            )
+        r = replies[0]
+        if r.ok is not None:
+            got = codec.decode(r.ok.payload.to_bytes())
+            return got if isinstance(got, dict) else {}
+        err = codec.decode(r.err.payload.to_bytes())
+        raise error_from_wire(err) if isinstance(err, dict) else UnavailableError(str(err))
+
+    def _admin_receive(self, obj: dict) -> dict:
+        """One part of a moved instance's export (from the service moving it here); the
+        last part creates the instance, not served until ``activate``."""
+        _only(obj, {"transfer", "name", "from", "part", "parts", "data"}, "receive")
+        name = messages.instance_name(obj)
+        source = keys.validate_name(obj.get("from"), "from")
+        transfer = obj.get("transfer")
+        if type(transfer) is not str or not 1 <= len(transfer) <= 64:
+            raise FieldTypeError("transfer", "a transfer id (1 to 64 characters)", transfer)
+        part = validate.whole_number(obj.get("part"), "part", 0)
+        parts = validate.whole_number(obj.get("parts"), "parts", 1)
+        data = obj.get("data")
+        if not isinstance(data, bytes) or not data:
+            raise FieldTypeError("data", "msgpack bin (a part of an export)", data)
+        cap = self.limits.max_model_bytes
+        with self._moves_lock:
+            got = self._incoming.get(transfer)
+            if got is None:
+                if part != 0:
+                    raise InvalidError(f"receive: transfer {transfer!r}: part {part} before part 0")
+                if len(self._incoming) >= MAX_INCOMING_MOVES:
+                    raise TooLargeError(
+                        "receive: moves received at once",
+                        MAX_INCOMING_MOVES,
+                        len(self._incoming) + 1,
+                    )
+                got = self._incoming[transfer] = {
+                    "name": name,
+                    "from": source,
+                    "parts": parts,
+                    "chunks": [],
+                    "bytes": 0,
+                }
+            if (got["name"], got["from"], got["parts"]) != (name, source, parts):
+                raise InvalidError(f"receive: transfer {transfer!r}: name, from or parts changed")
+            if part != len(got["chunks"]):
+                raise InvalidError(
+                    f"receive: transfer {transfer!r}: expected part "
+                    f"{len(got['chunks'])}, got {part}"
+                )
+            if got["bytes"] + len(data) > cap:
+                self._incoming.pop(transfer, None)
+                raise TooLargeError(
+                    "receive: export bytes (limits.max_model_bytes)", cap, got["bytes"] + len(data)
+                )
+            got["chunks"].append(data)
+            got["bytes"] += len(data)
+            got["deadline"] = time.monotonic() + MOVE_TIMEOUT_S
+            last = part == parts - 1
+            if last:
+                self._incoming.pop(transfer, None)
+        if not last:
+            return {"service": self.id, "transfer": transfer, "part": part}
+        inst = self._create_from_export(name, b"".join(got["chunks"]), "move")
+        return {
+            "service": self.id,
+            "transfer": transfer,
+            "part": part,
+            "name": name,
+            "seq": inst.last_seq,
+        }
+
+    def _admin_activate(self, obj: dict) -> dict:
+        """Serve an instance a move sent here; tell its senders to resend what the old
+        host refused meanwhile (a ``storage`` event with ``recovered: true``)."""
+        _only(obj, {"transfer", "name"}, "activate")
+        name = messages.instance_name(obj)
+        inst = self.registry.activate(name)
+        with self._moves_lock:
+            self._moved.pop(name, None)
+        self._event(
+            name,
+            "storage",
+            f"instance {name!r} is served by service {self.id!r} "
+            "(moved here): resend what was refused",
+            recovered=True,
+        )
         return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+
+    def _expire_moves(self, now: float) -> None:
+        """Drop transfers and arrivals whose mover went silent (housekeeping)."""
+        with self._moves_lock:
+            for transfer in [t for t, g in self._incoming.items() if g.get("deadline", now) < now]:
+                log.warning(
+                    "move transfer %s of %s: no part for %g s: dropped",
+                    transfer,
+                    self._incoming[transfer]["name"],
+                    MOVE_TIMEOUT_S,
+                )
+                del self._incoming[transfer]
+        self.registry.expire_arrivals(now)
 
     def _admin_fork(self, obj: dict) -> dict:
         _only(obj, {"name", "as"}, "fork")
@@ -894,8 +1238,11 @@ class Service:
     def _admin_list(self, obj: dict) -> dict:
         _only(obj, set(), "list")
         out = []
+        model_bytes = 0
         for inst in self.registry.instances():
             m = inst.model
+            size = inst.nbytes
+            model_bytes += size
             out.append(
                 {
                     "name": inst.name,
@@ -905,6 +1252,7 @@ class Service:
                     "seq": inst.last_seq,
                     "state": "ready",
                     "error": None,
+                    "model_bytes": size,
                 }
             )
         for name, reason in self.registry.failed().items():
@@ -917,6 +1265,7 @@ class Service:
                     "seq": None,
                     "state": "failed",
                     "error": reason,
+                    "model_bytes": None,
                 }
             )
         out.sort(key=lambda entry: entry["name"])
@@ -926,6 +1275,11 @@ class Service:
             "protocol": PROTOCOL_REVISION,
             "instances": out,
             "counters": dict(self.counters),
+            "load": {
+                "instances": len(out),
+                "model_bytes": model_bytes,
+                "steps_per_s": round(self.steps_per_s(), 1),
+            },
         }
 
     def _admin_snapshot(self, obj: dict) -> dict:
@@ -946,6 +1300,44 @@ _EVENT_KIND = {
     "gap": "gap",
     "conflict": "conflict",
 }
+
+
+#: A moved instance's export travels in parts of this size (SPEC 8.3): below the
+#: default ``limits.max_payload_bytes`` (4 MiB) with room for the request's other fields.
+MOVE_PART_BYTES = 1 << 20
+#: How long a move waits for each answer of the target (and a target for the next part).
+MOVE_TIMEOUT_S = 30.0
+#: Transfers a service receives at once.
+MAX_INCOMING_MOVES = 4
+
+#: The window of ``steps_per_s`` in the ``list`` reply (seconds).
+STEPS_RATE_WINDOW_S = 10.0
+
+#: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
+#: instance is locked for a group at a time (about 0.5 ms for M=16).
+BATCH_GROUP = 64
+
+
+def _live_keys(session: zenoh.Session, key_expr: str) -> list[str]:
+    """The keys of the liveliness tokens matching ``key_expr`` declared now."""
+    found = []
+    for reply in session.liveliness().get(key_expr, timeout=2.0):
+        if reply.ok is not None:
+            found.append(str(reply.ok.key_expr))
+    return found
+
+
+def _screen(message: Any, raw: bytes) -> FncError | None:
+    """Why a batch's message is refused before it is parsed, or None: not a map, or a
+    key repeated in it (SPEC 1), named as a single message's decode would name it."""
+    if type(message) is not dict:
+        return FieldTypeError("step", "a msgpack map with string keys", message)
+    if not codec.map_is_unique(raw, message):
+        try:
+            codec.decode_map(raw, nested=True)
+        except InvalidError as exc:
+            return exc
+    return None
 
 
 def _stream_of(obj: dict) -> dict:
