@@ -220,6 +220,8 @@ class Apprentice(ClientBase):
             ones = [j for j in range(n) if actions[j]]
             taken = ones[0] if len(ones) == 1 else (n if not ones else -1)
         agreed = int(choice == taken)
+        if hasattr(self.planner, "taken"):  # its counts follow the agent's actions
+            self.planner.taken(taken if taken >= 0 else None)
         with self._cond:
             self.decisions += 1
             self.agreed += agreed

@@ -207,6 +207,7 @@ class Planner:
         self.last: np.ndarray | None = None
         #: Index of the last choice (N means "no action"), for logging.
         self.last_choice: int | None = None
+        self._undo: tuple[np.ndarray, np.ndarray, int, np.ndarray] | None = None
 
     def _lookahead(self, outcomes: np.ndarray, d: np.ndarray) -> np.ndarray:
         v = self.values
@@ -297,14 +298,34 @@ class Planner:
             score = score + scale * self.sample * np.sqrt(d) * self.rng.standard_normal(stop)
         best = np.flatnonzero(score >= score.max() - 1e-12 * max(1.0, abs(score.max())))
         j = int(best[0]) if best.shape[0] == 1 else int(self.rng.choice(best))
+        self._undo = None
         if own is not None:
             assert self.counts is not None and self.visits is not None and self.last is not None
             act = own[1]
+            self._undo = (act, s[act], j, self.last[act, j].copy())  # type: ignore[index]
             self.visits[act] += s[act]  # type: ignore[index]
             self.counts[act, j] += s[act]  # type: ignore[index]
             self.last[act, j] = self.visits[act]
         self.last_choice = j
         return j
+
+    def taken(self, j: int | None) -> None:
+        """Say that the action taken after the last decision was ``j``, not the one the
+        planner chose (an agent that overrides it; the apprentice report and ``fnc
+        evaluate`` replay someone else's actions): the bonus counts then count ``j``.
+        ``None`` or a number outside the candidates (e.g. "no action" when
+        ``allow_nothing=False``): no candidate was taken. Once per decision; nothing
+        happens when the decision had no sensors or ``j`` is the choice."""
+        undo, self._undo = self._undo, None
+        if undo is None or j == undo[2]:
+            return
+        assert self.counts is not None and self.last is not None and self.visits is not None
+        act, sa, chosen, prev = undo
+        self.counts[act, chosen] -= sa
+        self.last[act, chosen] = prev
+        if j is not None and 0 <= j < self.counts.shape[1]:
+            self.counts[act, j] += sa
+            self.last[act, j] = self.visits[act]
 
     def choose(self, prediction: Any, sensors: Any = None) -> np.ndarray:
         """The N-length 0/1 action vector: one action set (or none for "no action")."""

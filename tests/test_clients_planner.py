@@ -156,3 +156,22 @@ def test_planner_refuses_sensors_it_cannot_use():
         planner.choose_index(_pred([0.0, 1.0]), [np.nan])
     with pytest.raises(ValueError, match="bonus_counts: no decision"):
         planner.bonus_counts([1.0])
+
+
+def test_planner_counts_follow_the_action_taken_when_told():
+    # An agent that overrides the planner (or a report replaying someone else's actions)
+    # says which action was taken; the counts then count that one, or none.
+    planner = Planner(seed=0, patience=1e12)
+    chosen = [planner.choose_index(_pred([0.0, 0.0, 0.0]), [1.0]) for _ in range(3)]
+    assert sorted(chosen) == [0, 1, 2]  # never-tried first: one each
+    j = planner.choose_index(_pred([0.0, 0.0, 0.0]), [1.0])
+    other = (j + 1) % 3
+    planner.taken(other)
+    want = np.ones(3)
+    want[other] += 1
+    assert np.allclose(planner.bonus_counts([1.0]), want)
+    planner.taken(j)  # once per decision: a second call changes nothing
+    assert np.allclose(planner.bonus_counts([1.0]), want)
+    planner.choose_index(_pred([0.0, 0.0, 0.0]), [1.0])
+    planner.taken(None)  # no action taken
+    assert np.allclose(planner.bonus_counts([1.0]), want)

@@ -418,6 +418,8 @@ class _Scorer:
             done.outcomes = np.array(p.outcomes[j])
         if self.agreer is not None and j is not None and sensors is not None:
             agreed = int(self.agreer.choose_index(p, sensors) == j)
+            if hasattr(self.agreer, "taken"):  # its counts follow the logged actions
+                self.agreer.taken(j)
             self.r.agree_n += 1
             self.r.agree += agreed
             self.r.agree_window.append(agreed)
