@@ -264,10 +264,9 @@ class Planner:
         if s is not None:
             if not np.isfinite(s).all():
                 raise ValueError("sensors must be finite")
-            if self.values is not None and s.shape != self.values.shape:
-                raise ValueError(
-                    f"sensors: expected {self.values.shape[0]} values, got {s.shape[0]}"
-                )
+            known = self.values if self.values is not None else self.counts
+            if known is not None and s.shape[0] != known.shape[0]:
+                raise ValueError(f"sensors: expected {known.shape[0]} values, got {s.shape[0]}")
         self.decisions += 1
         self.scale = max(self.scale, float(np.abs(q).max()))
         value = q.copy()

@@ -156,6 +156,9 @@ def test_planner_refuses_sensors_it_cannot_use():
         planner.choose_index(_pred([0.0, 1.0]), [np.nan])
     with pytest.raises(ValueError, match="bonus_counts: no decision"):
         planner.bonus_counts([1.0])
+    planner.choose_index(_pred([0.0, 1.0]), [1.0, 0.0])
+    with pytest.raises(ValueError, match="sensors: expected 2 values, got 3"):
+        planner.choose_index(_pred([0.0, 1.0]), [1.0, 0.0, 0.0])
 
 
 def test_planner_counts_follow_the_action_taken_when_told():
