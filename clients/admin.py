@@ -247,7 +247,8 @@ class AdminClient(ClientBase):
     def move(self, name: str, to: str, *, timeout: float | None = None) -> dict:
         """Move instance ``name`` to service ``to`` (SPEC 8.3), waiting up to ``timeout``
         (default: the larger of the client's timeout and 120 s) for the move to finish;
-        returns ``{service, name, to, seq, bytes, parts, transfer_ms, pause_ms, info}``.
+        returns ``{service, name, to, seq, frozen_seq, bytes, parts, tail, transfer_ms,
+        pause_ms, info}`` (SPEC 8.3).
         Agents streaming to it go on unchanged (their outboxes resend what the old host
         refused meanwhile); a move that fails leaves the instance where it was."""
         self._check_open()

@@ -63,6 +63,7 @@ ADMIN_OPS = (
     "checksum",
     "move",
     "receive",
+    "tail",
     "activate",
 )
 _PREFIX_CHUNK = re.compile(r"[A-Za-z0-9_.-]+")

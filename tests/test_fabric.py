@@ -19,12 +19,15 @@ from collections import Counter
 
 import numpy as np
 import pytest
+import zenoh
 from support.daemon import start_daemon
-from support.wire import wait_until
+from support.wire import step_publisher, wait_until
 
 from clients import AdminClient, AgentClient, PlannerClient
 from clients.admin_cli import main as fnc_main
+from protocol import codec
 from protocol.errors import ExistsError, FncError, InvalidError, NotFoundError
+from protocol.messages import step_to_wire
 
 SETTLE_MS = 100  # create_settle_ms of these daemons (loopback: tokens travel in ~ms)
 
@@ -249,6 +252,7 @@ def test_an_instance_moves_under_load_with_nothing_lost_or_applied_twice(fabric)
         with AdminClient(connect=a.endpoint, timeout=30) as adm:
             moved = adm.move("mover", "C")
         assert moved["service"] == "B" and moved["to"] == "C" and moved["info"]["service"] == "C"
+        assert moved["tail"] > 0  # messages came during the transfer: the tail path ran
         assert len(progress) < t, "the stream ended before the move: nothing was tested"
         agent.result(timeout=60)
         twin.result(timeout=60)
@@ -316,3 +320,44 @@ def test_drain_moves_every_instance_away_and_a_restart_does_not_bring_them_back(
         wait_until(lambda: "C" in adm.services(), what="C back")
         hosts = [(i["name"], i["service"]) for i in adm.list()]
         assert not [h for h in hosts if h[1] == "C"], hosts
+
+
+def test_a_move_carries_the_steps_the_source_took_while_it_sent_the_export(fabric):
+    """A raw writer stream (no outbox: it never resends) streams while a model of a few
+    MB moves: the target starts exactly where the source froze (the tail's steps
+    included), not where the export was taken. (What the stream sends after the freeze is
+    refused for storage, then as a gap: it stays out, so the state stays the frozen one.)"""
+    a = fabric["A"]
+    m = 400
+    with AdminClient(connect=a.endpoint, service="B") as on_b:
+        on_b.create("carried", n_features=m, n_actions=2, params={"storage": "dense"})
+    rng = np.random.default_rng(9)
+    stop = False
+    sent = [0]
+
+    def stream() -> None:
+        with zenoh.open(a.client_config()) as s:
+            pub = step_publisher(s, "carried")
+            seq = 0
+            while not stop:
+                sensors = rng.random(m) if seq < 3 else (rng.random(m) < 0.02).astype(float)
+                msg = step_to_wire(seq, sensors.tolist(), [1.0], [1, 0], writer="raw", n=seq)
+                pub.put(codec.encode(msg))
+                seq += 1
+                sent[0] = seq
+                time.sleep(0.001)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        job = pool.submit(stream)
+        with AdminClient(connect=a.endpoint, timeout=60) as adm:
+            wait_until(lambda: (adm.info("carried")["seq"] or 0) > 50, what="streaming")
+            moved = adm.move("carried", "C")
+            stop = True
+        job.result(timeout=30)
+    with AdminClient(connect=a.endpoint) as adm:
+        got = adm.info("carried")
+    assert moved["parts"] >= 2 and moved["tail"] > 0, moved
+    assert moved["frozen_seq"] > moved["seq"], moved
+    # The target's state is the frozen source's, tail included.
+    assert got["service"] == "C" and sent[0] > got["seq"] + 1
+    assert got["seq"] == moved["frozen_seq"] and got["next_n"] == got["seq"] + 1

@@ -482,6 +482,19 @@ def message_vectors() -> dict[str, dict]:
             },
         ),
         _msg(
+            "admin-tail-request",
+            f"{adm}/tail",
+            "what the mover journalled after the export it sent: one record, the "
+            "observation of step 0 (journal records are msgpack maps with 't')",
+            "reply admin-tail-reply; w4 at seq 0, still not served",
+            None,
+            literal={
+                "transfer": "t1",
+                "name": "w4",
+                "records": [codec.encode({"t": "step", "seq": 0, "sensors": [1.0, 0.0]})],
+            },
+        ),
+        _msg(
             "admin-activate-request",
             f"{adm}/activate",
             "serve the instance received by transfer t1",
@@ -877,6 +890,7 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
         )
         if _live_instance(session, "w4"):
             raise AssertionError("w4 served before its activation")
+        ask("admin-tail-request", "admin-tail-reply", "the records applied; w4's seq after them")
         ask(
             "admin-activate-request",
             "admin-activate-reply",
@@ -909,12 +923,16 @@ def _capture_move(session: zenoh.Session, ask: Callable[..., bytes]) -> None:
         got.append(body)
         query.reply(query.key_expr, codec.encode({"service": "peer", "part": body["part"]}))
 
+    def on_tail(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, codec.encode({"service": "peer", "name": "w4"}))
+
     def on_activate(query: zenoh.Query) -> None:
         query.reply(query.key_expr, codec.encode({"service": "peer", "name": "w4"}))
 
     token = session.liveliness().declare_token(f"{PREFIX}/@live/service/peer")
     queryables = [
         session.declare_queryable(f"{PREFIX}/@admin/peer/receive", on_receive),
+        session.declare_queryable(f"{PREFIX}/@admin/peer/tail", on_tail),
         session.declare_queryable(f"{PREFIX}/@admin/peer/activate", on_activate),
     ]
     try:
@@ -928,8 +946,9 @@ def _capture_move(session: zenoh.Session, ask: Callable[..., bytes]) -> None:
         ask(
             "admin-move-request",
             "admin-move-reply",
-            "the move done: bytes and parts of the export sent, the times it took, and the "
-            "target's activate reply",
+            "the move done: bytes and parts of the export sent, tail records sent after "
+            "the freeze, the times it took (transfer: while still serving; pause: frozen), "
+            "and the target's activate reply",
             ["bytes", "transfer_ms", "pause_ms"],
         )
         if [b["part"] for b in got] != [0] or got[0]["name"] != "w4":

@@ -233,6 +233,12 @@ class Instance(Feedback):
         #: The service this instance is being moved to (SPEC 8.3): while set, every
         #: message is refused for storage (its sender resends it to the new host).
         self.moving: str | None = None
+        # While a move sends the export (SPEC 8.3): every record journalled since the
+        # export's boundary (msgpack bytes, in order), sent after the freeze; its size.
+        self._tap: list[bytes] | None = None
+        self._tap_bytes = 0
+        self._tap_limit = 0
+        self._tap_to = ""
         self._group: list[tuple[bytes, int | None, bool]] | None = None
         self._deferred: list[tuple[Callable[..., None], tuple]] = []
 
@@ -448,16 +454,74 @@ class Instance(Feedback):
             raise
         return self._commit(checked, raw)
 
+    def export_tapped(self, to: str, limit: int) -> tuple[bytes, dict]:
+        """:meth:`export_state`, and from that boundary on keep every record journalled
+        (:meth:`freeze` hands them over): a move sends the export while the instance
+        still takes messages, then only what came meanwhile. Past ``limit`` bytes of
+        records the instance freezes by itself (the tail stays bounded)."""
+        with self.lock:
+            if self.deleted:
+                raise NotFoundError(f"instance {self.name!r} was deleted")
+            self._tap, self._tap_bytes, self._tap_limit, self._tap_to = [], 0, limit, to
+            return self.model.to_bytes(), self.meta()
+
+    def _tapped(self, payloads: list[bytes]) -> None:
+        assert self._tap is not None
+        self._tap.extend(payloads)
+        self._tap_bytes += sum(len(p) for p in payloads)
+        if self._tap_bytes > self._tap_limit and self.moving is None:
+            self._freeze_locked(self._tap_to)
+
+    def untap(self) -> list[bytes]:
+        """The records kept since :meth:`export_tapped` (and stop keeping them)."""
+        with self.lock:
+            tail, self._tap, self._tap_bytes = self._tap or [], None, 0
+            return tail
+
+    def catch_up(self, records: list[bytes]) -> None:
+        """Journal and apply records another service journalled for this instance after
+        the export it was made from (a move's tail, SPEC 8.3), as a restart replays them.
+        InvalidError naming the record that does not apply (the instance must then be
+        dropped: the caller's move fails)."""
+        items = []
+        decoded = []
+        for i, payload in enumerate(records):
+            try:
+                rec = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+            except Exception as exc:  # noqa: BLE001 - any malformed bytes
+                raise InvalidError(f"tail record {i}: not msgpack ({exc})") from None
+            if not isinstance(rec, dict):
+                raise InvalidError(f"tail record {i}: expected a map")
+            seq = rec.get("seq") if rec.get("t") == "step" else None
+            if seq is not None and (type(seq) is not int or seq < 0):
+                raise InvalidError(f"tail record {i}: seq {seq!r}")
+            completes = seq is not None and (
+                rec.get("actions") is not None or rec.get("end") is True
+            )
+            items.append((payload, seq, completes))
+            decoded.append(rec)
+        with self.lock:
+            if self.store is not None and items:
+                self._journal_many(items)
+            for i, rec in enumerate(decoded):
+                try:
+                    self._replay(rec)
+                except FncError as exc:
+                    raise InvalidError(f"tail record {i}: {exc.message}") from None
+
     def freeze(self, to: str) -> None:
         """A move to service ``to`` begins (SPEC 8.3): from the next message on, nothing
         changes the instance; every message is refused for storage, naming ``to``."""
         with self.lock:
-            self.moving = to
-            self.storage_error = (
-                f"instance {self.name!r} is moving to service {to!r}: what is refused now "
-                "is applied once it is resent there (a storage event with recovered: true "
-                "says when)"
-            )
+            self._freeze_locked(to)
+
+    def _freeze_locked(self, to: str) -> None:
+        self.moving = to
+        self.storage_error = (
+            f"instance {self.name!r} is moving to service {to!r}: what is refused now "
+            "is applied once it is resent there (a storage event with recovered: true "
+            "says when)"
+        )
 
     def thaw(self) -> None:
         """The move failed: take messages again (the hole of a refused one stays: it is
@@ -465,6 +529,7 @@ class Instance(Feedback):
         with self.lock:
             self.moving = None
             self.storage_error = None
+            self._tap, self._tap_bytes = None, 0
 
     def groups_batches(self) -> bool:
         """Whether :meth:`apply_batch` may judge messages in groups now: a model of fixed
@@ -619,6 +684,8 @@ class Instance(Feedback):
             self.storage_error = f"journal write failed: {exc}"
             raise StorageError(self.storage_error) from exc
         self.storage_error = None
+        if self._tap is not None:
+            self._tapped([r[0] for r in records])
 
     def _refused_invalid(self, msg: messages.Step | dict) -> None:
         """Count an invalid step; the stream number it carries is used up (and journalled)
@@ -864,6 +931,8 @@ class Instance(Feedback):
             self.storage_error = f"journal write failed: {exc}"
             raise StorageError(self.storage_error) from exc
         self.storage_error = None
+        if self._tap is not None:
+            self._tapped([record[0] if type(record) is tuple else msgpack.packb(record)])
         return number
 
     def probe_storage(self) -> bool:

@@ -517,6 +517,24 @@ class Registry:
         log.info("instance activated name=%s (moved in) seq=%s", name, inst.last_seq)
         return inst
 
+    def arriving(self, name: str) -> Instance:
+        """The instance received by a move and not served yet (NotFoundError if none)."""
+        with self._lock:
+            got = self._arriving.get(name)
+        if got is None:
+            raise NotFoundError(
+                f"no instance {name!r} arriving on service {self.config.service.id!r}"
+            )
+        return got[0]
+
+    def drop_arrival(self, name: str) -> None:
+        """Forget a received instance now (its move failed): its files go."""
+        with self._lock:
+            got = self._arriving.get(name)
+            if got is not None:
+                self._arriving[name] = (got[0], 0.0)
+        self.expire_arrivals()
+
     def detach(self, name: str, to: str) -> Instance:
         """Stop serving ``name`` for a move to service ``to``: out of the served set (its
         token goes), its directory marked ``MOVING`` (a restart then does not serve it),

@@ -913,6 +913,7 @@ class Service:
                 "checksum": self._admin_checksum,
                 "move": self._admin_move,
                 "receive": self._admin_receive,
+                "tail": self._admin_tail,
                 "activate": self._admin_activate,
             }.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
@@ -1050,10 +1051,11 @@ class Service:
             raise NotFoundError(f"move: to: no service {to!r} is alive on prefix {self.prefix!r}")
         inst = self.registry.get(name)
         started = time.monotonic()
-        inst.freeze(to)
         detached = False
         try:
-            blob, meta = inst.export_state()
+            # The export is sent while the instance still takes messages; what they
+            # journal meanwhile is kept and sent after the freeze (the tail).
+            blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
             data = export.encode(blob, meta, name=name)
             transfer = uuid.uuid4().hex
             parts = [data[i : i + MOVE_PART_BYTES] for i in range(0, len(data), MOVE_PART_BYTES)]
@@ -1070,7 +1072,20 @@ class Service:
                         "data": part,
                     },
                 )
-            sent = time.monotonic()
+            frozen = time.monotonic()
+            inst.freeze(to)  # from here on every message is refused (and resent to `to`)
+            tail = inst.untap()
+            frozen_seq = inst.last_seq
+            for i in range(0, len(tail), MOVE_TAIL_RECORDS):
+                self._ask(
+                    to,
+                    "tail",
+                    {
+                        "transfer": transfer,
+                        "name": name,
+                        "records": tail[i : i + MOVE_TAIL_RECORDS],
+                    },
+                )
             with self._moves_lock:
                 self._moved[name] = to
             self.registry.detach(name, to)  # not served here from now on
@@ -1097,22 +1112,27 @@ class Service:
                 "instance %s moved to %s; its files here not removed: %s", name, to, exc.message
             )
         log.info(
-            "instance %s moved to %s: %d bytes in %d parts, %.0f ms",
+            "instance %s moved to %s: %d bytes in %d parts and %d tail records, %.0f ms "
+            "(paused %.0f ms)",
             name,
             to,
             len(data),
             len(parts),
+            len(tail),
             (done - started) * 1e3,
+            (done - frozen) * 1e3,
         )
         return {
             "service": self.id,
             "name": name,
             "to": to,
             "seq": meta.get("last_seq"),
+            "frozen_seq": frozen_seq,
             "bytes": len(data),
             "parts": len(parts),
-            "transfer_ms": round((sent - started) * 1e3, 1),
-            "pause_ms": round((done - started) * 1e3, 1),
+            "tail": len(tail),
+            "transfer_ms": round((frozen - started) * 1e3, 1),
+            "pause_ms": round((done - frozen) * 1e3, 1),
             "info": reply,
         }
 
@@ -1195,6 +1215,22 @@ class Service:
             "name": name,
             "seq": inst.last_seq,
         }
+
+    def _admin_tail(self, obj: dict) -> dict:
+        """Records the mover journalled after the export it sent (SPEC 8.3), journalled
+        and applied here in order; a record that does not apply drops the arrival."""
+        _only(obj, {"transfer", "name", "records"}, "tail")
+        name = messages.instance_name(obj)
+        records = obj.get("records")
+        if type(records) is not list or not all(isinstance(r, bytes) for r in records):
+            raise FieldTypeError("records", "a list of msgpack bin (journal records)", records)
+        inst = self.registry.arriving(name)
+        try:
+            inst.catch_up(records)
+        except FncError:
+            self.registry.drop_arrival(name)
+            raise
+        return {"service": self.id, "name": name, "seq": inst.last_seq, "records": len(records)}
 
     def _admin_activate(self, obj: dict) -> dict:
         """Serve an instance a move sent here; tell its senders to resend what the old
@@ -1305,6 +1341,10 @@ _EVENT_KIND = {
 #: A moved instance's export travels in parts of this size (SPEC 8.3): below the
 #: default ``limits.max_payload_bytes`` (4 MiB) with room for the request's other fields.
 MOVE_PART_BYTES = 1 << 20
+#: Records journalled during a move's transfer kept for its tail; past this many bytes
+#: the instance freezes early. And the records sent per ``tail`` request.
+MOVE_TAIL_BYTES = 32 << 20
+MOVE_TAIL_RECORDS = 2048
 #: How long a move waits for each answer of the target (and a target for the next part).
 MOVE_TIMEOUT_S = 30.0
 #: Transfers a service receives at once.
