@@ -202,3 +202,14 @@ def test_forwarded_puts_are_droppable_on_every_link_to_another_process(tmp_path)
     toml.write_text('[zenoh]\nconfig_file = "z.json5"\n')
     conf = front_config(load_config(toml).zenoh)
     assert _rule(conf, "fnc-forward-drop")["key_exprs"] == ["other/**"]
+
+
+def test_the_three_host_fabric_example_connects_every_host_to_the_others():
+    files = sorted((ROOT / "deploy" / "fabric").glob("host-*.toml"))
+    assert len(files) == 3
+    cfgs = [load_config(f) for f in files]
+    assert len({c.service.id for c in cfgs}) == 3
+    listens = {c.service.id: set(c.zenoh.listen or []) for c in cfgs}
+    for c in cfgs:
+        others = set().union(*(v for k, v in listens.items() if k != c.service.id))
+        assert set(c.zenoh.connect or []) == others, c.service.id

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -80,12 +81,24 @@ def test_a_burst_of_signals_still_stops_it(daemon):
     assert "fnc-service stopped" in daemon.log()
 
 
+def _catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` (Linux: SigCgt in its status)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    for line in status.splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    return False
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT, signal.SIGUSR1])
 @pytest.mark.parametrize("delay", [0.1, 0.3])
 def test_a_signal_during_start_up_is_served_once_up(tmp_path, sig, delay):
-    """A signal in the first ~0.5 s (the imports) is noted, not left its default action
-    (which killed the process with no log line): a stop signal stops it cleanly once up,
-    a SIGUSR1 snapshots once up and the daemon goes on."""
+    """A signal during start-up (the daemon's imports, ~0.5 s) is noted, not left its
+    default action (which killed the process with no log line): a stop signal stops it
+    cleanly once up, a SIGUSR1 snapshots once up and the daemon goes on."""
     log = tmp_path / "stderr.log"
     with log.open("w") as err_file:
         proc = subprocess.Popen(
@@ -96,7 +109,15 @@ def test_a_signal_during_start_up_is_served_once_up(tmp_path, sig, delay):
             env=client_env(),
         )
     try:
-        threading.Event().wait(delay)
+        # Before the entry point runs, the interpreter itself starts (its own imports): a
+        # signal then gets the default action whatever the daemon does. So: wait until the
+        # handlers are installed (SIGTERM's bit in /proc/PID/status SigCgt: Python catches
+        # SIGINT itself from the start, never SIGTERM), which the entry point does before
+        # its heavy imports, then signal during those.
+        wait_until(
+            lambda: _catches(proc.pid, signal.SIGTERM), timeout=20, interval=0.002, what="handlers"
+        )
+        threading.Event().wait(delay - 0.1)
         proc.send_signal(sig)
         if sig == signal.SIGUSR1:
             wait_until(

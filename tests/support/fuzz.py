@@ -533,6 +533,80 @@ def bad_admin(
             ),
         )
         return _query_frame(inner, max_payload)
+    if op == "move":  # to no live service, to itself, or malformed: nothing moves
+        inner = st.one_of(
+            st.tuples(st.one_of(ghost_name, st.sampled_from(real_names)), ghost_name).map(
+                lambda t: Query(
+                    codec.encode({"name": t[0], "to": t[1]}),
+                    "no such service",
+                    frozenset({"not_found"}),
+                )
+            ),
+            st.sampled_from(real_names).map(
+                lambda n: Query(codec.encode({"name": n, "to": "fuzz"}), "to itself")
+            ),
+            st.tuples(st.sampled_from(real_names), st.one_of(bad_name, st.none())).map(
+                lambda t: Query(codec.encode({"name": t[0], "to": t[1]}), "bad to")
+            ),
+            bad_name.map(lambda n: Query(codec.encode({"name": n, "to": "fzsvc"}), "bad name")),
+            st.tuples(st.sampled_from(real_names), unknown.filter(lambda s: s != "to")).map(
+                lambda t: Query(
+                    codec.encode({"name": t[0], "to": "fzsvc", t[1]: 1}), "unknown field"
+                )
+            ),
+        )
+        return _query_frame(inner, max_payload)
+    if op == "receive":  # never a whole valid export: nothing can be created
+        base = {"transfer": "fzt", "from": "fzsvc", "part": 0, "parts": 1}
+        inner = st.one_of(
+            st.tuples(ghost_name, st.binary(min_size=1, max_size=200)).map(
+                lambda t: Query(
+                    codec.encode({**base, "name": t[0], "data": t[1]}), "last part, not an export"
+                )
+            ),
+            ghost_name.map(
+                lambda n: Query(
+                    codec.encode({**base, "name": n, "part": 1, "parts": 2, "data": b"x"}),
+                    "a part before part 0",
+                )
+            ),
+            st.tuples(ghost_name, st.one_of(st.text(max_size=5), msg_int, st.none())).map(
+                lambda t: Query(codec.encode({**base, "name": t[0], "data": t[1]}), "data not bin")
+            ),
+            bad_name.map(
+                lambda n: Query(codec.encode({**base, "name": n, "data": b"x"}), "bad name")
+            ),
+        )
+        return _query_frame(inner, max_payload)
+    if op == "tail":  # nothing is arriving under these names
+        inner = st.one_of(
+            ghost_name.map(
+                lambda n: Query(
+                    codec.encode({"transfer": "fzt", "name": n, "records": [b"\x80"]}),
+                    "nothing arriving",
+                    frozenset({"not_found"}),
+                )
+            ),
+            st.tuples(ghost_name, st.one_of(st.text(max_size=5), msg_int, st.none())).map(
+                lambda t: Query(
+                    codec.encode({"transfer": "fzt", "name": t[0], "records": t[1]}), "bad records"
+                )
+            ),
+            bad_name.map(lambda n: Query(codec.encode({"name": n, "records": []}), "bad name")),
+        )
+        return _query_frame(inner, max_payload)
+    if op == "activate":  # nothing is arriving under these names
+        inner = st.one_of(
+            st.one_of(ghost_name, st.sampled_from(real_names)).map(
+                lambda n: Query(
+                    codec.encode({"transfer": "fzt", "name": n}),
+                    "nothing arriving",
+                    frozenset({"not_found"}),
+                )
+            ),
+            bad_name.map(lambda n: Query(codec.encode({"transfer": "t", "name": n}), "bad name")),
+        )
+        return _query_frame(inner, max_payload)
     if op in ("delete", "snapshot", "export", "checksum"):
         inner = st.one_of(
             bad_name.map(lambda n: Query(codec.encode({"name": n}), "bad name")),
