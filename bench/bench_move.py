@@ -103,6 +103,10 @@ def run(args: argparse.Namespace) -> int:
             for r in range(args.rounds):
                 for m in args.sizes:
                     results[m].append(one_move(a, b, m, f"m{m}-r{r}", ["A", "B"]))
+            if args.log:
+                print(
+                    "\n".join(l for l in a.log().splitlines() if "move of" in l or "moved to" in l)
+                )
         finally:
             b.stop()
             a.stop()
@@ -135,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         help="n_features of the models moved (default 150,2300: exports of ~0.5 and ~100 MB)",
     )
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--log", action="store_true", help="print the source's log lines of each move")
     return run(ap.parse_args(argv))
 
 

@@ -472,10 +472,12 @@ class Instance(Feedback):
         if self._tap_bytes > self._tap_limit and self.moving is None:
             self._freeze_locked(self._tap_to)
 
-    def untap(self) -> list[bytes]:
-        """The records kept since :meth:`export_tapped` (and stop keeping them)."""
+    def untap(self, *, keep: bool = False) -> list[bytes]:
+        """The records kept since :meth:`export_tapped` or the last call, and stop
+        keeping them (``keep``: go on keeping the next ones)."""
         with self.lock:
-            tail, self._tap, self._tap_bytes = self._tap or [], None, 0
+            tail = self._tap or []
+            self._tap, self._tap_bytes = ([] if keep and self._tap is not None else None), 0
             return tail
 
     def catch_up(self, records: list[bytes]) -> None:

@@ -1072,20 +1072,40 @@ class Service:
                         "data": part,
                     },
                 )
+            # What came during the transfer follows, still serving, for a few rounds while
+            # it is long; the last (short) round is sent frozen.
+            unsent: list[bytes] = []
+            tail_count = 0
+            for _ in range(MOVE_LIVE_ROUNDS):
+                if inst.moving is not None:  # it froze itself (too much came meanwhile)
+                    break
+                batch = inst.untap(keep=True)
+                if len(batch) < MOVE_LIVE_TAIL:
+                    unsent = batch
+                    break
+                t_round = time.monotonic()
+                self._send_tail(to, transfer, name, batch)
+                tail_count += len(batch)
+                log.info(
+                    "move of %s: %d records sent while serving in %.0f ms",
+                    name,
+                    len(batch),
+                    (time.monotonic() - t_round) * 1e3,
+                )
             frozen = time.monotonic()
             inst.freeze(to)  # from here on every message is refused (and resent to `to`)
-            tail = inst.untap()
+            unsent += inst.untap()
             frozen_seq = inst.last_seq
-            for i in range(0, len(tail), MOVE_TAIL_RECORDS):
-                self._ask(
-                    to,
-                    "tail",
-                    {
-                        "transfer": transfer,
-                        "name": name,
-                        "records": tail[i : i + MOVE_TAIL_RECORDS],
-                    },
-                )
+            t_tail = time.monotonic()
+            self._send_tail(to, transfer, name, unsent)
+            tail_count += len(unsent)
+            log.info(
+                "move of %s: frozen after %.0f ms; last %d records sent in %.0f ms",
+                name,
+                (t_tail - frozen) * 1e3,
+                len(unsent),
+                (time.monotonic() - t_tail) * 1e3,
+            )
             with self._moves_lock:
                 self._moved[name] = to
             self.registry.detach(name, to)  # not served here from now on
@@ -1118,7 +1138,7 @@ class Service:
             to,
             len(data),
             len(parts),
-            len(tail),
+            tail_count,
             (done - started) * 1e3,
             (done - frozen) * 1e3,
         )
@@ -1130,11 +1150,15 @@ class Service:
             "frozen_seq": frozen_seq,
             "bytes": len(data),
             "parts": len(parts),
-            "tail": len(tail),
+            "tail": tail_count,
             "transfer_ms": round((frozen - started) * 1e3, 1),
             "pause_ms": round((done - frozen) * 1e3, 1),
             "info": reply,
         }
+
+    def _send_tail(self, to: str, transfer: str, name: str, records: list[bytes]) -> None:
+        for chunk in _chunks(records, MOVE_PART_BYTES, MOVE_TAIL_RECORDS):
+            self._ask(to, "tail", {"transfer": transfer, "name": name, "records": chunk})
 
     def _ask(self, sid: str, op: str, body: dict) -> dict:
         """An admin op on another service of the fabric (its error raised as here)."""
@@ -1345,6 +1369,10 @@ MOVE_PART_BYTES = 1 << 20
 #: the instance freezes early. And the records sent per ``tail`` request.
 MOVE_TAIL_BYTES = 32 << 20
 MOVE_TAIL_RECORDS = 2048
+#: Rounds of the tail sent while still serving, while a round brings this many records
+#: or more (each round is shorter than the one before on a model that keeps up).
+MOVE_LIVE_ROUNDS = 3
+MOVE_LIVE_TAIL = 100
 #: How long a move waits for each answer of the target (and a target for the next part).
 MOVE_TIMEOUT_S = 30.0
 #: Transfers a service receives at once.
@@ -1356,6 +1384,22 @@ STEPS_RATE_WINDOW_S = 10.0
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
+
+
+def _chunks(records: list[bytes], max_bytes: int, max_count: int) -> Iterator[list[bytes]]:
+    """``records`` in order, in lists of at most ``max_count`` records and ``max_bytes``
+    bytes (a record larger than that goes alone: a record is one message the source
+    took, within its ``max_payload_bytes``)."""
+    chunk: list[bytes] = []
+    size = 0
+    for r in records:
+        if chunk and (size + len(r) > max_bytes or len(chunk) >= max_count):
+            yield chunk
+            chunk, size = [], 0
+        chunk.append(r)
+        size += len(r)
+    if chunk:
+        yield chunk
 
 
 def _live_keys(session: zenoh.Session, key_expr: str) -> list[str]:
