@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
                     results[m].append(one_move(a, b, m, f"m{m}-r{r}", ["A", "B"]))
             if args.log:
                 print(
-                    "\n".join(l for l in a.log().splitlines() if "move of" in l or "moved to" in l)
+                    "\n".join(x for x in a.log().splitlines() if "move of" in x or "moved to" in x)
                 )
         finally:
             b.stop()
