@@ -1367,7 +1367,7 @@ _EVENT_KIND = {
 MOVE_PART_BYTES = 1 << 20
 #: Records journalled during a move's transfer kept for its tail; past this many bytes
 #: the instance freezes early. And the records sent per ``tail`` request.
-MOVE_TAIL_BYTES = 32 << 20
+MOVE_TAIL_BYTES = 256 << 20
 MOVE_TAIL_RECORDS = 2048
 #: Rounds of the tail sent while still serving, while a round brings this many records
 #: or more (each round is shorter than the one before on a model that keeps up).
