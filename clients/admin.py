@@ -191,11 +191,11 @@ class AdminClient(ClientBase):
             for sid, future in asked:
                 try:
                     ok.append(future.result())
+                except (TimeoutError, ConnectionError) as exc:  # gone or frozen meanwhile
+                    silent.append(exc)  # (UnreachableError too: no reply came at all)
+                    self.unanswered.append(sid)
                 except FncError as exc:
                     errors.append(exc)
-                except (TimeoutError, ConnectionError) as exc:  # gone or frozen meanwhile
-                    silent.append(exc)
-                    self.unanswered.append(sid)
         if errors and every:
             raise errors[0]
         if ok:

@@ -70,9 +70,16 @@ from .planner_client import PlannerClient, Prediction
 
 __all__ = ["AgentClient", "BATCH_STEPS"]
 
-#: Messages per step batch sent by :meth:`AgentClient.step_batch` (the service's default
-#: ``max_batch_steps`` is 1024, SPEC 11).
+#: Most messages and bytes per step batch sent by :meth:`AgentClient.step_batch`; less
+#: when the service's ``info.limits`` say so (its ``max_batch_steps``, half its
+#: ``max_payload_bytes``; SPEC 11). A message alone over the bytes goes alone.
 BATCH_STEPS = 256
+BATCH_BYTES = 1 << 20
+
+
+def _count(value: Any) -> bool:
+    return type(value) is int and value >= 1
+
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +133,12 @@ class AgentClient(ClientBase):
             self._streams = "next_n" in info
             revision = info.get("protocol")
             self._batches = isinstance(revision, str) and parse_revision(revision) >= (1, 5)
+            # Batches sized by the service's limits (info, revision 1.5): at most
+            # BATCH_STEPS messages and BATCH_BYTES bytes, within both of its limits.
+            limits = info.get("limits") if isinstance(info.get("limits"), dict) else {}
+            steps_cap, bytes_cap = limits.get("max_batch_steps"), limits.get("max_payload_bytes")
+            self._batch_steps = min(BATCH_STEPS, steps_cap if _count(steps_cap) else 1024)
+            self._batch_bytes = min(BATCH_BYTES, bytes_cap // 2 if _count(bytes_cap) else 1 << 20)
             self.dims = replies.dims_from_info(info) if validate_steps else None
             durable = replies.durability_from_info(info)
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
@@ -269,7 +282,8 @@ class AgentClient(ClientBase):
         Every row is checked first: a bad one raises naming its row and field, and
         nothing is sent. Each step is its own message (its own seq and stream number, kept
         in the outbox and resent alone); they travel in batches of up to
-        :data:`BATCH_STEPS` messages (SPEC 3.4) to a service of revision 1.5 or later, one
+        :data:`BATCH_STEPS` messages and :data:`BATCH_BYTES` bytes, within the limits the
+        service's ``info`` reports (SPEC 3.4) to a service of revision 1.5 or later, one
         by one to an older one."""
         rows = self._batch_rows(sensors, rewards, actions, ends)
         with self._lock:
@@ -278,13 +292,14 @@ class AgentClient(ClientBase):
             seqs = list(range(first, first + len(rows)))
             pending = self._pending
             chunk: list[bytes] = []
+            size = 0
             for seq, (s, r, a, end) in zip(seqs, rows, strict=True):
                 wire_msg = messages.step_to_wire(seq, s, r, a, end=end)
                 payload, n = self._stamp(wire_msg)
                 if self._outbox is not None:
                     if self._outbox.full and chunk:  # what waits for room must be out
                         self._publisher.put(codec.batch_payload(chunk))
-                        chunk = []
+                        chunk, size = [], 0
                     self._wait_for_room()
                     self._outbox.add(seq, True, payload, n)
                 if n is not None:
@@ -294,13 +309,20 @@ class AgentClient(ClientBase):
                 pending = seq if a is None and not end else None
                 if self._outbox is not None and self._need_resend:
                     continue  # resend() sends it, in order
-                if not self._batches:
+                if not self._batches or len(payload) > self._batch_bytes:
+                    if chunk:  # in order: what is waiting goes first
+                        self._publisher.put(codec.batch_payload(chunk))
+                        chunk, size = [], 0
                     self._publisher.put(payload)
                     continue
-                chunk.append(payload)
-                if len(chunk) == BATCH_STEPS:
+                if chunk and size + len(payload) > self._batch_bytes:
                     self._publisher.put(codec.batch_payload(chunk))
-                    chunk = []
+                    chunk, size = [], 0
+                chunk.append(payload)
+                size += len(payload)
+                if len(chunk) >= self._batch_steps:
+                    self._publisher.put(codec.batch_payload(chunk))
+                    chunk, size = [], 0
             if chunk:
                 self._publisher.put(codec.batch_payload(chunk))
             self._pending = pending

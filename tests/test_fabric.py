@@ -361,3 +361,100 @@ def test_a_move_carries_the_steps_the_source_took_while_it_sent_the_export(fabri
     # The target's state is the frozen source's, tail included.
     assert got["service"] == "C" and sent[0] > got["seq"] + 1
     assert got["seq"] == moved["frozen_seq"] and got["next_n"] == got["seq"] + 1
+
+
+def test_a_create_refused_by_its_own_checks_claims_nothing(fabric):
+    """A create that service A refuses anyway (bad params, over a limit) is refused before
+    it claims the name, so it cannot block B's create of that name."""
+    a = fabric["A"]
+    stop = False
+
+    def spoil() -> int:
+        refused = 0
+        with AdminClient(connect=a.endpoint, service="A") as on_a:
+            while not stop:
+                with pytest.raises(InvalidError):
+                    on_a.create("victim", n_features=2, n_actions=1, params={"learning_rate": 5})
+                refused += 1
+        return refused
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        job = pool.submit(spoil)
+        time.sleep(0.2)
+        try:
+            with AdminClient(connect=a.endpoint, service="B") as on_b:
+                assert on_b.create("victim", n_features=2, n_actions=1)["service"] == "B"
+        finally:
+            stop = True
+        assert job.result(timeout=30) > 0
+
+
+def test_the_claim_rules_with_tokens_played_by_the_test(fabric):
+    """The rules of SPEC 8.2 step 3, each with the tokens of a service played by this
+    test: a name another service has won (its ``.../won`` token: it passed its check
+    and is creating) is refused whatever the ids, also to a lower id; a rival's claim
+    refuses only a higher id; a service's own check does not count its own tokens."""
+    a = fabric["A"]
+    with zenoh.open(a.client_config()) as s, AdminClient(connect=a.endpoint) as adm:
+        tokens = [
+            s.liveliness().declare_token("fnc/@claim/won-name/Z/won"),
+            s.liveliness().declare_token("fnc/@claim/won-name/Z"),
+            s.liveliness().declare_token("fnc/@claim/low-name/0"),  # "0" < "A" < "Zz"
+            s.liveliness().declare_token("fnc/@claim/high-name/Zz"),
+        ]
+        try:
+            time.sleep(0.2)
+            for sid in ("A", "B"):
+                with pytest.raises(ExistsError, match="being created on service 'Z'"):
+                    AdminClient(connect=a.endpoint, service=sid).create(
+                        "won-name", n_features=2, n_actions=1
+                    )
+            with pytest.raises(ExistsError, match="being created on service '0' at the same"):
+                AdminClient(connect=a.endpoint, service="A").create(
+                    "low-name", n_features=2, n_actions=1
+                )
+            got = AdminClient(connect=a.endpoint, service="A").create(
+                "high-name", n_features=2, n_actions=1
+            )
+            assert got["service"] == "A"
+        finally:
+            for t in tokens:
+                t.undeclare()
+        # With the tokens gone, the names are free again.
+        assert adm.create("won-name", n_features=2, n_actions=1)["name"] == "won-name"
+
+
+def test_a_restarted_daemon_does_not_serve_a_name_created_elsewhere_meanwhile(tmp_path):
+    """A hosts ``dup`` and is SIGKILLed; B, alone, creates ``dup``; A restarts: it lists
+    its copy failed (files kept) and serves nothing under that name. A second daemon
+    under a live service id refuses to start."""
+    a = start_daemon(tmp_path / "a", service_id="A")
+    b = start_daemon(tmp_path / "b", service_id="B", extra_args=["--connect", a.endpoint])
+    try:
+        with AdminClient(connect=b.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["A", "B"], what="two services")
+            AdminClient(connect=b.endpoint, service="A").create("dup", n_features=2, n_actions=1)
+        a.kill()
+        with AdminClient(connect=b.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["B"], what="A gone")
+            AdminClient(connect=b.endpoint, service="B").create("dup", n_features=3, n_actions=1)
+        # A comes back connecting out to the fabric (as every host of deploy/fabric/ does):
+        # it sees B's tokens before it serves anything.
+        port = int(a.endpoint.rsplit(":", 1)[1])
+        a = start_daemon(
+            tmp_path / "a", service_id="A", port=port, extra_args=["--connect", b.endpoint]
+        )
+        with AdminClient(connect=b.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["A", "B"], what="A back")
+            listed = {(i["name"], i["service"]): i for i in adm.list()}
+            assert listed[("dup", "B")]["state"] == "ready"
+            assert listed[("dup", "A")]["state"] == "failed"
+            assert "another service of the fabric serves this name" in listed[("dup", "A")]["error"]
+            assert adm.info("dup")["n_features"] == 3  # B's, through either daemon
+        assert (tmp_path / "a" / "dup").is_dir()  # A's files are kept
+        with pytest.raises(RuntimeError, match="already used by a running service"):
+            start_daemon(tmp_path / "b2", service_id="B", extra_args=["--connect", a.endpoint])
+    finally:
+        for d in (b, a):
+            if d.running:
+                d.stop()

@@ -317,3 +317,32 @@ def test_a_full_disk_mid_batch_leaves_a_hole_that_the_agent_fills(tmp_path):
         finally:
             if d.running:
                 d.stop()
+
+
+def test_step_batch_sizes_its_batches_by_the_services_limits(tmp_path):
+    """A service with ``max_batch_steps = 100`` and rows of 5,000 features (about 45 KB
+    a message: 256 of them would pass the 4 MiB payload limit): every step lands."""
+    config = tmp_path / "fnc.toml"
+    config.write_text("[limits]\nmax_batch_steps = 100\n")
+    d = start_daemon(tmp_path / "data", config_file=config)
+    try:
+        rng = np.random.default_rng(6)
+        with AdminClient(connect=d.endpoint) as adm:
+            adm.create("narrow", n_features=M, n_actions=N, n_rewards=K)
+            adm.create("wide", n_features=5000, n_actions=2, n_rewards=1)
+        with AgentClient("narrow", connect=d.endpoint) as agent:
+            assert agent._batch_steps == 100
+            agent.step_batch(rng.random((300, M)), None, (rng.random((300, N)) < 0.5).astype(int))
+            agent.flush(timeout=20)
+        with AgentClient("wide", connect=d.endpoint) as agent:
+            wide = np.zeros((300, 5000))  # ~45 KB a message (a float is 9 bytes) but cheap
+            wide[:, :8] = rng.random((300, 8))
+            agent.step_batch(wide, None, np.eye(2, dtype=int)[[0, 1] * 150])
+            agent.flush(timeout=60)
+        with zenoh.open(d.client_config()) as s:
+            for name in ("narrow", "wide"):
+                got = info(s, name)
+                assert got["counters"]["steps"] == 300 and got["counters"]["rejected"] == 0
+            assert got["limits"] == {"max_payload_bytes": 4 << 20, "max_batch_steps": 100}
+    finally:
+        d.stop()

@@ -359,9 +359,7 @@ class Registry:
                 with self._lock:
                     self._check_name_free(spec.name)  # here: before any fabric round trip
                 moving_in = how == "move"  # the name is the mover's: nothing to claim
-                claim = self.claim if self.claim is not None and not moving_in else None
-                with claim(spec.name) if claim else contextlib.nullcontext():
-                    inst = self._create(spec, model, meta, arriving=moving_in)
+                inst = self._create(spec, model, meta, arriving=moving_in)
         except FncError as exc:
             log.warning("%s of %s refused: %s", how, spec.name, exc.message)
             raise
@@ -430,45 +428,66 @@ class Registry:
             self._check_limits(spec)
             self._check_size(spec, size)
             self._creating[name] = size
+        # Every refusal of this service's own is above; now the fabric's (SPEC 8.2),
+        # held until the instance's token is declared (or the create failed).
+        claim = self.claim if self.claim is not None and not arriving else None
         try:
-            store = self._store(name)
-            inst = Instance(
-                spec,
-                probe,
-                store=store,
-                on_advance=self._on_advance,
-                feedback_window=self.config.limits.feedback_window,
-                feedback_window_bytes=self.config.limits.feedback_window_bytes,
-            )
-            inst.budget = self._budget
-            if meta is not None:  # SnapshotError: nothing written yet
-                inst._load_meta(meta, streams=arriving)
-            try:
-                if arriving:
-                    _mark(self.data_dir / name, ARRIVING, "the target of a move, not served yet")
-                inst.snapshot()
-            except BaseException:
-                try:
-                    store.delete()
-                except StorageError as exc:
-                    log.error(
-                        "instance %s: files of the failed create not removed: %s", name, exc.message
-                    )
-                raise
-            # The first snapshot holds the whole state: the completion of its last step too
-            # (an imported or forked one may have one), unless that step is pending.
-            store.recovered_completion(None if inst.pending else inst.last_seq)
-            with self._lock:
-                if arriving:
-                    self._arriving[name] = (inst, time.monotonic() + ARRIVAL_TIMEOUT_S)
-                else:
-                    self._instances[name] = inst
+            with claim(name) if claim else contextlib.nullcontext():
+                return self._make(spec, probe, meta, arriving=arriving)
         finally:
             with self._lock:
                 self._creating.pop(name, None)
+
+    def _make(
+        self, spec: InstanceSpec, probe: Any, meta: dict | None, *, arriving: bool
+    ) -> Instance:
+        """The name's lock held, every check passed: write, register and announce it."""
+        name = spec.name
+        store = self._store(name)
+        inst = Instance(
+            spec,
+            probe,
+            store=store,
+            on_advance=self._on_advance,
+            feedback_window=self.config.limits.feedback_window,
+            feedback_window_bytes=self.config.limits.feedback_window_bytes,
+        )
+        inst.budget = self._budget
+        if meta is not None:  # SnapshotError: nothing written yet
+            inst._load_meta(meta, streams=arriving)
+        try:
+            if arriving:
+                _mark(self.data_dir / name, ARRIVING, "the target of a move, not served yet")
+            inst.snapshot()
+        except BaseException:
+            try:
+                store.delete()
+            except StorageError as exc:
+                log.error(
+                    "instance %s: files of the failed create not removed: %s", name, exc.message
+                )
+            raise
+        # The first snapshot holds the whole state: the completion of its last step too
+        # (an imported or forked one may have one), unless that step is pending.
+        store.recovered_completion(None if inst.pending else inst.last_seq)
+        with self._lock:
+            if arriving:
+                self._arriving[name] = (inst, time.monotonic() + ARRIVAL_TIMEOUT_S)
+            else:
+                self._instances[name] = inst
         if not arriving:
             self._changed(name)
         return inst
+
+    def fence(self, name: str, reason: str) -> None:
+        """Stop serving a restored instance before its token is declared (another service
+        serves the name): listed failed with ``reason``, files kept (SPEC 8.2)."""
+        with self._lock:
+            inst = self._instances.pop(name, None)
+            self._failed[name] = reason
+        if inst is not None and inst.store is not None:
+            inst.store.close()
+        log.error("instance %s not served: %s", name, reason)
 
     # ------------------------------------------------------------------ moves
     def _moved_away(self, name: str) -> bool:

@@ -29,7 +29,13 @@ import zenoh
 from pydantic import ValidationError
 
 from fnc_service.daemon import export
-from fnc_service.daemon.config import Config, InstanceSpec, SessionOpenError, describe_errors
+from fnc_service.daemon.config import (
+    Config,
+    ConfigError,
+    InstanceSpec,
+    SessionOpenError,
+    describe_errors,
+)
 from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
@@ -145,6 +151,7 @@ class Service:
         from fnc_service.model import cartographer as model  # noqa: F401
 
         self.registry.restore_all()
+        self._fence(bool(front_conf.get_json("connect/endpoints").strip("[] \n")))
         self.registry.ensure_declared()
         self.waiters.start()
         self.queries.start()
@@ -764,7 +771,7 @@ class Service:
                 query,
                 keys.info(name, self.prefix),
                 self._public(
-                    {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info(writer)}
+                    self._info_map(inst, writer)
                 ),
             )
         except FncError as exc:
@@ -773,6 +780,19 @@ class Service:
             log.exception("info failed")
             self._reply_err(query, exc)
         return False
+
+    def _info_map(self, inst: Any, writer: str | None = None) -> dict:
+        """An instance's ``info`` as the service answers it (SPEC 6): who serves it, the
+        protocol, and the limits a sender sizes its messages by (revision 1.5)."""
+        return {
+            "service": self.id,
+            "protocol": PROTOCOL_REVISION,
+            **inst.info(writer),
+            "limits": {
+                "max_payload_bytes": self.limits.max_payload_bytes,
+                "max_batch_steps": self.limits.max_batch_steps,
+            },
+        }
 
     # ------------------------------------------------------------------ contract
     def _declare_contract(self, front: zenoh.Session, queries: zenoh.Session) -> None:
@@ -800,39 +820,89 @@ class Service:
     @contextlib.contextmanager
     def _claim(self, name: str) -> Iterator[None]:
         """Names are unique across a fabric (SPEC 8.2): held around the creation of
-        ``name``. Alone on the prefix there is nobody to ask. Otherwise: declare the
-        claim token ``<prefix>/@claim/<name>/<id>``, wait ``create_settle_ms`` for it to
-        reach every service (and theirs to reach us), then refuse (ExistsError) if a
-        service serves the name or another claims it too and has the lower id. The claim
-        is withdrawn after the instance's own token is declared, so a later claimant
-        sees one or the other."""
+        ``name``, once this service's own checks passed. Declare the claim token
+        ``<prefix>/@claim/<name>/<id>``; with other services alive, wait
+        ``create_settle_ms`` for it to reach them (and theirs to reach us), then refuse
+        (ExistsError) if a service serves the name, or has already won it (its token
+        ``.../<id>/won``), or claims it too with a lower id. The winner (a lone service at
+        once) declares ``.../<id>/won``: a later claimant, whatever its id, then loses.
+        Both are withdrawn after the instance's own token is declared, so a later
+        claimant sees one or the other."""
         front = self._front
-        if front is None or not self._others:
+        if front is None:
             yield
             return
-        token = front.liveliness().declare_token(keys.claim(name, self.id, self.prefix))
+        claim_key = keys.claim(name, self.id, self.prefix)
+        tokens = [front.liveliness().declare_token(claim_key)]
         try:
-            time.sleep(self.config.service.create_settle_ms / 1000)
-            if _live_keys(front, keys.live_instance(name, self.prefix)):
-                raise ExistsError(
-                    f"instance {name!r} exists on another service of this fabric"
-                    f"{self._host_of(front, name)}; names are unique across services"
-                )
-            rivals = {
-                key.rsplit("/", 1)[-1] for key in _live_keys(front, keys.claims(name, self.prefix))
-            } - {self.id}
-            first = min(rivals | {self.id})
-            if first != self.id:
-                raise ExistsError(
-                    f"instance {name!r} is being created on service {first!r} at the same "
-                    f"time (of two creates of one name, the lower service id wins)"
-                )
+            if self._others:
+                time.sleep(self.config.service.create_settle_ms / 1000)
+                self._check_claims(front, name)
+            tokens.append(front.liveliness().declare_token(f"{claim_key}/won"))
             yield
         finally:
-            try:
-                token.undeclare()
-            except zenoh.ZError as exc:  # closing
-                log.debug("claim on %s not withdrawn: %s", name, exc)
+            for token in tokens:
+                try:
+                    token.undeclare()
+                except zenoh.ZError as exc:  # closing
+                    log.debug("claim on %s not withdrawn: %s", name, exc)
+
+    def _fence(self, joining: bool) -> None:
+        """Before serving anything (SPEC 8.2): refuse to start under a service id already
+        alive on the prefix, and do not serve a restored instance whose name another
+        service serves now (created there while this one was down): it is listed failed,
+        its files kept. ``joining``: connect endpoints are configured, so wait up to
+        FENCE_WAIT_S for the fabric's tokens to arrive."""
+        front = self._front
+        assert front is not None
+        deadline = time.monotonic() + (FENCE_WAIT_S if joining else 0.0)
+        while True:
+            services = {
+                k.rsplit("/", 1)[-1] for k in _live_keys(front, keys.live_services(self.prefix))
+            }
+            if services or time.monotonic() >= deadline:
+                break
+            time.sleep(0.02)
+        if self.id in services:
+            raise ConfigError(
+                f"service id {self.id!r} is already used by a running service on prefix "
+                f"{self.prefix!r}: give each service of a fabric its own id"
+            )
+        if not services:
+            return
+        live = {k.rsplit("/", 1)[-1] for k in _live_keys(front, f"{self.prefix}/@live/instance/*")}
+        for name in sorted(live & set(self.registry.names())):
+            self.registry.fence(
+                name,
+                "another service of the fabric serves this name (it was created there while "
+                "this service was down); not served here, files kept: delete it here, or "
+                "delete or move the other one and restart",
+            )
+
+    def _check_claims(self, front: zenoh.Session, name: str) -> None:
+        """ExistsError if ``name`` is served, won or claimed first elsewhere (SPEC 8.2)."""
+        if _live_keys(front, keys.live_instance(name, self.prefix)):
+            raise ExistsError(
+                f"instance {name!r} exists on another service of this fabric"
+                f"{self._host_of(front, name)}; names are unique across services"
+            )
+        base = keys.claims(name, self.prefix)[: -len("*")]
+        won, rivals = set(), set()
+        for key in _live_keys(front, base + "**"):
+            rest = key[len(base) :].split("/")
+            if rest[0] == self.id:
+                continue
+            (won if rest[1:] == ["won"] else rivals).add(rest[0])
+        if won:
+            raise ExistsError(
+                f"instance {name!r} is being created on service {min(won)!r} (names are "
+                "unique across services)"
+            )
+        if rivals and min(rivals) < self.id:
+            raise ExistsError(
+                f"instance {name!r} is being created on service {min(rivals)!r} at the same "
+                f"time (of two creates of one name, the lower service id wins)"
+            )
 
     def _host_of(self, front: zenoh.Session, name: str) -> str:
         """`` (service X)`` from the name's own info, or "" if it does not say."""
@@ -950,7 +1020,7 @@ class Service:
         except ValidationError as exc:
             raise InvalidError(f"create: {describe_errors(exc, 'payload')}") from exc
         inst = self.registry.create(spec)
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _admin_delete(self, obj: dict) -> dict:
         _only(obj, {"name"}, "delete")
@@ -999,7 +1069,7 @@ class Service:
         if "data" not in obj:
             raise InvalidError("import: data: missing (the bytes of an export, msgpack bin)")
         inst = self._create_from_export(name, obj["data"], "import")
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _create_from_export(self, name: str, data: Any, how: str) -> Any:
         """``registry.create`` of instance ``name`` from the bytes of an export file
@@ -1271,7 +1341,7 @@ class Service:
             "(moved here): resend what was refused",
             recovered=True,
         )
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _expire_moves(self, now: float) -> None:
         """Drop transfers and arrivals whose mover went silent (housekeeping)."""
@@ -1293,7 +1363,7 @@ class Service:
         if new == name:
             raise InvalidError(f"fork: as: {new!r} is the instance forked; give a new name")
         inst = self.registry.fork(name, lambda spec: spec.model_copy(update={"name": new}))
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _admin_list(self, obj: dict) -> dict:
         _only(obj, set(), "list")
@@ -1377,6 +1447,9 @@ MOVE_LIVE_TAIL = 100
 MOVE_TIMEOUT_S = 30.0
 #: Transfers a service receives at once.
 MAX_INCOMING_MOVES = 4
+
+#: At start with connect endpoints: how long to wait for the fabric's tokens (SPEC 8.2).
+FENCE_WAIT_S = 2.0
 
 #: The window of ``steps_per_s`` in the ``list`` reply (seconds).
 STEPS_RATE_WINDOW_S = 10.0
