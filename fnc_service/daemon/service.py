@@ -770,9 +770,7 @@ class Service:
             self._reply(
                 query,
                 keys.info(name, self.prefix),
-                self._public(
-                    self._info_map(inst, writer)
-                ),
+                self._public(self._info_map(inst, writer)),
             )
         except FncError as exc:
             self._reply_err(query, exc)
