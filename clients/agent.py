@@ -77,8 +77,9 @@ BATCH_STEPS = 256
 BATCH_BYTES = 1 << 20
 
 
-def _count(value: Any) -> bool:
-    return type(value) is int and value >= 1
+def _count(value: Any, default: int) -> int:
+    """``value`` if it is an integer >= 1 (a limit a service reported), else ``default``."""
+    return value if type(value) is int and value >= 1 else default
 
 
 log = logging.getLogger(__name__)
@@ -135,10 +136,12 @@ class AgentClient(ClientBase):
             self._batches = isinstance(revision, str) and parse_revision(revision) >= (1, 5)
             # Batches sized by the service's limits (info, revision 1.5): at most
             # BATCH_STEPS messages and BATCH_BYTES bytes, within both of its limits.
-            limits = info.get("limits") if isinstance(info.get("limits"), dict) else {}
-            steps_cap, bytes_cap = limits.get("max_batch_steps"), limits.get("max_payload_bytes")
-            self._batch_steps = min(BATCH_STEPS, steps_cap if _count(steps_cap) else 1024)
-            self._batch_bytes = min(BATCH_BYTES, bytes_cap // 2 if _count(bytes_cap) else 1 << 20)
+            raw_limits = info.get("limits")
+            limits: dict[str, Any] = raw_limits if isinstance(raw_limits, dict) else {}
+            steps_cap = _count(limits.get("max_batch_steps"), 1024)
+            bytes_cap = _count(limits.get("max_payload_bytes"), 2 << 20)
+            self._batch_steps: int = min(BATCH_STEPS, steps_cap)
+            self._batch_bytes: int = min(BATCH_BYTES, bytes_cap // 2)
             self.dims = replies.dims_from_info(info) if validate_steps else None
             durable = replies.durability_from_info(info)
             self._outbox = Outbox(outbox) if outbox and durable is not None else None
