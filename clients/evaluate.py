@@ -28,13 +28,19 @@ import argparse
 import importlib.util
 import itertools
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from protocol import keys
 from protocol.errors import FncError, InvalidError
 
 from .exits import EXIT_REFUSED, EXIT_USAGE
+from .load import ExperienceError
+
+#: Most candidates one run evaluates (each replays the whole stream).
+MAX_CANDIDATES = 1000
 
 __all__ = ["add_parser_args", "candidates_from_args", "run", "table"]
 
@@ -119,7 +125,15 @@ def candidates_from_args(params: list[str], grid: list[str]) -> list[dict]:
         key, sep, values = text.partition("=")
         if not sep or not key or not values.strip():
             raise UsageError(f"--grid {text!r}: expected KEY=V1,V2,...")
+        if key in (k for k, _ in axes):
+            raise UsageError(f"--grid {key}: given twice; list all its values in one --grid")
         axes.append((key, [_value(v.strip()) for v in values.split(",") if v.strip()]))
+    count = len(out) - 1 + (math.prod(len(v) for _, v in axes) if axes else 0)
+    if count > MAX_CANDIDATES:
+        raise UsageError(
+            f"{count} candidates (--params and the --grid product): at most {MAX_CANDIDATES}; "
+            "each replays the whole stream"
+        )
     if axes:
         for combo in itertools.product(*(vals for _k, vals in axes)):
             out.append({k: v for (k, _vals), v in zip(axes, combo, strict=True)})
@@ -140,7 +154,7 @@ def _log_stream(engine: Any, path: Path, args: argparse.Namespace) -> Any:
     k = args.rewards
     if k is None:
         k = next((len(s.rewards) for s in steps if s.rewards is not None), 1)
-    check_experience(steps, (m, n, k), path)
+    check_experience(steps, (m, n, k), path, consequence="nothing was evaluated")
     maps = [
         {
             "sensors": [float(v) for v in s.sensors],
@@ -155,6 +169,10 @@ def _log_stream(engine: Any, path: Path, args: argparse.Namespace) -> Any:
 
 def _source(engine: Any, args: argparse.Namespace) -> Any:
     if args.data is not None:
+        try:
+            keys.validate_name(args.source, "instance name")
+        except InvalidError as exc:
+            raise UsageError(f"--data {args.data}: {exc.message}") from None
         data = Path(args.data)
         if not data.is_dir():
             raise UsageError(f"--data {data}: no such directory")
@@ -206,6 +224,11 @@ def run(args: argparse.Namespace) -> tuple[Any, list[dict]]:
             "feedback_window_bytes": limits.feedback_window_bytes,
         }
     stream = _source(engine, args)
+    if not stream.records:
+        raise ExperienceError(
+            f"{stream.source}: no record to evaluate"
+            + (f" ({'; '.join(stream.warnings)})" if stream.warnings else "")
+        )
     seed = args.seed
     try:
         results = engine.evaluate(

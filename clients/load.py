@@ -96,14 +96,31 @@ def _read_jsonl(path: Path) -> list[Recorded]:
     return out
 
 
+class _RepeatedKey(Exception):
+    pass
+
+
+def _no_repeats(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise _RepeatedKey(key)
+            seen.add(key)
+    return out
+
+
 def _json_step(path: Path, number: int, line: str) -> Recorded:
     where = f"line {number}"
     try:
-        obj = json.loads(line)
+        obj = json.loads(line, object_pairs_hook=_no_repeats)
     except json.JSONDecodeError as exc:
         raise ExperienceError(
             f"{path}: {where}: not JSON ({exc.msg} at column {exc.colno})"
         ) from None
+    except _RepeatedKey as exc:  # as the wire refuses it (SPEC 1)
+        raise ExperienceError(f"{path}: {where}: key {exc.args[0]!r} appears twice") from None
     if not isinstance(obj, dict):
         raise ExperienceError(
             f"{path}: {where}: expected a JSON object "
@@ -182,9 +199,16 @@ def _read_npz(path: Path) -> list[Recorded]:
     return out
 
 
-def check_experience(steps: list[Recorded], dims: tuple[int, int, int], path: Any) -> None:
+def check_experience(
+    steps: list[Recorded],
+    dims: tuple[int, int, int],
+    path: Any,
+    *,
+    consequence: str = "nothing was sent",
+) -> None:
     """Check every step against an instance of dimensions ``dims`` (M, N, K) with the
-    service's rules; ExperienceError naming the first bad line or row."""
+    service's rules; ExperienceError naming the first bad line or row (and
+    ``consequence``)."""
     for step in steps:
         try:
             messages.check_step(
@@ -193,8 +217,7 @@ def check_experience(steps: list[Recorded], dims: tuple[int, int, int], path: An
         except InvalidError as exc:
             raise ExperienceError(
                 f"{path}: {step.where}: {exc.message} (instance "
-                f"dimensions M={dims[0]}, N={dims[1]}, K={dims[2]}); "
-                "nothing was sent"
+                f"dimensions M={dims[0]}, N={dims[1]}, K={dims[2]}); {consequence}"
             ) from None
 
 

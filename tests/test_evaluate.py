@@ -271,6 +271,20 @@ def test_bad_input_is_named_with_its_exit_code(live, tmp_path, capsys):
         (["evaluate", "--data", data, "live", "--grid", "learning_rate=2"], 2, "learning_rate"),
         (["evaluate", "--data", data, "live", "--params", "[1]"], 2, "expected a JSON object"),
         (["evaluate", "--data", data, "live", "--grid", "learning_rate"], 2, "KEY=V1,V2"),
+        (
+            ["evaluate", "--data", data, "live"]
+            + ["--grid", "learning_rate=0.1", "--grid", "learning_rate=0.2"],
+            2,
+            "--grid learning_rate: given twice",
+        ),
+        (
+            ["evaluate", "--data", data, "live"]
+            + ["--grid", "learning_rate=" + ",".join(str(i / 1000) for i in range(1, 41))]
+            + ["--grid", "trace_memory=" + ",".join(str(i / 100) for i in range(30))],
+            2,
+            "1200 candidates (--params and the --grid product): at most 1000",
+        ),
+        (["evaluate", "--data", data, "../live"], 2, "instance name: expected a name"),
     ]
     for args, want_code, want in cases:
         code, out, err = fnc(capsys, *args)
@@ -295,6 +309,18 @@ def test_bad_input_is_named_with_its_exit_code(live, tmp_path, capsys):
     log.write_text('{"sensors": [0.5, 1], "actions": [1]}\n{"sensors": [0.5,\n')
     code, _out, err = fnc(capsys, "evaluate", str(log))
     assert code == 1 and "line 2: not JSON" in err, err
+    log.write_text('{"sensors": [0.5, 1], "actions": [1], "actions": [0]}\n')
+    code, _out, err = fnc(capsys, "evaluate", str(log))
+    assert code == 1 and "line 1: key 'actions' appears twice" in err, err
+    log.write_text('{"sensors": [0.5, 1], "actions": [1, 0]}\n{"sensors": [0.5, 2]}\n')
+    code, _out, err = fnc(capsys, "evaluate", str(log))
+    assert code == 1 and "nothing was evaluated" in err, err
+    empty = tmp_path / "empty"
+    shutil.copytree(directory, empty)
+    for seg in empty.glob("journal-*.fncj"):
+        seg.write_bytes(seg.read_bytes()[:3])  # its header cut: no record survives
+    code, _out, err = fnc(capsys, "evaluate", str(empty))
+    assert code == 1 and "no record to evaluate" in err, err
 
 
 def test_a_torn_last_record_is_cut_off_in_the_copy_and_reported(live, tmp_path, capsys):
