@@ -120,7 +120,7 @@ def candidates_from_args(params: list[str], grid: list[str]) -> list[dict]:
         if not isinstance(obj, dict):
             raise UsageError(f"--params {text!r}: expected a JSON object, got {type(obj).__name__}")
         out.append(obj)
-    axes = []
+    axes: list[tuple[str, list[Any]]] = []
     for text in grid:
         key, sep, values = text.partition("=")
         if not sep or not key or not values.strip():
