@@ -29,7 +29,13 @@ import zenoh
 from pydantic import ValidationError
 
 from fnc_service.daemon import export
-from fnc_service.daemon.config import Config, InstanceSpec, SessionOpenError, describe_errors
+from fnc_service.daemon.config import (
+    Config,
+    ConfigError,
+    InstanceSpec,
+    SessionOpenError,
+    describe_errors,
+)
 from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
@@ -145,6 +151,7 @@ class Service:
         from fnc_service.model import cartographer as model  # noqa: F401
 
         self.registry.restore_all()
+        self._fence(bool(front_conf.get_json("connect/endpoints").strip("[] \n")))
         self.registry.ensure_declared()
         self.waiters.start()
         self.queries.start()
@@ -763,9 +770,7 @@ class Service:
             self._reply(
                 query,
                 keys.info(name, self.prefix),
-                self._public(
-                    {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info(writer)}
-                ),
+                self._public(self._info_map(inst, writer)),
             )
         except FncError as exc:
             self._reply_err(query, exc)
@@ -773,6 +778,19 @@ class Service:
             log.exception("info failed")
             self._reply_err(query, exc)
         return False
+
+    def _info_map(self, inst: Any, writer: str | None = None) -> dict:
+        """An instance's ``info`` as the service answers it (SPEC 6): who serves it, the
+        protocol, and the limits a sender sizes its messages by (revision 1.5)."""
+        return {
+            "service": self.id,
+            "protocol": PROTOCOL_REVISION,
+            **inst.info(writer),
+            "limits": {
+                "max_payload_bytes": self.limits.max_payload_bytes,
+                "max_batch_steps": self.limits.max_batch_steps,
+            },
+        }
 
     # ------------------------------------------------------------------ contract
     def _declare_contract(self, front: zenoh.Session, queries: zenoh.Session) -> None:
@@ -800,39 +818,89 @@ class Service:
     @contextlib.contextmanager
     def _claim(self, name: str) -> Iterator[None]:
         """Names are unique across a fabric (SPEC 8.2): held around the creation of
-        ``name``. Alone on the prefix there is nobody to ask. Otherwise: declare the
-        claim token ``<prefix>/@claim/<name>/<id>``, wait ``create_settle_ms`` for it to
-        reach every service (and theirs to reach us), then refuse (ExistsError) if a
-        service serves the name or another claims it too and has the lower id. The claim
-        is withdrawn after the instance's own token is declared, so a later claimant
-        sees one or the other."""
+        ``name``, once this service's own checks passed. Declare the claim token
+        ``<prefix>/@claim/<name>/<id>``; with other services alive, wait
+        ``create_settle_ms`` for it to reach them (and theirs to reach us), then refuse
+        (ExistsError) if a service serves the name, or has already won it (its token
+        ``.../<id>/won``), or claims it too with a lower id. The winner (a lone service at
+        once) declares ``.../<id>/won``: a later claimant, whatever its id, then loses.
+        Both are withdrawn after the instance's own token is declared, so a later
+        claimant sees one or the other."""
         front = self._front
-        if front is None or not self._others:
+        if front is None:
             yield
             return
-        token = front.liveliness().declare_token(keys.claim(name, self.id, self.prefix))
+        claim_key = keys.claim(name, self.id, self.prefix)
+        tokens = [front.liveliness().declare_token(claim_key)]
         try:
-            time.sleep(self.config.service.create_settle_ms / 1000)
-            if _live_keys(front, keys.live_instance(name, self.prefix)):
-                raise ExistsError(
-                    f"instance {name!r} exists on another service of this fabric"
-                    f"{self._host_of(front, name)}; names are unique across services"
-                )
-            rivals = {
-                key.rsplit("/", 1)[-1] for key in _live_keys(front, keys.claims(name, self.prefix))
-            } - {self.id}
-            first = min(rivals | {self.id})
-            if first != self.id:
-                raise ExistsError(
-                    f"instance {name!r} is being created on service {first!r} at the same "
-                    f"time (of two creates of one name, the lower service id wins)"
-                )
+            if self._others:
+                time.sleep(self.config.service.create_settle_ms / 1000)
+                self._check_claims(front, name)
+            tokens.append(front.liveliness().declare_token(f"{claim_key}/won"))
             yield
         finally:
-            try:
-                token.undeclare()
-            except zenoh.ZError as exc:  # closing
-                log.debug("claim on %s not withdrawn: %s", name, exc)
+            for token in tokens:
+                try:
+                    token.undeclare()
+                except zenoh.ZError as exc:  # closing
+                    log.debug("claim on %s not withdrawn: %s", name, exc)
+
+    def _fence(self, joining: bool) -> None:
+        """Before serving anything (SPEC 8.2): refuse to start under a service id already
+        alive on the prefix, and do not serve a restored instance whose name another
+        service serves now (created there while this one was down): it is listed failed,
+        its files kept. ``joining``: connect endpoints are configured, so wait up to
+        FENCE_WAIT_S for the fabric's tokens to arrive."""
+        front = self._front
+        assert front is not None
+        deadline = time.monotonic() + (FENCE_WAIT_S if joining else 0.0)
+        while True:
+            services = {
+                k.rsplit("/", 1)[-1] for k in _live_keys(front, keys.live_services(self.prefix))
+            }
+            if services or time.monotonic() >= deadline:
+                break
+            time.sleep(0.02)
+        if self.id in services:
+            raise ConfigError(
+                f"service id {self.id!r} is already used by a running service on prefix "
+                f"{self.prefix!r}: give each service of a fabric its own id"
+            )
+        if not services:
+            return
+        live = {k.rsplit("/", 1)[-1] for k in _live_keys(front, f"{self.prefix}/@live/instance/*")}
+        for name in sorted(live & set(self.registry.names())):
+            self.registry.fence(
+                name,
+                "another service of the fabric serves this name (it was created there while "
+                "this service was down); not served here, files kept: delete it here, or "
+                "delete or move the other one and restart",
+            )
+
+    def _check_claims(self, front: zenoh.Session, name: str) -> None:
+        """ExistsError if ``name`` is served, won or claimed first elsewhere (SPEC 8.2)."""
+        if _live_keys(front, keys.live_instance(name, self.prefix)):
+            raise ExistsError(
+                f"instance {name!r} exists on another service of this fabric"
+                f"{self._host_of(front, name)}; names are unique across services"
+            )
+        base = keys.claims(name, self.prefix)[: -len("*")]
+        won, rivals = set(), set()
+        for key in _live_keys(front, base + "**"):
+            rest = key[len(base) :].split("/")
+            if rest[0] == self.id:
+                continue
+            (won if rest[1:] == ["won"] else rivals).add(rest[0])
+        if won:
+            raise ExistsError(
+                f"instance {name!r} is being created on service {min(won)!r} (names are "
+                "unique across services)"
+            )
+        if rivals and min(rivals) < self.id:
+            raise ExistsError(
+                f"instance {name!r} is being created on service {min(rivals)!r} at the same "
+                f"time (of two creates of one name, the lower service id wins)"
+            )
 
     def _host_of(self, front: zenoh.Session, name: str) -> str:
         """`` (service X)`` from the name's own info, or "" if it does not say."""
@@ -913,6 +981,7 @@ class Service:
                 "checksum": self._admin_checksum,
                 "move": self._admin_move,
                 "receive": self._admin_receive,
+                "tail": self._admin_tail,
                 "activate": self._admin_activate,
             }.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
@@ -949,7 +1018,7 @@ class Service:
         except ValidationError as exc:
             raise InvalidError(f"create: {describe_errors(exc, 'payload')}") from exc
         inst = self.registry.create(spec)
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _admin_delete(self, obj: dict) -> dict:
         _only(obj, {"name"}, "delete")
@@ -998,7 +1067,7 @@ class Service:
         if "data" not in obj:
             raise InvalidError("import: data: missing (the bytes of an export, msgpack bin)")
         inst = self._create_from_export(name, obj["data"], "import")
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _create_from_export(self, name: str, data: Any, how: str) -> Any:
         """``registry.create`` of instance ``name`` from the bytes of an export file
@@ -1050,10 +1119,11 @@ class Service:
             raise NotFoundError(f"move: to: no service {to!r} is alive on prefix {self.prefix!r}")
         inst = self.registry.get(name)
         started = time.monotonic()
-        inst.freeze(to)
         detached = False
         try:
-            blob, meta = inst.export_state()
+            # The export is sent while the instance still takes messages; what they
+            # journal meanwhile is kept and sent after the freeze (the tail).
+            blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
             data = export.encode(blob, meta, name=name)
             transfer = uuid.uuid4().hex
             parts = [data[i : i + MOVE_PART_BYTES] for i in range(0, len(data), MOVE_PART_BYTES)]
@@ -1070,7 +1140,40 @@ class Service:
                         "data": part,
                     },
                 )
-            sent = time.monotonic()
+            # What came during the transfer follows, still serving, for a few rounds while
+            # it is long; the last (short) round is sent frozen.
+            unsent: list[bytes] = []
+            tail_count = 0
+            for _ in range(MOVE_LIVE_ROUNDS):
+                if inst.moving is not None:  # it froze itself (too much came meanwhile)
+                    break
+                batch = inst.untap(keep=True)
+                if len(batch) < MOVE_LIVE_TAIL:
+                    unsent = batch
+                    break
+                t_round = time.monotonic()
+                self._send_tail(to, transfer, name, batch)
+                tail_count += len(batch)
+                log.info(
+                    "move of %s: %d records sent while serving in %.0f ms",
+                    name,
+                    len(batch),
+                    (time.monotonic() - t_round) * 1e3,
+                )
+            frozen = time.monotonic()
+            inst.freeze(to)  # from here on every message is refused (and resent to `to`)
+            unsent += inst.untap()
+            frozen_seq = inst.last_seq
+            t_tail = time.monotonic()
+            self._send_tail(to, transfer, name, unsent)
+            tail_count += len(unsent)
+            log.info(
+                "move of %s: frozen after %.0f ms; last %d records sent in %.0f ms",
+                name,
+                (t_tail - frozen) * 1e3,
+                len(unsent),
+                (time.monotonic() - t_tail) * 1e3,
+            )
             with self._moves_lock:
                 self._moved[name] = to
             self.registry.detach(name, to)  # not served here from now on
@@ -1097,24 +1200,33 @@ class Service:
                 "instance %s moved to %s; its files here not removed: %s", name, to, exc.message
             )
         log.info(
-            "instance %s moved to %s: %d bytes in %d parts, %.0f ms",
+            "instance %s moved to %s: %d bytes in %d parts and %d tail records, %.0f ms "
+            "(paused %.0f ms)",
             name,
             to,
             len(data),
             len(parts),
+            tail_count,
             (done - started) * 1e3,
+            (done - frozen) * 1e3,
         )
         return {
             "service": self.id,
             "name": name,
             "to": to,
             "seq": meta.get("last_seq"),
+            "frozen_seq": frozen_seq,
             "bytes": len(data),
             "parts": len(parts),
-            "transfer_ms": round((sent - started) * 1e3, 1),
-            "pause_ms": round((done - started) * 1e3, 1),
+            "tail": tail_count,
+            "transfer_ms": round((frozen - started) * 1e3, 1),
+            "pause_ms": round((done - frozen) * 1e3, 1),
             "info": reply,
         }
+
+    def _send_tail(self, to: str, transfer: str, name: str, records: list[bytes]) -> None:
+        for chunk in _chunks(records, MOVE_PART_BYTES, MOVE_TAIL_RECORDS):
+            self._ask(to, "tail", {"transfer": transfer, "name": name, "records": chunk})
 
     def _ask(self, sid: str, op: str, body: dict) -> dict:
         """An admin op on another service of the fabric (its error raised as here)."""
@@ -1196,6 +1308,22 @@ class Service:
             "seq": inst.last_seq,
         }
 
+    def _admin_tail(self, obj: dict) -> dict:
+        """Records the mover journalled after the export it sent (SPEC 8.3), journalled
+        and applied here in order; a record that does not apply drops the arrival."""
+        _only(obj, {"transfer", "name", "records"}, "tail")
+        name = messages.instance_name(obj)
+        records = obj.get("records")
+        if type(records) is not list or not all(isinstance(r, bytes) for r in records):
+            raise FieldTypeError("records", "a list of msgpack bin (journal records)", records)
+        inst = self.registry.arriving(name)
+        try:
+            inst.catch_up(records)
+        except FncError:
+            self.registry.drop_arrival(name)
+            raise
+        return {"service": self.id, "name": name, "seq": inst.last_seq, "records": len(records)}
+
     def _admin_activate(self, obj: dict) -> dict:
         """Serve an instance a move sent here; tell its senders to resend what the old
         host refused meanwhile (a ``storage`` event with ``recovered: true``)."""
@@ -1211,7 +1339,7 @@ class Service:
             "(moved here): resend what was refused",
             recovered=True,
         )
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _expire_moves(self, now: float) -> None:
         """Drop transfers and arrivals whose mover went silent (housekeeping)."""
@@ -1233,7 +1361,7 @@ class Service:
         if new == name:
             raise InvalidError(f"fork: as: {new!r} is the instance forked; give a new name")
         inst = self.registry.fork(name, lambda spec: spec.model_copy(update={"name": new}))
-        return {"service": self.id, "protocol": PROTOCOL_REVISION, **inst.info()}
+        return self._info_map(inst)
 
     def _admin_list(self, obj: dict) -> dict:
         _only(obj, set(), "list")
@@ -1305,10 +1433,21 @@ _EVENT_KIND = {
 #: A moved instance's export travels in parts of this size (SPEC 8.3): below the
 #: default ``limits.max_payload_bytes`` (4 MiB) with room for the request's other fields.
 MOVE_PART_BYTES = 1 << 20
+#: Records journalled during a move's transfer kept for its tail; past this many bytes
+#: the instance freezes early. And the records sent per ``tail`` request.
+MOVE_TAIL_BYTES = 256 << 20
+MOVE_TAIL_RECORDS = 2048
+#: Rounds of the tail sent while still serving, while a round brings this many records
+#: or more (each round is shorter than the one before on a model that keeps up).
+MOVE_LIVE_ROUNDS = 3
+MOVE_LIVE_TAIL = 100
 #: How long a move waits for each answer of the target (and a target for the next part).
 MOVE_TIMEOUT_S = 30.0
 #: Transfers a service receives at once.
 MAX_INCOMING_MOVES = 4
+
+#: At start with connect endpoints: how long to wait for the fabric's tokens (SPEC 8.2).
+FENCE_WAIT_S = 2.0
 
 #: The window of ``steps_per_s`` in the ``list`` reply (seconds).
 STEPS_RATE_WINDOW_S = 10.0
@@ -1316,6 +1455,22 @@ STEPS_RATE_WINDOW_S = 10.0
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
+
+
+def _chunks(records: list[bytes], max_bytes: int, max_count: int) -> Iterator[list[bytes]]:
+    """``records`` in order, in lists of at most ``max_count`` records and ``max_bytes``
+    bytes (a record larger than that goes alone: a record is one message the source
+    took, within its ``max_payload_bytes``)."""
+    chunk: list[bytes] = []
+    size = 0
+    for r in records:
+        if chunk and (size + len(r) > max_bytes or len(chunk) >= max_count):
+            yield chunk
+            chunk, size = [], 0
+        chunk.append(r)
+        size += len(r)
+    if chunk:
+        yield chunk
 
 
 def _live_keys(session: zenoh.Session, key_expr: str) -> list[str]:
