@@ -169,13 +169,17 @@ def test_two_agents_on_one_instance_are_detected_and_one_is_refused(daemon):
         a.flush()
         with AgentClient("two", connect=daemon.endpoint) as b:
             sent_b = [(b.step(*step), step) for step in second]
+            # b's steps are applied before a goes on: its takeover is then certain (two
+            # sessions' puts race: had a's next step arrived first, a would have kept
+            # the instance and b been told, which is right too, but another test).
+            info = b.flush()
             with pytest.raises(ConflictError, match="refused|took over"):
                 for step in first[100:]:
                     sent_a.append((a.step(*step), step))
                     time.sleep(0.001)
                 a.flush(timeout=10)
             assert a.conflict is not None
-            info = b.flush()
+            assert b.flush()["model_steps"] == info["model_steps"]  # nothing of a applied
         assert info["writer"] == b.writer
     finally:
         with pytest.raises(DeliveryError):  # a's last steps were refused: it says so
