@@ -228,7 +228,8 @@ class Planner:
         act = np.flatnonzero(s > 0)
         if not act.size:
             return None
-        w2 = (s[act] / s[act].sum()) ** 2
+        sa = s[act]
+        w2 = (sa / sa.sum()) ** 2
         idle = self.visits[act][:, None] - self.last[act]
         c = self.counts[act] * (self.patience / (self.patience + idle))
         var = (w2[:, None] / (1.0 + c)).sum(axis=0)
@@ -295,7 +296,8 @@ class Planner:
         score = value + scale * self.bonus * np.sqrt(np.log1p(self.decisions) / (count + 0.01))
         if self.sample:
             score = score + scale * self.sample * np.sqrt(d) * self.rng.standard_normal(stop)
-        best = np.flatnonzero(score >= score.max() - 1e-12 * max(1.0, abs(score.max())))
+        top = score.max()
+        best = np.flatnonzero(score >= top - 1e-12 * max(1.0, abs(top)))
         j = int(best[0]) if best.shape[0] == 1 else int(self.rng.choice(best))
         self._undo = None
         if own is not None:
