@@ -26,7 +26,7 @@ from support.wire import step_publisher, wait_until
 from clients import AdminClient, AgentClient, PlannerClient
 from clients.admin_cli import main as fnc_main
 from protocol import codec
-from protocol.errors import ExistsError, FncError, InvalidError, NotFoundError
+from protocol.errors import ExistsError, FncError, InvalidError, NotFoundError, NotReadyError
 from protocol.messages import step_to_wire
 
 SETTLE_MS = 100  # create_settle_ms of these daemons (loopback: tokens travel in ~ms)
@@ -458,3 +458,32 @@ def test_a_restarted_daemon_does_not_serve_a_name_created_elsewhere_meanwhile(tm
         for d in (b, a):
             if d.running:
                 d.stop()
+
+
+def test_a_second_move_of_an_instance_under_way_is_refused_and_the_first_completes(fabric):
+    a = fabric["A"]
+    with AdminClient(connect=a.endpoint, service="B") as on_b:
+        on_b.create("twice", n_features=1200, n_actions=4, params={"storage": "dense"})
+    with AgentClient("twice", connect=a.endpoint) as agent:
+        rng = np.random.default_rng(3)
+        for _ in range(3):  # every transition entry non-zero: an export of some MB
+            agent.step(rng.random(1200), [1.0], [1, 0, 0, 0])
+        agent.flush()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        first = pool.submit(lambda: AdminClient(connect=a.endpoint, timeout=60).move("twice", "C"))
+        wait_until(first.running, what="first move started")
+        time.sleep(0.05)
+        with AdminClient(connect=a.endpoint) as adm:
+            try:
+                adm.move("twice", "A")
+            except NotReadyError as exc:
+                assert "a move to service 'C' is under way" in exc.message
+                second_refused = True
+            except NotFoundError:  # the first was already done: B no longer hosts it
+                second_refused = False
+        moved = first.result(timeout=60)
+    assert moved["to"] == "C"
+    with AdminClient(connect=a.endpoint) as adm:
+        assert [i["service"] for i in adm.list() if i["name"] == "twice"] == ["C"]
+        assert adm.info("twice")["counters"]["steps"] == 3
+    assert second_refused or moved["transfer_ms"] < 300, moved

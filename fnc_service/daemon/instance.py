@@ -56,6 +56,7 @@ from protocol.errors import (
     GapError,
     InvalidError,
     NotFoundError,
+    NotReadyError,
     SnapshotError,
     StorageError,
     ValueRangeError,
@@ -462,6 +463,11 @@ class Instance(Feedback):
         with self.lock:
             if self.deleted:
                 raise NotFoundError(f"instance {self.name!r} was deleted")
+            if self._tap is not None or self.moving is not None:
+                raise NotReadyError(
+                    f"instance {self.name!r}: a move to service "
+                    f"{self._tap_to or self.moving!r} is under way; retry once it is done"
+                )
             self._tap, self._tap_bytes, self._tap_limit, self._tap_to = [], 0, limit, to
             return self.model.to_bytes(), self.meta()
 

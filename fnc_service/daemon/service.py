@@ -16,6 +16,7 @@ raises into Zenoh; nothing here changes a model except through
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import contextlib
 import logging
 import sys
@@ -118,7 +119,11 @@ class Service:
         # transfers being received: id -> {name, source, parts, chunks, bytes, deadline}.
         self._moved: dict[str, str] = {}
         self._incoming: dict[str, dict] = {}
+        self._arrival_from: dict[str, str] = {}  # instances received, not yet served: source
         self._moves_lock = threading.Lock()
+        self._admin_pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=ADMIN_THREADS, thread_name_prefix="fnc-admin"
+        )
         # (monotonic time, total steps applied) about once a second (_sample_steps).
         self._step_samples: collections.deque[tuple[float, int]] = collections.deque()
         # The data directory as it may appear in messages (resolved once: info is polled).
@@ -206,6 +211,9 @@ class Service:
         self._stop.set()
         self.waiters.close()
         self.queries.close()
+        # Admin ops under way (a create, a move) finish before the final snapshots;
+        # those not started yet are dropped (their queriers get no reply).
+        self._admin_pool.shutdown(wait=True, cancel_futures=True)
         self.registry.stop_snapshotter()
         done = self.registry.snapshot_all()
         log.info("final snapshots written count=%d", len(done))
@@ -967,6 +975,22 @@ class Service:
 
     # ------------------------------------------------------------------ admin
     def _on_admin(self, query: zenoh.Query) -> None:
+        """Admin queries run on their own threads: a long one (a move, a create waiting
+        for its claim, a big export) holds up neither the others nor Zenoh's callback."""
+        try:
+            self._admin_pool.submit(self._admin_job, query)
+        except RuntimeError:  # stopping: the pool is shut down
+            self._reply_err(query, UnavailableError("the service is stopping"))
+
+    def _admin_job(self, query: zenoh.Query) -> None:
+        try:
+            self._admin(query)
+        except zenoh.ZError as exc:  # the session closed while it ran
+            log.debug("admin reply not sent: %s", exc)
+        finally:
+            query.drop()
+
+    def _admin(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
         op = key.rsplit("/", 1)[-1]
         try:
@@ -1120,10 +1144,11 @@ class Service:
         inst = self.registry.get(name)
         started = time.monotonic()
         detached = False
+        # The export is sent while the instance still takes messages; what they journal
+        # meanwhile is kept and sent after (the tail). NotReadyError if a move is under
+        # way (before the try: that move's state is not this one's to undo).
+        blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
         try:
-            # The export is sent while the instance still takes messages; what they
-            # journal meanwhile is kept and sent after the freeze (the tail).
-            blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
             data = export.encode(blob, meta, name=name)
             transfer = uuid.uuid4().hex
             parts = [data[i : i + MOVE_PART_BYTES] for i in range(0, len(data), MOVE_PART_BYTES)]
@@ -1261,6 +1286,11 @@ class Service:
         if not isinstance(data, bytes) or not data:
             raise FieldTypeError("data", "msgpack bin (a part of an export)", data)
         cap = self.limits.max_model_bytes
+        if part == 0 and self._arrival_from.get(name) == source:
+            # A retry of a move from the same service (its first attempt failed after
+            # the last part): that arrival is dropped, this one starts afresh.
+            self.registry.drop_arrival(name)
+            self._arrival_from.pop(name, None)
         with self._moves_lock:
             got = self._incoming.get(transfer)
             if got is None:
@@ -1300,6 +1330,7 @@ class Service:
         if not last:
             return {"service": self.id, "transfer": transfer, "part": part}
         inst = self._create_from_export(name, b"".join(got["chunks"]), "move")
+        self._arrival_from[name] = source
         return {
             "service": self.id,
             "transfer": transfer,
@@ -1330,6 +1361,7 @@ class Service:
         _only(obj, {"transfer", "name"}, "activate")
         name = messages.instance_name(obj)
         inst = self.registry.activate(name)
+        self._arrival_from.pop(name, None)
         with self._moves_lock:
             self._moved.pop(name, None)
         self._event(
@@ -1445,6 +1477,9 @@ MOVE_LIVE_TAIL = 100
 MOVE_TIMEOUT_S = 30.0
 #: Transfers a service receives at once.
 MAX_INCOMING_MOVES = 4
+
+#: Threads running admin queries (each op on one; more wait their turn).
+ADMIN_THREADS = 8
 
 #: At start with connect endpoints: how long to wait for the fabric's tokens (SPEC 8.2).
 FENCE_WAIT_S = 2.0
