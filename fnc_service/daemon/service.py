@@ -870,9 +870,20 @@ class Service:
                 break
             time.sleep(0.02)
         if self.id in services:
+            # Perhaps this service's previous process, just gone: its token lasts until
+            # Zenoh's lease ends (10 s for a frozen process). Refuse only if it stays.
+            log.warning("service id %s seen alive on the fabric; waiting for it to go", self.id)
+            deadline = time.monotonic() + DUPLICATE_WAIT_S
+            while self.id in services and time.monotonic() < deadline:
+                time.sleep(0.25)
+                services = {
+                    k.rsplit("/", 1)[-1] for k in _live_keys(front, keys.live_services(self.prefix))
+                }
+        if self.id in services:
             raise ConfigError(
                 f"service id {self.id!r} is already used by a running service on prefix "
-                f"{self.prefix!r}: give each service of a fabric its own id"
+                f"{self.prefix!r} (still alive after {DUPLICATE_WAIT_S:g} s): give each "
+                "service of a fabric its own id"
             )
         if not services:
             return
@@ -1483,6 +1494,9 @@ ADMIN_THREADS = 8
 
 #: At start with connect endpoints: how long to wait for the fabric's tokens (SPEC 8.2).
 FENCE_WAIT_S = 2.0
+#: How long a service id seen alive at start may take to go before the start is refused
+#: (longer than Zenoh's 10 s lease, after which a dead holder's token goes).
+DUPLICATE_WAIT_S = 12.0
 
 #: The window of ``steps_per_s`` in the ``list`` reply (seconds).
 STEPS_RATE_WINDOW_S = 10.0
