@@ -49,6 +49,8 @@ MAX_REPLY_BYTES = 1 << 31
 #: Ops that make a new instance: without ``service=`` and with several services up,
 #: they go where :meth:`AdminClient._place` says (SPEC 8.2).
 PLACED_OPS = ("create", "import")
+#: Passes of :meth:`AdminClient.drain` over the drained service's instances.
+DRAIN_PASSES = 5
 
 
 class AdminClient(ClientBase):
@@ -271,11 +273,21 @@ class AdminClient(ClientBase):
         others = [sid for sid in self.services() if sid != service]
         if not others:
             raise InvalidError(f"drain: {service!r} is the only service: nowhere to move to")
-        moved = []
-        for inst in self.list():
-            if inst.get("service") == service and inst.get("state", "ready") == "ready":
-                moved.append(self.move(inst["name"], self._place(others), timeout=timeout))
-        return moved
+        moved: builtins.list[dict] = []
+        for _ in range(DRAIN_PASSES):  # creates placed on it meanwhile are moved too
+            here = [
+                i["name"]
+                for i in self.list()
+                if i.get("service") == service and i.get("state", "ready") == "ready"
+            ]
+            if not here:
+                return moved
+            for name in here:
+                moved.append(self.move(name, self._place(others), timeout=timeout))
+        raise InvalidError(
+            f"drain: {service!r} still hosts instances after {DRAIN_PASSES} passes "
+            "(creates keep being placed there: name another --service for them)"
+        )
 
     def host_of(self, name: str) -> str:
         """The id of the service hosting instance ``name`` (its ``info``)."""

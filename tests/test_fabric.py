@@ -487,3 +487,59 @@ def test_a_second_move_of_an_instance_under_way_is_refused_and_the_first_complet
         assert [i["service"] for i in adm.list() if i["name"] == "twice"] == ["C"]
         assert adm.info("twice")["counters"]["steps"] == 3
     assert second_refused or moved["transfer_ms"] < 300, moved
+
+
+def _fake_target(session, sid: str, *, answer_activate: bool, serve: bool) -> list:
+    """Service ``sid`` played by the test: its token, and ``receive``/``tail`` answered;
+    ``activate`` left unanswered (a stalled target), and, with ``serve``, the instance's
+    token declared as if it had activated it anyway."""
+    served: list = []
+
+    def ok(query) -> None:
+        body = codec.decode(query.payload.to_bytes())
+        if serve and str(query.key_expr).endswith("/activate") and not served:
+            served.append(session.liveliness().declare_token(f"fnc/@live/instance/{body['name']}"))
+        if answer_activate or not str(query.key_expr).endswith("/activate"):
+            query.reply(query.key_expr, codec.encode({"service": sid, "name": body["name"]}))
+
+    return [
+        session.liveliness().declare_token(f"fnc/@live/service/{sid}"),
+        *(
+            session.declare_queryable(f"fnc/@admin/{sid}/{op}", ok)
+            for op in ("receive", "tail", "activate")
+        ),
+        served,
+    ]
+
+
+@pytest.mark.parametrize("serve", [True, False])
+def test_a_target_that_does_not_answer_its_activation_is_never_doubled(tmp_path, serve):
+    """The activation goes unanswered: if the target's instance token appears it serves
+    the instance (the move is done); if not, the outcome is unknown and the old host does
+    not serve it either (listed failed, files kept): never two hosts at once."""
+    cfg = tmp_path / "fnc.toml"
+    cfg.write_text("[service]\nmove_timeout_ms = 1000\n")
+    a = start_daemon(tmp_path / "a", service_id="A", config_file=cfg)
+    try:
+        with zenoh.open(a.client_config()) as s, AdminClient(connect=a.endpoint) as adm:
+            adm.create("stalled", n_features=2, n_actions=1)
+            handles = _fake_target(s, "T", answer_activate=False, serve=serve)
+            try:
+                wait_until(lambda: "other service on prefix fnc: T" in a.log(), what="A sees T")
+                if serve:
+                    assert adm.move("stalled", "T")["to"] == "T"
+                    assert not [i for i in adm.list() if i["service"] == "A"]
+                else:
+                    with pytest.raises(FncError, match="outcome is unknown"):
+                        adm.move("stalled", "T")
+                    listed = {i["name"]: i for i in adm.list()}
+                    assert listed["stalled"]["state"] == "failed"
+                    assert "did not answer its activation" in listed["stalled"]["error"]
+                    assert (tmp_path / "a" / "stalled" / "MOVING").exists()
+            finally:
+                for h in handles[:-1]:
+                    h.undeclare()
+                for t in handles[-1]:
+                    t.undeclare()
+    finally:
+        a.stop()

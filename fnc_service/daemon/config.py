@@ -109,6 +109,9 @@ class ServiceSection(_Section):
     #: claiming a name before it looks for rival claims (SPEC 8.2). Must exceed the time
     #: a liveliness token takes to reach every service of the fabric.
     create_settle_ms: int = Field(300, ge=0, le=60_000, strict=True)
+    #: How long a move waits for each answer of its target, and a target for the next
+    #: part of a move (SPEC 8.3).
+    move_timeout_ms: int = Field(30_000, ge=100, le=600_000, strict=True)
 
     @field_validator("id")
     @classmethod

@@ -536,10 +536,13 @@ class Registry:
         log.info("instance activated name=%s (moved in) seq=%s", name, inst.last_seq)
         return inst
 
-    def arriving(self, name: str) -> Instance:
-        """The instance received by a move and not served yet (NotFoundError if none)."""
+    def arriving(self, name: str, *, touch: bool = False) -> Instance:
+        """The instance received by a move and not served yet (NotFoundError if none);
+        ``touch``: its mover is still at work, so its ARRIVAL_TIMEOUT_S starts again."""
         with self._lock:
             got = self._arriving.get(name)
+            if got is not None and touch:
+                self._arriving[name] = (got[0], time.monotonic() + ARRIVAL_TIMEOUT_S)
         if got is None:
             raise NotFoundError(
                 f"no instance {name!r} arriving on service {self.config.service.id!r}"
@@ -581,6 +584,16 @@ class Registry:
         with self._lock:
             self._instances[name] = inst
         self._changed(name)
+
+    def fence_leaving(self, name: str, reason: str) -> None:
+        """A move's outcome is unknown: the instance is not served here (listed failed
+        with ``reason``), its files and ``MOVING`` mark kept."""
+        with self._lock:
+            inst = self._leaving.pop(name, None)
+            self._failed[name] = reason
+        if inst is not None and inst.store is not None:
+            inst.store.close()
+        log.error("instance %s not served: %s", name, reason)
 
     def finish_leave(self, name: str) -> None:
         """The move is done (the target serves it): remove the files here."""

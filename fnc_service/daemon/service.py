@@ -121,6 +121,7 @@ class Service:
         self._incoming: dict[str, dict] = {}
         self._arrival_from: dict[str, str] = {}  # instances received, not yet served: source
         self._moves_lock = threading.Lock()
+        self._move_timeout = config.service.move_timeout_ms / 1000
         self._admin_pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=ADMIN_THREADS, thread_name_prefix="fnc-admin"
         )
@@ -886,6 +887,13 @@ class Service:
                 "service of a fabric its own id"
             )
         if not services:
+            if joining:
+                log.warning(
+                    "no other service seen within %g s on the connect endpoints: restored "
+                    "instances are served unchecked (a peer that is down or frozen cannot "
+                    "say whether it serves one of these names; SPEC 8.2)",
+                    FENCE_WAIT_S,
+                )
             return
         live = {k.rsplit("/", 1)[-1] for k in _live_keys(front, f"{self.prefix}/@live/instance/*")}
         for name in sorted(live & set(self.registry.names())):
@@ -1180,13 +1188,15 @@ class Service:
             # it is long; the last (short) round is sent frozen.
             unsent: list[bytes] = []
             tail_count = 0
+            previous = None
             for _ in range(MOVE_LIVE_ROUNDS):
                 if inst.moving is not None:  # it froze itself (too much came meanwhile)
                     break
                 batch = inst.untap(keep=True)
-                if len(batch) < MOVE_LIVE_TAIL:
-                    unsent = batch
+                if len(batch) < MOVE_LIVE_TAIL or (previous is not None and len(batch) >= previous):
+                    unsent = batch  # short, or not shrinking (the target does not keep up)
                     break
+                previous = len(batch)
                 t_round = time.monotonic()
                 self._send_tail(to, transfer, name, batch)
                 tail_count += len(batch)
@@ -1214,7 +1224,14 @@ class Service:
                 self._moved[name] = to
             self.registry.detach(name, to)  # not served here from now on
             detached = True
-            reply = self._ask(to, "activate", {"transfer": transfer, "name": name})
+            try:
+                reply = self._ask(to, "activate", {"transfer": transfer, "name": name})
+            except UnavailableError:
+                # No answer: `to` may have activated it (a stalled target). Serving it
+                # here again could make two hosts serve it: wait for its token instead.
+                reply = self._await_activation(name, to)
+        except _MoveUnknown as exc:
+            raise UnavailableError(f"move: {exc}") from None
         except BaseException:
             with self._moves_lock:
                 self._moved.pop(name, None)
@@ -1260,6 +1277,26 @@ class Service:
             "info": reply,
         }
 
+    def _await_activation(self, name: str, to: str) -> dict:
+        """After an unanswered ``activate``: `to`'s instance token within the move timeout
+        means it serves the instance (the move is done); otherwise the outcome is unknown
+        and the instance stays unserved here, listed failed with its files kept (an
+        operator checks `to` and restarts this service to serve it again: SPEC 8.3)."""
+        front = self._front
+        deadline = time.monotonic() + self._move_timeout
+        while front is not None and time.monotonic() < deadline:
+            if _live_keys(front, keys.live_instance(name, self.prefix)):
+                log.warning("move of %s: %s did not answer activate but serves it", name, to)
+                return {"service": to, "name": name}
+            time.sleep(0.25)
+        reason = (
+            f"moved to service {to!r}, which did not answer its activation: the outcome is "
+            f"unknown, so it is not served here (files kept). If {to!r} does not serve it, "
+            f"remove the file MOVING in its directory and restart this service"
+        )
+        self.registry.fence_leaving(name, reason)
+        raise _MoveUnknown(reason)
+
     def _send_tail(self, to: str, transfer: str, name: str, records: list[bytes]) -> None:
         for chunk in _chunks(records, MOVE_PART_BYTES, MOVE_TAIL_RECORDS):
             self._ask(to, "tail", {"transfer": transfer, "name": name, "records": chunk})
@@ -1270,10 +1307,10 @@ class Service:
         if front is None:
             raise UnavailableError("the service is stopping")
         key = keys.admin(sid, op, self.prefix)
-        replies = list(front.get(key, payload=codec.encode(body), timeout=MOVE_TIMEOUT_S))
+        replies = list(front.get(key, payload=codec.encode(body), timeout=self._move_timeout))
         if not replies:
             raise UnavailableError(
-                f"move: service {sid!r} did not answer {op} within {MOVE_TIMEOUT_S:g} s"
+                f"move: service {sid!r} did not answer {op} within {self._move_timeout:g} s"
             )
         r = replies[0]
         if r.ok is not None:
@@ -1334,7 +1371,7 @@ class Service:
                 )
             got["chunks"].append(data)
             got["bytes"] += len(data)
-            got["deadline"] = time.monotonic() + MOVE_TIMEOUT_S
+            got["deadline"] = time.monotonic() + self._move_timeout
             last = part == parts - 1
             if last:
                 self._incoming.pop(transfer, None)
@@ -1358,7 +1395,7 @@ class Service:
         records = obj.get("records")
         if type(records) is not list or not all(isinstance(r, bytes) for r in records):
             raise FieldTypeError("records", "a list of msgpack bin (journal records)", records)
-        inst = self.registry.arriving(name)
+        inst = self.registry.arriving(name, touch=True)
         try:
             inst.catch_up(records)
         except FncError:
@@ -1392,7 +1429,7 @@ class Service:
                     "move transfer %s of %s: no part for %g s: dropped",
                     transfer,
                     self._incoming[transfer]["name"],
-                    MOVE_TIMEOUT_S,
+                    self._move_timeout,
                 )
                 del self._incoming[transfer]
         self.registry.expire_arrivals(now)
@@ -1484,8 +1521,6 @@ MOVE_TAIL_RECORDS = 2048
 #: or more (each round is shorter than the one before on a model that keeps up).
 MOVE_LIVE_ROUNDS = 3
 MOVE_LIVE_TAIL = 100
-#: How long a move waits for each answer of the target (and a target for the next part).
-MOVE_TIMEOUT_S = 30.0
 #: Transfers a service receives at once.
 MAX_INCOMING_MOVES = 4
 
@@ -1504,6 +1539,10 @@ STEPS_RATE_WINDOW_S = 10.0
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
+
+
+class _MoveUnknown(Exception):
+    """A move's activation went unanswered and its token never came (outcome unknown)."""
 
 
 def _chunks(records: list[bytes], max_bytes: int, max_count: int) -> Iterator[list[bytes]]:
