@@ -145,7 +145,7 @@ def test_a_batch_is_judged_message_by_message_as_if_each_came_alone(tmp_path, st
             counters = info(s, "one")["counters"]
             assert counters["feedback"] == 1  # the reward that waited for step `late`
             assert counters["duplicates"] > 0 and counters["episodes"] > 0
-            assert counters["auto_completed"] >= 0 and counters["steps"] > 500
+            assert counters["steps"] > 500
             # Each refused message of a batch says where it was in its batch.
             assert all(type(e.get("index")) is int for e in ev2.items if e["kind"] != "durable")
             assert not any("index" in e for e in ev1.items)

@@ -684,13 +684,8 @@ class Instance(Feedback):
         assert self.store is not None
         try:
             self.store.append_many(records)
-        except StorageError as exc:
-            self.storage_error = exc.message
-            self._probe_bytes = max(self._probe_bytes, max(len(r[0]) for r in records))
-            raise
-        except OSError as exc:
-            self.storage_error = f"journal write failed: {exc}"
-            raise StorageError(self.storage_error) from exc
+        except (StorageError, OSError) as exc:
+            raise self._journal_failed(exc, max(len(r[0]) for r in records)) from None
         self.storage_error = None
         if self._tap is not None:
             self._tapped([r[0] for r in records])
@@ -928,20 +923,26 @@ class Instance(Feedback):
                 number = self.store.append_packed(record[0], seq=record[1], completes=completes)
             else:
                 number = self.store.append(record, completes=completes)  # type: ignore[arg-type]
-        except StorageError as exc:
-            self.storage_error = exc.message
-            # The probe must need as much room as what failed (a tiny record may fit
-            # in a page the journal already has while the disk is still full).
+        except (StorageError, OSError) as exc:
             size = len(record[0]) if type(record) is tuple else len(msgpack.packb(record))
-            self._probe_bytes = max(self._probe_bytes, size)
-            raise
-        except OSError as exc:
-            self.storage_error = f"journal write failed: {exc}"
-            raise StorageError(self.storage_error) from exc
+            raise self._journal_failed(exc, size) from None
         self.storage_error = None
         if self._tap is not None:
             self._tapped([record[0] if type(record) is tuple else msgpack.packb(record)])
         return number
+
+    def _journal_failed(self, exc: Exception, size: int) -> StorageError:
+        """A journal write failed: set ``storage_error`` and make the probe as big as
+        ``size``, the largest record that failed (a tiny record may fit in a page the
+        journal already has while the disk is still full); the StorageError to raise."""
+        if isinstance(exc, StorageError):
+            self.storage_error = exc.message
+            self._probe_bytes = max(self._probe_bytes, size)
+            return exc
+        self.storage_error = f"journal write failed: {exc}"
+        error = StorageError(self.storage_error)
+        error.__cause__ = exc
+        return error
 
     def probe_storage(self) -> bool:
         """If journal writes failed, try one now (a record that changes nothing, fsynced);

@@ -480,10 +480,11 @@ class Registry:
         return inst
 
     def fence(self, name: str, reason: str) -> None:
-        """Stop serving a restored instance before its token is declared (another service
-        serves the name): listed failed with ``reason``, files kept (SPEC 8.2)."""
+        """Stop serving ``name`` here, listed failed with ``reason``, its files kept: a
+        restored instance another service serves (before its token is declared, SPEC
+        8.2), or one whose move's outcome is unknown (its ``MOVING`` mark kept, 8.3)."""
         with self._lock:
-            inst = self._instances.pop(name, None)
+            inst = self._instances.pop(name, None) or self._leaving.pop(name, None)
             self._failed[name] = reason
         if inst is not None and inst.store is not None:
             inst.store.close()
@@ -584,16 +585,6 @@ class Registry:
         with self._lock:
             self._instances[name] = inst
         self._changed(name)
-
-    def fence_leaving(self, name: str, reason: str) -> None:
-        """A move's outcome is unknown: the instance is not served here (listed failed
-        with ``reason``), its files and ``MOVING`` mark kept."""
-        with self._lock:
-            inst = self._leaving.pop(name, None)
-            self._failed[name] = reason
-        if inst is not None and inst.store is not None:
-            inst.store.close()
-        log.error("instance %s not served: %s", name, reason)
 
     def finish_leave(self, name: str) -> None:
         """The move is done (the target serves it): remove the files here."""

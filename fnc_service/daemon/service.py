@@ -1294,7 +1294,7 @@ class Service:
             f"unknown, so it is not served here (files kept). If {to!r} does not serve it, "
             f"remove the file MOVING in its directory and restart this service"
         )
-        self.registry.fence_leaving(name, reason)
+        self.registry.fence(name, reason)
         raise _MoveUnknown(reason)
 
     def _send_tail(self, to: str, transfer: str, name: str, records: list[bytes]) -> None:
