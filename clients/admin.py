@@ -289,6 +289,53 @@ class AdminClient(ClientBase):
             "(creates keep being placed there: name another --service for them)"
         )
 
+    def follow(self, name: str, by: str | None) -> dict:
+        """Make service ``by`` the follower of instance ``name`` (SPEC 8.4: a copy kept
+        in step, which takes over if the host of ``name`` goes; ``durable_seq`` then
+        counts a step once the follower has it too); ``None``: no follower. Returns the
+        instance's info (its ``follower`` says how the copy is doing)."""
+        self._check_open()
+        name = keys.validate_name(name)
+        request = {"name": name, "by": None if by is None else keys.validate_name(by, "by")}
+        return query_one(
+            self._session,
+            keys.admin(self.host_of(name), "follow", self.prefix),
+            request,
+            timeout=self.timeout,
+        )
+
+    def following(self) -> builtins.list[dict]:
+        """The copies followed on every service: ``{service, name, primary, seq,
+        generation, model_bytes}`` each (SPEC 8.4)."""
+        self._check_open()
+        out: builtins.list[dict] = []
+        for reply in self._any("list", {}, every=True):
+            for copy in reply.get("following") or []:
+                if isinstance(copy, dict):
+                    out.append({"service": reply.get("service"), **copy})
+        return sorted(out, key=lambda d: (str(d.get("name")), str(d.get("service"))))
+
+    def promote(self, name: str, service: str | None = None) -> dict:
+        """Serve the copy of ``name`` that ``service`` follows (default: the one service
+        following it), now: an operator's failover (SPEC 8.4). Refused while another
+        service serves ``name``."""
+        self._check_open()
+        name = keys.validate_name(name)
+        if service is None:
+            hosts = sorted({str(c["service"]) for c in self.following() if c.get("name") == name})
+            if len(hosts) != 1:
+                raise InvalidError(
+                    f"promote: {len(hosts)} services follow {name!r}"
+                    + (f" ({', '.join(hosts)}): name one" if hosts else "")
+                )
+            service = hosts[0]
+        return query_one(
+            self._session,
+            keys.admin(keys.validate_name(service, "service id"), "promote", self.prefix),
+            {"name": name},
+            timeout=self.timeout,
+        )
+
     def host_of(self, name: str) -> str:
         """The id of the service hosting instance ``name`` (its ``info``)."""
         key = keys.info(keys.validate_name(name), self.prefix)

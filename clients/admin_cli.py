@@ -9,6 +9,8 @@
     fnc services                     # the services, their instances, model bytes, steps/s
     fnc move robot1 --to B           # to another service; its agents go on unchanged
     fnc drain A                      # move every instance of A away (before stopping A)
+    fnc follow robot1 --by B         # B keeps a copy that takes over if robot1's host goes
+    fnc promote robot1               # serve the copy now (an operator's failover)
     fnc info robot1
     fnc predict robot1 [--sensors 0,1,0.5,...] [--min-seq 10] [--no-outcomes]
     fnc snapshot [robot1]
@@ -139,6 +141,17 @@ def build_parser() -> argparse.ArgumentParser:
         "drain", help="move every instance of a service to the others (before a planned stop)"
     )
     p.add_argument("service_id", metavar="SERVICE")
+    p = sub.add_parser(
+        "follow",
+        help="keep a copy of an instance on another service, to take over if its host goes",
+    )
+    p.add_argument("name")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--by", metavar="SERVICE", help="the service keeping the copy")
+    who.add_argument("--none", action="store_true", help="no follower any more")
+    p = sub.add_parser("promote", help="serve a followed copy now (an operator's failover)")
+    p.add_argument("name")
+    p.add_argument("--on", metavar="SERVICE", help="the service following it (if several)")
     p = sub.add_parser("info", help="dimensions, parameters, counters of an instance")
     p.add_argument("name")
     p = sub.add_parser("predict", help="predicted reward, uncertainty (and outcomes) per action")
@@ -326,7 +339,13 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
             preset=args.preset,
         )
     if args.command == "list":
-        return admin.list()
+        return admin.list() + [
+            {**c, "state": f"following {c.get('primary')}"} for c in admin.following()
+        ]
+    if args.command == "follow":
+        return admin.follow(args.name, None if args.none else args.by)
+    if args.command == "promote":
+        return admin.promote(args.name, args.on)
     if args.command == "services":
         return admin.services_load()
     if args.command == "move":
@@ -452,6 +471,16 @@ def _pretty(command: str, result: Any) -> str:
             f"{result['name']}: moved from {result['service']} to {result['to']} at seq "
             f"{result['seq']} ({result['bytes']} bytes in {result['parts']} parts; paused "
             f"{result['pause_ms']:.0f} ms)"
+        )
+    if command == "follow":
+        f = result.get("follower")
+        if f is None:
+            return f"{result['name']}: no follower"
+        return f"{result['name']}: followed by {f.get('service')} ({f.get('state', 'syncing')})"
+    if command == "promote":
+        return (
+            f"{result['name']}: served by {result.get('service')} at generation "
+            f"{result.get('generation')} (seq {result.get('seq')})"
         )
     if command == "drain":
         if not result:

@@ -65,6 +65,10 @@ ADMIN_OPS = (
     "receive",
     "tail",
     "activate",
+    "follow",
+    "replicate",
+    "unfollow",
+    "promote",
 )
 _PREFIX_CHUNK = re.compile(r"[A-Za-z0-9_.-]+")
 

@@ -30,7 +30,7 @@ __all__ = [
 #: The major version: a service and a client of different majors cannot talk.
 PROTOCOL_VERSION = 1
 #: The minor version: additions only (fields, event kinds, error codes, messages).
-PROTOCOL_MINOR = 5
+PROTOCOL_MINOR = 6
 #: ``"<major>.<minor>"``, as the service reports it in ``info`` and ``list``.
 PROTOCOL_REVISION = f"{PROTOCOL_VERSION}.{PROTOCOL_MINOR}"
 

@@ -511,6 +511,64 @@ def message_vectors() -> dict[str, dict]:
             literal={"name": "w4", "to": "peer"},
         ),
         _msg(
+            "admin-receive-follow-request",
+            f"{adm}/receive",
+            "from service 'tool', the primary of w5: its export (one part) for a follower's "
+            "copy (SPEC 8.4); the records after it are numbered from 1",
+            "reply admin-receive-reply; a copy of w5 is kept here, not served",
+            None,
+            literal={
+                "transfer": "t2",
+                "name": "w5",
+                "from": "tool",
+                "part": 0,
+                "parts": 1,
+                "data": export_file(),
+                "follow": {"epoch": 0, "first": 1},
+            },
+        ),
+        _msg(
+            "admin-replicate-request",
+            f"{adm}/replicate",
+            "record 1 of w5, journalled by its primary after the export: the observation of step 0",
+            "reply admin-replicate-reply: journalled, applied and fsynced here; next: the "
+            "number of the record expected next",
+            None,
+            literal={
+                "name": "w5",
+                "from": "tool",
+                "transfer": "t2",
+                "first": 1,
+                "records": [codec.encode({"t": "step", "seq": 0, "sensors": [1.0, 0.0]})],
+            },
+        ),
+        _msg(
+            "admin-promote-request",
+            f"{adm}/promote",
+            "serve the copy of w5 now (nobody serves w5)",
+            "reply admin-promote-reply (w5's info, epoch 1); a storage event recovered: true on w5",
+            None,
+            literal={"name": "w5"},
+        ),
+        _msg(
+            "admin-unfollow-request",
+            f"{adm}/unfollow",
+            "the primary 'tool' no longer wants the copy of w6 kept here (received as "
+            "admin-receive-follow-request was, as w6)",
+            "reply admin-unfollow-reply; the copy and its files are gone",
+            None,
+            literal={"name": "w6", "from": "tool"},
+        ),
+        _msg(
+            "admin-follow-request",
+            f"{adm}/follow",
+            "make service 'peer' the follower of w (this tool answers peer's receive and "
+            "replicate); by: nil would end it",
+            "reply admin-follow-reply (w's info: follower.service 'peer')",
+            None,
+            literal={"name": NAME, "by": "peer"},
+        ),
+        _msg(
             "admin-delete-request",
             f"{adm}/delete",
             "delete the instance and its files",
@@ -898,6 +956,8 @@ def capture(session: zenoh.Session, pid: int, data_dir: Path) -> dict[str, dict]
             [*_SNAP, *_DURABLE],
         )
         _capture_move(session, ask)
+        _capture_follower(session, ask, raw)
+        _capture_follow(session, ask)
         ask("admin-delete-request", "admin-delete-reply", "deleted")
     finally:
         for p in pubs.values():
@@ -955,6 +1015,74 @@ def _capture_move(session: zenoh.Session, ask: Callable[..., bytes]) -> None:
             raise AssertionError(f"move: peer received {[(b['name'], b['part']) for b in got]}")
         if _live_instance(session, "w4"):
             raise AssertionError("w4 still served after its move")
+    finally:
+        for q in queryables:
+            q.undeclare()
+        token.undeclare()
+
+
+def _capture_follower(
+    session: zenoh.Session, ask: Callable[..., bytes], raw: dict[str, bytes]
+) -> None:
+    """The daemon as a follower (SPEC 8.4) of instances of a primary 'tool' played here."""
+    ask(
+        "admin-receive-follow-request",
+        "admin-receive-follow-reply",
+        "the copy of w5 exists here, not served",
+    )
+    if _live_instance(session, "w5"):
+        raise AssertionError("a followed copy is served")
+    ask("admin-replicate-request", "admin-replicate-reply", "seq of the copy; next record")
+    ask(
+        "admin-promote-request",
+        "admin-promote-reply",
+        "w5's info, now served at epoch 1",
+        [*_SNAP, *_DURABLE],
+    )
+    # A second copy, w6, to drop (the same export, as w6).
+    body = codec.decode(raw["admin-receive-follow-request"])
+    ok, data = _get(
+        session,
+        f"{PREFIX}/@admin/{SERVICE_ID}/receive",
+        codec.encode({**body, "name": "w6", "transfer": "t3"}),
+    )
+    if not ok:
+        raise AssertionError(f"receive of w6 refused: {codec.decode(data)}")
+    ask("admin-unfollow-request", "admin-unfollow-reply", "dropped: true")
+
+
+def _capture_follow(session: zenoh.Session, ask: Callable[..., bytes]) -> None:
+    """``follow`` of w by a service ``peer`` played here: its token, and queryables for
+    its ``receive`` and ``replicate`` (and ``unfollow``, sent when w is deleted)."""
+    got: list[str] = []
+
+    def on(op: str) -> Callable[[zenoh.Query], None]:
+        def answer(query: zenoh.Query) -> None:
+            body = codec.decode(query.payload.to_bytes())
+            got.append(op)
+            reply = {"service": "peer", "name": body.get("name"), "seq": None, "next": 1}
+            query.reply(query.key_expr, codec.encode(reply))
+
+        return answer
+
+    token = session.liveliness().declare_token(f"{PREFIX}/@live/service/peer")
+    queryables = [
+        session.declare_queryable(f"{PREFIX}/@admin/peer/{op}", on(op))
+        for op in ("receive", "replicate", "unfollow")
+    ]
+    try:
+        ask(
+            "admin-follow-request",
+            "admin-follow-reply",
+            "w's info; follower: the follower's id and how its copy is doing (state "
+            "syncing, then following; acked_seq: the last step it acknowledged)",
+            [*_SNAP, *_DURABLE, "follower.state", "follower.acked_seq"],
+        )
+        deadline = time.monotonic() + 10
+        while "receive" not in got and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if "receive" not in got:
+            raise AssertionError("follow: peer received no sync")
     finally:
         for q in queryables:
             q.undeclare()

@@ -112,6 +112,9 @@ class ServiceSection(_Section):
     #: How long a move waits for each answer of its target, and a target for the next
     #: part of a move (SPEC 8.3).
     move_timeout_ms: int = Field(30_000, ge=100, le=600_000, strict=True)
+    #: A copy followed here is served once its primary's service has been gone this
+    #: long and no service serves it (SPEC 8.4).
+    failover_ms: int = Field(2_000, ge=100, le=600_000, strict=True)
 
     @field_validator("id")
     @classmethod

@@ -130,6 +130,9 @@ def _check_params(spec: InstanceSpec, cls: Any) -> None:
 #: Model size (features x (actions + 2) x reward channels) up to which a predict is
 #: answered on the thread that received it: ~10-30 us, less than a thread hop.
 CHEAP_QUERY_ENTRIES = 4096
+#: Records kept for a follower that has not taken them yet (SPEC 8.4); past this the
+#: follower is sent the whole instance again.
+REPLICA_TAP_BYTES = 64 << 20
 
 _STEP_TAG = msgpack.packb("t") + msgpack.packb("step")
 
@@ -242,6 +245,19 @@ class Instance(Feedback):
         self._tap_to = ""
         self._group: list[tuple[bytes, int | None, bool]] | None = None
         self._deferred: list[tuple[Callable[..., None], tuple]] = []
+        #: Followers (SPEC 8.4): the service holding a copy of this instance (persisted
+        #: in its meta), and the epoch of this copy: raised by every failover, so of
+        #: two copies the newer is known.
+        self.follower: str | None = None
+        self.epoch = 0
+        #: What the replicator reports for ``info.follower`` (acked_seq, state, error).
+        self.replica_state: dict[str, Any] = {}
+        # Records journalled and not yet taken by the replicator (None: not following,
+        # or dropped past REPLICA_TAP_BYTES: the follower is then synced afresh); set
+        # when records come.
+        self._rtap: list[bytes] | None = None
+        self._rtap_bytes = 0
+        self.replica_wake = threading.Event()
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -346,7 +362,17 @@ class Instance(Feedback):
             type(counters.get(k, 0)) is not int or counters.get(k, 0) < 0 for k in _COUNTERS
         ):
             raise SnapshotError(f"meta.counters: expected whole numbers, got {counters!r}")
+        epoch = meta.get("epoch", 0)
+        if type(epoch) is not int or epoch < 0:
+            raise SnapshotError(f"meta.epoch: expected an int >= 0, got {epoch!r}")
+        follower = meta.get("follower")
+        if follower is not None and (
+            type(follower) is not str or not messages.WRITER_PATTERN.fullmatch(follower)
+        ):
+            raise SnapshotError(f"meta.follower: expected a service id or nil, got {follower!r}")
         inst.last_seq, inst.pending = last_seq, pending
+        inst.epoch = epoch if streams else 0
+        inst.follower = follower if streams else None
         for k in _COUNTERS:
             inst.counters[k] = counters.get(k, 0)
         if streams:
@@ -395,6 +421,8 @@ class Instance(Feedback):
             "next_n": self.next_n,
             "feedback_streams": {w: st[0] for w, st in self.feedback_streams.items()},
             "trace_history": self.history.snapshot_state(self.model.trace()),
+            "epoch": self.epoch,
+            "follower": self.follower,
         }
 
     def export_state(self) -> tuple[bytes, dict]:
@@ -472,11 +500,48 @@ class Instance(Feedback):
             return self.model.to_bytes(), self.meta()
 
     def _tapped(self, payloads: list[bytes]) -> None:
-        assert self._tap is not None
-        self._tap.extend(payloads)
-        self._tap_bytes += sum(len(p) for p in payloads)
-        if self._tap_bytes > self._tap_limit and self.moving is None:
-            self._freeze_locked(self._tap_to)
+        """Records just journalled (lock held): kept for a move's tail and for the
+        follower."""
+        if self._tap is not None:
+            self._tap.extend(payloads)
+            self._tap_bytes += sum(len(p) for p in payloads)
+            if self._tap_bytes > self._tap_limit and self.moving is None:
+                self._freeze_locked(self._tap_to)
+        if self._rtap is not None:
+            self._rtap.extend(payloads)
+            self._rtap_bytes += sum(len(p) for p in payloads)
+            if self._rtap_bytes > REPLICA_TAP_BYTES:
+                self._rtap = None  # the follower is too far behind: it is synced afresh
+            self.replica_wake.set()
+
+    # ------------------------------------------------------------------ followers
+    def replica_export(self) -> tuple[bytes, dict, int, int | None]:
+        """The instance at one message boundary for its follower (SPEC 8.4): ``(model
+        bytes, meta, records journalled so far, last_seq)``; from here on every record
+        journalled is kept for :meth:`replica_take`."""
+        with self.lock:
+            if self.deleted:
+                raise NotFoundError(f"instance {self.name!r} was deleted")
+            self._rtap, self._rtap_bytes = [], 0
+            appended = 0 if self.store is None else self.store.records_appended
+            return self.model.to_bytes(), self.meta(), appended, self.last_seq
+
+    def replica_take(self) -> tuple[list[bytes], int, int | None] | None:
+        """The records journalled since the last call (or :meth:`replica_export`), with
+        the number of records journalled and ``last_seq`` once they are applied; None if
+        they were dropped (past REPLICA_TAP_BYTES, or never kept): sync afresh."""
+        with self.lock:
+            self.replica_wake.clear()
+            if self._rtap is None:
+                return None
+            records, self._rtap, self._rtap_bytes = self._rtap, [], 0
+            appended = 0 if self.store is None else self.store.records_appended
+            return records, appended, self.last_seq
+
+    def replica_untap(self) -> None:
+        """Stop keeping records for a follower."""
+        with self.lock:
+            self._rtap, self._rtap_bytes = None, 0
 
     def untap(self, *, keep: bool = False) -> list[bytes]:
         """The records kept since :meth:`export_tapped` or the last call, and stop
@@ -687,7 +752,7 @@ class Instance(Feedback):
         except (StorageError, OSError) as exc:
             raise self._journal_failed(exc, max(len(r[0]) for r in records)) from None
         self.storage_error = None
-        if self._tap is not None:
+        if self._tap is not None or self._rtap is not None:
             self._tapped([r[0] for r in records])
 
     def _refused_invalid(self, msg: messages.Step | dict) -> None:
@@ -927,7 +992,7 @@ class Instance(Feedback):
             size = len(record[0]) if type(record) is tuple else len(msgpack.packb(record))
             raise self._journal_failed(exc, size) from None
         self.storage_error = None
-        if self._tap is not None:
+        if self._tap is not None or self._rtap is not None:
             self._tapped([record[0] if type(record) is tuple else msgpack.packb(record)])
         return number
 
@@ -1081,6 +1146,10 @@ class Instance(Feedback):
                 "writer": self.writer,
                 "next_n": self.next_n,
                 "hole": hole,
+                "epoch": self.epoch,
+                "follower": None
+                if self.follower is None
+                else {"service": self.follower, **self.replica_state},
                 **extra,
             }
 

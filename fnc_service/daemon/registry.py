@@ -38,6 +38,7 @@ from fnc_service.storage.datadir import LOCK_NAME, DataDirError, DataDirLock
 from fnc_service.storage.flusher import Flusher
 from fnc_service.storage.framing import fsync_dir
 from protocol.errors import (
+    ConflictError,
     ExistsError,
     FncError,
     InvalidError,
@@ -122,6 +123,9 @@ class _NameLocks:
 #: until it serves the instance (a restart drops such a directory), ``MOVING`` on the
 #: source from when it stops serving (a restart lists it failed, files kept).
 ARRIVING, MOVING = "ARRIVING", "MOVING"
+#: Mark of a follower's copy (SPEC 8.4): the primary's service id; a restart keeps the
+#: copy, not served, until it is promoted.
+FOLLOWING = "FOLLOWING"
 #: How long a received instance waits for its activation before it is dropped.
 ARRIVAL_TIMEOUT_S = 60.0
 
@@ -135,6 +139,16 @@ def _mark(directory: Path, mark: str, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     fsync_dir(directory)
+
+
+def _read_mark(directory: Path, mark: str) -> str | None:
+    """The text of a mark file (stripped), or None if there is none."""
+    try:
+        return (directory / mark).read_text(encoding="utf-8").strip() or "?"
+    except FileNotFoundError:
+        return None
+    except OSError:
+        return "?"
 
 
 def _unmark(directory: Path, mark: str) -> None:
@@ -164,6 +178,9 @@ class Registry:
         # deadline)), and instances being moved away, no longer served (name -> instance).
         self._arriving: dict[str, tuple[Instance, float]] = {}
         self._leaving: dict[str, Instance] = {}
+        # Followers (SPEC 8.4): copies of instances other services serve, kept in step
+        # with them and not served: name -> (instance, the primary's service id).
+        self._following: dict[str, tuple[Instance, str]] = {}
         self._lock = threading.Lock()  # guards the dicts, not the instances
         self._names = _NameLocks()
         self._dir_lock: DataDirLock | None = None
@@ -254,7 +271,9 @@ class Registry:
         ):
             if got > limit:
                 raise TooLargeError(what, limit, got)
-        count = len(self._instances) + len(self._failed) + len(self._creating)
+        count = (
+            len(self._instances) + len(self._failed) + len(self._creating) + len(self._following)
+        )
         if count >= lim.max_instances:
             raise TooLargeError("instances", lim.max_instances, count + 1)
 
@@ -264,6 +283,11 @@ class Registry:
             raise ExistsError(f"instance {name!r} already exists")
         if name in self._arriving or name in self._leaving:
             raise ExistsError(f"instance {name!r} is being moved (SPEC 8.3); retry once it is done")
+        if name in self._following:
+            raise ExistsError(
+                f"instance {name!r} is followed here for service "
+                f"{self._following[name][1]!r} (SPEC 8.4)"
+            )
         if name in self._failed:
             raise ExistsError(
                 f"instance {name!r} exists but is unavailable "
@@ -280,8 +304,9 @@ class Registry:
         if soft == resource.RLIM_INFINITY or open_now is None:
             return
         with self._lock:
-            stores = [i.store for i in self._instances.values() if i.store is not None]
-            count = len(self._instances) + len(self._creating)
+            held = [*self._instances.values(), *(i for i, _ in self._following.values())]
+            stores = [i.store for i in held if i.store is not None]
+            count = len(held) + len(self._creating)
         others = open_now - sum(st.open_descriptors for st in stores)
         need = others + FDS_PER_INSTANCE * (count + 1) + FD_RESERVE
         if need > soft:
@@ -291,6 +316,7 @@ class Registry:
         """TooLargeError if a new instance of ``size`` bytes would pass its own limit or
         ``limits.max_model_bytes`` (lock held)."""
         used = sum(int(i.model.nbytes) for i in self._instances.values())
+        used += sum(int(i.model.nbytes) for i, _ in self._following.values())
         used += sum(self._creating.values())
         limit = self.config.limits.max_model_bytes
         if used + size > limit:
@@ -340,6 +366,7 @@ class Registry:
         model: Any = None,
         meta: dict | None = None,
         how: str = "create",
+        follow_of: str | None = None,
     ) -> Instance:
         """Create, persist (first snapshot) and register an instance: a fresh model, or
         (``import``, ``fork``) ``model`` with the instance state of ``meta`` (an
@@ -356,10 +383,19 @@ class Registry:
                     f"running after {NAME_WAIT_S:g} s; retry once it has finished"
                 ),
             ):
+                if follow_of is not None:  # a sync replaces this primary's older copy
+                    self._drop_following(spec.name, follow_of)
                 with self._lock:
                     self._check_name_free(spec.name)  # here: before any fabric round trip
-                moving_in = how == "move"  # the name is the mover's: nothing to claim
-                inst = self._create(spec, model, meta, arriving=moving_in)
+                # The name is the mover's (or the primary's): nothing to claim.
+                moving_in = how == "move"
+                inst = self._create(
+                    spec,
+                    model,
+                    meta,
+                    arriving=moving_in or follow_of is not None,
+                    follow_of=follow_of,
+                )
         except FncError as exc:
             log.warning("%s of %s refused: %s", how, spec.name, exc.message)
             raise
@@ -395,10 +431,13 @@ class Registry:
         meta: dict | None = None,
         *,
         arriving: bool = False,
+        follow_of: str | None = None,
     ) -> Instance:
         """The name's lock held. ``arriving``: the target of a move (SPEC 8.3): the
         instance takes over the streams of ``meta`` and is kept, not served, until
-        :meth:`activate` (its directory marked ``ARRIVING`` meanwhile)."""
+        :meth:`activate` (its directory marked ``ARRIVING`` meanwhile); with
+        ``follow_of``, a follower's copy of that service's instance (SPEC 8.4), kept
+        until :meth:`promote` (marked ``FOLLOWING``)."""
         from fnc_service.daemon.instance import build_model
         from fnc_service.model.cartographer import initial_bytes
 
@@ -433,13 +472,19 @@ class Registry:
         claim = self.claim if self.claim is not None and not arriving else None
         try:
             with claim(name) if claim else contextlib.nullcontext():
-                return self._make(spec, probe, meta, arriving=arriving)
+                return self._make(spec, probe, meta, arriving=arriving, follow_of=follow_of)
         finally:
             with self._lock:
                 self._creating.pop(name, None)
 
     def _make(
-        self, spec: InstanceSpec, probe: Any, meta: dict | None, *, arriving: bool
+        self,
+        spec: InstanceSpec,
+        probe: Any,
+        meta: dict | None,
+        *,
+        arriving: bool,
+        follow_of: str | None = None,
     ) -> Instance:
         """The name's lock held, every check passed: write, register and announce it."""
         name = spec.name
@@ -455,8 +500,12 @@ class Registry:
         inst.budget = self._budget
         if meta is not None:  # SnapshotError: nothing written yet
             inst._load_meta(meta, streams=arriving)
+        if follow_of is not None:
+            inst.follower = None  # a copy follows; it has no follower of its own
         try:
-            if arriving:
+            if follow_of is not None:
+                _mark(self.data_dir / name, FOLLOWING, follow_of)
+            elif arriving:
                 _mark(self.data_dir / name, ARRIVING, "the target of a move, not served yet")
             inst.snapshot()
         except BaseException:
@@ -471,7 +520,9 @@ class Registry:
         # (an imported or forked one may have one), unless that step is pending.
         store.recovered_completion(None if inst.pending else inst.last_seq)
         with self._lock:
-            if arriving:
+            if follow_of is not None:
+                self._following[name] = (inst, follow_of)
+            elif arriving:
                 self._arriving[name] = (inst, time.monotonic() + ARRIVAL_TIMEOUT_S)
             else:
                 self._instances[name] = inst
@@ -486,9 +537,85 @@ class Registry:
         with self._lock:
             inst = self._instances.pop(name, None) or self._leaving.pop(name, None)
             self._failed[name] = reason
+        self._changed(name)  # its token goes (at start: none was declared yet)
         if inst is not None and inst.store is not None:
             inst.store.close()
         log.error("instance %s not served: %s", name, reason)
+
+    # ------------------------------------------------------------------ followers
+    def following(self, name: str, primary: str | None = None) -> Instance:
+        """The copy of ``name`` followed here (for ``primary``, if given): NotFoundError
+        if none; ConflictError if this service serves ``name`` itself (it took it over:
+        the sender is a stale primary, SPEC 8.4)."""
+        with self._lock:
+            served = self._instances.get(name)
+            got = self._following.get(name)
+        if served is not None:
+            raise ConflictError(
+                f"instance {name!r} is served by service {self.config.service.id!r} "
+                f"(epoch {served.epoch}) since it took it over: a copy of an older "
+                "epoch must not be served (SPEC 8.4)"
+            )
+        if got is None or (primary is not None and got[1] != primary):
+            raise NotFoundError(
+                f"no copy of instance {name!r} followed on service {self.config.service.id!r}"
+                + ("" if primary is None else f" for service {primary!r}")
+            )
+        return got[0]
+
+    def followings(self) -> list[tuple[str, Instance, str]]:
+        """``(name, copy, primary)`` of every copy followed here."""
+        with self._lock:
+            return [(n, i, p) for n, (i, p) in sorted(self._following.items())]
+
+    def _drop_following(self, name: str, primary: str | None) -> bool:
+        """Forget the copy of ``name`` (if it follows ``primary``, when given); its files
+        go. True if there was one."""
+        with self._lock:
+            got = self._following.get(name)
+            if got is None or (primary is not None and got[1] != primary):
+                return False
+            del self._following[name]
+        inst = got[0]
+        with inst.lock:
+            inst.deleted = True
+        if inst.store is not None:
+            inst.store.delete()
+        log.info("copy of %s followed for %s dropped", name, got[1])
+        return True
+
+    def drop_following(self, name: str, primary: str | None = None) -> bool:
+        """:meth:`_drop_following` under the name's lock."""
+        with self._names.hold(name, lambda: NotReadyError(f"instance {name!r}: busy; retry")):
+            return self._drop_following(name, primary)
+
+    def promote(self, name: str) -> Instance:
+        """Serve the copy of ``name`` followed here (its primary is gone: SPEC 8.4): its
+        generation goes up by one, written in a snapshot before its ``FOLLOWING`` mark
+        goes, then it is served."""
+        with self._names.hold(name, lambda: NotReadyError(f"instance {name!r}: busy; retry")):
+            with self._lock:
+                got = self._following.get(name)
+            if got is None:
+                raise NotFoundError(
+                    f"no copy of instance {name!r} followed on service {self.config.service.id!r}"
+                )
+            inst, primary = got
+            with inst.lock:
+                inst.epoch += 1
+            inst.snapshot()  # StorageError: still a copy, not served
+            _unmark(self.data_dir / name, FOLLOWING)
+            with self._lock:
+                self._following.pop(name, None)
+                self._instances[name] = inst
+            self._changed(name)
+        log.warning(
+            "instance %s promoted: served here at epoch %d (its primary %s is gone)",
+            name,
+            inst.epoch,
+            primary,
+        )
+        return inst
 
     # ------------------------------------------------------------------ moves
     def _moved_away(self, name: str) -> bool:
@@ -712,6 +839,18 @@ class Registry:
             for w in warnings:
                 log.warning("instance %s restore: %s", name, w)
             inst.budget = self._budget
+            primary = _read_mark(self.data_dir / name, FOLLOWING)
+            if primary is not None:
+                inst.follower = None
+                with self._lock:
+                    self._following[name] = (inst, primary)
+                log.info(
+                    "copy restored name=%s seq=%s, followed for service %s (not served)",
+                    name,
+                    inst.last_seq,
+                    primary,
+                )
+                continue
             with self._lock:
                 self._instances[name] = inst
             log.info(
@@ -803,9 +942,10 @@ class Registry:
         return out
 
     def snapshot_all(self) -> list[dict]:
-        """Snapshot every instance; one failure does not stop the others."""
+        """Snapshot every instance (and copy followed); one failure does not stop the
+        others."""
         out = []
-        for inst in self.instances():
+        for inst in self.instances() + [c for _, c, _ in self.followings()]:
             try:
                 record = inst.snapshot()
             except Exception as exc:  # disk full etc.: log it, try the rest
@@ -822,7 +962,7 @@ class Registry:
         tick = max(0.05, tick)
         while not self._stop.wait(tick):
             now = time.monotonic()
-            for inst in self.instances():
+            for inst in self.instances() + [c for _, c, _ in self.followings()]:
                 if inst.deleted or not inst.snapshot_due(
                     every_steps=snap.every_steps, every_seconds=snap.every_seconds, now=now
                 ):
@@ -856,7 +996,7 @@ class Registry:
 
     def close(self) -> None:
         self.stop_snapshotter()
-        for inst in self.instances():
+        for inst in self.instances() + [c for _, c, _ in self.followings()]:
             if inst.store is not None:
                 inst.store.close()
         self.flusher.stop()

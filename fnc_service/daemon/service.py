@@ -41,6 +41,7 @@ from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_mod
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
+from fnc_service.daemon.replicas import Replication
 from fnc_service.daemon.waiters import Parked, Waiters
 from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
 from protocol import codec, keys, messages, validate
@@ -125,6 +126,7 @@ class Service:
         self._admin_pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=ADMIN_THREADS, thread_name_prefix="fnc-admin"
         )
+        self.replication = Replication(self)  # followers, both sides (SPEC 8.4)
         # (monotonic time, total steps applied) about once a second (_sample_steps).
         self._step_samples: collections.deque[tuple[float, int]] = collections.deque()
         # The data directory as it may appear in messages (resolved once: info is polled).
@@ -162,6 +164,7 @@ class Service:
         self.waiters.start()
         self.queries.start()
         self._declare()
+        self.replication.start_all()
         self.registry.start_snapshotter()
         self._durable_thread = threading.Thread(
             target=self._durable_loop, name="fnc-durable", daemon=True
@@ -215,6 +218,7 @@ class Service:
         # Admin ops under way (a create, a move) finish before the final snapshots;
         # those not started yet are dropped (their queriers get no reply).
         self._admin_pool.shutdown(wait=True, cancel_futures=True)
+        self.replication.drain()  # followers get the last records before we go
         self.registry.stop_snapshotter()
         done = self.registry.snapshot_all()
         log.info("final snapshots written count=%d", len(done))
@@ -518,6 +522,7 @@ class Service:
             current = self.registry.instances()
             self._sample_steps(now, current)
             self._expire_moves(now)
+            self.replication.tick(now)
             for table in (seen, troubled):
                 for gone in set(table).difference(current):
                     del table[gone]
@@ -897,6 +902,30 @@ class Service:
             return
         live = {k.rsplit("/", 1)[-1] for k in _live_keys(front, f"{self.prefix}/@live/instance/*")}
         for name in sorted(live & set(self.registry.names())):
+            inst = self.registry.get(name)
+            mine, follower = inst.epoch, inst.follower
+            host, theirs = self._served_elsewhere(front, name)
+            if theirs is not None and mine > theirs:
+                # This copy took over from the one served there (a failover, SPEC 8.4):
+                # that one is stale and steps down when it next reaches its follower.
+                log.warning(
+                    "instance %s: served elsewhere at epoch %d, here %d: served here",
+                    name,
+                    theirs,
+                    mine,
+                )
+                continue
+            if host is not None and host == follower and theirs is not None and theirs > mine:
+                # Its follower took it over while this service was down (SPEC 8.4): this
+                # copy is stale; it is dropped and this service becomes the follower.
+                self.registry.fence(
+                    name,
+                    f"its follower, service {host!r}, took it over (epoch {theirs}) "
+                    "while this service was down: this copy is stale and is replaced by a "
+                    f"copy followed for {host!r}",
+                )
+                self.replication.rejoin(name, host)
+                continue
             self.registry.fence(
                 name,
                 "another service of the fabric serves this name (it was created there while "
@@ -928,6 +957,25 @@ class Service:
                 f"instance {name!r} is being created on service {min(rivals)!r} at the same "
                 f"time (of two creates of one name, the lower service id wins)"
             )
+
+    def _live_instance(self, name: str) -> bool:
+        """Whether some service of the fabric declares instance ``name`` now."""
+        front = self._front
+        return front is not None and bool(_live_keys(front, keys.live_instance(name, self.prefix)))
+
+    def _served_elsewhere(self, front: zenoh.Session, name: str) -> tuple[str | None, int | None]:
+        """``(service, epoch)`` from another service's ``info`` of ``name`` (None
+        for what it does not say: no answer, or an older service)."""
+        try:
+            for reply in front.get(keys.info(name, self.prefix), timeout=1.0):
+                if reply.ok is not None:
+                    got = codec.decode(reply.ok.payload.to_bytes())
+                    if isinstance(got, dict) and got.get("service") != self.id:
+                        sid, g = got.get("service"), got.get("epoch")
+                        return (sid if type(sid) is str else None), (g if type(g) is int else None)
+        except (zenoh.ZError, FncError, AttributeError):
+            pass
+        return None, None
 
     def _host_of(self, front: zenoh.Session, name: str) -> str:
         """`` (service X)`` from the name's own info, or "" if it does not say."""
@@ -1026,6 +1074,10 @@ class Service:
                 "receive": self._admin_receive,
                 "tail": self._admin_tail,
                 "activate": self._admin_activate,
+                "follow": self.replication.follow,
+                "replicate": self.replication.replicate,
+                "unfollow": self.replication.unfollow,
+                "promote": self.replication.promote,
             }.get(op)
             if handler is None or key != keys.admin(self.id, op, self.prefix):
                 raise InvalidError(_admin_refusal(key, op, self.id, self.prefix))
@@ -1070,6 +1122,7 @@ class Service:
             inst = self.registry.get(name)
         except FncError:  # not hosted, or failed at start: the registry says which
             inst = None
+        self.replication.forget(name, tell=True)
         self.registry.delete(name)
         if inst is not None:  # rewards that waited for a step of it will never be applied
             gone = NotFoundError(f"instance {name!r} was deleted while the reward waited")
@@ -1112,10 +1165,12 @@ class Service:
         inst = self._create_from_export(name, obj["data"], "import")
         return self._info_map(inst)
 
-    def _create_from_export(self, name: str, data: Any, how: str) -> Any:
+    def _create_from_export(
+        self, name: str, data: Any, how: str, follow_of: str | None = None
+    ) -> Any:
         """``registry.create`` of instance ``name`` from the bytes of an export file
-        (``how``: ``import``, or ``move``: the streams are taken over and the instance
-        waits for its activation)."""
+        (``how``: ``import``; ``move``: the streams are taken over and the instance
+        waits for its activation; ``follow``: a copy followed for ``follow_of``)."""
         from fnc_service.model.cartographer import Cartographer
 
         blob, meta = export.decode(data)
@@ -1143,7 +1198,9 @@ class Service:
                 raise SnapshotError("model dimensions differ from meta.instance.spec")
             if _plain(model.params) != _plain(build_model(spec).params):
                 raise SnapshotError("model options differ from meta.instance.spec")
-            return self.registry.create(spec, model=model, meta=inst_meta, how=how)
+            return self.registry.create(
+                spec, model=model, meta=inst_meta, how=how, follow_of=follow_of
+            )
         except SnapshotError as exc:
             raise InvalidError(f"{how}: data: {exc.reason}") from exc
 
@@ -1167,6 +1224,8 @@ class Service:
         # meanwhile is kept and sent after (the tail). NotReadyError if a move is under
         # way (before the try: that move's state is not this one's to undo).
         blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
+        # The follower's copy goes with the move: the target syncs it afresh (SPEC 8.4).
+        self.replication.forget(name, tell=True)
         try:
             data = export.encode(blob, meta, name=name)
             transfer = uuid.uuid4().hex
@@ -1238,6 +1297,8 @@ class Service:
             if detached:
                 self.registry.reattach(name)
             inst.thaw()
+            if inst.follower is not None and self.registry.serves(name):
+                self.replication.start(inst)
             self._event(
                 name,
                 "storage",
@@ -1322,9 +1383,18 @@ class Service:
     def _admin_receive(self, obj: dict) -> dict:
         """One part of a moved instance's export (from the service moving it here); the
         last part creates the instance, not served until ``activate``."""
-        _only(obj, {"transfer", "name", "from", "part", "parts", "data"}, "receive")
+        _only(obj, {"transfer", "name", "from", "part", "parts", "data", "follow"}, "receive")
         name = messages.instance_name(obj)
         source = keys.validate_name(obj.get("from"), "from")
+        follow = obj.get("follow")
+        epoch, first_record = 0, 1
+        if follow is not None:  # a follower's sync (SPEC 8.4)
+            if not isinstance(follow, dict):
+                raise FieldTypeError("follow", "a map {epoch, first}", follow)
+            _only(follow, {"epoch", "first"}, "receive: follow")
+            epoch = validate.whole_number(follow.get("epoch"), "follow.epoch", 0)
+            first_record = validate.whole_number(follow.get("first"), "follow.first", 1)
+            self.replication.check_sync(name, source, epoch)
         transfer = obj.get("transfer")
         if type(transfer) is not str or not 1 <= len(transfer) <= 64:
             raise FieldTypeError("transfer", "a transfer id (1 to 64 characters)", transfer)
@@ -1334,7 +1404,7 @@ class Service:
         if not isinstance(data, bytes) or not data:
             raise FieldTypeError("data", "msgpack bin (a part of an export)", data)
         cap = self.limits.max_model_bytes
-        if part == 0 and self._arrival_from.get(name) == source:
+        if follow is None and part == 0 and self._arrival_from.get(name) == source:
             # A retry of a move from the same service (its first attempt failed after
             # the last part): that arrival is dropped, this one starts afresh.
             self.registry.drop_arrival(name)
@@ -1377,8 +1447,15 @@ class Service:
                 self._incoming.pop(transfer, None)
         if not last:
             return {"service": self.id, "transfer": transfer, "part": part}
-        inst = self._create_from_export(name, b"".join(got["chunks"]), "move")
-        self._arrival_from[name] = source
+        if follow is not None:
+            self.replication.check_sync(name, source, epoch)
+            inst = self._create_from_export(
+                name, b"".join(got["chunks"]), "follow", follow_of=source
+            )
+            self.replication.received(name, source, transfer, first_record, inst)
+        else:
+            inst = self._create_from_export(name, b"".join(got["chunks"]), "move")
+            self._arrival_from[name] = source
         return {
             "service": self.id,
             "transfer": transfer,
@@ -1410,6 +1487,10 @@ class Service:
         name = messages.instance_name(obj)
         inst = self.registry.activate(name)
         self._arrival_from.pop(name, None)
+        if inst.follower is not None:
+            if inst.store is not None:
+                inst.store.gate(0, None)  # acknowledged once the follower has it
+            self.replication.start(inst)
         with self._moves_lock:
             self._moved.pop(name, None)
         self._event(
@@ -1483,6 +1564,7 @@ class Service:
             "protocol": PROTOCOL_REVISION,
             "instances": out,
             "counters": dict(self.counters),
+            "following": self.replication.listing(),
             "load": {
                 "instances": len(out),
                 "model_bytes": model_bytes,

@@ -203,6 +203,9 @@ class InstanceStore:
         self._error_gen = 0
         self._opened = False
         self._closed = False
+        # A follower's acknowledgement (SPEC 8.4): (records it holds, the step seq they
+        # reach). While set, nothing counts as durable past it.
+        self._gate: tuple[int, int | None] | None = None
         # (st_dev, st_ino) of the directory when recovery opened it: delete() removes only
         # that directory, never a newer one made under the same name since.
         self._dir_id: tuple[int, int] | None = None
@@ -210,10 +213,48 @@ class InstanceStore:
     # ----------------------------------------------------------------- properties
     @property
     def durable_seq(self) -> int | None:
-        """Highest step seq that is durable on disk (see the module docstring)."""
+        """Highest step seq that is durable on disk (see the module docstring), and
+        acknowledged by the follower while :meth:`gate` holds it back."""
         with self._lock:
-            journal = self._written_seq if self.fsync == "never" else self._synced_seq
-            return _max_seq(journal, self._snapshot_seq)
+            return self._durable_seq_locked()
+
+    def _durable_seq_locked(self) -> int | None:
+        journal = self._written_seq if self.fsync == "never" else self._synced_seq
+        d = _max_seq(journal, self._snapshot_seq)
+        gate = self._gate
+        if gate is None or d is None:
+            return d
+        return None if gate[1] is None else min(d, gate[1])
+
+    @property
+    def records_appended(self) -> int:
+        """Records appended since open (the number the last one got)."""
+        with self._lock:
+            return self._appended
+
+    def gate(self, records: int, seq: int | None) -> None:
+        """A follower holds the first ``records`` records appended since open and the
+        steps up to ``seq`` (SPEC 8.4): from now on nothing counts as durable past that
+        (:attr:`durable_seq`, :attr:`durable_records`, :meth:`durability`). Called again
+        as the follower acknowledges more; never moves back."""
+        with self._lock:
+            old = self._gate
+            if old is not None:
+                records = max(records, old[0])
+                seq = _max_seq(seq, old[1])
+            self._gate = (records, seq)
+
+    def ungate(self) -> None:
+        """No follower any more: durability is this disk's alone again."""
+        with self._lock:
+            self._gate = None
+
+    def gate_current(self) -> None:
+        """Gate at what is durable now (a follower added: nothing acknowledged before
+        is taken back; what comes next waits for the follower)."""
+        with self._lock:
+            if self._gate is None:
+                self._gate = (self._durable_records_locked(), self._durable_seq_locked())
 
     @property
     def durable_records(self) -> int:
@@ -222,9 +263,12 @@ class InstanceStore:
             return self._durable_records_locked()
 
     def _durable_records_locked(self) -> int:
-        if self.fsync == "never":
-            return self._appended
-        return max(self._synced_records, self._snapshot_records)
+        own = (
+            self._appended
+            if self.fsync == "never"
+            else max(self._synced_records, self._snapshot_records)
+        )
+        return own if self._gate is None else min(own, self._gate[0])
 
     def durability(self) -> tuple[int | None, bool]:
         """``(durable_seq, durable_completed)`` (SPEC section 12): is the completion of step
@@ -232,8 +276,7 @@ class InstanceStore:
         (and :meth:`recovered_completion`); False when step ``durable_seq`` was not
         completed, or was completed by a record not yet durable, or is not known to be."""
         with self._lock:
-            journal = self._written_seq if self.fsync == "never" else self._synced_seq
-            d = _max_seq(journal, self._snapshot_seq)
+            d = self._durable_seq_locked()
             if d is None:
                 return None, False
             seq, number = self._completion

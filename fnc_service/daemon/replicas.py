@@ -1,0 +1,523 @@
+"""Followers: a copy of an instance on another service, kept in step as its journal is
+written, that takes over when the primary's service is gone (SPEC 8.4).
+
+Both sides live here, for one :class:`~fnc_service.daemon.service.Service`:
+
+- **primary**: an instance with ``follower`` set has a :class:`_Replicator` thread. It
+  sends the instance's export (admin ``receive`` with ``follow: true``, in parts, while
+  the instance keeps serving), then every record the instance journals (admin
+  ``replicate``, numbered so a retry is applied once). The instance's store is gated
+  (:meth:`~fnc_service.storage.store.InstanceStore.gate`): ``durable_seq`` counts a step
+  only once the follower has it on its disk (fsynced) too. A follower that refuses
+  because it serves the instance itself (it took it over) makes this copy step down:
+  listed failed, files kept, never served again by this process.
+- **follower**: the copies live in the registry (``FOLLOWING`` mark, not served); a
+  ``replicate`` journals, applies and fsyncs the records before it answers. When the
+  primary's service token has been gone for ``[service] failover_ms`` and no service
+  declares the instance, the copy is promoted (its epoch raised by one) and served;
+  a ``storage`` event with ``recovered: true`` asks every sender to resend what was not
+  acknowledged.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from typing import Any
+
+from fnc_service.daemon import export
+from protocol import keys, messages, validate
+from protocol.errors import (
+    ConflictError,
+    FieldTypeError,
+    FncError,
+    InvalidError,
+    NotFoundError,
+)
+
+__all__ = ["Replication", "REPLICATE_PART_BYTES", "REPLICATE_RECORDS"]
+
+log = logging.getLogger("fnc_service.daemon.replicas")
+
+#: A ``replicate`` request carries at most this many record bytes and records.
+REPLICATE_PART_BYTES = 1 << 20
+REPLICATE_RECORDS = 2048
+#: Export parts of a sync (as a move's, SPEC 8.3).
+SYNC_PART_BYTES = 1 << 20
+#: Waits between attempts while the follower does not answer (doubling up to the last).
+BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)
+#: On a clean stop: how long the replicators get to hand their last records over.
+DRAIN_S = 5.0
+#: An idle replicator asks its follower this often (an empty ``replicate``): a copy
+#: whose follower took it over steps down within this long even if nothing is sent.
+HEARTBEAT_S = 1.0
+#: How long a restarted stale primary keeps asking to become its successor's follower.
+REJOIN_S = 30.0
+
+
+class Replication:
+    """Followers of one service (SPEC 8.4): the replicators of the instances it serves
+    that have a follower, and the copies it follows for others."""
+
+    def __init__(self, service: Any) -> None:
+        self.svc = service
+        self.registry = service.registry
+        self._lock = threading.Lock()
+        self._replicators: dict[str, _Replicator] = {}
+        # Follower side: name -> {"transfer", "next"} of the copy's sync (in memory: after
+        # a restart the primary syncs again), and since when each copy's primary is gone.
+        self._copies: dict[str, dict[str, Any]] = {}
+        self._absent: dict[str, float] = {}
+        self._promoting: set[str] = set()
+        self._rejoins: list[tuple[str, str]] = []
+        self.failover_s = service.config.service.failover_ms / 1000
+
+    # ------------------------------------------------------------------ primary side
+    def start_all(self) -> None:
+        """Start the replicators of every served instance with a follower (at start)."""
+        for inst in self.registry.instances():
+            if inst.follower is not None:
+                if inst.store is not None:
+                    inst.store.gate(0, None)  # nothing here is known to be on the follower
+                self.start(inst)
+        self.start_rejoins()
+
+    def start(self, inst: Any) -> None:
+        """Replicate ``inst`` to ``inst.follower`` (a sync first)."""
+        with self._lock:
+            old = self._replicators.pop(inst.name, None)
+            if old is not None:
+                old.stop()
+            inst.replica_state = {"state": "syncing", "acked_seq": None, "error": None}
+            if inst.follower is None or inst.follower == self.svc.id:
+                inst.follower = None  # moved to its own follower: it has none now
+                if inst.store is not None:
+                    inst.store.ungate()
+                return
+            rep = _Replicator(self, inst, inst.follower)
+            self._replicators[inst.name] = rep
+        rep.start()
+
+    def forget(self, name: str, *, tell: bool) -> str | None:
+        """Stop replicating ``name`` (deleted, moved, or its follower changed); ``tell``:
+        ask the follower to drop its copy (best effort). Returns the follower's id."""
+        with self._lock:
+            rep = self._replicators.pop(name, None)
+        if rep is None:
+            return None
+        rep.stop()
+        rep.join(timeout=10)
+        rep.inst.replica_untap()
+        if tell:
+            try:
+                self.svc._ask(rep.to, "unfollow", {"name": name, "from": self.svc.id})
+            except FncError as exc:
+                log.warning("follower %s of %s not told to drop its copy: %s", rep.to, name, exc)
+        return rep.to
+
+    def follow(self, obj: dict) -> dict:
+        """Admin ``follow {name, by}``: make service ``by`` the follower of ``name`` (nil:
+        no follower). The instance's meta keeps it (a restart goes on replicating)."""
+        _only(obj, {"name", "by"}, "follow")
+        name = messages.instance_name(obj)
+        by = obj.get("by")
+        inst = self.registry.get(name)
+        if by is not None:
+            by = keys.validate_name(by, "by")
+            if by == self.svc.id:
+                raise InvalidError(f"follow: by: {by!r} is this service; name another one")
+            if by not in self.svc._others:
+                raise NotFoundError(
+                    f"follow: by: no service {by!r} is alive on prefix {self.svc.prefix!r}"
+                )
+        if inst.follower is not None and inst.follower != by:
+            self.forget(name, tell=True)
+        with inst.lock:
+            inst.follower = by
+            inst.replica_state = (
+                {} if by is None else {"state": "syncing", "acked_seq": None, "error": None}
+            )
+        inst.snapshot()  # the follower is in the meta: a restart keeps it
+        if by is None:
+            if inst.store is not None:
+                inst.store.ungate()
+            log.info("instance %s: no follower", name)
+        else:
+            if inst.store is not None:
+                inst.store.gate_current()
+            self.start(inst)
+            log.info("instance %s: followed by %s", name, by)
+        return self.svc._info_map(inst)
+
+    def step_down(self, inst: Any, reason: str) -> None:
+        """Another service serves this instance at a newer epoch: stop serving it."""
+        with self._lock:
+            self._replicators.pop(inst.name, None)
+        self.registry.fence(inst.name, reason)
+
+    def drain(self) -> None:
+        """On a clean stop (intake already closed): each replicator hands over what it
+        has, for up to DRAIN_S, then stops."""
+        with self._lock:
+            reps = list(self._replicators.values())
+            self._replicators.clear()
+        deadline = time.monotonic() + DRAIN_S
+        for rep in reps:
+            rep.finish(deadline)
+        for rep in reps:
+            rep.join(timeout=max(0.1, deadline - time.monotonic()))
+
+    def rejoin(self, name: str, host: str) -> None:
+        """At start (SPEC 8.4): this service's copy of ``name`` is stale, ``host`` (its
+        follower, which took it over) serves a newer epoch. Once this service is
+        declared, drop the stale copy and ask ``host`` to make this service its
+        follower: the two have swapped roles."""
+        self._rejoins.append((name, host))
+
+    def start_rejoins(self) -> None:
+        """Run the rejoins :meth:`rejoin` queued (after the service token is declared)."""
+        todo, self._rejoins = self._rejoins, []
+        for name, host in todo:
+            threading.Thread(
+                target=self._rejoin, args=(name, host), name=f"fnc-rejoin-{name}", daemon=True
+            ).start()
+
+    def _rejoin(self, name: str, host: str) -> None:
+        try:
+            self.registry.delete(name)  # the stale copy (listed failed) and its files
+        except FncError as exc:
+            log.error("stale copy of %s not removed, not rejoined: %s", name, exc.message)
+            return
+        deadline = time.monotonic() + REJOIN_S
+        while not self.svc._stop.is_set():
+            try:
+                self.svc._ask(host, "follow", {"name": name, "by": self.svc.id})
+                log.info("instance %s: this service follows it again, for %s", name, host)
+                return
+            except FncError as exc:
+                if time.monotonic() > deadline:
+                    log.error(
+                        "instance %s: %s did not make this service its follower: %s",
+                        name,
+                        host,
+                        exc.message,
+                    )
+                    return
+                time.sleep(0.5)  # e.g. not_found: the host has not seen this service yet
+
+    # ------------------------------------------------------------------ follower side
+    def received(self, name: str, source: str, transfer: str, first: int, inst: Any) -> None:
+        """A sync from ``source`` is complete: records from number ``first`` follow."""
+        with self._lock:
+            self._copies[name] = {
+                "transfer": transfer,
+                "next": first,
+                "from": source,
+                "lock": threading.Lock(),
+            }
+            self._absent.pop(name, None)
+
+    def check_sync(self, name: str, source: str, epoch: int) -> None:
+        """Before a sync's parts are taken: ConflictError if this service serves
+        ``name`` or follows a newer epoch of it for another service."""
+        try:
+            copy = self.registry.following(name)
+        except NotFoundError:
+            return
+        primary = self._copies.get(name, {}).get("from")
+        if copy.epoch > epoch and primary != source:
+            raise ConflictError(
+                f"receive: instance {name!r}: this service follows epoch "
+                f"{copy.epoch} of it; epoch {epoch} from {source!r} is older"
+            )
+
+    def replicate(self, obj: dict) -> dict:
+        """Admin ``replicate {name, from, transfer, first, records}``: records the primary
+        journalled, numbered from ``first``; journalled, applied and fsynced here before
+        the reply (records already applied are skipped)."""
+        _only(obj, {"name", "from", "transfer", "first", "records"}, "replicate")
+        name = messages.instance_name(obj)
+        source = keys.validate_name(obj.get("from"), "from")
+        transfer = obj.get("transfer")
+        if type(transfer) is not str or not 1 <= len(transfer) <= 64:
+            raise FieldTypeError("transfer", "a transfer id (1 to 64 characters)", transfer)
+        first = validate.whole_number(obj.get("first"), "first", 1)
+        records = obj.get("records")
+        if type(records) is not list or not all(isinstance(r, bytes) for r in records):
+            raise FieldTypeError("records", "a list of msgpack bin (journal records)", records)
+        copy = self.registry.following(name, source)  # ConflictError: we serve it
+        with self._lock:
+            state = self._copies.get(name)
+        if state is None or state["transfer"] != transfer:
+            raise NotFoundError(
+                f"replicate: instance {name!r}: no copy in sync for transfer {transfer!r} "
+                "here (send the instance again)"
+            )
+        with state["lock"]:  # one replicate of a copy at a time (a retry may overlap)
+            nxt = state["next"]
+            if first > nxt:
+                raise InvalidError(
+                    f"replicate: instance {name!r}: records from {first}, expected {nxt} "
+                    "(some are missing: send the instance again)"
+                )
+            try:
+                copy.catch_up(records[nxt - first :])
+                if copy.store is not None:
+                    copy.store.flush()
+            except FncError:
+                with self._lock:
+                    self._copies.pop(name, None)  # the next replicate asks for a new sync
+                raise
+            state["next"] = max(nxt, first + len(records))
+        return {
+            "service": self.svc.id,
+            "name": name,
+            "seq": copy.last_seq,
+            "next": state["next"],
+        }
+
+    def unfollow(self, obj: dict) -> dict:
+        """Admin ``unfollow {name, from}``: drop the copy of ``name`` followed for
+        ``from`` (its primary no longer wants it, or deleted it)."""
+        _only(obj, {"name", "from"}, "unfollow")
+        name = messages.instance_name(obj)
+        source = keys.validate_name(obj.get("from"), "from")
+        dropped = self.registry.drop_following(name, source)
+        if dropped:
+            with self._lock:
+                self._copies.pop(name, None)
+        return {"service": self.svc.id, "name": name, "dropped": dropped}
+
+    def promote(self, obj: dict) -> dict:
+        """Admin ``promote {name}``: serve the copy followed here now (an operator's
+        failover); refused while a service serves ``name``."""
+        _only(obj, {"name"}, "promote")
+        name = messages.instance_name(obj)
+        return self.svc._info_map(self._promote(name, "by an admin request"))
+
+    def _promote(self, name: str, why: str) -> Any:
+        front = self.svc._front
+        if front is not None and self.svc._live_instance(name):
+            raise ConflictError(
+                f"promote: instance {name!r} is served by another service of the fabric; "
+                "a copy is promoted only when nobody serves it"
+            )
+        inst = self.registry.promote(name)
+        with self._lock:
+            self._copies.pop(name, None)
+            self._absent.pop(name, None)
+        self.svc._event(
+            name,
+            "storage",
+            f"instance {name!r} is served by service {self.svc.id!r} at epoch "
+            f"{inst.epoch} ({why}): resend what was not acknowledged",
+            recovered=True,
+        )
+        return inst
+
+    def tick(self, now: float) -> None:
+        """Housekeeping (the service's loop): promote the copies whose primary has been
+        gone for ``failover_ms``."""
+        others = self.svc._others
+        for name, _copy, primary in self.registry.followings():
+            if primary in others:
+                self._absent.pop(name, None)
+                continue
+            since = self._absent.setdefault(name, now)
+            if now - since < self.failover_s or name in self._promoting:
+                continue
+            self._promoting.add(name)
+            try:
+                self.svc._admin_pool.submit(self._failover, name, primary)
+            except RuntimeError:  # stopping
+                self._promoting.discard(name)
+
+    def _failover(self, name: str, primary: str) -> None:
+        try:
+            if primary in self.svc._others:
+                return  # it came back meanwhile
+            self._promote(name, f"its primary, service {primary!r}, is gone")
+        except FncError as exc:
+            log.warning("failover of %s not done: %s", name, exc.message)
+            self._absent[name] = time.monotonic()  # look again in failover_ms
+        except Exception:
+            log.exception("failover of %s failed", name)
+            self._absent[name] = time.monotonic()
+        finally:
+            self._promoting.discard(name)
+
+    def listing(self) -> list[dict]:
+        """``list.following``: the copies followed here."""
+        return [
+            {
+                "name": name,
+                "primary": primary,
+                "seq": copy.last_seq,
+                "epoch": copy.epoch,
+                "model_bytes": copy.nbytes,
+            }
+            for name, copy, primary in self.registry.followings()
+        ]
+
+
+class _Replicator(threading.Thread):
+    """Sends one instance's state, then its journal records, to its follower."""
+
+    def __init__(self, owner: Replication, inst: Any, to: str) -> None:
+        super().__init__(name=f"fnc-replica-{inst.name}", daemon=True)
+        self.owner = owner
+        self.inst = inst
+        self.to = to
+        self._stopped = threading.Event()
+        self._finish_by: float | None = None
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self.inst.replica_wake.set()
+
+    def finish(self, deadline: float) -> None:
+        """Send what is journalled, then stop (by ``deadline`` at the latest)."""
+        self._finish_by = deadline
+        self.inst.replica_wake.set()
+
+    def _state(self, **kw: Any) -> None:
+        with self.inst.lock:
+            self.inst.replica_state = {**self.inst.replica_state, **kw}
+
+    def run(self) -> None:
+        inst = self.inst
+        synced: tuple[str, int] | None = None  # (transfer, first record) once synced
+        pending: list[bytes] = []  # records taken, not yet acknowledged
+        first = 0
+        gate: tuple[int, int | None] = (0, None)
+        attempt = 0
+        last_sent = time.monotonic()
+        while not self._stopped.is_set() and not inst.deleted:
+            finishing = self._finish_by is not None
+            if finishing and time.monotonic() > self._finish_by:  # type: ignore[operator]
+                return
+            try:
+                if synced is None:
+                    if finishing:
+                        return  # no new sync on the way out
+                    synced = self._sync()
+                    attempt = 0
+                    continue
+                if not pending:
+                    woke = inst.replica_wake.wait(HEARTBEAT_S / 4)
+                    got = inst.replica_take()
+                    if got is None:  # dropped: the follower fell too far behind
+                        synced = None
+                        continue
+                    records, appended, seq = got
+                    if not records:
+                        if finishing:
+                            return
+                        if woke or time.monotonic() - last_sent < HEARTBEAT_S:
+                            continue
+                        synced = (synced[0], appended + 1)  # a heartbeat: nothing to apply
+                        self._send(synced[0], synced[1], [])
+                        last_sent = time.monotonic()
+                        continue
+                    pending, first, gate = records, appended - len(records) + 1, (appended, seq)
+                self._send(synced[0], first, pending)
+                last_sent = time.monotonic()
+                pending = []
+                if inst.store is not None:
+                    inst.store.gate(*gate)
+                self._state(state="following", acked_seq=gate[1], error=None)
+                attempt = 0
+            except ConflictError as exc:
+                reason = (
+                    f"service {self.to!r}, its follower, serves it now ({exc.message}); "
+                    "this copy is stale: not served here, files kept (delete it, or make "
+                    "this service a follower of the one serving it)"
+                )
+                log.error("instance %s steps down: %s", inst.name, exc.message)
+                self.owner.step_down(inst, reason)
+                return
+            except (NotFoundError, InvalidError) as exc:  # the follower lost its copy
+                log.warning("follower %s of %s: %s; syncing again", self.to, inst.name, exc)
+                self._state(state="syncing", error=exc.message)
+                synced, pending = None, []
+                attempt = self._pause(attempt)
+            except FncError as exc:  # unavailable, too large, storage there: retried
+                log.warning("follower %s of %s: %s", self.to, inst.name, exc.message)
+                self._state(error=exc.message)
+                attempt = self._pause(attempt)
+            except Exception as exc:  # noqa: BLE001 - keep trying; the state says why
+                log.exception("replication of %s to %s failed", inst.name, self.to)
+                self._state(error=f"{type(exc).__name__}: {exc}")
+                attempt = self._pause(attempt)
+
+    def _pause(self, attempt: int) -> int:
+        if self._finish_by is not None:
+            self._stopped.set()
+            return attempt
+        self._stopped.wait(BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)])
+        return attempt + 1
+
+    def _sync(self) -> tuple[str, int]:
+        """Send the whole instance (while it serves); afterwards the follower holds it
+        at the export's boundary."""
+        inst, svc = self.inst, self.owner.svc
+        blob, meta, appended, seq = inst.replica_export()
+        data = export.encode(blob, meta, name=inst.name)
+        transfer = uuid.uuid4().hex
+        parts = [data[i : i + SYNC_PART_BYTES] for i in range(0, len(data), SYNC_PART_BYTES)]
+        for i, part in enumerate(parts):
+            svc._ask(
+                self.to,
+                "receive",
+                {
+                    "transfer": transfer,
+                    "name": inst.name,
+                    "from": svc.id,
+                    "part": i,
+                    "parts": len(parts),
+                    "data": part,
+                    "follow": {"epoch": inst.epoch, "first": appended + 1},
+                },
+            )
+        if inst.store is not None:
+            inst.store.gate(appended, seq)
+        self._state(state="following", acked_seq=seq, error=None)
+        log.info(
+            "instance %s synced to its follower %s: %d bytes, seq %s",
+            inst.name,
+            self.to,
+            len(data),
+            seq,
+        )
+        return transfer, appended + 1
+
+    def _send(self, transfer: str, first: int, records: list[bytes]) -> None:
+        svc = self.owner.svc
+        start = 0
+        while start < len(records) or not records:
+            size, end = 0, start
+            while end < len(records) and end - start < REPLICATE_RECORDS:
+                if end > start and size + len(records[end]) > REPLICATE_PART_BYTES:
+                    break
+                size += len(records[end])
+                end += 1
+            svc._ask(
+                self.to,
+                "replicate",
+                {
+                    "name": self.inst.name,
+                    "from": svc.id,
+                    "transfer": transfer,
+                    "first": first + start,
+                    "records": records[start:end],
+                },
+            )
+            if not records:
+                return
+            start = end
+
+
+def _only(obj: dict, allowed: set[str], what: str) -> None:
+    messages.reject_unknown(obj, frozenset(allowed), what)

@@ -1,0 +1,255 @@
+"""Followers (issue 13, SPEC 8.4): a copy of an instance on another daemon, kept in step
+as its journal is written, that takes over when the primary's daemon is gone.
+
+Three real daemons on loopback: A listens (the hub), B and C connect to A. The
+instances live on C with their follower on B; agents and planners connect to A, so
+killing C leaves them connected. Nothing acknowledged (``durable_seq``) may be lost when
+C is killed with SIGKILL, nothing applied twice (a twin instance fed the same steps has
+the same checksum), and a restarted C never serves its stale copy.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from support.daemon import start_daemon
+from support.wire import wait_until
+
+from clients import AdminClient, AgentClient, PlannerClient
+from clients.admin_cli import main as fnc_main
+from protocol.errors import ConflictError, FncError, InvalidError, NotFoundError
+
+FAILOVER_MS = 800
+
+
+@pytest.fixture
+def trio(tmp_path):
+    config = tmp_path / "fnc.toml"
+    config.write_text(
+        f"[service]\ncreate_settle_ms = 100\nfailover_ms = {FAILOVER_MS}\n"
+        "[journal]\nfsync_interval_ms = 20\n"
+    )
+    started = []
+    try:
+        a = start_daemon(tmp_path / "a", service_id="A", config_file=config)
+        started.append(a)
+        for sid in ("B", "C"):
+            started.append(
+                start_daemon(
+                    tmp_path / sid.lower(),
+                    service_id=sid,
+                    config_file=config,
+                    extra_args=["--connect", a.endpoint],
+                )
+            )
+        with AdminClient(connect=a.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["A", "B", "C"], what="three services")
+        for d in started:
+            wait_until(lambda d=d: d.log().count("other service on prefix") >= 2, what="peers")
+        yield {d.service_id: d for d in started}
+    finally:
+        for d in started:
+            if d.running:
+                d.kill()
+
+
+def _steps(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        yield rng.random(4), [float(rng.random())], rng.integers(0, 2, 2)
+
+
+def _host(adm: AdminClient, name: str) -> str | None:
+    try:
+        return adm.host_of(name)
+    except FncError:  # nobody serves it at this moment
+        return None
+
+
+def _feed(agent: AgentClient, steps) -> None:
+    for sensors, reward, actions in steps:
+        agent.step(sensors, reward, actions)
+
+
+def _create(endpoint: str, name: str, on: str) -> None:
+    with AdminClient(connect=endpoint, service=on) as there:
+        there.create(name, n_features=4, n_actions=2)
+
+
+def _followed(adm: AdminClient, endpoint: str, name: str, *, on="C", by="B") -> dict:
+    _create(endpoint, name, on)
+    info = adm.follow(name, by)
+    assert info["follower"]["service"] == by
+    wait_until(
+        lambda: adm.info(name)["follower"].get("state") == "following", what="follower synced"
+    )
+    return info
+
+
+def test_a_follower_takes_over_a_killed_host_with_nothing_acknowledged_lost(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    steps = list(_steps(3000, seed=1))
+    with AdminClient(connect=a.endpoint) as adm:
+        _create(a.endpoint, "twin", "A")
+        _followed(adm, a.endpoint, "robot")
+        with AgentClient("twin", connect=a.endpoint) as twin:
+            _feed(twin, steps)
+            twin.flush(timeout=30)
+        with AgentClient("robot", connect=a.endpoint) as agent:
+            _feed(agent, steps[:1500])
+            agent.flush(timeout=30)  # acknowledged: on C's disk and on B's
+            acked = agent.info()["durable_seq"]
+            assert acked == 1499
+            _feed(agent, steps[1500:2000])  # some of these acknowledged, some not
+            c.kill()
+            t_kill = time.monotonic()
+            wait_until(lambda: _host(adm, "robot") == "B", timeout=15, what="B serves it")
+            took = time.monotonic() - t_kill
+            _feed(agent, steps[2000:])
+            info = agent.flush(timeout=60)
+        assert info["seq"] == 2999 and info["service"] == "B"
+        assert info["epoch"] == 1 and info["follower"] is None
+        assert adm.checksum("robot")["model_sha256"] == adm.checksum("twin")["model_sha256"]
+        assert info["counters"]["steps"] == 3000
+        # The bound SPEC 8.4 documents: failover_ms after the host's token went.
+        assert took < FAILOVER_MS / 1000 + 5
+        assert "promoted" in b.log()
+
+        # C comes back: it must not serve its stale copy; it becomes B's follower.
+        c.restart()
+        wait_until(lambda: "C" in adm.services(), what="C back")
+        wait_until(
+            lambda: [(f["service"], f["primary"]) for f in adm.following()] == [("C", "B")],
+            timeout=20,
+            what="C follows robot for B",
+        )
+        assert [i["service"] for i in adm.list() if i["name"] == "robot"] == ["B"]
+        assert "this copy is stale" in c.log()
+        with PlannerClient("robot", connect=a.endpoint) as planner:
+            assert planner.predict(min_seq=2999).seq == 2999
+
+
+def test_durable_seq_waits_for_the_follower_and_a_stalled_follower_holds_it(trio):
+    a, b = trio["A"], trio["B"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "held")
+        with AgentClient("held", connect=a.endpoint) as agent:
+            _feed(agent, _steps(200, seed=2))
+            info = agent.flush(timeout=30)
+            assert info["durable_seq"] == 199
+            assert info["follower"]["acked_seq"] == 199
+            os.kill(b.proc.pid, signal.SIGSTOP)
+            try:
+                _feed(agent, _steps(50, seed=3))
+                time.sleep(1.0)
+                # On C's disk, not on B's: not acknowledged.
+                got = agent.info()
+                assert got["seq"] == 249 and got["durable_seq"] == 199
+            finally:
+                os.kill(b.proc.pid, signal.SIGCONT)
+            info = agent.flush(timeout=30)
+            assert info["durable_seq"] == 249
+
+
+def test_a_primary_that_resumes_after_its_follower_took_over_steps_down(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "split")
+        with AgentClient("split", connect=a.endpoint) as agent:
+            _feed(agent, _steps(100, seed=4))
+            agent.flush(timeout=30)
+        os.kill(c.proc.pid, signal.SIGSTOP)  # frozen: its token goes after Zenoh's lease
+        try:
+            wait_until(lambda: "promoted" in b.log(), timeout=30, what="B promoted")
+        finally:
+            os.kill(c.proc.pid, signal.SIGCONT)
+        # C resumes believing it is the primary; its next reach to B tells it otherwise.
+        with AgentClient("split", connect=a.endpoint) as agent:
+            _feed(agent, _steps(20, seed=5))
+            wait_until(lambda: "steps down" in c.log(), timeout=20, what="C steps down")
+            info = agent.flush(timeout=30)
+        assert info["service"] == "B" and info["seq"] == 119
+        listing = {(i["name"], i["service"]): i for i in adm.list()}
+        assert listing[("split", "C")]["state"] == "failed"
+        assert "stale" in listing[("split", "C")]["error"]
+
+
+def test_follow_survives_restarts_and_a_restarted_primary_becomes_the_follower(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "kept")
+        with AgentClient("kept", connect=a.endpoint) as agent:
+            _feed(agent, _steps(100, seed=6))
+            agent.flush(timeout=30)
+        b.restart()  # the follower restarts: its copy is kept, the primary syncs again
+        wait_until(lambda: "B" in adm.services(), what="B back")
+        wait_until(
+            lambda: (
+                adm.info("kept")["follower"].get("state") == "following"
+                and "syncing again" in c.log()
+            ),
+            what="synced again",
+        )
+        assert _host(adm, "kept") == "C"
+        # The primary stops (cleanly): its follower takes over; back, it follows.
+        c.restart()
+        wait_until(lambda: _host(adm, "kept") == "B", what="B serves it")
+        wait_until(
+            lambda: [(f["service"], f["primary"]) for f in adm.following()] == [("C", "B")],
+            timeout=20,
+            what="C follows it for B",
+        )
+        info = adm.info("kept")
+        assert info["epoch"] == 1 and info["seq"] == 99
+        wait_until(lambda: adm.info("kept")["follower"].get("state") == "following", what="synced")
+        with AgentClient("kept", connect=a.endpoint) as agent:
+            _feed(agent, _steps(10, seed=7))
+            assert agent.flush(timeout=30)["durable_seq"] == 109
+        info = adm.follow("kept", None)
+        assert info["follower"] is None
+        wait_until(lambda: not adm.following(), what="C's copy dropped")
+
+
+def test_bad_follow_requests_are_refused_and_change_nothing(trio):
+    a = trio["A"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _create(a.endpoint, "lonely", "C")
+        with pytest.raises(NotFoundError, match="no service 'Z'"):
+            adm.follow("lonely", "Z")
+        with pytest.raises(InvalidError, match="is this service"):
+            adm.follow("lonely", "C")
+        with pytest.raises(FncError, match="by"):
+            adm.follow("lonely", "bad/id")
+        assert adm.info("lonely")["follower"] is None
+        with pytest.raises(InvalidError, match="0 services follow"):
+            adm.promote("lonely")
+        # A promote refused while the primary serves it.
+        _followed(adm, a.endpoint, "busy")
+        with pytest.raises(ConflictError, match="served by another service"):
+            adm.promote("busy", "B")
+        assert adm.host_of("busy") == "C"
+
+
+def test_fnc_follow_and_promote_on_the_command_line(trio, capsys):
+    a, c = trio["A"], trio["C"]
+    _create(a.endpoint, "cli", "C")
+    base = ["--connect", a.endpoint]
+    assert fnc_main([*base, "follow", "cli", "--by", "B"]) == 0
+    assert "followed by B" in capsys.readouterr().out
+    with AdminClient(connect=a.endpoint) as adm:
+        wait_until(lambda: adm.info("cli")["follower"].get("state") == "following", what="sync")
+        assert fnc_main([*base, "list"]) == 0
+        out = capsys.readouterr().out
+        assert "following C" in out
+        c.kill()
+        # An operator does not wait for failover_ms... but C's token must be gone first.
+        wait_until(lambda: "C" not in adm.services(), what="C gone")
+        code = fnc_main([*base, "promote", "cli"])
+        out = capsys.readouterr().out
+        if code != 0:  # the automatic failover came first
+            assert "no copy" in out or "served" in out
+        wait_until(lambda: _host(adm, "cli") == "B", what="B serves it")
