@@ -253,3 +253,189 @@ def test_fnc_follow_and_promote_on_the_command_line(trio, capsys):
         if code != 0:  # the automatic failover came first
             assert "no copy" in out or "served" in out
         wait_until(lambda: _host(adm, "cli") == "B", what="B serves it")
+
+
+def test_rewards_are_acknowledged_only_once_the_follower_has_them(trio):
+    a, b = trio["A"], trio["B"]
+    from clients import FeedbackClient
+
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "rated")
+        with AgentClient("rated", connect=a.endpoint) as agent:
+            _feed(agent, _steps(20, seed=8))
+            agent.flush(timeout=30)
+        with FeedbackClient("rated", connect=a.endpoint) as fb:
+            fb.send(1.0)
+            assert fb.confirm(timeout=30) == 1
+            os.kill(b.proc.pid, signal.SIGSTOP)
+            try:
+                fb.send(0.5)
+                fb.send(0.25)
+                time.sleep(1.0)
+                stream = fb.info()["feedback_stream"]
+                assert stream["next"] == 3 and stream["durable"] == 1
+            finally:
+                os.kill(b.proc.pid, signal.SIGCONT)
+            assert fb.confirm(timeout=30) == 3
+            assert fb.info()["feedback_stream"]["durable"] == 3
+
+
+def test_moving_or_deleting_a_followed_instance_takes_its_copy_along(trio):
+    a = trio["A"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "roamer")
+        with AgentClient("roamer", connect=a.endpoint) as agent:
+            _feed(agent, _steps(50, seed=9))
+            agent.flush(timeout=30)
+        adm.move("roamer", "A")
+        # A syncs the follower afresh; B holds one copy, for A.
+        wait_until(
+            lambda: (
+                [(f["service"], f["primary"]) for f in adm.following()] == [("B", "A")]
+                and adm.info("roamer")["follower"].get("state") == "following"
+            ),
+            what="B follows roamer for A",
+        )
+        with AgentClient("roamer", connect=a.endpoint) as agent:
+            _feed(agent, _steps(5, seed=10))
+            assert agent.flush(timeout=30)["durable_seq"] == 54
+        assert [f["seq"] for f in adm.following()] == [54]
+        # Moved to its own follower: no follower any more, no copy left.
+        adm.move("roamer", "B")
+        info = adm.info("roamer")
+        assert info["service"] == "B" and info["follower"] is None
+        assert adm.following() == []
+        _followed(adm, a.endpoint, "doomed")
+        adm.delete("doomed")
+        wait_until(lambda: adm.following() == [], what="the deleted one's copy gone")
+
+
+def test_a_follower_restarted_while_its_primary_is_down_takes_over(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "orphan")
+        steps = list(_steps(300, seed=11))
+        with AgentClient("orphan", connect=a.endpoint) as agent:
+            _feed(agent, steps)
+            agent.flush(timeout=30)
+        b.kill()
+        c.kill()
+        b.restart()  # its copy comes back from its disk; its primary is not there
+        wait_until(lambda: _host(adm, "orphan") == "B", timeout=20, what="B serves it")
+        info = adm.info("orphan")
+        assert info["seq"] == 299 and info["epoch"] == 1
+        assert info["counters"]["steps"] == 300
+
+
+def test_hostile_replica_requests_change_nothing(trio):
+    import zenoh
+    from support.daemon import client_config
+    from support.wire import admin
+
+    a, b = trio["A"], trio["B"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "target")
+        with AgentClient("target", connect=a.endpoint) as agent:
+            _feed(agent, _steps(10, seed=12))
+            agent.flush(timeout=30)
+        before = [dict(f) for f in adm.following()]
+        session = zenoh.open(client_config(a.endpoint))
+        try:
+            record = b"\x82\xa1t\xa4step\xa3seq\x0a"
+            cases = [
+                (
+                    {
+                        "name": "target",
+                        "from": "C",
+                        "transfer": "forged",
+                        "first": 1,
+                        "records": [record],
+                    },
+                    NotFoundError,
+                    "no copy in sync",
+                ),
+                (
+                    {"name": "target", "from": "Z", "transfer": "x", "first": 1, "records": []},
+                    NotFoundError,
+                    "for service 'Z'",
+                ),
+                (
+                    {"name": "target", "from": "C", "transfer": "x", "first": 0, "records": []},
+                    FncError,
+                    "first",
+                ),
+                (
+                    {
+                        "name": "target",
+                        "from": "C",
+                        "transfer": "x",
+                        "first": 1,
+                        "records": ["text"],
+                    },
+                    FncError,
+                    "records",
+                ),
+                (
+                    {
+                        "name": "target",
+                        "from": "C",
+                        "transfer": "x",
+                        "first": 1,
+                        "records": [],
+                        "extra": 1,
+                    },
+                    InvalidError,
+                    "extra",
+                ),
+                (
+                    {"name": "*", "from": "C", "transfer": "x", "first": 1, "records": []},
+                    FncError,
+                    "name",
+                ),
+            ]
+            for body, error, words in cases:
+                with pytest.raises(error, match=words):
+                    admin(session, "B", "replicate", **body)
+            for body in [
+                {"name": "target", "from": "A"},  # not its primary: nothing dropped
+                {"name": "nosuch", "from": "C"},
+            ]:
+                assert admin(session, "B", "unfollow", **body)["dropped"] is False
+            # A sync of a name B itself serves is refused, and a promote of a name B
+            # does not follow.
+            _create(a.endpoint, "own", "B")
+            with pytest.raises(ConflictError):
+                admin(
+                    session,
+                    "B",
+                    "receive",
+                    transfer="t",
+                    name="own",
+                    **{"from": "C"},
+                    part=0,
+                    parts=1,
+                    data=b"x",
+                    follow={"epoch": 0, "first": 1},
+                )
+            with pytest.raises(NotFoundError, match="no copy"):
+                admin(session, "B", "promote", name="nosuch")
+            with pytest.raises(FncError, match="follow"):
+                admin(
+                    session,
+                    "B",
+                    "receive",
+                    transfer="t",
+                    name="fresh",
+                    **{"from": "C"},
+                    part=0,
+                    parts=1,
+                    data=b"x",
+                    follow=[1],
+                )
+        finally:
+            session.close()
+        assert [dict(f) for f in adm.following()] == before
+        assert b.running
+        with AgentClient("target", connect=a.endpoint) as agent:
+            _feed(agent, _steps(5, seed=13))
+            assert agent.flush(timeout=30)["durable_seq"] == 14
