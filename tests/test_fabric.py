@@ -543,3 +543,62 @@ def test_a_target_that_does_not_answer_its_activation_is_never_doubled(tmp_path,
                     t.undeclare()
     finally:
         a.stop()
+
+
+def test_intake_is_routed_to_the_host_only_and_switching_loses_nothing(tmp_path):
+    """Beside other services a daemon subscribes to its own instances' keys only (not
+    every step of the fabric); alone it takes every name again (to answer for unknown
+    ones). An agent streaming across both switches loses nothing and applies nothing
+    twice (its outbox resends what a switch dropped)."""
+    import threading
+
+    a = start_daemon(tmp_path / "a", service_id="A")
+    b = None
+    try:
+        with AdminClient(connect=a.endpoint) as adm:
+            adm.create("solo", n_features=4, n_actions=2)
+            adm.create("twin", n_features=4, n_actions=2)
+        rng = np.random.default_rng(5)
+        steps: list = []
+        stop = threading.Event()
+        done = threading.Event()
+
+        def stream():
+            with AgentClient("solo", connect=a.endpoint) as agent:
+                while not stop.is_set():
+                    step = (rng.random(4), [float(rng.random())], [1, 0])
+                    steps.append(step)
+                    agent.step(*step)
+                    time.sleep(0.001)
+                agent.flush(timeout=60)
+            done.set()
+
+        t = threading.Thread(target=stream)
+        t.start()
+        time.sleep(0.3)
+        b = start_daemon(tmp_path / "b", service_id="B", extra_args=["--connect", a.endpoint])
+        wait_until(lambda: "intake routed" in a.log(), what="A routes its intake")
+        time.sleep(0.3)
+        b.stop()
+        wait_until(lambda: "intake on every name" in a.log(), what="A takes every name")
+        time.sleep(0.3)
+        stop.set()
+        t.join(timeout=90)
+        assert done.is_set() and len(steps) > 500
+        with AgentClient("twin", connect=a.endpoint) as twin:
+            for s, r, act in steps:
+                twin.step(s, r, act)
+            twin.flush(timeout=60)
+        with AdminClient(connect=a.endpoint) as adm:
+            solo, twin_sum = adm.checksum("solo"), adm.checksum("twin")
+            assert solo["seq"] == len(steps) - 1
+            assert solo["model_sha256"] == twin_sum["model_sha256"]
+            assert adm.info("solo")["counters"]["steps"] == len(steps)
+        # Alone again: a name nobody hosts is answered not_found (every name taken).
+        with pytest.raises(NotFoundError):
+            with AdminClient(connect=a.endpoint) as adm:
+                adm.info("ghost")
+    finally:
+        if b is not None and b.running:
+            b.stop()
+        a.stop()

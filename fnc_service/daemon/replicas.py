@@ -55,6 +55,9 @@ DRAIN_S = 5.0
 HEARTBEAT_S = 1.0
 #: How long a restarted stale primary keeps asking to become its successor's follower.
 REJOIN_S = 30.0
+#: A copy whose primary is alive and has sent nothing (not even a heartbeat) for this
+#: long is dropped: the primary no longer has it followed here.
+ORPHAN_S = 60.0
 
 
 class Replication:
@@ -71,6 +74,9 @@ class Replication:
         self._copies: dict[str, dict[str, Any]] = {}
         self._absent: dict[str, float] = {}
         self._promoting: set[str] = set()
+        # When each copy's primary last sent anything (a copy whose live primary sends
+        # nothing for ORPHAN_S no longer follows anything: it was deleted there).
+        self._seen: dict[str, float] = {}
         self._rejoins: list[tuple[str, str]] = []
         self.failover_s = service.config.service.failover_ms / 1000
 
@@ -88,8 +94,10 @@ class Replication:
         """Replicate ``inst`` to ``inst.follower`` (a sync first)."""
         with self._lock:
             old = self._replicators.pop(inst.name, None)
-            if old is not None:
-                old.stop()
+        if old is not None:  # it must not take the new one's records
+            old.stop()
+            old.join(timeout=10)
+        with self._lock:
             inst.replica_state = {"state": "syncing", "acked_seq": None, "error": None}
             if inst.follower is None or inst.follower == self.svc.id:
                 inst.follower = None  # moved to its own follower: it has none now
@@ -222,6 +230,7 @@ class Replication:
     def check_sync(self, name: str, source: str, epoch: int) -> None:
         """Before a sync's parts are taken: ConflictError if this service serves
         ``name`` or follows a newer epoch of it for another service."""
+        self._contact(name)
         try:
             copy = self.registry.following(name)
         except NotFoundError:
@@ -232,6 +241,9 @@ class Replication:
                 f"receive: instance {name!r}: this service follows epoch "
                 f"{copy.epoch} of it; epoch {epoch} from {source!r} is older"
             )
+
+    def _contact(self, name: str) -> None:
+        self._seen[name] = time.monotonic()
 
     def replicate(self, obj: dict) -> dict:
         """Admin ``replicate {name, from, transfer, first, records}``: records the primary
@@ -248,6 +260,7 @@ class Replication:
         if type(records) is not list or not all(isinstance(r, bytes) for r in records):
             raise FieldTypeError("records", "a list of msgpack bin (journal records)", records)
         copy = self.registry.following(name, source)  # ConflictError: we serve it
+        self._contact(name)
         with self._lock:
             state = self._copies.get(name)
         if state is None or state["transfer"] != transfer:
@@ -266,10 +279,12 @@ class Replication:
                 copy.catch_up(records[nxt - first :])
                 if copy.store is not None:
                     copy.store.flush()
-            except FncError:
+            except InvalidError:
                 with self._lock:
                     self._copies.pop(name, None)  # the next replicate asks for a new sync
                 raise
+            # A storage error (this disk full) keeps the copy as it was: none of the
+            # records was applied, and the primary sends them again.
             state["next"] = max(nxt, first + len(records))
         return {
             "service": self.svc.id,
@@ -324,6 +339,21 @@ class Replication:
         for name, _copy, primary in self.registry.followings():
             if primary in others:
                 self._absent.pop(name, None)
+                seen = self._seen.setdefault(name, now)
+                if now - seen > ORPHAN_S and name not in self._promoting:
+                    log.warning(
+                        "copy of %s: its primary %s is alive but sent nothing for %g s "
+                        "(deleted there, or no longer followed here): dropped",
+                        name,
+                        primary,
+                        ORPHAN_S,
+                    )
+                    self._seen.pop(name, None)
+                    self._promoting.add(name)  # one drop at a time
+                    try:
+                        self.svc._admin_pool.submit(self._orphaned, name, primary)
+                    except RuntimeError:
+                        self._promoting.discard(name)
                 continue
             since = self._absent.setdefault(name, now)
             if now - since < self.failover_s or name in self._promoting:
@@ -333,6 +363,16 @@ class Replication:
                 self.svc._admin_pool.submit(self._failover, name, primary)
             except RuntimeError:  # stopping
                 self._promoting.discard(name)
+
+    def _orphaned(self, name: str, primary: str) -> None:
+        try:
+            if self.registry.drop_following(name, primary):
+                with self._lock:
+                    self._copies.pop(name, None)
+        except FncError as exc:
+            log.warning("copy of %s not dropped: %s", name, exc.message)
+        finally:
+            self._promoting.discard(name)
 
     def _failover(self, name: str, primary: str) -> None:
         try:

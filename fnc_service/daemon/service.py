@@ -100,7 +100,12 @@ class Service:
         self.metrics = Metrics(self)
         self._front: zenoh.Session | None = None
         self._decl: list[Any] = []  # queryables + service token
-        self._subs: list[Any] = []  # intake subscribers
+        self._subs: list[Any] = []  # intake subscribers on every name (wildcards)
+        # Routed intake (SPEC 2): when this service does not answer for names it does not
+        # host (other services are up, serve_unknown "auto"), it subscribes to the step
+        # and reward keys of its own instances only, so Zenoh brings it their messages
+        # alone, not the whole fabric's: name -> its subscribers. Guarded by _token_lock.
+        self._routed: dict[str, list[Any]] | None = None
         self._tokens: dict[str, Any] = {}
         self._token_lock = threading.Lock()
         self._intake_open = False
@@ -182,12 +187,7 @@ class Service:
         p = self.prefix
         assert front is not None and intake is not None and queries is not None
         self._intake_open = True
-        self._subs.append(
-            intake.declare_subscriber(keys.instance_wildcard("step", p), self._on_step)
-        )
-        self._subs.append(
-            intake.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward)
-        )
+        self._declare_wildcards()
         self._decl.append(
             queries.declare_queryable(keys.instance_wildcard("predict", p), self._on_predict)
         )
@@ -201,13 +201,67 @@ class Service:
             self._on_change(name, True)
         self._decl.append(front.liveliness().declare_token(keys.live_service(self.id, p)))
 
+    def _declare_wildcards(self) -> None:
+        front, p = self._front, self.prefix
+        assert front is not None
+        self._subs.append(
+            front.declare_subscriber(keys.instance_wildcard("step", p), self._on_step_any)
+        )
+        self._subs.append(
+            front.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward_any)
+        )
+
+    def _declare_routed(self, name: str) -> list[Any]:
+        front = self._front
+        assert front is not None
+        return [
+            front.declare_subscriber(keys.step(name, self.prefix), self._on_step),
+            front.declare_subscriber(keys.reward(name, self.prefix), self._on_reward),
+        ]
+
+    def _route_intake(self) -> None:
+        """Housekeeping: subscribe to every name while this service answers for names it
+        does not host (alone on the prefix, or ``serve_unknown`` true), else to its own
+        instances' keys only. A message that arrives during the switch may be dropped
+        (as on a link fault): its sender's next one is a gap, and it resends."""
+        if self._front is None or not self._intake_open:
+            return
+        routed = not self._answers_unknown()
+        if routed == (self._routed is not None):
+            return
+        with self._token_lock:
+            if routed:
+                # Own names first (the wildcard's callback ignores them from now on),
+                # then the wildcard goes.
+                self._routed = {}
+                for name in self.registry.names():
+                    self._routed[name] = self._declare_routed(name)
+                old, self._subs = self._subs, []
+                for sub in old:
+                    _undeclare(sub)
+            else:
+                self._declare_wildcards()
+                old_routed, self._routed = self._routed or {}, None
+                for subs in old_routed.values():
+                    for sub in subs:
+                        _undeclare(sub)
+        log.info(
+            "intake %s",
+            "routed: this service's instances only" if routed else "on every name",
+        )
+
     def stop(self) -> None:
         """Stop intake, answer parked queries, snapshot every instance, close."""
         log.info("fnc-service stopping id=%s", self.id)
         self._intake_open = False
-        for sub in self._subs:
-            _undeclare(sub)
-        self._subs.clear()
+        with self._token_lock:
+            for sub in self._subs:
+                _undeclare(sub)
+            self._subs.clear()
+            for subs in (self._routed or {}).values():
+                for sub in subs:
+                    _undeclare(sub)
+            self._routed = None
         # Steps already inside a callback finish before the final snapshot.
         for lock in self._intake_locks.values():
             if lock.acquire(timeout=10):
@@ -280,6 +334,13 @@ class Service:
             return
         with self._token_lock:
             present = self.registry.serves(name)
+            routed = self._routed
+            if routed is not None and self._intake_open and present != (name in routed):
+                if present:  # its messages come to it before its token says it is here
+                    routed[name] = self._declare_routed(name)
+                else:
+                    for sub in routed.pop(name):
+                        _undeclare(sub)
             if present == (name in self._tokens):
                 return
             if present:
@@ -375,6 +436,24 @@ class Service:
             if self._intake_open:
                 self._step(sample)
 
+    def _on_step_any(self, sample: zenoh.Sample) -> None:
+        routed = self._routed
+        if routed is not None and self._routed_key(sample, "step", routed):
+            return  # switching to routed intake: its own subscriber has it
+        self._on_step(sample)
+
+    def _routed_key(self, sample: zenoh.Sample, topic: str, routed: dict) -> bool:
+        """Whether a message the wildcard brought is for a name with its own subscriber
+        (only while the wildcard is being withdrawn)."""
+        key = str(sample.key_expr)
+        name = self._names[topic].get(key)
+        if name is None:
+            try:
+                name = keys.parse_instance_key(key, topic, self.prefix)
+            except InvalidError:
+                return False
+        return name in routed
+
     def _step(self, sample: zenoh.Sample) -> None:
         try:
             got = self._intake_instance(sample, "step")
@@ -465,6 +544,12 @@ class Service:
             if self._intake_open:
                 self._reward(sample)
 
+    def _on_reward_any(self, sample: zenoh.Sample) -> None:
+        routed = self._routed
+        if routed is not None and self._routed_key(sample, "reward", routed):
+            return
+        self._on_reward(sample)
+
     def _reward(self, sample: zenoh.Sample) -> None:
         try:
             got = self._intake_instance(sample, "reward")
@@ -523,6 +608,7 @@ class Service:
             self._sample_steps(now, current)
             self._expire_moves(now)
             self.replication.tick(now)
+            self._route_intake()
             for table in (seen, troubled):
                 for gone in set(table).difference(current):
                     del table[gone]
