@@ -439,3 +439,36 @@ def test_hostile_replica_requests_change_nothing(trio):
         with AgentClient("target", connect=a.endpoint) as agent:
             _feed(agent, _steps(5, seed=13))
             assert agent.flush(timeout=30)["durable_seq"] == 14
+
+
+def test_a_copy_its_live_primary_no_longer_sends_is_dropped(tmp_path):
+    # failover_ms 200: a copy silent for 25 periods (5 s) while its primary is up goes.
+    config = tmp_path / "fnc.toml"
+    config.write_text("[service]\ncreate_settle_ms = 50\nfailover_ms = 200\n")
+    p = start_daemon(tmp_path / "p", service_id="P", config_file=config)
+    f = None
+    try:
+        f = start_daemon(
+            tmp_path / "f", service_id="F", config_file=config, extra_args=["--connect", p.endpoint]
+        )
+        with (
+            AdminClient(connect=p.endpoint, service="P") as adm,
+            AdminClient(connect=p.endpoint) as every,
+        ):
+            wait_until(lambda: adm.services() == ["F", "P"], what="two services")
+            wait_until(lambda: "other service" in p.log(), what="P sees F")
+            adm.create("gone", n_features=4, n_actions=2)
+            adm.follow("gone", "F")
+            wait_until(lambda: every.following() != [], what="F's copy")
+            f.kill()  # F misses the unfollow of the delete
+            adm.delete("gone")
+            f.restart()  # its copy comes back from its disk; P is alive and sends nothing
+            wait_until(lambda: "F" in adm.services(), what="F back")
+            assert [c["name"] for c in every.following()] == ["gone"]
+            wait_until(lambda: every.following() == [], timeout=20, what="the orphan dropped")
+            assert "sent nothing" in f.log()
+            assert "promoted" not in f.log()
+    finally:
+        if f is not None:
+            f.kill()
+        p.kill()

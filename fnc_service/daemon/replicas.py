@@ -56,8 +56,15 @@ HEARTBEAT_S = 1.0
 #: How long a restarted stale primary keeps asking to become its successor's follower.
 REJOIN_S = 30.0
 #: A copy whose primary is alive and has sent nothing (not even a heartbeat) for this
-#: long is dropped: the primary no longer has it followed here.
-ORPHAN_S = 60.0
+#: many failover periods (and at least ORPHAN_MIN_S) is dropped: the primary no longer
+#: has it followed here (it was deleted there while this service was unreachable).
+ORPHAN_PERIODS = 25
+#: How long stopping a replicator waits for it (it may be waiting for its follower:
+#: then it ends when that answer or its timeout comes, and touches nothing after).
+STOP_WAIT_S = 1.0
+#: How long an ``unfollow`` waits for the follower.
+UNFOLLOW_S = 5.0
+ORPHAN_MIN_S = 5.0
 
 
 class Replication:
@@ -75,10 +82,12 @@ class Replication:
         self._absent: dict[str, float] = {}
         self._promoting: set[str] = set()
         # When each copy's primary last sent anything (a copy whose live primary sends
-        # nothing for ORPHAN_S no longer follows anything: it was deleted there).
+        # nothing for orphan_s no longer follows anything: it was deleted there).
         self._seen: dict[str, float] = {}
+        self._last_tick = time.monotonic()
         self._rejoins: list[tuple[str, str]] = []
         self.failover_s = service.config.service.failover_ms / 1000
+        self.orphan_s = max(ORPHAN_MIN_S, ORPHAN_PERIODS * self.failover_s)
 
     # ------------------------------------------------------------------ primary side
     def start_all(self) -> None:
@@ -94,9 +103,9 @@ class Replication:
         """Replicate ``inst`` to ``inst.follower`` (a sync first)."""
         with self._lock:
             old = self._replicators.pop(inst.name, None)
-        if old is not None:  # it must not take the new one's records
+        if old is not None:  # it must not take the new one's records (it checks)
             old.stop()
-            old.join(timeout=10)
+            old.join(timeout=STOP_WAIT_S)
         with self._lock:
             inst.replica_state = {"state": "syncing", "acked_seq": None, "error": None}
             if inst.follower is None or inst.follower == self.svc.id:
@@ -108,22 +117,28 @@ class Replication:
             self._replicators[inst.name] = rep
         rep.start()
 
-    def forget(self, name: str, *, tell: bool) -> str | None:
+    def forget(self, name: str, *, tell: bool, wait: bool = False) -> str | None:
         """Stop replicating ``name`` (deleted, moved, or its follower changed); ``tell``:
-        ask the follower to drop its copy (best effort). Returns the follower's id."""
+        ask the follower to drop its copy (best effort; ``wait``: for up to UNFOLLOW_S,
+        else on a thread). Returns the follower's id."""
         with self._lock:
             rep = self._replicators.pop(name, None)
         if rep is None:
             return None
-        rep.stop()
-        rep.join(timeout=10)
+        rep.stop()  # it may be waiting for its follower: it ends when that returns
+        rep.join(timeout=STOP_WAIT_S)
         rep.inst.replica_untap()
-        if tell:
-            try:
-                self.svc._ask(rep.to, "unfollow", {"name": name, "from": self.svc.id})
-            except FncError as exc:
-                log.warning("follower %s of %s not told to drop its copy: %s", rep.to, name, exc)
+        if tell and wait:
+            self._tell_unfollow(rep.to, name)
+        elif tell:  # on a thread: a follower that does not answer holds up nothing
+            threading.Thread(target=self._tell_unfollow, args=(rep.to, name), daemon=True).start()
         return rep.to
+
+    def _tell_unfollow(self, to: str, name: str) -> None:
+        try:
+            self.svc._ask(to, "unfollow", {"name": name, "from": self.svc.id}, UNFOLLOW_S)
+        except FncError as exc:  # it drops the copy itself later (orphan_s)
+            log.warning("follower %s of %s not told to drop its copy: %s", to, name, exc)
 
     def follow(self, obj: dict) -> dict:
         """Admin ``follow {name, by}``: make service ``by`` the follower of ``name`` (nil:
@@ -336,17 +351,20 @@ class Replication:
         """Housekeeping (the service's loop): promote the copies whose primary has been
         gone for ``failover_ms``."""
         others = self.svc._others
+        if now - self._last_tick > 1.0:  # this service stalled (or was frozen): silence
+            self._seen.clear()  # is counted from now, not from before the stall
+        self._last_tick = now
         for name, _copy, primary in self.registry.followings():
             if primary in others:
                 self._absent.pop(name, None)
                 seen = self._seen.setdefault(name, now)
-                if now - seen > ORPHAN_S and name not in self._promoting:
+                if now - seen > self.orphan_s and name not in self._promoting:
                     log.warning(
                         "copy of %s: its primary %s is alive but sent nothing for %g s "
                         "(deleted there, or no longer followed here): dropped",
                         name,
                         primary,
-                        ORPHAN_S,
+                        self.orphan_s,
                     )
                     self._seen.pop(name, None)
                     self._promoting.add(name)  # one drop at a time
@@ -447,6 +465,8 @@ class _Replicator(threading.Thread):
                     continue
                 if not pending:
                     woke = inst.replica_wake.wait(HEARTBEAT_S / 4)
+                    if self._stopped.is_set():
+                        return
                     got = inst.replica_take()
                     if got is None:  # dropped: the follower fell too far behind
                         synced = None
@@ -465,6 +485,8 @@ class _Replicator(threading.Thread):
                 self._send(synced[0], first, pending)
                 last_sent = time.monotonic()
                 pending = []
+                if self._stopped.is_set():
+                    return  # replaced or forgotten meanwhile: the gate is not ours now
                 if inst.store is not None:
                     inst.store.gate(*gate)
                 self._state(state="following", acked_seq=gate[1], error=None)
@@ -521,6 +543,8 @@ class _Replicator(threading.Thread):
                     "follow": {"epoch": inst.epoch, "first": appended + 1},
                 },
             )
+        if self._stopped.is_set():
+            return transfer, appended + 1  # replaced meanwhile: the gate is not ours
         if inst.store is not None:
             inst.store.gate(appended, seq)
         self._state(state="following", acked_seq=seq, error=None)

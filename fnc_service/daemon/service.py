@@ -1311,7 +1311,7 @@ class Service:
         # way (before the try: that move's state is not this one's to undo).
         blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
         # The follower's copy goes with the move: the target syncs it afresh (SPEC 8.4).
-        self.replication.forget(name, tell=True)
+        self.replication.forget(name, tell=True, wait=True)
         try:
             data = export.encode(blob, meta, name=name)
             transfer = uuid.uuid4().hex
@@ -1448,17 +1448,17 @@ class Service:
         for chunk in _chunks(records, MOVE_PART_BYTES, MOVE_TAIL_RECORDS):
             self._ask(to, "tail", {"transfer": transfer, "name": name, "records": chunk})
 
-    def _ask(self, sid: str, op: str, body: dict) -> dict:
-        """An admin op on another service of the fabric (its error raised as here)."""
+    def _ask(self, sid: str, op: str, body: dict, timeout: float | None = None) -> dict:
+        """An admin op on another service of the fabric (its error raised as here),
+        waiting up to ``timeout`` (default ``move_timeout_ms``) for the answer."""
         front = self._front
         if front is None:
             raise UnavailableError("the service is stopping")
         key = keys.admin(sid, op, self.prefix)
-        replies = list(front.get(key, payload=codec.encode(body), timeout=self._move_timeout))
+        wait = self._move_timeout if timeout is None else timeout
+        replies = list(front.get(key, payload=codec.encode(body), timeout=wait))
         if not replies:
-            raise UnavailableError(
-                f"move: service {sid!r} did not answer {op} within {self._move_timeout:g} s"
-            )
+            raise UnavailableError(f"{op}: service {sid!r} did not answer within {wait:g} s")
         r = replies[0]
         if r.ok is not None:
             got = codec.decode(r.ok.payload.to_bytes())
@@ -1490,6 +1490,9 @@ class Service:
         if not isinstance(data, bytes) or not data:
             raise FieldTypeError("data", "msgpack bin (a part of an export)", data)
         cap = self.limits.max_model_bytes
+        if follow is None and part == 0:
+            # Moved here by the primary of the copy kept here: that copy is superseded.
+            self.registry.drop_following(name, source)
         if follow is None and part == 0 and self._arrival_from.get(name) == source:
             # A retry of a move from the same service (its first attempt failed after
             # the last part): that arrival is dropped, this one starts afresh.
