@@ -607,6 +607,70 @@ def bad_admin(
             bad_name.map(lambda n: Query(codec.encode({"transfer": "t", "name": n}), "bad name")),
         )
         return _query_frame(inner, max_payload)
+    if op == "follow":  # by no live service, by itself, or malformed: nothing follows
+        inner = st.one_of(
+            st.tuples(st.one_of(ghost_name, st.sampled_from(real_names)), ghost_name).map(
+                lambda t: Query(
+                    codec.encode({"name": t[0], "by": t[1]}),
+                    "no such service",
+                    frozenset({"not_found"}),
+                )
+            ),
+            st.sampled_from(real_names).map(
+                lambda n: Query(codec.encode({"name": n, "by": "fuzz"}), "by itself")
+            ),
+            st.tuples(st.sampled_from(real_names), bad_name).map(
+                lambda t: Query(codec.encode({"name": t[0], "by": t[1]}), "bad by")
+            ),
+            bad_name.map(lambda n: Query(codec.encode({"name": n, "by": "fzsvc"}), "bad name")),
+            st.tuples(st.sampled_from(real_names), unknown.filter(lambda s: s != "by")).map(
+                lambda t: Query(
+                    codec.encode({"name": t[0], "by": "fzsvc", t[1]: 1}), "unknown field"
+                )
+            ),
+        )
+        return _query_frame(inner, max_payload)
+    if op == "replicate":  # no copy is followed here: nothing applies
+        base = {"from": "fzsvc", "transfer": "fzt", "first": 1, "records": []}
+        inner = st.one_of(
+            st.tuples(
+                st.one_of(ghost_name, st.sampled_from(real_names)), st.binary(max_size=20)
+            ).map(
+                lambda t: Query(
+                    codec.encode({**base, "name": t[0], "records": [t[1]]}),
+                    "no copy here (or served here)",
+                    frozenset({"not_found", "conflict"}),
+                )
+            ),
+            st.tuples(ghost_name, st.one_of(st.text(max_size=5), msg_int, st.none())).map(
+                lambda t: Query(
+                    codec.encode({**base, "name": t[0], "records": t[1]}), "bad records"
+                )
+            ),
+            st.tuples(ghost_name, st.one_of(st.integers(-5, 0), st.text(max_size=3))).map(
+                lambda t: Query(codec.encode({**base, "name": t[0], "first": t[1]}), "bad first")
+            ),
+            bad_name.map(lambda n: Query(codec.encode({**base, "name": n}), "bad name")),
+        )
+        return _query_frame(inner, max_payload)
+    if op in ("unfollow", "promote"):  # no copy is followed here
+        fields = {"from": "fzsvc"} if op == "unfollow" else {}
+        inner = st.one_of(
+            bad_name.map(lambda n: Query(codec.encode({"name": n, **fields}), "bad name")),
+            st.tuples(st.sampled_from(real_names), unknown.filter(lambda s: s != "from")).map(
+                lambda t: Query(codec.encode({"name": t[0], **fields, t[1]: 1}), "unknown field")
+            ),
+        )
+        if op == "promote":
+            inner = st.one_of(
+                inner,
+                st.one_of(ghost_name, st.sampled_from(real_names)).map(
+                    lambda n: Query(
+                        codec.encode({"name": n}), "no copy here", frozenset({"not_found"})
+                    )
+                ),
+            )
+        return _query_frame(inner, max_payload)
     if op in ("delete", "snapshot", "export", "checksum"):
         inner = st.one_of(
             bad_name.map(lambda n: Query(codec.encode({"name": n}), "bad name")),
