@@ -208,3 +208,87 @@ def test_the_rows_act_lists_give_the_bits_of_scanning_x(kw, seed):
             assert listed._sel is None  # a restored model scans X once, then lists again
         assert listed.to_bytes() == scanning.to_bytes(), f"diverged at call {i}"
     assert used > len(calls) // 4  # the listed rows really were what eq 7 took
+
+
+@pytest.mark.skipif(
+    kernels.model_table() is None,
+    reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)",
+)
+@pytest.mark.parametrize("seed", [9, 10])
+def test_dense_rows_relaid_at_every_step_give_the_bits_of_never(monkeypatch, seed):
+    """The sparse store puts its dense rows back in row order when that is due
+    (SparseTransitions._relayout); a model whose store does it after every observation
+    and one whose store never does compute the same bytes: state, snapshots and every
+    prediction (the preset's options, so rows fill and turn dense)."""
+    import fnc_service.model.transitions as tr
+
+    kw = dict(n_sensors=40, n_actions=3, n_rewards=2, storage="sparse")
+    always, never = (Cartographer.like_naive_cartographer(**kw) for _ in range(2))
+    rng = np.random.default_rng(seed)
+    trace = random_trace(rng, 40, 3, 2, 200)
+    relaid = 0
+    for t, step in enumerate(trace):
+        for m, payback in ((always, 0), (never, 10**12)):
+            monkeypatch.setattr(tr, "RELAYOUT_PAYBACK", payback)
+            before = m._t._slot.copy()
+            m.observe(step["sensors"], step["rewards"])
+            if m is always:
+                relaid += int(not np.array_equal(before, m._t._slot))
+        monkeypatch.undo()
+        for sensors in (None, step["whatif"]):
+            pa, pn = always.predict(sensors), never.predict(sensors)
+            for a, b in zip(
+                (pa.outcomes, pa.rewards, pa.uncertainties),
+                (pn.outcomes, pn.rewards, pn.uncertainties),
+                strict=True,
+            ):
+                assert a.tobytes() == b.tobytes(), t
+        for m in (always, never):
+            m.act(step["actions"])
+        assert always.to_bytes() == never.to_bytes(), f"state diverged at step {t}"
+    dense = np.flatnonzero(never._t._slot >= 0)
+    assert relaid >= 5 and dense.size > 30  # rows really turned dense and really moved
+    assert not np.array_equal(never._t._slot[dense], np.arange(dense.size))
+
+
+@pytest.mark.skipif(
+    kernels.model_table() is None,
+    reason="numba kernels unavailable (not installed, or FNC_NO_NUMBA=1)",
+)
+def test_the_compiled_sensor_check_accepts_and_rejects_as_validate_does():
+    """observe and predict check a float64 vector of M values with a compiled loop; the
+    array they keep and every error are those of validate.unit_vector."""
+    from protocol import validate
+    from protocol.errors import InvalidError
+
+    m = Cartographer(n_features=4, n_actions=2, n_rewards=1)
+    base = np.array([0.0, 0.25, 1.0, 0.5])
+    cases = [
+        base,
+        np.array([-0.0, 1.0, 0.0, 0.0]),
+        np.array([0.5, np.nan, 0.0, 0.0]),
+        np.array([0.5, 1.0 + 2**-52, 0.0, 0.0]),
+        np.array([0.5, -5e-324, 0.0, 0.0]),
+        np.array([0.5, np.inf, 0.0, 0.0]),
+        np.array([0.1, 0.2, 0.3]),  # wrong length
+        np.arange(8, dtype=np.float64)[::2] / 8,  # not contiguous
+        np.array([0, 1, 1, 0]),  # int64
+        np.array([0.5, 0.5, 0.5, 0.5], dtype=np.float32),
+        [0.0, 0.5, 1.0, 0.25],
+        [0.0, 0.5, 2.0, 0.25],
+    ]
+    for v in cases:
+        try:
+            want = validate.unit_vector(v, 4, "sensors")
+        except InvalidError as exc:
+            with pytest.raises(type(exc)) as got:
+                m._unit_vector(v, "sensors")
+            assert str(got.value) == str(exc)
+            continue
+        arr = m._unit_vector(v, "sensors")
+        assert arr.dtype == want.dtype and arr.tobytes() == want.tobytes()
+        assert arr is not v and (not isinstance(v, np.ndarray) or not np.shares_memory(arr, v))
+    good = base.copy()
+    m.observe(good, [1.0])
+    good[1] = 0.75  # the model kept its own copy
+    assert m.feature_trace_ref()[1] == 0.25

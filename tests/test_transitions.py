@@ -529,3 +529,79 @@ def test_a_reserved_pool_gives_the_bits_and_sizes_of_a_resized_one():
     reserved.max_into_where(out_a, s, 0.3, occ)
     resized.max_into_where(out_b, s, 0.3, occ)
     assert np.array_equal(out_a, out_b)
+
+
+@pytest.mark.skipif(len(PATHS) == 1, reason="the dense-row pool is kernel-only")
+@pytest.mark.parametrize("step_rows", [1, 3, 1000])
+def test_dense_rows_put_in_row_order_keep_every_bit(monkeypatch, step_rows):
+    """_relayout moves the pool's dense rows into row order (in slices of step_rows rows,
+    so a cycle of the permutation is cut between kernel calls): every entry, every
+    prediction and the snapshot stay the same bits as those of a store never relaid,
+    and the store keeps working (more rows turn dense, more sums are added) after it."""
+    import fnc_service.model.transitions as tr
+
+    monkeypatch.setattr(tr, "RELAYOUT_STEP_BYTES", step_rows * 8 * 90)
+    n_rows, n_cols = 60, 90
+    monkeypatch.setattr(tr, "RELAYOUT_PAYBACK", 10**9)  # only the relayouts asked for here
+    plain = SparseTransitions(n_rows, n_cols, dense_fill=0.1)
+    relaid = SparseTransitions(n_rows, n_cols, dense_fill=0.1)
+    rng = np.random.default_rng(21)
+    occ = rng.random((n_rows // 6, 6))
+    relayouts = 0
+    for step in range(120):
+        rows = np.sort(rng.choice(n_rows, rng.integers(1, 20), replace=False))
+        cols = np.sort(rng.choice(n_cols, rng.integers(1, 30), replace=False))
+        xs, sv = rng.random(rows.size) + 0.01, rng.random(cols.size) + 0.01
+        for t in (plain, relaid):
+            t.add_outer(rows, xs, cols, sv)
+        if step % 7 == 3:
+            before = relaid._slot.copy()
+            relaid._relayout()
+            relayouts += int(not np.array_equal(before, relaid._slot))
+            dense = np.flatnonzero(relaid._slot >= 0)
+            # row order: the k-th dense row (by row index) is pool row k
+            assert np.array_equal(relaid._slot[dense], np.arange(dense.size))
+        for a, b in zip(plain.to_coo(), relaid.to_coo(), strict=True):
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+        out_a, out_b = np.zeros((6, n_cols)), np.zeros((6, n_cols))
+        s = rng.random(n_rows // 6)
+        plain.max_into_where(out_a, s, 0.2, occ)
+        relaid.max_into_where(out_b, s, 0.2, occ)
+        assert out_a.tobytes() == out_b.tobytes()
+    # the relayouts really moved rows, and the plain store's pool really is out of order
+    assert relayouts >= 3 and int(relaid._st[3]) == int(plain._st[3]) > 30
+    dense = np.flatnonzero(plain._slot >= 0)
+    assert not np.array_equal(plain._slot[dense], np.arange(dense.size))
+    for r in range(n_rows):
+        for k in range(0, n_cols, 7):
+            assert plain.get(r, k) == relaid.get(r, k)
+
+
+@pytest.mark.skipif(len(PATHS) == 1, reason="the dense-row pool is kernel-only")
+def test_relayouts_come_when_due_and_not_before(monkeypatch):
+    """_relayout_if_due: a relayout comes after the add call at which the rows out of
+    order, summed over the add calls since the last one, reach RELAYOUT_PAYBACK times
+    the dense rows, and at no other; after it the pool is in row order."""
+    import fnc_service.model.transitions as tr
+
+    payback = 3
+    monkeypatch.setattr(tr, "RELAYOUT_PAYBACK", payback)
+    t = SparseTransitions(40, 50, dense_fill=0.1)
+    rng = np.random.default_rng(5)
+    in_order = owed = 0  # the rule, kept here independently of the store
+    came = 0
+    for _ in range(80):
+        rows = np.sort(rng.choice(40, 4, replace=False))
+        cols = np.sort(rng.choice(50, 6, replace=False))
+        t.add_outer(rows, rng.random(4) + 0.1, cols, rng.random(6) + 0.1)
+        dense = int(t._st[3])
+        owed += dense - in_order
+        due = owed >= payback * dense and dense > in_order
+        if due:
+            in_order, owed = dense, 0
+            came += 1
+        assert t._in_order == in_order  # a relayout came exactly when due
+        rows_d = np.flatnonzero(t._slot >= 0)
+        if due:
+            assert np.array_equal(t._slot[rows_d], np.arange(rows_d.size))
+    assert came >= 3 and int(t._st[3]) > came

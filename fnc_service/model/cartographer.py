@@ -323,12 +323,29 @@ class Cartographer:
         Raises an :class:`~protocol.errors.InvalidError` subclass and changes
         nothing if any input is invalid.
         """
-        s = validate.unit_vector(sensors, self.n_features, "sensors")
+        s = self._unit_vector(sensors, "sensors")
         if rewards is None:
             r, present = np.zeros(self.n_rewards), np.zeros(self.n_rewards, dtype=bool)
         else:
             r, present = validate.reward_vector(rewards, self.n_rewards, "rewards")
         self._observe(s, r, present)
+
+    def _unit_vector(self, values: Any, field: str) -> np.ndarray:
+        """``validate.unit_vector(values, M, field)``: the same array (a fresh float64
+        copy) or the same error. A float64 numpy vector of M values is checked by the
+        compiled loop when there is one; anything else, or anything it rejects, goes
+        through ``validate.unit_vector``, which then names what is wrong."""
+        pk = self._pk
+        if (
+            pk is not None
+            and type(values) is np.ndarray
+            and values.dtype == np.float64
+            and values.shape == (self.n_features,)
+        ):
+            arr = values.copy()
+            if pk.in_unit_interval(arr):
+                return arr
+        return validate.unit_vector(values, self.n_features, field)
 
     def observe_valid(self, sensors: np.ndarray, rewards: np.ndarray, present: np.ndarray) -> None:
         """:meth:`observe` for inputs that already passed :mod:`protocol.validate`.
@@ -546,9 +563,7 @@ class Cartographer:
             raise FieldTypeError("outcomes", "a bool", outcomes)
         if sensors is None:
             return self.predict_valid(None, outcomes=outcomes)
-        return self.predict_valid(
-            validate.unit_vector(sensors, self.n_features, "sensors"), outcomes=outcomes
-        )
+        return self.predict_valid(self._unit_vector(sensors, "sensors"), outcomes=outcomes)
 
     def predict_valid(self, s: np.ndarray | None, *, outcomes: bool = True) -> Prediction:
         """:meth:`predict` for a what-if vector already checked by ``validate.unit_vector``

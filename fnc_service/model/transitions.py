@@ -62,6 +62,14 @@ DENSE_ROW_FILL = 0.25
 #: kernels hold the GIL (numba.pycc exports have no ``nogil``), so a large outer product
 #: runs in slices of about this much work, and other threads get the GIL in between.
 CHUNK_WORK = 1 << 17
+#: The dense rows are put back in row order (``_relayout``) once the rows out of order,
+#: summed over the add calls since the last time, reach this many times the dense rows:
+#: a relayout copies each dense row once (~1 us a row here), and a dense row out of
+#: order costs a prediction that reads it ~0.3 us more (~0.003 us a step on the compat
+#: trace, whose features are active 1% of the time); see ``_relayout_if_due``.
+RELAYOUT_PAYBACK = 384
+#: Bytes of rows moved per kernel call of a relayout (the GIL is offered in between).
+RELAYOUT_STEP_BYTES = 8 << 20
 
 
 def _check_shape(n_rows: int, n_cols: int) -> tuple[int, int]:
@@ -242,6 +250,10 @@ class SparseTransitions:
         # the pool then grows in place, with neither copies nor zero-filling, on huge pages
         self._pool_map: mmap.mmap | None = None
         self._pool_tried = False
+        # dense rows handed out when the pool was last put in row order (_relayout), and
+        # the rows out of order summed over the add calls since (_relayout_if_due)
+        self._in_order = 0
+        self._out_of_order = 0
         # kernel path: a full row's lower bound on its entries (0: none) and its updates
         # since the bound was taken; a row whose increments all round away is skipped
         # (transition_kernels' module doc). Derived data: never saved, rebuilt as rows fill.
@@ -261,6 +273,7 @@ class SparseTransitions:
             return
         self._clock += 1
         self._add_rows_sliced(rows, xs, cols, svals)
+        self._relayout_if_due()
 
     def _add_rows_sliced(self, rows, xs, cols, svals) -> None:
         """add_outer's work (checked arguments, clock already advanced), in slices of
@@ -426,9 +439,10 @@ class SparseTransitions:
             if a == -2:
                 n_r, n_c = int(info[0]), int(info[1])
                 self._add_rows_sliced(rows[:n_r], xs[:n_r], cols[:n_c], svals[:n_c])
-                return
+                break
             if a >= 0:
                 self._make_room(rows[a : info[0]], int(info[1]))
+        self._relayout_if_due()
 
     def max_into(self, out, feats, weights, occ) -> None:
         """``out[j, k] = max(out[j, k], w * (v * (1.0 / (occ[i, j] + 1.0))))`` per stored entry."""
@@ -690,6 +704,48 @@ class SparseTransitions:
             else:
                 # realloc; the rows added are zeros (ndarray.resize fills with zeros)
                 _grow(self._pool, size)
+
+    def _relayout_if_due(self) -> None:
+        """:meth:`_relayout` once the reads it would have made faster have cost as much
+        as it costs (a ski-rental rule: at most twice the cost of the best schedule):
+        the rows out of order, summed over add calls (one a step for the model), reach
+        RELAYOUT_PAYBACK times the dense rows. When rows keep turning dense this
+        relayouts about every sqrt(2 * PAYBACK * dense rows / rate) calls; when they stop,
+        the last ones are put in order within PAYBACK * dense / out-of-order calls."""
+        dense = int(self._st[3])
+        self._out_of_order += dense - self._in_order
+        if self._out_of_order >= RELAYOUT_PAYBACK * dense and dense > self._in_order:
+            self._relayout()
+
+    def _relayout(self) -> None:
+        """Put the dense rows in the pool in row order: row r's dense row comes before
+        row r2's when r < r2, so one feature's rows (i * (N+2) + j) are one contiguous
+        block and the outcome prediction reads each block as one stream, in address
+        order (rows turn dense in the order they fill, scattered over the pool). Values
+        do not change, only where they are: the bits of every result are the same.
+
+        In place (one row and an index of the dense rows as scratch), each row copied
+        once, in slices of about RELAYOUT_STEP_BYTES rows a kernel call. On the compat
+        trace (bench/bench_long_traces.py) one prediction at 50,000 steps reads its ~110
+        dense rows in ~65-80 us in row order against ~85-105 us scattered; the 7
+        relayouts of that trace (when due, ``_relayout_if_due``) take ~60 ms in all.
+        """
+        n = int(self._st[3])
+        self._in_order = n
+        self._out_of_order = 0
+        if not self._numba or n == 0:
+            return
+        rows = np.flatnonzero(self._slot >= 0)  # ascending
+        src = self._slot[rows]  # the pool row each one holds now
+        if rows.shape[0] != n:
+            raise AssertionError("dense-row bookkeeping is inconsistent")
+        tmp = np.empty(self.n_cols, dtype=_F64)
+        state = np.array([0, -1], dtype=_I64)
+        budget = max(1, RELAYOUT_STEP_BYTES // (8 * self.n_cols))
+        pool = self._pool[:n]
+        while not self._kn.permute_rows_kernel(pool, src, tmp, state, budget):
+            pass
+        self._slot[rows] = np.arange(n, dtype=_I64)
 
     def _pool_rows(self, n: int) -> np.ndarray:
         """The first ``n`` rows of the pool's reserved mapping (never-touched pages read

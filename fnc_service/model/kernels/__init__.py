@@ -56,8 +56,15 @@ TYPED_KERNELS = (
     "compact_kernel",
     "get_kernel",
 )
-PLAIN_KERNELS = ("room_kernel",)
-MODEL_KERNELS = ("transitions_dense", "rewards_whole", "act_whole", "outcomes_dense", "unc_rewards")
+PLAIN_KERNELS = ("room_kernel", "permute_rows_kernel")
+MODEL_KERNELS = (
+    "transitions_dense",
+    "rewards_whole",
+    "act_whole",
+    "outcomes_dense",
+    "unc_rewards",
+    "in_unit_interval",
+)
 COL_TAGS = ("u2", "i4")  # np.dtype(...).str[1:] of the two column dtypes
 
 _disabled = os.environ.get("FNC_NO_NUMBA", "") not in ("", "0")

@@ -79,6 +79,7 @@ def _exercise() -> None:
         t.max_into(np.zeros((4, n_cols)), np.array([0, 3, 9]), np.ones(3), np.zeros((10, 4)))
         t.add_outer_where(rng.random(40), rng.random(n_cols), 0.1)
         t._compact()  # freed blocks are reused, so the warm-up may never compact by itself
+        t._relayout()  # the dense rows back in row order (a store this small never is)
         t.max_into_where(np.zeros((4, n_cols)), rng.random(10), 0.1, np.zeros((10, 4)))
         t.get(1, 2)
         t.to_coo()

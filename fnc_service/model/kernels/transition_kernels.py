@@ -69,6 +69,7 @@ __all__ = [
     "max_into_where_kernel",
     "compact_kernel",
     "get_kernel",
+    "permute_rows_kernel",
 ]
 
 
@@ -632,6 +633,51 @@ def get_kernel(start, length, acols, avals, r, k, slot, dense):
     return avals[p] if p < e and acols[p] == k else 0.0
 
 
+@njit(cache=True, error_model="numpy")
+def permute_rows_kernel(pool, src, tmp, state, budget):
+    """``pool[k] = old pool[src[k]]`` for k < len(src), in place, moving at most ``budget``
+    rows a call; returns 1 when done, 0 to be called again with the same arguments.
+
+    ``src`` is a permutation of 0 .. len(src) - 1; it is used up (entries become -1 as
+    their rows land). ``tmp`` holds one row; ``state`` (2 int64, [0, -1] at first) is
+    where the previous call stopped: the cycle's first row, and the row to fill next (-1:
+    between cycles). Each cycle saves its first row in ``tmp`` and pulls every other row
+    of the cycle into place behind it, so each row is copied once (twice: the first).
+    """
+    n = src.shape[0]
+    n_cols = pool.shape[1]
+    k = state[0]
+    j = state[1]
+    moved = 0
+    while moved < budget:
+        if j < 0:
+            while k < n and (src[k] < 0 or src[k] == k):
+                src[k] = -1
+                k += 1
+            if k >= n:
+                state[0] = k
+                state[1] = -1
+                return 1
+            for c in range(n_cols):
+                tmp[c] = pool[k, c]
+            j = k
+        s = src[j]
+        src[j] = -1
+        if s == k:
+            for c in range(n_cols):
+                pool[j, c] = tmp[c]
+            j = -1
+            k += 1
+        else:
+            for c in range(n_cols):
+                pool[j, c] = pool[s, c]
+            j = s
+        moved += 1
+    state[0] = k
+    state[1] = j
+    return 0
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _prefetch_feature(b, n_a2, slot, start, length, occf):
     """Ask for the bookkeeping of rows b .. b + n_a2 - 1 (one feature's)."""
@@ -668,11 +714,14 @@ def _max_rows(start, length, acols, avals, out, feats, weights, occ, slot, dense
             _prefetch_feature(feats[q // n_a2 + FEAT_AHEAD] * n_a2, n_a2, slot, start, length, occf)
         if qa < n_rows:
             fa = qa // n_a2
-            r2 = feats[fa] * n_a2 + (qa - fa * n_a2)
+            j2 = qa - fa * n_a2
+            r2 = feats[fa] * n_a2 + j2
             sl2 = slot[r2]
             if sl2 < 0:
                 _prefetch_row_l2(acols, avals, start[r2], length[r2])
-            else:
+            elif j2 == 0 or slot[r2 - 1] != sl2 - 1:
+                # a dense row right after the one read before it (the pool in row order,
+                # SparseTransitions._relayout) is left to the hardware's stream prefetcher
                 for z in range(sl2 * n_cols, (sl2 + 1) * n_cols, 8):
                     _prefetch_l2(flat, z)
         if q < 0:
