@@ -7,6 +7,7 @@ Usage::
     .venv/bin/python bench/bench_long_traces.py --steps 2000,10000 --repeat 2
     .venv/bin/python bench/bench_long_traces.py --quick          # 500/1000 steps, smoke
     .venv/bin/python bench/bench_long_traces.py --phases --repeat 2  # observe/predict/act apart
+    .venv/bin/python bench/bench_long_traces.py --layout --steps 50000   # dense rows: order
 
 The trace is ``bench_model.py``'s compat case (M=1000, N=10, K=2, 1% of the features
 active each step, fuzzy values, one random action, 30% of rewards absent), seeded, run
@@ -21,6 +22,12 @@ calls only. Three runs a round, each in its own fresh process, in this order:
 * ``light`` (only with ``--modes ...,light``): ``compat`` predicting with
   ``outcomes=False`` (rewards and uncertainties only, what a query with
   ``outcomes: false`` asks); not the library's work, so not a like-for-like ratio.
+
+``--layout``: one run of ``compat`` to the longest checkpoint, then blocks of 500 more
+steps with the sparse store's dense rows alternately scattered over the pool (shuffled)
+and in row order (``SparseTransitions._relayout``), predict timed alone (thread CPU): what
+the row order is worth to the outcome prediction, in one process, free of the drift of
+the machine between runs.
 
 and a memory-bandwidth probe before each round (numpy over 256 MiB: a read-only sum and a
 copy, best of 5, in its own process). Figures are steps/s over the first N steps (as
@@ -254,6 +261,62 @@ def _phases_worker(impl: str, checkpoints: list[int]) -> dict:
     return {"impl": impl, "kernels": kernels.kernel_path(), "windows": windows}
 
 
+def _layout_worker(impl: str, steps: int, blocks: int = 6, block: int = 500) -> dict:
+    """Our model to ``steps``, then ``blocks`` blocks of ``block`` steps, the dense rows
+    shuffled before the even blocks and put in row order before the odd ones; the
+    relayouts the store would make by itself are held off meanwhile."""
+    import numpy as np
+
+    import fnc_service.model.transitions as tr
+    from fnc_service.model import Cartographer, kernels
+
+    trace = make_trace("compat", steps + blocks * block)
+    m, n, k = trace["m"], trace["n"], trace["k"]
+    model = (
+        Cartographer.like_naive_cartographer(m, n, n_rewards=k)
+        if impl == "compat"
+        else Cartographer(m, n, k, trace_floor=0.0)
+    )
+    for t in range(steps):
+        sensors, rewards, actions = _inputs(trace, t)
+        model.observe(sensors, rewards)
+        model.predict()
+        model.act(actions)
+    store = model._t
+    tr.RELAYOUT_PAYBACK = 1 << 62
+    rng = np.random.default_rng(0)
+    out = {"impl": impl, "kernels": kernels.kernel_path(), "steps": steps, "blocks": []}
+    t = steps
+    for b in range(blocks):
+        dense = np.flatnonzero(store._slot >= 0)
+        if b % 2 == 0:  # scattered: a random pool row for each dense row
+            perm = rng.permutation(dense.size)
+            rows = store._pool[store._slot[dense]].copy()
+            store._pool[perm] = rows
+            store._slot[dense] = perm
+            del rows
+        else:
+            store._relayout()
+        spent = []
+        for _ in range(block):
+            sensors, rewards, actions = _inputs(trace, t)
+            t += 1
+            model.observe(sensors, rewards)
+            c0 = time.thread_time()
+            model.predict()
+            spent.append(time.thread_time() - c0)
+            model.act(actions)
+        out["blocks"].append(
+            {
+                "order": "scattered" if b % 2 == 0 else "row order",
+                "dense_rows": int(dense.size),
+                "median_us": statistics.median(spent) * 1e6,
+                "mean_us": statistics.fmean(spent) * 1e6,
+            }
+        )
+    return out
+
+
 def _print_phases(runs: list[dict]) -> None:
     print("thread CPU per step, us, in each window of steps (median over runs):")
     print(f"{'run':7s} {'steps':>13s} {'observe':>8s} {'predict':>8s} {'act':>8s} {'step':>8s}")
@@ -303,6 +366,11 @@ def main(argv: list[str] | None = None) -> int:
         help="only our runs, observe / predict / act timed apart (thread CPU), no library",
     )
     ap.add_argument(
+        "--layout",
+        action="store_true",
+        help="only our runs: predict with the dense rows scattered vs in row order",
+    )
+    ap.add_argument(
         "--worker", choices=["ref", "compat", "paper", "light", "bandwidth"], help=argparse.SUPPRESS
     )
     args = ap.parse_args(argv)
@@ -312,9 +380,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker == "bandwidth":
         print(json.dumps(_bandwidth()))
         return 0
+    if args.worker and args.layout:
+        print(json.dumps(_layout_worker(args.worker, max(checkpoints))))
+        return 0
     if args.worker:
         work = _phases_worker if args.phases else _worker
         print(json.dumps(work(args.worker, checkpoints)))
+        return 0
+    if args.layout:
+        steps_arg = ["--steps", str(max(checkpoints)), "--layout"]
+        for mode in [v for v in args.modes.split(",") if v]:
+            for _ in range(args.repeat):
+                run = _spawn(sys.executable, ["--worker", mode, *steps_arg])
+                print(
+                    f"{mode} at {run['steps']} steps ({run['kernels']}), predict thread CPU, "
+                    "us (median / mean of each block of 500 steps):"
+                )
+                for blk in run["blocks"]:
+                    print(
+                        f"  {blk['order']:9s} {blk['dense_rows']:>6,d} dense rows: "
+                        f"{blk['median_us']:6.1f} / {blk['mean_us']:6.1f}"
+                    )
         return 0
     if args.from_json:
         rounds = json.loads(Path(args.from_json).read_text())
