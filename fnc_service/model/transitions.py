@@ -23,6 +23,9 @@ place to close them (rows untouched lately also drop their slack). A row that re
 ``dense_fill`` (default 1/4) of ``n_cols`` entries moves to a dense row of a pool
 (``n_cols`` float64, 0.0 = absent): additions become direct, and a dense row costs at
 most 8 / (10 * 0.25) = 3.2x the bytes of its sparse form (less with the sparse slack).
+Rows turn dense in the order they fill; when that pays (``_relayout_if_due``) the pool is
+put back in row order, so one feature's rows are one contiguous block for the outcome
+prediction to stream.
 The arena and the pool grow with ``ndarray.resize`` (a realloc: the allocator remaps
 large blocks rather than copying), so no operation ever holds two copies of the table.
 Keeping a row contiguous is what makes the hot paths fast: a step reads each touched

@@ -36,6 +36,9 @@ Measured on that trace at 10,000 steps, one prediction with fresh inputs: 136-16
 asking for a whole feature's rows into L1, 92-98 us asking into L2 a row at a time,
 ~68 us with the pool on huge pages as well (``transitions._reserve``); in the same
 process, alternating call by call, the bookkeeping prefetch took 111 us to 107 us.
+A dense row that directly follows, in the pool, the row read before it (the store keeps
+its dense rows in row order, ``SparseTransitions._relayout``) is not asked for: the
+hardware's stream prefetcher already follows it, and asking was measured no faster.
 ``add_outer`` asks for a row's cells ``ADD_AHEAD`` rows ahead and for the row's
 bookkeeping ``META_AHEAD`` rows ahead (it must be read before the row can be asked for).
 """
