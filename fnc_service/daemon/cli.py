@@ -7,6 +7,7 @@
     fnc-service serve --listen tcp/127.0.0.1:7500 --data-dir /tmp/fnc --id lab
     fnc-service serve --zenoh-config deploy/zenoh-router.json5 --connect tcp/10.0.0.2:7447
     fnc-service serve --metrics 127.0.0.1:9464           # Prometheus: /metrics there
+    fnc-service serve --workers 2                      # 2 service processes, one router
     fnc-service build-kernels                          # compile the fast (AOT) kernels once
     fnc-service replay var/robot1 [-o FILE]            # offline: rebuild, print the sha256
     fnc-service --version
@@ -51,7 +52,13 @@ from pathlib import Path
 
 from fnc_service import __version__
 from fnc_service.daemon import signals
-from fnc_service.daemon.config import ConfigError, SessionOpenError, load_config
+from fnc_service.daemon.config import (
+    MAX_WORKERS,
+    Config,
+    ConfigError,
+    SessionOpenError,
+    load_config,
+)
 from fnc_service.daemon.logs import setup_logging
 from fnc_service.storage.datadir import DataDirError, DataDirLocked
 from protocol.errors import FncError
@@ -59,6 +66,7 @@ from protocol.errors import FncError
 __all__ = [
     "main",
     "build_parser",
+    "serve_config",
     "raise_open_file_limit",
     "log_kernel_path",
     "STOP_SIGNALS",
@@ -82,6 +90,16 @@ EXIT_LOCKED = 4
 
 def _endpoints(value: str) -> list[str]:
     return [e.strip() for e in value.split(",") if e.strip()]
+
+
+def _workers(value: str) -> int:
+    text = value.strip()
+    if not (text.isascii() and text.isdigit()) or not 1 <= int(text) <= MAX_WORKERS:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number of worker processes from 1 to {MAX_WORKERS} "
+            f"(one per core), got {value!r}"
+        )
+    return int(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,13 +139,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve Prometheus metrics on http://HOST:PORT/metrics, e.g. "
         "127.0.0.1:9464 (overrides [metrics] listen)",
     )
+    serve.add_argument(
+        "--workers",
+        type=_workers,
+        metavar="N",
+        help="run N service processes (ids <id>-0 ...) behind one router on this host "
+        "(overrides [service] workers; README: Workers)",
+    )
     serve.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    # One worker of `serve --workers` (started by it, never by hand).
+    worker = sub.add_parser("worker")
+    worker.add_argument("--spec", type=Path, required=True)
+    worker.add_argument("--parent-fd", type=int, required=True)
+    worker.add_argument(
+        "--log-level", default="info", choices=("debug", "info", "warning", "error")
+    )
     return parser
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from fnc_service.daemon.service import Service  # late: imports zenoh and the model
-
     cfg = load_config(args.config).with_overrides(
         service_id=args.service_id,
         data_dir=args.data_dir,
@@ -136,7 +166,23 @@ def _serve(args: argparse.Namespace) -> int:
         zenoh_config=args.zenoh_config,
         mode=args.mode,
         metrics=args.metrics,
+        workers=args.workers,
     )
+    if cfg.service.workers is not None:
+        from fnc_service.daemon.workers import Supervisor
+
+        signals.install()
+        return Supervisor(cfg, log_level=args.log_level).run()
+    from fnc_service.daemon.workers import check_single_process_dir
+
+    check_single_process_dir(cfg.service.data_dir)
+    return serve_config(cfg)
+
+
+def serve_config(cfg: Config) -> int:
+    """Run one service with ``cfg`` until a stop signal (``serve``, and each worker)."""
+    from fnc_service.daemon.service import Service  # late: imports zenoh and the model
+
     # Installed before start (by the entry point, before the imports, when it is
     # fnc_service.daemon.signals.main) so a signal during start-up still stops cleanly,
     # and a SIGUSR1 then is served once the instances are up.
@@ -236,6 +282,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)
     setup_logging(args.log_level)
     try:
+        if args.command == "worker":
+            from fnc_service.daemon.workers import run_worker
+
+            return run_worker(args.spec, args.parent_fd)
         return _serve(args)
     except SessionOpenError as exc:
         log.error("cannot start (transient, retried): %s", exc)

@@ -63,12 +63,15 @@ __all__ = [
     "InstanceSpec",
     "Config",
     "DEFAULT_LISTEN",
+    "MAX_WORKERS",
     "PRESETS",
     "load_config",
     "metrics_address",
 ]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: The most worker processes ``serve --workers`` starts (one per core is the sizing rule).
+MAX_WORKERS = 64
 #: ``preset`` values accepted by ``create`` and ``[[instances]]``.
 PRESETS = ("naive-cartographer",)
 
@@ -112,6 +115,9 @@ class ServiceSection(_Section):
     #: How long a move waits for each answer of its target, and a target for the next
     #: part of a move (SPEC 8.3).
     move_timeout_ms: int = Field(30_000, ge=100, le=600_000, strict=True)
+    #: Worker processes behind one embedded router (``serve --workers N``; README
+    #: "Workers"): None runs the service in this one process.
+    workers: int | None = Field(None, ge=1, le=MAX_WORKERS, strict=True)
 
     @field_validator("id")
     @classmethod
@@ -310,6 +316,7 @@ class Config(_Section):
         zenoh_config: Path | None = None,
         mode: str | None = None,
         metrics: str | None = None,
+        workers: int | None = None,
     ) -> Config:
         """A copy with command-line flags applied (``None``: flag not given)."""
         raw = self.model_dump()
@@ -317,6 +324,8 @@ class Config(_Section):
             raw["service"]["id"] = service_id
         if data_dir is not None:
             raw["service"]["data_dir"] = data_dir
+        if workers is not None:
+            raw["service"]["workers"] = workers
         for key, value in (
             ("listen", listen),
             ("connect", connect),

@@ -54,7 +54,7 @@ def ignore() -> None:
 def main(argv: list[str] | None = None) -> int:
     """The ``fnc-service`` entry point: the handlers first when serving, then the CLI."""
     args = sys.argv[1:] if argv is None else argv
-    if args[:1] == ["serve"]:
+    if args[:1] in (["serve"], ["worker"]):
         install()
     from fnc_service.daemon.cli import main as cli_main
 

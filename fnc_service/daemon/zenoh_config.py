@@ -17,7 +17,14 @@ import zenoh
 from fnc_service.daemon.config import DEFAULT_LISTEN, ConfigError, ZenohSection
 from protocol import keys
 
-__all__ = ["front_config", "listen_endpoints", "mode_of"]
+__all__ = [
+    "front_config",
+    "listen_endpoints",
+    "mode_of",
+    "router_config",
+    "worker_zenoh",
+    "WORKER_LINK",
+]
 
 
 def _insert(conf: zenoh.Config, path: str, value: Any) -> None:
@@ -143,3 +150,90 @@ def front_config(section: ZenohSection, *, prefix: str = keys.DEFAULT_PREFIX) ->
         # come (docs/zenoh.md, Startup).
         _insert(conf, "scouting/delay", 0)
     return conf
+
+
+#: The link protocol between a worker and its router (README "Workers").
+WORKER_LINK = "unixsock-stream"
+
+
+def _workers_rules(zids: list[str]) -> list[dict[str, Any]]:
+    """What the router sends its own workers is never made droppable.
+
+    ``fnc-forward-drop`` makes every put the router sends over a link DROP; to a worker
+    that is a step on its way to the instance, which must keep the agent's BLOCK (a full
+    link then slows the agent down instead of losing its steps). Zenoh applies the
+    ``qos/network`` rules in order, so this one, later, wins for the workers' sessions
+    only (their Zenoh ids, on the private link protocol). Queries to a worker go on a
+    higher priority than steps: a step flood filling the worker's link does not make
+    them wait (and be dropped: queries are DROP, ``fnc-replies-drop``) behind it."""
+    return [
+        {
+            "id": "fnc-workers-block",
+            "zids": list(zids),
+            "link_protocols": [WORKER_LINK],
+            "messages": ["put", "delete"],
+            "flows": ["egress"],
+            "overwrite": {"congestion_control": "block"},
+        },
+        {
+            "id": "fnc-workers-queries",
+            "zids": list(zids),
+            "link_protocols": [WORKER_LINK],
+            "messages": ["query"],
+            "flows": ["egress"],
+            "overwrite": {"priority": "data_high"},
+        },
+    ]
+
+
+def router_config(
+    section: ZenohSection,
+    *,
+    prefix: str = keys.DEFAULT_PREFIX,
+    private_endpoint: str,
+    worker_zids: list[str],
+) -> zenoh.Config:
+    """The parent's router of ``serve --workers``: :func:`front_config` (public endpoints,
+    TLS, access control as configured), plus a listener on ``private_endpoint`` for the
+    workers and the rules that keep their links loss-free (:func:`_workers_rules`)."""
+    conf = front_config(section, prefix=prefix)
+    mode = mode_of(conf)
+    if mode == "client":
+        raise ConfigError(
+            "serve --workers: the Zenoh mode must be router or peer (the parent routes "
+            "between clients and its workers), got client"
+        )
+    if _get(conf, "access_control/enabled") is True:
+        raise ConfigError(
+            "serve --workers with Zenoh access_control is not supported yet (the rules "
+            "would apply to the workers' own links): run one process per service, each "
+            "with the ACL (deploy/secure/), connected as a fabric"
+        )
+    _insert(conf, "listen/endpoints", [*listen_endpoints(conf), private_endpoint])
+    rules = _get(conf, "qos/network") or []
+    _insert(conf, "qos/network", [*rules, *_workers_rules(worker_zids)])
+    return conf
+
+
+def worker_zenoh(*, private_endpoint: str, zid: str) -> dict[str, Any]:
+    """A worker's Zenoh config (written as a JSON5 file for its ``[zenoh] config_file``):
+    a client of the parent's router on the private link, under a Zenoh id the router's
+    rules name. Nothing else: no listener, no scouting."""
+    return {
+        "id": zid,
+        "mode": "client",
+        "connect": {
+            "endpoints": [private_endpoint],
+            "timeout_ms": 10_000,
+            "retry": {"period_init_ms": 100, "period_max_ms": 500},
+        },
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "tx": {
+                    "queue": {"congestion_control": {"block": {"wait_before_close": 30_000_000}}}
+                }
+            }
+        },
+    }

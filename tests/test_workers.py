@@ -1,0 +1,298 @@
+"""``fnc-service serve --workers N`` (issue 13): N service processes behind one router.
+
+The real parent and worker processes on loopback: instances spread over the workers, one
+namespace through the public endpoint, steps to a worker never dropped on its private
+link, and supervision with real signals: SIGTERM stops every worker cleanly, a SIGKILLed
+worker comes back with its instances and their steps, a SIGKILLed parent leaves no worker
+behind. Bad ``--workers`` values and data directories of the other layout are refused.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from support.daemon import client_env, free_port, start_daemon
+from support.steps import assert_predicts_like, reference, stream
+from support.wire import info, query, step_publisher, wait_until
+
+from clients import AdminClient
+from protocol import codec
+from protocol.messages import step_to_wire
+
+SETTLE = "[service]\ncreate_settle_ms = 50\n"
+M, N_ACTIONS = 8, 2
+
+
+def _worker_pids(d) -> dict[int, int]:
+    """Worker index -> pid of its newest start, from the parent's log."""
+    out: dict[int, int] = {}
+    for k, pid in re.findall(r"worker (\d+) starting id=\S+ pid=(\d+)", d.log()):
+        out[int(k)] = int(pid)
+    return out
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    state = re.search(r"^State:\s+(\S)", status, re.M)
+    return state is not None and state.group(1) != "Z"
+
+
+def _start(root: Path, n: int = 2, sid: str = "w"):
+    config = root / "fnc.toml"
+    config.write_text(SETTLE)
+    return start_daemon(
+        root / "data", service_id=sid, config_file=config, extra_args=["--workers", str(n)]
+    )
+
+
+@pytest.fixture
+def workers(tmp_path):
+    d = _start(tmp_path)
+    try:
+        yield d
+    finally:
+        if d.running:
+            d.stop()
+        for pid in _worker_pids(d).values():  # never leave one behind, whatever failed
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _create_spread(d, names: list[str]) -> dict[str, str]:
+    with AdminClient(connect=d.endpoint) as adm:
+        wait_until(lambda: adm.services() == ["w-0", "w-1"], what="both workers")
+        return {n: adm.create(n, n_features=M, n_actions=N_ACTIONS)["service"] for n in names}
+
+
+def test_two_workers_spread_instances_and_a_client_reaches_every_one_by_name(workers):
+    d = workers
+    hosts = _create_spread(d, ["i0", "i1", "i2", "i3"])
+    # Placement by fewest model bytes (equal models): alternately on each worker.
+    assert sorted(hosts.values()) == ["w-0", "w-0", "w-1", "w-1"]
+    traces = {}
+    with zenoh.open(d.client_config()) as s:
+        for k, name in enumerate(hosts):
+            traces[name] = stream(s, name, 0, 150, seed=k, m=M, n_actions=N_ACTIONS)
+        for name in hosts:
+            wait_until(lambda name=name: info(s, name)["seq"] == 149, what=f"{name} seq 149")
+            got = info(s, name)
+            assert got["service"] == hosts[name]
+            assert got["counters"]["steps"] == 150
+            reply = query(s, f"fnc/{name}/predict", {})
+            assert_predicts_like(reply, reference(traces[name], m=M, n_actions=N_ACTIONS))
+    with AdminClient(connect=d.endpoint) as adm:
+        assert {i["name"]: i["service"] for i in adm.list()} == hosts
+        load = {e["service"]: e["load"]["instances"] for e in adm.services_load()}
+    assert load == {"w-0": 2, "w-1": 2}
+    assert (d.data_dir / "_workers" / "0" / [n for n, h in hosts.items() if h == "w-0"][0]).is_dir()
+
+
+def test_steps_flooded_to_a_worker_are_never_dropped_on_its_link(workers):
+    """A raw BLOCK publisher, far faster than a worker applies steps: with the router's
+    ``fnc-forward-drop`` rule on the worker's link most of them were lost (measured: 2,928
+    of 50,000 bare messages arrived); with the workers' exemption every one is applied,
+    and a query sent during the flood is answered."""
+    d = workers
+    hosts = _create_spread(d, ["flood"])
+    total = 20_000
+    rng = np.random.default_rng(7)
+    payloads = [
+        codec.encode(step_to_wire(seq, rng.random(M).round(3), [float(rng.random())], [1.0, 0.0]))
+        for seq in range(total)
+    ]
+    with zenoh.open(d.client_config()) as s, zenoh.open(d.client_config()) as q:
+        pub = step_publisher(s, "flood")
+        for p in payloads:
+            pub.put(p)
+        during = info(q, "flood")  # the flood is still being applied
+        assert during["service"] == hosts["flood"]
+        wait_until(
+            lambda: info(q, "flood")["seq"] == total - 1, timeout=60, what="every step applied"
+        )
+        got = info(q, "flood")
+    assert got["counters"]["steps"] == total
+    assert got["counters"]["rejected"] == 0 and got["hole"] is None
+    assert during["counters"]["steps"] < total or during["seq"] == total - 1
+
+
+def test_sigterm_stops_every_worker_cleanly_with_final_snapshots(workers):
+    d = workers
+    _create_spread(d, ["a", "b"])
+    pids = _worker_pids(d)
+    assert sorted(pids) == [0, 1] and all(_running(p) for p in pids.values())
+    assert d.stop(signal.SIGTERM) == 0
+    assert not any(_running(p) for p in pids.values())
+    log = d.log()
+    for sid in ("w-0", "w-1"):
+        assert f"fnc-service stopped id={sid}" in log
+    assert log.count("final snapshots written count=1") == 2
+    assert re.search(r"fnc-service stopped id=w$", log, re.M)
+
+
+def test_a_killed_worker_is_restarted_and_serves_its_instances_with_their_steps(workers):
+    d = workers
+    hosts = _create_spread(d, ["k0", "k1"])
+    victim = next(n for n, h in hosts.items() if h == "w-1")
+    with zenoh.open(d.client_config()) as s:
+        trace = stream(s, victim, 0, 120, seed=3, m=M, n_actions=N_ACTIONS)
+        wait_until(lambda: info(s, victim)["durable_seq"] == 119, what="durable")
+        old = _worker_pids(d)[1]
+        os.kill(old, signal.SIGKILL)
+        wait_until(lambda: "worker 1 serving again" in d.log(), timeout=30, what="restart")
+        assert re.search(r"worker 1 \(id w-1, pid \d+\) exited with signal SIGKILL", d.log())
+        new = _worker_pids(d)[1]
+        assert new != old and _running(new) and not _running(old)
+        wait_until(lambda: info(s, victim).get("seq") == 119, what="served again")
+        got = info(s, victim)
+        assert got["service"] == "w-1" and got["counters"]["steps"] == 120
+        assert_predicts_like(
+            query(s, f"fnc/{victim}/predict", {}), reference(trace, m=M, n_actions=N_ACTIONS)
+        )
+    assert d.stop() == 0
+
+
+def test_a_killed_parent_leaves_no_worker_running(workers):
+    d = workers
+    _create_spread(d, ["p0"])
+    pids = _worker_pids(d)
+    assert len(pids) == 2 and all(_running(p) for p in pids.values())
+    d.kill()  # SIGKILL the parent: no cleanup of its own
+    deadline = time.monotonic() + 15
+    while any(_running(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in pids.values() if _running(p)], d.log()
+    assert d.log().count("parent process gone: stopping") >= 1
+    # They stopped cleanly (final snapshots), so a new parent serves the instance again.
+    assert d.log().count("final snapshots written") == 2
+
+
+def _serve(args: list[str], cwd: Path, timeout: float = 60) -> subprocess.CompletedProcess:
+    env = client_env()
+    return subprocess.run(
+        [sys.executable, "-m", "fnc_service", "serve", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "65", "100000000000000000000", "two", "1.5", ""])
+def test_bad_workers_values_are_refused_with_exit_2(tmp_path, value):
+    data = tmp_path / "data"
+    port = free_port()
+    r = _serve(
+        ["--workers", value, "--data-dir", str(data), "--listen", f"tcp/127.0.0.1:{port}"], tmp_path
+    )
+    assert r.returncode == 2, r.stderr
+    assert "--workers" in r.stderr and "1 to 64" in r.stderr
+    assert not data.exists()  # nothing was started or created
+
+
+@pytest.mark.parametrize(
+    "line", ["workers = 0", "workers = 65", 'workers = "2"', "workers = true", "workers = 1.0"]
+)
+def test_bad_workers_in_the_config_file_is_refused_with_exit_2(tmp_path, line):
+    config = tmp_path / "fnc.toml"
+    config.write_text(f"[service]\n{line}\n")
+    data = tmp_path / "data"
+    r = _serve(["--config", str(config), "--data-dir", str(data)], tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "service.workers" in r.stderr
+    assert not data.exists()
+
+
+def test_a_data_dir_is_never_served_by_both_layouts(tmp_path):
+    # A single-process data dir: refused by --workers (its instances would be hidden).
+    single = start_daemon(tmp_path / "one", service_id="s")
+    try:
+        with AdminClient(connect=single.endpoint) as adm:
+            adm.create("solo", n_features=2, n_actions=1)
+        # ... and while the single daemon runs, --workers on it is refused: it is locked.
+        r = _serve(
+            [
+                "--workers",
+                "2",
+                "--data-dir",
+                str(single.data_dir),
+                "--listen",
+                f"tcp/127.0.0.1:{free_port()}",
+            ],
+            tmp_path,
+        )
+        assert r.returncode == 4, r.stderr
+    finally:
+        assert single.stop() == 0
+    r = _serve(
+        [
+            "--workers",
+            "2",
+            "--data-dir",
+            str(single.data_dir),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
+        tmp_path,
+    )
+    assert r.returncode == 3, r.stderr
+    assert "single-process" in r.stderr and "solo" in r.stderr
+    # A workers data dir: refused by a single-process serve, and by fewer workers.
+    (tmp_path / "two").mkdir()
+    d = _start(tmp_path / "two")
+    try:
+        with AdminClient(connect=d.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["w-0", "w-1"], what="both workers")
+            adm.create("x0", n_features=2, n_actions=1)
+            adm.create("x1", n_features=2, n_actions=1)
+    finally:
+        assert d.stop() == 0
+    r = _serve(
+        ["--data-dir", str(d.data_dir), "--listen", f"tcp/127.0.0.1:{free_port()}"], tmp_path
+    )
+    assert r.returncode == 3, r.stderr
+    assert "served by workers" in r.stderr and "--workers 2" in r.stderr
+    r = _serve(
+        [
+            "--workers",
+            "1",
+            "--data-dir",
+            str(d.data_dir),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
+        tmp_path,
+    )
+    assert r.returncode == 3, r.stderr
+    assert "_workers/1: x" in r.stderr
+
+
+def test_a_worker_that_cannot_start_stops_the_service_with_a_clear_message(tmp_path):
+    data = tmp_path / "data"
+    # Worker 1's data directory is a file: that worker exits 3 at start.
+    (data / "_workers").mkdir(parents=True)
+    (data / "_workers" / "1").write_text("not a directory")
+    r = _serve(
+        ["--workers", "2", "--data-dir", str(data), "--listen", f"tcp/127.0.0.1:{free_port()}"],
+        tmp_path,
+    )
+    assert r.returncode == 3, r.stderr
+    assert re.search(r"cannot start: worker 1 \(id default-1\) exited with code 3", r.stderr)
+    assert "fnc-service ready" not in r.stderr
+    # Nothing left running: every worker pid the parent logged is gone.
+    for pid in re.findall(r"worker \d+ starting id=\S+ pid=(\d+)", r.stderr):
+        assert not _running(int(pid))
