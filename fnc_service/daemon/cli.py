@@ -35,6 +35,10 @@ Exit codes (``deploy/fnc-service.service`` restarts 1 and never 2, 3, 4)::
        read-only or not writable): fix it, then start
     4  the data directory is held by another running fnc-service (named in the message)
 
+With ``--workers N`` (``fnc_service/daemon/workers.py``) the same codes hold for the
+whole service: a bad ``--workers`` value is 2, and a worker that cannot start the first
+time ends the service with that worker's code (3 for its data directory, ...).
+
 Each permanent failure is one log line. At start the daemon raises its open-file soft
 limit to the hard one (each instance keeps two journal descriptors open).
 """

@@ -118,6 +118,11 @@ class ServiceSection(_Section):
     #: Worker processes behind one embedded router (``serve --workers N``; README
     #: "Workers"): None runs the service in this one process.
     workers: int | None = Field(None, ge=1, le=MAX_WORKERS, strict=True)
+    #: Intake subscriptions: "wildcard" (one step and one reward subscriber for every
+    #: name: unknown names get ``unknown_instance`` events) or "per_instance" (two per
+    #: hosted instance: a put reaches only the service that hosts its name; what workers
+    #: use, SPEC 8.2).
+    subscriptions: Literal["wildcard", "per_instance"] = "wildcard"
 
     @field_validator("id")
     @classmethod

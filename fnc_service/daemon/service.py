@@ -100,6 +100,10 @@ class Service:
         self._front: zenoh.Session | None = None
         self._decl: list[Any] = []  # queryables + service token
         self._subs: list[Any] = []  # intake subscribers
+        # [service] subscriptions = "per_instance" (what workers use): a step and a reward
+        # subscriber per hosted instance, so a put reaches only its host.
+        self._per_instance = config.service.subscriptions == "per_instance"
+        self._instance_subs: dict[str, list[Any]] = {}
         self._tokens: dict[str, Any] = {}
         self._token_lock = threading.Lock()
         self._intake_open = False
@@ -179,12 +183,13 @@ class Service:
         p = self.prefix
         assert front is not None and intake is not None and queries is not None
         self._intake_open = True
-        self._subs.append(
-            intake.declare_subscriber(keys.instance_wildcard("step", p), self._on_step)
-        )
-        self._subs.append(
-            intake.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward)
-        )
+        if not self._per_instance:
+            self._subs.append(
+                intake.declare_subscriber(keys.instance_wildcard("step", p), self._on_step)
+            )
+            self._subs.append(
+                intake.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward)
+            )
         self._decl.append(
             queries.declare_queryable(keys.instance_wildcard("predict", p), self._on_predict)
         )
@@ -202,6 +207,10 @@ class Service:
         """Stop intake, answer parked queries, snapshot every instance, close."""
         log.info("fnc-service stopping id=%s", self.id)
         self._intake_open = False
+        with self._token_lock:
+            for pair in self._instance_subs.values():
+                self._subs.extend(pair)
+            self._instance_subs.clear()
         for sub in self._subs:
             _undeclare(sub)
         self._subs.clear()
@@ -279,11 +288,18 @@ class Service:
             if present == (name in self._tokens):
                 return
             if present:
+                if self._per_instance and self._intake_open:  # before the token announces it
+                    self._instance_subs[name] = [
+                        front.declare_subscriber(keys.step(name, self.prefix), self._on_step),
+                        front.declare_subscriber(keys.reward(name, self.prefix), self._on_reward),
+                    ]
                 self._tokens[name] = front.liveliness().declare_token(
                     keys.live_instance(name, self.prefix)
                 )
             else:
                 _undeclare(self._tokens.pop(name))
+                for sub in self._instance_subs.pop(name, ()):
+                    _undeclare(sub)
 
     # ------------------------------------------------------------------ events
     def _event(

@@ -257,7 +257,10 @@ class Supervisor:
             zpath.write_text(json.dumps(worker_zenoh(private_endpoint=endpoint, zid=w.zid)))
             raw = json.loads(json.dumps(base))
             raw["service"].update(
-                id=w.sid, data_dir=str(worker_dir(self.data_dir, k)), workers=None
+                id=w.sid,
+                data_dir=str(worker_dir(self.data_dir, k)),
+                workers=None,
+                subscriptions="per_instance",
             )
             raw["zenoh"] = {"config_file": str(zpath)}
             raw["metrics"] = {"listen": _metrics_for(self.config.metrics.listen, k)}
