@@ -58,17 +58,32 @@ def _start(root: Path, n: int = 2, sid: str = "w"):
     )
 
 
+def _cleanup(d) -> None:
+    if d.running:
+        d.stop()
+    for pid in _worker_pids(d).values():  # never leave one behind, whatever failed
+        if _running(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
 @pytest.fixture
 def workers(tmp_path):
+    """Two workers of their own (the test may stop or kill them)."""
     d = _start(tmp_path)
     try:
         yield d
     finally:
-        if d.running:
-            d.stop()
-        for pid in _worker_pids(d).values():  # never leave one behind, whatever failed
-            if _running(pid):
-                os.kill(pid, signal.SIGKILL)
+        _cleanup(d)
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    """Two workers for the tests that leave them serving (instances of distinct names)."""
+    d = _start(tmp_path_factory.mktemp("shared"))
+    try:
+        yield d
+    finally:
+        _cleanup(d)
 
 
 def _create_spread(d, names: list[str]) -> dict[str, str]:
@@ -77,8 +92,8 @@ def _create_spread(d, names: list[str]) -> dict[str, str]:
         return {n: adm.create(n, n_features=M, n_actions=N_ACTIONS)["service"] for n in names}
 
 
-def test_two_workers_spread_instances_and_a_client_reaches_every_one_by_name(workers):
-    d = workers
+def test_two_workers_spread_instances_and_a_client_reaches_every_one_by_name(shared):
+    d = shared
     hosts = _create_spread(d, ["i0", "i1", "i2", "i3"])
     # Placement by fewest model bytes (equal models): alternately on each worker.
     assert sorted(hosts.values()) == ["w-0", "w-0", "w-1", "w-1"]
@@ -94,18 +109,18 @@ def test_two_workers_spread_instances_and_a_client_reaches_every_one_by_name(wor
             reply = query(s, f"fnc/{name}/predict", {})
             assert_predicts_like(reply, reference(traces[name], m=M, n_actions=N_ACTIONS))
     with AdminClient(connect=d.endpoint) as adm:
-        assert {i["name"]: i["service"] for i in adm.list()} == hosts
+        assert hosts.items() <= {i["name"]: i["service"] for i in adm.list()}.items()
         load = {e["service"]: e["load"]["instances"] for e in adm.services_load()}
-    assert load == {"w-0": 2, "w-1": 2}
+    assert set(load) == {"w-0", "w-1"} and min(load.values()) >= 2
     assert (d.data_dir / "_workers" / "0" / [n for n, h in hosts.items() if h == "w-0"][0]).is_dir()
 
 
-def test_steps_flooded_to_a_worker_are_never_dropped_on_its_link(workers):
+def test_steps_flooded_to_a_worker_are_never_dropped_on_its_link(shared):
     """A raw BLOCK publisher, far faster than a worker applies steps: with the router's
     ``fnc-forward-drop`` rule on the worker's link most of them were lost (measured: 2,928
     of 50,000 bare messages arrived); with the workers' exemption every one is applied,
     and a query sent during the flood is answered."""
-    d = workers
+    d = shared
     hosts = _create_spread(d, ["flood"])
     total = 20_000
     rng = np.random.default_rng(7)
@@ -119,6 +134,8 @@ def test_steps_flooded_to_a_worker_are_never_dropped_on_its_link(workers):
             pub.put(p)
         during = info(q, "flood")  # the flood is still being applied
         assert during["service"] == hosts["flood"]
+        with AdminClient(connect=d.endpoint) as adm:  # admin ops reach both workers meanwhile
+            assert "flood" in [i["name"] for i in adm.list()] and not adm.unanswered
         wait_until(
             lambda: info(q, "flood")["seq"] == total - 1, timeout=60, what="every step applied"
         )
@@ -128,12 +145,17 @@ def test_steps_flooded_to_a_worker_are_never_dropped_on_its_link(workers):
     assert during["counters"]["steps"] < total or during["seq"] == total - 1
 
 
-def test_sigterm_stops_every_worker_cleanly_with_final_snapshots(workers):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_stops_every_worker_cleanly_with_final_snapshots(workers, sig):
     d = workers
     _create_spread(d, ["a", "b"])
     pids = _worker_pids(d)
     assert sorted(pids) == [0, 1] and all(_running(p) for p in pids.values())
-    assert d.stop(signal.SIGTERM) == 0
+    if sig == signal.SIGTERM:  # SIGUSR1 first: passed on, each worker snapshots
+        d.proc.send_signal(signal.SIGUSR1)
+        wait_until(lambda: d.log().count("SIGUSR1: snapshots written count=1") == 2, what="usr1")
+        assert "passed on to 2 worker(s)" in d.log()
+    assert d.stop(sig) == 0
     assert not any(_running(p) for p in pids.values())
     log = d.log()
     for sid in ("w-0", "w-1"):
@@ -142,10 +164,11 @@ def test_sigterm_stops_every_worker_cleanly_with_final_snapshots(workers):
     assert re.search(r"fnc-service stopped id=w$", log, re.M)
 
 
-def test_a_killed_worker_is_restarted_and_serves_its_instances_with_their_steps(workers):
-    d = workers
-    hosts = _create_spread(d, ["k0", "k1"])
-    victim = next(n for n, h in hosts.items() if h == "w-1")
+def test_a_killed_worker_is_restarted_and_serves_its_instances_with_their_steps(shared):
+    d = shared
+    victim = "k1"
+    with AdminClient(connect=d.endpoint, service="w-1") as on_w1:
+        assert on_w1.create(victim, n_features=M, n_actions=N_ACTIONS)["service"] == "w-1"
     with zenoh.open(d.client_config()) as s:
         trace = stream(s, victim, 0, 120, seed=3, m=M, n_actions=N_ACTIONS)
         wait_until(lambda: info(s, victim)["durable_seq"] == 119, what="durable")
@@ -161,7 +184,6 @@ def test_a_killed_worker_is_restarted_and_serves_its_instances_with_their_steps(
         assert_predicts_like(
             query(s, f"fnc/{victim}/predict", {}), reference(trace, m=M, n_actions=N_ACTIONS)
         )
-    assert d.stop() == 0
 
 
 def test_a_killed_parent_leaves_no_worker_running(workers):

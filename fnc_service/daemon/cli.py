@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     # One worker of `serve --workers` (started by it, never by hand).
-    worker = sub.add_parser("worker")
+    worker = sub.add_parser("worker", help="(internal) one worker process of serve --workers")
     worker.add_argument("--spec", type=Path, required=True)
     worker.add_argument("--parent-fd", type=int, required=True)
     worker.add_argument(

@@ -108,7 +108,7 @@ def _worker_dirs(data_dir: Path) -> dict[int, list[str]]:
     root = Path(data_dir) / WORKERS_DIR
     try:
         entries = list(os.scandir(root))
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # the lock's own checks say more
         return out
     except OSError as exc:
         raise DataDirError(f"data directory {root}: cannot list it: {exc}") from exc
