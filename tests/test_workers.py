@@ -318,3 +318,25 @@ def test_a_worker_that_cannot_start_stops_the_service_with_a_clear_message(tmp_p
     # Nothing left running: every worker pid the parent logged is gone.
     for pid in re.findall(r"worker \d+ starting id=\S+ pid=(\d+)", r.stderr):
         assert not _running(int(pid))
+
+
+def test_an_instance_moved_between_workers_takes_its_steps_on_the_new_one(shared):
+    """Per-instance subscriptions follow the instance: after a move its steps reach the
+    new worker (and only it), none lost, none applied twice."""
+    d = shared
+    with AdminClient(connect=d.endpoint, service="w-0") as on_w0:
+        on_w0.create("mover", n_features=M, n_actions=N_ACTIONS)
+    with zenoh.open(d.client_config()) as s:
+        trace = stream(s, "mover", 0, 60, seed=11, m=M, n_actions=N_ACTIONS)
+        wait_until(lambda: info(s, "mover")["durable_seq"] == 59, what="durable before move")
+        with AdminClient(connect=d.endpoint) as adm:
+            adm.move("mover", "w-1")
+            assert {i["name"]: i["service"] for i in adm.list()}["mover"] == "w-1"
+        trace += stream(s, "mover", 60, 60, seed=12, m=M, n_actions=N_ACTIONS)
+        wait_until(lambda: info(s, "mover").get("seq") == 119, what="steps after the move")
+        got = info(s, "mover")
+        assert got["service"] == "w-1" and got["counters"]["steps"] == 120
+        assert got["counters"]["duplicates"] == 0 and got["hole"] is None
+        assert_predicts_like(
+            query(s, "fnc/mover/predict", {}), reference(trace, m=M, n_actions=N_ACTIONS)
+        )

@@ -123,6 +123,9 @@ class ServiceSection(_Section):
     #: hosted instance: a put reaches only the service that hosts its name; what workers
     #: use, SPEC 8.2).
     subscriptions: Literal["wildcard", "per_instance"] = "wildcard"
+    #: A copy followed here is served once its primary's service has been gone this
+    #: long and no service serves it (SPEC 8.4).
+    failover_ms: int = Field(2_000, ge=100, le=600_000, strict=True)
 
     @field_validator("id")
     @classmethod
