@@ -269,8 +269,9 @@ class Supervisor:
                 Config.model_validate(raw)  # what the worker will read: fail here, once
             except Exception as exc:
                 raise ConfigError(f"worker {k}: {exc}") from exc
-            spec = {"index": k, "parent_pid": os.getpid(), "config": raw}
-            w.spec_path.write_text(json.dumps(spec))
+            w.spec_path.write_text(
+                json.dumps({"index": k, "parent_pid": os.getpid(), "config": raw})
+            )
             self.workers.append(w)
 
     def _open_router(self, endpoint: str) -> None:
@@ -511,7 +512,13 @@ class Supervisor:
         try:
             held = self._check_layout()
             endpoint = self._private_endpoint()
-            self._write_specs(held, endpoint)
+            try:
+                self._write_specs(held, endpoint)
+            except OSError as exc:
+                raise DataDirError(
+                    f"data directory {self.data_dir}: cannot write the workers' files in "
+                    f"{WORKERS_DIR}/: {exc.strerror or exc}"
+                ) from exc
             self._open_router(endpoint)
             wakeup = signal.set_wakeup_fd(self._wake_w, warn_on_full_buffer=False)
             failed = self._start_all()

@@ -165,7 +165,9 @@ def _workers_rules(zids: list[str]) -> list[dict[str, Any]]:
     ``qos/network`` rules in order, so this one, later, wins for the workers' sessions
     only (their Zenoh ids, on the private link protocol). Queries to a worker go on a
     higher priority than steps: a step flood filling the worker's link does not make
-    them wait (and be dropped: queries are DROP, ``fnc-replies-drop``) behind it."""
+    them wait (and be dropped: queries are DROP, ``fnc-replies-drop``) behind it
+    (tests/test_workers.py's flood test passed with the first rule alone too; the lane
+    is kept so that a query never shares a full step queue)."""
     return [
         {
             "id": "fnc-workers-block",
