@@ -163,7 +163,8 @@ def _workers_rules(zids: list[str]) -> list[dict[str, Any]]:
     that is a step on its way to the instance, which must keep the agent's BLOCK (a full
     link then slows the agent down instead of losing its steps). Zenoh applies the
     ``qos/network`` rules in order, so this one, later, wins for the workers' sessions
-    only (their Zenoh ids, on the private link protocol). Queries to a worker go on a
+    only (their Zenoh ids, on the private link protocol; docs/zenoh.md, "QoS rules by
+    link"). Queries to a worker go on a
     higher priority than steps: a step flood filling the worker's link does not make
     them wait (and be dropped: queries are DROP, ``fnc-replies-drop``) behind it
     (tests/test_workers.py's flood test passed with the first rule alone too; the lane
