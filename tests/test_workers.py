@@ -340,3 +340,26 @@ def test_an_instance_moved_between_workers_takes_its_steps_on_the_new_one(shared
         assert_predicts_like(
             query(s, "fnc/mover/predict", {}), reference(trace, m=M, n_actions=N_ACTIONS)
         )
+
+
+def test_declared_instances_are_spread_and_stay_on_their_worker_when_n_changes(tmp_path):
+    config = tmp_path / "fnc.toml"
+    declared = "".join(
+        f'[[instances]]\nname = "{n}"\nn_features = 2\nn_actions = 1\n\n'
+        for n in ("d0", "d1", "d2")
+    )
+    config.write_text(SETTLE + "\n" + declared)
+    hosts = {}
+    for n in (2, 3):
+        d = start_daemon(
+            tmp_path / "data", service_id="w", config_file=config, extra_args=["--workers", str(n)]
+        )
+        try:
+            with AdminClient(connect=d.endpoint) as adm:
+                want = [f"w-{k}" for k in range(n)]
+                wait_until(lambda adm=adm, want=want: adm.services() == want, what="workers")
+                hosts[n] = {i["name"]: i["service"] for i in adm.list()}
+        finally:
+            _cleanup(d)
+    assert hosts[2] == {"d0": "w-0", "d1": "w-1", "d2": "w-0"}  # round robin
+    assert hosts[3] == hosts[2]  # each stays with the worker that has it
