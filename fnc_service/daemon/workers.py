@@ -49,7 +49,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -170,7 +170,6 @@ class _Worker:
     backoff: float = BACKOFF_FIRST_S
     next_start: float | None = None
     ready: bool = False
-    history: list[int] = field(default_factory=list)  # exit codes, newest last
 
 
 class Supervisor:
@@ -414,7 +413,6 @@ class Supervisor:
                     if w.ready and now - w.started_at >= BACKOFF_RESET_S:
                         w.backoff = BACKOFF_FIRST_S
                     continue
-                w.history.append(code)
                 up = now - w.started_at
                 delay = w.backoff
                 w.backoff = min(w.backoff * 2, BACKOFF_MAX_S)
