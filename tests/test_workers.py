@@ -239,6 +239,14 @@ def test_bad_workers_in_the_config_file_is_refused_with_exit_2(tmp_path, line):
     assert not data.exists()
 
 
+def test_serve_unknown_true_is_refused_with_workers(tmp_path):
+    config = tmp_path / "fnc.toml"
+    config.write_text("[service]\nworkers = 2\nserve_unknown = true\n")
+    r = _serve(["--config", str(config), "--data-dir", str(tmp_path / "data")], tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "serve_unknown = true with workers" in r.stderr
+
+
 def test_a_data_dir_is_never_served_by_both_layouts(tmp_path):
     # A single-process data dir: refused by --workers (its instances would be hidden).
     single = start_daemon(tmp_path / "one", service_id="s")
@@ -321,8 +329,8 @@ def test_a_worker_that_cannot_start_stops_the_service_with_a_clear_message(tmp_p
 
 
 def test_an_instance_moved_between_workers_takes_its_steps_on_the_new_one(shared):
-    """Per-instance subscriptions follow the instance: after a move its steps reach the
-    new worker (and only it), none lost, none applied twice."""
+    """Routed intake follows the instance: after a move its steps reach the new worker
+    (and only it), none lost, none applied twice."""
     d = shared
     with AdminClient(connect=d.endpoint, service="w-0") as on_w0:
         on_w0.create("mover", n_features=M, n_actions=N_ACTIONS)

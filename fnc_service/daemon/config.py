@@ -118,11 +118,6 @@ class ServiceSection(_Section):
     #: Worker processes behind one embedded router (``serve --workers N``; README
     #: "Workers"): None runs the service in this one process.
     workers: int | None = Field(None, ge=1, le=MAX_WORKERS, strict=True)
-    #: Intake subscriptions: "wildcard" (one step and one reward subscriber for every
-    #: name: unknown names get ``unknown_instance`` events) or "per_instance" (two per
-    #: hosted instance: a put reaches only the service that hosts its name; what workers
-    #: use, SPEC 8.2).
-    subscriptions: Literal["wildcard", "per_instance"] = "wildcard"
     #: A copy followed here is served once its primary's service has been gone this
     #: long and no service serves it (SPEC 8.4).
     failover_ms: int = Field(2_000, ge=100, le=600_000, strict=True)

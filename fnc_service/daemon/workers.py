@@ -178,6 +178,11 @@ class Supervisor:
     def __init__(self, config: Config, *, log_level: str = "info") -> None:
         if config.service.workers is None:
             raise ValueError("Supervisor needs [service] workers")
+        if config.service.serve_unknown is True:
+            raise ConfigError(
+                "[service] serve_unknown = true with workers: every worker would answer "
+                'not_found for the names the others host; use "auto" (the default) or false'
+            )
         self.config = config
         self.n = config.service.workers
         self.id = config.service.id
@@ -259,7 +264,6 @@ class Supervisor:
                 id=w.sid,
                 data_dir=str(worker_dir(self.data_dir, k)),
                 workers=None,
-                subscriptions="per_instance",
             )
             raw["zenoh"] = {"config_file": str(zpath)}
             raw["metrics"] = {"listen": _metrics_for(self.config.metrics.listen, k)}
