@@ -371,3 +371,21 @@ def test_declared_instances_are_spread_and_stay_on_their_worker_when_n_changes(t
             _cleanup(d)
     assert hosts[2] == {"d0": "w-0", "d1": "w-1", "d2": "w-0"}  # round robin
     assert hosts[3] == hosts[2]  # each stays with the worker that has it
+
+
+def test_a_data_dir_too_long_for_a_socket_path_uses_a_private_temporary_one(tmp_path):
+    deep = tmp_path / ("d" * 60) / ("e" * 60)  # the socket path would pass 108 bytes
+    deep.mkdir(parents=True)
+    d = _start(deep, n=1)
+    try:
+        found = re.search(r"private=unixsock-stream/(\S+)", d.log())
+        assert found is not None, d.log()
+        sock = Path(found.group(1))
+        assert sock.is_socket() and sock.parent.name.startswith("fnc-workers-")
+        assert oct(sock.stat().st_mode & 0o777) == "0o600"
+        with AdminClient(connect=d.endpoint) as adm:
+            wait_until(lambda: adm.services() == ["w-0"], what="the worker")
+            assert adm.create("deep", n_features=2, n_actions=1)["service"] == "w-0"
+    finally:
+        _cleanup(d)
+    assert d.proc.returncode == 0 and not sock.parent.exists()  # removed at the stop
