@@ -289,14 +289,19 @@ class AdminClient(ClientBase):
             "(creates keep being placed there: name another --service for them)"
         )
 
-    def follow(self, name: str, by: str | None) -> dict:
+    def follow(self, name: str, by: str | None, *, force: bool = False) -> dict:
         """Make service ``by`` the follower of instance ``name`` (SPEC 8.4: a copy kept
         in step, which takes over if the host of ``name`` goes; ``durable_seq`` then
         counts a step once the follower has it too); ``None``: no follower. Returns the
         instance's info (its ``follower`` says how the copy is doing)."""
         self._check_open()
         name = keys.validate_name(name)
-        request = {"name": name, "by": None if by is None else keys.validate_name(by, "by")}
+        request: dict[str, Any] = {
+            "name": name,
+            "by": None if by is None else keys.validate_name(by, "by"),
+        }
+        if force:  # an earlier follower that does not confirm is left with a stale copy
+            request["force"] = True
         return query_one(
             self._session,
             keys.admin(self.host_of(name), "follow", self.prefix),
@@ -306,7 +311,7 @@ class AdminClient(ClientBase):
 
     def following(self) -> builtins.list[dict]:
         """The copies followed on every service: ``{service, name, primary, seq,
-        generation, model_bytes}`` each (SPEC 8.4)."""
+        epoch, model_bytes}`` each (SPEC 8.4)."""
         self._check_open()
         out: builtins.list[dict] = []
         for reply in self._any("list", {}, every=True):
@@ -345,9 +350,14 @@ class AdminClient(ClientBase):
             raise InvalidError(f"info of {name!r} names no service")
         return host
 
-    def delete(self, name: str) -> dict:
+    def delete(self, name: str, *, force: bool = False) -> dict:
+        """Delete instance ``name`` and its files. With a follower, its copy goes first,
+        confirmed; ``force``: even if the follower does not confirm (SPEC 8.4)."""
         self._check_open()
-        return self._any("delete", {"name": keys.validate_name(name)})[0]
+        request: dict[str, Any] = {"name": keys.validate_name(name)}
+        if force:
+            request["force"] = True
+        return self._any("delete", request)[0]
 
     def list(self) -> list[dict]:
         """Every instance of every service, each map with its ``service`` id added."""

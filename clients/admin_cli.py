@@ -149,6 +149,11 @@ def build_parser() -> argparse.ArgumentParser:
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--by", metavar="SERVICE", help="the service keeping the copy")
     who.add_argument("--none", action="store_true", help="no follower any more")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="even if the earlier follower does not confirm dropping its copy",
+    )
     p = sub.add_parser("promote", help="serve a followed copy now (an operator's failover)")
     p.add_argument("name")
     p.add_argument("--on", metavar="SERVICE", help="the service following it (if several)")
@@ -192,6 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?")
     p = sub.add_parser("delete", help="delete an instance")
     p.add_argument("name")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="even if its follower does not confirm dropping its copy (SPEC 8.4)",
+    )
     p = sub.add_parser(
         "watch", help="live view of an instance's steps, rewards and events (Ctrl-C quits)"
     )
@@ -343,7 +353,7 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
             {**c, "state": f"following {c.get('primary')}"} for c in admin.following()
         ]
     if args.command == "follow":
-        return admin.follow(args.name, None if args.none else args.by)
+        return admin.follow(args.name, None if args.none else args.by, force=args.force)
     if args.command == "promote":
         return admin.promote(args.name, args.on)
     if args.command == "services":
@@ -361,7 +371,7 @@ def _run(admin: AdminClient, args: argparse.Namespace) -> Any:
     if args.command == "snapshot":
         return admin.snapshot(args.name)
     if args.command == "delete":
-        return admin.delete(args.name)
+        return admin.delete(args.name, force=args.force)
     if args.command == "export":
         reply = admin.export_reply(args.name)
         _write_file(args.output, reply.pop("data"))

@@ -480,8 +480,14 @@ class AgentClient(ClientBase):
             # A step was not journalled, or one of ours was missed: hold new steps in
             # the outbox and replay from what the service has, once it can take them.
             self._replay_needed()
-        elif replies.storage_recovered(event) and self._need_resend:
-            self._reconnected.set()
+        elif replies.storage_recovered(event):
+            if self._need_resend:
+                self._reconnected.set()
+            elif self.unacknowledged:
+                # A new host (a move, a follower's failover: SPEC 8.3, 8.4) asks for what
+                # it has not acknowledged; the messages sent to the old one since may be
+                # lost without a refusal (it died), so no gap would ever ask for them.
+                self._replay_needed()
         elif (seq := replies.refused_step_seq(event)) is not None and mine:
             with self._acked:
                 self._refused.append(seq)

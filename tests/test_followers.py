@@ -21,7 +21,13 @@ from support.wire import wait_until
 
 from clients import AdminClient, AgentClient, PlannerClient
 from clients.admin_cli import main as fnc_main
-from protocol.errors import ConflictError, FncError, InvalidError, NotFoundError
+from protocol.errors import (
+    ConflictError,
+    FncError,
+    InvalidError,
+    NotFoundError,
+    UnavailableError,
+)
 
 FAILOVER_MS = 800
 
@@ -109,6 +115,9 @@ def test_a_follower_takes_over_a_killed_host_with_nothing_acknowledged_lost(trio
             t_kill = time.monotonic()
             wait_until(lambda: _host(adm, "robot") == "B", timeout=15, what="B serves it")
             took = time.monotonic() - t_kill
+            # An idle agent resends what B has not acknowledged (B's storage event says
+            # so): the steps sent to C as it died were lost without a refusal.
+            assert agent.flush(timeout=60)["seq"] == 1999
             _feed(agent, steps[2000:])
             info = agent.flush(timeout=60)
         assert info["seq"] == 2999 and info["service"] == "B"
@@ -419,6 +428,22 @@ def test_hostile_replica_requests_change_nothing(trio):
                 )
             with pytest.raises(NotFoundError, match="no copy"):
                 admin(session, "B", "promote", name="nosuch")
+            with pytest.raises(InvalidError, match="missing field 'by'"):
+                admin(session, "C", "follow", name="target")
+            for follow in ({"epoch": 2**63, "first": 1}, {"epoch": 0, "first": 2**64 - 1}):
+                with pytest.raises(FncError, match="follow"):
+                    admin(
+                        session,
+                        "B",
+                        "receive",
+                        transfer="t",
+                        name="fresh2",
+                        **{"from": "C"},
+                        part=0,
+                        parts=1,
+                        data=b"x",
+                        follow=follow,
+                    )
             with pytest.raises(FncError, match="follow"):
                 admin(
                     session,
@@ -460,8 +485,8 @@ def test_a_copy_its_live_primary_no_longer_sends_is_dropped(tmp_path):
             adm.create("gone", n_features=4, n_actions=2)
             adm.follow("gone", "F")
             wait_until(lambda: every.following() != [], what="F's copy")
-            f.kill()  # F misses the unfollow of the delete
-            adm.delete("gone")
+            f.kill()  # F misses the unfollow of the delete (forced: F does not answer)
+            adm.delete("gone", force=True)
             f.restart()  # its copy comes back from its disk; P is alive and sends nothing
             wait_until(lambda: "F" in adm.services(), what="F back")
             assert [c["name"] for c in every.following()] == ["gone"]
@@ -472,3 +497,48 @@ def test_a_copy_its_live_primary_no_longer_sends_is_dropped(tmp_path):
         if f is not None:
             f.kill()
         p.kill()
+
+
+def test_ending_following_or_deleting_needs_the_followers_word_unless_forced(trio):
+    a, b = trio["A"], trio["B"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "sure")
+        _followed(adm, a.endpoint, "gone2")
+        os.kill(b.proc.pid, signal.SIGSTOP)
+        try:
+            # A copy left behind could be promoted one day: refused, nothing changed.
+            with pytest.raises(UnavailableError, match="did not confirm"):
+                adm.follow("sure", None)
+            assert adm.info("sure")["follower"]["service"] == "B"
+            with pytest.raises(UnavailableError, match="did not confirm"):
+                adm.delete("gone2")
+            assert adm.info("gone2")["seq"] is None
+        finally:
+            os.kill(b.proc.pid, signal.SIGCONT)
+        with AgentClient("sure", connect=a.endpoint) as agent:  # replication goes on
+            _feed(agent, _steps(10, seed=14))
+            assert agent.flush(timeout=30)["durable_seq"] == 9
+        adm.delete("gone2")
+        wait_until(lambda: [f["name"] for f in adm.following()] == ["sure"], what="copy gone")
+        os.kill(b.proc.pid, signal.SIGSTOP)
+        try:
+            info = adm.follow("sure", None, force=True)  # the operator takes the risk
+            assert info["follower"] is None
+        finally:
+            os.kill(b.proc.pid, signal.SIGCONT)
+
+
+def test_a_moved_instance_keeps_two_copies_if_its_new_host_dies_at_once(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "hop")
+        steps = list(_steps(300, seed=15))
+        with AgentClient("hop", connect=b.endpoint) as agent:
+            _feed(agent, steps)
+            agent.flush(timeout=30)
+        adm.move("hop", "A")
+        a.kill()  # the new host dies before (or while) it syncs the follower
+    with AdminClient(connect=b.endpoint) as adm:  # (A was the hub: B and C are apart)
+        wait_until(lambda: _host(adm, "hop") == "B", timeout=20, what="B serves it")
+        info = adm.info("hop")
+        assert info["seq"] == 299 and info["counters"]["steps"] == 300

@@ -1083,6 +1083,14 @@ def _capture_follow(session: zenoh.Session, ask: Callable[..., bytes]) -> None:
             time.sleep(0.02)
         if "receive" not in got:
             raise AssertionError("follow: peer received no sync")
+        # End it (peer confirms the unfollow), so w can be deleted without peer.
+        ok, data = _get(
+            session,
+            f"{PREFIX}/@admin/{SERVICE_ID}/follow",
+            codec.encode({"name": NAME, "by": None}),
+        )
+        if not ok or "unfollow" not in got:
+            raise AssertionError(f"follow by nil: {codec.decode(data)}, peer got {got}")
     finally:
         for q in queryables:
             q.undeclare()

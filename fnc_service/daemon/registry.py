@@ -383,8 +383,8 @@ class Registry:
                     f"running after {NAME_WAIT_S:g} s; retry once it has finished"
                 ),
             ):
-                if follow_of is not None:  # a sync replaces this primary's older copy
-                    self._drop_following(spec.name, follow_of)
+                if follow_of is not None:  # a sync replaces the copy kept here
+                    self._drop_following(spec.name, None)
                 with self._lock:
                     self._check_name_free(spec.name)  # here: before any fabric round trip
                 # The name is the mover's (or the primary's): nothing to claim.
@@ -588,6 +588,20 @@ class Registry:
         """:meth:`_drop_following` under the name's lock."""
         with self._names.hold(name, lambda: NotReadyError(f"instance {name!r}: busy; retry")):
             return self._drop_following(name, primary)
+
+    def repoint_following(self, name: str, primary: str, to: str) -> bool:
+        """The copy of ``name`` kept for ``primary`` is kept for ``to`` from now on (the
+        instance moved there); True if there was one."""
+        with self._names.hold(name, lambda: NotReadyError(f"instance {name!r}: busy; retry")):
+            with self._lock:
+                got = self._following.get(name)
+                if got is None or got[1] != primary:
+                    return False
+            _mark(self.data_dir / name, FOLLOWING, to)
+            with self._lock:
+                self._following[name] = (got[0], to)
+        log.info("copy of %s followed for %s now for %s (moved there)", name, primary, to)
+        return True
 
     def promote(self, name: str) -> Instance:
         """Serve the copy of ``name`` followed here (its primary is gone: SPEC 8.4): its

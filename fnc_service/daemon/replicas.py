@@ -35,6 +35,7 @@ from protocol.errors import (
     FncError,
     InvalidError,
     NotFoundError,
+    UnavailableError,
 )
 
 __all__ = ["Replication", "REPLICATE_PART_BYTES", "REPLICATE_RECORDS"]
@@ -62,8 +63,9 @@ ORPHAN_PERIODS = 25
 #: How long stopping a replicator waits for it (it may be waiting for its follower:
 #: then it ends when that answer or its timeout comes, and touches nothing after).
 STOP_WAIT_S = 1.0
-#: How long an ``unfollow`` waits for the follower.
-UNFOLLOW_S = 5.0
+#: How long an ``unfollow`` waits for the follower (the op that sends it answers within
+#: a client's default timeout, 5 s, either way).
+UNFOLLOW_S = 2.0
 ORPHAN_MIN_S = 5.0
 
 
@@ -141,11 +143,18 @@ class Replication:
             log.warning("follower %s of %s not told to drop its copy: %s", to, name, exc)
 
     def follow(self, obj: dict) -> dict:
-        """Admin ``follow {name, by}``: make service ``by`` the follower of ``name`` (nil:
-        no follower). The instance's meta keeps it (a restart goes on replicating)."""
-        _only(obj, {"name", "by"}, "follow")
+        """Admin ``follow {name, by, force?}``: make service ``by`` the follower of
+        ``name`` (nil: no follower). The instance's meta keeps it (a restart goes on
+        replicating). An earlier follower must confirm it dropped its copy (else
+        UnavailableError and nothing changes) unless ``force``."""
+        _only(obj, {"name", "by", "force"}, "follow")
         name = messages.instance_name(obj)
+        if "by" not in obj:
+            raise InvalidError(
+                "follow: missing field 'by' (the follower's service id, or nil to end following)"
+            )
         by = obj.get("by")
+        force = _flag(obj, "force")
         inst = self.registry.get(name)
         if by is not None:
             by = keys.validate_name(by, "by")
@@ -156,7 +165,7 @@ class Replication:
                     f"follow: by: no service {by!r} is alive on prefix {self.svc.prefix!r}"
                 )
         if inst.follower is not None and inst.follower != by:
-            self.forget(name, tell=True)
+            self.release(inst, force=force, what="follow")
         with inst.lock:
             inst.follower = by
             inst.replica_state = (
@@ -173,6 +182,51 @@ class Replication:
             self.start(inst)
             log.info("instance %s: followed by %s", name, by)
         return self.svc._info_map(inst)
+
+    def release(self, inst: Any, *, force: bool, what: str) -> None:
+        """Stop replicating ``inst`` and have its follower drop its copy, confirmed: a
+        copy left behind could be promoted one day, serving a state older than what was
+        acknowledged since (or a deleted instance). If the follower does not confirm,
+        replication goes on and UnavailableError says so, unless ``force``."""
+        follower = inst.follower
+        if follower is None:
+            return
+        self.forget(inst.name, tell=False)
+        try:
+            self.svc._ask(
+                follower, "unfollow", {"name": inst.name, "from": self.svc.id}, UNFOLLOW_S
+            )
+        except FncError as exc:
+            if force:
+                log.warning(
+                    "%s of %s forced: its follower %s did not confirm dropping its copy "
+                    "(%s); that copy is stale",
+                    what,
+                    inst.name,
+                    follower,
+                    exc.message,
+                )
+                return
+            if self.registry.serves(inst.name):
+                self.start(inst)  # nothing changed
+            raise UnavailableError(
+                f"{what}: the follower {follower!r} of {inst.name!r} did not confirm that it "
+                f"dropped its copy ({exc.message}); nothing was changed. Retry once it "
+                "answers, or send force: true (then its stale copy may be served if this "
+                "host is lost before it hears of this)"
+            ) from None
+
+    def repoint(self, name: str, follower: str, to: str) -> None:
+        """After a move to service ``to`` (SPEC 8.4): the follower keeps its copy for
+        ``to``, which syncs it afresh; until then the copy can still take over."""
+        try:
+            self.svc._ask(
+                follower, "unfollow", {"name": name, "from": self.svc.id, "to": to}, UNFOLLOW_S
+            )
+        except FncError as exc:  # its copy stays for this service: `to`'s sync replaces it
+            log.warning(
+                "follower %s of %s not told of its move to %s: %s", follower, name, to, exc.message
+            )
 
     def step_down(self, inst: Any, reason: str) -> None:
         """Another service serves this instance at a newer epoch: stop serving it."""
@@ -270,7 +324,7 @@ class Replication:
         transfer = obj.get("transfer")
         if type(transfer) is not str or not 1 <= len(transfer) <= 64:
             raise FieldTypeError("transfer", "a transfer id (1 to 64 characters)", transfer)
-        first = validate.whole_number(obj.get("first"), "first", 1)
+        first = validate.whole_number(obj.get("first"), "first", 1, 2**63 - 1)
         records = obj.get("records")
         if type(records) is not list or not all(isinstance(r, bytes) for r in records):
             raise FieldTypeError("records", "a list of msgpack bin (journal records)", records)
@@ -309,11 +363,20 @@ class Replication:
         }
 
     def unfollow(self, obj: dict) -> dict:
-        """Admin ``unfollow {name, from}``: drop the copy of ``name`` followed for
-        ``from`` (its primary no longer wants it, or deleted it)."""
-        _only(obj, {"name", "from"}, "unfollow")
+        """Admin ``unfollow {name, from, to?}``: drop the copy of ``name`` followed for
+        ``from`` (its primary no longer wants it, or deleted it); with ``to``: ``from``
+        moved it to service ``to``, for which the copy is kept until ``to`` syncs it."""
+        _only(obj, {"name", "from", "to"}, "unfollow")
         name = messages.instance_name(obj)
         source = keys.validate_name(obj.get("from"), "from")
+        if obj.get("to") is not None:
+            to = keys.validate_name(obj.get("to"), "to")
+            kept = self.registry.repoint_following(name, source, to)
+            if kept:
+                with self._lock:
+                    self._copies.pop(name, None)
+                    self._absent.pop(name, None)
+            return {"service": self.svc.id, "name": name, "dropped": False, "primary": to}
         dropped = self.registry.drop_following(name, source)
         if dropped:
             with self._lock:
@@ -328,6 +391,7 @@ class Replication:
         return self.svc._info_map(self._promote(name, "by an admin request"))
 
     def _promote(self, name: str, why: str) -> Any:
+        self.registry.following(name)  # NotFoundError: no copy here; ConflictError: served
         front = self.svc._front
         if front is not None and self.svc._live_instance(name):
             raise ConflictError(
@@ -515,10 +579,17 @@ class _Replicator(threading.Thread):
                 attempt = self._pause(attempt)
 
     def _pause(self, attempt: int) -> int:
+        """Wait before the next attempt; at once when the follower comes back (a
+        partition healed: a stale primary must hear it was replaced without delay)."""
         if self._finish_by is not None:
             self._stopped.set()
             return attempt
-        self._stopped.wait(BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)])
+        others = self.owner.svc._others
+        absent = self.to not in others
+        deadline = time.monotonic() + BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
+        while not self._stopped.wait(0.1) and time.monotonic() < deadline:
+            if absent and self.to in others:
+                break
         return attempt + 1
 
     def _sync(self) -> tuple[str, int]:
@@ -581,6 +652,15 @@ class _Replicator(threading.Thread):
             if not records:
                 return
             start = end
+
+
+def _flag(obj: dict, field: str) -> bool:
+    value = obj.get(field, False)
+    if value is None:
+        return False
+    if type(value) is not bool:
+        raise FieldTypeError(field, "true, false or nil", value)
+    return value
 
 
 def _only(obj: dict, allowed: set[str], what: str) -> None:

@@ -1202,13 +1202,17 @@ class Service:
         return self._info_map(inst)
 
     def _admin_delete(self, obj: dict) -> dict:
-        _only(obj, {"name"}, "delete")
+        _only(obj, {"name", "force"}, "delete")
         name = messages.instance_name(obj)
+        force = obj.get("force") is True
+        if obj.get("force") not in (None, True, False):
+            raise FieldTypeError("force", "true, false or nil", obj.get("force"))
         try:
             inst = self.registry.get(name)
         except FncError:  # not hosted, or failed at start: the registry says which
             inst = None
-        self.replication.forget(name, tell=True)
+        if inst is not None:  # its follower's copy goes first, confirmed (SPEC 8.4)
+            self.replication.release(inst, force=force, what="delete")
         self.registry.delete(name)
         if inst is not None:  # rewards that waited for a step of it will never be applied
             gone = NotFoundError(f"instance {name!r} was deleted while the reward waited")
@@ -1310,8 +1314,9 @@ class Service:
         # meanwhile is kept and sent after (the tail). NotReadyError if a move is under
         # way (before the try: that move's state is not this one's to undo).
         blob, meta = inst.export_tapped(to, MOVE_TAIL_BYTES)
-        # The follower's copy goes with the move: the target syncs it afresh (SPEC 8.4).
-        self.replication.forget(name, tell=True, wait=True)
+        # The follower keeps its copy through the move; the target syncs it afresh
+        # (SPEC 8.4). Until then that copy is the second one of what was acknowledged.
+        self.replication.forget(name, tell=False)
         try:
             data = export.encode(blob, meta, name=name)
             transfer = uuid.uuid4().hex
@@ -1393,6 +1398,8 @@ class Service:
             )
             raise
         done = time.monotonic()
+        if inst.follower is not None and inst.follower != to:
+            self.replication.repoint(name, inst.follower, to)
         try:
             self.registry.finish_leave(name)
         except StorageError as exc:
@@ -1456,9 +1463,14 @@ class Service:
             raise UnavailableError("the service is stopping")
         key = keys.admin(sid, op, self.prefix)
         wait = self._move_timeout if timeout is None else timeout
+        started = time.monotonic()
         replies = list(front.get(key, payload=codec.encode(body), timeout=wait))
         if not replies:
-            raise UnavailableError(f"{op}: service {sid!r} did not answer within {wait:g} s")
+            took = time.monotonic() - started
+            raise UnavailableError(
+                f"{op}: service {sid!r} did not answer "
+                + (f"within {wait:g} s" if took >= wait * 0.9 else "(not reachable)")
+            )
         r = replies[0]
         if r.ok is not None:
             got = codec.decode(r.ok.payload.to_bytes())
@@ -1478,8 +1490,8 @@ class Service:
             if not isinstance(follow, dict):
                 raise FieldTypeError("follow", "a map {epoch, first}", follow)
             _only(follow, {"epoch", "first"}, "receive: follow")
-            epoch = validate.whole_number(follow.get("epoch"), "follow.epoch", 0)
-            first_record = validate.whole_number(follow.get("first"), "follow.first", 1)
+            epoch = validate.whole_number(follow.get("epoch"), "follow.epoch", 0, INT64_MAX)
+            first_record = validate.whole_number(follow.get("first"), "follow.first", 1, INT64_MAX)
             self.replication.check_sync(name, source, epoch)
         transfer = obj.get("transfer")
         if type(transfer) is not str or not 1 <= len(transfer) <= 64:
@@ -1541,6 +1553,12 @@ class Service:
             inst = self._create_from_export(
                 name, b"".join(got["chunks"]), "follow", follow_of=source
             )
+            if inst.epoch != epoch:
+                self.registry.drop_following(name, source)
+                raise InvalidError(
+                    f"receive: follow.epoch {epoch} differs from the export's epoch "
+                    f"{inst.epoch}: copy dropped"
+                )
             self.replication.received(name, source, transfer, first_record, inst)
         else:
             inst = self._create_from_export(name, b"".join(got["chunks"]), "move")
@@ -1647,16 +1665,18 @@ class Service:
                 }
             )
         out.sort(key=lambda entry: entry["name"])
+        following = self.replication.listing()
         return {
             "service": self.id,
             "prefix": self.prefix,
             "protocol": PROTOCOL_REVISION,
             "instances": out,
             "counters": dict(self.counters),
-            "following": self.replication.listing(),
+            "following": following,
             "load": {
                 "instances": len(out),
-                "model_bytes": model_bytes,
+                "following": len(following),
+                "model_bytes": model_bytes + sum(c["model_bytes"] for c in following),
                 "steps_per_s": round(self.steps_per_s(), 1),
             },
         }
@@ -1694,6 +1714,9 @@ MOVE_LIVE_ROUNDS = 3
 MOVE_LIVE_TAIL = 100
 #: Transfers a service receives at once.
 MAX_INCOMING_MOVES = 4
+
+#: The largest integer a message field takes (SPEC 1, 17).
+INT64_MAX = 2**63 - 1
 
 #: Threads running admin queries (each op on one; more wait their turn).
 ADMIN_THREADS = 8

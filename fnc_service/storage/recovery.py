@@ -45,6 +45,10 @@ from fnc_service.storage.snapshots import (
 )
 from protocol.errors import StorageError
 
+#: Mark files the service keeps in an instance directory (``ARRIVING`` and ``MOVING``
+#: during a move, ``FOLLOWING`` on a follower's copy; SPEC 8.3, 8.4): not the store's.
+MARKS = frozenset({"ARRIVING", "MOVING", "FOLLOWING"})
+
 __all__ = ["JournalTail", "Recovered", "recover_directory"]
 
 
@@ -112,6 +116,8 @@ def recover_directory(directory: Path) -> Recovered:
     unknown: list[str] = []
     for name in names:
         path = directory / name
+        if name in MARKS:
+            continue  # written by the service beside the store (moves, followers)
         kind_gen = classify(name)
         if kind_gen is None or not path.is_file() or path.is_symlink():
             unknown.append(name)
