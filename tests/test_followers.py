@@ -529,7 +529,7 @@ def test_ending_following_or_deleting_needs_the_followers_word_unless_forced(tri
 
 
 def test_a_moved_instance_keeps_two_copies_if_its_new_host_dies_at_once(trio):
-    a, b, c = trio["A"], trio["B"], trio["C"]
+    a, b = trio["A"], trio["B"]
     with AdminClient(connect=a.endpoint) as adm:
         _followed(adm, a.endpoint, "hop")
         steps = list(_steps(300, seed=15))
