@@ -183,8 +183,9 @@ def _serve(args: argparse.Namespace) -> int:
     return serve_config(cfg)
 
 
-def serve_config(cfg: Config) -> int:
-    """Run one service with ``cfg`` until a stop signal (``serve``, and each worker)."""
+def serve_config(cfg: Config, *, joining: bool | None = None) -> int:
+    """Run one service with ``cfg`` until a stop signal (``serve``, and each worker;
+    ``joining``: whether it meets a fabric at start, default from its connect endpoints)."""
     from fnc_service.daemon.service import Service  # late: imports zenoh and the model
 
     # Installed before start (by the entry point, before the imports, when it is
@@ -194,7 +195,7 @@ def serve_config(cfg: Config) -> int:
     received, snapshot_requests = signals.received, signals.snapshot_requests
     raise_open_file_limit()
     log_kernel_path()
-    svc = Service(cfg)
+    svc = Service(cfg, joining=joining)
     # Before Zenoh opens a port: a daemon refused here has announced nothing.
     svc.registry.claim_data_dir({"endpoints": list(cfg.zenoh.listen or [])})
     try:

@@ -73,8 +73,11 @@ CHEAP_REQUEST_BYTES = 16_384
 class Service:
     """One running fnc-service: sessions, declarations, callbacks, shutdown."""
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, *, joining: bool | None = None) -> None:
         self.config = config
+        # Whether the service meets a fabric at start (start-up fencing waits for it):
+        # None, from its own connect endpoints (a worker of `serve --workers` is told).
+        self._joining = joining
         self.id = config.service.id
         self.prefix = config.service.prefix
         self.limits = config.limits
@@ -164,7 +167,10 @@ class Service:
         from fnc_service.model import cartographer as model  # noqa: F401
 
         self.registry.restore_all()
-        self._fence(bool(front_conf.get_json("connect/endpoints").strip("[] \n")))
+        joining = self._joining
+        if joining is None:
+            joining = bool(front_conf.get_json("connect/endpoints").strip("[] \n"))
+        self._fence(joining)
         self.registry.ensure_declared()
         self.waiters.start()
         self.queries.start()

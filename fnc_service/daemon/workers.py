@@ -255,6 +255,9 @@ class Supervisor:
                 k, fresh = fresh % self.n, fresh + 1
             assigned[k].append(spec.model_dump(mode="json"))
         base = self.config.model_dump(mode="json")
+        # The workers meet other services only through this router's own connect
+        # endpoints: without any, a worker need not wait for the fabric at its start.
+        joining = bool(_connects_out(self.config))
         for k in range(self.n):
             w = _Worker(k, worker_id(self.id, k), _zid(), run / f"worker-{k}.json")
             zpath = run / f"zenoh-{k}.json5"
@@ -273,7 +276,9 @@ class Supervisor:
             except Exception as exc:
                 raise ConfigError(f"worker {k}: {exc}") from exc
             w.spec_path.write_text(
-                json.dumps({"index": k, "parent_pid": os.getpid(), "config": raw})
+                json.dumps(
+                    {"index": k, "parent_pid": os.getpid(), "config": raw, "joining": joining}
+                )
             )
             self.workers.append(w)
 
@@ -597,6 +602,15 @@ class _WorkerLog(logging.Filter):
         return True
 
 
+def _connects_out(config: Config) -> list[str]:
+    """The connect endpoints of the parent's router (its config file's or [zenoh]'s)."""
+    from fnc_service.daemon.zenoh_config import front_config
+
+    got = front_config(config.zenoh, prefix=config.service.prefix).get_json("connect/endpoints")
+    found = json.loads(got) if got else []
+    return [e for e in found if isinstance(e, str)] if isinstance(found, list) else []
+
+
 def run_worker(spec_path: Path, parent_fd: int) -> int:
     """``fnc-service worker``: one worker of a Supervisor (not for people)."""
     from fnc_service.daemon.cli import serve_config
@@ -623,4 +637,4 @@ def run_worker(spec_path: Path, parent_fd: int) -> int:
         cfg = Config.model_validate(spec["config"])
     except Exception as exc:
         raise ConfigError(f"worker spec {spec_path}: {exc}") from exc
-    return serve_config(cfg)
+    return serve_config(cfg, joining=bool(spec.get("joining", True)))
