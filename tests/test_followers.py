@@ -26,6 +26,7 @@ from protocol.errors import (
     FncError,
     InvalidError,
     NotFoundError,
+    NotReadyError,
     UnavailableError,
 )
 
@@ -319,7 +320,7 @@ def test_moving_or_deleting_a_followed_instance_takes_its_copy_along(trio):
         wait_until(lambda: adm.following() == [], what="the deleted one's copy gone")
 
 
-def test_a_follower_restarted_while_its_primary_is_down_takes_over(trio):
+def test_a_follower_restarted_while_its_primary_is_down_waits_for_an_operator(trio):
     a, b, c = trio["A"], trio["B"], trio["C"]
     with AdminClient(connect=a.endpoint) as adm:
         _followed(adm, a.endpoint, "orphan")
@@ -330,9 +331,12 @@ def test_a_follower_restarted_while_its_primary_is_down_takes_over(trio):
         b.kill()
         c.kill()
         b.restart()  # its copy comes back from its disk; its primary is not there
-        wait_until(lambda: _host(adm, "orphan") == "B", timeout=20, what="B serves it")
-        info = adm.info("orphan")
-        assert info["seq"] == 299 and info["epoch"] == 1
+        # B cannot know whether C went on without it (a forced change): it does not
+        # promote by itself; an operator who knows does.
+        wait_until(lambda: "not promoted by itself" in b.log(), timeout=20, what="B waits")
+        assert _host(adm, "orphan") is None
+        info = adm.promote("orphan", "B")
+        assert info["service"] == "B" and info["seq"] == 299 and info["epoch"] == 1
         assert info["counters"]["steps"] == 300
 
 
@@ -542,3 +546,72 @@ def test_a_moved_instance_keeps_two_copies_if_its_new_host_dies_at_once(trio):
         wait_until(lambda: _host(adm, "hop") == "B", timeout=20, what="B serves it")
         info = adm.info("hop")
         assert info["seq"] == 299 and info["counters"]["steps"] == 300
+
+
+def test_changing_the_follower_keeps_the_old_copy_until_the_new_one_is_synced(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "swap")
+        steps = list(_steps(200, seed=16))
+        with AgentClient("swap", connect=a.endpoint) as agent:
+            _feed(agent, steps)
+            agent.flush(timeout=30)
+        info = adm.follow("swap", "A")  # B's copy stays until A's is synced
+        assert info["follower"]["service"] == "A"
+        c.kill()  # at once: whichever copy is promoted has every acknowledged step
+        wait_until(lambda: _host(adm, "swap") in ("A", "B"), timeout=20, what="served")
+        time.sleep(FAILOVER_MS / 1000 * 3)
+        hosts = [i["service"] for i in adm.list() if i["name"] == "swap"]
+        assert len(hosts) == 1, hosts  # exactly one copy promoted
+        got = adm.info("swap")
+        assert got["seq"] == 199 and got["counters"]["steps"] == 200
+    del b
+
+
+def test_admin_ops_on_one_instance_do_not_interleave(trio):
+    a = trio["A"]
+    import concurrent.futures
+
+    with AdminClient(connect=a.endpoint, timeout=30) as adm:
+        _followed(adm, a.endpoint, "busy2")
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            move = pool.submit(adm.move, "busy2", "A")
+            time.sleep(0.05)
+            follow = pool.submit(adm.follow, "busy2", None)
+            outcomes = []
+            for fut in (move, follow):
+                try:
+                    fut.result()
+                    outcomes.append("ok")
+                except NotReadyError as exc:
+                    outcomes.append(exc.message)
+        # The move ran; the follow either came after it or was refused, never between.
+        assert outcomes[0] == "ok"
+        if outcomes[1] != "ok":
+            assert "under way" in outcomes[1]
+            assert adm.info("busy2")["follower"]["service"] == "B"
+        else:
+            assert adm.info("busy2")["follower"] is None
+
+
+def test_a_forced_change_never_lets_the_left_copy_promote_by_itself(trio):
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "left")
+        with AgentClient("left", connect=a.endpoint) as agent:
+            _feed(agent, _steps(50, seed=17))
+            agent.flush(timeout=30)
+        b.kill()
+        wait_until(lambda: "B" not in adm.services(), what="B gone")
+        assert adm.follow("left", None, force=True)["follower"] is None
+        b.restart()  # its stale copy (seq 49) is back
+        wait_until(lambda: "B" in adm.services(), what="B back")
+        with AgentClient("left", connect=a.endpoint) as agent:
+            _feed(agent, _steps(50, seed=18))
+            assert agent.flush(timeout=30)["durable_seq"] == 99  # on C's disk alone
+        c.kill()
+        wait_until(lambda: "not promoted by itself" in b.log(), timeout=20, what="B waits")
+        assert _host(adm, "left") is None
+        c.restart()  # C serves its own (newer) copy again
+        wait_until(lambda: _host(adm, "left") == "C", timeout=20, what="C serves it")
+        assert adm.info("left")["seq"] == 99

@@ -21,10 +21,12 @@ Both sides live here, for one :class:`~fnc_service.daemon.service.Service`:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from typing import Any
 
 from fnc_service.daemon import export
@@ -35,6 +37,7 @@ from protocol.errors import (
     FncError,
     InvalidError,
     NotFoundError,
+    NotReadyError,
     UnavailableError,
 )
 
@@ -60,6 +63,12 @@ REJOIN_S = 30.0
 #: many failover periods (and at least ORPHAN_MIN_S) is dropped: the primary no longer
 #: has it followed here (it was deleted there while this service was unreachable).
 ORPHAN_PERIODS = 25
+#: A copy is promoted by itself only if its primary reached it (records or heartbeat)
+#: at most this long before the primary was seen gone: longer than Zenoh's lease (10 s,
+#: the time a frozen or cut-off primary's token takes to go) and a few heartbeats. A
+#: copy not in touch (restored at start and never reached since, or left behind by a
+#: forced change) may be older than what was acknowledged: an operator promotes it.
+CONTACT_S = 15.0
 #: How long stopping a replicator waits for it (it may be waiting for its follower:
 #: then it ends when that answer or its timeout comes, and touches nothing after).
 STOP_WAIT_S = 1.0
@@ -87,6 +96,12 @@ class Replication:
         # nothing for orphan_s no longer follows anything: it was deleted there).
         self._seen: dict[str, float] = {}
         self._last_tick = time.monotonic()
+        # When each copy's primary really last reached it (never reset by a stall):
+        # the evidence that the copy is current, needed for a promotion by itself.
+        self._touched: dict[str, float] = {}
+        # Names with an admin op of this service under way (follow, delete, move,
+        # promote): a second one is refused not_ready (they would undo each other).
+        self._busy: dict[str, str] = {}
         self._rejoins: list[tuple[str, str]] = []
         self.failover_s = service.config.service.failover_ms / 1000
         self.orphan_s = max(ORPHAN_MIN_S, ORPHAN_PERIODS * self.failover_s)
@@ -101,8 +116,9 @@ class Replication:
                 self.start(inst)
         self.start_rejoins()
 
-    def start(self, inst: Any) -> None:
-        """Replicate ``inst`` to ``inst.follower`` (a sync first)."""
+    def start(self, inst: Any, *, retire: str | None = None) -> None:
+        """Replicate ``inst`` to ``inst.follower`` (a sync first); ``retire``: an old
+        follower whose copy must go first before the new one's answers count."""
         with self._lock:
             old = self._replicators.pop(inst.name, None)
         if old is not None:  # it must not take the new one's records (it checks)
@@ -115,9 +131,16 @@ class Replication:
                 if inst.store is not None:
                     inst.store.ungate()
                 return
-            rep = _Replicator(self, inst, inst.follower)
+            rep = _Replicator(self, inst, inst.follower, held=retire is not None)
             self._replicators[inst.name] = rep
         rep.start()
+        if retire is not None:
+            threading.Thread(
+                target=self._retire,
+                args=(rep, retire),
+                name=f"fnc-retire-{inst.name}",
+                daemon=True,
+            ).start()
 
     def forget(self, name: str, *, tell: bool, wait: bool = False) -> str | None:
         """Stop replicating ``name`` (deleted, moved, or its follower changed); ``tell``:
@@ -155,7 +178,15 @@ class Replication:
             )
         by = obj.get("by")
         force = _flag(obj, "force")
+        with self.busy(name, "follow"):
+            return self._follow(name, by, force)
+
+    def _follow(self, name: str, by: Any, force: bool) -> dict:
         inst = self.registry.get(name)
+        if inst.moving is not None or inst._tap is not None:
+            raise NotReadyError(
+                f"follow: instance {name!r} is being moved; retry once the move is done"
+            )
         if by is not None:
             by = keys.validate_name(by, "by")
             if by == self.svc.id:
@@ -164,8 +195,14 @@ class Replication:
                 raise NotFoundError(
                     f"follow: by: no service {by!r} is alive on prefix {self.svc.prefix!r}"
                 )
-        if inst.follower is not None and inst.follower != by:
+        old = inst.follower if inst.follower != by else None
+        if old is not None and (by is None or force):
             self.release(inst, force=force, what="follow")
+        elif old is not None:
+            # Another follower: the old copy stays (and stays the second copy of what
+            # was acknowledged) until the new one is synced, then it is dropped,
+            # confirmed; acknowledgements wait for that (SPEC 8.4).
+            self.forget(name, tell=False)
         with inst.lock:
             inst.follower = by
             inst.replica_state = (
@@ -179,9 +216,32 @@ class Replication:
         else:
             if inst.store is not None:
                 inst.store.gate_current()
-            self.start(inst)
+            self.start(inst, retire=old if old is not None and not force else None)
             log.info("instance %s: followed by %s", name, by)
         return self.svc._info_map(inst)
+
+    def _retire(self, rep: _Replicator, old: str) -> None:
+        """Once ``rep``'s follower is synced, have the old follower ``old`` drop its
+        copy (retried until it confirms), then let ``rep``'s acknowledgements count."""
+        name = rep.inst.name
+        attempt = 0
+        rep.set_state(retiring=old)
+        while not rep.stopped and not rep.inst.deleted:
+            if rep.inst.replica_state.get("state") != "following":
+                time.sleep(0.1)
+                continue
+            try:
+                self.svc._ask(old, "unfollow", {"name": name, "from": self.svc.id}, UNFOLLOW_S)
+            except FncError as exc:
+                rep.set_state(
+                    error=f"waiting for the old follower {old!r} to drop its copy: {exc.message}"
+                )
+                time.sleep(BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)])
+                attempt += 1
+                continue
+            log.info("instance %s: old follower %s dropped its copy", name, old)
+            rep.release()
+            return
 
     def release(self, inst: Any, *, force: bool, what: str) -> None:
         """Stop replicating ``inst`` and have its follower drop its copy, confirmed: a
@@ -312,7 +372,9 @@ class Replication:
             )
 
     def _contact(self, name: str) -> None:
-        self._seen[name] = time.monotonic()
+        now = time.monotonic()
+        self._seen[name] = now
+        self._touched[name] = now
 
     def replicate(self, obj: dict) -> dict:
         """Admin ``replicate {name, from, transfer, first, records}``: records the primary
@@ -388,7 +450,27 @@ class Replication:
         failover); refused while a service serves ``name``."""
         _only(obj, {"name"}, "promote")
         name = messages.instance_name(obj)
-        return self.svc._info_map(self._promote(name, "by an admin request"))
+        with self.busy(name, "promote"):
+            return self.svc._info_map(self._promote(name, "by an admin request"))
+
+    @contextlib.contextmanager
+    def busy(self, name: str, op: str, what: str | None = None) -> Iterator[None]:
+        """Held around an admin op that changes who holds ``name`` (follow, delete,
+        move, promote; ``what`` describes it): another one at the same time is refused
+        not_ready."""
+        with self._lock:
+            running = self._busy.get(name)
+            if running is not None:
+                raise NotReadyError(
+                    f"{op}: instance {name!r}: {running} is under way on this service; "
+                    "retry once it is done"
+                )
+            self._busy[name] = what or f"a {op}"
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._busy.pop(name, None)
 
     def _promote(self, name: str, why: str) -> Any:
         self.registry.following(name)  # NotFoundError: no copy here; ConflictError: served
@@ -398,7 +480,11 @@ class Replication:
                 f"promote: instance {name!r} is served by another service of the fabric; "
                 "a copy is promoted only when nobody serves it"
             )
-        inst = self.registry.promote(name)
+        claim = self.registry.claim
+        # Claimed like a create (SPEC 8.2): of two copies promoted at once (a follower
+        # being replaced and its successor), exactly one is served.
+        with claim(name) if claim is not None else contextlib.nullcontext():
+            inst = self.registry.promote(name)
         with self._lock:
             self._copies.pop(name, None)
             self._absent.pop(name, None)
@@ -438,7 +524,23 @@ class Replication:
                         self._promoting.discard(name)
                 continue
             since = self._absent.setdefault(name, now)
-            if now - since < self.failover_s or name in self._promoting:
+            if since < 0 or now - since < self.failover_s or name in self._promoting:
+                continue
+            touched = self._touched.get(name)
+            if touched is None or since - touched > CONTACT_S:
+                if self._absent.get(name, 0) != -1.0:
+                    log.warning(
+                        "copy of %s not promoted by itself: its primary %s is gone, but it "
+                        "had not reached this copy for %s before (the copy may be older "
+                        "than what was acknowledged); promote it by hand if it is the one "
+                        "to serve (fnc promote)",
+                        name,
+                        primary,
+                        "ever since this service started"
+                        if touched is None
+                        else f"{since - touched:.0f} s",
+                    )
+                self._absent[name] = -1.0  # said once; re-armed when the primary is seen
                 continue
             self._promoting.add(name)
             try:
@@ -460,7 +562,20 @@ class Replication:
         try:
             if primary in self.svc._others:
                 return  # it came back meanwhile
-            self._promote(name, f"its primary, service {primary!r}, is gone")
+            with self.busy(name, "failover"):
+                if self.svc._live_instance(name):
+                    # Its primary is gone and another service serves it (another copy
+                    # was promoted, or it was moved there): this copy is not needed.
+                    log.warning(
+                        "copy of %s dropped: its primary %s is gone and another service serves it",
+                        name,
+                        primary,
+                    )
+                    if self.registry.drop_following(name, primary):
+                        with self._lock:
+                            self._copies.pop(name, None)
+                    return
+                self._promote(name, f"its primary, service {primary!r}, is gone")
         except FncError as exc:
             log.warning("failover of %s not done: %s", name, exc.message)
             self._absent[name] = time.monotonic()  # look again in failover_ms
@@ -487,13 +602,41 @@ class Replication:
 class _Replicator(threading.Thread):
     """Sends one instance's state, then its journal records, to its follower."""
 
-    def __init__(self, owner: Replication, inst: Any, to: str) -> None:
+    def __init__(self, owner: Replication, inst: Any, to: str, *, held: bool = False) -> None:
         super().__init__(name=f"fnc-replica-{inst.name}", daemon=True)
         self.owner = owner
         self.inst = inst
         self.to = to
         self._stopped = threading.Event()
         self._finish_by: float | None = None
+        # While held (an old follower's copy is still to go), the follower's answers
+        # are kept here instead of moving the gate; release() applies the last one.
+        self._held = held
+        self._held_gate: tuple[int, int | None] | None = None
+        self._gate_lock = threading.Lock()
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped.is_set()
+
+    def set_state(self, **kw: Any) -> None:
+        self._state(**kw)
+
+    def _gate(self, records: int, seq: int | None) -> None:
+        with self._gate_lock:
+            if self._held:
+                self._held_gate = (records, seq)
+                return
+        if self.inst.store is not None:
+            self.inst.store.gate(records, seq)
+
+    def release(self) -> None:
+        """The old follower's copy is gone: the follower's answers count from now."""
+        with self._gate_lock:
+            self._held, gate = False, self._held_gate
+        if gate is not None and self.inst.store is not None and not self.stopped:
+            self.inst.store.gate(*gate)
+        self._state(error=None, retiring=None)
 
     def stop(self) -> None:
         self._stopped.set()
@@ -551,8 +694,7 @@ class _Replicator(threading.Thread):
                 pending = []
                 if self._stopped.is_set():
                     return  # replaced or forgotten meanwhile: the gate is not ours now
-                if inst.store is not None:
-                    inst.store.gate(*gate)
+                self._gate(*gate)
                 self._state(state="following", acked_seq=gate[1], error=None)
                 attempt = 0
             except ConflictError as exc:
@@ -616,8 +758,7 @@ class _Replicator(threading.Thread):
             )
         if self._stopped.is_set():
             return transfer, appended + 1  # replaced meanwhile: the gate is not ours
-        if inst.store is not None:
-            inst.store.gate(appended, seq)
+        self._gate(appended, seq)
         self._state(state="following", acked_seq=seq, error=None)
         log.info(
             "instance %s synced to its follower %s: %d bytes, seq %s",

@@ -1210,6 +1210,10 @@ class Service:
     def _admin_delete(self, obj: dict) -> dict:
         _only(obj, {"name", "force"}, "delete")
         name = messages.instance_name(obj)
+        with self.replication.busy(name, "delete"):
+            return self._delete_instance(name, obj)
+
+    def _delete_instance(self, name: str, obj: dict) -> dict:
         force = obj.get("force") is True
         if obj.get("force") not in (None, True, False):
             raise FieldTypeError("force", "true, false or nil", obj.get("force"))
@@ -1309,6 +1313,10 @@ class Service:
         _only(obj, {"name", "to"}, "move")
         name = messages.instance_name(obj)
         to = keys.validate_name(obj.get("to"), "to")
+        with self.replication.busy(name, "move", f"a move to service {to!r}"):
+            return self._move(name, to)
+
+    def _move(self, name: str, to: str) -> dict:
         if to == self.id:
             raise InvalidError(f"move: to: {to!r} is this service; name another one")
         if to not in self._others:
@@ -1481,7 +1489,12 @@ class Service:
         if r.ok is not None:
             got = codec.decode(r.ok.payload.to_bytes())
             return got if isinstance(got, dict) else {}
-        err = codec.decode(r.err.payload.to_bytes())
+        raw = r.err.payload.to_bytes()
+        try:
+            err = codec.decode(raw)
+        except FncError:  # not the service's: Zenoh's own (a timeout, an unreachable key)
+            text = raw[:200].decode("utf-8", "replace")
+            raise UnavailableError(f"{op}: service {sid!r} did not answer ({text})") from None
         raise error_from_wire(err) if isinstance(err, dict) else UnavailableError(str(err))
 
     def _admin_receive(self, obj: dict) -> dict:
