@@ -114,6 +114,8 @@ def test_a_follower_takes_over_a_killed_host_with_nothing_acknowledged_lost(trio
             _feed(agent, steps[1500:2000])  # some of these acknowledged, some not
             c.kill()
             t_kill = time.monotonic()
+            # Its tokens go as its links close (README: under 1 s on loopback).
+            wait_until(lambda: "C" not in adm.services(), timeout=2, what="C's token gone")
             wait_until(lambda: _host(adm, "robot") == "B", timeout=15, what="B serves it")
             took = time.monotonic() - t_kill
             # An idle agent resends what B has not acknowledged (B's storage event says
