@@ -91,6 +91,10 @@ class Replication:
         # Names with an admin op of this service under way (follow, delete, move,
         # promote): a second one is refused not_ready (they would undo each other).
         self._busy: dict[str, str] = {}
+        # When each copy's primary was first seen gone (kept until it is seen again), and
+        # the copies already said to wait for an operator.
+        self._gone: dict[str, float] = {}
+        self._waiting: set[str] = set()
         self._rejoins: list[tuple[str, str]] = []
         self.failover_s = service.config.service.failover_ms / 1000
         self.orphan_s = max(ORPHAN_MIN_S, ORPHAN_PERIODS * self.failover_s)
@@ -496,6 +500,8 @@ class Replication:
         for name, _copy, primary in self.registry.followings():
             if primary in others:
                 self._absent.pop(name, None)
+                self._gone.pop(name, None)
+                self._waiting.discard(name)
                 seen = self._seen.setdefault(name, now)
                 if now - seen > self.orphan_s and name not in self._promoting:
                     log.warning(
@@ -513,27 +519,14 @@ class Replication:
                         self._promoting.discard(name)
                 continue
             since = self._absent.setdefault(name, now)
-            if since < 0 or now - since < self.failover_s or name in self._promoting:
+            if now - since < self.failover_s or name in self._promoting:
                 continue
+            gone = self._gone.setdefault(name, since)  # when the primary was seen gone
             touched = self._touched.get(name)
-            if touched is None or since - touched > CONTACT_S:
-                if self._absent.get(name, 0) != -1.0:
-                    log.warning(
-                        "copy of %s not promoted by itself: its primary %s is gone, but it "
-                        "had not reached this copy for %s before (the copy may be older "
-                        "than what was acknowledged); promote it by hand if it is the one "
-                        "to serve (fnc promote)",
-                        name,
-                        primary,
-                        "ever since this service started"
-                        if touched is None
-                        else f"{since - touched:.0f} s",
-                    )
-                self._absent[name] = -1.0  # said once; re-armed when the primary is seen
-                continue
+            current = touched is not None and gone - touched <= CONTACT_S
             self._promoting.add(name)
             try:
-                self.svc._admin_pool.submit(self._failover, name, primary)
+                self.svc._admin_pool.submit(self._failover, name, primary, current, touched, gone)
             except RuntimeError:  # stopping
                 self._promoting.discard(name)
 
@@ -547,7 +540,9 @@ class Replication:
         finally:
             self._promoting.discard(name)
 
-    def _failover(self, name: str, primary: str) -> None:
+    def _failover(
+        self, name: str, primary: str, current: bool, touched: float | None, gone: float
+    ) -> None:
         try:
             if primary in self.svc._others:
                 return  # it came back meanwhile
@@ -563,6 +558,22 @@ class Replication:
                     if self.registry.drop_following(name, primary):
                         with self._lock:
                             self._copies.pop(name, None)
+                    return
+                if not current:
+                    if name not in self._waiting:
+                        self._waiting.add(name)
+                        log.warning(
+                            "copy of %s not promoted by itself: its primary %s is gone, "
+                            "but it had not reached this copy for %s before (the copy may "
+                            "be older than what was acknowledged); promote it by hand if "
+                            "it is the one to serve (fnc promote)",
+                            name,
+                            primary,
+                            "ever since this service started"
+                            if touched is None
+                            else f"{gone - touched:.0f} s",
+                        )
+                    self._absent[name] = time.monotonic()  # look again in failover_ms
                     return
                 self._promote(name, f"its primary, service {primary!r}, is gone")
         except FncError as exc:
