@@ -38,6 +38,8 @@ __all__ = [
     "admin_any",
     "live_service",
     "live_instance",
+    "live_host",
+    "live_hosts",
     "live_all",
     "live_services",
     "claim",
@@ -142,6 +144,17 @@ def live_service(service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
 
 def live_instance(name: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/@live/instance/{validate_name(name)}"
+
+
+def live_host(name: str, service_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """``<prefix>/@live/host/<name>/<service-id>``: the service serving instance ``name``
+    (revision 1.6, SPEC 10), so that two services serving one name see each other."""
+    return f"{prefix}/@live/host/{validate_name(name)}/{validate_name(service_id, 'service id')}"
+
+
+def live_hosts(prefix: str = DEFAULT_PREFIX) -> str:
+    """``<prefix>/@live/host/*/*``: every service's host tokens."""
+    return f"{prefix}/@live/host/*/*"
 
 
 def claim(name: str, service_id: str, prefix: str = DEFAULT_PREFIX) -> str:

@@ -617,3 +617,31 @@ def test_a_forced_change_never_lets_the_left_copy_promote_by_itself(trio):
         c.restart()  # C serves its own (newer) copy again
         wait_until(lambda: _host(adm, "left") == "C", timeout=20, what="C serves it")
         assert adm.info("left")["seq"] == 99
+
+
+def test_two_hosts_serving_one_name_settle_on_the_newer_epoch(trio):
+    """C (the primary) dies, B takes over and goes on; B dies; C comes back with its old
+    copy (nobody serves the name: it serves it) and takes a new follower, A; then B
+    comes back with the newer epoch. They see each other's host tokens: the older epoch
+    steps down, and an idle agent resends what the stale one took."""
+    a, b, c = trio["A"], trio["B"], trio["C"]
+    with AdminClient(connect=a.endpoint) as adm:
+        _followed(adm, a.endpoint, "fork2")
+        with AgentClient("fork2", connect=a.endpoint) as agent:
+            _feed(agent, _steps(100, seed=19))
+            agent.flush(timeout=30)
+        c.kill()
+        wait_until(lambda: _host(adm, "fork2") == "B", timeout=20, what="B serves it")
+        with AgentClient("fork2", connect=a.endpoint) as agent:
+            _feed(agent, _steps(50, seed=20))
+            assert agent.flush(timeout=30)["durable_seq"] == 149
+        b.kill()
+        c.restart()  # its epoch-0 copy: nobody serves the name now
+        wait_until(lambda: _host(adm, "fork2") == "C", timeout=20, what="C serves it")
+        assert adm.info("fork2")["epoch"] == 0
+        b.restart()  # epoch 1 is back
+        wait_until(lambda: "steps down" in c.log(), timeout=20, what="C steps down")
+        wait_until(lambda: _host(adm, "fork2") == "B", timeout=20, what="B alone serves it")
+        hosts = [i["service"] for i in adm.list() if i["name"] == "fork2" and i["state"] == "ready"]
+        assert hosts == ["B"]
+        assert adm.info("fork2")["seq"] == 149

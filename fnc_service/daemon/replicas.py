@@ -28,8 +28,10 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import zenoh
+
 from fnc_service.daemon.replicator import BACKOFF_S, Replicator
-from protocol import keys, messages, validate
+from protocol import codec, keys, messages, validate
 from protocol.errors import (
     ConflictError,
     FieldTypeError,
@@ -52,6 +54,9 @@ REJOIN_S = 30.0
 #: many failover periods (and at least ORPHAN_MIN_S) is dropped: the primary no longer
 #: has it followed here (it was deleted there while this service was unreachable).
 ORPHAN_PERIODS = 25
+#: How long an admin op waits for another one on the same instance (then not_ready):
+#: below a client's default timeout (5 s).
+BUSY_WAIT_S = 3.0
 #: A copy is promoted by itself only if its primary reached it (records or heartbeat)
 #: at most this long before the primary was seen gone: longer than Zenoh's lease (10 s,
 #: the time a frozen or cut-off primary's token takes to go) and a few heartbeats. A
@@ -91,6 +96,7 @@ class Replication:
         # Names with an admin op of this service under way (follow, delete, move,
         # promote): a second one is refused not_ready (they would undo each other).
         self._busy: dict[str, str] = {}
+        self._idle = threading.Condition(threading.Lock())
         # When each copy's primary was first seen gone (kept until it is seen again), and
         # the copies already said to wait for an operator.
         self._gone: dict[str, float] = {}
@@ -225,6 +231,10 @@ class Replication:
                 continue
             try:
                 self.svc._ask(old, "unfollow", {"name": name, "from": self.svc.id}, UNFOLLOW_S)
+            except ConflictError as exc:  # the old follower serves it: this copy is stale
+                self.forget(name, tell=False)
+                self.step_down(rep.inst, f"service {old!r} serves it now ({exc.message})")
+                return
             except FncError as exc:
                 rep.set_state(
                     error=f"waiting for the old follower {old!r} to drop its copy: {exc.message}"
@@ -249,6 +259,9 @@ class Replication:
             self.svc._ask(
                 follower, "unfollow", {"name": inst.name, "from": self.svc.id}, UNFOLLOW_S
             )
+        except ConflictError as exc:  # it serves the instance itself: this copy is stale
+            self.step_down(inst, f"service {follower!r} serves it now ({exc.message})")
+            raise
         except FncError as exc:
             if force:
                 log.warning(
@@ -265,8 +278,9 @@ class Replication:
             raise UnavailableError(
                 f"{what}: the follower {follower!r} of {inst.name!r} did not confirm that it "
                 f"dropped its copy ({exc.message}); nothing was changed. Retry once it "
-                "answers, or send force: true (then its stale copy may be served if this "
-                "host is lost before it hears of this)"
+                "answers, or send force: true (then its copy stays there, stale: it is not "
+                "promoted by itself, and is dropped once it hears nothing from this "
+                "service for a while)"
             ) from None
 
     def repoint(self, name: str, follower: str, to: str) -> None:
@@ -280,6 +294,58 @@ class Replication:
             log.warning(
                 "follower %s of %s not told of its move to %s: %s", follower, name, to, exc.message
             )
+
+    def resolve_duplicate(self, name: str, other: str) -> None:
+        """Service ``other`` serves ``name`` too (its host token, SPEC 10): of the two,
+        the copy of the older epoch steps down (of equal epochs, the higher service id's);
+        the one that stays asks every sender to resend (what went to the other may be
+        lost). Runs on an admin thread; ``other`` applies the same rule."""
+        inst = self.registry.peek(name)
+        front = self.svc._front
+        if inst is None or front is None:
+            return
+        theirs = None
+        try:
+            for reply in front.get(
+                keys.info(name, self.svc.prefix),
+                timeout=2.0,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            ):
+                if reply.ok is None:
+                    continue
+                got = codec.decode(reply.ok.payload.to_bytes())
+                if isinstance(got, dict) and got.get("service") == other:
+                    epoch = got.get("epoch")
+                    theirs = epoch if type(epoch) is int else 0
+        except (zenoh.ZError, FncError):
+            return
+        if theirs is None:
+            return  # it no longer serves it (or did not answer): nothing to settle
+        mine = inst.epoch
+        if theirs > mine or (theirs == mine and other < self.svc.id):
+            reason = (
+                f"service {other!r} serves it too, at epoch {theirs} (here {mine}): this "
+                "copy is stale; not served here, files kept (delete it, or make this "
+                "service a follower of the one serving it)"
+            )
+            log.error("instance %s steps down: %s", name, reason)
+            self.forget(name, tell=False)
+            self.step_down(inst, reason)
+            return
+        log.warning(
+            "instance %s: service %s serves it too, at epoch %s (here %s): it steps down",
+            name,
+            other,
+            theirs,
+            mine,
+        )
+        self.svc._event(
+            name,
+            "storage",
+            f"instance {name!r} is served by service {self.svc.id!r} (epoch {mine}); "
+            f"service {other!r} served a stale copy: resend what was not acknowledged",
+            recovered=True,
+        )
 
     def step_down(self, inst: Any, reason: str) -> None:
         """Another service serves this instance at a newer epoch: stop serving it."""
@@ -424,8 +490,19 @@ class Replication:
         _only(obj, {"name", "from", "to"}, "unfollow")
         name = messages.instance_name(obj)
         source = keys.validate_name(obj.get("from"), "from")
+        if self.registry.serves(name):
+            inst = self.registry.peek(name)
+            raise ConflictError(
+                f"unfollow: instance {name!r} is served by service {self.svc.id!r} "
+                f"(epoch {inst.epoch if inst is not None else '?'}): {source!r} holds a "
+                "stale copy"
+            )
         if obj.get("to") is not None:
             to = keys.validate_name(obj.get("to"), "to")
+            if to == self.svc.id:
+                raise InvalidError(
+                    f"unfollow: to: {to!r} is this service (a copy is not kept for itself)"
+                )
             kept = self.registry.repoint_following(name, source, to)
             if kept:
                 with self._lock:
@@ -449,21 +526,26 @@ class Replication:
     @contextlib.contextmanager
     def busy(self, name: str, op: str, what: str | None = None) -> Iterator[None]:
         """Held around an admin op that changes who holds ``name`` (follow, delete,
-        move, promote; ``what`` describes it): another one at the same time is refused
-        not_ready."""
-        with self._lock:
-            running = self._busy.get(name)
-            if running is not None:
-                raise NotReadyError(
-                    f"{op}: instance {name!r}: {running} is under way on this service; "
-                    "retry once it is done"
-                )
+        move, promote; ``what`` describes it): another one waits for it up to BUSY_WAIT_S
+        (a quick one simply runs after it), then is refused not_ready; during a move it
+        is refused at once (SPEC 8.3)."""
+        deadline = time.monotonic() + BUSY_WAIT_S
+        with self._idle:
+            while (running := self._busy.get(name)) is not None:
+                left = deadline - time.monotonic()
+                if left <= 0 or running.startswith("a move"):  # a move is long: at once
+                    raise NotReadyError(
+                        f"{op}: instance {name!r}: {running} is under way on this "
+                        "service; retry once it is done"
+                    )
+                self._idle.wait(left)
             self._busy[name] = what or f"a {op}"
         try:
             yield
         finally:
-            with self._lock:
+            with self._idle:
                 self._busy.pop(name, None)
+                self._idle.notify_all()
 
     def _promote(self, name: str, why: str) -> Any:
         self.registry.following(name)  # NotFoundError: no copy here; ConflictError: served

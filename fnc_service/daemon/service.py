@@ -286,8 +286,9 @@ class Service:
             _undeclare(d)
         self._decl.clear()
         with self._token_lock:
-            for tok in self._tokens.values():
-                _undeclare(tok)
+            for pair in self._tokens.values():
+                for tok in pair:
+                    _undeclare(tok)
             self._tokens.clear()
         if self._durable_thread is not None:
             self._durable_thread.join(timeout=5)
@@ -350,11 +351,14 @@ class Service:
             if present == (name in self._tokens):
                 return
             if present:
-                self._tokens[name] = front.liveliness().declare_token(
-                    keys.live_instance(name, self.prefix)
+                live = front.liveliness()
+                self._tokens[name] = (
+                    live.declare_token(keys.live_instance(name, self.prefix)),
+                    live.declare_token(keys.live_host(name, self.id, self.prefix)),
                 )
             else:
-                _undeclare(self._tokens.pop(name))
+                for token in self._tokens.pop(name):
+                    _undeclare(token)
 
     # ------------------------------------------------------------------ events
     def _event(
@@ -920,6 +924,11 @@ class Service:
                 keys.live_services(p), self._on_service_token, history=True
             )
         )
+        self._decl.append(
+            front.liveliness().declare_subscriber(
+                keys.live_hosts(p), self._on_host_token, history=True
+            )
+        )
 
     @contextlib.contextmanager
     def _claim(self, name: str) -> Iterator[None]:
@@ -1102,6 +1111,20 @@ class Service:
         elif sid in self._others:
             self._others.discard(sid)
             log.info("service %s on prefix %s is gone", sid, self.prefix)
+
+    def _on_host_token(self, sample: zenoh.Sample) -> None:
+        """Another service declares that it serves a name this one serves (a stale copy
+        back from a partition, a restart while its successor was away): SPEC 8.4,
+        resolved on an admin thread (the older epoch, or the higher id, steps down)."""
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        parts = str(sample.key_expr).rsplit("/", 2)
+        if len(parts) != 3 or parts[2] == self.id or not self.registry.serves(parts[1]):
+            return
+        try:
+            self._admin_pool.submit(self.replication.resolve_duplicate, parts[1], parts[2])
+        except RuntimeError:  # stopping
+            pass
 
     def _on_put_only(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -1569,15 +1592,17 @@ class Service:
             return {"service": self.id, "transfer": transfer, "part": part}
         if follow is not None:
             self.replication.check_sync(name, source, epoch)
-            inst = self._create_from_export(
-                name, b"".join(got["chunks"]), "follow", follow_of=source
-            )
-            if inst.epoch != epoch:
-                self.registry.drop_following(name, source)
+            data = b"".join(got["chunks"])
+            try:
+                meta_epoch = export.decode(data)[1]["instance"].get("epoch", 0)
+            except (FncError, KeyError, TypeError, AttributeError):
+                meta_epoch = None  # _create_from_export names what is wrong with it
+            if meta_epoch is not None and meta_epoch != epoch:
                 raise InvalidError(
                     f"receive: follow.epoch {epoch} differs from the export's epoch "
-                    f"{inst.epoch}: copy dropped"
+                    f"{meta_epoch}: nothing kept (the copy here, if any, is unchanged)"
                 )
+            inst = self._create_from_export(name, data, "follow", follow_of=source)
             self.replication.received(name, source, transfer, first_record, inst)
         else:
             inst = self._create_from_export(name, b"".join(got["chunks"]), "move")

@@ -48,7 +48,9 @@ __all__ = [
 ]
 
 #: Codes a reply_err may carry (SPEC section 9); "internal" means a daemon bug.
-KNOWN_CODES = frozenset({"invalid", "too_large", "not_found", "exists", "not_ready", "storage"})
+KNOWN_CODES = frozenset(
+    {"invalid", "too_large", "not_found", "exists", "not_ready", "storage", "conflict"}
+)
 #: msgpack-python refuses nesting deeper than this (StackError).
 MSGPACK_DEPTH = 1024
 _MAX_SEQ = 2**63 - 1
@@ -666,7 +668,9 @@ def bad_admin(
                 inner,
                 st.one_of(ghost_name, st.sampled_from(real_names)).map(
                     lambda n: Query(
-                        codec.encode({"name": n}), "no copy here", frozenset({"not_found"})
+                        codec.encode({"name": n}),
+                        "no copy here (or served here)",
+                        frozenset({"not_found", "conflict"}),
                     )
                 ),
             )
