@@ -305,22 +305,28 @@ class Replication:
         if inst is None or front is None:
             return
         theirs = None
-        try:
-            for reply in front.get(
-                keys.info(name, self.svc.prefix),
-                timeout=2.0,
-                consolidation=zenoh.ConsolidationMode.NONE,
-            ):
-                if reply.ok is None:
-                    continue
-                got = codec.decode(reply.ok.payload.to_bytes())
-                if isinstance(got, dict) and got.get("service") == other:
-                    epoch = got.get("epoch")
-                    theirs = epoch if type(epoch) is int else 0
-        except (zenoh.ZError, FncError):
+        for attempt in range(3):  # its info may come late (a link just back)
+            try:
+                for reply in front.get(
+                    keys.info(name, self.svc.prefix),
+                    timeout=2.0,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                ):
+                    if reply.ok is None:
+                        continue
+                    got = codec.decode(reply.ok.payload.to_bytes())
+                    if isinstance(got, dict) and got.get("service") == other:
+                        epoch = got.get("epoch")
+                        theirs = epoch if type(epoch) is int else 0
+            except (zenoh.ZError, FncError):
+                return
+            if theirs is not None or not self.registry.serves(name):
+                break
+            if not live_host(front, name, other, self.svc.prefix):
+                return  # it no longer serves it: nothing to settle
+            time.sleep(0.5 * (attempt + 1))
+        if theirs is None or self.registry.peek(name) is not inst:
             return
-        if theirs is None:
-            return  # it no longer serves it (or did not answer): nothing to settle
         mine = inst.epoch
         if theirs > mine or (theirs == mine and other < self.svc.id):
             reason = (
@@ -679,6 +685,15 @@ class Replication:
             }
             for name, copy, primary in self.registry.followings()
         ]
+
+
+def live_host(front: Any, name: str, sid: str, prefix: str) -> bool:
+    """Whether service ``sid`` declares that it serves ``name`` (its host token)."""
+    key = keys.live_host(name, sid, prefix)
+    try:
+        return any(r.ok is not None for r in front.liveliness().get(key, timeout=1.0))
+    except zenoh.ZError:
+        return False
 
 
 def _flag(obj: dict, field: str) -> bool:
