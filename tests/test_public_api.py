@@ -98,6 +98,8 @@ PROTOCOL_NAMES = {
         "admin_any",
         "live_service",
         "live_instance",
+        "live_host",
+        "live_hosts",
         "live_all",
         "live_services",
         "claim",
