@@ -139,6 +139,9 @@ def test_clicks_and_keys_change_the_model_exactly_as_ratings_sent_in_process(dae
     ):
         page, errors = _open(browser, console)
         page.select_option("#channel", "1")
+        page.locator("#channel").evaluate(
+            "e => e.blur()"
+        )  # keys typed into a select are not ratings
         for i, (how, what, value, pin) in enumerate(ratings):
             for _ in range(3):
                 seq = twin.step(agent)
@@ -248,6 +251,9 @@ def test_the_banner_shows_while_the_daemon_is_down_and_no_rating_is_lost(daemon,
     with start_console(daemon.endpoint) as console, chromium() as browser:
         page, errors = _open(browser, console)
         page.select_option("#channel", "1")
+        page.locator("#channel").evaluate(
+            "e => e.blur()"
+        )  # keys typed into a select are not ratings
         with AgentClient("pet", connect=daemon.endpoint) as agent:
             for _ in range(4):
                 seq = twin.step(agent)
@@ -289,6 +295,9 @@ def test_a_rating_whose_answer_is_lost_is_resent_and_applied_once(daemon):
     with start_console(daemon.endpoint) as console, chromium() as browser:
         page, errors = _open(browser, console)
         page.select_option("#channel", "1")
+        page.locator("#channel").evaluate(
+            "e => e.blur()"
+        )  # keys typed into a select are not ratings
         _wait_target(page, seq)
 
         def lose_first_answer(route) -> None:
