@@ -31,7 +31,7 @@ from typing import Any
 import zenoh
 
 from fnc_service.daemon.replicator import BACKOFF_S, Replicator
-from protocol import codec, keys, messages, validate
+from protocol import keys, messages, validate
 from protocol.errors import (
     ConflictError,
     FieldTypeError,
@@ -176,7 +176,7 @@ class Replication:
                 "follow: missing field 'by' (the follower's service id, or nil to end following)"
             )
         by = obj.get("by")
-        force = _flag(obj, "force")
+        force = flag(obj, "force")
         with self.busy(name, "follow"):
             return self._follow(name, by, force)
 
@@ -306,20 +306,10 @@ class Replication:
             return
         theirs = None
         for attempt in range(3):  # its info may come late (a link just back)
-            try:
-                for reply in front.get(
-                    keys.info(name, self.svc.prefix),
-                    timeout=2.0,
-                    consolidation=zenoh.ConsolidationMode.NONE,
-                ):
-                    if reply.ok is None:
-                        continue
-                    got = codec.decode(reply.ok.payload.to_bytes())
-                    if isinstance(got, dict) and got.get("service") == other:
-                        epoch = got.get("epoch")
-                        theirs = epoch if type(epoch) is int else 0
-            except (zenoh.ZError, FncError):
-                return
+            got = self.svc.infos_elsewhere(name, timeout=2.0).get(other)
+            if got is not None:
+                epoch = got.get("epoch")
+                theirs = epoch if type(epoch) is int else 0
             if theirs is not None or not self.registry.serves(name):
                 break
             if not live_host(front, name, other, self.svc.prefix):
@@ -696,7 +686,8 @@ def live_host(front: Any, name: str, sid: str, prefix: str) -> bool:
         return False
 
 
-def _flag(obj: dict, field: str) -> bool:
+def flag(obj: dict, field: str) -> bool:
+    """An optional boolean field of an admin request (nil: false)."""
     value = obj.get(field, False)
     if value is None:
         return False

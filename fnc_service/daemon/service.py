@@ -41,7 +41,7 @@ from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_mod
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
-from fnc_service.daemon.replicas import Replication
+from fnc_service.daemon.replicas import Replication, flag
 from fnc_service.daemon.waiters import Parked, Waiters
 from fnc_service.daemon.zenoh_config import front_config, listen_endpoints
 from protocol import codec, keys, messages, validate
@@ -1005,7 +1005,7 @@ class Service:
         for name in sorted(live & set(self.registry.names())):
             inst = self.registry.get(name)
             mine, follower = inst.epoch, inst.follower
-            host, theirs = self._served_elsewhere(front, name)
+            host, theirs = self._served_elsewhere(name)
             if theirs is not None and mine > theirs:
                 # This copy took over from the one served there (a failover, SPEC 8.4):
                 # that one is stale and steps down when it next reaches its follower.
@@ -1064,18 +1064,34 @@ class Service:
         front = self._front
         return front is not None and bool(_live_keys(front, keys.live_instance(name, self.prefix)))
 
-    def _served_elsewhere(self, front: zenoh.Session, name: str) -> tuple[str | None, int | None]:
-        """``(service, epoch)`` from another service's ``info`` of ``name`` (None
-        for what it does not say: no answer, or an older service)."""
+    def infos_elsewhere(self, name: str, timeout: float = 1.0) -> dict[str, dict]:
+        """The ``info`` of ``name`` from every other service that answers it, by
+        service id (every reply: two services may serve one name, SPEC 8.4)."""
+        front = self._front
+        out: dict[str, dict] = {}
+        if front is None:
+            return out
         try:
-            for reply in front.get(keys.info(name, self.prefix), timeout=1.0):
+            for reply in front.get(
+                keys.info(name, self.prefix),
+                timeout=timeout,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            ):
                 if reply.ok is not None:
                     got = codec.decode(reply.ok.payload.to_bytes())
-                    if isinstance(got, dict) and got.get("service") != self.id:
-                        sid, g = got.get("service"), got.get("epoch")
-                        return (sid if type(sid) is str else None), (g if type(g) is int else None)
-        except (zenoh.ZError, FncError, AttributeError):
+                    sid = got.get("service") if isinstance(got, dict) else None
+                    if type(sid) is str and sid != self.id:
+                        out[sid] = got
+        except (zenoh.ZError, FncError):
             pass
+        return out
+
+    def _served_elsewhere(self, name: str) -> tuple[str | None, int | None]:
+        """``(service, epoch)`` from another service's ``info`` of ``name`` (None
+        for what it does not say: no answer, or an older service)."""
+        for sid, got in self.infos_elsewhere(name).items():
+            g = got.get("epoch")
+            return sid, (g if type(g) is int else None)
         return None, None
 
     def _host_of(self, front: zenoh.Session, name: str) -> str:
@@ -1237,9 +1253,7 @@ class Service:
             return self._delete_instance(name, obj)
 
     def _delete_instance(self, name: str, obj: dict) -> dict:
-        force = obj.get("force") is True
-        if obj.get("force") not in (None, True, False):
-            raise FieldTypeError("force", "true, false or nil", obj.get("force"))
+        force = flag(obj, "force")
         try:
             inst = self.registry.get(name)
         except FncError:  # not hosted, or failed at start: the registry says which
