@@ -6,6 +6,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 KSTAMP  := $(VENV)/.kernels
 KERNELS := fnc_service/model/kernels/transition_kernels.py fnc_service/model/kernels/model_kernels.py \
+           fnc_service/model/kernels/wire_kernels.py \
            fnc_service/model/kernels/build.py tools/build_kernels.py
 
 .PHONY: serve test check bench setup clean chromium

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 
+from fnc_service.daemon import fastlane
 from fnc_service.daemon.config import InstanceSpec
 from fnc_service.daemon.feedback import WAITING, Feedback
 from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW, TraceHistory
@@ -194,6 +195,8 @@ class Instance(Feedback):
         # metrics only, in memory) and failed snapshot attempts.
         self.rejections: collections.Counter[str] = collections.Counter()
         self.snapshot_failures = 0
+        #: Step messages applied on the fast lane (:meth:`apply_plain_batch`; metrics only).
+        self.fast_lane_steps = 0
         self.last_snapshot: dict | None = None
         self.storage_error: str | None = None
         self.changes_since_snapshot = 0
@@ -671,6 +674,88 @@ class Instance(Feedback):
         if advanced and self._on_advance is not None:
             self._on_advance(self.name)
         return outcomes
+
+    def apply_plain_batch(self, raw: bytes, max_steps: int) -> int:
+        """The fast lane (:mod:`fnc_service.daemon.fastlane`): apply the step batch
+        ``raw`` whole if every message in it is plain and follows on from the instance's
+        state, with one journal write and one compiled model call per history block; the
+        result is what :meth:`apply_batch` would leave, message by message, with every
+        message ``"applied"``. Returns how many messages were applied: the batch's count,
+        or 0 when the fast lane does not take it (nothing changed: the general path
+        judges it)."""
+        m = self.model
+        if not getattr(m, "steps_in_one_call", False):
+            return 0
+        plain = fastlane.scan(raw, m.n_features, m.n_actions, m.n_rewards, max_steps)
+        if plain is None:
+            return 0
+        seqs = plain.seqs
+        count = plain.count
+        if count > 1 and not bool((seqs[1:] > seqs[:-1]).all()):
+            return 0  # a repeat or a seq out of order: judged one by one
+        first, last = int(seqs[0]), int(seqs[-1])
+        with self.lock:
+            if not self._takes_plain(plain, first):
+                return 0
+            if self.store is not None:
+                try:
+                    self.store.append_steps_framed(plain.frames, count, last)
+                except (StorageError, OSError) as exc:
+                    # nothing stored: the general path gives each message its verdict
+                    self._journal_failed(exc, int(np.diff(plain.frame_end, prepend=0).max()))
+                    return 0
+                self.storage_error = None
+                if self._tap is not None or self._rtap is not None:
+                    self._tapped(plain.payloads())
+            seq_list = seqs.tolist()
+            history = self.history
+            done = 0
+            while done < count:
+                upto = min(count, done + history.room())
+                f = m.steps_valid(
+                    plain.sensors[done:upto],
+                    plain.values[done:upto],
+                    plain.present[done:upto],
+                    plain.actions[done:upto],
+                )
+                history.record_many(seq_list[done:upto], f, plain.actions[done:upto], m.trace)
+                done = upto
+            self.last_seq = last
+            counters = self.counters
+            counters["steps"] += count
+            counters["actions"] += count
+            self.changes_since_snapshot += count
+            self.fast_lane_steps += count
+            if plain.writer is None:
+                self.writer, self.next_n = None, 0
+            else:
+                self.next_n = int(plain.ns[-1]) + 1  # type: ignore[index]
+        if self._on_advance is not None:
+            self._on_advance(self.name)
+        return count
+
+    def _takes_plain(self, plain: fastlane.PlainBatch, first: int) -> bool:
+        """Whether the fast lane may apply ``plain`` now (lock held): the instance takes
+        messages, has nothing waiting (a hole, a reward for a step, an observation to
+        complete), and the batch follows on from its last seq and its writer's stream."""
+        if (
+            self.deleted
+            or self.moving is not None
+            or self.storage_error is not None
+            or self.hole is not None
+            or self.pending
+            or self.waiting_rewards
+            or self._group is not None
+            or (self.last_seq is not None and first <= self.last_seq)
+        ):
+            return False
+        if plain.writer is None:
+            return True
+        if plain.writer != self.writer:
+            return False  # a takeover (message 0 of another writer) or a conflict
+        ns = plain.ns
+        assert ns is not None
+        return int(ns[0]) == self.next_n and bool((np.diff(ns) == 1).all())
 
     def _judge_locked(
         self, obj: Any, raw: bytes | None, error: FncError | None, what: Any

@@ -286,6 +286,11 @@ def _per_instance(m: Metrics, svc: Service) -> Iterator[Metric]:
         "snapshot attempts that failed (disk full, fsync error)",
         labels=label,
     )
+    fast_lane = CounterMetricFamily(
+        "fnc_fast_lane_steps",
+        "step messages of batches applied on the fast lane (plain messages read whole)",
+        labels=label,
+    )
     gauges = {
         "seq": GaugeMetricFamily(
             "fnc_seq", "last observed step (info seq; absent before the first)", labels=label
@@ -332,6 +337,7 @@ def _per_instance(m: Metrics, svc: Service) -> Iterator[Metric]:
         for code, n in sorted(values["rejections"].items()):
             rejections.add_metric([inst.name, code], n)
         snapshots_failed.add_metric(name, values["snapshot_failures"])
+        fast_lane.add_metric(name, values["fast_lane_steps"])
         values["waiting_predicts"] = svc.waiters.parked(inst.name)
         for key, fam in gauges.items():
             if values[key] is not None:
@@ -343,6 +349,7 @@ def _per_instance(m: Metrics, svc: Service) -> Iterator[Metric]:
     yield from families.values()
     yield rejections
     yield snapshots_failed
+    yield fast_lane
     yield from gauges.values()
     yield latency
 
@@ -359,6 +366,7 @@ def _read(inst: Instance) -> dict | None:
             "counters": dict(inst.counters),
             "rejections": dict(inst.rejections),
             "snapshot_failures": inst.snapshot_failures,
+            "fast_lane_steps": inst.fast_lane_steps,
             "seq": inst.last_seq,
             "durable_seq": durable_seq,
             "model_bytes": int(inst.model.nbytes),

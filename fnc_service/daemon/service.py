@@ -29,7 +29,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from fnc_service.daemon import export
+from fnc_service.daemon import export, fastlane
 from fnc_service.daemon.config import (
     Config,
     ConfigError,
@@ -410,6 +410,24 @@ class Service:
     # ------------------------------------------------------------------ intake
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
         """(name, instance, decoded map, its bytes) or None when rejected (event sent)."""
+        got = self._intake_target(sample, topic)
+        if got is None:
+            return None
+        name, inst, raw = got
+        obj = self._decoded(name, inst, topic, raw)
+        return None if obj is None else (name, inst, obj, raw)
+
+    def _decoded(self, name: str, inst: Any, topic: str, raw: bytes) -> dict | None:
+        """The map ``raw`` holds, or None when it is refused (event sent)."""
+        try:
+            return codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes)
+        except InvalidError as exc:
+            inst.count("rejected")
+            self._reject(name, topic, exc)
+            return None
+
+    def _intake_target(self, sample: zenoh.Sample, topic: str):
+        """(name, instance, payload bytes) or None when rejected (event sent)."""
         key = str(sample.key_expr)
         cache = self._names[topic]
         name = cache.get(key)
@@ -432,14 +450,7 @@ class Service:
                 self.counters["unknown_instance"] += 1
                 self._reject(name, topic, exc)
             return None
-        raw = sample.payload.to_bytes()
-        try:
-            obj = codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes)
-        except InvalidError as exc:
-            inst.count("rejected")
-            self._reject(name, topic, exc)
-            return None
-        return name, inst, obj, raw
+        return name, inst, sample.payload.to_bytes()
 
     def _on_step(self, sample: zenoh.Sample) -> None:
         with self._intake_locks["step"]:
@@ -466,10 +477,20 @@ class Service:
 
     def _step(self, sample: zenoh.Sample) -> None:
         try:
-            got = self._intake_instance(sample, "step")
+            got = self._intake_target(sample, "step")
             if got is None:
                 return
-            name, inst, obj, raw = got
+            name, inst, raw = got
+            limits = self.limits
+            if (
+                raw.startswith(fastlane.BATCH_PREFIX)
+                and len(raw) <= limits.max_payload_bytes
+                and inst.apply_plain_batch(raw, limits.max_batch_steps)
+            ):
+                return  # every message applied on the fast lane
+            obj = self._decoded(name, inst, "step", raw)
+            if obj is None:
+                return
             if messages.BATCH_FIELD in obj:
                 self._step_batch(name, inst, obj, raw)
             else:

@@ -483,6 +483,52 @@ class Cartographer:
         """Register the N binary actions taken at step t (eq 5-6, Quirks 7-8)."""
         self.act_valid(validate.binary_vector(actions, self.n_actions, "actions"))
 
+    @property
+    def steps_in_one_call(self) -> bool:
+        """Whether :meth:`steps_valid` runs here: a dense model on the compiled
+        whole-array path."""
+        return self._k is not None and self._whole and type(self._t) is DenseStore
+
+    def steps_valid(
+        self, s: np.ndarray, r: np.ndarray, present: np.ndarray, a: np.ndarray
+    ) -> np.ndarray:
+        """B steps in one compiled call: for each row b, :meth:`observe_valid` of
+        ``s[b], r[b], present[b]`` then :meth:`act_valid` of ``a[b]``, with the same bits
+        (only where :attr:`steps_in_one_call`; the arguments C-contiguous float64 (B, M),
+        (B, K), bool (B, K), float64 (B, N), validated as for those methods).
+
+        Returns the feature traces s_bar after each observation, (B, M): a new array the
+        model never changes (row b is what :meth:`feature_trace_ref` gave after step b's
+        observation; the last row is the model's trace now)."""
+        assert self._k is not None and type(self._t) is DenseStore
+        count = s.shape[0]
+        f_out = np.empty((count, self.n_features))
+        if count:
+            self._k.steps_whole(
+                self._t._a,
+                self._x,
+                self._f,
+                self._q,
+                self._occ,
+                s,
+                r,
+                present,
+                a,
+                f_out,
+                self.acts,
+                self._gf,
+                self._floor,
+                self._tthr,
+                self._gr,
+                self._alpha,
+                self._params["reward_boost"],
+            )
+            self._f = f_out[count - 1]
+            self._sel = None  # the rows of X > threshold are not listed (dense store)
+            self.steps += count
+            self.acts += count
+        return f_out
+
     def act_valid(self, a: np.ndarray) -> None:
         """:meth:`act` for actions that already passed ``validate.binary_vector``."""
         if self._whole:

@@ -143,6 +143,48 @@ class TraceHistory:
         if len(self._pending) >= self.every:
             self._pack(trace())
 
+    def room(self) -> int:
+        """Steps :meth:`record_many` may take before the next block is packed (its last
+        step then packs it, with the trace X after it)."""
+        return self.every - len(self._pending) if self.window else self.every
+
+    def record_many(
+        self,
+        seqs: list[int],
+        s_bars: np.ndarray,
+        actions: np.ndarray,
+        trace: Callable[[], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        """:meth:`record` of steps ``seqs[b]`` with feature traces ``s_bars[b]`` and
+        actions ``actions[b]`` (rows kept by reference, as there), all completed before
+        the call: at most :meth:`room` of them (``trace()`` is X after the last)."""
+        if self.window == 0:
+            return
+        if len(seqs) > self.room():
+            raise ValueError(f"record_many: {len(seqs)} steps, room for {self.room()}")
+        pending, index = self._pending, self._index
+        at = self._next
+        reset = self._reset_next
+        count = len(seqs)
+        if not pending and count == self.every and self.m <= 4096:
+            # a whole block at once, from the arrays themselves (the usual batch case)
+            index.update(zip(seqs, range(at, at + count), strict=True))
+            self._next = at + count
+            self._reset_next = False
+            resets = np.zeros(count, bool)
+            resets[0] = reset
+            self._add_block(self._block(np.array(seqs, np.int64), s_bars, actions, resets), trace())
+            return
+        for b, seq in enumerate(seqs):
+            pending.append((seq, s_bars[b], actions[b], reset))
+            reset = False
+            index[seq] = at
+            at += 1
+        self._reset_next = reset
+        self._next = at
+        if len(pending) >= self.every:
+            self._pack(trace())
+
     def restart(self, *, uncompleted: int | None = None) -> None:
         """The model's trace X restarts from zero (an episode ended): the next step
         recorded is replayed from X = 0. O(1): nothing is packed. ``uncompleted``: the seq
@@ -157,6 +199,10 @@ class TraceHistory:
         """Pack the pending steps into a block; ``after`` is X after the last of them."""
         block = self._block_of_pending()
         self._pending = []
+        self._add_block(block, after)
+
+    def _add_block(self, block: _Block, after: tuple[np.ndarray, np.ndarray]) -> None:
+        """Keep ``block``, the steps just before the trace ``after``."""
         self._blocks.append(block)
         self._held += block.nbytes
         self._base = (after[0].astype(np.int64), after[1].astype(np.float64))
@@ -176,28 +222,48 @@ class TraceHistory:
         pending = self._pending
         count = len(pending)
         seqs = np.fromiter((p[0] for p in pending), np.int64, count)
+        resets = np.fromiter((p[3] for p in pending), bool, count)
         if self.m <= 4096:
             # (concatenate, not stack: stack costs ~1 us an array to reshape each)
             f = np.concatenate([p[1] for p in pending]).reshape(count, self.m)
-            step_of, feats = np.nonzero(f)
-            vals = f[step_of, feats]
-            counts = np.bincount(step_of, minlength=count)
-        else:
-            nz = [np.flatnonzero(p[1]) for p in pending]
-            feats = np.concatenate(nz) if nz else np.zeros(0, np.int64)
-            vals = np.concatenate([p[1][z] for p, z in zip(pending, nz, strict=True)])
-            counts = np.fromiter((z.size for z in nz), np.int64, count)
+            acts = np.concatenate([p[2] for p in pending]).reshape(count, self.n)
+            return self._block(seqs, f, acts, resets)
+        nz = [np.flatnonzero(p[1]) for p in pending]
+        feats = np.concatenate(nz) if nz else np.zeros(0, np.int64)
+        vals = np.concatenate([p[1][z] for p, z in zip(pending, nz, strict=True)])
+        counts = np.fromiter((z.size for z in nz), np.int64, count)
+        acts = np.concatenate([p[2] for p in pending]).reshape(count, self.n)
+        return self._packed(seqs, feats, vals, counts, acts, resets)
+
+    def _block(
+        self, seqs: np.ndarray, f: np.ndarray, acts: np.ndarray, resets: np.ndarray
+    ) -> _Block:
+        """A block of ``count`` steps from their s_bar rows ``f`` (count, M) and actions
+        (count, N), ending at the next step index."""
+        step_of, feats = np.nonzero(f)
+        vals = f[step_of, feats]
+        counts = np.bincount(step_of, minlength=seqs.size)
+        return self._packed(seqs, feats, vals, counts, acts, resets)
+
+    def _packed(
+        self,
+        seqs: np.ndarray,
+        feats: np.ndarray,
+        vals: np.ndarray,
+        counts: np.ndarray,
+        acts: np.ndarray,
+        resets: np.ndarray,
+    ) -> _Block:
+        count = seqs.size
         indptr = np.zeros(count + 1, np.int64)
         np.cumsum(counts, out=indptr[1:])
-        acts = (np.concatenate([p[2] for p in pending]) != 0).reshape(count, self.n)
-        resets = np.fromiter((p[3] for p in pending), bool, count)
         return _Block(
             self._next - count,
             seqs,
             indptr,
             feats.astype(np.int32),
             vals.astype(np.float64),
-            acts,
+            acts != 0,
             self._base,
             resets,
         )

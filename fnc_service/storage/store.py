@@ -354,18 +354,44 @@ class InstanceStore:
             self._ensure_open()
         return self._append(records)
 
-    def _append(self, records: Any, seq: int | None = None, completes: bool = False) -> int:
+    def append_steps_framed(self, frames: bytes, count: int, last_seq: int) -> int:
+        """Journal ``count`` records already framed as :func:`encode_frame` frames them,
+        one after the other in ``frames``, with one write: each the record of a step
+        message that completes its step, their seqs ascending up to ``last_seq`` (the
+        caller vouches for all of it: the daemon's batch scanner builds them,
+        :mod:`fnc_service.daemon.fastlane`). All or none are stored, as
+        :meth:`append_many`. Returns the number of the last record."""
+        if type(count) is not int or count < 1:
+            raise ValueError(f"count: expected an int >= 1, got {count!r}")
+        if type(last_seq) is not int or last_seq < 0:
+            raise ValueError(f"last_seq: expected an int >= 0, got {last_seq!r}")
+        if not self._opened:
+            self._ensure_open()
+        return self._append(None, last_seq, True, framed=(frames, count))
+
+    def _append(
+        self,
+        records: Any,
+        seq: int | None = None,
+        completes: bool = False,
+        framed: tuple[bytes, int] | None = None,
+    ) -> int:
         """Write one record (``records``: its payload, with ``seq`` and ``completes``) or
-        several (a list of ``(payload, seq, completes)``) in one write."""
+        several (a list of ``(payload, seq, completes)``) in one write; or ``framed``:
+        ``(frames, count)`` records framed already, completing steps up to ``seq``."""
         schedule = False
         with self._lock:
             if self._closed:
                 raise RuntimeError(f"{self.directory}: store is closed")
-            if type(records) is bytes:
+            if framed is not None:
+                frame, count = framed
+                # bookkept as one record: the numbers of the others are counted below
+                items: Any = ((None, seq, completes),)
+            elif type(records) is bytes:
                 if len(records) > MAX_RECORD_BYTES:
                     raise ValueError(f"record: {len(records)} bytes, limit {MAX_RECORD_BYTES}")
                 frame = encode_frame(records)
-                items: Any = ((records, seq, completes),)
+                items = ((records, seq, completes),)
             else:
                 items = records
                 for payload, _, _ in items:
@@ -384,13 +410,16 @@ class InstanceStore:
                     fsync_segment(fd)
             except OSError as exc:
                 self._rollback_locked()
-                what = "record" if len(items) == 1 else f"{len(items)} records"
+                many = framed[1] if framed is not None else len(items)
+                what = "record" if many == 1 else f"{many} records"
                 raise StorageError(
                     f"{self._seg_path(self._gen)}: cannot journal {what}: {os_reason(exc)};"
                     f" {what} not stored"
                 ) from exc
             self._offset += len(frame)
             tail_check = False
+            if framed is not None:
+                self._appended += framed[1] - 1  # the last one is counted below
             for _, seq, completes in items:
                 self._appended += 1
                 if seq is None:

@@ -1,4 +1,5 @@
-"""The model's compiled loops, and the one place that chooses which ones run.
+"""The model's compiled loops (and the daemon's step-batch scanner), and the one place
+that chooses which ones run.
 
 Three paths give the same bits; the first available is used, once per process:
 
@@ -7,8 +8,9 @@ Three paths give the same bits; the first available is used, once per process:
   never imports numba (about 130 MB less RSS, no JIT cache to read). It is used only if it
   was built from the current kernel sources (its ``source_hash()`` matches) and exports
   every kernel.
-- ``"jit"``: the numba kernels of :mod:`.transition_kernels` and :mod:`.model_kernels`,
-  imported (and compiled, or read from numba's cache) by the first model that needs them.
+- ``"jit"``: the numba kernels of :mod:`.transition_kernels`, :mod:`.model_kernels` and
+  :mod:`.wire_kernels`, imported (and compiled, or read from numba's cache) by the first
+  model that needs them.
 - ``"numpy"``: no compiled kernels; the stores and the model run numpy code.
 
 ``FNC_NO_NUMBA=1`` selects numpy, ``FNC_NO_AOT=1`` the JIT.
@@ -41,11 +43,12 @@ __all__ = [
     "source_hash",
     "transition_table",
     "model_table",
+    "wire_table",
 ]
 
 _HERE = Path(__file__).resolve().parent
 #: The kernel sources an AOT module is built from (its ``source_hash()`` digests them).
-SOURCES = ("transition_kernels.py", "model_kernels.py")
+SOURCES = ("transition_kernels.py", "model_kernels.py", "wire_kernels.py")
 AOT_MODULE = __name__ + "._aot_kernels"
 # kernels taking the arena's columns: exported once per column dtype, "<name>__u2" / "__i4"
 TYPED_KERNELS = (
@@ -61,16 +64,20 @@ MODEL_KERNELS = (
     "transitions_dense",
     "rewards_whole",
     "act_whole",
+    "steps_whole",
     "outcomes_dense",
     "unc_rewards",
     "in_unit_interval",
 )
+#: The daemon's step-batch scanner (:mod:`.wire_kernels`).
+WIRE_KERNELS = ("scan_step_batch",)
 COL_TAGS = ("u2", "i4")  # np.dtype(...).str[1:] of the two column dtypes
 
 _disabled = os.environ.get("FNC_NO_NUMBA", "") not in ("", "0")
 _tables: dict[str, Any] = {}  # AOT kernel tables by column tag
 _source: tuple[str, Any] | None = None  # set by source()
 _model: Any = None  # set by model_table(): a module, or False for numpy
+_wire: Any = None  # set by wire_table(): a module, or False for numpy
 
 
 def source_hash() -> int:
@@ -91,7 +98,7 @@ def _load_aot() -> Any:
             return None  # kernels edited since the build: the JIT path takes over
     except (ImportError, OSError, AttributeError):
         return None
-    names = list(PLAIN_KERNELS) + list(MODEL_KERNELS)
+    names = list(PLAIN_KERNELS) + list(MODEL_KERNELS) + list(WIRE_KERNELS)
     names += [f"{n}__{t}" for n in TYPED_KERNELS for t in COL_TAGS]
     return mod if all(hasattr(mod, n) for n in names) else None
 
@@ -172,3 +179,22 @@ def model_table() -> Any:
             else:
                 _model = model_kernels
     return _model or None
+
+
+def wire_table() -> Any:
+    """The daemon's step-batch scanner (AOT module or :mod:`.wire_kernels`), or None
+    (the daemon then judges every batch on its general path)."""
+    global _wire
+    if _wire is None:
+        _wire = False
+        path, aot = source()
+        if path == "aot":
+            _wire = aot
+        elif path == "jit":
+            try:
+                from fnc_service.model.kernels import wire_kernels
+            except ImportError:
+                pass
+            else:
+                _wire = wire_kernels
+    return _wire or None

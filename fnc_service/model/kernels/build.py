@@ -6,9 +6,10 @@ checkout (``make setup`` runs it). Needs numba and a C compiler; the module is w
 next to this file, so the installed package must be writable by whoever runs it.
 
 A process that loads the AOT module never imports numba (~130 MB less RSS, no JIT cache
-loading). Signatures are not written by hand: the JIT kernels of ``_kernels.py`` and
-``_model_kernels.py`` are exercised on every variant the package uses (uint16 and int32
-arena columns, dense and sparse stores, models with and without the reward boost...),
+loading). Signatures are not written by hand: the JIT kernels of ``transition_kernels.py``,
+``model_kernels.py`` and ``wire_kernels.py`` are exercised on every variant the package
+uses (uint16 and int32 arena columns, dense and sparse stores, models with and without
+the reward boost, the daemon's batch scanner...),
 then each dispatcher's compiled signatures are exported with ``numba.pycc.CC``. Kernels
 taking the arena's columns are exported once per column dtype as ``<name>__u2`` /
 ``<name>__i4`` (the loader picks one per store); every other kernel must have exactly one
@@ -106,15 +107,36 @@ def _exercise() -> None:
             m.predict()
             m.predict(rng.random(6))
             m.act([step % 2, 1])
+        if m.steps_in_one_call:  # the fast lane's model call (a dense model)
+            k = m.n_rewards
+            m.steps_valid(
+                rng.random((3, 6)), np.zeros((3, k)), np.ones((3, k), bool), np.ones((3, 2))
+            )
+    _exercise_fast_lane()
+
+
+def _exercise_fast_lane() -> None:
+    """The daemon's step-batch scanner, through the fast lane's own code."""
+    from fnc_service.daemon import fastlane
+    from protocol import codec
+    from protocol.messages import step_to_wire
+
+    msgs = [
+        codec.encode(step_to_wire(i, [0.5] * 6, [1.0, None], [1, 0], writer="w", n=i))
+        for i in range(3)
+    ]
+    if fastlane.scan(codec.batch_payload(msgs), 6, 2, 2, 16) is None:
+        raise BuildError("the step-batch scanner refused a plain batch in the warm-up")
 
 
 def _signatures() -> list[tuple[str, object, object]]:
     """(exported name, python function, signature) for every kernel variant used."""
     from fnc_service.model.kernels import model_kernels as _model_kernels
     from fnc_service.model.kernels import transition_kernels as _kernels
+    from fnc_service.model.kernels import wire_kernels as _wire_kernels
 
     exports = []
-    for mod in (_kernels, _model_kernels):
+    for mod in (_kernels, _model_kernels, _wire_kernels):
         for name in mod.__all__:
             disp = getattr(mod, name)
             params = list(inspect.signature(disp.py_func).parameters)

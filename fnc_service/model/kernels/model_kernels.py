@@ -21,6 +21,7 @@ __all__ = [
     "transitions_dense",
     "rewards_whole",
     "act_whole",
+    "steps_whole",
     "outcomes_dense",
     "unc_rewards",
     "in_unit_interval",
@@ -175,6 +176,63 @@ def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
             selx[n_sel] = v
             n_sel += 1
     return n_sel
+
+
+@njit(cache=True, error_model="numpy")
+def steps_whole(td, x, f, q, occ, s, r, present, a, f_out, acts, gf, floor, tthr, gr, alpha, boost):
+    """Several observe + act steps on a dense model, in order: for each row b, what
+    ``Cartographer.observe_valid(s[b], r[b], present[b])`` then ``act_valid(a[b])``
+    do with the kernels above (the same loops, so the same bits), without the selected
+    rows' list (a dense table takes whole rows; the model then marks it unknown).
+
+    ``f`` is the feature trace s_bar before the first step; ``f_out[b]`` receives it
+    after step b's observation (eq 4). ``acts``: the model's acts so far (before the
+    first act, X is all zeros and an observation learns nothing: eq 7 and 11)."""
+    n_b, m = s.shape
+    n2 = x.shape[0] // m
+    n = a.shape[1]
+    k_n = q.shape[0]
+    prev = f
+    big_a = np.empty(n2)
+    for b in range(n_b):
+        sb = s[b]
+        if acts + b > 0:
+            transitions_dense(td, x, sb, tthr)
+            if k_n:
+                rewards_whole(x, q, r[b], present[b], occ, alpha, boost)
+        fb = f_out[b]
+        if gf > 0.0:
+            for i in range(m):
+                d = prev[i] * gf
+                if floor > 0.0 and d < floor:
+                    d = 0.0
+                v = sb[i]
+                fb[i] = v if v >= d else d  # np.maximum(s, decayed)
+        else:
+            for i in range(m):
+                fb[i] = sb[i]
+        prev = fb
+        ab = a[b]
+        nothing = 1.0
+        for j in range(n):
+            big_a[j] = ab[j]
+            if ab[j] != 0.0:
+                nothing = 0.0
+        big_a[n] = nothing
+        big_a[n + 1] = 1.0
+        for i in range(m):
+            fi = fb[i]
+            base = i * n2
+            for j in range(n2):
+                row = base + j
+                v = x[row] * gr
+                if v < floor:
+                    v = 0.0
+                fresh = fi * big_a[j]
+                if fresh > v:
+                    v = fresh
+                x[row] = v
+                occ[row] += v
 
 
 @njit(cache=True, error_model="numpy")
