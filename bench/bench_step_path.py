@@ -105,6 +105,34 @@ def main(argv: list[str] | None = None) -> int:
                 for r in range(args.rounds)
             ]
             binst.store.close()
+        lane = None
+        if hasattr(Instance, "apply_plain_batch"):  # the fast lane of plain batches
+            finst = Instance.create(spec, store=InstanceStore(Path(tmp) / "lane"))
+            size = args.batch
+            payloads = [codec.batch_payload(msgs[i : i + size]) for i in range(0, total, size)]
+
+            def plain(b: bytes) -> None:
+                if not finst.apply_plain_batch(b, 1 << 20):
+                    batch_into(finst, b)  # the first batch: writer "w" takes the instance
+
+            def batch_into(target, b: bytes) -> None:
+                obj = codec.decode_map(b, max_bytes=1 << 22)
+                items = messages.parse_batch(obj, 1 << 20)
+                raws = codec.map_items_raw(b, messages.BATCH_FIELD)
+                group = [(m, r, _screen(m, r)) for m, r in zip(items, raws, strict=True)]
+                for i in range(0, len(group), BATCH_GROUP):
+                    target.apply_batch(group[i : i + BATCH_GROUP])
+
+            warm = 5_000 // size
+            for b in payloads[:warm]:
+                plain(b)
+            per = args.steps // size
+            lane = [
+                _timed(plain, payloads[warm + r * per : warm + (r + 1) * per]) / size
+                for r in range(args.rounds)
+            ]
+            assert finst.fast_lane_steps > 0
+            finst.store.close()
         sample = msgs[:5_000]
         steps = [messages.parse_step(codec.decode_map(b)) for b in sample]
         store = InstanceStore(Path(tmp) / "b")
@@ -142,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  in batches of {args.batch} (one journal write per group of up to 64): "
             f"{min(batched):.1f} us a step (all {', '.join(f'{v:.1f}' for v in batched)})"
+        )
+    if lane is not None:
+        print(
+            f"  on the fast lane, batches of {args.batch} (plain messages read whole): "
+            f"{min(lane):.1f} us a step (all {', '.join(f'{v:.1f}' for v in lane)})"
         )
     for name, us in pieces.items():
         print(f"  {name:22s} {us:5.2f} us")

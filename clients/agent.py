@@ -354,6 +354,10 @@ class AgentClient(ClientBase):
                     validate.unit_vector(s[i], m, "sensors")
                 except InvalidError as exc:
                     raise InvalidError(f"row {i}: {exc.message}") from exc
+        if dims is not None:
+            fast = self._batch_rows_whole(s, rewards, actions, ends, dims)
+            if fast is not None:
+                return fast
         out = []
         for i in range(t):
             r = None if rewards is None else reward_list(rewards[i], k)
@@ -373,6 +377,55 @@ class AgentClient(ClientBase):
                 raise InvalidError(f"row {i}: {exc.message}") from exc
             out.append((s[i], r, a, bool(end)))
         return out
+
+    @staticmethod
+    def _batch_rows_whole(
+        s: np.ndarray, rewards: Any, actions: Any, ends: Any, dims: tuple[int, int, int]
+    ) -> list[tuple] | None:
+        """:meth:`_batch_rows` of the usual arguments, checked as whole arrays (the
+        sensors are checked already): actions a (T, N) array of 0/1, rewards None or
+        rows of K floats-or-None (or a (T, K) array of finite numbers), ends None or
+        bools. The same rows, or None for anything else: the row by row check then
+        names what is wrong."""
+        t = s.shape[0]
+        _, n, k = dims
+        a_rows: list[Any] = [None] * t
+        if actions is not None:
+            try:
+                a = np.asarray(actions)
+            except (TypeError, ValueError):  # ragged rows, None among them
+                return None
+            if a.shape != (t, n) or a.dtype.kind not in "biuf":
+                return None
+            a = a.astype(np.float64)
+            if not ((a == 0.0) | (a == 1.0)).all():
+                return None
+            a_rows = list(a)
+        r_rows: list[Any] = [None] * t
+        if rewards is not None:
+            if isinstance(rewards, np.ndarray):
+                if rewards.shape != (t, k) or rewards.dtype.kind not in "iuf":
+                    return None
+                r = rewards.astype(np.float64)
+                if not (np.abs(r) <= validate.REWARD_MAX).all():  # also NaN
+                    return None
+                r_rows = r.tolist()
+            else:
+                limit = validate.REWARD_MAX
+                for i, row in enumerate(rewards):
+                    if type(row) is not list or len(row) != k:
+                        return None
+                    for v in row:
+                        if v is not None and (type(v) is not float or not -limit <= v <= limit):
+                            return None
+                    r_rows[i] = row
+        e_rows = [False] * t
+        if ends is not None:
+            for i, end in enumerate(ends):
+                if not isinstance(end, (bool, np.bool_)):
+                    return None
+                e_rows[i] = bool(end)
+        return list(zip(s, r_rows, a_rows, e_rows, strict=True))
 
     def _stamp(self, wire_msg: dict) -> tuple[bytes, int | None]:
         """The message encoded with its number in this writer's stream (if the service

@@ -346,3 +346,47 @@ def test_step_batch_sizes_its_batches_by_the_services_limits(tmp_path):
             assert got["limits"] == {"max_payload_bytes": 4 << 20, "max_batch_steps": 100}
     finally:
         d.stop()
+
+
+def test_step_batch_checks_whole_arrays_as_the_row_by_row_check_does():
+    """``AgentClient.step_batch`` checks the usual arguments as whole arrays; for every
+    input it takes, the rows are those the row-by-row check gives, and it leaves every
+    other input to that check (which names the bad row)."""
+    from protocol import messages
+
+    rng = np.random.default_rng(8)
+    dims = (M, N, K)
+    whole = AgentClient._batch_rows_whole
+    for trial in range(60):
+        t = int(rng.integers(1, 30))
+        s = rng.random((t, M))
+        acts: object = (rng.random((t, N)) < 0.5).astype([int, bool, float][trial % 3])
+        rewards: object = [[float(v), None] if v < 0.7 else [None, None] for v in rng.random(t)]
+        if trial % 4 == 1:
+            rewards = rng.normal(size=(t, K)) * 1e3
+        if trial % 5 == 2:
+            rewards = None
+        ends = list(rng.random(t) < 0.2) if trial % 2 else None
+        rows = whole(s, rewards, acts, ends, dims)
+        assert rows is not None and len(rows) == t
+        for i, (sr, r, a, end) in enumerate(rows):
+            want_r = None if rewards is None else list(np.asarray(rewards[i]).tolist())
+            step = messages.Step(0, s[i], want_r, np.asarray(acts)[i], end=bool(ends and ends[i]))
+            checked = messages.check_step(step, *dims)
+            assert np.array_equal(sr, checked.sensors)
+            assert np.array_equal(a, checked.actions) and a.dtype == np.float64
+            assert r == (None if rewards is None else checked.rewards)
+            assert end is bool(ends and ends[i])
+    s = rng.random((3, M))
+    good = np.zeros((3, N), int)
+    for bad_a, bad_r, bad_e in (
+        (np.full((3, N), 2), None, None),  # an action of 2
+        (good[:2], None, None),  # too few rows
+        ([[0] * N, None, [0] * N], None, None),  # a row left to be completed
+        (good, [[1, None]] * 3, None),  # an int reward (the row check takes it)
+        (good, [[float("nan"), None]] * 3, None),
+        (good, np.full((3, K), np.inf), None),
+        (good, [[1.0]] * 3, None),  # too few channels
+        (good, None, [False, 1, False]),  # an end that is not a bool
+    ):
+        assert whole(s, bad_r, bad_a, bad_e, dims) is None
