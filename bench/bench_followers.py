@@ -16,6 +16,7 @@ Ratios (follower / none) are printed; figures are for the machine it runs on.
 
     .venv/bin/python bench/bench_followers.py
     .venv/bin/python bench/bench_followers.py --steps 20000 --rate 1000 --seconds 5
+    .venv/bin/python bench/bench_followers.py --batch 256 --steps 100000   # step batches
 
 It prints its figures; it never fails a build.
 """
@@ -60,12 +61,18 @@ def rows(n: int, seed: int):
     return sensors, rng.random(n), actions
 
 
-def flood(p, f, name: str, steps: int) -> dict:
+def flood(p, f, name: str, steps: int, batch: int) -> dict:
     sensors, rewards, actions = rows(steps, 1)
+    reward_rows = [[float(r)] for r in rewards]
     with AgentClient(name, connect=p.endpoint, timeout=60, outbox=steps + 10) as agent:
         c0p, c0f, t0 = cpu_s(p.proc.pid), cpu_s(f.proc.pid), time.perf_counter()
-        for i in range(steps):
-            agent.step(sensors[i], [float(rewards[i])], actions[i])
+        if batch:
+            for i in range(0, steps, batch):
+                j = i + batch
+                agent.step_batch(sensors[i:j], reward_rows[i:j], actions[i:j])
+        else:
+            for i in range(steps):
+                agent.step(sensors[i], reward_rows[i], actions[i])
         sent = time.perf_counter()
         agent.flush(timeout=300)
         t1 = time.perf_counter()
@@ -132,6 +139,9 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=20_000, help="steps of the flood")
     ap.add_argument("--rate", type=float, default=1000.0, help="steps/s of the paced run")
     ap.add_argument("--seconds", type=float, default=5.0, help="length of the paced run")
+    ap.add_argument(
+        "--batch", type=int, default=0, help="flood with AgentClient.step_batch of this many"
+    )
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -151,14 +161,15 @@ def main() -> int:
                             lambda n=name: adm.info(n)["follower"].get("state") == "following",
                             what="synced",
                         )
-                    results[case] = {**flood(p, f, name, args.steps)}
+                    results[case] = {**flood(p, f, name, args.steps, args.batch)}
                     results[case].update(paced(p, name, args.rate, args.seconds))
                     adm.delete(name)
         finally:
             f.stop()
             p.stop()
     print(
-        f"load average {os.getloadavg()[0]:.1f}; M={M} N={N}; flood {args.steps} steps, "
+        f"load average {os.getloadavg()[0]:.1f}; M={M} N={N}; flood {args.steps} steps"
+        f"{f' in step_batch of {args.batch}' if args.batch else ''}, "
         f"paced {args.rate:g} steps/s for {args.seconds:g} s"
     )
     print(

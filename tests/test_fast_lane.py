@@ -450,3 +450,31 @@ def test_a_bad_message_in_a_batch_is_still_named_alone(tmp_path):
             assert info(s, "a")["counters"]["rejected"] == 1
     finally:
         d.stop()
+
+
+def test_a_copy_catches_up_on_the_fast_lane_with_the_same_result(tmp_path):
+    """A follower (or a move's target) journals and applies the records the primary
+    journalled (``Instance.catch_up``); a list of records that are all plain step
+    records takes the fast lane there too, and leaves what the record-by-record replay
+    leaves (a twin whose lane is shut); a list with any other record is replayed."""
+    rng = np.random.default_rng(21)
+    primary = _new(tmp_path, "primary")
+    fast, replayed = _new(tmp_path, "copy"), _new(tmp_path, "replayed")
+    replayed.apply_plain_batch = lambda raw, max_steps: 0  # type: ignore[method-assign]
+    primary.replica_export()
+    msgs = _plain_messages(rng, 1500, 16, 4, 2, writer="w")
+    parts = [msgpack.packb(x) for x in msgs]
+    for i in range(0, len(parts), 200):
+        fast_or_general(primary, _batch(parts[i : i + 200]))
+        if i == 600:  # a reward among the step records: that list is replayed
+            primary.feedback(messages.parse_reward({"channel": 0, "value": 1.0}))
+        taken = primary.replica_take()
+        assert taken is not None
+        for copy in (fast, replayed):
+            copy.catch_up(taken[0])
+    assert fast.fast_lane_steps >= len(parts) - 400 and replayed.fast_lane_steps == 0
+    assert _state(fast) == _state(replayed)
+    assert _state(fast)[:6] == _state(primary)[:6]
+    assert _journal(fast) == _journal(replayed)
+    for c in (primary, fast, replayed):
+        c.store.close()

@@ -50,7 +50,7 @@ from fnc_service.daemon import fastlane
 from fnc_service.daemon.config import InstanceSpec
 from fnc_service.daemon.feedback import WAITING, Feedback
 from fnc_service.model.history import DEFAULT_MAX_BYTES, DEFAULT_WINDOW, TraceHistory
-from protocol import messages
+from protocol import codec, messages
 from protocol.errors import (
     ConflictError,
     FncError,
@@ -161,6 +161,21 @@ def _step_record(step: messages.Step, raw: bytes | None) -> dict | tuple[bytes, 
     if step.end:
         record["end"] = True
     return record
+
+
+def _plain_records(records: list[bytes]) -> bytes | None:
+    """The step batch of the messages that journal records ``records`` hold, if every
+    one is a step record as :func:`_step_record` writes them (a fixmap of 4 to 7 fields,
+    the tag first); None otherwise."""
+    if not records:
+        return None
+    tag = _STEP_TAG
+    messages_ = []
+    for rec in records:
+        if type(rec) is not bytes or not 0x84 <= rec[0] <= 0x87 or rec[1:8] != tag:
+            return None
+        messages_.append(bytes((rec[0] - 1,)) + rec[8:])
+    return codec.batch_payload(messages_)
 
 
 class Instance(Feedback):
@@ -558,7 +573,14 @@ class Instance(Feedback):
         """Journal and apply records another service journalled for this instance after
         the export it was made from (a move's tail, SPEC 8.3), as a restart replays them.
         InvalidError naming the record that does not apply (the instance must then be
-        dropped: the caller's move fails)."""
+        dropped: the caller's move fails).
+
+        Records that are all plain step records (what the fast lane journals) take the
+        fast lane whole (the same frames: a record is its message with the tag put in
+        front); any other list is journalled and replayed record by record."""
+        batch = _plain_records(records)
+        if batch is not None and self.apply_plain_batch(batch, len(records)) == len(records):
+            return
         items = []
         decoded = []
         for i, payload in enumerate(records):
