@@ -759,7 +759,10 @@ class Instance(Feedback):
     def _takes_plain(self, plain: fastlane.PlainBatch, first: int) -> bool:
         """Whether the fast lane may apply ``plain`` now (lock held): the instance takes
         messages, has nothing waiting (a hole, a reward for a step, an observation to
-        complete), and the batch follows on from its last seq and its writer's stream."""
+        complete), and the batch follows on from its last seq and its writer's stream.
+        (A reward for one of the batch's steps waits only if it came first, under this
+        lock: the batch then goes to the general path, which applies it after its step;
+        one that comes later finds its step done.)"""
         if (
             self.deleted
             or self.moving is not None
