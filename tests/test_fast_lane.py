@@ -25,6 +25,7 @@ from support.wire import Events, admin, info, step_publisher, wait_until
 
 from fnc_service.daemon import fastlane
 from fnc_service.daemon.config import InstanceSpec
+from fnc_service.daemon.export import model_sha256
 from fnc_service.daemon.instance import Instance
 from fnc_service.daemon.service import BATCH_GROUP, _screen
 from fnc_service.model import kernels
@@ -415,7 +416,12 @@ def test_plain_batches_take_the_fast_lane_in_the_daemon_and_survive_a_restart(tm
             sums = {
                 n: admin(s, "test", "checksum", name=n)["model_sha256"] for n in ("one", "batched")
             }
-            assert sums["one"] == sums["batched"]
+            # both as the message-by-message path leaves them, one message at a time
+            twin = _new(tmp_path, "twin")
+            for p in parts:
+                general(twin, p)
+            assert sums["one"] == sums["batched"] == model_sha256(twin.model.to_bytes())
+            twin.store.close()
             text = _scrape(port)
             lane = {
                 line.split("{")[1].split("}")[0]: float(line.rsplit(" ", 1)[1])
@@ -423,7 +429,11 @@ def test_plain_batches_take_the_fast_lane_in_the_daemon_and_survive_a_restart(tm
                 if line.startswith("fnc_fast_lane_steps_total{")
             }
             # the first batch took the instance over for writer "agent": general path
-            assert lane == {'instance="batched"': len(parts) - 256, 'instance="one"': 0.0}
+            assert lane['instance="batched"'] == len(parts) - 256
+            # Single messages that queue up behind each other are judged together on the
+            # lane too (a flood from one client always outruns the message-by-message
+            # path); they left the same state as the batches, checked above.
+            assert 0 < lane['instance="one"'] <= len(parts) - 1
         d.restart()
         with zenoh.open(d.client_config()) as s:
             after = admin(s, "test", "checksum", name="batched")["model_sha256"]
