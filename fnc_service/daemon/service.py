@@ -38,6 +38,7 @@ from fnc_service.daemon.config import (
     describe_errors,
 )
 from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
+from fnc_service.daemon.intake import StepIntake
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
@@ -116,6 +117,7 @@ class Service:
         # Held by an intake callback while it works (one thread per subscriber, so never
         # contended in steady state); stop() takes them to wait for callbacks in flight.
         self._intake_locks = {"step": threading.Lock(), "reward": threading.Lock()}
+        self._step_intake = StepIntake(self._on_steps, max_group=self._max_group)
         self._stop = threading.Event()
         self._durable_thread: threading.Thread | None = None
         self.endpoints: list[str] = []
@@ -211,7 +213,7 @@ class Service:
         front, p = self._front, self.prefix
         assert front is not None
         self._subs.append(
-            _Intake(front, keys.instance_wildcard("step", p), self._on_steps_any, self._max_group)
+            front.declare_subscriber(keys.instance_wildcard("step", p), self._on_step_any)
         )
         self._subs.append(
             front.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward_any)
@@ -221,7 +223,7 @@ class Service:
         front = self._front
         assert front is not None
         return [
-            _Intake(front, keys.step(name, self.prefix), self._on_steps, self._max_group),
+            front.declare_subscriber(keys.step(name, self.prefix), self._on_step),
             front.declare_subscriber(keys.reward(name, self.prefix), self._on_reward),
         ]
 
@@ -268,6 +270,7 @@ class Service:
                 for sub in subs:
                     _undeclare(sub)
             self._routed = None
+        self._step_intake.close()  # what it queued is handed over (and dropped)
         # Steps already inside a callback finish before the final snapshot.
         for lock in self._intake_locks.values():
             if lock.acquire(timeout=10):
@@ -453,14 +456,23 @@ class Service:
         return name, inst, sample.payload.to_bytes()
 
     def _max_group(self) -> int:
-        """The most messages an intake thread takes from its queue at once."""
+        """The most step messages the intake hands over at once (StepIntake)."""
         return min(INTAKE_GROUP, self.limits.max_batch_steps)
 
+    def _on_step(self, sample: zenoh.Sample) -> None:
+        self._step_intake.put(sample)
+
+    def _on_step_any(self, sample: zenoh.Sample) -> None:
+        routed = self._routed
+        if routed is not None and self._routed_key(sample, "step", routed):
+            return  # switching to routed intake: its own subscriber has it
+        self._step_intake.put(sample)
+
     def _on_steps(self, samples: list[zenoh.Sample]) -> None:
-        """Step messages taken together from one subscriber's queue, in arrival order
-        (:class:`_Intake`). Consecutive single messages for one instance are offered to
-        the fast lane as one batch (the same result as each alone: SPEC 3.4); whatever
-        it does not take is judged message by message, as it always was."""
+        """Step messages in arrival order, one or several taken together
+        (:class:`StepIntake`). Consecutive single messages for one instance are offered
+        to the fast lane as one batch (the same result as each alone: SPEC 3.4); what it
+        does not take is judged message by message, as it always was."""
         with self._intake_locks["step"]:
             if not self._intake_open:
                 return
@@ -498,13 +510,6 @@ class Service:
             log.exception("step intake failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
             return True
-
-    def _on_steps_any(self, samples: list[zenoh.Sample]) -> None:
-        routed = self._routed
-        if routed is not None:
-            # switching to routed intake: what its own subscribers have is theirs
-            samples = [s for s in samples if not self._routed_key(s, "step", routed)]
-        self._on_steps(samples)
 
     def _routed_key(self, sample: zenoh.Sample, topic: str, routed: dict) -> bool:
         """Whether a message the wildcard brought is for a name with its own subscriber
@@ -1852,68 +1857,12 @@ DUPLICATE_WAIT_S = 12.0
 #: The window of ``steps_per_s`` in the ``list`` reply (seconds).
 STEPS_RATE_WINDOW_S = 10.0
 
+#: The most queued single step messages handed to the fast lane as one batch.
+INTAKE_GROUP = 256
+
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
-
-
-#: The most step messages an intake thread takes from its subscriber's queue at once,
-#: and that queue's size (Zenoh's own callback queue has 256 slots too).
-INTAKE_GROUP = 256
-
-
-class _Intake:
-    """A step subscriber with a thread of its own that takes the messages waiting in the
-    subscriber's queue together, up to ``max_group()`` at a time, and hands them to
-    ``on_samples`` in arrival order. Under a flood, single messages queue up and are
-    judged together (``Service._on_steps``); alone, each is handed over as it comes.
-
-    The queue is bounded: when it is full, Zenoh holds the sender's next messages back
-    (BLOCK publishers wait, nothing is dropped), as with a callback subscriber."""
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key: str,
-        on_samples: Callable[[list[zenoh.Sample]], None],
-        max_group: Callable[[], int],
-    ) -> None:
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(INTAKE_GROUP))
-        # the handler, not the subscriber: a thread blocked in the subscriber's recv()
-        # would keep undeclare() from borrowing it
-        self._handler = self._sub.handler
-        self._on_samples = on_samples
-        self._max_group = max_group
-        self._thread = threading.Thread(target=self._run, name=f"intake {key}", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        recv, try_recv = self._handler.recv, self._handler.try_recv
-        while True:
-            try:
-                group = [recv()]
-            except zenoh.ZError:
-                return  # undeclared, or the session closed: the queue is empty and closed
-            limit = self._max_group()
-            closed = False
-            while len(group) < limit:
-                try:
-                    sample = try_recv()
-                except zenoh.ZError:
-                    closed = True
-                    break
-                if sample is None:
-                    break
-                group.append(sample)
-            try:
-                self._on_samples(group)
-            except Exception:  # a bug must not end the intake
-                log.exception("step intake failed")
-            if closed:
-                return
-
-    def undeclare(self) -> None:
-        self._sub.undeclare()  # the thread ends once it has taken what was queued
 
 
 class _MoveUnknown(Exception):

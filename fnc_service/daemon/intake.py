@@ -1,0 +1,154 @@
+"""The step intake: how step messages get from Zenoh's callbacks to the service.
+
+A message that comes alone (more than :data:`BURST_S` after the previous one arrived
+or was judged, nothing waiting, nobody judging) is judged at once on the callback's own
+thread: a lock-step agent's step pays no thread hop. A message that was already waiting
+behind the previous one (a client streaming faster than messages are judged one by one:
+Zenoh hands the next one over within microseconds of the callback's return) is queued
+instead, and so is every one after it while the burst lasts; a thread of the intake's
+own takes every queued message at once (up to ``max_group()``): the service
+then offers consecutive single messages for one instance to the fast lane as one batch
+(:mod:`fnc_service.daemon.fastlane`), which judges them together with the same result
+as each alone (SPEC 3.4).
+
+When the intake thread finds a single message queued (messages that follow each other
+closely, as a lock-step agent's act and next observation, but no backlog), the next
+:data:`DIRECT_AFTER_ALONE` messages are judged on their callbacks' threads whatever their
+spacing: queueing gains nothing there and costs a thread hop.
+
+Order is kept: one thread at a time judges messages (``busy``), in arrival order; a
+message that arrives while another is judged waits in the queue behind it. The queue is
+bounded (:data:`QUEUE_LIMIT`): a callback waits for room, so Zenoh holds a BLOCK
+sender's next messages back instead of the service dropping anything, as when the
+callbacks themselves were slow. ::
+
+    intake = StepIntake(service._on_steps, max_group=lambda: 256)
+    subscriber callback: intake.put(sample)
+    intake.close()           # at stop: what is queued is handed over first
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["StepIntake", "BURST_S", "DIRECT_AFTER_ALONE", "QUEUE_LIMIT", "QUEUE_BYTES"]
+
+log = logging.getLogger("fnc_service.daemon.intake")
+
+#: A message that arrives within this long of the previous one's arrival or judgment
+#: is part of a burst: it is queued for the intake thread rather than judged on its
+#: callback's thread. (Zenoh hands a waiting message over in a few microseconds; a
+#: lock-step agent's next message comes tens of microseconds or more after the reply.)
+BURST_S = 20e-6
+#: After the intake thread took a lone message, this many are judged directly.
+DIRECT_AFTER_ALONE = 64
+#: Messages queued at most, and their payload bytes at most (one larger message still
+#: goes in alone); a callback waits for room beyond that (backpressure).
+QUEUE_LIMIT = 1024
+QUEUE_BYTES = 4 << 20
+
+
+class StepIntake:
+    """See the module docstring. ``handle(samples)`` judges messages in order; it is
+    never called by two threads at once."""
+
+    def __init__(
+        self,
+        handle: Callable[[list[Any]], None],
+        *,
+        max_group: Callable[[], int],
+        size_of: Callable[[Any], int] = lambda sample: len(sample.payload),
+    ) -> None:
+        self._handle = handle
+        self._max_group = max_group
+        self._size_of = size_of
+        self._bytes = 0  # payload bytes queued
+        lock = threading.Lock()
+        self._work = threading.Condition(lock)  # the intake thread waits here
+        self._room = threading.Condition(lock)  # callbacks wait here for room
+        self._queue: collections.deque[tuple[Any, int]] = collections.deque()
+        self._busy = False  # a thread judges messages now
+        self._last = 0.0  # when the previous message arrived or was judged (monotonic)
+        self._closed = False
+        self._direct = 0  # messages still to judge directly (DIRECT_AFTER_ALONE)
+        self._thread = threading.Thread(target=self._run, name="fnc-intake", daemon=True)
+        self._thread.start()
+
+    def put(self, sample: Any) -> None:
+        """A message from a subscriber callback: judged now, or queued in order."""
+        now = time.monotonic()
+        size = self._size_of(sample)
+        with self._work:
+            alone = now - self._last >= BURST_S
+            self._last = now
+            if self._closed:
+                return
+            if not self._busy and not self._queue and (alone or self._direct):
+                self._busy = True
+                if self._direct:
+                    self._direct -= 1
+            else:
+                while (
+                    self._queue
+                    and (len(self._queue) >= QUEUE_LIMIT or self._bytes + size > QUEUE_BYTES)
+                    and not self._closed
+                ):
+                    self._room.wait()
+                self._queue.append((sample, size))
+                self._bytes += size
+                if not self._busy:
+                    self._work.notify()
+                return
+        try:
+            self._handle([sample])
+        finally:
+            self._done()
+
+    def _done(self) -> None:
+        with self._work:
+            self._busy = False
+            self._last = time.monotonic()
+            if self._queue:
+                self._work.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._work:
+                while self._busy or not self._queue:
+                    if self._closed and not self._queue:
+                        return  # closed, nothing left
+                    self._work.wait()
+                limit = max(1, self._max_group())
+                queue = self._queue
+                taken = [queue.popleft() for _ in range(min(limit, len(queue)))]
+                self._bytes -= sum(size for _, size in taken)
+                group = [sample for sample, _ in taken]
+                if len(group) == 1 and not queue:
+                    self._direct = DIRECT_AFTER_ALONE  # no backlog: no gain in queueing
+                self._busy = True
+                self._room.notify_all()
+            try:
+                self._handle(group)
+            except Exception:  # a bug must not end the intake
+                log.exception("step intake failed")
+            finally:
+                self._done()
+
+    def pending(self) -> int:
+        """Messages queued now (for tests and metrics)."""
+        with self._work:
+            return len(self._queue)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Hand over what is queued, then stop the thread (new messages are dropped: the
+        service stops taking them first)."""
+        with self._work:
+            self._closed = True
+            self._work.notify_all()
+            self._room.notify_all()
+        self._thread.join(timeout)
