@@ -135,18 +135,40 @@ def test_close_hands_over_what_was_queued_and_a_failing_handler_does_not_end_the
 
 
 def test_lone_messages_that_follow_each_other_closely_are_not_queued_each_time():
-    """A lock-step agent's next message comes right after the previous one was judged
-    (its reply went out): no backlog. When the intake thread finds just one message
-    queued, the next ones are judged directly, on the caller's thread."""
+    """A lock-step agent sends its act right after its observation was judged (the
+    reply went out), then nothing until the next decision: pairs of messages close
+    together, no stream. The first such pair costs a thread hop; then, for
+    DIRECT_AFTER_ALONE messages, they are judged directly on the caller's thread."""
     rec = Recorder()
     intake = StepIntake(rec, max_group=lambda: 256, size_of=lambda s: 0)
     try:
-        for i in range(300):
-            intake.put(i)
-            _wait(lambda i=i: len(rec.seen) == i + 1)  # the agent waits for its reply
+        for i in range(0, 300, 2):
+            intake.put(i)  # the observation
+            _wait(lambda i=i: len(rec.seen) == i + 1)
+            intake.put(i + 1)  # the act, at once
+            _wait(lambda i=i: len(rec.seen) == i + 2)
+            time.sleep(0.001)  # the agent's next decision
         assert rec.seen == list(range(300))
         me = threading.current_thread().name
         assert sum(1 for name in rec.by_thread if name == me) >= 280  # judged directly
+    finally:
+        intake.close()
+
+
+def test_a_stream_keeps_being_queued_while_the_intake_thread_keeps_up():
+    """A stream the intake thread keeps up with (it often finds one message queued) is
+    still a stream: its messages keep being queued, not judged directly."""
+    rec = Recorder()
+    intake = StepIntake(rec, max_group=lambda: 256, size_of=lambda s: 0)
+    try:
+        for i in range(2000):
+            intake.put(i)
+            if i % 50 == 0:
+                time.sleep(0.00005)  # short pauses: the intake thread catches up
+        _wait(lambda: len(rec.seen) == 2000)
+        assert rec.seen == list(range(2000))
+        me = threading.current_thread().name
+        assert sum(1 for name in rec.by_thread if name == me) < 200
     finally:
         intake.close()
 

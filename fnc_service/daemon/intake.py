@@ -11,8 +11,9 @@ then offers consecutive single messages for one instance to the fast lane as one
 (:mod:`fnc_service.daemon.fastlane`), which judges them together with the same result
 as each alone (SPEC 3.4).
 
-When the intake thread finds a single message queued (messages that follow each other
-closely, as a lock-step agent's act and next observation, but no backlog), the next
+When the intake thread took a single message and nothing followed it within
+:data:`BURST_S` (two messages close together, as a lock-step agent's act right after its
+observation was judged, but no stream behind them), the next
 :data:`DIRECT_AFTER_ALONE` messages are judged on their callbacks' threads whatever their
 spacing: queueing gains nothing there and costs a thread hop.
 
@@ -42,9 +43,10 @@ log = logging.getLogger("fnc_service.daemon.intake")
 
 #: A message that arrives within this long of the previous one's arrival or judgment
 #: is part of a burst: it is queued for the intake thread rather than judged on its
-#: callback's thread. (Zenoh hands a waiting message over in a few microseconds; a
-#: lock-step agent's next message comes tens of microseconds or more after the reply.)
-BURST_S = 20e-6
+#: callback's thread. (Zenoh hands a waiting message over within microseconds, more on
+#: a loaded machine; a lock-step agent's messages that come this close are caught by
+#: DIRECT_AFTER_ALONE: one hop in 65.)
+BURST_S = 200e-6
 #: After the intake thread took a lone message, this many are judged directly.
 DIRECT_AFTER_ALONE = 64
 #: Messages queued at most, and their payload bytes at most (one larger message still
@@ -76,6 +78,7 @@ class StepIntake:
         self._last = 0.0  # when the previous message arrived or was judged (monotonic)
         self._closed = False
         self._direct = 0  # messages still to judge directly (DIRECT_AFTER_ALONE)
+        self._lone_at: float | None = None  # when a lone queued message was judged
         self._thread = threading.Thread(target=self._run, name="fnc-intake", daemon=True)
         self._thread.start()
 
@@ -88,6 +91,10 @@ class StepIntake:
             self._last = now
             if self._closed:
                 return
+            if self._lone_at is not None:
+                if now - self._lone_at >= BURST_S:  # that lone message was no stream
+                    self._direct = DIRECT_AFTER_ALONE
+                self._lone_at = None
             if not self._busy and not self._queue and (alone or self._direct):
                 self._busy = True
                 if self._direct:
@@ -109,10 +116,12 @@ class StepIntake:
         finally:
             self._done()
 
-    def _done(self) -> None:
+    def _done(self, lone: bool = False) -> None:
         with self._work:
             self._busy = False
             self._last = time.monotonic()
+            if lone and not self._queue:
+                self._lone_at = self._last  # the next put tells whether a stream follows
             if self._queue:
                 self._work.notify()
 
@@ -128,8 +137,7 @@ class StepIntake:
                 taken = [queue.popleft() for _ in range(min(limit, len(queue)))]
                 self._bytes -= sum(size for _, size in taken)
                 group = [sample for sample, _ in taken]
-                if len(group) == 1 and not queue:
-                    self._direct = DIRECT_AFTER_ALONE  # no backlog: no gain in queueing
+                lone = len(group) == 1 and not queue
                 self._busy = True
                 self._room.notify_all()
             try:
@@ -137,7 +145,7 @@ class StepIntake:
             except Exception:  # a bug must not end the intake
                 log.exception("step intake failed")
             finally:
-                self._done()
+                self._done(lone)
 
     def pending(self) -> int:
         """Messages queued now (for tests and metrics)."""
