@@ -53,6 +53,29 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.messages import step_to_wire
 
     raw_ok = "raw" in inspect.signature(Instance.apply_message).parameters
+
+    def per_step(fn, payloads: list[bytes], size: int) -> list[float]:
+        """CPU us a step of ``fn`` on batches of ``size``, per round, after a warm-up."""
+        warm = 5_000 // size
+        for b in payloads[:warm]:
+            fn(b)
+        per = args.steps // size
+        return [
+            _timed(fn, payloads[warm + r * per : warm + (r + 1) * per]) / size
+            for r in range(args.rounds)
+        ]
+
+    def batch_into(target, b: bytes) -> None:
+        """A step batch as the service judges it message by message (SPEC 3.4)."""
+        from fnc_service.daemon.service import BATCH_GROUP, _screen
+
+        obj = codec.decode_map(b, max_bytes=1 << 22)
+        items = messages.parse_batch(obj, 1 << 20)
+        raws = codec.map_items_raw(b, messages.BATCH_FIELD)
+        group = [(m, r, _screen(m, r)) for m, r in zip(items, raws, strict=True)]
+        for i in range(0, len(group), BATCH_GROUP):
+            target.apply_batch(group[i : i + BATCH_GROUP])
+
     total = 5_000 + args.steps * args.rounds
     rng = np.random.default_rng(0)
     sensors = rng.random((total, M)).round(3).tolist()
@@ -82,28 +105,14 @@ def main(argv: list[str] | None = None) -> int:
         inst.store.close()
         batched = None
         if hasattr(Instance, "apply_batch"):  # step batches (SPEC 3.4) in groups
-            from fnc_service.daemon.service import BATCH_GROUP, _screen
-
             binst = Instance.create(spec, store=InstanceStore(Path(tmp) / "batch"))
             size = args.batch
             payloads = [codec.batch_payload(msgs[i : i + size]) for i in range(0, total, size)]
 
             def batch(b: bytes) -> None:
-                obj = codec.decode_map(b, max_bytes=1 << 22)
-                items = messages.parse_batch(obj, 1 << 20)
-                raws = codec.map_items_raw(b, messages.BATCH_FIELD)
-                group = [(m, r, _screen(m, r)) for m, r in zip(items, raws, strict=True)]
-                for i in range(0, len(group), BATCH_GROUP):
-                    binst.apply_batch(group[i : i + BATCH_GROUP])
+                batch_into(binst, b)
 
-            warm = 5_000 // size
-            for b in payloads[:warm]:
-                batch(b)
-            per = args.steps // size
-            batched = [
-                _timed(batch, payloads[warm + r * per : warm + (r + 1) * per]) / size
-                for r in range(args.rounds)
-            ]
+            batched = per_step(batch, payloads, size)
             binst.store.close()
         lane = None
         if hasattr(Instance, "apply_plain_batch"):  # the fast lane of plain batches
@@ -115,22 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not finst.apply_plain_batch(b, 1 << 20):
                     batch_into(finst, b)  # the first batch: writer "w" takes the instance
 
-            def batch_into(target, b: bytes) -> None:
-                obj = codec.decode_map(b, max_bytes=1 << 22)
-                items = messages.parse_batch(obj, 1 << 20)
-                raws = codec.map_items_raw(b, messages.BATCH_FIELD)
-                group = [(m, r, _screen(m, r)) for m, r in zip(items, raws, strict=True)]
-                for i in range(0, len(group), BATCH_GROUP):
-                    target.apply_batch(group[i : i + BATCH_GROUP])
-
-            warm = 5_000 // size
-            for b in payloads[:warm]:
-                plain(b)
-            per = args.steps // size
-            lane = [
-                _timed(plain, payloads[warm + r * per : warm + (r + 1) * per]) / size
-                for r in range(args.rounds)
-            ]
+            lane = per_step(plain, payloads, size)
             assert finst.fast_lane_steps > 0
             finst.store.close()
         sample = msgs[:5_000]

@@ -90,17 +90,22 @@ def test_a_burst_is_handed_over_in_groups_in_order_and_never_judged_twice_at_onc
         intake.close()
 
 
-def test_a_full_queue_holds_the_callers_back_and_loses_nothing(monkeypatch):
-    monkeypatch.setattr(intake_mod, "QUEUE_LIMIT", 8)
-    gate = threading.Event()
+def _stuck_intake(rec: Recorder, gate: threading.Event, **kwargs) -> StepIntake:
+    """An intake whose thread is stuck until ``gate`` is set: what is queued stays."""
 
     def slow(samples):
         if threading.current_thread().name == "fnc-intake":
-            gate.wait(10)  # the intake thread is stuck: what is queued stays queued
+            gate.wait(10)
         rec(samples)
 
+    return StepIntake(slow, **kwargs)
+
+
+def test_a_full_queue_holds_the_callers_back_and_loses_nothing(monkeypatch):
+    monkeypatch.setattr(intake_mod, "QUEUE_LIMIT", 8)
+    gate = threading.Event()
     rec = Recorder()
-    intake = StepIntake(slow, max_group=lambda: 4, size_of=lambda s: 0)
+    intake = _stuck_intake(rec, gate, max_group=lambda: 4, size_of=lambda s: 0)
     done = threading.Event()
     try:
 
@@ -177,15 +182,9 @@ def test_the_queue_is_bounded_by_payload_bytes_too(monkeypatch):
     monkeypatch.setattr(intake_mod, "QUEUE_BYTES", 100)
     gate = threading.Event()
     rec = Recorder()
-
-    def slow(samples):
-        if threading.current_thread().name == "fnc-intake":
-            gate.wait(10)
-        rec(samples)
-
     sizes = {i: 30 for i in range(20)}
     sizes[20] = 1000  # larger than the bound: goes in alone once the queue is empty
-    intake = StepIntake(slow, max_group=lambda: 256, size_of=lambda s: sizes[s])
+    intake = _stuck_intake(rec, gate, max_group=lambda: 256, size_of=lambda s: sizes[s])
     try:
         th = threading.Thread(target=lambda: [intake.put(i) for i in range(21)])
         th.start()

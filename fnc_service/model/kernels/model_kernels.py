@@ -96,22 +96,12 @@ def rewards_whole(x, q, r, present, occ, alpha, boost):
             qk[row] = qv + (rk - qv) * x[row] * rates[row]
 
 
-@njit(cache=True, error_model="numpy")
-def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
-    """Feature-action trace (eq 5-6) with the internal actions, and occurrences.
-
-    Also lists the rows whose new X is > ``thr`` in ascending order (``sel``, their X in
-    ``selx``, both n_rows long) and returns how many: the next observation's transition
-    update (eq 7) takes them instead of scanning X (a pass over X after the outcome
-    prediction has pushed it out of the caches). ``old[:n_old]`` is the list the
-    previous act made (X unchanged since), or ``n_old < 0`` (unknown: X is scanned).
-    A row's new X is max(its old X * gr, floored, fresh): above thr >= 0 only if its old
-    X was (then it is in ``old``: gr <= 1) or it is fresh (f_i > 0 and A_j = 1), so
-    those candidates are all that is read.
-    """
+@njit(cache=True, error_model="numpy", inline="always")
+def _trace_act(x, f, a, n2, gr, floor, occ, big_a):
+    """Eq (5-6) and the occurrences: X = max(gr * X floored, s_bar * A) with the internal
+    actions A = [a, do-nothing, average] (written into ``big_a``), occ += X."""
     m = f.shape[0]
     n = a.shape[0]
-    big_a = np.empty(n2)  # A = [a, do-nothing, average]
     nothing = 1.0
     for j in range(n):
         big_a[j] = a[j]
@@ -132,6 +122,24 @@ def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
                 v = fresh
             x[q] = v
             occ[q] += v
+
+
+@njit(cache=True, error_model="numpy")
+def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
+    """Feature-action trace (eq 5-6) with the internal actions, and occurrences.
+
+    Also lists the rows whose new X is > ``thr`` in ascending order (``sel``, their X in
+    ``selx``, both n_rows long) and returns how many: the next observation's transition
+    update (eq 7) takes them instead of scanning X (a pass over X after the outcome
+    prediction has pushed it out of the caches). ``old[:n_old]`` is the list the
+    previous act made (X unchanged since), or ``n_old < 0`` (unknown: X is scanned).
+    A row's new X is max(its old X * gr, floored, fresh): above thr >= 0 only if its old
+    X was (then it is in ``old``: gr <= 1) or it is fresh (f_i > 0 and A_j = 1), so
+    those candidates are all that is read.
+    """
+    m = f.shape[0]
+    big_a = np.empty(n2)  # A = [a, do-nothing, average]
+    _trace_act(x, f, a, n2, gr, floor, occ, big_a)
     # the list in loops of their own: a branch in the one above keeps it from
     # vectorising (measured 2.5x slower)
     n_sel = 0
@@ -190,7 +198,6 @@ def steps_whole(td, x, f, q, occ, s, r, present, a, f_out, acts, gf, floor, tthr
     first act, X is all zeros and an observation learns nothing: eq 7 and 11)."""
     n_b, m = s.shape
     n2 = x.shape[0] // m
-    n = a.shape[1]
     k_n = q.shape[0]
     prev = f
     big_a = np.empty(n2)
@@ -212,27 +219,7 @@ def steps_whole(td, x, f, q, occ, s, r, present, a, f_out, acts, gf, floor, tthr
             for i in range(m):
                 fb[i] = sb[i]
         prev = fb
-        ab = a[b]
-        nothing = 1.0
-        for j in range(n):
-            big_a[j] = ab[j]
-            if ab[j] != 0.0:
-                nothing = 0.0
-        big_a[n] = nothing
-        big_a[n + 1] = 1.0
-        for i in range(m):
-            fi = fb[i]
-            base = i * n2
-            for j in range(n2):
-                row = base + j
-                v = x[row] * gr
-                if v < floor:
-                    v = 0.0
-                fresh = fi * big_a[j]
-                if fresh > v:
-                    v = fresh
-                x[row] = v
-                occ[row] += v
+        _trace_act(x, fb, a[b], n2, gr, floor, occ, big_a)
 
 
 @njit(cache=True, error_model="numpy")
