@@ -14,6 +14,7 @@ __all__ = [
     "decode",
     "decode_map",
     "map_items_raw",
+    "entries_raw",
     "map_is_unique",
     "batch_payload",
 ]
@@ -118,6 +119,31 @@ def map_items_raw(data: bytes, field: str) -> list[bytes]:
             unpacker.skip()
             out.append(data[begin : unpacker.tell()])
     return out
+
+
+def entries_raw(data: bytes, field: str, max_entries: int) -> list[bytes] | None:
+    """The msgpack bytes of each entry of the list under ``field`` when ``data`` is a
+    map of that one field, read without decoding any string or checking any key (an
+    entry may hold a key that is not a string, or a string that is not UTF-8: a step
+    batch whose whole payload :func:`decode_map` refuses for one entry, whose entries
+    are then each judged alone); None unless ``data`` is exactly such a map of 1 to
+    ``max_entries`` well-formed entries."""
+    try:
+        unpacker = msgpack.Unpacker(raw=True, strict_map_key=False, max_buffer_size=len(data) + 1)
+        unpacker.feed(data)
+        if unpacker.read_map_header() != 1 or unpacker.unpack() != field.encode():
+            return None
+        count = unpacker.read_array_header()
+        if not 1 <= count <= max_entries:
+            return None
+        out: list[bytes] = []
+        for _ in range(count):
+            begin = unpacker.tell()
+            unpacker.skip()
+            out.append(data[begin : unpacker.tell()])
+        return out if unpacker.tell() == len(data) else None
+    except Exception:  # noqa: BLE001 - any malformed bytes: not such a map
+        return None
 
 
 def map_is_unique(data: bytes, obj: dict[str, Any]) -> bool:

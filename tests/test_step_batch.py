@@ -217,7 +217,7 @@ def test_malformed_batches_are_refused_whole_and_bad_messages_alone(tmp_path):
                 wait_until(lambda: len(ev.of_kind("rejected")) == 4, what="4 refusals")
                 refused = {e["index"]: e for e in ev.of_kind("rejected")}
             assert sorted(refused) == [0, 1, 2, 3]
-            assert "step: expected a msgpack map" in refused[0]["reason"]
+            assert "payload: expected a msgpack map" in refused[0]["reason"]
             assert "'seq' appears more than once" in refused[1]["reason"]
             assert "unknown field(s) ['steps']" in refused[2]["reason"]
             assert "rewards[0]" in refused[3]["reason"] and refused[3]["seq"] == 1
@@ -390,3 +390,47 @@ def test_step_batch_checks_whole_arrays_as_the_row_by_row_check_does():
         (good, None, [False, 1, False]),  # an end that is not a bool
     ):
         assert whole(s, bad_r, bad_a, bad_e, dims) is None
+
+
+def test_an_entry_the_decoder_refuses_is_refused_alone_with_the_event_it_gets_alone(tmp_path):
+    """Entries whose own bytes the decoder refuses (a key that is not a string, a
+    string that is not UTF-8, a repeated key, not a map) do not sink their batch: each is
+    refused alone with the very event it gets when put alone (plus ``index``; no ``seq``
+    read from a message that did not decode), and the others are applied."""
+    d = start_daemon(tmp_path / "data")
+    try:
+
+        def plain(seq: int) -> bytes:
+            return codec.encode(step_to_wire(seq, [0.5] * M, [1.0, None], [1, 0, 0]))
+
+        tail = codec.encode([0.5] * M)[0:] + b"\xa7actions" + codec.encode([1, 0, 0])
+        odd = {
+            "int key": b"\x84\xa3seq\x02\x05\x01\xa7sensors" + tail,
+            "nil key": b"\x84\xa3seq\x02\xc0\x01\xa7sensors" + tail,
+            "bad UTF-8 writer": b"\x85\xa3seq\x02\xa6writer\xa2\xff\xfe\xa1n\x00\xa7sensors" + tail,
+            "bin key": b"\x83\xc4\x03seq\x02\xa7sensors" + tail,
+            "repeated key": b"\x84\xa3seq\x02\xa3seq\x66\xa7sensors" + tail,
+            "not a map": codec.encode(7),
+        }
+        with zenoh.open(d.client_config()) as s:
+            for k, (what, entry) in enumerate(odd.items()):
+                one, many = f"one{k}", f"many{k}"
+                _create(s, one, many)
+                msgs = [plain(0), plain(1), entry, plain(3), plain(4)]
+                with Events(s, keys.events(one)) as e1, Events(s, keys.events(many)) as e2:
+                    for m in msgs:
+                        step_publisher(s, one).put(m)
+                    step_publisher(s, many).put(codec.batch_payload(msgs))
+                    for name in (one, many):
+                        wait_until(lambda n=name: info(s, n)["seq"] == 4, what=what)
+                    wait_until(lambda: e1.of_kind("rejected") and e2.of_kind("rejected"))
+                    alone, in_batch = e1.of_kind("rejected"), e2.of_kind("rejected")
+                assert len(alone) == len(in_batch) == 1, what
+                assert in_batch[0].pop("index") == 2, what
+                for e in (alone[0], in_batch[0]):
+                    e.pop("_key")  # the instance's own events key
+                assert in_batch[0] == alone[0], what
+                _same_state(s, one, many)
+                assert info(s, many)["counters"]["steps"] == 4, what
+    finally:
+        d.stop()

@@ -536,8 +536,19 @@ class Service:
                 and inst.apply_plain_batch(raw, limits.max_batch_steps)
             ):
                 return  # every message applied on the fast lane
-            obj = self._decoded(name, inst, "step", raw)
-            if obj is None:
+            try:
+                obj = codec.decode_map(raw, max_bytes=limits.max_payload_bytes)
+            except InvalidError as exc:
+                # A batch with an entry that does not decode (a key that is not a
+                # string, a string that is not UTF-8): each entry is judged alone.
+                entries = None
+                if len(raw) <= limits.max_payload_bytes:
+                    entries = codec.entries_raw(raw, messages.BATCH_FIELD, limits.max_batch_steps)
+                if entries is None:
+                    inst.count("rejected")
+                    self._reject(name, "step", exc)
+                else:
+                    self._judge_batch(name, inst, [self._entry(e) for e in entries])
                 return
             if messages.BATCH_FIELD in obj:
                 self._step_batch(name, inst, obj, raw)
@@ -588,6 +599,21 @@ class Service:
             (message, message_raw, _screen(message, message_raw))
             for message, message_raw in zip(steps, raws, strict=True)
         ]
+        self._judge_batch(name, inst, items)
+
+    def _entry(self, raw: bytes) -> tuple[Any, bytes, FncError | None]:
+        """A batch's entry decoded alone, as a single message would be: ``(map, raw,
+        None)``, or ``(None, raw, the error it would get alone)``."""
+        try:
+            return codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes), raw, None
+        except InvalidError as exc:
+            return None, raw, exc
+
+    def _judge_batch(
+        self, name: str, inst: Any, items: list[tuple[Any, bytes, FncError | None]]
+    ) -> None:
+        """Judge a batch's entries in order (``(message, its bytes, the error it gets
+        before it is parsed, or None)``), each as if it had come alone."""
         index = 0
         while index < len(items):
             if inst.deleted:
@@ -595,13 +621,14 @@ class Service:
             if inst.groups_batches():
                 group = items[index : index + BATCH_GROUP]
                 for k, outcome in enumerate(inst.apply_batch(group)):
-                    self._announce(name, inst, group[k][0], outcome, index + k)
+                    self._announce(name, inst, _judged(group[k]), outcome, index + k)
                 index += len(group)
                 if inst.waiting_rewards:
                     self._drain_rewards(name, inst)
                 continue
             message, message_raw, error = items[index]
-            self._announce(name, inst, message, inst.apply_one(message, message_raw, error), index)
+            outcome = inst.apply_one(message, message_raw, error)
+            self._announce(name, inst, _judged(items[index]), outcome, index)
             if inst.waiting_rewards:
                 self._drain_rewards(name, inst)
             index += 1
@@ -1895,16 +1922,26 @@ def _live_keys(session: zenoh.Session, key_expr: str) -> list[str]:
 
 
 def _screen(message: Any, raw: bytes) -> FncError | None:
-    """Why a batch's message is refused before it is parsed, or None: not a map, or a
-    key repeated in it (SPEC 1), named as a single message's decode would name it."""
-    if type(message) is not dict:
-        return FieldTypeError("step", "a msgpack map with string keys", message)
-    if not codec.map_is_unique(raw, message):
-        try:
-            codec.decode_map(raw, nested=True)
-        except InvalidError as exc:
-            return exc
-    return None
+    """Why a batch's message is refused before it is parsed, or None: not a map, a key
+    that is not a string or is repeated (SPEC 1): the error the message's own bytes
+    get from the decoder, as they would alone."""
+    if (
+        type(message) is dict
+        and all(type(key) is str for key in message)
+        and codec.map_is_unique(raw, message)
+    ):
+        return None
+    try:
+        codec.decode_map(raw)
+    except InvalidError as exc:
+        return exc
+    return FieldTypeError("payload", "a msgpack map with string keys", message)
+
+
+def _judged(item: tuple[Any, bytes, FncError | None]) -> Any:
+    """The message a batch entry's events name: none when it was refused before it was
+    parsed (its fields are not read, as they are not for a message alone)."""
+    return None if item[2] is not None else item[0]
 
 
 def _stream_of(obj: dict) -> dict:
