@@ -22,10 +22,10 @@ import pytest
 import zenoh
 from support.daemon import client_env, free_port, start_daemon
 from support.steps import assert_predicts_like, reference, stream
-from support.wire import info, query, step_publisher, wait_until
+from support.wire import info, query, query_replies, step_publisher, wait_until
 
 from clients import AdminClient
-from protocol import codec
+from protocol import codec, keys
 from protocol.messages import step_to_wire
 
 SETTLE = "[service]\ncreate_settle_ms = 50\n"
@@ -174,6 +174,14 @@ def test_a_killed_worker_is_restarted_and_serves_its_instances_with_their_steps(
         wait_until(lambda: info(s, victim)["durable_seq"] == 119, what="durable")
         old = _worker_pids(d)[1]
         os.kill(old, signal.SIGKILL)
+        # While it is away, its sibling does not answer for its instance (no false
+        # not_found: a client waits for it instead).
+        answers = []
+        while "worker 1 serving again" not in d.log() and len(answers) < 200:
+            answers += query_replies(s, keys.info(victim), timeout=0.5)
+        assert not [r for r in answers if r.err is not None], [
+            r.err.payload.to_bytes() for r in answers if r.err is not None
+        ]
         wait_until(lambda: "worker 1 serving again" in d.log(), timeout=30, what="restart")
         assert re.search(r"worker 1 \(id w-1, pid \d+\) exited with signal SIGKILL", d.log())
         new = _worker_pids(d)[1]

@@ -268,6 +268,11 @@ class Supervisor:
                 data_dir=str(worker_dir(self.data_dir, k)),
                 workers=None,
             )
+            if self.n > 1 and raw["service"].get("serve_unknown") == "auto":
+                # A worker never answers for names it does not host: alone for a moment
+                # while a sibling restarts, it would answer not_found for that
+                # sibling's names (SPEC 8.2).
+                raw["service"]["serve_unknown"] = False
             raw["zenoh"] = {"config_file": str(zpath)}
             raw["metrics"] = {"listen": _metrics_for(self.config.metrics.listen, k)}
             raw["instances"] = assigned[k]
