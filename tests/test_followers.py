@@ -10,6 +10,8 @@ the same checksum), and a restarted C never serves its stale copy.
 
 from __future__ import annotations
 
+import concurrent.futures
+import json
 import os
 import signal
 import time
@@ -33,35 +35,169 @@ from protocol.errors import (
 FAILOVER_MS = 800
 
 
-@pytest.fixture
-def trio(tmp_path):
-    config = tmp_path / "fnc.toml"
+def _config(root, **zenoh) -> dict:
+    """The trio's service config (and, given ``lease_ms``, a Zenoh file for it)."""
+    config = root / "fnc.toml"
     config.write_text(
         f"[service]\ncreate_settle_ms = 100\nfailover_ms = {FAILOVER_MS}\n"
         "[journal]\nfsync_interval_ms = 20\n"
     )
-    started = []
-    try:
-        a = start_daemon(tmp_path / "a", service_id="A", config_file=config)
-        started.append(a)
-        for sid in ("B", "C"):
-            started.append(
-                start_daemon(
-                    tmp_path / sid.lower(),
-                    service_id=sid,
-                    config_file=config,
-                    extra_args=["--connect", a.endpoint],
-                )
+    out = {"config_file": config}
+    if "lease_ms" in zenoh:
+        # What the daemon sets with no Zenoh file (fnc_service/daemon/zenoh_config.py,
+        # front_config), plus a shorter link lease: a frozen daemon's tokens go after
+        # this lease instead of Zenoh's 10 s (docs/zenoh.md, Presence).
+        lease = root / "zenoh.json5"
+        lease.write_text(
+            json.dumps(
+                {
+                    "mode": "router",
+                    "scouting": {"multicast": {"enabled": False}, "delay": 0},
+                    "transport": {
+                        "link": {
+                            "tx": {
+                                "lease": zenoh["lease_ms"],
+                                "keep_alive": 4,
+                                "queue": {
+                                    "congestion_control": {
+                                        "block": {"wait_before_close": 30_000_000}
+                                    }
+                                },
+                            }
+                        }
+                    },
+                }
             )
-        with AdminClient(connect=a.endpoint) as adm:
-            wait_until(lambda: adm.services() == ["A", "B", "C"], what="three services")
-        for d in started:
-            wait_until(lambda d=d: d.log().count("other service on prefix") >= 2, what="peers")
-        yield {d.service_id: d for d in started}
+        )
+        out["zenoh_config"] = lease
+    return out
+
+
+def _start_trio(root, started: list, **zenoh) -> dict:
+    """A (the hub), then B and C connecting to A (started at once), each seeing the
+    other two. Every daemon started is appended to ``started`` (the caller kills them,
+    also when this fails)."""
+    conf = _config(root, **zenoh)
+    a = start_daemon(root / "a", service_id="A", **conf)
+    started.append(a)
+
+    def join(sid: str):
+        d = start_daemon(
+            root / sid.lower(), service_id=sid, extra_args=["--connect", a.endpoint], **conf
+        )
+        started.append(d)
+        return d
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        for job in [pool.submit(join, sid) for sid in ("B", "C")]:
+            job.result()
+    started.sort(key=lambda d: d.service_id)
+    with AdminClient(connect=a.endpoint) as adm:
+        wait_until(lambda: adm.services() == ["A", "B", "C"], what="three services")
+    for d in started:
+        wait_until(lambda d=d: d.log().count("other service on prefix") >= 2, what="peers")
+    return {d.service_id: d for d in started}
+
+
+def _kill_all(started: list) -> None:
+    for d in started:
+        if d.running:
+            d.kill()
+
+
+@pytest.fixture
+def trio(tmp_path):
+    """Three daemons of this test alone (it may kill, freeze or restart them)."""
+    started: list = []
+    try:
+        yield _start_trio(tmp_path, started)
     finally:
-        for d in started:
-            if d.running:
-                d.kill()
+        _kill_all(started)
+
+
+#: The link lease of ``short_lease_trio`` (Zenoh's default: 10 s).
+LEASE_MS = 3000
+
+
+@pytest.fixture
+def short_lease_trio(tmp_path):
+    """A trio of this test alone whose Zenoh links have a LEASE_MS lease: a SIGSTOPped
+    daemon's tokens go that long after it froze."""
+    started: list = []
+    try:
+        yield _start_trio(tmp_path, started, lease_ms=LEASE_MS)
+    finally:
+        _kill_all(started)
+
+
+class _SharedTrio:
+    """Three daemons shared by the tests that leave every one of them running: each test
+    uses names of its own and gets the fabric with no instance and no copy on it, every
+    daemon up and seeing the other two. What a test leaves (its instances, their copies)
+    is deleted after it; a fabric that cannot be brought back to that state (a daemon
+    gone, a copy left, an unanswered delete) is replaced by a fresh one before the next
+    test, so one test's failure never becomes another's starting point."""
+
+    def __init__(self, root) -> None:
+        self.root, self.started, self.rounds = root, [], 0
+        self.trio: dict | None = None
+
+    def _healthy(self) -> bool:
+        if self.trio is None or not all(d.running for d in self.started):
+            return False
+        try:
+            with AdminClient(connect=self.trio["A"].endpoint) as adm:
+                return adm.services() == ["A", "B", "C"] and not adm.list() and not adm.following()
+        except (FncError, TimeoutError):
+            return False
+
+    def get(self) -> dict:
+        if not self._healthy():
+            _kill_all(self.started)
+            self.started, self.trio = [], None
+            self.rounds += 1
+            root = self.root / f"round{self.rounds}"
+            root.mkdir()
+            self.trio = _start_trio(root, self.started)
+            assert self._healthy(), "a fresh trio has instances or copies"
+        return self.trio
+
+    def clean(self) -> None:
+        """Delete every instance the test left (their copies go with them)."""
+        assert self.trio is not None
+        try:
+            with AdminClient(connect=self.trio["A"].endpoint, timeout=10) as adm:
+                for name in sorted({i["name"] for i in adm.list()}):
+                    try:
+                        adm.delete(name)
+                    except FncError:
+                        pass  # left as it is: the next get() replaces this fabric
+                wait_until(lambda: not adm.list() and not adm.following(), what="fabric clean")
+        except (FncError, TimeoutError):
+            pass  # the next get() sees it and starts a fresh trio
+
+    def close(self) -> None:
+        _kill_all(self.started)
+
+
+@pytest.fixture(scope="module")
+def _shared_trio_holder(tmp_path_factory):
+    holder = _SharedTrio(tmp_path_factory.mktemp("shared-trio"))
+    try:
+        yield holder
+    finally:
+        holder.close()
+
+
+@pytest.fixture
+def shared_trio(_shared_trio_holder):
+    """The shared three daemons (see _SharedTrio), clean, for a test that neither kills,
+    freezes nor restarts any of them."""
+    trio = _shared_trio_holder.get()
+    try:
+        yield trio
+    finally:
+        _shared_trio_holder.clean()
 
 
 def _steps(n: int, seed: int):
@@ -167,7 +303,8 @@ def test_durable_seq_waits_for_the_follower_and_a_stalled_follower_holds_it(trio
             assert info["durable_seq"] == 249
 
 
-def test_a_primary_that_resumes_after_its_follower_took_over_steps_down(trio):
+def test_a_primary_that_resumes_after_its_follower_took_over_steps_down(short_lease_trio):
+    trio = short_lease_trio
     a, b, c = trio["A"], trio["B"], trio["C"]
     with AdminClient(connect=a.endpoint) as adm:
         _followed(adm, a.endpoint, "split")
@@ -177,6 +314,7 @@ def test_a_primary_that_resumes_after_its_follower_took_over_steps_down(trio):
         os.kill(c.proc.pid, signal.SIGSTOP)  # frozen: its token goes after Zenoh's lease
         try:
             wait_until(lambda: "promoted" in b.log(), timeout=30, what="B promoted")
+            assert "C" not in adm.services()
         finally:
             os.kill(c.proc.pid, signal.SIGCONT)
         # C resumes believing it is the primary; its next reach to B tells it otherwise.
@@ -226,8 +364,8 @@ def test_follow_survives_restarts_and_a_restarted_primary_becomes_the_follower(t
         wait_until(lambda: not adm.following(), what="C's copy dropped")
 
 
-def test_bad_follow_requests_are_refused_and_change_nothing(trio):
-    a = trio["A"]
+def test_bad_follow_requests_are_refused_and_change_nothing(shared_trio):
+    a = shared_trio["A"]
     with AdminClient(connect=a.endpoint) as adm:
         _create(a.endpoint, "lonely", "C")
         with pytest.raises(NotFoundError, match="no service 'Z'"):
@@ -292,8 +430,8 @@ def test_rewards_are_acknowledged_only_once_the_follower_has_them(trio):
             assert fb.info()["feedback_stream"]["durable"] == 3
 
 
-def test_moving_or_deleting_a_followed_instance_takes_its_copy_along(trio):
-    a = trio["A"]
+def test_moving_or_deleting_a_followed_instance_takes_its_copy_along(shared_trio):
+    a = shared_trio["A"]
     with AdminClient(connect=a.endpoint) as adm:
         _followed(adm, a.endpoint, "roamer")
         with AgentClient("roamer", connect=a.endpoint) as agent:
@@ -342,12 +480,12 @@ def test_a_follower_restarted_while_its_primary_is_down_waits_for_an_operator(tr
         assert info["counters"]["steps"] == 300
 
 
-def test_hostile_replica_requests_change_nothing(trio):
+def test_hostile_replica_requests_change_nothing(shared_trio):
     import zenoh
     from support.daemon import client_config
     from support.wire import admin
 
-    a, b = trio["A"], trio["B"]
+    a, b = shared_trio["A"], shared_trio["B"]
     with AdminClient(connect=a.endpoint) as adm:
         _followed(adm, a.endpoint, "target")
         with AgentClient("target", connect=a.endpoint) as agent:
@@ -570,10 +708,8 @@ def test_changing_the_follower_keeps_the_old_copy_until_the_new_one_is_synced(tr
     del b
 
 
-def test_admin_ops_on_one_instance_do_not_interleave(trio):
-    a = trio["A"]
-    import concurrent.futures
-
+def test_admin_ops_on_one_instance_do_not_interleave(shared_trio):
+    a = shared_trio["A"]
     with AdminClient(connect=a.endpoint, timeout=30) as adm:
         _followed(adm, a.endpoint, "busy2")
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
