@@ -28,12 +28,21 @@ def _create(daemon: Daemon, name: str = "pet") -> None:
         admin.create(name, n_features=M, n_actions=N, n_rewards=2, reward_names=["task", "human"])
 
 
+def _ctrl_c_as_on_a_terminal() -> None:
+    # A test run started in the background by a non-interactive shell (`nohup pytest &`)
+    # has SIGINT ignored, and its children inherit that: `fnc watch` then never sees
+    # the Ctrl-C these tests send, and each test waited out its timeouts and failed.
+    # A user's Ctrl-C on a terminal is the default disposition.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _watch(daemon_endpoint: str, *args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "clients.admin_cli", "--connect", daemon_endpoint, *args],
         env=client_env(),
         cwd=str(REPO_ROOT),
         text=True,
+        preexec_fn=_ctrl_c_as_on_a_terminal,
         **kw,
     )
 
