@@ -13,7 +13,11 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from support.daemon import Daemon, start_daemon  # noqa: E402
+from support.daemon import Daemon, release_ports, start_daemon  # noqa: E402
+
+
+def pytest_sessionfinish(session, exitstatus):
+    release_ports()  # the free ports this process claimed (each xdist worker its own)
 
 
 @pytest.fixture

@@ -14,12 +14,15 @@ queryable, subscriber and liveliness token is declared.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -28,6 +31,7 @@ import zenoh
 
 __all__ = [
     "free_port",
+    "release_ports",
     "Daemon",
     "start_daemon",
     "client_config",
@@ -40,11 +44,61 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 READY_MARK = "fnc-service ready id="
 
 
+#: Ports handed out by free_port(), claimed for every test process of this machine: one
+#: file per port in the system's temporary directory, made or taken over only under an
+#: exclusive lock of the directory's ``lock`` file.
+PORT_CLAIMS = Path(tempfile.gettempdir()) / "fnc-test-ports"
+#: A claim older than this is free again (its test process died without withdrawing
+#: it; a port a test still uses is bound by its daemon, so the kernel does not hand it
+#: out anyway). Longer than any test that stops and restarts a daemon on its port.
+PORT_CLAIM_S = 1800.0
+_claimed: list[Path] = []
+
+
+def _claim(port: int) -> bool:
+    PORT_CLAIMS.mkdir(exist_ok=True)
+    path = PORT_CLAIMS / str(port)
+    with open(PORT_CLAIMS / "lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        try:
+            if time.time() - path.stat().st_mtime < PORT_CLAIM_S:
+                return False
+        except FileNotFoundError:
+            pass
+        path.write_text(f"{os.getpid()}\n")  # new, or a stale claim taken over
+    _claimed.append(path)
+    return True
+
+
+def release_ports() -> None:
+    """Withdraw the claims of this process (conftest.py does at the end of a session)."""
+    while _claimed:
+        _claimed.pop().unlink(missing_ok=True)
+
+
+#: free_port() draws from these, below the kernel's ephemeral range (32768-60999 on
+#: Linux by default): the local port of a client's outgoing connection, which the
+#: kernel takes from that range, is then never one a daemon is about to bind.
+PORT_RANGE = (20000, 32767)
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nothing listens on right now, and that no other
+    free_port() call on this machine hands out for PORT_CLAIM_S: test processes running
+    side by side (pytest-xdist workers, a second test run) never get the same port in
+    the moment between this call and the daemon binding it, nor while a test restarts a
+    daemon on its port."""
+    rng = random.SystemRandom()
+    for _ in range(10_000):
+        port = rng.randint(*PORT_RANGE)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue  # in use
+        if _claim(port):
+            return port
+    raise RuntimeError(f"no free port in {PORT_RANGE} on 127.0.0.1")
 
 
 def client_env() -> dict[str, str]:
