@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zenoh
-from support.daemon import start_daemon
+from support.daemon import SharedDaemon, start_daemon
 from support.wire import admin, info, query, query_replies, wait_until
 
 from clients import AdminClient, AgentClient
@@ -20,6 +20,26 @@ from protocol import codec, keys
 from protocol.errors import InvalidError, NotFoundError, error_from_wire
 
 M, N = 3, 2
+
+
+@pytest.fixture(scope="module")
+def _shared(tmp_path_factory):
+    shared = SharedDaemon(tmp_path_factory.mktemp("contract"))
+    try:
+        yield shared
+    finally:
+        shared.close()
+
+
+@pytest.fixture
+def daemon(_shared):
+    """This module's tests leave their daemon running: one daemon serves them all, clean
+    (no instance, no directory) before each (support/daemon.py, SharedDaemon)."""
+    d = _shared.get()
+    try:
+        yield d
+    finally:
+        _shared.after()
 
 
 def _create(session, name: str = "a", service: str = "test") -> dict:

@@ -36,6 +36,7 @@ __all__ = [
     "start_daemon",
     "client_config",
     "client_env",
+    "SharedDaemon",
     "READY_MARK",
     "REPO_ROOT",
 ]
@@ -292,3 +293,62 @@ def start_daemon(
         ready_timeout=ready_timeout,
         preexec_fn=preexec_fn,
     )
+
+
+class SharedDaemon:
+    """One daemon (service id ``test``) for tests that leave it running, each handed it as
+    a fresh one looks: running, no instance, no directory in its data dir. What a test
+    leaves is deleted after it; a daemon that cannot be brought back to that state (gone,
+    an instance or a directory left) is stopped and a fresh one started for the next
+    test, so one test's failure never becomes another's starting point."""
+
+    def __init__(self, root: Path) -> None:
+        self.root, self.rounds = root, 0
+        self.daemon: Daemon | None = None
+
+    def _clean(self) -> bool:
+        from clients import AdminClient
+        from protocol.errors import FncError
+
+        d = self.daemon
+        if d is None or not d.running:
+            return False
+        try:
+            with AdminClient(connect=d.endpoint) as adm:
+                if adm.list():
+                    return False
+        except (FncError, TimeoutError):
+            return False
+        return not [p for p in d.data_dir.iterdir() if p.is_dir()]
+
+    def get(self) -> Daemon:
+        if not self._clean():
+            self.close()
+            self.rounds += 1
+            self.daemon = start_daemon(self.root / f"round{self.rounds}" / "data")
+            assert self._clean(), "a fresh daemon has instances or directories"
+        assert self.daemon is not None
+        return self.daemon
+
+    def after(self) -> None:
+        """Delete every instance the test left (the next get() checks it worked)."""
+        from clients import AdminClient
+        from protocol.errors import FncError
+
+        d = self.daemon
+        if d is None or not d.running:
+            return
+        try:
+            with AdminClient(connect=d.endpoint) as adm:
+                for name in sorted({i["name"] for i in adm.list()}):
+                    adm.delete(name)
+        except (FncError, TimeoutError):
+            pass  # the next get() sees what is left and starts a fresh daemon
+
+    def close(self) -> None:
+        d, self.daemon = self.daemon, None
+        if d is not None and d.running:
+            try:
+                d.stop()
+            except TimeoutError:
+                pass  # SIGKILLed by stop()
