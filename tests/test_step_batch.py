@@ -217,7 +217,7 @@ def test_malformed_batches_are_refused_whole_and_bad_messages_alone(tmp_path):
                 wait_until(lambda: len(ev.of_kind("rejected")) == 4, what="4 refusals")
                 refused = {e["index"]: e for e in ev.of_kind("rejected")}
             assert sorted(refused) == [0, 1, 2, 3]
-            assert "step: expected a msgpack map" in refused[0]["reason"]
+            assert "payload: expected a msgpack map" in refused[0]["reason"]
             assert "'seq' appears more than once" in refused[1]["reason"]
             assert "unknown field(s) ['steps']" in refused[2]["reason"]
             assert "rewards[0]" in refused[3]["reason"] and refused[3]["seq"] == 1
@@ -344,5 +344,93 @@ def test_step_batch_sizes_its_batches_by_the_services_limits(tmp_path):
                 got = info(s, name)
                 assert got["counters"]["steps"] == 300 and got["counters"]["rejected"] == 0
             assert got["limits"] == {"max_payload_bytes": 4 << 20, "max_batch_steps": 100}
+    finally:
+        d.stop()
+
+
+def test_step_batch_checks_whole_arrays_as_the_row_by_row_check_does():
+    """``AgentClient.step_batch`` checks the usual arguments as whole arrays; for every
+    input it takes, the rows are those the row-by-row check gives, and it leaves every
+    other input to that check (which names the bad row)."""
+    from protocol import messages
+
+    rng = np.random.default_rng(8)
+    dims = (M, N, K)
+    whole = AgentClient._batch_rows_whole
+    for trial in range(60):
+        t = int(rng.integers(1, 30))
+        s = rng.random((t, M))
+        acts: object = (rng.random((t, N)) < 0.5).astype([int, bool, float][trial % 3])
+        rewards: object = [[float(v), None] if v < 0.7 else [None, None] for v in rng.random(t)]
+        if trial % 4 == 1:
+            rewards = rng.normal(size=(t, K)) * 1e3
+        if trial % 5 == 2:
+            rewards = None
+        ends = list(rng.random(t) < 0.2) if trial % 2 else None
+        rows = whole(s, rewards, acts, ends, dims)
+        assert rows is not None and len(rows) == t
+        for i, (sr, r, a, end) in enumerate(rows):
+            want_r = None if rewards is None else list(np.asarray(rewards[i]).tolist())
+            step = messages.Step(0, s[i], want_r, np.asarray(acts)[i], end=bool(ends and ends[i]))
+            checked = messages.check_step(step, *dims)
+            assert np.array_equal(sr, checked.sensors)
+            assert np.array_equal(a, checked.actions) and a.dtype == np.float64
+            assert r == (None if rewards is None else checked.rewards)
+            assert end is bool(ends and ends[i])
+    s = rng.random((3, M))
+    good = np.zeros((3, N), int)
+    for bad_a, bad_r, bad_e in (
+        (np.full((3, N), 2), None, None),  # an action of 2
+        (good[:2], None, None),  # too few rows
+        ([[0] * N, None, [0] * N], None, None),  # a row left to be completed
+        (good, [[1, None]] * 3, None),  # an int reward (the row check takes it)
+        (good, [[float("nan"), None]] * 3, None),
+        (good, np.full((3, K), np.inf), None),
+        (good, [[1.0]] * 3, None),  # too few channels
+        (good, None, [False, 1, False]),  # an end that is not a bool
+    ):
+        assert whole(s, bad_r, bad_a, bad_e, dims) is None
+
+
+def test_an_entry_the_decoder_refuses_is_refused_alone_with_the_event_it_gets_alone(tmp_path):
+    """Entries whose own bytes the decoder refuses (a key that is not a string, a
+    string that is not UTF-8, a repeated key, not a map) do not sink their batch: each is
+    refused alone with the very event it gets when put alone (plus ``index``; no ``seq``
+    read from a message that did not decode), and the others are applied."""
+    d = start_daemon(tmp_path / "data")
+    try:
+
+        def plain(seq: int) -> bytes:
+            return codec.encode(step_to_wire(seq, [0.5] * M, [1.0, None], [1, 0, 0]))
+
+        tail = codec.encode([0.5] * M)[0:] + b"\xa7actions" + codec.encode([1, 0, 0])
+        odd = {
+            "int key": b"\x84\xa3seq\x02\x05\x01\xa7sensors" + tail,
+            "nil key": b"\x84\xa3seq\x02\xc0\x01\xa7sensors" + tail,
+            "bad UTF-8 writer": b"\x85\xa3seq\x02\xa6writer\xa2\xff\xfe\xa1n\x00\xa7sensors" + tail,
+            "bin key": b"\x83\xc4\x03seq\x02\xa7sensors" + tail,
+            "repeated key": b"\x84\xa3seq\x02\xa3seq\x66\xa7sensors" + tail,
+            "not a map": codec.encode(7),
+        }
+        with zenoh.open(d.client_config()) as s:
+            for k, (what, entry) in enumerate(odd.items()):
+                one, many = f"one{k}", f"many{k}"
+                _create(s, one, many)
+                msgs = [plain(0), plain(1), entry, plain(3), plain(4)]
+                with Events(s, keys.events(one)) as e1, Events(s, keys.events(many)) as e2:
+                    for m in msgs:
+                        step_publisher(s, one).put(m)
+                    step_publisher(s, many).put(codec.batch_payload(msgs))
+                    for name in (one, many):
+                        wait_until(lambda n=name: info(s, n)["seq"] == 4, what=what)
+                    wait_until(lambda: e1.of_kind("rejected") and e2.of_kind("rejected"))
+                    alone, in_batch = e1.of_kind("rejected"), e2.of_kind("rejected")
+                assert len(alone) == len(in_batch) == 1, what
+                assert in_batch[0].pop("index") == 2, what
+                for e in (alone[0], in_batch[0]):
+                    e.pop("_key")  # the instance's own events key
+                assert in_batch[0] == alone[0], what
+                _same_state(s, one, many)
+                assert info(s, many)["counters"]["steps"] == 4, what
     finally:
         d.stop()

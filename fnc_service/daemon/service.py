@@ -29,7 +29,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from fnc_service.daemon import export
+from fnc_service.daemon import export, fastlane
 from fnc_service.daemon.config import (
     Config,
     ConfigError,
@@ -38,6 +38,7 @@ from fnc_service.daemon.config import (
     describe_errors,
 )
 from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
+from fnc_service.daemon.intake import StepIntake
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
@@ -116,6 +117,7 @@ class Service:
         # Held by an intake callback while it works (one thread per subscriber, so never
         # contended in steady state); stop() takes them to wait for callbacks in flight.
         self._intake_locks = {"step": threading.Lock(), "reward": threading.Lock()}
+        self._step_intake = StepIntake(self._on_steps, max_group=self._max_group)
         self._stop = threading.Event()
         self._durable_thread: threading.Thread | None = None
         self.endpoints: list[str] = []
@@ -268,6 +270,7 @@ class Service:
                 for sub in subs:
                     _undeclare(sub)
             self._routed = None
+        self._step_intake.close()  # what it queued is handed over (and dropped)
         # Steps already inside a callback finish before the final snapshot.
         for lock in self._intake_locks.values():
             if lock.acquire(timeout=10):
@@ -410,6 +413,24 @@ class Service:
     # ------------------------------------------------------------------ intake
     def _intake_instance(self, sample: zenoh.Sample, topic: str):
         """(name, instance, decoded map, its bytes) or None when rejected (event sent)."""
+        got = self._intake_target(sample, topic)
+        if got is None:
+            return None
+        name, inst, raw = got
+        obj = self._decoded(name, inst, topic, raw)
+        return None if obj is None else (name, inst, obj, raw)
+
+    def _decoded(self, name: str, inst: Any, topic: str, raw: bytes) -> dict | None:
+        """The map ``raw`` holds, or None when it is refused (event sent)."""
+        try:
+            return codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes)
+        except InvalidError as exc:
+            inst.count("rejected")
+            self._reject(name, topic, exc)
+            return None
+
+    def _intake_target(self, sample: zenoh.Sample, topic: str):
+        """(name, instance, payload bytes) or None when rejected (event sent)."""
         key = str(sample.key_expr)
         cache = self._names[topic]
         name = cache.get(key)
@@ -432,25 +453,63 @@ class Service:
                 self.counters["unknown_instance"] += 1
                 self._reject(name, topic, exc)
             return None
-        raw = sample.payload.to_bytes()
-        try:
-            obj = codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes)
-        except InvalidError as exc:
-            inst.count("rejected")
-            self._reject(name, topic, exc)
-            return None
-        return name, inst, obj, raw
+        return name, inst, sample.payload.to_bytes()
+
+    def _max_group(self) -> int:
+        """The most step messages the intake hands over at once (StepIntake)."""
+        return min(INTAKE_GROUP, self.limits.max_batch_steps)
 
     def _on_step(self, sample: zenoh.Sample) -> None:
-        with self._intake_locks["step"]:
-            if self._intake_open:
-                self._step(sample)
+        self._step_intake.put(sample)
 
     def _on_step_any(self, sample: zenoh.Sample) -> None:
         routed = self._routed
         if routed is not None and self._routed_key(sample, "step", routed):
             return  # switching to routed intake: its own subscriber has it
-        self._on_step(sample)
+        self._step_intake.put(sample)
+
+    def _on_steps(self, samples: list[zenoh.Sample]) -> None:
+        """Step messages in arrival order, one or several taken together
+        (:class:`StepIntake`). Consecutive single messages for one instance are offered
+        to the fast lane as one batch (the same result as each alone: SPEC 3.4); what it
+        does not take is judged message by message, as it always was."""
+        with self._intake_locks["step"]:
+            if not self._intake_open:
+                return
+            count = len(samples)
+            i = 0
+            while i < count:
+                key = str(samples[i].key_expr)
+                j = i + 1
+                while j < count and str(samples[j].key_expr) == key:
+                    j += 1
+                if j - i == 1 or not self._steps_on_lane(samples[i:j]):
+                    for sample in samples[i:j]:
+                        self._step(sample)
+                i = j
+
+    def _steps_on_lane(self, samples: list[zenoh.Sample]) -> bool:
+        """Whether single step messages for one key, offered to the fast lane as one
+        batch, were all applied there (False: nothing changed)."""
+        try:
+            name = self._names["step"].get(str(samples[0].key_expr))
+            if name is None or not self.registry.serves(name):
+                return False  # the first message's own path names what is wrong
+            inst = self.registry.get(name)
+            raws = [s.payload.to_bytes() for s in samples]
+            limit = self.limits.max_payload_bytes
+            for raw in raws:
+                if not raw or not 0x83 <= raw[0] <= 0x86 or len(raw) > limit:
+                    return False  # not a plain message (a batch, or anything else)
+            return bool(
+                inst.apply_plain_batch(codec.batch_payload(raws), self.limits.max_batch_steps)
+            )
+        except FncError:
+            return False
+        except Exception as exc:  # a bug: reported as _step reports one; never judged twice
+            log.exception("step intake failed")
+            self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
+            return True
 
     def _routed_key(self, sample: zenoh.Sample, topic: str, routed: dict) -> bool:
         """Whether a message the wildcard brought is for a name with its own subscriber
@@ -466,10 +525,31 @@ class Service:
 
     def _step(self, sample: zenoh.Sample) -> None:
         try:
-            got = self._intake_instance(sample, "step")
+            got = self._intake_target(sample, "step")
             if got is None:
                 return
-            name, inst, obj, raw = got
+            name, inst, raw = got
+            limits = self.limits
+            if (
+                raw.startswith(fastlane.BATCH_PREFIX)
+                and len(raw) <= limits.max_payload_bytes
+                and inst.apply_plain_batch(raw, limits.max_batch_steps)
+            ):
+                return  # every message applied on the fast lane
+            try:
+                obj = codec.decode_map(raw, max_bytes=limits.max_payload_bytes)
+            except InvalidError as exc:
+                # A batch with an entry that does not decode (a key that is not a
+                # string, a string that is not UTF-8): each entry is judged alone.
+                entries = None
+                if len(raw) <= limits.max_payload_bytes:
+                    entries = codec.entries_raw(raw, messages.BATCH_FIELD, limits.max_batch_steps)
+                if entries is None:
+                    inst.count("rejected")
+                    self._reject(name, "step", exc)
+                else:
+                    self._judge_batch(name, inst, [self._entry(e) for e in entries])
+                return
             if messages.BATCH_FIELD in obj:
                 self._step_batch(name, inst, obj, raw)
             else:
@@ -519,6 +599,21 @@ class Service:
             (message, message_raw, _screen(message, message_raw))
             for message, message_raw in zip(steps, raws, strict=True)
         ]
+        self._judge_batch(name, inst, items)
+
+    def _entry(self, raw: bytes) -> tuple[Any, bytes, FncError | None]:
+        """A batch's entry decoded alone, as a single message would be: ``(map, raw,
+        None)``, or ``(None, raw, the error it would get alone)``."""
+        try:
+            return codec.decode_map(raw, max_bytes=self.limits.max_payload_bytes), raw, None
+        except InvalidError as exc:
+            return None, raw, exc
+
+    def _judge_batch(
+        self, name: str, inst: Any, items: list[tuple[Any, bytes, FncError | None]]
+    ) -> None:
+        """Judge a batch's entries in order (``(message, its bytes, the error it gets
+        before it is parsed, or None)``), each as if it had come alone."""
         index = 0
         while index < len(items):
             if inst.deleted:
@@ -526,13 +621,14 @@ class Service:
             if inst.groups_batches():
                 group = items[index : index + BATCH_GROUP]
                 for k, outcome in enumerate(inst.apply_batch(group)):
-                    self._announce(name, inst, group[k][0], outcome, index + k)
+                    self._announce(name, inst, _judged(group[k]), outcome, index + k)
                 index += len(group)
                 if inst.waiting_rewards:
                     self._drain_rewards(name, inst)
                 continue
             message, message_raw, error = items[index]
-            self._announce(name, inst, message, inst.apply_one(message, message_raw, error), index)
+            outcome = inst.apply_one(message, message_raw, error)
+            self._announce(name, inst, _judged(items[index]), outcome, index)
             if inst.waiting_rewards:
                 self._drain_rewards(name, inst)
             index += 1
@@ -1788,6 +1884,9 @@ DUPLICATE_WAIT_S = 12.0
 #: The window of ``steps_per_s`` in the ``list`` reply (seconds).
 STEPS_RATE_WINDOW_S = 10.0
 
+#: The most queued single step messages handed to the fast lane as one batch.
+INTAKE_GROUP = 256
+
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
@@ -1823,16 +1922,26 @@ def _live_keys(session: zenoh.Session, key_expr: str) -> list[str]:
 
 
 def _screen(message: Any, raw: bytes) -> FncError | None:
-    """Why a batch's message is refused before it is parsed, or None: not a map, or a
-    key repeated in it (SPEC 1), named as a single message's decode would name it."""
-    if type(message) is not dict:
-        return FieldTypeError("step", "a msgpack map with string keys", message)
-    if not codec.map_is_unique(raw, message):
-        try:
-            codec.decode_map(raw, nested=True)
-        except InvalidError as exc:
-            return exc
-    return None
+    """Why a batch's message is refused before it is parsed, or None: not a map, a key
+    that is not a string or is repeated (SPEC 1): the error the message's own bytes
+    get from the decoder, as they would alone."""
+    if (
+        type(message) is dict
+        and all(type(key) is str for key in message)
+        and codec.map_is_unique(raw, message)
+    ):
+        return None
+    try:
+        codec.decode_map(raw)
+    except InvalidError as exc:
+        return exc
+    return FieldTypeError("payload", "a msgpack map with string keys", message)
+
+
+def _judged(item: tuple[Any, bytes, FncError | None]) -> Any:
+    """The message a batch entry's events name: none when it was refused before it was
+    parsed (its fields are not read, as they are not for a message alone)."""
+    return None if item[2] is not None else item[0]
 
 
 def _stream_of(obj: dict) -> dict:

@@ -21,6 +21,7 @@ __all__ = [
     "transitions_dense",
     "rewards_whole",
     "act_whole",
+    "steps_whole",
     "outcomes_dense",
     "unc_rewards",
     "in_unit_interval",
@@ -95,22 +96,12 @@ def rewards_whole(x, q, r, present, occ, alpha, boost):
             qk[row] = qv + (rk - qv) * x[row] * rates[row]
 
 
-@njit(cache=True, error_model="numpy")
-def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
-    """Feature-action trace (eq 5-6) with the internal actions, and occurrences.
-
-    Also lists the rows whose new X is > ``thr`` in ascending order (``sel``, their X in
-    ``selx``, both n_rows long) and returns how many: the next observation's transition
-    update (eq 7) takes them instead of scanning X (a pass over X after the outcome
-    prediction has pushed it out of the caches). ``old[:n_old]`` is the list the
-    previous act made (X unchanged since), or ``n_old < 0`` (unknown: X is scanned).
-    A row's new X is max(its old X * gr, floored, fresh): above thr >= 0 only if its old
-    X was (then it is in ``old``: gr <= 1) or it is fresh (f_i > 0 and A_j = 1), so
-    those candidates are all that is read.
-    """
+@njit(cache=True, error_model="numpy", inline="always")
+def _trace_act(x, f, a, n2, gr, floor, occ, big_a):
+    """Eq (5-6) and the occurrences: X = max(gr * X floored, s_bar * A) with the internal
+    actions A = [a, do-nothing, average] (written into ``big_a``), occ += X."""
     m = f.shape[0]
     n = a.shape[0]
-    big_a = np.empty(n2)  # A = [a, do-nothing, average]
     nothing = 1.0
     for j in range(n):
         big_a[j] = a[j]
@@ -131,6 +122,24 @@ def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
                 v = fresh
             x[q] = v
             occ[q] += v
+
+
+@njit(cache=True, error_model="numpy")
+def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
+    """Feature-action trace (eq 5-6) with the internal actions, and occurrences.
+
+    Also lists the rows whose new X is > ``thr`` in ascending order (``sel``, their X in
+    ``selx``, both n_rows long) and returns how many: the next observation's transition
+    update (eq 7) takes them instead of scanning X (a pass over X after the outcome
+    prediction has pushed it out of the caches). ``old[:n_old]`` is the list the
+    previous act made (X unchanged since), or ``n_old < 0`` (unknown: X is scanned).
+    A row's new X is max(its old X * gr, floored, fresh): above thr >= 0 only if its old
+    X was (then it is in ``old``: gr <= 1) or it is fresh (f_i > 0 and A_j = 1), so
+    those candidates are all that is read.
+    """
+    m = f.shape[0]
+    big_a = np.empty(n2)  # A = [a, do-nothing, average]
+    _trace_act(x, f, a, n2, gr, floor, occ, big_a)
     # the list in loops of their own: a branch in the one above keeps it from
     # vectorising (measured 2.5x slower)
     n_sel = 0
@@ -175,6 +184,42 @@ def act_whole(x, f, a, n2, gr, floor, occ, thr, old, n_old, sel, selx):
             selx[n_sel] = v
             n_sel += 1
     return n_sel
+
+
+@njit(cache=True, error_model="numpy")
+def steps_whole(td, x, f, q, occ, s, r, present, a, f_out, acts, gf, floor, tthr, gr, alpha, boost):
+    """Several observe + act steps on a dense model, in order: for each row b, what
+    ``Cartographer.observe_valid(s[b], r[b], present[b])`` then ``act_valid(a[b])``
+    do with the kernels above (the same loops, so the same bits), without the selected
+    rows' list (a dense table takes whole rows; the model then marks it unknown).
+
+    ``f`` is the feature trace s_bar before the first step; ``f_out[b]`` receives it
+    after step b's observation (eq 4). ``acts``: the model's acts so far (before the
+    first act, X is all zeros and an observation learns nothing: eq 7 and 11)."""
+    n_b, m = s.shape
+    n2 = x.shape[0] // m
+    k_n = q.shape[0]
+    prev = f
+    big_a = np.empty(n2)
+    for b in range(n_b):
+        sb = s[b]
+        if acts + b > 0:
+            transitions_dense(td, x, sb, tthr)
+            if k_n:
+                rewards_whole(x, q, r[b], present[b], occ, alpha, boost)
+        fb = f_out[b]
+        if gf > 0.0:
+            for i in range(m):
+                d = prev[i] * gf
+                if floor > 0.0 and d < floor:
+                    d = 0.0
+                v = sb[i]
+                fb[i] = v if v >= d else d  # np.maximum(s, decayed)
+        else:
+            for i in range(m):
+                fb[i] = sb[i]
+        prev = fb
+        _trace_act(x, fb, a[b], n2, gr, floor, occ, big_a)
 
 
 @njit(cache=True, error_model="numpy")
