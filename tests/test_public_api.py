@@ -79,6 +79,7 @@ PROTOCOL_NAMES = {
         "decode",
         "decode_map",
         "map_items_raw",
+        "entries_raw",
         "map_is_unique",
         "batch_payload",
     },
