@@ -780,7 +780,8 @@ def test_two_hosts_serving_one_name_settle_on_the_newer_epoch(trio):
         wait_until(lambda: _host(adm, "fork2") == "B", timeout=20, what="B alone serves it")
 
         def ready_hosts() -> list[str]:
-            return [i["service"] for i in adm.list() if i["name"] == "fork2" and i["state"] == "ready"]
+            listed = adm.list()
+            return [i["service"] for i in listed if i["name"] == "fork2" and i["state"] == "ready"]
 
         # C's listing follows its step-down a moment later (under load: seconds)
         wait_until(lambda: ready_hosts() == ["B"], timeout=20, what="only B lists it ready")
