@@ -51,9 +51,9 @@ check: $(STAMP)
 
 # The whole test suite, exactly what CI runs: lint and type check first, then pytest in
 # TEST_WORKERS processes (pytest-xdist; all tests of a file run in one of them, so a
-# module's shared daemons stay shared). 1 (one process) until the timing-sensitive tests
-# that failed with 2 and 3 on the 2-core VM are hardened; TEST_WORKERS=2 to try it.
-TEST_WORKERS ?= 1
+# module's shared daemons stay shared): 2, the machine's cores; TEST_WORKERS=1 runs one
+# process (about 10 minutes on the 2-core VM, against about 6.5 with 2).
+TEST_WORKERS ?= 2
 test: setup check chromium
 	$(BIN)/python tools/ref_env.py --ensure || true
 	$(BIN)/python -m pytest $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)

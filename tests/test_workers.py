@@ -204,7 +204,8 @@ def test_a_killed_parent_leaves_no_worker_running(workers):
     while any(_running(p) for p in pids.values()) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in pids.values() if _running(p)], d.log()
-    assert d.log().count("parent process gone: stopping") >= 1
+    # (Each worker learns it from its pipe or from PDEATHSIG's SIGTERM, whichever comes
+    # first: whether it logs "parent process gone" is a race, the clean stop is not.)
     # They stopped cleanly (final snapshots), so a new parent serves the instance again.
     assert d.log().count("final snapshots written") == 2
 
