@@ -107,6 +107,27 @@ def test_aot_is_the_default_and_needs_no_numba():
     assert out == ["aot", "False", "module", "add_outer_kernel__u2", "False"]
 
 
+def test_the_fast_lane_runs_on_the_aot_module_without_numba():
+    # the daemon's batch scanner and multi-step kernel are AOT kernels like the others: a
+    # daemon taking plain batches never imports numba (~60 MB more resident)
+    code = (
+        "import sys\n"
+        "from protocol import codec\n"
+        "from protocol.messages import step_to_wire\n"
+        "from fnc_service.daemon.config import InstanceSpec\n"
+        "from fnc_service.daemon.instance import Instance\n"
+        "spec = InstanceSpec(name='a', n_features=4, n_actions=2, n_rewards=1)\n"
+        "inst = Instance.create(spec)\n"
+        "msgs = [codec.encode(step_to_wire(i, [0.5] * 4, [1.0], [1, 0])) for i in range(70)]\n"
+        "print(inst.apply_plain_batch(codec.batch_payload(msgs), 1024),\n"
+        "      inst.model.steps, 'numba' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, env=CLEAN_ENV
+    ).stdout.split()
+    assert out == ["70", "70", "False"]
+
+
 def test_no_numba_environment_still_selects_numpy():
     code = (
         "import sys\n"

@@ -57,6 +57,24 @@ class PlainBatch:
         return out
 
 
+def crc_table() -> np.ndarray:
+    """The tables of zlib's CRC-32 (reflected polynomial 0xEDB88320) for eight bytes at a
+    time, (8, 256), as the scanner takes them: row 0 is the usual byte table, row t the
+    CRC of a byte followed by t zero bytes. (Here, not beside the scanner: importing
+    that module imports numba, which a process running the AOT kernels never needs.)"""
+    table = np.zeros((8, 256), np.uint32)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
+        table[0, i] = c
+    for t in range(1, 8):
+        for i in range(256):
+            prev = int(table[t - 1, i])
+            table[t, i] = (prev >> 8) ^ int(table[0, prev & 0xFF])
+    return table
+
+
 def _count_of(raw: bytes) -> int:
     """The message count in the list header after :data:`BATCH_PREFIX` (0: none read)."""
     if len(raw) < 8:
@@ -83,8 +101,6 @@ def scan(raw: bytes, m: int, n: int, k: int, max_steps: int) -> PlainBatch | Non
     if not 1 <= count <= max_steps:
         return None
     if _CRC_TABLE is None:
-        from fnc_service.model.kernels.wire_kernels import crc_table
-
         _CRC_TABLE = crc_table()
     seqs = np.empty(count, np.int64)
     ns = np.empty(count, np.int64)

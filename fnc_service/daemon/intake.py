@@ -65,10 +65,12 @@ class StepIntake:
         *,
         max_group: Callable[[], int],
         size_of: Callable[[Any], int] = lambda sample: len(sample.payload),
+        hold: Callable[[Any], Any] = lambda sample: sample,
     ) -> None:
         self._handle = handle
         self._max_group = max_group
         self._size_of = size_of
+        self._hold = hold  # what is kept of a message that waits in the queue
         self._bytes = 0  # payload bytes queued
         lock = threading.Lock()
         self._work = threading.Condition(lock)  # the intake thread waits here
@@ -106,7 +108,7 @@ class StepIntake:
                     and not self._closed
                 ):
                     self._room.wait()
-                self._queue.append((sample, size))
+                self._queue.append((self._hold(sample), size))
                 self._bytes += size
                 if not self._busy:
                     self._work.notify()

@@ -117,7 +117,7 @@ class Service:
         # Held by an intake callback while it works (one thread per subscriber, so never
         # contended in steady state); stop() takes them to wait for callbacks in flight.
         self._intake_locks = {"step": threading.Lock(), "reward": threading.Lock()}
-        self._step_intake = StepIntake(self._on_steps, max_group=self._max_group)
+        self._step_intake = StepIntake(self._on_steps, max_group=self._max_group, hold=_Held)
         self._stop = threading.Event()
         self._durable_thread: threading.Thread | None = None
         self.endpoints: list[str] = []
@@ -1890,6 +1890,25 @@ INTAKE_GROUP = 256
 #: Messages of a step batch judged together, with one journal write (SPEC 3.4): the
 #: instance is locked for a group at a time (about 0.5 ms for M=16).
 BATCH_GROUP = 64
+
+
+class _Payload(bytes):
+    """A payload copied out of Zenoh's buffers, read like a sample's (``to_bytes``)."""
+
+    def to_bytes(self) -> bytes:
+        return bytes(self)
+
+
+class _Held:
+    """A step message queued in the intake: its key and payload copied, so that the
+    sample, and the receive buffer it is a view of (up to a whole batch of the link),
+    are released at once rather than held while it waits."""
+
+    __slots__ = ("key_expr", "payload")
+
+    def __init__(self, sample: zenoh.Sample) -> None:
+        self.key_expr = str(sample.key_expr)
+        self.payload = _Payload(sample.payload.to_bytes())
 
 
 class _MoveUnknown(Exception):

@@ -33,23 +33,6 @@ _REWARD_MAX = 1e100
 _SEQ_MAX = np.uint64(2**63 - 1)
 
 
-def crc_table() -> np.ndarray:
-    """The tables of zlib's CRC-32 (reflected polynomial 0xEDB88320) for eight bytes at
-    a time, (8, 256): row 0 is the usual byte table, row t the CRC of a byte followed by
-    t zero bytes."""
-    table = np.zeros((8, 256), np.uint32)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
-        table[0, i] = c
-    for t in range(1, 8):
-        for i in range(256):
-            prev = int(table[t - 1, i])
-            table[t, i] = (prev >> 8) ^ int(table[0, prev & 0xFF])
-    return table
-
-
 @njit(cache=True, inline="always")
 def _u(buf, pos, size):
     """The big-endian unsigned integer of ``size`` bytes at ``pos`` (caller checked)."""
