@@ -48,6 +48,9 @@ log = logging.getLogger(__name__)
 #: confirm() resends what the service lacks once its stream has not moved for this long
 #: (a query can overtake the puts sent just before it: those are not lost).
 _RESEND_AFTER_S = 0.5
+#: How long confirm() waits for refusal events that may land after the info reply that
+#: counted their messages (events and queries travel on different sessions).
+LATE_EVENT_S = 0.1
 
 
 class FeedbackClient(ClientBase):
@@ -331,6 +334,20 @@ class FeedbackClient(ClientBase):
             out, self._rejections = self._rejections, []
         return out
 
+    def _late_rejection(self) -> BaseException | None:
+        """A refusal announced just after the ``info`` reply that counted its message: the
+        events come on a session of their own, so the reply may overtake the event; they
+        get ``LATE_EVENT_S`` to land before ``confirm`` says all went through."""
+        deadline = time.monotonic() + LATE_EVENT_S
+        while True:
+            with self._lock:
+                if self._rejections:
+                    errors, self._rejections = self._rejections, []
+                    return errors[0]
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.005)
+
     def confirm(self, *, timeout: float | None = None) -> int:
         """Wait until the service made every message sent durable (or refused it); returns
         how many it applied. Raises the first rejection announced, or ``TimeoutError``."""
@@ -358,6 +375,9 @@ class FeedbackClient(ClientBase):
                     with self._lock:
                         self._ack(durable)
                     if durable >= last:
+                        late = self._late_rejection()
+                        if late is not None:
+                            raise late
                         return self._carried + nxt - self._n0 - refused
                     if nxt + waiting < last:
                         # Missing at the service: in flight still (a query may overtake

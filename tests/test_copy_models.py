@@ -285,7 +285,7 @@ def test_payload_limit_refuses_big_exports_and_imports_and_replay_moves_them(tmp
 # ---------------------------------------------------------------------- races
 def test_fork_and_export_during_a_flood_are_at_step_boundaries(daemon):
     dims = (8, 3, 1)
-    steps = steps_of(4, 4000, *dims)
+    steps = steps_of(4, 12000, *dims)  # the flood must outlast a few forks and exports
     results: list[tuple[str, int, str]] = []  # (kind, seq, sha)
     # (a long timeout: a fork's first snapshot fsyncs, slow on a loaded machine)
     with AdminClient(config=daemon.client_config(), timeout=30) as admin:

@@ -74,7 +74,9 @@ def test_two_instances_learn_only_their_own_steps(daemon, zsession):
 
 
 def test_queries_during_a_step_flood_always_see_a_whole_step(daemon, zsession):
-    m, n, length = 5, 3, 400
+    # long enough that the flood lasts while queries are answered: a streamed flood is
+    # taken in at ~100,000 steps/s (the fast lane)
+    m, n, length = 5, 3, 6000
     admin(zsession, "test", "create", name="a", n_features=m, n_actions=n)
     trace = _trace(m, n, length, seed=3)
     expected = _predictions_after_each_step(m, n, trace)
