@@ -558,14 +558,10 @@ class Service:
             log.exception("step callback failed")
             self._event(None, "internal", f"{type(exc).__name__}: {exc}", topic="step")
 
-    def _step_one(
-        self, name: str, inst: Any, obj: Any, raw: bytes | None, index: int | None = None
-    ) -> None:
-        """Apply one step message (``index``: its place in a batch, for its events)."""
-        error = None
-        if type(obj) is not dict:  # only a batch's messages can be other than a map
-            error = FieldTypeError("step", "a msgpack map with string keys", obj)
-        self._announce(name, inst, obj, inst.apply_one(obj, raw, error), index)
+    def _step_one(self, name: str, inst: Any, obj: dict, raw: bytes | None) -> None:
+        """Apply one single step message (a decoded map; a batch's entries go through
+        :meth:`_judge_batch`)."""
+        self._announce(name, inst, obj, inst.apply_one(obj, raw, None), None)
         if inst.waiting_rewards:
             self._drain_rewards(name, inst)  # rewards waiting for this very step
 
