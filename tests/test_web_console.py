@@ -178,6 +178,37 @@ def test_clicks_and_keys_change_the_model_exactly_as_ratings_sent_in_process(dae
     assert console.stop() == 0, console.stderr
 
 
+def test_a_row_pressed_while_new_steps_arrive_is_the_one_pinned(daemon):
+    """The rows shift under the pointer as steps stream in: the row pressed is pinned,
+    even when the table is redrawn before the button comes up (a click on a replaced
+    row would be lost)."""
+    _create(daemon)
+    twin = _Twin()
+    with (
+        start_console(daemon.endpoint) as console,
+        chromium() as browser,
+        AgentClient("pet", connect=daemon.endpoint) as agent,
+    ):
+        page, errors = _open(browser, console)
+        for _ in range(4):
+            seq = twin.step(agent)
+        _wait_target(page, seq)
+        pressed = seq - 2
+        box = page.locator(f"#steps tr[data-seq='{pressed}']").bounding_box()
+        assert box is not None
+        page.mouse.move(box["x"] + 5, box["y"] + box["height"] / 2)
+        page.mouse.down()
+        newest = twin.step(agent)  # redraws the table: every row moves down one
+        page.wait_for_selector(f"#steps tr[data-seq='{newest}']")
+        page.mouse.up()
+        _wait_target(page, pressed)
+        assert page.locator("#target-mode").text_content() == "(pinned: Esc follows the newest)"
+        page.keyboard.press("Escape")
+        _wait_target(page, newest)
+        assert errors == []
+    assert console.stop() == 0, console.stderr
+
+
 def test_the_chart_and_the_steps_follow_an_agent_as_it_streams(daemon, tmp_path):
     _create(daemon)
     twin = _Twin()

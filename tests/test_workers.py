@@ -179,9 +179,10 @@ def test_a_killed_worker_is_restarted_and_serves_its_instances_with_their_steps(
         answers = []
         while "worker 1 serving again" not in d.log() and len(answers) < 200:
             answers += query_replies(s, keys.info(victim), timeout=0.5)
-        assert not [r for r in answers if r.err is not None], [
-            r.err.payload.to_bytes() for r in answers if r.err is not None
-        ]
+        # (A query that outlives its 0.5 s gets Zenoh's own "Timeout" error: waiting, which
+        # is allowed. Any answer from a daemon would be a msgpack map.)
+        said = [r.err.payload.to_bytes() for r in answers if r.err is not None]
+        assert not [e for e in said if e != b"Timeout"], said
         wait_until(lambda: "worker 1 serving again" in d.log(), timeout=30, what="restart")
         assert re.search(r"worker 1 \(id w-1, pid \d+\) exited with signal SIGKILL", d.log())
         new = _worker_pids(d)[1]

@@ -267,10 +267,25 @@ function renderSteps(s) {
       el("td", { class: "feat" }, st.active === null ? "(completion only)" : (feats || "(none)") + more),
       el("td", {}, (st.taken ? st.taken.join(", ") : "(waiting)") + (st.end ? " · episode ends" : "")),
       el("td", {}, rewards));
-    tr.addEventListener("click", () => { ui.pinned = st.seq; render(); });
     return tr;
   });
+  // Rebuilt only when what it shows changed: a row replaced between a click's press and
+  // its release would lose the click (the page re-renders on every push).
+  const shown = JSON.stringify([t, (s && s.reward_names) || [],
+    (s && s.steps || []).slice(0, STEPS_SHOWN)]);
+  if (body.dataset.shown === shown) return;
+  body.dataset.shown = shown;
   body.replaceChildren(...rows);
+}
+
+// A row is pinned when it is pressed (one listener on the table body, not one a row): the
+// row under the pointer then is the one the person saw, even while new steps shift the rows.
+function pinPressed(e) {
+  if (e.button !== 0) return;
+  const tr = e.target.closest && e.target.closest("tr[data-seq]");
+  if (!tr) return;
+  ui.pinned = Number(tr.dataset.seq);
+  render();
 }
 
 function renderChart(pred) {
@@ -427,6 +442,7 @@ function init() {
     }
     rate(value, null);
   });
+  $("steps").tBodies[0].addEventListener("pointerdown", pinPressed);
   document.addEventListener("keydown", onKey);
   window.addEventListener("resize", () => renderChart(ui.state && ui.state.prediction));
   const wanted = new URL(window.location).searchParams.get("name");
