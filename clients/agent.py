@@ -67,6 +67,7 @@ from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
 from .outbox import Outbox
 from .planner_client import PlannerClient, Prediction
+from .transport import declare_callback
 
 __all__ = ["AgentClient", "BATCH_STEPS"]
 
@@ -168,7 +169,9 @@ class AgentClient(ClientBase):
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
-            self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
+            self._matching_listener = declare_callback(
+                lambda: self._publisher.declare_matching_listener(self._on_matching)
+            )
             # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
             # (docs/zenoh.md, "Type stubs")
             if self._publisher.matching_status.matching:  # type: ignore[attr-defined]
@@ -186,6 +189,7 @@ class AgentClient(ClientBase):
                     target=self._resend_loop, name=f"fnc-agent-{self.name}-resend", daemon=True
                 )
                 self._resender.start()
+                self._threads.append(self._resender)
         except BaseException:
             self.close()
             raise
@@ -717,6 +721,7 @@ class AgentClient(ClientBase):
                 except (FncError, TimeoutError, ConnectionError) as exc:
                     failure = exc
         finally:
+            self._reconnected.set()  # the resender sees ``closed`` now
             self._release("events", "_matching_listener", "_publisher", "_planner")
         if failure is not None:
             box = getattr(self, "_outbox", None)

@@ -60,7 +60,7 @@ from .base import ClientBase
 from .config import ConnectionKwargs, ConnectionOptions
 from .exits import exit_code
 from .planner_client import predict_query
-from .transport import query_one
+from .transport import declare_callback, query_one
 
 __all__ = ["Apprentice", "run_apprentice"]
 
@@ -121,8 +121,10 @@ class Apprentice(ClientBase):
                 target=self._run, name=f"fnc-apprentice-{self.name}", daemon=True
             )
             self._worker.start()
-            self._sub = self._session.declare_subscriber(
-                keys.step(self.name, self.prefix), self._on_step
+            self._sub = declare_callback(
+                lambda: self._session.declare_subscriber(
+                    keys.step(self.name, self.prefix), self._on_step
+                )
             )
         except BaseException:
             self.close()

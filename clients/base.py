@@ -116,6 +116,10 @@ class ClientBase:
         self.prefix = self.connection.prefix
         self.timeout = self.connection.timeout
         self._sessions: list[zenoh.Session] = []
+        # Threads of the client's own, joined once the sessions are closed: one still in
+        # a Zenoh call when the interpreter finalizes would abort the process (see
+        # clients.transport.declare_callback).
+        self._threads: list[threading.Thread] = []
         self._close_lock = threading.Lock()
         self._closed = False
         _register_at_exit()
@@ -172,6 +176,9 @@ class ClientBase:
                 except zenoh.ZError:
                     pass  # already gone with its link; nothing left to release
             self._sessions.clear()
+            for thread in self._threads:
+                if thread is not threading.current_thread() and thread.ident is not None:
+                    thread.join(timeout=2.0)  # each sees ``closed`` within a wait
 
     def __enter__(self) -> Any:
         return self

@@ -23,6 +23,8 @@ from protocol import codec, keys
 from protocol.errors import FncError
 from protocol.messages import Event, parse_event
 
+from .transport import declare_callback
+
 __all__ = ["EventStream"]
 
 log = logging.getLogger(__name__)
@@ -47,7 +49,7 @@ class EventStream:
         self._closed = False
         self.dropped = 0
         self.malformed = 0
-        self._sub = session.declare_subscriber(self.key, self._on_sample)
+        self._sub = declare_callback(lambda: session.declare_subscriber(self.key, self._on_sample))
 
     def add_callback(self, callback: Callable[[Event], None]) -> None:
         """Call ``callback(event)`` for every later event (on Zenoh's callback thread)."""

@@ -39,7 +39,7 @@ from protocol.messages import Event
 from .base import ClientBase
 from .config import ConnectionKwargs, ConnectionOptions, check_timeout
 from .events import EventStream
-from .transport import query_one
+from .transport import declare_callback, query_one
 
 __all__ = ["FeedbackClient"]
 
@@ -118,7 +118,9 @@ class FeedbackClient(ClientBase):
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._matching = threading.Event()
-            self._listener = self._publisher.declare_matching_listener(self._on_matching)
+            self._listener = declare_callback(
+                lambda: self._publisher.declare_matching_listener(self._on_matching)
+            )
             # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
             # (docs/zenoh.md, "Type stubs")
             if self._publisher.matching_status.matching:  # type: ignore[attr-defined]
@@ -134,6 +136,7 @@ class FeedbackClient(ClientBase):
                     target=self._resend_loop, name=f"fnc-feedback-{self.name}", daemon=True
                 )
                 self._resender.start()
+                self._threads.append(self._resender)
         except BaseException:
             self.close()
             raise

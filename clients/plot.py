@@ -41,6 +41,7 @@ from protocol.errors import InvalidError
 
 from .config import ConnectionKwargs, ConnectionOptions
 from .planner_client import PlannerClient
+from .transport import declare_callback
 
 __all__ = [
     "PlotData",
@@ -153,7 +154,11 @@ def collect(
 
         started = time.monotonic()
         sub = (
-            planner.session.declare_subscriber(keys.step(planner.name, planner.prefix), on_step)
+            declare_callback(
+                lambda: planner.session.declare_subscriber(
+                    keys.step(planner.name, planner.prefix), on_step
+                )
+            )
             if window > 0
             else None
         )

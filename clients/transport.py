@@ -9,8 +9,10 @@ so the client classes never handle raw Zenoh failures themselves.
 from __future__ import annotations
 
 import json
+import threading
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -23,10 +25,50 @@ from protocol.errors import (
     error_from_wire,
 )
 
-__all__ = ["DEFAULT_TIMEOUT", "open_session", "query_one", "query_all", "decode_reply", "no_reply"]
+__all__ = [
+    "DEFAULT_TIMEOUT",
+    "open_session",
+    "declare_callback",
+    "query_one",
+    "query_all",
+    "decode_reply",
+    "no_reply",
+]
+
+T = TypeVar("T")
 
 #: Seconds a query waits for its reply unless told otherwise.
 DEFAULT_TIMEOUT = 5.0
+
+
+def declare_callback(declare: Callable[[], T]) -> T:
+    """``declare()``, a Zenoh declaration given a Python callback (a subscriber, a
+    matching listener), made so that the thread Zenoh runs the callback on is not a
+    daemon thread.
+
+    zenoh-python starts a ``threading.Thread`` per callback, which inherits the
+    declaring thread's daemon flag. A daemon one is not joined at exit, and when it wakes
+    as the interpreter finalizes (its channel closing with the session) the process
+    aborts: "FATAL: exception not rethrown", exit -6 (docs/zenoh.md, "Callback threads").
+    A client opened from a daemon thread (an HTTP server's request thread, a pool's
+    worker) declares on a short-lived ordinary thread instead."""
+    if not threading.current_thread().daemon:
+        return declare()
+    done: list[T] = []
+    failed: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            done.append(declare())
+        except BaseException as exc:  # noqa: BLE001 - raised in the caller below
+            failed.append(exc)
+
+    thread = threading.Thread(target=run, name="fnc-declare", daemon=False)
+    thread.start()
+    thread.join()
+    if failed:
+        raise failed[0]
+    return done[0]
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -50,7 +50,7 @@ from .base import ClientBase
 from .config import ConnectionKwargs, ConnectionOptions
 from .events import EventStream
 from .planner_client import predict_query
-from .transport import query_one
+from .transport import declare_callback, query_one
 
 __all__ = ["InstanceWatch", "action_labels"]
 
@@ -112,12 +112,19 @@ class InstanceWatch(ClientBase):
             # and whether anything serves it (UnreachableError).
             self._set_info(query_one(self._session, self._key_info, timeout=self.timeout))
             self._poll_ok = True
+            session = self._session
             self._subs.append(
-                self._session.declare_subscriber(keys.step(self.name, self.prefix), self._on_step)
+                declare_callback(
+                    lambda: session.declare_subscriber(
+                        keys.step(self.name, self.prefix), self._on_step
+                    )
+                )
             )
             self._subs.append(
-                self._session.liveliness().declare_subscriber(
-                    keys.live_instance(self.name, self.prefix), self._on_token, history=True
+                declare_callback(
+                    lambda: session.liveliness().declare_subscriber(
+                        keys.live_instance(self.name, self.prefix), self._on_token, history=True
+                    )
                 )
             )
             self.events = EventStream(

@@ -28,9 +28,11 @@ def daemon(tmp_path: Path):
     finally:
         if d.running:
             try:
-                d.stop()
+                code = d.stop()
             except TimeoutError:
-                pass  # already SIGKILLed by stop(); the test reports its own failure
+                code = None  # already SIGKILLed by stop(); the test reports its own failure
+            # A clean stop exits 0; anything else (an abort at exit is -6) is a failure.
+            assert code in (0, None), f"fnc-service exited {code} on SIGTERM:\n{d.log()[-3000:]}"
 
 
 @pytest.fixture

@@ -465,7 +465,7 @@ def test_bad_ratings_get_a_clear_error_and_change_nothing(daemon):
                 break
             time.sleep(0.1)
         assert counters["feedback"] == 1
-    assert console.proc.returncode == 0
+    assert console.proc.returncode == 0, console.stderr
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

@@ -212,20 +212,22 @@ class Service:
     def _declare_wildcards(self) -> None:
         front, p = self._front, self.prefix
         assert front is not None
-        self._subs.append(
-            front.declare_subscriber(keys.instance_wildcard("step", p), self._on_step_any)
-        )
-        self._subs.append(
-            front.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward_any)
+        self._subs += _declared_callbacks(
+            lambda: [
+                front.declare_subscriber(keys.instance_wildcard("step", p), self._on_step_any),
+                front.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward_any),
+            ]
         )
 
     def _declare_routed(self, name: str) -> list[Any]:
         front = self._front
         assert front is not None
-        return [
-            front.declare_subscriber(keys.step(name, self.prefix), self._on_step),
-            front.declare_subscriber(keys.reward(name, self.prefix), self._on_reward),
-        ]
+        return _declared_callbacks(
+            lambda: [
+                front.declare_subscriber(keys.step(name, self.prefix), self._on_step),
+                front.declare_subscriber(keys.reward(name, self.prefix), self._on_reward),
+            ]
+        )
 
     def _route_intake(self) -> None:
         """Housekeeping: subscribe to every name while this service answers for names it
@@ -2012,6 +2014,34 @@ def _not_ready(inst: Any, min_seq: int) -> NotReadyError:
 
 def _only(obj: dict, allowed: set[str], what: str) -> None:
     messages.reject_unknown(obj, frozenset(allowed), what)
+
+
+def _declared_callbacks(declare: Callable[[], list[Any]]) -> list[Any]:
+    """``declare()``: subscribers given Python callbacks, declared so that the threads
+    Zenoh runs their callbacks on are not daemon threads. zenoh-python starts one
+    ``threading.Thread`` per callback, which inherits the declaring thread's daemon
+    flag; a daemon one is not joined at exit and, waking while the interpreter
+    finalizes, aborts the process (exit -6; docs/zenoh.md, "Callback threads"). Routed
+    subscribers are declared by the pools' and housekeeping's daemon threads. (The
+    clients' ``clients.transport.declare_callback`` does the same: neither package
+    imports the other.)"""
+    if not threading.current_thread().daemon:
+        return declare()
+    done: list[list[Any]] = []
+    failed: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            done.append(declare())
+        except BaseException as exc:  # noqa: BLE001 - raised in the caller below
+            failed.append(exc)
+
+    thread = threading.Thread(target=run, name="fnc-declare", daemon=False)
+    thread.start()
+    thread.join()
+    if failed:
+        raise failed[0]
+    return done[0]
 
 
 def _undeclare(entity: Any) -> None:
