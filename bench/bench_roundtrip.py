@@ -6,9 +6,10 @@ One decision is what a planning agent does each step: ``observe`` (a step messag
 ``fnc-service serve`` subprocess (M=16, N=4, K=2, one instance) through
 ``clients.AgentClient``; the baseline is bare Zenoh in the same run: a plain router
 subprocess with a subscriber and a queryable replying a payload the size of the real
-predict reply, driven by one session doing ``put`` + ``get`` (and ``put`` + ``get`` +
-``put``, the same messages the agent sends). Rounds alternate between the two so that
-load from elsewhere on the machine hits both alike.
+predict reply, driven by one session doing ``get`` alone (the ceiling of any design with
+one message a decision, e.g. a query that carries the step), ``put`` + ``get``, and
+``put`` + ``get`` + ``put`` (the same messages the agent sends). Rounds alternate
+between the two so that load from elsewhere on the machine hits both alike.
 
 ::
 
@@ -70,15 +71,20 @@ def agent_loop(agent: AgentClient, n: int, seed: int) -> list[float]:
     return times
 
 
-def bare_loop(session: zenoh.Session, pub: zenoh.Publisher, n: int, seed: int, act: bool):
-    """The same messages on bare Zenoh: put the step, get a reply, (put the act)."""
+def bare_loop(
+    session: zenoh.Session, pub: zenoh.Publisher, n: int, seed: int, act: bool, put: bool = True
+):
+    """The same messages on bare Zenoh: put the step, get a reply, (put the act).
+    ``put=False``: the get alone (what any design of one message a decision could reach
+    at best, e.g. a query carrying the step)."""
     sensors, rewards = _inputs(n, seed)
     query = codec.encode(predict_to_wire(min_seq=0, outcomes=False, timeout_ms=1000))
     times = []
     clock = time.perf_counter
     for i in range(n):
         t = clock()
-        pub.put(codec.encode(step_to_wire(i, sensors[i], rewards[i].tolist())))
+        if put:
+            pub.put(codec.encode(step_to_wire(i, sensors[i], rewards[i].tolist())))
         replies = list(session.get(bs.BARE_PREDICT, payload=query, timeout=10.0))
         bs._ok_payload(replies)  # (zero bytes of the real reply's size: not decoded)
         if act:
@@ -125,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
                 )
                 bare_ep = f"tcp/127.0.0.1:{free_port()}"
                 bare = bs._Child("--bare-server", bare_ep, str(reply_bytes))
-                results: dict[str, list[float]] = {"agent": [], "bare2": [], "bare3": []}
+                cases = ("agent", "bare1", "bare2", "bare3")
+                results: dict[str, list[float]] = {k: [] for k in cases}
                 cpu: list[float] = []
                 bare_cpu: list[float] = []
                 agent_cpu: list[float] = []
@@ -149,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
                         for name, v in t1.items():
                             threads[name] = threads.get(name, 0.0) + v - t0.get(name, 0.0)
                         bs._stop_profile(spy, args.profile)
+                        results["bare1"] += bare_loop(bs_session, bpub, n, r, False, put=False)
                         results["bare2"] += bare_loop(bs_session, bpub, n, r, False)
                         b0 = bs.cpu_seconds(bare.proc.pid)
                         results["bare3"] += bare_loop(bs_session, bpub, n, r, True)
@@ -160,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
                 bare.finish()
             d.stop()
     rate, p50, p99 = _summary(results["agent"])
+    rate1, p50_1, p99_1 = _summary(results["bare1"])
     rate2, p50_2, p99_2 = _summary(results["bare2"])
     rate3, p50_3, p99_3 = _summary(results["bare3"])
     print(
@@ -170,6 +179,13 @@ def run(args: argparse.Namespace) -> int:
     rows = [
         ("", "decisions/s", "p50 (us)", "p99 (us)", "vs agent"),
         ("agent (observe+predict+act)", f"{rate:,.0f}", f"{p50:,.0f}", f"{p99:,.0f}", ""),
+        (
+            "bare get alone",
+            f"{rate1:,.0f}",
+            f"{p50_1:,.0f}",
+            f"{p99_1:,.0f}",
+            f"{rate1 / rate:.2f}x",
+        ),
         (
             "bare put + get",
             f"{rate2:,.0f}",

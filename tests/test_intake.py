@@ -1,16 +1,23 @@
-"""The step intake (``fnc_service.daemon.intake.StepIntake``): messages reach the
-service in arrival order, one judgment at a time; a lone message is judged on its
-caller's thread, a burst is queued and handed over in groups; a full queue holds the
-callers back (nothing dropped); close hands over what was queued; a failing handler
-does not end the intake. (Through a real daemon: ``tests/test_fast_lane.py``.)"""
+"""The step intake (``fnc_service.daemon.intake``): messages reach the service in arrival
+order, one judgment at a time. ``StepIntake`` (routed subscribers' callbacks): a lone
+message is judged on its caller's thread, a burst is queued and handed over in groups; a
+full queue holds the callers back (nothing dropped); close hands over what was queued; a
+failing handler does not end the intake. ``StepDrain`` (the subscriber on every name),
+over real Zenoh sessions on a loopback port: a lone message alone, a flood in order in
+groups, a full handler holds a BLOCK publisher back, a failing handler does not end it.
+(Through a real daemon: ``tests/test_fast_lane.py``.)"""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import threading
 import time
 
+from support.daemon import client_config, free_port
+
 from fnc_service.daemon import intake as intake_mod
-from fnc_service.daemon.intake import StepIntake
+from fnc_service.daemon.intake import StepDrain, StepIntake
 
 
 class Recorder:
@@ -197,3 +204,126 @@ def test_the_queue_is_bounded_by_payload_bytes_too(monkeypatch):
     finally:
         gate.set()
         intake.close()
+
+
+# ---------------------------------------------------------------- StepDrain (real Zenoh)
+@contextlib.contextmanager
+def _sessions():
+    """A listening session (as the service's) and a client connected to it, loopback."""
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    listen = zenoh.Config()
+    listen.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    listen.insert_json5("scouting/multicast/enabled", "false")
+    server = zenoh.open(listen)
+    try:
+        client = zenoh.open(client_config(endpoint))
+        try:
+            yield server, client
+        finally:
+            client.close()
+    finally:
+        server.close()
+
+
+def _publisher(session, key: str):
+    import zenoh
+
+    pub = session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+    _wait(lambda: pub.matching_status.matching)
+    return pub
+
+
+def _payloads(samples: list) -> list[int]:
+    return [int(s.payload.to_bytes().split(b" ", 1)[0]) for s in samples]
+
+
+class _Drained(Recorder):
+    def __call__(self, samples: list) -> None:
+        super().__call__(_payloads(samples))
+
+
+def test_the_drain_hands_a_lone_message_over_alone_and_a_flood_in_order_in_groups():
+    with _sessions() as (server, client):
+        rec = _Drained(delay=0.0)
+        drain = StepDrain(server, "t/*/step", rec, max_group=lambda: 64)
+        try:
+            pub = _publisher(client, "t/a/step")
+            pub.put(b"0")
+            _wait(lambda: rec.seen == [0])
+            assert rec.groups == [1]
+            rec.delay = 0.002  # slower than the flood: messages wait in the handler
+            for i in range(1, 3001):
+                pub.put(str(i).encode())
+            _wait(lambda: len(rec.seen) == 3001, timeout=60)
+            assert rec.seen == list(range(3001))  # nothing lost, nothing reordered
+            assert max(rec.groups) > 1 and max(rec.groups) <= 64
+            assert rec.overlaps == 0 and rec.threads == {"fnc-step-drain"}
+        finally:
+            drain.undeclare()
+            drain.join()
+        assert not drain._thread.is_alive()
+
+
+def test_a_full_drain_holds_a_block_publisher_back_and_loses_nothing():
+    """More messages than the handler's slots while the handler is stuck: the
+    publisher waits (BLOCK), every message arrives once the handler goes on."""
+    with _sessions() as (server, client):
+        gate = threading.Event()
+        rec = _Drained()
+        first = threading.Event()
+
+        def handle(samples):
+            first.set()
+            gate.wait(30)
+            rec(samples)
+
+        drain = StepDrain(server, "t/*/step", handle, max_group=lambda: 256)
+        try:
+            pub = _publisher(client, "t/a/step")
+            # 8 KB each: far more than the slots, the link's queues and the sockets hold
+            n = intake_mod.DRAIN_SLOTS * 16
+            pad = b" " + b"x" * 8192
+            done = threading.Event()
+
+            def flood():
+                for i in range(n):
+                    pub.put(str(i).encode() + pad)
+                done.set()
+
+            sender = threading.Thread(target=flood)
+            sender.start()
+            assert first.wait(10)
+            time.sleep(0.5)
+            assert not done.is_set()  # held back while the handler is stuck
+            gate.set()
+            sender.join(60)
+            _wait(lambda: len(rec.seen) == n, timeout=60)
+            assert rec.seen == list(range(n))
+        finally:
+            gate.set()
+            drain.undeclare()
+            drain.join()
+
+
+def test_a_failing_handler_does_not_end_the_drain_and_undeclare_ends_its_thread():
+    with _sessions() as (server, client):
+        rec = _Drained(fail_on=1)
+        drain = StepDrain(server, "t/*/step", rec, max_group=lambda: 256)
+        pub = _publisher(client, "t/a/step")
+        for i in range(3):
+            pub.put(str(i).encode())
+            time.sleep(0.05)  # apart: one group each, the second fails
+        _wait(lambda: len(rec.seen) == 3)
+        assert rec.seen == [0, 1, 2]
+        drain.undeclare()
+        drain.join(10)
+        assert not drain._thread.is_alive()
+        pub.put(b"3")  # undeclared: nobody takes it
+        time.sleep(0.2)
+        assert rec.seen == [0, 1, 2]

@@ -1,4 +1,18 @@
-"""The step intake: how step messages get from Zenoh's callbacks to the service.
+"""The step intake: how step messages get from Zenoh to the service.
+
+Two forms. :class:`StepDrain`, for the subscriber on every name (a service alone, the
+default): a FIFO handler that one thread of its own drains, taking whatever waits in it
+at once (up to ``max_group()``): a message that comes alone is judged as soon as it
+arrives, a stream in groups, and only one Python thread ever touches step messages, so
+none waits for another's GIL. (Measured on this project's 2-core VM,
+``bench/bench_service.py``: 6.5-8.8 us of daemon CPU a single-step message in a flood,
+against 31-36 us for the callback form below, same session.)
+
+:class:`StepIntake`, for the subscribers of a routed service (one a hosted instance,
+section 2 of the SPEC): their callbacks feed one queue and one intake thread. A drain
+thread a subscriber would not do there: a thread blocked in a handler's ``recv()``
+wakes every 100 ms (zenoh-python checks for signals), which with hundreds of
+instances is idle CPU. The rest of this docstring is about that form.
 
 A message that comes alone (more than :data:`BURST_S` after the previous one arrived
 or was judged, nothing waiting, nobody judging) is judged at once on the callback's own
@@ -37,7 +51,15 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["StepIntake", "BURST_S", "DIRECT_AFTER_ALONE", "QUEUE_LIMIT", "QUEUE_BYTES"]
+__all__ = [
+    "StepDrain",
+    "StepIntake",
+    "BURST_S",
+    "DIRECT_AFTER_ALONE",
+    "DRAIN_SLOTS",
+    "QUEUE_LIMIT",
+    "QUEUE_BYTES",
+]
 
 log = logging.getLogger("fnc_service.daemon.intake")
 
@@ -53,6 +75,75 @@ DIRECT_AFTER_ALONE = 64
 #: goes in alone); a callback waits for room beyond that (backpressure).
 QUEUE_LIMIT = 1024
 QUEUE_BYTES = 4 << 20
+#: The drain's FIFO handler holds this many messages; when it is full, Zenoh holds the
+#: sender's next ones back (BLOCK publishers wait; nothing is dropped), as it does for a
+#: callback's queue (which has 256 slots too).
+DRAIN_SLOTS = 256
+
+
+class StepDrain:
+    """A subscriber on ``key`` with a FIFO handler, drained by a thread of its own:
+    ``handle(samples)`` gets every message that waits, in arrival order (at least one,
+    at most ``max_group()``), and is never called by two threads at once. ::
+
+        drain = StepDrain(session, "fnc/*/step", service._on_steps, max_group=lambda: 256)
+        drain.undeclare()   # the thread takes what is left, then ends
+        drain.join()
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        key: str,
+        handle: Callable[[list[Any]], None],
+        *,
+        max_group: Callable[[], int],
+    ) -> None:
+        import zenoh  # (late: the queue form above is tested without Zenoh)
+
+        self._error = zenoh.ZError
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(DRAIN_SLOTS))
+        # The handler, not the subscriber: a thread blocked in the subscriber's recv()
+        # would keep undeclare() from borrowing it.
+        self._handler = self._sub.handler
+        self._handle = handle
+        self._max_group = max_group
+        # A daemon thread (a service that fails to stop must not hang the process);
+        # stop() undeclares and joins it, so it is never in recv() when Python exits.
+        self._thread = threading.Thread(target=self._run, name="fnc-step-drain", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        recv, try_recv, error = self._handler.recv, self._handler.try_recv, self._error
+        while True:
+            try:
+                group = [recv()]
+            except error:
+                return  # undeclared (or the session closed) and nothing left
+            limit = max(1, self._max_group())
+            closed = False
+            while len(group) < limit:
+                try:
+                    sample = try_recv()
+                except error:
+                    closed = True
+                    break
+                if sample is None:
+                    break
+                group.append(sample)
+            try:
+                self._handle(group)
+            except Exception:  # a bug must not end the intake
+                log.exception("step intake failed")
+            if closed:
+                return
+
+    def undeclare(self) -> None:
+        """No more messages; what waits is still handed over, then the thread ends."""
+        self._sub.undeclare()
+
+    def join(self, timeout: float = 10.0) -> None:
+        self._thread.join(timeout)
 
 
 class StepIntake:

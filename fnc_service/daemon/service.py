@@ -38,7 +38,7 @@ from fnc_service.daemon.config import (
     describe_errors,
 )
 from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
-from fnc_service.daemon.intake import StepIntake
+from fnc_service.daemon.intake import StepDrain, StepIntake
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
@@ -212,10 +212,17 @@ class Service:
     def _declare_wildcards(self) -> None:
         front, p = self._front, self.prefix
         assert front is not None
+        self._subs.append(
+            StepDrain(
+                front,
+                keys.instance_wildcard("step", p),
+                self._on_steps_any,
+                max_group=self._max_group,
+            )
+        )
         self._subs += _declared_callbacks(
             lambda: [
-                front.declare_subscriber(keys.instance_wildcard("step", p), self._on_step_any),
-                front.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward_any),
+                front.declare_subscriber(keys.instance_wildcard("reward", p), self._on_reward_any)
             ]
         )
 
@@ -265,13 +272,16 @@ class Service:
         log.info("fnc-service stopping id=%s", self.id)
         self._intake_open = False
         with self._token_lock:
-            for sub in self._subs:
+            subs, self._subs = self._subs, []
+            for sub in subs:
                 _undeclare(sub)
-            self._subs.clear()
-            for subs in (self._routed or {}).values():
-                for sub in subs:
+            for routed in (self._routed or {}).values():
+                for sub in routed:
                     _undeclare(sub)
             self._routed = None
+        for sub in subs:
+            if isinstance(sub, StepDrain):
+                sub.join()  # it hands over what waited (dropped: intake is closed)
         self._step_intake.close()  # what it queued is handed over (and dropped)
         # Steps already inside a callback finish before the final snapshot.
         for lock in self._intake_locks.values():
@@ -458,17 +468,20 @@ class Service:
         return name, inst, sample.payload.to_bytes()
 
     def _max_group(self) -> int:
-        """The most step messages the intake hands over at once (StepIntake)."""
+        """The most step messages the intake hands over at once (StepDrain, StepIntake)."""
         return min(INTAKE_GROUP, self.limits.max_batch_steps)
 
     def _on_step(self, sample: zenoh.Sample) -> None:
         self._step_intake.put(sample)
 
-    def _on_step_any(self, sample: zenoh.Sample) -> None:
+    def _on_steps_any(self, samples: list[zenoh.Sample]) -> None:
+        """The subscriber on every name (:class:`StepDrain`)."""
         routed = self._routed
-        if routed is not None and self._routed_key(sample, "step", routed):
-            return  # switching to routed intake: its own subscriber has it
-        self._step_intake.put(sample)
+        if routed is not None:
+            # switching to routed intake: what its own subscribers have is theirs
+            samples = [s for s in samples if not self._routed_key(s, "step", routed)]
+        if samples:
+            self._on_steps(samples)
 
     def _on_steps(self, samples: list[zenoh.Sample]) -> None:
         """Step messages in arrival order, one or several taken together
