@@ -4,9 +4,9 @@ Two forms. :class:`StepDrain`, for the subscriber on every name (a service alone
 default): a FIFO handler that one thread of its own drains, taking whatever waits in it
 at once (up to ``max_group()``): a message that comes alone is judged as soon as it
 arrives, a stream in groups, and only one Python thread ever touches step messages, so
-none waits for another's GIL. (Measured on this project's 2-core VM,
-``bench/bench_service.py``: 6.5-8.8 us of daemon CPU a single-step message in a flood,
-against 31-36 us for the callback form below, same session.)
+none waits for another's GIL (about 5x less daemon CPU a single-step message in a
+flood than the callback form below: README, Performance, "Single step messages that
+stream").
 
 :class:`StepIntake`, for the subscribers of a routed service (one a hosted instance,
 section 2 of the SPEC): their callbacks feed one queue and one intake thread. A drain

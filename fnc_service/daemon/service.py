@@ -441,8 +441,9 @@ class Service:
             self._reject(name, topic, exc)
             return None
 
-    def _intake_target(self, sample: zenoh.Sample, topic: str):
-        """(name, instance, payload bytes) or None when rejected (event sent)."""
+    def _intake_target(self, sample: zenoh.Sample, topic: str, raw: bytes | None = None):
+        """(name, instance, payload bytes) or None when rejected (event sent); ``raw``:
+        the payload's bytes when the caller has them already."""
         key = str(sample.key_expr)
         cache = self._names[topic]
         name = cache.get(key)
@@ -465,7 +466,7 @@ class Service:
                 self.counters["unknown_instance"] += 1
                 self._reject(name, topic, exc)
             return None
-        return name, inst, sample.payload.to_bytes()
+        return name, inst, sample.payload.to_bytes() if raw is None else raw
 
     def _max_group(self) -> int:
         """The most step messages the intake hands over at once (StepDrain, StepIntake)."""
@@ -492,30 +493,33 @@ class Service:
             if not self._intake_open:
                 return
             count = len(samples)
+            raws = [s.payload.to_bytes() for s in samples]  # one copy each
+            limit = self.limits.max_payload_bytes
+
+            def single(raw: bytes) -> bool:  # a map of 3 to 6 fields: maybe plain
+                return bool(raw) and 0x83 <= raw[0] <= 0x86 and len(raw) <= limit
+
             i = 0
             while i < count:
                 key = str(samples[i].key_expr)
                 j = i + 1
-                while j < count and str(samples[j].key_expr) == key:
-                    j += 1
-                if j - i == 1 or not self._steps_on_lane(samples[i:j]):
-                    for sample in samples[i:j]:
-                        self._step(sample)
+                if single(raws[i]):
+                    while j < count and single(raws[j]) and str(samples[j].key_expr) == key:
+                        j += 1
+                if j - i == 1 or not self._steps_on_lane(key, raws[i:j]):
+                    for k in range(i, j):
+                        self._step(samples[k], raws[k])
                 i = j
 
-    def _steps_on_lane(self, samples: list[zenoh.Sample]) -> bool:
-        """Whether single step messages for one key, offered to the fast lane as one
-        batch, were all applied there (False: nothing changed)."""
+    def _steps_on_lane(self, key: str, raws: list[bytes]) -> bool:
+        """Whether single step messages for one key (their payloads: maps of 3 to 6
+        fields), offered to the fast lane as one batch, were all applied there (False:
+        nothing changed)."""
         try:
-            name = self._names["step"].get(str(samples[0].key_expr))
+            name = self._names["step"].get(key)
             if name is None or not self.registry.serves(name):
                 return False  # the first message's own path names what is wrong
             inst = self.registry.get(name)
-            raws = [s.payload.to_bytes() for s in samples]
-            limit = self.limits.max_payload_bytes
-            for raw in raws:
-                if not raw or not 0x83 <= raw[0] <= 0x86 or len(raw) > limit:
-                    return False  # not a plain message (a batch, or anything else)
             return bool(
                 inst.apply_plain_batch(codec.batch_payload(raws), self.limits.max_batch_steps)
             )
@@ -538,9 +542,9 @@ class Service:
                 return False
         return name in routed
 
-    def _step(self, sample: zenoh.Sample) -> None:
+    def _step(self, sample: zenoh.Sample, raw: bytes | None = None) -> None:
         try:
-            got = self._intake_target(sample, "step")
+            got = self._intake_target(sample, "step", raw)
             if got is None:
                 return
             name, inst, raw = got
