@@ -327,3 +327,35 @@ def test_a_failing_handler_does_not_end_the_drain_and_undeclare_ends_its_thread(
         pub.put(b"3")  # undeclared: nobody takes it
         time.sleep(0.2)
         assert rec.seen == [0, 1, 2]
+
+
+def test_a_drained_group_is_bounded_by_payload_bytes_too():
+    """Large messages waiting together are not all taken at once: the handler copies
+    what it gets, so a group stops once QUEUE_BYTES of payload are in it."""
+    with _sessions() as (server, client):
+        gate = threading.Event()
+        sizes: list[tuple[int, int]] = []  # (messages, payload bytes) per group
+        seen: list[int] = []
+
+        def handle(samples):
+            gate.wait(30)
+            sizes.append((len(samples), sum(len(s.payload) for s in samples)))
+            seen.extend(_payloads(samples))
+
+        drain = StepDrain(server, "t/*/step", handle, max_group=lambda: 256)
+        try:
+            pub = _publisher(client, "t/a/step")
+            big = b" " + b"x" * (1 << 20)  # 1 MiB each: 48 of them wait at once
+            for i in range(48):
+                pub.put(str(i).encode() + big)
+            time.sleep(0.5)
+            gate.set()
+            _wait(lambda: len(seen) == 48, timeout=60)
+            assert seen == list(range(48))
+            cap = intake_mod.QUEUE_BYTES + len(big) + 8
+            assert all(b <= cap for _, b in sizes), sizes
+            assert max(n for n, _ in sizes) > 1  # still taken together, up to the cap
+        finally:
+            gate.set()
+            drain.undeclare()
+            drain.join()

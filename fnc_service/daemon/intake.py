@@ -84,7 +84,8 @@ DRAIN_SLOTS = 256
 class StepDrain:
     """A subscriber on ``key`` with a FIFO handler, drained by a thread of its own:
     ``handle(samples)`` gets every message that waits, in arrival order (at least one,
-    at most ``max_group()``), and is never called by two threads at once. ::
+    at most ``max_group()``; no more is added once :data:`QUEUE_BYTES` of payload are
+    in: the handler copies them), and is never called by two threads at once. ::
 
         drain = StepDrain(session, "fnc/*/step", service._on_steps, max_group=lambda: 256)
         drain.undeclare()   # the thread takes what is left, then ends
@@ -121,8 +122,9 @@ class StepDrain:
             except error:
                 return  # undeclared (or the session closed) and nothing left
             limit = max(1, self._max_group())
+            size = len(group[0].payload)
             closed = False
-            while len(group) < limit:
+            while len(group) < limit and size < QUEUE_BYTES:
                 try:
                     sample = try_recv()
                 except error:
@@ -131,6 +133,7 @@ class StepDrain:
                 if sample is None:
                     break
                 group.append(sample)
+                size += len(sample.payload)
             try:
                 self._handle(group)
             except Exception:  # a bug must not end the intake
