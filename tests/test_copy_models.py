@@ -285,7 +285,11 @@ def test_payload_limit_refuses_big_exports_and_imports_and_replay_moves_them(tmp
 # ---------------------------------------------------------------------- races
 def test_fork_and_export_during_a_flood_are_at_step_boundaries(daemon):
     dims = (8, 3, 1)
-    steps = steps_of(4, 12000, *dims)  # the flood must outlast a few forks and exports
+    # The flood goes on until six forks and exports are done (however slow a fork's
+    # first snapshot is on a loaded machine), within this many steps.
+    steps = steps_of(4, 60000, *dims)
+    sent = [0]
+    done = threading.Event()
     results: list[tuple[str, int, str]] = []  # (kind, seq, sha)
     # (a long timeout: a fork's first snapshot fsyncs, slow on a loaded machine)
     with AdminClient(config=daemon.client_config(), timeout=30) as admin:
@@ -296,7 +300,10 @@ def test_fork_and_export_during_a_flood_are_at_step_boundaries(daemon):
         def flood() -> None:
             try:
                 for s, r, a in steps:
+                    if done.is_set() and sent[0] >= 1000:
+                        break
                     agent.step(s, r, a)
+                    sent[0] += 1
                 agent.flush(timeout=60)
             except BaseException as exc:  # noqa: BLE001 - reported below
                 errors.append(exc)
@@ -304,7 +311,7 @@ def test_fork_and_export_during_a_flood_are_at_step_boundaries(daemon):
         t = threading.Thread(target=flood)
         t.start()
         i = 0
-        while t.is_alive() and i < 12:
+        while t.is_alive() and i < 6:
             time.sleep(0.05)
             if i % 2 == 0:
                 info = admin.fork("live", f"f{i}")
@@ -315,10 +322,12 @@ def test_fork_and_export_during_a_flood_are_at_step_boundaries(daemon):
                 assert hashlib.sha256(blob).hexdigest() == reply["model_sha256"]
                 results.append(("export", reply["seq"], reply["model_sha256"]))
             i += 1
+        done.set()
         t.join(120)
         agent.close()
         assert not errors, errors
         final = admin.checksum("live")
+    steps = steps[: sent[0]]
     seqs = [seq for _k, seq, _s in results]
     assert len(results) >= 4 and len({s for s in seqs if s is not None}) >= 3, results
     assert any(0 < s < len(steps) - 1 for s in seqs if s is not None), results  # mid-flood
