@@ -280,3 +280,25 @@ def test_a_restart_under_a_lower_descriptor_limit_restores_what_fits_and_lists_t
             assert states == dict.fromkeys(names, "ready")
     finally:
         d.stop()
+
+
+def test_the_daemon_tunes_glibcs_allocator_unless_the_environment_already_does(
+    tmp_path, monkeypatch
+):
+    import platform
+
+    from fnc_service.daemon import cli
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.fail("this project's machines run glibc; the test needs it")
+    for env, _, _ in cli._MALLOPT:
+        monkeypatch.delenv(env, raising=False)
+    assert cli.tune_allocator() == ["malloc_arena_max=2", "malloc_mmap_threshold=1048576"]
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")  # the operator's own choice stays
+    assert cli.tune_allocator() == ["malloc_mmap_threshold=1048576"]
+    d = start_daemon(tmp_path / "data")  # it inherits MALLOC_ARENA_MAX=4
+    try:
+        [line] = [x for x in d.log().splitlines() if "allocator:" in x]
+        assert line.endswith("allocator: malloc_mmap_threshold=1048576"), line
+    finally:
+        assert d.stop() == 0

@@ -104,6 +104,48 @@ def test_a_raw_step_ends_a_streams_hold(tmp_path):
         d.stop()
 
 
+def test_a_resent_invalid_stream_message_is_a_duplicate(tmp_path):
+    """SPEC 3.2: for the writer holding the instance, ``n < next_n`` is a duplicate,
+    counted, nothing else checked: also when the message was invalid the first time
+    (it used up its number then), resent alone, in a batch, or with another seq."""
+    d = start_daemon(tmp_path / "data")
+    bad = {"seq": 1, "sensors": [2.0, 0, 0], "writer": "w1", "n": 1}  # 2.0: invalid
+    try:
+        with zenoh.open(d.client_config()) as s:
+            admin(s, "test", "create", name="a", n_features=3, n_actions=2)
+            pub = step_publisher(s, "a")
+            with Events(s, keys.events("a")) as ev:
+                pub.put(_step(0, "w1", 0))
+                pub.put(codec.encode(bad))
+                pub.put(_step(2, "w1", 2))
+                ev.wait_for(lambda e: e["kind"] == "rejected")
+                wait_until(lambda: info(s, "a")["next_n"] == 3, what="next_n 3")
+                before = info(s, "a")["counters"]
+                assert before["rejected"] == 1
+                resends = [
+                    codec.encode(bad),
+                    codec.encode({"steps": [bad]}),
+                    codec.encode({"steps": [codec.decode(_step(0, "w1", 0)), bad]}),
+                    codec.encode({**bad, "seq": 7}),
+                ]
+                for payload in resends:
+                    pub.put(payload)
+                pub.put(_step(3, "w1", 3))  # and the stream goes on
+                wait_until(lambda: info(s, "a")["next_n"] == 4, what="next_n 4")
+                got = info(s, "a")
+                assert got["counters"]["rejected"] == before["rejected"]
+                assert got["counters"]["duplicates"] == before["duplicates"] + 5
+                assert got["seq"] == 3
+                time.sleep(0.2)
+                assert [e["kind"] for e in ev.items].count("rejected") == 1
+        d.restart()  # the same after a replay of the journal
+        with zenoh.open(d.client_config()) as s:
+            again = info(s, "a")
+            assert (again["seq"], again["next_n"]) == (3, 4)
+    finally:
+        d.stop()
+
+
 def test_feedback_streams_are_exactly_once_and_report_what_is_durable(tmp_path):
     d = start_daemon(tmp_path / "data")
     try:

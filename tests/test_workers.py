@@ -336,6 +336,45 @@ def test_a_worker_that_cannot_start_stops_the_service_with_a_clear_message(tmp_p
         assert not _running(int(pid))
 
 
+def test_workers_run_the_parents_code_whatever_the_working_directory_holds(tmp_path):
+    """Started from a directory that holds another ``fnc_service`` package, the workers
+    still run the parent's code (they once imported the directory's)."""
+    bad = tmp_path / "fnc_service"
+    bad.mkdir()
+    (bad / "__init__.py").write_text("raise SystemExit('the wrong fnc_service was imported')\n")
+    (bad / "__main__.py").write_text("raise SystemExit('the wrong fnc_service was run')\n")
+    env = client_env()  # PYTHONPATH: this checkout (what the parent runs)
+    proc = subprocess.Popen(
+        # -P: the parent itself does not put the directory first either
+        [sys.executable, "-P", "-m", "fnc_service", "serve", "--workers", "1"]
+        + ["--data-dir", str(tmp_path / "data"), "--listen", f"tcp/127.0.0.1:{free_port()}"],
+        cwd=tmp_path,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 60
+        assert proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "fnc-service ready" in line:
+                break
+        assert any("fnc-service ready" in x for x in lines), "".join(lines)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, "".join(lines) + out
+    assert "wrong fnc_service" not in "".join(lines) + out
+
+
 def test_an_instance_moved_between_workers_takes_its_steps_on_the_new_one(shared):
     """Routed intake follows the instance: after a move its steps reach the new worker
     (and only it), none lost, none applied twice."""

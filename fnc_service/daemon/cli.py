@@ -194,6 +194,9 @@ def serve_config(cfg: Config, *, joining: bool | None = None) -> int:
     signals.install()
     received, snapshot_requests = signals.received, signals.snapshot_requests
     raise_open_file_limit()
+    tuned = tune_allocator()
+    if tuned:
+        log.info("allocator: %s", " ".join(tuned))
     log_kernel_path()
     svc = Service(cfg, joining=joining)
     # Before Zenoh opens a port: a daemon refused here has announced nothing.
@@ -271,6 +274,36 @@ def raise_open_file_limit() -> None:
         log.warning("open-file limit stays at %d (raising it to %d failed: %s)", soft, target, exc)
         return
     log.info("open-file limit raised from %d to %d", soft, target)
+
+
+#: glibc's mallopt() parameters (malloc.h) and what the daemon sets them to: at most 2
+#: malloc arenas (one per thread by default: Zenoh's receive threads each kept the
+#: buffers of large messages in an arena of its own, never given back), and a fixed
+#: 1 MiB mmap threshold (a large block is its own mapping, returned when freed; glibc
+#: otherwise raises the threshold as large blocks are freed). A service flooded with
+#: 4 MiB payloads kept growing by 60-180 MB a round without them, and settled with them
+#: (README, "Hostile input and limits"). An environment variable of glibc's own
+#: (MALLOC_ARENA_MAX, MALLOC_MMAP_THRESHOLD_) leaves its setting alone.
+_MALLOPT = (("MALLOC_ARENA_MAX", -8, 2), ("MALLOC_MMAP_THRESHOLD_", -3, 1 << 20))
+
+
+def tune_allocator() -> list[str]:
+    """Apply :data:`_MALLOPT` where the C library is glibc; the settings applied."""
+    import ctypes
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        return []
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return []
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    done = []
+    for env, param, value in _MALLOPT:
+        if env not in os.environ and mallopt(param, value) == 1:
+            done.append(f"{env.rstrip('_').lower()}={value}")
+    return done
 
 
 def main(argv: list[str] | None = None) -> int:

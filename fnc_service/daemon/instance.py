@@ -480,7 +480,8 @@ class Instance(Feedback):
         try:
             step = messages.parse_step(obj)
         except InvalidError:
-            self._refused_invalid(obj)
+            if self._refused_invalid(obj):
+                return "duplicate"
             raise
         return self.apply_step(step, raw)
 
@@ -497,7 +498,8 @@ class Instance(Feedback):
         try:
             checked = messages.check_step(step, m.n_features, m.n_actions, m.n_rewards)
         except InvalidError:
-            self._refused_invalid(step)
+            if self._refused_invalid(step):
+                return "duplicate"
             raise
         return self._commit(checked, raw)
 
@@ -798,7 +800,8 @@ class Instance(Feedback):
                     writer, n = messages.parse_stream(obj, "step")
                 except InvalidError:
                     writer = n = None
-                self._refused_locked(writer, n)
+                if self._refused_locked(writer, n):
+                    return ("duplicate", None), False
             else:
                 self.counters["rejected"] += 1
             return (what, self._takeover_said()), False
@@ -865,9 +868,11 @@ class Instance(Feedback):
         if self._tap is not None or self._rtap is not None:
             self._tapped([r[0] for r in records])
 
-    def _refused_invalid(self, msg: messages.Step | dict) -> None:
+    def _refused_invalid(self, msg: messages.Step | dict) -> bool:
         """Count an invalid step; the stream number it carries is used up (and journalled)
-        if it is the one the stream expects, so that the writer's next message fits."""
+        if it is the one the stream expects, so that the writer's next message fits.
+        True: it is a resend of a message its stream has judged already (``n`` below the
+        holding writer's ``next_n``), a duplicate, nothing else checked (SPEC 3.2)."""
         try:
             writer, n = (
                 (msg.writer, msg.n)
@@ -877,12 +882,18 @@ class Instance(Feedback):
         except InvalidError:
             writer = n = None
         with self.lock:
-            self._refused_locked(writer, n)
+            return self._refused_locked(writer, n)
 
-    def _refused_locked(self, writer: str | None, n: int | None) -> None:
+    def _refused_locked(self, writer: str | None, n: int | None) -> bool:
+        """An invalid message counted (lock held); True if it is a stream resend, counted
+        as a duplicate instead (see :meth:`_refused_invalid`)."""
+        if writer is not None and writer == self.writer and type(n) is int and n < self.next_n:
+            self.counters["duplicates"] += 1
+            return True
         self.counters["rejected"] += 1
         if not self.deleted:
             self._skip(writer, n)
+        return False
 
     def _skip(self, writer: str | None, n: int | None) -> None:
         """Journal that stream message ``n`` was judged without being applied, if it is the

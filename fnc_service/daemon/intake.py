@@ -56,7 +56,9 @@ __all__ = [
     "StepIntake",
     "BURST_S",
     "DIRECT_AFTER_ALONE",
+    "DRAIN_BYTES",
     "DRAIN_SLOTS",
+    "drain_slots",
     "QUEUE_LIMIT",
     "QUEUE_BYTES",
 ]
@@ -75,10 +77,19 @@ DIRECT_AFTER_ALONE = 64
 #: goes in alone); a callback waits for room beyond that (backpressure).
 QUEUE_LIMIT = 1024
 QUEUE_BYTES = 4 << 20
-#: The drain's FIFO handler holds this many messages; when it is full, Zenoh holds the
-#: sender's next ones back (BLOCK publishers wait; nothing is dropped), as it does for a
-#: callback's queue (which has 256 slots too).
+#: The drain's FIFO handler holds at most this many messages; when it is full, Zenoh
+#: holds the sender's next ones back (BLOCK publishers wait; nothing is dropped), as it
+#: does for a callback's queue (which has 256 slots too).
 DRAIN_SLOTS = 256
+#: ... and at most this many of the largest messages the service takes (its
+#: ``max_payload_bytes``): 256 waiting messages at the 4 MiB cap would be 1 GiB; 64 slots
+#: kept the throughput of small messages (16 cost 2-3x more CPU a step).
+DRAIN_BYTES = 256 << 20
+
+
+def drain_slots(max_payload_bytes: int) -> int:
+    """The drain's FIFO size for a service taking payloads of up to ``max_payload_bytes``."""
+    return max(8, min(DRAIN_SLOTS, DRAIN_BYTES // max(1, max_payload_bytes)))
 
 
 class StepDrain:
@@ -99,11 +110,12 @@ class StepDrain:
         handle: Callable[[list[Any]], None],
         *,
         max_group: Callable[[], int],
+        slots: int = DRAIN_SLOTS,
     ) -> None:
         import zenoh  # (late: the queue form above is tested without Zenoh)
 
         self._error = zenoh.ZError
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(DRAIN_SLOTS))
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(slots))
         # The handler, not the subscriber: a thread blocked in the subscriber's recv()
         # would keep undeclare() from borrowing it.
         self._handler = self._sub.handler

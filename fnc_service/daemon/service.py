@@ -38,7 +38,7 @@ from fnc_service.daemon.config import (
     describe_errors,
 )
 from fnc_service.daemon.instance import META_VERSION, WAITING, _plain, build_model
-from fnc_service.daemon.intake import StepDrain, StepIntake
+from fnc_service.daemon.intake import StepDrain, StepIntake, drain_slots
 from fnc_service.daemon.metrics import Metrics
 from fnc_service.daemon.querypool import QueryPool
 from fnc_service.daemon.registry import Registry
@@ -218,6 +218,7 @@ class Service:
                 keys.instance_wildcard("step", p),
                 self._on_steps_any,
                 max_group=self._max_group,
+                slots=drain_slots(self.limits.max_payload_bytes),
             )
         )
         self._subs += _declared_callbacks(

@@ -83,6 +83,8 @@ BACKOFF_MAX_S = 30.0
 BACKOFF_RESET_S = 30.0
 _SUN_PATH_MAX = 100  # sockaddr_un.sun_path is 108 bytes on Linux; leave a margin
 _PR_SET_PDEATHSIG = 1
+#: Where this process's ``fnc_service`` (and ``protocol``) were imported from.
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 
 
 def worker_id(service_id: str, k: int) -> str:
@@ -334,8 +336,14 @@ class Supervisor:
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, w: _Worker) -> None:
+        # The worker runs the parent's own code: -P keeps the working directory off its
+        # path (a directory holding another ``fnc_service`` would be imported instead),
+        # and the parent's package root goes first on PYTHONPATH.
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([_PACKAGE_ROOT, *filter(None, [env.get("PYTHONPATH")])])
         cmd = [
             sys.executable,
+            "-P",
             "-m",
             "fnc_service",
             "worker",
@@ -346,7 +354,7 @@ class Supervisor:
             "--log-level",
             self.log_level,
         ]
-        w.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, pass_fds=(self._life_r,))
+        w.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, pass_fds=(self._life_r,), env=env)
         w.started_at = time.monotonic()
         w.next_start = None
         w.ready = False
