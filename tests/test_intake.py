@@ -359,3 +359,13 @@ def test_a_drained_group_is_bounded_by_payload_bytes_too():
             gate.set()
             drain.undeclare()
             drain.join()
+
+
+def test_the_drains_queue_holds_at_most_drain_bytes_of_the_largest_messages():
+    slots = intake_mod.drain_slots
+    assert slots(4 << 20) == intake_mod.DRAIN_BYTES // (4 << 20) == 64  # the default cap
+    assert slots(200) == intake_mod.DRAIN_SLOTS  # small messages: every slot
+    assert slots(1 << 30) == 8  # never fewer than 8
+    for cap in (64, 1 << 16, 3 << 20, 16 << 20, 64 << 20):
+        assert 8 <= slots(cap) <= intake_mod.DRAIN_SLOTS
+        assert slots(cap) == 8 or slots(cap) * cap <= intake_mod.DRAIN_BYTES
