@@ -57,7 +57,10 @@ def _as_array(values: Any, n: int, field: str) -> np.ndarray:
     if arr.ndim != 1:
         if arr.ndim == 0:
             raise FieldTypeError(field, f"a list of {n} numbers", values)
-        raise FieldTypeError(field, f"a flat list of {n} numbers", f"an array of shape {arr.shape}")
+        for i, v in enumerate(values):  # name the first entry that is not a number
+            if not _is_number(v):
+                raise FieldTypeError(field, "a number", v, index=i)
+        raise FieldTypeError(field, f"a flat list of {n} numbers", values)
     if arr.shape[0] != n:
         raise DimensionError(field, n, int(arr.shape[0]))
     if arr.dtype.kind not in _NUMERIC_KINDS:

@@ -74,7 +74,16 @@ BAD_STEPS = [
         codec.encode({"seq": 50, "sensors": [0.0] * M, "rewards": ["1"]}),
         "rewards[0]",
     ),
-    ("nested sensors", codec.encode({"seq": 50, "sensors": [[0.0]] * M}), "sensors"),
+    (
+        "nested sensors (the reason names the first entry that is not a number)",
+        codec.encode({"seq": 50, "sensors": [[0.0]] * M}),
+        "sensors[0]: expected a number, got list [0.0]",
+    ),
+    (
+        "sensors of empty lists",
+        codec.encode({"seq": 50, "sensors": [[]] * M}),
+        "sensors[0]: expected a number, got list []",
+    ),
     (
         "action 0.5",
         codec.encode({"seq": 50, "sensors": [0.0] * M, "actions": [0.5, 0]}),
