@@ -143,7 +143,12 @@ def _stuck_client_case(daemon, zsession) -> None:
             time.sleep(0.02)
         # Loose on purpose (a shared 2-core machine); the figure is in bench_isolation.
         assert max(took) < 3.0, f"a predict took {max(took):.1f} s beside a stuck client"
-        assert info(zsession, "big")["name"] == "big"  # the stuck client's instance too
+        # The stuck client's instance too, once the predicts queued before this info are
+        # answered (up to limits.max_queued_queries, each a ~1 MB reply: seconds on a
+        # loaded machine; 5 s were not enough at load ~5).
+        t = time.monotonic()
+        assert query(zsession, keys.info("big"), timeout=40)["name"] == "big"
+        print(f"info on the stuck client's instance: {time.monotonic() - t:.2f} s")
     finally:
         release(proc)
 

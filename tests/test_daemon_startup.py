@@ -293,12 +293,17 @@ def test_the_daemon_tunes_glibcs_allocator_unless_the_environment_already_does(
         pytest.fail("this project's machines run glibc; the test needs it")
     for env, _, _ in cli._MALLOPT:
         monkeypatch.delenv(env, raising=False)
-    assert cli.tune_allocator() == ["malloc_arena_max=2", "malloc_mmap_threshold=1048576"]
-    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")  # the operator's own choice stays
-    assert cli.tune_allocator() == ["malloc_mmap_threshold=1048576"]
-    d = start_daemon(tmp_path / "data")  # it inherits MALLOC_ARENA_MAX=4
+    assert cli.tune_allocator() == ["malloc_arena_max=2"]
+    d = start_daemon(tmp_path / "data")
     try:
         [line] = [x for x in d.log().splitlines() if "allocator:" in x]
-        assert line.endswith("allocator: malloc_mmap_threshold=1048576"), line
+        assert line.endswith("allocator: malloc_arena_max=2"), line
+    finally:
+        assert d.stop() == 0
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")  # the operator's own choice stays
+    assert cli.tune_allocator() == []
+    d = start_daemon(tmp_path / "data2")  # it inherits MALLOC_ARENA_MAX=4
+    try:
+        assert "allocator:" not in d.log()
     finally:
         assert d.stop() == 0

@@ -278,13 +278,12 @@ def raise_open_file_limit() -> None:
 
 #: glibc's mallopt() parameters (malloc.h) and what the daemon sets them to: at most 2
 #: malloc arenas (one per thread by default: Zenoh's receive threads each kept the
-#: buffers of large messages in an arena of its own, never given back), and a fixed
-#: 1 MiB mmap threshold (a large block is its own mapping, returned when freed; glibc
-#: otherwise raises the threshold as large blocks are freed). A service flooded with
-#: 4 MiB payloads kept growing by 60-180 MB a round without them, and settled with them
-#: (README, "Hostile input and limits"). An environment variable of glibc's own
-#: (MALLOC_ARENA_MAX, MALLOC_MMAP_THRESHOLD_) leaves its setting alone.
-_MALLOPT = (("MALLOC_ARENA_MAX", -8, 2), ("MALLOC_MMAP_THRESHOLD_", -3, 1 << 20))
+#: buffers of large messages in an arena of its own). Under rounds of floods of 4 MiB
+#: payloads the daemon's RSS settled at ~480-490 MB with it, ~540-610 MB without
+#: (README, "Hostile input and limits"). A fixed 1 MiB mmap threshold kept it at
+#: 160-240 MB but made predicts with ~1 MB replies ~60 % slower, so it is not set. An
+#: environment variable of glibc's own (MALLOC_ARENA_MAX) leaves the setting alone.
+_MALLOPT = (("MALLOC_ARENA_MAX", -8, 2),)
 
 
 def tune_allocator() -> list[str]:
