@@ -1908,11 +1908,20 @@ INTAKE_GROUP = 256
 BATCH_GROUP = 64
 
 
-class _Payload(bytes):
-    """A payload copied out of Zenoh's buffers, read like a sample's (``to_bytes``)."""
+class _Payload:
+    """A payload copied out of Zenoh's buffers, read like a sample's (``to_bytes``, no
+    further copy)."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
 
     def to_bytes(self) -> bytes:
-        return bytes(self)
+        return self.data
+
+    def __len__(self) -> int:
+        return len(self.data)
 
 
 class _Held:
