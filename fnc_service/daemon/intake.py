@@ -8,9 +8,9 @@ none waits for another's GIL (about 5x less daemon CPU a single-step message in 
 flood than the callback form below: README, Performance, "Single step messages that
 stream").
 
-:class:`StepIntake`, for the subscribers of a routed service (one a hosted instance,
+:class:`StepIntake`, for the subscribers of a routed service (one per hosted instance,
 section 2 of the SPEC): their callbacks feed one queue and one intake thread. A drain
-thread a subscriber would not do there: a thread blocked in a handler's ``recv()``
+thread per subscriber would not do there: a thread blocked in a handler's ``recv()``
 wakes every 100 ms (zenoh-python checks for signals), which with hundreds of
 instances is idle CPU. The rest of this docstring is about that form.
 
